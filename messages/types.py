@@ -1,0 +1,100 @@
+"""The message types of the regolab chain: one table, one row per type.
+
+Each row gives the schema version, the scalar fields (name -> python type) and the
+array fields (name -> (dtype, ndim)). Arrays travel as their own zero-copy ZeroMQ frames;
+everything else travels in the msgpack header. Frames, units and conventions:
+
+- poses: ``R`` is the 3x3 rotation from the bin frame (or lunar frame for the lander) to
+  the camera (OpenCV axes: x right, y down, z forward), ``C`` the camera centre in metres;
+- ``frame_id`` of a camera frame is ``"<station>/<camera>"``, e.g. ``"3/cam1"``;
+- images at half resolution are gray ``uint8``; raw Bayer is RGGB ``uint8`` or ``uint16``;
+- depths are metres along the camera z axis, ``float32``, NaN where invalid;
+- heights are metres, ``float32``, NaN for nodata.
+
+Bump a type's version whenever its fields change: decoders refuse other versions.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class Schema:
+    version: int
+    fields: dict[str, type | tuple[type, ...]]
+    arrays: dict[str, tuple[str | tuple[str, ...], int]] = field(default_factory=dict)
+    optional: frozenset[str] = frozenset()  # arrays or fields that may be absent (None)
+
+
+NUM = (int, float)
+POSE_ARRAYS = {"R": ("float64", 2), "C": ("float64", 1)}
+
+SCHEMAS: dict[str, Schema] = {
+    # motion
+    "axis_state": Schema(1, {
+        "axis": str, "position": NUM, "velocity": NUM, "target": NUM, "statusword": int,
+        "state": str, "target_reached": bool, "fault": bool, "error_code": int, "error_text": str,
+        "skew": NUM,
+    }),
+    "station_halted": Schema(1, {
+        "station": int, "n_stations": int, "x_plan": NUM, "x_measured": list,  # per axis, m
+        "pass_id": str,
+    }),
+    "scan_event": Schema(1, {
+        # event: started | station_captured | done | fault | reset | resumed
+        "event": str, "station": int, "n_stations": int, "detail": str,
+    }),
+    "motion_fault": Schema(1, {
+        "axis": str, "error_code": int, "error_text": str, "source": str, "station": int,
+    }),
+    # camera
+    "camera_frame": Schema(1, {
+        "frame_id": str, "station": int, "camera": str, "exposure_us": NUM, "gain": NUM,
+        "x_axis": NUM, "stamp_ns": int,
+    }, {
+        "gray": ("uint8", 2),            # half resolution
+        "bayer": (("uint8", "uint16"), 2),  # full resolution, RGGB
+        **POSE_ARRAYS,                   # nominal pose from axis position + calibration
+    }, optional=frozenset({"bayer"})),
+    # orientation
+    "camera_pose": Schema(1, {
+        "frame_id": str, "station": int, "camera": str, "quality": str,  # preview | refined
+        "reprojection_rms_px": NUM, "n_points": int, "oriented": bool,
+    }, {**POSE_ARRAYS, "covariance": ("float64", 2)}),  # 6x6: rotation vector (rad), centre (m)
+    "poses_complete": Schema(1, {"quality": str, "n_frames": int, "path": str}),
+    # stereo
+    "stereo_pair": Schema(1, {
+        "pair_id": str, "pass_id": str, "left_id": str, "right_id": str, "camera": str,
+        "attempt": int,
+    }, {
+        "left": ("uint8", 2), "right": ("uint8", 2),
+        "R_left": ("float64", 2), "C_left": ("float64", 1),
+        "R_right": ("float64", 2), "C_right": ("float64", 1),
+        "K": ("float64", 2), "dist": ("float64", 1),     # half-resolution camera model
+    }),
+    "depth_map": Schema(1, {
+        "pair_id": str, "pass_id": str, "frame_id": str, "camera": str,
+        "min_disparity": NUM, "n_disparities": int, "valid_fraction": NUM, "compute_s": NUM,
+    }, {
+        "depth": ("float32", 2), "valid": ("bool", 2),
+        **POSE_ARRAYS, "K": ("float64", 2), "dist": ("float64", 1),
+    }),
+    "pass_complete": Schema(1, {"pass_id": str, "n_items": int, "what": str}),
+    # fusion
+    "dem_update": Schema(1, {
+        "pass_id": str, "n_fused": int, "n_expected": int, "x0": NUM, "y0": NUM, "resolution": NUM,
+        "path": str, "final": bool,
+    }, {"height": ("float32", 2)}, optional=frozenset({"height"})),
+    "tile": Schema(1, {
+        "name": str, "path": str, "crs": str, "bounds": list, "resolution": NUM, "priority": int,
+    }),
+    "tiles_ready": Schema(1, {"index_path": str, "n_tiles": int}),
+    # lander camera
+    "lander_pose_command": Schema(1, {"t": NUM, "request_id": int}, POSE_ARRAYS),
+    "lander_image": Schema(1, {
+        "t": NUM, "request_id": int, "altitude_m": NUM, "render_s": NUM,
+    }, {"image": ("uint16", 2), "range": ("float32", 2), **POSE_ARRAYS}),
+    # runtime
+    "heartbeat": Schema(1, {"node": str, "pid": int, "state": str, "uptime_s": NUM, "topics": list}),
+    "log_record": Schema(1, {"node": str, "level": str, "message": str}),
+}
