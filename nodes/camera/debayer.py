@@ -1,0 +1,19 @@
+"""Bayer mosaics to the gray half-resolution images the processing matches on."""
+from __future__ import annotations
+
+import numpy as np
+
+
+def bayer_to_gray_half(bayer: np.ndarray) -> np.ndarray:
+    """Gray image at half resolution: the mean of each 2x2 RGGB cell.
+
+    bayer: (H, W) uint8 or uint16 RGGB mosaic, H and W even. Returns (H/2, W/2) of the
+    same dtype, rounded. Half-resolution pixel (u, v) is centred on full-resolution
+    (2u + 0.5, 2v + 0.5) (see ``nodes.calibration.CameraModel.half``).
+    """
+    b = np.asarray(bayer)
+    if b.ndim != 2 or b.shape[0] % 2 or b.shape[1] % 2:
+        raise ValueError(f"a Bayer mosaic must be 2-D with even sides, got shape {b.shape}")
+    h, w = b.shape
+    s = b.reshape(h // 2, 2, w // 2, 2).astype(np.uint32).sum(axis=(1, 3))
+    return ((s + 2) // 4).astype(b.dtype)
