@@ -1,0 +1,33 @@
+# regolab: `make demo` runs the whole simulated chain, `make test` the test suite.
+# Both set themselves up on a fresh machine (Debian's libusb for open3d, a .venv).
+PY      := .venv/bin/python
+STAMP   := .venv/.installed
+ARGS    ?=
+
+.PHONY: demo test test-all bench setup clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@dpkg -s libusb-1.0-0 >/dev/null 2>&1 || { \
+	  echo "installing Debian's libusb-1.0-0 (open3d needs it at import)"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0; }
+	@test -x $(PY) || python3 -m venv .venv
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[test]'
+	@touch $(STAMP)
+
+demo: $(STAMP)
+	.venv/bin/regolab launch launch/pel_scan.toml $(ARGS)
+
+test: $(STAMP)
+	$(PY) -m pytest -q $(ARGS)
+
+test-all: $(STAMP)
+	$(PY) -m pytest -q --runslow $(ARGS)
+
+bench: $(STAMP)
+	@for b in tests/bench/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+clean:
+	rm -rf out .pytest_cache
