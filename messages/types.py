@@ -97,4 +97,18 @@ SCHEMAS: dict[str, Schema] = {
     # runtime
     "heartbeat": Schema(1, {"node": str, "pid": int, "state": str, "uptime_s": NUM, "topics": list}),
     "log_record": Schema(1, {"node": str, "level": str, "message": str}),
+    # request/reply of node.service / node.call: ``body`` is the service's own dict
+    "service_request": Schema(1, {"service": str, "request_id": int, "body": dict}),
+    "service_reply": Schema(1, {
+        "service": str, "request_id": int, "ok": bool, "error": str, "body": dict,
+    }),
 }
+
+
+def register(name: str, schema: Schema) -> None:
+    """Add a message type at run time (tests, plug-ins). Re-registering the same schema is a
+    no-op; a different schema under an existing name is refused."""
+    old = SCHEMAS.get(name)
+    if old is not None and old != schema:
+        raise ValueError(f"message type {name!r} already registered with another schema")
+    SCHEMAS[name] = schema
