@@ -1,0 +1,309 @@
+"""A simulated CiA 402 drive on a CAN bus: a canopen ``LocalNode`` around ``DriveModel``.
+
+The object dictionary comes from an EDS (ours, ``regolab_drive.eds``, or a vendor's); the
+drive answers SDO and NMT, produces heartbeats (CiA 301 0x1017) and EMCY, applies RPDOs
+(asynchronous at once, synchronous at the next SYNC), sends TPDOs on their event timer, on
+change (type 254/255, inhibit time respected) or every n-th SYNC (type 1-240), and reloads
+its PDO configuration when the master rewrites it over SDO.
+
+Fault injection, over SDO so that any CAN client (a test, a service) can use it: write the
+UNSIGNED8 object 0x2F00 (added to whatever EDS is loaded) with 1 over-current (EMCY
+0x2310), 2 following error (the motor stalls until the drive faults), 3 stop answering
+(no heartbeat, PDO or SDO any more), 4 answer again.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import struct
+import threading
+import time
+from pathlib import Path
+
+import canopen
+from canopen import objectdictionary as odm
+
+from nodes.motion import cia402 as c
+from sim.drive.model import DriveModel, Params
+
+log = logging.getLogger("sim.drive")
+
+INJECT_INDEX = 0x2F00
+INJECT = {1: "over_current", 2: "following_error", 3: "silent", 4: "answer"}
+_LIVE = (0x6041, 0x6064, 0x606C, 0x6061, 0x6062, 0x60F4, 0x603F, 0x1001)
+_PARAMS = {  # Params field: (index, subindex)
+    "profile_velocity": (0x6081, 0), "profile_acceleration": (0x6083, 0),
+    "profile_deceleration": (0x6084, 0), "quick_stop_deceleration": (0x6085, 0),
+    "quick_stop_option": (0x605A, 0), "limit_min": (0x607D, 1), "limit_max": (0x607D, 2),
+    "following_error_window": (0x6065, 0), "following_error_timeout_ms": (0x6066, 0),
+    "position_window": (0x6067, 0), "homing_method": (0x6098, 0),
+    "homing_speed_switch": (0x6099, 1), "homing_speed_zero": (0x6099, 2),
+    "homing_acceleration": (0x609A, 0), "home_offset": (0x607C, 0),
+}
+
+
+def load_od(eds: str | os.PathLike, node_id: int) -> odm.ObjectDictionary:
+    """The EDS as an object dictionary for ``node_id``, plus the sim's injection object."""
+    if not Path(eds).is_file():
+        raise FileNotFoundError(f"drive EDS not found: {eds}")
+    od = canopen.import_od(str(eds), node_id=node_id)
+    for idx in (0x6040, 0x6041, 0x6060, 0x6061, 0x6064, 0x607A, 0x1017):
+        if idx not in od:
+            raise ValueError(f"{eds}: not a CiA 402 position drive (object 0x{idx:04X} missing)")
+    var = odm.ODVariable("Sim fault injection", INJECT_INDEX)
+    var.data_type = odm.UNSIGNED8
+    var.access_type = "rw"
+    var.default = 0
+    od.add_object(var)
+    return od
+
+
+class SimDrive:
+    """One drive process's CAN side. ``run()`` ticks until ``stop()``."""
+
+    def __init__(self, bus, node_id: int, eds: str | os.PathLike, *, phys_counts: float = 0.0,
+                 heartbeat_ms: int | None = 100, tick_s: float = 0.005,
+                 state_file: str | os.PathLike | None = None):
+        if not 1 <= node_id <= 127:
+            raise ValueError(f"node_id must be 1..127, got {node_id}")
+        self.node_id = node_id
+        self.tick_s = float(tick_s)
+        self.state_file = Path(state_file) if state_file else None
+        if self.state_file and self.state_file.is_file():
+            # the axis did not move while its drive was off: start where it stood
+            phys_counts = float(json.loads(self.state_file.read_text())["phys_counts"])
+        self.od = load_od(eds, node_id)
+        self.network = canopen.Network(bus)
+        self.node = canopen.LocalNode(node_id, self.od)
+        self.network.add_node(self.node)
+        modes = self._od_default(0x6502, 0) or 0x21
+        self.model = DriveModel(phys=phys_counts, supported_modes=int(modes))
+        self.params = Params()
+        self._params_dirty = True
+        self._pdo_dirty = True
+        self._lock = threading.RLock()
+        self._stop = threading.Event()
+        self._silent = False
+        self._sync_count = 0
+        self._pending_sync_rpdo: list = []
+        self._tx_last: dict[int, tuple[float, bytes]] = {}
+        self._nmt_reset: int | None = None
+        self._last_state_write = 0.0
+        if heartbeat_ms is not None:
+            self.node.data_store.setdefault(0x1017, {})[0] = struct.pack("<H", int(heartbeat_ms))
+        self.node.add_read_callback(self._on_read)
+        self.node.add_write_callback(self._on_write)
+        for m in self.node.rpdo.map.values():
+            m.add_callback(self._on_rpdo)
+        self.network.subscribe(0x80, self._on_sync)
+        self.network.subscribe(0, self._on_nmt)
+
+    # --- object dictionary -------------------------------------------------------------
+    def _od_default(self, index, sub):
+        obj = self.od[index]
+        if not isinstance(obj, odm.ODVariable):
+            obj = obj[sub]
+        return obj.value if obj.value is not None else obj.default
+
+    def _value(self, index: int, sub: int = 0):
+        obj = self.od[index]
+        if not isinstance(obj, odm.ODVariable):
+            obj = obj[sub]
+        raw = self.node.data_store.get(index, {}).get(sub)
+        if raw is None:
+            return obj.value if obj.value is not None else obj.default
+        return obj.decode_raw(raw)
+
+    def _on_read(self, index, subindex, od):
+        if index not in _LIVE:
+            return None
+        m = self.model
+        with self._lock:
+            return {0x6041: m.statusword, 0x6064: m.position_actual, 0x606C: m.velocity_actual,
+                    0x6061: m.mode, 0x6062: int(round(m.demand)), 0x60F4: m.following_error,
+                    0x603F: m.error_code, 0x1001: 0x01 if m.error_code else 0}[index]
+
+    def _on_write(self, index, subindex, od, data):
+        value = od.decode_raw(data)
+        with self._lock:
+            if index == 0x6040:
+                self.model.controlword(int(value), float(self._value(0x607A)), self._param_now())
+            elif index == 0x6060:
+                self.model.set_mode(int(value))
+            elif index == INJECT_INDEX:
+                self._inject(int(value))
+            elif 0x1400 <= index <= 0x1BFF:
+                self._pdo_dirty = True
+            else:
+                self._params_dirty = True
+
+    def _param_now(self) -> Params:
+        if self._params_dirty:
+            vals = {}
+            for name, (i, s) in _PARAMS.items():
+                if i in self.od:
+                    v = self._value(i, s)
+                    if v is not None:
+                        vals[name] = v
+            self.params = Params(**vals)
+            self._params_dirty = False
+        return self.params
+
+    def _inject(self, code: int) -> None:
+        kind = INJECT.get(code)
+        log.warning("node %d: fault injection %s", self.node_id, kind)
+        if kind == "over_current":
+            self.model.fault(0x2310)
+        elif kind == "following_error":
+            self.model.stalled = True
+        elif kind == "silent":
+            self._silent = True
+        elif kind == "answer":
+            self._silent = False
+
+    # --- PDO and NMT -------------------------------------------------------------------
+    def _on_rpdo(self, pdo_map) -> None:
+        if self._silent or self.node.nmt.state != "OPERATIONAL":
+            return
+        if pdo_map.trans_type is not None and pdo_map.trans_type <= 240:
+            with self._lock:
+                self._pending_sync_rpdo.append((pdo_map, bytes(pdo_map.data)))
+            return
+        self._apply_rpdo(pdo_map, bytes(pdo_map.data))
+
+    def _apply_rpdo(self, pdo_map, data: bytes) -> None:
+        # store every mapped object first so that a controlword sees its target position
+        with self._lock:
+            saved = pdo_map.data
+            pdo_map.data = bytearray(data)
+            values = [(v.index, v.subindex, v.od, v.get_data()) for v in pdo_map.map if v.length]
+            pdo_map.data = saved
+            cw = None
+            for index, sub, od, raw in values:
+                self.node.data_store.setdefault(index, {})[sub] = bytes(raw)
+                if index == 0x6040:
+                    cw = raw
+                elif index == 0x6060:
+                    self.model.set_mode(od.decode_raw(raw))
+                else:
+                    self._params_dirty = True
+            if cw is not None:
+                self.model.controlword(int(self.od[0x6040].decode_raw(cw)),
+                                       float(self._value(0x607A)), self._param_now())
+
+    def _on_sync(self, can_id, data, timestamp) -> None:
+        if self._silent or self.node.nmt.state != "OPERATIONAL":
+            return
+        with self._lock:
+            pending, self._pending_sync_rpdo = self._pending_sync_rpdo, []
+        for pdo_map, payload in pending:
+            self._apply_rpdo(pdo_map, payload)
+        self._sync_count += 1
+        for m in self.node.tpdo.map.values():
+            if m.enabled and m.trans_type is not None and 1 <= m.trans_type <= 240:
+                if self._sync_count % m.trans_type == 0:
+                    self._transmit(m)
+
+    def _on_nmt(self, can_id, data, timestamp) -> None:
+        cmd, node_id = struct.unpack_from("BB", data)
+        if node_id in (0, self.node_id) and cmd in (0x81, 0x82):
+            self._nmt_reset = cmd
+
+    def _reload_pdos(self) -> None:
+        for maps in (self.node.tpdo, self.node.rpdo):
+            for m in maps.map.values():
+                try:
+                    m.read()
+                except (canopen.SdoAbortedError, KeyError) as e:
+                    log.warning("node %d: PDO %s unreadable: %s", self.node_id, m.com_record.od.name, e)
+                    m.enabled = False
+        self._pdo_dirty = False
+
+    def _transmit(self, m) -> None:
+        for v in m.map:
+            if v.length:
+                v.set_data(self.node.get_data(v.index, v.subindex))
+        m.transmit()
+
+    def _tpdos_due(self, now: float) -> None:
+        for n, m in self.node.tpdo.map.items():
+            if not m.enabled or m.trans_type not in (254, 255):
+                continue
+            for v in m.map:
+                if v.length:
+                    v.set_data(self.node.get_data(v.index, v.subindex))
+            data = bytes(m.data)
+            last_t, last_data = self._tx_last.get(n, (-1e9, b""))
+            timer = (m.event_timer or 0) / 1000.0
+            inhibit = (m.inhibit_time or 0) / 10000.0
+            due = (timer > 0 and now - last_t >= timer) or (data != last_data and now - last_t >= inhibit)
+            if due:
+                m.transmit()
+                self._tx_last[n] = (now, data)
+
+    def boot(self) -> None:
+        """Boot-up message, PRE-OPERATIONAL, heartbeat producer started (CiA 301)."""
+        self.node.nmt.send_command(0x81)          # INITIALISING: sends the boot-up frame
+        self.node.nmt.state = "PRE-OPERATIONAL"   # starts the heartbeat from 0x1017
+
+    def _reset(self, cmd: int) -> None:
+        for idx in list(self.node.data_store):
+            if cmd == 0x81 or 0x1000 <= idx <= 0x1FFF:
+                del self.node.data_store[idx]
+        self._params_dirty = self._pdo_dirty = True
+        self._tx_last.clear()
+        self.boot()
+
+    # --- time --------------------------------------------------------------------------
+    def step(self, dt: float) -> None:
+        now = time.monotonic()
+        with self._lock:
+            if self._nmt_reset is not None:
+                cmd, self._nmt_reset = self._nmt_reset, None
+                self._reset(cmd)
+            if self._pdo_dirty:
+                self._reload_pdos()
+            self.model.tick(dt, self._param_now())
+            if self.model.state == "FAULT" and self.model.stalled:
+                self.model.stalled = False      # the obstruction is gone once the drive tripped
+            emcy, self.model.emcy_out = self.model.emcy_out, []
+        sdo_on = self.node.sdo.on_request in self.network.subscribers.get(self.node.sdo.rx_cobid, [])
+        if self._silent:
+            self.node.nmt.stop_heartbeat()
+            if sdo_on:
+                self.network.unsubscribe(self.node.sdo.rx_cobid, self.node.sdo.on_request)
+            return
+        if not sdo_on:
+            self.network.subscribe(self.node.sdo.rx_cobid, self.node.sdo.on_request)
+        if self.node.nmt._send_task is None and self.node.nmt._heartbeat_time_ms:
+            self.node.nmt.start_heartbeat(self.node.nmt._heartbeat_time_ms)
+        for code in emcy:
+            if code:
+                self.node.emcy.send(code, 0x01)
+            else:
+                self.node.emcy.reset()
+        if self.node.nmt.state == "OPERATIONAL":
+            self._tpdos_due(now)
+        if self.state_file and now - self._last_state_write > 0.2:
+            tmp = self.state_file.with_name(self.state_file.name + ".tmp")
+            tmp.write_text(json.dumps({"phys_counts": self.model.actual_phys}))
+            os.replace(tmp, self.state_file)
+            self._last_state_write = now
+
+    def run(self) -> None:
+        self.network.connect()
+        self.boot()
+        last = time.monotonic()
+        while not self._stop.is_set():
+            self._stop.wait(self.tick_s)
+            now = time.monotonic()
+            self.step(now - last)
+            last = now
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def close(self) -> None:
+        self.node.nmt.stop_heartbeat()
+        self.network.disconnect()
