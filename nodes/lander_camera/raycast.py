@@ -1,0 +1,291 @@
+"""Ray casting of prioritised heightfield layers (numba, parallel over image rows).
+
+Along a ray, the layers' sample rectangles cut the ray parameter into segments, each seen
+through the highest-priority layer covering it; the layer is traversed with its dilated
+max pyramid (quadtree empty-space skipping, one level up after each step) down to the
+level of detail of the pixel footprint, where the ray meets the bilinear patch exactly
+(a quadratic in t). A ray that starts a segment or a patch below the surface hits there:
+that closes the seams between layers and between levels of detail (a vertical wall
+instead of a crack).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+INF = 1e300
+
+
+@njit(cache=True, inline="always")
+def _at(flat, off, nc, r, c):
+    return flat[off + r * nc + c]
+
+
+@njit(cache=True)
+def bilinear_level(flat, off, nr, nc, u, v):
+    """Bilinear sample of one pyramid level at level coordinates (u = col, v = row)."""
+    if u < 0.0:
+        u = 0.0
+    if v < 0.0:
+        v = 0.0
+    if u > nc - 1:
+        u = nc - 1.0
+    if v > nr - 1:
+        v = nr - 1.0
+    j = min(int(u), nc - 2) if nc > 1 else 0
+    i = min(int(v), nr - 2) if nr > 1 else 0
+    a = u - j
+    b = v - i
+    j1 = min(j + 1, nc - 1)
+    i1 = min(i + 1, nr - 1)
+    h00 = flat[off + i * nc + j]
+    h01 = flat[off + i * nc + j1]
+    h10 = flat[off + i1 * nc + j]
+    h11 = flat[off + i1 * nc + j1]
+    return (h00 * (1 - a) + h01 * a) * (1 - b) + (h10 * (1 - a) + h11 * a) * b
+
+
+@njit(cache=True)
+def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy, dz,
+              t0, t1, pix):
+    """First hit of the ray with layer ``l`` in [t0, t1]: (t, level, u, v) or t < 0."""
+    res = lp[l, 2]
+    inv = 1.0 / res
+    u0 = (ox - lp[l, 0]) * inv
+    v0 = (lp[l, 1] - oy) * inv
+    du = dx * inv
+    dv = -dy * inv
+    K = nlev[l] - 1
+    level = K
+    t = t0
+    # start where the ray comes down to the layer's highest point
+    zmax = lp[l, 8]
+    if oz + t * dz > zmax:
+        if dz >= 0.0:
+            return -1.0, 0, 0.0, 0.0
+        t = (oz - zmax) / (-dz)
+    eps = 1e-7
+    it = 0
+    while t < t1:
+        it += 1
+        if it > 100000:
+            break
+        u = u0 + t * du
+        v = v0 + t * dv
+        fp = t * pix * inv
+        lod = 0
+        if fp > 1.0:
+            lod = int(math.log2(fp) + 0.5)
+            if lod > K:
+                lod = K
+        if level < lod:
+            level = lod
+        s = float(1 << level)
+        mr = hshape[l, level, 0] - 1
+        mc = hshape[l, level, 1] - 1
+        if mr < 1:
+            mr = 1
+        if mc < 1:
+            mc = 1
+        ci = int(math.floor(v / s))
+        cj = int(math.floor(u / s))
+        if ci < 0:
+            ci = 0
+        if cj < 0:
+            cj = 0
+        if ci > mr - 1:
+            ci = mr - 1
+        if cj > mc - 1:
+            cj = mc - 1
+        # exit of the cell
+        if du > 0.0:
+            tx = ((cj + 1) * s - u0) / du
+        elif du < 0.0:
+            tx = (cj * s - u0) / du
+        else:
+            tx = INF
+        if dv > 0.0:
+            ty = ((ci + 1) * s - v0) / dv
+        elif dv < 0.0:
+            ty = (ci * s - v0) / dv
+        else:
+            ty = INF
+        te = min(tx, ty, t1)
+        if te < t:
+            te = t
+        za = oz + t * dz
+        zb = oz + te * dz
+        M = mflat[moff[l, level] + ci * mc + cj]
+        if min(za, zb) > M:
+            t = te + eps
+            if level < K:
+                level += 1
+            continue
+        if level > lod:
+            level -= 1
+            continue
+        # exact bilinear patch of this level between t and te
+        nc = hshape[l, level, 1]
+        nr = hshape[l, level, 0]
+        off = hoff[l, level]
+        i1 = min(ci + 1, nr - 1)
+        j1 = min(cj + 1, nc - 1)
+        h00 = hflat[off + ci * nc + cj]
+        h01 = hflat[off + ci * nc + j1]
+        h10 = hflat[off + i1 * nc + cj]
+        h11 = hflat[off + i1 * nc + j1]
+        A0 = u / s - cj
+        B0 = v / s - ci
+        A1 = du / s
+        B1 = dv / s
+        p = h01 - h00
+        q = h10 - h00
+        r = h00 - h01 - h10 + h11
+        c0 = za - (h00 + p * A0 + q * B0 + r * A0 * B0)
+        if c0 <= 0.0:
+            return t, level, u, v
+        c1 = dz - (p * A1 + q * B1 + r * (A0 * B1 + A1 * B0))
+        c2 = -r * A1 * B1
+        L = te - t
+        root = -1.0
+        if abs(c2) < 1e-12 * (abs(c1) + 1e-30):
+            if c1 < 0.0:
+                root = -c0 / c1
+        else:
+            disc = c1 * c1 - 4.0 * c2 * c0
+            if disc >= 0.0:
+                sq = math.sqrt(disc)
+                # numerically stable pair of roots
+                qq = -0.5 * (c1 + (sq if c1 >= 0.0 else -sq))
+                r1 = qq / c2
+                r2 = c0 / qq if qq != 0.0 else INF
+                lo_r = min(r1, r2)
+                hi_r = max(r1, r2)
+                if lo_r >= 0.0:
+                    root = lo_r
+                elif hi_r >= 0.0:
+                    root = hi_r
+        if root >= 0.0 and root <= L:
+            th = t + root
+            return th, level, u0 + th * du, v0 + th * dv
+        t = te + eps
+        if level < K:
+            level += 1
+    return -1.0, 0, 0.0, 0.0
+
+
+@njit(cache=True)
+def _slab(o, d, lo, hi):
+    if d != 0.0:
+        a = (lo - o) / d
+        b = (hi - o) / d
+        return min(a, b), max(a, b)
+    if lo <= o <= hi:
+        return -INF, INF
+    return INF, -INF
+
+
+@njit(cache=True)
+def cast_ray(hflat, mflat, hoff, hshape, moff, nlev, lp, ox, oy, oz, dx, dy, dz, pix):
+    """First hit of a ray with the prioritised layers: (t, layer, level, u, v), t < 0 = miss."""
+    n = lp.shape[0]
+    a = np.empty(n)
+    b = np.empty(n)
+    for l in range(n):
+        ax, bx = _slab(ox, dx, lp[l, 3], lp[l, 4])
+        ay, by = _slab(oy, dy, lp[l, 5], lp[l, 6])
+        a[l] = max(ax, ay, 0.0)
+        b[l] = min(bx, by)
+    t = 0.0
+    while True:
+        act = -1
+        for l in range(n):                     # index 0 is the highest priority
+            if a[l] <= t < b[l]:
+                act = l
+                break
+        if act < 0:
+            nxt = INF
+            for l in range(n):
+                if a[l] > t and a[l] < b[l] and a[l] < nxt:
+                    nxt = a[l]
+            if nxt >= INF:
+                return -1.0, -1, 0, 0.0, 0.0
+            t = nxt
+            continue
+        end = b[act]
+        for l in range(act):
+            if a[l] > t and a[l] < b[l] and a[l] < end:
+                end = a[l]
+        th, lev, u, v = _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, act,
+                                  ox, oy, oz, dx, dy, dz, t, end, pix)
+        if th >= 0.0:
+            return th, act, lev, u, v
+        t = end + 1e-7
+
+
+@njit(cache=True)
+def _lunar_lambert(cos_i, cos_e, cos_g):
+    """McEwen's (1996) lunar-Lambert reflectance I/F per unit albedo."""
+    if cos_i <= 0.0:
+        return 0.0
+    if cos_e < 1e-3:
+        cos_e = 1e-3
+    g = math.degrees(math.acos(min(1.0, max(-1.0, cos_g))))
+    Lg = 1.0 - 0.019 * g + 2.42e-4 * g * g - 1.46e-6 * g * g * g
+    return 2.0 * Lg * cos_i / (cos_i + cos_e) + (1.0 - Lg) * cos_i
+
+
+@njit(cache=True, parallel=True)
+def render_kernel(dirs, Rt, C, pix, hflat, lflat, mflat, hoff, hshape, moff, nlev, lp,
+                  sun, albedo, out_rad, out_range, out_layer):
+    """Ray cast every pixel.
+
+    dirs: (H, W, 3) float32 unit rays in the camera frame; Rt: camera -> scene rotation;
+    C: (3,) camera centre; pix: footprint per metre of range (rad per pixel, 0 = always the
+    finest level); sun: unit vector toward the sun. Writes I/F (out_rad), range in metres
+    along the ray (out_range, NaN = sky) and the layer index hit (out_layer, -1 = sky).
+    """
+    H, W = out_rad.shape
+    ox, oy, oz = C[0], C[1], C[2]
+    for y in prange(H):
+        for x in range(W):
+            cx = dirs[y, x, 0]
+            cy = dirs[y, x, 1]
+            cz = dirs[y, x, 2]
+            dx = Rt[0, 0] * cx + Rt[0, 1] * cy + Rt[0, 2] * cz
+            dy = Rt[1, 0] * cx + Rt[1, 1] * cy + Rt[1, 2] * cz
+            dz = Rt[2, 0] * cx + Rt[2, 1] * cy + Rt[2, 2] * cz
+            nrm = math.sqrt(dx * dx + dy * dy + dz * dz)
+            dx /= nrm
+            dy /= nrm
+            dz /= nrm
+            t, l, lev, u, v = cast_ray(hflat, mflat, hoff, hshape, moff, nlev, lp,
+                                       ox, oy, oz, dx, dy, dz, pix)
+            if t < 0.0:
+                out_rad[y, x] = 0.0
+                out_range[y, x] = np.nan
+                out_layer[y, x] = -1
+                continue
+            out_range[y, x] = t
+            out_layer[y, x] = l
+            # shading at the level of detail of the hit (band-limited normal and shadow)
+            s = float(1 << lev)
+            uL = u / s
+            vL = v / s
+            nr = hshape[l, lev, 0]
+            nc = hshape[l, lev, 1]
+            off = hoff[l, lev]
+            step = s * lp[l, 2]
+            hx = (bilinear_level(hflat, off, nr, nc, uL + 1.0, vL)
+                  - bilinear_level(hflat, off, nr, nc, uL - 1.0, vL)) / (2.0 * step)
+            hy = -(bilinear_level(hflat, off, nr, nc, uL, vL + 1.0)
+                   - bilinear_level(hflat, off, nr, nc, uL, vL - 1.0)) / (2.0 * step)
+            inv_n = 1.0 / math.sqrt(hx * hx + hy * hy + 1.0)
+            nx, ny, nz = -hx * inv_n, -hy * inv_n, inv_n
+            cos_i = nx * sun[0] + ny * sun[1] + nz * sun[2]
+            cos_e = -(nx * dx + ny * dy + nz * dz)
+            cos_g = -(sun[0] * dx + sun[1] * dy + sun[2] * dz)
+            lit = bilinear_level(lflat, off, nr, nc, uL, vL)
+            out_rad[y, x] = albedo * lit * _lunar_lambert(cos_i, cos_e, cos_g)

@@ -1,0 +1,78 @@
+"""One frame of the lander camera: pose -> 16-bit image, range image, true pose."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import PinholeCamera
+from .photometry import auto_exposure, expose
+from .raycast import render_kernel
+from .scene import Scene
+
+
+@dataclass
+class Frame:
+    t: float                      # s, the time of the pose
+    R: np.ndarray                 # 3x3 scene -> camera
+    C: np.ndarray                 # (3,) m, scene frame
+    image: np.ndarray             # (H, W) uint16
+    range: np.ndarray             # (H, W) float32 m along each pixel's ray, NaN = sky
+    layer: np.ndarray             # (H, W) int8 index into scene.layers hit, -1 = sky
+    radiance: np.ndarray          # (H, W) float32 I/F before exposure and noise
+    altitude_m: float             # above the surface under the camera
+    full_scale: float             # I/F at 65535
+    render_s: float
+
+
+class Renderer:
+    """Renders a ``Scene`` through a ``PinholeCamera``.
+
+    albedo: normal albedo A of the lunar-Lambert law; exposure: "auto" (per frame, the
+    99.5th percentile of the lit pixels at 85 % of full scale) or the I/F at full scale;
+    lod_bias: multiplies the pixel footprint that picks the level of detail (1 = one
+    level-L cell per pixel footprint; 0 = always the finest level, aliasing at altitude).
+    """
+
+    def __init__(self, scene: Scene, camera: PinholeCamera, albedo: float = 0.12,
+                 exposure: str | float = "auto", noise: bool = True, seed: int = 0,
+                 lod_bias: float = 1.0):
+        self.scene = scene
+        self.camera = camera
+        self.albedo = float(albedo)
+        if exposure != "auto" and not (isinstance(exposure, (int, float)) and exposure > 0):
+            raise ValueError(f"exposure must be 'auto' or a positive I/F, got {exposure!r}")
+        self.exposure = exposure
+        self.noise = bool(noise)
+        self.seed = int(seed)
+        self.lod_bias = float(lod_bias)
+        self.rays = camera.rays()
+
+    def trace(self, R: np.ndarray, C: np.ndarray):
+        """(radiance I/F, range, layer) for the pose, no exposure or noise."""
+        R = np.asarray(R, dtype=np.float64)
+        C = np.asarray(C, dtype=np.float64).reshape(3)
+        if R.shape != (3, 3) or abs(np.linalg.det(R) - 1.0) > 1e-6 or not np.all(np.isfinite(C)):
+            raise ValueError("pose: R must be a 3x3 rotation and C a finite 3-vector")
+        s = self.scene
+        H, W = self.camera.height, self.camera.width
+        rad = np.empty((H, W), np.float32)
+        rng = np.empty((H, W), np.float32)
+        lay = np.empty((H, W), np.int8)
+        render_kernel(self.rays, np.ascontiguousarray(R.T), C,
+                      self.camera.pixel_angle * self.lod_bias, s.hflat, s.lflat, s.mflat,
+                      s.hoff, s.hshape, s.moff, s.nlev, s.lp, s.sun_vector, self.albedo,
+                      rad, rng, lay)
+        return rad, rng, lay
+
+    def render(self, R: np.ndarray, C: np.ndarray, t: float = 0.0) -> Frame:
+        t0 = time.perf_counter()
+        rad, rng, lay = self.trace(R, C)
+        fs = auto_exposure(rad) if self.exposure == "auto" else float(self.exposure)
+        img = expose(rad, fs, t=t, seed=self.seed, noise=self.noise)
+        C = np.asarray(C, dtype=np.float64).reshape(3)
+        ground = float(self.scene.height(C[0], C[1]))
+        alt = float(C[2] - ground) if np.isfinite(ground) else float("nan")
+        return Frame(float(t), np.asarray(R, float), C, img, rng, lay, rad, alt, fs,
+                     time.perf_counter() - t0)
