@@ -1,0 +1,197 @@
+"""The run directory: where the processes of one run find each other.
+
+A run directory (``REGOLAB_RUN_DIR``; the launcher makes one per launch under
+``/tmp/regolab-<uid>/<launcher pid>``) holds small JSON files, each written atomically by
+its owner, so that any process on the host (a node started by hand, a test, ``regolab echo``)
+can discover the running system without a broker::
+
+    launch.json                    the launcher: pid, file, topic policies, expected subscribers
+    nodes/<node>.json              a node's heartbeat (pid, state, uptime, topic stats), every 1 s
+    topics/<topic>/<pid>-<n>.json  a publisher: endpoint, policy, message types, CURVE server key
+    subs/<topic>/<pid>-<n>.json    a subscriber's interest (publishers wait until it connects)
+    services/<service>.json        a service endpoint
+    ipc/                           the ipc:// sockets
+
+``/tmp/regolab-<uid>/runs/<pid>`` names the run directory of each live launcher, so that
+introspection from another shell finds the newest running system by itself.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+
+POLICIES = ("lossless", "latest", "work")
+
+
+def root_dir() -> Path:
+    return Path(tempfile.gettempdir()) / f"regolab-{os.getuid()}"
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    except (ValueError, OverflowError, TypeError):
+        return False
+    try:  # a zombie is not alive for our purposes
+        with open(f"/proc/{int(pid)}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return True
+
+
+def live_runs() -> list[Path]:
+    """Run directories of live launchers, newest first."""
+    runs = []
+    d = root_dir() / "runs"
+    if d.is_dir():
+        for entry in d.iterdir():
+            if not entry.name.isdigit():
+                continue
+            if not pid_alive(int(entry.name)):
+                try:
+                    entry.unlink()
+                except OSError:
+                    pass
+                continue
+            try:
+                path = Path(entry.read_text().strip())
+                runs.append((entry.stat().st_mtime, path))
+            except OSError:
+                continue
+    return [p for _, p in sorted(runs, reverse=True)]
+
+
+def resolve_run_dir(explicit: str | os.PathLike | None = None, *, discover: bool = False) -> Path:
+    """The run directory: ``explicit``, else ``$REGOLAB_RUN_DIR``, else (with ``discover``) the
+    newest live launcher's, else ``/tmp/regolab-<uid>/default``. Created if missing."""
+    if explicit:
+        path = Path(explicit)
+    elif os.environ.get("REGOLAB_RUN_DIR"):
+        path = Path(os.environ["REGOLAB_RUN_DIR"])
+    else:
+        runs = live_runs() if discover else []
+        path = runs[0] if runs else root_dir() / "default"
+    path = path.absolute()
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def escape(name: str) -> str:
+    """A topic or node name as one path component."""
+    return name.replace("%", "%25").replace("/", "%2F")
+
+
+def unescape(name: str) -> str:
+    return name.replace("%2F", "/").replace("%25", "%")
+
+
+def ipc_dir(run_dir: Path) -> Path:
+    # sun_path holds 107 bytes: a long run dir gets its sockets in a short hashed one
+    d = Path(run_dir) / "ipc"
+    if len(str(d)) > 60:
+        d = root_dir() / ("ipc-" + hashlib.sha1(str(run_dir).encode()).hexdigest()[:12])
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def ipc_endpoint(run_dir: Path, stem: str) -> str:
+    stem = escape(stem)
+    if len(stem) > 30:
+        stem = stem[:16] + "-" + hashlib.sha1(stem.encode()).hexdigest()[:10]
+    return f"ipc://{ipc_dir(run_dir)}/{stem}"
+
+
+def write_json(path: Path, data: dict) -> None:
+    """Atomic: readers see the old or the new file, never half of one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w") as f:
+        json.dump(data, f)
+    os.replace(tmp, path)
+
+
+def read_json(path: Path) -> dict | None:
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def remove(path: Path) -> None:
+    try:
+        os.unlink(path)
+    except OSError:
+        pass
+
+
+def _live_entries(folder: Path) -> list[dict]:
+    out = []
+    if not folder.is_dir():
+        return out
+    for f in sorted(folder.glob("*.json")):
+        data = read_json(f)
+        if data is None:
+            continue
+        if not pid_alive(data.get("pid", -1)):
+            remove(f)
+            continue
+        data["_file"] = str(f)
+        out.append(data)
+    return out
+
+
+def publishers(run_dir: Path, topic: str) -> list[dict]:
+    return _live_entries(Path(run_dir) / "topics" / escape(topic))
+
+
+def subscribers(run_dir: Path, topic: str) -> list[dict]:
+    return _live_entries(Path(run_dir) / "subs" / escape(topic))
+
+
+def topics(run_dir: Path) -> list[str]:
+    d = Path(run_dir) / "topics"
+    if not d.is_dir():
+        return []
+    return sorted(unescape(p.name) for p in d.iterdir() if p.is_dir() and publishers(run_dir, unescape(p.name)))
+
+
+def nodes(run_dir: Path) -> list[dict]:
+    d = Path(run_dir) / "nodes"
+    out = []
+    if d.is_dir():
+        for f in sorted(d.glob("*.json")):
+            data = read_json(f)
+            if data is not None:
+                data["alive"] = pid_alive(data.get("pid", -1))
+                out.append(data)
+    return out
+
+
+def service(run_dir: Path, name: str) -> dict | None:
+    data = read_json(Path(run_dir) / "services" / f"{escape(name)}.json")
+    if data is None or not pid_alive(data.get("pid", -1)):
+        return None
+    return data
+
+
+def launch_info(run_dir: Path) -> dict:
+    return read_json(Path(run_dir) / "launch.json") or {}
+
+
+def topic_policy(run_dir: Path, topic: str) -> str | None:
+    """The policy of a topic as its publishers or the launch file declare it, None if unknown."""
+    for p in publishers(run_dir, topic):
+        if p.get("policy") in POLICIES:
+            return p["policy"]
+    pol = launch_info(run_dir).get("topics", {}).get(topic, {})
+    return pol.get("policy") if isinstance(pol, dict) else None
