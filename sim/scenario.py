@@ -1,0 +1,199 @@
+"""One simulated scan: rig, plan, terrain, beam perturbations, rendering and truth files.
+
+    from sim.scenario import Scenario
+    sc = Scenario(model=3, seed=1, scale="small")       # "small" | "medium" | "full"
+    frame = sc.render("cam0", 2)                         # Bayer RGGB uint8, full resolution
+    R, C = sc.true_pose(2, "cam0", sc.plan.stations[2])  # what the images really saw
+    sc.write_setup("out/run"); sc.write_truth("out/run")
+
+Everything is seeded by (model, seed, scale): the same arguments give the same terrain,
+perturbations and noise. The terrain is built on first use (``sc.terrain``), which takes
+about a second at "small" scale and ~20 s at "full".
+
+Truth files (``write_truth``):
+- ``truth/height.tif``: the true surface height at the centres of the plan's DEM grid
+  (bin frame, 3 mm), nodata outside ``plan.usable_area``;
+- ``truth/height_fine.tif``: the terrain grid itself (the renderer's heightfield; each
+  sample written as the centre of a cell);
+- ``truth/poses.json``: ``{"<station>/<camera>": {"R": 3x3, "C": [x, y, z]}}``, the true
+  pose of every camera at every station with the beam at the planned axis position;
+- ``truth/perturbations.json``: ``{"stations": [{"station", "t": [m], "rvec": [rad],
+  "pivot_beam"}]}``, the beam's error at each station (rotation about the pivot);
+- ``truth/landing_sites.json``: ``{"sites": [{"centre", "semi_axes", "angle_deg", "height",
+  "outline": [[x, y], ...]}]}``, metres in the bin frame.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from nodes.calibration import CameraModel, save_calibration
+from nodes.scan_plan import camera_footprint, make_plan, save_plan
+from sim.render import HeightfieldCaster, sensor_image
+from sim.rig import SCALES, make_perturbations, make_rig
+
+#: expected height range of each model (what the operator enters into the plan), metres
+RELIEF = {1: 0.02, 2: 0.12, 3: 0.35, 4: 0.4, 5: 0.4}
+GRID_RES = {"small": 0.001, "medium": 0.0015, "full": 0.0015}
+
+
+class Scenario:
+    """A seeded simulated testbed run (see the module docstring)."""
+
+    def __init__(self, model: int = 3, seed: int = 1, scale: str = "small",
+                 res: float | None = None, dem_path: str | None = None,
+                 sigma_t: float = 0.002, sigma_r_deg: float = 0.02, supersample: int = 2):
+        if model not in RELIEF:
+            raise ValueError(f"model must be one of {sorted(RELIEF)}, got {model!r}")
+        if scale not in SCALES:
+            raise ValueError(f"scale must be one of {sorted(SCALES)}, got {scale!r}")
+        self.model, self.seed, self.scale = model, seed, scale
+        sp = SCALES[scale]
+        self.rig, self.sensors = make_rig(scale, seed)
+        self.plan = make_plan(self.rig, sp["bin_length"], sp["bin_width"], 0.8,
+                              nominal_height=0.0, relief=RELIEF[model],
+                              extra_stations=sp["extra"])
+        self.perturbations = make_perturbations(len(self.plan.stations), self.rig, seed,
+                                                sigma_t, sigma_r_deg)
+        self.res = res or GRID_RES[scale]
+        self.dem_path = dem_path
+        self.supersample = supersample
+        self.section = (0.0, 0.0, sp["bin_length"], sp["bin_width"])
+        self._terrain = None
+        self._caster = None
+
+    # ------------------------------------------------------------------ terrain
+    def terrain_extent(self, margin: float = 0.05) -> tuple[float, float, float, float]:
+        """Bounds (xmin, ymin, xmax, ymax) that every camera sees at every station."""
+        pts = []
+        z = -RELIEF[self.model]      # the lowest ground is the farthest and widest
+        for k, x in enumerate(self.plan.stations):
+            for cam in self.rig.cameras:
+                R, C = self.true_pose(k, cam.name, x)
+                pts.append(camera_footprint(cam.K, cam.dist, R, C, cam.width, cam.height, z))
+        p = np.concatenate(pts)
+        return (float(p[:, 0].min() - margin), float(p[:, 1].min() - margin),
+                float(p[:, 0].max() + margin), float(p[:, 1].max() + margin))
+
+    @property
+    def terrain(self):
+        if self._terrain is None:
+            from sim.terrain import make_terrain
+            self._terrain = make_terrain(self.model, self.seed, self.terrain_extent(),
+                                         self.section, self.res, dem_path=self.dem_path)
+        return self._terrain
+
+    @property
+    def caster(self) -> HeightfieldCaster:
+        if self._caster is None:
+            t = self.terrain
+            self._caster = HeightfieldCaster(t.height, t.x0, t.y0, t.res, t.radiance)
+        return self._caster
+
+    # ------------------------------------------------------------------ poses
+    def _camera(self, camera) -> tuple[int, CameraModel]:
+        if isinstance(camera, (int, np.integer)):
+            if not 0 <= camera < len(self.rig.cameras):
+                raise ValueError(f"camera index {camera} out of range 0..{len(self.rig.cameras) - 1}")
+            return int(camera), self.rig.cameras[camera]
+        for i, c in enumerate(self.rig.cameras):
+            if c.name == camera:
+                return i, c
+        raise ValueError(f"no camera {camera!r} (have {self.rig.names})")
+
+    def _axis(self, station: int, x_measured):
+        """Mean axis position and the beam's yaw from the two axes' difference."""
+        if x_measured is None:
+            return float(self.plan.stations[station]), 0.0
+        xm = np.atleast_1d(np.asarray(x_measured, np.float64))
+        if xm.size == 1:
+            return float(xm[0]), 0.0
+        if xm.size != 2:
+            raise ValueError(f"x_measured must be one position or one per axis (2), got {xm}")
+        # axis 0 carries the beam's y = 0 end, axis 1 the y = bin_width end
+        return float(xm.mean()), float(np.arctan2(xm[1] - xm[0], self.plan.bin_width))
+
+    def true_pose(self, station: int, camera, x_measured=None) -> tuple[np.ndarray, np.ndarray]:
+        """(R bin->camera, C metres) of ``camera`` (name or index) at ``station`` with the
+        beam at ``x_measured`` (one value, or one per axis; default the planned position),
+        including the station's seeded beam perturbation."""
+        if not 0 <= station < len(self.perturbations):
+            raise ValueError(f"station {station} out of range 0..{len(self.perturbations) - 1}")
+        _, cam = self._camera(camera)
+        x, yaw = self._axis(station, x_measured)
+        return self.perturbations[station].apply(cam, x, yaw)
+
+    def nominal_pose(self, camera, x_measured) -> tuple[np.ndarray, np.ndarray]:
+        """(R, C) from the calibration and the (mean) axis position alone."""
+        _, cam = self._camera(camera)
+        xm = float(np.mean(np.atleast_1d(np.asarray(x_measured, np.float64))))
+        return cam.nominal_pose(xm)
+
+    # ------------------------------------------------------------------ images
+    def render(self, camera, station: int, x_measured=None) -> dict:
+        """One full-resolution frame: dict(bayer=(H, W) uint8 RGGB, exposure_us, gain)."""
+        i, cam = self._camera(camera)
+        R, C = self.true_pose(station, camera, x_measured)
+        rad = self.caster.radiance_image(cam.K, cam.dist, R, C, cam.width, cam.height,
+                                         self.supersample)
+        rng = np.random.default_rng([self.seed, self.model, station, i, 99])
+        s = self.sensors[i]
+        return {"bayer": sensor_image(rad, cam.K, s, rng), "exposure_us": s.exposure_us,
+                "gain": s.gain}
+
+    def true_depth(self, K, dist, R, C, width: int, height: int) -> np.ndarray:
+        """(height, width) float32 z-depth (metres) at pixel centres for any camera; NaN on miss."""
+        return self.caster.depth_image(K, dist, R, C, width, height)
+
+    # ------------------------------------------------------------------ files
+    def write_setup(self, out_dir) -> None:
+        """``setup/calibration.json`` and ``setup/plan.json`` under ``out_dir``."""
+        d = Path(out_dir) / "setup"
+        d.mkdir(parents=True, exist_ok=True)
+        save_calibration(self.rig, d / "calibration.json")
+        save_plan(self.plan, d / "plan.json")
+
+    def truth_dem(self) -> np.ndarray:
+        """(rows, cols) float32 true heights at the DEM grid's cell centres, NaN outside the
+        usable area (row 0 at the grid's y_top)."""
+        g = self.plan.dem_grid
+        xc, yc = g.cell_centres()
+        X, Y = np.meshgrid(xc, yc)
+        h = self.terrain.height_at(X, Y).astype(np.float32)
+        ua = self.plan.usable_area
+        h[(X < ua[0]) | (X > ua[2]) | (Y < ua[1]) | (Y > ua[3])] = np.nan
+        return h
+
+    def write_truth(self, out_dir) -> None:
+        """The truth files listed in the module docstring, under ``out_dir/truth``."""
+        from nodes.geotiff import Raster, write_raster
+        d = Path(out_dir) / "truth"
+        d.mkdir(parents=True, exist_ok=True)
+        g = self.plan.dem_grid
+        tags = {"model": self.model, "seed": self.seed, "scale": self.scale}
+        write_raster(d / "height.tif", Raster(self.truth_dem(), g.x0, g.y_top, g.res, "bin", tags))
+        t = self.terrain
+        r = t.res
+        write_raster(d / "height_fine.tif",
+                     Raster(t.height[::-1].copy(), t.x0 - r / 2, t.extent[3] + r / 2, r, "bin", tags))
+        poses = {}
+        for k, x in enumerate(self.plan.stations):
+            for cam in self.rig.cameras:
+                R, C = self.true_pose(k, cam.name, x)
+                poses[f"{k}/{cam.name}"] = {"R": R.tolist(), "C": C.tolist()}
+        import cv2
+        _write_json(d / "poses.json", poses)
+        _write_json(d / "perturbations.json", {"stations": [
+            {"station": k, "t": p.t.tolist(), "rvec": cv2.Rodrigues(p.R)[0].ravel().tolist(),
+             "pivot_beam": p.pivot.tolist()} for k, p in enumerate(self.perturbations)]})
+        _write_json(d / "landing_sites.json",
+                    {"frame": "bin", "sites": [s.to_json() for s in t.landing_sites]})
+
+
+def _write_json(path: Path, doc) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=1))
+    os.replace(tmp, path)
