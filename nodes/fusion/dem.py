@@ -59,6 +59,8 @@ class DemGrid:
         Accepts ``{x0, y_top, res, rows, cols}``, or bounds ``{xmin, ymin, xmax, ymax, res}``
         (``resolution`` for ``res``, ``y0`` for the bottom edge ``ymin``).
         """
+        if hasattr(d, "_asdict"):          # nodes.scan_plan.DemGrid
+            d = d._asdict()
         if not isinstance(d, dict):
             raise FusionError(f"dem_grid must be a mapping, got {type(d).__name__}")
         res = d.get("res", d.get("resolution"))
@@ -270,8 +272,9 @@ class MedianAccumulator:
         self._cells.append(cells)
         self._heights.append(window[ok].astype(np.float32))
         _count(cells, self.counts)
-        # footprint border: covered cells with an uncovered 4-neighbour (the seams to check)
-        u8 = ok.astype(np.uint8)
+        # footprint outline (holes of invalid depth closed first): where seams can appear
+        from scipy.ndimage import binary_fill_holes
+        u8 = binary_fill_holes(ok).astype(np.uint8)
         inner = cv2.erode(u8, np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8),
                           borderType=cv2.BORDER_CONSTANT, borderValue=0)
         border = (u8 > inner)

@@ -1,0 +1,142 @@
+"""The fusion node: depth maps -> 3 mm DEM (preview and final) -> lunar tiles.
+
+Inputs: ``depth`` (``stereo/depth``: depth_map, pass_complete). Outputs: ``dem``
+(``fusion/dem``: dem_update), ``tiles`` (``fusion/tiles``: tiles_ready). Algorithms in
+``dem.py`` (fusion), ``blend.py`` (inclusion), ``session.py`` (passes and files).
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+PARAMS = {
+    "plan": (str, ""),               # setup/plan.json: dem_grid and usable_area
+    "grid": (dict, {}),              # or the DEM grid itself {x0, y_top, res, rows, cols}
+    "out": (str, None),              # the run's folder: dem/ and tiles/ go there
+    "preview_pass": (str, "preview"),
+    "final_pass": (str, "refined"),
+    "preview_period_s": (float, 5.0),  # throttle of the preview rewrite
+    "preview_decimate": (int, 4),    # dem_update carries every n-th cell
+    "max_edge_cells": (float, 5.0),  # longer triangle edges are depth discontinuities
+    "base": (str, ""),               # base DEM GeoTIFF; empty: base_kind decides
+    "base_kind": (str, "sim"),       # file | sim (sim.lunar) | synthetic
+    "base_scale": (float, 1.0),      # raw value -> metres (0.5 for kepler_lola.tif)
+    "site_lat": (float, -89.4427),   # the paper's model 5 site
+    "site_lon": (float, -137.3979),
+    "site_heading_deg": (float, 0.0),
+    "base_crs": (str, "IAU_2015:30135"),  # for sim/synthetic bases
+    "scale": (float, 100.0),
+    "k": (float, 2.0),
+    "n": (int, 200),
+    "tau": (float, 0.2),
+    "blend_res": (float, 10.0),
+    "blend_size_m": (float, 2000.0),
+    "a_margin_m": (float, 100.0),
+    "a_taper_m": (float, 400.0),
+    "taper_m": (float, 30.0),
+    "tiles_radius_m": (float, 8000.0),
+}
+
+
+def load_grid(params: dict):
+    from nodes.fusion.dem import DemGrid, FusionError
+    if params["grid"]:
+        return DemGrid.from_dict(params["grid"]), None
+    if not params["plan"]:
+        raise FusionError("give the DEM grid: parameter 'plan' (plan.json) or 'grid'")
+    from nodes.scan_plan import load_plan
+    plan = load_plan(params["plan"])
+    return DemGrid.from_dict(plan.dem_grid), tuple(plan.usable_area)
+
+
+def load_base(params: dict):
+    """The base DEM Raster: a file, ``sim.lunar``'s, or a synthetic one around the site."""
+    from nodes.fusion import blend
+    from nodes.geotiff import read_raster
+    if params["base"] or params["base_kind"] == "file":
+        return read_raster(params["base"], params["base_scale"])
+    xy = blend.site_xy(params["base_crs"], params["site_lat"], params["site_lon"])
+    if params["base_kind"] == "sim":
+        try:
+            import sim.lunar as lunar
+        except ImportError:
+            lunar = None
+        fn = getattr(lunar, "base_dem", None) if lunar else None
+        if fn is not None:
+            return fn(lat=params["site_lat"], lon=params["site_lon"], crs=params["base_crs"])
+    from nodes.fusion.synthetic import synthetic_base
+    return synthetic_base(xy, size_m=3 * params["blend_size_m"] + 2000.0, crs=params["base_crs"])
+
+
+def make_include(params: dict, out: Path, usable, log):
+    from nodes.fusion import blend
+    keys = ("scale", "k", "n", "tau", "blend_res", "blend_size_m", "a_margin_m", "a_taper_m",
+            "taper_m")
+
+    def include(dem):
+        base = load_base(params)
+        inc = blend.include_site(dem, base, params["site_lat"], params["site_lon"],
+                                 params["site_heading_deg"], usable=usable,
+                                 **{k: params[k] for k in keys})
+        from nodes.fusion.metrics import inclusion_metrics
+        m = inclusion_metrics(inc)
+        (out / "tiles").mkdir(parents=True, exist_ok=True)
+        (out / "tiles" / "blend_metrics.json").write_text(json.dumps(m, indent=1))
+        log.info("inclusion: %s", {k: round(v, 4) for k, v in m.items()})
+        return blend.write_tiles(out / "tiles", inc, base, params.get("tile_m", 2000.0),
+                                 params["tiles_radius_m"])
+    return include
+
+
+def main(argv=None) -> int:
+    from nodes.runtime import Node
+    from nodes.fusion.session import FusionSession
+    node = Node("fusion", PARAMS, argv)
+    p = node.params
+    out = Path(p["out"])
+    grid, usable = load_grid(p)
+    session = FusionSession(grid, out, p["preview_pass"], p["final_pass"], p["preview_period_s"],
+                            make_include(p, out, usable, node.log), node.log, p["max_edge_cells"])
+    dem_out, tiles_out = node.output("dem"), node.output("tiles")
+    node.timer("preview", max(0.5, p["preview_period_s"] / 2))
+    node.ready()
+
+    def publish(pass_id, path, fused, final):
+        n, expected = session.progress(pass_id)
+        d = max(1, p["preview_decimate"])
+        dem_out.send("dem_update", fields={
+            "pass_id": pass_id, "n_fused": n, "n_expected": expected,
+            "x0": grid.x0, "y0": grid.y_top, "resolution": grid.res * d, "path": str(path),
+            "final": final}, arrays={"height": fused.height[::d, ::d].copy()})
+
+    def finish(pass_id):
+        path, fused = session.finish(pass_id)
+        publish(pass_id, path, fused, pass_id == p["final_pass"])
+        if pass_id == p["final_pass"] and session.index_path is not None:
+            idx = json.loads(session.index_path.read_text())
+            tiles_out.send("tiles_ready", fields={"index_path": str(session.index_path),
+                                                  "n_tiles": len(idx["tiles"])})
+
+    for ev in node.events():
+        try:
+            if ev.kind == "timer" and ev.port == "preview":
+                if session.preview_due():
+                    path, fused = session.write_preview()
+                    publish(p["preview_pass"], path, fused, False)
+            elif ev.kind == "input" and ev.msg.type == "depth_map":
+                done = session.add_depth(ev.msg.fields, ev.msg.arrays)
+                if done:
+                    finish(done)
+            elif ev.kind == "input" and ev.msg.type == "pass_complete":
+                done = session.pass_complete(ev.msg.fields)
+                if done:
+                    finish(done)
+        except (ValueError, OSError, KeyError) as e:
+            # a bad depth map or an unwritable file must not end the node
+            node.log.error("%s on %s: %s", type(e).__name__, ev.port, e)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,148 @@
+"""The fusion node's state, without sockets: passes of depth maps -> DEM files -> tiles.
+
+A ``FusionSession`` takes ``depth_map`` and ``pass_complete`` contents (plain dicts and numpy
+arrays) and writes the files of a run (``nodes/README.md``):
+
+- ``dem/pel_dem_preview.tif`` (+ ``.png`` hillshade) while the ``preview`` pass grows
+  (``preview_due`` tells when a throttled rewrite is wanted) and when it is complete;
+- ``dem/pel_dem.tif`` with quality layers ``pel_dem_count.tif`` (heights per cell),
+  ``pel_dem_mad.tif`` (median absolute deviation, m), ``pel_dem_filled.tif`` (1 = filled),
+  ``pel_dem_edges.tif`` (footprint borders through the cell) and ``pel_dem.png`` when the
+  final pass is complete;
+- then the inclusion: ``tiles/*.tif`` and ``tiles/index.json``.
+
+Each depth map is fused once per pass (deduplicated by ``pair_id``); a pass is complete when
+the scheduler's ``pass_complete`` has announced ``n_items`` and that many distinct pairs are in.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from nodes.fusion.dem import (DemGrid, FusedDem, FusionError, MedianAccumulator, hillshade,
+                              ortho_heights, write_png)
+from nodes.geotiff import Raster, write_raster
+
+
+@dataclass
+class PassState:
+    pass_id: str
+    acc: MedianAccumulator
+    seen: set = field(default_factory=set)
+    expected: int | None = None
+    dirty: bool = False
+    done: bool = False
+    last_write: float = 0.0
+
+
+def write_dem(out_dir: str | Path, stem: str, grid: DemGrid, fused: FusedDem,
+              tags: dict | None = None, layers: bool = True) -> Path:
+    """Write ``<stem>.tif`` (float32 heights, m, bin frame, nodata set), its hillshade
+    ``<stem>.png`` and, with ``layers``, the quality layers ``<stem>_{count,mad,filled,edges}``."""
+    out = Path(out_dir)
+    t = {"n_fused": fused.n_fused, "filled_fraction": f"{fused.filled.mean():.5f}",
+         "units": "metres, bin frame", **(tags or {})}
+    path = write_raster(out / f"{stem}.tif", grid.raster(fused.height, t))
+    if layers:
+        write_raster(out / f"{stem}_count.tif", grid.raster(fused.count.astype(np.float32)))
+        write_raster(out / f"{stem}_mad.tif", grid.raster(fused.mad))
+        write_raster(out / f"{stem}_filled.tif", grid.raster(fused.filled.astype(np.float32)))
+        write_raster(out / f"{stem}_edges.tif", grid.raster(fused.edges.astype(np.float32)))
+    write_png(out / f"{stem}.png", hillshade(fused.height, grid.res, z_factor=2.0))
+    return path
+
+
+class FusionSession:
+    """State of the fusion node; ``grid`` the DEM grid, ``out`` the run's folder."""
+
+    def __init__(self, grid: DemGrid, out: str | Path, preview_pass: str = "preview",
+                 final_pass: str = "refined", preview_period_s: float = 5.0,
+                 include=None, log: logging.Logger | None = None, max_edge_cells: float = 5.0):
+        self.grid = grid
+        self.out = Path(out)
+        self.preview_pass, self.final_pass = preview_pass, final_pass
+        self.preview_period_s = preview_period_s
+        self.include = include          # callable(dem Raster) -> index path, or None
+        self.log = log or logging.getLogger("fusion")
+        self.max_edge_cells = max_edge_cells
+        self.passes: dict[str, PassState] = {}
+        self.finished: dict[str, FusedDem] = {}
+        self.index_path: Path | None = None
+
+    def _pass(self, pass_id: str) -> PassState:
+        st = self.passes.get(pass_id)
+        if st is None:
+            st = self.passes[pass_id] = PassState(pass_id, MedianAccumulator(self.grid))
+        return st
+
+    def add_depth(self, fields: dict, arrays: dict) -> str | None:
+        """Fuse one depth map; returns its pass id when this completed the pass, else None.
+        A repeated ``pair_id`` or a map of a finished pass is ignored."""
+        pass_id, pair_id = str(fields.get("pass_id", "")), str(fields.get("pair_id", ""))
+        if not pair_id:
+            raise FusionError("depth_map without pair_id")
+        st = self._pass(pass_id)
+        if st.done or pair_id in st.seen:
+            self.log.debug("ignored repeated depth map %s of pass %s", pair_id, pass_id)
+            return None
+        r0, c0, win = ortho_heights(arrays["depth"], arrays["K"], arrays["R"], arrays["C"],
+                                    self.grid, arrays.get("valid"), self.max_edge_cells)
+        st.acc.add_window(r0, c0, win)
+        st.seen.add(pair_id)
+        st.dirty = True
+        return self._maybe_complete(st)
+
+    def pass_complete(self, fields: dict) -> str | None:
+        """Record the announced size of a pass; returns its id when it is now complete."""
+        st = self._pass(str(fields["pass_id"]))
+        st.expected = int(fields["n_items"])
+        return self._maybe_complete(st)
+
+    def _maybe_complete(self, st: PassState) -> str | None:
+        if st.done or st.expected is None or len(st.seen) < st.expected:
+            return None
+        return st.pass_id
+
+    def preview_due(self, now: float | None = None) -> bool:
+        st = self.passes.get(self.preview_pass)
+        now = time.monotonic() if now is None else now
+        return bool(st and st.dirty and not st.done
+                    and now - st.last_write >= self.preview_period_s)
+
+    def write_preview(self) -> tuple[Path, FusedDem]:
+        """Fuse what the preview pass has so far and write ``dem/pel_dem_preview``."""
+        st = self._pass(self.preview_pass)
+        fused = st.acc.fused()
+        path = write_dem(self.out / "dem", "pel_dem_preview", self.grid, fused,
+                         {"pass_id": st.pass_id, "n_expected": st.expected or -1},
+                         layers=st.done)
+        st.dirty, st.last_write = False, time.monotonic()
+        return path, fused
+
+    def finish(self, pass_id: str) -> tuple[Path, FusedDem]:
+        """Write the complete pass's DEM (the final one runs the inclusion too)."""
+        st = self._pass(pass_id)
+        st.done = True
+        if pass_id == self.preview_pass:
+            path, fused = self.write_preview()
+        else:
+            fused = st.acc.fused()
+            stem = "pel_dem" if pass_id == self.final_pass else f"pel_dem_{pass_id}"
+            path = write_dem(self.out / "dem", stem, self.grid, fused,
+                             {"pass_id": pass_id, "n_expected": st.expected or -1})
+            if pass_id == self.final_pass and self.include is not None:
+                self.index_path = Path(self.include(self.grid.raster(fused.height)))
+        self.finished[pass_id] = fused
+        # the pairs are no longer needed; keep the seen ids for deduplication
+        st.acc = MedianAccumulator(DemGrid(0, 1, 1, 1, 1))
+        self.log.info("pass %s complete: %d depth maps, %.2f %% filled -> %s", pass_id,
+                      fused.n_fused, 100 * fused.filled.mean(), path)
+        return path, fused
+
+    def progress(self, pass_id: str) -> tuple[int, int]:
+        st = self._pass(pass_id)
+        return len(st.seen), st.expected if st.expected is not None else -1
