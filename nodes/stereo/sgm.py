@@ -1,0 +1,299 @@
+"""Semi-Global Matching (Hirschmüller 2008) over 8 paths, in two raster sweeps.
+
+The cost of every path r is aggregated as
+
+    L_r(p, d) = C(p, d) + min(L_r(p-r, d), L_r(p-r, d+-1) + P1, min_k L_r(p-r, k) + P2(p, r))
+                - min_k L_r(p-r, k)
+
+with ``P2(p, r) = max(P1 + 1, P2 / (1 + |I(p) - I(p-r)| / p2_gamma))`` (intensity-adaptive:
+weaker where the image has an edge, where depth edges are likely). The four paths that come
+from the left and from above are swept top-down and their sum stored in one uint16 volume
+``S``; the four others are swept bottom-up, added on the fly, and the winner is taken at once
+(winner-take-all with parabolic sub-pixel, and the right image's disparity as the minimum along
+the volume's diagonal for the left-right check). Memory: the uint8 cost volume, one uint16
+volume and a few row buffers: 3 H W D bytes plus O(W D).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numba as nb
+import numpy as np
+
+from nodes.stereo._simd import add_, min_, or_, shl_, sub_
+from nodes.stereo.census import census_transform, hamming_cost
+
+_BIG = 16383  # sentinel of the padded disparity ends: BIG + P1 must still fit int16
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _step(Lp, mp, c, Lc, p1, p2, nd):
+    """One path step. Lp, Lc: (nd + 2,) int16 padded with _BIG at both ends; returns min Lc.
+
+    All int16 (the _simd intrinsics): 16 or 32 disparities a vector instruction."""
+    m = np.int16(_BIG)
+    base = add_(mp, p2)
+    for k in range(nd):
+        v = min_(min_(Lp[k + 1], add_(min_(Lp[k], Lp[k + 2]), p1)), base)
+        v = sub_(add_(v, np.int16(c[k])), mp)
+        Lc[k + 1] = v
+        m = min_(m, v)
+    return m
+
+
+_NO_DISP = -(1 << 30)  # disp_right where no left pixel maps
+
+
+@nb.njit(cache=True, nogil=True)
+def _sweep_forward(cost, img, p1, p2tab, S):
+    """Paths from left, top-left, top and top-right; S[y, x, :] = their sum (uint16)."""
+    h, w, nd = cost.shape
+    # [direction, row parity, x + 1, k + 1]; x = -1 and x = w are path starts (all zero)
+    Lr = np.zeros((3, 2, w + 2, nd + 2), np.int16)
+    Lr[:, :, :, 0] = _BIG
+    Lr[:, :, :, nd + 1] = _BIG
+    Mr = np.zeros((3, 2, w + 2), np.int16)
+    Lh = np.zeros((2, nd + 2), np.int16)
+    Lh[:, 0] = _BIG
+    Lh[:, nd + 1] = _BIG
+    for y in range(h):
+        cur = y & 1
+        prv = 1 - cur
+        if y == 0:
+            Lr[:, prv, :, 1:nd + 1] = 0
+            Mr[:, prv, :] = 0
+        Lh[1, 1:nd + 1] = 0
+        mh = np.int16(0)
+        for x in range(w):
+            c = cost[y, x]
+            iv = np.int32(img[y, x])
+            hc = x & 1
+            # from the left
+            p2 = p2tab[abs(iv - np.int32(img[y, x - 1]))] if x > 0 else p2tab[0]
+            mh = _step(Lh[1 - hc], mh, c, Lh[hc], p1, p2, nd)
+            if y > 0:
+                p2a = p2tab[abs(iv - np.int32(img[y - 1, x - 1]))] if x > 0 else p2tab[0]
+                p2b = p2tab[abs(iv - np.int32(img[y - 1, x]))]
+                p2c = p2tab[abs(iv - np.int32(img[y - 1, x + 1]))] if x < w - 1 else p2tab[0]
+            else:
+                p2a = p2b = p2c = p2tab[0]
+            Mr[0, cur, x + 1] = _step(Lr[0, prv, x], Mr[0, prv, x], c, Lr[0, cur, x + 1], p1, p2a, nd)
+            Mr[1, cur, x + 1] = _step(Lr[1, prv, x + 1], Mr[1, prv, x + 1], c, Lr[1, cur, x + 1], p1, p2b, nd)
+            Mr[2, cur, x + 1] = _step(Lr[2, prv, x + 2], Mr[2, prv, x + 2], c, Lr[2, cur, x + 1], p1, p2c, nd)
+            s = S[y, x]
+            a = Lh[hc]
+            b0 = Lr[0, cur, x + 1]
+            b1 = Lr[1, cur, x + 1]
+            b2 = Lr[2, cur, x + 1]
+            for k in range(nd):
+                s[k] = np.uint16(add_(add_(a[k + 1], b0[k + 1]), add_(b1[k + 1], b2[k + 1])))
+    return S
+
+
+@nb.njit(cache=True, nogil=True)
+def _sweep_backward_wta(cost, img, p1, p2tab, S, d0, disp, disp_right):
+    """Paths from right, bottom-right, bottom and bottom-left, added to S; winner-take-all.
+
+    cost: disparity-descending (cost[y, x, k] for d = d0 + nd - 1 - k).
+    disp: (h, w) float32 sub-pixel left disparity (NaN where no disparity is possible);
+    disp_right: (h, w) int32 integer disparity of the right image (_NO_DISP unknown).
+    (The same sweep as _sweep_forward mirrored; one function for both directions made LLVM
+    drop the vectorisation of the path steps.)
+    """
+    h, w, nd = cost.shape
+    Lr = np.zeros((3, 2, w + 2, nd + 2), np.int16)
+    Lr[:, :, :, 0] = _BIG
+    Lr[:, :, :, nd + 1] = _BIG
+    Mr = np.zeros((3, 2, w + 2), np.int16)
+    Lh = np.zeros((2, nd + 2), np.int16)
+    Lh[:, 0] = _BIG
+    Lh[:, nd + 1] = _BIG
+    tot = np.empty(nd, np.int16)
+    # best_r[xr + off]: right pixels xr = x - d from -(d0 + nd - 1) to w - 1 - d0
+    off = max(0, d0 + nd - 1)
+    best_r = np.empty(off + w + max(0, -d0) + 1, np.int32)
+    sixteen = np.int32(16)
+    for i in range(h):
+        y = h - 1 - i
+        cur = y & 1
+        prv = 1 - cur
+        if i == 0:
+            Lr[:, prv, :, 1:nd + 1] = 0
+            Mr[:, prv, :] = 0
+        Lh[1, 1:nd + 1] = 0
+        mh = np.int16(0)
+        best_r[:] = 0x7FFFFFFF
+        for j in range(w):
+            # a plain range, not range(w - 1, -1, -1): LLVM vectorises the steps only so
+            x = w - 1 - j
+            c = cost[y, x]
+            iv = np.int32(img[y, x])
+            hc = x & 1
+            p2 = p2tab[abs(iv - np.int32(img[y, x + 1]))] if x < w - 1 else p2tab[0]
+            mh = _step(Lh[1 - hc], mh, c, Lh[hc], p1, p2, nd)
+            if y < h - 1:
+                p2a = p2tab[abs(iv - np.int32(img[y + 1, x + 1]))] if x < w - 1 else p2tab[0]
+                p2b = p2tab[abs(iv - np.int32(img[y + 1, x]))]
+                p2c = p2tab[abs(iv - np.int32(img[y + 1, x - 1]))] if x > 0 else p2tab[0]
+            else:
+                p2a = p2b = p2c = p2tab[0]
+            Mr[0, cur, x + 1] = _step(Lr[0, prv, x + 2], Mr[0, prv, x + 2], c, Lr[0, cur, x + 1], p1, p2a, nd)
+            Mr[1, cur, x + 1] = _step(Lr[1, prv, x + 1], Mr[1, prv, x + 1], c, Lr[1, cur, x + 1], p1, p2b, nd)
+            Mr[2, cur, x + 1] = _step(Lr[2, prv, x], Mr[2, prv, x], c, Lr[2, cur, x + 1], p1, p2c, nd)
+            s = S[y, x]
+            a = Lh[hc]
+            b0 = Lr[0, cur, x + 1]
+            b1 = Lr[1, cur, x + 1]
+            b2 = Lr[2, cur, x + 1]
+            for k in range(nd):
+                tot[k] = add_(add_(add_(np.int16(s[k]), a[k + 1]), add_(b0[k + 1], b1[k + 1])), b2[k + 1])
+            _winner(tot, best_r, off, x, y, d0, nd, sixteen, disp)
+        for x in range(w):
+            b = best_r[x + off]
+            disp_right[y, x] = d0 + nd - 1 - (b & 0xFFFF) if b != 0x7FFFFFFF else _NO_DISP
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _winner(tot, best_r, off, x, y, d0, nd, sixteen, disp):
+    """Winner-take-all of left pixel (y, x) with parabolic sub-pixel, and its candidacy for
+    the right pixels; tot (nd,) int16 aggregated costs, disparity-descending."""
+    # disparity of index k: d0 + nd - 1 - k; possible where x - d >= 0
+    k0 = max(0, d0 + nd - 1 - x)
+    if k0 >= nd:
+        disp[y, x] = np.nan
+        return
+    # key = cost << 16 | k: one vectorised min gives the winner and its index, for the left
+    # pixel and, along the diagonal xr = x - d, for each right pixel; with the disparities
+    # descending, xr runs forward with k
+    kb = np.int32(0x7FFFFFFF)
+    o = x - d0 - nd + 1 + off
+    for k in range(k0, nd):
+        key = or_(shl_(np.int32(tot[k]), sixteen), np.int32(k))
+        kb = min_(kb, key)
+        best_r[o + k] = min_(best_r[o + k], key)
+    kbest = kb & 0xFFFF
+    best = kb >> 16
+    d = d0 + nd - 1 - kbest
+    if k0 < kbest < nd - 1:
+        cm = np.int32(tot[kbest + 1])   # disparity d - 1
+        cp = np.int32(tot[kbest - 1])   # disparity d + 1
+        den = cm + cp - 2 * best
+        disp[y, x] = d + (0.5 * (cm - cp) / den if den > 0 else 0.0)
+    else:
+        disp[y, x] = d
+
+
+@nb.njit(cache=True, parallel=True, nogil=True)
+def _lr_check(disp, disp_right, max_diff):
+    h, w = disp.shape
+    for y in nb.prange(h):
+        for x in range(w):
+            d = disp[y, x]
+            if np.isnan(d):
+                continue
+            xr = x - int(np.floor(d + 0.5))
+            if xr < 0 or xr >= w or abs(disp_right[y, xr] - d) > max_diff + 0.5:
+                disp[y, x] = np.nan
+
+
+def p2_table(p1: int, p2: int, p2_gamma: float) -> np.ndarray:
+    """P2 as a function of the grey-value step |dI| = 0..255 (int16 table, >= P1 + 1)."""
+    di = np.arange(256, dtype=np.float64)
+    tab = p2 / (1.0 + di / p2_gamma) if p2_gamma > 0 else np.full(256, float(p2))
+    return np.maximum(np.rint(tab), p1 + 1).astype(np.int16)
+
+
+def sgm(cost: np.ndarray, image: np.ndarray, *, P1: int = 10, P2: int = 120,
+        p2_gamma: float = 0.0, min_disparity: int = 0,
+        descending: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """8-path SGM with winner-take-all and parabolic sub-pixel.
+
+    cost: (H, W, D) uint8 matching cost, ``cost[y, x, k]`` for disparity ``min_disparity + k``
+        (``hamming_cost``); with ``descending``, ``cost[y, x, k]`` is for disparity
+        ``min_disparity + D - 1 - k`` (the kernels' own layout: no copy).
+        image: (H, W) uint8 left image, steers the adaptive P2.
+    P1, P2: penalties in cost units for a 1-pixel and a larger disparity step; P2 is lowered
+        across grey-value edges when ``p2_gamma`` (grey levels) > 0.
+    Returns (disparity (H, W) float32 pixels, NaN where x - d leaves the image for every d;
+    right-image integer disparity (H, W) int32, < -2**29 unknown), both before any check.
+    """
+    cost = np.ascontiguousarray(cost)
+    img = np.ascontiguousarray(image)
+    if cost.ndim != 3 or cost.dtype != np.uint8:
+        raise ValueError(f"cost must be an (H, W, D) uint8 volume, got {cost.dtype} {cost.shape}")
+    if img.shape != cost.shape[:2] or img.dtype != np.uint8:
+        raise ValueError(f"image must be uint8 of shape {cost.shape[:2]}, got {img.dtype} {img.shape}")
+    if not (0 < P1 < P2 <= 4000):
+        raise ValueError(f"SGM penalties need 0 < P1 < P2 <= 4000, got P1={P1}, P2={P2}")
+    if not descending:
+        cost = np.ascontiguousarray(cost[:, :, ::-1])
+    h, w, nd = cost.shape
+    S = np.empty((h, w, nd), np.uint16)
+    tab = p2_table(P1, P2, p2_gamma)
+    disp = np.empty((h, w), np.float32)
+    disp_right = np.empty((h, w), np.int32)
+    d0 = int(min_disparity)
+    _sweep_forward(cost, img, np.int16(P1), tab, S)
+    _sweep_backward_wta(cost, img, np.int16(P1), tab, S, d0, disp, disp_right)
+    return disp, disp_right
+
+
+@dataclass(frozen=True)
+class MatchParams:
+    """Matcher settings; the defaults are tuned on Middlebury teddy (see tests/stereo)."""
+    census_window: tuple[int, int] = (9, 7)    # (width, height), pixels
+    census_threshold: int = 2                  # grey levels (variant "center")
+    census_variant: str = "center"             # "center" | "mean"
+    P1: int = 10
+    P2: int = 120
+    p2_gamma: float = 0.0                      # grey levels; 0 = constant P2
+    lr_max_diff: int = 1                       # pixels
+    speckle_size: int = 100                    # pixels; regions smaller than this are removed
+    speckle_range: float = 1.0                 # pixels, disparity step inside a region
+
+
+def match(left: np.ndarray, right: np.ndarray, n_disparities: int, min_disparity: int = 0,
+          params: MatchParams = MatchParams()) -> np.ndarray:
+    """Dense left disparity of a rectified pair: Census, 8-path SGM, LR check, speckle removal.
+
+    left, right: (H, W) uint8 grey, rectified (a scene point at left column x is at right
+    column x - d, same row). Disparities searched: min_disparity .. min_disparity + n - 1.
+    Returns (H, W) float32 disparity in pixels, NaN where invalid.
+    """
+    left = np.asarray(left)
+    right = np.asarray(right)
+    if left.ndim != 2 or left.shape != right.shape:
+        raise ValueError(f"match needs two grey images of one shape, got {left.shape} and {right.shape}")
+    if left.dtype != np.uint8 or right.dtype != np.uint8:
+        raise ValueError(f"match needs uint8 images, got {left.dtype} and {right.dtype}")
+    if n_disparities < 2:
+        raise ValueError(f"n_disparities must be >= 2, got {n_disparities}")
+    p = params
+    cl = census_transform(left, p.census_window, threshold=p.census_threshold, variant=p.census_variant)
+    cr = census_transform(right, p.census_window, threshold=p.census_threshold, variant=p.census_variant)
+    cost = hamming_cost(cl, cr, n_disparities, min_disparity, descending=True)
+    disp, disp_right = sgm(cost, left, P1=p.P1, P2=p.P2, p2_gamma=p.p2_gamma,
+                           min_disparity=min_disparity, descending=True)
+    del cost
+    if p.lr_max_diff >= 0:
+        _lr_check(disp, disp_right, int(p.lr_max_diff))
+    if p.speckle_size > 0:
+        remove_speckles(disp, p.speckle_size, p.speckle_range)
+    return disp
+
+
+def remove_speckles(disp: np.ndarray, max_size: int, max_diff: float) -> np.ndarray:
+    """Invalidate (NaN) connected regions smaller than ``max_size`` pixels, in place.
+
+    A region: 4-connected pixels whose disparities differ by at most ``max_diff`` pixels
+    (cv2.filterSpeckles on the disparity in 1/16 pixel).
+    """
+    bad = np.isnan(disp)
+    lo = np.nanmin(disp) if not bad.all() else 0.0
+    # shift so that every valid disparity is >= 1/16 and -1 marks invalid
+    d16 = np.where(bad, -1.0, np.rint((disp - lo) * 16.0) + 16.0)
+    d16 = np.clip(d16, -1, 32767).astype(np.int16)
+    cv2.filterSpeckles(d16, -1, int(max_size), int(round(max_diff * 16)))
+    disp[d16 < 0] = np.nan
+    return disp
