@@ -201,7 +201,11 @@ def site_xy(crs: str, lat: float, lon: float) -> tuple[float, float]:
     from rasterio.warp import transform
     if not (-90 <= lat <= 90):
         raise BlendError(f"latitude {lat} out of [-90, 90]")
-    xs, ys = transform(geographic_crs(crs), CRS.from_string(crs), [lon], [lat])
+    try:
+        xs, ys = transform(geographic_crs(crs), CRS.from_string(crs), [lon], [lat])
+    except Exception as e:                  # rasterio raises its own CPLE_* errors
+        raise BlendError(f"site ({lat}, {lon}) cannot be projected in the base CRS "
+                         f"{crs[:60]!r}: {e}") from None
     if not (math.isfinite(xs[0]) and math.isfinite(ys[0])):
         raise BlendError(f"site ({lat}, {lon}) cannot be projected in {crs[:60]}")
     return float(xs[0]), float(ys[0])
@@ -383,11 +387,11 @@ def write_tiles(out_dir: str | os.PathLike, inc: Inclusion, base: Raster,
     bxmin, bymin, bxmax, bymax = inc.blend.bounds
     for tx in np.arange(math.floor(xmin / tile_m) * tile_m, xmax, tile_m):
         for ty in np.arange(math.floor(ymin / tile_m) * tile_m, ymax, tile_m):
-            # tile cells on the base lattice
-            c0 = max(0, int(math.floor((tx - base.x0) / base.res)))
-            c1 = min(base.shape[1], int(math.ceil((tx + tile_m - base.x0) / base.res)))
-            r0 = max(0, int(math.floor((base.y_top - (ty + tile_m)) / base.res)))
-            r1 = min(base.shape[0], int(math.ceil((base.y_top - ty) / base.res)))
+            # the base cells whose centres fall in the square: tiles do not overlap
+            c0 = max(0, int(math.ceil((tx - base.x0) / base.res - 0.5)))
+            c1 = min(base.shape[1], int(math.ceil((tx + tile_m - base.x0) / base.res - 0.5)))
+            r0 = max(0, int(math.ceil((base.y_top - (ty + tile_m)) / base.res - 0.5)))
+            r1 = min(base.shape[0], int(math.ceil((base.y_top - ty) / base.res - 0.5)))
             if c1 - c0 < 2 or r1 - r0 < 2:
                 continue
             data = base.data[r0:r1, c0:c1].astype(np.float64).copy()
