@@ -1,0 +1,62 @@
+"""The report node: times the stages of a run from its events, then writes the report.
+
+Inputs (any number of topics on port ``events``): the chain's event topics. A stage's time
+is stamped when its event first arrives. When the event named by ``until`` arrives
+(``descent``: the lander camera's ``pass_complete`` of its descent; ``tiles``:
+``tiles_ready``; ``dem``: the final ``dem_update``), the report is built from ``out`` and the
+node exits 0, which ends a run in which it is ``required``.
+"""
+from __future__ import annotations
+
+import sys
+import time
+
+from nodes.report.build import build_report, headline
+from nodes.runtime import Node
+
+PARAMS = {"out": (str, None), "until": (str, "descent")}
+
+# (message type, field test) -> stage name; stage times are seconds since the node started
+STAGES = [
+    ("scan_event", lambda f: f["event"] == "started", "scan started"),
+    ("scan_event", lambda f: f["event"] == "done", "scan done"),
+    ("pass_complete", lambda f: f["pass_id"] == "preview" and f.get("what") != "descent", "stereo preview pass"),
+    ("dem_update", lambda f: f["pass_id"] == "preview" and f["final"], "preview DEM"),
+    ("poses_complete", lambda f: f["quality"] == "refined", "refined poses"),
+    ("pass_complete", lambda f: f["pass_id"] == "refined" and f.get("what") != "descent", "stereo refined pass"),
+    ("dem_update", lambda f: f["pass_id"] == "refined" and f["final"], "final DEM"),
+    ("tiles_ready", lambda f: True, "tiles"),
+    ("pass_complete", lambda f: f.get("what") == "descent", "descent"),
+]
+UNTIL = {"descent": "descent", "tiles": "tiles", "dem": "final DEM"}
+
+
+def main(argv=None) -> int:
+    node = Node("report", PARAMS, argv)
+    until = UNTIL.get(node.params["until"])
+    if until is None:
+        node.log.error("param until=%r: must be one of %s", node.params["until"], ", ".join(UNTIL))
+        return 2
+    t0 = time.monotonic()
+    stamps: dict[str, float] = {}
+    node.ready()
+    for ev in node.events():
+        if ev.kind != "input":
+            continue
+        for kind, test, stage in STAGES:
+            if ev.msg.type == kind and stage not in stamps and test(ev.msg.fields):
+                stamps[stage] = round(time.monotonic() - t0, 2)
+                node.log.info("stage %-20s at %7.1f s", stage, stamps[stage])
+        if until in stamps:
+            break
+    else:
+        node.log.warning("stopped before %r: reporting what the run has", until)
+    rep = build_report(node.params["out"], stamps)
+    for line in headline(rep):
+        node.log.info("%s", line)
+    node.log.info("report: %s/report.html", rep["out"])
+    return 0 if until in stamps else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,191 @@
+"""The end-of-run report: what a run left in ``out/``, scored against the simulation's truth.
+
+``build_report(out_dir, timings)`` reads the files of a run (nodes/README.md, "Files of a
+run"), computes the DEM errors of both passes (``nodes.fusion.metrics.dem_metrics``) and
+the orientation errors (``nodes.orientation.evaluate.pose_errors``) against ``truth/``, draws
+the error maps and a contact sheet of the descent, and writes ``report.json`` and
+``report.html`` beside them (atomically). Missing pieces are reported as missing, not
+invented: a run that stopped early still gets a report of what it has.
+"""
+from __future__ import annotations
+
+import html
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from nodes.geotiff import RasterError, read_raster
+
+
+def _write_text(path: Path, text: str) -> None:
+    tmp = path.with_name("." + path.name + ".part")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        return None if not math.isfinite(float(x)) else float(x)
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def load_poses(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """``{"<station>/<camera>": (R 3x3, C (3,))}`` from a pose file of a run."""
+    doc = json.loads(Path(path).read_text())
+    return {k: (np.asarray(v["R"], float), np.asarray(v["C"], float)) for k, v in doc.items()}
+
+
+def orientation_figures(estimated: Path, truth: Path) -> dict:
+    """Pose errors of ``estimated`` against ``truth`` over the frames both contain."""
+    from nodes.orientation.evaluate import pose_errors
+    est, ref = load_poses(estimated), load_poses(truth)
+    ids = sorted(set(est) & set(ref), key=lambda s: (int(s.split("/")[0]), s))
+    if len(ids) < 3:
+        return {"n_frames": len(ids), "error": "fewer than 3 frames in common with the truth"}
+    e = pose_errors([est[i][0] for i in ids], [est[i][1] for i in ids],
+                    [ref[i][0] for i in ids], [ref[i][1] for i in ids])
+    worst = int(np.argmax(e["rot_deg_aligned"]))
+    return {"n_frames": len(ids), "n_truth": len(ref),
+            "rot_rms_deg": e["rot_rms_deg"], "centre_rms_mm": e["centre_rms_mm"],
+            "rot_rms_deg_aligned": e["rot_rms_deg_aligned"],
+            "centre_rms_mm_aligned": e["centre_rms_mm_aligned"], "scale": e["scale"],
+            "worst_frame": ids[worst], "worst_rot_deg_aligned": float(e["rot_deg_aligned"][worst])}
+
+
+def dem_figures(out: Path, stem: str, pictures: dict) -> dict:
+    """Errors of ``dem/<stem>.tif`` against ``truth/height.tif``, and its error map PNG."""
+    from nodes.fusion.metrics import dem_metrics, error_png
+    try:
+        dem = read_raster(out / "dem" / f"{stem}.tif")
+        truth = read_raster(out / "truth" / "height.tif")
+    except RasterError as e:
+        return {"error": str(e)}
+    layers = {}
+    for name in ("filled", "edges"):
+        p = out / "dem" / f"{stem}_{name}.tif"
+        if p.is_file():
+            layers[name] = np.nan_to_num(read_raster(p).data) > 0
+    m = dem_metrics(dem, truth, filled=layers.get("filled"), edges=layers.get("edges"), res=dem.res)
+    err = dem.data - truth.data
+    png = out / "dem" / f"{stem}_error.png"
+    error_png(png, err, limit=0.006, title=f"{stem}: DEM - truth")
+    pictures[f"{stem} error"] = png
+    if (out / "dem" / f"{stem}.png").is_file():
+        pictures[f"{stem} hillshade"] = out / "dem" / f"{stem}.png"
+    return m
+
+
+def contact_sheet(frames: list[Path], path: Path, cols: int = 4, width: int = 256) -> Path | None:
+    """A grid of (at most 12) descent frames, evenly spaced from first to last, as one PNG."""
+    import cv2
+    if not frames:
+        return None
+    pick = [frames[i] for i in np.unique(np.linspace(0, len(frames) - 1, min(12, len(frames))).astype(int))]
+    tiles = []
+    for f in pick:
+        im = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        if im is None:
+            continue
+        if im.dtype == np.uint16:
+            hi = np.percentile(im, 99.5) or 1
+            im = np.clip(im.astype(np.float64) * 255.0 / hi, 0, 255).astype(np.uint8)
+        im = cv2.resize(im, (width, int(round(im.shape[0] * width / im.shape[1]))), interpolation=cv2.INTER_AREA)
+        cv2.putText(im, f.stem, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, 255, 1, cv2.LINE_AA)
+        tiles.append(im)
+    if not tiles:
+        return None
+    h = max(t.shape[0] for t in tiles)
+    tiles += [np.zeros((h, width), np.uint8)] * (-len(tiles) % cols)
+    rows = [np.hstack([np.pad(t, ((0, h - t.shape[0]), (0, 0))) for t in tiles[i:i + cols]])
+            for i in range(0, len(tiles), cols)]
+    tmp = path.with_name("." + path.stem + ".part.png")
+    cv2.imwrite(str(tmp), np.vstack(rows))
+    os.replace(tmp, path)
+    return path
+
+
+def build_report(out_dir: str | os.PathLike, timings: dict[str, float] | None = None,
+                 extra: dict | None = None) -> dict:
+    """Score the run in ``out_dir`` and write ``report.json`` and ``report.html`` there.
+
+    timings: stage name -> seconds. Returns the report as a dict (metres, mm, degrees as the
+    keys say)."""
+    out = Path(out_dir)
+    pictures: dict[str, Path] = {}
+    rep: dict = {"out": str(out.resolve()), "timings_s": dict(timings or {}), **(extra or {})}
+    rep["dem"] = {stem: dem_figures(out, stem, pictures)
+                  for stem in ("pel_dem_preview", "pel_dem") if (out / "dem" / f"{stem}.tif").is_file()}
+    truth_poses = out / "truth" / "poses.json"
+    rep["orientation"] = {q: orientation_figures(out / "poses" / f"{q}.json", truth_poses)
+                          for q in ("preview", "refined")
+                          if (out / "poses" / f"{q}.json").is_file() and truth_poses.is_file()}
+    idx = out / "tiles" / "index.json"
+    if idx.is_file():
+        tiles = json.loads(idx.read_text()).get("tiles", [])
+        rep["tiles"] = {"n_tiles": len(tiles), "resolutions_m": sorted({t["resolution"] for t in tiles})}
+    frames = sorted((out / "descent").glob("*.png")) if (out / "descent").is_dir() else []
+    frames = [f for f in frames if not f.name.startswith((".", "contact"))]
+    rep["descent"] = {"n_frames": len(frames)}
+    sheet = contact_sheet(frames, out / "descent_contact_sheet.png")
+    if sheet:
+        pictures["descent"] = sheet
+    rep["pictures"] = {k: str(v.relative_to(out)) for k, v in pictures.items()}
+    rep = _jsonable(rep)
+    _write_text(out / "report.json", json.dumps(rep, indent=1))
+    _write_text(out / "report.html", render_html(rep))
+    return rep
+
+
+def headline(rep: dict) -> list[str]:
+    """The few lines a person wants at the end of a run."""
+    lines = []
+    for stem, m in rep.get("dem", {}).items():
+        if "rmse_plane" in m:
+            lines.append(f"{stem}: RMSE {m['rmse']*1e3:.2f} mm, after plane {m['rmse_plane']*1e3:.2f} mm, "
+                         f"median |e| {m['median_abs_plane']*1e3:.2f} mm, coverage {m['coverage']*100:.1f} %, "
+                         f"filled {m['filled_fraction']*100:.1f} %")
+    for q, o in rep.get("orientation", {}).items():
+        if "rot_rms_deg" in o:
+            lines.append(f"poses {q}: {o['rot_rms_deg']:.4f} deg / {o['centre_rms_mm']:.2f} mm RMS, aligned "
+                         f"{o['rot_rms_deg_aligned']:.4f} deg / {o['centre_rms_mm_aligned']:.2f} mm ({o['n_frames']} frames)")
+    if rep.get("descent", {}).get("n_frames"):
+        lines.append(f"descent: {rep['descent']['n_frames']} frames")
+    return lines
+
+
+def render_html(rep: dict) -> str:
+    def table(d: dict) -> str:
+        rows = "".join(f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(_fmt(v))}</td></tr>"
+                       for k, v in d.items() if not isinstance(v, (dict, list)))
+        return f"<table>{rows}</table>"
+    parts = ["<!doctype html><meta charset=utf-8><title>regolab run report</title>",
+             "<style>body{font:14px sans-serif;margin:2em}table{border-collapse:collapse;margin:.5em 0}"
+             "th,td{border:1px solid #ccc;padding:2px 8px;text-align:left}img{max-width:48%;margin:4px}</style>",
+             f"<h1>regolab run report</h1><p>{html.escape(rep.get('out', ''))}</p>",
+             "<h2>Headline</h2><ul>" + "".join(f"<li>{html.escape(s)}</li>" for s in headline(rep)) + "</ul>",
+             "<h2>Timings (s)</h2>" + table(rep.get("timings_s", {}))]
+    for stem, m in rep.get("dem", {}).items():
+        parts.append(f"<h2>DEM {html.escape(stem)} against the truth (m)</h2>" + table(m))
+    for q, o in rep.get("orientation", {}).items():
+        parts.append(f"<h2>Poses {html.escape(q)} against the truth</h2>" + table(o))
+    parts.append("<h2>Pictures</h2>" + "".join(
+        f"<figure style='display:inline-block;width:48%'><img style='max-width:100%' src='{html.escape(p)}'>"
+        f"<figcaption>{html.escape(k)}</figcaption></figure>" for k, p in rep.get("pictures", {}).items()))
+    return "\n".join(parts)
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return "n/a" if v is None else str(v)
