@@ -149,6 +149,7 @@ class Node:
         self._servers: dict[str, ServiceServer] = {}
         self._clients: dict[str, ServiceClient] = {}
         self._timers: dict[str, list[float]] = {}
+        self._subs_changed = False
         self._closed = False
         self._node_file = Path(self.run_dir) / "nodes" / f"{registry.escape(self.name)}.json"
         other = registry.read_json(self._node_file)
@@ -253,6 +254,26 @@ class Node:
             self._outputs[port] = pub
         return pub
 
+    def subscribe(self, port: str, topic: str, policy: str | None = None, keep_frames: bool = False) -> Subscriber:
+        """Add an input at run time (the launch file's inputs are subscribed already);
+        ``keep_frames`` keeps the wire frames in ``ev.msg.frames`` (recording, forwarding)."""
+        sub = Subscriber(self.run_dir, topic, policy or self._policy.get(topic), node=self.name,
+                         keys=self._keys, hwm=self._hwm.get(topic), logger=self.log)
+        sub.keep_frames = keep_frames
+        self._inputs.setdefault(port, []).append(topic)
+        self._subs.append((port, sub))
+        self._subs_changed = True
+        return sub
+
+    def input_policy(self, topic: str) -> str:
+        for _, sub in self._subs:
+            if sub.topic == topic:
+                return sub.policy
+        return self._policy.get(topic) or "lossless"
+
+    def input_stats(self) -> list[dict]:
+        return [sub.stats() for _, sub in self._subs]
+
     def ready(self) -> None:
         """Tell the launcher (and ``regolab nodes``) that this node is up."""
         for port in self._output_topics:       # wired outputs exist before we say ready
@@ -270,6 +291,7 @@ class Node:
         """Serve ``name``: ``handler(body) -> reply body`` runs inside ``events()``; without a
         handler the requests come as ``kind == "service"`` events to answer with ``ev.reply``."""
         self._servers[name] = ServiceServer(self.run_dir, name, self.name, handler)
+        self._subs_changed = True
 
     def call(self, service: str, fields: dict | None = None, timeout: float = 10.0) -> dict:
         """Call a service; returns the reply body. Raises ``ServiceError``."""
@@ -294,19 +316,26 @@ class Node:
         """Input messages, timer ticks and service requests until the node is asked to stop."""
         if self.state == "starting":
             self.ready()
-        poller = zmq.Poller()
-        socks = {}
-        for port, sub in self._subs:
-            poller.register(sub.socket, zmq.POLLIN)
-            socks[sub.socket] = ("input", port, sub)
-        for name, srv in self._servers.items():
-            poller.register(srv.socket, zmq.POLLIN)
-            socks[srv.socket] = ("service", name, srv)
         wake = getattr(self, "_wake_r", None)
-        if wake is not None:
-            poller.register(wake, zmq.POLLIN)
+
+        def make_poller():
+            poller, socks = zmq.Poller(), {}
+            for port, sub in self._subs:
+                poller.register(sub.socket, zmq.POLLIN)
+                socks[sub.socket] = ("input", port, sub)
+            for name, srv in self._servers.items():
+                poller.register(srv.socket, zmq.POLLIN)
+                socks[srv.socket] = ("service", name, srv)
+            if wake is not None:
+                poller.register(wake, zmq.POLLIN)
+            self._subs_changed = False
+            return poller, socks
+
+        poller, socks = make_poller()
         try:
             while not self._stop.is_set():
+                if self._subs_changed:
+                    poller, socks = make_poller()
                 now = time.monotonic()
                 wait = 0.25
                 for due, _ in self._timers.values():
@@ -338,7 +367,7 @@ class Node:
                         if frames is None:
                             continue
                         try:
-                            msg = obj.decode(frames)
+                            msg = obj.decode(frames, obj.keep_frames)
                         except DecodeError as e:
                             self.log.warning("dropped a bad message on %s: %s", obj.topic, e)
                             continue

@@ -396,6 +396,7 @@ class Subscriber:
         sock.linger = 0
         self.socket = sock
         self.connected: dict[str, str] = {}      # endpoint -> policy
+        self.keep_frames = False
         self.received = 0
         self.gaps = 0
         self.lost = 0
