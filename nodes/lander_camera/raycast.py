@@ -47,16 +47,21 @@ def bilinear_level(flat, off, nr, nc, u, v):
     return (h00 * (1 - a) + h01 * a) * (1 - b) + (h10 * (1 - a) + h11 * a) * b
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy, dz,
               t0, t1, pix):
-    """First hit of the ray with layer ``l`` in [t0, t1]: (t, level, u, v) or t < 0."""
+    """First hit of the ray with layer ``l`` in [t0, t1].
+
+    Returns (t, level, u, v, steps): t < 0 = none; u, v the hit in level-0 sample units.
+    """
     res = lp[l, 2]
     inv = 1.0 / res
     u0 = (ox - lp[l, 0]) * inv
     v0 = (lp[l, 1] - oy) * inv
     du = dx * inv
     dv = -dy * inv
+    idu = 1.0 / du if du != 0.0 else INF
+    idv = 1.0 / dv if dv != 0.0 else INF
     K = nlev[l] - 1
     level = K
     t = t0
@@ -64,52 +69,57 @@ def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy,
     zmax = lp[l, 8]
     if oz + t * dz > zmax:
         if dz >= 0.0:
-            return -1.0, 0, 0.0, 0.0
+            return -1.0, 0, 0.0, 0.0, 0
         t = (oz - zmax) / (-dz)
     eps = 1e-7
     it = 0
-    while t < t1:
+    # level of detail: lod(t) = round(log2(t pix / res)); t_lod is where it next grows
+    k = pix * inv
+    lod = 0
+    t_lod = INF
+    if k > 0.0:
+        t_lod = math.sqrt(2.0) / k
+        while t >= t_lod and lod < K:
+            lod += 1
+            t_lod *= 2.0
+        if lod >= K:
+            t_lod = INF
+    while t < t1 and it < 100000:
         it += 1
-        if it > 100000:
-            break
-        u = u0 + t * du
-        v = v0 + t * dv
-        fp = t * pix * inv
-        lod = 0
-        if fp > 1.0:
-            lod = int(math.log2(fp) + 0.5)
-            if lod > K:
-                lod = K
+        while t >= t_lod:
+            lod += 1
+            t_lod *= 2.0
+            if lod >= K:
+                t_lod = INF
         if level < lod:
             level = lod
         s = float(1 << level)
+        i_s = 1.0 / s
         mr = hshape[l, level, 0] - 1
         mc = hshape[l, level, 1] - 1
-        if mr < 1:
-            mr = 1
-        if mc < 1:
-            mc = 1
-        ci = int(math.floor(v / s))
-        cj = int(math.floor(u / s))
-        if ci < 0:
-            ci = 0
-        if cj < 0:
-            cj = 0
+        u = u0 + t * du
+        v = v0 + t * dv
+        ci = int(v * i_s) if v > 0.0 else 0
+        cj = int(u * i_s) if u > 0.0 else 0
         if ci > mr - 1:
             ci = mr - 1
         if cj > mc - 1:
             cj = mc - 1
+        if ci < 0:
+            ci = 0
+        if cj < 0:
+            cj = 0
         # exit of the cell
         if du > 0.0:
-            tx = ((cj + 1) * s - u0) / du
+            tx = ((cj + 1) * s - u0) * idu
         elif du < 0.0:
-            tx = (cj * s - u0) / du
+            tx = (cj * s - u0) * idu
         else:
             tx = INF
         if dv > 0.0:
-            ty = ((ci + 1) * s - v0) / dv
+            ty = ((ci + 1) * s - v0) * idv
         elif dv < 0.0:
-            ty = (ci * s - v0) / dv
+            ty = (ci * s - v0) * idv
         else:
             ty = INF
         te = min(tx, ty, t1)
@@ -117,8 +127,7 @@ def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy,
             te = t
         za = oz + t * dz
         zb = oz + te * dz
-        M = mflat[moff[l, level] + ci * mc + cj]
-        if min(za, zb) > M:
+        if min(za, zb) > mflat[moff[l, level] + ci * mc + cj]:
             t = te + eps
             if level < K:
                 level += 1
@@ -127,30 +136,27 @@ def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy,
             level -= 1
             continue
         # exact bilinear patch of this level between t and te
-        nc = hshape[l, level, 1]
-        nr = hshape[l, level, 0]
-        off = hoff[l, level]
-        i1 = min(ci + 1, nr - 1)
-        j1 = min(cj + 1, nc - 1)
-        h00 = hflat[off + ci * nc + cj]
-        h01 = hflat[off + ci * nc + j1]
-        h10 = hflat[off + i1 * nc + cj]
-        h11 = hflat[off + i1 * nc + j1]
-        A0 = u / s - cj
-        B0 = v / s - ci
-        A1 = du / s
-        B1 = dv / s
+        nc = mc + 1
+        off = hoff[l, level] + ci * nc + cj
+        h00 = hflat[off]
+        h01 = hflat[off + 1]
+        h10 = hflat[off + nc]
+        h11 = hflat[off + nc + 1]
+        A0 = u * i_s - cj
+        B0 = v * i_s - ci
+        A1 = du * i_s
+        B1 = dv * i_s
         p = h01 - h00
         q = h10 - h00
         r = h00 - h01 - h10 + h11
         c0 = za - (h00 + p * A0 + q * B0 + r * A0 * B0)
         if c0 <= 0.0:
-            return t, level, u, v
+            return t, level, u, v, it
         c1 = dz - (p * A1 + q * B1 + r * (A0 * B1 + A1 * B0))
         c2 = -r * A1 * B1
         L = te - t
         root = -1.0
-        if abs(c2) < 1e-12 * (abs(c1) + 1e-30):
+        if abs(c2) * L < 1e-9 * (abs(c1) + 1e-30):
             if c1 < 0.0:
                 root = -c0 / c1
         else:
@@ -169,11 +175,11 @@ def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy,
                     root = hi_r
         if root >= 0.0 and root <= L:
             th = t + root
-            return th, level, u0 + th * du, v0 + th * dv
+            return th, level, u0 + th * du, v0 + th * dv, it
         t = te + eps
         if level < K:
             level += 1
-    return -1.0, 0, 0.0, 0.0
+    return -1.0, 0, 0.0, 0.0, it
 
 
 @njit(cache=True)
@@ -187,18 +193,20 @@ def _slab(o, d, lo, hi):
     return INF, -INF
 
 
-@njit(cache=True)
-def cast_ray(hflat, mflat, hoff, hshape, moff, nlev, lp, ox, oy, oz, dx, dy, dz, pix):
-    """First hit of a ray with the prioritised layers: (t, layer, level, u, v), t < 0 = miss."""
+@njit(cache=True, fastmath=True)
+def cast_ray(hflat, mflat, hoff, hshape, moff, nlev, lp, ox, oy, oz, dx, dy, dz, pix, a, b):
+    """First hit of a ray with the prioritised layers: (t, layer, level, u, v, steps), t < 0 = miss.
+
+    a, b: scratch arrays of n_layers floats (the ray's entry and exit of each layer).
+    """
     n = lp.shape[0]
-    a = np.empty(n)
-    b = np.empty(n)
     for l in range(n):
         ax, bx = _slab(ox, dx, lp[l, 3], lp[l, 4])
         ay, by = _slab(oy, dy, lp[l, 5], lp[l, 6])
         a[l] = max(ax, ay, 0.0)
         b[l] = min(bx, by)
     t = 0.0
+    steps = 0
     while True:
         act = -1
         for l in range(n):                     # index 0 is the highest priority
@@ -211,17 +219,18 @@ def cast_ray(hflat, mflat, hoff, hshape, moff, nlev, lp, ox, oy, oz, dx, dy, dz,
                 if a[l] > t and a[l] < b[l] and a[l] < nxt:
                     nxt = a[l]
             if nxt >= INF:
-                return -1.0, -1, 0, 0.0, 0.0
+                return -1.0, -1, 0, 0.0, 0.0, steps
             t = nxt
             continue
         end = b[act]
         for l in range(act):
             if a[l] > t and a[l] < b[l] and a[l] < end:
                 end = a[l]
-        th, lev, u, v = _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, act,
-                                  ox, oy, oz, dx, dy, dz, t, end, pix)
+        th, lev, u, v, it = _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, act,
+                                      ox, oy, oz, dx, dy, dz, t, end, pix)
+        steps += it
         if th >= 0.0:
-            return th, act, lev, u, v
+            return th, act, lev, u, v, steps
         t = end + 1e-7
 
 
@@ -237,19 +246,23 @@ def _lunar_lambert(cos_i, cos_e, cos_g):
     return 2.0 * Lg * cos_i / (cos_i + cos_e) + (1.0 - Lg) * cos_i
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, fastmath=True)
 def render_kernel(dirs, Rt, C, pix, hflat, lflat, mflat, hoff, hshape, moff, nlev, lp,
-                  sun, albedo, out_rad, out_range, out_layer):
+                  sun, albedo, out_rad, out_range, out_layer, out_steps):
     """Ray cast every pixel.
 
     dirs: (H, W, 3) float32 unit rays in the camera frame; Rt: camera -> scene rotation;
     C: (3,) camera centre; pix: footprint per metre of range (rad per pixel, 0 = always the
     finest level); sun: unit vector toward the sun. Writes I/F (out_rad), range in metres
-    along the ray (out_range, NaN = sky) and the layer index hit (out_layer, -1 = sky).
+    along the ray (out_range, NaN = sky), the layer index hit (out_layer, -1 = sky) and the
+    traversal steps of the ray (out_steps, the cost).
     """
     H, W = out_rad.shape
     ox, oy, oz = C[0], C[1], C[2]
+    n = lp.shape[0]
     for y in prange(H):
+        a = np.empty(n)
+        b = np.empty(n)
         for x in range(W):
             cx = dirs[y, x, 0]
             cy = dirs[y, x, 1]
@@ -261,8 +274,9 @@ def render_kernel(dirs, Rt, C, pix, hflat, lflat, mflat, hoff, hshape, moff, nle
             dx /= nrm
             dy /= nrm
             dz /= nrm
-            t, l, lev, u, v = cast_ray(hflat, mflat, hoff, hshape, moff, nlev, lp,
-                                       ox, oy, oz, dx, dy, dz, pix)
+            t, l, lev, u, v, st = cast_ray(hflat, mflat, hoff, hshape, moff, nlev, lp,
+                                           ox, oy, oz, dx, dy, dz, pix, a, b)
+            out_steps[y, x] = st
             if t < 0.0:
                 out_rad[y, x] = 0.0
                 out_range[y, x] = np.nan

@@ -60,10 +60,11 @@ class Renderer:
         rad = np.empty((H, W), np.float32)
         rng = np.empty((H, W), np.float32)
         lay = np.empty((H, W), np.int8)
+        self.steps = np.empty((H, W), np.int32)
         render_kernel(self.rays, np.ascontiguousarray(R.T), C,
                       self.camera.pixel_angle * self.lod_bias, s.hflat, s.lflat, s.mflat,
                       s.hoff, s.hshape, s.moff, s.nlev, s.lp, s.sun_vector, self.albedo,
-                      rad, rng, lay)
+                      rad, rng, lay, self.steps)
         return rad, rng, lay
 
     def render(self, R: np.ndarray, C: np.ndarray, t: float = 0.0) -> Frame:

@@ -55,27 +55,39 @@ class Layer:
         return (self.x0, self.x0 + (c - 1) * self.res, self.y0 - (r - 1) * self.res, self.y0)
 
 
+@njit(cache=True, parallel=True)
+def _bilinear_many(h, x0, y0, res, x, y, out):
+    rows, cols = h.shape
+    inv = 1.0 / res
+    for k in prange(x.shape[0]):
+        u = (x[k] - x0) * inv
+        v = (y0 - y[k]) * inv
+        if not (u >= 0.0 and v >= 0.0 and u <= cols - 1 and v <= rows - 1):
+            out[k] = np.nan
+            continue
+        j = min(int(u), cols - 2)
+        i = min(int(v), rows - 2)
+        a = u - j
+        b = v - i
+        out[k] = ((h[i, j] * (1 - a) + h[i, j + 1] * a) * (1 - b)
+                  + (h[i + 1, j] * (1 - a) + h[i + 1, j + 1] * a) * b)
+
+
 def sample_bilinear(height: np.ndarray, x0: float, y0: float, res: float,
                     x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Bilinear heights at world (x, y) (any shape), NaN outside the sample rectangle."""
-    x = np.asarray(x, dtype=np.float64)
-    y = np.asarray(y, dtype=np.float64)
-    u = ((x - x0) / res).astype(np.float32)
-    v = ((y0 - y) / res).astype(np.float32)
-    shp = u.shape
-    u2, v2 = u.reshape(1, -1) if u.ndim != 2 else u, v.reshape(1, -1) if v.ndim != 2 else v
-    out = np.empty(u2.shape, np.float32)
-    # cv2.remap is limited to SHRT_MAX columns of map: go by slices
-    step = 32000
-    for j in range(0, u2.shape[1], step):
-        out[:, j:j + step] = cv2.remap(height, np.ascontiguousarray(u2[:, j:j + step]),
-                                       np.ascontiguousarray(v2[:, j:j + step]), cv2.INTER_LINEAR,
-                                       borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
-    out = out.reshape(shp)
-    r, c = height.shape
-    outside = (u < 0) | (v < 0) | (u > c - 1) | (v > r - 1)
-    out[outside] = np.nan
-    return out
+    """Bilinear heights (float32) at world (x, y) (any shape), NaN outside the samples.
+
+    height: (rows, cols) with sample (0, 0) at (x0, y0), north up, ``res`` metres apart.
+    """
+    x, y = np.broadcast_arrays(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
+    shp = x.shape
+    out = np.empty(x.size, np.float32)
+    h = np.ascontiguousarray(height, dtype=np.float32)
+    if min(h.shape) < 2:
+        raise ValueError(f"a layer needs at least 2x2 samples, got {h.shape}")
+    _bilinear_many(h, float(x0), float(y0), float(res), np.ascontiguousarray(x).ravel(),
+                   np.ascontiguousarray(y).ravel(), out)
+    return out.reshape(shp)
 
 
 def load_index(path: str | os.PathLike) -> dict:
