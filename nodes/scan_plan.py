@@ -167,10 +167,11 @@ def make_plan(rig: Rig, bin_length: float, bin_width: float, overlap_along: floa
 def _inner_interval(fp: np.ndarray, axis: int) -> tuple[float, float]:
     """The interval along ``axis`` over which the footprint spans its whole other extent."""
     other = 1 - axis
-    o_lo, o_hi = np.quantile(fp[:, other], [0.25, 0.75])
-    # inner bounds: the outline's points on the two sides perpendicular to the axis
-    mid = (fp[:, other] > o_lo) & (fp[:, other] < o_hi)
-    c = np.median(fp[:, axis])
+    o = fp[:, other]
+    # inner bounds: the outline's points on the two sides perpendicular to the axis, away
+    # from the corners (the sides along the axis sit at the other coordinate's extremes)
+    mid = np.abs(o - 0.5 * (o.max() + o.min())) < 0.25 * (o.max() - o.min())
+    c = 0.5 * (fp[:, axis].max() + fp[:, axis].min())
     lo = fp[mid & (fp[:, axis] < c), axis].max()
     hi = fp[mid & (fp[:, axis] > c), axis].min()
     return float(lo), float(hi)

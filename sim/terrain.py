@@ -298,6 +298,11 @@ def bake_radiance(t: Terrain, lamps=DEFAULT_LAMPS, ambient: float = AMBIENT) -> 
 
 # ---------------------------------------------------------------------------- models
 
+def _smoothstep(s):
+    s = np.clip(s, 0.0, 1.0)
+    return s * s * (3.0 - 2.0 * s)
+
+
 def _place(rng, n, box, avoid, min_sep_fn=None, tries=50):
     """Up to ``n`` random points in box (xmin, ymin, xmax, ymax), rejecting those for which
     ``avoid(x, y)`` is true."""
@@ -449,10 +454,11 @@ def make_terrain(model: int, seed: int, extent: tuple[float, float, float, float
                                            + rng.uniform(0, 6.28))
         width = 0.04
         s = np.clip((xs[None, :] - ridge_x[:, None]) / width + 0.5, 0.0, 1.0)
-        inbox = ((ys >= box[1]) & (ys <= box[3]))[:, None] & (xs[None, :] <= box[2])
-        # the plateau falls off gently to the far access stripe
-        far = np.clip((box[2] + 0.3 * stripe - xs[None, :]) / (0.3 * stripe + 1e-9), 0, 1)
-        t.height += (plateau_h * s * s * (3 - 2 * s) * inbox * far).astype(np.float32)
+        # the plateau slopes down to the far access stripe and to the bin's side walls
+        ramp = max(0.6 * stripe, 0.1 * size)
+        far = _smoothstep((box[2] - xs[None, :]) / ramp)
+        side = _smoothstep(np.minimum(ys - box[1], box[3] - ys) / ramp)[:, None]
+        t.height += (plateau_h * _smoothstep(s) * far * side).astype(np.float32)
         up_box = (xr0 + 0.1, box[1], box[2], box[3])
         low_box = (box[0], box[1], xr0 - 0.1, box[3])
         s1 = _random_site(rng, up_box, min(1.5, 0.35 * size), sites)
@@ -505,9 +511,19 @@ def make_terrain(model: int, seed: int, extent: tuple[float, float, float, float
         ty = np.clip(np.minimum(ys - box[1], box[3] - ys) / (0.1 * size), 0, 1)
         taper = (tx[None, :] * ty[:, None]) * inside
         t.height += (coarse * taper).astype(np.float32)
-        s1 = _random_site(rng, box, min(1.5, 0.35 * size), sites)
-        if s1 is not None:
-            sites.append(s1)
+        # the operator puts the site where the shape is flattest
+        best, best_r = None, np.inf
+        for _ in range(40):
+            s1 = _random_site(rng, box, min(1.5, 0.35 * size), sites)
+            if s1 is None:
+                continue
+            w = _window(t, s1.cx, s1.cy, max(s1.a, s1.b) + 0.15)
+            sl, wx, wy = w
+            hh = t.height[sl][::4, ::4][s1.rho(wx[:, ::4], wy[::4, :]) < 1.3]
+            if hh.size and np.ptp(hh) < best_r:
+                best, best_r = s1, float(np.ptp(hh))
+        if best is not None:
+            sites.append(best)
         _scatter_craters(t, rng, box, 15.0, 0.02, min(0.4, 0.25 * size), sites)
         _scatter_stones(t, rng, box, 4.0, sites)
     for s in sites:

@@ -90,6 +90,7 @@ class SimDrive:
         self._tx_last: dict[int, tuple[float, bytes]] = {}
         self._nmt_reset: int | None = None
         self._last_state_write = 0.0
+        self._last_tick = time.monotonic()
         if heartbeat_ms is not None:
             self.node.data_store.setdefault(0x1017, {})[0] = struct.pack("<H", int(heartbeat_ms))
         self.node.add_read_callback(self._on_read)
@@ -200,6 +201,8 @@ class SimDrive:
         for pdo_map, payload in pending:
             self._apply_rpdo(pdo_map, payload)
         self._sync_count += 1
+        # sample the axis at the SYNC instant so that all drives report the same moment
+        self._advance()
         for m in self.node.tpdo.map.values():
             if m.enabled and m.trans_type is not None and 1 <= m.trans_type <= 240:
                 if self._sync_count % m.trans_type == 0:
@@ -256,7 +259,15 @@ class SimDrive:
         self.boot()
 
     # --- time --------------------------------------------------------------------------
-    def step(self, dt: float) -> None:
+    def _advance(self) -> None:
+        with self._lock:
+            now = time.monotonic()
+            dt = now - self._last_tick
+            if dt > 0:
+                self.model.tick(dt, self._param_now())
+                self._last_tick = now
+
+    def step(self) -> None:
         now = time.monotonic()
         with self._lock:
             if self._nmt_reset is not None:
@@ -264,7 +275,7 @@ class SimDrive:
                 self._reset(cmd)
             if self._pdo_dirty:
                 self._reload_pdos()
-            self.model.tick(dt, self._param_now())
+            self._advance()
             if self.model.state == "FAULT" and self.model.stalled:
                 self.model.stalled = False      # the obstruction is gone once the drive tripped
             emcy, self.model.emcy_out = self.model.emcy_out, []
@@ -294,12 +305,10 @@ class SimDrive:
     def run(self) -> None:
         self.network.connect()
         self.boot()
-        last = time.monotonic()
+        self._last_tick = time.monotonic()
         while not self._stop.is_set():
             self._stop.wait(self.tick_s)
-            now = time.monotonic()
-            self.step(now - last)
-            last = now
+            self.step()
 
     def stop(self) -> None:
         self._stop.set()
