@@ -152,3 +152,21 @@ def make_tileset(out_dir: str | os.PathLike, base: str = "kepler", site_size_m: 
     tmp.write_text(json.dumps(index, indent=1))
     os.replace(tmp, path)
     return path
+
+
+def main(argv=None) -> int:
+    """``python -m nodes.lander_camera.testset OUT_DIR [--base kepler|synthetic] [--site-m 500]``"""
+    import argparse
+    ap = argparse.ArgumentParser(prog="python -m nodes.lander_camera.testset",
+                                 description="write a lander-camera tile set and its index.json")
+    ap.add_argument("out_dir")
+    ap.add_argument("--base", default="kepler", choices=["kepler", "synthetic"])
+    ap.add_argument("--site-m", type=float, default=500.0, help="site tile size, m (0.3 m cells)")
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args(argv)
+    print(make_tileset(a.out_dir, a.base, a.site_m, seed=a.seed))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,134 @@
+"""The lander camera node: renders a descent to files, or serves poses (hardware in the loop).
+
+Inputs: ``tiles`` (``fusion/tiles``: tiles_ready; its ``index_path`` is the tile set, unless
+the ``index`` parameter names one, which is loaded at start). Outputs: ``images``
+(``lander/images``, latest: every rendered frame as ``lander_image``), ``events``
+(``pass_complete`` with what = "descent" when the descent is written).
+Mode ``descent``: render ``n_frames`` from ``h0`` to touchdown into ``out_dir`` and, with
+``exit_when_done``, exit 0. Mode ``hil``: serve ``service`` (see ``hil.py``) until stopped.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from nodes.runtime import Node
+
+PARAMS = {
+    "index": (str, ""),              # tiles/index.json; "" = wait for tiles_ready
+    "mode": (str, "descent"),        # descent | hil
+    "out_dir": (str, ""),            # descent frames, poses.json, poses.csv
+    "n_frames": (int, 60),
+    "width": (int, 1024),
+    "height": (int, 1024),
+    "fov_deg": (float, 50.0),
+    "dist": (list, [0.0, 0.0, 0.0, 0.0, 0.0]),   # k1 k2 p1 p2 k3
+    "sun_az_deg": (float, 135.0),
+    "sun_el_deg": (float, 1.5),
+    "curvature": (bool, True),
+    "albedo": (float, 0.12),
+    "exposure": (str, "auto"),       # auto | I/F at full scale, e.g. "0.05"
+    "noise": (bool, True),
+    "seed": (int, 0),
+    "lod_bias": (float, 1.0),
+    "h0": (float, 20000.0),
+    "offset_m": (float, 8000.0),
+    "approach_az_deg": (float, 200.0),
+    "duration_s": (float, 600.0),
+    "write_range": (bool, True),
+    "service": (str, "lander_camera/render"),
+    "exit_when_done": (bool, True),
+}
+
+
+def make_renderer(p: dict, index_path: str, log):
+    from nodes.lander_camera.camera import PinholeCamera
+    from nodes.lander_camera.render import Renderer
+    from nodes.lander_camera.scene import load_scene
+    import psutil
+    scene = load_scene(index_path, p["sun_az_deg"], p["sun_el_deg"], p["curvature"])
+    cam = PinholeCamera.from_fov(p["width"], p["height"], p["fov_deg"], p["dist"])
+    exposure = p["exposure"] if p["exposure"] == "auto" else float(p["exposure"])
+    r = Renderer(scene, cam, p["albedo"], exposure, p["noise"], p["seed"], p["lod_bias"])
+    log.info("tiles %s: %s, %.0f MB of pyramids, rss %.0f MB", index_path,
+             ", ".join(f"{L.name} {L.res:g} m {L.height.shape}" for L in scene.layers),
+             scene.nbytes / 1e6, psutil.Process().memory_info().rss / 1e6)
+    return r
+
+
+def run_descent(node: Node, renderer, images) -> int:
+    from nodes.lander_camera.descent import render_descent
+    from nodes.lander_camera.hil import image_fields
+    from nodes.lander_camera.trajectory import descent
+    p = node.params
+    s = renderer.scene
+    site = np.array([s.site["x"], s.site["y"], 0.0])
+    site[2] = float(s.height(site[0], site[1]))
+    poses = descent(site, p["n_frames"], p["h0"], offset_m=p["offset_m"],
+                    approach_az_deg=p["approach_az_deg"], duration_s=p["duration_s"])
+
+    def progress(k, n, f):
+        images.send("lander_image", *image_fields(f, k), sim_time=f.t)
+        node.log.info("descent frame %d/%d: altitude %.0f m, %.2f s", k + 1, n, f.altitude_m, f.render_s)
+
+    recs = render_descent(renderer, poses, p["out_dir"], progress, p["write_range"],
+                          stop=lambda: node.stopping)
+    return len(recs)
+
+
+def main(argv=None) -> int:
+    node = Node("lander_camera", PARAMS, argv)
+    p = node.params
+    if p["mode"] not in ("descent", "hil"):
+        node.log.error("param mode=%r: must be descent or hil", p["mode"])
+        return 2
+    if p["mode"] == "descent" and not p["out_dir"]:
+        node.log.error("param out_dir is required in mode descent")
+        return 2
+    images = node.output("images")
+    events = node.output("events")
+    renderer = None
+    started = False
+    if p["index"]:
+        if not Path(p["index"]).is_file():
+            node.log.error("param index: %s not found", p["index"])
+            return 2
+        renderer = make_renderer(p, p["index"], node.log)
+        if p["mode"] == "descent":
+            node.timer("start", 0.01)
+    if p["mode"] == "hil":
+        node.service(p["service"])
+    node.ready()
+    for ev in node.events():
+        go = False
+        if ev.kind == "input" and ev.msg.type == "tiles_ready" and renderer is None:
+            renderer = make_renderer(p, ev.msg.fields["index_path"], node.log)
+            go = p["mode"] == "descent"
+        elif ev.kind == "timer" and ev.port == "start" and not started:
+            go = True
+        elif ev.kind == "service":
+            if renderer is None:
+                ev.reply(error="no tile set loaded yet (waiting for tiles_ready)")
+                continue
+            from nodes.lander_camera.hil import RequestError, image_fields, serve
+            try:
+                body, f, rid = serve(renderer, ev.msg.fields["body"])
+            except (RequestError, ValueError) as e:
+                ev.reply(error=str(e))
+                continue
+            ev.reply(body)
+            images.send("lander_image", *image_fields(f, rid), sim_time=f.t)
+        if go:
+            started = True
+            n = run_descent(node, renderer, images)
+            events.send("pass_complete", {"pass_id": "descent", "n_items": n, "what": "descent"})
+            node.log.info("descent written: %d frames in %s", n, p["out_dir"])
+            if p["exit_when_done"]:
+                node.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
