@@ -1,0 +1,125 @@
+"""The lander camera node as a real process: hardware-in-the-loop service and descent run."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from nodes.lander_camera.camera import PinholeCamera, look_at
+from nodes.lander_camera.hil import HilClient, RequestError, parse_request
+from nodes.lander_camera.render import Renderer
+from nodes.lander_camera.scene import load_scene
+from nodes.lander_camera.testset import make_tileset
+from nodes.lander_camera.trajectory import descent
+from nodes.runtime import Subscriber
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def env():
+    e = dict(os.environ)
+    e["PYTHONPATH"] = os.pathsep.join([str(ROOT), e.get("PYTHONPATH", "")])
+    for k in ("REGOLAB_RUN_DIR", "REGOLAB_PARENT_PID", "REGOLAB_LAUNCHED"):
+        e.pop(k, None)
+    return e
+
+
+@pytest.fixture(scope="module")
+def tiles(tmp_path_factory):
+    d = tmp_path_factory.mktemp("tiles")
+    return make_tileset(d, base="synthetic", site_size_m=60.0, base10_size_m=1000.0,
+                        synthetic_size_m=24000.0, seed=3)
+
+
+def test_bad_requests_are_refused():
+    R = np.eye(3)
+    with pytest.raises(RequestError, match="t"):
+        parse_request({"R": R.tolist(), "C": [0, 0, 1]})
+    with pytest.raises(RequestError, match="rotation"):
+        parse_request({"t": 0.0, "R": (2 * R).tolist(), "C": [0, 0, 1]})
+    with pytest.raises(RequestError):
+        parse_request({"t": 0.0, "R": [[1, 0], [0, 1]], "C": [0, 0, 1]})
+
+
+def test_hil_serves_the_image_of_exactly_that_pose(tiles, tmp_path):
+    params = {"index": str(tiles), "mode": "hil", "width": 80, "height": 64, "fov_deg": 45.0,
+              "sun_el_deg": 12.0, "exit_when_done": False}
+    run = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "nodes.lander_camera", "--run-dir", str(run),
+                          "--params-json", json.dumps(params), "--output", "images=lander/images",
+                          "--policy", "lander/images=latest"],
+                         env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        sub = Subscriber(run, "lander/images", "latest")
+        client = HilClient(run)
+        scene = load_scene(tiles, 135.0, 12.0)
+        local = Renderer(scene, PinholeCamera.from_fov(80, 64, 45.0))
+        site = np.array([scene.site["x"], scene.site["y"], 0.0])
+        site[2] = float(scene.height(site[0], site[1]))
+        for k, (t, C) in enumerate([(3.25, site + [200.0, -300.0, 1500.0]),
+                                    (7.5, site + [5.0, 2.0, 40.0])]):
+            R = look_at(C, site)
+            rep = client.request(t, R, C, timeout=120.0)
+            want = local.render(R, C, t)
+            assert rep["t"] == t and rep["request_id"] == k + 1
+            assert rep["image"].shape == (64, 80) and rep["image"].dtype == np.uint16
+            assert np.array_equal(rep["image"], want.image)
+            assert np.allclose(rep["range"], want.range, equal_nan=True)
+            assert np.allclose(rep["C"], C) and abs(rep["altitude_m"] - want.altitude_m) < 1e-6
+        with pytest.raises(Exception, match="rotation"):
+            client.request(1.0, 2 * np.eye(3), site + [0, 0, 100.0])
+        sub.refresh()                   # the node's publisher is registered by now
+        time.sleep(0.5)                 # connecting is asynchronous
+        client.request(9.0, look_at(site + [0, 0, 300.0], site), site + [0, 0, 300.0])
+        msg = None
+        deadline = time.monotonic() + 30
+        while msg is None and time.monotonic() < deadline:
+            msg = sub.recv(timeout=1.0)
+            if msg is not None and msg.fields["t"] != 9.0:
+                msg = None              # an older frame: the latest one is coming
+        assert msg is not None and msg.type == "lander_image"
+        assert msg.arrays["image"].shape == (64, 80)
+        client.close()
+        sub.close()
+    finally:
+        p.send_signal(signal.SIGINT)
+        out, _ = p.communicate(timeout=30)
+    assert p.returncode == 0, out
+
+
+def test_descent_launch_writes_frames_and_poses(tiles, tmp_path):
+    out = tmp_path / "out"
+    toml = (ROOT / "launch" / "descent.toml").read_text().replace(
+        'exit_when_done = true', 'exit_when_done = true\nwidth = 96\nheight = 96')
+    f = tmp_path / "descent.toml"
+    f.write_text(toml)
+    p = subprocess.run([sys.executable, "-m", "nodes.runtime.cli", "launch", str(f),
+                        f"index={tiles}", f"out={out}", "n_frames=4", "sun_el_deg=10.0",
+                        "--run-dir", str(tmp_path / "run")],
+                       env=env(), capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stdout + p.stderr
+    frames = sorted((out / "descent").glob("*.png"))
+    assert [x.name for x in frames] == [f"{k:05d}.png" for k in range(4)]
+    img = cv2.imread(str(frames[-1]), cv2.IMREAD_UNCHANGED)
+    assert img.dtype == np.uint16 and img.shape == (96, 96) and img.max() > 0
+    rec = json.loads((out / "descent" / "poses.json").read_text())
+    assert len(rec["frames"]) == 4
+    scene = load_scene(tiles, 135.0, 10.0)
+    site = np.array([scene.site["x"], scene.site["y"], 0.0])
+    site[2] = float(scene.height(site[0], site[1]))
+    want = descent(site, 4)
+    for r, w in zip(rec["frames"], want):
+        assert np.allclose(r["C"], w.C) and np.allclose(r["R"], w.R) and r["t"] == w.t
+    assert rec["frames"][0]["altitude_m"] > 15000 and rec["frames"][-1]["altitude_m"] < 3
+    rng = cv2.imread(str(out / "descent" / rec["frames"][-1]["range"]), cv2.IMREAD_UNCHANGED)
+    assert rng.dtype == np.float32 and 0.0 < np.nanmin(rng) < 2.5     # 2 m above the site
+    lines = (out / "descent" / "poses.csv").read_text().splitlines()
+    assert len(lines) == 5 and lines[0].startswith("frame,t,x,y,z,qw")
