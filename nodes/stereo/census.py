@@ -16,6 +16,8 @@ from llvmlite import ir
 from numba.core import cgutils, types
 from numba.extending import intrinsic
 
+from nodes.stereo._simd import or_, shl_
+
 
 @intrinsic
 def popcount64(typingctx, x):
@@ -31,38 +33,50 @@ def popcount64(typingctx, x):
 
 
 @nb.njit(cache=True, parallel=True, nogil=True)
-def _census_center(pad, h, w, wh, ww, thr):
+def _census(pad, h, w, wh, ww, thr, mean):
+    # one window offset at a time over a whole row: the inner loop runs along x and
+    # vectorises (8 codes an instruction), where a per-pixel window loop stays scalar
     out = np.empty((h, w), np.uint64)
     ry, rx = wh // 2, ww // 2
+    n = wh * ww
+    one8 = np.uint8(1)
     for y in nb.prange(h):
-        for x in range(w):
-            ref = np.int32(pad[y + ry, x + rx]) - thr
-            code = np.uint64(0)
+        ref = np.empty(w, np.int32)
+        ref8 = np.empty(w, np.uint8)
+        byte = np.empty(w, np.uint8)
+        code = np.zeros(w, np.uint64)
+        if mean:
+            ref[:] = 0
+            for dy in range(wh):
+                for dx in range(ww):
+                    for x in range(w):
+                        ref[x] += np.int32(pad[y + dy, x + dx])
+            # v < mean  <=>  n v < sum: an integer test, no rounding
+            for dy in range(wh):
+                for dx in range(ww):
+                    for x in range(w):
+                        bit = np.uint64(np.int32(pad[y + dy, x + dx]) * n < ref[x])
+                        code[x] = (code[x] << np.uint64(1)) | bit
+        else:
+            # uint8 lanes (64 pixels an instruction): 8 comparisons gather in a byte, each
+            # byte then goes to its place in the code
+            for x in range(w):
+                ref8[x] = np.uint8(max(np.int32(pad[y + ry, x + rx]) - thr, 0))
+            nbit = 0
+            byte[:] = 0
             for dy in range(wh):
                 for dx in range(ww):
                     if dy == ry and dx == rx:
                         continue
-                    code = (code << np.uint64(1)) | np.uint64(np.int32(pad[y + dy, x + dx]) < ref)
-            out[y, x] = code
-    return out
-
-
-@nb.njit(cache=True, parallel=True, nogil=True)
-def _census_mean(pad, h, w, wh, ww):
-    out = np.empty((h, w), np.uint64)
-    n = wh * ww
-    for y in nb.prange(h):
-        for x in range(w):
-            s = 0
-            for dy in range(wh):
-                for dx in range(ww):
-                    s += np.int32(pad[y + dy, x + dx])
-            code = np.uint64(0)
-            for dy in range(wh):
-                for dx in range(ww):
-                    # v < mean  <=>  n v < sum: integer test, no rounding
-                    code = (code << np.uint64(1)) | np.uint64(np.int32(pad[y + dy, x + dx]) * n < s)
-            out[y, x] = code
+                    for x in range(w):
+                        byte[x] = or_(shl_(byte[x], one8), np.uint8(pad[y + dy, x + dx] < ref8[x]))
+                    nbit += 1
+                    if nbit % 8 == 0 or nbit == n - 1:
+                        sh = np.uint64(8 if nbit % 8 == 0 else nbit % 8)
+                        for x in range(w):
+                            code[x] = (code[x] << sh) | np.uint64(byte[x])
+                        byte[:] = 0
+        out[y] = code
     return out
 
 
@@ -93,9 +107,7 @@ def census_transform(image: np.ndarray, window: tuple[int, int] = (9, 7), *,
     pad = cv2.copyMakeBorder(np.ascontiguousarray(img), wh // 2, wh // 2, ww // 2, ww // 2,
                              cv2.BORDER_REPLICATE)
     h, w = img.shape
-    if variant == "center":
-        return _census_center(pad, h, w, wh, ww, int(threshold))
-    return _census_mean(pad, h, w, wh, ww)
+    return _census(pad, h, w, wh, ww, int(threshold), variant == "mean")
 
 
 @nb.njit(cache=True, parallel=True, nogil=True)
@@ -105,12 +117,25 @@ def _hamming_volume(cl, cr, d0, nd, invalid, descending):
     for y in nb.prange(h):
         for x in range(w):
             a = cl[y, x]
-            for k in range(nd):
-                xr = x - d0 - (nd - 1 - k if descending else k)
-                if xr >= 0 and xr < w:
-                    out[y, x, k] = np.uint8(popcount64(a ^ cr[y, xr]))
-                else:
-                    out[y, x, k] = invalid
+            if descending:
+                # k -> right column x - (d0 + nd - 1 - k) = o + k runs forward: vectorises
+                o = x - d0 - nd + 1
+                k0 = min(max(0, -o), nd)
+                k1 = max(min(nd, w - o), k0)
+                for k in range(k0):
+                    out[y, x, np.uint64(k)] = invalid
+                for k in range(k0, k1):
+                    # (unsigned indices: no negative-index wrap-around in the vector loop)
+                    out[y, x, np.uint64(k)] = np.uint8(popcount64(a ^ cr[y, np.uint64(o + k)]))
+                for k in range(k1, nd):
+                    out[y, x, np.uint64(k)] = invalid
+            else:
+                for k in range(nd):
+                    xr = x - d0 - k
+                    if xr >= 0 and xr < w:
+                        out[y, x, k] = np.uint8(popcount64(a ^ cr[y, xr]))
+                    else:
+                        out[y, x, k] = invalid
     return out
 
 

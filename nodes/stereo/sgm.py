@@ -28,16 +28,18 @@ _BIG = 16383  # sentinel of the padded disparity ends: BIG + P1 must still fit i
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _step(Lp, mp, c, Lc, p1, p2, nd):
-    """One path step. Lp, Lc: (nd + 2,) int16 padded with _BIG at both ends; returns min Lc.
+def _step(L, r, pp, xp, pc, xc, mp, cost, y, x, p1, p2, nd):
+    """One step of path r: L[r, pc, xc, 1:nd+1] from L[r, pp, xp, :] (padded with _BIG at
+    both ends, minimum mp) and cost[y, x, :]; returns the minimum of the new costs.
 
-    All int16 (the _simd intrinsics): 16 or 32 disparities a vector instruction."""
+    All int16 (the _simd intrinsics): 16 or 32 disparities a vector instruction. Indices,
+    not views: making a view costs two atomic reference counts, a dozen times a pixel."""
     m = np.int16(_BIG)
     base = add_(mp, p2)
     for k in range(nd):
-        v = min_(min_(Lp[k + 1], add_(min_(Lp[k], Lp[k + 2]), p1)), base)
-        v = sub_(add_(v, np.int16(c[k])), mp)
-        Lc[k + 1] = v
+        v = min_(min_(L[r, pp, xp, k + 1], add_(min_(L[r, pp, xp, k], L[r, pp, xp, k + 2]), p1)), base)
+        v = sub_(add_(v, np.int16(cost[y, x, k])), mp)
+        L[r, pc, xc, k + 1] = v
         m = min_(m, v)
     return m
 
@@ -46,142 +48,138 @@ _NO_DISP = -(1 << 30)  # disp_right where no left pixel maps
 
 
 @nb.njit(cache=True, nogil=True)
+def _path_buffers(w, nd):
+    """L[path, parity, x + 1, k + 1] int16 and the minima M[path, parity, x + 1].
+
+    Paths 0..2 come from the previous row (x = -1 and x = w stay zero: path starts); path 3
+    runs along the row, its two pixel buffers at L[3, parity, 0]. k = -1 and nd hold _BIG.
+    """
+    L = np.zeros((4, 2, w + 2, nd + 2), np.int16)
+    L[:, :, :, 0] = _BIG
+    L[:, :, :, nd + 1] = _BIG
+    M = np.zeros((3, 2, w + 2), np.int16)
+    return L, M
+
+
+@nb.njit(cache=True, nogil=True)
 def _sweep_forward(cost, img, p1, p2tab, S):
-    """Paths from left, top-left, top and top-right; S[y, x, :] = their sum (uint16)."""
+    """Paths from the left, top-left, top and top-right; S[y, x, :] = their sum (uint16)."""
     h, w, nd = cost.shape
-    # [direction, row parity, x + 1, k + 1]; x = -1 and x = w are path starts (all zero)
-    Lr = np.zeros((3, 2, w + 2, nd + 2), np.int16)
-    Lr[:, :, :, 0] = _BIG
-    Lr[:, :, :, nd + 1] = _BIG
-    Mr = np.zeros((3, 2, w + 2), np.int16)
-    Lh = np.zeros((2, nd + 2), np.int16)
-    Lh[:, 0] = _BIG
-    Lh[:, nd + 1] = _BIG
+    L, M = _path_buffers(w, nd)
     for y in range(h):
         cur = y & 1
         prv = 1 - cur
-        if y == 0:
-            Lr[:, prv, :, 1:nd + 1] = 0
-            Mr[:, prv, :] = 0
-        Lh[1, 1:nd + 1] = 0
+        L[3, 1, 0, 1:nd + 1] = 0
         mh = np.int16(0)
         for x in range(w):
-            c = cost[y, x]
             iv = np.int32(img[y, x])
             hc = x & 1
-            # from the left
             p2 = p2tab[abs(iv - np.int32(img[y, x - 1]))] if x > 0 else p2tab[0]
-            mh = _step(Lh[1 - hc], mh, c, Lh[hc], p1, p2, nd)
+            mh = _step(L, 3, 1 - hc, 0, hc, 0, mh, cost, y, x, p1, p2, nd)
             if y > 0:
                 p2a = p2tab[abs(iv - np.int32(img[y - 1, x - 1]))] if x > 0 else p2tab[0]
                 p2b = p2tab[abs(iv - np.int32(img[y - 1, x]))]
                 p2c = p2tab[abs(iv - np.int32(img[y - 1, x + 1]))] if x < w - 1 else p2tab[0]
             else:
                 p2a = p2b = p2c = p2tab[0]
-            Mr[0, cur, x + 1] = _step(Lr[0, prv, x], Mr[0, prv, x], c, Lr[0, cur, x + 1], p1, p2a, nd)
-            Mr[1, cur, x + 1] = _step(Lr[1, prv, x + 1], Mr[1, prv, x + 1], c, Lr[1, cur, x + 1], p1, p2b, nd)
-            Mr[2, cur, x + 1] = _step(Lr[2, prv, x + 2], Mr[2, prv, x + 2], c, Lr[2, cur, x + 1], p1, p2c, nd)
-            s = S[y, x]
-            a = Lh[hc]
-            b0 = Lr[0, cur, x + 1]
-            b1 = Lr[1, cur, x + 1]
-            b2 = Lr[2, cur, x + 1]
+            M[0, cur, x + 1] = _step(L, 0, prv, x, cur, x + 1, M[0, prv, x], cost, y, x, p1, p2a, nd)
+            M[1, cur, x + 1] = _step(L, 1, prv, x + 1, cur, x + 1, M[1, prv, x + 1], cost, y, x, p1, p2b, nd)
+            M[2, cur, x + 1] = _step(L, 2, prv, x + 2, cur, x + 1, M[2, prv, x + 2], cost, y, x, p1, p2c, nd)
             for k in range(nd):
-                s[k] = np.uint16(add_(add_(a[k + 1], b0[k + 1]), add_(b1[k + 1], b2[k + 1])))
+                S[y, x, k] = np.uint16(add_(add_(L[3, hc, 0, k + 1], L[0, cur, x + 1, k + 1]),
+                                            add_(L[1, cur, x + 1, k + 1], L[2, cur, x + 1, k + 1])))
     return S
 
 
 @nb.njit(cache=True, nogil=True)
-def _sweep_backward_wta(cost, img, p1, p2tab, S, d0, disp, disp_right):
-    """Paths from right, bottom-right, bottom and bottom-left, added to S; winner-take-all.
+def _sweep_backward(cost, img, p1, p2tab, S):
+    """Paths from the right, bottom-right, bottom and bottom-left, added to S in place.
 
-    cost: disparity-descending (cost[y, x, k] for d = d0 + nd - 1 - k).
-    disp: (h, w) float32 sub-pixel left disparity (NaN where no disparity is possible);
-    disp_right: (h, w) int32 integer disparity of the right image (_NO_DISP unknown).
     (The same sweep as _sweep_forward mirrored; one function for both directions made LLVM
     drop the vectorisation of the path steps.)
     """
     h, w, nd = cost.shape
-    Lr = np.zeros((3, 2, w + 2, nd + 2), np.int16)
-    Lr[:, :, :, 0] = _BIG
-    Lr[:, :, :, nd + 1] = _BIG
-    Mr = np.zeros((3, 2, w + 2), np.int16)
-    Lh = np.zeros((2, nd + 2), np.int16)
-    Lh[:, 0] = _BIG
-    Lh[:, nd + 1] = _BIG
-    tot = np.empty(nd, np.int16)
-    # best_r[xr + off]: right pixels xr = x - d from -(d0 + nd - 1) to w - 1 - d0
-    off = max(0, d0 + nd - 1)
-    best_r = np.empty(off + w + max(0, -d0) + 1, np.int32)
-    sixteen = np.int32(16)
+    L, M = _path_buffers(w, nd)
     for i in range(h):
         y = h - 1 - i
         cur = y & 1
         prv = 1 - cur
-        if i == 0:
-            Lr[:, prv, :, 1:nd + 1] = 0
-            Mr[:, prv, :] = 0
-        Lh[1, 1:nd + 1] = 0
+        L[3, 1, 0, 1:nd + 1] = 0
         mh = np.int16(0)
-        best_r[:] = 0x7FFFFFFF
         for j in range(w):
             # a plain range, not range(w - 1, -1, -1): LLVM vectorises the steps only so
             x = w - 1 - j
-            c = cost[y, x]
             iv = np.int32(img[y, x])
-            hc = x & 1
-            p2 = p2tab[abs(iv - np.int32(img[y, x + 1]))] if x < w - 1 else p2tab[0]
-            mh = _step(Lh[1 - hc], mh, c, Lh[hc], p1, p2, nd)
-            if y < h - 1:
-                p2a = p2tab[abs(iv - np.int32(img[y + 1, x + 1]))] if x < w - 1 else p2tab[0]
+            hc = j & 1
+            p2 = p2tab[abs(iv - np.int32(img[y, x + 1]))] if j > 0 else p2tab[0]
+            mh = _step(L, 3, 1 - hc, 0, hc, 0, mh, cost, y, x, p1, p2, nd)
+            if i > 0:
+                p2a = p2tab[abs(iv - np.int32(img[y + 1, x + 1]))] if j > 0 else p2tab[0]
                 p2b = p2tab[abs(iv - np.int32(img[y + 1, x]))]
                 p2c = p2tab[abs(iv - np.int32(img[y + 1, x - 1]))] if x > 0 else p2tab[0]
             else:
                 p2a = p2b = p2c = p2tab[0]
-            Mr[0, cur, x + 1] = _step(Lr[0, prv, x + 2], Mr[0, prv, x + 2], c, Lr[0, cur, x + 1], p1, p2a, nd)
-            Mr[1, cur, x + 1] = _step(Lr[1, prv, x + 1], Mr[1, prv, x + 1], c, Lr[1, cur, x + 1], p1, p2b, nd)
-            Mr[2, cur, x + 1] = _step(Lr[2, prv, x], Mr[2, prv, x], c, Lr[2, cur, x + 1], p1, p2c, nd)
-            s = S[y, x]
-            a = Lh[hc]
-            b0 = Lr[0, cur, x + 1]
-            b1 = Lr[1, cur, x + 1]
-            b2 = Lr[2, cur, x + 1]
+            M[0, cur, x + 1] = _step(L, 0, prv, x + 2, cur, x + 1, M[0, prv, x + 2], cost, y, x, p1, p2a, nd)
+            M[1, cur, x + 1] = _step(L, 1, prv, x + 1, cur, x + 1, M[1, prv, x + 1], cost, y, x, p1, p2b, nd)
+            M[2, cur, x + 1] = _step(L, 2, prv, x, cur, x + 1, M[2, prv, x], cost, y, x, p1, p2c, nd)
             for k in range(nd):
-                tot[k] = add_(add_(add_(np.int16(s[k]), a[k + 1]), add_(b0[k + 1], b1[k + 1])), b2[k + 1])
-            _winner(tot, best_r, off, x, y, d0, nd, sixteen, disp)
+                S[y, x, k] = np.uint16(add_(add_(add_(np.int16(S[y, x, k]), L[3, hc, 0, k + 1]),
+                                                 add_(L[0, cur, x + 1, k + 1], L[1, cur, x + 1, k + 1])),
+                                            L[2, cur, x + 1, k + 1]))
+    return S
+
+
+@nb.njit(cache=True, parallel=True, nogil=True)
+def _winner_take_all(S, d0, disp, disp_right):
+    """Winner-take-all on the aggregated volume S (disparity-descending, cost[y, x, k] for
+    d = d0 + nd - 1 - k), with parabolic sub-pixel; and the right image's winner along the
+    volume's diagonal xr = x - d.
+
+    disp: (h, w) float32 sub-pixel left disparity (NaN where no disparity is possible);
+    disp_right: (h, w) int32 integer disparity of the right image (_NO_DISP unknown).
+    """
+    h, w, nd = S.shape
+    sixteen = np.int32(16)
+    # best_r[xr + off]: right pixels xr = x - d from -(d0 + nd - 1) to w - 1 - d0
+    off = max(0, d0 + nd - 1)
+    nb_r = off + w + max(0, -d0) + 1
+    for y in nb.prange(h):
+        best_r = np.full(nb_r, 0x7FFFFFFF, np.int32)
+        keys = np.empty(nd, np.int32)
+        for x in range(w):
+            # disparity of index k: d0 + nd - 1 - k; possible where x - d >= 0
+            k0 = max(0, d0 + nd - 1 - x)
+            if k0 >= nd:
+                disp[y, x] = np.nan
+                continue
+            # key = cost << 16 | k: one vectorised min gives the winner and its index, for
+            # the left pixel and, along the diagonal xr = x - d, for each right pixel; with
+            # the disparities descending, xr runs forward with k
+            # (unsigned indices: numba's negative-index wrap-around would turn each load
+            # into a scalar gather)
+            kb = np.int32(0x7FFFFFFF)
+            s = S[y, x]
+            for k in range(k0, nd):
+                key = or_(shl_(np.int32(s[np.uint64(k)]), sixteen), np.int32(k))
+                keys[np.uint64(k)] = key
+                kb = min_(kb, key)
+            o = x - d0 - nd + 1 + off
+            for k in range(k0, nd):   # a loop of its own: together LLVM vectorises neither
+                i = np.uint64(o + k)
+                best_r[i] = min_(best_r[i], keys[np.uint64(k)])
+            kbest = kb & 0xFFFF
+            best = kb >> 16
+            d = d0 + nd - 1 - kbest
+            if k0 < kbest < nd - 1:
+                cm = np.int32(S[y, x, kbest + 1])   # disparity d - 1
+                cp = np.int32(S[y, x, kbest - 1])   # disparity d + 1
+                den = cm + cp - 2 * best
+                disp[y, x] = d + (0.5 * (cm - cp) / den if den > 0 else 0.0)
+            else:
+                disp[y, x] = d
         for x in range(w):
             b = best_r[x + off]
             disp_right[y, x] = d0 + nd - 1 - (b & 0xFFFF) if b != 0x7FFFFFFF else _NO_DISP
-
-
-@nb.njit(cache=True, nogil=True, inline="always")
-def _winner(tot, best_r, off, x, y, d0, nd, sixteen, disp):
-    """Winner-take-all of left pixel (y, x) with parabolic sub-pixel, and its candidacy for
-    the right pixels; tot (nd,) int16 aggregated costs, disparity-descending."""
-    # disparity of index k: d0 + nd - 1 - k; possible where x - d >= 0
-    k0 = max(0, d0 + nd - 1 - x)
-    if k0 >= nd:
-        disp[y, x] = np.nan
-        return
-    # key = cost << 16 | k: one vectorised min gives the winner and its index, for the left
-    # pixel and, along the diagonal xr = x - d, for each right pixel; with the disparities
-    # descending, xr runs forward with k
-    kb = np.int32(0x7FFFFFFF)
-    o = x - d0 - nd + 1 + off
-    for k in range(k0, nd):
-        key = or_(shl_(np.int32(tot[k]), sixteen), np.int32(k))
-        kb = min_(kb, key)
-        best_r[o + k] = min_(best_r[o + k], key)
-    kbest = kb & 0xFFFF
-    best = kb >> 16
-    d = d0 + nd - 1 - kbest
-    if k0 < kbest < nd - 1:
-        cm = np.int32(tot[kbest + 1])   # disparity d - 1
-        cp = np.int32(tot[kbest - 1])   # disparity d + 1
-        den = cm + cp - 2 * best
-        disp[y, x] = d + (0.5 * (cm - cp) / den if den > 0 else 0.0)
-    else:
-        disp[y, x] = d
 
 
 @nb.njit(cache=True, parallel=True, nogil=True)
@@ -224,8 +222,8 @@ def sgm(cost: np.ndarray, image: np.ndarray, *, P1: int = 10, P2: int = 120,
         raise ValueError(f"cost must be an (H, W, D) uint8 volume, got {cost.dtype} {cost.shape}")
     if img.shape != cost.shape[:2] or img.dtype != np.uint8:
         raise ValueError(f"image must be uint8 of shape {cost.shape[:2]}, got {img.dtype} {img.shape}")
-    if not (0 < P1 < P2 <= 4000):
-        raise ValueError(f"SGM penalties need 0 < P1 < P2 <= 4000, got P1={P1}, P2={P2}")
+    if not (0 < P1 < P2 <= 3000):  # 8 (255 + P2) must fit int16
+        raise ValueError(f"SGM penalties need 0 < P1 < P2 <= 3000, got P1={P1}, P2={P2}")
     if not descending:
         cost = np.ascontiguousarray(cost[:, :, ::-1])
     h, w, nd = cost.shape
@@ -235,22 +233,24 @@ def sgm(cost: np.ndarray, image: np.ndarray, *, P1: int = 10, P2: int = 120,
     disp_right = np.empty((h, w), np.int32)
     d0 = int(min_disparity)
     _sweep_forward(cost, img, np.int16(P1), tab, S)
-    _sweep_backward_wta(cost, img, np.int16(P1), tab, S, d0, disp, disp_right)
+    _sweep_backward(cost, img, np.int16(P1), tab, S)
+    _winner_take_all(S, d0, disp, disp_right)
     return disp, disp_right
 
 
 @dataclass(frozen=True)
 class MatchParams:
     """Matcher settings; the defaults are tuned on Middlebury teddy (see tests/stereo)."""
+    prefilter_sigma: float = 0.6               # pixels; Gaussian blur before Census (noise)
     census_window: tuple[int, int] = (9, 7)    # (width, height), pixels
-    census_threshold: int = 2                  # grey levels (variant "center")
+    census_threshold: int = 0                  # grey levels (variant "center")
     census_variant: str = "center"             # "center" | "mean"
-    P1: int = 10
-    P2: int = 120
-    p2_gamma: float = 0.0                      # grey levels; 0 = constant P2
-    lr_max_diff: int = 1                       # pixels
-    speckle_size: int = 100                    # pixels; regions smaller than this are removed
-    speckle_range: float = 1.0                 # pixels, disparity step inside a region
+    P1: int = 12                               # Hamming units (of 63 bits at 9x7)
+    P2: int = 250
+    p2_gamma: float = 10.0                     # grey levels; 0 = constant P2
+    lr_max_diff: int = 3                       # pixels; < 0 switches the check off
+    speckle_size: int = 50                     # pixels; regions smaller than this are removed
+    speckle_range: float = 3.0                 # pixels, disparity step inside a region
 
 
 def match(left: np.ndarray, right: np.ndarray, n_disparities: int, min_disparity: int = 0,
@@ -270,6 +270,9 @@ def match(left: np.ndarray, right: np.ndarray, n_disparities: int, min_disparity
     if n_disparities < 2:
         raise ValueError(f"n_disparities must be >= 2, got {n_disparities}")
     p = params
+    if p.prefilter_sigma > 0:
+        left = cv2.GaussianBlur(left, (0, 0), p.prefilter_sigma)
+        right = cv2.GaussianBlur(right, (0, 0), p.prefilter_sigma)
     cl = census_transform(left, p.census_window, threshold=p.census_threshold, variant=p.census_variant)
     cr = census_transform(right, p.census_window, threshold=p.census_threshold, variant=p.census_variant)
     cost = hamming_cost(cl, cr, n_disparities, min_disparity, descending=True)
