@@ -20,9 +20,10 @@ as flat, obstacle-free ellipses:
 Feature counts scale with the section's area and sizes are capped by it, so the "small"
 patch has the same kinds of features as the full bin.
 
-Band limits: the albedo is white noise blurred by 0.6 cells plus coarser layers, so it has
-contrast at every 3 mm DEM cell yet no energy beyond the grid's Nyquist; the renderer's
-sub-pixel rays then integrate it over each pixel.
+Band limits: the albedo is white noise blurred to a 0.9 mm grain (at least 0.6 cells) plus
+coarser layers, so it has contrast at every 3 mm DEM cell yet little energy beyond the
+1.5 mm full-resolution pixel; the renderer's 2 x 2 sub-pixel rays integrate it over each
+pixel and the 2 x 2 binning to half resolution removes the rest.
 """
 from __future__ import annotations
 
@@ -236,7 +237,8 @@ def _noise(rng, shape, sigma_cells, dtype=np.float32):
 def gravel_albedo(rng: np.random.Generator, shape, res: float) -> np.ndarray:
     """Gravel-sand reflectance (float32, mean ~0.45): grains at the cell scale, gravel of a
     few millimetres and patchy tones over decimetres."""
-    a = 0.45 + 0.075 * _noise(rng, shape, 0.6)
+    # grain scale fixed in metres (0.9 mm), so every grid spacing gives the same texture
+    a = 0.45 + 0.075 * _noise(rng, shape, max(0.6, 0.0009 / res))
     a += 0.045 * _noise(rng, shape, 0.0015 / res + 0.5)
     a += 0.03 * _noise(rng, shape, 0.1 / res)
     return np.clip(a, 0.05, 0.95).astype(np.float32)
