@@ -332,3 +332,47 @@ def peek_type(frame: Any) -> str | None:
     except DecodeError:
         return None
     return t if isinstance(t, str) else None
+
+
+# --- one buffer for a whole message (latest-only topics, records) ---------------------------
+
+PACK_MAGIC = b"RLPK"
+_ALIGN = 16
+
+
+def _pad(n: int) -> int:
+    return -n % _ALIGN
+
+
+def pack_frames(frames: Iterable) -> bytes:
+    """The frames of a message as one buffer: ``b"RLPK"``, u32 count, u64 length per frame,
+    then each frame, every part starting on a 16-byte boundary (so arrays stay aligned).
+    Used where a transport keeps whole messages only (ZeroMQ's CONFLATE) and by records."""
+    bufs = [_buffer(f) for f in frames]
+    head = PACK_MAGIC + np.array([len(bufs)], "<u4").tobytes() + np.array([len(b) for b in bufs], "<u8").tobytes()
+    parts = [head, bytes(_pad(len(head)))]
+    for b in bufs:
+        parts += [b, bytes(_pad(len(b)))]
+    return b"".join(parts)
+
+
+def unpack_frames(data: Any) -> list[memoryview]:
+    """The frames packed by ``pack_frames``, as views on ``data`` (no copy). Raises DecodeError."""
+    view = _buffer(data)
+    if len(view) < 8 or view[:4] != PACK_MAGIC:
+        raise DecodeError("not a packed message (magic)")
+    n = int(np.frombuffer(view, "<u4", 1, 4)[0])
+    if 8 + 8 * n > len(view):
+        raise DecodeError(f"packed message truncated: {n} frame lengths do not fit in {len(view)} bytes")
+    lens = np.frombuffer(view, "<u8", n, 8)
+    pos = 8 + 8 * n
+    pos += _pad(pos)
+    out = []
+    for ln in lens.tolist():
+        if pos + ln > len(view):
+            raise DecodeError(f"packed message truncated: frame of {ln} bytes at {pos}, buffer {len(view)}")
+        out.append(view[pos:pos + ln])
+        pos += ln + _pad(ln)
+    if pos != len(view):
+        raise DecodeError(f"packed message has {len(view) - pos} surplus bytes")
+    return out

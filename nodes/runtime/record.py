@@ -2,8 +2,8 @@
 node in a launch file: ``module = "nodes.runtime.record"``, params ``path`` and ``topics``).
 
 Each MCAP channel is one topic (metadata: ``policy``); each MCAP message holds the message's
-ZeroMQ frames exactly as received (``message_encoding = "regolab-frames"``: u32 count, then
-per frame a u64 length and the bytes), so a replay is byte-identical to the live stream.
+ZeroMQ frames exactly as received (``message_encoding = "regolab-frames"``, the layout of
+``messages.pack_frames``), so a replay is byte-identical to the live stream.
 Chunks are closed at least every ``chunk_s`` seconds and the file is flushed after each, so a
 recorder killed with SIGKILL leaves a file readable up to its last complete chunk
 (``read_messages`` reads such a file).
@@ -11,7 +11,6 @@ recorder killed with SIGKILL leaves a file readable up to its last complete chun
 from __future__ import annotations
 
 import os
-import struct
 import sys
 import time
 from pathlib import Path
@@ -22,6 +21,8 @@ from mcap.stream_reader import StreamReader
 from mcap.records import Channel, Message as McapMessage
 from mcap.writer import CompressionType, Writer
 
+from messages import pack_frames, unpack_frames
+
 from . import registry
 
 ENCODING = "regolab-frames"
@@ -30,27 +31,6 @@ PARAMS = {
     "topics": (list, []),     # topics to record; empty: every topic, also those that appear later
     "chunk_s": (float, 1.0),  # close a chunk at least this often (what a SIGKILL can lose)
 }
-
-
-def pack_frames(frames: list) -> bytes:
-    bufs = [memoryview(getattr(f, "buffer", f)).cast("B") for f in frames]
-    head = struct.pack(f"<I{len(bufs)}Q", len(bufs), *(len(b) for b in bufs))
-    return b"".join([head, *bufs])
-
-
-def unpack_frames(data: bytes | memoryview) -> list[memoryview]:
-    view = memoryview(data).cast("B")
-    if len(view) < 4:
-        raise ValueError("record too short for a frame count")
-    (n,) = struct.unpack_from("<I", view, 0)
-    lens = struct.unpack_from(f"<{n}Q", view, 4)
-    pos, out = 4 + 8 * n, []
-    for ln in lens:
-        out.append(view[pos:pos + ln])
-        pos += ln
-    if pos != len(view):
-        raise ValueError(f"record holds {len(view)} bytes, its frames {pos}")
-    return out
 
 
 class McapRecorder:
@@ -116,7 +96,7 @@ def read_messages(path: str | os.PathLike) -> Iterator[tuple[str, int, list[memo
                     if ch is None or ch.message_encoding != ENCODING:
                         continue
                     yield ch.topic, rec.log_time, unpack_frames(rec.data), dict(ch.metadata)
-        except (McapError, EOFError, struct.error, ValueError):
+        except (McapError, EOFError, ValueError):
             return            # the file ends in the middle of a record: what came before is whole
 
 

@@ -9,7 +9,7 @@ can discover the running system without a broker::
     nodes/<node>.json              a node's heartbeat (pid, state, uptime, topic stats), every 1 s
     topics/<topic>/<pid>-<n>.json  a publisher: endpoint, policy, message types, CURVE server key
     subs/<topic>/<pid>-<n>.json    a subscriber's interest (publishers wait until it connects)
-    services/<service>.json        a service endpoint
+    services/<service>/<pid>.json  a service endpoint (replicas: one each, calls are shared out)
     ipc/                           the ipc:// sockets
 
 ``/tmp/regolab-<uid>/runs/<pid>`` names the run directory of each live launcher, so that
@@ -21,6 +21,7 @@ import hashlib
 import json
 import os
 import tempfile
+import threading
 from pathlib import Path
 
 POLICIES = ("lossless", "latest", "work")
@@ -112,7 +113,7 @@ def write_json(path: Path, data: dict) -> None:
     """Atomic: readers see the old or the new file, never half of one."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
     with open(tmp, "w") as f:
         json.dump(data, f)
     os.replace(tmp, path)
@@ -177,11 +178,16 @@ def nodes(run_dir: Path) -> list[dict]:
     return out
 
 
-def service(run_dir: Path, name: str) -> dict | None:
-    data = read_json(Path(run_dir) / "services" / f"{escape(name)}.json")
-    if data is None or not pid_alive(data.get("pid", -1)):
-        return None
-    return data
+def service_servers(run_dir: Path, name: str) -> list[dict]:
+    """The live servers of a service (replicas of a node share their services)."""
+    return _live_entries(Path(run_dir) / "services" / escape(name))
+
+
+def services(run_dir: Path) -> list[str]:
+    d = Path(run_dir) / "services"
+    if not d.is_dir():
+        return []
+    return sorted(unescape(p.name) for p in d.iterdir() if p.is_dir() and service_servers(run_dir, unescape(p.name)))
 
 
 def launch_info(run_dir: Path) -> dict:

@@ -28,9 +28,8 @@ class ServiceError(RuntimeError):
 
 class ServiceServer:
     def __init__(self, run_dir: Path, name: str, node: str, handler: Callable | None):
-        other = registry.service(run_dir, name)
-        if other is not None and other.get("pid") != os.getpid():
-            raise ServiceError(f"service {name!r} is already served by {other.get('node')} (pid {other.get('pid')})")
+        if any(o.get("pid") == os.getpid() for o in registry.service_servers(run_dir, name)):
+            raise ServiceError(f"service {name!r} is already served by this process")
         self.name = name
         self.node = node
         self.handler = handler
@@ -41,7 +40,7 @@ class ServiceServer:
         self.endpoint = registry.ipc_endpoint(run_dir, f"srv-{name}.{os.getpid()}")
         sock.bind(self.endpoint)
         self.socket = sock
-        self._reg = Path(run_dir) / "services" / f"{registry.escape(name)}.json"
+        self._reg = Path(run_dir) / "services" / registry.escape(name) / f"{os.getpid()}.json"
         registry.write_json(self._reg, {"service": name, "endpoint": self.endpoint, "node": node,
                                         "pid": os.getpid()})
 
@@ -93,19 +92,20 @@ class ServiceClient:
 
     def _ensure(self, deadline: float) -> None:
         while True:
-            entry = registry.service(self.run_dir, self.name)
-            if entry is not None:
+            entries = registry.service_servers(self.run_dir, self.name)
+            if entries:
                 break
             if time.monotonic() > deadline:
                 raise ServiceError(f"service {self.name!r} not found in {self.run_dir}")
             time.sleep(0.05)
-        if entry["endpoint"] != self.endpoint:
-            if self.socket is not None:
-                self.socket.close(0)
+        if self.socket is None:
             self.socket = context().socket(zmq.DEALER)
             self.socket.linger = 0
-            self.socket.connect(entry["endpoint"])
-            self.endpoint = entry["endpoint"]
+            self.connected = set()
+        for e in entries:      # DEALER shares the calls out over the servers (replicas)
+            if e["endpoint"] not in self.connected:
+                self.socket.connect(e["endpoint"])
+                self.connected.add(e["endpoint"])
 
     def call(self, body: dict | None = None, timeout: float = 10.0) -> dict:
         deadline = time.monotonic() + timeout
@@ -118,7 +118,7 @@ class ServiceClient:
             if left <= 0 or not self.socket.poll(int(left * 1000) + 1):
                 # a late reply must not be taken for the next call's
                 self.socket.close(0)
-                self.socket = self.endpoint = None
+                self.socket = None
                 raise ServiceError(f"service {self.name!r} did not answer within {timeout} s")
             try:
                 msg = decode(self.socket.recv_multipart(copy=False))

@@ -6,8 +6,10 @@ Policies (``registry.POLICIES``):
   waits (throttled), nothing is dropped. Before each send the publisher also waits until every
   live subscriber registered in the run directory (and, before the first send, the number the
   launcher expects) has connected, so that a message is not lost to a slow joiner.
-- ``latest``: XPUB without NODROP and a queue of 2 on each side; the subscriber drains its
-  queue and hands over only the newest message. Drops are the policy, not a fault.
+- ``latest``: PUB to SUB, both with ``ZMQ_CONFLATE``: each queue keeps only the newest
+  message, so the subscriber always gets the newest one and the last one sent arrives. CONFLATE holds whole single-frame messages, so a latest
+  message travels packed in one frame (``messages.pack_frames``, one copy at the sender).
+  Drops are the policy, not a fault.
 - ``work``: PUSH/PULL, lossless and load-balanced over the connected replicas (queue of 1 each,
   so a busy replica is not handed more work).
 
@@ -32,14 +34,14 @@ from typing import Any, Mapping
 
 import zmq
 
-from messages import DecodeError, Message, decode, encode
+from messages import DecodeError, Message, decode, encode, pack_frames, unpack_frames
 
 from . import registry
 
 log = logging.getLogger("regolab.transport")
 
 LOSSLESS_HWM = 8          # messages per pipe and side; 8 x 6 MiB frames is already 48 MiB
-LATEST_HWM = 2
+LATEST_HWM = 4
 WORK_HWM = 1
 EOS = b"\xc1EOS"     # 0xc1 never starts a msgpack value: cannot be a message header
 EOS_ACK = b"\x02ACK"
@@ -171,14 +173,18 @@ class Publisher:
         if self.policy == "work":
             sock = ctx.socket(zmq.PUSH)
             hwm = WORK_HWM if hwm is None else hwm
-        else:
+        elif self.policy == "lossless":
             sock = ctx.socket(zmq.XPUB)
             sock.setsockopt(zmq.XPUB_VERBOSER, 1)   # every (un)subscription: count the subscribers
-            if self.policy == "lossless":
-                sock.setsockopt(zmq.XPUB_NODROP, 1)
-                hwm = LOSSLESS_HWM if hwm is None else hwm
-            else:
-                hwm = LATEST_HWM if hwm is None else hwm
+            sock.setsockopt(zmq.XPUB_NODROP, 1)
+            hwm = LOSSLESS_HWM if hwm is None else hwm
+        else:
+            # CONFLATE (PUB, not XPUB, supports it): the queue to each subscriber holds the newest
+            # message only, so the last one sent is never the one dropped
+            sock = ctx.socket(zmq.PUB)
+            sock.conflate = 1
+            hwm = 1
+            self._monitor = sock.get_monitor_socket(zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED)
         sock.sndhwm = hwm
         sock.rcvhwm = 1000
         sock.linger = 10_000 if self.policy != "latest" else 0
@@ -214,6 +220,14 @@ class Publisher:
     # -- subscriber accounting -------------------------------------------------------------
 
     def _drain_subscriptions(self) -> None:
+        if self.policy == "latest":
+            from zmq.utils.monitor import recv_monitor_message
+            while self._monitor.poll(0):
+                ev = recv_monitor_message(self._monitor)["event"]
+                self._n_subs += 1 if ev == zmq.EVENT_ACCEPTED else -1 if ev == zmq.EVENT_DISCONNECTED else 0
+            return
+        if self.policy == "work":
+            return
         while True:
             try:
                 ev = self.socket.recv(zmq.NOBLOCK)
@@ -290,6 +304,7 @@ class Publisher:
             self._expect = 0          # the launcher's count is a start-up barrier only
         elif self.policy == "latest":
             self._drain_subscriptions()
+            frames = [pack_frames(frames)]
         while True:
             try:
                 self.socket.send_multipart(frames, copy=False)
@@ -348,6 +363,9 @@ class Publisher:
         registry.remove(self._reg)
         if self.socket.closed:
             return
+        if self.policy == "latest":
+            self.socket.disable_monitor()
+            self._monitor.close(0)
         if linger is None:
             linger = self.socket.linger
         if linger and linger > 0 and self.sent:
@@ -387,6 +405,10 @@ class Subscriber:
         if self.policy == "work":
             sock = ctx.socket(zmq.PULL)
             sock.rcvhwm = WORK_HWM if hwm is None else hwm
+        elif self.policy == "latest":
+            sock = ctx.socket(zmq.SUB)
+            sock.conflate = 1
+            sock.setsockopt(zmq.SUBSCRIBE, b"")
         else:
             # XSUB, not SUB: it can answer a publisher's end-of-stream marker (see flush)
             sock = ctx.socket(zmq.XSUB)
@@ -472,11 +494,10 @@ class Subscriber:
         if frames is None:
             return None
         if self.policy == "latest":
-            while True:
-                newer = self._recv()
-                if newer is None:
-                    break
-                frames = newer
+            try:
+                frames = unpack_frames(frames[0])
+            except DecodeError as e:
+                frames = [b"", memoryview(str(e).encode())]  # decode() will report it as bad
         self.received += 1
         return frames
 
@@ -489,7 +510,7 @@ class Subscriber:
         src, seq = msg.header.source, msg.header.seq
         last = self._last_seq.get(src)
         self._last_seq[src] = seq
-        if last is None or self.policy == "latest":
+        if last is None or self.policy != "lossless":   # latest drops by design, work shares out
             return
         if seq > last + 1:
             n = seq - last - 1

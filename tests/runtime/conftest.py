@@ -1,0 +1,76 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
+PY = sys.executable
+
+
+def env():
+    e = dict(os.environ)
+    e["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(FIXTURES), e.get("PYTHONPATH", "")])
+    e.pop("REGOLAB_RUN_DIR", None)
+    e.pop("REGOLAB_PARENT_PID", None)
+    e.pop("REGOLAB_LAUNCHED", None)
+    return e
+
+
+if str(FIXTURES) not in sys.path:
+    sys.path.insert(0, str(FIXTURES))
+
+
+def node(module, *args, run_dir, **kw):
+    return subprocess.Popen([PY, "-m", module, "--run-dir", str(run_dir), *args], env=env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
+
+
+def launch(toml_text, tmp_path, *args, wait=True, timeout=120):
+    f = tmp_path / "test.toml"
+    f.write_text(toml_text)
+    cmd = [PY, "-m", "nodes.runtime.cli", "launch", str(f), "--run-dir", str(tmp_path / "run"), *args]
+    p = subprocess.Popen(cmd, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    if not wait:
+        return p
+    out, _ = p.communicate(timeout=timeout)
+    return p.returncode, out
+
+
+def read_log(path):
+    path = Path(path)
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def wait_for(cond, timeout=30.0, step=0.05):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = cond()
+        if v:
+            return v
+        time.sleep(step)
+    return cond()
+
+
+def alive(pid):
+    from nodes.runtime.registry import pid_alive
+    return pid_alive(pid)
+
+
+def node_pids(run_dir):
+    from nodes.runtime import registry
+    return {n["node"]: n["pid"] for n in registry.nodes(Path(run_dir))}
+
+
+@pytest.fixture
+def run_dir(tmp_path):
+    d = tmp_path / "run"
+    d.mkdir()
+    return d

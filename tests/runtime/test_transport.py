@@ -1,0 +1,174 @@
+"""Topics between real processes: policies, late joiners, bad messages, gaps, tcp + CURVE."""
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from messages import encode
+from nodes.runtime import Publisher, Subscriber, TransportError, call
+from nodes.runtime.keys import make_keys
+
+from conftest import node, read_log, wait_for
+
+
+def test_lossless_throttles_sender_and_loses_nothing(run_dir):
+    sub = Subscriber(run_dir, "chat", "lossless")
+    talker = node("rl_talker", "--name", "talker", "-p", "count=300", "-p", "size=20000",
+                  "-o", "out=chat", "--policy", "chat=lossless", run_dir=run_dir)
+    seqs = []
+    while len(seqs) < 300:
+        msg = sub.recv(timeout=30)
+        assert msg is not None, f"only {len(seqs)} messages arrived"
+        seqs.append(msg.header.seq)
+        assert msg.station == msg.header.seq and msg.gray[0, 0] == msg.header.seq % 256
+        if len(seqs) < 20:
+            time.sleep(0.02)          # a slow subscriber: the talker must wait, not drop
+    assert seqs == list(range(300)) and sub.gaps == 0
+    assert talker.wait(30) == 0
+    sub.close()
+
+
+def test_latest_keeps_only_the_newest(run_dir):
+    pub = Publisher(run_dir, "live", "latest", node="cam")
+    sub = Subscriber(run_dir, "live")          # policy found in the registry
+    assert sub.policy == "latest"
+    assert wait_for(lambda: pub.n_subscribers == 1, 5)
+    for i in range(50):
+        pub.send("pass_complete", {"pass_id": "x", "n_items": i, "what": "live"})
+    time.sleep(0.3)
+    msg = sub.recv(timeout=5)
+    assert msg.n_items == 49                   # older ones were dropped by policy
+    assert sub.recv(timeout=0.3) is None
+    assert sub.gaps == 0                       # drops on a latest topic are not gaps
+    pub.close(); sub.close()
+
+
+def test_work_is_load_balanced_and_lossless(run_dir, tmp_path):
+    logs = [tmp_path / f"w{i}.log" for i in range(2)]
+    workers = [node("rl_listener", "--name", f"w.{i}", "-p", f"log={logs[i]}", "-p", "work_s=0.02",
+                    "-i", "in=jobs", "--policy", "jobs=work", run_dir=run_dir) for i in range(2)]
+    pub = Publisher(run_dir, "jobs", "work", node="sched")
+    wait_for(lambda: all(read_log(run_dir / "nodes" / f"w.{i}.json") is not None or True for i in range(2)), 1)
+    # both replicas connected before the jobs go out
+    from nodes.runtime import registry
+    assert wait_for(lambda: len(registry.subscribers(run_dir, "jobs")) == 2, 30)
+    time.sleep(0.5)
+    for i in range(40):
+        pub.send("pass_complete", {"pass_id": "p", "n_items": i, "what": "job"})
+    got = wait_for(lambda: (lambda a, b: a + b if len(a + b) >= 40 else None)(read_log(logs[0]), read_log(logs[1])), 30)
+    items = sorted(r["fields"]["n_items"] for r in got)
+    assert items == list(range(40))            # each job exactly once
+    assert min(len(read_log(l)) for l in logs) >= 5   # both replicas worked
+    pub.close()
+    for w in workers:
+        w.terminate(); assert w.wait(10) == 0
+
+
+def test_late_subscriber_gets_whole_messages_and_does_not_block(run_dir):
+    talker = node("rl_talker", "--name", "talker", "-p", "count=100000", "-p", "size=250000",
+                  "-p", "period=0.002", "-o", "out=frames", "--policy", "frames=latest", run_dir=run_dir)
+    time.sleep(1.0)
+    sub = Subscriber(run_dir, "frames")
+    for _ in range(5):
+        msg = sub.recv(timeout=20)
+        assert msg is not None and msg.gray.shape == (500, 500)
+        assert (msg.gray == msg.header.seq % 256).all()     # not half of one and half of another
+    sub.close()
+    talker.terminate()
+    assert talker.wait(10) == 0
+
+
+def test_bad_message_is_dropped_and_node_goes_on(run_dir, tmp_path):
+    log = tmp_path / "l.log"
+    lst = node("rl_listener", "--name", "l", "-p", f"log={log}", "-p", "expect=2", "-i", "in=chat", run_dir=run_dir)
+    pub = Publisher(run_dir, "chat", "lossless", node="evil")
+    assert pub.wait_for_subscribers(1, timeout=30)
+    pub.send_frames([b"\xc0garbage"])
+    h = msgpack.unpackb(encode("pass_complete", {"pass_id": "a", "n_items": 1, "what": ""}, source="evil")[0])
+    del h["fields"]["what"]
+    pub.send_frames([msgpack.packb(h)])                          # a field missing
+    pub.send("pass_complete", {"pass_id": "a", "n_items": 7, "what": "ok"})
+    pub.send("pass_complete", {"pass_id": "a", "n_items": 8, "what": "ok"})
+    out, _ = lst.communicate(timeout=30)
+    assert lst.returncode == 0
+    assert [r["fields"]["n_items"] for r in read_log(log)] == [7, 8]
+    assert "dropped a bad message on chat" in out and "missing field 'what'" in out
+    pub.close()
+
+
+def test_sequence_gap_is_detected(run_dir):
+    pub = Publisher(run_dir, "g", "lossless", node="p")
+    sub = Subscriber(run_dir, "g")
+    pub.send("pass_complete", {"pass_id": "a", "n_items": 0, "what": ""})
+    pub.seq += 5                              # as if five messages were lost on the way
+    pub.send("pass_complete", {"pass_id": "a", "n_items": 1, "what": ""})
+    assert sub.recv(timeout=5).header.seq == 0
+    assert sub.recv(timeout=5).header.seq == 6
+    assert sub.gaps == 1 and sub.lost == 5
+    pub.close(); sub.close()
+
+
+def test_tcp_loopback(run_dir):
+    pub = Publisher(run_dir, "t", "lossless", node="p", bind="tcp://127.0.0.1:*")
+    assert pub.endpoint.startswith("tcp://127.0.0.1:")
+    sub = Subscriber(run_dir, "t")
+    data = np.arange(1000, dtype=np.float64)
+    pub.send("camera_pose", {"frame_id": "1/cam0", "station": 1, "camera": "cam0", "quality": "refined",
+                             "reprojection_rms_px": 0.2, "n_points": 3, "oriented": True},
+             {"R": np.eye(3), "C": data[:3], "covariance": data[:36].reshape(6, 6)})
+    msg = sub.recv(timeout=10)
+    np.testing.assert_array_equal(msg.covariance, data[:36].reshape(6, 6))
+    pub.close(); sub.close()
+
+
+def test_non_loopback_needs_keys(run_dir):
+    with pytest.raises(TransportError, match="without CURVE keys"):
+        Publisher(run_dir, "x", "lossless", bind="tcp://0.0.0.0:*")
+    Publisher(run_dir, "x", "lossless", bind="tcp://0.0.0.0:*", insecure=True).close()
+
+
+def test_curve_only_authorised_clients_receive(run_dir, tmp_path):
+    keys, other = tmp_path / "keys", tmp_path / "other"
+    make_keys(keys)
+    make_keys(other)
+    (other / "server.key").write_bytes((keys / "server.key").read_bytes())   # knows the server, not authorised
+    pub = Publisher(run_dir, "sec", "lossless", node="p", bind="tcp://0.0.0.0:*", keys=keys)
+    good = Subscriber(run_dir, "sec", keys=keys, register=False)
+    bad = Subscriber(run_dir, "sec", keys=other, register=False)
+    plain = Subscriber(run_dir, "sec", register=False)
+    assert pub.wait_for_subscribers(1, timeout=10)
+    time.sleep(0.5)
+    for i in range(3):
+        pub.send("pass_complete", {"pass_id": "s", "n_items": i, "what": "secret"})
+    assert good.recv(timeout=5).n_items == 0
+    assert bad.recv(timeout=1) is None
+    assert plain.recv(timeout=0.5) is None
+    assert pub.n_subscribers == 1
+    for s in (good, bad, plain):
+        s.close()
+    pub.close()
+
+
+def test_service_call_across_processes(run_dir):
+    lst = node("rl_listener", "--name", "l", run_dir=run_dir)
+    assert call(run_dir, "echo", {"a": [1, 2]}, timeout=30) == {"echo": {"a": [1, 2]}, "node": "l"}
+    lst.terminate()
+    assert lst.wait(10) == 0
+
+
+def test_heartbeat_while_busy(run_dir):
+    from nodes.runtime import registry
+    lst = node("rl_listener", "--name", "busy", "-p", "work_s=4", "-i", "in=b", run_dir=run_dir)
+    pub = Publisher(run_dir, "b", "lossless")
+    assert pub.wait_for_subscribers(1, timeout=30)
+    pub.send("pass_complete", {"pass_id": "a", "n_items": 0, "what": ""})
+    time.sleep(1.0)                       # now inside its 4 s computation
+    t0 = registry.read_json(run_dir / "nodes" / "busy.json")["time"]
+    time.sleep(2.0)
+    hb = registry.read_json(run_dir / "nodes" / "busy.json")
+    assert hb["time"] > t0 + 0.5 and hb["state"] == "ready"
+    lst.terminate()
+    assert lst.wait(15) == 0              # stops once its computation is over
+    assert registry.read_json(run_dir / "nodes" / "busy.json")["state"] == "stopped"
+    pub.close()
