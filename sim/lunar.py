@@ -179,6 +179,12 @@ def make_base_dem(lat: float = SITE_LAT, lon: float = SITE_LON, size_m: float = 
                    "site_lat": lat, "site_lon": lon})
 
 
+def base_dem(lat: float = SITE_LAT, lon: float = SITE_LON, crs: str = POLAR_CRS,
+             size_m: float = 20480.0, res: float = 10.0, seed: int = 0) -> Raster:
+    """The default base DEM of a run (``make_base_dem`` on its own coarse layer)."""
+    return make_base_dem(lat, lon, size_m, res, seed, crs)
+
+
 def add_stereo_artifacts(z: np.ndarray, res: float, rng: np.random.Generator,
                          noise_m: float = 1.5) -> np.ndarray:
     """The defects of a stereo DEM: correlated matching noise (about 2 cells), a small

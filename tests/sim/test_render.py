@@ -30,6 +30,18 @@ def _marked_caster(sc, points, sigma=0.0015):
     return HeightfieldCaster(t.height, t.x0, t.y0, t.res, rad)
 
 
+def _centroid_errors(img, uv, r=8):
+    err = []
+    for (u, v) in uv:
+        u0, v0 = int(round(u)), int(round(v))
+        win = img[v0 - r:v0 + r + 1, u0 - r:u0 + r + 1]
+        wgt = np.clip(np.nanmax(win) - win, 0, None)
+        wgt[wgt < 0.1 * wgt.max()] = 0
+        cy, cx = ndimage.center_of_mass(wgt)
+        err.append(np.hypot(u0 - r + cx - u, v0 - r + cy - v))
+    return np.array(err)
+
+
 def test_truth_points_land_where_the_calibration_projects_them(sc3):
     t = sc3.terrain
     cam = sc3.rig.cameras[0]
@@ -48,17 +60,14 @@ def test_truth_points_land_where_the_calibration_projects_them(sc3):
     pts, X, uv = pts[keep], X[keep], uv[keep]
     img = _marked_caster(sc3, pts).radiance_image(cam.K, cam.dist, R, C, cam.width,
                                                   cam.height, ss=4)
-    err = []
-    for (u, v) in uv:
-        u0, v0 = int(round(u)), int(round(v))
-        win = img[v0 - 8:v0 + 9, u0 - 8:u0 + 9]
-        wgt = np.clip(np.nanmax(win) - win, 0, None)
-        wgt[wgt < 0.1 * wgt.max()] = 0
-        cy, cx = ndimage.center_of_mass(wgt)
-        err.append(np.hypot(u0 - 8 + cx - u, v0 - 8 + cy - v))
-    err = np.array(err)
     # a blob's centroid is itself biased by the perspective of a sloped surface
+    err = _centroid_errors(img, uv)
     assert err.max() < 0.1 and err.mean() < 0.05, err
+    # and at half resolution (2x2 binning, as the camera node does) with CameraModel.half()
+    half = cam.half()
+    img2 = img.reshape(cam.height // 2, 2, cam.width // 2, 2).mean(axis=(1, 3))
+    err2 = _centroid_errors(img2, project(half.K, half.dist, R, C, X), r=5)
+    assert err2.max() < 0.1 and err2.mean() < 0.05, err2
     # the heights matter: projecting at the wrong height would miss by far more
     dz = np.abs(X[:, 2] - X[:, 2].mean()).max()
     assert dz > 0.005
