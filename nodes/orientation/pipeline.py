@@ -46,7 +46,7 @@ class OrientParams:
     half: int = 7                # template half size, pixels
     min_overlap: float = 0.25    # fraction of a frame's points that must fall into the other
     z_ref: float = 0.0           # nominal terrain height, metres (plan.nominal_height)
-    relief: float = 0.3          # expected height range, metres (plan.relief)
+    relief: float = 0.3          # heights searched within z_ref +- relief, metres (plan.relief)
     pose_px: float = 4.0         # search margin for the nominal poses' error, pixels
     min_ncc: float = 0.7
     lsm_sigma_px: float = 0.1    # largest accepted LSM position std
@@ -157,8 +157,8 @@ def orient_frames(frames: list[Frame], cameras: dict[str, CameraModel],
         if len(xy1) == 0:
             continue
         Xr = _rays_to_plane(ci, Rn[i], Cn[i], xy1, p.z_ref)
-        Xlo = _rays_to_plane(ci, Rn[i], Cn[i], xy1, p.z_ref - p.relief / 2)
-        Xhi = _rays_to_plane(ci, Rn[i], Cn[i], xy1, p.z_ref + p.relief / 2)
+        Xlo = _rays_to_plane(ci, Rn[i], Cn[i], xy1, p.z_ref - p.relief)
+        Xhi = _rays_to_plane(ci, Rn[i], Cn[i], xy1, p.z_ref + p.relief)
         track_of = np.arange(n_track, n_track + len(xy1))
         has = np.zeros(len(xy1), bool)
         for j, fj in enumerate(frames):

@@ -1,0 +1,111 @@
+"""The orientation node: preview poses at once, refined poses when the scan is done.
+
+Inputs: ``frames`` (camera_frame), ``events`` (scan_event; ``done`` starts the final
+adjustment, ``started`` begins a new scan). Output: ``poses`` (camera_pose, poses_complete).
+Writes ``${out}/poses/preview.json`` (after every frame) and ``${out}/poses/refined.json``.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from nodes.calibration import load_calibration
+from nodes.orientation.pipeline import Frame, OrientParams, orient_frames, preview_covariance
+from nodes.orientation.poses_file import write_poses
+from nodes.runtime import Node
+
+PARAMS = {
+    "calibration": (str, None),
+    "out": (str, None),
+    "plan": (str, ""),            # plan.json: nominal terrain height and relief for the search
+    "sigma_t": (float, 0.002),    # axis/beam translation uncertainty, m (1 sigma)
+    "sigma_r_deg": (float, 0.02),  # beam rotation uncertainty, deg (1 sigma)
+    "max_points": (int, 300),
+}
+
+
+def main(argv=None) -> int:
+    node = Node("orientation", PARAMS, argv)
+    p = node.params
+    rig = load_calibration(p["calibration"])
+    cams = {c.name: c.half() for c in rig.cameras}
+    pivot_yz = np.mean([c.C_beam for c in rig.cameras], axis=0)[1:]
+    op = OrientParams(max_points=p["max_points"], sigma_t=p["sigma_t"], sigma_r_deg=p["sigma_r_deg"])
+    if p["plan"]:
+        from nodes.scan_plan import load_plan
+        plan = load_plan(p["plan"])
+        op.z_ref, op.relief = plan.nominal_height, plan.relief
+    out = Path(p["out"]) / "poses"
+    poses = node.output("poses")
+    frames: dict[str, Frame] = {}
+    preview: dict[str, dict] = {}
+    node.ready()
+    for ev in node.events():
+        if ev.kind != "input":
+            continue
+        m = ev.msg
+        if m.type == "camera_frame":
+            try:
+                f = _frame(m, cams)
+            except ValueError as e:
+                node.log.error("dropped frame %s: %s", m.fields.get("frame_id"), e)
+                continue
+            frames[f.key] = f
+            cov = preview_covariance(f.R, f.C, np.r_[m.x_axis, pivot_yz], p["sigma_t"], p["sigma_r_deg"])
+            _send(poses, f, f.R, f.C, cov, "preview", float("nan"), 0, False)
+            preview[f.key] = {"R": f.R, "C": f.C, "oriented": False}
+            write_poses(out / "preview.json", preview)
+        elif m.type == "scan_event" and m.event == "started":
+            frames.clear()
+            preview.clear()
+        elif m.type == "scan_event" and m.event == "done":
+            poses.send("poses_complete", fields={"quality": "preview", "n_frames": len(preview),
+                                                 "path": str(out / "preview.json")})
+            if not frames:
+                node.log.warning("scan done without frames: nothing to refine")
+                continue
+            fl = sorted(frames.values(), key=lambda f: (f.station, f.camera))
+            node.log.info("final adjustment of %d frames", len(fl))
+            res = orient_frames(fl, cams, op)
+            node.log.info("refined: %d of %d frames oriented, reprojection rms %.3f px, %.1f s",
+                          int(res.oriented.sum()), len(fl), res.total_rms_px, res.stats.get("total_s", 0))
+            refined = {}
+            for i, f in enumerate(fl):
+                _send(poses, f, res.R[i], res.C[i], res.covariance[i], "refined",
+                      float(res.rms_px[i]), int(res.n_points[i]), bool(res.oriented[i]))
+                refined[f.key] = {"R": res.R[i], "C": res.C[i], "oriented": bool(res.oriented[i]),
+                                  "reprojection_rms_px": float(res.rms_px[i]),
+                                  "n_points": int(res.n_points[i])}
+            path = write_poses(out / "refined.json", refined)
+            poses.send("poses_complete", fields={"quality": "refined", "n_frames": len(fl),
+                                                 "path": str(path)})
+    return 0
+
+
+def _frame(m, cams) -> Frame:
+    cam = m.camera
+    if cam not in cams:
+        raise ValueError(f"camera {cam!r} is not in the calibration ({sorted(cams)})")
+    g = np.asarray(m.gray)
+    c = cams[cam]
+    if g.shape != (c.height, c.width):
+        raise ValueError(f"gray image {g.shape}, expected half resolution {(c.height, c.width)}")
+    R = np.asarray(m.R, np.float64)
+    C = np.asarray(m.C, np.float64)
+    if R.shape != (3, 3) or C.shape != (3,):
+        raise ValueError(f"nominal pose must be R 3x3 and C (3,), got {R.shape} and {C.shape}")
+    return Frame(m.frame_id, int(m.station), cam, g.copy(), R, C)
+
+
+def _send(pub, f: Frame, R, C, cov, quality, rms, n, oriented):
+    pub.send("camera_pose", fields={"frame_id": f.key, "station": f.station, "camera": f.camera,
+                                    "quality": quality, "reprojection_rms_px": rms, "n_points": n,
+                                    "oriented": oriented},
+             arrays={"R": np.ascontiguousarray(R, np.float64), "C": np.ascontiguousarray(C, np.float64),
+                     "covariance": np.ascontiguousarray(cov, np.float64)}, frame_id=f.key)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
