@@ -111,9 +111,8 @@ def census_transform(image: np.ndarray, window: tuple[int, int] = (9, 7), *,
 
 
 @nb.njit(cache=True, parallel=True, nogil=True)
-def _hamming_volume(cl, cr, d0, nd, invalid, descending):
+def _hamming_volume(cl, cr, d0, nd, invalid, descending, out):
     h, w = cl.shape
-    out = np.empty((h, w, nd), np.uint8)
     for y in nb.prange(h):
         for x in range(w):
             a = cl[y, x]
@@ -141,14 +140,15 @@ def _hamming_volume(cl, cr, d0, nd, invalid, descending):
 
 def hamming_cost(census_left: np.ndarray, census_right: np.ndarray, n_disparities: int,
                  min_disparity: int = 0, invalid_cost: int = 255,
-                 descending: bool = False) -> np.ndarray:
+                 descending: bool = False, out: np.ndarray | None = None) -> np.ndarray:
     """Matching cost volume: Hamming distance between left and shifted right Census codes.
 
     census_left, census_right: (H, W) uint64 from ``census_transform``.
     Left pixel (y, x) at disparity ``d = min_disparity + k`` matches right pixel (y, x - d).
     Returns (H, W, n_disparities) uint8, ``invalid_cost`` where x - d falls outside the image;
     with ``descending`` the last axis runs from the largest disparity down (``d = min_disparity
-    + n_disparities - 1 - k``, the layout ``sgm`` works in).
+    + n_disparities - 1 - k``, the layout ``sgm`` works in). ``out``: an (H, W, D) uint8
+    C-contiguous array to reuse (a replica matches many pairs of one size: no page faults).
     """
     cl = np.ascontiguousarray(census_left, dtype=np.uint64)
     cr = np.ascontiguousarray(census_right, dtype=np.uint64)
@@ -156,5 +156,10 @@ def hamming_cost(census_left: np.ndarray, census_right: np.ndarray, n_disparitie
         raise ValueError(f"census codes must be two 2-D arrays of one shape, got {cl.shape} and {cr.shape}")
     if n_disparities < 1:
         raise ValueError(f"n_disparities must be >= 1, got {n_disparities}")
+    shape = cl.shape + (int(n_disparities),)
+    if out is None:
+        out = np.empty(shape, np.uint8)
+    elif out.shape != shape or out.dtype != np.uint8 or not out.flags.c_contiguous:
+        raise ValueError(f"out must be a C-contiguous uint8 array of shape {shape}")
     return _hamming_volume(cl, cr, int(min_disparity), int(n_disparities), np.uint8(invalid_cost),
-                            bool(descending))
+                           bool(descending), out)

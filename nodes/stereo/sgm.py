@@ -15,6 +15,7 @@ volume and a few row buffers: 3 H W D bytes plus O(W D).
 """
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -92,8 +93,9 @@ def _sweep_forward(cost, img, p1, p2tab, S):
 
 
 @nb.njit(cache=True, nogil=True)
-def _sweep_backward(cost, img, p1, p2tab, S):
-    """Paths from the right, bottom-right, bottom and bottom-left, added to S in place.
+def _sweep_backward(cost, img, p1, p2tab, S, accumulate):
+    """Paths from the right, bottom-right, bottom and bottom-left: added to S in place
+    (``accumulate``) or written to S (to run beside the forward sweep in another thread).
 
     (The same sweep as _sweep_forward mirrored; one function for both directions made LLVM
     drop the vectorisation of the path steps.)
@@ -122,18 +124,24 @@ def _sweep_backward(cost, img, p1, p2tab, S):
             M[0, cur, x + 1] = _step(L, 0, prv, x + 2, cur, x + 1, M[0, prv, x + 2], cost, y, x, p1, p2a, nd)
             M[1, cur, x + 1] = _step(L, 1, prv, x + 1, cur, x + 1, M[1, prv, x + 1], cost, y, x, p1, p2b, nd)
             M[2, cur, x + 1] = _step(L, 2, prv, x, cur, x + 1, M[2, prv, x], cost, y, x, p1, p2c, nd)
-            for k in range(nd):
-                S[y, x, k] = np.uint16(add_(add_(add_(np.int16(S[y, x, k]), L[3, hc, 0, k + 1]),
-                                                 add_(L[0, cur, x + 1, k + 1], L[1, cur, x + 1, k + 1])),
-                                            L[2, cur, x + 1, k + 1]))
+            if accumulate:
+                for k in range(nd):
+                    S[y, x, k] = np.uint16(add_(add_(add_(np.int16(S[y, x, k]), L[3, hc, 0, k + 1]),
+                                                     add_(L[0, cur, x + 1, k + 1], L[1, cur, x + 1, k + 1])),
+                                                L[2, cur, x + 1, k + 1]))
+            else:
+                for k in range(nd):
+                    S[y, x, k] = np.uint16(add_(add_(L[3, hc, 0, k + 1], L[0, cur, x + 1, k + 1]),
+                                                add_(L[1, cur, x + 1, k + 1], L[2, cur, x + 1, k + 1])))
     return S
 
 
 @nb.njit(cache=True, parallel=True, nogil=True)
-def _winner_take_all(S, d0, disp, disp_right):
+def _winner_take_all(S, S2, two, d0, disp, disp_right):
     """Winner-take-all on the aggregated volume S (disparity-descending, cost[y, x, k] for
     d = d0 + nd - 1 - k), with parabolic sub-pixel; and the right image's winner along the
-    volume's diagonal xr = x - d.
+    volume's diagonal xr = x - d. With ``two``, the volume is S + S2 (the sweeps ran in two
+    threads, each into its own).
 
     disp: (h, w) float32 sub-pixel left disparity (NaN where no disparity is possible);
     disp_right: (h, w) int32 integer disparity of the right image (_NO_DISP unknown).
@@ -159,10 +167,18 @@ def _winner_take_all(S, d0, disp, disp_right):
             # into a scalar gather)
             kb = np.int32(0x7FFFFFFF)
             s = S[y, x]
-            for k in range(k0, nd):
-                key = or_(shl_(np.int32(s[np.uint64(k)]), sixteen), np.int32(k))
-                keys[np.uint64(k)] = key
-                kb = min_(kb, key)
+            if two:
+                s2 = S2[y, x]
+                for k in range(k0, nd):
+                    key = or_(shl_(add_(np.int32(s[np.uint64(k)]), np.int32(s2[np.uint64(k)])), sixteen),
+                              np.int32(k))
+                    keys[np.uint64(k)] = key
+                    kb = min_(kb, key)
+            else:
+                for k in range(k0, nd):
+                    key = or_(shl_(np.int32(s[np.uint64(k)]), sixteen), np.int32(k))
+                    keys[np.uint64(k)] = key
+                    kb = min_(kb, key)
             o = x - d0 - nd + 1 + off
             for k in range(k0, nd):   # a loop of its own: together LLVM vectorises neither
                 i = np.uint64(o + k)
@@ -173,6 +189,9 @@ def _winner_take_all(S, d0, disp, disp_right):
             if k0 < kbest < nd - 1:
                 cm = np.int32(S[y, x, kbest + 1])   # disparity d - 1
                 cp = np.int32(S[y, x, kbest - 1])   # disparity d + 1
+                if two:
+                    cm += np.int32(S2[y, x, kbest + 1])
+                    cp += np.int32(S2[y, x, kbest - 1])
                 den = cm + cp - 2 * best
                 disp[y, x] = d + (0.5 * (cm - cp) / den if den > 0 else 0.0)
             else:
@@ -204,7 +223,8 @@ def p2_table(p1: int, p2: int, p2_gamma: float) -> np.ndarray:
 
 def sgm(cost: np.ndarray, image: np.ndarray, *, P1: int = 10, P2: int = 120,
         p2_gamma: float = 0.0, min_disparity: int = 0,
-        descending: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        descending: bool = False, workspace: dict | None = None,
+        threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """8-path SGM with winner-take-all and parabolic sub-pixel.
 
     cost: (H, W, D) uint8 matching cost, ``cost[y, x, k]`` for disparity ``min_disparity + k``
@@ -213,6 +233,8 @@ def sgm(cost: np.ndarray, image: np.ndarray, *, P1: int = 10, P2: int = 120,
         image: (H, W) uint8 left image, steers the adaptive P2.
     P1, P2: penalties in cost units for a 1-pixel and a larger disparity step; P2 is lowered
         across grey-value edges when ``p2_gamma`` (grey levels) > 0.
+    workspace: a dict kept by the caller between calls, to reuse the aggregation volume.
+    threads: 1, or 2 to run the two sweeps side by side (memory: one more uint16 volume).
     Returns (disparity (H, W) float32 pixels, NaN where x - d leaves the image for every d;
     right-image integer disparity (H, W) int32, < -2**29 unknown), both before any check.
     """
@@ -227,15 +249,36 @@ def sgm(cost: np.ndarray, image: np.ndarray, *, P1: int = 10, P2: int = 120,
     if not descending:
         cost = np.ascontiguousarray(cost[:, :, ::-1])
     h, w, nd = cost.shape
-    S = np.empty((h, w, nd), np.uint16)
+    S = _buffer(workspace, "S", (h, w, nd), np.uint16)
     tab = p2_table(P1, P2, p2_gamma)
     disp = np.empty((h, w), np.float32)
     disp_right = np.empty((h, w), np.int32)
     d0 = int(min_disparity)
-    _sweep_forward(cost, img, np.int16(P1), tab, S)
-    _sweep_backward(cost, img, np.int16(P1), tab, S)
-    _winner_take_all(S, d0, disp, disp_right)
+    p1 = np.int16(P1)
+    if threads >= 2:
+        # the two sweeps side by side, each into its own volume (one more H W D uint16)
+        S2 = _buffer(workspace, "S2", (h, w, nd), np.uint16)
+        with ThreadPoolExecutor(2) as pool:
+            jobs = [pool.submit(_sweep_forward, cost, img, p1, tab, S),
+                    pool.submit(_sweep_backward, cost, img, p1, tab, S2, False)]
+            for j in jobs:
+                j.result()
+        _winner_take_all(S, S2, True, d0, disp, disp_right)
+    else:
+        _sweep_forward(cost, img, p1, tab, S)
+        _sweep_backward(cost, img, p1, tab, S, True)
+        _winner_take_all(S, S, False, d0, disp, disp_right)
     return disp, disp_right
+
+
+def _buffer(workspace: dict | None, name: str, shape: tuple, dtype) -> np.ndarray:
+    """An uninitialised array, reused from ``workspace`` when one of that shape is there."""
+    if workspace is None:
+        return np.empty(shape, dtype)
+    a = workspace.get(name)
+    if a is None or a.shape != shape or a.dtype != dtype:
+        a = workspace[name] = np.empty(shape, dtype)
+    return a
 
 
 @dataclass(frozen=True)
@@ -251,14 +294,17 @@ class MatchParams:
     lr_max_diff: int = 3                       # pixels; < 0 switches the check off
     speckle_size: int = 50                     # pixels; regions smaller than this are removed
     speckle_range: float = 3.0                 # pixels, disparity step inside a region
+    threads: int = 1                           # 2: the two SGM sweeps side by side
 
 
 def match(left: np.ndarray, right: np.ndarray, n_disparities: int, min_disparity: int = 0,
-          params: MatchParams = MatchParams()) -> np.ndarray:
+          params: MatchParams = MatchParams(), workspace: dict | None = None) -> np.ndarray:
     """Dense left disparity of a rectified pair: Census, 8-path SGM, LR check, speckle removal.
 
     left, right: (H, W) uint8 grey, rectified (a scene point at left column x is at right
     column x - d, same row). Disparities searched: min_disparity .. min_disparity + n - 1.
+    workspace: a dict the caller keeps between calls (one per thread) so that the volumes
+    (3 H W D bytes) are allocated once, not paged in anew for every pair.
     Returns (H, W) float32 disparity in pixels, NaN where invalid.
     """
     left = np.asarray(left)
@@ -275,9 +321,12 @@ def match(left: np.ndarray, right: np.ndarray, n_disparities: int, min_disparity
         right = cv2.GaussianBlur(right, (0, 0), p.prefilter_sigma)
     cl = census_transform(left, p.census_window, threshold=p.census_threshold, variant=p.census_variant)
     cr = census_transform(right, p.census_window, threshold=p.census_threshold, variant=p.census_variant)
-    cost = hamming_cost(cl, cr, n_disparities, min_disparity, descending=True)
+    h, w = left.shape
+    cost = hamming_cost(cl, cr, n_disparities, min_disparity, descending=True,
+                        out=_buffer(workspace, "cost", (h, w, int(n_disparities)), np.uint8))
     disp, disp_right = sgm(cost, left, P1=p.P1, P2=p.P2, p2_gamma=p.p2_gamma,
-                           min_disparity=min_disparity, descending=True)
+                           min_disparity=min_disparity, descending=True, workspace=workspace,
+                           threads=p.threads)
     del cost
     if p.lr_max_diff >= 0:
         _lr_check(disp, disp_right, int(p.lr_max_diff))
