@@ -1,0 +1,74 @@
+"""The orientation node as a process: preview poses per frame, refined poses on scan done."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from nodes.orientation.evaluate import pose_errors
+from nodes.runtime import Publisher, Subscriber
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_node_publishes_preview_then_refined_poses_and_writes_files(small_scan, tmp_path):
+    sc, frames, Rt, Ct, cams = small_scan(3)
+    out = tmp_path / "out"
+    sc.write_setup(out)
+    run = tmp_path / "run"
+    run.mkdir()
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env.pop("REGOLAB_RUN_DIR", None)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "nodes.orientation", "--run-dir", str(run),
+         "-p", f"calibration={out}/setup/calibration.json", "-p", f"out={out}",
+         "-p", f"plan={out}/setup/plan.json",
+         "-i", "frames=camera/frames", "-i", "events=motion/events", "-o", "poses=orientation/poses"],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        sub = Subscriber(run, "orientation/poses", "lossless")
+        pub_f = Publisher(run, "camera/frames", "lossless", node="camera")
+        pub_e = Publisher(run, "motion/events", "lossless", node="motion")
+        assert pub_f.wait_for_subscribers(1, timeout=60)
+        assert pub_e.wait_for_subscribers(1, timeout=60)
+        for f, x in zip(frames, np.repeat(sc.plan.stations, len(cams))):
+            pub_f.send("camera_frame", fields={
+                "frame_id": f.key, "station": f.station, "camera": f.camera, "exposure_us": 8000.0,
+                "gain": 1.0, "x_axis": float(x), "stamp_ns": 0},
+                arrays={"gray": f.gray, "R": f.R, "C": f.C}, frame_id=f.key)
+        got = []
+        while len(got) < len(frames):
+            m = sub.recv(timeout=60)
+            assert m is not None, "no preview pose"
+            got.append(m)
+        assert all(m.type == "camera_pose" and m.quality == "preview" for m in got)
+        np.testing.assert_allclose(got[0].R, frames[0].R)
+        assert got[0].covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(got[0].covariance) > 0)
+        assert json.loads((out / "poses" / "preview.json").read_text()).keys() == {f.key for f in frames}
+        pub_e.send("scan_event", fields={"event": "done", "station": len(sc.plan.stations) - 1,
+                                         "n_stations": len(sc.plan.stations), "detail": ""})
+        m = sub.recv(timeout=60)
+        assert m.type == "poses_complete" and m.quality == "preview"
+        refined = {}
+        while True:
+            m = sub.recv(timeout=120)
+            assert m is not None, "no refined poses"
+            if m.type == "poses_complete":
+                break
+            assert m.quality == "refined"
+            refined[m.frame_id] = m
+        assert m.quality == "refined" and m.n_frames == len(frames)
+        assert set(refined) == {f.key for f in frames}
+        assert all(r.oriented and r.reprojection_rms_px < 0.1 for r in refined.values())
+        doc = json.loads(Path(m.path).read_text())
+        R = np.array([doc[f.key]["R"] for f in frames])
+        C = np.array([doc[f.key]["C"] for f in frames])
+        e = pose_errors(R, C, Rt, Ct)
+        n = pose_errors([f.R for f in frames], [f.C for f in frames], Rt, Ct)
+        assert e["centre_rms_mm_aligned"] < 0.5 * n["centre_rms_mm_aligned"]
+    finally:
+        proc.terminate()
+        out_text, _ = proc.communicate(timeout=30)
+    assert proc.returncode is not None, out_text
