@@ -24,8 +24,21 @@ def hillshade(height: np.ndarray, res: float, azimuth_deg: float = 315.0,
     return (np.clip(s, 0, 1) * 255).astype(np.uint8)
 
 
-def terrain_png(terrain, path, step: int = 3) -> Path:
-    """Hillshade of ``terrain`` (every ``step``-th sample) with the site outlines, as PNG."""
+def _write_png(img: np.ndarray, path, width: int | None) -> Path:
+    import cv2
+    if width and img.shape[1] > width:
+        img = cv2.resize(img, (width, round(img.shape[0] * width / img.shape[1])),
+                         interpolation=cv2.INTER_AREA)
+    path = Path(path)
+    tmp = path.with_name("." + path.name + ".part.png")
+    cv2.imwrite(str(tmp), img)
+    tmp.replace(path)
+    return path
+
+
+def terrain_png(terrain, path, step: int = 3, width: int | None = None) -> Path:
+    """Hillshade of ``terrain`` (every ``step``-th sample) with the site outlines, as PNG
+    (shrunk to ``width`` pixels if given)."""
     import cv2
     h = terrain.height[::step, ::step]
     res = terrain.res * step
@@ -40,25 +53,16 @@ def terrain_png(terrain, path, step: int = 3) -> Path:
     p0 = (int((sx0 - terrain.x0) / res), int(rows - 1 - (sy1 - terrain.y0) / res))
     p1 = (int((sx1 - terrain.x0) / res), int(rows - 1 - (sy0 - terrain.y0) / res))
     cv2.rectangle(img, p0, p1, (200, 120, 40), 2)
-    path = Path(path)
-    tmp = path.with_name("." + path.name + ".part.png")
-    cv2.imwrite(str(tmp), img)
-    tmp.replace(path)
-    return path
+    return _write_png(img, path, width)
 
 
-def contact_sheet(frames: list[np.ndarray], path, gap: int = 8) -> Path:
+def contact_sheet(frames: list[np.ndarray], path, gap: int = 8, width: int | None = None) -> Path:
     """Frames (gray uint8, same size) side by side, as PNG."""
-    import cv2
     h, w = frames[0].shape
     sheet = np.full((h, len(frames) * (w + gap) - gap), 255, np.uint8)
     for i, f in enumerate(frames):
         sheet[:, i * (w + gap):i * (w + gap) + w] = f
-    path = Path(path)
-    tmp = path.with_name("." + path.name + ".part.png")
-    cv2.imwrite(str(tmp), sheet)
-    tmp.replace(path)
-    return path
+    return _write_png(sheet, path, width)
 
 
 def main(argv=None) -> int:
@@ -69,6 +73,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--frames-model", type=int, default=3, help="model of the contact sheet")
     ap.add_argument("--station", type=int, default=None, help="default: the middle one")
+    ap.add_argument("--width", type=int, default=None, help="shrink the PNGs to this width")
     a = ap.parse_args(argv)
     from nodes.camera.debayer import bayer_to_gray_half
     from sim.scenario import Scenario
@@ -76,12 +81,12 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     for m in [int(v) for v in a.models.split(",") if v]:
         sc = Scenario(model=m, seed=a.seed, scale=a.scale)
-        print(terrain_png(sc.terrain, out / f"terrain_model{m}.png"), flush=True)
+        print(terrain_png(sc.terrain, out / f"terrain_model{m}.png", width=a.width), flush=True)
         if m == a.frames_model:
             k = len(sc.plan.stations) // 2 if a.station is None else a.station
             frames = [bayer_to_gray_half(sc.render(c.name, k)["bayer"]) for c in sc.rig.cameras]
             # image x runs along bin +y, so cameras side by side read as the beam
-            print(contact_sheet(frames, out / f"station_{k}_frames.png"), flush=True)
+            print(contact_sheet(frames, out / f"station_{k}_frames.png", width=a.width), flush=True)
     return 0
 
 

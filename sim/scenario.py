@@ -8,7 +8,8 @@
 
 Everything is seeded by (model, seed, scale): the same arguments give the same terrain,
 perturbations and noise. The terrain is built on first use (``sc.terrain``), which takes
-about a second at "small" scale and ~20 s at "full".
+about a second at "small" scale and ~10-20 s at "full"; with ``cache_dir`` (or the
+environment variable ``REGOLAB_SIM_CACHE``) it is built once and memory-mapped after.
 
 Truth files (``write_truth``):
 - ``truth/height.tif``: the true surface height at the centres of the plan's DEM grid
@@ -38,6 +39,7 @@ from sim.rig import SCALES, make_perturbations, make_rig
 #: expected height range of each model (what the operator enters into the plan), metres
 RELIEF = {1: 0.02, 2: 0.12, 3: 0.35, 4: 0.4, 5: 0.4}
 GRID_RES = {"small": 0.001, "medium": 0.0015, "full": 0.0015}
+TERRAIN_VERSION = 1      # bump when the terrain generator changes (invalidates caches)
 
 
 class Scenario:
@@ -45,7 +47,8 @@ class Scenario:
 
     def __init__(self, model: int = 3, seed: int = 1, scale: str = "small",
                  res: float | None = None, dem_path: str | None = None,
-                 sigma_t: float = 0.002, sigma_r_deg: float = 0.02, supersample: int = 2):
+                 sigma_t: float = 0.002, sigma_r_deg: float = 0.02, supersample: int = 2,
+                 cache_dir: str | os.PathLike | None = None):
         if model not in RELIEF:
             raise ValueError(f"model must be one of {sorted(RELIEF)}, got {model!r}")
         if scale not in SCALES:
@@ -64,6 +67,9 @@ class Scenario:
         self.section = (0.0, 0.0, sp["bin_length"], sp["bin_width"])
         self._terrain = None
         self._caster = None
+        # several processes of a run (camera node, tests) may share one built terrain
+        cd = cache_dir or os.environ.get("REGOLAB_SIM_CACHE")
+        self.cache_dir = Path(cd) if cd else None
 
     # ------------------------------------------------------------------ terrain
     def terrain_extent(self, margin: float = 0.05) -> tuple[float, float, float, float]:
@@ -81,10 +87,42 @@ class Scenario:
     @property
     def terrain(self):
         if self._terrain is None:
-            from sim.terrain import make_terrain
-            self._terrain = make_terrain(self.model, self.seed, self.terrain_extent(),
-                                         self.section, self.res, dem_path=self.dem_path)
+            self._terrain = self._cached_terrain() if self.cache_dir else self._make_terrain()
         return self._terrain
+
+    def _make_terrain(self):
+        from sim.terrain import make_terrain
+        return make_terrain(self.model, self.seed, self.terrain_extent(), self.section,
+                            self.res, dem_path=self.dem_path)
+
+    def _cached_terrain(self):
+        """The terrain from ``cache_dir`` (``.npy`` files, memory-mapped), built once."""
+        import hashlib
+        import pickle
+        key = hashlib.sha1(repr((TERRAIN_VERSION, self.model, self.seed, self.scale, self.res,
+                                 self.dem_path)).encode()).hexdigest()[:12]
+        d = self.cache_dir / f"terrain_m{self.model}_s{self.seed}_{self.scale}_{key}"
+        if (d / "meta.pkl").is_file():
+            meta = pickle.loads((d / "meta.pkl").read_bytes())
+            t = meta["terrain"]
+            for k in ("height", "albedo", "radiance"):
+                setattr(t, k, np.load(d / f"{k}.npy", mmap_mode="r"))
+            return t
+        t = self._make_terrain()
+        tmp = d.with_name(d.name + f".part{os.getpid()}")
+        tmp.mkdir(parents=True, exist_ok=True)
+        for k in ("height", "albedo", "radiance"):
+            np.save(tmp / f"{k}.npy", getattr(t, k))
+        from copy import copy
+        meta = copy(t)
+        meta.height = meta.albedo = meta.radiance = None
+        (tmp / "meta.pkl").write_bytes(pickle.dumps({"terrain": meta}))
+        try:
+            os.replace(tmp, d)
+        except OSError:          # another process finished first: use theirs
+            import shutil
+            shutil.rmtree(tmp, ignore_errors=True)
+        return t
 
     @property
     def caster(self) -> HeightfieldCaster:
@@ -133,16 +171,21 @@ class Scenario:
         return cam.nominal_pose(xm)
 
     # ------------------------------------------------------------------ images
-    def render(self, camera, station: int, x_measured=None) -> dict:
-        """One full-resolution frame: dict(bayer=(H, W) uint8 RGGB, exposure_us, gain)."""
+    def render(self, camera, station: int, x_measured=None, exposure_us: float | None = None,
+               gain: float | None = None) -> dict:
+        """One full-resolution frame: dict(bayer=(H, W) uint8 RGGB, exposure_us, gain).
+
+        exposure_us, gain: override the camera's own (seeded) settings."""
         i, cam = self._camera(camera)
         R, C = self.true_pose(station, camera, x_measured)
         rad = self.caster.radiance_image(cam.K, cam.dist, R, C, cam.width, cam.height,
                                          self.supersample)
         rng = np.random.default_rng([self.seed, self.model, station, i, 99])
         s = self.sensors[i]
-        return {"bayer": sensor_image(rad, cam.K, s, rng), "exposure_us": s.exposure_us,
-                "gain": s.gain}
+        exp = s.exposure_us if exposure_us is None else float(exposure_us)
+        g = s.gain if gain is None else float(gain)
+        return {"bayer": sensor_image(rad, cam.K, s, rng, exp, g), "exposure_us": exp,
+                "gain": g}
 
     def true_depth(self, K, dist, R, C, width: int, height: int) -> np.ndarray:
         """(height, width) float32 z-depth (metres) at pixel centres for any camera; NaN on miss."""

@@ -19,12 +19,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 
 def _best(fn, n=2):
+    """Best of ``n`` runs, in CPU seconds of this process (the machine is shared, so wall
+    time mostly measures the neighbours; with one numba thread CPU time is the cost)."""
     best = np.inf
     out = None
     for _ in range(n):
-        t = time.perf_counter()
+        t = time.process_time()
         out = fn()
-        best = min(best, time.perf_counter() - t)
+        best = min(best, time.process_time() - t)
     return best, out
 
 
@@ -52,10 +54,10 @@ def main(argv=None) -> int:
 
     rows = []
     # -- full-size frames on the full bin
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     sc = Scenario(model=a.model, seed=1, scale="full")
     terrain = sc.terrain
-    t_build = time.perf_counter() - t0
+    t_build = time.process_time() - t0
     cam = sc.rig.cameras[2]
     k = len(sc.plan.stations) // 2
     R, C = sc.true_pose(k, cam.name)
@@ -86,14 +88,14 @@ def main(argv=None) -> int:
     cx0, cy0 = terrain.x0 + j0 * terrain.res, terrain.y0 + i0 * terrain.res
     sub = HeightfieldCaster(crop, cx0, cy0, terrain.res)
     v, tri = heightfield_mesh(crop, cx0, cy0, terrain.res)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     scene = o3d.t.geometry.RaycastingScene()
     mesh = o3d.t.geometry.TriangleMesh()
     mesh.vertex.positions = o3d.core.Tensor(v)
     mesh.triangle.indices = o3d.core.Tensor(tri)
     scene.add_triangles(mesh)
     scene.cast_rays(o3d.core.Tensor(np.zeros((1, 6), np.float32)))   # builds the BVH
-    t_o3d_build = time.perf_counter() - t0
+    t_o3d_build = time.process_time() - t0
     # rays of the half-res camera through the middle of the crop
     import cv2
     vv, uu = np.mgrid[0:half.height, 0:half.width]
@@ -117,10 +119,11 @@ def main(argv=None) -> int:
                  f"{len(d) / t_ref / 1e6:.2f} M rays/s"))
     rows.append(("speed ratio numba / open3d", f"{t_ref / t_ours:.2f}x",
                  f"hits differ by median {np.median(dz) * 1e6:.0f} um (bilinear vs triangles)"))
+    rows.append(("open3d threads", "", "open3d uses all cores; its CPU time is summed over them"))
     rows.append(("peak memory", f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB",
                  f"numba threads {a.threads}"))
     w = max(len(r[0]) for r in rows)
-    print(f"{'bench_sim':<{w}}  {'time':>10}  note")
+    print(f"{'bench_sim (CPU seconds)':<{w}}  {'time':>10}  note")
     for name, tm, note in rows:
         print(f"{name:<{w}}  {tm:>10}  {note}")
     return 0

@@ -90,3 +90,15 @@ def test_setup_and_truth_files(sc3, tmp_path):
     assert np.allclose(poses["3/cam1"]["R"], R) and np.allclose(poses["3/cam1"]["C"], C)
     sites = json.loads((tmp_path / "truth/landing_sites.json").read_text())["sites"]
     assert len(sites) == len(sc3.terrain.landing_sites) and len(sites[0]["outline"]) >= 32
+
+
+def test_terrain_cache_gives_the_same_scenario(tmp_path):
+    a = Scenario(model=1, seed=7, scale="small", cache_dir=tmp_path)
+    fa = a.render("cam1", 0)["bayer"]
+    b = Scenario(model=1, seed=7, scale="small", cache_dir=tmp_path)
+    assert len(list(tmp_path.iterdir())) == 1
+    assert np.array_equal(np.asarray(b.terrain.height), a.terrain.height)
+    assert np.array_equal(b.render("cam1", 0)["bayer"], fa)
+    assert b.terrain.landing_sites == a.terrain.landing_sites
+    f = b.render("cam1", 0, exposure_us=4000.0)
+    assert f["exposure_us"] == 4000.0 and f["bayer"].mean() < 0.7 * fa.mean()
