@@ -214,19 +214,45 @@ def _scatter(cells, heights, cursor, sorted_h):
 
 
 @njit(cache=True)
+def _insertion_sort(buf, n):
+    for i in range(1, n):
+        x = buf[i]
+        j = i - 1
+        while j >= 0 and buf[j] > x:
+            buf[j + 1] = buf[j]
+            j -= 1
+        buf[j + 1] = x
+
+
+@njit(cache=True)
 def _segment_median_mad(sorted_h, offsets, med, mad):
     n_cells = offsets.size - 1
+    nmax = 1
+    for k in range(n_cells):
+        nmax = max(nmax, offsets[k + 1] - offsets[k])
+    buf = np.empty(nmax, np.float32)
     for k in range(n_cells):
         a, b = offsets[k], offsets[k + 1]
         n = b - a
         if n == 0:
             continue
-        seg = np.sort(sorted_h[a:b])
+        for i in range(n):
+            buf[i] = sorted_h[a + i]
+        # segments are short (the redundancy, ~10-40): insertion sort beats a general sort
+        if n <= 64:
+            _insertion_sort(buf, n)
+        else:
+            buf[:n] = np.sort(buf[:n])
         h = n // 2
-        m = seg[h] if n % 2 == 1 else 0.5 * (seg[h - 1] + seg[h])
+        m = buf[h] if n % 2 == 1 else np.float32(0.5) * (buf[h - 1] + buf[h])
         med[k] = m
-        dev = np.sort(np.abs(seg - m))
-        mad[k] = dev[h] if n % 2 == 1 else 0.5 * (dev[h - 1] + dev[h])
+        for i in range(n):
+            buf[i] = abs(buf[i] - m)
+        if n <= 64:
+            _insertion_sort(buf, n)
+        else:
+            buf[:n] = np.sort(buf[:n])
+        mad[k] = buf[h] if n % 2 == 1 else np.float32(0.5) * (buf[h - 1] + buf[h])
 
 
 @dataclass

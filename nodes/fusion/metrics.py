@@ -206,18 +206,3 @@ def inclusion_metrics(inc, hp_sigma_cells: float = 2.0) -> dict:
             "detail_error": float(np.max(np.abs(det))) if det.size else float("nan"),
             "border_step": float(np.nanmax(np.abs(w[ring] - under))),
             "base_relief": float(np.percentile(relief, 99))}
-
-
-def error_png(path, error: np.ndarray, limit: float, title: str = "") -> None:
-    """Write a diverging error map (metres, shown in mm, clipped at +-``limit``) as PNG."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(7, 5.5), dpi=110)
-    im = ax.imshow(error * 1e3, cmap="RdBu_r", vmin=-limit * 1e3, vmax=limit * 1e3)
-    fig.colorbar(im, ax=ax, label="DEM - truth [mm]")
-    ax.set_title(title)
-    ax.set_axis_off()
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)

@@ -1,0 +1,77 @@
+"""Pictures of the fusion: the diffusion steps (like the paper's fig. 5) and DEM error maps."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def diffusion_figure(inc, path: str | Path) -> Path:
+    """Panels: base u(0), conductivity a, site v, tapering mask, iterates u(i), u(n), and w on
+    the blend grid; the site tile w at 0.3 m. ``inc`` is a ``blend.Inclusion`` made with
+    ``snapshots``."""
+    from nodes.fusion.dem import hillshade
+    plt = _plt()
+    panels = [("a) base u(0)", inc.u0.data, "terrain"), ("b) conductivity a", inc.a.data, "magma"),
+              ("c) site v - mean(v), block mean", inc.v_coarse.data, "RdBu_r"),
+              ("d) tapering mask (block mean)", inc.mask_coarse.data, "gray")]
+    from nodes.fusion.metrics import highpass
+    hp = lambda z: highpass(np.asarray(z, np.float64), 2.0)
+    panels.append(("high-pass of u(0)", hp(inc.u0.data), "hp"))
+    for i, s in sorted(inc.snapshots.items()):
+        panels.append((f"high-pass of u({i})", hp(s.data), "hp"))
+    panels.append((f"high-pass of u(n)", hp(inc.u_n.data), "hp"))
+    panels += [(f"h) u(n), n={inc.params['n']}", inc.u_n.data, "terrain"),
+               ("i) w = u(n) + (v - mean v) mask", inc.blend.data, "terrain")]
+    n = len(panels) + 1
+    cols = 4
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3.8 * rows), dpi=90)
+    axes = np.atleast_1d(axes).ravel()
+    lo, hi = np.nanpercentile(inc.u0.data, [1, 99])
+    for ax, (title, data, cmap) in zip(axes, panels):
+        kw = {"vmin": lo, "vmax": hi} if cmap == "terrain" else {}
+        if cmap == "hp":
+            lim = float(np.percentile(np.abs(hp(inc.u0.data)), 99))
+            cmap, kw = "RdBu_r", {"vmin": -lim, "vmax": lim}
+        im = ax.imshow(data, cmap=cmap, **kw)
+        ax.set_title(title, fontsize=9)
+        ax.set_axis_off()
+        fig.colorbar(im, ax=ax, fraction=0.046)
+    ax = axes[len(panels)]
+    ax.imshow(hillshade(inc.site.data, inc.site.res), cmap="gray")
+    ax.set_title(f"site tile w, {inc.site.res:.2f} m (hillshade)", fontsize=9)
+    ax.set_axis_off()
+    for ax in axes[len(panels) + 1:]:
+        ax.set_axis_off()
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def error_maps(path: str | Path, errors: dict, limit: float = 2e-3) -> Path:
+    """Side-by-side DEM - truth maps (metres, shown in mm), e.g. {"preview": e1, "final": e2}."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(errors), figsize=(6 * len(errors), 5), dpi=100)
+    for ax, (name, e) in zip(np.atleast_1d(axes), errors.items()):
+        rms = float(np.sqrt(np.nanmean(e * e))) * 1e3
+        im = ax.imshow(e * 1e3, cmap="RdBu_r", vmin=-limit * 1e3, vmax=limit * 1e3)
+        ax.set_title(f"{name}: DEM - truth, RMSE {rms:.2f} mm", fontsize=10)
+        ax.set_axis_off()
+        fig.colorbar(im, ax=ax, label="mm", fraction=0.046)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path

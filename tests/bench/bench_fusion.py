@@ -1,0 +1,269 @@
+"""Benchmark of the fusion node (issue #7); prints tables, writes PNGs to out/bench/fusion.
+
+1. DEM: ~200 depth maps of 512 x 680 pixels (half resolution, 3 mm GSD) into the full
+   2000 x 1700 grid of a 6 m x 5.1 m bin: reprojection, exact median + MAD, hole fill; peak
+   memory (ru_maxrss of a child process that does only the fusion). References: the exact
+   median by ``np.lexsort`` (numpy) and the reprojection by ``scipy.interpolate.griddata``
+   (Delaunay, linear) on a few depth maps.
+2. Blend: the 600 m x 510 m site into a 2 km tile of a 10 m base (eq. 3-5, n = 200), tiles
+   and index; reference: the numpy/scipy eq. 3/4 loop. Figures: the diffusion steps (paper's
+   fig. 5) and error maps of preview and final DEMs on the simulated testbed.
+
+Numba kernels are compiled (cached) before any timing. Run: ``.venv/bin/python
+tests/bench/bench_fusion.py`` (about 2-3 minutes on 2 cores).
+"""
+from __future__ import annotations
+
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+OUT = ROOT / "out" / "bench" / "fusion"
+
+from nodes.fusion import synthetic as S  # noqa: E402
+from nodes.fusion.dem import DemGrid, MedianAccumulator, ortho_heights  # noqa: E402
+
+BX, BY = 6.0, 5.1
+GRID = DemGrid(0.0, BY, 0.003, 1700, 2000)
+W, H, F, D = 512, 680, 500.0, 1.5         # image x along bin x: 1.54 m along, 2.04 m across
+REPEATS = 3                               # depth maps per frame (its pairs with neighbours)
+
+
+def views():
+    return S.beam_views(BX, BY, W, H, F, D, overlap_along=0.8, overlap_across=0.5)
+
+
+def warm():
+    g = DemGrid(0, 0.1, 0.003, 30, 30)
+    v = S.beam_views(0.09, 0.09, 20, 16, 500.0, 1.5)[0]
+    acc = MedianAccumulator(g)
+    acc.add_window(*ortho_heights(S.true_depth(S.Terrain(), v), v.K, v.R, v.C, g))
+    acc.reduce()
+    from nodes.fusion import blend as B
+    B.anisotropic_diffusion(np.zeros((8, 8)), np.ones((8, 8)), 2, 2, 0.2)
+
+
+def child_fuse(depth_dir: str) -> dict:
+    """The fusion alone (depth maps loaded one at a time): times and peak memory."""
+    warm()
+    vs = views()
+    acc = MedianAccumulator(GRID)
+    t0 = time.perf_counter()
+    t_load = 0.0
+    for i, v in enumerate(vs):
+        tl = time.perf_counter()
+        clean = np.load(Path(depth_dir) / f"{i}.npy")
+        t_load += time.perf_counter() - tl
+        for r in range(REPEATS):
+            tl = time.perf_counter()
+            d = S.corrupt(clean, 0.0005, 0.01, seed=i * 10 + r, invalid_fraction=0.02)
+            t_load += time.perf_counter() - tl
+            acc.add_window(*ortho_heights(d, v.K, v.R, v.C, GRID))
+    t_reproj = time.perf_counter() - t0 - t_load
+    n_pairs = acc.n_pairs
+    t1 = time.perf_counter()
+    med, mad, count = acc.reduce()
+    t_median = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    from nodes.fusion.dem import fill_holes
+    filled = ~np.isfinite(med)
+    height = fill_holes(med)
+    t_fill = time.perf_counter() - t2
+    maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024   # before the reference
+    # reference exact median: one lexsort of all pairs (numpy), same result
+    cells = np.concatenate(acc._cells)
+    hs = np.concatenate(acc._heights)
+    t3 = time.perf_counter()
+    order = np.lexsort((hs, cells))
+    sc, sh = cells[order], hs[order]
+    starts = np.flatnonzero(np.r_[True, sc[1:] != sc[:-1]])
+    n = np.diff(np.r_[starts, sc.size])
+    ref = 0.5 * (sh[starts + (n - 1) // 2] + sh[starts + n // 2])
+    t_ref = time.perf_counter() - t3
+    same = bool(np.array_equal(med.ravel()[sc[starts]], ref.astype(np.float32)))
+    del cells, hs, order, sc, sh
+    truth = S.truth_raster(S.Terrain.random(BX, BY, seed=1), GRID)
+    from nodes.fusion.metrics import dem_metrics
+    usable = np.zeros(GRID.shape, bool)
+    usable[:, int(0.5 / 0.003):-int(0.5 / 0.003)] = True
+    m = dem_metrics(height, truth, usable, filled, acc.edges, GRID.res)
+    return {"n_maps": acc.n_fused, "n_pairs": n_pairs, "t_reproj": t_reproj,
+            "t_median": t_median, "t_fill": t_fill, "t_ref_median": t_ref, "same": same,
+            "filled": float(filled.mean()), "maxrss_mib": maxrss, "metrics": m}
+
+
+def bench_dem():
+    print("== DEM fusion: depth maps -> 2000 x 1700 grid (3 mm)")
+    terrain = S.Terrain.random(BX, BY, seed=1)
+    vs = views()
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        for i, v in enumerate(vs):
+            np.save(Path(tmp) / f"{i}.npy", S.true_depth(terrain, v, iterations=8))
+        t_gen = time.perf_counter() - t
+        env = dict(os.environ, PYTHONPATH=str(ROOT))
+        r = subprocess.run([sys.executable, __file__, "--child-fuse", tmp], env=env,
+                           capture_output=True, text=True, check=True)
+        res = json.loads(r.stdout.strip().splitlines()[-1])
+        # reference reprojection: Delaunay + linear interpolation at cell centres
+        from scipy.interpolate import griddata
+        from nodes.fusion.dem import backproject
+        n_ref = 2           # griddata on a 160 x 160 pixel crop of two depth maps
+        t_ours, t_grid, diffs = 0.0, 0.0, []
+        for i in range(n_ref):
+            v = vs[len(vs) // 2 + i]
+            d = np.load(Path(tmp) / f"{len(vs) // 2 + i}.npy")[200:360, 150:310]
+            K = v.K.copy()
+            K[0, 2] -= 150
+            K[1, 2] -= 200
+            t = time.perf_counter()
+            r0, c0, win = ortho_heights(d, K, v.R, v.C, GRID)
+            t_ours += time.perf_counter() - t
+            t = time.perf_counter()
+            P = backproject(d, K, v.R, v.C).reshape(-1, 3)
+            xs, ys = GRID.cell_centres()
+            X, Y = np.meshgrid(xs[c0:c0 + win.shape[1]], ys[r0:r0 + win.shape[0]])
+            ref = griddata(P[:, :2], P[:, 2], (X, Y), method="linear")
+            t_grid += time.perf_counter() - t
+            both = np.isfinite(win) & np.isfinite(ref)
+            diffs.append(np.abs(win[both] - ref[both]).max())
+    m = res["metrics"]
+    mb = res["n_pairs"] * 12 / 2 ** 20
+    print(f"(ray-cast {len(vs)} true depth maps for the test data: {t_gen:.1f} s, not timed)")
+    rows = [
+        ("depth maps fused", f"{res['n_maps']} x {H}x{W} px", ""),
+        ("(cell, height) pairs", f"{res['n_pairs'] / 1e6:.1f} M", f"{mb:.0f} MiB at 12 B/pair"),
+        ("reprojection (ours, numba)", f"{res['t_reproj']:.1f} s",
+         f"{1e3 * res['t_reproj'] / res['n_maps']:.0f} ms/map"),
+        ("reprojection ref. griddata", f"{1e3 * t_grid / n_ref:.0f} ms/crop",
+         f"ratio {t_grid / max(t_ours, 1e-9):.1f}x slower; max |diff| {max(diffs) * 1e6:.2f} um"),
+        ("exact median + MAD (ours)", f"{res['t_median']:.1f} s", ""),
+        ("exact median ref. lexsort", f"{res['t_ref_median']:.1f} s",
+         f"ratio {res['t_ref_median'] / res['t_median']:.1f}x (median only); identical: {res['same']}"),
+        ("membrane fill", f"{res['t_fill']:.1f} s", f"{100 * res['filled']:.2f} % of grid"),
+        ("total (reproj + median + fill)",
+         f"{res['t_reproj'] + res['t_median'] + res['t_fill']:.1f} s", ""),
+        ("peak memory (child RSS)", f"{res['maxrss_mib']:.0f} MiB", "target < 4096 MiB"),
+        ("RMSE / after plane", f"{m['rmse'] * 1e3:.3f} / {m['rmse_plane'] * 1e3:.3f} mm",
+         "usable 5 m x 5.1 m, target <= 1.5"),
+        ("median abs (plane)", f"{m['median_abs_plane'] * 1e3:.3f} mm", "target <= 0.5"),
+        ("coverage / filled", f"{m['coverage']:.3f} / {100 * m['filled_fraction']:.2f} %",
+         "target 1 / <= 2 %"),
+        ("seam ratio", f"{m['seam_ratio']:.3f}", "target <= 1.2"),
+    ]
+    table(rows)
+
+
+def bench_blend():
+    from nodes.fusion import blend as B
+    from nodes.fusion.figures import diffusion_figure
+    from nodes.fusion.metrics import inclusion_metrics
+    print("\n== Blend: 600 m x 510 m site (0.3 m) into a 2 km tile of a 10 m base, n = 200")
+    warm()
+    xy = B.site_xy("IAU_2015:30135", -89.4427, -137.3979)
+    base = S.synthetic_base(xy, size_m=12000.0, res=10.0, n_craters=40, seed=2)
+    dem = GRID.raster(S.truth_raster(S.Terrain.random(BX, BY, seed=1), GRID))
+    t = time.perf_counter()
+    inc = B.include_site(dem, base, -89.4427, -137.3979, 20.0, snapshots=(5, 25, 75))
+    t_inc = time.perf_counter() - t
+    u0, a = inc.u0.data.astype(np.float64), inc.a.data.astype(np.float64)
+    t = time.perf_counter()
+    B.anisotropic_diffusion(u0, a, 2.0, 200, 0.2)
+    t_ours = time.perf_counter() - t
+    t = time.perf_counter()
+    ref = B.diffusion_reference(u0, a, 2.0, 200, 0.2)
+    t_ref = time.perf_counter() - t
+    diff = float(np.abs(ref - inc.u_n.data).max())
+    t = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        idx = json.loads(B.write_tiles(tmp, inc, base, radius_m=6000.0).read_text())
+    t_tiles = time.perf_counter() - t
+    m = inclusion_metrics(inc)
+    # the same on a plane + noise base: the slope target
+    flat = S.synthetic_base(xy, size_m=12000.0, res=10.0, n_craters=0, seed=2)
+    m0 = inclusion_metrics(B.include_site(dem, flat, -89.4427, -137.3979, 20.0))
+    table([
+        ("include_site (place, eq. 3-5)", f"{t_inc:.1f} s",
+         f"site tile {inc.site.shape[0]}x{inc.site.shape[1]}, blend {inc.blend.shape[0]}^2"),
+        ("eq. 3/4, n=200 (ours, numba)", f"{1e3 * t_ours:.0f} ms", ""),
+        ("eq. 3/4 ref. numpy/scipy", f"{1e3 * t_ref:.0f} ms",
+         f"ratio {t_ref / t_ours:.1f}x; max |diff| {diff:.1e} m (float32 store)"),
+        ("tiles + index (12 km)", f"{t_tiles:.1f} s", f"{len(idx['tiles'])} tiles"),
+        ("slope error plane+noise base", f"{m0['slope_error_deg']:.3f} deg",
+         f"base {m0['slope_base_deg']:.2f} deg, target <= 0.1"),
+        ("slope error cratered base", f"{m['slope_error_deg']:.3f} deg",
+         "craters inside the site are smoothed away too"),
+        ("noise reduction (hp 2 cells)", f"{m0['noise_reduction']:.4f} / {m['noise_reduction']:.4f}",
+         "plane+noise / cratered, target >= 0.9"),
+        ("detail error w-u_n-(v-mean v)", f"{m['detail_error']:.1e} m", "inside full mask"),
+        ("border step / base relief", f"{m['border_step']:.2f} / {m['base_relief']:.2f} m",
+         "step <= relief"),
+    ])
+    p = diffusion_figure(inc, OUT / "diffusion_steps.png")
+    print(f"figure: {p.relative_to(ROOT)}")
+
+
+def bench_figures():
+    """Error maps, preview (nominal poses) and final (true poses), on the simulated testbed."""
+    try:
+        from sim.scenario import Scenario
+    except ImportError:
+        print("(sim.scenario not available: no error maps)")
+        return
+    from nodes.fusion.figures import error_maps
+    from nodes.fusion.metrics import dem_metrics
+    sc = Scenario(model=3, seed=1, scale="small")
+    grid = DemGrid.from_dict(sc.plan.dem_grid)
+    acc = {"preview (nominal poses)": MedianAccumulator(grid),
+           "final (true poses)": MedianAccumulator(grid)}
+    n = 0
+    for k, x in enumerate(sc.plan.stations):
+        for cam in sc.rig.cameras:
+            h = cam.half()
+            R, C = sc.true_pose(k, cam.name, x)
+            d = S.corrupt(sc.true_depth(h.K, np.zeros(5), R, C, h.width, h.height), 0.0005,
+                          0.01, n, invalid_fraction=0.02)
+            n += 1
+            Rn, Cn = sc.nominal_pose(cam.name, x)
+            acc["preview (nominal poses)"].add_window(*ortho_heights(d, h.K, Rn, Cn, grid))
+            acc["final (true poses)"].add_window(*ortho_heights(d, h.K, R, C, grid))
+    truth = sc.truth_dem()
+    errs = {}
+    print("\n== DEM error on sim.scenario model 3 'small' (true depth + noise/outliers)")
+    rows = []
+    for name, a in acc.items():
+        f = a.fused()
+        m = dem_metrics(f.height, truth, None, f.filled, f.edges, grid.res)
+        errs[name] = f.height - truth
+        rows.append((name, f"RMSE {m['rmse'] * 1e3:.3f} mm", f"after plane {m['rmse_plane'] * 1e3:.3f}"
+                     f" mm, median abs {m['median_abs_plane'] * 1e3:.3f} mm, seam ratio "
+                     f"{m['seam_ratio']:.2f}"))
+    table(rows)
+    p = error_maps(OUT / "dem_error_maps.png", errs)
+    print(f"figure: {p.relative_to(ROOT)}")
+
+
+def table(rows):
+    w0 = max(len(r[0]) for r in rows)
+    w1 = max(len(r[1]) for r in rows)
+    for a, b, c in rows:
+        print(f"  {a:<{w0}}  {b:>{w1}}  {c}")
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 3 and sys.argv[1] == "--child-fuse":
+        print(json.dumps(child_fuse(sys.argv[2])))
+        sys.exit(0)
+    OUT.mkdir(parents=True, exist_ok=True)
+    bench_dem()
+    bench_blend()
+    bench_figures()
