@@ -146,3 +146,39 @@ def test_frame_is_a_noisy_seeded_bayer_mosaic(sc3):
     assert np.median(lap) > 2.0
     f3 = sc3.render("cam1", 1)
     assert f3["exposure_us"] != f1["exposure_us"]
+
+
+def test_successive_frames_agree_through_the_true_geometry(sc3):
+    """Warp station 2's image into station 1's with the true depth and poses: the texture
+    must line up (what orientation and stereo rely on); with the nominal poses it lines up
+    less well (the beam error is visible)."""
+    import cv2
+    cam = sc3.rig.cameras[0]
+    half = cam.half()
+    g1 = bayer_to_gray_half(sc3.render(cam.name, 1)["bayer"]).astype(np.float32)
+    g2 = bayer_to_gray_half(sc3.render(cam.name, 2)["bayer"]).astype(np.float32)
+    R1, C1 = sc3.true_pose(1, cam.name)
+    R2, C2 = sc3.true_pose(2, cam.name)
+    d = sc3.true_depth(half.K, half.dist, R1, C1, half.width, half.height)
+    v, u = np.mgrid[0:half.height, 0:half.width]
+    n = cv2.undistortPoints(np.column_stack([u.ravel(), v.ravel()]).astype(np.float64)
+                            .reshape(-1, 1, 2), half.K, half.dist).reshape(-1, 2)
+    z = d.ravel().astype(np.float64)
+    X = np.column_stack([n * z[:, None], z]) @ R1 + C1
+
+    def ncc(R, C):
+        uv = project(half.K, half.dist, R, C, X).reshape(half.height, half.width, 2)
+        w = cv2.remap(g2, uv[..., 0].astype(np.float32), uv[..., 1].astype(np.float32),
+                      cv2.INTER_LINEAR, borderValue=-1)
+        ok = (w >= 0) & np.isfinite(d)
+        # compare the fine texture: remove the shading and vignetting (low frequencies)
+        a = g1 - cv2.GaussianBlur(g1, (0, 0), 4)
+        b = w - cv2.GaussianBlur(w, (0, 0), 4)
+        ok &= ndimage.binary_erosion(ok, iterations=8)
+        a, b = a[ok] - a[ok].mean(), b[ok] - b[ok].mean()
+        return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum())), ok.mean()
+
+    good, frac = ncc(R2, C2)
+    assert frac > 0.5 and good > 0.85
+    Rn, Cn = sc3.nominal_pose(cam.name, sc3.plan.stations[2])
+    assert ncc(Rn, Cn)[0] < good - 0.03
