@@ -37,6 +37,7 @@ class PassState:
     dirty: bool = False
     done: bool = False
     last_write: float = 0.0
+    write_s: float = 0.0             # how long the last preview took
 
 
 def write_dem(out_dir: str | Path, stem: str, grid: DemGrid, fused: FusedDem,
@@ -110,17 +111,20 @@ class FusionSession:
     def preview_due(self, now: float | None = None) -> bool:
         st = self.passes.get(self.preview_pass)
         now = time.monotonic() if now is None else now
-        return bool(st and st.dirty and not st.done
-                    and now - st.last_write >= self.preview_period_s)
+        # a full scan's preview takes seconds to reduce: keep it below ~25 % of the time
+        period = max(self.preview_period_s, 3.0 * st.write_s) if st else 0.0
+        return bool(st and st.dirty and not st.done and now - st.last_write >= period)
 
     def write_preview(self) -> tuple[Path, FusedDem]:
         """Fuse what the preview pass has so far and write ``dem/pel_dem_preview``."""
         st = self._pass(self.preview_pass)
+        t0 = time.monotonic()
         fused = st.acc.fused()
         path = write_dem(self.out / "dem", "pel_dem_preview", self.grid, fused,
                          {"pass_id": st.pass_id, "n_expected": st.expected or -1},
                          layers=st.done)
         st.dirty, st.last_write = False, time.monotonic()
+        st.write_s = st.last_write - t0
         return path, fused
 
     def finish(self, pass_id: str) -> tuple[Path, FusedDem]:
