@@ -1,0 +1,83 @@
+"""The stereo matcher node (run as replicas): stereo_pair jobs in, depth maps out.
+
+Input ``pairs`` (``stereo/pairs``, a work topic: each job goes to one idle replica); output
+``depth`` (``stereo/depth``: depth_map). The algorithm is ``nodes.stereo.matcher.match_pair``.
+"""
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+
+PARAMS = {
+    "plan": (str, ""),                # setup/plan.json: nominal_height and relief
+    "nominal_height": (float, 0.0),   # metres, bin frame; used without a plan
+    "relief": (float, 0.3),           # metres, +- around nominal_height
+    "margin_px": (float, 4.0),        # disparity search margin for pose errors
+    "max_disparities": (int, 256),
+    "prefilter_sigma": (float, 0.6),
+    "census_width": (int, 9),
+    "census_height": (int, 7),
+    "census_threshold": (int, 0),
+    "census_variant": (str, "center"),
+    "P1": (int, 12),
+    "P2": (int, 250),
+    "p2_gamma": (float, 10.0),
+    "lr_max_diff": (int, 3),
+    "speckle_size": (int, 50),
+    "speckle_range": (float, 3.0),
+    "threads": (int, 1),
+}
+
+
+def match_params(p: dict):
+    from nodes.stereo.sgm import MatchParams
+    return MatchParams(prefilter_sigma=p["prefilter_sigma"],
+                       census_window=(p["census_width"], p["census_height"]),
+                       census_threshold=p["census_threshold"], census_variant=p["census_variant"],
+                       P1=p["P1"], P2=p["P2"], p2_gamma=p["p2_gamma"], lr_max_diff=p["lr_max_diff"],
+                       speckle_size=p["speckle_size"], speckle_range=p["speckle_range"],
+                       threads=p["threads"])
+
+
+def z_range(p: dict) -> tuple[float, float]:
+    z, relief = p["nominal_height"], p["relief"]
+    if p["plan"]:
+        from nodes.scan_plan import load_plan
+        plan = load_plan(p["plan"])
+        z, relief = plan.nominal_height, plan.relief
+    return z - relief, z + relief
+
+
+def main(argv=None) -> int:
+    from nodes.runtime import Node
+    from nodes.stereo.matcher import match_pair
+    node = Node("stereo", PARAMS, argv)
+    mp, zr = match_params(node.params), z_range(node.params)
+    depth = node.output("depth")
+    workspace: dict = {}             # volumes reused from pair to pair
+    node.ready()
+    for ev in node.events():
+        if ev.kind != "input" or ev.msg.type != "stereo_pair":
+            continue
+        f, a = ev.msg.fields, ev.msg.arrays
+        try:
+            res = match_pair(a["left"], a["right"], a["K"], a["dist"], a["R_left"], a["C_left"],
+                             a["R_right"], a["C_right"], zr, mp, node.params["margin_px"],
+                             node.params["max_disparities"], workspace)
+        except (ValueError, KeyError) as e:
+            # a bad pair must not end the replica; the scheduler re-sends, so log loudly
+            node.log.error("pair %s (%s) failed: %s", f.get("pair_id"), f.get("pass_id"), e)
+            continue
+        depth.send("depth_map", fields={
+            "pair_id": f["pair_id"], "pass_id": f["pass_id"], "frame_id": f["left_id"],
+            "camera": f["camera"], "compute_s": res.timings["total_s"], **res.fields},
+            arrays=res.arrays, frame_id=f["left_id"])
+        node.log.info("%s %s: %d disparities from %d, %.0f %% valid, %.2f s", f["pass_id"],
+                      f["pair_id"], res.n_disparities, res.min_disparity,
+                      100 * res.fields["valid_fraction"], res.timings["total_s"])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,148 @@
+"""The pair scheduler's bookkeeping, without sockets (the node is ``nodes.stereo.scheduler``).
+
+Frames and poses come in any order. A ``preview`` job is made as soon as both frames of an
+along-track pair (``nodes.stereo.pairs``) and their preview poses are known; when the refined
+poses are complete, the ``refined`` pass makes a job of every pair again. Each job is tracked
+until its depth map comes back and re-sent (``attempt`` + 1) when not answered within the
+timeout, since a replica may die with it; pair ids are stable, so a depth map that arrives
+twice is dropped downstream. A pass is complete when its size is known (the pass is closed:
+the scan is done, or the refined pass was made in one go) and every job of it is answered.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from nodes.stereo.pairs import along_track_pairs, pair_id, pairs_with
+
+PREVIEW, REFINED = "preview", "refined"
+
+
+@dataclass
+class Job:
+    pass_id: str
+    pair_id: str
+    left_id: str
+    right_id: str
+    camera: str
+    attempt: int = 0
+    sent_at: float = -1.0        # monotonic seconds; -1 not yet sent
+
+
+@dataclass
+class PassState:
+    jobs: dict[str, Job] = field(default_factory=dict)    # pair_id -> job
+    answered: set[str] = field(default_factory=set)
+    closed: bool = False
+    announced: bool = False
+
+
+class PairScheduler:
+    """Frames, poses and answers in; jobs to send and passes complete out.
+
+    ``add_frame``/``add_pose``/``close_pass`` return the new jobs (to send now); ``answered``
+    records a depth map; ``due(now, timeout)`` lists the jobs to send again; ``completed()``
+    the passes to announce (each once) as (pass_id, n_items).
+    """
+
+    def __init__(self, reach: int = 2):
+        self.reach = reach
+        self.frames: dict[str, dict] = {}                  # frame_id -> {station, camera, gray}
+        self.poses: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {PREVIEW: {}, REFINED: {}}
+        self.by_camera: dict[str, dict[int, str]] = {}    # camera -> station -> frame_id
+        self.passes: dict[str, PassState] = {}
+
+    # -- inputs ------------------------------------------------------------------------------
+    def add_frame(self, frame_id: str, station: int, camera: str, gray: np.ndarray) -> list[Job]:
+        self.frames[frame_id] = {"station": int(station), "camera": camera, "gray": gray}
+        self.by_camera.setdefault(camera, {})[int(station)] = frame_id
+        return self._new_preview_jobs(frame_id)
+
+    def add_pose(self, frame_id: str, quality: str, R: np.ndarray, C: np.ndarray) -> list[Job]:
+        if quality not in self.poses:
+            raise ValueError(f"pose quality must be {PREVIEW!r} or {REFINED!r}, got {quality!r}")
+        self.poses[quality][frame_id] = (np.asarray(R, np.float64), np.asarray(C, np.float64))
+        return self._new_preview_jobs(frame_id) if quality == PREVIEW else []
+
+    def close_pass(self, quality: str) -> list[Job]:
+        """The orientation has announced ``poses_complete`` of ``quality``: the preview pass
+        gets no more jobs; the refined pass is made whole, now. Returns the new jobs."""
+        if quality == PREVIEW:
+            st = self._pass(PREVIEW)
+            st.closed = True
+            return []
+        st = self._pass(REFINED)
+        new = []
+        for cam, stations in self.by_camera.items():
+            for a, b in along_track_pairs(stations, self.reach):
+                job = self._job(REFINED, cam, stations[a], stations[b])
+                if job is not None:
+                    new.append(job)
+        st.closed = True
+        return new
+
+    def answered(self, pass_id: str, pid: str) -> bool:
+        """A depth map of ``pid`` in ``pass_id`` came back; False if it was not outstanding."""
+        st = self.passes.get(pass_id)
+        if st is None or pid not in st.jobs or pid in st.answered:
+            return False
+        st.answered.add(pid)
+        return True
+
+    # -- outputs -----------------------------------------------------------------------------
+    def due(self, now: float, timeout: float) -> list[Job]:
+        """Jobs sent more than ``timeout`` seconds ago and not answered (attempt raised)."""
+        out = []
+        for st in self.passes.values():
+            for pid, job in st.jobs.items():
+                if pid not in st.answered and job.sent_at >= 0 and now - job.sent_at > timeout:
+                    job.attempt += 1
+                    out.append(job)
+        return out
+
+    def completed(self) -> list[tuple[str, int]]:
+        out = []
+        for pass_id, st in self.passes.items():
+            if st.closed and not st.announced and len(st.answered) == len(st.jobs):
+                st.announced = True
+                out.append((pass_id, len(st.jobs)))
+        return out
+
+    def outstanding(self) -> int:
+        return sum(len(st.jobs) - len(st.answered) for st in self.passes.values())
+
+    def pair_arrays(self, job: Job) -> dict:
+        """The images and poses of ``job`` (the stereo_pair arrays other than K and dist)."""
+        quality = REFINED if job.pass_id == REFINED else PREVIEW
+        Rl, Cl = self.poses[quality][job.left_id]
+        Rr, Cr = self.poses[quality][job.right_id]
+        return {"left": self.frames[job.left_id]["gray"], "right": self.frames[job.right_id]["gray"],
+                "R_left": Rl, "C_left": Cl, "R_right": Rr, "C_right": Cr}
+
+    # -- inside ------------------------------------------------------------------------------
+    def _pass(self, pass_id: str) -> PassState:
+        return self.passes.setdefault(pass_id, PassState())
+
+    def _job(self, pass_id: str, camera: str, left_id: str, right_id: str) -> Job | None:
+        st = self._pass(pass_id)
+        quality = REFINED if pass_id == REFINED else PREVIEW
+        if left_id not in self.poses[quality] or right_id not in self.poses[quality]:
+            return None
+        pid = pair_id(camera, self.frames[left_id]["station"], self.frames[right_id]["station"])
+        if pid in st.jobs:
+            return None
+        job = st.jobs[pid] = Job(pass_id, pid, left_id, right_id, camera)
+        return job
+
+    def _new_preview_jobs(self, frame_id: str) -> list[Job]:
+        f = self.frames.get(frame_id)
+        if f is None or frame_id not in self.poses[PREVIEW] or self._pass(PREVIEW).closed:
+            return []
+        stations = self.by_camera[f["camera"]]
+        new = []
+        for a, b in pairs_with(f["station"], stations, self.reach):
+            job = self._job(PREVIEW, f["camera"], stations[a], stations[b])
+            if job is not None:
+                new.append(job)
+        return new

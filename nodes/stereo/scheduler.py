@@ -1,0 +1,75 @@
+"""The pair scheduler node: frames and poses in, stereo jobs out, passes announced.
+
+Inputs: ``frames`` (``camera/frames``: camera_frame), ``poses`` (``orientation/poses``:
+camera_pose, poses_complete), ``depth`` (``stereo/depth``: depth_map answers). Outputs:
+``pairs`` (``stereo/pairs``, work topic: stereo_pair), ``passes`` (wire it to
+``stereo/depth``: pass_complete {pass_id, n_items, what="depth_map"}). The bookkeeping is
+``nodes.stereo.schedule.PairScheduler``.
+"""
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+PARAMS = {
+    "calibration": (str, None),      # setup/calibration.json: each camera's K and dist
+    "timeout_s": (float, 60.0),      # a job not answered by then is sent again
+    "reach": (int, 2),               # pairs (i, i+1) .. (i, i+reach) per camera
+}
+
+
+def main(argv=None) -> int:
+    from nodes.calibration import load_calibration
+    from nodes.runtime import Node
+    from nodes.stereo.schedule import PairScheduler
+    node = Node("stereo_scheduler", PARAMS, argv)
+    p = node.params
+    cams = {c.name: c.half() for c in load_calibration(p["calibration"]).cameras}
+    sched = PairScheduler(p["reach"])
+    pairs, passes = node.output("pairs"), node.output("passes")
+    node.timer("resend", max(0.2, p["timeout_s"] / 4))
+    node.ready()
+
+    def send(jobs):
+        for job in jobs:
+            cam = cams.get(job.camera)
+            if cam is None:
+                node.log.error("camera %r of pair %s not in the calibration", job.camera, job.pair_id)
+                continue
+            pairs.send("stereo_pair", fields={
+                "pair_id": job.pair_id, "pass_id": job.pass_id, "left_id": job.left_id,
+                "right_id": job.right_id, "camera": job.camera, "attempt": job.attempt},
+                arrays={**sched.pair_arrays(job), "K": cam.K, "dist": cam.dist})
+            job.sent_at = time.monotonic()
+        for pass_id, n in sched.completed():
+            passes.send("pass_complete", fields={"pass_id": pass_id, "n_items": n, "what": "depth_map"})
+            node.log.info("pass %s complete: %d depth maps", pass_id, n)
+
+    for ev in node.events():
+        m = ev.msg
+        try:
+            if ev.kind == "timer":
+                late = sched.due(time.monotonic(), p["timeout_s"])
+                if late:
+                    node.log.warning("re-sending %d unanswered job(s): %s", len(late),
+                                     ", ".join(f"{j.pass_id}:{j.pair_id}" for j in late[:5]))
+                send(late)
+            elif m.type == "camera_frame":
+                send(sched.add_frame(m.fields["frame_id"], m.fields["station"], m.fields["camera"],
+                                     np.asarray(m.arrays["gray"]).copy()))
+            elif m.type == "camera_pose":
+                send(sched.add_pose(m.fields["frame_id"], m.fields["quality"], m.arrays["R"], m.arrays["C"]))
+            elif m.type == "poses_complete":
+                send(sched.close_pass(m.fields["quality"]))
+            elif m.type == "depth_map":
+                sched.answered(m.fields["pass_id"], m.fields["pair_id"])
+                send([])
+        except (ValueError, KeyError) as e:
+            node.log.error("%s on %s: %s", type(e).__name__, ev.port, e)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
