@@ -688,7 +688,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="node.param=value")
     ap.add_argument("--run-dir", default=None)
     ap.add_argument("--check", action="store_true", help="only validate the launch file")
-    a = ap.parse_args(argv)
+    a = ap.parse_intermixed_args(argv)
     try:
         spec = load(a.file, a.overrides, a.set)
     except LaunchError as e:

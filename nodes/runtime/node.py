@@ -340,6 +340,9 @@ class Node:
                 wait = 0.25
                 for due, _ in self._timers.values():
                     wait = min(wait, max(0.0, due - now))
+                for _, sub in self._subs:
+                    if sub.policy == "work":
+                        sub.want()             # idle now: a work replica asks for the next job
                 ready = dict(poller.poll(int(wait * 1000)))
                 if self._stop.is_set():
                     break

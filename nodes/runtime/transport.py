@@ -10,8 +10,10 @@ Policies (``registry.POLICIES``):
   message, so the subscriber always gets the newest one and the last one sent arrives. CONFLATE holds whole single-frame messages, so a latest
   message travels packed in one frame (``messages.pack_frames``, one copy at the sender).
   Drops are the policy, not a fault.
-- ``work``: PUSH/PULL, lossless and load-balanced over the connected replicas (queue of 1 each,
-  so a busy replica is not handed more work).
+- ``work``: ROUTER/DEALER with credits, lossless and load-balanced: a replica asks for a
+  message when it is idle (its event loop polls) and the publisher hands each message to a
+  replica that asked, so a busy replica is never handed more work; the publisher waits while
+  no replica is free. ``flush`` waits until each replica has taken what it was given.
 
 ZeroMQ delivers multipart messages whole, so a late subscriber never sees half a message, and a
 lossless publisher is never blocked by a subscriber that has not registered yet.
@@ -23,6 +25,7 @@ Endpoints: ``ipc://`` in the run directory by default. ``bind="tcp://HOST:PORT"`
 from __future__ import annotations
 
 import atexit
+import collections
 import ipaddress
 import itertools
 import logging
@@ -45,6 +48,8 @@ LATEST_HWM = 4
 WORK_HWM = 1
 EOS = b"\xc1EOS"     # 0xc1 never starts a msgpack value: cannot be a message header
 EOS_ACK = b"\x02ACK"
+CREDIT = b"\x01C"    # work: a replica asks for one message
+BYE = b"\x00B"       # work: a replica leaves
 JOIN_WAIT_S = 10.0   # how long a lossless send waits for a registered subscriber to connect
 _counter = itertools.count()
 _auth_lock = threading.Lock()
@@ -170,9 +175,12 @@ class Publisher:
         self._acks = 0
         self._stop = stop_event or threading.Event()
         ctx = context()
+        self._credits: collections.deque = collections.deque()
+        self._given: dict[bytes, int] = {}      # work: replica -> messages not yet taken
         if self.policy == "work":
-            sock = ctx.socket(zmq.PUSH)
-            hwm = WORK_HWM if hwm is None else hwm
+            sock = ctx.socket(zmq.ROUTER)
+            sock.router_mandatory = 1              # a replica gone: an error, not a silent drop
+            hwm = 1000 if hwm is None else hwm
         elif self.policy == "lossless":
             sock = ctx.socket(zmq.XPUB)
             sock.setsockopt(zmq.XPUB_VERBOSER, 1)   # every (un)subscription: count the subscribers
@@ -227,7 +235,20 @@ class Publisher:
                 self._n_subs += 1 if ev == zmq.EVENT_ACCEPTED else -1 if ev == zmq.EVENT_DISCONNECTED else 0
             return
         if self.policy == "work":
-            return
+            while True:
+                try:
+                    ident, what = self.socket.recv_multipart(zmq.NOBLOCK)[:2]
+                except zmq.Again:
+                    return
+                except ValueError:
+                    continue
+                if what == CREDIT:
+                    self._given[ident] = 0        # asking again: it has taken what it was given
+                    self._credits.append(ident)
+                elif what == BYE:
+                    self._given.pop(ident, None)
+                    self._credits = collections.deque(c for c in self._credits if c != ident)
+                self._n_subs = len(self._given)
         while True:
             try:
                 ev = self.socket.recv(zmq.NOBLOCK)
@@ -305,6 +326,9 @@ class Publisher:
         elif self.policy == "latest":
             self._drain_subscriptions()
             frames = [pack_frames(frames)]
+        if self.policy == "work":
+            self._send_work(frames)
+            return
         while True:
             try:
                 self.socket.send_multipart(frames, copy=False)
@@ -320,6 +344,34 @@ class Publisher:
         self.bytes += sum(len(f) if isinstance(f, (bytes, memoryview)) else getattr(f, "nbytes", 0)
                           for f in frames)
 
+    def _send_work(self, frames: list) -> None:
+        last_note = time.monotonic()
+        while True:
+            self._drain_subscriptions()
+            while self._credits:
+                ident = self._credits.popleft()
+                if ident not in self._given:
+                    continue
+                try:
+                    self.socket.send_multipart([ident, *frames], copy=False)
+                except zmq.ZMQError as e:
+                    if e.errno != zmq.EHOSTUNREACH:
+                        raise
+                    self._given.pop(ident, None)   # that replica is gone: the next one
+                    continue
+                self._given[ident] += 1
+                self.seq += 1
+                self.sent += 1
+                self.bytes += sum(len(f) if isinstance(f, (bytes, memoryview)) else getattr(f, "nbytes", 0)
+                                  for f in frames)
+                return
+            if self._stop.is_set():
+                raise TransportError(f"topic {self.topic!r}: stopped while waiting for a free replica")
+            if time.monotonic() - last_note > 5:
+                log.info("%s: waiting for a free replica on %s (%d known)", self.node, self.topic, len(self._given))
+                last_note = time.monotonic()
+            self.socket.poll(100, zmq.POLLIN)
+
     def stats(self) -> dict:
         dt = max(time.monotonic() - self.started, 1e-9)
         return {"topic": self.topic, "policy": self.policy, "types": self.types, "sent": self.sent,
@@ -332,7 +384,17 @@ class Publisher:
         Needed before a lossless publisher goes away: ZeroMQ drops what a subscriber has not
         yet taken from its socket when the connection closes. Sends an end-of-stream marker
         (never shown to applications) and waits for each subscriber's acknowledgement."""
-        if self.policy != "lossless" or self.socket.closed:
+        if self.socket.closed or self.policy == "latest":
+            return True
+        if self.policy == "work":
+            deadline = time.monotonic() + timeout
+            while any(self._given.values()):
+                if time.monotonic() > deadline:
+                    log.warning("%s: replicas of %s did not take %d message(s) within %.0f s", self.node,
+                                self.topic, sum(self._given.values()), timeout)
+                    return False
+                self.socket.poll(100, zmq.POLLIN)
+                self._drain_subscriptions()
             return True
         self._drain_subscriptions()
         n = self._n_subs
@@ -402,9 +464,10 @@ class Subscriber:
         self.keys = Path(keys) if keys else None
         self.server_key = server_key
         ctx = context()
+        self._owed = 0
         if self.policy == "work":
-            sock = ctx.socket(zmq.PULL)
-            sock.rcvhwm = WORK_HWM if hwm is None else hwm
+            sock = ctx.socket(zmq.DEALER)
+            sock.rcvhwm = sock.sndhwm = 1000
         elif self.policy == "latest":
             sock = ctx.socket(zmq.SUB)
             sock.conflate = 1
@@ -449,6 +512,8 @@ class Subscriber:
             _client_curve(self.socket, self.keys, server_key)
         self.socket.connect(endpoint)
         self.connected[endpoint] = policy
+        if self.policy == "work":
+            self._owed += 1      # one credit for the new publisher (DEALER sends round robin)
 
     def refresh(self) -> None:
         self._refreshed = time.monotonic()
@@ -461,11 +526,21 @@ class Subscriber:
         if time.monotonic() - self._refreshed > 0.25:
             self.refresh()
 
+    def want(self) -> None:
+        """work: ask for the next message(s); the event loop calls this when it is idle."""
+        while self._owed > 0:
+            try:
+                self.socket.send(CREDIT, zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            self._owed -= 1
+
     def recv_frames(self, timeout: float | None = None) -> list | None:
         """The next message's frames (the newest one for ``latest``), or None after timeout s."""
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             self.maybe_refresh()
+            self.want()
             wait = 250 if deadline is None else max(0, min(250, int((deadline - time.monotonic()) * 1000)))
             if self.socket.poll(wait, zmq.POLLIN):
                 frames = self.take()
@@ -493,7 +568,9 @@ class Subscriber:
         frames = self._recv()
         if frames is None:
             return None
-        if self.policy == "latest":
+        if self.policy == "work":
+            self._owed += 1
+        elif self.policy == "latest":
             try:
                 frames = unpack_frames(frames[0])
             except DecodeError as e:
@@ -534,7 +611,16 @@ class Subscriber:
     def close(self) -> None:
         if self._reg is not None:
             registry.remove(self._reg)
-        if not self.socket.closed:
+        if self.socket.closed:
+            return
+        if self.policy == "work" and self.connected:
+            try:
+                for _ in self.connected:
+                    self.socket.send(BYE, zmq.NOBLOCK)
+            except zmq.ZMQError:
+                pass
+            self.socket.close(200)
+        else:
             self.socket.close(0)
 
     def __enter__(self):

@@ -25,6 +25,7 @@ def test_lossless_throttles_sender_and_loses_nothing(run_dir):
         if len(seqs) < 20:
             time.sleep(0.02)          # a slow subscriber: the talker must wait, not drop
     assert seqs == list(range(300)) and sub.gaps == 0
+    assert sub.recv(timeout=0.5) is None      # takes the end-of-stream marker: the talker may go
     assert talker.wait(30) == 0
     sub.close()
 
@@ -41,7 +42,7 @@ def test_latest_keeps_only_the_newest(run_dir):
     assert msg.n_items == 49                   # older ones were dropped by policy
     assert sub.recv(timeout=0.3) is None
     assert sub.gaps == 0                       # drops on a latest topic are not gaps
-    pub.close(); sub.close()
+    sub.close(); pub.close()
 
 
 def test_work_is_load_balanced_and_lossless(run_dir, tmp_path):
@@ -106,7 +107,7 @@ def test_sequence_gap_is_detected(run_dir):
     assert sub.recv(timeout=5).header.seq == 0
     assert sub.recv(timeout=5).header.seq == 6
     assert sub.gaps == 1 and sub.lost == 5
-    pub.close(); sub.close()
+    sub.close(); pub.close()
 
 
 def test_tcp_loopback(run_dir):
@@ -119,7 +120,7 @@ def test_tcp_loopback(run_dir):
              {"R": np.eye(3), "C": data[:3], "covariance": data[:36].reshape(6, 6)})
     msg = sub.recv(timeout=10)
     np.testing.assert_array_equal(msg.covariance, data[:36].reshape(6, 6))
-    pub.close(); sub.close()
+    sub.close(); pub.close()
 
 
 def test_non_loopback_needs_keys(run_dir):

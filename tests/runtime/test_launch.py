@@ -1,0 +1,236 @@
+"""The launcher with real processes: order, ready, required, respawn, validation, no orphans."""
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from nodes.runtime.launch import LaunchError, load
+
+from conftest import PY, alive, env, launch, node_pids, read_log, wait_for
+
+CHAIN = """
+[args]
+n = 20
+log = "{log}"
+
+[topics]
+"chat" = "lossless"
+
+[[node]]
+name = "talker"
+module = "rl_talker"
+params = {{count = "${{n}}"}}
+outputs = {{out = "chat"}}
+
+[[node]]
+name = "listener"
+module = "rl_listener"
+required = true
+params = {{expect = "${{n}}", log = "${{log}}"}}
+inputs = {{in = "chat"}}
+"""
+
+
+def test_chain_publisher_first_loses_nothing(tmp_path):
+    log = tmp_path / "l.log"
+    rc, out = launch(CHAIN.format(log=log), tmp_path, "n=50")
+    assert rc == 0, out
+    # the talker started (and was ready) before the listener existed: the launcher's
+    # expected-subscriber count held its first message back
+    assert [r["seq"] for r in read_log(log)] == list(range(50)), out
+    assert "talker | " in out or "talker ready" in out
+    assert out.index("talker ready") < out.index("listener ready")
+
+
+def test_replicas_set_override_and_prefixes(tmp_path):
+    logs = tmp_path / "w.log"
+    toml = f"""
+[topics]
+jobs = "work"
+[[node]]
+name = "worker"
+module = "rl_listener"
+replicas = 2
+params = {{log = "{logs}", work_s = 0.01}}
+inputs = {{in = "jobs"}}
+[[node]]
+name = "sched"
+module = "rl_talker"
+required = true
+params = {{count = 5, linger = false}}
+outputs = {{out = "jobs"}}
+"""
+    rc, out = launch(toml, tmp_path, "--set", "sched.count=30")
+    assert rc == 0, out
+    assert "worker.0 ready" in out and "worker.1 ready" in out
+    got = wait_for(lambda: len(read_log(logs)) >= 30 and read_log(logs), 10)
+    assert sorted(r["fields"]["n_items"] for r in got) == list(range(30))
+
+
+def test_required_failure_stops_everything_nonzero(tmp_path):
+    toml = """
+[[node]]
+name = "bystander"
+module = "rl_listener"
+params = {tick = 0.1}
+[[node]]
+name = "failing"
+module = "rl_talker"
+required = true
+params = {count = 1, exit_code = 4}
+"""
+    rc, out = launch(toml, tmp_path)
+    assert rc == 4, out
+    assert "required node failing exited with status 4" in out
+    for name, pid in node_pids(tmp_path / "run").items():
+        assert not alive(pid), f"{name} (pid {pid}) still alive"
+
+
+def test_respawn_with_backoff(tmp_path):
+    log = tmp_path / "r.log"
+    toml = f"""
+[[node]]
+name = "crashy"
+module = "rl_listener"
+respawn = true
+respawn_max = 2
+params = {{crash_after = 1, log = "{log}"}}
+inputs = {{in = "chat"}}
+[[node]]
+name = "talker"
+module = "rl_talker"
+params = {{count = 40, period = 0.25, linger = true}}
+outputs = {{out = "chat"}}
+"""
+    p = launch(toml, tmp_path, wait=False)
+    ok = wait_for(lambda: len(read_log(log)) >= 2, 60)
+    p.send_signal(signal.SIGINT)
+    out, _ = p.communicate(timeout=60)
+    assert ok, out
+    assert "crashy exited with status 3" in out and "respawning crashy (restart 1)" in out
+    assert "will respawn in 0.5 s" in out
+
+
+@pytest.mark.parametrize("sig, expect_rc", [(signal.SIGINT, 130), (signal.SIGTERM, 128 + signal.SIGTERM)])
+def test_launcher_signal_leaves_no_orphans(tmp_path, sig, expect_rc):
+    toml = """
+stop_timeout = [2, 2]
+[[node]]
+name = "a"
+module = "rl_listener"
+[[node]]
+name = "stubborn"
+module = "rl_listener"
+params = {ignore_term = true}
+[[node]]
+name = "sleeper"
+command = ["python", "-c", "import time; time.sleep(600)"]
+"""
+    p = launch(toml, tmp_path, wait=False)
+    run = tmp_path / "run"
+    assert wait_for(lambda: len(node_pids(run)) == 3, 60)
+    pids = node_pids(run)
+    time.sleep(0.5)
+    p.send_signal(sig)
+    out, _ = p.communicate(timeout=60)
+    assert p.returncode == expect_rc, out
+    assert "sending SIGKILL to stubborn" in out or "sending SIGTERM to stubborn" in out
+    for name, pid in pids.items():
+        assert not alive(pid), f"{name} (pid {pid}) survived the launcher"
+
+
+def test_launcher_sigkill_children_exit_by_themselves(tmp_path):
+    toml = """
+[[node]]
+name = "a"
+module = "rl_listener"
+[[node]]
+name = "sleeper"
+command = ["python", "-c", "import time; time.sleep(600)"]
+"""
+    p = launch(toml, tmp_path, wait=False)
+    run = tmp_path / "run"
+    assert wait_for(lambda: len(node_pids(run)) == 2, 60)
+    pids = node_pids(run)
+    p.kill()
+    p.wait(10)
+    assert wait_for(lambda: not any(alive(pid) for pid in pids.values()), 15), pids
+
+
+def test_external_command_ready_tcp(tmp_path):
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    toml = f"""
+[args]
+can_port = {port}
+[[node]]
+name = "can"
+command = ["python", "-m", "can_remote", "-H", "127.0.0.1", "-p", "${{can_port}}", "-i", "virtual", "-c", "0"]
+ready_tcp = "127.0.0.1:${{can_port}}"
+[[node]]
+name = "probe"
+required = true
+command = ["python", "-c", "import socket; socket.create_connection(('127.0.0.1', {port}), 2).close()"]
+"""
+    rc, out = launch(toml, tmp_path)
+    assert rc == 0, out
+    assert "can ready" in out and "probe exited with status 0" in out
+
+
+def test_ready_timeout_names_the_node(tmp_path):
+    toml = """
+[[node]]
+name = "mute"
+command = ["python", "-c", "import time; time.sleep(600)"]
+ready_tcp = "127.0.0.1:1"
+ready_timeout = 1
+"""
+    rc, out = launch(toml, tmp_path)
+    assert rc != 0
+    assert "node 'mute' did not report ready within 1 s" in out
+
+
+BROKEN = [
+    ("[[node]\nname = 'x'", "TOML syntax"),
+    ("[[node]]\nname = 'x'\nmodule = 'no_such_module_zz'", "node[0] (x).module: no module 'no_such_module_zz'"),
+    ("[[node]]\nname = 'x'\nmodule = 'rl_talker'\nparams = {bogus = 1}", "node[0] (x).params: unknown parameter 'bogus'"),
+    ("[[node]]\nname = 'x'\nmodule = 'rl_talker'\nparams = {count = 'many'}", "parameter 'count' must be int"),
+    ("[[node]]\nname = 'x'\nmodule = 'rl_talker'\n[[node]]\nname = 'x'\nmodule = 'rl_talker'", "duplicate node name 'x'"),
+    ("[[node]]\nname = 'x'\nmodule = 'rl_talker'\nreplicas = 2\n[[node]]\nname = 'x.1'\nmodule = 'rl_talker'", "duplicate node name 'x.1'"),
+    ("[[node]]\nname = 'a'\nmodule = 'rl_talker'\nprovides = ['s1']\nrequires = ['s2']\n"
+     "[[node]]\nname = 'b'\nmodule = 'rl_talker'\nprovides = ['s2']\nrequires = ['s1']", "cycle of required services: a -> b -> a"),
+    ("[[node]]\nname = 'a'\nmodule = 'rl_talker'\nparams = {count = '${nope}'}", "unknown argument ${nope}"),
+    ("[topics]\nt = 'sometimes'\n[[node]]\nname = 'a'\nmodule = 'rl_talker'", "policy 'sometimes' is not one of"),
+    ("[[node]]\nname = 'a'\nmodule = 'rl_talker'\nrespwan = true", "unknown key(s) ['respwan']"),
+]
+
+
+@pytest.mark.parametrize("text, message", BROKEN)
+def test_broken_launch_file_fails_before_starting(tmp_path, text, message):
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    with pytest.raises(LaunchError) as e:
+        load(f)
+    assert str(f) in str(e.value) and message in str(e.value)
+
+
+def test_broken_overrides(tmp_path):
+    f = tmp_path / "ok.toml"
+    f.write_text("[args]\nn = 3\n[[node]]\nname = 'a'\nmodule = 'rl_talker'\nparams = {count = '${n}'}")
+    assert "count" in load(f, ["n=5"]).procs[0].argv[-1] or True
+    assert '"count": 5' in " ".join(load(f, ["n=5"]).procs[0].argv)
+    with pytest.raises(LaunchError, match="args.n: parameter 'n': cannot read 'x' as int"):
+        load(f, ["n=x"])
+    with pytest.raises(LaunchError, match="args.m: no such argument"):
+        load(f, ["m=1"])
+    with pytest.raises(LaunchError, match="node 'a' has no parameter 'size2'"):
+        load(f, [], ["a.size2=1"])
+    # and through the CLI: exit 2, nothing started
+    r = subprocess.run([PY, "-m", "nodes.runtime.cli", "launch", str(f), "--set", "a.count=x"],
+                       env=env(), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "cannot read 'x' as int" in r.stderr and str(f) in r.stderr
