@@ -13,6 +13,17 @@ def _plt():
     return plt
 
 
+def _save(fig, path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name("." + path.stem + ".part.png")
+    fig.savefig(tmp)
+    fig.clf()
+    import os
+    os.replace(tmp, path)
+    return path
+
+
 def diffusion_figure(inc, path: str | Path) -> Path:
     """Panels: base u(0), conductivity a, site v, tapering mask, iterates u(i), u(n), and w on
     the blend grid; the site tile w at 0.3 m. ``inc`` is a ``blend.Inclusion`` made with
@@ -52,11 +63,9 @@ def diffusion_figure(inc, path: str | Path) -> Path:
     for ax in axes[len(panels) + 1:]:
         ax.set_axis_off()
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
+    out = _save(fig, path)
     plt.close(fig)
-    return path
+    return out
 
 
 def error_maps(path: str | Path, errors: dict, limit: float = 2e-3) -> Path:
@@ -70,8 +79,6 @@ def error_maps(path: str | Path, errors: dict, limit: float = 2e-3) -> Path:
         ax.set_axis_off()
         fig.colorbar(im, ax=ax, label="mm", fraction=0.046)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
+    out = _save(fig, path)
     plt.close(fig)
-    return path
+    return out

@@ -1,8 +1,9 @@
 """Quality figures of a fused DEM against a truth raster, and of a blended landing site.
 
 ``dem_metrics`` is what the end-of-run report calls for ``dem/pel_dem.tif`` and
-``dem/pel_dem_preview.tif`` against ``truth/height.tif`` (same grid). ``blend_metrics``
-checks the inclusion of the site into the base DEM (issue #7's blend targets).
+``dem/pel_dem_preview.tif`` against ``truth/height.tif`` (same grid). ``inclusion_metrics``
+checks the inclusion of the site into the base DEM (issue #7's blend targets); the fusion
+node writes its result to ``tiles/blend_metrics.json``.
 """
 from __future__ import annotations
 
@@ -99,60 +100,11 @@ def highpass(z: np.ndarray, sigma_cells: float) -> np.ndarray:
     return z - ndimage.gaussian_filter(z, sigma_cells, mode="reflect")
 
 
-def blend_metrics(base: np.ndarray, smoothed: np.ndarray, blended: np.ndarray,
-                  site: np.ndarray, vmask: np.ndarray, res: float,
-                  hp_sigma_cells: float = 2.0) -> dict:
-    """Figures of an inclusion on one grid (rows, cols), metres.
-
-    base: u(0), the base DEM; smoothed: u(n); blended: w (eq. 5); site: v (the site DEM on
-    the same grid, NaN outside); vmask: the tapering mask in [0, 1] (site = vmask > 0, full
-    weight = vmask == 1). Returns ``slope_base_deg``, ``slope_blend_deg`` (plane of
-    w - (v - mean v) vmask over the site: the base part of the blend, which is u(n)) and
-    ``slope_error_deg`` (angle between the two planes' normals), ``slope_site_deg`` (v's own);
-    ``noise_reduction`` (1 - RMS high-pass of u(n) / of u(0) inside the site, high-pass = minus
-    a Gaussian of ``hp_sigma_cells``); ``detail_error`` (max |(w - u_n) - (v - mean v)| inside
-    the full-weight mask); ``border_step`` (largest neighbour difference of w on the site's
-    border ring) and ``base_relief`` (99th percentile of the base's neighbour differences).
-    """
-    vmask = np.asarray(vmask, np.float64)
-    site_mask = vmask > 0
-    full_mask = vmask >= 1.0 - 1e-9
-    vz = np.where(site_mask, site, 0.0)
-    vbar = float(np.mean(site[site_mask]))
-    g0 = plane_gradient(base, site_mask, res)
-    gw = plane_gradient(blended - (vz - vbar) * vmask, site_mask, res)
-    gu = plane_gradient(smoothed, site_mask, res)
-    gv = plane_gradient(vz, site_mask, res)
-
-    def angle(a, b):
-        na, nb = np.array([-a[0], -a[1], 1.0]), np.array([-b[0], -b[1], 1.0])
-        c = na @ nb / np.linalg.norm(na) / np.linalg.norm(nb)
-        return math.degrees(math.acos(min(1.0, c)))
-
-    hp0 = highpass(base, hp_sigma_cells)[site_mask]
-    hpn = highpass(smoothed, hp_sigma_cells)[site_mask]
-    det = ((blended - smoothed) - (vz - vbar))[full_mask]
-    from scipy import ndimage
-    ring = site_mask ^ ndimage.binary_erosion(site_mask)
-    dx = np.abs(np.diff(blended, axis=1))
-    dy = np.abs(np.diff(blended, axis=0))
-    across = np.zeros(blended.shape)
-    # the step across the border: neighbour differences that touch a border cell
-    across[:, 1:] = np.maximum(across[:, 1:], dx)
-    across[:, :-1] = np.maximum(across[:, :-1], dx)
-    across[1:, :] = np.maximum(across[1:, :], dy)
-    across[:-1, :] = np.maximum(across[:-1, :], dy)
-    relief = np.concatenate([np.abs(np.diff(base, axis=1)).ravel(),
-                             np.abs(np.diff(base, axis=0)).ravel()])
-    return {"slope_base_deg": math.degrees(math.atan(np.hypot(*g0))),
-            "slope_site_deg": math.degrees(math.atan(np.hypot(*gv))),
-            "slope_blend_deg": math.degrees(math.atan(np.hypot(*gw))),
-            "slope_smoothed_deg": math.degrees(math.atan(np.hypot(*gu))),
-            "slope_error_deg": angle(g0, gw),
-            "noise_reduction": 1.0 - _rms(hpn) / _rms(hp0),
-            "detail_error": float(np.max(np.abs(det))) if det.size else float("nan"),
-            "border_step": float(across[ring].max()),
-            "base_relief": float(np.percentile(relief, 99))}
+def normal_angle_deg(g1, g2) -> float:
+    """Angle (degrees) between the normals of two planes given by their gradients (dz/dx, dz/dy)."""
+    n1 = np.array([-g1[0], -g1[1], 1.0])
+    n2 = np.array([-g2[0], -g2[1], 1.0])
+    return math.degrees(math.acos(min(1.0, n1 @ n2 / np.linalg.norm(n1) / np.linalg.norm(n2))))
 
 
 def inclusion_metrics(inc, hp_sigma_cells: float = 2.0) -> dict:
@@ -185,10 +137,6 @@ def inclusion_metrics(inc, hp_sigma_cells: float = 2.0) -> dict:
     base_part = np.where(site, w - (np.where(site, v, vbar) - vbar) * vm, 0.0)
     gw = plane_gradient(base_part, site, inc.site.res)
 
-    def angle(a, b):
-        na, nb = np.array([-a[0], -a[1], 1.0]), np.array([-b[0], -b[1], 1.0])
-        return math.degrees(math.acos(min(1.0, na @ nb / np.linalg.norm(na) / np.linalg.norm(nb))))
-
     hp0 = highpass(u0, hp_sigma_cells)[foot]
     hpn = highpass(un, hp_sigma_cells)[foot]
     det = (w - ufine - (v - vbar))[full]
@@ -200,8 +148,8 @@ def inclusion_metrics(inc, hp_sigma_cells: float = 2.0) -> dict:
                              np.abs(np.diff(u0, axis=0)).ravel()])
     deg = lambda g: math.degrees(math.atan(float(np.hypot(*g))))
     return {"slope_base_deg": deg(g0), "slope_smoothed_deg": deg(gn),
-            "slope_error_deg": angle(g0, gn), "slope_blend_deg": deg(gw),
-            "slope_blend_error_deg": angle(g0, gw),
+            "slope_error_deg": normal_angle_deg(g0, gn), "slope_blend_deg": deg(gw),
+            "slope_blend_error_deg": normal_angle_deg(g0, gw),
             "noise_reduction": 1.0 - _rms(hpn) / _rms(hp0),
             "detail_error": float(np.max(np.abs(det))) if det.size else float("nan"),
             "border_step": float(np.nanmax(np.abs(w[ring] - under))),

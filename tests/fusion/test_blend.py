@@ -7,7 +7,7 @@ import pytest
 from nodes.fusion import blend as B
 from nodes.fusion import synthetic as S
 from nodes.fusion.dem import DemGrid
-from nodes.fusion.metrics import inclusion_metrics, plane_gradient
+from nodes.fusion.metrics import inclusion_metrics, normal_angle_deg, plane_gradient
 from nodes.geotiff import read_raster, write_raster
 
 LAT, LON = -89.4427, -137.3979
@@ -69,8 +69,7 @@ def test_blend_targets(inclusion):
     foot = inclusion.mask_coarse.data > 0
     g = plane_gradient(inclusion.u_n.data.astype(float), foot, inclusion.u_n.res)
     true_g = np.array([np.tan(np.radians(2.0)), np.tan(np.radians(1.0))])
-    n1, n2 = np.r_[-g, 1.0], np.r_[-true_g, 1.0]
-    assert np.degrees(np.arccos(n1 @ n2 / np.linalg.norm(n1) / np.linalg.norm(n2))) <= 0.1
+    assert normal_angle_deg(g, true_g) <= 0.1
     assert m["slope_error_deg"] <= 0.2 and m["slope_blend_error_deg"] <= 0.2
     assert m["noise_reduction"] >= 0.9
     assert m["detail_error"] < 1e-3                       # w - u_n == v - mean(v), float32
