@@ -1,8 +1,8 @@
 """Ray casting of prioritised heightfield layers (numba, parallel over image rows).
 
 Along a ray, the layers' sample rectangles cut the ray parameter into segments, each seen
-through the highest-priority layer covering it; the layer is traversed with its dilated
-max pyramid (quadtree empty-space skipping, one level up after each step) down to the
+through the highest-priority layer covering it; the layer is traversed with the max
+pyramid of the ray's level of detail (quadtree empty-space skipping, one level up after each step) down to the
 level of detail of the pixel footprint, where the ray meets the bilinear patch exactly
 (a quadratic in t). A ray that starts a segment or a patch below the surface hits there:
 that closes the seams between layers and between levels of detail (a vertical wall
@@ -23,7 +23,7 @@ def _at(flat, off, nc, r, c):
     return flat[off + r * nc + c]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def bilinear_level(flat, off, nr, nc, u, v):
     """Bilinear sample of one pyramid level at level coordinates (u = col, v = row)."""
     if u < 0.0:
@@ -47,7 +47,7 @@ def bilinear_level(flat, off, nr, nc, u, v):
     return (h00 * (1 - a) + h01 * a) * (1 - b) + (h10 * (1 - a) + h11 * a) * b
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, inline="always")
 def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy, dz,
               t0, t1, pix):
     """First hit of the ray with layer ``l`` in [t0, t1].
@@ -84,6 +84,14 @@ def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy,
             t_lod *= 2.0
         if lod >= K:
             t_lod = INF
+    # start at the level whose cells match the ray's horizontal run through the layer's
+    # height range: coarser cells would all be entered anyway
+    hz = math.sqrt(du * du + dv * dv)
+    run = (zmax - lp[l, 7]) * hz / max(-dz, 1e-9) if dz < 0.0 else INF
+    if run < 1.0:
+        level = lod
+    elif run < 2.0 ** K:
+        level = max(lod, int(math.log2(run)) + 1)
     while t < t1 and it < 100000:
         it += 1
         while t >= t_lod:
@@ -127,7 +135,7 @@ def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy,
             te = t
         za = oz + t * dz
         zb = oz + te * dz
-        if min(za, zb) > mflat[moff[l, level] + ci * mc + cj]:
+        if min(za, zb) > mflat[moff[l, lod, level] + ci * mc + cj]:
             t = te + eps
             if level < K:
                 level += 1
@@ -182,7 +190,7 @@ def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy,
     return -1.0, 0, 0.0, 0.0, it
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _slab(o, d, lo, hi):
     if d != 0.0:
         a = (lo - o) / d
@@ -193,7 +201,7 @@ def _slab(o, d, lo, hi):
     return INF, -INF
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, inline="always")
 def cast_ray(hflat, mflat, hoff, hshape, moff, nlev, lp, ox, oy, oz, dx, dy, dz, pix, a, b):
     """First hit of a ray with the prioritised layers: (t, layer, level, u, v, steps), t < 0 = miss.
 
@@ -234,7 +242,7 @@ def cast_ray(hflat, mflat, hoff, hshape, moff, nlev, lp, ox, oy, oz, dx, dy, dz,
         t = end + 1e-7
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _lunar_lambert(cos_i, cos_e, cos_g):
     """McEwen's (1996) lunar-Lambert reflectance I/F per unit albedo."""
     if cos_i <= 0.0:

@@ -15,8 +15,9 @@ rectangle and the higher priority layer is all the camera sees there.
 Per layer, in flat arrays for the numba kernel:
 - heights, a vertex-centred pyramid: level L sample k sits on level 0 sample k 2^L and is
   the [1 2 1]/4 binomial of level L-1 (a band-limited surface for distant pixels);
-- a max pyramid over the bilinear patches between samples, dilated by one cell at each
-  level so that it bounds the surfaces of all coarser-or-equal levels (empty-space skip);
+- per level of detail L, a max pyramid over the bilinear patches of level L (cells of
+  levels L..K): the exact upper bound of the surface a ray meets at that level of detail
+  (empty-space skipping);
 - the lit fraction of the sun (``horizon.lit_fraction``), pyramided like the heights.
 """
 from __future__ import annotations
@@ -252,10 +253,10 @@ class Scene:
     sun_el_deg: float
     hflat: np.ndarray = field(repr=False)    # height pyramids, float32
     lflat: np.ndarray = field(repr=False)    # lit-fraction pyramids, float32
-    mflat: np.ndarray = field(repr=False)    # dilated max pyramids, float32
+    mflat: np.ndarray = field(repr=False)    # max pyramids per level of detail, float32
     hoff: np.ndarray = field(repr=False)     # (n_layers, n_levels) int64 offsets into hflat/lflat
     hshape: np.ndarray = field(repr=False)   # (n_layers, n_levels, 2) rows, cols of samples
-    moff: np.ndarray = field(repr=False)
+    moff: np.ndarray = field(repr=False)     # (n_layers, lod, level) offsets into mflat
     nlev: np.ndarray = field(repr=False)     # (n_layers,) levels per layer
     lp: np.ndarray = field(repr=False)       # (n_layers, 9) x0 y0 res xmin xmax ymin ymax zmin zmax
     curvature: bool = True
@@ -315,15 +316,19 @@ def build_scene(layers: list[Layer], site: dict, radius_m: float, sun_az_deg: fl
     shapes = [_level_shapes(*L.height.shape) for L in layers]
     nmax = max(len(s) for s in shapes)
     hoff = np.zeros((n, nmax), np.int64)
-    moff = np.zeros((n, nmax), np.int64)
+    moff = np.zeros((n, nmax, nmax), np.int64)
     hshape = np.ones((n, nmax, 2), np.int64)
     hs = ms = 0
     for i, s in enumerate(shapes):
         for k, (r, c) in enumerate(s):
-            hoff[i, k], moff[i, k] = hs, ms
+            hoff[i, k] = hs
             hshape[i, k] = (r, c)
             hs += r * c
-            ms += max(r - 1, 1) * max(c - 1, 1)
+        for lod in range(len(s)):
+            for k in range(lod, len(s)):
+                r, c = s[k]
+                moff[i, lod, k] = ms
+                ms += max(r - 1, 1) * max(c - 1, 1)
     hflat = np.empty(hs, np.float32)
     lflat = np.empty(hs, np.float32)
     mflat = np.empty(ms, np.float32)
@@ -363,23 +368,19 @@ def build_scene(layers: list[Layer], site: dict, radius_m: float, sun_az_deg: fl
         for k in range(1, len(shapes[i])):
             _down_vertex(view(lflat, hoff, i, k - 1, shapes[i][k - 1]),
                          view(lflat, hoff, i, k, shapes[i][k]))
-        # dilated max pyramid of the bilinear patches
-        und = None
-        kernel = np.ones((3, 3), np.uint8)
-        for k, (r, c) in enumerate(shapes[i]):
-            mshape = (max(r - 1, 1), max(c - 1, 1))
-            if k == 0:
-                cur = np.empty(mshape, np.float32)
-                if r > 1 and c > 1:
-                    _max_patches(h0, cur)
-                else:
-                    cur[:] = h0.max()
+        # per level of detail L, the max pyramid of its bilinear patches (levels L..K)
+        for lod, (r, c) in enumerate(shapes[i]):
+            hL = view(hflat, hoff, i, lod, (r, c))
+            prev = view(mflat, moff[:, lod], i, lod, (max(r - 1, 1), max(c - 1, 1)))
+            if r > 1 and c > 1:
+                _max_patches(hL, prev)
             else:
-                cur = np.empty(mshape, np.float32)
-                _max_down(und, cur)
-            view(mflat, moff, i, k, mshape)[:] = cv2.dilate(cur, kernel, borderType=cv2.BORDER_REPLICATE)
-            und = cur
-        del und, cur
+                prev[:] = hL.max()
+            for k in range(lod + 1, len(shapes[i])):
+                rk, ck = shapes[i][k]
+                cur = view(mflat, moff[:, lod], i, k, (max(rk - 1, 1), max(ck - 1, 1)))
+                _max_down(prev, cur)
+                prev = cur
         xmin, xmax, ymin, ymax = L.box
         lp[i] = (L.x0, L.y0, L.res, xmin, xmax, ymin, ymax, float(h0.min()), float(h0.max()))
     # highest priority first for the ray caster
