@@ -165,7 +165,9 @@ def ortho_heights(depth: np.ndarray, K: np.ndarray, R: np.ndarray, C: np.ndarray
     """One depth map reprojected into the ortho grid.
 
     depth (h, w) z-depth metres (NaN or ``valid == False`` = invalid); ``K`` 3x3 (dist zero),
-    ``R`` 3x3 bin -> camera, ``C`` (3,) m. Returns ``(r0, c0, window)``: the float32 heights
+    ``R`` 3x3 bin -> camera, ``C`` (3,) m. Triangles with a 3-D edge longer than
+    ``max_edge_cells`` cells (or 4 pixel spacings, if longer) are skipped as discontinuities.
+    Returns ``(r0, c0, window)``: the float32 heights
     (metres, NaN where not covered) of the grid window starting at row ``r0``, col ``c0``.
     """
     depth = np.asarray(depth, dtype=np.float64)
@@ -194,8 +196,12 @@ def ortho_heights(depth: np.ndarray, K: np.ndarray, R: np.ndarray, C: np.ndarray
     if c1 <= c0 or r1 <= r0:
         return 0, 0, np.empty((0, 0), np.float32)
     out = np.full((r1 - r0, c1 - c0), np.nan, np.float64)
+    # the discontinuity test is in cells; a depth map coarser than the grid has longer edges
+    step = np.hypot(*(P[:, 1:, :2] - P[:, :-1, :2]).reshape(-1, 2).T)
+    step = step[np.isfinite(step)]
+    spacing = float(np.median(step)) / grid.res if step.size else 1.0
     _rasterize(np.ascontiguousarray(P), grid.x0, grid.y_top, grid.res, r0, c0, out,
-               float(max_edge_cells))
+               max(float(max_edge_cells), 4.0 * spacing))
     return r0, c0, out.astype(np.float32)
 
 

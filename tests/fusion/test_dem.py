@@ -120,3 +120,20 @@ def test_grid_from_plan_dict_forms():
     a = DemGrid.from_dict({"x0": 0.0, "y_top": 5.1, "res": 0.003, "cols": 2000, "rows": 1700})
     b = DemGrid.from_dict({"xmin": 0.0, "ymin": 0.0, "xmax": 6.0, "ymax": 5.1, "res": 0.003})
     assert a == b == DemGrid(0.0, 5.1, 0.003, 1700, 2000)
+
+
+def test_occlusion_edges_are_not_bridged():
+    # a 4 cm step: the triangles across it are occlusion, not a slope; no cell in the
+    # step's shadow gets an in-between height
+    terrain = S.Terrain(0.0)
+    grid = DemGrid(0.0, BY, 0.003, 120, 150)
+    v = S.beam_views(BX, BY, 110, 90, 500.0, 1.5)[0]
+    d = S.true_depth(terrain, v)
+    d[:, 55:] -= 0.04                      # right half of the image 4 cm nearer: a raised block
+    r0, c0, win = ortho_heights(d, v.K, v.R, v.C, grid)
+    h = win[np.isfinite(win)]
+    assert np.all((np.abs(h) < 1e-4) | (np.abs(h - 0.04) < 1e-3))
+    # a coarse depth map (2 cells a pixel) is still rasterized, without holes between pixels
+    coarse = S.beam_views(BX, BY, 40, 30, 250.0, 1.5)[0]
+    r0, c0, win = ortho_heights(S.true_depth(terrain, coarse), coarse.K, coarse.R, coarse.C, grid)
+    assert np.isfinite(win[5:-5, 5:-5]).all()
