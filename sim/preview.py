@@ -40,7 +40,12 @@ def terrain_png(terrain, path, step: int = 3, width: int | None = None) -> Path:
     """Hillshade of ``terrain`` (every ``step``-th sample) with the site outlines, as PNG
     (shrunk to ``width`` pixels if given)."""
     import cv2
-    h = terrain.height[::step, ::step]
+    if width:
+        step = max(step, int(np.ceil(terrain.height.shape[1] / width)))
+    # area-average the heights first: shading the sand grains only adds noise at this scale
+    rows_c, cols_c = terrain.height.shape[0] // step, terrain.height.shape[1] // step
+    h = cv2.resize(np.asarray(terrain.height, np.float32), (cols_c, rows_c),
+                   interpolation=cv2.INTER_AREA)
     res = terrain.res * step
     img = cv2.cvtColor(hillshade(h, res)[::-1].copy(), cv2.COLOR_GRAY2BGR)
     rows = img.shape[0]
@@ -73,7 +78,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--frames-model", type=int, default=3, help="model of the contact sheet")
     ap.add_argument("--station", type=int, default=None, help="default: the middle one")
-    ap.add_argument("--width", type=int, default=None, help="shrink the PNGs to this width")
+    ap.add_argument("--width", type=int, default=None, help="shrink the hillshades to this width")
     a = ap.parse_args(argv)
     from nodes.camera.debayer import bayer_to_gray_half
     from sim.scenario import Scenario
@@ -86,7 +91,7 @@ def main(argv=None) -> int:
             k = len(sc.plan.stations) // 2 if a.station is None else a.station
             frames = [bayer_to_gray_half(sc.render(c.name, k)["bayer"]) for c in sc.rig.cameras]
             # image x runs along bin +y, so cameras side by side read as the beam
-            print(contact_sheet(frames, out / f"station_{k}_frames.png", width=a.width), flush=True)
+            print(contact_sheet(frames, out / f"station_{k}_frames.png"), flush=True)
     return 0
 
 

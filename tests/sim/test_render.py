@@ -182,3 +182,19 @@ def test_successive_frames_agree_through_the_true_geometry(sc3):
     assert frac > 0.5 and good > 0.85
     Rn, Cn = sc3.nominal_pose(cam.name, sc3.plan.stations[2])
     assert ncc(Rn, Cn)[0] < good - 0.03
+
+
+@pytest.mark.parametrize("azimuth", ["+x", "-x", "+y", "-y"])
+def test_cast_shadow_length_of_a_block(azimuth):
+    """A 5 cm block under a 30 degree lamp shadows 5 / tan(30) = 8.7 cm behind it."""
+    from sim.terrain import Lamp, lamp_shadow
+    res = 0.001
+    h = np.zeros((300, 300), np.float32)
+    h[140:160, 140:160] = 0.05
+    lamp = Lamp(azimuth, 30.0, 1.0)
+    lit = lamp_shadow(h, res, lamp)
+    line = {"+x": lit[150, 160:], "-x": lit[150, :140][::-1],
+            "+y": lit[160:, 150], "-y": lit[:140, 150][::-1]}[azimuth]
+    n_dark = int((line < 0.5).sum())
+    assert n_dark * res == pytest.approx(0.05 / np.tan(np.radians(30)), abs=2 * res)
+    assert lit[150, 150] == 1.0 and lit[10, 10] == 1.0
