@@ -6,8 +6,8 @@ import numpy as np
 
 W, H = 320, 240
 K = np.array([[400.0, 0, 159.5], [0, 400.0, 119.5], [0, 0, 1]])
-TEX_RES = 0.003                       # metres per texel
-TEX_X0, TEX_Y0 = -0.6, -0.6           # texture origin on the plane
+TEX_RES = 0.004                       # metres per texel
+TEX_X0, TEX_Y0 = -1.4, -1.4           # texture origin on the plane (3.2 m square)
 
 
 def rot(rx, ry, rz):
@@ -24,7 +24,7 @@ def down_camera(x: float, along_image_y: bool = False, tilt=(0.0, 0.0, 0.0)):
     return rot(*tilt) @ R0, np.array([x, 0.1, 2.5])
 
 
-def texture(seed: int = 0, n: int = 400) -> np.ndarray:
+def texture(seed: int = 0, n: int = 800) -> np.ndarray:
     rng = np.random.default_rng(seed)
     t = rng.normal(0, 1, (n, n)).astype(np.float32)
     t = cv2.GaussianBlur(t, (0, 0), 1.2)
