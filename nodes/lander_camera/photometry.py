@@ -9,12 +9,17 @@ from __future__ import annotations
 import numpy as np
 
 
-def auto_exposure(radiance: np.ndarray, percentile: float = 99.5, fill: float = 0.85) -> float:
-    """I/F that maps to full scale so that ``percentile`` of the lit pixels sits at ``fill``."""
+def auto_exposure(radiance: np.ndarray, percentile: float = 99.5, fill: float = 0.85,
+                  min_full_scale: float = 0.02) -> float:
+    """I/F that maps to full scale so that ``percentile`` of the lit pixels sits at ``fill``.
+
+    The gain is capped (full scale at least ``min_full_scale`` I/F), as a camera's exposure
+    time is: a view into the umbra stays dark instead of showing amplified noise.
+    """
     lit = radiance[radiance > 0]
     if lit.size == 0:
-        return 1.0
-    return float(np.percentile(lit, percentile)) / fill
+        return max(1.0, min_full_scale)
+    return max(float(np.percentile(lit, percentile)) / fill, min_full_scale)
 
 
 def expose(radiance: np.ndarray, full_scale: float, t: float = 0.0, seed: int = 0,

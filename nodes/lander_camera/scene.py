@@ -392,9 +392,16 @@ def build_scene(layers: list[Layer], site: dict, radius_m: float, sun_az_deg: fl
 
 
 def load_scene(index_path: str | os.PathLike, sun_az_deg: float, sun_el_deg: float,
-               curvature: bool = True) -> Scene:
-    """Tile index -> ``Scene`` (layers, pyramids, shadow maps for this sun)."""
+               curvature: bool = True, max_priority: int | None = None) -> Scene:
+    """Tile index -> ``Scene`` (layers, pyramids, shadow maps for this sun).
+
+    max_priority: leave out the tiles above it (e.g. 1: the scene without the landing site).
+    """
     index = load_index(index_path)
+    if max_priority is not None:
+        index["tiles"] = [t for t in index["tiles"] if int(t["priority"]) <= max_priority]
+        if not index["tiles"]:
+            raise SceneError(f"{index_path}: no tiles of priority <= {max_priority}")
     layers = load_layers(index)
     return build_scene(layers, index["site"], index["radius_m"], sun_az_deg, sun_el_deg,
                        curvature, index.get("crs", ""))

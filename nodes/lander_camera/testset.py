@@ -82,13 +82,13 @@ def taper(shape: tuple[int, int], frac: float = 0.15) -> np.ndarray:
 
 
 def resample(src: Raster, x0: float, y_top: float, res: float, shape: tuple[int, int]) -> np.ndarray:
-    """Bilinear resampling of ``src`` onto the grid with left/top edges x0, y_top."""
+    """Bicubic resampling of ``src`` onto the grid with left/top edges x0, y_top (C1: no facets)."""
     # site (col, row) -> source (col, row), both at cell centres
     a = res / src.res
     M = np.array([[a, 0.0, (x0 + 0.5 * res - src.x0) / src.res - 0.5],
                   [0.0, a, (src.y_top - (y_top - 0.5 * res)) / src.res - 0.5]])
     return cv2.warpAffine(src.data, M, (shape[1], shape[0]),
-                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+                          flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
 
 
 def make_tileset(out_dir: str | os.PathLike, base: str = "kepler", site_size_m: float = 500.0,
@@ -136,8 +136,8 @@ def make_tileset(out_dir: str | os.PathLike, base: str = "kepler", site_size_m: 
     yt = sy + ns * site_res / 2
     hs = resample(r10, x0, yt, site_res, (ns, ns))
     w = taper(hs.shape)
-    add_craters(hs, site_res, rng, int(site_size_m ** 2 / 300.0), 1.0, 40.0, w)
-    add_boulders(hs, site_res, rng, int(site_size_m ** 2 / 2000.0), weight=w)
+    add_craters(hs, site_res, rng, int(site_size_m ** 2 / 100.0), 1.0, 40.0, w)
+    add_boulders(hs, site_res, rng, int(site_size_m ** 2 / 500.0), weight=w)
     del w
     site_tile = Raster(hs, x0, yt, site_res, crs)
     write_raster(out / "site.tif", site_tile)

@@ -1,0 +1,232 @@
+"""Benchmark of the lander camera (issue #8): speed, memory, HIL latency, the fig. 6 strip.
+
+    .venv/bin/python tests/bench/bench_lander.py [--site-m 2000] [--frames 12] [--hil 40]
+
+Tile set: the LOLA Kepler DEM (48 m) + a 4 km 10 m base + a ``--site-m`` site at 0.3 m
+(2000 m: 6667 x 6667 samples, the 2 km tile of the issue), built once into
+out/bench/lander_tiles_<site>. Prints tables; writes out/bench/lander_strip.png (frames from
+20 km to touchdown with and without the site, like the paper's fig. 6).
+
+Reference: open3d's RaycastingScene (Embree BVH) on a triangle mesh of the site tile,
+primary rays only and primary + shadow rays, for the same camera; the ratio is printed.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+from nodes.lander_camera.camera import PinholeCamera  # noqa: E402
+from nodes.lander_camera.descent import strip  # noqa: E402
+from nodes.lander_camera.render import Renderer  # noqa: E402
+from nodes.lander_camera.scene import load_scene  # noqa: E402
+from nodes.lander_camera.testset import make_tileset  # noqa: E402
+from nodes.lander_camera.trajectory import descent  # noqa: E402
+
+OUT = ROOT / "out" / "bench"
+SUN = (120.0, 20.0)         # azimuth, elevation (deg): Kepler is at 8 N, not at the pole
+
+
+def tileset(site_m: float) -> Path:
+    d = OUT / f"lander_tiles_{int(site_m)}"
+    idx = d / "index.json"
+    if not idx.is_file():
+        t = time.perf_counter()
+        make_tileset(d, "kepler", site_size_m=site_m)
+        print(f"built the tile set {d} in {time.perf_counter() - t:.1f} s")
+    return idx
+
+
+def memory_child(idx: str, size: int) -> None:
+    """In a fresh process: load everything, render a frame, report the peak RSS."""
+    t = time.perf_counter()
+    s = load_scene(idx, *SUN)
+    load_s = time.perf_counter() - t
+    r = Renderer(s, PinholeCamera.from_fov(size, size, 50.0))
+    site = np.array([s.site["x"], s.site["y"], float(s.height(s.site["x"], s.site["y"]))])
+    p = descent(site, 3)[1]
+    r.render(p.R, p.C, p.t)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    print(json.dumps({"peak_rss": peak, "scene_bytes": s.nbytes, "load_s": load_s,
+                      "layers": [[L.name, L.res, list(L.height.shape)] for L in s.layers]}))
+
+
+def percentile_table(rows: list[tuple], head: tuple) -> None:
+    w = [max(len(str(x)) for x in col) for col in zip(head, *rows)]
+    print("  ".join(str(h).ljust(n) for h, n in zip(head, w)))
+    for r in rows:
+        print("  ".join(str(x).ljust(n) for x, n in zip(r, w)))
+
+
+def site_mesh(s, max_side: int):
+    """open3d triangle mesh of the site layer (level 0), decimated to <= max_side samples."""
+    import open3d as o3d
+    i = [k for k, L in enumerate(s.layers) if L.priority == max(l.priority for l in s.layers)][0]
+    L = s.layers[i]
+    h = s.level_view(s.hflat, i, 0)
+    step = max(1, int(np.ceil(max(h.shape) / max_side)))
+    h = h[::step, ::step]
+    rows, cols = h.shape
+    X = L.x0 + np.arange(cols) * L.res * step
+    Y = L.y0 - np.arange(rows) * L.res * step
+    xx, yy = np.meshgrid(X, Y)
+    V = np.stack([xx.ravel(), yy.ravel(), h.ravel()], 1).astype(np.float32)
+    r, c = np.meshgrid(np.arange(rows - 1), np.arange(cols - 1), indexing="ij")
+    a = (r * cols + c).ravel()
+    F = np.concatenate([np.stack([a, a + cols, a + 1], 1), np.stack([a + 1, a + cols, a + cols + 1], 1)])
+    mesh = o3d.t.geometry.TriangleMesh()
+    mesh.vertex.positions = o3d.core.Tensor(V)
+    mesh.triangle.indices = o3d.core.Tensor(F.astype(np.uint32))
+    return mesh, step, len(F)
+
+
+def bench_open3d(s, cam, pose, ours_s: float) -> None:
+    import open3d as o3d
+    mesh, step, n_tri = site_mesh(s, 2000)
+    t = time.perf_counter()
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(mesh)
+    build_s = time.perf_counter() - t
+    d = cam.rays().reshape(-1, 3).astype(np.float64) @ pose.R
+    o = np.broadcast_to(pose.C, d.shape)
+    rays = o3d.core.Tensor(np.concatenate([o, d], 1).astype(np.float32))
+    scene.cast_rays(rays)                                       # warm-up
+    t = time.perf_counter()
+    ans = scene.cast_rays(rays)
+    prim = time.perf_counter() - t
+    th = ans["t_hit"].numpy()
+    hit = np.isfinite(th)
+    P = (o + d * np.where(hit, th, 0)[:, None])[hit]
+    sun = s.sun_vector
+    srays = o3d.core.Tensor(np.concatenate([P + 0.05 * sun, np.broadcast_to(sun, P.shape)], 1).astype(np.float32))
+    t = time.perf_counter()
+    scene.test_occlusions(srays)
+    shadow = time.perf_counter() - t
+    print(f"\nreference: open3d RaycastingScene, site tile meshed every {step} samples "
+          f"({n_tri / 1e6:.1f} M triangles, BVH build {build_s:.1f} s; the full 0.3 m tile "
+          f"would be {2 * (s.layers[0].height.shape[0] - 1) * (s.layers[0].height.shape[1] - 1) / 1e6:.0f} M)")
+    percentile_table([
+        ("open3d primary rays (site mesh only)", f"{prim * 1e3:.0f}", f"{1 / prim:.2f}", f"{ours_s / prim:.2f}"),
+        ("open3d primary + shadow rays", f"{(prim + shadow) * 1e3:.0f}", f"{1 / (prim + shadow):.2f}",
+         f"{ours_s / (prim + shadow):.2f}"),
+        ("ours (all layers, shadows, photometry, noise)", f"{ours_s * 1e3:.0f}", f"{1 / ours_s:.2f}", "1.00"),
+    ], ("renderer, same 1024x1024 pose", "ms/frame", "fps", "ours/ref time"))
+
+
+def bench_hil(idx: Path, n: int, size: int) -> None:
+    from nodes.lander_camera.hil import HilClient
+    run = OUT / "lander_hil_run"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    for k in ("REGOLAB_RUN_DIR", "REGOLAB_PARENT_PID", "REGOLAB_LAUNCHED"):
+        env.pop(k, None)
+    params = {"index": str(idx), "mode": "hil", "width": size, "height": size,
+              "sun_az_deg": SUN[0], "sun_el_deg": SUN[1], "exit_when_done": False}
+    p = subprocess.Popen([sys.executable, "-m", "nodes.lander_camera", "--run-dir", str(run),
+                          "--params-json", json.dumps(params), "--output", "images=lander/images",
+                          "--policy", "lander/images=latest"], env=env,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        client = HilClient(run)
+        s_site = json.loads(idx.read_text())["site"]
+        site = np.array([s_site["x"], s_site["y"], s_site["z"]])
+        poses = descent(site, n)
+        client.request(poses[0].t, poses[0].R, poses[0].C, timeout=600)   # loading, compiling
+        lat, render = [], []
+        for q in poses:
+            t = time.perf_counter()
+            rep = client.request(q.t, q.R, q.C, timeout=60)
+            lat.append(time.perf_counter() - t)
+            render.append(rep["render_s"])
+        client.close()
+    finally:
+        p.terminate()
+        p.wait(30)
+    lat, render = np.array(lat) * 1e3, np.array(render) * 1e3
+    print(f"\nHIL over the service API ({n} requests along the descent, {size}x{size}, "
+          f"image + range in the reply)")
+    percentile_table([
+        ("request -> image", f"{np.percentile(lat, 50):.0f}", f"{np.percentile(lat, 99):.0f}",
+         f"{1e3 / lat.mean():.2f}"),
+        ("  of which rendering", f"{np.percentile(render, 50):.0f}", f"{np.percentile(render, 99):.0f}", ""),
+    ], ("", "p50 ms", "p99 ms", "requests/s"))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--site-m", type=float, default=2000.0)
+    ap.add_argument("--frames", type=int, default=12)
+    ap.add_argument("--hil", type=int, default=40)
+    ap.add_argument("--size", type=int, default=1024)
+    a = ap.parse_args()
+    if os.environ.get("_BENCH_LANDER_CHILD"):
+        memory_child(os.environ["_BENCH_LANDER_CHILD"], a.size)
+        return 0
+    OUT.mkdir(parents=True, exist_ok=True)
+    print(f"load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
+          "(the machine is shared: wall-clock figures include the other users)")
+    idx = tileset(a.site_m)
+    # memory: a fresh process with the full tile set
+    env = dict(os.environ, _BENCH_LANDER_CHILD=str(idx))
+    out = subprocess.run([sys.executable, __file__, "--size", str(a.size)], env=env,
+                         capture_output=True, text=True, check=True)
+    mem = json.loads(out.stdout.strip().splitlines()[-1])
+    print(f"\nmemory, full tile set ({', '.join(f'{n} {r:g} m {s[0]}x{s[1]}' for n, r, s in mem['layers'])}):")
+    percentile_table([("peak RSS (load + shadow maps + one frame)", f"{mem['peak_rss'] / 2**20:.0f}",
+                       f"{mem['peak_rss'] / 2**30:.2f}", "< 4 GiB" if mem["peak_rss"] < 4 * 2**30 else "OVER 4 GiB"),
+                      ("pyramids held (heights, sun, max per LOD)", f"{mem['scene_bytes'] / 2**20:.0f}",
+                       f"{mem['scene_bytes'] / 2**30:.2f}", "")],
+                     ("", "MiB", "GiB", "goal"))
+    print(f"scene load incl. horizon maps: {mem['load_s']:.1f} s")
+
+    s = load_scene(idx, *SUN)
+    cam = PinholeCamera.from_fov(a.size, a.size, 50.0, (-0.02, 0.0, 0.0, 0.0, 0.0))
+    r = Renderer(s, cam)
+    site = np.array([s.site["x"], s.site["y"], float(s.height(s.site["x"], s.site["y"]))])
+    poses = descent(site, a.frames)
+    r.render(poses[0].R, poses[0].C, poses[0].t)                 # compilation out of the timings
+    rows, times = [], []
+    for q in poses:
+        c0, t0 = time.process_time(), time.perf_counter()
+        f = r.render(q.R, q.C, q.t)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        times.append(wall)
+        rows.append((f"{q.altitude_m:8.0f}", f"{wall * 1e3:.0f}", f"{cpu * 1e3:.0f}",
+                     f"{r.steps.mean():.1f}", ", ".join(f"{s.layers[i].name} {np.mean(f.layer == i) * 100:.0f}%"
+                                                        for i in range(len(s.layers)))))
+    print(f"\nframes {a.size}x{a.size}, 50 deg, with shadows (horizon maps), lunar-Lambert, noise:")
+    percentile_table(rows, ("altitude m", "wall ms", "cpu ms", "steps/ray", "seen"))
+    wall = np.array(times)
+    print(f"mean {1 / wall.mean():.2f} fps wall-clock; cpu-bound estimate on 2 idle cores "
+          f"{2 / (np.mean([float(x[2]) for x in rows]) / 1e3):.2f} fps")
+    mid = poses[len(poses) // 2]
+    bench_open3d(s, cam, mid, float(np.median(wall)))
+
+    # the fig. 6 strip: with and without the site
+    s0 = load_scene(idx, *SUN, max_priority=1)
+    r0 = Renderer(s0, PinholeCamera.from_fov(512, 512, 50.0), exposure="auto")
+    r1 = Renderer(s, PinholeCamera.from_fov(512, 512, 50.0), exposure="auto")
+    pick = descent(site, 9)[0::2]
+    labs = [f"{q.altitude_m:.0f} m" for q in pick]
+    strip_img = strip([[r1.render(q.R, q.C, q.t).image for q in pick],
+                       [r0.render(q.R, q.C, q.t).image for q in pick]],
+                      [[lab + " with site" for lab in labs], [lab + " base only" for lab in labs]])
+    cv2.imwrite(str(OUT / "lander_strip.png"), strip_img)
+    print(f"\nstrip: {OUT / 'lander_strip.png'} (top: with the 0.3 m site, bottom: without)")
+
+    bench_hil(idx, a.hil, a.size)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
