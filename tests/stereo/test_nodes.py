@@ -1,0 +1,104 @@
+"""The scheduler and two matcher replicas as real processes sharing the pairs of a small scan;
+one replica is killed with jobs in hand and every depth map still arrives."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from nodes.calibration import CameraModel, Rig, save_calibration
+from tests.stereo import synthetic as S
+
+ROOT = Path(__file__).resolve().parents[2]
+N_STATIONS = 5
+STEP = 0.15
+
+
+def calibration(path):
+    # full resolution; .half() gives synthetic.K
+    K = S.K.copy()
+    K[0, 0] *= 2
+    K[1, 1] *= 2
+    K[0, 2] = (K[0, 2] + 0.5) * 2 - 0.5
+    K[1, 2] = (K[1, 2] + 0.5) * 2 - 0.5
+    R, C = S.down_camera(0.0)
+    save_calibration(Rig([CameraModel("cam0", 2 * S.W, 2 * S.H, K, np.zeros(5), R, C)]), path)
+
+
+def start(module, name, run, params, inputs, outputs):
+    cmd = [sys.executable, "-m", module, "--name", name, "--params-json", json.dumps(params),
+           "--policy", "stereo/pairs=work", "--run-dir", str(run)]
+    for port, topic in inputs:
+        cmd += ["--input", f"{port}={topic}"]
+    for port, topic in outputs:
+        cmd += ["--output", f"{port}={topic}"]
+    return subprocess.Popen(cmd, cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+
+
+def test_two_replicas_share_pairs_and_survive_a_kill(tmp_path):
+    from nodes.runtime import Publisher, Subscriber
+    run = tmp_path / "run"
+    run.mkdir()
+    calibration(tmp_path / "calibration.json")
+    procs = [start("nodes.stereo.scheduler", "stereo_scheduler", run,
+                   {"calibration": str(tmp_path / "calibration.json"), "timeout_s": 4.0},
+                   [("frames", "camera/frames"), ("poses", "orientation/poses"), ("depth", "stereo/depth")],
+                   [("pairs", "stereo/pairs"), ("passes", "stereo/depth")])]
+    procs += [start("nodes.stereo", f"stereo_{i}", run, {"nominal_height": 0.0, "relief": 0.1},
+                    [("pairs", "stereo/pairs")], [("depth", "stereo/depth")]) for i in range(2)]
+    try:
+        depth = Subscriber(run, "stereo/depth", node="test-depth")
+        frames = Publisher(run, "camera/frames", node="test-camera")
+        poses = Publisher(run, "orientation/poses", node="test-orientation")
+        assert frames.wait_for_subscribers(1, timeout=60) and poses.wait_for_subscribers(1, timeout=60)
+        tex = S.texture(7)
+        for st in range(N_STATIONS):
+            R, C = S.down_camera(STEP * st, tilt=(0.002 * st, -0.001, 0.003))
+            fid = f"{st}/cam0"
+            frames.send("camera_frame", {"frame_id": fid, "station": st, "camera": "cam0",
+                                         "exposure_us": 1000.0, "gain": 1.0, "x_axis": STEP * st,
+                                         "stamp_ns": st}, {"gray": S.render(tex, R, C), "R": R, "C": C})
+            poses.send("camera_pose", {"frame_id": fid, "station": st, "camera": "cam0",
+                                       "quality": "preview", "reprojection_rms_px": 0.0,
+                                       "n_points": 0, "oriented": False},
+                       {"R": R, "C": C, "covariance": np.eye(6)})
+        poses.send("poses_complete", {"quality": "preview", "n_frames": N_STATIONS, "path": ""})
+        expected = {f"cam0/{a}-{b}" for a in range(N_STATIONS) for b in (a + 1, a + 2) if b < N_STATIONS}
+        got, sources, complete, killed = [], set(), None, False
+        deadline = time.monotonic() + 150
+        while complete is None and time.monotonic() < deadline:
+            m = depth.recv(timeout=0.5)
+            if m is None:
+                continue
+            if m.type == "pass_complete":
+                complete = m.fields
+                continue
+            got.append(m.fields["pair_id"])
+            sources.add(m.header.source)
+            err = np.abs(m.arrays["depth"] - S.plane_depth(m.arrays["K"], m.arrays["R"], m.arrays["C"],
+                                                           m.arrays["depth"].shape[::-1]))
+            assert np.nanmedian(err) < 0.01, (m.fields["pair_id"], np.nanmedian(err))
+            if not killed:
+                # the other replica is busy with a pair by now: kill it with the job in hand
+                victim = procs[2] if "stereo_0" in m.header.source else procs[1]
+                victim.send_signal(signal.SIGKILL)
+                victim.wait(timeout=10)
+                killed = True
+        assert complete == {"pass_id": "preview", "n_items": len(expected), "what": "depth_map"}
+        assert set(got) == expected                    # every pair, duplicates at most
+        assert len(sources) == 2 or len(set(got)) == len(got)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                raise
+    assert procs[0].returncode == 0

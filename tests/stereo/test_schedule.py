@@ -1,0 +1,72 @@
+"""The pair scheduler's bookkeeping: pairs as soon as possible, re-sends, passes complete."""
+import numpy as np
+
+from nodes.stereo.pairs import along_track_pairs, pair_id, pairs_with
+from nodes.stereo.schedule import PairScheduler
+
+
+def test_pairs_each_image_with_two_before_and_two_after():
+    pairs = along_track_pairs(range(6))
+    assert len(pairs) == 5 + 4
+    for s in range(6):
+        partners = {b for a, b in pairs if a == s} | {a for a, b in pairs if b == s}
+        assert partners == {t for t in range(s - 2, s + 3) if t != s and 0 <= t < 6}
+    assert pairs_with(3, [0, 1, 5, 4]) == [(1, 3), (3, 4), (3, 5)]
+    assert pair_id("cam1", 3, 5) == "cam1/3-5"
+
+
+def feed(s, order, quality="preview"):
+    jobs = []
+    for st, cam in order:
+        fid = f"{st}/{cam}"
+        jobs += s.add_frame(fid, st, cam, np.zeros((4, 4), np.uint8))
+        jobs += s.add_pose(fid, quality, np.eye(3), np.array([0.1 * st, 0, 2.5]))
+    return jobs
+
+
+def test_jobs_as_soon_as_frames_and_poses_are_there_in_any_order():
+    s = PairScheduler()
+    order = [(st, cam) for st in (0, 2, 1, 4, 3) for cam in ("cam0", "cam1")]
+    jobs = feed(s, order)
+    ids = [j.pair_id for j in jobs]
+    assert len(ids) == len(set(ids)) == 2 * 7                  # 5 stations: 4 + 3 pairs a camera
+    assert ids[:2] == ["cam0/0-2", "cam1/0-2"]                 # station 2 pairs with 0 at once
+    j = jobs[0]
+    arr = s.pair_arrays(j)
+    assert j.left_id == "0/cam0" and arr["C_right"][0] == 0.2
+    # a frame without its pose makes no job; the pose then does
+    assert s.add_frame("5/cam0", 5, "cam0", np.zeros((4, 4), np.uint8)) == []
+    assert [j.pair_id for j in s.add_pose("5/cam0", "preview", np.eye(3), np.zeros(3))] == ["cam0/3-5", "cam0/4-5"]
+
+
+def test_resend_and_completion_once():
+    s = PairScheduler()
+    jobs = feed(s, [(st, "cam0") for st in range(4)])
+    for j in jobs:
+        j.sent_at = 0.0
+    assert s.completed() == []                                  # not closed yet
+    s.close_pass("preview")
+    for j in jobs[:-1]:
+        assert s.answered("preview", j.pair_id)
+    assert not s.answered("preview", jobs[0].pair_id)           # a duplicate answer
+    assert s.due(5.0, 10.0) == []
+    late = s.due(11.0, 10.0)
+    assert [j.pair_id for j in late] == [jobs[-1].pair_id] and late[0].attempt == 1
+    assert s.completed() == [] and s.outstanding() == 1
+    s.answered("preview", jobs[-1].pair_id)
+    assert s.completed() == [("preview", len(jobs))] and s.completed() == []
+
+
+def test_refined_pass_is_made_whole_with_refined_poses():
+    s = PairScheduler()
+    feed(s, [(st, cam) for st in range(4) for cam in ("cam0", "cam1")])
+    for st in range(4):
+        for cam in ("cam0", "cam1"):
+            assert s.add_pose(f"{st}/{cam}", "refined", np.eye(3), np.array([0.1 * st + 0.001, 0, 2.5])) == []
+    jobs = s.close_pass("refined")
+    assert len(jobs) == 2 * 5 and {j.pass_id for j in jobs} == {"refined"}
+    assert s.pair_arrays(jobs[0])["C_left"][0] == 0.001           # the refined poses
+    assert s.close_pass("refined") == []                           # not twice
+    for j in jobs:
+        s.answered("refined", j.pair_id)
+    assert ("refined", 10) in s.completed()
