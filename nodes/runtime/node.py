@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import atexit
 import ctypes
 import json
 import logging
@@ -128,7 +129,14 @@ class Node:
                 raise ParamError("--params-json must be a JSON object")
         except json.JSONDecodeError as e:
             raise ParamError(f"--params-json is not JSON: {e}") from None
-        self.params = resolve(params, typed, dict(_pairs(args.param, "--param")), where=self.name)
+        try:
+            self.params = resolve(params, typed, dict(_pairs(args.param, "--param")), where=self.name)
+        except ParamError as e:
+            if argv is not None:
+                raise
+            # started as a program: a clear message, no traceback
+            print(f"{self.name}: {e}", file=sys.stderr)
+            raise SystemExit(2) from None
         self.run_dir = registry.resolve_run_dir(args.run_dir)
         self._inputs: dict[str, list[str]] = {}
         for port, topic in _pairs(args.input, "--input"):
@@ -166,6 +174,8 @@ class Node:
         self._write_heartbeat()
         self._hb = threading.Thread(target=self._heartbeat_loop, name="heartbeat", daemon=True)
         self._hb.start()
+        # a node that returns without closing still flushes its lossless outputs
+        atexit.register(self.close)
 
     # -- set-up ------------------------------------------------------------------------------
 
