@@ -18,6 +18,7 @@ is baked into a radiance grid once and each ray only looks it up.
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import numba as nb
@@ -163,20 +164,43 @@ def _cast(h, bm, x0, y0, res, block, zmax, zmin, ox, oy, oz, dx, dy, dz):
 
 @nb.njit(cache=True, inline="always")
 def _undistort(xd, yd, k1, k2, p1, p2, k3):
+    """Normalised undistorted (x, y) whose distortion is (xd, yd), by Newton's method on
+    OpenCV's model, and the inverse Jacobian (a, b, d) of the distortion there (symmetric:
+    [[a, b], [b, d]]), so nearby points follow to first order."""
     x = xd
     y = yd
-    for _ in range(40):
+    a = 1.0
+    b = 0.0
+    d = 1.0
+    for _ in range(30):
         r2 = x * x + y * y
         rad = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        ddx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-        ddy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-        xn = (xd - ddx) / rad
-        yn = (yd - ddy) / rad
-        if abs(xn - x) < 1e-13 and abs(yn - y) < 1e-13:
-            return xn, yn
-        x = xn
-        y = yn
-    return x, y
+        D = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
+        ex = x * rad + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - xd
+        ey = y * rad + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - yd
+        ja = rad + 2.0 * D * x * x + 2.0 * p1 * y + 6.0 * p2 * x
+        jb = 2.0 * D * x * y + 2.0 * p1 * x + 2.0 * p2 * y
+        jd = rad + 2.0 * D * y * y + 6.0 * p1 * y + 2.0 * p2 * x
+        det = ja * jd - jb * jb
+        a = jd / det
+        b = -jb / det
+        d = ja / det
+        sx = a * ex + b * ey
+        sy = b * ex + d * ey
+        x -= sx
+        y -= sy
+        if abs(sx) < 1e-15 and abs(sy) < 1e-15:
+            break
+    return x, y, a, b, d
+
+
+@nb.njit(cache=True, inline="always")
+def _ray(xn, yn, R):
+    rx = R[0, 0] * xn + R[1, 0] * yn + R[2, 0]
+    ry = R[0, 1] * xn + R[1, 1] * yn + R[2, 1]
+    rz = R[0, 2] * xn + R[1, 2] * yn + R[2, 2]
+    norm = math.sqrt(rx * rx + ry * ry + rz * rz)
+    return rx / norm, ry / norm, rz / norm, norm
 
 
 @nb.njit(cache=True, inline="always")
@@ -185,13 +209,9 @@ def _pixel_ray(pu, pv, fx, fy, cx, cy, skew, k1, k2, p1, p2, k3, R):
     camera-frame ray (xn, yn, 1) it came from (z-depth = t / norm)."""
     yd = (pv - cy) / fy
     xd = (pu - cx - skew * yd) / fx
-    xn, yn = _undistort(xd, yd, k1, k2, p1, p2, k3)
+    xn, yn, _, _, _ = _undistort(xd, yd, k1, k2, p1, p2, k3)
     # bin-frame ray: R^T (xn, yn, 1)
-    rx = R[0, 0] * xn + R[1, 0] * yn + R[2, 0]
-    ry = R[0, 1] * xn + R[1, 1] * yn + R[2, 1]
-    rz = R[0, 2] * xn + R[1, 2] * yn + R[2, 2]
-    norm = math.sqrt(rx * rx + ry * ry + rz * rz)
-    return rx / norm, ry / norm, rz / norm, norm
+    return _ray(xn, yn, R)
 
 
 @nb.njit(cache=True)
@@ -219,12 +239,16 @@ def _render(h, bm, rad, x0, y0, res, block, zmax, zmin, K, dist, R, C, width, he
         for u in range(width):
             acc = 0.0
             n = 0
+            # undistort the pixel centre exactly; its sub-pixel rays follow by the inverse
+            # Jacobian (second-order error ~1e-9 of the normalised plane, 1e-6 px)
+            ydc = (v - cy) / fy
+            xdc = (u - cx - skew * ydc) / fx
+            xc, yc, ja, jb, jd = _undistort(xdc, ydc, k1, k2, p1, p2, k3)
             for sv in range(ss):
                 for su in range(ss):
-                    pu = u + (su + 0.5) / ss - 0.5
-                    pv = v + (sv + 0.5) / ss - 0.5
-                    rx, ry, rz, norm = _pixel_ray(pu, pv, fx, fy, cx, cy, skew, k1, k2, p1,
-                                                  p2, k3, R)
+                    ddy = ((sv + 0.5) / ss - 0.5) / fy
+                    ddx = ((su + 0.5) / ss - 0.5 - skew * ddy) / fx
+                    rx, ry, rz, norm = _ray(xc + ja * ddx + jb * ddy, yc + jb * ddx + jd * ddy, R)
                     t = _cast(h, bm, x0, y0, res, block, zmax, zmin, C[0], C[1], C[2],
                               rx, ry, rz)
                     if t == t:
@@ -308,6 +332,25 @@ def _cast_many(h, bm, x0, y0, res, block, zmax, zmin, o, d):
     return out
 
 
+@functools.lru_cache(maxsize=16)
+def _response_map(H, W, K, vignetting, rggb):
+    """Vignetting (cos^4 and a radial lens fall-off) times the Bayer channel responses."""
+    v, u = np.mgrid[0:H, 0:W].astype(np.float32)
+    x = (u - K[2]) / K[0]
+    y = (v - K[5]) / K[4]
+    r2 = x * x + y * y
+    rmax2 = ((W / 2) / K[0]) ** 2 + ((H / 2) / K[4]) ** 2
+    m = (1.0 / (1.0 + r2) ** 2) * (1.0 - vignetting * r2 / rmax2)
+    r, g1, g2, b = rggb
+    m[0::2, 0::2] *= r
+    m[0::2, 1::2] *= g1
+    m[1::2, 0::2] *= g2
+    m[1::2, 1::2] *= b
+    m = m.astype(np.float32)
+    m.setflags(write=False)      # shared between frames through the cache
+    return m
+
+
 def sensor_image(radiance: np.ndarray, K: np.ndarray, sensor, rng: np.random.Generator,
                  exposure_us: float | None = None, gain: float | None = None) -> np.ndarray:
     """Bayer RGGB uint8 mosaic from a radiance image (H, W) float32 (NaN = black).
@@ -321,17 +364,9 @@ def sensor_image(radiance: np.ndarray, K: np.ndarray, sensor, rng: np.random.Gen
         raise ValueError(f"a Bayer sensor needs even sides, got {radiance.shape}")
     exp = sensor.exposure_us if exposure_us is None else exposure_us
     g = sensor.gain if gain is None else gain
-    v, u = np.mgrid[0:H, 0:W].astype(np.float32)
-    x = (u - K[0, 2]) / K[0, 0]
-    y = (v - K[1, 2]) / K[1, 1]
-    r2 = x * x + y * y
-    cos4 = 1.0 / (1.0 + r2) ** 2
-    rmax2 = ((W / 2) / K[0, 0]) ** 2 + ((H / 2) / K[1, 1]) ** 2
-    vig = cos4 * (1.0 - sensor.vignetting * r2 / rmax2)
-    resp = np.empty((H, W), np.float32)
-    r, g1, g2, b = sensor.rggb
-    resp[0::2, 0::2], resp[0::2, 1::2], resp[1::2, 0::2], resp[1::2, 1::2] = r, g1, g2, b
-    e = np.nan_to_num(radiance, nan=0.0) * vig * resp * (exp / 8000.0) * sensor.full_well_e
+    e = np.nan_to_num(radiance, nan=0.0)
+    e *= _response_map(H, W, tuple(np.asarray(K, float).ravel()), sensor.vignetting,
+                       tuple(sensor.rggb)) * np.float32(exp / 8000.0 * sensor.full_well_e)
     e = np.minimum(e, sensor.full_well_e)
     e = e + rng.standard_normal(e.shape, np.float32) * np.sqrt(e + sensor.read_noise_e ** 2)
     dn = e * g * (255.0 / sensor.full_well_e) + sensor.black_level_dn
