@@ -22,6 +22,7 @@ PARAMS = {
     "base": (str, ""),               # base DEM GeoTIFF; empty: base_kind decides
     "base_kind": (str, "sim"),       # file | sim (sim.lunar) | synthetic
     "base_scale": (float, 1.0),      # raw value -> metres (0.5 for kepler_lola.tif)
+    "global_dem": (str, ""),         # optional coarse layer under everything (priority 0)
     "site_lat": (float, -89.4427),   # the paper's model 5 site
     "site_lon": (float, -137.3979),
     "site_heading_deg": (float, 0.0),
@@ -36,6 +37,7 @@ PARAMS = {
     "a_taper_m": (float, 400.0),
     "taper_m": (float, 30.0),
     "tiles_radius_m": (float, 8000.0),
+    "keep_plane": (bool, True),      # keep the base's plane over the site (blend.py)
 }
 
 
@@ -51,31 +53,32 @@ def load_grid(params: dict):
 
 
 def load_base(params: dict):
-    """The base DEM Raster: a file, ``sim.lunar``'s, or a synthetic one around the site."""
+    """(base Raster, coarse global Raster or None): files, ``sim.lunar``'s, or synthetic."""
     from nodes.fusion import blend
     from nodes.geotiff import read_raster
+    coarse = read_raster(params["global_dem"]) if params["global_dem"] else None
     if params["base"] or params["base_kind"] == "file":
-        return read_raster(params["base"], params["base_scale"])
-    xy = blend.site_xy(params["base_crs"], params["site_lat"], params["site_lon"])
+        return read_raster(params["base"], params["base_scale"]), coarse
+    lat, lon, crs = params["site_lat"], params["site_lon"], params["base_crs"]
     if params["base_kind"] == "sim":
-        try:
-            import sim.lunar as lunar
-        except ImportError:
-            lunar = None
-        fn = getattr(lunar, "base_dem", None) if lunar else None
-        if fn is not None:
-            return fn(lat=params["site_lat"], lon=params["site_lon"], crs=params["base_crs"])
+        import sim.lunar as lunar
+        if coarse is None:
+            coarse = lunar.make_global_dem(lat, lon, crs=crs)
+        return lunar.make_base_dem(lat, lon, crs=crs, coarse=coarse), coarse
+    if params["base_kind"] != "synthetic":
+        raise ValueError(f"base_kind must be file, sim or synthetic, got {params['base_kind']!r}")
     from nodes.fusion.synthetic import synthetic_base
-    return synthetic_base(xy, size_m=3 * params["blend_size_m"] + 2000.0, crs=params["base_crs"])
+    xy = blend.site_xy(crs, lat, lon)
+    return synthetic_base(xy, size_m=3 * params["blend_size_m"] + 2000.0, crs=crs), coarse
 
 
 def make_include(params: dict, out: Path, usable, log):
     from nodes.fusion import blend
     keys = ("scale", "k", "n", "tau", "blend_res", "blend_size_m", "a_margin_m", "a_taper_m",
-            "taper_m")
+            "taper_m", "keep_plane")
 
     def include(dem):
-        base = load_base(params)
+        base, coarse = load_base(params)
         inc = blend.include_site(dem, base, params["site_lat"], params["site_lon"],
                                  params["site_heading_deg"], usable=usable,
                                  **{k: params[k] for k in keys})
@@ -84,8 +87,8 @@ def make_include(params: dict, out: Path, usable, log):
         (out / "tiles").mkdir(parents=True, exist_ok=True)
         (out / "tiles" / "blend_metrics.json").write_text(json.dumps(m, indent=1))
         log.info("inclusion: %s", {k: round(v, 4) for k, v in m.items()})
-        return blend.write_tiles(out / "tiles", inc, base, params.get("tile_m", 2000.0),
-                                 params["tiles_radius_m"])
+        return blend.write_tiles(out / "tiles", inc, base, 2000.0, params["tiles_radius_m"],
+                                 coarse)
     return include
 
 

@@ -24,6 +24,12 @@ Stability of the explicit scheme (von Neumann, centred differences, unit cells) 
 (centred transport damped by diffusion) in every cell; ``check_tau`` refuses a ``tau`` that
 breaks either.
 
+``keep_plane`` (default on) is this implementation's addition between eq. 4 and eq. 5: the
+plane of ``u(0) - u(n)`` fitted over the site's footprint is added back, weighted by ``a``.
+On a base whose relief has the size of the site (a 500 m crater inside a 600 m site) eq. 3-4
+alone change the site's fitted slope by a few tenths of a degree; with it the slope of the
+base over the site is kept exactly. ``keep_plane=False`` is the paper's eq. 3-5 unchanged.
+
 Heading: the azimuth, clockwise from grid north, of the bin frame's +y axis; 0 puts bin +x
 east and +y north. The bin DEM's centre (or of ``usable``) goes to the site's (lat, lon).
 The projection's scale factor is not applied (below 1e-4 near the projection centre).
@@ -52,6 +58,7 @@ DEFAULTS = {
     "a_taper_m": 400.0,    # then a cosine taper to 0 over this distance
     "taper_m": 30.0,       # v_mask: cosine taper inside the site's edge (lunar metres)
     "tile_m": 2000.0,      # global tiles: 2 km x 2 km
+    "keep_plane": True,    # restore the base's plane over the site after eq. 4 (see below)
 }
 
 
@@ -237,6 +244,16 @@ def _sample(r: Raster, X: np.ndarray, Y: np.ndarray, order: int) -> np.ndarray:
     return out
 
 
+def _weighted_plane(z: np.ndarray, wt: np.ndarray) -> np.ndarray:
+    """The least-squares plane of ``z`` (rows, cols) with cell weights ``wt``, on the grid."""
+    rr, cc = np.nonzero(wt > 0)
+    sw = np.sqrt(wt[rr, cc])
+    A = np.column_stack([np.ones(rr.size), cc, rr]) * sw[:, None]
+    p, *_ = np.linalg.lstsq(A, z[rr, cc] * sw, rcond=None)
+    R, C = np.mgrid[0:z.shape[0], 0:z.shape[1]]
+    return p[0] + p[1] * C + p[2] * R
+
+
 def _centres(x0, y_top, res, rows, cols):
     xs = x0 + (np.arange(cols) + 0.5) * res
     ys = y_top - (np.arange(rows) + 0.5) * res
@@ -269,7 +286,7 @@ def include_site(dem: Raster, base: Raster, lat: float, lon: float, heading_deg:
 
     ``usable`` (xmin, ymin, xmax, ymax) bin metres limits the site to part of the bin DEM.
     Parameters (``DEFAULTS``): scale, k, n, tau, blend_size_m, blend_res, a_margin_m,
-    a_taper_m, taper_m. Raises ``BlendError`` when the site or blend tile leaves the base.
+    a_taper_m, taper_m, keep_plane. Raises ``BlendError`` when the site or blend tile leaves the base.
     """
     from scipy import ndimage
     p = {**DEFAULTS, **params}
@@ -335,6 +352,14 @@ def include_site(dem: Raster, base: Raster, lat: float, lon: float, heading_deg:
     a = cosine_ramp(dist_out, float(p["a_margin_m"]), float(p["a_taper_m"]))
     u_n, snaps = anisotropic_diffusion(u0, a, float(p["k"]), int(p["n"]), float(p["tau"]),
                                        snapshots)
+    if p["keep_plane"]:
+        # craters and roughness of the site's size tilt the base's plane over the site; the
+        # diffusion removes them with their tilt. Adding back the plane of u(0) - u(n) over
+        # the footprint, weighted by a (1 there, 0 where the base is untouched), keeps the
+        # base's slope over the site exactly and adds no high frequency.
+        # weighted by the share of each cell the site covers, so it is the site's plane
+        cover = np.bincount(gi * gn + gj, minlength=gn * gn).reshape(gn, gn) * (sres / bres) ** 2
+        u_n = u_n + a * _weighted_plane(u0 - u_n, np.minimum(cover, 1.0))
     # --- eq. 5 on the site tile, u_n by cubic splines
     un_fine = ndimage.map_coordinates(u_n, [((gy1 - Y) / bres - 0.5).ravel(),
                                             ((X - gx0) / bres - 0.5).ravel()],
@@ -368,45 +393,66 @@ def include_site(dem: Raster, base: Raster, lat: float, lon: float, heading_deg:
 # --------------------------------------------------------------------------- tiles
 
 def write_tiles(out_dir: str | os.PathLike, inc: Inclusion, base: Raster,
-                tile_m: float = DEFAULTS["tile_m"], radius_m: float | None = 8000.0) -> Path:
+                tile_m: float = DEFAULTS["tile_m"], radius_m: float | None = 8000.0,
+                global_dem: Raster | None = None) -> Path:
     """Write the tiles and ``index.json`` (format in nodes/README.md) into ``out_dir``.
 
-    Priority 0: the global DEM in ``tile_m`` squares on a lattice of the base CRS at the base
-    resolution (cells inside the blend tile take the blended values), within ``radius_m`` of
-    the site (None: the whole base); priority 1: the blend tile; priority 2: the site tile.
+    Priority 1: the base DEM within ``radius_m`` of the site (None: all of it) as ``tile_m``
+    squares of a lattice of the base CRS, on the blend grid's cells (the base's own when
+    ``blend_res`` does not refine it), the blended heights inside the blend tile: so the
+    tiles under the site are the low-resolution blend, and all priority-1 tiles share one
+    grid (the lander camera mosaics equal priorities). Priority 2: the 0.3 m site tile.
+    Priority 0: ``global_dem`` (a coarse layer under everything) as one tile, if given.
     Returns the index path (written last, atomically).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     xs, ys, zs = inc.centre
+    bl = inc.blend
+    res = bl.res
+    m = int(round(base.res / res))
+    # the lattice of the blend grid, over the base
+    cols_all = int(round(base.shape[1] * base.res / res))
+    rows_all = int(round(base.shape[0] * base.res / res))
     xmin, ymin, xmax, ymax = base.bounds
     if radius_m is not None:
         xmin, xmax = max(xmin, xs - radius_m), min(xmax, xs + radius_m)
         ymin, ymax = max(ymin, ys - radius_m), min(ymax, ys + radius_m)
     entries = []
-    bxmin, bymin, bxmax, bymax = inc.blend.bounds
+    if global_dem is not None:
+        write_raster(out / "global.tif", global_dem)
+        entries.append(_entry("global", global_dem, 0))
+    # the blend grid's cell offset on the lattice
+    bc0 = int(round((bl.x0 - base.x0) / res))
+    br0 = int(round((base.y_top - bl.y_top) / res))
     for tx in np.arange(math.floor(xmin / tile_m) * tile_m, xmax, tile_m):
         for ty in np.arange(math.floor(ymin / tile_m) * tile_m, ymax, tile_m):
-            # the base cells whose centres fall in the square: tiles do not overlap
-            c0 = max(0, int(math.ceil((tx - base.x0) / base.res - 0.5)))
-            c1 = min(base.shape[1], int(math.ceil((tx + tile_m - base.x0) / base.res - 0.5)))
-            r0 = max(0, int(math.ceil((base.y_top - (ty + tile_m)) / base.res - 0.5)))
-            r1 = min(base.shape[0], int(math.ceil((base.y_top - ty) / base.res - 0.5)))
+            # the lattice cells whose centres fall in the square: tiles do not overlap
+            c0 = max(0, int(math.ceil((tx - base.x0) / res - 0.5)))
+            c1 = min(cols_all, int(math.ceil((tx + tile_m - base.x0) / res - 0.5)))
+            r0 = max(0, int(math.ceil((base.y_top - (ty + tile_m)) / res - 0.5)))
+            r1 = min(rows_all, int(math.ceil((base.y_top - ty) / res - 0.5)))
             if c1 - c0 < 2 or r1 - r0 < 2:
                 continue
-            data = base.data[r0:r1, c0:c1].astype(np.float64).copy()
-            x0, y1 = base.x0 + c0 * base.res, base.y_top - r0 * base.res
-            X, Y = _centres(x0, y1, base.res, r1 - r0, c1 - c0)
-            inb = (X > bxmin) & (X < bxmax) & (Y > bymin) & (Y < bymax)
-            if inb.any():
-                data[inb] = _sample(inc.blend, X[inb], Y[inb], order=1)
-            name = f"global_{int(tx)}_{int(ty)}"
-            r = Raster(data.astype(np.float32), x0, y1, base.res, base.crs)
+            x0, y1 = base.x0 + c0 * res, base.y_top - r0 * res
+            if m == 1:
+                data = base.data[r0:r1, c0:c1].astype(np.float32).copy()
+            else:
+                X, Y = _centres(x0, y1, res, r1 - r0, c1 - c0)
+                data = _sample(base, X, Y, order=3).astype(np.float32)
+            # the blend grid's cells in this tile, copied exactly (same lattice)
+            a0, a1 = max(c0, bc0), min(c1, bc0 + bl.shape[1])
+            b0, b1 = max(r0, br0), min(r1, br0 + bl.shape[0])
+            if a1 > a0 and b1 > b0:
+                data[b0 - r0:b1 - r0, a0 - c0:a1 - c0] = bl.data[b0 - br0:b1 - br0,
+                                                                 a0 - bc0:a1 - bc0]
+            ix, iy = int(round(tx / tile_m)), int(round(ty / tile_m))
+            name = f"base_{ix}_{iy}"
+            r = Raster(data, x0, y1, res, base.crs, {"layer": "base", "blended": int(a1 > a0 and b1 > b0)})
             write_raster(out / f"{name}.tif", r)
-            entries.append(_entry(name, r, 0))
-    for name, r, prio in (("blend", inc.blend, 1), ("site", inc.site, 2)):
-        write_raster(out / f"{name}.tif", r)
-        entries.append(_entry(name, r, prio))
+            entries.append(_entry(name, r, 1))
+    write_raster(out / "site.tif", inc.site)
+    entries.append(_entry("site", inc.site, 2))
     heading = float(inc.site.tags.get("heading_deg", 0.0))
     index = {"crs": base.crs, "radius_m": body_radius(base.crs),
              "site": {"lat": float(inc.site.tags["lat"]), "lon": float(inc.site.tags["lon"]),

@@ -110,11 +110,11 @@ def normal_angle_deg(g1, g2) -> float:
 def inclusion_metrics(inc, hp_sigma_cells: float = 2.0) -> dict:
     """The blend targets of issue #7 for an ``blend.Inclusion``.
 
-    On the blend grid: ``slope_base_deg`` (plane of u(0) over the site's footprint),
+    Slopes, on the site tile's cells: ``slope_base_deg`` (plane of u(0), upsampled),
     ``slope_smoothed_deg`` (of u(n)), ``slope_error_deg`` (angle between their normals),
-    ``noise_reduction`` (1 - RMS high-pass of u(n) / of u(0) over the footprint). On the site
-    tile: ``slope_blend_deg``/``slope_blend_error_deg`` (plane of w - (v - mean v) v_mask against
-    the base's), ``detail_error`` (max |(w - u_n) - (v - mean v)| where v_mask == 1, metres),
+    ``slope_blend_deg``/``slope_blend_error_deg`` (plane of w - (v - mean v) v_mask against
+    the base's). On the blend grid: ``noise_reduction`` (1 - RMS high-pass of u(n) / of u(0)
+    over the site's footprint). On the site tile: ``detail_error`` (max |(w - u_n) - (v - mean v)| where v_mask == 1, metres),
     ``border_step`` (max |w - blend tile| on the site's outer ring: the step the renderer sees
     where the site tile ends) and ``base_relief`` (99th percentile of the base's neighbour
     differences on the blend grid). Targets: slope errors <= 0.1 deg, noise_reduction >= 0.9,
@@ -125,8 +125,6 @@ def inclusion_metrics(inc, hp_sigma_cells: float = 2.0) -> dict:
     foot = np.asarray(inc.mask_coarse.data) > 0
     u0 = inc.u0.data.astype(np.float64)
     un = inc.u_n.data.astype(np.float64)
-    g0 = plane_gradient(u0, foot, inc.u0.res)
-    gn = plane_gradient(un, foot, inc.u0.res)
     vm = inc.site_mask.data.astype(np.float64)
     v = inc.site_v.data.astype(np.float64)
     w = inc.site.data.astype(np.float64)
@@ -136,20 +134,24 @@ def inclusion_metrics(inc, hp_sigma_cells: float = 2.0) -> dict:
     vbar = float(np.mean(v[site]))
     base_part = np.where(site, w - (np.where(site, v, vbar) - vbar) * vm, 0.0)
     gw = plane_gradient(base_part, site, inc.site.res)
+    X, Y = _centres(inc.site.x0, inc.site.y_top, inc.site.res, *inc.site.shape)
+    u0_fine = np.zeros(site.shape)
+    u0_fine[site] = _sample(inc.u0, X[site], Y[site], order=3)
+    g0f = plane_gradient(u0_fine, site, inc.site.res)
+    gn = plane_gradient(np.where(site, ufine, 0.0), site, inc.site.res)
 
     hp0 = highpass(u0, hp_sigma_cells)[foot]
     hpn = highpass(un, hp_sigma_cells)[foot]
     det = (w - ufine - (v - vbar))[full]
     inside = np.isfinite(w)
     ring = inside & ~ndimage.binary_erosion(inside)
-    X, Y = _centres(inc.site.x0, inc.site.y_top, inc.site.res, *inc.site.shape)
     under = _sample(inc.blend, X[ring], Y[ring], order=1)
     relief = np.concatenate([np.abs(np.diff(u0, axis=1)).ravel(),
                              np.abs(np.diff(u0, axis=0)).ravel()])
     deg = lambda g: math.degrees(math.atan(float(np.hypot(*g))))
-    return {"slope_base_deg": deg(g0), "slope_smoothed_deg": deg(gn),
-            "slope_error_deg": normal_angle_deg(g0, gn), "slope_blend_deg": deg(gw),
-            "slope_blend_error_deg": normal_angle_deg(g0, gw),
+    return {"slope_base_deg": deg(g0f), "slope_smoothed_deg": deg(gn),
+            "slope_error_deg": normal_angle_deg(g0f, gn), "slope_blend_deg": deg(gw),
+            "slope_blend_error_deg": normal_angle_deg(g0f, gw),
             "noise_reduction": 1.0 - _rms(hpn) / _rms(hp0),
             "detail_error": float(np.max(np.abs(det))) if det.size else float("nan"),
             "border_step": float(np.nanmax(np.abs(w[ring] - under))),

@@ -62,18 +62,25 @@ def test_tau_is_checked_against_the_stencil():
 
 def test_blend_targets(inclusion):
     m = inclusion_metrics(inclusion)
-    # the base is a 2 deg x 1 deg plane + 1 m white noise; over a 200 m site the noise
-    # moves the base's own fitted plane by ~0.1 deg, so the slope kept is checked against
-    # the plane the base was made of (the large-scale slope) as well
-    assert m["slope_base_deg"] > 1.5
-    foot = inclusion.mask_coarse.data > 0
-    g = plane_gradient(inclusion.u_n.data.astype(float), foot, inclusion.u_n.res)
-    true_g = np.array([np.tan(np.radians(2.0)), np.tan(np.radians(1.0))])
-    assert normal_angle_deg(g, true_g) <= 0.1
-    assert m["slope_error_deg"] <= 0.2 and m["slope_blend_error_deg"] <= 0.2
+    assert m["slope_base_deg"] > 1.5                      # the base is sloped ...
+    assert m["slope_error_deg"] <= 0.1                    # ... and keeps its slope
+    assert m["slope_blend_error_deg"] <= 0.1
     assert m["noise_reduction"] >= 0.9
     assert m["detail_error"] < 1e-3                       # w - u_n == v - mean(v), float32
     assert m["border_step"] <= m["base_relief"]
+
+
+def test_pure_eq3_to_5_keep_the_large_scale_slope(site_dem, base):
+    # without keep_plane (the paper's equations alone): the base is a 2 deg x 1 deg plane
+    # + 1 m white noise; over a 200 m site that noise moves the base's own fitted plane by
+    # ~0.1 deg, so the slope kept is checked against the plane the base was made of
+    inc = B.include_site(site_dem, base, LAT, LON, 25.0, keep_plane=False, **SMALL)
+    foot = inc.mask_coarse.data > 0
+    g = plane_gradient(inc.u_n.data.astype(float), foot, inc.u_n.res)
+    true_g = np.array([np.tan(np.radians(2.0)), np.tan(np.radians(1.0))])
+    assert normal_angle_deg(g, true_g) <= 0.1
+    m = inclusion_metrics(inc)
+    assert m["noise_reduction"] >= 0.9 and m["border_step"] <= m["base_relief"]
 
 
 def test_site_is_scaled_and_placed(site_dem, base):
@@ -99,23 +106,42 @@ def test_site_is_scaled_and_placed(site_dem, base):
 
 
 def test_tiles_and_index(tmp_path, inclusion, base):
-    idx_path = B.write_tiles(tmp_path, inclusion, base, radius_m=2500.0)
+    coarse = S.synthetic_base(B.site_xy(CRS, LAT, LON), size_m=20000.0, res=100.0, seed=9)
+    idx_path = B.write_tiles(tmp_path, inclusion, base, radius_m=2500.0, global_dem=coarse)
     idx = json.loads(idx_path.read_text())
     assert idx["crs"] == CRS and idx["radius_m"] == 1737400.0
     assert idx["site"]["lat"] == LAT and idx["site"]["heading_deg"] == 25.0
     prios = sorted(t["priority"] for t in idx["tiles"])
-    assert prios.count(2) == 1 and prios.count(1) == 1 and prios.count(0) >= 4
+    assert prios.count(2) == 1 and prios.count(0) == 1 and prios.count(1) >= 4
+    rasters = {}
     for t in idx["tiles"]:
         r = read_raster(tmp_path / t["path"])
+        rasters[t["name"]] = r
         assert r.crs == CRS                                  # the IAU code survives the read
         assert list(r.shape) == t["shape"] and r.res == pytest.approx(t["resolution"])
         np.testing.assert_allclose(r.bounds, t["bounds"])
-        if t["priority"] == 0:
-            assert r.res == base.res
-            assert t["bounds"][2] - t["bounds"][0] <= 2000.0 + 1e-6
+    base_tiles = [t for t in idx["tiles"] if t["priority"] == 1]
+    for t in base_tiles:
+        assert t["resolution"] == base.res
+        assert t["bounds"][2] - t["bounds"][0] <= 2000.0 + 1e-6
+        # one grid for the mosaic: integer cell offsets from the base's corner
+        off = (np.array(t["bounds"][::2][:1] + [t["bounds"][3]]) - [base.x0, base.y_top]) / base.res
+        np.testing.assert_allclose(off, np.round(off), atol=1e-6)
+    # the tiles under the site carry the blend exactly; far ones the base as it was
+    bl = inclusion.blend
+    xs, ys = idx["site"]["x"], idx["site"]["y"]
+    under = [rasters[t["name"]] for t in base_tiles
+             if t["bounds"][0] <= xs < t["bounds"][2] and t["bounds"][1] <= ys < t["bounds"][3]]
+    assert len(under) == 1
+    u = under[0]
+    c = int((xs - u.x0) / u.res)
+    r = int((u.y_top - ys) / u.res)
+    cb = int(round((u.x0 - bl.x0) / bl.res)) + c
+    rb = int(round((bl.y_top - u.y_top) / bl.res)) + r
+    assert u.data[r, c] == bl.data[rb, cb] != base.data[int((base.y_top - ys) / base.res),
+                                                        int((xs - base.x0) / base.res)]
     site = next(t for t in idx["tiles"] if t["name"] == "site")
     assert site["resolution"] == pytest.approx(0.3)
-    xs, ys = idx["site"]["x"], idx["site"]["y"]
     b = site["bounds"]
     assert b[0] < xs < b[2] and b[1] < ys < b[3]
 
@@ -143,3 +169,14 @@ def test_bad_blend_inputs(site_dem, base):
         B.include_site(site_dem, site_dem, LAT, LON)
     with pytest.raises(B.BlendError, match="latitude"):
         B.include_site(site_dem, base, -95.0, LON)
+
+
+def test_sim_lunar_base_targets(site_dem):
+    lunar = pytest.importorskip("sim.lunar")
+    base = lunar.make_base_dem(LAT, LON, size_m=4000.0)     # craters, roughness, defects
+    inc = B.include_site(site_dem, base, LAT, LON, 0.0, **SMALL)
+    m = inclusion_metrics(inc)
+    assert m["slope_error_deg"] <= 0.1 and m["slope_blend_error_deg"] <= 0.1
+    assert m["noise_reduction"] >= 0.9
+    assert m["detail_error"] < 1e-3
+    assert m["border_step"] <= m["base_relief"]

@@ -79,7 +79,7 @@ def test_session_passes_dedupe_and_files(tmp_path):
     assert final["rmse_plane"] <= 1.5e-3 and preview["rmse_plane"] > 2 * final["rmse_plane"]
     assert int(read_raster(tmp_path / "dem" / "pel_dem.tif").tags["n_fused"]) == len(ref)
     idx = json.loads((tmp_path / "tiles" / "index.json").read_text())
-    assert {t["priority"] for t in idx["tiles"]} == {0, 1, 2}
+    assert {t["priority"] for t in idx["tiles"]} == {1, 2}
     m = json.loads((tmp_path / "tiles" / "blend_metrics.json").read_text())
     assert m["noise_reduction"] >= 0.9
 
