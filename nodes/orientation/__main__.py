@@ -54,9 +54,10 @@ def main(argv=None) -> int:
                 continue
             frames[f.key] = f
             cov = preview_covariance(f.R, f.C, np.r_[m.x_axis, pivot_yz], p["sigma_t"], p["sigma_r_deg"])
-            _send(poses, f, f.R, f.C, cov, "preview", float("nan"), 0, False)
+            # the file first: whoever gets the message finds the pose in it
             preview[f.key] = {"R": f.R, "C": f.C, "oriented": False}
             write_poses(out / "preview.json", preview)
+            _send(poses, f, f.R, f.C, cov, "preview", float("nan"), 0, False)
         elif m.type == "scan_event" and m.event == "started":
             frames.clear()
             preview.clear()

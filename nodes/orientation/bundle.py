@@ -2,9 +2,10 @@
 
 The model is the beam's: at each station the cameras move together, their poses on the beam
 fixed by the rig calibration (pycolmap's rig with constant ``sensor_from_rig``); the unknowns
-are one rigid pose per station and the tie points. The nominal camera centres (axis position
-plus calibration) enter as position priors; the residuals are reprojection errors in pixels
-under a Cauchy loss. The intrinsics are the calibration's and stay fixed.
+are one rigid pose per station and the tie points. The residuals are reprojection errors in
+pixels under a Cauchy loss; the intrinsics are the calibration's and stay fixed. The gauge is
+one held station (the constant rig baselines fix the scale); optionally the nominal centres
+enter as pycolmap position priors instead (see ``use_priors``).
 
 The datum (origin, orientation; the scale is the calibration's, through the rig's baseline)
 is then set by the rigid transform that best fits the stations to their nominal poses, centres
@@ -229,8 +230,8 @@ def bundle_adjust(cameras: list[CameraModel], frame_station: np.ndarray, frame_c
         if rnd == rounds - 1 and covariance and usable:
             cov_out = _covariances(ba, rec, F, R_cur)
     if datum:
+        # rigid: the residuals do not change
         R_cur, C_cur, X = _datum(fs, R_cur, C_cur, X, R_prior, C_prior, sigma_C, np.radians(sigma_R_deg))
-        # the transform is rigid: covariances rotate with it, residuals are unchanged
     res = _residuals(cameras, fc, R_cur, C_cur, X, op, of, xy)
     kept = inlier
     r2 = (res[kept] ** 2).sum(1)
@@ -242,6 +243,34 @@ def bundle_adjust(cameras: list[CameraModel], frame_station: np.ndarray, frame_c
         if m.any():
             frms[i] = float(np.sqrt((res[m] ** 2).sum(1).mean() / 2))
     return BundleResult(R_cur, C_cur, X, res, kept, rms, frms, fpts, cov_out, usable, "\n".join(report))
+
+
+def pose_covariance(cam: CameraModel, R: np.ndarray, C: np.ndarray, X: np.ndarray,
+                    sigma_px: float) -> np.ndarray:
+    """6x6 covariance (rotation vector rad, left perturbation R = exp([w]) R; centre m) of
+    one camera's pose from its observed tie points X (N, 3), the points held fixed: the
+    inverse of J^T J / sigma_px^2, J by central differences. Optimistic (the points' own
+    uncertainty and the datum are not in it); NaN when fewer than 3 points."""
+    X = np.asarray(X, np.float64).reshape(-1, 3)
+    if len(X) < 3:
+        return np.full((6, 6), np.nan)
+    h = np.r_[np.full(3, 1e-6), np.full(3, 1e-6)]
+    J = np.zeros((2 * len(X), 6))
+    for k in range(6):
+        cols = []
+        for sgn in (1.0, -1.0):
+            d = np.zeros(6)
+            d[k] = sgn * h[k]
+            Rk = cv2.Rodrigues(d[:3])[0] @ R
+            Ck = C + d[3:]
+            uv, _ = cv2.projectPoints(X, cv2.Rodrigues(Rk)[0], -Rk @ Ck, cam.K, cam.dist)
+            cols.append(uv.reshape(-1))
+        J[:, k] = (cols[0] - cols[1]) / (2 * h[k])
+    N = J.T @ J / max(sigma_px, 1e-6) ** 2
+    try:
+        return np.linalg.inv(N)
+    except np.linalg.LinAlgError:
+        return np.full((6, 6), np.nan)
 
 
 def _residuals(cameras, fc, R, C, X, op, of, xy):

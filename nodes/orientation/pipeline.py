@@ -20,7 +20,7 @@ import numpy as np
 from scipy import ndimage
 
 from nodes.calibration import CameraModel
-from nodes.orientation.bundle import bundle_adjust
+from nodes.orientation.bundle import bundle_adjust, pose_covariance
 from nodes.orientation.foerstner import foerstner_points
 from nodes.orientation.matching import lsm_refine, ncc_match
 from nodes.orientation.relative import relative_orientation
@@ -254,11 +254,14 @@ def orient_frames(frames: list[Frame], cameras: dict[str, CameraModel],
     rms[ui] = ba.frame_rms_px
     npts[ui] = ba.frame_points
     oriented[ui] = (ba.frame_points >= p.min_points) & (ba.frame_rms_px <= p.max_rms_px) & ba.usable
-    # a refined pose is only as uncertain as the datum left by the axes
+    # the covariance of a refined pose: its own measurement (tie points held) plus the datum
+    # left by the axes, which the images cannot improve
     n_st = max(len(np.unique(fs[use_f])), 1)
-    for i in ui:
-        cov[i] = preview_covariance(R[i], C[i], None, p.sigma_t / np.sqrt(n_st),
-                                    p.sigma_r_deg / np.sqrt(n_st))
+    for k, i in enumerate(ui):
+        m = ba.inlier & (of2 == k)
+        meas = pose_covariance(cam_list[fc[i]], R[i], C[i], ba.X[op2[m]], max(ba.rms_px, 0.01))
+        dat = preview_covariance(R[i], C[i], None, p.sigma_t / np.sqrt(n_st), p.sigma_r_deg / np.sqrt(n_st))
+        cov[i] = dat + (meas if np.all(np.isfinite(meas)) else cov_prev[i])
     for i in np.flatnonzero(~oriented):
         R[i], C[i], cov[i] = Rn[i], Cn[i], cov_prev[i]
         log.warning("frame %s cannot be oriented (%d tie points, rms %.3f px): nominal pose kept",

@@ -64,6 +64,7 @@ def colmap_reconstruct(scan: dict, threads: int = 2):
     held fixed; poses are returned for the frames it registered (None elsewhere)."""
     import cv2
     import pycolmap
+    pycolmap.logging.minloglevel = 2      # COLMAP's progress log would bury the table
     work = Path(tempfile.mkdtemp(prefix="colmap_bench_"))
     try:
         img_dir = work / "images"
@@ -169,8 +170,8 @@ def bench_lsm(scan):
     t = time.perf_counter()
     ref = lsm_reference(f1.gray, xy, f2.gray, cand)
     t_ref = time.perf_counter() - t
-    agree = np.abs(ours.xy2[ours.ok] - ref[ours.ok]).max() if ours.ok.any() else np.nan
-    return len(xy), t_ours, t_ref, agree
+    d = np.abs(ours.xy2[ours.ok] - ref[ours.ok]).max(axis=1)
+    return len(xy), t_ours, t_ref, float(np.median(d)) if len(d) else np.nan
 
 
 def bench_streaming(scan, n=50):
@@ -285,7 +286,7 @@ def main(argv=None):
     print(f"| of which matching / bundle | {r.stats['matching_s']:.1f} s / {r.stats['bundle_s']:.2f} s | | |")
     npts, t_o, t_r, agree = bench_lsm(s)
     print(f"| LSM, {npts} points | {t_o * 1e3:.1f} ms | numpy/scipy {t_r * 1e3:.1f} ms | {t_r / t_o:.1f} "
-          f"(max diff {agree:.1e} px) |")
+          f"(median diff {agree:.1e} px) |")
     med, mx = bench_streaming(s)
     print(f"| streaming: per-frame preview path | {med * 1e3:.2f} ms median, {mx * 1e3:.2f} ms max | | |")
     png = Path(a.out) / "orientation_errors.png"
