@@ -315,6 +315,17 @@ def match(left: np.ndarray, right: np.ndarray, n_disparities: int, min_disparity
         raise ValueError(f"match needs uint8 images, got {left.dtype} and {right.dtype}")
     if n_disparities < 2:
         raise ValueError(f"n_disparities must be >= 2, got {n_disparities}")
+    # the parallel kernels (Census, cost, WTA) follow ``threads`` too: on a loaded machine a
+    # parallel region waits for its slowest thread, and replicas are the way to use cores
+    before = nb.get_num_threads()
+    nb.set_num_threads(max(1, min(int(params.threads), nb.config.NUMBA_NUM_THREADS)))
+    try:
+        return _match(left, right, int(n_disparities), int(min_disparity), params, workspace)
+    finally:
+        nb.set_num_threads(before)
+
+
+def _match(left, right, n_disparities, min_disparity, params, workspace):
     p = params
     if p.prefilter_sigma > 0:
         left = cv2.GaussianBlur(left, (0, 0), p.prefilter_sigma)
