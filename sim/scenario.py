@@ -46,7 +46,7 @@ class Scenario:
     """A seeded simulated testbed run (see the module docstring)."""
 
     def __init__(self, model: int = 3, seed: int = 1, scale: str = "small",
-                 res: float | None = None, dem_path: str | None = None,
+                 res: float | None = None, dem_path: str | None = None, dem_scale: float = 0.5,
                  sigma_t: float = 0.002, sigma_r_deg: float = 0.02, supersample: int = 2,
                  cache_dir: str | os.PathLike | None = None):
         if model not in RELIEF:
@@ -62,7 +62,7 @@ class Scenario:
         self.perturbations = make_perturbations(len(self.plan.stations), self.rig, seed,
                                                 sigma_t, sigma_r_deg)
         self.res = res or GRID_RES[scale]
-        self.dem_path = dem_path
+        self.dem_path, self.dem_scale = dem_path, dem_scale
         self.supersample = supersample
         self.section = (0.0, 0.0, sp["bin_length"], sp["bin_width"])
         self._terrain = None
@@ -93,14 +93,14 @@ class Scenario:
     def _make_terrain(self):
         from sim.terrain import make_terrain
         return make_terrain(self.model, self.seed, self.terrain_extent(), self.section,
-                            self.res, dem_path=self.dem_path)
+                            self.res, dem_path=self.dem_path, dem_scale=self.dem_scale)
 
     def _cached_terrain(self):
         """The terrain from ``cache_dir`` (``.npy`` files, memory-mapped), built once."""
         import hashlib
         import pickle
         key = hashlib.sha1(repr((TERRAIN_VERSION, self.model, self.seed, self.scale, self.res,
-                                 self.dem_path)).encode()).hexdigest()[:12]
+                                 self.dem_path, self.dem_scale)).encode()).hexdigest()[:12]
         d = self.cache_dir / f"terrain_m{self.model}_s{self.seed}_{self.scale}_{key}"
         if (d / "meta.pkl").is_file():
             meta = pickle.loads((d / "meta.pkl").read_bytes())

@@ -198,3 +198,19 @@ def test_cast_shadow_length_of_a_block(azimuth):
     n_dark = int((line < 0.5).sum())
     assert n_dark * res == pytest.approx(0.05 / np.tan(np.radians(30)), abs=2 * res)
     assert lit[150, 150] == 1.0 and lit[10, 10] == 1.0
+
+
+def test_images_are_free_of_aliasing(sc3):
+    """The default 2x2 rays per pixel, binned to half resolution, are within a few per cent
+    (of the texture's contrast) of a 6x6-supersampled reference: what remains of aliasing
+    is far below the sensor noise."""
+    cam = sc3.rig.cameras[0]
+    R, C = sc3.true_pose(2, cam.name)
+
+    def half(ss):
+        r = sc3.caster.radiance_image(cam.K, cam.dist, R, C, cam.width, cam.height, ss)
+        return r.reshape(cam.height // 2, 2, cam.width // 2, 2).mean(axis=(1, 3))
+
+    ref, img = half(6), half(sc3.supersample)
+    contrast = (ref - ndimage.gaussian_filter(ref, 3)).std()
+    assert np.sqrt(np.mean((img - ref) ** 2)) < 0.05 * contrast
