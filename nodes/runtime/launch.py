@@ -259,6 +259,11 @@ def load(path: str | os.PathLike, overrides: list[str] | None = None,
                 if not ok:
                     raise LaunchError(f"{f}: {key}.{k}.{port} must be a topic name"
                                       + (" or a list of them" if k == "inputs" else ""))
+        host = node.get("host", "localhost")
+        if host not in ("localhost", "127.0.0.1", socket.gethostname()):
+            raise LaunchError(f"{f}: {key}.host = {host!r}: this launcher starts processes on this host "
+                              f"only; start the node on {host} by hand (python -m MODULE --run-dir ... "
+                              f"with tcp topics) or with its own launch file there")
         ready_tcp = node.get("ready_tcp")
         if ready_tcp is not None:
             host, _, port = str(ready_tcp).rpartition(":")

@@ -143,6 +143,10 @@ def main(argv=None) -> int:
         for t in (wanted or registry.topics(node.run_dir)):
             if t not in subscribed:
                 subscribed.add(t)
+                if (node._policy.get(t) or registry.topic_policy(node.run_dir, t)) == "work":
+                    # a recorder on a work topic would take jobs from the replicas
+                    node.log.warning("not recording %s: a work topic (record its results instead)", t)
+                    continue
                 node.subscribe("record", t, keep_frames=True)
 
     subscribe_new()

@@ -373,9 +373,12 @@ class Publisher:
             self.socket.poll(100, zmq.POLLIN)
 
     def stats(self) -> dict:
-        dt = max(time.monotonic() - self.started, 1e-9)
+        """Counters; ``rate_hz`` over the time since the previous call (the heartbeat's 1 s)."""
+        now = time.monotonic()
+        t, n = getattr(self, "_last_stats", (self.started, 0))
+        self._last_stats = (now, self.sent)
         return {"topic": self.topic, "policy": self.policy, "types": self.types, "sent": self.sent,
-                "bytes": self.bytes, "rate_hz": self.sent / dt, "endpoint": self.endpoint,
+                "bytes": self.bytes, "rate_hz": (self.sent - n) / max(now - t, 1e-9), "endpoint": self.endpoint,
                 "subscribers": self._n_subs, "direction": "out"}
 
     def flush(self, timeout: float = 10.0) -> bool:
@@ -465,6 +468,7 @@ class Subscriber:
         self.server_key = server_key
         ctx = context()
         self._owed = 0
+        self._mech = None
         if self.policy == "work":
             sock = ctx.socket(zmq.DEALER)
             sock.rcvhwm = sock.sndhwm = 1000
@@ -503,13 +507,21 @@ class Subscriber:
                            self.node, endpoint, self.topic, policy, self.policy)
             self.connected[endpoint] = policy
             return
-        if server_key is not None or (self.keys and not is_loopback(endpoint)):
-            if not self.keys:
-                self.log.error("%s: %s of %s needs CURVE keys: not connected", self.node, endpoint, self.topic)
-                self.connected[endpoint] = policy
-                return
-            # one socket has one CURVE identity: a CURVE publisher needs its own subscriber
+        curve = server_key is not None or (self.keys is not None and not is_loopback(endpoint))
+        if curve and not self.keys:
+            self.log.error("%s: %s of %s needs CURVE keys: not connected", self.node, endpoint, self.topic)
+            self.connected[endpoint] = policy
+            return
+        mech = "curve" if curve else "null"
+        if self._mech not in (None, mech):
+            # ZeroMQ applies a socket's security to every later connect
+            self.log.error("%s: publishers of %s mix CURVE and plain endpoints: %s not connected",
+                           self.node, self.topic, endpoint)
+            self.connected[endpoint] = policy
+            return
+        if curve and self._mech is None:
             _client_curve(self.socket, self.keys, server_key)
+        self._mech = mech
         self.socket.connect(endpoint)
         self.connected[endpoint] = policy
         if self.policy == "work":
@@ -603,9 +615,11 @@ class Subscriber:
         return None if frames is None else self.decode(frames, keep_frames)
 
     def stats(self) -> dict:
-        dt = max(time.monotonic() - self.started, 1e-9)
+        now = time.monotonic()
+        t, n = getattr(self, "_last_stats", (self.started, 0))
+        self._last_stats = (now, self.received)
         return {"topic": self.topic, "policy": self.policy, "received": self.received,
-                "rate_hz": self.received / dt, "gaps": self.gaps, "lost": self.lost,
+                "rate_hz": (self.received - n) / max(now - t, 1e-9), "gaps": self.gaps, "lost": self.lost,
                 "publishers": len(self.connected), "direction": "in"}
 
     def close(self) -> None:
