@@ -27,7 +27,7 @@ def add_craters(h: np.ndarray, res: float, rng: np.random.Generator, n: int,
     """Add ``n`` bowl craters with raised rims (diameters in metres, power law D^-2) in place.
 
     Profile for radius R = D/2, depth 0.2 D, rim 0.04 D: rim - depth (1 - (r/R)^2) inside,
-    rim (R/r)^3 outside, out to 3 R; ``weight`` (same shape, 0..1) scales them (tapering).
+    rim (R/r)^3 outside (shifted to reach 0 at 3 R); ``weight`` (same shape, 0..1) scales them (tapering).
     """
     rows, cols = h.shape
     u = rng.random(n)
@@ -46,8 +46,9 @@ def add_craters(h: np.ndarray, res: float, rng: np.random.Generator, n: int,
         yy, xx = np.mgrid[i0:i1, j0:j1]
         rr = np.hypot(yy + 0.5 - r0, xx + 0.5 - c0) / max(R, 1e-6)
         depth, rim = 0.2 * d, 0.04 * d
-        prof = np.where(rr < 1, rim - depth * (1 - rr ** 2), rim / np.maximum(rr, 1) ** 3)
-        prof[rr > 3] = 0.0
+        # the ejecta term falls to exactly 0 at 3 R (no step, no ring in the shading)
+        out = rim * (np.maximum(rr, 1) ** -3 - 1 / 27) / (1 - 1 / 27)
+        prof = np.where(rr < 1, rim - depth * (1 - rr ** 2), np.maximum(out, 0.0))
         if weight is not None:
             prof *= weight[i0:i1, j0:j1]
         h[i0:i1, j0:j1] += prof.astype(np.float32)

@@ -169,3 +169,19 @@ def test_same_pose_gives_the_same_image(scene):
     assert not np.array_equal(a.image, c.image)
     assert np.array_equal(a.range, c.range, equal_nan=True)
     assert abs(a.altitude_m - (C[2] - float(scene.height(C[0], C[1])))) < 1e-6
+
+
+def test_curvature_drops_the_surface_by_r2_over_2R():
+    """A flat layer seen in the site's tangent frame falls away as r^2 / 2R."""
+    flat = np.zeros((401, 401), np.float32)
+    s = build_scene([Layer("flat", 0, 100.0, -20000.0, 20000.0, flat)], {"x": 0.0, "y": 0.0},
+                    1737400.0, 90.0, 10.0, curvature=True)
+    for x, y in [(0.0, 0.0), (10000.0, 0.0), (-12000.0, 15000.0)]:
+        assert abs(s.height(x, y) + (x * x + y * y) / (2 * 1737400.0)) < 1e-3
+    # and the camera sees it there: an oblique ray hits below the tangent plane
+    cam = PinholeCamera.from_fov(8, 8, 10.0)
+    C = np.array([0.0, 0.0, 1000.0])
+    R = look_at(C, (15000.0, 0.0, 0.0), up=(0.0, 0.0, 1.0))
+    _, rng, _ = Renderer(s, cam, noise=False, lod_bias=0.0).trace(R, C)
+    X = C + world_rays(cam, R).reshape(8, 8, 3)[4, 4] * rng[4, 4]
+    assert abs(X[2] + (X[0] ** 2 + X[1] ** 2) / (2 * 1737400.0)) < 0.05 and X[2] < -30.0
