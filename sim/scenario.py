@@ -39,7 +39,7 @@ from sim.rig import SCALES, make_perturbations, make_rig
 #: expected height range of each model (what the operator enters into the plan), metres
 RELIEF = {1: 0.02, 2: 0.12, 3: 0.35, 4: 0.4, 5: 0.4}
 GRID_RES = {"small": 0.001, "medium": 0.0015, "full": 0.0015}
-TERRAIN_VERSION = 1      # bump when the terrain generator changes (invalidates caches)
+TERRAIN_VERSION = 2      # bump when the terrain generator changes (invalidates caches)
 
 
 class Scenario:
@@ -92,8 +92,10 @@ class Scenario:
 
     def _make_terrain(self):
         from sim.terrain import make_terrain
+        ua = self.plan.usable_area
         return make_terrain(self.model, self.seed, self.terrain_extent(), self.section,
-                            self.res, dem_path=self.dem_path, dem_scale=self.dem_scale)
+                            self.res, dem_path=self.dem_path, dem_scale=self.dem_scale,
+                            site_box=(ua[0] + 0.01, ua[1] + 0.01, ua[2] - 0.01, ua[3] - 0.01))
 
     def _cached_terrain(self):
         """The terrain from ``cache_dir`` (``.npy`` files, memory-mapped), built once."""

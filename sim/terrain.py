@@ -358,7 +358,16 @@ def _site_fits(site, box, others, gap=0.05):
     return all(np.all(s.rho(o[:, 0], o[:, 1]) > 1.0 + gap / min(s.a, s.b)) for s in others)
 
 
-def _random_site(rng, box, major, others, tries=200, near=None):
+def _random_site(rng, box, major, others, tries=200, near=None, prefer=None):
+    """A landing site ellipse with major axis ``major`` inside ``box``, clear of ``others``
+    (next to ``near`` if given); inside ``prefer`` (a box) when one fits there."""
+    if prefer is not None:
+        pb = (max(box[0], prefer[0]), max(box[1], prefer[1]), min(box[2], prefer[2]),
+              min(box[3], prefer[3]))
+        if pb[2] - pb[0] > major and pb[3] - pb[1] > major:
+            s = _random_site(rng, pb, major, others, tries, near)
+            if s is not None:
+                return s
     for _ in range(tries):
         a = major / 2.0
         b = a * rng.uniform(0.6, 0.8)
@@ -378,13 +387,16 @@ def make_terrain(model: int, seed: int, extent: tuple[float, float, float, float
                  section: tuple[float, float, float, float], res: float = 0.0015,
                  sand_level: float = 0.0, stripe: float | None = None,
                  dem_path: str | None = None, dem_scale: float = 0.5,
-                 relief: float | None = None, lamps=DEFAULT_LAMPS) -> Terrain:
+                 relief: float | None = None, lamps=DEFAULT_LAMPS,
+                 site_box: tuple | None = None) -> Terrain:
     """Build terrain model ``model`` (1-5) over ``extent`` (xmin, ymin, xmax, ymax) metres.
 
     section: the shaped area (x in [sx0, sx1], y in [sy0, sy1]); ``stripe`` metres at both
     x ends of it stay flat (default 0.5 m, or a tenth of the length if less than 5 m).
     Outside the section the bin is flat sand. res: grid spacing, metres. Model 5 follows the
     GeoTIFF ``dem_path`` (heights x ``dem_scale``), scaled to ``relief`` metres (0.3).
+    site_box: (xmin, ymin, xmax, ymax) where landing sites go when they fit (the plan's
+    usable area, so that the DEM covers them).
     Returns a Terrain with height, albedo, baked radiance and landing sites.
     """
     if model not in (1, 2, 3, 4, 5):
@@ -414,15 +426,15 @@ def make_terrain(model: int, seed: int, extent: tuple[float, float, float, float
     if model == 1:
         _scatter_stones(t, rng, box, 1.0, sites)
     elif model == 2:
-        s1 = _random_site(rng, box, min(1.0, 0.35 * size), sites)
+        s1 = _random_site(rng, box, min(1.0, 0.35 * size), sites, prefer=site_box)
         sites.append(s1)
-        s2 = _random_site(rng, box, min(1.0, 0.35 * size), sites, near=s1)
+        s2 = _random_site(rng, box, min(1.0, 0.35 * size), sites, near=s1, prefer=site_box)
         if s2 is not None:
             sites.append(s2)
         _scatter_craters(t, rng, box, 30.0, 0.02, min(0.5, 0.3 * size), sites)
         _scatter_stones(t, rng, box, 6.0, sites)
     elif model == 3:
-        site = _random_site(rng, box, min(2.0, 0.45 * size), sites)
+        site = _random_site(rng, box, min(2.0, 0.45 * size), sites, prefer=site_box)
         sites.append(site)
         n_big = max(1, int(round(4 * area_scale))) if area_scale < 1 else 4
         d_max = min(1.5, 0.6 * size)
@@ -463,11 +475,11 @@ def make_terrain(model: int, seed: int, extent: tuple[float, float, float, float
         t.height += (plateau_h * _smoothstep(s) * far * side).astype(np.float32)
         up_box = (xr0 + 0.1, box[1], box[2], box[3])
         low_box = (box[0], box[1], xr0 - 0.1, box[3])
-        s1 = _random_site(rng, up_box, min(1.5, 0.35 * size), sites)
+        s1 = _random_site(rng, up_box, min(1.5, 0.35 * size), sites, prefer=site_box)
         if s1 is not None:
             sites.append(s1)
         s2 = _random_site(rng, (xr0 - 0.1 - min(1.5, 0.35 * size) - 0.2, box[1], xr0 - 0.1,
-                                box[3]), min(1.5, 0.35 * size), sites)
+                                box[3]), min(1.5, 0.35 * size), sites, prefer=site_box)
         if s2 is not None:
             sites.append(s2)
         # a large crater on top of the plateau
@@ -516,7 +528,7 @@ def make_terrain(model: int, seed: int, extent: tuple[float, float, float, float
         # the operator puts the site where the shape is flattest
         best, best_r = None, np.inf
         for _ in range(40):
-            s1 = _random_site(rng, box, min(1.5, 0.35 * size), sites)
+            s1 = _random_site(rng, box, min(1.5, 0.35 * size), sites, prefer=site_box)
             if s1 is None:
                 continue
             w = _window(t, s1.cx, s1.cy, max(s1.a, s1.b) + 0.15)

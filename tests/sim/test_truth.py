@@ -102,3 +102,13 @@ def test_terrain_cache_gives_the_same_scenario(tmp_path):
     assert b.terrain.landing_sites == a.terrain.landing_sites
     f = b.render("cam1", 0, exposure_us=4000.0)
     assert f["exposure_us"] == 4000.0 and f["bayer"].mean() < 0.7 * fa.mean()
+
+
+@pytest.mark.parametrize("model", [2, 3, 5])
+def test_landing_sites_lie_in_the_usable_area(model):
+    sc = Scenario(model=model, seed=1, scale="small")
+    ua = sc.plan.usable_area
+    for s in sc.terrain.landing_sites:
+        o = s.outline()
+        assert o[:, 0].min() >= ua[0] and o[:, 0].max() <= ua[2]
+        assert o[:, 1].min() >= ua[1] and o[:, 1].max() <= ua[3]
