@@ -70,4 +70,4 @@ def test_bundle_names_inconsistent_input():
     with pytest.raises(ValueError, match="frame arrays"):
         bundle_adjust(cams, fs, fc[:-1], Rn, Cn, op, of, xy, X)
     with pytest.raises(ValueError, match="X_init"):
-        bundle_adjust(cams, fs, fc, Rn, Cn, op, of, xy, X[:10])
+        bundle_adjust(cams, fs, fc, Rn, Cn, op, of, xy, X[:0])
