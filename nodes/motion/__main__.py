@@ -1,0 +1,249 @@
+"""``python -m nodes.motion``: the beam's two CiA 402 axes over CANopen (see nodes/README.md).
+
+Outputs: ``axis_state`` (latest, every other tick), ``station_halted`` (lossless),
+``events`` (scan_event, motion_fault). Input: ``camera_events`` (scan_event
+station_captured). Services ``<name>/home``, ``<name>/scan`` ({"stations": [...]} or
+{"plan": path}), ``<name>/stop``, ``<name>/fault_reset``, ``<name>/move_to`` ({"x": m}),
+``<name>/status``.
+"""
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from pathlib import Path
+
+from nodes.runtime import Node
+
+EDS_DEFAULT = str(Path(__file__).resolve().parents[2] / "sim" / "drive" / "regolab_drive.eds")
+
+PARAMS = {
+    "interface": (str, "remote"),
+    "channel": (str, None),
+    "axes": (list, ["a", "b"]),
+    "node_ids": (list, [1, 2]),
+    "eds": (str, EDS_DEFAULT),
+    "counts_per_metre": (float, 100000.0),
+    "velocity": (float, 0.25),            # m/s
+    "acceleration": (float, 0.5),         # m/s^2
+    "homing_velocity": (float, 0.6),      # m/s, search for the switch
+    "homing_method": (int, 17),
+    "max_skew": (float, 0.002),           # m
+    "following_error_window": (float, 0.02),  # m
+    "heartbeat_ms": (int, 100),
+    "heartbeat_timeout": (float, 0.35),   # s
+    "sync_ms": (int, 20),
+    "tick": (float, 0.02),                # s
+    "plan": (str, ""),
+    "autostart": (bool, False),
+    "exit_when_done": (bool, False),
+    "capture_timeout": (float, 60.0),     # s
+    "pass_id": (str, "scan"),
+    "boot_timeout": (float, 10.0),        # s, waiting for the drives
+}
+
+
+def _settings(p):
+    from nodes.motion.axis import AxisSettings
+    cpm = p["counts_per_metre"]
+    return AxisSettings(
+        profile_velocity=int(p["velocity"] * cpm), profile_acceleration=int(p["acceleration"] * cpm),
+        profile_deceleration=int(p["acceleration"] * cpm),
+        quick_stop_deceleration=int(4 * p["acceleration"] * cpm),
+        following_error_window=int(p["following_error_window"] * cpm),
+        homing_method=p["homing_method"], homing_speed_switch=int(p["homing_velocity"] * cpm),
+        homing_speed_zero=int(0.05 * p["homing_velocity"] * cpm),
+        homing_acceleration=int(2 * p["acceleration"] * cpm), heartbeat_ms=p["heartbeat_ms"],
+        tpdo_cycle_ms=p["sync_ms"])
+
+
+class MotionNode:
+    def __init__(self, node: Node):
+        from nodes.motion.beam import open_beam
+        p = node.params
+        self.node, self.p, self.log = node, p, node.log
+        if len(p["axes"]) != len(p["node_ids"]):
+            raise ValueError(f"params axes {p['axes']} and node_ids {p['node_ids']} differ in length")
+        self.network, self.beam = open_beam(
+            p["interface"], p["channel"],
+            [(str(a), int(i), p["eds"]) for a, i in zip(p["axes"], p["node_ids"])],
+            counts_per_metre=p["counts_per_metre"], settings=_settings(p), max_skew_m=p["max_skew"],
+            heartbeat_timeout_s=p["heartbeat_timeout"])
+        self.state_out = node.output("axis_state")
+        self.halted_out = node.output("station_halted")
+        self.events_out = node.output("events")
+        self.seq = None
+        self.job = None            # None | "home" | "scan" | "move"
+        self.halted_at = 0.0
+        self.ticks = 0
+        self.done_sent = False
+
+    # --- publishing ----------------------------------------------------------------------
+    def event(self, kind: str, detail: str = "", station: int = -1) -> None:
+        n = self.seq.n if self.seq else 0
+        self.events_out.send("scan_event", {"event": kind, "station": int(station),
+                                             "n_stations": n, "detail": detail})
+
+    def publish_fault(self, f) -> None:
+        station = self.seq.next_index if self.seq else -1
+        self.events_out.send("motion_fault", {"axis": f.axis, "error_code": int(f.error_code),
+                                              "error_text": f.error_text, "source": f.source,
+                                              "station": int(station)})
+        self.event("fault", f"{f.axis}: 0x{f.error_code:04X} {f.error_text} ({f.source})", station)
+
+    # --- scan flow -----------------------------------------------------------------------
+    def _go(self, nxt) -> None:
+        if nxt is None:
+            if self.seq.done and not self.done_sent:
+                self.done_sent = True
+                self.job = None
+                self.event("done", f"{self.seq.n} stations", self.seq.n - 1)
+                self.log.info("scan done: %d stations", self.seq.n)
+                if self.p["exit_when_done"]:
+                    self.node.stop()
+            return
+        self.beam.start_move(nxt[1])
+
+    def begin_scan(self, stations: list[float]) -> None:
+        from nodes.motion.scan import ScanSequencer
+        self.seq = ScanSequencer(list(stations))
+        self.done_sent = False
+        self.job = "scan"
+        self.event("started", f"{self.seq.n} stations", 0)
+        if self.beam.homed:
+            self._go(self.seq.start())
+        else:
+            self.beam.start_home()
+
+    def tick(self) -> None:
+        from nodes.motion.beam import Arrived, Fault, Homed
+        for ev in self.beam.step():
+            if isinstance(ev, Fault):
+                if self.seq:
+                    self.seq.pause()
+                self.publish_fault(ev)
+            elif isinstance(ev, Homed):
+                self.log.info("homed at %s", ev.x_measured)
+                if self.job == "scan":
+                    self._go(self.seq.start())
+                elif self.job == "home":
+                    self.job = None
+            elif isinstance(ev, Arrived):
+                if self.job == "scan" and self.seq.phase == "moving":
+                    i = self.seq.arrived()
+                    self.halted_out.send("station_halted", {
+                        "station": i, "n_stations": self.seq.n, "x_plan": self.seq.stations[i],
+                        "x_measured": [float(x) for x in ev.x_measured], "pass_id": self.p["pass_id"]})
+                    self.halted_at = time.monotonic()
+                elif self.job == "move":
+                    self.job = None
+        if (self.job == "scan" and self.seq.phase == "halted" and self.beam.fault is None
+                and time.monotonic() - self.halted_at > self.p["capture_timeout"]):
+            from nodes.motion.beam import Fault
+            self.seq.pause()
+            f = self.beam.stop(f"no station_captured for station {self.seq.next_index} within "
+                               f"{self.p['capture_timeout']} s")
+            self.seq.halted_sent.discard(self.seq.next_index)   # not captured: halt there again
+            self.publish_fault(Fault("camera", 0, f.error_text, "capture_timeout"))
+        self.ticks += 1
+        if self.ticks % 2 == 0:
+            for fields in self.beam.axis_states():
+                self.state_out.send("axis_state", fields)
+
+    def on_camera_event(self, msg) -> None:
+        if msg.type != "scan_event" or msg.fields.get("event") != "station_captured" or not self.seq:
+            return
+        nxt = self.seq.on_captured(int(msg.fields["station"]))
+        if self.beam.fault is None and self.job == "scan":
+            self._go(nxt)
+
+    # --- services ------------------------------------------------------------------------
+    def srv_home(self, body):
+        self.job = "home"
+        self.beam.start_home()
+        return {"ok": True}
+
+    def srv_scan(self, body):
+        stations = body.get("stations")
+        if stations is None:
+            stations = self._plan_stations(body.get("plan") or self.p["plan"])
+        self.begin_scan(stations)
+        return {"n_stations": len(stations)}
+
+    def srv_stop(self, body):
+        if self.seq:
+            self.seq.pause()
+        f = self.beam.stop(body.get("reason", "stop requested"))
+        self.publish_fault(f)
+        return {"ok": True}
+
+    def srv_fault_reset(self, body):
+        self.beam.fault_reset()
+        self.event("reset", "", self.seq.next_index if self.seq else -1)
+        if self.job == "scan" and self.seq and not self.seq.done:
+            self.event("resumed", f"at station {self.seq.next_index}", self.seq.next_index)
+            if self.beam.homed:
+                self._go(self.seq.start())
+            else:
+                self.beam.start_home()
+        return {"homed": self.beam.homed, "station": self.seq.next_index if self.seq else -1}
+
+    def srv_move_to(self, body):
+        if "x" not in body:
+            raise ValueError("move_to needs {'x': metres}")
+        self.job = "move"
+        self.beam.start_move(float(body["x"]))
+        return {"ok": True}
+
+    def srv_status(self, body):
+        return {"phase": self.beam.phase, "homed": self.beam.homed, "job": self.job or "",
+                "station": self.seq.next_index if self.seq else -1,
+                "captured": list(self.seq.captured) if self.seq else [],
+                "fault": self.beam.fault.error_text if self.beam.fault else "",
+                "positions": self.beam.positions_m(), "max_skew": self.beam.max_skew_seen_m}
+
+    @staticmethod
+    def _plan_stations(path: str) -> list[float]:
+        if not path:
+            raise ValueError("no plan: give {'stations': [...]} or {'plan': path} or the plan param")
+        from nodes.scan_plan import load_plan
+        return list(load_plan(path).stations)
+
+
+def main(argv=None) -> int:
+    node = Node("motion", PARAMS, argv)
+    logging.getLogger("canopen").setLevel(logging.WARNING)
+    m = MotionNode(node)
+    end = time.monotonic() + node.params["boot_timeout"]
+    while True:          # the drives may still be starting
+        try:
+            m.beam.boot()
+            break
+        except Exception as e:
+            if time.monotonic() > end:
+                node.log.error("drives not ready: %s", e)
+                m.network.disconnect()
+                return 1
+            time.sleep(0.5)
+    for name in ("home", "scan", "stop", "fault_reset", "move_to", "status"):
+        node.service(f"{node.name}/{name}", getattr(m, f"srv_{name}"))
+    node.timer("tick", node.params["tick"])
+    node.ready()
+    if node.params["autostart"]:
+        m.begin_scan(m._plan_stations(node.params["plan"]))
+    try:
+        for ev in node.events():
+            if ev.kind == "timer":
+                m.tick()
+            elif ev.kind == "input":
+                m.on_camera_event(ev.msg)
+    finally:
+        for ax in m.beam.axes:
+            ax.quick_stop() if m.beam.phase in ("homing", "ack", "moving") else None
+        m.network.sync.stop()
+        m.network.disconnect()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
