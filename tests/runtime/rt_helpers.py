@@ -1,3 +1,4 @@
+"""Helpers of the runtime tests: start fixture nodes and launches, read their logs."""
 import json
 import os
 import signal
@@ -5,8 +6,6 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-
-import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
@@ -68,9 +67,3 @@ def node_pids(run_dir):
     from nodes.runtime import registry
     return {n["node"]: n["pid"] for n in registry.nodes(Path(run_dir))}
 
-
-@pytest.fixture
-def run_dir(tmp_path):
-    d = tmp_path / "run"
-    d.mkdir()
-    return d

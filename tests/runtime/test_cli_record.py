@@ -10,7 +10,7 @@ from messages import decode
 from nodes.runtime import Publisher, registry
 from nodes.runtime.record import read_messages
 
-from conftest import PY, env, launch, node, read_log, wait_for
+from rt_helpers import PY, env, launch, node, read_log, wait_for
 
 
 def regolab(*args, timeout=60):

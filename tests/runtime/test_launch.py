@@ -9,7 +9,7 @@ import pytest
 
 from nodes.runtime.launch import LaunchError, load
 
-from conftest import PY, alive, env, launch, node_pids, read_log, wait_for
+from rt_helpers import PY, alive, env, launch, node_pids, read_log, wait_for
 
 CHAIN = """
 [args]

@@ -5,7 +5,7 @@ import pytest
 
 from nodes.runtime.params import ParamError, parse_text, resolve
 
-from conftest import PY, env
+from rt_helpers import PY, env
 
 SPEC = {"path": (str, None), "n": (int, 3), "scale": (float, 1.0), "on": (bool, False),
         "cams": (list, []), "opts": (dict, {})}

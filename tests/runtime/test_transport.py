@@ -9,7 +9,7 @@ from messages import encode
 from nodes.runtime import Publisher, Subscriber, TransportError, call
 from nodes.runtime.keys import make_keys
 
-from conftest import node, read_log, wait_for
+from rt_helpers import node, read_log, wait_for
 
 
 def test_lossless_throttles_sender_and_loses_nothing(run_dir):
