@@ -5,6 +5,35 @@ camera_pose, poses_complete), ``depth`` (``stereo/depth``: depth_map answers). O
 ``pairs`` (``stereo/pairs``, work topic: stereo_pair), ``passes`` (wire it to
 ``stereo/depth``: pass_complete {pass_id, n_items, what="depth_map"}). The bookkeeping is
 ``nodes.stereo.schedule.PairScheduler``.
+
+Launch file wiring (the matcher replicas are ``nodes.stereo``)::
+
+    [topics]
+    "stereo/pairs" = "work"
+    [[node]]
+    name = "stereo_scheduler"
+    module = "nodes.stereo.scheduler"
+    [node.params]
+    calibration = "${out}/setup/calibration.json"
+    timeout_s = 60.0
+    [node.inputs]
+    frames = "camera/frames"
+    poses = "orientation/poses"
+    depth = "stereo/depth"
+    [node.outputs]
+    pairs = "stereo/pairs"
+    passes = "stereo/depth"
+    [[node]]
+    name = "stereo"
+    module = "nodes.stereo"
+    replicas = 2
+    respawn = true
+    [node.params]
+    plan = "${out}/setup/plan.json"
+    [node.inputs]
+    pairs = "stereo/pairs"
+    [node.outputs]
+    depth = "stereo/depth"
 """
 from __future__ import annotations
 

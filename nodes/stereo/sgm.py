@@ -352,11 +352,32 @@ def remove_speckles(disp: np.ndarray, max_size: int, max_diff: float) -> np.ndar
     A region: 4-connected pixels whose disparities differ by at most ``max_diff`` pixels
     (cv2.filterSpeckles on the disparity in 1/16 pixel).
     """
-    bad = np.isnan(disp)
-    lo = np.nanmin(disp) if not bad.all() else 0.0
-    # shift so that every valid disparity is >= 1/16 and -1 marks invalid
-    d16 = np.where(bad, -1.0, np.rint((disp - lo) * 16.0) + 16.0)
-    d16 = np.clip(d16, -1, 32767).astype(np.int16)
+    if disp.dtype != np.float32 or disp.ndim != 2:
+        raise ValueError(f"remove_speckles needs a 2-D float32 disparity, got {disp.dtype} {disp.shape}")
+    d16 = _fixed16(disp)
     cv2.filterSpeckles(d16, -1, int(max_size), int(round(max_diff * 16)))
-    disp[d16 < 0] = np.nan
+    _invalidate(disp, d16)
     return disp
+
+
+@nb.njit(cache=True, nogil=True)
+def _fixed16(disp):
+    """Disparity in 1/16 px, shifted so that every valid one is >= 1 (-1 invalid): int16."""
+    lo = np.inf
+    for v in disp.ravel():
+        if v < lo:           # NaN compares false
+            lo = v
+    out = np.empty(disp.shape, np.int16)
+    for y in range(disp.shape[0]):
+        for x in range(disp.shape[1]):
+            v = disp[y, x]
+            out[y, x] = -1 if np.isnan(v) else min(int(np.rint((v - lo) * 16.0)) + 16, 32767)
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
+def _invalidate(disp, d16):
+    for y in range(disp.shape[0]):
+        for x in range(disp.shape[1]):
+            if d16[y, x] < 0:
+                disp[y, x] = np.nan
