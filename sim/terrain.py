@@ -330,8 +330,10 @@ def _scatter_craters(t, rng, box, density, d_min, d_max, sites, area_box=None):
     n = rng.poisson(density * area)
     ds = power_law_diameters(rng, n, d_min, d_max)
     for d in ds:
+        # the rim stays inside the shaped area (its edges are the bin's walls)
+        m = min(d / 2, 0.25 * (box[2] - box[0]), 0.25 * (box[3] - box[1]))
         for _ in range(20):
-            x, y = rng.uniform(box[0], box[2]), rng.uniform(box[1], box[3])
+            x, y = rng.uniform(box[0] + m, box[2] - m), rng.uniform(box[1] + m, box[3] - m)
             if not any(s.rho(np.array(x), np.array(y)) < 1.0 + 1.6 * d / min(s.a, s.b) + 0.1
                        for s in sites):
                 add_crater(t, x, y, d)
@@ -491,7 +493,7 @@ def make_terrain(model: int, seed: int, extent: tuple[float, float, float, float
                 add_crater(t, x, y, d, rim_ratio=0.05)
                 break
         # the ridge face: sharp-edged stones next to each other
-        for y in np.arange(box[1], box[3], 0.035):
+        for y in np.arange(box[1] + 0.05, box[3] - 0.05, 0.035):
             i = min(len(ys) - 1, max(0, int((y - y0) / res)))
             for k in range(2):
                 ds = rng.uniform(0.04, 0.09)
