@@ -424,9 +424,11 @@ def _order(groups: list[dict], f: str) -> list[dict]:
 
 # --- running ----------------------------------------------------------------------------------
 
+from .node import set_parent_death_signal  # noqa: E402  (imported before any fork)
+
+
 def _child_setup(sig: int) -> None:
     # runs in the child between fork and exec: die with the launcher, even by SIGKILL
-    from .node import set_parent_death_signal
     set_parent_death_signal(sig)
 
 

@@ -58,13 +58,18 @@ def _pairs(items: list[str] | None, what: str) -> list[tuple[str, str]]:
     return out
 
 
+try:
+    # bound once at import: the launcher calls it between fork and exec, where loading a
+    # library could deadlock on a lock another thread held at the fork
+    _prctl = ctypes.CDLL(None, use_errno=True).prctl
+except (OSError, AttributeError):
+    _prctl = None
+
+
 def set_parent_death_signal(sig: int = signal.SIGTERM) -> None:
     """Ask Linux to send ``sig`` to this process when its parent dies (no-op elsewhere)."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
-    except (OSError, AttributeError):
-        pass
+    if _prctl is not None:
+        _prctl(_PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
 
 
 def parse_argv(name: str, spec: Mapping, argv: list[str] | None) -> argparse.Namespace:
