@@ -242,33 +242,47 @@ def cast_ray(hflat, mflat, hoff, hshape, moff, nlev, lp, ox, oy, oz, dx, dy, dz,
         t = end + 1e-7
 
 
+N_PHASE = 4096
+
+
+def phase_table(n: int = N_PHASE) -> np.ndarray:
+    """McEwen's (1996) L(g) of the lunar-Lambert law on n + 1 steps of cos g in [-1, 1]."""
+    g = np.degrees(np.arccos(np.linspace(-1.0, 1.0, n + 1)))
+    return 1.0 - 0.019 * g + 2.42e-4 * g ** 2 - 1.46e-6 * g ** 3
+
+
 @njit(cache=True, inline="always")
-def _lunar_lambert(cos_i, cos_e, cos_g):
-    """McEwen's (1996) lunar-Lambert reflectance I/F per unit albedo."""
+def _lunar_lambert(cos_i, cos_e, cos_g, table):
+    """Lunar-Lambert reflectance I/F per unit albedo; L(g) from ``phase_table``."""
     if cos_i <= 0.0:
         return 0.0
     if cos_e < 1e-3:
         cos_e = 1e-3
-    g = math.degrees(math.acos(min(1.0, max(-1.0, cos_g))))
-    Lg = 1.0 - 0.019 * g + 2.42e-4 * g * g - 1.46e-6 * g * g * g
+    n = table.shape[0] - 1
+    q = (min(1.0, max(-1.0, cos_g)) + 1.0) * 0.5 * n
+    k = min(int(q), n - 1)
+    f = q - k
+    Lg = table[k] * (1.0 - f) + table[k + 1] * f
     return 2.0 * Lg * cos_i / (cos_i + cos_e) + (1.0 - Lg) * cos_i
 
 
 @njit(cache=True, parallel=True, fastmath=True)
 def render_kernel(dirs, Rt, C, pix, hflat, lflat, mflat, hoff, hshape, moff, nlev, lp,
-                  sun, albedo, out_rad, out_range, out_layer, out_steps):
+                  sun, albedo, phase, rows, out_rad, out_range, out_layer, out_steps):
     """Ray cast every pixel.
 
     dirs: (H, W, 3) float32 unit rays in the camera frame; Rt: camera -> scene rotation;
     C: (3,) camera centre; pix: footprint per metre of range (rad per pixel, 0 = always the
-    finest level); sun: unit vector toward the sun. Writes I/F (out_rad), range in metres
+    finest level); sun: unit vector toward the sun; phase: ``phase_table()``; rows: the
+    order of the image rows (interleaved, so that threads share sky and ground). Writes I/F (out_rad), range in metres
     along the ray (out_range, NaN = sky), the layer index hit (out_layer, -1 = sky) and the
     traversal steps of the ray (out_steps, the cost).
     """
     H, W = out_rad.shape
     ox, oy, oz = C[0], C[1], C[2]
     n = lp.shape[0]
-    for y in prange(H):
+    for yy in prange(H):
+        y = rows[yy]
         a = np.empty(n)
         b = np.empty(n)
         for x in range(W):
@@ -310,4 +324,4 @@ def render_kernel(dirs, Rt, C, pix, hflat, lflat, mflat, hoff, hshape, moff, nle
             cos_e = -(nx * dx + ny * dy + nz * dz)
             cos_g = -(sun[0] * dx + sun[1] * dy + sun[2] * dz)
             lit = bilinear_level(lflat, off, nr, nc, uL, vL)
-            out_rad[y, x] = albedo * lit * _lunar_lambert(cos_i, cos_e, cos_g)
+            out_rad[y, x] = albedo * lit * _lunar_lambert(cos_i, cos_e, cos_g, phase)

@@ -8,7 +8,7 @@ import numpy as np
 
 from .camera import PinholeCamera
 from .photometry import auto_exposure, expose
-from .raycast import render_kernel
+from .raycast import phase_table, render_kernel
 from .scene import Scene
 
 
@@ -48,6 +48,12 @@ class Renderer:
         self.seed = int(seed)
         self.lod_bias = float(lod_bias)
         self.rays = camera.rays()
+        self.phase = phase_table()
+        # prange hands each thread a contiguous block of iterations: interleave the rows so
+        # that every block spans the whole image (sky is cheap, ground is not)
+        H = camera.height
+        stride = min(64, H)
+        self.row_order = np.concatenate([np.arange(k, H, stride) for k in range(stride)]).astype(np.int64)
 
     def trace(self, R: np.ndarray, C: np.ndarray):
         """(radiance I/F, range, layer) for the pose, no exposure or noise."""
@@ -64,7 +70,7 @@ class Renderer:
         render_kernel(self.rays, np.ascontiguousarray(R.T), C,
                       self.camera.pixel_angle * self.lod_bias, s.hflat, s.lflat, s.mflat,
                       s.hoff, s.hshape, s.moff, s.nlev, s.lp, s.sun_vector, self.albedo,
-                      rad, rng, lay, self.steps)
+                      self.phase, self.row_order, rad, rng, lay, self.steps)
         return rad, rng, lay
 
     def render(self, R: np.ndarray, C: np.ndarray, t: float = 0.0) -> Frame:
