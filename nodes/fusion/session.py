@@ -139,7 +139,11 @@ class FusionSession:
             path = write_dem(self.out / "dem", stem, self.grid, fused,
                              {"pass_id": pass_id, "n_expected": st.expected or -1})
             if pass_id == self.final_pass and self.include is not None:
-                self.index_path = Path(self.include(self.grid.raster(fused.height)))
+                try:
+                    self.index_path = Path(self.include(self.grid.raster(fused.height)))
+                except (ValueError, OSError) as e:
+                    # the DEM is written; a bad base or site must not lose it
+                    self.log.error("inclusion failed, no tiles: %s", e)
         self.finished[pass_id] = fused
         # the pairs are no longer needed; keep the seen ids for deduplication
         st.acc = MedianAccumulator(DemGrid(0, 1, 1, 1, 1))

@@ -38,6 +38,10 @@ W, H, F, D = 512, 680, 500.0, 1.5         # image x along bin x: 1.54 m along, 2
 REPEATS = 3                               # depth maps per frame (its pairs with neighbours)
 
 
+def terrain():
+    return S.Terrain.random(BX, BY, seed=1, n_craters=4, n_bumps=6)
+
+
 def views():
     return S.beam_views(BX, BY, W, H, F, D, overlap_along=0.8, overlap_across=0.5)
 
@@ -91,7 +95,7 @@ def child_fuse(depth_dir: str) -> dict:
     t_ref = time.perf_counter() - t3
     same = bool(np.array_equal(med.ravel()[sc[starts]], ref.astype(np.float32)))
     del cells, hs, order, sc, sh
-    truth = S.truth_raster(S.Terrain.random(BX, BY, seed=1), GRID)
+    truth = S.truth_raster(terrain(), GRID)
     from nodes.fusion.metrics import dem_metrics
     usable = np.zeros(GRID.shape, bool)
     usable[:, int(0.5 / 0.003):-int(0.5 / 0.003)] = True
@@ -103,12 +107,12 @@ def child_fuse(depth_dir: str) -> dict:
 
 def bench_dem():
     print("== DEM fusion: depth maps -> 2000 x 1700 grid (3 mm)")
-    terrain = S.Terrain.random(BX, BY, seed=1)
+    ter = terrain()
     vs = views()
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
         for i, v in enumerate(vs):
-            np.save(Path(tmp) / f"{i}.npy", S.true_depth(terrain, v, iterations=8))
+            np.save(Path(tmp) / f"{i}.npy", S.true_depth(ter, v, iterations=8))
         t_gen = time.perf_counter() - t
         env = dict(os.environ, PYTHONPATH=str(ROOT))
         r = subprocess.run([sys.executable, __file__, "--child-fuse", tmp], env=env,
@@ -171,37 +175,48 @@ def bench_blend():
     warm()
     xy = B.site_xy("IAU_2015:30135", -89.4427, -137.3979)
     base = S.synthetic_base(xy, size_m=12000.0, res=10.0, n_craters=40, seed=2)
-    dem = GRID.raster(S.truth_raster(S.Terrain.random(BX, BY, seed=1), GRID))
+    dem = GRID.raster(S.truth_raster(terrain(), GRID))
     t = time.perf_counter()
     inc = B.include_site(dem, base, -89.4427, -137.3979, 20.0, snapshots=(5, 25, 75))
     t_inc = time.perf_counter() - t
     u0, a = inc.u0.data.astype(np.float64), inc.a.data.astype(np.float64)
     t = time.perf_counter()
-    B.anisotropic_diffusion(u0, a, 2.0, 200, 0.2)
+    ours, _ = B.anisotropic_diffusion(u0, a, 2.0, 200, 0.2)
     t_ours = time.perf_counter() - t
     t = time.perf_counter()
     ref = B.diffusion_reference(u0, a, 2.0, 200, 0.2)
     t_ref = time.perf_counter() - t
-    diff = float(np.abs(ref - inc.u_n.data).max())
+    diff = float(np.abs(ref - ours).max())
     t = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         idx = json.loads(B.write_tiles(tmp, inc, base, radius_m=6000.0).read_text())
     t_tiles = time.perf_counter() - t
     m = inclusion_metrics(inc)
-    # the same on a plane + noise base: the slope target
+    # the same on a plane + noise base (the paper's equations alone), and on sim.lunar's
     flat = S.synthetic_base(xy, size_m=12000.0, res=10.0, n_craters=0, seed=2)
-    m0 = inclusion_metrics(B.include_site(dem, flat, -89.4427, -137.3979, 20.0))
+    m0 = inclusion_metrics(B.include_site(dem, flat, -89.4427, -137.3979, 20.0,
+                                          keep_plane=False))
+    try:
+        import sim.lunar as lunar
+        sb = lunar.make_base_dem(-89.4427, -137.3979, size_m=6000.0)
+        ms = {kp: inclusion_metrics(B.include_site(dem, sb, -89.4427, -137.3979, 20.0,
+                                                   keep_plane=kp)) for kp in (True, False)}
+    except ImportError:
+        ms = None
     table([
         ("include_site (place, eq. 3-5)", f"{t_inc:.1f} s",
          f"site tile {inc.site.shape[0]}x{inc.site.shape[1]}, blend {inc.blend.shape[0]}^2"),
         ("eq. 3/4, n=200 (ours, numba)", f"{1e3 * t_ours:.0f} ms", ""),
         ("eq. 3/4 ref. numpy/scipy", f"{1e3 * t_ref:.0f} ms",
-         f"ratio {t_ref / t_ours:.1f}x; max |diff| {diff:.1e} m (float32 store)"),
+         f"ratio {t_ref / t_ours:.1f}x; max |diff| {diff:.1e} m"),
         ("tiles + index (12 km)", f"{t_tiles:.1f} s", f"{len(idx['tiles'])} tiles"),
-        ("slope error plane+noise base", f"{m0['slope_error_deg']:.3f} deg",
-         f"base {m0['slope_base_deg']:.2f} deg, target <= 0.1"),
-        ("slope error cratered base", f"{m['slope_error_deg']:.3f} deg",
-         "craters inside the site are smoothed away too"),
+        ("slope error, plane+noise base", f"{m0['slope_error_deg']:.3f} deg",
+         f"eq. 3-5 alone (keep_plane off); base {m0['slope_base_deg']:.2f} deg, target <= 0.1"),
+        ("slope error, cratered base", f"{m['slope_error_deg']:.3f} deg", "keep_plane on"),
+        *([("slope error, sim.lunar base", f"{ms[True]['slope_blend_error_deg']:.3f} deg",
+            f"keep_plane on; off: {ms[False]['slope_blend_error_deg']:.2f} deg of "
+            f"{ms[True]['slope_base_deg']:.2f}"),
+           ("noise reduction, sim.lunar", f"{ms[True]['noise_reduction']:.4f}", "")] if ms else []),
         ("noise reduction (hp 2 cells)", f"{m0['noise_reduction']:.4f} / {m['noise_reduction']:.4f}",
          "plane+noise / cratered, target >= 0.9"),
         ("detail error w-u_n-(v-mean v)", f"{m['detail_error']:.1e} m", "inside full mask"),

@@ -132,3 +132,20 @@ def test_node_process_end_to_end(tmp_path):
             proc.kill()
             raise
     assert proc.returncode == 0
+
+
+def test_inclusion_failure_keeps_the_dem(tmp_path):
+    import logging
+    p = params()
+    p["site_lat"] = 10.0                       # far from the synthetic base around the pole
+    p["base_kind"] = "file"
+    p["base"] = "/work/shared/data/lunar/kepler_lola.tif"
+    p["base_scale"] = 0.5
+    s = FusionSession(DemGrid.from_dict(GRID), tmp_path,
+                      include=make_include(p, tmp_path, None, logging.getLogger("t")))
+    ref, _ = depth_messages("refined")
+    s.pass_complete({"pass_id": "refined", "n_items": len(ref)})
+    done = [s.add_depth(f, a) for f, a in ref]
+    assert done[-1] == "refined"
+    s.finish("refined")
+    assert (tmp_path / "dem" / "pel_dem.tif").is_file() and s.index_path is None
