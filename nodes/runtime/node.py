@@ -368,6 +368,9 @@ class Node:
                         pass
                 for _, sub in self._subs:
                     sub.maybe_refresh()
+                    if sub.replaced:           # its policy became known: a new socket to poll
+                        sub.replaced = False
+                        self._subs_changed = True
                 now = time.monotonic()
                 for name, t in list(self._timers.items()):
                     if now >= t[0]:

@@ -462,28 +462,16 @@ class Subscriber:
         self.topic = topic
         self.node = node or f"pid{os.getpid()}"
         self.log = logger or log
-        self.policy = policy or registry.topic_policy(self.run_dir, topic) or "lossless"
+        known = policy or registry.topic_policy(self.run_dir, topic)
+        # unknown yet (no publisher, no launch file): lossless until the first publisher says
+        self._policy_known = known is not None
+        self.policy = known or "lossless"
         _check_policy(self.policy, topic)
         self.keys = Path(keys) if keys else None
         self.server_key = server_key
-        ctx = context()
-        self._owed = 0
-        self._mech = None
-        if self.policy == "work":
-            sock = ctx.socket(zmq.DEALER)
-            sock.rcvhwm = sock.sndhwm = 1000
-        elif self.policy == "latest":
-            sock = ctx.socket(zmq.SUB)
-            sock.conflate = 1
-            sock.setsockopt(zmq.SUBSCRIBE, b"")
-        else:
-            # XSUB, not SUB: it can answer a publisher's end-of-stream marker (see flush)
-            sock = ctx.socket(zmq.XSUB)
-            sock.rcvhwm = (LATEST_HWM if self.policy == "latest" else LOSSLESS_HWM) if hwm is None else hwm
-            sock.sndhwm = 1000
-            sock.send(b"\x01")
-        sock.linger = 0
-        self.socket = sock
+        self._hwm = hwm
+        self.socket = self._make_socket()
+        self.replaced = False                    # set when the socket was re-made (event loops re-poll)
         self.connected: dict[str, str] = {}      # endpoint -> policy
         self.keep_frames = False
         self.received = 0
@@ -501,7 +489,33 @@ class Subscriber:
                                             "policy": self.policy})
         self.refresh()
 
+    def _make_socket(self) -> zmq.Socket:
+        ctx, hwm = context(), self._hwm
+        self._owed = 0
+        self._mech = None
+        if self.policy == "work":
+            sock = ctx.socket(zmq.DEALER)
+            sock.rcvhwm = sock.sndhwm = 1000
+        elif self.policy == "latest":
+            sock = ctx.socket(zmq.SUB)
+            sock.conflate = 1
+            sock.setsockopt(zmq.SUBSCRIBE, b"")
+        else:
+            # XSUB, not SUB: it can answer a publisher's end-of-stream marker (see flush)
+            sock = ctx.socket(zmq.XSUB)
+            sock.rcvhwm = (LATEST_HWM if self.policy == "latest" else LOSSLESS_HWM) if hwm is None else hwm
+            sock.sndhwm = 1000
+            sock.send(b"\x01")
+        sock.linger = 0
+        return sock
+
     def _connect(self, endpoint: str, policy: str, server_key: str | None) -> None:
+        if policy != self.policy and not self._policy_known and not self.connected and policy in registry.POLICIES:
+            self.policy = policy
+            self.socket.close(0)
+            self.socket = self._make_socket()
+            self.replaced = True
+        self._policy_known = True
         if policy != self.policy:
             self.log.error("%s: publisher %s of %s uses policy %s, this subscriber %s: not connected",
                            self.node, endpoint, self.topic, policy, self.policy)

@@ -173,3 +173,17 @@ def test_heartbeat_while_busy(run_dir):
     assert lst.wait(15) == 0              # stops once its computation is over
     assert registry.read_json(run_dir / "nodes" / "busy.json")["state"] == "stopped"
     pub.close()
+
+
+def test_subscriber_learns_the_policy_from_a_later_publisher(run_dir):
+    sub = Subscriber(run_dir, "later")              # nothing known yet: provisional lossless
+    assert sub.policy == "lossless"
+    pub = Publisher(run_dir, "later", "latest", node="cam")
+    sub.refresh()
+    assert sub.policy == "latest" and sub.replaced
+    assert wait_for(lambda: pub.n_subscribers == 1, 5)
+    for i in range(5):
+        pub.send("pass_complete", {"pass_id": "x", "n_items": i, "what": "live"})
+    time.sleep(0.2)
+    assert sub.recv(timeout=5).n_items == 4
+    sub.close(); pub.close()
