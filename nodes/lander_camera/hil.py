@@ -1,8 +1,9 @@
 """Hardware-in-the-loop: pose requests in, the image for exactly that pose and time out.
 
 Over the runtime's service API (nodes/README.md) the request body is the fields and arrays
-of a ``lander_pose_command`` (``t``, ``request_id``, ``R`` 3x3 nested list, ``C`` 3 list) and
-the reply body those of a ``lander_image``, arrays as ``{"dtype", "shape", "data": bytes}``.
+of a ``lander_pose_command`` (``t``, ``request_id``, ``R`` 3x3 nested list, ``C`` 3 list;
+optionally ``with_range``: false) and the reply body those of a ``lander_image``, arrays as
+``{"dtype", "shape", "data": bytes}`` (``range`` left out when ``with_range`` is false).
 The same frame is also published as a ``lander_image`` message on ``lander/images``.
 """
 from __future__ import annotations
@@ -60,7 +61,8 @@ def serve(renderer: Renderer, body: dict) -> tuple[dict, Frame, int]:
     fields, arrays = image_fields(f, rid)
     reply = dict(fields)
     reply["image"] = pack_array(arrays["image"])
-    reply["range"] = pack_array(arrays["range"])
+    if body.get("with_range", True):          # 4 MB at 1024x1024: optional for speed
+        reply["range"] = pack_array(arrays["range"])
     reply["R"] = f.R.tolist()
     reply["C"] = f.C.tolist()
     return reply, f, rid
@@ -76,13 +78,14 @@ class HilClient:
         self.client = ServiceClient(resolve_run_dir(run_dir, discover=True), service, "hil-client")
         self._next = 1
 
-    def request(self, t: float, R, C, timeout: float = 10.0) -> dict:
+    def request(self, t: float, R, C, timeout: float = 10.0, with_range: bool = True) -> dict:
         body = {"t": float(t), "request_id": self._next, "R": np.asarray(R, float).tolist(),
-                "C": np.asarray(C, float).tolist()}
+                "C": np.asarray(C, float).tolist(), "with_range": bool(with_range)}
         self._next += 1
         rep = self.client.call(body, timeout)
         rep["image"] = unpack_array(rep["image"])
-        rep["range"] = unpack_array(rep["range"])
+        if "range" in rep:
+            rep["range"] = unpack_array(rep["range"])
         return rep
 
     def close(self) -> None:

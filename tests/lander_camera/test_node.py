@@ -74,6 +74,9 @@ def test_hil_serves_the_image_of_exactly_that_pose(tiles, tmp_path):
             assert np.array_equal(rep["image"], want.image)
             assert np.allclose(rep["range"], want.range, equal_nan=True)
             assert np.allclose(rep["C"], C) and abs(rep["altitude_m"] - want.altitude_m) < 1e-6
+        slim = client.request(3.25, look_at(site + [0, 0, 500.0], site), site + [0, 0, 500.0],
+                              with_range=False)
+        assert "range" not in slim and slim["image"].shape == (64, 80)
         with pytest.raises(Exception, match="rotation"):
             client.request(1.0, 2 * np.eye(3), site + [0, 0, 100.0])
         sub.refresh()                   # the node's publisher is registered by now
