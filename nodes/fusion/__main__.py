@@ -18,6 +18,7 @@ PARAMS = {
     "final_pass": (str, "refined"),
     "preview_period_s": (float, 5.0),  # throttle of the preview rewrite
     "preview_decimate": (int, 4),    # dem_update carries every n-th cell
+    "complete_timeout_s": (float, 600.0),  # finish an announced pass short of maps after this
     "max_edge_cells": (float, 5.0),  # longer triangle edges are depth discontinuities
     "base": (str, ""),               # base DEM GeoTIFF; empty: base_kind decides
     "base_kind": (str, "sim"),       # file | sim (sim.lunar) | synthetic
@@ -124,6 +125,12 @@ def main(argv=None) -> int:
     for ev in node.events():
         try:
             if ev.kind == "timer" and ev.port == "preview":
+                for pass_id in session.stale(p["complete_timeout_s"]):
+                    n, expected = session.progress(pass_id)
+                    node.log.warning("pass %s: %d of %d depth maps after %.0f s without news; "
+                                     "fusing what came", pass_id, n, expected,
+                                     p["complete_timeout_s"])
+                    finish(pass_id)
                 if session.preview_due():
                     path, fused = session.write_preview()
                     publish(p["preview_pass"], path, fused, False)

@@ -38,6 +38,7 @@ class PassState:
     done: bool = False
     last_write: float = 0.0
     write_s: float = 0.0             # how long the last preview took
+    last_add: float = 0.0            # monotonic time of the last depth map or announcement
 
 
 def write_dem(out_dir: str | Path, stem: str, grid: DemGrid, fused: FusedDem,
@@ -95,13 +96,23 @@ class FusionSession:
         st.acc.add_window(r0, c0, win)
         st.seen.add(pair_id)
         st.dirty = True
+        st.last_add = time.monotonic()
         return self._maybe_complete(st)
 
     def pass_complete(self, fields: dict) -> str | None:
         """Record the announced size of a pass; returns its id when it is now complete."""
         st = self._pass(str(fields["pass_id"]))
         st.expected = int(fields["n_items"])
+        st.last_add = time.monotonic()
         return self._maybe_complete(st)
+
+    def stale(self, timeout_s: float, now: float | None = None) -> list[str]:
+        """Announced passes still short of depth maps with nothing new for ``timeout_s``:
+        finish them with what came (a matcher that never answered must not hold the DEM)."""
+        now = time.monotonic() if now is None else now
+        return [st.pass_id for st in self.passes.values()
+                if not st.done and st.expected is not None and len(st.seen) < st.expected
+                and now - st.last_add > timeout_s]
 
     def _maybe_complete(self, st: PassState) -> str | None:
         if st.done or st.expected is None or len(st.seen) < st.expected:

@@ -58,6 +58,7 @@ def test_session_passes_dedupe_and_files(tmp_path):
         assert s.add_depth(f, a) is None
     assert s.add_depth(*prev[0]) is None              # a repeat is not fused twice
     assert s.progress("preview") == (3, len(prev))
+    assert s.stale(60.0) == [] and s.stale(60.0, now=1e12) == ["preview"]
     assert s.preview_due(now=1e12)
     path, fused = s.write_preview()
     assert fused.n_fused == 3 and path.name == "pel_dem_preview.tif"
@@ -69,6 +70,7 @@ def test_session_passes_dedupe_and_files(tmp_path):
     for f, a in ref:                               # the refined pass's size comes last here
         assert s.add_depth(f, a) is None
     assert s.pass_complete({"pass_id": "refined", "n_items": len(ref)}) == "refined"
+    assert s.stale(0.0, now=1e12) == []              # complete: nothing to time out
     s.finish("refined")
     dem = read_raster(tmp_path / "dem" / "pel_dem.tif")
     assert dem.crs == "bin" and dem.tags["REGOLAB_FRAME"] == "bin"
