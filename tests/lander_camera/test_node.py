@@ -126,3 +126,38 @@ def test_descent_launch_writes_frames_and_poses(tiles, tmp_path):
     assert rng.dtype == np.float32 and 0.0 < np.nanmin(rng) < 2.5     # 2 m above the site
     lines = (out / "descent" / "poses.csv").read_text().splitlines()
     assert len(lines) == 5 and lines[0].startswith("frame,t,x,y,z,qw")
+
+
+def test_hil_waits_for_tiles_ready(tiles, tmp_path):
+    """In the whole system the tile set comes with fusion's tiles_ready, not as a parameter."""
+    from nodes.runtime import Publisher, ServiceError
+    run = tmp_path / "run"
+    params = {"mode": "hil", "width": 32, "height": 32, "exit_when_done": False}
+    pub = Publisher(run, "fusion/tiles", "lossless", node="fusion")
+    p = subprocess.Popen([sys.executable, "-m", "nodes.lander_camera", "--run-dir", str(run),
+                          "--params-json", json.dumps(params), "--input", "tiles=fusion/tiles"],
+                         env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        client = HilClient(run)
+        C = np.array([0.0, 0.0, 2000.0])
+        R = look_at(C, (0.0, 0.0, 0.0))
+        with pytest.raises(ServiceError, match="no tile set"):
+            client.request(0.0, R, C, timeout=60.0)
+        assert pub.wait_for_subscribers(1, timeout=30.0)
+        pub.send("tiles_ready", {"index_path": str(tiles), "n_tiles": 3})
+        rep = None
+        deadline = time.monotonic() + 120
+        while rep is None and time.monotonic() < deadline:
+            try:
+                rep = client.request(1.0, R, C, timeout=120.0)
+            except ServiceError as e:
+                assert "no tile set" in str(e)
+                time.sleep(0.2)
+        assert rep is not None and rep["image"].shape == (32, 32)
+        assert 1900 < np.nanmedian(rep["range"]) < 2300
+        client.close()
+    finally:
+        pub.close(0)
+        p.send_signal(signal.SIGINT)
+        out, _ = p.communicate(timeout=30)
+    assert p.returncode == 0, out
