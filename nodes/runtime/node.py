@@ -155,7 +155,8 @@ class Node:
         self._hwm = {t: int(n) for t, n in _pairs(args.hwm, "--hwm")}
         self._keys = args.keys or os.environ.get("REGOLAB_KEYS") or None
         self._insecure = args.insecure
-        self._stop = threading.Event()
+        self._stop = threading.Event()       # ends events()
+        self._abort = threading.Event()      # a signal: also gives up sends blocked on slow subscribers
         self._signalled = 0
         self._outputs: dict[str, Publisher] = {}
         self._subs: list[tuple[str, Subscriber]] = []
@@ -223,6 +224,7 @@ class Node:
             raise SystemExit(128 + signum)     # asked twice: stop now, whatever we are doing
         self.state = "stopping"
         self._stop.set()
+        self._abort.set()
 
     # -- heartbeat ---------------------------------------------------------------------------
 
@@ -247,6 +249,7 @@ class Node:
                     gone_since = time.monotonic()
                     self.log.error("launcher (pid %d) is gone, stopping", self._parent)
                     self._stop.set()
+                    self._abort.set()
                     try:
                         os.kill(os.getpid(), signal.SIGTERM)
                     except OSError:
@@ -265,7 +268,7 @@ class Node:
             pub = Publisher(self.run_dir, topic, self._policy.get(topic), node=self.name,
                             bind=self._bind.get(topic), keys=self._keys, insecure=self._insecure,
                             expect=self._expect.get(topic, 0), hwm=self._hwm.get(topic),
-                            stop_event=self._stop)
+                            stop_event=self._abort)
             self._outputs[port] = pub
         return pub
 
