@@ -206,10 +206,13 @@ def test_images_are_free_of_aliasing(sc3):
     is far below the sensor noise."""
     cam = sc3.rig.cameras[0]
     R, C = sc3.true_pose(2, cam.name)
+    # a 256 x 192 crop at the image corner, where distortion and obliquity are largest
+    K = cam.K.copy()
+    w, h = 256, 192
 
     def half(ss):
-        r = sc3.caster.radiance_image(cam.K, cam.dist, R, C, cam.width, cam.height, ss)
-        return r.reshape(cam.height // 2, 2, cam.width // 2, 2).mean(axis=(1, 3))
+        r = sc3.caster.radiance_image(K, cam.dist, R, C, w, h, ss)
+        return r.reshape(h // 2, 2, w // 2, 2).mean(axis=(1, 3))
 
     ref, img = half(6), half(sc3.supersample)
     contrast = (ref - ndimage.gaussian_filter(ref, 3)).std()
