@@ -93,7 +93,8 @@ def memcpy_bandwidth(nbytes, repeat=50):
         t = time.perf_counter()
         np.copyto(dst, src)
         best.append(time.perf_counter() - t)
-    return nbytes / np.median(best)
+    # the best of the repeats: on a shared machine the median measures the neighbours
+    return nbytes / np.min(best)
 
 
 def main():
