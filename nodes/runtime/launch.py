@@ -463,8 +463,11 @@ class Launcher:
 
     def say(self, name: str, line: str) -> None:
         with self._lock:
-            self.out.write(f"{name:>14} | {line.rstrip()}\n")
-            self.out.flush()
+            try:
+                self.out.write(f"{name:>14} | {line.rstrip()}\n")
+                self.out.flush()
+            except (OSError, ValueError):
+                pass      # our stdout went away (a closed pipe): the run goes on
 
     def _reader(self, proc: _Proc, stream) -> None:
         for raw in iter(stream.readline, b""):
