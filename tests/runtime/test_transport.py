@@ -187,3 +187,17 @@ def test_subscriber_learns_the_policy_from_a_later_publisher(run_dir):
     time.sleep(0.2)
     assert sub.recv(timeout=5).n_items == 4
     sub.close(); pub.close()
+
+
+def test_replicas_share_a_service(run_dir):
+    from nodes.runtime import registry
+    reps = [node("rl_listener", "--name", f"l.{i}", run_dir=run_dir) for i in range(2)]
+    assert wait_for(lambda: len(registry.service_servers(run_dir, "echo")) == 2, 30)
+    from nodes.runtime.services import ServiceClient
+    client = ServiceClient(run_dir, "echo")
+    names = {client.call({"i": i}, timeout=30)["node"] for i in range(6)}
+    client.close()
+    assert names == {"l.0", "l.1"}
+    for r in reps:
+        r.terminate()
+        assert r.wait(10) == 0
