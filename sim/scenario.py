@@ -153,8 +153,9 @@ class Scenario:
             return float(xm[0]), 0.0
         if xm.size != 2:
             raise ValueError(f"x_measured must be one position or one per axis (2), got {xm}")
-        # axis 0 carries the beam's y = 0 end, axis 1 the y = bin_width end
-        return float(xm.mean()), float(np.arctan2(xm[1] - xm[0], self.plan.bin_width))
+        # axis 0 carries the beam's y = 0 end, axis 1 the y = bin_width end: the far end
+        # ahead turns the beam clockwise seen from above (negative about +z)
+        return float(xm.mean()), -float(np.arctan2(xm[1] - xm[0], self.plan.bin_width))
 
     def true_pose(self, station: int, camera, x_measured=None) -> tuple[np.ndarray, np.ndarray]:
         """(R bin->camera, C metres) of ``camera`` (name or index) at ``station`` with the

@@ -39,6 +39,13 @@ def test_true_pose_differs_from_nominal_by_the_beam_error(sc3):
     R1, _ = sc3.true_pose(0, "cam0", [0.3, 0.301])
     yaw = np.degrees(np.linalg.norm(cv2.Rodrigues(R1 @ R0.T)[0]))
     assert yaw == pytest.approx(np.degrees(0.001 / sc3.plan.bin_width), rel=1e-3)
+    # the camera nearer the axis that is ahead moves ahead with it
+    dx = []
+    for xm in ([0.3, 0.3], [0.3, 0.301]):
+        c0, c1 = (sc3.true_pose(0, c, xm)[1] for c in ("cam0", "cam1"))
+        dx.append(c1[0] - c0[0])
+    dy = sc3.rig.cameras[1].C_beam[1] - sc3.rig.cameras[0].C_beam[1]
+    assert dx[1] - dx[0] == pytest.approx(0.001 * dy / sc3.plan.bin_width, rel=1e-3)
 
 
 @pytest.mark.parametrize("model", [2, 3, 4, 5])
