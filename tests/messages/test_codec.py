@@ -181,3 +181,28 @@ def test_fuzz_corrupted_header_bytes(noise, start):
 def test_fuzz_any_object_as_frame():
     for junk in ([object()], [1, 2], "abc", None, [None], [b"\x80", 3.0]):
         _decode_or_decodeerror(junk)
+
+
+def test_pack_roundtrip_keeps_alignment_and_values():
+    from messages import pack_frames, unpack_frames
+    frames = encode("depth_map", **depth_map(7, 9))
+    packed = pack_frames(frames)
+    out = unpack_frames(packed)
+    assert [bytes(a) for a in out] == [bytes(memoryview(f).cast("B")) for f in frames]
+    base = np.frombuffer(packed, np.uint8).ctypes.data
+    assert all((np.frombuffer(f, np.uint8).ctypes.data - base) % 16 == 0 for f in out if len(f))
+    msg = decode(out)
+    np.testing.assert_array_equal(msg.depth, depth_map(7, 9)["arrays"]["depth"])
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=200), st.integers(0, 199))
+def test_fuzz_unpack_frames(noise, cut):
+    from messages import pack_frames, unpack_frames
+    packed = bytearray(pack_frames(_valid_bytes))
+    data = bytes(packed[:cut]) + noise
+    for blob in (data, bytes(packed[:4]) + noise, bytes(packed[:len(packed) - cut])):
+        try:
+            _decode_or_decodeerror(unpack_frames(blob))
+        except DecodeError:
+            pass
