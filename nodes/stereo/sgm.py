@@ -24,6 +24,7 @@ import numpy as np
 
 from nodes.stereo._simd import add_, min_, or_, shl_, sub_
 from nodes.stereo.census import census_transform, hamming_cost
+from nodes.stereo.subpixel import refine_subpixel
 
 _BIG = 16383  # sentinel of the padded disparity ends: BIG + P1 must still fit int16
 
@@ -136,8 +137,19 @@ def _sweep_backward(cost, img, p1, p2tab, S, accumulate):
     return S
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _subpixel(cm, c0, cp, kind):
+    """Offset of the minimum from the winner's disparity given the costs at d - 1, d, d + 1:
+    kind 0 a parabola, 1 equiangular lines (less pixel-locking on Census/L1-like costs)."""
+    if kind == 0:
+        den = cm + cp - 2 * c0
+        return 0.5 * (cm - cp) / den if den > 0 else 0.0
+    den = max(cm, cp) - c0
+    return 0.5 * (cm - cp) / den if den > 0 else 0.0
+
+
 @nb.njit(cache=True, parallel=True, nogil=True)
-def _winner_take_all(S, S2, two, d0, disp, disp_right):
+def _winner_take_all(S, S2, two, d0, disp, disp_right, subpix):
     """Winner-take-all on the aggregated volume S (disparity-descending, cost[y, x, k] for
     d = d0 + nd - 1 - k), with parabolic sub-pixel; and the right image's winner along the
     volume's diagonal xr = x - d. With ``two``, the volume is S + S2 (the sweeps ran in two
@@ -192,8 +204,7 @@ def _winner_take_all(S, S2, two, d0, disp, disp_right):
                 if two:
                     cm += np.int32(S2[y, x, kbest + 1])
                     cp += np.int32(S2[y, x, kbest - 1])
-                den = cm + cp - 2 * best
-                disp[y, x] = d + (0.5 * (cm - cp) / den if den > 0 else 0.0)
+                disp[y, x] = d + _subpixel(cm, best, cp, subpix)
             else:
                 disp[y, x] = d
         for x in range(w):
@@ -224,7 +235,7 @@ def p2_table(p1: int, p2: int, p2_gamma: float) -> np.ndarray:
 def sgm(cost: np.ndarray, image: np.ndarray, *, P1: int = 10, P2: int = 120,
         p2_gamma: float = 0.0, min_disparity: int = 0,
         descending: bool = False, workspace: dict | None = None,
-        threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        threads: int = 1, subpixel: str = "equiangular") -> tuple[np.ndarray, np.ndarray]:
     """8-path SGM with winner-take-all and parabolic sub-pixel.
 
     cost: (H, W, D) uint8 matching cost, ``cost[y, x, k]`` for disparity ``min_disparity + k``
@@ -235,6 +246,7 @@ def sgm(cost: np.ndarray, image: np.ndarray, *, P1: int = 10, P2: int = 120,
         across grey-value edges when ``p2_gamma`` (grey levels) > 0.
     workspace: a dict kept by the caller between calls, to reuse the aggregation volume.
     threads: 1, or 2 to run the two sweeps side by side (memory: one more uint16 volume).
+    subpixel: "equiangular" (lines through the three costs around the winner) or "parabola".
     Returns (disparity (H, W) float32 pixels, NaN where x - d leaves the image for every d;
     right-image integer disparity (H, W) int32, < -2**29 unknown), both before any check.
     """
@@ -255,6 +267,9 @@ def sgm(cost: np.ndarray, image: np.ndarray, *, P1: int = 10, P2: int = 120,
     disp_right = np.empty((h, w), np.int32)
     d0 = int(min_disparity)
     p1 = np.int16(P1)
+    if subpixel not in ("parabola", "equiangular"):
+        raise ValueError(f"subpixel must be 'parabola' or 'equiangular', got {subpixel!r}")
+    sp = 0 if subpixel == "parabola" else 1
     if threads >= 2:
         # the two sweeps side by side, each into its own volume (one more H W D uint16)
         S2 = _buffer(workspace, "S2", (h, w, nd), np.uint16)
@@ -263,11 +278,11 @@ def sgm(cost: np.ndarray, image: np.ndarray, *, P1: int = 10, P2: int = 120,
                     pool.submit(_sweep_backward, cost, img, p1, tab, S2, False)]
             for j in jobs:
                 j.result()
-        _winner_take_all(S, S2, True, d0, disp, disp_right)
+        _winner_take_all(S, S2, True, d0, disp, disp_right, sp)
     else:
         _sweep_forward(cost, img, p1, tab, S)
         _sweep_backward(cost, img, p1, tab, S, True)
-        _winner_take_all(S, S, False, d0, disp, disp_right)
+        _winner_take_all(S, S, False, d0, disp, disp_right, sp)
     return disp, disp_right
 
 
@@ -295,6 +310,8 @@ class MatchParams:
     speckle_size: int = 50                     # pixels; regions smaller than this are removed
     speckle_range: float = 3.0                 # pixels, disparity step inside a region
     threads: int = 1                           # 2: the two SGM sweeps side by side
+    subpixel: str = "equiangular"              # | "parabola"
+    subpixel_radius: int = 3                   # px; > 0: refine on the window cost (subpixel.py)
 
 
 def match(left: np.ndarray, right: np.ndarray, n_disparities: int, min_disparity: int = 0,
@@ -337,10 +354,12 @@ def _match(left, right, n_disparities, min_disparity, params, workspace):
                         out=_buffer(workspace, "cost", (h, w, int(n_disparities)), np.uint8))
     disp, disp_right = sgm(cost, left, P1=p.P1, P2=p.P2, p2_gamma=p.p2_gamma,
                            min_disparity=min_disparity, descending=True, workspace=workspace,
-                           threads=p.threads)
-    del cost
+                           threads=p.threads, subpixel=p.subpixel)
     if p.lr_max_diff >= 0:
         _lr_check(disp, disp_right, int(p.lr_max_diff))
+    if p.subpixel_radius > 0:
+        refine_subpixel(disp, cost, min_disparity, p.subpixel_radius)
+    del cost
     if p.speckle_size > 0:
         remove_speckles(disp, p.speckle_size, p.speckle_range)
     return disp

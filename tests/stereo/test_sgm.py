@@ -70,6 +70,17 @@ def test_slanted_plane_subpixel_accuracy():
     assert np.nanmedian(err) < 0.15 and np.nanmean(err > 1.0) < 0.01
 
 
+def test_subpixel_refinement_on_the_window_cost():
+    left, right, truth = slanted_pair()
+    inner = (slice(8, -8), slice(40, -8))
+    rms = {}
+    for r in (0, 3):
+        e = (match(left, right, 32, 0, MatchParams(subpixel_radius=r)) - truth)[inner]
+        rms[r] = float(np.sqrt(np.nanmean(e ** 2)))
+    # SGM's own parabola/lines lock onto whole pixels; measured 0.14 px against 0.04 px
+    assert rms[3] < 0.07 and rms[3] < 0.5 * rms[0], rms
+
+
 def test_min_disparity_offset_and_ascending_volume_agree():
     left, right, truth = slanted_pair(a=30.0, b=0.0)
     disp = match(left, right, 16, 24)
@@ -108,7 +119,7 @@ teddy = pytest.mark.skipif(not (TEDDY / "im2.png").is_file(), reason="Middlebury
 
 @teddy
 def test_teddy_bad2_regression():
-    # the issue's bounds are 8 % clean and 10 % distorted; measured 6.2 % and 9.3 %
+    # the issue's bounds are 8 % clean and 10 % distorted; measured 6.3 % and 9.4 %
     L, R, gt, nocc = load_teddy()
     clean = bad_pixels(match(L, R, 64), gt, nocc)
     dist = bad_pixels(match(L, distort(R, seed=0), 64), gt, nocc)

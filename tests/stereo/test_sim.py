@@ -32,7 +32,9 @@ def test_depth_error_per_pair(scenario):
         rows.append((f"{cam.name}/{a}-{b}", ok.mean(), 1e3 * np.median(np.abs(e)), 1e3 * np.median(e),
                      1e3 * np.percentile(np.abs(e), 90), 1e3 * px))
         assert ok.mean() > min_valid, rows[-1]
-        assert np.median(np.abs(e)) < 0.3 * px and abs(np.median(e)) < 0.25 * px, rows[-1]
-        assert np.percentile(np.abs(e), 90) < 1.0 * px, rows[-1]
+        # measured: median 0.04 px, bias 0.02 px, p90 0.14 px (without the window-cost
+        # sub-pixel step the bias was 0.15 px: pixel locking on a nearly flat scene)
+        assert np.median(np.abs(e)) < 0.08 * px and abs(np.median(e)) < 0.05 * px, rows[-1]
+        assert np.percentile(np.abs(e), 90) < 0.3 * px, rows[-1]
     for r in rows:
         print("%s valid %.2f, |e| median %.1f mm, bias %.1f mm, p90 %.1f mm (1 px = %.0f mm)" % r)
