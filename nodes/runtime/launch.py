@@ -212,6 +212,14 @@ def load(path: str | os.PathLike, overrides: list[str] | None = None,
     insecure = data.get("insecure", False)
     if not isinstance(insecure, bool):
         raise LaunchError(f"{f}: insecure must be true or false")
+    from .transport import is_loopback
+    for t, conf in topics.items():
+        bind = conf.get("bind")
+        if bind is not None and not (isinstance(bind, str) and bind.startswith(("tcp://", "ipc://"))):
+            raise LaunchError(f"{f}: topics.{t!r}.bind must be tcp://HOST:PORT or ipc://PATH, got {bind!r}")
+        if bind and not is_loopback(bind) and not keys and not insecure:
+            raise LaunchError(f"{f}: topics.{t!r}.bind = {bind!r} is reachable from other hosts: set "
+                              f"keys = DIR (made by `regolab keys DIR`) or insecure = true")
     default_ready = data.get("ready_timeout", 60.0)
     stop_timeout = data.get("stop_timeout", [5.0, 3.0])
     if not (isinstance(stop_timeout, list) and len(stop_timeout) == 2):

@@ -207,6 +207,8 @@ BROKEN = [
     ("[[node]]\nname = 'a'\nmodule = 'rl_talker'\nparams = {count = '${nope}'}", "unknown argument ${nope}"),
     ("[topics]\nt = 'sometimes'\n[[node]]\nname = 'a'\nmodule = 'rl_talker'", "policy 'sometimes' is not one of"),
     ("[[node]]\nname = 'a'\nmodule = 'rl_talker'\nrespwan = true", "unknown key(s) ['respwan']"),
+    ("[topics]\nt = {policy = 'lossless', bind = 'tcp://0.0.0.0:*'}\n[[node]]\nname = 'a'\nmodule = 'rl_talker'",
+     "is reachable from other hosts: set keys"),
 ]
 
 
@@ -234,3 +236,30 @@ def test_broken_overrides(tmp_path):
     r = subprocess.run([PY, "-m", "nodes.runtime.cli", "launch", str(f), "--set", "a.count=x"],
                        env=env(), capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "cannot read 'x' as int" in r.stderr and str(f) in r.stderr
+
+
+def test_curve_topic_through_the_launcher(tmp_path):
+    from nodes.runtime.keys import make_keys
+    make_keys(tmp_path / "keys")
+    log = tmp_path / "l.log"
+    toml = f"""
+keys = "{tmp_path / 'keys'}"
+[topics]
+sec = {{policy = "lossless", bind = "tcp://0.0.0.0:*"}}
+[[node]]
+name = "listener"
+module = "rl_listener"
+required = true
+params = {{expect = 5, log = "{log}"}}
+inputs = {{in = "sec"}}
+[[node]]
+name = "talker"
+module = "rl_talker"
+params = {{count = 5}}
+outputs = {{out = "sec"}}
+"""
+    rc, out = launch(toml, tmp_path)
+    assert rc == 0, out
+    assert [r["seq"] for r in read_log(log)] == list(range(5))
+    pubs = [p for p in (tmp_path / "run" / "topics").rglob("*.json")]
+    assert not pubs          # unregistered at exit
