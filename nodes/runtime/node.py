@@ -269,8 +269,15 @@ class Node:
                             bind=self._bind.get(topic), keys=self._keys, insecure=self._insecure,
                             expect=self._expect.get(topic, 0), hwm=self._hwm.get(topic),
                             stop_event=self._abort)
+            # a node sending before ready() is up: say so, or the launcher (waiting for this
+            # node's ready) and this send (waiting for subscribers started after it) wait forever
+            pub.before_send = self._ready_on_send
             self._outputs[port] = pub
         return pub
+
+    def _ready_on_send(self) -> None:
+        if self.state == "starting":
+            self.ready()
 
     def subscribe(self, port: str, topic: str, policy: str | None = None, keep_frames: bool = False) -> Subscriber:
         """Add an input at run time (the launch file's inputs are subscribed already);

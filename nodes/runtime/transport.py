@@ -172,6 +172,7 @@ class Publisher:
         self._registered = 0
         self._given_up = -1
         self._token = os.urandom(8)
+        self.before_send = None      # the node's hook: a node that sends is up (see Node.output)
         self._acks = 0
         self._stop = stop_event or threading.Event()
         ctx = context()
@@ -320,6 +321,8 @@ class Publisher:
 
     def send_frames(self, frames: list) -> None:
         """Publish already encoded frames (replay, forwarding); no re-encoding."""
+        if self.before_send is not None:
+            self.before_send()
         if self.policy == "lossless":
             self.wait_for_subscribers()
             self._expect = 0          # the launcher's count is a start-up barrier only

@@ -45,6 +45,13 @@ def test_chain_publisher_first_loses_nothing(tmp_path):
     assert out.index("talker ready") < out.index("listener ready")
 
 
+def test_sending_before_ready_does_not_deadlock(tmp_path):
+    log = tmp_path / "l.log"
+    rc, out = launch(CHAIN.format(log=log), tmp_path, "n=5", "--set", "talker.skip_ready=true")
+    assert rc == 0, out
+    assert [r["seq"] for r in read_log(log)] == list(range(5))
+
+
 def test_replicas_set_override_and_prefixes(tmp_path):
     logs = tmp_path / "w.log"
     toml = f"""
