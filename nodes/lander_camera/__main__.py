@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from nodes.geotiff import RasterError
+from nodes.lander_camera.scene import SceneError
 from nodes.runtime import Node
 
 PARAMS = {
@@ -95,7 +97,11 @@ def main(argv=None) -> int:
         if not Path(p["index"]).is_file():
             node.log.error("param index: %s not found", p["index"])
             return 2
-        renderer = make_renderer(p, p["index"], node.log)
+        try:
+            renderer = make_renderer(p, p["index"], node.log)
+        except (SceneError, RasterError, ValueError) as e:
+            node.log.error("param index %s: %s", p["index"], e)
+            return 2
         if p["mode"] == "descent":
             node.timer("start", 0.01)
     if p["mode"] == "hil":
@@ -104,7 +110,11 @@ def main(argv=None) -> int:
     for ev in node.events():
         go = False
         if ev.kind == "input" and ev.msg.type == "tiles_ready" and renderer is None:
-            renderer = make_renderer(p, ev.msg.fields["index_path"], node.log)
+            try:
+                renderer = make_renderer(p, ev.msg.fields["index_path"], node.log)
+            except (SceneError, RasterError, ValueError) as e:
+                node.log.error("tiles_ready %s: %s", ev.msg.fields["index_path"], e)
+                return 1
             go = p["mode"] == "descent"
         elif ev.kind == "timer" and ev.port == "start" and not started:
             go = True

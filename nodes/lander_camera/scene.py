@@ -91,6 +91,18 @@ def sample_bilinear(height: np.ndarray, x0: float, y0: float, res: float,
     return out.reshape(shp)
 
 
+def composite_height(layers: list[Layer], x, y) -> np.ndarray:
+    """Bilinear z at (x, y) of the first of ``layers`` (highest priority first) defined there."""
+    x, y = np.broadcast_arrays(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
+    out = np.full(x.shape, np.nan, np.float32)
+    for L in layers:
+        need = ~np.isfinite(out)
+        if not need.any():
+            break
+        out[need] = sample_bilinear(L.height, L.x0, L.y0, L.res, x[need], y[need])
+    return out
+
+
 def load_index(path: str | os.PathLike) -> dict:
     """Read and check ``tiles/index.json`` (format in nodes/README.md)."""
     path = Path(path)
@@ -165,13 +177,7 @@ def load_layers(index: dict) -> list[Layer]:
             rr, cc = np.nonzero(bad)
             x = layer.x0 + cc * layer.res
             y = layer.y0 - rr * layer.res
-            fill = np.full(rr.shape, np.nan, np.float32)
-            for low in reversed(layers):
-                need = ~np.isfinite(fill)
-                if not need.any():
-                    break
-                fill[need] = sample_bilinear(low.height, low.x0, low.y0, low.res, x[need], y[need])
-            layer.height[rr, cc] = fill
+            layer.height[rr, cc] = composite_height(layers[::-1], x, y)
             bad = ~np.isfinite(layer.height)
             if bad.all():
                 raise SceneError(f"layer {layer.name!r} (priority {prio}) has no valid height")
@@ -274,16 +280,7 @@ class Scene:
 
     def height(self, x, y) -> np.ndarray:
         """Composite z of the finest surface (level 0 of the highest-priority layer) at (x, y)."""
-        x = np.asarray(x, float)
-        y = np.asarray(y, float)
-        out = np.full(np.broadcast(x, y).shape, np.nan, np.float32)
-        for i, L in enumerate(self.layers):
-            need = ~np.isfinite(out)
-            if not need.any():
-                break
-            xb, yb = np.broadcast_to(x, out.shape)[need], np.broadcast_to(y, out.shape)[need]
-            out[need] = sample_bilinear(self.level_view(self.hflat, i, 0), L.x0, L.y0, L.res, xb, yb)
-        return out
+        return composite_height(self.layers, x, y)
 
     def layer_at(self, x: float, y: float) -> int:
         """Index (into ``layers``) of the layer the camera sees at (x, y), -1 outside all."""
@@ -353,13 +350,7 @@ def build_scene(layers: list[Layer], site: dict, radius_m: float, sun_az_deg: fl
         far_max = (zmax_all - float(h0.min())) / math.tan(el_lo) if lower else 0.0
 
         def far_sampler(x, y, lower=lower):
-            out = np.full(x.shape, np.nan, np.float32)
-            for low in reversed(lower):
-                need = ~np.isfinite(out)
-                if not need.any():
-                    break
-                out[need] = sample_bilinear(low.height, low.x0, low.y0, low.res, x[need], y[need])
-            return out
+            return composite_height(lower[::-1], x, y)
 
         lit = lit_fraction(h0, L.res, sun_az_deg, sun_el_deg, far_sampler if lower else None,
                            far_step, far_max, origin=(L.x0, L.y0))

@@ -50,12 +50,16 @@ def test_bad_requests_are_refused():
 
 
 def test_hil_serves_the_image_of_exactly_that_pose(tiles, tmp_path):
-    params = {"index": str(tiles), "mode": "hil", "width": 80, "height": 64, "fov_deg": 45.0,
+    """The node waits for fusion's tiles_ready (as in the whole system), then answers each
+    pose request with the frame of exactly that pose and time, and publishes it."""
+    from nodes.runtime import Publisher, ServiceError
+    params = {"mode": "hil", "width": 80, "height": 64, "fov_deg": 45.0,
               "sun_el_deg": 12.0, "exit_when_done": False}
     run = tmp_path / "run"
+    pub = Publisher(run, "fusion/tiles", "lossless", node="fusion")
     p = subprocess.Popen([sys.executable, "-m", "nodes.lander_camera", "--run-dir", str(run),
-                          "--params-json", json.dumps(params), "--output", "images=lander/images",
-                          "--policy", "lander/images=latest"],
+                          "--params-json", json.dumps(params), "--input", "tiles=fusion/tiles",
+                          "--output", "images=lander/images", "--policy", "lander/images=latest"],
                          env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         sub = Subscriber(run, "lander/images", "latest")
@@ -64,12 +68,22 @@ def test_hil_serves_the_image_of_exactly_that_pose(tiles, tmp_path):
         local = Renderer(scene, PinholeCamera.from_fov(80, 64, 45.0))
         site = np.array([scene.site["x"], scene.site["y"], 0.0])
         site[2] = float(scene.height(site[0], site[1]))
+        with pytest.raises(ServiceError, match="no tile set"):
+            client.request(0.0, np.eye(3), site + [0, 0, 100.0], timeout=60.0)
+        assert pub.wait_for_subscribers(1, timeout=30.0)
+        pub.send("tiles_ready", {"index_path": str(tiles), "n_tiles": 3})
         for k, (t, C) in enumerate([(3.25, site + [200.0, -300.0, 1500.0]),
                                     (7.5, site + [5.0, 2.0, 40.0])]):
             R = look_at(C, site)
-            rep = client.request(t, R, C, timeout=120.0)
+            rep = None
+            while rep is None:               # until the tiles are loaded
+                try:
+                    rep = client.request(t, R, C, timeout=120.0)
+                except ServiceError as e:
+                    assert "no tile set" in str(e)
+                    time.sleep(0.2)
             want = local.render(R, C, t)
-            assert rep["t"] == t and rep["request_id"] == k + 1
+            assert rep["t"] == t
             assert rep["image"].shape == (64, 80) and rep["image"].dtype == np.uint16
             assert np.array_equal(rep["image"], want.image)
             assert np.allclose(rep["range"], want.range, equal_nan=True)
@@ -93,6 +107,7 @@ def test_hil_serves_the_image_of_exactly_that_pose(tiles, tmp_path):
         client.close()
         sub.close()
     finally:
+        pub.close(0)
         p.send_signal(signal.SIGINT)
         out, _ = p.communicate(timeout=30)
     assert p.returncode == 0, out
@@ -126,38 +141,3 @@ def test_descent_launch_writes_frames_and_poses(tiles, tmp_path):
     assert rng.dtype == np.float32 and 0.0 < np.nanmin(rng) < 2.5     # 2 m above the site
     lines = (out / "descent" / "poses.csv").read_text().splitlines()
     assert len(lines) == 5 and lines[0].startswith("frame,t,x,y,z,qw")
-
-
-def test_hil_waits_for_tiles_ready(tiles, tmp_path):
-    """In the whole system the tile set comes with fusion's tiles_ready, not as a parameter."""
-    from nodes.runtime import Publisher, ServiceError
-    run = tmp_path / "run"
-    params = {"mode": "hil", "width": 32, "height": 32, "exit_when_done": False}
-    pub = Publisher(run, "fusion/tiles", "lossless", node="fusion")
-    p = subprocess.Popen([sys.executable, "-m", "nodes.lander_camera", "--run-dir", str(run),
-                          "--params-json", json.dumps(params), "--input", "tiles=fusion/tiles"],
-                         env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        client = HilClient(run)
-        C = np.array([0.0, 0.0, 2000.0])
-        R = look_at(C, (0.0, 0.0, 0.0))
-        with pytest.raises(ServiceError, match="no tile set"):
-            client.request(0.0, R, C, timeout=60.0)
-        assert pub.wait_for_subscribers(1, timeout=30.0)
-        pub.send("tiles_ready", {"index_path": str(tiles), "n_tiles": 3})
-        rep = None
-        deadline = time.monotonic() + 120
-        while rep is None and time.monotonic() < deadline:
-            try:
-                rep = client.request(1.0, R, C, timeout=120.0)
-            except ServiceError as e:
-                assert "no tile set" in str(e)
-                time.sleep(0.2)
-        assert rep is not None and rep["image"].shape == (32, 32)
-        assert 1900 < np.nanmedian(rep["range"]) < 2300
-        client.close()
-    finally:
-        pub.close(0)
-        p.send_signal(signal.SIGINT)
-        out, _ = p.communicate(timeout=30)
-    assert p.returncode == 0, out
