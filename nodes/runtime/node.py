@@ -27,6 +27,7 @@ from .transport import Publisher, Subscriber, TransportError, context
 
 HEARTBEAT_S = 1.0
 PARENT_GONE_GRACE_S = 5.0
+FLUSH_S = 60            # at a normal end, how long lossless outputs wait for slow subscribers
 _PR_SET_PDEATHSIG = 1
 
 
@@ -423,7 +424,7 @@ class Node:
             return
         self.state = "stopped"
         # after a stop request: a short flush, the launcher escalates to SIGKILL anyway
-        linger = 1000 if self._signalled else 10_000
+        linger = 1000 if self._signalled else FLUSH_S * 1000
         for pub in self._outputs.values():
             pub.close(linger if pub.policy != "latest" else 0)
         for _, sub in self._subs:

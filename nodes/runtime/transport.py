@@ -196,7 +196,7 @@ class Publisher:
             self._monitor = sock.get_monitor_socket(zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED)
         sock.sndhwm = hwm
         sock.rcvhwm = 1000
-        sock.linger = 10_000 if self.policy != "latest" else 0
+        sock.linger = 60_000 if self.policy != "latest" else 0   # close() flushes this long
         sock.sndtimeo = 100      # blocking sends wake up to check for stop and new subscribers
         server_key = None
         if bind is None:
@@ -416,7 +416,12 @@ class Publisher:
                 if time.monotonic() > deadline:
                     return False
                 self._drain_subscriptions()
+        last_note = time.monotonic()
         while self._acks < min(n, self._n_subs):
+            if time.monotonic() - last_note > 5:
+                log.info("%s: waiting for %d subscriber(s) of %s to take the last messages",
+                         self.node, min(n, self._n_subs) - self._acks, self.topic)
+                last_note = time.monotonic()
             left = deadline - time.monotonic()
             if left <= 0:
                 log.warning("%s: %d of %d subscriber(s) of %s did not take the last messages within %.0f s",
@@ -427,7 +432,7 @@ class Publisher:
         return True
 
     def close(self, linger: int | None = None) -> None:
-        """Unregister and close; a lossless topic is flushed first (``linger`` ms, default 10 s)."""
+        """Unregister and close; a lossless topic is flushed first (``linger`` ms, default 60 s)."""
         registry.remove(self._reg)
         if self.socket.closed:
             return
