@@ -26,6 +26,7 @@ PARAMS = {
     "lr_max_diff": (int, 3),
     "speckle_size": (int, 50),
     "speckle_range": (float, 3.0),
+    "subpixel_radius": (int, 3),      # px: sub-pixel from the window cost; 0: SGM's own
     "threads": (int, 1),
 }
 
@@ -37,7 +38,7 @@ def match_params(p: dict):
                        census_threshold=p["census_threshold"], census_variant=p["census_variant"],
                        P1=p["P1"], P2=p["P2"], p2_gamma=p["p2_gamma"], lr_max_diff=p["lr_max_diff"],
                        speckle_size=p["speckle_size"], speckle_range=p["speckle_range"],
-                       threads=p["threads"])
+                       subpixel_radius=p["subpixel_radius"], threads=p["threads"])
 
 
 def z_range(p: dict) -> tuple[float, float]:

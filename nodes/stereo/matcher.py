@@ -11,6 +11,19 @@ from nodes.stereo.rectify import Rectification, rectify_pair
 from nodes.stereo.sgm import MatchParams, match
 
 
+def invalidate_outside(disp: np.ndarray, left_ok: np.ndarray, right_ok: np.ndarray) -> np.ndarray:
+    """NaN where the left pixel or its match x - d lies outside the source images' footprint
+    in the rectified frame (there the images are black and a match is a guess); in place."""
+    h, w = disp.shape
+    ok = np.isfinite(disp)
+    ys, xs = np.nonzero(ok)
+    xr = np.rint(xs - disp[ys, xs]).astype(np.int64)
+    good = left_ok[ys, xs] & (xr >= 0) & (xr < w)
+    good[good] &= right_ok[ys[good], xr[good]]
+    disp[ys[~good], xs[~good]] = np.nan
+    return disp
+
+
 @dataclass
 class PairResult:
     rect: Rectification
@@ -49,6 +62,7 @@ def match_pair(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: np.ndar
     L, R = rect.apply(left, right)
     t1 = time.perf_counter()
     disp = match(L, R, nd, d0, params, workspace)
+    invalidate_outside(disp, *rect.footprints(left.shape))
     t2 = time.perf_counter()
     arrays, extra = depth_fields(rect, disp)
     fields = {"min_disparity": d0, "n_disparities": nd, **extra}

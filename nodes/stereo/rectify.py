@@ -45,6 +45,20 @@ class Rectification:
         return (cv2.remap(left, *self.maps_left, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
                 cv2.remap(right, *self.maps_right, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
 
+    def footprints(self, shape: tuple[int, int], erode_px: int = 4) -> tuple[np.ndarray, np.ndarray]:
+        """(left, right) bool masks of the rectified pixels that come from inside the source
+        images of ``shape`` (h, w), eroded by ``erode_px`` (a matching window there would
+        straddle the black border)."""
+        ones = np.full(shape, 255, np.uint8)
+        out = []
+        for maps in (self.maps_left, self.maps_right):
+            m = cv2.remap(ones, *maps, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT) > 0
+            if erode_px > 0:
+                k = np.ones((2 * erode_px + 1, 2 * erode_px + 1), np.uint8)
+                m = cv2.erode(m.astype(np.uint8), k, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
+            out.append(m)
+        return out[0], out[1]
+
     def disparity_range(self, z_min: float, z_max: float, margin_px: float = 4.0,
                         multiple: int = 16) -> tuple[int, int]:
         """(min_disparity, n_disparities) covering bin-frame heights ``z_min .. z_max``

@@ -29,21 +29,22 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 OUT = ROOT / "out" / "bench" / "stereo"
 
+from nodes.stereo.matcher import invalidate_outside  # noqa: E402
 from nodes.stereo.metrics import bad_pixels, distort, load_teddy  # noqa: E402
 from nodes.stereo.sgm import MatchParams, match  # noqa: E402
 
 REPEATS = 11
 
 
-def best_times(fns, n=REPEATS):
+def best_times(fns, n=REPEATS, clock=time.perf_counter):
     """Best wall time of each function, the runs interleaved so that a load change on the
     shared machine hits all alike."""
     best = [float("inf")] * len(fns)
     for _ in range(n):
         for i, fn in enumerate(fns):
-            t = time.perf_counter()
+            t = clock()
             fn()
-            best[i] = min(best[i], time.perf_counter() - t)
+            best[i] = min(best[i], clock() - t)
     return best
 
 
@@ -65,7 +66,7 @@ def testbed_pair():
     """A rectified pair of the simulated testbed (medium scale: 1360x1024 sensors, 680x512
     half resolution), its rectification and the true depth; cached as .npz."""
     OUT.mkdir(parents=True, exist_ok=True)
-    cache = OUT / "testbed_pairs.npz"
+    cache = OUT / "testbed_pairs_v2.npz"
     if cache.is_file():
         z = np.load(cache, allow_pickle=True)
         return list(z["pairs"])
@@ -87,8 +88,9 @@ def testbed_pair():
         d0, nd = rect.disparity_range(z0 - rel, z0 + rel)
         w, h = rect.size
         truth = sc.true_depth(rect.K, np.zeros(5), rect.R, rect.C_left, w, h)
+        ml, mr = rect.footprints(g[a].shape)
         pairs.append({"name": f"{cam.name}/{a}-{b}", "L": L, "R": R, "d0": d0, "nd": nd,
-                      "f": rect.focal, "B": rect.baseline, "truth": truth})
+                      "f": rect.focal, "B": rect.baseline, "truth": truth, "mask_l": ml, "mask_r": mr})
     np.savez(cache, pairs=np.array(pairs, dtype=object))
     return pairs
 
@@ -125,22 +127,28 @@ def main() -> int:
     L, R, gt, nocc = load_teddy()
     pairs = testbed_pair()
     big = pairs[0]
-    p1, p2 = MatchParams(), MatchParams(threads=2)
+    p1, p2, p0 = MatchParams(), MatchParams(threads=2), MatchParams(subpixel_radius=0)
     cases = [("teddy 450x375", L, R, 0, 64), (f"testbed {big['L'].shape[1]}x{big['L'].shape[0]}",
                                                big["L"], big["R"], big["d0"] - (128 - big["nd"]) // 2, 128)]
     ws: dict = {}
-    print("\n== speed (best of %d, seconds; ratio = OpenCV time / regolab 1-thread time)" % REPEATS)
-    print(f"{'pair':<22}{'disp':>5}{'regolab 1t':>12}{'regolab 2t':>12}{'HH 1t':>10}{'3WAY':>10}"
-          f"{'HH/reg':>9}{'3WAY/reg':>10}{'HH/reg2t':>10}")
+    print("\n== speed (best of %d; ms; ratio = OpenCV time / regolab time)" % REPEATS)
+    print("   reg 1t: one thread; reg 2t: the two sweeps side by side; reg SGM-sub: one thread,\n"
+          "   sub-pixel from SGM's costs only (as OpenCV does; no window-cost refinement);\n"
+          "   cpu: thread CPU time of the single-threaded runs, immune to a loaded machine")
+    print(f"{'pair':<19}{'disp':>5}{'reg 1t':>8}{'reg 2t':>8}{'SGM-sub':>8}{'HH 1t':>8}{'3WAY':>7}"
+          f"{'HH/1t':>7}{'HH/2t':>7}{'HH/SGMsub':>10}{'3WAY/2t':>8}{'cpu HH/1t':>10}{'cpu HH/SGMsub':>14}")
     for name, a, b, d0, nd in cases:
-        match(a, b, nd, d0, p1, ws)           # compiles (or loads the cache) and pages in
-        match(a, b, nd, d0, p2, ws)
+        for p in (p1, p2, p0):
+            match(a, b, nd, d0, p, ws)        # compiles (or loads the cache) and pages in
         hh = opencv_sgbm(cv2.STEREO_SGBM_MODE_HH, d0, nd, 1)
         w3 = opencv_sgbm(cv2.STEREO_SGBM_MODE_SGBM_3WAY, d0, nd, os.cpu_count() or 2)
-        t1, t2, th, t3 = best_times([lambda: match(a, b, nd, d0, p1, ws), lambda: match(a, b, nd, d0, p2, ws),
-                                     lambda: hh(a, b), lambda: w3(a, b)])
-        print(f"{name:<22}{nd:>5}{t1:>12.4f}{t2:>12.4f}{th:>10.4f}{t3:>10.4f}{th / t1:>9.2f}{t3 / t1:>10.2f}"
-              f"{th / t2:>10.2f}")
+        t1, t2, t0, th, t3 = best_times([lambda: match(a, b, nd, d0, p1, ws), lambda: match(a, b, nd, d0, p2, ws),
+                                         lambda: match(a, b, nd, d0, p0, ws), lambda: hh(a, b), lambda: w3(a, b)])
+        c1, c0, ch = best_times([lambda: match(a, b, nd, d0, p1, ws), lambda: match(a, b, nd, d0, p0, ws),
+                                 lambda: hh(a, b)], clock=time.thread_time)
+        ms = [1e3 * t for t in (t1, t2, t0, th, t3)]
+        print(f"{name:<19}{nd:>5}" + "".join(f"{m:>8.1f}" for m in ms[:4]) + f"{ms[4]:>7.1f}"
+              f"{th / t1:>7.2f}{th / t2:>7.2f}{th / t0:>10.2f}{t3 / t2:>8.2f}{ch / c1:>10.2f}{ch / c0:>14.2f}")
     cv2.setNumThreads(os.cpu_count() or 2)
 
     print("\n== teddy bad-2.0, non-occluded, invalid counted as bad (%; valid-only; invalid share)")
@@ -165,7 +173,7 @@ def main() -> int:
     print(f"{'pair':<14}{'B m':>6}{'disp':>9}{'valid %':>9}{'median|e|':>11}{'bias':>8}{'RMSE':>8}"
           f"{'p95|e|':>8}{'rmse 3-sigma-clipped':>22}")
     for k, pr in enumerate(pairs):
-        d = match(pr["L"], pr["R"], pr["nd"], pr["d0"], p1, ws)
+        d = invalidate_outside(match(pr["L"], pr["R"], pr["nd"], pr["d0"], p1, ws), pr["mask_l"], pr["mask_r"])
         depth = np.float32(pr["f"] * pr["B"]) / d
         e = (depth - pr["truth"]) * 1e3
         ok = np.isfinite(e)
@@ -180,7 +188,7 @@ def main() -> int:
 
     print("\n== peak memory, the testbed pair at 128 disparities (VmHWM of a child process, MiB)")
     load = ("import numpy as np\nfrom nodes.stereo.sgm import match, MatchParams\n"
-            f"z = np.load({str(OUT / 'testbed_pairs.npz')!r}, allow_pickle=True)['pairs'][0]\n"
+            f"z = np.load({str(OUT / 'testbed_pairs_v2.npz')!r}, allow_pickle=True)['pairs'][0]\n"
             "L, R = z['L'], z['R']\n")
     base = peak_rss_child(load + "match(L[:32, :64], R[:32, :64], 16)")
     one = peak_rss_child(load + "match(L, R, 128, 0)")
