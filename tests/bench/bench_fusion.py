@@ -83,9 +83,20 @@ def child_fuse(depth_dir: str) -> dict:
     height = fill_holes(med)
     t_fill = time.perf_counter() - t2
     maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024   # before the reference
-    # reference exact median: one lexsort of all pairs (numpy), same result
-    cells = np.concatenate(acc._cells)
-    hs = np.concatenate(acc._heights)
+    # reference exact median: one lexsort of the pairs (numpy), on a quarter of the depth
+    # maps (it is slow), against ours on the same quarter; the results must be identical
+    q = len(acc._cells) // 4
+    sub = MedianAccumulator(GRID)
+    from nodes.fusion.dem import _count
+    for c_, h_ in zip(acc._cells[:q], acc._heights[:q]):
+        sub._cells.append(c_)
+        sub._heights.append(h_)
+        _count(c_, sub.counts)
+    t3 = time.perf_counter()
+    med_q, _, _ = sub.reduce()
+    t_ours_q = time.perf_counter() - t3
+    cells = np.concatenate(sub._cells)
+    hs = np.concatenate(sub._heights)
     t3 = time.perf_counter()
     order = np.lexsort((hs, cells))
     sc, sh = cells[order], hs[order]
@@ -93,8 +104,8 @@ def child_fuse(depth_dir: str) -> dict:
     n = np.diff(np.r_[starts, sc.size])
     ref = 0.5 * (sh[starts + (n - 1) // 2] + sh[starts + n // 2])
     t_ref = time.perf_counter() - t3
-    same = bool(np.array_equal(med.ravel()[sc[starts]], ref.astype(np.float32)))
-    del cells, hs, order, sc, sh
+    same = bool(np.array_equal(med_q.ravel()[sc[starts]], ref.astype(np.float32)))
+    del cells, hs, order, sc, sh, sub, med_q
     truth = S.truth_raster(terrain(), GRID)
     from nodes.fusion.metrics import dem_metrics
     usable = np.zeros(GRID.shape, bool)
@@ -102,6 +113,7 @@ def child_fuse(depth_dir: str) -> dict:
     m = dem_metrics(height, truth, usable, filled, acc.edges, GRID.res)
     return {"n_maps": acc.n_fused, "n_pairs": n_pairs, "t_reproj": t_reproj,
             "t_median": t_median, "t_fill": t_fill, "t_ref_median": t_ref, "same": same,
+            "t_ours_q": t_ours_q, "n_q": q,
             "filled": float(filled.mean()), "maxrss_mib": maxrss, "metrics": m}
 
 
@@ -121,7 +133,7 @@ def bench_dem():
         # reference reprojection: Delaunay + linear interpolation at cell centres
         from scipy.interpolate import griddata
         from nodes.fusion.dem import backproject
-        n_ref = 2           # griddata on a 160 x 160 pixel crop of two depth maps
+        n_ref = 1           # griddata on a 160 x 160 pixel crop of a depth map
         t_ours, t_grid, diffs = 0.0, 0.0, []
         for i in range(n_ref):
             v = vs[len(vs) // 2 + i]
@@ -151,8 +163,10 @@ def bench_dem():
         ("reprojection ref. griddata", f"{1e3 * t_grid / n_ref:.0f} ms/crop",
          f"ratio {t_grid / max(t_ours, 1e-9):.1f}x slower; max |diff| {max(diffs) * 1e6:.2f} um"),
         ("exact median + MAD (ours)", f"{res['t_median']:.1f} s", ""),
-        ("exact median ref. lexsort", f"{res['t_ref_median']:.1f} s",
-         f"ratio {res['t_ref_median'] / res['t_median']:.1f}x (median only); identical: {res['same']}"),
+        (f"same, {res['n_q']} maps: ours / lexsort",
+         f"{res['t_ours_q']:.1f} / {res['t_ref_median']:.1f} s",
+         f"ratio {res['t_ref_median'] / res['t_ours_q']:.1f}x (lexsort: median only); "
+         f"identical: {res['same']}"),
         ("membrane fill", f"{res['t_fill']:.1f} s", f"{100 * res['filled']:.2f} % of grid"),
         ("total (reproj + median + fill)",
          f"{res['t_reproj'] + res['t_median'] + res['t_fill']:.1f} s", ""),
@@ -267,6 +281,54 @@ def bench_figures():
     print(f"figure: {p.relative_to(ROOT)}")
 
 
+def bench_with_stereo():
+    """The DEM from real stereo depth maps (nodes.stereo on sim frames, true poses): the
+    chain's accuracy at this point, and the stereo depth error in its own geometry."""
+    try:
+        from sim.scenario import Scenario
+        from nodes.camera.debayer import bayer_to_gray_half
+        from nodes.stereo.matcher import match_pair
+        from nodes.stereo.pairs import along_track_pairs
+    except ImportError as e:
+        print(f"(no stereo section: {e})")
+        return
+    from nodes.fusion.metrics import dem_metrics
+    sc = Scenario(model=3, seed=1, scale="small")
+    grid = DemGrid.from_dict(sc.plan.dem_grid)
+    z = (sc.plan.nominal_height - sc.plan.relief, sc.plan.nominal_height + sc.plan.relief)
+    acc = MedianAccumulator(grid)
+    errs = []
+    t_fuse = 0.0
+    for cam in sc.rig.cameras:
+        h = cam.half()
+        gray = {k: bayer_to_gray_half(sc.render(cam.name, k)["bayer"])
+                for k in range(len(sc.plan.stations))}
+        for a, b in along_track_pairs(range(len(sc.plan.stations))):
+            Ra, Ca = sc.true_pose(a, cam.name)
+            Rb, Cb = sc.true_pose(b, cam.name)
+            ar = match_pair(gray[a], gray[b], h.K, h.dist, Ra, Ca, Rb, Cb, z).arrays
+            H, W = ar["depth"].shape
+            td = sc.true_depth(ar["K"], np.zeros(5), ar["R"], ar["C"], W, H)
+            errs.append((ar["depth"] - td)[ar["valid"]])
+            t = time.perf_counter()
+            acc.add_window(*ortho_heights(ar["depth"], ar["K"], ar["R"], ar["C"], grid, ar["valid"]))
+            t_fuse += time.perf_counter() - t
+    f = acc.fused()
+    m = dem_metrics(f.height, sc.truth_dem(), None, f.filled, f.edges, grid.res)
+    e = np.concatenate(errs)
+    e = e[np.isfinite(e)]
+    med = float(np.median(e))
+    print("\n== With the stereo matcher: sim.scenario model 3 'small', true poses, "
+          f"{acc.n_fused} depth maps")
+    table([("stereo depth - true depth", f"median {med * 1e3:.2f} mm",
+            f"MAD {np.median(np.abs(e - med)) * 1e3:.2f} mm per depth map (its own geometry)"),
+           ("fused DEM - truth", f"RMSE {m['rmse'] * 1e3:.2f} mm",
+            f"after plane {m['rmse_plane'] * 1e3:.2f} mm, median abs "
+            f"{m['median_abs_plane'] * 1e3:.2f} mm, filled {100 * m['filled_fraction']:.2f} %, "
+            f"seam ratio {m['seam_ratio']:.2f}"),
+           ("fusion time", f"{t_fuse:.2f} s", "")])
+
+
 def table(rows):
     w0 = max(len(r[0]) for r in rows)
     w1 = max(len(r[1]) for r in rows)
@@ -282,3 +344,4 @@ if __name__ == "__main__":
     bench_dem()
     bench_blend()
     bench_figures()
+    bench_with_stereo()
