@@ -151,7 +151,17 @@ class MotionNode:
                 self.state_out.send("axis_state", fields)
 
     def on_camera_event(self, msg) -> None:
-        if msg.type != "scan_event" or msg.fields.get("event") != "station_captured" or not self.seq:
+        if msg.type != "scan_event" or not self.seq:
+            return
+        if msg.fields.get("event") == "fault" and self.seq.phase == "halted":
+            from nodes.motion.beam import Fault
+            # the frames of this station are incomplete: halt here again after the reset
+            self.seq.pause()
+            self.seq.halted_sent.discard(self.seq.next_index)
+            self.beam.stop(msg.fields.get("detail", "camera fault"))
+            self.publish_fault(Fault("camera", 0, msg.fields.get("detail", ""), "camera"))
+            return
+        if msg.fields.get("event") != "station_captured":
             return
         nxt = self.seq.on_captured(int(msg.fields["station"]))
         if self.beam.fault is None and self.job == "scan":
@@ -240,8 +250,11 @@ def main(argv=None) -> int:
     finally:
         for ax in m.beam.axes:
             ax.quick_stop() if m.beam.phase in ("homing", "ack", "moving") else None
-        m.network.sync.stop()
-        m.network.disconnect()
+        try:
+            m.network.sync.stop()
+            m.network.disconnect()
+        except Exception as e:    # the hub may be gone first at the end of a run
+            node.log.debug("CAN disconnect: %s", e)
     return 0
 
 

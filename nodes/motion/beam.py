@@ -56,6 +56,8 @@ class BeamController:
         self.fault: Fault | None = None
         self.target_m: float | None = None
         self.max_skew_seen_m = 0.0
+        self.skew_samples = 3
+        self._skew_over = 0
         self._t0 = 0.0
 
     # --- set-up --------------------------------------------------------------------------
@@ -158,10 +160,14 @@ class BeamController:
         stamps = [ax.position_at for ax in self.axes]
         same_sync = max(stamps) - min(stamps) < 0.5 * self.axes[0].settings.tpdo_cycle_ms / 1000.0
         if self.homed and len(self.axes) > 1 and same_sync:
-            # only positions answering the same SYNC are compared
+            # only positions answering the same SYNC are compared, and a skew must persist
+            # for skew_samples samples: a drive process that got the CPU late is not a twist
             skew = self.skew_m()
-            self.max_skew_seen_m = max(self.max_skew_seen_m, skew)
-            if skew > self.max_skew_m:
+            self._skew_over = self._skew_over + 1 if skew > self.max_skew_m else 0
+            if skew <= self.max_skew_m:
+                self.max_skew_seen_m = max(self.max_skew_seen_m, skew)
+            if self._skew_over >= self.skew_samples:
+                self.max_skew_seen_m = max(self.max_skew_seen_m, skew)
                 return Fault("beam", 0x8612, f"axis skew {skew * 1000:.2f} mm exceeds "
                              f"{self.max_skew_m * 1000:.2f} mm", "skew")
         if self.phase in ("homing", "ack", "moving") and time.monotonic() - self._t0 > self.move_timeout_s:

@@ -91,6 +91,7 @@ class SimDrive:
         self._nmt_reset: int | None = None
         self._last_state_write = 0.0
         self._last_tick = time.monotonic()
+        self._sample_lag = 0.0
         if heartbeat_ms is not None:
             self.node.data_store.setdefault(0x1017, {})[0] = struct.pack("<H", int(heartbeat_ms))
         self.node.add_read_callback(self._on_read)
@@ -121,7 +122,10 @@ class SimDrive:
             return None
         m = self.model
         with self._lock:
-            return {0x6041: m.statusword, 0x6064: m.position_actual, 0x606C: m.velocity_actual,
+            pos = m.position_actual
+            if self._sample_lag and not m.stalled:
+                pos = int(round(m.actual_phys - m.zero - m.vel * self._sample_lag))
+            return {0x6041: m.statusword, 0x6064: pos, 0x606C: m.velocity_actual,
                     0x6061: m.mode, 0x6062: int(round(m.demand)), 0x60F4: m.following_error,
                     0x603F: m.error_code, 0x1001: 0x01 if m.error_code else 0}[index]
 
@@ -171,11 +175,20 @@ class SimDrive:
             with self._lock:
                 self._pending_sync_rpdo.append((pdo_map, bytes(pdo_map.data)))
             return
-        self._apply_rpdo(pdo_map, bytes(pdo_map.data))
+        self._apply_rpdo(pdo_map, bytes(pdo_map.data), pdo_map.timestamp)
 
-    def _apply_rpdo(self, pdo_map, data: bytes) -> None:
+    @staticmethod
+    def _bus_lag(timestamp) -> float:
+        """Seconds since the frame was on the bus (the hub stamps frames with wall time)."""
+        if not timestamp:
+            return 0.0
+        return min(max(time.time() - float(timestamp), 0.0), 0.5)
+
+    def _apply_rpdo(self, pdo_map, data: bytes, timestamp=None) -> None:
         # store every mapped object first so that a controlword sees its target position
         with self._lock:
+            self._advance()
+            was_moving = self.model.moving or self.model.homing_phase in (1, 2)
             saved = pdo_map.data
             pdo_map.data = bytearray(data)
             values = [(v.index, v.subindex, v.od, v.get_data()) for v in pdo_map.map if v.length]
@@ -192,6 +205,12 @@ class SimDrive:
             if cw is not None:
                 self.model.controlword(int(self.od[0x6040].decode_raw(cw)),
                                        float(self._value(0x607A)), self._param_now())
+                if not was_moving and (self.model.moving or self.model.homing_phase in (1, 2)):
+                    # a real drive starts when the frame arrives, not when this process gets
+                    # the CPU: catch up the time the frame waited (axes start in step)
+                    lag = self._bus_lag(timestamp)
+                    if lag > 0:
+                        self.model.tick(lag, self._param_now())
 
     def _on_sync(self, can_id, data, timestamp) -> None:
         if self._silent or self.node.nmt.state != "OPERATIONAL":
@@ -199,14 +218,20 @@ class SimDrive:
         with self._lock:
             pending, self._pending_sync_rpdo = self._pending_sync_rpdo, []
         for pdo_map, payload in pending:
-            self._apply_rpdo(pdo_map, payload)
+            self._apply_rpdo(pdo_map, payload, timestamp)
         self._sync_count += 1
-        # sample the axis at the SYNC instant so that all drives report the same moment
-        self._advance()
-        for m in self.node.tpdo.map.values():
-            if m.enabled and m.trans_type is not None and 1 <= m.trans_type <= 240:
-                if self._sync_count % m.trans_type == 0:
-                    self._transmit(m)
+        # sample the axis at the SYNC instant, not when this process got to it, so that all
+        # drives report the same moment
+        with self._lock:
+            self._advance()
+            self._sample_lag = self._bus_lag(timestamp)
+            try:
+                for m in self.node.tpdo.map.values():
+                    if m.enabled and m.trans_type is not None and 1 <= m.trans_type <= 240:
+                        if self._sync_count % m.trans_type == 0:
+                            self._transmit(m)
+            finally:
+                self._sample_lag = 0.0
 
     def _on_nmt(self, can_id, data, timestamp) -> None:
         cmd, node_id = struct.unpack_from("BB", data)
@@ -314,5 +339,8 @@ class SimDrive:
         self._stop.set()
 
     def close(self) -> None:
-        self.node.nmt.stop_heartbeat()
-        self.network.disconnect()
+        try:
+            self.node.nmt.stop_heartbeat()
+            self.network.disconnect()
+        except Exception as e:    # the hub may be gone first at the end of a run
+            log.debug("CAN disconnect: %s", e)
