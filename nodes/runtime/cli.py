@@ -94,9 +94,19 @@ def _summary(msg, arrays: bool) -> str:
     return text
 
 
+def _refuse_work(rd, topic, take: bool) -> bool:
+    if registry.topic_policy(rd, topic) == "work" and not take:
+        print(f"{topic} is a work topic: a subscriber takes messages away from the replicas; "
+              f"give --take to do it anyway", file=sys.stderr)
+        return True
+    return False
+
+
 def cmd_echo(a) -> int:
     from messages import DecodeError
     from .transport import Subscriber
+    if _refuse_work(_run_dir(a), a.topic, a.take):
+        return 2
     sub = Subscriber(_run_dir(a), a.topic, node="echo")
     n = 0
     try:
@@ -119,6 +129,8 @@ def cmd_echo(a) -> int:
 
 def cmd_hz(a) -> int:
     from .transport import Subscriber
+    if _refuse_work(_run_dir(a), a.topic, a.take):
+        return 2
     sub = Subscriber(_run_dir(a), a.topic, node="hz")
     stamps: list[float] = []
     last_print = time.monotonic()
@@ -164,8 +176,10 @@ def cmd_record(a) -> int:
 
 def cmd_play(a) -> int:
     from .record import play
-    stop = {"sig": False}
-    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+
+    def on_term(*_):
+        raise KeyboardInterrupt
+    signal.signal(signal.SIGTERM, on_term)
     try:
         play(a.file, a.run_dir, a.rate, a.topics or None)
     except KeyboardInterrupt:
@@ -182,6 +196,8 @@ def cmd_keys(a) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    if len(argv) >= 3 and argv[0] == "--run-dir" and argv[2] in ("launch", "match"):
+        argv = [argv[2], "--run-dir", argv[1], *argv[3:]] if argv[2] == "launch" else argv[2:]
     if argv and argv[0] == "launch":
         from .launch import main as launch_main
         return launch_main(argv[1:])
@@ -200,9 +216,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("topic"); p.add_argument("-n", type=int, default=0, help="stop after N messages")
     p.add_argument("--timeout", type=float, default=0, help="give up after S s without a message")
     p.add_argument("--arrays", action="store_true", help="print array contents too")
+    p.add_argument("--take", action="store_true", help="on a work topic: take messages from the replicas")
     p = sp.add_parser("hz", help="message rate of a topic")
     p.add_argument("topic"); p.add_argument("--window", type=float, default=5.0)
     p.add_argument("-n", type=int, default=0, help="stop after N reports")
+    p.add_argument("--take", action="store_true", help="on a work topic: take messages from the replicas")
     p = sp.add_parser("call", help="call a service")
     p.add_argument("service"); p.add_argument("json", nargs="?", default="{}")
     p.add_argument("--timeout", type=float, default=10.0)
