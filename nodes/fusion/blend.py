@@ -350,6 +350,12 @@ def include_site(dem: Raster, base: Raster, lat: float, lon: float, heading_deg:
     foot[gi, gj] = 1
     dist_out = ndimage.distance_transform_edt(foot == 0) * bres
     a = cosine_ramp(dist_out, float(p["a_margin_m"]), float(p["a_taper_m"]))
+    edge = np.concatenate([a[0], a[-1], a[:, 0], a[:, -1]])
+    if edge.max() > 0:
+        # a > 0 on the tile's edge would change the base there: a step to the tiles around
+        raise BlendError(f"blend_size_m={2 * half:.0f} m is too small for the site "
+                         f"({scols * sres:.0f} x {srows * sres:.0f} m) plus a_margin_m + "
+                         f"a_taper_m = {p['a_margin_m'] + p['a_taper_m']:.0f} m on each side")
     u_n, snaps = anisotropic_diffusion(u0, a, float(p["k"]), int(p["n"]), float(p["tau"]),
                                        snapshots)
     if p["keep_plane"]:
@@ -381,7 +387,7 @@ def include_site(dem: Raster, base: Raster, lat: float, lon: float, heading_deg:
     crs = base.crs
     tags = {"scale": scale, "lat": lat, "lon": lon, "heading_deg": heading_deg,
             **{f"blend_{k}": p[k] for k in ("k", "n", "tau", "a_margin_m", "a_taper_m",
-                                            "taper_m")}}
+                                            "taper_m", "keep_plane")}}
     R = lambda d, x0, y1, r: Raster(np.asarray(d, np.float32), x0, y1, r, crs, dict(tags))
     return Inclusion(R(w_fine, sx0, sy1, sres), R(v, sx0, sy1, sres), R(v_mask, sx0, sy1, sres),
                      R(un_fine, sx0, sy1, sres),

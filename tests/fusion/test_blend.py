@@ -167,6 +167,8 @@ def test_bad_blend_inputs(site_dem, base):
         B.include_site(site_dem, base, LAT, LON, bogus=1)
     with pytest.raises(B.BlendError, match="bin frame"):
         B.include_site(site_dem, site_dem, LAT, LON)
+    with pytest.raises(B.BlendError, match="too small for the site"):
+        B.include_site(site_dem, base, LAT, LON, blend_size_m=600.0)
     with pytest.raises(B.BlendError, match="latitude"):
         B.include_site(site_dem, base, -95.0, LON)
 
