@@ -61,7 +61,7 @@ def child_fuse(depth_dir: str) -> dict:
     warm()
     vs = views()
     acc = MedianAccumulator(GRID)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     t_load = 0.0
     for i, v in enumerate(vs):
         tl = time.perf_counter()
@@ -82,6 +82,7 @@ def child_fuse(depth_dir: str) -> dict:
     filled = ~np.isfinite(med)
     height = fill_holes(med)
     t_fill = time.perf_counter() - t2
+    cpu_total = time.process_time() - c0       # CPU time: the machine is shared, wall is not
     maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024   # before the reference
     # reference exact median: one lexsort of the pairs (numpy), on a quarter of the depth
     # maps (it is slow), against ours on the same quarter; the results must be identical
@@ -113,7 +114,7 @@ def child_fuse(depth_dir: str) -> dict:
     m = dem_metrics(height, truth, usable, filled, acc.edges, GRID.res)
     return {"n_maps": acc.n_fused, "n_pairs": n_pairs, "t_reproj": t_reproj,
             "t_median": t_median, "t_fill": t_fill, "t_ref_median": t_ref, "same": same,
-            "t_ours_q": t_ours_q, "n_q": q,
+            "t_ours_q": t_ours_q, "n_q": q, "cpu_total": cpu_total,
             "filled": float(filled.mean()), "maxrss_mib": maxrss, "metrics": m}
 
 
@@ -169,7 +170,8 @@ def bench_dem():
          f"identical: {res['same']}"),
         ("membrane fill", f"{res['t_fill']:.1f} s", f"{100 * res['filled']:.2f} % of grid"),
         ("total (reproj + median + fill)",
-         f"{res['t_reproj'] + res['t_median'] + res['t_fill']:.1f} s", ""),
+         f"{res['t_reproj'] + res['t_median'] + res['t_fill']:.1f} s",
+         f"wall; CPU time incl. test-data noise {res['cpu_total']:.1f} s"),
         ("peak memory (child RSS)", f"{res['maxrss_mib']:.0f} MiB", "target < 4096 MiB"),
         ("RMSE / after plane", f"{m['rmse'] * 1e3:.3f} / {m['rmse_plane'] * 1e3:.3f} mm",
          "usable 5 m x 5.1 m, target <= 1.5"),
