@@ -3,6 +3,29 @@
 Inputs: ``depth`` (``stereo/depth``: depth_map, pass_complete). Outputs: ``dem``
 (``fusion/dem``: dem_update), ``tiles`` (``fusion/tiles``: tiles_ready). Algorithms in
 ``dem.py`` (fusion), ``blend.py`` (inclusion), ``session.py`` (passes and files).
+
+Launch file wiring::
+
+    [topics]
+    "fusion/dem" = "latest"
+    "fusion/tiles" = "lossless"
+    [[node]]
+    name = "fusion"
+    module = "nodes.fusion"
+    [node.params]
+    plan = "${out}/setup/plan.json"
+    out = "${out}"
+    base_kind = "sim"            # or base = "/work/shared/data/lunar/kepler_lola.tif",
+    site_lat = -89.4427          #    base_scale = 0.5 and a site inside it
+    site_lon = -137.3979
+    [node.inputs]
+    depth = "stereo/depth"
+    [node.outputs]
+    dem = "fusion/dem"
+    tiles = "fusion/tiles"
+
+``dem_update``: ``x0``/``y0`` are the left and *top* edges of the grid (``y_top``), the
+height array every ``preview_decimate``-th cell, ``resolution`` its cell size.
 """
 from __future__ import annotations
 
