@@ -394,8 +394,13 @@ class Publisher:
             return True
         if self.policy == "work":
             deadline = time.monotonic() + timeout
+            stalled = time.monotonic() + JOIN_WAIT_S
+            left = sum(self._given.values())
             while any(self._given.values()):
-                if time.monotonic() > deadline:
+                if sum(self._given.values()) < left:
+                    left, stalled = sum(self._given.values()), time.monotonic() + JOIN_WAIT_S
+                # a replica killed while holding a message never answers: give up when stalled
+                if time.monotonic() > min(deadline, stalled):
                     log.warning("%s: replicas of %s did not take %d message(s) within %.0f s", self.node,
                                 self.topic, sum(self._given.values()), timeout)
                     return False
