@@ -39,7 +39,7 @@ from sim.rig import SCALES, make_perturbations, make_rig
 #: expected height range of each model (what the operator enters into the plan), metres
 RELIEF = {1: 0.02, 2: 0.12, 3: 0.35, 4: 0.4, 5: 0.4}
 GRID_RES = {"small": 0.001, "medium": 0.0015, "full": 0.0015}
-TERRAIN_VERSION = 3      # bump when the terrain generator changes (invalidates caches)
+TERRAIN_VERSION = 4      # bump when the terrain generator changes (invalidates caches)
 
 
 class Scenario:

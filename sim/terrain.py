@@ -200,7 +200,8 @@ def add_stone(t: Terrain, rng: np.random.Generator, cx: float, cy: float, d: flo
 
 def flatten_site(t: Terrain, site: LandingSite, band: float = 0.15) -> None:
     """Make ``site`` a horizontal plane (its mean height), blended over ``band`` metres."""
-    pad = band + max(site.a, site.b)
+    # the blend weight uses (rho - 1) min(a, b), which reaches ``band`` only this far out
+    pad = max(site.a, site.b) * (1.0 + band / min(site.a, site.b)) + 2 * t.res
     w = _window(t, site.cx, site.cy, pad)
     if w is None:
         return
@@ -436,12 +437,16 @@ def make_terrain(model: int, seed: int, extent: tuple[float, float, float, float
         _scatter_craters(t, rng, box, 30.0, 0.02, min(0.5, 0.3 * size), sites)
         _scatter_stones(t, rng, box, 6.0, sites)
     elif model == 3:
-        site = _random_site(rng, box, min(2.0, 0.45 * size), sites, prefer=site_box)
+        small_patch = size < 2.0
+        site = _random_site(rng, box, min(2.0, (0.35 if small_patch else 0.45) * size), sites,
+                            prefer=site_box)
         sites.append(site)
-        n_big = max(1, int(round(4 * area_scale))) if area_scale < 1 else 4
-        d_max = min(1.5, 0.6 * size)
+        # four bowls on the full bin; a patch keeps two smaller ones so it still shows the kind
+        n_big = 4 if area_scale >= 1 else max(2, int(round(4 * area_scale)))
+        d_max = min(1.5, (0.45 if small_patch else 0.6) * size)
+        d_min = min(0.5, (0.3 if small_patch else 0.4) * size)
         big = []
-        for d in np.sort(power_law_diameters(rng, n_big * 3, min(0.5, 0.4 * size), d_max))[::-1]:
+        for d in np.sort(power_law_diameters(rng, n_big * 3, d_min, d_max))[::-1]:
             for _ in range(200):
                 x = rng.uniform(box[0] + 0.5 * d, box[2] - 0.5 * d)
                 y = rng.uniform(box[1] + 0.5 * d, box[3] - 0.5 * d)
