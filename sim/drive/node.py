@@ -272,8 +272,13 @@ class SimDrive:
 
     def boot(self) -> None:
         """Boot-up message, PRE-OPERATIONAL, heartbeat producer started (CiA 301)."""
-        self.node.nmt.send_command(0x81)          # INITIALISING: sends the boot-up frame
-        self.node.nmt.state = "PRE-OPERATIONAL"   # starts the heartbeat from 0x1017
+        # PRE-OPERATIONAL before the boot-up frame leaves: a master answering the boot-up
+        # at once (NMT start) must not be overwritten by our own transition afterwards
+        nmt = self.node.nmt
+        nmt.stop_heartbeat()
+        nmt._state = 127
+        self.network.send_message(0x700 + self.node_id, [0])
+        nmt.start_heartbeat(self.node.sdo[0x1017].raw)
 
     def _reset(self, cmd: int) -> None:
         for idx in list(self.node.data_store):
