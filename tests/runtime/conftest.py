@@ -12,3 +12,10 @@ def run_dir(tmp_path):
     d = tmp_path / "run"
     d.mkdir()
     return d
+
+
+@pytest.fixture(autouse=True)
+def _no_leftover_processes():
+    yield
+    from rt_helpers import kill_started
+    kill_started()

@@ -25,9 +25,25 @@ if str(FIXTURES) not in sys.path:
     sys.path.insert(0, str(FIXTURES))
 
 
+STARTED: list[subprocess.Popen] = []     # killed after each test (conftest), even a failed one
+
+
 def node(module, *args, run_dir, **kw):
-    return subprocess.Popen([PY, "-m", module, "--run-dir", str(run_dir), *args], env=env(),
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
+    p = subprocess.Popen([PY, "-m", module, "--run-dir", str(run_dir), *args], env=env(),
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
+    STARTED.append(p)
+    return p
+
+
+def kill_started():
+    while STARTED:
+        p = STARTED.pop()
+        if p.poll() is None:
+            p.kill()
+            try:
+                p.communicate(timeout=10)
+            except subprocess.TimeoutExpired:
+                pass
 
 
 def launch(toml_text, tmp_path, *args, wait=True, timeout=120):
@@ -35,6 +51,7 @@ def launch(toml_text, tmp_path, *args, wait=True, timeout=120):
     f.write_text(toml_text)
     cmd = [PY, "-m", "nodes.runtime.cli", "launch", str(f), "--run-dir", str(tmp_path / "run"), *args]
     p = subprocess.Popen(cmd, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    STARTED.append(p)
     if not wait:
         return p
     out, _ = p.communicate(timeout=timeout)

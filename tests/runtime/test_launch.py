@@ -124,7 +124,7 @@ outputs = {{out = "chat"}}
 @pytest.mark.parametrize("sig, expect_rc", [(signal.SIGINT, 130), (signal.SIGTERM, 128 + signal.SIGTERM)])
 def test_launcher_signal_leaves_no_orphans(tmp_path, sig, expect_rc):
     toml = """
-stop_timeout = [2, 2]
+stop_timeout = [1, 1]
 [[node]]
 name = "a"
 module = "rl_listener"
