@@ -63,7 +63,8 @@ def bundle_adjust(cameras: list[CameraModel], frame_station: np.ndarray, frame_c
                   obs_frame: np.ndarray, obs_xy: np.ndarray, X_init: np.ndarray,
                   C_prior: np.ndarray | None = None, sigma_C: float = 0.002,
                   sigma_R_deg: float = 0.02, loss_scale_px: float = 0.5,
-                  reject_sigma: float = 4.0, rounds: int = 2, datum: bool = True,
+                  reject_sigma: float = 4.0, rounds: int = 3, datum: bool = True,
+                  min_reject_px: float = 0.1,
                   R_prior: np.ndarray | None = None, max_iterations: int = 100,
                   covariance: bool = True, use_priors: bool = False) -> BundleResult:
     """Adjust station poses and tie points of a rig scan.
@@ -76,9 +77,10 @@ def bundle_adjust(cameras: list[CameraModel], frame_station: np.ndarray, frame_c
     frame of each observation; obs_xy: (N, 2) its pixel position (OpenCV's convention);
     X_init: (P, 3) initial tie points in metres. C_prior: (F, 3) prior centres (default
     C_init) with std ``sigma_C`` metres; R_prior (default R_init) with ``sigma_R_deg``
-    enters only the datum fit. loss_scale_px: Cauchy scale. After each adjustment,
-    observations beyond ``reject_sigma`` robust sigmas (and 1 px) are dropped and the
-    adjustment re-run, ``rounds`` times in all. use_priors: the nominal centres enter the
+    enters only the datum fit. loss_scale_px: Cauchy scale of the first round; later rounds
+    use 3 robust sigmas of the previous residuals. After each adjustment, observations
+    beyond ``reject_sigma`` robust sigmas (and at least ``min_reject_px``) are dropped and
+    the adjustment re-run, ``rounds`` times in all. use_priors: the nominal centres enter the
     adjustment as pycolmap pose priors; off by default, because pycolmap's pose-prior
     adjuster first aligns the block to the priors by a similarity, which rescales the rig
     (measured: 0.12 % scale error on a medium scan); the station nearest the middle of the
@@ -134,6 +136,7 @@ def bundle_adjust(cameras: list[CameraModel], frame_station: np.ndarray, frame_c
     report = []
     usable = False
     cov_out = np.full((F, 6, 6), np.nan)
+    loss_scale = loss_scale_px
     for rnd in range(rounds):
         rec = pycolmap.Reconstruction()
         for k, cam in enumerate(cameras):
@@ -185,7 +188,8 @@ def bundle_adjust(cameras: list[CameraModel], frame_station: np.ndarray, frame_c
         opts.refine_sensor_from_rig = False
         opts.print_summary = False
         opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
-        opts.ceres.loss_function_scale = loss_scale_px
+        opts.ceres.loss_function_scale = loss_scale
+
         opts.ceres.solver_options.max_num_iterations = max_iterations
         opts.ceres.solver_options.function_tolerance = 1e-10
         opts.ceres.solver_options.parameter_tolerance = 1e-10
@@ -226,7 +230,10 @@ def bundle_adjust(cameras: list[CameraModel], frame_station: np.ndarray, frame_c
         r = np.linalg.norm(res, axis=1)
         sig = 1.4826 * np.median(r[used & in_track]) / np.sqrt(np.log(4.0)) if (used & in_track).any() else 1.0
         # Rayleigh median -> sigma per coordinate; keep at least 1 px so good points survive
-        inlier = used & in_track & (r <= max(reject_sigma * sig, 1.0) if rnd < rounds - 1 else used & in_track)
+        # matches hurt by occlusion or non-affine relief sit at 0.1-1 px, far above the
+        # 0.01-0.03 px of good ones: a floor of 1 px would keep them at full weight
+        inlier = used & in_track & (r <= max(reject_sigma * sig, min_reject_px) if rnd < rounds - 1 else used & in_track)
+        loss_scale = max(3.0 * sig, 0.02)
         if rnd == rounds - 1 and covariance and usable:
             cov_out = _covariances(ba, rec, F, R_cur)
     if datum:
