@@ -63,27 +63,24 @@ def orientation_figures(estimated: Path, truth: Path) -> dict:
             "worst_frame": ids[worst], "worst_rot_deg_aligned": float(e["rot_deg_aligned"][worst])}
 
 
-def dem_figures(out: Path, stem: str, pictures: dict) -> dict:
-    """Errors of ``dem/<stem>.tif`` against ``truth/height.tif``, and its error map PNG."""
-    from nodes.fusion.metrics import dem_metrics, error_png
+def dem_figures(out: Path, stem: str) -> tuple[dict, np.ndarray | None]:
+    """Errors of ``dem/<stem>.tif`` against ``truth/height.tif``; also DEM - truth (m)."""
+    from nodes.fusion.metrics import dem_metrics
     try:
         dem = read_raster(out / "dem" / f"{stem}.tif")
         truth = read_raster(out / "truth" / "height.tif")
     except RasterError as e:
-        return {"error": str(e)}
+        return {"error": str(e)}, None
     layers = {}
     for name in ("filled", "edges"):
         p = out / "dem" / f"{stem}_{name}.tif"
         if p.is_file():
             layers[name] = np.nan_to_num(read_raster(p).data) > 0
-    m = dem_metrics(dem, truth, filled=layers.get("filled"), edges=layers.get("edges"), res=dem.res)
-    err = dem.data - truth.data
-    png = out / "dem" / f"{stem}_error.png"
-    error_png(png, err, limit=0.006, title=f"{stem}: DEM - truth")
-    pictures[f"{stem} error"] = png
-    if (out / "dem" / f"{stem}.png").is_file():
-        pictures[f"{stem} hillshade"] = out / "dem" / f"{stem}.png"
-    return m
+    try:
+        m = dem_metrics(dem, truth, filled=layers.get("filled"), edges=layers.get("edges"), res=dem.res)
+    except ValueError as e:
+        return {"error": str(e)}, None
+    return m, dem.data - truth.data
 
 
 def contact_sheet(frames: list[Path], path: Path, cols: int = 4, width: int = 256) -> Path | None:
@@ -124,8 +121,17 @@ def build_report(out_dir: str | os.PathLike, timings: dict[str, float] | None = 
     out = Path(out_dir)
     pictures: dict[str, Path] = {}
     rep: dict = {"out": str(out.resolve()), "timings_s": dict(timings or {}), **(extra or {})}
-    rep["dem"] = {stem: dem_figures(out, stem, pictures)
-                  for stem in ("pel_dem_preview", "pel_dem") if (out / "dem" / f"{stem}.tif").is_file()}
+    rep["dem"], errors = {}, {}
+    for stem, label in (("pel_dem_preview", "preview (nominal poses)"), ("pel_dem", "final (refined poses)")):
+        if (out / "dem" / f"{stem}.tif").is_file():
+            rep["dem"][stem], e = dem_figures(out, stem)
+            if e is not None:
+                errors[label] = e
+            if (out / "dem" / f"{stem}.png").is_file():
+                pictures[f"{stem} hillshade"] = out / "dem" / f"{stem}.png"
+    if errors:
+        from nodes.fusion.figures import error_maps
+        pictures["DEM error maps"] = error_maps(out / "dem" / "error_maps.png", errors, limit=3e-3)
     truth_poses = out / "truth" / "poses.json"
     rep["orientation"] = {q: orientation_figures(out / "poses" / f"{q}.json", truth_poses)
                           for q in ("preview", "refined")
