@@ -56,7 +56,7 @@ from pathlib import Path
 from typing import Any
 
 from . import registry
-from .params import ParamError, coerce, parse_text, resolve
+from .params import ParamError, parse_text, resolve
 
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)\}")

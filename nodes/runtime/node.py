@@ -14,7 +14,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping
+from typing import Callable, Iterator, Mapping
 
 import zmq
 
@@ -23,7 +23,7 @@ from messages import DecodeError, Message
 from . import registry
 from .params import ParamError, resolve
 from .services import ServiceClient, ServiceError, ServiceServer
-from .transport import Publisher, Subscriber, TransportError, context
+from .transport import Publisher, Subscriber, TransportError
 
 HEARTBEAT_S = 1.0
 PARENT_GONE_GRACE_S = 5.0
