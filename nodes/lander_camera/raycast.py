@@ -92,6 +92,10 @@ def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy,
         level = lod
     elif run < 2.0 ** K:
         level = max(lod, int(math.log2(run)) + 1)
+    # after a block's free distance the terrain is within a few block radii (~8 px)
+    near = t * pix * inv * 8.0
+    if near > 1.0 and near < 2.0 ** K:
+        level = min(level, max(lod, int(math.log2(near)) + 1))
     while t < t1 and it < 100000:
         it += 1
         while t >= t_lod:
@@ -202,18 +206,22 @@ def _slab(o, d, lo, hi):
 
 
 @njit(cache=True, fastmath=True, inline="always")
-def cast_ray(hflat, mflat, hoff, hshape, moff, nlev, lp, ox, oy, oz, dx, dy, dz, pix, a, b):
+def cast_ray(hflat, mflat, hoff, hshape, moff, nlev, lp, ox, oy, oz, dx, dy, dz, pix, a, b,
+             t_start):
     """First hit of a ray with the prioritised layers: (t, layer, level, u, v, steps), t < 0 = miss.
 
-    a, b: scratch arrays of n_layers floats (the ray's entry and exit of each layer).
+    a, b: scratch arrays of n_layers floats (the ray's entry and exit of each layer);
+    t_start: a distance before which the ray is known to be free (``_block_bound``).
     """
+    if t_start >= INF:
+        return -1.0, -1, 0, 0.0, 0.0, 0
     n = lp.shape[0]
     for l in range(n):
         ax, bx = _slab(ox, dx, lp[l, 3], lp[l, 4])
         ay, by = _slab(oy, dy, lp[l, 5], lp[l, 6])
         a[l] = max(ax, ay, 0.0)
         b[l] = min(bx, by)
-    t = 0.0
+    t = t_start
     steps = 0
     while True:
         act = -1
@@ -242,6 +250,89 @@ def cast_ray(hflat, mflat, hoff, hshape, moff, nlev, lp, ox, oy, oz, dx, dy, dz,
         t = end + 1e-7
 
 
+@njit(cache=True, fastmath=True, inline="always")
+def _block_bound(mflat, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy, dz, theta):
+    """A distance before which no ray within angle ``theta`` of (dx, dy, dz) meets layer l.
+
+    A ray at angle <= theta from the centre ray is, at distance t, within t theta of it;
+    so no such ray meets the surface in a cell step [t, te] if the centre ray stays
+    te theta above the max of the 3x3 cells around it, at a level whose cells are at least
+    te theta wide (level-0 max pyramid). INF: none of the rays meets the layer.
+    """
+    res = lp[l, 2]
+    inv = 1.0 / res
+    u0 = (ox - lp[l, 0]) * inv
+    v0 = (lp[l, 1] - oy) * inv
+    du = dx * inv
+    dv = -dy * inv
+    K = nlev[l] - 1
+    zmax = lp[l, 8]
+    t = 0.0
+    if oz > zmax:
+        descent = theta - dz             # how fast the lowest ray of the block comes down
+        if descent <= 0.0:
+            return INF
+        t = (oz - zmax) / descent
+    top = float(1 << K)
+    ta_u, tb_u = _slab(u0, du, -top, hshape[l, 0, 1] - 1.0 + top)
+    ta_v, tb_v = _slab(v0, dv, -top, hshape[l, 0, 0] - 1.0 + top)
+    t_end = min(tb_u, tb_v)
+    t = max(t, ta_u, ta_v)
+    if t >= t_end:
+        return INF
+    th = theta * inv                     # block radius per unit t, in level-0 cells
+    level = K
+    it = 0
+    while t < t_end and it < 10000:
+        it += 1
+        s = float(1 << level)
+        mr = max(hshape[l, level, 0] - 1, 1)
+        mc = max(hshape[l, level, 1] - 1, 1)
+        u = u0 + t * du
+        v = v0 + t * dv
+        ci = int(math.floor(v / s))
+        cj = int(math.floor(u / s))
+        if du > 0.0:
+            tx = ((cj + 1) * s - u0) / du
+        elif du < 0.0:
+            tx = (cj * s - u0) / du
+        else:
+            tx = INF
+        if dv > 0.0:
+            ty = ((ci + 1) * s - v0) / dv
+        elif dv < 0.0:
+            ty = (ci * s - v0) / dv
+        else:
+            ty = INF
+        te = min(tx, ty, t_end)
+        if te < t:
+            te = t
+        r = te * th
+        if s < r:                        # cells too small for the block at this distance
+            if level >= K:
+                return t
+            level += 1
+            continue
+        if ci < -1 or cj < -1 or ci > mr or cj > mc:
+            M = -INF                     # the 3x3 cells are all outside the layer
+        else:
+            M = -INF
+            off = moff[l, 0, level]
+            for ii in range(max(ci - 1, 0), min(ci + 1, mr - 1) + 1):
+                for jj in range(max(cj - 1, 0), min(cj + 1, mc - 1) + 1):
+                    M = max(M, mflat[off + ii * mc + jj])
+        if min(oz + t * dz, oz + te * dz) - te * theta > M:
+            t = te + 1e-7
+            if level < K:
+                level += 1
+            continue
+        if level > 0 and 0.5 * s >= r:
+            level -= 1
+            continue
+        return t
+    return t if t < t_end else INF
+
+
 N_PHASE = 4096
 
 
@@ -268,19 +359,52 @@ def _lunar_lambert(cos_i, cos_e, cos_g, table):
 
 @njit(cache=True, parallel=True, fastmath=True)
 def render_kernel(dirs, Rt, C, pix, hflat, lflat, mflat, hoff, hshape, moff, nlev, lp,
-                  sun, albedo, phase, rows, out_rad, out_range, out_layer, out_steps):
+                  sun, albedo, phase, rows, block, out_rad, out_range, out_layer, out_steps):
     """Ray cast every pixel.
 
     dirs: (H, W, 3) float32 unit rays in the camera frame; Rt: camera -> scene rotation;
     C: (3,) camera centre; pix: footprint per metre of range (rad per pixel, 0 = always the
     finest level); sun: unit vector toward the sun; phase: ``phase_table()``; rows: the
-    order of the image rows (interleaved, so that threads share sky and ground). Writes I/F (out_rad), range in metres
+    order of the image rows (interleaved, so that threads share sky and ground); block: the
+    side of the pixel blocks whose rays first get a common free distance (0 = none). Writes I/F (out_rad), range in metres
     along the ray (out_range, NaN = sky), the layer index hit (out_layer, -1 = sky) and the
     traversal steps of the ray (out_steps, the cost).
     """
     H, W = out_rad.shape
     ox, oy, oz = C[0], C[1], C[2]
     n = lp.shape[0]
+    B = block if block > 0 else max(H, W)
+    nbh = (H + B - 1) // B
+    nbw = (W + B - 1) // B
+    t_free = np.zeros((nbh, nbw))
+    if block > 0:
+        for bi in prange(nbh * nbw):
+            by = bi // nbw
+            bx = bi - by * nbw
+            y0, x0 = by * B, bx * B
+            y1, x1 = min(y0 + B, H), min(x0 + B, W)
+            sx = sy = sz = 0.0
+            for y in range(y0, y1):
+                for x in range(x0, x1):
+                    sx += dirs[y, x, 0]
+                    sy += dirs[y, x, 1]
+                    sz += dirs[y, x, 2]
+            nn = math.sqrt(sx * sx + sy * sy + sz * sz)
+            sx, sy, sz = sx / nn, sy / nn, sz / nn
+            cmin = 1.0
+            for y in range(y0, y1):
+                for x in range(x0, x1):
+                    cmin = min(cmin, sx * dirs[y, x, 0] + sy * dirs[y, x, 1] + sz * dirs[y, x, 2])
+            # + the float32 rays' error, + the reach of the level-of-detail filters
+            theta = math.acos(min(1.0, max(-1.0, cmin))) + 1e-6 + 3.0 * pix
+            cdx = Rt[0, 0] * sx + Rt[0, 1] * sy + Rt[0, 2] * sz
+            cdy = Rt[1, 0] * sx + Rt[1, 1] * sy + Rt[1, 2] * sz
+            cdz = Rt[2, 0] * sx + Rt[2, 1] * sy + Rt[2, 2] * sz
+            tf = INF
+            for l in range(n):
+                tf = min(tf, _block_bound(mflat, hshape, moff, nlev, lp, l, ox, oy, oz,
+                                          cdx, cdy, cdz, theta))
+            t_free[by, bx] = tf
     for yy in prange(H):
         y = rows[yy]
         a = np.empty(n)
@@ -297,7 +421,8 @@ def render_kernel(dirs, Rt, C, pix, hflat, lflat, mflat, hoff, hshape, moff, nle
             dy /= nrm
             dz /= nrm
             t, l, lev, u, v, st = cast_ray(hflat, mflat, hoff, hshape, moff, nlev, lp,
-                                           ox, oy, oz, dx, dy, dz, pix, a, b)
+                                           ox, oy, oz, dx, dy, dz, pix, a, b,
+                                           t_free[y // B, x // B])
             out_steps[y, x] = st
             if t < 0.0:
                 out_rad[y, x] = 0.0

@@ -37,7 +37,7 @@ class Renderer:
 
     def __init__(self, scene: Scene, camera: PinholeCamera, albedo: float = 0.12,
                  exposure: str | float = "auto", noise: bool = True, seed: int = 0,
-                 lod_bias: float = 1.0):
+                 lod_bias: float = 1.0, block: int = 8):
         self.scene = scene
         self.camera = camera
         self.albedo = float(albedo)
@@ -47,6 +47,7 @@ class Renderer:
         self.noise = bool(noise)
         self.seed = int(seed)
         self.lod_bias = float(lod_bias)
+        self.block = int(block)          # pixel blocks with a common free distance (0: off)
         self.rays = camera.rays()
         self.phase = phase_table()
         # prange hands each thread a contiguous block of iterations: interleave the rows so
@@ -70,7 +71,7 @@ class Renderer:
         render_kernel(self.rays, np.ascontiguousarray(R.T), C,
                       self.camera.pixel_angle * self.lod_bias, s.hflat, s.lflat, s.mflat,
                       s.hoff, s.hshape, s.moff, s.nlev, s.lp, s.sun_vector, self.albedo,
-                      self.phase, self.row_order, rad, rng, lay, self.steps)
+                      self.phase, self.row_order, self.block, rad, rng, lay, self.steps)
         return rad, rng, lay
 
     def render(self, R: np.ndarray, C: np.ndarray, t: float = 0.0) -> Frame:

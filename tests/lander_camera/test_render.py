@@ -185,3 +185,19 @@ def test_curvature_drops_the_surface_by_r2_over_2R():
     _, rng, _ = Renderer(s, cam, noise=False, lod_bias=0.0).trace(R, C)
     X = C + world_rays(cam, R).reshape(8, 8, 3)[4, 4] * rng[4, 4]
     assert abs(X[2] + (X[0] ** 2 + X[1] ** 2) / (2 * 1737400.0)) < 0.05 and X[2] < -30.0
+
+
+@pytest.mark.parametrize("lod_bias", [0.0, 1.0])
+def test_block_free_distance_changes_nothing(scene, lod_bias):
+    """The common free distance of 8x8 pixel blocks is conservative: the same image."""
+    cam = PinholeCamera.from_fov(96, 80, 60.0, (-0.1, 0.02, 0.0, 0.0, 0.0))
+    for C, target in [((3000.0, -4000.0, 6000.0), (0.0, 0.0, 0.0)),
+                      ((-60.0, 40.0, 30.0), (400.0, -300.0, -40.0)),     # grazing, horizon
+                      ((10.0, 5.0, 8.0), (12.0, 3.0, 0.0))]:
+        R = look_at(C, target, up=(0.0, 0.0, 1.0) if C[2] < 50 else (0.0, 1.0, 0.0))
+        a = Renderer(scene, cam, noise=False, lod_bias=lod_bias, block=0).trace(R, np.array(C))
+        b = Renderer(scene, cam, noise=False, lod_bias=lod_bias, block=8).trace(R, np.array(C))
+        assert np.array_equal(np.isfinite(a[1]), np.isfinite(b[1]))
+        ok = np.isfinite(a[1])
+        assert np.allclose(a[1][ok], b[1][ok], rtol=1e-6, atol=1e-4)
+        assert np.array_equal(a[2], b[2])
