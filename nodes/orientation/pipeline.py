@@ -228,7 +228,8 @@ def orient_frames(frames: list[Frame], cameras: dict[str, CameraModel],
     cnt = np.bincount(of, minlength=F)
     st_cnt = {s: cnt[fs == s].sum() for s in np.unique(fs)}
     use_f = np.array([st_cnt[fs[i]] >= p.min_points for i in range(F)])
-    if use_f.sum() == 0 or len(np.unique(fs[use_f])) < 1:
+    use_f &= _main_block(fs, op, of, use_f, p.min_points)
+    if use_f.sum() == 0:
         log.warning("too few tie points: no frame can be oriented")
         return fallback
     fmap = -np.ones(F, int)
@@ -267,6 +268,42 @@ def orient_frames(frames: list[Frame], cameras: dict[str, CameraModel],
         log.warning("frame %s cannot be oriented (%d tie points, rms %.3f px): nominal pose kept",
                     frames[i].key, npts[i], rms[i])
     return OrientationResult([f.key for f in frames], R, C, cov, oriented, rms, npts, ba.rms_px, stats)
+
+
+def _main_block(fs, op, of, use_f, min_links):
+    """Frames of the largest set of stations tied together by at least ``min_links`` shared
+    tie points: a station tied to nothing else would float freely in the adjustment."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    st = np.unique(fs)
+    sidx = np.searchsorted(st, fs[of])
+    m = use_f[of]
+    pts, sidx = op[m], sidx[m]
+    # station pairs that share a point
+    order = np.lexsort((sidx, pts))
+    pts, sidx = pts[order], sidx[order]
+    a, b = [], []
+    start = 0
+    for k in range(1, len(pts) + 1):
+        if k == len(pts) or pts[k] != pts[start]:
+            u = np.unique(sidx[start:k])
+            if len(u) > 1:
+                ii, jj = np.meshgrid(u, u)
+                a.append(ii.ravel())
+                b.append(jj.ravel())
+            start = k
+    n = len(st)
+    if not a:
+        keep_st = np.zeros(n, bool)
+        keep_st[np.argmax(np.bincount(np.searchsorted(st, fs[use_f]), minlength=n))] = True
+        return keep_st[np.searchsorted(st, fs)]
+    a, b = np.concatenate(a), np.concatenate(b)
+    w = coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n)).tocsr()
+    w.data = (w.data >= min_links).astype(float)
+    w.eliminate_zeros()
+    ncomp, lab = connected_components(w, directed=False)
+    sizes = np.bincount(lab, minlength=ncomp)
+    return (lab == np.argmax(sizes))[np.searchsorted(st, fs)]
 
 
 def _triangulate_and_check(cams, fc, R, C, op, of, xy, check_px):

@@ -49,3 +49,16 @@ def test_bad_frames_are_named(small_scan):
         orient_frames([Frame(f.key, 0, f.camera, np.zeros((10, 10), np.uint8), f.R, f.C)], cams)
     with pytest.raises(ValueError, match="not in the calibration"):
         orient_frames([Frame(f.key, 0, "camX", f.gray, f.R, f.C)], cams)
+
+
+def test_a_station_tied_to_no_other_is_not_oriented(small_scan):
+    """Its own cameras overlap, but nothing ties it to the rest: it would float freely."""
+    sc, frames, Rt, Ct, cams = small_scan(3)
+    last = max(f.station for f in frames)
+    fl = [Frame(f.key, f.station, f.camera, f.gray, f.R, f.C + [5.0, 0, 0]) if f.station == last else f
+          for f in frames]
+    res = orient_frames(fl, cams, _params(sc))
+    lone = np.array([f.station == last for f in fl])
+    assert not res.oriented[lone].any()
+    assert res.oriented[~lone].all()
+    np.testing.assert_array_equal(res.C[lone], np.array([f.C for f in fl])[lone])
