@@ -25,7 +25,7 @@ import numpy as np
 
 from nodes.fusion.dem import (DemGrid, FusedDem, FusionError, MedianAccumulator, hillshade,
                               ortho_heights, write_png)
-from nodes.geotiff import Raster, write_raster
+from nodes.geotiff import write_raster
 
 
 @dataclass

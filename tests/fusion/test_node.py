@@ -8,7 +8,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from nodes.fusion import synthetic as S
 from nodes.fusion.__main__ import make_include
