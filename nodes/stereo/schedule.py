@@ -52,35 +52,29 @@ class PairScheduler:
         self.poses: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {PREVIEW: {}, REFINED: {}}
         self.by_camera: dict[str, dict[int, str]] = {}    # camera -> station -> frame_id
         self.passes: dict[str, PassState] = {}
+        self.expect: dict[str, int] = {}                    # quality -> frames announced
 
     # -- inputs ------------------------------------------------------------------------------
     def add_frame(self, frame_id: str, station: int, camera: str, gray: np.ndarray) -> list[Job]:
         self.frames[frame_id] = {"station": int(station), "camera": camera, "gray": gray}
         self.by_camera.setdefault(camera, {})[int(station)] = frame_id
-        return self._new_preview_jobs(frame_id)
+        return self._new_preview_jobs(frame_id) + self._advance()
 
     def add_pose(self, frame_id: str, quality: str, R: np.ndarray, C: np.ndarray) -> list[Job]:
         if quality not in self.poses:
             raise ValueError(f"pose quality must be {PREVIEW!r} or {REFINED!r}, got {quality!r}")
         self.poses[quality][frame_id] = (np.asarray(R, np.float64), np.asarray(C, np.float64))
-        return self._new_preview_jobs(frame_id) if quality == PREVIEW else []
+        return (self._new_preview_jobs(frame_id) if quality == PREVIEW else []) + self._advance()
 
-    def close_pass(self, quality: str) -> list[Job]:
-        """The orientation has announced ``poses_complete`` of ``quality``: the preview pass
-        gets no more jobs; the refined pass is made whole, now. Returns the new jobs."""
-        if quality == PREVIEW:
-            st = self._pass(PREVIEW)
-            st.closed = True
-            return []
-        st = self._pass(REFINED)
-        new = []
-        for cam, stations in self.by_camera.items():
-            for a, b in along_track_pairs(stations, self.reach):
-                job = self._job(REFINED, cam, stations[a], stations[b])
-                if job is not None:
-                    new.append(job)
-        st.closed = True
-        return new
+    def close_pass(self, quality: str, n_frames: int | None = None) -> list[Job]:
+        """The orientation has announced ``poses_complete`` of ``quality`` for ``n_frames``
+        frames: once that many frames have their image and such a pose here (the topics of
+        frames and poses are not ordered with each other), the preview pass takes no more
+        jobs, and the refined pass is made whole. Returns the new jobs."""
+        if quality not in self.poses:
+            raise ValueError(f"pose quality must be {PREVIEW!r} or {REFINED!r}, got {quality!r}")
+        self.expect[quality] = 0 if n_frames is None else int(n_frames)
+        return self._advance()
 
     def answered(self, pass_id: str, pid: str) -> bool:
         """A depth map of ``pid`` in ``pass_id`` came back; False if it was not outstanding."""
@@ -121,6 +115,25 @@ class PairScheduler:
                 "R_left": Rl, "C_left": Cl, "R_right": Rr, "C_right": Cr}
 
     # -- inside ------------------------------------------------------------------------------
+    def _advance(self) -> list[Job]:
+        """Close the passes whose announced frames are all here; the refined jobs then."""
+        new = []
+        for quality in (PREVIEW, REFINED):
+            n = self.expect.get(quality)
+            st = self._pass(quality)
+            if n is None or st.closed:
+                continue
+            if sum(1 for f in self.frames if f in self.poses[quality]) < n:
+                continue
+            if quality == REFINED:
+                for cam, stations in self.by_camera.items():
+                    for a, b in along_track_pairs(stations, self.reach):
+                        job = self._job(REFINED, cam, stations[a], stations[b])
+                        if job is not None:
+                            new.append(job)
+            st.closed = True
+        return new
+
     def _pass(self, pass_id: str) -> PassState:
         return self.passes.setdefault(pass_id, PassState())
 

@@ -91,7 +91,7 @@ def main(argv=None) -> int:
             elif m.type == "camera_pose":
                 send(sched.add_pose(m.fields["frame_id"], m.fields["quality"], m.arrays["R"], m.arrays["C"]))
             elif m.type == "poses_complete":
-                send(sched.close_pass(m.fields["quality"]))
+                send(sched.close_pass(m.fields["quality"], m.fields["n_frames"]))
             elif m.type == "depth_map":
                 sched.answered(m.fields["pass_id"], m.fields["pair_id"])
                 send([])

@@ -45,7 +45,7 @@ def test_resend_and_completion_once():
     for j in jobs:
         j.sent_at = 0.0
     assert s.completed() == []                                  # not closed yet
-    s.close_pass("preview")
+    s.close_pass("preview", 4)
     for j in jobs[:-1]:
         assert s.answered("preview", j.pair_id)
     assert not s.answered("preview", jobs[0].pair_id)           # a duplicate answer
@@ -63,10 +63,31 @@ def test_refined_pass_is_made_whole_with_refined_poses():
     for st in range(4):
         for cam in ("cam0", "cam1"):
             assert s.add_pose(f"{st}/{cam}", "refined", np.eye(3), np.array([0.1 * st + 0.001, 0, 2.5])) == []
-    jobs = s.close_pass("refined")
+    jobs = s.close_pass("refined", 8)
     assert len(jobs) == 2 * 5 and {j.pass_id for j in jobs} == {"refined"}
     assert s.pair_arrays(jobs[0])["C_left"][0] == 0.001           # the refined poses
-    assert s.close_pass("refined") == []                           # not twice
+    assert s.close_pass("refined", 8) == []                        # not twice
     for j in jobs:
         s.answered("refined", j.pair_id)
     assert ("refined", 10) in s.completed()
+
+
+def test_pass_waits_for_the_announced_frames():
+    # frames and poses travel on two topics: the poses (and poses_complete) may come first
+    s = PairScheduler()
+    for st in range(3):
+        assert s.add_pose(f"{st}/cam0", "preview", np.eye(3), np.array([0.1 * st, 0, 2.5])) == []
+    assert s.close_pass("preview", 3) == [] and s.completed() == []
+    jobs = []
+    for st in range(3):
+        jobs += s.add_frame(f"{st}/cam0", st, "cam0", np.zeros((4, 4), np.uint8))
+    assert sorted(j.pair_id for j in jobs) == ["cam0/0-1", "cam0/0-2", "cam0/1-2"]
+    assert s.completed() == []                     # closed now, but nothing answered yet
+    for j in jobs:
+        s.answered("preview", j.pair_id)
+    assert s.completed() == [("preview", 3)]
+    # the refined pass too waits for its poses
+    assert s.close_pass("refined", 3) == []
+    s.add_pose("0/cam0", "refined", np.eye(3), np.zeros(3))
+    s.add_pose("1/cam0", "refined", np.eye(3), np.zeros(3))
+    assert len(s.add_pose("2/cam0", "refined", np.eye(3), np.zeros(3))) == 3
