@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from nodes.calibration import load_calibration
-from nodes.orientation.pipeline import Frame, OrientParams, orient_frames, preview_covariance
+from nodes.orientation.pipeline import (Frame, OrientParams, orient_frames, prepare_frame,
+                                        preview_covariance)
 from nodes.orientation.poses_file import write_poses
 from nodes.runtime import Node
 
@@ -58,6 +59,7 @@ def main(argv=None) -> int:
             preview[f.key] = {"R": f.R, "C": f.C, "oriented": False}
             write_poses(out / "preview.json", preview)
             _send(poses, f, f.R, f.C, cov, "preview", float("nan"), 0, False)
+            prepare_frame(f, op)        # points now, while the beam moves on
         elif m.type == "scan_event" and m.event == "started":
             frames.clear()
             preview.clear()

@@ -36,6 +36,8 @@ class Frame:
     gray: np.ndarray         # (H, W) uint8, half resolution
     R: np.ndarray            # nominal rotation bin -> camera
     C: np.ndarray            # nominal centre, metres
+    points: np.ndarray | None = None   # Förstner points (N, 2), filled by prepare_frame
+    coef: np.ndarray | None = None     # cubic B-spline coefficients of gray, idem
 
 
 @dataclass
@@ -93,6 +95,17 @@ def preview_covariance(R: np.ndarray, C: np.ndarray, beam_pivot: np.ndarray | No
     return cov
 
 
+def prepare_frame(frame: Frame, params: OrientParams | None = None) -> Frame:
+    """The per-frame part of the work (Förstner points, spline coefficients), done in place
+    so that the node can do it as each frame arrives, during the scan."""
+    p = params or OrientParams()
+    xy, _ = foerstner_points(frame.gray, sigma=p.sigma, max_points=p.max_points, grid=p.grid,
+                             border=p.half + 3)
+    frame.points = np.rint(xy)       # templates are centred on pixels: no resampling of image 1
+    frame.coef = ndimage.spline_filter(frame.gray.astype(np.float64), order=3)
+    return frame
+
+
 def _rays_to_plane(cam: CameraModel, R, C, xy, z):
     n = cv2.undistortPoints(np.asarray(xy, np.float64).reshape(-1, 1, 2), cam.K, cam.dist).reshape(-1, 2)
     d = np.column_stack([n, np.ones(len(n))]) @ np.asarray(R)   # R^T applied to rows
@@ -140,12 +153,11 @@ def orient_frames(frames: list[Frame], cameras: dict[str, CameraModel],
     Rn = np.array([np.asarray(f.R, np.float64) for f in frames])
     Cn = np.array([np.asarray(f.C, np.float64) for f in frames])
 
-    pts = []
     for f in frames:
-        xy, _ = foerstner_points(f.gray, sigma=p.sigma, max_points=p.max_points, grid=p.grid,
-                                 border=p.half + 3)
-        pts.append(np.rint(xy))       # templates are centred on pixels: no resampling of image 1
-    coef = [ndimage.spline_filter(f.gray.astype(np.float64), order=3) for f in frames]
+        if f.points is None or f.coef is None:
+            prepare_frame(f, p)
+    pts = [f.points for f in frames]
+    coef = [f.coef for f in frames]
     t_pts = time.perf_counter()
 
     obs_point, obs_frame, obs_xy = [], [], []

@@ -2,8 +2,10 @@
 against COLMAP's own incremental reconstruction of the same images, the final adjustment's
 time, the streaming path's per-frame latency, and the LSM kernel against a scipy reference.
 
-    .venv/bin/python tests/bench/bench_orientation.py [--scale medium] [--model 3]
+    .venv/bin/python tests/bench/bench_orientation.py [--scale medium|full] [--model 3]
         [--models 1,2,3,4,5] [--no-colmap] [--out out/bench]
+
+The first run renders the scans (medium: a few minutes; full: ~10 min on a loaded machine).
 
 Rendered scans are cached (``$REGOLAB_BENCH_CACHE``, default /tmp/regolab_bench_cache), so a
 second run skips the renderer. Writes ``<out>/orientation_errors.png``: the residual pose
@@ -174,25 +176,31 @@ def bench_lsm(scan):
     return len(xy), t_ours, t_ref, float(np.median(d)) if len(d) else np.nan
 
 
-def bench_streaming(scan, n=50):
-    """Per-frame work of the node's preview path (decode aside): frame check, covariance,
-    preview.json rewrite (atomic)."""
+def bench_streaming(scan, n=30):
+    """Per-frame work of the node (decode aside): until the preview pose is out (covariance,
+    preview.json rewrite, atomic), then the frame's share of the final work done at once
+    (Förstner points, spline coefficients)."""
+    from nodes.orientation.pipeline import prepare_frame
     from nodes.orientation.poses_file import write_poses
     d = Path(tempfile.mkdtemp(prefix="orient_stream_"))
     preview = {}
-    times = []
+    t_prev, t_prep = [], []
     try:
         for k in range(n):
-            f = scan["frames"][k % len(scan["frames"])]
+            f0 = scan["frames"][k % len(scan["frames"])]
+            f = Frame(f0.key, f0.station, f0.camera, f0.gray, f0.R, f0.C)
             t = time.perf_counter()
             cov = preview_covariance(f.R, f.C, np.r_[f.C[0], 0.0, f.C[2]], 0.002, 0.02)
             preview[f.key] = {"R": f.R, "C": f.C, "oriented": False}
             write_poses(d / "preview.json", preview)
-            times.append(time.perf_counter() - t)
+            t_prev.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            prepare_frame(f)
+            t_prep.append(time.perf_counter() - t)
             assert cov.shape == (6, 6)
     finally:
         shutil.rmtree(d, ignore_errors=True)
-    return np.median(times), np.max(times)
+    return np.median(t_prev), np.max(t_prev), np.median(t_prep)
 
 
 def plot_errors(path, scan, R, C, title):
@@ -287,8 +295,9 @@ def main(argv=None):
     npts, t_o, t_r, agree = bench_lsm(s)
     print(f"| LSM, {npts} points | {t_o * 1e3:.1f} ms | numpy/scipy {t_r * 1e3:.1f} ms | {t_r / t_o:.1f} "
           f"(median diff {agree:.1e} px) |")
-    med, mx = bench_streaming(s)
-    print(f"| streaming: per-frame preview path | {med * 1e3:.2f} ms median, {mx * 1e3:.2f} ms max | | |")
+    med, mx, prep = bench_streaming(s)
+    print(f"| streaming: frame in -> preview pose out | {med * 1e3:.2f} ms median, {mx * 1e3:.2f} ms max | | |")
+    print(f"| streaming: then per-frame points + splines | {prep * 1e3:.0f} ms median | | |")
     png = Path(a.out) / "orientation_errors.png"
     plot_errors(png, s, r.R, r.C, f"orientation: residual pose errors, model {a.model}, {a.scale} scan")
     print(f"\nplot: {png}")
