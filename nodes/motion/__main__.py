@@ -77,6 +77,7 @@ class MotionNode:
         self.halted_at = 0.0
         self.ticks = 0
         self.done_sent = False
+        self.move_pending = False
 
     # --- publishing ----------------------------------------------------------------------
     def event(self, kind: str, detail: str = "", station: int = -1) -> None:
@@ -93,16 +94,17 @@ class MotionNode:
 
     # --- scan flow -----------------------------------------------------------------------
     def _go(self, nxt) -> None:
-        if nxt is None:
-            if self.seq.done and not self.done_sent:
-                self.done_sent = True
-                self.job = None
-                self.event("done", f"{self.seq.n} stations", self.seq.n - 1)
-                self.log.info("scan done: %d stations", self.seq.n)
-                if self.p["exit_when_done"]:
-                    self.node.stop()
+        """Note the sequencer's decision; ``tick`` commands the move once the beam is free."""
+        if nxt is not None:
+            self.move_pending = True
             return
-        self.beam.start_move(nxt[1])
+        if self.seq.done and not self.done_sent:
+            self.done_sent = True
+            self.job = None
+            self.event("done", f"{self.seq.n} stations", self.seq.n - 1)
+            self.log.info("scan done: %d stations", self.seq.n)
+            if self.p["exit_when_done"]:
+                self.node.stop()
 
     def begin_scan(self, stations: list[float]) -> None:
         from nodes.motion.scan import ScanSequencer
@@ -110,10 +112,7 @@ class MotionNode:
         self.done_sent = False
         self.job = "scan"
         self.event("started", f"{self.seq.n} stations", 0)
-        if self.beam.homed:
-            self._go(self.seq.start())
-        else:
-            self.beam.start_home()
+        self._go(self.seq.start())
 
     def tick(self) -> None:
         from nodes.motion.beam import Arrived, Fault, Homed
@@ -124,9 +123,7 @@ class MotionNode:
                 self.publish_fault(ev)
             elif isinstance(ev, Homed):
                 self.log.info("homed at %s", ev.x_measured)
-                if self.job == "scan":
-                    self._go(self.seq.start())
-                elif self.job == "home":
+                if self.job == "home":
                     self.job = None
             elif isinstance(ev, Arrived):
                 if self.job == "scan" and self.seq.phase == "moving":
@@ -137,6 +134,12 @@ class MotionNode:
                     self.halted_at = time.monotonic()
                 elif self.job == "move":
                     self.job = None
+        if self.job == "scan" and self.beam.fault is None and self.beam.phase == "idle":
+            if not self.beam.homed:
+                self.beam.start_home()
+            elif self.move_pending and self.seq.phase == "moving":
+                self.move_pending = False
+                self.beam.start_move(self.seq.stations[self.seq.next_index])
         if (self.job == "scan" and self.seq.phase == "halted" and self.beam.fault is None
                 and time.monotonic() - self.halted_at > self.p["capture_timeout"]):
             from nodes.motion.beam import Fault
@@ -163,14 +166,12 @@ class MotionNode:
             return
         if msg.fields.get("event") != "station_captured":
             return
-        nxt = self.seq.on_captured(int(msg.fields["station"]))
-        if self.beam.fault is None and self.job == "scan":
-            self._go(nxt)
+        self._go(self.seq.on_captured(int(msg.fields["station"])))
 
     # --- services ------------------------------------------------------------------------
     def srv_home(self, body):
-        self.job = "home"
         self.beam.start_home()
+        self.job = "home"
         return {"ok": True}
 
     def srv_scan(self, body):
@@ -192,17 +193,14 @@ class MotionNode:
         self.event("reset", "", self.seq.next_index if self.seq else -1)
         if self.job == "scan" and self.seq and not self.seq.done:
             self.event("resumed", f"at station {self.seq.next_index}", self.seq.next_index)
-            if self.beam.homed:
-                self._go(self.seq.start())
-            else:
-                self.beam.start_home()
+            self._go(self.seq.start())
         return {"homed": self.beam.homed, "station": self.seq.next_index if self.seq else -1}
 
     def srv_move_to(self, body):
         if "x" not in body:
             raise ValueError("move_to needs {'x': metres}")
-        self.job = "move"
         self.beam.start_move(float(body["x"]))
+        self.job = "move"
         return {"ok": True}
 
     def srv_status(self, body):
@@ -243,10 +241,13 @@ def main(argv=None) -> int:
         m.begin_scan(m._plan_stations(node.params["plan"]))
     try:
         for ev in node.events():
-            if ev.kind == "timer":
-                m.tick()
-            elif ev.kind == "input":
-                m.on_camera_event(ev.msg)
+            try:
+                if ev.kind == "timer":
+                    m.tick()
+                elif ev.kind == "input":
+                    m.on_camera_event(ev.msg)
+            except Exception as e:     # a refused command is logged; the node goes on
+                node.log.error("%s: %s: %s", ev.port, type(e).__name__, e)
     finally:
         for ax in m.beam.axes:
             ax.quick_stop() if m.beam.phase in ("homing", "ack", "moving") else None

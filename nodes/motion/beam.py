@@ -124,6 +124,12 @@ class BeamController:
             ax.take_emcy()
             ax.enable()
             ax.set_mode("profile_position")
+        if self.homed and len(self.axes) > 1 and self.skew_m() > self.max_skew_m:
+            # the axes stopped apart (one tripped, the other was quick-stopped after it):
+            # square the beam again by homing both before moving on
+            log.warning("beam stopped with %.2f mm skew: homing needed", self.skew_m() * 1000)
+            self.homed = False
+        self._skew_over = 0
         self.fault = None
         self.phase = "idle"
 

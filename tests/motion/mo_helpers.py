@@ -14,7 +14,7 @@ PY = sys.executable
 OUR_EDS = str(ROOT / "sim" / "drive" / "regolab_drive.eds")
 VENDOR_EDS = "/work/shared/data/canopen/nanotec_C5-E-2-09.eds"
 # fast axes keep the tests short: 1 m/s, 2 m/s^2
-FAST = ["-p", "velocity=1.0", "-p", "acceleration=2.0", "-p", "homing_velocity=1.0"]
+FAST = ["-p", "velocity=1.0", "-p", "acceleration=4.0", "-p", "homing_velocity=1.0"]
 
 
 def env():
