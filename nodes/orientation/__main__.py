@@ -1,12 +1,13 @@
 """The orientation node: preview poses at once, refined poses when the scan is done.
 
 Inputs: ``frames`` (camera_frame), ``events`` (scan_event; ``done`` starts the final
-adjustment, ``started`` begins a new scan). Output: ``poses`` (camera_pose, poses_complete).
+adjustment once all ``n_stations`` x cameras frames are in, ``started`` begins a new scan). Output: ``poses`` (camera_pose, poses_complete).
 Writes ``${out}/poses/preview.json`` (after every frame) and ``${out}/poses/refined.json``.
 """
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +25,7 @@ PARAMS = {
     "sigma_t": (float, 0.002),    # axis/beam translation uncertainty, m (1 sigma)
     "sigma_r_deg": (float, 0.02),  # beam rotation uncertainty, deg (1 sigma)
     "max_points": (int, 300),
+    "wait_s": (float, 10.0),      # after "done", how long to wait for frames still on their way
 }
 
 
@@ -42,8 +44,19 @@ def main(argv=None) -> int:
     poses = node.output("poses")
     frames: dict[str, Frame] = {}
     preview: dict[str, dict] = {}
+    # "done" and the last frames travel on different topics, so "done" may overtake them:
+    # the final adjustment waits until every station's frames are in (or ``wait_s`` passed)
+    done = None          # (expected frame count, time of "done")
+    node.timer("finish", 0.5)
     node.ready()
     for ev in node.events():
+        if ev.kind == "timer" and done is not None:
+            if time.monotonic() - done[1] > p["wait_s"]:
+                node.log.warning("scan done: %d of %d frames after %.0f s; adjusting what came",
+                                 len(frames), done[0], p["wait_s"])
+                _finish(node, poses, frames, preview, cams, op, out)
+                done = None
+            continue
         if ev.kind != "input":
             continue
         m = ev.msg
@@ -63,28 +76,35 @@ def main(argv=None) -> int:
         elif m.type == "scan_event" and m.event == "started":
             frames.clear()
             preview.clear()
+            done = None
         elif m.type == "scan_event" and m.event == "done":
-            poses.send("poses_complete", fields={"quality": "preview", "n_frames": len(preview),
-                                                 "path": str(out / "preview.json")})
-            if not frames:
-                node.log.warning("scan done without frames: nothing to refine")
-                continue
-            fl = sorted(frames.values(), key=lambda f: (f.station, f.camera))
-            node.log.info("final adjustment of %d frames", len(fl))
-            res = orient_frames(fl, cams, op)
-            node.log.info("refined: %d of %d frames oriented, reprojection rms %.3f px, %.1f s",
-                          int(res.oriented.sum()), len(fl), res.total_rms_px, res.stats.get("total_s", 0))
-            refined = {}
-            for i, f in enumerate(fl):
-                _send(poses, f, res.R[i], res.C[i], res.covariance[i], "refined",
-                      float(res.rms_px[i]), int(res.n_points[i]), bool(res.oriented[i]))
-                refined[f.key] = {"R": res.R[i], "C": res.C[i], "oriented": bool(res.oriented[i]),
-                                  "reprojection_rms_px": float(res.rms_px[i]),
-                                  "n_points": int(res.n_points[i])}
-            path = write_poses(out / "refined.json", refined)
-            poses.send("poses_complete", fields={"quality": "refined", "n_frames": len(fl),
-                                                 "path": str(path)})
+            done = (int(m.n_stations) * len(cams), time.monotonic())
+        if done is not None and len(frames) >= done[0]:
+            _finish(node, poses, frames, preview, cams, op, out)
+            done = None
     return 0
+
+
+def _finish(node, poses, frames, preview, cams, op, out):
+    poses.send("poses_complete", fields={"quality": "preview", "n_frames": len(preview),
+                                         "path": str(out / "preview.json")})
+    if not frames:
+        node.log.warning("scan done without frames: nothing to refine")
+        return
+    fl = sorted(frames.values(), key=lambda f: (f.station, f.camera))
+    node.log.info("final adjustment of %d frames", len(fl))
+    res = orient_frames(fl, cams, op)
+    node.log.info("refined: %d of %d frames oriented, reprojection rms %.3f px, %.1f s",
+                  int(res.oriented.sum()), len(fl), res.total_rms_px, res.stats.get("total_s", 0))
+    refined = {}
+    for i, f in enumerate(fl):
+        _send(poses, f, res.R[i], res.C[i], res.covariance[i], "refined",
+              float(res.rms_px[i]), int(res.n_points[i]), bool(res.oriented[i]))
+        refined[f.key] = {"R": res.R[i], "C": res.C[i], "oriented": bool(res.oriented[i]),
+                          "reprojection_rms_px": float(res.rms_px[i]),
+                          "n_points": int(res.n_points[i])}
+    path = write_poses(out / "refined.json", refined)
+    poses.send("poses_complete", fields={"quality": "refined", "n_frames": len(fl), "path": str(path)})
 
 
 def _frame(m, cams) -> Frame:

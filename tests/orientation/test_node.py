@@ -33,22 +33,37 @@ def test_node_publishes_preview_then_refined_poses_and_writes_files(small_scan, 
         pub_e = Publisher(run, "motion/events", "lossless", node="motion")
         assert pub_f.wait_for_subscribers(1, timeout=60)
         assert pub_e.wait_for_subscribers(1, timeout=60)
-        for f, x in zip(frames, np.repeat(sc.plan.stations, len(cams))):
+        xs = np.repeat(sc.plan.stations, len(cams))
+
+        def send(k):
+            f = frames[k]
             pub_f.send("camera_frame", fields={
                 "frame_id": f.key, "station": f.station, "camera": f.camera, "exposure_us": 8000.0,
-                "gain": 1.0, "x_axis": float(x), "stamp_ns": 0},
+                "gain": 1.0, "x_axis": float(xs[k]), "stamp_ns": 0},
                 arrays={"gray": f.gray, "R": f.R, "C": f.C}, frame_id=f.key)
-        got = []
-        while len(got) < len(frames):
-            m = sub.recv(timeout=60)
-            assert m is not None, "no preview pose"
-            got.append(m)
+
+        def previews(n):
+            got = []
+            while len(got) < n:
+                m = sub.recv(timeout=60)
+                assert m is not None, "no preview pose"
+                got.append(m)
+            return got
+
+        for k in range(len(frames) - 2):
+            send(k)
+        got = previews(len(frames) - 2)
         assert all(m.type == "camera_pose" and m.quality == "preview" for m in got)
         np.testing.assert_allclose(got[0].R, frames[0].R)
         assert got[0].covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(got[0].covariance) > 0)
-        assert json.loads((out / "poses" / "preview.json").read_text()).keys() == {f.key for f in frames}
+        # "done" overtakes the last two frames: the adjustment must wait for them
         pub_e.send("scan_event", fields={"event": "done", "station": len(sc.plan.stations) - 1,
                                          "n_stations": len(sc.plan.stations), "detail": ""})
+        send(len(frames) - 2)
+        send(len(frames) - 1)
+        got = previews(2)
+        assert all(m.type == "camera_pose" and m.quality == "preview" for m in got)
+        assert json.loads((out / "poses" / "preview.json").read_text()).keys() == {f.key for f in frames}
         m = sub.recv(timeout=60)
         assert m.type == "poses_complete" and m.quality == "preview"
         refined = {}
