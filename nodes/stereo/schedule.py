@@ -95,6 +95,10 @@ class PairScheduler:
                     out.append(job)
         return out
 
+    def is_answered(self, job: Job) -> bool:
+        st = self.passes.get(job.pass_id)
+        return st is not None and job.pair_id in st.answered
+
     def completed(self) -> list[tuple[str, int]]:
         out = []
         for pass_id, st in self.passes.items():

@@ -37,6 +37,7 @@ Launch file wiring (the matcher replicas are ``nodes.stereo``)::
 """
 from __future__ import annotations
 
+import collections
 import sys
 import time
 
@@ -59,10 +60,18 @@ def main(argv=None) -> int:
     sched = PairScheduler(p["reach"])
     pairs, passes = node.output("pairs"), node.output("passes")
     node.timer("resend", max(0.2, p["timeout_s"] / 4))
+    node.timer("pump", 0.05)
     node.ready()
+    pending: collections.deque = collections.deque()
 
-    def send(jobs):
-        for job in jobs:
+    def pump():
+        """Send one pending job. One at a time, back to the event loop in between: a send
+        blocks until a replica is free, and a replica only frees itself by sending its depth
+        map, which this node (a subscriber of stereo/depth) must keep taking meanwhile."""
+        while pending:
+            job = pending.popleft()
+            if sched.is_answered(job):   # answered while it waited for a re-send
+                continue
             cam = cams.get(job.camera)
             if cam is None:
                 node.log.error("camera %r of pair %s not in the calibration", job.camera, job.pair_id)
@@ -72,29 +81,41 @@ def main(argv=None) -> int:
                 "right_id": job.right_id, "camera": job.camera, "attempt": job.attempt},
                 arrays={**sched.pair_arrays(job), "K": cam.K, "dist": cam.dist})
             job.sent_at = time.monotonic()
+            break
         for pass_id, n in sched.completed():
             passes.send("pass_complete", fields={"pass_id": pass_id, "n_items": n, "what": "depth_map"})
             node.log.info("pass %s complete: %d depth maps", pass_id, n)
 
+    def queue(jobs, front=False):
+        for job in jobs:
+            job.sent_at = -1.0           # waiting here is not waiting for an answer
+        if front:
+            pending.extendleft(reversed(jobs))
+        else:
+            pending.extend(jobs)
+        pump()
+
     for ev in node.events():
         m = ev.msg
         try:
-            if ev.kind == "timer":
+            if ev.kind == "timer" and ev.port == "pump":
+                pump()
+            elif ev.kind == "timer":
                 late = sched.due(time.monotonic(), p["timeout_s"])
                 if late:
                     node.log.warning("re-sending %d unanswered job(s): %s", len(late),
                                      ", ".join(f"{j.pass_id}:{j.pair_id}" for j in late[:5]))
-                send(late)
+                    queue(late, front=True)
             elif m.type == "camera_frame":
-                send(sched.add_frame(m.fields["frame_id"], m.fields["station"], m.fields["camera"],
-                                     np.asarray(m.arrays["gray"]).copy()))
+                queue(sched.add_frame(m.fields["frame_id"], m.fields["station"], m.fields["camera"],
+                                      np.asarray(m.arrays["gray"]).copy()))
             elif m.type == "camera_pose":
-                send(sched.add_pose(m.fields["frame_id"], m.fields["quality"], m.arrays["R"], m.arrays["C"]))
+                queue(sched.add_pose(m.fields["frame_id"], m.fields["quality"], m.arrays["R"], m.arrays["C"]))
             elif m.type == "poses_complete":
-                send(sched.close_pass(m.fields["quality"], m.fields["n_frames"]))
+                queue(sched.close_pass(m.fields["quality"], m.fields["n_frames"]))
             elif m.type == "depth_map":
                 sched.answered(m.fields["pass_id"], m.fields["pair_id"])
-                send([])
+                pump()                   # a replica has just become free
         except (ValueError, KeyError) as e:
             node.log.error("%s on %s: %s", type(e).__name__, ev.port, e)
     return 0

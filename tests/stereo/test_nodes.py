@@ -70,7 +70,9 @@ def test_two_replicas_share_pairs_and_survive_a_kill(tmp_path):
         expected = {f"cam0/{a}-{b}" for a in range(N_STATIONS) for b in (a + 1, a + 2) if b < N_STATIONS}
         got, sources, complete, killed = [], set(), None, False
         deadline = time.monotonic() + 150
-        while complete is None and time.monotonic() < deadline:
+        # pass_complete and the depth maps come from different publishers, in no fixed order
+        # (like fusion, wait for the announced number)
+        while (complete is None or set(got) != expected) and time.monotonic() < deadline:
             m = depth.recv(timeout=0.5)
             if m is None:
                 continue
@@ -89,8 +91,26 @@ def test_two_replicas_share_pairs_and_survive_a_kill(tmp_path):
                 victim.wait(timeout=10)
                 killed = True
         assert complete == {"pass_id": "preview", "n_items": len(expected), "what": "depth_map"}
-        assert set(got) == expected                    # every pair, duplicates at most
-        assert len(sources) == 2 or len(set(got)) == len(got)
+        # every pair; a pair twice when its first answer was later than the timeout (a slow
+        # start on a loaded machine) or its replica died: fusion keeps the first one
+        assert set(got) == expected
+        # the refined pass, all at once, on the surviving replica
+        for st in range(N_STATIONS):
+            R, C = S.down_camera(STEP * st, tilt=(0.002 * st, -0.001, 0.003))
+            poses.send("camera_pose", {"frame_id": f"{st}/cam0", "station": st, "camera": "cam0",
+                                       "quality": "refined", "reprojection_rms_px": 0.1,
+                                       "n_points": 50, "oriented": True},
+                       {"R": R, "C": C, "covariance": np.eye(6) * 1e-8})
+        poses.send("poses_complete", {"quality": "refined", "n_frames": N_STATIONS, "path": ""})
+        refined, complete = set(), None
+        deadline = time.monotonic() + 120
+        while (complete is None or refined != expected) and time.monotonic() < deadline:
+            m = depth.recv(timeout=0.5)
+            if m is not None and m.type == "pass_complete" and m.fields["pass_id"] == "refined":
+                complete = m.fields
+            elif m is not None and m.type == "depth_map" and m.fields["pass_id"] == "refined":
+                refined.add(m.fields["pair_id"])
+        assert complete is not None and complete["n_items"] == len(expected) and refined == expected
     finally:
         for p in procs:
             if p.poll() is None:
