@@ -671,6 +671,18 @@ class Launcher:
         self._stopping = True
         if self._stop_reason:
             self.say("launch", f"stopping: {self._stop_reason}")
+        # nodes first, external commands (a CAN hub, say) after them: the nodes' last words
+        # (a drive's quick stop, a lossless flush) still have their bus while they stop
+        nodes = [p for p in self._alive() if p.spec.kind == "node"]
+        if nodes and any(p.spec.kind == "command" for p in self._alive()):
+            for p in nodes:
+                try:
+                    os.kill(p.popen.pid, signal.SIGINT)
+                except ProcessLookupError:
+                    pass
+            deadline = time.monotonic() + self.spec.stop_timeout[0]
+            while any(p.popen.poll() is None for p in nodes) and time.monotonic() < deadline:
+                time.sleep(0.05)
         for sig, wait in ((signal.SIGINT, self.spec.stop_timeout[0]),
                           (signal.SIGTERM, self.spec.stop_timeout[1]), (signal.SIGKILL, 5.0)):
             if not self._alive() and sig != signal.SIGKILL:
