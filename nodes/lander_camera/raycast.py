@@ -145,7 +145,7 @@ def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy,
                 level += 1
             continue
         if level > lod:
-            level -= 1
+            level = max(lod, level - 2)
             continue
         # exact bilinear patch of this level between t and te
         nc = mc + 1
@@ -431,22 +431,47 @@ def render_kernel(dirs, Rt, C, pix, hflat, lflat, mflat, hoff, hshape, moff, nle
                 continue
             out_range[y, x] = t
             out_layer[y, x] = l
-            # shading at the level of detail of the hit (band-limited normal and shadow)
+            # shading at the level of detail of the hit (band-limited normal and shadow):
+            # the normal from central differences at the patch corners, interpolated
+            # bilinearly (continuous across patches), the lit fraction bilinearly
             s = float(1 << lev)
-            uL = u / s
-            vL = v / s
             nr = hshape[l, lev, 0]
             nc = hshape[l, lev, 1]
             off = hoff[l, lev]
+            uL = min(max(u / s, 0.0), nc - 1.0)
+            vL = min(max(v / s, 0.0), nr - 1.0)
+            j = min(int(uL), nc - 2)
+            i = min(int(vL), nr - 2)
+            fa = uL - j
+            fb = vL - i
+            jm = max(j - 1, 0)
+            jp = min(j + 2, nc - 1)
+            im = max(i - 1, 0)
+            ip = min(i + 2, nr - 1)
+            r0 = off + i * nc
+            r1 = r0 + nc
+            rm = off + im * nc
+            rp = off + ip * nc
+            dxl = 1.0 / (j + 1 - jm)
+            dxr = 1.0 / (jp - j)
+            dyt = 1.0 / (i + 1 - im)
+            dyb = 1.0 / (ip - i)
+            gx = (((hflat[r0 + j + 1] - hflat[r0 + jm]) * dxl * (1 - fa)
+                   + (hflat[r0 + jp] - hflat[r0 + j]) * dxr * fa) * (1 - fb)
+                  + ((hflat[r1 + j + 1] - hflat[r1 + jm]) * dxl * (1 - fa)
+                     + (hflat[r1 + jp] - hflat[r1 + j]) * dxr * fa) * fb)
+            gy = (((hflat[r1 + j] - hflat[rm + j]) * dyt * (1 - fa)
+                   + (hflat[r1 + j + 1] - hflat[rm + j + 1]) * dyt * fa) * (1 - fb)
+                  + ((hflat[rp + j] - hflat[r0 + j]) * dyb * (1 - fa)
+                     + (hflat[rp + j + 1] - hflat[r0 + j + 1]) * dyb * fa) * fb)
             step = s * lp[l, 2]
-            hx = (bilinear_level(hflat, off, nr, nc, uL + 1.0, vL)
-                  - bilinear_level(hflat, off, nr, nc, uL - 1.0, vL)) / (2.0 * step)
-            hy = -(bilinear_level(hflat, off, nr, nc, uL, vL + 1.0)
-                   - bilinear_level(hflat, off, nr, nc, uL, vL - 1.0)) / (2.0 * step)
+            hx = gx / step
+            hy = -gy / step
             inv_n = 1.0 / math.sqrt(hx * hx + hy * hy + 1.0)
             nx, ny, nz = -hx * inv_n, -hy * inv_n, inv_n
             cos_i = nx * sun[0] + ny * sun[1] + nz * sun[2]
             cos_e = -(nx * dx + ny * dy + nz * dz)
             cos_g = -(sun[0] * dx + sun[1] * dy + sun[2] * dz)
-            lit = bilinear_level(lflat, off, nr, nc, uL, vL)
+            lit = ((lflat[r0 + j] * (1 - fa) + lflat[r0 + j + 1] * fa) * (1 - fb)
+                   + (lflat[r1 + j] * (1 - fa) + lflat[r1 + j + 1] * fa) * fb)
             out_rad[y, x] = albedo * lit * _lunar_lambert(cos_i, cos_e, cos_g, phase)
