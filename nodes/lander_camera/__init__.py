@@ -3,6 +3,7 @@
 Modules: ``scene`` (tile index -> layers, pyramids, shadow maps), ``horizon`` (sun horizon
 sweep), ``raycast`` (numba kernel), ``camera`` (pinhole + distortion), ``photometry``
 (lunar-Lambert, exposure, noise), ``render`` (one frame), ``trajectory`` (descent),
-``testset`` (a tile set built from the Kepler DEM or synthetic terrain), ``hil`` (pose
+``descent`` (render a trajectory to files, the fig. 6 strip), ``testset`` (a tile set built
+from the Kepler DEM or synthetic terrain), ``hil`` (pose
 service helpers); ``__main__`` is the node.
 """
