@@ -96,6 +96,7 @@ class MotionNode:
     def _go(self, nxt) -> None:
         """Note the sequencer's decision; ``tick`` commands the move once the beam is free."""
         if nxt is not None:
+            self.log.info("next: station %d at x = %.4f m", *nxt)
             self.move_pending = True
             return
         if self.seq.done and not self.done_sent:
@@ -166,6 +167,7 @@ class MotionNode:
             return
         if msg.fields.get("event") != "station_captured":
             return
+        self.log.info("station %s captured (scan phase %s)", msg.fields["station"], self.seq.phase)
         self._go(self.seq.on_captured(int(msg.fields["station"])))
 
     # --- services ------------------------------------------------------------------------

@@ -115,6 +115,11 @@ class BeamController:
             if ax.heartbeat_age() > self.heartbeat_timeout_s:
                 raise MotionError(f"cannot reset: axis {ax.name} (node {ax.id}) is not answering "
                                   f"(no heartbeat for {ax.heartbeat_age():.1f} s)")
+        end = time.monotonic() + 2.0
+        # let braking finish first: a drive still reacting may trip again after the reset
+        while any(c.state_of(ax.sw) in ("QUICK STOP ACTIVE", "FAULT REACTION ACTIVE")
+                  for ax in self.axes) and time.monotonic() < end:
+            time.sleep(0.02)
         for ax in self.axes:
             if ax.bootups or not ax.configured:
                 log.warning("axis %s restarted: configuring it again, homing needed", ax.name)

@@ -47,6 +47,7 @@ def main(argv=None) -> int:
         drive = _run(node.params, node.log)
         t = threading.Thread(target=drive.run, name="drive", daemon=True)
         t.start()
+        node.service(f"{node.name}/inject", lambda body: drive.inject(str(body.get("fault", ""))))
         node.ready()
         for _ in node.events():
             pass

@@ -155,6 +155,16 @@ class SimDrive:
             self._params_dirty = False
         return self.params
 
+    def inject(self, kind: str) -> dict:
+        """Fault injection by name (the node's ``<name>/inject`` service): over_current,
+        following_error, silent, answer."""
+        codes = {v: k for k, v in INJECT.items()}
+        if kind not in codes:
+            raise ValueError(f"unknown fault {kind!r}; one of {sorted(codes)}")
+        with self._lock:
+            self._inject(codes[kind])
+        return {"injected": kind}
+
     def _inject(self, code: int) -> None:
         kind = INJECT.get(code)
         log.warning("node %d: fault injection %s", self.node_id, kind)
@@ -306,8 +316,9 @@ class SimDrive:
             if self._pdo_dirty:
                 self._reload_pdos()
             self._advance()
-            if self.model.state == "FAULT" and self.model.stalled:
-                self.model.stalled = False      # the obstruction is gone once the drive tripped
+            if self.model.stalled and (self.model.state in ("FAULT", "SWITCH ON DISABLED")
+                                       or self.model.state == "QUICK STOP ACTIVE" and self.model.vel == 0):
+                self.model.stalled = False      # the obstruction is gone once the axis stopped
             emcy, self.model.emcy_out = self.model.emcy_out, []
         sdo_on = self.node.sdo.on_request in self.network.subscribers.get(self.node.sdo.rx_cobid, [])
         if self._silent:

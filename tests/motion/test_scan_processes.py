@@ -31,13 +31,14 @@ class Camera:
         self.pub.close(0)
 
 
-def start_system(procs, eds=OUR_EDS):
+def start_system(procs, eds=OUR_EDS, extra=()):
     procs.hub()
     procs.drive("drive_a", 1, eds, 0.2)
     procs.drive("drive_b", 2, eds, 0.201)
     col = Collector(procs.run_dir, TOPICS)
     cam = Camera(procs.run_dir)
     procs.node("motion", "nodes.motion", "-p", f"channel={procs.channel}", "-p", f"eds={eds}", *FAST,
+               *extra,
                "--input", "camera_events=camera/events",
                "--output", "station_halted=motion/station_halted", "--output", "events=motion/events",
                "--output", "axis_state=motion/axis_state",
@@ -166,6 +167,34 @@ def test_killed_drive_is_detected_and_restart_resumes(procs):
         assert halted == list(range(len(STATIONS)))
         for m in col.get("motion/station_halted"):
             assert m.fields["x_measured"] == pytest.approx([m.fields["x_plan"]] * 2, abs=2e-5)
+    finally:
+        col.close()
+        cam.close()
+
+
+def test_following_error_and_silent_drive_via_the_inject_service(procs):
+    from nodes.runtime import call as rt_call
+    # a following-error window below the skew bound, so that the drive trips first
+    col, cam = start_system(procs, extra=("-p", "following_error_window=0.001"))
+    try:
+        wait_ready(procs)
+        call(procs, "scan", {"stations": STATIONS})
+        assert wait_for(lambda: (cam.answer(col), col.get("motion/station_halted", station=0))[1], 30)
+        rt_call(procs.run_dir, "drive_a/inject", {"fault": "following_error"})
+        cam.answer(col)
+        f = wait_for(lambda: col.get("motion/events", "motion_fault"), 5)
+        assert f and f[0].fields["axis"] == "a" and f[0].fields["error_code"] == 0x8611
+        call(procs, "fault_reset")
+        assert wait_for(lambda: (cam.answer(col), col.get("motion/station_halted", station=1))[1], 30)
+        rt_call(procs.run_dir, "drive_b/inject", {"fault": "silent"})
+        t0 = time.monotonic()
+        f = wait_for(lambda: col.get("motion/events", "motion_fault", axis="b"), 5)
+        assert f and f[0].fields["error_code"] == 0x8130 and time.monotonic() - t0 < 1.0
+        rt_call(procs.run_dir, "drive_b/inject", {"fault": "answer"})
+        time.sleep(0.5)
+        call(procs, "fault_reset")
+        assert run_until_done(procs, col, cam), procs.log("motion")
+        assert [m.fields["station"] for m in col.get("motion/station_halted")] == list(range(len(STATIONS)))
     finally:
         col.close()
         cam.close()
