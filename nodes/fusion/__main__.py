@@ -24,6 +24,10 @@ Launch file wiring::
     dem = "fusion/dem"
     tiles = "fusion/tiles"
 
+After a respawn the node first catches up from the depth files and pass announcements under
+``${out}/depth`` (``FusionSession.ingest_files``), then goes on live; the pair ids fused per
+pass are in ``dem/pel_dem_inputs.json``.
+
 ``dem_update``: ``x0``/``y0`` are the left and *top* edges of the grid (``y_top``), the
 height array every ``preview_decimate``-th cell, ``resolution`` its cell size.
 """
@@ -144,10 +148,21 @@ def main(argv=None) -> int:
             idx = json.loads(session.index_path.read_text())
             tiles_out.send("tiles_ready", fields={"index_path": str(session.index_path),
                                                   "n_tiles": len(idx["tiles"])})
+        session.record_inputs(pass_id)
+
+    # subscribed already (Node() above), so what is not on disk yet will come live; what came
+    # in between, the periodic sweep below finds
+    try:
+        for pass_id in session.ingest_files():
+            finish(pass_id)
+    except OSError as e:
+        node.log.error("catching up from %s: %s", out / "depth", e)
 
     for ev in node.events():
         try:
             if ev.kind == "timer" and ev.port == "preview":
+                for pass_id in session.ingest_files(everything=False):
+                    finish(pass_id)
                 for pass_id in session.stale(p["complete_timeout_s"]):
                     n, expected = session.progress(pass_id)
                     node.log.warning("pass %s: %d of %d depth maps after %.0f s without news; "

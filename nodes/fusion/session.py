@@ -13,10 +13,18 @@ arrays) and writes the files of a run (``nodes/README.md``):
 
 Each depth map is fused once per pass (deduplicated by ``pair_id``); a pass is complete when
 the scheduler's ``pass_complete`` has announced ``n_items`` and that many distinct pairs are in.
+
+Catching up after a respawn: ``ingest_files`` reads the depth files the matchers write before
+publishing and the scheduler's pass announcements (``<out>/depth``, ``nodes.stereo.depth_files``),
+so that nothing sent while this node was down is lost; ``record_inputs`` writes
+``dem/pel_dem_inputs.json`` (per finished pass: the pair ids fused, in order, and how many came
+from files), from which a restarted session also knows which passes are already done.
 """
 from __future__ import annotations
 
+import json
 import logging
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +34,8 @@ import numpy as np
 from nodes.fusion.dem import (DemGrid, FusedDem, FusionError, MedianAccumulator, hillshade,
                               ortho_heights, write_png)
 from nodes.geotiff import write_raster
+
+INPUTS_FILE = "pel_dem_inputs.json"
 
 
 @dataclass
@@ -39,6 +49,9 @@ class PassState:
     last_write: float = 0.0
     write_s: float = 0.0             # how long the last preview took
     last_add: float = 0.0            # monotonic time of the last depth map or announcement
+    fused: list = field(default_factory=list)   # pair ids in the order fused
+    from_files: int = 0              # of those, read from depth files (caught up)
+    path: str = ""                   # the pass's DEM once finished
 
 
 def write_dem(out_dir: str | Path, stem: str, grid: DemGrid, fused: FusedDem,
@@ -74,6 +87,7 @@ class FusionSession:
         self.passes: dict[str, PassState] = {}
         self.finished: dict[str, FusedDem] = {}
         self.index_path: Path | None = None
+        self._resume()
 
     def _pass(self, pass_id: str) -> PassState:
         st = self.passes.get(pass_id)
@@ -81,7 +95,7 @@ class FusionSession:
             st = self.passes[pass_id] = PassState(pass_id, MedianAccumulator(self.grid))
         return st
 
-    def add_depth(self, fields: dict, arrays: dict) -> str | None:
+    def add_depth(self, fields: dict, arrays: dict, from_file: bool = False) -> str | None:
         """Fuse one depth map; returns its pass id when this completed the pass, else None.
         A repeated ``pair_id`` or a map of a finished pass is ignored."""
         pass_id, pair_id = str(fields.get("pass_id", "")), str(fields.get("pair_id", ""))
@@ -91,10 +105,16 @@ class FusionSession:
         if st.done or pair_id in st.seen:
             self.log.debug("ignored repeated depth map %s of pass %s", pair_id, pass_id)
             return None
-        r0, c0, win = ortho_heights(arrays["depth"], arrays["K"], arrays["R"], arrays["C"],
-                                    self.grid, arrays.get("valid"), self.max_edge_cells)
+        try:
+            r0, c0, win = ortho_heights(arrays["depth"], arrays["K"], arrays["R"], arrays["C"],
+                                        self.grid, arrays.get("valid"), self.max_edge_cells)
+        except (FusionError, KeyError) as e:
+            raise FusionError(f"depth map {pair_id} of pass {pass_id} refused: "
+                              f"{e if isinstance(e, FusionError) else f'no array {e}'}") from e
         st.acc.add_window(r0, c0, win)
         st.seen.add(pair_id)
+        st.fused.append(pair_id)
+        st.from_files += bool(from_file)
         st.dirty = True
         st.last_add = time.monotonic()
         return self._maybe_complete(st)
@@ -102,6 +122,8 @@ class FusionSession:
     def pass_complete(self, fields: dict) -> str | None:
         """Record the announced size of a pass; returns its id when it is now complete."""
         st = self._pass(str(fields["pass_id"]))
+        if st.done:
+            return None
         st.expected = int(fields["n_items"])
         st.last_add = time.monotonic()
         return self._maybe_complete(st)
@@ -156,11 +178,92 @@ class FusionSession:
                     # the DEM is written; a bad base or site must not lose it
                     self.log.error("inclusion failed, no tiles: %s", e)
         self.finished[pass_id] = fused
+        st.path = str(path)
         # the pairs are no longer needed; keep the seen ids for deduplication
         st.acc = MedianAccumulator(DemGrid(0, 1, 1, 1, 1))
         self.log.info("pass %s complete: %d depth maps, %.2f %% filled -> %s", pass_id,
                       fused.n_fused, 100 * fused.filled.mean(), path)
         return path, fused
+
+    def ingest_files(self, everything: bool = True) -> list[str]:
+        """Catch up from ``<out>/depth``: the pass announcements, and the depth files not yet
+        fused (with ``everything`` False only those of announced passes still short of maps,
+        the cheap periodic sweep; at start, all of them). Returns the passes now complete.
+        An unreadable file is logged and skipped (its pair is re-sent or times out)."""
+        from nodes.stereo import depth_files as df
+        done = []
+        for pdir in df.pass_dirs(self.out):
+            st = self.passes.get(pdir.name)
+            if st is not None and st.done:
+                continue
+            ann = pdir / df.PASS_FILE
+            if (st is None or st.expected is None) and ann.is_file():
+                try:
+                    d = df.read_pass_complete(ann)
+                    if self.pass_complete({"pass_id": pdir.name, "n_items": d["n_items"]}):
+                        done.append(pdir.name)
+                        continue
+                except df.DepthFileError as e:
+                    self.log.error("%s", e)
+                st = self.passes.get(pdir.name)
+            if not everything and (st is None or st.expected is None):
+                continue
+            seen = st.seen if st is not None else set()
+            for pair, path in df.pair_files(pdir).items():
+                if pair in seen:
+                    continue
+                try:
+                    fields, arrays = df.read_depth_file(path)
+                    fields = {**fields, "pass_id": pdir.name}
+                    if self.add_depth(fields, arrays, from_file=True):
+                        done.append(pdir.name)
+                        break
+                except (ValueError, KeyError) as e:
+                    self.log.error("depth file %s skipped: %s", path, e)
+                st = self.passes.get(pdir.name)
+                seen = st.seen if st is not None else seen
+        return done
+
+    def record_inputs(self, pass_id: str) -> Path:
+        """Add the finished ``pass_id`` to ``dem/pel_dem_inputs.json`` (after its outputs are
+        all out: a pass recorded there is not redone by a restarted session)."""
+        path = self.out / "dem" / INPUTS_FILE
+        rec = self._read_inputs()
+        st = self._pass(pass_id)
+        rec[pass_id] = {"pair_ids": st.fused, "n_fused": len(st.fused),
+                        "n_expected": st.expected if st.expected is not None else -1,
+                        "from_files": st.from_files, "dem": st.path}
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name("." + path.name + ".part")
+        try:
+            tmp.write_text(json.dumps({"passes": rec}, indent=1))
+            os.replace(tmp, path)
+        except OSError as e:
+            tmp.unlink(missing_ok=True)
+            raise OSError(e.errno, f"could not write {path}: {e.strerror or e}") from e
+        return path
+
+    def _read_inputs(self) -> dict:
+        path = self.out / "dem" / INPUTS_FILE
+        if not path.is_file():
+            return {}
+        try:
+            return dict(json.loads(path.read_text())["passes"])
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            self.log.error("%s unreadable, passes will be redone: %s", path, e)
+            return {}
+
+    def _resume(self) -> None:
+        """Passes a previous session finished (recorded, DEM still there) stay done."""
+        for pass_id, r in self._read_inputs().items():
+            if r.get("dem") and Path(r["dem"]).is_file():
+                st = self._pass(pass_id)
+                st.done, st.expected, st.path = True, int(r["n_expected"]), r["dem"]
+                st.fused = list(r["pair_ids"])
+                st.seen, st.from_files = set(st.fused), int(r.get("from_files", 0))
+                st.acc = MedianAccumulator(DemGrid(0, 1, 1, 1, 1))
+                self.log.info("pass %s already fused (%d depth maps) -> %s", pass_id,
+                              len(st.fused), st.path)
 
     def progress(self, pass_id: str) -> tuple[int, int]:
         st = self._pass(pass_id)

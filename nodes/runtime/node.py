@@ -401,7 +401,7 @@ class Node:
                         try:
                             msg = obj.decode(frames, obj.keep_frames)
                         except DecodeError as e:
-                            self.log.warning("dropped a bad message on %s: %s", obj.topic, e)
+                            self.log.error("dropped a bad message on %s: %s", obj.topic, e)
                             continue
                         yield Event(port, "input", msg, obj.topic)
                     else:

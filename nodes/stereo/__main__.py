@@ -2,6 +2,8 @@
 
 Input ``pairs`` (``stereo/pairs``, a work topic: each job goes to one idle replica); output
 ``depth`` (``stereo/depth``: depth_map). The algorithm is ``nodes.stereo.matcher.match_pair``.
+With ``out`` set, each depth map is first written to ``<out>/depth/<pass_id>/<pair_id>.npz``
+(``nodes.stereo.depth_files``), so that a fusion node down at the time finds it after respawn.
 """
 from __future__ import annotations
 
@@ -28,6 +30,7 @@ PARAMS = {
     "speckle_range": (float, 3.0),
     "subpixel_radius": (int, 3),      # px: sub-pixel from the window cost; 0: SGM's own
     "threads": (int, 1),
+    "out": (str, ""),                 # the run's folder: depth files go to <out>/depth; "" none
 }
 
 
@@ -52,6 +55,7 @@ def z_range(p: dict) -> tuple[float, float]:
 
 def main(argv=None) -> int:
     from nodes.runtime import Node
+    from nodes.stereo.depth_files import write_depth_file
     from nodes.stereo.matcher import match_pair
     node = Node("stereo", PARAMS, argv)
     mp, zr = match_params(node.params), z_range(node.params)
@@ -70,10 +74,15 @@ def main(argv=None) -> int:
             # a bad pair must not end the replica; the scheduler re-sends, so log loudly
             node.log.error("pair %s (%s) failed: %s", f.get("pair_id"), f.get("pass_id"), e)
             continue
-        depth.send("depth_map", fields={
-            "pair_id": f["pair_id"], "pass_id": f["pass_id"], "frame_id": f["left_id"],
-            "camera": f["camera"], "compute_s": res.timings["total_s"], **res.fields},
-            arrays=res.arrays, frame_id=f["left_id"])
+        fields = {"pair_id": f["pair_id"], "pass_id": f["pass_id"], "frame_id": f["left_id"],
+                  "camera": f["camera"], "compute_s": res.timings["total_s"], **res.fields}
+        if node.params["out"]:
+            try:
+                write_depth_file(node.params["out"], fields, res.arrays)
+            except (OSError, ValueError) as e:
+                # the live message still goes out; only a fusion restart could miss it now
+                node.log.error("%s", e)
+        depth.send("depth_map", fields=fields, arrays=res.arrays, frame_id=f["left_id"])
         node.log.info("%s %s: %d disparities from %d, %.0f %% valid, %.2f s", f["pass_id"],
                       f["pair_id"], res.n_disparities, res.min_disparity,
                       100 * res.fields["valid_fraction"], res.timings["total_s"])

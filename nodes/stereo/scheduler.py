@@ -4,7 +4,9 @@ Inputs: ``frames`` (``camera/frames``: camera_frame), ``poses`` (``orientation/p
 camera_pose, poses_complete), ``depth`` (``stereo/depth``: depth_map answers). Outputs:
 ``pairs`` (``stereo/pairs``, work topic: stereo_pair), ``passes`` (wire it to
 ``stereo/depth``: pass_complete {pass_id, n_items, what="depth_map"}). The bookkeeping is
-``nodes.stereo.schedule.PairScheduler``.
+``nodes.stereo.schedule.PairScheduler``. With ``out`` set, a pass is also announced on disk,
+before the message, as ``<out>/depth/<pass_id>/pass_complete.json`` with its pair ids
+(``nodes.stereo.depth_files``): a fusion node down at the time reads it after respawn.
 
 Launch file wiring (the matcher replicas are ``nodes.stereo``)::
 
@@ -15,6 +17,7 @@ Launch file wiring (the matcher replicas are ``nodes.stereo``)::
     module = "nodes.stereo.scheduler"
     [node.params]
     calibration = "${out}/setup/calibration.json"
+    out = "${out}"
     timeout_s = 60.0
     [node.inputs]
     frames = "camera/frames"
@@ -47,12 +50,14 @@ PARAMS = {
     "calibration": (str, None),      # setup/calibration.json: each camera's K and dist
     "timeout_s": (float, 60.0),      # a job not answered by then is sent again
     "reach": (int, 2),               # pairs (i, i+1) .. (i, i+reach) per camera
+    "out": (str, ""),                # the run's folder: pass_complete.json under <out>/depth
 }
 
 
 def main(argv=None) -> int:
     from nodes.calibration import load_calibration
     from nodes.runtime import Node
+    from nodes.stereo.depth_files import write_pass_complete
     from nodes.stereo.schedule import PairScheduler
     node = Node("stereo_scheduler", PARAMS, argv)
     p = node.params
@@ -83,6 +88,11 @@ def main(argv=None) -> int:
             job.sent_at = time.monotonic()
             break
         for pass_id, n in sched.completed():
+            if p["out"]:
+                try:
+                    write_pass_complete(p["out"], pass_id, sched.passes[pass_id].jobs)
+                except (OSError, ValueError) as e:
+                    node.log.error("%s", e)   # the message still announces the pass
             passes.send("pass_complete", fields={"pass_id": pass_id, "n_items": n, "what": "depth_map"})
             node.log.info("pass %s complete: %d depth maps", pass_id, n)
 

@@ -1,0 +1,56 @@
+"""Fusion catching up from the depth files after a respawn (nodes.stereo.depth_files)."""
+import json
+import logging
+
+import numpy as np
+import pytest
+
+from nodes.fusion.dem import DemGrid
+from nodes.fusion.metrics import dem_metrics
+from nodes.fusion.session import FusionSession
+from nodes.geotiff import read_raster
+from nodes.stereo import depth_files as df
+
+from .test_node import GRID, depth_messages
+
+LOG = logging.getLogger("t")
+
+
+def test_depth_file_round_trip_and_bad_names(tmp_path):
+    (f, a), = depth_messages("preview")[0][:1]
+    f = {**f, "pair_id": "cam0/3-4"}
+    path = df.write_depth_file(tmp_path, f, a)
+    assert path == tmp_path / "depth" / "preview" / "cam0" / "3-4.npz"
+    f2, a2 = df.read_depth_file(path)
+    assert f2 == f and np.array_equal(a2["depth"], a["depth"], equal_nan=True)
+    assert list(df.pair_files(path.parents[1])) == ["cam0/3-4"]
+    assert not list(tmp_path.rglob("*.part"))
+    with pytest.raises(df.DepthFileError, match="pair_id"):
+        df.write_depth_file(tmp_path, {**f, "pair_id": "../x"}, a)
+    path.write_bytes(b"garbage")
+    with pytest.raises(df.DepthFileError, match="3-4.npz"):
+        df.read_depth_file(path)
+
+
+def test_a_restarted_session_fuses_every_file_once_and_skips_finished_passes(tmp_path):
+    grid = DemGrid.from_dict(GRID)
+    prev, truth = depth_messages("preview")
+    first = FusionSession(grid, tmp_path, log=LOG)
+    for f, a in prev:                                 # written by the matchers, before sending
+        df.write_depth_file(tmp_path, f, a)
+    for f, a in prev[:2]:                             # the first session saw two, then died
+        first.add_depth(f, a)
+    df.write_pass_complete(tmp_path, "preview", [f["pair_id"] for f, _ in prev])
+    second = FusionSession(grid, tmp_path, log=LOG)
+    assert second.ingest_files() == ["preview"]
+    second.finish("preview")
+    second.record_inputs("preview")
+    rec = json.loads((tmp_path / "dem" / "pel_dem_inputs.json").read_text())["passes"]["preview"]
+    assert sorted(rec["pair_ids"]) == sorted(f["pair_id"] for f, _ in prev)
+    assert rec["n_fused"] == len(prev) == rec["from_files"] == rec["n_expected"]
+    dem = read_raster(tmp_path / "dem" / "pel_dem_preview.tif")
+    assert int(dem.tags["n_fused"]) == len(prev)
+    assert dem_metrics(dem, truth)["rmse_plane"] < 3e-3
+    third = FusionSession(grid, tmp_path, log=LOG)     # the pass is done: not redone
+    assert third.ingest_files() == [] and third.add_depth(*prev[0]) is None
+    assert third.progress("preview") == (len(prev), len(prev))
