@@ -52,8 +52,8 @@ def _settings(p):
         quick_stop_deceleration=int(4 * p["acceleration"] * cpm),
         following_error_window=int(p["following_error_window"] * cpm),
         homing_method=p["homing_method"], homing_speed_switch=int(p["homing_velocity"] * cpm),
-        homing_speed_zero=int(0.05 * p["homing_velocity"] * cpm),
-        homing_acceleration=int(2 * p["acceleration"] * cpm), heartbeat_ms=p["heartbeat_ms"],
+        homing_speed_zero=int(0.1 * p["homing_velocity"] * cpm),
+        homing_acceleration=int(4 * p["acceleration"] * cpm), heartbeat_ms=p["heartbeat_ms"],
         tpdo_cycle_ms=p["sync_ms"])
 
 

@@ -44,6 +44,29 @@ def trapezoid(d, v, a):
     return d / v + v / a if d > v * v / a else 2 * (d / a) ** 0.5
 
 
+def plot(trace, path: Path) -> Path:
+    """Axis positions and their skew over time (PNG)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    tr = np.array(trace)
+    t = tr[:, 0] - tr[0, 0]
+    fig, (a1, a2) = plt.subplots(2, 1, sharex=True, figsize=(8, 5))
+    a1.plot(t, tr[:, 1], label="axis a")
+    a1.plot(t, tr[:, 2], "--", label="axis b")
+    a1.set_ylabel("position (m)")
+    a1.legend()
+    a2.plot(t, (tr[:, 1] - tr[:, 2]) * 1e3)
+    a2.set_ylabel("a - b (mm)")
+    a2.set_xlabel("time (s)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
 def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="bench_motion_"))
     procs = Procs(tmp)
@@ -88,8 +111,11 @@ def main() -> int:
         beam.boot()
         beam.start_home()
 
+        trace = []
+
         def wait(kind):
             while True:
+                trace.append((time.perf_counter(), *beam.positions_m()))
                 for ev in beam.step():
                     if isinstance(ev, kind):
                         return ev
@@ -112,11 +138,13 @@ def main() -> int:
                      statistics.median(ideal[1:]), "ideal trapezoid"))
         rows.append((f"scan of {len(STATIONS)} stations (s)", scan, sum(ideal), "ideal trapezoids"))
         rows.append(("max skew seen (mm)", beam.max_skew_seen_m * 1e3, 2.0, "bound"))
+        png = plot(trace, ROOT / "out" / "bench" / "motion_scan.png")
     finally:
         procs.close()
     print(f"{'figure':40s} {'measured':>10s} {'reference':>10s} {'ratio':>7s}  reference")
     for name, m, r, what in rows:
         print(f"{name:40s} {m:10.3f} {r:10.3f} {m / r:7.2f}  {what}")
+    print(f"axis positions and skew over the scan: {png}")
     return 0
 
 
