@@ -123,12 +123,13 @@ def _grid_for(lat: float, lon: float, size_m: float, res: float, crs: str):
 
 def make_global_dem(lat: float = SITE_LAT, lon: float = SITE_LON, size_m: float = 204800.0,
                     res: float = 100.0, seed: int = 0, crs: str = POLAR_CRS,
-                    slope_deg: float = 2.5, slope_sigma_m: float = 30000.0) -> Raster:
+                    slope_deg: float = 2.5, slope_sigma_m: float = 30000.0,
+                    ridge: bool = True) -> Raster:
     """Coarse global-like layer centred on (lat, lon): long-wavelength fractal relief of a
     few kilometres, large power-law craters (1-40 km), and a regional slope of
     ``slope_deg`` around the site (a tilted plane under a Gaussian window of
-    ``slope_sigma_m``, so it is the site's region that tilts, not the whole layer).
-    float32 metres, north-up Raster."""
+    ``slope_sigma_m``, so it is the site's region that tilts, not the whole layer). With
+    ``ridge`` the site sits on a ridge crest (``site_ridge``). float32 metres, north-up Raster."""
     x0, y_top, shape = _grid_for(lat, lon, size_m, res, crs)
     rng = np.random.default_rng([seed, 5150])
     z = fractal_surface(rng, shape, res, hurst=0.9, rms=900.0, min_wavelength=4 * res)
@@ -141,8 +142,36 @@ def make_global_dem(lat: float = SITE_LAT, lon: float = SITE_LON, size_m: float 
     area_km2 = (shape[0] * res / 1e3) * (shape[1] * res / 1e3)
     # N(>1 km) ~ 0.01 per km^2 on heavily cratered terrain
     add_craters(z, res, rng, rng.poisson(0.01 * area_km2), 1000.0, 40000.0, fresh_fraction=0.2)
+    if ridge:
+        z += site_ridge(z, dx, dy, res, rng)
     return Raster(z.astype(np.float32), x0, y_top, res, crs,
                   {"layer": "global", "seed": seed, "synthetic": "regolab sim.lunar"})
+
+
+def site_ridge(z: np.ndarray, dx: np.ndarray, dy: np.ndarray, res: float,
+               rng: np.random.Generator, half_width_m: float = 6000.0,
+               length_m: float = 30000.0, clearance_m: float = 300.0) -> np.ndarray:
+    """A ridge through the site, high enough that the site clears its surroundings.
+
+    Polar landing sites are chosen where the sun, 1-2 degrees high, reaches: on ridges
+    between large craters (the paper's model 5 site is one). Random terrain puts the site
+    in a low as often as not, where the whole descent ends in shadow. The ridge is an
+    anisotropic Gaussian along a random azimuth whose height lifts the site
+    ``clearance_m`` above the 95th percentile of the terrain within ``half_width_m * 2``.
+    dx, dy: (1, cols) and (rows, 1) offsets from the site, metres. Returns the increment.
+    """
+    az = rng.uniform(0, np.pi)
+    along = np.cos(az) * dx + np.sin(az) * dy
+    across = -np.sin(az) * dx + np.cos(az) * dy
+    shape = np.exp(-0.5 * (across / half_width_m) ** 2 - 0.5 * (along / length_m) ** 2)
+    r0, c0 = int(np.argmin(np.abs(dy[:, 0]))), int(np.argmin(np.abs(dx[0, :])))
+    near = (dx * dx + dy * dy) < (2 * half_width_m) ** 2
+    # the site's own height relative to what surrounds it, before the ridge
+    need = float(np.percentile(z[near], 95)) - float(z[r0, c0]) + clearance_m
+    # the ridge lifts the surroundings too (by its shape there): solve for the amplitude
+    lift = 1.0 - float(np.percentile(shape[near], 95))
+    amplitude = max(0.0, need / max(lift, 0.2))
+    return (amplitude * shape).astype(np.float32)
 
 
 def make_base_dem(lat: float = SITE_LAT, lon: float = SITE_LON, size_m: float = 20480.0,

@@ -29,6 +29,7 @@ PARAMS = {
     "dist": (list, [0.0, 0.0, 0.0, 0.0, 0.0]),   # k1 k2 p1 p2 k3
     "sun_az_deg": (float, 135.0),
     "sun_el_deg": (float, 1.5),
+    "sun_facing_site": (bool, False),  # true: sun_az_deg from the site's slope (it faces the sun)
     "curvature": (bool, True),
     "albedo": (float, 0.12),
     "exposure": (str, "auto"),       # auto | I/F at full scale, e.g. "0.05"
@@ -48,9 +49,12 @@ PARAMS = {
 def make_renderer(p: dict, index_path: str, log):
     from nodes.lander_camera.camera import PinholeCamera
     from nodes.lander_camera.render import Renderer
-    from nodes.lander_camera.scene import load_scene
+    from nodes.lander_camera.scene import load_scene, site_facing_azimuth
     import psutil
-    scene = load_scene(index_path, p["sun_az_deg"], p["sun_el_deg"], p["curvature"])
+    az = site_facing_azimuth(index_path) if p["sun_facing_site"] else p["sun_az_deg"]
+    if p["sun_facing_site"]:
+        log.info("sun azimuth %.1f deg: facing the site's slope", az)
+    scene = load_scene(index_path, az, p["sun_el_deg"], p["curvature"])
     cam = PinholeCamera.from_fov(p["width"], p["height"], p["fov_deg"], p["dist"])
     exposure = p["exposure"] if p["exposure"] == "auto" else float(p["exposure"])
     r = Renderer(scene, cam, p["albedo"], exposure, p["noise"], p["seed"], p["lod_bias"])

@@ -382,6 +382,34 @@ def build_scene(layers: list[Layer], site: dict, radius_m: float, sun_az_deg: fl
                  np.array([len(shapes[i]) for i in order], np.int64), lp[order].copy(), curvature)
 
 
+def site_facing_azimuth(index_path: str | os.PathLike) -> float:
+    """Sun azimuth (degrees from +y, clockwise towards +x) that faces the landing site's slope.
+
+    At the pole the sun stands 1-2 degrees high, less than a typical regional slope: a site
+    sloping away from the sun lies in its own shadow. Real polar sites are chosen on
+    sun-facing slopes, so a descent can ask for the azimuth the site's best-fit plane faces
+    (its downhill direction). The plane is fitted to the highest-priority tile.
+    """
+    index = load_index(index_path)
+    top = max(index["tiles"], key=lambda t: int(t["priority"]))
+    p = Path(top["path"])
+    if not p.is_absolute():
+        p = Path(index["_dir"]) / p
+    r = read_raster(p, scale=float(top.get("scale", 1.0)))
+    step = max(1, max(r.data.shape) // 400)
+    z = r.data[::step, ::step]
+    xs, ys = r.cell_centres()
+    X, Y = np.meshgrid(xs[::step], ys[::step])
+    ok = np.isfinite(z)
+    if ok.sum() < 3:
+        raise SceneError(f"{p}: too few heights to fit the site's plane")
+    A = np.column_stack([X[ok], Y[ok], np.ones(ok.sum())])
+    (gx, gy, _), *_ = np.linalg.lstsq(A, z[ok].astype(np.float64), rcond=None)
+    if math.hypot(gx, gy) < 1e-9:
+        return 0.0
+    return math.degrees(math.atan2(-gx, -gy)) % 360.0
+
+
 def load_scene(index_path: str | os.PathLike, sun_az_deg: float, sun_el_deg: float,
                curvature: bool = True, max_priority: int | None = None) -> Scene:
     """Tile index -> ``Scene`` (layers, pyramids, shadow maps for this sun).
