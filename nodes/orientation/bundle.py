@@ -64,7 +64,7 @@ def bundle_adjust(cameras: list[CameraModel], frame_station: np.ndarray, frame_c
                   C_prior: np.ndarray | None = None, sigma_C: float = 0.002,
                   sigma_R_deg: float = 0.02, loss_scale_px: float = 0.5,
                   reject_sigma: float = 4.0, rounds: int = 3, datum: bool = True,
-                  min_reject_px: float = 0.1,
+                  min_reject_px: float = 0.1, solver_options: dict | None = None,
                   R_prior: np.ndarray | None = None, max_iterations: int = 100,
                   covariance: bool = True, use_priors: bool = False) -> BundleResult:
     """Adjust station poses and tie points of a rig scan.
@@ -191,9 +191,11 @@ def bundle_adjust(cameras: list[CameraModel], frame_station: np.ndarray, frame_c
         opts.ceres.loss_function_scale = loss_scale
 
         opts.ceres.solver_options.max_num_iterations = max_iterations
-        opts.ceres.solver_options.function_tolerance = 1e-10
+        opts.ceres.solver_options.function_tolerance = 1e-8   # 1e-10 only crawls (same cost)
         opts.ceres.solver_options.parameter_tolerance = 1e-10
         opts.ceres.solver_options.num_threads = 1
+        for k, v in (solver_options or {}).items():
+            setattr(opts.ceres.solver_options, k, v)
         cfg = pycolmap.BundleAdjustmentConfig()
         for i in range(F):
             cfg.add_image(i + 1)

@@ -324,23 +324,7 @@ def _triangulate_and_check(cams, fc, R, C, op, of, xy, check_px):
     tracks are re-triangulated; tracks left with fewer than two views go."""
     for _ in range(2):
         up, inv = np.unique(op, return_inverse=True)
-        P = len(up)
-        d = np.zeros((len(op), 3))
-        for i in np.unique(of):
-            m = of == i
-            n = _normalised(cams[fc[i]], xy[m])
-            v = np.column_stack([n, np.ones(len(n))]) @ R[i]
-            d[m] = v / np.linalg.norm(v, axis=1, keepdims=True)
-        Cobs = C[of]
-        M = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
-        A = np.zeros((P, 3, 3))
-        b = np.zeros((P, 3))
-        np.add.at(A, inv, M)
-        np.add.at(b, inv, np.einsum("nij,nj->ni", M, Cobs))
-        nv = np.bincount(inv, minlength=P)
-        ok = (nv >= 2) & (np.abs(np.linalg.det(A)) > 1e-12)
-        X = np.zeros((P, 3))
-        X[ok] = np.linalg.solve(A[ok], b[ok][:, :, None])[:, :, 0]
+        X, ok = _intersect(cams, fc, R, C, inv, of, xy, len(up))
         err = np.full(len(op), np.inf)
         for i in np.unique(of):
             m = of == i
@@ -350,20 +334,25 @@ def _triangulate_and_check(cams, fc, R, C, op, of, xy, check_px):
         up2, cnt = np.unique(op, return_counts=True)
         multi = np.isin(op, up2[cnt >= 2])
         op, of, xy = op[multi], of[multi], xy[multi]
-    return op, of, xy, _retriangulate(cams, fc, R, C, op, of, xy)
+    X, _ = _intersect(cams, fc, R, C, op, of, xy, op.max() + 1 if len(op) else 0)
+    return op, of, xy, X
 
 
-def _retriangulate(cams, fc, R, C, op, of, xy):
-    P = op.max() + 1 if len(op) else 0
-    d = np.zeros((len(op), 3))
+def _intersect(cams, fc, R, C, pt, of, xy, P):
+    """Points (P, 3) nearest, in the least-squares sense, to the rays of their observations
+    (point index ``pt``, frame ``of``, pixel ``xy``); ok where two rays meet at an angle."""
+    d = np.zeros((len(pt), 3))
     for i in np.unique(of):
         m = of == i
         n = _normalised(cams[fc[i]], xy[m])
         v = np.column_stack([n, np.ones(len(n))]) @ R[i]
         d[m] = v / np.linalg.norm(v, axis=1, keepdims=True)
     M = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
-    A = np.tile(np.eye(3) * 1e-12, (P, 1, 1))
+    A = np.zeros((P, 3, 3))
     b = np.zeros((P, 3))
-    np.add.at(A, op, M)
-    np.add.at(b, op, np.einsum("nij,nj->ni", M, C[of]))
-    return np.linalg.solve(A, b[:, :, None])[:, :, 0]
+    np.add.at(A, pt, M)
+    np.add.at(b, pt, np.einsum("nij,nj->ni", M, C[of]))
+    ok = (np.bincount(pt, minlength=P) >= 2) & (np.abs(np.linalg.det(A)) > 1e-12)
+    X = np.zeros((P, 3))
+    X[ok] = np.linalg.solve(A[ok], b[ok][:, :, None])[:, :, 0]
+    return X, ok
