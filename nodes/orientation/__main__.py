@@ -3,6 +3,19 @@
 Inputs: ``frames`` (camera_frame), ``events`` (scan_event; ``done`` starts the final
 adjustment once all ``n_stations`` x cameras frames are in, ``started`` begins a new scan). Output: ``poses`` (camera_pose, poses_complete).
 Writes ``${out}/poses/preview.json`` (after every frame) and ``${out}/poses/refined.json``.
+
+    [[node]]
+    name = "orientation"
+    module = "nodes.orientation"
+    [node.params]
+    calibration = "${out}/setup/calibration.json"
+    out = "${out}"
+    plan = "${out}/setup/plan.json"
+    [node.inputs]
+    frames = "camera/frames"
+    events = "motion/events"
+    [node.outputs]
+    poses = "orientation/poses"
 """
 from __future__ import annotations
 
