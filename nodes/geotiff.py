@@ -14,6 +14,7 @@ Two kinds of frame are written:
 from __future__ import annotations
 
 import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -88,9 +89,26 @@ def write_raster(path: str | os.PathLike, raster: Raster, nodata: float = NODATA
             dst.update_tags(**tags)
         os.replace(tmp, path)
     except Exception as e:
+        why = _write_failure(e, path, out.nbytes)      # before the unlink frees the space
         tmp.unlink(missing_ok=True)
-        raise RasterError(f"{path}: could not write GeoTIFF ({e})") from e
+        raise RasterError(f"{path}: could not write GeoTIFF ({why})") from e
     return path
+
+
+def _write_failure(e: BaseException, path: Path, nbytes: int) -> str:
+    """The innermost reason of a failed write; GDAL does not pass on ENOSPC, so a full
+    device is told from its free space."""
+    inner = e
+    while inner.__cause__ is not None or inner.__context__ is not None:
+        inner = inner.__cause__ or inner.__context__
+    why = str(inner) or type(inner).__name__
+    try:
+        free = shutil.disk_usage(path.parent).free
+    except OSError:
+        return why
+    if free < min(nbytes, 1 << 20):
+        why += f"; no space left on device: {free} bytes free in {path.parent}"
+    return why
 
 
 def read_raster(path: str | os.PathLike, scale: float = 1.0) -> Raster:

@@ -450,6 +450,7 @@ class _Proc:
         self.done = False
         self.rc: int | None = None
         self.reader: threading.Thread | None = None
+        self.last_line = ""             # its last output line: the reason of a failed start
 
 
 class Launcher:
@@ -479,7 +480,10 @@ class Launcher:
 
     def _reader(self, proc: _Proc, stream) -> None:
         for raw in iter(stream.readline, b""):
-            self.say(proc.spec.name, raw.decode(errors="replace"))
+            line = raw.decode(errors="replace")
+            if line.strip():
+                proc.last_line = line.strip()
+            self.say(proc.spec.name, line)
         stream.close()
 
     def _env(self, spec: ProcSpec) -> dict:
@@ -534,7 +538,12 @@ class Launcher:
         if spec.kind == "command":
             return True
         hb = registry.read_json(self.run_dir / "nodes" / f"{registry.escape(spec.name)}.json")
-        return bool(hb) and hb.get("pid") == proc.popen.pid and hb.get("state") in ("ready", "stopping", "stopped")
+        if not hb or hb.get("pid") != proc.popen.pid:
+            return False
+        # "stopped" without ever "ready" is a node that failed at start (its Node closed on
+        # the way out): _wait_ready reports the failure
+        return hb.get("state") in ("ready", "stopping") or (
+            hb.get("state") == "stopped" and (hb.get("was_ready", True) or proc.popen.poll() == 0))
 
     def _wait_ready(self, proc: _Proc) -> None:
         spec = proc.spec
@@ -548,7 +557,11 @@ class Launcher:
             if rc is not None:
                 if rc == 0 and spec.ready_tcp is None:
                     return          # finished its work before we looked: that is ready enough
-                raise LaunchError(f"{self.spec.path}: node {spec.name!r} exited with status {rc} before it was ready")
+                if proc.reader is not None:
+                    proc.reader.join(1.0)
+                why = f": {proc.last_line}" if proc.last_line else ""
+                raise LaunchError(f"{self.spec.path}: node {spec.name!r} exited with status {rc} "
+                                  f"before it was ready{why}")
             if time.monotonic() > deadline:
                 raise LaunchError(f"{self.spec.path}: node {spec.name!r} did not report ready within "
                                   f"{spec.ready_timeout:.0f} s")

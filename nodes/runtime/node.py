@@ -236,6 +236,7 @@ class Node:
             "uptime_s": time.monotonic() - self.started, "time": time.time(),
             "inputs": self._inputs, "outputs": {p: pub.topic for p, pub in list(self._outputs.items())},
             "services": sorted(self._servers), "topics": topics,
+            "was_ready": getattr(self, "_said_ready", False),
         })
 
     def _heartbeat_loop(self) -> None:
@@ -306,6 +307,7 @@ class Node:
             self.output(port)
         if self.state == "starting":
             self.state = "ready"
+        self._said_ready = True
         self._write_heartbeat()
 
     def timer(self, name: str, period_s: float) -> None:
