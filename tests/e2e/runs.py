@@ -64,6 +64,18 @@ class Run:
             time.sleep(0.1)
         raise AssertionError(f"no line with {text!r} within {timeout} s; last lines:\n" + self.tail())
 
+    def count(self, text: str) -> int:
+        return sum(text in line for line in list(self.lines))
+
+    def wait_for_count(self, text: str, n: int, timeout: float) -> None:
+        """Until ``n`` output lines contain ``text``; fails after ``timeout`` s or at exit."""
+        t0 = time.monotonic()
+        while self.count(text) < n:
+            if time.monotonic() - t0 > timeout or self.proc.poll() is not None:
+                raise AssertionError(f"{self.count(text)} of {n} lines with {text!r} within "
+                                     f"{timeout} s; last lines:\n" + self.tail())
+            time.sleep(0.05)
+
     def node_pid(self, name: str) -> int:
         from nodes.runtime import registry
         for n in registry.nodes(self.run_dir):
