@@ -195,6 +195,11 @@ class BeamController:
         else:
             return out
         sws = [ax.sw for ax in self.axes]
+        fresh = min(ax.position_at for ax in self.axes) > self._t0 + 0.001 * self.axes[0].settings.tpdo_cycle_ms
+        if self.phase in ("homing", "ack") and not fresh:
+            # statuswords sampled before the command was applied still show the last
+            # homing's "attained" bits: wait for a SYNC sample taken after it
+            return out
         if self.phase == "homing":
             if any(sw & c.SW_HOMING_ERROR for sw in sws):
                 return [self._trip(Fault("beam", 0x1000, "homing error reported", "drive_fault"))]
@@ -204,6 +209,10 @@ class BeamController:
                     ax.send_controlword(c.CW_ENABLE_OPERATION)   # bit 4 down: the pitfall
                 for ax in self.axes:
                     ax.set_mode("profile_position")
+                off = [p for p in self.positions_m() if abs(p) > self.arrive_window_m]
+                if off:
+                    return [self._trip(Fault("beam", 0x1000, f"homing not confirmed: positions "
+                                             f"{self.positions_m()} m after homing", "homing"))]
                 self.homed = True
                 self.phase = "idle"
                 out.append(Homed(self.positions_m()))

@@ -174,8 +174,10 @@ class SimDrive:
             self.model.stalled = True
         elif kind == "silent":
             self._silent = True
-        elif kind == "answer":
+            self.node.nmt.stop_heartbeat()
+        elif kind == "answer" and self._silent:
             self._silent = False
+            self.node.nmt.start_heartbeat(self.node.nmt._heartbeat_time_ms)
 
     # --- PDO and NMT -------------------------------------------------------------------
     def _on_rpdo(self, pdo_map) -> None:
@@ -322,14 +324,11 @@ class SimDrive:
             emcy, self.model.emcy_out = self.model.emcy_out, []
         sdo_on = self.node.sdo.on_request in self.network.subscribers.get(self.node.sdo.rx_cobid, [])
         if self._silent:
-            self.node.nmt.stop_heartbeat()
             if sdo_on:
                 self.network.unsubscribe(self.node.sdo.rx_cobid, self.node.sdo.on_request)
             return
         if not sdo_on:
             self.network.subscribe(self.node.sdo.rx_cobid, self.node.sdo.on_request)
-        if self.node.nmt._send_task is None and self.node.nmt._heartbeat_time_ms:
-            self.node.nmt.start_heartbeat(self.node.nmt._heartbeat_time_ms)
         for code in emcy:
             if code:
                 self.node.emcy.send(code, 0x01)

@@ -192,9 +192,9 @@ def test_following_error_and_silent_drive_via_the_inject_service(procs):
         assert f and f[0].fields["error_code"] == 0x8130 and time.monotonic() - t0 < 1.0
         rt_call(procs.run_dir, "drive_b/inject", {"fault": "answer"})
         time.sleep(0.5)
-        call(procs, "fault_reset")
-        assert run_until_done(procs, col, cam), procs.log("motion")
-        assert [m.fields["station"] for m in col.get("motion/station_halted")] == list(range(len(STATIONS)))
+        assert call(procs, "fault_reset")["homed"] is False      # squared again by homing
+        halted = [m.fields["station"] for m in col.get("motion/station_halted")]
+        assert halted == [0, 1]                                   # nothing halted twice
     finally:
         col.close()
         cam.close()
