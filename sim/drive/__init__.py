@@ -1,0 +1,1 @@
+"""See the package modules; `python -m` runs the node."""
