@@ -386,6 +386,7 @@ def include_site(dem: Raster, base: Raster, lat: float, lon: float, heading_deg:
     zc = float(w_fine[ci, cj]) if np.isfinite(w_fine[ci, cj]) else float(np.nanmean(w_fine))
     crs = base.crs
     tags = {"scale": scale, "lat": lat, "lon": lon, "heading_deg": heading_deg,
+            "bin_centre_x": cbx, "bin_centre_y": cby,
             **{f"blend_{k}": p[k] for k in ("k", "n", "tau", "a_margin_m", "a_taper_m",
                                             "taper_m", "keep_plane")}}
     R = lambda d, x0, y1, r: Raster(np.asarray(d, np.float32), x0, y1, r, crs, dict(tags))
@@ -462,7 +463,11 @@ def write_tiles(out_dir: str | os.PathLike, inc: Inclusion, base: Raster,
     heading = float(inc.site.tags.get("heading_deg", 0.0))
     index = {"crs": base.crs, "radius_m": body_radius(base.crs),
              "site": {"lat": float(inc.site.tags["lat"]), "lon": float(inc.site.tags["lon"]),
-                      "heading_deg": heading, "x": xs, "y": ys, "z": zs},
+                      "heading_deg": heading, "x": xs, "y": ys, "z": zs,
+                      # the bin point placed at (x, y) and the upscaling: bin -> CRS mapping
+                      "scale": float(inc.site.tags["scale"]),
+                      "bin_centre": [float(inc.site.tags["bin_centre_x"]),
+                                     float(inc.site.tags["bin_centre_y"])]},
              "tiles": entries}
     path = out / "index.json"
     tmp = out / ".index.json.part"

@@ -36,6 +36,7 @@ PARAMS = {
     "noise": (bool, True),
     "seed": (int, 0),
     "lod_bias": (float, 1.0),
+    "landing_sites": (str, ""),      # landing_sites.json (bin frame): touch down on the first
     "h0": (float, 20000.0),
     "offset_m": (float, 8000.0),
     "approach_az_deg": (float, 200.0),
@@ -64,6 +65,26 @@ def make_renderer(p: dict, index_path: str, log):
     return r
 
 
+def touchdown_xy(site: dict, landing_sites: str) -> tuple[float, float]:
+    """The CRS (x, y) of the first landing site of ``landing_sites`` (a JSON file of
+    ``{"frame": "bin", "sites": [{"centre": [x, y], ...}]}``, bin metres), through the
+    placement the tile index records (``site.bin_centre``, ``site.scale``, ``heading_deg``)."""
+    import json
+    import math
+    doc = json.loads(Path(landing_sites).read_text())
+    if doc.get("frame") != "bin" or not doc.get("sites"):
+        raise ValueError(f"{landing_sites}: needs frame 'bin' and at least one site")
+    if "bin_centre" not in site:
+        raise ValueError("the tile index does not record the bin placement (site.bin_centre)")
+    dx = doc["sites"][0]["centre"][0] - site["bin_centre"][0]
+    dy = doc["sites"][0]["centre"][1] - site["bin_centre"][1]
+    h = math.radians(site.get("heading_deg", 0.0))
+    k = site["scale"]
+    # the same rotation as nodes.fusion.blend.include_site (clockwise by the heading)
+    return (site["x"] + k * (dx * math.cos(h) + dy * math.sin(h)),
+            site["y"] + k * (-dx * math.sin(h) + dy * math.cos(h)))
+
+
 def run_descent(node: Node, renderer, images) -> int:
     from nodes.lander_camera.descent import render_descent
     from nodes.lander_camera.hil import image_fields
@@ -71,6 +92,9 @@ def run_descent(node: Node, renderer, images) -> int:
     p = node.params
     s = renderer.scene
     site = np.array([s.site["x"], s.site["y"], 0.0])
+    if p["landing_sites"]:
+        site[:2] = touchdown_xy(s.site, p["landing_sites"])
+        node.log.info("touchdown on the landing site at x=%.1f y=%.1f (%s)", *site[:2], p["landing_sites"])
     site[2] = float(s.height(site[0], site[1]))
     poses = descent(site, p["n_frames"], p["h0"], offset_m=p["offset_m"],
                     approach_az_deg=p["approach_az_deg"], duration_s=p["duration_s"])

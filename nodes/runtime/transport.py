@@ -347,6 +347,15 @@ class Publisher:
         self.bytes += sum(len(f) if isinstance(f, (bytes, memoryview)) else getattr(f, "nbytes", 0)
                           for f in frames)
 
+    def free_replicas(self) -> int:
+        """Work topics: the replicas that asked for a message and have none; while it is
+        above 0 a ``send`` hands its message over at once instead of waiting. A producer
+        that must keep taking its own inputs (a scheduler) sends only then."""
+        if self.policy != "work":
+            raise TransportError(f"topic {self.topic!r}: free_replicas is for work topics, not {self.policy}")
+        self._drain_subscriptions()
+        return len({c for c in self._credits if c in self._given})
+
     def _send_work(self, frames: list) -> None:
         last_note = time.monotonic()
         while True:

@@ -70,10 +70,10 @@ def main(argv=None) -> int:
     pending: collections.deque = collections.deque()
 
     def pump():
-        """Send one pending job. One at a time, back to the event loop in between: a send
-        blocks until a replica is free, and a replica only frees itself by sending its depth
-        map, which this node (a subscriber of stereo/depth) must keep taking meanwhile."""
-        while pending:
+        """Send one pending job, only to a replica that is free: a send would otherwise
+        block until one is, and meanwhile this node would stop taking frames (stalling the
+        camera and with it the beam) and depth maps (which free the replicas)."""
+        while pending and pairs.free_replicas():
             job = pending.popleft()
             if sched.is_answered(job):   # answered while it waited for a re-send
                 continue
