@@ -39,6 +39,7 @@ PARAMS = {
     "sigma_r_deg": (float, 0.02),  # beam rotation uncertainty, deg (1 sigma)
     "max_points": (int, 300),
     "wait_s": (float, 10.0),      # after "done", how long to wait for frames still on their way
+    "threads": (int, 1),          # Ceres threads of the final adjustment
 }
 
 
@@ -48,7 +49,8 @@ def main(argv=None) -> int:
     rig = load_calibration(p["calibration"])
     cams = {c.name: c.half() for c in rig.cameras}
     pivot_yz = np.mean([c.C_beam for c in rig.cameras], axis=0)[1:]
-    op = OrientParams(max_points=p["max_points"], sigma_t=p["sigma_t"], sigma_r_deg=p["sigma_r_deg"])
+    op = OrientParams(max_points=p["max_points"], sigma_t=p["sigma_t"], sigma_r_deg=p["sigma_r_deg"],
+                      threads=p["threads"])
     if p["plan"]:
         from nodes.scan_plan import load_plan
         plan = load_plan(p["plan"])

@@ -60,6 +60,7 @@ class OrientParams:
     max_rms_px: float = 0.3      # a frame above this after adjustment is not oriented
     sigma_t: float = 0.002       # axis / beam translation uncertainty (1 sigma), metres
     sigma_r_deg: float = 0.02    # beam rotation uncertainty (1 sigma), degrees
+    threads: int = 1             # Ceres threads (the machine is shared by default)
 
 
 @dataclass
@@ -254,7 +255,8 @@ def orient_frames(frames: list[Frame], cameras: dict[str, CameraModel],
     stats["tie_points"] = int(len(up))
     t_ba0 = time.perf_counter()
     ba = bundle_adjust(cam_list, fs[use_f], fc[use_f], Rn[use_f], Cn[use_f], op2, of2, oxy, X0,
-                       sigma_C=p.sigma_t, sigma_R_deg=p.sigma_r_deg, covariance=False)
+                       sigma_C=p.sigma_t, sigma_R_deg=p.sigma_r_deg, covariance=False,
+                       solver_options={"num_threads": int(p.threads)})
     stats["bundle_s"] = time.perf_counter() - t_ba0
     stats["bundle_report"] = ba.report
     stats["total_s"] = time.perf_counter() - t0
