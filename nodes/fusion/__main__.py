@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 from pathlib import Path
 
 PARAMS = {
@@ -121,14 +122,18 @@ def make_include(params: dict, out: Path, usable, log):
 
 
 def main(argv=None) -> int:
-    from nodes.runtime import Node
+    from nodes.runtime import Node, registry
     from nodes.fusion.session import FusionSession
     node = Node("fusion", PARAMS, argv)
     p = node.params
     out = Path(p["out"])
     grid, usable = load_grid(p)
+    # the launcher's start: depth files before it are an earlier run's in the same folder
+    launch = registry.read_json(Path(node.run_dir) / "launch.json") or {}
+    since = float(launch.get("time", time.time()))
     session = FusionSession(grid, out, p["preview_pass"], p["final_pass"], p["preview_period_s"],
-                            make_include(p, out, usable, node.log), node.log, p["max_edge_cells"])
+                            make_include(p, out, usable, node.log), node.log, p["max_edge_cells"],
+                            since)
     dem_out, tiles_out = node.output("dem"), node.output("tiles")
     node.timer("preview", max(0.5, p["preview_period_s"] / 2))
     node.ready()

@@ -16,7 +16,8 @@ the scheduler's ``pass_complete`` has announced ``n_items`` and that many distin
 
 Catching up after a respawn: ``ingest_files`` reads the depth files the matchers write before
 publishing and the scheduler's pass announcements (``<out>/depth``, ``nodes.stereo.depth_files``),
-so that nothing sent while this node was down is lost; ``record_inputs`` writes
+so that nothing sent while this node was down is lost (files older than ``since``, the run's
+start, are an earlier run's into the same folder and ignored); ``record_inputs`` writes
 ``dem/pel_dem_inputs.json`` (per finished pass: the pair ids fused, in order, and how many came
 from files), from which a restarted session also knows which passes are already done.
 """
@@ -76,7 +77,8 @@ class FusionSession:
 
     def __init__(self, grid: DemGrid, out: str | Path, preview_pass: str = "preview",
                  final_pass: str = "refined", preview_period_s: float = 5.0,
-                 include=None, log: logging.Logger | None = None, max_edge_cells: float = 5.0):
+                 include=None, log: logging.Logger | None = None, max_edge_cells: float = 5.0,
+                 since: float | None = None):
         self.grid = grid
         self.out = Path(out)
         self.preview_pass, self.final_pass = preview_pass, final_pass
@@ -87,6 +89,8 @@ class FusionSession:
         self.passes: dict[str, PassState] = {}
         self.finished: dict[str, FusedDem] = {}
         self.index_path: Path | None = None
+        # files of an earlier run into the same folder are older than this (epoch s): ignored
+        self.since = since
         self._resume()
 
     def _pass(self, pass_id: str) -> PassState:
@@ -185,6 +189,12 @@ class FusionSession:
                       fused.n_fused, 100 * fused.filled.mean(), path)
         return path, fused
 
+    def _current(self, path: Path) -> bool:
+        try:
+            return self.since is None or path.stat().st_mtime >= self.since
+        except OSError:
+            return False
+
     def ingest_files(self, everything: bool = True) -> list[str]:
         """Catch up from ``<out>/depth``: the pass announcements, and the depth files not yet
         fused (with ``everything`` False only those of announced passes still short of maps,
@@ -197,7 +207,7 @@ class FusionSession:
             if st is not None and st.done:
                 continue
             ann = pdir / df.PASS_FILE
-            if (st is None or st.expected is None) and ann.is_file():
+            if (st is None or st.expected is None) and ann.is_file() and self._current(ann):
                 try:
                     d = df.read_pass_complete(ann)
                     if self.pass_complete({"pass_id": pdir.name, "n_items": d["n_items"]}):
@@ -210,7 +220,7 @@ class FusionSession:
                 continue
             seen = st.seen if st is not None else set()
             for pair, path in df.pair_files(pdir).items():
-                if pair in seen:
+                if pair in seen or not self._current(path):
                     continue
                 try:
                     fields, arrays = df.read_depth_file(path)
@@ -245,7 +255,7 @@ class FusionSession:
 
     def _read_inputs(self) -> dict:
         path = self.out / "dem" / INPUTS_FILE
-        if not path.is_file():
+        if not path.is_file() or not self._current(path):
             return {}
         try:
             return dict(json.loads(path.read_text())["passes"])

@@ -54,3 +54,24 @@ def test_a_restarted_session_fuses_every_file_once_and_skips_finished_passes(tmp
     third = FusionSession(grid, tmp_path, log=LOG)     # the pass is done: not redone
     assert third.ingest_files() == [] and third.add_depth(*prev[0]) is None
     assert third.progress("preview") == (len(prev), len(prev))
+
+
+def test_files_of_an_earlier_run_into_the_same_folder_are_ignored(tmp_path):
+    import os
+    import time
+    grid = DemGrid.from_dict(GRID)
+    prev, _ = depth_messages("preview")
+    old = FusionSession(grid, tmp_path, log=LOG)
+    for f, a in prev:
+        df.write_depth_file(tmp_path, f, a)
+        old.add_depth(f, a)
+    df.write_pass_complete(tmp_path, "preview", [f["pair_id"] for f, _ in prev])
+    old.finish("preview")
+    old.record_inputs("preview")
+    t = time.time() - 3600                            # that run was an hour ago
+    for p in tmp_path.rglob("*"):
+        os.utime(p, (t, t))
+    new = FusionSession(grid, tmp_path, log=LOG, since=time.time() - 1.0)
+    assert new.ingest_files() == [] and new.progress("preview") == (0, -1)
+    df.write_depth_file(tmp_path, *prev[0])           # this run's first map
+    assert new.ingest_files() == [] and new.progress("preview") == (1, -1)
