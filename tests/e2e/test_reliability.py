@@ -53,7 +53,9 @@ def disturbed(tmp_path_factory):
     stopped while it holds a job and then SIGKILLed, malformed messages injected, the fusion
     node SIGKILLed; every node respawns where the launch file says so."""
     out = tmp_path_factory.mktemp("disturbed")
-    run = launch(out, out / ".run", "stereo_scheduler.timeout_s=15")
+    # the run does not wait for the preview pass (the descent ends it): the lost job must be
+    # re-sent well before, hence a short re-send timeout (jobs take < 1 s here)
+    run = launch(out, out / ".run", "stereo_scheduler.timeout_s=5")
     try:
         run.wait_for("stereo.0 | INFO preview", 300)
         victim = run.node_pid("stereo.0")
@@ -68,6 +70,7 @@ def disturbed(tmp_path_factory):
         n_maps = run.count("| INFO preview")
         fusion = run.node_pid("fusion")
         os.kill(fusion, signal.SIGKILL)
+        run.wait_for("re-sending 1 unanswered job", 120)
         rc = run.wait(400)
     finally:
         run.kill()
