@@ -49,9 +49,10 @@ def inject_malformed(run_dir) -> None:
 
 @pytest.fixture(scope="module")
 def disturbed(tmp_path_factory):
-    """One run, disturbed three times while the preview pass is running: a matcher replica
-    stopped while it holds a job and then SIGKILLed, malformed messages injected, the fusion
-    node SIGKILLed; every node respawns where the launch file says so."""
+    """One run, disturbed while the preview pass is running: a matcher replica stopped while
+    it holds a job and then SIGKILLed, malformed messages injected, the fusion node SIGKILLed;
+    and the fusion node SIGKILLed again once the final pass is announced. Every node respawns
+    where the launch file says so."""
     out = tmp_path_factory.mktemp("disturbed")
     # the run does not wait for the preview pass (the descent ends it): the lost job must be
     # re-sent well before, hence a short re-send timeout (jobs take < 1 s here)
@@ -71,10 +72,15 @@ def disturbed(tmp_path_factory):
         fusion = run.node_pid("fusion")
         os.kill(fusion, signal.SIGKILL)
         run.wait_for("re-sending 1 unanswered job", 120)
+        # and again once the final pass is announced: while it fuses or blends the final DEM
+        run.wait_for("stereo_scheduler | INFO pass refined complete", 300)
+        fusion2 = run.node_pid("fusion")
+        os.kill(fusion2, signal.SIGKILL)
         rc = run.wait(400)
     finally:
         run.kill()
-    return out, run, rc, {"victim": victim, "fusion": fusion, "maps_before_fusion_kill": n_maps}
+    return out, run, rc, {"victim": victim, "fusion": (fusion, fusion2),
+                          "maps_before_fusion_kill": n_maps}
 
 
 def inputs(out) -> dict:
@@ -119,7 +125,8 @@ def test_killed_replica_respawns_and_its_lost_job_is_sent_again(disturbed):
 def test_killed_fusion_catches_up_from_the_depth_files(disturbed):
     out, run, rc, info = disturbed
     assert rc == 0, run.tail()
-    assert run.count("respawning fusion") >= 1, run.tail()
+    assert run.count("respawning fusion") >= 2, run.tail()
+    assert info["fusion"][0] != info["fusion"][1]
     assert info["maps_before_fusion_kill"] >= 3
     pre = inputs(out)["preview"]
     # what the dead fusion had in memory came back from the files, each once
