@@ -22,6 +22,7 @@ Launch file (TOML)::
     replicas = 2                # names stereo.0, stereo.1
     respawn = true              # restart after a non-zero exit, backoff 0.5 s .. 30 s
     required = false            # its exit ends the run (with its status)
+    nice = 5                    # scheduling priority (-20 first .. 19 last; below 0 needs root)
     provides = ["match"]        # services it serves; `requires` = services it calls
     params = {calibration = "${out}/setup/calibration.json"}
     inputs = {pairs = "stereo/pairs"}
@@ -63,7 +64,7 @@ _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)\}")
 _TOP_KEYS = {"args", "topics", "node", "keys", "insecure", "ready_timeout", "stop_timeout", "run_dir"}
 _NODE_KEYS = {"name", "module", "command", "params", "inputs", "outputs", "replicas", "respawn",
               "respawn_max", "required", "ready_tcp", "ready_timeout", "provides", "requires", "env",
-              "cwd", "host"}
+              "cwd", "host", "nice"}
 RECORDER = "nodes.runtime.record"
 
 
@@ -84,6 +85,7 @@ class ProcSpec:
     ready_timeout: float = 60.0
     env: dict = field(default_factory=dict)
     cwd: str | None = None
+    nice: int = 0                       # scheduling priority, -20 (first) .. 19 (last)
 
 
 @dataclass
@@ -253,6 +255,9 @@ def load(path: str | os.PathLike, overrides: list[str] | None = None,
         for k in ("required", "respawn"):
             if not isinstance(node.get(k, False), bool):
                 raise LaunchError(f"{f}: {key}.{k} must be true or false")
+        nice = node.get("nice", 0)
+        if not isinstance(nice, int) or isinstance(nice, bool) or not -20 <= nice <= 19:
+            raise LaunchError(f"{f}: {key}.nice must be an integer from -20 to 19")
         for k in ("provides", "requires"):
             v = node.get(k, [])
             if not (isinstance(v, list) and all(isinstance(s, str) for s in v)):
@@ -386,7 +391,8 @@ def load(path: str | os.PathLike, overrides: list[str] | None = None,
                 name=n, group=g["name"], argv=argv, kind=kind, required=node.get("required", False),
                 respawn=node.get("respawn", False), respawn_max=int(node.get("respawn_max", 10)),
                 ready_tcp=g["ready_tcp"], ready_timeout=float(node.get("ready_timeout", default_ready)),
-                env={k: str(v) for k, v in env.items()}, cwd=node.get("cwd")))
+                env={k: str(v) for k, v in env.items()}, cwd=node.get("cwd"),
+                nice=node.get("nice", 0)))
     return LaunchSpec(path=path, args=args, topics=topics, procs=procs, keys=keys, insecure=insecure,
                       stop_timeout=(float(stop_timeout[0]), float(stop_timeout[1])),
                       run_dir=_substitute(data.get("run_dir"), args, f"{f}: run_dir"))
@@ -435,9 +441,15 @@ def _order(groups: list[dict], f: str) -> list[dict]:
 from .node import set_parent_death_signal  # noqa: E402  (imported before any fork)
 
 
-def _child_setup(sig: int) -> None:
+def _child_setup(sig: int, nice: int = 0) -> None:
     # runs in the child between fork and exec: die with the launcher, even by SIGKILL
     set_parent_death_signal(sig)
+    if nice:
+        try:
+            # simulated hardware (drives, the CAN hub) keeps its timing on a loaded machine
+            os.setpriority(os.PRIO_PROCESS, 0, nice)
+        except OSError:
+            pass    # raising priority needs root (CAP_SYS_NICE); run at the default then
 
 
 class _Proc:
@@ -503,7 +515,7 @@ class Launcher:
         spec = proc.spec
         sig = signal.SIGTERM if spec.kind == "node" else signal.SIGKILL
         kw = dict(stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                  env=self._env(spec), cwd=spec.cwd, preexec_fn=lambda: _child_setup(sig))
+                  env=self._env(spec), cwd=spec.cwd, preexec_fn=lambda: _child_setup(sig, spec.nice))
         try:
             # all children in one process group of their own: Ctrl-C reaches only the launcher,
             # which then stops them in order
