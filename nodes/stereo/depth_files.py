@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -62,9 +63,17 @@ def write_depth_file(out: str | os.PathLike, fields: dict, arrays: dict) -> Path
         raise DepthFileError(f"depth map {fields.get('pair_id')!r} lacks array(s) {missing}")
     path = depth_path(out, str(fields["pass_id"]), str(fields["pair_id"]))
     data = {k: np.asarray(arrays[k]) for k in ARRAYS}
+    data["fields"] = np.array(json.dumps(dict(fields), default=float))
+
+    def write(f):
+        # np.savez_compressed's deflate level 6 is 5x slower than 1 on noisy float32 depth
+        # (0.5 s per megapixel), for the same size: level 1, in np.load's format
+        with zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as z:
+            for name, arr in data.items():
+                with z.open(name + ".npy", "w", force_zip64=True) as m:
+                    np.lib.format.write_array(m, arr, allow_pickle=False)
     try:
-        _atomic(path, lambda f: np.savez_compressed(
-            f, fields=np.array(json.dumps(dict(fields), default=float)), **data))
+        _atomic(path, write)
     except OSError as e:
         raise OSError(e.errno, f"could not write depth file {path}: {e.strerror or e}") from e
     return path
