@@ -31,12 +31,13 @@ import numpy as np
 from scipy import ndimage
 
 from nodes.geotiff import Raster, read_raster, write_raster
+from nodes import datasets
 
 MOON_RADIUS = 1737400.0
 POLAR_CRS = "IAU_2015:30135"
 GEOGRAPHIC_CRS = "IAU_2015:30100"
 SITE_LAT, SITE_LON = -89.4427, -137.3979
-KEPLER = "/work/shared/data/lunar/kepler_lola.tif"
+KEPLER = str(datasets.KEPLER)
 
 
 def latlon_to_xy(lat, lon, crs: str = POLAR_CRS) -> tuple[np.ndarray, np.ndarray]:

@@ -33,8 +33,9 @@ from dataclasses import dataclass, field
 import numba as nb
 import numpy as np
 from scipy import ndimage
+from nodes import datasets
 
-KEPLER = "/work/shared/data/lunar/kepler_lola.tif"
+KEPLER = str(datasets.KEPLER)
 
 
 @dataclass

@@ -18,7 +18,7 @@ import numpy as np
 
 from nodes.geotiff import Raster, read_raster, write_raster
 
-KEPLER = Path(__file__).resolve().parents[3] / "shared" / "data" / "lunar" / "kepler_lola.tif"
+from nodes.datasets import KEPLER  # noqa: E402
 KEPLER_SITE = (2000.0, -2000.0)       # on Kepler's floor, metres in the file's CRS
 
 

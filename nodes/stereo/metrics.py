@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-TEDDY = Path(__file__).resolve().parents[3] / "shared" / "data" / "stereo" / "middlebury2003" / "teddy"
+from nodes.datasets import TEDDY  # noqa: E402
 
 
 def load_teddy(folder: str | Path = TEDDY) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

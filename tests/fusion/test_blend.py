@@ -9,6 +9,7 @@ from nodes.fusion import synthetic as S
 from nodes.fusion.dem import DemGrid
 from nodes.fusion.metrics import inclusion_metrics, normal_angle_deg, plane_gradient
 from nodes.geotiff import read_raster, write_raster
+from nodes import datasets
 
 LAT, LON = -89.4427, -137.3979
 CRS = "IAU_2015:30135"
@@ -147,7 +148,7 @@ def test_tiles_and_index(tmp_path, inclusion, base):
 
 
 def test_real_base_file_and_site_outside(tmp_path, site_dem):
-    kepler = read_raster("/work/shared/data/lunar/kepler_lola.tif", scale=0.5)
+    kepler = read_raster(datasets.KEPLER, scale=0.5)
     assert np.nanmin(kepler.data) < -2500                      # half metres read as metres
     with pytest.raises(B.BlendError, match="cannot be projected"):
         B.include_site(site_dem, kepler, LAT, LON, **SMALL)     # the pole is not in Kepler

@@ -15,6 +15,7 @@ from nodes.fusion.dem import DemGrid
 from nodes.fusion.metrics import dem_metrics
 from nodes.fusion.session import FusionSession
 from nodes.geotiff import read_raster
+from nodes import datasets
 
 ROOT = Path(__file__).resolve().parents[2]
 BX, BY = 0.45, 0.36
@@ -140,7 +141,7 @@ def test_inclusion_failure_keeps_the_dem(tmp_path):
     p = params()
     p["site_lat"] = 10.0                       # far from the synthetic base around the pole
     p["base_kind"] = "file"
-    p["base"] = "/work/shared/data/lunar/kepler_lola.tif"
+    p["base"] = str(datasets.KEPLER)
     p["base_scale"] = 0.5
     s = FusionSession(DemGrid.from_dict(GRID), tmp_path,
                       include=make_include(p, tmp_path, None, logging.getLogger("t")))

@@ -8,11 +8,12 @@ import sys
 import threading
 import time
 from pathlib import Path
+from nodes import datasets
 
 ROOT = Path(__file__).resolve().parents[2]
 PY = sys.executable
 OUR_EDS = str(ROOT / "sim" / "drive" / "regolab_drive.eds")
-VENDOR_EDS = "/work/shared/data/canopen/nanotec_C5-E-2-09.eds"
+VENDOR_EDS = str(datasets.VENDOR_EDS)
 # fast axes keep the tests short: 1 m/s, 2 m/s^2
 FAST = ["-p", "velocity=1.0", "-p", "acceleration=4.0", "-p", "homing_velocity=1.0"]
 

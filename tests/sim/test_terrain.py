@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from sim.terrain import crater_profile, make_terrain
+from nodes import datasets
 
 EXT, SEC = (-0.1, -0.1, 1.3, 1.1), (0.0, 0.0, 1.2, 1.0)
 
@@ -45,7 +46,7 @@ def test_model_features(model):
 def test_model5_follows_the_given_dem():
     from nodes.geotiff import read_raster
     t = make_terrain(5, 1, EXT, SEC, res=0.002)
-    dem = read_raster("/work/shared/data/lunar/kepler_lola.tif", scale=0.5)
+    dem = read_raster(datasets.KEPLER, scale=0.5)
     # Kepler's deep floor is in the middle of the file: the bin is lowest near its middle
     xs, ys = t.coords()
     i, j = np.unravel_index(np.argmin(t.height), t.height.shape)
