@@ -4,7 +4,8 @@ Inputs (any number of topics on port ``events``): the chain's event topics. A st
 is stamped when its event first arrives. When the event named by ``until`` arrives
 (``descent``: the lander camera's ``pass_complete`` of its descent; ``tiles``:
 ``tiles_ready``; ``dem``: the final ``dem_update``), the report is built from ``out`` and the
-node exits 0, which ends a run in which it is ``required``.
+node exits 0, which ends a run in which it is ``required``. The preview pass is waited for
+too: a depth map lost with a killed matcher is re-sent late, maybe after the descent.
 """
 from __future__ import annotations
 
@@ -29,6 +30,7 @@ STAGES = [
     ("pass_complete", lambda f: f.get("what") == "descent", "descent"),
 ]
 UNTIL = {"descent": "descent", "tiles": "tiles", "dem": "final DEM"}
+ALSO = "stereo preview pass"
 
 
 def main(argv=None) -> int:
@@ -37,6 +39,7 @@ def main(argv=None) -> int:
     if until is None:
         node.log.error("param until=%r: must be one of %s", node.params["until"], ", ".join(UNTIL))
         return 2
+    needed = {until, ALSO}
     t0 = time.monotonic()
     stamps: dict[str, float] = {}
     node.ready()
@@ -47,15 +50,16 @@ def main(argv=None) -> int:
             if ev.msg.type == kind and stage not in stamps and test(ev.msg.fields):
                 stamps[stage] = round(time.monotonic() - t0, 2)
                 node.log.info("stage %-20s at %7.1f s", stage, stamps[stage])
-        if until in stamps:
+        if needed <= stamps.keys():
             break
     else:
-        node.log.warning("stopped before %r: reporting what the run has", until)
+        node.log.warning("stopped before %s: reporting what the run has",
+                         ", ".join(sorted(needed - stamps.keys())))
     rep = build_report(node.params["out"], stamps)
     for line in headline(rep):
         node.log.info("%s", line)
     node.log.info("report: %s/report.html", rep["out"])
-    return 0 if until in stamps else 1
+    return 0 if needed <= stamps.keys() else 1
 
 
 if __name__ == "__main__":
