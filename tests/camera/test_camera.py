@@ -77,7 +77,12 @@ def test_acquire_launch_records_every_frame_once(tmp_path):
                              "--name", "hand_record"], cwd=ROOT, env=env(),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        text, _ = launch.communicate(timeout=240)
+        try:
+            text, _ = launch.communicate(timeout=240)
+        except subprocess.TimeoutExpired:
+            launch.kill()
+            raise AssertionError("acquire.toml did not end within 240 s:\n"
+                                 + launch.communicate()[0][-3000:]) from None
     finally:
         if launch.poll() is None:
             launch.kill()
