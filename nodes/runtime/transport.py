@@ -342,6 +342,9 @@ class Publisher:
                     raise TransportError(f"topic {self.topic!r}: stopped while waiting to send") from None
                 if self.policy != "work":
                     self._drain_subscriptions()
+                # wait for room instead of spinning: on 2 cores a spinning sender takes the
+                # CPU the subscriber needs to empty its queue
+                self.socket.poll(5, zmq.POLLOUT)
         self.seq += 1
         self.sent += 1
         self.bytes += sum(len(f) if isinstance(f, (bytes, memoryview)) else getattr(f, "nbytes", 0)
