@@ -68,12 +68,15 @@ def make_renderer(p: dict, index_path: str, log):
 def touchdown_xy(site: dict, landing_sites: str) -> tuple[float, float]:
     """The CRS (x, y) of the first landing site of ``landing_sites`` (a JSON file of
     ``{"frame": "bin", "sites": [{"centre": [x, y], ...}]}``, bin metres), through the
-    placement the tile index records (``site.bin_centre``, ``site.scale``, ``heading_deg``)."""
+    placement the tile index records (``site.bin_centre``, ``site.scale``, ``heading_deg``);
+    the placed DEM's centre when the file lists no site."""
     import json
     import math
     doc = json.loads(Path(landing_sites).read_text())
-    if doc.get("frame") != "bin" or not doc.get("sites"):
-        raise ValueError(f"{landing_sites}: needs frame 'bin' and at least one site")
+    if doc.get("frame") != "bin" or not isinstance(doc.get("sites"), list):
+        raise ValueError(f"{landing_sites}: needs frame 'bin' and a list 'sites'")
+    if not doc["sites"]:          # a terrain without a landing site (model 1): its centre
+        return site["x"], site["y"]
     if "bin_centre" not in site:
         raise ValueError("the tile index does not record the bin placement (site.bin_centre)")
     dx = doc["sites"][0]["centre"][0] - site["bin_centre"][0]
