@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from nodes.jsondoc import read_document
+
 
 class CalibrationError(ValueError):
     """A calibration file is missing, unreadable or malformed; the message names it."""
@@ -99,16 +101,7 @@ def _matrix(entry: dict, key: str, shape: tuple[int, ...], where: str) -> np.nda
 def load_calibration(path: str | os.PathLike) -> Rig:
     """Read a rig calibration file; raises ``CalibrationError`` naming the file and key."""
     path = Path(path)
-    if not path.is_file():
-        raise CalibrationError(f"calibration file not found: {path}")
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise CalibrationError(f"{path}: not a readable JSON calibration ({e})") from None
-    if not isinstance(doc, dict) or doc.get("format") != "regolab-calibration":
-        raise CalibrationError(f"{path}: not a regolab calibration (format key missing)")
-    if doc.get("version") != 1:
-        raise CalibrationError(f"{path}: unsupported calibration version {doc.get('version')!r}")
+    doc = read_document(path, "calibration file", CalibrationError, "regolab-calibration", 1)
     cams = doc.get("cameras")
     if not isinstance(cams, list) or not cams:
         raise CalibrationError(f"{path}: 'cameras' must be a non-empty list")

@@ -32,6 +32,7 @@ from typing import NamedTuple
 import numpy as np
 
 from nodes.calibration import Rig
+from nodes.jsondoc import read_document
 
 
 class PlanError(ValueError):
@@ -201,16 +202,7 @@ def save_plan(plan: ScanPlan, path: str | os.PathLike) -> Path:
 def load_plan(path: str | os.PathLike) -> ScanPlan:
     """Read a plan file; raises ``PlanError`` naming the file and the bad key."""
     path = Path(path)
-    if not path.is_file():
-        raise PlanError(f"plan file not found: {path}")
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise PlanError(f"{path}: not a readable JSON plan ({e})") from None
-    if not isinstance(doc, dict) or doc.get("format") != "regolab-plan":
-        raise PlanError(f"{path}: not a regolab plan (format key missing)")
-    if doc.get("version") != 1:
-        raise PlanError(f"{path}: unsupported plan version {doc.get('version')!r}")
+    doc = read_document(path, "plan file", PlanError, "regolab-plan", 1)
     st = doc.get("stations")
     if (not isinstance(st, list) or not st
             or not all(isinstance(s, (int, float)) and math.isfinite(s) for s in st)):

@@ -22,17 +22,17 @@ Per layer, in flat arrays for the numba kernel:
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 from numba import njit, prange
 
 from nodes.geotiff import read_raster
+from nodes.jsondoc import read_document
+
 from .horizon import lit_fraction
 
 
@@ -106,12 +106,7 @@ def composite_height(layers: list[Layer], x, y) -> np.ndarray:
 def load_index(path: str | os.PathLike) -> dict:
     """Read and check ``tiles/index.json`` (format in nodes/README.md)."""
     path = Path(path)
-    if not path.is_file():
-        raise SceneError(f"tile index not found: {path}")
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise SceneError(f"{path}: not a readable JSON tile index ({e})") from None
+    doc = read_document(path, "tile index", SceneError)
     for key in ("tiles", "site"):
         if key not in doc:
             raise SceneError(f"{path}: missing key {key!r}")
