@@ -112,6 +112,16 @@ def contact_sheet(frames: list[Path], path: Path, cols: int = 4, width: int = 25
     return path
 
 
+def descent_frames(folder: Path) -> list[Path]:
+    """The frames of the last descent written into ``folder``, as its ``poses.json`` lists
+    them (a folder reused by an earlier, longer descent keeps that one's extra frames)."""
+    poses = folder / "poses.json"
+    if not poses.is_file():
+        return []
+    frames = json.loads(poses.read_text()).get("frames", [])
+    return [folder / f["image"] for f in frames if (folder / f["image"]).is_file()]
+
+
 def build_report(out_dir: str | os.PathLike, timings: dict[str, float] | None = None,
                  extra: dict | None = None) -> dict:
     """Score the run in ``out_dir`` and write ``report.json`` and ``report.html`` there.
@@ -140,8 +150,7 @@ def build_report(out_dir: str | os.PathLike, timings: dict[str, float] | None = 
     if idx.is_file():
         tiles = json.loads(idx.read_text()).get("tiles", [])
         rep["tiles"] = {"n_tiles": len(tiles), "resolutions_m": sorted({t["resolution"] for t in tiles})}
-    frames = sorted((out / "descent").glob("*.png")) if (out / "descent").is_dir() else []
-    frames = [f for f in frames if not f.name.startswith((".", "contact"))]
+    frames = descent_frames(out / "descent")
     rep["descent"] = {"n_frames": len(frames)}
     sheet = contact_sheet(frames, out / "descent_contact_sheet.png")
     if sheet:
