@@ -38,22 +38,10 @@ def load_scan(model: int, scale: str, seed: int = 1):
     fn = CACHE / f"scan_m{model}_{scale}_s{seed}.pkl"
     if fn.exists():
         return pickle.loads(fn.read_bytes())
-    from nodes.camera.debayer import bayer_to_gray_half
-    from sim.scenario import Scenario
+    from tests.orientation.synth import render_scan
     t = time.perf_counter()
-    sc = Scenario(model, seed, scale)
-    frames, Rt, Ct, X = [], [], [], []
-    for s, x in enumerate(sc.plan.stations):
-        for cam in sc.rig.cameras:
-            g = bayer_to_gray_half(sc.render(cam.name, s)["bayer"])
-            R, C = sc.nominal_pose(cam.name, x)
-            frames.append(Frame(f"{s}/{cam.name}", s, cam.name, g, R, C))
-            R, C = sc.true_pose(s, cam.name, x)
-            Rt.append(R)
-            Ct.append(C)
-            X.append(float(x))
-    doc = dict(frames=frames, Rt=np.array(Rt), Ct=np.array(Ct), x=np.array(X),
-               cams={c.name: c.half() for c in sc.rig.cameras}, z_ref=sc.plan.nominal_height,
+    sc, frames, Rt, Ct, X, cams = render_scan(model, seed, scale)
+    doc = dict(frames=frames, Rt=Rt, Ct=Ct, x=X, cams=cams, z_ref=sc.plan.nominal_height,
                relief=sc.plan.relief, render_s=time.perf_counter() - t)
     tmp = fn.with_suffix(".tmp")
     tmp.write_bytes(pickle.dumps(doc))

@@ -35,3 +35,25 @@ def affine_pair(M: np.ndarray, c: np.ndarray, shape=(200, 240), noise: float = 0
     img1 = (a - lo) / (hi - lo) * 200 + 20 + rng.normal(0, noise, shape)
     img2 = (b - lo) / (hi - lo) * 180 + 30 + rng.normal(0, noise, shape)   # gain and offset differ
     return img1, img2
+
+
+def render_scan(model: int, seed: int = 1, scale: str = "small"):
+    """A simulated scan rendered as the orientation sees it: (scenario, frames with nominal
+    poses at half resolution, true R (F, 3, 3), true C (F, 3) metres, axis x (F,) metres,
+    half-resolution cameras by name)."""
+    from nodes.camera.debayer import bayer_to_gray_half
+    from nodes.orientation.pipeline import Frame
+    from sim.scenario import Scenario
+    sc = Scenario(model, seed, scale)
+    frames, Rt, Ct, X = [], [], [], []
+    for s, x in enumerate(sc.plan.stations):
+        for cam in sc.rig.cameras:
+            g = bayer_to_gray_half(sc.render(cam.name, s)["bayer"])
+            R, C = sc.nominal_pose(cam.name, x)
+            frames.append(Frame(f"{s}/{cam.name}", s, cam.name, g, R, C))
+            R, C = sc.true_pose(s, cam.name, x)
+            Rt.append(R)
+            Ct.append(C)
+            X.append(float(x))
+    cams = {c.name: c.half() for c in sc.rig.cameras}
+    return sc, frames, np.array(Rt), np.array(Ct), np.array(X), cams
