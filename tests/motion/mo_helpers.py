@@ -9,6 +9,7 @@ import threading
 import time
 from pathlib import Path
 from nodes import datasets
+from tests.runtime.rt_helpers import wait_for  # noqa: F401  (the tests import it from here)
 
 ROOT = Path(__file__).resolve().parents[2]
 PY = sys.executable
@@ -130,11 +131,3 @@ class Collector:
             s.close()
 
 
-def wait_for(cond, timeout=30.0, step=0.05):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = cond()
-        if v:
-            return v
-        time.sleep(step)
-    return cond()
