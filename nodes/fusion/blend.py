@@ -278,6 +278,14 @@ class Inclusion:
     params: dict = field(default_factory=dict)
 
 
+def bin_to_crs(dx, dy, x: float, y: float, scale: float, heading_deg: float):
+    """CRS coordinates of bin offsets (dx, dy) metres from the placed bin point, which sits at
+    CRS (x, y): scaled by ``scale`` and turned clockwise by ``heading_deg``."""
+    h = math.radians(heading_deg)
+    ch, sh = math.cos(h), math.sin(h)
+    return x + scale * (dx * ch + dy * sh), y + scale * (-dx * sh + dy * ch)
+
+
 def include_site(dem: Raster, base: Raster, lat: float, lon: float, heading_deg: float = 0.0,
                  usable: tuple[float, float, float, float] | None = None,
                  snapshots: tuple[int, ...] = (), **params) -> Inclusion:
@@ -305,10 +313,8 @@ def include_site(dem: Raster, base: Raster, lat: float, lon: float, heading_deg:
     cbx, cby = (bxmin + bxmax) / 2, (bymin + bymax) / 2
     h = math.radians(heading_deg)
     ch, sh = math.cos(h), math.sin(h)
-    # bin offset (dx, dy) -> CRS offset: rotate clockwise by the heading
-    def to_crs(dx, dy):
-        return xs + scale * (dx * ch + dy * sh), ys + scale * (-dx * sh + dy * ch)
-    corners = [to_crs(x - cbx, y - cby) for x in (bxmin, bxmax) for y in (bymin, bymax)]
+    corners = [bin_to_crs(x - cbx, y - cby, xs, ys, scale, heading_deg)
+               for x in (bxmin, bxmax) for y in (bymin, bymax)]
     cx = [c[0] for c in corners]
     cy = [c[1] for c in corners]
     # --- the 0.3 m site tile, north-up, on a lattice of its own resolution

@@ -71,7 +71,7 @@ def touchdown_xy(site: dict, landing_sites: str) -> tuple[float, float]:
     placement the tile index records (``site.bin_centre``, ``site.scale``, ``heading_deg``);
     the placed DEM's centre when the file lists no site."""
     import json
-    import math
+    from nodes.fusion.blend import bin_to_crs
     doc = json.loads(Path(landing_sites).read_text())
     if doc.get("frame") != "bin" or not isinstance(doc.get("sites"), list):
         raise ValueError(f"{landing_sites}: needs frame 'bin' and a list 'sites'")
@@ -81,11 +81,7 @@ def touchdown_xy(site: dict, landing_sites: str) -> tuple[float, float]:
         raise ValueError("the tile index does not record the bin placement (site.bin_centre)")
     dx = doc["sites"][0]["centre"][0] - site["bin_centre"][0]
     dy = doc["sites"][0]["centre"][1] - site["bin_centre"][1]
-    h = math.radians(site.get("heading_deg", 0.0))
-    k = site["scale"]
-    # the same rotation as nodes.fusion.blend.include_site (clockwise by the heading)
-    return (site["x"] + k * (dx * math.cos(h) + dy * math.sin(h)),
-            site["y"] + k * (-dx * math.sin(h) + dy * math.cos(h)))
+    return bin_to_crs(dx, dy, site["x"], site["y"], site["scale"], site.get("heading_deg", 0.0))
 
 
 def run_descent(node: Node, renderer, images) -> int:
