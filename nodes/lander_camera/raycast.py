@@ -1,19 +1,28 @@
-"""Ray casting of prioritised heightfield layers (numba, parallel over image rows).
+"""Ray casting of prioritised heightfield layers (numba, tiles of pixels on a work queue).
 
 Along a ray, the layers' sample rectangles cut the ray parameter into segments, each seen
 through the highest-priority layer covering it; the layer is traversed with the max
 pyramid of the ray's level of detail (quadtree empty-space skipping, one level up after each step) down to the
 level of detail of the pixel footprint, where the ray meets the bilinear patch exactly
-(a quadratic in t). A ray that starts a segment or a patch below the surface hits there:
+(a quadratic in t). A cell whose maximum the ray dips below is not simply entered at a
+finer level: the ray first advances to where it comes down to that maximum (nothing in
+the cell can be hit before), which halves the steps of the descent. A ray that starts a segment or a patch below the surface hits there:
 that closes the seams between layers and between levels of detail (a vertical wall
 instead of a crack).
+
+The image is traced in square tiles of pixels that the threads take from an atomic
+counter (a dynamic schedule: on a shared machine a thread that loses its core for a while
+does not hold up the frame, and the neighbouring rays of a tile read the same cells, which
+keeps them in the cache); each 8 x 8 block of a tile first gets a common free distance.
 """
 from __future__ import annotations
 
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import njit, prange, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 INF = 1e300
 
@@ -139,13 +148,18 @@ def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy,
             te = t
         za = oz + t * dz
         zb = oz + te * dz
-        if min(za, zb) > mflat[moff[l, lod, level] + ci * mc + cj]:
+        M = mflat[moff[l, lod, level] + ci * mc + cj]
+        if min(za, zb) > M:
             t = te + eps
             if level < K:
                 level += 1
             continue
         if level > lod:
-            level = max(lod, level - 2)
+            # the ray is above the cell's maximum until it comes down to it: nothing in
+            # the cell's children can be hit before (a tighter safe distance)
+            if za > M:
+                t = (oz - M) / (-dz)
+            level = max(lod, level - 3)
             continue
         # exact bilinear patch of this level between t and te
         nc = mc + 1
@@ -166,6 +180,10 @@ def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy,
             return t, level, u, v, it
         c1 = dz - (p * A1 + q * B1 + r * (A0 * B1 + A1 * B0))
         c2 = -r * A1 * B1
+        # this level of detail holds until t_lod: the patch is tested up to there (the
+        # level seen at each t is lod(t), whatever steps led there)
+        if te > t_lod:
+            te = t_lod
         L = te - t
         root = -1.0
         if abs(c2) * L < 1e-9 * (abs(c1) + 1e-30):
@@ -357,121 +375,165 @@ def _lunar_lambert(cos_i, cos_e, cos_g, table):
     return 2.0 * Lg * cos_i / (cos_i + cos_e) + (1.0 - Lg) * cos_i
 
 
+@intrinsic
+def _fetch_add(typingctx, counter, idx):
+    """Atomic ``counter[idx] += 1`` returning the old value (int64 array): a work queue."""
+    if not (isinstance(counter, types.Array) and counter.dtype == types.int64):
+        return None
+    sig = types.int64(counter, types.intp)
+
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]])
+        one = context.get_constant(types.int64, 1)
+        return builder.atomic_rmw("add", ptr, one, "monotonic")
+    return sig, codegen
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _block_free(dirs, Rt, ox, oy, oz, pix, mflat, hshape, moff, nlev, lp, y0, y1, x0, x1):
+    """The common free distance of the rays of pixels [y0, y1) x [x0, x1) (``_block_bound``)."""
+    sx = sy = sz = 0.0
+    for y in range(y0, y1):
+        for x in range(x0, x1):
+            sx += dirs[y, x, 0]
+            sy += dirs[y, x, 1]
+            sz += dirs[y, x, 2]
+    nn = math.sqrt(sx * sx + sy * sy + sz * sz)
+    sx, sy, sz = sx / nn, sy / nn, sz / nn
+    cmin = 1.0
+    for y in range(y0, y1):
+        for x in range(x0, x1):
+            cmin = min(cmin, sx * dirs[y, x, 0] + sy * dirs[y, x, 1] + sz * dirs[y, x, 2])
+    # + the float32 rays' error, + the reach of the level-of-detail filters
+    theta = math.acos(min(1.0, max(-1.0, cmin))) + 1e-6 + 3.0 * pix
+    cdx = Rt[0, 0] * sx + Rt[0, 1] * sy + Rt[0, 2] * sz
+    cdy = Rt[1, 0] * sx + Rt[1, 1] * sy + Rt[1, 2] * sz
+    cdz = Rt[2, 0] * sx + Rt[2, 1] * sy + Rt[2, 2] * sz
+    tf = INF
+    for l in range(lp.shape[0]):
+        tf = min(tf, _block_bound(mflat, hshape, moff, nlev, lp, l, ox, oy, oz,
+                                  cdx, cdy, cdz, theta))
+    return tf
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _shade(hflat, lflat, hshape, hoff, lp, l, lev, u, v, dx, dy, dz, sun, albedo, phase):
+    """I/F of a hit at the level of detail of the hit (band-limited normal and shadow):
+    the normal from central differences at the patch corners, interpolated bilinearly
+    (continuous across patches), the lit fraction bilinearly."""
+    s = float(1 << lev)
+    nr = hshape[l, lev, 0]
+    nc = hshape[l, lev, 1]
+    off = hoff[l, lev]
+    uL = min(max(u / s, 0.0), nc - 1.0)
+    vL = min(max(v / s, 0.0), nr - 1.0)
+    j = min(int(uL), nc - 2)
+    i = min(int(vL), nr - 2)
+    fa = uL - j
+    fb = vL - i
+    jm = max(j - 1, 0)
+    jp = min(j + 2, nc - 1)
+    im = max(i - 1, 0)
+    ip = min(i + 2, nr - 1)
+    r0 = off + i * nc
+    r1 = r0 + nc
+    rm = off + im * nc
+    rp = off + ip * nc
+    dxl = 1.0 / (j + 1 - jm)
+    dxr = 1.0 / (jp - j)
+    dyt = 1.0 / (i + 1 - im)
+    dyb = 1.0 / (ip - i)
+    gx = (((hflat[r0 + j + 1] - hflat[r0 + jm]) * dxl * (1 - fa)
+           + (hflat[r0 + jp] - hflat[r0 + j]) * dxr * fa) * (1 - fb)
+          + ((hflat[r1 + j + 1] - hflat[r1 + jm]) * dxl * (1 - fa)
+             + (hflat[r1 + jp] - hflat[r1 + j]) * dxr * fa) * fb)
+    gy = (((hflat[r1 + j] - hflat[rm + j]) * dyt * (1 - fa)
+           + (hflat[r1 + j + 1] - hflat[rm + j + 1]) * dyt * fa) * (1 - fb)
+          + ((hflat[rp + j] - hflat[r0 + j]) * dyb * (1 - fa)
+             + (hflat[rp + j + 1] - hflat[r0 + j + 1]) * dyb * fa) * fb)
+    step = s * lp[l, 2]
+    hx = gx / step
+    hy = -gy / step
+    inv_n = 1.0 / math.sqrt(hx * hx + hy * hy + 1.0)
+    nx, ny, nz = -hx * inv_n, -hy * inv_n, inv_n
+    cos_i = nx * sun[0] + ny * sun[1] + nz * sun[2]
+    cos_e = -(nx * dx + ny * dy + nz * dz)
+    cos_g = -(sun[0] * dx + sun[1] * dy + sun[2] * dz)
+    lit = ((lflat[r0 + j] * (1 - fa) + lflat[r0 + j + 1] * fa) * (1 - fb)
+           + (lflat[r1 + j] * (1 - fa) + lflat[r1 + j + 1] * fa) * fb)
+    return albedo * lit * _lunar_lambert(cos_i, cos_e, cos_g, phase)
+
+
 @njit(cache=True, parallel=True, fastmath=True)
 def render_kernel(dirs, Rt, C, pix, hflat, lflat, mflat, hoff, hshape, moff, nlev, lp,
-                  sun, albedo, phase, rows, block, out_rad, out_range, out_layer, out_steps):
+                  sun, albedo, phase, tile, block, queue, out_rad, out_range, out_layer,
+                  out_steps):
     """Ray cast every pixel.
 
     dirs: (H, W, 3) float32 unit rays in the camera frame; Rt: camera -> scene rotation;
     C: (3,) camera centre; pix: footprint per metre of range (rad per pixel, 0 = always the
-    finest level); sun: unit vector toward the sun; phase: ``phase_table()``; rows: the
-    order of the image rows (interleaved, so that threads share sky and ground); block: the
-    side of the pixel blocks whose rays first get a common free distance (0 = none). Writes I/F (out_rad), range in metres
-    along the ray (out_range, NaN = sky), the layer index hit (out_layer, -1 = sky) and the
-    traversal steps of the ray (out_steps, the cost).
+    finest level); sun: unit vector toward the sun; phase: ``phase_table()``.
+    The image is cut into ``tile`` x ``tile`` pixel tiles (neighbouring rays share the
+    cells they read: cache locality); ``queue`` is an int64 array of (at least) 2 zeros
+    whose length - 1 is the number of workers: each worker takes the next tile from an
+    atomic counter (a dynamic schedule: a thread delayed by another process does not
+    hold the frame up). In each tile, the rays of every ``block`` x ``block`` pixel block
+    first get a common free distance (``_block_bound``; 0 = none). Writes I/F (out_rad),
+    range in metres along the ray (out_range, NaN = sky), the layer index hit
+    (out_layer, -1 = sky) and the traversal steps of the ray (out_steps, the cost).
     """
     H, W = out_rad.shape
     ox, oy, oz = C[0], C[1], C[2]
     n = lp.shape[0]
-    B = block if block > 0 else max(H, W)
-    nbh = (H + B - 1) // B
-    nbw = (W + B - 1) // B
-    t_free = np.zeros((nbh, nbw))
-    if block > 0:
-        for bi in prange(nbh * nbw):
-            by = bi // nbw
-            bx = bi - by * nbw
-            y0, x0 = by * B, bx * B
-            y1, x1 = min(y0 + B, H), min(x0 + B, W)
-            sx = sy = sz = 0.0
-            for y in range(y0, y1):
-                for x in range(x0, x1):
-                    sx += dirs[y, x, 0]
-                    sy += dirs[y, x, 1]
-                    sz += dirs[y, x, 2]
-            nn = math.sqrt(sx * sx + sy * sy + sz * sz)
-            sx, sy, sz = sx / nn, sy / nn, sz / nn
-            cmin = 1.0
-            for y in range(y0, y1):
-                for x in range(x0, x1):
-                    cmin = min(cmin, sx * dirs[y, x, 0] + sy * dirs[y, x, 1] + sz * dirs[y, x, 2])
-            # + the float32 rays' error, + the reach of the level-of-detail filters
-            theta = math.acos(min(1.0, max(-1.0, cmin))) + 1e-6 + 3.0 * pix
-            cdx = Rt[0, 0] * sx + Rt[0, 1] * sy + Rt[0, 2] * sz
-            cdy = Rt[1, 0] * sx + Rt[1, 1] * sy + Rt[1, 2] * sz
-            cdz = Rt[2, 0] * sx + Rt[2, 1] * sy + Rt[2, 2] * sz
-            tf = INF
-            for l in range(n):
-                tf = min(tf, _block_bound(mflat, hshape, moff, nlev, lp, l, ox, oy, oz,
-                                          cdx, cdy, cdz, theta))
-            t_free[by, bx] = tf
-    for yy in prange(H):
-        y = rows[yy]
+    T = max(tile, 1)
+    B = block if block > 0 else T
+    ntw = (W + T - 1) // T
+    n_tiles = ((H + T - 1) // T) * ntw
+    n_workers = queue.shape[0] - 1
+    for w in prange(n_workers):
         a = np.empty(n)
         b = np.empty(n)
-        for x in range(W):
-            cx = dirs[y, x, 0]
-            cy = dirs[y, x, 1]
-            cz = dirs[y, x, 2]
-            dx = Rt[0, 0] * cx + Rt[0, 1] * cy + Rt[0, 2] * cz
-            dy = Rt[1, 0] * cx + Rt[1, 1] * cy + Rt[1, 2] * cz
-            dz = Rt[2, 0] * cx + Rt[2, 1] * cy + Rt[2, 2] * cz
-            nrm = math.sqrt(dx * dx + dy * dy + dz * dz)
-            dx /= nrm
-            dy /= nrm
-            dz /= nrm
-            t, l, lev, u, v, st = cast_ray(hflat, mflat, hoff, hshape, moff, nlev, lp,
-                                           ox, oy, oz, dx, dy, dz, pix, a, b,
-                                           t_free[y // B, x // B])
-            out_steps[y, x] = st
-            if t < 0.0:
-                out_rad[y, x] = 0.0
-                out_range[y, x] = np.nan
-                out_layer[y, x] = -1
-                continue
-            out_range[y, x] = t
-            out_layer[y, x] = l
-            # shading at the level of detail of the hit (band-limited normal and shadow):
-            # the normal from central differences at the patch corners, interpolated
-            # bilinearly (continuous across patches), the lit fraction bilinearly
-            s = float(1 << lev)
-            nr = hshape[l, lev, 0]
-            nc = hshape[l, lev, 1]
-            off = hoff[l, lev]
-            uL = min(max(u / s, 0.0), nc - 1.0)
-            vL = min(max(v / s, 0.0), nr - 1.0)
-            j = min(int(uL), nc - 2)
-            i = min(int(vL), nr - 2)
-            fa = uL - j
-            fb = vL - i
-            jm = max(j - 1, 0)
-            jp = min(j + 2, nc - 1)
-            im = max(i - 1, 0)
-            ip = min(i + 2, nr - 1)
-            r0 = off + i * nc
-            r1 = r0 + nc
-            rm = off + im * nc
-            rp = off + ip * nc
-            dxl = 1.0 / (j + 1 - jm)
-            dxr = 1.0 / (jp - j)
-            dyt = 1.0 / (i + 1 - im)
-            dyb = 1.0 / (ip - i)
-            gx = (((hflat[r0 + j + 1] - hflat[r0 + jm]) * dxl * (1 - fa)
-                   + (hflat[r0 + jp] - hflat[r0 + j]) * dxr * fa) * (1 - fb)
-                  + ((hflat[r1 + j + 1] - hflat[r1 + jm]) * dxl * (1 - fa)
-                     + (hflat[r1 + jp] - hflat[r1 + j]) * dxr * fa) * fb)
-            gy = (((hflat[r1 + j] - hflat[rm + j]) * dyt * (1 - fa)
-                   + (hflat[r1 + j + 1] - hflat[rm + j + 1]) * dyt * fa) * (1 - fb)
-                  + ((hflat[rp + j] - hflat[r0 + j]) * dyb * (1 - fa)
-                     + (hflat[rp + j + 1] - hflat[r0 + j + 1]) * dyb * fa) * fb)
-            step = s * lp[l, 2]
-            hx = gx / step
-            hy = -gy / step
-            inv_n = 1.0 / math.sqrt(hx * hx + hy * hy + 1.0)
-            nx, ny, nz = -hx * inv_n, -hy * inv_n, inv_n
-            cos_i = nx * sun[0] + ny * sun[1] + nz * sun[2]
-            cos_e = -(nx * dx + ny * dy + nz * dz)
-            cos_g = -(sun[0] * dx + sun[1] * dy + sun[2] * dz)
-            lit = ((lflat[r0 + j] * (1 - fa) + lflat[r0 + j + 1] * fa) * (1 - fb)
-                   + (lflat[r1 + j] * (1 - fa) + lflat[r1 + j + 1] * fa) * fb)
-            out_rad[y, x] = albedo * lit * _lunar_lambert(cos_i, cos_e, cos_g, phase)
+        while True:
+            k = _fetch_add(queue, 0)
+            if k >= n_tiles:
+                break
+            ty = k // ntw
+            y0 = ty * T
+            x0 = (k - ty * ntw) * T
+            y1 = min(y0 + T, H)
+            x1 = min(x0 + T, W)
+            for by in range(y0, y1, B):
+                for bx in range(x0, x1, B):
+                    ey = min(by + B, y1)
+                    ex = min(bx + B, x1)
+                    t_free = 0.0
+                    if block > 0:
+                        t_free = _block_free(dirs, Rt, ox, oy, oz, pix, mflat, hshape,
+                                             moff, nlev, lp, by, ey, bx, ex)
+                    for y in range(by, ey):
+                        for x in range(bx, ex):
+                            cx = dirs[y, x, 0]
+                            cy = dirs[y, x, 1]
+                            cz = dirs[y, x, 2]
+                            dx = Rt[0, 0] * cx + Rt[0, 1] * cy + Rt[0, 2] * cz
+                            dy = Rt[1, 0] * cx + Rt[1, 1] * cy + Rt[1, 2] * cz
+                            dz = Rt[2, 0] * cx + Rt[2, 1] * cy + Rt[2, 2] * cz
+                            nrm = math.sqrt(dx * dx + dy * dy + dz * dz)
+                            dx /= nrm
+                            dy /= nrm
+                            dz /= nrm
+                            t, l, lev, u, v, st = cast_ray(hflat, mflat, hoff, hshape, moff,
+                                                           nlev, lp, ox, oy, oz, dx, dy, dz,
+                                                           pix, a, b, t_free)
+                            out_steps[y, x] = st
+                            if t < 0.0:
+                                out_rad[y, x] = 0.0
+                                out_range[y, x] = np.nan
+                                out_layer[y, x] = -1
+                                continue
+                            out_range[y, x] = t
+                            out_layer[y, x] = l
+                            out_rad[y, x] = _shade(hflat, lflat, hshape, hoff, lp, l, lev,
+                                                   u, v, dx, dy, dz, sun, albedo, phase)

@@ -4,6 +4,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from .camera import PinholeCamera
@@ -37,7 +38,7 @@ class Renderer:
 
     def __init__(self, scene: Scene, camera: PinholeCamera, albedo: float = 0.12,
                  exposure: str | float = "auto", noise: bool = True, seed: int = 0,
-                 lod_bias: float = 1.0, block: int = 8):
+                 lod_bias: float = 1.0, block: int = 8, tile: int = 32):
         self.scene = scene
         self.camera = camera
         self.albedo = float(albedo)
@@ -50,11 +51,9 @@ class Renderer:
         self.block = int(block)          # pixel blocks with a common free distance (0: off)
         self.rays = camera.rays()
         self.phase = phase_table()
-        # prange hands each thread a contiguous block of iterations: interleave the rows so
-        # that every block spans the whole image (sky is cheap, ground is not)
-        H = camera.height
-        stride = min(64, H)
-        self.row_order = np.concatenate([np.arange(k, H, stride) for k in range(stride)]).astype(np.int64)
+        self.tile = int(tile)            # pixel tiles handed out to the threads one by one
+        if self.tile < 1 or self.block < 0:
+            raise ValueError(f"tile must be >= 1 and block >= 0, got {tile}, {block}")
 
     def trace(self, R: np.ndarray, C: np.ndarray):
         """(radiance I/F, range, layer) for the pose, no exposure or noise."""
@@ -68,10 +67,11 @@ class Renderer:
         rng = np.empty((H, W), np.float32)
         lay = np.empty((H, W), np.int8)
         self.steps = np.empty((H, W), np.int32)
+        queue = np.zeros(numba.get_num_threads() + 1, np.int64)
         render_kernel(self.rays, np.ascontiguousarray(R.T), C,
                       self.camera.pixel_angle * self.lod_bias, s.hflat, s.lflat, s.mflat,
                       s.hoff, s.hshape, s.moff, s.nlev, s.lp, s.sun_vector, self.albedo,
-                      self.phase, self.row_order, self.block, rad, rng, lay, self.steps)
+                      self.phase, self.tile, self.block, queue, rad, rng, lay, self.steps)
         return rad, rng, lay
 
     def render(self, R: np.ndarray, C: np.ndarray, t: float = 0.0) -> Frame:

@@ -201,3 +201,23 @@ def test_block_free_distance_changes_nothing(scene, lod_bias):
         ok = np.isfinite(a[1])
         assert np.allclose(a[1][ok], b[1][ok], rtol=1e-6, atol=1e-4)
         assert np.array_equal(a[2], b[2])
+
+
+def test_tiles_and_threads_change_nothing(scene):
+    """The work queue of pixel tiles: any tile size (also ones that do not divide the image
+    or the 8 px blocks) and any number of threads give the same image, bit for bit."""
+    import numba
+    cam = PinholeCamera.from_fov(100, 70, 55.0, (-0.06, 0.01, 0.0, 0.0, 0.0))
+    C = np.array([400.0, -700.0, 900.0])
+    R = look_at(C, (0.0, 0.0, 0.0))
+    ref = Renderer(scene, cam, noise=False, tile=32).trace(R, C)
+    n0 = numba.get_num_threads()
+    try:
+        for tile, threads in [(1, n0), (7, n0), (16, 1), (100, n0), (13, 1)]:
+            numba.set_num_threads(threads)
+            got = Renderer(scene, cam, noise=False, tile=tile).trace(R, C)
+            for a, b in zip(ref, got):
+                assert np.array_equal(a, b, equal_nan=True), (tile, threads)
+    finally:
+        numba.set_num_threads(n0)
+    assert np.isfinite(ref[1]).mean() > 0.9
