@@ -6,6 +6,9 @@ the ``index`` parameter names one, which is loaded at start). Outputs: ``images`
 (``pass_complete`` with what = "descent" when the descent is written).
 Mode ``descent``: render ``n_frames`` from ``h0`` to touchdown into ``out_dir`` and, with
 ``exit_when_done``, exit 0. Mode ``hil``: serve ``service`` (see ``hil.py``) until stopped.
+``frame``: the frame of the poses the node reports (poses.json/csv, ``lander/images``) and
+of HIL requests that name none: ``site_enu`` (the tiles' CRS x, y, z up at the site) or
+``moon_body_fixed`` (IAU_2015 Moon body-fixed Cartesian, m; see ``frames.py``).
 """
 from __future__ import annotations
 
@@ -43,6 +46,8 @@ PARAMS = {
     "duration_s": (float, 600.0),
     "write_range": (bool, True),
     "service": (str, "lander_camera/render"),
+    "frame": (str, "site_enu"),      # poses of HIL requests (default) and poses.json/csv:
+                                     # site_enu | moon_body_fixed (frames.py)
     "exit_when_done": (bool, True),
 }
 
@@ -98,12 +103,15 @@ def run_descent(node: Node, renderer, images) -> int:
     poses = descent(site, p["n_frames"], p["h0"], offset_m=p["offset_m"],
                     approach_az_deg=p["approach_az_deg"], duration_s=p["duration_s"])
 
+    sf = s.site_frame if p["frame"] != "site_enu" else None
+
     def progress(k, n, f):
-        images.send("lander_image", *image_fields(f, k), sim_time=f.t)
+        images.send("lander_image", *image_fields(f, k, p["frame"], sf), sim_time=f.t,
+                    frame_id=p["frame"])
         node.log.info("descent frame %d/%d: altitude %.0f m, %.2f s", k + 1, n, f.altitude_m, f.render_s)
 
     recs = render_descent(renderer, poses, p["out_dir"], progress, p["write_range"],
-                          stop=lambda: node.stopping)
+                          stop=lambda: node.stopping, frame=p["frame"])
     return len(recs)
 
 
@@ -116,6 +124,12 @@ def main(argv=None) -> int:
     if p["mode"] == "descent" and not p["out_dir"]:
         node.log.error("param out_dir is required in mode descent")
         return 2
+    from nodes.lander_camera.frames import FrameError, check_frame
+    try:
+        check_frame(p["frame"])
+    except FrameError as e:
+        node.log.error("param frame: %s", e)
+        return 2
     images = node.output("images")
     events = node.output("events")
     renderer = None
@@ -126,6 +140,8 @@ def main(argv=None) -> int:
             return 2
         try:
             renderer = make_renderer(p, p["index"], node.log)
+            if p["frame"] != "site_enu":
+                renderer.scene.site_frame     # fails here, not at the first pose
         except (SceneError, RasterError, ValueError) as e:
             node.log.error("param index %s: %s", p["index"], e)
             return 2
@@ -139,6 +155,8 @@ def main(argv=None) -> int:
         if ev.kind == "input" and ev.msg.type == "tiles_ready" and renderer is None:
             try:
                 renderer = make_renderer(p, ev.msg.fields["index_path"], node.log)
+                if p["frame"] != "site_enu":
+                    renderer.scene.site_frame
             except (SceneError, RasterError, ValueError) as e:
                 node.log.error("tiles_ready %s: %s", ev.msg.fields["index_path"], e)
                 return 1
@@ -151,12 +169,15 @@ def main(argv=None) -> int:
                 continue
             from nodes.lander_camera.hil import RequestError, image_fields, serve
             try:
-                body, f, rid = serve(renderer, ev.msg.fields["body"])
+                body, f, rid, frame = serve(renderer, ev.msg.fields["body"], p["frame"])
             except (RequestError, ValueError) as e:
                 ev.reply(error=str(e))
                 continue
             ev.reply(body)
-            images.send("lander_image", *image_fields(f, rid), sim_time=f.t)
+            del body
+            sf = renderer.scene.site_frame if frame != "site_enu" else None
+            images.send("lander_image", *image_fields(f, rid, frame, sf), sim_time=f.t,
+                        frame_id=frame)
         if go:
             started = True
             n = run_descent(node, renderer, images)

@@ -2,7 +2,8 @@
 
 Layout of ``out_dir`` (``${out}/descent/`` in a run): ``00000.png`` ... (the frames, which the
 report node picks up), ``range/00000.tiff`` ..., ``poses.json`` (camera, sun, frame
-conventions and one record per frame) and ``poses.csv`` (t, centre, quaternion w x y z).
+conventions and one record per frame) and ``poses.csv`` (t, centre, quaternion w x y z, the
+pose frame), the poses in the site's tangent frame or the Moon's body-fixed one (``frames``).
 """
 from __future__ import annotations
 
@@ -15,7 +16,14 @@ from typing import Callable, Iterable
 import cv2
 import numpy as np
 
+from .frames import MOON_BODY_FIXED, SITE_ENU, FrameError, SiteFrame, check_frame
 from .render import Frame, Renderer
+
+FRAME_TEXT = {
+    SITE_ENU: "site_enu: x east, y north of the tile CRS, z up above the site's tangent plane (m)",
+    MOON_BODY_FIXED: "moon_body_fixed: IAU_2015 Moon body-fixed Cartesian (m from the centre, "
+                     "X to lat 0 lon 0, Z to the north pole)",
+}
 from .trajectory import Pose
 
 
@@ -33,10 +41,12 @@ def quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
     return float(w), float(x), float(y), float(z)
 
 
-def write_frame(out: Path, k: int, f: Frame, write_range: bool = True) -> dict:
+def write_frame(out: Path, k: int, f: Frame, write_range: bool = True, frame: str = SITE_ENU,
+                site_frame: SiteFrame | None = None) -> dict:
     _atomic_imwrite(out / f"{k:05d}.png", f.image)
-    rec = {"frame": k, "t": f.t, "image": f"{k:05d}.png", "R": f.R.tolist(),
-           "C": f.C.tolist(), "altitude_m": f.altitude_m, "full_scale_if": f.full_scale,
+    R, C = (f.R, f.C) if frame == SITE_ENU else site_frame.pose_to(frame, f.R, f.C)
+    rec = {"frame": k, "t": f.t, "image": f"{k:05d}.png", "R": R.tolist(),
+           "C": C.tolist(), "altitude_m": f.altitude_m, "full_scale_if": f.full_scale,
            "render_s": f.render_s}
     if write_range:
         _atomic_imwrite(out / "range" / f"{k:05d}.tiff", f.range)
@@ -51,23 +61,29 @@ def write_poses(out: Path, records: list[dict], meta: dict) -> None:
     tmp = out / ".poses.csv.part"
     with open(tmp, "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["frame", "t", "x", "y", "z", "qw", "qx", "qy", "qz", "altitude_m", "image"])
+        w.writerow(["frame", "t", "x", "y", "z", "qw", "qx", "qy", "qz", "altitude_m", "image",
+                    "pose_frame"])
         for r in records:
             w.writerow([r["frame"], f"{r['t']:.6f}", *(f"{c:.4f}" for c in r["C"]),
                         *(f"{q:.9f}" for q in quaternion(np.array(r["R"]))),
-                        f"{r['altitude_m']:.3f}", r["image"]])
+                        f"{r['altitude_m']:.3f}", r["image"], meta.get("pose_frame", SITE_ENU)])
     os.replace(tmp, out / "poses.csv")
 
 
 def render_descent(renderer: Renderer, poses: Iterable[Pose], out_dir: str | os.PathLike,
                    progress: Callable[[int, int, Frame], None] | None = None,
-                   write_range: bool = True, stop: Callable[[], bool] | None = None) -> list[dict]:
-    """Render ``poses`` into ``out_dir`` (NNNNN.png, range/NNNNN.tiff, poses.json, poses.csv).
+                   write_range: bool = True, stop: Callable[[], bool] | None = None,
+                   frame: str = SITE_ENU) -> list[dict]:
+    """Render ``poses`` (scene frame) into ``out_dir`` (NNNNN.png, range/NNNNN.tiff,
+    poses.json, poses.csv), the poses written in ``frame`` ("site_enu" or
+    "moon_body_fixed"); poses.json also holds the transform between the two
+    (``site_frame``) when the tile set places the site on the Moon.
 
     The pose files are rewritten after every frame, so an interrupted run leaves a
     consistent prefix. ``progress(k, n, frame)`` is called after each frame; ``stop()``
     returning true ends the run early. Returns the per-frame records.
     """
+    check_frame(frame)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if write_range:
@@ -75,20 +91,28 @@ def render_descent(renderer: Renderer, poses: Iterable[Pose], out_dir: str | os.
     poses = list(poses)
     cam = renderer.camera
     s = renderer.scene
-    meta = {"format": "regolab-descent", "version": 1,
-            "frame": "scene: x east, y north of the tile CRS, z up above the site's tangent plane (m)",
-            "pose": "R rotates scene vectors into the camera (x right, y down, z forward); C centre",
+    try:
+        sf = s.site_frame
+    except FrameError:
+        if frame != SITE_ENU:
+            raise
+        sf = None
+    meta = {"format": "regolab-descent", "version": 1, "pose_frame": frame,
+            "frame": FRAME_TEXT[frame],
+            "pose": "R rotates frame vectors into the camera (x right, y down, z forward); C centre",
             "camera": {"width": cam.width, "height": cam.height, "K": cam.K.tolist(),
                        "dist": cam.dist.tolist()},
             "sun": {"azimuth_deg": s.sun_az_deg, "elevation_deg": s.sun_el_deg},
             "crs": s.crs, "site": s.site, "range": "float32 TIFF, metres along each pixel's ray, NaN = sky",
             "image": "16-bit PNG, 65535 = full_scale_if (I/F)"}
+    if sf is not None:
+        meta["site_frame"] = sf.describe()
     records = []
     for k, p in enumerate(poses):
         if stop is not None and stop():
             break
         f = renderer.render(p.R, p.C, p.t)
-        records.append(write_frame(out, k, f, write_range))
+        records.append(write_frame(out, k, f, write_range, frame, sf))
         write_poses(out, records, meta)
         if progress is not None:
             progress(k, len(poses), f)

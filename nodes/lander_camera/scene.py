@@ -22,6 +22,7 @@ Per layer, in flat arrays for the numba kernel:
 """
 from __future__ import annotations
 
+import functools
 import math
 import os
 from dataclasses import dataclass, field
@@ -284,6 +285,13 @@ class Scene:
             if xmin <= x <= xmax and ymin <= y <= ymax:
                 return i
         return -1
+
+    @functools.cached_property
+    def site_frame(self):
+        """The ``frames.SiteFrame`` between this scene (site_enu) and the Moon's body-fixed
+        frame (raises ``frames.FrameError`` if the tile set cannot place it)."""
+        from .frames import site_frame
+        return site_frame(self.site, self.crs, self.radius_m)
 
     @property
     def nbytes(self) -> int:

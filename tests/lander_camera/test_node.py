@@ -88,6 +88,13 @@ def test_hil_serves_the_image_of_exactly_that_pose(tiles, tmp_path):
             assert np.array_equal(rep["image"], want.image)
             assert np.allclose(rep["range"], want.range, equal_nan=True)
             assert np.allclose(rep["C"], C) and abs(rep["altitude_m"] - want.altitude_m) < 1e-6
+            # the same pose in the Moon's body-fixed frame: the same image, the pose answered
+            # in that frame
+            Rb, Cb = scene.site_frame.pose_to("moon_body_fixed", R, C)
+            repb = client.request(t, Rb, Cb, timeout=60.0, frame="moon_body_fixed")
+            assert repb["frame"] == "moon_body_fixed" and rep["frame"] == "site_enu"
+            assert np.array_equal(repb["image"], want.image)
+            assert np.allclose(repb["C"], Cb, atol=1e-6) and np.allclose(repb["R"], Rb, atol=1e-12)
         slim = client.request(3.25, look_at(site + [0, 0, 500.0], site), site + [0, 0, 500.0],
                               with_range=False)
         assert "range" not in slim and slim["image"].shape == (64, 80)
@@ -95,7 +102,9 @@ def test_hil_serves_the_image_of_exactly_that_pose(tiles, tmp_path):
             client.request(1.0, 2 * np.eye(3), site + [0, 0, 100.0])
         sub.refresh()                   # the node's publisher is registered by now
         time.sleep(0.5)                 # connecting is asynchronous
-        client.request(9.0, look_at(site + [0, 0, 300.0], site), site + [0, 0, 300.0])
+        Rb, Cb = scene.site_frame.pose_to("moon_body_fixed", look_at(site + [0, 0, 300.0], site),
+                                          site + [0, 0, 300.0])
+        client.request(9.0, Rb, Cb, frame="moon_body_fixed")
         msg = None
         deadline = time.monotonic() + 30
         while msg is None and time.monotonic() < deadline:
@@ -104,6 +113,7 @@ def test_hil_serves_the_image_of_exactly_that_pose(tiles, tmp_path):
                 msg = None              # an older frame: the latest one is coming
         assert msg is not None and msg.type == "lander_image"
         assert msg.arrays["image"].shape == (64, 80)
+        assert msg.header.frame_id == "moon_body_fixed" and np.allclose(msg.arrays["C"], Cb, atol=1e-6)
         client.close()
         sub.close()
     finally:
@@ -121,6 +131,7 @@ def test_descent_launch_writes_frames_and_poses(tiles, tmp_path):
     f.write_text(toml)
     p = subprocess.run([sys.executable, "-m", "nodes.runtime.cli", "launch", str(f),
                         f"index={tiles}", f"out={out}", "n_frames=4", "sun_el_deg=10.0",
+                        "frame=moon_body_fixed",
                         "--run-dir", str(tmp_path / "run")],
                        env=env(), capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stdout + p.stderr
@@ -134,10 +145,13 @@ def test_descent_launch_writes_frames_and_poses(tiles, tmp_path):
     site = np.array([scene.site["x"], scene.site["y"], 0.0])
     site[2] = float(scene.height(site[0], site[1]))
     want = descent(site, 4)
-    for r, w in zip(rec["frames"], want):
-        assert np.allclose(r["C"], w.C) and np.allclose(r["R"], w.R) and r["t"] == w.t
+    assert rec["pose_frame"] == "moon_body_fixed"
+    for r, w in zip(rec["frames"], want):          # body-fixed poses, back in the scene
+        Rs, Cs = scene.site_frame.pose_from("moon_body_fixed", r["R"], r["C"])
+        assert np.allclose(Cs, w.C, atol=1e-6) and np.allclose(Rs, w.R, atol=1e-12) and r["t"] == w.t
     assert rec["frames"][0]["altitude_m"] > 15000 and rec["frames"][-1]["altitude_m"] < 3
     rng = cv2.imread(str(out / "descent" / rec["frames"][-1]["range"]), cv2.IMREAD_UNCHANGED)
     assert rng.dtype == np.float32 and 0.0 < np.nanmin(rng) < 2.5     # 2 m above the site
     lines = (out / "descent" / "poses.csv").read_text().splitlines()
     assert len(lines) == 5 and lines[0].startswith("frame,t,x,y,z,qw")
+    assert lines[1].endswith(",moon_body_fixed")
