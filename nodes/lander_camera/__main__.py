@@ -12,6 +12,7 @@ of HIL requests that name none: ``site_enu`` (the tiles' CRS x, y, z up at the s
 """
 from __future__ import annotations
 
+import gc
 import sys
 from pathlib import Path
 
@@ -35,6 +36,7 @@ PARAMS = {
     "sun_facing_site": (bool, False),  # true: sun_az_deg from the site's slope (it faces the sun)
     "curvature": (bool, True),
     "albedo": (float, 0.12),
+    "ambient": (float, 1e-3),        # diffuse light in the shadows / sunlight (photometry.py)
     "exposure": (str, "auto"),       # auto | I/F at full scale, e.g. "0.05"
     "noise": (bool, True),
     "seed": (int, 0),
@@ -63,7 +65,12 @@ def make_renderer(p: dict, index_path: str, log):
     scene = load_scene(index_path, az, p["sun_el_deg"], p["curvature"])
     cam = PinholeCamera.from_fov(p["width"], p["height"], p["fov_deg"], p["dist"])
     exposure = p["exposure"] if p["exposure"] == "auto" else float(p["exposure"])
-    r = Renderer(scene, cam, p["albedo"], exposure, p["noise"], p["seed"], p["lod_bias"])
+    r = Renderer(scene, cam, p["albedo"], exposure, p["noise"], p["seed"], p["lod_bias"],
+                 ambient=p["ambient"])
+    # what is loaded now lives as long as the node: out of the garbage collector's sight, so
+    # that a full collection (tens of ms over the imported modules) does not land in a frame
+    gc.collect()
+    gc.freeze()
     log.info("tiles %s: %s, %.0f MB of pyramids, rss %.0f MB", index_path,
              ", ".join(f"{L.name} {L.res:g} m {L.height.shape}" for L in scene.layers),
              scene.nbytes / 1e6, psutil.Process().memory_info().rss / 1e6)

@@ -4,6 +4,19 @@ The reflectance itself (McEwen's lunar-Lambert law, I/F = A [2 L(g) cos i / (cos
 + (1 - L(g)) cos i], L(g) = 1 - 0.019 g + 2.42e-4 g^2 - 1.46e-6 g^3, g in degrees) is
 evaluated per pixel in ``raycast.render_kernel``.
 
+Shadows are not black: the umbra receives sunlight scattered by the sunlit terrain around
+it and earthshine, a diffuse irradiance ``ambient`` (a fraction of the solar irradiance)
+reflected as Lambert from the upper hemisphere, I/F = A ambient (1 + n_z) / 2. Its order of
+magnitude: a shadowed point that sees sunlit terrain of radiance A E cos(i_s) / pi over a
+fraction F of its hemisphere receives A cos(i_s) F of the sunlight: 0.12 x 0.3 x 0.03 ~ 1e-3
+for a crater floor under a sun-facing wall at the pole (the default ``AMBIENT``; inside
+large polar craters the measured secondary illumination spans about 1e-4 to 1e-2); full
+Earth overhead adds p Omega / pi = 0.37 x 8.6e-4 sr / pi ~ 1e-4 (geometric albedo p of the
+Earth, its solid angle Omega seen from the Moon), much less at the poles, where the Earth
+stands at the horizon. With the default auto exposure that is some 60 DN in a 16-bit
+frame, about twice the noise: dark but not empty. 0 gives the black umbra of a
+single-bounce model.
+
 The noise is a counter-based generator (splitmix64 of seed, time and pixel index, summed
 into an Irwin-Hall normal): parallel, and the same (seed, t) always gives the same frame.
 """
@@ -13,6 +26,8 @@ import math
 
 import numpy as np
 from numba import njit, prange
+
+AMBIENT = 1e-3     # diffuse irradiance in the shadows / solar irradiance (see above)
 
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
@@ -51,15 +66,16 @@ def _expose(rad, gain, key, read_var, dn_per_e, noise, out):
 
 
 def auto_exposure(radiance: np.ndarray, percentile: float = 99.5, fill: float = 0.85,
-                  min_full_scale: float = 0.02) -> float:
-    """I/F that maps to full scale so that ``percentile`` of the lit pixels sits at ``fill``.
+                  min_full_scale: float = 0.02, floor: float = 0.0) -> float:
+    """I/F that maps to full scale so that ``percentile`` of the lit pixels (I/F above
+    ``floor``, the ambient light of the shadows) sits at ``fill``.
 
     Taken on every 4th pixel in both directions (a metering grid). The gain is capped (full
     scale at least ``min_full_scale`` I/F), as a camera's exposure time is: a view into the
     umbra stays dark instead of showing amplified noise.
     """
     sub = radiance[::4, ::4]
-    lit = sub[sub > 0]
+    lit = sub[sub > floor]
     if lit.size == 0:
         return max(1.0, min_full_scale)
     return max(float(np.percentile(lit, percentile)) / fill, min_full_scale)

@@ -419,10 +419,13 @@ def _block_free(dirs, Rt, ox, oy, oz, pix, mflat, hshape, moff, nlev, lp, y0, y1
 
 
 @njit(cache=True, fastmath=True, inline="always")
-def _shade(hflat, lflat, hshape, hoff, lp, l, lev, u, v, dx, dy, dz, sun, albedo, phase):
+def _shade(hflat, lflat, hshape, hoff, lp, l, lev, u, v, dx, dy, dz, sun, albedo, phase,
+           ambient):
     """I/F of a hit at the level of detail of the hit (band-limited normal and shadow):
     the normal from central differences at the patch corners, interpolated bilinearly
-    (continuous across patches), the lit fraction bilinearly."""
+    (continuous across patches), the lit fraction bilinearly. ``ambient``: diffuse
+    irradiance (fraction of the solar one) from the upper hemisphere, reflected as Lambert
+    (I/F = A ambient (1 + n_z) / 2; see ``photometry``)."""
     s = float(1 << lev)
     nr = hshape[l, lev, 0]
     nc = hshape[l, lev, 1]
@@ -463,19 +466,20 @@ def _shade(hflat, lflat, hshape, hoff, lp, l, lev, u, v, dx, dy, dz, sun, albedo
     cos_g = -(sun[0] * dx + sun[1] * dy + sun[2] * dz)
     lit = ((lflat[r0 + j] * (1 - fa) + lflat[r0 + j + 1] * fa) * (1 - fb)
            + (lflat[r1 + j] * (1 - fa) + lflat[r1 + j + 1] * fa) * fb)
-    return albedo * lit * _lunar_lambert(cos_i, cos_e, cos_g, phase)
+    return albedo * (lit * _lunar_lambert(cos_i, cos_e, cos_g, phase) + ambient * 0.5 * (1.0 + nz))
 
 
 @njit(cache=True, parallel=True, fastmath=True)
 def render_kernel(dirs, Rt, C, pix, hflat, lflat, mflat, hoff, hshape, moff, nlev, lp,
-                  sun, albedo, phase, tile, block, queue, out_rad, out_range, out_layer,
-                  out_steps):
+                  sun, albedo, phase, ambient, tile, block, queue, out_rad, out_range,
+                  out_layer, out_steps):
     """Ray cast every pixel.
 
     dirs: (H, W, 3) float32 unit rays in the camera frame; Rt: camera -> scene rotation;
     C: (3,) camera centre; pix: footprint per metre of range (rad per pixel, 0 = always the
-    finest level); sun: unit vector toward the sun; phase: ``phase_table()``.
-    The image is cut into ``tile`` x ``tile`` pixel tiles (neighbouring rays share the
+    finest level); sun: unit vector toward the sun; phase: ``phase_table()``; ambient:
+    the diffuse irradiance of earthshine and light scattered by the terrain, a fraction of
+    the solar irradiance (``_shade``). The image is cut into ``tile`` x ``tile`` pixel tiles (neighbouring rays share the
     cells they read: cache locality); ``queue`` is an int64 array of (at least) 2 zeros
     whose length - 1 is the number of workers: each worker takes the next tile from an
     atomic counter (a dynamic schedule: a thread delayed by another process does not
@@ -536,4 +540,5 @@ def render_kernel(dirs, Rt, C, pix, hflat, lflat, mflat, hoff, hshape, moff, nle
                             out_range[y, x] = t
                             out_layer[y, x] = l
                             out_rad[y, x] = _shade(hflat, lflat, hshape, hoff, lp, l, lev,
-                                                   u, v, dx, dy, dz, sun, albedo, phase)
+                                                   u, v, dx, dy, dz, sun, albedo, phase,
+                                                   ambient)

@@ -8,7 +8,7 @@ import numba
 import numpy as np
 
 from .camera import PinholeCamera
-from .photometry import auto_exposure, expose
+from .photometry import AMBIENT, auto_exposure, expose
 from .raycast import phase_table, render_kernel
 from .scene import Scene
 
@@ -33,12 +33,16 @@ class Renderer:
     albedo: normal albedo A of the lunar-Lambert law; exposure: "auto" (per frame, the
     99.5th percentile of the lit pixels at 85 % of full scale) or the I/F at full scale;
     lod_bias: multiplies the pixel footprint that picks the level of detail (1 = one
-    level-L cell per pixel footprint; 0 = always the finest level, aliasing at altitude).
+    level-L cell per pixel footprint; 0 = always the finest level, aliasing at altitude);
+    ambient: diffuse irradiance in the shadows, a fraction of the solar irradiance
+    (earthshine and sunlight scattered by the terrain; ``photometry.AMBIENT``, 0 = black
+    umbra).
     """
 
     def __init__(self, scene: Scene, camera: PinholeCamera, albedo: float = 0.12,
                  exposure: str | float = "auto", noise: bool = True, seed: int = 0,
-                 lod_bias: float = 1.0, block: int = 8, tile: int = 32):
+                 lod_bias: float = 1.0, block: int = 8, tile: int = 32,
+                 ambient: float = AMBIENT):
         self.scene = scene
         self.camera = camera
         self.albedo = float(albedo)
@@ -54,6 +58,12 @@ class Renderer:
         self.tile = int(tile)            # pixel tiles handed out to the threads one by one
         if self.tile < 1 or self.block < 0:
             raise ValueError(f"tile must be >= 1 and block >= 0, got {tile}, {block}")
+        if not (0.0 <= ambient < 1.0):
+            raise ValueError(f"ambient must be in [0, 1) (a fraction of the sunlight), got {ambient}")
+        self.ambient = float(ambient)
+        # per-frame scratch, reused (what a Frame holds is allocated per frame)
+        self.steps = np.empty((camera.height, camera.width), np.int32)
+        self._queue = np.zeros(numba.get_num_threads() + 1, np.int64)
 
     def trace(self, R: np.ndarray, C: np.ndarray):
         """(radiance I/F, range, layer) for the pose, no exposure or noise."""
@@ -66,18 +76,23 @@ class Renderer:
         rad = np.empty((H, W), np.float32)
         rng = np.empty((H, W), np.float32)
         lay = np.empty((H, W), np.int8)
-        self.steps = np.empty((H, W), np.int32)
-        queue = np.zeros(numba.get_num_threads() + 1, np.int64)
+        n = numba.get_num_threads()
+        if self._queue.shape[0] != n + 1:
+            self._queue = np.zeros(n + 1, np.int64)
+        self._queue[:] = 0
         render_kernel(self.rays, np.ascontiguousarray(R.T), C,
                       self.camera.pixel_angle * self.lod_bias, s.hflat, s.lflat, s.mflat,
                       s.hoff, s.hshape, s.moff, s.nlev, s.lp, s.sun_vector, self.albedo,
-                      self.phase, self.tile, self.block, queue, rad, rng, lay, self.steps)
+                      self.phase, self.ambient, self.tile, self.block, self._queue, rad, rng,
+                      lay, self.steps)
         return rad, rng, lay
 
     def render(self, R: np.ndarray, C: np.ndarray, t: float = 0.0) -> Frame:
         t0 = time.perf_counter()
         rad, rng, lay = self.trace(R, C)
-        fs = auto_exposure(rad) if self.exposure == "auto" else float(self.exposure)
+        # metering on the sunlit pixels (above the ambient light of the shadows)
+        fs = (auto_exposure(rad, floor=self.albedo * self.ambient * 1.001) if self.exposure == "auto"
+              else float(self.exposure))
         img = expose(rad, fs, t=t, seed=self.seed, noise=self.noise)
         C = np.asarray(C, dtype=np.float64).reshape(3)
         ground = float(self.scene.height(C[0], C[1]))

@@ -132,7 +132,8 @@ def test_shadow_length_matches_the_sun_elevation(sun_el, slope):
     cam = PinholeCamera.from_fov(400, 40, 60.0)
     C = np.array([x_end + 10.0, 0.0, 300.0])
     R = look_at(C, (x_end + 10.0, 0.0, 0.0))
-    rad, rng, _ = Renderer(s, cam, noise=False, lod_bias=0.0).trace(R, C)
+    # (the geometry of the cast shadow: without the ambient light in it)
+    rad, rng, _ = Renderer(s, cam, noise=False, lod_bias=0.0, ambient=0.0).trace(R, C)
     X = C + world_rays(cam, R).reshape(40, 400, 3)[20] * rng[20, :, None]
     dark = rad[20] < 0.5 * np.median(rad[20][rad[20] > 0])
     west = X[:, 0] < -2.5
@@ -221,3 +222,31 @@ def test_tiles_and_threads_change_nothing(scene):
     finally:
         numba.set_num_threads(n0)
     assert np.isfinite(ref[1]).mean() > 0.9
+
+
+def test_umbra_gets_the_ambient_light_and_nothing_else():
+    """The shadow behind a ridge: black without the ambient term, A ambient (1 + n_z) / 2
+    with it (level ground: A ambient); sunlit pixels gain exactly the same, and the auto
+    exposure still meters on the sunlit ground."""
+    sun_el, H = 10.0, 20.0
+    s = ridge_scene(sun_el, 0.0, H=H)
+    x_end = shadow_end_predicted(H, -2.0, sun_el, 0.0)
+    cam = PinholeCamera.from_fov(200, 20, 60.0)
+    C = np.array([x_end + 10.0, 0.0, 150.0])
+    R = look_at(C, (x_end + 10.0, 0.0, 0.0))
+    r0 = Renderer(s, cam, noise=False, lod_bias=0.0, ambient=0.0)
+    r1 = Renderer(s, cam, noise=False, lod_bias=0.0, ambient=2e-3)
+    a, rng, _ = r0.trace(R, C)
+    b, _, _ = r1.trace(R, C)
+    X = C + world_rays(cam, R).reshape(20, 200, 3)[10] * rng[10, :, None]
+    umbra = (X[:, 0] < -3.0) & (X[:, 0] > x_end + 4.0)      # behind the ridge, off the penumbra
+    assert umbra.sum() > 20
+    assert np.all(a[10, umbra] == 0.0)
+    assert np.allclose(b[10, umbra], 0.12 * 2e-3, rtol=1e-5)
+    flat = np.abs(X[:, 0]) > 3.0                               # level ground, lit or not
+    assert np.allclose((b - a)[10, flat], 0.12 * 2e-3, rtol=1e-4, atol=1e-9)
+    fa, fb = r0.render(R, C), r1.render(R, C)
+    assert abs(fb.full_scale / fa.full_scale - 1.0) < 0.01
+    assert fa.image[10, umbra].max() == 0 and fb.image[10, umbra].min() > 0
+    with pytest.raises(ValueError, match="ambient"):
+        Renderer(s, cam, ambient=-1e-3)
