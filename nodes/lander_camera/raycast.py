@@ -25,6 +25,8 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 
 INF = 1e300
+_POW2 = 2.0 ** np.arange(64)          # cell sizes of the levels (no division per step)
+_IPOW2 = 2.0 ** -np.arange(64.0)
 
 
 @njit(cache=True, inline="always")
@@ -114,8 +116,8 @@ def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy,
                 t_lod = INF
         if level < lod:
             level = lod
-        s = float(1 << level)
-        i_s = 1.0 / s
+        s = _POW2[level]
+        i_s = _IPOW2[level]
         mr = hshape[l, level, 0] - 1
         mc = hshape[l, level, 1] - 1
         u = u0 + t * du
@@ -223,6 +225,18 @@ def _slab(o, d, lo, hi):
     return INF, -INF
 
 
+@njit(cache=True, inline="always")
+def _slab_inv(o, d, inv_d, lo, hi):
+    """``_slab`` with 1 / d given (any value when d = 0)."""
+    if d != 0.0:
+        a = (lo - o) * inv_d
+        b = (hi - o) * inv_d
+        return min(a, b), max(a, b)
+    if lo <= o <= hi:
+        return -INF, INF
+    return INF, -INF
+
+
 @njit(cache=True, fastmath=True, inline="always")
 def cast_ray(hflat, mflat, hoff, hshape, moff, nlev, lp, ox, oy, oz, dx, dy, dz, pix, a, b,
              t_start):
@@ -234,9 +248,11 @@ def cast_ray(hflat, mflat, hoff, hshape, moff, nlev, lp, ox, oy, oz, dx, dy, dz,
     if t_start >= INF:
         return -1.0, -1, 0, 0.0, 0.0, 0
     n = lp.shape[0]
+    idx = 1.0 / dx if dx != 0.0 else 0.0
+    idy = 1.0 / dy if dy != 0.0 else 0.0
     for l in range(n):
-        ax, bx = _slab(ox, dx, lp[l, 3], lp[l, 4])
-        ay, by = _slab(oy, dy, lp[l, 5], lp[l, 6])
+        ax, bx = _slab_inv(ox, dx, idx, lp[l, 3], lp[l, 4])
+        ay, by = _slab_inv(oy, dy, idy, lp[l, 5], lp[l, 6])
         a[l] = max(ax, ay, 0.0)
         b[l] = min(bx, by)
     t = t_start
@@ -344,6 +360,11 @@ def _block_bound(mflat, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy, dz, theta
             if level < K:
                 level += 1
             continue
+        # the lowest ray of the block, oz + t' (dz - theta), is above M until it comes down
+        # to it (within this cell: the test above failed): advance there
+        descent = theta - dz
+        if descent > 0.0 and oz + t * dz - t * theta > M:
+            t = (oz - M) / descent
         if level > 0 and 0.5 * s >= r:
             level -= 1
             continue

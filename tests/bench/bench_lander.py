@@ -1,6 +1,8 @@
 """Benchmark of the lander camera (issue #8): speed, memory, HIL latency, the fig. 6 strip.
 
     .venv/bin/python tests/bench/bench_lander.py [--site-m 2000] [--frames 12] [--hil 40]
+        [--baseline DIR]     # DIR: a checkout of an earlier revision, e.g.
+                             # git worktree add /tmp/lander_base <rev>
 
 Tile set: the LOLA Kepler DEM (48 m) + a 4 km 10 m base + a ``--site-m`` site at 0.3 m
 (2000 m: 6667 x 6667 samples, the 2 km tile of the issue), built once into
@@ -9,6 +11,9 @@ out/bench/lander_tiles_<site>. Prints tables; writes out/bench/lander_strip.png 
 
 Reference: open3d's RaycastingScene (Embree BVH) on a triangle mesh of the site tile,
 primary rays only and primary + shadow rays, for the same camera; the ratio is printed.
+With ``--baseline``, the renderer of that checkout and this one render the same descent
+poses in two worker processes, taking turns pose by pose (the same machine load for both),
+and the table compares them.
 """
 from __future__ import annotations
 
@@ -22,7 +27,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
+# a worker of --baseline imports the renderer of another checkout
+sys.path.insert(0, os.environ.get("_BENCH_LANDER_ROOT", str(ROOT)))
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
@@ -97,6 +103,7 @@ def bench_open3d(s, cam, pose, ours_s: float) -> None:
     t = time.perf_counter()
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(mesh)
+    scene.cast_rays(o3d.core.Tensor(np.zeros((1, 6), np.float32)))   # builds the BVH
     build_s = time.perf_counter() - t
     d = cam.rays().reshape(-1, 3).astype(np.float64) @ pose.R
     o = np.broadcast_to(pose.C, d.shape)
@@ -124,6 +131,79 @@ def bench_open3d(s, cam, pose, ours_s: float) -> None:
     ], ("renderer, same 1024x1024 pose", "ms/frame", "fps", "ours/ref time"))
 
 
+def render_worker(idx: str, size: int, n: int) -> None:
+    """In a fresh process (maybe another checkout's renderer): render descent pose k for
+    each k read from stdin, print {"wall", "cpu", "steps"} per pose."""
+    s = load_scene(idx, *SUN)
+    cam = PinholeCamera.from_fov(size, size, 50.0, (-0.02, 0.0, 0.0, 0.0, 0.0))
+    r = Renderer(s, cam)
+    site = np.array([s.site["x"], s.site["y"], float(s.height(s.site["x"], s.site["y"]))])
+    poses = descent(site, n)
+    r.render(poses[0].R, poses[0].C, poses[0].t)                 # compilation, first touch
+    print(json.dumps({"ready": True}), flush=True)
+    for line in sys.stdin:
+        q = poses[int(line)]
+        c0, t0 = time.process_time(), time.perf_counter()
+        r.render(q.R, q.C, q.t)
+        print(json.dumps({"wall": time.perf_counter() - t0, "cpu": time.process_time() - c0,
+                          "steps": float(r.steps.mean())}), flush=True)
+
+
+def bench_baseline(idx: Path, base: Path, n: int, size: int, rounds: int = 2) -> None:
+    """Interleaved timing of the renderer of checkout ``base`` (before) and this one (after)."""
+    workers = {}
+    for name, root in (("before", base), ("after", ROOT)):
+        env = dict(os.environ, _BENCH_LANDER_WORKER=str(idx), _BENCH_LANDER_ROOT=str(root),
+                   PYTHONPATH=str(root))
+        workers[name] = subprocess.Popen([sys.executable, __file__, "--size", str(size),
+                                          "--hil", str(n)], env=env, stdin=subprocess.PIPE,
+                                         stdout=subprocess.PIPE, text=True)
+    try:
+        for w in workers.values():
+            assert json.loads(w.stdout.readline()).get("ready")
+        res = {k: [[] for _ in range(n)] for k in workers}
+        for rnd in range(rounds):
+            for k in range(n):
+                order = ("before", "after") if (k + rnd) % 2 == 0 else ("after", "before")
+                for name in order:
+                    w = workers[name]
+                    w.stdin.write(f"{k}\n")
+                    w.stdin.flush()
+                    res[name][k].append(json.loads(w.stdout.readline()))
+    finally:
+        for w in workers.values():
+            w.stdin.close()
+            w.wait(60)
+    rev = subprocess.run(["git", "-C", str(base), "log", "-1", "--format=%h %s"], capture_output=True,
+                 text=True).stdout.strip()[:70]
+    if not rev and (base / "REVISION").is_file():      # an exported tree (git archive)
+        rev = (base / "REVISION").read_text().strip()[:70]
+    site = json.loads(idx.read_text())["site"]
+    poses = descent(np.array([site["x"], site["y"], site["z"]]), n)
+    wall = {k: np.array([[x["wall"] for x in r] for r in v]) * 1e3 for k, v in res.items()}
+    cpu = {k: np.array([[x["cpu"] for x in r] for r in v]) * 1e3 for k, v in res.items()}
+    steps = {k: np.array([v[i][0]["steps"] for i in range(n)]) for k, v in res.items()}
+    print(f"\nbefore ({base}: {rev}) and after (this checkout), {size}x{size}, the {n} HIL "
+          f"descent poses, {rounds} rounds taking turns pose by pose (render incl. exposure, noise)")
+    rows = []
+    for i in range(0, n, max(1, n // 10)):
+        rows.append((f"{poses[i].altitude_m:8.0f}", f"{wall['before'][i].min():.0f}",
+                     f"{wall['after'][i].min():.0f}", f"{cpu['before'][i].min():.0f}",
+                     f"{cpu['after'][i].min():.0f}", f"{steps['before'][i]:.1f}",
+                     f"{steps['after'][i]:.1f}"))
+    percentile_table(rows, ("altitude m", "before ms", "after ms", "before cpu ms",
+                            "after cpu ms", "before steps/ray", "after steps/ray"))
+    rows = []
+    for k in ("before", "after"):
+        w = wall[k].ravel()
+        rows.append((k, f"{np.percentile(w, 50):.0f}", f"{np.percentile(w, 99):.0f}", f"{w.max():.0f}",
+                     f"{1e3 / w.mean():.2f}", f"{cpu[k].mean():.0f}"))
+    percentile_table(rows, ("all renders", "p50 ms", "p99 ms", "max ms", "fps", "mean cpu ms"))
+    print(f"after / before: mean wall {wall['after'].mean() / wall['before'].mean():.2f}, "
+          f"mean cpu {cpu['after'].mean() / cpu['before'].mean():.2f}, "
+          f"p99 wall {np.percentile(wall['after'], 99) / np.percentile(wall['before'], 99):.2f}")
+
+
 def bench_hil(idx: Path, n: int, size: int) -> None:
     from nodes.lander_camera.hil import HilClient
     run = OUT / "lander_hil_run"
@@ -142,24 +222,36 @@ def bench_hil(idx: Path, n: int, size: int) -> None:
         site = np.array([s_site["x"], s_site["y"], s_site["z"]])
         poses = descent(site, n)
         client.request(poses[0].t, poses[0].R, poses[0].C, timeout=600)   # loading, compiling
-        lat, render = [], []
-        for q in poses:
-            t = time.perf_counter()
-            rep = client.request(q.t, q.R, q.C, timeout=60)
-            lat.append(time.perf_counter() - t)
-            render.append(rep["render_s"])
+        lat, render, alt = [], [], []
+        for rnd in range(2):                  # the descent twice: 2 n requests
+            for q in poses:
+                t = time.perf_counter()
+                rep = client.request(q.t, q.R, q.C, timeout=60)
+                lat.append(time.perf_counter() - t)
+                render.append(rep["render_s"])
+                alt.append(q.altitude_m)
         client.close()
     finally:
         p.terminate()
         p.wait(30)
     lat, render = np.array(lat) * 1e3, np.array(render) * 1e3
-    print(f"\nHIL over the service API ({n} requests along the descent, {size}x{size}, "
-          f"image + range in the reply)")
+    over = lat - render
+    print(f"\nHIL over the service API ({2 * n} requests: the descent's {n} poses twice, "
+          f"{size}x{size}, image + range in the reply)")
     percentile_table([
         ("request -> image", f"{np.percentile(lat, 50):.0f}", f"{np.percentile(lat, 99):.0f}",
-         f"{1e3 / lat.mean():.2f}"),
-        ("  of which rendering", f"{np.percentile(render, 50):.0f}", f"{np.percentile(render, 99):.0f}", ""),
-    ], ("", "p50 ms", "p99 ms", "requests/s"))
+         f"{lat.max():.0f}", f"{1e3 / lat.mean():.2f}"),
+        ("  of which rendering", f"{np.percentile(render, 50):.0f}", f"{np.percentile(render, 99):.0f}",
+         f"{render.max():.0f}", ""),
+        ("  the rest (parse, pack, ipc, unpack)", f"{np.percentile(over, 50):.1f}",
+         f"{np.percentile(over, 99):.1f}", f"{over.max():.1f}", ""),
+    ], ("", "p50 ms", "p99 ms", "max ms", "requests/s"))
+    slow = np.argsort(lat)[::-1][:4]
+    print("slowest requests: " + "; ".join(
+        f"{alt[i]:.0f} m: {lat[i]:.0f} ms (render {render[i]:.0f}, rest {over[i]:.1f})" for i in slow))
+    med = {a: np.median(render[np.array(alt) == a]) for a in sorted(set(alt))}
+    a_max = max(med, key=med.get)
+    print(f"slowest pose by its median render: {a_max:.0f} m altitude, {med[a_max]:.0f} ms")
 
 
 def main() -> int:
@@ -168,9 +260,14 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=12)
     ap.add_argument("--hil", type=int, default=40)
     ap.add_argument("--size", type=int, default=1024)
+    ap.add_argument("--baseline", type=Path, default=None,
+                    help="checkout of an earlier revision to compare with, pose by pose")
     a = ap.parse_args()
     if os.environ.get("_BENCH_LANDER_CHILD"):
         memory_child(os.environ["_BENCH_LANDER_CHILD"], a.size)
+        return 0
+    if os.environ.get("_BENCH_LANDER_WORKER"):
+        render_worker(os.environ["_BENCH_LANDER_WORKER"], a.size, a.hil)
         return 0
     OUT.mkdir(parents=True, exist_ok=True)
     print(f"load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
@@ -225,6 +322,8 @@ def main() -> int:
     print(f"\nstrip: {OUT / 'lander_strip.png'} (top: with the 0.3 m site, bottom: without)")
 
     bench_hil(idx, a.hil, a.size)
+    if a.baseline is not None:
+        bench_baseline(idx, a.baseline.resolve(), a.hil, a.size)
     return 0
 
 
