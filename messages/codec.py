@@ -228,7 +228,9 @@ def encode(mtype: str, fields: Mapping | None = None, arrays: Mapping | None = N
 
 # --- decode ---------------------------------------------------------------------------------
 
-def _buffer(frame: Any) -> memoryview:
+def frame_view(frame: Any) -> memoryview:
+    """A flat byte view of one frame (``zmq.Frame``, bytes, memoryview or numpy array), no copy.
+    Raises DecodeError if it is not a byte buffer."""
     buf = getattr(frame, "buffer", None)   # zmq.Frame: its memory, no copy
     if buf is None:
         buf = frame
@@ -239,7 +241,7 @@ def _buffer(frame: Any) -> memoryview:
 
 
 def _unpack_header(frame: Any) -> dict:
-    raw = _buffer(frame)
+    raw = frame_view(frame)
     if len(raw) > MAX_HEADER_BYTES:
         raise DecodeError(f"header frame of {len(raw)} bytes exceeds {MAX_HEADER_BYTES}")
     try:
@@ -310,7 +312,7 @@ def decode(frames: Iterable, *, keep_frames: bool = False) -> Message:
         count = 1
         for s in shape:
             count *= s
-        buf = _buffer(frames[1 + i])
+        buf = frame_view(frames[1 + i])
         if len(buf) != count * dt.itemsize:
             raise DecodeError(f"{mtype}: array {name!r} {dtype}{shape} needs {count * dt.itemsize} "
                               f"bytes, frame has {len(buf)}")
@@ -348,7 +350,7 @@ def pack_frames(frames: Iterable) -> bytes:
     """The frames of a message as one buffer: ``b"RLPK"``, u32 count, u64 length per frame,
     then each frame, every part starting on a 16-byte boundary (so arrays stay aligned).
     Used where a transport keeps whole messages only (ZeroMQ's CONFLATE) and by records."""
-    bufs = [_buffer(f) for f in frames]
+    bufs = [frame_view(f) for f in frames]
     head = PACK_MAGIC + np.array([len(bufs)], "<u4").tobytes() + np.array([len(b) for b in bufs], "<u8").tobytes()
     parts = [head, bytes(_pad(len(head)))]
     for b in bufs:
@@ -358,7 +360,7 @@ def pack_frames(frames: Iterable) -> bytes:
 
 def unpack_frames(data: Any) -> list[memoryview]:
     """The frames packed by ``pack_frames``, as views on ``data`` (no copy). Raises DecodeError."""
-    view = _buffer(data)
+    view = frame_view(data)
     if len(view) < 8 or view[:4] != PACK_MAGIC:
         raise DecodeError("not a packed message (magic)")
     n = int(np.frombuffer(view, "<u4", 1, 4)[0])

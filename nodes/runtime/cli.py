@@ -69,6 +69,10 @@ def cmd_topics(a) -> int:
             types.update(p.get("types", []))
         print(f"{t:<26} {registry.topic_policy(rd, t) or '-':<9} {','.join(sorted(types)) or '-':<22} "
               f"{s['rate']:>8.2f}  {','.join(s['pubs']) or '-'} -> {','.join(s['subs']) or '-'}")
+        if getattr(a, "endpoints", False):
+            for p in registry.publishers(rd, t):
+                key = f"  server key {p['server_key']}" if p.get("server_key") else ""
+                print(f"    {p.get('node', '?')}: {p.get('endpoint')}{key}")
     return 0
 
 
@@ -104,18 +108,17 @@ def _refuse_work(rd, topic, take: bool) -> bool:
 
 def cmd_echo(a) -> int:
     from messages import DecodeError
-    from .transport import Subscriber
     if _refuse_work(_run_dir(a), a.topic, a.take):
         return 2
-    sub = Subscriber(_run_dir(a), a.topic, node="echo")
+    sub = _subscriber(a, "echo")
     n = 0
     try:
         while a.n <= 0 or n < a.n:
-            frames = sub.recv_frames(timeout=a.timeout if a.timeout > 0 else None)
-            if frames is None:
-                print(f"no message on {a.topic} within {a.timeout} s", file=sys.stderr)
-                return 1
             try:
+                frames = sub.recv_frames(timeout=a.timeout if a.timeout > 0 else None)
+                if frames is None:
+                    print(f"no message on {a.topic} within {a.timeout} s", file=sys.stderr)
+                    return 1
                 msg = sub.decode(frames)
             except DecodeError as e:
                 print(f"bad message: {e}", file=sys.stderr)
@@ -127,17 +130,28 @@ def cmd_echo(a) -> int:
     return 0
 
 
-def cmd_hz(a) -> int:
+def _subscriber(a, name: str):
+    """The subscriber of ``a.topic``: its publishers in the run dir, or ``--endpoint`` (a
+    publisher on another host, with ``--server-key`` and ``--keys`` for CURVE)."""
     from .transport import Subscriber
+    return Subscriber(_run_dir(a), a.topic, a.policy, node=name, endpoint=a.endpoint,
+                      server_key=a.server_key, keys=a.keys, register=a.endpoint is None)
+
+
+def cmd_hz(a) -> int:
+    from messages import DecodeError
     if _refuse_work(_run_dir(a), a.topic, a.take):
         return 2
-    sub = Subscriber(_run_dir(a), a.topic, node="hz")
+    sub = _subscriber(a, "hz")
     stamps: list[float] = []
     last_print = time.monotonic()
     reports = 0
     try:
         while a.n <= 0 or reports < a.n:
-            frames = sub.recv_frames(timeout=0.1)
+            try:
+                frames = sub.recv_frames(timeout=0.1)
+            except DecodeError:
+                frames = True             # a message all the same: hz counts arrivals
             now = time.monotonic()
             if frames is not None:
                 stamps.append(now)
@@ -194,6 +208,13 @@ def cmd_keys(a) -> int:
     return 0
 
 
+def _remote_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--endpoint", default=None, help="connect to this publisher (tcp://HOST:PORT) instead of the run's")
+    p.add_argument("--server-key", default=None, help="its CURVE public key (`regolab topics --endpoints` shows it)")
+    p.add_argument("--keys", default=None, help="CURVE keys directory (regolab keys DIR)")
+    p.add_argument("--policy", default=None, help="the topic's policy when it cannot be looked up")
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if len(argv) >= 3 and argv[0] == "--run-dir" and argv[2] in ("launch", "match"):
@@ -211,16 +232,20 @@ def main(argv: list[str] | None = None) -> int:
     sp.add_parser("launch", help="start a launch file (regolab launch -h)")
     sp.add_parser("match", help="stereo matching on files (nodes.stereo.cli)")
     sp.add_parser("nodes", help="nodes: pid, state, heartbeat")
-    sp.add_parser("topics", help="topics: policy, type, rate")
+    p = sp.add_parser("topics", help="topics: policy, type, rate")
+    p.add_argument("--endpoints", action="store_true",
+                   help="also each publisher's endpoint and CURVE key (for subscribers on other hosts)")
     p = sp.add_parser("echo", help="print messages of a topic")
     p.add_argument("topic"); p.add_argument("-n", type=int, default=0, help="stop after N messages")
     p.add_argument("--timeout", type=float, default=0, help="give up after S s without a message")
     p.add_argument("--arrays", action="store_true", help="print array contents too")
     p.add_argument("--take", action="store_true", help="on a work topic: take messages from the replicas")
+    _remote_options(p)
     p = sp.add_parser("hz", help="message rate of a topic")
     p.add_argument("topic"); p.add_argument("--window", type=float, default=5.0)
     p.add_argument("-n", type=int, default=0, help="stop after N reports")
     p.add_argument("--take", action="store_true", help="on a work topic: take messages from the replicas")
+    _remote_options(p)
     p = sp.add_parser("call", help="call a service")
     p.add_argument("service"); p.add_argument("json", nargs="?", default="{}")
     p.add_argument("--timeout", type=float, default=10.0)

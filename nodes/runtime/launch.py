@@ -56,7 +56,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from . import registry
+from . import registry, shm
 from .params import ParamError, parse_text, resolve
 
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
@@ -275,8 +275,9 @@ def load(path: str | os.PathLike, overrides: list[str] | None = None,
         host = node.get("host", "localhost")
         if host not in ("localhost", "127.0.0.1", socket.gethostname()):
             raise LaunchError(f"{f}: {key}.host = {host!r}: this launcher starts processes on this host "
-                              f"only; start the node on {host} by hand (python -m MODULE --run-dir ... "
-                              f"with tcp topics) or with its own launch file there")
+                              f"only; there, start it by hand: python -m MODULE -i PORT=TOPIC@tcp://THIS_HOST:PORT "
+                              f"--server-key TOPIC=KEY --keys DIR (bind the topic to tcp here; "
+                              f"`regolab topics --endpoints` lists endpoints and keys)")
         ready_tcp = node.get("ready_tcp")
         if ready_tcp is not None:
             host, _, port = str(ready_tcp).rpartition(":")
@@ -626,6 +627,7 @@ class Launcher:
             registry.remove(self.run_dir / "launch.json")
             if not self.keep_run_dir:
                 shutil.rmtree(self.run_dir, ignore_errors=True)
+            shm.remove_segments(self.run_dir)       # what killed publishers left in /dev/shm
         self.say("launch", f"exit status {self._status}")
         return self._status
 

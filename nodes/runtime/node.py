@@ -83,7 +83,11 @@ def parse_argv(name: str, spec: Mapping, argv: list[str] | None) -> argparse.Nam
     p.add_argument("--name", default=name, help="node name (replicas: NAME.i)")
     p.add_argument("--param", "-p", action="append", metavar="K=V", help="set a parameter (text)")
     p.add_argument("--params-json", default="{}", metavar="JSON", help="parameters as a JSON object (typed)")
-    p.add_argument("--input", "-i", action="append", metavar="PORT=TOPIC", help="subscribe PORT to TOPIC")
+    p.add_argument("--input", "-i", action="append", metavar="PORT=TOPIC[@ENDPOINT]",
+                   help="subscribe PORT to TOPIC (its publishers in the run dir, or the one at ENDPOINT, "
+                        "e.g. a tcp:// publisher on another host)")
+    p.add_argument("--server-key", action="append", metavar="TOPIC=KEY",
+                   help="CURVE public key of the publisher of TOPIC@ENDPOINT (`regolab topics` shows it)")
     p.add_argument("--output", "-o", action="append", metavar="PORT=TOPIC", help="publish PORT on TOPIC")
     p.add_argument("--policy", action="append", metavar="TOPIC=POLICY", help="lossless | latest | work")
     p.add_argument("--expect", action="append", metavar="TOPIC=N",
@@ -145,8 +149,15 @@ class Node:
             raise SystemExit(2) from None
         self.run_dir = registry.resolve_run_dir(args.run_dir)
         self._inputs: dict[str, list[str]] = {}
+        self._endpoints: dict[str, str] = {}         # topic -> endpoint given on the command line
         for port, topic in _pairs(args.input, "--input"):
+            topic, at, endpoint = topic.partition("@")
+            if at:
+                if not endpoint.startswith(("tcp://", "ipc://")):
+                    raise ParamError(f"--input {port}={topic}@{endpoint}: the endpoint must be tcp://HOST:PORT or ipc://PATH")
+                self._endpoints[topic] = endpoint
             self._inputs.setdefault(port, []).append(topic)
+        self._server_keys = dict(_pairs(args.server_key, "--server-key"))
         self._output_topics = dict(_pairs(args.output, "--output"))
         launch = registry.launch_info(self.run_dir).get("topics", {})
         self._policy = {t: c.get("policy") for t, c in launch.items() if isinstance(c, dict)}
@@ -177,7 +188,8 @@ class Node:
             for topic in topics:
                 self._subs.append((port, Subscriber(
                     self.run_dir, topic, self._policy.get(topic), node=self.name, keys=self._keys,
-                    hwm=self._hwm.get(topic), logger=self.log)))
+                    hwm=self._hwm.get(topic), logger=self.log, endpoint=self._endpoints.get(topic),
+                    server_key=self._server_keys.get(topic))))
         self._write_heartbeat()
         self._hb = threading.Thread(target=self._heartbeat_loop, name="heartbeat", daemon=True)
         self._hb.start()
@@ -397,10 +409,10 @@ class Node:
                         continue
                     kind, port, obj = kind_port
                     if kind == "input":
-                        frames = obj.take()
-                        if frames is None:
-                            continue
                         try:
+                            frames = obj.take()
+                            if frames is None:
+                                continue
                             msg = obj.decode(frames, obj.keep_frames)
                         except DecodeError as e:
                             self.log.error("dropped a bad message on %s: %s", obj.topic, e)

@@ -39,7 +39,7 @@ import zmq
 
 from messages import DecodeError, Message, decode, encode, pack_frames, unpack_frames
 
-from . import registry
+from . import registry, shm
 
 log = logging.getLogger("regolab.transport")
 
@@ -48,7 +48,7 @@ LATEST_HWM = 4
 WORK_HWM = 1
 EOS = b"\xc1EOS"     # 0xc1 never starts a msgpack value: cannot be a message header
 EOS_ACK = b"\x02ACK"
-CREDIT = b"\x01C"    # work: a replica asks for one message
+CREDIT = b"\x01C"    # work: a replica asks for one message (+ its shared-memory token and pid)
 BYE = b"\x00B"       # work: a replica leaves
 JOIN_WAIT_S = 10.0   # how long a lossless send waits for a registered subscriber to connect
 _counter = itertools.count()
@@ -218,6 +218,11 @@ class Publisher:
         self.socket = sock
         self._reg = Path(self.run_dir) / "topics" / registry.escape(topic) / f"{os.getpid()}-{next(_counter)}.json"
         self._server_key = server_key
+        self._work_tokens: dict[bytes, bytes] = {}    # work: replica -> its shared-memory token
+        self.pool = None
+        shm_dir = shm.shm_dir()
+        if self.endpoint.startswith("ipc://") and self.policy != "latest" and shm_dir is not None:
+            self.pool = shm.SegmentPool(shm_dir, shm.segment_prefix(self.run_dir))
         self._register()
 
     def _register(self) -> None:
@@ -243,24 +248,42 @@ class Publisher:
                     return
                 except ValueError:
                     continue
-                if what == CREDIT:
+                if what[:2] == CREDIT:
                     self._given[ident] = 0        # asking again: it has taken what it was given
                     self._credits.append(ident)
+                    reader = shm.parse_reader(what, 2)
+                    if reader is not None and self.pool is not None:
+                        self._work_tokens[ident] = reader[0]
+                        self.pool.reader_joined(*reader)
+                elif what[:2] == shm.RELEASE:
+                    if self.pool is not None:
+                        self.pool.release(what)
                 elif what == BYE:
                     self._given.pop(ident, None)
                     self._credits = collections.deque(c for c in self._credits if c != ident)
+                    self._reader_left(ident)
                 self._n_subs = len(self._given)
         while True:
             try:
                 ev = self.socket.recv(zmq.NOBLOCK)
             except zmq.Again:
                 return
-            if ev[:1] == b"\x01":
+            if ev[1:2] == shm.TOKEN_TOPIC and ev[:1] in (b"\x00", b"\x01"):
+                # a Subscriber's second subscription names it for the shared-memory books
+                reader = shm.parse_reader(ev, 2)
+                if reader is not None and self.pool is not None:
+                    if ev[:1] == b"\x01":
+                        self.pool.reader_joined(*reader)
+                    else:
+                        self.pool.reader_left(reader[0])
+            elif ev[:1] == b"\x01":
                 self._n_subs += 1
             elif ev[:1] == b"\x00":
                 self._n_subs = max(0, self._n_subs - 1)
             elif ev == EOS_ACK + self._token:
                 self._acks += 1
+            elif ev[:2] == shm.RELEASE and self.pool is not None:
+                self.pool.release(ev)
 
     def _needed(self) -> int:
         now = time.monotonic()
@@ -332,13 +355,16 @@ class Publisher:
         if self.policy == "work":
             self._send_work(frames)
             return
+        wire = self.pool.put(frames) if self.pool is not None else None
         while True:
             try:
-                self.socket.send_multipart(frames, copy=False)
+                self.socket.send_multipart(wire or frames, copy=False)
                 break
             except zmq.Again:
                 # queue full (lossless: a slow subscriber throttles us; work: no free replica)
                 if self._stop.is_set():
+                    if wire:
+                        self.pool.undo(wire)
                     raise TransportError(f"topic {self.topic!r}: stopped while waiting to send") from None
                 if self.policy != "work":
                     self._drain_subscriptions()
@@ -367,12 +393,17 @@ class Publisher:
                 ident = self._credits.popleft()
                 if ident not in self._given:
                     continue
+                token = self._work_tokens.get(ident)
+                wire = self.pool.put(frames, {token}) if self.pool is not None and token else None
                 try:
-                    self.socket.send_multipart([ident, *frames], copy=False)
+                    self.socket.send_multipart([ident, *(wire or frames)], copy=False)
                 except zmq.ZMQError as e:
+                    if wire:
+                        self.pool.undo(wire)
                     if e.errno != zmq.EHOSTUNREACH:
                         raise
                     self._given.pop(ident, None)   # that replica is gone: the next one
+                    self._reader_left(ident)
                     continue
                 self._given[ident] += 1
                 self.seq += 1
@@ -387,14 +418,35 @@ class Publisher:
                 last_note = time.monotonic()
             self.socket.poll(100, zmq.POLLIN)
 
+    def _reader_left(self, ident: bytes) -> None:
+        token = self._work_tokens.pop(ident, None)
+        if token is not None and self.pool is not None:
+            self.pool.reader_left(token)
+
+    def loan(self, shape, dtype="uint8") -> "np.ndarray | None":
+        """A writable array in shared memory (ipc topics) to fill and then send as one of a
+        message's arrays: the send copies nothing. None if this topic has no shared memory or
+        none is free: allocate normally then. Write nothing into it after the send."""
+        import numpy as np
+        dt = np.dtype(dtype)
+        n = int(np.prod(shape)) * dt.itemsize
+        if self.pool is None or n < shm.MIN_FRAME_BYTES:
+            return None
+        self._drain_subscriptions()
+        buf = self.pool.loan(n)
+        return None if buf is None else buf.view(dt).reshape(shape)
+
     def stats(self) -> dict:
         """Counters; ``rate_hz`` over the time since the previous call (the heartbeat's 1 s)."""
         now = time.monotonic()
         t, n = getattr(self, "_last_stats", (self.started, 0))
         self._last_stats = (now, self.sent)
-        return {"topic": self.topic, "policy": self.policy, "types": self.types, "sent": self.sent,
-                "bytes": self.bytes, "rate_hz": (self.sent - n) / max(now - t, 1e-9), "endpoint": self.endpoint,
-                "subscribers": self._n_subs, "direction": "out"}
+        out = {"topic": self.topic, "policy": self.policy, "types": self.types, "sent": self.sent,
+               "bytes": self.bytes, "rate_hz": (self.sent - n) / max(now - t, 1e-9), "endpoint": self.endpoint,
+               "subscribers": self._n_subs, "direction": "out"}
+        if self.pool is not None:
+            out["shm"] = self.pool.stats()
+        return out
 
     def flush(self, timeout: float = 10.0) -> bool:
         """Wait until every connected subscriber has taken every message sent so far.
@@ -458,9 +510,14 @@ class Publisher:
             self._monitor.close(0)
         if linger is None:
             linger = self.socket.linger
+        flushed = True
         if linger and linger > 0 and self.sent:
-            self.flush(linger / 1000)
+            flushed = self.flush(linger / 1000)
         self.socket.close(max(linger or 0, 0))
+        if self.pool is not None and flushed:
+            # every subscriber has its messages, so has mapped their segments: unlinking
+            # frees nothing it still reads. Not flushed: the launcher removes them at the end.
+            self.pool.close()
 
     def __enter__(self):
         return self
@@ -495,6 +552,8 @@ class Subscriber:
         self.keys = Path(keys) if keys else None
         self.server_key = server_key
         self._hwm = hwm
+        self._shm_token = os.urandom(8)
+        self._shm = shm.SegmentReader(self._shm_token)
         self.socket = self._make_socket()
         self.replaced = False                    # set when the socket was re-made (event loops re-poll)
         self.connected: dict[str, str] = {}      # endpoint -> policy
@@ -530,6 +589,7 @@ class Subscriber:
             sock = ctx.socket(zmq.XSUB)
             sock.rcvhwm = (LATEST_HWM if self.policy == "latest" else LOSSLESS_HWM) if hwm is None else hwm
             sock.sndhwm = 1000
+            sock.send(shm.token_subscription(self._shm_token))   # first: named before it is sent to
             sock.send(b"\x01")
         sock.linger = 0
         return sock
@@ -579,9 +639,10 @@ class Subscriber:
 
     def want(self) -> None:
         """work: ask for the next message(s); the event loop calls this when it is idle."""
+        self.send_releases()
         while self._owed > 0:
             try:
-                self.socket.send(CREDIT, zmq.NOBLOCK)
+                self.socket.send(CREDIT + self._shm_token + shm.struct_pid(), zmq.NOBLOCK)
             except zmq.Again:
                 return
             self._owed -= 1
@@ -614,19 +675,35 @@ class Subscriber:
                 continue
             return frames
 
+    def send_releases(self) -> None:
+        """Tell the publishers which shared-memory segments this process no longer reads."""
+        if not self._shm.queue:
+            return
+        for msg in self._shm.releases():
+            # XSUB sends upstream messages to every publisher; a DEALER to one in turn
+            for _ in range(len(self.connected) if self.policy == "work" else 1):
+                try:
+                    self.socket.send(msg, zmq.NOBLOCK)
+                except zmq.ZMQError:
+                    break
+
     def take(self) -> list | None:
-        """The frames of a message that is already queued (non-blocking), or None."""
+        """The frames of a message that is already queued (non-blocking), or None. Raises
+        ``messages.DecodeError`` if its shared memory cannot be read."""
+        self.send_releases()
         frames = self._recv()
         if frames is None:
             return None
         if self.policy == "work":
             self._owed += 1
-        elif self.policy == "latest":
+        self.received += 1
+        if frames[0].buffer[:len(shm.SHM_MARK)] == shm.SHM_MARK:
+            return self._shm.open(frames)
+        if self.policy == "latest":
             try:
                 frames = unpack_frames(frames[0])
             except DecodeError as e:
                 frames = [b"", memoryview(str(e).encode())]  # decode() will report it as bad
-        self.received += 1
         return frames
 
     def decode(self, frames: list, keep_frames: bool = False) -> Message:
@@ -666,6 +743,7 @@ class Subscriber:
             registry.remove(self._reg)
         if self.socket.closed:
             return
+        self.send_releases()
         if self.policy == "work" and self.connected:
             try:
                 for _ in self.connected:

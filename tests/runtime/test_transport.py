@@ -1,15 +1,17 @@
 """Topics between real processes: policies, late joiners, bad messages, gaps, tcp + CURVE."""
+import subprocess
 import time
 
 import msgpack
 import numpy as np
 import pytest
+import zmq.auth
 
 from messages import encode
 from nodes.runtime import Publisher, Subscriber, TransportError, call
 from nodes.runtime.keys import make_keys
 
-from rt_helpers import node, read_log, wait_for
+from rt_helpers import PY, env, node, read_log, wait_for
 
 
 def test_lossless_throttles_sender_and_loses_nothing(run_dir):
@@ -148,6 +150,39 @@ def test_curve_only_authorised_clients_receive(run_dir, tmp_path):
     assert pub.n_subscribers == 1
     for s in (good, bad, plain):
         s.close()
+    pub.close()
+
+
+def test_node_on_another_host_subscribes_by_endpoint_with_curve(run_dir, tmp_path):
+    """A node started by hand elsewhere: its own run dir (it cannot see this one's registry),
+    ``--input PORT=TOPIC@ENDPOINT`` and ``--server-key``; ``regolab echo --endpoint`` alike."""
+    keys = tmp_path / "keys"
+    make_keys(keys)
+    pub = Publisher(run_dir, "sec", "lossless", node="p", bind="tcp://0.0.0.0:*", keys=keys)
+    port = pub.endpoint.rsplit(":", 1)[1]
+    remote_dir = tmp_path / "remote"
+    log = tmp_path / "remote.log"
+    server_key = zmq.auth.load_certificate(str(keys / "server.key"))[0].decode()
+    lst = node("rl_listener", "--name", "far", "-p", f"log={log}", "-p", "expect=3",
+               "-i", f"in=sec@tcp://127.0.0.2:{port}", "--server-key", f"sec={server_key}",
+               "--keys", str(keys), run_dir=remote_dir)
+    assert pub.wait_for_subscribers(1, timeout=30)
+    for i in range(3):
+        pub.send("pass_complete", {"pass_id": "s", "n_items": i, "what": "far"})
+    assert lst.wait(30) == 0
+    assert [r["fields"]["n_items"] for r in read_log(log)] == [0, 1, 2]
+    assert wait_for(lambda: pub.n_subscribers == 0, 10)     # the node is gone
+    echo = subprocess.Popen([PY, "-m", "nodes.runtime.cli", "--run-dir", str(tmp_path / "r2"), "echo", "sec",
+                             "-n", "1", "--timeout", "20", "--endpoint", f"tcp://127.0.0.2:{port}",
+                             "--server-key", server_key, "--keys", str(keys)],
+                            env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert pub.wait_for_subscribers(1, timeout=30)
+    pub.send("pass_complete", {"pass_id": "s", "n_items": 7, "what": "far"})
+    out, err = echo.communicate(timeout=30)
+    assert echo.returncode == 0 and '"n_items": 7' in out, err
+    from nodes.runtime import Node, ParamError
+    with pytest.raises(ParamError, match="endpoint must be"):
+        Node("x", {}, ["--input", "in=sec@udp://nowhere", "--run-dir", str(tmp_path / "r3")])
     pub.close()
 
 
