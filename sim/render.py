@@ -24,6 +24,8 @@ import math
 import numba as nb
 import numpy as np
 
+from nodes.lander_camera.raycast import slab
+
 BLOCK = 16
 
 
@@ -69,29 +71,13 @@ def _cast(h, bm, x0, y0, res, block, zmax, zmin, ox, oy, oz, dx, dy, dz):
         t = 0.0
     t_end = (zmin - oz) / dz
     # clip the ray to the grid's footprint so rays entering from outside are not lost
-    gx1 = x0 + (h.shape[1] - 1) * res
-    gy1 = y0 + (h.shape[0] - 1) * res
-    if dx != 0.0:
-        ta_ = (x0 - ox) / dx
-        tb_ = (gx1 - ox) / dx
-        if ta_ > tb_:
-            ta_, tb_ = tb_, ta_
-        if ta_ > t:
-            t = ta_
-        if tb_ < t_end:
-            t_end = tb_
-    elif ox < x0 or ox > gx1:
-        return np.nan
-    if dy != 0.0:
-        ta_ = (y0 - oy) / dy
-        tb_ = (gy1 - oy) / dy
-        if ta_ > tb_:
-            ta_, tb_ = tb_, ta_
-        if ta_ > t:
-            t = ta_
-        if tb_ < t_end:
-            t_end = tb_
-    elif oy < y0 or oy > gy1:
+    # (the lander camera's slab test: a ray parallel to an axis and outside the grid
+    # gets an empty interval)
+    ax, bx = slab(ox, dx, x0, x0 + (h.shape[1] - 1) * res)
+    ay, by = slab(oy, dy, y0, y0 + (h.shape[0] - 1) * res)
+    t = max(t, ax, ay)
+    t_end = min(t_end, bx, by)
+    if t > t_end:
         return np.nan
     t += 1e-9
     t_end -= 1e-9

@@ -215,7 +215,13 @@ def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy,
 
 
 @njit(cache=True, inline="always")
-def _slab(o, d, lo, hi):
+def slab(o, d, lo, hi):
+    """The ray parameters (t_in, t_out) between which o + t d lies in [lo, hi] (one axis);
+    (-INF, INF) for a ray parallel to the slab inside it, (INF, -INF) outside it.
+
+    Shared with the testbed's renderer (``sim.render``); numba's cache does not follow a
+    change here into its callers in other files: clear their caches if it ever changes.
+    """
     if d != 0.0:
         a = (lo - o) / d
         b = (hi - o) / d
@@ -227,7 +233,7 @@ def _slab(o, d, lo, hi):
 
 @njit(cache=True, inline="always")
 def _slab_inv(o, d, inv_d, lo, hi):
-    """``_slab`` with 1 / d given (any value when d = 0)."""
+    """``slab`` with 1 / d given (any value when d = 0)."""
     if d != 0.0:
         a = (lo - o) * inv_d
         b = (hi - o) * inv_d
@@ -308,8 +314,8 @@ def _block_bound(mflat, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy, dz, theta
             return INF
         t = (oz - zmax) / descent
     top = float(1 << K)
-    ta_u, tb_u = _slab(u0, du, -top, hshape[l, 0, 1] - 1.0 + top)
-    ta_v, tb_v = _slab(v0, dv, -top, hshape[l, 0, 0] - 1.0 + top)
+    ta_u, tb_u = slab(u0, du, -top, hshape[l, 0, 1] - 1.0 + top)
+    ta_v, tb_v = slab(v0, dv, -top, hshape[l, 0, 0] - 1.0 + top)
     t_end = min(tb_u, tb_v)
     t = max(t, ta_u, ta_v)
     if t >= t_end:
