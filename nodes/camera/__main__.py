@@ -80,7 +80,10 @@ def main(argv=None) -> int:
             continue
         for cam, shot, stamp in shots:
             R, C = cams[cam].nominal_pose(x_axis)
-            arrays = {"gray": bayer_to_gray_half(shot["bayer"]), "R": R, "C": C}
+            bayer = shot["bayer"]
+            # written straight into shared memory when the topic has it: sent without a copy
+            gray = frames_out.loan((bayer.shape[0] // 2, bayer.shape[1] // 2), bayer.dtype)
+            arrays = {"gray": bayer_to_gray_half(bayer, out=gray), "R": R, "C": C}
             if p["send_bayer"]:
                 arrays["bayer"] = shot["bayer"]
             frames_out.send("camera_frame", {

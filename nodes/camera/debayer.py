@@ -4,11 +4,12 @@ from __future__ import annotations
 import numpy as np
 
 
-def bayer_to_gray_half(bayer: np.ndarray) -> np.ndarray:
+def bayer_to_gray_half(bayer: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """Gray image at half resolution: the mean of each 2x2 RGGB cell.
 
     bayer: (H, W) uint8 or uint16 RGGB mosaic, H and W even. Returns (H/2, W/2) of the
-    same dtype, rounded. Half-resolution pixel (u, v) is centred on full-resolution
+    same dtype, rounded, written into ``out`` if given (e.g. a publisher's shared-memory
+    loan, so that the frame is sent without a copy). Half-resolution pixel (u, v) is centred on full-resolution
     (2u + 0.5, 2v + 0.5) (see ``nodes.calibration.CameraModel.half``).
     """
     b = np.asarray(bayer)
@@ -16,4 +17,9 @@ def bayer_to_gray_half(bayer: np.ndarray) -> np.ndarray:
         raise ValueError(f"a Bayer mosaic must be 2-D with even sides, got shape {b.shape}")
     h, w = b.shape
     s = b.reshape(h // 2, 2, w // 2, 2).astype(np.uint32).sum(axis=(1, 3))
-    return ((s + 2) // 4).astype(b.dtype)
+    if out is None:
+        return ((s + 2) // 4).astype(b.dtype)
+    if out.shape != (h // 2, w // 2) or out.dtype != b.dtype:
+        raise ValueError(f"out must be {b.dtype}{(h // 2, w // 2)}, got {out.dtype}{out.shape}")
+    s += 2
+    return np.floor_divide(s, 4, out=out, casting="unsafe")
