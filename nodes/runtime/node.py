@@ -381,6 +381,7 @@ class Node:
                 for due, _ in self._timers.values():
                     wait = min(wait, max(0.0, due - now))
                 for _, sub in self._subs:
+                    sub.send_releases()        # shared memory this node no longer reads
                     if sub.policy == "work":
                         sub.want()             # idle now: a work replica asks for the next job
                 ready = dict(poller.poll(int(wait * 1000)))

@@ -167,6 +167,8 @@ class SegmentPool:
         self.readers: dict[bytes, int] = {}       # token -> pid
         self.departed: dict[bytes, int] = {}      # token -> pid of readers gone holding segments
         self.sent = self.inline = 0
+        self.released = 0        # segments that came back
+        self.starved = False     # a wait for a segment timed out and none came back since
         self._next = 0
         self._uses = 0
         self._broken = False
@@ -198,6 +200,9 @@ class SegmentPool:
             seg = self.segments.get(index)
             if seg is not None and seg.head is not None and int(seg.head[1]) == seq:
                 seg.holders.discard(token)
+                if seg.free:
+                    self.released += 1
+                    self.starved = False
 
     def _reclaim(self) -> None:
         """Take back the segments of readers whose process is gone (killed: never released)."""
@@ -250,10 +255,19 @@ class SegmentPool:
             return self._create(size)
         return None
 
-    def loan(self, nbytes: int) -> np.ndarray | None:
-        """A writable array of ``nbytes`` in a segment (None if none can be had): fill it and
-        send the arrays made from it, the send then copies nothing."""
-        seg = self._acquire(HEADER_BYTES + _aligned(nbytes))
+    def _get(self, nbytes: int, wait) -> _Segment | None:
+        seg = self._acquire(nbytes)
+        while seg is None and wait is not None and not self.starved:
+            released = self.released
+            wait()
+            seg = self._acquire(nbytes)
+            self.starved = seg is None and self.released == released
+        return seg
+
+    def loan(self, nbytes: int, wait=None) -> np.ndarray | None:
+        """A writable array of ``nbytes`` in a segment (None if none can be had; ``wait`` as
+        for ``put``): fill it and send the arrays made from it, the send then copies nothing."""
+        seg = self._get(HEADER_BYTES + _aligned(nbytes), wait)
         if seg is None:
             return None
         seg.loaned = True
@@ -268,9 +282,14 @@ class SegmentPool:
                     return s, addr - base
         return None
 
-    def put(self, frames: list, readers: set[bytes] | None = None) -> list | None:
+    def put(self, frames: list, readers: set[bytes] | None = None, wait=None) -> list | None:
         """The wire frames of a message whose large array frames go through a segment, or
-        None if it has none or no segment is free (then it goes inline)."""
+        None if it has none or no segment is free (then it goes inline).
+
+        ``wait()``, if given, is called when every segment is taken: it waits a little for
+        releases and says whether any came. Readers release a message when they take the
+        next, so a stream needs only a short wait; readers that keep their messages make it
+        time out once, and then messages go inline at once until a segment comes back."""
         big = [i for i in range(1, len(frames)) if _nbytes(frames[i]) >= MIN_FRAME_BYTES]
         if not big:
             return None
@@ -288,8 +307,7 @@ class SegmentPool:
             seg.loaned = False
             seg.head[1] += 1 if int(seg.head[1]) % 2 else 2
         else:
-            need = HEADER_BYTES + sum(_aligned(views[i].nbytes) for i in big)
-            seg = self._acquire(need)
+            seg = self._get(HEADER_BYTES + sum(_aligned(views[i].nbytes) for i in big), wait)
             if seg is None:
                 self.inline += 1
                 return None

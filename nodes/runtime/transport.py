@@ -50,6 +50,8 @@ EOS = b"\xc1EOS"     # 0xc1 never starts a msgpack value: cannot be a message he
 EOS_ACK = b"\x02ACK"
 CREDIT = b"\x01C"    # work: a replica asks for one message (+ its shared-memory token and pid)
 BYE = b"\x00B"       # work: a replica leaves
+RELEASE_BATCH = 4    # shared-memory releases sent together while busy (each send costs ~0.1 ms)
+SHM_WAIT_S = 0.05    # how long a send waits for a shared-memory segment before it goes inline
 JOIN_WAIT_S = 10.0   # how long a lossless send waits for a registered subscriber to connect
 _counter = itertools.count()
 _auth_lock = threading.Lock()
@@ -355,7 +357,7 @@ class Publisher:
         if self.policy == "work":
             self._send_work(frames)
             return
-        wire = self.pool.put(frames) if self.pool is not None else None
+        wire = self.pool.put(frames, wait=self._wait_for_release) if self.pool is not None else None
         while True:
             try:
                 self.socket.send_multipart(wire or frames, copy=False)
@@ -394,7 +396,8 @@ class Publisher:
                 if ident not in self._given:
                     continue
                 token = self._work_tokens.get(ident)
-                wire = self.pool.put(frames, {token}) if self.pool is not None and token else None
+                wire = (self.pool.put(frames, {token}, wait=self._wait_for_release)
+                        if self.pool is not None and token else None)
                 try:
                     self.socket.send_multipart([ident, *(wire or frames)], copy=False)
                 except zmq.ZMQError as e:
@@ -418,6 +421,18 @@ class Publisher:
                 last_note = time.monotonic()
             self.socket.poll(100, zmq.POLLIN)
 
+    def _wait_for_release(self) -> None:
+        """Every shared-memory segment is taken: take in subscriber messages (releases among
+        them) for up to ``SHM_WAIT_S``, or until one segment came back."""
+        released = self.pool.released
+        deadline = time.monotonic() + SHM_WAIT_S
+        while self.pool.released == released and not self._stop.is_set():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return
+            self.socket.poll(max(1, int(left * 1000)), zmq.POLLIN)
+            self._drain_subscriptions()
+
     def _reader_left(self, ident: bytes) -> None:
         token = self._work_tokens.pop(ident, None)
         if token is not None and self.pool is not None:
@@ -433,7 +448,7 @@ class Publisher:
         if self.pool is None or n < shm.MIN_FRAME_BYTES:
             return None
         self._drain_subscriptions()
-        buf = self.pool.loan(n)
+        buf = self.pool.loan(n, wait=self._wait_for_release)
         return None if buf is None else buf.view(dt).reshape(shape)
 
     def stats(self) -> dict:
@@ -639,7 +654,6 @@ class Subscriber:
 
     def want(self) -> None:
         """work: ask for the next message(s); the event loop calls this when it is idle."""
-        self.send_releases()
         while self._owed > 0:
             try:
                 self.socket.send(CREDIT + self._shm_token + shm.struct_pid(), zmq.NOBLOCK)
@@ -652,6 +666,7 @@ class Subscriber:
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             self.maybe_refresh()
+            self.send_releases()          # before waiting: a publisher may wait for them
             self.want()
             wait = 250 if deadline is None else max(0, min(250, int((deadline - time.monotonic()) * 1000)))
             if self.socket.poll(wait, zmq.POLLIN):
@@ -690,7 +705,8 @@ class Subscriber:
     def take(self) -> list | None:
         """The frames of a message that is already queued (non-blocking), or None. Raises
         ``messages.DecodeError`` if its shared memory cannot be read."""
-        self.send_releases()
+        if len(self._shm.queue) >= RELEASE_BATCH:
+            self.send_releases()
         frames = self._recv()
         if frames is None:
             return None
