@@ -95,18 +95,11 @@ def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy,
             t_lod *= 2.0
         if lod >= K:
             t_lod = INF
-    # start at the level whose cells match the ray's horizontal run through the layer's
-    # height range: coarser cells would all be entered anyway
-    hz = math.sqrt(du * du + dv * dv)
-    run = (zmax - lp[l, 7]) * hz / max(-dz, 1e-9) if dz < 0.0 else INF
-    if run < 1.0:
-        level = lod
-    elif run < 2.0 ** K:
-        level = max(lod, int(math.log2(run)) + 1)
-    # after a block's free distance the terrain is within a few block radii (~8 px)
-    near = t * pix * inv * 8.0
-    if near > 1.0 and near < 2.0 ** K:
-        level = min(level, max(lod, int(math.log2(near)) + 1))
+    # start three levels above the level of detail (cells of ~8 pixel footprints): after
+    # the block's free distance the terrain is about that near, and a pass climbs a level
+    # per step anyway (measured: fewer steps than sizing the start by the ray's run
+    # through the layer's height range, above all low over the terrain)
+    level = min(lod + 3, K)
     while t < t1 and it < 100000:
         it += 1
         while t >= t_lod:

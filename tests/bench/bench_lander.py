@@ -204,7 +204,21 @@ def bench_baseline(idx: Path, base: Path, n: int, size: int, rounds: int = 2) ->
           f"p99 wall {np.percentile(wall['after'], 99) / np.percentile(wall['before'], 99):.2f}")
 
 
-def bench_hil(idx: Path, n: int, size: int) -> None:
+def hil_nice() -> int:
+    """The scheduling priority launch/hil.toml gives the lander camera node."""
+    import tomllib
+    doc = tomllib.loads((ROOT / "launch" / "hil.toml").read_text())
+    return int(next(n for n in doc["node"] if n["name"] == "lander_camera").get("nice", 0))
+
+
+def _set_nice(nice: int) -> None:
+    try:                        # as the launcher does (raising priority needs root)
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    except OSError:
+        pass
+
+
+def bench_hil(idx: Path, n: int, size: int, nice: int = 0) -> None:
     from nodes.lander_camera.hil import HilClient
     run = OUT / "lander_hil_run"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -215,7 +229,8 @@ def bench_hil(idx: Path, n: int, size: int) -> None:
     p = subprocess.Popen([sys.executable, "-m", "nodes.lander_camera", "--run-dir", str(run),
                           "--params-json", json.dumps(params), "--output", "images=lander/images",
                           "--policy", "lander/images=latest"], env=env,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                         preexec_fn=(lambda: _set_nice(nice)) if nice else None)
     try:
         client = HilClient(run)
         s_site = json.loads(idx.read_text())["site"]
@@ -237,7 +252,8 @@ def bench_hil(idx: Path, n: int, size: int) -> None:
     lat, render = np.array(lat) * 1e3, np.array(render) * 1e3
     over = lat - render
     print(f"\nHIL over the service API ({2 * n} requests: the descent's {n} poses twice, "
-          f"{size}x{size}, image + range in the reply)")
+          f"{size}x{size}, image + range in the reply; node at nice {nice}; load average "
+          f"{os.getloadavg()[0]:.1f})")
     percentile_table([
         ("request -> image", f"{np.percentile(lat, 50):.0f}", f"{np.percentile(lat, 99):.0f}",
          f"{lat.max():.0f}", f"{1e3 / lat.mean():.2f}"),
@@ -322,6 +338,9 @@ def main() -> int:
     print(f"\nstrip: {OUT / 'lander_strip.png'} (top: with the 0.3 m site, bottom: without)")
 
     bench_hil(idx, a.hil, a.size)
+    nice = hil_nice()
+    if nice and (nice >= 0 or os.geteuid() == 0):
+        bench_hil(idx, a.hil, a.size, nice)            # as launch/hil.toml runs it
     if a.baseline is not None:
         bench_baseline(idx, a.baseline.resolve(), a.hil, a.size)
     return 0
