@@ -33,6 +33,13 @@ Launch file (TOML)::
     command = ["python", "-m", "can_remote", "-p", "${can_port}", "-i", "virtual", "-c", "0"]
     ready_tcp = "127.0.0.1:${can_port}"     # ready once the port accepts
 
+    [[include]]                 # another launch file's nodes (all, or these), after this file's
+    file = "pel_scan.toml"      # relative to this file
+    nodes = ["fusion", "stereo"]
+
+An included file adds its ``[args]`` and ``[topics]`` that this file does not declare (this
+file's values win, and command-line overrides reach the included nodes too).
+
 ``${arg}`` alone in a string is replaced by the typed value, inside a longer string by its
 text. Everything is checked before any process starts (``LaunchError`` names file and key).
 """
@@ -61,11 +68,12 @@ from .params import ParamError, parse_text, resolve
 
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)\}")
-_TOP_KEYS = {"args", "topics", "node", "keys", "insecure", "ready_timeout", "stop_timeout", "run_dir"}
+_TOP_KEYS = {"args", "topics", "node", "include", "keys", "insecure", "ready_timeout", "stop_timeout", "run_dir"}
 _NODE_KEYS = {"name", "module", "command", "params", "inputs", "outputs", "replicas", "respawn",
               "respawn_max", "required", "ready_tcp", "ready_timeout", "provides", "requires", "env",
               "cwd", "host", "nice"}
 RECORDER = "nodes.runtime.record"
+_ORIGIN = "\0included from"        # marks a node block taken from an included file
 
 
 class LaunchError(ValueError):
@@ -162,11 +170,13 @@ def _ensure_import_path() -> None:
             sys.path.append(p)
 
 
-def load(path: str | os.PathLike, overrides: list[str] | None = None,
-         sets: list[str] | None = None) -> LaunchSpec:
-    """Read and check a launch file with ``name=value`` argument overrides and
-    ``node.param=value`` parameter overrides; raises ``LaunchError``."""
-    path = Path(path)
+def _read(path: Path, stack: tuple = ()) -> dict:
+    """The TOML of a launch file with its ``[[include]]`` entries expanded (recursively):
+    each one adds the included file's ``[args]`` defaults and ``[topics]`` that this file
+    does not declare itself (this file's win), and its ``[[node]]`` blocks (all, or those
+    named in ``nodes``, in the included file's order) after this file's own nodes; an
+    included node without ``ready_timeout`` keeps its file's top-level one. Substitution
+    happens later, with the arguments of the file given to ``load``."""
     f = str(path)
     try:
         data = tomllib.loads(path.read_text())
@@ -177,6 +187,65 @@ def load(path: str | os.PathLike, overrides: list[str] | None = None,
     unknown = set(data) - _TOP_KEYS
     if unknown:
         raise LaunchError(f"{f}: unknown top-level key(s) {sorted(unknown)} (known: {sorted(_TOP_KEYS)})")
+    includes = data.pop("include", [])
+    if not includes:
+        return data
+    if not (isinstance(includes, list) and all(isinstance(i, dict) for i in includes)):
+        raise LaunchError(f"{f}: include must be [[include]] tables {{file, nodes}}")
+    for k in ("args", "topics"):
+        if not isinstance(data.get(k, {}), dict):
+            raise LaunchError(f"{f}: [{k}] must be a table")
+    if not isinstance(data.get("node", []), list):
+        raise LaunchError(f"{f}: node must be [[node]] tables")
+    args, topics, nodes = dict(data.get("args", {})), dict(data.get("topics", {})), list(data.get("node", []))
+    here = path.resolve()
+    for i, inc in enumerate(includes):
+        key = f"include[{i}]"
+        bad = set(inc) - {"file", "nodes"}
+        if bad:
+            raise LaunchError(f"{f}: {key}: unknown key(s) {sorted(bad)} (known: ['file', 'nodes'])")
+        if not isinstance(inc.get("file"), str) or not inc["file"]:
+            raise LaunchError(f"{f}: {key}.file must be the path of a launch file (relative to this one)")
+        sub_path = path.parent / inc["file"]
+        if sub_path.resolve() in stack + (here,):
+            chain = " -> ".join(str(p) for p in stack + (here, sub_path.resolve()))
+            raise LaunchError(f"{f}: {key}.file: include cycle: {chain}")
+        try:
+            sub = _read(sub_path, stack + (here,))
+        except LaunchError as e:
+            raise LaunchError(f"{f}: {key}.file: {e}") from None
+        for k, v in sub.get("args", {}).items():
+            args.setdefault(k, v)
+        for t, c in sub.get("topics", {}).items():
+            topics.setdefault(t, c)
+        sub_nodes = [n for n in sub.get("node", []) if isinstance(n, dict)]
+        wanted = inc.get("nodes")
+        if wanted is not None:
+            if not (isinstance(wanted, list) and all(isinstance(n, str) for n in wanted)):
+                raise LaunchError(f"{f}: {key}.nodes must be a list of node names of {inc['file']}")
+            have = [n.get("name") for n in sub_nodes]
+            missing = [n for n in wanted if n not in have]
+            if missing:
+                raise LaunchError(f"{f}: {key}.nodes: {inc['file']} has no node(s) {missing} "
+                                  f"(it has: {', '.join(str(n) for n in have)})")
+            sub_nodes = [n for n in sub_nodes if n.get("name") in wanted]
+        for n in sub_nodes:
+            n = dict(n)
+            if "ready_timeout" not in n and "ready_timeout" in sub:
+                n["ready_timeout"] = sub["ready_timeout"]
+            n.setdefault(_ORIGIN, str(sub_path))
+            nodes.append(n)
+    data.update(args=args, topics=topics, node=nodes)
+    return data
+
+
+def load(path: str | os.PathLike, overrides: list[str] | None = None,
+         sets: list[str] | None = None) -> LaunchSpec:
+    """Read and check a launch file with ``name=value`` argument overrides and
+    ``node.param=value`` parameter overrides; raises ``LaunchError``."""
+    path = Path(path)
+    f = str(path)
+    data = _read(path)
     # args
     args = dict(data.get("args", {}))
     if not isinstance(data.get("args", {}), dict):
@@ -234,8 +303,13 @@ def load(path: str | os.PathLike, overrides: list[str] | None = None,
     groups = []
     seen: dict[str, str] = {}
     for i, raw in enumerate(raw_nodes):
+        if not isinstance(raw, dict):
+            raise LaunchError(f"{f}: node[{i}] must be a table")
+        raw = dict(raw)
+        origin = raw.pop(_ORIGIN, None)
         name = raw.get("name")
-        key = f"node[{i}]" + (f" ({name})" if name else "")
+        key = f"node[{i}]" + (f" ({name}" + (f", included from {origin}" if origin else "") + ")"
+                              if name else "")
         if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.\-]*", name):
             raise LaunchError(f"{f}: {key}.name must be a name of letters, digits, '_', '-', '.'")
         bad = set(raw) - _NODE_KEYS

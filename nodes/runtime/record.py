@@ -7,6 +7,23 @@ ZeroMQ frames exactly as received (``message_encoding = "regolab-frames"``, the 
 Chunks are closed at least every ``chunk_s`` seconds and the file is flushed after each, so a
 recorder killed with SIGKILL leaves a file readable up to its last complete chunk
 (``read_messages`` reads such a file).
+
+Replay (``play``, ``regolab play``, or this module as a node with ``mode = "play"``): every
+message goes out on its recorded topic with its recorded frames (source, sequence numbers,
+time stamps), so a subscriber cannot tell it from live. The clock starts only once every
+played topic has its subscribers (a node: those the launch file wires to its outputs), and
+the record's order across topics is kept at the subscribers: before a message on another
+topic than the previous one, the player waits until that topic's subscribers have taken
+what it sent (a scan's ``done`` event cannot overtake its last frames, whatever the rate).
+As a node, ``copy_from`` names an acquisition's out dir whose ``setup/`` and ``truth/`` are
+copied into ``out`` before the node says ready: the files a live run's testbed writes, there
+for the nodes started after it (launch/reprocess.toml)::
+
+    [[node]]
+    name = "play"
+    module = "nodes.runtime.record"
+    params = {mode = "play", copy_from = "out/acq", out = "out/re", rate = 0}   # path: out/acq/acquire.mcap
+    outputs = {frames = "camera/frames", events = "motion/events"}   # the topics played
 """
 from __future__ import annotations
 
@@ -27,10 +44,17 @@ from . import registry
 
 ENCODING = "regolab-frames"
 PARAMS = {
-    "path": (str, None),      # the .mcap file to write
-    "topics": (list, []),     # topics to record; empty: every topic, also those that appear later
-    "chunk_s": (float, 1.0),  # close a chunk at least this often (what a SIGKILL can lose)
+    "mode": (str, "record"),  # record | play
+    "path": (str, ""),        # record: the .mcap file to write; play: the one to read
+                              # (default: acquire.mcap in copy_from)
+    "topics": (list, []),     # record: topics to record; empty: every topic, also those that appear later
+    "chunk_s": (float, 1.0),  # record: close a chunk at least this often (what a SIGKILL can lose)
+    "rate": (float, 1.0),     # play: x the recorded timing; 0 = as fast as the subscribers take it
+    "copy_from": (str, ""),   # play: an acquisition's out dir: its setup/ and truth/ go into out
+    "out": (str, ""),         # play: the run's out dir (with copy_from)
+    "flush_s": (float, 600.0),  # play: how long to wait for subscribers to take a message (order, end)
 }
+COPIED = ("setup", "truth")   # what copy_from brings into out: what the testbed writes in a live run
 
 
 class McapRecorder:
@@ -100,6 +124,58 @@ def read_messages(path: str | os.PathLike) -> Iterator[tuple[str, int, list[memo
             return            # the file ends in the middle of a record: what came before is whole
 
 
+def record_topics(path: str | os.PathLike) -> dict[str, str]:
+    """Topic -> policy of the regolab channels of a record, in order of first appearance
+    (from the summary; a file without one, cut short, is read through)."""
+    from mcap.reader import make_reader
+    try:
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+    except (McapError, EOFError, ValueError, OSError):
+        summary = None
+    if summary is not None and summary.channels:
+        return {ch.topic: ch.metadata.get("policy", "lossless") for _, ch in sorted(summary.channels.items())
+                if ch.message_encoding == ENCODING}
+    out: dict[str, str] = {}
+    for topic, _, _, meta in read_messages(path):
+        out.setdefault(topic, meta.get("policy", "lossless"))
+    return out
+
+
+def replay(path: str | os.PathLike, pubs: dict, rate: float = 1.0, flush_s: float = 600.0,
+           log=print, stopped=lambda: False) -> int:
+    """Send the messages of ``path`` whose topic has a publisher in ``pubs`` (topic ->
+    Publisher): first wait for every publisher's subscribers, then send in record order with
+    the record's timing (``rate`` x, 0 = no waiting), each topic flushed before a message on
+    another one. Returns the number of messages sent."""
+    for pub in pubs.values():
+        if pub.policy == "lossless" and not pub.wait_for_subscribers():
+            return 0                      # stopped while waiting
+    t0_rec = t0 = None
+    last = None
+    n = 0
+    for topic, log_ns, frames, _ in read_messages(path):
+        if stopped():
+            break
+        pub = pubs.get(topic)
+        if pub is None:
+            continue
+        if last is not None and last is not pub and last.policy != "latest":
+            if not last.flush(flush_s):
+                log(f"the subscribers of {last.topic} did not take its messages within {flush_s:.0f} s; "
+                    f"going on (the order across topics may not hold)")
+        if rate > 0:
+            if t0 is None:
+                t0_rec, t0 = log_ns, time.monotonic()
+            wait = (log_ns - t0_rec) / 1e9 / rate - (time.monotonic() - t0)
+            if wait > 0:
+                time.sleep(wait)
+        pub.send_frames(frames)
+        last = pub
+        n += 1
+    return n
+
+
 def play(path: str | os.PathLike, run_dir=None, rate: float = 1.0, topics: list[str] | None = None,
          log=print) -> int:
     """Republish a record on its topics with its timing (``rate`` x; 0 = as fast as the
@@ -107,23 +183,12 @@ def play(path: str | os.PathLike, run_dir=None, rate: float = 1.0, topics: list[
     from .transport import Publisher
     run_dir = registry.resolve_run_dir(run_dir, discover=True)
     pubs: dict[str, Publisher] = {}
-    t0_rec = t0 = None
     n = 0
     try:
-        for topic, log_ns, frames, meta in read_messages(path):
-            if topics and topic not in topics:
-                continue
-            if rate > 0:
-                if t0 is None:
-                    t0_rec, t0 = log_ns, time.monotonic()
-                wait = (log_ns - t0_rec) / 1e9 / rate - (time.monotonic() - t0)
-                if wait > 0:
-                    time.sleep(wait)
-            pub = pubs.get(topic)
-            if pub is None:
-                pub = pubs[topic] = Publisher(run_dir, topic, meta.get("policy"), node="play")
-            pub.send_frames(frames)
-            n += 1
+        for topic, policy in record_topics(path).items():
+            if not topics or topic in topics:
+                pubs[topic] = Publisher(run_dir, topic, policy, node="play")
+        n = replay(path, pubs, rate, log=log)
     finally:
         for pub in pubs.values():
             pub.close()
@@ -131,10 +196,89 @@ def play(path: str | os.PathLike, run_dir=None, rate: float = 1.0, topics: list[
     return n
 
 
+def copy_setup(src: str | os.PathLike, out: str | os.PathLike) -> list[str]:
+    """Copy ``setup/`` and ``truth/`` of the out dir ``src`` into ``out`` (each written
+    beside and renamed, so a reader never sees half a folder); returns what was copied."""
+    import shutil
+    src, out = Path(src), Path(out)
+    if not (src / "setup").is_dir():
+        raise FileNotFoundError(f"{src}: no setup/ folder (an acquisition's out dir has one)")
+    copied = []
+    for name in COPIED:
+        if not (src / name).is_dir():
+            continue
+        if (src / name).resolve() == (out / name).resolve():
+            copied.append(name)
+            continue
+        tmp = out / f".{name}.part"
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.copytree(src / name, tmp)
+        shutil.rmtree(out / name, ignore_errors=True)
+        os.replace(tmp, out / name)
+        copied.append(name)
+    return copied
+
+
+def play_main(node) -> int:
+    """The player node: copy the acquisition's set-up, then replay the record on the topics
+    wired to its outputs (the launcher's expected subscribers hold the first message back)."""
+    p = node.params
+    path = p["path"] or (str(Path(p["copy_from"]) / "acquire.mcap") if p["copy_from"] else "")
+    if not path or not Path(path).is_file():
+        node.log.error("no record to play: path=%r (give path, or copy_from = an acquisition's out dir)", path)
+        return 2
+    if p["copy_from"]:
+        if not p["out"]:
+            node.log.error("copy_from needs out (where the set-up goes)")
+            return 2
+        Path(p["out"]).mkdir(parents=True, exist_ok=True)
+        try:
+            copied = copy_setup(p["copy_from"], p["out"])
+        except (OSError, FileNotFoundError) as e:
+            node.log.error("cannot copy the set-up: %s", e)
+            return 2
+        node.log.info("copied %s from %s to %s", " and ".join(copied), p["copy_from"], p["out"])
+    recorded = record_topics(path)
+    wired = dict(node._output_topics)          # port -> topic, from the launch file
+    ports = {t: port for port, t in wired.items()} if wired else {t: t for t in recorded}
+    missing = [t for t in ports if t not in recorded]
+    if missing:
+        node.log.error("%s has no topic(s) %s (it has %s)", path, missing, ", ".join(recorded))
+        return 2
+    if not wired:
+        node._output_topics.update({t: t for t in recorded})
+    pubs = {t: node.output(port) for t, port in ports.items()}
+    node.ready()
+    skipped = [t for t in recorded if t not in pubs]
+    node.log.info("playing %s at rate %s on %s%s", path, p["rate"] or "max", ", ".join(pubs),
+                  f" (not wired, not played: {', '.join(skipped)})" if skipped else "")
+    t0 = time.monotonic()
+    try:
+        n = replay(path, pubs, p["rate"], p["flush_s"], log=node.log.warning, stopped=lambda: node.stopping)
+    except Exception as e:        # a stop while blocked in a send (TransportError)
+        if node.stopping:
+            node.log.info("stopped while playing: %s", e)
+            return 0
+        raise
+    for pub in pubs.values():         # the end of the record: everything taken before we go
+        pub.flush(p["flush_s"])
+    node.log.info("played %d message(s) from %s in %.1f s", n, path, time.monotonic() - t0)
+    return 0
+
+
 def main(argv=None) -> int:
     from .node import Node
     node = Node("record", PARAMS, argv)
     p = node.params
+    if p["mode"] == "play":
+        try:
+            return play_main(node)
+        finally:
+            node.close()
+    if p["mode"] != "record" or not p["path"]:
+        node.log.error("mode=%r path=%r: record needs path (the .mcap to write); modes: record, play",
+                       p["mode"], p["path"])
+        return 2
     rec = McapRecorder(p["path"], p["chunk_s"])
     wanted = list(p["topics"])
     subscribed: set[str] = set()

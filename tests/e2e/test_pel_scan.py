@@ -18,13 +18,15 @@ SMALL = ("scale=small", f"n_frames={N_FRAMES}", "frame_size=256")
 
 
 @pytest.fixture(scope="module")
-def finished(tmp_path_factory):
+def finished(tmp_path_factory, request):
     out = tmp_path_factory.mktemp("pel")
     run = Run("launch/pel_scan.toml", out / ".run", f"out={out}", f"can_port={free_port()}", *SMALL)
     try:
         rc = run.wait(600)
     finally:
         run.kill()
+    if rc == 0:
+        request.config._regolab_live_small = out    # test_replay.py compares its replay with it
     return out, run, rc
 
 

@@ -270,3 +270,127 @@ outputs = {{out = "sec"}}
     assert [r["seq"] for r in read_log(log)] == list(range(5))
     pubs = [p for p in (tmp_path / "run" / "topics").rglob("*.json")]
     assert not pubs          # unregistered at exit
+
+
+# --- [[include]]: another launch file's nodes -------------------------------------------------
+
+BASE = """
+ready_timeout = 77
+[args]
+n = 20
+log = "{log}"
+only_here = "base"
+[topics]
+"chat" = "lossless"
+"spare" = "latest"
+[[node]]
+name = "talker"
+module = "rl_talker"
+params = {{count = "${{n}}"}}
+outputs = {{out = "chat"}}
+[[node]]
+name = "listener"
+module = "rl_listener"
+required = true
+params = {{expect = "${{n}}", log = "${{log}}"}}
+inputs = {{in = "chat"}}
+[[node]]
+name = "left_out"
+module = "rl_listener"
+ready_timeout = 5
+params = {{log = "${{only_here}}.log"}}
+"""
+
+
+def _include_files(tmp_path, nodes='["talker", "listener"]'):
+    log = tmp_path / "l.log"
+    (tmp_path / "sub").mkdir(exist_ok=True)
+    (tmp_path / "sub" / "base.toml").write_text(BASE.format(log=tmp_path / "base.log"))
+    top = tmp_path / "top.toml"
+    top.write_text(f"""
+[args]
+n = 7
+log = "{log}"
+[topics]
+[[include]]
+file = "sub/base.toml"
+nodes = {nodes}
+[[node]]
+name = "first"
+module = "rl_talker"
+params = {{count = 0}}
+""")
+    return top, log
+
+
+def test_include_takes_the_named_nodes_with_this_files_args(tmp_path):
+    top, log = _include_files(tmp_path)
+    spec = load(top)
+    # this file's nodes first, then the included ones in their file's order; left_out is not taken
+    assert [p.name for p in spec.procs] == ["first", "talker", "listener"]
+    # this file's args win, the included file's others are there with their defaults
+    assert spec.args["n"] == 7 and spec.args["log"] == str(log) and spec.args["only_here"] == "base"
+    assert spec.topics["chat"] == {"policy": "lossless"} and spec.topics["spare"] == {"policy": "latest"}
+    # an included node keeps its file's ready_timeout; this file's own the default
+    assert [p.ready_timeout for p in spec.procs] == [60.0, 77.0, 77.0]
+    talker = " ".join(spec.procs[1].argv)
+    assert '"count": 7' in talker and "--expect chat=1" in talker
+    assert '"count": 9' in " ".join(load(top, ["n=9"]).procs[1].argv)     # overrides reach them
+    assert '"count": 3' in " ".join(load(top, [], ["talker.count=3"]).procs[1].argv)
+    assert [p.name for p in load(top.parent / "sub" / "base.toml").procs] == ["talker", "listener", "left_out"]
+    # and a run: the included listener gets all of the included talker's 7 messages
+    rc, out = launch(top.read_text(), tmp_path)      # written beside top.toml
+    assert rc == 0, out
+    assert [r["seq"] for r in read_log(log)] == list(range(7)), out
+    assert "left_out" not in out
+
+
+def test_include_of_every_node_and_own_policy_wins(tmp_path):
+    top, _ = _include_files(tmp_path, nodes="[]")
+    text = top.read_text().replace("nodes = []\n", "").replace("[topics]\n", '[topics]\n"spare" = "lossless"\n')
+    top.write_text(text)
+    spec = load(top)
+    assert [p.name for p in spec.procs] == ["first", "talker", "listener", "left_out"]
+    assert spec.procs[3].ready_timeout == 5.0                              # its own wins
+    assert spec.topics["spare"] == {"policy": "lossless"}
+    assert '"log": "base.log"' in " ".join(spec.procs[3].argv)
+
+
+INCLUDE_BROKEN = [
+    ('[[include]]\nfile = "base.toml"\nnodes = ["talker", "nobody"]', "include[0].nodes: base.toml has no node(s) ['nobody'] (it has: talker, listener, left_out)"),
+    ('[[include]]\nfile = "missing.toml"', "missing.toml: cannot read"),
+    ('[[include]]\nfile = "base.toml"\nwhen = true', "include[0]: unknown key(s) ['when']"),
+    ('[[include]]\nnodes = ["talker"]', "include[0].file must be the path of a launch file"),
+    ('[[include]]\nfile = "bad.toml"', "include cycle"),
+    ('[[include]]\nfile = "base.toml"\nnodes = ["talker"]\n[[node]]\nname = "talker"\nmodule = "rl_talker"',
+     "duplicate node name 'talker'"),
+    ('[[include]]\nfile = "base.toml"\nnodes = ["talker"]\n[args]\nn = "many"',
+     "node[0] (talker, included from"),
+]
+
+
+@pytest.mark.parametrize("text, message", INCLUDE_BROKEN)
+def test_broken_include_fails_before_starting(tmp_path, text, message):
+    (tmp_path / "base.toml").write_text(BASE.format(log=tmp_path / "base.log"))
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    with pytest.raises(LaunchError) as e:
+        load(f)
+    assert str(f) in str(e.value) and message in str(e.value), str(e.value)
+
+
+def test_the_shipped_launch_files_check(tmp_path):
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[2]
+    for name in ("pel_scan.toml", "acquire.toml", "descent.toml", "reprocess.toml"):
+        spec = load(root / "launch" / name)
+        assert spec.procs, name
+    spec = load(root / "launch" / "reprocess.toml", ["acq=/a", "out=/b", "replicas=3"])
+    names = [p.name for p in spec.procs]
+    assert names == ["play", "report", "fusion", "stereo.0", "stereo.1", "stereo.2", "stereo_scheduler",
+                     "orientation", "lander_camera"]
+    pel = {p.name: p for p in load(root / "launch" / "pel_scan.toml", ["out=/b", "replicas=3"]).procs}
+    for p in spec.procs[1:]:      # the same processes as the live chain's, with the same parameters
+        assert p.argv == pel[p.name].argv and p.ready_timeout == pel[p.name].ready_timeout, p.name
+    play = " ".join(spec.procs[0].argv)
+    assert "--expect camera/frames=2" in play and "--expect motion/events=2" in play
