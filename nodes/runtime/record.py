@@ -143,7 +143,7 @@ def record_topics(path: str | os.PathLike) -> dict[str, str]:
 
 
 def replay(path: str | os.PathLike, pubs: dict, rate: float = 1.0, flush_s: float = 600.0,
-           log=print, stopped=lambda: False) -> int:
+           log=print, stopped=lambda: False, on_start=None) -> int:
     """Send the messages of ``path`` whose topic has a publisher in ``pubs`` (topic ->
     Publisher): first wait for every publisher's subscribers, then send in record order with
     the record's timing (``rate`` x, 0 = no waiting), each topic flushed before a message on
@@ -151,6 +151,8 @@ def replay(path: str | os.PathLike, pubs: dict, rate: float = 1.0, flush_s: floa
     for pub in pubs.values():
         if pub.policy == "lossless" and not pub.wait_for_subscribers():
             return 0                      # stopped while waiting
+    if on_start is not None:
+        on_start()
     t0_rec = t0 = None
     last = None
     n = 0
@@ -253,8 +255,14 @@ def play_main(node) -> int:
     node.log.info("playing %s at rate %s on %s%s", path, p["rate"] or "max", ", ".join(pubs),
                   f" (not wired, not played: {', '.join(skipped)})" if skipped else "")
     t0 = time.monotonic()
+    started = []
+
+    def on_start():
+        started.append(time.monotonic())
+        node.log.info("every subscriber connected after %.1f s: playing", started[0] - t0)
     try:
-        n = replay(path, pubs, p["rate"], p["flush_s"], log=node.log.warning, stopped=lambda: node.stopping)
+        n = replay(path, pubs, p["rate"], p["flush_s"], log=node.log.warning, stopped=lambda: node.stopping,
+                   on_start=on_start)
     except Exception as e:        # a stop while blocked in a send (TransportError)
         if node.stopping:
             node.log.info("stopped while playing: %s", e)
@@ -262,7 +270,8 @@ def play_main(node) -> int:
         raise
     for pub in pubs.values():         # the end of the record: everything taken before we go
         pub.flush(p["flush_s"])
-    node.log.info("played %d message(s) from %s in %.1f s", n, path, time.monotonic() - t0)
+    node.log.info("played %d message(s) from %s in %.1f s, all taken", n, path,
+                  time.monotonic() - (started[0] if started else t0))
     return 0
 
 
