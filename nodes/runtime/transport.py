@@ -112,21 +112,25 @@ def _key_file(keys: Path, name: str) -> Path:
     return path
 
 
-def _start_zap(ctx: zmq.Context, keys: Path) -> None:
+def _start_zap(ctx: zmq.Context, keys: Path) -> str:
+    """The ZAP domain that authorises the clients of ``keys``: one authenticator per context,
+    one domain per key directory (publishers of one process may serve different keys)."""
     from zmq.auth.thread import ThreadAuthenticator
+    domain = str(Path(keys).absolute())
     with _auth_lock:
-        if id(ctx) in _authenticators:
-            return
-        auth = ThreadAuthenticator(ctx, log=logging.getLogger("regolab.zap"))
-        auth.start()
-        auth.configure_curve(domain="*", location=str(Path(keys) / "authorized"))
-        _authenticators[id(ctx)] = auth
+        auth = _authenticators.get(id(ctx))
+        if auth is None:
+            auth = ThreadAuthenticator(ctx, log=logging.getLogger("regolab.zap"))
+            auth.start()
+            _authenticators[id(ctx)] = auth
+        auth.configure_curve(domain=domain, location=str(Path(keys) / "authorized"))
+    return domain
 
 
 def _serve_curve(sock: zmq.Socket, keys: Path) -> str:
     import zmq.auth
     public, secret = zmq.auth.load_certificate(str(_key_file(keys, "server.key_secret")))
-    _start_zap(sock.context, keys)
+    sock.zap_domain = _start_zap(sock.context, keys).encode()
     sock.curve_secretkey = secret
     sock.curve_publickey = public
     sock.curve_server = True

@@ -14,6 +14,8 @@ from nodes.runtime import Publisher, Subscriber, registry, shm  # noqa: F401
 
 from rt_helpers import PY, STARTED, env, node, read_log, wait_for
 
+pytestmark = pytest.mark.skipif(shm.shm_dir() is None, reason=f"no writable {shm.shm_root()} here")
+
 FRAME = {"frame_id": "0/cam0", "station": 0, "camera": "cam0", "exposure_us": 1, "gain": 1.0,
          "x_axis": 0.0, "stamp_ns": 0}
 
