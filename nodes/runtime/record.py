@@ -53,6 +53,7 @@ PARAMS = {
     "copy_from": (str, ""),   # play: an acquisition's out dir: its setup/ and truth/ go into out
     "out": (str, ""),         # play: the run's out dir (with copy_from)
     "flush_s": (float, 600.0),  # play: how long to wait for subscribers to take a message (order, end)
+    "exit_when_done": (bool, True),  # play: exit 0 once all is taken; false: stay up until stopped
 }
 COPIED = ("setup", "truth")   # what copy_from brings into out: what the testbed writes in a live run
 
@@ -272,6 +273,10 @@ def play_main(node) -> int:
         pub.flush(p["flush_s"])
     node.log.info("played %d message(s) from %s in %.1f s, all taken", n, path,
                   time.monotonic() - (started[0] if started else t0))
+    if not p["exit_when_done"]:
+        # up until the run ends: as a required node, only a failure of the player ends it
+        for _ in node.events():
+            pass
     return 0
 
 

@@ -164,3 +164,25 @@ inputs = {{in = ["frames", "events"]}}
     assert "play | INFO played 7 message(s)" in r.stdout
     # and the record is what was sent: the same bytes
     assert [decode(f).header.seq for _, _, f, _ in read_messages(rec_path)] == [s for _, s in order]
+
+
+def test_a_record_without_the_scans_events_is_refused_at_once(replayed, tmp_path):
+    """Orientation refines at the scan's ``done`` (motion/events): a record of the frames
+    alone would leave the run waiting for ever, so the player refuses it before anything runs."""
+    acq = replayed[0]
+    frames_only = tmp_path / "frames_only.mcap"
+    rec = McapRecorder(frames_only)
+    for topic, _, frames, meta in read_messages(acq / "acquire.mcap"):
+        if topic == "camera/frames":
+            rec.add(topic, frames, meta["policy"])
+    rec.close()
+    t0 = time.monotonic()
+    run = Run("launch/reprocess.toml", tmp_path / "run", f"acq={acq}", f"record={frames_only}",
+              f"out={tmp_path / 're'}", *SMALL)
+    try:
+        rc = run.wait(120)
+    finally:
+        run.kill()
+    assert rc != 0 and time.monotonic() - t0 < 60
+    assert "has no topic(s) ['motion/events']" in "\n".join(run.lines), run.tail()
+    assert run.alive() == []
