@@ -26,6 +26,8 @@ PARAMS = {
     "P2": (int, 250),
     "p2_gamma": (float, 10.0),
     "lr_max_diff": (int, 3),
+    "lr_edge_radius": (int, 4),       # px: near a disparity step the check allows 0.5 px
+    "lr_edge_spread": (float, 1.0),   # px: ... where the disparity spans more than this
     "speckle_size": (int, 50),
     "speckle_range": (float, 3.0),
     "subpixel_radius": (int, 3),      # px: sub-pixel from the window cost; 0: SGM's own
@@ -40,6 +42,7 @@ def match_params(p: dict):
                        census_window=(p["census_width"], p["census_height"]),
                        census_threshold=p["census_threshold"], census_variant=p["census_variant"],
                        P1=p["P1"], P2=p["P2"], p2_gamma=p["p2_gamma"], lr_max_diff=p["lr_max_diff"],
+                       lr_edge_radius=p["lr_edge_radius"], lr_edge_spread=p["lr_edge_spread"],
                        speckle_size=p["speckle_size"], speckle_range=p["speckle_range"],
                        subpixel_radius=p["subpixel_radius"], threads=p["threads"])
 

@@ -220,15 +220,34 @@ def _winner_take_all(S, S2, two, d0, disp, disp_right, subpix):
 
 
 @nb.njit(cache=True, parallel=True, nogil=True)
-def _lr_check(disp, disp_right, max_diff):
+def _lr_check(disp, disp_right, max_diff, edge_radius, edge_spread):
+    """Left-right check in place: NaN where |d_right(x - d) - d| > max_diff + 0.5 px, and
+    where > 0.5 px if the left disparity spans more than ``edge_spread`` px within
+    ``edge_radius`` columns (a step or an occlusion ramp; ``edge_radius`` 0: never).
+
+    The spread is taken before the check (a row copy), so that a pixel removed does not
+    change its neighbours' tolerance."""
     h, w = disp.shape
     for y in nb.prange(h):
+        row = disp[y].copy() if edge_radius > 0 else disp[y]
         for x in range(w):
-            d = disp[y, x]
+            d = row[x]
             if np.isnan(d):
                 continue
+            tol = max_diff + 0.5
+            if edge_radius > 0:
+                lo = d
+                hi = d
+                for k in range(max(0, x - edge_radius), min(w, x + edge_radius + 1)):
+                    v = row[k]
+                    if v < lo:            # NaN compares false
+                        lo = v
+                    if v > hi:
+                        hi = v
+                if hi - lo > edge_spread:
+                    tol = 0.5
             xr = x - int(np.floor(d + 0.5))
-            if xr < 0 or xr >= w or abs(disp_right[y, xr] - d) > max_diff + 0.5:
+            if xr < 0 or xr >= w or abs(disp_right[y, xr] - d) > tol:
                 disp[y, x] = np.nan
 
 
@@ -314,6 +333,13 @@ class MatchParams:
     P2: int = 250
     p2_gamma: float = 10.0                     # grey levels; 0 = constant P2
     lr_max_diff: int = 3                       # pixels; < 0 switches the check off
+    # near a disparity step (the left disparity spans > lr_edge_spread px within
+    # lr_edge_radius columns) the check allows only 0.5 px: SGM bridges occlusions with
+    # ramps that a loose check lets through. 0 = off: on teddy's slanted surfaces it
+    # invalidates 11.5 % instead of 3 %; the stereo node turns it on for the testbed
+    # (radius 4, the Census window's half width), where 1 px is 12-25 mm of height
+    lr_edge_radius: int = 0                    # pixels
+    lr_edge_spread: float = 1.0                # pixels
     speckle_size: int = 50                     # pixels; regions smaller than this are removed
     speckle_range: float = 3.0                 # pixels, disparity step inside a region
     threads: int = 1                           # 2: the two SGM sweeps side by side
@@ -363,7 +389,8 @@ def _match(left, right, n_disparities, min_disparity, params, workspace):
                            min_disparity=min_disparity, descending=True, workspace=workspace,
                            threads=p.threads, subpixel=p.subpixel)
     if p.lr_max_diff >= 0:
-        _lr_check(disp, disp_right, int(p.lr_max_diff))
+        _lr_check(disp, disp_right, int(p.lr_max_diff), int(p.lr_edge_radius),
+                  float(p.lr_edge_spread))
     if p.subpixel_radius > 0:
         refine_subpixel(disp, cost, min_disparity, p.subpixel_radius)
     del cost
