@@ -27,7 +27,8 @@ PARAMS = {
     "p2_gamma": (float, 10.0),
     "lr_max_diff": (int, 3),
     "lr_edge_radius": (int, 4),       # px: near a disparity step the check allows 0.5 px
-    "lr_edge_spread": (float, 1.0),   # px: ... where the disparity spans more than this
+    "lr_edge_spread": (float, 1.5),   # px: ... where the disparity spans more than this (1.0:
+                                      # model 4 4.58 mm instead of 4.66, model 3 seams 1.18 not 1.04)
     "speckle_size": (int, 50),
     "speckle_range": (float, 3.0),
     "subpixel_radius": (int, 3),      # px: sub-pixel from the window cost; 0: SGM's own

@@ -339,7 +339,7 @@ class MatchParams:
     # invalidates 11.5 % instead of 3 %; the stereo node turns it on for the testbed
     # (radius 4, the Census window's half width), where 1 px is 12-25 mm of height
     lr_edge_radius: int = 0                    # pixels
-    lr_edge_spread: float = 1.0                # pixels
+    lr_edge_spread: float = 1.5                # pixels
     speckle_size: int = 50                     # pixels; regions smaller than this are removed
     speckle_range: float = 3.0                 # pixels, disparity step inside a region
     threads: int = 1                           # 2: the two SGM sweeps side by side

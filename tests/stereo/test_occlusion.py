@@ -2,7 +2,7 @@
 that straddle it. SGM draws a disparity ramp across the pixels of the left image that the
 right camera cannot see (the foot of the cliff); the ramp is 1-6 px off, which a 3 px
 left-right check lets through (1 px of disparity is 12-25 mm of height here). The stereo
-node's check allows only 0.5 px where the disparity spans more than 1 px within 4 columns
+node's check allows only 0.5 px where the disparity spans more than 1.5 px within 4 columns
 (``lr_edge_radius``): it must remove most of the ramp, measured as height errors of the
 back-projected pixels against the simulation's terrain, and leave smooth terrain alone."""
 from dataclasses import replace
@@ -48,7 +48,7 @@ def test_node_lr_check_removes_the_occlusion_ramp(ridge, a, b, min_valid):
     msg = (f"cam0/{a}-{b}: valid {v_old:.3f} -> {v_new:.3f}, > 20 mm {100 * gross(e_old):.2f} -> "
            f"{100 * gross(e_new):.2f} %, rms {1e3 * rms(e_old):.1f} -> {1e3 * rms(e_new):.1f} mm")
     print(msg)
-    # measured: > 20 mm 1.75 -> 0.99 % (1-2), 2.61 -> 0.80 % (1-3); rms 15 -> 10, 26 -> 9 mm
+    # measured: > 20 mm 1.75 -> 1.10 % (1-2), 2.61 -> 0.86 % (1-3); rms 15 -> 10.5, 26 -> 9.5 mm
     assert gross(e_new) < 0.7 * gross(e_old) and gross(e_new) < 0.013, msg
     assert rms(e_new) < 0.8 * rms(e_old) and rms(e_new) < 0.013, msg
     # the check must not throw the terrain away with the ramps
@@ -67,6 +67,6 @@ def test_edge_check_leaves_smooth_terrain_alone():
     msg = f"valid {v_old:.4f} -> {v_new:.4f}, |e| median {1e3 * np.median(np.abs(e_old)):.2f} -> " \
           f"{1e3 * np.median(np.abs(e_new)):.2f} mm"
     print(msg)
-    # measured: valid 0.7378 -> 0.7354, |e| median 1.69 -> 1.68 mm
+    # measured: valid 0.7378 -> 0.7367, |e| median 1.69 -> 1.69 mm
     assert v_new > v_old - 0.01, msg
     assert np.median(np.abs(e_new)) <= 1.02 * np.median(np.abs(e_old)), msg
