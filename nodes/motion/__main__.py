@@ -38,6 +38,9 @@ PARAMS = {
     "autostart": (bool, False),
     "exit_when_done": (bool, False),
     "capture_timeout": (float, 60.0),     # s
+    # s a fault may wait for an operator's fault_reset before the node gives up (exit 1, so an
+    # unattended run ends naming the fault instead of holding the beam forever); 0: wait
+    "fault_timeout": (float, 600.0),
     "pass_id": (str, "scan"),
     "boot_timeout": (float, 10.0),        # s, waiting for the drives
 }
@@ -78,6 +81,8 @@ class MotionNode:
         self.ticks = 0
         self.done_sent = False
         self.move_pending = False
+        self.fault_since = None    # (monotonic s, text) of the first fault since the last reset
+        self.failed = False
 
     # --- publishing ----------------------------------------------------------------------
     def event(self, kind: str, detail: str = "", station: int = -1) -> None:
@@ -86,6 +91,8 @@ class MotionNode:
                                              "n_stations": n, "detail": detail})
 
     def publish_fault(self, f) -> None:
+        if self.fault_since is None:
+            self.fault_since = (time.monotonic(), f"{f.axis}: 0x{f.error_code:04X} {f.error_text} ({f.source})")
         station = self.seq.next_index if self.seq else -1
         self.events_out.send("motion_fault", {"axis": f.axis, "error_code": int(f.error_code),
                                               "error_text": f.error_text, "source": f.source,
@@ -149,6 +156,12 @@ class MotionNode:
                                f"{self.p['capture_timeout']} s")
             self.seq.halted_sent.discard(self.seq.next_index)   # not captured: halt there again
             self.publish_fault(Fault("camera", 0, f.error_text, "capture_timeout"))
+        timeout = self.p["fault_timeout"]
+        if (self.fault_since is not None and timeout > 0 and self.beam.fault is not None
+                and time.monotonic() - self.fault_since[0] > timeout and not self.failed):
+            self.failed = True
+            self.log.error("fault not reset within %g s, giving up: %s", timeout, self.fault_since[1])
+            self.node.stop()
         self.ticks += 1
         if self.ticks % 2 == 0:
             for fields in self.beam.axis_states():
@@ -192,6 +205,7 @@ class MotionNode:
 
     def srv_fault_reset(self, body):
         self.beam.fault_reset()
+        self.fault_since = None
         self.event("reset", "", self.seq.next_index if self.seq else -1)
         if self.job == "scan" and self.seq and not self.seq.done:
             self.event("resumed", f"at station {self.seq.next_index}", self.seq.next_index)
@@ -258,7 +272,7 @@ def main(argv=None) -> int:
             m.network.disconnect()
         except Exception as e:    # the hub may be gone first at the end of a run
             node.log.debug("CAN disconnect: %s", e)
-    return 0
+    return 1 if m.failed else 0
 
 
 if __name__ == "__main__":

@@ -172,6 +172,23 @@ def test_killed_drive_is_detected_and_restart_resumes(procs):
         cam.close()
 
 
+def test_fault_not_reset_in_time_ends_the_node_naming_it(procs):
+    col, cam = start_system(procs, extra=("-p", "fault_timeout=1.5"))
+    try:
+        wait_ready(procs)
+        call(procs, "scan", {"stations": STATIONS})
+        assert wait_for(lambda: (cam.answer(col), col.get("motion/station_halted", station=0))[1], 30)
+        procs.kill("drive_b")                  # nobody resets: an unattended run
+        assert wait_for(lambda: col.get("motion/events", "motion_fault"), 5), procs.log("motion")
+        motion = procs.procs["motion"]
+        assert motion.wait(15) == 1
+        log = procs.log("motion")
+        assert "fault not reset within 1.5 s, giving up: b: 0x8130 heartbeat lost" in log, log
+    finally:
+        col.close()
+        cam.close()
+
+
 def test_following_error_and_silent_drive_via_the_inject_service(procs):
     from nodes.runtime import call as rt_call
     # a following-error window below the skew bound, so that the drive trips first
