@@ -27,11 +27,13 @@ taken back when its process is gone.
 """
 from __future__ import annotations
 
+import atexit
 import collections
 import logging
 import mmap
 import os
 import struct
+import weakref
 from pathlib import Path
 
 import msgpack
@@ -55,6 +57,7 @@ _ENTRY = struct.Struct("<IQ")
 _PID = struct.Struct("<I")
 _counter = iter(range(1 << 62))
 _POPULATE = getattr(mmap, "MAP_POPULATE", 0)
+_pools: "weakref.WeakSet[SegmentPool]" = weakref.WeakSet()
 _swept = False               # segments of dead processes removed once per process
 
 
@@ -172,6 +175,7 @@ class SegmentPool:
         self._next = 0
         self._uses = 0
         self._broken = False
+        _pools.add(self)
         global _swept
         if not _swept:
             _swept = True
@@ -338,10 +342,27 @@ class SegmentPool:
             s.close()
         self.segments.clear()
 
+    def close_free(self) -> None:
+        """Unlink the segments no reader holds (every reader has them mapped or is gone)."""
+        self._reclaim()
+        for index in [i for i, s in self.segments.items() if s.free]:
+            self.segments.pop(index).close()
+
     def stats(self) -> dict:
         return {"segments": len(self.segments), "bytes": sum(s.size for s in self.segments.values()),
                 "busy": sum(not s.free for s in self.segments.values()), "sent": self.sent,
                 "inline": self.inline}
+
+
+@atexit.register
+def _close_free_at_exit() -> None:
+    # runs after transport's flush at exit (registered before it): pools of publishers never
+    # closed leave no file that nobody reads; held ones are swept once their readers are gone
+    for pool in list(_pools):
+        try:
+            pool.close_free()
+        except Exception:
+            pass
 
 
 class _Lease:
