@@ -176,6 +176,9 @@ class SegmentPool:
         self._uses = 0
         self._broken = False
         _pools.add(self)
+        # a pool dropped without close (its publisher garbage collected): its files go with it
+        self._paths: set[Path] = set()
+        weakref.finalize(self, _unlink, self._paths).atexit = False
         global _swept
         if not _swept:
             _swept = True
@@ -232,6 +235,7 @@ class SegmentPool:
             self._broken = True
             return None
         self.segments[index] = seg
+        self._paths.add(path)
         return seg
 
     def _acquire(self, nbytes: int) -> _Segment | None:
@@ -341,12 +345,20 @@ class SegmentPool:
         for s in self.segments.values():
             s.close()
         self.segments.clear()
+        self._paths.clear()
 
-    def close_free(self) -> None:
-        """Unlink the segments no reader holds (every reader has them mapped or is gone)."""
+    def close_free(self, exiting: bool = False) -> None:
+        """Unlink the segments no reader holds (every reader has them mapped or is gone);
+        ``exiting``: readers in this process count as gone."""
         self._reclaim()
+        if exiting:
+            for t in [t for t, pid in self.readers.items() if pid == os.getpid()]:
+                for s in self.segments.values():
+                    s.holders.discard(t)
         for index in [i for i, s in self.segments.items() if s.free]:
-            self.segments.pop(index).close()
+            seg = self.segments.pop(index)
+            self._paths.discard(seg.path)
+            seg.close()
 
     def stats(self) -> dict:
         return {"segments": len(self.segments), "bytes": sum(s.size for s in self.segments.values()),
@@ -360,8 +372,16 @@ def _close_free_at_exit() -> None:
     # closed leave no file that nobody reads; held ones are swept once their readers are gone
     for pool in list(_pools):
         try:
-            pool.close_free()
+            pool.close_free(exiting=True)
         except Exception:
+            pass
+
+
+def _unlink(paths: set) -> None:
+    for p in list(paths):
+        try:
+            os.unlink(p)
+        except OSError:
             pass
 
 
