@@ -85,7 +85,7 @@ def main(argv=None) -> int:
             gray = frames_out.loan((bayer.shape[0] // 2, bayer.shape[1] // 2), bayer.dtype)
             arrays = {"gray": bayer_to_gray_half(bayer, out=gray), "R": R, "C": C}
             if p["send_bayer"]:
-                arrays["bayer"] = shot["bayer"]
+                arrays["bayer"] = bayer
             frames_out.send("camera_frame", {
                 "frame_id": f"{station}/{cam}", "station": station, "camera": cam,
                 "exposure_us": shot["exposure_us"], "gain": shot["gain"], "x_axis": x_axis,

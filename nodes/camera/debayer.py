@@ -18,8 +18,8 @@ def bayer_to_gray_half(bayer: np.ndarray, out: np.ndarray | None = None) -> np.n
     h, w = b.shape
     s = b.reshape(h // 2, 2, w // 2, 2).astype(np.uint32).sum(axis=(1, 3))
     if out is None:
-        return ((s + 2) // 4).astype(b.dtype)
-    if out.shape != (h // 2, w // 2) or out.dtype != b.dtype:
+        out = np.empty((h // 2, w // 2), b.dtype)
+    elif out.shape != (h // 2, w // 2) or out.dtype != b.dtype:
         raise ValueError(f"out must be {b.dtype}{(h // 2, w // 2)}, got {out.dtype}{out.shape}")
     s += 2
     return np.floor_divide(s, 4, out=out, casting="unsafe")

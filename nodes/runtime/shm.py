@@ -177,8 +177,7 @@ class SegmentPool:
         self._broken = False
         _pools.add(self)
         # a pool dropped without close (its publisher garbage collected): its files go with it
-        self._paths: set[Path] = set()
-        weakref.finalize(self, _unlink, self._paths).atexit = False
+        weakref.finalize(self, _unlink, self.segments).atexit = False
         global _swept
         if not _swept:
             _swept = True
@@ -235,7 +234,6 @@ class SegmentPool:
             self._broken = True
             return None
         self.segments[index] = seg
-        self._paths.add(path)
         return seg
 
     def _acquire(self, nbytes: int) -> _Segment | None:
@@ -295,7 +293,7 @@ class SegmentPool:
         None if it has none or no segment is free (then it goes inline).
 
         ``wait()``, if given, is called when every segment is taken: it waits a little for
-        releases and says whether any came. Readers release a message when they take the
+        releases (the pool counts what comes back). Readers release a message when they take the
         next, so a stream needs only a short wait; readers that keep their messages make it
         time out once, and then messages go inline at once until a segment comes back."""
         big = [i for i in range(1, len(frames)) if _nbytes(frames[i]) >= MIN_FRAME_BYTES]
@@ -345,7 +343,6 @@ class SegmentPool:
         for s in self.segments.values():
             s.close()
         self.segments.clear()
-        self._paths.clear()
 
     def close_free(self, exiting: bool = False) -> None:
         """Unlink the segments no reader holds (every reader has them mapped or is gone);
@@ -356,9 +353,7 @@ class SegmentPool:
                 for s in self.segments.values():
                     s.holders.discard(t)
         for index in [i for i, s in self.segments.items() if s.free]:
-            seg = self.segments.pop(index)
-            self._paths.discard(seg.path)
-            seg.close()
+            self.segments.pop(index).close()
 
     def stats(self) -> dict:
         return {"segments": len(self.segments), "bytes": sum(s.size for s in self.segments.values()),
@@ -377,12 +372,9 @@ def _close_free_at_exit() -> None:
             pass
 
 
-def _unlink(paths: set) -> None:
-    for p in list(paths):
-        try:
-            os.unlink(p)
-        except OSError:
-            pass
+def _unlink(segments: dict) -> None:
+    for s in list(segments.values()):
+        s.path.unlink(missing_ok=True)
 
 
 class _Lease:

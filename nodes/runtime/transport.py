@@ -573,6 +573,7 @@ class Subscriber:
         self._hwm = hwm
         self._shm_token = os.urandom(8)
         self._shm = shm.SegmentReader(self._shm_token)
+        self._credit = CREDIT + self._shm_token + shm.struct_pid()   # work: names this reader
         self.socket = self._make_socket()
         self.replaced = False                    # set when the socket was re-made (event loops re-poll)
         self.connected: dict[str, str] = {}      # endpoint -> policy
@@ -660,7 +661,7 @@ class Subscriber:
         """work: ask for the next message(s); the event loop calls this when it is idle."""
         while self._owed > 0:
             try:
-                self.socket.send(CREDIT + self._shm_token + shm.struct_pid(), zmq.NOBLOCK)
+                self.socket.send(self._credit, zmq.NOBLOCK)
             except zmq.Again:
                 return
             self._owed -= 1
