@@ -21,7 +21,14 @@ Truth files (``write_truth``):
 - ``truth/perturbations.json``: ``{"stations": [{"station", "t": [m], "rvec": [rad],
   "pivot_beam"}]}``, the beam's error at each station (rotation about the pivot);
 - ``truth/landing_sites.json``: ``{"sites": [{"centre", "semi_axes", "angle_deg", "height",
-  "outline": [[x, y], ...]}]}``, metres in the bin frame.
+  "outline": [[x, y], ...]}]}``, metres in the bin frame;
+- ``truth/features.json``: ``{"frame": "bin", "features": [...]}``, every crater and stone
+  the terrain generator placed, in order (``sim.terrain.add_crater`` / ``add_stone``):
+  ``kind`` (crater | stone), ``group`` (scattered; bowl and wall: model 3's large bowls and
+  the craters on them; plateau, ridge: model 4), ``centre`` [x, y]; craters ``diameter``,
+  ``depth`` (below the surface dug into), ``rim``; stones ``size``, ``semi_axes``,
+  ``angle_deg``, ``sharp``, ``base`` (ground level), ``height`` (top above ``base``). A later
+  feature may cover an earlier one: the truth rasters are what was left.
 """
 from __future__ import annotations
 
@@ -39,7 +46,7 @@ from sim.rig import SCALES, make_perturbations, make_rig
 #: expected height range of each model (what the operator enters into the plan), metres
 RELIEF = {1: 0.02, 2: 0.12, 3: 0.35, 4: 0.4, 5: 0.4}
 GRID_RES = {"small": 0.001, "medium": 0.0015, "full": 0.0015}
-TERRAIN_VERSION = 4      # bump when the terrain generator changes (invalidates caches)
+TERRAIN_VERSION = 5      # bump when the terrain generator changes (invalidates caches)
 
 
 class Scenario:
@@ -237,6 +244,7 @@ class Scenario:
              "pivot_beam": p.pivot.tolist()} for k, p in enumerate(self.perturbations)]})
         _write_json(d / "landing_sites.json",
                     {"frame": "bin", "sites": [s.to_json() for s in t.landing_sites]})
+        _write_json(d / "features.json", {"frame": "bin", "features": t.features})
 
 
 def _write_json(path: Path, doc) -> None:

@@ -88,6 +88,7 @@ class Terrain:
     section: tuple = (0.0, 0.0, 6.0, 5.0)
     landing_sites: list = field(default_factory=list)
     radiance: np.ndarray | None = None
+    features: list = field(default_factory=list)     # what add_crater / add_stone placed
 
     @property
     def shape(self):
@@ -153,13 +154,17 @@ def _window(t: Terrain, cx: float, cy: float, radius: float):
 
 
 def add_crater(t: Terrain, cx: float, cy: float, d: float, depth_ratio: float = 0.2,
-               rim_ratio: float = 0.04) -> None:
+               rim_ratio: float = 0.04, group: str = "scattered") -> None:
     """Add a fresh crater of diameter ``d`` metres at (cx, cy), in place (additive, so it
-    sits on slopes and on the walls of larger craters)."""
+    sits on slopes and on the walls of larger craters), and list it in ``t.features``:
+    ``depth`` is the floor below the surface it was dug into, ``rim`` the crest above it."""
     R = d / 2.0
     w = _window(t, cx, cy, 3.0 * R)
     if w is None:
         return
+    t.features.append({"kind": "crater", "group": group, "centre": [float(cx), float(cy)],
+                       "diameter": float(d), "depth": float(depth_ratio * d),
+                       "rim": float(rim_ratio * d)})
     sl, xs, ys = w
     rr = np.hypot(xs - cx, ys - cy) / R
     t.height[sl] += crater_profile(rr, depth_ratio * d, rim_ratio * d).astype(np.float32)
@@ -168,9 +173,11 @@ def add_crater(t: Terrain, cx: float, cy: float, d: float, depth_ratio: float = 
 
 
 def add_stone(t: Terrain, rng: np.random.Generator, cx: float, cy: float, d: float,
-              sharp: bool = False) -> None:
+              sharp: bool = False, group: str = "scattered") -> None:
     """Place a stone of size ``d`` metres (partly embedded), in place: rounded ellipsoid, or
-    a sharp-edged block (truncated pyramid) for ridges."""
+    a sharp-edged block (truncated pyramid) for ridges; list it in ``t.features`` with its
+    footprint (semi-axes, angle), ``base`` (the ground level it sits on) and ``height`` (its
+    top above that base)."""
     a = d / 2.0
     b = a * rng.uniform(0.6, 1.0)
     hs = d * rng.uniform(0.3, 0.55)
@@ -197,6 +204,11 @@ def add_stone(t: Terrain, rng: np.random.Generator, cx: float, cy: float, d: flo
     hsl[top] = new[top]
     tone = np.float32(rng.uniform(0.55, 1.5))
     t.albedo[sl][on] *= tone
+    if top.any():
+        t.features.append({"kind": "stone", "group": group, "sharp": bool(sharp),
+                           "centre": [float(cx), float(cy)], "size": float(d),
+                           "semi_axes": [float(a), float(b)], "angle_deg": math.degrees(ang),
+                           "base": base, "height": float(new[top].max()) - base})
 
 
 def flatten_site(t: Terrain, site: LandingSite, band: float = 0.15) -> None:
@@ -459,13 +471,13 @@ def make_terrain(model: int, seed: int, extent: tuple[float, float, float, float
             if len(big) == n_big:
                 break
         for x, y, d in big:
-            add_crater(t, x, y, d, depth_ratio=0.2, rim_ratio=0.05)
+            add_crater(t, x, y, d, depth_ratio=0.2, rim_ratio=0.05, group="bowl")
         # smaller craters on the walls and rims of the large ones
         for x, y, d in big:
             n = rng.poisson(25 * d * d)
             for dd in power_law_diameters(rng, n, 0.02, 0.15 * d):
                 rr, aa = d / 2 * math.sqrt(rng.uniform(0.1, 1.6)), rng.uniform(0, 2 * np.pi)
-                add_crater(t, x + rr * math.cos(aa), y + rr * math.sin(aa), dd)
+                add_crater(t, x + rr * math.cos(aa), y + rr * math.sin(aa), dd, group="wall")
         _scatter_craters(t, rng, box, 8.0, 0.02, min(0.3, 0.25 * size), sites)
         _scatter_stones(t, rng, box, 5.0, sites)
     elif model == 4:
@@ -496,7 +508,7 @@ def make_terrain(model: int, seed: int, extent: tuple[float, float, float, float
             x = rng.uniform(up_box[0] + 0.6 * d, up_box[2] - 0.6 * d)
             y = rng.uniform(up_box[1] + 0.6 * d, up_box[3] - 0.6 * d)
             if all(s.rho(np.array(x), np.array(y)) > 1.0 + 0.8 * d / min(s.a, s.b) for s in sites):
-                add_crater(t, x, y, d, rim_ratio=0.05)
+                add_crater(t, x, y, d, rim_ratio=0.05, group="plateau")
                 break
         # the ridge face: sharp-edged stones next to each other
         for y in np.arange(box[1] + 0.05, box[3] - 0.05, 0.035):
@@ -504,7 +516,7 @@ def make_terrain(model: int, seed: int, extent: tuple[float, float, float, float
             for k in range(2):
                 ds = rng.uniform(0.04, 0.09)
                 add_stone(t, rng, ridge_x[i] + rng.normal(0, 0.015) - 0.01 * k,
-                          y + rng.normal(0, 0.008), ds, sharp=True)
+                          y + rng.normal(0, 0.008), ds, sharp=True, group="ridge")
         _scatter_craters(t, rng, box, 15.0, 0.02, min(0.3, 0.2 * size), sites)
         _scatter_stones(t, rng, box, 5.0, sites)
     elif model == 5:

@@ -82,3 +82,42 @@ def error_maps(path: str | Path, errors: dict, limit: float = 2e-3) -> Path:
     out = _save(fig, path)
     plt.close(fig)
     return out
+
+
+def resolution_figure(path: str | Path, curves: dict, features: list | None = None,
+                      res: float | None = None) -> Path:
+    """The transfer curves (``metrics.transfer_curve``, e.g. {"preview": c1, "final": c2})
+    against wavelength, with the curve of a Gaussian blur of one ``res`` cell for scale;
+    beside them each scored feature's recovered relief ratio against its size."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), dpi=100)
+    ax = axes[0]
+    for name, c in curves.items():
+        ax.semilogx(c["wavelength_mm"], c["transfer"], marker=".", label=name)
+    if res:
+        lam = np.geomspace(2e3 * res, max(max(c["wavelength_mm"]) for c in curves.values()), 100)
+        ax.semilogx(lam, np.exp(-2 * np.pi ** 2 * (res * 1e3) ** 2 / lam ** 2), "k:",
+                    label=f"truth blurred by a Gaussian of {res * 1e3:g} mm")
+    ax.axhline(0.5, color="gray", lw=0.8)
+    ax.set_xlabel("wavelength (mm)")
+    ax.set_ylabel("|cross spectrum| / truth power")
+    ax.set_ylim(0, 1.15)
+    ax.set_title("transfer: the share of the truth's relief kept in place", fontsize=10)
+    ax.legend(fontsize=8)
+    ax = axes[1]
+    for kind, mk in (("stone", "^"), ("crater", "o")):
+        fs = [f for f in (features or []) if f["kind"] == kind]
+        if fs:
+            ax.semilogx([f["size"] * 1e3 for f in fs], [f["ratio"] for f in fs], mk,
+                        ms=3, alpha=0.6, label=f"{kind}s ({len(fs)})")
+    ax.axhline(1.0, color="gray", lw=0.8)
+    ax.axhline(0.5, color="gray", lw=0.8, ls="--")
+    ax.set_xlabel("size: stone length / crater diameter (mm)")
+    ax.set_ylabel("DEM relief / truth relief")
+    ax.set_title("per feature: stone height, crater depth", fontsize=10)
+    if features:
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    out = _save(fig, path)
+    plt.close(fig)
+    return out

@@ -156,3 +156,228 @@ def inclusion_metrics(inc, hp_sigma_cells: float = 2.0) -> dict:
             "detail_error": float(np.max(np.abs(det))) if det.size else float("nan"),
             "border_step": float(np.nanmax(np.abs(w[ring] - under))),
             "base_relief": float(np.percentile(relief, 99))}
+
+
+# ---------------------------------------------------------------------------- resolution
+
+def square_window(valid: np.ndarray) -> tuple[slice, slice]:
+    """The largest square centred in the bounding box of ``valid`` (rows, cols bool)."""
+    rr, cc = np.nonzero(valid)
+    if rr.size == 0:
+        raise ValueError("no valid cell for a resolution window")
+    r0, r1, c0, c1 = rr.min(), rr.max() + 1, cc.min(), cc.max() + 1
+    n = min(r1 - r0, c1 - c0)
+    i0, j0 = r0 + (r1 - r0 - n) // 2, c0 + (c1 - c0 - n) // 2
+    return slice(i0, i0 + n), slice(j0, j0 + n)
+
+
+def transfer_curve(dem, truth, res: float, bins_per_octave: int = 6) -> dict:
+    """How much of the truth's relief the DEM reproduces in place, wavelength by wavelength.
+
+    dem, truth: (rows, cols) metres on one grid of ``res`` metres. On the largest square
+    window in the truth's finite area, the best plane is removed from each, both are tapered
+    by a 2-D Hann window, and their spectra are summed over rings of wavelength
+    (``bins_per_octave`` per halving, from the window's quarter to the grid's Nyquist 2 res).
+    Per ring: ``transfer`` = |sum D T*| / sum |T|^2 (1 = all of the truth's relief there, in
+    place; a DEM equal to the truth blurred by a Gaussian of s metres gives
+    exp(-2 pi^2 s^2 / wavelength^2)); ``coherence`` = |sum D T*|^2 / (sum |D|^2 sum |T|^2);
+    the rms in the ring of truth, DEM and DEM - truth (m). DEM cells that are not finite
+    count as the DEM's plane (their share is ``dem_missing``).
+    Returns lists ordered from long to short wavelengths (``wavelength_mm``, ring centres)
+    plus ``window_cells``.
+    """
+    d, t = np.asarray(dem, np.float64), np.asarray(truth, np.float64)
+    if d.shape != t.shape:
+        raise ValueError(f"DEM {d.shape} and truth {t.shape} are not on the same grid")
+    win = square_window(np.isfinite(t))
+    dw, tw = d[win], t[win]
+    n = tw.shape[0]
+    if n < 32 or not np.isfinite(tw).all():
+        raise ValueError(f"the resolution window needs a finite square of >= 32 cells, got {n}")
+    have = np.isfinite(dw)
+    if have.sum() < 3:
+        raise ValueError("the DEM has no finite cell in the resolution window")
+    tw = tw - fit_plane(tw, np.ones_like(have), res)
+    dw = np.where(have, dw - fit_plane(np.where(have, dw, 0.0), have, res), 0.0)
+    taper = np.outer(np.hanning(n), np.hanning(n))
+    T, D = np.fft.rfft2(tw * taper), np.fft.rfft2(dw * taper)
+    f = np.hypot(*np.meshgrid(np.fft.fftfreq(n, res), np.fft.rfftfreq(n, res), indexing="ij"))
+    # rfft2 holds the half plane: columns other than 0 (and n/2) stand for two coefficients
+    wgt = np.full(T.shape, 2.0)
+    wgt[:, 0] = 1.0
+    if n % 2 == 0:
+        wgt[:, -1] = 1.0
+    lam_max, lam_min = n * res / 4.0, 2.0 * res
+    n_bins = int(math.floor(bins_per_octave * math.log2(lam_max / lam_min)))
+    edges = lam_max * 2.0 ** (-np.arange(n_bins + 1) / bins_per_octave)
+    lam = 1.0 / np.maximum(f, 1e-300)
+    ring = np.floor(bins_per_octave * np.log2(lam_max / lam)).astype(np.int64)
+    ring[(ring < 0) | (ring >= n_bins) | (f == 0)] = n_bins         # outside every ring
+    norm = n ** 4 * float(np.mean(taper ** 2))                      # Parseval with the taper
+    sel, w = ring.ravel(), wgt.ravel()
+    Tr, Dr = T.ravel(), D.ravel()
+
+    def total(v):
+        return np.bincount(sel, v, minlength=n_bins + 1)[:n_bins]
+    # over the whole plane of a real field a ring's sum of D T* is real (pairs conjugate)
+    cross = total(w * (Dr * np.conj(Tr)).real)
+    pt, pd = total(w * np.abs(Tr) ** 2), total(w * np.abs(Dr) ** 2)
+    pe = total(w * np.abs(Dr - Tr) ** 2)
+    ok = pt > 0
+    H = np.where(ok, np.abs(cross) / np.where(ok, pt, 1.0), np.nan)
+    coh = np.where(ok & (pd > 0), np.abs(cross) ** 2 / np.where(ok & (pd > 0), pt * pd, 1.0), np.nan)
+    centre = np.sqrt(edges[:-1] * edges[1:])
+    return {"wavelength_mm": (centre * 1e3).tolist(), "transfer": H.tolist(),
+            "coherence": coh.tolist(), "truth_rms": np.sqrt(pt / norm).tolist(),
+            "dem_rms": np.sqrt(pd / norm).tolist(), "error_rms": np.sqrt(pe / norm).tolist(),
+            "window_cells": int(n), "dem_missing": float(1.0 - have.mean())}
+
+
+def half_transfer_mm(curve: dict, level: float = 0.5) -> float:
+    """The shortest wavelength (mm) down to which ``curve["transfer"]`` stays >= ``level``,
+    walking from long to short wavelengths and interpolating in log wavelength at the first
+    ring below it; the shortest ring's wavelength when none is below."""
+    lam = np.asarray(curve["wavelength_mm"], np.float64)
+    H = np.asarray(curve["transfer"], np.float64)
+    below = np.nonzero(~(H >= level))[0]          # NaN counts as lost
+    if below.size == 0:
+        return float(lam[-1])
+    i = int(below[0])
+    if i == 0 or not np.isfinite(H[i]):
+        return float(lam[i])
+    s = (H[i - 1] - level) / (H[i - 1] - H[i])
+    return float(np.exp(np.log(lam[i - 1]) + s * (np.log(lam[i]) - np.log(lam[i - 1]))))
+
+
+def transfer_at(curve: dict, wavelengths_mm) -> list[float]:
+    """``transfer`` interpolated (in log wavelength) at ``wavelengths_mm``; NaN outside."""
+    lam = np.log(np.asarray(curve["wavelength_mm"], np.float64))[::-1]
+    H = np.asarray(curve["transfer"], np.float64)[::-1]
+    q = np.log(np.asarray(wavelengths_mm, np.float64))
+    return np.interp(q, lam, H, left=np.nan, right=np.nan).tolist()
+
+
+def _feature_cells(f: dict, xc: np.ndarray, yc: np.ndarray, res: float):
+    """Index window and normalised radius (1 = footprint edge) of a feature on a grid with
+    cell centres ``xc`` (cols) and ``yc`` (rows, both increasing), or None when its surroundings (2.5x the
+    footprint) leave the grid."""
+    cx, cy = f["centre"]
+    if f["kind"] == "crater":
+        a = b = f["diameter"] / 2.0
+        ang = 0.0
+    else:
+        a, b = f["semi_axes"]
+        ang = math.radians(f["angle_deg"])
+    reach = 2.5 * max(a, b) + res
+    if not (xc[0] <= cx - reach and cx + reach <= xc[-1] and
+            yc[0] <= cy - reach and cy + reach <= yc[-1]):
+        return None
+    j = np.nonzero(np.abs(xc - cx) <= reach)[0]
+    i = np.nonzero(np.abs(yc - cy) <= reach)[0]
+    sl = (slice(i[0], i[-1] + 1), slice(j[0], j[-1] + 1))
+    dx, dy = xc[sl[1]][None, :] - cx, yc[sl[0]][:, None] - cy
+    c, s = math.cos(ang), math.sin(ang)
+    rho = np.hypot((c * dx + s * dy) / a, (-s * dx + c * dy) / b)
+    return sl, rho
+
+
+def feature_relief(z: np.ndarray, f: dict, xc: np.ndarray, yc: np.ndarray, res: float) -> float:
+    """What a height grid ``z`` (metres; cell centres ``xc``, ``yc``) shows of feature ``f``
+    (an entry of ``truth/features.json``), metres: the surroundings are the plane fitted to
+    the ring 1.5-2.5 footprints out (past a crater's rim and most of its ejecta; a plane, so
+    that features on slopes and bowl walls are measured from their own ground); a stone's
+    relief is its highest cell on its footprint above that plane, a crater's the plane above
+    its lowest cell within 0.35 radii (at least the cell nearest its centre). NaN when the
+    grid does not hold the feature or a cell there is not finite."""
+    w = _feature_cells(f, xc, yc, res)
+    if w is None:
+        return float("nan")
+    sl, rho = w
+    zz = z[sl]
+    ring = (rho >= 1.5) & (rho <= 2.5)
+    inner = rho <= (1.0 if f["kind"] == "stone" else 0.35)
+    inner[np.unravel_index(np.argmin(rho), rho.shape)] = True
+    if not (np.isfinite(zz[ring]).all() and np.isfinite(zz[inner]).all()):
+        return float("nan")
+    ground = fit_plane(np.where(ring, zz, 0.0), ring)
+    rel = np.where(inner, zz - ground, np.nan)
+    return float(np.nanmax(rel)) if f["kind"] == "stone" else -float(np.nanmin(rel))
+
+
+def feature_figures(dem, truth, grid_x0: float, grid_y_top: float, res: float,
+                    features: list[dict], min_size: float = 0.02) -> dict:
+    """Per-feature recovery of the stones and craters of ``features`` (``truth/features.json``)
+    of at least ``min_size`` metres, in a DEM against the truth raster (both (rows, cols)
+    metres on the grid whose top-left corner is (``grid_x0``, ``grid_y_top``), rows
+    southwards).
+
+    A feature's relief (``feature_relief``) is measured the same way in the DEM and in the
+    truth raster, and its ratio is the DEM's over the truth raster's: 1 is all the grid can
+    hold. Features whose relief in the truth raster is less than half of what the generator
+    placed (a stone's ``height``, a crater's ``depth``: covered by later ones, or too small
+    for the grid) are left out and counted in ``n_altered``. Returns
+    ``stone_height_ratio_median``, ``_p10``, ``stone_recall`` (share of stones whose DEM
+    relief reaches half their height in the truth raster), ``crater_depth_ratio_median``,
+    ``_p10``, counts, and ``features``: one dict per scored feature (index into the list,
+    kind, group, size, generator, truth-raster and DEM relief, ratio).
+    """
+    d, t = np.asarray(dem, np.float64), np.asarray(truth, np.float64)
+    rows, cols = t.shape
+    xc = grid_x0 + (np.arange(cols) + 0.5) * res
+    yc = grid_y_top - (np.arange(rows) + 0.5) * res
+    # the row axis runs southwards; flip it so that yc grows with the index like xc
+    d, t, yc = d[::-1], t[::-1], yc[::-1]
+    scored, altered = [], 0
+    for k, f in enumerate(features):
+        size = f["diameter"] if f["kind"] == "crater" else f["size"]
+        if size < min_size:
+            continue
+        true = f["depth"] if f["kind"] == "crater" else f["height"]
+        rt = feature_relief(t, f, xc, yc, res)
+        if not math.isfinite(rt):
+            continue
+        if rt < 0.5 * true:
+            altered += 1
+            continue
+        rd = feature_relief(d, f, xc, yc, res)
+        if not math.isfinite(rd):
+            continue
+        scored.append({"index": k, "kind": f["kind"], "group": f.get("group", ""),
+                       "size": size, "true": true, "truth_raster": rt, "dem": rd,
+                       "ratio": rd / rt})
+    out: dict = {"n_altered": altered, "min_size_m": min_size}
+    for kind, name in (("stone", "stone_height_ratio"), ("crater", "crater_depth_ratio")):
+        r = np.array([s["ratio"] for s in scored if s["kind"] == kind])
+        out[f"n_{kind}s"] = int(r.size)
+        out[f"{name}_median"] = float(np.median(r)) if r.size else float("nan")
+        out[f"{name}_p10"] = float(np.percentile(r, 10)) if r.size else float("nan")
+        if kind == "stone":
+            out["stone_recall"] = float(np.mean(r >= 0.5)) if r.size else float("nan")
+    out["features"] = scored
+    return out
+
+
+#: the wavelengths (mm) of issue #14's table, where ``resolution_figures`` reads the curve
+KEEPS_AT_MM = (156.0, 42.5, 24.6, 17.3, 10.0)
+
+
+def band_rms(curve: dict, lo_mm: float, hi_mm: float) -> dict:
+    """rms (m) of truth, DEM and DEM - truth over the rings with centres in [lo, hi] mm."""
+    lam = np.asarray(curve["wavelength_mm"])
+    sel = (lam >= lo_mm) & (lam <= hi_mm)
+    return {k: float(np.sqrt(np.sum(np.asarray(curve[k])[sel] ** 2)))
+            for k in ("truth_rms", "dem_rms", "error_rms")}
+
+
+def resolution_figures(dem, truth, features: list[dict] | None = None) -> dict:
+    """The resolution of a DEM (``Raster``) against the truth raster on its grid: the
+    transfer curve (``transfer_curve``), ``half_transfer_mm``, ``keeps`` (transfer at
+    ``KEEPS_AT_MM``), ``band_20_40mm`` (rms, m) and, with the features of
+    ``truth/features.json``, the per-feature figures of ``feature_figures``."""
+    curve = transfer_curve(dem.data, truth.data, dem.res)
+    out = {"half_transfer_mm": half_transfer_mm(curve),
+           "keeps": dict(zip((f"{w:g}" for w in KEEPS_AT_MM), transfer_at(curve, KEEPS_AT_MM))),
+           "band_20_40mm": band_rms(curve, 20.0, 40.0), "curve": curve}
+    if features is not None:
+        out.update(feature_figures(dem.data, truth.data, dem.x0, dem.y_top, dem.res, features))
+    return out

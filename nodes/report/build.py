@@ -83,6 +83,38 @@ def dem_figures(out: Path, stem: str) -> tuple[dict, np.ndarray | None]:
     return m, dem.data - truth.data
 
 
+def resolution_section(out: Path) -> tuple[dict, Path | None]:
+    """The final DEM's resolution against the truth (``metrics.resolution_figures``; the
+    preview's half-transfer wavelength beside it), per-feature rows into
+    ``dem/pel_dem_features.json`` and the plot ``dem/resolution.png``."""
+    from nodes.fusion.figures import resolution_figure
+    from nodes.fusion.metrics import resolution_figures
+    try:
+        truth = read_raster(out / "truth" / "height.tif")
+        dem = read_raster(out / "dem" / "pel_dem.tif")
+    except RasterError as e:
+        return {"error": str(e)}, None
+    fp = out / "truth" / "features.json"
+    features = json.loads(fp.read_text())["features"] if fp.is_file() else None
+    try:
+        res = resolution_figures(dem, truth, features)
+        curves = {"final": res["curve"]}
+        if (out / "dem" / "pel_dem_preview.tif").is_file():
+            pre = resolution_figures(read_raster(out / "dem" / "pel_dem_preview.tif"), truth)
+            res["preview"] = {k: pre[k] for k in ("half_transfer_mm", "keeps")}
+            curves = {"preview": pre["curve"], **curves}
+    except (ValueError, RasterError) as e:
+        return {"error": str(e)}, None
+    scored = res.pop("features", None)
+    if scored is not None:
+        _write_text(out / "dem" / "pel_dem_features.json",
+                    json.dumps(_jsonable({"features": scored}), indent=0))
+        res["features_file"] = "dem/pel_dem_features.json"
+    else:
+        res["features_error"] = f"{fp} is missing: no per-feature figures"
+    return res, resolution_figure(out / "dem" / "resolution.png", curves, scored, dem.res)
+
+
 def contact_sheet(frames: list[Path], path: Path, cols: int = 4, width: int = 256) -> Path | None:
     """A grid of (at most 12) descent frames, evenly spaced from first to last, as one PNG."""
     import cv2
@@ -139,6 +171,10 @@ def build_report(out_dir: str | os.PathLike, timings: dict[str, float] | None = 
                 errors[label] = e
             if (out / "dem" / f"{stem}.png").is_file():
                 pictures[f"{stem} hillshade"] = out / "dem" / f"{stem}.png"
+    if (out / "dem" / "pel_dem.tif").is_file():
+        rep["resolution"], pic = resolution_section(out)
+        if pic is not None:
+            pictures["DEM resolution"] = pic
     if errors:
         from nodes.fusion.figures import error_maps
         pictures["DEM error maps"] = error_maps(out / "dem" / "error_maps.png", errors, limit=3e-3)
@@ -170,6 +206,12 @@ def headline(rep: dict) -> list[str]:
             lines.append(f"{stem}: RMSE {m['rmse']*1e3:.2f} mm, after plane {m['rmse_plane']*1e3:.2f} mm, "
                          f"median |e| {m['median_abs_plane']*1e3:.2f} mm, coverage {m['coverage']*100:.1f} %, "
                          f"filled {m['filled_fraction']*100:.1f} %")
+    r = rep.get("resolution", {})
+    if "half_transfer_mm" in r:
+        lines.append(f"resolution: half the relief kept down to {r['half_transfer_mm']:.1f} mm; "
+                     f"stones {_fmt(r.get('stone_height_ratio_median'))} of their height "
+                     f"(recall {_fmt(r.get('stone_recall'))}), craters "
+                     f"{_fmt(r.get('crater_depth_ratio_median'))} of their depth (medians)")
     for q, o in rep.get("orientation", {}).items():
         if "rot_rms_deg" in o:
             lines.append(f"poses {q}: {o['rot_rms_deg']:.4f} deg / {o['centre_rms_mm']:.2f} mm RMS, aligned "
@@ -192,6 +234,11 @@ def render_html(rep: dict) -> str:
              "<h2>Timings (s)</h2>" + table(rep.get("timings_s", {}))]
     for stem, m in rep.get("dem", {}).items():
         parts.append(f"<h2>DEM {html.escape(stem)} against the truth (m)</h2>" + table(m))
+    if rep.get("resolution"):
+        r = rep["resolution"]
+        parts.append("<h2>DEM resolution against the truth (transfer at wavelength, mm)</h2>"
+                     + table({k: v for k, v in r.items() if k not in ("curve", "preview")})
+                     + table({f"keeps at {k} mm": v for k, v in r.get("keeps", {}).items()}))
     for q, o in rep.get("orientation", {}).items():
         parts.append(f"<h2>Poses {html.escape(q)} against the truth</h2>" + table(o))
     parts.append("<h2>Pictures</h2>" + "".join(

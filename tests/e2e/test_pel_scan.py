@@ -73,6 +73,9 @@ def test_tiles_descent_and_report_are_written(finished):
     assert len(poses if isinstance(poses, list) else poses.get("frames", poses)) == N_FRAMES
     rep = json.loads((out / "report.json").read_text())
     assert set(rep["dem"]) == {"pel_dem_preview", "pel_dem"}
+    r = rep["resolution"]       # issue #14: the transfer and the features in every run
+    assert 6.0 <= r["half_transfer_mm"] <= 200.0 and r["n_stones"] + r["n_craters"] >= 1, r
+    assert (out / r["features_file"]).is_file() and (out / "truth" / "features.json").is_file()
     assert "descent" in rep["timings_s"] and (out / "report.html").is_file()
     assert not list(out.rglob("*.part*")), "a half-written file is left"
 
