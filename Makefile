@@ -12,6 +12,10 @@ $(STAMP): pyproject.toml
 	@dpkg -s libusb-1.0-0 >/dev/null 2>&1 || { \
 	  echo "installing Debian's libusb-1.0-0 (open3d needs it at import)"; \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0; }
+	@dpkg -s libzmq3-dev libmsgpack-dev gcc pkg-config >/dev/null 2>&1 || { \
+	  echo "installing Debian's libzmq3-dev, libmsgpack-dev (the C client of the HIL protocol's test)"; \
+	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libzmq3-dev libmsgpack-dev gcc pkg-config || { \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libzmq3-dev libmsgpack-dev gcc pkg-config; }; }
 	@test -x $(PY) || python3 -m venv .venv
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[test]'

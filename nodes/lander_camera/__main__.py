@@ -5,7 +5,9 @@ the ``index`` parameter names one, which is loaded at start). Outputs: ``images`
 (``lander/images``, latest: every rendered frame as ``lander_image``), ``events``
 (``pass_complete`` with what = "descent" when the descent is written).
 Mode ``descent``: render ``n_frames`` from ``h0`` to touchdown into ``out_dir`` and, with
-``exit_when_done``, exit 0. Mode ``hil``: serve ``service`` (see ``hil.py``) until stopped.
+``exit_when_done``, exit 0. Mode ``hil``: serve ``service`` (see ``hil.py``) and, when
+``hil_endpoint`` names one, the open protocol of ``PROTOCOL.md`` on that fixed ZeroMQ
+endpoint (CURVE with the node's keys when it is not loopback), until stopped.
 ``frame``: the frame of the poses the node reports (poses.json/csv, ``lander/images``) and
 of HIL requests that name none: ``site_enu`` (the tiles' CRS x, y, z up at the site) or
 ``moon_body_fixed`` (IAU_2015 Moon body-fixed Cartesian, m; see ``frames.py``).
@@ -48,6 +50,7 @@ PARAMS = {
     "duration_s": (float, 600.0),
     "write_range": (bool, True),
     "service": (str, "lander_camera/render"),
+    "hil_endpoint": (str, ""),       # mode hil: the open protocol (PROTOCOL.md) bound here
     "frame": (str, "site_enu"),      # poses of HIL requests (default) and poses.json/csv:
                                      # site_enu | moon_body_fixed (frames.py)
     "exit_when_done": (bool, True),
@@ -122,6 +125,54 @@ def run_descent(node: Node, renderer, images) -> int:
     return len(recs)
 
 
+def answer(hil, body) -> tuple[dict, object, str]:
+    """(reply body, frame or None, pose frame) of one HIL request; a failed one gives
+    ``hil.error_reply`` (``ok`` false, the reason in ``error``) and no frame."""
+    from nodes.lander_camera.hil import RequestError, error_reply
+    if hil is None:
+        return error_reply(RequestError("no tile set loaded yet (waiting for tiles_ready)"), body), None, ""
+    try:
+        rep, f, frame = hil.handle(body)
+    except (RequestError, ValueError) as e:
+        return error_reply(e, body), None, ""
+    rep["ok"] = True
+    return rep, f, frame
+
+
+def publish(images, hil, f, frame: str) -> None:
+    """A rendered HIL frame on ``lander/images``, its pose in ``frame``."""
+    if f is None:
+        return
+    from nodes.lander_camera.hil import image_fields
+    images.send("lander_image", *image_fields(f, hil.last_request_id, frame, hil.site_frame(frame)),
+                sim_time=f.t, frame_id=frame)
+
+
+def serve_open(sock, hil, images, log) -> None:
+    """Answer every queued request of the open protocol's ROUTER (PROTOCOL.md): the last
+    frame is the msgpack request, the frames before it the envelope the reply goes back with."""
+    import msgpack
+    import zmq
+    from nodes.lander_camera.hil import RequestError, error_reply
+    while True:
+        try:
+            frames = sock.recv_multipart(zmq.NOBLOCK, copy=False)
+        except zmq.Again:
+            return
+        envelope, payload = frames[:-1], frames[-1]
+        try:
+            body = msgpack.unpackb(payload.buffer, raw=False, strict_map_key=True)
+        except Exception as e:       # msgpack raises several types for bad bytes
+            rep, f, frame = error_reply(RequestError(f"the request is not a msgpack map: {e}")), None, ""
+        else:
+            rep, f, frame = answer(hil, body)
+        if not rep.get("ok"):
+            log.info("HIL request refused: %s", rep.get("error"))
+        sock.send_multipart([*envelope, msgpack.packb(rep, use_bin_type=True)], copy=False)
+        del rep
+        publish(images, hil, f, frame)
+
+
 def main(argv=None) -> int:
     node = Node("lander_camera", PARAMS, argv)
     p = node.params
@@ -154,8 +205,20 @@ def main(argv=None) -> int:
             return 2
         if p["mode"] == "descent":
             node.timer("start", 0.01)
+    hil = None
+    open_sock = None
     if p["mode"] == "hil":
+        from nodes.lander_camera.hil import HilServer
         node.service(p["service"])
+        if p["hil_endpoint"]:
+            import zmq
+            from nodes.runtime.transport import TransportError
+            try:
+                open_sock = node.bind_socket("hil", zmq.ROUTER, p["hil_endpoint"])
+            except TransportError as e:
+                node.log.error("param hil_endpoint: %s", e)
+                return 2
+            node.log.info("HIL protocol (PROTOCOL.md) on %s", p["hil_endpoint"])
     node.ready()
     for ev in node.events():
         go = False
@@ -171,20 +234,19 @@ def main(argv=None) -> int:
         elif ev.kind == "timer" and ev.port == "start" and not started:
             go = True
         elif ev.kind == "service":
-            if renderer is None:
-                ev.reply(error="no tile set loaded yet (waiting for tiles_ready)")
-                continue
-            from nodes.lander_camera.hil import RequestError, image_fields, serve
-            try:
-                body, f, rid, frame = serve(renderer, ev.msg.fields["body"], p["frame"])
-            except (RequestError, ValueError) as e:
-                ev.reply(error=str(e))
+            if renderer is not None and (hil is None or hil.base is not renderer):
+                hil = HilServer(renderer, p["frame"])
+            body, f, frame = answer(hil, ev.msg.fields["body"])
+            if f is None and not body.get("ok", True):
+                ev.reply(error=body["error"])
                 continue
             ev.reply(body)
             del body
-            sf = renderer.scene.site_frame if frame != "site_enu" else None
-            images.send("lander_image", *image_fields(f, rid, frame, sf), sim_time=f.t,
-                        frame_id=frame)
+            publish(images, hil, f, frame)
+        elif ev.kind == "socket" and ev.port == "hil":
+            if renderer is not None and (hil is None or hil.base is not renderer):
+                hil = HilServer(renderer, p["frame"])
+            serve_open(open_sock, hil, images, node.log)
         if go:
             started = True
             n = run_descent(node, renderer, images)

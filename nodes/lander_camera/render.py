@@ -8,7 +8,7 @@ import numba
 import numpy as np
 
 from .camera import PinholeCamera
-from .photometry import AMBIENT, auto_exposure, expose
+from .photometry import AMBIENT, Sensor, auto_exposure, expose
 from .raycast import phase_table, render_kernel
 from .scene import Scene
 
@@ -23,8 +23,9 @@ class Frame:
     layer: np.ndarray             # (H, W) int8 index into scene.layers hit, -1 = sky
     radiance: np.ndarray          # (H, W) float32 I/F before exposure and noise
     altitude_m: float             # above the surface under the camera
-    full_scale: float             # I/F at 65535
+    full_scale: float             # I/F that fills the full well (the largest count by default)
     render_s: float
+    exposure_s: float = float("nan")   # the exposure time of full_scale (Sensor.e_per_if_s)
 
 
 class Renderer:
@@ -36,13 +37,14 @@ class Renderer:
     level-L cell per pixel footprint; 0 = always the finest level, aliasing at altitude);
     ambient: diffuse irradiance in the shadows, a fraction of the solar irradiance
     (earthshine and sunlight scattered by the terrain; ``photometry.AMBIENT``, 0 = black
-    umbra).
+    umbra); sensor: the detector (``photometry.Sensor``: noise, gain, bit depth, point
+    spread; its ``noise`` is ``noise`` here).
     """
 
     def __init__(self, scene: Scene, camera: PinholeCamera, albedo: float = 0.12,
                  exposure: str | float = "auto", noise: bool = True, seed: int = 0,
                  lod_bias: float = 1.0, block: int = 8, tile: int = 32,
-                 ambient: float = AMBIENT):
+                 ambient: float = AMBIENT, sensor: Sensor | None = None):
         self.scene = scene
         self.camera = camera
         self.albedo = float(albedo)
@@ -50,6 +52,7 @@ class Renderer:
             raise ValueError(f"exposure must be 'auto' or a positive I/F, got {exposure!r}")
         self.exposure = exposure
         self.noise = bool(noise)
+        self.sensor = Sensor(noise=self.noise) if sensor is None else sensor
         self.seed = int(seed)
         self.lod_bias = float(lod_bias)
         self.block = int(block)          # pixel blocks with a common free distance (0: off)
@@ -87,15 +90,25 @@ class Renderer:
                       lay, self.steps)
         return rad, rng, lay
 
-    def render(self, R: np.ndarray, C: np.ndarray, t: float = 0.0) -> Frame:
+    def render(self, R: np.ndarray, C: np.ndarray, t: float = 0.0,
+               exposure_s: float | None = None) -> Frame:
+        """The frame of pose (R, C) at time t (s); ``exposure_s``: an exposure time for this
+        frame instead of the renderer's exposure (full scale = full well / (e_per_if_s t))."""
         t0 = time.perf_counter()
         rad, rng, lay = self.trace(R, C)
-        # metering on the sunlit pixels (above the ambient light of the shadows)
-        fs = (auto_exposure(rad, floor=self.albedo * self.ambient * 1.001) if self.exposure == "auto"
-              else float(self.exposure))
-        img = expose(rad, fs, t=t, seed=self.seed, noise=self.noise)
+        sen = self.sensor
+        if exposure_s is not None:
+            if not exposure_s > 0:
+                raise ValueError(f"exposure_s must be > 0, got {exposure_s}")
+            fs = sen.full_well_e / (sen.e_per_if_s * float(exposure_s))
+        elif self.exposure == "auto":
+            # metering on the sunlit pixels (above the ambient light of the shadows)
+            fs = auto_exposure(rad, floor=self.albedo * self.ambient * 1.001)
+        else:
+            fs = float(self.exposure)
+        img = expose(rad, fs, t=t, seed=self.seed, sensor=sen)
         C = np.asarray(C, dtype=np.float64).reshape(3)
         ground = float(self.scene.height(C[0], C[1]))
         alt = float(C[2] - ground) if np.isfinite(ground) else float("nan")
         return Frame(float(t), np.asarray(R, float), C, img, rng, lay, rad, alt, fs,
-                     time.perf_counter() - t0)
+                     time.perf_counter() - t0, sen.full_well_e / (sen.e_per_if_s * fs))

@@ -345,23 +345,6 @@ def build_scene(layers: list[Layer], site: dict, radius_m: float, sun_az_deg: fl
         for k in range(1, len(shapes[i])):
             _down_vertex(view(hflat, hoff, i, k - 1, shapes[i][k - 1]),
                          view(hflat, hoff, i, k, shapes[i][k]))
-        # shadows: terrain of the lower layers beyond this one enters as far field
-        lower = layers[:i]
-        far_step = lower[-1].res if lower else None
-        zmax_all = max(float(l.height.max()) for l in layers[:i + 1])
-        el_lo = max(math.radians(sun_el_deg) - math.radians(0.267), math.radians(0.05))
-        far_max = (zmax_all - float(h0.min())) / math.tan(el_lo) if lower else 0.0
-
-        def far_sampler(x, y, lower=lower):
-            return composite_height(lower[::-1], x, y)
-
-        lit = lit_fraction(h0, L.res, sun_az_deg, sun_el_deg, far_sampler if lower else None,
-                           far_step, far_max, origin=(L.x0, L.y0))
-        view(lflat, hoff, i, 0, shapes[i][0])[:] = lit
-        del lit
-        for k in range(1, len(shapes[i])):
-            _down_vertex(view(lflat, hoff, i, k - 1, shapes[i][k - 1]),
-                         view(lflat, hoff, i, k, shapes[i][k]))
         # per level of detail L, the max pyramid of its bilinear patches (levels L..K)
         for lod, (r, c) in enumerate(shapes[i]):
             hL = view(hflat, hoff, i, lod, (r, c))
@@ -380,9 +363,47 @@ def build_scene(layers: list[Layer], site: dict, radius_m: float, sun_az_deg: fl
     # highest priority first for the ray caster
     order = list(range(n))[::-1]
     layers = [layers[i] for i in order]
-    return Scene(layers, dict(site), float(radius_m), crs, float(sun_az_deg), float(sun_el_deg),
-                 hflat, lflat, mflat, hoff[order].copy(), hshape[order].copy(), moff[order].copy(),
-                 np.array([len(shapes[i]) for i in order], np.int64), lp[order].copy(), curvature)
+    scene = Scene(layers, dict(site), float(radius_m), crs, float(sun_az_deg), float(sun_el_deg),
+                  hflat, lflat, mflat, hoff[order].copy(), hshape[order].copy(), moff[order].copy(),
+                  np.array([len(shapes[i]) for i in order], np.int64), lp[order].copy(), curvature)
+    _light(scene)
+    return scene
+
+
+def _light(scene: Scene) -> None:
+    """Fill ``scene.lflat``, the lit-fraction pyramids of every layer for the scene's sun;
+    the terrain of the lower layers beyond a layer enters its shadows as far field."""
+    layers = scene.layers                                   # highest priority first
+    el = scene.sun_el_deg
+    for i, L in enumerate(layers):
+        lower = layers[i + 1:]
+        h0 = L.height
+        far_step = lower[0].res if lower else None
+        zmax_all = max(float(l.height.max()) for l in layers[i:])
+        el_lo = max(math.radians(el) - math.radians(0.267), math.radians(0.05))
+        far_max = (zmax_all - float(h0.min())) / math.tan(el_lo) if lower else 0.0
+
+        def far_sampler(x, y, lower=lower):
+            return composite_height(lower, x, y)
+
+        lit = lit_fraction(h0, L.res, scene.sun_az_deg, el, far_sampler if lower else None,
+                           far_step, far_max, origin=(L.x0, L.y0))
+        scene.level_view(scene.lflat, i, 0)[:] = lit
+        del lit
+        for k in range(1, int(scene.nlev[i])):
+            _down_vertex(scene.level_view(scene.lflat, i, k - 1), scene.level_view(scene.lflat, i, k))
+
+
+def relight(scene: Scene, sun_az_deg: float, sun_el_deg: float) -> Scene:
+    """The scene under another sun: the same layers and pyramids (shared, not copied), new
+    shadow maps (sun_az_deg clockwise from grid north, sun_el_deg above the tangent plane)."""
+    import dataclasses
+    if not (0.0 < sun_el_deg < 90.0):
+        raise SceneError(f"sun elevation must be in (0, 90) deg, got {sun_el_deg}")
+    new = dataclasses.replace(scene, sun_az_deg=float(sun_az_deg) % 360.0,
+                              sun_el_deg=float(sun_el_deg), lflat=np.empty_like(scene.lflat))
+    _light(new)
+    return new
 
 
 def site_facing_azimuth(index_path: str | os.PathLike) -> float:

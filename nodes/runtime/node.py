@@ -34,8 +34,9 @@ _PR_SET_PDEATHSIG = 1
 @dataclass
 class Event:
     """One thing for the node to handle: ``kind`` is ``"input"`` (``msg`` arrived on input
-    ``port`` from ``topic``), ``"timer"`` (``port`` is the timer's name) or ``"service"`` (a
-    request to a service served without handler: answer with ``ev.reply(body)``)."""
+    ``port`` from ``topic``), ``"timer"`` (``port`` is the timer's name), ``"service"`` (a
+    request to a service served without handler: answer with ``ev.reply(body)``) or
+    ``"socket"`` (a socket of ``bind_socket`` named ``port`` is readable)."""
     port: str
     kind: str
     msg: Message | None = None
@@ -175,6 +176,7 @@ class Node:
         self._servers: dict[str, ServiceServer] = {}
         self._clients: dict[str, ServiceClient] = {}
         self._timers: dict[str, list[float]] = {}
+        self._raw: dict[str, zmq.Socket] = {}        # sockets bound by bind_socket()
         self._subs_changed = False
         self._closed = False
         self._node_file = Path(self.run_dir) / "nodes" / f"{registry.escape(self.name)}.json"
@@ -333,6 +335,31 @@ class Node:
         self._servers[name] = ServiceServer(self.run_dir, name, self.name, handler)
         self._subs_changed = True
 
+    def bind_socket(self, name: str, kind: int, endpoint: str) -> zmq.Socket:
+        """A ZeroMQ socket of type ``kind`` bound on the fixed ``endpoint``, for peers outside
+        regolab (a published protocol); the node reads and writes it itself. Under the topics'
+        rule: a non-loopback tcp endpoint is CURVE (the node's keys, clients authorised in
+        ``keys/authorized``) unless the node runs insecure. ``events()`` yields
+        ``Event(name, "socket")`` when it is readable; it is closed with the node."""
+        from .transport import _serve_curve, context, is_loopback
+        sock = context().socket(kind)
+        sock.linger = 0
+        if not is_loopback(endpoint):
+            if self._keys:
+                _serve_curve(sock, Path(self._keys))
+            elif not self._insecure:
+                sock.close()
+                raise TransportError(f"{name}: refusing to bind {endpoint} (not loopback) without "
+                                     f"CURVE keys; give keys (regolab keys DIR) or insecure = true")
+        try:
+            sock.bind(endpoint)
+        except zmq.ZMQError as e:
+            sock.close()
+            raise TransportError(f"{name}: cannot bind {endpoint}: {e}") from None
+        self._raw[name] = sock
+        self._subs_changed = True
+        return sock
+
     def call(self, service: str, fields: dict | None = None, timeout: float = 10.0) -> dict:
         """Call a service; returns the reply body. Raises ``ServiceError``."""
         client = self._clients.get(service)
@@ -366,6 +393,9 @@ class Node:
             for name, srv in self._servers.items():
                 poller.register(srv.socket, zmq.POLLIN)
                 socks[srv.socket] = ("service", name, srv)
+            for name, raw in self._raw.items():
+                poller.register(raw, zmq.POLLIN)
+                socks[raw] = ("socket", name, raw)
             if wake is not None:
                 poller.register(wake, zmq.POLLIN)
             self._subs_changed = False
@@ -419,6 +449,8 @@ class Node:
                             self.log.error("dropped a bad message on %s: %s", obj.topic, e)
                             continue
                         yield Event(port, "input", msg, obj.topic)
+                    elif kind == "socket":
+                        yield Event(port, "socket")
                     else:
                         ident, req = obj.receive()
                         if req is None:
@@ -446,6 +478,8 @@ class Node:
             sub.close()
         for srv in self._servers.values():
             srv.close()
+        for raw in self._raw.values():
+            raw.close(0)
         for cl in self._clients.values():
             cl.close()
         self._closed = True

@@ -1,0 +1,109 @@
+"""Truth layers of a rendered frame: what each pixel sees, from the scene the frame was cast in.
+
+Per pixel (H, W), from the ray's hit (range along the ray, the layer hit) and the finest
+level of that layer's heights (site_enu, the scene frame):
+
+- ``range``: float32 m along the ray, NaN = sky (the frame's own range image);
+- ``position``: (H, W, 3) float32 hit point, in the request's frame (m);
+- ``normal``: (H, W, 3) float32 unit surface normal, in the request's frame;
+- ``slope_deg``: float32, the normal's angle to the local vertical (the sphere's radial at
+  the hit, not the site's z: 0.66 deg apart 20 km from the site);
+- ``incidence_deg``: float32, the angle between the normal and the sun;
+- ``shadow``: uint8, 1 = in shadow (the lit fraction of the horizon map below 1/2, or the
+  sun behind the facet), 0 = sunlit, 255 = sky;
+- ``hazard``: uint8, 1 = slope above ``hazard_slope_deg``, 0 = safe, 255 = sky;
+- ``tile``: int8 index of the tile layer hit (``info``'s ``tiles``, highest priority
+  first), -1 = sky;
+- ``site``: uint8, 1 = the pixel sees the landing site's DEM (the highest-priority tile).
+
+NaN (float layers) or the sky value (integer layers) where the ray meets no terrain.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .frames import SiteFrame
+from .render import Frame, Renderer
+from .scene import sample_bilinear
+
+LAYERS = ("range", "position", "normal", "slope_deg", "incidence_deg", "shadow", "hazard",
+          "tile", "site")
+HAZARD_SLOPE_DEG = 10.0
+
+
+def hit_points(renderer: Renderer, f: Frame) -> np.ndarray:
+    """(H, W, 3) float64 scene points of the frame's hits (NaN = sky)."""
+    d = renderer.camera.rays().astype(np.float64) @ np.asarray(f.R, float)   # rows R^T d
+    return np.asarray(f.C, float) + d * f.range[..., None].astype(np.float64)
+
+
+def surface_normals(scene, X: np.ndarray, layer: np.ndarray) -> np.ndarray:
+    """(..., 3) unit normals (site_enu) of the bilinear finest level of the layer hit at the
+    points X (..., 3); NaN where layer < 0. Central differences a quarter cell wide."""
+    n = np.full(X.shape, np.nan)
+    for i, L in enumerate(scene.layers):
+        m = layer == i
+        if not m.any():
+            continue
+        x, y = X[m, 0], X[m, 1]
+        e = 0.25 * L.res
+        h = lambda xx, yy: sample_bilinear(L.height, L.x0, L.y0, L.res, xx, yy).astype(np.float64)
+        gx = (h(x + e, y) - h(x - e, y)) / (2 * e)
+        gy = (h(x, y + e) - h(x, y - e)) / (2 * e)
+        v = np.stack([-gx, -gy, np.ones_like(gx)], axis=-1)
+        n[m] = v / np.linalg.norm(v, axis=-1, keepdims=True)
+    return n
+
+
+def truth_layers(renderer: Renderer, f: Frame, names, site_frame: SiteFrame | None = None,
+                 hazard_slope_deg: float = HAZARD_SLOPE_DEG) -> dict[str, np.ndarray]:
+    """The layers ``names`` (of ``LAYERS``) of frame ``f`` rendered by ``renderer``; vectors
+    in the body-fixed frame when ``site_frame`` is given, else site_enu."""
+    s = renderer.scene
+    sky = f.layer < 0
+    X = hit_points(renderer, f)
+    out: dict[str, np.ndarray] = {}
+    need_n = {"normal", "slope_deg", "incidence_deg", "shadow", "hazard"} & set(names)
+    if need_n:
+        nrm = surface_normals(s, X, f.layer)
+        if s.curvature:          # the sphere's centre lies R under the site's tangent point
+            up = X - np.array([s.site["x"], s.site["y"], -s.radius_m])
+            up /= np.linalg.norm(up, axis=-1, keepdims=True)
+        else:
+            up = np.array([0.0, 0.0, 1.0])
+        slope = np.degrees(np.arccos(np.clip(np.sum(nrm * up, axis=-1), -1.0, 1.0)))
+        cos_i = nrm @ s.sun_vector
+    for k in names:
+        if k == "range":
+            out[k] = f.range
+        elif k == "position":
+            P = X if site_frame is None else site_frame.to_body_fixed(X)
+            out[k] = P.astype(np.float32)
+        elif k == "normal":
+            N = nrm if site_frame is None else nrm @ site_frame.axes.T
+            out[k] = N.astype(np.float32)
+        elif k == "slope_deg":
+            out[k] = slope.astype(np.float32)
+        elif k == "incidence_deg":
+            out[k] = np.degrees(np.arccos(np.clip(cos_i, -1.0, 1.0))).astype(np.float32)
+        elif k == "shadow":
+            lit = np.full(f.layer.shape, np.nan)
+            for i, L in enumerate(s.layers):
+                m = f.layer == i
+                if m.any():
+                    lit[m] = sample_bilinear(s.level_view(s.lflat, i, 0), L.x0, L.y0, L.res,
+                                             X[m, 0], X[m, 1])
+            sh = ((lit < 0.5) | (cos_i <= 0.0)).astype(np.uint8)
+            sh[sky] = 255
+            out[k] = sh
+        elif k == "hazard":
+            hz = (slope > hazard_slope_deg).astype(np.uint8)
+            hz[sky] = 255
+            out[k] = hz
+        elif k == "tile":
+            out[k] = f.layer.copy()
+        elif k == "site":
+            out[k] = (f.layer == 0).astype(np.uint8)
+        else:
+            raise ValueError(f"unknown truth layer {k!r} (known: {', '.join(LAYERS)})")
+    return out
