@@ -49,6 +49,7 @@ PARAMS = {
     "approach_az_deg": (float, 200.0),
     "duration_s": (float, 600.0),
     "write_range": (bool, True),
+    "truth_layers": (list, []),      # descent: per frame truth/NNNNN.npz of these (truth.py)
     "service": (str, "lander_camera/render"),
     "hil_endpoint": (str, ""),       # mode hil: the open protocol (PROTOCOL.md) bound here
     "frame": (str, "site_enu"),      # poses of HIL requests (default) and poses.json/csv:
@@ -121,7 +122,8 @@ def run_descent(node: Node, renderer, images) -> int:
         node.log.info("descent frame %d/%d: altitude %.0f m, %.2f s", k + 1, n, f.altitude_m, f.render_s)
 
     recs = render_descent(renderer, poses, p["out_dir"], progress, p["write_range"],
-                          stop=lambda: node.stopping, frame=p["frame"])
+                          stop=lambda: node.stopping, frame=p["frame"],
+                          layers=tuple(p["truth_layers"]))
     return len(recs)
 
 
@@ -187,6 +189,11 @@ def main(argv=None) -> int:
         check_frame(p["frame"])
     except FrameError as e:
         node.log.error("param frame: %s", e)
+        return 2
+    from nodes.lander_camera.truth import LAYERS
+    bad = [x for x in p["truth_layers"] if x not in LAYERS]
+    if bad:
+        node.log.error("param truth_layers: unknown %s (known: %s)", bad, ", ".join(LAYERS))
         return 2
     images = node.output("images")
     events = node.output("events")

@@ -3,7 +3,8 @@
 Layout of ``out_dir`` (``${out}/descent/`` in a run): ``00000.png`` ... (the frames, which the
 report node picks up), ``range/00000.tiff`` ..., ``poses.json`` (camera, sun, frame
 conventions and one record per frame) and ``poses.csv`` (t, centre, quaternion w x y z, the
-pose frame), the poses in the site's tangent frame or the Moon's body-fixed one (``frames``).
+pose frame), the poses in the site's tangent frame or the Moon's body-fixed one (``frames``);
+with truth layers asked for, ``truth/00000.npz`` ... (``truth.LAYERS``, one array each).
 """
 from __future__ import annotations
 
@@ -42,7 +43,7 @@ def quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
 
 
 def write_frame(out: Path, k: int, f: Frame, write_range: bool = True, frame: str = SITE_ENU,
-                site_frame: SiteFrame | None = None) -> dict:
+                site_frame: SiteFrame | None = None, layers: dict | None = None) -> dict:
     _atomic_imwrite(out / f"{k:05d}.png", f.image)
     R, C = (f.R, f.C) if frame == SITE_ENU else site_frame.pose_to(frame, f.R, f.C)
     rec = {"frame": k, "t": f.t, "image": f"{k:05d}.png", "R": R.tolist(),
@@ -51,6 +52,11 @@ def write_frame(out: Path, k: int, f: Frame, write_range: bool = True, frame: st
     if write_range:
         _atomic_imwrite(out / "range" / f"{k:05d}.tiff", f.range)
         rec["range"] = f"range/{k:05d}.tiff"
+    if layers:
+        tmp = out / "truth" / f".{k:05d}.part.npz"
+        np.savez_compressed(tmp, **layers)
+        os.replace(tmp, out / "truth" / f"{k:05d}.npz")
+        rec["truth"] = f"truth/{k:05d}.npz"
     return rec
 
 
@@ -73,7 +79,7 @@ def write_poses(out: Path, records: list[dict], meta: dict) -> None:
 def render_descent(renderer: Renderer, poses: Iterable[Pose], out_dir: str | os.PathLike,
                    progress: Callable[[int, int, Frame], None] | None = None,
                    write_range: bool = True, stop: Callable[[], bool] | None = None,
-                   frame: str = SITE_ENU) -> list[dict]:
+                   frame: str = SITE_ENU, layers: tuple = ()) -> list[dict]:
     """Render ``poses`` (scene frame) into ``out_dir`` (NNNNN.png, range/NNNNN.tiff,
     poses.json, poses.csv), the poses written in ``frame`` ("site_enu" or
     "moon_body_fixed"); poses.json also holds the transform between the two
@@ -81,13 +87,20 @@ def render_descent(renderer: Renderer, poses: Iterable[Pose], out_dir: str | os.
 
     The pose files are rewritten after every frame, so an interrupted run leaves a
     consistent prefix. ``progress(k, n, frame)`` is called after each frame; ``stop()``
-    returning true ends the run early. Returns the per-frame records.
+    returning true ends the run early. ``layers``: names of ``truth.LAYERS`` written per
+    frame to truth/NNNNN.npz (vectors in ``frame``). Returns the per-frame records.
     """
     check_frame(frame)
+    from .truth import LAYERS, truth_layers
+    bad = [x for x in layers if x not in LAYERS]
+    if bad:
+        raise ValueError(f"unknown truth layers {bad} (known: {', '.join(LAYERS)})")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if write_range:
         (out / "range").mkdir(parents=True, exist_ok=True)
+    if layers:
+        (out / "truth").mkdir(parents=True, exist_ok=True)
     poses = list(poses)
     cam = renderer.camera
     s = renderer.scene
@@ -112,7 +125,8 @@ def render_descent(renderer: Renderer, poses: Iterable[Pose], out_dir: str | os.
         if stop is not None and stop():
             break
         f = renderer.render(p.R, p.C, p.t)
-        records.append(write_frame(out, k, f, write_range, frame, sf))
+        tl = truth_layers(renderer, f, layers, sf if frame != SITE_ENU else None) if layers else None
+        records.append(write_frame(out, k, f, write_range, frame, sf, tl))
         write_poses(out, records, meta)
         if progress is not None:
             progress(k, len(poses), f)

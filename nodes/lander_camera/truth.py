@@ -45,11 +45,15 @@ def surface_normals(scene, X: np.ndarray, layer: np.ndarray) -> np.ndarray:
         m = layer == i
         if not m.any():
             continue
-        x, y = X[m, 0], X[m, 1]
+        xmin, xmax, ymin, ymax = L.box
+        x, y = np.clip(X[m, 0], xmin, xmax), np.clip(X[m, 1], ymin, ymax)
         e = 0.25 * L.res
         h = lambda xx, yy: sample_bilinear(L.height, L.x0, L.y0, L.res, xx, yy).astype(np.float64)
-        gx = (h(x + e, y) - h(x - e, y)) / (2 * e)
-        gy = (h(x, y + e) - h(x, y - e)) / (2 * e)
+        # one-sided at the layer's border (the samples end there)
+        xa, xb = np.minimum(x + e, xmax), np.maximum(x - e, xmin)
+        ya, yb = np.minimum(y + e, ymax), np.maximum(y - e, ymin)
+        gx = (h(xa, y) - h(xb, y)) / (xa - xb)
+        gy = (h(x, ya) - h(x, yb)) / (ya - yb)
         v = np.stack([-gx, -gy, np.ones_like(gx)], axis=-1)
         n[m] = v / np.linalg.norm(v, axis=-1, keepdims=True)
     return n

@@ -126,7 +126,8 @@ def test_hil_serves_the_image_of_exactly_that_pose(tiles, tmp_path):
 def test_descent_launch_writes_frames_and_poses(tiles, tmp_path):
     out = tmp_path / "out"
     toml = (ROOT / "launch" / "descent.toml").read_text().replace(
-        'exit_when_done = true', 'exit_when_done = true\nwidth = 96\nheight = 96')
+        'exit_when_done = true', 'exit_when_done = true\nwidth = 96\nheight = 96\n'
+        'truth_layers = ["slope_deg", "shadow", "site"]')
     f = tmp_path / "descent.toml"
     f.write_text(toml)
     p = subprocess.run([sys.executable, "-m", "nodes.runtime.cli", "launch", str(f),
@@ -152,6 +153,11 @@ def test_descent_launch_writes_frames_and_poses(tiles, tmp_path):
     assert rec["frames"][0]["altitude_m"] > 15000 and rec["frames"][-1]["altitude_m"] < 3
     rng = cv2.imread(str(out / "descent" / rec["frames"][-1]["range"]), cv2.IMREAD_UNCHANGED)
     assert rng.dtype == np.float32 and 0.0 < np.nanmin(rng) < 2.5     # 2 m above the site
+    # truth layers per frame: the last frame, 2 m above the site, sees only the site's DEM
+    with np.load(out / "descent" / rec["frames"][-1]["truth"]) as z:
+        assert sorted(z.files) == ["shadow", "site", "slope_deg"]
+        assert z["site"].shape == (96, 96) and z["site"].all()
+        assert np.nanmax(z["slope_deg"]) < 80 and set(np.unique(z["shadow"])) <= {0, 1}
     lines = (out / "descent" / "poses.csv").read_text().splitlines()
     assert len(lines) == 5 and lines[0].startswith("frame,t,x,y,z,qw")
     assert lines[1].endswith(",moon_body_fixed")

@@ -211,3 +211,39 @@ def test_info_places_a_camera_and_the_service_speaks_the_same(server, client, sc
             svc.request(12.5, np.array(NADIR), C - [0, 0, 1000.0])
     finally:
         svc.close()
+
+
+def test_off_loopback_the_protocol_is_curve_only(tiles, tmp_path):
+    """hil_endpoint on all interfaces: without keys the launch refuses to start, with keys
+    a client with an authorised key pair gets frames and a plain client gets nothing."""
+    from nodes.runtime.keys import make_keys
+    port = free_port()
+    run = Run("launch/hil.toml", tmp_path / "run0", f"index={tiles}", f"hil_endpoint=tcp://0.0.0.0:{port}",
+              "width=32", "height=32")
+    rc = run.wait(120)
+    assert rc != 0 and "refusing to bind tcp://0.0.0.0" in run.tail(), run.tail()
+    keys = tmp_path / "keys"
+    make_keys(keys)
+    run = Run("launch/hil.toml", tmp_path / "run1", f"index={tiles}", f"hil_endpoint=tcp://0.0.0.0:{port}",
+              "width=32", "height=32", f"keys={keys}")
+    try:
+        run.wait_for("HIL protocol (PROTOCOL.md) on", 300)
+        cli = HilClient(f"tcp://127.0.0.1:{port}", keys=str(keys))
+        try:
+            info = cli.info(timeout=60)
+            C = np.asarray(info["site"]["site_enu"]) + [0, 0, 100.0]
+            rep = cli.request(0.5, NADIR, C, timeout=60)
+            assert rep["image"].shape == (32, 32) and rep["image"].max() > 0
+        finally:
+            cli.close()
+        plain = zmq.Context.instance().socket(zmq.REQ)
+        plain.linger = 0
+        plain.connect(f"tcp://127.0.0.1:{port}")
+        try:
+            plain.send(msgpack.packb({"op": "info"}))
+            assert not plain.poll(3000)           # no CURVE handshake: no answer at all
+        finally:
+            plain.close()
+    finally:
+        run.signal(signal.SIGINT)
+        assert run.wait(60) == 130, run.tail()

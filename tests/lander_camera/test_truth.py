@@ -1,0 +1,101 @@
+"""Truth layers (nodes/lander_camera/truth.py) against terrain whose answer is known."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from nodes.lander_camera.camera import PinholeCamera, look_at
+from nodes.lander_camera.hil import HilServer, unpack_array
+from nodes.lander_camera.render import Renderer
+from nodes.lander_camera.scene import Layer, build_scene
+
+from .test_render import crater_scene
+
+SLOPE = 20.0
+
+
+def plane_scene(sun_az: float, sun_el: float):
+    """Every layer the plane z = tan(20 deg) x (rising to the east): a 0.3 m site of 60 m in
+    a 10 m base of 2 km in a 100 m base of 20 km."""
+    a = math.tan(math.radians(SLOPE))
+    layers = []
+    for name, prio, res, half in (("base", 0, 100.0, 10000.0), ("base10", 1, 10.0, 1000.0),
+                                  ("site", 2, 0.3, 30.0)):
+        n = int(round(2 * half / res))
+        x0 = -half + res / 2
+        xs = x0 + np.arange(n) * res
+        h = np.tile((a * xs).astype(np.float32), (n, 1))
+        layers.append(Layer(name, prio, res, x0, half - res / 2, h))
+    return build_scene(layers, {"x": 0.0, "y": 0.0}, 1737400.0, sun_az, sun_el, True)
+
+
+def layers_of(server, C, target, names, **extra):
+    body = {"t": 1.0, "R": look_at(C, target).tolist(), "C": list(C), "layers": names, **extra}
+    rep, f, _ = server.handle(body)
+    return {k: unpack_array(v) for k, v in rep["layers"].items()}, f
+
+
+@pytest.fixture(scope="module")
+def plane():
+    s = plane_scene(90.0, 30.0)          # the sun in the east, 30 deg high
+    # the finest level everywhere: the band-limited levels leave the plane near tile borders
+    return HilServer(Renderer(s, PinholeCamera.from_fov(48, 40, 60.0), noise=False, lod_bias=0.0))
+
+
+def test_plane_normal_slope_incidence_hazard(plane):
+    C = np.array([-20.0, -70.0, 60.0])
+    L, f = layers_of(plane, C, (0.0, 0.0, 0.0),
+                     ["position", "normal", "slope_deg", "incidence_deg", "shadow", "hazard", "site", "tile"])
+    ok = np.isfinite(f.range)
+    assert ok.mean() > 0.95
+    a = math.tan(math.radians(SLOPE))
+    P = L["position"][ok].astype(np.float64)
+    drop = (P[:, 0] ** 2 + P[:, 1] ** 2) / (2 * 1737400.0)
+    assert np.abs(P[:, 2] - (a * P[:, 0] - drop)).max() < 5e-3          # the hits are on the plane
+    n_true = np.array([-a, 0.0, 1.0]) / math.hypot(a, 1.0)
+    assert np.abs(L["normal"][ok] - n_true).max() < 1e-3
+    assert np.abs(L["slope_deg"][ok] - SLOPE).max() < 0.05
+    # the normal leans west, the sun is east: incidence = 90 - (30 - 20) deg
+    assert np.abs(L["incidence_deg"][ok] - 80.0).max() < 0.05
+    assert (L["shadow"][ok] == 0).all() and (L["hazard"][ok] == 1).all()
+    assert (L["shadow"][~ok] == 255).all()
+    # the site mask is where the hits fall on the 0.3 m tile
+    inside = (np.abs(P[:, 0]) < 29.85) & (np.abs(P[:, 1]) < 29.85)
+    border = (np.abs(np.abs(P[:, 0]) - 29.85) < 0.5) | (np.abs(np.abs(P[:, 1]) - 29.85) < 0.5)
+    assert np.array_equal(L["site"][ok][~border] == 1, inside[~border])
+    assert 0.1 < inside.mean() < 0.9
+    assert set(np.unique(L["tile"][ok])) <= {0, 1, 2}
+    hz, _ = layers_of(plane, C, (0.0, 0.0, 0.0), ["hazard"], hazard_slope_deg=25.0)
+    assert (hz["hazard"][ok] == 0).all()
+
+
+def test_sun_behind_the_slope_is_shadow(plane):
+    """The same plane under a sun 15 deg high in the east: it faces away, all in shadow."""
+    C = np.array([-20.0, -70.0, 60.0])
+    L, f = layers_of(plane, C, (0.0, 0.0, 0.0), ["shadow", "incidence_deg"],
+                     sun={"az_deg": 90.0, "el_deg": 15.0})
+    ok = np.isfinite(f.range)
+    assert (L["shadow"][ok] == 1).all()
+    assert np.abs(L["incidence_deg"][ok] - 95.0).max() < 0.05
+
+
+def test_shadow_mask_is_where_the_image_is_dark():
+    """Craters under a low sun: the shadow mask marks the pixels lit only by the ambient
+    term, and no sunlit pixel."""
+    s = crater_scene(sun_el=4.0)
+    r = Renderer(s, PinholeCamera.from_fov(160, 120, 40.0), noise=False, lod_bias=0.0)
+    srv = HilServer(r)
+    C = np.array([-30.0, -60.0, 80.0])
+    L, f = layers_of(srv, C, (0.0, 0.0, 0.0), ["shadow"])
+    ok = np.isfinite(f.range)
+    sh = L["shadow"] == 1
+    assert 0.02 < sh[ok].mean() < 0.9
+    dark = f.radiance < r.albedo * r.ambient * 1.5
+    # away from shadow edges (a pixel's footprint straddles them) the two agree
+    from scipy.ndimage import binary_erosion
+    core_sh = binary_erosion(sh, iterations=2)
+    core_lit = binary_erosion(ok & ~sh, iterations=2)
+    assert dark[core_sh].mean() > 0.97, dark[core_sh].mean()
+    assert (~dark[core_lit]).mean() > 0.97, (~dark[core_lit]).mean()
