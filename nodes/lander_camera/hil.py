@@ -325,8 +325,10 @@ class HilServer:
         site = {"site_enu": ground}
         sf = self.site_frame(frame)
         site["C"] = sf.to_body_fixed(ground).tolist() if sf is not None else ground
+        extra = {}
         try:
             site["lat_deg"], site["lon_deg"] = s.site_frame.lat_deg, s.site_frame.lon_deg
+            extra["site_frame"] = s.site_frame.describe()
         except FrameError:
             pass
         from .truth import LAYERS
@@ -338,7 +340,8 @@ class HilServer:
                           for L in s.layers],
                 "sun": {"az_deg": s.sun_az_deg, "el_deg": s.sun_el_deg},
                 "camera": self.camera_defaults(), "truth_layers": list(LAYERS),
-                "request_fields": list(REQUEST_FIELDS), "camera_fields": list(CAMERA_FIELDS)}
+                "request_fields": list(REQUEST_FIELDS), "camera_fields": list(CAMERA_FIELDS),
+                **extra}
 
     def handle(self, body) -> tuple[dict, Frame | None, str]:
         """(reply body, rendered frame or None, pose frame name) of one request."""

@@ -247,3 +247,21 @@ def test_off_loopback_the_protocol_is_curve_only(tiles, tmp_path):
     finally:
         run.signal(signal.SIGINT)
         assert run.wait(60) == 130, run.tail()
+
+
+def test_the_readme_example_runs_as_written(server):
+    """The README's HIL client block, against hil.toml (only the port is this test's)."""
+    text = (HERE.parents[1] / "README.md").read_text()
+    block = text[text.index("### Hardware in the loop"):]
+    block = block[block.index("```python\n") + 10:]
+    block = block[:block.index("```")]
+    assert 'HilClient("tcp://127.0.0.1:5570")' in block
+    ns: dict = {}
+    exec(compile(block.replace("tcp://127.0.0.1:5570", server[0]), "README.md", "exec"), ns)
+    rep, rep_b, rep_c = ns["rep"], ns["rep_b"], ns["rep_c"]
+    assert 1400.0 < rep["altitude_m"] < 1600.0 and rep["image"].shape == (64, 80)   # above the ground under C
+    assert np.array_equal(rep["image"], rep_b["image"]) and rep_b["frame"] == "moon_body_fixed"
+    assert (rep["image"] > 0).mean() > 0.5 and np.isfinite(rep["range"]).mean() > 0.99
+    assert rep["layers"]["slope_deg"].shape == (64, 80) and rep["layers"]["shadow"].dtype == np.uint8
+    assert rep_c["image"].shape == (512, 512) and rep_c["image"].max() <= 4095
+    ns["cli"].close()
