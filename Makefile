@@ -16,6 +16,10 @@ $(STAMP): pyproject.toml
 	  echo "installing Debian's libzmq3-dev, libmsgpack-dev (the C client of the HIL protocol's test)"; \
 	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libzmq3-dev libmsgpack-dev gcc pkg-config || { \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libzmq3-dev libmsgpack-dev gcc pkg-config; }; }
+	@dpkg -s aravis-tools aravis-tools-cli gir1.2-aravis-0.8 libgirepository1.0-dev libcairo2-dev pkg-config >/dev/null 2>&1 || { \
+	  echo "installing Debian's Aravis (GigE Vision cameras, the fake camera) and what PyGObject builds against"; \
+	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq aravis-tools aravis-tools-cli gir1.2-aravis-0.8 libgirepository1.0-dev libcairo2-dev pkg-config || { \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq aravis-tools aravis-tools-cli gir1.2-aravis-0.8 libgirepository1.0-dev libcairo2-dev pkg-config; }; }
 	@test -x $(PY) || python3 -m venv .venv
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[test]'

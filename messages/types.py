@@ -51,11 +51,17 @@ SCHEMAS: dict[str, Schema] = {
     "camera_frame": Schema(1, {
         "frame_id": str, "station": int, "camera": str, "exposure_us": NUM, "gain": NUM,
         "x_axis": NUM, "stamp_ns": int,
+        # from a real camera (genicam backend): its serial, PixelFormat, Bayer cell of the
+        # raw image ("" = gray camera), host time of the trigger, the device's frame id and
+        # timestamp (ns); absent from simulated frames
+        "serial": str, "pixel_format": str, "bayer_pattern": str, "trigger_ns": int,
+        "device_frame_id": int, "device_stamp_ns": int,
     }, {
         "gray": ("uint8", 2),            # half resolution
-        "bayer": (("uint8", "uint16"), 2),  # full resolution, RGGB
+        "bayer": (("uint8", "uint16"), 2),  # full resolution raw: RGGB unless bayer_pattern says
         **POSE_ARRAYS,                   # nominal pose from axis position + calibration
-    }, optional=frozenset({"bayer"})),
+    }, optional=frozenset({"bayer", "serial", "pixel_format", "bayer_pattern", "trigger_ns",
+                           "device_frame_id", "device_stamp_ns"})),
     # orientation
     "camera_pose": Schema(1, {
         "frame_id": str, "station": int, "camera": str, "quality": str,  # preview | refined

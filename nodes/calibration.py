@@ -6,12 +6,14 @@ File format (JSON, written by ``save_calibration``, read by ``load_calibration``
      "cameras": [{"name": "cam0", "width": 1360, "height": 1024,
                   "K": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]],
                   "dist": [k1, k2, p1, p2, k3],
-                  "R_beam": 3x3, "C_beam": [x, y, z]}, ...]}
+                  "R_beam": 3x3, "C_beam": [x, y, z],
+                  "serial": "21345678"}, ...]}
 
 Conventions (OpenCV's): ``K`` and ``dist`` are for the full-resolution sensor, pixel
 centres at integer coordinates, ``dist`` in OpenCV's order. ``R_beam`` rotates beam-frame
 vectors into the camera frame (x right, y down, z forward); ``C_beam`` is the camera centre
-in the beam frame in metres. The beam frame is the bin frame shifted along x by the axis
+in the beam frame in metres. ``serial`` (optional) is the camera's serial number (or its
+user-defined name): the ``genicam`` camera backend opens each camera by it. The beam frame is the bin frame shifted along x by the axis
 position: a camera's nominal pose at axis position ``x`` is ``R = R_beam`` and
 ``C = C_beam + (x, 0, 0)``.
 
@@ -43,6 +45,7 @@ class CameraModel:
     dist: np.ndarray       # (5,) k1 k2 p1 p2 k3
     R_beam: np.ndarray     # 3x3 beam -> camera
     C_beam: np.ndarray     # (3,) metres, beam frame
+    serial: str = ""       # of the real camera; "" when none is known (simulation)
 
     def half(self) -> "CameraModel":
         """The same camera at half resolution (2x2 binning of the Bayer cells)."""
@@ -52,7 +55,7 @@ class CameraModel:
         K[0, 2] = (K[0, 2] + 0.5) / 2.0 - 0.5
         K[1, 2] = (K[1, 2] + 0.5) / 2.0 - 0.5
         return CameraModel(self.name, self.width // 2, self.height // 2, K, self.dist.copy(),
-                           self.R_beam.copy(), self.C_beam.copy())
+                           self.R_beam.copy(), self.C_beam.copy(), self.serial)
 
     def nominal_pose(self, x_axis: float) -> tuple[np.ndarray, np.ndarray]:
         """Pose (R bin->camera, C in bin frame) at beam axis position ``x_axis`` metres."""
@@ -114,10 +117,13 @@ def load_calibration(path: str | os.PathLike) -> Rig:
             if not isinstance(c.get(k), int) or c[k] <= 0:
                 raise CalibrationError(f"{where}: {k!r} must be a positive integer")
         R = _matrix(c, "R_beam", (3, 3), where)
+        if not isinstance(c.get("serial", ""), str):
+            raise CalibrationError(f"{where}: 'serial' must be a string, got {c['serial']!r}")
         if abs(np.linalg.det(R) - 1.0) > 1e-6 or np.abs(R @ R.T - np.eye(3)).max() > 1e-6:
             raise CalibrationError(f"{where}: 'R_beam' is not a rotation")
         out.append(CameraModel(c["name"], c["width"], c["height"], _matrix(c, "K", (3, 3), where),
-                               _matrix(c, "dist", (5,), where), R, _matrix(c, "C_beam", (3,), where)))
+                               _matrix(c, "dist", (5,), where), R, _matrix(c, "C_beam", (3,), where),
+                               c.get("serial", "")))
     return Rig(out)
 
 
@@ -126,7 +132,8 @@ def save_calibration(rig: Rig, path: str | os.PathLike) -> None:
     path = Path(path)
     doc = {"format": "regolab-calibration", "version": 1, "cameras": [
         {"name": c.name, "width": c.width, "height": c.height, "K": c.K.tolist(),
-         "dist": c.dist.tolist(), "R_beam": c.R_beam.tolist(), "C_beam": c.C_beam.tolist()}
+         "dist": c.dist.tolist(), "R_beam": c.R_beam.tolist(), "C_beam": c.C_beam.tolist(),
+         **({"serial": c.serial} if c.serial else {})}
         for c in rig.cameras]}
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(doc, indent=1))

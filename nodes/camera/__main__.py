@@ -3,6 +3,13 @@ then ``scan_event`` ``station_captured`` (the motion node's go-ahead).
 
 Input ``halted`` (station_halted). Outputs ``frames`` (camera_frame), ``events``
 (scan_event: station_captured, or fault after a capture failed ``retries + 1`` times).
+
+A station's frames are published only when every camera delivered one, so a fault leaves
+nothing of that station behind: the motion node holds the beam there and halts there
+again after the reset. With the ``genicam`` backend a camera that stops answering is
+reopened every ``reconnect_period`` s; once all answer, the node resets the motion node's
+fault itself (param ``motion``: that node's name) and the scan resumes at the station; a
+camera still gone after ``camera_timeout`` s ends the node (exit 1) naming it.
 """
 from __future__ import annotations
 
@@ -17,11 +24,28 @@ PARAMS = {
     "backend": (str, "sim"),          # sim | folder | genicam
     "model": (int, 3), "seed": (int, 1), "scale": (str, "small"), "cache_dir": (str, ""),
     "folder": (str, ""),
-    "producer": (str, ""), "cameras": (list, []),
-    "calibration": (str, ""),         # for the nominal poses; sim: the scenario's rig if empty
+    "calibration": (str, ""),         # nominal poses, sizes, serials; sim: the scenario's rig if empty
+    "cameras": (list, []),            # genicam: the calibration's cameras to use (empty: all)
     "retries": (int, 2),
     "inject_timeouts": (int, 0),      # sim only: the first n captures time out (tests)
     "send_bayer": (bool, True),
+    # genicam (Aravis; harvesters when `producer`, a GenTL .cti file, is given)
+    "producer": (str, ""),
+    "serials": (dict, {}),            # camera name -> serial, over the calibration's `serial`
+    "trigger": (str, "software"),     # software | line0 | line1 ... (hardware trigger)
+    "pixel_format": (str, ""),        # e.g. BayerRG8, Mono16; "" keeps the camera's
+    "exposure_us": (float, 0.0),      # 0 keeps the camera's
+    "gain": (float, -1.0),            # < 0 keeps the camera's
+    "features": (dict, {}),           # further GenICam features, set as given
+    "packet_size": (int, 0),          # GigE bytes per packet; 0 negotiates
+    "packet_resend": (bool, True),
+    "stream_buffers": (int, 4),
+    "frame_timeout": (float, 2.0),    # s from trigger to complete frame
+    "start_timeout": (float, 10.0),   # s to wait at start for cameras still booting
+    "reconnect_period": (float, 1.0),  # s between attempts to reopen a lost camera
+    "camera_timeout": (float, 600.0),  # s a lost camera may stay away; 0 waits forever
+    "motion": (str, ""),              # motion node whose camera fault this node resets
+    "max_resumes": (int, 3),          # auto-resumes per station after capture timeouts
 }
 
 
@@ -41,59 +65,157 @@ def capture_station(backend, cameras, station: int, x_measured, retries: int, lo
     return out, ""
 
 
+def capture_triggered(backend, cameras, station: int, retries: int, log):
+    """Trigger every camera together, again for those whose frame did not come (up to
+    ``retries`` times); returns (frames in camera order, error, lost cameras)."""
+    from nodes.camera.aravis import CameraLost
+    shots, pending, errors = {}, list(cameras), {}
+    for attempt in range(retries + 1):
+        got, errors = backend.capture_all(pending, station)
+        shots.update(got)
+        pending = [c for c in pending if c in errors]
+        for c in pending:
+            log.warning("station %d: %s (attempt %d of %d)", station, errors[c], attempt + 1, retries + 1)
+        if not pending or all(isinstance(errors[c], CameraLost) for c in pending):
+            break
+    if pending:
+        lost = [c for c in pending if isinstance(errors[c], CameraLost)]
+        return [], (f"station {station}: " + "; ".join(str(errors[c]) for c in pending)), lost
+    return [(c, shots[c], shots[c]["trigger_ns"]) for c in cameras], "", []
+
+
+_EXTRA = ("serial", "pixel_format", "bayer_pattern", "trigger_ns", "device_frame_id", "device_stamp_ns")
+
+
+class Recovery:
+    """After a capture fault: the lost cameras, reopened until they answer, then the
+    motion node's fault reset so that the scan halts at the station again."""
+
+    def __init__(self, node, backend, p):
+        self.node, self.backend, self.p, self.log = node, backend, p, node.log
+        self.lost: dict[str, float] = {}      # camera -> monotonic time lost
+        self.detail = ""                      # the fault text sent to the motion node
+        self.pending = False                  # a reset of the motion node is due
+        self.resumes: dict[int, int] = {}
+        self.failed = False
+
+    def fault(self, station: int, detail: str, lost: list[str]) -> None:
+        now = time.monotonic()
+        for c in lost:
+            self.lost.setdefault(c, now)
+        self.detail = detail
+        n = self.resumes.get(station, 0)
+        self.pending = bool(self.p["motion"]) and (bool(lost) or n < self.p["max_resumes"])
+        if not lost:
+            self.resumes[station] = n + 1
+
+    def tick(self) -> None:
+        for c in list(self.lost):
+            if self.backend.reconnect(c):
+                self.log.info("camera %s (serial %s) answers again", c, self.backend.serials[c])
+                self.lost.pop(c)
+            elif self.p["camera_timeout"] > 0 and time.monotonic() - self.lost[c] > self.p["camera_timeout"]:
+                self.log.error("camera %s (serial %s) not answering for %g s, giving up", c,
+                               self.backend.serials[c], self.p["camera_timeout"])
+                self.failed = True
+                self.node.stop()
+                return
+        if self.pending and not self.lost:
+            self.reset_motion()
+
+    def reset_motion(self) -> None:
+        m = self.p["motion"]
+        try:
+            st = self.node.call(f"{m}/status", {}, timeout=5.0)
+            if st.get("fault") and st["fault"] != self.detail:
+                self.log.warning("%s holds another fault (%s): left to the operator", m, st["fault"])
+                self.pending = False
+                return
+            if not st.get("fault"):
+                return                        # the motion node has not taken the fault yet
+            rep = self.node.call(f"{m}/fault_reset", {}, timeout=10.0)
+            self.pending = False
+            self.log.info("cameras answer: %s reset, scan resumes at station %s", m, rep.get("station"))
+        except Exception as e:      # service not there yet or refused: tried again next tick
+            self.log.warning("cannot reset %s yet: %s", m, e)
+
+
 def main(argv=None) -> int:
-    from nodes.calibration import load_calibration
+    from nodes.calibration import CalibrationError, load_calibration
     from nodes.camera.backends import CameraError, make_backend
-    from nodes.camera.debayer import bayer_to_gray_half
+    from nodes.camera.debayer import half_gray8
     node = Node("camera", PARAMS, argv)
     p = node.params
     try:
-        backend = make_backend(p)
-    except CameraError as e:
+        rig = load_calibration(p["calibration"]) if p["calibration"] else None
+        backend = make_backend(p, rig, node.log)
+    except (CameraError, CalibrationError) as e:
         node.log.error("%s", e)
         return 2
-    if p["calibration"]:
-        rig = load_calibration(p["calibration"])
-    elif p["backend"] == "sim":
+    if rig is None:
         rig = backend.scenario.rig
-    else:
-        node.log.error("param 'calibration' is required for the %s backend", p["backend"])
-        return 2
     cams = {c: rig.camera(c) for c in backend.cameras}
     frames_out = node.output("frames")
     events_out = node.output("events")
+    triggered = hasattr(backend, "capture_all")
+    rec = Recovery(node, backend, p)
+    if triggered:
+        node.timer("reconnect", p["reconnect_period"])
     node.ready()
-    for ev in node.events():
-        if ev.kind != "input" or ev.msg.type != "station_halted":
-            continue
-        f = ev.msg.fields
-        station, xm = int(f["station"]), [float(x) for x in f["x_measured"]]
-        x_axis = float(np.mean(xm))
-        try:
-            shots, err = capture_station(backend, list(cams), station, xm, p["retries"], node.log)
-        except CameraError as e:
-            shots, err = [], str(e)
-        if err:
-            node.log.error("%s", err)
-            events_out.send("scan_event", {"event": "fault", "station": station,
-                                           "n_stations": int(f["n_stations"]), "detail": err})
-            continue
-        for cam, shot, stamp in shots:
-            R, C = cams[cam].nominal_pose(x_axis)
-            bayer = shot["bayer"]
-            # written straight into shared memory when the topic has it: sent without a copy
-            gray = frames_out.loan((bayer.shape[0] // 2, bayer.shape[1] // 2), bayer.dtype)
-            arrays = {"gray": bayer_to_gray_half(bayer, out=gray), "R": R, "C": C}
-            if p["send_bayer"]:
-                arrays["bayer"] = bayer
-            frames_out.send("camera_frame", {
-                "frame_id": f"{station}/{cam}", "station": station, "camera": cam,
-                "exposure_us": shot["exposure_us"], "gain": shot["gain"], "x_axis": x_axis,
-                "stamp_ns": stamp}, arrays, frame_id=f"{station}/{cam}")
-        events_out.send("scan_event", {"event": "station_captured", "station": station,
-                                       "n_stations": int(f["n_stations"]),
-                                       "detail": f"{len(shots)} frames"})
-        node.log.info("station %d: %d frames", station, len(shots))
+    try:
+        for ev in node.events():
+            if ev.kind == "timer":
+                if rec.lost or rec.pending:
+                    rec.tick()
+                continue
+            if ev.kind != "input" or ev.msg.type != "station_halted":
+                continue
+            f = ev.msg.fields
+            station, xm = int(f["station"]), [float(x) for x in f["x_measured"]]
+            x_axis = float(np.mean(xm))
+            lost = []
+            try:
+                if rec.lost:
+                    rec.tick()
+                if rec.lost:
+                    shots, err = [], "cameras not answering: " + ", ".join(
+                        f"{c} (serial {backend.serials[c]})" for c in rec.lost)
+                    lost = list(rec.lost)
+                elif triggered:
+                    shots, err, lost = capture_triggered(backend, list(cams), station, p["retries"], node.log)
+                else:
+                    shots, err = capture_station(backend, list(cams), station, xm, p["retries"], node.log)
+            except CameraError as e:
+                shots, err = [], str(e)
+            if err:
+                node.log.error("%s", err)
+                if triggered:
+                    rec.fault(station, err, lost)
+                events_out.send("scan_event", {"event": "fault", "station": station,
+                                               "n_stations": int(f["n_stations"]), "detail": err})
+                continue
+            for cam, shot, stamp in shots:
+                R, C = cams[cam].nominal_pose(x_axis)
+                raw = shot["bayer"]
+                # written straight into shared memory when the topic has it: sent without a copy
+                gray = frames_out.loan((raw.shape[0] // 2, raw.shape[1] // 2), np.uint8)
+                arrays = {"gray": half_gray8(raw, shot.get("bits", 8 * raw.itemsize), out=gray),
+                          "R": R, "C": C}
+                if p["send_bayer"]:
+                    arrays["bayer"] = raw
+                fields = {"frame_id": f"{station}/{cam}", "station": station, "camera": cam,
+                          "exposure_us": shot["exposure_us"], "gain": shot["gain"], "x_axis": x_axis,
+                          "stamp_ns": stamp, **{k: shot[k] for k in _EXTRA if k in shot}}
+                frames_out.send("camera_frame", fields, arrays, frame_id=f"{station}/{cam}")
+            events_out.send("scan_event", {"event": "station_captured", "station": station,
+                                           "n_stations": int(f["n_stations"]),
+                                           "detail": f"{len(shots)} frames"})
+            node.log.info("station %d: %d frames", station, len(shots))
+    finally:
+        if hasattr(backend, "close"):
+            backend.close()
+    if rec.failed:
+        return 1
     return 0
 
 

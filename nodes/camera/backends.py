@@ -1,9 +1,11 @@
 """Camera backends: where the frames of a station come from.
 
 Each backend has ``cameras`` (names, in rig order) and ``capture(camera, station,
-x_measured) -> dict(bayer=(H, W) RGGB uint8/uint16, exposure_us, gain)``; a capture that
+x_measured) -> dict(bayer=(H, W) raw uint8/uint16, exposure_us, gain)``; a capture that
 does not complete raises ``CameraTimeout`` (retried by the node), anything else
-``CameraError``.
+``CameraError``. The genicam backend on Aravis (``nodes/camera/aravis.py``) also has
+``capture_all`` (every camera triggered together) and ``reconnect``, and its shots carry
+the camera's serial, pixel format, Bayer pattern, trigger time and device frame id.
 """
 from __future__ import annotations
 
@@ -77,46 +79,76 @@ class FolderBackend:
                 "gain": float(m.get("gain", 1.0))}
 
 
-class GenicamBackend:
-    """GigE Vision / USB3 Vision cameras through harvesters and a GenTL producer (.cti)."""
+class HarvestersBackend:
+    """GigE Vision / USB3 Vision cameras through harvesters and a vendor's GenTL producer
+    (.cti), each opened by its serial number and triggered by software per capture."""
 
-    def __init__(self, producer: str, cameras: list[str], timeout_s: float = 2.0):
-        if not producer:
-            raise CameraError("genicam backend: no GenTL producer given (param 'producer', the "
-                              "path of a .cti file from the camera vendor's SDK)")
+    def __init__(self, producer: str, serials: dict[str, str], timeout_s: float = 2.0):
         if not Path(producer).is_file():
             raise CameraError(f"genicam backend: GenTL producer file not found: {producer}")
         try:
             from harvesters.core import Harvester
         except ImportError:
             raise CameraError("genicam backend: the 'harvesters' package is not installed "
-                              "(pip install harvesters)") from None
+                              "(pip install harvesters), needed with a GenTL producer") from None
         self.h = Harvester()
         self.h.add_file(producer)
         self.h.update()
-        if len(self.h.device_info_list) < len(cameras):
-            raise CameraError(f"genicam backend: {len(self.h.device_info_list)} camera(s) found "
-                              f"through {producer}, {len(cameras)} expected")
-        self.cameras = list(cameras)
-        self.timeout_s = timeout_s
-        self.ia = {name: self.h.create(i) for i, name in enumerate(cameras)}
+        have = [d.serial_number for d in self.h.device_info_list]
+        missing = [f"{c} (serial {s})" for c, s in serials.items() if s not in have]
+        if missing:
+            raise CameraError(f"genicam backend: camera(s) not found through {producer}: "
+                              f"{', '.join(missing)}; found serials {have}")
+        self.cameras, self.serials, self.timeout_s = list(serials), dict(serials), timeout_s
+        self.ia = {c: self.h.create({"serial_number": s}) for c, s in serials.items()}
         for ia in self.ia.values():
+            nm = ia.remote_device.node_map
+            nm.TriggerSelector.value = "FrameStart"
+            nm.TriggerMode.value = "On"
+            nm.TriggerSource.value = "Software"
             ia.start()
 
     def capture(self, camera: str, station: int, x_measured) -> dict:
         from genicam.gentl import TimeoutException
         ia = self.ia[camera]
+        nm = ia.remote_device.node_map
+        while (b := ia.try_fetch(timeout=0.0)) is not None:   # stale frames: not this trigger
+            b.queue()
+        nm.TriggerSoftware.execute()
         try:
             with ia.fetch(timeout=self.timeout_s) as buf:
                 c = buf.payload.components[0]
                 img = np.array(c.data, copy=True).reshape(c.height, c.width)
         except TimeoutException:
             raise CameraTimeout(f"{camera}: no image within {self.timeout_s} s") from None
-        nm = ia.remote_device.node_map
-        return {"bayer": img, "exposure_us": float(nm.ExposureTime.value), "gain": float(nm.Gain.value)}
+        return {"bayer": img, "exposure_us": float(nm.ExposureTime.value), "gain": float(nm.Gain.value),
+                "serial": self.serials[camera], "pixel_format": str(nm.PixelFormat.value)}
+
+    def close(self) -> None:
+        for ia in self.ia.values():
+            ia.destroy()
+        self.h.reset()
 
 
-def make_backend(params: dict):
+def _serials(params: dict, rig) -> dict[str, str]:
+    """Camera name -> serial for the genicam backend, from the calibration and ``serials``."""
+    if rig is None:
+        raise CameraError("genicam backend: param 'calibration' is required (the cameras, "
+                          "their sizes and serial numbers)")
+    names = list(params["cameras"]) or rig.names
+    out = {}
+    for c in names:
+        s = params["serials"].get(c) or rig.camera(c).serial
+        if not s:
+            raise CameraError(f"genicam backend: camera {c} has no serial: set \"serial\" in "
+                              f"the calibration or the param serials = {{{c} = \"...\"}}")
+        out[c] = str(s)
+    return out
+
+
+def make_backend(params: dict, rig=None, log=None):
+    """The backend named by ``params["backend"]``; ``rig`` the calibration (genicam: cameras,
+    sizes, serials)."""
     kind = params["backend"]
     if kind == "sim":
         return SimBackend(params["model"], params["seed"], params["scale"], params["cache_dir"],
@@ -124,5 +156,16 @@ def make_backend(params: dict):
     if kind == "folder":
         return FolderBackend(params["folder"])
     if kind == "genicam":
-        return GenicamBackend(params["producer"], params["cameras"])
+        serials = _serials(params, rig)
+        if params["producer"]:
+            return HarvestersBackend(params["producer"], serials, params["frame_timeout"])
+        from nodes.camera.aravis import AravisBackend, GigeSettings
+        s = GigeSettings(trigger=params["trigger"], pixel_format=params["pixel_format"],
+                         exposure_us=params["exposure_us"], gain=params["gain"],
+                         packet_size=params["packet_size"], packet_resend=params["packet_resend"],
+                         stream_buffers=params["stream_buffers"],
+                         frame_timeout_s=params["frame_timeout"],
+                         start_timeout_s=params["start_timeout"], extra=dict(params["features"]))
+        sizes = {c: (rig.camera(c).width, rig.camera(c).height) for c in serials}
+        return AravisBackend(serials, sizes, s, log)
     raise CameraError(f"unknown camera backend {kind!r} (sim | folder | genicam)")

@@ -41,12 +41,19 @@ def test_folder_backend_names_a_missing_folder(tmp_path):
         FolderBackend(str(tmp_path / "nope"))
 
 
-def test_genicam_without_producer_fails_at_start_with_a_clear_message(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "nodes.camera", "--run-dir", str(tmp_path),
-                        "-p", "backend=genicam", "-p", "cameras=[\"cam0\"]"],
+def test_genicam_without_calibration_or_producer_file_fails_at_start_with_a_clear_message(tmp_path):
+    base = [sys.executable, "-m", "nodes.camera", "--run-dir", str(tmp_path), "-p", "backend=genicam"]
+    p = subprocess.run(base, cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "param 'calibration' is required" in p.stderr, p.stderr[-2000:]
+    from sim.scenario import Scenario
+    Scenario(3, 1, "small").write_setup(tmp_path)
+    cal = ["-p", f"calibration={tmp_path / 'setup' / 'calibration.json'}"]
+    p = subprocess.run(base + cal, cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "camera cam0 has no serial" in p.stderr, p.stderr[-2000:]
+    p = subprocess.run(base + cal + ["-p", 'serials={"cam0": "A", "cam1": "B"}',
+                                     "-p", f"producer={tmp_path / 'vendor.cti'}"],
                        cwd=ROOT, capture_output=True, text=True, timeout=60)
-    assert p.returncode == 2
-    assert "GenTL producer" in p.stderr
+    assert p.returncode == 2 and "GenTL producer file not found" in p.stderr, p.stderr[-2000:]
 
 
 def test_sim_timeouts_are_retried_then_reported():
