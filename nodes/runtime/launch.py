@@ -23,6 +23,7 @@ Launch file (TOML)::
     respawn = true              # restart after a non-zero exit, backoff 0.5 s .. 30 s
     required = false            # its exit ends the run (with its status)
     nice = 5                    # scheduling priority (-20 first .. 19 last; below 0 needs root)
+    enabled = "${viewer}"       # false: the block is left out (default true)
     provides = ["match"]        # services it serves; `requires` = services it calls
     params = {calibration = "${out}/setup/calibration.json"}
     inputs = {pairs = "stereo/pairs"}
@@ -71,7 +72,7 @@ _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)\}")
 _TOP_KEYS = {"args", "topics", "node", "include", "keys", "insecure", "ready_timeout", "stop_timeout", "run_dir"}
 _NODE_KEYS = {"name", "module", "command", "params", "inputs", "outputs", "replicas", "respawn",
               "respawn_max", "required", "ready_tcp", "ready_timeout", "provides", "requires", "env",
-              "cwd", "host", "nice"}
+              "cwd", "host", "nice", "enabled"}
 RECORDER = "nodes.runtime.record"
 _ORIGIN = "\0included from"        # marks a node block taken from an included file
 
@@ -316,6 +317,10 @@ def load(path: str | os.PathLike, overrides: list[str] | None = None,
         if bad:
             raise LaunchError(f"{f}: {key}: unknown key(s) {sorted(bad)} (known: {sorted(_NODE_KEYS)})")
         node = _substitute(raw, args, f"{f}: {key}")
+        if not isinstance(node.get("enabled", True), bool):
+            raise LaunchError(f"{f}: {key}.enabled must be true or false, got {node['enabled']!r}")
+        if not node.get("enabled", True):
+            continue
         if ("module" in node) == ("command" in node):
             raise LaunchError(f"{f}: {key}: give exactly one of 'module' or 'command'")
         replicas = node.get("replicas", 1)

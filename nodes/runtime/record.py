@@ -8,6 +8,13 @@ Chunks are closed at least every ``chunk_s`` seconds and the file is flushed aft
 recorder killed with SIGKILL leaves a file readable up to its last complete chunk
 (``read_messages`` reads such a file).
 
+Beside the raw channels a record carries view channels (``view = true``, the default): the
+same messages in Foxglove's well-known schemas (protobuf) or as JSON with a JSON schema
+(``nodes.viewer.views``), time-stamped like their raw message, so that Foxglove, Lichtblick,
+``mcap cat`` and the mcap reader with its protobuf decoder open a record as it is. Replay
+reads only the raw channels. ``calibration`` (the rig's file) adds the camera calibrations;
+it is read at the first camera frame, when a launch file's testbed has written it.
+
 Replay (``play``, ``regolab play``, or this module as a node with ``mode = "play"``): every
 message goes out on its recorded topic with its recorded frames (source, sequence numbers,
 time stamps), so a subscriber cannot tell it from live. The clock starts only once every
@@ -54,6 +61,8 @@ PARAMS = {
     "out": (str, ""),         # play: the run's out dir (with copy_from)
     "flush_s": (float, 600.0),  # play: how long to wait for subscribers to take a message (order, end)
     "exit_when_done": (bool, True),  # play: exit 0 once all is taken; false: stay up until stopped
+    "view": (bool, True),     # record: also the view channels (Foxglove schemas, JSON)
+    "calibration": (str, ""),  # record: the rig's calibration.json, for the camera calibrations
 }
 COPIED = ("setup", "truth")   # what copy_from brings into out: what the testbed writes in a live run
 
@@ -70,12 +79,15 @@ class McapRecorder:
         self._writer.start(profile="regolab", library="regolab runtime")
         self._channels: dict[str, int] = {}
         self._seq: dict[str, int] = {}
+        self._view_channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
         self._chunk_s = chunk_s
         self._last_chunk = time.monotonic()
         self.count = 0
         self.bytes = 0
 
-    def add(self, topic: str, frames: list, policy: str = "lossless", publish_ns: int | None = None) -> None:
+    def add(self, topic: str, frames: list, policy: str = "lossless", publish_ns: int | None = None) -> int:
+        """Record one message's frames on the raw channel ``topic``; returns its log time (ns)."""
         ch = self._channels.get(topic)
         if ch is None:
             ch = self._channels[topic] = self._writer.register_channel(
@@ -89,6 +101,25 @@ class McapRecorder:
         self.count += 1
         self.bytes += len(data)
         self.maybe_close_chunk()
+        return now
+
+    def add_view(self, view, log_ns: int) -> None:
+        """Record a ``nodes.viewer.views.View`` on its view channel (schema registered once)."""
+        from nodes.viewer.views import schema_data
+        key = f"{view.topic}\0{view.schema}"
+        ch = self._view_channels.get(key)
+        if ch is None:
+            sid = self._schemas.get(view.schema)
+            if sid is None:
+                enc, data = schema_data(view.schema, view.encoding)
+                sid = self._schemas[view.schema] = self._writer.register_schema(view.schema, enc, data)
+            ch = self._view_channels[key] = self._writer.register_channel(
+                topic=view.topic, message_encoding=view.encoding, schema_id=sid)
+            self._seq[key] = 0
+        self._writer.add_message(ch, log_time=log_ns, data=view.data, publish_time=log_ns,
+                                 sequence=self._seq[key] & 0xFFFFFFFF)
+        self._seq[key] += 1
+        self.bytes += len(view.data)
 
     def maybe_close_chunk(self, force: bool = False) -> None:
         if force or time.monotonic() - self._last_chunk >= self._chunk_s:
@@ -280,6 +311,33 @@ def play_main(node) -> int:
     return 0
 
 
+class _Views:
+    """The view messages of what the recorder records; a message that cannot be shown is
+    logged once per type and recorded raw only (a view never stops a record)."""
+
+    def __init__(self, calibration: str, log):
+        self.calibration, self.log = calibration, log
+        self.rig = None
+        self.failed: set[str] = set()
+
+    def of(self, msg, topic: str, now_ns: int) -> list:
+        from nodes.viewer.views import views
+        if msg.type == "camera_frame" and self.rig is None and self.calibration:
+            from nodes.calibration import CalibrationError, load_calibration
+            try:
+                self.rig = load_calibration(self.calibration)
+            except CalibrationError as e:
+                self.log.warning("no camera calibrations in the view channels: %s", e)
+                self.calibration = ""
+        try:
+            return views(msg, topic, now_ns, self.rig)
+        except Exception as e:     # a bad array shape, a field of a newer version
+            if msg.type not in self.failed:
+                self.failed.add(msg.type)
+                self.log.warning("no view channel for %s on %s: %s: %s", msg.type, topic, type(e).__name__, e)
+            return []
+
+
 def main(argv=None) -> int:
     from .node import Node
     node = Node("record", PARAMS, argv)
@@ -308,6 +366,7 @@ def main(argv=None) -> int:
                 node.subscribe("record", t, keep_frames=True)
 
     subscribe_new()
+    viewer = _Views(p["calibration"], node.log) if p["view"] else None
     node.timer("chunk", min(p["chunk_s"], 0.5))
     node.ready()
     node.log.info("recording %s to %s", ", ".join(wanted) or "every topic", rec.path)
@@ -318,7 +377,10 @@ def main(argv=None) -> int:
                 if not wanted:
                     subscribe_new()
             elif ev.kind == "input":
-                rec.add(ev.topic, ev.msg.frames, node.input_policy(ev.topic), ev.msg.header.mono_ns)
+                now = rec.add(ev.topic, ev.msg.frames, node.input_policy(ev.topic), ev.msg.header.mono_ns)
+                if viewer is not None:
+                    for v in viewer.of(ev.msg, ev.topic, now):
+                        rec.add_view(v, now)
     finally:
         gaps = {s["topic"]: s["lost"] for s in node.input_stats() if s["lost"]}
         if gaps:

@@ -389,8 +389,21 @@ def test_the_shipped_launch_files_check(tmp_path):
     names = [p.name for p in spec.procs]
     assert names == ["play", "report", "fusion", "stereo.0", "stereo.1", "stereo.2", "stereo_scheduler",
                      "orientation", "lander_camera"]
-    pel = {p.name: p for p in load(root / "launch" / "pel_scan.toml", ["out=/b", "replicas=3"]).procs}
+    # reprocess.toml has no recorder (the live run's adds subscribers, so --expect counts)
+    pel = {p.name: p for p in load(root / "launch" / "pel_scan.toml", ["out=/b", "replicas=3", "record=false"]).procs}
     for p in spec.procs[1:]:      # the same processes as the live chain's, with the same parameters
         assert p.argv == pel[p.name].argv and p.ready_timeout == pel[p.name].ready_timeout, p.name
     play = " ".join(spec.procs[0].argv)
     assert "--expect camera/frames=2" in play and "--expect motion/events=2" in play
+
+
+def test_enabled_false_leaves_a_block_out(tmp_path):
+    f = tmp_path / "e.toml"
+    f.write_text('[args]\nviewer = false\n[[node]]\nname = "talker"\nmodule = "rl_talker"\n'
+                 '[[node]]\nname = "listener"\nmodule = "rl_listener"\nenabled = "${viewer}"\n'
+                 'inputs = {in = "chat"}\n')
+    assert [p.name for p in load(f).procs] == ["talker"]
+    assert [p.name for p in load(f, ["viewer=true"]).procs] == ["talker", "listener"]
+    f.write_text('[[node]]\nname = "talker"\nmodule = "rl_talker"\nenabled = "yes"\n')
+    with pytest.raises(LaunchError, match=r"talker\).enabled must be true or false"):
+        load(f)

@@ -1,0 +1,117 @@
+"""The live viewer: the chain's topics on Foxglove's WebSocket protocol (foxglove-sdk's
+server), for Foxglove and Lichtblick (``ws://HOST:PORT``; the README says how to open it).
+
+Inputs: any topics (port ``show``, a list in the launch file); each message becomes the
+views of ``nodes.viewer.views`` (images shrunk to ``max_px``, no Bayer mosaic). Guarantee:
+the viewer never holds the chain back. Every message is taken from its queue as it arrives
+and shrunk at once (its shared memory goes back to the sender); images, grids and transforms
+wait in a latest-only slot per viewer channel (per child frame on ``/tf``) and the slots go
+out every ``period_s``, so a burst costs one image per channel; the JSON of events goes out
+as it comes. A slow WebSocket client loses its oldest messages in the server's backlog
+(``backlog``), never the chain's. ``${run_dir}/viewer/<name>.json`` gives the address
+(``{"host", "port", "url"}``), with ``port = 0`` the one the system chose.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+PARAMS = {
+    "host": (str, "127.0.0.1"),   # 0.0.0.0 (or the lab network's address) opens it to the lab
+    "port": (int, 8765),          # 0: any free port (written to ${run_dir}/viewer/<name>.json)
+    "max_px": (int, 512),         # images shrunk to this longer side (0: full size)
+    "period_s": (float, 0.1),     # latest-only slots sent this often
+    "calibration": (str, ""),     # the rig's calibration.json: camera calibrations for the image panels
+    "backlog": (int, 64),         # messages buffered per WebSocket client before the oldest is dropped
+}
+
+
+class LatestSlots:
+    """Latest-only views per (viewer topic, key): ``put`` replaces what a slot held, ``take``
+    empties them all, in the order the slots were first filled."""
+
+    def __init__(self):
+        self._slots: dict[tuple[str, str], object] = {}
+        self.replaced = 0
+
+    def put(self, key: tuple[str, str], item) -> None:
+        if key in self._slots:
+            self.replaced += 1
+        self._slots[key] = item
+
+    def take(self) -> list:
+        out, self._slots = list(self._slots.values()), {}
+        return out
+
+
+def main(argv=None) -> int:
+    import foxglove
+
+    from nodes.runtime import Node, registry
+    from nodes.viewer.views import JSON, schema_data, views
+
+    node = Node("viewer", PARAMS, argv)
+    p = node.params
+    try:
+        server = foxglove.start_server(name=f"regolab {node.name}", host=p["host"], port=p["port"],
+                                       message_backlog_size=max(1, p["backlog"]))
+    except Exception as e:         # the port is taken, the address is not this host's
+        node.log.error("cannot serve the viewer on %s:%s: %s", p["host"], p["port"], e)
+        return 2
+    where = {"host": p["host"], "port": server.port, "url": f"ws://{p['host']}:{server.port}"}
+    registry.write_json(Path(node.run_dir) / "viewer" / f"{registry.escape(node.name)}.json", where)
+    node.log.info("Foxglove WebSocket on %s (open it in Foxglove or Lichtblick)", where["url"])
+    channels: dict[tuple[str, str], foxglove.Channel] = {}
+    rig, slots = None, LatestSlots()
+    sent = 0
+
+    def send(v, ns):
+        nonlocal sent
+        ch = channels.get((v.topic, v.schema))
+        if ch is None:
+            enc, data = schema_data(v.schema, v.encoding)
+            ch = channels[(v.topic, v.schema)] = foxglove.Channel(
+                v.topic, schema=foxglove.Schema(name=v.schema, encoding=enc, data=data),
+                message_encoding=v.encoding)
+        ch.log(v.data, log_time=ns)
+        sent += 1
+
+    node.timer("publish", p["period_s"])
+    node.ready()
+    try:
+        for ev in node.events():
+            if ev.kind == "timer":
+                for v, ns in slots.take():
+                    send(v, ns)
+                continue
+            if ev.kind != "input":
+                continue
+            if ev.msg.type == "camera_frame" and rig is None and p["calibration"]:
+                from nodes.calibration import CalibrationError, load_calibration
+                try:
+                    rig = load_calibration(p["calibration"])
+                except CalibrationError as e:
+                    node.log.warning("no camera calibrations: %s", e)
+                    p["calibration"] = ""
+            now = time.time_ns()
+            try:
+                vs = views(ev.msg, ev.topic, now, rig, max_px=p["max_px"], bayer=False)
+            except Exception as e:     # a message this viewer cannot show must not end it
+                node.log.warning("cannot show %s on %s: %s: %s", ev.msg.type, ev.topic, type(e).__name__, e)
+                continue
+            for v in vs:
+                if v.encoding == JSON:
+                    send(v, now)
+                else:
+                    slots.put((v.topic, v.key), (v, now))  # cam0's transforms do not replace cam1's
+    finally:
+        node.log.info("sent %d viewer message(s); %d replaced by newer ones before they went out",
+                      sent, slots.replaced)
+        server.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
