@@ -26,7 +26,7 @@ REQUEST_FIELDS = ("op", "protocol", "request_id", "t", "frame", "R", "q", "C", "
                   "sun", "camera", "exposure_s", "layers", "hazard_slope_deg")
 CAMERA_FIELDS = ("width", "height", "fov_deg", "dist", "psf_sigma_px", "read_noise_e",
                  "full_well_e", "bit_depth", "gain_dn_per_e", "e_per_if_s", "noise")
-SUN_FIELDS = ("az_deg", "el_deg", "dir")
+SUN_FIELDS = ("az_deg", "el_deg", "dir", "epoch_tdb_s")
 OPS = ("render", "info")
 MAX_PIXELS = 4096 * 4096
 
@@ -133,9 +133,9 @@ def parse_request(body, default_frame: str = SITE_ENU) -> PoseRequest:
         if not isinstance(sun, dict):
             raise RequestError(f"sun must be a map ({', '.join(SUN_FIELDS)}), got {sun!r}")
         _unknown(sun, SUN_FIELDS, "sun")
-        if ("dir" in sun) == ("az_deg" in sun or "el_deg" in sun) or \
-                (("az_deg" in sun) != ("el_deg" in sun)):
-            raise RequestError("sun needs either az_deg and el_deg (site_enu) or dir (3, the request's frame)")
+        if set(sun) not in ({"az_deg", "el_deg"}, {"dir"}, {"epoch_tdb_s"}):
+            raise RequestError("sun needs exactly one of: az_deg and el_deg (site_enu), dir (3, the "
+                               "request's frame), epoch_tdb_s (TDB s past J2000)")
     cam = body.get("camera")
     if cam is not None:
         if not isinstance(cam, dict):
@@ -261,6 +261,20 @@ class HilServer:
         s = self.scene
         if req.sun is None:
             return s.sun_az_deg, s.sun_el_deg
+        if "epoch_tdb_s" in req.sun:
+            from .ephemeris import sun_direction_body_fixed
+            try:
+                d = sun_direction_body_fixed(_number(req.sun["epoch_tdb_s"], "sun.epoch_tdb_s"))
+                d = d @ self.scene.site_frame.axes
+            except FrameError as e:
+                raise RequestError(f"sun.epoch_tdb_s needs a tile set placed on the Moon: {e}") from None
+            except ValueError as e:
+                raise RequestError(f"sun: {e}") from None
+            el = math.degrees(math.asin(max(-1.0, min(1.0, d[2]))))
+            if not el > 0:
+                raise RequestError(f"sun.epoch_tdb_s: the sun is {el:.3f} deg high at the site then "
+                                   f"(below the horizon: not rendered)")
+            return math.degrees(math.atan2(d[0], d[1])) % 360.0, el
         if "dir" in req.sun:
             d = _vector(req.sun["dir"], 3, "sun.dir")
             n = float(np.linalg.norm(d))
