@@ -1,0 +1,66 @@
+"""The record of launch/pel_scan.toml (``record`` on by default): every view channel decodes
+with the mcap reader's protobuf decoder, from the frames to the DEM grids and the descent;
+the DEM grid is the fused DEM. Uses the live small run of test_pel_scan.py when this
+session ran it, else runs its own."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+from nodes.geotiff import read_raster
+
+from .runs import Run, free_port
+from .test_pel_scan import SMALL
+
+pytestmark = pytest.mark.timeout(700)      # without the live run of test_pel_scan.py, its own
+
+
+@pytest.fixture(scope="module")
+def record(request, tmp_path_factory):
+    out = getattr(request.config, "_regolab_live_small", None)
+    if out is None:
+        out = tmp_path_factory.mktemp("pel_rec")
+        run = Run("launch/pel_scan.toml", out / ".run", f"out={out}", f"can_port={free_port()}", *SMALL)
+        try:
+            assert run.wait(600) == 0, run.tail()
+        finally:
+            run.kill()
+    return out, out / "pel_scan.mcap"
+
+
+def test_every_view_channel_of_a_pel_scan_record_decodes(record):
+    out, path = record
+    assert path.is_file(), sorted(p.name for p in out.iterdir())
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        proto = sorted({c.topic for c in summary.channels.values() if c.message_encoding == "protobuf"})
+        raw = {c.topic for c in summary.channels.values() if c.message_encoding == "regolab-frames"}
+        assert {"camera/frames", "orientation/poses", "fusion/tiles", "lander/events", "motion/events"} <= raw
+        assert {"/tf", "/camera/cam0/gray", "/fusion/dem/refined", "/lander/image"} <= set(proto), proto
+        decoded: dict[str, list] = {}
+        for schema, ch, msg, m in reader.iter_decoded_messages(topics=proto):
+            decoded.setdefault(ch.topic, []).append(m)
+        counts = summary.statistics.channel_message_counts
+        for c in summary.channels.values():
+            if c.message_encoding == "protobuf":
+                assert len(decoded.get(c.topic, [])) == counts[c.id] > 0, c.topic
+            elif c.message_encoding == "json":
+                for _, _, m in reader.iter_messages(topics=[c.topic]):
+                    assert set(json.loads(summary.schemas[c.schema_id].data)["required"]) <= set(json.loads(m.data))
+    children = {t.child_frame_id for ft in decoded["/tf"] for t in ft.transforms}
+    assert "beam" in children and "lander_camera" in children
+    assert any(c.startswith("refined/") for c in children) and any(c.startswith("preview/") for c in children)
+    lander = decoded["/lander/image"][-1]
+    assert lander.encoding == "mono16" and lander.width == lander.height == 256
+    # the final DEM's grid is the fused DEM (every 4th cell, rows south first)
+    g = decoded["/fusion/dem/refined"][-1]
+    dem = read_raster(out / "dem" / "pel_dem.tif")
+    h = np.frombuffer(g.data, np.float32).reshape(-1, g.column_count)
+    d = np.flipud(np.asarray(dem.data, np.float32)[::4, ::4])
+    assert h.shape == d.shape
+    assert np.allclose(h, d, equal_nan=True, atol=1e-6)
