@@ -50,6 +50,7 @@ PARAMS = {
     "duration_s": (float, 600.0),
     "write_range": (bool, True),
     "truth_layers": (list, []),      # descent: per frame truth/NNNNN.npz of these (truth.py)
+    "features": (str, ""),           # truth/features.json (bin frame): stones in the hazard layer
     "service": (str, "lander_camera/render"),
     "hil_endpoint": (str, ""),       # mode hil: the open protocol (PROTOCOL.md) bound here
     "frame": (str, "site_enu"),      # poses of HIL requests (default) and poses.json/csv:
@@ -123,8 +124,24 @@ def run_descent(node: Node, renderer, images) -> int:
 
     recs = render_descent(renderer, poses, p["out_dir"], progress, p["write_range"],
                           stop=lambda: node.stopping, frame=p["frame"],
-                          layers=tuple(p["truth_layers"]))
+                          layers=tuple(p["truth_layers"]), stones=load_stones(p, s.site, node.log))
     return len(recs)
+
+
+def load_stones(p: dict, site: dict, log):
+    """The stones of param ``features`` placed on the tiles (``truth.stones_in_crs``); None
+    without the param or when the file or placement is missing (logged: hazards from slopes only)."""
+    if not p["features"]:
+        return None
+    import json
+    from nodes.lander_camera.truth import stones_in_crs
+    try:
+        stones = stones_in_crs(json.loads(Path(p["features"]).read_text()), site)
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        log.error("param features %s: %s (hazards from slopes only)", p["features"], e)
+        return None
+    log.info("%d stones of %s in the hazard layer", len(stones), p["features"])
+    return stones
 
 
 def answer(hil, body) -> tuple[dict, object, str]:
@@ -175,6 +192,17 @@ def serve_open(sock, hil, images, log) -> None:
         publish(images, hil, f, frame)
 
 
+def record_failure(index: str, e: Exception) -> None:
+    """A tile set that cannot be loaded, in ``$REGOLAB_OUT/failures/`` for the report."""
+    import os
+    from nodes.failures import FailureLog
+    if os.environ.get("REGOLAB_OUT"):
+        try:
+            FailureLog(os.environ["REGOLAB_OUT"], "lander_camera").add("descent", index, str(e))
+        except OSError:
+            pass            # the log line above already names the tile
+
+
 def main(argv=None) -> int:
     node = Node("lander_camera", PARAMS, argv)
     p = node.params
@@ -209,6 +237,7 @@ def main(argv=None) -> int:
                 renderer.scene.site_frame     # fails here, not at the first pose
         except (SceneError, RasterError, ValueError) as e:
             node.log.error("param index %s: %s", p["index"], e)
+            record_failure(p["index"], e)
             return 2
         if p["mode"] == "descent":
             node.timer("start", 0.01)
@@ -235,14 +264,16 @@ def main(argv=None) -> int:
                 if p["frame"] != "site_enu":
                     renderer.scene.site_frame
             except (SceneError, RasterError, ValueError) as e:
+                # no descent without its tiles: this required node's exit ends the run
                 node.log.error("tiles_ready %s: %s", ev.msg.fields["index_path"], e)
+                record_failure(ev.msg.fields["index_path"], e)
                 return 1
             go = p["mode"] == "descent"
         elif ev.kind == "timer" and ev.port == "start" and not started:
             go = True
         elif ev.kind == "service":
             if renderer is not None and (hil is None or hil.base is not renderer):
-                hil = HilServer(renderer, p["frame"])
+                hil = HilServer(renderer, p["frame"], stones=load_stones(p, renderer.scene.site, node.log))
             body, f, frame = answer(hil, ev.msg.fields["body"])
             if f is None and not body.get("ok", True):
                 ev.reply(error=body["error"])
@@ -252,7 +283,7 @@ def main(argv=None) -> int:
             publish(images, hil, f, frame)
         elif ev.kind == "socket" and ev.port == "hil":
             if renderer is not None and (hil is None or hil.base is not renderer):
-                hil = HilServer(renderer, p["frame"])
+                hil = HilServer(renderer, p["frame"], stones=load_stones(p, renderer.scene.site, node.log))
             serve_open(open_sock, hil, images, node.log)
         if go:
             started = True

@@ -23,7 +23,7 @@ from .scene import SceneError, relight
 
 PROTOCOL_VERSION = 1
 REQUEST_FIELDS = ("op", "protocol", "request_id", "t", "frame", "R", "q", "C", "with_range",
-                  "sun", "camera", "exposure_s", "layers", "hazard_slope_deg")
+                  "sun", "camera", "exposure_s", "layers", "hazard_slope_deg", "hazard_size_m")
 CAMERA_FIELDS = ("width", "height", "fov_deg", "dist", "psf_sigma_px", "read_noise_e",
                  "full_well_e", "bit_depth", "gain_dn_per_e", "e_per_if_s", "noise")
 SUN_FIELDS = ("az_deg", "el_deg", "dir", "epoch_tdb_s")
@@ -49,6 +49,7 @@ class PoseRequest:
     exposure_s: float | None = None
     layers: tuple = ()
     hazard_slope_deg: float = 10.0
+    hazard_size_m: float = 0.3
 
 
 def _unknown(d: dict, known, where: str) -> None:
@@ -151,13 +152,14 @@ def parse_request(body, default_frame: str = SITE_ENU) -> PoseRequest:
     layers = body.get("layers", [])
     if not isinstance(layers, (list, tuple)) or not all(isinstance(x, str) for x in layers):
         raise RequestError(f"layers must be a list of names, got {layers!r}")
-    from .truth import HAZARD_SLOPE_DEG, LAYERS
+    from .truth import HAZARD_SIZE_M, HAZARD_SLOPE_DEG, LAYERS
     bad = [x for x in layers if x not in LAYERS]
     if bad:
         raise RequestError(f"unknown truth layer{'s' if len(bad) > 1 else ''} {', '.join(map(repr, bad))} "
                            f"(known: {', '.join(LAYERS)})")
     hz = _number(body.get("hazard_slope_deg", HAZARD_SLOPE_DEG), "hazard_slope_deg")
-    return PoseRequest(t, int(rid), R, C, frame, wr, sun, cam, exp, tuple(dict.fromkeys(layers)), hz)
+    hs = _number(body.get("hazard_size_m", HAZARD_SIZE_M), "hazard_size_m")
+    return PoseRequest(t, int(rid), R, C, frame, wr, sun, cam, exp, tuple(dict.fromkeys(layers)), hz, hs)
 
 
 def pack_array(a: np.ndarray) -> dict:
@@ -211,11 +213,14 @@ class HilServer:
     Guarantee: a reply with a picture is the frame of exactly the requested pose, time, sun
     and camera; anything it cannot render that way raises ``RequestError`` naming the field.
     Scenes under other suns and renderers of other cameras are kept for the next requests
-    (the few most recent).
+    (the few most recent). ``stones``: the site's stones (``truth.stones_in_crs``) for the
+    hazard layer, None when the feature list is not known.
     """
 
-    def __init__(self, renderer: Renderer, default_frame: str = SITE_ENU, keep: int = 3):
+    def __init__(self, renderer: Renderer, default_frame: str = SITE_ENU, keep: int = 3,
+                 stones: np.ndarray | None = None):
         self.base = renderer
+        self.stones = stones
         self.default_frame = check_frame(default_frame)
         self.keep = int(keep)
         s = renderer.scene
@@ -395,7 +400,8 @@ class HilServer:
         if req.layers:
             from .truth import truth_layers
             reply["layers"] = {k: pack_array(v) for k, v in
-                               truth_layers(r, f, req.layers, sf, req.hazard_slope_deg).items()}
+                               truth_layers(r, f, req.layers, sf, req.hazard_slope_deg,
+                                            self.stones, req.hazard_size_m).items()}
         return reply, f, req.frame
 
 

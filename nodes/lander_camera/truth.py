@@ -11,7 +11,9 @@ level of that layer's heights (site_enu, the scene frame):
 - ``incidence_deg``: float32, the angle between the normal and the sun;
 - ``shadow``: uint8, 1 = in shadow (the lit fraction of the horizon map below 1/2, or the
   sun behind the facet), 0 = sunlit, 255 = sky;
-- ``hazard``: uint8, 1 = slope above ``hazard_slope_deg``, 0 = safe, 255 = sky;
+- ``hazard``: uint8, 1 = slope above ``hazard_slope_deg`` or on a stone of at least
+  ``hazard_size_m`` from the site's feature list (``truth/features.json`` of the run, where
+  the node is given it: ``stones_in_crs``), 0 = safe, 255 = sky;
 - ``tile``: int8 index of the tile layer hit (``info``'s ``tiles``, highest priority
   first), -1 = sky;
 - ``site``: uint8, 1 = the pixel sees the landing site's DEM (the highest-priority tile).
@@ -29,6 +31,55 @@ from .scene import sample_bilinear
 LAYERS = ("range", "position", "normal", "slope_deg", "incidence_deg", "shadow", "hazard",
           "tile", "site")
 HAZARD_SLOPE_DEG = 10.0
+HAZARD_SIZE_M = 0.3
+
+
+def stones_in_crs(features: dict, site: dict) -> np.ndarray:
+    """(N, 6) float64 rows (cx, cy, a, b, angle_rad, sharp) of the stones of a feature list
+    (``{"frame": "bin", "features": [...]}``, sim/scenario.py) placed as the tile index's
+    ``site`` records (``bin_centre``, ``scale``, ``heading_deg``: bin metres x scale, turned
+    clockwise by the heading, the bin centre at site x, y): CRS metres, semi-axes a >= b in
+    metres, the major axis's angle counterclockwise from CRS x."""
+    import math
+    if features.get("frame") != "bin" or not isinstance(features.get("features"), list):
+        raise ValueError("the feature list needs frame 'bin' and a list 'features'")
+    if "bin_centre" not in site or "scale" not in site:
+        raise ValueError("the tile index does not record the bin placement (site.bin_centre, site.scale)")
+    h = math.radians(float(site.get("heading_deg", 0.0)))
+    ch, sh = math.cos(h), math.sin(h)
+    k = float(site["scale"])
+    rows = []
+    for f in features["features"]:
+        if f.get("kind") != "stone":
+            continue
+        dx = f["centre"][0] - site["bin_centre"][0]
+        dy = f["centre"][1] - site["bin_centre"][1]
+        a, b = f["semi_axes"]
+        rows.append((site["x"] + k * (dx * ch + dy * sh), site["y"] + k * (-dx * sh + dy * ch),
+                     k * a, k * b, math.radians(f["angle_deg"]) - h, float(bool(f.get("sharp")))))
+    return np.array(rows, np.float64).reshape(-1, 6)
+
+
+def on_stones(x: np.ndarray, y: np.ndarray, stones: np.ndarray, min_size_m: float) -> np.ndarray:
+    """Boolean mask of the points (x, y) (N,) inside the footprint of a stone (rows of
+    ``stones_in_crs``) whose size (2 a) is at least ``min_size_m``: an ellipse, or the
+    rectangle of a sharp block."""
+    out = np.zeros(x.shape, bool)
+    big = stones[2 * stones[:, 2] >= min_size_m]
+    if len(big) == 0 or x.size == 0:
+        return out
+    from scipy.spatial import cKDTree
+    tree = cKDTree(np.column_stack([x, y]))
+    for cx, cy, a, b, ang, sharp in big:
+        idx = np.asarray(tree.query_ball_point((cx, cy), a * (1.415 if sharp else 1.0)), int)
+        if idx.size == 0:
+            continue
+        c, s = np.cos(ang), np.sin(ang)
+        u = ((x[idx] - cx) * c + (y[idx] - cy) * s) / a
+        v = (-(x[idx] - cx) * s + (y[idx] - cy) * c) / b
+        inside = np.maximum(np.abs(u), np.abs(v)) <= 1.0 if sharp else u * u + v * v <= 1.0
+        out[idx[inside]] = True
+    return out
 
 
 def hit_points(renderer: Renderer, f: Frame) -> np.ndarray:
@@ -60,9 +111,11 @@ def surface_normals(scene, X: np.ndarray, layer: np.ndarray) -> np.ndarray:
 
 
 def truth_layers(renderer: Renderer, f: Frame, names, site_frame: SiteFrame | None = None,
-                 hazard_slope_deg: float = HAZARD_SLOPE_DEG) -> dict[str, np.ndarray]:
+                 hazard_slope_deg: float = HAZARD_SLOPE_DEG, stones: np.ndarray | None = None,
+                 hazard_size_m: float = HAZARD_SIZE_M) -> dict[str, np.ndarray]:
     """The layers ``names`` (of ``LAYERS``) of frame ``f`` rendered by ``renderer``; vectors
-    in the body-fixed frame when ``site_frame`` is given, else site_enu."""
+    in the body-fixed frame when ``site_frame`` is given, else site_enu; ``stones``: rows of
+    ``stones_in_crs`` for the hazard layer (None: slopes only)."""
     s = renderer.scene
     sky = f.layer < 0
     X = hit_points(renderer, f)
@@ -101,7 +154,11 @@ def truth_layers(renderer: Renderer, f: Frame, names, site_frame: SiteFrame | No
             sh[sky] = 255
             out[k] = sh
         elif k == "hazard":
-            hz = (slope > hazard_slope_deg).astype(np.uint8)
+            hz = slope > hazard_slope_deg
+            if stones is not None:
+                hit = ~sky
+                hz[hit] |= on_stones(X[hit, 0], X[hit, 1], stones, hazard_size_m)
+            hz = hz.astype(np.uint8)
             hz[sky] = 255
             out[k] = hz
         elif k == "tile":

@@ -99,3 +99,49 @@ def test_shadow_mask_is_where_the_image_is_dark():
     core_lit = binary_erosion(ok & ~sh, iterations=2)
     assert dark[core_sh].mean() > 0.97, dark[core_sh].mean()
     assert (~dark[core_lit]).mean() > 0.97, (~dark[core_lit]).mean()
+
+
+def test_hazard_marks_the_stones_of_the_feature_list():
+    """Stones listed in the bin frame, placed x100 with a 30 deg heading: the hazard layer
+    marks the hits inside each big stone's footprint (checked back in the bin frame with
+    the generator's own ellipse), not the small stone, and nothing else on a flat site."""
+    from nodes.lander_camera.truth import stones_in_crs
+    layers = []
+    for name, prio, res, half in (("base", 0, 100.0, 10000.0), ("site", 2, 0.3, 30.0)):
+        n = int(round(2 * half / res))
+        layers.append(Layer(name, prio, res, -half + res / 2, half - res / 2, np.zeros((n, n), np.float32)))
+    site = {"x": 500.0, "y": -200.0, "bin_centre": [3.0, 2.5], "scale": 100.0, "heading_deg": 30.0}
+    for L in layers:
+        L.x0 += site["x"]
+        L.y0 += site["y"]
+    s = build_scene(layers, site, 1737400.0, 135.0, 30.0, True)
+    feats = {"frame": "bin", "features": [
+        {"kind": "stone", "centre": [3.05, 2.52], "semi_axes": [0.04, 0.02], "angle_deg": 20.0, "sharp": False},
+        {"kind": "stone", "centre": [2.9, 2.45], "semi_axes": [0.03, 0.025], "angle_deg": 70.0, "sharp": True},
+        {"kind": "stone", "centre": [3.0, 2.6], "semi_axes": [0.001, 0.001], "angle_deg": 0.0, "sharp": False},
+        {"kind": "crater", "centre": [3.0, 2.5], "diameter": 0.1}]}
+    stones = stones_in_crs(feats, site)
+    assert stones.shape == (3, 6)
+    srv = HilServer(Renderer(s, PinholeCamera.from_fov(96, 96, 60.0), noise=False, lod_bias=0.0),
+                    stones=stones)
+    C = np.array([500.0, -200.0, 40.0])
+    L, f = layers_of(srv, C, (500.0, -200.0, 0.0), ["hazard", "position"])
+    P = L["position"].reshape(-1, 3).astype(np.float64)
+    hz = L["hazard"].ravel()
+    ok = np.isfinite(P[:, 0])
+    # back to the bin frame: turn counterclockwise by the heading, / scale, + bin centre
+    h = math.radians(30.0)
+    dx, dy = (P[:, 0] - 500.0) / 100.0, (P[:, 1] + 200.0) / 100.0
+    bx = 3.0 + dx * math.cos(h) - dy * math.sin(h)
+    by = 2.5 + dx * math.sin(h) + dy * math.cos(h)
+    want = np.zeros(P.shape[0], bool)
+    for st in feats["features"][:2]:
+        a, b = st["semi_axes"]
+        c, sn = math.cos(math.radians(st["angle_deg"])), math.sin(math.radians(st["angle_deg"]))
+        u = ((bx - st["centre"][0]) * c + (by - st["centre"][1]) * sn) / a
+        v = (-(bx - st["centre"][0]) * sn + (by - st["centre"][1]) * c) / b
+        want |= (np.maximum(abs(u), abs(v)) <= 1) if st["sharp"] else (u * u + v * v <= 1)
+    assert want[ok].sum() > 40                       # both stones are in view
+    assert np.array_equal(hz[ok] == 1, want[ok])
+    L2, _ = layers_of(srv, C, (500.0, -200.0, 0.0), ["hazard"], hazard_size_m=9.0)
+    assert (L2["hazard"].ravel()[ok] == 0).all()     # 9 m: bigger than both (8 m, 6 m)
