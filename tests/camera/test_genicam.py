@@ -267,3 +267,46 @@ def _try(f):
         return f() or True
     except Exception:
         return False
+
+
+@needs_fakes
+def test_acquire_genicam_launch_triggers_every_camera_inside_each_halted_window(tmp_path):
+    """launch/acquire_genicam.toml: drives, motion and one fake camera per rig camera; every
+    frame once, of the right size, format and serial, exposed while the beam stood still."""
+    from messages import decode
+    from nodes.runtime.record import read_messages
+    from nodes.scan_plan import load_plan
+    from tests.motion.mo_helpers import env, free_port
+    ROOT = fg.__file__.rsplit("/sim/", 1)[0]
+    net = fg.free_address(200).rsplit(".", 1)[0].replace("127.0.77", "127.0.78")
+    out = tmp_path / "out"
+    p = subprocess.run([sys.executable, "-m", "nodes.runtime.cli", "launch",
+                        f"{ROOT}/launch/acquire_genicam.toml", "--run-dir", str(tmp_path / "run"),
+                        f"out={out}", f"can_port={free_port()}", f"cam_net={net}", "serial_prefix=T"],
+                       cwd=ROOT, env=env(), capture_output=True, text=True, timeout=240)
+    assert p.returncode == 0, p.stdout[-4000:] + p.stderr[-2000:]
+    plan = load_plan(out / "setup" / "plan.json")
+    wall_minus_mono = time.time_ns() - time.monotonic_ns()
+    by_topic: dict[str, list] = {}
+    for topic, _, fr, _ in read_messages(out / "acquire.mcap"):
+        by_topic.setdefault(topic, []).append(decode(fr))
+    frames = by_topic["camera/frames"]
+    ids = [m.fields["frame_id"] for m in frames]
+    assert len(ids) == len(set(ids)) == plan.n_stations * 2
+    halted = {m.fields["station"]: m.header.mono_ns for m in by_topic["motion/station_halted"]}
+    states = sorted(by_topic["motion/axis_state"], key=lambda m: m.header.mono_ns)
+    assert sorted(halted) == list(range(plan.n_stations)) and len(states) > 20
+    for m in frames:
+        f, st = m.fields, m.fields["station"]
+        assert f["serial"] == f"T-{f['camera']}" and f["pixel_format"] == "BayerRG8"
+        assert f["bayer_pattern"] == "RGGB" and f["stamp_ns"] == f["trigger_ns"]
+        assert m.arrays["bayer"].shape == (480, 640) and m.arrays["gray"].shape == (240, 320)
+        x = plan.stations[st]
+        assert f["x_axis"] == pytest.approx(x, abs=2e-5)
+        # the halted window: from motion's station_halted until the beam leaves the station
+        t0 = halted[st]
+        moved = [s.header.mono_ns for s in states if s.header.mono_ns > t0
+                 and (abs(s.fields["position"] - x) > 5e-4 or not s.fields["target_reached"])]
+        t1 = moved[0] if moved else float("inf")     # after the last station it stays
+        for t in (f["trigger_ns"], f["device_stamp_ns"]):
+            assert t0 <= t - wall_minus_mono <= t1, (st, f["camera"], t0, t - wall_minus_mono, t1)
