@@ -95,6 +95,7 @@ class GigeSettings:
     packet_resend: bool = True
     stream_buffers: int = 4
     frame_timeout_s: float = 2.0     # trigger to complete frame
+    frame_retention_ms: float = 200.0  # GigE: a frame missing packets this long is incomplete
     start_timeout_s: float = 10.0    # cameras still booting at start
     extra: dict = field(default_factory=dict)   # GenICam feature -> value, set as given
 
@@ -170,8 +171,12 @@ class AravisCamera:
         if self.stream is None:
             raise CameraLost(f"camera {self.name} (serial {self.serial}): no stream")
         if cam.is_gv_device():
-            self.stream.set_property("packet-resend", A.GvStreamPacketResend.ALWAYS if s.packet_resend
-                                     else A.GvStreamPacketResend.NEVER)
+            st = self.stream
+            st.set_property("packet-resend", A.GvStreamPacketResend.ALWAYS if s.packet_resend
+                            else A.GvStreamPacketResend.NEVER)
+            # a socket buffer of a whole frame: a busy host drops no packet it could have read
+            st.set_property("socket-buffer", A.GvStreamSocketBuffer.AUTO)
+            st.set_property("frame-retention", int(s.frame_retention_ms * 1000))
         payload = cam.get_payload()
         self.payload = payload
         for _ in range(max(2, s.stream_buffers)):
@@ -261,7 +266,7 @@ class AravisCamera:
             return {"bayer": img, "exposure_us": self.exposure_us, "gain": self.gain,
                     "serial": self.device_serial, "pixel_format": lay.name, "bayer_pattern": lay.pattern,
                     "bits": lay.bits, "trigger_ns": int(trigger_ns), "device_frame_id": fid,
-                    "device_stamp_ns": ts, "pixel_format_code": int(pf)}
+                    "device_stamp_ns": ts, "pixel_format_code": int(pf), "received_ns": time.time_ns()}
 
     def close(self) -> None:
         try:
