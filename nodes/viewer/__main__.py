@@ -107,8 +107,8 @@ def main(argv=None) -> int:
                 else:
                     slots.put((v.topic, v.key), (v, now))  # cam0's transforms do not replace cam1's
     finally:
-        node.log.info("sent %d viewer message(s); %d replaced by newer ones before they went out",
-                      sent, slots.replaced)
+        node.log.info("sent %d viewer message(s); %d replaced by newer ones before they went out; "
+                      "%.1f s CPU", sent, slots.replaced, time.process_time())
         server.stop()
     return 0
 

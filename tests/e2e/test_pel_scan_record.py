@@ -64,3 +64,21 @@ def test_every_view_channel_of_a_pel_scan_record_decodes(record):
     d = np.flipud(np.asarray(dem.data, np.float32)[::4, ::4])
     assert h.shape == d.shape
     assert np.allclose(h, d, equal_nan=True, atol=1e-6)
+
+
+def test_the_layout_in_the_repository_names_topics_a_record_has(record):
+    """nodes/viewer/regolab.layout.json: every topic its panels show is a channel of the record."""
+    from .runs import ROOT
+    _, path = record
+    layout = json.loads((ROOT / "nodes" / "viewer" / "regolab.layout.json").read_text())
+    named = set()
+    for panel in layout["configById"].values():
+        named |= set(panel.get("topics", {}))
+        mode = panel.get("imageMode", {})
+        named |= {mode[k] for k in ("imageTopic", "calibrationTopic") if k in mode}
+        named |= {p["value"].split(".")[0] for p in panel.get("paths", [])}
+        if "topicPath" in panel:
+            named.add(panel["topicPath"])
+    with open(path, "rb") as f:
+        topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
+    assert named and named <= topics, named - topics
