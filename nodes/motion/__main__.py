@@ -1,10 +1,13 @@
 """``python -m nodes.motion``: the beam's two CiA 402 axes over CANopen (see nodes/README.md).
 
 Outputs: ``axis_state`` (latest, every other tick), ``station_halted`` (lossless),
-``events`` (scan_event, motion_fault). Input: ``camera_events`` (scan_event
-station_captured). Services ``<name>/home``, ``<name>/scan`` ({"stations": [...]} or
-{"plan": path}), ``<name>/stop``, ``<name>/fault_reset``, ``<name>/move_to`` ({"x": m}),
-``<name>/status``.
+``events`` (scan_event, motion_fault). Inputs: ``camera_events`` (scan_event
+station_captured), ``estop`` (any message quick-stops both axes). Services ``<name>/home``,
+``<name>/scan`` ({"stations": [...]} or {"plan": path}), ``<name>/stop``, ``<name>/estop``,
+``<name>/fault_reset``, ``<name>/move_to`` ({"x": m}), ``<name>/status``.
+
+Faults are seen by the beam's watchdog beside this loop (``nodes.motion.watchdog``), which
+stops both axes at once and posts an event; the loop publishes the fault when it gets it.
 """
 from __future__ import annotations
 
@@ -38,6 +41,8 @@ PARAMS = {
     "autostart": (bool, False),
     "exit_when_done": (bool, False),
     "capture_timeout": (float, 60.0),     # s
+    # m, [min, max] the beam may be commanded to; [] = [0, the plan's bin_length]
+    "travel": (list, []),
     # s a fault may wait for an operator's fault_reset before the node gives up (exit 1, so an
     # unattended run ends naming the fault instead of holding the beam forever); 0: wait
     "fault_timeout": (float, 600.0),
@@ -71,7 +76,8 @@ class MotionNode:
             p["interface"], p["channel"],
             [(str(a), int(i), p["eds"]) for a, i in zip(p["axes"], p["node_ids"])],
             counts_per_metre=p["counts_per_metre"], settings=_settings(p), max_skew_m=p["max_skew"],
-            heartbeat_timeout_s=p["heartbeat_timeout"])
+            heartbeat_timeout_s=p["heartbeat_timeout"], limits_m=self._travel(p, node.log),
+            on_fault=lambda: node.post("fault"))
         self.state_out = node.output("axis_state")
         self.halted_out = node.output("station_halted")
         self.events_out = node.output("events")
@@ -83,6 +89,20 @@ class MotionNode:
         self.move_pending = False
         self.fault_since = None    # (monotonic s, text) of the first fault since the last reset
         self.failed = False
+
+    @staticmethod
+    def _travel(p, log) -> tuple[float, float] | None:
+        if p["travel"]:
+            if len(p["travel"]) != 2:
+                raise ValueError(f"param travel must be [min, max] in metres, got {p['travel']}")
+            return float(p["travel"][0]), float(p["travel"][1])
+        if p["plan"]:
+            from nodes.scan_plan import load_plan
+            length = getattr(load_plan(p["plan"]), "bin_length", None)
+            if length:
+                return 0.0, float(length)
+        log.warning("no software limits: give travel = [min, max] or a plan with bin_length")
+        return None
 
     # --- publishing ----------------------------------------------------------------------
     def event(self, kind: str, detail: str = "", station: int = -1) -> None:
@@ -116,6 +136,8 @@ class MotionNode:
 
     def begin_scan(self, stations: list[float]) -> None:
         from nodes.motion.scan import ScanSequencer
+        for x in stations:             # the whole scan is refused before the beam moves
+            self.beam.check_target(float(x))
         self.seq = ScanSequencer(list(stations))
         self.done_sent = False
         self.job = "scan"
@@ -150,12 +172,10 @@ class MotionNode:
                 self.beam.start_move(self.seq.stations[self.seq.next_index])
         if (self.job == "scan" and self.seq.phase == "halted" and self.beam.fault is None
                 and time.monotonic() - self.halted_at > self.p["capture_timeout"]):
-            from nodes.motion.beam import Fault
             self.seq.pause()
-            f = self.beam.stop(f"no station_captured for station {self.seq.next_index} within "
-                               f"{self.p['capture_timeout']} s")
             self.seq.halted_sent.discard(self.seq.next_index)   # not captured: halt there again
-            self.publish_fault(Fault("camera", 0, f.error_text, "capture_timeout"))
+            self.beam.stop(f"no station_captured for station {self.seq.next_index} within "
+                           f"{self.p['capture_timeout']} s", "capture_timeout", axis="camera")
         timeout = self.p["fault_timeout"]
         if (self.fault_since is not None and timeout > 0 and self.beam.fault is not None
                 and time.monotonic() - self.fault_since[0] > timeout and not self.failed):
@@ -171,12 +191,10 @@ class MotionNode:
         if msg.type != "scan_event" or not self.seq:
             return
         if msg.fields.get("event") == "fault" and self.seq.phase == "halted":
-            from nodes.motion.beam import Fault
             # the frames of this station are incomplete: halt here again after the reset
             self.seq.pause()
             self.seq.halted_sent.discard(self.seq.next_index)
-            self.beam.stop(msg.fields.get("detail", "camera fault"))
-            self.publish_fault(Fault("camera", 0, msg.fields.get("detail", ""), "camera"))
+            self.beam.stop(msg.fields.get("detail", "") or "camera fault", "camera", axis="camera")
             return
         if msg.fields.get("event") != "station_captured":
             return
@@ -199,9 +217,20 @@ class MotionNode:
     def srv_stop(self, body):
         if self.seq:
             self.seq.pause()
-        f = self.beam.stop(body.get("reason", "stop requested"))
-        self.publish_fault(f)
+        self.beam.stop(body.get("reason", "stop requested"))
         return {"ok": True}
+
+    def srv_estop(self, body):
+        """Emergency stop: both axes quick-stopped from any state; a reset is needed."""
+        if self.seq:
+            self.seq.pause()
+        self.beam.stop(body.get("reason", "") or "emergency stop", "estop")
+        return {"ok": True}
+
+    def on_estop(self, msg) -> None:
+        if self.seq:
+            self.seq.pause()
+        self.beam.stop(str(msg.fields.get("reason", "") or f"emergency stop ({msg.type})"), "estop")
 
     def srv_fault_reset(self, body):
         self.beam.fault_reset()
@@ -237,19 +266,34 @@ class MotionNode:
 def main(argv=None) -> int:
     node = Node("motion", PARAMS, argv)
     logging.getLogger("canopen").setLevel(logging.WARNING)
-    m = MotionNode(node)
+    from nodes.motion.axis import MotionError
+    try:
+        m = MotionNode(node)
+    except MotionError as e:
+        node.log.error("drives not usable: %s", e)
+        return 1
     end = time.monotonic() + node.params["boot_timeout"]
     while True:          # the drives may still be starting
         try:
             m.beam.boot()
             break
+        except MotionError as e:
+            if "EDS lacks" in str(e) or "not PDO-mappable" in str(e) or "drive modes" in str(e):
+                node.log.error("drives not usable: %s", e)      # no waiting will change this
+                m.network.disconnect()
+                return 1
+            if time.monotonic() > end:
+                node.log.error("drives not ready: %s", e)
+                m.network.disconnect()
+                return 1
+            time.sleep(0.5)
         except Exception as e:
             if time.monotonic() > end:
                 node.log.error("drives not ready: %s", e)
                 m.network.disconnect()
                 return 1
             time.sleep(0.5)
-    for name in ("home", "scan", "stop", "fault_reset", "move_to", "status"):
+    for name in ("home", "scan", "stop", "estop", "fault_reset", "move_to", "status"):
         node.service(f"{node.name}/{name}", getattr(m, f"srv_{name}"))
     node.timer("tick", node.params["tick"])
     node.ready()
@@ -258,8 +302,10 @@ def main(argv=None) -> int:
     try:
         for ev in node.events():
             try:
-                if ev.kind == "timer":
+                if ev.kind in ("timer", "post"):
                     m.tick()
+                elif ev.kind == "input" and ev.port == "estop":
+                    m.on_estop(ev.msg)
                 elif ev.kind == "input":
                     m.on_camera_event(ev.msg)
             except Exception as e:     # a refused command is logged; the node goes on
@@ -268,7 +314,8 @@ def main(argv=None) -> int:
         for ax in m.beam.axes:
             ax.quick_stop() if m.beam.phase in ("homing", "ack", "moving") else None
         try:
-            m.network.sync.stop()
+            m.beam.watch.close()
+            m.beam.sync.stop()
             m.network.disconnect()
         except Exception as e:    # the hub may be gone first at the end of a run
             node.log.debug("CAN disconnect: %s", e)

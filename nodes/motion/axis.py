@@ -11,6 +11,13 @@ Pitfalls of canopen 2.4's ``BaseNode402`` handled here:
   has no rising edge: homing here is start/poll/finish with bit 4 cleared at the end;
 - there is no profile-position helper: ``command_move`` sets the target and raises the
   new-set-point bit, ``release_setpoint`` clears it after the drive acknowledged.
+
+The PDO layout is written explicitly (``PDO_LAYOUT``): state-machine commands and the mode
+go at once (asynchronous RPDOs), set-points synchronously (applied by every drive at the
+next SYNC, so that the axes of a beam start together whatever the master's timing), and the
+statusword and position answer every SYNC. What an EDS lacks is handled at ``configure``:
+a missing mandatory object refuses the drive naming it; a missing optional one is logged
+with the fallback taken.
 """
 from __future__ import annotations
 
@@ -27,6 +34,41 @@ from nodes.motion import cia402 as c
 log = logging.getLogger("motion.axis")
 
 PDO_NOT_VALID = 1 << 31
+
+# (kind, number) -> (objects as (index, bits), transmission): "async" is 255 (RPDO: at once;
+# TPDO: on change and on its event timer), "sync" is 1 (RPDO: at the next SYNC; TPDO: every SYNC)
+PDO_LAYOUT = {
+    ("rx", 1): ([(0x6040, 16)], "async"),               # state machine, quick stop
+    ("rx", 2): ([(0x6060, 8)], "async"),                # mode of operation
+    ("rx", 3): ([(0x6040, 16), (0x607A, 32)], "sync"),  # set-points
+    ("tx", 1): ([(0x6041, 16), (0x6064, 32)], "sync"),  # state and position at each SYNC
+    ("tx", 2): ([(0x6061, 8), (0x606C, 32), (0x603F, 16)], "async"),
+}
+# objects without which the beam cannot run: (index, what it is)
+MANDATORY = {
+    0x6040: "controlword", 0x6041: "statusword", 0x6060: "modes of operation",
+    0x6061: "modes of operation display", 0x6064: "position actual value",
+    0x607A: "target position", 0x6081: "profile velocity", 0x6083: "profile acceleration",
+    0x6098: "homing method", 0x1017: "producer heartbeat time",
+    0x1400: "RPDO1 communication", 0x1401: "RPDO2 communication", 0x1402: "RPDO3 communication",
+    0x1600: "RPDO1 mapping", 0x1601: "RPDO2 mapping", 0x1602: "RPDO3 mapping",
+    0x1800: "TPDO1 communication", 0x1801: "TPDO2 communication",
+    0x1A00: "TPDO1 mapping", 0x1A01: "TPDO2 mapping",
+}
+# optional objects and what the node does without them
+FALLBACK = {
+    0x6084: "profile deceleration: the drive brakes at its own default",
+    0x6085: "quick stop deceleration: the drive's own",
+    0x6065: "following error window: the drive's own (the node still checks the skew)",
+    0x6066: "following error time out: the drive's own",
+    0x6067: "position window: the drive's own",
+    0x6099: "homing speeds: the drive's own",
+    0x609A: "homing acceleration: the drive's own",
+    0x607C: "home offset: the drive's own",
+    0x607D: "software position limit: enforced by the node only",
+    0x606C: "velocity actual value: not reported",
+    0x603F: "error code: the EMCY code is reported instead",
+}
 
 
 class MotionError(RuntimeError):
@@ -54,7 +96,13 @@ class AxisSettings:
 
 
 class Axis(BaseNode402):
-    """A drive on the bus; ``name`` is the beam side (``"a"``, ``"b"``)."""
+    """A drive on the bus; ``name`` is the beam side (``"a"``, ``"b"``).
+
+    Readings come from the bus thread: ``sample_t`` is the bus time (wall clock, the frame's
+    timestamp) of the latest TPDO1, ``heartbeat_t`` that of the latest heartbeat. Commands may
+    come from the event loop and from the fault watchdog at once: every RPDO is composed and
+    sent under one lock, and after ``quick_stop`` no set-point leaves until ``clear_trip``.
+    """
 
     def __init__(self, name: str, node_id: int, object_dictionary, settings: AxisSettings):
         super().__init__(node_id, object_dictionary)
@@ -66,30 +114,46 @@ class Axis(BaseNode402):
         self.TIMEOUT_SWITCH_STATE_SINGLE = max(0.4, 6 * cycle)
         self.TIMEOUT_SWITCH_STATE_FINAL = max(0.8, 20 * cycle)
         self.TIMEOUT_RESET_FAULT = max(0.4, 6 * cycle)
-        self.heartbeat_at: float | None = None     # monotonic time of the last heartbeat
-        self.position_at = 0.0                      # monotonic time of the last TPDO1 (SYNC)
+        self.heartbeat_t: float | None = None      # bus time of the last heartbeat
+        self.heartbeat_state: int | None = None
+        self.sample_t = 0.0                         # bus time of the last TPDO1 (its SYNC)
         self.bootups = 0                            # boot-up frames seen since configure()
         self.emcy_events: list[canopen.emcy.EmcyError] = []
+        self.listeners: list = []                   # fn(axis, what) on heartbeat/emcy/sample
+        self.tripped = False
         self._lock = threading.Lock()
+        self._tx = threading.RLock()
         self._cw = 0
         self.configured = False
+        self.absent: list[str] = []                 # optional objects this drive lacks
+        self._checked = False
 
     def associate_network(self, network):
         super().associate_network(network)
-        self.nmt.add_heartbeat_callback(self._on_heartbeat)
+        network.subscribe(0x700 + self.id, self._on_heartbeat_frame)
         self.emcy.add_callback(self._on_emcy)
 
-    def _on_heartbeat(self, state: int) -> None:
-        self.heartbeat_at = time.monotonic()
-        if state == 0:
+    def _tell(self, what: str) -> None:
+        for fn in self.listeners:
+            fn(self, what)
+
+    def _on_heartbeat_frame(self, can_id, data, timestamp) -> None:
+        if not data:
+            return
+        self.heartbeat_t = timestamp or time.time()
+        self.heartbeat_state = data[0] & 0x7F
+        if self.heartbeat_state == 0:
             self.bootups += 1
+        self._tell("heartbeat")
 
     def _on_emcy(self, err) -> None:
         with self._lock:
             self.emcy_events.append(err)
+        self._tell("emcy")
 
     def _on_position(self, pdo_map) -> None:
-        self.position_at = time.monotonic()
+        self.sample_t = pdo_map.timestamp or time.time()
+        self._tell("sample")
 
     def take_emcy(self) -> list:
         with self._lock:
@@ -97,11 +161,45 @@ class Axis(BaseNode402):
         return ev
 
     def heartbeat_age(self) -> float:
-        return float("inf") if self.heartbeat_at is None else time.monotonic() - self.heartbeat_at
+        """Seconds since the last heartbeat was on the bus (inf before the first)."""
+        return float("inf") if self.heartbeat_t is None else time.time() - self.heartbeat_t
 
     # --- set-up (blocking, SDO) ----------------------------------------------------------
+    def check_dictionary(self) -> None:
+        """Refuse a drive whose EDS lacks what the beam needs (naming the object); note the
+        optional objects it lacks and the fallback (logged once)."""
+        od = self.object_dictionary
+        missing = [f"0x{i:04X} {what}" for i, what in MANDATORY.items() if i not in od]
+        if missing:
+            raise MotionError(f"axis {self.name} (node {self.id}): the drive's EDS lacks "
+                              f"{', '.join(missing)}: not usable as a beam axis")
+        for (kind, n), (objs, _) in PDO_LAYOUT.items():
+            for index, _bits in objs:
+                if index in od and not getattr(od[index], "pdo_mappable", True):
+                    if index in FALLBACK:
+                        continue
+                    raise MotionError(f"axis {self.name} (node {self.id}): 0x{index:04X} is not "
+                                      f"PDO-mappable in the drive's EDS ({kind.upper()}PDO{n} needs it)")
+        if 0x6502 in od:
+            modes = od[0x6502].default or 0
+            if modes and not (modes & 0x01 and modes & 0x20):
+                raise MotionError(f"axis {self.name} (node {self.id}): supported drive modes "
+                                  f"0x6502 = 0x{modes:X} lack profile position or homing")
+        if not self._checked:
+            self.absent = [i for i in FALLBACK if i not in od]
+            for i in self.absent:
+                log.warning("axis %s (node %d): EDS has no 0x%04X %s", self.name, self.id, i, FALLBACK[i])
+            self._checked = True
+
+    def _has(self, index: int, sub: int = 0) -> bool:
+        od = self.object_dictionary
+        if index not in od:
+            return False
+        obj = od[index]
+        return isinstance(obj, canopen.objectdictionary.ODVariable) or sub in obj
+
     def _write(self, index: int, sub: int, value: int) -> None:
-        if index not in self.object_dictionary:
+        if not self._has(index, sub):
             return
         var = self.sdo[index] if sub == 0 and isinstance(
             self.object_dictionary[index], canopen.objectdictionary.ODVariable) else self.sdo[index][sub]
@@ -109,12 +207,14 @@ class Axis(BaseNode402):
 
     def configure(self, wait_s: float = 5.0) -> None:
         """NMT pre-operational, motion parameters, PDO mapping over SDO, NMT operational."""
-        if self.heartbeat_at is None:
-            try:
-                self.nmt.wait_for_heartbeat(wait_s)
-            except canopen.nmt.NmtError:
-                raise MotionError(f"axis {self.name} (node {self.id}): no heartbeat or "
-                                  f"boot-up within {wait_s} s") from None
+        self.check_dictionary()
+        if self.heartbeat_t is None:
+            end = time.monotonic() + wait_s
+            while self.heartbeat_t is None:
+                if time.monotonic() > end:
+                    raise MotionError(f"axis {self.name} (node {self.id}): no heartbeat or "
+                                      f"boot-up within {wait_s} s")
+                time.sleep(0.02)
         self.nmt.state = "PRE-OPERATIONAL"
         s = self.settings
         try:
@@ -140,40 +240,56 @@ class Axis(BaseNode402):
         self.bootups = 0
         self.configured = True
 
+    def _trans_type(self, com, wanted: str) -> int:
+        """The transmission type for ``wanted`` that the EDS's range for sub 2 admits."""
+        code = 255 if wanted == "async" else 1
+        var = com[2].od
+        lo, hi = getattr(var, "min", None), getattr(var, "max", None)
+        if (lo is not None and code < lo) or (hi is not None and code > hi):
+            other = 1 if code == 255 else 255
+            if (lo is None or other >= lo) and (hi is None or other <= hi):
+                log.warning("axis %s: %s admits transmission types %s..%s: using %d instead of %d",
+                            self.name, var.name, lo, hi, other, code)
+                return other
+            raise MotionError(f"axis {self.name}: {var.name} admits no usable transmission type "
+                              f"({lo}..{hi})")
+        return code
+
     def _map_pdos(self) -> None:
-        layout = {  # map number -> objects (index, bits)
-            "tx": {1: [(0x6041, 16), (0x6064, 32)], 2: [(0x6061, 8), (0x606C, 32), (0x603F, 16)]},
-            "rx": {1: [(0x6040, 16), (0x607A, 32)], 2: [(0x6060, 8)]},
-        }
         for kind, maps in (("tx", self.tpdo), ("rx", self.rpdo)):
             for n, m in maps.map.items():
-                if n in layout[kind]:
-                    m.clear()
-                    for index, bits in layout[kind][n]:
-                        m.add_variable(index, 0, bits)
-                    m.cob_id = m.predefined_cob_id
-                    m.trans_type = 255
-                    if kind == "tx" and n == 1:
-                        # synchronous: every axis samples its position at the same SYNC, so the
-                        # skew between them is measured, not an artefact of unaligned timers
-                        m.trans_type = 1
-                    elif kind == "tx":
-                        m.event_timer = self.settings.tpdo_cycle_ms
-                        m.inhibit_time = 20          # 2 ms between change-driven frames
-                    m.enabled = True
-                    m.save()
-                else:
+                layout = PDO_LAYOUT.get((kind, n))
+                if layout is None:
                     cob = m.com_record[1].raw
                     if not cob & PDO_NOT_VALID:
                         m.com_record[1].raw = cob | PDO_NOT_VALID
                     m.enabled = False
+                    continue
+                objs, wanted = layout
+                m.clear()
+                for index, bits in objs:
+                    if index in self.object_dictionary:
+                        m.add_variable(index, 0, bits)
+                m.cob_id = m.predefined_cob_id
+                m.trans_type = self._trans_type(m.com_record, wanted)
+                m.event_timer = None
+                m.inhibit_time = None
+                if kind == "tx" and m.trans_type == 255:
+                    if self._has(m.com_record.od.index, 5):
+                        m.event_timer = self.settings.tpdo_cycle_ms
+                    if self._has(m.com_record.od.index, 3):
+                        m.inhibit_time = 20          # 2 ms between change-driven frames
+                m.enabled = True
+                m.save()
         self.tpdo_values.clear()
         self.tpdo_pointers.clear()
         self.rpdo_pointers.clear()
 
     def send_controlword(self, cw: int) -> None:
-        self._cw = cw
-        self.controlword = cw
+        """A state-machine command, sent at once (RPDO1)."""
+        with self._tx:
+            self._cw = cw
+            self.controlword = cw
 
     def enable(self) -> None:
         """Walk the state machine table to OPERATION ENABLED (resetting a fault on the way)."""
@@ -197,8 +313,9 @@ class Axis(BaseNode402):
     def set_mode(self, mode: str) -> None:
         """Switch the mode of operation (``"profile_position"``, ``"homing"``) and confirm it."""
         code = c.MODES[mode]
-        self.rpdo_pointers[0x6060].raw = code
-        self.rpdo_pointers[0x6060].pdo_parent.transmit()
+        with self._tx:
+            self.rpdo_pointers[0x6060].raw = code
+            self.rpdo_pointers[0x6060].pdo_parent.transmit()
         end = time.monotonic() + self.TIMEOUT_SWITCH_OP_MODE
         while self.tpdo_values.get(0x6061) != code:
             if time.monotonic() > end:
@@ -207,21 +324,50 @@ class Axis(BaseNode402):
             self.tpdo_pointers[0x6061].pdo_parent.wait_for_reception(self.TIMEOUT_CHECK_TPDO)
 
     # --- non-blocking commands -------------------------------------------------------------
+    def _setpoint(self, cw: int, target: int | None = None) -> None:
+        """Controlword (and target) on the synchronous RPDO3: applied at the next SYNC."""
+        m = self.rpdo[3]
+        if target is not None:
+            m[0x607A].raw = int(target)
+        m[0x6040].raw = cw
+        self._cw = cw
+        m.transmit()
+
     def command_move(self, target_counts: int) -> None:
-        self.rpdo_pointers[0x607A].raw = int(target_counts)
-        self.send_controlword(c.CW_ENABLE_OPERATION | c.CW_NEW_SETPOINT | c.CW_CHANGE_IMMEDIATELY)
+        with self._tx:
+            if self.tripped:
+                raise MotionError(f"axis {self.name}: quick-stopped, reset first")
+            self._setpoint(c.CW_ENABLE_OPERATION | c.CW_NEW_SETPOINT | c.CW_CHANGE_IMMEDIATELY,
+                           target_counts)
 
     def release_setpoint(self) -> None:
-        self.send_controlword(c.CW_ENABLE_OPERATION | c.CW_CHANGE_IMMEDIATELY)
+        with self._tx:
+            if not self.tripped:
+                self._setpoint(c.CW_ENABLE_OPERATION | c.CW_CHANGE_IMMEDIATELY)
 
     def command_home(self) -> None:
-        self.send_controlword(c.CW_ENABLE_OPERATION | c.CW_HOMING_START)
+        with self._tx:
+            if self.tripped:
+                raise MotionError(f"axis {self.name}: quick-stopped, reset first")
+            self.send_controlword(c.CW_ENABLE_OPERATION | c.CW_HOMING_START)
 
     def quick_stop(self) -> None:
-        try:
-            self.send_controlword(c.CW_QUICK_STOP)
-        except Exception as e:   # a bus error must not hide the fault being handled
-            log.error("axis %s: quick stop not sent: %s", self.name, e)
+        """Quick stop at once (RPDO1), and on RPDO3 too, so that a set-point still waiting
+        for its SYNC is replaced by the stop instead of starting the axis again."""
+        with self._tx:
+            self.tripped = True
+            if 0x6040 not in self.rpdo_pointers:
+                return             # not configured yet: nothing moves, and SDO would block
+            try:
+                self.send_controlword(c.CW_QUICK_STOP)
+                if self.rpdo[3].enabled:
+                    self._setpoint(c.CW_QUICK_STOP)
+            except Exception as e:   # a bus error must not hide the fault being handled
+                log.error("axis %s: quick stop not sent: %s", self.name, e)
+
+    def clear_trip(self) -> None:
+        with self._tx:
+            self.tripped = False
 
     # --- readings (latest TPDO values) -----------------------------------------------------
     @property

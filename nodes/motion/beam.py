@@ -2,7 +2,10 @@
 
 ``BeamController.step()`` is called at a fixed rate by the motion node; it never blocks
 on the bus (it reads the latest TPDO values and sends RPDOs) and returns what happened.
-Set-up and fault reset (``boot``, ``fault_reset``) use SDO and block for a few 100 ms.
+Faults are not its job: ``FaultWatch`` (``nodes.motion.watchdog``) sees them beside the event
+loop and stops the beam at once; ``step()`` hands on what it latched. Set-up and fault reset
+(``boot``, ``fault_reset``) use SDO and block for a few 100 ms; a fault during a reset ends
+the reset. Moves outside the software limits are refused before any frame is sent.
 """
 from __future__ import annotations
 
@@ -12,16 +15,11 @@ from dataclasses import dataclass
 
 from nodes.motion import cia402 as c
 from nodes.motion.axis import Axis, MotionError
+from nodes.motion.watchdog import Fault, FaultWatch
 
 log = logging.getLogger("motion.beam")
 
-
-@dataclass(frozen=True)
-class Fault:
-    axis: str
-    error_code: int
-    error_text: str
-    source: str     # emcy | drive_fault | following_error | heartbeat | bootup | skew | timeout | state | stop
+__all__ = ["Arrived", "BeamController", "Fault", "Homed", "open_beam"]
 
 
 @dataclass(frozen=True)
@@ -36,39 +34,58 @@ class Homed:
 
 
 class BeamController:
-    """Two (or more) axes moved as one. Positions in metres through ``counts_per_metre``."""
+    """Two (or more) axes moved as one. Positions in metres through ``counts_per_metre``.
+
+    ``limits_m`` (min, max): the travel the beam may be commanded to; ``sync``: the SYNC
+    producer whose lock keeps the axes' set-points between the same two SYNCs.
+    """
 
     def __init__(self, axes: list[Axis], counts_per_metre: float, *, max_skew_m: float = 0.002,
                  heartbeat_timeout_s: float = 0.35, move_timeout_s: float = 120.0,
-                 arrive_window_m: float = 0.0002):
+                 arrive_window_m: float = 0.0002, limits_m: tuple[float, float] | None = None,
+                 sync=None, rx_pending=lambda: False, on_fault=None):
         if len(axes) < 1:
             raise ValueError("a beam needs at least one axis")
         if not counts_per_metre > 0:
             raise ValueError(f"counts_per_metre must be > 0, got {counts_per_metre}")
+        if limits_m is not None and not limits_m[0] < limits_m[1]:
+            raise ValueError(f"software limits must be (min, max) with min < max, got {limits_m}")
         self.axes = axes
         self.cpm = float(counts_per_metre)
-        self.max_skew_m = float(max_skew_m)
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
         self.move_timeout_s = float(move_timeout_s)
         self.arrive_window_m = float(arrive_window_m)
-        self.phase = "idle"          # idle | homing | ack | moving | fault
-        self.homed = False
-        self.fault: Fault | None = None
+        self.limits_m = tuple(limits_m) if limits_m is not None else None
+        self.sync = sync
+        self.watch = FaultWatch(axes, counts_per_metre, heartbeat_timeout_s=heartbeat_timeout_s,
+                                max_skew_m=max_skew_m, rx_pending=rx_pending, on_fault=on_fault)
+        self.max_skew_m = float(max_skew_m)
         self.target_m: float | None = None
-        self.max_skew_seen_m = 0.0
-        self.skew_samples = 3
-        self._skew_over = 0
-        self._t0 = 0.0
+        self._t0 = 0.0               # bus time a command was sent
+
+    # the watchdog owns the phase and the homed flag: it reads them from its own thread
+    phase = property(lambda self: self.watch.phase,
+                     lambda self, v: setattr(self.watch, "phase", v))
+    homed = property(lambda self: self.watch.homed,
+                     lambda self, v: setattr(self.watch, "homed", v))
+    fault = property(lambda self: self.watch.first)
+    max_skew_seen_m = property(lambda self: self.watch.max_skew_seen_m)
 
     # --- set-up --------------------------------------------------------------------------
     def boot(self) -> None:
         for ax in self.axes:
             ax.configure()
+        if self.limits_m is not None:
+            # the drives clamp too where they can (0x607D), in their own counts
+            for ax in self.axes:
+                ax._write(0x607D, 1, int(round(self.limits_m[0] * self.cpm)))
+                ax._write(0x607D, 2, int(round(self.limits_m[1] * self.cpm)))
         for ax in self.axes:
             ax.enable()
             ax.set_mode("profile_position")
         self.homed = False
         self.phase = "idle"
+        self.watch.arm()
 
     def positions_m(self) -> list[float]:
         return [ax.position / self.cpm for ax in self.axes]
@@ -84,125 +101,124 @@ class BeamController:
         if self.phase != "idle":
             raise MotionError(f"cannot {what}: beam is busy ({self.phase})")
 
+    def check_target(self, x_m: float) -> None:
+        """Refuse a target outside the software limits (nothing is sent)."""
+        if self.limits_m is not None and not self.limits_m[0] <= x_m <= self.limits_m[1]:
+            raise MotionError(f"target x = {x_m:.4f} m is outside the software limits "
+                              f"[{self.limits_m[0]:.4f}, {self.limits_m[1]:.4f}] m")
+
     # --- commands ------------------------------------------------------------------------
     def start_home(self) -> None:
         self._require_ready("home")
+        self.homed = False
         for ax in self.axes:
             ax.set_mode("homing")
         for ax in self.axes:
             ax.command_home()
-        self.homed = False
         self.phase = "homing"
-        self._t0 = time.monotonic()
+        self._t0 = time.time()
 
     def start_move(self, x_m: float) -> None:
+        self.check_target(float(x_m))
         self._require_ready("move")
         if not self.homed:
             raise MotionError("cannot move: the axes are not homed")
         target = int(round(x_m * self.cpm))
-        for ax in self.axes:        # back to back: both start within one bus round trip
-            ax.command_move(target)
         self.target_m = float(x_m)
+        self._t0 = time.time()
         self.phase = "ack"
-        self._t0 = time.monotonic()
+        if self.sync is not None:
+            with self.sync.lock:          # no SYNC between them: both start at the same SYNC
+                for ax in self.axes:
+                    ax.command_move(target)
+        else:
+            for ax in self.axes:
+                ax.command_move(target)
 
-    def stop(self, reason: str = "stop requested") -> Fault:
-        return self._trip(Fault("beam", 0, reason, "stop"))
+    def stop(self, reason: str = "stop requested", source: str = "stop", axis: str = "beam") -> Fault:
+        """Quick-stop every axis and latch a fault of ``source`` (handed on by ``step``)."""
+        f = Fault(axis, 0, reason, source)
+        self.watch.trip(f)
+        return f
 
     def fault_reset(self) -> None:
-        """Reset faults on every axis and re-enable; reconfigures a drive that restarted."""
+        """Reset faults on every axis and re-enable; reconfigures a drive that restarted.
+
+        Raises ``MotionError`` naming the cause when an axis is not answering or a new fault
+        comes during the reset (the beam then stays faulted)."""
         for ax in self.axes:
             if ax.heartbeat_age() > self.heartbeat_timeout_s:
                 raise MotionError(f"cannot reset: axis {ax.name} (node {ax.id}) is not answering "
                                   f"(no heartbeat for {ax.heartbeat_age():.1f} s)")
-        end = time.monotonic() + 2.0
-        # let braking finish first: a drive still reacting may trip again after the reset
-        while any(c.state_of(ax.sw) in ("QUICK STOP ACTIVE", "FAULT REACTION ACTIVE")
-                  for ax in self.axes) and time.monotonic() < end:
-            time.sleep(0.02)
-        for ax in self.axes:
-            if ax.bootups or not ax.configured:
-                log.warning("axis %s restarted: configuring it again, homing needed", ax.name)
-                ax.configure()
-                self.homed = False
-        for ax in self.axes:
-            ax.take_emcy()
-            ax.enable()
-            ax.set_mode("profile_position")
+        w = self.watch
+        w.take()                      # what was latched so far is being reset now
+        w.resetting = True
+        try:
+            end = time.monotonic() + 2.0
+            # let braking finish first: a drive still reacting may trip again after the reset
+            while any(c.state_of(ax.sw) in ("QUICK STOP ACTIVE", "FAULT REACTION ACTIVE")
+                      for ax in self.axes) and time.monotonic() < end:
+                self._interrupted()
+                time.sleep(0.02)
+            for ax in self.axes:
+                if ax.bootups or not ax.configured:
+                    log.warning("axis %s restarted: configuring it again, homing needed", ax.name)
+                    ax.configure()
+                    self.homed = False
+                    self._interrupted()
+            w.arm()
+            for ax in self.axes:
+                ax.take_emcy()
+                ax.clear_trip()
+            for ax in self.axes:
+                ax.enable()
+                self._interrupted()
+                ax.set_mode("profile_position")
+                self._interrupted()
+        except Exception:
+            for ax in self.axes:
+                ax.quick_stop()
+            raise
+        finally:
+            w.resetting = False
         if self.homed and len(self.axes) > 1 and self.skew_m() > self.max_skew_m:
             # the axes stopped apart (one tripped, the other was quick-stopped after it):
             # square the beam again by homing both before moving on
             log.warning("beam stopped with %.2f mm skew: homing needed", self.skew_m() * 1000)
             self.homed = False
-        self._skew_over = 0
-        self.fault = None
-        self.phase = "idle"
+        w.clear()
+
+    def _interrupted(self) -> None:
+        new = self.watch.take()
+        if new:
+            for f in new:            # hand them on: the node publishes them
+                self.watch._new.append(f)
+            f = new[0]
+            raise MotionError(f"reset interrupted by a new fault on {f.axis}: 0x{f.error_code:04X} "
+                              f"{f.error_text} ({f.source})")
 
     # --- the cyclic step -----------------------------------------------------------------
-    def _trip(self, fault: Fault) -> Fault:
-        for ax in self.axes:
-            ax.quick_stop()
-        if self.fault is None:
-            self.fault = fault
-        self.phase = "fault"
-        log.error("fault on %s: 0x%04X %s (%s)", fault.axis, fault.error_code, fault.error_text,
-                  fault.source)
-        return fault
-
-    def _detect(self) -> Fault | None:
-        for ax in self.axes:
-            for e in ax.take_emcy():
-                if e.code & 0xFF00:
-                    return Fault(ax.name, e.code, c.error_text(e.code), "emcy")
-            if ax.heartbeat_age() > self.heartbeat_timeout_s:
-                return Fault(ax.name, 0x8130, f"heartbeat lost: node {ax.id} silent for "
-                             f"{ax.heartbeat_age():.2f} s", "heartbeat")
-            if ax.bootups:
-                return Fault(ax.name, 0x8130, f"node {ax.id} restarted (boot-up received)",
-                             "bootup")
-            st = c.state_of(ax.sw)
-            if st in ("FAULT", "FAULT REACTION ACTIVE"):
-                code = ax.error_code or 0x1000
-                return Fault(ax.name, code, c.error_text(code), "drive_fault")
-            if self.phase in ("ack", "moving") and ax.sw & c.SW_FOLLOWING_ERROR:
-                return Fault(ax.name, 0x8611, c.error_text(0x8611), "following_error")
-            if self.phase in ("homing", "ack", "moving") and st != "OPERATION ENABLED":
-                return Fault(ax.name, 0x1000, f"drive left OPERATION ENABLED ({st})", "state")
-        stamps = [ax.position_at for ax in self.axes]
-        same_sync = max(stamps) - min(stamps) < 0.5 * self.axes[0].settings.tpdo_cycle_ms / 1000.0
-        if self.homed and len(self.axes) > 1 and same_sync:
-            # only positions answering the same SYNC are compared, and a skew must persist
-            # for skew_samples samples: a drive process that got the CPU late is not a twist
-            skew = self.skew_m()
-            self._skew_over = self._skew_over + 1 if skew > self.max_skew_m else 0
-            if skew <= self.max_skew_m:
-                self.max_skew_seen_m = max(self.max_skew_seen_m, skew)
-            if self._skew_over >= self.skew_samples:
-                self.max_skew_seen_m = max(self.max_skew_seen_m, skew)
-                return Fault("beam", 0x8612, f"axis skew {skew * 1000:.2f} mm exceeds "
-                             f"{self.max_skew_m * 1000:.2f} mm", "skew")
-        if self.phase in ("homing", "ack", "moving") and time.monotonic() - self._t0 > self.move_timeout_s:
-            return Fault("beam", 0x1000, f"{self.phase} not done after {self.move_timeout_s} s", "timeout")
-        return None
-
     def step(self) -> list:
         """Advance; returns a list of ``Fault`` / ``Homed`` / ``Arrived`` events."""
+        faults = self.watch.take()
+        if faults:
+            return faults
         out: list = []
-        if self.phase != "fault":
-            f = self._detect()
-            if f is not None:
-                return [self._trip(f)]
-        else:
+        if self.phase in ("homing", "ack", "moving") and time.time() - self._t0 > self.move_timeout_s:
+            self.stop(f"{self.phase} not done after {self.move_timeout_s} s", "timeout")
+            return self.watch.take()
+        if self.phase == "fault" or self.fault is not None:
             return out
         sws = [ax.sw for ax in self.axes]
-        fresh = min(ax.position_at for ax in self.axes) > self._t0 + 0.001 * self.axes[0].settings.tpdo_cycle_ms
+        fresh = min(ax.sample_t for ax in self.axes) > self._t0
         if self.phase in ("homing", "ack") and not fresh:
             # statuswords sampled before the command was applied still show the last
             # homing's "attained" bits: wait for a SYNC sample taken after it
             return out
         if self.phase == "homing":
             if any(sw & c.SW_HOMING_ERROR for sw in sws):
-                return [self._trip(Fault("beam", 0x1000, "homing error reported", "drive_fault"))]
+                self.stop("homing error reported", "homing")
+                return self.watch.take()
             done = c.SW_HOMING_ATTAINED | c.SW_TARGET_REACHED
             if all(sw & done == done for sw in sws):
                 for ax in self.axes:
@@ -211,8 +227,9 @@ class BeamController:
                     ax.set_mode("profile_position")
                 off = [p for p in self.positions_m() if abs(p) > self.arrive_window_m]
                 if off:
-                    return [self._trip(Fault("beam", 0x1000, f"homing not confirmed: positions "
-                                             f"{self.positions_m()} m after homing", "homing"))]
+                    self.stop(f"homing not confirmed: positions {self.positions_m()} m after "
+                              f"homing", "homing")
+                    return self.watch.take()
                 self.homed = True
                 self.phase = "idle"
                 out.append(Homed(self.positions_m()))
@@ -259,7 +276,8 @@ def open_beam(interface: str, channel: str, axes: list[tuple[str, int, str]], *,
     """
     import canopen
     from nodes.motion.axis import AxisSettings
-    from nodes.motion.canbus import open_bus
+    from nodes.motion.canbus import RxGate, open_bus
+    from nodes.motion.sync import SyncProducer
     settings = settings or AxisSettings()
     network = canopen.Network(open_bus(interface, channel))
     objs = []
@@ -267,7 +285,10 @@ def open_beam(interface: str, channel: str, axes: list[tuple[str, int, str]], *,
         ax = Axis(name, int(node_id), eds, settings)
         network.add_node(ax)
         objs.append(ax)
+    for ax in objs:
+        ax.check_dictionary()        # an unusable EDS is refused before the bus is touched
     network.connect()
+    gate = RxGate(network)
     # the master is the SYNC producer (CiA 301): TPDO1 of every axis answers each SYNC
-    network.sync.start(settings.tpdo_cycle_ms / 1000.0)
-    return network, BeamController(objs, counts_per_metre, **kw)
+    sync = SyncProducer(network, settings.tpdo_cycle_ms / 1000.0).start()
+    return network, BeamController(objs, counts_per_metre, sync=sync, rx_pending=gate.pending, **kw)

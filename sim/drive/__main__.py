@@ -25,7 +25,7 @@ PARAMS = {
 def _run(params: dict, log) -> "SimDrive":
     from nodes.motion.canbus import open_bus
     from sim.drive.node import SimDrive
-    bus = open_bus(params["interface"], params["channel"])
+    bus = open_bus(params["interface"], params["channel"], stamp_frames=True)
     drive = SimDrive(bus, params["node_id"], params["eds"],
                      phys_counts=params["phys_m"] * params["counts_per_metre"],
                      heartbeat_ms=params["heartbeat_ms"], tick_s=params["tick_s"],
@@ -48,6 +48,7 @@ def main(argv=None) -> int:
         t = threading.Thread(target=drive.run, name="drive", daemon=True)
         t.start()
         node.service(f"{node.name}/inject", lambda body: drive.inject(str(body.get("fault", ""))))
+        node.service(f"{node.name}/status", lambda body: drive.status())
         node.ready()
         for _ in node.events():
             pass

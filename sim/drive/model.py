@@ -64,7 +64,7 @@ def brake_step(vel: float, dec: float, dt: float) -> float:
 @dataclass
 class DriveModel:
     phys: float = 0.0                 # counts from the negative limit switch
-    lag_s: float = 0.002              # position loop lag: following error = velocity * lag
+    lag_s: float = 0.0005             # position loop lag: following error = velocity * lag
     supported_modes: int = 0x21       # bits of 0x6502: profile position, homing
     state: str = "SWITCH ON DISABLED"
     mode: int = 0                     # 0x6061
@@ -86,7 +86,9 @@ class DriveModel:
     stalled: bool = False             # injected: the motor no longer follows (following error)
     t: float = 0.0
     last_cw: int = 0
-    emcy_out: list[int] = field(default_factory=list)   # EMCY codes to send (0 = reset)
+    # every EMCY the drive raised, in order (0 = error reset): append-only, so that a sender
+    # that remembers how many it sent never sends one twice, even after a replay
+    emcy_log: list[int] = field(default_factory=list)
 
     def __post_init__(self):
         self.zero = self.phys
@@ -135,7 +137,7 @@ class DriveModel:
         if self.state in ("FAULT", "FAULT REACTION ACTIVE"):
             return
         self.error_code = code
-        self.emcy_out.append(code)
+        self.emcy_log.append(code)
         powered = self.state in ("OPERATION ENABLED", "QUICK STOP ACTIVE")
         self.state = "FAULT REACTION ACTIVE" if powered else "FAULT"
         self.moving = False
@@ -150,7 +152,7 @@ class DriveModel:
                 self.state = "SWITCH ON DISABLED"
                 self.error_code = 0
                 self.fe_since = None
-                self.emcy_out.append(0)
+                self.emcy_log.append(0)
             return
         if self.state == "FAULT REACTION ACTIVE":
             return
@@ -209,6 +211,9 @@ class DriveModel:
     def tick(self, dt: float, p: Params) -> None:
         """Advance the axis by ``dt`` seconds."""
         self.t += dt
+        if self.stalled and (self.state in ("FAULT", "SWITCH ON DISABLED")
+                             or self.state == "QUICK STOP ACTIVE" and self.vel == 0.0):
+            self.stalled = False        # the obstruction is gone once the axis stopped
         st = self.state
         if st == "OPERATION ENABLED":
             self._run(dt, p)

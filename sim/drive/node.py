@@ -6,6 +6,13 @@ drive answers SDO and NMT, produces heartbeats (CiA 301 0x1017) and EMCY, applie
 change (type 254/255, inhibit time respected) or every n-th SYNC (type 1-240), and reloads
 its PDO configuration when the master rewrites it over SDO.
 
+Timing is the hardware's, not this process's (``sim.drive.clock``): the axis moves as a
+function of the bus clock, a command takes effect at the time its frame was on the bus, a
+synchronous TPDO samples the axis at its SYNC's instant and carries that instant as its
+timestamp, and heartbeats leave on an absolute schedule. When the process gets the CPU too
+late to keep that schedule it says so (``late`` counters in ``status()``, a warning per late
+heartbeat): a loaded machine then shows the simulator's lateness instead of hiding it.
+
 Fault injection, over SDO so that any CAN client (a test, a service) can use it: write the
 UNSIGNED8 object 0x2F00 (added to whatever EDS is loaded) with 1 over-current (EMCY
 0x2310), 2 following error (the motor stalls until the drive faults), 3 stop answering
@@ -24,7 +31,8 @@ from pathlib import Path
 import canopen
 from canopen import objectdictionary as odm
 
-from nodes.motion import cia402 as c
+from nodes.motion.canbus import stamped
+from sim.drive.clock import Timeline
 from sim.drive.model import DriveModel, Params
 
 log = logging.getLogger("sim.drive")
@@ -59,6 +67,67 @@ def load_od(eds: str | os.PathLike, node_id: int) -> odm.ObjectDictionary:
     return od
 
 
+class HeartbeatProducer:
+    """CiA 301 heartbeat on an absolute schedule (``t0 + k * period``), in its own thread.
+
+    A heartbeat sent more than half a period after its slot is counted and logged as late;
+    slots missed entirely are skipped, not sent in a burst (a drive never sends two at once).
+    """
+
+    def __init__(self, send, state, period_ms: int, node_id: int):
+        self._send, self._state, self.node_id = send, state, node_id
+        self.period = 0.0
+        self.sent = self.late = 0
+        self.max_late_s = 0.0
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.set_period(period_ms)
+
+    def set_period(self, period_ms: int) -> None:
+        self.period = max(0, int(period_ms)) / 1000.0
+        self._wake.set()
+        if self.period > 0 and self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="heartbeat", daemon=True)
+            self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            if self.period <= 0:
+                self._wake.wait(0.5)
+                self._wake.clear()
+                continue
+            period = self.period
+            t0 = time.monotonic()
+            k = 0
+            self._wake.clear()
+            while not self._stop.is_set() and self.period == period and not self._wake.is_set():
+                due = t0 + k * period
+                delay = due - time.monotonic()
+                if delay > 0 and self._wake.wait(delay):
+                    break
+                late = time.monotonic() - due
+                try:
+                    self._send(0x700 + self.node_id, [self._state()])
+                except Exception as e:       # the hub went away: the process ends soon
+                    log.debug("node %d: heartbeat not sent: %s", self.node_id, e)
+                self.sent += 1
+                if late > 0.5 * period:
+                    self.late += 1
+                    self.max_late_s = max(self.max_late_s, late)
+                    log.warning("node %d: heartbeat %.0f ms late (the simulator did not get the "
+                                "CPU in time; a drive would not be late)", self.node_id, late * 1000)
+                k = max(k + 1, int((time.monotonic() - t0) / period) + 1)
+
+    def stop(self) -> None:
+        self.period = 0.0
+        self._wake.set()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._wake.set()
+
+
 class SimDrive:
     """One drive process's CAN side. ``run()`` ticks until ``stop()``."""
 
@@ -74,15 +143,17 @@ class SimDrive:
             # the axis did not move while its drive was off: start where it stood
             phys_counts = float(json.loads(self.state_file.read_text())["phys_counts"])
         self.od = load_od(eds, node_id)
+        self.bus = bus
         self.network = canopen.Network(bus)
         self.node = canopen.LocalNode(node_id, self.od)
         self.network.add_node(self.node)
-        modes = self._od_default(0x6502, 0) or 0x21
-        self.model = DriveModel(phys=phys_counts, supported_modes=int(modes))
+        modes = self._od_default(0x6502, 0) if 0x6502 in self.od else None
         self.params = Params()
         self._params_dirty = True
         self._pdo_dirty = True
         self._lock = threading.RLock()
+        self.clock = Timeline(DriveModel(phys=phys_counts, supported_modes=int(modes or 0x21)),
+                              self._param_now, time.time())
         self._stop = threading.Event()
         self._silent = False
         self._sync_count = 0
@@ -90,16 +161,40 @@ class SimDrive:
         self._tx_last: dict[int, tuple[float, bytes]] = {}
         self._nmt_reset: int | None = None
         self._last_state_write = 0.0
-        self._last_tick = time.monotonic()
-        self._sample_lag = 0.0
+        self._sample: DriveModel | None = None     # the model a TPDO being sent describes
+        self._emcy_sent = 0
         if heartbeat_ms is not None:
             self.node.data_store.setdefault(0x1017, {})[0] = struct.pack("<H", int(heartbeat_ms))
+        nmt = self.node.nmt
+        self.heartbeat = HeartbeatProducer(self.network.send_message, lambda: nmt._state, 0, node_id)
+        # canopen's producer is a python-can periodic task: no schedule of its own, bursts after
+        # a stall, lateness unseen. Ours replaces it behind the same NmtSlave calls.
+        nmt.start_heartbeat = self._start_heartbeat
+        nmt.stop_heartbeat = self.heartbeat.stop
+        nmt.update_heartbeat = lambda: None
         self.node.add_read_callback(self._on_read)
         self.node.add_write_callback(self._on_write)
         for m in self.node.rpdo.map.values():
             m.add_callback(self._on_rpdo)
         self.network.subscribe(0x80, self._on_sync)
         self.network.subscribe(0, self._on_nmt)
+
+    @property
+    def model(self) -> DriveModel:
+        return self.clock.model
+
+    def _start_heartbeat(self, period_ms: int) -> None:
+        self.node.nmt._heartbeat_time_ms = period_ms
+        self.heartbeat.set_period(period_ms)
+
+    def status(self) -> dict:
+        """How far this process fell behind the hardware it stands for."""
+        hb = self.heartbeat
+        return {"heartbeats": hb.sent, "heartbeats_late": hb.late,
+                "heartbeat_max_late_ms": round(hb.max_late_s * 1000, 1),
+                "inputs_beyond_horizon": self.clock.late_inputs,
+                "max_input_lag_ms": round(self.clock.max_input_lag_s * 1000, 1),
+                "state": self.model.state, "position": self.model.position_actual}
 
     # --- object dictionary -------------------------------------------------------------
     def _od_default(self, index, sub):
@@ -120,28 +215,33 @@ class SimDrive:
     def _on_read(self, index, subindex, od):
         if index not in _LIVE:
             return None
-        m = self.model
         with self._lock:
-            pos = m.position_actual
-            if self._sample_lag and not m.stalled:
-                pos = int(round(m.actual_phys - m.zero - m.vel * self._sample_lag))
-            return {0x6041: m.statusword, 0x6064: pos, 0x606C: m.velocity_actual,
+            m = self._sample
+            if m is None:
+                self.clock.advance(time.time())
+                m = self.model
+            return {0x6041: m.statusword, 0x6064: m.position_actual, 0x606C: m.velocity_actual,
                     0x6061: m.mode, 0x6062: int(round(m.demand)), 0x60F4: m.following_error,
                     0x603F: m.error_code, 0x1001: 0x01 if m.error_code else 0}[index]
 
     def _on_write(self, index, subindex, od, data):
         value = od.decode_raw(data)
         with self._lock:
+            now = time.time()
             if index == 0x6040:
-                self.model.controlword(int(value), float(self._value(0x607A)), self._param_now())
+                self._command(now, int(value), float(self._value(0x607A)))
             elif index == 0x6060:
-                self.model.set_mode(int(value))
+                self.clock.apply(now, lambda m, v=int(value): m.set_mode(v))
             elif index == INJECT_INDEX:
                 self._inject(int(value))
             elif 0x1400 <= index <= 0x1BFF:
                 self._pdo_dirty = True
             else:
                 self._params_dirty = True
+
+    def _command(self, t: float, cw: int, target: float) -> None:
+        p = self._param_now()
+        self.clock.apply(t, lambda m: m.controlword(cw, target, p))
 
     def _param_now(self) -> Params:
         if self._params_dirty:
@@ -168,16 +268,17 @@ class SimDrive:
     def _inject(self, code: int) -> None:
         kind = INJECT.get(code)
         log.warning("node %d: fault injection %s", self.node_id, kind)
+        now = time.time()
         if kind == "over_current":
-            self.model.fault(0x2310)
+            self.clock.apply(now, lambda m: m.fault(0x2310))
         elif kind == "following_error":
-            self.model.stalled = True
+            self.clock.apply(now, lambda m: setattr(m, "stalled", True))
         elif kind == "silent":
             self._silent = True
-            self.node.nmt.stop_heartbeat()
+            self.heartbeat.stop()
         elif kind == "answer" and self._silent:
             self._silent = False
-            self.node.nmt.start_heartbeat(self.node.nmt._heartbeat_time_ms)
+            self.heartbeat.set_period(self.node.nmt._heartbeat_time_ms)
 
     # --- PDO and NMT -------------------------------------------------------------------
     def _on_rpdo(self, pdo_map) -> None:
@@ -187,20 +288,12 @@ class SimDrive:
             with self._lock:
                 self._pending_sync_rpdo.append((pdo_map, bytes(pdo_map.data)))
             return
-        self._apply_rpdo(pdo_map, bytes(pdo_map.data), pdo_map.timestamp)
+        self._apply_rpdo(pdo_map, bytes(pdo_map.data), pdo_map.timestamp or time.time())
 
-    @staticmethod
-    def _bus_lag(timestamp) -> float:
-        """Seconds since the frame was on the bus (the hub stamps frames with wall time)."""
-        if not timestamp:
-            return 0.0
-        return min(max(time.time() - float(timestamp), 0.0), 0.5)
-
-    def _apply_rpdo(self, pdo_map, data: bytes, timestamp=None) -> None:
-        # store every mapped object first so that a controlword sees its target position
+    def _apply_rpdo(self, pdo_map, data: bytes, t: float) -> None:
+        """The RPDO's objects as of bus time ``t``: stored first, so that a controlword sees
+        its target position, then the commands applied at ``t``."""
         with self._lock:
-            self._advance()
-            was_moving = self.model.moving or self.model.homing_phase in (1, 2)
             saved = pdo_map.data
             pdo_map.data = bytearray(data)
             values = [(v.index, v.subindex, v.od, v.get_data()) for v in pdo_map.map if v.length]
@@ -211,39 +304,35 @@ class SimDrive:
                 if index == 0x6040:
                     cw = raw
                 elif index == 0x6060:
-                    self.model.set_mode(od.decode_raw(raw))
+                    self.clock.apply(t, lambda m, v=od.decode_raw(raw): m.set_mode(v))
                 else:
                     self._params_dirty = True
             if cw is not None:
-                self.model.controlword(int(self.od[0x6040].decode_raw(cw)),
-                                       float(self._value(0x607A)), self._param_now())
-                if not was_moving and (self.model.moving or self.model.homing_phase in (1, 2)):
-                    # a real drive starts when the frame arrives, not when this process gets
-                    # the CPU: catch up the time the frame waited (axes start in step)
-                    lag = self._bus_lag(timestamp)
-                    if lag > 0:
-                        self.model.tick(lag, self._param_now())
+                self._command(t, int(self.od[0x6040].decode_raw(cw)), float(self._value(0x607A)))
 
     def _on_sync(self, can_id, data, timestamp) -> None:
         if self._silent or self.node.nmt.state != "OPERATIONAL":
             return
+        t = timestamp or time.time()
         with self._lock:
             pending, self._pending_sync_rpdo = self._pending_sync_rpdo, []
         for pdo_map, payload in pending:
-            self._apply_rpdo(pdo_map, payload, timestamp)
+            self._apply_rpdo(pdo_map, payload, t)
         self._sync_count += 1
-        # sample the axis at the SYNC instant, not when this process got to it, so that all
-        # drives report the same moment
         with self._lock:
-            self._advance()
-            self._sample_lag = self._bus_lag(timestamp)
+            due = [m for m in self.node.tpdo.map.values()
+                   if m.enabled and m.trans_type is not None and 1 <= m.trans_type <= 240
+                   and self._sync_count % m.trans_type == 0]
+            if not due:
+                return
+            # sampled at the SYNC's instant and stamped with it, however late we got here
+            self._sample = self.clock.at(t)
             try:
-                for m in self.node.tpdo.map.values():
-                    if m.enabled and m.trans_type is not None and 1 <= m.trans_type <= 240:
-                        if self._sync_count % m.trans_type == 0:
-                            self._transmit(m)
+                with stamped(self.bus, t):
+                    for m in due:
+                        self._transmit(m)
             finally:
-                self._sample_lag = 0.0
+                self._sample = None
 
     def _on_nmt(self, can_id, data, timestamp) -> None:
         cmd, node_id = struct.unpack_from("BB", data)
@@ -287,10 +376,10 @@ class SimDrive:
         # PRE-OPERATIONAL before the boot-up frame leaves: a master answering the boot-up
         # at once (NMT start) must not be overwritten by our own transition afterwards
         nmt = self.node.nmt
-        nmt.stop_heartbeat()
+        self.heartbeat.stop()
         nmt._state = 127
         self.network.send_message(0x700 + self.node_id, [0])
-        nmt.start_heartbeat(self.node.sdo[0x1017].raw)
+        self._start_heartbeat(self.node.sdo[0x1017].raw)
 
     def _reset(self, cmd: int) -> None:
         for idx in list(self.node.data_store):
@@ -301,27 +390,17 @@ class SimDrive:
         self.boot()
 
     # --- time --------------------------------------------------------------------------
-    def _advance(self) -> None:
-        with self._lock:
-            now = time.monotonic()
-            dt = now - self._last_tick
-            if dt > 0:
-                self.model.tick(dt, self._param_now())
-                self._last_tick = now
-
     def step(self) -> None:
-        now = time.monotonic()
+        now = time.time()
         with self._lock:
             if self._nmt_reset is not None:
                 cmd, self._nmt_reset = self._nmt_reset, None
                 self._reset(cmd)
             if self._pdo_dirty:
                 self._reload_pdos()
-            self._advance()
-            if self.model.stalled and (self.model.state in ("FAULT", "SWITCH ON DISABLED")
-                                       or self.model.state == "QUICK STOP ACTIVE" and self.model.vel == 0):
-                self.model.stalled = False      # the obstruction is gone once the axis stopped
-            emcy, self.model.emcy_out = self.model.emcy_out, []
+            self.clock.advance(now)
+            log_ = self.model.emcy_log
+            emcy, self._emcy_sent = log_[self._emcy_sent:], len(log_)
         sdo_on = self.node.sdo.on_request in self.network.subscribers.get(self.node.sdo.rx_cobid, [])
         if self._silent:
             if sdo_on:
@@ -335,17 +414,17 @@ class SimDrive:
             else:
                 self.node.emcy.reset()
         if self.node.nmt.state == "OPERATIONAL":
-            self._tpdos_due(now)
-        if self.state_file and now - self._last_state_write > 0.2:
+            self._tpdos_due(time.monotonic())
+        mono = time.monotonic()
+        if self.state_file and mono - self._last_state_write > 0.2:
             tmp = self.state_file.with_name(self.state_file.name + ".tmp")
             tmp.write_text(json.dumps({"phys_counts": self.model.actual_phys}))
             os.replace(tmp, self.state_file)
-            self._last_state_write = now
+            self._last_state_write = mono
 
     def run(self) -> None:
         self.network.connect()
         self.boot()
-        self._last_tick = time.monotonic()
         while not self._stop.is_set():
             self._stop.wait(self.tick_s)
             self.step()
@@ -355,7 +434,7 @@ class SimDrive:
 
     def close(self) -> None:
         try:
-            self.node.nmt.stop_heartbeat()
+            self.heartbeat.close()
             self.network.disconnect()
         except Exception as e:    # the hub may be gone first at the end of a run
             log.debug("CAN disconnect: %s", e)

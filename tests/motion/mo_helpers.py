@@ -19,6 +19,18 @@ VENDOR_EDS = str(datasets.VENDOR_EDS)
 FAST = ["-p", "velocity=1.0", "-p", "acceleration=4.0", "-p", "homing_velocity=1.0"]
 
 
+# the simulated hardware (hub, drives) runs first, as the launch files run it: hardware keeps
+# its own timing. The motion node under test runs at the default priority.
+SIM_NICE = -10
+
+
+def _renice(nice: int) -> None:
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    except OSError:
+        pass        # raising priority needs root; the simulator then says when it is late
+
+
 def env():
     e = dict(os.environ)
     e["PYTHONPATH"] = os.pathsep.join([str(ROOT), e.get("PYTHONPATH", "")])
@@ -46,16 +58,17 @@ class Procs:
         self.port = free_port()
         self.channel = f"ws://127.0.0.1:{self.port}/"
 
-    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
+    def start(self, name: str, argv: list[str], nice: int = 0) -> subprocess.Popen:
         log = open(self.tmp / f"{name}.log", "a")
-        p = subprocess.Popen(argv, env=env(), stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
+        p = subprocess.Popen(argv, env=env(), stdout=log, stderr=subprocess.STDOUT, cwd=ROOT,
+                             preexec_fn=(lambda: _renice(nice)) if nice else None)
         self.procs[name] = p
         return p
 
     def hub(self):
         from nodes.motion.canbus import wait_tcp
         p = self.start("hub", [PY, "-m", "can_remote", "-H", "127.0.0.1", "-p", str(self.port),
-                               "-i", "virtual", "-c", "0"])
+                               "-i", "virtual", "-c", "0"], nice=SIM_NICE)
         wait_tcp(self.port)
         return p
 
@@ -63,7 +76,7 @@ class Procs:
         return self.start(name, [PY, "-m", "sim.drive", "--name", name, "--run-dir", str(self.run_dir),
                                  "--log-level", "WARNING", "-p", f"channel={self.channel}",
                                  "-p", f"node_id={node_id}", "-p", f"eds={eds}", "-p", f"phys_m={phys_m}",
-                                 "-p", f"state_file={self.tmp / (name + '.json')}"])
+                                 "-p", f"state_file={self.tmp / (name + '.json')}"], nice=SIM_NICE)
 
     def node(self, name: str, module: str, *args: str):
         return self.start(name, [PY, "-m", module, "--name", name, "--run-dir", str(self.run_dir), *args])

@@ -83,7 +83,7 @@ def test_stall_gives_following_error_fault_and_reset():
     m.controlword(0x3F, 200000, p)
     m.stalled = True
     run(m, p, lambda m: m.state == "FAULT")
-    assert m.state == "FAULT" and m.error_code == 0x8611 and 0x8611 in m.emcy_out
+    assert m.state == "FAULT" and m.error_code == 0x8611 and 0x8611 in m.emcy_log
     m.controlword(0x0F, 0, p)
     m.controlword(c.CW_FAULT_RESET, 0, p)
     assert m.state == "FAULT"                    # still stalled: the reset does not take

@@ -1,0 +1,124 @@
+"""Motion soak: every fault scenario of ``tests/motion/scenarios.py`` run many times while a
+CPU burner keeps both cores busy at normal priority (``make soak``; not part of ``make test``).
+
+Prints one row per scenario: runs, detected, detection time p50 / p99 / max (from the
+injection request to the ``motion_fault`` message at a subscriber), resumed at the right
+station, failures; then the target check (0 failures, detection p99 within
+heartbeat_timeout + 150 ms) and the simulator's own lateness (late heartbeats of the
+simulated drives, which would make a failure the simulator's, not the master's).
+
+    python tests/soak/soak_motion.py [--runs 50] [--burners 2] [--only NAME ...]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+from tests.motion.scenarios import HEARTBEAT_TIMEOUT, SCENARIOS, Rig, run_scenario  # noqa: E402
+
+TARGET_S = HEARTBEAT_TIMEOUT + 0.150
+
+
+def burn() -> None:
+    x = 0
+    while True:
+        for i in range(100000):
+            x += i * i
+
+
+def pct(values, q):
+    if not values:
+        return float("nan")
+    s = sorted(values)
+    return s[min(len(s) - 1, int(round(q * (len(s) - 1))))]
+
+
+def soak(name: str, runs: int, tmp: Path, log) -> dict:
+    rig = Rig(tmp / name.replace(" ", "_").replace(",", ""))
+    outcomes = []
+    try:
+        rig.start()
+        if name != "fault during homing":
+            rig.begin()
+        for i in range(runs):
+            out = run_scenario(rig, name)
+            outcomes.append(out)
+            mark = "ok" if not out.error else "FAIL " + out.error.splitlines()[0][:150]
+            log(f"  {name} #{i + 1}: {mark} "
+                f"{'' if out.detection_s is None else f'{out.detection_s * 1000:.0f} ms'} {' '.join(out.notes)}")
+            if out.error:
+                # a failed run leaves the rig in an unknown state: start a fresh one
+                rig.close()
+                rig = Rig(tmp / f"{name.replace(' ', '_').replace(',', '')}_{i}")
+                rig.start()
+                if name != "fault during homing":
+                    rig.begin()
+        sim = [rig.drive_call(d, "status") for d in ("drive_a", "drive_b")]
+    finally:
+        rig.close()
+    det = [o.detection_s for o in outcomes if o.detection_s is not None]
+    return {"scenario": name, "runs": len(outcomes), "detected": sum(o.detected for o in outcomes),
+            "p50": pct(det, 0.5), "p99": pct(det, 0.99), "max": max(det) if det else float("nan"),
+            "resumed": sum(o.resumed for o in outcomes), "failures": sum(bool(o.error) for o in outcomes),
+            "errors": [o.error for o in outcomes if o.error][:3],
+            "sim_late_heartbeats": sum(s["heartbeats_late"] for s in sim),
+            "sim_max_late_ms": max(s["heartbeat_max_late_ms"] for s in sim)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=50)
+    ap.add_argument("--burners", type=int, default=2, help="busy processes at normal priority")
+    ap.add_argument("--only", nargs="*", default=None, help="scenario names (default: all)")
+    ap.add_argument("--json", default="", help="also write the rows to this file")
+    args = ap.parse_args(argv)
+    names = args.only or list(SCENARIOS)
+    for n in names:
+        if n not in SCENARIOS:
+            ap.error(f"unknown scenario {n!r}; one of {list(SCENARIOS)}")
+    burners = [mp.Process(target=burn, daemon=True) for _ in range(args.burners)]
+    for b in burners:
+        b.start()
+    t_start = time.time()
+    tmp = Path(tempfile.mkdtemp(prefix="soak_motion_"))
+    rows = []
+    try:
+        for n in names:
+            print(f"== {n}: {args.runs} runs", flush=True)
+            rows.append(soak(n, args.runs, tmp, lambda s: print(s, flush=True)))
+    finally:
+        for b in burners:
+            b.terminate()
+    print()
+    print(f"motion soak {time.strftime('%Y-%m-%d', time.gmtime(t_start))}, {args.burners} CPU burners, "
+          f"heartbeat_timeout {HEARTBEAT_TIMEOUT} s, {time.time() - t_start:.0f} s")
+    print(f"| scenario | runs | detected | detection p50 / p99 / max (ms) | resumed | failures |")
+    print(f"| --- | --- | --- | --- | --- | --- |")
+    for r in rows:
+        print(f"| {r['scenario']} | {r['runs']} | {r['detected']} | {r['p50'] * 1000:.0f} / "
+              f"{r['p99'] * 1000:.0f} / {r['max'] * 1000:.0f} | {r['resumed']} | {r['failures']} |")
+    worst = max((r["p99"] for r in rows), default=0.0)
+    fails = sum(r["failures"] for r in rows)
+    print(f"\nfailures {fails} (target 0); worst detection p99 {worst * 1000:.0f} ms "
+          f"(target <= {TARGET_S * 1000:.0f} ms): {'reached' if fails == 0 and worst <= TARGET_S else 'NOT reached'}")
+    print("simulator lateness: " + ", ".join(f"{r['scenario']}: {r['sim_late_heartbeats']} late heartbeats "
+                                              f"(max {r['sim_max_late_ms']} ms)" for r in rows))
+    for r in rows:
+        for e in r["errors"]:
+            print(f"  {r['scenario']}: {e[:300]}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+    return 0 if fails == 0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
