@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import collections
 import ctypes
 import json
 import logging
@@ -178,6 +179,7 @@ class Node:
         self._timers: dict[str, list[float]] = {}
         self._raw: dict[str, zmq.Socket] = {}        # sockets bound by bind_socket()
         self._subs_changed = False
+        self._posted: collections.deque[str] = collections.deque()
         self._closed = False
         self._node_file = Path(self.run_dir) / "nodes" / f"{registry.escape(self.name)}.json"
         other = registry.read_json(self._node_file)
@@ -367,6 +369,16 @@ class Node:
             client = self._clients[service] = ServiceClient(self.run_dir, service, self.name)
         return client.call(fields, timeout)
 
+    def post(self, name: str) -> None:
+        """From any thread: ``events()`` yields ``Event(name, "post")`` at once, even while it
+        waits for input (a watchdog beside the loop hands it what to publish). Main-thread
+        nodes only (the wake-up pipe is the signal handler's)."""
+        self._posted.append(name)
+        try:
+            self._wake_w.send(b"\0")
+        except (AttributeError, OSError):
+            pass
+
     def stop(self) -> None:
         self.state = "stopping"
         self._stop.set()
@@ -422,6 +434,10 @@ class Node:
                         wake.recv(4096)
                     except OSError:
                         pass
+                while self._posted:
+                    yield Event(self._posted.popleft(), "post")
+                    if self._stop.is_set():
+                        return
                 for _, sub in self._subs:
                     sub.maybe_refresh()
                     if sub.replaced:           # its policy became known: a new socket to poll
