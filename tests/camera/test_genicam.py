@@ -271,8 +271,9 @@ def _try(f):
 
 @needs_fakes
 def test_acquire_genicam_launch_triggers_every_camera_inside_each_halted_window(tmp_path):
-    """launch/acquire_genicam.toml: drives, motion and one fake camera per rig camera; every
-    frame once, of the right size, format and serial, exposed while the beam stood still."""
+    """launch/acquire_genicam.toml: drives, motion and one fake camera per rig camera losing
+    2 % of its packets; every frame once, whole (the ramp of its own frame id), of the right
+    size, format and serial, exposed while the beam stood still."""
     from messages import decode
     from nodes.runtime.record import read_messages
     from nodes.scan_plan import load_plan
@@ -282,9 +283,11 @@ def test_acquire_genicam_launch_triggers_every_camera_inside_each_halted_window(
     out = tmp_path / "out"
     p = subprocess.run([sys.executable, "-m", "nodes.runtime.cli", "launch",
                         f"{ROOT}/launch/acquire_genicam.toml", "--run-dir", str(tmp_path / "run"),
-                        f"out={out}", f"can_port={free_port()}", f"cam_net={net}", "serial_prefix=T"],
+                        f"out={out}", f"can_port={free_port()}", f"cam_net={net}", "serial_prefix=T",
+                        "pixel_format=Mono8", "loss=20", "packet_size=8000"],
                        cwd=ROOT, env=env(), capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stdout[-4000:] + p.stderr[-2000:]
+    assert "incomplete frame" in p.stdout + p.stderr     # packets were lost, frames retried
     plan = load_plan(out / "setup" / "plan.json")
     wall_minus_mono = time.time_ns() - time.monotonic_ns()
     by_topic: dict[str, list] = {}
@@ -298,9 +301,10 @@ def test_acquire_genicam_launch_triggers_every_camera_inside_each_halted_window(
     assert sorted(halted) == list(range(plan.n_stations)) and len(states) > 20
     for m in frames:
         f, st = m.fields, m.fields["station"]
-        assert f["serial"] == f"T-{f['camera']}" and f["pixel_format"] == "BayerRG8"
-        assert f["bayer_pattern"] == "RGGB" and f["stamp_ns"] == f["trigger_ns"]
-        assert m.arrays["bayer"].shape == (480, 640) and m.arrays["gray"].shape == (240, 320)
+        assert f["serial"] == f"T-{f['camera']}" and f["pixel_format"] == "Mono8"
+        assert f["bayer_pattern"] == "" and f["stamp_ns"] == f["trigger_ns"]
+        assert m.arrays["gray"].shape == (240, 320)
+        np.testing.assert_array_equal(m.arrays["bayer"], fg.ramp_mono8(640, 480, f["device_frame_id"]))
         x = plan.stations[st]
         assert f["x_axis"] == pytest.approx(x, abs=2e-5)
         # the halted window: from motion's station_halted until the beam leaves the station
