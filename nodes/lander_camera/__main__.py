@@ -43,6 +43,10 @@ PARAMS = {
     "noise": (bool, True),
     "seed": (int, 0),
     "lod_bias": (float, 1.0),
+    "dequantise": (bool, True),      # heights in whole steps (LOLA): smoothed below the step
+    "detail_m": (float, 0.0),        # procedural detail over this square at touchdown; 0 = off
+    "detail_factor": (int, 4),       # its cells: the finest tile's / this
+    "detail_seed": (int, 0),
     "landing_sites": (str, ""),      # landing_sites.json (bin frame): touch down on the first
     "h0": (float, 20000.0),
     "offset_m": (float, 8000.0),
@@ -67,7 +71,15 @@ def make_renderer(p: dict, index_path: str, log):
     az = site_facing_azimuth(index_path) if p["sun_facing_site"] else p["sun_az_deg"]
     if p["sun_facing_site"]:
         log.info("sun azimuth %.1f deg: facing the site's slope", az)
-    scene = load_scene(index_path, az, p["sun_el_deg"], p["curvature"])
+    detail = None
+    if p["detail_m"] > 0:
+        from nodes.lander_camera.scene import load_index
+        site = load_index(index_path)["site"]
+        centre = touchdown_xy(site, p["landing_sites"]) if p["landing_sites"] else (site["x"], site["y"])
+        detail = {"centre": centre, "size_m": p["detail_m"], "factor": p["detail_factor"],
+                  "seed": p["detail_seed"]}
+    scene = load_scene(index_path, az, p["sun_el_deg"], p["curvature"], dequantise=p["dequantise"],
+                       detail=detail, log=log)
     cam = PinholeCamera.from_fov(p["width"], p["height"], p["fov_deg"], p["dist"])
     exposure = p["exposure"] if p["exposure"] == "auto" else float(p["exposure"])
     r = Renderer(scene, cam, p["albedo"], exposure, p["noise"], p["seed"], p["lod_bias"],

@@ -435,16 +435,38 @@ def site_facing_azimuth(index_path: str | os.PathLike) -> float:
 
 
 def load_scene(index_path: str | os.PathLike, sun_az_deg: float, sun_el_deg: float,
-               curvature: bool = True, max_priority: int | None = None) -> Scene:
+               curvature: bool = True, max_priority: int | None = None,
+               dequantise: bool = False, detail: dict | None = None, log=None) -> Scene:
     """Tile index -> ``Scene`` (layers, pyramids, shadow maps for this sun).
 
     max_priority: leave out the tiles above it (e.g. 1: the scene without the landing site).
+    dequantise: layers whose heights are whole steps (``detail.quantisation_step``) are
+    smoothed below their step. detail: ``{"centre": (x, y) | None (the site), "size_m",
+    "factor", "seed"}``, a finer layer of procedural detail there (``detail.detail_layer``).
     """
+    from . import detail as dt
     index = load_index(index_path)
     if max_priority is not None:
         index["tiles"] = [t for t in index["tiles"] if int(t["priority"]) <= max_priority]
         if not index["tiles"]:
             raise SceneError(f"{index_path}: no tiles of priority <= {max_priority}")
     layers = load_layers(index)
+    if dequantise:
+        for L in layers:
+            q = dt.quantisation_step(L.height)
+            if q > 0:
+                L.height = dt.dequantise(L.height, q)
+                if log is not None:
+                    log.info("layer %s: heights in steps of %g m, smoothed below the step", L.name, q)
+    if detail:
+        c = detail.get("centre") or (float(index["site"]["x"]), float(index["site"]["y"]))
+        src = next((L for L in layers[::-1] if L.box[0] <= c[0] <= L.box[1] and L.box[2] <= c[1] <= L.box[3]), None)
+        if src is None:
+            raise SceneError(f"detail centre {c} is outside the tiles")
+        try:
+            layers.append(dt.detail_layer(src, c, float(detail["size_m"]), int(detail.get("factor", 4)),
+                                          int(detail.get("seed", 0)), priority=layers[-1].priority + 1))
+        except ValueError as e:
+            raise SceneError(f"detail: {e}") from None
     return build_scene(layers, index["site"], index["radius_m"], sun_az_deg, sun_el_deg,
                        curvature, index.get("crs", ""))

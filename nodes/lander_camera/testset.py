@@ -1,7 +1,8 @@
 """A tile set for the lander camera without the rest of the chain (tests, benches, demos).
 
 Written in the format of ``tiles/index.json`` (nodes/README.md): a coarse base (the real
-LOLA Kepler DEM at 48 m, priority 0, or a synthetic crater field), a 10 m base around the
+LOLA Kepler DEM at 48 m, its half-metre steps smoothed (``detail.dequantise``), priority
+0, or a synthetic crater field), a 10 m base around the
 site (the Kepler DEM resampled plus small craters, priority 1) and a 0.3 m site tile
 (the 10 m base plus metre-scale craters and boulders, tapered to zero at its border the way
 the fusion blending leaves it, priority 2).
@@ -107,6 +108,12 @@ def make_tileset(out_dir: str | os.PathLike, base: str = "kepler", site_size_m: 
     rng = np.random.default_rng(seed)
     if base == "kepler":
         coarse = read_raster(KEPLER, scale=0.5)
+        # whole half metres: smoothed below the step before anything is resampled from it,
+        # or the 10 m base and the site inherit its terraces
+        from .detail import dequantise, quantisation_step
+        q = quantisation_step(coarse.data)
+        if q > 0:
+            coarse.data = dequantise(coarse.data, q)
         sx, sy = site_xy or KEPLER_SITE
     elif base == "synthetic":
         n = int(synthetic_size_m / 100.0)

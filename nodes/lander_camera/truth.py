@@ -164,7 +164,9 @@ def truth_layers(renderer: Renderer, f: Frame, names, site_frame: SiteFrame | No
         elif k == "tile":
             out[k] = f.layer.copy()
         elif k == "site":
-            out[k] = (f.layer == 0).astype(np.uint8)
+            # the highest-priority tile, and the procedural detail laid over it
+            site = (f.layer == 0) | ((f.layer == 1) if s.layers[0].name.endswith("+detail") else False)
+            out[k] = site.astype(np.uint8)
         else:
             raise ValueError(f"unknown truth layer {k!r} (known: {', '.join(LAYERS)})")
     return out
