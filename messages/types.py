@@ -86,6 +86,12 @@ SCHEMAS: dict[str, Schema] = {
         **POSE_ARRAYS, "K": ("float64", 2), "dist": ("float64", 1),
     }),
     "pass_complete": Schema(1, {"pass_id": str, "n_items": int, "what": str}),
+    # an item a stage could not do: ``retry`` False when another attempt would fail the same
+    # way (bad input), ``final`` True when the stage gives it up (nodes/failures.py)
+    "work_failed": Schema(1, {
+        "stage": str, "pass_id": str, "item": str, "reason": str, "retry": bool,
+        "attempts": int, "final": bool,
+    }),
     # fusion
     "dem_update": Schema(1, {
         "pass_id": str, "n_fused": int, "n_expected": int, "x0": NUM, "y0": NUM, "resolution": NUM,

@@ -30,6 +30,11 @@ pass are in ``dem/pel_dem_inputs.json``.
 
 ``dem_update``: ``x0``/``y0`` are the left and *top* edges of the grid (``y_top``), the
 height array every ``preview_decimate``-th cell, ``resolution`` its cell size.
+
+A depth map refused or a depth file unreadable is recorded in ``${out}/failures/fusion.json``
+and the pass completes without it; a pass finished with more than ``max_failed_fraction`` of
+its announced pairs failed, or a final DEM whose inclusion into the base fails (no tiles
+would come), ends the run (exit 1, ``nodes.runtime.watchdog.end_run``) naming it.
 """
 from __future__ import annotations
 
@@ -67,6 +72,7 @@ PARAMS = {
     "taper_m": (float, 30.0),
     "tiles_radius_m": (float, 8000.0),
     "keep_plane": (bool, True),      # keep the base's plane over the site (blend.py)
+    "max_failed_fraction": (float, 0.25),  # of a pass's depth maps; more failed ends the run
 }
 
 
@@ -122,7 +128,9 @@ def make_include(params: dict, out: Path, usable, log):
 
 
 def main(argv=None) -> int:
+    from nodes.failures import summary, too_many
     from nodes.runtime import Node, registry
+    from nodes.runtime.watchdog import Progress, end_run
     from nodes.fusion.session import FusionSession
     node = Node("fusion", PARAMS, argv)
     p = node.params
@@ -135,6 +143,20 @@ def main(argv=None) -> int:
                             make_include(p, out, usable, node.log), node.log, p["max_edge_cells"],
                             since)
     dem_out, tiles_out = node.output("dem"), node.output("tiles")
+    progress = Progress(node.run_dir, node.name)
+
+    class RunEnded(Exception):
+        """This node has ended the run (the reason is logged and recorded)."""
+
+    def end(why: str) -> None:
+        node.log.error("ending the run: %s", why)
+        end_run(node.run_dir, node.name, why)
+        raise RunEnded(why)
+
+    def report_progress() -> None:
+        todo = [(k, st) for k, st in session.passes.items() if not st.done and st.expected is not None]
+        progress.update(", ".join(f"{st.expected - len(st.seen) - st.n_failed()} depth map(s) of "
+                                  f"pass {k} ({len(st.seen)} of {st.expected} fused)" for k, st in todo))
     node.timer("preview", max(0.5, p["preview_period_s"] / 2))
     node.ready()
 
@@ -147,7 +169,14 @@ def main(argv=None) -> int:
             "final": final}, arrays={"height": fused.height[::d, ::d].copy()})
 
     def finish(pass_id):
+        failed = session.failed(pass_id)
+        _, expected = session.progress(pass_id)
+        if too_many(len(failed), expected, p["max_failed_fraction"]):
+            end(summary("fusion", pass_id, failed, expected, p["max_failed_fraction"]))
         path, fused = session.finish(pass_id)
+        if pass_id == p["final_pass"] and session.include_error:
+            end(f"fusion: the final DEM ({path}) could not be included into the base, no tiles: "
+                f"{session.include_error}")
         publish(pass_id, path, fused, pass_id == p["final_pass"])
         if pass_id == p["final_pass"] and session.index_path is not None:
             idx = json.loads(session.index_path.read_text())
@@ -162,6 +191,8 @@ def main(argv=None) -> int:
             finish(pass_id)
     except OSError as e:
         node.log.error("catching up from %s: %s", out / "depth", e)
+    except RunEnded:
+        return 1
 
     for ev in node.events():
         try:
@@ -185,6 +216,10 @@ def main(argv=None) -> int:
                 done = session.pass_complete(ev.msg.fields)
                 if done:
                     finish(done)
+            if ev.kind == "input":
+                report_progress()
+        except RunEnded:
+            return 1
         except (ValueError, OSError, KeyError) as e:
             # a bad depth map or an unwritable file must not end the node
             node.log.error("%s on %s: %s", type(e).__name__, ev.port, e)

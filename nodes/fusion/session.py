@@ -12,7 +12,10 @@ arrays) and writes the files of a run (``nodes/README.md``):
 - then the inclusion: ``tiles/*.tif`` and ``tiles/index.json``.
 
 Each depth map is fused once per pass (deduplicated by ``pair_id``); a pass is complete when
-the scheduler's ``pass_complete`` has announced ``n_items`` and that many distinct pairs are in.
+the scheduler's ``pass_complete`` has announced ``n_items`` and that many distinct pairs are in,
+or failed: a depth map refused or a depth file unreadable is recorded in
+``<out>/failures/fusion.json`` (``nodes.failures``) and, when it is one of the pairs the pass
+announced (``pass_complete.json``), counts as done, so the pass completes without it.
 
 Catching up after a respawn: ``ingest_files`` reads the depth files the matchers write before
 publishing and the scheduler's pass announcements (``<out>/depth``, ``nodes.stereo.depth_files``),
@@ -32,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nodes.failures import FailureLog
 from nodes.fusion.dem import (DemGrid, FusedDem, FusionError, MedianAccumulator, hillshade,
                               ortho_heights, write_png)
 from nodes.geotiff import write_raster
@@ -53,6 +57,12 @@ class PassState:
     fused: list = field(default_factory=list)   # pair ids in the order fused
     from_files: int = 0              # of those, read from depth files (caught up)
     path: str = ""                   # the pass's DEM once finished
+    failed: dict = field(default_factory=dict)  # pair id -> reason: refused or unreadable
+    ids: set | None = None           # the pair ids announced (pass_complete.json), if known
+
+    def n_failed(self) -> int:
+        """Failed pairs that count towards completion: those the pass announced."""
+        return 0 if self.ids is None else sum(p in self.ids for p in self.failed)
 
 
 def write_dem(out_dir: str | Path, stem: str, grid: DemGrid, fused: FusedDem,
@@ -89,6 +99,8 @@ class FusionSession:
         self.passes: dict[str, PassState] = {}
         self.finished: dict[str, FusedDem] = {}
         self.index_path: Path | None = None
+        self.include_error = ""         # why the inclusion failed, if it did
+        self.failures = FailureLog(self.out, "fusion")
         # files of an earlier run into the same folder are older than this (epoch s): ignored
         self.since = since
         self._resume()
@@ -113,8 +125,13 @@ class FusionSession:
             r0, c0, win = ortho_heights(arrays["depth"], arrays["K"], arrays["R"], arrays["C"],
                                         self.grid, arrays.get("valid"), self.max_edge_cells)
         except (FusionError, KeyError) as e:
-            raise FusionError(f"depth map {pair_id} of pass {pass_id} refused: "
-                              f"{e if isinstance(e, FusionError) else f'no array {e}'}") from e
+            why = (f"depth map {pair_id} of pass {pass_id} refused: "
+                   f"{e if isinstance(e, FusionError) else f'no array {e}'}")
+            self.log.error("%s", why)
+            return self.fail(pass_id, pair_id, why)
+        if pair_id in st.failed:          # an unreadable file, then the map came after all
+            del st.failed[pair_id]
+            self.failures.remove(pass_id, pair_id)
         st.acc.add_window(r0, c0, win)
         st.seen.add(pair_id)
         st.fused.append(pair_id)
@@ -130,18 +147,44 @@ class FusionSession:
             return None
         st.expected = int(fields["n_items"])
         st.last_add = time.monotonic()
+        if st.ids is None:
+            from nodes.stereo import depth_files as df
+            ann = self.out / df.DEPTH_DIR / st.pass_id / df.PASS_FILE
+            try:
+                if ann.is_file() and self._current(ann):
+                    st.ids = set(df.read_pass_complete(ann).get("pair_ids", [])) or None
+            except df.DepthFileError as e:
+                self.log.error("%s", e)
         return self._maybe_complete(st)
+
+    def fail(self, pass_id: str, pair_id: str, reason: str) -> str | None:
+        """Record a depth map that cannot be fused; returns the pass id when the pass is now
+        complete (the pair was announced and everything else is in)."""
+        st = self._pass(pass_id)
+        if st.done or pair_id in st.seen or pair_id in st.failed:
+            return None
+        st.failed[pair_id] = reason
+        try:
+            self.failures.add(pass_id, pair_id, reason)
+        except OSError as e:
+            self.log.error("%s", e)
+        return self._maybe_complete(st)
+
+    def failed(self, pass_id: str) -> list[dict]:
+        """The failure records of the pairs of ``pass_id`` that count (see ``n_failed``)."""
+        st = self._pass(pass_id)
+        return [r for r in self.failures.of_pass(pass_id) if st.ids is not None and r["item"] in st.ids]
 
     def stale(self, timeout_s: float, now: float | None = None) -> list[str]:
         """Announced passes still short of depth maps with nothing new for ``timeout_s``:
         finish them with what came (a matcher that never answered must not hold the DEM)."""
         now = time.monotonic() if now is None else now
         return [st.pass_id for st in self.passes.values()
-                if not st.done and st.expected is not None and len(st.seen) < st.expected
-                and now - st.last_add > timeout_s]
+                if not st.done and st.expected is not None
+                and len(st.seen) + st.n_failed() < st.expected and now - st.last_add > timeout_s]
 
     def _maybe_complete(self, st: PassState) -> str | None:
-        if st.done or st.expected is None or len(st.seen) < st.expected:
+        if st.done or st.expected is None or len(st.seen) + st.n_failed() < st.expected:
             return None
         return st.pass_id
 
@@ -180,6 +223,7 @@ class FusionSession:
                     self.index_path = Path(self.include(self.grid.raster(fused.height)))
                 except (ValueError, OSError) as e:
                     # the DEM is written; a bad base or site must not lose it
+                    self.include_error = f"{type(e).__name__}: {e}"
                     self.log.error("inclusion failed, no tiles: %s", e)
         self.finished[pass_id] = fused
         st.path = str(path)
@@ -199,7 +243,7 @@ class FusionSession:
         """Catch up from ``<out>/depth``: the pass announcements, and the depth files not yet
         fused (with ``everything`` False only those of announced passes still short of maps,
         the cheap periodic sweep; at start, all of them). Returns the passes now complete.
-        An unreadable file is logged and skipped (its pair is re-sent or times out)."""
+        An unreadable file is logged and recorded as failed (``fail``), not read again."""
         from nodes.stereo import depth_files as df
         done = []
         for pdir in df.pass_dirs(self.out):
@@ -210,6 +254,7 @@ class FusionSession:
             if (st is None or st.expected is None) and ann.is_file() and self._current(ann):
                 try:
                     d = df.read_pass_complete(ann)
+                    self._pass(pdir.name).ids = set(d.get("pair_ids", [])) or None
                     if self.pass_complete({"pass_id": pdir.name, "n_items": d["n_items"]}):
                         done.append(pdir.name)
                         continue
@@ -219,8 +264,9 @@ class FusionSession:
             if not everything and (st is None or st.expected is None):
                 continue
             seen = st.seen if st is not None else set()
+            failed = st.failed if st is not None else {}
             for pair, path in df.pair_files(pdir).items():
-                if pair in seen or not self._current(path):
+                if pair in seen or pair in failed or not self._current(path):
                     continue
                 try:
                     fields, arrays = df.read_depth_file(path)
@@ -230,8 +276,12 @@ class FusionSession:
                         break
                 except (ValueError, KeyError) as e:
                     self.log.error("depth file %s skipped: %s", path, e)
+                    if self.fail(pdir.name, pair, str(e)):
+                        done.append(pdir.name)
+                        break
                 st = self.passes.get(pdir.name)
                 seen = st.seen if st is not None else seen
+                failed = st.failed if st is not None else failed
         return done
 
     def record_inputs(self, pass_id: str) -> Path:

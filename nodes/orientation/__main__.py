@@ -3,6 +3,10 @@
 Inputs: ``frames`` (camera_frame), ``events`` (scan_event; ``done`` starts the final
 adjustment once all ``n_stations`` x cameras frames are in, ``started`` begins a new scan). Output: ``poses`` (camera_pose, poses_complete).
 Writes ``${out}/poses/preview.json`` (after every frame) and ``${out}/poses/refined.json``.
+A frame it drops (a bad message) or cannot orient in the final adjustment (it keeps its
+nominal pose) is recorded in ``${out}/failures/orientation.json``; when more than
+``max_failed_fraction`` of the scan's frames failed, the node ends the run (exit 1) naming
+them. For the watchdog it waits for the frames of a started scan, then for its adjustment.
 
     [[node]]
     name = "orientation"
@@ -40,12 +44,18 @@ PARAMS = {
     "max_points": (int, 300),
     "wait_s": (float, 10.0),      # after "done", how long to wait for frames still on their way
     "threads": (int, 1),          # Ceres threads of the final adjustment
+    "max_failed_fraction": (float, 0.25),  # of the scan's frames; more dropped or not oriented ends the run
 }
 
 
 def main(argv=None) -> int:
+    from nodes.failures import FailureLog
+    from nodes.runtime.watchdog import Progress
     node = Node("orientation", PARAMS, argv)
     p = node.params
+    failures = FailureLog(p["out"], "orientation")
+    progress = Progress(node.run_dir, node.name)
+    expected = 0                  # frames of the scan under way (its n_stations x cameras)
     rig = load_calibration(p["calibration"])
     cams = {c.name: c.half() for c in rig.cameras}
     pivot_yz = np.mean([c.C_beam for c in rig.cameras], axis=0)[1:]
@@ -69,8 +79,13 @@ def main(argv=None) -> int:
             if time.monotonic() - done[1] > p["wait_s"]:
                 node.log.warning("scan done: %d of %d frames after %.0f s; adjusting what came",
                                  len(frames), done[0], p["wait_s"])
-                _finish(node, poses, frames, preview, cams, op, out)
+                for key in sorted(set(done[2]) - set(frames)):
+                    failures.add("scan", key, f"never arrived (waited {p['wait_s']:g} s after the "
+                                              f"scan's end)")
+                if not _finish(node, poses, frames, preview, cams, op, out, failures, progress):
+                    return 1
                 done = None
+                expected = 0
             continue
         if ev.kind != "input":
             continue
@@ -80,8 +95,12 @@ def main(argv=None) -> int:
                 f = _frame(m, cams)
             except ValueError as e:
                 node.log.error("dropped frame %s: %s", m.fields.get("frame_id"), e)
+                failures.add("scan", m.fields.get("frame_id", "?"), f"dropped: {e}")
                 continue
             frames[f.key] = f
+            if expected:
+                progress.update(f"the frames of the scan ({len(frames)} of {expected} in)"
+                                if len(frames) < expected else "")
             cov = preview_covariance(f.R, f.C, np.r_[m.x_axis, pivot_yz], p["sigma_t"], p["sigma_r_deg"])
             # the file first: whoever gets the message finds the pose in it
             preview[f.key] = {"R": f.R, "C": f.C, "oriented": False}
@@ -92,20 +111,30 @@ def main(argv=None) -> int:
             frames.clear()
             preview.clear()
             done = None
+            expected = int(m.n_stations) * len(cams)
+            progress.update(f"the frames of the scan (0 of {expected} in)")
         elif m.type == "scan_event" and m.event == "done":
-            done = (int(m.n_stations) * len(cams), time.monotonic())
+            keys = [f"{s}/{c}" for s in range(int(m.n_stations)) for c in cams]
+            done = (len(keys), time.monotonic(), keys)
         if done is not None and len(frames) >= done[0]:
-            _finish(node, poses, frames, preview, cams, op, out)
+            if not _finish(node, poses, frames, preview, cams, op, out, failures, progress):
+                return 1
             done = None
+            expected = 0
     return 0
 
 
-def _finish(node, poses, frames, preview, cams, op, out):
+def _finish(node, poses, frames, preview, cams, op, out, failures, progress) -> bool:
+    """The final adjustment; False when too many frames failed (the run is ended)."""
+    from nodes.failures import summary, too_many
+    from nodes.runtime.watchdog import end_run
+    progress.update(f"the final adjustment of {len(frames)} frames")
     poses.send("poses_complete", fields={"quality": "preview", "n_frames": len(preview),
                                          "path": str(out / "preview.json")})
     if not frames:
         node.log.warning("scan done without frames: nothing to refine")
-        return
+        progress.update("")
+        return True
     fl = sorted(frames.values(), key=lambda f: (f.station, f.camera))
     node.log.info("final adjustment of %d frames", len(fl))
     res = orient_frames(fl, cams, op)
@@ -119,7 +148,19 @@ def _finish(node, poses, frames, preview, cams, op, out):
                           "reprojection_rms_px": float(res.rms_px[i]),
                           "n_points": int(res.n_points[i])}
     path = write_poses(out / "refined.json", refined)
+    for i in np.flatnonzero(~np.asarray(res.oriented, bool)):
+        failures.add("refined", fl[i].key, f"not oriented ({int(res.n_points[i])} tie points, "
+                                           f"rms {float(res.rms_px[i]):.3f} px): nominal pose kept")
+    failed = failures.of_pass("refined") + failures.of_pass("scan")
+    n = len(fl) + len(failures.of_pass("scan"))
+    if too_many(len(failed), n, node.params["max_failed_fraction"]):
+        why = summary("orientation", "refined", failed, n, node.params["max_failed_fraction"])
+        node.log.error("ending the run: %s", why)
+        end_run(node.run_dir, node.name, why)
+        return False
     poses.send("poses_complete", fields={"quality": "refined", "n_frames": len(fl), "path": str(path)})
+    progress.update("")
+    return True
 
 
 def _frame(m, cams) -> Frame:

@@ -6,6 +6,9 @@ is stamped when its event first arrives. When the event named by ``until`` arriv
 ``tiles_ready``; ``dem``: the final ``dem_update``), the report is built from ``out`` and the
 node exits 0, which ends a run in which it is ``required``. The preview pass is waited for
 too: a depth map lost with a killed matcher is re-sent late, maybe after the descent.
+Stopped before (by the launcher: a stage ended the run, the watchdog, Ctrl-C), it reports
+what the run has, with the launcher's reason under ``ended``, and exits 1. For the watchdog
+(``nodes.runtime.watchdog``) it waits for the stages still to come; any event is progress.
 """
 from __future__ import annotations
 
@@ -14,6 +17,7 @@ import time
 
 from nodes.report.build import build_report, headline
 from nodes.runtime import Node
+from nodes.runtime.watchdog import Progress, read_stop
 
 PARAMS = {"out": (str, None), "until": (str, "descent")}
 
@@ -42,6 +46,15 @@ def main(argv=None) -> int:
     needed = {until, ALSO}
     t0 = time.monotonic()
     stamps: dict[str, float] = {}
+    progress = Progress(node.run_dir, node.name)
+    order = [s for _, _, s in STAGES]
+
+    def waiting() -> str:
+        todo = [s for s in dict.fromkeys(order) if s not in stamps and (s in needed or
+                order.index(s) < max(order.index(n) for n in needed))]
+        return "the stage(s) " + ", ".join(todo) + " (any event of the chain is progress)"
+
+    progress.update(waiting())
     node.ready()
     for ev in node.events():
         if ev.kind != "input":
@@ -50,12 +63,14 @@ def main(argv=None) -> int:
             if ev.msg.type == kind and stage not in stamps and test(ev.msg.fields):
                 stamps[stage] = round(time.monotonic() - t0, 2)
                 node.log.info("stage %-20s at %7.1f s", stage, stamps[stage])
+        progress.update(waiting())
         if needed <= stamps.keys():
             break
     else:
         node.log.warning("stopped before %s: reporting what the run has",
                          ", ".join(sorted(needed - stamps.keys())))
-    rep = build_report(node.params["out"], stamps)
+    stop = read_stop(node.run_dir) if not needed <= stamps.keys() else None
+    rep = build_report(node.params["out"], stamps, {"ended": stop["reason"]} if stop else None)
     for line in headline(rep):
         node.log.info("%s", line)
     node.log.info("report: %s/report.html", rep["out"])

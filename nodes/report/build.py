@@ -5,7 +5,9 @@ run"), computes the DEM errors of both passes (``nodes.fusion.metrics.dem_metric
 the orientation errors (``nodes.orientation.evaluate.pose_errors``) against ``truth/``, draws
 the error maps and a contact sheet of the descent, and writes ``report.json`` and
 ``report.html`` beside them (atomically). Missing pieces are reported as missing, not
-invented: a run that stopped early still gets a report of what it has.
+invented: a run that stopped early still gets a report of what it has. Every item a stage
+gave up (``<out>/failures/``, ``nodes.failures``) is listed under ``failures`` (stage,
+pass, item, reason, attempts).
 """
 from __future__ import annotations
 
@@ -191,6 +193,8 @@ def build_report(out_dir: str | os.PathLike, timings: dict[str, float] | None = 
     sheet = contact_sheet(frames, out / "descent_contact_sheet.png")
     if sheet:
         pictures["descent"] = sheet
+    from nodes.failures import read_failures
+    rep["failures"] = read_failures(out)
     rep["pictures"] = {k: str(v.relative_to(out)) for k, v in pictures.items()}
     rep = _jsonable(rep)
     _write_text(out / "report.json", json.dumps(rep, indent=1))
@@ -218,6 +222,15 @@ def headline(rep: dict) -> list[str]:
                          f"{o['rot_rms_deg_aligned']:.4f} deg / {o['centre_rms_mm_aligned']:.2f} mm ({o['n_frames']} frames)")
     if rep.get("descent", {}).get("n_frames"):
         lines.append(f"descent: {rep['descent']['n_frames']} frames")
+    fails = rep.get("failures") or []
+    if fails:
+        by_stage: dict[str, int] = {}
+        for f in fails:
+            by_stage[f.get("stage", "?")] = by_stage.get(f.get("stage", "?"), 0) + 1
+        lines.append(f"failed items: {len(fails)} (" + ", ".join(f"{k} {n}" for k, n in by_stage.items())
+                     + "), listed in report.json")
+    if rep.get("ended"):
+        lines.append(f"run ended early: {rep['ended']}")
     return lines
 
 
@@ -241,6 +254,13 @@ def render_html(rep: dict) -> str:
                      + table({f"keeps at {k} mm": v for k, v in r.get("keeps", {}).items()}))
     for q, o in rep.get("orientation", {}).items():
         parts.append(f"<h2>Poses {html.escape(q)} against the truth</h2>" + table(o))
+    fails = rep.get("failures") or []
+    if fails:
+        cols = ("stage", "pass_id", "item", "reason", "attempts")
+        parts.append(f"<h2>Failed items ({len(fails)})</h2><table><tr>"
+                     + "".join(f"<th>{c}</th>" for c in cols) + "</tr>" + "".join(
+                         "<tr>" + "".join(f"<td>{html.escape(_fmt(f.get(c)))}</td>" for c in cols) + "</tr>"
+                         for f in fails) + "</table>")
     parts.append("<h2>Pictures</h2>" + "".join(
         f"<figure style='display:inline-block;width:48%'><img style='max-width:100%' src='{html.escape(p)}'>"
         f"<figcaption>{html.escape(k)}</figcaption></figure>" for k, p in rep.get("pictures", {}).items()))

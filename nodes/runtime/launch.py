@@ -6,6 +6,7 @@ Launch file (TOML)::
     insecure = false            # true allows non-loopback tcp without keys
     ready_timeout = 60          # s, default for every process
     stop_timeout = [5, 3]       # s after SIGINT, then after SIGTERM, before SIGKILL
+    stall_timeout = 300         # s a node may wait without progress (watchdog.py); 0 = off
 
     [args]                      # defaults; `name=value` on the command line overrides (typed)
     out = "out/run"
@@ -64,12 +65,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from . import registry, shm
+from . import registry, shm, watchdog
 from .params import ParamError, parse_text, resolve
 
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)\}")
-_TOP_KEYS = {"args", "topics", "node", "include", "keys", "insecure", "ready_timeout", "stop_timeout", "run_dir"}
+_TOP_KEYS = {"args", "topics", "node", "include", "keys", "insecure", "ready_timeout", "stop_timeout", "run_dir",
+             "stall_timeout"}
 _NODE_KEYS = {"name", "module", "command", "params", "inputs", "outputs", "replicas", "respawn",
               "respawn_max", "required", "ready_tcp", "ready_timeout", "provides", "requires", "env",
               "cwd", "host", "nice", "enabled"}
@@ -107,6 +109,7 @@ class LaunchSpec:
     insecure: bool
     stop_timeout: tuple[float, float]
     run_dir: str | None
+    stall_timeout: float = 0.0          # s without progress of a node with work; 0 = no watchdog
 
 
 # --- loading and validation -------------------------------------------------------------------
@@ -296,6 +299,10 @@ def load(path: str | os.PathLike, overrides: list[str] | None = None,
     stop_timeout = data.get("stop_timeout", [5.0, 3.0])
     if not (isinstance(stop_timeout, list) and len(stop_timeout) == 2):
         raise LaunchError(f"{f}: stop_timeout must be [after SIGINT, after SIGTERM] in s")
+    stall_timeout = _substitute(data.get("stall_timeout", 0), args, f"{f}: stall_timeout")
+    if isinstance(stall_timeout, bool) or not isinstance(stall_timeout, (int, float)) or stall_timeout < 0:
+        raise LaunchError(f"{f}: stall_timeout must be a number of seconds >= 0 (0: no watchdog), "
+                          f"got {stall_timeout!r}")
     # nodes
     raw_nodes = data.get("node", [])
     if not isinstance(raw_nodes, list) or not raw_nodes:
@@ -475,7 +482,8 @@ def load(path: str | os.PathLike, overrides: list[str] | None = None,
                 nice=node.get("nice", 0)))
     return LaunchSpec(path=path, args=args, topics=topics, procs=procs, keys=keys, insecure=insecure,
                       stop_timeout=(float(stop_timeout[0]), float(stop_timeout[1])),
-                      run_dir=_substitute(data.get("run_dir"), args, f"{f}: run_dir"))
+                      run_dir=_substitute(data.get("run_dir"), args, f"{f}: run_dir"),
+                      stall_timeout=float(stall_timeout))
 
 
 def _as_topics(inputs: dict):
@@ -674,6 +682,7 @@ class Launcher:
                     data = registry.read_json(p)
                     if not data or not registry.pid_alive(data.get("pid", -1)):
                         registry.remove(p)
+        registry.remove(self.run_dir / watchdog.STOP_FILE)
         registry.write_json(self.run_dir / "launch.json", {
             "pid": os.getpid(), "file": str(self.spec.path.absolute()), "args": self.spec.args,
             "topics": self.spec.topics, "time": time.time(),
@@ -711,8 +720,15 @@ class Launcher:
         return self._status
 
     def _supervise(self) -> None:
+        next_watch = time.monotonic() + 1.0
+        self._watch_from = time.time()
         while not self._stopping:
             now = time.monotonic()
+            if self.spec.stall_timeout > 0 and now >= next_watch:
+                next_watch = now + 1.0
+                self._watch()
+                if self._stopping:
+                    return
             alive = 0
             for proc in self.procs:
                 if proc.next_start is not None:
@@ -738,11 +754,33 @@ class Launcher:
                 return
             time.sleep(0.05)
 
+    def _watch(self) -> None:
+        """End the run when a node has waited ``stall_timeout`` s without progress."""
+        pids = {p.spec.name: p.popen.pid for p in self.procs
+                if p.spec.kind == "node" and p.popen is not None and p.popen.poll() is None}
+        # the clock starts when every process is up: starting them is not a stage's work
+        hits = watchdog.stalled(self.run_dir, self.spec.stall_timeout, pids, since=self._watch_from)
+        if hits:
+            self._stop_reason = "stalled: " + "; ".join(
+                f"{name} has made no progress for {idle:.0f} s (stall_timeout "
+                f"{self.spec.stall_timeout:g} s), waiting for {what}" for name, idle, what in hits)
+            self.say("launch", f"ERROR {self._stop_reason}")
+            self._status = self._status or 1
+            self._stopping = True
+
     def _exited(self, proc: _Proc, rc: int, now: float) -> None:
         spec = proc.spec
         if proc.reader is not None:
             proc.reader.join(1.0)
         self.say("launch", f"{spec.name} exited with status {rc}")
+        why = watchdog.ended(self.run_dir, spec.name, proc.popen.pid) if rc != 0 else None
+        if why is not None:
+            proc.done, proc.rc = True, rc
+            self._stop_reason = f"{spec.name} ended the run: {why}"
+            self.say("launch", f"ERROR {self._stop_reason}")
+            self._status = self._status or 1
+            self._stopping = True
+            return
         if spec.required:
             proc.done, proc.rc = True, rc
             self._stop_reason = f"required node {spec.name} exited with status {rc}"
@@ -777,6 +815,10 @@ class Launcher:
         self._stopping = True
         if self._stop_reason:
             self.say("launch", f"stopping: {self._stop_reason}")
+            try:        # the report node says in report.json why the run ended
+                watchdog.write_stop(self.run_dir, self._stop_reason, self._status)
+            except OSError:
+                pass
         # nodes first, external commands (a CAN hub, say) after them: the nodes' last words
         # (a drive's quick stop, a lossless flush) still have their bus while they stop
         nodes = [p for p in self._alive() if p.spec.kind == "node"]

@@ -1,7 +1,8 @@
 """The stereo matcher node (run as replicas): stereo_pair jobs in, depth maps out.
 
 Input ``pairs`` (``stereo/pairs``, a work topic: each job goes to one idle replica); output
-``depth`` (``stereo/depth``: depth_map). The algorithm is ``nodes.stereo.matcher.match_pair``.
+``depth`` (``stereo/depth``: depth_map, or work_failed for a job it cannot do, with its reason
+and ``retry`` False when the input itself is bad). The algorithm is ``nodes.stereo.matcher.match_pair``.
 With ``out`` set, each depth map is first written to ``<out>/depth/<pass_id>/<pair_id>.npz``
 (``nodes.stereo.depth_files``), so that a fusion node down at the time finds it after respawn.
 """
@@ -65,6 +66,14 @@ def main(argv=None) -> int:
     mp, zr = match_params(node.params), z_range(node.params)
     depth = node.output("depth")
     workspace: dict = {}             # volumes reused from pair to pair
+
+    def fail(f: dict, reason: str, retry: bool) -> None:
+        """Answer the job with its failure: the scheduler decides whether to send it again."""
+        node.log.error("pair %s (%s) failed: %s", f.get("pair_id"), f.get("pass_id"), reason)
+        depth.send("work_failed", fields={
+            "stage": "stereo", "pass_id": str(f.get("pass_id", "")), "item": str(f.get("pair_id", "")),
+            "reason": reason, "retry": retry, "attempts": int(f.get("attempt", 0)) + 1, "final": False})
+
     node.ready()
     for ev in node.events():
         if ev.kind != "input" or ev.msg.type != "stereo_pair":
@@ -75,8 +84,12 @@ def main(argv=None) -> int:
                              a["R_right"], a["C_right"], zr, mp, node.params["margin_px"],
                              node.params["max_disparities"], workspace)
         except (ValueError, KeyError) as e:
-            # a bad pair must not end the replica; the scheduler re-sends, so log loudly
-            node.log.error("pair %s (%s) failed: %s", f.get("pair_id"), f.get("pass_id"), e)
+            # bad input: the same pair fails the same way on any replica, so say not to retry
+            fail(f, f"{type(e).__name__}: {e}" if isinstance(e, KeyError) else str(e), False)
+            continue
+        except Exception as e:       # noqa: BLE001 - e.g. MemoryError: maybe not on a retry
+            node.log.exception("pair %s (%s)", f.get("pair_id"), f.get("pass_id"))
+            fail(f, f"{type(e).__name__}: {e}", True)
             continue
         fields = {"pair_id": f["pair_id"], "pass_id": f["pass_id"], "frame_id": f["left_id"],
                   "camera": f["camera"], "compute_s": res.timings["total_s"], **res.fields}

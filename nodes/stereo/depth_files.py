@@ -86,7 +86,8 @@ def read_depth_file(path: str | os.PathLike) -> tuple[dict, dict]:
         with np.load(path, allow_pickle=False) as z:
             fields = json.loads(str(z["fields"]))
             arrays = {k: z[k] for k in ARRAYS}
-    except (OSError, ValueError, KeyError, EOFError) as e:
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+        # BadZipFile (a file cut short) is none of the others: it would end the fusion node
         raise DepthFileError(f"depth file {path} is unreadable: {type(e).__name__}: {e}") from e
     if not isinstance(fields, dict) or "pair_id" not in fields:
         raise DepthFileError(f"depth file {path}: fields lack pair_id")

@@ -5,8 +5,11 @@ along-track pair (``nodes.stereo.pairs``) and their preview poses are known; whe
 poses are complete, the ``refined`` pass makes a job of every pair again. Each job is tracked
 until its depth map comes back and re-sent (``attempt`` + 1) when not answered within the
 timeout, since a replica may die with it; pair ids are stable, so a depth map that arrives
-twice is dropped downstream. A pass is complete when its size is known (the pass is closed:
-the scan is done, or the refined pass was made in one go) and every job of it is answered.
+twice is dropped downstream. A replica may answer with a failure instead: one that would
+repeat (bad input, ``retry`` False) fails the job at once, another one (and a timeout) is
+re-sent until the job has had ``max_attempts`` attempts, then it fails. A pass is complete
+when its size is known (the pass is closed: the scan is done, or the refined pass was made in
+one go) and every job of it is answered or failed; it is announced with its answered jobs.
 """
 from __future__ import annotations
 
@@ -34,6 +37,7 @@ class Job:
 class PassState:
     jobs: dict[str, Job] = field(default_factory=dict)    # pair_id -> job
     answered: set[str] = field(default_factory=set)
+    failed: dict[str, dict] = field(default_factory=dict)   # pair_id -> {reason, attempts}
     closed: bool = False
     announced: bool = False
 
@@ -42,12 +46,17 @@ class PairScheduler:
     """Frames, poses and answers in; jobs to send and passes complete out.
 
     ``add_frame``/``add_pose``/``close_pass`` return the new jobs (to send now); ``answered``
-    records a depth map; ``due(now, timeout)`` lists the jobs to send again; ``completed()``
-    the passes to announce (each once) as (pass_id, n_items).
+    records a depth map; ``failed`` a replica's failure (returns the job to send again, if
+    any); ``due(now, timeout)`` lists the jobs to send again and those given up; ``completed()``
+    the passes to announce (each once) as (pass_id, n_items answered). No job is sent more
+    than ``max_attempts`` times.
     """
 
-    def __init__(self, reach: int = 2):
+    def __init__(self, reach: int = 2, max_attempts: int = 3):
+        if max_attempts < 1:
+            raise ValueError(f"max_attempts must be >= 1, got {max_attempts}")
         self.reach = reach
+        self.max_attempts = max_attempts
         self.frames: dict[str, dict] = {}                  # frame_id -> {station, camera, gray}
         self.poses: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {PREVIEW: {}, REFINED: {}}
         self.by_camera: dict[str, dict[int, str]] = {}    # camera -> station -> frame_id
@@ -81,34 +90,71 @@ class PairScheduler:
         st = self.passes.get(pass_id)
         if st is None or pid not in st.jobs or pid in st.answered:
             return False
+        if pid in st.failed:
+            if st.announced:          # too late: the pass went out without it
+                return False
+            del st.failed[pid]        # a late answer to a job given up: taken after all
         st.answered.add(pid)
         return True
 
+    def failed(self, pass_id: str, pid: str, reason: str, retry: bool,
+               attempts: int) -> tuple[str, Job | dict | None]:
+        """A replica could not do attempt ``attempts`` (1 = the first) of ``pid``. Returns
+        ``("resend", job)`` (attempt raised), ``("failed", record)`` when the job is given up
+        now (``{"reason", "attempts"}``), or ``("ignored", None)`` (not outstanding, or an
+        older attempt whose retry is already on its way)."""
+        st = self.passes.get(pass_id)
+        if st is None or pid not in st.jobs or pid in st.answered or pid in st.failed:
+            return "ignored", None
+        job = st.jobs[pid]
+        if retry and attempts < job.attempt + 1:
+            return "ignored", None
+        if retry and job.attempt + 1 < self.max_attempts:
+            job.attempt += 1
+            return "resend", job
+        rec = st.failed[pid] = {"reason": reason, "attempts": job.attempt + 1}
+        return "failed", rec
+
     # -- outputs -----------------------------------------------------------------------------
-    def due(self, now: float, timeout: float) -> list[Job]:
-        """Jobs sent more than ``timeout`` seconds ago and not answered (attempt raised)."""
-        out = []
+    def due(self, now: float, timeout: float) -> tuple[list[Job], list[Job]]:
+        """Jobs sent more than ``timeout`` seconds ago and not answered: (to send again,
+        attempt raised; given up after ``max_attempts``, now failed)."""
+        again, given_up = [], []
         for st in self.passes.values():
             for pid, job in st.jobs.items():
-                if pid not in st.answered and job.sent_at >= 0 and now - job.sent_at > timeout:
+                if (pid in st.answered or pid in st.failed or job.sent_at < 0
+                        or now - job.sent_at <= timeout):
+                    continue
+                if job.attempt + 1 < self.max_attempts:
                     job.attempt += 1
-                    out.append(job)
-        return out
+                    again.append(job)
+                else:
+                    st.failed[pid] = {"reason": f"no answer within {timeout:g} s, "
+                                                f"{job.attempt + 1} attempt(s)",
+                                      "attempts": job.attempt + 1}
+                    given_up.append(job)
+        return again, given_up
 
     def is_answered(self, job: Job) -> bool:
+        """Answered or given up: nothing more to send for it."""
         st = self.passes.get(job.pass_id)
-        return st is not None and job.pair_id in st.answered
+        return st is not None and (job.pair_id in st.answered or job.pair_id in st.failed)
 
     def completed(self) -> list[tuple[str, int]]:
         out = []
         for pass_id, st in self.passes.items():
-            if st.closed and not st.announced and len(st.answered) == len(st.jobs):
+            if st.closed and not st.announced and len(st.answered) + len(st.failed) == len(st.jobs):
                 st.announced = True
-                out.append((pass_id, len(st.jobs)))
+                out.append((pass_id, len(st.answered)))
         return out
 
     def outstanding(self) -> int:
-        return sum(len(st.jobs) - len(st.answered) for st in self.passes.values())
+        return sum(len(st.jobs) - len(st.answered) - len(st.failed) for st in self.passes.values())
+
+    def waiting_for(self) -> list[Job]:
+        """The jobs neither answered nor given up, over every pass."""
+        return [j for st in self.passes.values() for pid, j in st.jobs.items()
+                if pid not in st.answered and pid not in st.failed]
 
     def pair_arrays(self, job: Job) -> dict:
         """The images and poses of ``job`` (the stereo_pair arrays other than K and dist)."""

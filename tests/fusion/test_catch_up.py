@@ -75,3 +75,42 @@ def test_files_of_an_earlier_run_into_the_same_folder_are_ignored(tmp_path):
     assert new.ingest_files() == [] and new.progress("preview") == (0, -1)
     df.write_depth_file(tmp_path, *prev[0])           # this run's first map
     assert new.ingest_files() == [] and new.progress("preview") == (1, -1)
+
+
+def test_an_unreadable_depth_file_is_a_failure_and_the_pass_completes_without_it(tmp_path):
+    from nodes.failures import read_failures
+    grid = DemGrid.from_dict(GRID)
+    prev, truth = depth_messages("preview")
+    paths = [df.write_depth_file(tmp_path, f, a) for f, a in prev]
+    paths[1].write_bytes(paths[1].read_bytes()[:200])         # cut short on the disk
+    df.write_pass_complete(tmp_path, "preview", [f["pair_id"] for f, _ in prev])
+    s = FusionSession(grid, tmp_path, log=LOG)
+    assert s.ingest_files() == ["preview"]
+    assert s.ingest_files(everything=False) == []            # not read (nor reported) again
+    bad = prev[1][0]["pair_id"]
+    fails = read_failures(tmp_path)
+    assert [(f["stage"], f["pass_id"], f["item"]) for f in fails] == [("fusion", "preview", bad)]
+    assert str(paths[1]) in fails[0]["reason"]
+    assert [r["item"] for r in s.failed("preview")] == [bad]
+    s.finish("preview")
+    dem = read_raster(tmp_path / "dem" / "pel_dem_preview.tif")
+    assert int(dem.tags["n_fused"]) == len(prev) - 1
+    assert dem_metrics(dem, truth)["coverage"] > 0
+
+
+def test_a_refused_live_map_of_an_announced_pass_counts_as_failed(tmp_path):
+    grid = DemGrid.from_dict(GRID)
+    prev, _ = depth_messages("preview")
+    df.write_pass_complete(tmp_path, "preview", [f["pair_id"] for f, _ in prev])
+    s = FusionSession(grid, tmp_path, log=LOG)
+    for f, a in prev[:-1]:
+        assert s.add_depth(f, a) is None
+    assert s.pass_complete({"pass_id": "preview", "n_items": len(prev)}) is None
+    f, a = prev[-1]
+    assert s.add_depth(f, {**a, "K": np.eye(2)}) == "preview"     # refused: the pass is done
+    assert "refused" in s.failed("preview")[0]["reason"]
+    # a refused map of a pair the pass does not hold is listed but does not count
+    t = FusionSession(grid, tmp_path / "other", log=LOG)
+    t.pass_complete({"pass_id": "preview", "n_items": 1})
+    assert t.add_depth({**f, "pair_id": "injected/0-1"}, {**a, "K": np.eye(2)}) is None
+    assert t.failed("preview") == [] and t.failures.of_pass("preview")

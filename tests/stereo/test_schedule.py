@@ -49,9 +49,9 @@ def test_resend_and_completion_once():
     for j in jobs[:-1]:
         assert s.answered("preview", j.pair_id)
     assert not s.answered("preview", jobs[0].pair_id)           # a duplicate answer
-    assert s.due(5.0, 10.0) == []
-    late = s.due(11.0, 10.0)
-    assert [j.pair_id for j in late] == [jobs[-1].pair_id] and late[0].attempt == 1
+    assert s.due(5.0, 10.0) == ([], [])
+    late, given_up = s.due(11.0, 10.0)
+    assert [j.pair_id for j in late] == [jobs[-1].pair_id] and late[0].attempt == 1 and not given_up
     assert s.completed() == [] and s.outstanding() == 1
     s.answered("preview", jobs[-1].pair_id)
     assert s.completed() == [("preview", len(jobs))] and s.completed() == []
@@ -91,3 +91,55 @@ def test_pass_waits_for_the_announced_frames():
     s.add_pose("0/cam0", "refined", np.eye(3), np.zeros(3))
     s.add_pose("1/cam0", "refined", np.eye(3), np.zeros(3))
     assert len(s.add_pose("2/cam0", "refined", np.eye(3), np.zeros(3))) == 3
+
+
+def closed_pass(max_attempts=3, n=4):
+    s = PairScheduler(max_attempts=max_attempts)
+    jobs = feed(s, [(st, "cam0") for st in range(n)])
+    s.close_pass("preview", n)
+    for j in jobs:
+        j.sent_at = 0.0
+    return s, jobs
+
+
+def test_a_failure_that_would_repeat_is_not_sent_again_and_the_pass_completes_without_it():
+    s, jobs = closed_pass()
+    bad = jobs[1].pair_id
+    assert s.failed("preview", bad, "disparity range 32 px", False, 1) == (
+        "failed", {"reason": "disparity range 32 px", "attempts": 1})
+    assert s.failed("preview", bad, "again", False, 1) == ("ignored", None)
+    assert s.is_answered(jobs[1]) and s.outstanding() == len(jobs) - 1
+    assert s.due(1e9, 10.0)[0] == [j for j in jobs if j.pair_id != bad]   # it is not due
+    for j in jobs:
+        s.answered("preview", j.pair_id)       # an answer to a failed job after all: taken
+    assert s.completed() == [("preview", len(jobs))]
+
+
+def test_a_retryable_failure_is_sent_at_most_max_attempts_times():
+    s, jobs = closed_pass(max_attempts=3)
+    j = jobs[0]
+    for attempt in (1, 2):
+        verdict, job = s.failed("preview", j.pair_id, "MemoryError", True, attempt)
+        assert verdict == "resend" and job is j and j.attempt == attempt
+    # the answer of an attempt already re-sent changes nothing
+    assert s.failed("preview", j.pair_id, "MemoryError", True, 2) == ("ignored", None)
+    verdict, rec = s.failed("preview", j.pair_id, "MemoryError", True, 3)
+    assert verdict == "failed" and rec["attempts"] == 3
+    for k in jobs[1:]:
+        s.answered("preview", k.pair_id)
+    assert s.completed() == [("preview", len(jobs) - 1)]
+    assert not s.answered("preview", j.pair_id)           # announced without it: too late
+
+
+def test_a_job_never_answered_is_given_up_after_max_attempts_timeouts():
+    s, jobs = closed_pass(max_attempts=2)
+    for k in jobs[1:]:
+        s.answered("preview", k.pair_id)
+    again, given_up = s.due(11.0, 10.0)
+    assert again == [jobs[0]] and given_up == [] and jobs[0].attempt == 1
+    jobs[0].sent_at = 11.0
+    assert s.due(20.0, 10.0) == ([], [])
+    again, given_up = s.due(22.0, 10.0)
+    assert again == [] and given_up == [jobs[0]]
+    assert "2 attempt(s)" in s.passes["preview"].failed[jobs[0].pair_id]["reason"]
+    assert s.completed() == [("preview", len(jobs) - 1)] and s.outstanding() == 0
