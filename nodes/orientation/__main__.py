@@ -148,6 +148,13 @@ def _finish(node, poses, frames, preview, cams, op, out, failures, progress) -> 
                           "reprojection_rms_px": float(res.rms_px[i]),
                           "n_points": int(res.n_points[i])}
     path = write_poses(out / "refined.json", refined)
+    if res.block is not None:     # the block itself, for photogrammetry tools (README "Products")
+        from nodes.orientation.colmap_model import block_reconstruction, write_colmap
+        try:
+            node.log.info("COLMAP model of the refined block: %s", write_colmap(
+                block_reconstruction(res.block, [f.key for f in fl]), out / "colmap"))
+        except (OSError, RuntimeError, ValueError) as e:
+            node.log.error("cannot write the COLMAP model of the refined block: %s", e)
     for i in np.flatnonzero(~np.asarray(res.oriented, bool)):
         failures.add("refined", fl[i].key, f"not oriented ({int(res.n_points[i])} tie points, "
                                            f"rms {float(res.rms_px[i]):.3f} px): nominal pose kept")

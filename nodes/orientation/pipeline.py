@@ -74,6 +74,7 @@ class OrientationResult:
     n_points: np.ndarray         # (F,) observations per frame in the adjustment
     total_rms_px: float
     stats: dict = field(default_factory=dict)
+    block: "TieBlock | None" = None   # what the final adjustment measured (colmap_model.py)
 
 
 def preview_covariance(R: np.ndarray, C: np.ndarray, beam_pivot: np.ndarray | None,
@@ -281,7 +282,10 @@ def orient_frames(frames: list[Frame], cameras: dict[str, CameraModel],
         R[i], C[i], cov[i] = Rn[i], Cn[i], cov_prev[i]
         log.warning("frame %s cannot be oriented (%d tie points, rms %.3f px): nominal pose kept",
                     frames[i].key, npts[i], rms[i])
-    return OrientationResult([f.key for f in frames], R, C, cov, oriented, rms, npts, ba.rms_px, stats)
+    from nodes.orientation.colmap_model import TieBlock
+    block = TieBlock(cam_list, ui, fs[use_f], fc[use_f], op2, of2, oxy, ba.inlier, ba.X, ba.R, ba.C)
+    return OrientationResult([f.key for f in frames], R, C, cov, oriented, rms, npts, ba.rms_px, stats,
+                             block)
 
 
 def _main_block(fs, op, of, use_f, min_links):
