@@ -9,7 +9,8 @@ nothing of that station behind: the motion node holds the beam there and halts t
 again after the reset. With the ``genicam`` backend a camera that stops answering is
 reopened every ``reconnect_period`` s; once all answer, the node resets the motion node's
 fault itself (param ``motion``: that node's name) and the scan resumes at the station; a
-camera still gone after ``camera_timeout`` s ends the node (exit 1) naming it.
+camera still gone after ``camera_timeout`` s ends the run (exit 1, ``watchdog.end_run``) naming
+it. A station not captured is recorded in ``$REGOLAB_OUT/failures/camera.json``.
 """
 from __future__ import annotations
 
@@ -189,6 +190,7 @@ def main(argv=None) -> int:
                 shots, err = [], str(e)
             if err:
                 node.log.error("%s", err)
+                record_failure(station, err, p["retries"] + 1)
                 if triggered:
                     rec.fault(station, err, lost)
                 events_out.send("scan_event", {"event": "fault", "station": station,
@@ -215,8 +217,25 @@ def main(argv=None) -> int:
         if hasattr(backend, "close"):
             backend.close()
     if rec.failed:
+        from nodes.runtime.watchdog import end_run
+        # the scan cannot go on without it: end the whole run, not just this node
+        end_run(node.run_dir, node.name, "camera(s) not answering for more than "
+                f"{p['camera_timeout']:g} s: " + ", ".join(
+                    f"{c} (serial {backend.serials[c]})" for c in rec.lost))
         return 1
     return 0
+
+
+def record_failure(station: int, err: str, attempts: int) -> None:
+    """A station the cameras could not capture, in ``$REGOLAB_OUT/failures/camera.json`` for
+    the report (the motion node holds the beam there: a fault)."""
+    import os
+    from nodes.failures import FailureLog
+    if os.environ.get("REGOLAB_OUT"):
+        try:
+            FailureLog(os.environ["REGOLAB_OUT"], "camera").add("scan", f"station {station}", err, attempts)
+        except OSError:
+            pass            # the log line names the station already
 
 
 if __name__ == "__main__":

@@ -120,6 +120,7 @@ def test_an_unreadable_depth_file_is_reported_and_its_pass_completes_without_it(
     assert m["coverage"] > 0.95, m
 
 
+@pytest.mark.slow      # the watchdog in the chain is also shown by the camera test below
 def test_a_stage_without_progress_ends_the_run_naming_what_it_waits_for(tmp_path):
     # both matchers stop answering (SIGSTOP: alive, never done) and the scheduler's re-send is
     # far off: only the watchdog can end this run
@@ -163,3 +164,21 @@ def test_an_unreadable_tile_ends_the_descent_naming_it(tmp_path):
     fails = json.loads((out / "failures" / "lander_camera.json").read_text())["failures"]
     assert fails[0]["item"] == str(index) and str(site) in fails[0]["reason"], fails
     assert not list((out / "descent").glob("*.png")) if (out / "descent").is_dir() else True
+
+
+def test_a_camera_that_never_answers_ends_the_run_naming_the_stage_waiting(tmp_path):
+    # every capture times out: the camera gives the station up after its retries, the beam
+    # holds on the fault, and the chain waits for frames that cannot come
+    out = tmp_path / "pel"
+    run = launch(out, "stall_timeout=30", sets=("camera.inject_timeouts=100000",))
+    try:
+        rc = run.wait(240)
+    finally:
+        run.kill()
+    assert rc == 1, run.tail()
+    assert run.alive() == []
+    line = [ln for ln in run.lines if "launch | ERROR stalled:" in ln]
+    assert line and "orientation has made no progress for" in line[0], run.tail()
+    assert "waiting for the frames of the scan (0 of 10 in)" in line[0], line
+    fails = [f for f in report(out)["failures"] if f["stage"] == "camera"]
+    assert fails and fails[0]["item"] == "station 0" and "timed out 3 times" in fails[0]["reason"], fails
