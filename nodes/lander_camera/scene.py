@@ -375,19 +375,32 @@ def _light(scene: Scene) -> None:
     the terrain of the lower layers beyond a layer enters its shadows as far field."""
     layers = scene.layers                                   # highest priority first
     el = scene.sun_el_deg
-    for i, L in enumerate(layers):
+    for i in range(len(layers) - 1, -1, -1):                # the lower layers lit first
+        L = layers[i]
         lower = layers[i + 1:]
         h0 = L.height
         far_step = lower[0].res if lower else None
         zmax_all = max(float(l.height.max()) for l in layers[i:])
         el_lo = max(math.radians(el) - math.radians(0.267), math.radians(0.05))
         far_max = (zmax_all - float(h0.min())) / math.tan(el_lo) if lower else 0.0
+        detail = L.name.endswith("+detail") and lower
+        if detail:
+            # procedural detail (detail.py): its own relief casts shadows over a few tens of
+            # source cells; what lies farther is in the source layer's shadows already
+            far_max = min(far_max, 64 * lower[0].res)
 
         def far_sampler(x, y, lower=lower):
             return composite_height(lower, x, y)
 
         lit = lit_fraction(h0, L.res, scene.sun_az_deg, el, far_sampler if lower else None,
                            far_step, far_max, origin=(L.x0, L.y0))
+        if detail:
+            src = lower[0]
+            xs = L.x0 + np.arange(h0.shape[1]) * L.res
+            ys = L.y0 - np.arange(h0.shape[0]) * L.res
+            X, Y = np.meshgrid(xs, ys)
+            np.minimum(lit, sample_bilinear(scene.level_view(scene.lflat, i + 1, 0), src.x0, src.y0,
+                                            src.res, X, Y), out=lit)
         scene.level_view(scene.lflat, i, 0)[:] = lit
         del lit
         for k in range(1, int(scene.nlev[i])):
