@@ -96,12 +96,13 @@ def resample(src: Raster, x0: float, y_top: float, res: float, shape: tuple[int,
 def make_tileset(out_dir: str | os.PathLike, base: str = "kepler", site_size_m: float = 500.0,
                  site_res: float = 0.3, base10_size_m: float = 4000.0, base10_res: float = 10.0,
                  site_xy: tuple[float, float] | None = None, seed: int = 0,
-                 synthetic_size_m: float = 20000.0) -> Path:
+                 synthetic_size_m: float = 20000.0, dequantise: bool = True) -> Path:
     """Write base, 10 m base and site tiles plus ``index.json`` into ``out_dir``; returns the index.
 
     base: "kepler" (the LOLA file, 48 m) or "synthetic" (a 100 m crater field of
     ``synthetic_size_m``). Site and 10 m base are centred on ``site_xy`` (default: Kepler's
-    floor, or the middle of the synthetic field).
+    floor, or the middle of the synthetic field). dequantise: false keeps Kepler's half-metre
+    steps (the terraces, for comparison).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -111,7 +112,7 @@ def make_tileset(out_dir: str | os.PathLike, base: str = "kepler", site_size_m: 
         # whole half metres: smoothed below the step before anything is resampled from it,
         # or the 10 m base and the site inherit its terraces
         from .detail import dequantise, quantisation_step
-        q = quantisation_step(coarse.data)
+        q = quantisation_step(coarse.data) if dequantise else 0.0
         if q > 0:
             coarse.data = dequantise(coarse.data, q)
         sx, sy = site_xy or KEPLER_SITE
