@@ -47,6 +47,8 @@ SCHEMAS: dict[str, Schema] = {
     "motion_fault": Schema(1, {
         "axis": str, "error_code": int, "error_text": str, "source": str, "station": int,
     }),
+    # an emergency stop: both axes quick-stopped from any state, a reset needed
+    "estop": Schema(1, {"reason": str}),
     # camera
     "camera_frame": Schema(1, {
         "frame_id": str, "station": int, "camera": str, "exposure_us": NUM, "gain": NUM,

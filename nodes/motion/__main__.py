@@ -110,6 +110,11 @@ class MotionNode:
         self.events_out.send("scan_event", {"event": kind, "station": int(station),
                                              "n_stations": n, "detail": detail})
 
+    def on_fault(self, f) -> None:
+        if self.seq:
+            self.seq.pause()
+        self.publish_fault(f)
+
     def publish_fault(self, f) -> None:
         if self.fault_since is None:
             self.fault_since = (time.monotonic(), f"{f.axis}: 0x{f.error_code:04X} {f.error_text} ({f.source})")
@@ -148,9 +153,7 @@ class MotionNode:
         from nodes.motion.beam import Arrived, Fault, Homed
         for ev in self.beam.step():
             if isinstance(ev, Fault):
-                if self.seq:
-                    self.seq.pause()
-                self.publish_fault(ev)
+                self.on_fault(ev)
             elif isinstance(ev, Homed):
                 self.log.info("homed at %s", ev.x_measured)
                 if self.job == "home":
@@ -233,6 +236,8 @@ class MotionNode:
         self.beam.stop(str(msg.fields.get("reason", "") or f"emergency stop ({msg.type})"), "estop")
 
     def srv_fault_reset(self, body):
+        for f in self.beam.watch.take():      # published before they are reset
+            self.on_fault(f)
         self.beam.fault_reset()
         self.fault_since = None
         self.event("reset", "", self.seq.next_index if self.seq else -1)
@@ -316,6 +321,7 @@ def main(argv=None) -> int:
         try:
             m.beam.watch.close()
             m.beam.sync.stop()
+            m.network.master_heartbeat.close()
             m.network.disconnect()
         except Exception as e:    # the hub may be gone first at the end of a run
             node.log.debug("CAN disconnect: %s", e)

@@ -68,6 +68,7 @@ FALLBACK = {
     0x607D: "software position limit: enforced by the node only",
     0x606C: "velocity actual value: not reported",
     0x603F: "error code: the EMCY code is reported instead",
+    0x1016: "consumer heartbeat time: the drive will not stop by itself if the master dies",
 }
 
 
@@ -93,6 +94,8 @@ class AxisSettings:
     limit_max: int = 0
     heartbeat_ms: int = 100
     tpdo_cycle_ms: int = 20       # SYNC period: TPDO1 (statusword, position) on every SYNC
+    master_id: int = 0x7F         # the master's node id: its heartbeat, watched by each drive
+    master_timeout_ms: int = 500  # a drive that hears no master heartbeat this long faults
 
 
 class Axis(BaseNode402):
@@ -219,6 +222,7 @@ class Axis(BaseNode402):
         s = self.settings
         try:
             self._write(0x1017, 0, s.heartbeat_ms)
+            self._write(0x1016, 1, (s.master_id << 16) | s.master_timeout_ms)
             for index, sub, v in ((0x6081, 0, s.profile_velocity), (0x6083, 0, s.profile_acceleration),
                                   (0x6084, 0, s.profile_deceleration),
                                   (0x6085, 0, s.quick_stop_deceleration),

@@ -151,30 +151,30 @@ class BeamController:
                 raise MotionError(f"cannot reset: axis {ax.name} (node {ax.id}) is not answering "
                                   f"(no heartbeat for {ax.heartbeat_age():.1f} s)")
         w = self.watch
-        w.take()                      # what was latched so far is being reset now
+        since = w.count               # a fault latched after this interrupts the reset
         w.resetting = True
         try:
             end = time.monotonic() + 2.0
             # let braking finish first: a drive still reacting may trip again after the reset
             while any(c.state_of(ax.sw) in ("QUICK STOP ACTIVE", "FAULT REACTION ACTIVE")
                       for ax in self.axes) and time.monotonic() < end:
-                self._interrupted()
+                self._interrupted(since)
                 time.sleep(0.02)
             for ax in self.axes:
                 if ax.bootups or not ax.configured:
                     log.warning("axis %s restarted: configuring it again, homing needed", ax.name)
                     ax.configure()
                     self.homed = False
-                    self._interrupted()
+                    self._interrupted(since)
             w.arm()
             for ax in self.axes:
                 ax.take_emcy()
                 ax.clear_trip()
             for ax in self.axes:
                 ax.enable()
-                self._interrupted()
+                self._interrupted(since)
                 ax.set_mode("profile_position")
-                self._interrupted()
+                self._interrupted(since)
         except Exception:
             for ax in self.axes:
                 ax.quick_stop()
@@ -186,14 +186,18 @@ class BeamController:
             # square the beam again by homing both before moving on
             log.warning("beam stopped with %.2f mm skew: homing needed", self.skew_m() * 1000)
             self.homed = False
-        w.clear()
+        late = w.clear(since)
+        if late is not None:
+            self._interrupted(since)
 
-    def _interrupted(self) -> None:
-        new = self.watch.take()
-        if new:
-            for f in new:            # hand them on: the node publishes them
-                self.watch._new.append(f)
-            f = new[0]
+    def _interrupted(self, since: int) -> None:
+        """Raise if a fault was latched since the reset began (the loop publishes it)."""
+        w = self.watch
+        if w.count > since:
+            for ax in self.axes:
+                ax.quick_stop()
+            with w._lock:
+                f = w._new[-1] if w._new else w.first
             raise MotionError(f"reset interrupted by a new fault on {f.axis}: 0x{f.error_code:04X} "
                               f"{f.error_text} ({f.source})")
 
@@ -289,6 +293,10 @@ def open_beam(interface: str, channel: str, axes: list[tuple[str, int, str]], *,
         ax.check_dictionary()        # an unusable EDS is refused before the bus is touched
     network.connect()
     gate = RxGate(network)
+    from nodes.motion.heartbeat import HeartbeatProducer
+    # the drives watch the master's heartbeat (0x1016): if this process dies, they stop
+    network.master_heartbeat = HeartbeatProducer(
+        network.send_message, lambda: 0x05, settings.heartbeat_ms, settings.master_id)
     # the master is the SYNC producer (CiA 301): TPDO1 of every axis answers each SYNC
     sync = SyncProducer(network, settings.tpdo_cycle_ms / 1000.0).start()
     return network, BeamController(objs, counts_per_metre, sync=sync, rx_pending=gate.pending, **kw)

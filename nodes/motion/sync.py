@@ -20,8 +20,9 @@ class SyncProducer:
     """SYNC every ``period_s`` on an absolute schedule, in its own thread.
 
     Guarantee: no SYNC leaves while another thread holds ``lock``; two SYNCs are never closer
-    than half a period (a slot passed by more than half a period is skipped, counted in
-    ``late``), so the answers to one SYNC are told from the next by their time alone.
+    than half a period (a late SYNC delays the next rather than bunching with it; slots lost
+    to a stall are counted in ``late``), so the answers to one SYNC are told from the next by
+    their time alone.
     """
 
     def __init__(self, network, period_s: float):
@@ -46,18 +47,20 @@ class SyncProducer:
             delay = t0 + k * self.period - time.monotonic()
             if delay > 0 and self._stop.wait(delay):
                 return
+            gap = 0.5 * self.period - (time.monotonic() - last)
+            if gap > 0 and self._stop.wait(gap):
+                return
             with self.lock:
-                now = time.monotonic()
-                if now - (t0 + k * self.period) > 0.5 * self.period or now - last < 0.5 * self.period:
-                    self.late += 1              # this slot is gone: keep the schedule
-                else:
-                    try:
-                        self.network.send_message(SYNC_COB_ID, b"")
-                        last = now
-                        self.sent += 1
-                    except Exception as e:      # the bus is going away with the node
-                        log.debug("SYNC not sent: %s", e)
-            k = max(k + 1, int((time.monotonic() - t0) / self.period) + 1)
+                try:
+                    self.network.send_message(SYNC_COB_ID, b"")
+                    last = time.monotonic()
+                    self.sent += 1
+                except Exception as e:      # the bus is going away with the node
+                    log.debug("SYNC not sent: %s", e)
+            now_k = int((time.monotonic() - t0) / self.period)
+            if now_k > k:
+                self.late += now_k - k
+            k = max(k + 1, now_k + 1)
 
     def stop(self) -> None:
         self._stop.set()

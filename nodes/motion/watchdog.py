@@ -58,6 +58,7 @@ class FaultWatch:
         self.armed = False           # from the end of the boot: before, the drives start up
         self.max_skew_seen_m = 0.0
         self.first: Fault | None = None
+        self.count = 0               # faults latched since the start (a reset compares it)
         self.tripped_at: float | None = None
         self._lock = threading.RLock()
         self._seen: set[tuple[str, str]] = set()
@@ -84,6 +85,7 @@ class FaultWatch:
                 return False
             self._seen.add(key)
             self._new.append(fault)
+            self.count += 1
             first = self.first is None
             if first:
                 self.first = fault
@@ -103,9 +105,12 @@ class FaultWatch:
             new, self._new = self._new, []
         return new
 
-    def clear(self) -> None:
-        """After a successful reset: forget the latched faults, let the axes move again."""
+    def clear(self, since: int) -> Fault | None:
+        """After a reset that began at ``count == since``: forget the latched faults and let
+        the axes move again, unless a fault came during the reset (returned, nothing cleared)."""
         with self._lock:
+            if self.count > since:
+                return self._new[-1] if self._new else self.first
             self._seen.clear()
             self._new.clear()
             self.first = None
@@ -115,6 +120,7 @@ class FaultWatch:
             for ax in self.axes:
                 ax.clear_trip()
             self.phase = "idle"
+        return None
 
     def arm(self) -> None:
         """The drives are configured: watch from now on (boot-ups so far were theirs)."""

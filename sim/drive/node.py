@@ -32,6 +32,7 @@ import canopen
 from canopen import objectdictionary as odm
 
 from nodes.motion.canbus import stamped
+from nodes.motion.heartbeat import HeartbeatProducer
 from sim.drive.clock import Timeline
 from sim.drive.model import DriveModel, Params
 
@@ -65,67 +66,6 @@ def load_od(eds: str | os.PathLike, node_id: int) -> odm.ObjectDictionary:
     var.default = 0
     od.add_object(var)
     return od
-
-
-class HeartbeatProducer:
-    """CiA 301 heartbeat on an absolute schedule (``t0 + k * period``), in its own thread.
-
-    A heartbeat sent more than half a period after its slot is counted and logged as late;
-    slots missed entirely are skipped, not sent in a burst (a drive never sends two at once).
-    """
-
-    def __init__(self, send, state, period_ms: int, node_id: int):
-        self._send, self._state, self.node_id = send, state, node_id
-        self.period = 0.0
-        self.sent = self.late = 0
-        self.max_late_s = 0.0
-        self._wake = threading.Event()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self.set_period(period_ms)
-
-    def set_period(self, period_ms: int) -> None:
-        self.period = max(0, int(period_ms)) / 1000.0
-        self._wake.set()
-        if self.period > 0 and self._thread is None:
-            self._thread = threading.Thread(target=self._run, name="heartbeat", daemon=True)
-            self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            if self.period <= 0:
-                self._wake.wait(0.5)
-                self._wake.clear()
-                continue
-            period = self.period
-            t0 = time.monotonic()
-            k = 0
-            self._wake.clear()
-            while not self._stop.is_set() and self.period == period and not self._wake.is_set():
-                due = t0 + k * period
-                delay = due - time.monotonic()
-                if delay > 0 and self._wake.wait(delay):
-                    break
-                late = time.monotonic() - due
-                try:
-                    self._send(0x700 + self.node_id, [self._state()])
-                except Exception as e:       # the hub went away: the process ends soon
-                    log.debug("node %d: heartbeat not sent: %s", self.node_id, e)
-                self.sent += 1
-                if late > 0.5 * period:
-                    self.late += 1
-                    self.max_late_s = max(self.max_late_s, late)
-                    log.warning("node %d: heartbeat %.0f ms late (the simulator did not get the "
-                                "CPU in time; a drive would not be late)", self.node_id, late * 1000)
-                k = max(k + 1, int((time.monotonic() - t0) / period) + 1)
-
-    def stop(self) -> None:
-        self.period = 0.0
-        self._wake.set()
-
-    def close(self) -> None:
-        self._stop.set()
-        self._wake.set()
 
 
 class SimDrive:
@@ -163,6 +103,12 @@ class SimDrive:
         self._last_state_write = 0.0
         self._sample: DriveModel | None = None     # the model a TPDO being sent describes
         self._emcy_sent = 0
+        # consumer heartbeat (0x1016:1): the master's node id and time; a drive that stops
+        # hearing its master faults itself (EMCY 0x8130), as a drive does when the master or
+        # its own bus connection dies
+        self._consumer: tuple[int, float] | None = None
+        self._master_hb_t: float | None = None
+        self._consumer_tripped = False
         if heartbeat_ms is not None:
             self.node.data_store.setdefault(0x1017, {})[0] = struct.pack("<H", int(heartbeat_ms))
         nmt = self.node.nmt
@@ -236,8 +182,36 @@ class SimDrive:
                 self._inject(int(value))
             elif 0x1400 <= index <= 0x1BFF:
                 self._pdo_dirty = True
+            elif index == 0x1016 and subindex == 1:
+                self._set_consumer(int(value))
             else:
                 self._params_dirty = True
+
+    def _set_consumer(self, value: int) -> None:
+        node_id, ms = (value >> 16) & 0x7F, value & 0xFFFF
+        if self._consumer:
+            self.network.unsubscribe(0x700 + self._consumer[0], self._on_master_heartbeat)
+        self._consumer = (node_id, ms / 1000.0) if node_id and ms else None
+        self._master_hb_t = None              # monitoring starts with the first heartbeat
+        self._consumer_tripped = False
+        if self._consumer:
+            self.network.subscribe(0x700 + node_id, self._on_master_heartbeat)
+
+    def _on_master_heartbeat(self, can_id, data, timestamp) -> None:
+        if self._silent:
+            return
+        self._master_hb_t = timestamp or time.time()
+        self._consumer_tripped = False
+
+    def _check_consumer(self, now: float) -> None:
+        if self._consumer is None or self._master_hb_t is None or self._consumer_tripped:
+            return
+        deadline = self._master_hb_t + self._consumer[1]
+        if now > deadline:
+            self._consumer_tripped = True
+            log.warning("node %d: no heartbeat from the master (node %d) for %.2f s: fault",
+                        self.node_id, self._consumer[0], now - self._master_hb_t)
+            self.clock.apply(deadline, lambda m: m.fault(0x8130))
 
     def _command(self, t: float, cw: int, target: float) -> None:
         p = self._param_now()
@@ -387,6 +361,7 @@ class SimDrive:
                 del self.node.data_store[idx]
         self._params_dirty = self._pdo_dirty = True
         self._tx_last.clear()
+        self._set_consumer(0)
         self.boot()
 
     # --- time --------------------------------------------------------------------------
@@ -399,6 +374,7 @@ class SimDrive:
             if self._pdo_dirty:
                 self._reload_pdos()
             self.clock.advance(now)
+            self._check_consumer(now)
             log_ = self.model.emcy_log
             emcy, self._emcy_sent = log_[self._emcy_sent:], len(log_)
         sdo_on = self.node.sdo.on_request in self.network.subscribers.get(self.node.sdo.rx_cobid, [])

@@ -90,6 +90,8 @@ class Rig:
         self.cam.start()
         p.node("motion", "nodes.motion", "-p", f"channel={p.channel}", "-p", f"eds={self.eds}",
                *FAST, "-p", f"heartbeat_timeout={HEARTBEAT_TIMEOUT}", "-p", "travel=[0.0, 1.0]",
+               # a following-error window below the skew bound: a stalled drive trips first
+               "-p", "following_error_window=0.001",
                *self.extra,
                "--input", "camera_events=camera/events", "--input", "estop=motion/estop",
                "--output", "station_halted=motion/station_halted", "--output", "events=motion/events",
@@ -219,9 +221,11 @@ def _detect(rig: Rig, out: Outcome, t0: float, axis: str | None, code: int | Non
     ts, msg = rig.wait_fault(t0, axis, timeout)
     if msg is None:
         raise ScenarioFailed(f"no motion_fault{' for ' + axis if axis else ''} within {timeout} s")
-    if code is not None and msg.fields["error_code"] != code:
-        raise ScenarioFailed(f"fault 0x{msg.fields['error_code']:04X} ({msg.fields['source']}), "
-                             f"expected 0x{code:04X}")
+    # the statusword may show the fault before the EMCY names it: the code must come too
+    if code is not None and not wait_for(lambda: [m for _, m in rig.faults_since(t0, axis)
+                                                  if m.fields["error_code"] == code], 3.0):
+        got = [(hex(m.fields["error_code"]), m.fields["source"]) for _, m in rig.faults_since(t0, axis)]
+        raise ScenarioFailed(f"faults {got}, expected one with 0x{code:04X}")
     out.detected = True
     out.detection_s = ts - t0
     if not rig.standing():
@@ -315,6 +319,11 @@ def during_homing(rig: Rig, out: Outcome) -> None:
     """A fault while the beam homes (homing commanded between scans)."""
     if not wait_for(lambda: rig.call("status")["phase"] == "idle", 60):
         raise ScenarioFailed("the beam does not come to rest")
+    if rig.call("status")["homed"]:
+        rig.call("move_to", {"x": 0.5})            # away from the switch, so that homing moves
+        if not wait_for(lambda: (lambda s: s["phase"] == "idle" and abs(s["positions"][0] - 0.5) < 1e-3)(
+                rig.call("status")), 30):
+            raise ScenarioFailed("move_to 0.5 m did not arrive")
     rig.call("home")
     if not rig.wait_moving(10):
         raise ScenarioFailed("homing does not move the axes")
@@ -332,9 +341,10 @@ def while_halted(rig: Rig, out: Outcome) -> None:
     the station is not halted at twice and the scan goes on once it is captured."""
     rig.cam.hold.set()
     try:
-        k = len(rig.halted())
-        if not rig.wait_halted(k, 60):
+        held = wait_for(lambda: [s for s in rig.halted() if s not in rig.cam.answered], 60, 0.01)
+        if not held:
             raise ScenarioFailed("no halt at the next station")
+        k = held[0]
         t0 = rig.inject("drive_b", "over_current")
         _detect(rig, out, t0, "b", 0x2310)
         rig.reset()
@@ -365,10 +375,18 @@ def during_reset(rig: Rig, out: Outcome) -> None:
     if msg is None:
         raise ScenarioFailed("the fault during the reset was not reported")
     out.detection_s = ts - t1
-    out.notes.append("reset interrupted" if "error" in result else "after the reset")
-    if not rig.standing():
-        raise ScenarioFailed("the axes do not stand after the second fault")
-    rig.reset()
+    if "error" in result:
+        # it came while the reset ran: the reset gave up and the beam stands
+        out.notes.append("reset interrupted")
+        if not rig.standing():
+            raise ScenarioFailed("the axes do not stand after the second fault")
+        rig.reset()
+    else:
+        # it came before the reset began: reported first, then reset with the other
+        out.notes.append("reset with the first")
+        if "reset" not in [m.fields["event"] for t, m in rig.col.stamped("motion/events")
+                           if t >= ts and m.type == "scan_event"]:
+            raise ScenarioFailed("a reset succeeded but no reset event followed the second fault")
     _resume(rig, out, station)
 
 
