@@ -63,8 +63,10 @@ def _crs_object(code: str):
     return CRS.from_string(code)
 
 
-def write_raster(path: str | os.PathLike, raster: Raster, nodata: float = NODATA) -> Path:
-    """Write ``raster`` as a float32 GeoTIFF; a temporary name is renamed when complete."""
+def write_raster(path: str | os.PathLike, raster: Raster, nodata: float = NODATA, cog: bool = False) -> Path:
+    """Write ``raster`` as a float32 GeoTIFF; a temporary name is renamed when complete.
+    ``cog``: a Cloud Optimized GeoTIFF (GDAL's COG driver: 512-cell blocks, internal
+    overviews by averaging, the same CRS and tags), what GIS tools stream and tile."""
     import rasterio
     from rasterio.transform import from_origin
     path = Path(path)
@@ -79,12 +81,13 @@ def write_raster(path: str | os.PathLike, raster: Raster, nodata: float = NODATA
     if raster.crs == "bin":
         tags["REGOLAB_FRAME"] = "bin"
     try:
-        with rasterio.open(tmp, "w", driver="GTiff", height=out.shape[0], width=out.shape[1],
+        layout = (dict(driver="COG", blocksize=512, overview_resampling="average") if cog else
+                  dict(driver="GTiff", tiled=out.shape[0] >= 256 and out.shape[1] >= 256))
+        with rasterio.open(tmp, "w", height=out.shape[0], width=out.shape[1],
                            count=1, dtype="float32", nodata=nodata,
                            crs=_crs_object(raster.crs),
                            transform=from_origin(raster.x0, raster.y_top, raster.res, raster.res),
-                           tiled=out.shape[0] >= 256 and out.shape[1] >= 256,
-                           compress="deflate", predictor=3) as dst:
+                           compress="deflate", predictor=3, **layout) as dst:
             dst.write(out, 1)
             dst.update_tags(**tags)
         os.replace(tmp, path)

@@ -433,7 +433,7 @@ def write_tiles(out_dir: str | os.PathLike, inc: Inclusion, base: Raster,
         ymin, ymax = max(ymin, ys - radius_m), min(ymax, ys + radius_m)
     entries = []
     if global_dem is not None:
-        write_raster(out / "global.tif", global_dem)
+        write_raster(out / "global.tif", global_dem, cog=True)
         entries.append(_entry("global", global_dem, 0))
     # the blend grid's cell offset on the lattice
     bc0 = int(round((bl.x0 - base.x0) / res))
@@ -462,9 +462,9 @@ def write_tiles(out_dir: str | os.PathLike, inc: Inclusion, base: Raster,
             ix, iy = int(round(tx / tile_m)), int(round(ty / tile_m))
             name = f"base_{ix}_{iy}"
             r = Raster(data, x0, y1, res, base.crs, {"layer": "base", "blended": int(a1 > a0 and b1 > b0)})
-            write_raster(out / f"{name}.tif", r)
+            write_raster(out / f"{name}.tif", r, cog=True)
             entries.append(_entry(name, r, 1))
-    write_raster(out / "site.tif", inc.site)
+    write_raster(out / "site.tif", inc.site, cog=True)
     entries.append(_entry("site", inc.site, 2))
     heading = float(inc.site.tags.get("heading_deg", 0.0))
     index = {"crs": base.crs, "radius_m": body_radius(base.crs),

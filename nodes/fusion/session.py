@@ -66,13 +66,14 @@ class PassState:
 
 
 def write_dem(out_dir: str | Path, stem: str, grid: DemGrid, fused: FusedDem,
-              tags: dict | None = None, layers: bool = True) -> Path:
-    """Write ``<stem>.tif`` (float32 heights, m, bin frame, nodata set), its hillshade
-    ``<stem>.png`` and, with ``layers``, the quality layers ``<stem>_{count,mad,filled,edges}``."""
+              tags: dict | None = None, layers: bool = True, cog: bool = False) -> Path:
+    """Write ``<stem>.tif`` (float32 heights, m, bin frame, nodata set; ``cog``: a Cloud
+    Optimized GeoTIFF), its hillshade ``<stem>.png`` and, with ``layers``, the quality layers
+    ``<stem>_{count,mad,filled,edges}``."""
     out = Path(out_dir)
     t = {"n_fused": fused.n_fused, "filled_fraction": f"{fused.filled.mean():.5f}",
          "units": "metres, bin frame", **(tags or {})}
-    path = write_raster(out / f"{stem}.tif", grid.raster(fused.height, t))
+    path = write_raster(out / f"{stem}.tif", grid.raster(fused.height, t), cog=cog)
     if layers:
         write_raster(out / f"{stem}_count.tif", grid.raster(fused.count.astype(np.float32)))
         write_raster(out / f"{stem}_mad.tif", grid.raster(fused.mad))
@@ -216,8 +217,9 @@ class FusionSession:
         else:
             fused = st.acc.fused()
             stem = "pel_dem" if pass_id == self.final_pass else f"pel_dem_{pass_id}"
+            # a product (not rewritten while it grows, as the preview is): a COG for GIS tools
             path = write_dem(self.out / "dem", stem, self.grid, fused,
-                             {"pass_id": pass_id, "n_expected": st.expected or -1})
+                             {"pass_id": pass_id, "n_expected": st.expected or -1}, cog=True)
             if pass_id == self.final_pass and self.include is not None:
                 try:
                     self.index_path = Path(self.include(self.grid.raster(fused.height)))

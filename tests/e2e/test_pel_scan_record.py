@@ -1,7 +1,8 @@
-"""The record of launch/pel_scan.toml (``record`` on by default): every view channel decodes
-with the mcap reader's protobuf decoder, from the frames to the DEM grids and the descent;
-the DEM grid is the fused DEM. Uses the live small run of test_pel_scan.py when this
-session ran it, else runs its own."""
+"""The record and the products of launch/pel_scan.toml at the small scale: every view channel
+of its record (``record`` on by default) decodes with the mcap reader's protobuf decoder,
+from the frames to the DEM grids and the descent, the DEM grid being the fused DEM; the
+refined block is a COLMAP model; the final DEM and the tiles are COGs. Uses the live small
+run of test_pel_scan.py when this session ran it, else runs its own."""
 from __future__ import annotations
 
 import json
@@ -82,3 +83,30 @@ def test_the_layout_in_the_repository_names_topics_a_record_has(record):
     with open(path, "rb") as f:
         topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
     assert named and named <= topics, named - topics
+
+
+def test_the_refined_block_is_a_colmap_model_of_the_refined_poses(record):
+    import pycolmap
+    out, _ = record
+    refined = json.loads((out / "poses" / "refined.json").read_text())
+    rec = pycolmap.Reconstruction(str(out / "poses" / "colmap" / "sparse"))
+    by_name = {im.name: im for im in rec.images.values()}
+    assert set(by_name) == {k.replace("/", "_") for k in refined}
+    for k, pose in refined.items():
+        M = by_name[k.replace("/", "_")].cam_from_world().matrix()
+        assert np.allclose(M[:, :3], pose["R"], atol=1e-9)
+        assert np.allclose(-M[:, :3].T @ M[:, 3], pose["C"], atol=1e-9)
+    assert rec.num_points3D() > 100 and rec.compute_mean_reprojection_error() < 0.2
+    assert (out / "poses" / "colmap" / "text" / "images.txt").is_file()
+
+
+def test_the_final_dem_and_every_tile_are_cloud_optimized_geotiffs(record):
+    from rio_cogeo.cogeo import cog_validate
+    out, _ = record
+    index = json.loads((out / "tiles" / "index.json").read_text())
+    paths = [out / "dem" / "pel_dem.tif"] + [out / "tiles" / t["path"] for t in index["tiles"]]
+    for p in paths:
+        valid, errors, _ = cog_validate(str(p))
+        assert valid, (p.name, errors)
+    for t in index["tiles"]:
+        assert read_raster(out / "tiles" / t["path"]).crs == index["crs"]     # the lunar CRS kept
