@@ -61,11 +61,11 @@ def ensure_loopback(addr: str) -> None:
                               f"address {addr} for a fake camera")
     if addr in _lo_addresses():
         return
-    p = subprocess.run(["ip", "addr", "add", f"{addr}/8", "dev", "lo"], capture_output=True,
+    p = subprocess.run(["ip", "addr", "add", f"{addr}/32", "dev", "lo"], capture_output=True,
                        text=True, timeout=10)
     if p.returncode != 0 and addr not in _lo_addresses():
         raise FakeCameraError(f"cannot add loopback address {addr} for a fake camera "
-                              f"(`ip addr add {addr}/8 dev lo`: {p.stderr.strip()}; needs root)")
+                              f"(`ip addr add {addr}/32 dev lo`: {p.stderr.strip()}; needs root)")
 
 
 def address_in_use(addr: str) -> bool:

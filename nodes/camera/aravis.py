@@ -15,6 +15,7 @@ Aravis comes from Debian (``gir1.2-aravis-0.8``) through PyGObject (``gi``).
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -268,12 +269,19 @@ class AravisCamera:
                     "bits": lay.bits, "trigger_ns": int(trigger_ns), "device_frame_id": fid,
                     "device_stamp_ns": ts, "pixel_format_code": int(pf), "received_ns": time.time_ns()}
 
-    def close(self) -> None:
-        try:
-            self.cam.stop_acquisition()
-        except Exception:      # an unplugged camera cannot be told; its objects go anyway
-            pass
+    def close(self, answering: bool = True) -> None:
+        """Stop and let go; a camera that does not answer is not told (each command would
+        wait for the GVCP timeout) and its objects are finalised in a thread of their own,
+        since tearing down a lost device's stream and control channel also waits on it."""
+        if answering:
+            try:
+                self.cam.stop_acquisition()
+            except Exception:      # it stopped answering just now: let go all the same
+                answering = False
+        objs = [self.stream, self.cam]
         self.stream = self.cam = None
+        if not answering:
+            threading.Thread(target=objs.clear, name=f"release-{self.name}", daemon=True).start()
 
 
 def _text(e: Exception) -> str:
@@ -392,7 +400,7 @@ class AravisBackend:
         """Open camera ``c`` again (after it was lost); True when it is back."""
         old = self.cams.pop(c, None)
         if old is not None:
-            old.close()
+            old.close(answering=False)
         found, missing, _ = self.discover([c])
         if missing:
             return False
@@ -407,6 +415,6 @@ class AravisBackend:
         return {c: dict(cam.counts) for c, cam in self.cams.items()}
 
     def close(self) -> None:
-        for cam in self.cams.values():
-            cam.close()
+        for c, cam in self.cams.items():
+            cam.close(self.answers(c))
         self.cams.clear()
