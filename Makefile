@@ -4,7 +4,7 @@ PY      := .venv/bin/python
 STAMP   := .venv/.installed
 ARGS    ?=
 
-.PHONY: demo test test-all bench setup clean
+.PHONY: demo test test-all bench soak setup clean
 
 setup: $(STAMP)
 
@@ -36,6 +36,10 @@ test-all: $(STAMP)
 
 bench: $(STAMP)
 	@for b in tests/bench/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+# every motion fault scenario 50 times under a CPU burner (tens of minutes; not in `make test`)
+soak: $(STAMP)
+	$(PY) tests/soak/soak_motion.py $(ARGS)
 
 clean:
 	rm -rf out .pytest_cache
