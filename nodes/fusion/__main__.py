@@ -15,7 +15,7 @@ Launch file wiring::
     [node.params]
     plan = "${out}/setup/plan.json"
     out = "${out}"
-    base_kind = "sim"            # or base = "../shared/data/lunar/kepler_lola.tif",
+    base_kind = "sim"            # or base = "data/lunar/kepler_lola.tif",
     site_lat = -89.4427          #    base_scale = 0.5 and a site inside it
     site_lon = -137.3979
     [node.inputs]

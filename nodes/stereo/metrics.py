@@ -1,6 +1,6 @@
 """Stereo accuracy measures of the Middlebury benchmark, and its test pairs.
 
-The teddy pair (``shared/data/stereo/middlebury2003/teddy``, quarter size) ships without an
+The teddy pair (``data/stereo/middlebury2003/teddy``, quarter size) ships without an
 occlusion mask: a left pixel is non-occluded where its ground-truth disparity agrees within
 1 px with the right ground truth at column x - d (the data's README).
 """

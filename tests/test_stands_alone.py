@@ -1,0 +1,31 @@
+"""The repository stands alone: a clone with no sibling folder has the data the code and
+the tests read, and nothing tracked points outside the repository."""
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_a_clone_finds_every_dataset_inside_itself(tmp_path):
+    clone = tmp_path / "alone" / "regolab"        # no shared/ beside it
+    subprocess.run(["git", "clone", "-q", "--depth", "1", f"file://{ROOT}", str(clone)], check=True)
+    code = ("import nodes.datasets as d, pathlib, sys; "
+            "root = pathlib.Path.cwd().resolve(); "
+            "ps = [d.KEPLER, d.TEDDY / 'im2.png', d.TEDDY / 'disp2.pgm', d.VENDOR_EDS]; "
+            "bad = [str(p) for p in ps if not p.is_file() or root not in p.resolve().parents]; "
+            "print(bad); sys.exit(1 if bad else 0)")
+    env = {"PATH": "/usr/bin:/bin", "PYTHONPATH": str(clone)}
+    r = subprocess.run([sys.executable, "-c", code], cwd=clone, env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    for folder in ("lunar", "stereo/middlebury2003", "canopen"):
+        text = (clone / "data" / folder / "README.md").read_text()
+        assert "Source:" in text and "Licence:" in text, folder
+
+
+def test_no_tracked_file_reads_from_a_sibling_folder():
+    files = subprocess.run(["git", "ls-files", "*.py", "*.toml", "Makefile", ".ci/*"], cwd=ROOT,
+                           capture_output=True, text=True, check=True).stdout.split()
+    hits = [f for f in files if "shared/data" in (ROOT / f).read_text(errors="replace")
+            and f != "tests/test_stands_alone.py"]
+    assert hits == []
