@@ -151,3 +151,31 @@ def test_inclusion_failure_keeps_the_dem(tmp_path):
     assert done[-1] == "refined"
     s.finish("refined")
     assert (tmp_path / "dem" / "pel_dem.tif").is_file() and s.index_path is None
+
+
+def test_a_final_dem_that_cannot_be_included_ends_the_run_naming_it(tmp_path):
+    """No tiles would come, and the descent waits for them: the node ends the run."""
+    from nodes.runtime import Publisher, watchdog
+    run = tmp_path / "run"
+    run.mkdir()
+    p = {"grid": GRID, "out": str(tmp_path / "out"), **BLEND, "site_lat": 10.0, "base_kind": "file",
+         "base": str(datasets.KEPLER), "base_scale": 0.5}      # the site is not on this base
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "nodes.fusion", "--name", "fusion", "--params-json", json.dumps(p),
+         "--input", "depth=stereo/depth", "--run-dir", str(run)], cwd=ROOT, env=env)
+    try:
+        pub = Publisher(run, "stereo/depth", node="test-stereo")
+        assert pub.wait_for_subscribers(1, timeout=60), "the fusion node never subscribed"
+        ref, _ = depth_messages("refined")
+        for f, a in ref:
+            pub.send("depth_map", f, a)
+        pub.send("pass_complete", {"pass_id": "refined", "n_items": len(ref), "what": "depth"})
+        rc = proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert rc == 1
+    why = watchdog.ended(run, "fusion", proc.pid)
+    assert why and "could not be included into the base, no tiles" in why, why
+    assert (tmp_path / "out" / "dem" / "pel_dem.tif").is_file()      # the DEM is kept
