@@ -121,8 +121,11 @@ class HarvestersBackend:
                 img = np.array(c.data, copy=True).reshape(c.height, c.width)
         except TimeoutException:
             raise CameraTimeout(f"{camera}: no image within {self.timeout_s} s") from None
+        from nodes.camera.aravis import pixel_layout
+        lay = pixel_layout(str(nm.PixelFormat.value))
         return {"bayer": img, "exposure_us": float(nm.ExposureTime.value), "gain": float(nm.Gain.value),
-                "serial": self.serials[camera], "pixel_format": str(nm.PixelFormat.value)}
+                "serial": self.serials[camera], "pixel_format": lay.name,
+                "bayer_pattern": lay.pattern, "bits": lay.bits}
 
     def close(self) -> None:
         for ia in self.ia.values():
