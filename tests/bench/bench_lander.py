@@ -1,7 +1,7 @@
 """Benchmark of the lander camera (issue #8): speed, memory, HIL latency, the fig. 6 strip.
 
     .venv/bin/python tests/bench/bench_lander.py [--site-m 2000] [--frames 12] [--hil 40]
-        [--baseline DIR]     # DIR: a checkout of an earlier revision, e.g.
+        [--baseline DIR] [--only-hil]     # DIR: a checkout of an earlier revision, e.g.
                              # git worktree add /tmp/lander_base <rev>
 
 Tile set: the LOLA Kepler DEM (48 m) + a 4 km 10 m base + a ``--site-m`` site at 0.3 m
@@ -219,13 +219,20 @@ def _set_nice(nice: int) -> None:
 
 
 def bench_hil(idx: Path, n: int, size: int, nice: int = 0) -> None:
+    """Request -> image over the regolab service and over the open protocol (PROTOCOL.md,
+    ZeroMQ REQ + msgpack on hil_endpoint), taking turns request by request (the same load)."""
+    import socket
     from nodes.lander_camera.hil import HilClient
     run = OUT / "lander_hil_run"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     for k in ("REGOLAB_RUN_DIR", "REGOLAB_PARENT_PID", "REGOLAB_LAUNCHED"):
         env.pop(k, None)
+    with socket.socket() as so:
+        so.bind(("127.0.0.1", 0))
+        endpoint = f"tcp://127.0.0.1:{so.getsockname()[1]}"
     params = {"index": str(idx), "mode": "hil", "width": size, "height": size,
-              "sun_az_deg": SUN[0], "sun_el_deg": SUN[1], "exit_when_done": False}
+              "sun_az_deg": SUN[0], "sun_el_deg": SUN[1], "exit_when_done": False,
+              "hil_endpoint": endpoint}
     p = subprocess.Popen([sys.executable, "-m", "nodes.lander_camera", "--run-dir", str(run),
                           "--params-json", json.dumps(params), "--output", "images=lander/images",
                           "--policy", "lander/images=latest"], env=env,
@@ -233,24 +240,30 @@ def bench_hil(idx: Path, n: int, size: int, nice: int = 0) -> None:
                          preexec_fn=(lambda: _set_nice(nice)) if nice else None)
     try:
         client = HilClient(run)
+        opn = HilClient(endpoint)
         s_site = json.loads(idx.read_text())["site"]
         site = np.array([s_site["x"], s_site["y"], s_site["z"]])
         poses = descent(site, n)
         client.request(poses[0].t, poses[0].R, poses[0].C, timeout=600)   # loading, compiling
         lat, render, alt = [], [], []
+        lat_o, render_o = [], []
         for rnd in range(2):                  # the descent twice: 2 n requests
             for q in poses:
-                t = time.perf_counter()
-                rep = client.request(q.t, q.R, q.C, timeout=60)
-                lat.append(time.perf_counter() - t)
-                render.append(rep["render_s"])
+                for c, lt, rd in ((client, lat, render), (opn, lat_o, render_o))[::1 if rnd == 0 else -1]:
+                    t = time.perf_counter()
+                    rep = c.request(q.t, q.R, q.C, timeout=60)
+                    lt.append(time.perf_counter() - t)
+                    rd.append(rep["render_s"])
                 alt.append(q.altitude_m)
         client.close()
+        opn.close()
     finally:
         p.terminate()
         p.wait(30)
     lat, render = np.array(lat) * 1e3, np.array(render) * 1e3
     over = lat - render
+    lat_o, render_o = np.array(lat_o) * 1e3, np.array(render_o) * 1e3
+    over_o = lat_o - render_o
     print(f"\nHIL over the service API ({2 * n} requests: the descent's {n} poses twice, "
           f"{size}x{size}, image + range in the reply; node at nice {nice}; load average "
           f"{os.getloadavg()[0]:.1f})")
@@ -261,7 +274,14 @@ def bench_hil(idx: Path, n: int, size: int, nice: int = 0) -> None:
          f"{render.max():.0f}", ""),
         ("  the rest (parse, pack, ipc, unpack)", f"{np.percentile(over, 50):.1f}",
          f"{np.percentile(over, 99):.1f}", f"{over.max():.1f}", ""),
+        ("open protocol (tcp, msgpack): request -> image", f"{np.percentile(lat_o, 50):.0f}",
+         f"{np.percentile(lat_o, 99):.0f}", f"{lat_o.max():.0f}", f"{1e3 / lat_o.mean():.2f}"),
+        ("  the rest (parse, pack, tcp, unpack)", f"{np.percentile(over_o, 50):.1f}",
+         f"{np.percentile(over_o, 99):.1f}", f"{over_o.max():.1f}", ""),
     ], ("", "p50 ms", "p99 ms", "max ms", "requests/s"))
+    print(f"open protocol / service, the same poses in turn: p50 x{np.percentile(lat_o, 50) / np.percentile(lat, 50):.2f}, "
+          f"p99 x{np.percentile(lat_o, 99) / np.percentile(lat, 99):.2f}; the rest beside rendering "
+          f"{np.median(over_o):.1f} vs {np.median(over):.1f} ms")
     slow = np.argsort(lat)[::-1][:4]
     print("slowest requests: " + "; ".join(
         f"{alt[i]:.0f} m: {lat[i]:.0f} ms (render {render[i]:.0f}, rest {over[i]:.1f})" for i in slow))
@@ -278,6 +298,7 @@ def main() -> int:
     ap.add_argument("--size", type=int, default=1024)
     ap.add_argument("--baseline", type=Path, default=None,
                     help="checkout of an earlier revision to compare with, pose by pose")
+    ap.add_argument("--only-hil", action="store_true", help="only the HIL latency tables")
     a = ap.parse_args()
     if os.environ.get("_BENCH_LANDER_CHILD"):
         memory_child(os.environ["_BENCH_LANDER_CHILD"], a.size)
@@ -289,6 +310,11 @@ def main() -> int:
     print(f"load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
           "(the machine is shared: wall-clock figures include the other users)")
     idx = tileset(a.site_m)
+    if a.only_hil:
+        bench_hil(idx, a.hil, a.size)
+        if hil_nice() and os.geteuid() == 0:
+            bench_hil(idx, a.hil, a.size, hil_nice())
+        return 0
     # memory: a fresh process with the full tile set
     env = dict(os.environ, _BENCH_LANDER_CHILD=str(idx))
     out = subprocess.run([sys.executable, __file__, "--size", str(a.size)], env=env,
