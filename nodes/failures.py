@@ -27,12 +27,13 @@ def too_many(n_failed: int, n_items: int, max_failed_fraction: float) -> bool:
 
 
 def summary(stage: str, pass_id: str, failures: list[dict], n_items: int,
-            max_failed_fraction: float, show: int = 3) -> str:
+            max_failed_fraction: float, show: int = 3, n_failed: int | None = None) -> str:
     """One line: ``stereo pass preview: 14 of 14 failed (max_failed_fraction 0.25): cam0/0-1:
-    <reason>; ...``."""
+    <reason>; ...`` (``n_failed``: the count, when not every failure has a record)."""
+    n = len(failures) if n_failed is None else n_failed
     shown = "; ".join(f"{f['item']}: {f['reason']}" for f in failures[:show])
     more = f"; and {len(failures) - show} more" if len(failures) > show else ""
-    return (f"{stage} pass {pass_id}: {len(failures)} of {n_items} failed (max_failed_fraction "
+    return (f"{stage} pass {pass_id}: {n} of {n_items} failed (max_failed_fraction "
             f"{max_failed_fraction:g}): {shown}{more}")
 
 

@@ -51,7 +51,9 @@ PARAMS = {
     "final_pass": (str, "refined"),
     "preview_period_s": (float, 5.0),  # throttle of the preview rewrite
     "preview_decimate": (int, 4),    # dem_update carries every n-th cell
-    "complete_timeout_s": (float, 600.0),  # finish an announced pass short of maps after this
+    # finish an announced pass short of maps after this, the missing ones failed (below the
+    # launch file's stall_timeout, 600 s in pel_scan.toml, which would end the run first)
+    "complete_timeout_s": (float, 300.0),
     "max_edge_cells": (float, 5.0),  # longer triangle edges are depth discontinuities
     "base": (str, ""),               # base DEM GeoTIFF; empty: base_kind decides
     "base_kind": (str, "sim"),       # file | sim (sim.lunar) | synthetic
@@ -169,10 +171,11 @@ def main(argv=None) -> int:
             "final": final}, arrays={"height": fused.height[::d, ::d].copy()})
 
     def finish(pass_id):
-        failed = session.failed(pass_id)
-        _, expected = session.progress(pass_id)
-        if too_many(len(failed), expected, p["max_failed_fraction"]):
-            end(summary("fusion", pass_id, failed, expected, p["max_failed_fraction"]))
+        n, expected = session.progress(pass_id)
+        lost = max(0, expected - n)           # every announced map not fused has failed
+        if too_many(lost, expected, p["max_failed_fraction"]):
+            end(summary("fusion", pass_id, session.failures.of_pass(pass_id), expected,
+                        p["max_failed_fraction"], n_failed=lost))
         path, fused = session.finish(pass_id)
         if pass_id == p["final_pass"] and session.include_error:
             end(f"fusion: the final DEM ({path}) could not be included into the base, no tiles: "
@@ -204,6 +207,8 @@ def main(argv=None) -> int:
                     node.log.warning("pass %s: %d of %d depth maps after %.0f s without news; "
                                      "fusing what came", pass_id, n, expected,
                                      p["complete_timeout_s"])
+                    session.give_up_missing(pass_id, f"announced, not received within "
+                                                     f"complete_timeout_s {p['complete_timeout_s']:g} s")
                     finish(pass_id)
                 if session.preview_due():
                     path, fused = session.write_preview()

@@ -171,6 +171,21 @@ class FusionSession:
             self.log.error("%s", e)
         return self._maybe_complete(st)
 
+    def give_up_missing(self, pass_id: str, reason: str) -> int:
+        """The announced pairs of ``pass_id`` neither fused nor failed, recorded as failed with
+        ``reason`` (all of them when the pass's pair ids are known, else one record of the
+        count); returns how many are missing."""
+        st = self._pass(pass_id)
+        missing = (st.expected or 0) - len(st.seen) - st.n_failed()
+        if missing <= 0:
+            return 0
+        if st.ids is not None:
+            for pid in sorted(st.ids - st.seen - set(st.failed)):
+                self.fail(pass_id, pid, reason)
+        else:
+            self.failures.add(pass_id, f"{missing} of {st.expected} depth maps", reason)
+        return missing
+
     def failed(self, pass_id: str) -> list[dict]:
         """The failure records of the pairs of ``pass_id`` that count (see ``n_failed``)."""
         st = self._pass(pass_id)

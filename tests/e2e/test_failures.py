@@ -170,7 +170,7 @@ def test_a_camera_that_never_answers_ends_the_run_naming_the_stage_waiting(tmp_p
     # every capture times out: the camera gives the station up after its retries, the beam
     # holds on the fault, and the chain waits for frames that cannot come
     out = tmp_path / "pel"
-    run = launch(out, "stall_timeout=30", sets=("camera.inject_timeouts=100000",))
+    run = launch(out, "stall_timeout=20", sets=("camera.inject_timeouts=100000",))
     try:
         rc = run.wait(240)
     finally:

@@ -114,3 +114,17 @@ def test_a_refused_live_map_of_an_announced_pass_counts_as_failed(tmp_path):
     t.pass_complete({"pass_id": "preview", "n_items": 1})
     assert t.add_depth({**f, "pair_id": "injected/0-1"}, {**a, "K": np.eye(2)}) is None
     assert t.failed("preview") == [] and t.failures.of_pass("preview")
+
+
+def test_maps_announced_and_never_received_are_failed_by_name_when_the_pass_goes_stale(tmp_path):
+    grid = DemGrid.from_dict(GRID)
+    prev, _ = depth_messages("preview")
+    df.write_pass_complete(tmp_path, "preview", [f["pair_id"] for f, _ in prev])
+    s = FusionSession(grid, tmp_path, log=LOG)
+    for f, a in prev[:-2]:
+        s.add_depth(f, a)
+    s.pass_complete({"pass_id": "preview", "n_items": len(prev)})
+    assert s.stale(10.0, now=1e12) == ["preview"]
+    assert s.give_up_missing("preview", "not received") == 2
+    assert sorted(r["item"] for r in s.failed("preview")) == sorted(f["pair_id"] for f, _ in prev[-2:])
+    assert s.stale(10.0, now=1e12) == []                  # complete now: nothing more to wait for
