@@ -166,6 +166,10 @@ def answer(hil, body) -> tuple[dict, object, str]:
         rep, f, frame = hil.handle(body)
     except (RequestError, ValueError) as e:
         return error_reply(e, body), None, ""
+    except Exception as e:       # a fault of the server: the client hears of it, the node goes on
+        import logging
+        logging.getLogger("regolab.lander_camera").exception("HIL request failed")
+        return error_reply(RuntimeError(f"internal error {type(e).__name__}: {e}"), body), None, ""
     rep["ok"] = True
     return rep, f, frame
 
@@ -191,6 +195,7 @@ def serve_open(sock, hil, images, log) -> None:
         except zmq.Again:
             return
         envelope, payload = frames[:-1], frames[-1]
+        body = None
         try:
             body = msgpack.unpackb(payload.buffer, raw=False, strict_map_key=True)
         except Exception as e:       # msgpack raises several types for bad bytes
@@ -199,8 +204,13 @@ def serve_open(sock, hil, images, log) -> None:
             rep, f, frame = answer(hil, body)
         if not rep.get("ok"):
             log.info("HIL request refused: %s", rep.get("error"))
-        sock.send_multipart([*envelope, msgpack.packb(rep, use_bin_type=True)], copy=False)
-        del rep
+        try:
+            data = msgpack.packb(rep, use_bin_type=True)
+        except (TypeError, ValueError, OverflowError) as e:     # a value msgpack cannot carry
+            log.exception("HIL reply not packed")
+            data, f = msgpack.packb(error_reply(RuntimeError(f"internal error packing the reply: {e}"), body)), None
+        sock.send_multipart([*envelope, data], copy=False)
+        del rep, data
         publish(images, hil, f, frame)
 
 
