@@ -258,7 +258,10 @@ class MotionNode:
                 "station": self.seq.next_index if self.seq else -1,
                 "captured": list(self.seq.captured) if self.seq else [],
                 "fault": self.beam.fault.error_text if self.beam.fault else "",
-                "positions": self.beam.positions_m(), "max_skew": self.beam.max_skew_seen_m}
+                "positions": self.beam.positions_m(), "max_skew": self.beam.max_skew_seen_m,
+                # how late this process ran: SYNC slots lost and heartbeats sent late
+                "sync_late": self.beam.sync.late if self.beam.sync else 0,
+                "heartbeats_late": self.network.master_heartbeat.late}
 
     @staticmethod
     def _plan_stations(path: str) -> list[float]:

@@ -117,6 +117,7 @@ class Axis(BaseNode402):
         self.TIMEOUT_SWITCH_STATE_SINGLE = max(0.4, 6 * cycle)
         self.TIMEOUT_SWITCH_STATE_FINAL = max(0.8, 20 * cycle)
         self.TIMEOUT_RESET_FAULT = max(0.4, 6 * cycle)
+        self.sync = None                            # the SYNC producer (set by open_beam)
         self.heartbeat_t: float | None = None      # bus time of the last heartbeat
         self.heartbeat_state: int | None = None
         self.sample_t = 0.0                         # bus time of the last TPDO1 (its SYNC)
@@ -295,24 +296,47 @@ class Axis(BaseNode402):
             self._cw = cw
             self.controlword = cw
 
+    # Waits for the drive are counted in SYNC cycles this master sent, not in seconds: when
+    # the master's own process is late, it sent fewer SYNCs and the drive had fewer chances
+    # to answer, so the master's lateness never passes for the drive's.
+    ANSWER_CYCLES = 10          # a statusword answering a SYNC sent after the request
+    ENABLE_CYCLES = 60          # the whole walk to OPERATION ENABLED
+    MODE_CYCLES = 25            # the mode of operation confirmed
+
+    def _cycles(self) -> int:
+        return self.sync.sent if self.sync is not None else int(time.monotonic() / 0.02)
+
+    def wait_sample(self, what: str = "statusword") -> None:
+        """Block until a TPDO1 answers a SYNC sent after this call; ``MotionError`` after
+        ``ANSWER_CYCLES`` SYNCs without one."""
+        t0, n0 = time.time(), self._cycles()
+        hard_end = time.monotonic() + 30.0        # a SYNC producer that died
+        pdo = self.tpdo[1]
+        while self.sample_t <= t0:
+            if self._cycles() - n0 > self.ANSWER_CYCLES or time.monotonic() > hard_end:
+                raise MotionError(f"axis {self.name} (node {self.id}): no {what} answering "
+                                  f"{self._cycles() - n0} SYNCs")
+            pdo.wait_for_reception(0.05)
+
     def enable(self) -> None:
         """Walk the state machine table to OPERATION ENABLED (resetting a fault on the way)."""
-        end = time.monotonic() + self.TIMEOUT_SWITCH_STATE_FINAL * 3
+        n0 = self._cycles()
         while True:
-            self.check_statusword()
+            self.wait_sample()
             st = c.state_of(self.statusword)
             if st == "OPERATION ENABLED":
                 return
-            if time.monotonic() > end:
+            if self._cycles() - n0 > self.ENABLE_CYCLES:
                 raise MotionError(f"axis {self.name}: stuck in {st} on the way to OPERATION "
-                                  f"ENABLED (statusword 0x{self.statusword:04X})")
+                                  f"ENABLED (statusword 0x{self.statusword:04X}) after "
+                                  f"{self._cycles() - n0} SYNC cycles")
             cw = c.TOWARDS_ENABLED.get(st)
             if cw == c.CW_FAULT_RESET:
                 self.send_controlword(0)        # the reset is a rising edge of bit 7
-                self.check_statusword()
+                self.wait_sample()
             if cw is not None:
                 self.send_controlword(cw)
-            self.check_statusword()
+            self.wait_sample()
 
     def set_mode(self, mode: str) -> None:
         """Switch the mode of operation (``"profile_position"``, ``"homing"``) and confirm it."""
@@ -320,12 +344,13 @@ class Axis(BaseNode402):
         with self._tx:
             self.rpdo_pointers[0x6060].raw = code
             self.rpdo_pointers[0x6060].pdo_parent.transmit()
-        end = time.monotonic() + self.TIMEOUT_SWITCH_OP_MODE
+        n0 = self._cycles()
+        hard_end = time.monotonic() + 30.0
         while self.tpdo_values.get(0x6061) != code:
-            if time.monotonic() > end:
+            if self._cycles() - n0 > self.MODE_CYCLES or time.monotonic() > hard_end:
                 raise MotionError(f"axis {self.name}: mode {mode} ({code}) not confirmed, drive "
                                   f"shows {self.tpdo_values.get(0x6061)}")
-            self.tpdo_pointers[0x6061].pdo_parent.wait_for_reception(self.TIMEOUT_CHECK_TPDO)
+            self.tpdo_pointers[0x6061].pdo_parent.wait_for_reception(0.05)
 
     # --- non-blocking commands -------------------------------------------------------------
     def _setpoint(self, cw: int, target: int | None = None) -> None:

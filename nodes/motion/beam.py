@@ -299,4 +299,6 @@ def open_beam(interface: str, channel: str, axes: list[tuple[str, int, str]], *,
         network.send_message, lambda: 0x05, settings.heartbeat_ms, settings.master_id)
     # the master is the SYNC producer (CiA 301): TPDO1 of every axis answers each SYNC
     sync = SyncProducer(network, settings.tpdo_cycle_ms / 1000.0).start()
+    for ax in objs:
+        ax.sync = sync
     return network, BeamController(objs, counts_per_metre, sync=sync, rx_pending=gate.pending, **kw)

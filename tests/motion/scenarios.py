@@ -33,6 +33,8 @@ class Outcome:
     resumed: bool = False
     error: str = ""
     notes: list[str] = field(default_factory=list)
+    sim_late: int = 0           # heartbeats the simulated drives sent late during the run
+    master_late: int = 0        # SYNC slots lost and heartbeats sent late by the master
 
 
 class Camera(threading.Thread):
@@ -200,6 +202,15 @@ class Rig:
             x = m.fields["x_plan"]
             if any(abs(v - x) > 2e-5 for v in m.fields["x_measured"]):
                 raise ScenarioFailed(f"station {m.fields['station']}: axes at {m.fields['x_measured']}, plan {x}")
+
+    def lateness(self) -> tuple[int, int]:
+        """(late heartbeats of the simulated drives, late SYNCs + heartbeats of the master)."""
+        sim = 0
+        for d in ("drive_a", "drive_b"):
+            st = self._drive_up(d) if d in self.procs.procs else None
+            sim += st["heartbeats_late"] if st else 0
+        st = self._status() or {}
+        return sim, st.get("sync_late", 0) + st.get("heartbeats_late", 0)
 
     def begin(self) -> None:
         self.call("scan", {"stations": self.stations})
@@ -406,8 +417,13 @@ SCENARIOS = {
 
 def run_scenario(rig: Rig, name: str) -> Outcome:
     out = Outcome(name)
+    sim0, master0 = rig.lateness()
     try:
         SCENARIOS[name](rig, out)
     except Exception as e:
         out.error = f"{type(e).__name__}: {e}"
+    sim1, master1 = rig.lateness()
+    # a drive restarted in the run counts from 0 again
+    out.sim_late = sim1 - sim0 if sim1 >= sim0 else sim1
+    out.master_late = master1 - master0 if master1 >= master0 else master1
     return out

@@ -54,7 +54,9 @@ def soak(name: str, runs: int, tmp: Path, log) -> dict:
             outcomes.append(out)
             mark = "ok" if not out.error else "FAIL " + out.error.splitlines()[0][:150]
             log(f"  {name} #{i + 1}: {mark} "
-                f"{'' if out.detection_s is None else f'{out.detection_s * 1000:.0f} ms'} {' '.join(out.notes)}")
+                f"{'' if out.detection_s is None else f'{out.detection_s * 1000:.0f} ms'} {' '.join(out.notes)}"
+                f"{f' [simulator late x{out.sim_late}]' if out.sim_late else ''}"
+                f"{f' [master late x{out.master_late}]' if out.master_late else ''}")
             if out.error:
                 # a failed run leaves the rig in an unknown state: start a fresh one
                 rig.close()
@@ -62,7 +64,6 @@ def soak(name: str, runs: int, tmp: Path, log) -> dict:
                 rig.start()
                 if name != "fault during homing":
                     rig.begin()
-        sim = [rig.drive_call(d, "status") for d in ("drive_a", "drive_b")]
     finally:
         rig.close()
     det = [o.detection_s for o in outcomes if o.detection_s is not None]
@@ -70,8 +71,11 @@ def soak(name: str, runs: int, tmp: Path, log) -> dict:
             "p50": pct(det, 0.5), "p99": pct(det, 0.99), "max": max(det) if det else float("nan"),
             "resumed": sum(o.resumed for o in outcomes), "failures": sum(bool(o.error) for o in outcomes),
             "errors": [o.error for o in outcomes if o.error][:3],
-            "sim_late_heartbeats": sum(s["heartbeats_late"] for s in sim),
-            "sim_max_late_ms": max(s["heartbeat_max_late_ms"] for s in sim)}
+            "failed_sim_late": sum(bool(o.error) and o.sim_late > 0 for o in outcomes),
+            "failed_master_late": sum(bool(o.error) and o.master_late > 0 for o in outcomes),
+            "runs_sim_late": sum(o.sim_late > 0 for o in outcomes),
+            "runs_master_late": sum(o.master_late > 0 for o in outcomes),
+            }
 
 
 def main(argv=None) -> int:
@@ -101,17 +105,20 @@ def main(argv=None) -> int:
     print()
     print(f"motion soak {time.strftime('%Y-%m-%d', time.gmtime(t_start))}, {args.burners} CPU burners, "
           f"heartbeat_timeout {HEARTBEAT_TIMEOUT} s, {time.time() - t_start:.0f} s")
-    print(f"| scenario | runs | detected | detection p50 / p99 / max (ms) | resumed | failures |")
-    print(f"| --- | --- | --- | --- | --- | --- |")
+    print("| scenario | runs | detected | detection p50 / p99 / max (ms) | resumed | failures "
+          "| failed runs with the simulator / the master late |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
         print(f"| {r['scenario']} | {r['runs']} | {r['detected']} | {r['p50'] * 1000:.0f} / "
-              f"{r['p99'] * 1000:.0f} / {r['max'] * 1000:.0f} | {r['resumed']} | {r['failures']} |")
+              f"{r['p99'] * 1000:.0f} / {r['max'] * 1000:.0f} | {r['resumed']} | {r['failures']} "
+              f"| {r['failed_sim_late']} / {r['failed_master_late']} |")
     worst = max((r["p99"] for r in rows), default=0.0)
     fails = sum(r["failures"] for r in rows)
     print(f"\nfailures {fails} (target 0); worst detection p99 {worst * 1000:.0f} ms "
           f"(target <= {TARGET_S * 1000:.0f} ms): {'reached' if fails == 0 and worst <= TARGET_S else 'NOT reached'}")
-    print("simulator lateness: " + ", ".join(f"{r['scenario']}: {r['sim_late_heartbeats']} late heartbeats "
-                                              f"(max {r['sim_max_late_ms']} ms)" for r in rows))
+    print("runs in which the simulated drives sent a heartbeat late / the master lost a SYNC slot or "
+          "sent its heartbeat late: " + ", ".join(f"{r['scenario']} {r['runs_sim_late']} / {r['runs_master_late']}"
+                                                 for r in rows))
     for r in rows:
         for e in r["errors"]:
             print(f"  {r['scenario']}: {e[:300]}")
