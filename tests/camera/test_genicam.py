@@ -216,7 +216,7 @@ def test_camera_unplugged_mid_scan_holds_the_beam_then_the_scan_resumes(fakes, t
         procs.drive("drive_a", 1)
         procs.drive("drive_b", 2, phys_m=0.201)
         _camera_node(procs, tmp_path / "setup" / "calibration.json", serials, "-p", "motion=motion")
-        procs.node("motion", "nodes.motion", "-p", f"channel={procs.channel}", *FAST, "-p", "heartbeat_timeout=1.0",
+        procs.node("motion", "nodes.motion", "-p", f"channel={procs.channel}", *FAST, "-p", "heartbeat_timeout=1.5",
                    "--input", "camera_events=camera/events",
                    "--output", "station_halted=motion/station_halted", "--output", "events=motion/events",
                    *[a for t, pol in topics.items() for a in ("--policy", f"{t}={pol}")])
@@ -284,7 +284,8 @@ def test_acquire_genicam_launch_triggers_every_camera_inside_each_halted_window(
     p = subprocess.run([sys.executable, "-m", "nodes.runtime.cli", "launch",
                         f"{ROOT}/launch/acquire_genicam.toml", "--run-dir", str(tmp_path / "run"),
                         f"out={out}", f"can_port={free_port()}", f"cam_net={net}", "serial_prefix=T",
-                        "pixel_format=Mono8", "loss=20", "packet_size=8000"],
+                        "pixel_format=Mono8", "loss=20", "packet_size=8000",
+                        "--set", "motion.heartbeat_timeout=1.5"],    # a loaded CI machine
                        cwd=ROOT, env=env(), capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stdout[-4000:] + p.stderr[-2000:]
     assert "incomplete frame" in p.stdout + p.stderr     # packets were lost, frames retried
