@@ -122,3 +122,75 @@ def test_two_replicas_share_pairs_and_survive_a_kill(tmp_path):
                 p.kill()
                 raise
     assert procs[0].returncode == 0
+
+
+def test_a_corrupted_frame_fails_its_pairs_once_and_the_pass_completes_without_them(tmp_path):
+    """Station 2's image comes cut short: its 4 pairs of 7 cannot be matched. Each is answered
+    with its reason, not sent again, and the pass is announced with the 3 others (its
+    max_failed_fraction 0.6 allows 4 of 7); the failures are in failures/stereo.json."""
+    from nodes.runtime import Publisher, Subscriber
+    run = tmp_path / "run"
+    run.mkdir()
+    calibration(tmp_path / "calibration.json")
+    procs = [start("nodes.stereo.scheduler", "stereo_scheduler", run,
+                   {"calibration": str(tmp_path / "calibration.json"), "timeout_s": 60.0,
+                    "max_failed_fraction": 0.6, "out": str(tmp_path / "out")},
+                   [("frames", "camera/frames"), ("poses", "orientation/poses"), ("depth", "stereo/depth")],
+                   [("pairs", "stereo/pairs"), ("passes", "stereo/depth")])]
+    procs += [start("nodes.stereo", f"stereo_{i}", run, {"nominal_height": 0.0, "relief": 0.1},
+                    [("pairs", "stereo/pairs")], [("depth", "stereo/depth")]) for i in range(2)]
+    try:
+        depth = Subscriber(run, "stereo/depth", node="test-depth")
+        frames = Publisher(run, "camera/frames", node="test-camera")
+        poses = Publisher(run, "orientation/poses", node="test-orientation")
+        assert frames.wait_for_subscribers(1, timeout=60) and poses.wait_for_subscribers(1, timeout=60)
+        tex = S.texture(7)
+        for st in range(N_STATIONS):
+            R, C = S.down_camera(STEP * st)
+            gray = S.render(tex, R, C)
+            if st == 2:
+                gray = np.ascontiguousarray(gray[: gray.shape[0] // 2])
+            fid = f"{st}/cam0"
+            frames.send("camera_frame", {"frame_id": fid, "station": st, "camera": "cam0",
+                                         "exposure_us": 1000.0, "gain": 1.0, "x_axis": STEP * st,
+                                         "stamp_ns": st}, {"gray": gray, "R": R, "C": C})
+            poses.send("camera_pose", {"frame_id": fid, "station": st, "camera": "cam0",
+                                       "quality": "preview", "reprojection_rms_px": 0.0,
+                                       "n_points": 0, "oriented": False},
+                       {"R": R, "C": C, "covariance": np.eye(6)})
+        poses.send("poses_complete", {"quality": "preview", "n_frames": N_STATIONS, "path": ""})
+        bad = {"cam0/0-2", "cam0/1-2", "cam0/2-3", "cam0/2-4"}
+        maps, answered, given_up, complete = set(), [], {}, None
+        deadline = time.monotonic() + 150
+        while complete is None and time.monotonic() < deadline:
+            m = depth.recv(timeout=0.5)
+            if m is None:
+                continue
+            if m.type == "pass_complete":
+                complete = m.fields
+            elif m.type == "depth_map":
+                maps.add(m.fields["pair_id"])
+            elif m.type == "work_failed" and not m.fields["final"]:
+                answered.append(m.fields["item"])
+                assert m.fields["retry"] is False and "one shape" in m.fields["reason"], m.fields
+            elif m.type == "work_failed":
+                given_up[m.fields["item"]] = m.fields
+        assert complete == {"pass_id": "preview", "n_items": 3, "what": "depth_map"}
+        assert maps == {"cam0/0-1", "cam0/3-4", "cam0/1-3"}
+        assert sorted(answered) == sorted(bad)                 # each tried once, not again
+        assert set(given_up) == bad and all(f["attempts"] == 1 for f in given_up.values())
+        rec = json.loads((tmp_path / "out" / "failures" / "stereo.json").read_text())["failures"]
+        assert {r["item"] for r in rec} == bad
+        ann = json.loads((tmp_path / "out" / "depth" / "preview" / "pass_complete.json").read_text())
+        assert set(ann["pair_ids"]) == maps
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                raise
+    assert procs[0].returncode == 0
