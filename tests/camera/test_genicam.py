@@ -141,6 +141,26 @@ def test_bayer_pattern_from_pixel_format_and_mono16(fakes):
 
 
 @needs_fakes
+def test_frames_across_the_16_bit_frame_id_wrap_and_trigger_sources(fakes):
+    """The fake camera's block ids start near 65535 to find wrap bugs: 150 triggers cross it."""
+    fakes.start("RL-W")
+    b = backend({"cam0": "RL-W"}, size=(64, 48))
+    try:
+        ids = []
+        for st in range(150):
+            shots, errors = b.capture_all(["cam0"], st)
+            assert not errors, errors
+            ids.append(shots["cam0"]["device_frame_id"])
+            np.testing.assert_array_equal(shots["cam0"]["bayer"], fg.ramp_mono8(64, 48, ids[-1]))
+        assert max(ids) == 65535 and min(ids) < 100 and len(set(ids)) == 150
+        assert b.cams["cam0"].counts["stale"] == 0
+    finally:
+        b.close()
+    with pytest.raises(CameraError, match=r"trigger source 'line1' not available \(has \['Line0', 'Software'\]"):
+        backend({"cam0": "RL-W"}, trigger="line1")
+
+
+@needs_fakes
 def test_lost_packets_give_retried_frames_never_incomplete_ones(fakes):
     """-r 20: 2 % of the GVSP packets are lost; the fake camera cannot resend, so most frames
     arrive incomplete: those are triggered again, and every frame published is whole."""
