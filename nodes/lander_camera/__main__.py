@@ -136,7 +136,8 @@ def run_descent(node: Node, renderer, images) -> int:
 
     recs = render_descent(renderer, poses, p["out_dir"], progress, p["write_range"],
                           stop=lambda: node.stopping, frame=p["frame"],
-                          layers=tuple(p["truth_layers"]), stones=load_stones(p, s.site, node.log))
+                          layers=tuple(p["truth_layers"]), stones=load_stones(p, s.site, node.log),
+                          landing_sites=load_landing_sites(p, s.site, node.log))
     return len(recs)
 
 
@@ -154,6 +155,20 @@ def load_stones(p: dict, site: dict, log):
         return None
     log.info("%d stones of %s in the hazard layer", len(stones), p["features"])
     return stones
+
+
+def load_landing_sites(p: dict, site: dict, log):
+    """The outlines of param ``landing_sites`` placed on the tiles (``truth.landing_sites_in_crs``);
+    None without the param or when it cannot be placed (logged)."""
+    if not p["landing_sites"]:
+        return None
+    import json
+    from nodes.lander_camera.truth import landing_sites_in_crs
+    try:
+        return landing_sites_in_crs(json.loads(Path(p["landing_sites"]).read_text()), site)
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        log.error("param landing_sites %s: %s (no landing_site truth layer)", p["landing_sites"], e)
+        return None
 
 
 def answer(hil, body) -> tuple[dict, object, str]:
@@ -295,7 +310,8 @@ def main(argv=None) -> int:
             go = True
         elif ev.kind == "service":
             if renderer is not None and (hil is None or hil.base is not renderer):
-                hil = HilServer(renderer, p["frame"], stones=load_stones(p, renderer.scene.site, node.log))
+                hil = HilServer(renderer, p["frame"], stones=load_stones(p, renderer.scene.site, node.log),
+                                landing_sites=load_landing_sites(p, renderer.scene.site, node.log))
             body, f, frame = answer(hil, ev.msg.fields["body"])
             if f is None and not body.get("ok", True):
                 ev.reply(error=body["error"])
@@ -305,7 +321,8 @@ def main(argv=None) -> int:
             publish(images, hil, f, frame)
         elif ev.kind == "socket" and ev.port == "hil":
             if renderer is not None and (hil is None or hil.base is not renderer):
-                hil = HilServer(renderer, p["frame"], stones=load_stones(p, renderer.scene.site, node.log))
+                hil = HilServer(renderer, p["frame"], stones=load_stones(p, renderer.scene.site, node.log),
+                                landing_sites=load_landing_sites(p, renderer.scene.site, node.log))
             serve_open(open_sock, hil, images, node.log)
         if go:
             started = True

@@ -79,7 +79,8 @@ def write_poses(out: Path, records: list[dict], meta: dict) -> None:
 def render_descent(renderer: Renderer, poses: Iterable[Pose], out_dir: str | os.PathLike,
                    progress: Callable[[int, int, Frame], None] | None = None,
                    write_range: bool = True, stop: Callable[[], bool] | None = None,
-                   frame: str = SITE_ENU, layers: tuple = (), stones=None) -> list[dict]:
+                   frame: str = SITE_ENU, layers: tuple = (), stones=None,
+                   landing_sites=None) -> list[dict]:
     """Render ``poses`` (scene frame) into ``out_dir`` (NNNNN.png, range/NNNNN.tiff,
     poses.json, poses.csv), the poses written in ``frame`` ("site_enu" or
     "moon_body_fixed"); poses.json also holds the transform between the two
@@ -88,7 +89,8 @@ def render_descent(renderer: Renderer, poses: Iterable[Pose], out_dir: str | os.
     The pose files are rewritten after every frame, so an interrupted run leaves a
     consistent prefix. ``progress(k, n, frame)`` is called after each frame; ``stop()``
     returning true ends the run early. ``layers``: names of ``truth.LAYERS`` written per
-    frame to truth/NNNNN.npz (vectors in ``frame``; ``stones`` as ``truth.truth_layers``).
+    frame to truth/NNNNN.npz (vectors in ``frame``; ``stones``, ``landing_sites`` as
+    ``truth.truth_layers``).
     Returns the per-frame records.
     """
     check_frame(frame)
@@ -126,8 +128,8 @@ def render_descent(renderer: Renderer, poses: Iterable[Pose], out_dir: str | os.
         if stop is not None and stop():
             break
         f = renderer.render(p.R, p.C, p.t)
-        tl = (truth_layers(renderer, f, layers, sf if frame != SITE_ENU else None, stones=stones)
-              if layers else None)
+        tl = (truth_layers(renderer, f, layers, sf if frame != SITE_ENU else None, stones=stones,
+                           landing_sites=landing_sites) if layers else None)
         records.append(write_frame(out, k, f, write_range, frame, sf, tl))
         write_poses(out, records, meta)
         if progress is not None:

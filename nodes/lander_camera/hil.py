@@ -214,13 +214,15 @@ class HilServer:
     and camera; anything it cannot render that way raises ``RequestError`` naming the field.
     Scenes under other suns and renderers of other cameras are kept for the next requests
     (the few most recent). ``stones``: the site's stones (``truth.stones_in_crs``) for the
-    hazard layer, None when the feature list is not known.
+    hazard layer, None when the feature list is not known; ``landing_sites``: the outlines
+    of ``truth.landing_sites_in_crs`` for the landing_site layer.
     """
 
     def __init__(self, renderer: Renderer, default_frame: str = SITE_ENU, keep: int = 3,
-                 stones: np.ndarray | None = None):
+                 stones: np.ndarray | None = None, landing_sites: list | None = None):
         self.base = renderer
         self.stones = stones
+        self.landing_sites = landing_sites
         self.default_frame = check_frame(default_frame)
         self.keep = int(keep)
         s = renderer.scene
@@ -401,7 +403,8 @@ class HilServer:
             from .truth import truth_layers
             reply["layers"] = {k: pack_array(v) for k, v in
                                truth_layers(r, f, req.layers, sf, req.hazard_slope_deg,
-                                            self.stones, req.hazard_size_m).items()}
+                                            self.stones, req.hazard_size_m,
+                                            self.landing_sites).items()}
         return reply, f, req.frame
 
 

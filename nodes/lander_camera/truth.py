@@ -16,7 +16,10 @@ level of that layer's heights (site_enu, the scene frame):
   the node is given it: ``stones_in_crs``), 0 = safe, 255 = sky;
 - ``tile``: int8 index of the tile layer hit (``info``'s ``tiles``, highest priority
   first), -1 = sky;
-- ``site``: uint8, 1 = the pixel sees the landing site's DEM (the highest-priority tile).
+- ``site``: uint8, 1 = the pixel sees the landing site's DEM (the highest-priority tile);
+- ``landing_site``: uint8, 1 = inside the outline of a landing site of the run's
+  ``truth/landing_sites.json`` (where the node is given it: ``landing_sites_in_crs``), 0 =
+  outside, 255 = sky.
 
 NaN (float layers) or the sky value (integer layers) where the ray meets no terrain.
 """
@@ -29,7 +32,7 @@ from .render import Frame, Renderer
 from .scene import sample_bilinear
 
 LAYERS = ("range", "position", "normal", "slope_deg", "incidence_deg", "shadow", "hazard",
-          "tile", "site")
+          "tile", "site", "landing_site")
 HAZARD_SLOPE_DEG = 10.0
 HAZARD_SIZE_M = 0.3
 
@@ -58,6 +61,24 @@ def stones_in_crs(features: dict, site: dict) -> np.ndarray:
         rows.append((site["x"] + k * (dx * ch + dy * sh), site["y"] + k * (-dx * sh + dy * ch),
                      k * a, k * b, math.radians(f["angle_deg"]) - h, float(bool(f.get("sharp")))))
     return np.array(rows, np.float64).reshape(-1, 6)
+
+
+def landing_sites_in_crs(doc: dict, site: dict) -> list[np.ndarray]:
+    """The outlines ((n, 2) CRS metres) of the landing sites of ``truth/landing_sites.json``
+    (``{"frame": "bin", "sites": [{"outline": [[x, y], ...]}, ...]}``), placed as the tile
+    index's ``site`` records (``stones_in_crs``)."""
+    if doc.get("frame", "bin") != "bin" or not isinstance(doc.get("sites"), list):
+        raise ValueError("the landing sites need frame 'bin' and a list 'sites'")
+    if "bin_centre" not in site or "scale" not in site:
+        raise ValueError("the tile index does not record the bin placement (site.bin_centre, site.scale)")
+    from nodes.fusion.blend import bin_to_crs
+    out = []
+    for s in doc["sites"]:
+        xy = np.asarray(s["outline"], np.float64).reshape(-1, 2)
+        x, y = bin_to_crs(xy[:, 0] - site["bin_centre"][0], xy[:, 1] - site["bin_centre"][1],
+                          site["x"], site["y"], site["scale"], site.get("heading_deg", 0.0))
+        out.append(np.column_stack([x, y]))
+    return out
 
 
 def on_stones(x: np.ndarray, y: np.ndarray, stones: np.ndarray, min_size_m: float) -> np.ndarray:
@@ -112,10 +133,12 @@ def surface_normals(scene, X: np.ndarray, layer: np.ndarray) -> np.ndarray:
 
 def truth_layers(renderer: Renderer, f: Frame, names, site_frame: SiteFrame | None = None,
                  hazard_slope_deg: float = HAZARD_SLOPE_DEG, stones: np.ndarray | None = None,
-                 hazard_size_m: float = HAZARD_SIZE_M) -> dict[str, np.ndarray]:
+                 hazard_size_m: float = HAZARD_SIZE_M,
+                 landing_sites: list | None = None) -> dict[str, np.ndarray]:
     """The layers ``names`` (of ``LAYERS``) of frame ``f`` rendered by ``renderer``; vectors
     in the body-fixed frame when ``site_frame`` is given, else site_enu; ``stones``: rows of
-    ``stones_in_crs`` for the hazard layer (None: slopes only)."""
+    ``stones_in_crs`` for the hazard layer (None: slopes only); ``landing_sites``: outlines
+    of ``landing_sites_in_crs`` for the landing_site layer (None: all 0)."""
     s = renderer.scene
     sky = f.layer < 0
     X = hit_points(renderer, f)
@@ -167,6 +190,19 @@ def truth_layers(renderer: Renderer, f: Frame, names, site_frame: SiteFrame | No
             # the highest-priority tile, and the procedural detail laid over it
             site = (f.layer == 0) | ((f.layer == 1) if s.layers[0].name.endswith("+detail") else False)
             out[k] = site.astype(np.uint8)
+        elif k == "landing_site":
+            m = np.zeros(f.layer.shape, bool)
+            hit = ~sky
+            if landing_sites:
+                from matplotlib.path import Path as Polygon
+                pts = X[hit][:, :2]
+                inside = np.zeros(len(pts), bool)
+                for outline in landing_sites:
+                    inside |= Polygon(outline).contains_points(pts)
+                m[hit] = inside
+            ls = m.astype(np.uint8)
+            ls[sky] = 255
+            out[k] = ls
         else:
             raise ValueError(f"unknown truth layer {k!r} (known: {', '.join(LAYERS)})")
     return out

@@ -145,3 +145,35 @@ def test_hazard_marks_the_stones_of_the_feature_list():
     assert np.array_equal(hz[ok] == 1, want[ok])
     L2, _ = layers_of(srv, C, (500.0, -200.0, 0.0), ["hazard"], hazard_size_m=9.0)
     assert (L2["hazard"].ravel()[ok] == 0).all()     # 9 m: bigger than both (8 m, 6 m)
+
+
+def test_landing_site_layer_is_the_outline_placed_on_the_moon():
+    """A landing site's outline (bin frame, an ellipse) placed x100 with a 30 deg heading:
+    the layer marks the hits inside it, checked back in the bin frame against the ellipse."""
+    from nodes.lander_camera.truth import landing_sites_in_crs
+    n = 200
+    layers = [Layer("base", 0, 100.0, -9950.0, 9950.0, np.zeros((n, n), np.float32)),
+              Layer("site", 2, 0.3, -29.85, 29.85, np.zeros((n, n), np.float32))]
+    site = {"x": 0.0, "y": 0.0, "bin_centre": [3.0, 2.5], "scale": 100.0, "heading_deg": 30.0}
+    s = build_scene(layers, site, 1737400.0, 135.0, 30.0, True)
+    cx, cy, a, b, ang = 3.06, 2.47, 0.12, 0.07, math.radians(25.0)
+    t = np.linspace(0, 2 * np.pi, 181)[:-1]
+    outline = np.column_stack([cx + a * np.cos(t) * math.cos(ang) - b * np.sin(t) * math.sin(ang),
+                               cy + a * np.cos(t) * math.sin(ang) + b * np.sin(t) * math.cos(ang)])
+    doc = {"frame": "bin", "sites": [{"centre": [cx, cy], "outline": outline.tolist()}]}
+    srv = HilServer(Renderer(s, PinholeCamera.from_fov(80, 80, 60.0), noise=False, lod_bias=0.0),
+                    landing_sites=landing_sites_in_crs(doc, site))
+    L, f = layers_of(srv, np.array([0.0, 0.0, 45.0]), (0.0, 0.0, 0.0), ["landing_site", "position"])
+    P = L["position"].reshape(-1, 3).astype(np.float64)
+    ok = np.isfinite(P[:, 0])
+    h = math.radians(30.0)
+    dx, dy = P[:, 0] / 100.0, P[:, 1] / 100.0
+    bx = 3.0 + dx * math.cos(h) - dy * math.sin(h)
+    by = 2.5 + dx * math.sin(h) + dy * math.cos(h)
+    u = ((bx - cx) * math.cos(ang) + (by - cy) * math.sin(ang)) / a
+    v = (-(bx - cx) * math.sin(ang) + (by - cy) * math.cos(ang)) / b
+    r2 = u * u + v * v
+    got = L["landing_site"].ravel()
+    clear = ok & (np.abs(r2 - 1.0) > 0.02)               # off the polygon's chords
+    assert 0.05 < (r2[ok] < 1).mean() < 0.9
+    assert np.array_equal(got[clear] == 1, r2[clear] < 1.0)
