@@ -284,6 +284,9 @@ class AravisCamera:
             threading.Thread(target=objs.clear, name=f"release-{self.name}", daemon=True).start()
 
 
+_GVCP_CCP = 0x0A00       # GigE Vision bootstrap register: control channel privilege
+
+
 def _text(e: Exception) -> str:
     return getattr(e, "message", None) or str(e)
 
@@ -389,9 +392,14 @@ class AravisBackend:
         return shots[camera]
 
     def answers(self, c: str) -> bool:
-        """The camera answers on its control channel (a register read)."""
+        """The camera answers on its control channel and is still ours: a GigE camera that
+        restarted answers register reads but no longer streams to us, and says so by its
+        control channel privilege register (CCP) holding no controller."""
         try:
-            self.cams[c].cam.get_exposure_time()
+            cam = self.cams[c].cam
+            if cam.is_gv_device():
+                return bool(cam.get_device().read_register(_GVCP_CCP) & 0x3)
+            cam.get_exposure_time()
             return True
         except Exception:       # KeyError (not open) or a GVCP timeout: not answering
             return False

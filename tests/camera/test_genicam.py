@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from nodes.camera.aravis import CameraError, GigeSettings, frame_id_newer, pixel_layout
+from nodes.camera.aravis import CameraError, CameraLost, GigeSettings, frame_id_newer, pixel_layout
 from nodes.camera.debayer import half_gray8
 from sim import fake_gige as fg
 
@@ -154,6 +154,12 @@ def test_frames_across_the_16_bit_frame_id_wrap_and_trigger_sources(fakes):
             np.testing.assert_array_equal(shots["cam0"]["bayer"], fg.ramp_mono8(64, 48, ids[-1]))
         assert max(ids) == 65535 and min(ids) < 100 and len(set(ids)) == 150
         assert b.cams["cam0"].counts["stale"] == 0
+        # power-cycled between two stations: it answers reads but streams to nobody
+        fakes.kill("RL-W")
+        fakes.start("RL-W", addr=fakes.addr["RL-W"])
+        _, errors = b.capture_all(["cam0"], 150)
+        assert isinstance(errors["cam0"], CameraLost), errors
+        assert b.reconnect("cam0") and not b.capture_all(["cam0"], 150)[1]
     finally:
         b.close()
     with pytest.raises(CameraError, match=r"trigger source 'line1' not available \(has \['Line0', 'Software'\]"):
@@ -259,7 +265,7 @@ def test_camera_unplugged_mid_scan_holds_the_beam_then_the_scan_resumes(fakes, t
         assert p1["fault"] and p1["station"] == held
         assert max(abs(a - b) for a, b in zip(p0["positions"], p1["positions"])) < 1e-4
         assert abs(p1["positions"][0] - stations[held]) < 1e-3
-        fakes.start("RL-M1", addr=fakes_addr(fakes, "RL-M1"))  # plugged in again
+        fakes.start("RL-M1", addr=fakes.addr["RL-M1"])  # plugged in again
         assert wait_for(lambda: col.get("motion/events", "scan_event", event="done"), 90, 0.2), \
             procs.log("camera")[-3000:] + procs.log("motion")[-2000:]
         ids = [m.fields["frame_id"] for m in col.get("camera/frames")]
@@ -270,10 +276,6 @@ def test_camera_unplugged_mid_scan_holds_the_beam_then_the_scan_resumes(fakes, t
     finally:
         col.close()
         procs.close()
-
-
-def fakes_addr(fakes, serial):
-    return fakes.addr[serial]
 
 
 def node_ready(run_dir, name):
