@@ -224,16 +224,13 @@ def test_a_camera_gone_for_good_ends_the_node_naming_it(fakes, tmp_path):
         procs.close()
 
 
-@needs_fakes
-def test_camera_unplugged_mid_scan_holds_the_beam_then_the_scan_resumes(fakes, tmp_path):
+def _scan(procs, tmp_path, serials, stations, *camera_params):
+    """Hub, two simulated drives, the camera node (genicam, resetting motion's faults) and
+    the motion node scanning ``stations``; returns a Collector of the scan's topics."""
     from nodes.runtime import call
     from sim.scenario import Scenario
-    from tests.motion.mo_helpers import FAST, Collector, Procs, wait_for
+    from tests.motion.mo_helpers import FAST, Collector, wait_for
     Scenario(3, 1, "small").write_setup(tmp_path)
-    serials = {"cam0": "RL-M0", "cam1": "RL-M1"}
-    for s in serials.values():
-        fakes.start(s)
-    procs = Procs(tmp_path)
     topics = {"camera/frames": "lossless", "camera/events": "lossless", "motion/events": "lossless",
               "motion/station_halted": "lossless"}
     col = Collector(procs.run_dir, topics)
@@ -241,14 +238,61 @@ def test_camera_unplugged_mid_scan_holds_the_beam_then_the_scan_resumes(fakes, t
         procs.hub()
         procs.drive("drive_a", 1)
         procs.drive("drive_b", 2, phys_m=0.201)
-        _camera_node(procs, tmp_path / "setup" / "calibration.json", serials, "-p", "motion=motion")
-        procs.node("motion", "nodes.motion", "-p", f"channel={procs.channel}", *FAST, "-p", "heartbeat_timeout=1.5",
+        _camera_node(procs, tmp_path / "setup" / "calibration.json", serials, "-p", "motion=motion",
+                     *camera_params)
+        procs.node("motion", "nodes.motion", "-p", f"channel={procs.channel}", *FAST,
+                   "-p", "heartbeat_timeout=1.5",      # a drive heartbeat lost under load is not tested here
                    "--input", "camera_events=camera/events",
                    "--output", "station_halted=motion/station_halted", "--output", "events=motion/events",
                    *[a for t, pol in topics.items() for a in ("--policy", f"{t}={pol}")])
-        stations = [0.15, 0.3, 0.45, 0.6]
         assert wait_for(lambda: _try(lambda: call(procs.run_dir, "motion/scan", {"stations": stations}, 5)),
                         90, 0.5), procs.log("motion")[-2000:] + procs.log("camera")[-2000:]
+    except BaseException:
+        col.close()
+        procs.close()
+        raise
+    return col
+
+
+@needs_fakes
+def test_frames_that_never_complete_are_retried_a_few_times_then_the_beam_waits(fakes, tmp_path):
+    """cam1 loses 30 % of its packets: no frame of it completes. The camera answers, so the
+    node resets the motion fault and the station is halted at again, max_resumes times;
+    then the fault stays for the operator and nothing of the station was published."""
+    from nodes.runtime import call
+    from tests.motion.mo_helpers import Procs, wait_for
+    serials = {"cam0": "RL-R0", "cam1": "RL-R1"}
+    fakes.start("RL-R0")
+    fakes.start("RL-R1", loss=300)
+    procs = Procs(tmp_path)
+    col = _scan(procs, tmp_path, serials, [0.15, 0.3], "-p", "retries=0", "-p", "max_resumes=2")
+    try:
+        faults = lambda: col.get("camera/events", "scan_event", event="fault")  # noqa: E731
+        assert wait_for(lambda: len(faults()) >= 3, 120, 0.2), procs.log("camera")[-3000:]
+        time.sleep(3.0)                                    # no fourth attempt comes
+        assert len(faults()) == 3 and {f.fields["station"] for f in faults()} == {0}
+        assert all("serial RL-R1" in f.fields["detail"] and "RL-R0" not in f.fields["detail"]
+                   and ("incomplete" in f.fields["detail"] or "no frame" in f.fields["detail"])
+                   for f in faults())
+        assert len(col.get("motion/events", "scan_event", event="resumed")) == 2
+        assert call(procs.run_dir, "motion/status", {}, 10)["fault"]
+        assert col.get("camera/frames") == [] and len(col.get("motion/station_halted")) == 3
+    finally:
+        col.close()
+        procs.close()
+
+
+@needs_fakes
+def test_camera_unplugged_mid_scan_holds_the_beam_then_the_scan_resumes(fakes, tmp_path):
+    from nodes.runtime import call
+    from tests.motion.mo_helpers import Procs, wait_for
+    serials = {"cam0": "RL-M0", "cam1": "RL-M1"}
+    for s in serials.values():
+        fakes.start(s)
+    procs = Procs(tmp_path)
+    stations = [0.15, 0.3, 0.45, 0.6]
+    col = _scan(procs, tmp_path, serials, stations)
+    try:
         assert wait_for(lambda: {m.fields["station"] for m in col.get("camera/frames")} >= {1}, 90, 0.1), \
             procs.log("camera")[-3000:]
         fakes.kill("RL-M1")                                   # unplugged
