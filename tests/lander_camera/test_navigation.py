@@ -1,0 +1,71 @@
+"""The navigation evaluation (nodes/lander_camera/navigation.py): the true site's tiles, and
+tracking and odometry that measure what they claim."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+
+from nodes.geotiff import Raster, read_raster, write_raster
+from nodes.lander_camera.camera import PinholeCamera
+from nodes.lander_camera.navigation import bin_coords, evaluate, truth_tiles
+from nodes.lander_camera.render import Renderer
+from nodes.lander_camera.scene import load_scene
+from nodes.lander_camera.testset import make_tileset
+from nodes.lander_camera.trajectory import descent
+
+
+def test_truth_tiles_put_the_true_terrain_in_the_site(tmp_path):
+    """A run whose fused DEM is the truth plus 2 mm on its east half: the true site tile
+    is the fused one minus 0.2 m (x100) there, unchanged elsewhere, the other tiles the run's."""
+    run = tmp_path / "run"
+    make_tileset(run / "tiles", base="synthetic", site_size_m=30.0, base10_size_m=600.0,
+                 synthetic_size_m=6000.0, seed=1)
+    doc = json.loads((run / "tiles" / "index.json").read_text())
+    doc["site"].update({"scale": 100.0, "bin_centre": [1.0, 0.8], "heading_deg": 20.0})
+    (run / "tiles" / "index.json").write_text(json.dumps(doc))
+    # the DEM: 0.2 m x 0.2 m of bin (20 m on the Moon) at 3 mm around the bin centre
+    n = 67
+    yy, xx = np.mgrid[0:n, 0:n]
+    truth = (0.001 * np.sin(xx / 5.0) * np.cos(yy / 7.0)).astype(np.float32)
+    fused = truth + np.where(xx > n // 2, 0.002, 0.0).astype(np.float32)
+    for name, a in (("truth/height.tif", truth), ("dem/pel_dem.tif", fused)):
+        (run / name).parent.mkdir(parents=True, exist_ok=True)
+        write_raster(run / name, Raster(a, 0.9, 0.9, 0.003, "bin"))
+    idx = truth_tiles(run, tmp_path / "truth_tiles")
+    new = json.loads(idx.read_text())
+    site_t = next(t for t in new["tiles"] if t["priority"] == 2)
+    before = read_raster(run / "tiles" / "site.tif")
+    after = read_raster(tmp_path / "truth_tiles" / site_t["path"])
+    xs, ys = before.cell_centres()
+    X, Y = np.meshgrid(xs, ys)
+    bx, by = bin_coords(doc["site"], X, Y)
+    d = after.data - before.data
+    inside = (bx > 0.9 + 0.01) & (bx < 0.9 + 0.19) & (by < 0.9 - 0.01) & (by > 0.9 - 0.19)
+    east = inside & (bx > 0.9 + 0.003 * (n // 2 + 2))
+    west = inside & (bx < 0.9 + 0.003 * (n // 2 - 2))
+    assert east.sum() > 100 and west.sum() > 100
+    assert np.abs(d[east] + 0.2).max() < 1e-4 and np.abs(d[west]).max() < 1e-4
+    outside = (bx < 0.89) | (bx > 1.11) | (by > 0.91) | (by < 0.69)
+    assert np.abs(d[outside]).max() == 0.0
+    assert all(t["path"].startswith(str(run)) for t in new["tiles"] if t["priority"] != 2)
+
+
+def test_tracking_and_odometry_follow_a_descent(tmp_path):
+    """On a textured site the KLT tracks last frames and the odometry stays within a few
+    per cent of the path; the same frames against the poses reversed drift far off."""
+    idx = make_tileset(tmp_path, base="synthetic", site_size_m=120.0, base10_size_m=1000.0,
+                       synthetic_size_m=6000.0, seed=2)
+    s = load_scene(idx, 135.0, 15.0)
+    site = np.array([s.site["x"], s.site["y"], 0.0])
+    site[2] = float(s.height(site[0], site[1]))
+    poses = descent(site, 16, 120.0, h_end=40.0, offset_m=30.0)
+    cam = PinholeCamera.from_fov(256, 256, 50.0)
+    r = Renderer(s, cam)
+    frames = [r.render(q.R, q.C, q.t).image for q in poses]
+    got = evaluate(frames, cam.K, poses)
+    assert got["klt_tracks"] > 1000 and got["klt_mean_length"] > 3.0 and got["orb_matches_mean"] > 50
+    assert got["rotation_err_deg_median"] < 2.0 and got["end_position_drift_pct"] < 15.0, got
+    wrong = evaluate(frames[::-1], cam.K, poses)
+    assert wrong["end_position_drift_pct"] > 3 * got["end_position_drift_pct"], wrong
