@@ -32,7 +32,10 @@ PARAMS = {
                                       # model 4 4.58 mm instead of 4.66, model 3 seams 1.18 not 1.04)
     "speckle_size": (int, 50),
     "speckle_range": (float, 3.0),
-    "subpixel_radius": (int, 3),      # px: sub-pixel from the window cost; 0: SGM's own
+    "subpixel_radius": (int, 2),      # px: sub-pixel from the window cost; 0: SGM's own. The
+                                      # window's size sets the DEM's sharpness (a stone is a
+                                      # fraction of a pixel of disparity) against its noise:
+                                      # README "What the DEM resolves"
     "threads": (int, 1),
     "out": (str, ""),                 # the run's folder: depth files go to <out>/depth; "" none
 }

@@ -67,6 +67,6 @@ def test_edge_check_leaves_smooth_terrain_alone():
     msg = f"valid {v_old:.4f} -> {v_new:.4f}, |e| median {1e3 * np.median(np.abs(e_old)):.2f} -> " \
           f"{1e3 * np.median(np.abs(e_new)):.2f} mm"
     print(msg)
-    # measured: valid 0.7378 -> 0.7367, |e| median 1.69 -> 1.69 mm
+    # measured (sub-pixel window 5 x 5): valid 0.7378 -> 0.7367, |e| median 2.17 -> 2.17 mm
     assert v_new > v_old - 0.01, msg
     assert np.median(np.abs(e_new)) <= 1.02 * np.median(np.abs(e_old)), msg
