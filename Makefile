@@ -20,6 +20,10 @@ $(STAMP): pyproject.toml
 	  echo "installing Debian's Aravis (GigE Vision cameras, the fake camera) and what PyGObject builds against"; \
 	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq aravis-tools aravis-tools-cli gir1.2-aravis-0.8 libgirepository1.0-dev libcairo2-dev pkg-config || { \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq aravis-tools aravis-tools-cli gir1.2-aravis-0.8 libgirepository1.0-dev libcairo2-dev pkg-config; }; }
+	@dpkg -s chromium >/dev/null 2>&1 || { \
+	  echo "installing Debian's chromium (the report's test opens report.html headless)"; \
+	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium || { \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; }; }
 	@test -x $(PY) || python3 -m venv .venv
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[test]'

@@ -262,9 +262,21 @@ def render_html(rep: dict) -> str:
                          "<tr>" + "".join(f"<td>{html.escape(_fmt(f.get(c)))}</td>" for c in cols) + "</tr>"
                          for f in fails) + "</table>")
     parts.append("<h2>Pictures</h2>" + "".join(
-        f"<figure style='display:inline-block;width:48%'><img style='max-width:100%' src='{html.escape(p)}'>"
+        f"<figure style='display:inline-block;width:48%'><img style='max-width:100%' "
+        f"src='{_embedded(Path(rep.get('out', '.')) / p)}'>"
         f"<figcaption>{html.escape(k)}</figcaption></figure>" for k, p in rep.get("pictures", {}).items()))
     return "\n".join(parts)
+
+
+def _embedded(path: Path) -> str:
+    """A picture as a data URI: report.html stands alone (mailed, moved, opened anywhere)."""
+    import base64
+    kind = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg"}.get(path.suffix.lower(), "image/png")
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return html.escape(path.name)      # gone since the report was scored: a broken picture, named
+    return f"data:{kind};base64,{base64.b64encode(data).decode()}"
 
 
 def _fmt(v) -> str:

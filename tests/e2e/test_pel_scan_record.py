@@ -110,3 +110,68 @@ def test_the_final_dem_and_every_tile_are_cloud_optimized_geotiffs(record):
         assert valid, (p.name, errors)
     for t in index["tiles"]:
         assert read_raster(out / "tiles" / t["path"]).crs == index["crs"]     # the lunar CRS kept
+
+
+def test_a_depth_maps_point_cloud_lies_on_the_true_terrain(record):
+    from nodes.products import depth_points
+    out, _ = record
+    truth = read_raster(out / "truth" / "height.tif")
+    errs = []
+    for f in sorted((out / "depth" / "refined").rglob("*.npz"))[:3]:
+        P, _ = depth_points(f)
+        col = np.floor((P[:, 0] - truth.x0) / truth.res).astype(int)
+        row = np.floor((truth.y_top - P[:, 1]) / truth.res).astype(int)
+        ok = (row >= 0) & (row < truth.shape[0]) & (col >= 0) & (col < truth.shape[1])
+        z = truth.data[row[ok], col[ok]]
+        dz = P[ok, 2] - z
+        errs.append(np.nanmedian(np.abs(dz)))
+        print(f"{f.name}: {len(P)} points, median |z - truth| {errs[-1] * 1e3:.2f} mm")
+    # the truth grid's 3 mm cells on a relief of centimetres: a few mm at most
+    assert errs and max(errs) < 3e-3, errs
+
+
+def test_the_report_stands_alone_with_its_pictures_embedded(record):
+    import base64
+    import re
+
+    import cv2
+    out, _ = record
+    rep = json.loads((out / "report.json").read_text())
+    page = (out / "report.html").read_text()
+    srcs = re.findall(r"<img[^>]* src='([^']*)'", page)
+    assert len(srcs) == len(rep["pictures"]) > 0
+    for s in srcs:
+        assert s.startswith("data:image/"), s[:80]
+        img = cv2.imdecode(np.frombuffer(base64.b64decode(s.split(",", 1)[1]), np.uint8), cv2.IMREAD_UNCHANGED)
+        assert img is not None and img.size > 0
+
+
+def test_chromium_shows_every_picture_of_the_report(record, tmp_path):
+    """Headless Chromium (Debian's, installed by make setup) opens a copy of report.html moved
+    away from its run (so only what is embedded can load) and counts the pictures it decoded."""
+    import re
+    import shutil
+    import subprocess
+
+    import cv2
+    chromium = shutil.which("chromium")
+    assert chromium, "Debian's chromium is not installed (make setup installs it)"
+    out, _ = record
+    n = len(json.loads((out / "report.json").read_text())["pictures"])
+    probe = ("<script>window.addEventListener('load', () => { const i = [...document.images]; "
+             "document.body.insertAdjacentHTML('beforeend', `<p id=probe>loaded ${i.filter(x => x.complete "
+             "&& x.naturalWidth > 0).length} of ${i.length}</p>`); });</script>")
+    page = tmp_path / "mailed" / "report.html"
+    page.parent.mkdir()
+    page.write_text((out / "report.html").read_text() + probe)
+    base = [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+            f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=10000"]
+    dom = subprocess.run(base + ["--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120)
+    m = re.search(r"loaded (\d+) of (\d+)", dom.stdout)
+    assert m, dom.stderr[-2000:]
+    assert int(m.group(1)) == int(m.group(2)) == n > 0
+    shot = tmp_path / "report.png"
+    subprocess.run(base + ["--window-size=1280,1600", f"--screenshot={shot}", page.as_uri()],
+                   capture_output=True, timeout=120)
+    img = cv2.imread(str(shot))
+    assert img is not None and img.shape[:2] == (1600, 1280) and img.std() > 10
