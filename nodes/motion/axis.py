@@ -12,7 +12,7 @@ Pitfalls of canopen 2.4's ``BaseNode402`` handled here:
 - there is no profile-position helper: ``command_move`` sets the target and raises the
   new-set-point bit, ``release_setpoint`` clears it after the drive acknowledged.
 
-The PDO layout is written explicitly (``PDO_LAYOUT``): state-machine commands and the mode
+The PDO layout is written explicitly (``PDO_ROLES``): state-machine commands and the mode
 go at once (asynchronous RPDOs), set-points synchronously (applied by every drive at the
 next SYNC, so that the axes of a beam start together whatever the master's timing), and the
 statusword and position answer every SYNC. What an EDS lacks is handled at ``configure``:
@@ -35,25 +35,25 @@ log = logging.getLogger("motion.axis")
 
 PDO_NOT_VALID = 1 << 31
 
-# (kind, number) -> (objects as (index, bits), transmission): "async" is 255 (RPDO: at once;
-# TPDO: on change and on its event timer), "sync" is 1 (RPDO: at the next SYNC; TPDO: every SYNC)
-PDO_LAYOUT = {
-    ("rx", 1): ([(0x6040, 16)], "async"),               # state machine, quick stop
-    ("rx", 2): ([(0x6060, 8)], "async"),                # mode of operation
-    ("rx", 3): ([(0x6040, 16), (0x607A, 32)], "sync"),  # set-points
-    ("tx", 1): ([(0x6041, 16), (0x6064, 32)], "sync"),  # state and position at each SYNC
-    ("tx", 2): ([(0x6061, 8), (0x606C, 32), (0x603F, 16)], "async"),
+# the PDOs the beam needs, by role: (kind, objects as (index, bits, required), transmission).
+# "async" is 255 (RPDO: applied at once; TPDO: on change and on its event timer), "sync" is 1
+# (RPDO: applied at the next SYNC; TPDO: every SYNC). Each role takes the lowest-numbered free
+# PDO of its kind with mapping room for its required objects; optional objects go in while
+# there is room. A role whose required objects are not PDO-mappable falls back to SDO.
+PDO_ROLES = {
+    "command": ("rx", [(0x6040, 16, True)], "async"),                      # state machine, quick stop
+    "mode": ("rx", [(0x6060, 8, True)], "async"),                          # mode of operation
+    "setpoint": ("rx", [(0x6040, 16, True), (0x607A, 32, True)], "sync"),  # set-points
+    "sample": ("tx", [(0x6041, 16, True), (0x6064, 32, True)], "sync"),    # state, position
+    "status": ("tx", [(0x6061, 8, True), (0x603F, 16, False), (0x606C, 32, False)], "async"),
 }
+SDO_FALLBACK_ROLES = ("mode", "status")     # rare, not time-critical: SDO will do
 # objects without which the beam cannot run: (index, what it is)
 MANDATORY = {
     0x6040: "controlword", 0x6041: "statusword", 0x6060: "modes of operation",
     0x6061: "modes of operation display", 0x6064: "position actual value",
     0x607A: "target position", 0x6081: "profile velocity", 0x6083: "profile acceleration",
     0x6098: "homing method", 0x1017: "producer heartbeat time",
-    0x1400: "RPDO1 communication", 0x1401: "RPDO2 communication", 0x1402: "RPDO3 communication",
-    0x1600: "RPDO1 mapping", 0x1601: "RPDO2 mapping", 0x1602: "RPDO3 mapping",
-    0x1800: "TPDO1 communication", 0x1801: "TPDO2 communication",
-    0x1A00: "TPDO1 mapping", 0x1A01: "TPDO2 mapping",
 }
 # optional objects and what the node does without them
 FALLBACK = {
@@ -177,13 +177,7 @@ class Axis(BaseNode402):
         if missing:
             raise MotionError(f"axis {self.name} (node {self.id}): the drive's EDS lacks "
                               f"{', '.join(missing)}: not usable as a beam axis")
-        for (kind, n), (objs, _) in PDO_LAYOUT.items():
-            for index, _bits in objs:
-                if index in od and not getattr(od[index], "pdo_mappable", True):
-                    if index in FALLBACK:
-                        continue
-                    raise MotionError(f"axis {self.name} (node {self.id}): 0x{index:04X} is not "
-                                      f"PDO-mappable in the drive's EDS ({kind.upper()}PDO{n} needs it)")
+        self.layout = self._plan_pdos()
         if 0x6502 in od:
             modes = od[0x6502].default or 0
             if modes and not (modes & 0x01 and modes & 0x20):
@@ -194,6 +188,54 @@ class Axis(BaseNode402):
             for i in self.absent:
                 log.warning("axis %s (node %d): EDS has no 0x%04X %s", self.name, self.id, i, FALLBACK[i])
             self._checked = True
+
+    def _mappable(self, index: int) -> bool:
+        od = self.object_dictionary
+        return index in od and bool(getattr(od[index], "pdo_mappable", True))
+
+    def _pdo_room(self, kind: str) -> dict[int, int]:
+        """PDO number -> mapping entries the EDS gives it, for the PDOs it has."""
+        base = 0x1600 if kind == "rx" else 0x1A00
+        room = {}
+        for n in range(1, 513):
+            comm, mapping = base - 0x200 + n - 1, base + n - 1
+            if comm not in self.object_dictionary or mapping not in self.object_dictionary:
+                if n > 8:
+                    break
+                continue
+            room[n] = max(0, len(self.object_dictionary[mapping].subindices) - 1)
+        return room
+
+    def _plan_pdos(self) -> dict[str, tuple[int, list[tuple[int, int]], str]]:
+        """Role -> (PDO number, objects, transmission) for this drive's EDS; refuses (naming
+        what is missing) when a time-critical role cannot be mapped."""
+        free = {"rx": self._pdo_room("rx"), "tx": self._pdo_room("tx")}
+        plan = {}
+        for role, (kind, objs, trans) in PDO_ROLES.items():
+            required = [(i, b) for i, b, req in objs if req]
+            unmappable = [i for i, _ in required if not self._mappable(i)]
+            if unmappable:
+                if role in SDO_FALLBACK_ROLES:
+                    log.warning("axis %s (node %d): 0x%04X is not PDO-mappable: %s over SDO",
+                                self.name, self.id, unmappable[0], role)
+                    continue
+                raise MotionError(f"axis {self.name} (node {self.id}): 0x{unmappable[0]:04X} is not "
+                                  f"PDO-mappable in the drive's EDS (the {role} PDO needs it)")
+            fits = [n for n, room in sorted(free[kind].items()) if room >= len(required)]
+            if not fits:
+                raise MotionError(
+                    f"axis {self.name} (node {self.id}): no free {kind.upper()}PDO with room for "
+                    f"{len(required)} objects ({', '.join(f'0x{i:04X}' for i, _ in required)}) for "
+                    f"the {role} PDO; the EDS has {kind.upper()}PDOs with {sorted(free[kind].values())} entries")
+            n = fits[0]
+            room = free[kind].pop(n)
+            chosen = list(required)
+            for i, b, req in objs:
+                if not req and self._mappable(i) and len(chosen) < room \
+                        and sum(bb for _, bb in chosen) + b <= 64:
+                    chosen.append((i, b))
+            plan[role] = (n, chosen, trans)
+        return plan
 
     def _has(self, index: int, sub: int = 0) -> bool:
         od = self.object_dictionary
@@ -239,8 +281,9 @@ class Axis(BaseNode402):
             raise MotionError(f"axis {self.name} (node {self.id}): configuration over SDO "
                               f"failed: {e}") from None
         self.setup_pdos(upload=False)
-        if self._on_position not in self.tpdo[1].callbacks:
-            self.tpdo[1].add_callback(self._on_position)
+        sample = self.tpdo[self.layout["sample"][0]]
+        if self._on_position not in sample.callbacks:
+            sample.add_callback(self._on_position)
         self.nmt.state = "OPERATIONAL"
         self.bootups = 0
         self.configured = True
@@ -261,9 +304,10 @@ class Axis(BaseNode402):
         return code
 
     def _map_pdos(self) -> None:
+        used = {(PDO_ROLES[role][0], n): (objs, trans) for role, (n, objs, trans) in self.layout.items()}
         for kind, maps in (("tx", self.tpdo), ("rx", self.rpdo)):
             for n, m in maps.map.items():
-                layout = PDO_LAYOUT.get((kind, n))
+                layout = used.get((kind, n))
                 if layout is None:
                     cob = m.com_record[1].raw
                     if not cob & PDO_NOT_VALID:
@@ -273,8 +317,7 @@ class Axis(BaseNode402):
                 objs, wanted = layout
                 m.clear()
                 for index, bits in objs:
-                    if index in self.object_dictionary:
-                        m.add_variable(index, 0, bits)
+                    m.add_variable(index, 0, bits)
                 m.cob_id = m.predefined_cob_id
                 m.trans_type = self._trans_type(m.com_record, wanted)
                 m.event_timer = None
@@ -311,7 +354,7 @@ class Axis(BaseNode402):
         ``ANSWER_CYCLES`` SYNCs without one."""
         t0, n0 = time.time(), self._cycles()
         hard_end = time.monotonic() + 30.0        # a SYNC producer that died
-        pdo = self.tpdo[1]
+        pdo = self.tpdo[self.layout["sample"][0]]
         while self.sample_t <= t0:
             if self._cycles() - n0 > self.ANSWER_CYCLES or time.monotonic() > hard_end:
                 raise MotionError(f"axis {self.name} (node {self.id}): no {what} answering "
@@ -342,20 +385,26 @@ class Axis(BaseNode402):
         """Switch the mode of operation (``"profile_position"``, ``"homing"``) and confirm it."""
         code = c.MODES[mode]
         with self._tx:
-            self.rpdo_pointers[0x6060].raw = code
-            self.rpdo_pointers[0x6060].pdo_parent.transmit()
+            if 0x6060 in self.rpdo_pointers:
+                self.rpdo_pointers[0x6060].raw = code
+                self.rpdo_pointers[0x6060].pdo_parent.transmit()
+            else:
+                self.sdo[0x6060].raw = code
         n0 = self._cycles()
         hard_end = time.monotonic() + 30.0
-        while self.tpdo_values.get(0x6061) != code:
+        while self.mode_display != code:
             if self._cycles() - n0 > self.MODE_CYCLES or time.monotonic() > hard_end:
                 raise MotionError(f"axis {self.name}: mode {mode} ({code}) not confirmed, drive "
-                                  f"shows {self.tpdo_values.get(0x6061)}")
-            self.tpdo_pointers[0x6061].pdo_parent.wait_for_reception(0.05)
+                                  f"shows {self.mode_display}")
+            if 0x6061 in self.tpdo_pointers:
+                self.tpdo_pointers[0x6061].pdo_parent.wait_for_reception(0.05)
+            else:
+                time.sleep(0.02)
 
     # --- non-blocking commands -------------------------------------------------------------
     def _setpoint(self, cw: int, target: int | None = None) -> None:
         """Controlword (and target) on the synchronous RPDO3: applied at the next SYNC."""
-        m = self.rpdo[3]
+        m = self.rpdo[self.layout["setpoint"][0]]
         if target is not None:
             m[0x607A].raw = int(target)
         m[0x6040].raw = cw
@@ -389,8 +438,7 @@ class Axis(BaseNode402):
                 return             # not configured yet: nothing moves, and SDO would block
             try:
                 self.send_controlword(c.CW_QUICK_STOP)
-                if self.rpdo[3].enabled:
-                    self._setpoint(c.CW_QUICK_STOP)
+                self._setpoint(c.CW_QUICK_STOP)
             except Exception as e:   # a bus error must not hide the fault being handled
                 log.error("axis %s: quick stop not sent: %s", self.name, e)
 
@@ -417,4 +465,6 @@ class Axis(BaseNode402):
 
     @property
     def mode_display(self) -> int:
-        return int(self.tpdo_values.get(0x6061, 0))
+        if 0x6061 in self.tpdo_values:
+            return int(self.tpdo_values[0x6061])
+        return int(self.sdo[0x6061].raw)     # not PDO-mappable on this drive

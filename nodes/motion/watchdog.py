@@ -172,7 +172,8 @@ class FaultWatch:
             code = ax.error_code or 0x1000
             self.trip(Fault(ax.name, code, c.error_text(code), "drive_fault"))
         phase = self.phase
-        if phase in ("ack", "moving") and ax.mode_display == c.MODES["profile_position"] \
+        mode = ax.tpdo_values.get(0x6061, c.MODES["profile_position"])   # SDO-only: the node set it
+        if phase in ("ack", "moving") and mode == c.MODES["profile_position"] \
                 and sw & c.SW_FOLLOWING_ERROR:
             self.trip(Fault(ax.name, 0x8611, c.error_text(0x8611), "following_error"))
         if phase in MOTION_PHASES and st != "OPERATION ENABLED":

@@ -155,7 +155,8 @@ class SimDrive:
             obj = obj[sub]
         raw = self.node.data_store.get(index, {}).get(sub)
         if raw is None:
-            return obj.value if obj.value is not None else obj.default
+            # some vendors' files give an object neither a value nor a default: 0 at power-on
+            return obj.value if obj.value is not None else (obj.default if obj.default is not None else 0)
         return obj.decode_raw(raw)
 
     def _on_read(self, index, subindex, od):

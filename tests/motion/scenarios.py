@@ -166,8 +166,13 @@ class Rig:
         return bool(wait_for(lambda: station in self.halted(), timeout, 0.01))
 
     def moving(self) -> bool:
-        st = {m.fields["axis"]: m for m in self.col.get("motion/axis_state")[-4:]}
-        return any(abs(m.fields["velocity"]) > 0.05 for m in st.values())
+        """An axis moved between its last two states (not every drive maps its velocity)."""
+        states = self.col.get("motion/axis_state")[-8:]
+        for axis in ("a", "b"):
+            pos = [m.fields["position"] for m in states if m.fields["axis"] == axis][-2:]
+            if len(pos) == 2 and abs(pos[1] - pos[0]) > 0.002:
+                return True
+        return False
 
     def wait_moving(self, timeout: float = 30) -> bool:
         return bool(wait_for(self.moving, timeout, 0.005))
