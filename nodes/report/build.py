@@ -156,6 +156,78 @@ def descent_frames(folder: Path) -> list[Path]:
     return [folder / f["image"] for f in frames if (folder / f["image"]).is_file()]
 
 
+# the targets of the README's headline table: (what, where in report.json, factor to the
+# unit, unit, limit, "<=" or ">=")
+TARGETS = [
+    ("DEM RMSE after removing the best plane", ("dem", "pel_dem", "rmse_plane"), 1e3, "mm", 1.5, "<="),
+    ("DEM median absolute error (after the plane)", ("dem", "pel_dem", "median_abs_plane"), 1e3, "mm", 0.5, "<="),
+    ("DEM coverage", ("dem", "pel_dem", "coverage"), 100.0, "%", 99.95, ">="),
+    ("DEM cells filled", ("dem", "pel_dem", "filled_fraction"), 100.0, "%", 2.0, "<="),
+    ("seam ratio (overlap borders / interior)", ("dem", "pel_dem", "seam_ratio"), 1.0, "", 1.2, "<="),
+    ("camera rotations RMS after a similarity", ("orientation", "refined", "rot_rms_deg_aligned"), 1.0, "deg", 0.002, "<="),
+    ("camera centres RMS after a similarity", ("orientation", "refined", "centre_rms_mm_aligned"), 1.0, "mm", 0.3, "<="),
+]
+
+
+def target_rows(rep: dict) -> list[dict]:
+    """Each target of ``TARGETS`` the report has a figure for: value, limit, pass."""
+    rows = []
+    for what, keys, k, unit, limit, op in TARGETS:
+        v = rep
+        for key in keys:
+            v = v.get(key) if isinstance(v, dict) else None
+        if not isinstance(v, (int, float)) or not math.isfinite(v):
+            continue
+        v = float(v) * k
+        rows.append({"what": what, "value": v, "unit": unit, "target": f"{op} {limit:g}",
+                     "pass": bool(v <= limit if op == "<=" else v >= limit)})
+    return rows
+
+
+def error_histogram(path: Path, errors: dict[str, np.ndarray], limit_mm: float = 10.0) -> Path:
+    """Histogram of DEM - truth (mm) per DEM, written to ``path`` (PNG)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 3.2), dpi=100)
+    bins = np.linspace(-limit_mm, limit_mm, 101)
+    for label, e in errors.items():
+        e = np.asarray(e, np.float64)[np.isfinite(e)] * 1e3
+        ax.hist(np.clip(e, -limit_mm, limit_mm), bins=bins, histtype="step", label=label, density=True)
+    ax.set_xlabel("DEM - truth (mm; the outer bins hold all beyond)")
+    ax.set_ylabel("density")
+    ax.set_yscale("log")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_name("." + path.stem + ".part.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def timeline(path: Path, timings: dict[str, float]) -> Path | None:
+    """The stages' completion times (s from the start) as a bar plot, written to ``path``."""
+    items = sorted((float(t), k) for k, t in timings.items() if isinstance(t, (int, float)))
+    if not items:
+        return None
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 0.35 * len(items) + 1.0), dpi=100)
+    ax.barh([k for _, k in items], [t for t, _ in items], color="#4a7ab0")
+    for i, (t, _) in enumerate(items):
+        ax.text(t, i, f" {t:.0f} s", va="center", fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlabel("s from the start of the run")
+    fig.tight_layout()
+    tmp = path.with_name("." + path.stem + ".part.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
 def build_report(out_dir: str | os.PathLike, timings: dict[str, float] | None = None,
                  extra: dict | None = None) -> dict:
     """Score the run in ``out_dir`` and write ``report.json`` and ``report.html`` there.
@@ -180,6 +252,7 @@ def build_report(out_dir: str | os.PathLike, timings: dict[str, float] | None = 
     if errors:
         from nodes.fusion.figures import error_maps
         pictures["DEM error maps"] = error_maps(out / "dem" / "error_maps.png", errors, limit=3e-3)
+        pictures["DEM error histogram"] = error_histogram(out / "dem" / "error_histogram.png", errors)
     truth_poses = out / "truth" / "poses.json"
     rep["orientation"] = {q: orientation_figures(out / "poses" / f"{q}.json", truth_poses)
                           for q in ("preview", "refined")
@@ -193,8 +266,12 @@ def build_report(out_dir: str | os.PathLike, timings: dict[str, float] | None = 
     sheet = contact_sheet(frames, out / "descent_contact_sheet.png")
     if sheet:
         pictures["descent"] = sheet
+    tl = timeline(out / "timeline.png", rep["timings_s"])
+    if tl is not None:
+        pictures["stage timeline"] = tl
     from nodes.failures import read_failures
     rep["failures"] = read_failures(out)
+    rep["targets"] = target_rows(rep)
     rep["pictures"] = {k: str(v.relative_to(out)) for k, v in pictures.items()}
     rep = _jsonable(rep)
     _write_text(out / "report.json", json.dumps(rep, indent=1))
@@ -244,6 +321,7 @@ def render_html(rep: dict) -> str:
              "th,td{border:1px solid #ccc;padding:2px 8px;text-align:left}img{max-width:48%;margin:4px}</style>",
              f"<h1>regolab run report</h1><p>{html.escape(rep.get('out', ''))}</p>",
              "<h2>Headline</h2><ul>" + "".join(f"<li>{html.escape(s)}</li>" for s in headline(rep)) + "</ul>",
+             _targets_html(rep.get("targets", [])),
              "<h2>Timings (s)</h2>" + table(rep.get("timings_s", {}))]
     for stem, m in rep.get("dem", {}).items():
         parts.append(f"<h2>DEM {html.escape(stem)} against the truth (m)</h2>" + table(m))
@@ -266,6 +344,16 @@ def render_html(rep: dict) -> str:
         f"src='{_embedded(Path(rep.get('out', '.')) / p)}'>"
         f"<figcaption>{html.escape(k)}</figcaption></figure>" for k, p in rep.get("pictures", {}).items()))
     return "\n".join(parts)
+
+
+def _targets_html(rows: list[dict]) -> str:
+    if not rows:
+        return ""
+    mark = {True: "<td style='color:#080'>&#10003; pass</td>", False: "<td style='color:#b00'>&#10007; miss</td>"}
+    return ("<h2>Against the targets</h2><table><tr><th>what</th><th>this run</th><th>target</th><th></th></tr>"
+            + "".join(f"<tr><th>{html.escape(r['what'])}</th><td>{r['value']:.4g} {html.escape(r['unit'])}</td>"
+                      f"<td>{html.escape(r['target'])} {html.escape(r['unit'])}</td>{mark[r['pass']]}</tr>"
+                      for r in rows) + "</table>")
 
 
 def _embedded(path: Path) -> str:
