@@ -23,9 +23,27 @@ def test_a_clone_finds_every_dataset_inside_itself(tmp_path):
         assert "Source:" in text and "Licence:" in text, folder
 
 
+def _code_strings(path: Path) -> list[str]:
+    """The string constants of a Python file that are not docstrings (what code can open)."""
+    import ast
+    tree = ast.parse(path.read_text(errors="replace"))
+    docs = {id(n.body[0].value) for n in ast.walk(tree)
+            if isinstance(n, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef))
+            and n.body and isinstance(n.body[0], ast.Expr) and isinstance(n.body[0].value, ast.Constant)}
+    return [n.value for n in ast.walk(tree) if isinstance(n, ast.Constant) and isinstance(n.value, str)
+            and id(n) not in docs]
+
+
 def test_no_tracked_file_reads_from_a_sibling_folder():
     files = subprocess.run(["git", "ls-files", "*.py", "*.toml", "Makefile", ".ci/*"], cwd=ROOT,
                            capture_output=True, text=True, check=True).stdout.split()
-    hits = [f for f in files if "shared/data" in (ROOT / f).read_text(errors="replace")
-            and f != "tests/test_stands_alone.py"]
+    hits = []
+    for f in files:
+        if f == "tests/test_stands_alone.py":
+            continue
+        if f.endswith(".py"):
+            if any("shared/data" in s or "../shared" in s or s == "shared" for s in _code_strings(ROOT / f)):
+                hits.append(f)
+        elif "shared/data" in (ROOT / f).read_text(errors="replace"):
+            hits.append(f)
     assert hits == []
