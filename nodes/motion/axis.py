@@ -333,9 +333,12 @@ class Axis(BaseNode402):
         self.tpdo_pointers.clear()
         self.rpdo_pointers.clear()
 
-    def send_controlword(self, cw: int) -> None:
-        """A state-machine command, sent at once (RPDO1)."""
+    def send_controlword(self, cw: int, *, stopping: bool = False) -> None:
+        """A state-machine command, sent at once (the command RPDO). Refused after a quick
+        stop until ``clear_trip`` (an enable would take the drive out of QUICK STOP ACTIVE)."""
         with self._tx:
+            if self.tripped and not stopping:
+                raise MotionError(f"axis {self.name}: quick-stopped, reset first")
             self._cw = cw
             self.controlword = cw
 
@@ -437,7 +440,7 @@ class Axis(BaseNode402):
             if 0x6040 not in self.rpdo_pointers:
                 return             # not configured yet: nothing moves, and SDO would block
             try:
-                self.send_controlword(c.CW_QUICK_STOP)
+                self.send_controlword(c.CW_QUICK_STOP, stopping=True)
                 self._setpoint(c.CW_QUICK_STOP)
             except Exception as e:   # a bus error must not hide the fault being handled
                 log.error("axis %s: quick stop not sent: %s", self.name, e)

@@ -113,10 +113,11 @@ class BeamController:
         self.homed = False
         for ax in self.axes:
             ax.set_mode("homing")
+        self._t0 = time.time()
+        if not self.watch.advance("idle", "homing", homed=False):
+            raise MotionError("cannot home: a fault came while homing was being set up")
         for ax in self.axes:
             ax.command_home()
-        self.phase = "homing"
-        self._t0 = time.time()
 
     def start_move(self, x_m: float) -> None:
         self.check_target(float(x_m))
@@ -126,7 +127,8 @@ class BeamController:
         target = int(round(x_m * self.cpm))
         self.target_m = float(x_m)
         self._t0 = time.time()
-        self.phase = "ack"
+        if not self.watch.advance("idle", "ack"):
+            raise MotionError("cannot move: a fault came while the move was being set up")
         if self.sync is not None:
             with self.sync.lock:          # no SYNC between them: both start at the same SYNC
                 for ax in self.axes:
@@ -178,6 +180,7 @@ class BeamController:
         except Exception:
             for ax in self.axes:
                 ax.quick_stop()
+            self._interrupted(since)      # a new fault is the cause: name it
             raise
         finally:
             w.resetting = False
@@ -225,30 +228,32 @@ class BeamController:
                 return self.watch.take()
             done = c.SW_HOMING_ATTAINED | c.SW_TARGET_REACHED
             if all(sw & done == done for sw in sws):
-                for ax in self.axes:
-                    ax.send_controlword(c.CW_ENABLE_OPERATION)   # bit 4 down: the pitfall
-                for ax in self.axes:
-                    ax.set_mode("profile_position")
+                try:
+                    for ax in self.axes:
+                        ax.send_controlword(c.CW_ENABLE_OPERATION)   # bit 4 down: the pitfall
+                    for ax in self.axes:
+                        ax.set_mode("profile_position")
+                except MotionError:
+                    return self.watch.take()      # a fault came meanwhile: it stopped the beam
                 off = [p for p in self.positions_m() if abs(p) > self.arrive_window_m]
                 if off:
                     self.stop(f"homing not confirmed: positions {self.positions_m()} m after "
                               f"homing", "homing")
                     return self.watch.take()
-                self.homed = True
-                self.phase = "idle"
-                out.append(Homed(self.positions_m()))
+                if self.watch.advance("homing", "idle", homed=True):
+                    out.append(Homed(self.positions_m()))
         elif self.phase == "ack":
             if all(sw & c.SW_SETPOINT_ACK for sw in sws):
                 for ax in self.axes:
                     ax.release_setpoint()
-                self.phase = "moving"
+                self.watch.advance("ack", "moving")
         elif self.phase == "moving":
             pos = self.positions_m()
             if (all(sw & c.SW_TARGET_REACHED and not sw & c.SW_SETPOINT_ACK for sw in sws)
                     and all(abs(p - self.target_m) <= self.arrive_window_m for p in pos)):
-                self.phase = "idle"
-                out.append(Arrived(self.target_m, pos))
-        return out
+                if self.watch.advance("moving", "idle"):
+                    out.append(Arrived(self.target_m, pos))
+        return out + self.watch.take()
 
     def axis_states(self) -> list[dict]:
         """Fields of one ``axis_state`` message per axis."""

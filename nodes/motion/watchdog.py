@@ -99,6 +99,17 @@ class FaultWatch:
             self.on_fault()
         return True
 
+    def advance(self, expected: str, new: str, homed: bool | None = None) -> bool:
+        """The event loop's phase change, made only if no fault came in between (a trip from
+        the bus thread is never overwritten by a step that began before it)."""
+        with self._lock:
+            if self.phase != expected or self.first is not None:
+                return False
+            self.phase = new
+            if homed is not None:
+                self.homed = homed
+            return True
+
     def take(self) -> list[Fault]:
         """Faults latched since the last call, in order."""
         with self._lock:
