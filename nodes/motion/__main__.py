@@ -35,6 +35,9 @@ PARAMS = {
     "following_error_window": (float, 0.02),  # m
     "heartbeat_ms": (int, 100),
     "heartbeat_timeout": (float, 0.35),   # s
+    # s without the master's heartbeat after which each drive faults itself (0x1016): the
+    # drives stop if this process dies or hangs
+    "master_heartbeat_timeout": (float, 0.5),
     "sync_ms": (int, 20),
     "tick": (float, 0.02),                # s
     "plan": (str, ""),
@@ -62,7 +65,7 @@ def _settings(p):
         homing_method=p["homing_method"], homing_speed_switch=int(p["homing_velocity"] * cpm),
         homing_speed_zero=int(0.1 * p["homing_velocity"] * cpm),
         homing_acceleration=int(4 * p["acceleration"] * cpm), heartbeat_ms=p["heartbeat_ms"],
-        tpdo_cycle_ms=p["sync_ms"])
+        tpdo_cycle_ms=p["sync_ms"], master_timeout_ms=int(round(p["master_heartbeat_timeout"] * 1000)))
 
 
 class MotionNode:
