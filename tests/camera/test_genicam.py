@@ -347,14 +347,21 @@ def test_acquire_genicam_launch_triggers_every_camera_inside_each_halted_window(
     ROOT = fg.__file__.rsplit("/sim/", 1)[0]
     net = fg.free_address(200).rsplit(".", 1)[0].replace("127.0.77", "127.0.78")
     out = tmp_path / "out"
-    p = subprocess.run([sys.executable, "-m", "nodes.runtime.cli", "launch",
-                        f"{ROOT}/launch/acquire_genicam.toml", "--run-dir", str(tmp_path / "run"),
-                        f"out={out}", f"can_port={free_port()}", f"cam_net={net}", "serial_prefix=T",
-                        "pixel_format=Mono8", "loss=20", "packet_size=8000",
-                        "--set", "motion.heartbeat_timeout=1.5"],    # a loaded CI machine
-                       cwd=ROOT, env=env(), capture_output=True, text=True, timeout=240)
-    assert p.returncode == 0, p.stdout[-4000:] + p.stderr[-2000:]
-    assert "incomplete frame" in p.stdout + p.stderr     # packets were lost, frames retried
+    launch = subprocess.Popen([sys.executable, "-m", "nodes.runtime.cli", "launch",
+                               f"{ROOT}/launch/acquire_genicam.toml", "--run-dir", str(tmp_path / "run"),
+                               f"out={out}", f"can_port={free_port()}", f"cam_net={net}",
+                               "serial_prefix=T", "pixel_format=Mono8", "loss=20", "packet_size=8000",
+                               "--set", "motion.heartbeat_timeout=1.5"],   # a loaded CI machine
+                              cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                              text=True)
+    try:
+        text, _ = launch.communicate(timeout=240)
+    except subprocess.TimeoutExpired:
+        launch.send_signal(2)         # the launcher stops every process it started
+        raise AssertionError("acquire_genicam.toml did not end within 240 s:\n"
+                             + launch.communicate(timeout=60)[0][-5000:]) from None
+    assert launch.returncode == 0, text[-5000:]
+    assert "incomplete frame" in text     # packets were lost, frames retried
     plan = load_plan(out / "setup" / "plan.json")
     wall_minus_mono = time.time_ns() - time.monotonic_ns()
     by_topic: dict[str, list] = {}
