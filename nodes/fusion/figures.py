@@ -1,4 +1,5 @@
-"""Pictures of the fusion: the diffusion steps (like the paper's fig. 5) and DEM error maps."""
+"""Pictures of the fusion: the diffusion steps (like the paper's fig. 5), DEM error maps and
+histogram, and the report's stage timeline."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -117,6 +118,45 @@ def resolution_figure(path: str | Path, curves: dict, features: list | None = No
     ax.set_title("per feature: stone height, crater depth", fontsize=10)
     if features:
         ax.legend(fontsize=8)
+    fig.tight_layout()
+    out = _save(fig, path)
+    plt.close(fig)
+    return out
+
+
+def error_histogram(path: str | Path, errors: dict, limit_mm: float = 10.0) -> Path:
+    """Histogram of DEM - truth (label -> (rows, cols) m, NaN ignored) in mm, clipped to
+    +-``limit_mm``, one curve per DEM, written to ``path`` (PNG)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 3.2), dpi=100)
+    bins = np.linspace(-limit_mm, limit_mm, 101)
+    for label, e in errors.items():
+        e = np.asarray(e, np.float64)
+        e = e[np.isfinite(e)] * 1e3
+        ax.hist(np.clip(e, -limit_mm, limit_mm), bins=bins, histtype="step", label=label, density=True)
+    ax.set_xlabel("DEM - truth (mm; the outer bins hold all beyond)")
+    ax.set_ylabel("density")
+    ax.set_yscale("log")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    out = _save(fig, path)
+    plt.close(fig)
+    return out
+
+
+def timeline(path: str | Path, timings: dict) -> Path | None:
+    """The stages' completion times (stage -> s from the start) as bars, written to
+    ``path`` (PNG); None without any."""
+    items = sorted((float(t), k) for k, t in timings.items() if isinstance(t, (int, float)))
+    if not items:
+        return None
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 0.35 * len(items) + 1.0), dpi=100)
+    ax.barh([k for _, k in items], [t for t, _ in items], color="#4a7ab0")
+    for i, (t, _) in enumerate(items):
+        ax.text(t, i, f" {t:.0f} s", va="center", fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlabel("s from the start of the run")
     fig.tight_layout()
     out = _save(fig, path)
     plt.close(fig)

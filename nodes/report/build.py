@@ -184,50 +184,6 @@ def target_rows(rep: dict) -> list[dict]:
     return rows
 
 
-def error_histogram(path: Path, errors: dict[str, np.ndarray], limit_mm: float = 10.0) -> Path:
-    """Histogram of DEM - truth (mm) per DEM, written to ``path`` (PNG)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(6, 3.2), dpi=100)
-    bins = np.linspace(-limit_mm, limit_mm, 101)
-    for label, e in errors.items():
-        e = np.asarray(e, np.float64)[np.isfinite(e)] * 1e3
-        ax.hist(np.clip(e, -limit_mm, limit_mm), bins=bins, histtype="step", label=label, density=True)
-    ax.set_xlabel("DEM - truth (mm; the outer bins hold all beyond)")
-    ax.set_ylabel("density")
-    ax.set_yscale("log")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    tmp = path.with_name("." + path.stem + ".part.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
-
-
-def timeline(path: Path, timings: dict[str, float]) -> Path | None:
-    """The stages' completion times (s from the start) as a bar plot, written to ``path``."""
-    items = sorted((float(t), k) for k, t in timings.items() if isinstance(t, (int, float)))
-    if not items:
-        return None
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(6, 0.35 * len(items) + 1.0), dpi=100)
-    ax.barh([k for _, k in items], [t for t, _ in items], color="#4a7ab0")
-    for i, (t, _) in enumerate(items):
-        ax.text(t, i, f" {t:.0f} s", va="center", fontsize=8)
-    ax.invert_yaxis()
-    ax.set_xlabel("s from the start of the run")
-    fig.tight_layout()
-    tmp = path.with_name("." + path.stem + ".part.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
-
-
 def build_report(out_dir: str | os.PathLike, timings: dict[str, float] | None = None,
                  extra: dict | None = None) -> dict:
     """Score the run in ``out_dir`` and write ``report.json`` and ``report.html`` there.
@@ -252,6 +208,7 @@ def build_report(out_dir: str | os.PathLike, timings: dict[str, float] | None = 
     if errors:
         from nodes.fusion.figures import error_maps
         pictures["DEM error maps"] = error_maps(out / "dem" / "error_maps.png", errors, limit=3e-3)
+        from nodes.fusion.figures import error_histogram
         pictures["DEM error histogram"] = error_histogram(out / "dem" / "error_histogram.png", errors)
     truth_poses = out / "truth" / "poses.json"
     rep["orientation"] = {q: orientation_figures(out / "poses" / f"{q}.json", truth_poses)
@@ -266,6 +223,7 @@ def build_report(out_dir: str | os.PathLike, timings: dict[str, float] | None = 
     sheet = contact_sheet(frames, out / "descent_contact_sheet.png")
     if sheet:
         pictures["descent"] = sheet
+    from nodes.fusion.figures import timeline
     tl = timeline(out / "timeline.png", rep["timings_s"])
     if tl is not None:
         pictures["stage timeline"] = tl

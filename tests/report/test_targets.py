@@ -1,7 +1,8 @@
 """The report's targets table, histogram and timeline from a report dict and error maps."""
 import numpy as np
 
-from nodes.report.build import error_histogram, render_html, target_rows, timeline
+from nodes.fusion.figures import error_histogram, timeline
+from nodes.report.build import render_html, target_rows
 
 
 def test_targets_pass_at_the_limit_miss_beyond_and_skip_what_is_missing(tmp_path):
