@@ -101,3 +101,31 @@ def test_fault_not_reset_in_time_ends_the_node_naming_it(rig):
     assert rig.procs.procs["motion"].wait(15) == 1
     log = rig.procs.log("motion")
     assert "fault not reset within 1.5 s, giving up: b: 0x8130 heartbeat lost" in log, log
+
+
+@pytest.mark.parametrize("rig", [(OUR_EDS, ("-p", "master_heartbeat_timeout=1.5"), sc.STATIONS)],
+                         indirect=True)
+def test_a_master_that_gets_the_cpu_late_does_not_call_a_drive_lost(rig):
+    """The motion node stopped (SIGSTOP) longer than heartbeat_timeout, three times while
+    the beam moves: the heartbeats wait in its socket, and no drive is called lost."""
+    import os
+    import signal
+    rig.begin()
+    pid = rig.procs.procs["motion"].pid
+    t0 = time.monotonic()
+    for _ in range(3):
+        sc._next_move(rig)
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(sc.HEARTBEAT_TIMEOUT + 0.3)
+        os.kill(pid, signal.SIGCONT)
+    time.sleep(1.0)
+    faults = [m.fields for _, m in rig.faults_since(t0)]
+    assert not [f for f in faults if f["source"] == "heartbeat"], faults
+    if faults:
+        # the master came back later than master_heartbeat_timeout (a very busy machine): the
+        # drives stopped themselves, as they must; only that may be reported
+        assert all(f["error_code"] == 0x8130 and f["source"] in ("emcy", "drive_fault") for f in faults), faults
+        return
+    k = len(rig.halted())
+    assert rig.wait_halted(k + 1, 60), log_of(rig)
+    rig.check_halts()
