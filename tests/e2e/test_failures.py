@@ -27,6 +27,14 @@ def launch(out, *args, sets=()):
                *SMALL, *args, sets=sets)
 
 
+def ended(run, timeout: float) -> int:
+    """The run's exit status; killed (and failed) when not ended within ``timeout`` s."""
+    try:
+        return run.wait(timeout)
+    finally:
+        run.kill()
+
+
 def report(out) -> dict:
     return json.loads((out / "report.json").read_text())
 
@@ -35,15 +43,11 @@ def test_pairs_that_cannot_match_end_the_run_once_each_with_the_reason(tmp_path)
     # the issue's case: every pair's disparity range exceeds the limit
     out = tmp_path / "pel"
     run = launch(out, sets=("stereo.max_disparities=16",))
-    try:
-        rc = run.wait(280)
-    finally:
-        run.kill()
-    assert rc == 1, run.tail()
+    assert ended(run, 280) == 1, run.tail()
     assert run.alive() == []
-    ended = [ln for ln in run.lines if "launch | ERROR stereo_scheduler ended the run" in ln]
-    assert ended and f"stereo pass preview: {N_PAIRS} of {N_PAIRS} failed" in ended[0], run.tail()
-    assert "exceeds max_disparities 16" in ended[0]
+    line = [ln for ln in run.lines if "launch | ERROR stereo_scheduler ended the run" in ln]
+    assert line and f"stereo pass preview: {N_PAIRS} of {N_PAIRS} failed" in line[0], run.tail()
+    assert "exceeds max_disparities 16" in line[0]
     # a failure that would repeat is not sent again: each pair once
     assert run.count("re-sending") == 0, run.tail()
     given_up = [ln for ln in run.lines if "given up after 1 attempt(s)" in ln]
@@ -153,11 +157,7 @@ def test_an_unreadable_tile_ends_the_descent_naming_it(tmp_path):
     out = tmp_path / "out"
     run = Run("launch/descent.toml", tmp_path / "run", f"index={index}", f"out={out}", "n_frames=2",
               sets=("lander_camera.width=64", "lander_camera.height=64"))
-    try:
-        rc = run.wait(240)
-    finally:
-        run.kill()
-    assert rc == 1, run.tail()
+    assert ended(run, 240) == 1, run.tail()
     assert run.alive() == []
     err = [ln for ln in run.lines if "launch | ERROR" in ln]
     assert err and "lander_camera" in err[0] and str(site) in err[0], run.tail()
@@ -171,11 +171,7 @@ def test_a_camera_that_never_answers_ends_the_run_naming_the_stage_waiting(tmp_p
     # holds on the fault, and the chain waits for frames that cannot come
     out = tmp_path / "pel"
     run = launch(out, "stall_timeout=20", sets=("camera.inject_timeouts=100000",))
-    try:
-        rc = run.wait(240)
-    finally:
-        run.kill()
-    assert rc == 1, run.tail()
+    assert ended(run, 240) == 1, run.tail()
     assert run.alive() == []
     line = [ln for ln in run.lines if "launch | ERROR stalled:" in ln]
     assert line and "orientation has made no progress for" in line[0], run.tail()
