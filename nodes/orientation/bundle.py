@@ -58,6 +58,71 @@ def _colmap_camera(cam: CameraModel, camera_id: int) -> pycolmap.Camera:
                            height=cam.height, params=params)
 
 
+def sensor_from_rig(cameras: list[CameraModel], k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) of camera ``k`` in the rig frame, that of camera 0 (the reference sensor), from
+    their poses on the beam."""
+    R0, t0 = cameras[0].R_beam, -cameras[0].R_beam @ cameras[0].C_beam
+    Rk, tk = cameras[k].R_beam, -cameras[k].R_beam @ cameras[k].C_beam
+    R = Rk @ R0.T
+    return R, tk - R @ t0
+
+
+def rig_reconstruction(cameras: list[CameraModel], fs: np.ndarray, fc: np.ndarray, rig_R: dict, rig_t: dict,
+                       names: list[str], xy: np.ndarray, op: np.ndarray, of: np.ndarray, used: np.ndarray,
+                       X: np.ndarray) -> tuple[pycolmap.Reconstruction, dict[int, int]]:
+    """A pycolmap reconstruction of a rig scan: one camera per rig camera, the rig (camera 0
+    the reference, the others held on the beam), one frame per station (``rig_R``/``rig_t``
+    station -> rig_from_world), image ``i`` (``names[i]``) of station ``fs[i]`` and camera
+    ``fc[i]`` with its ``used`` observations as keypoints (``xy`` in OpenCV's convention),
+    and a 3-D point (``X[p]``) per tie point seen in two images or more. Returns it and the
+    point id of each such tie point."""
+    F = len(fs)
+    rec = pycolmap.Reconstruction()
+    for k, cam in enumerate(cameras):
+        rec.add_camera(_colmap_camera(cam, k + 1))
+    rig = pycolmap.Rig(rig_id=1)
+    rig.add_ref_sensor(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, 1))
+    for k in range(1, len(cameras)):
+        Rs, ts = sensor_from_rig(cameras, k)
+        rig.add_sensor(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, k + 1),
+                       pycolmap.Rigid3d(np.column_stack([Rs, ts])))
+    rec.add_rig(rig)
+    stations = np.unique(fs)
+    for s in stations:
+        fr = pycolmap.Frame(frame_id=int(s) + 1, rig_id=1)
+        fr.rig_from_world = pycolmap.Rigid3d(np.column_stack([rig_R[s], rig_t[s]]))
+        for i in np.flatnonzero(fs == s):
+            fr.add_data_id(pycolmap.data_t(pycolmap.sensor_t(pycolmap.SensorType.CAMERA,
+                                                             int(fc[i]) + 1), int(i) + 1))
+        rec.add_frame(fr)
+    obs_idx = [np.flatnonzero(used & (of == i)) for i in range(F)]
+    for i in range(F):
+        im = pycolmap.Image(name=names[i], keypoints=xy[obs_idx[i]] + 0.5,
+                            camera_id=int(fc[i]) + 1, image_id=i + 1)
+        im.frame_id = int(fs[i]) + 1
+        rec.add_image(im)
+    for s in stations:
+        rec.register_frame(int(s) + 1)
+    # tracks: observation -> (image, point2D index)
+    p2d = np.empty(len(op), int)
+    for i in range(F):
+        p2d[obs_idx[i]] = np.arange(len(obs_idx[i]))
+    uidx = np.flatnonzero(used)
+    order = uidx[np.argsort(op[uidx], kind="stable")]
+    pts, starts = np.unique(op[order], return_index=True)
+    ends = np.append(starts[1:], len(order))
+    pid_of = {}
+    for p, a, b in zip(pts, starts, ends):
+        sel = order[a:b]
+        if len(np.unique(of[sel])) < 2:
+            continue
+        tr = pycolmap.Track()
+        for o in sel:
+            tr.add_element(int(of[o]) + 1, int(p2d[o]))
+        pid_of[int(p)] = rec.add_point3D(X[p], tr)
+    return rec, pid_of
+
+
 def bundle_adjust(cameras: list[CameraModel], frame_station: np.ndarray, frame_camera: np.ndarray,
                   R_init: np.ndarray, C_init: np.ndarray, obs_point: np.ndarray,
                   obs_frame: np.ndarray, obs_xy: np.ndarray, X_init: np.ndarray,
@@ -109,16 +174,6 @@ def bundle_adjust(cameras: list[CameraModel], frame_station: np.ndarray, frame_c
     C_prior = C_init if C_prior is None else np.asarray(C_prior, np.float64)
     R_prior = R_init if R_prior is None else np.asarray(R_prior, np.float64)
 
-    # the rig: reference sensor = camera 0 of the calibration; poses on the beam from it
-    ref = cameras[0]
-    cam_from_beam = [(c.R_beam, -c.R_beam @ c.C_beam) for c in cameras]
-
-    def sensor_from_rig(k):
-        Rk, tk = cam_from_beam[k]
-        R0, t0 = cam_from_beam[0]
-        R = Rk @ R0.T
-        return R, tk - R @ t0
-
     inlier = np.ones(len(op), bool)
     stations = np.unique(fs)
     gauge_station = stations[len(stations) // 2]
@@ -128,7 +183,7 @@ def bundle_adjust(cameras: list[CameraModel], frame_station: np.ndarray, frame_c
     rig_t = {}
     for s in stations:
         i = np.flatnonzero(fs == s)[0]
-        Rs, ts = sensor_from_rig(fc[i])
+        Rs, ts = sensor_from_rig(cameras, fc[i])
         Rc = R_cur[i]
         tc = -Rc @ C_cur[i]
         rig_R[s] = Rs.T @ Rc
@@ -138,49 +193,9 @@ def bundle_adjust(cameras: list[CameraModel], frame_station: np.ndarray, frame_c
     cov_out = np.full((F, 6, 6), np.nan)
     loss_scale = loss_scale_px
     for rnd in range(rounds):
-        rec = pycolmap.Reconstruction()
-        for k, cam in enumerate(cameras):
-            rec.add_camera(_colmap_camera(cam, k + 1))
-        rig = pycolmap.Rig(rig_id=1)
-        rig.add_ref_sensor(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, 1))
-        for k in range(1, len(cameras)):
-            Rs, ts = sensor_from_rig(k)
-            rig.add_sensor(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, k + 1),
-                           pycolmap.Rigid3d(np.column_stack([Rs, ts])))
-        rec.add_rig(rig)
-        for s in stations:
-            fr = pycolmap.Frame(frame_id=int(s) + 1, rig_id=1)
-            fr.rig_from_world = pycolmap.Rigid3d(np.column_stack([rig_R[s], rig_t[s]]))
-            for i in np.flatnonzero(fs == s):
-                fr.add_data_id(pycolmap.data_t(pycolmap.sensor_t(pycolmap.SensorType.CAMERA,
-                                                                 int(fc[i]) + 1), int(i) + 1))
-            rec.add_frame(fr)
         used = inlier
-        obs_idx = [np.flatnonzero(used & (of == i)) for i in range(F)]
-        for i in range(F):
-            im = pycolmap.Image(name=f"f{i}", keypoints=xy[obs_idx[i]] + 0.5,
-                                camera_id=int(fc[i]) + 1, image_id=i + 1)
-            im.frame_id = int(fs[i]) + 1
-            rec.add_image(im)
-        for s in stations:
-            rec.register_frame(int(s) + 1)
-        # tracks: observation -> (image, point2D index)
-        p2d = np.empty(len(op), int)
-        for i in range(F):
-            p2d[obs_idx[i]] = np.arange(len(obs_idx[i]))
-        uidx = np.flatnonzero(used)
-        order = uidx[np.argsort(op[uidx], kind="stable")]
-        pts, starts = np.unique(op[order], return_index=True)
-        ends = np.append(starts[1:], len(order))
-        pid_of = {}
-        for p, a, b in zip(pts, starts, ends):
-            sel = order[a:b]
-            if len(np.unique(of[sel])) < 2:
-                continue
-            tr = pycolmap.Track()
-            for o in sel:
-                tr.add_element(int(of[o]) + 1, int(p2d[o]))
-            pid_of[int(p)] = rec.add_point3D(X[p], tr)
+        rec, pid_of = rig_reconstruction(cameras, fs, fc, rig_R, rig_t, [f"f{i}" for i in range(F)],
+                                         xy, op, of, used, X)
         opts = pycolmap.BundleAdjustmentOptions()
         opts.refine_focal_length = False
         opts.refine_principal_point = False

@@ -18,7 +18,7 @@ import numpy as np
 import pycolmap
 
 from nodes.calibration import CameraModel
-from nodes.orientation.bundle import _colmap_camera, _rigid
+from nodes.orientation.bundle import rig_reconstruction, sensor_from_rig
 
 
 @dataclass
@@ -42,62 +42,21 @@ class TieBlock:
     C: np.ndarray               # (Fb, 3) m
 
 
-def _sensor_from_rig(cams: list[CameraModel], k: int) -> tuple[np.ndarray, np.ndarray]:
-    """(R, t) of camera k in the frame of camera 0, from their poses on the beam."""
-    R0, t0 = cams[0].R_beam, -cams[0].R_beam @ cams[0].C_beam
-    Rk, tk = cams[k].R_beam, -cams[k].R_beam @ cams[k].C_beam
-    R = Rk @ R0.T
-    return R, tk - R @ t0
-
-
 def block_reconstruction(block: TieBlock, keys: list[str]) -> pycolmap.Reconstruction:
     """The COLMAP model of ``block``; ``keys`` the scan's frames (``"<station>/<camera>"``)."""
-    cams = block.cameras
-    rec = pycolmap.Reconstruction()
-    for k, cam in enumerate(cams):
-        rec.add_camera(_colmap_camera(cam, k + 1))
-    rig = pycolmap.Rig(rig_id=1)
-    rig.add_ref_sensor(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, 1))
-    for k in range(1, len(cams)):
-        Rs, ts = _sensor_from_rig(cams, k)
-        rig.add_sensor(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, k + 1),
-                       pycolmap.Rigid3d(np.column_stack([Rs, ts])))
-    rec.add_rig(rig)
     fs, fc = np.asarray(block.frame_station, int), np.asarray(block.frame_camera, int)
+    rig_R, rig_t = {}, {}
     for s in np.unique(fs):
+        # the rig pose of a station from its first image: (sensor_from_rig)^-1 o cam_from_world
         i = np.flatnonzero(fs == s)[0]
-        Rs, ts = _sensor_from_rig(cams, int(fc[i]))
+        Rs, ts = sensor_from_rig(block.cameras, int(fc[i]))
         Rc = np.asarray(block.R[i], np.float64)
         tc = -Rc @ np.asarray(block.C[i], np.float64)
-        fr = pycolmap.Frame(frame_id=int(s) + 1, rig_id=1)
-        fr.rig_from_world = pycolmap.Rigid3d(np.column_stack([Rs.T @ Rc, Rs.T @ (tc - ts)]))
-        for j in np.flatnonzero(fs == s):
-            fr.add_data_id(pycolmap.data_t(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, int(fc[j]) + 1),
-                                           int(j) + 1))
-        rec.add_frame(fr)
-    op, of, xy = np.asarray(block.obs_point, int), np.asarray(block.obs_frame, int), np.asarray(block.obs_xy)
-    used = np.asarray(block.inlier, bool)
-    p2d = np.empty(len(op), int)
-    for j in range(len(fs)):
-        idx = np.flatnonzero(used & (of == j))
-        p2d[idx] = np.arange(len(idx))
-        name = keys[int(block.frames[j])].replace("/", "_")
-        im = pycolmap.Image(name=name, keypoints=xy[idx] + 0.5, camera_id=int(fc[j]) + 1, image_id=j + 1)
-        im.frame_id = int(fs[j]) + 1
-        rec.add_image(im)
-    for s in np.unique(fs):
-        rec.register_frame(int(s) + 1)
-    uidx = np.flatnonzero(used)
-    order = uidx[np.argsort(op[uidx], kind="stable")]
-    pts, starts = np.unique(op[order], return_index=True)
-    for p, a, b in zip(pts, starts, np.append(starts[1:], len(order))):
-        sel = order[a:b]
-        if len(np.unique(of[sel])) < 2:
-            continue
-        tr = pycolmap.Track()
-        for o in sel:
-            tr.add_element(int(of[o]) + 1, int(p2d[o]))
-        rec.add_point3D(np.asarray(block.X[p], np.float64), tr)
+        rig_R[s], rig_t[s] = Rs.T @ Rc, Rs.T @ (tc - ts)
+    names = [keys[int(g)].replace("/", "_") for g in block.frames]
+    rec, _ = rig_reconstruction(block.cameras, fs, fc, rig_R, rig_t, names, np.asarray(block.obs_xy),
+                                np.asarray(block.obs_point, int), np.asarray(block.obs_frame, int),
+                                np.asarray(block.inlier, bool), np.asarray(block.X, np.float64))
     return rec
 
 
