@@ -92,6 +92,18 @@ def free_address(first: int = 1) -> str:
     raise FakeCameraError(f"no free fake camera address in {NET}.{first}..254")
 
 
+def free_net(n: int, first: int = 78) -> str:
+    """A prefix ``127.0.K`` (K >= ``first``) whose addresses .1 .. .n no camera holds, for a
+    launch file's ``cam_net``; the addresses are made loopback aliases."""
+    for k in range(first, 255):
+        net = f"127.0.{k}"
+        if not any(address_in_use(f"{net}.{i}") for i in range(1, n + 1)):
+            for i in range(1, n + 1):
+                ensure_loopback(f"{net}.{i}")
+            return net
+    raise FakeCameraError(f"no 127.0.K prefix with {n} free fake camera addresses")
+
+
 def unavailable_reason() -> str:
     """Why fake cameras cannot run on this machine, or "" when they can."""
     if shutil.which(FAKE) is None:

@@ -339,6 +339,10 @@ class AravisBackend:
         found, missing = {}, []
         for c in names:
             want = self.serials[c]
+            twins = [d for d, s in self._listing if s == want]
+            if len(twins) > 1:
+                raise CameraError(f"genicam backend: serial {want} of camera {c} is on "
+                                  f"{len(twins)} devices: {', '.join(twins)}")
             if want in by_serial:
                 found[c] = by_serial[want]
             elif want in {d for d, _ in self._listing}:

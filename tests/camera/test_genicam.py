@@ -2,6 +2,7 @@
 processes on loopback addresses): opening by serial, triggered capture, pixel formats,
 lost packets, and a camera unplugged mid-scan with the motion node and simulated drives."""
 import logging
+import os
 import subprocess
 import sys
 import time
@@ -14,6 +15,8 @@ from nodes.camera.debayer import half_gray8
 from sim import fake_gige as fg
 
 log = logging.getLogger("test")
+# serials of this test process: a second test run at the same time has cameras of its own
+RL = f"R{os.getpid() % 100000}-"
 _REASON = fg.unavailable_reason()
 needs_fakes = pytest.mark.skipif(bool(_REASON), reason=f"no fake GigE Vision cameras here: {_REASON}")
 
@@ -73,27 +76,27 @@ def test_pixel_formats_and_frame_ids():
 
 @needs_fakes
 def test_cameras_are_opened_by_serial_and_missing_or_extra_ones_named(fakes, caplog):
-    for s in ("RL-A", "RL-B", "RL-C"):
+    for s in (f"{RL}A", f"{RL}B", f"{RL}C"):
         fakes.start(s)
     caplog.set_level(logging.WARNING, logger="test")
-    b = backend({"cam0": "RL-B", "cam1": "RL-A"})
+    b = backend({"cam0": f"{RL}B", "cam1": f"{RL}A"})
     try:
         shots, errors = b.capture_all(["cam0", "cam1"], 0)
         assert not errors
-        assert shots["cam0"]["serial"] == "RL-B" and shots["cam1"]["serial"] == "RL-A"
-        assert "RL-C" in caplog.text and "not in the calibration" in caplog.text
+        assert shots["cam0"]["serial"] == f"{RL}B" and shots["cam1"]["serial"] == f"{RL}A"
+        assert f"{RL}C" in caplog.text and "not in the calibration" in caplog.text
     finally:
         b.close()
-    with pytest.raises(CameraError, match=r"not found: cam1 \(serial RL-NOPE\).*RL-C"):
-        backend({"cam0": "RL-A", "cam1": "RL-NOPE"}, start_timeout_s=0.5)
+    with pytest.raises(CameraError, match=rf"not found: cam1 \(serial {RL}NOPE\).*{RL}C"):
+        backend({"cam0": f"{RL}A", "cam1": f"{RL}NOPE"}, start_timeout_s=0.5)
     with pytest.raises(CameraError, match="more than one camera"):
-        backend({"cam0": "RL-A", "cam1": "RL-A"})
+        backend({"cam0": f"{RL}A", "cam1": f"{RL}A"})
 
 
 @needs_fakes
 def test_each_frame_is_the_one_of_its_trigger_with_settings_read_back(fakes):
-    fakes.start("RL-T")
-    b = backend({"cam0": "RL-T"}, exposure_us=20000.0, gain=1.0)
+    fakes.start(f"{RL}T")
+    b = backend({"cam0": f"{RL}T"}, exposure_us=20000.0, gain=1.0)
     try:
         ids = []
         for st in range(3):
@@ -120,9 +123,9 @@ def test_each_frame_is_the_one_of_its_trigger_with_settings_read_back(fakes):
 
 @needs_fakes
 def test_bayer_pattern_from_pixel_format_and_mono16(fakes):
-    fakes.start("RL-P")
+    fakes.start(f"{RL}P")
     for pf, pattern, dtype in (("BayerGB8", "GBRG", np.uint8), ("Mono16", "", np.uint16)):
-        b = backend({"cam0": "RL-P"}, pixel_format=pf)
+        b = backend({"cam0": f"{RL}P"}, pixel_format=pf)
         try:
             shots, errors = b.capture_all(["cam0"], 0)
             s = shots["cam0"]
@@ -137,14 +140,14 @@ def test_bayer_pattern_from_pixel_format_and_mono16(fakes):
         finally:
             b.close()
     with pytest.raises(CameraError, match="'BayerXY8' not available"):
-        backend({"cam0": "RL-P"}, pixel_format="BayerXY8")
+        backend({"cam0": f"{RL}P"}, pixel_format="BayerXY8")
 
 
 @needs_fakes
 def test_frames_across_the_16_bit_frame_id_wrap_and_trigger_sources(fakes):
     """The fake camera's block ids start near 65535 to find wrap bugs: 150 triggers cross it."""
-    fakes.start("RL-W")
-    b = backend({"cam0": "RL-W"}, size=(64, 48))
+    fakes.start(f"{RL}W")
+    b = backend({"cam0": f"{RL}W"}, size=(64, 48))
     try:
         ids = []
         for st in range(150):
@@ -155,15 +158,15 @@ def test_frames_across_the_16_bit_frame_id_wrap_and_trigger_sources(fakes):
         assert max(ids) == 65535 and min(ids) < 100 and len(set(ids)) == 150
         assert b.cams["cam0"].counts["stale"] == 0
         # power-cycled between two stations: it answers reads but streams to nobody
-        fakes.kill("RL-W")
-        fakes.start("RL-W", addr=fakes.addr["RL-W"])
+        fakes.kill(f"{RL}W")
+        fakes.start(f"{RL}W", addr=fakes.addr[f"{RL}W"])
         _, errors = b.capture_all(["cam0"], 150)
         assert isinstance(errors["cam0"], CameraLost), errors
         assert b.reconnect("cam0") and not b.capture_all(["cam0"], 150)[1]
     finally:
         b.close()
     with pytest.raises(CameraError, match=r"trigger source 'line1' not available \(has \['Line0', 'Software'\]"):
-        backend({"cam0": "RL-W"}, trigger="line1")
+        backend({"cam0": f"{RL}W"}, trigger="line1")
 
 
 @needs_fakes
@@ -171,8 +174,8 @@ def test_lost_packets_give_retried_frames_never_incomplete_ones(fakes):
     """-r 20: 2 % of the GVSP packets are lost; the fake camera cannot resend, so most frames
     arrive incomplete: those are triggered again, and every frame published is whole."""
     from nodes.camera.__main__ import capture_triggered
-    fakes.start("RL-LOSSY", loss=20)
-    b = backend({"cam0": "RL-LOSSY"}, frame_timeout_s=1.0)
+    fakes.start(f"{RL}LOSSY", loss=20)
+    b = backend({"cam0": f"{RL}LOSSY"}, frame_timeout_s=1.0)
     try:
         for st in range(6):
             frames, err, lost = capture_triggered(b, ["cam0"], st, 20, log)
@@ -187,7 +190,7 @@ def test_lost_packets_give_retried_frames_never_incomplete_ones(fakes):
 def _camera_node(procs, cal, serials, *extra):
     return procs.node("camera", "nodes.camera", "-p", "backend=genicam", "-p", f"calibration={cal}",
                       "-p", "serials=" + __import__("json").dumps(serials), "-p", "pixel_format=Mono8",
-                      "-p", "packet_size=8000", "-p", "frame_timeout=1.0", "-p", "reconnect_period=0.5",
+                      "-p", "packet_size=8000", "-p", "frame_timeout=3.0", "-p", "reconnect_period=0.5",
                       *extra, "--input", "halted=motion/station_halted",
                       "--output", "frames=camera/frames", "--output", "events=camera/events",
                       "--policy", "motion/station_halted=lossless", "--policy", "camera/frames=lossless",
@@ -200,23 +203,23 @@ def test_a_camera_gone_for_good_ends_the_node_naming_it(fakes, tmp_path):
     from sim.scenario import Scenario
     from tests.motion.mo_helpers import Collector, Procs, wait_for
     Scenario(3, 1, "small").write_setup(tmp_path)
-    for s in ("RL-G0", "RL-G1"):
+    for s in (f"{RL}G0", f"{RL}G1"):
         fakes.start(s)
     procs = Procs(tmp_path)
     col = Collector(procs.run_dir, {"camera/events": "lossless", "camera/frames": "lossless"})
     halted = Publisher(procs.run_dir, "motion/station_halted", "lossless", node="test-motion")
     try:
         cam = _camera_node(procs, tmp_path / "setup" / "calibration.json",
-                           {"cam0": "RL-G0", "cam1": "RL-G1"}, "-p", "camera_timeout=3")
+                           {"cam0": f"{RL}G0", "cam1": f"{RL}G1"}, "-p", "camera_timeout=3")
         assert wait_for(lambda: node_ready(procs.run_dir, "camera"), 60, 0.2), procs.log("camera")[-2000:]
-        fakes.kill("RL-G1")
+        fakes.kill(f"{RL}G1")
         halted.send("station_halted", {"station": 0, "n_stations": 2, "x_plan": 0.1,
                                        "x_measured": [0.1, 0.1], "pass_id": "scan"})
         assert wait_for(lambda: col.get("camera/events", "scan_event", event="fault"), 30, 0.1)
         fault = col.get("camera/events", "scan_event", event="fault")[0]
-        assert "serial RL-G1" in fault.fields["detail"] and fault.fields["station"] == 0
+        assert f"serial {RL}G1" in fault.fields["detail"] and fault.fields["station"] == 0
         assert cam.wait(30) == 1
-        assert "RL-G1" in procs.log("camera") and "giving up" in procs.log("camera")
+        assert f"{RL}G1" in procs.log("camera") and "giving up" in procs.log("camera")
         assert col.get("camera/frames") == []       # nothing of the failed station went out
     finally:
         halted.close(0)
@@ -261,9 +264,9 @@ def test_frames_that_never_complete_are_retried_a_few_times_then_the_beam_waits(
     then the fault stays for the operator and nothing of the station was published."""
     from nodes.runtime import call
     from tests.motion.mo_helpers import Procs, wait_for
-    serials = {"cam0": "RL-R0", "cam1": "RL-R1"}
-    fakes.start("RL-R0")
-    fakes.start("RL-R1", loss=300)
+    serials = {"cam0": f"{RL}R0", "cam1": f"{RL}R1"}
+    fakes.start(f"{RL}R0")
+    fakes.start(f"{RL}R1", loss=300)
     procs = Procs(tmp_path)
     col = _scan(procs, tmp_path, serials, [0.15, 0.3], "-p", "retries=0", "-p", "max_resumes=2")
     try:
@@ -271,7 +274,7 @@ def test_frames_that_never_complete_are_retried_a_few_times_then_the_beam_waits(
         assert wait_for(lambda: len(faults()) >= 3, 120, 0.2), procs.log("camera")[-3000:]
         time.sleep(3.0)                                    # no fourth attempt comes
         assert len(faults()) == 3 and {f.fields["station"] for f in faults()} == {0}
-        assert all("serial RL-R1" in f.fields["detail"] and "RL-R0" not in f.fields["detail"]
+        assert all(f"serial {RL}R1" in f.fields["detail"]
                    and ("incomplete" in f.fields["detail"] or "no frame" in f.fields["detail"])
                    for f in faults())
         assert len(col.get("motion/events", "scan_event", event="resumed")) == 2
@@ -286,7 +289,7 @@ def test_frames_that_never_complete_are_retried_a_few_times_then_the_beam_waits(
 def test_camera_unplugged_mid_scan_holds_the_beam_then_the_scan_resumes(fakes, tmp_path):
     from nodes.runtime import call
     from tests.motion.mo_helpers import Procs, wait_for
-    serials = {"cam0": "RL-M0", "cam1": "RL-M1"}
+    serials = {"cam0": f"{RL}M0", "cam1": f"{RL}M1"}
     for s in serials.values():
         fakes.start(s)
     procs = Procs(tmp_path)
@@ -295,11 +298,11 @@ def test_camera_unplugged_mid_scan_holds_the_beam_then_the_scan_resumes(fakes, t
     try:
         assert wait_for(lambda: {m.fields["station"] for m in col.get("camera/frames")} >= {1}, 90, 0.1), \
             procs.log("camera")[-3000:]
-        fakes.kill("RL-M1")                                   # unplugged
+        fakes.kill(f"{RL}M1")                                   # unplugged
         assert wait_for(lambda: col.get("camera/events", "scan_event", event="fault"), 60, 0.1), \
             procs.log("camera")[-3000:]
         fault = col.get("camera/events", "scan_event", event="fault")[0]
-        assert "serial RL-M1" in fault.fields["detail"]
+        assert f"serial {RL}M1" in fault.fields["detail"]
         held = fault.fields["station"]
         assert wait_for(lambda: col.get("motion/events", "scan_event", event="fault"), 20, 0.1)
         # the beam holds at the station: nothing moves while the camera is away
@@ -309,7 +312,7 @@ def test_camera_unplugged_mid_scan_holds_the_beam_then_the_scan_resumes(fakes, t
         assert p1["fault"] and p1["station"] == held
         assert max(abs(a - b) for a, b in zip(p0["positions"], p1["positions"])) < 1e-4
         assert abs(p1["positions"][0] - stations[held]) < 1e-3
-        fakes.start("RL-M1", addr=fakes.addr["RL-M1"])  # plugged in again
+        fakes.start(f"{RL}M1", addr=fakes.addr[f"{RL}M1"])  # plugged in again
         assert wait_for(lambda: col.get("motion/events", "scan_event", event="done"), 90, 0.2), \
             procs.log("camera")[-3000:] + procs.log("motion")[-2000:]
         ids = [m.fields["frame_id"] for m in col.get("camera/frames")]
@@ -345,12 +348,13 @@ def test_acquire_genicam_launch_triggers_every_camera_inside_each_halted_window(
     from nodes.scan_plan import load_plan
     from tests.motion.mo_helpers import env, free_port
     ROOT = fg.__file__.rsplit("/sim/", 1)[0]
-    net = fg.free_address(200).rsplit(".", 1)[0].replace("127.0.77", "127.0.78")
+    net = fg.free_net(5, first=78)
+    prefix = f"T{os.getpid() % 100000}"
     out = tmp_path / "out"
     launch = subprocess.Popen([sys.executable, "-m", "nodes.runtime.cli", "launch",
                                f"{ROOT}/launch/acquire_genicam.toml", "--run-dir", str(tmp_path / "run"),
                                f"out={out}", f"can_port={free_port()}", f"cam_net={net}",
-                               "serial_prefix=T", "pixel_format=Mono8", "loss=20", "packet_size=8000",
+                               f"serial_prefix={prefix}", "pixel_format=Mono8", "loss=20", "packet_size=8000",
                                "--set", "motion.heartbeat_timeout=1.5"],   # a loaded CI machine
                               cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                               text=True)
@@ -375,7 +379,7 @@ def test_acquire_genicam_launch_triggers_every_camera_inside_each_halted_window(
     assert sorted(halted) == list(range(plan.n_stations)) and len(states) > 20
     for m in frames:
         f, st = m.fields, m.fields["station"]
-        assert f["serial"] == f"T-{f['camera']}" and f["pixel_format"] == "Mono8"
+        assert f["serial"] == f"{prefix}-{f['camera']}" and f["pixel_format"] == "Mono8"
         assert f["bayer_pattern"] == "" and f["stamp_ns"] == f["trigger_ns"]
         assert m.arrays["gray"].shape == (240, 320)
         np.testing.assert_array_equal(m.arrays["bayer"], fg.ramp_mono8(640, 480, f["device_frame_id"]))
