@@ -71,5 +71,23 @@ class FoxgloveClient:
             got[topic].append(json.loads(payload) if dec is None else dec.FromString(payload))
         return got
 
+    def subscribe_all(self, timeout: float = 10.0) -> int:
+        """Subscribe to every channel advertised within ``timeout`` s and read no further (a
+        client that stalls); returns how many."""
+        deadline, n = time.monotonic() + timeout, 0
+        while time.monotonic() < deadline:
+            try:
+                raw = self.ws.recv(timeout=0.2)
+            except TimeoutError:
+                continue
+            except ConnectionClosed:
+                break
+            if isinstance(raw, str) and json.loads(raw).get("op") == "advertise":
+                chans = json.loads(raw)["channels"]
+                subs = [{"id": 1000 + n + i, "channelId": c["id"]} for i, c in enumerate(chans)]
+                self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                n += len(subs)
+        return n
+
     def close(self) -> None:
         self.ws.__exit__(None, None, None)

@@ -39,7 +39,8 @@ def acquired(tmp_path_factory):
             time.sleep(0.1)
         info = registry.read_json(where)
         assert info, "the viewer wrote no address; last lines:\n" + run.tail()
-        cli = FoxgloveClient(info["url"])     # connected before the first frame: homing takes seconds
+        stalled = FoxgloveClient(info["url"])   # subscribes to everything and never reads again:
+        cli = FoxgloveClient(info["url"])       # the viewer drops for it, the chain goes on
         try:
             live = cli.collect(["/camera/cam0/gray", "/camera/cam0/gray/calibration", "/tf",
                                 "/motion/axis_state/axis_state"],
@@ -47,9 +48,11 @@ def acquired(tmp_path_factory):
                                and g["/camera/cam0/gray/calibration"] and any(
                                    t.child_frame_id == "cam0" for ft in g["/tf"] for t in ft.transforms),
                                timeout=120)
+            live["stalled channels"] = stalled.subscribe_all(timeout=5)
         finally:
             cli.close()
         rc = run.wait(300)
+        stalled.close()
     finally:
         run.kill()
     return out, run, rc, live, info
@@ -59,6 +62,7 @@ def test_a_websocket_client_decodes_frames_and_the_beam_while_the_scan_runs(acqu
     out, run, rc, live, info = acquired
     assert rc == 0, run.tail()
     assert info["host"] == "127.0.0.1"
+    assert live["stalled channels"] >= 4      # a stalled client on every channel: the run still ended 0
     imgs = live["/camera/cam0/gray"]
     assert len(imgs) >= 2, {k: len(v) for k, v in live.items()}
     rig = load_calibration(out / "setup" / "calibration.json")
