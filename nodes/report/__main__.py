@@ -12,6 +12,7 @@ what the run has, with the launcher's reason under ``ended``, and exits 1. For t
 """
 from __future__ import annotations
 
+import signal
 import sys
 import time
 
@@ -69,12 +70,37 @@ def main(argv=None) -> int:
     else:
         node.log.warning("stopped before %s: reporting what the run has",
                          ", ".join(sorted(needed - stamps.keys())))
+        # the launcher signals again and then kills after its stop_timeout: the figures of
+        # a loaded machine may take longer, so first what matters (why, what failed), and
+        # no second signal cuts the build short
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_IGN)
     stop = read_stop(node.run_dir) if not needed <= stamps.keys() else None
-    rep = build_report(node.params["out"], stamps, {"ended": stop["reason"]} if stop else None)
+    extra = {"ended": stop["reason"]} if stop else None
+    if extra:
+        write_early(node.params["out"], stamps, extra)
+    rep = build_report(node.params["out"], stamps, extra)
     for line in headline(rep):
         node.log.info("%s", line)
     node.log.info("report: %s/report.html", rep["out"])
     return 0 if needed <= stamps.keys() else 1
+
+
+def write_early(out: str, stamps: dict, extra: dict) -> None:
+    """``report.json`` with the timings, the reason the run ended and its failures, before
+    the figures (``build_report`` replaces it)."""
+    import json
+    import os
+    from pathlib import Path
+    from nodes.failures import read_failures
+    path = Path(out) / "report.json"
+    tmp = path.with_name("." + path.name + ".part")
+    try:
+        tmp.write_text(json.dumps({"out": str(Path(out).resolve()), "timings_s": stamps, **extra,
+                                   "failures": read_failures(out), "partial": True}, indent=1))
+        os.replace(tmp, path)
+    except OSError:
+        tmp.unlink(missing_ok=True)
 
 
 if __name__ == "__main__":
