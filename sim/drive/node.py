@@ -174,6 +174,10 @@ class SimDrive:
     def _on_write(self, index, subindex, od, data):
         value = od.decode_raw(data)
         with self._lock:
+            # canopen stores the value only after its write callbacks: store it now, or a
+            # reload between the two (PDO layout, parameters) reads the old value and is
+            # never asked again
+            self.node.data_store.setdefault(index, {})[subindex] = bytes(data)
             now = time.time()
             if index == 0x6040:
                 self._command(now, int(value), float(self._value(0x607A)))

@@ -60,10 +60,18 @@ def soak(name: str, runs: int, tmp: Path, log) -> dict:
             if out.error:
                 # a failed run leaves the rig in an unknown state: start a fresh one
                 rig.close()
-                rig = Rig(tmp / f"{name.replace(' ', '_').replace(',', '')}_{i}")
-                rig.start()
-                if name != "fault during homing":
-                    rig.begin()
+                for attempt in range(3):
+                    rig = Rig(tmp / f"{name.replace(' ', '_').replace(',', '')}_{i}_{attempt}")
+                    try:
+                        rig.start()
+                        if name != "fault during homing":
+                            rig.begin()
+                        break
+                    except Exception as e:
+                        log(f"  {name}: a fresh rig did not start: {str(e).splitlines()[-1][:200]}")
+                        rig.close()
+                else:
+                    raise RuntimeError(f"{name}: no rig would start")
     finally:
         rig.close()
     det = [o.detection_s for o in outcomes if o.detection_s is not None]
@@ -98,7 +106,12 @@ def main(argv=None) -> int:
     try:
         for n in names:
             print(f"== {n}: {args.runs} runs", flush=True)
-            rows.append(soak(n, args.runs, tmp, lambda s: print(s, flush=True)))
+            r = soak(n, args.runs, tmp, lambda s: print(s, flush=True))
+            rows.append(r)
+            print(f"   {n}: {r['runs']} runs, {r['detected']} detected, {r['p50'] * 1000:.0f} / "
+                  f"{r['p99'] * 1000:.0f} / {r['max'] * 1000:.0f} ms, {r['resumed']} resumed, "
+                  f"{r['failures']} failures ({r['failed_sim_late']} with the simulator late, "
+                  f"{r['failed_master_late']} with the master late)", flush=True)
     finally:
         for b in burners:
             b.terminate()
