@@ -35,6 +35,8 @@ class Outcome:
     notes: list[str] = field(default_factory=list)
     sim_late: int = 0           # heartbeats the simulated drives sent late during the run
     master_late: int = 0        # SYNC slots lost and heartbeats sent late by the master
+    sim_max_late_ms: float = 0.0     # the latest heartbeat of a simulated drive in the run
+    master_max_late_ms: float = 0.0  # the master's latest heartbeat in the run
 
 
 class Camera(threading.Thread):
@@ -216,6 +218,19 @@ class Rig:
             sim += st["heartbeats_late"] if st else 0
         st = self._status() or {}
         return sim, st.get("sync_late", 0) + st.get("heartbeats_late", 0)
+
+    def max_heartbeat_late_ms(self, name: str, t0: float, t1: float) -> float:
+        """The largest lateness a process logged for its heartbeats between wall times t0, t1."""
+        import datetime
+        import re
+        worst = 0.0
+        for line in self.procs.log(name).splitlines():
+            m = re.match(r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) .*heartbeat (\d+) ms late", line)
+            if m:
+                t = datetime.datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
+                if t0 <= t <= t1:
+                    worst = max(worst, float(m.group(2)))
+        return worst
 
     def begin(self) -> None:
         self.call("scan", {"stations": self.stations})
@@ -422,6 +437,7 @@ SCENARIOS = {
 
 def run_scenario(rig: Rig, name: str) -> Outcome:
     out = Outcome(name)
+    w0 = time.time()
     sim0, master0 = rig.lateness()
     try:
         SCENARIOS[name](rig, out)
@@ -431,4 +447,7 @@ def run_scenario(rig: Rig, name: str) -> Outcome:
     # a drive restarted in the run counts from 0 again
     out.sim_late = sim1 - sim0 if sim1 >= sim0 else sim1
     out.master_late = master1 - master0 if master1 >= master0 else master1
+    w1 = time.time()
+    out.sim_max_late_ms = max(rig.max_heartbeat_late_ms(d, w0, w1) for d in ("drive_a", "drive_b"))
+    out.master_max_late_ms = rig.max_heartbeat_late_ms("motion", w0, w1)
     return out

@@ -26,6 +26,8 @@ sys.path.insert(0, str(ROOT))
 from tests.motion.scenarios import HEARTBEAT_TIMEOUT, SCENARIOS, Rig, run_scenario  # noqa: E402
 
 TARGET_S = HEARTBEAT_TIMEOUT + 0.150
+SIM_DEADLINE_MS = (HEARTBEAT_TIMEOUT - 0.100) * 1000    # a heartbeat later than this is a loss
+MASTER_DEADLINE_MS = (0.5 - 0.100) * 1000               # the drives' master_heartbeat_timeout
 
 
 def burn() -> None:
@@ -55,8 +57,8 @@ def soak(name: str, runs: int, tmp: Path, log) -> dict:
             mark = "ok" if not out.error else "FAIL " + out.error.splitlines()[0][:150]
             log(f"  {name} #{i + 1}: {mark} "
                 f"{'' if out.detection_s is None else f'{out.detection_s * 1000:.0f} ms'} {' '.join(out.notes)}"
-                f"{f' [simulator late x{out.sim_late}]' if out.sim_late else ''}"
-                f"{f' [master late x{out.master_late}]' if out.master_late else ''}")
+                f"{f' [simulator late x{out.sim_late}, max {out.sim_max_late_ms:.0f} ms]' if out.sim_late else ''}"
+                f"{f' [master late x{out.master_late}, heartbeat max {out.master_max_late_ms:.0f} ms]' if out.master_late else ''}")
             if out.error:
                 # a failed run leaves the rig in an unknown state: start a fresh one
                 rig.close()
@@ -79,8 +81,12 @@ def soak(name: str, runs: int, tmp: Path, log) -> dict:
             "p50": pct(det, 0.5), "p99": pct(det, 0.99), "max": max(det) if det else float("nan"),
             "resumed": sum(o.resumed for o in outcomes), "failures": sum(bool(o.error) for o in outcomes),
             "errors": [o.error for o in outcomes if o.error][:3],
-            "failed_sim_late": sum(bool(o.error) and o.sim_late > 0 for o in outcomes),
-            "failed_master_late": sum(bool(o.error) and o.master_late > 0 for o in outcomes),
+            # a failed run in which a simulated drive sent a heartbeat later than the master may
+            # wait (heartbeat_timeout - one period): the simulator's fault, not the master's
+            "failed_sim_late": sum(bool(o.error) and o.sim_max_late_ms >= SIM_DEADLINE_MS for o in outcomes),
+            # ... or the master sent its own so late that the drives stopped themselves
+            "failed_master_late": sum(bool(o.error) and o.sim_max_late_ms < SIM_DEADLINE_MS
+                                      and o.master_max_late_ms >= MASTER_DEADLINE_MS for o in outcomes),
             "runs_sim_late": sum(o.sim_late > 0 for o in outcomes),
             "runs_master_late": sum(o.master_late > 0 for o in outcomes),
             }
@@ -119,7 +125,7 @@ def main(argv=None) -> int:
     print(f"motion soak {time.strftime('%Y-%m-%d', time.gmtime(t_start))}, {args.burners} CPU burners, "
           f"heartbeat_timeout {HEARTBEAT_TIMEOUT} s, {time.time() - t_start:.0f} s")
     print("| scenario | runs | detected | detection p50 / p99 / max (ms) | resumed | failures "
-          "| failed runs with the simulator / the master late |")
+          "| of them: a simulated drive / the master missed its heartbeat deadline |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
         print(f"| {r['scenario']} | {r['runs']} | {r['detected']} | {r['p50'] * 1000:.0f} / "
