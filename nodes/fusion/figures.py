@@ -18,10 +18,15 @@ def _save(fig, path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name("." + path.stem + ".part.png")
-    fig.savefig(tmp)
-    fig.clf()
     import os
-    os.replace(tmp, path)
+    try:
+        fig.savefig(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)     # a full disk leaves no half picture
+        raise
+    finally:
+        fig.clf()
     return path
 
 
