@@ -186,7 +186,10 @@ class MotionNode:
         if (self.fault_since is not None and timeout > 0 and self.beam.fault is not None
                 and time.monotonic() - self.fault_since[0] > timeout and not self.failed):
             self.failed = True
-            self.log.error("fault not reset within %g s, giving up: %s", timeout, self.fault_since[1])
+            why = f"fault not reset within {timeout:g} s, giving up: {self.fault_since[1]}"
+            self.log.error("%s", why)
+            from nodes.runtime.watchdog import end_run
+            end_run(self.node.run_dir, self.node.name, why)     # the run ends with us
             self.node.stop()
         self.ticks += 1
         if self.ticks % 2 == 0:
