@@ -8,7 +8,7 @@ Foxglove's WebSocket protocol. Viewer topics:
 
 | regolab message | viewer topic | schema |
 | --- | --- | --- |
-| camera_frame | ``/camera/<cam>/gray``, ``/camera/<cam>/bayer`` | foxglove.RawImage (mono8/16, bayer_rggb8; a 16-bit mosaic as mono16) |
+| camera_frame | ``/camera/<cam>/gray``, ``/camera/<cam>/bayer`` | foxglove.RawImage (mono8/16; the mosaic ``bayer_<bayer_pattern>8``, RGGB by default; 16-bit as mono16) |
 | camera_frame (with a rig) | ``/camera/<cam>/gray/calibration``, ``.../bayer/calibration`` | foxglove.CameraCalibration |
 | camera_frame | ``/tf`` | foxglove.FrameTransforms: ``bin`` -> ``beam`` (axis position), ``beam`` -> ``<cam>`` |
 | axis_state | ``/tf`` (and JSON) | foxglove.FrameTransforms: ``bin`` -> ``beam`` (the beam moving) |
@@ -249,6 +249,23 @@ def views(msg, topic: str, stamp_ns: int, rig=None, max_px: int = 0, bayer: bool
     return [json_view(topic, t, f)]
 
 
+BAYER = {"RGGB", "BGGR", "GBRG", "GRBG"}
+
+
+def mosaic_encoding(pattern: str | None, dtype) -> str:
+    """The RawImage encoding of a raw image: ``bayer_<cell>8`` for 8-bit mosaics (RGGB
+    unless ``pattern`` says otherwise; "" = a gray camera: mono8), 16-bit ones as mono16
+    (Foxglove's Bayer encodings are 8-bit)."""
+    if np.dtype(dtype) != np.uint8:
+        return "mono16"
+    cell = "RGGB" if pattern is None else str(pattern).upper()
+    if cell == "":
+        return "mono8"
+    if cell not in BAYER:
+        raise ViewError(f"unknown Bayer pattern {pattern!r} (one of {sorted(BAYER)} or '')")
+    return f"bayer_{cell.lower()}8"
+
+
 def _frame_views(f: dict, a: dict, stamp_ns: int, rig, max_px: int, bayer: bool) -> list[View]:
     cam = f["camera"]
     x = float(f["x_axis"])
@@ -271,7 +288,7 @@ def _frame_views(f: dict, a: dict, stamp_ns: int, rig, max_px: int, bayer: bool)
                                           cam, stamp_ns)))
     mosaic = a.get("bayer")
     if bayer and mosaic is not None:
-        enc = "bayer_rggb8" if mosaic.dtype == np.uint8 else "mono16"
+        enc = mosaic_encoding(f.get("bayer_pattern"), mosaic.dtype)
         out.append(_at(f"/camera/{cam}/bayer", "foxglove.RawImage", raw_image(mosaic, cam, stamp_ns, enc)))
         if model is not None:
             out.append(_at(f"/camera/{cam}/bayer/calibration", "foxglove.CameraCalibration",

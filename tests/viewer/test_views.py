@@ -110,3 +110,17 @@ def test_events_are_json_with_a_schema_that_names_their_fields():
     schema = json.loads(schema)
     assert enc == "jsonschema" and set(schema["required"]) == set(decode(v))
     assert schema["properties"]["station"]["type"] == "integer"
+
+
+def test_the_mosaic_encoding_follows_the_cameras_bayer_cell():
+    from nodes.viewer.views import ViewError, mosaic_encoding
+    assert mosaic_encoding(None, np.uint8) == "bayer_rggb8"           # the simulated cameras
+    assert mosaic_encoding("GBRG", np.uint8) == "bayer_gbrg8"
+    assert mosaic_encoding("", np.uint8) == "mono8"                   # a gray camera
+    assert mosaic_encoding("BGGR", np.uint16) == "mono16"
+    with pytest.raises(ViewError, match="XYZW"):
+        mosaic_encoding("XYZW", np.uint8)
+    msg, rig = frame_message(np.random.default_rng(4))
+    msg.fields["bayer_pattern"] = "GRBG"
+    got = {v.topic: decode(v) for v in views(msg, "camera/frames", 0, rig)}
+    assert got["/camera/cam2/bayer"].encoding == "bayer_grbg8"
