@@ -53,11 +53,12 @@ class HeartbeatProducer:
                 delay = due - time.monotonic()
                 if delay > 0 and self._wake.wait(delay):
                     break
-                late = time.monotonic() - due
                 try:
                     self._send(0x700 + self.node_id, [self._state()])
                 except Exception as e:       # the hub went away: the process ends soon
                     log.debug("node %d: heartbeat not sent: %s", self.node_id, e)
+                # after the send: a send held up by the bus connection counts as late too
+                late = time.monotonic() - due
                 self.sent += 1
                 if late > 0.5 * period:
                     self.late += 1

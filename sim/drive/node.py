@@ -187,6 +187,10 @@ class SimDrive:
                 self._inject(int(value))
             elif 0x1400 <= index <= 0x1BFF:
                 self._pdo_dirty = True
+                if subindex == 1 and (index <= 0x15FF or 0x1800 <= index <= 0x19FF):
+                    # a COB-ID written last enables the PDO as configured: from the next
+                    # frame on, as on a drive, not when this process's tick comes round
+                    self._reload_pdos()
             elif index == 0x1016 and subindex == 1:
                 self._set_consumer(int(value))
             else:
