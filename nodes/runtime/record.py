@@ -131,11 +131,25 @@ class McapRecorder:
         self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
 
     def close(self) -> None:
+        """Finish the record and rename it; on a failed write (a full disk) the partial file
+        is removed, so that only complete files remain, and the error is raised."""
         if self._file.closed:
             return
-        self._writer.finish()
-        self._file.close()
-        os.replace(self.part, self.path)
+        try:
+            self._writer.finish()
+            self._file.close()
+            os.replace(self.part, self.path)
+        except OSError:
+            self.abort()
+            raise
+
+    def abort(self) -> None:
+        """The record cannot be completed: close and remove the partial file."""
+        try:
+            self._file.close()
+        except OSError:
+            pass
+        self.part.unlink(missing_ok=True)
 
 
 def read_messages(path: str | os.PathLike) -> Iterator[tuple[str, int, list[memoryview], dict]]:
@@ -381,13 +395,23 @@ def main(argv=None) -> int:
                 if viewer is not None:
                     for v in viewer.of(ev.msg, ev.topic, now):
                         rec.add_view(v, now)
+    except OSError as e:
+        node.log.error("cannot write %s: %s (the record is dropped)", rec.part, e)
+        rec.abort()
+        return 1
     finally:
-        gaps = {s["topic"]: s["lost"] for s in node.input_stats() if s["lost"]}
-        if gaps:
-            node.log.warning("gaps while recording (messages lost): %s", gaps)
-            rec.add_metadata("regolab.gaps", gaps)
-        rec.close()
-        node.log.info("wrote %d message(s), %.1f MB to %s", rec.count, rec.bytes / 1e6, rec.path)
+        if not rec._file.closed:
+            gaps = {s["topic"]: s["lost"] for s in node.input_stats() if s["lost"]}
+            try:
+                if gaps:
+                    node.log.warning("gaps while recording (messages lost): %s", gaps)
+                    rec.add_metadata("regolab.gaps", gaps)
+                rec.close()
+                node.log.info("wrote %d message(s), %.1f MB to %s", rec.count, rec.bytes / 1e6, rec.path)
+            except OSError as e:
+                node.log.error("cannot write %s: %s (the record is dropped)", rec.part, e)
+                rec.abort()
+                return 1
     return 0
 
 
