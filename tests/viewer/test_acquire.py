@@ -39,8 +39,8 @@ def acquired(tmp_path_factory):
             time.sleep(0.1)
         info = registry.read_json(where)
         assert info, "the viewer wrote no address; last lines:\n" + run.tail()
-        stalled = FoxgloveClient(info["url"])   # subscribes to everything and never reads again:
-        cli = FoxgloveClient(info["url"])       # the viewer drops for it, the chain goes on
+        cli = FoxgloveClient(info["url"])
+        stalled = None
         try:
             live = cli.collect(["/camera/cam0/gray", "/camera/cam0/gray/calibration", "/tf",
                                 "/motion/axis_state/axis_state"],
@@ -48,11 +48,16 @@ def acquired(tmp_path_factory):
                                and g["/camera/cam0/gray/calibration"] and any(
                                    t.child_frame_id == "cam0" for ft in g["/tf"] for t in ft.transforms),
                                timeout=120)
+            # connected and subscribed to everything mid-scan, then never read again: the viewer
+            # drops for it, the chain goes on (connected earlier, unread, the server may cut it
+            # off before it subscribes)
+            stalled = FoxgloveClient(info["url"])
             live["stalled channels"] = stalled.subscribe_all(timeout=5)
         finally:
             cli.close()
         rc = run.wait(300)
-        stalled.close()
+        if stalled is not None:
+            stalled.close()
     finally:
         run.kill()
     return out, run, rc, live, info
