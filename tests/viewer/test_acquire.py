@@ -23,7 +23,10 @@ from ..e2e.runs import REGOLAB, ROOT, Run, free_port
 from .foxglove_client import FoxgloveClient
 
 MAX_PX = 200
-pytestmark = pytest.mark.timeout(600)      # the module's acquisition runs in the first test's set-up
+# the module's acquisition runs in the first test's set-up. Slow (make test-all): the live
+# clients' timing against the scan's end is not yet robust (a clean-clone CI rehearsal saw the
+# server cut the stalled client off, and a rerun a connection refused)
+pytestmark = [pytest.mark.timeout(600), pytest.mark.slow]
 
 
 @pytest.fixture(scope="module")
