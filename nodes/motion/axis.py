@@ -5,7 +5,8 @@ Pitfalls of canopen 2.4's ``BaseNode402`` handled here:
 - ``setup_pdos`` asserts ``nmt.state in 'PRE-OPERATIONAL', 'OPERATIONAL'`` (a substring test
   of a tuple typo that fails before the first heartbeat): we map the PDOs ourselves over SDO
   and call it with ``upload=False``;
-- its timeouts are class constants sized for a 1 kHz SYNC: set per axis from the TPDO cycle;
+- its timeouts are class constants in seconds sized for a 1 kHz SYNC: the waits here are
+  counted in SYNC cycles instead (``wait_sample``, ``enable``, ``set_mode``);
 - ``op_mode``'s setter logs and swallows a failed switch: ``set_mode`` raises instead;
 - ``homing()`` blocks and leaves controlword bit 4 set, so the next profile-position set-point
   has no rising edge: homing here is start/poll/finish with bit 4 cleared at the end;
@@ -111,12 +112,6 @@ class Axis(BaseNode402):
         super().__init__(node_id, object_dictionary)
         self.name = name
         self.settings = settings
-        cycle = settings.tpdo_cycle_ms / 1000.0
-        self.TIMEOUT_CHECK_TPDO = max(0.2, 4 * cycle)
-        self.TIMEOUT_SWITCH_OP_MODE = max(0.5, 6 * cycle)
-        self.TIMEOUT_SWITCH_STATE_SINGLE = max(0.4, 6 * cycle)
-        self.TIMEOUT_SWITCH_STATE_FINAL = max(0.8, 20 * cycle)
-        self.TIMEOUT_RESET_FAULT = max(0.4, 6 * cycle)
         self.sync = None                            # the SYNC producer (set by open_beam)
         self.heartbeat_t: float | None = None      # bus time of the last heartbeat
         self.heartbeat_state: int | None = None

@@ -59,7 +59,6 @@ class BeamController:
         self.sync = sync
         self.watch = FaultWatch(axes, counts_per_metre, heartbeat_timeout_s=heartbeat_timeout_s,
                                 max_skew_m=max_skew_m, rx_pending=rx_pending, on_fault=on_fault)
-        self.max_skew_m = float(max_skew_m)
         self.target_m: float | None = None
         self._t0 = 0.0               # bus time a command was sent
 
@@ -70,6 +69,7 @@ class BeamController:
                      lambda self, v: setattr(self.watch, "homed", v))
     fault = property(lambda self: self.watch.first)
     max_skew_seen_m = property(lambda self: self.watch.max_skew_seen_m)
+    max_skew_m = property(lambda self: self.watch.max_skew_m)
 
     # --- set-up --------------------------------------------------------------------------
     def boot(self) -> None:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from dataclasses import dataclass
 
 from nodes.motion import cia402 as c
@@ -59,7 +58,6 @@ class FaultWatch:
         self.max_skew_seen_m = 0.0
         self.first: Fault | None = None
         self.count = 0               # faults latched since the start (a reset compares it)
-        self.tripped_at: float | None = None
         self._lock = threading.RLock()
         self._seen: set[tuple[str, str]] = set()
         self._new: list[Fault] = []
@@ -89,7 +87,6 @@ class FaultWatch:
             first = self.first is None
             if first:
                 self.first = fault
-                self.tripped_at = time.monotonic()
             self.phase = "fault"
         for ax in self.axes:
             ax.quick_stop()
@@ -125,7 +122,6 @@ class FaultWatch:
             self._seen.clear()
             self._new.clear()
             self.first = None
-            self.tripped_at = None
             self._skew_over = 0
             self._bootups = {ax.name: ax.bootups for ax in self.axes}
             for ax in self.axes:

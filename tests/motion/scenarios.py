@@ -272,20 +272,20 @@ def _resume(rig: Rig, out: Outcome, station: int) -> None:
     out.resumed = True
 
 
-def over_current(rig: Rig, out: Outcome) -> None:
+def _drive_fault_while_moving(rig: Rig, out: Outcome, drive: str, fault: str, code: int) -> None:
     station = _next_move(rig)
-    t0 = rig.inject("drive_b", "over_current")
-    _detect(rig, out, t0, "b", 0x2310)
+    t0 = rig.inject(drive, fault)
+    _detect(rig, out, t0, drive[-1], code)
     rig.reset()
     _resume(rig, out, station)
+
+
+def over_current(rig: Rig, out: Outcome) -> None:
+    _drive_fault_while_moving(rig, out, "drive_b", "over_current", 0x2310)
 
 
 def following_error(rig: Rig, out: Outcome) -> None:
-    station = _next_move(rig)
-    t0 = rig.inject("drive_a", "following_error")
-    _detect(rig, out, t0, "a", 0x8611)
-    rig.reset()
-    _resume(rig, out, station)
+    _drive_fault_while_moving(rig, out, "drive_a", "following_error", 0x8611)
 
 
 def silent_drive(rig: Rig, out: Outcome) -> None:
