@@ -1,5 +1,5 @@
 """Real vendors' CiA 402 data sheets (``sim/drive/eds/``, provenance in its README, and the
-Nanotec file of ``../shared/data/canopen``): simulated drives and the motion node both given
+Nanotec file of ``data/canopen``): simulated drives and the motion node both given
 the file, a full scan with an over-current and a resume; a drive whose file lacks what the
 beam needs is refused at start with the object named."""
 from pathlib import Path

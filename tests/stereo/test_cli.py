@@ -14,7 +14,7 @@ def test_pfm_round_trip(tmp_path):
     assert np.isinf(b[1, 2]) and np.array_equal(np.where(np.isinf(b), 0, b), np.nan_to_num(a))
 
 
-@pytest.mark.skipif(not (TEDDY / "im2.png").is_file(), reason="Middlebury teddy not in shared/")
+@pytest.mark.skipif(not (TEDDY / "im2.png").is_file(), reason="Middlebury teddy not in data/")
 def test_match_cli_writes_scoreable_pfm(tmp_path, capsys):
     out = tmp_path / "disp.pfm"
     assert main([str(TEDDY / "im2.png"), str(TEDDY / "im6.png"), "--disparities", "64", "-o", str(out)]) == 0

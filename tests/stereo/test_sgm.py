@@ -114,7 +114,7 @@ def test_bad_input_named():
         census_transform(img, (8, 7))
 
 
-teddy = pytest.mark.skipif(not (TEDDY / "im2.png").is_file(), reason="Middlebury teddy not in shared/")
+teddy = pytest.mark.skipif(not (TEDDY / "im2.png").is_file(), reason="Middlebury teddy not in data/")
 
 
 @teddy
