@@ -20,11 +20,13 @@ received frames (no copy, read-only).
 (a ``ValueError``) naming the problem; it raises nothing else, whatever the input.
 ``encode`` applies the same checks and raises ``EncodeError`` (also a ``ValueError``).
 """
+
 from __future__ import annotations
 
 import time
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -33,8 +35,9 @@ from .types import SCHEMAS, Schema
 
 WIRE_VERSION = 1
 MAX_HEADER_BYTES = 16 << 20
-_HEADER_KEYS = frozenset({"rl", "type", "v", "seq", "mono_ns", "sim_time", "source", "frame_id",
-                          "fields", "arrays"})
+_HEADER_KEYS = frozenset(
+    {"rl", "type", "v", "seq", "mono_ns", "sim_time", "source", "frame_id", "fields", "arrays"}
+)
 
 
 class DecodeError(ValueError):
@@ -84,8 +87,10 @@ class Message:
 
     def __repr__(self) -> str:
         arrs = ", ".join(f"{k}={v.dtype}{list(v.shape)}" for k, v in self.arrays.items())
-        return (f"Message({self.type} v{self.header.version} seq={self.header.seq} "
-                f"source={self.header.source!r} fields={self.fields!r} arrays=[{arrs}])")
+        return (
+            f"Message({self.type} v{self.header.version} seq={self.header.seq} "
+            f"source={self.header.source!r} fields={self.fields!r} arrays=[{arrs}])"
+        )
 
     @property
     def nbytes(self) -> int:
@@ -93,6 +98,7 @@ class Message:
 
 
 # --- field checks shared by encode and decode ---------------------------------------------
+
 
 def _type_ok(value: Any, expected: type | tuple[type, ...]) -> bool:
     kinds = expected if isinstance(expected, tuple) else (expected,)
@@ -128,8 +134,10 @@ def _check_fields(mtype: str, schema: Schema, fields: Mapping, err: type[ValueEr
             raise err(f"{mtype}: missing field {name!r}")
         value = fields[name]
         if not _type_ok(value, expected):
-            raise err(f"{mtype}: field {name!r} must be {_type_name(expected)}, "
-                      f"got {type(value).__name__}")
+            raise err(
+                f"{mtype}: field {name!r} must be {_type_name(expected)}, "
+                f"got {type(value).__name__}"
+            )
     extra = [k for k in fields if k not in schema.fields]
     if extra:
         raise err(f"{mtype}: unknown field(s) {sorted(map(str, extra))}")
@@ -146,7 +154,9 @@ def _schema_for(mtype: Any, version: Any, err: type[ValueError]) -> Schema:
     if schema is None:
         raise err(f"unknown message type {mtype!r}")
     if version is not None and version != schema.version:
-        raise err(f"{mtype}: schema version {version!r}, this build speaks version {schema.version}")
+        raise err(
+            f"{mtype}: schema version {version!r}, this build speaks version {schema.version}"
+        )
     return schema
 
 
@@ -167,9 +177,18 @@ def _plain(value: Any) -> Any:
 
 # --- encode ---------------------------------------------------------------------------------
 
-def encode(mtype: str, fields: Mapping | None = None, arrays: Mapping | None = None, *,
-           seq: int = 0, mono_ns: int | None = None, sim_time: float | None = None,
-           source: str = "", frame_id: str = "") -> list:
+
+def encode(
+    mtype: str,
+    fields: Mapping | None = None,
+    arrays: Mapping | None = None,
+    *,
+    seq: int = 0,
+    mono_ns: int | None = None,
+    sim_time: float | None = None,
+    source: str = "",
+    frame_id: str = "",
+) -> list:
     """Encode one message into ZeroMQ frames.
 
     Parameters: ``mtype`` a key of ``SCHEMAS``; ``fields`` its scalar fields (numpy scalars
@@ -195,9 +214,13 @@ def encode(mtype: str, fields: Mapping | None = None, arrays: Mapping | None = N
             arr = np.asarray(arr)
         dtypes, ndim = _allowed_dtypes(spec[0]), spec[1]
         if arr.dtype.name not in dtypes:
-            raise EncodeError(f"{mtype}: array {name!r} must be {' or '.join(dtypes)}, got {arr.dtype.name}")
+            raise EncodeError(
+                f"{mtype}: array {name!r} must be {' or '.join(dtypes)}, got {arr.dtype.name}"
+            )
         if arr.ndim != ndim:
-            raise EncodeError(f"{mtype}: array {name!r} must have {ndim} dimensions, got shape {arr.shape}")
+            raise EncodeError(
+                f"{mtype}: array {name!r} must have {ndim} dimensions, got shape {arr.shape}"
+            )
         if not arr.dtype.isnative:
             arr = arr.astype(arr.dtype.newbyteorder("="))
         if arr.flags.c_contiguous:
@@ -214,10 +237,16 @@ def encode(mtype: str, fields: Mapping | None = None, arrays: Mapping | None = N
     if sim_time is not None:
         sim_time = float(sim_time)
     header = {
-        "rl": WIRE_VERSION, "type": mtype, "v": schema.version, "seq": int(seq),
+        "rl": WIRE_VERSION,
+        "type": mtype,
+        "v": schema.version,
+        "seq": int(seq),
         "mono_ns": time.monotonic_ns() if mono_ns is None else int(mono_ns),
-        "sim_time": sim_time, "source": str(source), "frame_id": str(frame_id),
-        "fields": fields, "arrays": descr,
+        "sim_time": sim_time,
+        "source": str(source),
+        "frame_id": str(frame_id),
+        "fields": fields,
+        "arrays": descr,
     }
     try:
         packed = msgpack.packb(header, use_bin_type=True)
@@ -228,10 +257,11 @@ def encode(mtype: str, fields: Mapping | None = None, arrays: Mapping | None = N
 
 # --- decode ---------------------------------------------------------------------------------
 
+
 def frame_view(frame: Any) -> memoryview:
     """A flat byte view of one frame (``zmq.Frame``, bytes, memoryview or numpy array), no copy.
     Raises DecodeError if it is not a byte buffer."""
-    buf = getattr(frame, "buffer", None)   # zmq.Frame: its memory, no copy
+    buf = getattr(frame, "buffer", None)  # zmq.Frame: its memory, no copy
     if buf is None:
         buf = frame
     try:
@@ -275,12 +305,21 @@ def decode(frames: Iterable, *, keep_frames: bool = False) -> Message:
         raise DecodeError(f"unknown header key(s) {sorted(map(str, unknown))}")
     mtype = h.get("type")
     schema = _schema_for(mtype, h.get("v"), DecodeError)
-    for key, kind in (("v", int), ("seq", int), ("mono_ns", int), ("source", str),
-                      ("frame_id", str), ("fields", dict), ("arrays", list)):
+    for key, kind in (
+        ("v", int),
+        ("seq", int),
+        ("mono_ns", int),
+        ("source", str),
+        ("frame_id", str),
+        ("fields", dict),
+        ("arrays", list),
+    ):
         if key not in h:
             raise DecodeError(f"{mtype}: header lacks {key!r}")
         if not _type_ok(h[key], kind):
-            raise DecodeError(f"{mtype}: header {key!r} must be {kind.__name__}, got {type(h[key]).__name__}")
+            raise DecodeError(
+                f"{mtype}: header {key!r} must be {kind.__name__}, got {type(h[key]).__name__}"
+            )
     sim_time = h.get("sim_time")
     if sim_time is not None and not _type_ok(sim_time, float):
         raise DecodeError(f"{mtype}: header 'sim_time' must be a number or nil")
@@ -289,8 +328,10 @@ def decode(frames: Iterable, *, keep_frames: bool = False) -> Message:
     descr = h["arrays"]
     if len(frames) != 1 + len(descr):
         what = "truncated" if len(frames) < 1 + len(descr) else "surplus frames"
-        raise DecodeError(f"{mtype}: {what}: header describes {len(descr)} array(s), "
-                          f"got {len(frames) - 1} array frame(s)")
+        raise DecodeError(
+            f"{mtype}: {what}: header describes {len(descr)} array(s), "
+            f"got {len(frames) - 1} array frame(s)"
+        )
     arrays = {}
     for i, d in enumerate(descr):
         if not (isinstance(d, list) and len(d) == 4):
@@ -302,9 +343,14 @@ def decode(frames: Iterable, *, keep_frames: bool = False) -> Message:
             raise DecodeError(f"{mtype}: array {name!r} appears twice")
         dtypes, ndim = _allowed_dtypes(schema.arrays[name][0]), schema.arrays[name][1]
         if dtype not in dtypes:
-            raise DecodeError(f"{mtype}: array {name!r} must be {' or '.join(dtypes)}, got {dtype!r}")
-        if (not isinstance(shape, list) or len(shape) != ndim
-                or not all(_type_ok(s, int) and 0 <= s < 2**40 for s in shape)):
+            raise DecodeError(
+                f"{mtype}: array {name!r} must be {' or '.join(dtypes)}, got {dtype!r}"
+            )
+        if (
+            not isinstance(shape, list)
+            or len(shape) != ndim
+            or not all(_type_ok(s, int) and 0 <= s < 2**40 for s in shape)
+        ):
             raise DecodeError(f"{mtype}: array {name!r} shape {shape!r} is not {ndim} sizes >= 0")
         if order not in ("C", "F"):
             raise DecodeError(f"{mtype}: array {name!r} order {order!r} is not 'C' or 'F'")
@@ -314,16 +360,25 @@ def decode(frames: Iterable, *, keep_frames: bool = False) -> Message:
             count *= s
         buf = frame_view(frames[1 + i])
         if len(buf) != count * dt.itemsize:
-            raise DecodeError(f"{mtype}: array {name!r} {dtype}{shape} needs {count * dt.itemsize} "
-                              f"bytes, frame has {len(buf)}")
+            raise DecodeError(
+                f"{mtype}: array {name!r} {dtype}{shape} needs {count * dt.itemsize} "
+                f"bytes, frame has {len(buf)}"
+            )
         arr = np.frombuffer(buf, dtype=dt, count=count).reshape(shape, order=order)
         arr.flags.writeable = False
         arrays[name] = arr
     missing = [n for n in schema.arrays if n not in arrays and n not in schema.optional]
     if missing:
         raise DecodeError(f"{mtype}: missing array(s) {missing}")
-    header = Header(mtype, h["v"], h["seq"], h["mono_ns"],
-                    None if sim_time is None else float(sim_time), h["source"], h["frame_id"])
+    header = Header(
+        mtype,
+        h["v"],
+        h["seq"],
+        h["mono_ns"],
+        None if sim_time is None else float(sim_time),
+        h["source"],
+        h["frame_id"],
+    )
     return Message(header, dict(fields), arrays, frames if keep_frames else None)
 
 
@@ -351,7 +406,11 @@ def pack_frames(frames: Iterable) -> bytes:
     then each frame, every part starting on a 16-byte boundary (so arrays stay aligned).
     Used where a transport keeps whole messages only (ZeroMQ's CONFLATE) and by records."""
     bufs = [frame_view(f) for f in frames]
-    head = PACK_MAGIC + np.array([len(bufs)], "<u4").tobytes() + np.array([len(b) for b in bufs], "<u8").tobytes()
+    head = (
+        PACK_MAGIC
+        + np.array([len(bufs)], "<u4").tobytes()
+        + np.array([len(b) for b in bufs], "<u8").tobytes()
+    )
     parts = [head, bytes(_pad(len(head)))]
     for b in bufs:
         parts += [b, bytes(_pad(len(b)))]
@@ -365,15 +424,19 @@ def unpack_frames(data: Any) -> list[memoryview]:
         raise DecodeError("not a packed message (magic)")
     n = int(np.frombuffer(view, "<u4", 1, 4)[0])
     if 8 + 8 * n > len(view):
-        raise DecodeError(f"packed message truncated: {n} frame lengths do not fit in {len(view)} bytes")
+        raise DecodeError(
+            f"packed message truncated: {n} frame lengths do not fit in {len(view)} bytes"
+        )
     lens = np.frombuffer(view, "<u8", n, 8)
     pos = 8 + 8 * n
     pos += _pad(pos)
     out = []
     for ln in lens.tolist():
         if pos + ln > len(view):
-            raise DecodeError(f"packed message truncated: frame of {ln} bytes at {pos}, buffer {len(view)}")
-        out.append(view[pos:pos + ln])
+            raise DecodeError(
+                f"packed message truncated: frame of {ln} bytes at {pos}, buffer {len(view)}"
+            )
+        out.append(view[pos : pos + ln])
         pos += ln + _pad(ln)
     if pos != len(view):
         raise DecodeError(f"packed message has {len(view) - pos} surplus bytes")

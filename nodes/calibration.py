@@ -20,6 +20,7 @@ position: a camera's nominal pose at axis position ``x`` is ``R = R_beam`` and
 The processing matches at half resolution, the gray image being the 2x2 mean of each
 RGGB cell: half-resolution pixel (u, v) is centred on full-resolution (2u + 0.5, 2v + 0.5).
 """
+
 from __future__ import annotations
 
 import json
@@ -41,21 +42,29 @@ class CameraModel:
     name: str
     width: int
     height: int
-    K: np.ndarray          # 3x3, pixels
-    dist: np.ndarray       # (5,) k1 k2 p1 p2 k3
-    R_beam: np.ndarray     # 3x3 beam -> camera
-    C_beam: np.ndarray     # (3,) metres, beam frame
-    serial: str = ""       # of the real camera; "" when none is known (simulation)
+    K: np.ndarray  # 3x3, pixels
+    dist: np.ndarray  # (5,) k1 k2 p1 p2 k3
+    R_beam: np.ndarray  # 3x3 beam -> camera
+    C_beam: np.ndarray  # (3,) metres, beam frame
+    serial: str = ""  # of the real camera; "" when none is known (simulation)
 
-    def half(self) -> "CameraModel":
+    def half(self) -> CameraModel:
         """The same camera at half resolution (2x2 binning of the Bayer cells)."""
         K = self.K.copy()
         K[0, 0] /= 2.0
         K[1, 1] /= 2.0
         K[0, 2] = (K[0, 2] + 0.5) / 2.0 - 0.5
         K[1, 2] = (K[1, 2] + 0.5) / 2.0 - 0.5
-        return CameraModel(self.name, self.width // 2, self.height // 2, K, self.dist.copy(),
-                           self.R_beam.copy(), self.C_beam.copy(), self.serial)
+        return CameraModel(
+            self.name,
+            self.width // 2,
+            self.height // 2,
+            K,
+            self.dist.copy(),
+            self.R_beam.copy(),
+            self.C_beam.copy(),
+            self.serial,
+        )
 
     def nominal_pose(self, x_axis: float) -> tuple[np.ndarray, np.ndarray]:
         """Pose (R bin->camera, C in bin frame) at beam axis position ``x_axis`` metres."""
@@ -70,22 +79,27 @@ class Rig:
         for cam in self.cameras:
             if cam.name == name:
                 return cam
-        raise CalibrationError(f"no camera named {name!r} in the calibration "
-                               f"(has {[c.name for c in self.cameras]})")
+        raise CalibrationError(
+            f"no camera named {name!r} in the calibration (has {[c.name for c in self.cameras]})"
+        )
 
     @property
     def names(self) -> list[str]:
         return [c.name for c in self.cameras]
 
 
-def project(K: np.ndarray, dist: np.ndarray, R: np.ndarray, C: np.ndarray,
-            X: np.ndarray) -> np.ndarray:
+def project(
+    K: np.ndarray, dist: np.ndarray, R: np.ndarray, C: np.ndarray, X: np.ndarray
+) -> np.ndarray:
     """Project bin-frame points ``X`` (N, 3) metres to pixels (N, 2) with OpenCV's model."""
     import cv2
+
     X = np.asarray(X, dtype=np.float64).reshape(-1, 3)
     rvec, _ = cv2.Rodrigues(np.asarray(R, dtype=np.float64))
     tvec = -np.asarray(R, dtype=np.float64) @ np.asarray(C, dtype=np.float64)
-    uv, _ = cv2.projectPoints(X, rvec, tvec, np.asarray(K, np.float64), np.asarray(dist, np.float64))
+    uv, _ = cv2.projectPoints(
+        X, rvec, tvec, np.asarray(K, np.float64), np.asarray(dist, np.float64)
+    )
     return uv.reshape(-1, 2)
 
 
@@ -121,20 +135,41 @@ def load_calibration(path: str | os.PathLike) -> Rig:
             raise CalibrationError(f"{where}: 'serial' must be a string, got {c['serial']!r}")
         if abs(np.linalg.det(R) - 1.0) > 1e-6 or np.abs(R @ R.T - np.eye(3)).max() > 1e-6:
             raise CalibrationError(f"{where}: 'R_beam' is not a rotation")
-        out.append(CameraModel(c["name"], c["width"], c["height"], _matrix(c, "K", (3, 3), where),
-                               _matrix(c, "dist", (5,), where), R, _matrix(c, "C_beam", (3,), where),
-                               c.get("serial", "")))
+        out.append(
+            CameraModel(
+                c["name"],
+                c["width"],
+                c["height"],
+                _matrix(c, "K", (3, 3), where),
+                _matrix(c, "dist", (5,), where),
+                R,
+                _matrix(c, "C_beam", (3,), where),
+                c.get("serial", ""),
+            )
+        )
     return Rig(out)
 
 
 def save_calibration(rig: Rig, path: str | os.PathLike) -> None:
     """Write ``rig`` to ``path`` atomically (temporary name, then rename)."""
     path = Path(path)
-    doc = {"format": "regolab-calibration", "version": 1, "cameras": [
-        {"name": c.name, "width": c.width, "height": c.height, "K": c.K.tolist(),
-         "dist": c.dist.tolist(), "R_beam": c.R_beam.tolist(), "C_beam": c.C_beam.tolist(),
-         **({"serial": c.serial} if c.serial else {})}
-        for c in rig.cameras]}
+    doc = {
+        "format": "regolab-calibration",
+        "version": 1,
+        "cameras": [
+            {
+                "name": c.name,
+                "width": c.width,
+                "height": c.height,
+                "K": c.K.tolist(),
+                "dist": c.dist.tolist(),
+                "R_beam": c.R_beam.tolist(),
+                "C_beam": c.C_beam.tolist(),
+                **({"serial": c.serial} if c.serial else {}),
+            }
+            for c in rig.cameras
+        ],
+    }
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(doc, indent=1))
     os.replace(tmp, path)

@@ -4,6 +4,7 @@ source and licence in its folder's README; ``REGOLAB_DATA`` points elsewhere):
 - ``TEDDY``: the Middlebury 2003 teddy pair with ground-truth disparities;
 - ``VENDOR_EDS``: Nanotec's EDS of its C5-E-2-09 CiA 402 servo controller.
 """
+
 from __future__ import annotations
 
 import os

@@ -11,6 +11,7 @@ without its failed items while they are at most ``max_failed_fraction`` of the i
 pass (a batch of work that completes together); above that, it ends the run with exit 1 and
 a line naming the stage, the count and the first failures (``summary``).
 """
+
 from __future__ import annotations
 
 import json
@@ -26,15 +27,24 @@ def too_many(n_failed: int, n_items: int, max_failed_fraction: float) -> bool:
     return n_items > 0 and n_failed > max_failed_fraction * n_items
 
 
-def summary(stage: str, pass_id: str, failures: list[dict], n_items: int,
-            max_failed_fraction: float, show: int = 3, n_failed: int | None = None) -> str:
+def summary(
+    stage: str,
+    pass_id: str,
+    failures: list[dict],
+    n_items: int,
+    max_failed_fraction: float,
+    show: int = 3,
+    n_failed: int | None = None,
+) -> str:
     """One line: ``stereo pass preview: 14 of 14 failed (max_failed_fraction 0.25): cam0/0-1:
     <reason>; ...`` (``n_failed``: the count, when not every failure has a record)."""
     n = len(failures) if n_failed is None else n_failed
     shown = "; ".join(f"{f['item']}: {f['reason']}" for f in failures[:show])
     more = f"; and {len(failures) - show} more" if len(failures) > show else ""
-    return (f"{stage} pass {pass_id}: {n} of {n_items} failed (max_failed_fraction "
-            f"{max_failed_fraction:g}): {shown}{more}")
+    return (
+        f"{stage} pass {pass_id}: {n} of {n_items} failed (max_failed_fraction "
+        f"{max_failed_fraction:g}): {shown}{more}"
+    )
 
 
 class FailureLog:
@@ -48,8 +58,13 @@ class FailureLog:
         self.items: dict[tuple[str, str], dict] = {}
 
     def add(self, pass_id: str, item: str, reason: str, attempts: int = 1) -> dict:
-        rec = {"stage": self.stage, "pass_id": str(pass_id), "item": str(item),
-               "reason": str(reason), "attempts": int(attempts)}
+        rec = {
+            "stage": self.stage,
+            "pass_id": str(pass_id),
+            "item": str(item),
+            "reason": str(reason),
+            "attempts": int(attempts),
+        }
         self.items[(rec["pass_id"], rec["item"])] = rec
         self._write()
         return rec
@@ -85,6 +100,13 @@ def read_failures(out: str | os.PathLike) -> list[dict]:
         try:
             recs += list(json.loads(p.read_text())["failures"])
         except (OSError, ValueError, KeyError, TypeError) as e:
-            recs.append({"stage": p.stem, "pass_id": "", "item": str(p),
-                         "reason": f"failure list unreadable: {e}", "attempts": 0})
+            recs.append(
+                {
+                    "stage": p.stem,
+                    "pass_id": "",
+                    "item": str(p),
+                    "reason": f"failure list unreadable: {e}",
+                    "attempts": 0,
+                }
+            )
     return recs

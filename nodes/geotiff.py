@@ -11,6 +11,7 @@ Two kinds of frame are written:
   long side, y across, z up, origin at the corner where the scan starts), with the tag
   ``REGOLAB_FRAME=bin``.
 """
+
 from __future__ import annotations
 
 import os
@@ -21,9 +22,11 @@ from pathlib import Path
 import numpy as np
 
 NODATA = -32768.0
-BIN_FRAME_WKT = ('LOCAL_CS["regolab bin frame (x along track, y across, z up)",'
-                 'LOCAL_DATUM["soil bin corner",0],UNIT["metre",1],'
-                 'AXIS["X",EAST],AXIS["Y",NORTH]]')
+BIN_FRAME_WKT = (
+    'LOCAL_CS["regolab bin frame (x along track, y across, z up)",'
+    'LOCAL_DATUM["soil bin corner",0],UNIT["metre",1],'
+    'AXIS["X",EAST],AXIS["Y",NORTH]]'
+)
 
 
 class RasterError(OSError):
@@ -32,11 +35,11 @@ class RasterError(OSError):
 
 @dataclass
 class Raster:
-    data: np.ndarray                  # (rows, cols) float32, NaN where nodata
-    x0: float                         # left edge, metres in the raster's CRS
-    y_top: float                      # top edge
-    res: float                        # cell size, metres (square cells)
-    crs: str = "bin"                  # "bin" or an authority code such as "IAU_2015:30135"
+    data: np.ndarray  # (rows, cols) float32, NaN where nodata
+    x0: float  # left edge, metres in the raster's CRS
+    y_top: float  # top edge
+    res: float  # cell size, metres (square cells)
+    crs: str = "bin"  # "bin" or an authority code such as "IAU_2015:30135"
     tags: dict = field(default_factory=dict)
 
     @property
@@ -52,23 +55,29 @@ class Raster:
     def cell_centres(self) -> tuple[np.ndarray, np.ndarray]:
         """1-D arrays of cell-centre x (cols) and y (rows) coordinates."""
         r, c = self.data.shape
-        return (self.x0 + (np.arange(c) + 0.5) * self.res,
-                self.y_top - (np.arange(r) + 0.5) * self.res)
+        return (
+            self.x0 + (np.arange(c) + 0.5) * self.res,
+            self.y_top - (np.arange(r) + 0.5) * self.res,
+        )
 
 
 def _crs_object(code: str):
     from rasterio.crs import CRS
+
     if code == "bin":
         return CRS.from_wkt(BIN_FRAME_WKT)
     return CRS.from_string(code)
 
 
-def write_raster(path: str | os.PathLike, raster: Raster, nodata: float = NODATA, cog: bool = False) -> Path:
+def write_raster(
+    path: str | os.PathLike, raster: Raster, nodata: float = NODATA, cog: bool = False
+) -> Path:
     """Write ``raster`` as a float32 GeoTIFF; a temporary name is renamed when complete.
     ``cog``: a Cloud Optimized GeoTIFF (GDAL's COG driver: 512-cell blocks, internal
     overviews by averaging, the same CRS and tags), what GIS tools stream and tile."""
     import rasterio
     from rasterio.transform import from_origin
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     data = np.asarray(raster.data, dtype=np.float32)
@@ -81,18 +90,30 @@ def write_raster(path: str | os.PathLike, raster: Raster, nodata: float = NODATA
     if raster.crs == "bin":
         tags["REGOLAB_FRAME"] = "bin"
     try:
-        layout = (dict(driver="COG", blocksize=512, overview_resampling="average") if cog else
-                  dict(driver="GTiff", tiled=out.shape[0] >= 256 and out.shape[1] >= 256))
-        with rasterio.open(tmp, "w", height=out.shape[0], width=out.shape[1],
-                           count=1, dtype="float32", nodata=nodata,
-                           crs=_crs_object(raster.crs),
-                           transform=from_origin(raster.x0, raster.y_top, raster.res, raster.res),
-                           compress="deflate", predictor=3, **layout) as dst:
+        layout = (
+            dict(driver="COG", blocksize=512, overview_resampling="average")
+            if cog
+            else dict(driver="GTiff", tiled=out.shape[0] >= 256 and out.shape[1] >= 256)
+        )
+        with rasterio.open(
+            tmp,
+            "w",
+            height=out.shape[0],
+            width=out.shape[1],
+            count=1,
+            dtype="float32",
+            nodata=nodata,
+            crs=_crs_object(raster.crs),
+            transform=from_origin(raster.x0, raster.y_top, raster.res, raster.res),
+            compress="deflate",
+            predictor=3,
+            **layout,
+        ) as dst:
             dst.write(out, 1)
             dst.update_tags(**tags)
         os.replace(tmp, path)
     except Exception as e:
-        why = _write_failure(e, path, out.nbytes)      # before the unlink frees the space
+        why = _write_failure(e, path, out.nbytes)  # before the unlink frees the space
         tmp.unlink(missing_ok=True)
         raise RasterError(f"{path}: could not write GeoTIFF ({why})") from e
     return path
@@ -121,6 +142,7 @@ def read_raster(path: str | os.PathLike, scale: float = 1.0) -> Raster:
     in half metres: ``scale=0.5``). Cells more than 0.1 % from square are refused.
     """
     import rasterio
+
     path = Path(path)
     if not path.is_file():
         raise RasterError(f"raster not found: {path}")

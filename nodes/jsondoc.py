@@ -1,4 +1,5 @@
 """Reading the JSON files regolab's packages share (calibration, plan, tile index)."""
+
 from __future__ import annotations
 
 import json
@@ -6,8 +7,13 @@ import os
 from pathlib import Path
 
 
-def read_document(path: str | os.PathLike, what: str, error: type[Exception],
-                  fmt: str | None = None, version: int | None = None) -> dict:
+def read_document(
+    path: str | os.PathLike,
+    what: str,
+    error: type[Exception],
+    fmt: str | None = None,
+    version: int | None = None,
+) -> dict:
     """The JSON object in ``path``; ``error`` (naming the file) if it is missing, unreadable,
     not an object, or not of format ``fmt`` and ``version`` when those are given.
 

@@ -8,6 +8,7 @@ A mesh has one vertex per valid cell centre (every ``step``-th) and two triangle
 of four valid vertices; a cloud has one point per valid depth pixel, gray from the matched
 image when the file has it. Files are written beside and renamed when complete.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -22,7 +23,9 @@ class ProductError(ValueError):
     """A product cannot be made from its input: the text names the file and what is wrong."""
 
 
-def height_mesh(height: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def height_mesh(
+    height: np.ndarray, xs: np.ndarray, ys: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """(vertices (N, 3) m, triangles (M, 3) int) of the height field ``height`` (rows, cols)
     m at cell centres ``xs`` (cols,), ``ys`` (rows,); NaN cells are left out with every
     triangle touching them. Triangles are counter-clockwise seen from above (normals up)."""
@@ -33,18 +36,20 @@ def height_mesh(height: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> tuple[np.
     index[valid] = np.arange(valid.sum())
     X, Y = np.meshgrid(xs, ys)
     V = np.column_stack([X[valid], Y[valid], h[valid]])
-    a, b = index[:-1, :-1], index[:-1, 1:]      # row r (north), columns c, c+1
-    c, d = index[1:, :-1], index[1:, 1:]        # row r+1 (south)
+    a, b = index[:-1, :-1], index[:-1, 1:]  # row r (north), columns c, c+1
+    c, d = index[1:, :-1], index[1:, 1:]  # row r+1 (south)
     quad = (a >= 0) & (b >= 0) & (c >= 0) & (d >= 0)
     # y falls with the row: (c, b, a) and (c, d, b) turn counter-clockwise in x, y
-    T = np.concatenate([np.column_stack([c[quad], b[quad], a[quad]]),
-                        np.column_stack([c[quad], d[quad], b[quad]])])
+    T = np.concatenate(
+        [np.column_stack([c[quad], b[quad], a[quad]]), np.column_stack([c[quad], d[quad], b[quad]])]
+    )
     return V, T
 
 
 def raster_mesh(path: str | os.PathLike, step: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """The mesh of a GeoTIFF height raster (``nodes.geotiff``), every ``step``-th cell."""
     from nodes.geotiff import read_raster
+
     if step < 1:
         raise ProductError(f"{path}: step must be >= 1, got {step}")
     r = read_raster(path)
@@ -57,6 +62,7 @@ def depth_points(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None
     (``nodes/stereo/depth_files.py``: depth, valid, K, R, C)."""
     from nodes.fusion.dem import backproject
     from nodes.stereo.depth_files import read_depth_file
+
     fields, arrays = read_depth_file(path)
     missing = [k for k in ("depth", "K", "R", "C") if k not in arrays]
     if missing:
@@ -70,7 +76,9 @@ def depth_points(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None
 
 def _write(path: Path, geometry, write) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name("." + path.stem + ".part" + path.suffix)   # open3d picks the format by suffix
+    tmp = path.with_name(
+        "." + path.stem + ".part" + path.suffix
+    )  # open3d picks the format by suffix
     if not write(str(tmp), geometry):
         tmp.unlink(missing_ok=True)
         raise ProductError(f"{path}: open3d could not write it")
@@ -81,7 +89,10 @@ def _write(path: Path, geometry, write) -> Path:
 def write_mesh(path: str | os.PathLike, V: np.ndarray, T: np.ndarray) -> Path:
     """A binary PLY triangle mesh with vertex normals."""
     import open3d as o3d
-    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(T.astype(np.int32)))
+
+    m = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(T.astype(np.int32))
+    )
     m.compute_vertex_normals()
     return _write(Path(path), m, lambda p, g: o3d.io.write_triangle_mesh(p, g, write_ascii=False))
 
@@ -89,6 +100,7 @@ def write_mesh(path: str | os.PathLike, V: np.ndarray, T: np.ndarray) -> Path:
 def write_points(path: str | os.PathLike, P: np.ndarray, gray: np.ndarray | None = None) -> Path:
     """A binary PLY point cloud, gray as its colour when given."""
     import open3d as o3d
+
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(P, np.float64)))
     if gray is not None:
         g = np.asarray(gray, np.float64) / (255.0 if gray.dtype == np.uint8 else 65535.0)
@@ -97,12 +109,16 @@ def write_points(path: str | os.PathLike, P: np.ndarray, gray: np.ndarray | None
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m nodes.products", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m nodes.products", description=__doc__.split("\n\n")[0]
+    )
     sp = ap.add_subparsers(dest="cmd", required=True)
     m = sp.add_parser("mesh", help="a height GeoTIFF as a PLY triangle mesh")
     m.add_argument("raster")
     m.add_argument("ply")
-    m.add_argument("--step", type=int, default=1, help="every n-th cell (a 0.3 m site of 6667^2 cells: 4)")
+    m.add_argument(
+        "--step", type=int, default=1, help="every n-th cell (a 0.3 m site of 6667^2 cells: 4)"
+    )
     p = sp.add_parser("points", help="depth maps (.npz) as PLY point clouds")
     p.add_argument("depth", nargs="+")
     p.add_argument("--out", required=True, help="folder for <pair_id>.ply")
@@ -114,7 +130,9 @@ def main(argv=None) -> int:
         else:
             for f in a.depth:
                 P, gray = depth_points(f)
-                print(f"{write_points(Path(a.out) / (Path(f).stem + '.ply'), P, gray)}: {len(P)} points")
+                print(
+                    f"{write_points(Path(a.out) / (Path(f).stem + '.ply'), P, gray)}: {len(P)} points"
+                )
     except (ProductError, OSError, ValueError) as e:
         print(f"products: {e}", file=sys.stderr)
         return 2

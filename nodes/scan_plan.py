@@ -20,6 +20,7 @@ The footprint of a camera is its image outline cast onto the sand level, the pla
 z = nominal_height; overlaps are quoted there (terrain above it is nearer the cameras and
 overlaps a little less).
 """
+
 from __future__ import annotations
 
 import json
@@ -40,21 +41,23 @@ class PlanError(ValueError):
 
 
 class DemGrid(NamedTuple):
-    x0: float          # left edge, metres (bin frame)
-    y_top: float       # top edge (largest y)
-    res: float         # cell size, metres
+    x0: float  # left edge, metres (bin frame)
+    y_top: float  # top edge (largest y)
+    res: float  # cell size, metres
     cols: int
     rows: int
 
     def cell_centres(self) -> tuple[np.ndarray, np.ndarray]:
         """1-D cell-centre x (cols,) and y (rows,) coordinates, metres."""
-        return (self.x0 + (np.arange(self.cols) + 0.5) * self.res,
-                self.y_top - (np.arange(self.rows) + 0.5) * self.res)
+        return (
+            self.x0 + (np.arange(self.cols) + 0.5) * self.res,
+            self.y_top - (np.arange(self.rows) + 0.5) * self.res,
+        )
 
 
 @dataclass
 class ScanPlan:
-    stations: list[float]                      # nominal beam axis x per halting point, metres
+    stations: list[float]  # nominal beam axis x per halting point, metres
     dem_grid: DemGrid
     usable_area: tuple[float, float, float, float]
     nominal_height: float = 0.0
@@ -72,20 +75,32 @@ class ScanPlan:
         return len(self.stations)
 
 
-def camera_footprint(K: np.ndarray, dist: np.ndarray, R: np.ndarray, C: np.ndarray,
-                     width: int, height: int, z: float, n_edge: int = 16) -> np.ndarray:
+def camera_footprint(
+    K: np.ndarray,
+    dist: np.ndarray,
+    R: np.ndarray,
+    C: np.ndarray,
+    width: int,
+    height: int,
+    z: float,
+    n_edge: int = 16,
+) -> np.ndarray:
     """Outline of an image cast onto the plane ``z`` (metres), as (4 * n_edge, 2) x, y points.
 
     K, dist: OpenCV intrinsics of the full sensor; R, C: bin -> camera rotation and centre.
     """
     import cv2
+
     t = np.linspace(0.0, 1.0, n_edge, endpoint=False)
     w, h = width - 0.5, height - 0.5
-    edge = np.concatenate([
-        np.stack([-0.5 + t * (w + 0.5), np.full_like(t, -0.5)], 1),
-        np.stack([np.full_like(t, w), -0.5 + t * (h + 0.5)], 1),
-        np.stack([w - t * (w + 0.5), np.full_like(t, h)], 1),
-        np.stack([np.full_like(t, -0.5), h - t * (h + 0.5)], 1)])
+    edge = np.concatenate(
+        [
+            np.stack([-0.5 + t * (w + 0.5), np.full_like(t, -0.5)], 1),
+            np.stack([np.full_like(t, w), -0.5 + t * (h + 0.5)], 1),
+            np.stack([w - t * (w + 0.5), np.full_like(t, h)], 1),
+            np.stack([np.full_like(t, -0.5), h - t * (h + 0.5)], 1),
+        ]
+    )
     n = cv2.undistortPoints(edge.reshape(-1, 1, 2), K, dist).reshape(-1, 2)
     rays = np.column_stack([n, np.ones(len(n))]) @ np.asarray(R)  # rows: R^T @ ray
     s = (z - C[2]) / rays[:, 2]
@@ -94,9 +109,17 @@ def camera_footprint(K: np.ndarray, dist: np.ndarray, R: np.ndarray, C: np.ndarr
     return C[:2] + s[:, None] * rays[:, :2]
 
 
-def make_plan(rig: Rig, bin_length: float, bin_width: float, overlap_along: float = 0.8,
-              nominal_height: float = 0.0, relief: float = 0.3, dem_res: float = 0.003,
-              extra_stations: int = 2, min_views: int = 3) -> ScanPlan:
+def make_plan(
+    rig: Rig,
+    bin_length: float,
+    bin_width: float,
+    overlap_along: float = 0.8,
+    nominal_height: float = 0.0,
+    relief: float = 0.3,
+    dem_res: float = 0.003,
+    extra_stations: int = 2,
+    min_views: int = 3,
+) -> ScanPlan:
     """Halting points that give ``overlap_along`` between successive images, and the DEM grid.
 
     rig: calibration (beam-frame camera poses); bin_length, bin_width: the terrain section,
@@ -160,9 +183,19 @@ def make_plan(rig: Rig, bin_length: float, bin_width: float, overlap_along: floa
     cols = int(math.ceil((usable[2] - x0) / dem_res - 1e-9))
     rows = int(math.ceil((y_top - usable[1]) / dem_res - 1e-9))
     across = _across_overlap(fps)
-    return ScanPlan(stations, DemGrid(round(x0, 9), round(y_top, 9), dem_res, cols, rows),
-                    usable, nominal_height, relief, bin_length, bin_width, overlap_along,
-                    round(step, 6), round(F, 6), round(across, 4))
+    return ScanPlan(
+        stations,
+        DemGrid(round(x0, 9), round(y_top, 9), dem_res, cols, rows),
+        usable,
+        nominal_height,
+        relief,
+        bin_length,
+        bin_width,
+        overlap_along,
+        round(step, 6),
+        round(F, 6),
+        round(across, 4),
+    )
 
 
 def _inner_interval(fp: np.ndarray, axis: int) -> tuple[float, float]:
@@ -204,27 +237,49 @@ def load_plan(path: str | os.PathLike) -> ScanPlan:
     path = Path(path)
     doc = read_document(path, "plan file", PlanError, "regolab-plan", 1)
     st = doc.get("stations")
-    if (not isinstance(st, list) or not st
-            or not all(isinstance(s, (int, float)) and math.isfinite(s) for s in st)):
+    if (
+        not isinstance(st, list)
+        or not st
+        or not all(isinstance(s, (int, float)) and math.isfinite(s) for s in st)
+    ):
         raise PlanError(f"{path}: 'stations' must be a non-empty list of numbers")
     g = doc.get("dem_grid")
     try:
-        grid = DemGrid(float(g["x0"]), float(g["y_top"]), float(g["res"]), int(g["cols"]),
-                       int(g["rows"]))
+        grid = DemGrid(
+            float(g["x0"]), float(g["y_top"]), float(g["res"]), int(g["cols"]), int(g["rows"])
+        )
     except (TypeError, KeyError, ValueError) as e:
         raise PlanError(f"{path}: 'dem_grid' needs x0, y_top, res, cols, rows ({e!r})") from None
     if grid.res <= 0 or grid.cols <= 0 or grid.rows <= 0:
         raise PlanError(f"{path}: 'dem_grid' res, cols and rows must be positive")
     ua = doc.get("usable_area")
-    if (not isinstance(ua, list) or len(ua) != 4
-            or not all(isinstance(v, (int, float)) for v in ua) or ua[0] >= ua[2] or ua[1] >= ua[3]):
+    if (
+        not isinstance(ua, list)
+        or len(ua) != 4
+        or not all(isinstance(v, (int, float)) for v in ua)
+        or ua[0] >= ua[2]
+        or ua[1] >= ua[3]
+    ):
         raise PlanError(f"{path}: 'usable_area' must be [xmin, ymin, xmax, ymax] with min < max")
     kw = {}
-    for k in ("nominal_height", "relief", "bin_length", "bin_width", "overlap_along", "step",
-              "footprint_along", "overlap_across"):
+    for k in (
+        "nominal_height",
+        "relief",
+        "bin_length",
+        "bin_width",
+        "overlap_along",
+        "step",
+        "footprint_along",
+        "overlap_across",
+    ):
         if k in doc:
             if not isinstance(doc[k], (int, float)):
                 raise PlanError(f"{path}: {k!r} must be a number")
             kw[k] = float(doc[k])
-    return ScanPlan([float(s) for s in st], grid, tuple(float(v) for v in ua),
-                    extra=doc.get("extra") or {}, **kw)
+    return ScanPlan(
+        [float(s) for s in st],
+        grid,
+        tuple(float(v) for v in ua),
+        extra=doc.get("extra") or {},
+        **kw,
+    )

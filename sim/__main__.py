@@ -5,6 +5,7 @@ truth (``truth/...``, see ``sim.scenario``) under OUT_DIR; with ``--frames`` als
 station's raw frames as ``frames/<station>_<camera>.png`` (Bayer RGGB, full resolution,
 8-bit) and ``frames/index.json`` (frame id, file, exposure_us, gain, x_axis per frame).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -23,14 +24,19 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", action="store_true", help="also render every frame")
     a = ap.parse_args(argv)
     from sim.scenario import Scenario
+
     sc = Scenario(model=a.model, seed=a.seed, scale=a.scale)
     out = Path(a.out_dir)
     sc.write_setup(out)
     sc.write_truth(out)
-    print(f"{out}/setup, {out}/truth: model {a.model}, seed {a.seed}, {a.scale}, "
-          f"{len(sc.plan.stations)} stations x {len(sc.rig.cameras)} cameras", flush=True)
+    print(
+        f"{out}/setup, {out}/truth: model {a.model}, seed {a.seed}, {a.scale}, "
+        f"{len(sc.plan.stations)} stations x {len(sc.rig.cameras)} cameras",
+        flush=True,
+    )
     if a.frames:
         import cv2
+
         d = out / "frames"
         d.mkdir(parents=True, exist_ok=True)
         index = []
@@ -41,9 +47,17 @@ def main(argv=None) -> int:
                 tmp = d / f".{name}.part.png"
                 cv2.imwrite(str(tmp), f["bayer"])
                 os.replace(tmp, d / name)
-                index.append({"frame_id": f"{k}/{cam.name}", "station": k, "camera": cam.name,
-                              "file": name, "exposure_us": f["exposure_us"], "gain": f["gain"],
-                              "x_axis": x})
+                index.append(
+                    {
+                        "frame_id": f"{k}/{cam.name}",
+                        "station": k,
+                        "camera": cam.name,
+                        "file": name,
+                        "exposure_us": f["exposure_us"],
+                        "gain": f["gain"],
+                        "x_axis": x,
+                    }
+                )
         tmp = d / "index.json.tmp"
         tmp.write_text(json.dumps({"pattern": "RGGB", "frames": index}, indent=1))
         os.replace(tmp, d / "index.json")

@@ -15,6 +15,7 @@ one address is answered by whichever bound last. The addresses are loopback alia
 the address and then becomes the fake camera (``exec``): killing that process is
 unplugging the camera. Launch files start one per rig camera this way.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,7 +32,7 @@ import numpy as np
 
 FAKE = "arv-fake-gv-camera-0.8"
 GVCP_PORT = 3956
-NET = "127.0.77"            # the aliases' prefix: addresses NET.1 .. NET.254
+NET = "127.0.77"  # the aliases' prefix: addresses NET.1 .. NET.254
 
 
 class FakeCameraError(RuntimeError):
@@ -46,8 +47,9 @@ def address(i: int) -> str:
 
 
 def _lo_addresses() -> set[str]:
-    out = subprocess.run(["ip", "-4", "-o", "addr", "show"], capture_output=True, text=True,
-                         timeout=10)
+    out = subprocess.run(
+        ["ip", "-4", "-o", "addr", "show"], capture_output=True, text=True, timeout=10
+    )
     return {w.split("/")[0] for line in out.stdout.splitlines() for w in line.split()[3:4]}
 
 
@@ -57,15 +59,20 @@ def ensure_loopback(addr: str) -> None:
     if not ip.is_loopback:
         raise FakeCameraError(f"fake camera address {addr} is not a loopback address")
     if shutil.which("ip") is None:
-        raise FakeCameraError("the 'ip' command (iproute2) is missing: cannot add loopback "
-                              f"address {addr} for a fake camera")
+        raise FakeCameraError(
+            "the 'ip' command (iproute2) is missing: cannot add loopback "
+            f"address {addr} for a fake camera"
+        )
     if addr in _lo_addresses():
         return
-    p = subprocess.run(["ip", "addr", "add", f"{addr}/32", "dev", "lo"], capture_output=True,
-                       text=True, timeout=10)
+    p = subprocess.run(
+        ["ip", "addr", "add", f"{addr}/32", "dev", "lo"], capture_output=True, text=True, timeout=10
+    )
     if p.returncode != 0 and addr not in _lo_addresses():
-        raise FakeCameraError(f"cannot add loopback address {addr} for a fake camera "
-                              f"(`ip addr add {addr}/32 dev lo`: {p.stderr.strip()}; needs root)")
+        raise FakeCameraError(
+            f"cannot add loopback address {addr} for a fake camera "
+            f"(`ip addr add {addr}/32 dev lo`: {p.stderr.strip()}; needs root)"
+        )
 
 
 def address_in_use(addr: str) -> bool:
@@ -86,7 +93,7 @@ def free_address(first: int = 1) -> str:
     """The first fake camera address from index ``first`` on that no camera holds."""
     for i in range(first, 255):
         a = address(i)
-        if not address_in_use(a):      # binding 127.x needs no alias: lo routes all of 127/8
+        if not address_in_use(a):  # binding 127.x needs no alias: lo routes all of 127/8
             ensure_loopback(a)
             return a
     raise FakeCameraError(f"no free fake camera address in {NET}.{first}..254")
@@ -110,8 +117,9 @@ def unavailable_reason() -> str:
         return f"{FAKE} not found (Debian package aravis-tools; `make setup` installs it)"
     try:
         from nodes.camera.aravis import load_aravis
+
         load_aravis()
-    except Exception as e:        # the reason is the message: shown as the skip reason
+    except Exception as e:  # the reason is the message: shown as the skip reason
         return str(e)
     try:
         ensure_loopback(address(254))
@@ -128,14 +136,16 @@ def argv(addr: str, serial: str, loss: int = 0) -> list[str]:
     return a
 
 
-def start(addr: str, serial: str, loss: int = 0, log=None,
-          timeout: float = 5.0) -> subprocess.Popen:
+def start(
+    addr: str, serial: str, loss: int = 0, log=None, timeout: float = 5.0
+) -> subprocess.Popen:
     """Start a fake camera on ``addr``; returns once its control port is bound."""
     ensure_loopback(addr)
     if address_in_use(addr):
         raise FakeCameraError(f"address {addr} is in use by another GigE Vision camera")
-    p = subprocess.Popen(argv(addr, serial, loss), stdout=log or subprocess.DEVNULL,
-                         stderr=subprocess.STDOUT)
+    p = subprocess.Popen(
+        argv(addr, serial, loss), stdout=log or subprocess.DEVNULL, stderr=subprocess.STDOUT
+    )
     end = time.monotonic() + timeout
     while not address_in_use(addr):
         if p.poll() is not None:
@@ -147,8 +157,9 @@ def start(addr: str, serial: str, loss: int = 0, log=None,
     return p
 
 
-def ramp_mono8(width: int, height: int, frame_id: int, exposure_us: float = 1e4,
-               gain: float = 0.0) -> np.ndarray:
+def ramp_mono8(
+    width: int, height: int, frame_id: int, exposure_us: float = 1e4, gain: float = 0.0
+) -> np.ndarray:
     """The fake camera's Mono8 image of frame ``frame_id``: (height, width) uint8."""
     y, x = np.mgrid[0:height, 0:width]
     scale = 1.0 + gain + np.log10(exposure_us / 1e4)
@@ -180,7 +191,7 @@ def main(args=None) -> int:
         return 2
     sys.stdout.flush()
     os.execvp(FAKE, argv(a.address, a.serial, a.loss))
-    return 0    # not reached
+    return 0  # not reached
 
 
 if __name__ == "__main__":

@@ -22,6 +22,7 @@ detail a 10 m stereo product shows (power-law craters with rims, fractal roughne
 regional slope) and that product's defects (correlated noise, a seam, spikes, pits and
 smoothly filled voids), so the two layers agree where they overlap.
 """
+
 from __future__ import annotations
 
 import math
@@ -30,8 +31,8 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
-from nodes.geotiff import Raster, read_raster, write_raster
 from nodes import datasets
+from nodes.geotiff import Raster, read_raster, write_raster
 
 MOON_RADIUS = 1737400.0
 POLAR_CRS = "IAU_2015:30135"
@@ -43,6 +44,7 @@ KEPLER = str(datasets.KEPLER)
 def latlon_to_xy(lat, lon, crs: str = POLAR_CRS) -> tuple[np.ndarray, np.ndarray]:
     """Projected x, y (metres) in ``crs`` of planetocentric lat, lon (degrees), via PROJ."""
     from rasterio.warp import transform
+
     lat, lon = np.broadcast_arrays(np.asarray(lat, np.float64), np.asarray(lon, np.float64))
     x, y = transform(GEOGRAPHIC_CRS, crs, lon.ravel().tolist(), lat.ravel().tolist())
     return np.asarray(x).reshape(lat.shape), np.asarray(y).reshape(lat.shape)
@@ -51,6 +53,7 @@ def latlon_to_xy(lat, lon, crs: str = POLAR_CRS) -> tuple[np.ndarray, np.ndarray
 def xy_to_latlon(x, y, crs: str = POLAR_CRS) -> tuple[np.ndarray, np.ndarray]:
     """Planetocentric lat, lon (degrees) of projected x, y (metres) in ``crs``, via PROJ."""
     from rasterio.warp import transform
+
     x, y = np.broadcast_arrays(np.asarray(x, np.float64), np.asarray(y, np.float64))
     lon, lat = transform(crs, GEOGRAPHIC_CRS, x.ravel().tolist(), y.ravel().tolist())
     return np.asarray(lat).reshape(x.shape), np.asarray(lon).reshape(x.shape)
@@ -68,9 +71,16 @@ def polar_stereographic_xy(lat, lon, radius: float = MOON_RADIUS, south: bool = 
 
 # ------------------------------------------------------------------------ synthesis
 
-def fractal_surface(rng: np.random.Generator, shape: tuple[int, int], res: float,
-                    hurst: float = 0.8, rms: float = 1.0, min_wavelength: float = 0.0,
-                    max_wavelength: float = np.inf) -> np.ndarray:
+
+def fractal_surface(
+    rng: np.random.Generator,
+    shape: tuple[int, int],
+    res: float,
+    hurst: float = 0.8,
+    rms: float = 1.0,
+    min_wavelength: float = 0.0,
+    max_wavelength: float = np.inf,
+) -> np.ndarray:
     """Gaussian fractal (fBm) heights by spectral synthesis: power ~ k^-(2H + 2), with
     wavelengths outside [min_wavelength, max_wavelength] metres removed; scaled to ``rms``."""
     r, c = shape
@@ -87,12 +97,21 @@ def fractal_surface(rng: np.random.Generator, shape: tuple[int, int], res: float
     return (z / (sd if sd > 0 else 1.0) * rms).astype(np.float32)
 
 
-def add_craters(z: np.ndarray, res: float, rng: np.random.Generator, n: int, d_min: float,
-                d_max: float, fresh_fraction: float = 0.3, slope: float = 2.0) -> None:
+def add_craters(
+    z: np.ndarray,
+    res: float,
+    rng: np.random.Generator,
+    n: int,
+    d_min: float,
+    d_max: float,
+    fresh_fraction: float = 0.3,
+    slope: float = 2.0,
+) -> None:
     """Add ``n`` craters (diameters from N(>D) ~ D^-slope in [d_min, d_max] metres) to the
     grid ``z`` in place: fresh ones 0.2 D deep with a 0.04 D rim, degraded ones shallower,
     wider-rimmed and smoothed (older craters are softened by later impacts)."""
     from sim.terrain import crater_profile, power_law_diameters
+
     rows, cols = z.shape
     for d in power_law_diameters(rng, n, d_min, d_max, slope):
         R = d / 2.0
@@ -122,10 +141,17 @@ def _grid_for(lat: float, lon: float, size_m: float, res: float, crs: str):
     return x0, y_top, (n, n)
 
 
-def make_global_dem(lat: float = SITE_LAT, lon: float = SITE_LON, size_m: float = 204800.0,
-                    res: float = 100.0, seed: int = 0, crs: str = POLAR_CRS,
-                    slope_deg: float = 2.5, slope_sigma_m: float = 30000.0,
-                    ridge: bool = True) -> Raster:
+def make_global_dem(
+    lat: float = SITE_LAT,
+    lon: float = SITE_LON,
+    size_m: float = 204800.0,
+    res: float = 100.0,
+    seed: int = 0,
+    crs: str = POLAR_CRS,
+    slope_deg: float = 2.5,
+    slope_sigma_m: float = 30000.0,
+    ridge: bool = True,
+) -> Raster:
     """Coarse global-like layer centred on (lat, lon): long-wavelength fractal relief of a
     few kilometres, large power-law craters (1-40 km), and a regional slope of
     ``slope_deg`` around the site (a tilted plane under a Gaussian window of
@@ -138,20 +164,36 @@ def make_global_dem(lat: float = SITE_LAT, lon: float = SITE_LON, size_m: float 
     dx = (x0 + (np.arange(shape[1]) + 0.5) * res - sx)[None, :]
     dy = (y_top - (np.arange(shape[0]) + 0.5) * res - sy)[:, None]
     az = rng.uniform(0, 2 * np.pi)
-    z += (math.tan(math.radians(slope_deg)) * (np.cos(az) * dx + np.sin(az) * dy)
-          * np.exp(-(dx * dx + dy * dy) / (2 * slope_sigma_m ** 2))).astype(np.float32)
+    z += (
+        math.tan(math.radians(slope_deg))
+        * (np.cos(az) * dx + np.sin(az) * dy)
+        * np.exp(-(dx * dx + dy * dy) / (2 * slope_sigma_m**2))
+    ).astype(np.float32)
     area_km2 = (shape[0] * res / 1e3) * (shape[1] * res / 1e3)
     # N(>1 km) ~ 0.01 per km^2 on heavily cratered terrain
     add_craters(z, res, rng, rng.poisson(0.01 * area_km2), 1000.0, 40000.0, fresh_fraction=0.2)
     if ridge:
         z += site_ridge(z, dx, dy, res, rng)
-    return Raster(z.astype(np.float32), x0, y_top, res, crs,
-                  {"layer": "global", "seed": seed, "synthetic": "regolab sim.lunar"})
+    return Raster(
+        z.astype(np.float32),
+        x0,
+        y_top,
+        res,
+        crs,
+        {"layer": "global", "seed": seed, "synthetic": "regolab sim.lunar"},
+    )
 
 
-def site_ridge(z: np.ndarray, dx: np.ndarray, dy: np.ndarray, res: float,
-               rng: np.random.Generator, half_width_m: float = 6000.0,
-               length_m: float = 30000.0, clearance_m: float = 300.0) -> np.ndarray:
+def site_ridge(
+    z: np.ndarray,
+    dx: np.ndarray,
+    dy: np.ndarray,
+    res: float,
+    rng: np.random.Generator,
+    half_width_m: float = 6000.0,
+    length_m: float = 30000.0,
+    clearance_m: float = 300.0,
+) -> np.ndarray:
     """A ridge through the site, high enough that the site clears its surroundings.
 
     Polar landing sites are chosen where the sun, 1-2 degrees high, reaches: on ridges
@@ -175,9 +217,16 @@ def site_ridge(z: np.ndarray, dx: np.ndarray, dy: np.ndarray, res: float,
     return (amplitude * shape).astype(np.float32)
 
 
-def make_base_dem(lat: float = SITE_LAT, lon: float = SITE_LON, size_m: float = 20480.0,
-                  res: float = 10.0, seed: int = 0, crs: str = POLAR_CRS,
-                  coarse: Raster | None = None, noise_m: float = 0.8) -> Raster:
+def make_base_dem(
+    lat: float = SITE_LAT,
+    lon: float = SITE_LON,
+    size_m: float = 20480.0,
+    res: float = 10.0,
+    seed: int = 0,
+    crs: str = POLAR_CRS,
+    coarse: Raster | None = None,
+    noise_m: float = 0.8,
+) -> Raster:
     """Kaguya-like base DEM centred on (lat, lon): the coarse layer beneath (made with the
     same seed when not given, carrying the regional slope) interpolated, plus craters
     of 20 m - 2 km with rims, fractal roughness below 400 m, and stereo-product defects:
@@ -194,29 +243,53 @@ def make_base_dem(lat: float = SITE_LAT, lon: float = SITE_LON, size_m: float = 
     ys = y_top - (np.arange(r) + 0.5) * res
     fc = (xs - coarse.x0) / coarse.res - 0.5
     fr = (coarse.y_top - ys) / coarse.res - 0.5
-    if fc.min() < 0 or fr.min() < 0 or fc.max() > coarse.shape[1] - 1 or fr.max() > coarse.shape[0] - 1:
+    if (
+        fc.min() < 0
+        or fr.min() < 0
+        or fc.max() > coarse.shape[1] - 1
+        or fr.max() > coarse.shape[0] - 1
+    ):
         raise ValueError("the coarse layer does not cover the base DEM's extent")
     R_, C_ = np.meshgrid(fr, fc, indexing="ij")
-    z = ndimage.map_coordinates(coarse.data.astype(np.float64), [R_, C_], order=3,
-                                mode="nearest").astype(np.float32)
+    z = ndimage.map_coordinates(
+        coarse.data.astype(np.float64), [R_, C_], order=3, mode="nearest"
+    ).astype(np.float32)
     z += fractal_surface(rng, shape, res, hurst=0.8, rms=2.5, max_wavelength=400.0)
     area_km2 = (r * res / 1e3) * (c * res / 1e3)
     # N(>20 m) ~ 60 per km^2: near the equilibrium density of a mature surface
     add_craters(z, res, rng, rng.poisson(60.0 * area_km2), 20.0, 2000.0, fresh_fraction=0.3)
     z = add_stereo_artifacts(z, res, rng, noise_m)
-    return Raster(z.astype(np.float32), x0, y_top, res, crs,
-                  {"layer": "base", "seed": seed, "synthetic": "regolab sim.lunar",
-                   "site_lat": lat, "site_lon": lon})
+    return Raster(
+        z.astype(np.float32),
+        x0,
+        y_top,
+        res,
+        crs,
+        {
+            "layer": "base",
+            "seed": seed,
+            "synthetic": "regolab sim.lunar",
+            "site_lat": lat,
+            "site_lon": lon,
+        },
+    )
 
 
-def base_dem(lat: float = SITE_LAT, lon: float = SITE_LON, crs: str = POLAR_CRS,
-             size_m: float = 20480.0, res: float = 10.0, seed: int = 0) -> Raster:
+def base_dem(
+    lat: float = SITE_LAT,
+    lon: float = SITE_LON,
+    crs: str = POLAR_CRS,
+    size_m: float = 20480.0,
+    res: float = 10.0,
+    seed: int = 0,
+) -> Raster:
     """The default base DEM of a run (``make_base_dem`` on its own coarse layer)."""
     return make_base_dem(lat, lon, size_m, res, seed, crs)
 
 
-def add_stereo_artifacts(z: np.ndarray, res: float, rng: np.random.Generator,
-                         noise_m: float = 1.5) -> np.ndarray:
+def add_stereo_artifacts(
+    z: np.ndarray, res: float, rng: np.random.Generator, noise_m: float = 1.5
+) -> np.ndarray:
     """The defects of a stereo DEM: correlated matching noise (about 2 cells), a small
     height offset between two image strips, isolated spikes and pits, and voids
     (shadowed or low-texture areas) filled with a smooth surface. Returns a new array."""
@@ -227,7 +300,9 @@ def add_stereo_artifacts(z: np.ndarray, res: float, rng: np.random.Generator,
     z += n / n.std() * noise_m
     # strip seam: the second strip sits a little higher, blended over a few cells
     seam = int(rng.uniform(0.3, 0.7) * c)
-    z += (rng.uniform(0.5, 2.0) / (1 + np.exp(-(np.arange(c) - seam) / 3.0)))[None, :].astype(np.float32)
+    z += (rng.uniform(0.5, 2.0) / (1 + np.exp(-(np.arange(c) - seam) / 3.0)))[None, :].astype(
+        np.float32
+    )
     # blunders
     k = max(1, r * c // 40000)
     ii, jj = rng.integers(0, r, k), rng.integers(0, c, k)
@@ -237,18 +312,21 @@ def add_stereo_artifacts(z: np.ndarray, res: float, rng: np.random.Generator,
     for _ in range(max(1, r * c // 400000)):
         ci, cj, rad = rng.integers(0, r), rng.integers(0, c), rng.uniform(3, 15)
         yy, xx = np.ogrid[:r, :c]
-        void |= (yy - ci) ** 2 + (xx - cj) ** 2 < rad ** 2
+        void |= (yy - ci) ** 2 + (xx - cj) ** 2 < rad**2
     if void.any():
         from scipy.interpolate import griddata
+
         edge = ndimage.binary_dilation(void, iterations=2) & ~void
         pts = np.argwhere(edge)
         tgt = np.argwhere(void)
-        z[void] = griddata(pts, z[edge], tgt, method="linear",
-                           fill_value=float(np.median(z))).astype(np.float32)
+        z[void] = griddata(
+            pts, z[edge], tgt, method="linear", fill_value=float(np.median(z))
+        ).astype(np.float32)
     return z
 
 
 # ------------------------------------------------------------------------ real data
+
 
 def read_base(path: str | Path = KEPLER, scale: float = 0.5, res: float | None = 10.0) -> Raster:
     """A real DEM as a base layer (default the LOLA Kepler file, heights x 0.5 m),
@@ -268,13 +346,17 @@ def read_base(path: str | Path = KEPLER, scale: float = 0.5, res: float | None =
     fc = ((np.arange(n_c) + 0.5) * res / src.res - 0.5).clip(0, cols - 1)
     out = np.empty((n_r, n_c), np.float32)
     coef = ndimage.spline_filter(a, 3)
-    step = 256   # rows at a time keep the coordinate arrays small
+    step = 256  # rows at a time keep the coordinate arrays small
     for i in range(0, n_r, step):
-        R_, C_ = np.meshgrid(fr[i:i + step], fc, indexing="ij")
-        out[i:i + step] = ndimage.map_coordinates(coef, [R_, C_], order=3, prefilter=False)
+        R_, C_ = np.meshgrid(fr[i : i + step], fc, indexing="ij")
+        out[i : i + step] = ndimage.map_coordinates(coef, [R_, C_], order=3, prefilter=False)
     if hole.any():
-        hr = ndimage.map_coordinates(hole.astype(np.float32), np.meshgrid(fr, fc, indexing="ij"),
-                                     order=1) > 0.5
+        hr = (
+            ndimage.map_coordinates(
+                hole.astype(np.float32), np.meshgrid(fr, fc, indexing="ij"), order=1
+            )
+            > 0.5
+        )
         out[hr] = np.nan
     return Raster(out, src.x0, src.y_top, res, src.crs, {**src.tags, "resampled_from": str(path)})
 
@@ -287,6 +369,7 @@ def write_dem(raster: Raster, path: str | Path) -> Path:
 def main(argv=None) -> int:
     """``python -m sim.lunar OUT_DIR``: write base.tif, global.tif and their hillshades."""
     import argparse
+
     ap = argparse.ArgumentParser(prog="python -m sim.lunar")
     ap.add_argument("out_dir")
     ap.add_argument("--lat", type=float, default=SITE_LAT)
@@ -295,7 +378,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
     import cv2
+
     from sim.preview import hillshade
+
     out = Path(a.out_dir)
     g = make_global_dem(a.lat, a.lon, seed=a.seed)
     b = make_base_dem(a.lat, a.lon, a.size_km * 1000, seed=a.seed, coarse=g)
@@ -307,4 +392,5 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     import sys
+
     sys.exit(main())

@@ -4,6 +4,7 @@ Writes ``terrain_model<N>.png`` (hillshade with landing-site outlines, x to the 
 y up) for each terrain model and ``station_<k>_frames.png``, a contact sheet of one
 station's frames (gray half resolution, cameras left to right in bin +y order).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -13,8 +14,13 @@ from pathlib import Path
 import numpy as np
 
 
-def hillshade(height: np.ndarray, res: float, azimuth_deg: float = 315.0,
-              altitude_deg: float = 35.0, exaggeration: float = 1.0) -> np.ndarray:
+def hillshade(
+    height: np.ndarray,
+    res: float,
+    azimuth_deg: float = 315.0,
+    altitude_deg: float = 35.0,
+    exaggeration: float = 1.0,
+) -> np.ndarray:
     """(rows, cols) uint8 hillshade of a height grid (metres, row index growing with y)."""
     gy, gx = np.gradient(height.astype(np.float64) * exaggeration, res)
     az, alt = np.radians(azimuth_deg), np.radians(altitude_deg)
@@ -26,9 +32,11 @@ def hillshade(height: np.ndarray, res: float, azimuth_deg: float = 315.0,
 
 def _write_png(img: np.ndarray, path, width: int | None) -> Path:
     import cv2
+
     if width and img.shape[1] > width:
-        img = cv2.resize(img, (width, round(img.shape[0] * width / img.shape[1])),
-                         interpolation=cv2.INTER_AREA)
+        img = cv2.resize(
+            img, (width, round(img.shape[0] * width / img.shape[1])), interpolation=cv2.INTER_AREA
+        )
     path = Path(path)
     tmp = path.with_name("." + path.name + ".part.png")
     cv2.imwrite(str(tmp), img)
@@ -40,19 +48,22 @@ def terrain_png(terrain, path, step: int = 3, width: int | None = None) -> Path:
     """Hillshade of ``terrain`` (every ``step``-th sample) with the site outlines, as PNG
     (shrunk to ``width`` pixels if given)."""
     import cv2
+
     if width:
         step = max(step, int(np.ceil(terrain.height.shape[1] / width)))
     # area-average the heights first: shading the sand grains only adds noise at this scale
     rows_c, cols_c = terrain.height.shape[0] // step, terrain.height.shape[1] // step
-    h = cv2.resize(np.asarray(terrain.height, np.float32), (cols_c, rows_c),
-                   interpolation=cv2.INTER_AREA)
+    h = cv2.resize(
+        np.asarray(terrain.height, np.float32), (cols_c, rows_c), interpolation=cv2.INTER_AREA
+    )
     res = terrain.res * step
     img = cv2.cvtColor(hillshade(h, res)[::-1].copy(), cv2.COLOR_GRAY2BGR)
     rows = img.shape[0]
     for s in terrain.landing_sites:
         o = s.outline(96)
-        px = np.column_stack([(o[:, 0] - terrain.x0) / res,
-                              rows - 1 - (o[:, 1] - terrain.y0) / res])
+        px = np.column_stack(
+            [(o[:, 0] - terrain.x0) / res, rows - 1 - (o[:, 1] - terrain.y0) / res]
+        )
         cv2.polylines(img, [np.round(px).astype(np.int32)], True, (40, 200, 40), 2)
     sx0, sy0, sx1, sy1 = terrain.section
     p0 = (int((sx0 - terrain.x0) / res), int(rows - 1 - (sy1 - terrain.y0) / res))
@@ -66,7 +77,7 @@ def contact_sheet(frames: list[np.ndarray], path, gap: int = 8, width: int | Non
     h, w = frames[0].shape
     sheet = np.full((h, len(frames) * (w + gap) - gap), 255, np.uint8)
     for i, f in enumerate(frames):
-        sheet[:, i * (w + gap):i * (w + gap) + w] = f
+        sheet[:, i * (w + gap) : i * (w + gap) + w] = f
     return _write_png(sheet, path, width)
 
 
@@ -82,6 +93,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     from nodes.camera.debayer import bayer_to_gray_half
     from sim.scenario import Scenario
+
     out = Path(a.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     for m in [int(v) for v in a.models.split(",") if v]:

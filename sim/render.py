@@ -16,6 +16,7 @@ terrain keeps the images free of aliasing.
 Shading is view-independent (Lambertian lamps with cast shadows, see ``sim.terrain``), so it
 is baked into a radiance grid once and each ray only looks it up.
 """
+
 from __future__ import annotations
 
 import functools
@@ -55,8 +56,9 @@ def _bilinear(a, x0, y0, inv_res, x, y):
         return np.nan
     tx = fx - j
     ty = fy - i
-    return ((a[i, j] * (1.0 - tx) + a[i, j + 1] * tx) * (1.0 - ty)
-            + (a[i + 1, j] * (1.0 - tx) + a[i + 1, j + 1] * tx) * ty)
+    return (a[i, j] * (1.0 - tx) + a[i, j + 1] * tx) * (1.0 - ty) + (
+        a[i + 1, j] * (1.0 - tx) + a[i + 1, j + 1] * tx
+    ) * ty
 
 
 @nb.njit(cache=True)
@@ -204,8 +206,21 @@ def _pixel_ray(pu, pv, fx, fy, cx, cy, skew, k1, k2, p1, p2, k3, R):
 def _cast_pixels(h, bm, x0, y0, res, block, zmax, zmin, K, dist, R, C, uv):
     out = np.full((uv.shape[0], 3), np.nan)
     for k in range(uv.shape[0]):
-        rx, ry, rz, norm = _pixel_ray(uv[k, 0], uv[k, 1], K[0, 0], K[1, 1], K[0, 2], K[1, 2],
-                                      K[0, 1], dist[0], dist[1], dist[2], dist[3], dist[4], R)
+        rx, ry, rz, norm = _pixel_ray(
+            uv[k, 0],
+            uv[k, 1],
+            K[0, 0],
+            K[1, 1],
+            K[0, 2],
+            K[1, 2],
+            K[0, 1],
+            dist[0],
+            dist[1],
+            dist[2],
+            dist[3],
+            dist[4],
+            R,
+        )
         t = _cast(h, bm, x0, y0, res, block, zmax, zmin, C[0], C[1], C[2], rx, ry, rz)
         out[k, 0] = C[0] + t * rx
         out[k, 1] = C[1] + t * ry
@@ -214,8 +229,9 @@ def _cast_pixels(h, bm, x0, y0, res, block, zmax, zmin, K, dist, R, C, uv):
 
 
 @nb.njit(cache=True, parallel=True)
-def _render(h, bm, rad, x0, y0, res, block, zmax, zmin, K, dist, R, C, width, height, ss,
-            want_depth):
+def _render(
+    h, bm, rad, x0, y0, res, block, zmax, zmin, K, dist, R, C, width, height, ss, want_depth
+):
     """(height, width) mean radiance over ss x ss sub-pixel rays, or z-depth if want_depth."""
     out = np.full((height, width), np.nan, np.float32)
     fx, fy, cx, cy, skew = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
@@ -235,8 +251,7 @@ def _render(h, bm, rad, x0, y0, res, block, zmax, zmin, K, dist, R, C, width, he
                     ddy = ((sv + 0.5) / ss - 0.5) / fy
                     ddx = ((su + 0.5) / ss - 0.5 - skew * ddy) / fx
                     rx, ry, rz, norm = _ray(xc + ja * ddx + jb * ddy, yc + jb * ddx + jd * ddy, R)
-                    t = _cast(h, bm, x0, y0, res, block, zmax, zmin, C[0], C[1], C[2],
-                              rx, ry, rz)
+                    t = _cast(h, bm, x0, y0, res, block, zmax, zmin, C[0], C[1], C[2], rx, ry, rz)
                     if t == t:
                         if want_depth:
                             acc += t / norm  # z-depth: the camera-frame z of the point
@@ -257,8 +272,15 @@ class HeightfieldCaster:
     radiance: same shape, the baked view-independent radiance (or None for depth only).
     """
 
-    def __init__(self, height: np.ndarray, x0: float, y0: float, res: float,
-                 radiance: np.ndarray | None = None, block: int = BLOCK):
+    def __init__(
+        self,
+        height: np.ndarray,
+        x0: float,
+        y0: float,
+        res: float,
+        radiance: np.ndarray | None = None,
+        block: int = BLOCK,
+    ):
         h = np.ascontiguousarray(height, dtype=np.float32)
         if h.ndim != 2 or min(h.shape) < 2 or not np.all(np.isfinite(h)):
             raise ValueError(f"height must be a finite 2-D grid, got shape {h.shape}")
@@ -270,18 +292,36 @@ class HeightfieldCaster:
         self.bm = block_max(h, block)
         self.zmax = float(h.max()) + 1e-6
         self.zmin = float(h.min()) - 1e-6
-        self.rad = (np.ascontiguousarray(radiance, dtype=np.float32) if radiance is not None
-                    else np.zeros((2, 2), np.float32))
+        self.rad = (
+            np.ascontiguousarray(radiance, dtype=np.float32)
+            if radiance is not None
+            else np.zeros((2, 2), np.float32)
+        )
 
     def _run(self, K, dist, R, C, width, height, ss, depth):
         K = np.asarray(K, np.float64)
         dist = np.zeros(5) if dist is None else np.asarray(dist, np.float64).ravel()
         if K.shape != (3, 3) or dist.shape[0] < 5 or width <= 0 or height <= 0:
             raise ValueError("K must be 3x3, dist 5 coefficients, width and height positive")
-        return _render(self.h, self.bm, self.rad, self.x0, self.y0, self.res, self.block,
-                       self.zmax, self.zmin, K, dist[:5].copy(), np.asarray(R, np.float64),
-                       np.asarray(C, np.float64).ravel(), int(width), int(height), int(ss),
-                       depth)
+        return _render(
+            self.h,
+            self.bm,
+            self.rad,
+            self.x0,
+            self.y0,
+            self.res,
+            self.block,
+            self.zmax,
+            self.zmin,
+            K,
+            dist[:5].copy(),
+            np.asarray(R, np.float64),
+            np.asarray(C, np.float64).ravel(),
+            int(width),
+            int(height),
+            int(ss),
+            depth,
+        )
 
     def radiance_image(self, K, dist, R, C, width, height, ss: int = 2) -> np.ndarray:
         """(height, width) float32 radiance, each pixel the mean of ss x ss sub-rays."""
@@ -294,27 +334,52 @@ class HeightfieldCaster:
     def cast_pixels(self, K, dist, R, C, uv) -> np.ndarray:
         """Bin-frame surface points (N, 3) seen at pixels ``uv`` (N, 2), by the renderer's
         own pixel-to-ray code (NaN rows on a miss)."""
-        return _cast_pixels(self.h, self.bm, self.x0, self.y0, self.res, self.block, self.zmax,
-                            self.zmin, np.asarray(K, np.float64),
-                            np.asarray(dist, np.float64).ravel()[:5].copy(),
-                            np.asarray(R, np.float64), np.asarray(C, np.float64).ravel(),
-                            np.asarray(uv, np.float64).reshape(-1, 2))
+        return _cast_pixels(
+            self.h,
+            self.bm,
+            self.x0,
+            self.y0,
+            self.res,
+            self.block,
+            self.zmax,
+            self.zmin,
+            np.asarray(K, np.float64),
+            np.asarray(dist, np.float64).ravel()[:5].copy(),
+            np.asarray(R, np.float64),
+            np.asarray(C, np.float64).ravel(),
+            np.asarray(uv, np.float64).reshape(-1, 2),
+        )
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         """Ray parameters (N,) of the first hits of origins + t dirs (dirs normalised here)."""
         o = np.asarray(origins, np.float64).reshape(-1, 3)
         d = np.asarray(dirs, np.float64).reshape(-1, 3)
         d = d / np.linalg.norm(d, axis=1, keepdims=True)
-        return _cast_many(self.h, self.bm, self.x0, self.y0, self.res, self.block, self.zmax,
-                          self.zmin, o, d)
+        return _cast_many(
+            self.h, self.bm, self.x0, self.y0, self.res, self.block, self.zmax, self.zmin, o, d
+        )
 
 
 @nb.njit(cache=True, parallel=True)
 def _cast_many(h, bm, x0, y0, res, block, zmax, zmin, o, d):
     out = np.empty(o.shape[0])
     for k in nb.prange(o.shape[0]):
-        out[k] = _cast(h, bm, x0, y0, res, block, zmax, zmin, o[k, 0], o[k, 1], o[k, 2],
-                       d[k, 0], d[k, 1], d[k, 2])
+        out[k] = _cast(
+            h,
+            bm,
+            x0,
+            y0,
+            res,
+            block,
+            zmax,
+            zmin,
+            o[k, 0],
+            o[k, 1],
+            o[k, 2],
+            d[k, 0],
+            d[k, 1],
+            d[k, 2],
+        )
     return out
 
 
@@ -333,12 +398,18 @@ def _response_map(H, W, K, vignetting, rggb):
     m[1::2, 0::2] *= g2
     m[1::2, 1::2] *= b
     m = m.astype(np.float32)
-    m.setflags(write=False)      # shared between frames through the cache
+    m.setflags(write=False)  # shared between frames through the cache
     return m
 
 
-def sensor_image(radiance: np.ndarray, K: np.ndarray, sensor, rng: np.random.Generator,
-                 exposure_us: float | None = None, gain: float | None = None) -> np.ndarray:
+def sensor_image(
+    radiance: np.ndarray,
+    K: np.ndarray,
+    sensor,
+    rng: np.random.Generator,
+    exposure_us: float | None = None,
+    gain: float | None = None,
+) -> np.ndarray:
     """Bayer RGGB uint8 mosaic from a radiance image (H, W) float32 (NaN = black).
 
     Electrons = radiance x exposure x vignetting x channel response; shot noise (Poisson,
@@ -351,9 +422,10 @@ def sensor_image(radiance: np.ndarray, K: np.ndarray, sensor, rng: np.random.Gen
     exp = sensor.exposure_us if exposure_us is None else exposure_us
     g = sensor.gain if gain is None else gain
     e = np.nan_to_num(radiance, nan=0.0)
-    e *= _response_map(H, W, tuple(np.asarray(K, float).ravel()), sensor.vignetting,
-                       tuple(sensor.rggb)) * np.float32(exp / 8000.0 * sensor.full_well_e)
+    e *= _response_map(
+        H, W, tuple(np.asarray(K, float).ravel()), sensor.vignetting, tuple(sensor.rggb)
+    ) * np.float32(exp / 8000.0 * sensor.full_well_e)
     e = np.minimum(e, sensor.full_well_e)
-    e = e + rng.standard_normal(e.shape, np.float32) * np.sqrt(e + sensor.read_noise_e ** 2)
+    e = e + rng.standard_normal(e.shape, np.float32) * np.sqrt(e + sensor.read_noise_e**2)
     dn = e * g * (255.0 / sensor.full_well_e) + sensor.black_level_dn
     return np.clip(np.rint(dn), 0, 255).astype(np.uint8)

@@ -12,6 +12,7 @@ Per station, the beam comes to rest slightly off: a seeded rigid motion about th
 centre (translation ``sigma_t`` metres and rotation ``sigma_r_deg`` degrees per axis, 1
 sigma), the same for all cameras of that station.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -31,13 +32,14 @@ SCALES = {
 @dataclass(frozen=True)
 class SensorModel:
     """Constants of the Bayer sensor and its lens, per camera (seeded differences)."""
+
     exposure_us: float
     gain: float
-    vignetting: float        # relative fall-off at the image corner beyond cos^4
+    vignetting: float  # relative fall-off at the image corner beyond cos^4
     full_well_e: float = 12000.0
     read_noise_e: float = 6.0
     black_level_dn: float = 3.0
-    rggb: tuple = (1.06, 1.0, 1.0, 0.82)   # channel responses of the gravel-sand (R, G, G, B)
+    rggb: tuple = (1.06, 1.0, 1.0, 0.82)  # channel responses of the gravel-sand (R, G, G, B)
 
 
 def rotation_from_euler(rx: float, ry: float, rz: float) -> np.ndarray:
@@ -53,9 +55,15 @@ def rotation_from_euler(rx: float, ry: float, rz: float) -> np.ndarray:
 R_NADIR = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
 
-def make_rig(scale: str = "full", seed: int = 0, camera_height: float = 2.5,
-             sand_level: float = 0.0, gsd_half: float = 0.003, overlap_across: float = 0.5,
-             n_cameras: int | None = None) -> tuple[Rig, list[SensorModel]]:
+def make_rig(
+    scale: str = "full",
+    seed: int = 0,
+    camera_height: float = 2.5,
+    sand_level: float = 0.0,
+    gsd_half: float = 0.003,
+    overlap_across: float = 0.5,
+    n_cameras: int | None = None,
+) -> tuple[Rig, list[SensorModel]]:
     """The rig calibration and sensor constants for ``scale`` ("small" | "medium" | "full").
 
     Cameras are spaced across the bin so that neighbouring footprints on the sand overlap by
@@ -75,28 +83,56 @@ def make_rig(scale: str = "full", seed: int = 0, camera_height: float = 2.5,
         cx = (w - 1) / 2.0 + rng.normal(0, 4.0)
         cy = (h - 1) / 2.0 + rng.normal(0, 4.0)
         K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-        dist = np.array([rng.normal(-0.08, 0.01), rng.normal(0.06, 0.01),
-                         rng.normal(0, 2e-4), rng.normal(0, 2e-4), 0.0])
+        dist = np.array(
+            [
+                rng.normal(-0.08, 0.01),
+                rng.normal(0.06, 0.01),
+                rng.normal(0, 2e-4),
+                rng.normal(0, 2e-4),
+                0.0,
+            ]
+        )
         tilt = rotation_from_euler(*np.deg2rad(rng.normal(0, 0.4, 3)))
         R_beam = tilt @ R_NADIR
-        C_beam = np.array([rng.normal(0, 0.002), rng.normal(0, 0.002),
-                           sand_level + camera_height + rng.normal(0, 0.002)])
+        C_beam = np.array(
+            [
+                rng.normal(0, 0.002),
+                rng.normal(0, 0.002),
+                sand_level + camera_height + rng.normal(0, 0.002),
+            ]
+        )
         cams.append(CameraModel(f"cam{i}", w, h, K, dist, R_beam, C_beam))
-        sensors.append(SensorModel(exposure_us=float(8000.0 * (1 + rng.normal(0, 0.06))),
-                                   gain=float(1.0 + rng.normal(0, 0.05)),
-                                   vignetting=float(rng.uniform(0.15, 0.3))))
+        sensors.append(
+            SensorModel(
+                exposure_us=float(8000.0 * (1 + rng.normal(0, 0.06))),
+                gain=float(1.0 + rng.normal(0, 0.05)),
+                vignetting=float(rng.uniform(0.15, 0.3)),
+            )
+        )
     # space the row by the narrowest real footprint (distortion included) for the overlap
     from nodes.scan_plan import _inner_interval, camera_footprint
+
     widths = []
     for c in cams:
         R, C = c.nominal_pose(0.0)
-        lo, hi = _inner_interval(camera_footprint(c.K, c.dist, R, C, c.width, c.height,
-                                                  sand_level), 1)
+        lo, hi = _inner_interval(
+            camera_footprint(c.K, c.dist, R, C, c.width, c.height, sand_level), 1
+        )
         widths.append(hi - lo)
     spacing = min(widths) * (1.0 - overlap_across)
     y_c = sp["bin_width"] / 2.0 + (np.arange(n) - (n - 1) / 2.0) * spacing
-    cams = [CameraModel(c.name, c.width, c.height, c.K, c.dist, c.R_beam,
-                        c.C_beam + np.array([0.0, y_c[i], 0.0])) for i, c in enumerate(cams)]
+    cams = [
+        CameraModel(
+            c.name,
+            c.width,
+            c.height,
+            c.K,
+            c.dist,
+            c.R_beam,
+            c.C_beam + np.array([0.0, y_c[i], 0.0]),
+        )
+        for i, c in enumerate(cams)
+    ]
     return Rig(cams), sensors
 
 
@@ -104,20 +140,23 @@ def make_rig(scale: str = "full", seed: int = 0, camera_height: float = 2.5,
 class BeamPerturbation:
     """Rigid error of the beam at one station: bin-frame translation and rotation about
     the pivot (the beam's centre at camera height)."""
-    t: np.ndarray        # (3,) metres
-    R: np.ndarray        # (3, 3)
-    pivot: np.ndarray    # (3,) beam frame
 
-    def apply(self, cam: CameraModel, x_axis: float, skew_rad: float = 0.0
-              ) -> tuple[np.ndarray, np.ndarray]:
+    t: np.ndarray  # (3,) metres
+    R: np.ndarray  # (3, 3)
+    pivot: np.ndarray  # (3,) beam frame
+
+    def apply(
+        self, cam: CameraModel, x_axis: float, skew_rad: float = 0.0
+    ) -> tuple[np.ndarray, np.ndarray]:
         """True (R bin->camera, C) of ``cam`` with the beam at axis position ``x_axis``."""
         Rp = self.R @ rotation_from_euler(0.0, 0.0, skew_rad)
         C = np.array([x_axis, 0.0, 0.0]) + self.pivot + self.t + Rp @ (cam.C_beam - self.pivot)
         return cam.R_beam @ Rp.T, C
 
 
-def make_perturbations(n_stations: int, rig: Rig, seed: int, sigma_t: float = 0.002,
-                       sigma_r_deg: float = 0.02) -> list[BeamPerturbation]:
+def make_perturbations(
+    n_stations: int, rig: Rig, seed: int, sigma_t: float = 0.002, sigma_r_deg: float = 0.02
+) -> list[BeamPerturbation]:
     """One seeded ``BeamPerturbation`` per station (normal, independent per axis)."""
     rng = np.random.default_rng([seed, 4242])
     C = np.array([c.C_beam for c in rig.cameras])

@@ -30,6 +30,7 @@ Truth files (``write_truth``):
   ``angle_deg``, ``sharp``, ``base`` (ground level), ``height`` (top above ``base``). A later
   feature may cover an earlier one: the truth rasters are what was left.
 """
+
 from __future__ import annotations
 
 import json
@@ -46,16 +47,25 @@ from sim.rig import SCALES, make_perturbations, make_rig
 #: expected height range of each model (what the operator enters into the plan), metres
 RELIEF = {1: 0.02, 2: 0.12, 3: 0.35, 4: 0.4, 5: 0.4}
 GRID_RES = {"small": 0.001, "medium": 0.0015, "full": 0.0015}
-TERRAIN_VERSION = 5      # bump when the terrain generator changes (invalidates caches)
+TERRAIN_VERSION = 5  # bump when the terrain generator changes (invalidates caches)
 
 
 class Scenario:
     """A seeded simulated testbed run (see the module docstring)."""
 
-    def __init__(self, model: int = 3, seed: int = 1, scale: str = "small",
-                 res: float | None = None, dem_path: str | None = None, dem_scale: float = 0.5,
-                 sigma_t: float = 0.002, sigma_r_deg: float = 0.02, supersample: int = 2,
-                 cache_dir: str | os.PathLike | None = None):
+    def __init__(
+        self,
+        model: int = 3,
+        seed: int = 1,
+        scale: str = "small",
+        res: float | None = None,
+        dem_path: str | None = None,
+        dem_scale: float = 0.5,
+        sigma_t: float = 0.002,
+        sigma_r_deg: float = 0.02,
+        supersample: int = 2,
+        cache_dir: str | os.PathLike | None = None,
+    ):
         if model not in RELIEF:
             raise ValueError(f"model must be one of {sorted(RELIEF)}, got {model!r}")
         if scale not in SCALES:
@@ -63,11 +73,18 @@ class Scenario:
         self.model, self.seed, self.scale = model, seed, scale
         sp = SCALES[scale]
         self.rig, self.sensors = make_rig(scale, seed)
-        self.plan = make_plan(self.rig, sp["bin_length"], sp["bin_width"], 0.8,
-                              nominal_height=0.0, relief=RELIEF[model],
-                              extra_stations=sp["extra"])
-        self.perturbations = make_perturbations(len(self.plan.stations), self.rig, seed,
-                                                sigma_t, sigma_r_deg)
+        self.plan = make_plan(
+            self.rig,
+            sp["bin_length"],
+            sp["bin_width"],
+            0.8,
+            nominal_height=0.0,
+            relief=RELIEF[model],
+            extra_stations=sp["extra"],
+        )
+        self.perturbations = make_perturbations(
+            len(self.plan.stations), self.rig, seed, sigma_t, sigma_r_deg
+        )
         self.res = res or GRID_RES[scale]
         self.dem_path, self.dem_scale = dem_path, dem_scale
         self.supersample = supersample
@@ -82,14 +99,18 @@ class Scenario:
     def terrain_extent(self, margin: float = 0.05) -> tuple[float, float, float, float]:
         """Bounds (xmin, ymin, xmax, ymax) that every camera sees at every station."""
         pts = []
-        z = -RELIEF[self.model]      # the lowest ground is the farthest and widest
+        z = -RELIEF[self.model]  # the lowest ground is the farthest and widest
         for k, x in enumerate(self.plan.stations):
             for cam in self.rig.cameras:
                 R, C = self.true_pose(k, cam.name, x)
                 pts.append(camera_footprint(cam.K, cam.dist, R, C, cam.width, cam.height, z))
         p = np.concatenate(pts)
-        return (float(p[:, 0].min() - margin), float(p[:, 1].min() - margin),
-                float(p[:, 0].max() + margin), float(p[:, 1].max() + margin))
+        return (
+            float(p[:, 0].min() - margin),
+            float(p[:, 1].min() - margin),
+            float(p[:, 0].max() + margin),
+            float(p[:, 1].max() + margin),
+        )
 
     @property
     def terrain(self):
@@ -99,17 +120,37 @@ class Scenario:
 
     def _make_terrain(self):
         from sim.terrain import make_terrain
+
         ua = self.plan.usable_area
-        return make_terrain(self.model, self.seed, self.terrain_extent(), self.section,
-                            self.res, dem_path=self.dem_path, dem_scale=self.dem_scale,
-                            site_box=(ua[0] + 0.01, ua[1] + 0.01, ua[2] - 0.01, ua[3] - 0.01))
+        return make_terrain(
+            self.model,
+            self.seed,
+            self.terrain_extent(),
+            self.section,
+            self.res,
+            dem_path=self.dem_path,
+            dem_scale=self.dem_scale,
+            site_box=(ua[0] + 0.01, ua[1] + 0.01, ua[2] - 0.01, ua[3] - 0.01),
+        )
 
     def _cached_terrain(self):
         """The terrain from ``cache_dir`` (``.npy`` files, memory-mapped), built once."""
         import hashlib
         import pickle
-        key = hashlib.sha1(repr((TERRAIN_VERSION, self.model, self.seed, self.scale, self.res,
-                                 self.dem_path, self.dem_scale)).encode()).hexdigest()[:12]
+
+        key = hashlib.sha1(
+            repr(
+                (
+                    TERRAIN_VERSION,
+                    self.model,
+                    self.seed,
+                    self.scale,
+                    self.res,
+                    self.dem_path,
+                    self.dem_scale,
+                )
+            ).encode()
+        ).hexdigest()[:12]
         d = self.cache_dir / f"terrain_m{self.model}_s{self.seed}_{self.scale}_{key}"
         if (d / "meta.pkl").is_file():
             meta = pickle.loads((d / "meta.pkl").read_bytes())
@@ -123,13 +164,15 @@ class Scenario:
         for k in ("height", "albedo", "radiance"):
             np.save(tmp / f"{k}.npy", getattr(t, k))
         from copy import copy
+
         meta = copy(t)
         meta.height = meta.albedo = meta.radiance = None
         (tmp / "meta.pkl").write_bytes(pickle.dumps({"terrain": meta}))
         try:
             os.replace(tmp, d)
-        except OSError:          # another process finished first: use theirs
+        except OSError:  # another process finished first: use theirs
             import shutil
+
             shutil.rmtree(tmp, ignore_errors=True)
         return t
 
@@ -144,7 +187,9 @@ class Scenario:
     def _camera(self, camera) -> tuple[int, CameraModel]:
         if isinstance(camera, (int, np.integer)):
             if not 0 <= camera < len(self.rig.cameras):
-                raise ValueError(f"camera index {camera} out of range 0..{len(self.rig.cameras) - 1}")
+                raise ValueError(
+                    f"camera index {camera} out of range 0..{len(self.rig.cameras) - 1}"
+                )
             return int(camera), self.rig.cameras[camera]
         for i, c in enumerate(self.rig.cameras):
             if c.name == camera:
@@ -181,21 +226,27 @@ class Scenario:
         return cam.nominal_pose(xm)
 
     # ------------------------------------------------------------------ images
-    def render(self, camera, station: int, x_measured=None, exposure_us: float | None = None,
-               gain: float | None = None) -> dict:
+    def render(
+        self,
+        camera,
+        station: int,
+        x_measured=None,
+        exposure_us: float | None = None,
+        gain: float | None = None,
+    ) -> dict:
         """One full-resolution frame: dict(bayer=(H, W) uint8 RGGB, exposure_us, gain).
 
         exposure_us, gain: override the camera's own (seeded) settings."""
         i, cam = self._camera(camera)
         R, C = self.true_pose(station, camera, x_measured)
-        rad = self.caster.radiance_image(cam.K, cam.dist, R, C, cam.width, cam.height,
-                                         self.supersample)
+        rad = self.caster.radiance_image(
+            cam.K, cam.dist, R, C, cam.width, cam.height, self.supersample
+        )
         rng = np.random.default_rng([self.seed, self.model, station, i, 99])
         s = self.sensors[i]
         exp = s.exposure_us if exposure_us is None else float(exposure_us)
         g = s.gain if gain is None else float(gain)
-        return {"bayer": sensor_image(rad, cam.K, s, rng, exp, g), "exposure_us": exp,
-                "gain": g}
+        return {"bayer": sensor_image(rad, cam.K, s, rng, exp, g), "exposure_us": exp, "gain": g}
 
     def true_depth(self, K, dist, R, C, width: int, height: int) -> np.ndarray:
         """(height, width) float32 z-depth (metres) at pixel centres for any camera; NaN on miss."""
@@ -223,6 +274,7 @@ class Scenario:
     def write_truth(self, out_dir) -> None:
         """The truth files listed in the module docstring, under ``out_dir/truth``."""
         from nodes.geotiff import Raster, write_raster
+
         d = Path(out_dir) / "truth"
         d.mkdir(parents=True, exist_ok=True)
         g = self.plan.dem_grid
@@ -230,20 +282,36 @@ class Scenario:
         write_raster(d / "height.tif", Raster(self.truth_dem(), g.x0, g.y_top, g.res, "bin", tags))
         t = self.terrain
         r = t.res
-        write_raster(d / "height_fine.tif",
-                     Raster(t.height[::-1].copy(), t.x0 - r / 2, t.extent[3] + r / 2, r, "bin", tags))
+        write_raster(
+            d / "height_fine.tif",
+            Raster(t.height[::-1].copy(), t.x0 - r / 2, t.extent[3] + r / 2, r, "bin", tags),
+        )
         poses = {}
         for k, x in enumerate(self.plan.stations):
             for cam in self.rig.cameras:
                 R, C = self.true_pose(k, cam.name, x)
                 poses[f"{k}/{cam.name}"] = {"R": R.tolist(), "C": C.tolist()}
         import cv2
+
         _write_json(d / "poses.json", poses)
-        _write_json(d / "perturbations.json", {"stations": [
-            {"station": k, "t": p.t.tolist(), "rvec": cv2.Rodrigues(p.R)[0].ravel().tolist(),
-             "pivot_beam": p.pivot.tolist()} for k, p in enumerate(self.perturbations)]})
-        _write_json(d / "landing_sites.json",
-                    {"frame": "bin", "sites": [s.to_json() for s in t.landing_sites]})
+        _write_json(
+            d / "perturbations.json",
+            {
+                "stations": [
+                    {
+                        "station": k,
+                        "t": p.t.tolist(),
+                        "rvec": cv2.Rodrigues(p.R)[0].ravel().tolist(),
+                        "pivot_beam": p.pivot.tolist(),
+                    }
+                    for k, p in enumerate(self.perturbations)
+                ]
+            },
+        )
+        _write_json(
+            d / "landing_sites.json",
+            {"frame": "bin", "sites": [s.to_json() for s in t.landing_sites]},
+        )
         _write_json(d / "features.json", {"frame": "bin", "features": t.features})
 
 

@@ -25,6 +25,7 @@ coarser layers, so it has contrast at every 3 mm DEM cell yet little energy beyo
 1.5 mm full-resolution pixel; the renderer's 2 x 2 sub-pixel rays integrate it over each
 pixel and the 2 x 2 binning to half resolution removes the rest.
 """
+
 from __future__ import annotations
 
 import math
@@ -33,6 +34,7 @@ from dataclasses import dataclass, field
 import numba as nb
 import numpy as np
 from scipy import ndimage
+
 from nodes import datasets
 
 KEPLER = str(datasets.KEPLER)
@@ -42,9 +44,9 @@ KEPLER = str(datasets.KEPLER)
 class LandingSite:
     cx: float
     cy: float
-    a: float            # semi-major axis, metres
-    b: float            # semi-minor axis
-    angle_deg: float    # major axis from bin +x, counter-clockwise
+    a: float  # semi-major axis, metres
+    b: float  # semi-minor axis
+    angle_deg: float  # major axis from bin +x, counter-clockwise
     height: float = 0.0
 
     def outline(self, n: int = 64) -> np.ndarray:
@@ -61,14 +63,18 @@ class LandingSite:
         return np.hypot((c * dx + s * dy) / self.a, (-s * dx + c * dy) / self.b)
 
     def to_json(self) -> dict:
-        return {"centre": [self.cx, self.cy], "semi_axes": [self.a, self.b],
-                "angle_deg": self.angle_deg, "height": self.height,
-                "outline": self.outline().round(5).tolist()}
+        return {
+            "centre": [self.cx, self.cy],
+            "semi_axes": [self.a, self.b],
+            "angle_deg": self.angle_deg,
+            "height": self.height,
+            "outline": self.outline().round(5).tolist(),
+        }
 
 
 @dataclass
 class Lamp:
-    azimuth: str            # direction the light travels: "+x" | "-x" | "+y" | "-y"
+    azimuth: str  # direction the light travels: "+x" | "-x" | "+y" | "-y"
     elevation_deg: float
     irradiance: float
 
@@ -79,8 +85,8 @@ AMBIENT = 0.2
 
 @dataclass
 class Terrain:
-    height: np.ndarray               # (rows, cols) float32 metres
-    albedo: np.ndarray               # (rows, cols) float32
+    height: np.ndarray  # (rows, cols) float32 metres
+    albedo: np.ndarray  # (rows, cols) float32
     x0: float
     y0: float
     res: float
@@ -88,7 +94,7 @@ class Terrain:
     section: tuple = (0.0, 0.0, 6.0, 5.0)
     landing_sites: list = field(default_factory=list)
     radiance: np.ndarray | None = None
-    features: list = field(default_factory=list)     # what add_crater / add_stone placed
+    features: list = field(default_factory=list)  # what add_crater / add_stone placed
 
     @property
     def shape(self):
@@ -105,8 +111,14 @@ class Terrain:
         x, y = np.broadcast_arrays(np.asarray(x, np.float64), np.asarray(y, np.float64))
         fx = (x - self.x0) / self.res
         fy = (y - self.y0) / self.res
-        out = ndimage.map_coordinates(self.height, [fy.ravel(), fx.ravel()], order=1,
-                                      mode="constant", cval=np.nan, prefilter=False)
+        out = ndimage.map_coordinates(
+            self.height,
+            [fy.ravel(), fx.ravel()],
+            order=1,
+            mode="constant",
+            cval=np.nan,
+            prefilter=False,
+        )
         r, c = self.height.shape
         bad = (fx < 0) | (fy < 0) | (fx > c - 1) | (fy > r - 1)
         out = out.reshape(x.shape)
@@ -120,8 +132,10 @@ class Terrain:
 
 # ---------------------------------------------------------------------------- features
 
-def power_law_diameters(rng: np.random.Generator, n: int, d_min: float, d_max: float,
-                        slope: float = 2.0) -> np.ndarray:
+
+def power_law_diameters(
+    rng: np.random.Generator, n: int, d_min: float, d_max: float, slope: float = 2.0
+) -> np.ndarray:
     """``n`` diameters in [d_min, d_max] with cumulative N(>D) ~ D^-slope (inverse CDF)."""
     u = rng.random(n)
     q = (d_min / d_max) ** slope
@@ -134,7 +148,7 @@ def crater_profile(r: np.ndarray, depth: float, rim: float) -> np.ndarray:
     blanket falling as r^-3 to zero at r = 3."""
     r = np.asarray(r)
     inside = -depth + (depth + rim) * r * r
-    k = 3.0 ** -3
+    k = 3.0**-3
     outside = rim * np.clip((np.maximum(r, 1.0) ** -3 - k) / (1.0 - k), 0.0, None)
     return np.where(r < 1.0, inside, outside)
 
@@ -153,8 +167,15 @@ def _window(t: Terrain, cx: float, cy: float, radius: float):
     return (slice(i0, i1), slice(j0, j1)), xs[None, :], ys[:, None]
 
 
-def add_crater(t: Terrain, cx: float, cy: float, d: float, depth_ratio: float = 0.2,
-               rim_ratio: float = 0.04, group: str = "scattered") -> None:
+def add_crater(
+    t: Terrain,
+    cx: float,
+    cy: float,
+    d: float,
+    depth_ratio: float = 0.2,
+    rim_ratio: float = 0.04,
+    group: str = "scattered",
+) -> None:
     """Add a fresh crater of diameter ``d`` metres at (cx, cy), in place (additive, so it
     sits on slopes and on the walls of larger craters), and list it in ``t.features``:
     ``depth`` is the floor below the surface it was dug into, ``rim`` the crest above it."""
@@ -162,18 +183,32 @@ def add_crater(t: Terrain, cx: float, cy: float, d: float, depth_ratio: float = 
     w = _window(t, cx, cy, 3.0 * R)
     if w is None:
         return
-    t.features.append({"kind": "crater", "group": group, "centre": [float(cx), float(cy)],
-                       "diameter": float(d), "depth": float(depth_ratio * d),
-                       "rim": float(rim_ratio * d)})
+    t.features.append(
+        {
+            "kind": "crater",
+            "group": group,
+            "centre": [float(cx), float(cy)],
+            "diameter": float(d),
+            "depth": float(depth_ratio * d),
+            "rim": float(rim_ratio * d),
+        }
+    )
     sl, xs, ys = w
     rr = np.hypot(xs - cx, ys - cy) / R
     t.height[sl] += crater_profile(rr, depth_ratio * d, rim_ratio * d).astype(np.float32)
     # fresh ejecta is slightly brighter near the rim
-    t.albedo[sl] *= (1.0 + 0.06 * np.exp(-((rr - 1.1) / 0.4) ** 2)).astype(np.float32)
+    t.albedo[sl] *= (1.0 + 0.06 * np.exp(-(((rr - 1.1) / 0.4) ** 2))).astype(np.float32)
 
 
-def add_stone(t: Terrain, rng: np.random.Generator, cx: float, cy: float, d: float,
-              sharp: bool = False, group: str = "scattered") -> None:
+def add_stone(
+    t: Terrain,
+    rng: np.random.Generator,
+    cx: float,
+    cy: float,
+    d: float,
+    sharp: bool = False,
+    group: str = "scattered",
+) -> None:
     """Place a stone of size ``d`` metres (partly embedded), in place: rounded ellipsoid, or
     a sharp-edged block (truncated pyramid) for ridges; list it in ``t.features`` with its
     footprint (semi-axes, angle), ``base`` (the ground level it sits on) and ``height`` (its
@@ -205,10 +240,19 @@ def add_stone(t: Terrain, rng: np.random.Generator, cx: float, cy: float, d: flo
     tone = np.float32(rng.uniform(0.55, 1.5))
     t.albedo[sl][on] *= tone
     if top.any():
-        t.features.append({"kind": "stone", "group": group, "sharp": bool(sharp),
-                           "centre": [float(cx), float(cy)], "size": float(d),
-                           "semi_axes": [float(a), float(b)], "angle_deg": math.degrees(ang),
-                           "base": base, "height": float(new[top].max()) - base})
+        t.features.append(
+            {
+                "kind": "stone",
+                "group": group,
+                "sharp": bool(sharp),
+                "centre": [float(cx), float(cy)],
+                "size": float(d),
+                "semi_axes": [float(a), float(b)],
+                "angle_deg": math.degrees(ang),
+                "base": base,
+                "height": float(new[top].max()) - base,
+            }
+        )
 
 
 def flatten_site(t: Terrain, site: LandingSite, band: float = 0.15) -> None:
@@ -233,17 +277,19 @@ def flatten_site(t: Terrain, site: LandingSite, band: float = 0.15) -> None:
 
 # ---------------------------------------------------------------------------- textures
 
+
 def _noise(rng, shape, sigma_cells, dtype=np.float32):
     """Gaussian-filtered white noise of unit standard deviation; wide filters are done on a
     coarser grid and interpolated up (the field is smooth at that scale anyway)."""
     import cv2
+
     f = max(1, int(sigma_cells / 3))
     cshape = (shape[0] // f + 3, shape[1] // f + 3)
     n = rng.standard_normal(cshape, dtype=dtype)
     ndimage.gaussian_filter(n, sigma_cells / f, output=n, mode="wrap", truncate=3.0)
     if f > 1:
         n = cv2.resize(n, (cshape[1] * f, cshape[0] * f), interpolation=cv2.INTER_CUBIC)
-    n = np.ascontiguousarray(n[:shape[0], :shape[1]])
+    n = np.ascontiguousarray(n[: shape[0], : shape[1]])
     sd = n.std()
     return n / (sd if sd > 0 else 1.0)
 
@@ -259,6 +305,7 @@ def gravel_albedo(rng: np.random.Generator, shape, res: float) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- shading
+
 
 @nb.njit(cache=True)
 def _sweep_shadow(h, step_drop, soft):
@@ -279,10 +326,18 @@ def _sweep_shadow(h, step_drop, soft):
 def lamp_shadow(height: np.ndarray, res: float, lamp: Lamp, soft: float = 3e-4) -> np.ndarray:
     """Lit fraction (0..1) of each cell for ``lamp`` (cast shadows of the heightfield)."""
     drop = res * math.tan(math.radians(lamp.elevation_deg))
-    view = {"+x": lambda a: a, "-x": lambda a: a[:, ::-1],
-            "+y": lambda a: a.T, "-y": lambda a: a[::-1, :].T}[lamp.azimuth]
-    inv = {"+x": lambda a: a, "-x": lambda a: a[:, ::-1],
-           "+y": lambda a: a.T, "-y": lambda a: a.T[::-1, :]}[lamp.azimuth]
+    view = {
+        "+x": lambda a: a,
+        "-x": lambda a: a[:, ::-1],
+        "+y": lambda a: a.T,
+        "-y": lambda a: a[::-1, :].T,
+    }[lamp.azimuth]
+    inv = {
+        "+x": lambda a: a,
+        "-x": lambda a: a[:, ::-1],
+        "+y": lambda a: a.T,
+        "-y": lambda a: a.T[::-1, :],
+    }[lamp.azimuth]
     lit = _sweep_shadow(np.ascontiguousarray(view(height)), drop, soft)
     return np.ascontiguousarray(inv(lit))
 
@@ -302,8 +357,11 @@ def bake_radiance(t: Terrain, lamps=DEFAULT_LAMPS, ambient: float = AMBIENT) -> 
     xs, ys = t.coords()
     (sx0, sy0, sx1, sy1) = t.section
     # the lamps are not at infinity: a gentle fall-off away from the middle of the bin
-    fall = (1.0 - 0.12 * ((xs[None, :] - (sx0 + sx1) / 2) / max(sx1 - sx0, 1e-6)) ** 2
-            - 0.08 * ((ys[:, None] - (sy0 + sy1) / 2) / max(sy1 - sy0, 1e-6)) ** 2)
+    fall = (
+        1.0
+        - 0.12 * ((xs[None, :] - (sx0 + sx1) / 2) / max(sx1 - sx0, 1e-6)) ** 2
+        - 0.08 * ((ys[:, None] - (sy0 + sy1) / 2) / max(sy1 - sy0, 1e-6)) ** 2
+    )
     e = np.full(h.shape, ambient, np.float32)
     for lamp in lamps:
         L = lamp_direction(lamp)
@@ -313,6 +371,7 @@ def bake_radiance(t: Terrain, lamps=DEFAULT_LAMPS, ambient: float = AMBIENT) -> 
 
 
 # ---------------------------------------------------------------------------- models
+
 
 def _smoothstep(s):
     s = np.clip(s, 0.0, 1.0)
@@ -334,8 +393,11 @@ def _place(rng, n, box, avoid, min_sep_fn=None, tries=50):
 
 def _site_avoider(sites, margin_fn):
     def avoid(x, y, r=0.0):
-        return any(s.rho(np.array(x), np.array(y)) * min(s.a, s.b) < min(s.a, s.b) + margin_fn(r)
-                   for s in sites)
+        return any(
+            s.rho(np.array(x), np.array(y)) * min(s.a, s.b) < min(s.a, s.b) + margin_fn(r)
+            for s in sites
+        )
+
     return avoid
 
 
@@ -348,8 +410,9 @@ def _scatter_craters(t, rng, box, density, d_min, d_max, sites, area_box=None):
         m = min(d / 2, 0.25 * (box[2] - box[0]), 0.25 * (box[3] - box[1]))
         for _ in range(20):
             x, y = rng.uniform(box[0] + m, box[2] - m), rng.uniform(box[1] + m, box[3] - m)
-            if not any(s.rho(np.array(x), np.array(y)) < 1.0 + 1.6 * d / min(s.a, s.b) + 0.1
-                       for s in sites):
+            if not any(
+                s.rho(np.array(x), np.array(y)) < 1.0 + 1.6 * d / min(s.a, s.b) + 0.1 for s in sites
+            ):
                 add_crater(t, x, y, d)
                 break
 
@@ -360,16 +423,21 @@ def _scatter_stones(t, rng, box, density, sites, d_min=0.02, d_max=0.05):
     for d in power_law_diameters(rng, n, d_min, d_max):
         for _ in range(20):
             x, y = rng.uniform(box[0], box[2]), rng.uniform(box[1], box[3])
-            if not any(s.rho(np.array(x), np.array(y)) < 1.0 + d / min(s.a, s.b) + 0.1
-                       for s in sites):
+            if not any(
+                s.rho(np.array(x), np.array(y)) < 1.0 + d / min(s.a, s.b) + 0.1 for s in sites
+            ):
                 add_stone(t, rng, x, y, d)
                 break
 
 
 def _site_fits(site, box, others, gap=0.05):
     o = site.outline(32)
-    if (o[:, 0].min() < box[0] or o[:, 0].max() > box[2] or o[:, 1].min() < box[1]
-            or o[:, 1].max() > box[3]):
+    if (
+        o[:, 0].min() < box[0]
+        or o[:, 0].max() > box[2]
+        or o[:, 1].min() < box[1]
+        or o[:, 1].max() > box[3]
+    ):
         return False
     return all(np.all(s.rho(o[:, 0], o[:, 1]) > 1.0 + gap / min(s.a, s.b)) for s in others)
 
@@ -378,8 +446,12 @@ def _random_site(rng, box, major, others, tries=200, near=None, prefer=None):
     """A landing site ellipse with major axis ``major`` inside ``box``, clear of ``others``
     (next to ``near`` if given); inside ``prefer`` (a box) when one fits there."""
     if prefer is not None:
-        pb = (max(box[0], prefer[0]), max(box[1], prefer[1]), min(box[2], prefer[2]),
-              min(box[3], prefer[3]))
+        pb = (
+            max(box[0], prefer[0]),
+            max(box[1], prefer[1]),
+            min(box[2], prefer[2]),
+            min(box[3], prefer[3]),
+        )
         if pb[2] - pb[0] > major and pb[3] - pb[1] > major:
             s = _random_site(rng, pb, major, others, tries, near)
             if s is not None:
@@ -399,12 +471,20 @@ def _random_site(rng, box, major, others, tries=200, near=None, prefer=None):
     return None
 
 
-def make_terrain(model: int, seed: int, extent: tuple[float, float, float, float],
-                 section: tuple[float, float, float, float], res: float = 0.0015,
-                 sand_level: float = 0.0, stripe: float | None = None,
-                 dem_path: str | None = None, dem_scale: float = 0.5,
-                 relief: float | None = None, lamps=DEFAULT_LAMPS,
-                 site_box: tuple | None = None) -> Terrain:
+def make_terrain(
+    model: int,
+    seed: int,
+    extent: tuple[float, float, float, float],
+    section: tuple[float, float, float, float],
+    res: float = 0.0015,
+    sand_level: float = 0.0,
+    stripe: float | None = None,
+    dem_path: str | None = None,
+    dem_scale: float = 0.5,
+    relief: float | None = None,
+    lamps=DEFAULT_LAMPS,
+    site_box: tuple | None = None,
+) -> Terrain:
     """Build terrain model ``model`` (1-5) over ``extent`` (xmin, ymin, xmax, ymax) metres.
 
     section: the shaped area (x in [sx0, sx1], y in [sy0, sy1]); ``stripe`` metres at both
@@ -429,7 +509,7 @@ def make_terrain(model: int, seed: int, extent: tuple[float, float, float, float
     L, W = sx1 - sx0, sy1 - sy0
     if stripe is None:
         stripe = 0.5 if L >= 5.0 else 0.1 * L
-    box = (sx0 + stripe, sy0 + 0.02 * W, sx1 - stripe, sy1 - 0.02 * W)   # shaped area
+    box = (sx0 + stripe, sy0 + 0.02 * W, sx1 - stripe, sy1 - 0.02 * W)  # shaped area
     bw, bh = box[2] - box[0], box[3] - box[1]
     size = min(bw, bh)
     area_scale = bw * bh / 25.0
@@ -451,8 +531,9 @@ def make_terrain(model: int, seed: int, extent: tuple[float, float, float, float
         _scatter_stones(t, rng, box, 6.0, sites)
     elif model == 3:
         small_patch = size < 2.0
-        site = _random_site(rng, box, min(2.0, (0.35 if small_patch else 0.45) * size), sites,
-                            prefer=site_box)
+        site = _random_site(
+            rng, box, min(2.0, (0.35 if small_patch else 0.45) * size), sites, prefer=site_box
+        )
         sites.append(site)
         # four bowls on the full bin; a patch keeps two smaller ones so it still shows the kind
         n_big = 4 if area_scale >= 1 else max(2, int(round(4 * area_scale)))
@@ -463,7 +544,9 @@ def make_terrain(model: int, seed: int, extent: tuple[float, float, float, float
             for _ in range(200):
                 x = rng.uniform(box[0] + 0.5 * d, box[2] - 0.5 * d)
                 y = rng.uniform(box[1] + 0.5 * d, box[3] - 0.5 * d)
-                clear_site = site.rho(np.array(x), np.array(y)) > 1.0 + 0.6 * d / min(site.a, site.b)
+                clear_site = site.rho(np.array(x), np.array(y)) > 1.0 + 0.6 * d / min(
+                    site.a, site.b
+                )
                 clear_big = all(math.hypot(x - bx, y - by) > 0.55 * (d + bd) for bx, by, bd in big)
                 if clear_site and clear_big:
                     big.append((x, y, d))
@@ -484,8 +567,9 @@ def make_terrain(model: int, seed: int, extent: tuple[float, float, float, float
         # the ridge runs across the bin at about 55 % of the shaped length, wavy
         plateau_h = 0.25 * min(1.0, size / 4.0) + 0.05
         xr0 = box[0] + 0.5 * bw
-        ridge_x = xr0 + 0.04 * bw * np.sin(2 * np.pi * (ys - sy0) / max(W, 1e-6) * 1.5
-                                           + rng.uniform(0, 6.28))
+        ridge_x = xr0 + 0.04 * bw * np.sin(
+            2 * np.pi * (ys - sy0) / max(W, 1e-6) * 1.5 + rng.uniform(0, 6.28)
+        )
         width = 0.04
         s = np.clip((xs[None, :] - ridge_x[:, None]) / width + 0.5, 0.0, 1.0)
         # the plateau slopes down to the far access stripe and to the bin's side walls
@@ -498,8 +582,13 @@ def make_terrain(model: int, seed: int, extent: tuple[float, float, float, float
         s1 = _random_site(rng, up_box, min(1.5, 0.35 * size), sites, prefer=site_box)
         if s1 is not None:
             sites.append(s1)
-        s2 = _random_site(rng, (xr0 - 0.1 - min(1.5, 0.35 * size) - 0.2, box[1], xr0 - 0.1,
-                                box[3]), min(1.5, 0.35 * size), sites, prefer=site_box)
+        s2 = _random_site(
+            rng,
+            (xr0 - 0.1 - min(1.5, 0.35 * size) - 0.2, box[1], xr0 - 0.1, box[3]),
+            min(1.5, 0.35 * size),
+            sites,
+            prefer=site_box,
+        )
         if s2 is not None:
             sites.append(s2)
         # a large crater on top of the plateau
@@ -515,12 +604,20 @@ def make_terrain(model: int, seed: int, extent: tuple[float, float, float, float
             i = min(len(ys) - 1, max(0, int((y - y0) / res)))
             for k in range(2):
                 ds = rng.uniform(0.04, 0.09)
-                add_stone(t, rng, ridge_x[i] + rng.normal(0, 0.015) - 0.01 * k,
-                          y + rng.normal(0, 0.008), ds, sharp=True, group="ridge")
+                add_stone(
+                    t,
+                    rng,
+                    ridge_x[i] + rng.normal(0, 0.015) - 0.01 * k,
+                    y + rng.normal(0, 0.008),
+                    ds,
+                    sharp=True,
+                    group="ridge",
+                )
         _scatter_craters(t, rng, box, 15.0, 0.02, min(0.3, 0.2 * size), sites)
         _scatter_stones(t, rng, box, 5.0, sites)
     elif model == 5:
         from nodes.geotiff import read_raster
+
         dem = read_raster(dem_path or KEPLER, scale=dem_scale)
         relief = 0.3 * min(1.0, size / 4.0) + 0.05 if relief is None else relief
         a = dem.data.astype(np.float64)
@@ -531,15 +628,20 @@ def make_terrain(model: int, seed: int, extent: tuple[float, float, float, float
         wc = min(cc, int(rr * aspect))
         wr = min(rr, int(wc / aspect))
         r0, c0 = (rr - wr) // 2, (cc - wc) // 2
-        win = a[r0:r0 + wr, c0:c0 + wc]
+        win = a[r0 : r0 + wr, c0 : c0 + wc]
         win = (win - np.median(win)) / max(np.ptp(win), 1e-9) * relief
         # raster rows run north to south: row 0 is the far-y edge of the box
         fx = (xs - box[0]) / bw * (wc - 1)
         fy = (box[3] - ys) / bh * (wr - 1)
-        inside = ((xs >= box[0]) & (xs <= box[2]))[None, :] & ((ys >= box[1]) & (ys <= box[3]))[:, None]
-        coarse = ndimage.map_coordinates(ndimage.spline_filter(win, 3),
-                                         np.meshgrid(np.clip(fy, 0, wr - 1), np.clip(fx, 0, wc - 1),
-                                                     indexing="ij"), order=3, prefilter=False)
+        inside = ((xs >= box[0]) & (xs <= box[2]))[None, :] & ((ys >= box[1]) & (ys <= box[3]))[
+            :, None
+        ]
+        coarse = ndimage.map_coordinates(
+            ndimage.spline_filter(win, 3),
+            np.meshgrid(np.clip(fy, 0, wr - 1), np.clip(fx, 0, wc - 1), indexing="ij"),
+            order=3,
+            prefilter=False,
+        )
         # taper to the flat stripes over 0.1 of the shaped size
         tx = np.clip(np.minimum(xs - box[0], box[2] - xs) / (0.1 * size), 0, 1)
         ty = np.clip(np.minimum(ys - box[1], box[3] - ys) / (0.1 * size), 0, 1)

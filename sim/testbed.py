@@ -1,6 +1,7 @@
 """``python -m sim.testbed``: writes a simulated scan's setup (calibration.json, plan.json)
 and truth files under ``out`` with ``sim.scenario.Scenario``, reports ready, and stays up
 until the run ends (so that the launcher starts the drives and the chain after it)."""
+
 from __future__ import annotations
 
 import sys
@@ -9,8 +10,12 @@ from pathlib import Path
 from nodes.runtime import Node
 
 PARAMS = {
-    "model": (int, 3), "seed": (int, 1), "scale": (str, "small"), "out": (str, None),
-    "truth": (bool, True), "cache_dir": (str, ""),
+    "model": (int, 3),
+    "seed": (int, 1),
+    "scale": (str, "small"),
+    "out": (str, None),
+    "truth": (bool, True),
+    "cache_dir": (str, ""),
 }
 
 
@@ -18,13 +23,21 @@ def main(argv=None) -> int:
     node = Node("testbed", PARAMS, argv)
     p = node.params
     from sim.scenario import Scenario
-    sc = Scenario(model=p["model"], seed=p["seed"], scale=p["scale"], cache_dir=p["cache_dir"] or None)
+
+    sc = Scenario(
+        model=p["model"], seed=p["seed"], scale=p["scale"], cache_dir=p["cache_dir"] or None
+    )
     out = Path(p["out"])
     sc.write_setup(out)
     if p["truth"]:
         sc.write_truth(out)
-    node.log.info("setup%s written to %s: %d stations, cameras %s", " and truth" if p["truth"] else "",
-                  out, len(sc.plan.stations), sc.rig.names)
+    node.log.info(
+        "setup%s written to %s: %d stations, cameras %s",
+        " and truth" if p["truth"] else "",
+        out,
+        len(sc.plan.stations),
+        sc.rig.names,
+    )
     node.ready()
     for _ in node.events():
         pass

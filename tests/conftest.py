@@ -1,10 +1,15 @@
 """Project-wide pytest set-up: ``@pytest.mark.slow`` tests run only with ``--runslow``."""
+
 import pytest
 
 
 def pytest_addoption(parser):
-    parser.addoption("--runslow", action="store_true", default=False,
-                     help="also run tests marked @pytest.mark.slow")
+    parser.addoption(
+        "--runslow",
+        action="store_true",
+        default=False,
+        help="also run tests marked @pytest.mark.slow",
+    )
 
 
 def pytest_configure(config):

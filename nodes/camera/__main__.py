@@ -12,6 +12,7 @@ fault itself (param ``motion``: that node's name) and the scan resumes at the st
 camera still gone after ``camera_timeout`` s ends the run (exit 1, ``watchdog.end_run``) naming
 it. A station not captured is recorded in ``$REGOLAB_OUT/failures/camera.json``.
 """
+
 from __future__ import annotations
 
 import sys
@@ -22,37 +23,41 @@ import numpy as np
 from nodes.runtime import Node
 
 PARAMS = {
-    "backend": (str, "sim"),          # sim | folder | genicam
-    "model": (int, 3), "seed": (int, 1), "scale": (str, "small"), "cache_dir": (str, ""),
+    "backend": (str, "sim"),  # sim | folder | genicam
+    "model": (int, 3),
+    "seed": (int, 1),
+    "scale": (str, "small"),
+    "cache_dir": (str, ""),
     "folder": (str, ""),
-    "calibration": (str, ""),         # nominal poses, sizes, serials; sim: the scenario's rig if empty
-    "cameras": (list, []),            # genicam: the calibration's cameras to use (empty: all)
+    "calibration": (str, ""),  # nominal poses, sizes, serials; sim: the scenario's rig if empty
+    "cameras": (list, []),  # genicam: the calibration's cameras to use (empty: all)
     "retries": (int, 2),
-    "inject_timeouts": (int, 0),      # sim only: the first n captures time out (tests)
+    "inject_timeouts": (int, 0),  # sim only: the first n captures time out (tests)
     "send_bayer": (bool, True),
     # genicam (Aravis; harvesters when `producer`, a GenTL .cti file, is given)
     "producer": (str, ""),
-    "serials": (dict, {}),            # camera name -> serial, over the calibration's `serial`
-    "trigger": (str, "software"),     # software | line0 | line1 ... (hardware trigger)
-    "pixel_format": (str, ""),        # e.g. BayerRG8, Mono16; "" keeps the camera's
-    "exposure_us": (float, 0.0),      # 0 keeps the camera's
-    "gain": (float, -1.0),            # < 0 keeps the camera's
-    "features": (dict, {}),           # further GenICam features, set as given
-    "packet_size": (int, 0),          # GigE bytes per packet; 0 negotiates
+    "serials": (dict, {}),  # camera name -> serial, over the calibration's `serial`
+    "trigger": (str, "software"),  # software | line0 | line1 ... (hardware trigger)
+    "pixel_format": (str, ""),  # e.g. BayerRG8, Mono16; "" keeps the camera's
+    "exposure_us": (float, 0.0),  # 0 keeps the camera's
+    "gain": (float, -1.0),  # < 0 keeps the camera's
+    "features": (dict, {}),  # further GenICam features, set as given
+    "packet_size": (int, 0),  # GigE bytes per packet; 0 negotiates
     "packet_resend": (bool, True),
     "stream_buffers": (int, 4),
-    "frame_timeout": (float, 2.0),    # s from trigger to complete frame
-    "start_timeout": (float, 10.0),   # s to wait at start for cameras still booting
+    "frame_timeout": (float, 2.0),  # s from trigger to complete frame
+    "start_timeout": (float, 10.0),  # s to wait at start for cameras still booting
     "reconnect_period": (float, 1.0),  # s between attempts to reopen a lost camera
     "camera_timeout": (float, 600.0),  # s a lost camera may stay away; 0 waits forever
-    "motion": (str, ""),              # motion node whose camera fault this node resets
-    "max_resumes": (int, 3),          # auto-resumes per station after capture timeouts
+    "motion": (str, ""),  # motion node whose camera fault this node resets
+    "max_resumes": (int, 3),  # auto-resumes per station after capture timeouts
 }
 
 
 def capture_station(backend, cameras, station: int, x_measured, retries: int, log):
     """Capture every camera; returns (frames, error). Timeouts are retried ``retries`` times."""
     from nodes.camera.backends import CameraTimeout
+
     out = []
     for cam in cameras:
         for attempt in range(retries + 1):
@@ -60,7 +65,9 @@ def capture_station(backend, cameras, station: int, x_measured, retries: int, lo
                 out.append((cam, backend.capture(cam, station, x_measured), time.time_ns()))
                 break
             except CameraTimeout as e:
-                log.warning("station %d: %s (attempt %d of %d)", station, e, attempt + 1, retries + 1)
+                log.warning(
+                    "station %d: %s (attempt %d of %d)", station, e, attempt + 1, retries + 1
+                )
         else:
             return out, f"camera {cam} timed out {retries + 1} times at station {station}"
     return out, ""
@@ -70,13 +77,16 @@ def capture_triggered(backend, cameras, station: int, retries: int, log):
     """Trigger every camera together, again for those whose frame did not come (up to
     ``retries`` times); returns (frames in camera order, error, lost cameras)."""
     from nodes.camera.aravis import CameraLost
+
     shots, pending, errors = {}, list(cameras), {}
     for attempt in range(retries + 1):
         got, errors = backend.capture_all(pending, station)
         shots.update(got)
         pending = [c for c in pending if c in errors]
         for c in pending:
-            log.warning("station %d: %s (attempt %d of %d)", station, errors[c], attempt + 1, retries + 1)
+            log.warning(
+                "station %d: %s (attempt %d of %d)", station, errors[c], attempt + 1, retries + 1
+            )
         if not pending or all(isinstance(errors[c], CameraLost) for c in pending):
             break
     if pending:
@@ -85,7 +95,14 @@ def capture_triggered(backend, cameras, station: int, retries: int, log):
     return [(c, shots[c], shots[c]["trigger_ns"]) for c in cameras], "", []
 
 
-_EXTRA = ("serial", "pixel_format", "bayer_pattern", "trigger_ns", "device_frame_id", "device_stamp_ns")
+_EXTRA = (
+    "serial",
+    "pixel_format",
+    "bayer_pattern",
+    "trigger_ns",
+    "device_frame_id",
+    "device_stamp_ns",
+)
 
 
 class Recovery:
@@ -94,9 +111,9 @@ class Recovery:
 
     def __init__(self, node, backend, p):
         self.node, self.backend, self.p, self.log = node, backend, p, node.log
-        self.lost: dict[str, float] = {}      # camera -> monotonic time lost
-        self.detail = ""                      # the fault text sent to the motion node
-        self.pending = False                  # a reset of the motion node is due
+        self.lost: dict[str, float] = {}  # camera -> monotonic time lost
+        self.detail = ""  # the fault text sent to the motion node
+        self.pending = False  # a reset of the motion node is due
         self.resumes: dict[int, int] = {}
         self.failed = False
 
@@ -115,9 +132,16 @@ class Recovery:
             if self.backend.reconnect(c):
                 self.log.info("camera %s (serial %s) answers again", c, self.backend.serials[c])
                 self.lost.pop(c)
-            elif self.p["camera_timeout"] > 0 and time.monotonic() - self.lost[c] > self.p["camera_timeout"]:
-                self.log.error("camera %s (serial %s) not answering for %g s, giving up", c,
-                               self.backend.serials[c], self.p["camera_timeout"])
+            elif (
+                self.p["camera_timeout"] > 0
+                and time.monotonic() - self.lost[c] > self.p["camera_timeout"]
+            ):
+                self.log.error(
+                    "camera %s (serial %s) not answering for %g s, giving up",
+                    c,
+                    self.backend.serials[c],
+                    self.p["camera_timeout"],
+                )
                 self.failed = True
                 self.node.stop()
                 return
@@ -129,15 +153,19 @@ class Recovery:
         try:
             st = self.node.call(f"{m}/status", {}, timeout=5.0)
             if st.get("fault") and st["fault"] != self.detail:
-                self.log.warning("%s holds another fault (%s): left to the operator", m, st["fault"])
+                self.log.warning(
+                    "%s holds another fault (%s): left to the operator", m, st["fault"]
+                )
                 self.pending = False
                 return
             if not st.get("fault"):
-                return                        # the motion node has not taken the fault yet
+                return  # the motion node has not taken the fault yet
             rep = self.node.call(f"{m}/fault_reset", {}, timeout=10.0)
             self.pending = False
-            self.log.info("cameras answer: %s reset, scan resumes at station %s", m, rep.get("station"))
-        except Exception as e:      # service not there yet or refused: tried again next tick
+            self.log.info(
+                "cameras answer: %s reset, scan resumes at station %s", m, rep.get("station")
+            )
+        except Exception as e:  # service not there yet or refused: tried again next tick
             self.log.warning("cannot reset %s yet: %s", m, e)
 
 
@@ -145,6 +173,7 @@ def main(argv=None) -> int:
     from nodes.calibration import CalibrationError, load_calibration
     from nodes.camera.backends import CameraError, make_backend
     from nodes.camera.debayer import half_gray8
+
     node = Node("camera", PARAMS, argv)
     p = node.params
     try:
@@ -179,13 +208,20 @@ def main(argv=None) -> int:
                 if rec.lost:
                     rec.tick()
                 if rec.lost:
-                    shots, err = [], "cameras not answering: " + ", ".join(
-                        f"{c} (serial {backend.serials[c]})" for c in rec.lost)
+                    shots, err = (
+                        [],
+                        "cameras not answering: "
+                        + ", ".join(f"{c} (serial {backend.serials[c]})" for c in rec.lost),
+                    )
                     lost = list(rec.lost)
                 elif triggered:
-                    shots, err, lost = capture_triggered(backend, list(cams), station, p["retries"], node.log)
+                    shots, err, lost = capture_triggered(
+                        backend, list(cams), station, p["retries"], node.log
+                    )
                 else:
-                    shots, err = capture_station(backend, list(cams), station, xm, p["retries"], node.log)
+                    shots, err = capture_station(
+                        backend, list(cams), station, xm, p["retries"], node.log
+                    )
             except CameraError as e:
                 shots, err = [], str(e)
             if err:
@@ -193,35 +229,63 @@ def main(argv=None) -> int:
                 record_failure(station, err, p["retries"] + 1)
                 if triggered:
                     rec.fault(station, err, lost)
-                events_out.send("scan_event", {"event": "fault", "station": station,
-                                               "n_stations": int(f["n_stations"]), "detail": err})
+                events_out.send(
+                    "scan_event",
+                    {
+                        "event": "fault",
+                        "station": station,
+                        "n_stations": int(f["n_stations"]),
+                        "detail": err,
+                    },
+                )
                 continue
             for cam, shot, stamp in shots:
                 R, C = cams[cam].nominal_pose(x_axis)
                 raw = shot["bayer"]
                 # written straight into shared memory when the topic has it: sent without a copy
                 gray = frames_out.loan((raw.shape[0] // 2, raw.shape[1] // 2), np.uint8)
-                arrays = {"gray": half_gray8(raw, shot.get("bits", 8 * raw.itemsize), out=gray),
-                          "R": R, "C": C}
+                arrays = {
+                    "gray": half_gray8(raw, shot.get("bits", 8 * raw.itemsize), out=gray),
+                    "R": R,
+                    "C": C,
+                }
                 if p["send_bayer"]:
                     arrays["bayer"] = raw
-                fields = {"frame_id": f"{station}/{cam}", "station": station, "camera": cam,
-                          "exposure_us": shot["exposure_us"], "gain": shot["gain"], "x_axis": x_axis,
-                          "stamp_ns": stamp, **{k: shot[k] for k in _EXTRA if k in shot}}
+                fields = {
+                    "frame_id": f"{station}/{cam}",
+                    "station": station,
+                    "camera": cam,
+                    "exposure_us": shot["exposure_us"],
+                    "gain": shot["gain"],
+                    "x_axis": x_axis,
+                    "stamp_ns": stamp,
+                    **{k: shot[k] for k in _EXTRA if k in shot},
+                }
                 frames_out.send("camera_frame", fields, arrays, frame_id=f"{station}/{cam}")
-            events_out.send("scan_event", {"event": "station_captured", "station": station,
-                                           "n_stations": int(f["n_stations"]),
-                                           "detail": f"{len(shots)} frames"})
+            events_out.send(
+                "scan_event",
+                {
+                    "event": "station_captured",
+                    "station": station,
+                    "n_stations": int(f["n_stations"]),
+                    "detail": f"{len(shots)} frames",
+                },
+            )
             node.log.info("station %d: %d frames", station, len(shots))
     finally:
         if hasattr(backend, "close"):
             backend.close()
     if rec.failed:
         from nodes.runtime.watchdog import end_run
+
         # the scan cannot go on without it: end the whole run, not just this node
-        end_run(node.run_dir, node.name, "camera(s) not answering for more than "
-                f"{p['camera_timeout']:g} s: " + ", ".join(
-                    f"{c} (serial {backend.serials[c]})" for c in rec.lost))
+        end_run(
+            node.run_dir,
+            node.name,
+            "camera(s) not answering for more than "
+            f"{p['camera_timeout']:g} s: "
+            + ", ".join(f"{c} (serial {backend.serials[c]})" for c in rec.lost),
+        )
         return 1
     return 0
 
@@ -230,12 +294,16 @@ def record_failure(station: int, err: str, attempts: int) -> None:
     """A station the cameras could not capture, in ``$REGOLAB_OUT/failures/camera.json`` for
     the report (the motion node holds the beam there: a fault)."""
     import os
+
     from nodes.failures import FailureLog
+
     if os.environ.get("REGOLAB_OUT"):
         try:
-            FailureLog(os.environ["REGOLAB_OUT"], "camera").add("scan", f"station {station}", err, attempts)
+            FailureLog(os.environ["REGOLAB_OUT"], "camera").add(
+                "scan", f"station {station}", err, attempts
+            )
         except OSError:
-            pass            # the log line names the station already
+            pass  # the log line names the station already
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@ the capture of that camera fails with ``CameraTimeout`` and the node triggers it
 
 Aravis comes from Debian (``gir1.2-aravis-0.8``) through PyGObject (``gi``).
 """
+
 from __future__ import annotations
 
 import logging
@@ -33,15 +34,19 @@ def load_aravis():
     try:
         import gi
     except ImportError:
-        raise CameraError("genicam backend: PyGObject is not installed (pip install "
-                          "'PyGObject<3.51', with Debian's libgirepository1.0-dev and "
-                          "libcairo2-dev; `make setup` does it)") from None
+        raise CameraError(
+            "genicam backend: PyGObject is not installed (pip install "
+            "'PyGObject<3.51', with Debian's libgirepository1.0-dev and "
+            "libcairo2-dev; `make setup` does it)"
+        ) from None
     try:
         gi.require_version("Aravis", "0.8")
         from gi.repository import Aravis
     except (ValueError, ImportError) as e:
-        raise CameraError(f"genicam backend: the Aravis 0.8 typelib is not installed "
-                          f"(Debian: apt-get install gir1.2-aravis-0.8; {e})") from None
+        raise CameraError(
+            f"genicam backend: the Aravis 0.8 typelib is not installed "
+            f"(Debian: apt-get install gir1.2-aravis-0.8; {e})"
+        ) from None
     return Aravis
 
 
@@ -50,6 +55,7 @@ class PixelLayout:
     """What a GenICam ``PixelFormat`` puts in a buffer: ``pattern`` is the Bayer cell
     (``RGGB``, ``GRBG``, ``GBRG``, ``BGGR``; "" for a gray camera), ``bits`` the significant
     bits of each pixel, ``dtype`` its container (unpacked, little-endian)."""
+
     name: str
     pattern: str
     bits: int
@@ -71,8 +77,10 @@ def pixel_layout(name: str) -> PixelLayout:
         return PixelLayout(name, "", bits, np.uint8 if bits == 8 else np.uint16)
     if bits and base.startswith("Bayer") and base[5:] in _PATTERNS:
         return PixelLayout(name, _PATTERNS[base[5:]], bits, np.uint8 if bits == 8 else np.uint16)
-    raise CameraError(f"pixel format {name!r} is not supported: use an unpacked Mono or Bayer "
-                      f"format (Mono8, Mono16, BayerRG8, BayerGB12, ...)")
+    raise CameraError(
+        f"pixel format {name!r} is not supported: use an unpacked Mono or Bayer "
+        f"format (Mono8, Mono16, BayerRG8, BayerGB12, ...)"
+    )
 
 
 def frame_id_newer(fid: int, last: int | None) -> bool:
@@ -88,17 +96,18 @@ def frame_id_newer(fid: int, last: int | None) -> bool:
 @dataclass
 class GigeSettings:
     """Acquisition settings for every camera; 0 / "" / negative keep the camera's own."""
-    trigger: str = "software"        # software, or a line: line0, line1 (hardware trigger)
+
+    trigger: str = "software"  # software, or a line: line0, line1 (hardware trigger)
     pixel_format: str = ""
     exposure_us: float = 0.0
     gain: float = -1.0
-    packet_size: int = 0             # GigE: 0 negotiates the largest that passes
+    packet_size: int = 0  # GigE: 0 negotiates the largest that passes
     packet_resend: bool = True
     stream_buffers: int = 4
-    frame_timeout_s: float = 2.0     # trigger to complete frame
+    frame_timeout_s: float = 2.0  # trigger to complete frame
     frame_retention_ms: float = 200.0  # GigE: a frame missing packets this long is incomplete
-    start_timeout_s: float = 10.0    # cameras still booting at start
-    extra: dict = field(default_factory=dict)   # GenICam feature -> value, set as given
+    start_timeout_s: float = 10.0  # cameras still booting at start
+    extra: dict = field(default_factory=dict)  # GenICam feature -> value, set as given
 
 
 class AravisCamera:
@@ -108,12 +117,26 @@ class AravisCamera:
     format whose frame id is newer than every frame returned before and whose device
     timestamp, on the host clock, is not before the trigger."""
 
-    def __init__(self, Aravis, name: str, serial: str, device_id: str, size: tuple[int, int],
-                 s: GigeSettings, log: logging.Logger):
-        self.A, self.name, self.serial, self.device_id, self.log = Aravis, name, serial, device_id, log
+    def __init__(
+        self,
+        Aravis,
+        name: str,
+        serial: str,
+        device_id: str,
+        size: tuple[int, int],
+        s: GigeSettings,
+        log: logging.Logger,
+    ):
+        self.A, self.name, self.serial, self.device_id, self.log = (
+            Aravis,
+            name,
+            serial,
+            device_id,
+            log,
+        )
         self.last_id: int | None = None
         self.last_ts = -1
-        self.offset_ns: int | None = None      # min(host receive - device stamp) seen
+        self.offset_ns: int | None = None  # min(host receive - device stamp) seen
         self.counts = {"frames": 0, "incomplete": 0, "stale": 0, "timeouts": 0}
         try:
             self.cam = Aravis.Camera.new(device_id)
@@ -121,8 +144,9 @@ class AravisCamera:
         except CameraError:
             raise
         except Exception as e:
-            raise CameraLost(f"camera {name} (serial {serial}): cannot open/configure {device_id}: "
-                             f"{_text(e)}") from None
+            raise CameraLost(
+                f"camera {name} (serial {serial}): cannot open/configure {device_id}: {_text(e)}"
+            ) from None
 
     def _configure(self, size, s: GigeSettings) -> None:
         cam, A = self.cam, self.A
@@ -131,22 +155,28 @@ class AravisCamera:
         if s.pixel_format:
             have = list(cam.dup_available_pixel_formats_as_strings())
             if s.pixel_format not in have:
-                raise CameraError(f"camera {self.name} (serial {self.serial}): pixel format "
-                                  f"{s.pixel_format!r} not available (has {have})")
+                raise CameraError(
+                    f"camera {self.name} (serial {self.serial}): pixel format "
+                    f"{s.pixel_format!r} not available (has {have})"
+                )
             cam.set_pixel_format_from_string(s.pixel_format)
         self.layout = pixel_layout(cam.get_pixel_format_as_string())
         w, h = size
         if w and h:
             wb, hb = cam.get_width_bounds(), cam.get_height_bounds()
             if not (wb[0] <= w <= wb[1] and hb[0] <= h <= hb[1]):
-                raise CameraError(f"camera {self.name} (serial {self.serial}): the calibration's "
-                                  f"{w}x{h} does not fit its sensor (width {wb}, height {hb})")
+                raise CameraError(
+                    f"camera {self.name} (serial {self.serial}): the calibration's "
+                    f"{w}x{h} does not fit its sensor (width {wb}, height {hb})"
+                )
             cam.set_region(0, 0, w, h)
         reg = cam.get_region()
         self.width, self.height = int(reg[2]), int(reg[3])
         if w and h and (self.width, self.height) != (w, h):
-            raise CameraError(f"camera {self.name} (serial {self.serial}): asked for {w}x{h}, "
-                              f"the camera set {self.width}x{self.height}")
+            raise CameraError(
+                f"camera {self.name} (serial {self.serial}): asked for {w}x{h}, "
+                f"the camera set {self.width}x{self.height}"
+            )
         if s.exposure_us > 0:
             cam.set_exposure_time(float(s.exposure_us))
         if s.gain >= 0:
@@ -156,9 +186,11 @@ class AravisCamera:
         sources = list(cam.dup_available_trigger_sources())
         want = {x.lower(): x for x in sources}.get(s.trigger.lower())
         if want is None:
-            raise CameraError(f"camera {self.name} (serial {self.serial}): trigger source "
-                              f"{s.trigger!r} not available (has {sources})")
-        cam.set_trigger(want)     # FrameStart, TriggerMode On, this source, rising edge
+            raise CameraError(
+                f"camera {self.name} (serial {self.serial}): trigger source "
+                f"{s.trigger!r} not available (has {sources})"
+            )
+        cam.set_trigger(want)  # FrameStart, TriggerMode On, this source, rising edge
         self.software = want == "Software"
         if cam.is_gv_device():
             if s.packet_size > 0:
@@ -173,8 +205,10 @@ class AravisCamera:
             raise CameraLost(f"camera {self.name} (serial {self.serial}): no stream")
         if cam.is_gv_device():
             st = self.stream
-            st.set_property("packet-resend", A.GvStreamPacketResend.ALWAYS if s.packet_resend
-                            else A.GvStreamPacketResend.NEVER)
+            st.set_property(
+                "packet-resend",
+                A.GvStreamPacketResend.ALWAYS if s.packet_resend else A.GvStreamPacketResend.NEVER,
+            )
             # a socket buffer of a whole frame: a busy host drops no packet it could have read
             st.set_property("socket-buffer", A.GvStreamSocketBuffer.AUTO)
             st.set_property("frame-retention", int(s.frame_retention_ms * 1000))
@@ -220,8 +254,9 @@ class AravisCamera:
             try:
                 self.cam.software_trigger()
             except Exception as e:
-                raise CameraLost(f"camera {self.name} (serial {self.serial}) not answering: "
-                                 f"{_text(e)}") from None
+                raise CameraLost(
+                    f"camera {self.name} (serial {self.serial}) not answering: {_text(e)}"
+                ) from None
         return t
 
     def take(self, trigger_ns: int, deadline: float) -> dict:
@@ -232,8 +267,9 @@ class AravisCamera:
             left = deadline - time.monotonic()
             if left <= 0:
                 self.counts["timeouts"] += 1
-                raise CameraTimeout(f"camera {self.name} (serial {self.serial}): no frame within "
-                                    f"the frame timeout")
+                raise CameraTimeout(
+                    f"camera {self.name} (serial {self.serial}): no frame within the frame timeout"
+                )
             b = self.stream.timeout_pop_buffer(max(1, int(left * 1e6)))
             if b is None:
                 continue
@@ -241,13 +277,21 @@ class AravisCamera:
             if status != A.BufferStatus.SUCCESS:
                 self.stream.push_buffer(b)
                 self.counts["incomplete"] += 1
-                raise CameraTimeout(f"camera {self.name} (serial {self.serial}): incomplete frame "
-                                    f"{b.get_frame_id()} ({status.value_nick})")
-            fid, ts, sys_ts = int(b.get_frame_id()), int(b.get_timestamp()), int(b.get_system_timestamp())
+                raise CameraTimeout(
+                    f"camera {self.name} (serial {self.serial}): incomplete frame "
+                    f"{b.get_frame_id()} ({status.value_nick})"
+                )
+            fid, ts, sys_ts = (
+                int(b.get_frame_id()),
+                int(b.get_timestamp()),
+                int(b.get_system_timestamp()),
+            )
             off = sys_ts - ts
             est = ts + min(off, self.offset_ns if self.offset_ns is not None else off)
             if not frame_id_newer(fid, self.last_id) or ts <= self.last_ts or est < trigger_ns:
-                self.log.warning("camera %s: dropped stale frame %d (last %s)", self.name, fid, self.last_id)
+                self.log.warning(
+                    "camera %s: dropped stale frame %d (last %s)", self.name, fid, self.last_id
+                )
                 self._note(b)
                 self.stream.push_buffer(b)
                 self.counts["stale"] += 1
@@ -259,15 +303,27 @@ class AravisCamera:
             lay = self.layout
             need = w * h * np.dtype(lay.dtype).itemsize
             if (w, h) != (self.width, self.height) or len(data) < need:
-                raise CameraError(f"camera {self.name} (serial {self.serial}): frame {fid} is "
-                                  f"{w}x{h} with {len(data)} bytes, expected {self.width}x{self.height} {lay.name}")
+                raise CameraError(
+                    f"camera {self.name} (serial {self.serial}): frame {fid} is "
+                    f"{w}x{h} with {len(data)} bytes, expected {self.width}x{self.height} {lay.name}"
+                )
             img = np.frombuffer(data, lay.dtype, count=w * h).reshape(h, w)
             self.last_id, self.last_ts = fid, ts
             self.counts["frames"] += 1
-            return {"bayer": img, "exposure_us": self.exposure_us, "gain": self.gain,
-                    "serial": self.device_serial, "pixel_format": lay.name, "bayer_pattern": lay.pattern,
-                    "bits": lay.bits, "trigger_ns": int(trigger_ns), "device_frame_id": fid,
-                    "device_stamp_ns": ts, "pixel_format_code": int(pf), "received_ns": time.time_ns()}
+            return {
+                "bayer": img,
+                "exposure_us": self.exposure_us,
+                "gain": self.gain,
+                "serial": self.device_serial,
+                "pixel_format": lay.name,
+                "bayer_pattern": lay.pattern,
+                "bits": lay.bits,
+                "trigger_ns": int(trigger_ns),
+                "device_frame_id": fid,
+                "device_stamp_ns": ts,
+                "pixel_format_code": int(pf),
+                "received_ns": time.time_ns(),
+            }
 
     def close(self, answering: bool = True) -> None:
         """Stop and let go; a camera that does not answer is not told (each command would
@@ -276,7 +332,7 @@ class AravisCamera:
         if answering:
             try:
                 self.cam.stop_acquisition()
-            except Exception:      # it stopped answering just now: let go all the same
+            except Exception:  # it stopped answering just now: let go all the same
                 answering = False
         objs = [self.stream, self.cam]
         self.stream = self.cam = None
@@ -284,7 +340,7 @@ class AravisCamera:
             threading.Thread(target=objs.clear, name=f"release-{self.name}", daemon=True).start()
 
 
-_GVCP_CCP = 0x0A00       # GigE Vision bootstrap register: control channel privilege
+_GVCP_CCP = 0x0A00  # GigE Vision bootstrap register: control channel privilege
 
 
 def _text(e: Exception) -> str:
@@ -299,15 +355,22 @@ class AravisBackend:
     test frame; ``capture_all`` returns per camera a frame taken after its trigger or the
     error that prevented it (``CameraTimeout``: try again; ``CameraLost``: reconnect)."""
 
-    def __init__(self, serials: dict[str, str], sizes: dict[str, tuple[int, int]],
-                 settings: GigeSettings, log: logging.Logger | None = None):
+    def __init__(
+        self,
+        serials: dict[str, str],
+        sizes: dict[str, tuple[int, int]],
+        settings: GigeSettings,
+        log: logging.Logger | None = None,
+    ):
         self.A = load_aravis()
         self.log = log or logging.getLogger("camera.aravis")
         self.serials, self.sizes, self.s = dict(serials), dict(sizes), settings
         self.cameras = list(serials)
         dup = {v for v in serials.values() if list(serials.values()).count(v) > 1}
         if dup:
-            raise CameraError(f"genicam backend: serial(s) {sorted(dup)} given to more than one camera")
+            raise CameraError(
+                f"genicam backend: serial(s) {sorted(dup)} given to more than one camera"
+            )
         end = time.monotonic() + settings.start_timeout_s
         while True:
             found, missing, extra = self.discover(self.cameras)
@@ -316,12 +379,16 @@ class AravisBackend:
             time.sleep(0.5)
         if missing:
             seen = ", ".join(f"{d} (serial {s})" for d, s in self._listing) or "none"
-            raise CameraError("genicam backend: camera(s) not found: "
-                              + ", ".join(f"{c} (serial {serials[c]})" for c in missing)
-                              + f"; on the network: {seen}")
+            raise CameraError(
+                "genicam backend: camera(s) not found: "
+                + ", ".join(f"{c} (serial {serials[c]})" for c in missing)
+                + f"; on the network: {seen}"
+            )
         if extra:
-            self.log.warning("cameras on the network that are not in the calibration: %s",
-                             ", ".join(f"{d} (serial {s})" for d, s in extra))
+            self.log.warning(
+                "cameras on the network that are not in the calibration: %s",
+                ", ".join(f"{d} (serial {s})" for d, s in extra),
+            )
         self.cams: dict[str, AravisCamera] = {}
         try:
             for c in self.cameras:
@@ -334,21 +401,25 @@ class AravisBackend:
         """(found: name -> device id, missing names, extra (device id, serial))."""
         A = self.A
         A.update_device_list()
-        self._listing = [(A.get_device_id(i), A.get_device_serial_nbr(i)) for i in range(A.get_n_devices())]
+        self._listing = [
+            (A.get_device_id(i), A.get_device_serial_nbr(i)) for i in range(A.get_n_devices())
+        ]
         by_serial = {s: d for d, s in self._listing}
         found, missing = {}, []
         for c in names:
             want = self.serials[c]
             twins = [d for d, s in self._listing if s == want]
             if len(twins) > 1:
-                raise CameraError(f"genicam backend: serial {want} of camera {c} is on "
-                                  f"{len(twins)} devices: {', '.join(twins)}")
+                raise CameraError(
+                    f"genicam backend: serial {want} of camera {c} is on "
+                    f"{len(twins)} devices: {', '.join(twins)}"
+                )
             if want in by_serial:
                 found[c] = by_serial[want]
             elif want in {d for d, _ in self._listing}:
                 found[c] = want
             else:
-                try:          # Aravis also opens by user-defined name, MAC or IP address
+                try:  # Aravis also opens by user-defined name, MAC or IP address
                     cam = A.Camera.new(want)
                     found[c] = cam.get_device_id()
                     del cam
@@ -359,15 +430,28 @@ class AravisBackend:
         return found, missing, extra
 
     def _open(self, c: str, device_id: str) -> AravisCamera:
-        cam = AravisCamera(self.A, c, self.serials[c], device_id, self.sizes.get(c, (0, 0)), self.s, self.log)
-        if cam.software:           # a test frame: it streams, and its clock offset is known
+        cam = AravisCamera(
+            self.A, c, self.serials[c], device_id, self.sizes.get(c, (0, 0)), self.s, self.log
+        )
+        if cam.software:  # a test frame: it streams, and its clock offset is known
             try:
                 cam.take(cam.fire(), time.monotonic() + self.s.frame_timeout_s)
             except CameraTimeout as e:
                 self.log.warning("camera %s: test frame: %s", c, e)
-        self.log.info("camera %s: serial %s (%s), %dx%d %s, exposure %.0f us, gain %.2f, "
-                      "trigger %s, packet size %d", c, cam.serial, device_id, cam.width, cam.height,
-                      cam.layout.name, cam.exposure_us, cam.gain, self.s.trigger, cam.packet_size)
+        self.log.info(
+            "camera %s: serial %s (%s), %dx%d %s, exposure %.0f us, gain %.2f, "
+            "trigger %s, packet size %d",
+            c,
+            cam.serial,
+            device_id,
+            cam.width,
+            cam.height,
+            cam.layout.name,
+            cam.exposure_us,
+            cam.gain,
+            self.s.trigger,
+            cam.packet_size,
+        )
         return cam
 
     def capture_all(self, names: list[str], station: int) -> tuple[dict, dict]:
@@ -405,7 +489,7 @@ class AravisBackend:
                 return bool(cam.get_device().read_register(_GVCP_CCP) & 0x3)
             cam.get_exposure_time()
             return True
-        except Exception:       # KeyError (not open) or a GVCP timeout: not answering
+        except Exception:  # KeyError (not open) or a GVCP timeout: not answering
             return False
 
     def reconnect(self, c: str) -> bool:

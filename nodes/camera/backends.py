@@ -7,6 +7,7 @@ does not complete raises ``CameraTimeout`` (retried by the node), anything else
 ``capture_all`` (every camera triggered together) and ``reconnect``, and its shots carry
 the camera's serial, pixel format, Bayer pattern, trigger time and device frame id.
 """
+
 from __future__ import annotations
 
 import json
@@ -28,19 +29,25 @@ class SimBackend:
     """Renders through ``sim.scenario.Scenario``: the TRUE pose of the station, i.e. with
     the beam's perturbation and the measured axis positions, as the real rig would see."""
 
-    def __init__(self, model: int, seed: int, scale: str, cache_dir: str = "",
-                 inject_timeouts: int = 0):
+    def __init__(
+        self, model: int, seed: int, scale: str, cache_dir: str = "", inject_timeouts: int = 0
+    ):
         from sim.scenario import Scenario
+
         self.scenario = Scenario(model=model, seed=seed, scale=scale, cache_dir=cache_dir or None)
         self.cameras = list(self.scenario.rig.names)
-        self._timeouts_left = int(inject_timeouts)   # test hook: the first n captures time out
+        self._timeouts_left = int(inject_timeouts)  # test hook: the first n captures time out
 
     def capture(self, camera: str, station: int, x_measured) -> dict:
         if self._timeouts_left > 0:
             self._timeouts_left -= 1
             raise CameraTimeout(f"{camera}: simulated capture timeout")
         f = self.scenario.render(camera, station, x_measured)
-        return {"bayer": f["bayer"], "exposure_us": float(f["exposure_us"]), "gain": float(f["gain"])}
+        return {
+            "bayer": f["bayer"],
+            "exposure_us": float(f["exposure_us"]),
+            "gain": float(f["gain"]),
+        }
 
 
 _NAME = re.compile(r"^(\d+)_(.+)\.(png|pgm|tif|tiff)$", re.IGNORECASE)
@@ -68,6 +75,7 @@ class FolderBackend:
 
     def capture(self, camera: str, station: int, x_measured) -> dict:
         import cv2
+
         p = self.files.get((station, camera))
         if p is None:
             raise CameraError(f"folder backend: no image for station {station} camera {camera}")
@@ -75,8 +83,11 @@ class FolderBackend:
         if img is None or img.ndim != 2:
             raise CameraError(f"folder backend: {p} is not a single-channel Bayer image")
         m = self.meta.get(f"{station}/{camera}", {})
-        return {"bayer": img, "exposure_us": float(m.get("exposure_us", 0.0)),
-                "gain": float(m.get("gain", 1.0))}
+        return {
+            "bayer": img,
+            "exposure_us": float(m.get("exposure_us", 0.0)),
+            "gain": float(m.get("gain", 1.0)),
+        }
 
 
 class HarvestersBackend:
@@ -89,16 +100,20 @@ class HarvestersBackend:
         try:
             from harvesters.core import Harvester
         except ImportError:
-            raise CameraError("genicam backend: the 'harvesters' package is not installed "
-                              "(pip install harvesters), needed with a GenTL producer") from None
+            raise CameraError(
+                "genicam backend: the 'harvesters' package is not installed "
+                "(pip install harvesters), needed with a GenTL producer"
+            ) from None
         self.h = Harvester()
         self.h.add_file(producer)
         self.h.update()
         have = [d.serial_number for d in self.h.device_info_list]
         missing = [f"{c} (serial {s})" for c, s in serials.items() if s not in have]
         if missing:
-            raise CameraError(f"genicam backend: camera(s) not found through {producer}: "
-                              f"{', '.join(missing)}; found serials {have}")
+            raise CameraError(
+                f"genicam backend: camera(s) not found through {producer}: "
+                f"{', '.join(missing)}; found serials {have}"
+            )
         self.cameras, self.serials, self.timeout_s = list(serials), dict(serials), timeout_s
         self.ia = {c: self.h.create({"serial_number": s}) for c, s in serials.items()}
         for ia in self.ia.values():
@@ -110,9 +125,10 @@ class HarvestersBackend:
 
     def capture(self, camera: str, station: int, x_measured) -> dict:
         from genicam.gentl import TimeoutException
+
         ia = self.ia[camera]
         nm = ia.remote_device.node_map
-        while (b := ia.try_fetch(timeout=0.0)) is not None:   # stale frames: not this trigger
+        while (b := ia.try_fetch(timeout=0.0)) is not None:  # stale frames: not this trigger
             b.queue()
         nm.TriggerSoftware.execute()
         try:
@@ -122,10 +138,17 @@ class HarvestersBackend:
         except TimeoutException:
             raise CameraTimeout(f"{camera}: no image within {self.timeout_s} s") from None
         from nodes.camera.aravis import pixel_layout
+
         lay = pixel_layout(str(nm.PixelFormat.value))
-        return {"bayer": img, "exposure_us": float(nm.ExposureTime.value), "gain": float(nm.Gain.value),
-                "serial": self.serials[camera], "pixel_format": lay.name,
-                "bayer_pattern": lay.pattern, "bits": lay.bits}
+        return {
+            "bayer": img,
+            "exposure_us": float(nm.ExposureTime.value),
+            "gain": float(nm.Gain.value),
+            "serial": self.serials[camera],
+            "pixel_format": lay.name,
+            "bayer_pattern": lay.pattern,
+            "bits": lay.bits,
+        }
 
     def close(self) -> None:
         for ia in self.ia.values():
@@ -136,15 +159,19 @@ class HarvestersBackend:
 def _serials(params: dict, rig) -> dict[str, str]:
     """Camera name -> serial for the genicam backend, from the calibration and ``serials``."""
     if rig is None:
-        raise CameraError("genicam backend: param 'calibration' is required (the cameras, "
-                          "their sizes and serial numbers)")
+        raise CameraError(
+            "genicam backend: param 'calibration' is required (the cameras, "
+            "their sizes and serial numbers)"
+        )
     names = list(params["cameras"]) or rig.names
     out = {}
     for c in names:
         s = params["serials"].get(c) or rig.camera(c).serial
         if not s:
-            raise CameraError(f"genicam backend: camera {c} has no serial: set \"serial\" in "
-                              f"the calibration or the param serials = {{{c} = \"...\"}}")
+            raise CameraError(
+                f'genicam backend: camera {c} has no serial: set "serial" in '
+                f'the calibration or the param serials = {{{c} = "..."}}'
+            )
         out[c] = str(s)
     return out
 
@@ -154,8 +181,13 @@ def make_backend(params: dict, rig=None, log=None):
     sizes, serials)."""
     kind = params["backend"]
     if kind == "sim":
-        return SimBackend(params["model"], params["seed"], params["scale"], params["cache_dir"],
-                          params["inject_timeouts"])
+        return SimBackend(
+            params["model"],
+            params["seed"],
+            params["scale"],
+            params["cache_dir"],
+            params["inject_timeouts"],
+        )
     if kind == "folder":
         return FolderBackend(params["folder"])
     if kind == "genicam":
@@ -163,12 +195,19 @@ def make_backend(params: dict, rig=None, log=None):
         if params["producer"]:
             return HarvestersBackend(params["producer"], serials, params["frame_timeout"])
         from nodes.camera.aravis import AravisBackend, GigeSettings
-        s = GigeSettings(trigger=params["trigger"], pixel_format=params["pixel_format"],
-                         exposure_us=params["exposure_us"], gain=params["gain"],
-                         packet_size=params["packet_size"], packet_resend=params["packet_resend"],
-                         stream_buffers=params["stream_buffers"],
-                         frame_timeout_s=params["frame_timeout"],
-                         start_timeout_s=params["start_timeout"], extra=dict(params["features"]))
+
+        s = GigeSettings(
+            trigger=params["trigger"],
+            pixel_format=params["pixel_format"],
+            exposure_us=params["exposure_us"],
+            gain=params["gain"],
+            packet_size=params["packet_size"],
+            packet_resend=params["packet_resend"],
+            stream_buffers=params["stream_buffers"],
+            frame_timeout_s=params["frame_timeout"],
+            start_timeout_s=params["start_timeout"],
+            extra=dict(params["features"]),
+        )
         sizes = {c: (rig.camera(c).width, rig.camera(c).height) for c in serials}
         return AravisBackend(serials, sizes, s, log)
     raise CameraError(f"unknown camera backend {kind!r} (sim | folder | genicam)")

@@ -1,4 +1,5 @@
 """Bayer mosaics to the gray half-resolution images the processing matches on."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -36,8 +37,9 @@ def half_gray8(raw: np.ndarray, bits: int = 8, out: np.ndarray | None = None) ->
     if b.dtype == np.uint8:
         return bayer_to_gray_half(b, out=out)
     if b.dtype != np.uint16 or not 8 < bits <= 16:
-        raise ValueError(f"raw frames are uint8, or uint16 with 9..16 bits; got {b.dtype} "
-                         f"with {bits} bits")
+        raise ValueError(
+            f"raw frames are uint8, or uint16 with 9..16 bits; got {b.dtype} with {bits} bits"
+        )
     g = bayer_to_gray_half(b) >> np.uint16(bits - 8)
     if out is None:
         out = np.empty(g.shape, np.uint8)

@@ -36,6 +36,7 @@ and the pass completes without it; a pass finished with more than ``max_failed_f
 its announced pairs failed, or a final DEM whose inclusion into the base fails (no tiles
 would come), ends the run (exit 1, ``nodes.runtime.watchdog.end_run``) naming it.
 """
+
 from __future__ import annotations
 
 import json
@@ -44,22 +45,22 @@ import time
 from pathlib import Path
 
 PARAMS = {
-    "plan": (str, ""),               # setup/plan.json: dem_grid and usable_area
-    "grid": (dict, {}),              # or the DEM grid itself {x0, y_top, res, rows, cols}
-    "out": (str, None),              # the run's folder: dem/ and tiles/ go there
+    "plan": (str, ""),  # setup/plan.json: dem_grid and usable_area
+    "grid": (dict, {}),  # or the DEM grid itself {x0, y_top, res, rows, cols}
+    "out": (str, None),  # the run's folder: dem/ and tiles/ go there
     "preview_pass": (str, "preview"),
     "final_pass": (str, "refined"),
     "preview_period_s": (float, 5.0),  # throttle of the preview rewrite
-    "preview_decimate": (int, 4),    # dem_update carries every n-th cell
+    "preview_decimate": (int, 4),  # dem_update carries every n-th cell
     # finish an announced pass short of maps after this, the missing ones failed (below the
     # launch file's stall_timeout, 600 s in pel_scan.toml, which would end the run first)
     "complete_timeout_s": (float, 300.0),
     "max_edge_cells": (float, 5.0),  # longer triangle edges are depth discontinuities
-    "base": (str, ""),               # base DEM GeoTIFF; empty: base_kind decides
-    "base_kind": (str, "sim"),       # file | sim (sim.lunar) | synthetic
-    "base_scale": (float, 1.0),      # raw value -> metres (0.5 for kepler_lola.tif)
-    "global_dem": (str, ""),         # optional coarse layer under everything (priority 0)
-    "site_lat": (float, -89.4427),   # the paper's model 5 site
+    "base": (str, ""),  # base DEM GeoTIFF; empty: base_kind decides
+    "base_kind": (str, "sim"),  # file | sim (sim.lunar) | synthetic
+    "base_scale": (float, 1.0),  # raw value -> metres (0.5 for kepler_lola.tif)
+    "global_dem": (str, ""),  # optional coarse layer under everything (priority 0)
+    "site_lat": (float, -89.4427),  # the paper's model 5 site
     "site_lon": (float, -137.3979),
     "site_heading_deg": (float, 0.0),
     "base_crs": (str, "IAU_2015:30135"),  # for sim/synthetic bases
@@ -73,18 +74,20 @@ PARAMS = {
     "a_taper_m": (float, 400.0),
     "taper_m": (float, 30.0),
     "tiles_radius_m": (float, 8000.0),
-    "keep_plane": (bool, True),      # keep the base's plane over the site (blend.py)
+    "keep_plane": (bool, True),  # keep the base's plane over the site (blend.py)
     "max_failed_fraction": (float, 0.25),  # of a pass's depth maps; more failed ends the run
 }
 
 
 def load_grid(params: dict):
     from nodes.fusion.dem import DemGrid, FusionError
+
     if params["grid"]:
         return DemGrid.from_dict(params["grid"]), None
     if not params["plan"]:
         raise FusionError("give the DEM grid: parameter 'plan' (plan.json) or 'grid'")
     from nodes.scan_plan import load_plan
+
     plan = load_plan(params["plan"])
     return DemGrid.from_dict(plan.dem_grid), tuple(plan.usable_area)
 
@@ -93,47 +96,69 @@ def load_base(params: dict):
     """(base Raster, coarse global Raster or None): files, ``sim.lunar``'s, or synthetic."""
     from nodes.fusion import blend
     from nodes.geotiff import read_raster
+
     coarse = read_raster(params["global_dem"]) if params["global_dem"] else None
     if params["base"] or params["base_kind"] == "file":
         return read_raster(params["base"], params["base_scale"]), coarse
     lat, lon, crs = params["site_lat"], params["site_lon"], params["base_crs"]
     if params["base_kind"] == "sim":
         import sim.lunar as lunar
+
         if coarse is None:
             coarse = lunar.make_global_dem(lat, lon, crs=crs)
         return lunar.make_base_dem(lat, lon, crs=crs, coarse=coarse), coarse
     if params["base_kind"] != "synthetic":
         raise ValueError(f"base_kind must be file, sim or synthetic, got {params['base_kind']!r}")
     from nodes.fusion.synthetic import synthetic_base
+
     xy = blend.site_xy(crs, lat, lon)
     return synthetic_base(xy, size_m=3 * params["blend_size_m"] + 2000.0, crs=crs), coarse
 
 
 def make_include(params: dict, out: Path, usable, log):
     from nodes.fusion import blend
-    keys = ("scale", "k", "n", "tau", "blend_res", "blend_size_m", "a_margin_m", "a_taper_m",
-            "taper_m", "keep_plane")
+
+    keys = (
+        "scale",
+        "k",
+        "n",
+        "tau",
+        "blend_res",
+        "blend_size_m",
+        "a_margin_m",
+        "a_taper_m",
+        "taper_m",
+        "keep_plane",
+    )
 
     def include(dem):
         base, coarse = load_base(params)
-        inc = blend.include_site(dem, base, params["site_lat"], params["site_lon"],
-                                 params["site_heading_deg"], usable=usable,
-                                 **{k: params[k] for k in keys})
+        inc = blend.include_site(
+            dem,
+            base,
+            params["site_lat"],
+            params["site_lon"],
+            params["site_heading_deg"],
+            usable=usable,
+            **{k: params[k] for k in keys},
+        )
         from nodes.fusion.metrics import inclusion_metrics
+
         m = inclusion_metrics(inc)
         (out / "tiles").mkdir(parents=True, exist_ok=True)
         (out / "tiles" / "blend_metrics.json").write_text(json.dumps(m, indent=1))
         log.info("inclusion: %s", {k: round(v, 4) for k, v in m.items()})
-        return blend.write_tiles(out / "tiles", inc, base, 2000.0, params["tiles_radius_m"],
-                                 coarse)
+        return blend.write_tiles(out / "tiles", inc, base, 2000.0, params["tiles_radius_m"], coarse)
+
     return include
 
 
 def main(argv=None) -> int:
     from nodes.failures import summary, too_many
+    from nodes.fusion.session import FusionSession
     from nodes.runtime import Node, registry
     from nodes.runtime.watchdog import Progress, end_run
-    from nodes.fusion.session import FusionSession
+
     node = Node("fusion", PARAMS, argv)
     p = node.params
     out = Path(p["out"])
@@ -141,9 +166,17 @@ def main(argv=None) -> int:
     # the launcher's start: depth files before it are an earlier run's in the same folder
     launch = registry.read_json(Path(node.run_dir) / "launch.json") or {}
     since = float(launch.get("time", time.time()))
-    session = FusionSession(grid, out, p["preview_pass"], p["final_pass"], p["preview_period_s"],
-                            make_include(p, out, usable, node.log), node.log, p["max_edge_cells"],
-                            since)
+    session = FusionSession(
+        grid,
+        out,
+        p["preview_pass"],
+        p["final_pass"],
+        p["preview_period_s"],
+        make_include(p, out, usable, node.log),
+        node.log,
+        p["max_edge_cells"],
+        since,
+    )
     dem_out, tiles_out = node.output("dem"), node.output("tiles")
     progress = Progress(node.run_dir, node.name)
 
@@ -156,35 +189,65 @@ def main(argv=None) -> int:
         raise RunEnded(why)
 
     def report_progress() -> None:
-        todo = [(k, st) for k, st in session.passes.items() if not st.done and st.expected is not None]
-        progress.update(", ".join(f"{st.expected - len(st.seen) - st.n_failed()} depth map(s) of "
-                                  f"pass {k} ({len(st.seen)} of {st.expected} fused)" for k, st in todo))
+        todo = [
+            (k, st) for k, st in session.passes.items() if not st.done and st.expected is not None
+        ]
+        progress.update(
+            ", ".join(
+                f"{st.expected - len(st.seen) - st.n_failed()} depth map(s) of "
+                f"pass {k} ({len(st.seen)} of {st.expected} fused)"
+                for k, st in todo
+            )
+        )
+
     node.timer("preview", max(0.5, p["preview_period_s"] / 2))
     node.ready()
 
     def publish(pass_id, path, fused, final):
         n, expected = session.progress(pass_id)
         d = max(1, p["preview_decimate"])
-        dem_out.send("dem_update", fields={
-            "pass_id": pass_id, "n_fused": n, "n_expected": expected,
-            "x0": grid.x0, "y0": grid.y_top, "resolution": grid.res * d, "path": str(path),
-            "final": final}, arrays={"height": fused.height[::d, ::d].copy()})
+        dem_out.send(
+            "dem_update",
+            fields={
+                "pass_id": pass_id,
+                "n_fused": n,
+                "n_expected": expected,
+                "x0": grid.x0,
+                "y0": grid.y_top,
+                "resolution": grid.res * d,
+                "path": str(path),
+                "final": final,
+            },
+            arrays={"height": fused.height[::d, ::d].copy()},
+        )
 
     def finish(pass_id):
         n, expected = session.progress(pass_id)
-        lost = max(0, expected - n)           # every announced map not fused has failed
+        lost = max(0, expected - n)  # every announced map not fused has failed
         if too_many(lost, expected, p["max_failed_fraction"]):
-            end(summary("fusion", pass_id, session.failures.of_pass(pass_id), expected,
-                        p["max_failed_fraction"], n_failed=lost))
+            end(
+                summary(
+                    "fusion",
+                    pass_id,
+                    session.failures.of_pass(pass_id),
+                    expected,
+                    p["max_failed_fraction"],
+                    n_failed=lost,
+                )
+            )
         path, fused = session.finish(pass_id)
         if pass_id == p["final_pass"] and session.include_error:
-            end(f"fusion: the final DEM ({path}) could not be included into the base, no tiles: "
-                f"{session.include_error}")
+            end(
+                f"fusion: the final DEM ({path}) could not be included into the base, no tiles: "
+                f"{session.include_error}"
+            )
         publish(pass_id, path, fused, pass_id == p["final_pass"])
         if pass_id == p["final_pass"] and session.index_path is not None:
             idx = json.loads(session.index_path.read_text())
-            tiles_out.send("tiles_ready", fields={"index_path": str(session.index_path),
-                                                  "n_tiles": len(idx["tiles"])})
+            tiles_out.send(
+                "tiles_ready",
+                fields={"index_path": str(session.index_path), "n_tiles": len(idx["tiles"])},
+            )
         session.record_inputs(pass_id)
 
     # subscribed already (Node() above), so what is not on disk yet will come live; what came
@@ -204,11 +267,18 @@ def main(argv=None) -> int:
                     finish(pass_id)
                 for pass_id in session.stale(p["complete_timeout_s"]):
                     n, expected = session.progress(pass_id)
-                    node.log.warning("pass %s: %d of %d depth maps after %.0f s without news; "
-                                     "fusing what came", pass_id, n, expected,
-                                     p["complete_timeout_s"])
-                    session.give_up_missing(pass_id, f"announced, not received within "
-                                                     f"complete_timeout_s {p['complete_timeout_s']:g} s")
+                    node.log.warning(
+                        "pass %s: %d of %d depth maps after %.0f s without news; fusing what came",
+                        pass_id,
+                        n,
+                        expected,
+                        p["complete_timeout_s"],
+                    )
+                    session.give_up_missing(
+                        pass_id,
+                        f"announced, not received within "
+                        f"complete_timeout_s {p['complete_timeout_s']:g} s",
+                    )
                     finish(pass_id)
                 if session.preview_due():
                     path, fused = session.write_preview()

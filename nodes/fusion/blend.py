@@ -34,6 +34,7 @@ Heading: the azimuth, clockwise from grid north, of the bin frame's +y axis; 0 p
 east and +y north. The bin DEM's centre (or of ``usable``) goes to the site's (lat, lon).
 The projection's scale factor is not applied (below 1e-4 near the projection centre).
 """
+
 from __future__ import annotations
 
 import json
@@ -48,17 +49,17 @@ from numba import njit
 from nodes.geotiff import Raster, write_raster
 
 DEFAULTS = {
-    "scale": 100.0,        # bin metres -> lunar metres (3 mm -> 0.3 m)
-    "k": 2.0,              # annealing exponent of eq. 3
-    "n": 200,              # iterations of eq. 4: diffusion length sqrt(2 n tau) ~ 9 cells
-    "tau": 0.2,            # time step, cell units; stable for 5-point stencil at a <= 1
+    "scale": 100.0,  # bin metres -> lunar metres (3 mm -> 0.3 m)
+    "k": 2.0,  # annealing exponent of eq. 3
+    "n": 200,  # iterations of eq. 4: diffusion length sqrt(2 n tau) ~ 9 cells
+    "tau": 0.2,  # time step, cell units; stable for 5-point stencil at a <= 1
     "blend_size_m": 2000.0,  # side of the square blend tile centred on the site
-    "blend_res": 10.0,     # coarsest blend cell (m); finer when the base is finer
-    "a_margin_m": 100.0,   # conductivity 1 up to this distance outside the site
-    "a_taper_m": 400.0,    # then a cosine taper to 0 over this distance
-    "taper_m": 30.0,       # v_mask: cosine taper inside the site's edge (lunar metres)
-    "tile_m": 2000.0,      # global tiles: 2 km x 2 km
-    "keep_plane": True,    # restore the base's plane over the site after eq. 4 (see below)
+    "blend_res": 10.0,  # coarsest blend cell (m); finer when the base is finer
+    "a_margin_m": 100.0,  # conductivity 1 up to this distance outside the site
+    "a_taper_m": 400.0,  # then a cosine taper to 0 over this distance
+    "taper_m": 30.0,  # v_mask: cosine taper inside the site's edge (lunar metres)
+    "tile_m": 2000.0,  # global tiles: 2 km x 2 km
+    "keep_plane": True,  # restore the base's plane over the site after eq. 4 (see below)
 }
 
 
@@ -68,11 +69,15 @@ class BlendError(ValueError):
 
 # --------------------------------------------------------------------------- eq. 3 and 4
 
+
 def _sobel(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(d/dcol, d/drow) of ``a`` by Sobel / 8 with mirrored borders, per cell."""
     from scipy import ndimage
-    return (ndimage.sobel(a, axis=1, mode="nearest") / 8.0,
-            ndimage.sobel(a, axis=0, mode="nearest") / 8.0)
+
+    return (
+        ndimage.sobel(a, axis=1, mode="nearest") / 8.0,
+        ndimage.sobel(a, axis=0, mode="nearest") / 8.0,
+    )
 
 
 def check_tau(a: np.ndarray, k: float, tau: float) -> float:
@@ -91,10 +96,14 @@ def check_tau(a: np.ndarray, k: float, tau: float) -> float:
     limit_adv = float(ratio.min())
     limit = min(limit_diff, limit_adv)
     if tau > limit:
-        which = ("diffusion: tau * max(a) <= 1/4" if limit_diff <= limit_adv else
-                 f"transport: tau * |a^k grad a|^2 <= 2 a (raise k={k} or widen the taper)")
-        raise BlendError(f"tau={tau} is unstable for this conductivity map; the limit is "
-                         f"{limit:.4g} ({which})")
+        which = (
+            "diffusion: tau * max(a) <= 1/4"
+            if limit_diff <= limit_adv
+            else f"transport: tau * |a^k grad a|^2 <= 2 a (raise k={k} or widen the taper)"
+        )
+        raise BlendError(
+            f"tau={tau} is unstable for this conductivity map; the limit is {limit:.4g} ({which})"
+        )
     return limit
 
 
@@ -114,20 +123,30 @@ def _diffuse(u, a, ak_ax, ak_ay, tau, n):
                     nxt[i, j] = cur[i, j]
                     continue
                 # Sobel / 8 of u, with the same mirrored borders as for a
-                ux = ((cur[im, jp] - cur[im, jm]) + 2.0 * (cur[i, jp] - cur[i, jm])
-                      + (cur[ip, jp] - cur[ip, jm])) / 8.0
-                uy = ((cur[ip, jm] - cur[im, jm]) + 2.0 * (cur[ip, j] - cur[im, j])
-                      + (cur[ip, jp] - cur[im, jp])) / 8.0
+                ux = (
+                    (cur[im, jp] - cur[im, jm])
+                    + 2.0 * (cur[i, jp] - cur[i, jm])
+                    + (cur[ip, jp] - cur[ip, jm])
+                ) / 8.0
+                uy = (
+                    (cur[ip, jm] - cur[im, jm])
+                    + 2.0 * (cur[ip, j] - cur[im, j])
+                    + (cur[ip, jp] - cur[im, jp])
+                ) / 8.0
                 lap = cur[im, j] + cur[ip, j] + cur[i, jm] + cur[i, jp] - 4.0 * cur[i, j]
-                nxt[i, j] = cur[i, j] + tau * (ak_ax[i, j] * ux + ak_ay[i, j] * uy
-                                               + a[i, j] * lap)
+                nxt[i, j] = cur[i, j] + tau * (ak_ax[i, j] * ux + ak_ay[i, j] * uy + a[i, j] * lap)
         cur, nxt = nxt, cur
     return cur
 
 
-def anisotropic_diffusion(u: np.ndarray, a: np.ndarray, k: float = DEFAULTS["k"],
-                          n: int = DEFAULTS["n"], tau: float = DEFAULTS["tau"],
-                          snapshots: tuple[int, ...] = ()) -> tuple[np.ndarray, dict]:
+def anisotropic_diffusion(
+    u: np.ndarray,
+    a: np.ndarray,
+    k: float = DEFAULTS["k"],
+    n: int = DEFAULTS["n"],
+    tau: float = DEFAULTS["tau"],
+    snapshots: tuple[int, ...] = (),
+) -> tuple[np.ndarray, dict]:
     """Eq. 3 iterated by eq. 4: ``u`` (rows, cols) metres, conductivity ``a`` (rows, cols) in
     [0, 1], annealing exponent ``k``, ``n`` iterations of step ``tau`` (cell units).
 
@@ -143,7 +162,7 @@ def anisotropic_diffusion(u: np.ndarray, a: np.ndarray, k: float = DEFAULTS["k"]
         raise BlendError(f"n must be a non-negative integer, got {n}")
     check_tau(a, k, tau)
     ax, ay = _sobel(a)
-    ak = a ** k
+    ak = a**k
     akx, aky = np.ascontiguousarray(ax * ak), np.ascontiguousarray(ay * ak)
     snaps, cur, done = {}, u, 0
     for s in sorted(set(int(i) for i in snapshots if 0 <= i <= n)) + [int(n)]:
@@ -158,8 +177,9 @@ def diffusion_reference(u, a, k, n, tau):
     u = np.asarray(u, np.float64).copy()
     a = np.asarray(a, np.float64)
     from scipy import ndimage
+
     ax, ay = _sobel(a)
-    ak = a ** k
+    ak = a**k
     lap_k = np.array([[0, 1, 0], [1, -4, 1], [0, 1, 0]], np.float64)
     for _ in range(n):
         ux, uy = _sobel(u)
@@ -187,9 +207,11 @@ def cosine_ramp(d: np.ndarray, start: float, width: float) -> np.ndarray:
 
 # --------------------------------------------------------------------------- placement
 
+
 def geographic_crs(crs: str):
     """The lat/lon CRS on the body of a projected lunar ``crs`` (IAU code or WKT)."""
     from rasterio.crs import CRS
+
     if crs.upper().startswith("IAU_2015:301"):
         return CRS.from_string("IAU_2015:30100")
     c = CRS.from_string(crs)
@@ -206,20 +228,22 @@ def site_xy(crs: str, lat: float, lon: float) -> tuple[float, float]:
     """Projected (x, y) metres of (lat, lon) degrees (planetocentric) in ``crs``."""
     from rasterio.crs import CRS
     from rasterio.warp import transform
+
     if not (-90 <= lat <= 90):
         raise BlendError(f"latitude {lat} out of [-90, 90]")
     try:
         xs, ys = transform(geographic_crs(crs), CRS.from_string(crs), [lon], [lat])
-    except Exception as e:                  # rasterio raises its own CPLE_* errors
-        raise BlendError(f"site ({lat}, {lon}) cannot be projected in the base CRS "
-                         f"{crs[:60]!r}: {e}") from None
+    except Exception as e:  # rasterio raises its own CPLE_* errors
+        raise BlendError(
+            f"site ({lat}, {lon}) cannot be projected in the base CRS {crs[:60]!r}: {e}"
+        ) from None
     if not (math.isfinite(xs[0]) and math.isfinite(ys[0])):
         raise BlendError(f"site ({lat}, {lon}) cannot be projected in {crs[:60]}")
     return float(xs[0]), float(ys[0])
 
 
 def body_radius(crs: str) -> float:
-    from rasterio.crs import CRS
+
     p = geographic_crs(crs).to_dict()
     return float(p.get("R", p.get("a", 1737400.0))) if p else 1737400.0
 
@@ -227,17 +251,20 @@ def body_radius(crs: str) -> float:
 def _sample(r: Raster, X: np.ndarray, Y: np.ndarray, order: int) -> np.ndarray:
     """Values of raster ``r`` at CRS points (X, Y); NaN outside."""
     from scipy import ndimage
+
     col = (X - r.x0) / r.res - 0.5
     row = (r.y_top - Y) / r.res - 0.5
     data = r.data.astype(np.float64)
     bad = ~np.isfinite(data)
     if bad.any():
         data = np.where(bad, np.nanmean(data), data)
-    out = ndimage.map_coordinates(data, [row.ravel(), col.ravel()], order=order,
-                                  mode="nearest", prefilter=order > 1).reshape(X.shape)
+    out = ndimage.map_coordinates(
+        data, [row.ravel(), col.ravel()], order=order, mode="nearest", prefilter=order > 1
+    ).reshape(X.shape)
     if bad.any():
-        nb = ndimage.map_coordinates(bad.astype(np.float64), [row.ravel(), col.ravel()],
-                                     order=1, mode="nearest").reshape(X.shape)
+        nb = ndimage.map_coordinates(
+            bad.astype(np.float64), [row.ravel(), col.ravel()], order=1, mode="nearest"
+        ).reshape(X.shape)
         out[nb > 0.01] = np.nan
     outside = (row < -0.5) | (row > r.shape[0] - 0.5) | (col < -0.5) | (col > r.shape[1] - 0.5)
     out[outside] = np.nan
@@ -250,7 +277,7 @@ def _weighted_plane(z: np.ndarray, wt: np.ndarray) -> np.ndarray:
     sw = np.sqrt(wt[rr, cc])
     A = np.column_stack([np.ones(rr.size), cc, rr]) * sw[:, None]
     p, *_ = np.linalg.lstsq(A, z[rr, cc] * sw, rcond=None)
-    R, C = np.mgrid[0:z.shape[0], 0:z.shape[1]]
+    R, C = np.mgrid[0 : z.shape[0], 0 : z.shape[1]]
     return p[0] + p[1] * C + p[2] * R
 
 
@@ -263,17 +290,18 @@ def _centres(x0, y_top, res, rows, cols):
 @dataclass
 class Inclusion:
     """Everything the inclusion produced; rasters in the base CRS."""
-    site: Raster            # w on the 0.3 m site tile (NaN outside the site)
-    site_v: Raster          # v: scaled bin DEM on the site tile (NaN outside)
-    site_mask: Raster       # v_mask on the site tile
-    site_un: Raster         # u_n upsampled (cubic) to the site tile
-    blend: Raster           # w on the blend grid (the low-res tile under the site)
-    u0: Raster              # base on the blend grid
-    u_n: Raster             # smoothed base on the blend grid
-    a: Raster               # conductivity on the blend grid
-    v_coarse: Raster        # (v - mean v) v_mask block-averaged on the blend grid
-    mask_coarse: Raster     # v_mask block-averaged on the blend grid
-    centre: tuple[float, float, float]   # site centre x, y (CRS) and w there
+
+    site: Raster  # w on the 0.3 m site tile (NaN outside the site)
+    site_v: Raster  # v: scaled bin DEM on the site tile (NaN outside)
+    site_mask: Raster  # v_mask on the site tile
+    site_un: Raster  # u_n upsampled (cubic) to the site tile
+    blend: Raster  # w on the blend grid (the low-res tile under the site)
+    u0: Raster  # base on the blend grid
+    u_n: Raster  # smoothed base on the blend grid
+    a: Raster  # conductivity on the blend grid
+    v_coarse: Raster  # (v - mean v) v_mask block-averaged on the blend grid
+    mask_coarse: Raster  # v_mask block-averaged on the blend grid
+    centre: tuple[float, float, float]  # site centre x, y (CRS) and w there
     snapshots: dict = field(default_factory=dict)
     params: dict = field(default_factory=dict)
 
@@ -286,9 +314,16 @@ def bin_to_crs(dx, dy, x: float, y: float, scale: float, heading_deg: float):
     return x + scale * (dx * ch + dy * sh), y + scale * (-dx * sh + dy * ch)
 
 
-def include_site(dem: Raster, base: Raster, lat: float, lon: float, heading_deg: float = 0.0,
-                 usable: tuple[float, float, float, float] | None = None,
-                 snapshots: tuple[int, ...] = (), **params) -> Inclusion:
+def include_site(
+    dem: Raster,
+    base: Raster,
+    lat: float,
+    lon: float,
+    heading_deg: float = 0.0,
+    usable: tuple[float, float, float, float] | None = None,
+    snapshots: tuple[int, ...] = (),
+    **params,
+) -> Inclusion:
     """Scale the bin DEM ``dem`` (Raster, bin frame, metres) by ``scale``, place its centre at
     (``lat``, ``lon``) with ``heading_deg`` in ``base``'s CRS, and blend (eq. 3-5).
 
@@ -297,6 +332,7 @@ def include_site(dem: Raster, base: Raster, lat: float, lon: float, heading_deg:
     a_taper_m, taper_m, keep_plane. Raises ``BlendError`` when the site or blend tile leaves the base.
     """
     from scipy import ndimage
+
     p = {**DEFAULTS, **params}
     unknown = set(params) - set(DEFAULTS)
     if unknown:
@@ -313,8 +349,11 @@ def include_site(dem: Raster, base: Raster, lat: float, lon: float, heading_deg:
     cbx, cby = (bxmin + bxmax) / 2, (bymin + bymax) / 2
     h = math.radians(heading_deg)
     ch, sh = math.cos(h), math.sin(h)
-    corners = [bin_to_crs(x - cbx, y - cby, xs, ys, scale, heading_deg)
-               for x in (bxmin, bxmax) for y in (bymin, bymax)]
+    corners = [
+        bin_to_crs(x - cbx, y - cby, xs, ys, scale, heading_deg)
+        for x in (bxmin, bxmax)
+        for y in (bymin, bymax)
+    ]
     cx = [c[0] for c in corners]
     cy = [c[1] for c in corners]
     # --- the 0.3 m site tile, north-up, on a lattice of its own resolution
@@ -332,10 +371,11 @@ def include_site(dem: Raster, base: Raster, lat: float, lon: float, heading_deg:
     v[~inside] = np.nan
     if not inside.any():
         raise BlendError("the site DEM has no valid cell inside the usable area")
-    dist_in = ndimage.distance_transform_edt(np.pad(inside, 1)) [1:-1, 1:-1] * sres
+    dist_in = ndimage.distance_transform_edt(np.pad(inside, 1))[1:-1, 1:-1] * sres
     # 0 at the site's outer cell edge, 1 from taper_m inwards
-    v_mask = np.where(inside, 1.0 - cosine_ramp(dist_in - 0.5 * sres, 0.0, float(p["taper_m"])),
-                      0.0)
+    v_mask = np.where(
+        inside, 1.0 - cosine_ramp(dist_in - 0.5 * sres, 0.0, float(p["taper_m"])), 0.0
+    )
     # --- the blend grid: a square on the base lattice, cells base.res / m
     m = max(1, int(math.ceil(base.res / float(p["blend_res"]) - 1e-9)))
     bres = base.res / m
@@ -346,9 +386,11 @@ def include_site(dem: Raster, base: Raster, lat: float, lon: float, heading_deg:
     GX, GY = _centres(gx0, gy1, bres, gn, gn)
     u0 = _sample(base, GX, GY, order=1 if m == 1 else 3)
     if not np.all(np.isfinite(u0)):
-        raise BlendError(f"the blend tile ({2 * half:.0f} m around the site at x={xs:.0f}, "
-                         f"y={ys:.0f}) leaves the base DEM or meets nodata; base bounds "
-                         f"{tuple(round(b) for b in base.bounds)}")
+        raise BlendError(
+            f"the blend tile ({2 * half:.0f} m around the site at x={xs:.0f}, "
+            f"y={ys:.0f}) leaves the base DEM or meets nodata; base bounds "
+            f"{tuple(round(b) for b in base.bounds)}"
+        )
     # site footprint on the blend grid and distance to it (metres)
     foot = np.zeros((gn, gn), np.float64)
     gi = np.clip(((gy1 - Y[inside]) / bres).astype(np.int64), 0, gn - 1)
@@ -359,11 +401,14 @@ def include_site(dem: Raster, base: Raster, lat: float, lon: float, heading_deg:
     edge = np.concatenate([a[0], a[-1], a[:, 0], a[:, -1]])
     if edge.max() > 0:
         # a > 0 on the tile's edge would change the base there: a step to the tiles around
-        raise BlendError(f"blend_size_m={2 * half:.0f} m is too small for the site "
-                         f"({scols * sres:.0f} x {srows * sres:.0f} m) plus a_margin_m + "
-                         f"a_taper_m = {p['a_margin_m'] + p['a_taper_m']:.0f} m on each side")
-    u_n, snaps = anisotropic_diffusion(u0, a, float(p["k"]), int(p["n"]), float(p["tau"]),
-                                       snapshots)
+        raise BlendError(
+            f"blend_size_m={2 * half:.0f} m is too small for the site "
+            f"({scols * sres:.0f} x {srows * sres:.0f} m) plus a_margin_m + "
+            f"a_taper_m = {p['a_margin_m'] + p['a_taper_m']:.0f} m on each side"
+        )
+    u_n, snaps = anisotropic_diffusion(
+        u0, a, float(p["k"]), int(p["n"]), float(p["tau"]), snapshots
+    )
     if p["keep_plane"]:
         # craters and roughness of the site's size tilt the base's plane over the site; the
         # diffusion removes them with their tilt. Adding back the plane of u(0) - u(n) over
@@ -373,9 +418,12 @@ def include_site(dem: Raster, base: Raster, lat: float, lon: float, heading_deg:
         cover = np.bincount(gi * gn + gj, minlength=gn * gn).reshape(gn, gn) * (sres / bres) ** 2
         u_n = u_n + a * _weighted_plane(u0 - u_n, np.minimum(cover, 1.0))
     # --- eq. 5 on the site tile, u_n by cubic splines
-    un_fine = ndimage.map_coordinates(u_n, [((gy1 - Y) / bres - 0.5).ravel(),
-                                            ((X - gx0) / bres - 0.5).ravel()],
-                                      order=3, mode="nearest").reshape(X.shape)
+    un_fine = ndimage.map_coordinates(
+        u_n,
+        [((gy1 - Y) / bres - 0.5).ravel(), ((X - gx0) / bres - 0.5).ravel()],
+        order=3,
+        mode="nearest",
+    ).reshape(X.shape)
     vbar = float(np.mean(v[inside]))
     w_fine = np.where(inside, un_fine + (np.where(inside, v, vbar) - vbar) * v_mask, np.nan)
     # --- eq. 5 on the blend grid, the site's detail block-averaged (area-weighted by fine cells)
@@ -391,23 +439,47 @@ def include_site(dem: Raster, base: Raster, lat: float, lon: float, heading_deg:
     cj = int(np.clip((xs - sx0) / sres, 0, scols - 1))
     zc = float(w_fine[ci, cj]) if np.isfinite(w_fine[ci, cj]) else float(np.nanmean(w_fine))
     crs = base.crs
-    tags = {"scale": scale, "lat": lat, "lon": lon, "heading_deg": heading_deg,
-            "bin_centre_x": cbx, "bin_centre_y": cby,
-            **{f"blend_{k}": p[k] for k in ("k", "n", "tau", "a_margin_m", "a_taper_m",
-                                            "taper_m", "keep_plane")}}
+    tags = {
+        "scale": scale,
+        "lat": lat,
+        "lon": lon,
+        "heading_deg": heading_deg,
+        "bin_centre_x": cbx,
+        "bin_centre_y": cby,
+        **{
+            f"blend_{k}": p[k]
+            for k in ("k", "n", "tau", "a_margin_m", "a_taper_m", "taper_m", "keep_plane")
+        },
+    }
     R = lambda d, x0, y1, r: Raster(np.asarray(d, np.float32), x0, y1, r, crs, dict(tags))
-    return Inclusion(R(w_fine, sx0, sy1, sres), R(v, sx0, sy1, sres), R(v_mask, sx0, sy1, sres),
-                     R(un_fine, sx0, sy1, sres),
-                     R(w_coarse, gx0, gy1, bres), R(u0, gx0, gy1, bres), R(u_n, gx0, gy1, bres),
-                     R(a, gx0, gy1, bres), R(det_c, gx0, gy1, bres), R(msk_c, gx0, gy1, bres),
-                     (xs, ys, zc), {i: R(s, gx0, gy1, bres) for i, s in snaps.items()}, p)
+    return Inclusion(
+        R(w_fine, sx0, sy1, sres),
+        R(v, sx0, sy1, sres),
+        R(v_mask, sx0, sy1, sres),
+        R(un_fine, sx0, sy1, sres),
+        R(w_coarse, gx0, gy1, bres),
+        R(u0, gx0, gy1, bres),
+        R(u_n, gx0, gy1, bres),
+        R(a, gx0, gy1, bres),
+        R(det_c, gx0, gy1, bres),
+        R(msk_c, gx0, gy1, bres),
+        (xs, ys, zc),
+        {i: R(s, gx0, gy1, bres) for i, s in snaps.items()},
+        p,
+    )
 
 
 # --------------------------------------------------------------------------- tiles
 
-def write_tiles(out_dir: str | os.PathLike, inc: Inclusion, base: Raster,
-                tile_m: float = DEFAULTS["tile_m"], radius_m: float | None = 8000.0,
-                global_dem: Raster | None = None) -> Path:
+
+def write_tiles(
+    out_dir: str | os.PathLike,
+    inc: Inclusion,
+    base: Raster,
+    tile_m: float = DEFAULTS["tile_m"],
+    radius_m: float | None = 8000.0,
+    global_dem: Raster | None = None,
+) -> Path:
     """Write the tiles and ``index.json`` (format in nodes/README.md) into ``out_dir``.
 
     Priority 1: the base DEM within ``radius_m`` of the site (None: all of it) as ``tile_m``
@@ -457,24 +529,38 @@ def write_tiles(out_dir: str | os.PathLike, inc: Inclusion, base: Raster,
             a0, a1 = max(c0, bc0), min(c1, bc0 + bl.shape[1])
             b0, b1 = max(r0, br0), min(r1, br0 + bl.shape[0])
             if a1 > a0 and b1 > b0:
-                data[b0 - r0:b1 - r0, a0 - c0:a1 - c0] = bl.data[b0 - br0:b1 - br0,
-                                                                 a0 - bc0:a1 - bc0]
+                data[b0 - r0 : b1 - r0, a0 - c0 : a1 - c0] = bl.data[
+                    b0 - br0 : b1 - br0, a0 - bc0 : a1 - bc0
+                ]
             ix, iy = int(round(tx / tile_m)), int(round(ty / tile_m))
             name = f"base_{ix}_{iy}"
-            r = Raster(data, x0, y1, res, base.crs, {"layer": "base", "blended": int(a1 > a0 and b1 > b0)})
+            r = Raster(
+                data, x0, y1, res, base.crs, {"layer": "base", "blended": int(a1 > a0 and b1 > b0)}
+            )
             write_raster(out / f"{name}.tif", r, cog=True)
             entries.append(_entry(name, r, 1))
     write_raster(out / "site.tif", inc.site, cog=True)
     entries.append(_entry("site", inc.site, 2))
     heading = float(inc.site.tags.get("heading_deg", 0.0))
-    index = {"crs": base.crs, "radius_m": body_radius(base.crs),
-             "site": {"lat": float(inc.site.tags["lat"]), "lon": float(inc.site.tags["lon"]),
-                      "heading_deg": heading, "x": xs, "y": ys, "z": zs,
-                      # the bin point placed at (x, y) and the upscaling: bin -> CRS mapping
-                      "scale": float(inc.site.tags["scale"]),
-                      "bin_centre": [float(inc.site.tags["bin_centre_x"]),
-                                     float(inc.site.tags["bin_centre_y"])]},
-             "tiles": entries}
+    index = {
+        "crs": base.crs,
+        "radius_m": body_radius(base.crs),
+        "site": {
+            "lat": float(inc.site.tags["lat"]),
+            "lon": float(inc.site.tags["lon"]),
+            "heading_deg": heading,
+            "x": xs,
+            "y": ys,
+            "z": zs,
+            # the bin point placed at (x, y) and the upscaling: bin -> CRS mapping
+            "scale": float(inc.site.tags["scale"]),
+            "bin_centre": [
+                float(inc.site.tags["bin_centre_x"]),
+                float(inc.site.tags["bin_centre_y"]),
+            ],
+        },
+        "tiles": entries,
+    }
     path = out / "index.json"
     tmp = out / ".index.json.part"
     tmp.write_text(json.dumps(index, indent=1))
@@ -483,5 +569,11 @@ def write_tiles(out_dir: str | os.PathLike, inc: Inclusion, base: Raster,
 
 
 def _entry(name: str, r: Raster, priority: int) -> dict:
-    return {"name": name, "path": f"{name}.tif", "bounds": [float(b) for b in r.bounds],
-            "resolution": float(r.res), "priority": priority, "shape": list(r.shape)}
+    return {
+        "name": name,
+        "path": f"{name}.tif",
+        "bounds": [float(b) for b in r.bounds],
+        "resolution": float(r.res),
+        "priority": priority,
+        "shape": list(r.shape),
+    }

@@ -16,6 +16,7 @@ Grid convention (``nodes/geotiff``): north-up raster in the bin frame, cell (row
 at ``x = x0 + (col + 0.5) res``, ``y = y_top - (row + 0.5) res``; shape ``(rows, cols)`` =
 (across track, along track).
 """
+
 from __future__ import annotations
 
 import math
@@ -34,6 +35,7 @@ class FusionError(ValueError):
 @dataclass(frozen=True)
 class DemGrid:
     """An ortho grid of the bin frame: left edge ``x0``, top edge ``y_top``, cell ``res`` (m)."""
+
     x0: float
     y_top: float
     res: float
@@ -53,13 +55,13 @@ class DemGrid:
         return self.rows * self.cols
 
     @classmethod
-    def from_dict(cls, d: dict) -> "DemGrid":
+    def from_dict(cls, d: dict) -> DemGrid:
         """From a ``plan.json`` ``dem_grid`` entry.
 
         Accepts ``{x0, y_top, res, rows, cols}``, or bounds ``{xmin, ymin, xmax, ymax, res}``
         (``resolution`` for ``res``, ``y0`` for the bottom edge ``ymin``).
         """
-        if hasattr(d, "_asdict"):          # nodes.scan_plan.DemGrid
+        if hasattr(d, "_asdict"):  # nodes.scan_plan.DemGrid
             d = d._asdict()
         if not isinstance(d, dict):
             raise FusionError(f"dem_grid must be a mapping, got {type(d).__name__}")
@@ -79,16 +81,21 @@ class DemGrid:
             ymin, ymax = float(d.get("ymin", d.get("y0"))), float(d["ymax"])
         except (KeyError, TypeError) as e:
             raise FusionError(f"dem_grid needs rows/cols or xmin/ymin/xmax/ymax: {e}") from None
-        return cls(xmin, ymax, res, int(round((ymax - ymin) / res)), int(round((xmax - xmin) / res)))
+        return cls(
+            xmin, ymax, res, int(round((ymax - ymin) / res)), int(round((xmax - xmin) / res))
+        )
 
     def raster(self, data: np.ndarray, tags: dict | None = None) -> Raster:
-        return Raster(np.asarray(data, np.float32), self.x0, self.y_top, self.res, "bin",
-                      dict(tags or {}))
+        return Raster(
+            np.asarray(data, np.float32), self.x0, self.y_top, self.res, "bin", dict(tags or {})
+        )
 
     def cell_centres(self) -> tuple[np.ndarray, np.ndarray]:
         """1-D cell-centre x (cols,) and y (rows,) in metres."""
-        return (self.x0 + (np.arange(self.cols) + 0.5) * self.res,
-                self.y_top - (np.arange(self.rows) + 0.5) * self.res)
+        return (
+            self.x0 + (np.arange(self.cols) + 0.5) * self.res,
+            self.y_top - (np.arange(self.rows) + 0.5) * self.res,
+        )
 
 
 def backproject(depth: np.ndarray, K: np.ndarray, R: np.ndarray, C: np.ndarray) -> np.ndarray:
@@ -100,9 +107,9 @@ def backproject(depth: np.ndarray, K: np.ndarray, R: np.ndarray, C: np.ndarray) 
     h, w = depth.shape
     Kinv = np.linalg.inv(K)
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    rays = np.stack([u, v, np.ones_like(u)], axis=-1) @ Kinv.T       # camera frame, z = 1
+    rays = np.stack([u, v, np.ones_like(u)], axis=-1) @ Kinv.T  # camera frame, z = 1
     pts_cam = rays * depth[..., None].astype(np.float64)
-    return pts_cam @ R + C                                            # R^T p + C, row-wise
+    return pts_cam @ R + C  # R^T p + C, row-wise
 
 
 @njit(cache=True)
@@ -133,9 +140,11 @@ def _rasterize(P, x0, y_top, res, r0, c0, out, max_edge):
                 cc = (P[ic, jc, 0] - x0) / res - 0.5 - c0
                 rc = (y_top - P[ic, jc, 1]) / res - 0.5 - r0
                 dza, dzb, dzc = (zb - za) / res, (zc - zb) / res, (za - zc) / res
-                if ((cb - ca) ** 2 + (rb - ra) ** 2 + dza * dza > me2
-                        or (cc - cb) ** 2 + (rc - rb) ** 2 + dzb * dzb > me2
-                        or (ca - cc) ** 2 + (ra - rc) ** 2 + dzc * dzc > me2):
+                if (
+                    (cb - ca) ** 2 + (rb - ra) ** 2 + dza * dza > me2
+                    or (cc - cb) ** 2 + (rc - rb) ** 2 + dzb * dzb > me2
+                    or (ca - cc) ** 2 + (ra - rc) ** 2 + dzc * dzc > me2
+                ):
                     continue
                 det = (cb - ca) * (rc - ra) - (cc - ca) * (rb - ra)
                 if det == 0.0:
@@ -159,9 +168,15 @@ def _rasterize(P, x0, y_top, res, r0, c0, out, max_edge):
                             out[r, c] = z
 
 
-def ortho_heights(depth: np.ndarray, K: np.ndarray, R: np.ndarray, C: np.ndarray,
-                  grid: DemGrid, valid: np.ndarray | None = None,
-                  max_edge_cells: float = 5.0) -> tuple[int, int, np.ndarray]:
+def ortho_heights(
+    depth: np.ndarray,
+    K: np.ndarray,
+    R: np.ndarray,
+    C: np.ndarray,
+    grid: DemGrid,
+    valid: np.ndarray | None = None,
+    max_edge_cells: float = 5.0,
+) -> tuple[int, int, np.ndarray]:
     """One depth map reprojected into the ortho grid.
 
     depth (h, w) z-depth metres (NaN or ``valid == False`` = invalid); ``K`` 3x3 (dist zero),
@@ -183,7 +198,7 @@ def ortho_heights(depth: np.ndarray, K: np.ndarray, R: np.ndarray, C: np.ndarray
         if valid.shape != depth.shape:
             raise FusionError(f"valid {valid.shape} does not match depth {depth.shape}")
         depth = np.where(valid, depth, np.nan)
-    depth = np.where(depth > 0, depth, np.nan)      # a non-positive depth is behind the camera
+    depth = np.where(depth > 0, depth, np.nan)  # a non-positive depth is behind the camera
     P = backproject(depth, K, R, C)
     ok = np.isfinite(P[..., 2])
     if not ok.any():
@@ -200,8 +215,16 @@ def ortho_heights(depth: np.ndarray, K: np.ndarray, R: np.ndarray, C: np.ndarray
     step = np.hypot(*(P[:, 1:, :2] - P[:, :-1, :2]).reshape(-1, 2).T)
     step = step[np.isfinite(step)]
     spacing = float(np.median(step)) / grid.res if step.size else 1.0
-    _rasterize(np.ascontiguousarray(P), grid.x0, grid.y_top, grid.res, r0, c0, out,
-               max(float(max_edge_cells), 4.0 * spacing))
+    _rasterize(
+        np.ascontiguousarray(P),
+        grid.x0,
+        grid.y_top,
+        grid.res,
+        r0,
+        c0,
+        out,
+        max(float(max_edge_cells), 4.0 * spacing),
+    )
     return r0, c0, out.astype(np.float32)
 
 
@@ -264,12 +287,13 @@ def _segment_median_mad(sorted_h, offsets, med, mad):
 @dataclass
 class FusedDem:
     """Fusion result on a ``DemGrid``; all (rows, cols)."""
-    height: np.ndarray      # float32 m, holes filled (NaN only if nothing was fused)
-    count: np.ndarray       # int32, heights fused per cell
-    mad: np.ndarray         # float32 m, median absolute deviation (NaN where count == 0)
-    filled: np.ndarray      # bool, cell filled by the membrane interpolation
-    edges: np.ndarray       # int16, number of depth-map footprint borders through the cell
-    n_fused: int            # depth maps fused
+
+    height: np.ndarray  # float32 m, holes filled (NaN only if nothing was fused)
+    count: np.ndarray  # int32, heights fused per cell
+    mad: np.ndarray  # float32 m, median absolute deviation (NaN where count == 0)
+    filled: np.ndarray  # bool, cell filled by the membrane interpolation
+    edges: np.ndarray  # int16, number of depth-map footprint borders through the cell
+    n_fused: int  # depth maps fused
 
 
 class MedianAccumulator:
@@ -295,6 +319,7 @@ class MedianAccumulator:
     def add_window(self, r0: int, c0: int, window: np.ndarray) -> int:
         """Add the heights of one ortho window (see ``ortho_heights``); returns pairs added."""
         import cv2
+
         self.n_fused += 1
         if window.size == 0:
             return 0
@@ -306,11 +331,16 @@ class MedianAccumulator:
         _count(cells, self.counts)
         # footprint outline (holes of invalid depth closed first): where seams can appear
         from scipy.ndimage import binary_fill_holes
+
         u8 = binary_fill_holes(ok).astype(np.uint8)
-        inner = cv2.erode(u8, np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8),
-                          borderType=cv2.BORDER_CONSTANT, borderValue=0)
-        border = (u8 > inner)
-        sub = self.edges[r0:r0 + window.shape[0], c0:c0 + window.shape[1]]
+        inner = cv2.erode(
+            u8,
+            np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8),
+            borderType=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        )
+        border = u8 > inner
+        sub = self.edges[r0 : r0 + window.shape[0], c0 : c0 + window.shape[1]]
         sub += border.astype(np.int16)
         return int(cells.size)
 
@@ -345,6 +375,7 @@ def fill_holes(height: np.ndarray) -> np.ndarray:
     """
     from scipy import sparse
     from scipy.sparse.linalg import spsolve
+
     h = np.asarray(height, dtype=np.float64)
     if h.ndim != 2:
         raise FusionError(f"height must be 2-D, got shape {h.shape}")
@@ -373,21 +404,30 @@ def fill_holes(height: np.ndarray) -> np.ndarray:
         kn = p[~unk]
         np.add.at(rhs, kn, h[nr[kn], nc[kn]])
     ii, jj = np.concatenate(ii), np.concatenate(jj)
-    A = sparse.csr_matrix((np.concatenate([diag, -np.ones(ii.size)]),
-                           (np.concatenate([np.arange(n), ii]), np.concatenate([np.arange(n), jj]))),
-                          shape=(n, n))
+    A = sparse.csr_matrix(
+        (
+            np.concatenate([diag, -np.ones(ii.size)]),
+            (np.concatenate([np.arange(n), ii]), np.concatenate([np.arange(n), jj])),
+        ),
+        shape=(n, n),
+    )
     out = h.copy()
     out[unknown] = spsolve(A.tocsc(), rhs)
     return out.astype(np.float32)
 
 
-def hillshade(height: np.ndarray, res: float, azimuth_deg: float = 315.0,
-              altitude_deg: float = 45.0, z_factor: float = 1.0) -> np.ndarray:
+def hillshade(
+    height: np.ndarray,
+    res: float,
+    azimuth_deg: float = 315.0,
+    altitude_deg: float = 45.0,
+    z_factor: float = 1.0,
+) -> np.ndarray:
     """Hillshade (rows, cols) uint8 of ``height`` metres on cells of ``res`` metres; NaN -> 0."""
     h = np.asarray(height, dtype=np.float64)
     fill = np.nanmean(h) if np.isfinite(h).any() else 0.0
     hz = np.where(np.isfinite(h), h, fill) * z_factor
-    gy, gx = np.gradient(hz, res)            # gy along rows (southwards)
+    gy, gx = np.gradient(hz, res)  # gy along rows (southwards)
     az, alt = math.radians(azimuth_deg), math.radians(altitude_deg)
     # surface normal in (east, north, up); rows run southwards so north slope is -gy
     nx, ny, nz = -gx, gy, np.ones_like(hz)
@@ -402,7 +442,9 @@ def write_png(path, image: np.ndarray) -> None:
     """Write a uint8 image as PNG atomically (temporary name, then rename)."""
     import os
     from pathlib import Path
+
     import cv2
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name("." + path.stem + ".part.png")

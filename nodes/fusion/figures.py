@@ -1,5 +1,6 @@
 """Pictures of the fusion: the diffusion steps (like the paper's fig. 5), DEM error maps and
 histogram, and the report's stage timeline."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -9,8 +10,10 @@ import numpy as np
 
 def _plt():
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     return plt
 
 
@@ -19,11 +22,12 @@ def _save(fig, path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name("." + path.stem + ".part.png")
     import os
+
     try:
         fig.savefig(tmp)
         os.replace(tmp, path)
     except BaseException:
-        tmp.unlink(missing_ok=True)     # a full disk leaves no half picture
+        tmp.unlink(missing_ok=True)  # a full disk leaves no half picture
         raise
     finally:
         fig.clf()
@@ -35,18 +39,25 @@ def diffusion_figure(inc, path: str | Path) -> Path:
     the blend grid; the site tile w at 0.3 m. ``inc`` is a ``blend.Inclusion`` made with
     ``snapshots``."""
     from nodes.fusion.dem import hillshade
+
     plt = _plt()
-    panels = [("a) base u(0)", inc.u0.data, "terrain"), ("b) conductivity a", inc.a.data, "magma"),
-              ("c) site v - mean(v), block mean", inc.v_coarse.data, "RdBu_r"),
-              ("d) tapering mask (block mean)", inc.mask_coarse.data, "gray")]
+    panels = [
+        ("a) base u(0)", inc.u0.data, "terrain"),
+        ("b) conductivity a", inc.a.data, "magma"),
+        ("c) site v - mean(v), block mean", inc.v_coarse.data, "RdBu_r"),
+        ("d) tapering mask (block mean)", inc.mask_coarse.data, "gray"),
+    ]
     from nodes.fusion.metrics import highpass
+
     hp = lambda z: highpass(np.asarray(z, np.float64), 2.0)
     panels.append(("high-pass of u(0)", hp(inc.u0.data), "hp"))
     for i, s in sorted(inc.snapshots.items()):
         panels.append((f"high-pass of u({i})", hp(s.data), "hp"))
-    panels.append((f"high-pass of u(n)", hp(inc.u_n.data), "hp"))
-    panels += [(f"h) u(n), n={inc.params['n']}", inc.u_n.data, "terrain"),
-               ("i) w = u(n) + (v - mean v) mask", inc.blend.data, "terrain")]
+    panels.append(("high-pass of u(n)", hp(inc.u_n.data), "hp"))
+    panels += [
+        (f"h) u(n), n={inc.params['n']}", inc.u_n.data, "terrain"),
+        ("i) w = u(n) + (v - mean v) mask", inc.blend.data, "terrain"),
+    ]
     n = len(panels) + 1
     cols = 4
     rows = (n + cols - 1) // cols
@@ -66,7 +77,7 @@ def diffusion_figure(inc, path: str | Path) -> Path:
     ax.imshow(hillshade(inc.site.data, inc.site.res), cmap="gray")
     ax.set_title(f"site tile w, {inc.site.res:.2f} m (hillshade)", fontsize=9)
     ax.set_axis_off()
-    for ax in axes[len(panels) + 1:]:
+    for ax in axes[len(panels) + 1 :]:
         ax.set_axis_off()
     fig.tight_layout()
     out = _save(fig, path)
@@ -90,8 +101,9 @@ def error_maps(path: str | Path, errors: dict, limit: float = 2e-3) -> Path:
     return out
 
 
-def resolution_figure(path: str | Path, curves: dict, features: list | None = None,
-                      res: float | None = None) -> Path:
+def resolution_figure(
+    path: str | Path, curves: dict, features: list | None = None, res: float | None = None
+) -> Path:
     """The transfer curves (``metrics.transfer_curve``, e.g. {"preview": c1, "final": c2})
     against wavelength, with the curve of a Gaussian blur of one ``res`` cell for scale;
     beside them each scored feature's recovered relief ratio against its size."""
@@ -102,8 +114,12 @@ def resolution_figure(path: str | Path, curves: dict, features: list | None = No
         ax.semilogx(c["wavelength_mm"], c["transfer"], marker=".", label=name)
     if res:
         lam = np.geomspace(2e3 * res, max(max(c["wavelength_mm"]) for c in curves.values()), 100)
-        ax.semilogx(lam, np.exp(-2 * np.pi ** 2 * (res * 1e3) ** 2 / lam ** 2), "k:",
-                    label=f"truth blurred by a Gaussian of {res * 1e3:g} mm")
+        ax.semilogx(
+            lam,
+            np.exp(-2 * np.pi**2 * (res * 1e3) ** 2 / lam**2),
+            "k:",
+            label=f"truth blurred by a Gaussian of {res * 1e3:g} mm",
+        )
     ax.axhline(0.5, color="gray", lw=0.8)
     ax.set_xlabel("wavelength (mm)")
     ax.set_ylabel("|cross spectrum| / truth power")
@@ -114,8 +130,14 @@ def resolution_figure(path: str | Path, curves: dict, features: list | None = No
     for kind, mk in (("stone", "^"), ("crater", "o")):
         fs = [f for f in (features or []) if f["kind"] == kind]
         if fs:
-            ax.semilogx([f["size"] * 1e3 for f in fs], [f["ratio"] for f in fs], mk,
-                        ms=3, alpha=0.6, label=f"{kind}s ({len(fs)})")
+            ax.semilogx(
+                [f["size"] * 1e3 for f in fs],
+                [f["ratio"] for f in fs],
+                mk,
+                ms=3,
+                alpha=0.6,
+                label=f"{kind}s ({len(fs)})",
+            )
     ax.axhline(1.0, color="gray", lw=0.8)
     ax.axhline(0.5, color="gray", lw=0.8, ls="--")
     ax.set_xlabel("size: stone length / crater diameter (mm)")
@@ -138,7 +160,9 @@ def error_histogram(path: str | Path, errors: dict, limit_mm: float = 10.0) -> P
     for label, e in errors.items():
         e = np.asarray(e, np.float64)
         e = e[np.isfinite(e)] * 1e3
-        ax.hist(np.clip(e, -limit_mm, limit_mm), bins=bins, histtype="step", label=label, density=True)
+        ax.hist(
+            np.clip(e, -limit_mm, limit_mm), bins=bins, histtype="step", label=label, density=True
+        )
     ax.set_xlabel("DEM - truth (mm; the outer bins hold all beyond)")
     ax.set_ylabel("density")
     ax.set_yscale("log")

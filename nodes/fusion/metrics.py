@@ -5,6 +5,7 @@
 checks the inclusion of the site into the base DEM (issue #7's blend targets); the fusion
 node writes its result to ``tiles/blend_metrics.json``.
 """
+
 from __future__ import annotations
 
 import math
@@ -26,7 +27,7 @@ def fit_plane(z: np.ndarray, mask: np.ndarray, res: float = 1.0) -> np.ndarray:
         raise ValueError(f"a plane needs at least 3 cells, the mask has {rr.size}")
     A = np.column_stack([np.ones(rr.size), cc * res, rr * res])
     p, *_ = np.linalg.lstsq(A, z[rr, cc], rcond=None)
-    R, Cc = np.mgrid[0:z.shape[0], 0:z.shape[1]]
+    R, Cc = np.mgrid[0 : z.shape[0], 0 : z.shape[1]]
     return p[0] + p[1] * Cc * res + p[2] * R * res
 
 
@@ -43,8 +44,16 @@ def _rms(e):
     return float(np.sqrt(np.mean(e * e))) if e.size else float("nan")
 
 
-def dem_metrics(dem, truth, usable=None, filled=None, edges=None, res: float | None = None,
-                seam_width: int = 2, interior_distance: int = 8) -> dict:
+def dem_metrics(
+    dem,
+    truth,
+    usable=None,
+    filled=None,
+    edges=None,
+    res: float | None = None,
+    seam_width: int = 2,
+    interior_distance: int = 8,
+) -> dict:
     """Error figures of ``dem`` against ``truth``, both (rows, cols) metres on one grid.
 
     usable: bool mask of the area to score (default: where truth is finite).
@@ -57,6 +66,7 @@ def dem_metrics(dem, truth, usable=None, filled=None, edges=None, res: float | N
     ``coverage``, ``filled_fraction``; ``seam_rmse``, ``interior_rmse``, ``seam_ratio``.
     """
     from scipy import ndimage
+
     d, t = _array(dem), _array(truth)
     if d.shape != t.shape:
         raise ValueError(f"DEM {d.shape} and truth {t.shape} are not on the same grid")
@@ -69,19 +79,27 @@ def dem_metrics(dem, truth, usable=None, filled=None, edges=None, res: float | N
     have = area & np.isfinite(d)
     meas = have & ~fil
     e = d - t
-    out = {"n_cells": int(area.sum()), "coverage": float(have.sum() / area.sum()),
-           "filled_fraction": float((area & fil).sum() / area.sum()),
-           "rmse": _rms(e[have]), "mean": float(e[have].mean()) if have.any() else float("nan"),
-           "median_abs": float(np.median(np.abs(e[have]))) if have.any() else float("nan")}
+    out = {
+        "n_cells": int(area.sum()),
+        "coverage": float(have.sum() / area.sum()),
+        "filled_fraction": float((area & fil).sum() / area.sum()),
+        "rmse": _rms(e[have]),
+        "mean": float(e[have].mean()) if have.any() else float("nan"),
+        "median_abs": float(np.median(np.abs(e[have]))) if have.any() else float("nan"),
+    }
     if meas.sum() >= 3:
         plane = fit_plane(np.where(meas, e, 0.0), meas, res)
         ep = e - plane
         a = np.abs(ep[have])
         g = plane_gradient(np.where(meas, e, 0.0), meas, res)
-        out.update(rmse_plane=_rms(ep[have]), median_abs_plane=float(np.median(a)),
-                   p95_abs_plane=float(np.percentile(a, 95)), max_abs_plane=float(a.max()),
-                   offset=float(plane[d.shape[0] // 2, d.shape[1] // 2]),
-                   tilt_deg=float(math.degrees(math.atan(np.hypot(*g)))))
+        out.update(
+            rmse_plane=_rms(ep[have]),
+            median_abs_plane=float(np.median(a)),
+            p95_abs_plane=float(np.percentile(a, 95)),
+            max_abs_plane=float(a.max()),
+            offset=float(plane[d.shape[0] // 2, d.shape[1] // 2]),
+            tilt_deg=float(math.degrees(math.atan(np.hypot(*g)))),
+        )
         if edges is not None:
             border = np.asarray(edges) > 0
             dist = ndimage.distance_transform_edt(~border)
@@ -89,14 +107,18 @@ def dem_metrics(dem, truth, usable=None, filled=None, edges=None, res: float | N
             inner = meas & (dist > interior_distance)
             out["seam_rmse"] = _rms(ep[seam])
             out["interior_rmse"] = _rms(ep[inner])
-            out["seam_ratio"] = (out["seam_rmse"] / out["interior_rmse"]
-                                 if inner.any() and seam.any() else float("nan"))
+            out["seam_ratio"] = (
+                out["seam_rmse"] / out["interior_rmse"]
+                if inner.any() and seam.any()
+                else float("nan")
+            )
     return out
 
 
 def highpass(z: np.ndarray, sigma_cells: float) -> np.ndarray:
     """``z`` minus its Gaussian low-pass of ``sigma_cells`` (reflecting borders)."""
     from scipy import ndimage
+
     return z - ndimage.gaussian_filter(z, sigma_cells, mode="reflect")
 
 
@@ -121,7 +143,9 @@ def inclusion_metrics(inc, hp_sigma_cells: float = 2.0) -> dict:
     detail_error ~ 0 (float32), border_step <= base_relief.
     """
     from scipy import ndimage
+
     from nodes.fusion.blend import _centres, _sample
+
     foot = np.asarray(inc.mask_coarse.data) > 0
     u0 = inc.u0.data.astype(np.float64)
     un = inc.u_n.data.astype(np.float64)
@@ -146,19 +170,25 @@ def inclusion_metrics(inc, hp_sigma_cells: float = 2.0) -> dict:
     inside = np.isfinite(w)
     ring = inside & ~ndimage.binary_erosion(inside)
     under = _sample(inc.blend, X[ring], Y[ring], order=1)
-    relief = np.concatenate([np.abs(np.diff(u0, axis=1)).ravel(),
-                             np.abs(np.diff(u0, axis=0)).ravel()])
+    relief = np.concatenate(
+        [np.abs(np.diff(u0, axis=1)).ravel(), np.abs(np.diff(u0, axis=0)).ravel()]
+    )
     deg = lambda g: math.degrees(math.atan(float(np.hypot(*g))))
-    return {"slope_base_deg": deg(g0f), "slope_smoothed_deg": deg(gn),
-            "slope_error_deg": normal_angle_deg(g0f, gn), "slope_blend_deg": deg(gw),
-            "slope_blend_error_deg": normal_angle_deg(g0f, gw),
-            "noise_reduction": 1.0 - _rms(hpn) / _rms(hp0),
-            "detail_error": float(np.max(np.abs(det))) if det.size else float("nan"),
-            "border_step": float(np.nanmax(np.abs(w[ring] - under))),
-            "base_relief": float(np.percentile(relief, 99))}
+    return {
+        "slope_base_deg": deg(g0f),
+        "slope_smoothed_deg": deg(gn),
+        "slope_error_deg": normal_angle_deg(g0f, gn),
+        "slope_blend_deg": deg(gw),
+        "slope_blend_error_deg": normal_angle_deg(g0f, gw),
+        "noise_reduction": 1.0 - _rms(hpn) / _rms(hp0),
+        "detail_error": float(np.max(np.abs(det))) if det.size else float("nan"),
+        "border_step": float(np.nanmax(np.abs(w[ring] - under))),
+        "base_relief": float(np.percentile(relief, 99)),
+    }
 
 
 # ---------------------------------------------------------------------------- resolution
+
 
 def square_window(valid: np.ndarray) -> tuple[slice, slice]:
     """The largest square centred in the bounding box of ``valid`` (rows, cols bool)."""
@@ -212,25 +242,34 @@ def transfer_curve(dem, truth, res: float, bins_per_octave: int = 6) -> dict:
     edges = lam_max * 2.0 ** (-np.arange(n_bins + 1) / bins_per_octave)
     lam = 1.0 / np.maximum(f, 1e-300)
     ring = np.floor(bins_per_octave * np.log2(lam_max / lam)).astype(np.int64)
-    ring[(ring < 0) | (ring >= n_bins) | (f == 0)] = n_bins         # outside every ring
-    norm = n ** 4 * float(np.mean(taper ** 2))                      # Parseval with the taper
+    ring[(ring < 0) | (ring >= n_bins) | (f == 0)] = n_bins  # outside every ring
+    norm = n**4 * float(np.mean(taper**2))  # Parseval with the taper
     sel, w = ring.ravel(), wgt.ravel()
     Tr, Dr = T.ravel(), D.ravel()
 
     def total(v):
         return np.bincount(sel, v, minlength=n_bins + 1)[:n_bins]
+
     # over the whole plane of a real field a ring's sum of D T* is real (pairs conjugate)
     cross = total(w * (Dr * np.conj(Tr)).real)
     pt, pd = total(w * np.abs(Tr) ** 2), total(w * np.abs(Dr) ** 2)
     pe = total(w * np.abs(Dr - Tr) ** 2)
     ok = pt > 0
     H = np.where(ok, np.abs(cross) / np.where(ok, pt, 1.0), np.nan)
-    coh = np.where(ok & (pd > 0), np.abs(cross) ** 2 / np.where(ok & (pd > 0), pt * pd, 1.0), np.nan)
+    coh = np.where(
+        ok & (pd > 0), np.abs(cross) ** 2 / np.where(ok & (pd > 0), pt * pd, 1.0), np.nan
+    )
     centre = np.sqrt(edges[:-1] * edges[1:])
-    return {"wavelength_mm": (centre * 1e3).tolist(), "transfer": H.tolist(),
-            "coherence": coh.tolist(), "truth_rms": np.sqrt(pt / norm).tolist(),
-            "dem_rms": np.sqrt(pd / norm).tolist(), "error_rms": np.sqrt(pe / norm).tolist(),
-            "window_cells": int(n), "dem_missing": float(1.0 - have.mean())}
+    return {
+        "wavelength_mm": (centre * 1e3).tolist(),
+        "transfer": H.tolist(),
+        "coherence": coh.tolist(),
+        "truth_rms": np.sqrt(pt / norm).tolist(),
+        "dem_rms": np.sqrt(pd / norm).tolist(),
+        "error_rms": np.sqrt(pe / norm).tolist(),
+        "window_cells": int(n),
+        "dem_missing": float(1.0 - have.mean()),
+    }
 
 
 def half_transfer_mm(curve: dict, level: float = 0.5) -> float:
@@ -239,7 +278,7 @@ def half_transfer_mm(curve: dict, level: float = 0.5) -> float:
     ring below it; the shortest ring's wavelength when none is below."""
     lam = np.asarray(curve["wavelength_mm"], np.float64)
     H = np.asarray(curve["transfer"], np.float64)
-    below = np.nonzero(~(H >= level))[0]          # NaN counts as lost
+    below = np.nonzero(~(H >= level))[0]  # NaN counts as lost
     if below.size == 0:
         return float(lam[-1])
     i = int(below[0])
@@ -269,8 +308,12 @@ def _feature_cells(f: dict, xc: np.ndarray, yc: np.ndarray, res: float):
         a, b = f["semi_axes"]
         ang = math.radians(f["angle_deg"])
     reach = 2.5 * max(a, b) + res
-    if not (xc[0] <= cx - reach and cx + reach <= xc[-1] and
-            yc[0] <= cy - reach and cy + reach <= yc[-1]):
+    if not (
+        xc[0] <= cx - reach
+        and cx + reach <= xc[-1]
+        and yc[0] <= cy - reach
+        and cy + reach <= yc[-1]
+    ):
         return None
     j = np.nonzero(np.abs(xc - cx) <= reach)[0]
     i = np.nonzero(np.abs(yc - cy) <= reach)[0]
@@ -304,8 +347,15 @@ def feature_relief(z: np.ndarray, f: dict, xc: np.ndarray, yc: np.ndarray, res: 
     return float(np.nanmax(rel)) if f["kind"] == "stone" else -float(np.nanmin(rel))
 
 
-def feature_figures(dem, truth, grid_x0: float, grid_y_top: float, res: float,
-                    features: list[dict], min_size: float = 0.02) -> dict:
+def feature_figures(
+    dem,
+    truth,
+    grid_x0: float,
+    grid_y_top: float,
+    res: float,
+    features: list[dict],
+    min_size: float = 0.02,
+) -> dict:
     """Per-feature recovery of the stones and craters of ``features`` (``truth/features.json``)
     of at least ``min_size`` metres, in a DEM against the truth raster (both (rows, cols)
     metres on the grid whose top-left corner is (``grid_x0``, ``grid_y_top``), rows
@@ -342,9 +392,18 @@ def feature_figures(dem, truth, grid_x0: float, grid_y_top: float, res: float,
         rd = feature_relief(d, f, xc, yc, res)
         if not math.isfinite(rd):
             continue
-        scored.append({"index": k, "kind": f["kind"], "group": f.get("group", ""),
-                       "size": size, "true": true, "truth_raster": rt, "dem": rd,
-                       "ratio": rd / rt})
+        scored.append(
+            {
+                "index": k,
+                "kind": f["kind"],
+                "group": f.get("group", ""),
+                "size": size,
+                "true": true,
+                "truth_raster": rt,
+                "dem": rd,
+                "ratio": rd / rt,
+            }
+        )
     out: dict = {"n_altered": altered, "min_size_m": min_size}
     for kind, name in (("stone", "stone_height_ratio"), ("crater", "crater_depth_ratio")):
         r = np.array([s["ratio"] for s in scored if s["kind"] == kind])
@@ -365,8 +424,10 @@ def band_rms(curve: dict, lo_mm: float, hi_mm: float) -> dict:
     """rms (m) of truth, DEM and DEM - truth over the rings with centres in [lo, hi] mm."""
     lam = np.asarray(curve["wavelength_mm"])
     sel = (lam >= lo_mm) & (lam <= hi_mm)
-    return {k: float(np.sqrt(np.sum(np.asarray(curve[k])[sel] ** 2)))
-            for k in ("truth_rms", "dem_rms", "error_rms")}
+    return {
+        k: float(np.sqrt(np.sum(np.asarray(curve[k])[sel] ** 2)))
+        for k in ("truth_rms", "dem_rms", "error_rms")
+    }
 
 
 def resolution_figures(dem, truth, features: list[dict] | None = None) -> dict:
@@ -375,9 +436,12 @@ def resolution_figures(dem, truth, features: list[dict] | None = None) -> dict:
     ``KEEPS_AT_MM``), ``band_20_40mm`` (rms, m) and, with the features of
     ``truth/features.json``, the per-feature figures of ``feature_figures``."""
     curve = transfer_curve(dem.data, truth.data, dem.res)
-    out = {"half_transfer_mm": half_transfer_mm(curve),
-           "keeps": dict(zip((f"{w:g}" for w in KEEPS_AT_MM), transfer_at(curve, KEEPS_AT_MM))),
-           "band_20_40mm": band_rms(curve, 20.0, 40.0), "curve": curve}
+    out = {
+        "half_transfer_mm": half_transfer_mm(curve),
+        "keeps": dict(zip((f"{w:g}" for w in KEEPS_AT_MM), transfer_at(curve, KEEPS_AT_MM))),
+        "band_20_40mm": band_rms(curve, 20.0, 40.0),
+        "curve": curve,
+    }
     if features is not None:
         out.update(feature_figures(dem.data, truth.data, dem.x0, dem.y_top, dem.res, features))
     return out

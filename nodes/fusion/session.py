@@ -24,6 +24,7 @@ start, are an earlier run's into the same folder and ignored); ``record_inputs``
 ``dem/pel_dem_inputs.json`` (per finished pass: the pair ids fused, in order, and how many came
 from files), from which a restarted session also knows which passes are already done.
 """
+
 from __future__ import annotations
 
 import json
@@ -36,8 +37,15 @@ from pathlib import Path
 import numpy as np
 
 from nodes.failures import FailureLog
-from nodes.fusion.dem import (DemGrid, FusedDem, FusionError, MedianAccumulator, hillshade,
-                              ortho_heights, write_png)
+from nodes.fusion.dem import (
+    DemGrid,
+    FusedDem,
+    FusionError,
+    MedianAccumulator,
+    hillshade,
+    ortho_heights,
+    write_png,
+)
 from nodes.geotiff import write_raster
 
 INPUTS_FILE = "pel_dem_inputs.json"
@@ -52,27 +60,38 @@ class PassState:
     dirty: bool = False
     done: bool = False
     last_write: float = 0.0
-    write_s: float = 0.0             # how long the last preview took
-    last_add: float = 0.0            # monotonic time of the last depth map or announcement
-    fused: list = field(default_factory=list)   # pair ids in the order fused
-    from_files: int = 0              # of those, read from depth files (caught up)
-    path: str = ""                   # the pass's DEM once finished
+    write_s: float = 0.0  # how long the last preview took
+    last_add: float = 0.0  # monotonic time of the last depth map or announcement
+    fused: list = field(default_factory=list)  # pair ids in the order fused
+    from_files: int = 0  # of those, read from depth files (caught up)
+    path: str = ""  # the pass's DEM once finished
     failed: dict = field(default_factory=dict)  # pair id -> reason: refused or unreadable
-    ids: set | None = None           # the pair ids announced (pass_complete.json), if known
+    ids: set | None = None  # the pair ids announced (pass_complete.json), if known
 
     def n_failed(self) -> int:
         """Failed pairs that count towards completion: those the pass announced."""
         return 0 if self.ids is None else sum(p in self.ids for p in self.failed)
 
 
-def write_dem(out_dir: str | Path, stem: str, grid: DemGrid, fused: FusedDem,
-              tags: dict | None = None, layers: bool = True, cog: bool = False) -> Path:
+def write_dem(
+    out_dir: str | Path,
+    stem: str,
+    grid: DemGrid,
+    fused: FusedDem,
+    tags: dict | None = None,
+    layers: bool = True,
+    cog: bool = False,
+) -> Path:
     """Write ``<stem>.tif`` (float32 heights, m, bin frame, nodata set; ``cog``: a Cloud
     Optimized GeoTIFF), its hillshade ``<stem>.png`` and, with ``layers``, the quality layers
     ``<stem>_{count,mad,filled,edges}``."""
     out = Path(out_dir)
-    t = {"n_fused": fused.n_fused, "filled_fraction": f"{fused.filled.mean():.5f}",
-         "units": "metres, bin frame", **(tags or {})}
+    t = {
+        "n_fused": fused.n_fused,
+        "filled_fraction": f"{fused.filled.mean():.5f}",
+        "units": "metres, bin frame",
+        **(tags or {}),
+    }
     path = write_raster(out / f"{stem}.tif", grid.raster(fused.height, t), cog=cog)
     if layers:
         write_raster(out / f"{stem}_count.tif", grid.raster(fused.count.astype(np.float32)))
@@ -86,21 +105,29 @@ def write_dem(out_dir: str | Path, stem: str, grid: DemGrid, fused: FusedDem,
 class FusionSession:
     """State of the fusion node; ``grid`` the DEM grid, ``out`` the run's folder."""
 
-    def __init__(self, grid: DemGrid, out: str | Path, preview_pass: str = "preview",
-                 final_pass: str = "refined", preview_period_s: float = 5.0,
-                 include=None, log: logging.Logger | None = None, max_edge_cells: float = 5.0,
-                 since: float | None = None):
+    def __init__(
+        self,
+        grid: DemGrid,
+        out: str | Path,
+        preview_pass: str = "preview",
+        final_pass: str = "refined",
+        preview_period_s: float = 5.0,
+        include=None,
+        log: logging.Logger | None = None,
+        max_edge_cells: float = 5.0,
+        since: float | None = None,
+    ):
         self.grid = grid
         self.out = Path(out)
         self.preview_pass, self.final_pass = preview_pass, final_pass
         self.preview_period_s = preview_period_s
-        self.include = include          # callable(dem Raster) -> index path, or None
+        self.include = include  # callable(dem Raster) -> index path, or None
         self.log = log or logging.getLogger("fusion")
         self.max_edge_cells = max_edge_cells
         self.passes: dict[str, PassState] = {}
         self.finished: dict[str, FusedDem] = {}
         self.index_path: Path | None = None
-        self.include_error = ""         # why the inclusion failed, if it did
+        self.include_error = ""  # why the inclusion failed, if it did
         self.failures = FailureLog(self.out, "fusion")
         # files of an earlier run into the same folder are older than this (epoch s): ignored
         self.since = since
@@ -123,14 +150,23 @@ class FusionSession:
             self.log.debug("ignored repeated depth map %s of pass %s", pair_id, pass_id)
             return None
         try:
-            r0, c0, win = ortho_heights(arrays["depth"], arrays["K"], arrays["R"], arrays["C"],
-                                        self.grid, arrays.get("valid"), self.max_edge_cells)
+            r0, c0, win = ortho_heights(
+                arrays["depth"],
+                arrays["K"],
+                arrays["R"],
+                arrays["C"],
+                self.grid,
+                arrays.get("valid"),
+                self.max_edge_cells,
+            )
         except (FusionError, KeyError) as e:
-            why = (f"depth map {pair_id} of pass {pass_id} refused: "
-                   f"{e if isinstance(e, FusionError) else f'no array {e}'}")
+            why = (
+                f"depth map {pair_id} of pass {pass_id} refused: "
+                f"{e if isinstance(e, FusionError) else f'no array {e}'}"
+            )
             self.log.error("%s", why)
             return self.fail(pass_id, pair_id, why)
-        if pair_id in st.failed:          # an unreadable file, then the map came after all
+        if pair_id in st.failed:  # an unreadable file, then the map came after all
             del st.failed[pair_id]
             self.failures.remove(pass_id, pair_id)
         st.acc.add_window(r0, c0, win)
@@ -150,6 +186,7 @@ class FusionSession:
         st.last_add = time.monotonic()
         if st.ids is None:
             from nodes.stereo import depth_files as df
+
             ann = self.out / df.DEPTH_DIR / st.pass_id / df.PASS_FILE
             try:
                 if ann.is_file() and self._current(ann):
@@ -189,15 +226,22 @@ class FusionSession:
     def failed(self, pass_id: str) -> list[dict]:
         """The failure records of the pairs of ``pass_id`` that count (see ``n_failed``)."""
         st = self._pass(pass_id)
-        return [r for r in self.failures.of_pass(pass_id) if st.ids is not None and r["item"] in st.ids]
+        return [
+            r for r in self.failures.of_pass(pass_id) if st.ids is not None and r["item"] in st.ids
+        ]
 
     def stale(self, timeout_s: float, now: float | None = None) -> list[str]:
         """Announced passes still short of depth maps with nothing new for ``timeout_s``:
         finish them with what came (a matcher that never answered must not hold the DEM)."""
         now = time.monotonic() if now is None else now
-        return [st.pass_id for st in self.passes.values()
-                if not st.done and st.expected is not None
-                and len(st.seen) + st.n_failed() < st.expected and now - st.last_add > timeout_s]
+        return [
+            st.pass_id
+            for st in self.passes.values()
+            if not st.done
+            and st.expected is not None
+            and len(st.seen) + st.n_failed() < st.expected
+            and now - st.last_add > timeout_s
+        ]
 
     def _maybe_complete(self, st: PassState) -> str | None:
         if st.done or st.expected is None or len(st.seen) + st.n_failed() < st.expected:
@@ -216,9 +260,14 @@ class FusionSession:
         st = self._pass(self.preview_pass)
         t0 = time.monotonic()
         fused = st.acc.fused()
-        path = write_dem(self.out / "dem", "pel_dem_preview", self.grid, fused,
-                         {"pass_id": st.pass_id, "n_expected": st.expected or -1},
-                         layers=st.done)
+        path = write_dem(
+            self.out / "dem",
+            "pel_dem_preview",
+            self.grid,
+            fused,
+            {"pass_id": st.pass_id, "n_expected": st.expected or -1},
+            layers=st.done,
+        )
         st.dirty, st.last_write = False, time.monotonic()
         st.write_s = st.last_write - t0
         return path, fused
@@ -233,8 +282,14 @@ class FusionSession:
             fused = st.acc.fused()
             stem = "pel_dem" if pass_id == self.final_pass else f"pel_dem_{pass_id}"
             # a product (not rewritten while it grows, as the preview is): a COG for GIS tools
-            path = write_dem(self.out / "dem", stem, self.grid, fused,
-                             {"pass_id": pass_id, "n_expected": st.expected or -1}, cog=True)
+            path = write_dem(
+                self.out / "dem",
+                stem,
+                self.grid,
+                fused,
+                {"pass_id": pass_id, "n_expected": st.expected or -1},
+                cog=True,
+            )
             if pass_id == self.final_pass and self.include is not None:
                 try:
                     self.index_path = Path(self.include(self.grid.raster(fused.height)))
@@ -246,8 +301,13 @@ class FusionSession:
         st.path = str(path)
         # the pairs are no longer needed; keep the seen ids for deduplication
         st.acc = MedianAccumulator(DemGrid(0, 1, 1, 1, 1))
-        self.log.info("pass %s complete: %d depth maps, %.2f %% filled -> %s", pass_id,
-                      fused.n_fused, 100 * fused.filled.mean(), path)
+        self.log.info(
+            "pass %s complete: %d depth maps, %.2f %% filled -> %s",
+            pass_id,
+            fused.n_fused,
+            100 * fused.filled.mean(),
+            path,
+        )
         return path, fused
 
     def _current(self, path: Path) -> bool:
@@ -262,6 +322,7 @@ class FusionSession:
         the cheap periodic sweep; at start, all of them). Returns the passes now complete.
         An unreadable file is logged and recorded as failed (``fail``), not read again."""
         from nodes.stereo import depth_files as df
+
         done = []
         for pdir in df.pass_dirs(self.out):
             st = self.passes.get(pdir.name)
@@ -307,9 +368,13 @@ class FusionSession:
         path = self.out / "dem" / INPUTS_FILE
         rec = self._read_inputs()
         st = self._pass(pass_id)
-        rec[pass_id] = {"pair_ids": st.fused, "n_fused": len(st.fused),
-                        "n_expected": st.expected if st.expected is not None else -1,
-                        "from_files": st.from_files, "dem": st.path}
+        rec[pass_id] = {
+            "pair_ids": st.fused,
+            "n_fused": len(st.fused),
+            "n_expected": st.expected if st.expected is not None else -1,
+            "from_files": st.from_files,
+            "dem": st.path,
+        }
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name("." + path.name + ".part")
         try:
@@ -339,8 +404,9 @@ class FusionSession:
                 st.fused = list(r["pair_ids"])
                 st.seen, st.from_files = set(st.fused), int(r.get("from_files", 0))
                 st.acc = MedianAccumulator(DemGrid(0, 1, 1, 1, 1))
-                self.log.info("pass %s already fused (%d depth maps) -> %s", pass_id,
-                              len(st.fused), st.path)
+                self.log.info(
+                    "pass %s already fused (%d depth maps) -> %s", pass_id, len(st.fused), st.path
+                )
 
     def progress(self, pass_id: str) -> tuple[int, int]:
         st = self._pass(pass_id)

@@ -5,6 +5,7 @@ pinhole cameras on a beam, exact z-depth maps by ray casting the analytic surfac
 synthetic base lunar DEM (slope + craters + white noise) in a polar IAU_2015 CRS.
 Everything is deterministic from ``seed``.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -18,6 +19,7 @@ from nodes.geotiff import Raster
 @dataclass
 class Terrain:
     """h(x, y) metres: plane + craters (centre x, y, radius, depth) + bumps (x, y, sigma, amp)."""
+
     z0: float = 0.0
     slope: tuple[float, float] = (0.0, 0.0)
     craters: list[tuple[float, float, float, float]] = field(default_factory=list)
@@ -26,10 +28,24 @@ class Terrain:
     @classmethod
     def random(cls, bx: float, by: float, seed: int = 0, n_craters: int = 6, n_bumps: int = 12):
         rng = np.random.default_rng(seed)
-        cr = [(rng.uniform(0, bx), rng.uniform(0, by), rng.uniform(0.03, 0.15) * min(bx, by),
-               rng.uniform(0.005, 0.03)) for _ in range(n_craters)]
-        bu = [(rng.uniform(0, bx), rng.uniform(0, by), rng.uniform(0.01, 0.05),
-               rng.uniform(-0.01, 0.02)) for _ in range(n_bumps)]
+        cr = [
+            (
+                rng.uniform(0, bx),
+                rng.uniform(0, by),
+                rng.uniform(0.03, 0.15) * min(bx, by),
+                rng.uniform(0.005, 0.03),
+            )
+            for _ in range(n_craters)
+        ]
+        bu = [
+            (
+                rng.uniform(0, bx),
+                rng.uniform(0, by),
+                rng.uniform(0.01, 0.05),
+                rng.uniform(-0.01, 0.02),
+            )
+            for _ in range(n_bumps)
+        ]
         return cls(0.0, (0.01, -0.005), cr, bu)
 
     def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -47,6 +63,7 @@ class Terrain:
 def nadir_rotation(roll: float = 0.0, pitch: float = 0.0, yaw: float = 0.0) -> np.ndarray:
     """R bin -> camera of a downward camera (x_cam = x_bin, y_cam = -y_bin), small angles rad."""
     import cv2
+
     R0 = np.diag([1.0, -1.0, -1.0])
     dR, _ = cv2.Rodrigues(np.array([roll, pitch, yaw], np.float64))
     return dR @ R0
@@ -62,9 +79,19 @@ class View:
     height: int
 
 
-def beam_views(bin_x: float, bin_y: float, width: int, height: int, f: float, dist: float,
-               overlap_along: float = 0.8, overlap_across: float = 0.5, n_cams: int | None = None,
-               seed: int = 0, rot_sigma: float = 0.0) -> list[View]:
+def beam_views(
+    bin_x: float,
+    bin_y: float,
+    width: int,
+    height: int,
+    f: float,
+    dist: float,
+    overlap_along: float = 0.8,
+    overlap_across: float = 0.5,
+    n_cams: int | None = None,
+    seed: int = 0,
+    rot_sigma: float = 0.0,
+) -> list[View]:
     """Downward views covering ``bin_x`` x ``bin_y`` m from ``dist`` m with focal ``f`` px.
 
     The footprint is ``width * dist / f`` along x; stations step by ``(1 - overlap_along)``
@@ -89,10 +116,11 @@ def beam_views(bin_x: float, bin_y: float, width: int, height: int, f: float, di
 
 def true_depth(terrain: Terrain, view: View, iterations: int = 30) -> np.ndarray:
     """z-depth (h, w) float32 metres of ``terrain`` seen by ``view`` (ray casting)."""
-    u, v = np.meshgrid(np.arange(view.width, dtype=np.float64),
-                       np.arange(view.height, dtype=np.float64))
+    u, v = np.meshgrid(
+        np.arange(view.width, dtype=np.float64), np.arange(view.height, dtype=np.float64)
+    )
     rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(view.K).T
-    d = rays @ view.R                    # bin-frame direction per unit camera z
+    d = rays @ view.R  # bin-frame direction per unit camera z
     C = view.C
     # fixed point on the camera z: C_z + t d_z = h(C_xy + t d_xy); converges for slopes < 1
     t = np.full(u.shape, C[2] - terrain.z0)
@@ -107,8 +135,14 @@ def true_depth(terrain: Terrain, view: View, iterations: int = 30) -> np.ndarray
     return t.astype(np.float32)
 
 
-def corrupt(depth: np.ndarray, sigma: float, outlier_fraction: float, seed: int,
-            outlier_amp: float = 0.05, invalid_fraction: float = 0.0) -> np.ndarray:
+def corrupt(
+    depth: np.ndarray,
+    sigma: float,
+    outlier_fraction: float,
+    seed: int,
+    outlier_amp: float = 0.05,
+    invalid_fraction: float = 0.0,
+) -> np.ndarray:
     """Depth with Gaussian noise (``sigma`` m), uniform outliers (+-``outlier_amp`` m), holes."""
     rng = np.random.default_rng(seed)
     d = depth + rng.normal(0, sigma, depth.shape).astype(np.float32)
@@ -126,9 +160,16 @@ def truth_raster(terrain: Terrain, grid: DemGrid) -> np.ndarray:
     return terrain(X, Y).astype(np.float32)
 
 
-def synthetic_base(centre_xy: tuple[float, float], size_m: float = 8000.0, res: float = 10.0,
-                   slope_deg: tuple[float, float] = (2.0, 1.0), noise_m: float = 1.0,
-                   n_craters: int = 25, seed: int = 0, crs: str = "IAU_2015:30135") -> Raster:
+def synthetic_base(
+    centre_xy: tuple[float, float],
+    size_m: float = 8000.0,
+    res: float = 10.0,
+    slope_deg: tuple[float, float] = (2.0, 1.0),
+    noise_m: float = 1.0,
+    n_craters: int = 25,
+    seed: int = 0,
+    crs: str = "IAU_2015:30135",
+) -> Raster:
     """A Kaguya-like base DEM: plane of ``slope_deg`` (x, y), craters, white noise ``noise_m``."""
     rng = np.random.default_rng(seed)
     n = int(round(size_m / res))
@@ -141,7 +182,7 @@ def synthetic_base(centre_xy: tuple[float, float], size_m: float = 8000.0, res: 
     for _ in range(n_craters):
         cx, cy = rng.uniform(-size_m / 2, size_m / 2, 2)
         r = rng.uniform(50, 600)
-        q = ((X - cx) ** 2 + (Y - cy) ** 2) / r ** 2
+        q = ((X - cx) ** 2 + (Y - cy) ** 2) / r**2
         h += 0.15 * r * np.exp(-1.5 * q) * (1.5 * q - 1.0)
     h += rng.normal(0, noise_m, h.shape)
     return Raster(h.astype(np.float32), float(x0), float(y_top), float(res), crs)

@@ -12,6 +12,7 @@ endpoint (CURVE with the node's keys when it is not loopback), until stopped.
 of HIL requests that name none: ``site_enu`` (the tiles' CRS x, y, z up at the site) or
 ``moon_body_fixed`` (IAU_2015 Moon body-fixed Cartesian, m; see ``frames.py``).
 """
+
 from __future__ import annotations
 
 import gc
@@ -25,72 +26,100 @@ from nodes.lander_camera.scene import SceneError
 from nodes.runtime import Node
 
 PARAMS = {
-    "index": (str, ""),              # tiles/index.json; "" = wait for tiles_ready
-    "mode": (str, "descent"),        # descent | hil
-    "out_dir": (str, ""),            # descent frames, poses.json, poses.csv
+    "index": (str, ""),  # tiles/index.json; "" = wait for tiles_ready
+    "mode": (str, "descent"),  # descent | hil
+    "out_dir": (str, ""),  # descent frames, poses.json, poses.csv
     "n_frames": (int, 60),
     "width": (int, 1024),
     "height": (int, 1024),
     "fov_deg": (float, 50.0),
-    "dist": (list, [0.0, 0.0, 0.0, 0.0, 0.0]),   # k1 k2 p1 p2 k3
+    "dist": (list, [0.0, 0.0, 0.0, 0.0, 0.0]),  # k1 k2 p1 p2 k3
     "sun_az_deg": (float, 135.0),
     "sun_el_deg": (float, 1.5),
     "sun_facing_site": (bool, False),  # true: sun_az_deg from the site's slope (it faces the sun)
     "curvature": (bool, True),
     "albedo": (float, 0.12),
-    "ambient": (float, 1e-3),        # diffuse light in the shadows / sunlight (photometry.py)
-    "exposure": (str, "auto"),       # auto | I/F at full scale, e.g. "0.05"
+    "ambient": (float, 1e-3),  # diffuse light in the shadows / sunlight (photometry.py)
+    "exposure": (str, "auto"),  # auto | I/F at full scale, e.g. "0.05"
     "noise": (bool, True),
     "seed": (int, 0),
     "lod_bias": (float, 1.0),
-    "dequantise": (bool, True),      # heights in whole steps (LOLA): smoothed below the step
-    "detail_m": (float, 0.0),        # procedural detail over this square at touchdown; 0 = off
-    "detail_factor": (int, 4),       # its cells: the finest tile's / this
+    "dequantise": (bool, True),  # heights in whole steps (LOLA): smoothed below the step
+    "detail_m": (float, 0.0),  # procedural detail over this square at touchdown; 0 = off
+    "detail_factor": (int, 4),  # its cells: the finest tile's / this
     "detail_seed": (int, 0),
-    "landing_sites": (str, ""),      # landing_sites.json (bin frame): touch down on the first
+    "landing_sites": (str, ""),  # landing_sites.json (bin frame): touch down on the first
     "h0": (float, 20000.0),
     "offset_m": (float, 8000.0),
     "approach_az_deg": (float, 200.0),
     "duration_s": (float, 600.0),
     "write_range": (bool, True),
-    "truth_layers": (list, []),      # descent: per frame truth/NNNNN.npz of these (truth.py)
-    "features": (str, ""),           # truth/features.json (bin frame): stones in the hazard layer
+    "truth_layers": (list, []),  # descent: per frame truth/NNNNN.npz of these (truth.py)
+    "features": (str, ""),  # truth/features.json (bin frame): stones in the hazard layer
     "service": (str, "lander_camera/render"),
-    "hil_endpoint": (str, ""),       # mode hil: the open protocol (PROTOCOL.md) bound here
-    "frame": (str, "site_enu"),      # poses of HIL requests (default) and poses.json/csv:
-                                     # site_enu | moon_body_fixed (frames.py)
+    "hil_endpoint": (str, ""),  # mode hil: the open protocol (PROTOCOL.md) bound here
+    "frame": (str, "site_enu"),  # poses of HIL requests (default) and poses.json/csv:
+    # site_enu | moon_body_fixed (frames.py)
     "exit_when_done": (bool, True),
 }
 
 
 def make_renderer(p: dict, index_path: str, log):
+    import psutil
+
     from nodes.lander_camera.camera import PinholeCamera
     from nodes.lander_camera.render import Renderer
     from nodes.lander_camera.scene import load_scene, site_facing_azimuth
-    import psutil
+
     az = site_facing_azimuth(index_path) if p["sun_facing_site"] else p["sun_az_deg"]
     if p["sun_facing_site"]:
         log.info("sun azimuth %.1f deg: facing the site's slope", az)
     detail = None
     if p["detail_m"] > 0:
         from nodes.lander_camera.scene import load_index
+
         site = load_index(index_path)["site"]
-        centre = touchdown_xy(site, p["landing_sites"]) if p["landing_sites"] else (site["x"], site["y"])
-        detail = {"centre": centre, "size_m": p["detail_m"], "factor": p["detail_factor"],
-                  "seed": p["detail_seed"]}
-    scene = load_scene(index_path, az, p["sun_el_deg"], p["curvature"], dequantise=p["dequantise"],
-                       detail=detail, log=log)
+        centre = (
+            touchdown_xy(site, p["landing_sites"]) if p["landing_sites"] else (site["x"], site["y"])
+        )
+        detail = {
+            "centre": centre,
+            "size_m": p["detail_m"],
+            "factor": p["detail_factor"],
+            "seed": p["detail_seed"],
+        }
+    scene = load_scene(
+        index_path,
+        az,
+        p["sun_el_deg"],
+        p["curvature"],
+        dequantise=p["dequantise"],
+        detail=detail,
+        log=log,
+    )
     cam = PinholeCamera.from_fov(p["width"], p["height"], p["fov_deg"], p["dist"])
     exposure = p["exposure"] if p["exposure"] == "auto" else float(p["exposure"])
-    r = Renderer(scene, cam, p["albedo"], exposure, p["noise"], p["seed"], p["lod_bias"],
-                 ambient=p["ambient"])
+    r = Renderer(
+        scene,
+        cam,
+        p["albedo"],
+        exposure,
+        p["noise"],
+        p["seed"],
+        p["lod_bias"],
+        ambient=p["ambient"],
+    )
     # what is loaded now lives as long as the node: out of the garbage collector's sight, so
     # that a full collection (tens of ms over the imported modules) does not land in a frame
     gc.collect()
     gc.freeze()
-    log.info("tiles %s: %s, %.0f MB of pyramids, rss %.0f MB", index_path,
-             ", ".join(f"{L.name} {L.res:g} m {L.height.shape}" for L in scene.layers),
-             scene.nbytes / 1e6, psutil.Process().memory_info().rss / 1e6)
+    log.info(
+        "tiles %s: %s, %.0f MB of pyramids, rss %.0f MB",
+        index_path,
+        ", ".join(f"{L.name} {L.res:g} m {L.height.shape}" for L in scene.layers),
+        scene.nbytes / 1e6,
+        psutil.Process().memory_info().rss / 1e6,
+    )
     return r
 
 
@@ -100,11 +129,13 @@ def touchdown_xy(site: dict, landing_sites: str) -> tuple[float, float]:
     placement the tile index records (``site.bin_centre``, ``site.scale``, ``heading_deg``);
     the placed DEM's centre when the file lists no site."""
     import json
+
     from nodes.fusion.blend import bin_to_crs
+
     doc = json.loads(Path(landing_sites).read_text())
     if doc.get("frame") != "bin" or not isinstance(doc.get("sites"), list):
         raise ValueError(f"{landing_sites}: needs frame 'bin' and a list 'sites'")
-    if not doc["sites"]:          # a terrain without a landing site (model 1): its centre
+    if not doc["sites"]:  # a terrain without a landing site (model 1): its centre
         return site["x"], site["y"]
     if "bin_centre" not in site:
         raise ValueError("the tile index does not record the bin placement (site.bin_centre)")
@@ -117,27 +148,47 @@ def run_descent(node: Node, renderer, images) -> int:
     from nodes.lander_camera.descent import render_descent
     from nodes.lander_camera.hil import image_fields
     from nodes.lander_camera.trajectory import descent
+
     p = node.params
     s = renderer.scene
     site = np.array([s.site["x"], s.site["y"], 0.0])
     if p["landing_sites"]:
         site[:2] = touchdown_xy(s.site, p["landing_sites"])
-        node.log.info("touchdown on the landing site at x=%.1f y=%.1f (%s)", *site[:2], p["landing_sites"])
+        node.log.info(
+            "touchdown on the landing site at x=%.1f y=%.1f (%s)", *site[:2], p["landing_sites"]
+        )
     site[2] = float(s.height(site[0], site[1]))
-    poses = descent(site, p["n_frames"], p["h0"], offset_m=p["offset_m"],
-                    approach_az_deg=p["approach_az_deg"], duration_s=p["duration_s"])
+    poses = descent(
+        site,
+        p["n_frames"],
+        p["h0"],
+        offset_m=p["offset_m"],
+        approach_az_deg=p["approach_az_deg"],
+        duration_s=p["duration_s"],
+    )
 
     sf = s.site_frame if p["frame"] != "site_enu" else None
 
     def progress(k, n, f):
-        images.send("lander_image", *image_fields(f, k, p["frame"], sf), sim_time=f.t,
-                    frame_id=p["frame"])
-        node.log.info("descent frame %d/%d: altitude %.0f m, %.2f s", k + 1, n, f.altitude_m, f.render_s)
+        images.send(
+            "lander_image", *image_fields(f, k, p["frame"], sf), sim_time=f.t, frame_id=p["frame"]
+        )
+        node.log.info(
+            "descent frame %d/%d: altitude %.0f m, %.2f s", k + 1, n, f.altitude_m, f.render_s
+        )
 
-    recs = render_descent(renderer, poses, p["out_dir"], progress, p["write_range"],
-                          stop=lambda: node.stopping, frame=p["frame"],
-                          layers=tuple(p["truth_layers"]), stones=load_stones(p, s.site, node.log),
-                          landing_sites=load_landing_sites(p, s.site, node.log))
+    recs = render_descent(
+        renderer,
+        poses,
+        p["out_dir"],
+        progress,
+        p["write_range"],
+        stop=lambda: node.stopping,
+        frame=p["frame"],
+        layers=tuple(p["truth_layers"]),
+        stones=load_stones(p, s.site, node.log),
+        landing_sites=load_landing_sites(p, s.site, node.log),
+    )
     return len(recs)
 
 
@@ -147,7 +198,9 @@ def load_stones(p: dict, site: dict, log):
     if not p["features"]:
         return None
     import json
+
     from nodes.lander_camera.truth import stones_in_crs
+
     try:
         stones = stones_in_crs(json.loads(Path(p["features"]).read_text()), site)
     except (OSError, ValueError, KeyError, TypeError) as e:
@@ -163,7 +216,9 @@ def load_landing_sites(p: dict, site: dict, log):
     if not p["landing_sites"]:
         return None
     import json
+
     from nodes.lander_camera.truth import landing_sites_in_crs
+
     try:
         return landing_sites_in_crs(json.loads(Path(p["landing_sites"]).read_text()), site)
     except (OSError, ValueError, KeyError, TypeError) as e:
@@ -175,14 +230,20 @@ def answer(hil, body) -> tuple[dict, object, str]:
     """(reply body, frame or None, pose frame) of one HIL request; a failed one gives
     ``hil.error_reply`` (``ok`` false, the reason in ``error``) and no frame."""
     from nodes.lander_camera.hil import RequestError, error_reply
+
     if hil is None:
-        return error_reply(RequestError("no tile set loaded yet (waiting for tiles_ready)"), body), None, ""
+        return (
+            error_reply(RequestError("no tile set loaded yet (waiting for tiles_ready)"), body),
+            None,
+            "",
+        )
     try:
         rep, f, frame = hil.handle(body)
     except (RequestError, ValueError) as e:
         return error_reply(e, body), None, ""
-    except Exception as e:       # a fault of the server: the client hears of it, the node goes on
+    except Exception as e:  # a fault of the server: the client hears of it, the node goes on
         import logging
+
         logging.getLogger("regolab.lander_camera").exception("HIL request failed")
         return error_reply(RuntimeError(f"internal error {type(e).__name__}: {e}"), body), None, ""
     rep["ok"] = True
@@ -194,8 +255,13 @@ def publish(images, hil, f, frame: str) -> None:
     if f is None:
         return
     from nodes.lander_camera.hil import image_fields
-    images.send("lander_image", *image_fields(f, hil.last_request_id, frame, hil.site_frame(frame)),
-                sim_time=f.t, frame_id=frame)
+
+    images.send(
+        "lander_image",
+        *image_fields(f, hil.last_request_id, frame, hil.site_frame(frame)),
+        sim_time=f.t,
+        frame_id=frame,
+    )
 
 
 def serve_open(sock, hil, images, log) -> None:
@@ -203,7 +269,9 @@ def serve_open(sock, hil, images, log) -> None:
     frame is the msgpack request, the frames before it the envelope the reply goes back with."""
     import msgpack
     import zmq
+
     from nodes.lander_camera.hil import RequestError, error_reply
+
     while True:
         try:
             frames = sock.recv_multipart(zmq.NOBLOCK, copy=False)
@@ -213,17 +281,26 @@ def serve_open(sock, hil, images, log) -> None:
         body = None
         try:
             body = msgpack.unpackb(payload.buffer, raw=False, strict_map_key=True)
-        except Exception as e:       # msgpack raises several types for bad bytes
-            rep, f, frame = error_reply(RequestError(f"the request is not a msgpack map: {e}")), None, ""
+        except Exception as e:  # msgpack raises several types for bad bytes
+            rep, f, frame = (
+                error_reply(RequestError(f"the request is not a msgpack map: {e}")),
+                None,
+                "",
+            )
         else:
             rep, f, frame = answer(hil, body)
         if not rep.get("ok"):
             log.info("HIL request refused: %s", rep.get("error"))
         try:
             data = msgpack.packb(rep, use_bin_type=True)
-        except (TypeError, ValueError, OverflowError) as e:     # a value msgpack cannot carry
+        except (TypeError, ValueError, OverflowError) as e:  # a value msgpack cannot carry
             log.exception("HIL reply not packed")
-            data, f = msgpack.packb(error_reply(RuntimeError(f"internal error packing the reply: {e}"), body)), None
+            data, f = (
+                msgpack.packb(
+                    error_reply(RuntimeError(f"internal error packing the reply: {e}"), body)
+                ),
+                None,
+            )
         sock.send_multipart([*envelope, data], copy=False)
         del rep, data
         publish(images, hil, f, frame)
@@ -232,12 +309,14 @@ def serve_open(sock, hil, images, log) -> None:
 def record_failure(index: str, e: Exception) -> None:
     """A tile set that cannot be loaded, in ``$REGOLAB_OUT/failures/`` for the report."""
     import os
+
     from nodes.failures import FailureLog
+
     if os.environ.get("REGOLAB_OUT"):
         try:
             FailureLog(os.environ["REGOLAB_OUT"], "lander_camera").add("descent", index, str(e))
         except OSError:
-            pass            # the log line above already names the tile
+            pass  # the log line above already names the tile
 
 
 def main(argv=None) -> int:
@@ -250,12 +329,14 @@ def main(argv=None) -> int:
         node.log.error("param out_dir is required in mode descent")
         return 2
     from nodes.lander_camera.frames import FrameError, check_frame
+
     try:
         check_frame(p["frame"])
     except FrameError as e:
         node.log.error("param frame: %s", e)
         return 2
     from nodes.lander_camera.truth import LAYERS
+
     bad = [x for x in p["truth_layers"] if x not in LAYERS]
     if bad:
         node.log.error("param truth_layers: unknown %s (known: %s)", bad, ", ".join(LAYERS))
@@ -271,7 +352,7 @@ def main(argv=None) -> int:
         try:
             renderer = make_renderer(p, p["index"], node.log)
             if p["frame"] != "site_enu":
-                renderer.scene.site_frame     # fails here, not at the first pose
+                renderer.scene.site_frame  # fails here, not at the first pose
         except (SceneError, RasterError, ValueError) as e:
             node.log.error("param index %s: %s", p["index"], e)
             record_failure(p["index"], e)
@@ -282,10 +363,13 @@ def main(argv=None) -> int:
     open_sock = None
     if p["mode"] == "hil":
         from nodes.lander_camera.hil import HilServer
+
         node.service(p["service"])
         if p["hil_endpoint"]:
             import zmq
+
             from nodes.runtime.transport import TransportError
+
             try:
                 open_sock = node.bind_socket("hil", zmq.ROUTER, p["hil_endpoint"])
             except TransportError as e:
@@ -310,8 +394,12 @@ def main(argv=None) -> int:
             go = True
         elif ev.kind == "service":
             if renderer is not None and (hil is None or hil.base is not renderer):
-                hil = HilServer(renderer, p["frame"], stones=load_stones(p, renderer.scene.site, node.log),
-                                landing_sites=load_landing_sites(p, renderer.scene.site, node.log))
+                hil = HilServer(
+                    renderer,
+                    p["frame"],
+                    stones=load_stones(p, renderer.scene.site, node.log),
+                    landing_sites=load_landing_sites(p, renderer.scene.site, node.log),
+                )
             body, f, frame = answer(hil, ev.msg.fields["body"])
             if f is None and not body.get("ok", True):
                 ev.reply(error=body["error"])
@@ -321,8 +409,12 @@ def main(argv=None) -> int:
             publish(images, hil, f, frame)
         elif ev.kind == "socket" and ev.port == "hil":
             if renderer is not None and (hil is None or hil.base is not renderer):
-                hil = HilServer(renderer, p["frame"], stones=load_stones(p, renderer.scene.site, node.log),
-                                landing_sites=load_landing_sites(p, renderer.scene.site, node.log))
+                hil = HilServer(
+                    renderer,
+                    p["frame"],
+                    stones=load_stones(p, renderer.scene.site, node.log),
+                    landing_sites=load_landing_sites(p, renderer.scene.site, node.log),
+                )
             serve_open(open_sock, hil, images, node.log)
         if go:
             started = True

@@ -6,13 +6,14 @@ conventions and one record per frame) and ``poses.csv`` (t, centre, quaternion w
 pose frame), the poses in the site's tangent frame or the Moon's body-fixed one (``frames``);
 with truth layers asked for, ``truth/00000.npz`` ... (``truth.LAYERS``, one array each).
 """
+
 from __future__ import annotations
 
 import csv
 import json
 import os
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Callable, Iterable
 
 import cv2
 import numpy as np
@@ -23,7 +24,7 @@ from .render import Frame, Renderer
 FRAME_TEXT = {
     SITE_ENU: "site_enu: x east, y north of the tile CRS, z up above the site's tangent plane (m)",
     MOON_BODY_FIXED: "moon_body_fixed: IAU_2015 Moon body-fixed Cartesian (m from the centre, "
-                     "X to lat 0 lon 0, Z to the north pole)",
+    "X to lat 0 lon 0, Z to the north pole)",
 }
 from .trajectory import Pose
 
@@ -38,17 +39,32 @@ def _atomic_imwrite(path: Path, img: np.ndarray) -> None:
 def quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
     """(w, x, y, z) of the rotation matrix R (scene -> camera)."""
     from scipy.spatial.transform import Rotation
+
     x, y, z, w = Rotation.from_matrix(R).as_quat()
     return float(w), float(x), float(y), float(z)
 
 
-def write_frame(out: Path, k: int, f: Frame, write_range: bool = True, frame: str = SITE_ENU,
-                site_frame: SiteFrame | None = None, layers: dict | None = None) -> dict:
+def write_frame(
+    out: Path,
+    k: int,
+    f: Frame,
+    write_range: bool = True,
+    frame: str = SITE_ENU,
+    site_frame: SiteFrame | None = None,
+    layers: dict | None = None,
+) -> dict:
     _atomic_imwrite(out / f"{k:05d}.png", f.image)
     R, C = (f.R, f.C) if frame == SITE_ENU else site_frame.pose_to(frame, f.R, f.C)
-    rec = {"frame": k, "t": f.t, "image": f"{k:05d}.png", "R": R.tolist(),
-           "C": C.tolist(), "altitude_m": f.altitude_m, "full_scale_if": f.full_scale,
-           "render_s": f.render_s}
+    rec = {
+        "frame": k,
+        "t": f.t,
+        "image": f"{k:05d}.png",
+        "R": R.tolist(),
+        "C": C.tolist(),
+        "altitude_m": f.altitude_m,
+        "full_scale_if": f.full_scale,
+        "render_s": f.render_s,
+    }
     if write_range:
         _atomic_imwrite(out / "range" / f"{k:05d}.tiff", f.range)
         rec["range"] = f"range/{k:05d}.tiff"
@@ -67,20 +83,49 @@ def write_poses(out: Path, records: list[dict], meta: dict) -> None:
     tmp = out / ".poses.csv.part"
     with open(tmp, "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["frame", "t", "x", "y", "z", "qw", "qx", "qy", "qz", "altitude_m", "image",
-                    "pose_frame"])
+        w.writerow(
+            [
+                "frame",
+                "t",
+                "x",
+                "y",
+                "z",
+                "qw",
+                "qx",
+                "qy",
+                "qz",
+                "altitude_m",
+                "image",
+                "pose_frame",
+            ]
+        )
         for r in records:
-            w.writerow([r["frame"], f"{r['t']:.6f}", *(f"{c:.4f}" for c in r["C"]),
-                        *(f"{q:.9f}" for q in quaternion(np.array(r["R"]))),
-                        f"{r['altitude_m']:.3f}", r["image"], meta.get("pose_frame", SITE_ENU)])
+            w.writerow(
+                [
+                    r["frame"],
+                    f"{r['t']:.6f}",
+                    *(f"{c:.4f}" for c in r["C"]),
+                    *(f"{q:.9f}" for q in quaternion(np.array(r["R"]))),
+                    f"{r['altitude_m']:.3f}",
+                    r["image"],
+                    meta.get("pose_frame", SITE_ENU),
+                ]
+            )
     os.replace(tmp, out / "poses.csv")
 
 
-def render_descent(renderer: Renderer, poses: Iterable[Pose], out_dir: str | os.PathLike,
-                   progress: Callable[[int, int, Frame], None] | None = None,
-                   write_range: bool = True, stop: Callable[[], bool] | None = None,
-                   frame: str = SITE_ENU, layers: tuple = (), stones=None,
-                   landing_sites=None) -> list[dict]:
+def render_descent(
+    renderer: Renderer,
+    poses: Iterable[Pose],
+    out_dir: str | os.PathLike,
+    progress: Callable[[int, int, Frame], None] | None = None,
+    write_range: bool = True,
+    stop: Callable[[], bool] | None = None,
+    frame: str = SITE_ENU,
+    layers: tuple = (),
+    stones=None,
+    landing_sites=None,
+) -> list[dict]:
     """Render ``poses`` (scene frame) into ``out_dir`` (NNNNN.png, range/NNNNN.tiff,
     poses.json, poses.csv), the poses written in ``frame`` ("site_enu" or
     "moon_body_fixed"); poses.json also holds the transform between the two
@@ -95,6 +140,7 @@ def render_descent(renderer: Renderer, poses: Iterable[Pose], out_dir: str | os.
     """
     check_frame(frame)
     from .truth import LAYERS, truth_layers
+
     bad = [x for x in layers if x not in LAYERS]
     if bad:
         raise ValueError(f"unknown truth layers {bad} (known: {', '.join(LAYERS)})")
@@ -113,14 +159,24 @@ def render_descent(renderer: Renderer, poses: Iterable[Pose], out_dir: str | os.
         if frame != SITE_ENU:
             raise
         sf = None
-    meta = {"format": "regolab-descent", "version": 1, "pose_frame": frame,
-            "frame": FRAME_TEXT[frame],
-            "pose": "R rotates frame vectors into the camera (x right, y down, z forward); C centre",
-            "camera": {"width": cam.width, "height": cam.height, "K": cam.K.tolist(),
-                       "dist": cam.dist.tolist()},
-            "sun": {"azimuth_deg": s.sun_az_deg, "elevation_deg": s.sun_el_deg},
-            "crs": s.crs, "site": s.site, "range": "float32 TIFF, metres along each pixel's ray, NaN = sky",
-            "image": "16-bit PNG, 65535 = full_scale_if (I/F)"}
+    meta = {
+        "format": "regolab-descent",
+        "version": 1,
+        "pose_frame": frame,
+        "frame": FRAME_TEXT[frame],
+        "pose": "R rotates frame vectors into the camera (x right, y down, z forward); C centre",
+        "camera": {
+            "width": cam.width,
+            "height": cam.height,
+            "K": cam.K.tolist(),
+            "dist": cam.dist.tolist(),
+        },
+        "sun": {"azimuth_deg": s.sun_az_deg, "elevation_deg": s.sun_el_deg},
+        "crs": s.crs,
+        "site": s.site,
+        "range": "float32 TIFF, metres along each pixel's ray, NaN = sky",
+        "image": "16-bit PNG, 65535 = full_scale_if (I/F)",
+    }
     if sf is not None:
         meta["site_frame"] = sf.describe()
     records = []
@@ -128,8 +184,18 @@ def render_descent(renderer: Renderer, poses: Iterable[Pose], out_dir: str | os.
         if stop is not None and stop():
             break
         f = renderer.render(p.R, p.C, p.t)
-        tl = (truth_layers(renderer, f, layers, sf if frame != SITE_ENU else None, stones=stones,
-                           landing_sites=landing_sites) if layers else None)
+        tl = (
+            truth_layers(
+                renderer,
+                f,
+                layers,
+                sf if frame != SITE_ENU else None,
+                stones=stones,
+                landing_sites=landing_sites,
+            )
+            if layers
+            else None
+        )
         records.append(write_frame(out, k, f, write_range, frame, sf, tl))
         write_poses(out, records, meta)
         if progress is not None:
@@ -152,8 +218,9 @@ def strip(rows: list[list[np.ndarray]], labels: list[list[str]], tile: int = 256
         for img, lab in zip(imgs, labs):
             c = cv2.resize(to_8bit(img), (tile, tile), interpolation=cv2.INTER_AREA)
             c = cv2.cvtColor(c, cv2.COLOR_GRAY2BGR)
-            cv2.putText(c, lab, (6, tile - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 255, 255), 1,
-                        cv2.LINE_AA)
+            cv2.putText(
+                c, lab, (6, tile - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 255, 255), 1, cv2.LINE_AA
+            )
             cells.append(c)
         out_rows.append(np.concatenate(cells, axis=1))
     return np.concatenate(out_rows, axis=0)

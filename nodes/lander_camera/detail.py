@@ -17,6 +17,7 @@ than the DEM's cell, drawn from a generator seeded by ``seed`` (the same seed, t
 surface). Both are tapered to zero over the square's border band, where the layer is
 exactly the bilinear surface it lies on: no seam.
 """
+
 from __future__ import annotations
 
 import math
@@ -50,6 +51,7 @@ def dequantise(h: np.ndarray, q: float, sigma_px: float = 0.7, iters: int = 100)
     """(rows, cols) float32 heights quantised to steps of ``q`` metres -> a smooth surface
     within q/2 of every stored height (see the module docstring); NaN stays NaN."""
     from scipy.ndimage import gaussian_filter
+
     h0 = np.asarray(h, np.float64)
     ok = np.isfinite(h0)
     lo, hi = h0 - 0.5 * q, h0 + 0.5 * q
@@ -72,7 +74,7 @@ def radial_spectrum(h: np.ndarray, res: float) -> tuple[np.ndarray, np.ndarray]:
     z = z - (A @ coef).reshape(n, n)
     w = np.outer(np.hanning(n), np.hanning(n))
     F = np.fft.fftshift(np.fft.fft2(z * w))
-    P = np.abs(F) ** 2 * res * res / (w ** 2).sum()
+    P = np.abs(F) ** 2 * res * res / (w**2).sum()
     k = np.fft.fftshift(np.fft.fftfreq(n, res))
     K = np.hypot(*np.meshgrid(k, k))
     dk = 1.0 / (n * res)
@@ -81,10 +83,10 @@ def radial_spectrum(h: np.ndarray, res: float) -> tuple[np.ndarray, np.ndarray]:
     sums = np.bincount(idx, P.ravel(), len(bins) + 1)
     cnt = np.bincount(idx, minlength=len(bins) + 1)
     kc = 0.5 * (bins[:-1] + bins[1:])
-    return kc, sums[1:len(bins)] / np.maximum(cnt[1:len(bins)], 1)
+    return kc, sums[1 : len(bins)] / np.maximum(cnt[1 : len(bins)], 1)
 
 
-BETA_RANGE = (2.0, 4.0)    # 2 + 2H for Hurst exponents H of 0 .. 1
+BETA_RANGE = (2.0, 4.0)  # 2 + 2H for Hurst exponents H of 0 .. 1
 
 
 def spectrum_fit(h: np.ndarray, res: float, beta_range=BETA_RANGE) -> tuple[float, float]:
@@ -124,16 +126,23 @@ def _taper(n: int, band: int) -> np.ndarray:
     if band > 0:
         t = 0.5 - 0.5 * np.cos(np.pi * np.arange(band) / band)
         r[:band] = t
-        r[n - band:] = t[::-1]
+        r[n - band :] = t[::-1]
     return np.outer(r, r)
 
 
-def detail_layer(src: Layer, centre_xy: tuple[float, float], size_m: float, factor: int = 4,
-                 seed: int = 0, priority: int | None = None) -> Layer:
+def detail_layer(
+    src: Layer,
+    centre_xy: tuple[float, float],
+    size_m: float,
+    factor: int = 4,
+    seed: int = 0,
+    priority: int | None = None,
+) -> Layer:
     """A layer ``factor`` times finer than ``src`` over the square of side ``size_m`` centred
     on ``centre_xy`` (clipped to ``src``): bicubic ``src`` plus fractal detail below its
     cell (module docstring), tapered to the bilinear ``src`` over the outer eighth."""
     from scipy.interpolate import RectBivariateSpline
+
     if factor < 2:
         raise ValueError(f"detail factor must be >= 2, got {factor}")
     res = src.res / factor
@@ -145,13 +154,18 @@ def detail_layer(src: Layer, centre_xy: tuple[float, float], size_m: float, fact
     x0 = snap(max(xmin + 2 * src.res, centre_xy[0] - half), src.x0)
     x1 = min(xmax - 2 * src.res, centre_xy[0] + half)
     y0 = max(ymin + 2 * src.res, centre_xy[1] - half)
-    y1 = src.y0 - math.ceil((src.y0 - min(ymax - 2 * src.res, centre_xy[1] + half)) / src.res) * src.res
+    y1 = (
+        src.y0
+        - math.ceil((src.y0 - min(ymax - 2 * src.res, centre_xy[1] + half)) / src.res) * src.res
+    )
     n = int(min(x1 - x0, y1 - y0) / res)
     if n < 32:
-        raise ValueError(f"the detail square of {size_m} m around {centre_xy} leaves {n} "
-                         f"samples inside the {src.name} layer")
+        raise ValueError(
+            f"the detail square of {size_m} m around {centre_xy} leaves {n} "
+            f"samples inside the {src.name} layer"
+        )
     xs = x0 + np.arange(n) * res
-    ys = y1 - np.arange(n) * res                       # north up, as the layers
+    ys = y1 - np.arange(n) * res  # north up, as the layers
     # the source samples the square covers (and a margin for the spline)
     c0 = max(int((x0 - src.x0) / src.res) - 3, 0)
     c1 = min(int((x0 + n * res - src.x0) / src.res) + 4, src.height.shape[1])
@@ -168,5 +182,11 @@ def detail_layer(src: Layer, centre_xy: tuple[float, float], size_m: float, fact
     noise = fractal_noise(n, res, beta, A, 0.5 / src.res, seed)
     w = _taper(n, max(n // 8, 1))
     h = lin + w * (cubic - lin + noise)
-    return Layer(f"{src.name}+detail", src.priority + 1 if priority is None else priority, res,
-                 float(xs[0]), float(ys[0]), h.astype(np.float32))
+    return Layer(
+        f"{src.name}+detail",
+        src.priority + 1 if priority is None else priority,
+        res,
+        float(xs[0]),
+        float(ys[0]),
+        h.astype(np.float32),
+    )

@@ -31,6 +31,7 @@ by about h r / R (< 25 m at 20 km for 2 km of relief) from where its latitude, l
 and height put it; poses convert exactly (a pose given in either frame renders the same
 image).
 """
+
 from __future__ import annotations
 
 import math
@@ -38,7 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-MOON_RADIUS_M = 1737400.0           # IAU 2015 mean radius of the Moon
+MOON_RADIUS_M = 1737400.0  # IAU 2015 mean radius of the Moon
 SITE_ENU = "site_enu"
 MOON_BODY_FIXED = "moon_body_fixed"
 FRAMES = (SITE_ENU, MOON_BODY_FIXED)
@@ -56,20 +57,26 @@ def check_frame(name: str) -> str:
 
 def latlon_to_body_fixed(lat_deg, lon_deg, h_m=0.0, radius_m: float = MOON_RADIUS_M) -> np.ndarray:
     """(..., 3) body-fixed X, Y, Z (m) of planetocentric latitude, longitude (deg), height (m)."""
-    lat, lon, h = np.broadcast_arrays(np.radians(np.asarray(lat_deg, float)),
-                                      np.radians(np.asarray(lon_deg, float)),
-                                      np.asarray(h_m, float))
+    lat, lon, h = np.broadcast_arrays(
+        np.radians(np.asarray(lat_deg, float)),
+        np.radians(np.asarray(lon_deg, float)),
+        np.asarray(h_m, float),
+    )
     r = radius_m + h
-    return np.stack([r * np.cos(lat) * np.cos(lon), r * np.cos(lat) * np.sin(lon),
-                     r * np.sin(lat)], axis=-1)
+    return np.stack(
+        [r * np.cos(lat) * np.cos(lon), r * np.cos(lat) * np.sin(lon), r * np.sin(lat)], axis=-1
+    )
 
 
 def body_fixed_to_latlon(X, radius_m: float = MOON_RADIUS_M):
     """(lat_deg, lon_deg, h_m) of body-fixed points (..., 3)."""
     X = np.asarray(X, float)
     rho = np.hypot(X[..., 0], X[..., 1])
-    return (np.degrees(np.arctan2(X[..., 2], rho)), np.degrees(np.arctan2(X[..., 1], X[..., 0])),
-            np.hypot(rho, X[..., 2]) - radius_m)
+    return (
+        np.degrees(np.arctan2(X[..., 2], rho)),
+        np.degrees(np.arctan2(X[..., 1], X[..., 0])),
+        np.hypot(rho, X[..., 2]) - radius_m,
+    )
 
 
 def _has_lunar_crs(crs: str) -> bool:
@@ -80,12 +87,15 @@ def crs_to_latlon(crs: str, x, y):
     """Planetocentric (lat, lon) degrees of projected CRS points, through PROJ."""
     from rasterio.crs import CRS
     from rasterio.warp import transform
+
     from nodes.fusion.blend import geographic_crs
+
     x, y = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
     try:
-        lon, lat = transform(CRS.from_string(crs), geographic_crs(crs), x.ravel().tolist(),
-                             y.ravel().tolist())
-    except Exception as e:               # rasterio raises its own CPLE_* errors
+        lon, lat = transform(
+            CRS.from_string(crs), geographic_crs(crs), x.ravel().tolist(), y.ravel().tolist()
+        )
+    except Exception as e:  # rasterio raises its own CPLE_* errors
         raise FrameError(f"cannot unproject from the tiles' CRS {crs[:60]!r}: {e}") from None
     lat, lon = np.asarray(lat).reshape(x.shape), np.asarray(lon).reshape(x.shape)
     if not (np.all(np.isfinite(lat)) and np.all(np.isfinite(lon))):
@@ -96,10 +106,11 @@ def crs_to_latlon(crs: str, x, y):
 @dataclass(frozen=True)
 class SiteFrame:
     """The rigid motion between ``site_enu`` (the scene) and ``moon_body_fixed``."""
-    origin: np.ndarray        # (3,) body-fixed S, the scene point (site x, site y, 0)
-    axes: np.ndarray          # (3, 3) A: columns the scene's x, y, z axes in body-fixed
-    site_xy: tuple            # (x, y) of the tangent point in the CRS
-    lat_deg: float            # of S, planetocentric
+
+    origin: np.ndarray  # (3,) body-fixed S, the scene point (site x, site y, 0)
+    axes: np.ndarray  # (3, 3) A: columns the scene's x, y, z axes in body-fixed
+    site_xy: tuple  # (x, y) of the tangent point in the CRS
+    lat_deg: float  # of S, planetocentric
     lon_deg: float
     radius_m: float
 
@@ -131,17 +142,23 @@ class SiteFrame:
 
     def describe(self) -> dict:
         """The transform as JSON-able numbers (for poses.json)."""
-        return {"to": MOON_BODY_FIXED, "formula": "X_body = origin + axes @ (p - [site_x, site_y, 0])",
-                "origin_m": self.origin.tolist(), "axes": self.axes.tolist(),
-                "site_xy": list(self.site_xy), "lat_deg": self.lat_deg, "lon_deg": self.lon_deg,
-                "radius_m": self.radius_m}
+        return {
+            "to": MOON_BODY_FIXED,
+            "formula": "X_body = origin + axes @ (p - [site_x, site_y, 0])",
+            "origin_m": self.origin.tolist(),
+            "axes": self.axes.tolist(),
+            "site_xy": list(self.site_xy),
+            "lat_deg": self.lat_deg,
+            "lon_deg": self.lon_deg,
+            "radius_m": self.radius_m,
+        }
 
 
 def site_frame(site: dict, crs: str, radius_m: float = MOON_RADIUS_M) -> SiteFrame:
     """The ``SiteFrame`` of a tile index's ``site`` (x, y; lat, lon) and ``crs``."""
     xs, ys = float(site["x"]), float(site["y"])
     if _has_lunar_crs(crs):
-        d = 10.0                          # metres: central differences of the projection
+        d = 10.0  # metres: central differences of the projection
         lat, lon = crs_to_latlon(crs, [xs, xs + d, xs - d, xs, xs], [ys, ys, ys, ys + d, ys - d])
         P = latlon_to_body_fixed(lat, lon, 0.0, radius_m)
         S = P[0]
@@ -159,9 +176,10 @@ def site_frame(site: dict, crs: str, radius_m: float = MOON_RADIUS_M) -> SiteFra
         S = latlon_to_body_fixed(lat0, lon0, 0.0, radius_m)
         u = S / np.linalg.norm(S)
         la = math.radians(lon0)
-        e = np.array([-math.sin(la), math.cos(la), 0.0])     # true east (north = u x e)
+        e = np.array([-math.sin(la), math.cos(la), 0.0])  # true east (north = u x e)
     e = e - (e @ u) * u
     e /= np.linalg.norm(e)
     n = np.cross(u, e)
-    return SiteFrame(np.asarray(S, float), np.stack([e, n, u], axis=1), (xs, ys), lat0, lon0,
-                     float(radius_m))
+    return SiteFrame(
+        np.asarray(S, float), np.stack([e, n, u], axis=1), (xs, ys), lat0, lon0, float(radius_m)
+    )

@@ -8,6 +8,7 @@ horizon toward the sun (amortised O(n) per row, exact for the rotated profile). 
 beyond the layer (the coarser layers under it) enters each row first, as far samples, so
 that a crater rim outside a landing-site tile still shades it.
 """
+
 from __future__ import annotations
 
 import math
@@ -16,7 +17,7 @@ import cv2
 import numpy as np
 from numba import njit, prange
 
-SUN_RADIUS_DEG = 0.267   # angular radius of the solar disc seen from the Moon
+SUN_RADIUS_DEG = 0.267  # angular radius of the solar disc seen from the Moon
 
 
 @njit(cache=True, parallel=True)
@@ -35,12 +36,14 @@ def _sweep(canvas, far, res, far_step, c_lo, c_hi, tan_lo, tan_hi, lit):
         hs = np.empty(n_far + n_cols)
         top = 0
         x_end = hi * res
-        for k in range(n_far - 1, -1, -1):   # far to near
+        for k in range(n_far - 1, -1, -1):  # far to near
             h = far[r, k]
             if not math.isfinite(h):
                 continue
             x = x_end + (k + 1) * far_step
-            while top >= 2 and (hs[top - 1] - h) * (xs[top - 2] - x) <= (hs[top - 2] - h) * (xs[top - 1] - x):
+            while top >= 2 and (hs[top - 1] - h) * (xs[top - 2] - x) <= (hs[top - 2] - h) * (
+                xs[top - 1] - x
+            ):
                 top -= 1
             xs[top] = x
             hs[top] = h
@@ -53,7 +56,9 @@ def _sweep(canvas, far, res, far_step, c_lo, c_hi, tan_lo, tan_hi, lit):
             x = c * res
             # pop hull vertices hidden behind the next one as seen from x (slope comparison
             # by cross-multiplication: both distances are positive)
-            while top >= 2 and (hs[top - 1] - h) * (xs[top - 2] - x) <= (hs[top - 2] - h) * (xs[top - 1] - x):
+            while top >= 2 and (hs[top - 1] - h) * (xs[top - 2] - x) <= (hs[top - 2] - h) * (
+                xs[top - 1] - x
+            ):
                 top -= 1
             if top == 0:
                 lit[r, c] = 1.0
@@ -78,10 +83,17 @@ def _sweep(canvas, far, res, far_step, c_lo, c_hi, tan_lo, tan_hi, lit):
             lit[r, c] = lit[r, hi]
 
 
-def lit_fraction(height: np.ndarray, res: float, sun_az_deg: float, sun_el_deg: float,
-                 far_sampler=None, far_step: float | None = None, far_max_m: float = 0.0,
-                 origin: tuple[float, float] = (0.0, 0.0),
-                 sun_radius_deg: float = SUN_RADIUS_DEG) -> np.ndarray:
+def lit_fraction(
+    height: np.ndarray,
+    res: float,
+    sun_az_deg: float,
+    sun_el_deg: float,
+    far_sampler=None,
+    far_step: float | None = None,
+    far_max_m: float = 0.0,
+    origin: tuple[float, float] = (0.0, 0.0),
+    sun_radius_deg: float = SUN_RADIUS_DEG,
+) -> np.ndarray:
     """Fraction of the solar disc above the horizon at each sample of a heightfield.
 
     height: (rows, cols) float32 metres, samples at x = x0 + col*res, y = y0 - row*res
@@ -97,10 +109,11 @@ def lit_fraction(height: np.ndarray, res: float, sun_az_deg: float, sun_el_deg: 
     if h.ndim != 2 or min(h.shape) < 2:
         raise ValueError(f"height must be 2-D with at least 2x2 samples, got {h.shape}")
     if not (-90.0 < sun_el_deg < 90.0) or res <= 0:
-        raise ValueError(f"sun elevation must be in (-90, 90) deg and res > 0 "
-                         f"(got {sun_el_deg}, {res})")
+        raise ValueError(
+            f"sun elevation must be in (-90, 90) deg and res > 0 (got {sun_el_deg}, {res})"
+        )
     az = math.radians(sun_az_deg)
-    a = np.array([math.sin(az), -math.cos(az)])          # sun direction in (col, row)
+    a = np.array([math.sin(az), -math.cos(az)])  # sun direction in (col, row)
     b = np.array([-a[1], a[0]])
     rows, cols = h.shape
     corners = np.array([[0, 0], [cols - 1, 0], [0, rows - 1], [cols - 1, rows - 1]], float)
@@ -108,9 +121,15 @@ def lit_fraction(height: np.ndarray, res: float, sun_az_deg: float, sun_el_deg: 
     t = ca.min() * a + cb.min() * b
     W = int(math.ceil(ca.max() - ca.min())) + 2
     H = int(math.ceil(cb.max() - cb.min())) + 2
-    to_src = np.array([[a[0], b[0], t[0]], [a[1], b[1], t[1]]])   # canvas (c', r') -> (col, row)
-    canvas = cv2.warpAffine(h, to_src, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                            borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
+    to_src = np.array([[a[0], b[0], t[0]], [a[1], b[1], t[1]]])  # canvas (c', r') -> (col, row)
+    canvas = cv2.warpAffine(
+        h,
+        to_src,
+        (W, H),
+        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=float("nan"),
+    )
     valid = np.isfinite(canvas)
     any_row = valid.any(axis=1)
     c_lo = np.where(any_row, valid.argmax(axis=1), 0).astype(np.int64)
@@ -132,11 +151,24 @@ def lit_fraction(height: np.ndarray, res: float, sun_az_deg: float, sun_el_deg: 
     el = math.radians(sun_el_deg)
     r_sun = math.radians(sun_radius_deg)
     lit_c = np.empty_like(canvas)
-    _sweep(canvas, far, float(res), float(far_step), c_lo, c_hi,
-           math.tan(el - r_sun), math.tan(el + r_sun), lit_c)
+    _sweep(
+        canvas,
+        far,
+        float(res),
+        float(far_step),
+        c_lo,
+        c_hi,
+        math.tan(el - r_sun),
+        math.tan(el + r_sun),
+        lit_c,
+    )
     del canvas, far
     to_canvas = cv2.invertAffineTransform(to_src)
-    out = cv2.warpAffine(lit_c, to_canvas, (cols, rows),
-                         flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                         borderMode=cv2.BORDER_REPLICATE)
+    out = cv2.warpAffine(
+        lit_c,
+        to_canvas,
+        (cols, rows),
+        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
     return np.clip(out, 0.0, 1.0, out=out)

@@ -17,6 +17,7 @@ The true site: inside the fused DEM's footprint the site tile's heights get scal
 placed through the index's ``site`` (bin centre, scale, heading); the blending into the
 base around it is the fused tile's.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -45,6 +46,7 @@ def truth_tiles(run: Path, out: Path) -> Path:
     """A copy of ``run``'s tile index in ``out`` whose site tiles (the highest priority) hold
     the true terrain inside the fused DEM's footprint; the other tiles are the run's."""
     from .scene import load_index, sample_bilinear
+
     index = load_index(run / "tiles" / "index.json")
     site = index["site"]
     dem = read_raster(run / "dem" / "pel_dem.tif")
@@ -87,8 +89,11 @@ def klt_tracks(frames: list[np.ndarray], max_corners: int = 400) -> dict:
     """KLT (pyramidal Lucas-Kanade, forward-backward checked to 1 px) through the frames,
     new corners added where tracks were lost: (``matches`` per pair: (pts_a, pts_b)),
     ``alive`` per step, ``mean_length`` of the finished tracks (frames)."""
-    lk = dict(winSize=(21, 21), maxLevel=4,
-              criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+    lk = dict(
+        winSize=(21, 21),
+        maxLevel=4,
+        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01),
+    )
     g = [cv2.normalize(f, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8) for f in frames]
     pts = cv2.goodFeaturesToTrack(g[0], max_corners, 0.01, 7)
     pts = np.zeros((0, 1, 2), np.float32) if pts is None else pts
@@ -98,7 +103,11 @@ def klt_tracks(frames: list[np.ndarray], max_corners: int = 400) -> dict:
         if len(pts):
             nxt, st, _ = cv2.calcOpticalFlowPyrLK(a, b, pts, None, **lk)
             back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, nxt, None, **lk)
-            good = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm((back - pts).reshape(-1, 2), axis=1) < 1.0)
+            good = (
+                (st.ravel() == 1)
+                & (st2.ravel() == 1)
+                & (np.linalg.norm((back - pts).reshape(-1, 2), axis=1) < 1.0)
+            )
         else:
             nxt, good = pts, np.zeros(0, bool)
         matches.append((pts[good].reshape(-1, 2), nxt[good].reshape(-1, 2)))
@@ -114,7 +123,11 @@ def klt_tracks(frames: list[np.ndarray], max_corners: int = 400) -> dict:
                 pts = np.concatenate([pts, new.astype(np.float32)])
                 age = np.concatenate([age, np.ones(len(new))])
     lengths += list(age)
-    return {"matches": matches, "alive": alive, "mean_length": float(np.mean(lengths)) if lengths else 0.0}
+    return {
+        "matches": matches,
+        "alive": alive,
+        "mean_length": float(np.mean(lengths)) if lengths else 0.0,
+    }
 
 
 def orb_matches(frames: list[np.ndarray], K: np.ndarray) -> list[int]:
@@ -128,7 +141,11 @@ def orb_matches(frames: list[np.ndarray], K: np.ndarray) -> list[int]:
         if da is None or db is None or len(ka) < 8 or len(kb) < 8:
             out.append(0)
             continue
-        good = [m for m, n in (p for p in bf.knnMatch(da, db, k=2) if len(p) == 2) if m.distance < 0.8 * n.distance]
+        good = [
+            m
+            for m, n in (p for p in bf.knnMatch(da, db, k=2) if len(p) == 2)
+            if m.distance < 0.8 * n.distance
+        ]
         if len(good) < 8:
             out.append(len(good))
             continue
@@ -136,7 +153,7 @@ def orb_matches(frames: list[np.ndarray], K: np.ndarray) -> list[int]:
         pb = np.float32([kb[m.trainIdx].pt for m in good])
         try:
             _, inl = cv2.findEssentialMat(pa, pb, K, cv2.RANSAC, 0.999, 1.0)
-        except cv2.error:          # degenerate points (a flat, featureless frame)
+        except cv2.error:  # degenerate points (a flat, featureless frame)
             inl = None
         out.append(int(inl.sum()) if inl is not None else 0)
     return out
@@ -160,9 +177,9 @@ def odometry(matches, K: np.ndarray, poses) -> dict:
                 if E is not None and E.shape == (3, 3):
                     _, R_rel, t_rel, _ = cv2.recoverPose(E, pa, pb, K, mask=inl)
                     ok = True
-            except cv2.error:      # degenerate points: the step is lost
+            except cv2.error:  # degenerate points: the step is lost
                 pass
-        if not ok:                              # lost: the step is not estimated
+        if not ok:  # lost: the step is not estimated
             R_rel, t_rel = np.eye(3), np.zeros((3, 1))
         ang = np.degrees(np.arccos(np.clip((np.trace(R_rel @ R_rel_true.T) - 1) / 2, -1, 1)))
         rot_err.append(float(ang))
@@ -170,23 +187,34 @@ def odometry(matches, K: np.ndarray, poses) -> dict:
         d_true = qa.R @ step
         d_est = -(R_rel.T @ t_rel).ravel()
         n1, n2 = np.linalg.norm(d_true), np.linalg.norm(d_est)
-        dir_err.append(float(np.degrees(np.arccos(np.clip(d_true @ d_est / (n1 * n2), -1, 1)))) if n2 > 0 else 180.0)
+        dir_err.append(
+            float(np.degrees(np.arccos(np.clip(d_true @ d_est / (n1 * n2), -1, 1))))
+            if n2 > 0
+            else 180.0
+        )
         # chain: the estimated step in the scene, scaled to the true length
         R_b = R_rel @ R_est
         C_est = C_est + (R_est.T @ (d_est / n2 * n1) if n2 > 0 else 0.0)
         R_est = R_b
     drift = float(np.linalg.norm(C_est - poses[-1].C)) / max(path, 1e-9)
-    return {"rotation_err_deg_median": float(np.median(rot_err)),
-            "direction_err_deg_median": float(np.median(dir_err)),
-            "end_position_drift_pct": 100.0 * drift, "path_m": path}
+    return {
+        "rotation_err_deg_median": float(np.median(rot_err)),
+        "direction_err_deg_median": float(np.median(dir_err)),
+        "end_position_drift_pct": 100.0 * drift,
+        "path_m": path,
+    }
 
 
 def evaluate(frames: list[np.ndarray], K: np.ndarray, poses) -> dict:
     tr = klt_tracks(frames)
     orb = orb_matches(frames, K)
     vo = odometry(tr["matches"], K, poses)
-    return {"klt_tracks": int(np.sum(tr["alive"])), "klt_mean_length": tr["mean_length"],
-            "orb_matches_mean": float(np.mean(orb)), **vo}
+    return {
+        "klt_tracks": int(np.sum(tr["alive"])),
+        "klt_mean_length": tr["mean_length"],
+        "orb_matches_mean": float(np.mean(orb)),
+        **vo,
+    }
 
 
 def main(argv=None) -> int:
@@ -194,6 +222,7 @@ def main(argv=None) -> int:
     from .render import Renderer
     from .scene import load_scene, site_facing_azimuth
     from .trajectory import descent
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", type=Path)
     ap.add_argument("--frames", type=int, default=30)
@@ -207,7 +236,12 @@ def main(argv=None) -> int:
     idx_t = truth_tiles(a.run, dest / "navigation" / "truth_tiles")
     az = site_facing_azimuth(idx_f)
     cam = PinholeCamera.from_fov(a.size, a.size, 50.0)
-    res = {"frames": a.frames, "size": a.size, "h0_m": a.h0, "sun": {"az_deg": az, "el_deg": a.sun_el}}
+    res = {
+        "frames": a.frames,
+        "size": a.size,
+        "h0_m": a.h0,
+        "sun": {"az_deg": az, "el_deg": a.sun_el},
+    }
     poses = None
     for name, idx in (("fused", idx_f), ("truth", idx_t)):
         s = load_scene(idx, az, a.sun_el)
@@ -219,8 +253,11 @@ def main(argv=None) -> int:
         frames = [r.render(q.R, q.C, q.t).image for q in poses]
         res[name] = evaluate(frames, cam.K, poses)
         print(name, json.dumps(res[name]))
-    res["ratio"] = {k: (res["fused"][k] / res["truth"][k] if res["truth"][k] else None)
-                    for k in res["fused"] if k != "path_m"}
+    res["ratio"] = {
+        k: (res["fused"][k] / res["truth"][k] if res["truth"][k] else None)
+        for k in res["fused"]
+        if k != "path_m"
+    }
     out = dest / "navigation.json"
     tmp = out.with_name(".navigation.json.part")
     tmp.write_text(json.dumps(res, indent=1))

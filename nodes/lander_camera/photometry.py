@@ -20,6 +20,7 @@ single-bounce model.
 The noise is a counter-based generator (splitmix64 of seed, time and pixel index, summed
 into an Irwin-Hall normal): parallel, and the same (seed, t) always gives the same frame.
 """
+
 from __future__ import annotations
 
 import math
@@ -28,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-AMBIENT = 1e-3     # diffuse irradiance in the shadows / solar irradiance (see above)
+AMBIENT = 1e-3  # diffuse irradiance in the shadows / solar irradiance (see above)
 
 
 @dataclass(frozen=True)
@@ -41,6 +42,7 @@ class Sensor:
     figure), used when the exposure is a time; ``gain_dn_per_e``: None = the full well at
     the largest count; ``psf_sigma_px``: a Gaussian point spread (0 = none).
     """
+
     full_well_e: float = 20000.0
     read_noise_e: float = 8.0
     bit_depth: int = 16
@@ -57,7 +59,9 @@ class Sensor:
             bad.append(f"read_noise_e must be >= 0, got {self.read_noise_e}")
         if not (isinstance(self.bit_depth, int) and 1 <= self.bit_depth <= 16):
             bad.append(f"bit_depth must be an integer in 1..16, got {self.bit_depth!r}")
-        if self.gain_dn_per_e is not None and not (self.gain_dn_per_e > 0 and math.isfinite(self.gain_dn_per_e)):
+        if self.gain_dn_per_e is not None and not (
+            self.gain_dn_per_e > 0 and math.isfinite(self.gain_dn_per_e)
+        ):
             bad.append(f"gain_dn_per_e must be > 0, got {self.gain_dn_per_e}")
         if not (0.0 <= self.psf_sigma_px <= 50.0):
             bad.append(f"psf_sigma_px must be in [0, 50], got {self.psf_sigma_px}")
@@ -72,7 +76,10 @@ class Sensor:
 
     @property
     def dn_per_e(self) -> float:
-        return self.gain_dn_per_e if self.gain_dn_per_e is not None else self.max_dn / self.full_well_e
+        return (
+            self.gain_dn_per_e if self.gain_dn_per_e is not None else self.max_dn / self.full_well_e
+        )
+
 
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
@@ -98,8 +105,12 @@ def _expose(rad, gain, key, read_var, dn_per_e, full_well, max_dn, noise, out):
                 # (tails cut at 3.5 sigma, plenty for a camera and no log/cos per pixel)
                 r = _mix64(key + np.uint64(y * W + x) * _GOLD)
                 m = np.uint64(0xFFFF)
-                acc = float((r & m) + ((r >> np.uint64(16)) & m) + ((r >> np.uint64(32)) & m)
-                            + (r >> np.uint64(48)))
+                acc = float(
+                    (r & m)
+                    + ((r >> np.uint64(16)) & m)
+                    + ((r >> np.uint64(32)) & m)
+                    + (r >> np.uint64(48))
+                )
                 z = (acc * (1.0 / 65536.0) - 2.0 + 2.0 / 65536.0) * 1.7320508075688772
                 e += math.sqrt(e + read_var) * z
             if e > full_well:
@@ -112,8 +123,13 @@ def _expose(rad, gain, key, read_var, dn_per_e, full_well, max_dn, noise, out):
             out[y, x] = np.uint16(dn)
 
 
-def auto_exposure(radiance: np.ndarray, percentile: float = 99.5, fill: float = 0.85,
-                  min_full_scale: float = 0.02, floor: float = 0.0) -> float:
+def auto_exposure(
+    radiance: np.ndarray,
+    percentile: float = 99.5,
+    fill: float = 0.85,
+    min_full_scale: float = 0.02,
+    floor: float = 0.0,
+) -> float:
     """I/F that maps to full scale so that ``percentile`` of the lit pixels (I/F above
     ``floor``, the ambient light of the shadows) sits at ``fill``.
 
@@ -128,9 +144,16 @@ def auto_exposure(radiance: np.ndarray, percentile: float = 99.5, fill: float = 
     return max(float(np.percentile(lit, percentile)) / fill, min_full_scale)
 
 
-def expose(radiance: np.ndarray, full_scale: float, t: float = 0.0, seed: int = 0,
-           full_well_e: float = 20000.0, read_noise_e: float = 8.0,
-           noise: bool = True, sensor: Sensor | None = None) -> np.ndarray:
+def expose(
+    radiance: np.ndarray,
+    full_scale: float,
+    t: float = 0.0,
+    seed: int = 0,
+    full_well_e: float = 20000.0,
+    read_noise_e: float = 8.0,
+    noise: bool = True,
+    sensor: Sensor | None = None,
+) -> np.ndarray:
     """I/F image (H, W) float32 -> uint16 counts (``full_scale`` I/F fills the full well).
 
     Photon noise (Gaussian approximation of Poisson) and read noise in electrons, seeded by
@@ -147,10 +170,19 @@ def expose(radiance: np.ndarray, full_scale: float, t: float = 0.0, seed: int = 
         raise ValueError(f"radiance must be 2-D, got shape {rad.shape}")
     if sensor.psf_sigma_px > 0:
         import cv2
+
         rad = cv2.GaussianBlur(rad, (0, 0), sensor.psf_sigma_px, borderType=cv2.BORDER_REFLECT)
     key = (int(seed) * 0x9E3779B97F4A7C15 + int(round(t * 1e6))) & 0xFFFFFFFFFFFFFFFF
     out = np.empty(rad.shape, np.uint16)
-    _expose(rad, float(sensor.full_well_e / full_scale), np.uint64(key),
-            float(sensor.read_noise_e ** 2), float(sensor.dn_per_e), float(sensor.full_well_e),
-            float(sensor.max_dn), bool(sensor.noise), out)
+    _expose(
+        rad,
+        float(sensor.full_well_e / full_scale),
+        np.uint64(key),
+        float(sensor.read_noise_e**2),
+        float(sensor.dn_per_e),
+        float(sensor.full_well_e),
+        float(sensor.max_dn),
+        bool(sensor.noise),
+        out,
+    )
     return out

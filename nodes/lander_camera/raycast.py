@@ -15,6 +15,7 @@ counter (a dynamic schedule: on a shared machine a thread that loses its core fo
 does not hold up the frame, and the neighbouring rays of a tile read the same cells, which
 keeps them in the cache); each 8 x 8 block of a tile first gets a common free distance.
 """
+
 from __future__ import annotations
 
 import math
@@ -25,7 +26,7 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 
 INF = 1e300
-_POW2 = 2.0 ** np.arange(64)          # cell sizes of the levels (no division per step)
+_POW2 = 2.0 ** np.arange(64)  # cell sizes of the levels (no division per step)
 _IPOW2 = 2.0 ** -np.arange(64.0)
 
 
@@ -59,8 +60,7 @@ def bilinear_level(flat, off, nr, nc, u, v):
 
 
 @njit(cache=True, fastmath=True, inline="always")
-def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy, dz,
-              t0, t1, pix):
+def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy, dz, t0, t1, pix):
     """First hit of the ray with layer ``l`` in [t0, t1].
 
     Returns (t, level, u, v, steps): t < 0 = none; u, v the hit in level-0 sample units.
@@ -237,8 +237,9 @@ def _slab_inv(o, d, inv_d, lo, hi):
 
 
 @njit(cache=True, fastmath=True, inline="always")
-def cast_ray(hflat, mflat, hoff, hshape, moff, nlev, lp, ox, oy, oz, dx, dy, dz, pix, a, b,
-             t_start):
+def cast_ray(
+    hflat, mflat, hoff, hshape, moff, nlev, lp, ox, oy, oz, dx, dy, dz, pix, a, b, t_start
+):
     """First hit of a ray with the prioritised layers: (t, layer, level, u, v, steps), t < 0 = miss.
 
     a, b: scratch arrays of n_layers floats (the ray's entry and exit of each layer);
@@ -258,7 +259,7 @@ def cast_ray(hflat, mflat, hoff, hshape, moff, nlev, lp, ox, oy, oz, dx, dy, dz,
     steps = 0
     while True:
         act = -1
-        for l in range(n):                     # index 0 is the highest priority
+        for l in range(n):  # index 0 is the highest priority
             if a[l] <= t < b[l]:
                 act = l
                 break
@@ -275,8 +276,9 @@ def cast_ray(hflat, mflat, hoff, hshape, moff, nlev, lp, ox, oy, oz, dx, dy, dz,
         for l in range(act):
             if a[l] > t and a[l] < b[l] and a[l] < end:
                 end = a[l]
-        th, lev, u, v, it = _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, act,
-                                      ox, oy, oz, dx, dy, dz, t, end, pix)
+        th, lev, u, v, it = _traverse(
+            hflat, mflat, hoff, hshape, moff, nlev, lp, act, ox, oy, oz, dx, dy, dz, t, end, pix
+        )
         steps += it
         if th >= 0.0:
             return th, act, lev, u, v, steps
@@ -302,7 +304,7 @@ def _block_bound(mflat, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy, dz, theta
     zmax = lp[l, 8]
     t = 0.0
     if oz > zmax:
-        descent = theta - dz             # how fast the lowest ray of the block comes down
+        descent = theta - dz  # how fast the lowest ray of the block comes down
         if descent <= 0.0:
             return INF
         t = (oz - zmax) / descent
@@ -313,7 +315,7 @@ def _block_bound(mflat, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy, dz, theta
     t = max(t, ta_u, ta_v)
     if t >= t_end:
         return INF
-    th = theta * inv                     # block radius per unit t, in level-0 cells
+    th = theta * inv  # block radius per unit t, in level-0 cells
     level = K
     it = 0
     while t < t_end and it < 10000:
@@ -341,13 +343,13 @@ def _block_bound(mflat, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy, dz, theta
         if te < t:
             te = t
         r = te * th
-        if s < r:                        # cells too small for the block at this distance
+        if s < r:  # cells too small for the block at this distance
             if level >= K:
                 return t
             level += 1
             continue
         if ci < -1 or cj < -1 or ci > mr or cj > mc:
-            M = -INF                     # the 3x3 cells are all outside the layer
+            M = -INF  # the 3x3 cells are all outside the layer
         else:
             M = -INF
             off = moff[l, 0, level]
@@ -377,7 +379,7 @@ N_PHASE = 4096
 def phase_table(n: int = N_PHASE) -> np.ndarray:
     """McEwen's (1996) L(g) of the lunar-Lambert law on n + 1 steps of cos g in [-1, 1]."""
     g = np.degrees(np.arccos(np.linspace(-1.0, 1.0, n + 1)))
-    return 1.0 - 0.019 * g + 2.42e-4 * g ** 2 - 1.46e-6 * g ** 3
+    return 1.0 - 0.019 * g + 2.42e-4 * g**2 - 1.46e-6 * g**3
 
 
 @njit(cache=True, inline="always")
@@ -408,6 +410,7 @@ def _fetch_add(typingctx, counter, idx):
         ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]])
         one = context.get_constant(types.int64, 1)
         return builder.atomic_rmw("add", ptr, one, "monotonic")
+
     return sig, codegen
 
 
@@ -433,14 +436,14 @@ def _block_free(dirs, Rt, ox, oy, oz, pix, mflat, hshape, moff, nlev, lp, y0, y1
     cdz = Rt[2, 0] * sx + Rt[2, 1] * sy + Rt[2, 2] * sz
     tf = INF
     for l in range(lp.shape[0]):
-        tf = min(tf, _block_bound(mflat, hshape, moff, nlev, lp, l, ox, oy, oz,
-                                  cdx, cdy, cdz, theta))
+        tf = min(
+            tf, _block_bound(mflat, hshape, moff, nlev, lp, l, ox, oy, oz, cdx, cdy, cdz, theta)
+        )
     return tf
 
 
 @njit(cache=True, fastmath=True, inline="always")
-def _shade(hflat, lflat, hshape, hoff, lp, l, lev, u, v, dx, dy, dz, sun, albedo, phase,
-           ambient):
+def _shade(hflat, lflat, hshape, hoff, lp, l, lev, u, v, dx, dy, dz, sun, albedo, phase, ambient):
     """I/F of a hit at the level of detail of the hit (band-limited normal and shadow):
     the normal from central differences at the patch corners, interpolated bilinearly
     (continuous across patches), the lit fraction bilinearly. ``ambient``: diffuse
@@ -468,14 +471,20 @@ def _shade(hflat, lflat, hshape, hoff, lp, l, lev, u, v, dx, dy, dz, sun, albedo
     dxr = 1.0 / (jp - j)
     dyt = 1.0 / (i + 1 - im)
     dyb = 1.0 / (ip - i)
-    gx = (((hflat[r0 + j + 1] - hflat[r0 + jm]) * dxl * (1 - fa)
-           + (hflat[r0 + jp] - hflat[r0 + j]) * dxr * fa) * (1 - fb)
-          + ((hflat[r1 + j + 1] - hflat[r1 + jm]) * dxl * (1 - fa)
-             + (hflat[r1 + jp] - hflat[r1 + j]) * dxr * fa) * fb)
-    gy = (((hflat[r1 + j] - hflat[rm + j]) * dyt * (1 - fa)
-           + (hflat[r1 + j + 1] - hflat[rm + j + 1]) * dyt * fa) * (1 - fb)
-          + ((hflat[rp + j] - hflat[r0 + j]) * dyb * (1 - fa)
-             + (hflat[rp + j + 1] - hflat[r0 + j + 1]) * dyb * fa) * fb)
+    gx = (
+        (hflat[r0 + j + 1] - hflat[r0 + jm]) * dxl * (1 - fa)
+        + (hflat[r0 + jp] - hflat[r0 + j]) * dxr * fa
+    ) * (1 - fb) + (
+        (hflat[r1 + j + 1] - hflat[r1 + jm]) * dxl * (1 - fa)
+        + (hflat[r1 + jp] - hflat[r1 + j]) * dxr * fa
+    ) * fb
+    gy = (
+        (hflat[r1 + j] - hflat[rm + j]) * dyt * (1 - fa)
+        + (hflat[r1 + j + 1] - hflat[rm + j + 1]) * dyt * fa
+    ) * (1 - fb) + (
+        (hflat[rp + j] - hflat[r0 + j]) * dyb * (1 - fa)
+        + (hflat[rp + j + 1] - hflat[r0 + j + 1]) * dyb * fa
+    ) * fb
     step = s * lp[l, 2]
     hx = gx / step
     hy = -gy / step
@@ -484,15 +493,38 @@ def _shade(hflat, lflat, hshape, hoff, lp, l, lev, u, v, dx, dy, dz, sun, albedo
     cos_i = nx * sun[0] + ny * sun[1] + nz * sun[2]
     cos_e = -(nx * dx + ny * dy + nz * dz)
     cos_g = -(sun[0] * dx + sun[1] * dy + sun[2] * dz)
-    lit = ((lflat[r0 + j] * (1 - fa) + lflat[r0 + j + 1] * fa) * (1 - fb)
-           + (lflat[r1 + j] * (1 - fa) + lflat[r1 + j + 1] * fa) * fb)
+    lit = (lflat[r0 + j] * (1 - fa) + lflat[r0 + j + 1] * fa) * (1 - fb) + (
+        lflat[r1 + j] * (1 - fa) + lflat[r1 + j + 1] * fa
+    ) * fb
     return albedo * (lit * _lunar_lambert(cos_i, cos_e, cos_g, phase) + ambient * 0.5 * (1.0 + nz))
 
 
 @njit(cache=True, parallel=True, fastmath=True)
-def render_kernel(dirs, Rt, C, pix, hflat, lflat, mflat, hoff, hshape, moff, nlev, lp,
-                  sun, albedo, phase, ambient, tile, block, queue, out_rad, out_range,
-                  out_layer, out_steps):
+def render_kernel(
+    dirs,
+    Rt,
+    C,
+    pix,
+    hflat,
+    lflat,
+    mflat,
+    hoff,
+    hshape,
+    moff,
+    nlev,
+    lp,
+    sun,
+    albedo,
+    phase,
+    ambient,
+    tile,
+    block,
+    queue,
+    out_rad,
+    out_range,
+    out_layer,
+    out_steps,
+):
     """Ray cast every pixel.
 
     dirs: (H, W, 3) float32 unit rays in the camera frame; Rt: camera -> scene rotation;
@@ -534,8 +566,9 @@ def render_kernel(dirs, Rt, C, pix, hflat, lflat, mflat, hoff, hshape, moff, nle
                     ex = min(bx + B, x1)
                     t_free = 0.0
                     if block > 0:
-                        t_free = _block_free(dirs, Rt, ox, oy, oz, pix, mflat, hshape,
-                                             moff, nlev, lp, by, ey, bx, ex)
+                        t_free = _block_free(
+                            dirs, Rt, ox, oy, oz, pix, mflat, hshape, moff, nlev, lp, by, ey, bx, ex
+                        )
                     for y in range(by, ey):
                         for x in range(bx, ex):
                             cx = dirs[y, x, 0]
@@ -548,9 +581,25 @@ def render_kernel(dirs, Rt, C, pix, hflat, lflat, mflat, hoff, hshape, moff, nle
                             dx /= nrm
                             dy /= nrm
                             dz /= nrm
-                            t, l, lev, u, v, st = cast_ray(hflat, mflat, hoff, hshape, moff,
-                                                           nlev, lp, ox, oy, oz, dx, dy, dz,
-                                                           pix, a, b, t_free)
+                            t, l, lev, u, v, st = cast_ray(
+                                hflat,
+                                mflat,
+                                hoff,
+                                hshape,
+                                moff,
+                                nlev,
+                                lp,
+                                ox,
+                                oy,
+                                oz,
+                                dx,
+                                dy,
+                                dz,
+                                pix,
+                                a,
+                                b,
+                                t_free,
+                            )
                             out_steps[y, x] = st
                             if t < 0.0:
                                 out_rad[y, x] = 0.0
@@ -559,6 +608,21 @@ def render_kernel(dirs, Rt, C, pix, hflat, lflat, mflat, hoff, hshape, moff, nle
                                 continue
                             out_range[y, x] = t
                             out_layer[y, x] = l
-                            out_rad[y, x] = _shade(hflat, lflat, hshape, hoff, lp, l, lev,
-                                                   u, v, dx, dy, dz, sun, albedo, phase,
-                                                   ambient)
+                            out_rad[y, x] = _shade(
+                                hflat,
+                                lflat,
+                                hshape,
+                                hoff,
+                                lp,
+                                l,
+                                lev,
+                                u,
+                                v,
+                                dx,
+                                dy,
+                                dz,
+                                sun,
+                                albedo,
+                                phase,
+                                ambient,
+                            )

@@ -1,4 +1,5 @@
 """One frame of the lander camera: pose -> 16-bit image, range image, true pose."""
+
 from __future__ import annotations
 
 import time
@@ -15,17 +16,17 @@ from .scene import Scene
 
 @dataclass
 class Frame:
-    t: float                      # s, the time of the pose
-    R: np.ndarray                 # 3x3 scene -> camera
-    C: np.ndarray                 # (3,) m, scene frame
-    image: np.ndarray             # (H, W) uint16
-    range: np.ndarray             # (H, W) float32 m along each pixel's ray, NaN = sky
-    layer: np.ndarray             # (H, W) int8 index into scene.layers hit, -1 = sky
-    radiance: np.ndarray          # (H, W) float32 I/F before exposure and noise
-    altitude_m: float             # above the surface under the camera
-    full_scale: float             # I/F that fills the full well (the largest count by default)
+    t: float  # s, the time of the pose
+    R: np.ndarray  # 3x3 scene -> camera
+    C: np.ndarray  # (3,) m, scene frame
+    image: np.ndarray  # (H, W) uint16
+    range: np.ndarray  # (H, W) float32 m along each pixel's ray, NaN = sky
+    layer: np.ndarray  # (H, W) int8 index into scene.layers hit, -1 = sky
+    radiance: np.ndarray  # (H, W) float32 I/F before exposure and noise
+    altitude_m: float  # above the surface under the camera
+    full_scale: float  # I/F that fills the full well (the largest count by default)
     render_s: float
-    exposure_s: float = float("nan")   # the exposure time of full_scale (Sensor.e_per_if_s)
+    exposure_s: float = float("nan")  # the exposure time of full_scale (Sensor.e_per_if_s)
 
 
 class Renderer:
@@ -41,10 +42,20 @@ class Renderer:
     spread; its ``noise`` is ``noise`` here).
     """
 
-    def __init__(self, scene: Scene, camera: PinholeCamera, albedo: float = 0.12,
-                 exposure: str | float = "auto", noise: bool = True, seed: int = 0,
-                 lod_bias: float = 1.0, block: int = 8, tile: int = 32,
-                 ambient: float = AMBIENT, sensor: Sensor | None = None):
+    def __init__(
+        self,
+        scene: Scene,
+        camera: PinholeCamera,
+        albedo: float = 0.12,
+        exposure: str | float = "auto",
+        noise: bool = True,
+        seed: int = 0,
+        lod_bias: float = 1.0,
+        block: int = 8,
+        tile: int = 32,
+        ambient: float = AMBIENT,
+        sensor: Sensor | None = None,
+    ):
         self.scene = scene
         self.camera = camera
         self.albedo = float(albedo)
@@ -55,14 +66,16 @@ class Renderer:
         self.sensor = Sensor(noise=self.noise) if sensor is None else sensor
         self.seed = int(seed)
         self.lod_bias = float(lod_bias)
-        self.block = int(block)          # pixel blocks with a common free distance (0: off)
+        self.block = int(block)  # pixel blocks with a common free distance (0: off)
         self.rays = camera.rays()
         self.phase = phase_table()
-        self.tile = int(tile)            # pixel tiles handed out to the threads one by one
+        self.tile = int(tile)  # pixel tiles handed out to the threads one by one
         if self.tile < 1 or self.block < 0:
             raise ValueError(f"tile must be >= 1 and block >= 0, got {tile}, {block}")
         if not (0.0 <= ambient < 1.0):
-            raise ValueError(f"ambient must be in [0, 1) (a fraction of the sunlight), got {ambient}")
+            raise ValueError(
+                f"ambient must be in [0, 1) (a fraction of the sunlight), got {ambient}"
+            )
         self.ambient = float(ambient)
         # per-frame scratch, reused (what a Frame holds is allocated per frame)
         self.steps = np.empty((camera.height, camera.width), np.int32)
@@ -83,15 +96,36 @@ class Renderer:
         if self._queue.shape[0] != n + 1:
             self._queue = np.zeros(n + 1, np.int64)
         self._queue[:] = 0
-        render_kernel(self.rays, np.ascontiguousarray(R.T), C,
-                      self.camera.pixel_angle * self.lod_bias, s.hflat, s.lflat, s.mflat,
-                      s.hoff, s.hshape, s.moff, s.nlev, s.lp, s.sun_vector, self.albedo,
-                      self.phase, self.ambient, self.tile, self.block, self._queue, rad, rng,
-                      lay, self.steps)
+        render_kernel(
+            self.rays,
+            np.ascontiguousarray(R.T),
+            C,
+            self.camera.pixel_angle * self.lod_bias,
+            s.hflat,
+            s.lflat,
+            s.mflat,
+            s.hoff,
+            s.hshape,
+            s.moff,
+            s.nlev,
+            s.lp,
+            s.sun_vector,
+            self.albedo,
+            self.phase,
+            self.ambient,
+            self.tile,
+            self.block,
+            self._queue,
+            rad,
+            rng,
+            lay,
+            self.steps,
+        )
         return rad, rng, lay
 
-    def render(self, R: np.ndarray, C: np.ndarray, t: float = 0.0,
-               exposure_s: float | None = None) -> Frame:
+    def render(
+        self, R: np.ndarray, C: np.ndarray, t: float = 0.0, exposure_s: float | None = None
+    ) -> Frame:
         """The frame of pose (R, C) at time t (s); ``exposure_s``: an exposure time for this
         frame instead of the renderer's exposure (full scale = full well / (e_per_if_s t))."""
         t0 = time.perf_counter()
@@ -110,5 +144,16 @@ class Renderer:
         C = np.asarray(C, dtype=np.float64).reshape(3)
         ground = float(self.scene.height(C[0], C[1]))
         alt = float(C[2] - ground) if np.isfinite(ground) else float("nan")
-        return Frame(float(t), np.asarray(R, float), C, img, rng, lay, rad, alt, fs,
-                     time.perf_counter() - t0, sen.full_well_e / (sen.e_per_if_s * fs))
+        return Frame(
+            float(t),
+            np.asarray(R, float),
+            C,
+            img,
+            rng,
+            lay,
+            rad,
+            alt,
+            fs,
+            time.perf_counter() - t0,
+            sen.full_well_e / (sen.e_per_if_s * fs),
+        )

@@ -20,6 +20,7 @@ Per layer, in flat arrays for the numba kernel:
   (empty-space skipping);
 - the lit fraction of the sun (``horizon.lit_fraction``), pyramided like the heights.
 """
+
 from __future__ import annotations
 
 import functools
@@ -45,10 +46,10 @@ class SceneError(ValueError):
 class Layer:
     name: str
     priority: int
-    res: float                      # metres per sample
-    x0: float                       # x of sample (0, 0), the centre of the first cell
-    y0: float                       # y of sample (0, 0)
-    height: np.ndarray              # (rows, cols) float32, metres (z of the frame once curved)
+    res: float  # metres per sample
+    x0: float  # x of sample (0, 0), the centre of the first cell
+    y0: float  # y of sample (0, 0)
+    height: np.ndarray  # (rows, cols) float32, metres (z of the frame once curved)
 
     @property
     def box(self) -> tuple[float, float, float, float]:
@@ -71,12 +72,14 @@ def _bilinear_many(h, x0, y0, res, x, y, out):
         i = min(int(v), rows - 2)
         a = u - j
         b = v - i
-        out[k] = ((h[i, j] * (1 - a) + h[i, j + 1] * a) * (1 - b)
-                  + (h[i + 1, j] * (1 - a) + h[i + 1, j + 1] * a) * b)
+        out[k] = (h[i, j] * (1 - a) + h[i, j + 1] * a) * (1 - b) + (
+            h[i + 1, j] * (1 - a) + h[i + 1, j + 1] * a
+        ) * b
 
 
-def sample_bilinear(height: np.ndarray, x0: float, y0: float, res: float,
-                    x: np.ndarray, y: np.ndarray) -> np.ndarray:
+def sample_bilinear(
+    height: np.ndarray, x0: float, y0: float, res: float, x: np.ndarray, y: np.ndarray
+) -> np.ndarray:
     """Bilinear heights (float32) at world (x, y) (any shape), NaN outside the samples.
 
     height: (rows, cols) with sample (0, 0) at (x0, y0), north up, ``res`` metres apart.
@@ -87,8 +90,15 @@ def sample_bilinear(height: np.ndarray, x0: float, y0: float, res: float,
     h = np.ascontiguousarray(height, dtype=np.float32)
     if min(h.shape) < 2:
         raise ValueError(f"a layer needs at least 2x2 samples, got {h.shape}")
-    _bilinear_many(h, float(x0), float(y0), float(res), np.ascontiguousarray(x).ravel(),
-                   np.ascontiguousarray(y).ravel(), out)
+    _bilinear_many(
+        h,
+        float(x0),
+        float(y0),
+        float(res),
+        np.ascontiguousarray(x).ravel(),
+        np.ascontiguousarray(y).ravel(),
+        out,
+    )
     return out.reshape(shp)
 
 
@@ -129,8 +139,10 @@ def _mosaic(name: str, priority: int, rasters: list) -> Layer:
     res = rasters[0].res
     for r in rasters:
         if abs(r.res - res) > 1e-6 * res:
-            raise SceneError(f"tiles of priority {priority} have different resolutions "
-                             f"({res} and {r.res} m); give them different priorities")
+            raise SceneError(
+                f"tiles of priority {priority} have different resolutions "
+                f"({res} and {r.res} m); give them different priorities"
+            )
     xmin = min(r.x0 for r in rasters)
     ytop = max(r.y_top for r in rasters)
     xmax = max(r.bounds[2] for r in rasters)
@@ -145,13 +157,21 @@ def _mosaic(name: str, priority: int, rasters: list) -> Layer:
             c0 = (r.x0 - xmin) / res
             r0 = (ytop - r.y_top) / res
             if abs(c0 - round(c0)) > 1e-3 or abs(r0 - round(r0)) > 1e-3:
-                raise SceneError(f"tiles of priority {priority} are not on one grid "
-                                 f"(offset {c0:.4f}, {r0:.4f} cells)")
+                raise SceneError(
+                    f"tiles of priority {priority} are not on one grid "
+                    f"(offset {c0:.4f}, {r0:.4f} cells)"
+                )
             c0, r0 = int(round(c0)), int(round(r0))
-            blk = a[r0:r0 + r.data.shape[0], c0:c0 + r.data.shape[1]]
+            blk = a[r0 : r0 + r.data.shape[0], c0 : c0 + r.data.shape[1]]
             np.copyto(blk, r.data, where=np.isfinite(r.data))
-    return Layer(name, priority, float(res), xmin + 0.5 * res, ytop - 0.5 * res,
-                 np.ascontiguousarray(a, dtype=np.float32))
+    return Layer(
+        name,
+        priority,
+        float(res),
+        xmin + 0.5 * res,
+        ytop - 0.5 * res,
+        np.ascontiguousarray(a, dtype=np.float32),
+    )
 
 
 def load_layers(index: dict) -> list[Layer]:
@@ -177,8 +197,9 @@ def load_layers(index: dict) -> list[Layer]:
             bad = ~np.isfinite(layer.height)
             if bad.all():
                 raise SceneError(f"layer {layer.name!r} (priority {prio}) has no valid height")
-            if bad.any():   # nothing under it: nearest valid sample
+            if bad.any():  # nothing under it: nearest valid sample
                 from scipy.ndimage import distance_transform_edt
+
                 idx = distance_transform_edt(bad, return_distances=False, return_indices=True)
                 layer.height[:] = layer.height[idx[0], idx[1]]
         layers.append(layer)
@@ -193,10 +214,11 @@ def apply_curvature(layers: list[Layer], site_xy: tuple[float, float], radius_m:
         for r0 in range(0, rows, 1024):
             y = L.y0 - np.arange(r0, min(rows, r0 + 1024)) * L.res
             drop = (dx2[None, :] + ((y - site_xy[1]) ** 2)[:, None]) / (2.0 * radius_m)
-            L.height[r0:r0 + len(y)] -= drop.astype(np.float32)
+            L.height[r0 : r0 + len(y)] -= drop.astype(np.float32)
 
 
 # ---- pyramids ---------------------------------------------------------------------------
+
 
 @njit(cache=True, parallel=True)
 def _down_vertex(src, dst):
@@ -232,7 +254,9 @@ def _max_down(src, dst):
         r1 = min(2 * i + 1, n_r - 1)
         for j in range(m_c):
             c1 = min(2 * j + 1, n_c - 1)
-            dst[i, j] = max(max(src[2 * i, 2 * j], src[2 * i, c1]), max(src[r1, 2 * j], src[r1, c1]))
+            dst[i, j] = max(
+                max(src[2 * i, 2 * j], src[2 * i, c1]), max(src[r1, 2 * j], src[r1, c1])
+            )
 
 
 def _level_shapes(rows: int, cols: int) -> list[tuple[int, int]]:
@@ -247,20 +271,21 @@ def _level_shapes(rows: int, cols: int) -> list[tuple[int, int]]:
 @dataclass
 class Scene:
     """Prioritised layers packed for the ray caster (index 0 = highest priority)."""
+
     layers: list[Layer]
     site: dict
     radius_m: float
     crs: str
     sun_az_deg: float
     sun_el_deg: float
-    hflat: np.ndarray = field(repr=False)    # height pyramids, float32
-    lflat: np.ndarray = field(repr=False)    # lit-fraction pyramids, float32
-    mflat: np.ndarray = field(repr=False)    # max pyramids per level of detail, float32
-    hoff: np.ndarray = field(repr=False)     # (n_layers, n_levels) int64 offsets into hflat/lflat
-    hshape: np.ndarray = field(repr=False)   # (n_layers, n_levels, 2) rows, cols of samples
-    moff: np.ndarray = field(repr=False)     # (n_layers, lod, level) offsets into mflat
-    nlev: np.ndarray = field(repr=False)     # (n_layers,) levels per layer
-    lp: np.ndarray = field(repr=False)       # (n_layers, 9) x0 y0 res xmin xmax ymin ymax zmin zmax
+    hflat: np.ndarray = field(repr=False)  # height pyramids, float32
+    lflat: np.ndarray = field(repr=False)  # lit-fraction pyramids, float32
+    mflat: np.ndarray = field(repr=False)  # max pyramids per level of detail, float32
+    hoff: np.ndarray = field(repr=False)  # (n_layers, n_levels) int64 offsets into hflat/lflat
+    hshape: np.ndarray = field(repr=False)  # (n_layers, n_levels, 2) rows, cols of samples
+    moff: np.ndarray = field(repr=False)  # (n_layers, lod, level) offsets into mflat
+    nlev: np.ndarray = field(repr=False)  # (n_layers,) levels per layer
+    lp: np.ndarray = field(repr=False)  # (n_layers, 9) x0 y0 res xmin xmax ymin ymax zmin zmax
     curvature: bool = True
 
     @property
@@ -272,7 +297,7 @@ class Scene:
     def level_view(self, flat: np.ndarray, layer: int, level: int) -> np.ndarray:
         r, c = self.hshape[layer, level]
         o = self.hoff[layer, level]
-        return flat[o:o + r * c].reshape(r, c)
+        return flat[o : o + r * c].reshape(r, c)
 
     def height(self, x, y) -> np.ndarray:
         """Composite z of the finest surface (level 0 of the highest-priority layer) at (x, y)."""
@@ -291,6 +316,7 @@ class Scene:
         """The ``frames.SiteFrame`` between this scene (site_enu) and the Moon's body-fixed
         frame (raises ``frames.FrameError`` if the tile set cannot place it)."""
         from .frames import site_frame
+
         return site_frame(self.site, self.crs, self.radius_m)
 
     @property
@@ -298,8 +324,15 @@ class Scene:
         return self.hflat.nbytes + self.lflat.nbytes + self.mflat.nbytes
 
 
-def build_scene(layers: list[Layer], site: dict, radius_m: float, sun_az_deg: float,
-                sun_el_deg: float, curvature: bool = True, crs: str = "") -> Scene:
+def build_scene(
+    layers: list[Layer],
+    site: dict,
+    radius_m: float,
+    sun_az_deg: float,
+    sun_el_deg: float,
+    curvature: bool = True,
+    crs: str = "",
+) -> Scene:
     """Pack ``layers`` (any order; consumed) into a ``Scene`` with pyramids and shadows.
 
     site: {"x", "y", ...} in the layers' CRS, the tangent point of the frame.
@@ -309,7 +342,7 @@ def build_scene(layers: list[Layer], site: dict, radius_m: float, sun_az_deg: fl
         raise SceneError("no layers")
     if not (0.0 < sun_el_deg < 90.0):
         raise SceneError(f"sun elevation must be in (0, 90) deg, got {sun_el_deg}")
-    layers = sorted(layers, key=lambda L: L.priority)           # ascending for the shadows
+    layers = sorted(layers, key=lambda L: L.priority)  # ascending for the shadows
     if curvature:
         apply_curvature(layers, (float(site["x"]), float(site["y"])), float(radius_m))
     n = len(layers)
@@ -335,16 +368,17 @@ def build_scene(layers: list[Layer], site: dict, radius_m: float, sun_az_deg: fl
 
     def view(flat, off, i, k, shape):
         r, c = shape
-        return flat[off[i, k]:off[i, k] + r * c].reshape(r, c)
+        return flat[off[i, k] : off[i, k] + r * c].reshape(r, c)
 
     lp = np.zeros((n, 9))
     for i, L in enumerate(layers):
         h0 = view(hflat, hoff, i, 0, shapes[i][0])
         h0[:] = L.height
-        L.height = h0                                 # the layer now looks into the flat array
+        L.height = h0  # the layer now looks into the flat array
         for k in range(1, len(shapes[i])):
-            _down_vertex(view(hflat, hoff, i, k - 1, shapes[i][k - 1]),
-                         view(hflat, hoff, i, k, shapes[i][k]))
+            _down_vertex(
+                view(hflat, hoff, i, k - 1, shapes[i][k - 1]), view(hflat, hoff, i, k, shapes[i][k])
+            )
         # per level of detail L, the max pyramid of its bilinear patches (levels L..K)
         for lod, (r, c) in enumerate(shapes[i]):
             hL = view(hflat, hoff, i, lod, (r, c))
@@ -363,9 +397,23 @@ def build_scene(layers: list[Layer], site: dict, radius_m: float, sun_az_deg: fl
     # highest priority first for the ray caster
     order = list(range(n))[::-1]
     layers = [layers[i] for i in order]
-    scene = Scene(layers, dict(site), float(radius_m), crs, float(sun_az_deg), float(sun_el_deg),
-                  hflat, lflat, mflat, hoff[order].copy(), hshape[order].copy(), moff[order].copy(),
-                  np.array([len(shapes[i]) for i in order], np.int64), lp[order].copy(), curvature)
+    scene = Scene(
+        layers,
+        dict(site),
+        float(radius_m),
+        crs,
+        float(sun_az_deg),
+        float(sun_el_deg),
+        hflat,
+        lflat,
+        mflat,
+        hoff[order].copy(),
+        hshape[order].copy(),
+        moff[order].copy(),
+        np.array([len(shapes[i]) for i in order], np.int64),
+        lp[order].copy(),
+        curvature,
+    )
     _light(scene)
     return scene
 
@@ -373,11 +421,11 @@ def build_scene(layers: list[Layer], site: dict, radius_m: float, sun_az_deg: fl
 def _light(scene: Scene) -> None:
     """Fill ``scene.lflat``, the lit-fraction pyramids of every layer for the scene's sun;
     the terrain of the lower layers beyond a layer enters its shadows as far field."""
-    layers = scene.layers                                   # highest priority first
+    layers = scene.layers  # highest priority first
     el = scene.sun_el_deg
-    for i in range(len(layers) - 1, -1, -1):                # the lower layers lit first
+    for i in range(len(layers) - 1, -1, -1):  # the lower layers lit first
         L = layers[i]
-        lower = layers[i + 1:]
+        lower = layers[i + 1 :]
         h0 = L.height
         far_step = lower[0].res if lower else None
         zmax_all = max(float(l.height.max()) for l in layers[i:])
@@ -392,29 +440,49 @@ def _light(scene: Scene) -> None:
         def far_sampler(x, y, lower=lower):
             return composite_height(lower, x, y)
 
-        lit = lit_fraction(h0, L.res, scene.sun_az_deg, el, far_sampler if lower else None,
-                           far_step, far_max, origin=(L.x0, L.y0))
+        lit = lit_fraction(
+            h0,
+            L.res,
+            scene.sun_az_deg,
+            el,
+            far_sampler if lower else None,
+            far_step,
+            far_max,
+            origin=(L.x0, L.y0),
+        )
         if detail:
             src = lower[0]
             xs = L.x0 + np.arange(h0.shape[1]) * L.res
             ys = L.y0 - np.arange(h0.shape[0]) * L.res
             X, Y = np.meshgrid(xs, ys)
-            np.minimum(lit, sample_bilinear(scene.level_view(scene.lflat, i + 1, 0), src.x0, src.y0,
-                                            src.res, X, Y), out=lit)
+            np.minimum(
+                lit,
+                sample_bilinear(
+                    scene.level_view(scene.lflat, i + 1, 0), src.x0, src.y0, src.res, X, Y
+                ),
+                out=lit,
+            )
         scene.level_view(scene.lflat, i, 0)[:] = lit
         del lit
         for k in range(1, int(scene.nlev[i])):
-            _down_vertex(scene.level_view(scene.lflat, i, k - 1), scene.level_view(scene.lflat, i, k))
+            _down_vertex(
+                scene.level_view(scene.lflat, i, k - 1), scene.level_view(scene.lflat, i, k)
+            )
 
 
 def relight(scene: Scene, sun_az_deg: float, sun_el_deg: float) -> Scene:
     """The scene under another sun: the same layers and pyramids (shared, not copied), new
     shadow maps (sun_az_deg clockwise from grid north, sun_el_deg above the tangent plane)."""
     import dataclasses
+
     if not (0.0 < sun_el_deg < 90.0):
         raise SceneError(f"sun elevation must be in (0, 90) deg, got {sun_el_deg}")
-    new = dataclasses.replace(scene, sun_az_deg=float(sun_az_deg) % 360.0,
-                              sun_el_deg=float(sun_el_deg), lflat=np.empty_like(scene.lflat))
+    new = dataclasses.replace(
+        scene,
+        sun_az_deg=float(sun_az_deg) % 360.0,
+        sun_el_deg=float(sun_el_deg),
+        lflat=np.empty_like(scene.lflat),
+    )
     _light(new)
     return new
 
@@ -447,9 +515,16 @@ def site_facing_azimuth(index_path: str | os.PathLike) -> float:
     return math.degrees(math.atan2(-gx, -gy)) % 360.0
 
 
-def load_scene(index_path: str | os.PathLike, sun_az_deg: float, sun_el_deg: float,
-               curvature: bool = True, max_priority: int | None = None,
-               dequantise: bool = False, detail: dict | None = None, log=None) -> Scene:
+def load_scene(
+    index_path: str | os.PathLike,
+    sun_az_deg: float,
+    sun_el_deg: float,
+    curvature: bool = True,
+    max_priority: int | None = None,
+    dequantise: bool = False,
+    detail: dict | None = None,
+    log=None,
+) -> Scene:
     """Tile index -> ``Scene`` (layers, pyramids, shadow maps for this sun).
 
     max_priority: leave out the tiles above it (e.g. 1: the scene without the landing site).
@@ -458,6 +533,7 @@ def load_scene(index_path: str | os.PathLike, sun_az_deg: float, sun_el_deg: flo
     "factor", "seed"}``, a finer layer of procedural detail there (``detail.detail_layer``).
     """
     from . import detail as dt
+
     index = load_index(index_path)
     if max_priority is not None:
         index["tiles"] = [t for t in index["tiles"] if int(t["priority"]) <= max_priority]
@@ -470,16 +546,40 @@ def load_scene(index_path: str | os.PathLike, sun_az_deg: float, sun_el_deg: flo
             if q > 0:
                 L.height = dt.dequantise(L.height, q)
                 if log is not None:
-                    log.info("layer %s: heights in steps of %g m, smoothed below the step", L.name, q)
+                    log.info(
+                        "layer %s: heights in steps of %g m, smoothed below the step", L.name, q
+                    )
     if detail:
         c = detail.get("centre") or (float(index["site"]["x"]), float(index["site"]["y"]))
-        src = next((L for L in layers[::-1] if L.box[0] <= c[0] <= L.box[1] and L.box[2] <= c[1] <= L.box[3]), None)
+        src = next(
+            (
+                L
+                for L in layers[::-1]
+                if L.box[0] <= c[0] <= L.box[1] and L.box[2] <= c[1] <= L.box[3]
+            ),
+            None,
+        )
         if src is None:
             raise SceneError(f"detail centre {c} is outside the tiles")
         try:
-            layers.append(dt.detail_layer(src, c, float(detail["size_m"]), int(detail.get("factor", 4)),
-                                          int(detail.get("seed", 0)), priority=layers[-1].priority + 1))
+            layers.append(
+                dt.detail_layer(
+                    src,
+                    c,
+                    float(detail["size_m"]),
+                    int(detail.get("factor", 4)),
+                    int(detail.get("seed", 0)),
+                    priority=layers[-1].priority + 1,
+                )
+            )
         except ValueError as e:
             raise SceneError(f"detail: {e}") from None
-    return build_scene(layers, index["site"], index["radius_m"], sun_az_deg, sun_el_deg,
-                       curvature, index.get("crs", ""))
+    return build_scene(
+        layers,
+        index["site"],
+        index["radius_m"],
+        sun_az_deg,
+        sun_el_deg,
+        curvature,
+        index.get("crs", ""),
+    )

@@ -7,6 +7,7 @@ site (the Kepler DEM resampled plus small craters, priority 1) and a 0.3 m site 
 (the 10 m base plus metre-scale craters and boulders, tapered to zero at its border the way
 the fusion blending leaves it, priority 2).
 """
+
 from __future__ import annotations
 
 import json
@@ -17,14 +18,21 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from nodes.datasets import KEPLER  # noqa: E402
 from nodes.geotiff import Raster, read_raster, write_raster
 
-from nodes.datasets import KEPLER  # noqa: E402
-KEPLER_SITE = (2000.0, -2000.0)       # on Kepler's floor, metres in the file's CRS
+KEPLER_SITE = (2000.0, -2000.0)  # on Kepler's floor, metres in the file's CRS
 
 
-def add_craters(h: np.ndarray, res: float, rng: np.random.Generator, n: int,
-                d_min: float, d_max: float, weight: np.ndarray | None = None) -> None:
+def add_craters(
+    h: np.ndarray,
+    res: float,
+    rng: np.random.Generator,
+    n: int,
+    d_min: float,
+    d_max: float,
+    weight: np.ndarray | None = None,
+) -> None:
     """Add ``n`` bowl craters with raised rims (diameters in metres, power law D^-2) in place.
 
     Profile for radius R = D/2, depth 0.2 D, rim 0.04 D: rim - depth (1 - (r/R)^2) inside,
@@ -33,7 +41,7 @@ def add_craters(h: np.ndarray, res: float, rng: np.random.Generator, n: int,
     rows, cols = h.shape
     u = rng.random(n)
     # inverse CDF of p(D) ~ D^-3 (cumulative ~ D^-2) between d_min and d_max
-    a, b = d_min ** -2, d_max ** -2
+    a, b = d_min**-2, d_max**-2
     D = (a - u * (a - b)) ** -0.5
     cr = rng.random(n) * rows
     cc = rng.random(n) * cols
@@ -49,14 +57,21 @@ def add_craters(h: np.ndarray, res: float, rng: np.random.Generator, n: int,
         depth, rim = 0.2 * d, 0.04 * d
         # the ejecta term falls to exactly 0 at 3 R (no step, no ring in the shading)
         out = rim * (np.maximum(rr, 1) ** -3 - 1 / 27) / (1 - 1 / 27)
-        prof = np.where(rr < 1, rim - depth * (1 - rr ** 2), np.maximum(out, 0.0))
+        prof = np.where(rr < 1, rim - depth * (1 - rr**2), np.maximum(out, 0.0))
         if weight is not None:
             prof *= weight[i0:i1, j0:j1]
         h[i0:i1, j0:j1] += prof.astype(np.float32)
 
 
-def add_boulders(h: np.ndarray, res: float, rng: np.random.Generator, n: int,
-                 d_min: float = 0.6, d_max: float = 3.0, weight: np.ndarray | None = None) -> None:
+def add_boulders(
+    h: np.ndarray,
+    res: float,
+    rng: np.random.Generator,
+    n: int,
+    d_min: float = 0.6,
+    d_max: float = 3.0,
+    weight: np.ndarray | None = None,
+) -> None:
     """Half-ellipsoid boulders, diameters uniform in [d_min, d_max] metres, in place."""
     rows, cols = h.shape
     for _ in range(n):
@@ -76,27 +91,48 @@ def add_boulders(h: np.ndarray, res: float, rng: np.random.Generator, n: int,
 
 def taper(shape: tuple[int, int], frac: float = 0.15) -> np.ndarray:
     """(rows, cols) float32 weight: 1 inside, smoothstep to 0 over ``frac`` of each side."""
+
     def ramp(n):
         x = (np.arange(n) + 0.5) / n
         e = np.clip(np.minimum(x, 1 - x) / frac, 0, 1)
         return e * e * (3 - 2 * e)
+
     return np.outer(ramp(shape[0]), ramp(shape[1])).astype(np.float32)
 
 
-def resample(src: Raster, x0: float, y_top: float, res: float, shape: tuple[int, int]) -> np.ndarray:
+def resample(
+    src: Raster, x0: float, y_top: float, res: float, shape: tuple[int, int]
+) -> np.ndarray:
     """Bicubic resampling of ``src`` onto the grid with left/top edges x0, y_top (C1: no facets)."""
     # site (col, row) -> source (col, row), both at cell centres
     a = res / src.res
-    M = np.array([[a, 0.0, (x0 + 0.5 * res - src.x0) / src.res - 0.5],
-                  [0.0, a, (src.y_top - (y_top - 0.5 * res)) / src.res - 0.5]])
-    return cv2.warpAffine(src.data, M, (shape[1], shape[0]),
-                          flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+    M = np.array(
+        [
+            [a, 0.0, (x0 + 0.5 * res - src.x0) / src.res - 0.5],
+            [0.0, a, (src.y_top - (y_top - 0.5 * res)) / src.res - 0.5],
+        ]
+    )
+    return cv2.warpAffine(
+        src.data,
+        M,
+        (shape[1], shape[0]),
+        flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
 
 
-def make_tileset(out_dir: str | os.PathLike, base: str = "kepler", site_size_m: float = 500.0,
-                 site_res: float = 0.3, base10_size_m: float = 4000.0, base10_res: float = 10.0,
-                 site_xy: tuple[float, float] | None = None, seed: int = 0,
-                 synthetic_size_m: float = 20000.0, dequantise: bool = True) -> Path:
+def make_tileset(
+    out_dir: str | os.PathLike,
+    base: str = "kepler",
+    site_size_m: float = 500.0,
+    site_res: float = 0.3,
+    base10_size_m: float = 4000.0,
+    base10_res: float = 10.0,
+    site_xy: tuple[float, float] | None = None,
+    seed: int = 0,
+    synthetic_size_m: float = 20000.0,
+    dequantise: bool = True,
+) -> Path:
     """Write base, 10 m base and site tiles plus ``index.json`` into ``out_dir``; returns the index.
 
     base: "kepler" (the LOLA file, 48 m) or "synthetic" (a 100 m crater field of
@@ -112,6 +148,7 @@ def make_tileset(out_dir: str | os.PathLike, base: str = "kepler", site_size_m: 
         # whole half metres: smoothed below the step before anything is resampled from it,
         # or the 10 m base and the site inherit its terraces
         from .detail import dequantise, quantisation_step
+
         q = quantisation_step(coarse.data) if dequantise else 0.0
         if q > 0:
             coarse.data = dequantise(coarse.data, q)
@@ -127,35 +164,62 @@ def make_tileset(out_dir: str | os.PathLike, base: str = "kepler", site_size_m: 
     crs = coarse.crs
     tiles = []
     write_raster(out / "base.tif", Raster(coarse.data, coarse.x0, coarse.y_top, coarse.res, crs))
-    tiles.append({"name": "base", "path": "base.tif", "bounds": list(coarse.bounds),
-                  "resolution": coarse.res, "priority": 0, "shape": list(coarse.shape)})
+    tiles.append(
+        {
+            "name": "base",
+            "path": "base.tif",
+            "bounds": list(coarse.bounds),
+            "resolution": coarse.res,
+            "priority": 0,
+            "shape": list(coarse.shape),
+        }
+    )
     # 10 m base: resampled and enriched with craters below the coarse resolution
     n10 = int(round(base10_size_m / base10_res))
     x0 = sx - n10 * base10_res / 2
     yt = sy + n10 * base10_res / 2
     h10 = resample(coarse, x0, yt, base10_res, (n10, n10))
-    add_craters(h10, base10_res, rng, int(base10_size_m ** 2 / 4e4), 30.0, 300.0, taper(h10.shape))
+    add_craters(h10, base10_res, rng, int(base10_size_m**2 / 4e4), 30.0, 300.0, taper(h10.shape))
     r10 = Raster(h10, x0, yt, base10_res, crs)
     write_raster(out / "base10.tif", r10)
-    tiles.append({"name": "base10", "path": "base10.tif", "bounds": list(r10.bounds),
-                  "resolution": base10_res, "priority": 1, "shape": [n10, n10]})
+    tiles.append(
+        {
+            "name": "base10",
+            "path": "base10.tif",
+            "bounds": list(r10.bounds),
+            "resolution": base10_res,
+            "priority": 1,
+            "shape": [n10, n10],
+        }
+    )
     # 0.3 m site
     ns = int(round(site_size_m / site_res))
     x0 = sx - ns * site_res / 2
     yt = sy + ns * site_res / 2
     hs = resample(r10, x0, yt, site_res, (ns, ns))
     w = taper(hs.shape)
-    add_craters(hs, site_res, rng, int(site_size_m ** 2 / 100.0), 1.0, 40.0, w)
-    add_boulders(hs, site_res, rng, int(site_size_m ** 2 / 500.0), weight=w)
+    add_craters(hs, site_res, rng, int(site_size_m**2 / 100.0), 1.0, 40.0, w)
+    add_boulders(hs, site_res, rng, int(site_size_m**2 / 500.0), weight=w)
     del w
     site_tile = Raster(hs, x0, yt, site_res, crs)
     write_raster(out / "site.tif", site_tile)
     z = float(hs[ns // 2, ns // 2])
-    tiles.append({"name": "site", "path": "site.tif", "bounds": list(site_tile.bounds),
-                  "resolution": site_res, "priority": 2, "shape": [ns, ns]})
-    index = {"crs": crs, "radius_m": 1737400.0,
-             "site": {"lat": 8.12, "lon": -38.01, "heading_deg": 0.0, "x": sx, "y": sy, "z": z},
-             "tiles": tiles}
+    tiles.append(
+        {
+            "name": "site",
+            "path": "site.tif",
+            "bounds": list(site_tile.bounds),
+            "resolution": site_res,
+            "priority": 2,
+            "shape": [ns, ns],
+        }
+    )
+    index = {
+        "crs": crs,
+        "radius_m": 1737400.0,
+        "site": {"lat": 8.12, "lon": -38.01, "heading_deg": 0.0, "x": sx, "y": sy, "z": z},
+        "tiles": tiles,
+    }
     path = out / "index.json"
     tmp = path.with_name(".index.json.part")
     tmp.write_text(json.dumps(index, indent=1))
@@ -166,8 +230,11 @@ def make_tileset(out_dir: str | os.PathLike, base: str = "kepler", site_size_m: 
 def main(argv=None) -> int:
     """``python -m nodes.lander_camera.testset OUT_DIR [--base kepler|synthetic] [--site-m 500]``"""
     import argparse
-    ap = argparse.ArgumentParser(prog="python -m nodes.lander_camera.testset",
-                                 description="write a lander-camera tile set and its index.json")
+
+    ap = argparse.ArgumentParser(
+        prog="python -m nodes.lander_camera.testset",
+        description="write a lander-camera tile set and its index.json",
+    )
     ap.add_argument("out_dir")
     ap.add_argument("--base", default="kepler", choices=["kepler", "synthetic"])
     ap.add_argument("--site-m", type=float, default=500.0, help="site tile size, m (0.3 m cells)")

@@ -23,6 +23,7 @@ level of that layer's heights (site_enu, the scene frame):
 
 NaN (float layers) or the sky value (integer layers) where the ray meets no terrain.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -31,8 +32,18 @@ from .frames import SiteFrame
 from .render import Frame, Renderer
 from .scene import sample_bilinear
 
-LAYERS = ("range", "position", "normal", "slope_deg", "incidence_deg", "shadow", "hazard",
-          "tile", "site", "landing_site")
+LAYERS = (
+    "range",
+    "position",
+    "normal",
+    "slope_deg",
+    "incidence_deg",
+    "shadow",
+    "hazard",
+    "tile",
+    "site",
+    "landing_site",
+)
 HAZARD_SLOPE_DEG = 10.0
 HAZARD_SIZE_M = 0.3
 
@@ -44,10 +55,13 @@ def stones_in_crs(features: dict, site: dict) -> np.ndarray:
     clockwise by the heading, the bin centre at site x, y): CRS metres, semi-axes a >= b in
     metres, the major axis's angle counterclockwise from CRS x."""
     import math
+
     if features.get("frame") != "bin" or not isinstance(features.get("features"), list):
         raise ValueError("the feature list needs frame 'bin' and a list 'features'")
     if "bin_centre" not in site or "scale" not in site:
-        raise ValueError("the tile index does not record the bin placement (site.bin_centre, site.scale)")
+        raise ValueError(
+            "the tile index does not record the bin placement (site.bin_centre, site.scale)"
+        )
     h = math.radians(float(site.get("heading_deg", 0.0)))
     ch, sh = math.cos(h), math.sin(h)
     k = float(site["scale"])
@@ -58,8 +72,16 @@ def stones_in_crs(features: dict, site: dict) -> np.ndarray:
         dx = f["centre"][0] - site["bin_centre"][0]
         dy = f["centre"][1] - site["bin_centre"][1]
         a, b = f["semi_axes"]
-        rows.append((site["x"] + k * (dx * ch + dy * sh), site["y"] + k * (-dx * sh + dy * ch),
-                     k * a, k * b, math.radians(f["angle_deg"]) - h, float(bool(f.get("sharp")))))
+        rows.append(
+            (
+                site["x"] + k * (dx * ch + dy * sh),
+                site["y"] + k * (-dx * sh + dy * ch),
+                k * a,
+                k * b,
+                math.radians(f["angle_deg"]) - h,
+                float(bool(f.get("sharp"))),
+            )
+        )
     return np.array(rows, np.float64).reshape(-1, 6)
 
 
@@ -70,13 +92,22 @@ def landing_sites_in_crs(doc: dict, site: dict) -> list[np.ndarray]:
     if doc.get("frame", "bin") != "bin" or not isinstance(doc.get("sites"), list):
         raise ValueError("the landing sites need frame 'bin' and a list 'sites'")
     if "bin_centre" not in site or "scale" not in site:
-        raise ValueError("the tile index does not record the bin placement (site.bin_centre, site.scale)")
+        raise ValueError(
+            "the tile index does not record the bin placement (site.bin_centre, site.scale)"
+        )
     from nodes.fusion.blend import bin_to_crs
+
     out = []
     for s in doc["sites"]:
         xy = np.asarray(s["outline"], np.float64).reshape(-1, 2)
-        x, y = bin_to_crs(xy[:, 0] - site["bin_centre"][0], xy[:, 1] - site["bin_centre"][1],
-                          site["x"], site["y"], site["scale"], site.get("heading_deg", 0.0))
+        x, y = bin_to_crs(
+            xy[:, 0] - site["bin_centre"][0],
+            xy[:, 1] - site["bin_centre"][1],
+            site["x"],
+            site["y"],
+            site["scale"],
+            site.get("heading_deg", 0.0),
+        )
         out.append(np.column_stack([x, y]))
     return out
 
@@ -90,6 +121,7 @@ def on_stones(x: np.ndarray, y: np.ndarray, stones: np.ndarray, min_size_m: floa
     if len(big) == 0 or x.size == 0:
         return out
     from scipy.spatial import cKDTree
+
     tree = cKDTree(np.column_stack([x, y]))
     for cx, cy, a, b, ang, sharp in big:
         idx = np.asarray(tree.query_ball_point((cx, cy), a * (1.415 if sharp else 1.0)), int)
@@ -105,7 +137,7 @@ def on_stones(x: np.ndarray, y: np.ndarray, stones: np.ndarray, min_size_m: floa
 
 def hit_points(renderer: Renderer, f: Frame) -> np.ndarray:
     """(H, W, 3) float64 scene points of the frame's hits (NaN = sky)."""
-    d = renderer.camera.rays().astype(np.float64) @ np.asarray(f.R, float)   # rows R^T d
+    d = renderer.camera.rays().astype(np.float64) @ np.asarray(f.R, float)  # rows R^T d
     return np.asarray(f.C, float) + d * f.range[..., None].astype(np.float64)
 
 
@@ -131,10 +163,16 @@ def surface_normals(scene, X: np.ndarray, layer: np.ndarray) -> np.ndarray:
     return n
 
 
-def truth_layers(renderer: Renderer, f: Frame, names, site_frame: SiteFrame | None = None,
-                 hazard_slope_deg: float = HAZARD_SLOPE_DEG, stones: np.ndarray | None = None,
-                 hazard_size_m: float = HAZARD_SIZE_M,
-                 landing_sites: list | None = None) -> dict[str, np.ndarray]:
+def truth_layers(
+    renderer: Renderer,
+    f: Frame,
+    names,
+    site_frame: SiteFrame | None = None,
+    hazard_slope_deg: float = HAZARD_SLOPE_DEG,
+    stones: np.ndarray | None = None,
+    hazard_size_m: float = HAZARD_SIZE_M,
+    landing_sites: list | None = None,
+) -> dict[str, np.ndarray]:
     """The layers ``names`` (of ``LAYERS``) of frame ``f`` rendered by ``renderer``; vectors
     in the body-fixed frame when ``site_frame`` is given, else site_enu; ``stones``: rows of
     ``stones_in_crs`` for the hazard layer (None: slopes only); ``landing_sites``: outlines
@@ -146,7 +184,7 @@ def truth_layers(renderer: Renderer, f: Frame, names, site_frame: SiteFrame | No
     need_n = {"normal", "slope_deg", "incidence_deg", "shadow", "hazard"} & set(names)
     if need_n:
         nrm = surface_normals(s, X, f.layer)
-        if s.curvature:          # the sphere's centre lies R under the site's tangent point
+        if s.curvature:  # the sphere's centre lies R under the site's tangent point
             up = X - np.array([s.site["x"], s.site["y"], -s.radius_m])
             up /= np.linalg.norm(up, axis=-1, keepdims=True)
         else:
@@ -171,8 +209,9 @@ def truth_layers(renderer: Renderer, f: Frame, names, site_frame: SiteFrame | No
             for i, L in enumerate(s.layers):
                 m = f.layer == i
                 if m.any():
-                    lit[m] = sample_bilinear(s.level_view(s.lflat, i, 0), L.x0, L.y0, L.res,
-                                             X[m, 0], X[m, 1])
+                    lit[m] = sample_bilinear(
+                        s.level_view(s.lflat, i, 0), L.x0, L.y0, L.res, X[m, 0], X[m, 1]
+                    )
             sh = ((lit < 0.5) | (cos_i <= 0.0)).astype(np.uint8)
             sh[sky] = 255
             out[k] = sh
@@ -188,13 +227,16 @@ def truth_layers(renderer: Renderer, f: Frame, names, site_frame: SiteFrame | No
             out[k] = f.layer.copy()
         elif k == "site":
             # the highest-priority tile, and the procedural detail laid over it
-            site = (f.layer == 0) | ((f.layer == 1) if s.layers[0].name.endswith("+detail") else False)
+            site = (f.layer == 0) | (
+                (f.layer == 1) if s.layers[0].name.endswith("+detail") else False
+            )
             out[k] = site.astype(np.uint8)
         elif k == "landing_site":
             m = np.zeros(f.layer.shape, bool)
             hit = ~sky
             if landing_sites:
                 from matplotlib.path import Path as Polygon
+
                 pts = X[hit][:, :2]
                 inside = np.zeros(len(pts), bool)
                 for outline in landing_sites:

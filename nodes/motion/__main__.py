@@ -9,6 +9,7 @@ station_captured), ``estop`` (any message quick-stops both axes). Services ``<na
 Faults are seen by the beam's watchdog beside this loop (``nodes.motion.watchdog``), which
 stops both axes at once and posts an event; the loop publishes the fault when it gets it.
 """
+
 from __future__ import annotations
 
 import logging
@@ -27,70 +28,84 @@ PARAMS = {
     "node_ids": (list, [1, 2]),
     "eds": (str, EDS_DEFAULT),
     "counts_per_metre": (float, 100000.0),
-    "velocity": (float, 0.25),            # m/s
-    "acceleration": (float, 0.5),         # m/s^2
-    "homing_velocity": (float, 0.6),      # m/s, search for the switch
+    "velocity": (float, 0.25),  # m/s
+    "acceleration": (float, 0.5),  # m/s^2
+    "homing_velocity": (float, 0.6),  # m/s, search for the switch
     "homing_method": (int, 17),
-    "max_skew": (float, 0.002),           # m
+    "max_skew": (float, 0.002),  # m
     "following_error_window": (float, 0.02),  # m
     "heartbeat_ms": (int, 100),
-    "heartbeat_timeout": (float, 0.35),   # s
+    "heartbeat_timeout": (float, 0.35),  # s
     # s without the master's heartbeat after which each drive faults itself (0x1016): the
     # drives stop if this process dies or hangs
     "master_heartbeat_timeout": (float, 0.5),
     "sync_ms": (int, 20),
-    "tick": (float, 0.02),                # s
+    "tick": (float, 0.02),  # s
     "plan": (str, ""),
     "autostart": (bool, False),
     "exit_when_done": (bool, False),
-    "capture_timeout": (float, 60.0),     # s
+    "capture_timeout": (float, 60.0),  # s
     # m, [min, max] the beam may be commanded to; [] = [0, the plan's bin_length]
     "travel": (list, []),
     # s a fault may wait for an operator's fault_reset before the node gives up (exit 1, so an
     # unattended run ends naming the fault instead of holding the beam forever); 0: wait
     "fault_timeout": (float, 600.0),
     "pass_id": (str, "scan"),
-    "boot_timeout": (float, 10.0),        # s, waiting for the drives
+    "boot_timeout": (float, 10.0),  # s, waiting for the drives
 }
 
 
 def _settings(p):
     from nodes.motion.axis import AxisSettings
+
     cpm = p["counts_per_metre"]
     return AxisSettings(
-        profile_velocity=int(p["velocity"] * cpm), profile_acceleration=int(p["acceleration"] * cpm),
+        profile_velocity=int(p["velocity"] * cpm),
+        profile_acceleration=int(p["acceleration"] * cpm),
         profile_deceleration=int(p["acceleration"] * cpm),
         quick_stop_deceleration=int(4 * p["acceleration"] * cpm),
         following_error_window=int(p["following_error_window"] * cpm),
-        homing_method=p["homing_method"], homing_speed_switch=int(p["homing_velocity"] * cpm),
+        homing_method=p["homing_method"],
+        homing_speed_switch=int(p["homing_velocity"] * cpm),
         homing_speed_zero=int(0.1 * p["homing_velocity"] * cpm),
-        homing_acceleration=int(4 * p["acceleration"] * cpm), heartbeat_ms=p["heartbeat_ms"],
-        tpdo_cycle_ms=p["sync_ms"], master_timeout_ms=int(round(p["master_heartbeat_timeout"] * 1000)))
+        homing_acceleration=int(4 * p["acceleration"] * cpm),
+        heartbeat_ms=p["heartbeat_ms"],
+        tpdo_cycle_ms=p["sync_ms"],
+        master_timeout_ms=int(round(p["master_heartbeat_timeout"] * 1000)),
+    )
 
 
 class MotionNode:
     def __init__(self, node: Node):
         from nodes.motion.beam import open_beam
+
         p = node.params
         self.node, self.p, self.log = node, p, node.log
         if len(p["axes"]) != len(p["node_ids"]):
-            raise ValueError(f"params axes {p['axes']} and node_ids {p['node_ids']} differ in length")
+            raise ValueError(
+                f"params axes {p['axes']} and node_ids {p['node_ids']} differ in length"
+            )
         self.network, self.beam = open_beam(
-            p["interface"], p["channel"],
+            p["interface"],
+            p["channel"],
             [(str(a), int(i), p["eds"]) for a, i in zip(p["axes"], p["node_ids"])],
-            counts_per_metre=p["counts_per_metre"], settings=_settings(p), max_skew_m=p["max_skew"],
-            heartbeat_timeout_s=p["heartbeat_timeout"], limits_m=self._travel(p, node.log),
-            on_fault=lambda: node.post("fault"))
+            counts_per_metre=p["counts_per_metre"],
+            settings=_settings(p),
+            max_skew_m=p["max_skew"],
+            heartbeat_timeout_s=p["heartbeat_timeout"],
+            limits_m=self._travel(p, node.log),
+            on_fault=lambda: node.post("fault"),
+        )
         self.state_out = node.output("axis_state")
         self.halted_out = node.output("station_halted")
         self.events_out = node.output("events")
         self.seq = None
-        self.job = None            # None | "home" | "scan" | "move"
+        self.job = None  # None | "home" | "scan" | "move"
         self.halted_at = 0.0
         self.ticks = 0
         self.done_sent = False
         self.move_pending = False
-        self.fault_since = None    # (monotonic s, text) of the first fault since the last reset
+        self.fault_since = None  # (monotonic s, text) of the first fault since the last reset
         self.failed = False
 
     @staticmethod
@@ -101,6 +116,7 @@ class MotionNode:
             return float(p["travel"][0]), float(p["travel"][1])
         if p["plan"]:
             from nodes.scan_plan import load_plan
+
             length = getattr(load_plan(p["plan"]), "bin_length", None)
             if length:
                 return 0.0, float(length)
@@ -110,8 +126,10 @@ class MotionNode:
     # --- publishing ----------------------------------------------------------------------
     def event(self, kind: str, detail: str = "", station: int = -1) -> None:
         n = self.seq.n if self.seq else 0
-        self.events_out.send("scan_event", {"event": kind, "station": int(station),
-                                             "n_stations": n, "detail": detail})
+        self.events_out.send(
+            "scan_event",
+            {"event": kind, "station": int(station), "n_stations": n, "detail": detail},
+        )
 
     def on_fault(self, f) -> None:
         if self.seq:
@@ -120,11 +138,21 @@ class MotionNode:
 
     def publish_fault(self, f) -> None:
         if self.fault_since is None:
-            self.fault_since = (time.monotonic(), f"{f.axis}: 0x{f.error_code:04X} {f.error_text} ({f.source})")
+            self.fault_since = (
+                time.monotonic(),
+                f"{f.axis}: 0x{f.error_code:04X} {f.error_text} ({f.source})",
+            )
         station = self.seq.next_index if self.seq else -1
-        self.events_out.send("motion_fault", {"axis": f.axis, "error_code": int(f.error_code),
-                                              "error_text": f.error_text, "source": f.source,
-                                              "station": int(station)})
+        self.events_out.send(
+            "motion_fault",
+            {
+                "axis": f.axis,
+                "error_code": int(f.error_code),
+                "error_text": f.error_text,
+                "source": f.source,
+                "station": int(station),
+            },
+        )
         self.event("fault", f"{f.axis}: 0x{f.error_code:04X} {f.error_text} ({f.source})", station)
 
     # --- scan flow -----------------------------------------------------------------------
@@ -144,7 +172,8 @@ class MotionNode:
 
     def begin_scan(self, stations: list[float]) -> None:
         from nodes.motion.scan import ScanSequencer
-        for x in stations:             # the whole scan is refused before the beam moves
+
+        for x in stations:  # the whole scan is refused before the beam moves
             self.beam.check_target(float(x))
         self.seq = ScanSequencer(list(stations))
         self.done_sent = False
@@ -154,6 +183,7 @@ class MotionNode:
 
     def tick(self) -> None:
         from nodes.motion.beam import Arrived, Fault, Homed
+
         for ev in self.beam.step():
             if isinstance(ev, Fault):
                 self.on_fault(ev)
@@ -164,9 +194,16 @@ class MotionNode:
             elif isinstance(ev, Arrived):
                 if self.job == "scan" and self.seq.phase == "moving":
                     i = self.seq.arrived()
-                    self.halted_out.send("station_halted", {
-                        "station": i, "n_stations": self.seq.n, "x_plan": self.seq.stations[i],
-                        "x_measured": [float(x) for x in ev.x_measured], "pass_id": self.p["pass_id"]})
+                    self.halted_out.send(
+                        "station_halted",
+                        {
+                            "station": i,
+                            "n_stations": self.seq.n,
+                            "x_plan": self.seq.stations[i],
+                            "x_measured": [float(x) for x in ev.x_measured],
+                            "pass_id": self.p["pass_id"],
+                        },
+                    )
                     self.halted_at = time.monotonic()
                 elif self.job == "move":
                     self.job = None
@@ -176,20 +213,34 @@ class MotionNode:
             elif self.move_pending and self.seq.phase == "moving":
                 self.move_pending = False
                 self.beam.start_move(self.seq.stations[self.seq.next_index])
-        if (self.job == "scan" and self.seq.phase == "halted" and self.beam.fault is None
-                and time.monotonic() - self.halted_at > self.p["capture_timeout"]):
+        if (
+            self.job == "scan"
+            and self.seq.phase == "halted"
+            and self.beam.fault is None
+            and time.monotonic() - self.halted_at > self.p["capture_timeout"]
+        ):
             self.seq.pause()
-            self.seq.halted_sent.discard(self.seq.next_index)   # not captured: halt there again
-            self.beam.stop(f"no station_captured for station {self.seq.next_index} within "
-                           f"{self.p['capture_timeout']} s", "capture_timeout", axis="camera")
+            self.seq.halted_sent.discard(self.seq.next_index)  # not captured: halt there again
+            self.beam.stop(
+                f"no station_captured for station {self.seq.next_index} within "
+                f"{self.p['capture_timeout']} s",
+                "capture_timeout",
+                axis="camera",
+            )
         timeout = self.p["fault_timeout"]
-        if (self.fault_since is not None and timeout > 0 and self.beam.fault is not None
-                and time.monotonic() - self.fault_since[0] > timeout and not self.failed):
+        if (
+            self.fault_since is not None
+            and timeout > 0
+            and self.beam.fault is not None
+            and time.monotonic() - self.fault_since[0] > timeout
+            and not self.failed
+        ):
             self.failed = True
             why = f"fault not reset within {timeout:g} s, giving up: {self.fault_since[1]}"
             self.log.error("%s", why)
             from nodes.runtime.watchdog import end_run
-            end_run(self.node.run_dir, self.node.name, why)     # the run ends with us
+
+            end_run(self.node.run_dir, self.node.name, why)  # the run ends with us
             self.node.stop()
         self.ticks += 1
         if self.ticks % 2 == 0:
@@ -242,7 +293,7 @@ class MotionNode:
         self.beam.stop(str(msg.fields.get("reason", "") or f"emergency stop ({msg.type})"), "estop")
 
     def srv_fault_reset(self, body):
-        for f in self.beam.watch.take():      # published before they are reset
+        for f in self.beam.watch.take():  # published before they are reset
             self.on_fault(f)
         self.beam.fault_reset()
         self.fault_since = None
@@ -260,20 +311,28 @@ class MotionNode:
         return {"ok": True}
 
     def srv_status(self, body):
-        return {"phase": self.beam.phase, "homed": self.beam.homed, "job": self.job or "",
-                "station": self.seq.next_index if self.seq else -1,
-                "captured": list(self.seq.captured) if self.seq else [],
-                "fault": self.beam.fault.error_text if self.beam.fault else "",
-                "positions": self.beam.positions_m(), "max_skew": self.beam.max_skew_seen_m,
-                # how late this process ran: SYNC slots lost and heartbeats sent late
-                "sync_late": self.beam.sync.late if self.beam.sync else 0,
-                "heartbeats_late": self.network.master_heartbeat.late}
+        return {
+            "phase": self.beam.phase,
+            "homed": self.beam.homed,
+            "job": self.job or "",
+            "station": self.seq.next_index if self.seq else -1,
+            "captured": list(self.seq.captured) if self.seq else [],
+            "fault": self.beam.fault.error_text if self.beam.fault else "",
+            "positions": self.beam.positions_m(),
+            "max_skew": self.beam.max_skew_seen_m,
+            # how late this process ran: SYNC slots lost and heartbeats sent late
+            "sync_late": self.beam.sync.late if self.beam.sync else 0,
+            "heartbeats_late": self.network.master_heartbeat.late,
+        }
 
     @staticmethod
     def _plan_stations(path: str) -> list[float]:
         if not path:
-            raise ValueError("no plan: give {'stations': [...]} or {'plan': path} or the plan param")
+            raise ValueError(
+                "no plan: give {'stations': [...]} or {'plan': path} or the plan param"
+            )
         from nodes.scan_plan import load_plan
+
         return list(load_plan(path).stations)
 
 
@@ -281,19 +340,20 @@ def main(argv=None) -> int:
     node = Node("motion", PARAMS, argv)
     logging.getLogger("canopen").setLevel(logging.WARNING)
     from nodes.motion.axis import MotionError
+
     try:
         m = MotionNode(node)
     except MotionError as e:
         node.log.error("drives not usable: %s", e)
         return 1
     end = time.monotonic() + node.params["boot_timeout"]
-    while True:          # the drives may still be starting
+    while True:  # the drives may still be starting
         try:
             m.beam.boot()
             break
         except MotionError as e:
             if "EDS lacks" in str(e) or "not PDO-mappable" in str(e) or "drive modes" in str(e):
-                node.log.error("drives not usable: %s", e)      # no waiting will change this
+                node.log.error("drives not usable: %s", e)  # no waiting will change this
                 m.network.disconnect()
                 return 1
             if time.monotonic() > end:
@@ -322,7 +382,7 @@ def main(argv=None) -> int:
                     m.on_estop(ev.msg)
                 elif ev.kind == "input":
                     m.on_camera_event(ev.msg)
-            except Exception as e:     # a refused command is logged; the node goes on
+            except Exception as e:  # a refused command is logged; the node goes on
                 node.log.error("%s: %s: %s", ev.port, type(e).__name__, e)
     finally:
         for ax in m.beam.axes:
@@ -332,7 +392,7 @@ def main(argv=None) -> int:
             m.beam.sync.stop()
             m.network.master_heartbeat.close()
             m.network.disconnect()
-        except Exception as e:    # the hub may be gone first at the end of a run
+        except Exception as e:  # the hub may be gone first at the end of a run
             node.log.debug("CAN disconnect: %s", e)
     return 1 if m.failed else 0
 

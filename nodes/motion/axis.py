@@ -20,6 +20,7 @@ statusword and position answer every SYNC. What an EDS lacks is handled at ``con
 a missing mandatory object refuses the drive naming it; a missing optional one is logged
 with the fallback taken.
 """
+
 from __future__ import annotations
 
 import logging
@@ -42,19 +43,25 @@ PDO_NOT_VALID = 1 << 31
 # PDO of its kind with mapping room for its required objects; optional objects go in while
 # there is room. A role whose required objects are not PDO-mappable falls back to SDO.
 PDO_ROLES = {
-    "command": ("rx", [(0x6040, 16, True)], "async"),                      # state machine, quick stop
-    "mode": ("rx", [(0x6060, 8, True)], "async"),                          # mode of operation
+    "command": ("rx", [(0x6040, 16, True)], "async"),  # state machine, quick stop
+    "mode": ("rx", [(0x6060, 8, True)], "async"),  # mode of operation
     "setpoint": ("rx", [(0x6040, 16, True), (0x607A, 32, True)], "sync"),  # set-points
-    "sample": ("tx", [(0x6041, 16, True), (0x6064, 32, True)], "sync"),    # state, position
+    "sample": ("tx", [(0x6041, 16, True), (0x6064, 32, True)], "sync"),  # state, position
     "status": ("tx", [(0x6061, 8, True), (0x603F, 16, False), (0x606C, 32, False)], "async"),
 }
-SDO_FALLBACK_ROLES = ("mode", "status")     # rare, not time-critical: SDO will do
+SDO_FALLBACK_ROLES = ("mode", "status")  # rare, not time-critical: SDO will do
 # objects without which the beam cannot run: (index, what it is)
 MANDATORY = {
-    0x6040: "controlword", 0x6041: "statusword", 0x6060: "modes of operation",
-    0x6061: "modes of operation display", 0x6064: "position actual value",
-    0x607A: "target position", 0x6081: "profile velocity", 0x6083: "profile acceleration",
-    0x6098: "homing method", 0x1017: "producer heartbeat time",
+    0x6040: "controlword",
+    0x6041: "statusword",
+    0x6060: "modes of operation",
+    0x6061: "modes of operation display",
+    0x6064: "position actual value",
+    0x607A: "target position",
+    0x6081: "profile velocity",
+    0x6083: "profile acceleration",
+    0x6098: "homing method",
+    0x1017: "producer heartbeat time",
 }
 # optional objects and what the node does without them
 FALLBACK = {
@@ -80,6 +87,7 @@ class MotionError(RuntimeError):
 @dataclass(frozen=True)
 class AxisSettings:
     """Motion parameters written to the drive over SDO, in counts and counts/s."""
+
     profile_velocity: int = 25000
     profile_acceleration: int = 50000
     profile_deceleration: int = 50000
@@ -94,8 +102,8 @@ class AxisSettings:
     limit_min: int = 0
     limit_max: int = 0
     heartbeat_ms: int = 100
-    tpdo_cycle_ms: int = 20       # SYNC period: TPDO1 (statusword, position) on every SYNC
-    master_id: int = 0x7F         # the master's node id: its heartbeat, watched by each drive
+    tpdo_cycle_ms: int = 20  # SYNC period: TPDO1 (statusword, position) on every SYNC
+    master_id: int = 0x7F  # the master's node id: its heartbeat, watched by each drive
     master_timeout_ms: int = 500  # a drive that hears no master heartbeat this long faults
 
 
@@ -112,19 +120,19 @@ class Axis(BaseNode402):
         super().__init__(node_id, object_dictionary)
         self.name = name
         self.settings = settings
-        self.sync = None                            # the SYNC producer (set by open_beam)
-        self.heartbeat_t: float | None = None      # bus time of the last heartbeat
+        self.sync = None  # the SYNC producer (set by open_beam)
+        self.heartbeat_t: float | None = None  # bus time of the last heartbeat
         self.heartbeat_state: int | None = None
-        self.sample_t = 0.0                         # bus time of the last TPDO1 (its SYNC)
-        self.bootups = 0                            # boot-up frames seen since configure()
+        self.sample_t = 0.0  # bus time of the last TPDO1 (its SYNC)
+        self.bootups = 0  # boot-up frames seen since configure()
         self.emcy_events: list[canopen.emcy.EmcyError] = []
-        self.listeners: list = []                   # fn(axis, what) on heartbeat/emcy/sample
+        self.listeners: list = []  # fn(axis, what) on heartbeat/emcy/sample
         self.tripped = False
         self._lock = threading.Lock()
         self._tx = threading.RLock()
         self._cw = 0
         self.configured = False
-        self.absent: list[str] = []                 # optional objects this drive lacks
+        self.absent: list[str] = []  # optional objects this drive lacks
         self._checked = False
 
     def associate_network(self, network):
@@ -170,18 +178,24 @@ class Axis(BaseNode402):
         od = self.object_dictionary
         missing = [f"0x{i:04X} {what}" for i, what in MANDATORY.items() if i not in od]
         if missing:
-            raise MotionError(f"axis {self.name} (node {self.id}): the drive's EDS lacks "
-                              f"{', '.join(missing)}: not usable as a beam axis")
+            raise MotionError(
+                f"axis {self.name} (node {self.id}): the drive's EDS lacks "
+                f"{', '.join(missing)}: not usable as a beam axis"
+            )
         self.layout = self._plan_pdos()
         if 0x6502 in od:
             modes = od[0x6502].default or 0
             if modes and not (modes & 0x01 and modes & 0x20):
-                raise MotionError(f"axis {self.name} (node {self.id}): supported drive modes "
-                                  f"0x6502 = 0x{modes:X} lack profile position or homing")
+                raise MotionError(
+                    f"axis {self.name} (node {self.id}): supported drive modes "
+                    f"0x6502 = 0x{modes:X} lack profile position or homing"
+                )
         if not self._checked:
             self.absent = [i for i in FALLBACK if i not in od]
             for i in self.absent:
-                log.warning("axis %s (node %d): EDS has no 0x%04X %s", self.name, self.id, i, FALLBACK[i])
+                log.warning(
+                    "axis %s (node %d): EDS has no 0x%04X %s", self.name, self.id, i, FALLBACK[i]
+                )
             self._checked = True
 
     def _mappable(self, index: int) -> bool:
@@ -211,23 +225,35 @@ class Axis(BaseNode402):
             unmappable = [i for i, _ in required if not self._mappable(i)]
             if unmappable:
                 if role in SDO_FALLBACK_ROLES:
-                    log.warning("axis %s (node %d): 0x%04X is not PDO-mappable: %s over SDO",
-                                self.name, self.id, unmappable[0], role)
+                    log.warning(
+                        "axis %s (node %d): 0x%04X is not PDO-mappable: %s over SDO",
+                        self.name,
+                        self.id,
+                        unmappable[0],
+                        role,
+                    )
                     continue
-                raise MotionError(f"axis {self.name} (node {self.id}): 0x{unmappable[0]:04X} is not "
-                                  f"PDO-mappable in the drive's EDS (the {role} PDO needs it)")
+                raise MotionError(
+                    f"axis {self.name} (node {self.id}): 0x{unmappable[0]:04X} is not "
+                    f"PDO-mappable in the drive's EDS (the {role} PDO needs it)"
+                )
             fits = [n for n, room in sorted(free[kind].items()) if room >= len(required)]
             if not fits:
                 raise MotionError(
                     f"axis {self.name} (node {self.id}): no free {kind.upper()}PDO with room for "
                     f"{len(required)} objects ({', '.join(f'0x{i:04X}' for i, _ in required)}) for "
-                    f"the {role} PDO; the EDS has {kind.upper()}PDOs with {sorted(free[kind].values())} entries")
+                    f"the {role} PDO; the EDS has {kind.upper()}PDOs with {sorted(free[kind].values())} entries"
+                )
             n = fits[0]
             room = free[kind].pop(n)
             chosen = list(required)
             for i, b, req in objs:
-                if not req and self._mappable(i) and len(chosen) < room \
-                        and sum(bb for _, bb in chosen) + b <= 64:
+                if (
+                    not req
+                    and self._mappable(i)
+                    and len(chosen) < room
+                    and sum(bb for _, bb in chosen) + b <= 64
+                ):
                     chosen.append((i, b))
             plan[role] = (n, chosen, trans)
         return plan
@@ -242,8 +268,12 @@ class Axis(BaseNode402):
     def _write(self, index: int, sub: int, value: int) -> None:
         if not self._has(index, sub):
             return
-        var = self.sdo[index] if sub == 0 and isinstance(
-            self.object_dictionary[index], canopen.objectdictionary.ODVariable) else self.sdo[index][sub]
+        var = (
+            self.sdo[index]
+            if sub == 0
+            and isinstance(self.object_dictionary[index], canopen.objectdictionary.ODVariable)
+            else self.sdo[index][sub]
+        )
         var.raw = value
 
     def configure(self, wait_s: float = 5.0) -> None:
@@ -253,28 +283,38 @@ class Axis(BaseNode402):
             end = time.monotonic() + wait_s
             while self.heartbeat_t is None:
                 if time.monotonic() > end:
-                    raise MotionError(f"axis {self.name} (node {self.id}): no heartbeat or "
-                                      f"boot-up within {wait_s} s")
+                    raise MotionError(
+                        f"axis {self.name} (node {self.id}): no heartbeat or "
+                        f"boot-up within {wait_s} s"
+                    )
                 time.sleep(0.02)
         self.nmt.state = "PRE-OPERATIONAL"
         s = self.settings
         try:
             self._write(0x1017, 0, s.heartbeat_ms)
             self._write(0x1016, 1, (s.master_id << 16) | s.master_timeout_ms)
-            for index, sub, v in ((0x6081, 0, s.profile_velocity), (0x6083, 0, s.profile_acceleration),
-                                  (0x6084, 0, s.profile_deceleration),
-                                  (0x6085, 0, s.quick_stop_deceleration),
-                                  (0x6065, 0, s.following_error_window),
-                                  (0x6066, 0, s.following_error_timeout_ms),
-                                  (0x6067, 0, s.position_window), (0x6098, 0, s.homing_method),
-                                  (0x6099, 1, s.homing_speed_switch), (0x6099, 2, s.homing_speed_zero),
-                                  (0x609A, 0, s.homing_acceleration), (0x607C, 0, 0),
-                                  (0x607D, 1, s.limit_min), (0x607D, 2, s.limit_max)):
+            for index, sub, v in (
+                (0x6081, 0, s.profile_velocity),
+                (0x6083, 0, s.profile_acceleration),
+                (0x6084, 0, s.profile_deceleration),
+                (0x6085, 0, s.quick_stop_deceleration),
+                (0x6065, 0, s.following_error_window),
+                (0x6066, 0, s.following_error_timeout_ms),
+                (0x6067, 0, s.position_window),
+                (0x6098, 0, s.homing_method),
+                (0x6099, 1, s.homing_speed_switch),
+                (0x6099, 2, s.homing_speed_zero),
+                (0x609A, 0, s.homing_acceleration),
+                (0x607C, 0, 0),
+                (0x607D, 1, s.limit_min),
+                (0x607D, 2, s.limit_max),
+            ):
                 self._write(index, sub, v)
             self._map_pdos()
         except canopen.SdoError as e:
-            raise MotionError(f"axis {self.name} (node {self.id}): configuration over SDO "
-                              f"failed: {e}") from None
+            raise MotionError(
+                f"axis {self.name} (node {self.id}): configuration over SDO failed: {e}"
+            ) from None
         self.setup_pdos(upload=False)
         sample = self.tpdo[self.layout["sample"][0]]
         if self._on_position not in sample.callbacks:
@@ -291,15 +331,25 @@ class Axis(BaseNode402):
         if (lo is not None and code < lo) or (hi is not None and code > hi):
             other = 1 if code == 255 else 255
             if (lo is None or other >= lo) and (hi is None or other <= hi):
-                log.warning("axis %s: %s admits transmission types %s..%s: using %d instead of %d",
-                            self.name, var.name, lo, hi, other, code)
+                log.warning(
+                    "axis %s: %s admits transmission types %s..%s: using %d instead of %d",
+                    self.name,
+                    var.name,
+                    lo,
+                    hi,
+                    other,
+                    code,
+                )
                 return other
-            raise MotionError(f"axis {self.name}: {var.name} admits no usable transmission type "
-                              f"({lo}..{hi})")
+            raise MotionError(
+                f"axis {self.name}: {var.name} admits no usable transmission type ({lo}..{hi})"
+            )
         return code
 
     def _map_pdos(self) -> None:
-        used = {(PDO_ROLES[role][0], n): (objs, trans) for role, (n, objs, trans) in self.layout.items()}
+        used = {
+            (PDO_ROLES[role][0], n): (objs, trans) for role, (n, objs, trans) in self.layout.items()
+        }
         for kind, maps in (("tx", self.tpdo), ("rx", self.rpdo)):
             for n, m in maps.map.items():
                 layout = used.get((kind, n))
@@ -321,7 +371,7 @@ class Axis(BaseNode402):
                     if self._has(m.com_record.od.index, 5):
                         m.event_timer = self.settings.tpdo_cycle_ms
                     if self._has(m.com_record.od.index, 3):
-                        m.inhibit_time = 20          # 2 ms between change-driven frames
+                        m.inhibit_time = 20  # 2 ms between change-driven frames
                 m.enabled = True
                 m.save()
         self.tpdo_values.clear()
@@ -340,9 +390,9 @@ class Axis(BaseNode402):
     # Waits for the drive are counted in SYNC cycles this master sent, not in seconds: when
     # the master's own process is late, it sent fewer SYNCs and the drive had fewer chances
     # to answer, so the master's lateness never passes for the drive's.
-    ANSWER_CYCLES = 10          # a statusword answering a SYNC sent after the request
-    ENABLE_CYCLES = 60          # the whole walk to OPERATION ENABLED
-    MODE_CYCLES = 25            # the mode of operation confirmed
+    ANSWER_CYCLES = 10  # a statusword answering a SYNC sent after the request
+    ENABLE_CYCLES = 60  # the whole walk to OPERATION ENABLED
+    MODE_CYCLES = 25  # the mode of operation confirmed
 
     def _cycles(self) -> int:
         return self.sync.sent if self.sync is not None else int(time.monotonic() / 0.02)
@@ -351,12 +401,14 @@ class Axis(BaseNode402):
         """Block until a TPDO1 answers a SYNC sent after this call; ``MotionError`` after
         ``ANSWER_CYCLES`` SYNCs without one."""
         t0, n0 = time.time(), self._cycles()
-        hard_end = time.monotonic() + 30.0        # a SYNC producer that died
+        hard_end = time.monotonic() + 30.0  # a SYNC producer that died
         pdo = self.tpdo[self.layout["sample"][0]]
         while self.sample_t <= t0:
             if self._cycles() - n0 > self.ANSWER_CYCLES or time.monotonic() > hard_end:
-                raise MotionError(f"axis {self.name} (node {self.id}): no {what} answering "
-                                  f"{self._cycles() - n0} SYNCs")
+                raise MotionError(
+                    f"axis {self.name} (node {self.id}): no {what} answering "
+                    f"{self._cycles() - n0} SYNCs"
+                )
             pdo.wait_for_reception(0.05)
 
     def enable(self) -> None:
@@ -368,12 +420,14 @@ class Axis(BaseNode402):
             if st == "OPERATION ENABLED":
                 return
             if self._cycles() - n0 > self.ENABLE_CYCLES:
-                raise MotionError(f"axis {self.name}: stuck in {st} on the way to OPERATION "
-                                  f"ENABLED (statusword 0x{self.statusword:04X}) after "
-                                  f"{self._cycles() - n0} SYNC cycles")
+                raise MotionError(
+                    f"axis {self.name}: stuck in {st} on the way to OPERATION "
+                    f"ENABLED (statusword 0x{self.statusword:04X}) after "
+                    f"{self._cycles() - n0} SYNC cycles"
+                )
             cw = c.TOWARDS_ENABLED.get(st)
             if cw == c.CW_FAULT_RESET:
-                self.send_controlword(0)        # the reset is a rising edge of bit 7
+                self.send_controlword(0)  # the reset is a rising edge of bit 7
                 self.wait_sample()
             if cw is not None:
                 self.send_controlword(cw)
@@ -392,8 +446,10 @@ class Axis(BaseNode402):
         hard_end = time.monotonic() + 30.0
         while self.mode_display != code:
             if self._cycles() - n0 > self.MODE_CYCLES or time.monotonic() > hard_end:
-                raise MotionError(f"axis {self.name}: mode {mode} ({code}) not confirmed, drive "
-                                  f"shows {self.mode_display}")
+                raise MotionError(
+                    f"axis {self.name}: mode {mode} ({code}) not confirmed, drive "
+                    f"shows {self.mode_display}"
+                )
             if 0x6061 in self.tpdo_pointers:
                 self.tpdo_pointers[0x6061].pdo_parent.wait_for_reception(0.05)
             else:
@@ -413,8 +469,9 @@ class Axis(BaseNode402):
         with self._tx:
             if self.tripped:
                 raise MotionError(f"axis {self.name}: quick-stopped, reset first")
-            self._setpoint(c.CW_ENABLE_OPERATION | c.CW_NEW_SETPOINT | c.CW_CHANGE_IMMEDIATELY,
-                           target_counts)
+            self._setpoint(
+                c.CW_ENABLE_OPERATION | c.CW_NEW_SETPOINT | c.CW_CHANGE_IMMEDIATELY, target_counts
+            )
 
     def release_setpoint(self) -> None:
         with self._tx:
@@ -433,11 +490,11 @@ class Axis(BaseNode402):
         with self._tx:
             self.tripped = True
             if 0x6040 not in self.rpdo_pointers:
-                return             # not configured yet: nothing moves, and SDO would block
+                return  # not configured yet: nothing moves, and SDO would block
             try:
                 self.send_controlword(c.CW_QUICK_STOP, stopping=True)
                 self._setpoint(c.CW_QUICK_STOP)
-            except Exception as e:   # a bus error must not hide the fault being handled
+            except Exception as e:  # a bus error must not hide the fault being handled
                 log.error("axis %s: quick stop not sent: %s", self.name, e)
 
     def clear_trip(self) -> None:
@@ -465,4 +522,4 @@ class Axis(BaseNode402):
     def mode_display(self) -> int:
         if 0x6061 in self.tpdo_values:
             return int(self.tpdo_values[0x6061])
-        return int(self.sdo[0x6061].raw)     # not PDO-mappable on this drive
+        return int(self.sdo[0x6061].raw)  # not PDO-mappable on this drive

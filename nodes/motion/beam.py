@@ -7,6 +7,7 @@ loop and stops the beam at once; ``step()`` hands on what it latched. Set-up and
 (``boot``, ``fault_reset``) use SDO and block for a few 100 ms; a fault during a reset ends
 the reset. Moves outside the software limits are refused before any frame is sent.
 """
+
 from __future__ import annotations
 
 import logging
@@ -25,7 +26,7 @@ __all__ = ["Arrived", "BeamController", "Fault", "Homed", "open_beam"]
 @dataclass(frozen=True)
 class Arrived:
     target_m: float
-    x_measured: list[float]     # per axis, metres
+    x_measured: list[float]  # per axis, metres
 
 
 @dataclass(frozen=True)
@@ -40,10 +41,20 @@ class BeamController:
     producer whose lock keeps the axes' set-points between the same two SYNCs.
     """
 
-    def __init__(self, axes: list[Axis], counts_per_metre: float, *, max_skew_m: float = 0.002,
-                 heartbeat_timeout_s: float = 0.35, move_timeout_s: float = 120.0,
-                 arrive_window_m: float = 0.0002, limits_m: tuple[float, float] | None = None,
-                 sync=None, rx_pending=lambda: False, on_fault=None):
+    def __init__(
+        self,
+        axes: list[Axis],
+        counts_per_metre: float,
+        *,
+        max_skew_m: float = 0.002,
+        heartbeat_timeout_s: float = 0.35,
+        move_timeout_s: float = 120.0,
+        arrive_window_m: float = 0.0002,
+        limits_m: tuple[float, float] | None = None,
+        sync=None,
+        rx_pending=lambda: False,
+        on_fault=None,
+    ):
         if len(axes) < 1:
             raise ValueError("a beam needs at least one axis")
         if not counts_per_metre > 0:
@@ -57,16 +68,20 @@ class BeamController:
         self.arrive_window_m = float(arrive_window_m)
         self.limits_m = tuple(limits_m) if limits_m is not None else None
         self.sync = sync
-        self.watch = FaultWatch(axes, counts_per_metre, heartbeat_timeout_s=heartbeat_timeout_s,
-                                max_skew_m=max_skew_m, rx_pending=rx_pending, on_fault=on_fault)
+        self.watch = FaultWatch(
+            axes,
+            counts_per_metre,
+            heartbeat_timeout_s=heartbeat_timeout_s,
+            max_skew_m=max_skew_m,
+            rx_pending=rx_pending,
+            on_fault=on_fault,
+        )
         self.target_m: float | None = None
-        self._t0 = 0.0               # bus time a command was sent
+        self._t0 = 0.0  # bus time a command was sent
 
     # the watchdog owns the phase and the homed flag: it reads them from its own thread
-    phase = property(lambda self: self.watch.phase,
-                     lambda self, v: setattr(self.watch, "phase", v))
-    homed = property(lambda self: self.watch.homed,
-                     lambda self, v: setattr(self.watch, "homed", v))
+    phase = property(lambda self: self.watch.phase, lambda self, v: setattr(self.watch, "phase", v))
+    homed = property(lambda self: self.watch.homed, lambda self, v: setattr(self.watch, "homed", v))
     fault = property(lambda self: self.watch.first)
     max_skew_seen_m = property(lambda self: self.watch.max_skew_seen_m)
     max_skew_m = property(lambda self: self.watch.max_skew_m)
@@ -96,16 +111,20 @@ class BeamController:
 
     def _require_ready(self, what: str) -> None:
         if self.fault is not None:
-            raise MotionError(f"cannot {what}: beam is faulted ({self.fault.axis}: "
-                              f"{self.fault.error_text}); reset first")
+            raise MotionError(
+                f"cannot {what}: beam is faulted ({self.fault.axis}: "
+                f"{self.fault.error_text}); reset first"
+            )
         if self.phase != "idle":
             raise MotionError(f"cannot {what}: beam is busy ({self.phase})")
 
     def check_target(self, x_m: float) -> None:
         """Refuse a target outside the software limits (nothing is sent)."""
         if self.limits_m is not None and not self.limits_m[0] <= x_m <= self.limits_m[1]:
-            raise MotionError(f"target x = {x_m:.4f} m is outside the software limits "
-                              f"[{self.limits_m[0]:.4f}, {self.limits_m[1]:.4f}] m")
+            raise MotionError(
+                f"target x = {x_m:.4f} m is outside the software limits "
+                f"[{self.limits_m[0]:.4f}, {self.limits_m[1]:.4f}] m"
+            )
 
     # --- commands ------------------------------------------------------------------------
     def start_home(self) -> None:
@@ -130,14 +149,16 @@ class BeamController:
         if not self.watch.advance("idle", "ack"):
             raise MotionError("cannot move: a fault came while the move was being set up")
         if self.sync is not None:
-            with self.sync.lock:          # no SYNC between them: both start at the same SYNC
+            with self.sync.lock:  # no SYNC between them: both start at the same SYNC
                 for ax in self.axes:
                     ax.command_move(target)
         else:
             for ax in self.axes:
                 ax.command_move(target)
 
-    def stop(self, reason: str = "stop requested", source: str = "stop", axis: str = "beam") -> Fault:
+    def stop(
+        self, reason: str = "stop requested", source: str = "stop", axis: str = "beam"
+    ) -> Fault:
         """Quick-stop every axis and latch a fault of ``source`` (handed on by ``step``)."""
         f = Fault(axis, 0, reason, source)
         self.watch.trip(f)
@@ -150,16 +171,23 @@ class BeamController:
         comes during the reset (the beam then stays faulted)."""
         for ax in self.axes:
             if ax.heartbeat_age() > self.heartbeat_timeout_s:
-                raise MotionError(f"cannot reset: axis {ax.name} (node {ax.id}) is not answering "
-                                  f"(no heartbeat for {ax.heartbeat_age():.1f} s)")
+                raise MotionError(
+                    f"cannot reset: axis {ax.name} (node {ax.id}) is not answering "
+                    f"(no heartbeat for {ax.heartbeat_age():.1f} s)"
+                )
         w = self.watch
-        since = w.count               # a fault latched after this interrupts the reset
+        since = w.count  # a fault latched after this interrupts the reset
         w.resetting = True
         try:
             end = time.monotonic() + 2.0
             # let braking finish first: a drive still reacting may trip again after the reset
-            while any(c.state_of(ax.sw) in ("QUICK STOP ACTIVE", "FAULT REACTION ACTIVE")
-                      for ax in self.axes) and time.monotonic() < end:
+            while (
+                any(
+                    c.state_of(ax.sw) in ("QUICK STOP ACTIVE", "FAULT REACTION ACTIVE")
+                    for ax in self.axes
+                )
+                and time.monotonic() < end
+            ):
                 self._interrupted(since)
                 time.sleep(0.02)
             for ax in self.axes:
@@ -180,7 +208,7 @@ class BeamController:
         except Exception:
             for ax in self.axes:
                 ax.quick_stop()
-            self._interrupted(since)      # a new fault is the cause: name it
+            self._interrupted(since)  # a new fault is the cause: name it
             raise
         finally:
             w.resetting = False
@@ -201,8 +229,10 @@ class BeamController:
                 ax.quick_stop()
             with w._lock:
                 f = w._new[-1] if w._new else w.first
-            raise MotionError(f"reset interrupted by a new fault on {f.axis}: 0x{f.error_code:04X} "
-                              f"{f.error_text} ({f.source})")
+            raise MotionError(
+                f"reset interrupted by a new fault on {f.axis}: 0x{f.error_code:04X} "
+                f"{f.error_text} ({f.source})"
+            )
 
     # --- the cyclic step -----------------------------------------------------------------
     def step(self) -> list:
@@ -211,7 +241,10 @@ class BeamController:
         if faults:
             return faults
         out: list = []
-        if self.phase in ("homing", "ack", "moving") and time.time() - self._t0 > self.move_timeout_s:
+        if (
+            self.phase in ("homing", "ack", "moving")
+            and time.time() - self._t0 > self.move_timeout_s
+        ):
             self.stop(f"{self.phase} not done after {self.move_timeout_s} s", "timeout")
             return self.watch.take()
         if self.phase == "fault" or self.fault is not None:
@@ -230,15 +263,17 @@ class BeamController:
             if all(sw & done == done for sw in sws):
                 try:
                     for ax in self.axes:
-                        ax.send_controlword(c.CW_ENABLE_OPERATION)   # bit 4 down: the pitfall
+                        ax.send_controlword(c.CW_ENABLE_OPERATION)  # bit 4 down: the pitfall
                     for ax in self.axes:
                         ax.set_mode("profile_position")
                 except MotionError:
-                    return self.watch.take()      # a fault came meanwhile: it stopped the beam
+                    return self.watch.take()  # a fault came meanwhile: it stopped the beam
                 off = [p for p in self.positions_m() if abs(p) > self.arrive_window_m]
                 if off:
-                    self.stop(f"homing not confirmed: positions {self.positions_m()} m after "
-                              f"homing", "homing")
+                    self.stop(
+                        f"homing not confirmed: positions {self.positions_m()} m after homing",
+                        "homing",
+                    )
                     return self.watch.take()
                 if self.watch.advance("homing", "idle", homed=True):
                     out.append(Homed(self.positions_m()))
@@ -249,8 +284,9 @@ class BeamController:
                 self.watch.advance("ack", "moving")
         elif self.phase == "moving":
             pos = self.positions_m()
-            if (all(sw & c.SW_TARGET_REACHED and not sw & c.SW_SETPOINT_ACK for sw in sws)
-                    and all(abs(p - self.target_m) <= self.arrive_window_m for p in pos)):
+            if all(sw & c.SW_TARGET_REACHED and not sw & c.SW_SETPOINT_ACK for sw in sws) and all(
+                abs(p - self.target_m) <= self.arrive_window_m for p in pos
+            ):
                 if self.watch.advance("moving", "idle"):
                     out.append(Arrived(self.target_m, pos))
         return out + self.watch.take()
@@ -263,30 +299,54 @@ class BeamController:
             sw = ax.sw
             st = c.state_of(sw)
             faulted = st in ("FAULT", "FAULT REACTION ACTIVE") or (
-                self.fault is not None and self.fault.axis in (ax.name, "beam"))
-            code = ax.error_code if st == "FAULT" else (
-                self.fault.error_code if self.fault is not None and self.fault.axis == ax.name else 0)
-            out.append({
-                "axis": ax.name, "position": ax.position / self.cpm,
-                "velocity": ax.velocity / self.cpm,
-                "target": self.target_m if self.target_m is not None else 0.0,
-                "statusword": sw, "state": st, "target_reached": bool(sw & c.SW_TARGET_REACHED),
-                "fault": bool(faulted), "error_code": int(code),
-                "error_text": c.error_text(code) if code else "", "skew": skew,
-            })
+                self.fault is not None and self.fault.axis in (ax.name, "beam")
+            )
+            code = (
+                ax.error_code
+                if st == "FAULT"
+                else (
+                    self.fault.error_code
+                    if self.fault is not None and self.fault.axis == ax.name
+                    else 0
+                )
+            )
+            out.append(
+                {
+                    "axis": ax.name,
+                    "position": ax.position / self.cpm,
+                    "velocity": ax.velocity / self.cpm,
+                    "target": self.target_m if self.target_m is not None else 0.0,
+                    "statusword": sw,
+                    "state": st,
+                    "target_reached": bool(sw & c.SW_TARGET_REACHED),
+                    "fault": bool(faulted),
+                    "error_code": int(code),
+                    "error_text": c.error_text(code) if code else "",
+                    "skew": skew,
+                }
+            )
         return out
 
 
-def open_beam(interface: str, channel: str, axes: list[tuple[str, int, str]], *,
-              counts_per_metre: float, settings=None, **kw):
+def open_beam(
+    interface: str,
+    channel: str,
+    axes: list[tuple[str, int, str]],
+    *,
+    counts_per_metre: float,
+    settings=None,
+    **kw,
+):
     """Connect to the bus and build the controller; returns ``(network, controller)``.
 
     axes: ``(name, node_id, eds_path)`` per axis. Call ``controller.boot()`` next.
     """
     import canopen
+
     from nodes.motion.axis import AxisSettings
     from nodes.motion.canbus import RxGate, open_bus
     from nodes.motion.sync import SyncProducer
+
     settings = settings or AxisSettings()
     network = canopen.Network(open_bus(interface, channel))
     objs = []
@@ -295,13 +355,15 @@ def open_beam(interface: str, channel: str, axes: list[tuple[str, int, str]], *,
         network.add_node(ax)
         objs.append(ax)
     for ax in objs:
-        ax.check_dictionary()        # an unusable EDS is refused before the bus is touched
+        ax.check_dictionary()  # an unusable EDS is refused before the bus is touched
     network.connect()
     gate = RxGate(network)
     from nodes.motion.heartbeat import HeartbeatProducer
+
     # the drives watch the master's heartbeat (0x1016): if this process dies, they stop
     network.master_heartbeat = HeartbeatProducer(
-        network.send_message, lambda: 0x05, settings.heartbeat_ms, settings.master_id)
+        network.send_message, lambda: 0x05, settings.heartbeat_ms, settings.master_id
+    )
     # the master is the SYNC producer (CiA 301): TPDO1 of every axis answers each SYNC
     sync = SyncProducer(network, settings.tpdo_cycle_ms / 1000.0).start()
     for ax in objs:

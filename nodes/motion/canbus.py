@@ -10,6 +10,7 @@ the library, ``RemoteBus`` below uses python-can's own thread-based cyclic sende
 ``modify_data`` works) rather than the hub-side one, and serialises sends because that
 thread and the caller's thread share one websocket.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -64,8 +65,9 @@ def stamped(bus, t: float):
         local.t = None
 
 
-def open_bus(interface: str, channel: str, bitrate: int = DEFAULT_BITRATE, *,
-             stamp_frames: bool = False) -> can.BusABC:
+def open_bus(
+    interface: str, channel: str, bitrate: int = DEFAULT_BITRATE, *, stamp_frames: bool = False
+) -> can.BusABC:
     """A python-can bus; ``interface="remote"`` gets the periodic-send workaround.
 
     ``stamp_frames`` (remote only): frames sent carry this client's send time (or the one set
@@ -81,8 +83,10 @@ def open_bus(interface: str, channel: str, bitrate: int = DEFAULT_BITRATE, *,
             return _remote_bus_class()(channel, bitrate=bitrate, **config)
         return can.Bus(interface=interface, channel=channel, bitrate=bitrate)
     except (OSError, can.CanError, Exception) as e:  # the remote client raises bare socket errors
-        raise ConnectionError(f"cannot open CAN bus interface={interface!r} channel={channel!r}: "
-                              f"{type(e).__name__}: {e}") from None
+        raise ConnectionError(
+            f"cannot open CAN bus interface={interface!r} channel={channel!r}: "
+            f"{type(e).__name__}: {e}"
+        ) from None
 
 
 class RxGate:
@@ -96,6 +100,7 @@ class RxGate:
 
     def __init__(self, network):
         import can as _can
+
         self.bus = network.bus
         self.in_flight = 0
         self._fd = None
@@ -111,7 +116,7 @@ class RxGate:
                 self.in_flight += 1
             return msg
 
-        self.bus.recv = counted_recv        # the notifier looks it up at every call
+        self.bus.recv = counted_recv  # the notifier looks it up at every call
 
         gate = self
 
@@ -127,6 +132,7 @@ class RxGate:
         if self._fd is None or self._fd < 0:
             return False
         import select
+
         try:
             return bool(select.select([self._fd], [], [], 0)[0])
         except (OSError, ValueError):
@@ -140,15 +146,32 @@ def start_hub(port: int, host: str = "127.0.0.1"):
     """
     import subprocess
     import sys
-    return subprocess.Popen([sys.executable, "-m", "can_remote", "-H", host, "-p", str(port),
-                             "-i", "virtual", "-c", "0", "-v"], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "can_remote",
+            "-H",
+            host,
+            "-p",
+            str(port),
+            "-i",
+            "virtual",
+            "-c",
+            "0",
+            "-v",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
 
 
 def wait_tcp(port: int, host: str = "127.0.0.1", timeout: float = 10.0) -> None:
     """Block until a TCP connect to ``host:port`` succeeds; ``TimeoutError`` otherwise."""
     import socket
     import time
+
     end = time.monotonic() + timeout
     while True:
         try:
@@ -156,5 +179,7 @@ def wait_tcp(port: int, host: str = "127.0.0.1", timeout: float = 10.0) -> None:
                 return
         except OSError:
             if time.monotonic() > end:
-                raise TimeoutError(f"nothing listening on {host}:{port} after {timeout} s") from None
+                raise TimeoutError(
+                    f"nothing listening on {host}:{port} after {timeout} s"
+                ) from None
             time.sleep(0.05)

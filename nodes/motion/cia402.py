@@ -7,6 +7,7 @@ Statusword (0x6041) bits: 0 ready to switch on, 1 switched on, 2 operation enabl
 voltage, 2 quick stop (0 = active), 3 enable operation, 4 new set-point / homing start,
 5 change set immediately, 6 relative, 7 fault reset, 8 halt.
 """
+
 from __future__ import annotations
 
 # (mask, value) of the statusword for each state (CiA 402-2 table 30), the same as
@@ -35,10 +36,10 @@ STATE_BITS: dict[str, int] = {
 
 SW_TARGET_REACHED = 1 << 10
 SW_INTERNAL_LIMIT = 1 << 11
-SW_SETPOINT_ACK = 1 << 12      # profile position mode
-SW_HOMING_ATTAINED = 1 << 12   # homing mode
-SW_FOLLOWING_ERROR = 1 << 13   # profile position mode
-SW_HOMING_ERROR = 1 << 13      # homing mode
+SW_SETPOINT_ACK = 1 << 12  # profile position mode
+SW_HOMING_ATTAINED = 1 << 12  # homing mode
+SW_FOLLOWING_ERROR = 1 << 13  # profile position mode
+SW_HOMING_ERROR = 1 << 13  # homing mode
 SW_REMOTE = 1 << 9
 SW_WARNING = 1 << 7
 
@@ -57,14 +58,14 @@ CW_ENABLE_OPERATION = 0x0F
 CW_DISABLE_VOLTAGE = 0x00
 CW_QUICK_STOP = 0x02
 TOWARDS_ENABLED: dict[str, int | None] = {
-    "NOT READY TO SWITCH ON": None,      # automatic (transition 1)
-    "SWITCH ON DISABLED": CW_SHUTDOWN,    # 2
-    "READY TO SWITCH ON": CW_SWITCH_ON,   # 3
-    "SWITCHED ON": CW_ENABLE_OPERATION,   # 4
+    "NOT READY TO SWITCH ON": None,  # automatic (transition 1)
+    "SWITCH ON DISABLED": CW_SHUTDOWN,  # 2
+    "READY TO SWITCH ON": CW_SWITCH_ON,  # 3
+    "SWITCHED ON": CW_ENABLE_OPERATION,  # 4
     "OPERATION ENABLED": CW_ENABLE_OPERATION,
     "QUICK STOP ACTIVE": CW_DISABLE_VOLTAGE,  # 12: through SWITCH ON DISABLED, as canopen does
-    "FAULT REACTION ACTIVE": None,       # automatic (14)
-    "FAULT": CW_FAULT_RESET,             # 15 (needs a rising edge of bit 7)
+    "FAULT REACTION ACTIVE": None,  # automatic (14)
+    "FAULT": CW_FAULT_RESET,  # 15 (needs a rising edge of bit 7)
 }
 
 MODES = {"profile_position": 1, "profile_velocity": 3, "homing": 6}
@@ -96,9 +97,18 @@ def error_text(code: int) -> str:
     """Text of an EMCY / 0x603F error code, falling back to its CiA 301 class."""
     if code in ERROR_TEXT:
         return ERROR_TEXT[code]
-    classes = {0x1: "generic error", 0x2: "current", 0x3: "voltage", 0x4: "temperature",
-               0x5: "device hardware", 0x6: "device software", 0x7: "additional modules",
-               0x8: "monitoring", 0x9: "external error", 0xF: "additional functions"}
+    classes = {
+        0x1: "generic error",
+        0x2: "current",
+        0x3: "voltage",
+        0x4: "temperature",
+        0x5: "device hardware",
+        0x6: "device software",
+        0x7: "additional modules",
+        0x8: "monitoring",
+        0x9: "external error",
+        0xF: "additional functions",
+    }
     return f"{classes.get(code >> 12, 'unknown')} error 0x{code:04X}"
 
 
@@ -114,7 +124,7 @@ def command_of(cw: int) -> str:
     if low & 0x07 == 0x06:
         return "shutdown"
     if low == 0x07:
-        return "switch_on"        # also "disable operation" from OPERATION ENABLED
+        return "switch_on"  # also "disable operation" from OPERATION ENABLED
     if low == 0x0F:
         return "enable_operation"
     return "none"
@@ -123,19 +133,19 @@ def command_of(cw: int) -> str:
 # drive side: (state, command) -> next state, for the commands the master sends;
 # missing pairs leave the state unchanged
 DRIVE_TRANSITIONS: dict[tuple[str, str], str] = {
-    ("SWITCH ON DISABLED", "shutdown"): "READY TO SWITCH ON",            # 2
-    ("READY TO SWITCH ON", "switch_on"): "SWITCHED ON",                  # 3
-    ("READY TO SWITCH ON", "enable_operation"): "OPERATION ENABLED",     # 3 + 4
-    ("SWITCHED ON", "enable_operation"): "OPERATION ENABLED",            # 4
-    ("OPERATION ENABLED", "switch_on"): "SWITCHED ON",                   # 5
-    ("SWITCHED ON", "shutdown"): "READY TO SWITCH ON",                   # 6
-    ("READY TO SWITCH ON", "disable_voltage"): "SWITCH ON DISABLED",     # 7
-    ("READY TO SWITCH ON", "quick_stop"): "SWITCH ON DISABLED",          # 7
-    ("OPERATION ENABLED", "shutdown"): "READY TO SWITCH ON",             # 8
-    ("OPERATION ENABLED", "disable_voltage"): "SWITCH ON DISABLED",      # 9
-    ("SWITCHED ON", "disable_voltage"): "SWITCH ON DISABLED",            # 10
-    ("SWITCHED ON", "quick_stop"): "SWITCH ON DISABLED",                 # 10
-    ("OPERATION ENABLED", "quick_stop"): "QUICK STOP ACTIVE",            # 11
-    ("QUICK STOP ACTIVE", "disable_voltage"): "SWITCH ON DISABLED",      # 12
-    ("QUICK STOP ACTIVE", "enable_operation"): "OPERATION ENABLED",      # 16
+    ("SWITCH ON DISABLED", "shutdown"): "READY TO SWITCH ON",  # 2
+    ("READY TO SWITCH ON", "switch_on"): "SWITCHED ON",  # 3
+    ("READY TO SWITCH ON", "enable_operation"): "OPERATION ENABLED",  # 3 + 4
+    ("SWITCHED ON", "enable_operation"): "OPERATION ENABLED",  # 4
+    ("OPERATION ENABLED", "switch_on"): "SWITCHED ON",  # 5
+    ("SWITCHED ON", "shutdown"): "READY TO SWITCH ON",  # 6
+    ("READY TO SWITCH ON", "disable_voltage"): "SWITCH ON DISABLED",  # 7
+    ("READY TO SWITCH ON", "quick_stop"): "SWITCH ON DISABLED",  # 7
+    ("OPERATION ENABLED", "shutdown"): "READY TO SWITCH ON",  # 8
+    ("OPERATION ENABLED", "disable_voltage"): "SWITCH ON DISABLED",  # 9
+    ("SWITCHED ON", "disable_voltage"): "SWITCH ON DISABLED",  # 10
+    ("SWITCHED ON", "quick_stop"): "SWITCH ON DISABLED",  # 10
+    ("OPERATION ENABLED", "quick_stop"): "QUICK STOP ACTIVE",  # 11
+    ("QUICK STOP ACTIVE", "disable_voltage"): "SWITCH ON DISABLED",  # 12
+    ("QUICK STOP ACTIVE", "enable_operation"): "OPERATION ENABLED",  # 16
 }

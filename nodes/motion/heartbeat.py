@@ -5,6 +5,7 @@ canopen's producer is a python-can periodic task: no schedule of its own, a burs
 after a stall, and its lateness unseen. This one keeps an absolute schedule and counts and
 logs every heartbeat it sends late, so that a loaded machine shows who was late.
 """
+
 from __future__ import annotations
 
 import logging
@@ -55,7 +56,7 @@ class HeartbeatProducer:
                     break
                 try:
                     self._send(0x700 + self.node_id, [self._state()])
-                except Exception as e:       # the hub went away: the process ends soon
+                except Exception as e:  # the hub went away: the process ends soon
                     log.debug("node %d: heartbeat not sent: %s", self.node_id, e)
                 # after the send: a send held up by the bus connection counts as late too
                 late = time.monotonic() - due
@@ -63,8 +64,12 @@ class HeartbeatProducer:
                 if late > 0.5 * period:
                     self.late += 1
                     self.max_late_s = max(self.max_late_s, late)
-                    log.warning("node %d: heartbeat %.0f ms late (this process did not get the "
-                                "CPU in time)", self.node_id, late * 1000)
+                    log.warning(
+                        "node %d: heartbeat %.0f ms late (this process did not get the "
+                        "CPU in time)",
+                        self.node_id,
+                        late * 1000,
+                    )
                 k = max(k + 1, int((time.monotonic() - t0) / period) + 1)
 
     def stop(self) -> None:

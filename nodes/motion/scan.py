@@ -5,6 +5,7 @@ halted, and moves on only after the camera reported ``station_captured`` for i. 
 stops the sequence where it is; a reset resumes it there (the station being moved to is
 moved to again; a station already halted at waits for its capture, not a second halt).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -12,9 +13,9 @@ from dataclasses import dataclass, field
 
 @dataclass
 class ScanSequencer:
-    stations: list[float]                    # axis x per station, metres
-    next_index: int = 0                      # the first station not yet captured
-    phase: str = "idle"                      # idle | moving | halted | done | paused
+    stations: list[float]  # axis x per station, metres
+    next_index: int = 0  # the first station not yet captured
+    phase: str = "idle"  # idle | moving | halted | done | paused
     halted_sent: set = field(default_factory=set)
     captured: list[int] = field(default_factory=list)
 
@@ -33,7 +34,7 @@ class ScanSequencer:
             self.phase = "done"
             return None
         if self.next_index in self.halted_sent:
-            self.phase = "halted"              # its frames are on their way: do not halt twice
+            self.phase = "halted"  # its frames are on their way: do not halt twice
             return None
         self.phase = "moving"
         return self.next_index, self.stations[self.next_index]
@@ -49,7 +50,7 @@ class ScanSequencer:
     def on_captured(self, station: int) -> tuple[int, float] | None:
         """The camera has every frame of ``station``; returns the next move (or None)."""
         if station != self.next_index or station not in self.halted_sent:
-            return None                        # stale or foreign: ignore
+            return None  # stale or foreign: ignore
         self.captured.append(station)
         self.next_index += 1
         if self.phase == "paused":

@@ -5,6 +5,7 @@ set-points of all axes between the same two SYNCs, so that the drives apply them
 SYNC however long the master takes between two sends (a beam's axes start together even when
 its computer is busy), and it keeps an absolute schedule, counting the SYNCs it sent late.
 """
+
 from __future__ import annotations
 
 import logging
@@ -35,7 +36,7 @@ class SyncProducer:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sync", daemon=True)
 
-    def start(self) -> "SyncProducer":
+    def start(self) -> SyncProducer:
         self._thread.start()
         return self
 
@@ -55,7 +56,7 @@ class SyncProducer:
                     self.network.send_message(SYNC_COB_ID, b"")
                     last = time.monotonic()
                     self.sent += 1
-                except Exception as e:      # the bus is going away with the node
+                except Exception as e:  # the bus is going away with the node
                     log.debug("SYNC not sent: %s", e)
             now_k = int((time.monotonic() - t0) / self.period)
             if now_k > k:

@@ -7,6 +7,7 @@ which no frame announces). Either way every axis is quick-stopped at once, befor
 loop hears of it; the loop then publishes what ``take()`` hands it. The node's event loop can
 be busy (a service, a reset over SDO) or late (a loaded machine): the beam is stopped anyway.
 """
+
 from __future__ import annotations
 
 import logging
@@ -18,7 +19,7 @@ from nodes.motion import cia402 as c
 log = logging.getLogger("motion.watchdog")
 
 MOTION_PHASES = ("homing", "ack", "moving")
-SYNC_WINDOW_S = 0.002     # the drives' answers to one SYNC on a 500 kbit/s bus: well within
+SYNC_WINDOW_S = 0.002  # the drives' answers to one SYNC on a 500 kbit/s bus: well within
 
 
 @dataclass(frozen=True)
@@ -40,9 +41,18 @@ class FaultWatch:
     runs. Each fault (axis, source) is handed out once by ``take()`` until ``clear()``.
     """
 
-    def __init__(self, axes, counts_per_metre: float, *, heartbeat_timeout_s: float,
-                 max_skew_m: float, skew_samples: int = 3, period_s: float = 0.01,
-                 rx_pending=lambda: False, on_fault=None):
+    def __init__(
+        self,
+        axes,
+        counts_per_metre: float,
+        *,
+        heartbeat_timeout_s: float,
+        max_skew_m: float,
+        skew_samples: int = 3,
+        period_s: float = 0.01,
+        rx_pending=lambda: False,
+        on_fault=None,
+    ):
         self.axes = list(axes)
         self.cpm = float(counts_per_metre)
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
@@ -51,13 +61,13 @@ class FaultWatch:
         self.period_s = float(period_s)
         self.rx_pending = rx_pending
         self.on_fault = on_fault
-        self.phase = "idle"          # idle | homing | ack | moving | fault (the beam's)
+        self.phase = "idle"  # idle | homing | ack | moving | fault (the beam's)
         self.homed = False
-        self.resetting = False       # statusword FAULT is expected while a reset walks it
-        self.armed = False           # from the end of the boot: before, the drives start up
+        self.resetting = False  # statusword FAULT is expected while a reset walks it
+        self.armed = False  # from the end of the boot: before, the drives start up
         self.max_skew_seen_m = 0.0
         self.first: Fault | None = None
-        self.count = 0               # faults latched since the start (a reset compares it)
+        self.count = 0  # faults latched since the start (a reset compares it)
         self._lock = threading.RLock()
         self._seen: set[tuple[str, str]] = set()
         self._new: list[Fault] = []
@@ -90,8 +100,13 @@ class FaultWatch:
             self.phase = "fault"
         for ax in self.axes:
             ax.quick_stop()
-        log.error("fault on %s: 0x%04X %s (%s)", fault.axis, fault.error_code, fault.error_text,
-                  fault.source)
+        log.error(
+            "fault on %s: 0x%04X %s (%s)",
+            fault.axis,
+            fault.error_code,
+            fault.error_text,
+            fault.source,
+        )
         if self.on_fault is not None:
             self.on_fault()
         return True
@@ -166,11 +181,17 @@ class FaultWatch:
         if age <= self.heartbeat_timeout_s:
             return
         if self.rx_pending():
-            return        # frames wait unread in the master: its own lateness, judge after them
+            return  # frames wait unread in the master: its own lateness, judge after them
         age = ax.heartbeat_age()
         if age > self.heartbeat_timeout_s:
-            self.trip(Fault(ax.name, 0x8130, f"heartbeat lost: node {ax.id} silent for "
-                            f"{age:.2f} s", "heartbeat"))
+            self.trip(
+                Fault(
+                    ax.name,
+                    0x8130,
+                    f"heartbeat lost: node {ax.id} silent for {age:.2f} s",
+                    "heartbeat",
+                )
+            )
 
     def _check_state(self, ax) -> None:
         sw = ax.sw
@@ -179,9 +200,12 @@ class FaultWatch:
             code = ax.error_code or 0x1000
             self.trip(Fault(ax.name, code, c.error_text(code), "drive_fault"))
         phase = self.phase
-        mode = ax.tpdo_values.get(0x6061, c.MODES["profile_position"])   # SDO-only: the node set it
-        if phase in ("ack", "moving") and mode == c.MODES["profile_position"] \
-                and sw & c.SW_FOLLOWING_ERROR:
+        mode = ax.tpdo_values.get(0x6061, c.MODES["profile_position"])  # SDO-only: the node set it
+        if (
+            phase in ("ack", "moving")
+            and mode == c.MODES["profile_position"]
+            and sw & c.SW_FOLLOWING_ERROR
+        ):
             self.trip(Fault(ax.name, 0x8611, c.error_text(0x8611), "following_error"))
         if phase in MOTION_PHASES and st != "OPERATION ENABLED":
             self.trip(Fault(ax.name, 0x1000, f"drive left OPERATION ENABLED ({st})", "state"))
@@ -203,8 +227,14 @@ class FaultWatch:
             self.max_skew_seen_m = max(self.max_skew_seen_m, skew)
             over = self._skew_over >= self.skew_samples
         if over:
-            self.trip(Fault("beam", 0x8612, f"axis skew {skew * 1000:.2f} mm exceeds "
-                            f"{self.max_skew_m * 1000:.2f} mm", "skew"))
+            self.trip(
+                Fault(
+                    "beam",
+                    0x8612,
+                    f"axis skew {skew * 1000:.2f} mm exceeds {self.max_skew_m * 1000:.2f} mm",
+                    "skew",
+                )
+            )
 
     def check_all(self) -> None:
         """Every check on every axis (the watchdog thread's round)."""
@@ -219,5 +249,5 @@ class FaultWatch:
                 continue
             try:
                 self.check_all()
-            except Exception as e:       # never let the watchdog die silently
+            except Exception as e:  # never let the watchdog die silently
                 log.exception("fault watch round failed: %s", e)

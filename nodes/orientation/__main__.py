@@ -21,6 +21,7 @@ them. For the watchdog it waits for the frames of a started scan, then for its a
     [node.outputs]
     poses = "orientation/poses"
 """
+
 from __future__ import annotations
 
 import sys
@@ -30,39 +31,53 @@ from pathlib import Path
 import numpy as np
 
 from nodes.calibration import load_calibration
-from nodes.orientation.pipeline import (Frame, OrientParams, orient_frames, prepare_frame,
-                                        preview_covariance)
+from nodes.orientation.pipeline import (
+    Frame,
+    OrientParams,
+    orient_frames,
+    prepare_frame,
+    preview_covariance,
+)
 from nodes.orientation.poses_file import write_poses
 from nodes.runtime import Node
 
 PARAMS = {
     "calibration": (str, None),
     "out": (str, None),
-    "plan": (str, ""),            # plan.json: nominal terrain height and relief for the search
-    "sigma_t": (float, 0.002),    # axis/beam translation uncertainty, m (1 sigma)
+    "plan": (str, ""),  # plan.json: nominal terrain height and relief for the search
+    "sigma_t": (float, 0.002),  # axis/beam translation uncertainty, m (1 sigma)
     "sigma_r_deg": (float, 0.02),  # beam rotation uncertainty, deg (1 sigma)
     "max_points": (int, 300),
-    "wait_s": (float, 10.0),      # after "done", how long to wait for frames still on their way
-    "threads": (int, 1),          # Ceres threads of the final adjustment
-    "max_failed_fraction": (float, 0.25),  # of the scan's frames; more dropped or not oriented ends the run
+    "wait_s": (float, 10.0),  # after "done", how long to wait for frames still on their way
+    "threads": (int, 1),  # Ceres threads of the final adjustment
+    "max_failed_fraction": (
+        float,
+        0.25,
+    ),  # of the scan's frames; more dropped or not oriented ends the run
 }
 
 
 def main(argv=None) -> int:
     from nodes.failures import FailureLog
     from nodes.runtime.watchdog import Progress
+
     node = Node("orientation", PARAMS, argv)
     p = node.params
     failures = FailureLog(p["out"], "orientation")
     progress = Progress(node.run_dir, node.name)
-    expected = 0                  # frames of the scan under way (its n_stations x cameras)
+    expected = 0  # frames of the scan under way (its n_stations x cameras)
     rig = load_calibration(p["calibration"])
     cams = {c.name: c.half() for c in rig.cameras}
     pivot_yz = np.mean([c.C_beam for c in rig.cameras], axis=0)[1:]
-    op = OrientParams(max_points=p["max_points"], sigma_t=p["sigma_t"], sigma_r_deg=p["sigma_r_deg"],
-                      threads=p["threads"])
+    op = OrientParams(
+        max_points=p["max_points"],
+        sigma_t=p["sigma_t"],
+        sigma_r_deg=p["sigma_r_deg"],
+        threads=p["threads"],
+    )
     if p["plan"]:
         from nodes.scan_plan import load_plan
+
         plan = load_plan(p["plan"])
         op.z_ref, op.relief = plan.nominal_height, plan.relief
     out = Path(p["out"]) / "poses"
@@ -71,17 +86,24 @@ def main(argv=None) -> int:
     preview: dict[str, dict] = {}
     # "done" and the last frames travel on different topics, so "done" may overtake them:
     # the final adjustment waits until every station's frames are in (or ``wait_s`` passed)
-    done = None          # (expected frame count, time of "done")
+    done = None  # (expected frame count, time of "done")
     node.timer("finish", 0.5)
     node.ready()
     for ev in node.events():
         if ev.kind == "timer" and done is not None:
             if time.monotonic() - done[1] > p["wait_s"]:
-                node.log.warning("scan done: %d of %d frames after %.0f s; adjusting what came",
-                                 len(frames), done[0], p["wait_s"])
+                node.log.warning(
+                    "scan done: %d of %d frames after %.0f s; adjusting what came",
+                    len(frames),
+                    done[0],
+                    p["wait_s"],
+                )
                 for key in sorted(set(done[2]) - set(frames)):
-                    failures.add("scan", key, f"never arrived (waited {p['wait_s']:g} s after the "
-                                              f"scan's end)")
+                    failures.add(
+                        "scan",
+                        key,
+                        f"never arrived (waited {p['wait_s']:g} s after the scan's end)",
+                    )
                 if not _finish(node, poses, frames, preview, cams, op, out, failures, progress):
                     return 1
                 done = None
@@ -99,14 +121,19 @@ def main(argv=None) -> int:
                 continue
             frames[f.key] = f
             if expected:
-                progress.update(f"the frames of the scan ({len(frames)} of {expected} in)"
-                                if len(frames) < expected else "")
-            cov = preview_covariance(f.R, f.C, np.r_[m.x_axis, pivot_yz], p["sigma_t"], p["sigma_r_deg"])
+                progress.update(
+                    f"the frames of the scan ({len(frames)} of {expected} in)"
+                    if len(frames) < expected
+                    else ""
+                )
+            cov = preview_covariance(
+                f.R, f.C, np.r_[m.x_axis, pivot_yz], p["sigma_t"], p["sigma_r_deg"]
+            )
             # the file first: whoever gets the message finds the pose in it
             preview[f.key] = {"R": f.R, "C": f.C, "oriented": False}
             write_poses(out / "preview.json", preview)
             _send(poses, f, f.R, f.C, cov, "preview", float("nan"), 0, False)
-            prepare_frame(f, op)        # points now, while the beam moves on
+            prepare_frame(f, op)  # points now, while the beam moves on
         elif m.type == "scan_event" and m.event == "started":
             frames.clear()
             preview.clear()
@@ -128,9 +155,12 @@ def _finish(node, poses, frames, preview, cams, op, out, failures, progress) -> 
     """The final adjustment; False when too many frames failed (the run is ended)."""
     from nodes.failures import summary, too_many
     from nodes.runtime.watchdog import end_run
+
     progress.update(f"the final adjustment of {len(frames)} frames")
-    poses.send("poses_complete", fields={"quality": "preview", "n_frames": len(preview),
-                                         "path": str(out / "preview.json")})
+    poses.send(
+        "poses_complete",
+        fields={"quality": "preview", "n_frames": len(preview), "path": str(out / "preview.json")},
+    )
     if not frames:
         node.log.warning("scan done without frames: nothing to refine")
         progress.update("")
@@ -138,26 +168,51 @@ def _finish(node, poses, frames, preview, cams, op, out, failures, progress) -> 
     fl = sorted(frames.values(), key=lambda f: (f.station, f.camera))
     node.log.info("final adjustment of %d frames", len(fl))
     res = orient_frames(fl, cams, op)
-    node.log.info("refined: %d of %d frames oriented, reprojection rms %.3f px, %.1f s",
-                  int(res.oriented.sum()), len(fl), res.total_rms_px, res.stats.get("total_s", 0))
+    node.log.info(
+        "refined: %d of %d frames oriented, reprojection rms %.3f px, %.1f s",
+        int(res.oriented.sum()),
+        len(fl),
+        res.total_rms_px,
+        res.stats.get("total_s", 0),
+    )
     refined = {}
     for i, f in enumerate(fl):
-        _send(poses, f, res.R[i], res.C[i], res.covariance[i], "refined",
-              float(res.rms_px[i]), int(res.n_points[i]), bool(res.oriented[i]))
-        refined[f.key] = {"R": res.R[i], "C": res.C[i], "oriented": bool(res.oriented[i]),
-                          "reprojection_rms_px": float(res.rms_px[i]),
-                          "n_points": int(res.n_points[i])}
+        _send(
+            poses,
+            f,
+            res.R[i],
+            res.C[i],
+            res.covariance[i],
+            "refined",
+            float(res.rms_px[i]),
+            int(res.n_points[i]),
+            bool(res.oriented[i]),
+        )
+        refined[f.key] = {
+            "R": res.R[i],
+            "C": res.C[i],
+            "oriented": bool(res.oriented[i]),
+            "reprojection_rms_px": float(res.rms_px[i]),
+            "n_points": int(res.n_points[i]),
+        }
     path = write_poses(out / "refined.json", refined)
-    if res.block is not None:     # the block itself, for photogrammetry tools (README "Products")
+    if res.block is not None:  # the block itself, for photogrammetry tools (README "Products")
         from nodes.orientation.colmap_model import block_reconstruction, write_colmap
+
         try:
-            node.log.info("COLMAP model of the refined block: %s", write_colmap(
-                block_reconstruction(res.block, [f.key for f in fl]), out / "colmap"))
+            node.log.info(
+                "COLMAP model of the refined block: %s",
+                write_colmap(block_reconstruction(res.block, [f.key for f in fl]), out / "colmap"),
+            )
         except (OSError, RuntimeError, ValueError) as e:
             node.log.error("cannot write the COLMAP model of the refined block: %s", e)
     for i in np.flatnonzero(~np.asarray(res.oriented, bool)):
-        failures.add("refined", fl[i].key, f"not oriented ({int(res.n_points[i])} tie points, "
-                                           f"rms {float(res.rms_px[i]):.3f} px): nominal pose kept")
+        failures.add(
+            "refined",
+            fl[i].key,
+            f"not oriented ({int(res.n_points[i])} tie points, "
+            f"rms {float(res.rms_px[i]):.3f} px): nominal pose kept",
+        )
     failed = failures.of_pass("refined") + failures.of_pass("scan")
     n = len(fl) + len(failures.of_pass("scan"))
     if too_many(len(failed), n, node.params["max_failed_fraction"]):
@@ -165,7 +220,9 @@ def _finish(node, poses, frames, preview, cams, op, out, failures, progress) -> 
         node.log.error("ending the run: %s", why)
         end_run(node.run_dir, node.name, why)
         return False
-    poses.send("poses_complete", fields={"quality": "refined", "n_frames": len(fl), "path": str(path)})
+    poses.send(
+        "poses_complete", fields={"quality": "refined", "n_frames": len(fl), "path": str(path)}
+    )
     progress.update("")
     return True
 
@@ -186,11 +243,24 @@ def _frame(m, cams) -> Frame:
 
 
 def _send(pub, f: Frame, R, C, cov, quality, rms, n, oriented):
-    pub.send("camera_pose", fields={"frame_id": f.key, "station": f.station, "camera": f.camera,
-                                    "quality": quality, "reprojection_rms_px": rms, "n_points": n,
-                                    "oriented": oriented},
-             arrays={"R": np.ascontiguousarray(R, np.float64), "C": np.ascontiguousarray(C, np.float64),
-                     "covariance": np.ascontiguousarray(cov, np.float64)}, frame_id=f.key)
+    pub.send(
+        "camera_pose",
+        fields={
+            "frame_id": f.key,
+            "station": f.station,
+            "camera": f.camera,
+            "quality": quality,
+            "reprojection_rms_px": rms,
+            "n_points": n,
+            "oriented": oriented,
+        },
+        arrays={
+            "R": np.ascontiguousarray(R, np.float64),
+            "C": np.ascontiguousarray(C, np.float64),
+            "covariance": np.ascontiguousarray(cov, np.float64),
+        },
+        frame_id=f.key,
+    )
 
 
 if __name__ == "__main__":

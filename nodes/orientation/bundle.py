@@ -14,6 +14,7 @@ and rotations both weighted by the axis uncertainty, so that poses are comparabl
 Conventions: poses are (R bin -> camera, C camera centre in the bin frame), OpenCV pixels
 (centres at integers); pycolmap puts pixel centres at +0.5, added on the way in and out.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -27,15 +28,15 @@ from nodes.calibration import CameraModel
 
 @dataclass
 class BundleResult:
-    R: np.ndarray            # (F, 3, 3) refined rotations bin -> camera
-    C: np.ndarray            # (F, 3) refined centres, metres
-    X: np.ndarray            # (P, 3) tie points, metres
-    residuals: np.ndarray    # (N, 2) reprojection residuals of the observations, pixels
-    inlier: np.ndarray       # (N,) bool, observations kept in the final adjustment
-    rms_px: float            # RMS of the kept residuals (both coordinates), pixels
+    R: np.ndarray  # (F, 3, 3) refined rotations bin -> camera
+    C: np.ndarray  # (F, 3) refined centres, metres
+    X: np.ndarray  # (P, 3) tie points, metres
+    residuals: np.ndarray  # (N, 2) reprojection residuals of the observations, pixels
+    inlier: np.ndarray  # (N,) bool, observations kept in the final adjustment
+    rms_px: float  # RMS of the kept residuals (both coordinates), pixels
     frame_rms_px: np.ndarray  # (F,) per frame
     frame_points: np.ndarray  # (F,) kept observations per frame
-    covariance: np.ndarray   # (F, 6, 6) rotation vector (rad), centre (m); NaN if unknown
+    covariance: np.ndarray  # (F, 6, 6) rotation vector (rad), centre (m); NaN if unknown
     usable: bool
     report: str
 
@@ -54,8 +55,9 @@ def _pose(T: pycolmap.Rigid3d) -> tuple[np.ndarray, np.ndarray]:
 def _colmap_camera(cam: CameraModel, camera_id: int) -> pycolmap.Camera:
     K, d = cam.K, cam.dist
     params = [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5, d[0], d[1], d[2], d[3], d[4], 0, 0, 0]
-    return pycolmap.Camera(camera_id=camera_id, model="FULL_OPENCV", width=cam.width,
-                           height=cam.height, params=params)
+    return pycolmap.Camera(
+        camera_id=camera_id, model="FULL_OPENCV", width=cam.width, height=cam.height, params=params
+    )
 
 
 def sensor_from_rig(cameras: list[CameraModel], k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -67,9 +69,19 @@ def sensor_from_rig(cameras: list[CameraModel], k: int) -> tuple[np.ndarray, np.
     return R, tk - R @ t0
 
 
-def rig_reconstruction(cameras: list[CameraModel], fs: np.ndarray, fc: np.ndarray, rig_R: dict, rig_t: dict,
-                       names: list[str], xy: np.ndarray, op: np.ndarray, of: np.ndarray, used: np.ndarray,
-                       X: np.ndarray) -> tuple[pycolmap.Reconstruction, dict[int, int]]:
+def rig_reconstruction(
+    cameras: list[CameraModel],
+    fs: np.ndarray,
+    fc: np.ndarray,
+    rig_R: dict,
+    rig_t: dict,
+    names: list[str],
+    xy: np.ndarray,
+    op: np.ndarray,
+    of: np.ndarray,
+    used: np.ndarray,
+    X: np.ndarray,
+) -> tuple[pycolmap.Reconstruction, dict[int, int]]:
     """A pycolmap reconstruction of a rig scan: one camera per rig camera, the rig (camera 0
     the reference, the others held on the beam), one frame per station (``rig_R``/``rig_t``
     station -> rig_from_world), image ``i`` (``names[i]``) of station ``fs[i]`` and camera
@@ -84,21 +96,27 @@ def rig_reconstruction(cameras: list[CameraModel], fs: np.ndarray, fc: np.ndarra
     rig.add_ref_sensor(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, 1))
     for k in range(1, len(cameras)):
         Rs, ts = sensor_from_rig(cameras, k)
-        rig.add_sensor(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, k + 1),
-                       pycolmap.Rigid3d(np.column_stack([Rs, ts])))
+        rig.add_sensor(
+            pycolmap.sensor_t(pycolmap.SensorType.CAMERA, k + 1),
+            pycolmap.Rigid3d(np.column_stack([Rs, ts])),
+        )
     rec.add_rig(rig)
     stations = np.unique(fs)
     for s in stations:
         fr = pycolmap.Frame(frame_id=int(s) + 1, rig_id=1)
         fr.rig_from_world = pycolmap.Rigid3d(np.column_stack([rig_R[s], rig_t[s]]))
         for i in np.flatnonzero(fs == s):
-            fr.add_data_id(pycolmap.data_t(pycolmap.sensor_t(pycolmap.SensorType.CAMERA,
-                                                             int(fc[i]) + 1), int(i) + 1))
+            fr.add_data_id(
+                pycolmap.data_t(
+                    pycolmap.sensor_t(pycolmap.SensorType.CAMERA, int(fc[i]) + 1), int(i) + 1
+                )
+            )
         rec.add_frame(fr)
     obs_idx = [np.flatnonzero(used & (of == i)) for i in range(F)]
     for i in range(F):
-        im = pycolmap.Image(name=names[i], keypoints=xy[obs_idx[i]] + 0.5,
-                            camera_id=int(fc[i]) + 1, image_id=i + 1)
+        im = pycolmap.Image(
+            name=names[i], keypoints=xy[obs_idx[i]] + 0.5, camera_id=int(fc[i]) + 1, image_id=i + 1
+        )
         im.frame_id = int(fs[i]) + 1
         rec.add_image(im)
     for s in stations:
@@ -123,15 +141,30 @@ def rig_reconstruction(cameras: list[CameraModel], fs: np.ndarray, fc: np.ndarra
     return rec, pid_of
 
 
-def bundle_adjust(cameras: list[CameraModel], frame_station: np.ndarray, frame_camera: np.ndarray,
-                  R_init: np.ndarray, C_init: np.ndarray, obs_point: np.ndarray,
-                  obs_frame: np.ndarray, obs_xy: np.ndarray, X_init: np.ndarray,
-                  C_prior: np.ndarray | None = None, sigma_C: float = 0.002,
-                  sigma_R_deg: float = 0.02, loss_scale_px: float = 0.5,
-                  reject_sigma: float = 4.0, rounds: int = 3, datum: bool = True,
-                  min_reject_px: float = 0.1, solver_options: dict | None = None,
-                  R_prior: np.ndarray | None = None, max_iterations: int = 100,
-                  covariance: bool = True, use_priors: bool = False) -> BundleResult:
+def bundle_adjust(
+    cameras: list[CameraModel],
+    frame_station: np.ndarray,
+    frame_camera: np.ndarray,
+    R_init: np.ndarray,
+    C_init: np.ndarray,
+    obs_point: np.ndarray,
+    obs_frame: np.ndarray,
+    obs_xy: np.ndarray,
+    X_init: np.ndarray,
+    C_prior: np.ndarray | None = None,
+    sigma_C: float = 0.002,
+    sigma_R_deg: float = 0.02,
+    loss_scale_px: float = 0.5,
+    reject_sigma: float = 4.0,
+    rounds: int = 3,
+    datum: bool = True,
+    min_reject_px: float = 0.1,
+    solver_options: dict | None = None,
+    R_prior: np.ndarray | None = None,
+    max_iterations: int = 100,
+    covariance: bool = True,
+    use_priors: bool = False,
+) -> BundleResult:
     """Adjust station poses and tie points of a rig scan.
 
     cameras: the rig's camera models at the resolution of ``obs_xy`` (e.g. ``half()``).
@@ -161,10 +194,14 @@ def bundle_adjust(cameras: list[CameraModel], frame_station: np.ndarray, frame_c
     X = np.asarray(X_init, np.float64).copy()
     F = len(fs)
     if fc.shape != (F,) or R_init.shape != (F, 3, 3) or C_init.shape != (F, 3):
-        raise ValueError(f"frame arrays disagree: stations {fs.shape}, cameras {fc.shape}, "
-                         f"R_init {R_init.shape}, C_init {C_init.shape} (want F={F})")
+        raise ValueError(
+            f"frame arrays disagree: stations {fs.shape}, cameras {fc.shape}, "
+            f"R_init {R_init.shape}, C_init {C_init.shape} (want F={F})"
+        )
     if not (op.shape == of.shape == (len(xy),)) or xy.ndim != 2 or xy.shape[1] != 2:
-        raise ValueError(f"observation arrays disagree: point {op.shape}, frame {of.shape}, xy {xy.shape}")
+        raise ValueError(
+            f"observation arrays disagree: point {op.shape}, frame {of.shape}, xy {xy.shape}"
+        )
     if X.ndim != 2 or X.shape[1] != 3 or (len(op) and (op.max() >= len(X) or op.min() < 0)):
         raise ValueError(f"X_init must be (P, 3) covering every obs_point, got {X.shape}")
     if len(of) and (of.max() >= F or of.min() < 0):
@@ -194,8 +231,9 @@ def bundle_adjust(cameras: list[CameraModel], frame_station: np.ndarray, frame_c
     loss_scale = loss_scale_px
     for rnd in range(rounds):
         used = inlier
-        rec, pid_of = rig_reconstruction(cameras, fs, fc, rig_R, rig_t, [f"f{i}" for i in range(F)],
-                                         xy, op, of, used, X)
+        rec, pid_of = rig_reconstruction(
+            cameras, fs, fc, rig_R, rig_t, [f"f{i}" for i in range(F)], xy, op, of, used, X
+        )
         opts = pycolmap.BundleAdjustmentOptions()
         opts.refine_focal_length = False
         opts.refine_principal_point = False
@@ -206,7 +244,7 @@ def bundle_adjust(cameras: list[CameraModel], frame_station: np.ndarray, frame_c
         opts.ceres.loss_function_scale = loss_scale
 
         opts.ceres.solver_options.max_num_iterations = max_iterations
-        opts.ceres.solver_options.function_tolerance = 1e-8   # 1e-10 only crawls (same cost)
+        opts.ceres.solver_options.function_tolerance = 1e-8  # 1e-10 only crawls (same cost)
         opts.ceres.solver_options.parameter_tolerance = 1e-10
         opts.ceres.solver_options.num_threads = 1
         for k, v in (solver_options or {}).items():
@@ -222,7 +260,7 @@ def bundle_adjust(cameras: list[CameraModel], frame_station: np.ndarray, frame_c
                 pr = pycolmap.PosePrior()
                 pr.corr_data_id = rec.image(i + 1).data_id
                 pr.position = C_prior[i]
-                pr.position_covariance = np.eye(3) * sigma_C ** 2
+                pr.position_covariance = np.eye(3) * sigma_C**2
                 pr.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
                 priors.append(pr)
             popts = pycolmap.PosePriorBundleAdjustmentOptions()
@@ -245,17 +283,27 @@ def bundle_adjust(cameras: list[CameraModel], frame_station: np.ndarray, frame_c
         res = _residuals(cameras, fc, R_cur, C_cur, X, op, of, xy)
         in_track = np.isin(op, list(pid_of.keys()))
         r = np.linalg.norm(res, axis=1)
-        sig = 1.4826 * np.median(r[used & in_track]) / np.sqrt(np.log(4.0)) if (used & in_track).any() else 1.0
+        sig = (
+            1.4826 * np.median(r[used & in_track]) / np.sqrt(np.log(4.0))
+            if (used & in_track).any()
+            else 1.0
+        )
         # Rayleigh median -> sigma per coordinate; keep at least 1 px so good points survive
         # matches hurt by occlusion or non-affine relief sit at 0.1-1 px, far above the
         # 0.01-0.03 px of good ones: a floor of 1 px would keep them at full weight
-        inlier = used & in_track & (r <= max(reject_sigma * sig, min_reject_px) if rnd < rounds - 1 else used & in_track)
+        inlier = (
+            used
+            & in_track
+            & (r <= max(reject_sigma * sig, min_reject_px) if rnd < rounds - 1 else used & in_track)
+        )
         loss_scale = max(3.0 * sig, 0.02)
         if rnd == rounds - 1 and covariance and usable:
             cov_out = _covariances(ba, rec, F, R_cur)
     if datum:
         # rigid: the residuals do not change
-        R_cur, C_cur, X = _datum(fs, R_cur, C_cur, X, R_prior, C_prior, sigma_C, np.radians(sigma_R_deg))
+        R_cur, C_cur, X = _datum(
+            fs, R_cur, C_cur, X, R_prior, C_prior, sigma_C, np.radians(sigma_R_deg)
+        )
     res = _residuals(cameras, fc, R_cur, C_cur, X, op, of, xy)
     kept = inlier
     r2 = (res[kept] ** 2).sum(1)
@@ -266,11 +314,14 @@ def bundle_adjust(cameras: list[CameraModel], frame_station: np.ndarray, frame_c
         m = kept & (of == i)
         if m.any():
             frms[i] = float(np.sqrt((res[m] ** 2).sum(1).mean() / 2))
-    return BundleResult(R_cur, C_cur, X, res, kept, rms, frms, fpts, cov_out, usable, "\n".join(report))
+    return BundleResult(
+        R_cur, C_cur, X, res, kept, rms, frms, fpts, cov_out, usable, "\n".join(report)
+    )
 
 
-def pose_covariance(cam: CameraModel, R: np.ndarray, C: np.ndarray, X: np.ndarray,
-                    sigma_px: float) -> np.ndarray:
+def pose_covariance(
+    cam: CameraModel, R: np.ndarray, C: np.ndarray, X: np.ndarray, sigma_px: float
+) -> np.ndarray:
     """6x6 covariance (rotation vector rad, left perturbation R = exp([w]) R; centre m) of
     one camera's pose from its observed tie points X (N, 3), the points held fixed: the
     inverse of J^T J / sigma_px^2, J by central differences. Optimistic (the points' own
@@ -314,8 +365,9 @@ def _covariances(ba, rec, F, R):
     out = np.full((F, 6, 6), np.nan)
     try:
         cov = pycolmap.estimate_ba_covariance(pycolmap.BACovarianceOptions(), rec, ba)
-    except Exception as e:       # the estimate is a bonus: poses stand without it
+    except Exception as e:  # the estimate is a bonus: poses stand without it
         import logging
+
         logging.getLogger("orientation").warning("covariance estimation failed: %s", e)
         return out
     if cov is None:
@@ -344,6 +396,7 @@ def _covariances(ba, rec, F, R):
 def _datum(fs, R, C, X, R_prior, C_prior, sigma_C, sigma_R):
     """Rigid transform (Q, d), X' = Q X + d, best fitting the frames to their priors."""
     from scipy.optimize import least_squares
+
     c0 = C.mean(0)
 
     def apply(p):

@@ -7,6 +7,7 @@ Conventions: COLMAP's (``cam_from_world``, pixel centres at +0.5, ``FULL_OPENCV`
 of the half-resolution images the adjustment measured on); the rig's reference sensor is
 the calibration's first camera, the others held at their calibrated place on the beam.
 """
+
 from __future__ import annotations
 
 import os
@@ -29,17 +30,18 @@ class TieBlock:
     ``frames``) and pixel (OpenCV's convention), and ``inlier``; ``X`` (P, 3) the adjusted
     tie points and ``R`` (Fb, 3, 3) bin -> camera, ``C`` (Fb, 3) the adjusted poses, metres,
     bin frame."""
+
     cameras: list[CameraModel]
-    frames: np.ndarray          # (Fb,) int
-    frame_station: np.ndarray   # (Fb,) int
-    frame_camera: np.ndarray    # (Fb,) int
-    obs_point: np.ndarray       # (N,) int
-    obs_frame: np.ndarray       # (N,) int, 0..Fb-1
-    obs_xy: np.ndarray          # (N, 2) px
-    inlier: np.ndarray          # (N,) bool
-    X: np.ndarray               # (P, 3) m
-    R: np.ndarray               # (Fb, 3, 3)
-    C: np.ndarray               # (Fb, 3) m
+    frames: np.ndarray  # (Fb,) int
+    frame_station: np.ndarray  # (Fb,) int
+    frame_camera: np.ndarray  # (Fb,) int
+    obs_point: np.ndarray  # (N,) int
+    obs_frame: np.ndarray  # (N,) int, 0..Fb-1
+    obs_xy: np.ndarray  # (N, 2) px
+    inlier: np.ndarray  # (N,) bool
+    X: np.ndarray  # (P, 3) m
+    R: np.ndarray  # (Fb, 3, 3)
+    C: np.ndarray  # (Fb, 3) m
 
 
 def block_reconstruction(block: TieBlock, keys: list[str]) -> pycolmap.Reconstruction:
@@ -54,9 +56,19 @@ def block_reconstruction(block: TieBlock, keys: list[str]) -> pycolmap.Reconstru
         tc = -Rc @ np.asarray(block.C[i], np.float64)
         rig_R[s], rig_t[s] = Rs.T @ Rc, Rs.T @ (tc - ts)
     names = [keys[int(g)].replace("/", "_") for g in block.frames]
-    rec, _ = rig_reconstruction(block.cameras, fs, fc, rig_R, rig_t, names, np.asarray(block.obs_xy),
-                                np.asarray(block.obs_point, int), np.asarray(block.obs_frame, int),
-                                np.asarray(block.inlier, bool), np.asarray(block.X, np.float64))
+    rec, _ = rig_reconstruction(
+        block.cameras,
+        fs,
+        fc,
+        rig_R,
+        rig_t,
+        names,
+        np.asarray(block.obs_xy),
+        np.asarray(block.obs_point, int),
+        np.asarray(block.obs_frame, int),
+        np.asarray(block.inlier, bool),
+        np.asarray(block.X, np.float64),
+    )
     return rec
 
 

@@ -1,11 +1,14 @@
 """Pose errors against a reference: before and after the best similarity alignment."""
+
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
 
-def umeyama(src: np.ndarray, dst: np.ndarray, scale: bool = True) -> tuple[float, np.ndarray, np.ndarray]:
+def umeyama(
+    src: np.ndarray, dst: np.ndarray, scale: bool = True
+) -> tuple[float, np.ndarray, np.ndarray]:
     """Similarity (s, Q, d) minimising sum |s Q src + d - dst|^2 (Umeyama 1991); (N, 3) each."""
     src = np.asarray(src, np.float64)
     dst = np.asarray(dst, np.float64)
@@ -18,14 +21,18 @@ def umeyama(src: np.ndarray, dst: np.ndarray, scale: bool = True) -> tuple[float
     if np.linalg.det(U) * np.linalg.det(Vt) < 0:
         D[2, 2] = -1
     Q = U @ D @ Vt
-    s = float(np.trace(np.diag(S) @ D) / (a ** 2).sum(1).mean()) if scale else 1.0
+    s = float(np.trace(np.diag(S) @ D) / (a**2).sum(1).mean()) if scale else 1.0
     return s, Q, md - s * Q @ ms
 
 
 def rotation_errors_deg(R_est: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
     """(F,) angle of R_est R_ref^T in degrees for (F, 3, 3) stacks."""
-    return np.array([np.degrees(np.linalg.norm(cv2.Rodrigues(a @ b.T)[0]))
-                     for a, b in zip(np.asarray(R_est), np.asarray(R_ref))])
+    return np.array(
+        [
+            np.degrees(np.linalg.norm(cv2.Rodrigues(a @ b.T)[0]))
+            for a, b in zip(np.asarray(R_est), np.asarray(R_ref))
+        ]
+    )
 
 
 def pose_errors(R_est, C_est, R_ref, C_ref) -> dict:
@@ -41,7 +48,14 @@ def pose_errors(R_est, C_est, R_ref, C_ref) -> dict:
     rot_al = rotation_errors_deg(R_al, R_ref)
     cen_al = np.linalg.norm(C_al - C_ref, axis=1) * 1000
     rms = lambda a: float(np.sqrt(np.mean(np.square(a))))  # noqa: E731
-    return {"rot_rms_deg": rms(rot), "centre_rms_mm": rms(cen),
-            "rot_rms_deg_aligned": rms(rot_al), "centre_rms_mm_aligned": rms(cen_al),
-            "scale": s, "rot_deg": rot, "centre_mm": cen, "rot_deg_aligned": rot_al,
-            "centre_mm_aligned": cen_al}
+    return {
+        "rot_rms_deg": rms(rot),
+        "centre_rms_mm": rms(cen),
+        "rot_rms_deg_aligned": rms(rot_al),
+        "centre_rms_mm_aligned": rms(cen_al),
+        "scale": s,
+        "rot_deg": rot,
+        "centre_mm": cen,
+        "rot_deg_aligned": rot_al,
+        "centre_mm_aligned": cen_al,
+    }

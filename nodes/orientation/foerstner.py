@@ -5,6 +5,7 @@ on the Gaussian-smoothed structure tensor N come from ``skimage.feature.corner_f
 The sub-pixel location is Förstner's own estimator: the point closest, in the least-squares
 sense, to all edge lines in the window, x = (sum g g^T)^-1 sum g g^T p.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -12,10 +13,18 @@ from scipy import ndimage
 from skimage.feature import corner_foerstner, peak_local_max
 
 
-def foerstner_points(image: np.ndarray, sigma: float = 1.5, q_min: float = 0.5,
-                     w_factor: float = 1.0, min_distance: int = 5, max_points: int | None = None,
-                     border: int = 12, grid: int = 1,
-                     sigma_subpix: float = 3.0, subpixel: str = "peak") -> tuple[np.ndarray, np.ndarray]:
+def foerstner_points(
+    image: np.ndarray,
+    sigma: float = 1.5,
+    q_min: float = 0.5,
+    w_factor: float = 1.0,
+    min_distance: int = 5,
+    max_points: int | None = None,
+    border: int = 12,
+    grid: int = 1,
+    sigma_subpix: float = 3.0,
+    subpixel: str = "peak",
+) -> tuple[np.ndarray, np.ndarray]:
     """Förstner points of a gray image.
 
     image: (H, W) gray, any numeric dtype. sigma: integration scale of the structure
@@ -35,15 +44,18 @@ def foerstner_points(image: np.ndarray, sigma: float = 1.5, q_min: float = 0.5,
     """
     img = np.asarray(image)
     if img.ndim != 2 or min(img.shape) < 2 * border + 3:
-        raise ValueError(f"foerstner_points needs a 2-D image larger than the border, got {img.shape}")
+        raise ValueError(
+            f"foerstner_points needs a 2-D image larger than the border, got {img.shape}"
+        )
     if not np.issubdtype(img.dtype, np.number):
         raise ValueError(f"foerstner_points needs a numeric image, got dtype {img.dtype}")
     img = img.astype(np.float64)
     w, q = corner_foerstner(img, sigma=sigma)
     mask = (q > q_min) & (w > w_factor * w.mean())
     score = np.where(mask, w, 0.0)
-    rc = peak_local_max(score, min_distance=min_distance, threshold_abs=1e-12,
-                        exclude_border=border)
+    rc = peak_local_max(
+        score, min_distance=min_distance, threshold_abs=1e-12, exclude_border=border
+    )
     if len(rc) == 0:
         return np.zeros((0, 2)), np.zeros(0)
     if subpixel == "corner":
@@ -66,7 +78,7 @@ def foerstner_points(image: np.ndarray, sigma: float = 1.5, q_min: float = 0.5,
 
 def _subpixel(img: np.ndarray, rc: np.ndarray, sigma: float, iterations: int = 5) -> np.ndarray:
     gy, gx = np.gradient(img)
-    yy, xx = np.mgrid[0:img.shape[0], 0:img.shape[1]].astype(np.float64)
+    yy, xx = np.mgrid[0 : img.shape[0], 0 : img.shape[1]].astype(np.float64)
     # window sums of g g^T and g g^T p, Gaussian weighted as the structure tensor
     f = lambda a: ndimage.gaussian_filter(a, sigma)  # noqa: E731
     nxx, nxy, nyy = f(gx * gx), f(gx * gy), f(gy * gy)
@@ -77,8 +89,10 @@ def _subpixel(img: np.ndarray, rc: np.ndarray, sigma: float, iterations: int = 5
     maps = np.stack([nxx, nxy, nyy, bx, by])
     out = rc[:, ::-1].astype(np.float64)
     for _ in range(iterations):
-        a, b, d, ux, uy = (ndimage.map_coordinates(m, [out[:, 1], out[:, 0]], order=1,
-                                                   mode="nearest") for m in maps)
+        a, b, d, ux, uy = (
+            ndimage.map_coordinates(m, [out[:, 1], out[:, 0]], order=1, mode="nearest")
+            for m in maps
+        )
         det = a * d - b * b
         det = np.where(np.abs(det) > 1e-12, det, np.nan)
         new = np.stack([(d * ux - b * uy) / det, (a * uy - b * ux) / det], axis=1)
@@ -102,8 +116,9 @@ def _peak(w: np.ndarray, rc: np.ndarray) -> np.ndarray:
 
 def _select(xy, ww, shape, max_points, grid):
     h, w = shape
-    cell = (np.minimum((xy[:, 1] * grid / h).astype(int), grid - 1) * grid
-            + np.minimum((xy[:, 0] * grid / w).astype(int), grid - 1))
+    cell = np.minimum((xy[:, 1] * grid / h).astype(int), grid - 1) * grid + np.minimum(
+        (xy[:, 0] * grid / w).astype(int), grid - 1
+    )
     per = int(np.ceil(max_points / (grid * grid)))
     keep = []
     for k in range(grid * grid):

@@ -8,6 +8,7 @@ covariance of the matched position t is sigma0^2 (J^T J)^-1 of the final iterati
 
 Pixel convention: OpenCV's, x = column, y = row, pixel centres at integers.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -21,7 +22,9 @@ from scipy import ndimage
 def _check_gray(img: np.ndarray, name: str) -> np.ndarray:
     a = np.asarray(img)
     if a.ndim != 2 or not np.issubdtype(a.dtype, np.number):
-        raise ValueError(f"{name} must be a 2-D numeric gray image, got shape {a.shape} dtype {a.dtype}")
+        raise ValueError(
+            f"{name} must be a 2-D numeric gray image, got shape {a.shape} dtype {a.dtype}"
+        )
     return a
 
 
@@ -32,9 +35,16 @@ def _check_xy(xy: np.ndarray, name: str) -> np.ndarray:
     return a
 
 
-def ncc_match(img1: np.ndarray, xy1: np.ndarray, img2: np.ndarray, xy2_pred: np.ndarray,
-              radius: int | np.ndarray = 24, half: int = 7, min_ncc: float = 0.7,
-              min_margin: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def ncc_match(
+    img1: np.ndarray,
+    xy1: np.ndarray,
+    img2: np.ndarray,
+    xy2_pred: np.ndarray,
+    radius: int | np.ndarray = 24,
+    half: int = 7,
+    min_ncc: float = 0.7,
+    min_margin: float = 0.05,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Candidate positions in image 2 of points of image 1 by normalised cross-correlation.
 
     img1, img2: (H, W) gray. xy1: (N, 2) points of image 1 (the template is centred on the
@@ -71,7 +81,7 @@ def ncc_match(img1: np.ndarray, xy1: np.ndarray, img2: np.ndarray, xy2_pred: np.
         y0, y1b = max(y2 - ry, 0), min(y2 + ry + 1, h2)
         if x1b - x0 < 2 * half + 3 or y1b - y0 < 2 * half + 3:
             continue
-        tpl = g1[y1 - half:y1 + half + 1, x1 - half:x1 + half + 1]
+        tpl = g1[y1 - half : y1 + half + 1, x1 - half : x1 + half + 1]
         if tpl.std() < 1e-3:
             continue
         res = cv2.matchTemplate(g2[y0:y1b, x0:x1b], tpl, cv2.TM_CCOEFF_NORMED)
@@ -99,21 +109,31 @@ def _parabola(a: float, b: float, c: float) -> float:
 
 @dataclass
 class LSMResult:
-    xy2: np.ndarray        # (N, 2) matched positions in image 2, pixels
-    cov: np.ndarray        # (N, 2, 2) covariance of xy2, pixels^2
-    affine: np.ndarray     # (N, 2, 2) the geometric transform A
+    xy2: np.ndarray  # (N, 2) matched positions in image 2, pixels
+    cov: np.ndarray  # (N, 2, 2) covariance of xy2, pixels^2
+    affine: np.ndarray  # (N, 2, 2) the geometric transform A
     radiometric: np.ndarray  # (N, 2) r0, r1
-    sigma0: np.ndarray     # (N,) residual std of the gray values
-    rho: np.ndarray        # (N,) correlation of template and resampled patch
+    sigma0: np.ndarray  # (N,) residual std of the gray values
+    rho: np.ndarray  # (N,) correlation of template and resampled patch
     iterations: np.ndarray  # (N,) Gauss-Newton iterations used
-    ok: np.ndarray         # (N,) converged and passed the checks
+    ok: np.ndarray  # (N,) converged and passed the checks
 
 
-def lsm_refine(img1: np.ndarray, xy1: np.ndarray, img2: np.ndarray, xy2_init: np.ndarray,
-               half: int = 7, max_iter: int = 20, tol: float = 1e-3, affine_init: np.ndarray | None = None,
-               min_rho: float = 0.8, max_sigma_px: float = 0.1,
-               scale_range: tuple[float, float] = (0.67, 1.5),
-               coef1: np.ndarray | None = None, coef2: np.ndarray | None = None) -> LSMResult:
+def lsm_refine(
+    img1: np.ndarray,
+    xy1: np.ndarray,
+    img2: np.ndarray,
+    xy2_init: np.ndarray,
+    half: int = 7,
+    max_iter: int = 20,
+    tol: float = 1e-3,
+    affine_init: np.ndarray | None = None,
+    min_rho: float = 0.8,
+    max_sigma_px: float = 0.1,
+    scale_range: tuple[float, float] = (0.67, 1.5),
+    coef1: np.ndarray | None = None,
+    coef2: np.ndarray | None = None,
+) -> LSMResult:
     """Least-squares matching of template patches of image 1 in image 2 (Gruen).
 
     img1, img2: (H, W) gray. xy1: (N, 2) template centres in image 1 (sampled exactly at
@@ -138,31 +158,67 @@ def lsm_refine(img1: np.ndarray, xy1: np.ndarray, img2: np.ndarray, xy2_init: np
     if len(p1) != len(t):
         raise ValueError(f"xy1 and xy2_init differ in length ({len(p1)} vs {len(t)})")
     n = len(p1)
-    dy, dx = np.mgrid[-half:half + 1, -half:half + 1].astype(np.float64)
+    dy, dx = np.mgrid[-half : half + 1, -half : half + 1].astype(np.float64)
     dx, dy = dx.ravel(), dy.ravel()
     c1 = ndimage.spline_filter(g1, order=3) if coef1 is None else np.asarray(coef1, np.float64)
     c2 = ndimage.spline_filter(g2, order=3) if coef2 is None else np.asarray(coef2, np.float64)
     if c1.shape != g1.shape or c2.shape != g2.shape:
         raise ValueError("coef1/coef2 must have the shapes of img1/img2")
-    tpl = ndimage.map_coordinates(c1, [(p1[:, 1:] + dy).ravel(), (p1[:, :1] + dx).ravel()], order=3,
-                                  mode="nearest", prefilter=False).reshape(n, dx.size)
-    A = np.array(np.broadcast_to(
-        np.eye(2) if affine_init is None else np.asarray(affine_init, np.float64), (n, 2, 2)), order="C")
+    tpl = ndimage.map_coordinates(
+        c1,
+        [(p1[:, 1:] + dy).ravel(), (p1[:, :1] + dx).ravel()],
+        order=3,
+        mode="nearest",
+        prefilter=False,
+    ).reshape(n, dx.size)
+    A = np.array(
+        np.broadcast_to(
+            np.eye(2) if affine_init is None else np.asarray(affine_init, np.float64), (n, 2, 2)
+        ),
+        order="C",
+    )
     r = np.tile([0.0, 1.0], (n, 1))
     sigma0 = np.full(n, np.inf)
     cov = np.full((n, 2, 2), np.inf)
     rho = np.zeros(n)
     iters = np.zeros(n, np.int64)
     conv = np.zeros(n, np.bool_)
-    _lsm_kernel(tpl, c2, dx, dy, A, t, r, sigma0, cov, rho, iters, conv, max_iter, tol,
-                np.asarray(xy2_init, np.float64), 3.0 + half)
+    _lsm_kernel(
+        tpl,
+        c2,
+        dx,
+        dy,
+        A,
+        t,
+        r,
+        sigma0,
+        cov,
+        rho,
+        iters,
+        conv,
+        max_iter,
+        tol,
+        np.asarray(xy2_init, np.float64),
+        3.0 + half,
+    )
     sv = np.linalg.svd(A, compute_uv=False) if n else np.zeros((0, 2))
     with np.errstate(invalid="ignore"):
         sd = np.sqrt(np.maximum(cov[:, 0, 0], cov[:, 1, 1]))
     h2, w2 = g2.shape
-    inside = (t[:, 0] >= half + 2) & (t[:, 0] < w2 - half - 3) & (t[:, 1] >= half + 2) & (t[:, 1] < h2 - half - 3)
-    ok = (conv & (rho >= min_rho) & (sd <= max_sigma_px) & inside
-          & (sv.min(axis=1) >= scale_range[0]) & (sv.max(axis=1) <= scale_range[1]))
+    inside = (
+        (t[:, 0] >= half + 2)
+        & (t[:, 0] < w2 - half - 3)
+        & (t[:, 1] >= half + 2)
+        & (t[:, 1] < h2 - half - 3)
+    )
+    ok = (
+        conv
+        & (rho >= min_rho)
+        & (sd <= max_sigma_px)
+        & inside
+        & (sv.min(axis=1) >= scale_range[0])
+        & (sv.max(axis=1) <= scale_range[1])
+    )
     return LSMResult(t, cov, A, r, sigma0, rho, iters, ok)
 
 
@@ -199,7 +255,9 @@ def _sample(c, x, y):
 
 
 @nb.njit(cache=True)
-def _lsm_kernel(tpl, c2, dx, dy, A, t, r, sigma0, cov, rho, iters, conv, max_iter, tol, t0, max_move):
+def _lsm_kernel(
+    tpl, c2, dx, dy, A, t, r, sigma0, cov, rho, iters, conv, max_iter, tol, t0, max_move
+):
     n, m = tpl.shape
     J = np.empty(8)
     g = np.empty(m)

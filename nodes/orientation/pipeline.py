@@ -9,6 +9,7 @@ robust rig bundle adjustment, datum from the axes and the calibration.
 
 Also the preview pose: nominal pose and its covariance from the axis and beam uncertainty.
 """
+
 from __future__ import annotations
 
 import logging
@@ -30,55 +31,56 @@ log = logging.getLogger("orientation")
 
 @dataclass
 class Frame:
-    key: str                 # "<station>/<camera>"
+    key: str  # "<station>/<camera>"
     station: int
     camera: str
-    gray: np.ndarray         # (H, W) uint8, half resolution
-    R: np.ndarray            # nominal rotation bin -> camera
-    C: np.ndarray            # nominal centre, metres
-    points: np.ndarray | None = None   # Förstner points (N, 2), filled by prepare_frame
-    coef: np.ndarray | None = None     # cubic B-spline coefficients of gray, idem
+    gray: np.ndarray  # (H, W) uint8, half resolution
+    R: np.ndarray  # nominal rotation bin -> camera
+    C: np.ndarray  # nominal centre, metres
+    points: np.ndarray | None = None  # Förstner points (N, 2), filled by prepare_frame
+    coef: np.ndarray | None = None  # cubic B-spline coefficients of gray, idem
 
 
 @dataclass
 class OrientParams:
-    max_points: int = 300        # Förstner points per frame
-    grid: int = 5                # cells per side over which they are spread
-    sigma: float = 1.5           # structure-tensor scale, pixels
-    half: int = 7                # template half size, pixels
-    min_overlap: float = 0.25    # fraction of a frame's points that must fall into the other
-    z_ref: float = 0.0           # nominal terrain height, metres (plan.nominal_height)
-    relief: float = 0.3          # heights searched within z_ref +- relief, metres (plan.relief)
-    pose_px: float = 4.0         # search margin for the nominal poses' error, pixels
+    max_points: int = 300  # Förstner points per frame
+    grid: int = 5  # cells per side over which they are spread
+    sigma: float = 1.5  # structure-tensor scale, pixels
+    half: int = 7  # template half size, pixels
+    min_overlap: float = 0.25  # fraction of a frame's points that must fall into the other
+    z_ref: float = 0.0  # nominal terrain height, metres (plan.nominal_height)
+    relief: float = 0.3  # heights searched within z_ref +- relief, metres (plan.relief)
+    pose_px: float = 4.0  # search margin for the nominal poses' error, pixels
     min_ncc: float = 0.7
-    lsm_sigma_px: float = 0.1    # largest accepted LSM position std
+    lsm_sigma_px: float = 0.1  # largest accepted LSM position std
     gric_sigma_px: float = 0.05  # matching noise for GRIC
     ransac_px: float = 1.0
-    min_pair: int = 12           # matches for a pair to count
-    check_px: float = 6.0        # triplet test: reprojection with nominal poses
-    min_points: int = 15         # observations for a frame to be oriented
-    max_rms_px: float = 0.3      # a frame above this after adjustment is not oriented
-    sigma_t: float = 0.002       # axis / beam translation uncertainty (1 sigma), metres
-    sigma_r_deg: float = 0.02    # beam rotation uncertainty (1 sigma), degrees
-    threads: int = 1             # Ceres threads (the machine is shared by default)
+    min_pair: int = 12  # matches for a pair to count
+    check_px: float = 6.0  # triplet test: reprojection with nominal poses
+    min_points: int = 15  # observations for a frame to be oriented
+    max_rms_px: float = 0.3  # a frame above this after adjustment is not oriented
+    sigma_t: float = 0.002  # axis / beam translation uncertainty (1 sigma), metres
+    sigma_r_deg: float = 0.02  # beam rotation uncertainty (1 sigma), degrees
+    threads: int = 1  # Ceres threads (the machine is shared by default)
 
 
 @dataclass
 class OrientationResult:
     keys: list[str]
-    R: np.ndarray                # (F, 3, 3)
-    C: np.ndarray                # (F, 3)
-    covariance: np.ndarray       # (F, 6, 6) rotation vector (rad), centre (m)
-    oriented: np.ndarray         # (F,) bool
-    rms_px: np.ndarray           # (F,) reprojection RMS per frame
-    n_points: np.ndarray         # (F,) observations per frame in the adjustment
+    R: np.ndarray  # (F, 3, 3)
+    C: np.ndarray  # (F, 3)
+    covariance: np.ndarray  # (F, 6, 6) rotation vector (rad), centre (m)
+    oriented: np.ndarray  # (F,) bool
+    rms_px: np.ndarray  # (F,) reprojection RMS per frame
+    n_points: np.ndarray  # (F,) observations per frame in the adjustment
     total_rms_px: float
     stats: dict = field(default_factory=dict)
-    block: "TieBlock | None" = None   # what the final adjustment measured (colmap_model.py)
+    block: TieBlock | None = None  # what the final adjustment measured (colmap_model.py)
 
 
-def preview_covariance(R: np.ndarray, C: np.ndarray, beam_pivot: np.ndarray | None,
-                       sigma_t: float, sigma_r_deg: float) -> np.ndarray:
+def preview_covariance(
+    R: np.ndarray, C: np.ndarray, beam_pivot: np.ndarray | None, sigma_t: float, sigma_r_deg: float
+) -> np.ndarray:
     """6x6 covariance (rotation vector rad, centre m) of a nominal pose: beam translation
     ``sigma_t`` and rotation ``sigma_r_deg`` per axis, the rotation acting about the beam's
     pivot (lever arm from the pivot to the camera); pivot None = at the camera."""
@@ -86,13 +88,13 @@ def preview_covariance(R: np.ndarray, C: np.ndarray, beam_pivot: np.ndarray | No
     cov = np.zeros((6, 6))
     # a beam rotation w (bin frame) rotates the camera by R w in its own frame
     Rr = np.asarray(R, np.float64)
-    cov[:3, :3] = Rr @ (np.eye(3) * sr ** 2) @ Rr.T
-    cov[3:, 3:] = np.eye(3) * sigma_t ** 2
+    cov[:3, :3] = Rr @ (np.eye(3) * sr**2) @ Rr.T
+    cov[3:, 3:] = np.eye(3) * sigma_t**2
     if beam_pivot is not None:
         a = np.asarray(C, np.float64) - np.asarray(beam_pivot, np.float64)
         ax = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-        cov[3:, 3:] += ax @ (np.eye(3) * sr ** 2) @ ax.T
-        cov[3:, :3] = -ax @ (np.eye(3) * sr ** 2) @ Rr.T
+        cov[3:, 3:] += ax @ (np.eye(3) * sr**2) @ ax.T
+        cov[3:, :3] = -ax @ (np.eye(3) * sr**2) @ Rr.T
         cov[:3, 3:] = cov[3:, :3].T
     return cov
 
@@ -101,33 +103,44 @@ def prepare_frame(frame: Frame, params: OrientParams | None = None) -> Frame:
     """The per-frame part of the work (Förstner points, spline coefficients), done in place
     so that the node can do it as each frame arrives, during the scan."""
     p = params or OrientParams()
-    xy, _ = foerstner_points(frame.gray, sigma=p.sigma, max_points=p.max_points, grid=p.grid,
-                             border=p.half + 3)
-    frame.points = np.rint(xy)       # templates are centred on pixels: no resampling of image 1
+    xy, _ = foerstner_points(
+        frame.gray, sigma=p.sigma, max_points=p.max_points, grid=p.grid, border=p.half + 3
+    )
+    frame.points = np.rint(xy)  # templates are centred on pixels: no resampling of image 1
     frame.coef = ndimage.spline_filter(frame.gray.astype(np.float64), order=3)
     return frame
 
 
 def _rays_to_plane(cam: CameraModel, R, C, xy, z):
-    n = cv2.undistortPoints(np.asarray(xy, np.float64).reshape(-1, 1, 2), cam.K, cam.dist).reshape(-1, 2)
-    d = np.column_stack([n, np.ones(len(n))]) @ np.asarray(R)   # R^T applied to rows
+    n = cv2.undistortPoints(np.asarray(xy, np.float64).reshape(-1, 1, 2), cam.K, cam.dist).reshape(
+        -1, 2
+    )
+    d = np.column_stack([n, np.ones(len(n))]) @ np.asarray(R)  # R^T applied to rows
     lam = (z - C[2]) / d[:, 2]
     return C + lam[:, None] * d
 
 
 def _project(cam: CameraModel, R, C, X):
     rvec = cv2.Rodrigues(np.asarray(R, np.float64))[0]
-    uv, _ = cv2.projectPoints(np.asarray(X, np.float64).reshape(-1, 3), rvec,
-                              -np.asarray(R) @ np.asarray(C), cam.K, cam.dist)
+    uv, _ = cv2.projectPoints(
+        np.asarray(X, np.float64).reshape(-1, 3),
+        rvec,
+        -np.asarray(R) @ np.asarray(C),
+        cam.K,
+        cam.dist,
+    )
     return uv.reshape(-1, 2)
 
 
 def _normalised(cam: CameraModel, xy):
-    return cv2.undistortPoints(np.asarray(xy, np.float64).reshape(-1, 1, 2), cam.K, cam.dist).reshape(-1, 2)
+    return cv2.undistortPoints(
+        np.asarray(xy, np.float64).reshape(-1, 1, 2), cam.K, cam.dist
+    ).reshape(-1, 2)
 
 
-def orient_frames(frames: list[Frame], cameras: dict[str, CameraModel],
-                  params: OrientParams | None = None) -> OrientationResult:
+def orient_frames(
+    frames: list[Frame], cameras: dict[str, CameraModel], params: OrientParams | None = None
+) -> OrientationResult:
     """Poses of ``frames`` from their images, the nominal poses as a start and datum.
 
     frames: the scan's frames (any order; all cameras of one station share the beam pose).
@@ -141,11 +154,15 @@ def orient_frames(frames: list[Frame], cameras: dict[str, CameraModel],
         raise ValueError("orient_frames needs at least one frame")
     for f in frames:
         if f.camera not in cameras:
-            raise ValueError(f"frame {f.key}: camera {f.camera!r} not in the calibration {sorted(cameras)}")
+            raise ValueError(
+                f"frame {f.key}: camera {f.camera!r} not in the calibration {sorted(cameras)}"
+            )
         c = cameras[f.camera]
         if f.gray.shape != (c.height, c.width):
-            raise ValueError(f"frame {f.key}: image {f.gray.shape} but camera {f.camera} is "
-                             f"{c.height}x{c.width} (half resolution expected)")
+            raise ValueError(
+                f"frame {f.key}: image {f.gray.shape} but camera {f.camera} is "
+                f"{c.height}x{c.width} (half resolution expected)"
+            )
     t0 = time.perf_counter()
     F = len(frames)
     cam_names = sorted(cameras)
@@ -180,8 +197,12 @@ def orient_frames(frames: list[Frame], cameras: dict[str, CameraModel],
                 continue
             cj = cameras[fj.camera]
             pr = _project(cj, Rn[j], Cn[j], Xr)
-            inside = ((pr[:, 0] >= p.half + 2) & (pr[:, 0] < cj.width - p.half - 3)
-                      & (pr[:, 1] >= p.half + 2) & (pr[:, 1] < cj.height - p.half - 3))
+            inside = (
+                (pr[:, 0] >= p.half + 2)
+                & (pr[:, 0] < cj.width - p.half - 3)
+                & (pr[:, 1] >= p.half + 2)
+                & (pr[:, 1] < cj.height - p.half - 3)
+            )
             if inside.mean() < p.min_overlap:
                 continue
             idx = np.flatnonzero(inside)
@@ -189,7 +210,9 @@ def orient_frames(frames: list[Frame], cameras: dict[str, CameraModel],
             phi = _project(cj, Rn[j], Cn[j], Xhi[idx])
             centre = 0.5 * (plo + phi)
             radius = 0.5 * np.abs(phi - plo) + p.pose_px
-            cand, score, ok = ncc_match(fi.gray, xy1[idx], fj.gray, centre, radius, p.half, p.min_ncc)
+            cand, score, ok = ncc_match(
+                fi.gray, xy1[idx], fj.gray, centre, radius, p.half, p.min_ncc
+            )
             idx, cand = idx[ok], cand[ok]
             if len(idx) < p.min_pair:
                 continue
@@ -197,9 +220,20 @@ def orient_frames(frames: list[Frame], cameras: dict[str, CameraModel],
             X1 = _rays_to_plane(ci, Rn[i], Cn[i], xy1[idx] + [1.0, 0.0], p.z_ref)
             X2 = _rays_to_plane(ci, Rn[i], Cn[i], xy1[idx] + [0.0, 1.0], p.z_ref)
             p0 = _project(cj, Rn[j], Cn[j], Xr[idx])
-            A = np.stack([_project(cj, Rn[j], Cn[j], X1) - p0, _project(cj, Rn[j], Cn[j], X2) - p0], axis=2)
-            res = lsm_refine(fi.gray, xy1[idx], fj.gray, cand, p.half, affine_init=A,
-                             max_sigma_px=p.lsm_sigma_px, coef1=coef[i], coef2=coef[j])
+            A = np.stack(
+                [_project(cj, Rn[j], Cn[j], X1) - p0, _project(cj, Rn[j], Cn[j], X2) - p0], axis=2
+            )
+            res = lsm_refine(
+                fi.gray,
+                xy1[idx],
+                fj.gray,
+                cand,
+                p.half,
+                affine_init=A,
+                max_sigma_px=p.lsm_sigma_px,
+                coef1=coef[i],
+                coef2=coef[j],
+            )
             idx, xy2 = idx[res.ok], res.xy2[res.ok]
             if len(idx) < p.min_pair:
                 continue
@@ -207,8 +241,9 @@ def orient_frames(frames: list[Frame], cameras: dict[str, CameraModel],
             n1, n2 = _normalised(ci, xy1[idx]), _normalised(cj, xy2)
             Rrel = Rn[j] @ Rn[i].T
             trel = -Rn[j] @ (Cn[j] - Cn[i])
-            ro = relative_orientation(n1, n2, float(cj.K[0, 0]), p.gric_sigma_px, p.ransac_px,
-                                      Rrel, trel)
+            ro = relative_orientation(
+                n1, n2, float(cj.K[0, 0]), p.gric_sigma_px, p.ransac_px, Rrel, trel
+            )
             good = ro.inliers
             pair_stats.append((i, j, len(idx), int(good.sum()), ro.model))
             if good.sum() < p.min_pair:
@@ -225,12 +260,28 @@ def orient_frames(frames: list[Frame], cameras: dict[str, CameraModel],
         obs_xy.append(xy1[k])
         n_track += len(xy1)
     t_match = time.perf_counter()
-    stats = {"n_frames": F, "points_s": t_pts - t0, "matching_s": t_match - t_pts,
-             "pairs": len(pair_stats), "pairs_H": sum(1 for s in pair_stats if s[4] == "H"),
-             "pairs_E": sum(1 for s in pair_stats if s[4] == "E")}
-    cov_prev = np.array([preview_covariance(Rn[i], Cn[i], None, p.sigma_t, p.sigma_r_deg) for i in range(F)])
-    fallback = OrientationResult([f.key for f in frames], Rn.copy(), Cn.copy(), cov_prev,
-                                 np.zeros(F, bool), np.full(F, np.inf), np.zeros(F, int), np.inf, stats)
+    stats = {
+        "n_frames": F,
+        "points_s": t_pts - t0,
+        "matching_s": t_match - t_pts,
+        "pairs": len(pair_stats),
+        "pairs_H": sum(1 for s in pair_stats if s[4] == "H"),
+        "pairs_E": sum(1 for s in pair_stats if s[4] == "E"),
+    }
+    cov_prev = np.array(
+        [preview_covariance(Rn[i], Cn[i], None, p.sigma_t, p.sigma_r_deg) for i in range(F)]
+    )
+    fallback = OrientationResult(
+        [f.key for f in frames],
+        Rn.copy(),
+        Cn.copy(),
+        cov_prev,
+        np.zeros(F, bool),
+        np.full(F, np.inf),
+        np.zeros(F, int),
+        np.inf,
+        stats,
+    )
     if not obs_point:
         log.warning("no tie points at all: no frame can be oriented")
         return fallback
@@ -255,9 +306,21 @@ def orient_frames(frames: list[Frame], cameras: dict[str, CameraModel],
     stats["observations"] = int(len(op2))
     stats["tie_points"] = int(len(up))
     t_ba0 = time.perf_counter()
-    ba = bundle_adjust(cam_list, fs[use_f], fc[use_f], Rn[use_f], Cn[use_f], op2, of2, oxy, X0,
-                       sigma_C=p.sigma_t, sigma_R_deg=p.sigma_r_deg, covariance=False,
-                       solver_options={"num_threads": int(p.threads)})
+    ba = bundle_adjust(
+        cam_list,
+        fs[use_f],
+        fc[use_f],
+        Rn[use_f],
+        Cn[use_f],
+        op2,
+        of2,
+        oxy,
+        X0,
+        sigma_C=p.sigma_t,
+        sigma_R_deg=p.sigma_r_deg,
+        covariance=False,
+        solver_options={"num_threads": int(p.threads)},
+    )
     stats["bundle_s"] = time.perf_counter() - t_ba0
     stats["bundle_report"] = ba.report
     stats["total_s"] = time.perf_counter() - t0
@@ -276,16 +339,24 @@ def orient_frames(frames: list[Frame], cameras: dict[str, CameraModel],
     for k, i in enumerate(ui):
         m = ba.inlier & (of2 == k)
         meas = pose_covariance(cam_list[fc[i]], R[i], C[i], ba.X[op2[m]], max(ba.rms_px, 0.01))
-        dat = preview_covariance(R[i], C[i], None, p.sigma_t / np.sqrt(n_st), p.sigma_r_deg / np.sqrt(n_st))
+        dat = preview_covariance(
+            R[i], C[i], None, p.sigma_t / np.sqrt(n_st), p.sigma_r_deg / np.sqrt(n_st)
+        )
         cov[i] = dat + (meas if np.all(np.isfinite(meas)) else cov_prev[i])
     for i in np.flatnonzero(~oriented):
         R[i], C[i], cov[i] = Rn[i], Cn[i], cov_prev[i]
-        log.warning("frame %s cannot be oriented (%d tie points, rms %.3f px): nominal pose kept",
-                    frames[i].key, npts[i], rms[i])
+        log.warning(
+            "frame %s cannot be oriented (%d tie points, rms %.3f px): nominal pose kept",
+            frames[i].key,
+            npts[i],
+            rms[i],
+        )
     from nodes.orientation.colmap_model import TieBlock
+
     block = TieBlock(cam_list, ui, fs[use_f], fc[use_f], op2, of2, oxy, ba.inlier, ba.X, ba.R, ba.C)
-    return OrientationResult([f.key for f in frames], R, C, cov, oriented, rms, npts, ba.rms_px, stats,
-                             block)
+    return OrientationResult(
+        [f.key for f in frames], R, C, cov, oriented, rms, npts, ba.rms_px, stats, block
+    )
 
 
 def _main_block(fs, op, of, use_f, min_links):
@@ -293,6 +364,7 @@ def _main_block(fs, op, of, use_f, min_links):
     tie points: a station tied to nothing else would float freely in the adjustment."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
+
     st = np.unique(fs)
     sidx = np.searchsorted(st, fs[of])
     m = use_f[of]

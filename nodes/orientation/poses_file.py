@@ -3,6 +3,7 @@
 ``{"<station>/<camera>": {"R": 3x3, "C": [x, y, z], ...}}``; besides R and C each entry
 carries ``oriented``, ``reprojection_rms_px`` and ``n_points`` (readers may ignore them).
 """
+
 from __future__ import annotations
 
 import json
@@ -24,7 +25,7 @@ def write_poses(path: str | os.PathLike, poses: dict) -> Path:
             if k in ("R", "C"):
                 continue
             if isinstance(v, float) and not math.isfinite(v):
-                v = None      # JSON has no inf/nan
+                v = None  # JSON has no inf/nan
             e[k] = v
         doc[key] = e
     tmp = path.with_name(path.name + ".tmp")
@@ -38,7 +39,9 @@ def read_poses(path: str | os.PathLike) -> dict:
     path = Path(path)
     try:
         doc = json.loads(path.read_text())
-        return {k: (np.asarray(v["R"], float).reshape(3, 3), np.asarray(v["C"], float).reshape(3))
-                for k, v in doc.items()}
+        return {
+            k: (np.asarray(v["R"], float).reshape(3, 3), np.asarray(v["C"], float).reshape(3))
+            for k, v in doc.items()
+        }
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise ValueError(f"{path}: not a readable poses file ({e})") from None

@@ -14,6 +14,7 @@ or a pure rotation is explained by H with fewer parameters, which GRIC prefers; 
 baseline direction is not observable from the pair and the pair is used only to reject
 false matches.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -24,10 +25,10 @@ import numpy as np
 
 @dataclass
 class RelativeOrientation:
-    model: str              # "E" or "H" (the one GRIC chose), "" when the pair failed
-    inliers: np.ndarray     # (N,) bool, inliers of the chosen model
-    R: np.ndarray | None    # 3x3 rotation camera 1 -> camera 2 (from E; from H if a nominal is given)
-    t: np.ndarray | None    # (3,) unit baseline, x2 ~ R x1 + t
+    model: str  # "E" or "H" (the one GRIC chose), "" when the pair failed
+    inliers: np.ndarray  # (N,) bool, inliers of the chosen model
+    R: np.ndarray | None  # 3x3 rotation camera 1 -> camera 2 (from E; from H if a nominal is given)
+    t: np.ndarray | None  # (3,) unit baseline, x2 ~ R x1 + t
     E: np.ndarray | None
     H: np.ndarray | None
     gric_E: float
@@ -41,7 +42,7 @@ def gric(e2: np.ndarray, sigma: float, d: int, k: int, r: int = 4) -> float:
     ``d`` and ``k`` parameters on data of dimension ``r``; noise std ``sigma`` pixels."""
     e2 = np.asarray(e2, dtype=np.float64)
     n = e2.size
-    rho = np.minimum(e2 / sigma ** 2, 2.0 * (r - d))
+    rho = np.minimum(e2 / sigma**2, 2.0 * (r - d))
     return float(rho.sum() + np.log(r) * d * n + np.log(r * n) * k)
 
 
@@ -57,17 +58,26 @@ def sampson_E(E: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
 
 def transfer_H(H: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
     """Mean squared symmetric transfer distance (normalised units^2) of x1, x2 (N, 2) under H."""
+
     def tr(M, x):
         p = np.column_stack([x, np.ones(len(x))]) @ M.T
         return p[:, :2] / p[:, 2:]
+
     d1 = ((tr(H, x1) - x2) ** 2).sum(1)
     d2 = ((tr(np.linalg.inv(H), x2) - x1) ** 2).sum(1)
     return 0.5 * (d1 + d2)
 
 
-def relative_orientation(x1: np.ndarray, x2: np.ndarray, focal_px: float, sigma_px: float = 0.1,
-                         threshold_px: float = 1.0, R_nominal: np.ndarray | None = None,
-                         t_nominal: np.ndarray | None = None, seed: int = 0) -> RelativeOrientation:
+def relative_orientation(
+    x1: np.ndarray,
+    x2: np.ndarray,
+    focal_px: float,
+    sigma_px: float = 0.1,
+    threshold_px: float = 1.0,
+    R_nominal: np.ndarray | None = None,
+    t_nominal: np.ndarray | None = None,
+    seed: int = 0,
+) -> RelativeOrientation:
     """Relative orientation of a calibrated pair from normalised image coordinates.
 
     x1, x2: (N, 2) undistorted normalised coordinates (K^-1 x) of corresponding points,
@@ -89,11 +99,12 @@ def relative_orientation(x1: np.ndarray, x2: np.ndarray, focal_px: float, sigma_
         return empty
     cv2.setRNGSeed(seed)
     thr = threshold_px / focal_px
-    E, mE = cv2.findEssentialMat(x1, x2, np.eye(3), method=cv2.USAC_MAGSAC, prob=0.99999,
-                                 threshold=thr, maxIters=10000)
+    E, mE = cv2.findEssentialMat(
+        x1, x2, np.eye(3), method=cv2.USAC_MAGSAC, prob=0.99999, threshold=thr, maxIters=10000
+    )
     H, mH = cv2.findHomography(x1, x2, cv2.USAC_MAGSAC, thr, maxIters=10000, confidence=0.99999)
     if E is not None and E.shape != (3, 3):
-        E = E[:3]      # several solutions: the first is the best scored
+        E = E[:3]  # several solutions: the first is the best scored
     if E is not None and mE is not None and mE.sum() >= 8:
         E, mE = _refine_E(E, x1, x2, mE.ravel().astype(bool), thr)
     if H is not None and mH is not None and mH.sum() >= 8:
@@ -101,9 +112,9 @@ def relative_orientation(x1: np.ndarray, x2: np.ndarray, focal_px: float, sigma_
         H2, _ = cv2.findHomography(x1[mH.ravel() > 0], x2[mH.ravel() > 0], 0)
         if H2 is not None:
             H = H2
-            mH = (transfer_H(H, x1, x2) < thr ** 2).astype(np.uint8)
+            mH = (transfer_H(H, x1, x2) < thr**2).astype(np.uint8)
     gE = gH = np.inf
-    f2 = focal_px ** 2
+    f2 = focal_px**2
     if E is not None:
         gE = gric(sampson_E(E, x1, x2) * f2, sigma_px, d=3, k=5)
     if H is not None:
@@ -129,6 +140,7 @@ def relative_orientation(x1: np.ndarray, x2: np.ndarray, focal_px: float, sigma_
 def _refine_E(E, x1, x2, inl, thr):
     """Minimise the Sampson error of the inliers over (R, t) on the essential manifold."""
     from scipy.optimize import least_squares
+
     _, R0, t0, _ = cv2.recoverPose(E, x1[inl], x2[inl], np.eye(3))
     t0 = t0.ravel()
     # t on the unit sphere: two tangent coordinates around t0
@@ -148,7 +160,7 @@ def _refine_E(E, x1, x2, inl, thr):
 
     sol = least_squares(res, np.zeros(5), loss="huber", f_scale=thr / 3, x_scale=thr)
     E2 = make(sol.x)
-    return E2, (sampson_E(E2, x1, x2) < thr ** 2).astype(np.uint8)
+    return E2, (sampson_E(E2, x1, x2) < thr**2).astype(np.uint8)
 
 
 def _pick_homography_pose(H, R_nominal, t_nominal):

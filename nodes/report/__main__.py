@@ -10,6 +10,7 @@ Stopped before (by the launcher: a stage ended the run, the watchdog, Ctrl-C), i
 what the run has, with the launcher's reason under ``ended``, and exits 1. For the watchdog
 (``nodes.runtime.watchdog``) it waits for the stages still to come; any event is progress.
 """
+
 from __future__ import annotations
 
 import signal
@@ -26,10 +27,18 @@ PARAMS = {"out": (str, None), "until": (str, "descent")}
 STAGES = [
     ("scan_event", lambda f: f["event"] == "started", "scan started"),
     ("scan_event", lambda f: f["event"] == "done", "scan done"),
-    ("pass_complete", lambda f: f["pass_id"] == "preview" and f.get("what") != "descent", "stereo preview pass"),
+    (
+        "pass_complete",
+        lambda f: f["pass_id"] == "preview" and f.get("what") != "descent",
+        "stereo preview pass",
+    ),
     ("dem_update", lambda f: f["pass_id"] == "preview" and f["final"], "preview DEM"),
     ("poses_complete", lambda f: f["quality"] == "refined", "refined poses"),
-    ("pass_complete", lambda f: f["pass_id"] == "refined" and f.get("what") != "descent", "stereo refined pass"),
+    (
+        "pass_complete",
+        lambda f: f["pass_id"] == "refined" and f.get("what") != "descent",
+        "stereo refined pass",
+    ),
     ("dem_update", lambda f: f["pass_id"] == "refined" and f["final"], "final DEM"),
     ("tiles_ready", lambda f: True, "tiles"),
     ("pass_complete", lambda f: f.get("what") == "descent", "descent"),
@@ -51,8 +60,12 @@ def main(argv=None) -> int:
     order = [s for _, _, s in STAGES]
 
     def waiting() -> str:
-        todo = [s for s in dict.fromkeys(order) if s not in stamps and (s in needed or
-                order.index(s) < max(order.index(n) for n in needed))]
+        todo = [
+            s
+            for s in dict.fromkeys(order)
+            if s not in stamps
+            and (s in needed or order.index(s) < max(order.index(n) for n in needed))
+        ]
         return "the stage(s) " + ", ".join(todo) + " (any event of the chain is progress)"
 
     progress.update(waiting())
@@ -68,8 +81,10 @@ def main(argv=None) -> int:
         if needed <= stamps.keys():
             break
     else:
-        node.log.warning("stopped before %s: reporting what the run has",
-                         ", ".join(sorted(needed - stamps.keys())))
+        node.log.warning(
+            "stopped before %s: reporting what the run has",
+            ", ".join(sorted(needed - stamps.keys())),
+        )
         # the launcher signals again and then kills after its stop_timeout: the figures of
         # a loaded machine may take longer, so first what matters (why, what failed), and
         # no second signal cuts the build short
@@ -92,12 +107,24 @@ def write_early(out: str, stamps: dict, extra: dict) -> None:
     import json
     import os
     from pathlib import Path
+
     from nodes.failures import read_failures
+
     path = Path(out) / "report.json"
     tmp = path.with_name("." + path.name + ".part")
     try:
-        tmp.write_text(json.dumps({"out": str(Path(out).resolve()), "timings_s": stamps, **extra,
-                                   "failures": read_failures(out), "partial": True}, indent=1))
+        tmp.write_text(
+            json.dumps(
+                {
+                    "out": str(Path(out).resolve()),
+                    "timings_s": stamps,
+                    **extra,
+                    "failures": read_failures(out),
+                    "partial": True,
+                },
+                indent=1,
+            )
+        )
         os.replace(tmp, path)
     except OSError:
         tmp.unlink(missing_ok=True)

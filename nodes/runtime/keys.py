@@ -5,6 +5,7 @@ DIR/client.key, client.key_secret   a subscriber identity (copy to every subscri
 DIR/authorized/                     public keys the publishers accept (ZAP); add a client by
                                     copying its ``.key`` here
 """
+
 from __future__ import annotations
 
 import os
@@ -14,6 +15,7 @@ from pathlib import Path
 
 def make_keys(directory: str | os.PathLike, force: bool = False) -> list[str]:
     import zmq.auth
+
     d = Path(directory)
     if (d / "server.key_secret").exists() and not force:
         raise SystemExit(f"regolab keys: {d} already holds keys (use --force to replace them)")

@@ -45,6 +45,7 @@ file's values win, and command-line overrides reach the included nodes too).
 ``${arg}`` alone in a string is replaced by the typed value, inside a longer string by its
 text. Everything is checked before any process starts (``LaunchError`` names file and key).
 """
+
 from __future__ import annotations
 
 import ast
@@ -70,13 +71,41 @@ from .params import ParamError, parse_text, resolve
 
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)\}")
-_TOP_KEYS = {"args", "topics", "node", "include", "keys", "insecure", "ready_timeout", "stop_timeout", "run_dir",
-             "stall_timeout"}
-_NODE_KEYS = {"name", "module", "command", "params", "inputs", "outputs", "replicas", "respawn",
-              "respawn_max", "required", "ready_tcp", "ready_timeout", "provides", "requires", "env",
-              "cwd", "host", "nice", "enabled"}
+_TOP_KEYS = {
+    "args",
+    "topics",
+    "node",
+    "include",
+    "keys",
+    "insecure",
+    "ready_timeout",
+    "stop_timeout",
+    "run_dir",
+    "stall_timeout",
+}
+_NODE_KEYS = {
+    "name",
+    "module",
+    "command",
+    "params",
+    "inputs",
+    "outputs",
+    "replicas",
+    "respawn",
+    "respawn_max",
+    "required",
+    "ready_tcp",
+    "ready_timeout",
+    "provides",
+    "requires",
+    "env",
+    "cwd",
+    "host",
+    "nice",
+    "enabled",
+}
 RECORDER = "nodes.runtime.record"
-_ORIGIN = "\0included from"        # marks a node block taken from an included file
+_ORIGIN = "\0included from"  # marks a node block taken from an included file
 
 
 class LaunchError(ValueError):
@@ -86,9 +115,9 @@ class LaunchError(ValueError):
 @dataclass
 class ProcSpec:
     name: str
-    group: str                          # the [[node]] name (replicas share it)
+    group: str  # the [[node]] name (replicas share it)
     argv: list[str]
-    kind: str                           # "node" | "command"
+    kind: str  # "node" | "command"
     required: bool = False
     respawn: bool = False
     respawn_max: int = 10
@@ -96,36 +125,42 @@ class ProcSpec:
     ready_timeout: float = 60.0
     env: dict = field(default_factory=dict)
     cwd: str | None = None
-    nice: int = 0                       # scheduling priority, -20 (first) .. 19 (last)
+    nice: int = 0  # scheduling priority, -20 (first) .. 19 (last)
 
 
 @dataclass
 class LaunchSpec:
     path: Path
     args: dict
-    topics: dict                        # topic -> {"policy", "bind"?, "hwm"?}
+    topics: dict  # topic -> {"policy", "bind"?, "hwm"?}
     procs: list[ProcSpec]
     keys: str | None
     insecure: bool
     stop_timeout: tuple[float, float]
     run_dir: str | None
-    stall_timeout: float = 0.0          # s without progress of a node with work; 0 = no watchdog
+    stall_timeout: float = 0.0  # s without progress of a node with work; 0 = no watchdog
 
 
 # --- loading and validation -------------------------------------------------------------------
+
 
 def _substitute(value: Any, args: dict, where: str) -> Any:
     if isinstance(value, str):
         m = _VAR.fullmatch(value)
         if m:
             if m.group(1) not in args:
-                raise LaunchError(f"{where}: unknown argument ${{{m.group(1)}}} (declare it in [args])")
+                raise LaunchError(
+                    f"{where}: unknown argument ${{{m.group(1)}}} (declare it in [args])"
+                )
             return args[m.group(1)]
 
         def text(mm):
             if mm.group(1) not in args:
-                raise LaunchError(f"{where}: unknown argument ${{{mm.group(1)}}} (declare it in [args])")
+                raise LaunchError(
+                    f"{where}: unknown argument ${{{mm.group(1)}}} (declare it in [args])"
+                )
             return str(args[mm.group(1)])
+
         return _VAR.sub(text, value)
     if isinstance(value, list):
         return [_substitute(v, args, f"{where}[{i}]") for i, v in enumerate(value)]
@@ -190,7 +225,9 @@ def _read(path: Path, stack: tuple = ()) -> dict:
         raise LaunchError(f"{f}: TOML syntax: {e}") from None
     unknown = set(data) - _TOP_KEYS
     if unknown:
-        raise LaunchError(f"{f}: unknown top-level key(s) {sorted(unknown)} (known: {sorted(_TOP_KEYS)})")
+        raise LaunchError(
+            f"{f}: unknown top-level key(s) {sorted(unknown)} (known: {sorted(_TOP_KEYS)})"
+        )
     includes = data.pop("include", [])
     if not includes:
         return data
@@ -201,15 +238,23 @@ def _read(path: Path, stack: tuple = ()) -> dict:
             raise LaunchError(f"{f}: [{k}] must be a table")
     if not isinstance(data.get("node", []), list):
         raise LaunchError(f"{f}: node must be [[node]] tables")
-    args, topics, nodes = dict(data.get("args", {})), dict(data.get("topics", {})), list(data.get("node", []))
+    args, topics, nodes = (
+        dict(data.get("args", {})),
+        dict(data.get("topics", {})),
+        list(data.get("node", [])),
+    )
     here = path.resolve()
     for i, inc in enumerate(includes):
         key = f"include[{i}]"
         bad = set(inc) - {"file", "nodes"}
         if bad:
-            raise LaunchError(f"{f}: {key}: unknown key(s) {sorted(bad)} (known: ['file', 'nodes'])")
+            raise LaunchError(
+                f"{f}: {key}: unknown key(s) {sorted(bad)} (known: ['file', 'nodes'])"
+            )
         if not isinstance(inc.get("file"), str) or not inc["file"]:
-            raise LaunchError(f"{f}: {key}.file must be the path of a launch file (relative to this one)")
+            raise LaunchError(
+                f"{f}: {key}.file must be the path of a launch file (relative to this one)"
+            )
         sub_path = path.parent / inc["file"]
         if sub_path.resolve() in stack + (here,):
             chain = " -> ".join(str(p) for p in stack + (here, sub_path.resolve()))
@@ -230,8 +275,10 @@ def _read(path: Path, stack: tuple = ()) -> dict:
             have = [n.get("name") for n in sub_nodes]
             missing = [n for n in wanted if n not in have]
             if missing:
-                raise LaunchError(f"{f}: {key}.nodes: {inc['file']} has no node(s) {missing} "
-                                  f"(it has: {', '.join(str(n) for n in have)})")
+                raise LaunchError(
+                    f"{f}: {key}.nodes: {inc['file']} has no node(s) {missing} "
+                    f"(it has: {', '.join(str(n) for n in have)})"
+                )
             sub_nodes = [n for n in sub_nodes if n.get("name") in wanted]
         for n in sub_nodes:
             n = dict(n)
@@ -243,8 +290,9 @@ def _read(path: Path, stack: tuple = ()) -> dict:
     return data
 
 
-def load(path: str | os.PathLike, overrides: list[str] | None = None,
-         sets: list[str] | None = None) -> LaunchSpec:
+def load(
+    path: str | os.PathLike, overrides: list[str] | None = None, sets: list[str] | None = None
+) -> LaunchSpec:
     """Read and check a launch file with ``name=value`` argument overrides and
     ``node.param=value`` parameter overrides; raises ``LaunchError``."""
     path = Path(path)
@@ -259,7 +307,9 @@ def load(path: str | os.PathLike, overrides: list[str] | None = None,
         if not sep:
             raise LaunchError(f"{f}: argument override {item!r} must be name=value")
         if name not in args:
-            raise LaunchError(f"{f}: args.{name}: no such argument (declared: {', '.join(sorted(args)) or 'none'})")
+            raise LaunchError(
+                f"{f}: args.{name}: no such argument (declared: {', '.join(sorted(args)) or 'none'})"
+            )
         default = args[name]
         kind = type(default) if type(default) in (str, int, float, bool, list, dict) else str
         try:
@@ -276,10 +326,14 @@ def load(path: str | os.PathLike, overrides: list[str] | None = None,
         if isinstance(conf, str):
             conf = {"policy": conf}
         if not isinstance(conf, dict) or set(conf) - {"policy", "bind", "hwm"}:
-            raise LaunchError(f"{f}: topics.{t!r} must be a policy or a table {{policy, bind, hwm}}")
+            raise LaunchError(
+                f"{f}: topics.{t!r} must be a policy or a table {{policy, bind, hwm}}"
+            )
         if conf.get("policy") not in registry.POLICIES:
-            raise LaunchError(f"{f}: topics.{t!r}: policy {conf.get('policy')!r} is not one of "
-                              f"{', '.join(registry.POLICIES)}")
+            raise LaunchError(
+                f"{f}: topics.{t!r}: policy {conf.get('policy')!r} is not one of "
+                f"{', '.join(registry.POLICIES)}"
+            )
         if "hwm" in conf and not (isinstance(conf["hwm"], int) and conf["hwm"] > 0):
             raise LaunchError(f"{f}: topics.{t!r}.hwm must be a positive integer")
         topics[t] = conf
@@ -288,21 +342,34 @@ def load(path: str | os.PathLike, overrides: list[str] | None = None,
     if not isinstance(insecure, bool):
         raise LaunchError(f"{f}: insecure must be true or false")
     from .transport import is_loopback
+
     for t, conf in topics.items():
         bind = conf.get("bind")
-        if bind is not None and not (isinstance(bind, str) and bind.startswith(("tcp://", "ipc://"))):
-            raise LaunchError(f"{f}: topics.{t!r}.bind must be tcp://HOST:PORT or ipc://PATH, got {bind!r}")
+        if bind is not None and not (
+            isinstance(bind, str) and bind.startswith(("tcp://", "ipc://"))
+        ):
+            raise LaunchError(
+                f"{f}: topics.{t!r}.bind must be tcp://HOST:PORT or ipc://PATH, got {bind!r}"
+            )
         if bind and not is_loopback(bind) and not keys and not insecure:
-            raise LaunchError(f"{f}: topics.{t!r}.bind = {bind!r} is reachable from other hosts: set "
-                              f"keys = DIR (made by `regolab keys DIR`) or insecure = true")
+            raise LaunchError(
+                f"{f}: topics.{t!r}.bind = {bind!r} is reachable from other hosts: set "
+                f"keys = DIR (made by `regolab keys DIR`) or insecure = true"
+            )
     default_ready = data.get("ready_timeout", 60.0)
     stop_timeout = data.get("stop_timeout", [5.0, 3.0])
     if not (isinstance(stop_timeout, list) and len(stop_timeout) == 2):
         raise LaunchError(f"{f}: stop_timeout must be [after SIGINT, after SIGTERM] in s")
     stall_timeout = _substitute(data.get("stall_timeout", 0), args, f"{f}: stall_timeout")
-    if isinstance(stall_timeout, bool) or not isinstance(stall_timeout, (int, float)) or stall_timeout < 0:
-        raise LaunchError(f"{f}: stall_timeout must be a number of seconds >= 0 (0: no watchdog), "
-                          f"got {stall_timeout!r}")
+    if (
+        isinstance(stall_timeout, bool)
+        or not isinstance(stall_timeout, (int, float))
+        or stall_timeout < 0
+    ):
+        raise LaunchError(
+            f"{f}: stall_timeout must be a number of seconds >= 0 (0: no watchdog), "
+            f"got {stall_timeout!r}"
+        )
     # nodes
     raw_nodes = data.get("node", [])
     if not isinstance(raw_nodes, list) or not raw_nodes:
@@ -316,13 +383,16 @@ def load(path: str | os.PathLike, overrides: list[str] | None = None,
         raw = dict(raw)
         origin = raw.pop(_ORIGIN, None)
         name = raw.get("name")
-        key = f"node[{i}]" + (f" ({name}" + (f", included from {origin}" if origin else "") + ")"
-                              if name else "")
+        key = f"node[{i}]" + (
+            f" ({name}" + (f", included from {origin}" if origin else "") + ")" if name else ""
+        )
         if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.\-]*", name):
             raise LaunchError(f"{f}: {key}.name must be a name of letters, digits, '_', '-', '.'")
         bad = set(raw) - _NODE_KEYS
         if bad:
-            raise LaunchError(f"{f}: {key}: unknown key(s) {sorted(bad)} (known: {sorted(_NODE_KEYS)})")
+            raise LaunchError(
+                f"{f}: {key}: unknown key(s) {sorted(bad)} (known: {sorted(_NODE_KEYS)})"
+            )
         node = _substitute(raw, args, f"{f}: {key}")
         if not isinstance(node.get("enabled", True), bool):
             raise LaunchError(f"{f}: {key}.enabled must be true or false, got {node['enabled']!r}")
@@ -353,17 +423,24 @@ def load(path: str | os.PathLike, overrides: list[str] | None = None,
             if not isinstance(v, dict):
                 raise LaunchError(f"{f}: {key}.{k} must be a table port -> topic")
             for port, topic in v.items():
-                ok = isinstance(topic, str) or (k == "inputs" and isinstance(topic, list)
-                                                and all(isinstance(t, str) for t in topic))
+                ok = isinstance(topic, str) or (
+                    k == "inputs"
+                    and isinstance(topic, list)
+                    and all(isinstance(t, str) for t in topic)
+                )
                 if not ok:
-                    raise LaunchError(f"{f}: {key}.{k}.{port} must be a topic name"
-                                      + (" or a list of them" if k == "inputs" else ""))
+                    raise LaunchError(
+                        f"{f}: {key}.{k}.{port} must be a topic name"
+                        + (" or a list of them" if k == "inputs" else "")
+                    )
         host = node.get("host", "localhost")
         if host not in ("localhost", "127.0.0.1", socket.gethostname()):
-            raise LaunchError(f"{f}: {key}.host = {host!r}: this launcher starts processes on this host "
-                              f"only; there, start it by hand: python -m MODULE -i PORT=TOPIC@tcp://THIS_HOST:PORT "
-                              f"--server-key TOPIC=KEY --keys DIR (bind the topic to tcp here; "
-                              f"`regolab topics --endpoints` lists endpoints and keys)")
+            raise LaunchError(
+                f"{f}: {key}.host = {host!r}: this launcher starts processes on this host "
+                f"only; there, start it by hand: python -m MODULE -i PORT=TOPIC@tcp://THIS_HOST:PORT "
+                f"--server-key TOPIC=KEY --keys DIR (bind the topic to tcp here; "
+                f"`regolab topics --endpoints` lists endpoints and keys)"
+            )
         ready_tcp = node.get("ready_tcp")
         if ready_tcp is not None:
             host, _, port = str(ready_tcp).rpartition(":")
@@ -387,18 +464,36 @@ def load(path: str | os.PathLike, overrides: list[str] | None = None,
             try:
                 spec = find_params(module)
             except Exception as e:
-                raise LaunchError(f"{f}: {key}.module: importing {module!r} failed: {type(e).__name__}: {e}") from None
+                raise LaunchError(
+                    f"{f}: {key}.module: importing {module!r} failed: {type(e).__name__}: {e}"
+                ) from None
             if node.get("command") is None and spec is None:
-                raise LaunchError(f"{f}: {key}.module: {module!r} has no PARAMS dict to check the parameters against")
+                raise LaunchError(
+                    f"{f}: {key}.module: {module!r} has no PARAMS dict to check the parameters against"
+                )
         else:
             module, spec = None, None
             cmd = node["command"]
-            if not (isinstance(cmd, list) and cmd and all(isinstance(c, (str, int, float)) for c in cmd)):
+            if not (
+                isinstance(cmd, list) and cmd and all(isinstance(c, (str, int, float)) for c in cmd)
+            ):
                 raise LaunchError(f"{f}: {key}.command must be a non-empty list of strings")
             if params or node.get("inputs") or node.get("outputs") or replicas != 1:
-                raise LaunchError(f"{f}: {key}: a command takes no params, inputs, outputs or replicas")
-        groups.append({"key": key, "name": name, "names": names, "node": node, "module": module,
-                       "spec": spec, "params": dict(params), "ready_tcp": ready_tcp})
+                raise LaunchError(
+                    f"{f}: {key}: a command takes no params, inputs, outputs or replicas"
+                )
+        groups.append(
+            {
+                "key": key,
+                "name": name,
+                "names": names,
+                "node": node,
+                "module": module,
+                "spec": spec,
+                "params": dict(params),
+                "ready_tcp": ready_tcp,
+            }
+        )
     by_name = {g["name"]: g for g in groups}
     for item in sets or []:
         target, sep, text = item.partition("=")
@@ -412,8 +507,10 @@ def load(path: str | os.PathLike, overrides: list[str] | None = None,
             raise LaunchError(f"{f}: --set {item!r}: {gname!r} is a command, it has no parameters")
         spec = g["spec"]
         if pname not in spec:
-            raise LaunchError(f"{f}: --set {item!r}: node {gname!r} has no parameter {pname!r} "
-                              f"(known: {', '.join(sorted(spec))})")
+            raise LaunchError(
+                f"{f}: --set {item!r}: node {gname!r} has no parameter {pname!r} "
+                f"(known: {', '.join(sorted(spec))})"
+            )
         try:
             g["params"][pname] = parse_text(pname, spec[pname][0], text)
         except ParamError as e:
@@ -427,7 +524,9 @@ def load(path: str | os.PathLike, overrides: list[str] | None = None,
     groups = _order(groups, f)
     # topics the launch file wires but does not declare default to lossless
     for g in groups:
-        for t in list(_as_topics(g["node"].get("inputs", {}))) + list(g["node"].get("outputs", {}).values()):
+        for t in list(_as_topics(g["node"].get("inputs", {}))) + list(
+            g["node"].get("outputs", {}).values()
+        ):
             topics.setdefault(t, {"policy": "lossless"})
         if g["module"] == RECORDER:
             for t in g["params"].get("topics", []) or []:
@@ -445,17 +544,27 @@ def load(path: str | os.PathLike, overrides: list[str] | None = None,
         node = g["node"]
         for n in g["names"]:
             if g["module"] is not None:
-                argv = [sys.executable, "-m", g["module"], "--name", n,
-                        "--params-json", json.dumps(g["params"])]
+                argv = [
+                    sys.executable,
+                    "-m",
+                    g["module"],
+                    "--name",
+                    n,
+                    "--params-json",
+                    json.dumps(g["params"]),
+                ]
                 for port, t in node.get("inputs", {}).items():
-                    for tt in ([t] if isinstance(t, str) else t):
+                    for tt in [t] if isinstance(t, str) else t:
                         argv += ["--input", f"{port}={tt}"]
                 for port, t in node.get("outputs", {}).items():
                     argv += ["--output", f"{port}={t}"]
                     if expect.get(t):
                         argv += ["--expect", f"{t}={expect[t]}"]
-                for t in sorted(set(_as_topics(node.get("inputs", {}))) | set(node.get("outputs", {}).values())
-                                | set(g["params"].get("topics", []) if g["module"] == RECORDER else [])):
+                for t in sorted(
+                    set(_as_topics(node.get("inputs", {})))
+                    | set(node.get("outputs", {}).values())
+                    | set(g["params"].get("topics", []) if g["module"] == RECORDER else [])
+                ):
                     argv += ["--policy", f"{t}={topics[t]['policy']}"]
                     if "bind" in topics[t] and t in node.get("outputs", {}).values():
                         argv += ["--bind", f"{t}={topics[t]['bind']}"]
@@ -469,21 +578,38 @@ def load(path: str | os.PathLike, overrides: list[str] | None = None,
             else:
                 argv = [str(c) for c in node["command"]]
                 if argv[0] in ("python", "python3"):
-                    argv[0] = sys.executable        # the venv's, like the nodes
+                    argv[0] = sys.executable  # the venv's, like the nodes
                 kind = "command"
             env = node.get("env", {})
             if not isinstance(env, dict):
                 raise LaunchError(f"{f}: {g['key']}.env must be a table")
-            procs.append(ProcSpec(
-                name=n, group=g["name"], argv=argv, kind=kind, required=node.get("required", False),
-                respawn=node.get("respawn", False), respawn_max=int(node.get("respawn_max", 10)),
-                ready_tcp=g["ready_tcp"], ready_timeout=float(node.get("ready_timeout", default_ready)),
-                env={k: str(v) for k, v in env.items()}, cwd=node.get("cwd"),
-                nice=node.get("nice", 0)))
-    return LaunchSpec(path=path, args=args, topics=topics, procs=procs, keys=keys, insecure=insecure,
-                      stop_timeout=(float(stop_timeout[0]), float(stop_timeout[1])),
-                      run_dir=_substitute(data.get("run_dir"), args, f"{f}: run_dir"),
-                      stall_timeout=float(stall_timeout))
+            procs.append(
+                ProcSpec(
+                    name=n,
+                    group=g["name"],
+                    argv=argv,
+                    kind=kind,
+                    required=node.get("required", False),
+                    respawn=node.get("respawn", False),
+                    respawn_max=int(node.get("respawn_max", 10)),
+                    ready_tcp=g["ready_tcp"],
+                    ready_timeout=float(node.get("ready_timeout", default_ready)),
+                    env={k: str(v) for k, v in env.items()},
+                    cwd=node.get("cwd"),
+                    nice=node.get("nice", 0),
+                )
+            )
+    return LaunchSpec(
+        path=path,
+        args=args,
+        topics=topics,
+        procs=procs,
+        keys=keys,
+        insecure=insecure,
+        stop_timeout=(float(stop_timeout[0]), float(stop_timeout[1])),
+        run_dir=_substitute(data.get("run_dir"), args, f"{f}: run_dir"),
+        stall_timeout=float(stall_timeout),
+    )
 
 
 def _as_topics(inputs: dict):
@@ -498,7 +624,9 @@ def _order(groups: list[dict], f: str) -> list[dict]:
     for g in groups:
         for s in g["node"].get("provides", []):
             if s in provider:
-                raise LaunchError(f"{f}: {g['key']}.provides: service {s!r} also provided by {provider[s]['name']}")
+                raise LaunchError(
+                    f"{f}: {g['key']}.provides: service {s!r} also provided by {provider[s]['name']}"
+                )
             provider[s] = g
     for g in groups:
         for s in g["node"].get("requires", []):
@@ -510,8 +638,10 @@ def _order(groups: list[dict], f: str) -> list[dict]:
         if g["name"] in done:
             return
         if g["name"] in visiting:
-            cycle = visiting[visiting.index(g["name"]):] + [g["name"]]
-            raise LaunchError(f"{f}: {g['key']}.requires: cycle of required services: {' -> '.join(cycle)}")
+            cycle = visiting[visiting.index(g["name"]) :] + [g["name"]]
+            raise LaunchError(
+                f"{f}: {g['key']}.requires: cycle of required services: {' -> '.join(cycle)}"
+            )
         visiting.append(g["name"])
         for s in g["node"].get("requires", []):
             visit(provider[s])
@@ -537,7 +667,7 @@ def _child_setup(sig: int, nice: int = 0) -> None:
             # simulated hardware (drives, the CAN hub) keeps its timing on a loaded machine
             os.setpriority(os.PRIO_PROCESS, 0, nice)
         except OSError:
-            pass    # raising priority needs root (CAP_SYS_NICE); run at the default then
+            pass  # raising priority needs root (CAP_SYS_NICE); run at the default then
 
 
 class _Proc:
@@ -550,7 +680,7 @@ class _Proc:
         self.done = False
         self.rc: int | None = None
         self.reader: threading.Thread | None = None
-        self.last_line = ""             # its last output line: the reason of a failed start
+        self.last_line = ""  # its last output line: the reason of a failed start
 
 
 class Launcher:
@@ -576,7 +706,7 @@ class Launcher:
                 self.out.write(f"{name:>14} | {line.rstrip()}\n")
                 self.out.flush()
             except (OSError, ValueError):
-                pass      # our stdout went away (a closed pipe): the run goes on
+                pass  # our stdout went away (a closed pipe): the run goes on
 
     def _reader(self, proc: _Proc, stream) -> None:
         for raw in iter(stream.readline, b""):
@@ -590,11 +720,16 @@ class Launcher:
         env = dict(os.environ)
         env.update(spec.env)
         py = [str(PROJECT_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
-        env.update({
-            "PYTHONPATH": os.pathsep.join(dict.fromkeys(py)), "PYTHONUNBUFFERED": "1",
-            "REGOLAB_RUN_DIR": str(self.run_dir), "REGOLAB_PARENT_PID": str(os.getpid()),
-            "REGOLAB_LAUNCHED": "1", "REGOLAB_LAUNCH_FILE": str(self.spec.path.absolute()),
-        })
+        env.update(
+            {
+                "PYTHONPATH": os.pathsep.join(dict.fromkeys(py)),
+                "PYTHONUNBUFFERED": "1",
+                "REGOLAB_RUN_DIR": str(self.run_dir),
+                "REGOLAB_PARENT_PID": str(os.getpid()),
+                "REGOLAB_LAUNCHED": "1",
+                "REGOLAB_LAUNCH_FILE": str(self.spec.path.absolute()),
+            }
+        )
         if "out" in self.spec.args:
             env["REGOLAB_OUT"] = str(self.spec.args["out"])
         return env
@@ -602,8 +737,14 @@ class Launcher:
     def _start(self, proc: _Proc) -> None:
         spec = proc.spec
         sig = signal.SIGTERM if spec.kind == "node" else signal.SIGKILL
-        kw = dict(stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                  env=self._env(spec), cwd=spec.cwd, preexec_fn=lambda: _child_setup(sig, spec.nice))
+        kw = dict(
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            env=self._env(spec),
+            cwd=spec.cwd,
+            preexec_fn=lambda: _child_setup(sig, spec.nice),
+        )
         try:
             # all children in one process group of their own: Ctrl-C reaches only the launcher,
             # which then stops them in order
@@ -614,18 +755,31 @@ class Launcher:
             proc.popen = subprocess.Popen(spec.argv, process_group=0, **kw)
             pgid = self._pgid = proc.popen.pid
         except FileNotFoundError as e:
-            raise LaunchError(f"{self.spec.path}: {spec.name}: cannot start {spec.argv[0]!r}: {e.strerror}") from None
+            raise LaunchError(
+                f"{self.spec.path}: {spec.name}: cannot start {spec.argv[0]!r}: {e.strerror}"
+            ) from None
         if self._pgid is None:
             self._pgid = pgid
         self._pgids.add(pgid)
         proc.started = time.monotonic()
         proc.next_start = None
-        proc.reader = threading.Thread(target=self._reader, args=(proc, proc.popen.stdout), daemon=True)
+        proc.reader = threading.Thread(
+            target=self._reader, args=(proc, proc.popen.stdout), daemon=True
+        )
         proc.reader.start()
         if spec.kind == "command":
-            registry.write_json(self.run_dir / "nodes" / f"{registry.escape(spec.name)}.json", {
-                "node": spec.name, "pid": proc.popen.pid, "state": "running", "kind": "command",
-                "time": time.time(), "uptime_s": 0.0, "topics": []})
+            registry.write_json(
+                self.run_dir / "nodes" / f"{registry.escape(spec.name)}.json",
+                {
+                    "node": spec.name,
+                    "pid": proc.popen.pid,
+                    "state": "running",
+                    "kind": "command",
+                    "time": time.time(),
+                    "uptime_s": 0.0,
+                    "topics": [],
+                },
+            )
 
     def _is_ready(self, proc: _Proc) -> bool:
         spec = proc.spec
@@ -643,28 +797,36 @@ class Launcher:
         # "stopped" without ever "ready" is a node that failed at start (its Node closed on
         # the way out): _wait_ready reports the failure
         return hb.get("state") in ("ready", "stopping") or (
-            hb.get("state") == "stopped" and (hb.get("was_ready", True) or proc.popen.poll() == 0))
+            hb.get("state") == "stopped" and (hb.get("was_ready", True) or proc.popen.poll() == 0)
+        )
 
     def _wait_ready(self, proc: _Proc) -> None:
         spec = proc.spec
         deadline = time.monotonic() + spec.ready_timeout
         while not self._stopping:
             if self._is_ready(proc):
-                self.say("launch", f"{spec.name} ready (pid {proc.popen.pid}, "
-                                   f"{time.monotonic() - proc.started:.1f} s)")
+                self.say(
+                    "launch",
+                    f"{spec.name} ready (pid {proc.popen.pid}, "
+                    f"{time.monotonic() - proc.started:.1f} s)",
+                )
                 return
             rc = proc.popen.poll()
             if rc is not None:
                 if rc == 0 and spec.ready_tcp is None:
-                    return          # finished its work before we looked: that is ready enough
+                    return  # finished its work before we looked: that is ready enough
                 if proc.reader is not None:
                     proc.reader.join(1.0)
                 why = f": {proc.last_line}" if proc.last_line else ""
-                raise LaunchError(f"{self.spec.path}: node {spec.name!r} exited with status {rc} "
-                                  f"before it was ready{why}")
+                raise LaunchError(
+                    f"{self.spec.path}: node {spec.name!r} exited with status {rc} "
+                    f"before it was ready{why}"
+                )
             if time.monotonic() > deadline:
-                raise LaunchError(f"{self.spec.path}: node {spec.name!r} did not report ready within "
-                                  f"{spec.ready_timeout:.0f} s")
+                raise LaunchError(
+                    f"{self.spec.path}: node {spec.name!r} did not report ready within "
+                    f"{spec.ready_timeout:.0f} s"
+                )
             time.sleep(0.05)
 
     def _on_signal(self, signum, frame) -> None:
@@ -677,22 +839,32 @@ class Launcher:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         for sub in ("nodes", "topics", "subs", "services"):
             d = self.run_dir / sub
-            if d.is_dir():         # leftovers of an earlier run in the same folder
+            if d.is_dir():  # leftovers of an earlier run in the same folder
                 for p in d.rglob("*.json"):
                     data = registry.read_json(p)
                     if not data or not registry.pid_alive(data.get("pid", -1)):
                         registry.remove(p)
         registry.remove(self.run_dir / watchdog.STOP_FILE)
-        registry.write_json(self.run_dir / "launch.json", {
-            "pid": os.getpid(), "file": str(self.spec.path.absolute()), "args": self.spec.args,
-            "topics": self.spec.topics, "time": time.time(),
-            "nodes": [p.name for p in self.spec.procs]})
+        registry.write_json(
+            self.run_dir / "launch.json",
+            {
+                "pid": os.getpid(),
+                "file": str(self.spec.path.absolute()),
+                "args": self.spec.args,
+                "topics": self.spec.topics,
+                "time": time.time(),
+                "nodes": [p.name for p in self.spec.procs],
+            },
+        )
         runs = registry.root_dir() / "runs"
         runs.mkdir(parents=True, exist_ok=True)
         (runs / str(os.getpid())).write_text(str(self.run_dir.absolute()))
 
     def run(self) -> int:
-        old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+        old = {
+            s: signal.signal(s, self._on_signal)
+            for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+        }
         self._setup_run_dir()
         self.say("launch", f"{self.spec.path} run dir {self.run_dir}")
         try:
@@ -715,7 +887,7 @@ class Launcher:
             registry.remove(self.run_dir / "launch.json")
             if not self.keep_run_dir:
                 shutil.rmtree(self.run_dir, ignore_errors=True)
-            shm.remove_segments(self.run_dir)       # what killed publishers left in /dev/shm
+            shm.remove_segments(self.run_dir)  # what killed publishers left in /dev/shm
         self.say("launch", f"exit status {self._status}")
         return self._status
 
@@ -756,14 +928,19 @@ class Launcher:
 
     def _watch(self) -> None:
         """End the run when a node has waited ``stall_timeout`` s without progress."""
-        pids = {p.spec.name: p.popen.pid for p in self.procs
-                if p.spec.kind == "node" and p.popen is not None and p.popen.poll() is None}
+        pids = {
+            p.spec.name: p.popen.pid
+            for p in self.procs
+            if p.spec.kind == "node" and p.popen is not None and p.popen.poll() is None
+        }
         # the clock starts when every process is up: starting them is not a stage's work
         hits = watchdog.stalled(self.run_dir, self.spec.stall_timeout, pids, since=self._watch_from)
         if hits:
             self._stop_reason = "stalled: " + "; ".join(
                 f"{name} has made no progress for {idle:.0f} s (stall_timeout "
-                f"{self.spec.stall_timeout:g} s), waiting for {what}" for name, idle, what in hits)
+                f"{self.spec.stall_timeout:g} s), waiting for {what}"
+                for name, idle, what in hits
+            )
             self.say("launch", f"ERROR {self._stop_reason}")
             self._status = self._status or 1
             self._stopping = True
@@ -792,7 +969,7 @@ class Launcher:
             ran = now - proc.started
             if ran > 30:
                 proc.restarts = 0
-            delay = min(0.5 * 2 ** proc.restarts, 30.0)
+            delay = min(0.5 * 2**proc.restarts, 30.0)
             proc.next_start = now + delay
             self.say("launch", f"{spec.name} will respawn in {delay:.1f} s")
             return
@@ -815,7 +992,7 @@ class Launcher:
         self._stopping = True
         if self._stop_reason:
             self.say("launch", f"stopping: {self._stop_reason}")
-            try:        # the report node says in report.json why the run ended
+            try:  # the report node says in report.json why the run ended
                 watchdog.write_stop(self.run_dir, self._stop_reason, self._status)
             except OSError:
                 pass
@@ -831,17 +1008,23 @@ class Launcher:
             deadline = time.monotonic() + self.spec.stop_timeout[0]
             while any(p.popen.poll() is None for p in nodes) and time.monotonic() < deadline:
                 time.sleep(0.05)
-        for sig, wait in ((signal.SIGINT, self.spec.stop_timeout[0]),
-                          (signal.SIGTERM, self.spec.stop_timeout[1]), (signal.SIGKILL, 5.0)):
+        for sig, wait in (
+            (signal.SIGINT, self.spec.stop_timeout[0]),
+            (signal.SIGTERM, self.spec.stop_timeout[1]),
+            (signal.SIGKILL, 5.0),
+        ):
             if not self._alive() and sig != signal.SIGKILL:
                 continue
             if self._alive():
                 if sig != signal.SIGINT:
-                    self.say("launch", f"sending {signal.Signals(sig).name} to "
-                                       f"{', '.join(p.spec.name for p in self._alive())}")
+                    self.say(
+                        "launch",
+                        f"sending {signal.Signals(sig).name} to "
+                        f"{', '.join(p.spec.name for p in self._alive())}",
+                    )
                 self._signal_all(sig)
             elif sig == signal.SIGKILL:
-                self._signal_all(sig)      # grandchildren left in the group
+                self._signal_all(sig)  # grandchildren left in the group
                 break
             deadline = time.monotonic() + wait
             while self._alive() and time.monotonic() < deadline:
@@ -860,7 +1043,10 @@ class Launcher:
 
 def main(argv: list[str]) -> int:
     import argparse
-    ap = argparse.ArgumentParser(prog="regolab launch", description="start the nodes of a launch file")
+
+    ap = argparse.ArgumentParser(
+        prog="regolab launch", description="start the nodes of a launch file"
+    )
     ap.add_argument("file")
     ap.add_argument("overrides", nargs="*", metavar="name=value", help="launch argument overrides")
     ap.add_argument("--set", action="append", default=[], metavar="node.param=value")

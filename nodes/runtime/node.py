@@ -1,4 +1,5 @@
 """The node base: one process, a short loop over events (see nodes/README.md)."""
+
 from __future__ import annotations
 
 import argparse
@@ -13,9 +14,9 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator, Mapping
 
 import zmq
 
@@ -28,7 +29,7 @@ from .transport import Publisher, Subscriber, TransportError
 
 HEARTBEAT_S = 1.0
 PARENT_GONE_GRACE_S = 5.0
-FLUSH_S = 60            # at a normal end, how long lossless outputs wait for slow subscribers
+FLUSH_S = 60  # at a normal end, how long lossless outputs wait for slow subscribers
 _PR_SET_PDEATHSIG = 1
 
 
@@ -38,6 +39,7 @@ class Event:
     ``port`` from ``topic``), ``"timer"`` (``port`` is the timer's name), ``"service"`` (a
     request to a service served without handler: answer with ``ev.reply(body)``) or
     ``"socket"`` (a socket of ``bind_socket`` named ``port`` is readable)."""
+
     port: str
     kind: str
     msg: Message | None = None
@@ -76,29 +78,54 @@ def set_parent_death_signal(sig: int = signal.SIGTERM) -> None:
 
 
 def parse_argv(name: str, spec: Mapping, argv: list[str] | None) -> argparse.Namespace:
-    lines = [f"  {k} ({t.__name__}, {'required' if d is None else 'default ' + repr(d)})"
-             for k, (t, d) in spec.items()]
+    lines = [
+        f"  {k} ({t.__name__}, {'required' if d is None else 'default ' + repr(d)})"
+        for k, (t, d) in spec.items()
+    ]
     p = argparse.ArgumentParser(
-        prog=f"python -m nodes.{name}", description=f"regolab node {name}",
+        prog=f"python -m nodes.{name}",
+        description=f"regolab node {name}",
         epilog="parameters:\n" + ("\n".join(lines) or "  none"),
-        formatter_class=argparse.RawDescriptionHelpFormatter)
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--name", default=name, help="node name (replicas: NAME.i)")
     p.add_argument("--param", "-p", action="append", metavar="K=V", help="set a parameter (text)")
-    p.add_argument("--params-json", default="{}", metavar="JSON", help="parameters as a JSON object (typed)")
-    p.add_argument("--input", "-i", action="append", metavar="PORT=TOPIC[@ENDPOINT]",
-                   help="subscribe PORT to TOPIC (its publishers in the run dir, or the one at ENDPOINT, "
-                        "e.g. a tcp:// publisher on another host)")
-    p.add_argument("--server-key", action="append", metavar="TOPIC=KEY",
-                   help="CURVE public key of the publisher of TOPIC@ENDPOINT (`regolab topics` shows it)")
-    p.add_argument("--output", "-o", action="append", metavar="PORT=TOPIC", help="publish PORT on TOPIC")
-    p.add_argument("--policy", action="append", metavar="TOPIC=POLICY", help="lossless | latest | work")
-    p.add_argument("--expect", action="append", metavar="TOPIC=N",
-                   help="wait for N subscribers before the first message on TOPIC")
+    p.add_argument(
+        "--params-json", default="{}", metavar="JSON", help="parameters as a JSON object (typed)"
+    )
+    p.add_argument(
+        "--input",
+        "-i",
+        action="append",
+        metavar="PORT=TOPIC[@ENDPOINT]",
+        help="subscribe PORT to TOPIC (its publishers in the run dir, or the one at ENDPOINT, "
+        "e.g. a tcp:// publisher on another host)",
+    )
+    p.add_argument(
+        "--server-key",
+        action="append",
+        metavar="TOPIC=KEY",
+        help="CURVE public key of the publisher of TOPIC@ENDPOINT (`regolab topics` shows it)",
+    )
+    p.add_argument(
+        "--output", "-o", action="append", metavar="PORT=TOPIC", help="publish PORT on TOPIC"
+    )
+    p.add_argument(
+        "--policy", action="append", metavar="TOPIC=POLICY", help="lossless | latest | work"
+    )
+    p.add_argument(
+        "--expect",
+        action="append",
+        metavar="TOPIC=N",
+        help="wait for N subscribers before the first message on TOPIC",
+    )
     p.add_argument("--bind", action="append", metavar="TOPIC=ENDPOINT", help="e.g. tcp://0.0.0.0:*")
     p.add_argument("--hwm", action="append", metavar="TOPIC=N", help="high-water mark of TOPIC")
     p.add_argument("--keys", default=None, metavar="DIR", help="CURVE keys (regolab keys DIR)")
     p.add_argument("--insecure", action="store_true", help="allow non-loopback tcp without CURVE")
-    p.add_argument("--run-dir", default=None, metavar="DIR", help="run directory (default $REGOLAB_RUN_DIR)")
+    p.add_argument(
+        "--run-dir", default=None, metavar="DIR", help="run directory (default $REGOLAB_RUN_DIR)"
+    )
     p.add_argument("--log-level", default=os.environ.get("REGOLAB_LOG_LEVEL", "INFO"))
     return p.parse_args(argv)
 
@@ -142,7 +169,9 @@ class Node:
         except json.JSONDecodeError as e:
             raise ParamError(f"--params-json is not JSON: {e}") from None
         try:
-            self.params = resolve(params, typed, dict(_pairs(args.param, "--param")), where=self.name)
+            self.params = resolve(
+                params, typed, dict(_pairs(args.param, "--param")), where=self.name
+            )
         except ParamError as e:
             if argv is not None:
                 raise
@@ -151,12 +180,14 @@ class Node:
             raise SystemExit(2) from None
         self.run_dir = registry.resolve_run_dir(args.run_dir)
         self._inputs: dict[str, list[str]] = {}
-        self._endpoints: dict[str, str] = {}         # topic -> endpoint given on the command line
+        self._endpoints: dict[str, str] = {}  # topic -> endpoint given on the command line
         for port, topic in _pairs(args.input, "--input"):
             topic, at, endpoint = topic.partition("@")
             if at:
                 if not endpoint.startswith(("tcp://", "ipc://")):
-                    raise ParamError(f"--input {port}={topic}@{endpoint}: the endpoint must be tcp://HOST:PORT or ipc://PATH")
+                    raise ParamError(
+                        f"--input {port}={topic}@{endpoint}: the endpoint must be tcp://HOST:PORT or ipc://PATH"
+                    )
                 self._endpoints[topic] = endpoint
             self._inputs.setdefault(port, []).append(topic)
         self._server_keys = dict(_pairs(args.server_key, "--server-key"))
@@ -169,31 +200,49 @@ class Node:
         self._hwm = {t: int(n) for t, n in _pairs(args.hwm, "--hwm")}
         self._keys = args.keys or os.environ.get("REGOLAB_KEYS") or None
         self._insecure = args.insecure
-        self._stop = threading.Event()       # ends events()
-        self._abort = threading.Event()      # a signal: also gives up sends blocked on slow subscribers
+        self._stop = threading.Event()  # ends events()
+        self._abort = threading.Event()  # a signal: also gives up sends blocked on slow subscribers
         self._signalled = 0
         self._outputs: dict[str, Publisher] = {}
         self._subs: list[tuple[str, Subscriber]] = []
         self._servers: dict[str, ServiceServer] = {}
         self._clients: dict[str, ServiceClient] = {}
         self._timers: dict[str, list[float]] = {}
-        self._raw: dict[str, zmq.Socket] = {}        # sockets bound by bind_socket()
+        self._raw: dict[str, zmq.Socket] = {}  # sockets bound by bind_socket()
         self._subs_changed = False
         self._posted: collections.deque[str] = collections.deque()
         self._closed = False
         self._node_file = Path(self.run_dir) / "nodes" / f"{registry.escape(self.name)}.json"
         other = registry.read_json(self._node_file)
-        if other and other.get("pid") != os.getpid() and registry.pid_alive(other.get("pid", -1)) \
-                and other.get("state") not in ("stopped",):
-            raise TransportError(f"a node named {self.name!r} is already running (pid {other['pid']}) in {self.run_dir}")
+        if (
+            other
+            and other.get("pid") != os.getpid()
+            and registry.pid_alive(other.get("pid", -1))
+            and other.get("state") not in ("stopped",)
+        ):
+            raise TransportError(
+                f"a node named {self.name!r} is already running (pid {other['pid']}) in {self.run_dir}"
+            )
         self._watch_parent()
         self._install_signals()
         for port, topics in self._inputs.items():
             for topic in topics:
-                self._subs.append((port, Subscriber(
-                    self.run_dir, topic, self._policy.get(topic), node=self.name, keys=self._keys,
-                    hwm=self._hwm.get(topic), logger=self.log, endpoint=self._endpoints.get(topic),
-                    server_key=self._server_keys.get(topic))))
+                self._subs.append(
+                    (
+                        port,
+                        Subscriber(
+                            self.run_dir,
+                            topic,
+                            self._policy.get(topic),
+                            node=self.name,
+                            keys=self._keys,
+                            hwm=self._hwm.get(topic),
+                            logger=self.log,
+                            endpoint=self._endpoints.get(topic),
+                            server_key=self._server_keys.get(topic),
+                        ),
+                    )
+                )
         self._write_heartbeat()
         self._hb = threading.Thread(target=self._heartbeat_loop, name="heartbeat", daemon=True)
         self._hb.start()
@@ -208,8 +257,11 @@ class Node:
         if not root.handlers:
             h = logging.StreamHandler(sys.stderr)
             # under the launcher every line is already prefixed with the node name
-            fmt = ("%(levelname)s %(message)s" if os.environ.get("REGOLAB_LAUNCHED")
-                   else "%(asctime)s [%(name)s] %(levelname)s %(message)s")
+            fmt = (
+                "%(levelname)s %(message)s"
+                if os.environ.get("REGOLAB_LAUNCHED")
+                else "%(asctime)s [%(name)s] %(levelname)s %(message)s"
+            )
             h.setFormatter(logging.Formatter(fmt))
             root.addHandler(h)
         root.setLevel(getattr(logging, str(level).upper(), logging.INFO))
@@ -221,7 +273,7 @@ class Node:
         if want and want.isdigit():
             set_parent_death_signal(signal.SIGTERM)
             self._parent = int(want)
-            if os.getppid() != self._parent:   # the launcher died before prctl took effect
+            if os.getppid() != self._parent:  # the launcher died before prctl took effect
                 self.log.error("launcher (pid %s) is gone, exiting", want)
                 os._exit(1)
 
@@ -238,7 +290,7 @@ class Node:
     def _on_signal(self, signum, frame) -> None:
         self._signalled += 1
         if self._signalled > 1:
-            raise SystemExit(128 + signum)     # asked twice: stop now, whatever we are doing
+            raise SystemExit(128 + signum)  # asked twice: stop now, whatever we are doing
         self.state = "stopping"
         self._stop.set()
         self._abort.set()
@@ -246,14 +298,25 @@ class Node:
     # -- heartbeat ---------------------------------------------------------------------------
 
     def _write_heartbeat(self) -> None:
-        topics = [p.stats() for p in list(self._outputs.values())] + [s.stats() for _, s in list(self._subs)]
-        registry.write_json(self._node_file, {
-            "node": self.name, "pid": os.getpid(), "ppid": os.getppid(), "state": self.state,
-            "uptime_s": time.monotonic() - self.started, "time": time.time(),
-            "inputs": self._inputs, "outputs": {p: pub.topic for p, pub in list(self._outputs.items())},
-            "services": sorted(self._servers), "topics": topics,
-            "was_ready": getattr(self, "_said_ready", False),
-        })
+        topics = [p.stats() for p in list(self._outputs.values())] + [
+            s.stats() for _, s in list(self._subs)
+        ]
+        registry.write_json(
+            self._node_file,
+            {
+                "node": self.name,
+                "pid": os.getpid(),
+                "ppid": os.getppid(),
+                "state": self.state,
+                "uptime_s": time.monotonic() - self.started,
+                "time": time.time(),
+                "inputs": self._inputs,
+                "outputs": {p: pub.topic for p, pub in list(self._outputs.items())},
+                "services": sorted(self._servers),
+                "topics": topics,
+                "was_ready": getattr(self, "_said_ready", False),
+            },
+        )
 
     def _heartbeat_loop(self) -> None:
         gone_since = None
@@ -283,10 +346,18 @@ class Node:
         pub = self._outputs.get(port)
         if pub is None:
             topic = self._output_topics.get(port, f"{self.base_name}/{port}")
-            pub = Publisher(self.run_dir, topic, self._policy.get(topic), node=self.name,
-                            bind=self._bind.get(topic), keys=self._keys, insecure=self._insecure,
-                            expect=self._expect.get(topic, 0), hwm=self._hwm.get(topic),
-                            stop_event=self._abort)
+            pub = Publisher(
+                self.run_dir,
+                topic,
+                self._policy.get(topic),
+                node=self.name,
+                bind=self._bind.get(topic),
+                keys=self._keys,
+                insecure=self._insecure,
+                expect=self._expect.get(topic, 0),
+                hwm=self._hwm.get(topic),
+                stop_event=self._abort,
+            )
             # a node sending before ready() is up: say so, or the launcher (waiting for this
             # node's ready) and this send (waiting for subscribers started after it) wait forever
             pub.before_send = self._ready_on_send
@@ -297,11 +368,20 @@ class Node:
         if self.state == "starting":
             self.ready()
 
-    def subscribe(self, port: str, topic: str, policy: str | None = None, keep_frames: bool = False) -> Subscriber:
+    def subscribe(
+        self, port: str, topic: str, policy: str | None = None, keep_frames: bool = False
+    ) -> Subscriber:
         """Add an input at run time (the launch file's inputs are subscribed already);
         ``keep_frames`` keeps the wire frames in ``ev.msg.frames`` (recording, forwarding)."""
-        sub = Subscriber(self.run_dir, topic, policy or self._policy.get(topic), node=self.name,
-                         keys=self._keys, hwm=self._hwm.get(topic), logger=self.log)
+        sub = Subscriber(
+            self.run_dir,
+            topic,
+            policy or self._policy.get(topic),
+            node=self.name,
+            keys=self._keys,
+            hwm=self._hwm.get(topic),
+            logger=self.log,
+        )
         sub.keep_frames = keep_frames
         self._inputs.setdefault(port, []).append(topic)
         self._subs.append((port, sub))
@@ -319,7 +399,7 @@ class Node:
 
     def ready(self) -> None:
         """Tell the launcher (and ``regolab nodes``) that this node is up."""
-        for port in self._output_topics:       # wired outputs exist before we say ready
+        for port in self._output_topics:  # wired outputs exist before we say ready
             self.output(port)
         if self.state == "starting":
             self.state = "ready"
@@ -344,6 +424,7 @@ class Node:
         ``keys/authorized``) unless the node runs insecure. ``events()`` yields
         ``Event(name, "socket")`` when it is readable; it is closed with the node."""
         from .transport import _serve_curve, context, is_loopback
+
         sock = context().socket(kind)
         sock.linger = 0
         if not is_loopback(endpoint):
@@ -351,8 +432,10 @@ class Node:
                 _serve_curve(sock, Path(self._keys))
             elif not self._insecure:
                 sock.close()
-                raise TransportError(f"{name}: refusing to bind {endpoint} (not loopback) without "
-                                     f"CURVE keys; give keys (regolab keys DIR) or insecure = true")
+                raise TransportError(
+                    f"{name}: refusing to bind {endpoint} (not loopback) without "
+                    f"CURVE keys; give keys (regolab keys DIR) or insecure = true"
+                )
         try:
             sock.bind(endpoint)
         except zmq.ZMQError as e:
@@ -423,9 +506,9 @@ class Node:
                 for due, _ in self._timers.values():
                     wait = min(wait, max(0.0, due - now))
                 for _, sub in self._subs:
-                    sub.send_releases()        # shared memory this node no longer reads
+                    sub.send_releases()  # shared memory this node no longer reads
                     if sub.policy == "work":
-                        sub.want()             # idle now: a work replica asks for the next job
+                        sub.want()  # idle now: a work replica asks for the next job
                 ready = dict(poller.poll(int(wait * 1000)))
                 if self._stop.is_set():
                     break
@@ -440,7 +523,7 @@ class Node:
                         return
                 for _, sub in self._subs:
                     sub.maybe_refresh()
-                    if sub.replaced:           # its policy became known: a new socket to poll
+                    if sub.replaced:  # its policy became known: a new socket to poll
                         sub.replaced = False
                         self._subs_changed = True
                 now = time.monotonic()
@@ -474,8 +557,15 @@ class Node:
                         if obj.handler is not None:
                             obj.handle(ident, req)
                         else:
-                            yield Event(port, "service", req, port,
-                                        lambda body, error, o=obj, i=ident, r=req: o.reply(i, r, body, error))
+                            yield Event(
+                                port,
+                                "service",
+                                req,
+                                port,
+                                lambda body, error, o=obj, i=ident, r=req: o.reply(
+                                    i, r, body, error
+                                ),
+                            )
                     if self._stop.is_set():
                         return
         finally:

@@ -5,10 +5,12 @@ Values come typed from a launch file (TOML) or as text from the command line
 (``--param k=v``: ints and floats as Python literals, bools as true/false/yes/no/on/off/1/0,
 lists and dicts as JSON).
 """
+
 from __future__ import annotations
 
 import json
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 SUPPORTED = (str, int, float, bool, list, dict)
 _TRUE = {"true", "yes", "on", "1"}
@@ -24,8 +26,10 @@ def check_spec(params: Mapping, where: str = "PARAMS") -> None:
         raise ParamError(f"{where} must be a dict name -> (type, default)")
     for name, spec in params.items():
         if not (isinstance(spec, tuple) and len(spec) == 2 and spec[0] in SUPPORTED):
-            raise ParamError(f"{where}[{name!r}] must be (type, default) with type one of "
-                             f"{', '.join(t.__name__ for t in SUPPORTED)}")
+            raise ParamError(
+                f"{where}[{name!r}] must be (type, default) with type one of "
+                f"{', '.join(t.__name__ for t in SUPPORTED)}"
+            )
 
 
 def coerce(name: str, kind: type, value: Any) -> Any:
@@ -39,7 +43,9 @@ def coerce(name: str, kind: type, value: Any) -> Any:
         dict: lambda v: isinstance(v, dict),
     }[kind](value)
     if not ok:
-        raise ParamError(f"parameter {name!r} must be {kind.__name__}, got {type(value).__name__} {value!r}")
+        raise ParamError(
+            f"parameter {name!r} must be {kind.__name__}, got {type(value).__name__} {value!r}"
+        )
     if kind is float:
         return float(value)
     if kind is list:
@@ -66,11 +72,14 @@ def parse_text(name: str, kind: type, text: str) -> Any:
         value = json.loads(text)
         return coerce(name, kind, value)
     except (ValueError, json.JSONDecodeError) as e:
-        raise ParamError(f"parameter {name!r}: cannot read {text!r} as {kind.__name__} ({e})") from None
+        raise ParamError(
+            f"parameter {name!r}: cannot read {text!r} as {kind.__name__} ({e})"
+        ) from None
 
 
-def resolve(spec: Mapping, typed: Mapping | None = None, text: Mapping | None = None,
-            where: str = "") -> dict:
+def resolve(
+    spec: Mapping, typed: Mapping | None = None, text: Mapping | None = None, where: str = ""
+) -> dict:
     """The full parameter dict: defaults, then ``typed`` values, then ``text`` overrides.
     Raises ``ParamError`` for an unknown name, a wrong type or a missing required value."""
     check_spec(spec)
@@ -79,7 +88,9 @@ def resolve(spec: Mapping, typed: Mapping | None = None, text: Mapping | None = 
     for source, conv in ((typed or {}, coerce), (text or {}, parse_text)):
         for name, value in source.items():
             if name not in spec:
-                raise ParamError(f"{pre}unknown parameter {name!r} (known: {', '.join(sorted(spec)) or 'none'})")
+                raise ParamError(
+                    f"{pre}unknown parameter {name!r} (known: {', '.join(sorted(spec)) or 'none'})"
+                )
             try:
                 out[name] = conv(name, spec[name][0], value)
             except ParamError as e:

@@ -32,17 +32,19 @@ for the nodes started after it (launch/reprocess.toml)::
     params = {mode = "play", copy_from = "out/acq", out = "out/re", rate = 0}   # path: out/acq/acquire.mcap
     outputs = {frames = "camera/frames", events = "motion/events"}   # the topics played
 """
+
 from __future__ import annotations
 
 import os
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 from mcap.exceptions import McapError
+from mcap.records import Channel
+from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
-from mcap.records import Channel, Message as McapMessage
 from mcap.writer import CompressionType, Writer
 
 from messages import pack_frames, unpack_frames
@@ -52,19 +54,25 @@ from . import registry
 ENCODING = "regolab-frames"
 PARAMS = {
     "mode": (str, "record"),  # record | play
-    "path": (str, ""),        # record: the .mcap file to write; play: the one to read
-                              # (default: acquire.mcap in copy_from)
-    "topics": (list, []),     # record: topics to record; empty: every topic, also those that appear later
+    "path": (str, ""),  # record: the .mcap file to write; play: the one to read
+    # (default: acquire.mcap in copy_from)
+    "topics": (
+        list,
+        [],
+    ),  # record: topics to record; empty: every topic, also those that appear later
     "chunk_s": (float, 1.0),  # record: close a chunk at least this often (what a SIGKILL can lose)
-    "rate": (float, 1.0),     # play: x the recorded timing; 0 = as fast as the subscribers take it
-    "copy_from": (str, ""),   # play: an acquisition's out dir: its setup/ and truth/ go into out
-    "out": (str, ""),         # play: the run's out dir (with copy_from)
-    "flush_s": (float, 600.0),  # play: how long to wait for subscribers to take a message (order, end)
+    "rate": (float, 1.0),  # play: x the recorded timing; 0 = as fast as the subscribers take it
+    "copy_from": (str, ""),  # play: an acquisition's out dir: its setup/ and truth/ go into out
+    "out": (str, ""),  # play: the run's out dir (with copy_from)
+    "flush_s": (
+        float,
+        600.0,
+    ),  # play: how long to wait for subscribers to take a message (order, end)
     "exit_when_done": (bool, True),  # play: exit 0 once all is taken; false: stay up until stopped
-    "view": (bool, True),     # record: also the view channels (Foxglove schemas, JSON)
+    "view": (bool, True),  # record: also the view channels (Foxglove schemas, JSON)
     "calibration": (str, ""),  # record: the rig's calibration.json, for the camera calibrations
 }
-COPIED = ("setup", "truth")   # what copy_from brings into out: what the testbed writes in a live run
+COPIED = ("setup", "truth")  # what copy_from brings into out: what the testbed writes in a live run
 
 
 class McapRecorder:
@@ -86,17 +94,25 @@ class McapRecorder:
         self.count = 0
         self.bytes = 0
 
-    def add(self, topic: str, frames: list, policy: str = "lossless", publish_ns: int | None = None) -> int:
+    def add(
+        self, topic: str, frames: list, policy: str = "lossless", publish_ns: int | None = None
+    ) -> int:
         """Record one message's frames on the raw channel ``topic``; returns its log time (ns)."""
         ch = self._channels.get(topic)
         if ch is None:
             ch = self._channels[topic] = self._writer.register_channel(
-                topic=topic, message_encoding=ENCODING, schema_id=0, metadata={"policy": policy})
+                topic=topic, message_encoding=ENCODING, schema_id=0, metadata={"policy": policy}
+            )
             self._seq[topic] = 0
         data = pack_frames(frames)
         now = time.time_ns()
-        self._writer.add_message(ch, log_time=now, data=data, publish_time=publish_ns or now,
-                                 sequence=self._seq[topic] & 0xFFFFFFFF)
+        self._writer.add_message(
+            ch,
+            log_time=now,
+            data=data,
+            publish_time=publish_ns or now,
+            sequence=self._seq[topic] & 0xFFFFFFFF,
+        )
         self._seq[topic] += 1
         self.count += 1
         self.bytes += len(data)
@@ -106,24 +122,33 @@ class McapRecorder:
     def add_view(self, view, log_ns: int) -> None:
         """Record a ``nodes.viewer.views.View`` on its view channel (schema registered once)."""
         from nodes.viewer.views import schema_data
+
         key = f"{view.topic}\0{view.schema}"
         ch = self._view_channels.get(key)
         if ch is None:
             sid = self._schemas.get(view.schema)
             if sid is None:
                 enc, data = schema_data(view.schema, view.encoding)
-                sid = self._schemas[view.schema] = self._writer.register_schema(view.schema, enc, data)
+                sid = self._schemas[view.schema] = self._writer.register_schema(
+                    view.schema, enc, data
+                )
             ch = self._view_channels[key] = self._writer.register_channel(
-                topic=view.topic, message_encoding=view.encoding, schema_id=sid)
+                topic=view.topic, message_encoding=view.encoding, schema_id=sid
+            )
             self._seq[key] = 0
-        self._writer.add_message(ch, log_time=log_ns, data=view.data, publish_time=log_ns,
-                                 sequence=self._seq[key] & 0xFFFFFFFF)
+        self._writer.add_message(
+            ch,
+            log_time=log_ns,
+            data=view.data,
+            publish_time=log_ns,
+            sequence=self._seq[key] & 0xFFFFFFFF,
+        )
         self._seq[key] += 1
         self.bytes += len(view.data)
 
     def maybe_close_chunk(self, force: bool = False) -> None:
         if force or time.monotonic() - self._last_chunk >= self._chunk_s:
-            self._writer._Writer__finalize_chunk()   # mcap has no public "close the chunk now"
+            self._writer._Writer__finalize_chunk()  # mcap has no public "close the chunk now"
             self._file.flush()
             self._last_chunk = time.monotonic()
 
@@ -167,36 +192,47 @@ def read_messages(path: str | os.PathLike) -> Iterator[tuple[str, int, list[memo
                         continue
                     yield ch.topic, rec.log_time, unpack_frames(rec.data), dict(ch.metadata)
         except (McapError, EOFError, ValueError):
-            return            # the file ends in the middle of a record: what came before is whole
+            return  # the file ends in the middle of a record: what came before is whole
 
 
 def record_topics(path: str | os.PathLike) -> dict[str, str]:
     """Topic -> policy of the regolab channels of a record, in order of first appearance
     (from the summary; a file without one, cut short, is read through)."""
     from mcap.reader import make_reader
+
     try:
         with open(path, "rb") as f:
             summary = make_reader(f).get_summary()
     except (McapError, EOFError, ValueError, OSError):
         summary = None
     if summary is not None and summary.channels:
-        return {ch.topic: ch.metadata.get("policy", "lossless") for _, ch in sorted(summary.channels.items())
-                if ch.message_encoding == ENCODING}
+        return {
+            ch.topic: ch.metadata.get("policy", "lossless")
+            for _, ch in sorted(summary.channels.items())
+            if ch.message_encoding == ENCODING
+        }
     out: dict[str, str] = {}
     for topic, _, _, meta in read_messages(path):
         out.setdefault(topic, meta.get("policy", "lossless"))
     return out
 
 
-def replay(path: str | os.PathLike, pubs: dict, rate: float = 1.0, flush_s: float = 600.0,
-           log=print, stopped=lambda: False, on_start=None) -> int:
+def replay(
+    path: str | os.PathLike,
+    pubs: dict,
+    rate: float = 1.0,
+    flush_s: float = 600.0,
+    log=print,
+    stopped=lambda: False,
+    on_start=None,
+) -> int:
     """Send the messages of ``path`` whose topic has a publisher in ``pubs`` (topic ->
     Publisher): first wait for every publisher's subscribers, then send in record order with
     the record's timing (``rate`` x, 0 = no waiting), each topic flushed before a message on
     another one. Returns the number of messages sent."""
     for pub in pubs.values():
         if pub.policy == "lossless" and not pub.wait_for_subscribers():
-            return 0                      # stopped while waiting
+            return 0  # stopped while waiting
     if on_start is not None:
         on_start()
     t0_rec = t0 = None
@@ -210,8 +246,10 @@ def replay(path: str | os.PathLike, pubs: dict, rate: float = 1.0, flush_s: floa
             continue
         if last is not None and last is not pub and last.policy != "latest":
             if not last.flush(flush_s):
-                log(f"the subscribers of {last.topic} did not take its messages within {flush_s:.0f} s; "
-                    f"going on (the order across topics may not hold)")
+                log(
+                    f"the subscribers of {last.topic} did not take its messages within {flush_s:.0f} s; "
+                    f"going on (the order across topics may not hold)"
+                )
         if rate > 0:
             if t0 is None:
                 t0_rec, t0 = log_ns, time.monotonic()
@@ -224,11 +262,17 @@ def replay(path: str | os.PathLike, pubs: dict, rate: float = 1.0, flush_s: floa
     return n
 
 
-def play(path: str | os.PathLike, run_dir=None, rate: float = 1.0, topics: list[str] | None = None,
-         log=print) -> int:
+def play(
+    path: str | os.PathLike,
+    run_dir=None,
+    rate: float = 1.0,
+    topics: list[str] | None = None,
+    log=print,
+) -> int:
     """Republish a record on its topics with its timing (``rate`` x; 0 = as fast as the
     subscribers take it). The frames go out as recorded: downstream cannot tell a replay."""
     from .transport import Publisher
+
     run_dir = registry.resolve_run_dir(run_dir, discover=True)
     pubs: dict[str, Publisher] = {}
     n = 0
@@ -248,6 +292,7 @@ def copy_setup(src: str | os.PathLike, out: str | os.PathLike) -> list[str]:
     """Copy ``setup/`` and ``truth/`` of the out dir ``src`` into ``out`` (each written
     beside and renamed, so a reader never sees half a folder); returns what was copied."""
     import shutil
+
     src, out = Path(src), Path(out)
     if not (src / "setup").is_dir():
         raise FileNotFoundError(f"{src}: no setup/ folder (an acquisition's out dir has one)")
@@ -273,7 +318,9 @@ def play_main(node) -> int:
     p = node.params
     path = p["path"] or (str(Path(p["copy_from"]) / "acquire.mcap") if p["copy_from"] else "")
     if not path or not Path(path).is_file():
-        node.log.error("no record to play: path=%r (give path, or copy_from = an acquisition's out dir)", path)
+        node.log.error(
+            "no record to play: path=%r (give path, or copy_from = an acquisition's out dir)", path
+        )
         return 2
     if p["copy_from"]:
         if not p["out"]:
@@ -287,7 +334,7 @@ def play_main(node) -> int:
             return 2
         node.log.info("copied %s from %s to %s", " and ".join(copied), p["copy_from"], p["out"])
     recorded = record_topics(path)
-    wired = dict(node._output_topics)          # port -> topic, from the launch file
+    wired = dict(node._output_topics)  # port -> topic, from the launch file
     ports = {t: port for port, t in wired.items()} if wired else {t: t for t in recorded}
     missing = [t for t in ports if t not in recorded]
     if missing:
@@ -298,26 +345,43 @@ def play_main(node) -> int:
     pubs = {t: node.output(port) for t, port in ports.items()}
     node.ready()
     skipped = [t for t in recorded if t not in pubs]
-    node.log.info("playing %s at rate %s on %s%s", path, p["rate"] or "max", ", ".join(pubs),
-                  f" (not wired, not played: {', '.join(skipped)})" if skipped else "")
+    node.log.info(
+        "playing %s at rate %s on %s%s",
+        path,
+        p["rate"] or "max",
+        ", ".join(pubs),
+        f" (not wired, not played: {', '.join(skipped)})" if skipped else "",
+    )
     t0 = time.monotonic()
     started = []
 
     def on_start():
         started.append(time.monotonic())
         node.log.info("every subscriber connected after %.1f s: playing", started[0] - t0)
+
     try:
-        n = replay(path, pubs, p["rate"], p["flush_s"], log=node.log.warning, stopped=lambda: node.stopping,
-                   on_start=on_start)
-    except Exception as e:        # a stop while blocked in a send (TransportError)
+        n = replay(
+            path,
+            pubs,
+            p["rate"],
+            p["flush_s"],
+            log=node.log.warning,
+            stopped=lambda: node.stopping,
+            on_start=on_start,
+        )
+    except Exception as e:  # a stop while blocked in a send (TransportError)
         if node.stopping:
             node.log.info("stopped while playing: %s", e)
             return 0
         raise
-    for pub in pubs.values():         # the end of the record: everything taken before we go
+    for pub in pubs.values():  # the end of the record: everything taken before we go
         pub.flush(p["flush_s"])
-    node.log.info("played %d message(s) from %s in %.1f s, all taken", n, path,
-                  time.monotonic() - (started[0] if started else t0))
+    node.log.info(
+        "played %d message(s) from %s in %.1f s, all taken",
+        n,
+        path,
+        time.monotonic() - (started[0] if started else t0),
+    )
     if not p["exit_when_done"]:
         # up until the run ends: as a required node, only a failure of the player ends it
         for _ in node.events():
@@ -336,8 +400,10 @@ class _Views:
 
     def of(self, msg, topic: str, now_ns: int) -> list:
         from nodes.viewer.views import views
+
         if msg.type == "camera_frame" and self.rig is None and self.calibration:
             from nodes.calibration import CalibrationError, load_calibration
+
             try:
                 self.rig = load_calibration(self.calibration)
             except CalibrationError as e:
@@ -345,15 +411,18 @@ class _Views:
                 self.calibration = ""
         try:
             return views(msg, topic, now_ns, self.rig)
-        except Exception as e:     # a bad array shape, a field of a newer version
+        except Exception as e:  # a bad array shape, a field of a newer version
             if msg.type not in self.failed:
                 self.failed.add(msg.type)
-                self.log.warning("no view channel for %s on %s: %s: %s", msg.type, topic, type(e).__name__, e)
+                self.log.warning(
+                    "no view channel for %s on %s: %s: %s", msg.type, topic, type(e).__name__, e
+                )
             return []
 
 
 def main(argv=None) -> int:
     from .node import Node
+
     node = Node("record", PARAMS, argv)
     p = node.params
     if p["mode"] == "play":
@@ -362,20 +431,25 @@ def main(argv=None) -> int:
         finally:
             node.close()
     if p["mode"] != "record" or not p["path"]:
-        node.log.error("mode=%r path=%r: record needs path (the .mcap to write); modes: record, play",
-                       p["mode"], p["path"])
+        node.log.error(
+            "mode=%r path=%r: record needs path (the .mcap to write); modes: record, play",
+            p["mode"],
+            p["path"],
+        )
         return 2
     rec = McapRecorder(p["path"], p["chunk_s"])
     wanted = list(p["topics"])
     subscribed: set[str] = set()
 
     def subscribe_new():
-        for t in (wanted or registry.topics(node.run_dir)):
+        for t in wanted or registry.topics(node.run_dir):
             if t not in subscribed:
                 subscribed.add(t)
                 if (node._policy.get(t) or registry.topic_policy(node.run_dir, t)) == "work":
                     # a recorder on a work topic would take jobs from the replicas
-                    node.log.warning("not recording %s: a work topic (record its results instead)", t)
+                    node.log.warning(
+                        "not recording %s: a work topic (record its results instead)", t
+                    )
                     continue
                 node.subscribe("record", t, keep_frames=True)
 
@@ -391,7 +465,9 @@ def main(argv=None) -> int:
                 if not wanted:
                     subscribe_new()
             elif ev.kind == "input":
-                now = rec.add(ev.topic, ev.msg.frames, node.input_policy(ev.topic), ev.msg.header.mono_ns)
+                now = rec.add(
+                    ev.topic, ev.msg.frames, node.input_policy(ev.topic), ev.msg.header.mono_ns
+                )
                 if viewer is not None:
                     for v in viewer.of(ev.msg, ev.topic, now):
                         rec.add_view(v, now)
@@ -407,7 +483,9 @@ def main(argv=None) -> int:
                     node.log.warning("gaps while recording (messages lost): %s", gaps)
                     rec.add_metadata("regolab.gaps", gaps)
                 rec.close()
-                node.log.info("wrote %d message(s), %.1f MB to %s", rec.count, rec.bytes / 1e6, rec.path)
+                node.log.info(
+                    "wrote %d message(s), %.1f MB to %s", rec.count, rec.bytes / 1e6, rec.path
+                )
             except OSError as e:
                 node.log.error("cannot write %s: %s (the record is dropped)", rec.part, e)
                 rec.abort()

@@ -15,6 +15,7 @@ can discover the running system without a broker::
 ``/tmp/regolab-<uid>/runs/<pid>`` names the run directory of each live launcher, so that
 introspection from another shell finds the newest running system by itself.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -163,7 +164,11 @@ def topics(run_dir: Path) -> list[str]:
     d = Path(run_dir) / "topics"
     if not d.is_dir():
         return []
-    return sorted(unescape(p.name) for p in d.iterdir() if p.is_dir() and publishers(run_dir, unescape(p.name)))
+    return sorted(
+        unescape(p.name)
+        for p in d.iterdir()
+        if p.is_dir() and publishers(run_dir, unescape(p.name))
+    )
 
 
 def nodes(run_dir: Path) -> list[dict]:
@@ -187,7 +192,11 @@ def services(run_dir: Path) -> list[str]:
     d = Path(run_dir) / "services"
     if not d.is_dir():
         return []
-    return sorted(unescape(p.name) for p in d.iterdir() if p.is_dir() and service_servers(run_dir, unescape(p.name)))
+    return sorted(
+        unescape(p.name)
+        for p in d.iterdir()
+        if p.is_dir() and service_servers(run_dir, unescape(p.name))
+    )
 
 
 def launch_info(run_dir: Path) -> dict:

@@ -4,13 +4,14 @@ A request is a ``service_request`` message (``body``: the caller's dict), the re
 ``service_reply`` (``ok``, ``error``, ``body``). Endpoints are ipc:// sockets registered in
 ``services/<name>.json`` of the run directory.
 """
+
 from __future__ import annotations
 
 import itertools
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import zmq
 
@@ -41,8 +42,10 @@ class ServiceServer:
         sock.bind(self.endpoint)
         self.socket = sock
         self._reg = Path(run_dir) / "services" / registry.escape(name) / f"{os.getpid()}.json"
-        registry.write_json(self._reg, {"service": name, "endpoint": self.endpoint, "node": node,
-                                        "pid": os.getpid()})
+        registry.write_json(
+            self._reg,
+            {"service": name, "endpoint": self.endpoint, "node": node, "pid": os.getpid()},
+        )
 
     def receive(self):
         """(identity, request Message) of a queued request, (None, None) if none or bad."""
@@ -63,9 +66,17 @@ class ServiceServer:
 
     def reply(self, ident, request, body: dict | None = None, error: str | None = None) -> None:
         rid = request.fields["request_id"] if request is not None else -1
-        frames = encode("service_reply", {
-            "service": self.name, "request_id": rid, "ok": error is None, "error": error or "",
-            "body": body or {}}, source=self.node)
+        frames = encode(
+            "service_reply",
+            {
+                "service": self.name,
+                "request_id": rid,
+                "ok": error is None,
+                "error": error or "",
+                "body": body or {},
+            },
+            source=self.node,
+        )
         self.socket.send_multipart([ident, *frames], copy=False)
 
     def handle(self, ident, request) -> None:
@@ -102,7 +113,7 @@ class ServiceClient:
             self.socket = context().socket(zmq.DEALER)
             self.socket.linger = 0
             self.connected = set()
-        for e in entries:      # DEALER shares the calls out over the servers (replicas)
+        for e in entries:  # DEALER shares the calls out over the servers (replicas)
             if e["endpoint"] not in self.connected:
                 self.socket.connect(e["endpoint"])
                 self.connected.add(e["endpoint"])
@@ -111,8 +122,14 @@ class ServiceClient:
         deadline = time.monotonic() + timeout
         self._ensure(deadline)
         rid = next(_ids)
-        self.socket.send_multipart(encode("service_request", {
-            "service": self.name, "request_id": rid, "body": body or {}}, source=self.source), copy=False)
+        self.socket.send_multipart(
+            encode(
+                "service_request",
+                {"service": self.name, "request_id": rid, "body": body or {}},
+                source=self.source,
+            ),
+            copy=False,
+        )
         while True:
             left = deadline - time.monotonic()
             if left <= 0 or not self.socket.poll(int(left * 1000) + 1):

@@ -25,6 +25,7 @@ subscribe to ``TOKEN_TOPIC + token + pid``, so that XPUB also reports their depa
 seq)*``. A reader that leaves holding segments is a *departed* reader: its segments are
 taken back when its process is gone.
 """
+
 from __future__ import annotations
 
 import atexit
@@ -44,21 +45,21 @@ from messages.codec import frame_view
 
 log = logging.getLogger("regolab.shm")
 
-SHM_MARK = b"\xc1SHM"        # 0xc1 never starts a msgpack header: cannot be a message
+SHM_MARK = b"\xc1SHM"  # 0xc1 never starts a msgpack header: cannot be a message
 RELEASE = b"\x03R"
-TOKEN_TOPIC = b"\xc2"        # 0xc2 never starts a frame 0: a subscription that matches nothing
-MIN_FRAME_BYTES = 64 << 10   # smaller arrays travel inline: the descriptor would cost more
-POOL_SEGMENTS = 24           # > 2 x (send + receive high-water mark) + what a node holds
+TOKEN_TOPIC = b"\xc2"  # 0xc2 never starts a frame 0: a subscription that matches nothing
+MIN_FRAME_BYTES = 64 << 10  # smaller arrays travel inline: the descriptor would cost more
+POOL_SEGMENTS = 24  # > 2 x (send + receive high-water mark) + what a node holds
 POOL_BYTES = 768 << 20
 ALIGN = 64
-HEADER_BYTES = 64            # u64 magic, u64 seqlock sequence (odd while written)
-MAGIC = 0x4D48534C4F474552   # b"REGOLSHM" little-endian
+HEADER_BYTES = 64  # u64 magic, u64 seqlock sequence (odd while written)
+MAGIC = 0x4D48534C4F474552  # b"REGOLSHM" little-endian
 _ENTRY = struct.Struct("<IQ")
 _PID = struct.Struct("<I")
 _counter = iter(range(1 << 62))
 _POPULATE = getattr(mmap, "MAP_POPULATE", 0)
-_pools: "weakref.WeakSet[SegmentPool]" = weakref.WeakSet()
-_swept = False               # segments of dead processes removed once per process
+_pools: weakref.WeakSet[SegmentPool] = weakref.WeakSet()
+_swept = False  # segments of dead processes removed once per process
 
 
 def shm_root() -> Path:
@@ -79,6 +80,7 @@ def segment_prefix(run_dir: Path | None) -> str:
     """File-name prefix of the segments of a run (the launcher removes them at the end);
     with None, the prefix of every run's of this user."""
     import hashlib
+
     if run_dir is None:
         return f"regolab-{os.getuid()}-"
     return f"regolab-{os.getuid()}-{hashlib.sha1(str(run_dir).encode()).hexdigest()[:10]}-"
@@ -88,6 +90,7 @@ def remove_segments(run_dir: Path | None, only_dead: bool = False) -> int:
     """Unlink the segments of ``run_dir`` (None: of every run), ``only_dead``: only those
     whose publisher's process is gone (a SIGKILL leaves its segments behind)."""
     from .registry import pid_alive
+
     d = shm_dir()
     if d is None:
         return 0
@@ -95,7 +98,7 @@ def remove_segments(run_dir: Path | None, only_dead: bool = False) -> int:
     prefix = segment_prefix(None)
     for f in d.glob(segment_prefix(run_dir) + "*"):
         try:
-            pid = int(f.name[len(prefix):].split("-")[1])     # <run hash>-<pid>-<n>-<index>
+            pid = int(f.name[len(prefix) :].split("-")[1])  # <run hash>-<pid>-<n>-<index>
         except (ValueError, IndexError):
             continue
         if only_dead and pid_alive(pid):
@@ -141,7 +144,7 @@ class _Segment:
         self.head[1] = 0
         self.holders: set[bytes] = set()
         self.loaned = False
-        self.used = 0            # when last handed out: the most recent is the likeliest in cache
+        self.used = 0  # when last handed out: the most recent is the likeliest in cache
 
     @property
     def free(self) -> bool:
@@ -152,7 +155,7 @@ class _Segment:
         self.data = self.head = None
         try:
             self.mm.close()
-        except BufferError:          # a loaned array still points into it: unmapped with it
+        except BufferError:  # a loaned array still points into it: unmapped with it
             pass
 
 
@@ -161,17 +164,23 @@ class SegmentPool:
     ``loan(nbytes)`` -> a writable uint8 array in a segment; ``release`` / ``reader_joined`` /
     ``reader_left`` keep the books from the subscribers' upstream messages."""
 
-    def __init__(self, directory: Path, prefix: str, *, max_segments: int = POOL_SEGMENTS,
-                 max_bytes: int = POOL_BYTES):
+    def __init__(
+        self,
+        directory: Path,
+        prefix: str,
+        *,
+        max_segments: int = POOL_SEGMENTS,
+        max_bytes: int = POOL_BYTES,
+    ):
         self.directory, self.prefix = Path(directory), prefix
         self.id = os.urandom(8)
         self.max_segments, self.max_bytes = max_segments, max_bytes
         self.segments: dict[int, _Segment] = {}
-        self.readers: dict[bytes, int] = {}       # token -> pid
-        self.departed: dict[bytes, int] = {}      # token -> pid of readers gone holding segments
+        self.readers: dict[bytes, int] = {}  # token -> pid
+        self.departed: dict[bytes, int] = {}  # token -> pid of readers gone holding segments
         self.sent = self.inline = 0
-        self.released = 0        # segments that came back
-        self.starved = False     # a wait for a segment timed out and none came back since
+        self.released = 0  # segments that came back
+        self.starved = False  # a wait for a segment timed out and none came back since
         self._next = 0
         self._uses = 0
         self._broken = False
@@ -213,7 +222,10 @@ class SegmentPool:
     def _reclaim(self) -> None:
         """Take back the segments of readers whose process is gone (killed: never released)."""
         from .registry import pid_alive
-        gone = [t for t, pid in [*self.departed.items(), *self.readers.items()] if not pid_alive(pid)]
+
+        gone = [
+            t for t, pid in [*self.departed.items(), *self.readers.items()] if not pid_alive(pid)
+        ]
         for t in gone:
             self.departed.pop(t, None)
             self.readers.pop(t, None)
@@ -229,8 +241,13 @@ class SegmentPool:
         try:
             seg = _Segment(index, path, size)
         except OSError as e:
-            log.warning("shared memory: cannot make a %d MiB segment in %s (%s); large messages "
-                        "travel inline", size >> 20, self.directory, e)
+            log.warning(
+                "shared memory: cannot make a %d MiB segment in %s (%s); large messages "
+                "travel inline",
+                size >> 20,
+                self.directory,
+                e,
+            )
             self._broken = True
             return None
         self.segments[index] = seg
@@ -277,8 +294,8 @@ class SegmentPool:
         if seg is None:
             return None
         seg.loaned = True
-        seg.head[1] += 1               # odd: being written
-        return seg.data[HEADER_BYTES:HEADER_BYTES + nbytes]
+        seg.head[1] += 1  # odd: being written
+        return seg.data[HEADER_BYTES : HEADER_BYTES + nbytes]
 
     def _loaned_segment(self, addr: int, n: int) -> tuple[_Segment, int] | None:
         for s in self.segments.values():
@@ -302,7 +319,11 @@ class SegmentPool:
         readers = set(self.readers) if readers is None else readers
         views = {i: np.frombuffer(frame_view(frames[i]), np.uint8) for i in big}
         seg, entries = None, []
-        first = self._loaned_segment(views[big[0]].ctypes.data, views[big[0]].nbytes) if self.segments else None
+        first = (
+            self._loaned_segment(views[big[0]].ctypes.data, views[big[0]].nbytes)
+            if self.segments
+            else None
+        )
         if first is not None:
             # a loaned segment: the frames that live in it are not copied, the others go inline
             seg = first[0]
@@ -317,24 +338,30 @@ class SegmentPool:
             if seg is None:
                 self.inline += 1
                 return None
-            seg.head[1] += 1           # odd while written
+            seg.head[1] += 1  # odd while written
             off = HEADER_BYTES
             for i in big:
                 n = views[i].nbytes
-                np.copyto(seg.data[off:off + n], views[i])
+                np.copyto(seg.data[off : off + n], views[i])
                 entries.append([i, off, n])
                 off += _aligned(n)
-            seg.head[1] += 1           # even: complete
+            seg.head[1] += 1  # even: complete
         seg.holders = set(readers)
         self.sent += 1
         moved = {e[0] for e in entries}
-        desc = msgpack.packb([self.id, str(seg.path), seg.index, int(seg.head[1]), entries, sorted(readers)],
-                             use_bin_type=True)
-        return [SHM_MARK + desc, frames[0], *(b"" if i in moved else frames[i] for i in range(1, len(frames)))]
+        desc = msgpack.packb(
+            [self.id, str(seg.path), seg.index, int(seg.head[1]), entries, sorted(readers)],
+            use_bin_type=True,
+        )
+        return [
+            SHM_MARK + desc,
+            frames[0],
+            *(b"" if i in moved else frames[i] for i in range(1, len(frames))),
+        ]
 
     def undo(self, wire: list) -> None:
         """The message of ``wire`` was not sent after all: its segment is free again."""
-        _, _, index, seq, _, _ = msgpack.unpackb(frame_view(wire[0])[len(SHM_MARK):], raw=False)
+        _, _, index, seq, _, _ = msgpack.unpackb(frame_view(wire[0])[len(SHM_MARK) :], raw=False)
         seg = self.segments.get(index)
         if seg is not None and int(seg.head[1]) == seq:
             seg.holders.clear()
@@ -356,9 +383,13 @@ class SegmentPool:
             self.segments.pop(index).close()
 
     def stats(self) -> dict:
-        return {"segments": len(self.segments), "bytes": sum(s.size for s in self.segments.values()),
-                "busy": sum(not s.free for s in self.segments.values()), "sent": self.sent,
-                "inline": self.inline}
+        return {
+            "segments": len(self.segments),
+            "bytes": sum(s.size for s in self.segments.values()),
+            "busy": sum(not s.free for s in self.segments.values()),
+            "sent": self.sent,
+            "inline": self.inline,
+        }
 
 
 @atexit.register
@@ -380,6 +411,7 @@ def _unlink(segments: dict) -> None:
 class _Lease:
     """The memory of one received array frame in a segment; numpy arrays made from it keep it
     alive, and when the last is gone it queues the release."""
+
     __slots__ = ("__array_interface__", "keep", "queue", "entry")
 
     def __del__(self):
@@ -395,7 +427,7 @@ class SegmentReader:
     def __init__(self, token: bytes):
         self.token = token
         self.maps: collections.OrderedDict[str, np.ndarray] = collections.OrderedDict()
-        self.queue: collections.deque = collections.deque()   # (pool, index, seq) of dead leases
+        self.queue: collections.deque = collections.deque()  # (pool, index, seq) of dead leases
 
     def _map(self, path: str) -> np.ndarray:
         data = self.maps.get(path)
@@ -408,8 +440,10 @@ class SegmentReader:
         try:
             fd = os.open(path, os.O_RDONLY)
         except OSError as e:
-            raise DecodeError(f"shared-memory segment {path} cannot be opened ({e.strerror}): "
-                              f"its publisher is gone") from None
+            raise DecodeError(
+                f"shared-memory segment {path} cannot be opened ({e.strerror}): "
+                f"its publisher is gone"
+            ) from None
         try:
             mm = mmap.mmap(fd, 0, flags=mmap.MAP_SHARED | _POPULATE, prot=mmap.PROT_READ)
         except (OSError, ValueError) as e:
@@ -421,7 +455,7 @@ class SegmentReader:
             raise DecodeError(f"shared-memory segment {path} is not a regolab segment")
         self.maps[path] = data
         while len(self.maps) > self.MAX_MAPS:
-            self.maps.popitem(last=False)   # unmapped when no array points into it any more
+            self.maps.popitem(last=False)  # unmapped when no array points into it any more
         return data
 
     def open(self, frames: list) -> list:
@@ -429,31 +463,43 @@ class SegmentReader:
         Raises DecodeError for a bad descriptor or a segment that cannot be read."""
         try:
             pool, path, index, seq, entries, readers = msgpack.unpackb(
-                frame_view(frames[0])[len(SHM_MARK):], raw=False)
+                frame_view(frames[0])[len(SHM_MARK) :], raw=False
+            )
             entries = [(int(i), int(o), int(n)) for i, o, n in entries]
-            if not (isinstance(pool, bytes) and isinstance(path, str) and isinstance(index, int)
-                    and isinstance(seq, int) and isinstance(readers, list)):
+            if not (
+                isinstance(pool, bytes)
+                and isinstance(path, str)
+                and isinstance(index, int)
+                and isinstance(seq, int)
+                and isinstance(readers, list)
+            ):
                 raise TypeError("descriptor fields of the wrong type")
-        except Exception as e:    # msgpack raises many kinds; anything malformed is one error
+        except Exception as e:  # msgpack raises many kinds; anything malformed is one error
             raise DecodeError(f"bad shared-memory descriptor: {type(e).__name__}: {e}") from None
         data = self._map(path)
         out = list(frames[1:])
         listed = self.token in readers
         head = data[:16].view(np.uint64)
         if int(head[1]) != seq:
-            raise DecodeError(f"shared-memory segment {path} was reused before this message was read "
-                              f"(sequence {int(head[1])}, expected {seq})")
+            raise DecodeError(
+                f"shared-memory segment {path} was reused before this message was read "
+                f"(sequence {int(head[1])}, expected {seq})"
+            )
         for i, off, n in entries:
             if not (1 <= i < len(out) and HEADER_BYTES <= off and off + n <= data.nbytes):
                 raise DecodeError(f"shared-memory descriptor entry {[i, off, n]} is out of range")
             if listed:
                 lease = _Lease()
                 lease.keep, lease.queue, lease.entry = data, self.queue, (pool, index, seq)
-                lease.__array_interface__ = {"shape": (n,), "typestr": "|u1", "version": 3,
-                                             "data": (data.ctypes.data + off, True)}
+                lease.__array_interface__ = {
+                    "shape": (n,),
+                    "typestr": "|u1",
+                    "version": 3,
+                    "data": (data.ctypes.data + off, True),
+                }
                 out[i] = np.asarray(lease)
             else:
-                out[i] = data[off:off + n].copy()
+                out[i] = data[off : off + n].copy()
         if not listed and int(head[1]) != seq:
             raise DecodeError(f"shared-memory segment {path} was reused while it was read")
         return out
@@ -467,7 +513,9 @@ class SegmentReader:
             pool, index, seq = self.queue.popleft()
             by_pool.setdefault(pool, []).append(_ENTRY.pack(index, seq))
         # one release per segment even if several arrays of a message lived in it
-        return [RELEASE + pool + self.token + b"".join(dict.fromkeys(e)) for pool, e in by_pool.items()]
+        return [
+            RELEASE + pool + self.token + b"".join(dict.fromkeys(e)) for pool, e in by_pool.items()
+        ]
 
 
 def struct_pid() -> bytes:
@@ -483,4 +531,4 @@ def parse_reader(msg: bytes, offset: int) -> tuple[bytes, int] | None:
     """(token, pid) from a hello or token subscription, the token starting at ``offset``."""
     if len(msg) < offset + 8 + _PID.size:
         return None
-    return bytes(msg[offset:offset + 8]), _PID.unpack_from(msg, offset + 8)[0]
+    return bytes(msg[offset : offset + 8]), _PID.unpack_from(msg, offset + 8)[0]

@@ -22,6 +22,7 @@ Endpoints: ``ipc://`` in the run directory by default. ``bind="tcp://HOST:PORT"`
 ``*``) for other hosts: a non-loopback HOST needs ``keys`` (a directory made by
 ``regolab keys``: CURVE, clients authorised through ZAP) unless ``insecure=True``.
 """
+
 from __future__ import annotations
 
 import atexit
@@ -32,8 +33,9 @@ import logging
 import os
 import threading
 import time
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import zmq
 
@@ -43,16 +45,16 @@ from . import registry, shm
 
 log = logging.getLogger("regolab.transport")
 
-LOSSLESS_HWM = 8          # messages per pipe and side; 8 x 6 MiB frames is already 48 MiB
+LOSSLESS_HWM = 8  # messages per pipe and side; 8 x 6 MiB frames is already 48 MiB
 LATEST_HWM = 4
 WORK_HWM = 1
-EOS = b"\xc1EOS"     # 0xc1 never starts a msgpack value: cannot be a message header
+EOS = b"\xc1EOS"  # 0xc1 never starts a msgpack value: cannot be a message header
 EOS_ACK = b"\x02ACK"
-CREDIT = b"\x01C"    # work: a replica asks for one message (+ its shared-memory token and pid)
-BYE = b"\x00B"       # work: a replica leaves
-RELEASE_BATCH = 4    # shared-memory releases sent together while busy (each send costs ~0.1 ms)
-SHM_WAIT_S = 0.05    # how long a send waits for a shared-memory segment before it goes inline
-JOIN_WAIT_S = 10.0   # how long a lossless send waits for a registered subscriber to connect
+CREDIT = b"\x01C"  # work: a replica asks for one message (+ its shared-memory token and pid)
+BYE = b"\x00B"  # work: a replica leaves
+RELEASE_BATCH = 4  # shared-memory releases sent together while busy (each send costs ~0.1 ms)
+SHM_WAIT_S = 0.05  # how long a send waits for a shared-memory segment before it goes inline
+JOIN_WAIT_S = 10.0  # how long a lossless send waits for a registered subscriber to connect
 _counter = itertools.count()
 _auth_lock = threading.Lock()
 _flush_registered = False
@@ -90,25 +92,29 @@ def _flush_at_exit() -> None:
 def is_loopback(endpoint: str) -> bool:
     if not endpoint.startswith("tcp://"):
         return True
-    host = endpoint[len("tcp://"):].rsplit(":", 1)[0].strip("[]")
+    host = endpoint[len("tcp://") :].rsplit(":", 1)[0].strip("[]")
     if host in ("localhost",):
         return True
     try:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
-        return False      # '*', an interface name or a host name: may be reachable from outside
+        return False  # '*', an interface name or a host name: may be reachable from outside
 
 
 def _check_policy(policy: str, topic: str) -> str:
     if policy not in registry.POLICIES:
-        raise TransportError(f"topic {topic!r}: unknown policy {policy!r} (one of {', '.join(registry.POLICIES)})")
+        raise TransportError(
+            f"topic {topic!r}: unknown policy {policy!r} (one of {', '.join(registry.POLICIES)})"
+        )
     return policy
 
 
 def _key_file(keys: Path, name: str) -> Path:
     path = Path(keys) / name
     if not path.is_file():
-        raise TransportError(f"CURVE key file {path} is missing (make the keys with `regolab keys {keys}`)")
+        raise TransportError(
+            f"CURVE key file {path} is missing (make the keys with `regolab keys {keys}`)"
+        )
     return path
 
 
@@ -116,6 +122,7 @@ def _start_zap(ctx: zmq.Context, keys: Path) -> str:
     """The ZAP domain that authorises the clients of ``keys``: one authenticator per context,
     one domain per key directory (publishers of one process may serve different keys)."""
     from zmq.auth.thread import ThreadAuthenticator
+
     domain = str(Path(keys).absolute())
     with _auth_lock:
         auth = _authenticators.get(id(ctx))
@@ -129,6 +136,7 @@ def _start_zap(ctx: zmq.Context, keys: Path) -> str:
 
 def _serve_curve(sock: zmq.Socket, keys: Path) -> str:
     import zmq.auth
+
     public, secret = zmq.auth.load_certificate(str(_key_file(keys, "server.key_secret")))
     sock.zap_domain = _start_zap(sock.context, keys).encode()
     sock.curve_secretkey = secret
@@ -139,6 +147,7 @@ def _serve_curve(sock: zmq.Socket, keys: Path) -> str:
 
 def _client_curve(sock: zmq.Socket, keys: Path, server_key: str | None) -> None:
     import zmq.auth
+
     public, secret = zmq.auth.load_certificate(str(_key_file(keys, "client.key_secret")))
     if server_key is None:
         server_key = zmq.auth.load_certificate(str(_key_file(keys, "server.key")))[0].decode()
@@ -157,15 +166,27 @@ class Publisher:
     returns the sequence number; ``send_frames(frames)`` republishes encoded frames as they are.
     """
 
-    def __init__(self, run_dir: str | os.PathLike | None, topic: str, policy: str | None = None, *,
-                 node: str = "", bind: str | None = None, keys: str | os.PathLike | None = None,
-                 insecure: bool = False, expect: int = 0, hwm: int | None = None,
-                 stop_event: threading.Event | None = None):
+    def __init__(
+        self,
+        run_dir: str | os.PathLike | None,
+        topic: str,
+        policy: str | None = None,
+        *,
+        node: str = "",
+        bind: str | None = None,
+        keys: str | os.PathLike | None = None,
+        insecure: bool = False,
+        expect: int = 0,
+        hwm: int | None = None,
+        stop_event: threading.Event | None = None,
+    ):
         if not isinstance(topic, str) or not topic or topic.startswith("/"):
             raise TransportError(f"bad topic name {topic!r}")
         self.run_dir = registry.resolve_run_dir(run_dir)
         self.topic = topic
-        self.policy = _check_policy(policy or registry.topic_policy(self.run_dir, topic) or "lossless", topic)
+        self.policy = _check_policy(
+            policy or registry.topic_policy(self.run_dir, topic) or "lossless", topic
+        )
         self.node = node or f"pid{os.getpid()}"
         self.seq = 0
         self.sent = 0
@@ -178,19 +199,19 @@ class Publisher:
         self._registered = 0
         self._given_up = -1
         self._token = os.urandom(8)
-        self.before_send = None      # the node's hook: a node that sends is up (see Node.output)
+        self.before_send = None  # the node's hook: a node that sends is up (see Node.output)
         self._acks = 0
         self._stop = stop_event or threading.Event()
         ctx = context()
         self._credits: collections.deque = collections.deque()
-        self._given: dict[bytes, int] = {}      # work: replica -> messages not yet taken
+        self._given: dict[bytes, int] = {}  # work: replica -> messages not yet taken
         if self.policy == "work":
             sock = ctx.socket(zmq.ROUTER)
-            sock.router_mandatory = 1              # a replica gone: an error, not a silent drop
+            sock.router_mandatory = 1  # a replica gone: an error, not a silent drop
             hwm = 1000 if hwm is None else hwm
         elif self.policy == "lossless":
             sock = ctx.socket(zmq.XPUB)
-            sock.setsockopt(zmq.XPUB_VERBOSER, 1)   # every (un)subscription: count the subscribers
+            sock.setsockopt(zmq.XPUB_VERBOSER, 1)  # every (un)subscription: count the subscribers
             sock.setsockopt(zmq.XPUB_NODROP, 1)
             hwm = LOSSLESS_HWM if hwm is None else hwm
         else:
@@ -202,8 +223,8 @@ class Publisher:
             self._monitor = sock.get_monitor_socket(zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED)
         sock.sndhwm = hwm
         sock.rcvhwm = 1000
-        sock.linger = 60_000 if self.policy != "latest" else 0   # close() flushes this long
-        sock.sndtimeo = 100      # blocking sends wake up to check for stop and new subscribers
+        sock.linger = 60_000 if self.policy != "latest" else 0  # close() flushes this long
+        sock.sndtimeo = 100  # blocking sends wake up to check for stop and new subscribers
         server_key = None
         if bind is None:
             bind = registry.ipc_endpoint(self.run_dir, f"{topic}.{os.getpid()}.{next(_counter)}")
@@ -214,7 +235,8 @@ class Publisher:
                 sock.close(0)
                 raise TransportError(
                     f"topic {topic!r}: refusing to bind {bind} (not loopback) without CURVE keys; "
-                    f"give keys (regolab keys DIR) or set insecure = true")
+                    f"give keys (regolab keys DIR) or set insecure = true"
+                )
         try:
             sock.bind(bind)
         except zmq.ZMQError as e:
@@ -222,9 +244,14 @@ class Publisher:
             raise TransportError(f"topic {topic!r}: cannot bind {bind}: {e}") from None
         self.endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT).replace("0.0.0.0", "127.0.0.1")
         self.socket = sock
-        self._reg = Path(self.run_dir) / "topics" / registry.escape(topic) / f"{os.getpid()}-{next(_counter)}.json"
+        self._reg = (
+            Path(self.run_dir)
+            / "topics"
+            / registry.escape(topic)
+            / f"{os.getpid()}-{next(_counter)}.json"
+        )
         self._server_key = server_key
-        self._work_tokens: dict[bytes, bytes] = {}    # work: replica -> its shared-memory token
+        self._work_tokens: dict[bytes, bytes] = {}  # work: replica -> its shared-memory token
         self.pool = None
         shm_dir = shm.shm_dir()
         if self.endpoint.startswith("ipc://") and self.policy != "latest" and shm_dir is not None:
@@ -232,19 +259,30 @@ class Publisher:
         self._register()
 
     def _register(self) -> None:
-        registry.write_json(self._reg, {
-            "topic": self.topic, "endpoint": self.endpoint, "policy": self.policy, "node": self.node,
-            "pid": os.getpid(), "types": self.types, "server_key": self._server_key,
-        })
+        registry.write_json(
+            self._reg,
+            {
+                "topic": self.topic,
+                "endpoint": self.endpoint,
+                "policy": self.policy,
+                "node": self.node,
+                "pid": os.getpid(),
+                "types": self.types,
+                "server_key": self._server_key,
+            },
+        )
 
     # -- subscriber accounting -------------------------------------------------------------
 
     def _drain_subscriptions(self) -> None:
         if self.policy == "latest":
             from zmq.utils.monitor import recv_monitor_message
+
             while self._monitor.poll(0):
                 ev = recv_monitor_message(self._monitor)["event"]
-                self._n_subs += 1 if ev == zmq.EVENT_ACCEPTED else -1 if ev == zmq.EVENT_DISCONNECTED else 0
+                self._n_subs += (
+                    1 if ev == zmq.EVENT_ACCEPTED else -1 if ev == zmq.EVENT_DISCONNECTED else 0
+                )
             return
         if self.policy == "work":
             while True:
@@ -255,7 +293,7 @@ class Publisher:
                 except ValueError:
                     continue
                 if what[:2] == CREDIT:
-                    self._given[ident] = 0        # asking again: it has taken what it was given
+                    self._given[ident] = 0  # asking again: it has taken what it was given
                     self._credits.append(ident)
                     reader = shm.parse_reader(what, 2)
                     if reader is not None and self.pool is not None:
@@ -316,15 +354,27 @@ class Publisher:
             if n is None and self._expect <= self._n_subs and need <= self._given_up:
                 return True
             if n is None and self._expect <= self._n_subs and now - t0 > JOIN_WAIT_S:
-                log.warning("%s: %d subscriber(s) registered for %s but %d connected after %.0f s; "
-                            "sending on", self.node, need, self.topic, self._n_subs, JOIN_WAIT_S)
+                log.warning(
+                    "%s: %d subscriber(s) registered for %s but %d connected after %.0f s; "
+                    "sending on",
+                    self.node,
+                    need,
+                    self.topic,
+                    self._n_subs,
+                    JOIN_WAIT_S,
+                )
                 self._given_up = need
                 return True
             if deadline is not None and now > deadline:
                 return False
             if now - last_note > 5:
-                log.info("%s: waiting for %d subscriber(s) on %s, %d connected",
-                         self.node, need, self.topic, self._n_subs)
+                log.info(
+                    "%s: waiting for %d subscriber(s) on %s, %d connected",
+                    self.node,
+                    need,
+                    self.topic,
+                    self._n_subs,
+                )
                 last_note = now
             self.socket.poll(50, zmq.POLLIN)
         return False
@@ -336,12 +386,28 @@ class Publisher:
 
     # -- sending -----------------------------------------------------------------------------
 
-    def send(self, mtype: str, fields: Mapping | None = None, arrays: Mapping | None = None, *,
-             sim_time: float | None = None, frame_id: str = "", mono_ns: int | None = None) -> int:
+    def send(
+        self,
+        mtype: str,
+        fields: Mapping | None = None,
+        arrays: Mapping | None = None,
+        *,
+        sim_time: float | None = None,
+        frame_id: str = "",
+        mono_ns: int | None = None,
+    ) -> int:
         """Encode and publish one message; returns its sequence number. Raises
         ``messages.EncodeError`` if it does not match its schema."""
-        frames = encode(mtype, fields, arrays, seq=self.seq, mono_ns=mono_ns, sim_time=sim_time,
-                        source=self.node, frame_id=frame_id)
+        frames = encode(
+            mtype,
+            fields,
+            arrays,
+            seq=self.seq,
+            mono_ns=mono_ns,
+            sim_time=sim_time,
+            source=self.node,
+            frame_id=frame_id,
+        )
         if mtype not in self.types:
             self.types.append(mtype)
             self._register()
@@ -354,7 +420,7 @@ class Publisher:
             self.before_send()
         if self.policy == "lossless":
             self.wait_for_subscribers()
-            self._expect = 0          # the launcher's count is a start-up barrier only
+            self._expect = 0  # the launcher's count is a start-up barrier only
         elif self.policy == "latest":
             self._drain_subscriptions()
             frames = [pack_frames(frames)]
@@ -371,7 +437,9 @@ class Publisher:
                 if self._stop.is_set():
                     if wire:
                         self.pool.undo(wire)
-                    raise TransportError(f"topic {self.topic!r}: stopped while waiting to send") from None
+                    raise TransportError(
+                        f"topic {self.topic!r}: stopped while waiting to send"
+                    ) from None
                 if self.policy != "work":
                     self._drain_subscriptions()
                 # wait for room instead of spinning: on 2 cores a spinning sender takes the
@@ -379,15 +447,19 @@ class Publisher:
                 self.socket.poll(5, zmq.POLLOUT)
         self.seq += 1
         self.sent += 1
-        self.bytes += sum(len(f) if isinstance(f, (bytes, memoryview)) else getattr(f, "nbytes", 0)
-                          for f in frames)
+        self.bytes += sum(
+            len(f) if isinstance(f, (bytes, memoryview)) else getattr(f, "nbytes", 0)
+            for f in frames
+        )
 
     def free_replicas(self) -> int:
         """Work topics: the replicas that asked for a message and have none; while it is
         above 0 a ``send`` hands its message over at once instead of waiting. A producer
         that must keep taking its own inputs (a scheduler) sends only then."""
         if self.policy != "work":
-            raise TransportError(f"topic {self.topic!r}: free_replicas is for work topics, not {self.policy}")
+            raise TransportError(
+                f"topic {self.topic!r}: free_replicas is for work topics, not {self.policy}"
+            )
         self._drain_subscriptions()
         return len({c for c in self._credits if c in self._given})
 
@@ -400,8 +472,11 @@ class Publisher:
                 if ident not in self._given:
                     continue
                 token = self._work_tokens.get(ident)
-                wire = (self.pool.put(frames, {token}, wait=self._wait_for_release)
-                        if self.pool is not None and token else None)
+                wire = (
+                    self.pool.put(frames, {token}, wait=self._wait_for_release)
+                    if self.pool is not None and token
+                    else None
+                )
                 try:
                     self.socket.send_multipart([ident, *(wire or frames)], copy=False)
                 except zmq.ZMQError as e:
@@ -409,19 +484,28 @@ class Publisher:
                         self.pool.undo(wire)
                     if e.errno != zmq.EHOSTUNREACH:
                         raise
-                    self._given.pop(ident, None)   # that replica is gone: the next one
+                    self._given.pop(ident, None)  # that replica is gone: the next one
                     self._reader_left(ident)
                     continue
                 self._given[ident] += 1
                 self.seq += 1
                 self.sent += 1
-                self.bytes += sum(len(f) if isinstance(f, (bytes, memoryview)) else getattr(f, "nbytes", 0)
-                                  for f in frames)
+                self.bytes += sum(
+                    len(f) if isinstance(f, (bytes, memoryview)) else getattr(f, "nbytes", 0)
+                    for f in frames
+                )
                 return
             if self._stop.is_set():
-                raise TransportError(f"topic {self.topic!r}: stopped while waiting for a free replica")
+                raise TransportError(
+                    f"topic {self.topic!r}: stopped while waiting for a free replica"
+                )
             if time.monotonic() - last_note > 5:
-                log.info("%s: waiting for a free replica on %s (%d known)", self.node, self.topic, len(self._given))
+                log.info(
+                    "%s: waiting for a free replica on %s (%d known)",
+                    self.node,
+                    self.topic,
+                    len(self._given),
+                )
                 last_note = time.monotonic()
             self.socket.poll(100, zmq.POLLIN)
 
@@ -442,11 +526,12 @@ class Publisher:
         if token is not None and self.pool is not None:
             self.pool.reader_left(token)
 
-    def loan(self, shape, dtype="uint8") -> "np.ndarray | None":
+    def loan(self, shape, dtype="uint8") -> np.ndarray | None:
         """A writable array in shared memory (ipc topics) to fill and then send as one of a
         message's arrays: the send copies nothing. None if this topic has no shared memory or
         none is free: allocate normally then. Write nothing into it after the send."""
         import numpy as np
+
         dt = np.dtype(dtype)
         n = int(np.prod(shape)) * dt.itemsize
         if self.pool is None or n < shm.MIN_FRAME_BYTES:
@@ -460,9 +545,17 @@ class Publisher:
         now = time.monotonic()
         t, n = getattr(self, "_last_stats", (self.started, 0))
         self._last_stats = (now, self.sent)
-        out = {"topic": self.topic, "policy": self.policy, "types": self.types, "sent": self.sent,
-               "bytes": self.bytes, "rate_hz": (self.sent - n) / max(now - t, 1e-9), "endpoint": self.endpoint,
-               "subscribers": self._n_subs, "direction": "out"}
+        out = {
+            "topic": self.topic,
+            "policy": self.policy,
+            "types": self.types,
+            "sent": self.sent,
+            "bytes": self.bytes,
+            "rate_hz": (self.sent - n) / max(now - t, 1e-9),
+            "endpoint": self.endpoint,
+            "subscribers": self._n_subs,
+            "direction": "out",
+        }
         if self.pool is not None:
             out["shm"] = self.pool.stats()
         return out
@@ -484,8 +577,13 @@ class Publisher:
                     left, stalled = sum(self._given.values()), time.monotonic() + JOIN_WAIT_S
                 # a replica killed while holding a message never answers: give up when stalled
                 if time.monotonic() > min(deadline, stalled):
-                    log.warning("%s: replicas of %s did not take %d message(s) within %.0f s", self.node,
-                                self.topic, sum(self._given.values()), timeout)
+                    log.warning(
+                        "%s: replicas of %s did not take %d message(s) within %.0f s",
+                        self.node,
+                        self.topic,
+                        sum(self._given.values()),
+                        timeout,
+                    )
                     return False
                 self.socket.poll(100, zmq.POLLIN)
                 self._drain_subscriptions()
@@ -507,13 +605,23 @@ class Publisher:
         last_note = time.monotonic()
         while self._acks < min(n, self._n_subs):
             if time.monotonic() - last_note > 5:
-                log.info("%s: waiting for %d subscriber(s) of %s to take the last messages",
-                         self.node, min(n, self._n_subs) - self._acks, self.topic)
+                log.info(
+                    "%s: waiting for %d subscriber(s) of %s to take the last messages",
+                    self.node,
+                    min(n, self._n_subs) - self._acks,
+                    self.topic,
+                )
                 last_note = time.monotonic()
             left = deadline - time.monotonic()
             if left <= 0:
-                log.warning("%s: %d of %d subscriber(s) of %s did not take the last messages within %.0f s",
-                            self.node, min(n, self._n_subs) - self._acks, n, self.topic, timeout)
+                log.warning(
+                    "%s: %d of %d subscriber(s) of %s did not take the last messages within %.0f s",
+                    self.node,
+                    min(n, self._n_subs) - self._acks,
+                    n,
+                    self.topic,
+                    timeout,
+                )
                 return False
             self.socket.poll(int(min(left, 0.1) * 1000) + 1, zmq.POLLIN)
             self._drain_subscriptions()
@@ -555,10 +663,20 @@ class Subscriber:
     0.25 s. Sequence gaps of lossless topics are logged on ``log`` and counted in ``gaps``.
     """
 
-    def __init__(self, run_dir: str | os.PathLike | None, topic: str, policy: str | None = None, *,
-                 node: str = "", endpoint: str | None = None, keys: str | os.PathLike | None = None,
-                 server_key: str | None = None, hwm: int | None = None, register: bool = True,
-                 logger: logging.Logger | None = None):
+    def __init__(
+        self,
+        run_dir: str | os.PathLike | None,
+        topic: str,
+        policy: str | None = None,
+        *,
+        node: str = "",
+        endpoint: str | None = None,
+        keys: str | os.PathLike | None = None,
+        server_key: str | None = None,
+        hwm: int | None = None,
+        register: bool = True,
+        logger: logging.Logger | None = None,
+    ):
         self.run_dir = registry.resolve_run_dir(run_dir)
         self.topic = topic
         self.node = node or f"pid{os.getpid()}"
@@ -573,10 +691,10 @@ class Subscriber:
         self._hwm = hwm
         self._shm_token = os.urandom(8)
         self._shm = shm.SegmentReader(self._shm_token)
-        self._credit = CREDIT + self._shm_token + shm.struct_pid()   # work: names this reader
+        self._credit = CREDIT + self._shm_token + shm.struct_pid()  # work: names this reader
         self.socket = self._make_socket()
-        self.replaced = False                    # set when the socket was re-made (event loops re-poll)
-        self.connected: dict[str, str] = {}      # endpoint -> policy
+        self.replaced = False  # set when the socket was re-made (event loops re-poll)
+        self.connected: dict[str, str] = {}  # endpoint -> policy
         self.keep_frames = False
         self.received = 0
         self.gaps = 0
@@ -588,9 +706,16 @@ class Subscriber:
         if endpoint:
             self._connect(endpoint, self.policy, server_key)
         if register:
-            self._reg = Path(self.run_dir) / "subs" / registry.escape(topic) / f"{os.getpid()}-{next(_counter)}.json"
-            registry.write_json(self._reg, {"topic": topic, "node": self.node, "pid": os.getpid(),
-                                            "policy": self.policy})
+            self._reg = (
+                Path(self.run_dir)
+                / "subs"
+                / registry.escape(topic)
+                / f"{os.getpid()}-{next(_counter)}.json"
+            )
+            registry.write_json(
+                self._reg,
+                {"topic": topic, "node": self.node, "pid": os.getpid(), "policy": self.policy},
+            )
         self.refresh()
 
     def _make_socket(self) -> zmq.Socket:
@@ -607,35 +732,54 @@ class Subscriber:
         else:
             # XSUB, not SUB: it can answer a publisher's end-of-stream marker (see flush)
             sock = ctx.socket(zmq.XSUB)
-            sock.rcvhwm = (LATEST_HWM if self.policy == "latest" else LOSSLESS_HWM) if hwm is None else hwm
+            sock.rcvhwm = (
+                (LATEST_HWM if self.policy == "latest" else LOSSLESS_HWM) if hwm is None else hwm
+            )
             sock.sndhwm = 1000
-            sock.send(shm.token_subscription(self._shm_token))   # first: named before it is sent to
+            sock.send(shm.token_subscription(self._shm_token))  # first: named before it is sent to
             sock.send(b"\x01")
         sock.linger = 0
         return sock
 
     def _connect(self, endpoint: str, policy: str, server_key: str | None) -> None:
-        if policy != self.policy and not self._policy_known and not self.connected and policy in registry.POLICIES:
+        if (
+            policy != self.policy
+            and not self._policy_known
+            and not self.connected
+            and policy in registry.POLICIES
+        ):
             self.policy = policy
             self.socket.close(0)
             self.socket = self._make_socket()
             self.replaced = True
         self._policy_known = True
         if policy != self.policy:
-            self.log.error("%s: publisher %s of %s uses policy %s, this subscriber %s: not connected",
-                           self.node, endpoint, self.topic, policy, self.policy)
+            self.log.error(
+                "%s: publisher %s of %s uses policy %s, this subscriber %s: not connected",
+                self.node,
+                endpoint,
+                self.topic,
+                policy,
+                self.policy,
+            )
             self.connected[endpoint] = policy
             return
         curve = server_key is not None or (self.keys is not None and not is_loopback(endpoint))
         if curve and not self.keys:
-            self.log.error("%s: %s of %s needs CURVE keys: not connected", self.node, endpoint, self.topic)
+            self.log.error(
+                "%s: %s of %s needs CURVE keys: not connected", self.node, endpoint, self.topic
+            )
             self.connected[endpoint] = policy
             return
         mech = "curve" if curve else "null"
         if self._mech not in (None, mech):
             # ZeroMQ applies a socket's security to every later connect
-            self.log.error("%s: publishers of %s mix CURVE and plain endpoints: %s not connected",
-                           self.node, self.topic, endpoint)
+            self.log.error(
+                "%s: publishers of %s mix CURVE and plain endpoints: %s not connected",
+                self.node,
+                self.topic,
+                endpoint,
+            )
             self.connected[endpoint] = policy
             return
         if curve and self._mech is None:
@@ -644,7 +788,7 @@ class Subscriber:
         self.socket.connect(endpoint)
         self.connected[endpoint] = policy
         if self.policy == "work":
-            self._owed += 1      # one credit for the new publisher (DEALER sends round robin)
+            self._owed += 1  # one credit for the new publisher (DEALER sends round robin)
 
     def refresh(self) -> None:
         self._refreshed = time.monotonic()
@@ -671,9 +815,13 @@ class Subscriber:
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             self.maybe_refresh()
-            self.send_releases()          # before waiting: a publisher may wait for them
+            self.send_releases()  # before waiting: a publisher may wait for them
             self.want()
-            wait = 250 if deadline is None else max(0, min(250, int((deadline - time.monotonic()) * 1000)))
+            wait = (
+                250
+                if deadline is None
+                else max(0, min(250, int((deadline - time.monotonic()) * 1000)))
+            )
             if self.socket.poll(wait, zmq.POLLIN):
                 frames = self.take()
                 if frames is not None:
@@ -687,9 +835,9 @@ class Subscriber:
                 frames = self.socket.recv_multipart(zmq.NOBLOCK, copy=False)
             except zmq.Again:
                 return None
-            if len(frames) == 1 and frames[0].buffer[:len(EOS)] == EOS:
+            if len(frames) == 1 and frames[0].buffer[: len(EOS)] == EOS:
                 try:
-                    self.socket.send(EOS_ACK + frames[0].bytes[len(EOS):], zmq.NOBLOCK)
+                    self.socket.send(EOS_ACK + frames[0].bytes[len(EOS) :], zmq.NOBLOCK)
                 except zmq.ZMQError:
                     pass
                 continue
@@ -718,7 +866,7 @@ class Subscriber:
         if self.policy == "work":
             self._owed += 1
         self.received += 1
-        if frames[0].buffer[:len(shm.SHM_MARK)] == shm.SHM_MARK:
+        if frames[0].buffer[: len(shm.SHM_MARK)] == shm.SHM_MARK:
             return self._shm.open(frames)
         if self.policy == "latest":
             try:
@@ -736,16 +884,30 @@ class Subscriber:
         src, seq = msg.header.source, msg.header.seq
         last = self._last_seq.get(src)
         self._last_seq[src] = seq
-        if last is None or self.policy != "lossless":   # latest drops by design, work shares out
+        if last is None or self.policy != "lossless":  # latest drops by design, work shares out
             return
         if seq > last + 1:
             n = seq - last - 1
             self.gaps += 1
             self.lost += n
-            self.log.warning("%s: gap on %s from %s: %d message(s) missing (seq %d -> %d)",
-                             self.node, self.topic, src, n, last, seq)
+            self.log.warning(
+                "%s: gap on %s from %s: %d message(s) missing (seq %d -> %d)",
+                self.node,
+                self.topic,
+                src,
+                n,
+                last,
+                seq,
+            )
         elif seq <= last:
-            self.log.info("%s: %s restarted its sequence on %s (%d -> %d)", self.node, src, self.topic, last, seq)
+            self.log.info(
+                "%s: %s restarted its sequence on %s (%d -> %d)",
+                self.node,
+                src,
+                self.topic,
+                last,
+                seq,
+            )
 
     def recv(self, timeout: float | None = None, keep_frames: bool = False) -> Message | None:
         frames = self.recv_frames(timeout)
@@ -755,9 +917,16 @@ class Subscriber:
         now = time.monotonic()
         t, n = getattr(self, "_last_stats", (self.started, 0))
         self._last_stats = (now, self.received)
-        return {"topic": self.topic, "policy": self.policy, "received": self.received,
-                "rate_hz": (self.received - n) / max(now - t, 1e-9), "gaps": self.gaps, "lost": self.lost,
-                "publishers": len(self.connected), "direction": "in"}
+        return {
+            "topic": self.topic,
+            "policy": self.policy,
+            "received": self.received,
+            "rate_hz": (self.received - n) / max(now - t, 1e-9),
+            "gaps": self.gaps,
+            "lost": self.lost,
+            "publishers": len(self.connected),
+            "direction": "in",
+        }
 
     def close(self) -> None:
         if self._reg is not None:

@@ -13,6 +13,7 @@ progress (launch file: top-level ``stall_timeout``, 0 = off)::
 launcher stops the run with exit 1 and that reason, whether or not the node is ``required``
 or would be respawned.
 """
+
 from __future__ import annotations
 
 import os
@@ -56,17 +57,26 @@ class Progress:
             return
         self._written, self._written_busy = now, busy
         try:
-            registry.write_json(self.path, {"node": self.node, "pid": os.getpid(),
-                                            "waiting_for": waiting_for, "time": self.time})
+            registry.write_json(
+                self.path,
+                {
+                    "node": self.node,
+                    "pid": os.getpid(),
+                    "waiting_for": waiting_for,
+                    "time": self.time,
+                },
+            )
         except OSError:
-            pass          # a full disk must not stop the work; the watchdog then sees no news
+            pass  # a full disk must not stop the work; the watchdog then sees no news
 
 
 def end_run(run_dir: str | os.PathLike, node: str, reason: str) -> None:
     """Record that ``node`` (this process) ends the run because of ``reason``; the caller
     then exits with status 1."""
-    registry.write_json(Path(run_dir) / ENDED_DIR / f"{registry.escape(node)}.json",
-                        {"node": node, "pid": os.getpid(), "reason": reason, "time": time.time()})
+    registry.write_json(
+        Path(run_dir) / ENDED_DIR / f"{registry.escape(node)}.json",
+        {"node": node, "pid": os.getpid(), "reason": reason, "time": time.time()},
+    )
 
 
 def ended(run_dir: str | os.PathLike, node: str, pid: int) -> str | None:
@@ -77,8 +87,13 @@ def ended(run_dir: str | os.PathLike, node: str, pid: int) -> str | None:
     return None
 
 
-def stalled(run_dir: str | os.PathLike, timeout_s: float, pids: dict[str, int],
-            now: float | None = None, since: float = 0.0) -> list[tuple[str, float, str]]:
+def stalled(
+    run_dir: str | os.PathLike,
+    timeout_s: float,
+    pids: dict[str, int],
+    now: float | None = None,
+    since: float = 0.0,
+) -> list[tuple[str, float, str]]:
     """(node, seconds without progress, what it waits for) of each node among ``pids``
     (name -> live pid) that has waited more than ``timeout_s``, the longest first; waiting
     counts from ``since`` (epoch s) at the earliest."""
@@ -95,8 +110,9 @@ def stalled(run_dir: str | os.PathLike, timeout_s: float, pids: dict[str, int],
 
 
 def write_stop(run_dir: str | os.PathLike, reason: str, status: int) -> None:
-    registry.write_json(Path(run_dir) / STOP_FILE, {"reason": reason, "status": status,
-                                                    "time": time.time()})
+    registry.write_json(
+        Path(run_dir) / STOP_FILE, {"reason": reason, "status": status, "time": time.time()}
+    )
 
 
 def read_stop(run_dir: str | os.PathLike) -> dict | None:

@@ -4,6 +4,7 @@ numba widens every small-integer operation to int64, which makes LLVM vectorize 
 int16 path costs in 8-byte lanes; these intrinsics keep the operand width (int16: 16 or 32
 lanes a vector). Wrap-around semantics: callers keep values in range.
 """
+
 from __future__ import annotations
 
 from numba.core import types
@@ -39,6 +40,7 @@ def min_(typingctx, a, b):
     def codegen(context, builder, sig, args):
         x, y = args
         return builder.select(builder.icmp_signed("<", x, y), x, y)
+
     return a(a, b), codegen
 
 

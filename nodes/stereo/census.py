@@ -7,6 +7,7 @@ so that sensor noise on flat sand does not flip bits) or the window mean
 (``variant="mean"``, every window pixel compared, the centre included). Windows of up to
 64 bits (9x7 = 63 is the default) fit one ``uint64`` per pixel.
 """
+
 from __future__ import annotations
 
 import cv2
@@ -80,8 +81,13 @@ def _census(pad, h, w, wh, ww, thr, mean):
     return out
 
 
-def census_transform(image: np.ndarray, window: tuple[int, int] = (9, 7), *,
-                     threshold: int = 0, variant: str = "center") -> np.ndarray:
+def census_transform(
+    image: np.ndarray,
+    window: tuple[int, int] = (9, 7),
+    *,
+    threshold: int = 0,
+    variant: str = "center",
+) -> np.ndarray:
     """Census codes of a grey image.
 
     image: (H, W) uint8 (or any integer/float image with grey values up to 255).
@@ -92,7 +98,9 @@ def census_transform(image: np.ndarray, window: tuple[int, int] = (9, 7), *,
     """
     img = np.asarray(image)
     if img.ndim != 2 or img.size == 0:
-        raise ValueError(f"census_transform needs a non-empty 2-D grey image, got shape {img.shape}")
+        raise ValueError(
+            f"census_transform needs a non-empty 2-D grey image, got shape {img.shape}"
+        )
     ww, wh = (int(v) for v in window)
     if ww < 1 or wh < 1 or ww % 2 == 0 or wh % 2 == 0:
         raise ValueError(f"census window must be odd (width, height), got {window}")
@@ -104,8 +112,9 @@ def census_transform(image: np.ndarray, window: tuple[int, int] = (9, 7), *,
     if threshold < 0:
         raise ValueError(f"census threshold must be >= 0 grey levels, got {threshold}")
     img = np.clip(np.rint(img), 0, 255).astype(np.uint8) if img.dtype != np.uint8 else img
-    pad = cv2.copyMakeBorder(np.ascontiguousarray(img), wh // 2, wh // 2, ww // 2, ww // 2,
-                             cv2.BORDER_REPLICATE)
+    pad = cv2.copyMakeBorder(
+        np.ascontiguousarray(img), wh // 2, wh // 2, ww // 2, ww // 2, cv2.BORDER_REPLICATE
+    )
     h, w = img.shape
     return _census(pad, h, w, wh, ww, int(threshold), variant == "mean")
 
@@ -138,9 +147,15 @@ def _hamming_volume(cl, cr, d0, nd, invalid, descending, out):
     return out
 
 
-def hamming_cost(census_left: np.ndarray, census_right: np.ndarray, n_disparities: int,
-                 min_disparity: int = 0, invalid_cost: int = 255,
-                 descending: bool = False, out: np.ndarray | None = None) -> np.ndarray:
+def hamming_cost(
+    census_left: np.ndarray,
+    census_right: np.ndarray,
+    n_disparities: int,
+    min_disparity: int = 0,
+    invalid_cost: int = 255,
+    descending: bool = False,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
     """Matching cost volume: Hamming distance between left and shifted right Census codes.
 
     census_left, census_right: (H, W) uint64 from ``census_transform``.
@@ -153,7 +168,9 @@ def hamming_cost(census_left: np.ndarray, census_right: np.ndarray, n_disparitie
     cl = np.ascontiguousarray(census_left, dtype=np.uint64)
     cr = np.ascontiguousarray(census_right, dtype=np.uint64)
     if cl.ndim != 2 or cl.shape != cr.shape:
-        raise ValueError(f"census codes must be two 2-D arrays of one shape, got {cl.shape} and {cr.shape}")
+        raise ValueError(
+            f"census codes must be two 2-D arrays of one shape, got {cl.shape} and {cr.shape}"
+        )
     if n_disparities < 1:
         raise ValueError(f"n_disparities must be >= 1, got {n_disparities}")
     shape = cl.shape + (int(n_disparities),)
@@ -161,5 +178,12 @@ def hamming_cost(census_left: np.ndarray, census_right: np.ndarray, n_disparitie
         out = np.empty(shape, np.uint8)
     elif out.shape != shape or out.dtype != np.uint8 or not out.flags.c_contiguous:
         raise ValueError(f"out must be a C-contiguous uint8 array of shape {shape}")
-    return _hamming_volume(cl, cr, int(min_disparity), int(n_disparities), np.uint8(invalid_cost),
-                           bool(descending), out)
+    return _hamming_volume(
+        cl,
+        cr,
+        int(min_disparity),
+        int(n_disparities),
+        np.uint8(invalid_cost),
+        bool(descending),
+        out,
+    )

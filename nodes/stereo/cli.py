@@ -4,6 +4,7 @@ Matches one rectified pair with the stereo node's matcher and writes the left di
 PFM (Middlebury's format, invalid pixels as infinity), to be scored with the benchmarks' own
 tools. Colour images are converted to grey.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -17,6 +18,7 @@ import numpy as np
 def main(argv=None) -> int:
     from nodes.stereo.pfm import write_pfm
     from nodes.stereo.sgm import MatchParams, match
+
     d = MatchParams()
     ap = argparse.ArgumentParser(prog="regolab match", description=__doc__.split("\n\n")[1])
     ap.add_argument("left")
@@ -37,7 +39,10 @@ def main(argv=None) -> int:
             return 2
         imgs.append(im)
     if imgs[0].shape != imgs[1].shape:
-        print(f"regolab match: images differ in size: {imgs[0].shape} and {imgs[1].shape}", file=sys.stderr)
+        print(
+            f"regolab match: images differ in size: {imgs[0].shape} and {imgs[1].shape}",
+            file=sys.stderr,
+        )
         return 2
     p = MatchParams(P1=a.P1, P2=a.P2, census_threshold=a.census_threshold, threads=a.threads)
     t = time.perf_counter()
@@ -47,8 +52,10 @@ def main(argv=None) -> int:
         print(f"regolab match: {e}", file=sys.stderr)
         return 2
     write_pfm(a.output, disp)
-    print(f"{a.output}: {disp.shape[1]}x{disp.shape[0]}, {100 * np.isfinite(disp).mean():.1f} % valid, "
-          f"{time.perf_counter() - t:.2f} s")
+    print(
+        f"{a.output}: {disp.shape[1]}x{disp.shape[0]}, {100 * np.isfinite(disp).mean():.1f} % valid, "
+        f"{time.perf_counter() - t:.2f} s"
+    )
     return 0
 
 

@@ -4,6 +4,7 @@
 its pose (bin -> rectified camera, centre), ``depth`` the z distance in metres, NaN where
 ``valid`` is false. With both rectified cameras sharing K and R, Z = f B / d.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -11,8 +12,9 @@ import numpy as np
 from nodes.stereo.rectify import Rectification
 
 
-def disparity_to_depth(disparity: np.ndarray, focal: float, baseline: float,
-                       min_disparity: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+def disparity_to_depth(
+    disparity: np.ndarray, focal: float, baseline: float, min_disparity: float = 0.5
+) -> tuple[np.ndarray, np.ndarray]:
     """(depth (H, W) float32 metres, NaN invalid; valid (H, W) bool).
 
     disparity: (H, W) pixels, NaN/inf invalid; focal: pixels; baseline: metres. Disparities
@@ -32,7 +34,12 @@ def depth_fields(rect: Rectification, disparity: np.ndarray) -> tuple[dict, dict
     """The arrays and the geometry fields of a ``depth_map`` message from a disparity map on
     ``rect``'s left rectified grid: ({depth, valid, K, dist, R, C}, {valid_fraction})."""
     depth, valid = disparity_to_depth(disparity, rect.focal, rect.baseline)
-    arrays = {"depth": depth, "valid": valid, "K": rect.K.astype(np.float64),
-              "dist": np.zeros(5), "R": rect.R.astype(np.float64),
-              "C": rect.C_left.astype(np.float64)}
+    arrays = {
+        "depth": depth,
+        "valid": valid,
+        "K": rect.K.astype(np.float64),
+        "dist": np.zeros(5),
+        "R": rect.R.astype(np.float64),
+        "C": rect.C_left.astype(np.float64),
+    }
     return arrays, {"valid_fraction": float(valid.mean()) if valid.size else 0.0}

@@ -8,6 +8,7 @@ arrays plus its scalar fields as JSON in ``fields``), and the pair scheduler wri
 announcing a pass. Pair ids hold a ``/`` (``cam0/3-4``), so a pair is a file in a camera
 folder. Every file is written under a temporary name and renamed when complete.
 """
+
 from __future__ import annotations
 
 import json
@@ -35,8 +36,12 @@ def _checked_part(name: str, what: str) -> str:
 
 def depth_path(out: str | os.PathLike, pass_id: str, pair_id: str) -> Path:
     """``<out>/depth/<pass_id>/<pair_id>.npz``."""
-    return (Path(out) / DEPTH_DIR / _checked_part(pass_id, "pass_id")
-            / (_checked_part(pair_id, "pair_id") + ".npz"))
+    return (
+        Path(out)
+        / DEPTH_DIR
+        / _checked_part(pass_id, "pass_id")
+        / (_checked_part(pair_id, "pair_id") + ".npz")
+    )
 
 
 def _atomic(path: Path, write) -> Path:
@@ -72,6 +77,7 @@ def write_depth_file(out: str | os.PathLike, fields: dict, arrays: dict) -> Path
             for name, arr in data.items():
                 with z.open(name + ".npy", "w", force_zip64=True) as m:
                     np.lib.format.write_array(m, arr, allow_pickle=False)
+
     try:
         _atomic(path, write)
     except OSError as e:
@@ -94,12 +100,15 @@ def read_depth_file(path: str | os.PathLike) -> tuple[dict, dict]:
     return fields, arrays
 
 
-def write_pass_complete(out: str | os.PathLike, pass_id: str, pair_ids, what: str = "depth_map") -> Path:
+def write_pass_complete(
+    out: str | os.PathLike, pass_id: str, pair_ids, what: str = "depth_map"
+) -> Path:
     """``<out>/depth/<pass_id>/pass_complete.json`` with the announced pair ids."""
     ids = sorted(str(p) for p in pair_ids)
     path = Path(out) / DEPTH_DIR / _checked_part(pass_id, "pass_id") / PASS_FILE
-    body = json.dumps({"pass_id": pass_id, "n_items": len(ids), "what": what, "pair_ids": ids},
-                      indent=1).encode()
+    body = json.dumps(
+        {"pass_id": pass_id, "n_items": len(ids), "what": what, "pair_ids": ids}, indent=1
+    ).encode()
     try:
         return _atomic(path, lambda f: f.write(body))
     except OSError as e:
@@ -112,7 +121,9 @@ def read_pass_complete(path: str | os.PathLike) -> dict:
         d = json.loads(path.read_text())
         int(d["n_items"]), str(d["pass_id"])
     except (OSError, ValueError, KeyError, TypeError) as e:
-        raise DepthFileError(f"pass announcement {path} is unreadable: {type(e).__name__}: {e}") from e
+        raise DepthFileError(
+            f"pass announcement {path} is unreadable: {type(e).__name__}: {e}"
+        ) from e
     return d
 
 
@@ -123,5 +134,8 @@ def pass_dirs(out: str | os.PathLike) -> list[Path]:
 
 def pair_files(pass_dir: Path) -> dict[str, Path]:
     """pair_id -> depth file of the complete (renamed) files in a pass folder."""
-    return {str(p.relative_to(pass_dir).with_suffix("")).replace(os.sep, "/"): p
-            for p in sorted(pass_dir.rglob("*.npz")) if not p.name.startswith(".")}
+    return {
+        str(p.relative_to(pass_dir).with_suffix("")).replace(os.sep, "/"): p
+        for p in sorted(pass_dir.rglob("*.npz"))
+        if not p.name.startswith(".")
+    }

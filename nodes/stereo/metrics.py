@@ -4,6 +4,7 @@ The teddy pair (``data/stereo/middlebury2003/teddy``, quarter size) ships withou
 occlusion mask: a left pixel is non-occluded where its ground-truth disparity agrees within
 1 px with the right ground truth at column x - d (the data's README).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -57,9 +58,12 @@ def bad_pixels(disp: np.ndarray, gt: np.ndarray, mask: np.ndarray, threshold: fl
     valid = np.isfinite(d)
     err = np.abs(d[valid] - gt[m][valid])
     nbad = int((err > threshold).sum())
-    return {"bad": 100.0 * (nbad + int((~valid).sum())) / n,
-            "bad_valid": 100.0 * nbad / max(int(valid.sum()), 1),
-            "invalid": 100.0 * float((~valid).mean()), "n": n}
+    return {
+        "bad": 100.0 * (nbad + int((~valid).sum())) / n,
+        "bad_valid": 100.0 * nbad / max(int(valid.sum()), 1),
+        "invalid": 100.0 * float((~valid).mean()),
+        "n": n,
+    }
 
 
 def distort(image: np.ndarray, seed: int = 0) -> np.ndarray:
@@ -68,7 +72,9 @@ def distort(image: np.ndarray, seed: int = 0) -> np.ndarray:
     h, w = image.shape
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
     cy, cx = (h - 1) / 2.0, (w - 1) / 2.0
-    r2 = ((xx - cx) ** 2 + (yy - cy) ** 2) / (cx ** 2 + cy ** 2)
+    r2 = ((xx - cx) ** 2 + (yy - cy) ** 2) / (cx**2 + cy**2)
     rng = np.random.default_rng(seed)
-    out = 0.7 * image.astype(np.float64) * (1.0 - 0.3 * r2) + 20.0 + rng.normal(0.0, 2.0, image.shape)
+    out = (
+        0.7 * image.astype(np.float64) * (1.0 - 0.3 * r2) + 20.0 + rng.normal(0.0, 2.0, image.shape)
+    )
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)

@@ -6,9 +6,10 @@ along the track (the overlap across the track is too small): the pairs (i, i + 1
 Pair ids are stable (``"<camera>/<station_a>-<station_b>"``), the same in every pass and
 every re-send, so that a consumer can drop a depth map it already has.
 """
+
 from __future__ import annotations
 
-from typing import Iterable
+from collections.abc import Iterable
 
 
 def pair_id(camera: str, station_a: int, station_b: int) -> str:
@@ -31,5 +32,6 @@ def pairs_with(station: int, known: Iterable[int], reach: int = 2) -> list[tuple
     computed as soon as both of its frames are there."""
     have = set(int(v) for v in known)
     st = int(station)
-    return ([(st - k, st) for k in range(reach, 0, -1) if st - k in have]
-            + [(st, st + k) for k in range(1, reach + 1) if st + k in have])
+    return [(st - k, st) for k in range(reach, 0, -1) if st - k in have] + [
+        (st, st + k) for k in range(1, reach + 1) if st + k in have
+    ]

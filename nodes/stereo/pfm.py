@@ -3,6 +3,7 @@
 Header ``Pf`` (grey), ``width height``, the scale (negative: little-endian), then float32
 rows bottom to top. Middlebury marks unknown disparities as infinity.
 """
+
 from __future__ import annotations
 
 import os

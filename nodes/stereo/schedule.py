@@ -11,6 +11,7 @@ re-sent until the job has had ``max_attempts`` attempts, then it fails. A pass i
 when its size is known (the pass is closed: the scan is done, or the refined pass was made in
 one go) and every job of it is answered or failed; it is announced with its answered jobs.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -30,14 +31,14 @@ class Job:
     right_id: str
     camera: str
     attempt: int = 0
-    sent_at: float = -1.0        # monotonic seconds; -1 not yet sent
+    sent_at: float = -1.0  # monotonic seconds; -1 not yet sent
 
 
 @dataclass
 class PassState:
-    jobs: dict[str, Job] = field(default_factory=dict)    # pair_id -> job
+    jobs: dict[str, Job] = field(default_factory=dict)  # pair_id -> job
     answered: set[str] = field(default_factory=set)
-    failed: dict[str, dict] = field(default_factory=dict)   # pair_id -> {reason, attempts}
+    failed: dict[str, dict] = field(default_factory=dict)  # pair_id -> {reason, attempts}
     closed: bool = False
     announced: bool = False
 
@@ -57,11 +58,11 @@ class PairScheduler:
             raise ValueError(f"max_attempts must be >= 1, got {max_attempts}")
         self.reach = reach
         self.max_attempts = max_attempts
-        self.frames: dict[str, dict] = {}                  # frame_id -> {station, camera, gray}
+        self.frames: dict[str, dict] = {}  # frame_id -> {station, camera, gray}
         self.poses: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {PREVIEW: {}, REFINED: {}}
-        self.by_camera: dict[str, dict[int, str]] = {}    # camera -> station -> frame_id
+        self.by_camera: dict[str, dict[int, str]] = {}  # camera -> station -> frame_id
         self.passes: dict[str, PassState] = {}
-        self.expect: dict[str, int] = {}                    # quality -> frames announced
+        self.expect: dict[str, int] = {}  # quality -> frames announced
 
     # -- inputs ------------------------------------------------------------------------------
     def add_frame(self, frame_id: str, station: int, camera: str, gray: np.ndarray) -> list[Job]:
@@ -91,14 +92,15 @@ class PairScheduler:
         if st is None or pid not in st.jobs or pid in st.answered:
             return False
         if pid in st.failed:
-            if st.announced:          # too late: the pass went out without it
+            if st.announced:  # too late: the pass went out without it
                 return False
-            del st.failed[pid]        # a late answer to a job given up: taken after all
+            del st.failed[pid]  # a late answer to a job given up: taken after all
         st.answered.add(pid)
         return True
 
-    def failed(self, pass_id: str, pid: str, reason: str, retry: bool,
-               attempts: int) -> tuple[str, Job | dict | None]:
+    def failed(
+        self, pass_id: str, pid: str, reason: str, retry: bool, attempts: int
+    ) -> tuple[str, Job | dict | None]:
         """A replica could not do attempt ``attempts`` (1 = the first) of ``pid``. Returns
         ``("resend", job)`` (attempt raised), ``("failed", record)`` when the job is given up
         now (``{"reason", "attempts"}``), or ``("ignored", None)`` (not outstanding, or an
@@ -122,16 +124,21 @@ class PairScheduler:
         again, given_up = [], []
         for st in self.passes.values():
             for pid, job in st.jobs.items():
-                if (pid in st.answered or pid in st.failed or job.sent_at < 0
-                        or now - job.sent_at <= timeout):
+                if (
+                    pid in st.answered
+                    or pid in st.failed
+                    or job.sent_at < 0
+                    or now - job.sent_at <= timeout
+                ):
                     continue
                 if job.attempt + 1 < self.max_attempts:
                     job.attempt += 1
                     again.append(job)
                 else:
-                    st.failed[pid] = {"reason": f"no answer within {timeout:g} s, "
-                                                f"{job.attempt + 1} attempt(s)",
-                                      "attempts": job.attempt + 1}
+                    st.failed[pid] = {
+                        "reason": f"no answer within {timeout:g} s, {job.attempt + 1} attempt(s)",
+                        "attempts": job.attempt + 1,
+                    }
                     given_up.append(job)
         return again, given_up
 
@@ -153,16 +160,26 @@ class PairScheduler:
 
     def waiting_for(self) -> list[Job]:
         """The jobs neither answered nor given up, over every pass."""
-        return [j for st in self.passes.values() for pid, j in st.jobs.items()
-                if pid not in st.answered and pid not in st.failed]
+        return [
+            j
+            for st in self.passes.values()
+            for pid, j in st.jobs.items()
+            if pid not in st.answered and pid not in st.failed
+        ]
 
     def pair_arrays(self, job: Job) -> dict:
         """The images and poses of ``job`` (the stereo_pair arrays other than K and dist)."""
         quality = REFINED if job.pass_id == REFINED else PREVIEW
         Rl, Cl = self.poses[quality][job.left_id]
         Rr, Cr = self.poses[quality][job.right_id]
-        return {"left": self.frames[job.left_id]["gray"], "right": self.frames[job.right_id]["gray"],
-                "R_left": Rl, "C_left": Cl, "R_right": Rr, "C_right": Cr}
+        return {
+            "left": self.frames[job.left_id]["gray"],
+            "right": self.frames[job.right_id]["gray"],
+            "R_left": Rl,
+            "C_left": Cl,
+            "R_right": Rr,
+            "C_right": Cr,
+        }
 
     # -- inside ------------------------------------------------------------------------------
     def _advance(self) -> list[Job]:

@@ -46,6 +46,7 @@ Launch file wiring (the matcher replicas are ``nodes.stereo``)::
     [node.outputs]
     depth = "stereo/depth"
 """
+
 from __future__ import annotations
 
 import collections
@@ -55,12 +56,12 @@ import time
 import numpy as np
 
 PARAMS = {
-    "calibration": (str, None),      # setup/calibration.json: each camera's K and dist
-    "timeout_s": (float, 60.0),      # a job not answered by then is sent again
-    "max_attempts": (int, 3),        # sends of one job, at most (timeouts, retryable failures)
+    "calibration": (str, None),  # setup/calibration.json: each camera's K and dist
+    "timeout_s": (float, 60.0),  # a job not answered by then is sent again
+    "max_attempts": (int, 3),  # sends of one job, at most (timeouts, retryable failures)
     "max_failed_fraction": (float, 0.25),  # of a pass's pairs; more failed ends the run
-    "reach": (int, 2),               # pairs (i, i+1) .. (i, i+reach) per camera
-    "out": (str, ""),                # the run's folder: pass_complete.json under <out>/depth
+    "reach": (int, 2),  # pairs (i, i+1) .. (i, i+reach) per camera
+    "out": (str, ""),  # the run's folder: pass_complete.json under <out>/depth
 }
 
 
@@ -71,10 +72,13 @@ def main(argv=None) -> int:
     from nodes.runtime.watchdog import Progress, end_run
     from nodes.stereo.depth_files import write_pass_complete
     from nodes.stereo.schedule import PairScheduler
+
     node = Node("stereo_scheduler", PARAMS, argv)
     p = node.params
     if not 0.0 <= p["max_failed_fraction"] <= 1.0:
-        node.log.error("param max_failed_fraction=%g: must be from 0 to 1", p["max_failed_fraction"])
+        node.log.error(
+            "param max_failed_fraction=%g: must be from 0 to 1", p["max_failed_fraction"]
+        )
         return 2
     cams = {c.name: c.half() for c in load_calibration(p["calibration"]).cameras}
     try:
@@ -97,21 +101,38 @@ def main(argv=None) -> int:
             failures.add(job.pass_id, job.pair_id, rec["reason"], rec["attempts"])
         except OSError as e:
             node.log.error("%s", e)
-        node.log.error("pair %s (%s) given up after %d attempt(s): %s", job.pair_id, job.pass_id,
-                       rec["attempts"], rec["reason"])
-        passes.send("work_failed", fields={
-            "stage": "stereo", "pass_id": job.pass_id, "item": job.pair_id, "reason": rec["reason"],
-            "retry": False, "attempts": rec["attempts"], "final": True})
+        node.log.error(
+            "pair %s (%s) given up after %d attempt(s): %s",
+            job.pair_id,
+            job.pass_id,
+            rec["attempts"],
+            rec["reason"],
+        )
+        passes.send(
+            "work_failed",
+            fields={
+                "stage": "stereo",
+                "pass_id": job.pass_id,
+                "item": job.pair_id,
+                "reason": rec["reason"],
+                "retry": False,
+                "attempts": rec["attempts"],
+                "final": True,
+            },
+        )
 
     def report_progress(advanced: bool) -> None:
         waiting = sched.waiting_for()
         text = ""
         if waiting:
             by_pass = collections.Counter(j.pass_id for j in waiting)
-            text = (", ".join(f"{n} depth map(s) of pass {k}" for k, n in by_pass.items())
-                    + f" ({', '.join(j.pair_id for j in waiting[:3])}"
-                    + (", ..." if len(waiting) > 3 else "") + f"; {len(pending)} not sent yet, "
-                    f"{pairs.free_replicas()} replica(s) free)")
+            text = (
+                ", ".join(f"{n} depth map(s) of pass {k}" for k, n in by_pass.items())
+                + f" ({', '.join(j.pair_id for j in waiting[:3])}"
+                + (", ..." if len(waiting) > 3 else "")
+                + f"; {len(pending)} not sent yet, "
+                f"{pairs.free_replicas()} replica(s) free)"
+            )
         if advanced or not progress.waiting_for:
             progress.update(text)
         else:
@@ -123,20 +144,29 @@ def main(argv=None) -> int:
         camera and with it the beam) and depth maps (which free the replicas)."""
         while pending and pairs.free_replicas():
             job = pending.popleft()
-            if sched.is_answered(job):   # answered while it waited for a re-send
+            if sched.is_answered(job):  # answered while it waited for a re-send
                 continue
             cam = cams.get(job.camera)
             if cam is None:
                 st = sched.passes[job.pass_id]
                 rec = st.failed[job.pair_id] = {
                     "reason": f"camera {job.camera!r} is not in the calibration {p['calibration']}",
-                    "attempts": job.attempt}
+                    "attempts": job.attempt,
+                }
                 give_up(job, rec)
                 continue
-            pairs.send("stereo_pair", fields={
-                "pair_id": job.pair_id, "pass_id": job.pass_id, "left_id": job.left_id,
-                "right_id": job.right_id, "camera": job.camera, "attempt": job.attempt},
-                arrays={**sched.pair_arrays(job), "K": cam.K, "dist": cam.dist})
+            pairs.send(
+                "stereo_pair",
+                fields={
+                    "pair_id": job.pair_id,
+                    "pass_id": job.pass_id,
+                    "left_id": job.left_id,
+                    "right_id": job.right_id,
+                    "camera": job.camera,
+                    "attempt": job.attempt,
+                },
+                arrays={**sched.pair_arrays(job), "K": cam.K, "dist": cam.dist},
+            )
             job.sent_at = time.monotonic()
             break
         for pass_id, n in sched.completed():
@@ -154,26 +184,32 @@ def main(argv=None) -> int:
                 node.stop()
                 return
             if failed:
-                node.log.warning("pass %s completes without %d failed pair(s) of %d", pass_id,
-                                 len(failed), len(st.jobs))
+                node.log.warning(
+                    "pass %s completes without %d failed pair(s) of %d",
+                    pass_id,
+                    len(failed),
+                    len(st.jobs),
+                )
             if p["out"]:
                 try:
                     write_pass_complete(p["out"], pass_id, st.answered)
                 except (OSError, ValueError) as e:
-                    node.log.error("%s", e)   # the message still announces the pass
-            passes.send("pass_complete", fields={"pass_id": pass_id, "n_items": n, "what": "depth_map"})
+                    node.log.error("%s", e)  # the message still announces the pass
+            passes.send(
+                "pass_complete", fields={"pass_id": pass_id, "n_items": n, "what": "depth_map"}
+            )
             node.log.info("pass %s complete: %d depth maps", pass_id, n)
 
     def queue(jobs, front=False):
         for job in jobs:
-            job.sent_at = -1.0           # waiting here is not waiting for an answer
+            job.sent_at = -1.0  # waiting here is not waiting for an answer
         if front:
             pending.extendleft(reversed(jobs))
         else:
             pending.extend(jobs)
         pump()
         if jobs:
-            report_progress(False)       # from idle, the watchdog's clock starts now
+            report_progress(False)  # from idle, the watchdog's clock starts now
 
     for ev in node.events():
         m = ev.msg
@@ -185,30 +221,54 @@ def main(argv=None) -> int:
                 for job in given_up:
                     give_up(job, sched.passes[job.pass_id].failed[job.pair_id])
                 if late:
-                    node.log.warning("re-sending %d unanswered job(s): %s", len(late),
-                                     ", ".join(f"{j.pass_id}:{j.pair_id}" for j in late[:5]))
+                    node.log.warning(
+                        "re-sending %d unanswered job(s): %s",
+                        len(late),
+                        ", ".join(f"{j.pass_id}:{j.pair_id}" for j in late[:5]),
+                    )
                     queue(late, front=True)
                 elif given_up:
-                    pump()               # the pass may be complete now
+                    pump()  # the pass may be complete now
                 report_progress(bool(given_up))
             elif m.type == "camera_frame":
-                queue(sched.add_frame(m.fields["frame_id"], m.fields["station"], m.fields["camera"],
-                                      np.asarray(m.arrays["gray"]).copy()))
+                queue(
+                    sched.add_frame(
+                        m.fields["frame_id"],
+                        m.fields["station"],
+                        m.fields["camera"],
+                        np.asarray(m.arrays["gray"]).copy(),
+                    )
+                )
             elif m.type == "camera_pose":
-                queue(sched.add_pose(m.fields["frame_id"], m.fields["quality"], m.arrays["R"], m.arrays["C"]))
+                queue(
+                    sched.add_pose(
+                        m.fields["frame_id"], m.fields["quality"], m.arrays["R"], m.arrays["C"]
+                    )
+                )
             elif m.type == "poses_complete":
                 queue(sched.close_pass(m.fields["quality"], m.fields["n_frames"]))
             elif m.type == "depth_map":
                 if sched.answered(m.fields["pass_id"], m.fields["pair_id"]):
                     failures.remove(m.fields["pass_id"], m.fields["pair_id"])
                     report_progress(True)
-                pump()                   # a replica has just become free
+                pump()  # a replica has just become free
             elif m.type == "work_failed" and not m.fields["final"]:
-                verdict, what = sched.failed(m.fields["pass_id"], m.fields["item"], m.fields["reason"],
-                                             m.fields["retry"], m.fields["attempts"])
+                verdict, what = sched.failed(
+                    m.fields["pass_id"],
+                    m.fields["item"],
+                    m.fields["reason"],
+                    m.fields["retry"],
+                    m.fields["attempts"],
+                )
                 if verdict == "resend":
-                    node.log.warning("re-sending %s (%s), attempt %d of %d: %s", what.pair_id,
-                                     what.pass_id, what.attempt + 1, p["max_attempts"], m.fields["reason"])
+                    node.log.warning(
+                        "re-sending %s (%s), attempt %d of %d: %s",
+                        what.pair_id,
+                        what.pass_id,
+                        what.attempt + 1,
+                        p["max_attempts"],
+                        m.fields["reason"],
+                    )
                     queue([what], front=True)
                 elif verdict == "failed":
                     give_up(sched.passes[m.fields["pass_id"]].jobs[m.fields["item"]], what)

@@ -20,6 +20,7 @@ Kernels: numba, one thread each (replicas use the cores); the path steps in int1
 forward in memory. The whole matcher: Middlebury teddy bad-2.0 6.3 % clean, 9.4 % with the
 issue's radiometric distortion (OpenCV MODE_HH 16.1 % / 20.0 %).
 """
+
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
@@ -46,7 +47,9 @@ def _step(L, r, pp, xp, pc, xc, mp, cost, y, x, p1, p2, nd):
     m = np.int16(_BIG)
     base = add_(mp, p2)
     for k in range(nd):
-        v = min_(min_(L[r, pp, xp, k + 1], add_(min_(L[r, pp, xp, k], L[r, pp, xp, k + 2]), p1)), base)
+        v = min_(
+            min_(L[r, pp, xp, k + 1], add_(min_(L[r, pp, xp, k], L[r, pp, xp, k + 2]), p1)), base
+        )
         v = sub_(add_(v, np.int16(cost[y, x, k])), mp)
         L[r, pc, xc, k + 1] = v
         m = min_(m, v)
@@ -78,7 +81,7 @@ def _sweep_forward(cost, img, p1, p2tab, S):
     for y in range(h):
         cur = y & 1
         prv = 1 - cur
-        L[3, 1, 0, 1:nd + 1] = 0
+        L[3, 1, 0, 1 : nd + 1] = 0
         mh = np.int16(0)
         for x in range(w):
             iv = np.int32(img[y, x])
@@ -91,12 +94,22 @@ def _sweep_forward(cost, img, p1, p2tab, S):
                 p2c = p2tab[abs(iv - np.int32(img[y - 1, x + 1]))] if x < w - 1 else p2tab[0]
             else:
                 p2a = p2b = p2c = p2tab[0]
-            M[0, cur, x + 1] = _step(L, 0, prv, x, cur, x + 1, M[0, prv, x], cost, y, x, p1, p2a, nd)
-            M[1, cur, x + 1] = _step(L, 1, prv, x + 1, cur, x + 1, M[1, prv, x + 1], cost, y, x, p1, p2b, nd)
-            M[2, cur, x + 1] = _step(L, 2, prv, x + 2, cur, x + 1, M[2, prv, x + 2], cost, y, x, p1, p2c, nd)
+            M[0, cur, x + 1] = _step(
+                L, 0, prv, x, cur, x + 1, M[0, prv, x], cost, y, x, p1, p2a, nd
+            )
+            M[1, cur, x + 1] = _step(
+                L, 1, prv, x + 1, cur, x + 1, M[1, prv, x + 1], cost, y, x, p1, p2b, nd
+            )
+            M[2, cur, x + 1] = _step(
+                L, 2, prv, x + 2, cur, x + 1, M[2, prv, x + 2], cost, y, x, p1, p2c, nd
+            )
             for k in range(nd):
-                S[y, x, k] = np.uint16(add_(add_(L[3, hc, 0, k + 1], L[0, cur, x + 1, k + 1]),
-                                            add_(L[1, cur, x + 1, k + 1], L[2, cur, x + 1, k + 1])))
+                S[y, x, k] = np.uint16(
+                    add_(
+                        add_(L[3, hc, 0, k + 1], L[0, cur, x + 1, k + 1]),
+                        add_(L[1, cur, x + 1, k + 1], L[2, cur, x + 1, k + 1]),
+                    )
+                )
     return S
 
 
@@ -114,7 +127,7 @@ def _sweep_backward(cost, img, p1, p2tab, S, accumulate):
         y = h - 1 - i
         cur = y & 1
         prv = 1 - cur
-        L[3, 1, 0, 1:nd + 1] = 0
+        L[3, 1, 0, 1 : nd + 1] = 0
         mh = np.int16(0)
         for j in range(w):
             # a plain range, not range(w - 1, -1, -1): LLVM vectorises the steps only so
@@ -129,18 +142,34 @@ def _sweep_backward(cost, img, p1, p2tab, S, accumulate):
                 p2c = p2tab[abs(iv - np.int32(img[y + 1, x - 1]))] if x > 0 else p2tab[0]
             else:
                 p2a = p2b = p2c = p2tab[0]
-            M[0, cur, x + 1] = _step(L, 0, prv, x + 2, cur, x + 1, M[0, prv, x + 2], cost, y, x, p1, p2a, nd)
-            M[1, cur, x + 1] = _step(L, 1, prv, x + 1, cur, x + 1, M[1, prv, x + 1], cost, y, x, p1, p2b, nd)
-            M[2, cur, x + 1] = _step(L, 2, prv, x, cur, x + 1, M[2, prv, x], cost, y, x, p1, p2c, nd)
+            M[0, cur, x + 1] = _step(
+                L, 0, prv, x + 2, cur, x + 1, M[0, prv, x + 2], cost, y, x, p1, p2a, nd
+            )
+            M[1, cur, x + 1] = _step(
+                L, 1, prv, x + 1, cur, x + 1, M[1, prv, x + 1], cost, y, x, p1, p2b, nd
+            )
+            M[2, cur, x + 1] = _step(
+                L, 2, prv, x, cur, x + 1, M[2, prv, x], cost, y, x, p1, p2c, nd
+            )
             if accumulate:
                 for k in range(nd):
-                    S[y, x, k] = np.uint16(add_(add_(add_(np.int16(S[y, x, k]), L[3, hc, 0, k + 1]),
-                                                     add_(L[0, cur, x + 1, k + 1], L[1, cur, x + 1, k + 1])),
-                                                L[2, cur, x + 1, k + 1]))
+                    S[y, x, k] = np.uint16(
+                        add_(
+                            add_(
+                                add_(np.int16(S[y, x, k]), L[3, hc, 0, k + 1]),
+                                add_(L[0, cur, x + 1, k + 1], L[1, cur, x + 1, k + 1]),
+                            ),
+                            L[2, cur, x + 1, k + 1],
+                        )
+                    )
             else:
                 for k in range(nd):
-                    S[y, x, k] = np.uint16(add_(add_(L[3, hc, 0, k + 1], L[0, cur, x + 1, k + 1]),
-                                                add_(L[1, cur, x + 1, k + 1], L[2, cur, x + 1, k + 1])))
+                    S[y, x, k] = np.uint16(
+                        add_(
+                            add_(L[3, hc, 0, k + 1], L[0, cur, x + 1, k + 1]),
+                            add_(L[1, cur, x + 1, k + 1], L[2, cur, x + 1, k + 1]),
+                        )
+                    )
     return S
 
 
@@ -189,8 +218,10 @@ def _winner_take_all(S, S2, two, d0, disp, disp_right, subpix):
             if two:
                 s2 = S2[y, x]
                 for k in range(k0, nd):
-                    key = or_(shl_(add_(np.int32(s[np.uint64(k)]), np.int32(s2[np.uint64(k)])), sixteen),
-                              np.int32(k))
+                    key = or_(
+                        shl_(add_(np.int32(s[np.uint64(k)]), np.int32(s2[np.uint64(k)])), sixteen),
+                        np.int32(k),
+                    )
                     keys[np.uint64(k)] = key
                     kb = min_(kb, key)
             else:
@@ -199,15 +230,15 @@ def _winner_take_all(S, S2, two, d0, disp, disp_right, subpix):
                     keys[np.uint64(k)] = key
                     kb = min_(kb, key)
             o = x - d0 - nd + 1 + off
-            for k in range(k0, nd):   # a loop of its own: together LLVM vectorises neither
+            for k in range(k0, nd):  # a loop of its own: together LLVM vectorises neither
                 i = np.uint64(o + k)
                 best_r[i] = min_(best_r[i], keys[np.uint64(k)])
             kbest = kb & 0xFFFF
             best = kb >> 16
             d = d0 + nd - 1 - kbest
             if k0 < kbest < nd - 1:
-                cm = np.int32(S[y, x, kbest + 1])   # disparity d - 1
-                cp = np.int32(S[y, x, kbest - 1])   # disparity d + 1
+                cm = np.int32(S[y, x, kbest + 1])  # disparity d - 1
+                cp = np.int32(S[y, x, kbest - 1])  # disparity d + 1
                 if two:
                     cm += np.int32(S2[y, x, kbest + 1])
                     cp += np.int32(S2[y, x, kbest - 1])
@@ -240,7 +271,7 @@ def _lr_check(disp, disp_right, max_diff, edge_radius, edge_spread):
                 hi = d
                 for k in range(max(0, x - edge_radius), min(w, x + edge_radius + 1)):
                     v = row[k]
-                    if v < lo:            # NaN compares false
+                    if v < lo:  # NaN compares false
                         lo = v
                     if v > hi:
                         hi = v
@@ -258,10 +289,19 @@ def p2_table(p1: int, p2: int, p2_gamma: float) -> np.ndarray:
     return np.maximum(np.rint(tab), p1 + 1).astype(np.int16)
 
 
-def sgm(cost: np.ndarray, image: np.ndarray, *, P1: int = 10, P2: int = 120,
-        p2_gamma: float = 0.0, min_disparity: int = 0,
-        descending: bool = False, workspace: dict | None = None,
-        threads: int = 1, subpixel: str = "equiangular") -> tuple[np.ndarray, np.ndarray]:
+def sgm(
+    cost: np.ndarray,
+    image: np.ndarray,
+    *,
+    P1: int = 10,
+    P2: int = 120,
+    p2_gamma: float = 0.0,
+    min_disparity: int = 0,
+    descending: bool = False,
+    workspace: dict | None = None,
+    threads: int = 1,
+    subpixel: str = "equiangular",
+) -> tuple[np.ndarray, np.ndarray]:
     """8-path SGM with winner-take-all and sub-pixel interpolation.
 
     cost: (H, W, D) uint8 matching cost, ``cost[y, x, k]`` for disparity ``min_disparity + k``
@@ -281,7 +321,9 @@ def sgm(cost: np.ndarray, image: np.ndarray, *, P1: int = 10, P2: int = 120,
     if cost.ndim != 3 or cost.dtype != np.uint8:
         raise ValueError(f"cost must be an (H, W, D) uint8 volume, got {cost.dtype} {cost.shape}")
     if img.shape != cost.shape[:2] or img.dtype != np.uint8:
-        raise ValueError(f"image must be uint8 of shape {cost.shape[:2]}, got {img.dtype} {img.shape}")
+        raise ValueError(
+            f"image must be uint8 of shape {cost.shape[:2]}, got {img.dtype} {img.shape}"
+        )
     if not (0 < P1 < P2 <= 3000):  # 8 (255 + P2) must fit int16
         raise ValueError(f"SGM penalties need 0 < P1 < P2 <= 3000, got P1={P1}, P2={P2}")
     if not descending:
@@ -300,8 +342,10 @@ def sgm(cost: np.ndarray, image: np.ndarray, *, P1: int = 10, P2: int = 120,
         # the two sweeps side by side, each into its own volume (one more H W D uint16)
         S2 = _buffer(workspace, "S2", (h, w, nd), np.uint16)
         with ThreadPoolExecutor(2) as pool:
-            jobs = [pool.submit(_sweep_forward, cost, img, p1, tab, S),
-                    pool.submit(_sweep_backward, cost, img, p1, tab, S2, False)]
+            jobs = [
+                pool.submit(_sweep_forward, cost, img, p1, tab, S),
+                pool.submit(_sweep_backward, cost, img, p1, tab, S2, False),
+            ]
             for j in jobs:
                 j.result()
         _winner_take_all(S, S2, True, d0, disp, disp_right, sp)
@@ -325,30 +369,37 @@ def _buffer(workspace: dict | None, name: str, shape: tuple, dtype) -> np.ndarra
 @dataclass(frozen=True)
 class MatchParams:
     """Matcher settings; the defaults are tuned on Middlebury teddy (see tests/stereo)."""
-    prefilter_sigma: float = 0.6               # pixels; Gaussian blur before Census (noise)
-    census_window: tuple[int, int] = (9, 7)    # (width, height), pixels
-    census_threshold: int = 0                  # grey levels (variant "center")
-    census_variant: str = "center"             # "center" | "mean"
-    P1: int = 12                               # Hamming units (of 63 bits at 9x7)
+
+    prefilter_sigma: float = 0.6  # pixels; Gaussian blur before Census (noise)
+    census_window: tuple[int, int] = (9, 7)  # (width, height), pixels
+    census_threshold: int = 0  # grey levels (variant "center")
+    census_variant: str = "center"  # "center" | "mean"
+    P1: int = 12  # Hamming units (of 63 bits at 9x7)
     P2: int = 250
-    p2_gamma: float = 10.0                     # grey levels; 0 = constant P2
-    lr_max_diff: int = 3                       # pixels; < 0 switches the check off
+    p2_gamma: float = 10.0  # grey levels; 0 = constant P2
+    lr_max_diff: int = 3  # pixels; < 0 switches the check off
     # near a disparity step (the left disparity spans > lr_edge_spread px within
     # lr_edge_radius columns) the check allows only 0.5 px: SGM bridges occlusions with
     # ramps that a loose check lets through. 0 = off: on teddy's slanted surfaces it
     # invalidates 11.5 % instead of 3 %; the stereo node turns it on for the testbed
     # (radius 4, the Census window's half width), where 1 px is 12-25 mm of height
-    lr_edge_radius: int = 0                    # pixels
-    lr_edge_spread: float = 1.5                # pixels
-    speckle_size: int = 50                     # pixels; regions smaller than this are removed
-    speckle_range: float = 3.0                 # pixels, disparity step inside a region
-    threads: int = 1                           # 2: the two SGM sweeps side by side
-    subpixel: str = "equiangular"              # | "parabola"
-    subpixel_radius: int = 3                   # px; > 0: refine on the window cost (subpixel.py)
+    lr_edge_radius: int = 0  # pixels
+    lr_edge_spread: float = 1.5  # pixels
+    speckle_size: int = 50  # pixels; regions smaller than this are removed
+    speckle_range: float = 3.0  # pixels, disparity step inside a region
+    threads: int = 1  # 2: the two SGM sweeps side by side
+    subpixel: str = "equiangular"  # | "parabola"
+    subpixel_radius: int = 3  # px; > 0: refine on the window cost (subpixel.py)
 
 
-def match(left: np.ndarray, right: np.ndarray, n_disparities: int, min_disparity: int = 0,
-          params: MatchParams = MatchParams(), workspace: dict | None = None) -> np.ndarray:
+def match(
+    left: np.ndarray,
+    right: np.ndarray,
+    n_disparities: int,
+    min_disparity: int = 0,
+    params: MatchParams = MatchParams(),
+    workspace: dict | None = None,
+) -> np.ndarray:
     """Dense left disparity of a rectified pair: Census, 8-path SGM, LR check, speckle removal.
 
     left, right: (H, W) uint8 grey, rectified (a scene point at left column x is at right
@@ -360,7 +411,9 @@ def match(left: np.ndarray, right: np.ndarray, n_disparities: int, min_disparity
     left = np.asarray(left)
     right = np.asarray(right)
     if left.ndim != 2 or left.shape != right.shape:
-        raise ValueError(f"match needs two grey images of one shape, got {left.shape} and {right.shape}")
+        raise ValueError(
+            f"match needs two grey images of one shape, got {left.shape} and {right.shape}"
+        )
     if left.dtype != np.uint8 or right.dtype != np.uint8:
         raise ValueError(f"match needs uint8 images, got {left.dtype} and {right.dtype}")
     if n_disparities < 2:
@@ -380,17 +433,37 @@ def _match(left, right, n_disparities, min_disparity, params, workspace):
     if p.prefilter_sigma > 0:
         left = cv2.GaussianBlur(left, (0, 0), p.prefilter_sigma)
         right = cv2.GaussianBlur(right, (0, 0), p.prefilter_sigma)
-    cl = census_transform(left, p.census_window, threshold=p.census_threshold, variant=p.census_variant)
-    cr = census_transform(right, p.census_window, threshold=p.census_threshold, variant=p.census_variant)
+    cl = census_transform(
+        left, p.census_window, threshold=p.census_threshold, variant=p.census_variant
+    )
+    cr = census_transform(
+        right, p.census_window, threshold=p.census_threshold, variant=p.census_variant
+    )
     h, w = left.shape
-    cost = hamming_cost(cl, cr, n_disparities, min_disparity, descending=True,
-                        out=_buffer(workspace, "cost", (h, w, int(n_disparities)), np.uint8))
-    disp, disp_right = sgm(cost, left, P1=p.P1, P2=p.P2, p2_gamma=p.p2_gamma,
-                           min_disparity=min_disparity, descending=True, workspace=workspace,
-                           threads=p.threads, subpixel=p.subpixel)
+    cost = hamming_cost(
+        cl,
+        cr,
+        n_disparities,
+        min_disparity,
+        descending=True,
+        out=_buffer(workspace, "cost", (h, w, int(n_disparities)), np.uint8),
+    )
+    disp, disp_right = sgm(
+        cost,
+        left,
+        P1=p.P1,
+        P2=p.P2,
+        p2_gamma=p.p2_gamma,
+        min_disparity=min_disparity,
+        descending=True,
+        workspace=workspace,
+        threads=p.threads,
+        subpixel=p.subpixel,
+    )
     if p.lr_max_diff >= 0:
-        _lr_check(disp, disp_right, int(p.lr_max_diff), int(p.lr_edge_radius),
-                  float(p.lr_edge_spread))
+        _lr_check(
+            disp, disp_right, int(p.lr_max_diff), int(p.lr_edge_radius), float(p.lr_edge_spread)
+        )
     if p.subpixel_radius > 0:
         refine_subpixel(disp, cost, min_disparity, p.subpixel_radius)
     del cost
@@ -406,7 +479,9 @@ def remove_speckles(disp: np.ndarray, max_size: int, max_diff: float) -> np.ndar
     (cv2.filterSpeckles on the disparity in 1/16 pixel).
     """
     if disp.dtype != np.float32 or disp.ndim != 2:
-        raise ValueError(f"remove_speckles needs a 2-D float32 disparity, got {disp.dtype} {disp.shape}")
+        raise ValueError(
+            f"remove_speckles needs a 2-D float32 disparity, got {disp.dtype} {disp.shape}"
+        )
     d16 = _fixed16(disp)
     cv2.filterSpeckles(d16, -1, int(max_size), int(round(max_diff * 16)))
     _invalidate(disp, d16)
@@ -418,7 +493,7 @@ def _fixed16(disp):
     """Disparity in 1/16 px, shifted so that every valid one is >= 1 (-1 invalid): int16."""
     lo = np.inf
     for v in disp.ravel():
-        if v < lo:           # NaN compares false
+        if v < lo:  # NaN compares false
             lo = v
     out = np.empty(disp.shape, np.int16)
     for y in range(disp.shape[0]):

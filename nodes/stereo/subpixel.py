@@ -6,6 +6,7 @@ rings where the terrain crosses integer disparities). Fitting instead the raw Ce
 summed over a small window (box, (2r + 1)^2 pixels) at d - 1, d, d + 1 halves the
 disparity error on the testbed (see tests/stereo/test_sim.py and the bench).
 """
+
 from __future__ import annotations
 
 import numba as nb
@@ -21,8 +22,8 @@ def _box_refine(cost, r, disp, d0):
     row refines its pixels at once (_refine_pixel), so no summed volume is stored."""
     h, w, nd = cost.shape
     n = 2 * r + 1
-    ring = np.zeros((n, w, nd), np.int16)      # horizontal sums of the window's rows
-    col = np.zeros((w, nd), np.int16)          # their running vertical sum
+    ring = np.zeros((n, w, nd), np.int16)  # horizontal sums of the window's rows
+    col = np.zeros((w, nd), np.int16)  # their running vertical sum
     acc = np.zeros(nd, np.int16)
     for yy in range(h + r):
         if yy < h:
@@ -64,20 +65,21 @@ def _refine_pixel(disp, col, y, x, d0, nd):
     if np.isnan(d):
         return
     di = int(np.floor(d + 0.5))
-    k = d0 + nd - 1 - di                  # the volume is disparity-descending
+    k = d0 + nd - 1 - di  # the volume is disparity-descending
     if k < 1 or k > nd - 2:
         return
     c0 = np.int32(col[x, k])
-    cm = np.int32(col[x, k + 1])          # disparity di - 1
-    cp = np.int32(col[x, k - 1])          # disparity di + 1
+    cm = np.int32(col[x, k + 1])  # disparity di - 1
+    cp = np.int32(col[x, k - 1])  # disparity di + 1
     if c0 > cm or c0 > cp:
-        return                            # not a local minimum here: keep SGM's
+        return  # not a local minimum here: keep SGM's
     den = max(cm, cp) - c0
     disp[y, x] = di + (0.5 * (cm - cp) / den if den > 0 else 0.0)
 
 
-def refine_subpixel(disp: np.ndarray, cost: np.ndarray, min_disparity: int,
-                    radius: int = 3) -> np.ndarray:
+def refine_subpixel(
+    disp: np.ndarray, cost: np.ndarray, min_disparity: int, radius: int = 3
+) -> np.ndarray:
     """Sub-pixel disparity from the matching cost, in place.
 
     disp: (H, W) float32 pixels, NaN invalid (left unchanged); cost: (H, W, D) uint8
@@ -88,8 +90,15 @@ def refine_subpixel(disp: np.ndarray, cost: np.ndarray, min_disparity: int,
     """
     if not 0 <= radius <= 5:
         raise ValueError(f"refine_subpixel: radius must be 0..5 pixels, got {radius}")
-    if cost.ndim != 3 or cost.dtype != np.uint8 or cost.shape[:2] != disp.shape or disp.dtype != np.float32:
-        raise ValueError(f"refine_subpixel: need disp (H, W) float32 and cost (H, W, D) uint8, got "
-                         f"{disp.dtype} {disp.shape} and {cost.dtype} {cost.shape}")
+    if (
+        cost.ndim != 3
+        or cost.dtype != np.uint8
+        or cost.shape[:2] != disp.shape
+        or disp.dtype != np.float32
+    ):
+        raise ValueError(
+            f"refine_subpixel: need disp (H, W) float32 and cost (H, W, D) uint8, got "
+            f"{disp.dtype} {disp.shape} and {cost.dtype} {cost.shape}"
+        )
     _box_refine(np.ascontiguousarray(cost), int(radius), disp, int(min_disparity))
     return disp

@@ -11,20 +11,23 @@ as it comes. A slow WebSocket client loses its oldest messages in the server's b
 (``backlog``), never the chain's. ``${run_dir}/viewer/<name>.json`` gives the address
 (``{"host", "port", "url"}``), with ``port = 0`` the one the system chose.
 """
+
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
 
 PARAMS = {
-    "host": (str, "127.0.0.1"),   # 0.0.0.0 (or the lab network's address) opens it to the lab
-    "port": (int, 8765),          # 0: any free port (written to ${run_dir}/viewer/<name>.json)
-    "max_px": (int, 512),         # images shrunk to this longer side (0: full size)
-    "period_s": (float, 0.1),     # latest-only slots sent this often
-    "calibration": (str, ""),     # the rig's calibration.json: camera calibrations for the image panels
-    "backlog": (int, 64),         # messages buffered per WebSocket client before the oldest is dropped
+    "host": (str, "127.0.0.1"),  # 0.0.0.0 (or the lab network's address) opens it to the lab
+    "port": (int, 8765),  # 0: any free port (written to ${run_dir}/viewer/<name>.json)
+    "max_px": (int, 512),  # images shrunk to this longer side (0: full size)
+    "period_s": (float, 0.1),  # latest-only slots sent this often
+    "calibration": (
+        str,
+        "",
+    ),  # the rig's calibration.json: camera calibrations for the image panels
+    "backlog": (int, 64),  # messages buffered per WebSocket client before the oldest is dropped
 }
 
 
@@ -55,9 +58,13 @@ def main(argv=None) -> int:
     node = Node("viewer", PARAMS, argv)
     p = node.params
     try:
-        server = foxglove.start_server(name=f"regolab {node.name}", host=p["host"], port=p["port"],
-                                       message_backlog_size=max(1, p["backlog"]))
-    except Exception as e:         # the port is taken, the address is not this host's
+        server = foxglove.start_server(
+            name=f"regolab {node.name}",
+            host=p["host"],
+            port=p["port"],
+            message_backlog_size=max(1, p["backlog"]),
+        )
+    except Exception as e:  # the port is taken, the address is not this host's
         node.log.error("cannot serve the viewer on %s:%s: %s", p["host"], p["port"], e)
         return 2
     where = {"host": p["host"], "port": server.port, "url": f"ws://{p['host']}:{server.port}"}
@@ -73,8 +80,10 @@ def main(argv=None) -> int:
         if ch is None:
             enc, data = schema_data(v.schema, v.encoding)
             ch = channels[(v.topic, v.schema)] = foxglove.Channel(
-                v.topic, schema=foxglove.Schema(name=v.schema, encoding=enc, data=data),
-                message_encoding=v.encoding)
+                v.topic,
+                schema=foxglove.Schema(name=v.schema, encoding=enc, data=data),
+                message_encoding=v.encoding,
+            )
         ch.log(v.data, log_time=ns)
         sent += 1
 
@@ -90,6 +99,7 @@ def main(argv=None) -> int:
                 continue
             if ev.msg.type == "camera_frame" and rig is None and p["calibration"]:
                 from nodes.calibration import CalibrationError, load_calibration
+
                 try:
                     rig = load_calibration(p["calibration"])
                 except CalibrationError as e:
@@ -98,8 +108,10 @@ def main(argv=None) -> int:
             now = time.time_ns()
             try:
                 vs = views(ev.msg, ev.topic, now, rig, max_px=p["max_px"], bayer=False)
-            except Exception as e:     # a message this viewer cannot show must not end it
-                node.log.warning("cannot show %s on %s: %s: %s", ev.msg.type, ev.topic, type(e).__name__, e)
+            except Exception as e:  # a message this viewer cannot show must not end it
+                node.log.warning(
+                    "cannot show %s on %s: %s: %s", ev.msg.type, ev.topic, type(e).__name__, e
+                )
                 continue
             for v in vs:
                 if v.encoding == JSON:
@@ -107,8 +119,12 @@ def main(argv=None) -> int:
                 else:
                     slots.put((v.topic, v.key), (v, now))  # cam0's transforms do not replace cam1's
     finally:
-        node.log.info("sent %d viewer message(s); %d replaced by newer ones before they went out; "
-                      "%.1f s CPU", sent, slots.replaced, time.process_time())
+        node.log.info(
+            "sent %d viewer message(s); %d replaced by newer ones before they went out; %.1f s CPU",
+            sent,
+            slots.replaced,
+            time.process_time(),
+        )
         server.stop()
     return 0
 

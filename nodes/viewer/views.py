@@ -22,11 +22,12 @@ parent (translation = the child's origin in parent coordinates, rotation = its a
 camera frames are OpenCV's optical axes (x right, y down, z forward), which Foxglove's
 ``CameraCalibration`` assumes too.
 """
+
 from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 
@@ -36,7 +37,7 @@ PROTOBUF = "protobuf"
 JSON = "json"
 TF_TOPIC = "/tf"
 BIN, BEAM, LANDER = "bin", "beam", "lander_camera"
-JSON_PREFIX = "regolab."      # JSON schema names: regolab.<message type>
+JSON_PREFIX = "regolab."  # JSON schema names: regolab.<message type>
 
 
 @dataclass(frozen=True)
@@ -45,6 +46,7 @@ class View:
     ``foxglove.RawImage``, or a regolab type for JSON), ``encoding`` (``protobuf`` | ``json``)
     and the serialized ``data``; ``key`` tells views of one topic apart that are not newer
     versions of each other (on ``/tf``: the child frames)."""
+
     topic: str
     schema: str
     encoding: str
@@ -58,31 +60,47 @@ class ViewError(ValueError):
 
 # --- schemas ---------------------------------------------------------------------------------
 
+
 def _pb():
     # imported on first use: a node that never shows anything does not pay for protobuf
-    from foxglove_schemas_protobuf import (CameraCalibration_pb2, FrameTransforms_pb2, Grid_pb2,
-                                           PackedElementField_pb2, RawImage_pb2)
-    return {"foxglove.RawImage": RawImage_pb2.RawImage,
-            "foxglove.CameraCalibration": CameraCalibration_pb2.CameraCalibration,
-            "foxglove.FrameTransforms": FrameTransforms_pb2.FrameTransforms,
-            "foxglove.Grid": Grid_pb2.Grid,
-            "foxglove.PackedElementField": PackedElementField_pb2.PackedElementField}
+    from foxglove_schemas_protobuf import (
+        CameraCalibration_pb2,
+        FrameTransforms_pb2,
+        Grid_pb2,
+        PackedElementField_pb2,
+        RawImage_pb2,
+    )
+
+    return {
+        "foxglove.RawImage": RawImage_pb2.RawImage,
+        "foxglove.CameraCalibration": CameraCalibration_pb2.CameraCalibration,
+        "foxglove.FrameTransforms": FrameTransforms_pb2.FrameTransforms,
+        "foxglove.Grid": Grid_pb2.Grid,
+        "foxglove.PackedElementField": PackedElementField_pb2.PackedElementField,
+    }
 
 
-@lru_cache(maxsize=None)
+@cache
 def schema_data(name: str, encoding: str) -> tuple[str, bytes]:
     """(schema encoding, schema bytes) of a view schema: a protobuf FileDescriptorSet with
     every dependency (what MCAP and the WebSocket protocol carry), or a JSON schema."""
     if encoding == PROTOBUF:
         from mcap_protobuf.schema import build_file_descriptor_set
+
         return "protobuf", build_file_descriptor_set(_pb()[name]).SerializeToString()
     if encoding == JSON:
         return "jsonschema", json.dumps(json_schema(name)).encode()
     raise ViewError(f"unknown view encoding {encoding!r} (protobuf, json)")
 
 
-_JSON_TYPES = {str: "string", int: "integer", float: "number", bool: "boolean", list: "array",
-               dict: "object"}
+_JSON_TYPES = {
+    str: "string",
+    int: "integer",
+    float: "number",
+    bool: "boolean",
+    list: "array",
+    dict: "object",
+}
 
 
 def json_schema(mtype: str) -> dict:
@@ -97,15 +115,21 @@ def json_schema(mtype: str) -> dict:
         ts = t if isinstance(t, tuple) else (t,)
         kinds = sorted({_JSON_TYPES.get(x, "string") for x in ts})
         props[name] = {"type": kinds[0] if len(kinds) == 1 else kinds}
-    return {"title": mtype, "type": "object", "properties": props,
-            "required": sorted(n for n in s.fields if n not in s.optional)}
+    return {
+        "title": mtype,
+        "type": "object",
+        "properties": props,
+        "required": sorted(n for n in s.fields if n not in s.optional),
+    }
 
 
 # --- pure helpers ----------------------------------------------------------------------------
 
+
 def quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
     """(x, y, z, w) of the rotation matrix ``R`` (3x3, proper)."""
     from scipy.spatial.transform import Rotation
+
     return tuple(float(v) for v in Rotation.from_matrix(np.asarray(R, np.float64)).as_quat())
 
 
@@ -116,6 +140,7 @@ def downscale(img: np.ndarray, max_px: int) -> tuple[np.ndarray, float]:
     if max_px <= 0 or max(h, w) <= max_px:
         return img, 1.0
     import cv2
+
     s = max_px / max(h, w)
     size = (max(1, round(w * s)), max(1, round(h * s)))
     out = cv2.resize(np.ascontiguousarray(img), size, interpolation=cv2.INTER_AREA)
@@ -142,24 +167,39 @@ def raw_image(img: np.ndarray, frame_id: str, stamp_ns: int, encoding: str | Non
     mono8 / mono16 by dtype."""
     img = np.ascontiguousarray(img)
     if img.ndim != 2 or img.dtype not in (np.uint8, np.uint16):
-        raise ViewError(f"{frame_id}: an image must be 2-D uint8 or uint16, got {img.dtype} {img.shape}")
+        raise ViewError(
+            f"{frame_id}: an image must be 2-D uint8 or uint16, got {img.dtype} {img.shape}"
+        )
     if encoding is None:
         encoding = "mono8" if img.dtype == np.uint8 else "mono16"
-    m = _pb()["foxglove.RawImage"](frame_id=frame_id, width=img.shape[1], height=img.shape[0],
-                                   encoding=encoding, step=img.strides[0], data=img.tobytes())
+    m = _pb()["foxglove.RawImage"](
+        frame_id=frame_id,
+        width=img.shape[1],
+        height=img.shape[0],
+        encoding=encoding,
+        step=img.strides[0],
+        data=img.tobytes(),
+    )
     return _stamp(m, stamp_ns)
 
 
-def camera_calibration(K: np.ndarray, dist: np.ndarray, width: int, height: int, frame_id: str,
-                       stamp_ns: int):
+def camera_calibration(
+    K: np.ndarray, dist: np.ndarray, width: int, height: int, frame_id: str, stamp_ns: int
+):
     """A ``foxglove.CameraCalibration`` (plumb_bob = OpenCV's k1 k2 p1 p2 k3) of a camera."""
     K = np.asarray(K, np.float64)
     P = np.zeros((3, 4))
     P[:, :3] = K
     m = _pb()["foxglove.CameraCalibration"](
-        frame_id=frame_id, width=int(width), height=int(height), distortion_model="plumb_bob",
-        D=[float(v) for v in np.asarray(dist).ravel()], K=K.ravel().tolist(),
-        R=np.eye(3).ravel().tolist(), P=P.ravel().tolist())
+        frame_id=frame_id,
+        width=int(width),
+        height=int(height),
+        distortion_model="plumb_bob",
+        D=[float(v) for v in np.asarray(dist).ravel()],
+        K=K.ravel().tolist(),
+        R=np.eye(3).ravel().tolist(),
+        P=P.ravel().tolist(),
+    )
     return _stamp(m, stamp_ns)
 
 
@@ -178,7 +218,9 @@ def transforms(items: list[tuple[str, str, np.ndarray, np.ndarray]], stamp_ns: i
     return ft
 
 
-def height_grid(height: np.ndarray, x0: float, y_top: float, res: float, frame_id: str, stamp_ns: int):
+def height_grid(
+    height: np.ndarray, x0: float, y_top: float, res: float, frame_id: str, stamp_ns: int
+):
     """A ``foxglove.Grid`` of a north-up height raster (rows, cols) float32 m whose top-left
     corner is (x0, y_top), cells ``res`` m: row 0 of the grid is the southern row, as
     Foxglove lays rows along +y."""
@@ -186,8 +228,9 @@ def height_grid(height: np.ndarray, x0: float, y_top: float, res: float, frame_i
     rows, cols = h.shape
     pb = _pb()
     F = pb["foxglove.PackedElementField"]
-    g = pb["foxglove.Grid"](frame_id=frame_id, column_count=cols, row_stride=cols * 4, cell_stride=4,
-                            data=h.tobytes())
+    g = pb["foxglove.Grid"](
+        frame_id=frame_id, column_count=cols, row_stride=cols * 4, cell_stride=4, data=h.tobytes()
+    )
     g.cell_size.x = g.cell_size.y = float(res)
     g.pose.position.x, g.pose.position.y = float(x0), float(y_top) - rows * float(res)
     g.pose.orientation.w = 1.0
@@ -196,8 +239,12 @@ def height_grid(height: np.ndarray, x0: float, y_top: float, res: float, frame_i
 
 
 def json_view(topic: str, mtype: str, fields: dict) -> View:
-    return View(f"/{topic.strip('/')}/{mtype}", JSON_PREFIX + mtype, JSON,
-                json.dumps(fields, default=_jsonable, separators=(",", ":")).encode())
+    return View(
+        f"/{topic.strip('/')}/{mtype}",
+        JSON_PREFIX + mtype,
+        JSON,
+        json.dumps(fields, default=_jsonable, separators=(",", ":")).encode(),
+    )
 
 
 def _jsonable(v):
@@ -212,12 +259,19 @@ def _jsonable(v):
 
 # --- a message's views -----------------------------------------------------------------------
 
+
 def _at(topic: str, name: str, m) -> View:
-    key = ",".join(t.child_frame_id for t in m.transforms) if name == "foxglove.FrameTransforms" else ""
+    key = (
+        ",".join(t.child_frame_id for t in m.transforms)
+        if name == "foxglove.FrameTransforms"
+        else ""
+    )
     return View(topic, name, PROTOBUF, m.SerializeToString(), key)
 
 
-def views(msg, topic: str, stamp_ns: int, rig=None, max_px: int = 0, bayer: bool = True) -> list[View]:
+def views(
+    msg, topic: str, stamp_ns: int, rig=None, max_px: int = 0, bayer: bool = True
+) -> list[View]:
     """The views of the regolab message ``msg`` received on ``topic`` at ``stamp_ns`` (ns
     since the epoch): see the module's table. ``rig`` (``nodes.calibration.Rig``) adds the
     camera calibrations; ``max_px`` > 0 shrinks images to that longer side (the live view);
@@ -226,26 +280,47 @@ def views(msg, topic: str, stamp_ns: int, rig=None, max_px: int = 0, bayer: bool
     if t == "camera_frame":
         return _frame_views(f, a, stamp_ns, rig, max_px, bayer)
     if t == "axis_state":
-        return [_at(TF_TOPIC, "foxglove.FrameTransforms",
-                    transforms([(BIN, BEAM, np.eye(3), (float(f["position"]), 0.0, 0.0))], stamp_ns)),
-                json_view(topic, t, f)]
+        return [
+            _at(
+                TF_TOPIC,
+                "foxglove.FrameTransforms",
+                transforms([(BIN, BEAM, np.eye(3), (float(f["position"]), 0.0, 0.0))], stamp_ns),
+            ),
+            json_view(topic, t, f),
+        ]
     if t == "camera_pose":
         child = f"{f['quality']}/{f['station']}_{f['camera']}"
-        return [_at(TF_TOPIC, "foxglove.FrameTransforms",
-                    transforms([(BIN, child, a["R"], a["C"])], stamp_ns)),
-                json_view(topic, t, f)]
+        return [
+            _at(
+                TF_TOPIC,
+                "foxglove.FrameTransforms",
+                transforms([(BIN, child, a["R"], a["C"])], stamp_ns),
+            ),
+            json_view(topic, t, f),
+        ]
     if t == "dem_update":
         out = [json_view(topic, t, f)]
         if a.get("height") is not None:
-            out.append(_at(f"/fusion/dem/{f['pass_id']}", "foxglove.Grid",
-                           height_grid(a["height"], f["x0"], f["y0"], f["resolution"], BIN, stamp_ns)))
+            out.append(
+                _at(
+                    f"/fusion/dem/{f['pass_id']}",
+                    "foxglove.Grid",
+                    height_grid(a["height"], f["x0"], f["y0"], f["resolution"], BIN, stamp_ns),
+                )
+            )
         return out
     if t == "lander_image":
         img, s = downscale(a["image"], max_px)
         parent = msg.header.frame_id or "site_enu"
-        return [_at("/lander/image", "foxglove.RawImage", raw_image(img, LANDER, stamp_ns, "mono16")),
-                _at(TF_TOPIC, "foxglove.FrameTransforms", transforms([(parent, LANDER, a["R"], a["C"])], stamp_ns)),
-                json_view(topic, t, f)]
+        return [
+            _at("/lander/image", "foxglove.RawImage", raw_image(img, LANDER, stamp_ns, "mono16")),
+            _at(
+                TF_TOPIC,
+                "foxglove.FrameTransforms",
+                transforms([(parent, LANDER, a["R"], a["C"])], stamp_ns),
+            ),
+            json_view(topic, t, f),
+        ]
     return [json_view(topic, t, f)]
 
 
@@ -271,8 +346,13 @@ def _frame_views(f: dict, a: dict, stamp_ns: int, rig, max_px: int, bayer: bool)
     x = float(f["x_axis"])
     # the beam frame is the bin frame shifted along x by the axis position (nodes/calibration.py)
     R, C = np.asarray(a["R"]), np.asarray(a["C"], np.float64) - (x, 0.0, 0.0)
-    out = [_at(TF_TOPIC, "foxglove.FrameTransforms",
-               transforms([(BIN, BEAM, np.eye(3), (x, 0.0, 0.0)), (BEAM, cam, R, C)], stamp_ns))]
+    out = [
+        _at(
+            TF_TOPIC,
+            "foxglove.FrameTransforms",
+            transforms([(BIN, BEAM, np.eye(3), (x, 0.0, 0.0)), (BEAM, cam, R, C)], stamp_ns),
+        )
+    ]
     gray, s = downscale(a["gray"], max_px)
     out.append(_at(f"/camera/{cam}/gray", "foxglove.RawImage", raw_image(gray, cam, stamp_ns)))
     model = None
@@ -283,15 +363,29 @@ def _frame_views(f: dict, a: dict, stamp_ns: int, rig, max_px: int, bayer: bool)
             model = None
     if model is not None:
         half = model.half()
-        out.append(_at(f"/camera/{cam}/gray/calibration", "foxglove.CameraCalibration",
-                       camera_calibration(scaled_K(half.K, s), half.dist, gray.shape[1], gray.shape[0],
-                                          cam, stamp_ns)))
+        out.append(
+            _at(
+                f"/camera/{cam}/gray/calibration",
+                "foxglove.CameraCalibration",
+                camera_calibration(
+                    scaled_K(half.K, s), half.dist, gray.shape[1], gray.shape[0], cam, stamp_ns
+                ),
+            )
+        )
     mosaic = a.get("bayer")
     if bayer and mosaic is not None:
         enc = mosaic_encoding(f.get("bayer_pattern"), mosaic.dtype)
-        out.append(_at(f"/camera/{cam}/bayer", "foxglove.RawImage", raw_image(mosaic, cam, stamp_ns, enc)))
+        out.append(
+            _at(f"/camera/{cam}/bayer", "foxglove.RawImage", raw_image(mosaic, cam, stamp_ns, enc))
+        )
         if model is not None:
-            out.append(_at(f"/camera/{cam}/bayer/calibration", "foxglove.CameraCalibration",
-                           camera_calibration(model.K, model.dist, mosaic.shape[1], mosaic.shape[0],
-                                              cam, stamp_ns)))
+            out.append(
+                _at(
+                    f"/camera/{cam}/bayer/calibration",
+                    "foxglove.CameraCalibration",
+                    camera_calibration(
+                        model.K, model.dist, mosaic.shape[1], mosaic.shape[0], cam, stamp_ns
+                    ),
+                )
+            )
     return out

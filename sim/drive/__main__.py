@@ -1,4 +1,5 @@
 """``python -m sim.drive``: one simulated CiA 402 drive process on a CAN bus."""
+
 from __future__ import annotations
 
 import argparse
@@ -16,22 +17,33 @@ PARAMS = {
     "eds": (str, EDS_DEFAULT),
     "heartbeat_ms": (int, 100),
     "tick_s": (float, 0.005),
-    "phys_m": (float, 0.3),            # where the axis stands at power-on (from the switch)
+    "phys_m": (float, 0.3),  # where the axis stands at power-on (from the switch)
     "counts_per_metre": (float, 100000.0),
     "state_file": (str, ""),
 }
 
 
-def _run(params: dict, log) -> "SimDrive":
+def _run(params: dict, log) -> SimDrive:
     from nodes.motion.canbus import open_bus
     from sim.drive.node import SimDrive
+
     bus = open_bus(params["interface"], params["channel"], stamp_frames=True)
-    drive = SimDrive(bus, params["node_id"], params["eds"],
-                     phys_counts=params["phys_m"] * params["counts_per_metre"],
-                     heartbeat_ms=params["heartbeat_ms"], tick_s=params["tick_s"],
-                     state_file=params["state_file"] or None)
-    log.info("drive node %d on %s %s from %s", params["node_id"], params["interface"],
-             params["channel"], params["eds"])
+    drive = SimDrive(
+        bus,
+        params["node_id"],
+        params["eds"],
+        phys_counts=params["phys_m"] * params["counts_per_metre"],
+        heartbeat_ms=params["heartbeat_ms"],
+        tick_s=params["tick_s"],
+        state_file=params["state_file"] or None,
+    )
+    log.info(
+        "drive node %d on %s %s from %s",
+        params["node_id"],
+        params["interface"],
+        params["channel"],
+        params["eds"],
+    )
     return drive
 
 
@@ -42,6 +54,7 @@ def main(argv=None) -> int:
         Node = None
     if Node is not None:
         import threading
+
         node = Node("drive", PARAMS, argv)
         logging.getLogger("canopen").setLevel(logging.WARNING)
         drive = _run(node.params, node.log)
@@ -58,8 +71,13 @@ def main(argv=None) -> int:
         return 0
     ap = argparse.ArgumentParser("python -m sim.drive")
     for name, (typ, default) in PARAMS.items():
-        ap.add_argument("--" + name.replace("_", "-"), dest=name, type=typ, default=default,
-                        required=default is None)
+        ap.add_argument(
+            "--" + name.replace("_", "-"),
+            dest=name,
+            type=typ,
+            default=default,
+            required=default is None,
+        )
     params = vars(ap.parse_args(argv))
     logging.basicConfig(level=logging.INFO, format="%(asctime)s drive %(levelname)s %(message)s")
     logging.getLogger("canopen").setLevel(logging.WARNING)

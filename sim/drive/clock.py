@@ -11,13 +11,14 @@ that handled every frame at once.
 
 Times are in seconds on the bus clock (``time.time()``: the hub stamps frames with it).
 """
+
 from __future__ import annotations
 
 import copy
 import logging
 import math
 from collections import deque
-from typing import Callable
+from collections.abc import Callable
 
 from sim.drive.model import DriveModel, Params
 
@@ -40,8 +41,16 @@ class Timeline:
     ``late_inputs``).
     """
 
-    def __init__(self, model: DriveModel, params: Callable[[], Params], t0: float, *,
-                 step_s: float = 0.001, horizon_s: float = 2.0, snapshot_every: int = 5):
+    def __init__(
+        self,
+        model: DriveModel,
+        params: Callable[[], Params],
+        t0: float,
+        *,
+        step_s: float = 0.001,
+        horizon_s: float = 2.0,
+        snapshot_every: int = 5,
+    ):
         self.model = model
         self.params = params
         self.step_s = float(step_s)
@@ -51,8 +60,8 @@ class Timeline:
         self._snaps: deque[tuple[float, DriveModel]] = deque([(self.t, _copy(model))])
         self._inputs: list[tuple[float, int, Callable[[DriveModel], None]]] = []
         self._seq = 0
-        self.late_inputs = 0            # inputs older than the horizon (the process was starved)
-        self.max_input_lag_s = 0.0      # how far behind the newest time an input was applied
+        self.late_inputs = 0  # inputs older than the horizon (the process was starved)
+        self.max_input_lag_s = 0.0  # how far behind the newest time an input was applied
 
     # --- the grid ------------------------------------------------------------------------
     def _grid_floor(self, t: float) -> float:
@@ -113,8 +122,13 @@ class Timeline:
         if t <= oldest:
             if t < oldest:
                 self.late_inputs += 1
-                log.warning("input %.3f s behind the drive's clock, beyond its %.1f s horizon: "
-                            "applied %.3f s late", self.t - t, self.horizon_s, oldest - t)
+                log.warning(
+                    "input %.3f s behind the drive's clock, beyond its %.1f s horizon: "
+                    "applied %.3f s late",
+                    self.t - t,
+                    self.horizon_s,
+                    oldest - t,
+                )
             t = oldest + 1e-6
         self._seq += 1
         entry = (t, self._seq, fn)
@@ -122,7 +136,7 @@ class Timeline:
         if t >= self.t:
             self.t = self._step_to(self.model, self.t, t, snaps=True)
             fn(self.model)
-            if self._snaps[-1][0] == t:            # taken on the way, before the input
+            if self._snaps[-1][0] == t:  # taken on the way, before the input
                 self._snaps[-1] = (t, _copy(self.model))
             return
         self.max_input_lag_s = max(self.max_input_lag_s, self.t - t)

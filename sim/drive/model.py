@@ -6,6 +6,7 @@ The physical axis has its negative limit switch at ``phys = 0``. The encoder is 
 at power-on the position actual value reads 0 wherever the axis stands, and only homing
 relates it to the switch.
 """
+
 from __future__ import annotations
 
 import math
@@ -17,25 +18,27 @@ from nodes.motion import cia402 as c
 @dataclass
 class Params:
     """The object-dictionary values the motion depends on (read each tick)."""
-    profile_velocity: float = 20000.0        # 0x6081
-    profile_acceleration: float = 50000.0    # 0x6083
-    profile_deceleration: float = 50000.0    # 0x6084
+
+    profile_velocity: float = 20000.0  # 0x6081
+    profile_acceleration: float = 50000.0  # 0x6083
+    profile_deceleration: float = 50000.0  # 0x6084
     quick_stop_deceleration: float = 200000.0  # 0x6085
-    quick_stop_option: int = 2               # 0x605A
-    limit_min: int = 0                        # 0x607D:1
-    limit_max: int = 0                        # 0x607D:2 (min == max: limits off)
-    following_error_window: int = 2000        # 0x6065
-    following_error_timeout_ms: int = 50      # 0x6066
-    position_window: int = 5                  # 0x6067
-    homing_method: int = 17                   # 0x6098
-    homing_speed_switch: float = 50000.0      # 0x6099:1
-    homing_speed_zero: float = 5000.0         # 0x6099:2
-    homing_acceleration: float = 100000.0     # 0x609A
-    home_offset: int = 0                      # 0x607C
+    quick_stop_option: int = 2  # 0x605A
+    limit_min: int = 0  # 0x607D:1
+    limit_max: int = 0  # 0x607D:2 (min == max: limits off)
+    following_error_window: int = 2000  # 0x6065
+    following_error_timeout_ms: int = 50  # 0x6066
+    position_window: int = 5  # 0x6067
+    homing_method: int = 17  # 0x6098
+    homing_speed_switch: float = 50000.0  # 0x6099:1
+    homing_speed_zero: float = 5000.0  # 0x6099:2
+    homing_acceleration: float = 100000.0  # 0x609A
+    home_offset: int = 0  # 0x607C
 
 
-def profile_step(pos: float, vel: float, target: float, vmax: float, acc: float, dec: float,
-                 dt: float) -> tuple[float, float, bool]:
+def profile_step(
+    pos: float, vel: float, target: float, vmax: float, acc: float, dec: float, dt: float
+) -> tuple[float, float, bool]:
     """One step of a trapezoidal move towards ``target``; returns (pos, vel, arrived).
 
     The speed rises at ``acc`` up to ``vmax`` and falls at ``dec`` so as to stop on the
@@ -45,9 +48,9 @@ def profile_step(pos: float, vel: float, target: float, vmax: float, acc: float,
     if d == 0.0 and abs(vel) <= dec * dt:
         return target, 0.0, True
     s = 1.0 if d > 0 else -1.0
-    v = vel * s                                   # speed towards the target
+    v = vel * s  # speed towards the target
     v_new = min(v + (acc if v >= 0 else dec) * dt, vmax, math.sqrt(2.0 * dec * abs(d)))
-    v_new = max(v_new, v - dec * dt * 1.5)        # braking curve may ask a little more than dec
+    v_new = max(v_new, v - dec * dt * 1.5)  # braking curve may ask a little more than dec
     step = 0.5 * (v + v_new) * dt
     if v_new >= 0 and step >= abs(d):
         return target, 0.0, True
@@ -63,14 +66,14 @@ def brake_step(vel: float, dec: float, dt: float) -> float:
 
 @dataclass
 class DriveModel:
-    phys: float = 0.0                 # counts from the negative limit switch
-    lag_s: float = 0.0005             # position loop lag: following error = velocity * lag
-    supported_modes: int = 0x21       # bits of 0x6502: profile position, homing
+    phys: float = 0.0  # counts from the negative limit switch
+    lag_s: float = 0.0005  # position loop lag: following error = velocity * lag
+    supported_modes: int = 0x21  # bits of 0x6502: profile position, homing
     state: str = "SWITCH ON DISABLED"
-    mode: int = 0                     # 0x6061
+    mode: int = 0  # 0x6061
     zero: float = field(default=0.0)  # phys where actual reads 0
-    demand: float = 0.0               # demand position, counts (actual frame)
-    vel: float = 0.0                  # demand velocity
+    demand: float = 0.0  # demand position, counts (actual frame)
+    vel: float = 0.0  # demand velocity
     actual_phys: float = 0.0
     target: float = 0.0
     moving: bool = False
@@ -78,12 +81,12 @@ class DriveModel:
     setpoint_ack: bool = False
     target_reached: bool = True
     limit_active: bool = False
-    homing_phase: int = 0             # 0 idle, 1 search switch, 2 search zero, 3 done
+    homing_phase: int = 0  # 0 idle, 1 search switch, 2 search zero, 3 done
     homing_error: bool = False
     homed: bool = False
     fe_since: float | None = None
     error_code: int = 0
-    stalled: bool = False             # injected: the motor no longer follows (following error)
+    stalled: bool = False  # injected: the motor no longer follows (following error)
     t: float = 0.0
     last_cw: int = 0
     # every EMCY the drive raised, in order (0 = error reset): append-only, so that a sender
@@ -211,9 +214,12 @@ class DriveModel:
     def tick(self, dt: float, p: Params) -> None:
         """Advance the axis by ``dt`` seconds."""
         self.t += dt
-        if self.stalled and (self.state in ("FAULT", "SWITCH ON DISABLED")
-                             or self.state == "QUICK STOP ACTIVE" and self.vel == 0.0):
-            self.stalled = False        # the obstruction is gone once the axis stopped
+        if self.stalled and (
+            self.state in ("FAULT", "SWITCH ON DISABLED")
+            or self.state == "QUICK STOP ACTIVE"
+            and self.vel == 0.0
+        ):
+            self.stalled = False  # the obstruction is gone once the axis stopped
         st = self.state
         if st == "OPERATION ENABLED":
             self._run(dt, p)
@@ -246,10 +252,16 @@ class DriveModel:
                 if self.actual_phys <= 0.0:
                     self.homing_phase = 2
             else:
-                goal = 0.0 - self.zero   # the switch edge, in the actual frame
+                goal = 0.0 - self.zero  # the switch edge, in the actual frame
                 self.demand, self.vel, arrived = profile_step(
-                    ph - self.zero, self.vel, goal, p.homing_speed_zero,
-                    p.homing_acceleration, p.homing_acceleration, dt)
+                    ph - self.zero,
+                    self.vel,
+                    goal,
+                    p.homing_speed_zero,
+                    p.homing_acceleration,
+                    p.homing_acceleration,
+                    dt,
+                )
                 if arrived:
                     self._set_home(0.0, p)
             return
@@ -264,8 +276,14 @@ class DriveModel:
             return
         if self.moving:
             self.demand, self.vel, arrived = profile_step(
-                self.demand, self.vel, self.target, p.profile_velocity,
-                p.profile_acceleration, p.profile_deceleration, dt)
+                self.demand,
+                self.vel,
+                self.target,
+                p.profile_velocity,
+                p.profile_acceleration,
+                p.profile_deceleration,
+                dt,
+            )
             if arrived:
                 self.moving = False
         if not self.moving:

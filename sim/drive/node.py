@@ -18,6 +18,7 @@ UNSIGNED8 object 0x2F00 (added to whatever EDS is loaded) with 1 over-current (E
 0x2310), 2 following error (the motor stalls until the drive faults), 3 stop answering
 (no heartbeat, PDO or SDO any more), 4 answer again.
 """
+
 from __future__ import annotations
 
 import json
@@ -42,13 +43,21 @@ INJECT_INDEX = 0x2F00
 INJECT = {1: "over_current", 2: "following_error", 3: "silent", 4: "answer"}
 _LIVE = (0x6041, 0x6064, 0x606C, 0x6061, 0x6062, 0x60F4, 0x603F, 0x1001)
 _PARAMS = {  # Params field: (index, subindex)
-    "profile_velocity": (0x6081, 0), "profile_acceleration": (0x6083, 0),
-    "profile_deceleration": (0x6084, 0), "quick_stop_deceleration": (0x6085, 0),
-    "quick_stop_option": (0x605A, 0), "limit_min": (0x607D, 1), "limit_max": (0x607D, 2),
-    "following_error_window": (0x6065, 0), "following_error_timeout_ms": (0x6066, 0),
-    "position_window": (0x6067, 0), "homing_method": (0x6098, 0),
-    "homing_speed_switch": (0x6099, 1), "homing_speed_zero": (0x6099, 2),
-    "homing_acceleration": (0x609A, 0), "home_offset": (0x607C, 0),
+    "profile_velocity": (0x6081, 0),
+    "profile_acceleration": (0x6083, 0),
+    "profile_deceleration": (0x6084, 0),
+    "quick_stop_deceleration": (0x6085, 0),
+    "quick_stop_option": (0x605A, 0),
+    "limit_min": (0x607D, 1),
+    "limit_max": (0x607D, 2),
+    "following_error_window": (0x6065, 0),
+    "following_error_timeout_ms": (0x6066, 0),
+    "position_window": (0x6067, 0),
+    "homing_method": (0x6098, 0),
+    "homing_speed_switch": (0x6099, 1),
+    "homing_speed_zero": (0x6099, 2),
+    "homing_acceleration": (0x609A, 0),
+    "home_offset": (0x607C, 0),
 }
 
 
@@ -71,9 +80,17 @@ def load_od(eds: str | os.PathLike, node_id: int) -> odm.ObjectDictionary:
 class SimDrive:
     """One drive process's CAN side. ``run()`` ticks until ``stop()``."""
 
-    def __init__(self, bus, node_id: int, eds: str | os.PathLike, *, phys_counts: float = 0.0,
-                 heartbeat_ms: int | None = 100, tick_s: float = 0.005,
-                 state_file: str | os.PathLike | None = None):
+    def __init__(
+        self,
+        bus,
+        node_id: int,
+        eds: str | os.PathLike,
+        *,
+        phys_counts: float = 0.0,
+        heartbeat_ms: int | None = 100,
+        tick_s: float = 0.005,
+        state_file: str | os.PathLike | None = None,
+    ):
         if not 1 <= node_id <= 127:
             raise ValueError(f"node_id must be 1..127, got {node_id}")
         self.node_id = node_id
@@ -92,8 +109,11 @@ class SimDrive:
         self._params_dirty = True
         self._pdo_dirty = True
         self._lock = threading.RLock()
-        self.clock = Timeline(DriveModel(phys=phys_counts, supported_modes=int(modes or 0x21)),
-                              self._param_now, time.time())
+        self.clock = Timeline(
+            DriveModel(phys=phys_counts, supported_modes=int(modes or 0x21)),
+            self._param_now,
+            time.time(),
+        )
         self._stop = threading.Event()
         self._silent = False
         self._sync_count = 0
@@ -101,7 +121,7 @@ class SimDrive:
         self._tx_last: dict[int, tuple[float, bytes]] = {}
         self._nmt_reset: int | None = None
         self._last_state_write = 0.0
-        self._sample: DriveModel | None = None     # the model a TPDO being sent describes
+        self._sample: DriveModel | None = None  # the model a TPDO being sent describes
         self._emcy_sent = 0
         # consumer heartbeat (0x1016:1): the master's node id and time; a drive that stops
         # hearing its master faults itself (EMCY 0x8130), as a drive does when the master or
@@ -112,7 +132,9 @@ class SimDrive:
         if heartbeat_ms is not None:
             self.node.data_store.setdefault(0x1017, {})[0] = struct.pack("<H", int(heartbeat_ms))
         nmt = self.node.nmt
-        self.heartbeat = HeartbeatProducer(self.network.send_message, lambda: nmt._state, 0, node_id)
+        self.heartbeat = HeartbeatProducer(
+            self.network.send_message, lambda: nmt._state, 0, node_id
+        )
         # canopen's producer is a python-can periodic task: no schedule of its own, bursts after
         # a stall, lateness unseen. Ours replaces it behind the same NmtSlave calls.
         nmt.start_heartbeat = self._start_heartbeat
@@ -136,11 +158,15 @@ class SimDrive:
     def status(self) -> dict:
         """How far this process fell behind the hardware it stands for."""
         hb = self.heartbeat
-        return {"heartbeats": hb.sent, "heartbeats_late": hb.late,
-                "heartbeat_max_late_ms": round(hb.max_late_s * 1000, 1),
-                "inputs_beyond_horizon": self.clock.late_inputs,
-                "max_input_lag_ms": round(self.clock.max_input_lag_s * 1000, 1),
-                "state": self.model.state, "position": self.model.position_actual}
+        return {
+            "heartbeats": hb.sent,
+            "heartbeats_late": hb.late,
+            "heartbeat_max_late_ms": round(hb.max_late_s * 1000, 1),
+            "inputs_beyond_horizon": self.clock.late_inputs,
+            "max_input_lag_ms": round(self.clock.max_input_lag_s * 1000, 1),
+            "state": self.model.state,
+            "position": self.model.position_actual,
+        }
 
     # --- object dictionary -------------------------------------------------------------
     def _od_default(self, index, sub):
@@ -156,7 +182,11 @@ class SimDrive:
         raw = self.node.data_store.get(index, {}).get(sub)
         if raw is None:
             # some vendors' files give an object neither a value nor a default: 0 at power-on
-            return obj.value if obj.value is not None else (obj.default if obj.default is not None else 0)
+            return (
+                obj.value
+                if obj.value is not None
+                else (obj.default if obj.default is not None else 0)
+            )
         return obj.decode_raw(raw)
 
     def _on_read(self, index, subindex, od):
@@ -167,9 +197,16 @@ class SimDrive:
             if m is None:
                 self.clock.advance(time.time())
                 m = self.model
-            return {0x6041: m.statusword, 0x6064: m.position_actual, 0x606C: m.velocity_actual,
-                    0x6061: m.mode, 0x6062: int(round(m.demand)), 0x60F4: m.following_error,
-                    0x603F: m.error_code, 0x1001: 0x01 if m.error_code else 0}[index]
+            return {
+                0x6041: m.statusword,
+                0x6064: m.position_actual,
+                0x606C: m.velocity_actual,
+                0x6061: m.mode,
+                0x6062: int(round(m.demand)),
+                0x60F4: m.following_error,
+                0x603F: m.error_code,
+                0x1001: 0x01 if m.error_code else 0,
+            }[index]
 
     def _on_write(self, index, subindex, od, data):
         value = od.decode_raw(data)
@@ -201,7 +238,7 @@ class SimDrive:
         if self._consumer:
             self.network.unsubscribe(0x700 + self._consumer[0], self._on_master_heartbeat)
         self._consumer = (node_id, ms / 1000.0) if node_id and ms else None
-        self._master_hb_t = None              # monitoring starts with the first heartbeat
+        self._master_hb_t = None  # monitoring starts with the first heartbeat
         self._consumer_tripped = False
         if self._consumer:
             self.network.subscribe(0x700 + node_id, self._on_master_heartbeat)
@@ -218,8 +255,12 @@ class SimDrive:
         deadline = self._master_hb_t + self._consumer[1]
         if now > deadline:
             self._consumer_tripped = True
-            log.warning("node %d: no heartbeat from the master (node %d) for %.2f s: fault",
-                        self.node_id, self._consumer[0], now - self._master_hb_t)
+            log.warning(
+                "node %d: no heartbeat from the master (node %d) for %.2f s: fault",
+                self.node_id,
+                self._consumer[0],
+                now - self._master_hb_t,
+            )
             self.clock.apply(deadline, lambda m: m.fault(0x8130))
 
     def _command(self, t: float, cw: int, target: float) -> None:
@@ -303,9 +344,14 @@ class SimDrive:
             self._apply_rpdo(pdo_map, payload, t)
         self._sync_count += 1
         with self._lock:
-            due = [m for m in self.node.tpdo.map.values()
-                   if m.enabled and m.trans_type is not None and 1 <= m.trans_type <= 240
-                   and self._sync_count % m.trans_type == 0]
+            due = [
+                m
+                for m in self.node.tpdo.map.values()
+                if m.enabled
+                and m.trans_type is not None
+                and 1 <= m.trans_type <= 240
+                and self._sync_count % m.trans_type == 0
+            ]
             if not due:
                 return
             # sampled at the SYNC's instant and stamped with it, however late we got here
@@ -328,7 +374,9 @@ class SimDrive:
                 try:
                     m.read()
                 except (canopen.SdoAbortedError, KeyError) as e:
-                    log.warning("node %d: PDO %s unreadable: %s", self.node_id, m.com_record.od.name, e)
+                    log.warning(
+                        "node %d: PDO %s unreadable: %s", self.node_id, m.com_record.od.name, e
+                    )
                     m.enabled = False
         self._pdo_dirty = False
 
@@ -349,7 +397,9 @@ class SimDrive:
             last_t, last_data = self._tx_last.get(n, (-1e9, b""))
             timer = (m.event_timer or 0) / 1000.0
             inhibit = (m.inhibit_time or 0) / 10000.0
-            due = (timer > 0 and now - last_t >= timer) or (data != last_data and now - last_t >= inhibit)
+            due = (timer > 0 and now - last_t >= timer) or (
+                data != last_data and now - last_t >= inhibit
+            )
             if due:
                 m.transmit()
                 self._tx_last[n] = (now, data)
@@ -385,8 +435,10 @@ class SimDrive:
             self.clock.advance(now)
             self._check_consumer(now)
             log_ = self.model.emcy_log
-            emcy, self._emcy_sent = log_[self._emcy_sent:], len(log_)
-        sdo_on = self.node.sdo.on_request in self.network.subscribers.get(self.node.sdo.rx_cobid, [])
+            emcy, self._emcy_sent = log_[self._emcy_sent :], len(log_)
+        sdo_on = self.node.sdo.on_request in self.network.subscribers.get(
+            self.node.sdo.rx_cobid, []
+        )
         if self._silent:
             if sdo_on:
                 self.network.unsubscribe(self.node.sdo.rx_cobid, self.node.sdo.on_request)
@@ -421,5 +473,5 @@ class SimDrive:
         try:
             self.heartbeat.close()
             self.network.disconnect()
-        except Exception as e:    # the hub may be gone first at the end of a run
+        except Exception as e:  # the hub may be gone first at the end of a run
             log.debug("CAN disconnect: %s", e)

@@ -8,6 +8,7 @@ same run, the ratio, and the fine structure each frame shows (mean absolute diff
 neighbouring pixels, a measure of the texture; the 0.3 m bilinear grid gives little below
 ~50 m); writes out/bench/texture_to_touchdown.jpg (top: without, bottom: with detail).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -42,7 +43,7 @@ def main() -> int:
     idx = d / "index.json"
     if not idx.is_file():
         make_tileset(d, "kepler", site_size_m=a.site_m, base10_size_m=3000.0)
-    load_scene(idx, *SUN)                  # compiled and read once: both timings warm
+    load_scene(idx, *SUN)  # compiled and read once: both timings warm
     t = time.perf_counter()
     plain = load_scene(idx, *SUN)
     t_plain = time.perf_counter() - t
@@ -54,11 +55,15 @@ def main() -> int:
     g = np.array([plain.site["x"], plain.site["y"], 0.0])
     g[2] = float(plain.height(g[0], g[1]))
     rows = [[], []]
-    print(f"scene build: {t_plain:.1f} s without detail, {t_fine:.1f} s with a {a.detail_m:g} m "
-          f"square at 0.075 m ({fine.layers[0].height.shape}): x{t_fine / t_plain:.2f}")
-    print(f"{'altitude m':>10} {'render s (off)':>15} {'render s (on)':>14} {'ratio':>6} "
-          f"{'texture off':>12} {'texture on':>11}")
-    r0.render(look_at(g + [0, -1, 100], g), g + [0, -1, 100])     # compiled, caches warm
+    print(
+        f"scene build: {t_plain:.1f} s without detail, {t_fine:.1f} s with a {a.detail_m:g} m "
+        f"square at 0.075 m ({fine.layers[0].height.shape}): x{t_fine / t_plain:.2f}"
+    )
+    print(
+        f"{'altitude m':>10} {'render s (off)':>15} {'render s (on)':>14} {'ratio':>6} "
+        f"{'texture off':>12} {'texture on':>11}"
+    )
+    r0.render(look_at(g + [0, -1, 100], g), g + [0, -1, 100])  # compiled, caches warm
     for alt in ALTITUDES:
         C = g + [0.3 * alt, -0.5 * alt, alt]
         R = look_at(C, g)
@@ -72,10 +77,14 @@ def main() -> int:
             ts.append(best)
             imgs.append(f.image)
             rad = f.radiance
-            tex.append(float(np.mean(np.abs(np.diff(rad, axis=1)))) / max(float(np.mean(rad)), 1e-9))
+            tex.append(
+                float(np.mean(np.abs(np.diff(rad, axis=1)))) / max(float(np.mean(rad)), 1e-9)
+            )
         rows[0].append(imgs[0])
         rows[1].append(imgs[1])
-        print(f"{alt:10.0f} {ts[0]:15.3f} {ts[1]:14.3f} {ts[1] / ts[0]:6.2f} {tex[0]:12.4f} {tex[1]:11.4f}")
+        print(
+            f"{alt:10.0f} {ts[0]:15.3f} {ts[1]:14.3f} {ts[1] / ts[0]:6.2f} {tex[0]:12.4f} {tex[1]:11.4f}"
+        )
     labels = [[f"{x:g} m, 0.3 m grid" for x in ALTITUDES], [f"{x:g} m, detail" for x in ALTITUDES]]
     img = strip(rows, labels, tile=256)
     OUT.mkdir(parents=True, exist_ok=True)

@@ -10,6 +10,7 @@ bytes instead of loopback's jumbo 16000). Prints a table; ratio = reference / ou
 The fake camera answers a software trigger only on its 25 Hz frame clock, so up to 40 ms of
 each latency is the fake's own; a real camera starts exposing within microseconds.
 """
+
 from __future__ import annotations
 
 import logging
@@ -37,7 +38,7 @@ def run(b: AravisBackend, names: list[str], together: bool) -> tuple[list[float]
     for st in range(N_STATIONS):
         groups = [names] if together else [[c] for c in names]
         for g in groups:
-            frames, err, _ = capture_triggered(b, g, st, 10, log)   # the node's own path
+            frames, err, _ = capture_triggered(b, g, st, 10, log)  # the node's own path
             if err:
                 raise RuntimeError(err)
             lat += [(s["received_ns"] - s["trigger_ns"]) / 1e6 for _, s, _ in frames]
@@ -54,12 +55,16 @@ def main() -> int:
     procs = [fg.start(fg.free_address(60 + i), f"BENCH-{c}") for i, c in enumerate(names)]
     rows = []
     try:
-        for label, packet, together in (("regolab: all five together, 16000 B packets", 16000, True),
-                                         ("reference: one camera after another, 16000 B", 16000, False),
-                                         ("reference: all five together, 1400 B packets", 1400, True)):
-            b = AravisBackend({c: f"BENCH-{c}" for c in names}, {c: SIZE for c in names},
-                              GigeSettings(pixel_format="BayerRG8", packet_size=packet,
-                                           frame_timeout_s=5.0))
+        for label, packet, together in (
+            ("regolab: all five together, 16000 B packets", 16000, True),
+            ("reference: one camera after another, 16000 B", 16000, False),
+            ("reference: all five together, 1400 B packets", 1400, True),
+        ):
+            b = AravisBackend(
+                {c: f"BENCH-{c}" for c in names},
+                {c: SIZE for c in names},
+                GigeSettings(pixel_format="BayerRG8", packet_size=packet, frame_timeout_s=5.0),
+            )
             try:
                 lat, fps = run(b, names, together)
                 inc = sum(v["incomplete"] for v in b.stats().values())
@@ -70,14 +75,18 @@ def main() -> int:
         for p in procs:
             p.kill()
             p.wait(5)
-    print(f"\n{N_CAMS} fake GigE Vision cameras, {SIZE[0]}x{SIZE[1]} BayerRG8, {N_STATIONS} stations, loopback")
+    print(
+        f"\n{N_CAMS} fake GigE Vision cameras, {SIZE[0]}x{SIZE[1]} BayerRG8, {N_STATIONS} stations, loopback"
+    )
     print(f"{'':48s} {'p50 ms':>8s} {'p99 ms':>8s} {'fps':>7s} {'incomplete':>10s}")
     for label, p50, p99, fps, inc in rows:
         print(f"{label:48s} {p50:8.1f} {p99:8.1f} {fps:7.1f} {inc:10d}")
     ours = rows[0]
     for label, p50, p99, fps, _ in rows[1:]:
-        print(f"ratio ours / {label.split(': ', 1)[1]}: fps x{ours[3] / fps:.2f}, "
-              f"p99 latency x{ours[2] / p99:.2f}")
+        print(
+            f"ratio ours / {label.split(': ', 1)[1]}: fps x{ours[3] / fps:.2f}, "
+            f"p99 latency x{ours[2] / p99:.2f}"
+        )
     return 0
 
 

@@ -15,6 +15,7 @@ With ``--baseline``, the renderer of that checkout and this one render the same 
 poses in two worker processes, taking turns pose by pose (the same machine load for both),
 and the table compares them.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -41,7 +42,7 @@ from nodes.lander_camera.testset import make_tileset  # noqa: E402
 from nodes.lander_camera.trajectory import descent  # noqa: E402
 
 OUT = ROOT / "out" / "bench"
-SUN = (120.0, 20.0)         # azimuth, elevation (deg): Kepler is at 8 N, not at the pole
+SUN = (120.0, 20.0)  # azimuth, elevation (deg): Kepler is at 8 N, not at the pole
 
 
 def tileset(site_m: float) -> Path:
@@ -64,8 +65,16 @@ def memory_child(idx: str, size: int) -> None:
     p = descent(site, 3)[1]
     r.render(p.R, p.C, p.t)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-    print(json.dumps({"peak_rss": peak, "scene_bytes": s.nbytes, "load_s": load_s,
-                      "layers": [[L.name, L.res, list(L.height.shape)] for L in s.layers]}))
+    print(
+        json.dumps(
+            {
+                "peak_rss": peak,
+                "scene_bytes": s.nbytes,
+                "load_s": load_s,
+                "layers": [[L.name, L.res, list(L.height.shape)] for L in s.layers],
+            }
+        )
+    )
 
 
 def percentile_table(rows: list[tuple], head: tuple) -> None:
@@ -78,6 +87,7 @@ def percentile_table(rows: list[tuple], head: tuple) -> None:
 def site_mesh(s, max_side: int):
     """open3d triangle mesh of the site layer (level 0), decimated to <= max_side samples."""
     import open3d as o3d
+
     i = [k for k, L in enumerate(s.layers) if L.priority == max(l.priority for l in s.layers)][0]
     L = s.layers[i]
     h = s.level_view(s.hflat, i, 0)
@@ -90,7 +100,9 @@ def site_mesh(s, max_side: int):
     V = np.stack([xx.ravel(), yy.ravel(), h.ravel()], 1).astype(np.float32)
     r, c = np.meshgrid(np.arange(rows - 1), np.arange(cols - 1), indexing="ij")
     a = (r * cols + c).ravel()
-    F = np.concatenate([np.stack([a, a + cols, a + 1], 1), np.stack([a + 1, a + cols, a + cols + 1], 1)])
+    F = np.concatenate(
+        [np.stack([a, a + cols, a + 1], 1), np.stack([a + 1, a + cols, a + cols + 1], 1)]
+    )
     mesh = o3d.t.geometry.TriangleMesh()
     mesh.vertex.positions = o3d.core.Tensor(V)
     mesh.triangle.indices = o3d.core.Tensor(F.astype(np.uint32))
@@ -99,16 +111,17 @@ def site_mesh(s, max_side: int):
 
 def bench_open3d(s, cam, pose, ours_s: float) -> None:
     import open3d as o3d
+
     mesh, step, n_tri = site_mesh(s, 2000)
     t = time.perf_counter()
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(mesh)
-    scene.cast_rays(o3d.core.Tensor(np.zeros((1, 6), np.float32)))   # builds the BVH
+    scene.cast_rays(o3d.core.Tensor(np.zeros((1, 6), np.float32)))  # builds the BVH
     build_s = time.perf_counter() - t
     d = cam.rays().reshape(-1, 3).astype(np.float64) @ pose.R
     o = np.broadcast_to(pose.C, d.shape)
     rays = o3d.core.Tensor(np.concatenate([o, d], 1).astype(np.float32))
-    scene.cast_rays(rays)                                       # warm-up
+    scene.cast_rays(rays)  # warm-up
     t = time.perf_counter()
     ans = scene.cast_rays(rays)
     prim = time.perf_counter() - t
@@ -116,19 +129,40 @@ def bench_open3d(s, cam, pose, ours_s: float) -> None:
     hit = np.isfinite(th)
     P = (o + d * np.where(hit, th, 0)[:, None])[hit]
     sun = s.sun_vector
-    srays = o3d.core.Tensor(np.concatenate([P + 0.05 * sun, np.broadcast_to(sun, P.shape)], 1).astype(np.float32))
+    srays = o3d.core.Tensor(
+        np.concatenate([P + 0.05 * sun, np.broadcast_to(sun, P.shape)], 1).astype(np.float32)
+    )
     t = time.perf_counter()
     scene.test_occlusions(srays)
     shadow = time.perf_counter() - t
-    print(f"\nreference: open3d RaycastingScene, site tile meshed every {step} samples "
-          f"({n_tri / 1e6:.1f} M triangles, BVH build {build_s:.1f} s; the full 0.3 m tile "
-          f"would be {2 * (s.layers[0].height.shape[0] - 1) * (s.layers[0].height.shape[1] - 1) / 1e6:.0f} M)")
-    percentile_table([
-        ("open3d primary rays (site mesh only)", f"{prim * 1e3:.0f}", f"{1 / prim:.2f}", f"{ours_s / prim:.2f}"),
-        ("open3d primary + shadow rays", f"{(prim + shadow) * 1e3:.0f}", f"{1 / (prim + shadow):.2f}",
-         f"{ours_s / (prim + shadow):.2f}"),
-        ("ours (all layers, shadows, photometry, noise)", f"{ours_s * 1e3:.0f}", f"{1 / ours_s:.2f}", "1.00"),
-    ], ("renderer, same 1024x1024 pose", "ms/frame", "fps", "ours/ref time"))
+    print(
+        f"\nreference: open3d RaycastingScene, site tile meshed every {step} samples "
+        f"({n_tri / 1e6:.1f} M triangles, BVH build {build_s:.1f} s; the full 0.3 m tile "
+        f"would be {2 * (s.layers[0].height.shape[0] - 1) * (s.layers[0].height.shape[1] - 1) / 1e6:.0f} M)"
+    )
+    percentile_table(
+        [
+            (
+                "open3d primary rays (site mesh only)",
+                f"{prim * 1e3:.0f}",
+                f"{1 / prim:.2f}",
+                f"{ours_s / prim:.2f}",
+            ),
+            (
+                "open3d primary + shadow rays",
+                f"{(prim + shadow) * 1e3:.0f}",
+                f"{1 / (prim + shadow):.2f}",
+                f"{ours_s / (prim + shadow):.2f}",
+            ),
+            (
+                "ours (all layers, shadows, photometry, noise)",
+                f"{ours_s * 1e3:.0f}",
+                f"{1 / ours_s:.2f}",
+                "1.00",
+            ),
+        ],
+        ("renderer, same 1024x1024 pose", "ms/frame", "fps", "ours/ref time"),
+    )
 
 
 def render_worker(idx: str, size: int, n: int) -> None:
@@ -139,25 +173,41 @@ def render_worker(idx: str, size: int, n: int) -> None:
     r = Renderer(s, cam)
     site = np.array([s.site["x"], s.site["y"], float(s.height(s.site["x"], s.site["y"]))])
     poses = descent(site, n)
-    r.render(poses[0].R, poses[0].C, poses[0].t)                 # compilation, first touch
+    r.render(poses[0].R, poses[0].C, poses[0].t)  # compilation, first touch
     print(json.dumps({"ready": True}), flush=True)
     for line in sys.stdin:
         q = poses[int(line)]
         c0, t0 = time.process_time(), time.perf_counter()
         r.render(q.R, q.C, q.t)
-        print(json.dumps({"wall": time.perf_counter() - t0, "cpu": time.process_time() - c0,
-                          "steps": float(r.steps.mean())}), flush=True)
+        print(
+            json.dumps(
+                {
+                    "wall": time.perf_counter() - t0,
+                    "cpu": time.process_time() - c0,
+                    "steps": float(r.steps.mean()),
+                }
+            ),
+            flush=True,
+        )
 
 
 def bench_baseline(idx: Path, base: Path, n: int, size: int, rounds: int = 2) -> None:
     """Interleaved timing of the renderer of checkout ``base`` (before) and this one (after)."""
     workers = {}
     for name, root in (("before", base), ("after", ROOT)):
-        env = dict(os.environ, _BENCH_LANDER_WORKER=str(idx), _BENCH_LANDER_ROOT=str(root),
-                   PYTHONPATH=str(root))
-        workers[name] = subprocess.Popen([sys.executable, __file__, "--size", str(size),
-                                          "--hil", str(n)], env=env, stdin=subprocess.PIPE,
-                                         stdout=subprocess.PIPE, text=True)
+        env = dict(
+            os.environ,
+            _BENCH_LANDER_WORKER=str(idx),
+            _BENCH_LANDER_ROOT=str(root),
+            PYTHONPATH=str(root),
+        )
+        workers[name] = subprocess.Popen(
+            [sys.executable, __file__, "--size", str(size), "--hil", str(n)],
+            env=env,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
     try:
         for w in workers.values():
             assert json.loads(w.stdout.readline()).get("ready")
@@ -174,45 +224,76 @@ def bench_baseline(idx: Path, base: Path, n: int, size: int, rounds: int = 2) ->
         for w in workers.values():
             w.stdin.close()
             w.wait(60)
-    rev = subprocess.run(["git", "-C", str(base), "log", "-1", "--format=%h %s"], capture_output=True,
-                 text=True).stdout.strip()[:70]
-    if not rev and (base / "REVISION").is_file():      # an exported tree (git archive)
+    rev = subprocess.run(
+        ["git", "-C", str(base), "log", "-1", "--format=%h %s"], capture_output=True, text=True
+    ).stdout.strip()[:70]
+    if not rev and (base / "REVISION").is_file():  # an exported tree (git archive)
         rev = (base / "REVISION").read_text().strip()[:70]
     site = json.loads(idx.read_text())["site"]
     poses = descent(np.array([site["x"], site["y"], site["z"]]), n)
     wall = {k: np.array([[x["wall"] for x in r] for r in v]) * 1e3 for k, v in res.items()}
     cpu = {k: np.array([[x["cpu"] for x in r] for r in v]) * 1e3 for k, v in res.items()}
     steps = {k: np.array([v[i][0]["steps"] for i in range(n)]) for k, v in res.items()}
-    print(f"\nbefore ({base}: {rev}) and after (this checkout), {size}x{size}, the {n} HIL "
-          f"descent poses, {rounds} rounds taking turns pose by pose (render incl. exposure, noise)")
+    print(
+        f"\nbefore ({base}: {rev}) and after (this checkout), {size}x{size}, the {n} HIL "
+        f"descent poses, {rounds} rounds taking turns pose by pose (render incl. exposure, noise)"
+    )
     rows = []
     for i in range(0, n, max(1, n // 10)):
-        rows.append((f"{poses[i].altitude_m:8.0f}", f"{wall['before'][i].min():.0f}",
-                     f"{wall['after'][i].min():.0f}", f"{cpu['before'][i].min():.0f}",
-                     f"{cpu['after'][i].min():.0f}", f"{steps['before'][i]:.1f}",
-                     f"{steps['after'][i]:.1f}"))
-    percentile_table(rows, ("altitude m", "before ms", "after ms", "before cpu ms",
-                            "after cpu ms", "before steps/ray", "after steps/ray"))
+        rows.append(
+            (
+                f"{poses[i].altitude_m:8.0f}",
+                f"{wall['before'][i].min():.0f}",
+                f"{wall['after'][i].min():.0f}",
+                f"{cpu['before'][i].min():.0f}",
+                f"{cpu['after'][i].min():.0f}",
+                f"{steps['before'][i]:.1f}",
+                f"{steps['after'][i]:.1f}",
+            )
+        )
+    percentile_table(
+        rows,
+        (
+            "altitude m",
+            "before ms",
+            "after ms",
+            "before cpu ms",
+            "after cpu ms",
+            "before steps/ray",
+            "after steps/ray",
+        ),
+    )
     rows = []
     for k in ("before", "after"):
         w = wall[k].ravel()
-        rows.append((k, f"{np.percentile(w, 50):.0f}", f"{np.percentile(w, 99):.0f}", f"{w.max():.0f}",
-                     f"{1e3 / w.mean():.2f}", f"{cpu[k].mean():.0f}"))
+        rows.append(
+            (
+                k,
+                f"{np.percentile(w, 50):.0f}",
+                f"{np.percentile(w, 99):.0f}",
+                f"{w.max():.0f}",
+                f"{1e3 / w.mean():.2f}",
+                f"{cpu[k].mean():.0f}",
+            )
+        )
     percentile_table(rows, ("all renders", "p50 ms", "p99 ms", "max ms", "fps", "mean cpu ms"))
-    print(f"after / before: mean wall {wall['after'].mean() / wall['before'].mean():.2f}, "
-          f"mean cpu {cpu['after'].mean() / cpu['before'].mean():.2f}, "
-          f"p99 wall {np.percentile(wall['after'], 99) / np.percentile(wall['before'], 99):.2f}")
+    print(
+        f"after / before: mean wall {wall['after'].mean() / wall['before'].mean():.2f}, "
+        f"mean cpu {cpu['after'].mean() / cpu['before'].mean():.2f}, "
+        f"p99 wall {np.percentile(wall['after'], 99) / np.percentile(wall['before'], 99):.2f}"
+    )
 
 
 def hil_nice() -> int:
     """The scheduling priority launch/hil.toml gives the lander camera node."""
     import tomllib
+
     doc = tomllib.loads((ROOT / "launch" / "hil.toml").read_text())
     return int(next(n for n in doc["node"] if n["name"] == "lander_camera").get("nice", 0))
 
 
 def _set_nice(nice: int) -> None:
-    try:                        # as the launcher does (raising priority needs root)
+    try:  # as the launcher does (raising priority needs root)
         os.setpriority(os.PRIO_PROCESS, 0, nice)
     except OSError:
         pass
@@ -222,7 +303,9 @@ def bench_hil(idx: Path, n: int, size: int, nice: int = 0) -> None:
     """Request -> image over the regolab service and over the open protocol (PROTOCOL.md,
     ZeroMQ REQ + msgpack on hil_endpoint), taking turns request by request (the same load)."""
     import socket
+
     from nodes.lander_camera.hil import HilClient
+
     run = OUT / "lander_hil_run"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     for k in ("REGOLAB_RUN_DIR", "REGOLAB_PARENT_PID", "REGOLAB_LAUNCHED"):
@@ -230,26 +313,49 @@ def bench_hil(idx: Path, n: int, size: int, nice: int = 0) -> None:
     with socket.socket() as so:
         so.bind(("127.0.0.1", 0))
         endpoint = f"tcp://127.0.0.1:{so.getsockname()[1]}"
-    params = {"index": str(idx), "mode": "hil", "width": size, "height": size,
-              "sun_az_deg": SUN[0], "sun_el_deg": SUN[1], "exit_when_done": False,
-              "hil_endpoint": endpoint}
-    p = subprocess.Popen([sys.executable, "-m", "nodes.lander_camera", "--run-dir", str(run),
-                          "--params-json", json.dumps(params), "--output", "images=lander/images",
-                          "--policy", "lander/images=latest"], env=env,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                         preexec_fn=(lambda: _set_nice(nice)) if nice else None)
+    params = {
+        "index": str(idx),
+        "mode": "hil",
+        "width": size,
+        "height": size,
+        "sun_az_deg": SUN[0],
+        "sun_el_deg": SUN[1],
+        "exit_when_done": False,
+        "hil_endpoint": endpoint,
+    }
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "nodes.lander_camera",
+            "--run-dir",
+            str(run),
+            "--params-json",
+            json.dumps(params),
+            "--output",
+            "images=lander/images",
+            "--policy",
+            "lander/images=latest",
+        ],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        preexec_fn=(lambda: _set_nice(nice)) if nice else None,
+    )
     try:
         client = HilClient(run)
         opn = HilClient(endpoint)
         s_site = json.loads(idx.read_text())["site"]
         site = np.array([s_site["x"], s_site["y"], s_site["z"]])
         poses = descent(site, n)
-        client.request(poses[0].t, poses[0].R, poses[0].C, timeout=600)   # loading, compiling
+        client.request(poses[0].t, poses[0].R, poses[0].C, timeout=600)  # loading, compiling
         lat, render, alt = [], [], []
         lat_o, render_o = [], []
-        for rnd in range(2):                  # the descent twice: 2 n requests
+        for rnd in range(2):  # the descent twice: 2 n requests
             for q in poses:
-                for c, lt, rd in ((client, lat, render), (opn, lat_o, render_o))[::1 if rnd == 0 else -1]:
+                for c, lt, rd in ((client, lat, render), (opn, lat_o, render_o))[
+                    :: 1 if rnd == 0 else -1
+                ]:
                     t = time.perf_counter()
                     rep = c.request(q.t, q.R, q.C, timeout=60)
                     lt.append(time.perf_counter() - t)
@@ -264,27 +370,64 @@ def bench_hil(idx: Path, n: int, size: int, nice: int = 0) -> None:
     over = lat - render
     lat_o, render_o = np.array(lat_o) * 1e3, np.array(render_o) * 1e3
     over_o = lat_o - render_o
-    print(f"\nHIL over the service API ({2 * n} requests: the descent's {n} poses twice, "
-          f"{size}x{size}, image + range in the reply; node at nice {nice}; load average "
-          f"{os.getloadavg()[0]:.1f})")
-    percentile_table([
-        ("request -> image", f"{np.percentile(lat, 50):.0f}", f"{np.percentile(lat, 99):.0f}",
-         f"{lat.max():.0f}", f"{1e3 / lat.mean():.2f}"),
-        ("  of which rendering", f"{np.percentile(render, 50):.0f}", f"{np.percentile(render, 99):.0f}",
-         f"{render.max():.0f}", ""),
-        ("  the rest (parse, pack, ipc, unpack)", f"{np.percentile(over, 50):.1f}",
-         f"{np.percentile(over, 99):.1f}", f"{over.max():.1f}", ""),
-        ("open protocol (tcp, msgpack): request -> image", f"{np.percentile(lat_o, 50):.0f}",
-         f"{np.percentile(lat_o, 99):.0f}", f"{lat_o.max():.0f}", f"{1e3 / lat_o.mean():.2f}"),
-        ("  the rest (parse, pack, tcp, unpack)", f"{np.percentile(over_o, 50):.1f}",
-         f"{np.percentile(over_o, 99):.1f}", f"{over_o.max():.1f}", ""),
-    ], ("", "p50 ms", "p99 ms", "max ms", "requests/s"))
-    print(f"open protocol / service, the same poses in turn: p50 x{np.percentile(lat_o, 50) / np.percentile(lat, 50):.2f}, "
-          f"p99 x{np.percentile(lat_o, 99) / np.percentile(lat, 99):.2f}; the rest beside rendering "
-          f"{np.median(over_o):.1f} vs {np.median(over):.1f} ms")
+    print(
+        f"\nHIL over the service API ({2 * n} requests: the descent's {n} poses twice, "
+        f"{size}x{size}, image + range in the reply; node at nice {nice}; load average "
+        f"{os.getloadavg()[0]:.1f})"
+    )
+    percentile_table(
+        [
+            (
+                "request -> image",
+                f"{np.percentile(lat, 50):.0f}",
+                f"{np.percentile(lat, 99):.0f}",
+                f"{lat.max():.0f}",
+                f"{1e3 / lat.mean():.2f}",
+            ),
+            (
+                "  of which rendering",
+                f"{np.percentile(render, 50):.0f}",
+                f"{np.percentile(render, 99):.0f}",
+                f"{render.max():.0f}",
+                "",
+            ),
+            (
+                "  the rest (parse, pack, ipc, unpack)",
+                f"{np.percentile(over, 50):.1f}",
+                f"{np.percentile(over, 99):.1f}",
+                f"{over.max():.1f}",
+                "",
+            ),
+            (
+                "open protocol (tcp, msgpack): request -> image",
+                f"{np.percentile(lat_o, 50):.0f}",
+                f"{np.percentile(lat_o, 99):.0f}",
+                f"{lat_o.max():.0f}",
+                f"{1e3 / lat_o.mean():.2f}",
+            ),
+            (
+                "  the rest (parse, pack, tcp, unpack)",
+                f"{np.percentile(over_o, 50):.1f}",
+                f"{np.percentile(over_o, 99):.1f}",
+                f"{over_o.max():.1f}",
+                "",
+            ),
+        ],
+        ("", "p50 ms", "p99 ms", "max ms", "requests/s"),
+    )
+    print(
+        f"open protocol / service, the same poses in turn: p50 x{np.percentile(lat_o, 50) / np.percentile(lat, 50):.2f}, "
+        f"p99 x{np.percentile(lat_o, 99) / np.percentile(lat, 99):.2f}; the rest beside rendering "
+        f"{np.median(over_o):.1f} vs {np.median(over):.1f} ms"
+    )
     slow = np.argsort(lat)[::-1][:4]
-    print("slowest requests: " + "; ".join(
-        f"{alt[i]:.0f} m: {lat[i]:.0f} ms (render {render[i]:.0f}, rest {over[i]:.1f})" for i in slow))
+    print(
+        "slowest requests: "
+        + "; ".join(
+            f"{alt[i]:.0f} m: {lat[i]:.0f} ms (render {render[i]:.0f}, rest {over[i]:.1f})"
+            for i in slow
+        )
+    )
     med = {a: np.median(render[np.array(alt) == a]) for a in sorted(set(alt))}
     a_max = max(med, key=med.get)
     print(f"slowest pose by its median render: {a_max:.0f} m altitude, {med[a_max]:.0f} ms")
@@ -296,8 +439,12 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=12)
     ap.add_argument("--hil", type=int, default=40)
     ap.add_argument("--size", type=int, default=1024)
-    ap.add_argument("--baseline", type=Path, default=None,
-                    help="checkout of an earlier revision to compare with, pose by pose")
+    ap.add_argument(
+        "--baseline",
+        type=Path,
+        default=None,
+        help="checkout of an earlier revision to compare with, pose by pose",
+    )
     ap.add_argument("--only-hil", action="store_true", help="only the HIL latency tables")
     a = ap.parse_args()
     if os.environ.get("_BENCH_LANDER_CHILD"):
@@ -307,8 +454,10 @@ def main() -> int:
         render_worker(os.environ["_BENCH_LANDER_WORKER"], a.size, a.hil)
         return 0
     OUT.mkdir(parents=True, exist_ok=True)
-    print(f"load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
-          "(the machine is shared: wall-clock figures include the other users)")
+    print(
+        f"load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
+        "(the machine is shared: wall-clock figures include the other users)"
+    )
     idx = tileset(a.site_m)
     if a.only_hil:
         bench_hil(idx, a.hil, a.size)
@@ -317,15 +466,34 @@ def main() -> int:
         return 0
     # memory: a fresh process with the full tile set
     env = dict(os.environ, _BENCH_LANDER_CHILD=str(idx))
-    out = subprocess.run([sys.executable, __file__, "--size", str(a.size)], env=env,
-                         capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, __file__, "--size", str(a.size)],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     mem = json.loads(out.stdout.strip().splitlines()[-1])
-    print(f"\nmemory, full tile set ({', '.join(f'{n} {r:g} m {s[0]}x{s[1]}' for n, r, s in mem['layers'])}):")
-    percentile_table([("peak RSS (load + shadow maps + one frame)", f"{mem['peak_rss'] / 2**20:.0f}",
-                       f"{mem['peak_rss'] / 2**30:.2f}", "< 4 GiB" if mem["peak_rss"] < 4 * 2**30 else "OVER 4 GiB"),
-                      ("pyramids held (heights, sun, max per LOD)", f"{mem['scene_bytes'] / 2**20:.0f}",
-                       f"{mem['scene_bytes'] / 2**30:.2f}", "")],
-                     ("", "MiB", "GiB", "goal"))
+    print(
+        f"\nmemory, full tile set ({', '.join(f'{n} {r:g} m {s[0]}x{s[1]}' for n, r, s in mem['layers'])}):"
+    )
+    percentile_table(
+        [
+            (
+                "peak RSS (load + shadow maps + one frame)",
+                f"{mem['peak_rss'] / 2**20:.0f}",
+                f"{mem['peak_rss'] / 2**30:.2f}",
+                "< 4 GiB" if mem["peak_rss"] < 4 * 2**30 else "OVER 4 GiB",
+            ),
+            (
+                "pyramids held (heights, sun, max per LOD)",
+                f"{mem['scene_bytes'] / 2**20:.0f}",
+                f"{mem['scene_bytes'] / 2**30:.2f}",
+                "",
+            ),
+        ],
+        ("", "MiB", "GiB", "goal"),
+    )
     print(f"scene load incl. horizon maps: {mem['load_s']:.1f} s")
 
     s = load_scene(idx, *SUN)
@@ -333,21 +501,32 @@ def main() -> int:
     r = Renderer(s, cam)
     site = np.array([s.site["x"], s.site["y"], float(s.height(s.site["x"], s.site["y"]))])
     poses = descent(site, a.frames)
-    r.render(poses[0].R, poses[0].C, poses[0].t)                 # compilation out of the timings
+    r.render(poses[0].R, poses[0].C, poses[0].t)  # compilation out of the timings
     rows, times = [], []
     for q in poses:
         c0, t0 = time.process_time(), time.perf_counter()
         f = r.render(q.R, q.C, q.t)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         times.append(wall)
-        rows.append((f"{q.altitude_m:8.0f}", f"{wall * 1e3:.0f}", f"{cpu * 1e3:.0f}",
-                     f"{r.steps.mean():.1f}", ", ".join(f"{s.layers[i].name} {np.mean(f.layer == i) * 100:.0f}%"
-                                                        for i in range(len(s.layers)))))
+        rows.append(
+            (
+                f"{q.altitude_m:8.0f}",
+                f"{wall * 1e3:.0f}",
+                f"{cpu * 1e3:.0f}",
+                f"{r.steps.mean():.1f}",
+                ", ".join(
+                    f"{s.layers[i].name} {np.mean(f.layer == i) * 100:.0f}%"
+                    for i in range(len(s.layers))
+                ),
+            )
+        )
     print(f"\nframes {a.size}x{a.size}, 50 deg, with shadows (horizon maps), lunar-Lambert, noise:")
     percentile_table(rows, ("altitude m", "wall ms", "cpu ms", "steps/ray", "seen"))
     wall = np.array(times)
-    print(f"mean {1 / wall.mean():.2f} fps wall-clock; cpu-bound estimate on 2 idle cores "
-          f"{2 / (np.mean([float(x[2]) for x in rows]) / 1e3):.2f} fps")
+    print(
+        f"mean {1 / wall.mean():.2f} fps wall-clock; cpu-bound estimate on 2 idle cores "
+        f"{2 / (np.mean([float(x[2]) for x in rows]) / 1e3):.2f} fps"
+    )
     mid = poses[len(poses) // 2]
     bench_open3d(s, cam, mid, float(np.median(wall)))
 
@@ -357,16 +536,20 @@ def main() -> int:
     r1 = Renderer(s, PinholeCamera.from_fov(512, 512, 50.0), exposure="auto")
     pick = descent(site, 9)[0::2]
     labs = [f"{q.altitude_m:.0f} m" for q in pick]
-    strip_img = strip([[r1.render(q.R, q.C, q.t).image for q in pick],
-                       [r0.render(q.R, q.C, q.t).image for q in pick]],
-                      [[lab + " with site" for lab in labs], [lab + " base only" for lab in labs]])
+    strip_img = strip(
+        [
+            [r1.render(q.R, q.C, q.t).image for q in pick],
+            [r0.render(q.R, q.C, q.t).image for q in pick],
+        ],
+        [[lab + " with site" for lab in labs], [lab + " base only" for lab in labs]],
+    )
     cv2.imwrite(str(OUT / "lander_strip.png"), strip_img)
     print(f"\nstrip: {OUT / 'lander_strip.png'} (top: with the 0.3 m site, bottom: without)")
 
     bench_hil(idx, a.hil, a.size)
     nice = hil_nice()
     if nice and (nice >= 0 or os.geteuid() == 0):
-        bench_hil(idx, a.hil, a.size, nice)            # as launch/hil.toml runs it
+        bench_hil(idx, a.hil, a.size, nice)  # as launch/hil.toml runs it
     if a.baseline is not None:
         bench_baseline(idx, a.baseline.resolve(), a.hil, a.size)
     return 0

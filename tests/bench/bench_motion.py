@@ -4,6 +4,7 @@ References in the same run: the SDO round trip against a raw python-can expedite
 (no canopen), the station and scan times against the ideal trapezoid (d/v + v/a per move)
 of the profile the drives run. Prints a table; ratio = measured / reference.
 """
+
 from __future__ import annotations
 
 import statistics
@@ -25,12 +26,15 @@ from tests.motion.mo_helpers import OUR_EDS, Procs  # noqa: E402
 
 N_SDO = 300
 STATIONS = [0.2 + 0.15 * i for i in range(8)]
-V, A = 0.25, 0.5      # m/s, m/s^2: the motion node's defaults
+V, A = 0.25, 0.5  # m/s, m/s^2: the motion node's defaults
 
 
 def raw_sdo_upload(bus, node_id, index, sub):
-    req = can.Message(arbitration_id=0x600 + node_id, is_extended_id=False,
-                      data=struct.pack("<BHB4x", 0x40, index, sub))
+    req = can.Message(
+        arbitration_id=0x600 + node_id,
+        is_extended_id=False,
+        data=struct.pack("<BHB4x", 0x40, index, sub),
+    )
     bus.send(req)
     while True:
         m = bus.recv(1.0)
@@ -47,9 +51,11 @@ def trapezoid(d, v, a):
 def plot(trace, path: Path) -> Path:
     """Axis positions and their skew over time (PNG)."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
+
     tr = np.array(trace)
     t = tr[:, 0] - tr[0, 0]
     fig, (a1, a2) = plt.subplots(2, 1, sharex=True, figsize=(8, 5))
@@ -102,9 +108,11 @@ def main() -> int:
         sdo = statistics.median(t)
         rows.append(("SDO round trip (median, ms)", sdo * 1e3, ref_sdo * 1e3, "raw python-can"))
         # stations and scan
-        net, beam = open_beam("remote", procs.channel, [("a", 1, OUR_EDS), ("b", 2, OUR_EDS)],
-                              counts_per_metre=100000)
-        from nodes.motion.__main__ import _settings, PARAMS
+        net, beam = open_beam(
+            "remote", procs.channel, [("a", 1, OUR_EDS), ("b", 2, OUR_EDS)], counts_per_metre=100000
+        )
+        from nodes.motion.__main__ import PARAMS, _settings
+
         p = {k: d for k, (_, d) in PARAMS.items()}
         for ax in beam.axes:
             ax.settings = _settings(p)
@@ -121,6 +129,7 @@ def main() -> int:
                         return ev
                     raise RuntimeError(f"unexpected {ev}")
                 time.sleep(0.01)
+
         wait(Homed)
         t_scan0 = time.perf_counter()
         per, ideal, x = [], [], 0.0
@@ -134,8 +143,14 @@ def main() -> int:
         scan = time.perf_counter() - t_scan0
         net.sync.stop()
         net.disconnect()
-        rows.append(("time per station 0.15 m (median, s)", statistics.median(per[1:]),
-                     statistics.median(ideal[1:]), "ideal trapezoid"))
+        rows.append(
+            (
+                "time per station 0.15 m (median, s)",
+                statistics.median(per[1:]),
+                statistics.median(ideal[1:]),
+                "ideal trapezoid",
+            )
+        )
         rows.append((f"scan of {len(STATIONS)} stations (s)", scan, sum(ideal), "ideal trapezoids"))
         rows.append(("max skew seen (mm)", beam.max_skew_seen_m * 1e3, 2.0, "bound"))
         png = plot(trace, ROOT / "out" / "bench" / "motion_scan.png")

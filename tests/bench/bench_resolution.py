@@ -18,6 +18,7 @@ Prints a table (half-transfer wavelength, transfer at the issue's wavelengths, f
 ratios, RMSE after the plane, median |e|, matching time) with the default matcher as the
 reference measured in the same run, and writes it as JSON with ``--json``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,7 +36,8 @@ from nodes.camera.debayer import bayer_to_gray_half  # noqa: E402
 from nodes.fusion.dem import DemGrid, MedianAccumulator, ortho_heights  # noqa: E402
 from nodes.fusion.metrics import KEEPS_AT_MM, dem_metrics, resolution_figures  # noqa: E402
 from nodes.geotiff import Raster  # noqa: E402
-from nodes.stereo.__main__ import PARAMS as STEREO_PARAMS, match_params  # noqa: E402
+from nodes.stereo.__main__ import PARAMS as STEREO_PARAMS  # noqa: E402
+from nodes.stereo.__main__ import match_params
 from nodes.stereo.matcher import match_pair  # noqa: E402
 from nodes.stereo.pairs import along_track_pairs  # noqa: E402
 from nodes.stereo.rectify import rectify_pair  # noqa: E402
@@ -72,8 +74,12 @@ def pairs(sc: Scenario, gaps=(1, 2)) -> list[tuple[str, int, int]]:
     """(camera, station a, station b) as the scheduler makes them (reach 2), or of the
     station ``gaps`` given."""
     n = len(sc.plan.stations)
-    return [(cam.name, a, b) for cam in sc.rig.cameras
-            for a, b in along_track_pairs(range(n), max(gaps)) if b - a in gaps]
+    return [
+        (cam.name, a, b)
+        for cam in sc.rig.cameras
+        for a, b in along_track_pairs(range(n), max(gaps))
+        if b - a in gaps
+    ]
 
 
 def fuse(grid: DemGrid, maps) -> np.ndarray:
@@ -84,17 +90,25 @@ def fuse(grid: DemGrid, maps) -> np.ndarray:
     return acc.fused().height
 
 
-def score(name: str, height: np.ndarray, truth: Raster, features, seconds: float = float("nan")) -> dict:
+def score(
+    name: str, height: np.ndarray, truth: Raster, features, seconds: float = float("nan")
+) -> dict:
     dem = Raster(height, truth.x0, truth.y_top, truth.res, "bin")
     r = resolution_figures(dem, truth, features)
     m = dem_metrics(dem, truth, res=truth.res)
-    return {"stage": name, "half_transfer_mm": r["half_transfer_mm"], "keeps": r["keeps"],
-            "stone_height_ratio_median": r["stone_height_ratio_median"],
-            "stone_recall": r["stone_recall"],
-            "crater_depth_ratio_median": r["crater_depth_ratio_median"],
-            "n_stones": r["n_stones"], "n_craters": r["n_craters"],
-            "rmse_plane_mm": m["rmse_plane"] * 1e3, "median_abs_mm": m["median_abs_plane"] * 1e3,
-            "match_s": seconds}
+    return {
+        "stage": name,
+        "half_transfer_mm": r["half_transfer_mm"],
+        "keeps": r["keeps"],
+        "stone_height_ratio_median": r["stone_height_ratio_median"],
+        "stone_recall": r["stone_recall"],
+        "crater_depth_ratio_median": r["crater_depth_ratio_median"],
+        "n_stones": r["n_stones"],
+        "n_craters": r["n_craters"],
+        "rmse_plane_mm": m["rmse_plane"] * 1e3,
+        "median_abs_mm": m["median_abs_plane"] * 1e3,
+        "match_s": seconds,
+    }
 
 
 def parse_variant(text: str) -> dict:
@@ -129,8 +143,11 @@ def main(argv=None) -> int:
     feats = sc.terrain.features
     t0 = time.perf_counter()
     fr = frames(sc, a.cache)
-    print(f"model {a.model} seed {a.seed} {a.scale}: {len(fr)} frames "
-          f"({time.perf_counter() - t0:.0f} s), {len(pairs(sc))} pairs", flush=True)
+    print(
+        f"model {a.model} seed {a.seed} {a.scale}: {len(fr)} frames "
+        f"({time.perf_counter() - t0:.0f} s), {len(pairs(sc))} pairs",
+        flush=True,
+    )
     zr = (sc.plan.nominal_height - sc.plan.relief, sc.plan.nominal_height + sc.plan.relief)
     rows = [score("truth", truth.data, truth, feats)]
     defaults = {k: v[1] for k, v in STEREO_PARAMS.items()}
@@ -145,15 +162,30 @@ def main(argv=None) -> int:
             maps.append((d, rect.K, rect.R, rect.C_left, np.isfinite(d)))
         rows.append(score("true depth", fuse(grid, [m[:5] for m in maps]), truth, feats))
     print_rows(rows, header=True)
-    for label, over in [("sgm (stereo node defaults)", {})] + [(v, parse_variant(v)) for v in a.variants]:
+    for label, over in [("sgm (stereo node defaults)", {})] + [
+        (v, parse_variant(v)) for v in a.variants
+    ]:
         gaps = over.pop("gaps", (1, 2))
         mp = match_params({**defaults, **over})
         maps, ws, t1 = [], {}, time.perf_counter()
         for cam, sa, sb in pairs(sc, gaps):
             h = cam_of[cam].half()
             (gl, Rl, Cl), (gr, Rr, Cr) = fr[(sa, cam)], fr[(sb, cam)]
-            res = match_pair(gl, gr, h.K, h.dist, Rl, Cl, Rr, Cr, zr, mp,
-                             defaults["margin_px"], defaults["max_disparities"], ws)
+            res = match_pair(
+                gl,
+                gr,
+                h.K,
+                h.dist,
+                Rl,
+                Cl,
+                Rr,
+                Cr,
+                zr,
+                mp,
+                defaults["margin_px"],
+                defaults["max_disparities"],
+                ws,
+            )
             ar = res.arrays
             maps.append((ar["depth"], ar["K"], ar["R"], ar["C"], ar["valid"]))
         secs = time.perf_counter() - t1
@@ -166,22 +198,29 @@ def main(argv=None) -> int:
         if r["match_s"] == r["match_s"] and r is not ref:
             print(f"{r['stage']}: matching time {r['match_s'] / ref['match_s']:.2f}x the defaults'")
     if a.json:
-        a.json.write_text(json.dumps({"model": a.model, "seed": a.seed, "scale": a.scale,
-                                      "rows": rows}, indent=1))
+        a.json.write_text(
+            json.dumps({"model": a.model, "seed": a.seed, "scale": a.scale, "rows": rows}, indent=1)
+        )
     return 0
 
 
 def print_rows(rows, header=False):
     keys = [f"{w:g}" for w in KEEPS_AT_MM]
     if header:
-        print(f"{'stage':44s} {'half mm':>7s} " + " ".join(f"{k + 'mm':>7s}" for k in keys)
-              + f" {'stone':>6s} {'recall':>6s} {'crater':>6s} {'rmse':>6s} {'med':>6s} {'match s':>7s}")
+        print(
+            f"{'stage':44s} {'half mm':>7s} "
+            + " ".join(f"{k + 'mm':>7s}" for k in keys)
+            + f" {'stone':>6s} {'recall':>6s} {'crater':>6s} {'rmse':>6s} {'med':>6s} {'match s':>7s}"
+        )
     for r in rows:
-        print(f"{r['stage'][:44]:44s} {r['half_transfer_mm']:7.1f} "
-              + " ".join(f"{r['keeps'][k]:7.2f}" for k in keys)
-              + f" {r['stone_height_ratio_median']:6.2f} {r['stone_recall']:6.2f}"
-              f" {r['crater_depth_ratio_median']:6.2f} {r['rmse_plane_mm']:6.2f}"
-              f" {r['median_abs_mm']:6.2f} {r['match_s']:7.1f}", flush=True)
+        print(
+            f"{r['stage'][:44]:44s} {r['half_transfer_mm']:7.1f} "
+            + " ".join(f"{r['keeps'][k]:7.2f}" for k in keys)
+            + f" {r['stone_height_ratio_median']:6.2f} {r['stone_recall']:6.2f}"
+            f" {r['crater_depth_ratio_median']:6.2f} {r['rmse_plane_mm']:6.2f}"
+            f" {r['median_abs_mm']:6.2f} {r['match_s']:7.1f}",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

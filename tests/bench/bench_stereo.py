@@ -13,13 +13,13 @@
 Run: ``.venv/bin/python tests/bench/bench_stereo.py`` (about a minute, plus ~20 s to build
 and render the testbed pair the first time; it is cached in out/bench/stereo).
 """
+
 from __future__ import annotations
 
 import os
 import subprocess
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -50,15 +50,25 @@ def best_times(fns, n=REPEATS, clock=time.perf_counter):
 
 def opencv_sgbm(mode, d0, nd, threads):
     bs = 5
-    sg = cv2.StereoSGBM_create(minDisparity=d0, numDisparities=nd, blockSize=bs, P1=8 * bs * bs,
-                               P2=32 * bs * bs, disp12MaxDiff=1, uniquenessRatio=5,
-                               speckleWindowSize=50, speckleRange=2, mode=mode)
+    sg = cv2.StereoSGBM_create(
+        minDisparity=d0,
+        numDisparities=nd,
+        blockSize=bs,
+        P1=8 * bs * bs,
+        P2=32 * bs * bs,
+        disp12MaxDiff=1,
+        uniquenessRatio=5,
+        speckleWindowSize=50,
+        speckleRange=2,
+        mode=mode,
+    )
 
     def run(L, R):
         cv2.setNumThreads(threads)
         d = sg.compute(L, R).astype(np.float32) / 16.0
         d[d < d0] = np.nan
         return d
+
     return run
 
 
@@ -73,6 +83,7 @@ def testbed_pair():
     from nodes.camera.debayer import bayer_to_gray_half
     from nodes.stereo.rectify import rectify_pair
     from sim.scenario import Scenario
+
     sc = Scenario(model=3, seed=1, scale="medium")
     cam = sc.rig.cameras[1]
     half = cam.half()
@@ -89,8 +100,20 @@ def testbed_pair():
         w, h = rect.size
         truth = sc.true_depth(rect.K, np.zeros(5), rect.R, rect.C_left, w, h)
         ml, mr = rect.footprints(g[a].shape)
-        pairs.append({"name": f"{cam.name}/{a}-{b}", "L": L, "R": R, "d0": d0, "nd": nd,
-                      "f": rect.focal, "B": rect.baseline, "truth": truth, "mask_l": ml, "mask_r": mr})
+        pairs.append(
+            {
+                "name": f"{cam.name}/{a}-{b}",
+                "L": L,
+                "R": R,
+                "d0": d0,
+                "nd": nd,
+                "f": rect.focal,
+                "B": rect.baseline,
+                "truth": truth,
+                "mask_l": ml,
+                "mask_r": mr,
+            }
+        )
     np.savez(cache, pairs=np.array(pairs, dtype=object))
     return pairs
 
@@ -114,9 +137,19 @@ def peak_rss_child(code: str) -> float:
     """Peak resident size (MiB) of a fresh interpreter running ``code``: VmHWM, since
     ru_maxrss keeps the forking parent's peak across exec."""
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    r = subprocess.run([sys.executable, "-c", code + "\nimport re\nprint(re.search(r'VmHWM:\\s+(\\d+)', "
-                        "open('/proc/self/status').read()).group(1))"],
-                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            code + "\nimport re\nprint(re.search(r'VmHWM:\\s+(\\d+)', "
+            "open('/proc/self/status').read()).group(1))",
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     if r.returncode != 0:
         raise RuntimeError(r.stderr)
     return int(r.stdout.split()[-1]) / 1024.0
@@ -128,27 +161,54 @@ def main() -> int:
     pairs = testbed_pair()
     big = pairs[0]
     p1, p2, p0 = MatchParams(), MatchParams(threads=2), MatchParams(subpixel_radius=0)
-    cases = [("teddy 450x375", L, R, 0, 64), (f"testbed {big['L'].shape[1]}x{big['L'].shape[0]}",
-                                               big["L"], big["R"], big["d0"] - (128 - big["nd"]) // 2, 128)]
+    cases = [
+        ("teddy 450x375", L, R, 0, 64),
+        (
+            f"testbed {big['L'].shape[1]}x{big['L'].shape[0]}",
+            big["L"],
+            big["R"],
+            big["d0"] - (128 - big["nd"]) // 2,
+            128,
+        ),
+    ]
     ws: dict = {}
     print("\n== speed (best of %d; ms; ratio = OpenCV time / regolab time)" % REPEATS)
-    print("   reg 1t: one thread; reg 2t: the two sweeps side by side; reg SGM-sub: one thread,\n"
-          "   sub-pixel from SGM's costs only (as OpenCV does; no window-cost refinement);\n"
-          "   cpu: thread CPU time of the single-threaded runs, immune to a loaded machine")
-    print(f"{'pair':<19}{'disp':>5}{'reg 1t':>8}{'reg 2t':>8}{'SGM-sub':>8}{'HH 1t':>8}{'3WAY':>7}"
-          f"{'HH/1t':>7}{'HH/2t':>7}{'HH/SGMsub':>10}{'3WAY/2t':>8}{'cpu HH/1t':>10}{'cpu HH/SGMsub':>14}")
+    print(
+        "   reg 1t: one thread; reg 2t: the two sweeps side by side; reg SGM-sub: one thread,\n"
+        "   sub-pixel from SGM's costs only (as OpenCV does; no window-cost refinement);\n"
+        "   cpu: thread CPU time of the single-threaded runs, immune to a loaded machine"
+    )
+    print(
+        f"{'pair':<19}{'disp':>5}{'reg 1t':>8}{'reg 2t':>8}{'SGM-sub':>8}{'HH 1t':>8}{'3WAY':>7}"
+        f"{'HH/1t':>7}{'HH/2t':>7}{'HH/SGMsub':>10}{'3WAY/2t':>8}{'cpu HH/1t':>10}{'cpu HH/SGMsub':>14}"
+    )
     for name, a, b, d0, nd in cases:
         for p in (p1, p2, p0):
-            match(a, b, nd, d0, p, ws)        # compiles (or loads the cache) and pages in
+            match(a, b, nd, d0, p, ws)  # compiles (or loads the cache) and pages in
         hh = opencv_sgbm(cv2.STEREO_SGBM_MODE_HH, d0, nd, 1)
         w3 = opencv_sgbm(cv2.STEREO_SGBM_MODE_SGBM_3WAY, d0, nd, os.cpu_count() or 2)
-        t1, t2, t0, th, t3 = best_times([lambda: match(a, b, nd, d0, p1, ws), lambda: match(a, b, nd, d0, p2, ws),
-                                         lambda: match(a, b, nd, d0, p0, ws), lambda: hh(a, b), lambda: w3(a, b)])
-        c1, c0, ch = best_times([lambda: match(a, b, nd, d0, p1, ws), lambda: match(a, b, nd, d0, p0, ws),
-                                 lambda: hh(a, b)], clock=time.thread_time)
+        t1, t2, t0, th, t3 = best_times(
+            [
+                lambda: match(a, b, nd, d0, p1, ws),
+                lambda: match(a, b, nd, d0, p2, ws),
+                lambda: match(a, b, nd, d0, p0, ws),
+                lambda: hh(a, b),
+                lambda: w3(a, b),
+            ]
+        )
+        c1, c0, ch = best_times(
+            [
+                lambda: match(a, b, nd, d0, p1, ws),
+                lambda: match(a, b, nd, d0, p0, ws),
+                lambda: hh(a, b),
+            ],
+            clock=time.thread_time,
+        )
         ms = [1e3 * t for t in (t1, t2, t0, th, t3)]
-        print(f"{name:<19}{nd:>5}" + "".join(f"{m:>8.1f}" for m in ms[:4]) + f"{ms[4]:>7.1f}"
-              f"{th / t1:>7.2f}{th / t2:>7.2f}{th / t0:>10.2f}{t3 / t2:>8.2f}{ch / c1:>10.2f}{ch / c0:>14.2f}")
+        print(
+            f"{name:<19}{nd:>5}" + "".join(f"{m:>8.1f}" for m in ms[:4]) + f"{ms[4]:>7.1f}"
+            f"{th / t1:>7.2f}{th / t2:>7.2f}{th / t0:>10.2f}{t3 / t2:>8.2f}{ch / c1:>10.2f}{ch / c0:>14.2f}"
+        )
     cv2.setNumThreads(os.cpu_count() or 2)
 
     print("\n== teddy bad-2.0, non-occluded, invalid counted as bad (%; valid-only; invalid share)")
@@ -156,8 +216,11 @@ def main() -> int:
     hh = opencv_sgbm(cv2.STEREO_SGBM_MODE_HH, 0, 64, 1)
     w3 = opencv_sgbm(cv2.STEREO_SGBM_MODE_SGBM_3WAY, 0, 64, 2)
     results = {}
-    for name, fn in (("regolab", lambda a, b: match(a, b, 64, 0, p1, ws)), ("OpenCV HH", hh),
-                     ("OpenCV 3WAY", w3)):
+    for name, fn in (
+        ("regolab", lambda a, b: match(a, b, 64, 0, p1, ws)),
+        ("OpenCV HH", hh),
+        ("OpenCV 3WAY", w3),
+    ):
         for kind, rr in (("clean", R), ("distorted", Rd)):
             d = fn(L, rr)
             m = bad_pixels(d, gt, nocc)
@@ -170,33 +233,50 @@ def main() -> int:
     cv2.imwrite(str(OUT / "teddy.png"), fig)
 
     print("\n== testbed depth error against the simulation's truth (mm; model 3, true poses)")
-    print(f"{'pair':<14}{'B m':>6}{'disp':>9}{'valid %':>9}{'median|e|':>11}{'bias':>8}{'RMSE':>8}"
-          f"{'p95|e|':>8}{'rmse 3-sigma-clipped':>22}")
+    print(
+        f"{'pair':<14}{'B m':>6}{'disp':>9}{'valid %':>9}{'median|e|':>11}{'bias':>8}{'RMSE':>8}"
+        f"{'p95|e|':>8}{'rmse 3-sigma-clipped':>22}"
+    )
     for k, pr in enumerate(pairs):
-        d = invalidate_outside(match(pr["L"], pr["R"], pr["nd"], pr["d0"], p1, ws), pr["mask_l"], pr["mask_r"])
+        d = invalidate_outside(
+            match(pr["L"], pr["R"], pr["nd"], pr["d0"], p1, ws), pr["mask_l"], pr["mask_r"]
+        )
         depth = np.float32(pr["f"] * pr["B"]) / d
         e = (depth - pr["truth"]) * 1e3
         ok = np.isfinite(e)
         ev = e[ok]
         clip = ev[np.abs(ev - np.median(ev)) < 3 * 1.4826 * np.median(np.abs(ev - np.median(ev)))]
-        print(f"{pr['name']:<14}{pr['B']:>6.3f}{pr['d0']:>5}+{pr['nd']:<3}{100 * ok.mean():>9.1f}"
-              f"{np.median(np.abs(ev)):>11.2f}{np.median(ev):>8.2f}{np.sqrt(np.mean(ev ** 2)):>8.1f}"
-              f"{np.percentile(np.abs(ev), 95):>8.1f}{np.sqrt(np.mean(clip ** 2)):>22.2f}")
-        fig = np.hstack([cv2.cvtColor(pr["L"], cv2.COLOR_GRAY2BGR),
-                         colour(d, pr["d0"], pr["d0"] + pr["nd"]), error_map(e, 10.0)])
+        print(
+            f"{pr['name']:<14}{pr['B']:>6.3f}{pr['d0']:>5}+{pr['nd']:<3}{100 * ok.mean():>9.1f}"
+            f"{np.median(np.abs(ev)):>11.2f}{np.median(ev):>8.2f}{np.sqrt(np.mean(ev**2)):>8.1f}"
+            f"{np.percentile(np.abs(ev), 95):>8.1f}{np.sqrt(np.mean(clip**2)):>22.2f}"
+        )
+        fig = np.hstack(
+            [
+                cv2.cvtColor(pr["L"], cv2.COLOR_GRAY2BGR),
+                colour(d, pr["d0"], pr["d0"] + pr["nd"]),
+                error_map(e, 10.0),
+            ]
+        )
         cv2.imwrite(str(OUT / f"testbed_{k}.png"), fig)
 
     print("\n== peak memory, the testbed pair at 128 disparities (VmHWM of a child process, MiB)")
-    load = ("import numpy as np\nfrom nodes.stereo.sgm import match, MatchParams\n"
-            f"z = np.load({str(OUT / 'testbed_pairs_v2.npz')!r}, allow_pickle=True)['pairs'][0]\n"
-            "L, R = z['L'], z['R']\n")
+    load = (
+        "import numpy as np\nfrom nodes.stereo.sgm import match, MatchParams\n"
+        f"z = np.load({str(OUT / 'testbed_pairs_v2.npz')!r}, allow_pickle=True)['pairs'][0]\n"
+        "L, R = z['L'], z['R']\n"
+    )
     base = peak_rss_child(load + "match(L[:32, :64], R[:32, :64], 16)")
     one = peak_rss_child(load + "match(L, R, 128, 0)")
     two = peak_rss_child(load + "match(L, R, 128, 0, MatchParams(threads=2))")
     h, w = big["L"].shape
-    print(f"imports + tiny match: {base:.0f}; + match 1 thread: {one:.0f} (volumes 3 H W D = "
-          f"{3 * h * w * 128 / 2 ** 20:.0f}); 2 threads: {two:.0f} (5 H W D = {5 * h * w * 128 / 2 ** 20:.0f})")
-    print(f"\nfigures: {OUT}/teddy.png, testbed_*.png (left image | disparity | error: green 0, red >= 2 px / 10 mm)")
+    print(
+        f"imports + tiny match: {base:.0f}; + match 1 thread: {one:.0f} (volumes 3 H W D = "
+        f"{3 * h * w * 128 / 2**20:.0f}); 2 threads: {two:.0f} (5 H W D = {5 * h * w * 128 / 2**20:.0f})"
+    )
+    print(
+        f"\nfigures: {OUT}/teddy.png, testbed_*.png (left image | disparity | error: green 0, red >= 2 px / 10 mm)"
+    )
     return 0
 
 

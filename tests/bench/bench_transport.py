@@ -11,6 +11,7 @@ as the reference. Targets (issue #2): 6 MiB over ipc p50 <= 3 ms, throughput >= 
 
     .venv/bin/python tests/bench/bench_transport.py [--quick]
 """
+
 from __future__ import annotations
 
 import json
@@ -30,13 +31,23 @@ sys.path.insert(0, str(ROOT))
 from nodes.runtime import Publisher, Subscriber  # noqa: E402
 
 SIZES = [("1 KiB", (32, 32)), ("1.4 MB", (1024, 1360)), ("6 MiB", (2048, 3072))]
-WARM = 20       # throughput is timed after these: the pool's segments are made once, then reused
+WARM = 20  # throughput is timed after these: the pool's segments are made once, then reused
 COUNTS = {"1 KiB": (400, 4000), "1.4 MB": (100, 200), "6 MiB": (60, 100)}
 
 
 def frame(gray, i):
-    return ({"frame_id": f"{i}/cam0", "station": i, "camera": "cam0", "exposure_us": 1, "gain": 1.0,
-             "x_axis": 0.0, "stamp_ns": i}, {"gray": gray, "R": np.eye(3), "C": np.zeros(3)})
+    return (
+        {
+            "frame_id": f"{i}/cam0",
+            "station": i,
+            "camera": "cam0",
+            "exposure_us": 1,
+            "gain": 1.0,
+            "x_axis": 0.0,
+            "stamp_ns": i,
+        },
+        {"gray": gray, "R": np.eye(3), "C": np.zeros(3)},
+    )
 
 
 def sender(run_dir, transport, label, shape):
@@ -74,10 +85,23 @@ def receiver(run_dir, transport, label, shape):
     n_lat, n_thr = COUNTS[label]
     sub = Subscriber(run_dir, "bench/data", "lossless", node="receiver")
     ack = Publisher(run_dir, "bench/ack", "lossless", node="receiver")
-    child = subprocess.Popen([sys.executable, __file__, "--sender", str(run_dir), transport, label,
-                              str(n_lat), str(n_thr)],
-                             env={**os.environ, "PYTHONPATH": str(ROOT),
-                                  **({"REGOLAB_SHM": "0"} if transport == "ipc-zmq" else {})})
+    child = subprocess.Popen(
+        [
+            sys.executable,
+            __file__,
+            "--sender",
+            str(run_dir),
+            transport,
+            label,
+            str(n_lat),
+            str(n_thr),
+        ],
+        env={
+            **os.environ,
+            "PYTHONPATH": str(ROOT),
+            **({"REGOLAB_SHM": "0"} if transport == "ipc-zmq" else {}),
+        },
+    )
     lat = []
     for i in range(n_lat):
         msg = sub.recv(timeout=60)
@@ -91,12 +115,12 @@ def receiver(run_dir, transport, label, shape):
         assert msg.gray.shape == shape
     dt = time.perf_counter() - t0
     ack.send("pass_complete", {"pass_id": "b", "n_items": -1, "what": "done"})
-    sub.recv(timeout=2)           # takes the sender's end-of-stream marker
+    sub.recv(timeout=2)  # takes the sender's end-of-stream marker
     child.wait(60)
     pool = json.loads((Path(run_dir) / "pool.json").read_text())
     sub.close()
     ack.close()
-    lat = np.array(lat[max(5, n_lat // 20):])     # drop the warm-up
+    lat = np.array(lat[max(5, n_lat // 20) :])  # drop the warm-up
     nbytes = int(np.prod(shape))
     via_shm = pool["sent"] / (n_lat + WARM + n_thr)
     return np.percentile(lat, 50), np.percentile(lat, 99), n_thr * nbytes / dt, n_thr / dt, via_shm
@@ -118,7 +142,7 @@ def memcpy_bandwidth(nbytes, repeat=50):
 def main():
     if len(sys.argv) > 1 and sys.argv[1] == "--sender":
         label = sys.argv[4]
-        COUNTS[label] = (int(sys.argv[5]), int(sys.argv[6]))     # the receiver's (--quick)
+        COUNTS[label] = (int(sys.argv[5]), int(sys.argv[6]))  # the receiver's (--quick)
         sender(sys.argv[2], sys.argv[3], label, dict(SIZES)[label])
         return 0
     if "--quick" in sys.argv:
@@ -126,10 +150,14 @@ def main():
             COUNTS[k] = (max(20, a // 4), max(20, b // 4))
     print("regolab transport benchmark: runtime Publisher/Subscriber, lossless, 2 processes")
     dram = memcpy_bandwidth(256 << 20, repeat=5)
-    print(f"numpy memcpy reference: of each message size (cache-warm) below; of 256 MiB (DRAM) "
-          f"{dram / 1e6:.0f} MB/s")
-    print(f"{'transport':<9} {'size':>7} {'p50 ms':>8} {'p99 ms':>8} {'MB/s':>9} {'msg/s':>9} "
-          f"{'memcpy MB/s':>12} {'ratio':>6} {'vs DRAM':>8} {'via shm':>8}")
+    print(
+        f"numpy memcpy reference: of each message size (cache-warm) below; of 256 MiB (DRAM) "
+        f"{dram / 1e6:.0f} MB/s"
+    )
+    print(
+        f"{'transport':<9} {'size':>7} {'p50 ms':>8} {'p99 ms':>8} {'MB/s':>9} {'msg/s':>9} "
+        f"{'memcpy MB/s':>12} {'ratio':>6} {'vs DRAM':>8} {'via shm':>8}"
+    )
     results = {}
     # ipc: shared memory for the large arrays (one copy); ipc-loan: written into shared
     # memory by the producer (no copy); ipc-zmq: the same without shared memory (REGOLAB_SHM=0)
@@ -144,16 +172,23 @@ def main():
             shutil.rmtree(run_dir, ignore_errors=True)
         ref = memcpy_bandwidth(int(np.prod(shape)))
         results[(transport, label)] = (p50, bw / ref, bw / dram)
-        print(f"{transport:<9} {label:>7} {p50:>8.3f} {p99:>8.3f} {bw / 1e6:>9.1f} {rate:>9.0f} "
-              f"{ref / 1e6:>12.1f} {bw / ref:>6.2f} {bw / dram:>8.2f} {via_shm:>8.0%}", flush=True)
+        print(
+            f"{transport:<9} {label:>7} {p50:>8.3f} {p99:>8.3f} {bw / 1e6:>9.1f} {rate:>9.0f} "
+            f"{ref / 1e6:>12.1f} {bw / ref:>6.2f} {bw / dram:>8.2f} {via_shm:>8.0%}",
+            flush=True,
+        )
     for label in ("1.4 MB", "6 MiB"):
-        print(f"shared memory vs ZeroMQ only, {label}: throughput x{results[('ipc', label)][1] / results[('ipc-zmq', label)][1]:.2f}"
-              f" (copy), x{results[('ipc-loan', label)][1] / results[('ipc-zmq', label)][1]:.2f} (loan)")
+        print(
+            f"shared memory vs ZeroMQ only, {label}: throughput x{results[('ipc', label)][1] / results[('ipc-zmq', label)][1]:.2f}"
+            f" (copy), x{results[('ipc-loan', label)][1] / results[('ipc-zmq', label)][1]:.2f} (loan)"
+        )
     for row in ("ipc", "ipc-loan"):
         p50, ratio, ratio_dram = results[(row, "6 MiB")]
-        print(f"target 6 MiB {row}: p50 {p50:.2f} ms (<= 3 ms: {'met' if p50 <= 3 else 'NOT met'}), "
-              f"throughput {ratio:.2f} x memcpy of 6 MiB (>= 0.5: {'met' if ratio >= 0.5 else 'NOT met'}), "
-              f"{ratio_dram:.2f} x DRAM memcpy")
+        print(
+            f"target 6 MiB {row}: p50 {p50:.2f} ms (<= 3 ms: {'met' if p50 <= 3 else 'NOT met'}), "
+            f"throughput {ratio:.2f} x memcpy of 6 MiB (>= 0.5: {'met' if ratio >= 0.5 else 'NOT met'}), "
+            f"{ratio_dram:.2f} x DRAM memcpy"
+        )
     return 0
 
 

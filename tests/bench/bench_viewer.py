@@ -4,6 +4,7 @@ turns; prints each run's wall time, the medians and their ratio.
 
     .venv/bin/python tests/bench/bench_viewer.py [--runs 2] [--scale small]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,13 +32,22 @@ def client(run_dir: Path, stop: threading.Event, counts: dict) -> None:
         return
     cli = FoxgloveClient(info["url"])
     try:
+
         def every(got):
             counts.update({k: len(v) for k, v in got.items()})
             return stop.is_set()
+
         # every channel the viewer may advertise in an acquisition
-        topics = ["/tf", "/camera/cam0/gray", "/camera/cam1/gray", "/camera/cam0/gray/calibration",
-                  "/camera/cam1/gray/calibration", "/motion/axis_state/axis_state",
-                  "/motion/events/scan_event", "/camera/events/scan_event"]
+        topics = [
+            "/tf",
+            "/camera/cam0/gray",
+            "/camera/cam1/gray",
+            "/camera/cam0/gray/calibration",
+            "/camera/cam1/gray/calibration",
+            "/motion/axis_state/axis_state",
+            "/motion/events/scan_event",
+            "/camera/events/scan_event",
+        ]
         cli.collect(topics, until=every, timeout=3600)
     finally:
         cli.close()
@@ -77,8 +87,11 @@ def main() -> int:
             for viewer in (False, True):
                 dt, n, cpu = one(a.scale, viewer, Path(tmp), i)
                 rows[viewer].append(dt)
-                print(f"run {i} viewer={'on ' if viewer else 'off'}  {dt:6.1f} s"
-                      + (f"  {n} messages decoded by the client, viewer {cpu}" if viewer else ""), flush=True)
+                print(
+                    f"run {i} viewer={'on ' if viewer else 'off'}  {dt:6.1f} s"
+                    + (f"  {n} messages decoded by the client, viewer {cpu}" if viewer else ""),
+                    flush=True,
+                )
     off, on = statistics.median(rows[False]), statistics.median(rows[True])
     print(f"\n| acquire.toml scale={a.scale} | median wall time | runs |\n| --- | --- | --- |")
     print(f"| without the viewer | {off:.1f} s | {len(rows[False])} |")

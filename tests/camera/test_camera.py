@@ -1,4 +1,5 @@
 """Camera backends and the acquisition launch file."""
+
 import logging
 import subprocess
 import sys
@@ -42,17 +43,32 @@ def test_folder_backend_names_a_missing_folder(tmp_path):
 
 
 def test_genicam_without_calibration_or_producer_file_fails_at_start_with_a_clear_message(tmp_path):
-    base = [sys.executable, "-m", "nodes.camera", "--run-dir", str(tmp_path), "-p", "backend=genicam"]
+    base = [
+        sys.executable,
+        "-m",
+        "nodes.camera",
+        "--run-dir",
+        str(tmp_path),
+        "-p",
+        "backend=genicam",
+    ]
     p = subprocess.run(base, cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "param 'calibration' is required" in p.stderr, p.stderr[-2000:]
     from sim.scenario import Scenario
+
     Scenario(3, 1, "small").write_setup(tmp_path)
     cal = ["-p", f"calibration={tmp_path / 'setup' / 'calibration.json'}"]
     p = subprocess.run(base + cal, cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "camera cam0 has no serial" in p.stderr, p.stderr[-2000:]
-    p = subprocess.run(base + cal + ["-p", 'serials={"cam0": "A", "cam1": "B"}',
-                                     "-p", f"producer={tmp_path / 'vendor.cti'}"],
-                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    p = subprocess.run(
+        base
+        + cal
+        + ["-p", 'serials={"cam0": "A", "cam1": "B"}', "-p", f"producer={tmp_path / 'vendor.cti'}"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert p.returncode == 2 and "GenTL producer file not found" in p.stderr, p.stderr[-2000:]
 
 
@@ -72,24 +88,56 @@ def test_acquire_launch_records_every_frame_once(tmp_path):
     from nodes.runtime.record import read_messages
     from nodes.scan_plan import load_plan
     from tests.motion.mo_helpers import env, free_port
+
     out, run = tmp_path / "out", tmp_path / "run"
     port = free_port()
-    launch = subprocess.Popen([sys.executable, "-m", "nodes.runtime.cli", "launch",
-                               str(ROOT / "launch" / "acquire.toml"), "--run-dir", str(run),
-                               f"out={out}", f"can_port={port}"], cwd=ROOT, env=env(),
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    launch = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "nodes.runtime.cli",
+            "launch",
+            str(ROOT / "launch" / "acquire.toml"),
+            "--run-dir",
+            str(run),
+            f"out={out}",
+            f"can_port={port}",
+        ],
+        cwd=ROOT,
+        env=env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     wait_tcp(port, timeout=60)
-    hand = subprocess.Popen([sys.executable, "-m", "nodes.runtime.cli", "--run-dir", str(run),
-                             "record", "-o", str(tmp_path / "hand.mcap"), "camera/frames",
-                             "--name", "hand_record"], cwd=ROOT, env=env(),
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    hand = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "nodes.runtime.cli",
+            "--run-dir",
+            str(run),
+            "record",
+            "-o",
+            str(tmp_path / "hand.mcap"),
+            "camera/frames",
+            "--name",
+            "hand_record",
+        ],
+        cwd=ROOT,
+        env=env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         try:
             text, _ = launch.communicate(timeout=240)
         except subprocess.TimeoutExpired:
             launch.kill()
-            raise AssertionError("acquire.toml did not end within 240 s:\n"
-                                 + launch.communicate()[0][-3000:]) from None
+            raise AssertionError(
+                "acquire.toml did not end within 240 s:\n" + launch.communicate()[0][-3000:]
+            ) from None
     finally:
         if launch.poll() is None:
             launch.kill()
@@ -110,6 +158,9 @@ def test_acquire_launch_records_every_frame_once(tmp_path):
         assert m.fields["x_axis"] == pytest.approx(plan.stations[st], abs=2e-5)
         assert m.arrays["gray"].shape == (240, 320) and m.arrays["bayer"].shape == (480, 640)
         assert m.arrays["C"][0] > m.fields["x_axis"] - 1.0
-    hand_ids = [decode(fr).fields["frame_id"] for t, _, fr, _ in read_messages(tmp_path / "hand.mcap")
-                if t == "camera/frames"]
+    hand_ids = [
+        decode(fr).fields["frame_id"]
+        for t, _, fr, _ in read_messages(tmp_path / "hand.mcap")
+        if t == "camera/frames"
+    ]
     assert sorted(hand_ids) == sorted(ids), hand_text[-2000:]

@@ -1,6 +1,7 @@
 """The genicam backend on Aravis against real fake GigE Vision cameras (arv-fake-gv-camera-0.8
 processes on loopback addresses): opening by serial, triggered capture, pixel formats,
 lost packets, and a camera unplugged mid-scan with the motion node and simulated drives."""
+
 import logging
 import os
 import subprocess
@@ -18,7 +19,9 @@ log = logging.getLogger("test")
 # serials of this test process: a second test run at the same time has cameras of its own
 RL = f"R{os.getpid() % 100000}-"
 _REASON = fg.unavailable_reason()
-needs_fakes = pytest.mark.skipif(bool(_REASON), reason=f"no fake GigE Vision cameras here: {_REASON}")
+needs_fakes = pytest.mark.skipif(
+    bool(_REASON), reason=f"no fake GigE Vision cameras here: {_REASON}"
+)
 
 
 class Fakes:
@@ -54,6 +57,7 @@ def fakes(tmp_path):
 
 def backend(serials, size=(640, 480), **kw):
     from nodes.camera.aravis import AravisBackend
+
     s = GigeSettings(**{"pixel_format": "Mono8", "packet_size": 8000, "start_timeout_s": 3.0, **kw})
     return AravisBackend(serials, {c: size for c in serials}, s, log)
 
@@ -106,7 +110,9 @@ def test_each_frame_is_the_one_of_its_trigger_with_settings_read_back(fakes):
             assert s["pixel_format"] == "Mono8" and s["bayer_pattern"] == ""
             assert s["trigger_ns"] <= s["device_stamp_ns"] < s["trigger_ns"] + 5e9
             # the fake camera's ramp depends on the frame id: the pixels are that frame's
-            np.testing.assert_array_equal(s["bayer"], fg.ramp_mono8(640, 480, s["device_frame_id"], 20000.0, 1.0))
+            np.testing.assert_array_equal(
+                s["bayer"], fg.ramp_mono8(640, 480, s["device_frame_id"], 20000.0, 1.0)
+            )
             ids.append(s["device_frame_id"])
         assert all(frame_id_newer(b2, a) for a, b2 in zip(ids, ids[1:]))
         # a frame triggered behind the node's back waits in the stream: it must not be taken
@@ -115,8 +121,9 @@ def test_each_frame_is_the_one_of_its_trigger_with_settings_read_back(fakes):
         time.sleep(0.5)
         shots, _ = b.capture_all(["cam0"], 3)
         assert shots["cam0"]["device_frame_id"] == ids[-1] + 2 and cam.counts["stale"] >= 1
-        np.testing.assert_array_equal(shots["cam0"]["bayer"],
-                                      fg.ramp_mono8(640, 480, ids[-1] + 2, 20000.0, 1.0))
+        np.testing.assert_array_equal(
+            shots["cam0"]["bayer"], fg.ramp_mono8(640, 480, ids[-1] + 2, 20000.0, 1.0)
+        )
     finally:
         b.close()
 
@@ -131,7 +138,7 @@ def test_bayer_pattern_from_pixel_format_and_mono16(fakes):
             s = shots["cam0"]
             assert not errors and s["pixel_format"] == pf and s["bayer_pattern"] == pattern
             assert s["bayer"].dtype == dtype and s["bayer"].shape == (480, 640)
-            if pf == "Mono16":         # the whole 16-bit ramp of that frame, and its top byte as gray
+            if pf == "Mono16":  # the whole 16-bit ramp of that frame, and its top byte as gray
                 ramp = fg.ramp_mono16(640, 480, s["device_frame_id"])
                 np.testing.assert_array_equal(s["bayer"], ramp)
                 gray = half_gray8(s["bayer"], s["bits"])
@@ -165,7 +172,9 @@ def test_frames_across_the_16_bit_frame_id_wrap_and_trigger_sources(fakes):
         assert b.reconnect("cam0") and not b.capture_all(["cam0"], 150)[1]
     finally:
         b.close()
-    with pytest.raises(CameraError, match=r"trigger source 'line1' not available \(has \['Line0', 'Software'\]"):
+    with pytest.raises(
+        CameraError, match=r"trigger source 'line1' not available \(has \['Line0', 'Software'\]"
+    ):
         backend({"cam0": f"{RL}W"}, trigger="line1")
 
 
@@ -174,6 +183,7 @@ def test_lost_packets_give_retried_frames_never_incomplete_ones(fakes):
     """-r 20: 2 % of the GVSP packets are lost; the fake camera cannot resend, so most frames
     arrive incomplete: those are triggered again, and every frame published is whole."""
     from nodes.camera.__main__ import capture_triggered
+
     fakes.start(f"{RL}LOSSY", loss=20)
     b = backend({"cam0": f"{RL}LOSSY"}, frame_timeout_s=1.0)
     try:
@@ -188,13 +198,37 @@ def test_lost_packets_give_retried_frames_never_incomplete_ones(fakes):
 
 
 def _camera_node(procs, cal, serials, *extra):
-    return procs.node("camera", "nodes.camera", "-p", "backend=genicam", "-p", f"calibration={cal}",
-                      "-p", "serials=" + __import__("json").dumps(serials), "-p", "pixel_format=Mono8",
-                      "-p", "packet_size=8000", "-p", "frame_timeout=3.0", "-p", "reconnect_period=0.5",
-                      *extra, "--input", "halted=motion/station_halted",
-                      "--output", "frames=camera/frames", "--output", "events=camera/events",
-                      "--policy", "motion/station_halted=lossless", "--policy", "camera/frames=lossless",
-                      "--policy", "camera/events=lossless")
+    return procs.node(
+        "camera",
+        "nodes.camera",
+        "-p",
+        "backend=genicam",
+        "-p",
+        f"calibration={cal}",
+        "-p",
+        "serials=" + __import__("json").dumps(serials),
+        "-p",
+        "pixel_format=Mono8",
+        "-p",
+        "packet_size=8000",
+        "-p",
+        "frame_timeout=3.0",
+        "-p",
+        "reconnect_period=0.5",
+        *extra,
+        "--input",
+        "halted=motion/station_halted",
+        "--output",
+        "frames=camera/frames",
+        "--output",
+        "events=camera/events",
+        "--policy",
+        "motion/station_halted=lossless",
+        "--policy",
+        "camera/frames=lossless",
+        "--policy",
+        "camera/events=lossless",
+    )
 
 
 @needs_fakes
@@ -202,6 +236,7 @@ def test_a_camera_gone_for_good_ends_the_node_naming_it(fakes, tmp_path):
     from nodes.runtime import Publisher
     from sim.scenario import Scenario
     from tests.motion.mo_helpers import Collector, Procs, wait_for
+
     Scenario(3, 1, "small").write_setup(tmp_path)
     for s in (f"{RL}G0", f"{RL}G1"):
         fakes.start(s)
@@ -209,18 +244,33 @@ def test_a_camera_gone_for_good_ends_the_node_naming_it(fakes, tmp_path):
     col = Collector(procs.run_dir, {"camera/events": "lossless", "camera/frames": "lossless"})
     halted = Publisher(procs.run_dir, "motion/station_halted", "lossless", node="test-motion")
     try:
-        cam = _camera_node(procs, tmp_path / "setup" / "calibration.json",
-                           {"cam0": f"{RL}G0", "cam1": f"{RL}G1"}, "-p", "camera_timeout=3")
-        assert wait_for(lambda: node_ready(procs.run_dir, "camera"), 60, 0.2), procs.log("camera")[-2000:]
+        cam = _camera_node(
+            procs,
+            tmp_path / "setup" / "calibration.json",
+            {"cam0": f"{RL}G0", "cam1": f"{RL}G1"},
+            "-p",
+            "camera_timeout=3",
+        )
+        assert wait_for(lambda: node_ready(procs.run_dir, "camera"), 60, 0.2), procs.log("camera")[
+            -2000:
+        ]
         fakes.kill(f"{RL}G1")
-        halted.send("station_halted", {"station": 0, "n_stations": 2, "x_plan": 0.1,
-                                       "x_measured": [0.1, 0.1], "pass_id": "scan"})
+        halted.send(
+            "station_halted",
+            {
+                "station": 0,
+                "n_stations": 2,
+                "x_plan": 0.1,
+                "x_measured": [0.1, 0.1],
+                "pass_id": "scan",
+            },
+        )
         assert wait_for(lambda: col.get("camera/events", "scan_event", event="fault"), 30, 0.1)
         fault = col.get("camera/events", "scan_event", event="fault")[0]
         assert f"serial {RL}G1" in fault.fields["detail"] and fault.fields["station"] == 0
         assert cam.wait(30) == 1
         assert f"{RL}G1" in procs.log("camera") and "giving up" in procs.log("camera")
-        assert col.get("camera/frames") == []       # nothing of the failed station went out
+        assert col.get("camera/frames") == []  # nothing of the failed station went out
     finally:
         halted.close(0)
         col.close()
@@ -233,23 +283,48 @@ def _scan(procs, tmp_path, serials, stations, *camera_params):
     from nodes.runtime import call
     from sim.scenario import Scenario
     from tests.motion.mo_helpers import FAST, Collector, wait_for
+
     Scenario(3, 1, "small").write_setup(tmp_path)
-    topics = {"camera/frames": "lossless", "camera/events": "lossless", "motion/events": "lossless",
-              "motion/station_halted": "lossless"}
+    topics = {
+        "camera/frames": "lossless",
+        "camera/events": "lossless",
+        "motion/events": "lossless",
+        "motion/station_halted": "lossless",
+    }
     col = Collector(procs.run_dir, topics)
     try:
         procs.hub()
         procs.drive("drive_a", 1)
         procs.drive("drive_b", 2, phys_m=0.201)
-        _camera_node(procs, tmp_path / "setup" / "calibration.json", serials, "-p", "motion=motion",
-                     *camera_params)
-        procs.node("motion", "nodes.motion", "-p", f"channel={procs.channel}", *FAST,
-                   "-p", "heartbeat_timeout=1.5",      # a drive heartbeat lost under load is not tested here
-                   "--input", "camera_events=camera/events",
-                   "--output", "station_halted=motion/station_halted", "--output", "events=motion/events",
-                   *[a for t, pol in topics.items() for a in ("--policy", f"{t}={pol}")])
-        assert wait_for(lambda: _try(lambda: call(procs.run_dir, "motion/scan", {"stations": stations}, 5)),
-                        90, 0.5), procs.log("motion")[-2000:] + procs.log("camera")[-2000:]
+        _camera_node(
+            procs,
+            tmp_path / "setup" / "calibration.json",
+            serials,
+            "-p",
+            "motion=motion",
+            *camera_params,
+        )
+        procs.node(
+            "motion",
+            "nodes.motion",
+            "-p",
+            f"channel={procs.channel}",
+            *FAST,
+            "-p",
+            "heartbeat_timeout=1.5",  # a drive heartbeat lost under load is not tested here
+            "--input",
+            "camera_events=camera/events",
+            "--output",
+            "station_halted=motion/station_halted",
+            "--output",
+            "events=motion/events",
+            *[a for t, pol in topics.items() for a in ("--policy", f"{t}={pol}")],
+        )
+        assert wait_for(
+            lambda: _try(lambda: call(procs.run_dir, "motion/scan", {"stations": stations}, 5)),
+            90,
+            0.5,
+        ), procs.log("motion")[-2000:] + procs.log("camera")[-2000:]
     except BaseException:
         col.close()
         procs.close()
@@ -264,6 +339,7 @@ def test_frames_that_never_complete_are_retried_a_few_times_then_the_beam_waits(
     then the fault stays for the operator and nothing of the station was published."""
     from nodes.runtime import call
     from tests.motion.mo_helpers import Procs, wait_for
+
     serials = {"cam0": f"{RL}R0", "cam1": f"{RL}R1"}
     fakes.start(f"{RL}R0")
     fakes.start(f"{RL}R1", loss=300)
@@ -272,11 +348,13 @@ def test_frames_that_never_complete_are_retried_a_few_times_then_the_beam_waits(
     try:
         faults = lambda: col.get("camera/events", "scan_event", event="fault")  # noqa: E731
         assert wait_for(lambda: len(faults()) >= 3, 120, 0.2), procs.log("camera")[-3000:]
-        time.sleep(3.0)                                    # no fourth attempt comes
+        time.sleep(3.0)  # no fourth attempt comes
         assert len(faults()) == 3 and {f.fields["station"] for f in faults()} == {0}
-        assert all(f"serial {RL}R1" in f.fields["detail"]
-                   and ("incomplete" in f.fields["detail"] or "no frame" in f.fields["detail"])
-                   for f in faults())
+        assert all(
+            f"serial {RL}R1" in f.fields["detail"]
+            and ("incomplete" in f.fields["detail"] or "no frame" in f.fields["detail"])
+            for f in faults()
+        )
         assert len(col.get("motion/events", "scan_event", event="resumed")) == 2
         assert call(procs.run_dir, "motion/status", {}, 10)["fault"]
         assert col.get("camera/frames") == [] and len(col.get("motion/station_halted")) == 3
@@ -289,6 +367,7 @@ def test_frames_that_never_complete_are_retried_a_few_times_then_the_beam_waits(
 def test_camera_unplugged_mid_scan_holds_the_beam_then_the_scan_resumes(fakes, tmp_path):
     from nodes.runtime import call
     from tests.motion.mo_helpers import Procs, wait_for
+
     serials = {"cam0": f"{RL}M0", "cam1": f"{RL}M1"}
     for s in serials.values():
         fakes.start(s)
@@ -296,11 +375,13 @@ def test_camera_unplugged_mid_scan_holds_the_beam_then_the_scan_resumes(fakes, t
     stations = [0.15, 0.3, 0.45, 0.6]
     col = _scan(procs, tmp_path, serials, stations)
     try:
-        assert wait_for(lambda: {m.fields["station"] for m in col.get("camera/frames")} >= {1}, 90, 0.1), \
+        assert wait_for(
+            lambda: {m.fields["station"] for m in col.get("camera/frames")} >= {1}, 90, 0.1
+        ), procs.log("camera")[-3000:]
+        fakes.kill(f"{RL}M1")  # unplugged
+        assert wait_for(lambda: col.get("camera/events", "scan_event", event="fault"), 60, 0.1), (
             procs.log("camera")[-3000:]
-        fakes.kill(f"{RL}M1")                                   # unplugged
-        assert wait_for(lambda: col.get("camera/events", "scan_event", event="fault"), 60, 0.1), \
-            procs.log("camera")[-3000:]
+        )
         fault = col.get("camera/events", "scan_event", event="fault")[0]
         assert f"serial {RL}M1" in fault.fields["detail"]
         held = fault.fields["station"]
@@ -313,8 +394,9 @@ def test_camera_unplugged_mid_scan_holds_the_beam_then_the_scan_resumes(fakes, t
         assert max(abs(a - b) for a, b in zip(p0["positions"], p1["positions"])) < 1e-4
         assert abs(p1["positions"][0] - stations[held]) < 1e-3
         fakes.start(f"{RL}M1", addr=fakes.addr[f"{RL}M1"])  # plugged in again
-        assert wait_for(lambda: col.get("motion/events", "scan_event", event="done"), 90, 0.2), \
+        assert wait_for(lambda: col.get("motion/events", "scan_event", event="done"), 90, 0.2), (
             procs.log("camera")[-3000:] + procs.log("motion")[-2000:]
+        )
         ids = [m.fields["frame_id"] for m in col.get("camera/frames")]
         assert sorted(ids) == sorted(f"{s}/{c}" for s in range(len(stations)) for c in serials), ids
         assert col.get("motion/events", "scan_event", event="resumed")[0].fields["station"] == held
@@ -327,8 +409,11 @@ def test_camera_unplugged_mid_scan_holds_the_beam_then_the_scan_resumes(fakes, t
 
 def node_ready(run_dir, name):
     from nodes.runtime import registry
-    return any(n.get("node") == name and n["alive"] and n.get("state") in ("ready", "running")
-               for n in registry.nodes(run_dir))
+
+    return any(
+        n.get("node") == name and n["alive"] and n.get("state") in ("ready", "running")
+        for n in registry.nodes(run_dir)
+    )
 
 
 def _try(f):
@@ -347,25 +432,46 @@ def test_acquire_genicam_launch_triggers_every_camera_inside_each_halted_window(
     from nodes.runtime.record import read_messages
     from nodes.scan_plan import load_plan
     from tests.motion.mo_helpers import env, free_port
+
     ROOT = fg.__file__.rsplit("/sim/", 1)[0]
     net = fg.free_net(5, first=78)
     prefix = f"T{os.getpid() % 100000}"
     out = tmp_path / "out"
-    launch = subprocess.Popen([sys.executable, "-m", "nodes.runtime.cli", "launch",
-                               f"{ROOT}/launch/acquire_genicam.toml", "--run-dir", str(tmp_path / "run"),
-                               f"out={out}", f"can_port={free_port()}", f"cam_net={net}",
-                               f"serial_prefix={prefix}", "pixel_format=Mono8", "loss=20", "packet_size=8000",
-                               "--set", "motion.heartbeat_timeout=1.5"],   # a loaded CI machine
-                              cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                              text=True)
+    launch = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "nodes.runtime.cli",
+            "launch",
+            f"{ROOT}/launch/acquire_genicam.toml",
+            "--run-dir",
+            str(tmp_path / "run"),
+            f"out={out}",
+            f"can_port={free_port()}",
+            f"cam_net={net}",
+            f"serial_prefix={prefix}",
+            "pixel_format=Mono8",
+            "loss=20",
+            "packet_size=8000",
+            "--set",
+            "motion.heartbeat_timeout=1.5",
+        ],  # a loaded CI machine
+        cwd=ROOT,
+        env=env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         text, _ = launch.communicate(timeout=240)
     except subprocess.TimeoutExpired:
-        launch.send_signal(2)         # the launcher stops every process it started
-        raise AssertionError("acquire_genicam.toml did not end within 240 s:\n"
-                             + launch.communicate(timeout=60)[0][-5000:]) from None
+        launch.send_signal(2)  # the launcher stops every process it started
+        raise AssertionError(
+            "acquire_genicam.toml did not end within 240 s:\n"
+            + launch.communicate(timeout=60)[0][-5000:]
+        ) from None
     assert launch.returncode == 0, text[-5000:]
-    assert "incomplete frame" in text     # packets were lost, frames retried
+    assert "incomplete frame" in text  # packets were lost, frames retried
     plan = load_plan(out / "setup" / "plan.json")
     wall_minus_mono = time.time_ns() - time.monotonic_ns()
     by_topic: dict[str, list] = {}
@@ -382,13 +488,19 @@ def test_acquire_genicam_launch_triggers_every_camera_inside_each_halted_window(
         assert f["serial"] == f"{prefix}-{f['camera']}" and f["pixel_format"] == "Mono8"
         assert f["bayer_pattern"] == "" and f["stamp_ns"] == f["trigger_ns"]
         assert m.arrays["gray"].shape == (240, 320)
-        np.testing.assert_array_equal(m.arrays["bayer"], fg.ramp_mono8(640, 480, f["device_frame_id"]))
+        np.testing.assert_array_equal(
+            m.arrays["bayer"], fg.ramp_mono8(640, 480, f["device_frame_id"])
+        )
         x = plan.stations[st]
         assert f["x_axis"] == pytest.approx(x, abs=2e-5)
         # the halted window: from motion's station_halted until the beam leaves the station
         t0 = halted[st]
-        moved = [s.header.mono_ns for s in states if s.header.mono_ns > t0
-                 and (abs(s.fields["position"] - x) > 5e-4 or not s.fields["target_reached"])]
-        t1 = moved[0] if moved else float("inf")     # after the last station it stays
+        moved = [
+            s.header.mono_ns
+            for s in states
+            if s.header.mono_ns > t0
+            and (abs(s.fields["position"] - x) > 5e-4 or not s.fields["target_reached"])
+        ]
+        t1 = moved[0] if moved else float("inf")  # after the last station it stays
         for t in (f["trigger_ns"], f["device_stamp_ns"]):
             assert t0 <= t - wall_minus_mono <= t1, (st, f["camera"], t0, t - wall_minus_mono, t1)

@@ -1,4 +1,5 @@
 """Running launch files as a user would, in real processes, for the end-to-end tests."""
+
 from __future__ import annotations
 
 import os
@@ -33,8 +34,14 @@ class Run:
         self.run_dir = run_dir
         self.lines: list[str] = []
         self.pids: set[int] = set()
-        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     text=True, start_new_session=True)
+        self.proc = subprocess.Popen(
+            cmd,
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            start_new_session=True,
+        )
         threading.Thread(target=self._read, daemon=True).start()
         threading.Thread(target=self._track, daemon=True).start()
 
@@ -45,7 +52,9 @@ class Run:
     def _track(self) -> None:
         while self.proc.poll() is None:
             try:
-                self.pids.update(c.pid for c in psutil.Process(self.proc.pid).children(recursive=True))
+                self.pids.update(
+                    c.pid for c in psutil.Process(self.proc.pid).children(recursive=True)
+                )
             except psutil.NoSuchProcess:
                 break
             time.sleep(0.2)
@@ -62,7 +71,9 @@ class Run:
             if self.proc.poll() is not None and seen == len(self.lines):
                 break
             time.sleep(0.1)
-        raise AssertionError(f"no line with {text!r} within {timeout} s; last lines:\n" + self.tail())
+        raise AssertionError(
+            f"no line with {text!r} within {timeout} s; last lines:\n" + self.tail()
+        )
 
     def count(self, text: str) -> int:
         return sum(text in line for line in list(self.lines))
@@ -72,12 +83,15 @@ class Run:
         t0 = time.monotonic()
         while self.count(text) < n:
             if time.monotonic() - t0 > timeout or self.proc.poll() is not None:
-                raise AssertionError(f"{self.count(text)} of {n} lines with {text!r} within "
-                                     f"{timeout} s; last lines:\n" + self.tail())
+                raise AssertionError(
+                    f"{self.count(text)} of {n} lines with {text!r} within "
+                    f"{timeout} s; last lines:\n" + self.tail()
+                )
             time.sleep(0.05)
 
     def node_pid(self, name: str) -> int:
         from nodes.runtime import registry
+
         for n in registry.nodes(self.run_dir):
             if n.get("node") == name:
                 return int(n["pid"])
@@ -88,7 +102,9 @@ class Run:
             return self.proc.wait(timeout)
         except subprocess.TimeoutExpired:
             self.kill()
-            raise AssertionError(f"the run did not end within {timeout} s; last lines:\n" + self.tail())
+            raise AssertionError(
+                f"the run did not end within {timeout} s; last lines:\n" + self.tail()
+            )
 
     def signal(self, sig: int) -> None:
         self.proc.send_signal(sig)
@@ -101,8 +117,11 @@ class Run:
                 pass
 
     def alive(self) -> list[int]:
-        return [p for p in self.pids | {self.proc.pid}
-                if psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE]
+        return [
+            p
+            for p in self.pids | {self.proc.pid}
+            if psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE
+        ]
 
     def tail(self, n: int = 40) -> str:
         return "\n".join(line for line in self.lines if "axis_state" not in line)[-6000:]

@@ -3,6 +3,7 @@ scale: work a stage cannot do is answered with its reason, not sent again when t
 would repeat, reported, and either skipped (the pass completes without it) or, above the
 stage's ``max_failed_fraction``, the end of the run with exit 1 naming it; a stage that makes
 no progress for ``stall_timeout`` ends the run too. No process is left behind."""
+
 from __future__ import annotations
 
 import json
@@ -18,13 +19,20 @@ from .runs import Run, free_port
 
 # a stage that stops making progress ends the run after this (the runs here take 1-3 min)
 SMALL = ("scale=small", "n_frames=4", "frame_size=256", "stall_timeout=120")
-N_PAIRS = 14                 # a pass at the small scale: 2 cameras x 7 along-track pairs
-pytestmark = pytest.mark.timeout(600)       # a loaded machine: each run is bounded below this
+N_PAIRS = 14  # a pass at the small scale: 2 cameras x 7 along-track pairs
+pytestmark = pytest.mark.timeout(600)  # a loaded machine: each run is bounded below this
 
 
 def launch(out, *args, sets=()):
-    return Run("launch/pel_scan.toml", out / ".run", f"out={out}", f"can_port={free_port()}",
-               *SMALL, *args, sets=sets)
+    return Run(
+        "launch/pel_scan.toml",
+        out / ".run",
+        f"out={out}",
+        f"can_port={free_port()}",
+        *SMALL,
+        *args,
+        sets=sets,
+    )
 
 
 def ended(run, timeout: float) -> int:
@@ -55,8 +63,13 @@ def test_pairs_that_cannot_match_end_the_run_once_each_with_the_reason(tmp_path)
     rep = report(out)
     fails = rep["failures"]
     assert len(fails) == N_PAIRS and len({f["item"] for f in fails}) == N_PAIRS
-    assert all(f["stage"] == "stereo" and f["pass_id"] == "preview" and f["attempts"] == 1
-               and "exceeds max_disparities 16" in f["reason"] for f in fails), fails
+    assert all(
+        f["stage"] == "stereo"
+        and f["pass_id"] == "preview"
+        and f["attempts"] == 1
+        and "exceeds max_disparities 16" in f["reason"]
+        for f in fails
+    ), fails
     assert "stereo pass preview" in rep["ended"]
     assert not (out / "dem" / "pel_dem.tif").exists()
     assert not list(out.rglob("*.part*")), list(out.rglob("*.part*"))
@@ -70,7 +83,9 @@ def lossy(tmp_path_factory):
     fused live is cut short, then the fusion node killed: its respawn finds the file
     unreadable (1 of the 8 maps of the pass, below fusion's 0.25)."""
     out = tmp_path_factory.mktemp("lossy")
-    run = launch(out, sets=("stereo.max_disparities=40", "stereo_scheduler.max_failed_fraction=0.5"))
+    run = launch(
+        out, sets=("stereo.max_disparities=40", "stereo_scheduler.max_failed_fraction=0.5")
+    )
     try:
         line = run.wait_for("| INFO preview cam0/0-1:", 240)
         run.wait_for_count("| INFO preview ", 3, 120)
@@ -103,7 +118,9 @@ def test_a_pass_completes_without_its_failed_pairs(lossy):
     for pass_id in ("preview", "refined"):
         assert not {(pass_id, p) for p in inputs[pass_id]["pair_ids"]} & failed
     # what was lost shows in the DEM's figures; the pairs one station apart still cover it
-    m = dem_metrics(read_raster(out / "dem" / "pel_dem.tif"), read_raster(out / "truth" / "height.tif"))
+    m = dem_metrics(
+        read_raster(out / "dem" / "pel_dem.tif"), read_raster(out / "truth" / "height.tif")
+    )
     print(f"final DEM from the pairs one station apart: {m}")
     assert m["coverage"] > 0.95 and m["rmse_plane"] < 3e-3, m
     assert rep["dem"]["pel_dem"]["coverage"] == pytest.approx(m["coverage"])
@@ -120,11 +137,13 @@ def test_an_unreadable_depth_file_is_reported_and_its_pass_completes_without_it(
     rec = json.loads((out / "dem" / "pel_dem_inputs.json").read_text())["passes"]["preview"]
     assert rec["n_expected"] == N_PAIRS - 6 and rec["n_fused"] == N_PAIRS - 7, rec
     assert "cam0/0-1" not in rec["pair_ids"]
-    m = dem_metrics(read_raster(out / "dem" / "pel_dem_preview.tif"), read_raster(out / "truth" / "height.tif"))
+    m = dem_metrics(
+        read_raster(out / "dem" / "pel_dem_preview.tif"), read_raster(out / "truth" / "height.tif")
+    )
     assert m["coverage"] > 0.95, m
 
 
-@pytest.mark.slow      # the watchdog in the chain is also shown by the camera test below
+@pytest.mark.slow  # the watchdog in the chain is also shown by the camera test below
 def test_a_stage_without_progress_ends_the_run_naming_what_it_waits_for(tmp_path):
     # both matchers stop answering (SIGSTOP: alive, never done) and the scheduler's re-send is
     # far off: only the watchdog can end this run
@@ -150,13 +169,26 @@ def test_a_stage_without_progress_ends_the_run_naming_what_it_waits_for(tmp_path
 
 def test_an_unreadable_tile_ends_the_descent_naming_it(tmp_path):
     from nodes.lander_camera.testset import make_tileset
-    index = make_tileset(tmp_path / "tiles", base="synthetic", site_size_m=60.0,
-                         base10_size_m=1000.0, synthetic_size_m=24000.0, seed=3)
+
+    index = make_tileset(
+        tmp_path / "tiles",
+        base="synthetic",
+        site_size_m=60.0,
+        base10_size_m=1000.0,
+        synthetic_size_m=24000.0,
+        seed=3,
+    )
     site = tmp_path / "tiles" / "site.tif"
-    site.write_bytes(site.read_bytes()[:4096])            # cut short
+    site.write_bytes(site.read_bytes()[:4096])  # cut short
     out = tmp_path / "out"
-    run = Run("launch/descent.toml", tmp_path / "run", f"index={index}", f"out={out}", "n_frames=2",
-              sets=("lander_camera.width=64", "lander_camera.height=64"))
+    run = Run(
+        "launch/descent.toml",
+        tmp_path / "run",
+        f"index={index}",
+        f"out={out}",
+        "n_frames=2",
+        sets=("lander_camera.width=64", "lander_camera.height=64"),
+    )
     assert ended(run, 240) == 1, run.tail()
     assert run.alive() == []
     err = [ln for ln in run.lines if "launch | ERROR" in ln]
@@ -177,4 +209,6 @@ def test_a_camera_that_never_answers_ends_the_run_naming_the_stage_waiting(tmp_p
     assert line and "orientation has made no progress for" in line[0], run.tail()
     assert "waiting for the frames of the scan (0 of 10 in)" in line[0], line
     fails = [f for f in report(out)["failures"] if f["stage"] == "camera"]
-    assert fails and fails[0]["item"] == "station 0" and "timed out 3 times" in fails[0]["reason"], fails
+    assert (
+        fails and fails[0]["item"] == "station 0" and "timed out 3 times" in fails[0]["reason"]
+    ), fails

@@ -1,5 +1,6 @@
 """The whole system, end to end: launch/pel_scan.toml at the small scale, in real processes,
 from the simulated drives to the descent, scored against the simulation's truth."""
+
 from __future__ import annotations
 
 import json
@@ -26,7 +27,7 @@ def finished(tmp_path_factory, request):
     finally:
         run.kill()
     if rc == 0:
-        request.config._regolab_live_small = out    # test_replay.py compares its replay with it
+        request.config._regolab_live_small = out  # test_replay.py compares its replay with it
     return out, run, rc
 
 
@@ -34,7 +35,7 @@ def test_the_run_ends_by_itself_with_status_0_and_leaves_no_process(finished):
     out, run, rc = finished
     assert rc == 0, run.tail()
     assert run.alive() == []
-    assert len(run.pids) >= 12        # hub, testbed, report, 2 drives, fusion, 2 matchers, ...
+    assert len(run.pids) >= 12  # hub, testbed, report, 2 drives, fusion, 2 matchers, ...
 
 
 def test_final_dem_matches_the_truth_and_beats_the_preview(finished):
@@ -73,7 +74,7 @@ def test_tiles_descent_and_report_are_written(finished):
     assert len(poses if isinstance(poses, list) else poses.get("frames", poses)) == N_FRAMES
     rep = json.loads((out / "report.json").read_text())
     assert set(rep["dem"]) == {"pel_dem_preview", "pel_dem"}
-    r = rep["resolution"]       # issue #14: the transfer and the features in every run
+    r = rep["resolution"]  # issue #14: the transfer and the features in every run
     assert 6.0 <= r["half_transfer_mm"] <= 200.0 and r["n_stones"] + r["n_craters"] >= 1, r
     assert (out / r["features_file"]).is_file() and (out / "truth" / "features.json").is_file()
     assert "descent" in rep["timings_s"] and (out / "report.html").is_file()
@@ -82,9 +83,11 @@ def test_tiles_descent_and_report_are_written(finished):
 
 def test_ctrl_c_mid_run_stops_everything_and_leaves_no_half_file(tmp_path):
     out = tmp_path / "pel"
-    run = Run("launch/pel_scan.toml", tmp_path / "run", f"out={out}", f"can_port={free_port()}", *SMALL)
+    run = Run(
+        "launch/pel_scan.toml", tmp_path / "run", f"out={out}", f"can_port={free_port()}", *SMALL
+    )
     try:
-        run.wait_for("preview cam", 300)          # the stereo pass is running
+        run.wait_for("preview cam", 300)  # the stereo pass is running
         run.signal(signal.SIGINT)
         rc = run.wait(60)
     finally:
@@ -92,5 +95,5 @@ def test_ctrl_c_mid_run_stops_everything_and_leaves_no_half_file(tmp_path):
     assert rc != 0
     assert run.alive() == []
     assert not list(out.rglob("*.part*")), list(out.rglob("*.part*"))
-    for tif in out.rglob("*.tif"):                # what was written stays readable
+    for tif in out.rglob("*.tif"):  # what was written stays readable
         read_raster(tif)

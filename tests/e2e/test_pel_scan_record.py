@@ -3,6 +3,7 @@ of its record (``record`` on by default) decodes with the mcap reader's protobuf
 from the frames to the DEM grids and the descent, the DEM grid being the fused DEM; the
 refined block is a COLMAP model; the final DEM and the tiles are COGs. Uses the live small
 run of test_pel_scan.py when this session ran it, else runs its own."""
+
 from __future__ import annotations
 
 import json
@@ -17,7 +18,7 @@ from nodes.geotiff import read_raster
 from .runs import Run, free_port
 from .test_pel_scan import SMALL
 
-pytestmark = pytest.mark.timeout(700)      # without the live run of test_pel_scan.py, its own
+pytestmark = pytest.mark.timeout(700)  # without the live run of test_pel_scan.py, its own
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +26,9 @@ def record(request, tmp_path_factory):
     out = getattr(request.config, "_regolab_live_small", None)
     if out is None:
         out = tmp_path_factory.mktemp("pel_rec")
-        run = Run("launch/pel_scan.toml", out / ".run", f"out={out}", f"can_port={free_port()}", *SMALL)
+        run = Run(
+            "launch/pel_scan.toml", out / ".run", f"out={out}", f"can_port={free_port()}", *SMALL
+        )
         try:
             assert run.wait(600) == 0, run.tail()
         finally:
@@ -39,10 +42,20 @@ def test_every_view_channel_of_a_pel_scan_record_decodes(record):
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         summary = reader.get_summary()
-        proto = sorted({c.topic for c in summary.channels.values() if c.message_encoding == "protobuf"})
+        proto = sorted(
+            {c.topic for c in summary.channels.values() if c.message_encoding == "protobuf"}
+        )
         raw = {c.topic for c in summary.channels.values() if c.message_encoding == "regolab-frames"}
-        assert {"camera/frames", "orientation/poses", "fusion/tiles", "lander/events", "motion/events"} <= raw
-        assert {"/tf", "/camera/cam0/gray", "/fusion/dem/refined", "/lander/image"} <= set(proto), proto
+        assert {
+            "camera/frames",
+            "orientation/poses",
+            "fusion/tiles",
+            "lander/events",
+            "motion/events",
+        } <= raw
+        assert {"/tf", "/camera/cam0/gray", "/fusion/dem/refined", "/lander/image"} <= set(proto), (
+            proto
+        )
         decoded: dict[str, list] = {}
         for schema, ch, msg, m in reader.iter_decoded_messages(topics=proto):
             decoded.setdefault(ch.topic, []).append(m)
@@ -52,10 +65,14 @@ def test_every_view_channel_of_a_pel_scan_record_decodes(record):
                 assert len(decoded.get(c.topic, [])) == counts[c.id] > 0, c.topic
             elif c.message_encoding == "json":
                 for _, _, m in reader.iter_messages(topics=[c.topic]):
-                    assert set(json.loads(summary.schemas[c.schema_id].data)["required"]) <= set(json.loads(m.data))
+                    assert set(json.loads(summary.schemas[c.schema_id].data)["required"]) <= set(
+                        json.loads(m.data)
+                    )
     children = {t.child_frame_id for ft in decoded["/tf"] for t in ft.transforms}
     assert "beam" in children and "lander_camera" in children
-    assert any(c.startswith("refined/") for c in children) and any(c.startswith("preview/") for c in children)
+    assert any(c.startswith("refined/") for c in children) and any(
+        c.startswith("preview/") for c in children
+    )
     lander = decoded["/lander/image"][-1]
     assert lander.encoding == "mono16" and lander.width == lander.height == 256
     # the final DEM's grid is the fused DEM (every 4th cell, rows south first)
@@ -70,6 +87,7 @@ def test_every_view_channel_of_a_pel_scan_record_decodes(record):
 def test_the_layout_in_the_repository_names_topics_a_record_has(record):
     """nodes/viewer/regolab.layout.json: every topic its panels show is a channel of the record."""
     from .runs import ROOT
+
     _, path = record
     layout = json.loads((ROOT / "nodes" / "viewer" / "regolab.layout.json").read_text())
     named = set()
@@ -87,6 +105,7 @@ def test_the_layout_in_the_repository_names_topics_a_record_has(record):
 
 def test_the_refined_block_is_a_colmap_model_of_the_refined_poses(record):
     import pycolmap
+
     out, _ = record
     refined = json.loads((out / "poses" / "refined.json").read_text())
     rec = pycolmap.Reconstruction(str(out / "poses" / "colmap" / "sparse"))
@@ -102,6 +121,7 @@ def test_the_refined_block_is_a_colmap_model_of_the_refined_poses(record):
 
 def test_the_final_dem_and_every_tile_are_cloud_optimized_geotiffs(record):
     from rio_cogeo.cogeo import cog_validate
+
     out, _ = record
     index = json.loads((out / "tiles" / "index.json").read_text())
     paths = [out / "dem" / "pel_dem.tif"] + [out / "tiles" / t["path"] for t in index["tiles"]]
@@ -109,11 +129,12 @@ def test_the_final_dem_and_every_tile_are_cloud_optimized_geotiffs(record):
         valid, errors, _ = cog_validate(str(p))
         assert valid, (p.name, errors)
     for t in index["tiles"]:
-        assert read_raster(out / "tiles" / t["path"]).crs == index["crs"]     # the lunar CRS kept
+        assert read_raster(out / "tiles" / t["path"]).crs == index["crs"]  # the lunar CRS kept
 
 
 def test_a_depth_maps_point_cloud_lies_on_the_true_terrain(record):
     from nodes.products import depth_points
+
     out, _ = record
     truth = read_raster(out / "truth" / "height.tif")
     errs = []
@@ -135,6 +156,7 @@ def test_the_report_stands_alone_with_its_pictures_embedded(record):
     import re
 
     import cv2
+
     out, _ = record
     rep = json.loads((out / "report.json").read_text())
     page = (out / "report.html").read_text()
@@ -142,7 +164,9 @@ def test_the_report_stands_alone_with_its_pictures_embedded(record):
     assert len(srcs) == len(rep["pictures"]) > 0
     for s in srcs:
         assert s.startswith("data:image/"), s[:80]
-        img = cv2.imdecode(np.frombuffer(base64.b64decode(s.split(",", 1)[1]), np.uint8), cv2.IMREAD_UNCHANGED)
+        img = cv2.imdecode(
+            np.frombuffer(base64.b64decode(s.split(",", 1)[1]), np.uint8), cv2.IMREAD_UNCHANGED
+        )
         assert img is not None and img.size > 0
 
 
@@ -154,24 +178,39 @@ def test_chromium_shows_every_picture_of_the_report(record, tmp_path):
     import subprocess
 
     import cv2
+
     chromium = shutil.which("chromium")
     assert chromium, "Debian's chromium is not installed (make setup installs it)"
     out, _ = record
     n = len(json.loads((out / "report.json").read_text())["pictures"])
-    probe = ("<script>window.addEventListener('load', () => { const i = [...document.images]; "
-             "document.body.insertAdjacentHTML('beforeend', `<p id=probe>loaded ${i.filter(x => x.complete "
-             "&& x.naturalWidth > 0).length} of ${i.length}</p>`); });</script>")
+    probe = (
+        "<script>window.addEventListener('load', () => { const i = [...document.images]; "
+        "document.body.insertAdjacentHTML('beforeend', `<p id=probe>loaded ${i.filter(x => x.complete "
+        "&& x.naturalWidth > 0).length} of ${i.length}</p>`); });</script>"
+    )
     page = tmp_path / "mailed" / "report.html"
     page.parent.mkdir()
     page.write_text((out / "report.html").read_text() + probe)
-    base = [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
-            f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=10000"]
-    dom = subprocess.run(base + ["--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120)
+    base = [
+        chromium,
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--hide-scrollbars",
+        f"--user-data-dir={tmp_path / 'profile'}",
+        "--virtual-time-budget=10000",
+    ]
+    dom = subprocess.run(
+        base + ["--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120
+    )
     m = re.search(r"loaded (\d+) of (\d+)", dom.stdout)
     assert m, dom.stderr[-2000:]
     assert int(m.group(1)) == int(m.group(2)) == n > 0
     shot = tmp_path / "report.png"
-    subprocess.run(base + ["--window-size=1280,1600", f"--screenshot={shot}", page.as_uri()],
-                   capture_output=True, timeout=120)
+    subprocess.run(
+        base + ["--window-size=1280,1600", f"--screenshot={shot}", page.as_uri()],
+        capture_output=True,
+        timeout=120,
+    )
     img = cv2.imread(str(shot))
     assert img is not None and img.shape[:2] == (1600, 1280) and img.std() > 10

@@ -1,6 +1,7 @@
 """Reliability of the whole chain (issue #9), in real processes on launch/pel_scan.toml at the
 small scale: killed nodes respawn and nothing is lost, bad messages are logged and survived,
 a missing calibration and a full disk end with a clear error and readable files."""
+
 from __future__ import annotations
 
 import json
@@ -24,23 +25,39 @@ INJECTED = "injected/0-1"
 
 
 def launch(out, run_dir, *sets):
-    return Run("launch/pel_scan.toml", run_dir, f"out={out}", f"can_port={free_port()}", *SMALL,
-               sets=sets)
+    return Run(
+        "launch/pel_scan.toml", run_dir, f"out={out}", f"can_port={free_port()}", *SMALL, sets=sets
+    )
 
 
 def inject_malformed(run_dir) -> None:
     """Three bad messages on stereo/depth, as a broken or hostile publisher would send them."""
     from nodes.runtime import Publisher
+
     pub = Publisher(run_dir, "stereo/depth", "lossless", node="test-inject")
     try:
         assert pub.wait_for_subscribers(3, timeout=60), "fusion, scheduler, report not connected"
-        pub.send_frames([b"\x93 not a message"])                     # garbage
+        pub.send_frames([b"\x93 not a message"])  # garbage
         d = np.ones((20, 30), np.float32)
-        fields = {"pair_id": INJECTED, "pass_id": "preview", "frame_id": "0/cam0", "camera": "cam0",
-                  "min_disparity": 0, "n_disparities": 32, "valid_fraction": 1.0, "compute_s": 0.0}
-        good = {"depth": d, "valid": np.ones_like(d, bool), "R": np.eye(3), "C": np.zeros(3),
-                "K": np.eye(3), "dist": np.zeros(5)}
-        pub.send_frames(encode("depth_map", fields, {**good, "K": np.eye(2)}))   # K is 2x2
+        fields = {
+            "pair_id": INJECTED,
+            "pass_id": "preview",
+            "frame_id": "0/cam0",
+            "camera": "cam0",
+            "min_disparity": 0,
+            "n_disparities": 32,
+            "valid_fraction": 1.0,
+            "compute_s": 0.0,
+        }
+        good = {
+            "depth": d,
+            "valid": np.ones_like(d, bool),
+            "R": np.eye(3),
+            "C": np.zeros(3),
+            "K": np.eye(3),
+            "dist": np.zeros(5),
+        }
+        pub.send_frames(encode("depth_map", fields, {**good, "K": np.eye(2)}))  # K is 2x2
         frames = encode("depth_map", fields, good)
         pub.send_frames([frames[0], bytes(memoryview(frames[1]))[:17], *frames[2:]])  # truncated
     finally:
@@ -79,8 +96,12 @@ def disturbed(tmp_path_factory):
         rc = run.wait(400)
     finally:
         run.kill()
-    return out, run, rc, {"victim": victim, "fusion": (fusion, fusion2),
-                          "maps_before_fusion_kill": n_maps}
+    return (
+        out,
+        run,
+        rc,
+        {"victim": victim, "fusion": (fusion, fusion2), "maps_before_fusion_kill": n_maps},
+    )
 
 
 def inputs(out) -> dict:
@@ -141,8 +162,11 @@ def test_malformed_messages_are_logged_and_survived(disturbed):
     out, run, rc, _ = disturbed
     assert rc == 0, run.tail()
     for node in ("fusion", "stereo_scheduler", "report"):
-        bad = [ln for ln in run.lines if ln.strip().startswith(f"{node} | ERROR dropped a bad message "
-                                                                "on stereo/depth")]
+        bad = [
+            ln
+            for ln in run.lines
+            if ln.strip().startswith(f"{node} | ERROR dropped a bad message on stereo/depth")
+        ]
         assert any("msgpack" in ln for ln in bad), (node, bad)
         assert any("array 'depth'" in ln and "needs 2400 bytes" in ln for ln in bad), (node, bad)
     refused = [ln for ln in run.lines if f"depth map {INJECTED} of pass preview refused" in ln]
@@ -167,6 +191,7 @@ def test_missing_calibration_file_stops_the_launch_with_its_name(tmp_path):
 def readable(path) -> None:
     """Opens ``path`` the way its consumer does (raises if it is half-written)."""
     import cv2
+
     if path.suffix == ".tif":
         read_raster(path)
     elif path.suffix == ".json":
@@ -181,8 +206,11 @@ def readable(path) -> None:
 def small_disk(tmp_path, request):
     mnt = tmp_path / "out"
     mnt.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={request.param}", "tmpfs", str(mnt)],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={request.param}", "tmpfs", str(mnt)],
+        capture_output=True,
+        text=True,
+    )
     if r.returncode != 0:
         pytest.skip(f"cannot mount a {request.param} tmpfs here: {r.stderr.strip()}")
     try:
@@ -202,9 +230,12 @@ def test_full_disk_names_the_file_and_leaves_only_complete_files(small_disk, tmp
         deadline = time.monotonic() + 300
         while time.monotonic() < deadline:
             ended = run.proc.poll() is not None
-            time.sleep(0.5 if ended else 0.2)         # the last lines of an ended launch
-            hits = [ln for ln in list(run.lines) if "ERROR" in ln and str(out) in ln
-                    and "no space left on device" in ln.lower()]
+            time.sleep(0.5 if ended else 0.2)  # the last lines of an ended launch
+            hits = [
+                ln
+                for ln in list(run.lines)
+                if "ERROR" in ln and str(out) in ln and "no space left on device" in ln.lower()
+            ]
             if hits or ended:
                 break
         assert hits, "no error naming a file and the full disk:\n" + run.tail()

@@ -4,6 +4,7 @@ record into the processing half of pel_scan.toml (orientation, stereo, fusion, l
 report) in real processes; the result is scored against the acquisition's truth with the
 limits of the live run's test (test_pel_scan.py), and compared with a live run of the same
 seed when one is at hand."""
+
 from __future__ import annotations
 
 import json
@@ -23,7 +24,7 @@ from nodes.runtime.record import McapRecorder, read_messages
 from .runs import ROOT, Run, free_port
 
 N_FRAMES = 4
-SMALL = (f"n_frames={N_FRAMES}", "frame_size=256")      # as test_pel_scan.py's live run
+SMALL = (f"n_frames={N_FRAMES}", "frame_size=256")  # as test_pel_scan.py's live run
 
 
 @pytest.fixture(scope="module")
@@ -32,8 +33,15 @@ def replayed(tmp_path_factory):
     base = tmp_path_factory.mktemp("replay")
     acq, out = base / "acq", base / "re"
     t0 = time.monotonic()
-    run = Run("launch/acquire.toml", base / "run_acq", f"out={acq}", f"can_port={free_port()}",
-              "model=3", "seed=1", "scale=small")
+    run = Run(
+        "launch/acquire.toml",
+        base / "run_acq",
+        f"out={acq}",
+        f"can_port={free_port()}",
+        "model=3",
+        "seed=1",
+        "scale=small",
+    )
     try:
         rc = run.wait(300)
     finally:
@@ -59,13 +67,18 @@ def test_reprocessing_ends_by_itself_with_status_0_and_leaves_no_process(replaye
     # the whole record went out, in one piece, to subscribers that were all there
     assert "play | INFO played 12 message(s)" in text, run.tail()
     assert "gap on" not in text and "did not take its messages" not in text
-    assert "adjusting what came" not in text        # orientation had every frame at "done"
+    assert "adjusting what came" not in text  # orientation had every frame at "done"
 
 
 def test_reprocessed_dem_matches_the_acquisitions_truth(replayed):
     acq, out, run, _, _ = replayed
     # the acquisition's set-up and truth, copied: the same files
-    for name in ("setup/calibration.json", "setup/plan.json", "truth/height.tif", "truth/poses.json"):
+    for name in (
+        "setup/calibration.json",
+        "setup/plan.json",
+        "truth/height.tif",
+        "truth/poses.json",
+    ):
         assert (out / name).read_bytes() == (acq / name).read_bytes(), name
     truth = read_raster(acq / "truth" / "height.tif")
     final = dem_metrics(read_raster(out / "dem" / "pel_dem.tif"), truth)
@@ -84,8 +97,16 @@ def test_report_tiles_and_descent_of_the_replay(replayed):
     acq, out, _, _, _ = replayed
     rep = json.loads((out / "report.json").read_text())
     # every stage, the scan's own from the record's motion/events
-    assert {"scan started", "scan done", "stereo preview pass", "refined poses", "stereo refined pass",
-            "final DEM", "tiles", "descent"} <= set(rep["timings_s"]), rep["timings_s"]
+    assert {
+        "scan started",
+        "scan done",
+        "stereo preview pass",
+        "refined poses",
+        "stereo refined pass",
+        "final DEM",
+        "tiles",
+        "descent",
+    } <= set(rep["timings_s"]), rep["timings_s"]
     assert set(rep["dem"]) == {"pel_dem_preview", "pel_dem"}
     assert rep["dem"]["pel_dem"]["rmse_plane"] < 2.5e-3
     o = rep["orientation"]
@@ -113,26 +134,39 @@ def test_reprocessed_dem_equals_the_live_one(replayed, request):
     owners; then only the accuracy is held to the live one's."""
     live = getattr(request.config, "_regolab_live_small", None)
     if live is None:
-        pytest.skip("no live small-scale run in this session (run tests/e2e/test_pel_scan.py with it)")
+        pytest.skip(
+            "no live small-scale run in this session (run tests/e2e/test_pel_scan.py with it)"
+        )
     _, out, _, _, _ = replayed
     for name in ("preview", "refined"):
-        assert json.loads((out / "poses" / f"{name}.json").read_text()) == \
-            json.loads((live / "poses" / f"{name}.json").read_text()), name
+        assert json.loads((out / "poses" / f"{name}.json").read_text()) == json.loads(
+            (live / "poses" / f"{name}.json").read_text()
+        ), name
     for f in sorted((live / "depth").glob("*/*.npz")):
         a, b = np.load(f), np.load(out / f.relative_to(live))
         assert np.array_equal(a["depth"], b["depth"], equal_nan=True), f.name
-    from_files = [p["from_files"] for d in (live, out)
-                  for p in json.loads((d / "dem" / "pel_dem_inputs.json").read_text())["passes"].values()]
+    from_files = [
+        p["from_files"]
+        for d in (live, out)
+        for p in json.loads((d / "dem" / "pel_dem_inputs.json").read_text())["passes"].values()
+    ]
     truth = read_raster(live / "truth" / "height.tif")
     for stem in ("pel_dem", "pel_dem_preview"):
         a = read_raster(live / "dem" / f"{stem}.tif")
         b = read_raster(out / "dem" / f"{stem}.tif")
-        assert a.data.shape == b.data.shape and np.array_equal(np.isnan(a.data), np.isnan(b.data)), stem
+        assert a.data.shape == b.data.shape and np.array_equal(
+            np.isnan(a.data), np.isnan(b.data)
+        ), stem
         if not any(from_files):
             # measured: identical to the bit; 1 um allows a different summation order only
-            assert np.nanmax(np.abs(a.data - b.data)) <= 1e-6, (stem, np.nanmax(np.abs(a.data - b.data)))
-    ma, mb = dem_metrics(read_raster(live / "dem" / "pel_dem.tif"), truth), \
-        dem_metrics(read_raster(out / "dem" / "pel_dem.tif"), truth)
+            assert np.nanmax(np.abs(a.data - b.data)) <= 1e-6, (
+                stem,
+                np.nanmax(np.abs(a.data - b.data)),
+            )
+    ma, mb = (
+        dem_metrics(read_raster(live / "dem" / "pel_dem.tif"), truth),
+        dem_metrics(read_raster(out / "dem" / "pel_dem.tif"), truth),
+    )
     assert abs(ma["rmse_plane"] - mb["rmse_plane"]) <= 0.1 * ma["rmse_plane"], (ma, mb, from_files)
 
 
@@ -147,12 +181,34 @@ def test_player_keeps_the_records_order_across_topics(tmp_path):
     gray = np.zeros((8, 8), np.uint8)
     for i in range(6):
         if i == 4:
-            rec.add("events", encode("pass_complete", {"pass_id": "scan", "n_items": 4, "what": "done"},
-                                     seq=0, source="motion"))
+            rec.add(
+                "events",
+                encode(
+                    "pass_complete",
+                    {"pass_id": "scan", "n_items": 4, "what": "done"},
+                    seq=0,
+                    source="motion",
+                ),
+            )
             order.append(("pass_complete", 0))
-        rec.add("frames", encode("camera_frame", {"frame_id": f"{i}/cam0", "station": i, "camera": "cam0",
-                                                  "exposure_us": 1, "gain": 1.0, "x_axis": 0.1 * i, "stamp_ns": i},
-                                 {"gray": gray, "R": np.eye(3), "C": np.zeros(3)}, seq=i, source="camera"))
+        rec.add(
+            "frames",
+            encode(
+                "camera_frame",
+                {
+                    "frame_id": f"{i}/cam0",
+                    "station": i,
+                    "camera": "cam0",
+                    "exposure_us": 1,
+                    "gain": 1.0,
+                    "x_axis": 0.1 * i,
+                    "stamp_ns": i,
+                },
+                {"gray": gray, "R": np.eye(3), "C": np.zeros(3)},
+                seq=i,
+                source="camera",
+            ),
+        )
         order.append(("camera_frame", i))
     rec.close()
     log = tmp_path / "l.log"
@@ -171,11 +227,25 @@ params = {{expect = 7, log = "{log}", work_s = 0.3}}
 inputs = {{in = ["frames", "events"]}}
 """)
     env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(ROOT / "tests" / "runtime" / "fixtures"),
-                                         env.get("PYTHONPATH", "")])
+    env["PYTHONPATH"] = os.pathsep.join(
+        [str(ROOT), str(ROOT / "tests" / "runtime" / "fixtures"), env.get("PYTHONPATH", "")]
+    )
     env.pop("REGOLAB_RUN_DIR", None)
-    r = subprocess.run([sys.executable, "-m", "nodes.runtime.cli", "launch", str(toml), "--run-dir",
-                        str(tmp_path / "run")], env=env, capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "nodes.runtime.cli",
+            "launch",
+            str(toml),
+            "--run-dir",
+            str(tmp_path / "run"),
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     got = [json.loads(line) for line in log.read_text().splitlines()]
     assert [(g["type"], g["seq"]) for g in got] == order, r.stdout
@@ -196,8 +266,14 @@ def test_a_record_without_the_scans_events_is_refused_at_once(replayed, tmp_path
             rec.add(topic, frames, meta["policy"])
     rec.close()
     t0 = time.monotonic()
-    run = Run("launch/reprocess.toml", tmp_path / "run", f"acq={acq}", f"record={frames_only}",
-              f"out={tmp_path / 're'}", *SMALL)
+    run = Run(
+        "launch/reprocess.toml",
+        tmp_path / "run",
+        f"acq={acq}",
+        f"record={frames_only}",
+        f"out={tmp_path / 're'}",
+        *SMALL,
+    )
     try:
         rc = run.wait(120)
     finally:

@@ -1,15 +1,16 @@
 """The inclusion: eq. 3-5 blending, placement in the lunar CRS, tiles and index."""
+
 import json
 
 import numpy as np
 import pytest
 
+from nodes import datasets
 from nodes.fusion import blend as B
 from nodes.fusion import synthetic as S
 from nodes.fusion.dem import DemGrid
 from nodes.fusion.metrics import inclusion_metrics, normal_angle_deg, plane_gradient
 from nodes.geotiff import read_raster, write_raster
-from nodes import datasets
 
 LAT, LON = -89.4427, -137.3979
 CRS = "IAU_2015:30135"
@@ -18,7 +19,7 @@ SMALL = dict(blend_size_m=1000.0, a_margin_m=50.0, a_taper_m=200.0, taper_m=15.0
 
 @pytest.fixture(scope="module")
 def site_dem():
-    grid = DemGrid(0.0, 1.5, 0.003, 500, 667)       # 2 m x 1.5 m bin -> 200 m x 150 m
+    grid = DemGrid(0.0, 1.5, 0.003, 500, 667)  # 2 m x 1.5 m bin -> 200 m x 150 m
     terrain = S.Terrain.random(2.0, 1.5, seed=4)
     return grid.raster(S.truth_raster(terrain, grid))
 
@@ -51,7 +52,7 @@ def test_tau_is_checked_against_the_stencil():
     assert B.check_tau(a, 2.0, 0.25) == pytest.approx(0.25)
     with pytest.raises(B.BlendError, match="diffusion"):
         B.check_tau(a, 2.0, 0.3)
-    sharp = (np.hypot(r - 20, c - 20) < 8).astype(float)   # a step: no diffusion outside it
+    sharp = (np.hypot(r - 20, c - 20) < 8).astype(float)  # a step: no diffusion outside it
     with pytest.raises(B.BlendError, match="transport"):
         B.check_tau(sharp, 0.0, 0.2)
     # an unstable tau really blows up; the checked one does not
@@ -63,11 +64,11 @@ def test_tau_is_checked_against_the_stencil():
 
 def test_blend_targets(inclusion):
     m = inclusion_metrics(inclusion)
-    assert m["slope_base_deg"] > 1.5                      # the base is sloped ...
-    assert m["slope_error_deg"] <= 0.1                    # ... and keeps its slope
+    assert m["slope_base_deg"] > 1.5  # the base is sloped ...
+    assert m["slope_error_deg"] <= 0.1  # ... and keeps its slope
     assert m["slope_blend_error_deg"] <= 0.1
     assert m["noise_reduction"] >= 0.9
-    assert m["detail_error"] < 1e-3                       # w - u_n == v - mean(v), float32
+    assert m["detail_error"] < 1e-3  # w - u_n == v - mean(v), float32
     assert m["border_step"] <= m["base_relief"]
 
 
@@ -118,7 +119,7 @@ def test_tiles_and_index(tmp_path, inclusion, base):
     for t in idx["tiles"]:
         r = read_raster(tmp_path / t["path"])
         rasters[t["name"]] = r
-        assert r.crs == CRS                                  # the IAU code survives the read
+        assert r.crs == CRS  # the IAU code survives the read
         assert list(r.shape) == t["shape"] and r.res == pytest.approx(t["resolution"])
         np.testing.assert_allclose(r.bounds, t["bounds"])
     base_tiles = [t for t in idx["tiles"] if t["priority"] == 1]
@@ -131,16 +132,22 @@ def test_tiles_and_index(tmp_path, inclusion, base):
     # the tiles under the site carry the blend exactly; far ones the base as it was
     bl = inclusion.blend
     xs, ys = idx["site"]["x"], idx["site"]["y"]
-    under = [rasters[t["name"]] for t in base_tiles
-             if t["bounds"][0] <= xs < t["bounds"][2] and t["bounds"][1] <= ys < t["bounds"][3]]
+    under = [
+        rasters[t["name"]]
+        for t in base_tiles
+        if t["bounds"][0] <= xs < t["bounds"][2] and t["bounds"][1] <= ys < t["bounds"][3]
+    ]
     assert len(under) == 1
     u = under[0]
     c = int((xs - u.x0) / u.res)
     r = int((u.y_top - ys) / u.res)
     cb = int(round((u.x0 - bl.x0) / bl.res)) + c
     rb = int(round((bl.y_top - u.y_top) / bl.res)) + r
-    assert u.data[r, c] == bl.data[rb, cb] != base.data[int((base.y_top - ys) / base.res),
-                                                        int((xs - base.x0) / base.res)]
+    assert (
+        u.data[r, c]
+        == bl.data[rb, cb]
+        != base.data[int((base.y_top - ys) / base.res), int((xs - base.x0) / base.res)]
+    )
     site = next(t for t in idx["tiles"] if t["name"] == "site")
     assert site["resolution"] == pytest.approx(0.3)
     b = site["bounds"]
@@ -149,13 +156,13 @@ def test_tiles_and_index(tmp_path, inclusion, base):
 
 def test_real_base_file_and_site_outside(tmp_path, site_dem):
     kepler = read_raster(datasets.KEPLER, scale=0.5)
-    assert np.nanmin(kepler.data) < -2500                      # half metres read as metres
+    assert np.nanmin(kepler.data) < -2500  # half metres read as metres
     with pytest.raises(B.BlendError, match="cannot be projected"):
-        B.include_site(site_dem, kepler, LAT, LON, **SMALL)     # the pole is not in Kepler
+        B.include_site(site_dem, kepler, LAT, LON, **SMALL)  # the pole is not in Kepler
     with pytest.raises(B.BlendError, match="leaves the base"):
-        B.include_site(site_dem, kepler, 0.0, -38.0, **SMALL)   # projectable, but outside
+        B.include_site(site_dem, kepler, 0.0, -38.0, **SMALL)  # projectable, but outside
     inc = B.include_site(site_dem, kepler, 8.3, -38.3, 0.0, **SMALL)
-    assert inc.blend.res == pytest.approx(kepler.res / 5)      # 47.68 m base resampled
+    assert inc.blend.res == pytest.approx(kepler.res / 5)  # 47.68 m base resampled
     m = inclusion_metrics(inc)
     assert m["detail_error"] < 1e-2 and m["border_step"] <= m["base_relief"]
     # its CRS is a WKT without authority code; written and read back intact
@@ -176,7 +183,7 @@ def test_bad_blend_inputs(site_dem, base):
 
 def test_sim_lunar_base_targets(site_dem):
     lunar = pytest.importorskip("sim.lunar")
-    base = lunar.make_base_dem(LAT, LON, size_m=4000.0)     # craters, roughness, defects
+    base = lunar.make_base_dem(LAT, LON, size_m=4000.0)  # craters, roughness, defects
     inc = B.include_site(site_dem, base, LAT, LON, 0.0, **SMALL)
     m = inclusion_metrics(inc)
     assert m["slope_error_deg"] <= 0.1 and m["slope_blend_error_deg"] <= 0.1

@@ -1,5 +1,6 @@
 """Products as Cloud Optimized GeoTIFFs: valid by rio-cogeo, with overviews, the lunar CRS and
 the heights kept."""
+
 import numpy as np
 import rasterio
 from rio_cogeo.cogeo import cog_validate
@@ -16,7 +17,7 @@ def test_a_lunar_tile_as_a_cog_is_valid_and_keeps_crs_and_heights(tmp_path):
     plain = write_raster(tmp_path / "plain.tif", r)
     valid, errors, warnings = cog_validate(str(cog))
     assert valid and not errors and not warnings, (errors, warnings)
-    assert not cog_validate(str(plain))[0]           # the check can fail: a plain GeoTIFF is no COG
+    assert not cog_validate(str(plain))[0]  # the check can fail: a plain GeoTIFF is no COG
     with rasterio.open(cog) as src:
         assert src.overviews(1) and src.block_shapes[0] == (512, 512)
         assert "South Polar" in src.crs.to_wkt()

@@ -1,10 +1,10 @@
 """The 3 mm DEM: exact median, hole fill, accuracy against a synthetic truth."""
+
 import numpy as np
 import pytest
 
 from nodes.fusion import synthetic as S
-from nodes.fusion.dem import (DemGrid, FusionError, MedianAccumulator, fill_holes,
-                              ortho_heights)
+from nodes.fusion.dem import DemGrid, FusionError, MedianAccumulator, fill_holes, ortho_heights
 from nodes.fusion.metrics import dem_metrics
 
 BX, BY = 0.45, 0.36
@@ -14,8 +14,7 @@ GRID = DemGrid(0.0, BY, 0.003, 120, 150)
 def fuse(views, terrain, sigma=0.0005, outliers=0.01, pose_views=None, invalid=0.0):
     acc = MedianAccumulator(GRID)
     for i, v in enumerate(views):
-        d = S.corrupt(S.true_depth(terrain, v), sigma, outliers, seed=i,
-                      invalid_fraction=invalid)
+        d = S.corrupt(S.true_depth(terrain, v), sigma, outliers, seed=i, invalid_fraction=invalid)
         pv = (pose_views or views)[i]
         acc.add_window(*ortho_heights(d, pv.K, pv.R, pv.C, GRID))
     return acc.fused()
@@ -36,9 +35,9 @@ def test_median_is_exact_with_even_and_odd_counts():
     for k, s in enumerate(stacks):
         w = s.copy()
         if k >= 3:
-            w[0, :2] = np.nan            # cells (0,0), (0,1) get 3 heights, others 5
+            w[0, :2] = np.nan  # cells (0,0), (0,1) get 3 heights, others 5
         if k == 4:
-            w[2, 3] = np.nan             # 4 heights: the mean of the two middle ones
+            w[2, 3] = np.nan  # 4 heights: the mean of the two middle ones
         acc.add_window(0, 0, w)
     med, mad, count = acc.reduce()
     st = np.stack(stacks)
@@ -79,15 +78,15 @@ def test_tilted_plane_is_reproduced_exactly():
     fused = fuse(views, terrain, sigma=0.0, outliers=0.0)
     truth = S.truth_raster(terrain, GRID)
     ok = ~fused.filled
-    assert np.abs(fused.height - truth)[ok].max() < 2e-6   # linear interpolation is exact
+    assert np.abs(fused.height - truth)[ok].max() < 2e-6  # linear interpolation is exact
 
 
 def test_membrane_fill_is_harmonic():
     r, c = np.mgrid[0:60, 0:80].astype(float)
     plane = 0.01 * r - 0.02 * c + 1.0
     holey = plane.copy()
-    holey[10:30, 20:50] = np.nan            # interior hole
-    holey[:, :5] = np.nan                    # gap at the grid edge (Neumann side)
+    holey[10:30, 20:50] = np.nan  # interior hole
+    holey[:, :5] = np.nan  # gap at the grid edge (Neumann side)
     holey[45:50, 60:62] = np.nan
     filled = fill_holes(holey)
     np.testing.assert_allclose(filled[10:30, 20:50], plane[10:30, 20:50], atol=1e-5)
@@ -129,7 +128,7 @@ def test_occlusion_edges_are_not_bridged():
     grid = DemGrid(0.0, BY, 0.003, 120, 150)
     v = S.beam_views(BX, BY, 110, 90, 500.0, 1.5)[0]
     d = S.true_depth(terrain, v)
-    d[:, 55:] -= 0.04                      # right half of the image 4 cm nearer: a raised block
+    d[:, 55:] -= 0.04  # right half of the image 4 cm nearer: a raised block
     r0, c0, win = ortho_heights(d, v.K, v.R, v.C, grid)
     h = win[np.isfinite(win)]
     assert np.all((np.abs(h) < 1e-4) | (np.abs(h - 0.04) < 1e-3))

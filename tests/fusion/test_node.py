@@ -1,4 +1,5 @@
 """The fusion node: passes, deduplication, files of a run; and the real process on topics."""
+
 import json
 import os
 import signal
@@ -9,19 +10,25 @@ from pathlib import Path
 
 import numpy as np
 
+from nodes import datasets
 from nodes.fusion import synthetic as S
 from nodes.fusion.__main__ import make_include
 from nodes.fusion.dem import DemGrid
 from nodes.fusion.metrics import dem_metrics
 from nodes.fusion.session import FusionSession
 from nodes.geotiff import read_raster
-from nodes import datasets
 
 ROOT = Path(__file__).resolve().parents[2]
 BX, BY = 0.45, 0.36
 GRID = {"x0": 0.0, "y_top": BY, "res": 0.003, "rows": 120, "cols": 150}
-BLEND = {"blend_size_m": 600.0, "a_margin_m": 30.0, "a_taper_m": 150.0, "taper_m": 5.0,
-         "tiles_radius_m": 2500.0, "base_kind": "synthetic"}
+BLEND = {
+    "blend_size_m": 600.0,
+    "a_margin_m": 30.0,
+    "a_taper_m": 150.0,
+    "taper_m": 5.0,
+    "tiles_radius_m": 2500.0,
+    "base_kind": "synthetic",
+}
 
 
 def depth_messages(pass_id, seed=0, rot_sigma=0.0):
@@ -31,17 +38,31 @@ def depth_messages(pass_id, seed=0, rot_sigma=0.0):
     out = []
     for i, (v, p) in enumerate(zip(views, poses)):
         d = S.corrupt(S.true_depth(terrain, v), 0.0005, 0.01, i)
-        fields = {"pair_id": f"{v.name}+{i}", "pass_id": pass_id, "frame_id": v.name,
-                  "camera": v.name.split("/")[1], "min_disparity": 0.0, "n_disparities": 64,
-                  "valid_fraction": 1.0, "compute_s": 0.0}
-        arrays = {"depth": d, "valid": np.isfinite(d), "R": p.R, "C": p.C, "K": p.K,
-                  "dist": np.zeros(5)}
+        fields = {
+            "pair_id": f"{v.name}+{i}",
+            "pass_id": pass_id,
+            "frame_id": v.name,
+            "camera": v.name.split("/")[1],
+            "min_disparity": 0.0,
+            "n_disparities": 64,
+            "valid_fraction": 1.0,
+            "compute_s": 0.0,
+        }
+        arrays = {
+            "depth": d,
+            "valid": np.isfinite(d),
+            "R": p.R,
+            "C": p.C,
+            "K": p.K,
+            "dist": np.zeros(5),
+        }
         out.append((fields, arrays))
     return out, S.truth_raster(terrain, DemGrid.from_dict(GRID))
 
 
 def params():
     from nodes.fusion.__main__ import PARAMS
+
     p = {k: v[1] for k, v in PARAMS.items()}
     p.update(BLEND)
     return p
@@ -50,13 +71,18 @@ def params():
 def test_session_passes_dedupe_and_files(tmp_path):
     grid = DemGrid.from_dict(GRID)
     import logging
-    s = FusionSession(grid, tmp_path, preview_period_s=0.0,
-                      include=make_include(params(), tmp_path, None, logging.getLogger("t")))
+
+    s = FusionSession(
+        grid,
+        tmp_path,
+        preview_period_s=0.0,
+        include=make_include(params(), tmp_path, None, logging.getLogger("t")),
+    )
     prev, truth = depth_messages("preview", seed=3, rot_sigma=np.radians(0.3))
     assert s.pass_complete({"pass_id": "preview", "n_items": len(prev)}) is None
     for f, a in prev[:3]:
         assert s.add_depth(f, a) is None
-    assert s.add_depth(*prev[0]) is None              # a repeat is not fused twice
+    assert s.add_depth(*prev[0]) is None  # a repeat is not fused twice
     assert s.progress("preview") == (3, len(prev))
     assert s.stale(60.0) == [] and s.stale(60.0, now=1e12) == ["preview"]
     assert s.preview_due(now=1e12)
@@ -67,10 +93,10 @@ def test_session_passes_dedupe_and_files(tmp_path):
     assert done[-1] == "preview" and not any(done[:-1])
     s.finish("preview")
     ref, _ = depth_messages("refined")
-    for f, a in ref:                               # the refined pass's size comes last here
+    for f, a in ref:  # the refined pass's size comes last here
         assert s.add_depth(f, a) is None
     assert s.pass_complete({"pass_id": "refined", "n_items": len(ref)}) == "refined"
-    assert s.stale(0.0, now=1e12) == []              # complete: nothing to time out
+    assert s.stale(0.0, now=1e12) == []  # complete: nothing to time out
     s.finish("refined")
     dem = read_raster(tmp_path / "dem" / "pel_dem.tif")
     assert dem.crs == "bin" and dem.tags["REGOLAB_FRAME"] == "bin"
@@ -88,16 +114,35 @@ def test_session_passes_dedupe_and_files(tmp_path):
 
 def test_node_process_end_to_end(tmp_path):
     from nodes.runtime import Publisher, Subscriber
+
     run = tmp_path / "run"
     run.mkdir()
     p = {"grid": GRID, "out": str(tmp_path / "out"), "preview_period_s": 0.5, **BLEND}
     p.pop("tiles_radius_m")
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.Popen(
-        [sys.executable, "-m", "nodes.fusion", "--name", "fusion", "--params-json", json.dumps(p),
-         "--input", "depth=stereo/depth", "--output", "dem=fusion/dem",
-         "--output", "tiles=fusion/tiles", "--policy", "fusion/dem=latest",
-         "--run-dir", str(run)], cwd=ROOT, env=env)
+        [
+            sys.executable,
+            "-m",
+            "nodes.fusion",
+            "--name",
+            "fusion",
+            "--params-json",
+            json.dumps(p),
+            "--input",
+            "depth=stereo/depth",
+            "--output",
+            "dem=fusion/dem",
+            "--output",
+            "tiles=fusion/tiles",
+            "--policy",
+            "fusion/dem=latest",
+            "--run-dir",
+            str(run),
+        ],
+        cwd=ROOT,
+        env=env,
+    )
     try:
         tiles = Subscriber(run, "fusion/tiles", node="test-tiles")
         dems = Subscriber(run, "fusion/dem", "latest", node="test-dem")
@@ -105,7 +150,7 @@ def test_node_process_end_to_end(tmp_path):
         assert pub.wait_for_subscribers(1, timeout=60), "the fusion node never subscribed"
         prev, _ = depth_messages("preview")
         ref, truth = depth_messages("refined")
-        for f, a in prev + prev[:2]:                  # two repeats
+        for f, a in prev + prev[:2]:  # two repeats
             pub.send("depth_map", f, a)
         pub.send("pass_complete", {"pass_id": "preview", "n_items": len(prev), "what": "depth"})
         for f, a in ref:
@@ -120,7 +165,7 @@ def test_node_process_end_to_end(tmp_path):
         assert msg is not None and msg.type == "tiles_ready", "no tiles_ready arrived"
         idx = json.loads(Path(msg.fields["index_path"]).read_text())
         assert msg.fields["n_tiles"] == len(idx["tiles"]) >= 3
-        while (m := dems.recv(timeout=1.0)) is not None:   # the latest is the final DEM's
+        while (m := dems.recv(timeout=1.0)) is not None:  # the latest is the final DEM's
             upd = m
         assert upd is not None and upd.fields["final"] and upd.fields["n_fused"] == len(ref)
         dem = read_raster(tmp_path / "out" / "dem" / "pel_dem.tif")
@@ -138,13 +183,17 @@ def test_node_process_end_to_end(tmp_path):
 
 def test_inclusion_failure_keeps_the_dem(tmp_path):
     import logging
+
     p = params()
-    p["site_lat"] = 10.0                       # far from the synthetic base around the pole
+    p["site_lat"] = 10.0  # far from the synthetic base around the pole
     p["base_kind"] = "file"
     p["base"] = str(datasets.KEPLER)
     p["base_scale"] = 0.5
-    s = FusionSession(DemGrid.from_dict(GRID), tmp_path,
-                      include=make_include(p, tmp_path, None, logging.getLogger("t")))
+    s = FusionSession(
+        DemGrid.from_dict(GRID),
+        tmp_path,
+        include=make_include(p, tmp_path, None, logging.getLogger("t")),
+    )
     ref, _ = depth_messages("refined")
     s.pass_complete({"pass_id": "refined", "n_items": len(ref)})
     done = [s.add_depth(f, a) for f, a in ref]
@@ -156,14 +205,36 @@ def test_inclusion_failure_keeps_the_dem(tmp_path):
 def test_a_final_dem_that_cannot_be_included_ends_the_run_naming_it(tmp_path):
     """No tiles would come, and the descent waits for them: the node ends the run."""
     from nodes.runtime import Publisher, watchdog
+
     run = tmp_path / "run"
     run.mkdir()
-    p = {"grid": GRID, "out": str(tmp_path / "out"), **BLEND, "site_lat": 10.0, "base_kind": "file",
-         "base": str(datasets.KEPLER), "base_scale": 0.5}      # the site is not on this base
+    p = {
+        "grid": GRID,
+        "out": str(tmp_path / "out"),
+        **BLEND,
+        "site_lat": 10.0,
+        "base_kind": "file",
+        "base": str(datasets.KEPLER),
+        "base_scale": 0.5,
+    }  # the site is not on this base
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.Popen(
-        [sys.executable, "-m", "nodes.fusion", "--name", "fusion", "--params-json", json.dumps(p),
-         "--input", "depth=stereo/depth", "--run-dir", str(run)], cwd=ROOT, env=env)
+        [
+            sys.executable,
+            "-m",
+            "nodes.fusion",
+            "--name",
+            "fusion",
+            "--params-json",
+            json.dumps(p),
+            "--input",
+            "depth=stereo/depth",
+            "--run-dir",
+            str(run),
+        ],
+        cwd=ROOT,
+        env=env,
+    )
     try:
         pub = Publisher(run, "stereo/depth", node="test-stereo")
         assert pub.wait_for_subscribers(1, timeout=60), "the fusion node never subscribed"
@@ -178,4 +249,4 @@ def test_a_final_dem_that_cannot_be_included_ends_the_run_naming_it(tmp_path):
     assert rc == 1
     why = watchdog.ended(run, "fusion", proc.pid)
     assert why and "could not be included into the base, no tiles" in why, why
-    assert (tmp_path / "out" / "dem" / "pel_dem.tif").is_file()      # the DEM is kept
+    assert (tmp_path / "out" / "dem" / "pel_dem.tif").is_file()  # the DEM is kept

@@ -1,6 +1,7 @@
 """The resolution measure of issue #14 on the simulation's truth: the transfer curve finds a
 known blur and a known shift, noise does not count as relief, features.json is what the
 terrain generator placed, and the per-feature figures see a stone smoothed away."""
+
 from __future__ import annotations
 
 import json
@@ -10,8 +11,13 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from nodes.fusion.metrics import (feature_figures, feature_relief, half_transfer_mm,
-                                  resolution_figures, transfer_at, transfer_curve)
+from nodes.fusion.metrics import (
+    feature_figures,
+    feature_relief,
+    half_transfer_mm,
+    transfer_at,
+    transfer_curve,
+)
 from nodes.geotiff import Raster, read_raster, write_raster
 from sim.scenario import Scenario
 
@@ -50,7 +56,7 @@ def test_the_measure_finds_a_known_gaussian_blur(sc4, sigma_cells):
     res = sc4.plan.dem_grid.res
     c = transfer_curve(_blur(t, sigma_cells), t, res)
     lam = np.array(c["wavelength_mm"]) * 1e-3
-    expected = np.exp(-2 * np.pi ** 2 * (sigma_cells * res) ** 2 / lam ** 2)
+    expected = np.exp(-2 * np.pi**2 * (sigma_cells * res) ** 2 / lam**2)
     H = np.array(c["transfer"])
     assert np.abs(H - expected)[lam > 3 * res].max() < 0.02
     # H = 1/2 at pi s sqrt(2 / ln 2): 16.0 mm for one 3 mm cell
@@ -63,6 +69,7 @@ def test_a_dem_out_of_place_is_not_kept(sc2):
     J0(2 pi s / wavelength) when the relief has no direction (model 2: craters; the finite
     window and a few large craters on its taper leave a few per cent either way)."""
     from scipy.special import j0
+
     t = sc2.truth_dem()
     res = sc2.plan.dem_grid.res
     for axis in (0, 1):
@@ -111,11 +118,13 @@ def test_features_json_lists_what_the_generator_placed(model, tmp_path):
     feats = doc["features"]
     assert doc["frame"] == "bin" and feats == json.loads(json.dumps(sc.terrain.features))
     kinds = {(f["kind"], f["group"]) for f in feats}
-    expect = {1: set(),       # a stone per square metre: the small patch may have none
-              2: {("stone", "scattered"), ("crater", "scattered")},
-              3: {("crater", "bowl"), ("stone", "scattered")},
-              4: {("stone", "ridge"), ("crater", "plateau")},
-              5: {("stone", "scattered"), ("crater", "scattered")}}[model]
+    expect = {
+        1: set(),  # a stone per square metre: the small patch may have none
+        2: {("stone", "scattered"), ("crater", "scattered")},
+        3: {("crater", "bowl"), ("stone", "scattered")},
+        4: {("stone", "ridge"), ("crater", "plateau")},
+        5: {("stone", "scattered"), ("crater", "scattered")},
+    }[model]
     assert expect <= kinds
     if model == 1:
         assert kinds <= {("stone", "scattered")}
@@ -126,8 +135,9 @@ def test_features_json_lists_what_the_generator_placed(model, tmp_path):
         x, y = f["centre"]
         assert xs[0] <= x <= xs[-1] and ys[0] <= y <= ys[-1]
         # flatten_site's 0.15 m band, laid last, may level what is near a landing site
-        near_site = any(s.rho(np.array(x), np.array(y)) < 1 + 0.2 / min(s.a, s.b)
-                        for s in t.landing_sites)
+        near_site = any(
+            s.rho(np.array(x), np.array(y)) < 1 + 0.2 / min(s.a, s.b) for s in t.landing_sites
+        )
         if f["kind"] == "stone":
             a, b = f["semi_axes"]
             assert f["size"] == pytest.approx(2 * a) and 0 < b <= a
@@ -136,7 +146,10 @@ def test_features_json_lists_what_the_generator_placed(model, tmp_path):
             assert near_site or t.height[near].max() >= f["base"] + f["height"] - 1e-3
         else:
             assert f["depth"] == pytest.approx(0.2 * f["diameter"])
-            assert f["rim"] in (pytest.approx(0.04 * f["diameter"]), pytest.approx(0.05 * f["diameter"]))
+            assert f["rim"] in (
+                pytest.approx(0.04 * f["diameter"]),
+                pytest.approx(0.05 * f["diameter"]),
+            )
 
 
 def test_feature_relief_in_the_truth_is_the_placed_one(sc2):
@@ -166,8 +179,10 @@ def test_feature_figures_see_stones_and_craters_smoothed_away(sc2, sc4):
         same = feature_figures(t, t, g.x0, g.y_top, g.res, feats)
         assert same["n_stones"] + same["n_craters"] >= 10
         blurred = feature_figures(_blur(t, 2.0), t, g.x0, g.y_top, g.res, feats)
-        for kind, key in (("stone", "stone_height_ratio_median"),
-                          ("crater", "crater_depth_ratio_median")):
+        for kind, key in (
+            ("stone", "stone_height_ratio_median"),
+            ("crater", "crater_depth_ratio_median"),
+        ):
             if same[f"n_{kind}s"] >= 3:
                 assert same[key] == pytest.approx(1.0)
                 assert 0.2 < blurred[key] < 0.9, (key, blurred[key])
@@ -183,18 +198,22 @@ def test_feature_figures_see_stones_and_craters_smoothed_away(sc2, sc4):
 def test_the_report_has_the_resolution_and_its_plot(sc2, tmp_path):
     """build_report on a run folder whose final DEM is the truth blurred by one cell."""
     from nodes.report.build import build_report
+
     sc2.write_truth(tmp_path)
     truth = read_raster(tmp_path / "truth" / "height.tif")
     (tmp_path / "dem").mkdir()
     for stem, sigma in (("pel_dem", 1.0), ("pel_dem_preview", 3.0)):
-        write_raster(tmp_path / "dem" / f"{stem}.tif",
-                     Raster(_blur(truth.data, sigma).astype(np.float32), truth.x0, truth.y_top,
-                            truth.res, "bin"))
+        write_raster(
+            tmp_path / "dem" / f"{stem}.tif",
+            Raster(
+                _blur(truth.data, sigma).astype(np.float32), truth.x0, truth.y_top, truth.res, "bin"
+            ),
+        )
     rep = build_report(tmp_path)
     r = json.loads((tmp_path / "report.json").read_text())["resolution"]
     assert r["half_transfer_mm"] == pytest.approx(16.0, rel=0.05)
     assert r["preview"]["half_transfer_mm"] == pytest.approx(48.0, rel=0.05)
-    assert r["keeps"]["42.5"] == pytest.approx(math.exp(-2 * math.pi ** 2 * 9 / 42.5 ** 2), abs=0.02)
+    assert r["keeps"]["42.5"] == pytest.approx(math.exp(-2 * math.pi**2 * 9 / 42.5**2), abs=0.02)
     assert 0.3 < r["crater_depth_ratio_median"] < 1.0 and r["n_craters"] >= 5
     rows = json.loads((tmp_path / r["features_file"]).read_text())["features"]
     assert len(rows) == r["n_craters"] + r["n_stones"]

@@ -1,5 +1,6 @@
 """Fusion on the simulated testbed: true depth maps (+ noise, outliers) of sim.scenario,
 fused from the true poses (final) and from the nominal poses (preview), against the truth."""
+
 import numpy as np
 import pytest
 
@@ -18,7 +19,7 @@ def fused():
     n = 0
     for k, x in enumerate(sc.plan.stations):
         for cam in sc.rig.cameras:
-            h = cam.half()                      # the matcher's grid: half resolution, no dist
+            h = cam.half()  # the matcher's grid: half resolution, no dist
             R, C = sc.true_pose(k, cam.name, x)
             d = sc.true_depth(h.K, np.zeros(5), R, C, h.width, h.height)
             d = S.corrupt(d, 0.0005, 0.01, seed=n, invalid_fraction=0.02)

@@ -1,5 +1,6 @@
 """Texture to touchdown (nodes/lander_camera/detail.py): dequantised heights, procedural
 detail that continues the DEM's spectrum, seamless and deterministic, rendered."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -20,11 +21,13 @@ def fractal_site(n=256, res=0.3, beta=3.0, seed=4):
 
 def test_dequantise_removes_the_terraces_and_keeps_the_data():
     yy, xx = np.mgrid[0:300, 0:300] * 48.0
-    truth = (40 * np.sin(xx / 2500.0) * np.cos(yy / 3100.0) + 0.004 * xx + 12 * np.sin((xx + yy) / 900.0))
+    truth = (
+        40 * np.sin(xx / 2500.0) * np.cos(yy / 3100.0) + 0.004 * xx + 12 * np.sin((xx + yy) / 900.0)
+    )
     quant = np.round(truth / 0.5) * 0.5
     assert dt.quantisation_step(quant) == 0.5 and dt.quantisation_step(truth) == 0.0
     deq = dt.dequantise(quant.astype(np.float32), 0.5)
-    assert np.abs(deq - quant).max() <= 0.25 + 1e-4            # still rounds to the data
+    assert np.abs(deq - quant).max() <= 0.25 + 1e-4  # still rounds to the data
     rmse_q = np.sqrt(np.mean((quant - truth) ** 2))
     rmse_d = np.sqrt(np.mean((deq - truth) ** 2))
     assert rmse_q > 0.13 and rmse_d < rmse_q, (rmse_q, rmse_d)
@@ -45,7 +48,7 @@ def test_detail_continues_the_spectrum_below_the_cell():
     assert abs(beta - 3.0) < 0.3
     d = dt.detail_layer(src, (0.0, 0.0), 60.0, 4, seed=7)
     assert abs(d.res - 0.075) < 1e-12
-    core = d.height[100:-100, 100:-100]                       # inside the taper
+    core = d.height[100:-100, 100:-100]  # inside the taper
     k, P = dt.radial_spectrum(core[:512, :512], d.res)
     kn = 0.5 / src.res
     band = (k > 1.3 * kn) & (k < 3.5 * kn)
@@ -66,24 +69,34 @@ def test_detail_is_seamless_deterministic_and_without_creases():
     edge_x = np.linspace(xmin, xmax, 400)
     for y in (ymin, ymax):
         on = sample_bilinear(a.height, a.x0, a.y0, a.res, edge_x, np.full_like(edge_x, y))
-        under = sample_bilinear(src.height, src.x0, src.y0, src.res, edge_x, np.full_like(edge_x, y))
+        under = sample_bilinear(
+            src.height, src.x0, src.y0, src.res, edge_x, np.full_like(edge_x, y)
+        )
         assert np.abs(on - under).max() < 1e-4
     # along a row in the middle: the bilinear source bends only on its cell edges (every 4th
     # fine sample), the detail everywhere
     y = 0.5 * (ymin + ymax)
-    xs = xmin + 6.0 + np.arange(300) * a.res                # on the source grid, inside the taper
+    xs = xmin + 6.0 + np.arange(300) * a.res  # on the source grid, inside the taper
+
     def crease_share(L):
         z = sample_bilinear(L.height, L.x0, L.y0, L.res, xs, np.full_like(xs, y)).astype(np.float64)
         d2 = np.abs(np.diff(z, 2))
         phase = np.round((xs[1:-1] - src.x0) / a.res).astype(int) % 4
         return d2[phase == 0].sum() / d2.sum()
+
     assert crease_share(src) > 0.9
     assert crease_share(a) < 0.45
 
 
 def test_a_low_frame_renders_the_detail(tmp_path):
-    idx = make_tileset(tmp_path, base="synthetic", site_size_m=40.0, base10_size_m=600.0,
-                       synthetic_size_m=6000.0, seed=6)
+    idx = make_tileset(
+        tmp_path,
+        base="synthetic",
+        site_size_m=40.0,
+        base10_size_m=600.0,
+        synthetic_size_m=6000.0,
+        seed=6,
+    )
     plain = load_scene(idx, 135.0, 20.0)
     fine = load_scene(idx, 135.0, 20.0, detail={"size_m": 20.0, "factor": 4, "seed": 3})
     assert fine.layers[0].name == "site+detail" and abs(fine.layers[0].res - 0.075) < 1e-12
@@ -97,7 +110,7 @@ def test_a_low_frame_renders_the_detail(tmp_path):
     ok = np.isfinite(f.range.ravel())
     X = C + (cam.rays().reshape(-1, 3).astype(np.float64) @ R)[ok] * f.range.ravel()[ok, None]
     assert np.mean(np.abs(X[:, 2] - fine.height(X[:, 0], X[:, 1])) < 2e-3) > 0.99
-    assert (f.layer == 0).mean() > 0.9                       # the camera sees the detail layer
+    assert (f.layer == 0).mean() > 0.9  # the camera sees the detail layer
     # the shading differs pixel to pixel, beyond what the 0.3 m grid gives
     g1 = np.abs(np.diff(f.radiance, axis=1)).mean()
     g0 = np.abs(np.diff(f0.radiance, axis=1)).mean()

@@ -1,9 +1,9 @@
 """The navigation evaluation (nodes/lander_camera/navigation.py): the true site's tiles, and
 tracking and odometry that measure what they claim."""
+
 from __future__ import annotations
 
 import json
-import shutil
 
 import numpy as np
 
@@ -20,8 +20,14 @@ def test_truth_tiles_put_the_true_terrain_in_the_site(tmp_path):
     """A run whose fused DEM is the truth plus 2 mm on its east half: the true site tile
     is the fused one minus 0.2 m (x100) there, unchanged elsewhere, the other tiles the run's."""
     run = tmp_path / "run"
-    make_tileset(run / "tiles", base="synthetic", site_size_m=30.0, base10_size_m=600.0,
-                 synthetic_size_m=6000.0, seed=1)
+    make_tileset(
+        run / "tiles",
+        base="synthetic",
+        site_size_m=30.0,
+        base10_size_m=600.0,
+        synthetic_size_m=6000.0,
+        seed=1,
+    )
     doc = json.loads((run / "tiles" / "index.json").read_text())
     doc["site"].update({"scale": 100.0, "bin_centre": [1.0, 0.8], "heading_deg": 20.0})
     (run / "tiles" / "index.json").write_text(json.dumps(doc))
@@ -55,8 +61,14 @@ def test_truth_tiles_put_the_true_terrain_in_the_site(tmp_path):
 def test_tracking_and_odometry_follow_a_descent(tmp_path):
     """On a textured site the KLT tracks last frames and the odometry stays within a few
     per cent of the path; the same frames against the poses reversed drift far off."""
-    idx = make_tileset(tmp_path, base="synthetic", site_size_m=120.0, base10_size_m=1000.0,
-                       synthetic_size_m=6000.0, seed=2)
+    idx = make_tileset(
+        tmp_path,
+        base="synthetic",
+        site_size_m=120.0,
+        base10_size_m=1000.0,
+        synthetic_size_m=6000.0,
+        seed=2,
+    )
     s = load_scene(idx, 135.0, 15.0)
     site = np.array([s.site["x"], s.site["y"], 0.0])
     site[2] = float(s.height(site[0], site[1]))
@@ -65,7 +77,9 @@ def test_tracking_and_odometry_follow_a_descent(tmp_path):
     r = Renderer(s, cam)
     frames = [r.render(q.R, q.C, q.t).image for q in poses]
     got = evaluate(frames, cam.K, poses)
-    assert got["klt_tracks"] > 1000 and got["klt_mean_length"] > 3.0 and got["orb_matches_mean"] > 50
+    assert (
+        got["klt_tracks"] > 1000 and got["klt_mean_length"] > 3.0 and got["orb_matches_mean"] > 50
+    )
     assert got["rotation_err_deg_median"] < 2.0 and got["end_position_drift_pct"] < 15.0, got
     wrong = evaluate(frames[::-1], cam.K, poses)
     assert wrong["end_position_drift_pct"] > 3 * got["end_position_drift_pct"], wrong

@@ -1,4 +1,5 @@
 """The lander camera node as a real process: hardware-in-the-loop service and descent run."""
+
 from __future__ import annotations
 
 import json
@@ -35,8 +36,14 @@ def env():
 @pytest.fixture(scope="module")
 def tiles(tmp_path_factory):
     d = tmp_path_factory.mktemp("tiles")
-    return make_tileset(d, base="synthetic", site_size_m=60.0, base10_size_m=1000.0,
-                        synthetic_size_m=24000.0, seed=3)
+    return make_tileset(
+        d,
+        base="synthetic",
+        site_size_m=60.0,
+        base10_size_m=1000.0,
+        synthetic_size_m=24000.0,
+        seed=3,
+    )
 
 
 def test_bad_requests_are_refused():
@@ -53,14 +60,38 @@ def test_hil_serves_the_image_of_exactly_that_pose(tiles, tmp_path):
     """The node waits for fusion's tiles_ready (as in the whole system), then answers each
     pose request with the frame of exactly that pose and time, and publishes it."""
     from nodes.runtime import Publisher, ServiceError
-    params = {"mode": "hil", "width": 80, "height": 64, "fov_deg": 45.0,
-              "sun_el_deg": 12.0, "exit_when_done": False}
+
+    params = {
+        "mode": "hil",
+        "width": 80,
+        "height": 64,
+        "fov_deg": 45.0,
+        "sun_el_deg": 12.0,
+        "exit_when_done": False,
+    }
     run = tmp_path / "run"
     pub = Publisher(run, "fusion/tiles", "lossless", node="fusion")
-    p = subprocess.Popen([sys.executable, "-m", "nodes.lander_camera", "--run-dir", str(run),
-                          "--params-json", json.dumps(params), "--input", "tiles=fusion/tiles",
-                          "--output", "images=lander/images", "--policy", "lander/images=latest"],
-                         env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "nodes.lander_camera",
+            "--run-dir",
+            str(run),
+            "--params-json",
+            json.dumps(params),
+            "--input",
+            "tiles=fusion/tiles",
+            "--output",
+            "images=lander/images",
+            "--policy",
+            "lander/images=latest",
+        ],
+        env=env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         sub = Subscriber(run, "lander/images", "latest")
         client = HilClient(run)
@@ -72,11 +103,12 @@ def test_hil_serves_the_image_of_exactly_that_pose(tiles, tmp_path):
             client.request(0.0, np.eye(3), site + [0, 0, 100.0], timeout=60.0)
         assert pub.wait_for_subscribers(1, timeout=30.0)
         pub.send("tiles_ready", {"index_path": str(tiles), "n_tiles": 3})
-        for k, (t, C) in enumerate([(3.25, site + [200.0, -300.0, 1500.0]),
-                                    (7.5, site + [5.0, 2.0, 40.0])]):
+        for k, (t, C) in enumerate(
+            [(3.25, site + [200.0, -300.0, 1500.0]), (7.5, site + [5.0, 2.0, 40.0])]
+        ):
             R = look_at(C, site)
             rep = None
-            while rep is None:               # until the tiles are loaded
+            while rep is None:  # until the tiles are loaded
                 try:
                     rep = client.request(t, R, C, timeout=120.0)
                 except ServiceError as e:
@@ -95,25 +127,29 @@ def test_hil_serves_the_image_of_exactly_that_pose(tiles, tmp_path):
             assert repb["frame"] == "moon_body_fixed" and rep["frame"] == "site_enu"
             assert np.array_equal(repb["image"], want.image)
             assert np.allclose(repb["C"], Cb, atol=1e-6) and np.allclose(repb["R"], Rb, atol=1e-12)
-        slim = client.request(3.25, look_at(site + [0, 0, 500.0], site), site + [0, 0, 500.0],
-                              with_range=False)
+        slim = client.request(
+            3.25, look_at(site + [0, 0, 500.0], site), site + [0, 0, 500.0], with_range=False
+        )
         assert "range" not in slim and slim["image"].shape == (64, 80)
         with pytest.raises(Exception, match="rotation"):
             client.request(1.0, 2 * np.eye(3), site + [0, 0, 100.0])
-        sub.refresh()                   # the node's publisher is registered by now
-        time.sleep(0.5)                 # connecting is asynchronous
-        Rb, Cb = scene.site_frame.pose_to("moon_body_fixed", look_at(site + [0, 0, 300.0], site),
-                                          site + [0, 0, 300.0])
+        sub.refresh()  # the node's publisher is registered by now
+        time.sleep(0.5)  # connecting is asynchronous
+        Rb, Cb = scene.site_frame.pose_to(
+            "moon_body_fixed", look_at(site + [0, 0, 300.0], site), site + [0, 0, 300.0]
+        )
         client.request(9.0, Rb, Cb, frame="moon_body_fixed")
         msg = None
         deadline = time.monotonic() + 30
         while msg is None and time.monotonic() < deadline:
             msg = sub.recv(timeout=1.0)
             if msg is not None and msg.fields["t"] != 9.0:
-                msg = None              # an older frame: the latest one is coming
+                msg = None  # an older frame: the latest one is coming
         assert msg is not None and msg.type == "lander_image"
         assert msg.arrays["image"].shape == (64, 80)
-        assert msg.header.frame_id == "moon_body_fixed" and np.allclose(msg.arrays["C"], Cb, atol=1e-6)
+        assert msg.header.frame_id == "moon_body_fixed" and np.allclose(
+            msg.arrays["C"], Cb, atol=1e-6
+        )
         client.close()
         sub.close()
     finally:
@@ -125,16 +161,37 @@ def test_hil_serves_the_image_of_exactly_that_pose(tiles, tmp_path):
 
 def test_descent_launch_writes_frames_and_poses(tiles, tmp_path):
     out = tmp_path / "out"
-    toml = (ROOT / "launch" / "descent.toml").read_text().replace(
-        'exit_when_done = true', 'exit_when_done = true\nwidth = 96\nheight = 96\n'
-        'truth_layers = ["slope_deg", "shadow", "site"]')
+    toml = (
+        (ROOT / "launch" / "descent.toml")
+        .read_text()
+        .replace(
+            "exit_when_done = true",
+            "exit_when_done = true\nwidth = 96\nheight = 96\n"
+            'truth_layers = ["slope_deg", "shadow", "site"]',
+        )
+    )
     f = tmp_path / "descent.toml"
     f.write_text(toml)
-    p = subprocess.run([sys.executable, "-m", "nodes.runtime.cli", "launch", str(f),
-                        f"index={tiles}", f"out={out}", "n_frames=4", "sun_el_deg=10.0",
-                        "frame=moon_body_fixed",
-                        "--run-dir", str(tmp_path / "run")],
-                       env=env(), capture_output=True, text=True, timeout=300)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "nodes.runtime.cli",
+            "launch",
+            str(f),
+            f"index={tiles}",
+            f"out={out}",
+            "n_frames=4",
+            "sun_el_deg=10.0",
+            "frame=moon_body_fixed",
+            "--run-dir",
+            str(tmp_path / "run"),
+        ],
+        env=env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert p.returncode == 0, p.stdout + p.stderr
     frames = sorted((out / "descent").glob("*.png"))
     assert [x.name for x in frames] == [f"{k:05d}.png" for k in range(4)]
@@ -147,12 +204,14 @@ def test_descent_launch_writes_frames_and_poses(tiles, tmp_path):
     site[2] = float(scene.height(site[0], site[1]))
     want = descent(site, 4)
     assert rec["pose_frame"] == "moon_body_fixed"
-    for r, w in zip(rec["frames"], want):          # body-fixed poses, back in the scene
+    for r, w in zip(rec["frames"], want):  # body-fixed poses, back in the scene
         Rs, Cs = scene.site_frame.pose_from("moon_body_fixed", r["R"], r["C"])
-        assert np.allclose(Cs, w.C, atol=1e-6) and np.allclose(Rs, w.R, atol=1e-12) and r["t"] == w.t
+        assert (
+            np.allclose(Cs, w.C, atol=1e-6) and np.allclose(Rs, w.R, atol=1e-12) and r["t"] == w.t
+        )
     assert rec["frames"][0]["altitude_m"] > 15000 and rec["frames"][-1]["altitude_m"] < 3
     rng = cv2.imread(str(out / "descent" / rec["frames"][-1]["range"]), cv2.IMREAD_UNCHANGED)
-    assert rng.dtype == np.float32 and 0.0 < np.nanmin(rng) < 2.5     # 2 m above the site
+    assert rng.dtype == np.float32 and 0.0 < np.nanmin(rng) < 2.5  # 2 m above the site
     # truth layers per frame: the last frame, 2 m above the site, sees only the site's DEM
     with np.load(out / "descent" / rec["frames"][-1]["truth"]) as z:
         assert sorted(z.files) == ["shadow", "site", "slope_deg"]

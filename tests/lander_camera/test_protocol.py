@@ -1,5 +1,6 @@
 """The open HIL protocol (nodes/lander_camera/PROTOCOL.md) against a real node of hil.toml:
 a C client built from the page alone, bad requests refused, per-request sun and camera."""
+
 from __future__ import annotations
 
 import shutil
@@ -30,8 +31,14 @@ SUN_EL = 12.0
 @pytest.fixture(scope="module")
 def tiles(tmp_path_factory):
     d = tmp_path_factory.mktemp("tiles")
-    return make_tileset(d, base="synthetic", site_size_m=60.0, base10_size_m=1000.0,
-                        synthetic_size_m=24000.0, seed=3)
+    return make_tileset(
+        d,
+        base="synthetic",
+        site_size_m=60.0,
+        base10_size_m=1000.0,
+        synthetic_size_m=24000.0,
+        seed=3,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -39,15 +46,22 @@ def server(tiles, tmp_path_factory):
     """launch/hil.toml on a free loopback port: (endpoint, Run)."""
     port = free_port()
     endpoint = f"tcp://127.0.0.1:{port}"
-    run = Run("launch/hil.toml", tmp_path_factory.mktemp("run"), f"index={tiles}",
-              f"hil_endpoint={endpoint}", "width=80", "height=64", f"sun_el_deg={SUN_EL}")
+    run = Run(
+        "launch/hil.toml",
+        tmp_path_factory.mktemp("run"),
+        f"index={tiles}",
+        f"hil_endpoint={endpoint}",
+        "width=80",
+        "height=64",
+        f"sun_el_deg={SUN_EL}",
+    )
     try:
         run.wait_for("HIL protocol (PROTOCOL.md) on " + endpoint, 300)
         yield endpoint, run
     finally:
         run.signal(signal.SIGINT)
         rc = run.wait(60)
-        assert rc == 130 and "Traceback" not in run.tail(), run.tail()    # 130: stopped by Ctrl-C
+        assert rc == 130 and "Traceback" not in run.tail(), run.tail()  # 130: stopped by Ctrl-C
         assert not run.alive()
 
 
@@ -82,16 +96,39 @@ def test_c_client_renders_a_frame_from_the_page_alone(server, scene, tmp_path):
     makes for the same pose, bit for bit; and its bad requests are refused."""
     pc = shutil.which("pkg-config")
     assert pc and shutil.which("gcc"), "gcc and pkg-config are needed (make setup installs them)"
-    flags = subprocess.run([pc, "--cflags", "--libs", "libzmq", "msgpack"], capture_output=True, text=True)
-    assert flags.returncode == 0, "libzmq3-dev and libmsgpack-dev are needed (make setup): " + flags.stderr
+    flags = subprocess.run(
+        [pc, "--cflags", "--libs", "libzmq", "msgpack"], capture_output=True, text=True
+    )
+    assert flags.returncode == 0, (
+        "libzmq3-dev and libmsgpack-dev are needed (make setup): " + flags.stderr
+    )
     exe = tmp_path / "hil_client"
-    cc = subprocess.run(["gcc", "-O1", "-Wall", "-Werror", "-o", str(exe), str(HERE / "hil_client.c"),
-                         *flags.stdout.split(), "-lm"], capture_output=True, text=True)
+    cc = subprocess.run(
+        [
+            "gcc",
+            "-O1",
+            "-Wall",
+            "-Werror",
+            "-o",
+            str(exe),
+            str(HERE / "hil_client.c"),
+            *flags.stdout.split(),
+            "-lm",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert cc.returncode == 0, cc.stderr
     work = tmp_path / "empty"
     work.mkdir()
-    p = subprocess.run([str(exe), server[0], "frame.pgm", "30"], cwd=work, env={},
-                       capture_output=True, text=True, timeout=300)
+    p = subprocess.run(
+        [str(exe), server[0], "frame.pgm", "30"],
+        cwd=work,
+        env={},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert p.returncode == 0, p.stdout + p.stderr
     assert "centre_range=" in p.stdout and p.stdout.count("refused:") == 2
     img = read_pgm16(work / "frame.pgm")
@@ -101,24 +138,39 @@ def test_c_client_renders_a_frame_from_the_page_alone(server, scene, tmp_path):
     assert np.array_equal(img, want.image)
 
 
-@pytest.mark.parametrize("body, words", [
-    ({"t": 0.0, "R": NADIR, "C": "below"}, "below the terrain"),
-    ({"t": 0.0, "R": NADIR, "C": "inside"}, "below the terrain"),     # on the surface itself
-    ({"t": 0.0, "R": NADIR, "C": [1e6, 0.0, 100.0]}, "outside the tiles"),
-    ({"t": 0.0, "R": [[1, 0, 0], [0, 1, 0], [0, 0, 2]], "C": "above"}, "not a rotation"),
-    ({"t": 0.0, "R": [[1, 0, 0], [0, 1, 0], [0, 0, -1]], "C": "above"}, "not a rotation"),  # a mirror
-    ({"t": 0.0, "q": [1.0, 0.0, 0.0, 0.2], "C": "above"}, "unit quaternion"),
-    ({"t": 0.0, "R": NADIR, "q": [0, 1, 0, 0], "C": "above"}, "exactly one of R"),
-    ({"t": 0.0, "R": NADIR, "C": "above", "frame": "ecef"}, "frame must be one of"),
-    ({"t": 0.0, "R": NADIR, "C": "above", "zoom": 2}, "unknown field 'zoom'"),
-    ({"t": 0.0, "R": NADIR, "C": "above", "camera": {"iso": 100}}, "unknown field 'iso' in camera"),
-    ({"t": 0.0, "R": NADIR, "C": "above", "camera": {"bit_depth": 20}}, "bit_depth"),
-    ({"t": 0.0, "R": NADIR, "C": "above", "sun": {"az_deg": 10.0, "el_deg": -2.0}}, "sun elevation"),
-    ({"t": 0.0, "R": NADIR, "C": "above", "layers": ["albedo"]}, "unknown truth layer 'albedo'"),
-    ({"R": NADIR, "C": "above"}, "needs t"),
-    ({"t": 0.0, "R": NADIR, "C": "above", "op": "fly"}, "op must be one of"),
-    ({"t": 0.0, "R": NADIR, "C": "above", "protocol": 2}, "protocol 2"),
-])
+@pytest.mark.parametrize(
+    "body, words",
+    [
+        ({"t": 0.0, "R": NADIR, "C": "below"}, "below the terrain"),
+        ({"t": 0.0, "R": NADIR, "C": "inside"}, "below the terrain"),  # on the surface itself
+        ({"t": 0.0, "R": NADIR, "C": [1e6, 0.0, 100.0]}, "outside the tiles"),
+        ({"t": 0.0, "R": [[1, 0, 0], [0, 1, 0], [0, 0, 2]], "C": "above"}, "not a rotation"),
+        (
+            {"t": 0.0, "R": [[1, 0, 0], [0, 1, 0], [0, 0, -1]], "C": "above"},
+            "not a rotation",
+        ),  # a mirror
+        ({"t": 0.0, "q": [1.0, 0.0, 0.0, 0.2], "C": "above"}, "unit quaternion"),
+        ({"t": 0.0, "R": NADIR, "q": [0, 1, 0, 0], "C": "above"}, "exactly one of R"),
+        ({"t": 0.0, "R": NADIR, "C": "above", "frame": "ecef"}, "frame must be one of"),
+        ({"t": 0.0, "R": NADIR, "C": "above", "zoom": 2}, "unknown field 'zoom'"),
+        (
+            {"t": 0.0, "R": NADIR, "C": "above", "camera": {"iso": 100}},
+            "unknown field 'iso' in camera",
+        ),
+        ({"t": 0.0, "R": NADIR, "C": "above", "camera": {"bit_depth": 20}}, "bit_depth"),
+        (
+            {"t": 0.0, "R": NADIR, "C": "above", "sun": {"az_deg": 10.0, "el_deg": -2.0}},
+            "sun elevation",
+        ),
+        (
+            {"t": 0.0, "R": NADIR, "C": "above", "layers": ["albedo"]},
+            "unknown truth layer 'albedo'",
+        ),
+        ({"R": NADIR, "C": "above"}, "needs t"),
+        ({"t": 0.0, "R": NADIR, "C": "above", "op": "fly"}, "op must be one of"),
+        ({"t": 0.0, "R": NADIR, "C": "above", "protocol": 2}, "protocol 2"),
+    ],
+)
 def test_bad_requests_get_an_error_never_a_picture(server, scene, body, words):
     g = ground(scene)
     at = {"below": g - [0, 0, 2408.0], "inside": g, "above": g + [0, 0, 100.0]}
@@ -151,8 +203,20 @@ def test_not_msgpack_and_dealer_clients(server, scene):
         assert rep["ok"] is False and "not a msgpack map" in rep["error"]
         C = (ground(scene) + [0, 0, 200.0]).tolist()
         for k in (1, 2):
-            sock.send_multipart([b"", msgpack.packb({"t": float(k), "request_id": k, "q": [0, 1, 0, 0],
-                                                     "C": C, "with_range": False})])
+            sock.send_multipart(
+                [
+                    b"",
+                    msgpack.packb(
+                        {
+                            "t": float(k),
+                            "request_id": k,
+                            "q": [0, 1, 0, 0],
+                            "C": C,
+                            "with_range": False,
+                        }
+                    ),
+                ]
+            )
         got = []
         for _ in range(2):
             assert sock.poll(120_000)
@@ -171,13 +235,24 @@ def test_per_request_sun_camera_and_exposure(client, scene):
     C = ground(scene) + [40.0, -30.0, 120.0]
     R = look_at(C, ground(scene))
     base = client.request(3.0, R, C)
-    cam = {"width": 40, "height": 30, "fov_deg": 35.0, "dist": [-0.05, 0.01, 0.0, 0.0, 0.0],
-           "psf_sigma_px": 0.8, "bit_depth": 12, "read_noise_e": 20.0, "full_well_e": 12000.0}
-    rep = client.request(3.0, R, C, sun={"az_deg": 250.0, "el_deg": 35.0}, camera=cam, exposure_s=0.002)
+    cam = {
+        "width": 40,
+        "height": 30,
+        "fov_deg": 35.0,
+        "dist": [-0.05, 0.01, 0.0, 0.0, 0.0],
+        "psf_sigma_px": 0.8,
+        "bit_depth": 12,
+        "read_noise_e": 20.0,
+        "full_well_e": 12000.0,
+    }
+    rep = client.request(
+        3.0, R, C, sun={"az_deg": 250.0, "el_deg": 35.0}, camera=cam, exposure_s=0.002
+    )
     lit = relight(scene, 250.0, 35.0)
     sensor = Sensor(full_well_e=12000.0, read_noise_e=20.0, bit_depth=12, psf_sigma_px=0.8)
     want = Renderer(lit, PinholeCamera.from_fov(40, 30, 35.0, cam["dist"]), sensor=sensor).render(
-        R, C, 3.0, exposure_s=0.002)
+        R, C, 3.0, exposure_s=0.002
+    )
     assert rep["image"].shape == (30, 40) and np.array_equal(rep["image"], want.image)
     assert rep["image"].max() <= 4095 and rep["camera"]["max_dn"] == 4095
     assert abs(rep["exposure_s"] - 0.002) < 1e-12
@@ -185,8 +260,15 @@ def test_per_request_sun_camera_and_exposure(client, scene):
     # the sun as a vector in the body-fixed frame: the same sun
     d = scene.site_frame.axes @ np.asarray(rep["sun"]["dir"])
     Rb, Cb = scene.site_frame.pose_to("moon_body_fixed", R, C)
-    repb = client.request(3.0, Rb, Cb, frame="moon_body_fixed", sun={"dir": (5.0 * d).tolist()},
-                          camera=cam, exposure_s=0.002)
+    repb = client.request(
+        3.0,
+        Rb,
+        Cb,
+        frame="moon_body_fixed",
+        sun={"dir": (5.0 * d).tolist()},
+        camera=cam,
+        exposure_s=0.002,
+    )
     assert np.array_equal(repb["image"], want.image)
     again = client.request(3.0, R, C)
     assert np.array_equal(again["image"], base["image"]) and again["image"].shape == (64, 80)
@@ -217,15 +299,29 @@ def test_off_loopback_the_protocol_is_curve_only(tiles, tmp_path):
     """hil_endpoint on all interfaces: without keys the launch refuses to start, with keys
     a client with an authorised key pair gets frames and a plain client gets nothing."""
     from nodes.runtime.keys import make_keys
+
     port = free_port()
-    run = Run("launch/hil.toml", tmp_path / "run0", f"index={tiles}", f"hil_endpoint=tcp://0.0.0.0:{port}",
-              "width=32", "height=32")
+    run = Run(
+        "launch/hil.toml",
+        tmp_path / "run0",
+        f"index={tiles}",
+        f"hil_endpoint=tcp://0.0.0.0:{port}",
+        "width=32",
+        "height=32",
+    )
     rc = run.wait(120)
     assert rc != 0 and "refusing to bind tcp://0.0.0.0" in run.tail(), run.tail()
     keys = tmp_path / "keys"
     make_keys(keys)
-    run = Run("launch/hil.toml", tmp_path / "run1", f"index={tiles}", f"hil_endpoint=tcp://0.0.0.0:{port}",
-              "width=32", "height=32", f"keys={keys}")
+    run = Run(
+        "launch/hil.toml",
+        tmp_path / "run1",
+        f"index={tiles}",
+        f"hil_endpoint=tcp://0.0.0.0:{port}",
+        "width=32",
+        "height=32",
+        f"keys={keys}",
+    )
     try:
         run.wait_for("HIL protocol (PROTOCOL.md) on", 300)
         cli = HilClient(f"tcp://127.0.0.1:{port}", keys=str(keys))
@@ -241,7 +337,7 @@ def test_off_loopback_the_protocol_is_curve_only(tiles, tmp_path):
         plain.connect(f"tcp://127.0.0.1:{port}")
         try:
             plain.send(msgpack.packb({"op": "info"}))
-            assert not plain.poll(3000)           # no CURVE handshake: no answer at all
+            assert not plain.poll(3000)  # no CURVE handshake: no answer at all
         finally:
             plain.close()
     finally:
@@ -252,16 +348,21 @@ def test_off_loopback_the_protocol_is_curve_only(tiles, tmp_path):
 def test_the_readme_example_runs_as_written(server):
     """The README's HIL client block, against hil.toml (only the port is this test's)."""
     text = (HERE.parents[1] / "README.md").read_text()
-    block = text[text.index("### Hardware in the loop"):]
-    block = block[block.index("```python\n") + 10:]
-    block = block[:block.index("```")]
+    block = text[text.index("### Hardware in the loop") :]
+    block = block[block.index("```python\n") + 10 :]
+    block = block[: block.index("```")]
     assert 'HilClient("tcp://127.0.0.1:5570")' in block
     ns: dict = {}
     exec(compile(block.replace("tcp://127.0.0.1:5570", server[0]), "README.md", "exec"), ns)
     rep, rep_b, rep_c = ns["rep"], ns["rep_b"], ns["rep_c"]
-    assert 1400.0 < rep["altitude_m"] < 1600.0 and rep["image"].shape == (64, 80)   # above the ground under C
+    assert 1400.0 < rep["altitude_m"] < 1600.0 and rep["image"].shape == (
+        64,
+        80,
+    )  # above the ground under C
     assert np.array_equal(rep["image"], rep_b["image"]) and rep_b["frame"] == "moon_body_fixed"
     assert (rep["image"] > 0).mean() > 0.5 and np.isfinite(rep["range"]).mean() > 0.99
-    assert rep["layers"]["slope_deg"].shape == (64, 80) and rep["layers"]["shadow"].dtype == np.uint8
+    assert (
+        rep["layers"]["slope_deg"].shape == (64, 80) and rep["layers"]["shadow"].dtype == np.uint8
+    )
     assert rep_c["image"].shape == (512, 512) and rep_c["image"].max() <= 4095
     ns["cli"].close()

@@ -1,4 +1,5 @@
 """Correctness of the lander camera: geometry, prioritisation, shadows, determinism."""
+
 from __future__ import annotations
 
 import math
@@ -6,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
+from nodes.geotiff import Raster
 from nodes.lander_camera.camera import PinholeCamera, look_at
 from nodes.lander_camera.render import Renderer
 from nodes.lander_camera.scene import Layer, build_scene
 from nodes.lander_camera.testset import add_craters, resample, taper
-from nodes.geotiff import Raster
 
 
 def crater_scene(sun_az=135.0, sun_el=20.0, site_bump=0.0, curvature=True):
@@ -26,9 +27,11 @@ def crater_scene(sun_az=135.0, sun_el=20.0, site_bump=0.0, curvature=True):
     w = taper(hs.shape)
     add_craters(hs, 0.3, rng, 120, 1.0, 20.0, w)
     hs += site_bump * w
-    layers = [Layer("base", 0, 100.0, -9950.0, 9950.0, base),
-              Layer("base10", 1, 10.0, -1495.0, 1495.0, h10),
-              Layer("site", 2, 0.3, -74.85, 74.85, hs)]
+    layers = [
+        Layer("base", 0, 100.0, -9950.0, 9950.0, base),
+        Layer("base10", 1, 10.0, -1495.0, 1495.0, h10),
+        Layer("site", 2, 0.3, -74.85, 74.85, hs),
+    ]
     return build_scene(layers, {"x": 0.0, "y": 0.0}, 1737400.0, sun_az, sun_el, curvature)
 
 
@@ -38,16 +41,19 @@ def scene():
 
 
 def world_rays(cam, R):
-    return cam.rays().reshape(-1, 3).astype(np.float64) @ R   # rows: R^T d
+    return cam.rays().reshape(-1, 3).astype(np.float64) @ R  # rows: R^T d
 
 
-@pytest.mark.parametrize("C, target", [
-    ((3000.0, -4000.0, 6000.0), (0.0, 0.0, 0.0)),      # high, oblique, all three layers
-    ((-60.0, 40.0, 120.0), (10.0, -5.0, 0.0)),          # low over the site
-])
+@pytest.mark.parametrize(
+    "C, target",
+    [
+        ((3000.0, -4000.0, 6000.0), (0.0, 0.0, 0.0)),  # high, oblique, all three layers
+        ((-60.0, 40.0, 120.0), (10.0, -5.0, 0.0)),  # low over the site
+    ],
+)
 def test_range_hits_lie_on_the_dem(scene, C, target):
     cam = PinholeCamera.from_fov(160, 120, 55.0, (-0.08, 0.02, 0.001, -0.001, 0.0))
-    r = Renderer(scene, cam, noise=False, lod_bias=0.0)      # finest level: the DEM itself
+    r = Renderer(scene, cam, noise=False, lod_bias=0.0)  # finest level: the DEM itself
     R = look_at(C, target)
     rad, rng, lay = r.trace(R, np.array(C))
     ok = np.isfinite(rng.ravel())
@@ -77,7 +83,7 @@ def test_level_of_detail_stays_near_the_surface(scene):
 
 
 def test_pixel_over_the_site_sees_the_fine_tile():
-    s = crater_scene(site_bump=5.0)       # the site stands 5 m above the 10 m base under it
+    s = crater_scene(site_bump=5.0)  # the site stands 5 m above the 10 m base under it
     site = [i for i, L in enumerate(s.layers) if L.name == "site"][0]
     b10 = [i for i, L in enumerate(s.layers) if L.name == "base10"][0]
     cam = PinholeCamera.from_fov(64, 64, 40.0)
@@ -90,9 +96,11 @@ def test_pixel_over_the_site_sees_the_fine_tile():
         d = world_rays(cam, R).reshape(64, 64, 3)[32, 32]
         X = C + d * rng[32, 32]
         L10 = s.layers[b10]
-        z10 = L10.height[int(round((L10.y0 - X[1]) / L10.res)), int(round((X[0] - L10.x0) / L10.res))]
+        z10 = L10.height[
+            int(round((L10.y0 - X[1]) / L10.res)), int(round((X[0] - L10.x0) / L10.res))
+        ]
         assert abs(X[2] - s.height(X[0], X[1])) < 0.05 * (1 + 4 * lod_bias)
-        assert X[2] - z10 > 3.0                        # not the 10 m tile under it
+        assert X[2] - z10 > 3.0  # not the 10 m tile under it
     # and outside the site the 10 m base is seen
     C2 = np.array([600.0, 600.0, 300.0])
     _, _, lay2 = Renderer(s, cam, noise=False).trace(look_at(C2, (600.0, 600.0, 0.0)), C2)
@@ -108,8 +116,10 @@ def ridge_scene(sun_el, slope, H=20.0, az=90.0, outside=False):
     fine = np.tile((slope * xs)[None, :], (100, 1)).astype(np.float32)
     if outside:
         g[:, (x >= 150) & (x <= 154)] = H
-        layers = [Layer("base", 0, 1.0, -400.0, 100.0, g),
-                  Layer("site", 2, 0.5, -100.0, 25.0, fine)]
+        layers = [
+            Layer("base", 0, 1.0, -400.0, 100.0, g),
+            Layer("site", 2, 0.5, -100.0, 25.0, fine),
+        ]
     else:
         g[:, np.abs(x) <= 2] = H
         layers = [Layer("base", 0, 1.0, -400.0, 100.0, g)]
@@ -122,8 +132,9 @@ def shadow_end_predicted(H, x_corner, sun_el, slope):
     return (H - te * x_corner) / (slope - te)
 
 
-@pytest.mark.parametrize("sun_el, slope", [(10.0, 0.0), (10.0, math.tan(math.radians(3.0))),
-                                           (1.5, 0.0), (1.5, -0.01)])
+@pytest.mark.parametrize(
+    "sun_el, slope", [(10.0, 0.0), (10.0, math.tan(math.radians(3.0))), (1.5, 0.0), (1.5, -0.01)]
+)
 def test_shadow_length_matches_the_sun_elevation(sun_el, slope):
     H = 20.0 if sun_el > 5 else 2.0
     s = ridge_scene(sun_el, slope, H=H)
@@ -137,7 +148,7 @@ def test_shadow_length_matches_the_sun_elevation(sun_el, slope):
     X = C + world_rays(cam, R).reshape(40, 400, 3)[20] * rng[20, :, None]
     dark = rad[20] < 0.5 * np.median(rad[20][rad[20] > 0])
     west = X[:, 0] < -2.5
-    measured = X[west & dark, 0].min()                 # the shadow's far (western) end
+    measured = X[west & dark, 0].min()  # the shadow's far (western) end
     assert abs(measured - x_end) < 1.0 + 0.01 * abs(x_end), (measured, x_end)
 
 
@@ -149,7 +160,7 @@ def test_ridge_outside_the_site_shades_the_site():
     lit = s.level_view(s.lflat, site, 0)
     L = s.layers[site]
     x = L.x0 + np.arange(lit.shape[1]) * L.res
-    x_end = 150.0 - H / math.tan(math.radians(sun_el))      # about 36.6 m: inside the site
+    x_end = 150.0 - H / math.tan(math.radians(sun_el))  # about 36.6 m: inside the site
     row = lit[50]
     # penumbra of the solar disc: +-3 m here; its middle is the shadow of the disc centre
     half = x[np.argmax(row < 0.5)]
@@ -166,7 +177,7 @@ def test_same_pose_gives_the_same_image(scene):
     assert a.image.dtype == np.uint16 and a.image.max() > 1000
     assert np.array_equal(a.image, b.image)
     assert np.array_equal(a.range, b.range, equal_nan=True)
-    c = r.render(R, C, t=12.6)                          # another time: other noise, same scene
+    c = r.render(R, C, t=12.6)  # another time: other noise, same scene
     assert not np.array_equal(a.image, c.image)
     assert np.array_equal(a.range, c.range, equal_nan=True)
     assert abs(a.altitude_m - (C[2] - float(scene.height(C[0], C[1])))) < 1e-6
@@ -175,8 +186,14 @@ def test_same_pose_gives_the_same_image(scene):
 def test_curvature_drops_the_surface_by_r2_over_2R():
     """A flat layer seen in the site's tangent frame falls away as r^2 / 2R."""
     flat = np.zeros((401, 401), np.float32)
-    s = build_scene([Layer("flat", 0, 100.0, -20000.0, 20000.0, flat)], {"x": 0.0, "y": 0.0},
-                    1737400.0, 90.0, 10.0, curvature=True)
+    s = build_scene(
+        [Layer("flat", 0, 100.0, -20000.0, 20000.0, flat)],
+        {"x": 0.0, "y": 0.0},
+        1737400.0,
+        90.0,
+        10.0,
+        curvature=True,
+    )
     for x, y in [(0.0, 0.0), (10000.0, 0.0), (-12000.0, 15000.0)]:
         assert abs(s.height(x, y) + (x * x + y * y) / (2 * 1737400.0)) < 1e-3
     # and the camera sees it there: an oblique ray hits below the tangent plane
@@ -192,9 +209,11 @@ def test_curvature_drops_the_surface_by_r2_over_2R():
 def test_block_free_distance_changes_nothing(scene, lod_bias):
     """The common free distance of 8x8 pixel blocks is conservative: the same image."""
     cam = PinholeCamera.from_fov(96, 80, 60.0, (-0.1, 0.02, 0.0, 0.0, 0.0))
-    for C, target in [((3000.0, -4000.0, 6000.0), (0.0, 0.0, 0.0)),
-                      ((-60.0, 40.0, 30.0), (400.0, -300.0, -40.0)),     # grazing, horizon
-                      ((10.0, 5.0, 8.0), (12.0, 3.0, 0.0))]:
+    for C, target in [
+        ((3000.0, -4000.0, 6000.0), (0.0, 0.0, 0.0)),
+        ((-60.0, 40.0, 30.0), (400.0, -300.0, -40.0)),  # grazing, horizon
+        ((10.0, 5.0, 8.0), (12.0, 3.0, 0.0)),
+    ]:
         R = look_at(C, target, up=(0.0, 0.0, 1.0) if C[2] < 50 else (0.0, 1.0, 0.0))
         a = Renderer(scene, cam, noise=False, lod_bias=lod_bias, block=0).trace(R, np.array(C))
         b = Renderer(scene, cam, noise=False, lod_bias=lod_bias, block=8).trace(R, np.array(C))
@@ -208,6 +227,7 @@ def test_tiles_and_threads_change_nothing(scene):
     """The work queue of pixel tiles: any tile size (also ones that do not divide the image
     or the 8 px blocks) and any number of threads give the same image, bit for bit."""
     import numba
+
     cam = PinholeCamera.from_fov(100, 70, 55.0, (-0.06, 0.01, 0.0, 0.0, 0.0))
     C = np.array([400.0, -700.0, 900.0])
     R = look_at(C, (0.0, 0.0, 0.0))
@@ -239,11 +259,11 @@ def test_umbra_gets_the_ambient_light_and_nothing_else():
     a, rng, _ = r0.trace(R, C)
     b, _, _ = r1.trace(R, C)
     X = C + world_rays(cam, R).reshape(20, 200, 3)[10] * rng[10, :, None]
-    umbra = (X[:, 0] < -3.0) & (X[:, 0] > x_end + 4.0)      # behind the ridge, off the penumbra
+    umbra = (X[:, 0] < -3.0) & (X[:, 0] > x_end + 4.0)  # behind the ridge, off the penumbra
     assert umbra.sum() > 20
     assert np.all(a[10, umbra] == 0.0)
     assert np.allclose(b[10, umbra], 0.12 * 2e-3, rtol=1e-5)
-    flat = np.abs(X[:, 0]) > 3.0                               # level ground, lit or not
+    flat = np.abs(X[:, 0]) > 3.0  # level ground, lit or not
     assert np.allclose((b - a)[10, flat], 0.12 * 2e-3, rtol=1e-4, atol=1e-9)
     fa, fb = r0.render(R, C), r1.render(R, C)
     assert abs(fb.full_scale / fa.full_scale - 1.0) < 0.01

@@ -1,4 +1,5 @@
 """Helpers of the motion and camera tests: a real CAN hub, drive and node processes."""
+
 from __future__ import annotations
 
 import os
@@ -8,6 +9,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+
 from nodes import datasets
 from tests.runtime.rt_helpers import wait_for  # noqa: F401  (the tests import it from here)
 
@@ -28,7 +30,7 @@ def _renice(nice: int) -> None:
     try:
         os.setpriority(os.PRIO_PROCESS, 0, nice)
     except OSError:
-        pass        # raising priority needs root; the simulator then says when it is late
+        pass  # raising priority needs root; the simulator then says when it is late
 
 
 def env():
@@ -60,26 +62,71 @@ class Procs:
 
     def start(self, name: str, argv: list[str], nice: int = 0) -> subprocess.Popen:
         log = open(self.tmp / f"{name}.log", "a")
-        p = subprocess.Popen(argv, env=env(), stdout=log, stderr=subprocess.STDOUT, cwd=ROOT,
-                             preexec_fn=(lambda: _renice(nice)) if nice else None)
+        p = subprocess.Popen(
+            argv,
+            env=env(),
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            cwd=ROOT,
+            preexec_fn=(lambda: _renice(nice)) if nice else None,
+        )
         self.procs[name] = p
         return p
 
     def hub(self):
         from nodes.motion.canbus import wait_tcp
-        p = self.start("hub", [PY, "-m", "can_remote", "-H", "127.0.0.1", "-p", str(self.port),
-                               "-i", "virtual", "-c", "0"], nice=SIM_NICE)
+
+        p = self.start(
+            "hub",
+            [
+                PY,
+                "-m",
+                "can_remote",
+                "-H",
+                "127.0.0.1",
+                "-p",
+                str(self.port),
+                "-i",
+                "virtual",
+                "-c",
+                "0",
+            ],
+            nice=SIM_NICE,
+        )
         wait_tcp(self.port)
         return p
 
     def drive(self, name: str, node_id: int, eds: str = OUR_EDS, phys_m: float = 0.2):
-        return self.start(name, [PY, "-m", "sim.drive", "--name", name, "--run-dir", str(self.run_dir),
-                                 "--log-level", "WARNING", "-p", f"channel={self.channel}",
-                                 "-p", f"node_id={node_id}", "-p", f"eds={eds}", "-p", f"phys_m={phys_m}",
-                                 "-p", f"state_file={self.tmp / (name + '.json')}"], nice=SIM_NICE)
+        return self.start(
+            name,
+            [
+                PY,
+                "-m",
+                "sim.drive",
+                "--name",
+                name,
+                "--run-dir",
+                str(self.run_dir),
+                "--log-level",
+                "WARNING",
+                "-p",
+                f"channel={self.channel}",
+                "-p",
+                f"node_id={node_id}",
+                "-p",
+                f"eds={eds}",
+                "-p",
+                f"phys_m={phys_m}",
+                "-p",
+                f"state_file={self.tmp / (name + '.json')}",
+            ],
+            nice=SIM_NICE,
+        )
 
     def node(self, name: str, module: str, *args: str):
-        return self.start(name, [PY, "-m", module, "--name", name, "--run-dir", str(self.run_dir), *args])
+        return self.start(
+            name, [PY, "-m", module, "--name", name, "--run-dir", str(self.run_dir), *args]
+        )
 
     def log(self, name: str) -> str:
         p = self.tmp / f"{name}.log"
@@ -109,8 +156,11 @@ class Collector:
 
     def __init__(self, run_dir, topics: dict[str, str]):
         from nodes.runtime import Subscriber
-        self.subs = {t: Subscriber(run_dir, t, pol, node=f"test-{t.replace('/', '-')}")
-                     for t, pol in topics.items()}
+
+        self.subs = {
+            t: Subscriber(run_dir, t, pol, node=f"test-{t.replace('/', '-')}")
+            for t, pol in topics.items()
+        }
         self.msgs: dict[str, list] = {t: [] for t in topics}
         self._stop = threading.Event()
         self._lock = threading.Lock()
@@ -129,8 +179,12 @@ class Collector:
     def get(self, topic, mtype=None, **match):
         with self._lock:
             out = [m for _, m in self.msgs[topic]]
-        return [m for m in out if (mtype is None or m.type == mtype)
-                and all(m.fields.get(k) == v for k, v in match.items())]
+        return [
+            m
+            for m in out
+            if (mtype is None or m.type == mtype)
+            and all(m.fields.get(k) == v for k, v in match.items())
+        ]
 
     def stamped(self, topic):
         with self._lock:
@@ -142,5 +196,3 @@ class Collector:
             th.join(2)
         for s in self.subs.values():
             s.close()
-
-

@@ -6,6 +6,7 @@ time from the injection to the ``motion_fault`` message, checks that both axes s
 and checks that the scan resumed at the right station. The tests run each scenario once or
 twice, the soak harness (``tests/soak/soak_motion.py``) fifty times under a CPU burner.
 """
+
 from __future__ import annotations
 
 import threading
@@ -14,8 +15,11 @@ from dataclasses import dataclass, field
 
 from tests.motion.mo_helpers import FAST, OUR_EDS, Collector, Procs, wait_for
 
-TOPICS = {"motion/station_halted": "lossless", "motion/events": "lossless",
-          "motion/axis_state": "latest"}
+TOPICS = {
+    "motion/station_halted": "lossless",
+    "motion/events": "lossless",
+    "motion/axis_state": "latest",
+}
 HEARTBEAT_TIMEOUT = 0.35
 # back and forth over the bin: every station is a move of 0.15 m or more
 STATIONS = [0.15, 0.45, 0.3, 0.6] * 100
@@ -33,9 +37,9 @@ class Outcome:
     resumed: bool = False
     error: str = ""
     notes: list[str] = field(default_factory=list)
-    sim_late: int = 0           # heartbeats the simulated drives sent late during the run
-    master_late: int = 0        # SYNC slots lost and heartbeats sent late by the master
-    sim_max_late_ms: float = 0.0     # the latest heartbeat of a simulated drive in the run
+    sim_late: int = 0  # heartbeats the simulated drives sent late during the run
+    master_late: int = 0  # SYNC slots lost and heartbeats sent late by the master
+    sim_max_late_ms: float = 0.0  # the latest heartbeat of a simulated drive in the run
     master_max_late_ms: float = 0.0  # the master's latest heartbeat in the run
 
 
@@ -45,6 +49,7 @@ class Camera(threading.Thread):
 
     def __init__(self, run_dir, col):
         from nodes.runtime import Publisher
+
         super().__init__(daemon=True)
         self.pub = Publisher(run_dir, "camera/events", "lossless", node="test-camera")
         self.col = col
@@ -62,9 +67,15 @@ class Camera(threading.Thread):
                     s = m.fields["station"]
                     if s not in self.answered:
                         self.answered.add(s)
-                        self.pub.send("scan_event", {"event": "station_captured", "station": s,
-                                                     "n_stations": m.fields["n_stations"],
-                                                     "detail": ""})
+                        self.pub.send(
+                            "scan_event",
+                            {
+                                "event": "station_captured",
+                                "station": s,
+                                "n_stations": m.fields["n_stations"],
+                                "detail": "",
+                            },
+                        )
 
     def close(self):
         self._quit.set()
@@ -84,7 +95,7 @@ class Rig:
         self.cam = None
 
     # --- processes -----------------------------------------------------------------------
-    def start(self) -> "Rig":
+    def start(self) -> Rig:
         p = self.procs
         p.hub()
         p.drive("drive_a", 1, self.eds, 0.2)
@@ -92,16 +103,42 @@ class Rig:
         self.col = Collector(p.run_dir, TOPICS)
         self.cam = Camera(p.run_dir, self.col)
         self.cam.start()
-        p.node("motion", "nodes.motion", "-p", f"channel={p.channel}", "-p", f"eds={self.eds}",
-               *FAST, "-p", f"heartbeat_timeout={HEARTBEAT_TIMEOUT}", "-p", "travel=[0.0, 1.0]",
-               # a following-error window below the skew bound: a stalled drive trips first
-               "-p", "following_error_window=0.001",
-               *self.extra,
-               "--input", "camera_events=camera/events", "--input", "estop=motion/estop",
-               "--output", "station_halted=motion/station_halted", "--output", "events=motion/events",
-               "--output", "axis_state=motion/axis_state",
-               *[a for t, pol in {**TOPICS, "camera/events": "lossless", "motion/estop": "lossless"}.items()
-                 for a in ("--policy", f"{t}={pol}")])
+        p.node(
+            "motion",
+            "nodes.motion",
+            "-p",
+            f"channel={p.channel}",
+            "-p",
+            f"eds={self.eds}",
+            *FAST,
+            "-p",
+            f"heartbeat_timeout={HEARTBEAT_TIMEOUT}",
+            "-p",
+            "travel=[0.0, 1.0]",
+            # a following-error window below the skew bound: a stalled drive trips first
+            "-p",
+            "following_error_window=0.001",
+            *self.extra,
+            "--input",
+            "camera_events=camera/events",
+            "--input",
+            "estop=motion/estop",
+            "--output",
+            "station_halted=motion/station_halted",
+            "--output",
+            "events=motion/events",
+            "--output",
+            "axis_state=motion/axis_state",
+            *[
+                a
+                for t, pol in {
+                    **TOPICS,
+                    "camera/events": "lossless",
+                    "motion/estop": "lossless",
+                }.items()
+                for a in ("--policy", f"{t}={pol}")
+            ],
+        )
         if not wait_for(lambda: self._status(), 60):
             raise ScenarioFailed("motion node not ready:\n" + self.procs.log("motion"))
         return self
@@ -115,6 +152,7 @@ class Rig:
 
     def call(self, name: str, body=None, timeout: float = 20):
         from nodes.runtime import call
+
         return call(self.procs.run_dir, f"motion/{name}", body or {}, timeout)
 
     def _status(self):
@@ -125,6 +163,7 @@ class Rig:
 
     def drive_call(self, drive: str, name: str, body=None, timeout: float = 10):
         from nodes.runtime import call
+
         return call(self.procs.run_dir, f"{drive}/{name}", body or {}, timeout)
 
     def inject(self, drive: str, fault: str) -> float:
@@ -153,8 +192,11 @@ class Rig:
 
     # --- readings ------------------------------------------------------------------------
     def faults_since(self, t: float, axis: str | None = None):
-        return [(ts, m) for ts, m in self.col.stamped("motion/events")
-                if ts >= t and m.type == "motion_fault" and (axis is None or m.fields["axis"] == axis)]
+        return [
+            (ts, m)
+            for ts, m in self.col.stamped("motion/events")
+            if ts >= t and m.type == "motion_fault" and (axis is None or m.fields["axis"] == axis)
+        ]
 
     def wait_fault(self, t: float, axis: str | None = None, timeout: float = 10.0):
         """The first motion_fault (for ``axis``) that arrived after ``t``: (arrival, msg)."""
@@ -181,10 +223,12 @@ class Rig:
 
     def standing(self, settle: float = 0.4) -> bool:
         """Both axes stand still (positions unchanged over ``settle`` s after braking)."""
+
         def still():
             a = self.call("status")["positions"]
             time.sleep(0.15)
             return a == self.call("status")["positions"]
+
         return bool(wait_for(still, 3.0 + settle, 0.05))
 
     def reset(self, attempts_s: float = 20.0) -> dict:
@@ -208,7 +252,9 @@ class Rig:
         for m in halted:
             x = m.fields["x_plan"]
             if any(abs(v - x) > 2e-5 for v in m.fields["x_measured"]):
-                raise ScenarioFailed(f"station {m.fields['station']}: axes at {m.fields['x_measured']}, plan {x}")
+                raise ScenarioFailed(
+                    f"station {m.fields['station']}: axes at {m.fields['x_measured']}, plan {x}"
+                )
 
     def lateness(self) -> tuple[int, int]:
         """(late heartbeats of the simulated drives, late SYNCs + heartbeats of the master)."""
@@ -223,6 +269,7 @@ class Rig:
         """The largest lateness a process logged for its heartbeats between wall times t0, t1."""
         import datetime
         import re
+
         worst = 0.0
         for line in self.procs.log(name).splitlines():
             m = re.match(r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) .*heartbeat (\d+) ms late", line)
@@ -247,15 +294,24 @@ def _next_move(rig: Rig) -> int:
     return len(rig.halted())
 
 
-def _detect(rig: Rig, out: Outcome, t0: float, axis: str | None, code: int | None = None,
-            timeout: float = 10.0):
+def _detect(
+    rig: Rig,
+    out: Outcome,
+    t0: float,
+    axis: str | None,
+    code: int | None = None,
+    timeout: float = 10.0,
+):
     ts, msg = rig.wait_fault(t0, axis, timeout)
     if msg is None:
         raise ScenarioFailed(f"no motion_fault{' for ' + axis if axis else ''} within {timeout} s")
     # the statusword may show the fault before the EMCY names it: the code must come too
-    if code is not None and not wait_for(lambda: [m for _, m in rig.faults_since(t0, axis)
-                                                  if m.fields["error_code"] == code], 3.0):
-        got = [(hex(m.fields["error_code"]), m.fields["source"]) for _, m in rig.faults_since(t0, axis)]
+    if code is not None and not wait_for(
+        lambda: [m for _, m in rig.faults_since(t0, axis) if m.fields["error_code"] == code], 3.0
+    ):
+        got = [
+            (hex(m.fields["error_code"]), m.fields["source"]) for _, m in rig.faults_since(t0, axis)
+        ]
         raise ScenarioFailed(f"faults {got}, expected one with 0x{code:04X}")
     out.detected = True
     out.detection_s = ts - t0
@@ -267,7 +323,9 @@ def _detect(rig: Rig, out: Outcome, t0: float, axis: str | None, code: int | Non
 def _resume(rig: Rig, out: Outcome, station: int) -> None:
     """After the reset the scan goes on: ``station`` is the next one halted at."""
     if not rig.wait_halted(station, 60):
-        raise ScenarioFailed(f"no halt at station {station} after the reset; halted {rig.halted()[-5:]}")
+        raise ScenarioFailed(
+            f"no halt at station {station} after the reset; halted {rig.halted()[-5:]}"
+        )
     rig.check_halts()
     out.resumed = True
 
@@ -334,7 +392,10 @@ def drive_restarted(rig: Rig, out: Outcome) -> None:
 def both_drives(rig: Rig, out: Outcome) -> None:
     station = _next_move(rig)
     t0 = time.monotonic()
-    threads = [threading.Thread(target=rig.inject, args=(d, "over_current")) for d in ("drive_a", "drive_b")]
+    threads = [
+        threading.Thread(target=rig.inject, args=(d, "over_current"))
+        for d in ("drive_a", "drive_b")
+    ]
     for th in threads:
         th.start()
     for th in threads:
@@ -351,9 +412,13 @@ def during_homing(rig: Rig, out: Outcome) -> None:
     if not wait_for(lambda: rig.call("status")["phase"] == "idle", 60):
         raise ScenarioFailed("the beam does not come to rest")
     if rig.call("status")["homed"]:
-        rig.call("move_to", {"x": 0.5})            # away from the switch, so that homing moves
-        if not wait_for(lambda: (lambda s: s["phase"] == "idle" and abs(s["positions"][0] - 0.5) < 1e-3)(
-                rig.call("status")), 30):
+        rig.call("move_to", {"x": 0.5})  # away from the switch, so that homing moves
+        if not wait_for(
+            lambda: (lambda s: s["phase"] == "idle" and abs(s["positions"][0] - 0.5) < 1e-3)(
+                rig.call("status")
+            ),
+            30,
+        ):
             raise ScenarioFailed("move_to 0.5 m did not arrive")
     rig.call("home")
     if not rig.wait_moving(10):
@@ -362,7 +427,9 @@ def during_homing(rig: Rig, out: Outcome) -> None:
     _detect(rig, out, t0, "a", 0x2310)
     rig.reset()
     rig.call("home")
-    if not wait_for(lambda: rig.call("status")["homed"] and rig.call("status")["phase"] == "idle", 60):
+    if not wait_for(
+        lambda: rig.call("status")["homed"] and rig.call("status")["phase"] == "idle", 60
+    ):
         raise ScenarioFailed("homing after the reset did not complete")
     out.resumed = True
 
@@ -397,6 +464,7 @@ def during_reset(rig: Rig, out: Outcome) -> None:
             result["reply"] = rig.call("fault_reset")
         except Exception as e:
             result["error"] = str(e)
+
     th = threading.Thread(target=reset)
     t1 = time.monotonic()
     th.start()
@@ -415,8 +483,11 @@ def during_reset(rig: Rig, out: Outcome) -> None:
     else:
         # it came before the reset began: reported first, then reset with the other
         out.notes.append("reset with the first")
-        if "reset" not in [m.fields["event"] for t, m in rig.col.stamped("motion/events")
-                           if t >= ts and m.type == "scan_event"]:
+        if "reset" not in [
+            m.fields["event"]
+            for t, m in rig.col.stamped("motion/events")
+            if t >= ts and m.type == "scan_event"
+        ]:
             raise ScenarioFailed("a reset succeeded but no reset event followed the second fault")
     _resume(rig, out, station)
 

@@ -1,4 +1,5 @@
 """The CANopen layer between processes over the real python-can-remote hub."""
+
 import time
 
 import canopen
@@ -32,7 +33,7 @@ def test_sdo_round_trip_and_heartbeat_survives_nmt_change(procs, eds):
         assert node.nmt.wait_for_heartbeat(10) == "PRE-OPERATIONAL"
         node.sdo[0x607A].raw = -123456
         assert node.sdo[0x607A].raw == -123456
-        assert node.sdo[0x6041].raw & 0x4F == 0x40           # SWITCH ON DISABLED
+        assert node.sdo[0x6041].raw & 0x4F == 0x40  # SWITCH ON DISABLED
         node.nmt.state = "OPERATIONAL"
         # python-can-remote's modify_data bug would stop the heartbeat at this change
         time.sleep(0.5)

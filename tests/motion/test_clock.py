@@ -1,5 +1,6 @@
 """The simulated drive's timing is the hardware's: a function of the clock, not of when the
 drive process got the CPU."""
+
 import random
 
 import pytest
@@ -22,8 +23,13 @@ def enabled_timeline():
 
 
 # a move, a second set-point during it, a quick stop: (bus time, controlword, target)
-INPUTS = [(T0 + 0.0123, 0x3F, 60000.0), (T0 + 0.0311, 0x2F, 0.0),
-          (T0 + 0.2017, 0x3F, 20000.0), (T0 + 0.2209, 0x2F, 0.0), (T0 + 0.4101, c.CW_QUICK_STOP, 0.0)]
+INPUTS = [
+    (T0 + 0.0123, 0x3F, 60000.0),
+    (T0 + 0.0311, 0x2F, 0.0),
+    (T0 + 0.2017, 0x3F, 20000.0),
+    (T0 + 0.2209, 0x2F, 0.0),
+    (T0 + 0.4101, c.CW_QUICK_STOP, 0.0),
+]
 SAMPLES = [T0 + 0.02 * k for k in range(1, 35)]
 
 
@@ -33,9 +39,11 @@ def run(advance_every, lag, seed=0):
     state) per sample."""
     rng = random.Random(seed)
     tl = enabled_timeline()
-    frames = sorted([(t, "in", (t, cw, tg)) for t, cw, tg in INPUTS] + [(t, "sample", t) for t in SAMPLES])
+    frames = sorted(
+        [(t, "in", (t, cw, tg)) for t, cw, tg in INPUTS] + [(t, "sample", t) for t in SAMPLES]
+    )
     events, handled = [], T0
-    for t, kind, what in frames:      # frames are handled in bus order, each possibly late
+    for t, kind, what in frames:  # frames are handled in bus order, each possibly late
         handled = max(handled, t + lag * rng.random())
         events.append((handled, kind, what))
     t = T0
@@ -56,8 +64,8 @@ def run(advance_every, lag, seed=0):
 
 def test_positions_do_not_depend_on_when_the_process_ran():
     prompt = run(advance_every=0.001, lag=0.0)
-    assert max(p for p, _ in prompt.values()) > 15000          # it moved
-    assert prompt[SAMPLES[-1]][1] == "SWITCH ON DISABLED"       # and quick-stopped
+    assert max(p for p, _ in prompt.values()) > 15000  # it moved
+    assert prompt[SAMPLES[-1]][1] == "SWITCH ON DISABLED"  # and quick-stopped
     for seed in range(3):
         starved = run(advance_every=0.08, lag=0.15, seed=seed)
         assert starved == prompt
@@ -67,7 +75,7 @@ def test_a_late_input_within_the_horizon_rewinds_exactly():
     a, b = enabled_timeline(), enabled_timeline()
     a.apply(T0 + 0.01, lambda m: m.controlword(0x3F, 50000.0, P))
     a.advance(T0 + 0.5)
-    b.advance(T0 + 0.3)                                          # ran on before it heard it
+    b.advance(T0 + 0.3)  # ran on before it heard it
     b.apply(T0 + 0.01, lambda m: m.controlword(0x3F, 50000.0, P))
     b.advance(T0 + 0.5)
     assert b.model.position_actual == a.model.position_actual

@@ -1,4 +1,5 @@
 """The simulated drive's CiA 402 behaviour, without a bus."""
+
 import pytest
 
 from nodes.motion import cia402 as c
@@ -25,9 +26,9 @@ def test_state_machine_walk_and_statusword():
     m, p = enabled()
     assert m.state == "OPERATION ENABLED"
     assert c.state_of(m.statusword) == "OPERATION ENABLED"
-    m.controlword(c.CW_SWITCH_ON, 0, p)          # transition 5
+    m.controlword(c.CW_SWITCH_ON, 0, p)  # transition 5
     assert c.state_of(m.statusword) == "SWITCHED ON"
-    m.controlword(c.CW_DISABLE_VOLTAGE, 0, p)    # transition 10
+    m.controlword(c.CW_DISABLE_VOLTAGE, 0, p)  # transition 10
     assert c.state_of(m.statusword) == "SWITCH ON DISABLED"
 
 
@@ -53,7 +54,7 @@ def test_homing_on_limit_switch_then_profile_move():
     run(m, p, lambda m: m.homing_phase == 3)
     run(m, p, lambda m: False, t_max=0.05)
     assert m.statusword & c.SW_HOMING_ATTAINED and m.position_actual == 0
-    assert abs(m.actual_phys) < 1.0                       # the switch is at phys 0
+    assert abs(m.actual_phys) < 1.0  # the switch is at phys 0
     m.controlword(c.CW_ENABLE_OPERATION, 0, p)
     m.set_mode(c.MODES["profile_position"])
     m.controlword(0x3F, 45678, p)
@@ -86,7 +87,7 @@ def test_stall_gives_following_error_fault_and_reset():
     assert m.state == "FAULT" and m.error_code == 0x8611 and 0x8611 in m.emcy_log
     m.controlword(0x0F, 0, p)
     m.controlword(c.CW_FAULT_RESET, 0, p)
-    assert m.state == "FAULT"                    # still stalled: the reset does not take
+    assert m.state == "FAULT"  # still stalled: the reset does not take
     m.stalled = False
     m.controlword(0, 0, p)
     m.controlword(c.CW_FAULT_RESET, 0, p)

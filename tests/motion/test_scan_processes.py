@@ -2,6 +2,7 @@
 flow control (the test plays the camera), every fault scenario once (``tests/motion/
 scenarios.py``; the soak harness runs them fifty times under load), limits, e-stop, and an
 unattended fault that ends the node."""
+
 import time
 
 import pytest
@@ -27,15 +28,21 @@ def log_of(rig):
     return rig.procs.log("motion")[-4000:]
 
 
-@pytest.mark.parametrize("rig", [(OUR_EDS, (), STATIONS), (VENDOR_EDS, (), STATIONS)],
-                         ids=["ours", "vendor"], indirect=True)
+@pytest.mark.parametrize(
+    "rig",
+    [(OUR_EDS, (), STATIONS), (VENDOR_EDS, (), STATIONS)],
+    ids=["ours", "vendor"],
+    indirect=True,
+)
 def test_full_scan_halts_at_every_station_once(rig):
     rig.begin()
-    assert wait_for(lambda: rig.col.get("motion/events", "scan_event", event="done"), 60), log_of(rig)
+    assert wait_for(lambda: rig.col.get("motion/events", "scan_event", event="done"), 60), log_of(
+        rig
+    )
     rig.check_halts()
     assert rig.halted() == list(range(len(STATIONS)))
     st = rig.call("status")
-    assert st["max_skew"] < 0.0005 and not st["fault"]       # set-points applied at one SYNC
+    assert st["max_skew"] < 0.0005 and not st["fault"]  # set-points applied at one SYNC
     assert {m.fields["axis"] for m in rig.col.get("motion/axis_state")} == {"a", "b"}
 
 
@@ -57,8 +64,8 @@ def test_fault_during_homing_detected_and_homing_completes(rig):
 
 def test_moves_outside_the_software_limits_are_refused_before_the_bus(rig):
     with pytest.raises(Exception, match="outside the software limits"):
-        rig.call("scan", {"stations": [0.2, 1.5]})            # travel is [0, 1] m
-    assert rig.call("status")["job"] == ""                    # nothing started, not even homing
+        rig.call("scan", {"stations": [0.2, 1.5]})  # travel is [0, 1] m
+    assert rig.call("status")["job"] == ""  # nothing started, not even homing
     rig.call("home")
     assert wait_for(lambda: rig.call("status")["homed"], 30), log_of(rig)
     with pytest.raises(Exception, match="outside the software limits"):
@@ -69,6 +76,7 @@ def test_moves_outside_the_software_limits_are_refused_before_the_bus(rig):
 
 def test_estop_topic_and_service_stop_both_axes_from_any_state(rig):
     from nodes.runtime import Publisher
+
     rig.begin()
     assert sc._next_move(rig) >= 0
     pub = Publisher(rig.procs.run_dir, "motion/estop", "lossless", node="test-estop")
@@ -84,7 +92,7 @@ def test_estop_topic_and_service_stop_both_axes_from_any_state(rig):
         rig.reset()
         assert rig.wait_halted(len(rig.halted()), 60)
         t1 = time.monotonic()
-        rig.call("estop", {})                                 # while halted or moving
+        rig.call("estop", {})  # while halted or moving
         ts, msg = rig.wait_fault(t1)
         assert msg is not None and msg.fields["source"] == "estop"
         assert rig.standing()
@@ -92,24 +100,28 @@ def test_estop_topic_and_service_stop_both_axes_from_any_state(rig):
         pub.close(0)
 
 
-@pytest.mark.parametrize("rig", [(OUR_EDS, ("-p", "fault_timeout=1.5"), sc.STATIONS)], indirect=True)
+@pytest.mark.parametrize(
+    "rig", [(OUR_EDS, ("-p", "fault_timeout=1.5"), sc.STATIONS)], indirect=True
+)
 def test_fault_not_reset_in_time_ends_the_node_naming_it(rig):
     rig.begin()
     assert rig.wait_halted(0, 30), log_of(rig)
-    rig.kill("drive_b")                  # nobody resets: an unattended run
+    rig.kill("drive_b")  # nobody resets: an unattended run
     assert wait_for(lambda: rig.col.get("motion/events", "motion_fault"), 5), log_of(rig)
     assert rig.procs.procs["motion"].wait(15) == 1
     log = rig.procs.log("motion")
     assert "fault not reset within 1.5 s, giving up: b: 0x8130 heartbeat lost" in log, log
 
 
-@pytest.mark.parametrize("rig", [(OUR_EDS, ("-p", "master_heartbeat_timeout=1.5"), sc.STATIONS)],
-                         indirect=True)
+@pytest.mark.parametrize(
+    "rig", [(OUR_EDS, ("-p", "master_heartbeat_timeout=1.5"), sc.STATIONS)], indirect=True
+)
 def test_a_master_that_gets_the_cpu_late_does_not_call_a_drive_lost(rig):
     """The motion node stopped (SIGSTOP) longer than heartbeat_timeout, three times while
     the beam moves: the heartbeats wait in its socket, and no drive is called lost."""
     import os
     import signal
+
     rig.begin()
     pid = rig.procs.procs["motion"].pid
     t0 = time.monotonic()
@@ -124,7 +136,9 @@ def test_a_master_that_gets_the_cpu_late_does_not_call_a_drive_lost(rig):
     if faults:
         # the master came back later than master_heartbeat_timeout (a very busy machine): the
         # drives stopped themselves, as they must; only that may be reported
-        assert all(f["error_code"] == 0x8130 and f["source"] in ("emcy", "drive_fault") for f in faults), faults
+        assert all(
+            f["error_code"] == 0x8130 and f["source"] in ("emcy", "drive_fault") for f in faults
+        ), faults
         return
     k = len(rig.halted())
     assert rig.wait_halted(k + 1, 60), log_of(rig)

@@ -18,4 +18,5 @@ def small_scan():
         if model not in _cache:
             _cache[model] = scan(model)
         return _cache[model]
+
     return get

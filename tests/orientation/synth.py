@@ -3,6 +3,7 @@
 The texture is a sum of random plane waves below 0.2 cycles per pixel, evaluated exactly at
 any (warped) coordinate, so a second image under a known affine map has no resampling error.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -28,12 +29,12 @@ def affine_pair(M: np.ndarray, c: np.ndarray, shape=(200, 240), noise: float = 0
     """img1(x) = f(x), img2(x') = f(M x' + c): a point x of image 1 is at M^-1 (x - c) in image 2."""
     f = Texture(seed)
     rng = np.random.default_rng(seed + 100)
-    yy, xx = np.mgrid[0:shape[0], 0:shape[1]].astype(float)
+    yy, xx = np.mgrid[0 : shape[0], 0 : shape[1]].astype(float)
     a = f(xx, yy)
     b = f(M[0, 0] * xx + M[0, 1] * yy + c[0], M[1, 0] * xx + M[1, 1] * yy + c[1])
     lo, hi = a.min(), a.max()
     img1 = (a - lo) / (hi - lo) * 200 + 20 + rng.normal(0, noise, shape)
-    img2 = (b - lo) / (hi - lo) * 180 + 30 + rng.normal(0, noise, shape)   # gain and offset differ
+    img2 = (b - lo) / (hi - lo) * 180 + 30 + rng.normal(0, noise, shape)  # gain and offset differ
     return img1, img2
 
 
@@ -44,6 +45,7 @@ def render_scan(model: int, seed: int = 1, scale: str = "small"):
     from nodes.camera.debayer import bayer_to_gray_half
     from nodes.orientation.pipeline import Frame
     from sim.scenario import Scenario
+
     sc = Scenario(model, seed, scale)
     frames, Rt, Ct, X = [], [], [], []
     for s, x in enumerate(sc.plan.stations):

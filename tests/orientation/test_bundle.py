@@ -1,5 +1,6 @@
 """The rig bundle adjustment on exact synthetic observations (no images): it must recover the
 stations' poses from the nominal start, keep the calibration's scale and drop outliers."""
+
 import numpy as np
 
 from nodes.calibration import project
@@ -9,6 +10,7 @@ from nodes.orientation.evaluate import pose_errors
 
 def _synthetic(noise_px=0.02, outliers=0.02, seed=0):
     from sim.rig import make_perturbations, make_rig
+
     rig, _ = make_rig("medium", seed=seed)
     cams = [c.half() for c in rig.cameras]
     rng = np.random.default_rng(seed)
@@ -45,16 +47,18 @@ def _synthetic(noise_px=0.02, outliers=0.02, seed=0):
 
 def test_bundle_recovers_poses_keeps_scale_and_rejects_outliers():
     cams, fs, fc, Rt, Ct, Rn, Cn, op, of, xy, X, bad, rng = _synthetic()
-    r = bundle_adjust(cams, fs, fc, Rn, Cn, op, of, xy, X + rng.normal(0, 0.005, X.shape), covariance=False)
+    r = bundle_adjust(
+        cams, fs, fc, Rn, Cn, op, of, xy, X + rng.normal(0, 0.005, X.shape), covariance=False
+    )
     assert r.usable
     e = pose_errors(r.R, r.C, Rt, Ct)
     n = pose_errors(Rn, Cn, Rt, Ct)
     assert e["centre_rms_mm_aligned"] < 0.1 < n["centre_rms_mm_aligned"]
     assert e["rot_rms_deg_aligned"] < 0.002
-    assert abs(e["scale"] - 1) < 1e-4            # the rig's baselines hold the scale
+    assert abs(e["scale"] - 1) < 1e-4  # the rig's baselines hold the scale
     assert r.rms_px < 0.03
     far = bad & (np.linalg.norm(r.residuals, axis=1) > 1.5)
-    assert not (r.inlier & far).any()            # gross errors are out of the final adjustment
+    assert not (r.inlier & far).any()  # gross errors are out of the final adjustment
     assert (r.inlier & ~bad).sum() > 0.98 * (~bad).sum()
     # the datum comes from the nominal poses: better than them before alignment, too
     assert e["centre_rms_mm"] < n["centre_rms_mm"] and e["rot_rms_deg"] < n["rot_rms_deg"]
@@ -62,7 +66,9 @@ def test_bundle_recovers_poses_keeps_scale_and_rejects_outliers():
 
 def test_bundle_names_inconsistent_input():
     import pytest
+
     from sim.rig import make_rig
+
     cams = [c.half() for c in make_rig("small")[0].cameras]
     fs, fc = np.array([0, 0]), np.array([0, 1])
     Rn, Cn = np.stack([np.eye(3)] * 2), np.zeros((2, 3))

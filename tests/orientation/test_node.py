@@ -1,4 +1,5 @@
 """The orientation node as a process: preview poses per frame, refined poses on scan done."""
+
 import json
 import os
 import subprocess
@@ -22,11 +23,30 @@ def test_node_publishes_preview_then_refined_poses_and_writes_files(small_scan, 
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     env.pop("REGOLAB_RUN_DIR", None)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "nodes.orientation", "--run-dir", str(run),
-         "-p", f"calibration={out}/setup/calibration.json", "-p", f"out={out}",
-         "-p", f"plan={out}/setup/plan.json",
-         "-i", "frames=camera/frames", "-i", "events=motion/events", "-o", "poses=orientation/poses"],
-        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        [
+            sys.executable,
+            "-m",
+            "nodes.orientation",
+            "--run-dir",
+            str(run),
+            "-p",
+            f"calibration={out}/setup/calibration.json",
+            "-p",
+            f"out={out}",
+            "-p",
+            f"plan={out}/setup/plan.json",
+            "-i",
+            "frames=camera/frames",
+            "-i",
+            "events=motion/events",
+            "-o",
+            "poses=orientation/poses",
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         sub = Subscriber(run, "orientation/poses", "lossless")
         pub_f = Publisher(run, "camera/frames", "lossless", node="camera")
@@ -37,10 +57,20 @@ def test_node_publishes_preview_then_refined_poses_and_writes_files(small_scan, 
 
         def send(k):
             f = frames[k]
-            pub_f.send("camera_frame", fields={
-                "frame_id": f.key, "station": f.station, "camera": f.camera, "exposure_us": 8000.0,
-                "gain": 1.0, "x_axis": float(xs[k]), "stamp_ns": 0},
-                arrays={"gray": f.gray, "R": f.R, "C": f.C}, frame_id=f.key)
+            pub_f.send(
+                "camera_frame",
+                fields={
+                    "frame_id": f.key,
+                    "station": f.station,
+                    "camera": f.camera,
+                    "exposure_us": 8000.0,
+                    "gain": 1.0,
+                    "x_axis": float(xs[k]),
+                    "stamp_ns": 0,
+                },
+                arrays={"gray": f.gray, "R": f.R, "C": f.C},
+                frame_id=f.key,
+            )
 
         def previews(n):
             got = []
@@ -55,15 +85,26 @@ def test_node_publishes_preview_then_refined_poses_and_writes_files(small_scan, 
         got = previews(len(frames) - 2)
         assert all(m.type == "camera_pose" and m.quality == "preview" for m in got)
         np.testing.assert_allclose(got[0].R, frames[0].R)
-        assert got[0].covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(got[0].covariance) > 0)
+        assert got[0].covariance.shape == (6, 6) and np.all(
+            np.linalg.eigvalsh(got[0].covariance) > 0
+        )
         # "done" overtakes the last two frames: the adjustment must wait for them
-        pub_e.send("scan_event", fields={"event": "done", "station": len(sc.plan.stations) - 1,
-                                         "n_stations": len(sc.plan.stations), "detail": ""})
+        pub_e.send(
+            "scan_event",
+            fields={
+                "event": "done",
+                "station": len(sc.plan.stations) - 1,
+                "n_stations": len(sc.plan.stations),
+                "detail": "",
+            },
+        )
         send(len(frames) - 2)
         send(len(frames) - 1)
         got = previews(2)
         assert all(m.type == "camera_pose" and m.quality == "preview" for m in got)
-        assert json.loads((out / "poses" / "preview.json").read_text()).keys() == {f.key for f in frames}
+        assert json.loads((out / "poses" / "preview.json").read_text()).keys() == {
+            f.key for f in frames
+        }
         m = sub.recv(timeout=60)
         assert m.type == "poses_complete" and m.quality == "preview"
         refined = {}
@@ -93,6 +134,7 @@ def test_frames_it_cannot_orient_are_listed_and_too_many_end_the_run(small_scan,
     """One frame of ten without texture cannot be oriented: listed as a failure; above a
     max_failed_fraction of 0.05 that ends the run (exit 1, the reason for the launcher)."""
     from nodes.runtime import watchdog
+
     sc, frames, _, _, cams = small_scan(3)
     out = tmp_path / "out"
     sc.write_setup(out)
@@ -101,24 +143,64 @@ def test_frames_it_cannot_orient_are_listed_and_too_many_end_the_run(small_scan,
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     env.pop("REGOLAB_RUN_DIR", None)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "nodes.orientation", "--run-dir", str(run),
-         "-p", f"calibration={out}/setup/calibration.json", "-p", f"out={out}",
-         "-p", f"plan={out}/setup/plan.json", "-p", "max_failed_fraction=0.05",
-         "-i", "frames=camera/frames", "-i", "events=motion/events", "-o", "poses=orientation/poses"],
-        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        [
+            sys.executable,
+            "-m",
+            "nodes.orientation",
+            "--run-dir",
+            str(run),
+            "-p",
+            f"calibration={out}/setup/calibration.json",
+            "-p",
+            f"out={out}",
+            "-p",
+            f"plan={out}/setup/plan.json",
+            "-p",
+            "max_failed_fraction=0.05",
+            "-i",
+            "frames=camera/frames",
+            "-i",
+            "events=motion/events",
+            "-o",
+            "poses=orientation/poses",
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     blank = frames[len(frames) // 2]
     try:
         pub_f = Publisher(run, "camera/frames", "lossless", node="camera")
         pub_e = Publisher(run, "motion/events", "lossless", node="motion")
-        assert pub_f.wait_for_subscribers(1, timeout=60) and pub_e.wait_for_subscribers(1, timeout=60)
+        assert pub_f.wait_for_subscribers(1, timeout=60) and pub_e.wait_for_subscribers(
+            1, timeout=60
+        )
         for f in frames:
             gray = np.full_like(f.gray, 90) if f is blank else f.gray
-            pub_f.send("camera_frame", fields={
-                "frame_id": f.key, "station": f.station, "camera": f.camera, "exposure_us": 8000.0,
-                "gain": 1.0, "x_axis": 0.0, "stamp_ns": 0},
-                arrays={"gray": gray, "R": f.R, "C": f.C}, frame_id=f.key)
-        pub_e.send("scan_event", fields={"event": "done", "station": len(sc.plan.stations) - 1,
-                                         "n_stations": len(sc.plan.stations), "detail": ""})
+            pub_f.send(
+                "camera_frame",
+                fields={
+                    "frame_id": f.key,
+                    "station": f.station,
+                    "camera": f.camera,
+                    "exposure_us": 8000.0,
+                    "gain": 1.0,
+                    "x_axis": 0.0,
+                    "stamp_ns": 0,
+                },
+                arrays={"gray": gray, "R": f.R, "C": f.C},
+                frame_id=f.key,
+            )
+        pub_e.send(
+            "scan_event",
+            fields={
+                "event": "done",
+                "station": len(sc.plan.stations) - 1,
+                "n_stations": len(sc.plan.stations),
+                "detail": "",
+            },
+        )
         text, _ = proc.communicate(timeout=240)
     finally:
         if proc.poll() is None:
@@ -128,4 +210,6 @@ def test_frames_it_cannot_orient_are_listed_and_too_many_end_the_run(small_scan,
     assert [(f["pass_id"], f["item"]) for f in fails] == [("refined", blank.key)], fails
     assert "not oriented" in fails[0]["reason"]
     why = watchdog.ended(run, "orientation", proc.pid)
-    assert why and f"orientation pass refined: 1 of {len(frames)} failed" in why and blank.key in why, why
+    assert (
+        why and f"orientation pass refined: 1 of {len(frames)} failed" in why and blank.key in why
+    ), why

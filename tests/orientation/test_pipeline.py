@@ -1,4 +1,5 @@
 """The full chain on small simulated scans against the simulation's truth."""
+
 import numpy as np
 import pytest
 
@@ -33,11 +34,13 @@ def test_orientation_beats_nominal_and_reprojects_below_a_tenth_pixel(small_scan
 def test_a_frame_without_texture_is_reported_not_oriented(small_scan):
     sc, frames, Rt, Ct, cams = small_scan(3)
     blank = frames[3]
-    bad = Frame(blank.key, blank.station, blank.camera, np.full_like(blank.gray, 90), blank.R, blank.C)
+    bad = Frame(
+        blank.key, blank.station, blank.camera, np.full_like(blank.gray, 90), blank.R, blank.C
+    )
     fl = frames[:3] + [bad] + frames[4:]
     res = orient_frames(fl, cams, _params(sc))
     assert not res.oriented[3]
-    np.testing.assert_array_equal(res.R[3], blank.R)     # the nominal pose, not a guess
+    np.testing.assert_array_equal(res.R[3], blank.R)  # the nominal pose, not a guess
     np.testing.assert_array_equal(res.C[3], blank.C)
     assert res.oriented.sum() == len(fl) - 1
 
@@ -55,8 +58,12 @@ def test_a_station_tied_to_no_other_is_not_oriented(small_scan):
     """Its own cameras overlap, but nothing ties it to the rest: it would float freely."""
     sc, frames, Rt, Ct, cams = small_scan(3)
     last = max(f.station for f in frames)
-    fl = [Frame(f.key, f.station, f.camera, f.gray, f.R, f.C + [5.0, 0, 0]) if f.station == last else f
-          for f in frames]
+    fl = [
+        Frame(f.key, f.station, f.camera, f.gray, f.R, f.C + [5.0, 0, 0])
+        if f.station == last
+        else f
+        for f in frames
+    ]
     res = orient_frames(fl, cams, _params(sc))
     lone = np.array([f.station == last for f in fl])
     assert not res.oriented[lone].any()

@@ -1,4 +1,5 @@
 """Förstner points, NCC + least-squares matching and five-point/GRIC against known truth."""
+
 import cv2
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ from .synth import affine_pair
 def _quadrant(cx, cy, shape=(80, 80), s=16):
     """A dark quadrant x < cx, y < cy rendered by area sampling (pixel centres at integers)."""
     h, w = shape
-    yy, xx = np.mgrid[0:h * s, 0:w * s] / s - (0.5 - 0.5 / s)
+    yy, xx = np.mgrid[0 : h * s, 0 : w * s] / s - (0.5 - 0.5 / s)
     img = ((xx < cx) & (yy < cy)).astype(float)
     return img.reshape(h, s, w, s).mean(axis=(1, 3)) * 200 + 20
 
@@ -50,7 +51,7 @@ def test_ncc_then_lsm_recover_affine_subpixel_shift():
     good = res.ok
     assert good.sum() >= 0.7 * ok.sum()
     err = res.xy2[good] - truth[ok][good]
-    rms = np.sqrt((err ** 2).mean())
+    rms = np.sqrt((err**2).mean())
     assert rms < 0.02, rms
     # the covariance predicts the error: estimated std within a factor 2 of the actual
     sd = np.sqrt(res.cov[good][:, [0, 1], [0, 1]].mean())
@@ -64,14 +65,16 @@ def test_ncc_then_lsm_recover_affine_subpixel_shift():
 def test_lsm_rejects_a_wrong_start():
     img1, img2 = affine_pair(np.eye(2), np.array([2.5, 1.25]))
     xy1, _ = foerstner_points(img1, max_points=50, border=25)
-    wrong = xy1 + 9.0      # nowhere near the match
+    wrong = xy1 + 9.0  # nowhere near the match
     res = lsm_refine(img1, xy1, img2, wrong)
     assert res.ok.sum() <= 2
 
 
 def _pair(planar, rng, f=1000.0, n=300, outliers=0.1):
     z = 0.0 if planar else 1.0
-    X = np.column_stack([rng.uniform(-1, 1, n), rng.uniform(-1, 1, n), 3 + z * rng.uniform(-0.4, 0.4, n)])
+    X = np.column_stack(
+        [rng.uniform(-1, 1, n), rng.uniform(-1, 1, n), 3 + z * rng.uniform(-0.4, 0.4, n)]
+    )
     R = cv2.Rodrigues(np.array([0.02, -0.05, 0.03]))[0]
     t = np.array([-0.5, 0.05, 0.02])
     x1 = X[:, :2] / X[:, 2:]

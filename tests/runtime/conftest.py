@@ -18,4 +18,5 @@ def run_dir(tmp_path):
 def _no_leftover_processes():
     yield
     from rt_helpers import kill_started
+
     kill_started()

@@ -1,7 +1,7 @@
 """Helpers of the runtime tests: start fixture nodes and launches, read their logs."""
+
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -25,12 +25,18 @@ if str(FIXTURES) not in sys.path:
     sys.path.insert(0, str(FIXTURES))
 
 
-STARTED: list[subprocess.Popen] = []     # killed after each test (conftest), even a failed one
+STARTED: list[subprocess.Popen] = []  # killed after each test (conftest), even a failed one
 
 
 def node(module, *args, run_dir, **kw):
-    p = subprocess.Popen([PY, "-m", module, "--run-dir", str(run_dir), *args], env=env(),
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
+    p = subprocess.Popen(
+        [PY, "-m", module, "--run-dir", str(run_dir), *args],
+        env=env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        **kw,
+    )
     STARTED.append(p)
     return p
 
@@ -49,8 +55,19 @@ def kill_started():
 def launch(toml_text, tmp_path, *args, wait=True, timeout=120):
     f = tmp_path / "test.toml"
     f.write_text(toml_text)
-    cmd = [PY, "-m", "nodes.runtime.cli", "launch", str(f), "--run-dir", str(tmp_path / "run"), *args]
-    p = subprocess.Popen(cmd, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    cmd = [
+        PY,
+        "-m",
+        "nodes.runtime.cli",
+        "launch",
+        str(f),
+        "--run-dir",
+        str(tmp_path / "run"),
+        *args,
+    ]
+    p = subprocess.Popen(
+        cmd, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
     STARTED.append(p)
     if not wait:
         return p
@@ -77,10 +94,11 @@ def wait_for(cond, timeout=30.0, step=0.05):
 
 def alive(pid):
     from nodes.runtime.registry import pid_alive
+
     return pid_alive(pid)
 
 
 def node_pids(run_dir):
     from nodes.runtime import registry
-    return {n["node"]: n["pid"] for n in registry.nodes(Path(run_dir))}
 
+    return {n["node"]: n["pid"] for n in registry.nodes(Path(run_dir))}

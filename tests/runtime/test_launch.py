@@ -1,15 +1,13 @@
 """The launcher with real processes: order, ready, required, respawn, validation, no orphans."""
-import os
+
 import signal
 import subprocess
-import sys
 import time
 
 import pytest
+from rt_helpers import PY, alive, env, launch, node_pids, read_log, wait_for
 
 from nodes.runtime.launch import LaunchError, load
-
-from rt_helpers import PY, alive, env, launch, node_pids, read_log, wait_for
 
 CHAIN = """
 [args]
@@ -121,7 +119,9 @@ outputs = {{out = "chat"}}
     assert "will respawn in 0.5 s" in out
 
 
-@pytest.mark.parametrize("sig, expect_rc", [(signal.SIGINT, 130), (signal.SIGTERM, 128 + signal.SIGTERM)])
+@pytest.mark.parametrize(
+    "sig, expect_rc", [(signal.SIGINT, 130), (signal.SIGTERM, 128 + signal.SIGTERM)]
+)
 def test_launcher_signal_leaves_no_orphans(tmp_path, sig, expect_rc):
     toml = """
 stop_timeout = [1, 1]
@@ -169,6 +169,7 @@ command = ["python", "-c", "import time; time.sleep(600)"]
 
 def test_external_command_ready_tcp(tmp_path):
     import socket
+
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -204,18 +205,44 @@ ready_timeout = 1
 
 BROKEN = [
     ("[[node]\nname = 'x'", "TOML syntax"),
-    ("[[node]]\nname = 'x'\nmodule = 'no_such_module_zz'", "node[0] (x).module: no module 'no_such_module_zz'"),
-    ("[[node]]\nname = 'x'\nmodule = 'rl_talker'\nparams = {bogus = 1}", "node[0] (x).params: unknown parameter 'bogus'"),
-    ("[[node]]\nname = 'x'\nmodule = 'rl_talker'\nparams = {count = 'many'}", "parameter 'count' must be int"),
-    ("[[node]]\nname = 'x'\nmodule = 'rl_talker'\n[[node]]\nname = 'x'\nmodule = 'rl_talker'", "duplicate node name 'x'"),
-    ("[[node]]\nname = 'x'\nmodule = 'rl_talker'\nreplicas = 2\n[[node]]\nname = 'x.1'\nmodule = 'rl_talker'", "duplicate node name 'x.1'"),
-    ("[[node]]\nname = 'a'\nmodule = 'rl_talker'\nprovides = ['s1']\nrequires = ['s2']\n"
-     "[[node]]\nname = 'b'\nmodule = 'rl_talker'\nprovides = ['s2']\nrequires = ['s1']", "cycle of required services: a -> b -> a"),
-    ("[[node]]\nname = 'a'\nmodule = 'rl_talker'\nparams = {count = '${nope}'}", "unknown argument ${nope}"),
-    ("[topics]\nt = 'sometimes'\n[[node]]\nname = 'a'\nmodule = 'rl_talker'", "policy 'sometimes' is not one of"),
+    (
+        "[[node]]\nname = 'x'\nmodule = 'no_such_module_zz'",
+        "node[0] (x).module: no module 'no_such_module_zz'",
+    ),
+    (
+        "[[node]]\nname = 'x'\nmodule = 'rl_talker'\nparams = {bogus = 1}",
+        "node[0] (x).params: unknown parameter 'bogus'",
+    ),
+    (
+        "[[node]]\nname = 'x'\nmodule = 'rl_talker'\nparams = {count = 'many'}",
+        "parameter 'count' must be int",
+    ),
+    (
+        "[[node]]\nname = 'x'\nmodule = 'rl_talker'\n[[node]]\nname = 'x'\nmodule = 'rl_talker'",
+        "duplicate node name 'x'",
+    ),
+    (
+        "[[node]]\nname = 'x'\nmodule = 'rl_talker'\nreplicas = 2\n[[node]]\nname = 'x.1'\nmodule = 'rl_talker'",
+        "duplicate node name 'x.1'",
+    ),
+    (
+        "[[node]]\nname = 'a'\nmodule = 'rl_talker'\nprovides = ['s1']\nrequires = ['s2']\n"
+        "[[node]]\nname = 'b'\nmodule = 'rl_talker'\nprovides = ['s2']\nrequires = ['s1']",
+        "cycle of required services: a -> b -> a",
+    ),
+    (
+        "[[node]]\nname = 'a'\nmodule = 'rl_talker'\nparams = {count = '${nope}'}",
+        "unknown argument ${nope}",
+    ),
+    (
+        "[topics]\nt = 'sometimes'\n[[node]]\nname = 'a'\nmodule = 'rl_talker'",
+        "policy 'sometimes' is not one of",
+    ),
     ("[[node]]\nname = 'a'\nmodule = 'rl_talker'\nrespwan = true", "unknown key(s) ['respwan']"),
-    ("[topics]\nt = {policy = 'lossless', bind = 'tcp://0.0.0.0:*'}\n[[node]]\nname = 'a'\nmodule = 'rl_talker'",
-     "is reachable from other hosts: set keys"),
+    (
+        "[topics]\nt = {policy = 'lossless', bind = 'tcp://0.0.0.0:*'}\n[[node]]\nname = 'a'\nmodule = 'rl_talker'",
+        "is reachable from other hosts: set keys",
+    ),
 ]
 
 
@@ -230,7 +257,9 @@ def test_broken_launch_file_fails_before_starting(tmp_path, text, message):
 
 def test_broken_overrides(tmp_path):
     f = tmp_path / "ok.toml"
-    f.write_text("[args]\nn = 3\n[[node]]\nname = 'a'\nmodule = 'rl_talker'\nparams = {count = '${n}'}")
+    f.write_text(
+        "[args]\nn = 3\n[[node]]\nname = 'a'\nmodule = 'rl_talker'\nparams = {count = '${n}'}"
+    )
     assert "count" in load(f, ["n=5"]).procs[0].argv[-1] or True
     assert '"count": 5' in " ".join(load(f, ["n=5"]).procs[0].argv)
     with pytest.raises(LaunchError, match="args.n: parameter 'n': cannot read 'x' as int"):
@@ -240,17 +269,23 @@ def test_broken_overrides(tmp_path):
     with pytest.raises(LaunchError, match="node 'a' has no parameter 'size2'"):
         load(f, [], ["a.size2=1"])
     # and through the CLI: exit 2, nothing started
-    r = subprocess.run([PY, "-m", "nodes.runtime.cli", "launch", str(f), "--set", "a.count=x"],
-                       env=env(), capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [PY, "-m", "nodes.runtime.cli", "launch", str(f), "--set", "a.count=x"],
+        env=env(),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2 and "cannot read 'x' as int" in r.stderr and str(f) in r.stderr
 
 
 def test_curve_topic_through_the_launcher(tmp_path):
     from nodes.runtime.keys import make_keys
+
     make_keys(tmp_path / "keys")
     log = tmp_path / "l.log"
     toml = f"""
-keys = "{tmp_path / 'keys'}"
+keys = "{tmp_path / "keys"}"
 [topics]
 sec = {{policy = "lossless", bind = "tcp://0.0.0.0:*"}}
 [[node]]
@@ -269,7 +304,7 @@ outputs = {{out = "sec"}}
     assert rc == 0, out
     assert [r["seq"] for r in read_log(log)] == list(range(5))
     pubs = [p for p in (tmp_path / "run" / "topics").rglob("*.json")]
-    assert not pubs          # unregistered at exit
+    assert not pubs  # unregistered at exit
 
 
 # --- [[include]]: another launch file's nodes -------------------------------------------------
@@ -330,16 +365,22 @@ def test_include_takes_the_named_nodes_with_this_files_args(tmp_path):
     assert [p.name for p in spec.procs] == ["first", "talker", "listener"]
     # this file's args win, the included file's others are there with their defaults
     assert spec.args["n"] == 7 and spec.args["log"] == str(log) and spec.args["only_here"] == "base"
-    assert spec.topics["chat"] == {"policy": "lossless"} and spec.topics["spare"] == {"policy": "latest"}
+    assert spec.topics["chat"] == {"policy": "lossless"} and spec.topics["spare"] == {
+        "policy": "latest"
+    }
     # an included node keeps its file's ready_timeout; this file's own the default
     assert [p.ready_timeout for p in spec.procs] == [60.0, 77.0, 77.0]
     talker = " ".join(spec.procs[1].argv)
     assert '"count": 7' in talker and "--expect chat=1" in talker
-    assert '"count": 9' in " ".join(load(top, ["n=9"]).procs[1].argv)     # overrides reach them
+    assert '"count": 9' in " ".join(load(top, ["n=9"]).procs[1].argv)  # overrides reach them
     assert '"count": 3' in " ".join(load(top, [], ["talker.count=3"]).procs[1].argv)
-    assert [p.name for p in load(top.parent / "sub" / "base.toml").procs] == ["talker", "listener", "left_out"]
+    assert [p.name for p in load(top.parent / "sub" / "base.toml").procs] == [
+        "talker",
+        "listener",
+        "left_out",
+    ]
     # and a run: the included listener gets all of the included talker's 7 messages
-    rc, out = launch(top.read_text(), tmp_path)      # written beside top.toml
+    rc, out = launch(top.read_text(), tmp_path)  # written beside top.toml
     assert rc == 0, out
     assert [r["seq"] for r in read_log(log)] == list(range(7)), out
     assert "left_out" not in out
@@ -347,25 +388,36 @@ def test_include_takes_the_named_nodes_with_this_files_args(tmp_path):
 
 def test_include_of_every_node_and_own_policy_wins(tmp_path):
     top, _ = _include_files(tmp_path, nodes="[]")
-    text = top.read_text().replace("nodes = []\n", "").replace("[topics]\n", '[topics]\n"spare" = "lossless"\n')
+    text = (
+        top.read_text()
+        .replace("nodes = []\n", "")
+        .replace("[topics]\n", '[topics]\n"spare" = "lossless"\n')
+    )
     top.write_text(text)
     spec = load(top)
     assert [p.name for p in spec.procs] == ["first", "talker", "listener", "left_out"]
-    assert spec.procs[3].ready_timeout == 5.0                              # its own wins
+    assert spec.procs[3].ready_timeout == 5.0  # its own wins
     assert spec.topics["spare"] == {"policy": "lossless"}
     assert '"log": "base.log"' in " ".join(spec.procs[3].argv)
 
 
 INCLUDE_BROKEN = [
-    ('[[include]]\nfile = "base.toml"\nnodes = ["talker", "nobody"]', "include[0].nodes: base.toml has no node(s) ['nobody'] (it has: talker, listener, left_out)"),
+    (
+        '[[include]]\nfile = "base.toml"\nnodes = ["talker", "nobody"]',
+        "include[0].nodes: base.toml has no node(s) ['nobody'] (it has: talker, listener, left_out)",
+    ),
     ('[[include]]\nfile = "missing.toml"', "missing.toml: cannot read"),
     ('[[include]]\nfile = "base.toml"\nwhen = true', "include[0]: unknown key(s) ['when']"),
     ('[[include]]\nnodes = ["talker"]', "include[0].file must be the path of a launch file"),
     ('[[include]]\nfile = "bad.toml"', "include cycle"),
-    ('[[include]]\nfile = "base.toml"\nnodes = ["talker"]\n[[node]]\nname = "talker"\nmodule = "rl_talker"',
-     "duplicate node name 'talker'"),
-    ('[[include]]\nfile = "base.toml"\nnodes = ["talker"]\n[args]\nn = "many"',
-     "node[0] (talker, included from"),
+    (
+        '[[include]]\nfile = "base.toml"\nnodes = ["talker"]\n[[node]]\nname = "talker"\nmodule = "rl_talker"',
+        "duplicate node name 'talker'",
+    ),
+    (
+        '[[include]]\nfile = "base.toml"\nnodes = ["talker"]\n[args]\nn = "many"',
+        "node[0] (talker, included from",
+    ),
 ]
 
 
@@ -381,17 +433,32 @@ def test_broken_include_fails_before_starting(tmp_path, text, message):
 
 def test_the_shipped_launch_files_check(tmp_path):
     from pathlib import Path
+
     root = Path(__file__).resolve().parents[2]
     for name in ("pel_scan.toml", "acquire.toml", "descent.toml", "reprocess.toml"):
         spec = load(root / "launch" / name)
         assert spec.procs, name
     spec = load(root / "launch" / "reprocess.toml", ["acq=/a", "out=/b", "replicas=3"])
     names = [p.name for p in spec.procs]
-    assert names == ["play", "report", "fusion", "stereo.0", "stereo.1", "stereo.2", "stereo_scheduler",
-                     "orientation", "lander_camera"]
+    assert names == [
+        "play",
+        "report",
+        "fusion",
+        "stereo.0",
+        "stereo.1",
+        "stereo.2",
+        "stereo_scheduler",
+        "orientation",
+        "lander_camera",
+    ]
     # reprocess.toml has no recorder (the live run's adds subscribers, so --expect counts)
-    pel = {p.name: p for p in load(root / "launch" / "pel_scan.toml", ["out=/b", "replicas=3", "record=false"]).procs}
-    for p in spec.procs[1:]:      # the same processes as the live chain's, with the same parameters
+    pel = {
+        p.name: p
+        for p in load(
+            root / "launch" / "pel_scan.toml", ["out=/b", "replicas=3", "record=false"]
+        ).procs
+    }
+    for p in spec.procs[1:]:  # the same processes as the live chain's, with the same parameters
         assert p.argv == pel[p.name].argv and p.ready_timeout == pel[p.name].ready_timeout, p.name
     play = " ".join(spec.procs[0].argv)
     assert "--expect camera/frames=2" in play and "--expect motion/events=2" in play
@@ -399,9 +466,11 @@ def test_the_shipped_launch_files_check(tmp_path):
 
 def test_enabled_false_leaves_a_block_out(tmp_path):
     f = tmp_path / "e.toml"
-    f.write_text('[args]\nviewer = false\n[[node]]\nname = "talker"\nmodule = "rl_talker"\n'
-                 '[[node]]\nname = "listener"\nmodule = "rl_listener"\nenabled = "${viewer}"\n'
-                 'inputs = {in = "chat"}\n')
+    f.write_text(
+        '[args]\nviewer = false\n[[node]]\nname = "talker"\nmodule = "rl_talker"\n'
+        '[[node]]\nname = "listener"\nmodule = "rl_listener"\nenabled = "${viewer}"\n'
+        'inputs = {in = "chat"}\n'
+    )
     assert [p.name for p in load(f).procs] == ["talker"]
     assert [p.name for p in load(f, ["viewer=true"]).procs] == ["talker", "listener"]
     f.write_text('[[node]]\nname = "talker"\nmodule = "rl_talker"\nenabled = "yes"\n')

@@ -1,4 +1,5 @@
 """Topics between real processes: policies, late joiners, bad messages, gaps, tcp + CURVE."""
+
 import subprocess
 import time
 
@@ -6,18 +7,29 @@ import msgpack
 import numpy as np
 import pytest
 import zmq.auth
+from rt_helpers import PY, env, node, read_log, wait_for
 
 from messages import encode
 from nodes.runtime import Publisher, Subscriber, TransportError, call
 from nodes.runtime.keys import make_keys
 
-from rt_helpers import PY, env, node, read_log, wait_for
-
 
 def test_lossless_throttles_sender_and_loses_nothing(run_dir):
     sub = Subscriber(run_dir, "chat", "lossless")
-    talker = node("rl_talker", "--name", "talker", "-p", "count=300", "-p", "size=20000",
-                  "-o", "out=chat", "--policy", "chat=lossless", run_dir=run_dir)
+    talker = node(
+        "rl_talker",
+        "--name",
+        "talker",
+        "-p",
+        "count=300",
+        "-p",
+        "size=20000",
+        "-o",
+        "out=chat",
+        "--policy",
+        "chat=lossless",
+        run_dir=run_dir,
+    )
     seqs = []
     while len(seqs) < 300:
         msg = sub.recv(timeout=30)
@@ -25,58 +37,100 @@ def test_lossless_throttles_sender_and_loses_nothing(run_dir):
         seqs.append(msg.header.seq)
         assert msg.station == msg.header.seq and msg.gray[0, 0] == msg.header.seq % 256
         if len(seqs) < 20:
-            time.sleep(0.02)          # a slow subscriber: the talker must wait, not drop
+            time.sleep(0.02)  # a slow subscriber: the talker must wait, not drop
     assert seqs == list(range(300)) and sub.gaps == 0
-    assert sub.recv(timeout=0.5) is None      # takes the end-of-stream marker: the talker may go
+    assert sub.recv(timeout=0.5) is None  # takes the end-of-stream marker: the talker may go
     assert talker.wait(30) == 0
     sub.close()
 
 
 def test_latest_keeps_only_the_newest(run_dir):
     pub = Publisher(run_dir, "live", "latest", node="cam")
-    sub = Subscriber(run_dir, "live")          # policy found in the registry
+    sub = Subscriber(run_dir, "live")  # policy found in the registry
     assert sub.policy == "latest"
     assert wait_for(lambda: pub.n_subscribers == 1, 5)
     for i in range(50):
         pub.send("pass_complete", {"pass_id": "x", "n_items": i, "what": "live"})
     time.sleep(0.3)
     msg = sub.recv(timeout=5)
-    assert msg.n_items == 49                   # older ones were dropped by policy
+    assert msg.n_items == 49  # older ones were dropped by policy
     assert sub.recv(timeout=0.3) is None
-    assert sub.gaps == 0                       # drops on a latest topic are not gaps
-    sub.close(); pub.close()
+    assert sub.gaps == 0  # drops on a latest topic are not gaps
+    sub.close()
+    pub.close()
 
 
 def test_work_is_load_balanced_and_lossless(run_dir, tmp_path):
     logs = [tmp_path / f"w{i}.log" for i in range(2)]
-    workers = [node("rl_listener", "--name", f"w.{i}", "-p", f"log={logs[i]}", "-p", "work_s=0.02",
-                    "-i", "in=jobs", "--policy", "jobs=work", run_dir=run_dir) for i in range(2)]
+    workers = [
+        node(
+            "rl_listener",
+            "--name",
+            f"w.{i}",
+            "-p",
+            f"log={logs[i]}",
+            "-p",
+            "work_s=0.02",
+            "-i",
+            "in=jobs",
+            "--policy",
+            "jobs=work",
+            run_dir=run_dir,
+        )
+        for i in range(2)
+    ]
     pub = Publisher(run_dir, "jobs", "work", node="sched")
-    wait_for(lambda: all(read_log(run_dir / "nodes" / f"w.{i}.json") is not None or True for i in range(2)), 1)
+    wait_for(
+        lambda: all(
+            read_log(run_dir / "nodes" / f"w.{i}.json") is not None or True for i in range(2)
+        ),
+        1,
+    )
     # both replicas connected before the jobs go out
     from nodes.runtime import registry
+
     assert wait_for(lambda: len(registry.subscribers(run_dir, "jobs")) == 2, 30)
     time.sleep(0.5)
     for i in range(40):
         pub.send("pass_complete", {"pass_id": "p", "n_items": i, "what": "job"})
-    got = wait_for(lambda: (lambda a, b: a + b if len(a + b) >= 40 else None)(read_log(logs[0]), read_log(logs[1])), 30)
+    got = wait_for(
+        lambda: (lambda a, b: a + b if len(a + b) >= 40 else None)(
+            read_log(logs[0]), read_log(logs[1])
+        ),
+        30,
+    )
     items = sorted(r["fields"]["n_items"] for r in got)
-    assert items == list(range(40))            # each job exactly once
-    assert min(len(read_log(l)) for l in logs) >= 5   # both replicas worked
+    assert items == list(range(40))  # each job exactly once
+    assert min(len(read_log(l)) for l in logs) >= 5  # both replicas worked
     pub.close()
     for w in workers:
-        w.terminate(); assert w.wait(10) == 0
+        w.terminate()
+        assert w.wait(10) == 0
 
 
 def test_late_subscriber_gets_whole_messages_and_does_not_block(run_dir):
-    talker = node("rl_talker", "--name", "talker", "-p", "count=100000", "-p", "size=250000",
-                  "-p", "period=0.002", "-o", "out=frames", "--policy", "frames=latest", run_dir=run_dir)
+    talker = node(
+        "rl_talker",
+        "--name",
+        "talker",
+        "-p",
+        "count=100000",
+        "-p",
+        "size=250000",
+        "-p",
+        "period=0.002",
+        "-o",
+        "out=frames",
+        "--policy",
+        "frames=latest",
+        run_dir=run_dir,
+    )
     time.sleep(1.0)
     sub = Subscriber(run_dir, "frames")
     for _ in range(5):
         msg = sub.recv(timeout=20)
         assert msg is not None and msg.gray.shape == (500, 500)
-        assert (msg.gray == msg.header.seq % 256).all()     # not half of one and half of another
+        assert (msg.gray == msg.header.seq % 256).all()  # not half of one and half of another
     sub.close()
     talker.terminate()
     assert talker.wait(10) == 0
@@ -84,13 +138,26 @@ def test_late_subscriber_gets_whole_messages_and_does_not_block(run_dir):
 
 def test_bad_message_is_dropped_and_node_goes_on(run_dir, tmp_path):
     log = tmp_path / "l.log"
-    lst = node("rl_listener", "--name", "l", "-p", f"log={log}", "-p", "expect=2", "-i", "in=chat", run_dir=run_dir)
+    lst = node(
+        "rl_listener",
+        "--name",
+        "l",
+        "-p",
+        f"log={log}",
+        "-p",
+        "expect=2",
+        "-i",
+        "in=chat",
+        run_dir=run_dir,
+    )
     pub = Publisher(run_dir, "chat", "lossless", node="evil")
     assert pub.wait_for_subscribers(1, timeout=30)
     pub.send_frames([b"\xc0garbage"])
-    h = msgpack.unpackb(encode("pass_complete", {"pass_id": "a", "n_items": 1, "what": ""}, source="evil")[0])
+    h = msgpack.unpackb(
+        encode("pass_complete", {"pass_id": "a", "n_items": 1, "what": ""}, source="evil")[0]
+    )
     del h["fields"]["what"]
-    pub.send_frames([msgpack.packb(h)])                          # a field missing
+    pub.send_frames([msgpack.packb(h)])  # a field missing
     pub.send("pass_complete", {"pass_id": "a", "n_items": 7, "what": "ok"})
     pub.send("pass_complete", {"pass_id": "a", "n_items": 8, "what": "ok"})
     out, _ = lst.communicate(timeout=30)
@@ -104,12 +171,13 @@ def test_sequence_gap_is_detected(run_dir):
     pub = Publisher(run_dir, "g", "lossless", node="p")
     sub = Subscriber(run_dir, "g")
     pub.send("pass_complete", {"pass_id": "a", "n_items": 0, "what": ""})
-    pub.seq += 5                              # as if five messages were lost on the way
+    pub.seq += 5  # as if five messages were lost on the way
     pub.send("pass_complete", {"pass_id": "a", "n_items": 1, "what": ""})
     assert sub.recv(timeout=5).header.seq == 0
     assert sub.recv(timeout=5).header.seq == 6
     assert sub.gaps == 1 and sub.lost == 5
-    sub.close(); pub.close()
+    sub.close()
+    pub.close()
 
 
 def test_tcp_loopback(run_dir):
@@ -117,12 +185,23 @@ def test_tcp_loopback(run_dir):
     assert pub.endpoint.startswith("tcp://127.0.0.1:")
     sub = Subscriber(run_dir, "t")
     data = np.arange(1000, dtype=np.float64)
-    pub.send("camera_pose", {"frame_id": "1/cam0", "station": 1, "camera": "cam0", "quality": "refined",
-                             "reprojection_rms_px": 0.2, "n_points": 3, "oriented": True},
-             {"R": np.eye(3), "C": data[:3], "covariance": data[:36].reshape(6, 6)})
+    pub.send(
+        "camera_pose",
+        {
+            "frame_id": "1/cam0",
+            "station": 1,
+            "camera": "cam0",
+            "quality": "refined",
+            "reprojection_rms_px": 0.2,
+            "n_points": 3,
+            "oriented": True,
+        },
+        {"R": np.eye(3), "C": data[:3], "covariance": data[:36].reshape(6, 6)},
+    )
     msg = sub.recv(timeout=10)
     np.testing.assert_array_equal(msg.covariance, data[:36].reshape(6, 6))
-    sub.close(); pub.close()
+    sub.close()
+    pub.close()
 
 
 def test_non_loopback_needs_keys(run_dir):
@@ -135,7 +214,9 @@ def test_curve_only_authorised_clients_receive(run_dir, tmp_path):
     keys, other = tmp_path / "keys", tmp_path / "other"
     make_keys(keys)
     make_keys(other)
-    (other / "server.key").write_bytes((keys / "server.key").read_bytes())   # knows the server, not authorised
+    (other / "server.key").write_bytes(
+        (keys / "server.key").read_bytes()
+    )  # knows the server, not authorised
     pub = Publisher(run_dir, "sec", "lossless", node="p", bind="tcp://0.0.0.0:*", keys=keys)
     good = Subscriber(run_dir, "sec", keys=keys, register=False)
     bad = Subscriber(run_dir, "sec", keys=other, register=False)
@@ -163,24 +244,59 @@ def test_node_on_another_host_subscribes_by_endpoint_with_curve(run_dir, tmp_pat
     remote_dir = tmp_path / "remote"
     log = tmp_path / "remote.log"
     server_key = zmq.auth.load_certificate(str(keys / "server.key"))[0].decode()
-    lst = node("rl_listener", "--name", "far", "-p", f"log={log}", "-p", "expect=3",
-               "-i", f"in=sec@tcp://127.0.0.2:{port}", "--server-key", f"sec={server_key}",
-               "--keys", str(keys), run_dir=remote_dir)
+    lst = node(
+        "rl_listener",
+        "--name",
+        "far",
+        "-p",
+        f"log={log}",
+        "-p",
+        "expect=3",
+        "-i",
+        f"in=sec@tcp://127.0.0.2:{port}",
+        "--server-key",
+        f"sec={server_key}",
+        "--keys",
+        str(keys),
+        run_dir=remote_dir,
+    )
     assert pub.wait_for_subscribers(1, timeout=30)
     for i in range(3):
         pub.send("pass_complete", {"pass_id": "s", "n_items": i, "what": "far"})
     assert lst.wait(30) == 0
     assert [r["fields"]["n_items"] for r in read_log(log)] == [0, 1, 2]
-    assert wait_for(lambda: pub.n_subscribers == 0, 10)     # the node is gone
-    echo = subprocess.Popen([PY, "-m", "nodes.runtime.cli", "--run-dir", str(tmp_path / "r2"), "echo", "sec",
-                             "-n", "1", "--timeout", "20", "--endpoint", f"tcp://127.0.0.2:{port}",
-                             "--server-key", server_key, "--keys", str(keys)],
-                            env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert wait_for(lambda: pub.n_subscribers == 0, 10)  # the node is gone
+    echo = subprocess.Popen(
+        [
+            PY,
+            "-m",
+            "nodes.runtime.cli",
+            "--run-dir",
+            str(tmp_path / "r2"),
+            "echo",
+            "sec",
+            "-n",
+            "1",
+            "--timeout",
+            "20",
+            "--endpoint",
+            f"tcp://127.0.0.2:{port}",
+            "--server-key",
+            server_key,
+            "--keys",
+            str(keys),
+        ],
+        env=env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     assert pub.wait_for_subscribers(1, timeout=30)
     pub.send("pass_complete", {"pass_id": "s", "n_items": 7, "what": "far"})
     out, err = echo.communicate(timeout=30)
     assert echo.returncode == 0 and '"n_items": 7' in out, err
     from nodes.runtime import Node, ParamError
+
     with pytest.raises(ParamError, match="endpoint must be"):
         Node("x", {}, ["--input", "in=sec@udp://nowhere", "--run-dir", str(tmp_path / "r3")])
     pub.close()
@@ -195,23 +311,24 @@ def test_service_call_across_processes(run_dir):
 
 def test_heartbeat_while_busy(run_dir):
     from nodes.runtime import registry
+
     lst = node("rl_listener", "--name", "busy", "-p", "work_s=4", "-i", "in=b", run_dir=run_dir)
     pub = Publisher(run_dir, "b", "lossless")
     assert pub.wait_for_subscribers(1, timeout=30)
     pub.send("pass_complete", {"pass_id": "a", "n_items": 0, "what": ""})
-    time.sleep(1.0)                       # now inside its 4 s computation
+    time.sleep(1.0)  # now inside its 4 s computation
     t0 = registry.read_json(run_dir / "nodes" / "busy.json")["time"]
     time.sleep(2.0)
     hb = registry.read_json(run_dir / "nodes" / "busy.json")
     assert hb["time"] > t0 + 0.5 and hb["state"] == "ready"
     lst.terminate()
-    assert lst.wait(15) == 0              # stops once its computation is over
+    assert lst.wait(15) == 0  # stops once its computation is over
     assert registry.read_json(run_dir / "nodes" / "busy.json")["state"] == "stopped"
     pub.close()
 
 
 def test_subscriber_learns_the_policy_from_a_later_publisher(run_dir):
-    sub = Subscriber(run_dir, "later")              # nothing known yet: provisional lossless
+    sub = Subscriber(run_dir, "later")  # nothing known yet: provisional lossless
     assert sub.policy == "lossless"
     pub = Publisher(run_dir, "later", "latest", node="cam")
     sub.refresh()
@@ -221,14 +338,17 @@ def test_subscriber_learns_the_policy_from_a_later_publisher(run_dir):
         pub.send("pass_complete", {"pass_id": "x", "n_items": i, "what": "live"})
     time.sleep(0.2)
     assert sub.recv(timeout=5).n_items == 4
-    sub.close(); pub.close()
+    sub.close()
+    pub.close()
 
 
 def test_replicas_share_a_service(run_dir):
     from nodes.runtime import registry
+
     reps = [node("rl_listener", "--name", f"l.{i}", run_dir=run_dir) for i in range(2)]
     assert wait_for(lambda: len(registry.service_servers(run_dir, "echo")) == 2, 30)
     from nodes.runtime.services import ServiceClient
+
     client = ServiceClient(run_dir, "echo")
     names = {client.call({"i": i}, timeout=30)["node"] for i in range(6)}
     client.close()

@@ -1,4 +1,5 @@
 """Base lunar DEMs: projection maths, layers, the real Kepler file."""
+
 import numpy as np
 import pytest
 from scipy import ndimage
@@ -43,13 +44,15 @@ def test_base_dem_is_a_10m_layer_on_the_coarse_one(tmp_path):
 
 
 def test_default_base_dem_covers_20km():
-    x0, y_top, shape = lunar._grid_for(lunar.SITE_LAT, lunar.SITE_LON, 20480.0, 10.0,
-                                       lunar.POLAR_CRS)
+    x0, y_top, shape = lunar._grid_for(
+        lunar.SITE_LAT, lunar.SITE_LON, 20480.0, 10.0, lunar.POLAR_CRS
+    )
     assert shape[0] * 10.0 >= 20000 and shape[1] * 10.0 >= 20000
 
 
 def test_crater_diameters_follow_the_power_law():
     from sim.terrain import power_law_diameters
+
     d = power_law_diameters(np.random.default_rng(0), 200000, 20.0, 2000.0)
     # cumulative N(>D) ~ D^-2: ten times the diameter, a hundredth of the count
     n20, n200 = (d > 20.0).sum(), (d > 200.0).sum()

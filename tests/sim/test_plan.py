@@ -1,11 +1,18 @@
 """The scan plan: overlaps of the full testbed, file round trip, clear errors."""
+
 import json
 
 import numpy as np
 import pytest
 
-from nodes.scan_plan import (PlanError, _inner_interval, camera_footprint, load_plan,
-                             make_plan, save_plan)
+from nodes.scan_plan import (
+    PlanError,
+    _inner_interval,
+    camera_footprint,
+    load_plan,
+    make_plan,
+    save_plan,
+)
 from sim.rig import make_rig
 
 
@@ -17,7 +24,9 @@ def full():
 
 def _interval(cam, x, axis):
     R, C = cam.nominal_pose(x)
-    return _inner_interval(camera_footprint(cam.K, cam.dist, R, C, cam.width, cam.height, 0.0), axis)
+    return _inner_interval(
+        camera_footprint(cam.K, cam.dist, R, C, cam.width, cam.height, 0.0), axis
+    )
 
 
 def test_full_plan_has_the_papers_overlaps_and_gsd(full):
@@ -44,9 +53,10 @@ def test_every_usable_point_is_seen_from_three_stations(full):
     cam = rig.cameras[0]
     lo, hi = _interval(cam, 0.0, 0)
     ua = plan.usable_area
-    n = np.array([sum(lo + s <= x <= hi + s for s in plan.stations)
-                  for x in np.linspace(ua[0], ua[2], 200)])
-    assert n.min() >= 3 and np.median(n) >= 4.5      # 80 % overlap: 5 views inside
+    n = np.array(
+        [sum(lo + s <= x <= hi + s for s in plan.stations) for x in np.linspace(ua[0], ua[2], 200)]
+    )
+    assert n.min() >= 3 and np.median(n) >= 4.5  # 80 % overlap: 5 views inside
 
 
 def test_plan_file_round_trip(tmp_path, full):
@@ -58,14 +68,17 @@ def test_plan_file_round_trip(tmp_path, full):
     assert back.relief == plan.relief and back.nominal_height == plan.nominal_height
 
 
-@pytest.mark.parametrize("edit, words", [
-    (lambda d: d.pop("stations"), "stations"),
-    (lambda d: d.__setitem__("stations", ["a"]), "stations"),
-    (lambda d: d["dem_grid"].pop("res"), "dem_grid"),
-    (lambda d: d.__setitem__("usable_area", [1, 0, 0, 1]), "usable_area"),
-    (lambda d: d.__setitem__("version", 9), "version"),
-    (lambda d: d.__setitem__("relief", "high"), "relief"),
-])
+@pytest.mark.parametrize(
+    "edit, words",
+    [
+        (lambda d: d.pop("stations"), "stations"),
+        (lambda d: d.__setitem__("stations", ["a"]), "stations"),
+        (lambda d: d["dem_grid"].pop("res"), "dem_grid"),
+        (lambda d: d.__setitem__("usable_area", [1, 0, 0, 1]), "usable_area"),
+        (lambda d: d.__setitem__("version", 9), "version"),
+        (lambda d: d.__setitem__("relief", "high"), "relief"),
+    ],
+)
 def test_malformed_plan_is_refused_by_name(tmp_path, full, edit, words):
     _, plan = full
     p = save_plan(plan, tmp_path / "plan.json")

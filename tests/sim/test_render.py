@@ -1,4 +1,5 @@
 """The renderer against the truth: where points appear, depths, the sensor output."""
+
 import numpy as np
 import pytest
 from scipy import ndimage
@@ -18,7 +19,7 @@ def _marked_caster(sc, points, sigma=0.0015):
     for x, y in points:
         w = (np.abs(xs - x) < 0.02)[None, :] & (np.abs(ys - y) < 0.02)[:, None]
         alb[w] = 0.5
-        g = np.exp(-((xs[None, :] - x) ** 2 + (ys[:, None] - y) ** 2) / (2 * sigma ** 2))
+        g = np.exp(-((xs[None, :] - x) ** 2 + (ys[:, None] - y) ** 2) / (2 * sigma**2))
         alb -= (0.4 * g * w).astype(np.float32)
     saved = t.albedo
     t.albedo = alb
@@ -32,9 +33,9 @@ def _marked_caster(sc, points, sigma=0.0015):
 
 def _centroid_errors(img, uv, r=8):
     err = []
-    for (u, v) in uv:
+    for u, v in uv:
         u0, v0 = int(round(u)), int(round(v))
-        win = img[v0 - r:v0 + r + 1, u0 - r:u0 + r + 1]
+        win = img[v0 - r : v0 + r + 1, u0 - r : u0 + r + 1]
         wgt = np.clip(np.nanmax(win) - win, 0, None)
         wgt[wgt < 0.1 * wgt.max()] = 0
         cy, cx = ndimage.center_of_mass(wgt)
@@ -50,16 +51,22 @@ def test_truth_points_land_where_the_calibration_projects_them(sc3):
     # points across the image, including the big crater's wall (heights differ)
     ua = sc3.plan.usable_area
     rng = np.random.default_rng(0)
-    pts = np.column_stack([rng.uniform(ua[0] + 0.05, ua[2] - 0.05, 12),
-                           rng.uniform(ua[1] + 0.05, ua[3] - 0.05, 12)])
+    pts = np.column_stack(
+        [rng.uniform(ua[0] + 0.05, ua[2] - 0.05, 12), rng.uniform(ua[1] + 0.05, ua[3] - 0.05, 12)]
+    )
     X = np.column_stack([pts, t.height_at(pts[:, 0], pts[:, 1])])
     uv = project(cam.K, cam.dist, R, C, X)
-    keep = ((uv[:, 0] > 15) & (uv[:, 0] < cam.width - 15) & (uv[:, 1] > 15)
-            & (uv[:, 1] < cam.height - 15))
+    keep = (
+        (uv[:, 0] > 15)
+        & (uv[:, 0] < cam.width - 15)
+        & (uv[:, 1] > 15)
+        & (uv[:, 1] < cam.height - 15)
+    )
     assert keep.sum() >= 4
     pts, X, uv = pts[keep], X[keep], uv[keep]
-    img = _marked_caster(sc3, pts).radiance_image(cam.K, cam.dist, R, C, cam.width,
-                                                  cam.height, ss=4)
+    img = _marked_caster(sc3, pts).radiance_image(
+        cam.K, cam.dist, R, C, cam.width, cam.height, ss=4
+    )
     # a blob's centroid is itself biased by the perspective of a sloped surface
     err = _centroid_errors(img, uv)
     assert err.max() < 0.1 and err.mean() < 0.05, err
@@ -78,7 +85,7 @@ def test_pixel_rays_hit_the_projected_truth_points(sc3):
     t = sc3.terrain
     for cam in sc3.rig.cameras:
         R, C = sc3.true_pose(1, cam.name)
-        v, u = np.mgrid[10:cam.height - 10:23, 10:cam.width - 10:29]
+        v, u = np.mgrid[10 : cam.height - 10 : 23, 10 : cam.width - 10 : 29]
         uv0 = np.column_stack([u.ravel(), v.ravel()]).astype(float) + 0.37
         P = sc3.caster.cast_pixels(cam.K, cam.dist, R, C, uv0)
         assert np.isfinite(P).all()
@@ -94,12 +101,16 @@ def test_true_depth_agrees_with_the_height_field(sc3):
     assert d.shape == (cam.height, cam.width) and d.dtype == np.float32
     assert np.isfinite(d).mean() > 0.99
     import cv2
-    v, u = np.mgrid[0:cam.height:7, 0:cam.width:7]
-    n = cv2.undistortPoints(np.column_stack([u.ravel(), v.ravel()]).astype(np.float64)
-                            .reshape(-1, 1, 2), cam.K, cam.dist).reshape(-1, 2)
+
+    v, u = np.mgrid[0 : cam.height : 7, 0 : cam.width : 7]
+    n = cv2.undistortPoints(
+        np.column_stack([u.ravel(), v.ravel()]).astype(np.float64).reshape(-1, 1, 2),
+        cam.K,
+        cam.dist,
+    ).reshape(-1, 2)
     z = d[v.ravel(), u.ravel()].astype(np.float64)
     Xc = np.column_stack([n * z[:, None], z])
-    X = Xc @ R + C                     # camera -> bin: R^T x + C
+    X = Xc @ R + C  # camera -> bin: R^T x + C
     h = sc3.terrain.height_at(X[:, 0], X[:, 1])
     ok = np.isfinite(z)
     # float32 depth of ~2.5 m carries ~0.1 mm of rounding
@@ -112,13 +123,13 @@ def test_caster_hits_a_tilted_plane_exactly():
     h = (0.1 * xs - 0.05 * ys).astype(np.float32)
     c = HeightfieldCaster(h, 0.0, 0.0, res)
     rng = np.random.default_rng(1)
-    o = np.column_stack([rng.uniform(0.5, 2.5, 500), rng.uniform(0.5, 1.5, 500),
-                         np.full(500, 3.0)])
+    o = np.column_stack([rng.uniform(0.5, 2.5, 500), rng.uniform(0.5, 1.5, 500), np.full(500, 3.0)])
     d = np.column_stack([rng.normal(0, 0.2, 500), rng.normal(0, 0.2, 500), -np.ones(500)])
     t = c.cast(o, d)
     dn = d / np.linalg.norm(d, axis=1, keepdims=True)
-    t_true = ((0.1 * o[:, 0] - 0.05 * o[:, 1] - o[:, 2])
-              / (dn[:, 2] - 0.1 * dn[:, 0] + 0.05 * dn[:, 1]))
+    t_true = (0.1 * o[:, 0] - 0.05 * o[:, 1] - o[:, 2]) / (
+        dn[:, 2] - 0.1 * dn[:, 0] + 0.05 * dn[:, 1]
+    )
     p = o + t_true[:, None] * dn
     inside = (p[:, 0] > 0.01) & (p[:, 0] < 2.98) & (p[:, 1] > 0.01) & (p[:, 1] < 1.98)
     assert inside.mean() > 0.6
@@ -133,14 +144,17 @@ def test_frame_is_a_noisy_seeded_bayer_mosaic(sc3):
     f2 = sc3.render("cam0", 1)
     b = f1["bayer"]
     assert b.dtype == np.uint8 and b.shape == (480, 640)
-    assert np.array_equal(b, f2["bayer"])            # seeded
+    assert np.array_equal(b, f2["bayer"])  # seeded
     gray = bayer_to_gray_half(b)
     assert 50 < gray.mean() < 180
     # RGGB: the sand is reddish, so R pixels are brighter than B pixels
     assert b[0::2, 0::2].mean() > 1.1 * b[1::2, 1::2].mean()
     # vignetting: corners darker than the centre
     h, w = gray.shape
-    assert gray[:h // 6, :w // 6].mean() < 0.95 * gray[h // 3:2 * h // 3, w // 3:2 * w // 3].mean()
+    assert (
+        gray[: h // 6, : w // 6].mean()
+        < 0.95 * gray[h // 3 : 2 * h // 3, w // 3 : 2 * w // 3].mean()
+    )
     # texture: contrast within every 3 mm (half-res) neighbourhood
     lap = np.abs(ndimage.laplace(gray.astype(float)))
     assert np.median(lap) > 2.0
@@ -153,6 +167,7 @@ def test_successive_frames_agree_through_the_true_geometry(sc3):
     must line up (what orientation and stereo rely on); with the nominal poses it lines up
     less well (the beam error is visible)."""
     import cv2
+
     cam = sc3.rig.cameras[0]
     half = cam.half()
     g1 = bayer_to_gray_half(sc3.render(cam.name, 1)["bayer"]).astype(np.float32)
@@ -160,16 +175,24 @@ def test_successive_frames_agree_through_the_true_geometry(sc3):
     R1, C1 = sc3.true_pose(1, cam.name)
     R2, C2 = sc3.true_pose(2, cam.name)
     d = sc3.true_depth(half.K, half.dist, R1, C1, half.width, half.height)
-    v, u = np.mgrid[0:half.height, 0:half.width]
-    n = cv2.undistortPoints(np.column_stack([u.ravel(), v.ravel()]).astype(np.float64)
-                            .reshape(-1, 1, 2), half.K, half.dist).reshape(-1, 2)
+    v, u = np.mgrid[0 : half.height, 0 : half.width]
+    n = cv2.undistortPoints(
+        np.column_stack([u.ravel(), v.ravel()]).astype(np.float64).reshape(-1, 1, 2),
+        half.K,
+        half.dist,
+    ).reshape(-1, 2)
     z = d.ravel().astype(np.float64)
     X = np.column_stack([n * z[:, None], z]) @ R1 + C1
 
     def ncc(R, C):
         uv = project(half.K, half.dist, R, C, X).reshape(half.height, half.width, 2)
-        w = cv2.remap(g2, uv[..., 0].astype(np.float32), uv[..., 1].astype(np.float32),
-                      cv2.INTER_LINEAR, borderValue=-1)
+        w = cv2.remap(
+            g2,
+            uv[..., 0].astype(np.float32),
+            uv[..., 1].astype(np.float32),
+            cv2.INTER_LINEAR,
+            borderValue=-1,
+        )
         ok = (w >= 0) & np.isfinite(d)
         # compare the fine texture: remove the shading and vignetting (low frequencies)
         a = g1 - cv2.GaussianBlur(g1, (0, 0), 4)
@@ -188,13 +211,18 @@ def test_successive_frames_agree_through_the_true_geometry(sc3):
 def test_cast_shadow_length_of_a_block(azimuth):
     """A 5 cm block under a 30 degree lamp shadows 5 / tan(30) = 8.7 cm behind it."""
     from sim.terrain import Lamp, lamp_shadow
+
     res = 0.001
     h = np.zeros((300, 300), np.float32)
     h[140:160, 140:160] = 0.05
     lamp = Lamp(azimuth, 30.0, 1.0)
     lit = lamp_shadow(h, res, lamp)
-    line = {"+x": lit[150, 160:], "-x": lit[150, :140][::-1],
-            "+y": lit[160:, 150], "-y": lit[:140, 150][::-1]}[azimuth]
+    line = {
+        "+x": lit[150, 160:],
+        "-x": lit[150, :140][::-1],
+        "+y": lit[160:, 150],
+        "-y": lit[:140, 150][::-1],
+    }[azimuth]
     n_dark = int((line < 0.5).sum())
     assert n_dark * res == pytest.approx(0.05 / np.tan(np.radians(30)), abs=2 * res)
     assert lit[150, 150] == 1.0 and lit[10, 10] == 1.0

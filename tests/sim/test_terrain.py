@@ -1,9 +1,10 @@
 """Terrain models: the features each of the paper's models is made of."""
+
 import numpy as np
 import pytest
 
-from sim.terrain import crater_profile, make_terrain
 from nodes import datasets
+from sim.terrain import crater_profile, make_terrain
 
 EXT, SEC = (-0.1, -0.1, 1.3, 1.1), (0.0, 0.0, 1.2, 1.0)
 
@@ -32,9 +33,9 @@ def test_model_features(model):
     if m == 2:
         assert len(t.landing_sites) == 2 and h[inner].min() < -0.01
         a, b = t.landing_sites
-        assert np.hypot(a.cx - b.cx, a.cy - b.cy) < a.a + b.a + 0.35     # close together
+        assert np.hypot(a.cx - b.cx, a.cy - b.cy) < a.a + b.a + 0.35  # close together
     if m == 3:
-        assert h.min() < -0.06 and len(t.landing_sites) == 1            # a large bowl
+        assert h.min() < -0.06 and len(t.landing_sites) == 1  # a large bowl
     if m == 4:
         plateau = h[:, (xs > 0.75) & (xs < 0.95)]
         plane = h[:, (xs > 0.15) & (xs < 0.4)]
@@ -45,6 +46,7 @@ def test_model_features(model):
 
 def test_model5_follows_the_given_dem():
     from nodes.geotiff import read_raster
+
     t = make_terrain(5, 1, EXT, SEC, res=0.002)
     dem = read_raster(datasets.KEPLER, scale=0.5)
     # Kepler's deep floor is in the middle of the file: the bin is lowest near its middle

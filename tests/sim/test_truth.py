@@ -1,4 +1,5 @@
 """Truth of the scenario: perturbations, landing sites, truth files, seeding."""
+
 import json
 
 import cv2
@@ -57,11 +58,11 @@ def test_landing_sites_are_flat_and_clear(model):
     for s in t.landing_sites:
         inside = s.rho(xs[None, :], ys[:, None]) < 1.0
         h = t.height[inside]
-        assert h.std() < 5e-4 and np.ptp(h) < 3e-3     # sand grains only
+        assert h.std() < 5e-4 and np.ptp(h) < 3e-3  # sand grains only
         assert abs(np.median(h) - s.height) < 5e-4
         o = s.outline()
         assert np.allclose(s.rho(o[:, 0], o[:, 1]), 1.0)
-    assert sc.terrain.height.std() > 0.002   # the rest is not flat
+    assert sc.terrain.height.std() > 0.002  # the rest is not flat
 
 
 def test_terrain_is_seeded():

@@ -1,4 +1,5 @@
 """A textured plane z = 0 seen by down-looking pinhole cameras: exact images and depths."""
+
 from __future__ import annotations
 
 import cv2
@@ -6,8 +7,8 @@ import numpy as np
 
 W, H = 320, 240
 K = np.array([[400.0, 0, 159.5], [0, 400.0, 119.5], [0, 0, 1]])
-TEX_RES = 0.004                       # metres per texel
-TEX_X0, TEX_Y0 = -1.4, -1.4           # texture origin on the plane (3.2 m square)
+TEX_RES = 0.004  # metres per texel
+TEX_X0, TEX_Y0 = -1.4, -1.4  # texture origin on the plane (3.2 m square)
 
 
 def rot(rx, ry, rz):
@@ -32,7 +33,9 @@ def texture(seed: int = 0, n: int = 800) -> np.ndarray:
     return np.clip(128 + 45 * t, 0, 255).astype(np.uint8)
 
 
-def render(tex: np.ndarray, R: np.ndarray, C: np.ndarray, K_: np.ndarray = K, size=(W, H)) -> np.ndarray:
+def render(
+    tex: np.ndarray, R: np.ndarray, C: np.ndarray, K_: np.ndarray = K, size=(W, H)
+) -> np.ndarray:
     """The image of the textured plane (bilinear, plane-induced homography)."""
     P0 = np.array([TEX_X0, TEX_Y0, 0.0])
     Hm = K_ @ np.column_stack([R[:, 0] * TEX_RES, R[:, 1] * TEX_RES, R @ (P0 - C)])

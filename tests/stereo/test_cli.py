@@ -1,4 +1,5 @@
 """``regolab match`` on the teddy files: a PFM that Middlebury's tools can score."""
+
 import numpy as np
 import pytest
 
@@ -17,7 +18,12 @@ def test_pfm_round_trip(tmp_path):
 @pytest.mark.skipif(not (TEDDY / "im2.png").is_file(), reason="Middlebury teddy not in data/")
 def test_match_cli_writes_scoreable_pfm(tmp_path, capsys):
     out = tmp_path / "disp.pfm"
-    assert main([str(TEDDY / "im2.png"), str(TEDDY / "im6.png"), "--disparities", "64", "-o", str(out)]) == 0
+    assert (
+        main(
+            [str(TEDDY / "im2.png"), str(TEDDY / "im6.png"), "--disparities", "64", "-o", str(out)]
+        )
+        == 0
+    )
     d = read_pfm(out)
     _, _, gt, nocc = load_teddy()
     assert bad_pixels(np.where(np.isinf(d), np.nan, d), gt, nocc)["bad"] <= 7.0

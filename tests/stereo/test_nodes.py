@@ -1,5 +1,6 @@
 """The scheduler and two matcher replicas as real processes sharing the pairs of a small scan;
 one replica is killed with jobs in hand and every depth map still arrives."""
+
 import json
 import os
 import signal
@@ -30,8 +31,19 @@ def calibration(path):
 
 
 def start(module, name, run, params, inputs, outputs):
-    cmd = [sys.executable, "-m", module, "--name", name, "--params-json", json.dumps(params),
-           "--policy", "stereo/pairs=work", "--run-dir", str(run)]
+    cmd = [
+        sys.executable,
+        "-m",
+        module,
+        "--name",
+        name,
+        "--params-json",
+        json.dumps(params),
+        "--policy",
+        "stereo/pairs=work",
+        "--run-dir",
+        str(run),
+    ]
     for port, topic in inputs:
         cmd += ["--input", f"{port}={topic}"]
     for port, topic in outputs:
@@ -41,33 +53,76 @@ def start(module, name, run, params, inputs, outputs):
 
 def test_two_replicas_share_pairs_and_survive_a_kill(tmp_path):
     from nodes.runtime import Publisher, Subscriber
+
     run = tmp_path / "run"
     run.mkdir()
     calibration(tmp_path / "calibration.json")
-    procs = [start("nodes.stereo.scheduler", "stereo_scheduler", run,
-                   {"calibration": str(tmp_path / "calibration.json"), "timeout_s": 4.0},
-                   [("frames", "camera/frames"), ("poses", "orientation/poses"), ("depth", "stereo/depth")],
-                   [("pairs", "stereo/pairs"), ("passes", "stereo/depth")])]
-    procs += [start("nodes.stereo", f"stereo_{i}", run, {"nominal_height": 0.0, "relief": 0.1},
-                    [("pairs", "stereo/pairs")], [("depth", "stereo/depth")]) for i in range(2)]
+    procs = [
+        start(
+            "nodes.stereo.scheduler",
+            "stereo_scheduler",
+            run,
+            {"calibration": str(tmp_path / "calibration.json"), "timeout_s": 4.0},
+            [
+                ("frames", "camera/frames"),
+                ("poses", "orientation/poses"),
+                ("depth", "stereo/depth"),
+            ],
+            [("pairs", "stereo/pairs"), ("passes", "stereo/depth")],
+        )
+    ]
+    procs += [
+        start(
+            "nodes.stereo",
+            f"stereo_{i}",
+            run,
+            {"nominal_height": 0.0, "relief": 0.1},
+            [("pairs", "stereo/pairs")],
+            [("depth", "stereo/depth")],
+        )
+        for i in range(2)
+    ]
     try:
         depth = Subscriber(run, "stereo/depth", node="test-depth")
         frames = Publisher(run, "camera/frames", node="test-camera")
         poses = Publisher(run, "orientation/poses", node="test-orientation")
-        assert frames.wait_for_subscribers(1, timeout=60) and poses.wait_for_subscribers(1, timeout=60)
+        assert frames.wait_for_subscribers(1, timeout=60) and poses.wait_for_subscribers(
+            1, timeout=60
+        )
         tex = S.texture(7)
         for st in range(N_STATIONS):
             R, C = S.down_camera(STEP * st, tilt=(0.002 * st, -0.001, 0.003))
             fid = f"{st}/cam0"
-            frames.send("camera_frame", {"frame_id": fid, "station": st, "camera": "cam0",
-                                         "exposure_us": 1000.0, "gain": 1.0, "x_axis": STEP * st,
-                                         "stamp_ns": st}, {"gray": S.render(tex, R, C), "R": R, "C": C})
-            poses.send("camera_pose", {"frame_id": fid, "station": st, "camera": "cam0",
-                                       "quality": "preview", "reprojection_rms_px": 0.0,
-                                       "n_points": 0, "oriented": False},
-                       {"R": R, "C": C, "covariance": np.eye(6)})
+            frames.send(
+                "camera_frame",
+                {
+                    "frame_id": fid,
+                    "station": st,
+                    "camera": "cam0",
+                    "exposure_us": 1000.0,
+                    "gain": 1.0,
+                    "x_axis": STEP * st,
+                    "stamp_ns": st,
+                },
+                {"gray": S.render(tex, R, C), "R": R, "C": C},
+            )
+            poses.send(
+                "camera_pose",
+                {
+                    "frame_id": fid,
+                    "station": st,
+                    "camera": "cam0",
+                    "quality": "preview",
+                    "reprojection_rms_px": 0.0,
+                    "n_points": 0,
+                    "oriented": False,
+                },
+                {"R": R, "C": C, "covariance": np.eye(6)},
+            )
         poses.send("poses_complete", {"quality": "preview", "n_frames": N_STATIONS, "path": ""})
-        expected = {f"cam0/{a}-{b}" for a in range(N_STATIONS) for b in (a + 1, a + 2) if b < N_STATIONS}
+        expected = {
+            f"cam0/{a}-{b}" for a in range(N_STATIONS) for b in (a + 1, a + 2) if b < N_STATIONS
+        }
         got, sources, complete, killed = [], set(), None, False
         deadline = time.monotonic() + 150
         # pass_complete and the depth maps come from different publishers, in no fixed order
@@ -81,8 +136,12 @@ def test_two_replicas_share_pairs_and_survive_a_kill(tmp_path):
                 continue
             got.append(m.fields["pair_id"])
             sources.add(m.header.source)
-            err = np.abs(m.arrays["depth"] - S.plane_depth(m.arrays["K"], m.arrays["R"], m.arrays["C"],
-                                                           m.arrays["depth"].shape[::-1]))
+            err = np.abs(
+                m.arrays["depth"]
+                - S.plane_depth(
+                    m.arrays["K"], m.arrays["R"], m.arrays["C"], m.arrays["depth"].shape[::-1]
+                )
+            )
             assert np.nanmedian(err) < 0.01, (m.fields["pair_id"], np.nanmedian(err))
             if not killed:
                 # the other replica is busy with a pair by now: kill it with the job in hand
@@ -97,10 +156,19 @@ def test_two_replicas_share_pairs_and_survive_a_kill(tmp_path):
         # the refined pass, all at once, on the surviving replica
         for st in range(N_STATIONS):
             R, C = S.down_camera(STEP * st, tilt=(0.002 * st, -0.001, 0.003))
-            poses.send("camera_pose", {"frame_id": f"{st}/cam0", "station": st, "camera": "cam0",
-                                       "quality": "refined", "reprojection_rms_px": 0.1,
-                                       "n_points": 50, "oriented": True},
-                       {"R": R, "C": C, "covariance": np.eye(6) * 1e-8})
+            poses.send(
+                "camera_pose",
+                {
+                    "frame_id": f"{st}/cam0",
+                    "station": st,
+                    "camera": "cam0",
+                    "quality": "refined",
+                    "reprojection_rms_px": 0.1,
+                    "n_points": 50,
+                    "oriented": True,
+                },
+                {"R": R, "C": C, "covariance": np.eye(6) * 1e-8},
+            )
         poses.send("poses_complete", {"quality": "refined", "n_frames": N_STATIONS, "path": ""})
         refined, complete = set(), None
         deadline = time.monotonic() + 120
@@ -129,21 +197,47 @@ def test_a_corrupted_frame_fails_its_pairs_once_and_the_pass_completes_without_t
     with its reason, not sent again, and the pass is announced with the 3 others (its
     max_failed_fraction 0.6 allows 4 of 7); the failures are in failures/stereo.json."""
     from nodes.runtime import Publisher, Subscriber
+
     run = tmp_path / "run"
     run.mkdir()
     calibration(tmp_path / "calibration.json")
-    procs = [start("nodes.stereo.scheduler", "stereo_scheduler", run,
-                   {"calibration": str(tmp_path / "calibration.json"), "timeout_s": 60.0,
-                    "max_failed_fraction": 0.6, "out": str(tmp_path / "out")},
-                   [("frames", "camera/frames"), ("poses", "orientation/poses"), ("depth", "stereo/depth")],
-                   [("pairs", "stereo/pairs"), ("passes", "stereo/depth")])]
-    procs += [start("nodes.stereo", f"stereo_{i}", run, {"nominal_height": 0.0, "relief": 0.1},
-                    [("pairs", "stereo/pairs")], [("depth", "stereo/depth")]) for i in range(2)]
+    procs = [
+        start(
+            "nodes.stereo.scheduler",
+            "stereo_scheduler",
+            run,
+            {
+                "calibration": str(tmp_path / "calibration.json"),
+                "timeout_s": 60.0,
+                "max_failed_fraction": 0.6,
+                "out": str(tmp_path / "out"),
+            },
+            [
+                ("frames", "camera/frames"),
+                ("poses", "orientation/poses"),
+                ("depth", "stereo/depth"),
+            ],
+            [("pairs", "stereo/pairs"), ("passes", "stereo/depth")],
+        )
+    ]
+    procs += [
+        start(
+            "nodes.stereo",
+            f"stereo_{i}",
+            run,
+            {"nominal_height": 0.0, "relief": 0.1},
+            [("pairs", "stereo/pairs")],
+            [("depth", "stereo/depth")],
+        )
+        for i in range(2)
+    ]
     try:
         depth = Subscriber(run, "stereo/depth", node="test-depth")
         frames = Publisher(run, "camera/frames", node="test-camera")
         poses = Publisher(run, "orientation/poses", node="test-orientation")
-        assert frames.wait_for_subscribers(1, timeout=60) and poses.wait_for_subscribers(1, timeout=60)
+        assert frames.wait_for_subscribers(1, timeout=60) and poses.wait_for_subscribers(
+            1, timeout=60
+        )
         tex = S.texture(7)
         for st in range(N_STATIONS):
             R, C = S.down_camera(STEP * st)
@@ -151,13 +245,32 @@ def test_a_corrupted_frame_fails_its_pairs_once_and_the_pass_completes_without_t
             if st == 2:
                 gray = np.ascontiguousarray(gray[: gray.shape[0] // 2])
             fid = f"{st}/cam0"
-            frames.send("camera_frame", {"frame_id": fid, "station": st, "camera": "cam0",
-                                         "exposure_us": 1000.0, "gain": 1.0, "x_axis": STEP * st,
-                                         "stamp_ns": st}, {"gray": gray, "R": R, "C": C})
-            poses.send("camera_pose", {"frame_id": fid, "station": st, "camera": "cam0",
-                                       "quality": "preview", "reprojection_rms_px": 0.0,
-                                       "n_points": 0, "oriented": False},
-                       {"R": R, "C": C, "covariance": np.eye(6)})
+            frames.send(
+                "camera_frame",
+                {
+                    "frame_id": fid,
+                    "station": st,
+                    "camera": "cam0",
+                    "exposure_us": 1000.0,
+                    "gain": 1.0,
+                    "x_axis": STEP * st,
+                    "stamp_ns": st,
+                },
+                {"gray": gray, "R": R, "C": C},
+            )
+            poses.send(
+                "camera_pose",
+                {
+                    "frame_id": fid,
+                    "station": st,
+                    "camera": "cam0",
+                    "quality": "preview",
+                    "reprojection_rms_px": 0.0,
+                    "n_points": 0,
+                    "oriented": False,
+                },
+                {"R": R, "C": C, "covariance": np.eye(6)},
+            )
         poses.send("poses_complete", {"quality": "preview", "n_frames": N_STATIONS, "path": ""})
         bad = {"cam0/0-2", "cam0/1-2", "cam0/2-3", "cam0/2-4"}
         maps, answered, given_up, complete = set(), [], {}, None
@@ -177,11 +290,13 @@ def test_a_corrupted_frame_fails_its_pairs_once_and_the_pass_completes_without_t
                 given_up[m.fields["item"]] = m.fields
         assert complete == {"pass_id": "preview", "n_items": 3, "what": "depth_map"}
         assert maps == {"cam0/0-1", "cam0/3-4", "cam0/1-3"}
-        assert sorted(answered) == sorted(bad)                 # each tried once, not again
+        assert sorted(answered) == sorted(bad)  # each tried once, not again
         assert set(given_up) == bad and all(f["attempts"] == 1 for f in given_up.values())
         rec = json.loads((tmp_path / "out" / "failures" / "stereo.json").read_text())["failures"]
         assert {r["item"] for r in rec} == bad
-        ann = json.loads((tmp_path / "out" / "depth" / "preview" / "pass_complete.json").read_text())
+        ann = json.loads(
+            (tmp_path / "out" / "depth" / "preview" / "pass_complete.json").read_text()
+        )
         assert set(ann["pair_ids"]) == maps
     finally:
         for p in procs:

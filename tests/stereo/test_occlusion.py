@@ -5,6 +5,7 @@ left-right check lets through (1 px of disparity is 12-25 mm of height here). Th
 node's check allows only 0.5 px where the disparity spans more than 1.5 px within 4 columns
 (``lr_edge_radius``): it must remove most of the ramp, measured as height errors of the
 back-projected pixels against the simulation's terrain, and leave smooth terrain alone."""
+
 from dataclasses import replace
 
 import numpy as np
@@ -19,6 +20,7 @@ from nodes.stereo.matcher import match_pair
 @pytest.fixture(scope="module")
 def ridge():
     from sim.scenario import Scenario
+
     sc = Scenario(model=4, seed=1, scale="small")
     cam = sc.rig.cameras[0]
     img = {st: bayer_to_gray_half(sc.render(cam.name, st)["bayer"]) for st in (1, 2, 3)}
@@ -28,8 +30,16 @@ def ridge():
 def height_errors(sc, cam, img, a, b, params):
     z = (sc.plan.nominal_height - sc.plan.relief, sc.plan.nominal_height + sc.plan.relief)
     half = cam.half()
-    res = match_pair(img[a], img[b], half.K, half.dist, *sc.true_pose(a, cam.name),
-                     *sc.true_pose(b, cam.name), z, params)
+    res = match_pair(
+        img[a],
+        img[b],
+        half.K,
+        half.dist,
+        *sc.true_pose(a, cam.name),
+        *sc.true_pose(b, cam.name),
+        z,
+        params,
+    )
     A = res.arrays
     P = backproject(np.where(A["valid"], A["depth"], np.nan), A["K"], A["R"], A["C"])
     ok = np.isfinite(P[..., 2])
@@ -43,10 +53,12 @@ def test_node_lr_check_removes_the_occlusion_ramp(ridge, a, b, min_valid):
     assert node.lr_max_diff == 3 and node.lr_edge_radius == 4
     v_old, e_old = height_errors(sc, cam, img, a, b, replace(node, lr_edge_radius=0))
     v_new, e_new = height_errors(sc, cam, img, a, b, node)
-    rms = lambda e: float(np.sqrt(np.mean(e * e)))               # noqa: E731
-    gross = lambda e: float(np.mean(np.abs(e) > 0.02))          # noqa: E731
-    msg = (f"cam0/{a}-{b}: valid {v_old:.3f} -> {v_new:.3f}, > 20 mm {100 * gross(e_old):.2f} -> "
-           f"{100 * gross(e_new):.2f} %, rms {1e3 * rms(e_old):.1f} -> {1e3 * rms(e_new):.1f} mm")
+    rms = lambda e: float(np.sqrt(np.mean(e * e)))  # noqa: E731
+    gross = lambda e: float(np.mean(np.abs(e) > 0.02))  # noqa: E731
+    msg = (
+        f"cam0/{a}-{b}: valid {v_old:.3f} -> {v_new:.3f}, > 20 mm {100 * gross(e_old):.2f} -> "
+        f"{100 * gross(e_new):.2f} %, rms {1e3 * rms(e_old):.1f} -> {1e3 * rms(e_new):.1f} mm"
+    )
     print(msg)
     # measured: > 20 mm 1.75 -> 1.10 % (1-2), 2.61 -> 0.86 % (1-3); rms 15 -> 10.5, 26 -> 9.5 mm
     assert gross(e_new) < 0.7 * gross(e_old) and gross(e_new) < 0.013, msg
@@ -58,14 +70,17 @@ def test_node_lr_check_removes_the_occlusion_ramp(ridge, a, b, min_valid):
 def test_edge_check_leaves_smooth_terrain_alone():
     """Model 3's bowls (slopes, no steps): the edge tolerance must not cost valid pixels."""
     from sim.scenario import Scenario
+
     sc = Scenario(model=3, seed=1, scale="small")
     cam = sc.rig.cameras[0]
     img = {st: bayer_to_gray_half(sc.render(cam.name, st)["bayer"]) for st in (1, 2)}
     node = match_params({k: v[1] for k, v in PARAMS.items()})
     v_old, e_old = height_errors(sc, cam, img, 1, 2, replace(node, lr_edge_radius=0))
     v_new, e_new = height_errors(sc, cam, img, 1, 2, node)
-    msg = f"valid {v_old:.4f} -> {v_new:.4f}, |e| median {1e3 * np.median(np.abs(e_old)):.2f} -> " \
-          f"{1e3 * np.median(np.abs(e_new)):.2f} mm"
+    msg = (
+        f"valid {v_old:.4f} -> {v_new:.4f}, |e| median {1e3 * np.median(np.abs(e_old)):.2f} -> "
+        f"{1e3 * np.median(np.abs(e_new)):.2f} mm"
+    )
     print(msg)
     # measured (sub-pixel window 5 x 5): valid 0.7378 -> 0.7367, |e| median 2.17 -> 2.17 mm
     assert v_new > v_old - 0.01, msg

@@ -1,7 +1,8 @@
 """Rectification maps corresponding points to one row; depth of a known plane from a pair."""
+
+import cv2
 import numpy as np
 import pytest
-import cv2
 
 from nodes.calibration import project
 from nodes.stereo.matcher import match_pair
@@ -13,20 +14,24 @@ DIST = np.array([-0.08, 0.02, 0.0005, -0.0003, 0.0])
 
 def rectified_points(rect, K, dist, R, C, X):
     uv = project(K, dist, R, C, X)
-    return cv2.undistortPoints(uv.reshape(-1, 1, 2), K, dist, R=rect.R @ R.T, P=rect.K).reshape(-1, 2)
+    return cv2.undistortPoints(uv.reshape(-1, 1, 2), K, dist, R=rect.R @ R.T, P=rect.K).reshape(
+        -1, 2
+    )
 
 
 @pytest.mark.parametrize("along_y", [False, True])
 def test_corresponding_points_share_a_row(along_y):
     Rl, Cl = S.down_camera(0.0, along_y, (0.004, -0.006, 0.01))
     Rr, Cr = S.down_camera(0.15, along_y, (-0.005, 0.003, -0.008))
-    Cr = Cr + np.array([0.0, 0.004, 0.003])           # the beam does not move quite straight
+    Cr = Cr + np.array([0.0, 0.004, 0.003])  # the beam does not move quite straight
     rect = rectify_pair(S.K, DIST, Rl, Cl, Rr, Cr, (S.W, S.H))
     rng = np.random.default_rng(0)
-    X = np.column_stack([rng.uniform(-0.2, 0.35, 200), rng.uniform(-0.1, 0.3, 200), rng.uniform(-0.3, 0.3, 200)])
+    X = np.column_stack(
+        [rng.uniform(-0.2, 0.35, 200), rng.uniform(-0.1, 0.3, 200), rng.uniform(-0.3, 0.3, 200)]
+    )
     pl = rectified_points(rect, S.K, DIST, Rl, Cl, X)
     pr = rectified_points(rect, S.K, DIST, Rr, Cr, X)
-    assert np.abs(pl[:, 1] - pr[:, 1]).max() < 1e-3                # pixels
+    assert np.abs(pl[:, 1] - pr[:, 1]).max() < 1e-3  # pixels
     Z = (rect.R @ (X - rect.C_left).T)[2]
     d = pl[:, 0] - pr[:, 0]
     np.testing.assert_allclose(d, rect.focal * rect.baseline / Z, rtol=1e-6)
@@ -60,7 +65,14 @@ def test_plane_depth_from_a_pair(along_y, step):
     v = a["valid"]
     assert v.mean() > (0.45 if step > 0.2 else 0.6)
     err = np.abs(a["depth"] - truth)[v]
-    px = 2.5 ** 2 / (400 * step)          # metres of depth per pixel of disparity (0.1 m at B 0.15 m)
+    px = 2.5**2 / (400 * step)  # metres of depth per pixel of disparity (0.1 m at B 0.15 m)
     assert np.median(err) < 0.1 * px and np.percentile(err, 90) < 0.25 * px
-    assert res.fields["n_disparities"] % 16 == 0 and set(a) == {"depth", "valid", "K", "dist", "R", "C"}
+    assert res.fields["n_disparities"] % 16 == 0 and set(a) == {
+        "depth",
+        "valid",
+        "K",
+        "dist",
+        "R",
+        "C",
+    }
     assert np.isnan(a["depth"][~v]).all() and a["depth"].dtype == np.float32

@@ -1,4 +1,5 @@
 """The pair scheduler's bookkeeping: pairs as soon as possible, re-sends, passes complete."""
+
 import numpy as np
 
 from nodes.stereo.pairs import along_track_pairs, pair_id, pairs_with
@@ -29,14 +30,17 @@ def test_jobs_as_soon_as_frames_and_poses_are_there_in_any_order():
     order = [(st, cam) for st in (0, 2, 1, 4, 3) for cam in ("cam0", "cam1")]
     jobs = feed(s, order)
     ids = [j.pair_id for j in jobs]
-    assert len(ids) == len(set(ids)) == 2 * 7                  # 5 stations: 4 + 3 pairs a camera
-    assert ids[:2] == ["cam0/0-2", "cam1/0-2"]                 # station 2 pairs with 0 at once
+    assert len(ids) == len(set(ids)) == 2 * 7  # 5 stations: 4 + 3 pairs a camera
+    assert ids[:2] == ["cam0/0-2", "cam1/0-2"]  # station 2 pairs with 0 at once
     j = jobs[0]
     arr = s.pair_arrays(j)
     assert j.left_id == "0/cam0" and arr["C_right"][0] == 0.2
     # a frame without its pose makes no job; the pose then does
     assert s.add_frame("5/cam0", 5, "cam0", np.zeros((4, 4), np.uint8)) == []
-    assert [j.pair_id for j in s.add_pose("5/cam0", "preview", np.eye(3), np.zeros(3))] == ["cam0/3-5", "cam0/4-5"]
+    assert [j.pair_id for j in s.add_pose("5/cam0", "preview", np.eye(3), np.zeros(3))] == [
+        "cam0/3-5",
+        "cam0/4-5",
+    ]
 
 
 def test_resend_and_completion_once():
@@ -44,11 +48,11 @@ def test_resend_and_completion_once():
     jobs = feed(s, [(st, "cam0") for st in range(4)])
     for j in jobs:
         j.sent_at = 0.0
-    assert s.completed() == []                                  # not closed yet
+    assert s.completed() == []  # not closed yet
     s.close_pass("preview", 4)
     for j in jobs[:-1]:
         assert s.answered("preview", j.pair_id)
-    assert not s.answered("preview", jobs[0].pair_id)           # a duplicate answer
+    assert not s.answered("preview", jobs[0].pair_id)  # a duplicate answer
     assert s.due(5.0, 10.0) == ([], [])
     late, given_up = s.due(11.0, 10.0)
     assert [j.pair_id for j in late] == [jobs[-1].pair_id] and late[0].attempt == 1 and not given_up
@@ -62,11 +66,16 @@ def test_refined_pass_is_made_whole_with_refined_poses():
     feed(s, [(st, cam) for st in range(4) for cam in ("cam0", "cam1")])
     for st in range(4):
         for cam in ("cam0", "cam1"):
-            assert s.add_pose(f"{st}/{cam}", "refined", np.eye(3), np.array([0.1 * st + 0.001, 0, 2.5])) == []
+            assert (
+                s.add_pose(
+                    f"{st}/{cam}", "refined", np.eye(3), np.array([0.1 * st + 0.001, 0, 2.5])
+                )
+                == []
+            )
     jobs = s.close_pass("refined", 8)
     assert len(jobs) == 2 * 5 and {j.pass_id for j in jobs} == {"refined"}
-    assert s.pair_arrays(jobs[0])["C_left"][0] == 0.001           # the refined poses
-    assert s.close_pass("refined", 8) == []                        # not twice
+    assert s.pair_arrays(jobs[0])["C_left"][0] == 0.001  # the refined poses
+    assert s.close_pass("refined", 8) == []  # not twice
     for j in jobs:
         s.answered("refined", j.pair_id)
     assert ("refined", 10) in s.completed()
@@ -82,7 +91,7 @@ def test_pass_waits_for_the_announced_frames():
     for st in range(3):
         jobs += s.add_frame(f"{st}/cam0", st, "cam0", np.zeros((4, 4), np.uint8))
     assert sorted(j.pair_id for j in jobs) == ["cam0/0-1", "cam0/0-2", "cam0/1-2"]
-    assert s.completed() == []                     # closed now, but nothing answered yet
+    assert s.completed() == []  # closed now, but nothing answered yet
     for j in jobs:
         s.answered("preview", j.pair_id)
     assert s.completed() == [("preview", 3)]
@@ -106,12 +115,14 @@ def test_a_failure_that_would_repeat_is_not_sent_again_and_the_pass_completes_wi
     s, jobs = closed_pass()
     bad = jobs[1].pair_id
     assert s.failed("preview", bad, "disparity range 32 px", False, 1) == (
-        "failed", {"reason": "disparity range 32 px", "attempts": 1})
+        "failed",
+        {"reason": "disparity range 32 px", "attempts": 1},
+    )
     assert s.failed("preview", bad, "again", False, 1) == ("ignored", None)
     assert s.is_answered(jobs[1]) and s.outstanding() == len(jobs) - 1
-    assert s.due(1e9, 10.0)[0] == [j for j in jobs if j.pair_id != bad]   # it is not due
+    assert s.due(1e9, 10.0)[0] == [j for j in jobs if j.pair_id != bad]  # it is not due
     for j in jobs:
-        s.answered("preview", j.pair_id)       # an answer to a failed job after all: taken
+        s.answered("preview", j.pair_id)  # an answer to a failed job after all: taken
     assert s.completed() == [("preview", len(jobs))]
 
 
@@ -128,7 +139,7 @@ def test_a_retryable_failure_is_sent_at_most_max_attempts_times():
     for k in jobs[1:]:
         s.answered("preview", k.pair_id)
     assert s.completed() == [("preview", len(jobs) - 1)]
-    assert not s.answered("preview", j.pair_id)           # announced without it: too late
+    assert not s.answered("preview", j.pair_id)  # announced without it: too late
 
 
 def test_a_job_never_answered_is_given_up_after_max_attempts_timeouts():

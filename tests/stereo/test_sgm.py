@@ -1,4 +1,5 @@
 """Census, Hamming cost and SGM against ground truth (synthetic pairs and Middlebury teddy)."""
+
 import cv2
 import numpy as np
 import pytest
@@ -27,27 +28,33 @@ def census_reference(img, ww, wh, thr):
 @pytest.mark.parametrize("window,thr", [((9, 7), 0), ((9, 7), 3), ((5, 5), 1), ((7, 9), 0)])
 def test_census_matches_definition(window, thr):
     img = np.random.default_rng(1).integers(0, 256, (17, 23)).astype(np.uint8)
-    assert np.array_equal(census_transform(img, window, threshold=thr), census_reference(img, *window, thr))
+    assert np.array_equal(
+        census_transform(img, window, threshold=thr), census_reference(img, *window, thr)
+    )
 
 
 def test_census_mean_variant_ignores_gain_and_offset():
     img = texture(2)[:40, :50]
     a = census_transform(img, variant="mean")
-    b = census_transform(np.clip(0.5 * img.astype(float) + 60, 0, 255).astype(np.uint8), variant="mean")
+    b = census_transform(
+        np.clip(0.5 * img.astype(float) + 60, 0, 255).astype(np.uint8), variant="mean"
+    )
     # an affine change of brightness moves only pixels that sit on the mean after rounding
-    assert np.mean(a == b) > 0.5 and np.mean([bin(int(v)).count("1") for v in (a ^ b).ravel()]) < 1.5
+    assert (
+        np.mean(a == b) > 0.5 and np.mean([bin(int(v)).count("1") for v in (a ^ b).ravel()]) < 1.5
+    )
 
 
 def test_hamming_cost_layouts_agree():
     rng = np.random.default_rng(3)
-    cl = rng.integers(0, 2 ** 63, (6, 30), dtype=np.uint64)
-    cr = rng.integers(0, 2 ** 63, (6, 30), dtype=np.uint64)
+    cl = rng.integers(0, 2**63, (6, 30), dtype=np.uint64)
+    cr = rng.integers(0, 2**63, (6, 30), dtype=np.uint64)
     asc = hamming_cost(cl, cr, 12, 3)
     desc = hamming_cost(cl, cr, 12, 3, descending=True)
     assert np.array_equal(asc, desc[:, :, ::-1])
     y, x, k = 2, 20, 5
     assert asc[y, x, k] == bin(int(cl[y, x]) ^ int(cr[y, x - 3 - k])).count("1")
-    assert asc[0, 2, 0] == 255          # x - d < 0: no right pixel
+    assert asc[0, 2, 0] == 255  # x - d < 0: no right pixel
 
 
 def slanted_pair(a=14.0, b=0.03, seed=5):
@@ -64,7 +71,7 @@ def test_slanted_plane_subpixel_accuracy():
     left, right, truth = slanted_pair()
     disp = match(left, right, 32, 0)
     inner = np.zeros(truth.shape, bool)
-    inner[8:-8, 40:-8] = True                      # left of x = 40 the right image has nothing
+    inner[8:-8, 40:-8] = True  # left of x = 40 the right image has nothing
     err = np.abs(disp - truth)[inner]
     assert np.mean(np.isfinite(err)) > 0.97
     assert np.nanmedian(err) < 0.15 and np.nanmean(err > 1.0) < 0.01
@@ -76,7 +83,7 @@ def test_subpixel_refinement_on_the_window_cost():
     rms = {}
     for r in (0, 3):
         e = (match(left, right, 32, 0, MatchParams(subpixel_radius=r)) - truth)[inner]
-        rms[r] = float(np.sqrt(np.nanmean(e ** 2)))
+        rms[r] = float(np.sqrt(np.nanmean(e**2)))
     # SGM's own parabola/lines lock onto whole pixels; measured 0.14 px against 0.04 px
     assert rms[3] < 0.07 and rms[3] < 0.5 * rms[0], rms
 
@@ -88,10 +95,12 @@ def test_min_disparity_offset_and_ascending_volume_agree():
     assert np.isfinite(inner).mean() > 0.97 and np.nanpercentile(np.abs(inner - 30.0), 99) < 0.5
     cl, cr = census_transform(left), census_transform(right)
     d1, r1 = sgm(hamming_cost(cl, cr, 16, 24), left, min_disparity=24)
-    d2, r2 = sgm(hamming_cost(cl, cr, 16, 24, descending=True), left, min_disparity=24, descending=True)
+    d2, r2 = sgm(
+        hamming_cost(cl, cr, 16, 24, descending=True), left, min_disparity=24, descending=True
+    )
     np.testing.assert_array_equal(d1, d2)
     np.testing.assert_array_equal(r1, r2)
-    assert np.median(r1[:, 60:-40]) == 30                # the right image's disparity too
+    assert np.median(r1[:, 60:-40]) == 30  # the right image's disparity too
 
 
 def test_two_threads_same_result():
@@ -114,7 +123,9 @@ def test_bad_input_named():
         census_transform(img, (8, 7))
 
 
-teddy = pytest.mark.skipif(not (TEDDY / "im2.png").is_file(), reason="Middlebury teddy not in data/")
+teddy = pytest.mark.skipif(
+    not (TEDDY / "im2.png").is_file(), reason="Middlebury teddy not in data/"
+)
 
 
 @teddy
@@ -139,4 +150,4 @@ def test_checks_reject_mostly_wrong_pixels():
     occl = np.isfinite(gt) & ~nocc
     assert np.mean(~np.isfinite(checked[occl])) > 0.4
     kept = nocc & np.isfinite(checked)
-    assert wrong[gone].mean() > 5 * wrong[kept].mean()     # measured 40 % against 3.3 %
+    assert wrong[gone].mean() > 5 * wrong[kept].mean()  # measured 40 % against 3.3 %

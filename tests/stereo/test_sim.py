@@ -1,4 +1,5 @@
 """Depth of the simulated testbed against its truth, per pair, in millimetres."""
+
 import numpy as np
 import pytest
 
@@ -9,6 +10,7 @@ from nodes.stereo.matcher import match_pair
 @pytest.fixture(scope="module")
 def scenario():
     from sim.scenario import Scenario
+
     return Scenario(model=3, seed=1, scale="small")
 
 
@@ -20,8 +22,15 @@ def test_depth_error_per_pair(scenario):
     z = (sc.plan.nominal_height - sc.plan.relief, sc.plan.nominal_height + sc.plan.relief)
     rows = []
     for a, b, min_valid in ((1, 2, 0.7), (1, 3, 0.5)):
-        res = match_pair(img[a], img[b], half.K, half.dist, *sc.true_pose(a, cam.name),
-                         *sc.true_pose(b, cam.name), z)
+        res = match_pair(
+            img[a],
+            img[b],
+            half.K,
+            half.dist,
+            *sc.true_pose(a, cam.name),
+            *sc.true_pose(b, cam.name),
+            z,
+        )
         A = res.arrays
         w, h = res.rect.size
         truth = sc.true_depth(A["K"], A["dist"], A["R"], A["C"], w, h)
@@ -29,8 +38,16 @@ def test_depth_error_per_pair(scenario):
         e = (A["depth"] - truth)[ok]
         # metres of depth per pixel of disparity at this range and baseline
         px = float(np.median(truth[ok])) ** 2 / (res.rect.focal * res.rect.baseline)
-        rows.append((f"{cam.name}/{a}-{b}", ok.mean(), 1e3 * np.median(np.abs(e)), 1e3 * np.median(e),
-                     1e3 * np.percentile(np.abs(e), 90), 1e3 * px))
+        rows.append(
+            (
+                f"{cam.name}/{a}-{b}",
+                ok.mean(),
+                1e3 * np.median(np.abs(e)),
+                1e3 * np.median(e),
+                1e3 * np.percentile(np.abs(e), 90),
+                1e3 * px,
+            )
+        )
         assert ok.mean() > min_valid, rows[-1]
         # measured: median 0.04 px, bias 0.02 px, p90 0.14 px (without the window-cost
         # sub-pixel step the bias was 0.15 px: pixel locking on a nearly flat scene)

@@ -1,6 +1,7 @@
 """A Foxglove WebSocket client (protocol foxglove.sdk.v1) for the tests: subscribes to
 topics by name and decodes each message with the schema the server advertised (protobuf
 from its FileDescriptorSet, JSON as JSON), as Foxglove and Lichtblick do."""
+
 from __future__ import annotations
 
 import base64
@@ -12,7 +13,7 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-SUBPROTOCOL = "foxglove.sdk.v1"    # foxglove-sdk 0.30 refuses the older foxglove.websocket.v1
+SUBPROTOCOL = "foxglove.sdk.v1"  # foxglove-sdk 0.30 refuses the older foxglove.websocket.v1
 MESSAGE_DATA = 0x01
 
 
@@ -31,7 +32,9 @@ class FoxgloveClient:
     or after ``timeout`` s."""
 
     def __init__(self, url: str, open_timeout: float = 10.0):
-        self.ws = connect(url, subprotocols=[SUBPROTOCOL], max_size=None, open_timeout=open_timeout).__enter__()
+        self.ws = connect(
+            url, subprotocols=[SUBPROTOCOL], max_size=None, open_timeout=open_timeout
+        ).__enter__()
         self.channels: dict[int, dict] = {}
         self.server_info: dict | None = None
 
@@ -44,7 +47,7 @@ class FoxgloveClient:
                 raw = self.ws.recv(timeout=min(1.0, max(0.01, deadline - time.monotonic())))
             except TimeoutError:
                 continue
-            except ConnectionClosed:      # the run ended: what came is what there is
+            except ConnectionClosed:  # the run ended: what came is what there is
                 break
             if isinstance(raw, str):
                 d = json.loads(raw)
@@ -56,8 +59,11 @@ class FoxgloveClient:
                         self.channels[ch["id"]] = ch
                         if ch["topic"] in topics:
                             sid = len(subs) + 1
-                            dec = (protobuf_class(ch["schemaName"], ch["schema"])
-                                   if ch["encoding"] == "protobuf" else None)
+                            dec = (
+                                protobuf_class(ch["schemaName"], ch["schema"])
+                                if ch["encoding"] == "protobuf"
+                                else None
+                            )
                             subs[sid] = (ch["topic"], dec)
                             new.append({"id": sid, "channelId": ch["id"]})
                     if new:

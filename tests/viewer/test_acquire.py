@@ -2,12 +2,12 @@
 decodes frames and the frame tree while the scan runs; afterwards the mcap reader with its
 protobuf decoder decodes every view channel of the record, a decoded image is the frame
 that was sent, and `regolab play` still replays the raw channels byte for byte."""
+
 from __future__ import annotations
 
 import json
 import subprocess
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -32,8 +32,15 @@ pytestmark = [pytest.mark.timeout(600), pytest.mark.slow]
 @pytest.fixture(scope="module")
 def acquired(tmp_path_factory):
     out = tmp_path_factory.mktemp("acq")
-    run = Run("launch/acquire.toml", out / ".run", f"out={out}", f"can_port={free_port()}", "viewer=true",
-              f"viewer_port={free_port()}", f"viewer_max_px={MAX_PX}")
+    run = Run(
+        "launch/acquire.toml",
+        out / ".run",
+        f"out={out}",
+        f"can_port={free_port()}",
+        "viewer=true",
+        f"viewer_port={free_port()}",
+        f"viewer_max_px={MAX_PX}",
+    )
     live, info = {}, None
     try:
         where = out / ".run" / "viewer" / "viewer.json"
@@ -45,12 +52,21 @@ def acquired(tmp_path_factory):
         cli = FoxgloveClient(info["url"])
         stalled = None
         try:
-            live = cli.collect(["/camera/cam0/gray", "/camera/cam0/gray/calibration", "/tf",
-                                "/motion/axis_state/axis_state"],
-                               until=lambda g: len(g["/camera/cam0/gray"]) >= 2 and g["/tf"]
-                               and g["/camera/cam0/gray/calibration"] and any(
-                                   t.child_frame_id == "cam0" for ft in g["/tf"] for t in ft.transforms),
-                               timeout=120)
+            live = cli.collect(
+                [
+                    "/camera/cam0/gray",
+                    "/camera/cam0/gray/calibration",
+                    "/tf",
+                    "/motion/axis_state/axis_state",
+                ],
+                until=lambda g: (
+                    len(g["/camera/cam0/gray"]) >= 2
+                    and g["/tf"]
+                    and g["/camera/cam0/gray/calibration"]
+                    and any(t.child_frame_id == "cam0" for ft in g["/tf"] for t in ft.transforms)
+                ),
+                timeout=120,
+            )
             # connected and subscribed to everything mid-scan, then never read again: the viewer
             # drops for it, the chain goes on (connected earlier, unread, the server may cut it
             # off before it subscribes)
@@ -70,7 +86,7 @@ def test_a_websocket_client_decodes_frames_and_the_beam_while_the_scan_runs(acqu
     out, run, rc, live, info = acquired
     assert rc == 0, run.tail()
     assert info["host"] == "127.0.0.1"
-    assert live["stalled channels"] >= 4      # a stalled client on every channel: the run still ended 0
+    assert live["stalled channels"] >= 4  # a stalled client on every channel: the run still ended 0
     imgs = live["/camera/cam0/gray"]
     assert len(imgs) >= 2, {k: len(v) for k, v in live.items()}
     rig = load_calibration(out / "setup" / "calibration.json")
@@ -85,11 +101,13 @@ def test_a_websocket_client_decodes_frames_and_the_beam_while_the_scan_runs(acqu
     assert cal.K[0] == pytest.approx(half.K[0, 0] * s) and cal.width == MAX_PX
     pairs = {(t.parent_frame_id, t.child_frame_id) for ft in live["/tf"] for t in ft.transforms}
     assert ("bin", "beam") in pairs, pairs
-    beam = [t.translation.x for ft in live["/tf"] for t in ft.transforms if t.child_frame_id == "beam"]
-    assert max(beam) - min(beam) > 0.05, beam           # the beam moving (homing, stations), m
+    beam = [
+        t.translation.x for ft in live["/tf"] for t in ft.transforms if t.child_frame_id == "beam"
+    ]
+    assert max(beam) - min(beam) > 0.05, beam  # the beam moving (homing, stations), m
     cams = [t for ft in live["/tf"] for t in ft.transforms if t.child_frame_id == "cam0"]
     C = rig.camera("cam0").C_beam
-    for t in cams:                                      # where cam0 sits on the beam
+    for t in cams:  # where cam0 sits on the beam
         assert np.allclose([t.translation.x, t.translation.y, t.translation.z], C, atol=1e-9)
 
 
@@ -102,10 +120,18 @@ def test_every_view_channel_of_the_record_decodes(acquired):
         chans = summary.channels
         proto = sorted(c.topic for c in chans.values() if c.message_encoding == "protobuf")
         js = [c for c in chans.values() if c.message_encoding == "json"]
-        assert {"/tf", "/camera/cam0/gray", "/camera/cam0/bayer", "/camera/cam0/gray/calibration",
-                "/camera/cam1/gray"} <= set(proto), proto
-        assert {c.topic for c in js} >= {"/motion/axis_state/axis_state", "/motion/events/scan_event",
-                                         "/camera/events/scan_event"}
+        assert {
+            "/tf",
+            "/camera/cam0/gray",
+            "/camera/cam0/bayer",
+            "/camera/cam0/gray/calibration",
+            "/camera/cam1/gray",
+        } <= set(proto), proto
+        assert {c.topic for c in js} >= {
+            "/motion/axis_state/axis_state",
+            "/motion/events/scan_event",
+            "/camera/events/scan_event",
+        }
         counts = summary.statistics.channel_message_counts
         decoded = {}
         for schema, ch, _, m in reader.iter_decoded_messages(topics=proto):
@@ -136,13 +162,15 @@ def test_a_decoded_image_is_the_frame_that_was_sent(acquired):
     n = 0
     with open(out / "acquire.mcap", "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        for _, ch, rec, img in reader.iter_decoded_messages(topics=["/camera/cam0/gray", "/camera/cam1/bayer"]):
+        for _, ch, rec, img in reader.iter_decoded_messages(
+            topics=["/camera/cam0/gray", "/camera/cam1/bayer"]
+        ):
             cam, kind = ch.topic.split("/")[2:4]
-            m = raw[(rec.log_time, cam)]          # the view shares its raw message's log time
+            m = raw[(rec.log_time, cam)]  # the view shares its raw message's log time
             a = np.frombuffer(img.data, m.arrays[kind].dtype).reshape(img.height, img.width)
             assert np.array_equal(a, m.arrays[kind]), ch.topic
             n += 1
-    assert n == len(raw)                     # 5 stations x (cam0 gray + cam1 bayer)
+    assert n == len(raw)  # 5 stations x (cam0 gray + cam1 bayer)
 
 
 def test_play_still_replays_the_raw_channels_byte_for_byte(acquired, tmp_path):
@@ -154,16 +182,22 @@ def test_play_still_replays_the_raw_channels_byte_for_byte(acquired, tmp_path):
     rd = tmp_path / "run"
     sub = Subscriber(rd, "camera/frames", "lossless", node="check")
     try:
-        play = subprocess.Popen([REGOLAB, "--run-dir", str(rd), "play", str(out / "acquire.mcap"),
-                                 "--rate", "0"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                text=True)
+        play = subprocess.Popen(
+            [REGOLAB, "--run-dir", str(rd), "play", str(out / "acquire.mcap"), "--rate", "0"],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         got = []
         t0 = time.monotonic()
         # until the player is done: it ends by waiting for this subscriber to take everything
         while play.poll() is None and time.monotonic() - t0 < 120:
             fr = sub.recv_frames(timeout=0.2)
             if fr is not None:
-                got.append(pack_frames(fr))     # the frames as a subscriber has them, packed as recorded
+                got.append(
+                    pack_frames(fr)
+                )  # the frames as a subscriber has them, packed as recorded
         outp = play.communicate(timeout=10)[0]
         assert play.returncode == 0, outp
     finally:

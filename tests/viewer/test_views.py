@@ -1,5 +1,6 @@
 """The viewer messages of nodes.viewer.views, decoded with the schemas they carry (no
 foxglove classes on the reading side): poses, images, calibrations, grids."""
+
 from __future__ import annotations
 
 import base64
@@ -39,8 +40,15 @@ def frame_message(rng, x_axis=0.75):
     gray = rng.integers(0, 255, (240, 320), dtype=np.uint8)
     bayer = rng.integers(0, 255, (480, 640), dtype=np.uint8)
     h = Header("camera_frame", 1, 7, 0, None, "camera", "4/cam2")
-    f = dict(frame_id="4/cam2", station=4, camera="cam2", exposure_us=900.0, gain=1.0, x_axis=x_axis,
-             stamp_ns=5)
+    f = dict(
+        frame_id="4/cam2",
+        station=4,
+        camera="cam2",
+        exposure_us=900.0,
+        gain=1.0,
+        x_axis=x_axis,
+        stamp_ns=5,
+    )
     Rn, Cn = cam.nominal_pose(x_axis)
     return Message(h, f, dict(gray=gray, bayer=bayer, R=Rn, C=Cn)), Rig([cam])
 
@@ -48,8 +56,13 @@ def frame_message(rng, x_axis=0.75):
 def test_frame_views_give_the_frame_tree_images_and_calibrations():
     msg, rig = frame_message(np.random.default_rng(1))
     got = {v.topic: decode(v) for v in views(msg, "camera/frames", 1_700_000_000_123_456_789, rig)}
-    assert set(got) == {"/tf", "/camera/cam2/gray", "/camera/cam2/gray/calibration",
-                        "/camera/cam2/bayer", "/camera/cam2/bayer/calibration"}
+    assert set(got) == {
+        "/tf",
+        "/camera/cam2/gray",
+        "/camera/cam2/gray/calibration",
+        "/camera/cam2/bayer",
+        "/camera/cam2/bayer/calibration",
+    }
     tf = {(t.parent_frame_id, t.child_frame_id): t for t in got["/tf"].transforms}
     assert set(tf) == {("bin", "beam"), ("beam", "cam2")}
     # bin -> beam -> cam2 composed is the frame's pose
@@ -57,7 +70,9 @@ def test_frame_views_give_the_frame_tree_images_and_calibrations():
     Rc, Cc = pose_of(tf["beam", "cam2"])
     R = Rc @ Rb
     C = Cb + Rb.T @ Cc
-    assert np.allclose(R, msg.arrays["R"], atol=1e-12) and np.allclose(C, msg.arrays["C"], atol=1e-12)
+    assert np.allclose(R, msg.arrays["R"], atol=1e-12) and np.allclose(
+        C, msg.arrays["C"], atol=1e-12
+    )
     img = got["/camera/cam2/gray"]
     assert (img.width, img.height, img.encoding, img.step) == (320, 240, "mono8", 320)
     assert np.array_equal(np.frombuffer(img.data, np.uint8).reshape(240, 320), msg.arrays["gray"])
@@ -66,7 +81,9 @@ def test_frame_views_give_the_frame_tree_images_and_calibrations():
     cal = got["/camera/cam2/gray/calibration"]
     assert (cal.width, cal.height, cal.frame_id) == (320, 240, "cam2")
     assert np.allclose(np.reshape(cal.K, (3, 3)), rig.camera("cam2").half().K)
-    assert np.allclose(np.reshape(got["/camera/cam2/bayer/calibration"].K, (3, 3)), rig.camera("cam2").K)
+    assert np.allclose(
+        np.reshape(got["/camera/cam2/bayer/calibration"].K, (3, 3)), rig.camera("cam2").K
+    )
 
 
 def test_a_shrunk_image_keeps_its_calibration_true():
@@ -83,15 +100,26 @@ def test_a_shrunk_image_keeps_its_calibration_true():
     assert np.allclose((uv + 0.5) * s - 0.5, uv_small, atol=1e-9)
     small, s2 = downscale(msg.arrays["gray"], 100)
     assert small.shape == (75, 100) and s2 == pytest.approx(100 / 320)
-    assert abs(float(small.mean()) - float(msg.arrays["gray"].mean())) < 1.0   # area mean
+    assert abs(float(small.mean()) - float(msg.arrays["gray"].mean())) < 1.0  # area mean
     assert np.allclose(scaled_K(half.K, 1.0), half.K)
 
 
 def test_a_dem_becomes_a_grid_with_its_south_row_first():
-    h = np.arange(12, dtype=np.float32).reshape(3, 4)      # row 0 = north
-    msg = Message(Header("dem_update", 1, 0, 0, None, "fusion", ""),
-                  dict(pass_id="preview", n_fused=3, n_expected=9, x0=1.0, y0=2.0, resolution=0.012,
-                       path="x.tif", final=False), dict(height=h))
+    h = np.arange(12, dtype=np.float32).reshape(3, 4)  # row 0 = north
+    msg = Message(
+        Header("dem_update", 1, 0, 0, None, "fusion", ""),
+        dict(
+            pass_id="preview",
+            n_fused=3,
+            n_expected=9,
+            x0=1.0,
+            y0=2.0,
+            resolution=0.012,
+            path="x.tif",
+            final=False,
+        ),
+        dict(height=h),
+    )
     got = {v.topic: decode(v) for v in views(msg, "fusion/dem", 0)}
     g = got["/fusion/dem/preview"]
     assert got["/fusion/dem/dem_update"]["n_fused"] == 3
@@ -102,10 +130,17 @@ def test_a_dem_becomes_a_grid_with_its_south_row_first():
 
 
 def test_events_are_json_with_a_schema_that_names_their_fields():
-    msg = Message(Header("scan_event", 1, 0, 0, None, "motion", ""),
-                  dict(event="done", station=4, n_stations=5, detail=""), {})
+    msg = Message(
+        Header("scan_event", 1, 0, 0, None, "motion", ""),
+        dict(event="done", station=4, n_stations=5, detail=""),
+        {},
+    )
     (v,) = views(msg, "motion/events", 0)
-    assert (v.topic, v.schema, v.encoding) == ("/motion/events/scan_event", "regolab.scan_event", "json")
+    assert (v.topic, v.schema, v.encoding) == (
+        "/motion/events/scan_event",
+        "regolab.scan_event",
+        "json",
+    )
     enc, schema = schema_data(v.schema, v.encoding)
     schema = json.loads(schema)
     assert enc == "jsonschema" and set(schema["required"]) == set(decode(v))
@@ -114,9 +149,10 @@ def test_events_are_json_with_a_schema_that_names_their_fields():
 
 def test_the_mosaic_encoding_follows_the_cameras_bayer_cell():
     from nodes.viewer.views import ViewError, mosaic_encoding
-    assert mosaic_encoding(None, np.uint8) == "bayer_rggb8"           # the simulated cameras
+
+    assert mosaic_encoding(None, np.uint8) == "bayer_rggb8"  # the simulated cameras
     assert mosaic_encoding("GBRG", np.uint8) == "bayer_gbrg8"
-    assert mosaic_encoding("", np.uint8) == "mono8"                   # a gray camera
+    assert mosaic_encoding("", np.uint8) == "mono8"  # a gray camera
     assert mosaic_encoding("BGGR", np.uint16) == "mono16"
     with pytest.raises(ViewError, match="XYZW"):
         mosaic_encoding("XYZW", np.uint8)
