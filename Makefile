@@ -4,7 +4,7 @@ PY      := .venv/bin/python
 STAMP   := .venv/.installed
 ARGS    ?=
 
-.PHONY: demo test test-all bench soak setup clean
+.PHONY: demo test test-all lint bench soak setup clean
 
 setup: $(STAMP)
 
@@ -34,6 +34,12 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q $(ARGS)
+
+# ruff (lint and format) and mypy over the whole tree; config in pyproject.toml
+lint: $(STAMP)
+	.venv/bin/ruff check .
+	.venv/bin/ruff format --check .
+	.venv/bin/mypy
 
 test-all: $(STAMP)
 	$(PY) -m pytest -q --runslow $(ARGS)
