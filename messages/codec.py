@@ -5,7 +5,7 @@ Frame 0 is a msgpack map::
     {"rl": 1,                       # wire format version (WIRE_VERSION)
      "type": "depth_map", "v": 1,   # message type and its schema version (messages.types)
      "seq": 17,                     # per-publisher sequence number, from 0
-     "mono_ns": 123,                # CLOCK_MONOTONIC at send, ns (one clock for all processes of a host)
+     "mono_ns": 123,                # CLOCK_MONOTONIC at send, ns (one clock for a whole host)
      "sim_time": 4.5 | None,        # simulation time, s
      "source": "stereo.0",          # sending node
      "frame_id": "3/cam1",          # coordinate frame / image id, "" if none
@@ -305,6 +305,7 @@ def decode(frames: Iterable, *, keep_frames: bool = False) -> Message:
         raise DecodeError(f"unknown header key(s) {sorted(map(str, unknown))}")
     mtype = h.get("type")
     schema = _schema_for(mtype, h.get("v"), DecodeError)
+    assert isinstance(mtype, str)  # _schema_for refused any other type
     for key, kind in (
         ("v", int),
         ("seq", int),
@@ -411,7 +412,7 @@ def pack_frames(frames: Iterable) -> bytes:
         + np.array([len(bufs)], "<u4").tobytes()
         + np.array([len(b) for b in bufs], "<u8").tobytes()
     )
-    parts = [head, bytes(_pad(len(head)))]
+    parts: list[bytes | memoryview] = [head, bytes(_pad(len(head)))]
     for b in bufs:
         parts += [b, bytes(_pad(len(b)))]
     return b"".join(parts)

@@ -55,7 +55,7 @@ def test_roundtrip_values_and_header():
         assert msg.arrays[k].dtype == v.dtype
     np.testing.assert_array_equal(msg.depth, m["arrays"]["depth"])
     with pytest.raises(AttributeError, match="nope"):
-        msg.nope
+        _ = msg.nope
 
 
 def test_fortran_and_strided_arrays_keep_values():
