@@ -20,6 +20,10 @@ $(STAMP): pyproject.toml
 	  echo "installing Debian's Aravis (GigE Vision cameras, the fake camera) and what PyGObject builds against"; \
 	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq aravis-tools aravis-tools-cli gir1.2-aravis-0.8 libgirepository1.0-dev libcairo2-dev pkg-config || { \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq aravis-tools aravis-tools-cli gir1.2-aravis-0.8 libgirepository1.0-dev libcairo2-dev pkg-config; }; }
+	@dpkg -s openssh-server openssh-client iproute2 >/dev/null 2>&1 || { \
+	  echo "installing Debian's openssh-server (tests/hosts: a second host in a network namespace)"; \
+	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq openssh-server openssh-client iproute2 || { \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq openssh-server openssh-client iproute2; }; }
 	@dpkg -s chromium >/dev/null 2>&1 || { \
 	  echo "installing Debian's chromium (the report's test opens report.html headless)"; \
 	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium || { \

@@ -1,0 +1,50 @@
+"""The two-host rig (``rig.py``) as a fixture: skipped, with the reason, where it cannot run.
+
+Host B gets a checkout of its own (the code linked from this one, its own ``out/``) and its
+own temporary folder (TMPDIR, so its run directories are not this host's): the two hosts
+share no file of a run, as two machines would not.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from . import rig as rigmod
+
+ROOT = Path(__file__).resolve().parents[2]
+CODE_SKIP = {".git", "out", ".pytest_cache", ".mypy_cache", ".ruff_cache", ".hypothesis"}
+
+
+@dataclass
+class TwoHosts:
+    rig: rigmod.Rig
+    checkout_b: Path  # the checkout's path on B
+    tmp_b: Path  # B's TMPDIR: its /tmp/regolab-<uid> is there
+
+
+def _checkout_for_b(dest: Path) -> Path:
+    dest.mkdir(parents=True)
+    for entry in ROOT.iterdir():
+        if entry.name not in CODE_SKIP:
+            (dest / entry.name).symlink_to(entry)
+    (dest / "out").mkdir()
+    return dest
+
+
+@pytest.fixture(scope="session")
+def two_hosts(tmp_path_factory):
+    reason = rigmod.why_not()
+    if reason:
+        pytest.skip(f"two-host rig: {reason}")
+    folder = tmp_path_factory.mktemp("hosts")
+    tmp_b = folder / "tmp_b"
+    tmp_b.mkdir()
+    checkout = _checkout_for_b(folder / "checkout_b")
+    r = rigmod.start(folder / "rig", env_b={"TMPDIR": str(tmp_b)})
+    try:
+        yield TwoHosts(r, checkout, tmp_b)
+    finally:
+        r.close()
