@@ -180,7 +180,7 @@ SCHEMAS: dict[str, Schema] = {
     ),
     "pass_complete": Schema(1, {"pass_id": str, "n_items": int, "what": str}),
     # an item a stage could not do: ``retry`` False when another attempt would fail the same
-    # way (bad input), ``final`` True when the stage gives it up (nodes/failures.py)
+    # way (bad input), ``final`` True when the stage gives it up (nodes/lib/failures.py)
     "work_failed": Schema(
         1,
         {
@@ -209,20 +209,8 @@ SCHEMAS: dict[str, Schema] = {
         {"height": ("float32", 2)},
         optional=frozenset({"height"}),
     ),
-    "tile": Schema(
-        1,
-        {
-            "name": str,
-            "path": str,
-            "crs": str,
-            "bounds": list,
-            "resolution": NUM,
-            "priority": int,
-        },
-    ),
     "tiles_ready": Schema(1, {"index_path": str, "n_tiles": int}),
     # lander camera
-    "lander_pose_command": Schema(1, {"t": NUM, "request_id": int}, POSE_ARRAYS),
     "lander_image": Schema(
         1,
         {
@@ -233,12 +221,7 @@ SCHEMAS: dict[str, Schema] = {
         },
         {"image": ("uint16", 2), "range": ("float32", 2), **POSE_ARRAYS},
     ),
-    # runtime
-    "heartbeat": Schema(
-        1, {"node": str, "pid": int, "state": str, "uptime_s": NUM, "topics": list}
-    ),
-    "log_record": Schema(1, {"node": str, "level": str, "message": str}),
-    # request/reply of node.service / node.call: ``body`` is the service's own dict
+    # runtime: request/reply of node.service / node.call: ``body`` is the service's own dict
     "service_request": Schema(1, {"service": str, "request_id": int, "body": dict}),
     "service_reply": Schema(
         1,

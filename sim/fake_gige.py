@@ -116,7 +116,7 @@ def unavailable_reason() -> str:
     if shutil.which(FAKE) is None:
         return f"{FAKE} not found (Debian package aravis-tools; `make setup` installs it)"
     try:
-        from nodes.camera.aravis import load_aravis
+        from nodes.lib.aravis import load_aravis
 
         load_aravis()
     except Exception as e:  # the reason is the message: shown as the skip reason

@@ -31,8 +31,8 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
-from nodes import datasets
-from nodes.geotiff import Raster, read_raster, write_raster
+from nodes.lib import datasets
+from nodes.lib.geotiff import Raster, read_raster, write_raster
 
 MOON_RADIUS = 1737400.0
 POLAR_CRS = "IAU_2015:30135"

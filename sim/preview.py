@@ -91,7 +91,7 @@ def main(argv=None) -> int:
     ap.add_argument("--station", type=int, default=None, help="default: the middle one")
     ap.add_argument("--width", type=int, default=None, help="shrink the hillshades to this width")
     a = ap.parse_args(argv)
-    from nodes.camera.debayer import bayer_to_gray_half
+    from nodes.lib.debayer import bayer_to_gray_half
     from sim.scenario import Scenario
 
     out = Path(a.out_dir)

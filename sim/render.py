@@ -9,7 +9,7 @@ ray height minus surface height to 1e-6 of a cell, so hits are exact to far belo
 Pixels follow OpenCV: pixel centres at integer coordinates, ``K`` and ``dist`` (k1 k2 p1 p2
 k3) as ``cv2.projectPoints``; a pixel's ray is found by inverting the distortion with
 fixed-point iterations (OpenCV's scheme, run to convergence), so a rendered point appears
-exactly where ``nodes.calibration.project`` puts it. Each pixel averages ``ss x ss``
+exactly where ``nodes.lib.calibration.project`` puts it. Each pixel averages ``ss x ss``
 sub-pixel rays (box filter of the pixel area), which with the band-limited radiance of the
 terrain keeps the images free of aliasing.
 
@@ -25,7 +25,7 @@ import math
 import numba as nb
 import numpy as np
 
-from nodes.lander_camera.raycast import slab
+from nodes.lib.rays import slab
 
 BLOCK = 16
 

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nodes.calibration import CameraModel, Rig
+from nodes.lib.calibration import CameraModel, Rig
 
 #: scale -> (bin length, bin width, cameras, sensor width, height, extra stations at each end)
 SCALES = {
@@ -110,12 +110,12 @@ def make_rig(
             )
         )
     # space the row by the narrowest real footprint (distortion included) for the overlap
-    from nodes.scan_plan import _inner_interval, camera_footprint
+    from nodes.lib.scan_plan import camera_footprint, inner_interval
 
     widths = []
     for c in cams:
         R, C = c.nominal_pose(0.0)
-        lo, hi = _inner_interval(
+        lo, hi = inner_interval(
             camera_footprint(c.K, c.dist, R, C, c.width, c.height, sand_level), 1
         )
         widths.append(hi - lo)

@@ -39,8 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
-from nodes.calibration import CameraModel, save_calibration
-from nodes.scan_plan import camera_footprint, make_plan, save_plan
+from nodes.lib.calibration import CameraModel, save_calibration
+from nodes.lib.scan_plan import camera_footprint, make_plan, save_plan
 from sim.render import HeightfieldCaster, sensor_image
 from sim.rig import SCALES, make_perturbations, make_rig
 
@@ -273,7 +273,7 @@ class Scenario:
 
     def write_truth(self, out_dir) -> None:
         """The truth files listed in the module docstring, under ``out_dir/truth``."""
-        from nodes.geotiff import Raster, write_raster
+        from nodes.lib.geotiff import Raster, write_raster
 
         d = Path(out_dir) / "truth"
         d.mkdir(parents=True, exist_ok=True)

@@ -35,7 +35,7 @@ import numba as nb
 import numpy as np
 from scipy import ndimage
 
-from nodes import datasets
+from nodes.lib import datasets
 
 KEPLER = str(datasets.KEPLER)
 
@@ -616,7 +616,7 @@ def make_terrain(
         _scatter_craters(t, rng, box, 15.0, 0.02, min(0.3, 0.2 * size), sites)
         _scatter_stones(t, rng, box, 5.0, sites)
     elif model == 5:
-        from nodes.geotiff import read_raster
+        from nodes.lib.geotiff import read_raster
 
         dem = read_raster(dem_path or KEPLER, scale=dem_scale)
         relief = 0.3 * min(1.0, size / 4.0) + 0.05 if relief is None else relief

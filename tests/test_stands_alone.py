@@ -12,9 +12,9 @@ def test_a_clone_finds_every_dataset_inside_itself(tmp_path):
     clone = tmp_path / "alone" / "regolab"  # no shared/ beside it
     subprocess.run(["git", "clone", "-q", "--depth", "1", f"file://{ROOT}", str(clone)], check=True)
     code = (
-        "import nodes.datasets as d, pathlib, sys; "
+        "import nodes.lib.datasets as d, pathlib, sys; "
         "root = pathlib.Path.cwd().resolve(); "
-        "ps = [d.KEPLER, d.TEDDY / 'im2.png', d.TEDDY / 'disp2.pgm', d.VENDOR_EDS]; "
+        "ps = [d.KEPLER, d.TEDDY / 'im2.png', d.TEDDY / 'disp2.pgm', d.VENDOR_EDS, d.DRIVE_EDS]; "
         "bad = [str(p) for p in ps if not p.is_file() or root not in p.resolve().parents]; "
         "print(bad); sys.exit(1 if bad else 0)"
     )

@@ -23,7 +23,7 @@ import numpy as np
 from nodes.runtime import Node
 
 PARAMS = {
-    "backend": (str, "sim"),  # sim | folder | genicam
+    "backend": (str, "genicam"),  # folder | genicam | MODULE:CLASS (sim.camera:SimCamera)
     "model": (int, 3),
     "seed": (int, 1),
     "scale": (str, "small"),
@@ -32,7 +32,7 @@ PARAMS = {
     "calibration": (str, ""),  # nominal poses, sizes, serials; sim: the scenario's rig if empty
     "cameras": (list, []),  # genicam: the calibration's cameras to use (empty: all)
     "retries": (int, 2),
-    "inject_timeouts": (int, 0),  # sim only: the first n captures time out (tests)
+    "inject_timeouts": (int, 0),  # sim.camera only: the first n captures time out (tests)
     "send_bayer": (bool, True),
     # genicam (Aravis; harvesters when `producer`, a GenTL .cti file, is given)
     "producer": (str, ""),
@@ -170,9 +170,9 @@ class Recovery:
 
 
 def main(argv=None) -> int:
-    from nodes.calibration import CalibrationError, load_calibration
     from nodes.camera.backends import CameraError, make_backend
-    from nodes.camera.debayer import half_gray8
+    from nodes.lib.calibration import CalibrationError, load_calibration
+    from nodes.lib.debayer import half_gray8
 
     node = Node("camera", PARAMS, argv)
     p = node.params
@@ -183,7 +183,10 @@ def main(argv=None) -> int:
         node.log.error("%s", e)
         return 2
     if rig is None:
-        rig = backend.scenario.rig
+        rig = getattr(backend, "rig", None)
+    if rig is None:
+        node.log.error("backend %s has no rig of its own: give calibration", p["backend"])
+        return 2
     cams = {c: rig.camera(c) for c in backend.cameras}
     frames_out = node.output("frames")
     events_out = node.output("events")
@@ -295,7 +298,7 @@ def record_failure(station: int, err: str, attempts: int) -> None:
     the report (the motion node holds the beam there: a fault)."""
     import os
 
-    from nodes.failures import FailureLog
+    from nodes.lib.failures import FailureLog
 
     if os.environ.get("REGOLAB_OUT"):
         try:

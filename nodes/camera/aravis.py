@@ -23,31 +23,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from nodes.camera.backends import CameraError, CameraTimeout
+from nodes.lib.aravis import AravisUnavailable, load_aravis
 
 
 class CameraLost(CameraError):
     """A camera does not answer on its control channel (unplugged, powered off, crashed)."""
-
-
-def load_aravis():
-    """The ``Aravis`` 0.8 module; ``CameraError`` saying what to install when it is absent."""
-    try:
-        import gi
-    except ImportError:
-        raise CameraError(
-            "genicam backend: PyGObject is not installed (pip install "
-            "'PyGObject<3.51', with Debian's libgirepository1.0-dev and "
-            "libcairo2-dev; `make setup` does it)"
-        ) from None
-    try:
-        gi.require_version("Aravis", "0.8")
-        from gi.repository import Aravis
-    except (ValueError, ImportError) as e:
-        raise CameraError(
-            f"genicam backend: the Aravis 0.8 typelib is not installed "
-            f"(Debian: apt-get install gir1.2-aravis-0.8; {e})"
-        ) from None
-    return Aravis
 
 
 @dataclass(frozen=True)
@@ -362,7 +342,10 @@ class AravisBackend:
         settings: GigeSettings,
         log: logging.Logger | None = None,
     ):
-        self.A = load_aravis()
+        try:
+            self.A = load_aravis()
+        except AravisUnavailable as e:
+            raise CameraError(str(e)) from None
         self.log = log or logging.getLogger("camera.aravis")
         self.serials, self.sizes, self.s = dict(serials), dict(sizes), settings
         self.cameras = list(serials)

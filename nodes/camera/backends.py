@@ -3,9 +3,11 @@
 Each backend has ``cameras`` (names, in rig order) and ``capture(camera, station,
 x_measured) -> dict(bayer=(H, W) raw uint8/uint16, exposure_us, gain)``; a capture that
 does not complete raises ``CameraTimeout`` (retried by the node), anything else
-``CameraError``. The genicam backend on Aravis (``nodes/camera/aravis.py``) also has
-``capture_all`` (every camera triggered together) and ``reconnect``, and its shots carry
-the camera's serial, pixel format, Bayer pattern, trigger time and device frame id.
+``CameraError``. A backend named ``MODULE:CLASS`` is any such class, made with the node's
+parameters (the simulation's is ``sim.camera:SimCamera``, launch/pel_scan.toml). The genicam
+backend on Aravis (``nodes/camera/aravis.py``) also has ``capture_all`` (every camera
+triggered together) and ``reconnect``, and its shots carry the camera's serial, pixel format,
+Bayer pattern, trigger time and device frame id.
 """
 
 from __future__ import annotations
@@ -16,39 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-
-class CameraError(RuntimeError):
-    """A camera backend cannot start or a capture failed; the message says which and why."""
-
-
-class CameraTimeout(CameraError):
-    """A capture did not complete in time (may succeed when retried)."""
-
-
-class SimBackend:
-    """Renders through ``sim.scenario.Scenario``: the TRUE pose of the station, i.e. with
-    the beam's perturbation and the measured axis positions, as the real rig would see."""
-
-    def __init__(
-        self, model: int, seed: int, scale: str, cache_dir: str = "", inject_timeouts: int = 0
-    ):
-        from sim.scenario import Scenario
-
-        self.scenario = Scenario(model=model, seed=seed, scale=scale, cache_dir=cache_dir or None)
-        self.cameras = list(self.scenario.rig.names)
-        self._timeouts_left = int(inject_timeouts)  # test hook: the first n captures time out
-
-    def capture(self, camera: str, station: int, x_measured) -> dict:
-        if self._timeouts_left > 0:
-            self._timeouts_left -= 1
-            raise CameraTimeout(f"{camera}: simulated capture timeout")
-        f = self.scenario.render(camera, station, x_measured)
-        return {
-            "bayer": f["bayer"],
-            "exposure_us": float(f["exposure_us"]),
-            "gain": float(f["gain"]),
-        }
-
+from nodes.lib.cameras import CameraError, CameraTimeout, load_backend
 
 _NAME = re.compile(r"^(\d+)_(.+)\.(png|pgm|tif|tiff)$", re.IGNORECASE)
 
@@ -180,14 +150,8 @@ def make_backend(params: dict, rig=None, log=None):
     """The backend named by ``params["backend"]``; ``rig`` the calibration (genicam: cameras,
     sizes, serials)."""
     kind = params["backend"]
-    if kind == "sim":
-        return SimBackend(
-            params["model"],
-            params["seed"],
-            params["scale"],
-            params["cache_dir"],
-            params["inject_timeouts"],
-        )
+    if ":" in kind:
+        return load_backend(kind, params)
     if kind == "folder":
         return FolderBackend(params["folder"])
     if kind == "genicam":
@@ -210,4 +174,4 @@ def make_backend(params: dict, rig=None, log=None):
         )
         sizes = {c: (rig.camera(c).width, rig.camera(c).height) for c in serials}
         return AravisBackend(serials, sizes, s, log)
-    raise CameraError(f"unknown camera backend {kind!r} (sim | folder | genicam)")
+    raise CameraError(f"unknown camera backend {kind!r} (folder | genicam | MODULE:CLASS)")

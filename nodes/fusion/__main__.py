@@ -86,7 +86,7 @@ def load_grid(params: dict):
         return DemGrid.from_dict(params["grid"]), None
     if not params["plan"]:
         raise FusionError("give the DEM grid: parameter 'plan' (plan.json) or 'grid'")
-    from nodes.scan_plan import load_plan
+    from nodes.lib.scan_plan import load_plan
 
     plan = load_plan(params["plan"])
     return DemGrid.from_dict(plan.dem_grid), tuple(plan.usable_area)
@@ -95,7 +95,7 @@ def load_grid(params: dict):
 def load_base(params: dict):
     """(base Raster, coarse global Raster or None): files, ``sim.lunar``'s, or synthetic."""
     from nodes.fusion import blend
-    from nodes.geotiff import read_raster
+    from nodes.lib.geotiff import read_raster
 
     coarse = read_raster(params["global_dem"]) if params["global_dem"] else None
     if params["base"] or params["base_kind"] == "file":
@@ -154,8 +154,8 @@ def make_include(params: dict, out: Path, usable, log):
 
 
 def main(argv=None) -> int:
-    from nodes.failures import summary, too_many
     from nodes.fusion.session import FusionSession
+    from nodes.lib.failures import summary, too_many
     from nodes.runtime import Node, registry
     from nodes.runtime.watchdog import Progress, end_run
 

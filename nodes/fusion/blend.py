@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from nodes.geotiff import Raster, write_raster
+from nodes.lib.geotiff import Raster, write_raster
 
 DEFAULTS = {
     "scale": 100.0,  # bin metres -> lunar metres (3 mm -> 0.3 m)

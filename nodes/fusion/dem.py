@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from nodes.geotiff import Raster
+from nodes.lib.geotiff import Raster
 
 
 class FusionError(ValueError):
@@ -61,7 +61,7 @@ class DemGrid:
         Accepts ``{x0, y_top, res, rows, cols}``, or bounds ``{xmin, ymin, xmax, ymax, res}``
         (``resolution`` for ``res``, ``y0`` for the bottom edge ``ymin``).
         """
-        if hasattr(d, "_asdict"):  # nodes.scan_plan.DemGrid
+        if hasattr(d, "_asdict"):  # nodes.lib.scan_plan.DemGrid
             d = d._asdict()
         if not isinstance(d, dict):
             raise FusionError(f"dem_grid must be a mapping, got {type(d).__name__}")

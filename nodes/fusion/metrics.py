@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from nodes.geotiff import Raster
+from nodes.lib.geotiff import Raster
 
 
 def _array(a) -> np.ndarray:

@@ -14,7 +14,7 @@ arrays) and writes the files of a run (``nodes/README.md``):
 Each depth map is fused once per pass (deduplicated by ``pair_id``); a pass is complete when
 the scheduler's ``pass_complete`` has announced ``n_items`` and that many distinct pairs are in,
 or failed: a depth map refused or a depth file unreadable is recorded in
-``<out>/failures/fusion.json`` (``nodes.failures``) and, when it is one of the pairs the pass
+``<out>/failures/fusion.json`` (``nodes.lib.failures``) and, when it is one of the pairs the pass
 announced (``pass_complete.json``), counts as done, so the pass completes without it.
 
 Catching up after a respawn: ``ingest_files`` reads the depth files the matchers write before
@@ -36,7 +36,6 @@ from pathlib import Path
 
 import numpy as np
 
-from nodes.failures import FailureLog
 from nodes.fusion.dem import (
     DemGrid,
     FusedDem,
@@ -46,7 +45,8 @@ from nodes.fusion.dem import (
     ortho_heights,
     write_png,
 )
-from nodes.geotiff import write_raster
+from nodes.lib.failures import FailureLog
+from nodes.lib.geotiff import write_raster
 
 INPUTS_FILE = "pel_dem_inputs.json"
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from nodes.fusion.dem import DemGrid
-from nodes.geotiff import Raster
+from nodes.lib.geotiff import Raster
 
 
 @dataclass

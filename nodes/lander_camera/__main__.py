@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from nodes.geotiff import RasterError
 from nodes.lander_camera.scene import SceneError
+from nodes.lib.geotiff import RasterError
 from nodes.runtime import Node
 
 PARAMS = {
@@ -310,7 +310,7 @@ def record_failure(index: str, e: Exception) -> None:
     """A tile set that cannot be loaded, in ``$REGOLAB_OUT/failures/`` for the report."""
     import os
 
-    from nodes.failures import FailureLog
+    from nodes.lib.failures import FailureLog
 
     if os.environ.get("REGOLAB_OUT"):
         try:

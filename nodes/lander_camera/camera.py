@@ -66,7 +66,7 @@ class PinholeCamera:
 
     def project(self, R: np.ndarray, C: np.ndarray, X: np.ndarray) -> np.ndarray:
         """Scene points (N, 3) -> pixels (N, 2) with the distortion."""
-        from nodes.calibration import project
+        from nodes.lib.calibration import project
 
         return project(self.K, self.dist, R, C, X)
 

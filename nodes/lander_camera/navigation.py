@@ -30,7 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from nodes.geotiff import read_raster, write_raster
+from nodes.lib.geotiff import read_raster, write_raster
 
 
 def bin_coords(site: dict, X: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -25,7 +25,8 @@ from numba import njit, prange, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-INF = 1e300
+from nodes.lib.rays import INF, slab
+
 _POW2 = 2.0 ** np.arange(64)  # cell sizes of the levels (no division per step)
 _IPOW2 = 2.0 ** -np.arange(64.0)
 
@@ -205,23 +206,6 @@ def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy,
         if level < K:
             level += 1
     return -1.0, 0, 0.0, 0.0, it
-
-
-@njit(cache=True, inline="always")
-def slab(o, d, lo, hi):
-    """The ray parameters (t_in, t_out) between which o + t d lies in [lo, hi] (one axis);
-    (-INF, INF) for a ray parallel to the slab inside it, (INF, -INF) outside it.
-
-    Shared with the testbed's renderer (``sim.render``); numba's cache does not follow a
-    change here into its callers in other files: clear their caches if it ever changes.
-    """
-    if d != 0.0:
-        a = (lo - o) / d
-        b = (hi - o) / d
-        return min(a, b), max(a, b)
-    if lo <= o <= hi:
-        return -INF, INF
-    return INF, -INF
 
 
 @njit(cache=True, inline="always")

@@ -32,8 +32,8 @@ from pathlib import Path
 import numpy as np
 from numba import njit, prange
 
-from nodes.geotiff import read_raster
-from nodes.jsondoc import read_document
+from nodes.lib.geotiff import read_raster
+from nodes.lib.jsondoc import read_document
 
 from .horizon import lit_fraction
 

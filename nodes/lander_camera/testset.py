@@ -18,8 +18,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from nodes.datasets import KEPLER  # noqa: E402
-from nodes.geotiff import Raster, read_raster, write_raster
+from nodes.lib.datasets import KEPLER  # noqa: E402
+from nodes.lib.geotiff import Raster, read_raster, write_raster
 
 KEPLER_SITE = (2000.0, -2000.0)  # on Kepler's floor, metres in the file's CRS
 

@@ -15,11 +15,11 @@ from __future__ import annotations
 import logging
 import sys
 import time
-from pathlib import Path
 
+from nodes.lib.datasets import DRIVE_EDS
 from nodes.runtime import Node
 
-EDS_DEFAULT = str(Path(__file__).resolve().parents[2] / "sim" / "drive" / "regolab_drive.eds")
+EDS_DEFAULT = str(DRIVE_EDS)
 
 PARAMS = {
     "interface": (str, "remote"),
@@ -115,7 +115,7 @@ class MotionNode:
                 raise ValueError(f"param travel must be [min, max] in metres, got {p['travel']}")
             return float(p["travel"][0]), float(p["travel"][1])
         if p["plan"]:
-            from nodes.scan_plan import load_plan
+            from nodes.lib.scan_plan import load_plan
 
             length = getattr(load_plan(p["plan"]), "bin_length", None)
             if length:
@@ -331,7 +331,7 @@ class MotionNode:
             raise ValueError(
                 "no plan: give {'stations': [...]} or {'plan': path} or the plan param"
             )
-        from nodes.scan_plan import load_plan
+        from nodes.lib.scan_plan import load_plan
 
         return list(load_plan(path).stations)
 

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import canopen
 from canopen.profiles.p402 import BaseNode402
 
-from nodes.motion import cia402 as c
+from nodes.lib import cia402 as c
 
 log = logging.getLogger("motion.axis")
 
@@ -242,7 +242,8 @@ class Axis(BaseNode402):
                 raise MotionError(
                     f"axis {self.name} (node {self.id}): no free {kind.upper()}PDO with room for "
                     f"{len(required)} objects ({', '.join(f'0x{i:04X}' for i, _ in required)}) for "
-                    f"the {role} PDO; the EDS has {kind.upper()}PDOs with {sorted(free[kind].values())} entries"
+                    f"the {role} PDO; the EDS has {kind.upper()}PDOs with "
+                    f"{sorted(free[kind].values())} entries"
                 )
             n = fits[0]
             room = free[kind].pop(n)
@@ -311,7 +312,7 @@ class Axis(BaseNode402):
             ):
                 self._write(index, sub, v)
             self._map_pdos()
-        except canopen.SdoError as e:
+        except (canopen.SdoAbortedError, canopen.SdoCommunicationError) as e:
             raise MotionError(
                 f"axis {self.name} (node {self.id}): configuration over SDO failed: {e}"
             ) from None

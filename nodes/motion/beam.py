@@ -14,7 +14,7 @@ import logging
 import time
 from dataclasses import dataclass
 
-from nodes.motion import cia402 as c
+from nodes.lib import cia402 as c
 from nodes.motion.axis import Axis, MotionError
 from nodes.motion.watchdog import Fault, FaultWatch
 
@@ -343,8 +343,8 @@ def open_beam(
     """
     import canopen
 
+    from nodes.lib.canbus import RxGate, open_bus
     from nodes.motion.axis import AxisSettings
-    from nodes.motion.canbus import RxGate, open_bus
     from nodes.motion.sync import SyncProducer
 
     settings = settings or AxisSettings()
@@ -358,7 +358,7 @@ def open_beam(
         ax.check_dictionary()  # an unusable EDS is refused before the bus is touched
     network.connect()
     gate = RxGate(network)
-    from nodes.motion.heartbeat import HeartbeatProducer
+    from nodes.lib.heartbeat import HeartbeatProducer
 
     # the drives watch the master's heartbeat (0x1016): if this process dies, they stop
     network.master_heartbeat = HeartbeatProducer(

@@ -14,7 +14,7 @@ import logging
 import threading
 from dataclasses import dataclass
 
-from nodes.motion import cia402 as c
+from nodes.lib import cia402 as c
 
 log = logging.getLogger("motion.watchdog")
 

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nodes.calibration import load_calibration
+from nodes.lib.calibration import load_calibration
 from nodes.orientation.pipeline import (
     Frame,
     OrientParams,
@@ -58,7 +58,7 @@ PARAMS = {
 
 
 def main(argv=None) -> int:
-    from nodes.failures import FailureLog
+    from nodes.lib.failures import FailureLog
     from nodes.runtime.watchdog import Progress
 
     node = Node("orientation", PARAMS, argv)
@@ -76,7 +76,7 @@ def main(argv=None) -> int:
         threads=p["threads"],
     )
     if p["plan"]:
-        from nodes.scan_plan import load_plan
+        from nodes.lib.scan_plan import load_plan
 
         plan = load_plan(p["plan"])
         op.z_ref, op.relief = plan.nominal_height, plan.relief
@@ -153,7 +153,7 @@ def main(argv=None) -> int:
 
 def _finish(node, poses, frames, preview, cams, op, out, failures, progress) -> bool:
     """The final adjustment; False when too many frames failed (the run is ended)."""
-    from nodes.failures import summary, too_many
+    from nodes.lib.failures import summary, too_many
     from nodes.runtime.watchdog import end_run
 
     progress.update(f"the final adjustment of {len(frames)} frames")

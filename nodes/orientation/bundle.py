@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 import pycolmap
 
-from nodes.calibration import CameraModel
+from nodes.lib.calibration import CameraModel
 
 
 @dataclass

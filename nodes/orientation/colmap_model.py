@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from nodes.calibration import CameraModel
+from nodes.lib.calibration import CameraModel
 from nodes.orientation.bundle import rig_reconstruction, sensor_from_rig
 
 

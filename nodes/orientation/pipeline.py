@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from nodes.calibration import CameraModel
+from nodes.lib.calibration import CameraModel
 from nodes.orientation.bundle import bundle_adjust, pose_covariance
 from nodes.orientation.foerstner import foerstner_points
 from nodes.orientation.matching import lsm_refine, ncc_match

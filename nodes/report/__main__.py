@@ -108,7 +108,7 @@ def write_early(out: str, stamps: dict, extra: dict) -> None:
     import os
     from pathlib import Path
 
-    from nodes.failures import read_failures
+    from nodes.lib.failures import read_failures
 
     path = Path(out) / "report.json"
     tmp = path.with_name("." + path.name + ".part")

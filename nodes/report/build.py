@@ -6,7 +6,7 @@ the orientation errors (``nodes.orientation.evaluate.pose_errors``) against ``tr
 the error maps and a contact sheet of the descent, and writes ``report.json`` and
 ``report.html`` beside them (atomically). Missing pieces are reported as missing, not
 invented: a run that stopped early still gets a report of what it has. Every item a stage
-gave up (``<out>/failures/``, ``nodes.failures``) is listed under ``failures`` (stage,
+gave up (``<out>/failures/``, ``nodes.lib.failures``) is listed under ``failures`` (stage,
 pass, item, reason, attempts).
 """
 
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nodes.geotiff import RasterError, read_raster
+from nodes.lib.geotiff import RasterError, read_raster
 
 
 def _write_text(path: Path, text: str) -> None:
@@ -309,7 +309,7 @@ def build_report(
     tl = timeline(out / "timeline.png", rep["timings_s"])
     if tl is not None:
         pictures["stage timeline"] = tl
-    from nodes.failures import read_failures
+    from nodes.lib.failures import read_failures
 
     rep["failures"] = read_failures(out)
     rep["targets"] = target_rows(rep)

@@ -402,7 +402,7 @@ class _Views:
         from nodes.viewer.views import views
 
         if msg.type == "camera_frame" and self.rig is None and self.calibration:
-            from nodes.calibration import CalibrationError, load_calibration
+            from nodes.lib.calibration import CalibrationError, load_calibration
 
             try:
                 self.rig = load_calibration(self.calibration)

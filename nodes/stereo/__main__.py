@@ -64,7 +64,7 @@ def match_params(p: dict):
 def z_range(p: dict) -> tuple[float, float]:
     z, relief = p["nominal_height"], p["relief"]
     if p["plan"]:
-        from nodes.scan_plan import load_plan
+        from nodes.lib.scan_plan import load_plan
 
         plan = load_plan(p["plan"])
         z, relief = plan.nominal_height, plan.relief

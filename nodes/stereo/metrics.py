@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from nodes.datasets import TEDDY  # noqa: E402
+from nodes.lib.datasets import TEDDY  # noqa: E402
 
 
 def load_teddy(folder: str | Path = TEDDY) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

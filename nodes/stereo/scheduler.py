@@ -12,7 +12,7 @@ before the message, as ``<out>/depth/<pass_id>/pass_complete.json`` with its pai
 Failed pairs: a replica's failure with ``retry`` False (bad input) is not sent again; one
 with ``retry`` True and a job not answered within ``timeout_s`` are sent again until the
 job has had ``max_attempts`` attempts. A pair given up is recorded in
-``<out>/failures/stereo.json`` (``nodes.failures``) and the pass completes without it. When
+``<out>/failures/stereo.json`` (``nodes.lib.failures``) and the pass completes without it. When
 a pass completes with more than ``max_failed_fraction`` of its pairs failed, the node ends
 the run (exit 1, ``nodes.runtime.watchdog.end_run``) naming the stage and the failures.
 
@@ -66,8 +66,8 @@ PARAMS = {
 
 
 def main(argv=None) -> int:
-    from nodes.calibration import load_calibration
-    from nodes.failures import FailureLog, summary, too_many
+    from nodes.lib.calibration import load_calibration
+    from nodes.lib.failures import FailureLog, summary, too_many
     from nodes.runtime import Node
     from nodes.runtime.watchdog import Progress, end_run
     from nodes.stereo.depth_files import write_pass_complete

@@ -98,7 +98,7 @@ def main(argv=None) -> int:
             if ev.kind != "input":
                 continue
             if ev.msg.type == "camera_frame" and rig is None and p["calibration"]:
-                from nodes.calibration import CalibrationError, load_calibration
+                from nodes.lib.calibration import CalibrationError, load_calibration
 
                 try:
                     rig = load_calibration(p["calibration"])

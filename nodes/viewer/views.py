@@ -273,7 +273,7 @@ def views(
     msg, topic: str, stamp_ns: int, rig=None, max_px: int = 0, bayer: bool = True
 ) -> list[View]:
     """The views of the regolab message ``msg`` received on ``topic`` at ``stamp_ns`` (ns
-    since the epoch): see the module's table. ``rig`` (``nodes.calibration.Rig``) adds the
+    since the epoch): see the module's table. ``rig`` (``nodes.lib.calibration.Rig``) adds the
     camera calibrations; ``max_px`` > 0 shrinks images to that longer side (the live view);
     ``bayer`` false leaves the full-resolution mosaic out."""
     f, a, t = msg.fields, msg.arrays, msg.type
@@ -344,7 +344,7 @@ def mosaic_encoding(pattern: str | None, dtype) -> str:
 def _frame_views(f: dict, a: dict, stamp_ns: int, rig, max_px: int, bayer: bool) -> list[View]:
     cam = f["camera"]
     x = float(f["x_axis"])
-    # the beam frame is the bin frame shifted along x by the axis position (nodes/calibration.py)
+    # the beam frame is the bin frame shifted along x by the axis position (nodes/lib/calibration.py)
     R, C = np.asarray(a["R"]), np.asarray(a["C"], np.float64) - (x, 0.0, 0.0)
     out = [
         _at(

@@ -6,9 +6,10 @@ import argparse
 import logging
 import signal
 import sys
-from pathlib import Path
 
-EDS_DEFAULT = str(Path(__file__).with_name("regolab_drive.eds"))
+from nodes.lib.datasets import DRIVE_EDS
+
+EDS_DEFAULT = str(DRIVE_EDS)
 
 PARAMS = {
     "interface": (str, "remote"),
@@ -24,7 +25,7 @@ PARAMS = {
 
 
 def _run(params: dict, log) -> SimDrive:
-    from nodes.motion.canbus import open_bus
+    from nodes.lib.canbus import open_bus
     from sim.drive.node import SimDrive
 
     bus = open_bus(params["interface"], params["channel"], stamp_frames=True)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from nodes.motion import cia402 as c
+from nodes.lib import cia402 as c
 
 
 @dataclass

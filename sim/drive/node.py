@@ -32,8 +32,8 @@ from pathlib import Path
 import canopen
 from canopen import objectdictionary as odm
 
-from nodes.motion.canbus import stamped
-from nodes.motion.heartbeat import HeartbeatProducer
+from nodes.lib.canbus import stamped
+from nodes.lib.heartbeat import HeartbeatProducer
 from sim.drive.clock import Timeline
 from sim.drive.model import DriveModel, Params
 

@@ -369,7 +369,7 @@ def bench_with_stereo():
     """The DEM from real stereo depth maps (nodes.stereo on sim frames, true poses): the
     chain's accuracy at this point, and the stereo depth error in its own geometry."""
     try:
-        from nodes.camera.debayer import bayer_to_gray_half
+        from nodes.lib.debayer import bayer_to_gray_half
         from nodes.stereo.matcher import match_pair
         from nodes.stereo.pairs import along_track_pairs
         from sim.scenario import Scenario

@@ -20,8 +20,8 @@ sys.path.insert(0, str(ROOT))
 import can  # noqa: E402
 import canopen  # noqa: E402
 
+from nodes.lib.canbus import open_bus  # noqa: E402
 from nodes.motion.beam import Arrived, Homed, open_beam  # noqa: E402
-from nodes.motion.canbus import open_bus  # noqa: E402
 from tests.motion.mo_helpers import OUR_EDS, Procs  # noqa: E402
 
 N_SDO = 300

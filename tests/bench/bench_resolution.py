@@ -32,10 +32,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from nodes.camera.debayer import bayer_to_gray_half  # noqa: E402
 from nodes.fusion.dem import DemGrid, MedianAccumulator, ortho_heights  # noqa: E402
 from nodes.fusion.metrics import KEEPS_AT_MM, dem_metrics, resolution_figures  # noqa: E402
-from nodes.geotiff import Raster  # noqa: E402
+from nodes.lib.debayer import bayer_to_gray_half  # noqa: E402
+from nodes.lib.geotiff import Raster  # noqa: E402
 from nodes.stereo.__main__ import PARAMS as STEREO_PARAMS  # noqa: E402
 from nodes.stereo.__main__ import match_params
 from nodes.stereo.matcher import match_pair  # noqa: E402

@@ -80,7 +80,7 @@ def testbed_pair():
     if cache.is_file():
         z = np.load(cache, allow_pickle=True)
         return list(z["pairs"])
-    from nodes.camera.debayer import bayer_to_gray_half
+    from nodes.lib.debayer import bayer_to_gray_half
     from nodes.stereo.rectify import rectify_pair
     from sim.scenario import Scenario
 

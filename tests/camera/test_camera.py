@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from nodes.camera.__main__ import capture_station
-from nodes.camera.backends import CameraError, FolderBackend, SimBackend
-from nodes.camera.debayer import bayer_to_gray_half
+from nodes.camera.backends import CameraError, FolderBackend, make_backend
+from nodes.lib.debayer import bayer_to_gray_half
 
 ROOT = Path(__file__).resolve().parents[2]
 log = logging.getLogger("test")
@@ -72,8 +72,18 @@ def test_genicam_without_calibration_or_producer_file_fails_at_start_with_a_clea
     assert p.returncode == 2 and "GenTL producer file not found" in p.stderr, p.stderr[-2000:]
 
 
+def test_a_backend_named_by_the_launch_file_that_cannot_be_found_is_named():
+    with pytest.raises(CameraError, match="sim.camera:NoSuchCamera"):
+        make_backend({"backend": "sim.camera:NoSuchCamera"})
+    with pytest.raises(CameraError, match="no_such_module"):
+        make_backend({"backend": "no_such_module:Camera"})
+
+
 def test_sim_timeouts_are_retried_then_reported():
-    b = SimBackend(3, 1, "small", inject_timeouts=1)
+    b = make_backend(
+        {"backend": "sim.camera:SimCamera", "model": 3, "seed": 1, "scale": "small"}
+        | {"inject_timeouts": 1}
+    )
     shots, err = capture_station(b, ["cam0"], 0, [b.scenario.plan.stations[0]] * 2, 1, log)
     assert not err and shots[0][1]["bayer"].shape == (480, 640)
     b._timeouts_left = 3
@@ -84,9 +94,9 @@ def test_sim_timeouts_are_retried_then_reported():
 def test_acquire_launch_records_every_frame_once(tmp_path):
     """The whole simulated acquisition; a recorder started by hand gets the same frames."""
     from messages import decode
-    from nodes.motion.canbus import wait_tcp
+    from nodes.lib.canbus import wait_tcp
+    from nodes.lib.scan_plan import load_plan
     from nodes.runtime.record import read_messages
-    from nodes.scan_plan import load_plan
     from tests.motion.mo_helpers import env, free_port
 
     out, run = tmp_path / "out", tmp_path / "run"

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from nodes.camera.aravis import CameraError, CameraLost, GigeSettings, frame_id_newer, pixel_layout
-from nodes.camera.debayer import half_gray8
+from nodes.lib.debayer import half_gray8
 from sim import fake_gige as fg
 
 log = logging.getLogger("test")
@@ -429,8 +429,8 @@ def test_acquire_genicam_launch_triggers_every_camera_inside_each_halted_window(
     2 % of its packets; every frame once, whole (the ramp of its own frame id), of the right
     size, format and serial, exposed while the beam stood still."""
     from messages import decode
+    from nodes.lib.scan_plan import load_plan
     from nodes.runtime.record import read_messages
-    from nodes.scan_plan import load_plan
     from tests.motion.mo_helpers import env, free_port
 
     ROOT = fg.__file__.rsplit("/sim/", 1)[0]

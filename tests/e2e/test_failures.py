@@ -13,7 +13,7 @@ import signal
 import pytest
 
 from nodes.fusion.metrics import dem_metrics
-from nodes.geotiff import read_raster
+from nodes.lib.geotiff import read_raster
 
 from .runs import Run, free_port
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from nodes.fusion.metrics import dem_metrics
-from nodes.geotiff import read_raster
+from nodes.lib.geotiff import read_raster
 
 from .runs import Run, free_port
 

@@ -13,7 +13,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from nodes.geotiff import read_raster
+from nodes.lib.geotiff import read_raster
 
 from .runs import Run, free_port
 from .test_pel_scan import SMALL
@@ -133,7 +133,7 @@ def test_the_final_dem_and_every_tile_are_cloud_optimized_geotiffs(record):
 
 
 def test_a_depth_maps_point_cloud_lies_on_the_true_terrain(record):
-    from nodes.products import depth_points
+    from nodes.report.products import depth_points
 
     out, _ = record
     truth = read_raster(out / "truth" / "height.tif")

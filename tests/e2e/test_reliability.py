@@ -15,7 +15,7 @@ import pytest
 
 from messages import encode
 from nodes.fusion.metrics import dem_metrics
-from nodes.geotiff import read_raster
+from nodes.lib.geotiff import read_raster
 from nodes.stereo import depth_files as df
 
 from .runs import Run, free_port

@@ -18,7 +18,7 @@ import pytest
 
 from messages import decode, encode
 from nodes.fusion.metrics import dem_metrics
-from nodes.geotiff import read_raster
+from nodes.lib.geotiff import read_raster
 from nodes.runtime.record import McapRecorder, read_messages
 
 from .runs import ROOT, Run, free_port

@@ -5,12 +5,12 @@ import json
 import numpy as np
 import pytest
 
-from nodes import datasets
 from nodes.fusion import blend as B
 from nodes.fusion import synthetic as S
 from nodes.fusion.dem import DemGrid
 from nodes.fusion.metrics import inclusion_metrics, normal_angle_deg, plane_gradient
-from nodes.geotiff import read_raster, write_raster
+from nodes.lib import datasets
+from nodes.lib.geotiff import read_raster, write_raster
 
 LAT, LON = -89.4427, -137.3979
 CRS = "IAU_2015:30135"

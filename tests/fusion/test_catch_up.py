@@ -9,7 +9,7 @@ import pytest
 from nodes.fusion.dem import DemGrid
 from nodes.fusion.metrics import dem_metrics
 from nodes.fusion.session import FusionSession
-from nodes.geotiff import read_raster
+from nodes.lib.geotiff import read_raster
 from nodes.stereo import depth_files as df
 
 from .test_node import GRID, depth_messages
@@ -80,7 +80,7 @@ def test_files_of_an_earlier_run_into_the_same_folder_are_ignored(tmp_path):
 
 
 def test_an_unreadable_depth_file_is_a_failure_and_the_pass_completes_without_it(tmp_path):
-    from nodes.failures import read_failures
+    from nodes.lib.failures import read_failures
 
     grid = DemGrid.from_dict(GRID)
     prev, truth = depth_messages("preview")

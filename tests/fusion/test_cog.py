@@ -5,7 +5,7 @@ import numpy as np
 import rasterio
 from rio_cogeo.cogeo import cog_validate
 
-from nodes.geotiff import Raster, read_raster, write_raster
+from nodes.lib.geotiff import Raster, read_raster, write_raster
 
 
 def test_a_lunar_tile_as_a_cog_is_valid_and_keeps_crs_and_heights(tmp_path):

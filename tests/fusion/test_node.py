@@ -10,13 +10,13 @@ from pathlib import Path
 
 import numpy as np
 
-from nodes import datasets
 from nodes.fusion import synthetic as S
 from nodes.fusion.__main__ import make_include
 from nodes.fusion.dem import DemGrid
 from nodes.fusion.metrics import dem_metrics
 from nodes.fusion.session import FusionSession
-from nodes.geotiff import read_raster
+from nodes.lib import datasets
+from nodes.lib.geotiff import read_raster
 
 ROOT = Path(__file__).resolve().parents[2]
 BX, BY = 0.45, 0.36

@@ -18,7 +18,7 @@ from nodes.fusion.metrics import (
     transfer_at,
     transfer_curve,
 )
-from nodes.geotiff import Raster, read_raster, write_raster
+from nodes.lib.geotiff import Raster, read_raster, write_raster
 from sim.scenario import Scenario
 
 

@@ -9,7 +9,6 @@ import pytest
 from rasterio.crs import CRS
 from rasterio.warp import transform
 
-from nodes.geotiff import Raster
 from nodes.lander_camera.camera import PinholeCamera, look_at
 from nodes.lander_camera.descent import render_descent
 from nodes.lander_camera.frames import (
@@ -24,6 +23,7 @@ from nodes.lander_camera.render import Renderer
 from nodes.lander_camera.scene import Layer, build_scene
 from nodes.lander_camera.testset import add_craters, resample, taper
 from nodes.lander_camera.trajectory import descent
+from nodes.lib.geotiff import Raster
 
 POLAR = "IAU_2015:30135"  # south polar stereographic, Moon 2015 sphere
 GEO = "IAU_2015:30100"

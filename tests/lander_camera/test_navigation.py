@@ -7,13 +7,13 @@ import json
 
 import numpy as np
 
-from nodes.geotiff import Raster, read_raster, write_raster
 from nodes.lander_camera.camera import PinholeCamera
 from nodes.lander_camera.navigation import bin_coords, evaluate, truth_tiles
 from nodes.lander_camera.render import Renderer
 from nodes.lander_camera.scene import load_scene
 from nodes.lander_camera.testset import make_tileset
 from nodes.lander_camera.trajectory import descent
+from nodes.lib.geotiff import Raster, read_raster, write_raster
 
 
 def test_truth_tiles_put_the_true_terrain_in_the_site(tmp_path):

@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from nodes.geotiff import Raster
 from nodes.lander_camera.camera import PinholeCamera, look_at
 from nodes.lander_camera.render import Renderer
 from nodes.lander_camera.scene import Layer, build_scene
 from nodes.lander_camera.testset import add_craters, resample, taper
+from nodes.lib.geotiff import Raster
 
 
 def crater_scene(sun_az=135.0, sun_el=20.0, site_bump=0.0, curvature=True):

@@ -10,12 +10,12 @@ import threading
 import time
 from pathlib import Path
 
-from nodes import datasets
+from nodes.lib import datasets
 from tests.runtime.rt_helpers import wait_for  # noqa: F401  (the tests import it from here)
 
 ROOT = Path(__file__).resolve().parents[2]
 PY = sys.executable
-OUR_EDS = str(ROOT / "sim" / "drive" / "regolab_drive.eds")
+OUR_EDS = str(datasets.DRIVE_EDS)
 VENDOR_EDS = str(datasets.VENDOR_EDS)
 # fast axes keep the tests short: 1 m/s, 2 m/s^2
 FAST = ["-p", "velocity=1.0", "-p", "acceleration=4.0", "-p", "homing_velocity=1.0"]
@@ -74,7 +74,7 @@ class Procs:
         return p
 
     def hub(self):
-        from nodes.motion.canbus import wait_tcp
+        from nodes.lib.canbus import wait_tcp
 
         p = self.start(
             "hub",

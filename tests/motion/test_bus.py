@@ -5,7 +5,8 @@ import time
 import canopen
 import pytest
 
-from nodes.motion.canbus import open_bus
+from nodes.lib.canbus import open_bus
+from nodes.motion.axis import Axis, AxisSettings, MotionError
 from tests.motion.mo_helpers import OUR_EDS, VENDOR_EDS, Procs
 
 
@@ -53,5 +54,25 @@ def test_unknown_object_is_an_sdo_abort(procs):
         with pytest.raises(canopen.SdoAbortedError) as e:
             node.sdo.upload(0x5FFF, 0)
         assert e.value.code == 0x06020000
+    finally:
+        net.disconnect()
+
+
+def test_a_drive_gone_during_configuration_is_a_motion_error(procs):
+    """The SDO client's timeout while the master configures a drive that has died is a
+    MotionError naming the axis (the error the beam's boot reports), not an AttributeError."""
+    procs.drive("drive", 7)
+    ax = Axis("a", 7, OUR_EDS, AxisSettings())
+    net = canopen.Network(open_bus("remote", procs.channel))
+    net.add_node(ax)
+    net.connect()
+    try:
+        deadline = time.monotonic() + 10
+        while ax.heartbeat_t is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert ax.heartbeat_t is not None, "the drive never sent a heartbeat"
+        procs.kill("drive")
+        with pytest.raises(MotionError, match=r"axis a \(node 7\): configuration over SDO failed"):
+            ax.configure()
     finally:
         net.disconnect()

@@ -5,7 +5,7 @@ import random
 
 import pytest
 
-from nodes.motion import cia402 as c
+from nodes.lib import cia402 as c
 from sim.drive.clock import Timeline
 from sim.drive.model import DriveModel, Params
 

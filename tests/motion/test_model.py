@@ -2,7 +2,7 @@
 
 import pytest
 
-from nodes.motion import cia402 as c
+from nodes.lib import cia402 as c
 from sim.drive.model import DriveModel, Params, profile_step
 
 

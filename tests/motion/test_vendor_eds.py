@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from nodes import datasets
+from nodes.lib import datasets
 from tests.motion import scenarios as sc
 from tests.motion.mo_helpers import Procs, wait_for
 

@@ -42,7 +42,7 @@ def render_scan(model: int, seed: int = 1, scale: str = "small"):
     """A simulated scan rendered as the orientation sees it: (scenario, frames with nominal
     poses at half resolution, true R (F, 3, 3), true C (F, 3) metres, axis x (F,) metres,
     half-resolution cameras by name)."""
-    from nodes.camera.debayer import bayer_to_gray_half
+    from nodes.lib.debayer import bayer_to_gray_half
     from nodes.orientation.pipeline import Frame
     from sim.scenario import Scenario
 

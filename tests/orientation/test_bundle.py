@@ -3,7 +3,7 @@ stations' poses from the nominal start, keep the calibration's scale and drop ou
 
 import numpy as np
 
-from nodes.calibration import project
+from nodes.lib.calibration import project
 from nodes.orientation.bundle import bundle_adjust
 from nodes.orientation.evaluate import pose_errors
 

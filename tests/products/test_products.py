@@ -6,8 +6,8 @@ import sys
 import numpy as np
 import open3d as o3d
 
-from nodes.geotiff import Raster, write_raster
-from nodes.products import depth_points, height_mesh, raster_mesh, write_mesh, write_points
+from nodes.lib.geotiff import Raster, write_raster
+from nodes.report.products import depth_points, height_mesh, raster_mesh, write_mesh, write_points
 from nodes.stereo.depth_files import write_depth_file
 
 
@@ -48,7 +48,7 @@ def test_a_depth_map_becomes_points_on_the_surface_it_saw(tmp_path):
     # the principal point looks at the point below the camera
     assert np.allclose(P[:, :2].mean(0), C[:2] + [0, -10 * 1.2 / 300 / 2], atol=1e-6)
     r = subprocess.run(
-        [sys.executable, "-m", "nodes.products", "points", str(f), "--out", str(tmp_path / "pc")],
+        [sys.executable, "-m", "nodes.report.products", "points", str(f), "--out", str(tmp_path / "pc")],
         capture_output=True,
         text=True,
         timeout=120,
@@ -62,7 +62,7 @@ def test_bad_input_is_named(tmp_path):
     bad = tmp_path / "x.npz"
     np.savez(bad, a=np.zeros(2))
     r = subprocess.run(
-        [sys.executable, "-m", "nodes.products", "points", str(bad), "--out", str(tmp_path)],
+        [sys.executable, "-m", "nodes.report.products", "points", str(bad), "--out", str(tmp_path)],
         capture_output=True,
         text=True,
         timeout=120,

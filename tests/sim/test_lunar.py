@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from nodes.geotiff import read_raster
+from nodes.lib.geotiff import read_raster
 from sim import lunar
 
 

@@ -5,10 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from nodes.scan_plan import (
+from nodes.lib.scan_plan import (
     PlanError,
-    _inner_interval,
     camera_footprint,
+    inner_interval,
     load_plan,
     make_plan,
     save_plan,
@@ -24,7 +24,7 @@ def full():
 
 def _interval(cam, x, axis):
     R, C = cam.nominal_pose(x)
-    return _inner_interval(
+    return inner_interval(
         camera_footprint(cam.K, cam.dist, R, C, cam.width, cam.height, 0.0), axis
     )
 

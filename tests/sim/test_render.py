@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from nodes.calibration import project
-from nodes.camera.debayer import bayer_to_gray_half
+from nodes.lib.calibration import project
+from nodes.lib.debayer import bayer_to_gray_half
 from sim.render import HeightfieldCaster
 from sim.terrain import bake_radiance
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from nodes import datasets
+from nodes.lib import datasets
 from sim.terrain import crater_profile, make_terrain
 
 EXT, SEC = (-0.1, -0.1, 1.3, 1.1), (0.0, 0.0, 1.2, 1.0)
@@ -45,7 +45,7 @@ def test_model_features(model):
 
 
 def test_model5_follows_the_given_dem():
-    from nodes.geotiff import read_raster
+    from nodes.lib.geotiff import read_raster
 
     t = make_terrain(5, 1, EXT, SEC, res=0.002)
     dem = read_raster(datasets.KEPLER, scale=0.5)

@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from nodes.calibration import load_calibration
-from nodes.geotiff import read_raster
-from nodes.scan_plan import load_plan
+from nodes.lib.calibration import load_calibration
+from nodes.lib.geotiff import read_raster
+from nodes.lib.scan_plan import load_plan
 from sim.rig import make_perturbations, make_rig
 from sim.scenario import Scenario
 

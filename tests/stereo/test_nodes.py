@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nodes.calibration import CameraModel, Rig, save_calibration
+from nodes.lib.calibration import CameraModel, Rig, save_calibration
 from tests.stereo import synthetic as S
 
 ROOT = Path(__file__).resolve().parents[2]

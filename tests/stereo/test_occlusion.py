@@ -11,8 +11,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from nodes.camera.debayer import bayer_to_gray_half
 from nodes.fusion.dem import backproject
+from nodes.lib.debayer import bayer_to_gray_half
 from nodes.stereo.__main__ import PARAMS, match_params
 from nodes.stereo.matcher import match_pair
 

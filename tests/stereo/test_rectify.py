@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from nodes.calibration import project
+from nodes.lib.calibration import project
 from nodes.stereo.matcher import match_pair
 from nodes.stereo.rectify import rectify_pair
 from tests.stereo import synthetic as S

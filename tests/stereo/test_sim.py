@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from nodes.camera.debayer import bayer_to_gray_half
+from nodes.lib.debayer import bayer_to_gray_half
 from nodes.stereo.matcher import match_pair
 
 

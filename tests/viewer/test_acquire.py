@@ -15,7 +15,7 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from messages import decode, pack_frames
-from nodes.calibration import load_calibration
+from nodes.lib.calibration import load_calibration
 from nodes.runtime import Subscriber, registry
 from nodes.runtime.record import read_messages
 

@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from messages.codec import Header, Message
-from nodes.calibration import CameraModel, Rig, project
+from nodes.lib.calibration import CameraModel, Rig, project
 from nodes.viewer.views import downscale, scaled_K, schema_data, views
 
 from .foxglove_client import protobuf_class

@@ -1,8 +1,8 @@
 """Products for external renderers, on request: a height raster as a triangle mesh and a depth
 map's points as a point cloud, both PLY (open3d), in the raster's or the bin frame (metres).
 
-    python -m nodes.products mesh out/pel/tiles/site.tif site.ply [--step 2]
-    python -m nodes.products points out/pel/depth/refined/*.npz --out clouds/
+    python -m nodes.report.products mesh out/pel/tiles/site.tif site.ply [--step 2]
+    python -m nodes.report.products points out/pel/depth/refined/*.npz --out clouds/
 
 A mesh has one vertex per valid cell centre (every ``step``-th) and two triangles per square
 of four valid vertices; a cloud has one point per valid depth pixel, gray from the matched
@@ -47,8 +47,8 @@ def height_mesh(
 
 
 def raster_mesh(path: str | os.PathLike, step: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """The mesh of a GeoTIFF height raster (``nodes.geotiff``), every ``step``-th cell."""
-    from nodes.geotiff import read_raster
+    """The mesh of a GeoTIFF height raster (``nodes.lib.geotiff``), every ``step``-th cell."""
+    from nodes.lib.geotiff import read_raster
 
     if step < 1:
         raise ProductError(f"{path}: step must be >= 1, got {step}")
@@ -110,7 +110,7 @@ def write_points(path: str | os.PathLike, P: np.ndarray, gray: np.ndarray | None
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m nodes.products", description=__doc__.split("\n\n")[0]
+        prog="python -m nodes.report.products", description=__doc__.split("\n\n")[0]
     )
     sp = ap.add_subparsers(dest="cmd", required=True)
     m = sp.add_parser("mesh", help="a height GeoTIFF as a PLY triangle mesh")

@@ -10,7 +10,7 @@ File format (``plan.json``, written by ``save_plan``, read by ``load_plan``)::
      "bin_length": 6.0, "bin_width": 5.0, "overlap_along": 0.8, "step": 0.307,
      "footprint_along": 1.536, "overlap_across": 0.5}
 
-``dem_grid`` follows ``nodes.geotiff``: north-up (row 0 at ``y_top``), cell corners at
+``dem_grid`` follows ``nodes.lib.geotiff``: north-up (row 0 at ``y_top``), cell corners at
 integer multiples of ``res`` from (x0, y_top), centre of (row, col) at
 (x0 + (col + 0.5) res, y_top - (row + 0.5) res). ``usable_area`` is the part of the bin
 seen by at least ``min_views`` stations (so every point has a stereo partner on each side)
@@ -32,8 +32,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from nodes.calibration import Rig
-from nodes.jsondoc import read_document
+from nodes.lib.calibration import Rig
+from nodes.lib.jsondoc import read_document
 
 
 class PlanError(ValueError):
@@ -143,8 +143,8 @@ def make_plan(
         R, C = cam.nominal_pose(0.0)
         fps.append(camera_footprint(cam.K, cam.dist, R, C, cam.width, cam.height, z))
     # the along-track interval every camera sees whole (relative to the axis position)
-    lo_x = max(_inner_interval(fp, 0)[0] for fp in fps)
-    hi_x = min(_inner_interval(fp, 0)[1] for fp in fps)
+    lo_x = max(inner_interval(fp, 0)[0] for fp in fps)
+    hi_x = min(inner_interval(fp, 0)[1] for fp in fps)
     F = hi_x - lo_x
     if F <= 0:
         raise PlanError("the cameras' along-track footprints do not overlap")
@@ -162,7 +162,7 @@ def make_plan(
     ys = np.linspace(0.0, bin_width, 2001)
     seen = np.zeros(ys.shape, bool)
     for fp in fps:
-        y0, y1 = _inner_interval(fp, 1)
+        y0, y1 = inner_interval(fp, 1)
         seen |= (ys >= y0) & (ys <= y1)
     if not seen.all():
         # keep the widest contiguous covered run
@@ -198,7 +198,7 @@ def make_plan(
     )
 
 
-def _inner_interval(fp: np.ndarray, axis: int) -> tuple[float, float]:
+def inner_interval(fp: np.ndarray, axis: int) -> tuple[float, float]:
     """The interval along ``axis`` over which the footprint spans its whole other extent."""
     other = 1 - axis
     o = fp[:, other]
@@ -213,7 +213,7 @@ def _inner_interval(fp: np.ndarray, axis: int) -> tuple[float, float]:
 
 def _across_overlap(fps: list[np.ndarray]) -> float:
     """Smallest overlap fraction between across-track neighbours (0 for one camera)."""
-    iv = sorted(_inner_interval(fp, 1) for fp in fps)
+    iv = sorted(inner_interval(fp, 1) for fp in fps)
     if len(iv) < 2:
         return 0.0
     return float(min((a[1] - b[0]) / min(a[1] - a[0], b[1] - b[0]) for a, b in zip(iv, iv[1:])))

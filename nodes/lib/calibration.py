@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nodes.jsondoc import read_document
+from nodes.lib.jsondoc import read_document
 
 
 class CalibrationError(ValueError):
