@@ -1,19 +1,15 @@
-"""Publishers and subscribers of topics, with an explicit delivery policy per topic.
+"""Publishers and subscribers of topics: one class per delivery policy.
 
-Policies (``registry.POLICIES``):
+``Publisher(run_dir, topic, policy)`` and ``Subscriber(run_dir, topic, policy)`` make the class
+of the topic's policy (``registry.POLICIES``; given, else the launch file's or the registered
+publishers', else ``lossless``). Each class's docstring says what it delivers, what it drops and
+what blocks:
 
-- ``lossless``: XPUB with ``ZMQ_XPUB_NODROP``; when a subscriber's queue is full the sender
-  waits (throttled), nothing is dropped. Before each send the publisher also waits until every
-  live subscriber registered in the run directory (and, before the first send, the number the
-  launcher expects) has connected, so that a message is not lost to a slow joiner.
-- ``latest``: PUB to SUB, both with ``ZMQ_CONFLATE``: each queue keeps only the newest
-  message, so the subscriber always gets the newest one and the last one sent arrives. CONFLATE holds whole single-frame messages, so a latest
-  message travels packed in one frame (``messages.pack_frames``, one copy at the sender).
-  Drops are the policy, not a fault.
-- ``work``: ROUTER/DEALER with credits, lossless and load-balanced: a replica asks for a
-  message when it is idle (its event loop polls) and the publisher hands each message to a
-  replica that asked, so a busy replica is never handed more work; the publisher waits while
-  no replica is free. ``flush`` waits until each replica has taken what it was given.
+- ``lossless``: ``LosslessPublisher`` / ``LosslessSubscriber``: every message to every
+  subscriber, the sender waits for slow ones (and for slow joiners).
+- ``latest``: ``LatestPublisher`` / ``LatestSubscriber``: the newest message; drops are the
+  policy, not a fault.
+- ``work``: ``WorkPublisher`` / ``WorkSubscriber``: each message to one idle replica.
 
 ZeroMQ delivers multipart messages whole, so a late subscriber never sees half a message, and a
 lossless publisher is never blocked by a subscriber that has not registered yet.
@@ -35,7 +31,7 @@ import threading
 import time
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zmq
 
@@ -43,11 +39,13 @@ from messages import DecodeError, Message, decode, encode, pack_frames, unpack_f
 
 from . import registry, shm
 
+if TYPE_CHECKING:
+    import numpy as np
+
 log = logging.getLogger("regolab.transport")
 
 LOSSLESS_HWM = 8  # messages per pipe and side; 8 x 6 MiB frames is already 48 MiB
-LATEST_HWM = 4
-WORK_HWM = 1
+WORK_QUEUE = 1000  # work: messages queued per replica on either side (credits bound them)
 EOS = b"\xc1EOS"  # 0xc1 never starts a msgpack value: cannot be a message header
 EOS_ACK = b"\x02ACK"
 CREDIT = b"\x01C"  # work: a replica asks for one message (+ its shared-memory token and pid)
@@ -66,7 +64,7 @@ class TransportError(RuntimeError):
 
 
 def context() -> zmq.Context:
-    ctx = zmq.Context.instance()
+    ctx: zmq.Context = zmq.Context.instance()
     global _flush_registered
     if not _flush_registered:
         _flush_registered = True
@@ -77,8 +75,8 @@ def context() -> zmq.Context:
 def _flush_at_exit() -> None:
     """Deliver what lossless sockets still queue before the process ends: without this the
     ZeroMQ I/O thread dies with the interpreter and the last messages of a run are lost.
-    Each socket keeps its own linger (10 s lossless, 0 latest), so this is bounded."""
-    ctx = zmq.Context.instance()
+    Each socket keeps its own linger (60 s lossless and work, 0 latest), so this is bounded."""
+    ctx: zmq.Context = zmq.Context.instance()
     for auth in list(_authenticators.values()):
         try:
             auth.stop()
@@ -107,6 +105,28 @@ def _check_policy(policy: str, topic: str) -> str:
             f"topic {topic!r}: unknown policy {policy!r} (one of {', '.join(registry.POLICIES)})"
         )
     return policy
+
+
+def _check_topic(topic: Any) -> str:
+    if not isinstance(topic, str) or not topic or topic.startswith("/"):
+        raise TransportError(f"bad topic name {topic!r}")
+    return topic
+
+
+def _check_class_policy(obj: Publisher | Subscriber, policy: str | None) -> None:
+    """A policy class made directly (``LatestPublisher(...)``) with another policy named."""
+    if policy and policy != obj.policy:
+        _check_policy(policy, obj.topic)
+        raise TransportError(
+            f"topic {obj.topic!r}: {type(obj).__name__} carries policy {obj.policy!r}, "
+            f"not {policy!r} (Publisher(...) / Subscriber(...) choose the class)"
+        )
+
+
+def _nbytes(frames: list) -> int:
+    return sum(
+        len(f) if isinstance(f, (bytes, memoryview)) else getattr(f, "nbytes", 0) for f in frames
+    )
 
 
 def _key_file(keys: Path, name: str) -> Path:
@@ -156,8 +176,11 @@ def _client_curve(sock: zmq.Socket, keys: Path, server_key: str | None) -> None:
     sock.curve_serverkey = server_key.encode()
 
 
+# -- publishers ------------------------------------------------------------------------------
+
+
 class Publisher:
-    """Publishes messages on one topic.
+    """Publishes messages on one topic; ``Publisher(...)`` makes the class of its policy.
 
     ``Publisher(run_dir, topic, policy=None, node="", bind=None, keys=None, insecure=False,
     expect=0, hwm=None)``: ``policy`` defaults to the launch file's for the topic, else
@@ -165,6 +188,19 @@ class Publisher:
     sets it from the launch file). ``send(type, fields=, arrays=, sim_time=, frame_id=)``
     returns the sequence number; ``send_frames(frames)`` republishes encoded frames as they are.
     """
+
+    policy = ""  # each subclass's
+    linger_ms = 60_000  # close() flushes this long
+    uses_shm = True  # large frames over ipc:// travel in shared memory
+
+    def __new__(
+        cls, run_dir: str | os.PathLike | None, topic: str, policy: str | None = None, **_: Any
+    ) -> Publisher:
+        if cls is Publisher:
+            _check_topic(topic)
+            policy = policy or registry.topic_policy(registry.resolve_run_dir(run_dir), topic)
+            cls = PUBLISHERS[_check_policy(policy or "lossless", topic)]
+        return super().__new__(cls)
 
     def __init__(
         self,
@@ -180,13 +216,9 @@ class Publisher:
         hwm: int | None = None,
         stop_event: threading.Event | None = None,
     ):
-        if not isinstance(topic, str) or not topic or topic.startswith("/"):
-            raise TransportError(f"bad topic name {topic!r}")
+        self.topic = _check_topic(topic)
+        _check_class_policy(self, policy)
         self.run_dir = registry.resolve_run_dir(run_dir)
-        self.topic = topic
-        self.policy = _check_policy(
-            policy or registry.topic_policy(self.run_dir, topic) or "lossless", topic
-        )
         self.node = node or f"pid{os.getpid()}"
         self.seq = 0
         self.sent = 0
@@ -198,32 +230,11 @@ class Publisher:
         self._sub_check = 0.0
         self._registered = 0
         self._given_up = -1
-        self._token = os.urandom(8)
-        self.before_send = None  # the node's hook: a node that sends is up (see Node.output)
-        self._acks = 0
+        self.before_send: Any = None  # the node's hook: a node that sends is up (Node.output)
         self._stop = stop_event or threading.Event()
-        ctx = context()
-        self._credits: collections.deque = collections.deque()
-        self._given: dict[bytes, int] = {}  # work: replica -> messages not yet taken
-        if self.policy == "work":
-            sock = ctx.socket(zmq.ROUTER)
-            sock.router_mandatory = 1  # a replica gone: an error, not a silent drop
-            hwm = 1000 if hwm is None else hwm
-        elif self.policy == "lossless":
-            sock = ctx.socket(zmq.XPUB)
-            sock.setsockopt(zmq.XPUB_VERBOSER, 1)  # every (un)subscription: count the subscribers
-            sock.setsockopt(zmq.XPUB_NODROP, 1)
-            hwm = LOSSLESS_HWM if hwm is None else hwm
-        else:
-            # CONFLATE (PUB, not XPUB, supports it): the queue to each subscriber holds the newest
-            # message only, so the last one sent is never the one dropped
-            sock = ctx.socket(zmq.PUB)
-            sock.conflate = 1
-            hwm = 1
-            self._monitor = sock.get_monitor_socket(zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED)
-        sock.sndhwm = hwm
+        sock = self._make_socket(context(), hwm)
         sock.rcvhwm = 1000
-        sock.linger = 60_000 if self.policy != "latest" else 0  # close() flushes this long
+        sock.linger = self.linger_ms
         sock.sndtimeo = 100  # blocking sends wake up to check for stop and new subscribers
         server_key = None
         if bind is None:
@@ -232,7 +243,7 @@ class Publisher:
             if keys:
                 server_key = _serve_curve(sock, Path(keys))
             elif not insecure:
-                sock.close(0)
+                self._close_socket(sock)
                 raise TransportError(
                     f"topic {topic!r}: refusing to bind {bind} (not loopback) without CURVE keys; "
                     f"give keys (regolab keys DIR) or set insecure = true"
@@ -240,7 +251,7 @@ class Publisher:
         try:
             sock.bind(bind)
         except zmq.ZMQError as e:
-            sock.close(0)
+            self._close_socket(sock)
             raise TransportError(f"topic {topic!r}: cannot bind {bind}: {e}") from None
         self.endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT).replace("0.0.0.0", "127.0.0.1")
         self.socket = sock
@@ -251,12 +262,18 @@ class Publisher:
             / f"{os.getpid()}-{next(_counter)}.json"
         )
         self._server_key = server_key
-        self._work_tokens: dict[bytes, bytes] = {}  # work: replica -> its shared-memory token
-        self.pool = None
+        self.pool: shm.SegmentPool | None = None
         shm_dir = shm.shm_dir()
-        if self.endpoint.startswith("ipc://") and self.policy != "latest" and shm_dir is not None:
+        if self.endpoint.startswith("ipc://") and self.uses_shm and shm_dir is not None:
             self.pool = shm.SegmentPool(shm_dir, shm.segment_prefix(self.run_dir))
         self._register()
+
+    def _make_socket(self, ctx: zmq.Context, hwm: int | None) -> zmq.Socket:
+        raise NotImplementedError
+
+    def _close_socket(self, sock: zmq.Socket) -> None:
+        """A socket that could not be bound."""
+        sock.close(0)
 
     def _register(self) -> None:
         registry.write_json(
@@ -275,59 +292,8 @@ class Publisher:
     # -- subscriber accounting -------------------------------------------------------------
 
     def _drain_subscriptions(self) -> None:
-        if self.policy == "latest":
-            from zmq.utils.monitor import recv_monitor_message
-
-            while self._monitor.poll(0):
-                ev = recv_monitor_message(self._monitor)["event"]
-                self._n_subs += (
-                    1 if ev == zmq.EVENT_ACCEPTED else -1 if ev == zmq.EVENT_DISCONNECTED else 0
-                )
-            return
-        if self.policy == "work":
-            while True:
-                try:
-                    ident, what = self.socket.recv_multipart(zmq.NOBLOCK)[:2]
-                except zmq.Again:
-                    return
-                except ValueError:
-                    continue
-                if what[:2] == CREDIT:
-                    self._given[ident] = 0  # asking again: it has taken what it was given
-                    self._credits.append(ident)
-                    reader = shm.parse_reader(what, 2)
-                    if reader is not None and self.pool is not None:
-                        self._work_tokens[ident] = reader[0]
-                        self.pool.reader_joined(*reader)
-                elif what[:2] == shm.RELEASE:
-                    if self.pool is not None:
-                        self.pool.release(what)
-                elif what == BYE:
-                    self._given.pop(ident, None)
-                    self._credits = collections.deque(c for c in self._credits if c != ident)
-                    self._reader_left(ident)
-                self._n_subs = len(self._given)
-        while True:
-            try:
-                ev = self.socket.recv(zmq.NOBLOCK)
-            except zmq.Again:
-                return
-            if ev[1:2] == shm.TOKEN_TOPIC and ev[:1] in (b"\x00", b"\x01"):
-                # a Subscriber's second subscription names it for the shared-memory books
-                reader = shm.parse_reader(ev, 2)
-                if reader is not None and self.pool is not None:
-                    if ev[:1] == b"\x01":
-                        self.pool.reader_joined(*reader)
-                    else:
-                        self.pool.reader_left(reader[0])
-            elif ev[:1] == b"\x01":
-                self._n_subs += 1
-            elif ev[:1] == b"\x00":
-                self._n_subs = max(0, self._n_subs - 1)
-            elif ev == EOS_ACK + self._token:
-                self._acks += 1
-            elif ev[:2] == shm.RELEASE and self.pool is not None:
-                self.pool.release(ev)
+        """Take in what the subscribers sent upstream (non-blocking) and count them."""
+        raise NotImplementedError
 
     def _needed(self) -> int:
         now = time.monotonic()
@@ -341,8 +307,6 @@ class Publisher:
         count (no time limit) or the subscribers registered in the run dir (each new count
         waited for at most ``JOIN_WAIT_S``, so a subscriber that cannot connect, e.g. one
         without an authorised key, does not stop the topic)."""
-        if self.policy == "work":
-            return True
         deadline = None if timeout is None else time.monotonic() + timeout
         t0 = last_note = time.monotonic()
         while not self._stop.is_set():
@@ -418,100 +382,28 @@ class Publisher:
         """Publish already encoded frames (replay, forwarding); no re-encoding."""
         if self.before_send is not None:
             self.before_send()
-        if self.policy == "lossless":
-            self.wait_for_subscribers()
-            self._expect = 0  # the launcher's count is a start-up barrier only
-        elif self.policy == "latest":
-            self._drain_subscriptions()
-            frames = [pack_frames(frames)]
-        if self.policy == "work":
-            self._send_work(frames)
-            return
-        wire = self.pool.put(frames, wait=self._wait_for_release) if self.pool is not None else None
-        while True:
-            try:
-                self.socket.send_multipart(wire or frames, copy=False)
-                break
-            except zmq.Again:
-                # queue full (lossless: a slow subscriber throttles us; work: no free replica)
-                if self._stop.is_set():
-                    if wire:
-                        self.pool.undo(wire)
-                    raise TransportError(
-                        f"topic {self.topic!r}: stopped while waiting to send"
-                    ) from None
-                if self.policy != "work":
-                    self._drain_subscriptions()
-                # wait for room instead of spinning: on 2 cores a spinning sender takes the
-                # CPU the subscriber needs to empty its queue
-                self.socket.poll(5, zmq.POLLOUT)
+        self._deliver(frames)
+
+    def _deliver(self, frames: list) -> None:
+        raise NotImplementedError
+
+    def _sent(self, frames: list) -> None:
         self.seq += 1
         self.sent += 1
-        self.bytes += sum(
-            len(f) if isinstance(f, (bytes, memoryview)) else getattr(f, "nbytes", 0)
-            for f in frames
-        )
+        self.bytes += _nbytes(frames)
 
     def free_replicas(self) -> int:
         """Work topics: the replicas that asked for a message and have none; while it is
         above 0 a ``send`` hands its message over at once instead of waiting. A producer
         that must keep taking its own inputs (a scheduler) sends only then."""
-        if self.policy != "work":
-            raise TransportError(
-                f"topic {self.topic!r}: free_replicas is for work topics, not {self.policy}"
-            )
-        self._drain_subscriptions()
-        return len({c for c in self._credits if c in self._given})
-
-    def _send_work(self, frames: list) -> None:
-        last_note = time.monotonic()
-        while True:
-            self._drain_subscriptions()
-            while self._credits:
-                ident = self._credits.popleft()
-                if ident not in self._given:
-                    continue
-                token = self._work_tokens.get(ident)
-                wire = (
-                    self.pool.put(frames, {token}, wait=self._wait_for_release)
-                    if self.pool is not None and token
-                    else None
-                )
-                try:
-                    self.socket.send_multipart([ident, *(wire or frames)], copy=False)
-                except zmq.ZMQError as e:
-                    if wire:
-                        self.pool.undo(wire)
-                    if e.errno != zmq.EHOSTUNREACH:
-                        raise
-                    self._given.pop(ident, None)  # that replica is gone: the next one
-                    self._reader_left(ident)
-                    continue
-                self._given[ident] += 1
-                self.seq += 1
-                self.sent += 1
-                self.bytes += sum(
-                    len(f) if isinstance(f, (bytes, memoryview)) else getattr(f, "nbytes", 0)
-                    for f in frames
-                )
-                return
-            if self._stop.is_set():
-                raise TransportError(
-                    f"topic {self.topic!r}: stopped while waiting for a free replica"
-                )
-            if time.monotonic() - last_note > 5:
-                log.info(
-                    "%s: waiting for a free replica on %s (%d known)",
-                    self.node,
-                    self.topic,
-                    len(self._given),
-                )
-                last_note = time.monotonic()
-            self.socket.poll(100, zmq.POLLIN)
+        raise TransportError(
+            f"topic {self.topic!r}: free_replicas is for work topics, not {self.policy}"
+        )
 
     def _wait_for_release(self) -> None:
         """Every shared-memory segment is taken: take in subscriber messages (releases among
         them) for up to ``SHM_WAIT_S``, or until one segment came back."""
+        assert self.pool is not None
         released = self.pool.released
         deadline = time.monotonic() + SHM_WAIT_S
         while self.pool.released == released and not self._stop.is_set():
@@ -520,11 +412,6 @@ class Publisher:
                 return
             self.socket.poll(max(1, int(left * 1000)), zmq.POLLIN)
             self._drain_subscriptions()
-
-    def _reader_left(self, ident: bytes) -> None:
-        token = self._work_tokens.pop(ident, None)
-        if token is not None and self.pool is not None:
-            self.pool.reader_left(token)
 
     def loan(self, shape, dtype="uint8") -> np.ndarray | None:
         """A writable array in shared memory (ipc topics) to fill and then send as one of a
@@ -561,32 +448,113 @@ class Publisher:
         return out
 
     def flush(self, timeout: float = 10.0) -> bool:
+        """Wait until every subscriber has taken every message sent so far (at most
+        ``timeout`` s); False if some did not."""
+        raise NotImplementedError
+
+    def close(self, linger: int | None = None) -> None:
+        """Unregister and close; what is sent is flushed first (``linger`` ms, default the
+        policy's ``linger_ms``)."""
+        registry.remove(self._reg)
+        if self.socket.closed:
+            return
+        if linger is None:
+            linger = self.linger_ms
+        flushed = True
+        if linger and linger > 0 and self.sent:
+            flushed = self.flush(linger / 1000)
+        self.socket.close(max(linger or 0, 0))
+        if self.pool is not None and flushed:
+            # every subscriber has its messages, so has mapped their segments: unlinking
+            # frees nothing it still reads. Not flushed: the launcher removes them at the end.
+            self.pool.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class LosslessPublisher(Publisher):
+    """``lossless``: every message reaches every subscriber connected when it is sent, in order.
+
+    Delivered: everything, to each connected subscriber (XPUB with ``ZMQ_XPUB_NODROP``).
+    Dropped: nothing; a subscriber that joins later gets the messages from then on.
+    Blocks: ``send`` while a subscriber's queue (``hwm`` messages per side, default
+    ``LOSSLESS_HWM``) is full, until it has room or the node is stopped (then
+    ``TransportError``); before each send until every live subscriber registered in the run dir
+    has connected (each new count waited for at most ``JOIN_WAIT_S``) and, before the first
+    send, the ``expect`` the launcher gave, so that no message is lost to a slow joiner.
+    ``flush`` / ``close`` until each subscriber acknowledged an end-of-stream marker: ZeroMQ
+    drops what a subscriber has not taken when the connection closes.
+    """
+
+    policy = "lossless"
+
+    def __init__(self, *args: Any, **kwargs: Any):
+        self._token = os.urandom(8)  # names this publisher's end-of-stream marker
+        self._acks = 0
+        super().__init__(*args, **kwargs)
+
+    def _make_socket(self, ctx: zmq.Context, hwm: int | None) -> zmq.Socket:
+        sock = ctx.socket(zmq.XPUB)
+        sock.setsockopt(zmq.XPUB_VERBOSER, 1)  # every (un)subscription: count the subscribers
+        sock.setsockopt(zmq.XPUB_NODROP, 1)
+        sock.sndhwm = LOSSLESS_HWM if hwm is None else hwm
+        return sock
+
+    def _drain_subscriptions(self) -> None:
+        while True:
+            try:
+                ev = self.socket.recv(zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            if ev[1:2] == shm.TOKEN_TOPIC and ev[:1] in (b"\x00", b"\x01"):
+                # a Subscriber's second subscription names it for the shared-memory books
+                reader = shm.parse_reader(ev, 2)
+                if reader is not None and self.pool is not None:
+                    if ev[:1] == b"\x01":
+                        self.pool.reader_joined(*reader)
+                    else:
+                        self.pool.reader_left(reader[0])
+            elif ev[:1] == b"\x01":
+                self._n_subs += 1
+            elif ev[:1] == b"\x00":
+                self._n_subs = max(0, self._n_subs - 1)
+            elif ev == EOS_ACK + self._token:
+                self._acks += 1
+            elif ev[:2] == shm.RELEASE and self.pool is not None:
+                self.pool.release(ev)
+
+    def _deliver(self, frames: list) -> None:
+        self.wait_for_subscribers()
+        self._expect = 0  # the launcher's count is a start-up barrier only
+        wire = self.pool.put(frames, wait=self._wait_for_release) if self.pool is not None else None
+        while True:
+            try:
+                self.socket.send_multipart(wire or frames, copy=False)
+                break
+            except zmq.Again:
+                # a slow subscriber's queue is full: it throttles us
+                if self._stop.is_set():
+                    if wire and self.pool is not None:
+                        self.pool.undo(wire)
+                    raise TransportError(
+                        f"topic {self.topic!r}: stopped while waiting to send"
+                    ) from None
+                self._drain_subscriptions()
+                # wait for room instead of spinning: on 2 cores a spinning sender takes the
+                # CPU the subscriber needs to empty its queue
+                self.socket.poll(5, zmq.POLLOUT)
+        self._sent(frames)
+
+    def flush(self, timeout: float = 10.0) -> bool:
         """Wait until every connected subscriber has taken every message sent so far.
 
-        Needed before a lossless publisher goes away: ZeroMQ drops what a subscriber has not
-        yet taken from its socket when the connection closes. Sends an end-of-stream marker
-        (never shown to applications) and waits for each subscriber's acknowledgement."""
-        if self.socket.closed or self.policy == "latest":
-            return True
-        if self.policy == "work":
-            deadline = time.monotonic() + timeout
-            stalled = time.monotonic() + JOIN_WAIT_S
-            left = sum(self._given.values())
-            while any(self._given.values()):
-                if sum(self._given.values()) < left:
-                    left, stalled = sum(self._given.values()), time.monotonic() + JOIN_WAIT_S
-                # a replica killed while holding a message never answers: give up when stalled
-                if time.monotonic() > min(deadline, stalled):
-                    log.warning(
-                        "%s: replicas of %s did not take %d message(s) within %.0f s",
-                        self.node,
-                        self.topic,
-                        sum(self._given.values()),
-                        timeout,
-                    )
-                    return False
-                self.socket.poll(100, zmq.POLLIN)
-                self._drain_subscriptions()
+        Sends an end-of-stream marker (never shown to applications) and waits for each
+        subscriber's acknowledgement."""
+        if self.socket.closed:
             return True
         self._drain_subscriptions()
         n = self._n_subs
@@ -627,41 +595,228 @@ class Publisher:
             self._drain_subscriptions()
         return True
 
+
+class LatestPublisher(Publisher):
+    """``latest``: each subscriber gets the newest message, and the last one sent arrives.
+
+    Delivered: the newest message at the time a subscriber takes one (PUB with
+    ``ZMQ_CONFLATE``: the queue to each subscriber holds one whole message), and the last
+    one sent to each subscriber connected when it was sent.
+    Dropped: every older message a subscriber has not taken yet (the policy, not a fault), and
+    what is queued when the publisher closes (linger 0).
+    Blocks: never; ``wait_for_subscribers`` only when asked. CONFLATE holds single-frame
+    messages, so a message travels packed in one frame (``messages.pack_frames``, one copy at
+    the sender), never in shared memory.
+    """
+
+    policy = "latest"
+    linger_ms = 0
+    uses_shm = False
+
+    def _make_socket(self, ctx: zmq.Context, hwm: int | None) -> zmq.Socket:
+        # CONFLATE (PUB, not XPUB, supports it): the queue to each subscriber holds the newest
+        # message only, so the last one sent is never the one dropped
+        sock = ctx.socket(zmq.PUB)
+        sock.conflate = 1
+        sock.sndhwm = 1
+        self._monitor = sock.get_monitor_socket(zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED)
+        return sock
+
+    def _close_socket(self, sock: zmq.Socket) -> None:
+        sock.disable_monitor()
+        self._monitor.close(0)
+        sock.close(0)
+
+    def _drain_subscriptions(self) -> None:
+        from zmq.utils.monitor import recv_monitor_message
+
+        while self._monitor.poll(0):
+            ev = recv_monitor_message(self._monitor)["event"]
+            self._n_subs += (
+                1 if ev == zmq.EVENT_ACCEPTED else -1 if ev == zmq.EVENT_DISCONNECTED else 0
+            )
+
+    def _deliver(self, frames: list) -> None:
+        self._drain_subscriptions()
+        packed = [pack_frames(frames)]
+        self.socket.send_multipart(packed, copy=False)  # a PUB socket never blocks
+        self._sent(packed)
+
+    def flush(self, timeout: float = 10.0) -> bool:
+        return True  # nothing to wait for: what is not taken is dropped by policy
+
     def close(self, linger: int | None = None) -> None:
-        """Unregister and close; a lossless topic is flushed first (``linger`` ms, default 60 s)."""
-        registry.remove(self._reg)
-        if self.socket.closed:
-            return
-        if self.policy == "latest":
+        if not self.socket.closed:
             self.socket.disable_monitor()
             self._monitor.close(0)
-        if linger is None:
-            linger = self.socket.linger
-        flushed = True
-        if linger and linger > 0 and self.sent:
-            flushed = self.flush(linger / 1000)
-        self.socket.close(max(linger or 0, 0))
-        if self.pool is not None and flushed:
-            # every subscriber has its messages, so has mapped their segments: unlinking
-            # frees nothing it still reads. Not flushed: the launcher removes them at the end.
-            self.pool.close()
+        super().close(linger)
 
-    def __enter__(self):
-        return self
 
-    def __exit__(self, *exc):
-        self.close()
+class WorkPublisher(Publisher):
+    """``work``: each message goes to exactly one replica, one that asked for work.
+
+    Delivered: every message, to one subscriber (a replica) that is idle: a replica asks for a
+    message when its event loop polls (a credit) and the publisher hands it one (ROUTER/DEALER),
+    so a busy replica is never handed more. A replica gone before the send: the next one.
+    Dropped: only a message a replica held when it was killed.
+    Blocks: ``send`` while no replica is free (``free_replicas`` says if one is), until one
+    asks or the node is stopped (then ``TransportError``); ``flush`` / ``close`` until each
+    replica has taken what it was given (given up after ``JOIN_WAIT_S`` without progress).
+    """
+
+    policy = "work"
+
+    def __init__(self, *args: Any, **kwargs: Any):
+        self._credits: collections.deque[bytes] = collections.deque()
+        self._given: dict[bytes, int] = {}  # replica -> messages not yet taken
+        self._work_tokens: dict[bytes, bytes] = {}  # replica -> its shared-memory token
+        super().__init__(*args, **kwargs)
+
+    def _make_socket(self, ctx: zmq.Context, hwm: int | None) -> zmq.Socket:
+        sock = ctx.socket(zmq.ROUTER)
+        sock.router_mandatory = 1  # a replica gone: an error, not a silent drop
+        sock.sndhwm = WORK_QUEUE if hwm is None else hwm
+        return sock
+
+    def _drain_subscriptions(self) -> None:
+        while True:
+            try:
+                ident, what = self.socket.recv_multipart(zmq.NOBLOCK)[:2]
+            except zmq.Again:
+                return
+            except ValueError:
+                continue
+            if what[:2] == CREDIT:
+                self._given[ident] = 0  # asking again: it has taken what it was given
+                self._credits.append(ident)
+                reader = shm.parse_reader(what, 2)
+                if reader is not None and self.pool is not None:
+                    self._work_tokens[ident] = reader[0]
+                    self.pool.reader_joined(*reader)
+            elif what[:2] == shm.RELEASE:
+                if self.pool is not None:
+                    self.pool.release(what)
+            elif what == BYE:
+                self._given.pop(ident, None)
+                self._credits = collections.deque(c for c in self._credits if c != ident)
+                self._reader_left(ident)
+            self._n_subs = len(self._given)
+
+    def wait_for_subscribers(self, n: int | None = None, timeout: float | None = None) -> bool:
+        return True  # a send waits for a free replica instead
+
+    def free_replicas(self) -> int:
+        self._drain_subscriptions()
+        return len({c for c in self._credits if c in self._given})
+
+    def _deliver(self, frames: list) -> None:
+        last_note = time.monotonic()
+        while True:
+            self._drain_subscriptions()
+            while self._credits:
+                ident = self._credits.popleft()
+                if ident not in self._given:
+                    continue
+                token = self._work_tokens.get(ident)
+                wire = (
+                    self.pool.put(frames, {token}, wait=self._wait_for_release)
+                    if self.pool is not None and token
+                    else None
+                )
+                try:
+                    self.socket.send_multipart([ident, *(wire or frames)], copy=False)
+                except zmq.ZMQError as e:
+                    if wire and self.pool is not None:
+                        self.pool.undo(wire)
+                    if e.errno != zmq.EHOSTUNREACH:
+                        raise
+                    self._given.pop(ident, None)  # that replica is gone: the next one
+                    self._reader_left(ident)
+                    continue
+                self._given[ident] += 1
+                self._sent(frames)
+                return
+            if self._stop.is_set():
+                raise TransportError(
+                    f"topic {self.topic!r}: stopped while waiting for a free replica"
+                )
+            if time.monotonic() - last_note > 5:
+                log.info(
+                    "%s: waiting for a free replica on %s (%d known)",
+                    self.node,
+                    self.topic,
+                    len(self._given),
+                )
+                last_note = time.monotonic()
+            self.socket.poll(100, zmq.POLLIN)
+
+    def _reader_left(self, ident: bytes) -> None:
+        token = self._work_tokens.pop(ident, None)
+        if token is not None and self.pool is not None:
+            self.pool.reader_left(token)
+
+    def flush(self, timeout: float = 10.0) -> bool:
+        """Wait until each replica has taken what it was given."""
+        if self.socket.closed:
+            return True
+        deadline = time.monotonic() + timeout
+        stalled = time.monotonic() + JOIN_WAIT_S
+        left = sum(self._given.values())
+        while any(self._given.values()):
+            if sum(self._given.values()) < left:
+                left, stalled = sum(self._given.values()), time.monotonic() + JOIN_WAIT_S
+            # a replica killed while holding a message never answers: give up when stalled
+            if time.monotonic() > min(deadline, stalled):
+                log.warning(
+                    "%s: replicas of %s did not take %d message(s) within %.0f s",
+                    self.node,
+                    self.topic,
+                    sum(self._given.values()),
+                    timeout,
+                )
+                return False
+            self.socket.poll(100, zmq.POLLIN)
+            self._drain_subscriptions()
+        return True
+
+
+PUBLISHERS: dict[str, type[Publisher]] = {
+    "lossless": LosslessPublisher,
+    "latest": LatestPublisher,
+    "work": WorkPublisher,
+}
+
+
+# -- subscribers -----------------------------------------------------------------------------
 
 
 class Subscriber:
-    """Receives the messages of one topic from all of its publishers, found in the run dir.
+    """Receives the messages of one topic from all of its publishers, found in the run dir;
+    ``Subscriber(...)`` makes the class of its policy.
 
     ``Subscriber(run_dir, topic, policy=None, node="", endpoint=None, keys=None,
     server_key=None, hwm=None)``; ``recv(timeout=None)`` -> ``messages.Message`` or None on
     timeout (raises ``messages.DecodeError`` for a bad message); ``recv_frames`` gives the raw
     frames. New publishers are picked up by ``refresh()``, which ``recv`` calls at most every
-    0.25 s. Sequence gaps of lossless topics are logged on ``log`` and counted in ``gaps``.
+    0.25 s. A subscriber made before any publisher or the launch file names the topic's
+    policy is a provisional ``LosslessSubscriber``: the first publisher found makes it the
+    subscriber of that publisher's policy (a new socket; ``replaced`` tells event loops).
+    A publisher of another policy than the subscriber's is not connected (an error logged).
     """
+
+    policy = ""  # each subclass's
+    _policy_known = True
+
+    def __new__(
+        cls, run_dir: str | os.PathLike | None, topic: str, policy: str | None = None, **_: Any
+    ) -> Subscriber:
+        if cls is not Subscriber:
+            return super().__new__(cls)
+        known = policy or registry.topic_policy(registry.resolve_run_dir(run_dir), topic)
+        obj = super().__new__(SUBSCRIBERS[_check_policy(known or "lossless", topic)])
+        # unknown yet (no publisher, no launch file): lossless until the first publisher says
+        obj._policy_known = known is not None
+        return obj
 
     def __init__(
         self,
@@ -677,22 +832,17 @@ class Subscriber:
         register: bool = True,
         logger: logging.Logger | None = None,
     ):
-        self.run_dir = registry.resolve_run_dir(run_dir)
         self.topic = topic
+        _check_class_policy(self, policy)
+        self.run_dir = registry.resolve_run_dir(run_dir)
         self.node = node or f"pid{os.getpid()}"
         self.log = logger or log
-        known = policy or registry.topic_policy(self.run_dir, topic)
-        # unknown yet (no publisher, no launch file): lossless until the first publisher says
-        self._policy_known = known is not None
-        self.policy = known or "lossless"
-        _check_policy(self.policy, topic)
         self.keys = Path(keys) if keys else None
         self.server_key = server_key
         self._hwm = hwm
         self._shm_token = os.urandom(8)
         self._shm = shm.SegmentReader(self._shm_token)
-        self._credit = CREDIT + self._shm_token + shm.struct_pid()  # work: names this reader
-        self.socket = self._make_socket()
+        self.socket = self._new_socket()
         self.replaced = False  # set when the socket was re-made (event loops re-poll)
         self.connected: dict[str, str] = {}  # endpoint -> policy
         self.keep_frames = False
@@ -702,7 +852,7 @@ class Subscriber:
         self.started = time.monotonic()
         self._last_seq: dict[str, int] = {}
         self._refreshed = 0.0
-        self._reg = None
+        self._reg: Path | None = None
         if endpoint:
             self._connect(endpoint, self.policy, server_key)
         if register:
@@ -718,28 +868,14 @@ class Subscriber:
             )
         self.refresh()
 
-    def _make_socket(self) -> zmq.Socket:
-        ctx, hwm = context(), self._hwm
-        self._owed = 0
-        self._mech = None
-        if self.policy == "work":
-            sock = ctx.socket(zmq.DEALER)
-            sock.rcvhwm = sock.sndhwm = 1000
-        elif self.policy == "latest":
-            sock = ctx.socket(zmq.SUB)
-            sock.conflate = 1
-            sock.setsockopt(zmq.SUBSCRIBE, b"")
-        else:
-            # XSUB, not SUB: it can answer a publisher's end-of-stream marker (see flush)
-            sock = ctx.socket(zmq.XSUB)
-            sock.rcvhwm = (
-                (LATEST_HWM if self.policy == "latest" else LOSSLESS_HWM) if hwm is None else hwm
-            )
-            sock.sndhwm = 1000
-            sock.send(shm.token_subscription(self._shm_token))  # first: named before it is sent to
-            sock.send(b"\x01")
+    def _new_socket(self) -> zmq.Socket:
+        self._mech: str | None = None  # the socket's security, set by its first connect
+        sock = self._make_socket(context())
         sock.linger = 0
         return sock
+
+    def _make_socket(self, ctx: zmq.Context) -> zmq.Socket:
+        raise NotImplementedError
 
     def _connect(self, endpoint: str, policy: str, server_key: str | None) -> None:
         if (
@@ -748,9 +884,9 @@ class Subscriber:
             and not self.connected
             and policy in registry.POLICIES
         ):
-            self.policy = policy
             self.socket.close(0)
-            self.socket = self._make_socket()
+            self.__class__ = SUBSCRIBERS[policy]
+            self.socket = self._new_socket()
             self.replaced = True
         self._policy_known = True
         if policy != self.policy:
@@ -782,13 +918,15 @@ class Subscriber:
             )
             self.connected[endpoint] = policy
             return
-        if curve and self._mech is None:
+        if curve and self._mech is None and self.keys is not None:
             _client_curve(self.socket, self.keys, server_key)
         self._mech = mech
         self.socket.connect(endpoint)
         self.connected[endpoint] = policy
-        if self.policy == "work":
-            self._owed += 1  # one credit for the new publisher (DEALER sends round robin)
+        self._joined()
+
+    def _joined(self) -> None:
+        """A publisher was connected."""
 
     def refresh(self) -> None:
         self._refreshed = time.monotonic()
@@ -803,12 +941,6 @@ class Subscriber:
 
     def want(self) -> None:
         """work: ask for the next message(s); the event loop calls this when it is idle."""
-        while self._owed > 0:
-            try:
-                self.socket.send(self._credit, zmq.NOBLOCK)
-            except zmq.Again:
-                return
-            self._owed -= 1
 
     def recv_frames(self, timeout: float | None = None) -> list | None:
         """The next message's frames (the newest one for ``latest``), or None after timeout s."""
@@ -830,26 +962,21 @@ class Subscriber:
                 return None
 
     def _recv(self) -> list | None:
-        while True:
-            try:
-                frames = self.socket.recv_multipart(zmq.NOBLOCK, copy=False)
-            except zmq.Again:
-                return None
-            if len(frames) == 1 and frames[0].buffer[: len(EOS)] == EOS:
-                try:
-                    self.socket.send(EOS_ACK + frames[0].bytes[len(EOS) :], zmq.NOBLOCK)
-                except zmq.ZMQError:
-                    pass
-                continue
-            return frames
+        try:
+            return self.socket.recv_multipart(zmq.NOBLOCK, copy=False)
+        except zmq.Again:
+            return None
+
+    def _release_copies(self) -> int:
+        """How many sends reach every publisher with one upstream message."""
+        return 1  # XSUB sends upstream messages to every publisher
 
     def send_releases(self) -> None:
         """Tell the publishers which shared-memory segments this process no longer reads."""
         if not self._shm.queue:
             return
         for msg in self._shm.releases():
-            # XSUB sends upstream messages to every publisher; a DEALER to one in turn
-            for _ in range(len(self.connected) if self.policy == "work" else 1):
+            for _ in range(self._release_copies()):
                 try:
                     self.socket.send(msg, zmq.NOBLOCK)
                 except zmq.ZMQError:
@@ -863,16 +990,9 @@ class Subscriber:
         frames = self._recv()
         if frames is None:
             return None
-        if self.policy == "work":
-            self._owed += 1
         self.received += 1
         if frames[0].buffer[: len(shm.SHM_MARK)] == shm.SHM_MARK:
             return self._shm.open(frames)
-        if self.policy == "latest":
-            try:
-                frames = unpack_frames(frames[0])
-            except DecodeError as e:
-                frames = [b"", memoryview(str(e).encode())]  # decode() will report it as bad
         return frames
 
     def decode(self, frames: list, keep_frames: bool = False) -> Message:
@@ -881,33 +1001,7 @@ class Subscriber:
         return msg
 
     def check_sequence(self, msg: Message) -> None:
-        src, seq = msg.header.source, msg.header.seq
-        last = self._last_seq.get(src)
-        self._last_seq[src] = seq
-        if last is None or self.policy != "lossless":  # latest drops by design, work shares out
-            return
-        if seq > last + 1:
-            n = seq - last - 1
-            self.gaps += 1
-            self.lost += n
-            self.log.warning(
-                "%s: gap on %s from %s: %d message(s) missing (seq %d -> %d)",
-                self.node,
-                self.topic,
-                src,
-                n,
-                last,
-                seq,
-            )
-        elif seq <= last:
-            self.log.info(
-                "%s: %s restarted its sequence on %s (%d -> %d)",
-                self.node,
-                src,
-                self.topic,
-                last,
-                seq,
-            )
+        """Lossless topics count the gaps in each publisher's sequence numbers."""
 
     def recv(self, timeout: float | None = None, keep_frames: bool = False) -> Message | None:
         frames = self.recv_frames(timeout)
@@ -934,15 +1028,10 @@ class Subscriber:
         if self.socket.closed:
             return
         self.send_releases()
-        if self.policy == "work" and self.connected:
-            try:
-                for _ in self.connected:
-                    self.socket.send(BYE, zmq.NOBLOCK)
-            except zmq.ZMQError:
-                pass
-            self.socket.close(200)
-        else:
-            self.socket.close(0)
+        self._close_socket()
+
+    def _close_socket(self) -> None:
+        self.socket.close(0)
 
     def __enter__(self):
         return self
@@ -951,4 +1040,165 @@ class Subscriber:
         self.close()
 
 
-__all__ = ["Publisher", "Subscriber", "TransportError", "DecodeError", "is_loopback"]
+class LosslessSubscriber(Subscriber):
+    """``lossless``: every message of each publisher, in the order it was sent.
+
+    Delivered: everything its publishers send from the moment it is connected (they wait for
+    it to connect once it is registered in the run dir).
+    Dropped: nothing; a gap in a publisher's sequence numbers (a publisher that dropped, or
+    restarted) is logged and counted in ``gaps`` and ``lost``.
+    Blocks: its publishers, while its queue (``hwm`` messages, default ``LOSSLESS_HWM``) is
+    full; it answers their end-of-stream marker (see ``LosslessPublisher.flush``) as it reads.
+    """
+
+    policy = "lossless"
+
+    def _make_socket(self, ctx: zmq.Context) -> zmq.Socket:
+        # XSUB, not SUB: it can answer a publisher's end-of-stream marker
+        sock = ctx.socket(zmq.XSUB)
+        sock.rcvhwm = LOSSLESS_HWM if self._hwm is None else self._hwm
+        sock.sndhwm = 1000
+        sock.send(shm.token_subscription(self._shm_token))  # first: named before it is sent to
+        sock.send(b"\x01")
+        return sock
+
+    def _recv(self) -> list | None:
+        while True:
+            frames = super()._recv()
+            if frames is None or not (len(frames) == 1 and frames[0].buffer[: len(EOS)] == EOS):
+                return frames
+            try:
+                self.socket.send(EOS_ACK + frames[0].bytes[len(EOS) :], zmq.NOBLOCK)
+            except zmq.ZMQError:
+                pass
+
+    def check_sequence(self, msg: Message) -> None:
+        src, seq = msg.header.source, msg.header.seq
+        last = self._last_seq.get(src)
+        self._last_seq[src] = seq
+        if last is None:
+            return
+        if seq > last + 1:
+            n = seq - last - 1
+            self.gaps += 1
+            self.lost += n
+            self.log.warning(
+                "%s: gap on %s from %s: %d message(s) missing (seq %d -> %d)",
+                self.node,
+                self.topic,
+                src,
+                n,
+                last,
+                seq,
+            )
+        elif seq <= last:
+            self.log.info(
+                "%s: %s restarted its sequence on %s (%d -> %d)",
+                self.node,
+                src,
+                self.topic,
+                last,
+                seq,
+            )
+
+
+class LatestSubscriber(Subscriber):
+    """``latest``: the newest message of each publisher.
+
+    Delivered: the newest message when it is taken (SUB with ``ZMQ_CONFLATE``: its queue
+    holds one whole message), unpacked from the one frame it travels in.
+    Dropped: every older message not taken yet (by policy: not counted as gaps).
+    Blocks: nothing; its publishers never wait for it.
+    """
+
+    policy = "latest"
+
+    def _make_socket(self, ctx: zmq.Context) -> zmq.Socket:
+        sock = ctx.socket(zmq.SUB)
+        sock.conflate = 1
+        sock.setsockopt(zmq.SUBSCRIBE, b"")
+        return sock
+
+    def take(self) -> list | None:
+        frames = self._recv()
+        if frames is None:
+            return None
+        self.received += 1
+        try:
+            return unpack_frames(frames[0])
+        except DecodeError as e:
+            return [b"", memoryview(str(e).encode())]  # decode() will report it as bad
+
+
+class WorkSubscriber(Subscriber):
+    """``work``: a replica; receives the messages handed to it, one at a time per publisher.
+
+    Delivered: a share of the messages, each one to this replica only: it asks each publisher
+    for one (a credit) whenever it is idle (``want``, which the event loop and ``recv_frames``
+    call) and is given at most that many.
+    Dropped: only what it holds when it is killed; ``close`` tells its publishers it leaves,
+    so they hand it nothing more.
+    Blocks: nothing; a publisher with no free replica waits.
+    """
+
+    policy = "work"
+
+    def _make_socket(self, ctx: zmq.Context) -> zmq.Socket:
+        self._owed = 0  # credits to send: one per publisher, again after each message taken
+        self._credit = CREDIT + self._shm_token + shm.struct_pid()  # names this reader
+        sock = ctx.socket(zmq.DEALER)
+        sock.rcvhwm = sock.sndhwm = WORK_QUEUE
+        return sock
+
+    def _joined(self) -> None:
+        self._owed += 1  # one credit for the new publisher (DEALER sends round robin)
+
+    def want(self) -> None:
+        while self._owed > 0:
+            try:
+                self.socket.send(self._credit, zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            self._owed -= 1
+
+    def _recv(self) -> list | None:
+        frames = super()._recv()
+        if frames is not None:
+            self._owed += 1  # ask for the next one once idle
+        return frames
+
+    def _release_copies(self) -> int:
+        return len(self.connected)  # a DEALER sends to one publisher in turn
+
+    def _close_socket(self) -> None:
+        if not self.connected:
+            self.socket.close(0)
+            return
+        try:
+            for _ in self.connected:
+                self.socket.send(BYE, zmq.NOBLOCK)
+        except zmq.ZMQError:
+            pass
+        self.socket.close(200)
+
+
+SUBSCRIBERS: dict[str, type[Subscriber]] = {
+    "lossless": LosslessSubscriber,
+    "latest": LatestSubscriber,
+    "work": WorkSubscriber,
+}
+
+
+__all__ = [
+    "Publisher",
+    "Subscriber",
+    "LosslessPublisher",
+    "LatestPublisher",
+    "WorkPublisher",
+    "LosslessSubscriber",
+    "LatestSubscriber",
+    "WorkSubscriber",
+    "TransportError",
+    "DecodeError",
+    "is_loopback",
+]

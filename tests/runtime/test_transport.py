@@ -1,6 +1,7 @@
 """Topics between real processes: policies, late joiners, bad messages, gaps, tcp + CURVE."""
 
 import subprocess
+import threading
 import time
 
 import msgpack
@@ -10,8 +11,15 @@ import zmq.auth
 from rt_helpers import PY, env, node, read_log, wait_for
 
 from messages import encode
-from nodes.runtime import Publisher, Subscriber, TransportError, call
+from nodes.runtime import Publisher, Subscriber, TransportError, call, registry
 from nodes.runtime.keys import make_keys
+from nodes.runtime.transport import (
+    LatestPublisher,
+    LatestSubscriber,
+    LosslessPublisher,
+    WorkPublisher,
+    WorkSubscriber,
+)
 
 
 def test_lossless_throttles_sender_and_loses_nothing(run_dir):
@@ -101,7 +109,7 @@ def test_work_is_load_balanced_and_lossless(run_dir, tmp_path):
     )
     items = sorted(r["fields"]["n_items"] for r in got)
     assert items == list(range(40))  # each job exactly once
-    assert min(len(read_log(l)) for l in logs) >= 5  # both replicas worked
+    assert min(len(read_log(path)) for path in logs) >= 5  # both replicas worked
     pub.close()
     for w in workers:
         w.terminate()
@@ -356,3 +364,40 @@ def test_replicas_share_a_service(run_dir):
     for r in reps:
         r.terminate()
         assert r.wait(10) == 0
+
+
+def test_each_policy_has_its_class(run_dir):
+    registry.write_json(run_dir / "launch.json", {"topics": {"cam": {"policy": "latest"}}})
+    pub = Publisher(run_dir, "cam", node="cam")  # the launch file's policy
+    sub = Subscriber(run_dir, "cam")
+    assert isinstance(pub, LatestPublisher) and isinstance(sub, LatestSubscriber)
+    assert isinstance(Publisher(run_dir, "other"), LosslessPublisher)  # nothing declared
+    with pytest.raises(TransportError, match="LatestPublisher carries policy 'latest', not 'work'"):
+        LatestPublisher(run_dir, "cam", "work")
+    with pytest.raises(TransportError, match="unknown policy 'newest'"):
+        Subscriber(run_dir, "cam", "newest")
+    sub.close()
+    pub.close()
+
+
+def test_work_hands_a_busy_replica_nothing_more(run_dir):
+    stop = threading.Event()
+    pub = Publisher(run_dir, "jobs", "work", node="sched", stop_event=stop)
+    sub = Subscriber(run_dir, "jobs")  # policy found in the registry
+    assert isinstance(pub, WorkPublisher) and isinstance(sub, WorkSubscriber)
+    assert pub.free_replicas() == 0
+    sub.want()  # idle: asks for one message
+    assert wait_for(lambda: pub.free_replicas() == 1, 5)
+    pub.send("pass_complete", {"pass_id": "w", "n_items": 0, "what": "job"})
+    assert pub.free_replicas() == 0  # given one, not asked again: it gets nothing more
+    stop.set()
+    with pytest.raises(TransportError, match="waiting for a free replica"):
+        pub.send("pass_complete", {"pass_id": "w", "n_items": 1, "what": "job"})
+    stop.clear()
+    assert sub.recv(timeout=5).n_items == 0
+    sub.want()  # taken: asks again
+    assert wait_for(lambda: pub.free_replicas() == 1, 5)
+    assert pub.flush(5)
+    sub.close()  # says it leaves: no longer a replica to hand work to
+    assert wait_for(lambda: pub.free_replicas() == 0 and pub.n_subscribers == 0, 5)
+    pub.close()
