@@ -24,6 +24,29 @@ class TwoHosts:
     checkout_b: Path  # the checkout's path on B
     tmp_b: Path  # B's TMPDIR: its /tmp/regolab-<uid> is there
 
+    def host_table(self) -> dict:
+        """Host B as a launch file's ``[hosts.b]`` (and ``hosts.HostSpec``'s fields)."""
+        return {
+            "address": rigmod.ADDR_B,
+            "user": "root",
+            "checkout": str(self.checkout_b),
+            "ssh": self.rig.ssh_options(),
+        }
+
+    def b_processes(self) -> list[int]:
+        """The pids of every process of B's ssh sessions (the agent and its children)."""
+        import psutil
+
+        out = []
+        for p in psutil.process_iter(["environ"]):
+            try:
+                env = p.info["environ"] or {}
+            except (psutil.Error, OSError):
+                continue
+            if env.get("TMPDIR") == str(self.tmp_b):
+                out.append(p.pid)
+        return out
+
 
 def _checkout_for_b(dest: Path) -> Path:
     dest.mkdir(parents=True)
