@@ -62,15 +62,17 @@ import sys
 import threading
 import time
 import tomllib
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from . import registry, shm, watchdog
-from .params import ParamError, parse_text, resolve
+from .params import Param, ParamError, as_spec, check_choice, parse_text, resolve
 
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)\}")
+_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.\-]*")
 _TOP_KEYS = {
     "args",
     "topics",
@@ -105,7 +107,14 @@ _NODE_KEYS = {
     "enabled",
 }
 RECORDER = "nodes.runtime.record"
-_ORIGIN = "\0included from"  # marks a node block taken from an included file
+# what a launcher sets in its children's environment: not inherited from an outer run
+LAUNCHER_VARS = (
+    "REGOLAB_RUN_DIR",
+    "REGOLAB_PARENT_PID",
+    "REGOLAB_LAUNCHED",
+    "REGOLAB_LAUNCH_FILE",
+    "REGOLAB_OUT",
+)
 
 
 class LaunchError(ValueError):
@@ -141,7 +150,247 @@ class LaunchSpec:
     stall_timeout: float = 0.0  # s without progress of a node with work; 0 = no watchdog
 
 
-# --- loading and validation -------------------------------------------------------------------
+# --- a node's command line ----------------------------------------------------------------------
+
+
+def node_argv(
+    module: str,
+    name: str | None = None,
+    params: Mapping[str, Any] | None = None,
+    *,
+    inputs: Mapping[str, str | Sequence[str]] | None = None,
+    outputs: Mapping[str, str] | None = None,
+    policies: Mapping[str, str] | None = None,
+    expect: Mapping[str, int] | None = None,
+    bind: Mapping[str, str] | None = None,
+    hwm: Mapping[str, int] | None = None,
+    keys: str | os.PathLike | None = None,
+    insecure: bool = False,
+    run_dir: str | os.PathLike | None = None,
+    extra: Sequence[str] = (),
+    python: str = sys.executable,
+) -> list[str]:
+    """The command line of a regolab node process (``Node``'s options, nodes/runtime/node.py).
+
+    module: the node's module (``python -m``); name: its node name (replicas: NAME.i);
+    params: typed parameter values (``--params-json``); inputs: port -> topic or topics;
+    outputs: port -> topic; policies: topic -> delivery policy; expect: topic -> subscribers
+    to wait for before the first message (of an output); bind / hwm: topic -> endpoint /
+    high-water mark; keys: CURVE key folder; run_dir: the run directory (else the node's
+    ``$REGOLAB_RUN_DIR``); extra: further options as given (``-p K=V``, ``--log-level``).
+    """
+    argv = [python, "-m", module]
+    if name is not None:
+        argv += ["--name", name]
+    if params is not None:
+        argv += ["--params-json", json.dumps(dict(params))]
+    for port, topics in (inputs or {}).items():
+        for t in [topics] if isinstance(topics, str) else topics:
+            argv += ["--input", f"{port}={t}"]
+    expect = dict(expect or {})
+    for port, t in (outputs or {}).items():
+        argv += ["--output", f"{port}={t}"]
+        if expect.get(t):
+            argv += ["--expect", f"{t}={expect.pop(t)}"]
+    bind, hwm = dict(bind or {}), dict(hwm or {})
+    for t, policy in (policies or {}).items():
+        argv += ["--policy", f"{t}={policy}"]
+        if t in bind:
+            argv += ["--bind", f"{t}={bind.pop(t)}"]
+        if t in hwm:
+            argv += ["--hwm", f"{t}={hwm.pop(t)}"]
+    for flag, rest in (("--expect", expect), ("--bind", bind), ("--hwm", hwm)):
+        for t, v in rest.items():
+            argv += [flag, f"{t}={v}"]
+    if keys:
+        argv += ["--keys", str(keys)]
+    if insecure:
+        argv += ["--insecure"]
+    if run_dir is not None:
+        argv += ["--run-dir", str(run_dir)]
+    return argv + list(extra)
+
+
+def node_env(
+    env: Mapping[str, str] | None = None,
+    pythonpath: Sequence[str | os.PathLike] = (),
+    base: Mapping[str, str] | None = None,
+) -> dict[str, str]:
+    """The environment of a node process: ``base`` (default ``os.environ``) without an outer
+    launcher's ``LAUNCHER_VARS``, then ``env`` over it; the project first on ``PYTHONPATH``,
+    then ``pythonpath``, then what was there; output unbuffered (its lines reach the
+    launcher as they are written)."""
+    out = {k: v for k, v in (os.environ if base is None else base).items()}
+    for k in LAUNCHER_VARS:
+        out.pop(k, None)
+    out.update({k: str(v) for k, v in (env or {}).items()})
+    py = [str(PROJECT_ROOT), *map(str, pythonpath)]
+    py += [p for p in out.get("PYTHONPATH", "").split(os.pathsep) if p]
+    out["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(py))
+    out["PYTHONUNBUFFERED"] = "1"
+    return out
+
+
+# --- step 1, parse: the file as written, its includes expanded ----------------------------------
+
+
+@dataclass
+class NodeBlock:
+    """A ``[[node]]`` table as written (not yet checked) and the included file it comes from."""
+
+    table: Any
+    origin: str | None = None
+
+
+@dataclass
+class LaunchFile:
+    """A launch file as written, its ``[[include]]`` entries expanded; nothing substituted."""
+
+    path: Path
+    settings: dict  # the top-level keys other than args, topics, node, include
+    args: dict = field(default_factory=dict)
+    topics: dict = field(default_factory=dict)
+    nodes: list[NodeBlock] = field(default_factory=list)
+
+
+def parse(path: str | os.PathLike, stack: tuple = ()) -> LaunchFile:
+    """The TOML of a launch file with its ``[[include]]`` entries expanded (recursively):
+    each one adds the included file's ``[args]`` defaults and ``[topics]`` that this file
+    does not declare itself (this file's win), and its ``[[node]]`` blocks (all, or those
+    named in ``nodes``, in the included file's order) after this file's own nodes; an
+    included node without ``ready_timeout`` keeps its file's top-level one. Substitution
+    happens in ``validate``, with the arguments of the file given to ``load``."""
+    path = Path(path)
+    f = str(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as e:
+        raise LaunchError(f"{f}: cannot read: {e.strerror}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise LaunchError(f"{f}: TOML syntax: {e}") from None
+    unknown = set(data) - _TOP_KEYS
+    if unknown:
+        raise LaunchError(
+            f"{f}: unknown top-level key(s) {sorted(unknown)} (known: {sorted(_TOP_KEYS)})"
+        )
+    for k in ("args", "topics"):
+        if not isinstance(data.get(k, {}), dict):
+            raise LaunchError(f"{f}: [{k}] must be a table")
+    if not isinstance(data.get("node", []), list):
+        raise LaunchError(f"{f}: node must be [[node]] tables")
+    includes = data.pop("include", [])
+    if not (isinstance(includes, list) and all(isinstance(i, dict) for i in includes)):
+        raise LaunchError(f"{f}: include must be [[include]] tables {{file, nodes}}")
+    lf = LaunchFile(
+        path=path,
+        settings={k: v for k, v in data.items() if k not in ("args", "topics", "node")},
+        args=dict(data.get("args", {})),
+        topics=dict(data.get("topics", {})),
+        nodes=[NodeBlock(t) for t in data.get("node", [])],
+    )
+    here = path.resolve()
+    for i, inc in enumerate(includes):
+        _include(lf, f"include[{i}]", inc, stack + (here,))
+    return lf
+
+
+def _include(lf: LaunchFile, key: str, inc: dict, stack: tuple) -> None:
+    f = str(lf.path)
+    bad = set(inc) - {"file", "nodes"}
+    if bad:
+        raise LaunchError(f"{f}: {key}: unknown key(s) {sorted(bad)} (known: ['file', 'nodes'])")
+    if not isinstance(inc.get("file"), str) or not inc["file"]:
+        raise LaunchError(
+            f"{f}: {key}.file must be the path of a launch file (relative to this one)"
+        )
+    sub_path = lf.path.parent / inc["file"]
+    if sub_path.resolve() in stack:
+        chain = " -> ".join(str(p) for p in stack + (sub_path.resolve(),))
+        raise LaunchError(f"{f}: {key}.file: include cycle: {chain}")
+    try:
+        sub = parse(sub_path, stack)
+    except LaunchError as e:
+        raise LaunchError(f"{f}: {key}.file: {e}") from None
+    for k, v in sub.args.items():
+        lf.args.setdefault(k, v)
+    for t, c in sub.topics.items():
+        lf.topics.setdefault(t, c)
+    sub_nodes = [b for b in sub.nodes if isinstance(b.table, dict)]
+    wanted = inc.get("nodes")
+    if wanted is not None:
+        if not (isinstance(wanted, list) and all(isinstance(n, str) for n in wanted)):
+            raise LaunchError(f"{f}: {key}.nodes must be a list of node names of {inc['file']}")
+        have = [b.table.get("name") for b in sub_nodes]
+        missing = [n for n in wanted if n not in have]
+        if missing:
+            raise LaunchError(
+                f"{f}: {key}.nodes: {inc['file']} has no node(s) {missing} "
+                f"(it has: {', '.join(str(n) for n in have)})"
+            )
+        sub_nodes = [b for b in sub_nodes if b.table.get("name") in wanted]
+    for b in sub_nodes:
+        table = dict(b.table)
+        if "ready_timeout" not in table and "ready_timeout" in sub.settings:
+            table["ready_timeout"] = sub.settings["ready_timeout"]
+        lf.nodes.append(NodeBlock(table, b.origin or str(sub_path)))
+
+
+# --- step 2, validate: every value checked, arguments substituted, parameters resolved ---------
+
+
+@dataclass
+class NodePlan:
+    """One ``[[node]]`` block, checked: a regolab node (``module``) or any other program
+    (``command``), its replicas' names and its resolved parameters."""
+
+    key: str  # where it is written, for errors: "node[3] (stereo, included from ...)"
+    name: str
+    names: list[str]  # its processes: [name], or name.0, name.1 ... for replicas
+    module: str | None = None
+    command: list[str] | None = None
+    param_spec: dict[str, Param] | None = None
+    params: dict = field(default_factory=dict)
+    inputs: dict[str, list[str]] = field(default_factory=dict)
+    outputs: dict[str, str] = field(default_factory=dict)
+    provides: list[str] = field(default_factory=list)
+    requires: list[str] = field(default_factory=list)
+    required: bool = False
+    respawn: bool = False
+    respawn_max: int = 10
+    ready_tcp: tuple[str, int] | None = None
+    ready_timeout: float = 60.0
+    env: dict[str, str] = field(default_factory=dict)
+    cwd: str | None = None
+    nice: int = 0
+
+    def subscribed(self) -> list[str]:
+        """The topics it subscribes to, in the order they are wired (a recorder: the ones
+        it records too)."""
+        subs = [t for ts in self.inputs.values() for t in ts]
+        if self.module == RECORDER:
+            subs += list(self.params.get("topics", []) or [])
+        return list(dict.fromkeys(subs))
+
+    def wired(self) -> list[str]:
+        """Every topic it subscribes to or publishes, inputs and outputs first."""
+        ins = [t for ts in self.inputs.values() for t in ts]
+        return list(dict.fromkeys(ins + list(self.outputs.values()) + self.subscribed()))
+
+
+@dataclass
+class LaunchPlan:
+    """A launch file checked: its arguments, topics, settings and nodes in start order."""
+
+    path: Path
+    args: dict
+    topics: dict  # topic -> {"policy", "bind"?, "hwm"?}
+    nodes: list[NodePlan]
+    keys: str | None = None
+    insecure: bool = False
+    ready_timeout: float = 60.0
+    stop_timeout: tuple[float, float] = (5.0, 3.0)
+    stall_timeout: float = 0.0
+    run_dir: str | None = None
 
 
 def _substitute(value: Any, args: dict, where: str) -> Any:
@@ -169,11 +418,12 @@ def _substitute(value: Any, args: dict, where: str) -> Any:
     return value
 
 
-def _toml_value(text: str) -> Any:
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        return text
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
 
 
 def find_params(module: str) -> dict | None:
@@ -209,119 +459,63 @@ def _ensure_import_path() -> None:
             sys.path.append(p)
 
 
-def _read(path: Path, stack: tuple = ()) -> dict:
-    """The TOML of a launch file with its ``[[include]]`` entries expanded (recursively):
-    each one adds the included file's ``[args]`` defaults and ``[topics]`` that this file
-    does not declare itself (this file's win), and its ``[[node]]`` blocks (all, or those
-    named in ``nodes``, in the included file's order) after this file's own nodes; an
-    included node without ``ready_timeout`` keeps its file's top-level one. Substitution
-    happens later, with the arguments of the file given to ``load``."""
-    f = str(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as e:
-        raise LaunchError(f"{f}: cannot read: {e.strerror}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise LaunchError(f"{f}: TOML syntax: {e}") from None
-    unknown = set(data) - _TOP_KEYS
-    if unknown:
-        raise LaunchError(
-            f"{f}: unknown top-level key(s) {sorted(unknown)} (known: {sorted(_TOP_KEYS)})"
-        )
-    includes = data.pop("include", [])
-    if not includes:
-        return data
-    if not (isinstance(includes, list) and all(isinstance(i, dict) for i in includes)):
-        raise LaunchError(f"{f}: include must be [[include]] tables {{file, nodes}}")
-    for k in ("args", "topics"):
-        if not isinstance(data.get(k, {}), dict):
-            raise LaunchError(f"{f}: [{k}] must be a table")
-    if not isinstance(data.get("node", []), list):
-        raise LaunchError(f"{f}: node must be [[node]] tables")
-    args, topics, nodes = (
-        dict(data.get("args", {})),
-        dict(data.get("topics", {})),
-        list(data.get("node", [])),
-    )
-    here = path.resolve()
-    for i, inc in enumerate(includes):
-        key = f"include[{i}]"
-        bad = set(inc) - {"file", "nodes"}
-        if bad:
-            raise LaunchError(
-                f"{f}: {key}: unknown key(s) {sorted(bad)} (known: ['file', 'nodes'])"
-            )
-        if not isinstance(inc.get("file"), str) or not inc["file"]:
-            raise LaunchError(
-                f"{f}: {key}.file must be the path of a launch file (relative to this one)"
-            )
-        sub_path = path.parent / inc["file"]
-        if sub_path.resolve() in stack + (here,):
-            chain = " -> ".join(str(p) for p in stack + (here, sub_path.resolve()))
-            raise LaunchError(f"{f}: {key}.file: include cycle: {chain}")
-        try:
-            sub = _read(sub_path, stack + (here,))
-        except LaunchError as e:
-            raise LaunchError(f"{f}: {key}.file: {e}") from None
-        for k, v in sub.get("args", {}).items():
-            args.setdefault(k, v)
-        for t, c in sub.get("topics", {}).items():
-            topics.setdefault(t, c)
-        sub_nodes = [n for n in sub.get("node", []) if isinstance(n, dict)]
-        wanted = inc.get("nodes")
-        if wanted is not None:
-            if not (isinstance(wanted, list) and all(isinstance(n, str) for n in wanted)):
-                raise LaunchError(f"{f}: {key}.nodes must be a list of node names of {inc['file']}")
-            have = [n.get("name") for n in sub_nodes]
-            missing = [n for n in wanted if n not in have]
-            if missing:
-                raise LaunchError(
-                    f"{f}: {key}.nodes: {inc['file']} has no node(s) {missing} "
-                    f"(it has: {', '.join(str(n) for n in have)})"
-                )
-            sub_nodes = [n for n in sub_nodes if n.get("name") in wanted]
-        for n in sub_nodes:
-            n = dict(n)
-            if "ready_timeout" not in n and "ready_timeout" in sub:
-                n["ready_timeout"] = sub["ready_timeout"]
-            n.setdefault(_ORIGIN, str(sub_path))
-            nodes.append(n)
-    data.update(args=args, topics=topics, node=nodes)
-    return data
-
-
-def load(
-    path: str | os.PathLike, overrides: list[str] | None = None, sets: list[str] | None = None
-) -> LaunchSpec:
-    """Read and check a launch file with ``name=value`` argument overrides and
-    ``node.param=value`` parameter overrides; raises ``LaunchError``."""
-    path = Path(path)
-    f = str(path)
-    data = _read(path)
-    # args
-    args = dict(data.get("args", {}))
-    if not isinstance(data.get("args", {}), dict):
-        raise LaunchError(f"{f}: [args] must be a table")
-    for item in overrides or []:
+def _override_args(lf: LaunchFile, overrides: Sequence[str]) -> dict:
+    """The file's ``[args]`` with ``name=value`` overrides, each typed as its default."""
+    f = str(lf.path)
+    args = dict(lf.args)
+    for item in overrides:
         name, sep, text = item.partition("=")
         if not sep:
             raise LaunchError(f"{f}: argument override {item!r} must be name=value")
         if name not in args:
-            raise LaunchError(
-                f"{f}: args.{name}: no such argument (declared: {', '.join(sorted(args)) or 'none'})"
-            )
+            declared = ", ".join(sorted(args)) or "none"
+            raise LaunchError(f"{f}: args.{name}: no such argument (declared: {declared})")
         default = args[name]
         kind = type(default) if type(default) in (str, int, float, bool, list, dict) else str
         try:
             args[name] = parse_text(name, kind, text)
         except ParamError as e:
             raise LaunchError(f"{f}: args.{name}: {e}") from None
-    # topics
-    topics = {}
-    raw_topics = data.get("topics", {})
-    if not isinstance(raw_topics, dict):
-        raise LaunchError(f"{f}: [topics] must be a table")
-    for t, conf in raw_topics.items():
+    return args
+
+
+def _validate_settings(lf: LaunchFile, args: dict, plan: LaunchPlan) -> None:
+    """The top-level keys (keys, insecure, ready_timeout, stop_timeout, stall_timeout,
+    run_dir) into ``plan``."""
+    f = str(lf.path)
+    s = {k: _substitute(v, args, f"{f}: {k}") for k, v in lf.settings.items()}
+    keys = s.get("keys")
+    if keys is not None and not isinstance(keys, str):
+        raise LaunchError(f"{f}: keys must be the path of a key folder, got {keys!r}")
+    insecure = s.get("insecure", False)
+    if not isinstance(insecure, bool):
+        raise LaunchError(f"{f}: insecure must be true or false")
+    ready = s.get("ready_timeout", 60.0)
+    if not _is_number(ready) or ready <= 0:
+        raise LaunchError(f"{f}: ready_timeout must be a number of seconds > 0, got {ready!r}")
+    stop = s.get("stop_timeout", [5.0, 3.0])
+    if not (isinstance(stop, list) and len(stop) == 2 and all(_is_number(v) for v in stop)):
+        raise LaunchError(f"{f}: stop_timeout must be [after SIGINT, after SIGTERM] in s")
+    stall = s.get("stall_timeout", 0)
+    if not _is_number(stall) or stall < 0:
+        raise LaunchError(
+            f"{f}: stall_timeout must be a number of seconds >= 0 (0: no watchdog), got {stall!r}"
+        )
+    run_dir = s.get("run_dir")
+    if run_dir is not None and not isinstance(run_dir, str):
+        raise LaunchError(f"{f}: run_dir must be a path, got {run_dir!r}")
+    plan.keys, plan.insecure, plan.ready_timeout = keys, insecure, float(ready)
+    plan.stop_timeout = (float(stop[0]), float(stop[1]))
+    plan.stall_timeout, plan.run_dir = float(stall), run_dir
+
+
+def _validate_topics(lf: LaunchFile, args: dict, plan: LaunchPlan) -> None:
+    """``[topics]`` into ``plan.topics``: each a policy, a bind endpoint (reachable from other
+    hosts only with CURVE keys or ``insecure``) and a high-water mark."""
+    from .transport import is_loopback
+
+    f = str(lf.path)
+    for t, conf in lf.topics.items():
         conf = _substitute(conf, args, f"{f}: topics.{t}")
         if isinstance(conf, str):
             conf = {"policy": conf}
@@ -334,16 +528,8 @@ def load(
                 f"{f}: topics.{t!r}: policy {conf.get('policy')!r} is not one of "
                 f"{', '.join(registry.POLICIES)}"
             )
-        if "hwm" in conf and not (isinstance(conf["hwm"], int) and conf["hwm"] > 0):
+        if "hwm" in conf and not (_is_int(conf["hwm"]) and conf["hwm"] > 0):
             raise LaunchError(f"{f}: topics.{t!r}.hwm must be a positive integer")
-        topics[t] = conf
-    keys = _substitute(data.get("keys"), args, f"{f}: keys")
-    insecure = data.get("insecure", False)
-    if not isinstance(insecure, bool):
-        raise LaunchError(f"{f}: insecure must be true or false")
-    from .transport import is_loopback
-
-    for t, conf in topics.items():
         bind = conf.get("bind")
         if bind is not None and not (
             isinstance(bind, str) and bind.startswith(("tcp://", "ipc://"))
@@ -351,307 +537,339 @@ def load(
             raise LaunchError(
                 f"{f}: topics.{t!r}.bind must be tcp://HOST:PORT or ipc://PATH, got {bind!r}"
             )
-        if bind and not is_loopback(bind) and not keys and not insecure:
+        if bind and not is_loopback(bind) and not plan.keys and not plan.insecure:
             raise LaunchError(
                 f"{f}: topics.{t!r}.bind = {bind!r} is reachable from other hosts: set "
                 f"keys = DIR (made by `regolab keys DIR`) or insecure = true"
             )
-    default_ready = data.get("ready_timeout", 60.0)
-    stop_timeout = data.get("stop_timeout", [5.0, 3.0])
-    if not (isinstance(stop_timeout, list) and len(stop_timeout) == 2):
-        raise LaunchError(f"{f}: stop_timeout must be [after SIGINT, after SIGTERM] in s")
-    stall_timeout = _substitute(data.get("stall_timeout", 0), args, f"{f}: stall_timeout")
-    if (
-        isinstance(stall_timeout, bool)
-        or not isinstance(stall_timeout, (int, float))
-        or stall_timeout < 0
-    ):
+        plan.topics[t] = conf
+
+
+def _check_host(node: dict, where: str) -> None:
+    host = node.get("host", "localhost")
+    if host not in ("localhost", "127.0.0.1", socket.gethostname()):
         raise LaunchError(
-            f"{f}: stall_timeout must be a number of seconds >= 0 (0: no watchdog), "
-            f"got {stall_timeout!r}"
+            f"{where}.host = {host!r}: this launcher starts processes on this host "
+            f"only; there, start it by hand: python -m MODULE -i PORT=TOPIC@tcp://THIS_HOST:PORT "
+            f"--server-key TOPIC=KEY --keys DIR (bind the topic to tcp here; "
+            f"`regolab topics --endpoints` lists endpoints and keys)"
         )
-    # nodes
-    raw_nodes = data.get("node", [])
-    if not isinstance(raw_nodes, list) or not raw_nodes:
-        raise LaunchError(f"{f}: no [[node]] entries")
-    _ensure_import_path()
-    groups = []
-    seen: dict[str, str] = {}
-    for i, raw in enumerate(raw_nodes):
-        if not isinstance(raw, dict):
-            raise LaunchError(f"{f}: node[{i}] must be a table")
-        raw = dict(raw)
-        origin = raw.pop(_ORIGIN, None)
-        name = raw.get("name")
-        key = f"node[{i}]" + (
-            f" ({name}" + (f", included from {origin}" if origin else "") + ")" if name else ""
-        )
-        if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.\-]*", name):
-            raise LaunchError(f"{f}: {key}.name must be a name of letters, digits, '_', '-', '.'")
-        bad = set(raw) - _NODE_KEYS
-        if bad:
-            raise LaunchError(
-                f"{f}: {key}: unknown key(s) {sorted(bad)} (known: {sorted(_NODE_KEYS)})"
+
+
+def _validate_node(
+    f: str, i: int, block: NodeBlock, args: dict, ready_timeout: float
+) -> NodePlan | None:
+    """One ``[[node]]`` block checked and substituted (None: ``enabled`` false)."""
+    if not isinstance(block.table, dict):
+        raise LaunchError(f"{f}: node[{i}] must be a table")
+    raw = block.table
+    name = raw.get("name")
+    key = f"node[{i}]" + (
+        f" ({name}" + (f", included from {block.origin}" if block.origin else "") + ")"
+        if name
+        else ""
+    )
+    at = f"{f}: {key}"
+    if not isinstance(name, str) or not _NAME.fullmatch(name):
+        raise LaunchError(f"{at}.name must be a name of letters, digits, '_', '-', '.'")
+    bad = set(raw) - _NODE_KEYS
+    if bad:
+        raise LaunchError(f"{at}: unknown key(s) {sorted(bad)} (known: {sorted(_NODE_KEYS)})")
+    node = _substitute(raw, args, at)
+    if not isinstance(node.get("enabled", True), bool):
+        raise LaunchError(f"{at}.enabled must be true or false, got {node['enabled']!r}")
+    if not node.get("enabled", True):
+        return None
+    if ("module" in node) == ("command" in node):
+        raise LaunchError(f"{at}: give exactly one of 'module' or 'command'")
+    replicas = node.get("replicas", 1)
+    if not _is_int(replicas) or replicas < 1:
+        raise LaunchError(f"{at}.replicas must be an integer >= 1")
+    for k in ("required", "respawn"):
+        if not isinstance(node.get(k, False), bool):
+            raise LaunchError(f"{at}.{k} must be true or false")
+    respawn_max = node.get("respawn_max", 10)
+    if not _is_int(respawn_max) or respawn_max < 0:
+        raise LaunchError(f"{at}.respawn_max must be an integer >= 0, got {respawn_max!r}")
+    nice = node.get("nice", 0)
+    if not _is_int(nice) or not -20 <= nice <= 19:
+        raise LaunchError(f"{at}.nice must be an integer from -20 to 19")
+    for k in ("provides", "requires"):
+        v = node.get(k, [])
+        if not (isinstance(v, list) and all(isinstance(s, str) for s in v)):
+            raise LaunchError(f"{at}.{k} must be a list of service names")
+    for k in ("inputs", "outputs"):
+        v = node.get(k, {})
+        if not isinstance(v, dict):
+            raise LaunchError(f"{at}.{k} must be a table port -> topic")
+        for port, topic in v.items():
+            ok = isinstance(topic, str) or (
+                k == "inputs" and isinstance(topic, list) and all(isinstance(t, str) for t in topic)
             )
-        node = _substitute(raw, args, f"{f}: {key}")
-        if not isinstance(node.get("enabled", True), bool):
-            raise LaunchError(f"{f}: {key}.enabled must be true or false, got {node['enabled']!r}")
-        if not node.get("enabled", True):
-            continue
-        if ("module" in node) == ("command" in node):
-            raise LaunchError(f"{f}: {key}: give exactly one of 'module' or 'command'")
-        replicas = node.get("replicas", 1)
-        if not isinstance(replicas, int) or isinstance(replicas, bool) or replicas < 1:
-            raise LaunchError(f"{f}: {key}.replicas must be an integer >= 1")
-        names = [name] if replicas == 1 else [f"{name}.{r}" for r in range(replicas)]
-        for n in names:
-            if n in seen:
-                raise LaunchError(f"{f}: {key}: duplicate node name {n!r} (also {seen[n]})")
-            seen[n] = key
-        for k in ("required", "respawn"):
-            if not isinstance(node.get(k, False), bool):
-                raise LaunchError(f"{f}: {key}.{k} must be true or false")
-        nice = node.get("nice", 0)
-        if not isinstance(nice, int) or isinstance(nice, bool) or not -20 <= nice <= 19:
-            raise LaunchError(f"{f}: {key}.nice must be an integer from -20 to 19")
-        for k in ("provides", "requires"):
-            v = node.get(k, [])
-            if not (isinstance(v, list) and all(isinstance(s, str) for s in v)):
-                raise LaunchError(f"{f}: {key}.{k} must be a list of service names")
-        for k in ("inputs", "outputs"):
-            v = node.get(k, {})
-            if not isinstance(v, dict):
-                raise LaunchError(f"{f}: {key}.{k} must be a table port -> topic")
-            for port, topic in v.items():
-                ok = isinstance(topic, str) or (
-                    k == "inputs"
-                    and isinstance(topic, list)
-                    and all(isinstance(t, str) for t in topic)
-                )
-                if not ok:
-                    raise LaunchError(
-                        f"{f}: {key}.{k}.{port} must be a topic name"
-                        + (" or a list of them" if k == "inputs" else "")
-                    )
-        host = node.get("host", "localhost")
-        if host not in ("localhost", "127.0.0.1", socket.gethostname()):
-            raise LaunchError(
-                f"{f}: {key}.host = {host!r}: this launcher starts processes on this host "
-                f"only; there, start it by hand: python -m MODULE -i PORT=TOPIC@tcp://THIS_HOST:PORT "
-                f"--server-key TOPIC=KEY --keys DIR (bind the topic to tcp here; "
-                f"`regolab topics --endpoints` lists endpoints and keys)"
-            )
-        ready_tcp = node.get("ready_tcp")
-        if ready_tcp is not None:
-            host, _, port = str(ready_tcp).rpartition(":")
-            if not host or not port.isdigit():
-                raise LaunchError(f"{f}: {key}.ready_tcp must be 'host:port', got {ready_tcp!r}")
-            ready_tcp = (host, int(port))
-        params = node.get("params", {})
-        if not isinstance(params, dict):
-            raise LaunchError(f"{f}: {key}.params must be a table")
-        if "module" in node:
-            module = node["module"]
-            try:
-                found = importlib.util.find_spec(module)
-            except (ImportError, ValueError) as e:
-                found = None
-                why = str(e)
-            else:
-                why = "not found"
-            if found is None:
-                raise LaunchError(f"{f}: {key}.module: no module {module!r} ({why})")
-            try:
-                spec = find_params(module)
-            except Exception as e:
+            if not ok:
                 raise LaunchError(
-                    f"{f}: {key}.module: importing {module!r} failed: {type(e).__name__}: {e}"
-                ) from None
-            if node.get("command") is None and spec is None:
-                raise LaunchError(
-                    f"{f}: {key}.module: {module!r} has no PARAMS dict to check the parameters against"
+                    f"{at}.{k}.{port} must be a topic name"
+                    + (" or a list of them" if k == "inputs" else "")
                 )
-        else:
-            module, spec = None, None
-            cmd = node["command"]
-            if not (
-                isinstance(cmd, list) and cmd and all(isinstance(c, (str, int, float)) for c in cmd)
-            ):
-                raise LaunchError(f"{f}: {key}.command must be a non-empty list of strings")
-            if params or node.get("inputs") or node.get("outputs") or replicas != 1:
-                raise LaunchError(
-                    f"{f}: {key}: a command takes no params, inputs, outputs or replicas"
-                )
-        groups.append(
-            {
-                "key": key,
-                "name": name,
-                "names": names,
-                "node": node,
-                "module": module,
-                "spec": spec,
-                "params": dict(params),
-                "ready_tcp": ready_tcp,
-            }
+    _check_host(node, at)
+    ready_tcp = node.get("ready_tcp")
+    if ready_tcp is not None:
+        host, _, port = str(ready_tcp).rpartition(":")
+        if not host or not port.isdigit():
+            raise LaunchError(f"{at}.ready_tcp must be 'host:port', got {ready_tcp!r}")
+        ready_tcp = (host, int(port))
+    ready = node.get("ready_timeout", ready_timeout)
+    if not _is_number(ready) or ready <= 0:
+        raise LaunchError(f"{at}.ready_timeout must be a number of seconds > 0, got {ready!r}")
+    env = node.get("env", {})
+    if not isinstance(env, dict):
+        raise LaunchError(f"{at}.env must be a table")
+    cwd = node.get("cwd")
+    if cwd is not None and not isinstance(cwd, str):
+        raise LaunchError(f"{at}.cwd must be a folder's path, got {cwd!r}")
+    params = node.get("params", {})
+    if not isinstance(params, dict):
+        raise LaunchError(f"{at}.params must be a table")
+    plan = NodePlan(
+        key=key,
+        name=name,
+        names=[name] if replicas == 1 else [f"{name}.{r}" for r in range(replicas)],
+        params=dict(params),
+        inputs={
+            p: [t] if isinstance(t, str) else list(t) for p, t in node.get("inputs", {}).items()
+        },
+        outputs=dict(node.get("outputs", {})),
+        provides=list(node.get("provides", [])),
+        requires=list(node.get("requires", [])),
+        required=node.get("required", False),
+        respawn=node.get("respawn", False),
+        respawn_max=respawn_max,
+        ready_tcp=ready_tcp,
+        ready_timeout=float(ready),
+        env={k: str(v) for k, v in env.items()},
+        cwd=cwd,
+        nice=nice,
+    )
+    if "module" in node:
+        plan.module = node["module"]
+        plan.param_spec = _module_params(plan.module, at)
+    else:
+        cmd = node["command"]
+        if not (
+            isinstance(cmd, list) and cmd and all(isinstance(c, (str, int, float)) for c in cmd)
+        ):
+            raise LaunchError(f"{at}.command must be a non-empty list of strings")
+        if params or plan.inputs or plan.outputs or replicas != 1:
+            raise LaunchError(f"{at}: a command takes no params, inputs, outputs or replicas")
+        plan.command = [str(c) for c in cmd]
+    return plan
+
+
+def _module_params(module: Any, at: str) -> dict[str, Param]:
+    """The parameter spec of node module ``module`` (LaunchError when there is none)."""
+    if not isinstance(module, str):
+        raise LaunchError(f"{at}.module must be a module name, got {module!r}")
+    try:
+        found = importlib.util.find_spec(module)
+    except (ImportError, ValueError) as e:
+        found = None
+        why = str(e)
+    else:
+        why = "not found"
+    if found is None:
+        raise LaunchError(f"{at}.module: no module {module!r} ({why})")
+    try:
+        spec = find_params(module)
+    except Exception as e:  # noqa: BLE001 - whatever its import raises, named in the error
+        raise LaunchError(
+            f"{at}.module: importing {module!r} failed: {type(e).__name__}: {e}"
+        ) from None
+    if spec is None:
+        raise LaunchError(
+            f"{at}.module: {module!r} has no PARAMS dict to check the parameters against"
         )
-    by_name = {g["name"]: g for g in groups}
-    for item in sets or []:
+    try:
+        return as_spec(spec, f"{module}.PARAMS")
+    except ParamError as e:
+        raise LaunchError(f"{at}.module: {e}") from None
+
+
+def _apply_sets(f: str, nodes: list[NodePlan], sets: Sequence[str]) -> None:
+    """``--set node.param=value`` overrides, read by the parameter's type."""
+    by_name = {n.name: n for n in nodes}
+    for item in sets:
         target, sep, text = item.partition("=")
         gname, dot, pname = target.rpartition(".")
         if not sep or not dot:
             raise LaunchError(f"{f}: --set {item!r} must be node.param=value")
-        g = by_name.get(gname)
-        if g is None:
+        n = by_name.get(gname)
+        if n is None:
             raise LaunchError(f"{f}: --set {item!r}: no node {gname!r}")
-        if g["module"] is None:
+        if n.param_spec is None:
             raise LaunchError(f"{f}: --set {item!r}: {gname!r} is a command, it has no parameters")
-        spec = g["spec"]
-        if pname not in spec:
+        if pname not in n.param_spec:
             raise LaunchError(
                 f"{f}: --set {item!r}: node {gname!r} has no parameter {pname!r} "
-                f"(known: {', '.join(sorted(spec))})"
+                f"(known: {', '.join(sorted(n.param_spec))})"
             )
         try:
-            g["params"][pname] = parse_text(pname, spec[pname][0], text)
+            n.params[pname] = parse_text(pname, n.param_spec[pname].kind, text)
+            check_choice(pname, n.param_spec[pname], n.params[pname])
         except ParamError as e:
             raise LaunchError(f"{f}: --set {item!r}: {e}") from None
-    for g in groups:
-        if g["spec"] is not None:
+
+
+def _order(nodes: list[NodePlan], f: str) -> list[NodePlan]:
+    """File order, except that a node starts after the providers of the services it requires;
+    a cycle of required services, or a service nobody provides, is an error."""
+    provider: dict[str, NodePlan] = {}
+    for n in nodes:
+        for s in n.provides:
+            if s in provider:
+                raise LaunchError(
+                    f"{f}: {n.key}.provides: service {s!r} also provided by {provider[s].name}"
+                )
+            provider[s] = n
+    for n in nodes:
+        for s in n.requires:
+            if s not in provider:
+                raise LaunchError(f"{f}: {n.key}.requires: no node provides service {s!r}")
+    done: set[str] = set()
+    out: list[NodePlan] = []
+    visiting: list[str] = []
+
+    def visit(n: NodePlan) -> None:
+        if n.name in done:
+            return
+        if n.name in visiting:
+            cycle = visiting[visiting.index(n.name) :] + [n.name]
+            raise LaunchError(
+                f"{f}: {n.key}.requires: cycle of required services: {' -> '.join(cycle)}"
+            )
+        visiting.append(n.name)
+        for s in n.requires:
+            visit(provider[s])
+        visiting.pop()
+        done.add(n.name)
+        out.append(n)
+
+    for n in nodes:
+        visit(n)
+    return out
+
+
+def validate(lf: LaunchFile, overrides: Sequence[str] = (), sets: Sequence[str] = ()) -> LaunchPlan:
+    """A parsed launch file checked, with ``name=value`` argument overrides and
+    ``node.param=value`` parameter overrides: every setting, topic and node block, each
+    node's parameters against its module's ``PARAMS`` (types, choices, required ones), the
+    services' order. Raises ``LaunchError`` naming the file, the node and the key."""
+    f = str(lf.path)
+    args = _override_args(lf, overrides)
+    plan = LaunchPlan(path=lf.path, args=args, topics={}, nodes=[])
+    _validate_settings(lf, args, plan)
+    _validate_topics(lf, args, plan)
+    if not lf.nodes:
+        raise LaunchError(f"{f}: no [[node]] entries")
+    _ensure_import_path()
+    seen: dict[str, str] = {}
+    for i, block in enumerate(lf.nodes):
+        n = _validate_node(f, i, block, args, plan.ready_timeout)
+        if n is None:
+            continue
+        for name in n.names:
+            if name in seen:
+                raise LaunchError(f"{f}: {n.key}: duplicate node name {name!r} (also {seen[name]})")
+            seen[name] = n.key
+        plan.nodes.append(n)
+    _apply_sets(f, plan.nodes, sets)
+    for n in plan.nodes:
+        if n.param_spec is not None:
             try:
-                g["params"] = resolve(g["spec"], g["params"])
+                n.params = resolve(n.param_spec, n.params)
             except ParamError as e:
-                raise LaunchError(f"{f}: {g['key']}.params: {e}") from None
-    groups = _order(groups, f)
+                raise LaunchError(f"{f}: {n.key}.params: {e}") from None
+    plan.nodes = _order(plan.nodes, f)
     # topics the launch file wires but does not declare default to lossless
-    for g in groups:
-        for t in list(_as_topics(g["node"].get("inputs", {}))) + list(
-            g["node"].get("outputs", {}).values()
-        ):
-            topics.setdefault(t, {"policy": "lossless"})
-        if g["module"] == RECORDER:
-            for t in g["params"].get("topics", []) or []:
-                topics.setdefault(t, {"policy": "lossless"})
+    for n in plan.nodes:
+        for t in n.wired():
+            plan.topics.setdefault(t, {"policy": "lossless"})
+    return plan
+
+
+# --- step 3, build: the processes to start ------------------------------------------------------
+
+
+def build(plan: LaunchPlan) -> LaunchSpec:
+    """The processes of a checked launch file: each node's command line (``node_argv``)
+    with its topics' policies, and how many lossless subscribers each publisher waits for."""
     expect: dict[str, int] = {}
-    for g in groups:
-        subs = set(_as_topics(g["node"].get("inputs", {})))
-        if g["module"] == RECORDER:
-            subs |= set(g["params"].get("topics", []) or [])
-        for t in subs:
-            if topics[t]["policy"] == "lossless":
-                expect[t] = expect.get(t, 0) + len(g["names"])
+    for n in plan.nodes:
+        for t in n.subscribed():
+            if plan.topics[t]["policy"] == "lossless":
+                expect[t] = expect.get(t, 0) + len(n.names)
     procs = []
-    for g in groups:
-        node = g["node"]
-        for n in g["names"]:
-            if g["module"] is not None:
-                argv = [
-                    sys.executable,
-                    "-m",
-                    g["module"],
-                    "--name",
-                    n,
-                    "--params-json",
-                    json.dumps(g["params"]),
-                ]
-                for port, t in node.get("inputs", {}).items():
-                    for tt in [t] if isinstance(t, str) else t:
-                        argv += ["--input", f"{port}={tt}"]
-                for port, t in node.get("outputs", {}).items():
-                    argv += ["--output", f"{port}={t}"]
-                    if expect.get(t):
-                        argv += ["--expect", f"{t}={expect[t]}"]
-                for t in sorted(
-                    set(_as_topics(node.get("inputs", {})))
-                    | set(node.get("outputs", {}).values())
-                    | set(g["params"].get("topics", []) if g["module"] == RECORDER else [])
-                ):
-                    argv += ["--policy", f"{t}={topics[t]['policy']}"]
-                    if "bind" in topics[t] and t in node.get("outputs", {}).values():
-                        argv += ["--bind", f"{t}={topics[t]['bind']}"]
-                    if "hwm" in topics[t]:
-                        argv += ["--hwm", f"{t}={topics[t]['hwm']}"]
-                if keys:
-                    argv += ["--keys", str(keys)]
-                if insecure:
-                    argv += ["--insecure"]
+    for n in plan.nodes:
+        for name in n.names:
+            if n.module is not None:
+                wired = sorted(n.wired())
+                argv = node_argv(
+                    n.module,
+                    name,
+                    n.params,
+                    inputs=n.inputs,
+                    outputs=n.outputs,
+                    policies={t: plan.topics[t]["policy"] for t in wired},
+                    expect={t: expect[t] for t in n.outputs.values() if expect.get(t)},
+                    bind={
+                        t: plan.topics[t]["bind"]
+                        for t in wired
+                        if "bind" in plan.topics[t] and t in n.outputs.values()
+                    },
+                    hwm={t: plan.topics[t]["hwm"] for t in wired if "hwm" in plan.topics[t]},
+                    keys=plan.keys,
+                    insecure=plan.insecure,
+                )
                 kind = "node"
             else:
-                argv = [str(c) for c in node["command"]]
+                argv = list(n.command or [])
                 if argv[0] in ("python", "python3"):
                     argv[0] = sys.executable  # the venv's, like the nodes
                 kind = "command"
-            env = node.get("env", {})
-            if not isinstance(env, dict):
-                raise LaunchError(f"{f}: {g['key']}.env must be a table")
             procs.append(
                 ProcSpec(
-                    name=n,
-                    group=g["name"],
+                    name=name,
+                    group=n.name,
                     argv=argv,
                     kind=kind,
-                    required=node.get("required", False),
-                    respawn=node.get("respawn", False),
-                    respawn_max=int(node.get("respawn_max", 10)),
-                    ready_tcp=g["ready_tcp"],
-                    ready_timeout=float(node.get("ready_timeout", default_ready)),
-                    env={k: str(v) for k, v in env.items()},
-                    cwd=node.get("cwd"),
-                    nice=node.get("nice", 0),
+                    required=n.required,
+                    respawn=n.respawn,
+                    respawn_max=n.respawn_max,
+                    ready_tcp=n.ready_tcp,
+                    ready_timeout=n.ready_timeout,
+                    env=dict(n.env),
+                    cwd=n.cwd,
+                    nice=n.nice,
                 )
             )
     return LaunchSpec(
-        path=path,
-        args=args,
-        topics=topics,
+        path=plan.path,
+        args=plan.args,
+        topics=plan.topics,
         procs=procs,
-        keys=keys,
-        insecure=insecure,
-        stop_timeout=(float(stop_timeout[0]), float(stop_timeout[1])),
-        run_dir=_substitute(data.get("run_dir"), args, f"{f}: run_dir"),
-        stall_timeout=float(stall_timeout),
+        keys=plan.keys,
+        insecure=plan.insecure,
+        stop_timeout=plan.stop_timeout,
+        run_dir=plan.run_dir,
+        stall_timeout=plan.stall_timeout,
     )
 
 
-def _as_topics(inputs: dict):
-    for t in inputs.values():
-        yield from ([t] if isinstance(t, str) else t)
-
-
-def _order(groups: list[dict], f: str) -> list[dict]:
-    """File order, except that a node starts after the providers of the services it requires;
-    a cycle of required services, or a service nobody provides, is an error."""
-    provider = {}
-    for g in groups:
-        for s in g["node"].get("provides", []):
-            if s in provider:
-                raise LaunchError(
-                    f"{f}: {g['key']}.provides: service {s!r} also provided by {provider[s]['name']}"
-                )
-            provider[s] = g
-    for g in groups:
-        for s in g["node"].get("requires", []):
-            if s not in provider:
-                raise LaunchError(f"{f}: {g['key']}.requires: no node provides service {s!r}")
-    done, out, visiting = set(), [], []
-
-    def visit(g):
-        if g["name"] in done:
-            return
-        if g["name"] in visiting:
-            cycle = visiting[visiting.index(g["name"]) :] + [g["name"]]
-            raise LaunchError(
-                f"{f}: {g['key']}.requires: cycle of required services: {' -> '.join(cycle)}"
-            )
-        visiting.append(g["name"])
-        for s in g["node"].get("requires", []):
-            visit(provider[s])
-        visiting.pop()
-        done.add(g["name"])
-        out.append(g)
-
-    for g in groups:
-        visit(g)
-    return out
+def load(
+    path: str | os.PathLike, overrides: list[str] | None = None, sets: list[str] | None = None
+) -> LaunchSpec:
+    """Read and check a launch file with ``name=value`` argument overrides and
+    ``node.param=value`` parameter overrides (parse, validate, build); raises ``LaunchError``."""
+    return build(validate(parse(path), overrides or [], sets or []))
 
 
 # --- running ----------------------------------------------------------------------------------
@@ -681,6 +899,13 @@ class _Proc:
         self.rc: int | None = None
         self.reader: threading.Thread | None = None
         self.last_line = ""  # its last output line: the reason of a failed start
+
+    @property
+    def started_popen(self) -> subprocess.Popen:
+        """Its process, of one the launcher has started."""
+        if self.popen is None:
+            raise RuntimeError(f"{self.spec.name} has not been started")
+        return self.popen
 
 
 class Launcher:
@@ -717,13 +942,9 @@ class Launcher:
         stream.close()
 
     def _env(self, spec: ProcSpec) -> dict:
-        env = dict(os.environ)
-        env.update(spec.env)
-        py = [str(PROJECT_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
+        env = node_env(spec.env)
         env.update(
             {
-                "PYTHONPATH": os.pathsep.join(dict.fromkeys(py)),
-                "PYTHONUNBUFFERED": "1",
                 "REGOLAB_RUN_DIR": str(self.run_dir),
                 "REGOLAB_PARENT_PID": str(os.getpid()),
                 "REGOLAB_LAUNCHED": "1",
@@ -737,7 +958,7 @@ class Launcher:
     def _start(self, proc: _Proc) -> None:
         spec = proc.spec
         sig = signal.SIGTERM if spec.kind == "node" else signal.SIGKILL
-        kw = dict(
+        kw: dict[str, Any] = dict(
             stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
@@ -792,12 +1013,13 @@ class Launcher:
         if spec.kind == "command":
             return True
         hb = registry.read_json(self.run_dir / "nodes" / f"{registry.escape(spec.name)}.json")
-        if not hb or hb.get("pid") != proc.popen.pid:
+        if not hb or hb.get("pid") != proc.started_popen.pid:
             return False
         # "stopped" without ever "ready" is a node that failed at start (its Node closed on
         # the way out): _wait_ready reports the failure
         return hb.get("state") in ("ready", "stopping") or (
-            hb.get("state") == "stopped" and (hb.get("was_ready", True) or proc.popen.poll() == 0)
+            hb.get("state") == "stopped"
+            and (hb.get("was_ready", True) or proc.started_popen.poll() == 0)
         )
 
     def _wait_ready(self, proc: _Proc) -> None:
@@ -807,11 +1029,11 @@ class Launcher:
             if self._is_ready(proc):
                 self.say(
                     "launch",
-                    f"{spec.name} ready (pid {proc.popen.pid}, "
+                    f"{spec.name} ready (pid {proc.started_popen.pid}, "
                     f"{time.monotonic() - proc.started:.1f} s)",
                 )
                 return
-            rc = proc.popen.poll()
+            rc = proc.started_popen.poll()
             if rc is not None:
                 if rc == 0 and spec.ready_tcp is None:
                     return  # finished its work before we looked: that is ready enough
@@ -950,7 +1172,7 @@ class Launcher:
         if proc.reader is not None:
             proc.reader.join(1.0)
         self.say("launch", f"{spec.name} exited with status {rc}")
-        why = watchdog.ended(self.run_dir, spec.name, proc.popen.pid) if rc != 0 else None
+        why = watchdog.ended(self.run_dir, spec.name, proc.started_popen.pid) if rc != 0 else None
         if why is not None:
             proc.done, proc.rc = True, rc
             self._stop_reason = f"{spec.name} ended the run: {why}"
@@ -1002,11 +1224,13 @@ class Launcher:
         if nodes and any(p.spec.kind == "command" for p in self._alive()):
             for p in nodes:
                 try:
-                    os.kill(p.popen.pid, signal.SIGINT)
+                    os.kill(p.started_popen.pid, signal.SIGINT)
                 except ProcessLookupError:
                     pass
             deadline = time.monotonic() + self.spec.stop_timeout[0]
-            while any(p.popen.poll() is None for p in nodes) and time.monotonic() < deadline:
+            while (
+                any(p.started_popen.poll() is None for p in nodes) and time.monotonic() < deadline
+            ):
                 time.sleep(0.05)
         for sig, wait in (
             (signal.SIGINT, self.spec.stop_timeout[0]),

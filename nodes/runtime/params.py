@@ -1,35 +1,165 @@
-"""Typed node parameters: ``PARAMS = {name: (type, default)}``, default None = required.
+"""Typed node parameters, declared once: ``PARAMS = {name: Param(type, default, help, ...)}``.
+
+A node declares each parameter with ``Param`` (type, default, help, unit, choices; default
+None = required), or, for a library's settings, as fields of a dataclass with ``param(...)``
+(``dataclass_params`` turns them into ``Param`` entries, ``make_settings`` builds the
+dataclass from a node's resolved values). From that one declaration come the node's
+``--help``, the checks of ``resolve`` (at the node's start and in ``regolab launch --check``)
+and the settings object. The older form ``(type, default)`` is still read.
 
 Types: ``str``, ``int``, ``float`` (an int is accepted), ``bool``, ``list``, ``dict``.
 Values come typed from a launch file (TOML) or as text from the command line
 (``--param k=v``: ints and floats as Python literals, bools as true/false/yes/no/on/off/1/0,
-lists and dicts as JSON).
+lists and dicts as JSON). ``choices`` are the allowed values (of each element, for a list).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import typing
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
 SUPPORTED = (str, int, float, bool, list, dict)
 _TRUE = {"true", "yes", "on", "1"}
 _FALSE = {"false", "no", "off", "0"}
+_ANNOTATION_KINDS = {"tuple": list}  # a dataclass's tuple field is a list on the command line
 
 
 class ParamError(ValueError):
     """A parameter is unknown, missing or of the wrong type; the text names it."""
 
 
-def check_spec(params: Mapping, where: str = "PARAMS") -> None:
-    if not isinstance(params, Mapping):
-        raise ParamError(f"{where} must be a dict name -> (type, default)")
-    for name, spec in params.items():
-        if not (isinstance(spec, tuple) and len(spec) == 2 and spec[0] in SUPPORTED):
+@dataclass(frozen=True)
+class Param:
+    """One node parameter. ``default`` None: required; ``unit`` e.g. "m", "s", "px";
+    ``choices``: the allowed values (each element's, for a list parameter)."""
+
+    kind: type
+    default: Any = None
+    help: str = ""
+    unit: str = ""
+    choices: tuple = ()
+
+    def __post_init__(self) -> None:
+        if self.kind not in SUPPORTED:
             raise ParamError(
-                f"{where}[{name!r}] must be (type, default) with type one of "
-                f"{', '.join(t.__name__ for t in SUPPORTED)}"
+                f"Param type must be one of {', '.join(t.__name__ for t in SUPPORTED)}, "
+                f"got {self.kind!r}"
             )
+        object.__setattr__(self, "choices", tuple(self.choices))
+        check_choice("default", self, self.default)
+
+    def describe(self) -> str:
+        """One line for ``--help``: type, unit, default, help, choices."""
+        head = ", ".join(
+            [self.kind.__name__]
+            + ([self.unit] if self.unit else [])
+            + ["required" if self.default is None else f"default {self.default!r}"]
+        )
+        text = f"({head})"
+        if self.help:
+            text += f" {self.help}"
+        if self.choices:
+            text += f" [one of {_listing(self.choices)}]"
+        return text
+
+
+def _listing(values) -> str:
+    return ", ".join(repr(v) if isinstance(v, str) else str(v) for v in values)
+
+
+def param(default: Any, help: str = "", *, unit: str = "", choices: tuple = ()) -> Any:
+    """A field of a settings dataclass with what its node parameter needs (see
+    ``dataclass_params``): ``x: float = param(0.6, "blur before Census", unit="px")``."""
+    meta = {"help": help, "unit": unit, "choices": tuple(choices)}
+    if isinstance(default, (list, dict)):
+        return dataclasses.field(default_factory=lambda: type(default)(default), metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def dataclass_params(
+    cls: type, only: tuple[str, ...] | None = None, **defaults: Any
+) -> dict[str, Param]:
+    """The node parameters of a settings dataclass's fields (those in ``only``, else all init
+    fields), typed by their annotations; ``defaults`` replace the dataclass's own for this
+    node (a node tuned apart from the library's defaults)."""
+    hints = typing.get_type_hints(cls)
+    out: dict[str, Param] = {}
+    fields = [f for f in dataclasses.fields(cls) if f.init]
+    names = [f.name for f in fields]
+    for name in list(only or ()) + list(defaults):
+        if name not in names:
+            raise ParamError(f"{cls.__name__} has no field {name!r}")
+    for f in fields:
+        if only is not None and f.name not in only:
+            continue
+        hint = hints[f.name]
+        kind = typing.get_origin(hint) or hint
+        kind = _ANNOTATION_KINDS.get(getattr(kind, "__name__", ""), kind)
+        if f.name in defaults:
+            default = defaults[f.name]
+        elif f.default is not dataclasses.MISSING:
+            default = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
+        else:
+            default = None
+        out[f.name] = Param(
+            kind,
+            list(default) if isinstance(default, tuple) else default,
+            help=f.metadata.get("help", ""),
+            unit=f.metadata.get("unit", ""),
+            choices=f.metadata.get("choices", ()),
+        )
+    return out
+
+
+def make_settings(cls: type, values: Mapping[str, Any]) -> Any:
+    """The settings dataclass ``cls`` from a node's resolved parameters (its fields that are
+    among them; the others keep their defaults)."""
+    hints = typing.get_type_hints(cls)
+    kw = {}
+    for f in dataclasses.fields(cls):
+        if f.init and f.name in values:
+            v = values[f.name]
+            origin = typing.get_origin(hints[f.name]) or hints[f.name]
+            kw[f.name] = tuple(v) if origin is tuple else v
+    return cls(**kw)
+
+
+def as_spec(params: Mapping, where: str = "PARAMS") -> dict[str, Param]:
+    """``params`` with every entry a ``Param`` (the older ``(type, default)`` tuples read)."""
+    if not isinstance(params, Mapping):
+        raise ParamError(f"{where} must be a dict name -> Param(type, default, ...)")
+    out = {}
+    for name, p in params.items():
+        if isinstance(p, Param):
+            out[name] = p
+        elif isinstance(p, tuple) and len(p) == 2 and p[0] in SUPPORTED:
+            out[name] = Param(p[0], p[1])
+        else:
+            raise ParamError(
+                f"{where}[{name!r}] must be Param(type, default, ...) or (type, default) with "
+                f"type one of {', '.join(t.__name__ for t in SUPPORTED)}"
+            )
+    return out
+
+
+def check_spec(params: Mapping, where: str = "PARAMS") -> None:
+    as_spec(params, where)
+
+
+def defaults(params: Mapping) -> dict[str, Any]:
+    """Each parameter's default (None for a required one)."""
+    return {name: p.default for name, p in as_spec(params).items()}
+
+
+def help_lines(params: Mapping) -> list[str]:
+    """The parameters as ``--help`` lists them, one line each."""
+    return [f"  {name} {p.describe()}" for name, p in as_spec(params).items()]
 
 
 def coerce(name: str, kind: type, value: Any) -> Any:
@@ -77,22 +207,38 @@ def parse_text(name: str, kind: type, text: str) -> Any:
         ) from None
 
 
+def check_choice(name: str, p: Param, value: Any) -> None:
+    """Raises ``ParamError`` naming the parameter, the value and the allowed ones when
+    ``value`` (a typed value) is not among ``p.choices``."""
+    if not p.choices or value is None:
+        return
+    bad = [v for v in (value if p.kind is list else [value]) if v not in p.choices]
+    if bad:
+        what = f"has {_listing(bad)}, not" if p.kind is list else f"= {value!r} is not"
+        raise ParamError(
+            f"parameter {name!r} {what} one of {_listing(p.choices)}"
+            + (f" ({p.help})" if p.help else "")
+        )
+
+
 def resolve(
     spec: Mapping, typed: Mapping | None = None, text: Mapping | None = None, where: str = ""
 ) -> dict:
     """The full parameter dict: defaults, then ``typed`` values, then ``text`` overrides.
-    Raises ``ParamError`` for an unknown name, a wrong type or a missing required value."""
-    check_spec(spec)
+    Raises ``ParamError`` for an unknown name, a wrong type, a value not among the choices
+    or a missing required value."""
+    full = as_spec(spec)
     pre = f"{where}: " if where else ""
-    out = {name: default for name, (_, default) in spec.items()}
+    out = {name: p.default for name, p in full.items()}
     for source, conv in ((typed or {}, coerce), (text or {}, parse_text)):
         for name, value in source.items():
-            if name not in spec:
+            if name not in full:
                 raise ParamError(
-                    f"{pre}unknown parameter {name!r} (known: {', '.join(sorted(spec)) or 'none'})"
+                    f"{pre}unknown parameter {name!r} (known: {', '.join(sorted(full)) or 'none'})"
                 )
             try:
-                out[name] = conv(name, spec[name][0], value)
+                out[name] = conv(name, full[name].kind, value)
+                check_choice(name, full[name], out[name])
             except ParamError as e:
                 raise ParamError(f"{pre}{e}") from None
     missing = [n for n, v in out.items() if v is None]
