@@ -66,12 +66,13 @@ PARAMS = {
 
 
 def main(argv=None) -> int:
+    from messages import Message
     from nodes.lib.calibration import load_calibration
     from nodes.lib.failures import FailureLog, summary, too_many
     from nodes.runtime import Node
     from nodes.runtime.watchdog import Progress, end_run
     from nodes.stereo.depth_files import write_pass_complete
-    from nodes.stereo.schedule import PairScheduler
+    from nodes.stereo.schedule import Job, PairScheduler
 
     node = Node("stereo_scheduler", PARAMS, argv)
     p = node.params
@@ -211,8 +212,53 @@ def main(argv=None) -> int:
         if jobs:
             report_progress(False)  # from idle, the watchdog's clock starts now
 
+    def on_message(m: Message) -> None:
+        if m.type == "camera_frame":
+            queue(
+                sched.add_frame(
+                    m.fields["frame_id"],
+                    m.fields["station"],
+                    m.fields["camera"],
+                    np.asarray(m.arrays["gray"]).copy(),
+                )
+            )
+        elif m.type == "camera_pose":
+            queue(
+                sched.add_pose(
+                    m.fields["frame_id"], m.fields["quality"], m.arrays["R"], m.arrays["C"]
+                )
+            )
+        elif m.type == "poses_complete":
+            queue(sched.close_pass(m.fields["quality"], m.fields["n_frames"]))
+        elif m.type == "depth_map":
+            if sched.answered(m.fields["pass_id"], m.fields["pair_id"]):
+                failures.remove(m.fields["pass_id"], m.fields["pair_id"])
+                report_progress(True)
+            pump()  # a replica has just become free
+        elif m.type == "work_failed" and not m.fields["final"]:
+            verdict, what = sched.failed(
+                m.fields["pass_id"],
+                m.fields["item"],
+                m.fields["reason"],
+                m.fields["retry"],
+                m.fields["attempts"],
+            )
+            if isinstance(what, Job):  # "resend"
+                node.log.warning(
+                    "re-sending %s (%s), attempt %d of %d: %s",
+                    what.pair_id,
+                    what.pass_id,
+                    what.attempt + 1,
+                    p["max_attempts"],
+                    m.fields["reason"],
+                )
+                queue([what], front=True)
+            elif what is not None:  # "failed": the record
+                give_up(sched.passes[m.fields["pass_id"]].jobs[m.fields["item"]], what)
+                pump()
+            report_progress(verdict != "ignored")
+
     for ev in node.events():
-        m = ev.msg
         try:
             if ev.kind == "timer" and ev.port == "pump":
                 pump()
@@ -230,50 +276,8 @@ def main(argv=None) -> int:
                 elif given_up:
                     pump()  # the pass may be complete now
                 report_progress(bool(given_up))
-            elif m.type == "camera_frame":
-                queue(
-                    sched.add_frame(
-                        m.fields["frame_id"],
-                        m.fields["station"],
-                        m.fields["camera"],
-                        np.asarray(m.arrays["gray"]).copy(),
-                    )
-                )
-            elif m.type == "camera_pose":
-                queue(
-                    sched.add_pose(
-                        m.fields["frame_id"], m.fields["quality"], m.arrays["R"], m.arrays["C"]
-                    )
-                )
-            elif m.type == "poses_complete":
-                queue(sched.close_pass(m.fields["quality"], m.fields["n_frames"]))
-            elif m.type == "depth_map":
-                if sched.answered(m.fields["pass_id"], m.fields["pair_id"]):
-                    failures.remove(m.fields["pass_id"], m.fields["pair_id"])
-                    report_progress(True)
-                pump()  # a replica has just become free
-            elif m.type == "work_failed" and not m.fields["final"]:
-                verdict, what = sched.failed(
-                    m.fields["pass_id"],
-                    m.fields["item"],
-                    m.fields["reason"],
-                    m.fields["retry"],
-                    m.fields["attempts"],
-                )
-                if verdict == "resend":
-                    node.log.warning(
-                        "re-sending %s (%s), attempt %d of %d: %s",
-                        what.pair_id,
-                        what.pass_id,
-                        what.attempt + 1,
-                        p["max_attempts"],
-                        m.fields["reason"],
-                    )
-                    queue([what], front=True)
-                elif verdict == "failed":
-                    give_up(sched.passes[m.fields["pass_id"]].jobs[m.fields["item"]], what)
-                    pump()
-                report_progress(verdict != "ignored")
+            elif ev.kind == "input":
+                on_message(ev.msg)
         except (ValueError, KeyError, OSError) as e:
             node.log.error("%s on %s: %s", type(e).__name__, ev.port, e)
     return 1 if ended else 0
