@@ -1,7 +1,7 @@
 """The run directory: where the processes of one run find each other.
 
-A run directory (``REGOLAB_RUN_DIR``; the launcher makes one per launch under
-``/tmp/regolab-<uid>/<launcher pid>``) holds small JSON files, each written atomically by
+A run directory (``REGOLAB_RUN_DIR``; the launcher makes one per launch, ``<launcher pid>`` in
+the folder ``root_dir()`` gives) holds small JSON files, each written atomically by
 its owner, so that any process on the host (a node started by hand, a test, ``regolab echo``)
 can discover the running system without a broker::
 
@@ -12,8 +12,13 @@ can discover the running system without a broker::
     services/<service>/<pid>.json  a service endpoint (replicas: one each, calls are shared out)
     ipc/                           the ipc:// sockets
 
-``/tmp/regolab-<uid>/runs/<pid>`` names the run directory of each live launcher, so that
-introspection from another shell finds the newest running system by itself.
+``<root>/runs/<pid>`` names the run directory of each live launcher, so that introspection
+from another shell finds the newest running system by itself.
+
+The root is ``$XDG_RUNTIME_DIR/regolab`` when XDG_RUNTIME_DIR is set, else ``/tmp/regolab-<uid>``
+(the temporary folder: ``$TMPDIR`` if set), made 0700. It is refused (``RunRootError``) when
+another user owns it or group or others can write it: whoever controls it sees, fakes or
+replaces every run registered there.
 """
 
 from __future__ import annotations
@@ -21,6 +26,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import pwd
+import stat
 import tempfile
 import threading
 from pathlib import Path
@@ -28,8 +35,53 @@ from pathlib import Path
 POLICIES = ("lossless", "latest", "work")
 
 
+class RunRootError(RuntimeError):
+    """The folder of the run directories is not this user's alone; the text names it, its
+    owner and mode, and what to do."""
+
+
 def root_dir() -> Path:
-    return Path(tempfile.gettempdir()) / f"regolab-{os.getuid()}"
+    """The folder of this user's run directories (the module's docstring says which one):
+    made 0700 when missing, checked every time (``RunRootError``)."""
+    xdg = os.environ.get("XDG_RUNTIME_DIR")
+    root = Path(xdg) / "regolab" if xdg else Path(tempfile.gettempdir()) / f"regolab-{os.getuid()}"
+    root.mkdir(mode=0o700, parents=True, exist_ok=True)
+    check_private(root)
+    return root
+
+
+def _user(uid: int) -> str:
+    try:
+        return f"uid {uid} ({pwd.getpwuid(uid).pw_name})"
+    except KeyError:
+        return f"uid {uid}"
+
+
+def check_private(folder: Path) -> None:
+    """Raise ``RunRootError`` unless ``folder`` is a directory (not a symbolic link) that this
+    user owns and only this user can write."""
+    st = os.lstat(folder)
+    me = os.geteuid()
+    problems = []
+    if st.st_uid != me:
+        problems.append(f"another user owns it (you are {_user(me)})")
+    if not stat.S_ISDIR(st.st_mode):
+        problems.append("it is not a directory (a link or a file)")
+    elif st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        problems.append("group or others can write it")
+    if not problems:
+        return
+    if st.st_uid != me or not stat.S_ISDIR(st.st_mode):
+        fix = f"Remove it (as root or its owner: rm -rf {folder})"
+    else:
+        fix = f"Make it yours alone (chmod 700 {folder}) or remove it"
+    raise RunRootError(
+        f"refusing the run folder {folder} (owner {_user(st.st_uid)}, mode "
+        f"{stat.filemode(st.st_mode)}, {stat.S_IMODE(st.st_mode):04o}): "
+        + " and ".join(problems)
+        + f", so others could see, fake or replace the runs registered there. {fix}, "
+        "or set XDG_RUNTIME_DIR to a folder only you can write."
+    )
 
 
 def pid_alive(pid: int) -> bool:
@@ -72,7 +124,7 @@ def live_runs() -> list[Path]:
 
 def resolve_run_dir(explicit: str | os.PathLike | None = None, *, discover: bool = False) -> Path:
     """The run directory: ``explicit``, else ``$REGOLAB_RUN_DIR``, else (with ``discover``) the
-    newest live launcher's, else ``/tmp/regolab-<uid>/default``. Created if missing."""
+    newest live launcher's, else ``default`` in ``root_dir()``. Created if missing."""
     if explicit:
         path = Path(explicit)
     elif os.environ.get("REGOLAB_RUN_DIR"):
@@ -137,7 +189,7 @@ def remove(path: Path) -> None:
 
 
 def _live_entries(folder: Path) -> list[dict]:
-    out = []
+    out: list[dict] = []
     if not folder.is_dir():
         return out
     for f in sorted(folder.glob("*.json")):
