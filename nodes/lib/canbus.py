@@ -77,12 +77,20 @@ def open_bus(
     """
     if not interface or not channel:
         raise ValueError(f"CAN interface and channel are required, got {interface!r}, {channel!r}")
+    cannot_open: tuple[type[Exception], ...] = (OSError, ValueError, can.CanError)
     try:
         if interface == "remote":
+            import http.client
+
+            from can_remote.websocket import WebsocketClosed
+
+            # the remote client's websocket handshake: HTTP errors, asserts on the answer
+            # (a server that is not a CAN hub), the hub closing on it
+            cannot_open += (http.client.HTTPException, AssertionError, WebsocketClosed)
             config = {"preserve_timestamps": True} if stamp_frames else {}
             return _remote_bus_class()(channel, bitrate=bitrate, **config)
         return can.Bus(interface=interface, channel=channel, bitrate=bitrate)
-    except (OSError, can.CanError, Exception) as e:  # the remote client raises bare socket errors
+    except cannot_open as e:
         raise ConnectionError(
             f"cannot open CAN bus interface={interface!r} channel={channel!r}: "
             f"{type(e).__name__}: {e}"
