@@ -22,6 +22,7 @@ from nodes.lander_camera.testset import make_tileset
 from nodes.runtime import ServiceError
 
 from ..e2e.runs import Run, free_port
+from .readme_example import run_hil_example
 
 HERE = Path(__file__).resolve().parent
 NADIR = [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]]
@@ -347,13 +348,7 @@ def test_off_loopback_the_protocol_is_curve_only(tiles, tmp_path):
 
 def test_the_readme_example_runs_as_written(server):
     """The README's HIL client block, against hil.toml (only the port is this test's)."""
-    text = (HERE.parents[1] / "README.md").read_text()
-    block = text[text.index("### Hardware in the loop") :]
-    block = block[block.index("```python\n") + 10 :]
-    block = block[: block.index("```")]
-    assert 'HilClient("tcp://127.0.0.1:5570")' in block
-    ns: dict = {}
-    exec(compile(block.replace("tcp://127.0.0.1:5570", server[0]), "README.md", "exec"), ns)
+    ns = run_hil_example(server[0])
     rep, rep_b, rep_c = ns["rep"], ns["rep_b"], ns["rep_c"]
     assert 1400.0 < rep["altitude_m"] < 1600.0 and rep["image"].shape == (
         64,
@@ -365,4 +360,3 @@ def test_the_readme_example_runs_as_written(server):
         rep["layers"]["slope_deg"].shape == (64, 80) and rep["layers"]["shadow"].dtype == np.uint8
     )
     assert rep_c["image"].shape == (512, 512) and rep_c["image"].max() <= 4095
-    ns["cli"].close()
