@@ -93,8 +93,21 @@ class Agent:
 
     def start(self, msg: dict) -> None:
         name = str(msg["name"])
-        argv = [str(a).replace(hosts.ADDRESS_MARK, self.address) for a in msg["argv"]]
-        if argv and argv[0] == "@PYTHON@":
+        assert self.run_dir is not None
+        files = self.run_dir / "files"
+        for rel, text in (msg.get("files") or {}).items():
+            path = files / rel
+            if ".." in Path(rel).parts:
+                raise ValueError(f"{name}: file {rel!r} is outside the run's folder")
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.part")
+            tmp.write_bytes(hosts.decode_file(text))
+            os.replace(tmp, path)
+        argv = [
+            str(a).replace(hosts.ADDRESS_MARK, self.address).replace(hosts.FILES_MARK, str(files))
+            for a in msg["argv"]
+        ]
+        if argv and argv[0] == hosts.PYTHON_MARK:
             argv[0] = sys.executable
         env = dict(os.environ)
         env.update({str(k): str(v) for k, v in (msg.get("env") or {}).items()})

@@ -54,6 +54,8 @@ PING_S = 1.0  # each side says it is there this often
 LOST_AFTER_S = 6.0  # silence after which the other side is taken as gone
 HOST_KEYS = {"address", "user", "checkout", "python", "identity", "ssh"}
 ADDRESS_MARK = "@HOST_ADDRESS@"  # in a node's --bind: the address of the host it runs on
+PYTHON_MARK = "@PYTHON@"  # a command's python: the host's (its checkout's .venv)
+FILES_MARK = "@FILES@"  # in a node's parameters: the folder of the files sent with it
 # entries mirrored between hosts; in LIVE_DIRS an entry is dropped when its pid is gone
 LIVE_DIRS = ("topics", "subs", "services")
 MIRRORED_DIRS = (*LIVE_DIRS, "nodes", watchdog.PROGRESS_DIR, watchdog.ENDED_DIR)
@@ -159,6 +161,29 @@ class Channel:
                 continue  # a line that is not ours (a login banner): not a message
             if isinstance(msg, dict) and isinstance(msg.get("op"), str):
                 return msg
+
+
+def ship_files(argv: list[str], cwd: str | None = None) -> tuple[list[str], dict[str, str]]:
+    """The files a node's parameters name, to send with it to another host: each string
+    parameter (``--params-json``) that is an existing file here becomes
+    ``FILES_MARK/<its absolute path>`` (the agent writes it there); returns the new command
+    line and {relative name: contents, base64}. Folders and paths that do not exist yet name
+    that host's own (a node's outputs stay on its host)."""
+    out, files = list(argv), {}
+    for i, a in enumerate(out[:-1]):
+        if a != "--params-json":
+            continue
+        params = json.loads(out[i + 1])
+        for k, v in params.items():
+            if not isinstance(v, str) or not v:
+                continue
+            path = Path(cwd or ".", v).expanduser().absolute()
+            if path.is_file():
+                rel = str(path).lstrip("/")
+                files[rel] = encode_file(path)
+                params[k] = f"{FILES_MARK}/{rel}"
+        out[i + 1] = json.dumps(params)
+    return out, files
 
 
 def encode_file(path: Path) -> str:
@@ -451,12 +476,28 @@ class RemoteHost:
             self._answered.notify_all()
 
     def start(
-        self, name: str, argv: list[str], env: dict, cwd: str | None, nice: int
+        self,
+        name: str,
+        argv: list[str],
+        env: dict,
+        cwd: str | None,
+        nice: int,
+        files: dict[str, str] | None = None,
     ) -> RemotePopen:
+        """Start ``argv`` there (``ADDRESS_MARK``, ``PYTHON_MARK``, ``FILES_MARK`` filled in by
+        the agent; ``files`` as ``ship_files`` makes them); raises ``HostError``."""
         if self.lost:
             raise HostError(f"host {self.spec.name!r}: not connected")
         self.chan_send(
-            {"op": "start", "name": name, "argv": argv, "env": env, "cwd": cwd, "nice": nice}
+            {
+                "op": "start",
+                "name": name,
+                "argv": argv,
+                "env": env,
+                "cwd": cwd,
+                "nice": nice,
+                "files": files or {},
+            }
         )
         ans = self._answer(f"start:{name}", 30.0)
         if ans is None or ans["op"] != "started":

@@ -39,8 +39,15 @@ Launch file (TOML)::
     file = "pel_scan.toml"      # relative to this file
     nodes = ["fusion", "stereo"]
 
-An included file adds its ``[args]`` and ``[topics]`` that this file does not declare (this
-file's values win, and command-line overrides reach the included nodes too).
+    [hosts.lab2]                # another host, reached over OpenSSH (nodes/runtime/hosts.py)
+    address = "192.0.2.7"
+    checkout = "/home/op/regolab"
+    # and in a [[node]] block: host = "lab2" (default: this host)
+
+An included file adds its ``[args]``, ``[topics]`` and ``[hosts]`` that this file does not
+declare (this file's values win, and command-line overrides reach the included nodes too).
+A topic wired between nodes of different hosts is bound on tcp at each publisher's host,
+CURVE with ``keys`` or, without, keys the launcher makes for the run.
 
 ``${arg}`` alone in a string is replaced by the typed value, inside a longer string by its
 text. Everything is checked before any process starts (``LaunchError`` names file and key).
@@ -67,13 +74,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from . import registry, shm, watchdog
+from . import hosts, registry, shm, watchdog
 from .params import Param, ParamError, as_spec, check_choice, parse_text, resolve
 
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)\}")
 _NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.\-]*")
 _TOP_KEYS = {
+    "hosts",
     "args",
     "topics",
     "node",
@@ -135,6 +143,7 @@ class ProcSpec:
     env: dict = field(default_factory=dict)
     cwd: str | None = None
     nice: int = 0  # scheduling priority, -20 (first) .. 19 (last)
+    host: str | None = None  # a name of [hosts]; None: the launcher's host
 
 
 @dataclass
@@ -148,6 +157,7 @@ class LaunchSpec:
     stop_timeout: tuple[float, float]
     run_dir: str | None
     stall_timeout: float = 0.0  # s without progress of a node with work; 0 = no watchdog
+    hosts: dict[str, hosts.HostSpec] = field(default_factory=dict)  # those its nodes run on
 
 
 # --- a node's command line ----------------------------------------------------------------------
@@ -315,6 +325,10 @@ def _include(lf: LaunchFile, key: str, inc: dict, stack: tuple) -> None:
         lf.args.setdefault(k, v)
     for t, c in sub.topics.items():
         lf.topics.setdefault(t, c)
+    if isinstance(sub.settings.get("hosts"), dict):
+        mine = lf.settings["hosts"] = dict(lf.settings.get("hosts") or {})
+        for h, c in sub.settings["hosts"].items():
+            mine.setdefault(h, c)
     sub_nodes = [b for b in sub.nodes if isinstance(b.table, dict)]
     wanted = inc.get("nodes")
     if wanted is not None:
@@ -362,6 +376,7 @@ class NodePlan:
     env: dict[str, str] = field(default_factory=dict)
     cwd: str | None = None
     nice: int = 0
+    host: str | None = None  # a name of [hosts]; None: the launcher's host
 
     def subscribed(self) -> list[str]:
         """The topics it subscribes to, in the order they are wired (a recorder: the ones
@@ -391,6 +406,7 @@ class LaunchPlan:
     stop_timeout: tuple[float, float] = (5.0, 3.0)
     stall_timeout: float = 0.0
     run_dir: str | None = None
+    hosts: dict[str, hosts.HostSpec] = field(default_factory=dict)
 
 
 def _substitute(value: Any, args: dict, where: str) -> Any:
@@ -504,6 +520,10 @@ def _validate_settings(lf: LaunchFile, args: dict, plan: LaunchPlan) -> None:
     run_dir = s.get("run_dir")
     if run_dir is not None and not isinstance(run_dir, str):
         raise LaunchError(f"{f}: run_dir must be a path, got {run_dir!r}")
+    try:
+        plan.hosts = hosts.parse_hosts(s.get("hosts"), f)
+    except ValueError as e:
+        raise LaunchError(str(e)) from None
     plan.keys, plan.insecure, plan.ready_timeout = keys, insecure, float(ready)
     plan.stop_timeout = (float(stop[0]), float(stop[1]))
     plan.stall_timeout, plan.run_dir = float(stall), run_dir
@@ -545,19 +565,27 @@ def _validate_topics(lf: LaunchFile, args: dict, plan: LaunchPlan) -> None:
         plan.topics[t] = conf
 
 
-def _check_host(node: dict, where: str) -> None:
-    host = node.get("host", "localhost")
-    if host not in ("localhost", "127.0.0.1", socket.gethostname()):
+def _check_host(node: dict, where: str, known: Mapping[str, hosts.HostSpec]) -> str | None:
+    """The ``[hosts]`` name a node runs on, None for the launcher's own host."""
+    host = node.get("host", "")
+    if host in ("", "localhost", "127.0.0.1", socket.gethostname()):
+        return None
+    if not isinstance(host, str) or host not in known:
         raise LaunchError(
-            f"{where}.host = {host!r}: this launcher starts processes on this host "
-            f"only; there, start it by hand: python -m MODULE -i PORT=TOPIC@tcp://THIS_HOST:PORT "
-            f"--server-key TOPIC=KEY --keys DIR (bind the topic to tcp here; "
-            f"`regolab topics --endpoints` lists endpoints and keys)"
+            f"{where}.host = {host!r}: not a host of [hosts] "
+            f"(declared: {', '.join(sorted(known)) or 'none'}); give it a [hosts.NAME] table "
+            f"{{address, checkout, user}}"
         )
+    return host
 
 
 def _validate_node(
-    f: str, i: int, block: NodeBlock, args: dict, ready_timeout: float
+    f: str,
+    i: int,
+    block: NodeBlock,
+    args: dict,
+    ready_timeout: float,
+    known_hosts: Mapping[str, hosts.HostSpec] | None = None,
 ) -> NodePlan | None:
     """One ``[[node]]`` block checked and substituted (None: ``enabled`` false)."""
     if not isinstance(block.table, dict):
@@ -611,7 +639,7 @@ def _validate_node(
                     f"{at}.{k}.{port} must be a topic name"
                     + (" or a list of them" if k == "inputs" else "")
                 )
-    _check_host(node, at)
+    on_host = _check_host(node, at, known_hosts or {})
     ready_tcp = node.get("ready_tcp")
     if ready_tcp is not None:
         host, _, port = str(ready_tcp).rpartition(":")
@@ -649,6 +677,7 @@ def _validate_node(
         env={k: str(v) for k, v in env.items()},
         cwd=cwd,
         nice=nice,
+        host=on_host,
     )
     if "module" in node:
         plan.module = node["module"]
@@ -773,7 +802,7 @@ def validate(lf: LaunchFile, overrides: Sequence[str] = (), sets: Sequence[str] 
     _ensure_import_path()
     seen: dict[str, str] = {}
     for i, block in enumerate(lf.nodes):
-        n = _validate_node(f, i, block, args, plan.ready_timeout)
+        n = _validate_node(f, i, block, args, plan.ready_timeout, plan.hosts)
         if n is None:
             continue
         for name in n.names:
@@ -807,6 +836,13 @@ def build(plan: LaunchPlan) -> LaunchSpec:
         for t in n.subscribed():
             if plan.topics[t]["policy"] == "lossless":
                 expect[t] = expect.get(t, 0) + len(n.names)
+    on_hosts: dict[str, set] = {}
+    for n in plan.nodes:
+        for t in n.wired():
+            on_hosts.setdefault(t, set()).add(n.host)
+    # between hosts: tcp at the publisher's host (the launcher or the agent fills it in)
+    across = {t for t, h in on_hosts.items() if len(h) > 1 and "bind" not in plan.topics[t]}
+    remote = any(n.host for n in plan.nodes)
     procs = []
     for n in plan.nodes:
         for name in n.names:
@@ -821,12 +857,14 @@ def build(plan: LaunchPlan) -> LaunchSpec:
                     policies={t: plan.topics[t]["policy"] for t in wired},
                     expect={t: expect[t] for t in n.outputs.values() if expect.get(t)},
                     bind={
-                        t: plan.topics[t]["bind"]
+                        t: plan.topics[t].get("bind", f"tcp://{hosts.ADDRESS_MARK}:*")
                         for t in wired
-                        if "bind" in plan.topics[t] and t in n.outputs.values()
+                        if ("bind" in plan.topics[t] or t in across) and t in n.outputs.values()
                     },
                     hwm={t: plan.topics[t]["hwm"] for t in wired if "hwm" in plan.topics[t]},
-                    keys=plan.keys,
+                    # with other hosts, the keys reach every node as $REGOLAB_KEYS: each host
+                    # has its own copy
+                    keys=None if remote else plan.keys,
                     insecure=plan.insecure,
                 )
                 kind = "node"
@@ -849,6 +887,7 @@ def build(plan: LaunchPlan) -> LaunchSpec:
                     env=dict(n.env),
                     cwd=n.cwd,
                     nice=n.nice,
+                    host=n.host,
                 )
             )
     return LaunchSpec(
@@ -861,6 +900,7 @@ def build(plan: LaunchPlan) -> LaunchSpec:
         stop_timeout=plan.stop_timeout,
         run_dir=plan.run_dir,
         stall_timeout=plan.stall_timeout,
+        hosts={h: plan.hosts[h] for h in sorted({n.host for n in plan.nodes if n.host})},
     )
 
 
@@ -891,7 +931,7 @@ def _child_setup(sig: int, nice: int = 0) -> None:
 class _Proc:
     def __init__(self, spec: ProcSpec):
         self.spec = spec
-        self.popen: subprocess.Popen | None = None
+        self.popen: subprocess.Popen | hosts.RemotePopen | None = None
         self.started = 0.0
         self.restarts = 0
         self.next_start: float | None = None
@@ -901,7 +941,7 @@ class _Proc:
         self.last_line = ""  # its last output line: the reason of a failed start
 
     @property
-    def started_popen(self) -> subprocess.Popen:
+    def started_popen(self) -> subprocess.Popen | hosts.RemotePopen:
         """Its process, of one the launcher has started."""
         if self.popen is None:
             raise RuntimeError(f"{self.spec.name} has not been started")
@@ -924,6 +964,9 @@ class Launcher:
         self.run_dir = Path(explicit) if explicit else registry.root_dir() / str(os.getpid())
         self.procs = [_Proc(p) for p in spec.procs]
         self._stopping = False
+        self.hosts: dict[str, hosts.RemoteHost] = {}
+        self.address = "127.0.0.1"  # this host's, as the other hosts reach it
+        self.keys_dir: Path | None = Path(spec.keys) if spec.keys else None
 
     def say(self, name: str, line: str) -> None:
         with self._lock:
@@ -953,10 +996,73 @@ class Launcher:
         )
         if "out" in self.spec.args:
             env["REGOLAB_OUT"] = str(self.spec.args["out"])
+        if self.spec.hosts and self.keys_dir is not None:
+            env["REGOLAB_KEYS"] = str(self.keys_dir.absolute())
         return env
+
+    def _connect_hosts(self) -> None:
+        """An agent on each other host (``hosts.RemoteHost``), the run's keys handed to it."""
+        if not self.spec.hosts:
+            return
+        if self.keys_dir is None:
+            from .keys import make_keys
+
+            self.keys_dir = self.run_dir / "keys"
+            make_keys(self.keys_dir, force=True)
+        run_name = f"{socket.gethostname()}-{os.getpid()}"
+        for name, hs in self.spec.hosts.items():
+            h = hosts.RemoteHost(
+                hs, self.run_dir, run_name, self.keys_dir, self.spec.stop_timeout, self.say
+            )
+            self.hosts[name] = h
+            try:
+                h.connect()
+            except hosts.HostError as e:
+                raise LaunchError(f"{self.spec.path}: {e}") from None
+            if self.address == "127.0.0.1" and h.info.get("peer_address"):
+                self.address = h.info["peer_address"]
+            self.say(
+                "launch",
+                f"host {name}: agent pid {h.info.get('pid')} at {h.info.get('address')}, "
+                f"run dir {h.info.get('run_dir')}",
+            )
+
+    def _start_remote(self, proc: _Proc) -> None:
+        spec = proc.spec
+        host = self.hosts[str(spec.host)]
+        argv = list(spec.argv)
+        if argv[0] == sys.executable:
+            argv[0] = hosts.PYTHON_MARK  # that host's
+        env = dict(spec.env)
+        env["REGOLAB_LAUNCH_FILE"] = str(self.spec.path.absolute())
+        if "out" in self.spec.args:
+            env["REGOLAB_OUT"] = str(self.spec.args["out"])
+        first = proc.popen is None
+        try:
+            if host.lost:
+                self.say("launch", f"connecting to host {spec.host} again")
+                host.connect(timeout=20.0)
+            argv, files = hosts.ship_files(argv, spec.cwd)
+            popen = host.start(spec.name, argv, env, spec.cwd, spec.nice, files)
+        except hosts.HostError as e:
+            if first:
+                raise LaunchError(f"{self.spec.path}: {e}") from None
+            # the host is not back yet: try again later, the run goes on meanwhile
+            self.say("launch", f"{spec.name}: {e}; trying again in 5 s")
+            proc.next_start = time.monotonic() + 5.0
+            return
+        proc.popen = popen
+        proc.started = time.monotonic()
+        proc.next_start = None
+        proc.reader = threading.Thread(target=self._reader, args=(proc, popen.stdout), daemon=True)
+        proc.reader.start()
 
     def _start(self, proc: _Proc) -> None:
         spec = proc.spec
+        if spec.host is not None:
+            self._start_remote(proc)
+            return
+        argv = [a.replace(hosts.ADDRESS_MARK, self.address) for a in spec.argv]
         sig = signal.SIGTERM if spec.kind == "node" else signal.SIGKILL
         kw: dict[str, Any] = dict(
             stdin=subprocess.DEVNULL,
@@ -969,11 +1075,11 @@ class Launcher:
         try:
             # all children in one process group of their own: Ctrl-C reaches only the launcher,
             # which then stops them in order
-            proc.popen = subprocess.Popen(spec.argv, process_group=self._pgid or 0, **kw)
+            proc.popen = subprocess.Popen(argv, process_group=self._pgid or 0, **kw)
             pgid = self._pgid or proc.popen.pid
         except (PermissionError, subprocess.SubprocessError):
             # the group is gone (all its members exited): this child starts a new one
-            proc.popen = subprocess.Popen(spec.argv, process_group=0, **kw)
+            proc.popen = subprocess.Popen(argv, process_group=0, **kw)
             pgid = self._pgid = proc.popen.pid
         except FileNotFoundError as e:
             raise LaunchError(
@@ -1090,6 +1196,7 @@ class Launcher:
         self._setup_run_dir()
         self.say("launch", f"{self.spec.path} run dir {self.run_dir}")
         try:
+            self._connect_hosts()
             for proc in self.procs:
                 if self._stopping:
                     break
@@ -1103,6 +1210,8 @@ class Launcher:
             self._status = self._status or 1
         finally:
             self._stop_all()
+            for host in self.hosts.values():
+                host.close()
             for s, h in old.items():
                 signal.signal(s, h)
             registry.remove(registry.root_dir() / "runs" / str(os.getpid()))
@@ -1171,6 +1280,14 @@ class Launcher:
         spec = proc.spec
         if proc.reader is not None:
             proc.reader.join(1.0)
+        if getattr(proc.popen, "lost", False):
+            # its host went away: it starts again there when the host is back, whatever
+            # its kind (a replica's unanswered work is sent again by its scheduler)
+            proc.restarts = min(proc.restarts, 3)
+            delay = min(1.0 * 2**proc.restarts, 10.0)
+            proc.next_start = now + delay
+            self.say("launch", f"{spec.name} lost with host {spec.host}; again in {delay:.0f} s")
+            return
         self.say("launch", f"{spec.name} exited with status {rc}")
         why = watchdog.ended(self.run_dir, spec.name, proc.started_popen.pid) if rc != 0 else None
         if why is not None:
@@ -1209,6 +1326,8 @@ class Launcher:
                 os.killpg(pgid, sig)
             except (ProcessLookupError, PermissionError):
                 pass
+        for host in self.hosts.values():
+            host.signal_all(sig)
 
     def _stop_all(self) -> None:
         self._stopping = True
@@ -1224,7 +1343,7 @@ class Launcher:
         if nodes and any(p.spec.kind == "command" for p in self._alive()):
             for p in nodes:
                 try:
-                    os.kill(p.started_popen.pid, signal.SIGINT)
+                    p.started_popen.send_signal(signal.SIGINT)  # on its host
                 except ProcessLookupError:
                     pass
             deadline = time.monotonic() + self.spec.stop_timeout[0]
