@@ -30,9 +30,11 @@ import pwd
 import stat
 import tempfile
 import threading
+import time
 from pathlib import Path
 
 POLICIES = ("lossless", "latest", "work")
+MIRRORED_ALIVE_S = 5.0  # a node of another host beats every 1 s; its entry is mirrored in 0.2 s
 
 
 class RunRootError(RuntimeError):
@@ -230,7 +232,10 @@ def nodes(run_dir: Path) -> list[dict]:
         for f in sorted(d.glob("*.json")):
             data = read_json(f)
             if data is not None:
-                data["alive"] = pid_alive(data.get("pid", -1))
+                if "host" in data:  # mirrored from another host: alive while it beats
+                    data["alive"] = time.time() - float(data.get("time", 0)) < MIRRORED_ALIVE_S
+                else:
+                    data["alive"] = pid_alive(data.get("pid", -1))
                 out.append(data)
     return out
 
