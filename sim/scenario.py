@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from nodes.lib.calibration import CameraModel, save_calibration
+from nodes.lib.run_folder import RunFolder
 from nodes.lib.scan_plan import camera_footprint, make_plan, save_plan
 from sim.render import HeightfieldCaster, sensor_image
 from sim.rig import SCALES, make_perturbations, make_rig
@@ -255,10 +256,10 @@ class Scenario:
     # ------------------------------------------------------------------ files
     def write_setup(self, out_dir) -> None:
         """``setup/calibration.json`` and ``setup/plan.json`` under ``out_dir``."""
-        d = Path(out_dir) / "setup"
-        d.mkdir(parents=True, exist_ok=True)
-        save_calibration(self.rig, d / "calibration.json")
-        save_plan(self.plan, d / "plan.json")
+        run = RunFolder(out_dir)
+        run.setup.mkdir(parents=True, exist_ok=True)
+        save_calibration(self.rig, run.calibration)
+        save_plan(self.plan, run.plan)
 
     def truth_dem(self) -> np.ndarray:
         """(rows, cols) float32 true heights at the DEM grid's cell centres, NaN outside the
@@ -275,15 +276,18 @@ class Scenario:
         """The truth files listed in the module docstring, under ``out_dir/truth``."""
         from nodes.lib.geotiff import Raster, write_raster
 
-        d = Path(out_dir) / "truth"
-        d.mkdir(parents=True, exist_ok=True)
+        run = RunFolder(out_dir)
+        run.truth.mkdir(parents=True, exist_ok=True)
+        truth = run.truth_file
         g = self.plan.dem_grid
         tags = {"model": self.model, "seed": self.seed, "scale": self.scale}
-        write_raster(d / "height.tif", Raster(self.truth_dem(), g.x0, g.y_top, g.res, "bin", tags))
+        write_raster(
+            truth("height.tif"), Raster(self.truth_dem(), g.x0, g.y_top, g.res, "bin", tags)
+        )
         t = self.terrain
         r = t.res
         write_raster(
-            d / "height_fine.tif",
+            truth("height_fine.tif"),
             Raster(t.height[::-1].copy(), t.x0 - r / 2, t.extent[3] + r / 2, r, "bin", tags),
         )
         poses = {}
@@ -293,9 +297,9 @@ class Scenario:
                 poses[f"{k}/{cam.name}"] = {"R": R.tolist(), "C": C.tolist()}
         import cv2
 
-        _write_json(d / "poses.json", poses)
+        _write_json(truth("poses.json"), poses)
         _write_json(
-            d / "perturbations.json",
+            truth("perturbations.json"),
             {
                 "stations": [
                     {
@@ -309,10 +313,10 @@ class Scenario:
             },
         )
         _write_json(
-            d / "landing_sites.json",
+            truth("landing_sites.json"),
             {"frame": "bin", "sites": [s.to_json() for s in t.landing_sites]},
         )
-        _write_json(d / "features.json", {"frame": "bin", "features": t.features})
+        _write_json(truth("features.json"), {"frame": "bin", "features": t.features})
 
 
 def _write_json(path: Path, doc) -> None:

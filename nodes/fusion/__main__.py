@@ -4,25 +4,8 @@ Inputs: ``depth`` (``stereo/depth``: depth_map, pass_complete). Outputs: ``dem``
 (``fusion/dem``: dem_update), ``tiles`` (``fusion/tiles``: tiles_ready). Algorithms in
 ``dem.py`` (fusion), ``blend.py`` (inclusion), ``session.py`` (passes and files).
 
-Launch file wiring::
-
-    [topics]
-    "fusion/dem" = "latest"
-    "fusion/tiles" = "lossless"
-    [[node]]
-    name = "fusion"
-    module = "nodes.fusion"
-    [node.params]
-    plan = "${out}/setup/plan.json"
-    out = "${out}"
-    base_kind = "sim"            # or base = "data/lunar/kepler_lola.tif",
-    site_lat = -89.4427          #    base_scale = 0.5 and a site inside it
-    site_lon = -137.3979
-    [node.inputs]
-    depth = "stereo/depth"
-    [node.outputs]
-    dem = "fusion/dem"
-    tiles = "fusion/tiles"
+Wired in launch/pel_scan.toml (the ``fusion`` block); its base DEM is the run folder's
+``site/`` (``base_kind = "site"``, written by ``sim.site``) or a GeoTIFF (``base``).
 
 After a respawn the node first catches up from the depth files and pass announcements under
 ``${out}/depth`` (``FusionSession.ingest_files``), then goes on live; the pair ids fused per
@@ -44,6 +27,8 @@ import sys
 import time
 from pathlib import Path
 
+from nodes.lib.run_folder import RunFolder
+
 PARAMS = {
     "plan": (str, ""),  # setup/plan.json: dem_grid and usable_area
     "grid": (dict, {}),  # or the DEM grid itself {x0, y_top, res, rows, cols}
@@ -57,7 +42,7 @@ PARAMS = {
     "complete_timeout_s": (float, 300.0),
     "max_edge_cells": (float, 5.0),  # longer triangle edges are depth discontinuities
     "base": (str, ""),  # base DEM GeoTIFF; empty: base_kind decides
-    "base_kind": (str, "sim"),  # file | sim (sim.lunar) | synthetic
+    "base_kind": (str, "site"),  # file | site (the run's site/, sim.site) | synthetic
     "base_scale": (float, 1.0),  # raw value -> metres (0.5 for kepler_lola.tif)
     "global_dem": (str, ""),  # optional coarse layer under everything (priority 0)
     "site_lat": (float, -89.4427),  # the paper's model 5 site
@@ -93,7 +78,8 @@ def load_grid(params: dict):
 
 
 def load_base(params: dict):
-    """(base Raster, coarse global Raster or None): files, ``sim.lunar``'s, or synthetic."""
+    """(base Raster, coarse global Raster or None): the files ``base`` and ``global_dem``,
+    the run folder's ``site/``, or synthetic."""
     from nodes.fusion import blend
     from nodes.lib.geotiff import read_raster
 
@@ -101,14 +87,13 @@ def load_base(params: dict):
     if params["base"] or params["base_kind"] == "file":
         return read_raster(params["base"], params["base_scale"]), coarse
     lat, lon, crs = params["site_lat"], params["site_lon"], params["base_crs"]
-    if params["base_kind"] == "sim":
-        import sim.lunar as lunar
-
-        if coarse is None:
-            coarse = lunar.make_global_dem(lat, lon, crs=crs)
-        return lunar.make_base_dem(lat, lon, crs=crs, coarse=coarse), coarse
+    if params["base_kind"] == "site":
+        run = RunFolder(params["out"])
+        if coarse is None and run.site_global.is_file():
+            coarse = read_raster(run.site_global)
+        return read_raster(run.site_base), coarse
     if params["base_kind"] != "synthetic":
-        raise ValueError(f"base_kind must be file, sim or synthetic, got {params['base_kind']!r}")
+        raise ValueError(f"base_kind must be file, site or synthetic, got {params['base_kind']!r}")
     from nodes.fusion.synthetic import synthetic_base
 
     xy = blend.site_xy(crs, lat, lon)
@@ -145,10 +130,11 @@ def make_include(params: dict, out: Path, usable, log):
         from nodes.fusion.metrics import inclusion_metrics
 
         m = inclusion_metrics(inc)
-        (out / "tiles").mkdir(parents=True, exist_ok=True)
-        (out / "tiles" / "blend_metrics.json").write_text(json.dumps(m, indent=1))
+        run = RunFolder(out)
+        run.tiles.mkdir(parents=True, exist_ok=True)
+        run.blend_metrics.write_text(json.dumps(m, indent=1))
         log.info("inclusion: %s", {k: round(v, 4) for k, v in m.items()})
-        return blend.write_tiles(out / "tiles", inc, base, 2000.0, params["tiles_radius_m"], coarse)
+        return blend.write_tiles(run.tiles, inc, base, 2000.0, params["tiles_radius_m"], coarse)
 
     return include
 
@@ -256,7 +242,7 @@ def main(argv=None) -> int:
         for pass_id in session.ingest_files():
             finish(pass_id)
     except OSError as e:
-        node.log.error("catching up from %s: %s", out / "depth", e)
+        node.log.error("catching up from %s: %s", RunFolder(out).depth, e)
     except RunEnded:
         return 1
 

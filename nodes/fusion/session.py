@@ -47,6 +47,7 @@ from nodes.fusion.dem import (
 )
 from nodes.lib.failures import FailureLog
 from nodes.lib.geotiff import write_raster
+from nodes.lib.run_folder import RunFolder
 
 INPUTS_FILE = "pel_dem_inputs.json"
 
@@ -119,6 +120,7 @@ class FusionSession:
     ):
         self.grid = grid
         self.out = Path(out)
+        self.run = RunFolder(out)
         self.preview_pass, self.final_pass = preview_pass, final_pass
         self.preview_period_s = preview_period_s
         self.include = include  # callable(dem Raster) -> index path, or None
@@ -187,7 +189,7 @@ class FusionSession:
         if st.ids is None:
             from nodes.stereo import depth_files as df
 
-            ann = self.out / df.DEPTH_DIR / st.pass_id / df.PASS_FILE
+            ann = self.run.depth / st.pass_id / df.PASS_FILE
             try:
                 if ann.is_file() and self._current(ann):
                     st.ids = set(df.read_pass_complete(ann).get("pair_ids", [])) or None
@@ -261,7 +263,7 @@ class FusionSession:
         t0 = time.monotonic()
         fused = st.acc.fused()
         path = write_dem(
-            self.out / "dem",
+            self.run.dem,
             "pel_dem_preview",
             self.grid,
             fused,
@@ -283,7 +285,7 @@ class FusionSession:
             stem = "pel_dem" if pass_id == self.final_pass else f"pel_dem_{pass_id}"
             # a product (not rewritten while it grows, as the preview is): a COG for GIS tools
             path = write_dem(
-                self.out / "dem",
+                self.run.dem,
                 stem,
                 self.grid,
                 fused,
@@ -365,7 +367,7 @@ class FusionSession:
     def record_inputs(self, pass_id: str) -> Path:
         """Add the finished ``pass_id`` to ``dem/pel_dem_inputs.json`` (after its outputs are
         all out: a pass recorded there is not redone by a restarted session)."""
-        path = self.out / "dem" / INPUTS_FILE
+        path = self.run.dem / INPUTS_FILE
         rec = self._read_inputs()
         st = self._pass(pass_id)
         rec[pass_id] = {
@@ -386,7 +388,7 @@ class FusionSession:
         return path
 
     def _read_inputs(self) -> dict:
-        path = self.out / "dem" / INPUTS_FILE
+        path = self.run.dem / INPUTS_FILE
         if not path.is_file() or not self._current(path):
             return {}
         try:

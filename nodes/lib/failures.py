@@ -16,9 +16,8 @@ from __future__ import annotations
 
 import json
 import os
-from pathlib import Path
 
-FAILURES_DIR = "failures"
+from nodes.lib.run_folder import RunFolder
 
 
 def too_many(n_failed: int, n_items: int, max_failed_fraction: float) -> bool:
@@ -54,7 +53,7 @@ class FailureLog:
 
     def __init__(self, out: str | os.PathLike, stage: str):
         self.stage = stage
-        self.path = Path(out) / FAILURES_DIR / f"{stage}.json" if out else None
+        self.path = RunFolder(out).failures / f"{stage}.json" if out else None
         self.items: dict[tuple[str, str], dict] = {}
 
     def add(self, pass_id: str, item: str, reason: str, attempts: int = 1) -> dict:
@@ -94,7 +93,7 @@ class FailureLog:
 def read_failures(out: str | os.PathLike) -> list[dict]:
     """Every failure recorded in ``<out>/failures/``, by stage file name; an unreadable file
     is itself listed as a failure of its stage."""
-    d = Path(out) / FAILURES_DIR
+    d = RunFolder(out).failures
     recs: list[dict] = []
     for p in sorted(d.glob("*.json")) if d.is_dir() else []:
         try:

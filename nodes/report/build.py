@@ -17,10 +17,12 @@ import json
 import math
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from nodes.lib.geotiff import RasterError, read_raster
+from nodes.lib.run_folder import RunFolder
 
 
 def _write_text(path: Path, text: str) -> None:
@@ -81,14 +83,15 @@ def dem_figures(out: Path, stem: str) -> tuple[dict, np.ndarray | None]:
     """Errors of ``dem/<stem>.tif`` against ``truth/height.tif``; also DEM - truth (m)."""
     from nodes.fusion.metrics import dem_metrics
 
+    run = RunFolder(out)
     try:
-        dem = read_raster(out / "dem" / f"{stem}.tif")
-        truth = read_raster(out / "truth" / "height.tif")
+        dem = read_raster(run.dem_raster(stem))
+        truth = read_raster(run.truth_file("height.tif"))
     except RasterError as e:
         return {"error": str(e)}, None
     layers = {}
     for name in ("filled", "edges"):
-        p = out / "dem" / f"{stem}_{name}.tif"
+        p = run.dem_raster(f"{stem}_{name}")
         if p.is_file():
             layers[name] = np.nan_to_num(read_raster(p).data) > 0
     try:
@@ -107,18 +110,19 @@ def resolution_section(out: Path) -> tuple[dict, Path | None]:
     from nodes.fusion.figures import resolution_figure
     from nodes.fusion.metrics import resolution_figures
 
+    run = RunFolder(out)
     try:
-        truth = read_raster(out / "truth" / "height.tif")
-        dem = read_raster(out / "dem" / "pel_dem.tif")
+        truth = read_raster(run.truth_file("height.tif"))
+        dem = read_raster(run.dem_raster("pel_dem"))
     except RasterError as e:
         return {"error": str(e)}, None
-    fp = out / "truth" / "features.json"
+    fp = run.truth_file("features.json")
     features = json.loads(fp.read_text())["features"] if fp.is_file() else None
     try:
         res = resolution_figures(dem, truth, features)
         curves = {"final": res["curve"]}
-        if (out / "dem" / "pel_dem_preview.tif").is_file():
-            pre = resolution_figures(read_raster(out / "dem" / "pel_dem_preview.tif"), truth)
+        if run.dem_raster("pel_dem_preview").is_file():
+            pre = resolution_figures(read_raster(run.dem_raster("pel_dem_preview")), truth)
             res["preview"] = {k: pre[k] for k in ("half_transfer_mm", "keeps")}
             curves = {"preview": pre["curve"], **curves}
     except (ValueError, RasterError) as e:
@@ -126,13 +130,13 @@ def resolution_section(out: Path) -> tuple[dict, Path | None]:
     scored = res.pop("features", None)
     if scored is not None:
         _write_text(
-            out / "dem" / "pel_dem_features.json",
+            run.dem / "pel_dem_features.json",
             json.dumps(_jsonable({"features": scored}), indent=0),
         )
         res["features_file"] = "dem/pel_dem_features.json"
     else:
         res["features_error"] = f"{fp} is missing: no per-feature figures"
-    return res, resolution_figure(out / "dem" / "resolution.png", curves, scored, dem.res)
+    return res, resolution_figure(run.dem / "resolution.png", curves, scored, dem.res)
 
 
 def contact_sheet(frames: list[Path], path: Path, cols: int = 4, width: int = 256) -> Path | None:
@@ -234,7 +238,7 @@ def target_rows(rep: dict) -> list[dict]:
     """Each target of ``TARGETS`` the report has a figure for: value, limit, pass."""
     rows = []
     for what, keys, k, unit, limit, op in TARGETS:
-        v = rep
+        v: Any = rep
         for key in keys:
             v = v.get(key) if isinstance(v, dict) else None
         if not isinstance(v, (int, float)) or not math.isfinite(v):
@@ -260,6 +264,7 @@ def build_report(
     timings: stage name -> seconds. Returns the report as a dict (metres, mm, degrees as the
     keys say)."""
     out = Path(out_dir)
+    run = RunFolder(out)
     pictures: dict[str, Path] = {}
     rep: dict = {"out": str(out.resolve()), "timings_s": dict(timings or {}), **(extra or {})}
     rep["dem"], errors = {}, {}
@@ -267,46 +272,44 @@ def build_report(
         ("pel_dem_preview", "preview (nominal poses)"),
         ("pel_dem", "final (refined poses)"),
     ):
-        if (out / "dem" / f"{stem}.tif").is_file():
+        if run.dem_raster(stem).is_file():
             rep["dem"][stem], e = dem_figures(out, stem)
             if e is not None:
                 errors[label] = e
-            if (out / "dem" / f"{stem}.png").is_file():
-                pictures[f"{stem} hillshade"] = out / "dem" / f"{stem}.png"
-    if (out / "dem" / "pel_dem.tif").is_file():
+            if (run.dem / f"{stem}.png").is_file():
+                pictures[f"{stem} hillshade"] = run.dem / f"{stem}.png"
+    if run.dem_raster("pel_dem").is_file():
         rep["resolution"], pic = resolution_section(out)
         if pic is not None:
             pictures["DEM resolution"] = pic
     if errors:
         from nodes.fusion.figures import error_maps
 
-        pictures["DEM error maps"] = error_maps(out / "dem" / "error_maps.png", errors, limit=3e-3)
+        pictures["DEM error maps"] = error_maps(run.dem / "error_maps.png", errors, limit=3e-3)
         from nodes.fusion.figures import error_histogram
 
-        pictures["DEM error histogram"] = error_histogram(
-            out / "dem" / "error_histogram.png", errors
-        )
-    truth_poses = out / "truth" / "poses.json"
+        pictures["DEM error histogram"] = error_histogram(run.dem / "error_histogram.png", errors)
+    truth_poses = run.truth_file("poses.json")
     rep["orientation"] = {
-        q: orientation_figures(out / "poses" / f"{q}.json", truth_poses)
+        q: orientation_figures(run.poses(q), truth_poses)
         for q in ("preview", "refined")
-        if (out / "poses" / f"{q}.json").is_file() and truth_poses.is_file()
+        if run.poses(q).is_file() and truth_poses.is_file()
     }
-    idx = out / "tiles" / "index.json"
+    idx = run.tile_index
     if idx.is_file():
         tiles = json.loads(idx.read_text()).get("tiles", [])
         rep["tiles"] = {
             "n_tiles": len(tiles),
             "resolutions_m": sorted({t["resolution"] for t in tiles}),
         }
-    frames = descent_frames(out / "descent")
+    frames = descent_frames(run.descent)
     rep["descent"] = {"n_frames": len(frames)}
-    sheet = contact_sheet(frames, out / "descent_contact_sheet.png")
+    sheet = contact_sheet(frames, run.descent_sheet)
     if sheet:
         pictures["descent"] = sheet
     from nodes.fusion.figures import timeline
 
-    tl = timeline(out / "timeline.png", rep["timings_s"])
+    tl = timeline(run.timeline, rep["timings_s"])
     if tl is not None:
         pictures["stage timeline"] = tl
     from nodes.lib.failures import read_failures
@@ -315,8 +318,8 @@ def build_report(
     rep["targets"] = target_rows(rep)
     rep["pictures"] = {k: str(v.relative_to(out)) for k, v in pictures.items()}
     rep = _jsonable(rep)
-    _write_text(out / "report.json", json.dumps(rep, indent=1))
-    _write_text(out / "report.html", render_html(rep))
+    _write_text(run.report, json.dumps(rep, indent=1))
+    _write_text(run.report_html, render_html(rep))
     return rep
 
 
@@ -326,8 +329,10 @@ def headline(rep: dict) -> list[str]:
     for stem, m in rep.get("dem", {}).items():
         if "rmse_plane" in m:
             lines.append(
-                f"{stem}: RMSE {m['rmse'] * 1e3:.2f} mm, after plane {m['rmse_plane'] * 1e3:.2f} mm, "
-                f"median |e| {m['median_abs_plane'] * 1e3:.2f} mm, coverage {m['coverage'] * 100:.1f} %, "
+                f"{stem}: RMSE {m['rmse'] * 1e3:.2f} mm, "
+                f"after plane {m['rmse_plane'] * 1e3:.2f} mm, "
+                f"median |e| {m['median_abs_plane'] * 1e3:.2f} mm, "
+                f"coverage {m['coverage'] * 100:.1f} %, "
                 f"filled {m['filled_fraction'] * 100:.1f} %"
             )
     r = rep.get("resolution", {})
@@ -342,7 +347,8 @@ def headline(rep: dict) -> list[str]:
         if "rot_rms_deg" in o:
             lines.append(
                 f"poses {q}: {o['rot_rms_deg']:.4f} deg / {o['centre_rms_mm']:.2f} mm RMS, aligned "
-                f"{o['rot_rms_deg_aligned']:.4f} deg / {o['centre_rms_mm_aligned']:.2f} mm ({o['n_frames']} frames)"
+                f"{o['rot_rms_deg_aligned']:.4f} deg / {o['centre_rms_mm_aligned']:.2f} mm "
+                f"({o['n_frames']} frames)"
             )
     if rep.get("descent", {}).get("n_frames"):
         lines.append(f"descent: {rep['descent']['n_frames']} frames")
@@ -373,7 +379,8 @@ def render_html(rep: dict) -> str:
     parts = [
         "<!doctype html><meta charset=utf-8><title>regolab run report</title>",
         "<style>body{font:14px sans-serif;margin:2em}table{border-collapse:collapse;margin:.5em 0}"
-        "th,td{border:1px solid #ccc;padding:2px 8px;text-align:left}img{max-width:48%;margin:4px}</style>",
+        "th,td{border:1px solid #ccc;padding:2px 8px;text-align:left}"
+        "img{max-width:48%;margin:4px}</style>",
         f"<h1>regolab run report</h1><p>{html.escape(rep.get('out', ''))}</p>",
         "<h2>Headline</h2><ul>"
         + "".join(f"<li>{html.escape(s)}</li>" for s in headline(rep))
@@ -425,9 +432,11 @@ def _targets_html(rows: list[dict]) -> str:
         False: "<td style='color:#b00'>&#10007; miss</td>",
     }
     return (
-        "<h2>Against the targets</h2><table><tr><th>what</th><th>this run</th><th>target</th><th></th></tr>"
+        "<h2>Against the targets</h2>"
+        "<table><tr><th>what</th><th>this run</th><th>target</th><th></th></tr>"
         + "".join(
-            f"<tr><th>{html.escape(r['what'])}</th><td>{r['value']:.4g} {html.escape(r['unit'])}</td>"
+            f"<tr><th>{html.escape(r['what'])}</th>"
+            f"<td>{r['value']:.4g} {html.escape(r['unit'])}</td>"
             f"<td>{html.escape(r['target'])} {html.escape(r['unit'])}</td>{mark[r['pass']]}</tr>"
             for r in rows
         )

@@ -1,14 +1,17 @@
 """``regolab``: launch, introspect, record and replay a running system.
 
 regolab launch FILE.toml [name=value ...] [--set node.param=value] [--run-dir DIR] [--check]
-regolab nodes | topics                  the running system (newest launch, or --run-dir / $REGOLAB_RUN_DIR)
+regolab nodes | topics                  the running system (newest launch, or --run-dir or
+                                        $REGOLAB_RUN_DIR)
 regolab echo TOPIC [-n N] [--arrays]    headers and array summaries
 regolab hz TOPIC [--window S] [-n N]    message rate
 regolab call SERVICE '{"json": 1}'      request/reply
 regolab record -o FILE.mcap [TOPIC ...] record (every topic if none), Ctrl-C to end
 regolab play FILE.mcap [--rate X]       republish a record
 regolab keys DIR                        CURVE keys for tcp topics between hosts
-regolab match ...                       the stereo matcher on files (nodes.stereo.cli)
+
+An application hands ``main`` its own subcommands (``commands``) and the view channels of
+its records (``views``): nodes/cli.py, the ``regolab`` script, adds ``regolab match``.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import json
 import signal
 import sys
 import time
+from collections.abc import Callable, Mapping
 
 from . import registry
 
@@ -40,9 +44,11 @@ def cmd_nodes(a) -> int:
     print(f"{'node':<20} {'pid':>7} {'state':<10} {'alive':<5} {'uptime':>9} {'heartbeat':>12}")
     for n in rows:
         state = n.get("state", "?")
+        alive = "yes" if n["alive"] else "no"
+        beat = _age(n.get("time")) if n.get("kind") != "command" else "-"
         print(
-            f"{n.get('node', '?'):<20} {n.get('pid', 0):>7} {state:<10} {'yes' if n['alive'] else 'no':<5} "
-            f"{n.get('uptime_s', 0):>8.1f}s {_age(n.get('time')) if n.get('kind') != 'command' else '-':>12}"
+            f"{n.get('node', '?'):<20} {n.get('pid', 0):>7} {state:<10} {alive:<5} "
+            f"{n.get('uptime_s', 0):>8.1f}s {beat:>12}"
         )
     return 0
 
@@ -77,7 +83,8 @@ def cmd_topics(a) -> int:
         for p in registry.publishers(rd, t):
             types.update(p.get("types", []))
         print(
-            f"{t:<26} {registry.topic_policy(rd, t) or '-':<9} {','.join(sorted(types)) or '-':<22} "
+            f"{t:<26} {registry.topic_policy(rd, t) or '-':<9} "
+            f"{','.join(sorted(types)) or '-':<22} "
             f"{s['rate']:>8.2f}  {','.join(s['pubs']) or '-'} -> {','.join(s['subs']) or '-'}"
         )
         if getattr(a, "endpoints", False):
@@ -221,7 +228,8 @@ def cmd_call(a) -> int:
 def cmd_record(a) -> int:
     from .record import main as record_main
 
-    argv = ["--name", a.name, "--params-json", json.dumps({"path": a.output, "topics": a.topics})]
+    params = {"path": a.output, "topics": a.topics, "views": a.views}
+    argv = ["--name", a.name, "--params-json", json.dumps(params)]
     argv += ["--run-dir", str(_run_dir(a))]
     return record_main(argv)
 
@@ -263,18 +271,26 @@ def _remote_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", default=None, help="the topic's policy when it cannot be looked up")
 
 
-def main(argv: list[str] | None = None) -> int:
+Command = tuple[str, Callable[[list[str]], int]]  # (help, main(argv) -> exit status)
+
+
+def main(
+    argv: list[str] | None = None, commands: Mapping[str, Command] | None = None, views: str = ""
+) -> int:
+    """``regolab`` with the runtime's subcommands and ``commands`` (name -> (help, main)),
+    each of which takes the rest of the command line; ``views``: the module of the view
+    channels that ``regolab record`` writes by default (``nodes.runtime.record``)."""
+    commands = dict(commands or {})
     argv = sys.argv[1:] if argv is None else list(argv)
-    if len(argv) >= 3 and argv[0] == "--run-dir" and argv[2] in ("launch", "match"):
+    passed_on = {"launch", *commands}
+    if len(argv) >= 3 and argv[0] == "--run-dir" and argv[2] in passed_on:
         argv = [argv[2], "--run-dir", argv[1], *argv[3:]] if argv[2] == "launch" else argv[2:]
     if argv and argv[0] == "launch":
         from .launch import main as launch_main
 
         return launch_main(argv[1:])
-    if argv and argv[0] == "match":
-        from nodes.stereo.cli import main as match_main
-
-        return match_main(argv[1:])
+    if argv and argv[0] in commands:
+        return commands[argv[0]][1](argv[1:])
     ap = argparse.ArgumentParser(
         prog="regolab", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -283,7 +299,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     sp = ap.add_subparsers(dest="cmd", required=True)
     sp.add_parser("launch", help="start a launch file (regolab launch -h)")
-    sp.add_parser("match", help="stereo matching on files (nodes.stereo.cli)")
+    for name, (text, _) in commands.items():
+        sp.add_parser(name, help=text)
     sp.add_parser("nodes", help="nodes: pid, state, heartbeat")
     p = sp.add_parser("topics", help="topics: policy, type, rate")
     p.add_argument(
@@ -316,6 +333,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("-o", "--output", required=True)
     p.add_argument("topics", nargs="*")
     p.add_argument("--name", default="record")
+    p.add_argument(
+        "--views",
+        default=views,
+        help=f"the module of the view channels ('' for none; default {views or 'none'!r})",
+    )
     p = sp.add_parser("play", help="republish an MCAP record")
     p.add_argument("file")
     p.add_argument("--rate", type=float, default=1.0, help="0: as fast as possible")

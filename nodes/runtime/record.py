@@ -8,12 +8,12 @@ Chunks are closed at least every ``chunk_s`` seconds and the file is flushed aft
 recorder killed with SIGKILL leaves a file readable up to its last complete chunk
 (``read_messages`` reads such a file).
 
-Beside the raw channels a record carries view channels (``view = true``, the default): the
-same messages in Foxglove's well-known schemas (protobuf) or as JSON with a JSON schema
-(``nodes.viewer.views``), time-stamped like their raw message, so that Foxglove, Lichtblick,
-``mcap cat`` and the mcap reader with its protobuf decoder open a record as it is. Replay
-reads only the raw channels. ``calibration`` (the rig's file) adds the camera calibrations;
-it is read at the first camera frame, when a launch file's testbed has written it.
+Beside the raw channels a record can carry view channels: ``views`` names a module whose
+``RecordViews(view_options, log)`` turns a message into views (``of(msg, topic, log_ns)``, each
+with ``topic``, ``schema``, ``encoding``, ``data``) and gives each schema's bytes
+(``schema_data(schema, encoding)``); the application's, ``nodes.viewer.views``, writes them in
+Foxglove's well-known schemas or as JSON (launch/pel_scan.toml). They are time-stamped like
+their raw message; replay reads only the raw channels.
 
 Replay (``play``, ``regolab play``, or this module as a node with ``mode = "play"``): every
 message goes out on its recorded topic with its recorded frames (source, sequence numbers,
@@ -22,15 +22,9 @@ played topic has its subscribers (a node: those the launch file wires to its out
 the record's order across topics is kept at the subscribers: before a message on another
 topic than the previous one, the player waits until that topic's subscribers have taken
 what it sent (a scan's ``done`` event cannot overtake its last frames, whatever the rate).
-As a node, ``copy_from`` names an acquisition's out dir whose ``setup/`` and ``truth/`` are
-copied into ``out`` before the node says ready: the files a live run's testbed writes, there
-for the nodes started after it (launch/reprocess.toml)::
-
-    [[node]]
-    name = "play"
-    module = "nodes.runtime.record"
-    params = {mode = "play", copy_from = "out/acq", out = "out/re", rate = 0}   # path: out/acq/acquire.mcap
-    outputs = {frames = "camera/frames", events = "motion/events"}   # the topics played
+As a node, ``copy_from`` names an acquisition's out dir whose folders named in ``copy`` are
+copied into ``out`` before the node says ready: the files a live run writes before the nodes
+that read them start (launch/reprocess.toml copies ``setup`` and ``truth``).
 """
 
 from __future__ import annotations
@@ -54,25 +48,25 @@ from . import registry
 ENCODING = "regolab-frames"
 PARAMS = {
     "mode": (str, "record"),  # record | play
-    "path": (str, ""),  # record: the .mcap file to write; play: the one to read
-    # (default: acquire.mcap in copy_from)
+    # record: the .mcap file to write; play: the one to read (a bare file name: in copy_from)
+    "path": (str, ""),
     "topics": (
         list,
         [],
     ),  # record: topics to record; empty: every topic, also those that appear later
     "chunk_s": (float, 1.0),  # record: close a chunk at least this often (what a SIGKILL can lose)
     "rate": (float, 1.0),  # play: x the recorded timing; 0 = as fast as the subscribers take it
-    "copy_from": (str, ""),  # play: an acquisition's out dir: its setup/ and truth/ go into out
+    "copy_from": (str, ""),  # play: an acquisition's out dir, whose folders `copy` go into out
+    "copy": (list, []),  # play: the folders of copy_from to copy (those it has; one at least)
     "out": (str, ""),  # play: the run's out dir (with copy_from)
     "flush_s": (
         float,
         600.0,
     ),  # play: how long to wait for subscribers to take a message (order, end)
     "exit_when_done": (bool, True),  # play: exit 0 once all is taken; false: stay up until stopped
-    "view": (bool, True),  # record: also the view channels (Foxglove schemas, JSON)
-    "calibration": (str, ""),  # record: the rig's calibration.json, for the camera calibrations
+    "views": (str, ""),  # record: the module of the view channels' RecordViews; "": none
+    "view_options": (dict, {}),  # record: RecordViews' options (nodes.viewer.views: calibration)
 }
-COPIED = ("setup", "truth")  # what copy_from brings into out: what the testbed writes in a live run
 
 
 class McapRecorder:
@@ -119,10 +113,10 @@ class McapRecorder:
         self.maybe_close_chunk()
         return now
 
-    def add_view(self, view, log_ns: int) -> None:
-        """Record a ``nodes.viewer.views.View`` on its view channel (schema registered once)."""
-        from nodes.viewer.views import schema_data
-
+    def add_view(self, view, log_ns: int, schema_data) -> None:
+        """Record a view (``topic``, ``schema``, ``encoding``, ``data``) on its view channel;
+        its schema, ``schema_data(schema, encoding) -> (schema encoding, bytes)``, is
+        registered once."""
         key = f"{view.topic}\0{view.schema}"
         ch = self._view_channels.get(key)
         if ch is None:
@@ -247,8 +241,8 @@ def replay(
         if last is not None and last is not pub and last.policy != "latest":
             if not last.flush(flush_s):
                 log(
-                    f"the subscribers of {last.topic} did not take its messages within {flush_s:.0f} s; "
-                    f"going on (the order across topics may not hold)"
+                    f"the subscribers of {last.topic} did not take its messages within "
+                    f"{flush_s:.0f} s; going on (the order across topics may not hold)"
                 )
         if rate > 0:
             if t0 is None:
@@ -288,49 +282,46 @@ def play(
     return n
 
 
-def copy_setup(src: str | os.PathLike, out: str | os.PathLike) -> list[str]:
-    """Copy ``setup/`` and ``truth/`` of the out dir ``src`` into ``out`` (each written
-    beside and renamed, so a reader never sees half a folder); returns what was copied."""
+def copy_folders(src: str | os.PathLike, out: str | os.PathLike, names: list[str]) -> list[str]:
+    """Copy the folders ``names`` of ``src`` that it has into ``out`` (each written beside and
+    renamed, so a reader never sees half a folder); returns what was copied. An error when
+    ``src`` has none of them."""
     import shutil
 
     src, out = Path(src), Path(out)
-    if not (src / "setup").is_dir():
-        raise FileNotFoundError(f"{src}: no setup/ folder (an acquisition's out dir has one)")
-    copied = []
-    for name in COPIED:
-        if not (src / name).is_dir():
-            continue
+    present = [name for name in names if (src / name).is_dir()]
+    if not present:
+        raise FileNotFoundError(f"{src}: none of the folders {', '.join(names)} to copy")
+    for name in present:
         if (src / name).resolve() == (out / name).resolve():
-            copied.append(name)
             continue
         tmp = out / f".{name}.part"
         shutil.rmtree(tmp, ignore_errors=True)
         shutil.copytree(src / name, tmp)
         shutil.rmtree(out / name, ignore_errors=True)
         os.replace(tmp, out / name)
-        copied.append(name)
-    return copied
+    return present
 
 
 def play_main(node) -> int:
-    """The player node: copy the acquisition's set-up, then replay the record on the topics
+    """The player node: copy the acquisition's folders, then replay the record on the topics
     wired to its outputs (the launcher's expected subscribers hold the first message back)."""
     p = node.params
-    path = p["path"] or (str(Path(p["copy_from"]) / "acquire.mcap") if p["copy_from"] else "")
+    path = p["path"]
+    if path and p["copy_from"] and Path(path).name == path:
+        path = str(Path(p["copy_from"]) / path)
     if not path or not Path(path).is_file():
-        node.log.error(
-            "no record to play: path=%r (give path, or copy_from = an acquisition's out dir)", path
-        )
+        node.log.error("no record to play: path=%r (a file, or a file name in copy_from)", path)
         return 2
     if p["copy_from"]:
-        if not p["out"]:
-            node.log.error("copy_from needs out (where the set-up goes)")
+        if not p["out"] or not p["copy"]:
+            node.log.error("copy_from needs out (where to copy) and copy (the folders to copy)")
             return 2
         Path(p["out"]).mkdir(parents=True, exist_ok=True)
         try:
-            copied = copy_setup(p["copy_from"], p["out"])
-        except (OSError, FileNotFoundError) as e:
-            node.log.error("cannot copy the set-up: %s", e)
+            copied = copy_folders(p["copy_from"], p["out"], [str(n) for n in p["copy"]])
+        except OSError as e:
+            node.log.error("cannot copy from %s: %s", p["copy_from"], e)
             return 2
         node.log.info("copied %s from %s to %s", " and ".join(copied), p["copy_from"], p["out"])
     recorded = record_topics(path)
@@ -389,35 +380,14 @@ def play_main(node) -> int:
     return 0
 
 
-class _Views:
-    """The view messages of what the recorder records; a message that cannot be shown is
-    logged once per type and recorded raw only (a view never stops a record)."""
+def load_views(module: str, options: dict, log):
+    """The ``RecordViews(options, log)`` of ``module``; ``ValueError`` naming what is missing."""
+    import importlib
 
-    def __init__(self, calibration: str, log):
-        self.calibration, self.log = calibration, log
-        self.rig = None
-        self.failed: set[str] = set()
-
-    def of(self, msg, topic: str, now_ns: int) -> list:
-        from nodes.viewer.views import views
-
-        if msg.type == "camera_frame" and self.rig is None and self.calibration:
-            from nodes.lib.calibration import CalibrationError, load_calibration
-
-            try:
-                self.rig = load_calibration(self.calibration)
-            except CalibrationError as e:
-                self.log.warning("no camera calibrations in the view channels: %s", e)
-                self.calibration = ""
-        try:
-            return views(msg, topic, now_ns, self.rig)
-        except Exception as e:  # a bad array shape, a field of a newer version
-            if msg.type not in self.failed:
-                self.failed.add(msg.type)
-                self.log.warning(
-                    "no view channel for %s on %s: %s: %s", msg.type, topic, type(e).__name__, e
-                )
-            return []
+    try:
+        return importlib.import_module(module).RecordViews(options, log)
+    except (ImportError, AttributeError, ValueError) as e:
+        raise ValueError(f"views {module!r}: {type(e).__name__}: {e}") from None
 
 
 def main(argv=None) -> int:
@@ -437,6 +407,11 @@ def main(argv=None) -> int:
             p["path"],
         )
         return 2
+    try:
+        viewer = load_views(p["views"], p["view_options"], node.log) if p["views"] else None
+    except ValueError as e:
+        node.log.error("%s", e)
+        return 2
     rec = McapRecorder(p["path"], p["chunk_s"])
     wanted = list(p["topics"])
     subscribed: set[str] = set()
@@ -454,7 +429,6 @@ def main(argv=None) -> int:
                 node.subscribe("record", t, keep_frames=True)
 
     subscribe_new()
-    viewer = _Views(p["calibration"], node.log) if p["view"] else None
     node.timer("chunk", min(p["chunk_s"], 0.5))
     node.ready()
     node.log.info("recording %s to %s", ", ".join(wanted) or "every topic", rec.path)
@@ -470,26 +444,29 @@ def main(argv=None) -> int:
                 )
                 if viewer is not None:
                     for v in viewer.of(ev.msg, ev.topic, now):
-                        rec.add_view(v, now)
+                        rec.add_view(v, now, viewer.schema_data)
     except OSError as e:
         node.log.error("cannot write %s: %s (the record is dropped)", rec.part, e)
         rec.abort()
         return 1
     finally:
-        if not rec._file.closed:
-            gaps = {s["topic"]: s["lost"] for s in node.input_stats() if s["lost"]}
-            try:
-                if gaps:
-                    node.log.warning("gaps while recording (messages lost): %s", gaps)
-                    rec.add_metadata("regolab.gaps", gaps)
-                rec.close()
-                node.log.info(
-                    "wrote %d message(s), %.1f MB to %s", rec.count, rec.bytes / 1e6, rec.path
-                )
-            except OSError as e:
-                node.log.error("cannot write %s: %s (the record is dropped)", rec.part, e)
-                rec.abort()
-                return 1
+        status = _finish(node, rec) if not rec._file.closed else 1
+    return status
+
+
+def _finish(node, rec: McapRecorder) -> int:
+    """Close the record of a recorder that stops, with the gaps it saw; 1 when it cannot."""
+    gaps = {s["topic"]: s["lost"] for s in node.input_stats() if s["lost"]}
+    try:
+        if gaps:
+            node.log.warning("gaps while recording (messages lost): %s", gaps)
+            rec.add_metadata("regolab.gaps", gaps)
+        rec.close()
+    except OSError as e:
+        node.log.error("cannot write %s: %s (the record is dropped)", rec.part, e)
+        rec.abort()
+        return 1
+    node.log.info("wrote %d message(s), %.1f MB to %s", rec.count, rec.bytes / 1e6, rec.path)
     return 0
 
 

@@ -18,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-DEPTH_DIR = "depth"
+from nodes.lib.run_folder import RunFolder
+
 PASS_FILE = "pass_complete.json"
 ARRAYS = ("depth", "valid", "K", "dist", "R", "C")
 
@@ -37,8 +38,7 @@ def _checked_part(name: str, what: str) -> str:
 def depth_path(out: str | os.PathLike, pass_id: str, pair_id: str) -> Path:
     """``<out>/depth/<pass_id>/<pair_id>.npz``."""
     return (
-        Path(out)
-        / DEPTH_DIR
+        RunFolder(out).depth
         / _checked_part(pass_id, "pass_id")
         / (_checked_part(pair_id, "pair_id") + ".npz")
     )
@@ -105,7 +105,7 @@ def write_pass_complete(
 ) -> Path:
     """``<out>/depth/<pass_id>/pass_complete.json`` with the announced pair ids."""
     ids = sorted(str(p) for p in pair_ids)
-    path = Path(out) / DEPTH_DIR / _checked_part(pass_id, "pass_id") / PASS_FILE
+    path = RunFolder(out).depth / _checked_part(pass_id, "pass_id") / PASS_FILE
     body = json.dumps(
         {"pass_id": pass_id, "n_items": len(ids), "what": what, "pair_ids": ids}, indent=1
     ).encode()
@@ -128,7 +128,7 @@ def read_pass_complete(path: str | os.PathLike) -> dict:
 
 
 def pass_dirs(out: str | os.PathLike) -> list[Path]:
-    root = Path(out) / DEPTH_DIR
+    root = RunFolder(out).depth
     return sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
 
 

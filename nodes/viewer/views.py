@@ -389,3 +389,41 @@ def _frame_views(f: dict, a: dict, stamp_ns: int, rig, max_px: int, bayer: bool)
                 )
             )
     return out
+
+
+class RecordViews:
+    """The view channels of a record (``nodes.runtime.record`` with ``views =
+    "nodes.viewer.views"``): ``of`` gives a message's views, ``schema_data`` their schemas.
+    ``options["calibration"]`` (the rig's file) adds the camera calibrations; it is read at
+    the first camera frame, once a launch file's testbed has written it. A message that
+    cannot be shown is logged once per type and recorded raw only (a view never stops a
+    record)."""
+
+    schema_data = staticmethod(schema_data)
+
+    def __init__(self, options: dict, log):
+        unknown = set(options) - {"calibration"}
+        if unknown:
+            raise ValueError(f"view_options: unknown {', '.join(sorted(unknown))} (calibration)")
+        self.calibration, self.log = str(options.get("calibration", "")), log
+        self.rig = None
+        self.failed: set[str] = set()
+
+    def of(self, msg, topic: str, now_ns: int) -> list[View]:
+        if msg.type == "camera_frame" and self.rig is None and self.calibration:
+            from nodes.lib.calibration import CalibrationError, load_calibration
+
+            try:
+                self.rig = load_calibration(self.calibration)
+            except CalibrationError as e:
+                self.log.warning("no camera calibrations in the view channels: %s", e)
+                self.calibration = ""
+        try:
+            return views(msg, topic, now_ns, self.rig)
+        except Exception as e:  # a bad array shape, a field of a newer version
+            if msg.type not in self.failed:
+                self.failed.add(msg.type)
+                self.log.warning(
+                    "no view channel for %s on %s: %s: %s", msg.type, topic, type(e).__name__, e
+                )
+            return []
