@@ -15,9 +15,13 @@ from __future__ import annotations
 import logging
 import sys
 import time
+from typing import TYPE_CHECKING
 
 from nodes.lib.datasets import DRIVE_EDS
 from nodes.runtime import Node
+
+if TYPE_CHECKING:
+    from nodes.motion.scan import ScanSequencer
 
 EDS_DEFAULT = str(DRIVE_EDS)
 
@@ -88,7 +92,7 @@ class MotionNode:
         self.network, self.beam = open_beam(
             p["interface"],
             p["channel"],
-            [(str(a), int(i), p["eds"]) for a, i in zip(p["axes"], p["node_ids"])],
+            [(str(a), int(i), p["eds"]) for a, i in zip(p["axes"], p["node_ids"], strict=True)],
             counts_per_metre=p["counts_per_metre"],
             settings=_settings(p),
             max_skew_m=p["max_skew"],
@@ -99,13 +103,15 @@ class MotionNode:
         self.state_out = node.output("axis_state")
         self.halted_out = node.output("station_halted")
         self.events_out = node.output("events")
-        self.seq = None
-        self.job = None  # None | "home" | "scan" | "move"
+        self.seq: ScanSequencer | None = None
+        self.job: str | None = None  # None | "home" | "scan" | "move"
         self.halted_at = 0.0
         self.ticks = 0
         self.done_sent = False
         self.move_pending = False
-        self.fault_since = None  # (monotonic s, text) of the first fault since the last reset
+        self.fault_since: tuple[float, str] | None = (
+            None  # (monotonic s, text) of the first fault since the last reset
+        )
         self.failed = False
 
     @staticmethod
@@ -162,7 +168,7 @@ class MotionNode:
             self.log.info("next: station %d at x = %.4f m", *nxt)
             self.move_pending = True
             return
-        if self.seq.done and not self.done_sent:
+        if self.seq is not None and self.seq.done and not self.done_sent:
             self.done_sent = True
             self.job = None
             self.event("done", f"{self.seq.n} stations", self.seq.n - 1)
@@ -192,7 +198,7 @@ class MotionNode:
                 if self.job == "home":
                     self.job = None
             elif isinstance(ev, Arrived):
-                if self.job == "scan" and self.seq.phase == "moving":
+                if self.job == "scan" and self.seq is not None and self.seq.phase == "moving":
                     i = self.seq.arrived()
                     self.halted_out.send(
                         "station_halted",
@@ -210,11 +216,12 @@ class MotionNode:
         if self.job == "scan" and self.beam.fault is None and self.beam.phase == "idle":
             if not self.beam.homed:
                 self.beam.start_home()
-            elif self.move_pending and self.seq.phase == "moving":
+            elif self.move_pending and self.seq is not None and self.seq.phase == "moving":
                 self.move_pending = False
                 self.beam.start_move(self.seq.stations[self.seq.next_index])
         if (
             self.job == "scan"
+            and self.seq is not None
             and self.seq.phase == "halted"
             and self.beam.fault is None
             and time.monotonic() - self.halted_at > self.p["capture_timeout"]
@@ -322,7 +329,7 @@ class MotionNode:
             "max_skew": self.beam.max_skew_seen_m,
             # how late this process ran: SYNC slots lost and heartbeats sent late
             "sync_late": self.beam.sync.late if self.beam.sync else 0,
-            "heartbeats_late": self.network.master_heartbeat.late,
+            "heartbeats_late": self.beam.heartbeat.late if self.beam.heartbeat else 0,
         }
 
     @staticmethod
@@ -390,7 +397,8 @@ def main(argv=None) -> int:
         try:
             m.beam.watch.close()
             m.beam.sync.stop()
-            m.network.master_heartbeat.close()
+            if m.beam.heartbeat is not None:
+                m.beam.heartbeat.close()
             m.network.disconnect()
         except Exception as e:  # the hub may be gone first at the end of a run
             node.log.debug("CAN disconnect: %s", e)

@@ -26,14 +26,30 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, cast
 
 import canopen
+from canopen.pdo.base import PdoMap, PdoVariable
 from canopen.profiles.p402 import BaseNode402
 
 from nodes.lib import cia402 as c
 
+if TYPE_CHECKING:
+    from nodes.motion.sync import SyncProducer
+
 log = logging.getLogger("motion.axis")
+
+
+def _mapped(pointers: Mapping[int, object], index: int) -> tuple[PdoVariable, PdoMap]:
+    """The PDO variable of object ``index`` and its PDO, from BaseNode402's ``rpdo_pointers``
+    or ``tpdo_pointers`` (canopen annotates their values as PdoMap: they are variables)."""
+    var = cast(PdoVariable, pointers[index])
+    if var.pdo_parent is None:
+        raise MotionError(f"0x{index:04X} is in no PDO")
+    return var, var.pdo_parent
+
 
 PDO_NOT_VALID = 1 << 31
 
@@ -120,7 +136,7 @@ class Axis(BaseNode402):
         super().__init__(node_id, object_dictionary)
         self.name = name
         self.settings = settings
-        self.sync = None  # the SYNC producer (set by open_beam)
+        self.sync: SyncProducer | None = None  # the SYNC producer (set by open_beam)
         self.heartbeat_t: float | None = None  # bus time of the last heartbeat
         self.heartbeat_state: int | None = None
         self.sample_t = 0.0  # bus time of the last TPDO1 (its SYNC)
@@ -132,7 +148,7 @@ class Axis(BaseNode402):
         self._tx = threading.RLock()
         self._cw = 0
         self.configured = False
-        self.absent: list[str] = []  # optional objects this drive lacks
+        self.absent: list[int] = []  # optional objects this drive lacks
         self._checked = False
 
     def associate_network(self, network):
@@ -183,8 +199,9 @@ class Axis(BaseNode402):
                 f"{', '.join(missing)}: not usable as a beam axis"
             )
         self.layout = self._plan_pdos()
-        if 0x6502 in od:
-            modes = od[0x6502].default or 0
+        modes_supported = od.get(0x6502)
+        if isinstance(modes_supported, canopen.objectdictionary.ODVariable):
+            modes = modes_supported.default or 0
             if modes and not (modes & 0x01 and modes & 0x20):
                 raise MotionError(
                     f"axis {self.name} (node {self.id}): supported drive modes "
@@ -212,7 +229,11 @@ class Axis(BaseNode402):
                 if n > 8:
                     break
                 continue
-            room[n] = max(0, len(self.object_dictionary[mapping].subindices) - 1)
+            entries = self.object_dictionary[mapping]
+            if isinstance(entries, canopen.objectdictionary.ODVariable):
+                room[n] = 0
+            else:
+                room[n] = max(0, len(entries.subindices) - 1)
         return room
 
     def _plan_pdos(self) -> dict[str, tuple[int, list[tuple[int, int]], str]]:
@@ -352,7 +373,7 @@ class Axis(BaseNode402):
             (PDO_ROLES[role][0], n): (objs, trans) for role, (n, objs, trans) in self.layout.items()
         }
         for kind, maps in (("tx", self.tpdo), ("rx", self.rpdo)):
-            for n, m in maps.map.items():
+            for n, m in maps.items():
                 layout = used.get((kind, n))
                 if layout is None:
                     cob = m.com_record[1].raw
@@ -439,8 +460,9 @@ class Axis(BaseNode402):
         code = c.MODES[mode]
         with self._tx:
             if 0x6060 in self.rpdo_pointers:
-                self.rpdo_pointers[0x6060].raw = code
-                self.rpdo_pointers[0x6060].pdo_parent.transmit()
+                var, pdo = _mapped(self.rpdo_pointers, 0x6060)
+                var.raw = code
+                pdo.transmit()
             else:
                 self.sdo[0x6060].raw = code
         n0 = self._cycles()
@@ -452,7 +474,7 @@ class Axis(BaseNode402):
                     f"shows {self.mode_display}"
                 )
             if 0x6061 in self.tpdo_pointers:
-                self.tpdo_pointers[0x6061].pdo_parent.wait_for_reception(0.05)
+                _mapped(self.tpdo_pointers, 0x6061)[1].wait_for_reception(0.05)
             else:
                 time.sleep(0.02)
 

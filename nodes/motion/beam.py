@@ -13,10 +13,14 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from nodes.lib import cia402 as c
 from nodes.motion.axis import Axis, MotionError
 from nodes.motion.watchdog import Fault, FaultWatch
+
+if TYPE_CHECKING:
+    from nodes.lib.heartbeat import HeartbeatProducer
 
 log = logging.getLogger("motion.beam")
 
@@ -38,7 +42,8 @@ class BeamController:
     """Two (or more) axes moved as one. Positions in metres through ``counts_per_metre``.
 
     ``limits_m`` (min, max): the travel the beam may be commanded to; ``sync``: the SYNC
-    producer whose lock keeps the axes' set-points between the same two SYNCs.
+    producer whose lock keeps the axes' set-points between the same two SYNCs;
+    ``heartbeat``: the master's heartbeat, which the drives watch (0x1016).
     """
 
     def __init__(
@@ -52,6 +57,7 @@ class BeamController:
         arrive_window_m: float = 0.0002,
         limits_m: tuple[float, float] | None = None,
         sync=None,
+        heartbeat: HeartbeatProducer | None = None,
         rx_pending=lambda: False,
         on_fault=None,
     ):
@@ -68,6 +74,7 @@ class BeamController:
         self.arrive_window_m = float(arrive_window_m)
         self.limits_m = tuple(limits_m) if limits_m is not None else None
         self.sync = sync
+        self.heartbeat = heartbeat
         self.watch = FaultWatch(
             axes,
             counts_per_metre,
@@ -227,8 +234,8 @@ class BeamController:
         if w.count > since:
             for ax in self.axes:
                 ax.quick_stop()
-            with w._lock:
-                f = w._new[-1] if w._new else w.first
+            f = w.latest()
+            assert f is not None  # count > since: trip() latched one
             raise MotionError(
                 f"reset interrupted by a new fault on {f.axis}: 0x{f.error_code:04X} "
                 f"{f.error_text} ({f.source})"
@@ -282,13 +289,13 @@ class BeamController:
                 for ax in self.axes:
                     ax.release_setpoint()
                 self.watch.advance("ack", "moving")
-        elif self.phase == "moving":
+        elif self.phase == "moving" and (target := self.target_m) is not None:
             pos = self.positions_m()
             if all(sw & c.SW_TARGET_REACHED and not sw & c.SW_SETPOINT_ACK for sw in sws) and all(
-                abs(p - self.target_m) <= self.arrive_window_m for p in pos
+                abs(p - target) <= self.arrive_window_m for p in pos
             ):
                 if self.watch.advance("moving", "idle"):
-                    out.append(Arrived(self.target_m, pos))
+                    out.append(Arrived(target, pos))
         return out + self.watch.take()
 
     def axis_states(self) -> list[dict]:
@@ -361,11 +368,13 @@ def open_beam(
     from nodes.lib.heartbeat import HeartbeatProducer
 
     # the drives watch the master's heartbeat (0x1016): if this process dies, they stop
-    network.master_heartbeat = HeartbeatProducer(
+    heartbeat = HeartbeatProducer(
         network.send_message, lambda: 0x05, settings.heartbeat_ms, settings.master_id
     )
     # the master is the SYNC producer (CiA 301): TPDO1 of every axis answers each SYNC
     sync = SyncProducer(network, settings.tpdo_cycle_ms / 1000.0).start()
     for ax in objs:
         ax.sync = sync
-    return network, BeamController(objs, counts_per_metre, sync=sync, rx_pending=gate.pending, **kw)
+    return network, BeamController(
+        objs, counts_per_metre, sync=sync, heartbeat=heartbeat, rx_pending=gate.pending, **kw
+    )

@@ -128,12 +128,17 @@ class FaultWatch:
             new, self._new = self._new, []
         return new
 
+    def latest(self) -> Fault | None:
+        """The fault latched last and not yet taken, else the first since the last clear."""
+        with self._lock:
+            return self._new[-1] if self._new else self.first
+
     def clear(self, since: int) -> Fault | None:
         """After a reset that began at ``count == since``: forget the latched faults and let
         the axes move again, unless a fault came during the reset (returned, nothing cleared)."""
         with self._lock:
             if self.count > since:
-                return self._new[-1] if self._new else self.first
+                return self.latest()
             self._seen.clear()
             self._new.clear()
             self.first = None

@@ -6,8 +6,12 @@ import argparse
 import logging
 import signal
 import sys
+from typing import TYPE_CHECKING
 
 from nodes.lib.datasets import DRIVE_EDS
+
+if TYPE_CHECKING:
+    from sim.drive.node import SimDrive
 
 EDS_DEFAULT = str(DRIVE_EDS)
 
@@ -52,24 +56,26 @@ def main(argv=None) -> int:
     try:
         from nodes.runtime import Node
     except ImportError:
-        Node = None
-    if Node is not None:
-        import threading
+        return _main_without_runtime(argv)
+    import threading
 
-        node = Node("drive", PARAMS, argv)
-        logging.getLogger("canopen").setLevel(logging.WARNING)
-        drive = _run(node.params, node.log)
-        t = threading.Thread(target=drive.run, name="drive", daemon=True)
-        t.start()
-        node.service(f"{node.name}/inject", lambda body: drive.inject(str(body.get("fault", ""))))
-        node.service(f"{node.name}/status", lambda body: drive.status())
-        node.ready()
-        for _ in node.events():
-            pass
-        drive.stop()
-        t.join(2)
-        drive.close()
-        return 0
+    node = Node("drive", PARAMS, argv)
+    logging.getLogger("canopen").setLevel(logging.WARNING)
+    drive = _run(node.params, node.log)
+    t = threading.Thread(target=drive.run, name="drive", daemon=True)
+    t.start()
+    node.service(f"{node.name}/inject", lambda body: drive.inject(str(body.get("fault", ""))))
+    node.service(f"{node.name}/status", lambda body: drive.status())
+    node.ready()
+    for _ in node.events():
+        pass
+    drive.stop()
+    t.join(2)
+    drive.close()
+    return 0
+
+
+def _main_without_runtime(argv) -> int:
     ap = argparse.ArgumentParser("python -m sim.drive")
     for name, (typ, default) in PARAMS.items():
         ap.add_argument(

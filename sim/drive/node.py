@@ -21,6 +21,7 @@ UNSIGNED8 object 0x2F00 (added to whatever EDS is loaded) with 1 over-current (E
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -137,12 +138,12 @@ class SimDrive:
         )
         # canopen's producer is a python-can periodic task: no schedule of its own, bursts after
         # a stall, lateness unseen. Ours replaces it behind the same NmtSlave calls.
-        nmt.start_heartbeat = self._start_heartbeat
-        nmt.stop_heartbeat = self.heartbeat.stop
-        nmt.update_heartbeat = lambda: None
+        nmt.start_heartbeat = self._start_heartbeat  # type: ignore[method-assign]
+        nmt.stop_heartbeat = self.heartbeat.stop  # type: ignore[method-assign]
+        nmt.update_heartbeat = lambda: None  # type: ignore[method-assign]
         self.node.add_read_callback(self._on_read)
         self.node.add_write_callback(self._on_write)
-        for m in self.node.rpdo.map.values():
+        for m in self.node.rpdo.values():
             m.add_callback(self._on_rpdo)
         self.network.subscribe(0x80, self._on_sync)
         self.network.subscribe(0, self._on_nmt)
@@ -151,9 +152,9 @@ class SimDrive:
     def model(self) -> DriveModel:
         return self.clock.model
 
-    def _start_heartbeat(self, period_ms: int) -> None:
-        self.node.nmt._heartbeat_time_ms = period_ms
-        self.heartbeat.set_period(period_ms)
+    def _start_heartbeat(self, heartbeat_time_ms: int) -> None:
+        self.node.nmt._heartbeat_time_ms = heartbeat_time_ms
+        self.heartbeat.set_period(heartbeat_time_ms)
 
     def status(self) -> dict:
         """How far this process fell behind the hardware it stands for."""
@@ -169,16 +170,16 @@ class SimDrive:
         }
 
     # --- object dictionary -------------------------------------------------------------
-    def _od_default(self, index, sub):
+    def _var(self, index: int, sub: int = 0) -> odm.ODVariable:
         obj = self.od[index]
-        if not isinstance(obj, odm.ODVariable):
-            obj = obj[sub]
+        return obj if isinstance(obj, odm.ODVariable) else obj[sub]
+
+    def _od_default(self, index, sub):
+        obj = self._var(index, sub)
         return obj.value if obj.value is not None else obj.default
 
     def _value(self, index: int, sub: int = 0):
-        obj = self.od[index]
-        if not isinstance(obj, odm.ODVariable):
-            obj = obj[sub]
+        obj = self._var(index, sub)
         raw = self.node.data_store.get(index, {}).get(sub)
         if raw is None:
             # some vendors' files give an object neither a value nor a default: 0 at power-on
@@ -328,11 +329,12 @@ class SimDrive:
                 if index == 0x6040:
                     cw = raw
                 elif index == 0x6060:
-                    self.clock.apply(t, lambda m, v=od.decode_raw(raw): m.set_mode(v))
+                    mode = int(od.decode_raw(raw))
+                    self.clock.apply(t, functools.partial(DriveModel.set_mode, mode=mode))
                 else:
                     self._params_dirty = True
             if cw is not None:
-                self._command(t, int(self.od[0x6040].decode_raw(cw)), float(self._value(0x607A)))
+                self._command(t, int(self._var(0x6040).decode_raw(cw)), float(self._value(0x607A)))
 
     def _on_sync(self, can_id, data, timestamp) -> None:
         if self._silent or self.node.nmt.state != "OPERATIONAL":
@@ -346,7 +348,7 @@ class SimDrive:
         with self._lock:
             due = [
                 m
-                for m in self.node.tpdo.map.values()
+                for m in self.node.tpdo.values()
                 if m.enabled
                 and m.trans_type is not None
                 and 1 <= m.trans_type <= 240
@@ -370,7 +372,7 @@ class SimDrive:
 
     def _reload_pdos(self) -> None:
         for maps in (self.node.tpdo, self.node.rpdo):
-            for m in maps.map.values():
+            for m in maps.values():
                 try:
                     m.read()
                 except (canopen.SdoAbortedError, KeyError) as e:
@@ -387,7 +389,7 @@ class SimDrive:
         m.transmit()
 
     def _tpdos_due(self, now: float) -> None:
-        for n, m in self.node.tpdo.map.items():
+        for n, m in self.node.tpdo.items():
             if not m.enabled or m.trans_type not in (254, 255):
                 continue
             for v in m.map:
@@ -411,8 +413,8 @@ class SimDrive:
         nmt = self.node.nmt
         self.heartbeat.stop()
         nmt._state = 127
-        self.network.send_message(0x700 + self.node_id, [0])
-        self._start_heartbeat(self.node.sdo[0x1017].raw)
+        self.network.send_message(0x700 + self.node_id, b"\x00")
+        self._start_heartbeat(int(self._var(0x1017).decode_raw(self.node.get_data(0x1017, 0))))
 
     def _reset(self, cmd: int) -> None:
         for idx in list(self.node.data_store):

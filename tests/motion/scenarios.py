@@ -91,8 +91,20 @@ class Rig:
         self.eds = eds
         self.extra = tuple(extra)
         self.stations = list(stations)
-        self.col = None
-        self.cam = None
+        self._col: Collector | None = None
+        self._cam: Camera | None = None
+
+    @property
+    def col(self) -> Collector:
+        if self._col is None:
+            raise RuntimeError("the rig is not started")
+        return self._col
+
+    @property
+    def cam(self) -> Camera:
+        if self._cam is None:
+            raise RuntimeError("the rig is not started")
+        return self._cam
 
     # --- processes -----------------------------------------------------------------------
     def start(self) -> Rig:
@@ -100,9 +112,9 @@ class Rig:
         p.hub()
         p.drive("drive_a", 1, self.eds, 0.2)
         p.drive("drive_b", 2, self.eds, 0.201)
-        self.col = Collector(p.run_dir, TOPICS)
-        self.cam = Camera(p.run_dir, self.col)
-        self.cam.start()
+        self._col = Collector(p.run_dir, TOPICS)
+        self._cam = Camera(p.run_dir, self._col)
+        self._cam.start()
         p.node(
             "motion",
             "nodes.motion",
@@ -144,10 +156,10 @@ class Rig:
         return self
 
     def close(self) -> None:
-        if self.cam:
-            self.cam.close()
-        if self.col:
-            self.col.close()
+        if self._cam:
+            self._cam.close()
+        if self._col:
+            self._col.close()
         self.procs.close()
 
     def call(self, name: str, body=None, timeout: float = 20):

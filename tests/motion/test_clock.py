@@ -51,7 +51,7 @@ def run(advance_every, lag, seed=0):
         t += advance_every * (0.5 + rng.random())
         events.append((t, "advance", t))
     out = {}
-    for when, kind, what in sorted(events, key=lambda e: e[0]):
+    for _when, kind, what in sorted(events, key=lambda e: e[0]):
         if kind == "advance":
             tl.advance(what)
         elif kind == "in":
