@@ -7,15 +7,19 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from nodes.runtime import Node
+from nodes.runtime import Node, Param
+from sim.rig import SCALES
+from sim.scenario import RELIEF
 
 PARAMS = {
-    "model": (int, 3),
-    "seed": (int, 1),
-    "scale": (str, "small"),
-    "out": (str, None),
-    "truth": (bool, True),
-    "cache_dir": (str, ""),
+    "model": Param(
+        int, 3, "terrain model of the soil bin (sim/terrain.py)", choices=sorted(RELIEF)
+    ),
+    "seed": Param(int, 1, "seed of the terrain, the rig's errors and the noise"),
+    "scale": Param(str, "small", "size of the bin and the rig (sim/rig.py)", choices=list(SCALES)),
+    "out": Param(str, None, "the run's folder: setup/ and truth/ go there"),
+    "truth": Param(bool, True, "also write the truth files (truth/: heights, poses)"),
+    "cache_dir": Param(str, "", "terrain cache folder; empty: $REGOLAB_SIM_CACHE or none"),
 }
 
 

@@ -20,37 +20,41 @@ import time
 
 import numpy as np
 
-from nodes.runtime import Node
+from nodes.runtime import Node, Param
 
 PARAMS = {
-    "backend": (str, "genicam"),  # folder | genicam | MODULE:CLASS (sim.camera:SimCamera)
-    "model": (int, 3),
-    "seed": (int, 1),
-    "scale": (str, "small"),
-    "cache_dir": (str, ""),
-    "folder": (str, ""),
-    "calibration": (str, ""),  # nominal poses, sizes, serials; sim: the scenario's rig if empty
-    "cameras": (list, []),  # genicam: the calibration's cameras to use (empty: all)
-    "retries": (int, 2),
-    "inject_timeouts": (int, 0),  # sim.camera only: the first n captures time out (tests)
-    "send_bayer": (bool, True),
+    "backend": Param(str, "genicam", "folder | genicam | MODULE:CLASS (sim.camera:SimCamera)"),
+    "model": Param(int, 3, "sim.camera: the terrain model"),
+    "seed": Param(int, 1, "sim.camera: the scenario's seed"),
+    "scale": Param(str, "small", "sim.camera: the scenario's scale"),
+    "cache_dir": Param(str, "", "sim.camera: terrain cache folder"),
+    "folder": Param(str, "", "folder backend: the <station>_<camera>.png images"),
+    "calibration": Param(
+        str, "", "nominal poses, sizes, serials; sim: the scenario's rig if empty"
+    ),
+    "cameras": Param(list, [], "genicam: the calibration's cameras to use (empty: all)"),
+    "retries": Param(int, 2, "captures of a station tried again before its fault"),
+    "inject_timeouts": Param(int, 0, "sim.camera only: the first n captures time out (tests)"),
+    "send_bayer": Param(bool, True, "frames carry the raw Bayer image too"),
     # genicam (Aravis; harvesters when `producer`, a GenTL .cti file, is given)
-    "producer": (str, ""),
-    "serials": (dict, {}),  # camera name -> serial, over the calibration's `serial`
-    "trigger": (str, "software"),  # software | line0 | line1 ... (hardware trigger)
-    "pixel_format": (str, ""),  # e.g. BayerRG8, Mono16; "" keeps the camera's
-    "exposure_us": (float, 0.0),  # 0 keeps the camera's
-    "gain": (float, -1.0),  # < 0 keeps the camera's
-    "features": (dict, {}),  # further GenICam features, set as given
-    "packet_size": (int, 0),  # GigE bytes per packet; 0 negotiates
-    "packet_resend": (bool, True),
-    "stream_buffers": (int, 4),
-    "frame_timeout": (float, 2.0),  # s from trigger to complete frame
-    "start_timeout": (float, 10.0),  # s to wait at start for cameras still booting
-    "reconnect_period": (float, 1.0),  # s between attempts to reopen a lost camera
-    "camera_timeout": (float, 600.0),  # s a lost camera may stay away; 0 waits forever
-    "motion": (str, ""),  # motion node whose camera fault this node resets
-    "max_resumes": (int, 3),  # auto-resumes per station after capture timeouts
+    "producer": Param(str, "", "genicam: a GenTL producer (.cti) for harvesters; empty: Aravis"),
+    "serials": Param(dict, {}, "camera name -> serial, over the calibration's `serial`"),
+    "trigger": Param(str, "software", "software | line0 | line1 ... (hardware trigger)"),
+    "pixel_format": Param(str, "", 'e.g. BayerRG8, Mono16; "" keeps the camera\'s'),
+    "exposure_us": Param(float, 0.0, "0 keeps the camera's", unit="us"),
+    "gain": Param(float, -1.0, "< 0 keeps the camera's"),
+    "features": Param(dict, {}, "further GenICam features, set as given"),
+    "packet_size": Param(int, 0, "GigE packet size; 0 negotiates", unit="bytes"),
+    "packet_resend": Param(bool, True, "GigE: ask for lost packets again"),
+    "stream_buffers": Param(int, 4, "frame buffers per camera stream"),
+    "frame_timeout": Param(float, 2.0, "from trigger to complete frame", unit="s"),
+    "start_timeout": Param(float, 10.0, "wait at start for cameras still booting", unit="s"),
+    "reconnect_period": Param(float, 1.0, "between attempts to reopen a lost camera", unit="s"),
+    "camera_timeout": Param(
+        float, 600.0, "a lost camera may stay away this long; 0 waits forever", unit="s"
+    ),
+    "motion": Param(str, "", "motion node whose camera fault this node resets"),
+    "max_resumes": Param(int, 3, "auto-resumes per station after capture timeouts"),
 }
 
 

@@ -39,21 +39,20 @@ from nodes.orientation.pipeline import (
     preview_covariance,
 )
 from nodes.orientation.poses_file import write_poses
-from nodes.runtime import Node
+from nodes.runtime import Node, Param
+from nodes.runtime.params import dataclass_params, make_settings
 
 PARAMS = {
-    "calibration": (str, None),
-    "out": (str, None),
-    "plan": (str, ""),  # plan.json: nominal terrain height and relief for the search
-    "sigma_t": (float, 0.002),  # axis/beam translation uncertainty, m (1 sigma)
-    "sigma_r_deg": (float, 0.02),  # beam rotation uncertainty, deg (1 sigma)
-    "max_points": (int, 300),
-    "wait_s": (float, 10.0),  # after "done", how long to wait for frames still on their way
-    "threads": (int, 1),  # Ceres threads of the final adjustment
-    "max_failed_fraction": (
-        float,
-        0.25,
-    ),  # of the scan's frames; more dropped or not oriented ends the run
+    "calibration": Param(str, None, "the rig's calibration.json"),
+    "out": Param(str, None, "the run's folder: poses/ and failures/ go there"),
+    "plan": Param(str, "", "plan.json: nominal terrain height and relief for the search"),
+    **dataclass_params(OrientParams, only=("max_points", "sigma_t", "sigma_r_deg", "threads")),
+    "wait_s": Param(
+        float, 10.0, 'after "done", how long to wait for frames still on their way', unit="s"
+    ),
+    "max_failed_fraction": Param(
+        float, 0.25, "of the scan's frames; more dropped or not oriented ends the run"
+    ),
 }
 
 
@@ -69,12 +68,7 @@ def main(argv=None) -> int:
     rig = load_calibration(p["calibration"])
     cams = {c.name: c.half() for c in rig.cameras}
     pivot_yz = np.mean([c.C_beam for c in rig.cameras], axis=0)[1:]
-    op = OrientParams(
-        max_points=p["max_points"],
-        sigma_t=p["sigma_t"],
-        sigma_r_deg=p["sigma_r_deg"],
-        threads=p["threads"],
-    )
+    op = make_settings(OrientParams, p)
     if p["plan"]:
         from nodes.lib.scan_plan import load_plan
 

@@ -18,10 +18,14 @@ import sys
 import time
 
 from nodes.report.build import build_report, headline
-from nodes.runtime import Node
+from nodes.runtime import Node, Param
 from nodes.runtime.watchdog import Progress, read_stop
 
-PARAMS = {"out": (str, None), "until": (str, "descent")}
+UNTIL = {"descent": "descent", "tiles": "tiles", "dem": "final DEM"}  # param -> stage
+PARAMS = {
+    "out": Param(str, None, "the run's folder: report.json and report.html go there"),
+    "until": Param(str, "descent", "the stage whose event ends the run", choices=list(UNTIL)),
+}
 
 # (message type, field test) -> stage name; stage times are seconds since the node started
 STAGES = [
@@ -43,16 +47,12 @@ STAGES = [
     ("tiles_ready", lambda f: True, "tiles"),
     ("pass_complete", lambda f: f.get("what") == "descent", "descent"),
 ]
-UNTIL = {"descent": "descent", "tiles": "tiles", "dem": "final DEM"}
 ALSO = "stereo preview pass"
 
 
 def main(argv=None) -> int:
     node = Node("report", PARAMS, argv)
-    until = UNTIL.get(node.params["until"])
-    if until is None:
-        node.log.error("param until=%r: must be one of %s", node.params["until"], ", ".join(UNTIL))
-        return 2
+    until = UNTIL[node.params["until"]]
     needed = {until, ALSO}
     t0 = time.monotonic()
     stamps: dict[str, float] = {}

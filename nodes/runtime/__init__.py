@@ -2,7 +2,7 @@
 services (``call``), the run directory (``registry``), the launcher and the ``regolab`` CLI."""
 
 from .node import Event, Node, set_parent_death_signal
-from .params import ParamError
+from .params import Param, ParamError
 from .registry import POLICIES, resolve_run_dir
 from .services import ServiceError, call
 from .transport import Publisher, Subscriber, TransportError
@@ -14,6 +14,7 @@ __all__ = [
     "Subscriber",
     "call",
     "ServiceError",
+    "Param",
     "ParamError",
     "TransportError",
     "POLICIES",

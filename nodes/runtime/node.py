@@ -23,7 +23,7 @@ import zmq
 from messages import DecodeError, Message
 
 from . import registry
-from .params import ParamError, resolve
+from .params import ParamError, help_lines, resolve
 from .services import ServiceClient, ServiceError, ServiceServer
 from .transport import Publisher, Subscriber, TransportError
 
@@ -78,10 +78,7 @@ def set_parent_death_signal(sig: int = signal.SIGTERM) -> None:
 
 
 def parse_argv(name: str, spec: Mapping, argv: list[str] | None) -> argparse.Namespace:
-    lines = [
-        f"  {k} ({t.__name__}, {'required' if d is None else 'default ' + repr(d)})"
-        for k, (t, d) in spec.items()
-    ]
+    lines = help_lines(spec)
     p = argparse.ArgumentParser(
         prog=f"python -m nodes.{name}",
         description=f"regolab node {name}",
@@ -176,7 +173,7 @@ class Node:
             if argv is not None:
                 raise
             # started as a program: a clear message, no traceback
-            print(f"{self.name}: {e}", file=sys.stderr)
+            print(e, file=sys.stderr)  # it names the node
             raise SystemExit(2) from None
         self.run_dir = registry.resolve_run_dir(args.run_dir)
         self._inputs: dict[str, list[str]] = {}

@@ -215,10 +215,7 @@ def check_choice(name: str, p: Param, value: Any) -> None:
     bad = [v for v in (value if p.kind is list else [value]) if v not in p.choices]
     if bad:
         what = f"has {_listing(bad)}, not" if p.kind is list else f"= {value!r} is not"
-        raise ParamError(
-            f"parameter {name!r} {what} one of {_listing(p.choices)}"
-            + (f" ({p.help})" if p.help else "")
-        )
+        raise ParamError(f"parameter {name!r} {what} one of {_listing(p.choices)}")
 
 
 def resolve(

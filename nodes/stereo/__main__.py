@@ -11,54 +11,26 @@ from __future__ import annotations
 
 import sys
 
+from nodes.runtime.params import Param, dataclass_params, make_settings
+from nodes.stereo.settings import MatchParams
+
 PARAMS = {
-    "plan": (str, ""),  # setup/plan.json: nominal_height and relief
-    "nominal_height": (float, 0.0),  # metres, bin frame; used without a plan
-    "relief": (float, 0.3),  # metres, +- around nominal_height
-    "margin_px": (float, 4.0),  # disparity search margin for pose errors
-    "max_disparities": (int, 256),
-    "prefilter_sigma": (float, 0.6),
-    "census_width": (int, 9),
-    "census_height": (int, 7),
-    "census_threshold": (int, 0),
-    "census_variant": (str, "center"),
-    "P1": (int, 12),
-    "P2": (int, 250),
-    "p2_gamma": (float, 10.0),
-    "lr_max_diff": (int, 3),
-    "lr_edge_radius": (int, 4),  # px: near a disparity step the check allows 0.5 px
-    "lr_edge_spread": (float, 1.5),  # px: ... where the disparity spans more than this (1.0:
-    # model 4 4.58 mm instead of 4.66, model 3 seams 1.18 not 1.04)
-    "speckle_size": (int, 50),
-    "speckle_range": (float, 3.0),
-    "subpixel_radius": (int, 2),  # px: sub-pixel from the window cost; 0: SGM's own. The
-    # window's size sets the DEM's sharpness (a stone is a
-    # fraction of a pixel of disparity) against its noise:
-    # README "What the DEM resolves"
-    "threads": (int, 1),
-    "out": (str, ""),  # the run's folder: depth files go to <out>/depth; "" none
+    "plan": Param(str, "", "setup/plan.json: nominal_height and relief"),
+    "nominal_height": Param(float, 0.0, "bin frame; used without a plan", unit="m"),
+    "relief": Param(float, 0.3, "+- around nominal_height", unit="m"),
+    "margin_px": Param(float, 4.0, "disparity search margin for pose errors", unit="px"),
+    "max_disparities": Param(int, 256, "widest disparity search"),
+    # the matcher's settings; on the testbed the LR check's edge rule is on (the Census
+    # window's half width), and the sub-pixel window's size sets the DEM's sharpness (a stone
+    # is a fraction of a pixel of disparity) against its noise: README "What the DEM resolves"
+    **dataclass_params(MatchParams, lr_edge_radius=4, subpixel_radius=2),
+    "out": Param(str, "", 'the run\'s folder: depth files go to <out>/depth; "" none'),
 }
 
 
-def match_params(p: dict):
-    from nodes.stereo.sgm import MatchParams
-
-    return MatchParams(
-        prefilter_sigma=p["prefilter_sigma"],
-        census_window=(p["census_width"], p["census_height"]),
-        census_threshold=p["census_threshold"],
-        census_variant=p["census_variant"],
-        P1=p["P1"],
-        P2=p["P2"],
-        p2_gamma=p["p2_gamma"],
-        lr_max_diff=p["lr_max_diff"],
-        lr_edge_radius=p["lr_edge_radius"],
-        lr_edge_spread=p["lr_edge_spread"],
-        speckle_size=p["speckle_size"],
-        speckle_range=p["speckle_range"],
-        subpixel_radius=p["subpixel_radius"],
-        threads=p["threads"],
-    )
+def match_params(p: dict) -> MatchParams:
+    """The matcher's settings from the node's parameters."""
+    return make_settings(MatchParams, p)
 
 
 def z_range(p: dict) -> tuple[float, float]:

@@ -24,7 +24,6 @@ issue's radiometric distortion (OpenCV MODE_HH 16.1 % / 20.0 %).
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 
 import cv2
 import numba as nb
@@ -32,6 +31,7 @@ import numpy as np
 
 from nodes.stereo._simd import add_, min_, or_, shl_, sub_
 from nodes.stereo.census import census_transform, hamming_cost
+from nodes.stereo.settings import MatchParams
 from nodes.stereo.subpixel import refine_subpixel
 
 _BIG = 16383  # sentinel of the padded disparity ends: BIG + P1 must still fit int16
@@ -364,32 +364,6 @@ def _buffer(workspace: dict | None, name: str, shape: tuple, dtype) -> np.ndarra
     if a is None or a.shape != shape or a.dtype != dtype:
         a = workspace[name] = np.empty(shape, dtype)
     return a
-
-
-@dataclass(frozen=True)
-class MatchParams:
-    """Matcher settings; the defaults are tuned on Middlebury teddy (see tests/stereo)."""
-
-    prefilter_sigma: float = 0.6  # pixels; Gaussian blur before Census (noise)
-    census_window: tuple[int, int] = (9, 7)  # (width, height), pixels
-    census_threshold: int = 0  # grey levels (variant "center")
-    census_variant: str = "center"  # "center" | "mean"
-    P1: int = 12  # Hamming units (of 63 bits at 9x7)
-    P2: int = 250
-    p2_gamma: float = 10.0  # grey levels; 0 = constant P2
-    lr_max_diff: int = 3  # pixels; < 0 switches the check off
-    # near a disparity step (the left disparity spans > lr_edge_spread px within
-    # lr_edge_radius columns) the check allows only 0.5 px: SGM bridges occlusions with
-    # ramps that a loose check lets through. 0 = off: on teddy's slanted surfaces it
-    # invalidates 11.5 % instead of 3 %; the stereo node turns it on for the testbed
-    # (radius 4, the Census window's half width), where 1 px is 12-25 mm of height
-    lr_edge_radius: int = 0  # pixels
-    lr_edge_spread: float = 1.5  # pixels
-    speckle_size: int = 50  # pixels; regions smaller than this are removed
-    speckle_range: float = 3.0  # pixels, disparity step inside a region
-    threads: int = 1  # 2: the two SGM sweeps side by side
-    subpixel: str = "equiangular"  # | "parabola"
-    subpixel_radius: int = 3  # px; > 0: refine on the window cost (subpixel.py)
 
 
 def match(

@@ -13,6 +13,7 @@ import pytest
 
 from nodes.fusion.dem import backproject
 from nodes.lib.debayer import bayer_to_gray_half
+from nodes.runtime.params import defaults
 from nodes.stereo.__main__ import PARAMS, match_params
 from nodes.stereo.matcher import match_pair
 
@@ -49,7 +50,7 @@ def height_errors(sc, cam, img, a, b, params):
 @pytest.mark.parametrize("a,b,min_valid", [(1, 2, 0.65), (1, 3, 0.45)])
 def test_node_lr_check_removes_the_occlusion_ramp(ridge, a, b, min_valid):
     sc, cam, img = ridge
-    node = match_params({k: v[1] for k, v in PARAMS.items()})
+    node = match_params(defaults(PARAMS))
     assert node.lr_max_diff == 3 and node.lr_edge_radius == 4
     v_old, e_old = height_errors(sc, cam, img, a, b, replace(node, lr_edge_radius=0))
     v_new, e_new = height_errors(sc, cam, img, a, b, node)
@@ -74,7 +75,7 @@ def test_edge_check_leaves_smooth_terrain_alone():
     sc = Scenario(model=3, seed=1, scale="small")
     cam = sc.rig.cameras[0]
     img = {st: bayer_to_gray_half(sc.render(cam.name, st)["bayer"]) for st in (1, 2)}
-    node = match_params({k: v[1] for k, v in PARAMS.items()})
+    node = match_params(defaults(PARAMS))
     v_old, e_old = height_errors(sc, cam, img, 1, 2, replace(node, lr_edge_radius=0))
     v_new, e_new = height_errors(sc, cam, img, 1, 2, node)
     msg = (
