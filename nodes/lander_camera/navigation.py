@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 from nodes.lib.geotiff import read_raster, write_raster
+from nodes.lib.run_folder import RunFolder
 
 
 def bin_coords(site: dict, X: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -47,10 +48,11 @@ def truth_tiles(run: Path, out: Path) -> Path:
     the true terrain inside the fused DEM's footprint; the other tiles are the run's."""
     from .scene import load_index, sample_bilinear
 
-    index = load_index(run / "tiles" / "index.json")
+    folder = RunFolder(run)
+    index = load_index(folder.tile_index)
     site = index["site"]
-    dem = read_raster(run / "dem" / "pel_dem.tif")
-    truth = read_raster(run / "truth" / "height.tif")
+    dem = read_raster(folder.dem_raster("pel_dem"))
+    truth = read_raster(folder.truth_file("height.tif"))
     if dem.shape != truth.shape or abs(dem.res - truth.res) > 1e-12:
         raise ValueError(f"dem {dem.shape} and truth {truth.shape} are not on one grid")
     diff = (truth.data - dem.data).astype(np.float32)
@@ -232,7 +234,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args(argv)
     dest = a.out or a.run
-    idx_f = a.run / "tiles" / "index.json"
+    idx_f = RunFolder(a.run).tile_index
     idx_t = truth_tiles(a.run, dest / "navigation" / "truth_tiles")
     az = site_facing_azimuth(idx_f)
     cam = PinholeCamera.from_fov(a.size, a.size, 50.0)
