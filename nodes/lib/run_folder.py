@@ -5,7 +5,7 @@ report and the simulation ask ``RunFolder(out)`` for the path of what they write
     truth/height.tif, height_fine.tif, poses.json, perturbations.json, landing_sites.json,
           features.json                       what the simulation knows (sim.scenario)
     site/base.tif, site/global.tif            the lunar site's base and coarse DEMs (sim.site)
-    poses/<quality>.json                      orientation (preview, refined)
+    poses/<quality>.json, poses/colmap/       orientation (preview, refined; the block)
     depth/<pass_id>/...                       stereo's depth files (nodes.stereo.depth_files)
     dem/<stem>.tif ...                        fusion's DEMs and their layers, figures, inputs
     tiles/index.json, tiles/blend_metrics.json  fusion's landing-site tiles
@@ -72,6 +72,11 @@ class RunFolder:
     def poses(self, quality: str) -> Path:
         """Orientation's poses of one quality (``preview``, ``refined``)."""
         return self.root / "poses" / f"{quality}.json"
+
+    @property
+    def colmap(self) -> Path:
+        """Orientation's refined block as a COLMAP model (a folder)."""
+        return self.root / "poses" / "colmap"
 
     @property
     def depth(self) -> Path:

@@ -7,30 +7,18 @@ A frame it drops (a bad message) or cannot orient in the final adjustment (it ke
 nominal pose) is recorded in ``${out}/failures/orientation.json``; when more than
 ``max_failed_fraction`` of the scan's frames failed, the node ends the run (exit 1) naming
 them. For the watchdog it waits for the frames of a started scan, then for its adjustment.
-
-    [[node]]
-    name = "orientation"
-    module = "nodes.orientation"
-    [node.params]
-    calibration = "${out}/setup/calibration.json"
-    out = "${out}"
-    plan = "${out}/setup/plan.json"
-    [node.inputs]
-    frames = "camera/frames"
-    events = "motion/events"
-    [node.outputs]
-    poses = "orientation/poses"
+Wired in launch/pel_scan.toml (the ``orientation`` block).
 """
 
 from __future__ import annotations
 
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
 from nodes.lib.calibration import load_calibration
+from nodes.lib.run_folder import RunFolder
 from nodes.orientation.pipeline import (
     Frame,
     OrientParams,
@@ -74,7 +62,7 @@ def main(argv=None) -> int:
 
         plan = load_plan(p["plan"])
         op.z_ref, op.relief = plan.nominal_height, plan.relief
-    out = Path(p["out"]) / "poses"
+    out = RunFolder(p["out"])
     poses = node.output("poses")
     frames: dict[str, Frame] = {}
     preview: dict[str, dict] = {}
@@ -125,7 +113,7 @@ def main(argv=None) -> int:
             )
             # the file first: whoever gets the message finds the pose in it
             preview[f.key] = {"R": f.R, "C": f.C, "oriented": False}
-            write_poses(out / "preview.json", preview)
+            write_poses(out.poses("preview"), preview)
             _send(poses, f, f.R, f.C, cov, "preview", float("nan"), 0, False)
             prepare_frame(f, op)  # points now, while the beam moves on
         elif m.type == "scan_event" and m.event == "started":
@@ -145,7 +133,7 @@ def main(argv=None) -> int:
     return 0
 
 
-def _finish(node, poses, frames, preview, cams, op, out, failures, progress) -> bool:
+def _finish(node, poses, frames, preview, cams, op, out: RunFolder, failures, progress) -> bool:
     """The final adjustment; False when too many frames failed (the run is ended)."""
     from nodes.lib.failures import summary, too_many
     from nodes.runtime.watchdog import end_run
@@ -153,7 +141,7 @@ def _finish(node, poses, frames, preview, cams, op, out, failures, progress) -> 
     progress.update(f"the final adjustment of {len(frames)} frames")
     poses.send(
         "poses_complete",
-        fields={"quality": "preview", "n_frames": len(preview), "path": str(out / "preview.json")},
+        fields={"quality": "preview", "n_frames": len(preview), "path": str(out.poses("preview"))},
     )
     if not frames:
         node.log.warning("scan done without frames: nothing to refine")
@@ -189,14 +177,14 @@ def _finish(node, poses, frames, preview, cams, op, out, failures, progress) -> 
             "reprojection_rms_px": float(res.rms_px[i]),
             "n_points": int(res.n_points[i]),
         }
-    path = write_poses(out / "refined.json", refined)
+    path = write_poses(out.poses("refined"), refined)
     if res.block is not None:  # the block itself, for photogrammetry tools (README "Products")
         from nodes.orientation.colmap_model import block_reconstruction, write_colmap
 
         try:
             node.log.info(
                 "COLMAP model of the refined block: %s",
-                write_colmap(block_reconstruction(res.block, [f.key for f in fl]), out / "colmap"),
+                write_colmap(block_reconstruction(res.block, [f.key for f in fl]), out.colmap),
             )
         except (OSError, RuntimeError, ValueError) as e:
             node.log.error("cannot write the COLMAP model of the refined block: %s", e)

@@ -109,8 +109,9 @@ def write_early(out: str, stamps: dict, extra: dict) -> None:
     from pathlib import Path
 
     from nodes.lib.failures import read_failures
+    from nodes.lib.run_folder import RunFolder
 
-    path = Path(out) / "report.json"
+    path = RunFolder(out).report
     tmp = path.with_name("." + path.name + ".part")
     try:
         tmp.write_text(
