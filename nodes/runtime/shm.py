@@ -21,9 +21,9 @@ read a reused segment unknowingly.
 
 Upstream (subscriber to publisher), on the XSUB/DEALER side of the topic's socket:
 ``CREDIT + token + pid`` (work topics, with each request for a message; lossless topics
-subscribe to ``TOKEN_TOPIC + token + pid``, so that XPUB also reports their departure), ``RELEASE + pool + token + (index,
-seq)*``. A reader that leaves holding segments is a *departed* reader: its segments are
-taken back when its process is gone.
+subscribe to ``TOKEN_TOPIC + token + pid``, so that XPUB also reports their departure),
+``RELEASE + pool + token + (index, seq)*``. A reader that leaves holding segments is a
+*departed* reader: its segments are taken back when its process is gone.
 """
 
 from __future__ import annotations
@@ -152,7 +152,9 @@ class _Segment:
 
     def close(self) -> None:
         self.path.unlink(missing_ok=True)
-        self.data = self.head = None
+        if not hasattr(self, "data"):
+            return  # closed already
+        del self.data, self.head  # views of the mapping: it cannot be closed while they live
         try:
             self.mm.close()
         except BufferError:  # a loaned array still points into it: unmapped with it
@@ -213,7 +215,7 @@ class SegmentPool:
         for off in range(18, len(msg) - _ENTRY.size + 1, _ENTRY.size):
             index, seq = _ENTRY.unpack_from(msg, off)
             seg = self.segments.get(index)
-            if seg is not None and seg.head is not None and int(seg.head[1]) == seq:
+            if seg is not None and int(seg.head[1]) == seq:  # a closed one is not in segments
                 seg.holders.discard(token)
                 if seg.free:
                     self.released += 1
@@ -413,6 +415,10 @@ class _Lease:
     alive, and when the last is gone it queues the release."""
 
     __slots__ = ("__array_interface__", "keep", "queue", "entry")
+    __array_interface__: dict
+    keep: np.ndarray
+    queue: collections.deque
+    entry: tuple[bytes, int, int]
 
     def __del__(self):
         self.queue.append(self.entry)
