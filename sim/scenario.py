@@ -278,16 +278,13 @@ class Scenario:
 
         run = RunFolder(out_dir)
         run.truth.mkdir(parents=True, exist_ok=True)
-        truth = run.truth_file
         g = self.plan.dem_grid
         tags = {"model": self.model, "seed": self.seed, "scale": self.scale}
-        write_raster(
-            truth("height.tif"), Raster(self.truth_dem(), g.x0, g.y_top, g.res, "bin", tags)
-        )
+        write_raster(run.truth_height, Raster(self.truth_dem(), g.x0, g.y_top, g.res, "bin", tags))
         t = self.terrain
         r = t.res
         write_raster(
-            truth("height_fine.tif"),
+            run.truth_height_fine,
             Raster(t.height[::-1].copy(), t.x0 - r / 2, t.extent[3] + r / 2, r, "bin", tags),
         )
         poses = {}
@@ -297,9 +294,9 @@ class Scenario:
                 poses[f"{k}/{cam.name}"] = {"R": R.tolist(), "C": C.tolist()}
         import cv2
 
-        _write_json(truth("poses.json"), poses)
+        _write_json(run.truth_poses, poses)
         _write_json(
-            truth("perturbations.json"),
+            run.truth_perturbations,
             {
                 "stations": [
                     {
@@ -313,10 +310,10 @@ class Scenario:
             },
         )
         _write_json(
-            truth("landing_sites.json"),
+            run.truth_landing_sites,
             {"frame": "bin", "sites": [s.to_json() for s in t.landing_sites]},
         )
-        _write_json(truth("features.json"), {"frame": "bin", "features": t.features})
+        _write_json(run.truth_features, {"frame": "bin", "features": t.features})
 
 
 def _write_json(path: Path, doc) -> None:

@@ -52,7 +52,7 @@ def truth_tiles(run: Path, out: Path) -> Path:
     index = load_index(folder.tile_index)
     site = index["site"]
     dem = read_raster(folder.dem_raster("pel_dem"))
-    truth = read_raster(folder.truth_file("height.tif"))
+    truth = read_raster(folder.truth_height)
     if dem.shape != truth.shape or abs(dem.res - truth.res) > 1e-12:
         raise ValueError(f"dem {dem.shape} and truth {truth.shape} are not on one grid")
     diff = (truth.data - dem.data).astype(np.float32)

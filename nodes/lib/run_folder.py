@@ -51,10 +51,31 @@ class RunFolder:
     def truth(self) -> Path:
         return self.root / self.TRUTH
 
-    def truth_file(self, name: str) -> Path:
-        """``truth/<name>``: height.tif, height_fine.tif, poses.json, perturbations.json,
-        landing_sites.json, features.json (``sim.scenario``)."""
-        return self.truth / name
+    @property
+    def truth_height(self) -> Path:
+        """The true heights at the DEM grid's cell centres (GeoTIFF, bin frame)."""
+        return self.truth / "height.tif"
+
+    @property
+    def truth_height_fine(self) -> Path:
+        """The terrain grid itself (GeoTIFF, bin frame)."""
+        return self.truth / "height_fine.tif"
+
+    @property
+    def truth_poses(self) -> Path:
+        return self.truth / "poses.json"
+
+    @property
+    def truth_perturbations(self) -> Path:
+        return self.truth / "perturbations.json"
+
+    @property
+    def truth_landing_sites(self) -> Path:
+        return self.truth / "landing_sites.json"
+
+    @property
+    def truth_features(self) -> Path:
+        return self.truth / "features.json"
 
     @property
     def site(self) -> Path:

@@ -86,7 +86,7 @@ def dem_figures(out: Path, stem: str) -> tuple[dict, np.ndarray | None]:
     run = RunFolder(out)
     try:
         dem = read_raster(run.dem_raster(stem))
-        truth = read_raster(run.truth_file("height.tif"))
+        truth = read_raster(run.truth_height)
     except RasterError as e:
         return {"error": str(e)}, None
     layers = {}
@@ -112,11 +112,11 @@ def resolution_section(out: Path) -> tuple[dict, Path | None]:
 
     run = RunFolder(out)
     try:
-        truth = read_raster(run.truth_file("height.tif"))
+        truth = read_raster(run.truth_height)
         dem = read_raster(run.dem_raster("pel_dem"))
     except RasterError as e:
         return {"error": str(e)}, None
-    fp = run.truth_file("features.json")
+    fp = run.truth_features
     features = json.loads(fp.read_text())["features"] if fp.is_file() else None
     try:
         res = resolution_figures(dem, truth, features)
@@ -129,11 +129,12 @@ def resolution_section(out: Path) -> tuple[dict, Path | None]:
         return {"error": str(e)}, None
     scored = res.pop("features", None)
     if scored is not None:
+        features_file = run.dem / "pel_dem_features.json"
         _write_text(
-            run.dem / "pel_dem_features.json",
+            features_file,
             json.dumps(_jsonable({"features": scored}), indent=0),
         )
-        res["features_file"] = "dem/pel_dem_features.json"
+        res["features_file"] = str(features_file.relative_to(run.root))
     else:
         res["features_error"] = f"{fp} is missing: no per-feature figures"
     return res, resolution_figure(run.dem / "resolution.png", curves, scored, dem.res)
@@ -289,7 +290,7 @@ def build_report(
         from nodes.fusion.figures import error_histogram
 
         pictures["DEM error histogram"] = error_histogram(run.dem / "error_histogram.png", errors)
-    truth_poses = run.truth_file("poses.json")
+    truth_poses = run.truth_poses
     rep["orientation"] = {
         q: orientation_figures(run.poses(q), truth_poses)
         for q in ("preview", "refined")
