@@ -16,35 +16,8 @@ job has had ``max_attempts`` attempts. A pair given up is recorded in
 a pass completes with more than ``max_failed_fraction`` of its pairs failed, the node ends
 the run (exit 1, ``nodes.runtime.watchdog.end_run``) naming the stage and the failures.
 
-Launch file wiring (the matcher replicas are ``nodes.stereo``)::
-
-    [topics]
-    "stereo/pairs" = "work"
-    [[node]]
-    name = "stereo_scheduler"
-    module = "nodes.stereo.scheduler"
-    [node.params]
-    calibration = "${out}/setup/calibration.json"
-    out = "${out}"
-    timeout_s = 60.0
-    [node.inputs]
-    frames = "camera/frames"
-    poses = "orientation/poses"
-    depth = "stereo/depth"
-    [node.outputs]
-    pairs = "stereo/pairs"
-    passes = "stereo/depth"
-    [[node]]
-    name = "stereo"
-    module = "nodes.stereo"
-    replicas = 2
-    respawn = true
-    [node.params]
-    plan = "${out}/setup/plan.json"
-    [node.inputs]
-    pairs = "stereo/pairs"
-    [node.outputs]
-    depth = "stereo/depth"
+Wired in launch/pel_scan.toml: the ``stereo_scheduler`` block, and ``stereo`` for the matcher
+replicas (``nodes.stereo``) that take its pairs.
 """
 
 from __future__ import annotations
