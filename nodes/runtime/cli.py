@@ -18,7 +18,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
+import socket
 import sys
 import time
 from collections.abc import Callable, Mapping
@@ -41,14 +43,18 @@ def cmd_nodes(a) -> int:
     rd = _run_dir(a)
     rows = registry.nodes(rd)
     print(f"run dir {rd}")
-    print(f"{'node':<20} {'pid':>7} {'state':<10} {'alive':<5} {'uptime':>9} {'heartbeat':>12}")
+    here = socket.gethostname()
+    print(
+        f"{'node':<20} {'host':<12} {'pid':>7} {'state':<10} {'alive':<5} {'uptime':>9} "
+        f"{'heartbeat':>12}"
+    )
     for n in rows:
         state = n.get("state", "?")
         alive = "yes" if n["alive"] else "no"
         beat = _age(n.get("time")) if n.get("kind") != "command" else "-"
         print(
-            f"{n.get('node', '?'):<20} {n.get('pid', 0):>7} {state:<10} {alive:<5} "
-            f"{n.get('uptime_s', 0):>8.1f}s {beat:>12}"
+            f"{n.get('node', '?'):<20} {n.get('host', here):<12} {n.get('pid', 0):>7} "
+            f"{state:<10} {alive:<5} {n.get('uptime_s', 0):>8.1f}s {beat:>12}"
         )
     return 0
 
@@ -165,14 +171,19 @@ def _subscriber(a, name: str):
     publisher on another host, with ``--server-key`` and ``--keys`` for CURVE)."""
     from .transport import Subscriber
 
+    rd = _run_dir(a)
+    # a run across hosts has its CURVE keys in its run dir (the launcher made them)
+    keys = a.keys or os.environ.get("REGOLAB_KEYS") or None
+    if keys is None and (rd / "keys" / "client.key_secret").is_file():
+        keys = str(rd / "keys")
     return Subscriber(
-        _run_dir(a),
+        rd,
         a.topic,
         a.policy,
         node=name,
         endpoint=a.endpoint,
         server_key=a.server_key,
-        keys=a.keys,
+        keys=keys,
         register=a.endpoint is None,
     )
 

@@ -22,7 +22,7 @@ CODE_SKIP = {".git", "out", ".pytest_cache", ".mypy_cache", ".ruff_cache", ".hyp
 class TwoHosts:
     rig: rigmod.Rig
     checkout_b: Path  # the checkout's path on B
-    tmp_b: Path  # B's TMPDIR: its /tmp/regolab-<uid> is there
+    tmp_b: Path  # B's TMPDIR (and XDG_RUNTIME_DIR in it): its run directories are there
 
     def host_table(self) -> dict:
         """Host B as a launch file's ``[hosts.b]`` (and ``hosts.HostSpec``'s fields)."""
@@ -66,7 +66,9 @@ def two_hosts(tmp_path_factory):
     tmp_b = folder / "tmp_b"
     tmp_b.mkdir()
     checkout = _checkout_for_b(folder / "checkout_b")
-    r = rigmod.start(folder / "rig", env_b={"TMPDIR": str(tmp_b)})
+    xdg_b = tmp_b / "run"
+    xdg_b.mkdir(mode=0o700)
+    r = rigmod.start(folder / "rig", env_b={"TMPDIR": str(tmp_b), "XDG_RUNTIME_DIR": str(xdg_b)})
     try:
         yield TwoHosts(r, checkout, tmp_b)
     finally:

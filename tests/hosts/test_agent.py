@@ -91,7 +91,7 @@ def test_sigkilled_launcher_side_leaves_nothing_on_b(two_hosts, tmp_path):
         d.proc.send_signal(signal.SIGKILL)
         took = gone_within(on_b, sum(STOP_TIMEOUT) + 5.0)
         assert took < sum(STOP_TIMEOUT) + 5.0
-        assert not list(two_hosts.tmp_b.glob("regolab-*/remote-*"))  # its run dir removed
+        assert not list(two_hosts.tmp_b.glob("**/remote-*"))  # its run dir removed
     finally:
         d.close()
 
