@@ -9,13 +9,13 @@ from __future__ import annotations
 import sys
 
 from nodes.lib.run_folder import RunFolder
-from nodes.runtime import Node
+from nodes.runtime import Node, Param
 
 PARAMS = {
-    "out": (str, None),  # the run's folder
-    "site_lat": (float, -89.4427),  # planetocentric degrees (the paper's model 5 site)
-    "site_lon": (float, -137.3979),
-    "base_crs": (str, "IAU_2015:30135"),  # the rasters' projected CRS
+    "out": Param(str, None, "the run's folder: site/ goes there"),
+    "site_lat": Param(float, -89.4427, "the site's latitude (the paper's model 5 site)", "deg"),
+    "site_lon": Param(float, -137.3979, "the site's longitude", "deg"),
+    "base_crs": Param(str, "IAU_2015:30135", "the projected CRS of both rasters"),
 }
 
 
