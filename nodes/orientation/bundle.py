@@ -105,7 +105,7 @@ def rig_reconstruction(
     for s in stations:
         fr = pycolmap.Frame(frame_id=int(s) + 1, rig_id=1)
         fr.rig_from_world = pycolmap.Rigid3d(np.column_stack([rig_R[s], rig_t[s]]))
-        for i in np.flatnonzero(fs == s):
+        for i in np.flatnonzero(fs == s).tolist():
             fr.add_data_id(
                 pycolmap.data_t(
                     pycolmap.sensor_t(pycolmap.SensorType.CAMERA, int(fc[i]) + 1), int(i) + 1
@@ -130,7 +130,7 @@ def rig_reconstruction(
     pts, starts = np.unique(op[order], return_index=True)
     ends = np.append(starts[1:], len(order))
     pid_of = {}
-    for p, a, b in zip(pts, starts, ends):
+    for p, a, b in zip(pts, starts, ends, strict=True):
         sel = order[a:b]
         if len(np.unique(of[sel])) < 2:
             continue
@@ -215,7 +215,8 @@ def bundle_adjust(
     stations = np.unique(fs)
     gauge_station = stations[len(stations) // 2]
     R_cur, C_cur = R_init.copy(), C_init.copy()
-    # the rig pose of a station from its first frame: cam0_from_world = (sensor_from_rig)^-1 o cam_from_world
+    # the rig pose of a station from its first frame:
+    # cam0_from_world = (sensor_from_rig)^-1 o cam_from_world
     rig_R = {}
     rig_t = {}
     for s in stations:
@@ -274,7 +275,10 @@ def bundle_adjust(
         usable = bool(summary.is_solution_usable())
         report.append(f"round {rnd}: {summary.brief_report()}")
         for s in stations:
-            Rm = rec.frame(int(s) + 1).rig_from_world.matrix()
+            rig_from_world = rec.frame(int(s) + 1).rig_from_world
+            if rig_from_world is None:
+                raise RuntimeError(f"station {s}: the adjustment lost its rig pose")
+            Rm = rig_from_world.matrix()
             rig_R[s], rig_t[s] = Rm[:, :3].copy(), Rm[:, 3].copy()
         for p, pid in pid_of.items():
             X[p] = rec.point3D(pid).xyz

@@ -30,7 +30,7 @@ def rotation_errors_deg(R_est: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
     return np.array(
         [
             np.degrees(np.linalg.norm(cv2.Rodrigues(a @ b.T)[0]))
-            for a, b in zip(np.asarray(R_est), np.asarray(R_ref))
+            for a, b in zip(np.asarray(R_est), np.asarray(R_ref), strict=True)
         ]
     )
 

@@ -32,11 +32,11 @@ def foerstner_points(
     nearest all edge lines in a Gaussian window of ``sigma_subpix`` pixels; a wider window
     lessens its pull toward the inside of a corner, 0.05 px at 3 px), right for corners but
     not for the blob-like points of a natural texture; ``"peak"`` (default) fits a
-    paraboloid to w around its maximum, which suits both. A point is kept where q > ``q_min`` and w > ``w_factor`` * mean(w)
-    (Förstner's threshold rule), at a local maximum of w at least ``min_distance`` pixels
-    from any other, and ``border`` pixels from the image edge. ``max_points`` keeps the
-    strongest, distributed over a ``grid`` x ``grid`` set of cells so that points cover the
-    image evenly (one cell when ``grid`` is 1).
+    paraboloid to w around its maximum, which suits both. A point is kept where q > ``q_min``
+    and w > ``w_factor`` * mean(w) (Förstner's threshold rule), at a local maximum of w at
+    least ``min_distance`` pixels from any other, and ``border`` pixels from the image edge.
+    ``max_points`` keeps the strongest, distributed over a ``grid`` x ``grid`` set of cells so
+    that points cover the image evenly (one cell when ``grid`` is 1).
 
     Returns ``xy`` (N, 2) float64 sub-pixel positions (x = column, y = row, pixel centres at
     integers, OpenCV's convention) and ``w`` (N,) the precision measure at each point,

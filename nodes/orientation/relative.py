@@ -166,7 +166,7 @@ def _refine_E(E, x1, x2, inl, thr):
 def _pick_homography_pose(H, R_nominal, t_nominal):
     _, Rs, ts, _ = cv2.decomposeHomographyMat(H, np.eye(3))
     best, err = None, np.inf
-    for R, tt in zip(Rs, ts):
+    for R, tt in zip(Rs, ts, strict=True):
         e = np.linalg.norm(cv2.Rodrigues(R @ np.asarray(R_nominal).T)[0])
         if t_nominal is not None:
             tn = np.asarray(t_nominal, float)

@@ -125,7 +125,7 @@ def colmap_reconstruct(scan: dict, threads: int = 2):
         if not recs:
             return None, elapsed, 0.0
         rec = max(recs.values(), key=lambda r: r.num_reg_images())
-        poses = [None] * len(names)
+        poses: list[tuple[np.ndarray, np.ndarray] | None] = [None] * len(names)
         for im in rec.images.values():
             if not im.has_pose:
                 continue
@@ -309,12 +309,15 @@ def main(argv=None):
     ap.add_argument("--out", default=str(ROOT / "out" / "bench"))
     a = ap.parse_args(argv)
     hdr = (
-        "| run                        | rot° (al) | cen mm(al)| rot° raw  | cen mm raw | reproj px | notes\n"
-        "|----------------------------|-----------|-----------|-----------|------------|-----------|------"
+        "| run                        | rot° (al) | cen mm(al)| rot° raw  | cen mm raw "
+        "| reproj px | notes\n"
+        "|----------------------------|-----------|-----------|-----------|------------"
+        "|-----------|------"
     )
 
     print(
-        "## orientation accuracy vs truth, all models (small scale; targets 0.002°, 0.3 mm, 0.1 px)\n"
+        "## orientation accuracy vs truth, all models "
+        "(small scale; targets 0.002°, 0.3 mm, 0.1 px)\n"
     )
     print(hdr)
     for m in [int(v) for v in a.models.split(",") if v]:
@@ -329,7 +332,8 @@ def main(argv=None):
                 f"model {m} regolab",
                 e,
                 r.total_rms_px,
-                f"{r.oriented.sum()}/{len(r.oriented)} oriented, E/H pairs {r.stats['pairs_E']}/{r.stats['pairs_H']}",
+                f"{r.oriented.sum()}/{len(r.oriented)} oriented, "
+                f"E/H pairs {r.stats['pairs_E']}/{r.stats['pairs_H']}",
             )
         )
         print(row(f"model {m} nominal", n, np.nan))
@@ -337,7 +341,8 @@ def main(argv=None):
 
     s = load_scan(a.model, a.scale)
     print(
-        f"\n## {a.scale} scan, model {a.model}: {len(s['frames'])} frames (render {s['render_s']:.0f} s, cached)\n"
+        f"\n## {a.scale} scan, model {a.model}: {len(s['frames'])} frames "
+        f"(render {s['render_s']:.0f} s, cached)\n"
     )
     print(hdr)
     r = orient_frames(s["frames"], s["cams"], OrientParams(z_ref=s["z_ref"], relief=s["relief"]))
@@ -374,20 +379,24 @@ def main(argv=None):
             )
     print("\n## time\n\n| what | regolab | reference | ratio |\n|---|---|---|---|")
     print(
-        f"| final adjustment, {len(s['frames'])} frames (points+matching+BA) | {r.stats['total_s']:.1f} s "
+        f"| final adjustment, {len(s['frames'])} frames (points+matching+BA) "
+        f"| {r.stats['total_s']:.1f} s "
         f"| COLMAP incremental {t_colmap:.1f} s | {t_colmap / r.stats['total_s']:.2f} |"
     )
     print(
-        f"| of which matching / bundle | {r.stats['matching_s']:.1f} s / {r.stats['bundle_s']:.2f} s | | |"
+        f"| of which matching / bundle "
+        f"| {r.stats['matching_s']:.1f} s / {r.stats['bundle_s']:.2f} s | | |"
     )
     npts, t_o, t_r, agree = bench_lsm(s)
     print(
-        f"| LSM, {npts} points | {t_o * 1e3:.1f} ms | numpy/scipy {t_r * 1e3:.1f} ms | {t_r / t_o:.1f} "
+        f"| LSM, {npts} points | {t_o * 1e3:.1f} ms | numpy/scipy {t_r * 1e3:.1f} ms "
+        f"| {t_r / t_o:.1f} "
         f"(median diff {agree:.1e} px) |"
     )
     med, mx, prep = bench_streaming(s)
     print(
-        f"| streaming: frame in -> preview pose out | {med * 1e3:.2f} ms median, {mx * 1e3:.2f} ms max | | |"
+        f"| streaming: frame in -> preview pose out "
+        f"| {med * 1e3:.2f} ms median, {mx * 1e3:.2f} ms max | | |"
     )
     print(f"| streaming: then per-frame points + splines | {prep * 1e3:.0f} ms median | | |")
     png = Path(a.out) / "orientation_errors.png"

@@ -9,7 +9,7 @@ def scan(model: int, seed: int = 1, scale: str = "small"):
     return sc, frames, Rt, Ct, cams
 
 
-_cache = {}
+_cache: dict[int, tuple] = {}
 
 
 @pytest.fixture(scope="session")

@@ -20,13 +20,14 @@ class Texture:
 
     def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         out = np.zeros(x.shape)
-        for (kx, ky), p, a in zip(self.k, self.phase, self.amp):
+        for (kx, ky), p, a in zip(self.k, self.phase, self.amp, strict=True):
             out += a * np.cos(kx * x + ky * y + p)
         return out
 
 
 def affine_pair(M: np.ndarray, c: np.ndarray, shape=(200, 240), noise: float = 0.5, seed: int = 1):
-    """img1(x) = f(x), img2(x') = f(M x' + c): a point x of image 1 is at M^-1 (x - c) in image 2."""
+    """img1(x) = f(x), img2(x') = f(M x' + c): a point x of image 1 is at M^-1 (x - c) in
+    image 2."""
     f = Texture(seed)
     rng = np.random.default_rng(seed + 100)
     yy, xx = np.mgrid[0 : shape[0], 0 : shape[1]].astype(float)
