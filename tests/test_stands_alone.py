@@ -69,3 +69,24 @@ def test_no_tracked_file_reads_from_a_sibling_folder():
         elif "shared/data" in (ROOT / f).read_text(errors="replace"):
             hits.append(f)
     assert hits == []
+
+
+def test_no_tracked_document_points_outside_the_repository():
+    """A relative path in a Markdown file that climbs out of the repository (``../../x``), or
+    the sibling data folder, names what a clone does not have."""
+    import re
+
+    files = subprocess.run(
+        ["git", "ls-files", "*.md"], cwd=ROOT, capture_output=True, text=True, check=True
+    ).stdout.split()
+    climb = re.compile(r"(?<![.\w])((?:\.\./)+)")
+    hits = []
+    for f in files:
+        text = (ROOT / f).read_text(errors="replace")
+        for m in climb.finditer(text):
+            target = ((ROOT / f).parent / m.group(1)).resolve()
+            if target != ROOT and ROOT not in target.parents:
+                hits.append(f"{f}: {text[m.start() : m.start() + 60].splitlines()[0]}")
+        if "shared/data" in text:
+            hits.append(f"{f}: shared/data")
+    assert hits == []
