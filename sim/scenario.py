@@ -8,8 +8,8 @@
 
 Everything is seeded by (model, seed, scale): the same arguments give the same terrain,
 perturbations and noise. The terrain is built on first use (``sc.terrain``), which takes
-about a second at "small" scale and ~10-20 s at "full"; with ``cache_dir`` (or the
-environment variable ``REGOLAB_SIM_CACHE``) it is built once and memory-mapped after.
+a while at "full" scale (tests/bench/bench_sim.py); with ``cache_dir`` (or the environment
+variable ``REGOLAB_SIM_CACHE``) it is built once and memory-mapped after.
 
 Truth files (``write_truth``):
 - ``truth/height.tif``: the true surface height at the centres of the plan's DEM grid

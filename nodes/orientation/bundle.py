@@ -180,9 +180,9 @@ def bundle_adjust(
     beyond ``reject_sigma`` robust sigmas (and at least ``min_reject_px``) are dropped and
     the adjustment re-run, ``rounds`` times in all. use_priors: the nominal centres enter the
     adjustment as pycolmap pose priors; off by default, because pycolmap's pose-prior
-    adjuster first aligns the block to the priors by a similarity, which rescales the rig
-    (measured: 0.12 % scale error on a medium scan); the station nearest the middle of the
-    scan is held instead, and the datum fit sets origin and orientation.
+    adjuster first aligns the block to the priors by a similarity, which rescales the rig;
+    the station nearest the middle of the scan is held instead, and the datum fit sets
+    origin and orientation.
     """
     fs = np.asarray(frame_station, int)
     fc = np.asarray(frame_camera, int)

@@ -1,7 +1,7 @@
 """Shared memory for the large arrays of messages between the processes of one host.
 
-Why: ZeroMQ over ``ipc://`` pushes every byte through a Unix socket, kernel copies and all:
-measured here, raw pyzmq reaches 0.22x memcpy for 6 MiB messages, the runtime 0.11-0.13x. For a
+Why: ZeroMQ over ``ipc://`` pushes every byte through a Unix socket, kernel copies and all,
+far below a memcpy for messages of megabytes (tests/bench/bench_transport.py, README). For a
 message with large arrays the publisher instead copies them once into a *segment*, a file in
 ``/dev/shm`` from a pool it reuses, and ZeroMQ carries only a short descriptor. The subscriber
 maps the segment (once per segment, cached) and decodes read-only arrays that are views on it;

@@ -71,8 +71,8 @@ def write_depth_file(out: str | os.PathLike, fields: dict, arrays: dict) -> Path
     data["fields"] = np.array(json.dumps(dict(fields), default=float))
 
     def write(f):
-        # np.savez_compressed's deflate level 6 is 5x slower than 1 on noisy float32 depth
-        # (0.5 s per megapixel), for the same size: level 1, in np.load's format
+        # np.savez_compressed's deflate level 6 is much slower than 1 on noisy float32 depth,
+        # for the same size: level 1, in np.load's format
         with zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as z:
             for name, arr in data.items():
                 with z.open(name + ".npy", "w", force_zip64=True) as m:
