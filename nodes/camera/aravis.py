@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from nodes.camera.backends import CameraError, CameraTimeout
 from nodes.lib.aravis import AravisUnavailable, load_aravis
+from nodes.lib.cameras import CameraError, CameraTimeout
 
 
 class CameraLost(CameraError):
