@@ -1,9 +1,9 @@
 """Publishers and subscribers of topics: one class per delivery policy.
 
 ``Publisher(run_dir, topic, policy)`` and ``Subscriber(run_dir, topic, policy)`` make the class
-of the topic's policy (``registry.POLICIES``; given, else the launch file's or the registered
-publishers', else ``lossless``). Each class's docstring says what it delivers, what it drops and
-what blocks:
+of the topic's policy (``registry.POLICIES``; given, else its registered publishers' or the
+launch file's, else ``lossless``). Each class's docstring says what it delivers, what it drops
+and what blocks:
 
 - ``lossless``: ``LosslessPublisher`` / ``LosslessSubscriber``: every message to every
   subscriber, the sender waits for slow ones (and for slow joiners).
