@@ -291,6 +291,14 @@ def main(
     """``regolab`` with the runtime's subcommands and ``commands`` (name -> (help, main)),
     each of which takes the rest of the command line; ``views``: the module of the view
     channels that ``regolab record`` writes by default (``nodes.runtime.record``)."""
+    try:
+        return _main(argv, commands, views)
+    except registry.RunRootError as e:  # the folder, its owner and mode, and what to do
+        print(f"regolab: {e}", file=sys.stderr)
+        return 2
+
+
+def _main(argv: list[str] | None, commands: Mapping[str, Command] | None, views: str) -> int:
     commands = dict(commands or {})
     argv = sys.argv[1:] if argv is None else list(argv)
     passed_on = {"launch", *commands}

@@ -54,7 +54,8 @@ def test_xdg_runtime_dir_root_is_private_and_a_foreign_one_is_refused(
     p = subprocess.run(
         [PY, "-m", "nodes.runtime.cli", "nodes"], env=e2, capture_output=True, text=True
     )
-    assert p.returncode != 0 and f"refusing the run folder {root}" in p.stderr, p.stderr
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.startswith(f"regolab: refusing the run folder {root} (owner uid {NOBODY}")
     assert sorted(x.name for x in root.iterdir()) == ["default"]
 
 
