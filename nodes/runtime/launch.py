@@ -1394,7 +1394,12 @@ def main(argv: list[str]) -> int:
     ap.add_argument("overrides", nargs="*", metavar="name=value", help="launch argument overrides")
     ap.add_argument("--set", action="append", default=[], metavar="node.param=value")
     ap.add_argument("--run-dir", default=None)
-    ap.add_argument("--check", action="store_true", help="only validate the launch file")
+    ap.add_argument(
+        "--check",
+        action="store_true",
+        help="check the launch file and every node's parameters against its PARAMS (types, "
+        "choices, required ones), print the command lines, start nothing",
+    )
     a = ap.parse_intermixed_args(argv)
     try:
         spec = load(a.file, a.overrides, a.set)
@@ -1404,5 +1409,6 @@ def main(argv: list[str]) -> int:
     if a.check:
         for p in spec.procs:
             print(f"{p.name}: {' '.join(p.argv)}")
+        print(f"{a.file}: {len(spec.procs)} process(es), every parameter checked", file=sys.stderr)
         return 0
     return Launcher(spec, a.run_dir).run()

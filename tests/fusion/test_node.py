@@ -1,10 +1,8 @@
 """The fusion node: passes, deduplication, files of a run; and the real process on topics."""
 
 import json
-import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -17,6 +15,8 @@ from nodes.fusion.metrics import dem_metrics
 from nodes.fusion.session import FusionSession
 from nodes.lib import datasets
 from nodes.lib.geotiff import read_raster
+from nodes.runtime.launch import node_argv, node_env
+from nodes.runtime.params import defaults
 
 ROOT = Path(__file__).resolve().parents[2]
 BX, BY = 0.45, 0.36
@@ -36,7 +36,7 @@ def depth_messages(pass_id, seed=0, rot_sigma=0.0):
     views = S.beam_views(BX, BY, 110, 90, 500.0, 1.5)
     poses = S.beam_views(BX, BY, 110, 90, 500.0, 1.5, seed=seed, rot_sigma=rot_sigma)
     out = []
-    for i, (v, p) in enumerate(zip(views, poses)):
+    for i, (v, p) in enumerate(zip(views, poses, strict=True)):
         d = S.corrupt(S.true_depth(terrain, v), 0.0005, 0.01, i)
         fields = {
             "pair_id": f"{v.name}+{i}",
@@ -63,7 +63,7 @@ def depth_messages(pass_id, seed=0, rot_sigma=0.0):
 def params():
     from nodes.fusion.__main__ import PARAMS
 
-    p = {k: v[1] for k, v in PARAMS.items()}
+    p = defaults(PARAMS)
     p.update(BLEND)
     return p
 
@@ -119,30 +119,16 @@ def test_node_process_end_to_end(tmp_path):
     run.mkdir()
     p = {"grid": GRID, "out": str(tmp_path / "out"), "preview_period_s": 0.5, **BLEND}
     p.pop("tiles_radius_m")
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "nodes.fusion",
-            "--name",
-            "fusion",
-            "--params-json",
-            json.dumps(p),
-            "--input",
-            "depth=stereo/depth",
-            "--output",
-            "dem=fusion/dem",
-            "--output",
-            "tiles=fusion/tiles",
-            "--policy",
-            "fusion/dem=latest",
-            "--run-dir",
-            str(run),
-        ],
-        cwd=ROOT,
-        env=env,
+    argv = node_argv(
+        "nodes.fusion",
+        "fusion",
+        p,
+        inputs={"depth": "stereo/depth"},
+        outputs={"dem": "fusion/dem", "tiles": "fusion/tiles"},
+        policies={"fusion/dem": "latest"},
+        run_dir=run,
     )
+    proc = subprocess.Popen(argv, cwd=ROOT, env=node_env())
     try:
         tiles = Subscriber(run, "fusion/tiles", node="test-tiles")
         dems = Subscriber(run, "fusion/dem", "latest", node="test-dem")
@@ -217,24 +203,8 @@ def test_a_final_dem_that_cannot_be_included_ends_the_run_naming_it(tmp_path):
         "base": str(datasets.KEPLER),
         "base_scale": 0.5,
     }  # the site is not on this base
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "nodes.fusion",
-            "--name",
-            "fusion",
-            "--params-json",
-            json.dumps(p),
-            "--input",
-            "depth=stereo/depth",
-            "--run-dir",
-            str(run),
-        ],
-        cwd=ROOT,
-        env=env,
-    )
+    argv = node_argv("nodes.fusion", "fusion", p, inputs={"depth": "stereo/depth"}, run_dir=run)
+    proc = subprocess.Popen(argv, cwd=ROOT, env=node_env())
     try:
         pub = Publisher(run, "stereo/depth", node="test-stereo")
         assert pub.wait_for_subscribers(1, timeout=60), "the fusion node never subscribed"

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -21,16 +20,9 @@ from nodes.lander_camera.scene import load_scene
 from nodes.lander_camera.testset import make_tileset
 from nodes.lander_camera.trajectory import descent
 from nodes.runtime import Subscriber
+from nodes.runtime.launch import node_argv, node_env
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def env():
-    e = dict(os.environ)
-    e["PYTHONPATH"] = os.pathsep.join([str(ROOT), e.get("PYTHONPATH", "")])
-    for k in ("REGOLAB_RUN_DIR", "REGOLAB_PARENT_PID", "REGOLAB_LAUNCHED"):
-        e.pop(k, None)
-    return e
 
 
 @pytest.fixture(scope="module")
@@ -72,22 +64,15 @@ def test_hil_serves_the_image_of_exactly_that_pose(tiles, tmp_path):
     run = tmp_path / "run"
     pub = Publisher(run, "fusion/tiles", "lossless", node="fusion")
     p = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
+        node_argv(
             "nodes.lander_camera",
-            "--run-dir",
-            str(run),
-            "--params-json",
-            json.dumps(params),
-            "--input",
-            "tiles=fusion/tiles",
-            "--output",
-            "images=lander/images",
-            "--policy",
-            "lander/images=latest",
-        ],
-        env=env(),
+            params=params,
+            inputs={"tiles": "fusion/tiles"},
+            outputs={"images": "lander/images"},
+            policies={"lander/images": "latest"},
+            run_dir=run,
+        ),
+        env=node_env(),
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -103,9 +88,7 @@ def test_hil_serves_the_image_of_exactly_that_pose(tiles, tmp_path):
             client.request(0.0, np.eye(3), site + [0, 0, 100.0], timeout=60.0)
         assert pub.wait_for_subscribers(1, timeout=30.0)
         pub.send("tiles_ready", {"index_path": str(tiles), "n_tiles": 3})
-        for k, (t, C) in enumerate(
-            [(3.25, site + [200.0, -300.0, 1500.0]), (7.5, site + [5.0, 2.0, 40.0])]
-        ):
+        for t, C in [(3.25, site + [200.0, -300.0, 1500.0]), (7.5, site + [5.0, 2.0, 40.0])]:
             R = look_at(C, site)
             rep = None
             while rep is None:  # until the tiles are loaded
@@ -187,7 +170,7 @@ def test_descent_launch_writes_frames_and_poses(tiles, tmp_path):
             "--run-dir",
             str(tmp_path / "run"),
         ],
-        env=env(),
+        env=node_env(),
         capture_output=True,
         text=True,
         timeout=300,
@@ -204,7 +187,7 @@ def test_descent_launch_writes_frames_and_poses(tiles, tmp_path):
     site[2] = float(scene.height(site[0], site[1]))
     want = descent(site, 4)
     assert rec["pose_frame"] == "moon_body_fixed"
-    for r, w in zip(rec["frames"], want):  # body-fixed poses, back in the scene
+    for r, w in zip(rec["frames"], want, strict=True):  # body-fixed poses, back in the scene
         Rs, Cs = scene.site_frame.pose_from("moon_body_fixed", r["R"], r["C"])
         assert (
             np.allclose(Cs, w.C, atol=1e-6) and np.allclose(Rs, w.R, atol=1e-12) and r["t"] == w.t

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 from nodes.lib import datasets
+from nodes.runtime.launch import node_argv, node_env
 from tests.runtime.rt_helpers import wait_for  # noqa: F401  (the tests import it from here)
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -33,12 +34,9 @@ def _renice(nice: int) -> None:
         pass  # raising priority needs root; the simulator then says when it is late
 
 
-def env():
-    e = dict(os.environ)
-    e["PYTHONPATH"] = os.pathsep.join([str(ROOT), e.get("PYTHONPATH", "")])
-    for k in ("REGOLAB_RUN_DIR", "REGOLAB_PARENT_PID", "REGOLAB_LAUNCHED"):
-        e.pop(k, None)
-    return e
+def env() -> dict[str, str]:
+    """The environment of a process a test starts (a node's)."""
+    return node_env()
 
 
 def free_port() -> int:
@@ -97,36 +95,20 @@ class Procs:
         return p
 
     def drive(self, name: str, node_id: int, eds: str = OUR_EDS, phys_m: float = 0.2):
-        return self.start(
-            name,
-            [
-                PY,
-                "-m",
-                "sim.drive",
-                "--name",
-                name,
-                "--run-dir",
-                str(self.run_dir),
-                "--log-level",
-                "WARNING",
-                "-p",
-                f"channel={self.channel}",
-                "-p",
-                f"node_id={node_id}",
-                "-p",
-                f"eds={eds}",
-                "-p",
-                f"phys_m={phys_m}",
-                "-p",
-                f"state_file={self.tmp / (name + '.json')}",
-            ],
-            nice=SIM_NICE,
+        params = {
+            "channel": self.channel,
+            "node_id": node_id,
+            "eds": eds,
+            "phys_m": phys_m,
+            "state_file": str(self.tmp / (name + ".json")),
+        }
+        argv = node_argv(
+            "sim.drive", name, params, run_dir=self.run_dir, extra=["--log-level", "WARNING"]
         )
+        return self.start(name, argv, nice=SIM_NICE)
 
     def node(self, name: str, module: str, *args: str):
-        return self.start(
-            name, [PY, "-m", module, "--name", name, "--run-dir", str(self.run_dir), *args]
-        )
+        return self.start(name, node_argv(module, name, run_dir=self.run_dir, extra=args))
 
     def log(self, name: str) -> str:
         p = self.tmp / f"{name}.log"

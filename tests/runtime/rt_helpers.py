@@ -1,11 +1,12 @@
 """Helpers of the runtime tests: start fixture nodes and launches, read their logs."""
 
 import json
-import os
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from nodes.runtime.launch import node_argv, node_env
 
 ROOT = Path(__file__).resolve().parents[2]
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
@@ -13,12 +14,8 @@ PY = sys.executable
 
 
 def env():
-    e = dict(os.environ)
-    e["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(FIXTURES), e.get("PYTHONPATH", "")])
-    e.pop("REGOLAB_RUN_DIR", None)
-    e.pop("REGOLAB_PARENT_PID", None)
-    e.pop("REGOLAB_LAUNCHED", None)
-    return e
+    """A node's environment, with the fixture nodes importable."""
+    return node_env(pythonpath=[FIXTURES])
 
 
 if str(FIXTURES) not in sys.path:
@@ -30,7 +27,7 @@ STARTED: list[subprocess.Popen] = []  # killed after each test (conftest), even 
 
 def node(module, *args, run_dir, **kw):
     p = subprocess.Popen(
-        [PY, "-m", module, "--run-dir", str(run_dir), *args],
+        node_argv(module, run_dir=run_dir, extra=args),
         env=env(),
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,

@@ -3,11 +3,14 @@
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 from rt_helpers import PY, alive, env, launch, node_pids, read_log, wait_for
 
-from nodes.runtime.launch import LaunchError, load
+from nodes.runtime.launch import LaunchError, load, main
+
+LAUNCH_DIR = Path(__file__).resolve().parents[2] / "launch"
 
 CHAIN = """
 [args]
@@ -178,12 +181,14 @@ def test_external_command_ready_tcp(tmp_path):
 can_port = {port}
 [[node]]
 name = "can"
-command = ["python", "-m", "can_remote", "-H", "127.0.0.1", "-p", "${{can_port}}", "-i", "virtual", "-c", "0"]
+command = ["python", "-m", "can_remote", "-H", "127.0.0.1", "-p", "${{can_port}}",
+           "-i", "virtual", "-c", "0"]
 ready_tcp = "127.0.0.1:${{can_port}}"
 [[node]]
 name = "probe"
 required = true
-command = ["python", "-c", "import socket; socket.create_connection(('127.0.0.1', {port}), 2).close()"]
+command = ["python", "-c",
+           "import socket; socket.create_connection(('127.0.0.1', {port}), 2).close()"]
 """
     rc, out = launch(toml, tmp_path)
     assert rc == 0, out
@@ -222,7 +227,8 @@ BROKEN = [
         "duplicate node name 'x'",
     ),
     (
-        "[[node]]\nname = 'x'\nmodule = 'rl_talker'\nreplicas = 2\n[[node]]\nname = 'x.1'\nmodule = 'rl_talker'",
+        "[[node]]\nname = 'x'\nmodule = 'rl_talker'\nreplicas = 2\n"
+        "[[node]]\nname = 'x.1'\nmodule = 'rl_talker'",
         "duplicate node name 'x.1'",
     ),
     (
@@ -240,7 +246,20 @@ BROKEN = [
     ),
     ("[[node]]\nname = 'a'\nmodule = 'rl_talker'\nrespwan = true", "unknown key(s) ['respwan']"),
     (
-        "[topics]\nt = {policy = 'lossless', bind = 'tcp://0.0.0.0:*'}\n[[node]]\nname = 'a'\nmodule = 'rl_talker'",
+        "ready_timeout = 'soon'\n[[node]]\nname = 'a'\nmodule = 'rl_talker'",
+        "ready_timeout must be a number of seconds > 0, got 'soon'",
+    ),
+    (
+        "stop_timeout = [5, 'x']\n[[node]]\nname = 'a'\nmodule = 'rl_talker'",
+        "stop_timeout must be [after SIGINT, after SIGTERM] in s",
+    ),
+    (
+        "[[node]]\nname = 'a'\nmodule = 'rl_talker'\nrespawn_max = -1",
+        "node[0] (a).respawn_max must be an integer >= 0, got -1",
+    ),
+    (
+        "[topics]\nt = {policy = 'lossless', bind = 'tcp://0.0.0.0:*'}\n"
+        "[[node]]\nname = 'a'\nmodule = 'rl_talker'",
         "is reachable from other hosts: set keys",
     ),
 ]
@@ -404,14 +423,16 @@ def test_include_of_every_node_and_own_policy_wins(tmp_path):
 INCLUDE_BROKEN = [
     (
         '[[include]]\nfile = "base.toml"\nnodes = ["talker", "nobody"]',
-        "include[0].nodes: base.toml has no node(s) ['nobody'] (it has: talker, listener, left_out)",
+        "include[0].nodes: base.toml has no node(s) ['nobody'] "
+        "(it has: talker, listener, left_out)",
     ),
     ('[[include]]\nfile = "missing.toml"', "missing.toml: cannot read"),
     ('[[include]]\nfile = "base.toml"\nwhen = true', "include[0]: unknown key(s) ['when']"),
     ('[[include]]\nnodes = ["talker"]', "include[0].file must be the path of a launch file"),
     ('[[include]]\nfile = "bad.toml"', "include cycle"),
     (
-        '[[include]]\nfile = "base.toml"\nnodes = ["talker"]\n[[node]]\nname = "talker"\nmodule = "rl_talker"',
+        '[[include]]\nfile = "base.toml"\nnodes = ["talker"]\n'
+        '[[node]]\nname = "talker"\nmodule = "rl_talker"',
         "duplicate node name 'talker'",
     ),
     (
@@ -443,6 +464,7 @@ def test_the_shipped_launch_files_check(tmp_path):
     assert names == [
         "play",
         "report",
+        "site",
         "fusion",
         "stereo.0",
         "stereo.1",
@@ -476,3 +498,38 @@ def test_enabled_false_leaves_a_block_out(tmp_path):
     f.write_text('[[node]]\nname = "talker"\nmodule = "rl_talker"\nenabled = "yes"\n')
     with pytest.raises(LaunchError, match=r"talker\).enabled must be true or false"):
         load(f)
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in LAUNCH_DIR.glob("*.toml")))
+def test_every_shipped_launch_file_passes_check(name, capsys):
+    assert main([str(LAUNCH_DIR / name), "--check"]) == 0
+    out = capsys.readouterr()
+    assert "every parameter checked" in out.err, out.err
+    assert " -m " in out.out  # the command lines of its nodes
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["model=9"], "(testbed).params: parameter 'model' = 9 is not one of 1, 2, 3, 4, 5"),
+        (
+            ["scale=huge"],
+            "(testbed).params: parameter 'scale' = 'huge' is not one of 'small', 'medium', 'full'",
+        ),
+        (
+            ["--set", "stereo.census_variant=median"],
+            "--set 'stereo.census_variant=median': parameter 'census_variant' = 'median' is not "
+            "one of 'center', 'mean'",
+        ),
+        (
+            ["--set", "report.until=never"],
+            "parameter 'until' = 'never' is not one of 'descent', 'tiles', 'dem'",
+        ),
+    ],
+)
+def test_check_refuses_a_parameter_its_node_does_not_allow(overrides, message, capsys):
+    """Checked against the node's PARAMS before anything starts (the node itself would
+    refuse it only once the chain was up to it)."""
+    assert main([str(LAUNCH_DIR / "pel_scan.toml"), *overrides, "--check"]) == 2
+    err = capsys.readouterr().err
+    assert str(LAUNCH_DIR / "pel_scan.toml") in err and message in err, err

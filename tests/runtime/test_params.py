@@ -1,13 +1,23 @@
 """Typed parameters and the node command line (no sockets needed for these)."""
 
 import subprocess
+from dataclasses import dataclass
 
 import pytest
 from rt_helpers import PY, env
 
-from nodes.runtime.params import ParamError, parse_text, resolve
+from nodes.runtime.params import (
+    Param,
+    ParamError,
+    dataclass_params,
+    help_lines,
+    make_settings,
+    param,
+    parse_text,
+    resolve,
+)
 
-SPEC = {
+SPEC: dict[str, tuple] = {
     "path": (str, None),
     "n": (int, 3),
     "scale": (float, 1.0),
@@ -46,6 +56,71 @@ def test_resolve_typed_and_text_overrides():
 def test_bad_params_are_named(typed, text, match):
     with pytest.raises(ParamError, match=match):
         resolve(SPEC, typed, text)
+
+
+CHOSEN = {
+    "mode": Param(str, "a", "how", choices=("a", "b")),
+    "layers": Param(list, [], "which", choices=("x", "y")),
+    "gap": Param(float, 0.5, "a gap", unit="m"),
+}
+
+
+def test_choices_are_checked_naming_the_parameter_the_value_and_what_is_allowed():
+    assert resolve(CHOSEN, {"mode": "b", "layers": ["y", "x"]})["layers"] == ["y", "x"]
+    with pytest.raises(ParamError, match=r"^n1: parameter 'mode' = 'c' is not one of 'a', 'b'$"):
+        resolve(CHOSEN, {"mode": "c"}, where="n1")
+    with pytest.raises(ParamError, match=r"parameter 'layers' has 'z', not one of 'x', 'y'"):
+        resolve(CHOSEN, None, {"layers": '["x", "z"]'})
+    with pytest.raises(ParamError, match=r"parameter 'default' = 'c' is not one of 'a', 'b'"):
+        Param(str, "c", choices=("a", "b"))  # a declaration whose default it does not allow
+
+
+def test_help_lines_show_type_unit_default_help_and_choices():
+    assert help_lines(CHOSEN) == [
+        "  mode (str, default 'a') how [one of 'a', 'b']",
+        "  layers (list, default []) which [one of 'x', 'y']",
+        "  gap (float, m, default 0.5) a gap",
+    ]
+
+
+@dataclass(frozen=True)
+class Window:
+    sigma: float = param(0.6, "blur", unit="px")
+    size: tuple[int, int] = param((9, 7), "width, height")
+    variant: str = param("center", choices=("center", "mean"))
+
+
+def test_a_settings_dataclass_declares_its_node_parameters():
+    spec = dataclass_params(Window, sigma=1.0)  # a node's own default for one of them
+    assert spec["sigma"] == Param(float, 1.0, "blur", unit="px")
+    assert spec["size"] == Param(list, [9, 7], "width, height")
+    assert spec["variant"].choices == ("center", "mean")
+    values = resolve(spec, {"size": [5, 5]})
+    assert make_settings(Window, values) == Window(sigma=1.0, size=(5, 5))
+    assert make_settings(Window, {}) == Window()
+    assert list(dataclass_params(Window, only=("variant",))) == ["variant"]
+    with pytest.raises(ParamError, match="Window has no field 'sigmaa'"):
+        dataclass_params(Window, sigmaa=1.0)
+
+
+def test_a_node_shows_its_spec_in_help_and_refuses_a_value_not_allowed():
+    r = subprocess.run(
+        [PY, "-m", "nodes.report", "--help"], env=env(), capture_output=True, text=True, timeout=60
+    )
+    assert r.returncode == 0, r.stderr
+    assert "until (str, default 'descent')" in r.stdout
+    assert "[one of 'descent', 'tiles', 'dem']" in r.stdout
+    r = subprocess.run(
+        [PY, "-m", "nodes.report", "-p", "out=/nowhere", "-p", "until=dusk"],
+        env=env(),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2
+    assert r.stderr.strip().endswith(
+        "report: parameter 'until' = 'dusk' is not one of 'descent', 'tiles', 'dem'"
+    ), r.stderr
 
 
 def test_parse_text_float():

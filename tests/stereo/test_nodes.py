@@ -2,16 +2,15 @@
 one replica is killed with jobs in hand and every depth map still arrives."""
 
 import json
-import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 from nodes.lib.calibration import CameraModel, Rig, save_calibration
+from nodes.runtime.launch import node_argv, node_env
 from tests.stereo import synthetic as S
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -31,24 +30,16 @@ def calibration(path):
 
 
 def start(module, name, run, params, inputs, outputs):
-    cmd = [
-        sys.executable,
-        "-m",
+    argv = node_argv(
         module,
-        "--name",
         name,
-        "--params-json",
-        json.dumps(params),
-        "--policy",
-        "stereo/pairs=work",
-        "--run-dir",
-        str(run),
-    ]
-    for port, topic in inputs:
-        cmd += ["--input", f"{port}={topic}"]
-    for port, topic in outputs:
-        cmd += ["--output", f"{port}={topic}"]
-    return subprocess.Popen(cmd, cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+        params,
+        inputs=dict(inputs),
+        outputs=dict(outputs),
+        policies={"stereo/pairs": "work"},
+        run_dir=run,
+    )
+    return subprocess.Popen(argv, cwd=ROOT, env=node_env())
 
 
 def test_two_replicas_share_pairs_and_survive_a_kill(tmp_path):
