@@ -82,6 +82,7 @@ def upward_imports(root: Path) -> list[str]:
     for top in ("messages", "nodes", "sim"):
         for path in sorted((root / top).rglob("*.py")):
             here = layer_of(module_name(path, root), root)
+            assert here is not None, path
             for line, mod in imported_modules(path, root):
                 there = layer_of(mod, root)
                 if there is None or there == here or there in MAY_IMPORT[here]:

@@ -34,6 +34,7 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any, cast
 
 from mcap.exceptions import McapError
 from mcap.records import Channel
@@ -142,7 +143,8 @@ class McapRecorder:
 
     def maybe_close_chunk(self, force: bool = False) -> None:
         if force or time.monotonic() - self._last_chunk >= self._chunk_s:
-            self._writer._Writer__finalize_chunk()  # mcap has no public "close the chunk now"
+            # mcap has no public "close the chunk now"
+            cast(Any, self._writer)._Writer__finalize_chunk()
             self._file.flush()
             self._last_chunk = time.monotonic()
 
@@ -229,7 +231,7 @@ def replay(
             return 0  # stopped while waiting
     if on_start is not None:
         on_start()
-    t0_rec = t0 = None
+    t0_rec, t0 = 0, None  # the first message's log time (ns) and when it went (monotonic s)
     last = None
     n = 0
     for topic, log_ns, frames, _ in read_messages(path):
@@ -439,9 +441,8 @@ def main(argv=None) -> int:
                 if not wanted:
                     subscribe_new()
             elif ev.kind == "input":
-                now = rec.add(
-                    ev.topic, ev.msg.frames, node.input_policy(ev.topic), ev.msg.header.mono_ns
-                )
+                frames = cast(list, ev.msg.frames)  # kept: subscribed with keep_frames
+                now = rec.add(ev.topic, frames, node.input_policy(ev.topic), ev.msg.header.mono_ns)
                 if viewer is not None:
                     for v in viewer.of(ev.msg, ev.topic, now):
                         rec.add_view(v, now, viewer.schema_data)
