@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import gc
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +25,8 @@ import numpy as np
 from nodes.lander_camera.scene import SceneError
 from nodes.lib.geotiff import RasterError
 from nodes.runtime import Node
+
+TILES_WAIT_S = 60.0  # how long a tiles_ready's tile set may take to appear here
 
 PARAMS = {
     "index": (str, ""),  # tiles/index.json; "" = wait for tiles_ready
@@ -380,6 +383,13 @@ def main(argv=None) -> int:
     for ev in node.events():
         go = False
         if ev.kind == "input" and ev.msg.type == "tiles_ready" and renderer is None:
+            # on another host than fusion's the tile set arrives after its message (the
+            # launcher copies it there: [hosts] sync, nodes/runtime/hosts.py)
+            deadline = time.monotonic() + TILES_WAIT_S
+            while not Path(ev.msg.fields["index_path"]).is_file() and not node.stopping:
+                if time.monotonic() > deadline:
+                    break
+                time.sleep(0.2)
             try:
                 renderer = make_renderer(p, ev.msg.fields["index_path"], node.log)
                 if p["frame"] != "site_enu":

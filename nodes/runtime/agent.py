@@ -132,6 +132,21 @@ class Agent:
         self.chan.send({"op": "started", "name": name, "pid": p.pid})
         threading.Thread(target=self._relay, args=(name, p), daemon=True).start()
 
+    def receive_file(self, msg: dict) -> None:
+        """A file of a folder the launcher syncs to this host: at the same path (a relative
+        one under this checkout), written under a temporary name, then renamed."""
+        path = Path(str(msg["path"]))
+        if ".." in path.parts:
+            self.chan.send({"op": "error", "request": "file", "error": f"{path}: has '..'"})
+            return
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.part")
+            tmp.write_bytes(hosts.decode_file(str(msg["data"])))
+            os.replace(tmp, path)
+        except OSError as e:
+            self.chan.send({"op": "error", "request": "file", "error": f"{path}: {e}"})
+
     def signal(self, msg: dict) -> None:
         sig = int(msg["sig"])
         with self.lock:
@@ -239,6 +254,8 @@ class Agent:
                     )
             elif op in ("reg", "unreg") and self.mirror is not None:
                 self.mirror.apply(msg, self.peer)
+            elif op == "file":
+                self.receive_file(msg)
         self.done.set()
         self.stop_all()
         self.cleanup()

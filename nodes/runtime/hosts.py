@@ -10,6 +10,7 @@ A launch file names its other hosts, and a node block says where it runs::
     python = ".venv/bin/python"      # relative to checkout, the default
     identity = "~/.ssh/id_ed25519"   # optional: ssh -i; else the user's own keys and config
     ssh = ["-p", "2222"]             # optional: more ssh options
+    sync = ["${out}/tiles"]          # optional: folders here whose files are copied there
 
     [[node]]
     name = "stereo_lab2"
@@ -52,7 +53,7 @@ from . import registry, watchdog
 
 PING_S = 1.0  # each side says it is there this often
 LOST_AFTER_S = 6.0  # silence after which the other side is taken as gone
-HOST_KEYS = {"address", "user", "checkout", "python", "identity", "ssh"}
+HOST_KEYS = {"address", "user", "checkout", "python", "identity", "ssh", "sync"}
 ADDRESS_MARK = "@HOST_ADDRESS@"  # in a node's --bind: the address of the host it runs on
 PYTHON_MARK = "@PYTHON@"  # a command's python: the host's (its checkout's .venv)
 FILES_MARK = "@FILES@"  # in a node's parameters: the folder of the files sent with it
@@ -74,12 +75,20 @@ class HostSpec:
     python: str = ".venv/bin/python"
     identity: str = ""
     ssh: list[str] = field(default_factory=list)
+    # folders of the launcher's host whose files are copied to this host as they are
+    # completed, at the same path (a relative one: under that host's checkout)
+    sync: list[str] = field(default_factory=list)
 
     def ssh_argv(self) -> list[str]:
         """The ssh command that runs this host's agent (no terminal, no password prompt;
         ssh's own keep-alive ends it when the other side stops answering)."""
         argv = ["ssh", "-T", "-o", "BatchMode=yes", "-o", f"ServerAliveInterval={PING_S:g}"]
-        argv += ["-o", f"ServerAliveCountMax={int(LOST_AFTER_S / PING_S)}"]
+        argv += [
+            "-o",
+            f"ServerAliveCountMax={int(LOST_AFTER_S / PING_S)}",
+            "-o",
+            "ConnectTimeout=10",
+        ]
         if self.identity:
             argv += ["-i", os.path.expanduser(self.identity)]
         argv += list(self.ssh)
@@ -115,9 +124,10 @@ def parse_hosts(raw: Any, where: str) -> dict[str, HostSpec]:
         for k in ("user", "python", "identity"):
             if not isinstance(conf.get(k, ""), str):
                 raise ValueError(f"{key}.{k} must be a string")
-        ssh = conf.get("ssh", [])
-        if not (isinstance(ssh, list) and all(isinstance(s, str) for s in ssh)):
-            raise ValueError(f"{key}.ssh must be a list of ssh options")
+        for k, what in (("ssh", "ssh options"), ("sync", "folders")):
+            v = conf.get(k, [])
+            if not (isinstance(v, list) and all(isinstance(s, str) and s for s in v)):
+                raise ValueError(f"{key}.{k} must be a list of {what}")
         out[name] = HostSpec(name=name, **{k: v for k, v in conf.items()})
     return out
 
@@ -271,6 +281,37 @@ class RegistryMirror:
         for p in self._applied:
             registry.remove(p)
         self._applied.clear()
+
+
+class FolderSync:
+    """The files of some folders that changed since the last call, oldest first: a file
+    written after others (an index after its tiles) reaches the other host after them.
+    Hidden files (``.name.part`` while being written) are left out."""
+
+    def __init__(self, folders: list[str]):
+        self.folders = list(folders)
+        self._seen: dict[str, tuple[int, int]] = {}
+
+    def changes(self) -> list[str]:
+        found = []
+        for folder in self.folders:
+            d = Path(folder)
+            if not d.is_dir():
+                continue
+            for f in d.rglob("*"):
+                if f.name.startswith(".") or not f.is_file():
+                    continue
+                try:
+                    st = f.stat()
+                except OSError:
+                    continue
+                stamp = (st.st_mtime_ns, st.st_size)
+                if self._seen.get(str(f)) != stamp:
+                    found.append((st.st_mtime_ns, str(f), stamp))
+        found.sort()
+        for _, path, stamp in found:
+            self._seen[path] = stamp
+        return [path for _, path, _ in found]
 
 
 class RemotePopen:
@@ -446,9 +487,16 @@ class RemoteHost:
         chan = self.chan
         assert chan is not None
         next_ping = 0.0
+        sync = FolderSync(self.spec.sync)  # a new connection: everything again
         while chan is self.chan and not self.lost:
             for change in self.mirror.changes(to_host=self.spec.name, relay=True):
                 chan.send(change)
+            for path in sync.changes():
+                try:
+                    data = encode_file(Path(path))
+                except OSError:
+                    continue  # gone meanwhile
+                chan.send({"op": "file", "path": path, "data": data})
             now = time.monotonic()
             if now >= next_ping:
                 chan.send({"op": "ping"})
