@@ -28,10 +28,14 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from functools import cache
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from messages.types import SCHEMAS
+
+if TYPE_CHECKING:
+    from nodes.lib.calibration import Rig
 
 PROTOBUF = "protobuf"
 JSON = "json"
@@ -406,7 +410,7 @@ class RecordViews:
         if unknown:
             raise ValueError(f"view_options: unknown {', '.join(sorted(unknown))} (calibration)")
         self.calibration, self.log = str(options.get("calibration", "")), log
-        self.rig = None
+        self.rig: Rig | None = None
         self.failed: set[str] = set()
 
     def of(self, msg, topic: str, now_ns: int) -> list[View]:
