@@ -4,8 +4,8 @@
 control and GVSP streaming over UDP, a GenICam XML with ``TriggerMode``, ``TriggerSoftware``,
 ``PixelFormat``, ``ExposureTimeAbs``, ``GainRaw``. Its images are a diagonal ramp: in Mono8,
 pixel (x, y) of frame ``frame_id`` is ``((x + y + frame_id) % 255) * (1 + gain +
-log10(exposure_us / 1e4))``, clipped to 0..255 (``ramp_mono8``; Mono16: ``ramp_mono16``), so a test can tell a
-complete frame, and which frame it is, from its pixels.
+log10(exposure_us / 1e4))``, clipped to 0..255 (``ramp_mono8``; Mono16: ``ramp_mono16``), so
+a test can tell a complete frame, and which frame it is, from its pixels.
 
 Every camera needs an address of its own: the control port (UDP 3956) of two cameras on
 one address is answered by whichever bound last. The addresses are loopback aliases

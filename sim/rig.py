@@ -16,16 +16,27 @@ sigma), the same for all cameras of that station.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypedDict
 
 import numpy as np
 
 from nodes.lib.calibration import CameraModel, Rig
 
+
 #: scale -> (bin length, bin width, cameras, sensor width, height, extra stations at each end)
-SCALES = {
-    "small": dict(bin_length=1.2, bin_width=1.0, n_cameras=2, width=640, height=480, extra=0),
-    "medium": dict(bin_length=3.0, bin_width=3.0, n_cameras=3, width=1360, height=1024, extra=2),
-    "full": dict(bin_length=6.0, bin_width=5.0, n_cameras=5, width=1360, height=1024, extra=2),
+class Scale(TypedDict):
+    bin_length: float  # m
+    bin_width: float  # m
+    n_cameras: int
+    width: int  # px, full resolution
+    height: int  # px
+    extra: int  # stations beyond each end of the bin (make_plan's extra_stations)
+
+
+SCALES: dict[str, Scale] = {
+    "small": Scale(bin_length=1.2, bin_width=1.0, n_cameras=2, width=640, height=480, extra=0),
+    "medium": Scale(bin_length=3.0, bin_width=3.0, n_cameras=3, width=1360, height=1024, extra=2),
+    "full": Scale(bin_length=6.0, bin_width=5.0, n_cameras=5, width=1360, height=1024, extra=2),
 }
 
 

@@ -91,7 +91,7 @@ class Scenario:
         self.supersample = supersample
         self.section = (0.0, 0.0, sp["bin_length"], sp["bin_width"])
         self._terrain = None
-        self._caster = None
+        self._caster: HeightfieldCaster | None = None
         # several processes of a run (camera node, tests) may share one built terrain
         cd = cache_dir or os.environ.get("REGOLAB_SIM_CACHE")
         self.cache_dir = Path(cd) if cd else None

@@ -285,9 +285,10 @@ class AravisCamera:
             if (w, h) != (self.width, self.height) or len(data) < need:
                 raise CameraError(
                     f"camera {self.name} (serial {self.serial}): frame {fid} is "
-                    f"{w}x{h} with {len(data)} bytes, expected {self.width}x{self.height} {lay.name}"
+                    f"{w}x{h} with {len(data)} bytes, "
+                    f"expected {self.width}x{self.height} {lay.name}"
                 )
-            img = np.frombuffer(data, lay.dtype, count=w * h).reshape(h, w)
+            img: np.ndarray = np.frombuffer(data, lay.dtype, count=w * h).reshape(h, w)
             self.last_id, self.last_ts = fid, ts
             self.counts["frames"] += 1
             return {
@@ -451,9 +452,11 @@ class AravisBackend:
                 shots[c] = self.cams[c].take(t, deadline)
             except CameraError as e:
                 errors[c] = e
-        for c, e in list(errors.items()):
-            if isinstance(e, CameraTimeout) and not self.answers(c):
-                errors[c] = CameraLost(f"camera {c} (serial {self.serials[c]}) not answering ({e})")
+        for c, err in list(errors.items()):
+            if isinstance(err, CameraTimeout) and not self.answers(c):
+                errors[c] = CameraLost(
+                    f"camera {c} (serial {self.serials[c]}) not answering ({err})"
+                )
         return shots, errors
 
     def capture(self, camera: str, station: int, x_measured) -> dict:

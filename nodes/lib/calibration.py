@@ -13,9 +13,9 @@ Conventions (OpenCV's): ``K`` and ``dist`` are for the full-resolution sensor, p
 centres at integer coordinates, ``dist`` in OpenCV's order. ``R_beam`` rotates beam-frame
 vectors into the camera frame (x right, y down, z forward); ``C_beam`` is the camera centre
 in the beam frame in metres. ``serial`` (optional) is the camera's serial number (or its
-user-defined name): the ``genicam`` camera backend opens each camera by it. The beam frame is the bin frame shifted along x by the axis
-position: a camera's nominal pose at axis position ``x`` is ``R = R_beam`` and
-``C = C_beam + (x, 0, 0)``.
+user-defined name): the ``genicam`` camera backend opens each camera by it. The beam frame is
+the bin frame shifted along x by the axis position: a camera's nominal pose at axis position
+``x`` is ``R = R_beam`` and ``C = C_beam + (x, 0, 0)``.
 
 The processing matches at half resolution, the gray image being the 2x2 mean of each
 RGGB cell: half-resolution pixel (u, v) is centred on full-resolution (2u + 0.5, 2v + 0.5).

@@ -10,8 +10,8 @@ def bayer_to_gray_half(bayer: np.ndarray, out: np.ndarray | None = None) -> np.n
 
     bayer: (H, W) uint8 or uint16 RGGB mosaic, H and W even. Returns (H/2, W/2) of the
     same dtype, rounded, written into ``out`` if given (e.g. a publisher's shared-memory
-    loan, so that the frame is sent without a copy). Half-resolution pixel (u, v) is centred on full-resolution
-    (2u + 0.5, 2v + 0.5) (see ``nodes.lib.calibration.CameraModel.half``).
+    loan, so that the frame is sent without a copy). Half-resolution pixel (u, v) is centred on
+    full-resolution (2u + 0.5, 2v + 0.5) (see ``nodes.lib.calibration.CameraModel.half``).
     """
     b = np.asarray(bayer)
     if b.ndim != 2 or b.shape[0] % 2 or b.shape[1] % 2:

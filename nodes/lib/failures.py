@@ -64,7 +64,7 @@ class FailureLog:
             "reason": str(reason),
             "attempts": int(attempts),
         }
-        self.items[(rec["pass_id"], rec["item"])] = rec
+        self.items[(str(pass_id), str(item))] = rec
         self._write()
         return rec
 

@@ -123,8 +123,8 @@ def _write_failure(e: BaseException, path: Path, nbytes: int) -> str:
     """The innermost reason of a failed write; GDAL does not pass on ENOSPC, so a full
     device is told from its free space."""
     inner = e
-    while inner.__cause__ is not None or inner.__context__ is not None:
-        inner = inner.__cause__ or inner.__context__
+    while (cause := inner.__cause__ or inner.__context__) is not None:
+        inner = cause
     why = str(inner) or type(inner).__name__
     try:
         free = shutil.disk_usage(path.parent).free

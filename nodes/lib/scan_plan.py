@@ -23,12 +23,13 @@ overlaps a little less).
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -216,7 +217,9 @@ def _across_overlap(fps: list[np.ndarray]) -> float:
     iv = sorted(inner_interval(fp, 1) for fp in fps)
     if len(iv) < 2:
         return 0.0
-    return float(min((a[1] - b[0]) / min(a[1] - a[0], b[1] - b[0]) for a, b in zip(iv, iv[1:])))
+    return float(
+        min((a[1] - b[0]) / min(a[1] - a[0], b[1] - b[0]) for a, b in itertools.pairwise(iv))
+    )
 
 
 def save_plan(plan: ScanPlan, path: str | os.PathLike) -> Path:
@@ -243,7 +246,7 @@ def load_plan(path: str | os.PathLike) -> ScanPlan:
         or not all(isinstance(s, (int, float)) and math.isfinite(s) for s in st)
     ):
         raise PlanError(f"{path}: 'stations' must be a non-empty list of numbers")
-    g = doc.get("dem_grid")
+    g: Any = doc.get("dem_grid")  # checked by the conversions below
     try:
         grid = DemGrid(
             float(g["x0"]), float(g["y_top"]), float(g["res"]), int(g["cols"]), int(g["rows"])
@@ -276,10 +279,11 @@ def load_plan(path: str | os.PathLike) -> ScanPlan:
             if not isinstance(doc[k], (int, float)):
                 raise PlanError(f"{path}: {k!r} must be a number")
             kw[k] = float(doc[k])
+    xmin, ymin, xmax, ymax = (float(v) for v in ua)
     return ScanPlan(
         [float(s) for s in st],
         grid,
-        tuple(float(v) for v in ua),
+        (xmin, ymin, xmax, ymax),
         extra=doc.get("extra") or {},
         **kw,
     )

@@ -130,9 +130,8 @@ def main(argv=None) -> int:
         else:
             for f in a.depth:
                 P, gray = depth_points(f)
-                print(
-                    f"{write_points(Path(a.out) / (Path(f).stem + '.ply'), P, gray)}: {len(P)} points"
-                )
+                ply = write_points(Path(a.out) / (Path(f).stem + ".ply"), P, gray)
+                print(f"{ply}: {len(P)} points")
     except (ProductError, OSError, ValueError) as e:
         print(f"products: {e}", file=sys.stderr)
         return 2

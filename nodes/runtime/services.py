@@ -81,6 +81,8 @@ class ServiceServer:
 
     def handle(self, ident, request) -> None:
         try:
+            if self.handler is None:
+                raise TypeError(f"service {self.name!r} has no handler")
             body = self.handler(request.fields["body"])
             if body is not None and not isinstance(body, dict):
                 raise TypeError(f"handler returned {type(body).__name__}, expected dict or None")
@@ -98,10 +100,12 @@ class ServiceClient:
         self.run_dir = Path(run_dir)
         self.name = name
         self.source = source or f"pid{os.getpid()}"
-        self.socket = None
+        self.socket: zmq.Socket | None = None
         self.endpoint = None
+        self.connected: set[str] = set()  # the endpoints self.socket is connected to
 
-    def _ensure(self, deadline: float) -> None:
+    def _ensure(self, deadline: float) -> zmq.Socket:
+        """The socket, connected to every server of the service (waits for one)."""
         while True:
             entries = registry.service_servers(self.run_dir, self.name)
             if entries:
@@ -117,12 +121,13 @@ class ServiceClient:
             if e["endpoint"] not in self.connected:
                 self.socket.connect(e["endpoint"])
                 self.connected.add(e["endpoint"])
+        return self.socket
 
     def call(self, body: dict | None = None, timeout: float = 10.0) -> dict:
         deadline = time.monotonic() + timeout
-        self._ensure(deadline)
+        sock = self._ensure(deadline)
         rid = next(_ids)
-        self.socket.send_multipart(
+        sock.send_multipart(
             encode(
                 "service_request",
                 {"service": self.name, "request_id": rid, "body": body or {}},
@@ -132,13 +137,13 @@ class ServiceClient:
         )
         while True:
             left = deadline - time.monotonic()
-            if left <= 0 or not self.socket.poll(int(left * 1000) + 1):
+            if left <= 0 or not sock.poll(int(left * 1000) + 1):
                 # a late reply must not be taken for the next call's
-                self.socket.close(0)
+                sock.close(0)
                 self.socket = None
                 raise ServiceError(f"service {self.name!r} did not answer within {timeout} s")
             try:
-                msg = decode(self.socket.recv_multipart(copy=False))
+                msg = decode(sock.recv_multipart(copy=False))
             except DecodeError as e:
                 raise ServiceError(f"service {self.name!r}: bad reply: {e}") from None
             if msg.type == "service_reply" and msg.fields["request_id"] == rid:

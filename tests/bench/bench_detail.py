@@ -54,7 +54,7 @@ def main() -> int:
     r0, r1 = Renderer(plain, cam), Renderer(fine, cam)
     g = np.array([plain.site["x"], plain.site["y"], 0.0])
     g[2] = float(plain.height(g[0], g[1]))
-    rows = [[], []]
+    rows: list[list[np.ndarray]] = [[], []]
     print(
         f"scene build: {t_plain:.1f} s without detail, {t_fine:.1f} s with a {a.detail_m:g} m "
         f"square at 0.075 m ({fine.layers[0].height.shape}): x{t_fine / t_plain:.2f}"
@@ -83,7 +83,8 @@ def main() -> int:
         rows[0].append(imgs[0])
         rows[1].append(imgs[1])
         print(
-            f"{alt:10.0f} {ts[0]:15.3f} {ts[1]:14.3f} {ts[1] / ts[0]:6.2f} {tex[0]:12.4f} {tex[1]:11.4f}"
+            f"{alt:10.0f} {ts[0]:15.3f} {ts[1]:14.3f} {ts[1] / ts[0]:6.2f} "
+            f"{tex[0]:12.4f} {tex[1]:11.4f}"
         )
     labels = [[f"{x:g} m, 0.3 m grid" for x in ALTITUDES], [f"{x:g} m, detail" for x in ALTITUDES]]
     img = strip(rows, labels, tile=256)

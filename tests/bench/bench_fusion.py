@@ -93,7 +93,7 @@ def child_fuse(depth_dir: str) -> dict:
     sub = MedianAccumulator(GRID)
     from nodes.fusion.dem import _count
 
-    for c_, h_ in zip(acc._cells[:q], acc._heights[:q]):
+    for c_, h_ in zip(acc._cells[:q], acc._heights[:q], strict=True):
         sub._cells.append(c_)
         sub._heights.append(h_)
         _count(c_, sub.counts)
@@ -278,7 +278,8 @@ def bench_blend():
             (
                 "slope error, plane+noise base",
                 f"{m0['slope_error_deg']:.3f} deg",
-                f"eq. 3-5 alone (keep_plane off); base {m0['slope_base_deg']:.2f} deg, target <= 0.1",
+                f"eq. 3-5 alone (keep_plane off); base {m0['slope_base_deg']:.2f} deg, "
+                "target <= 0.1",
             ),
             ("slope error, cratered base", f"{m['slope_error_deg']:.3f} deg", "keep_plane on"),
             *(
@@ -404,9 +405,9 @@ def bench_with_stereo():
             t_fuse += time.perf_counter() - t
     f = acc.fused()
     m = dem_metrics(f.height, sc.truth_dem(), None, f.filled, f.edges, grid.res)
-    e = np.concatenate(errs)
-    e = e[np.isfinite(e)]
-    med = float(np.median(e))
+    depth_err = np.concatenate(errs)
+    depth_err = depth_err[np.isfinite(depth_err)]
+    med = float(np.median(depth_err))
     print(
         "\n== With the stereo matcher: sim.scenario model 3 'small', true poses, "
         f"{acc.n_fused} depth maps"
@@ -416,7 +417,8 @@ def bench_with_stereo():
             (
                 "stereo depth - true depth",
                 f"median {med * 1e3:.2f} mm",
-                f"MAD {np.median(np.abs(e - med)) * 1e3:.2f} mm per depth map (its own geometry)",
+                f"MAD {np.median(np.abs(depth_err - med)) * 1e3:.2f} mm per depth map "
+                "(its own geometry)",
             ),
             (
                 "fused DEM - truth",

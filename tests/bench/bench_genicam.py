@@ -76,13 +76,14 @@ def main() -> int:
             p.kill()
             p.wait(5)
     print(
-        f"\n{N_CAMS} fake GigE Vision cameras, {SIZE[0]}x{SIZE[1]} BayerRG8, {N_STATIONS} stations, loopback"
+        f"\n{N_CAMS} fake GigE Vision cameras, {SIZE[0]}x{SIZE[1]} BayerRG8, "
+        f"{N_STATIONS} stations, loopback"
     )
     print(f"{'':48s} {'p50 ms':>8s} {'p99 ms':>8s} {'fps':>7s} {'incomplete':>10s}")
     for label, p50, p99, fps, inc in rows:
         print(f"{label:48s} {p50:8.1f} {p99:8.1f} {fps:7.1f} {inc:10d}")
     ours = rows[0]
-    for label, p50, p99, fps, _ in rows[1:]:
+    for label, _p50, p99, fps, _ in rows[1:]:
         print(
             f"ratio ours / {label.split(': ', 1)[1]}: fps x{ours[3] / fps:.2f}, "
             f"p99 latency x{ours[2] / p99:.2f}"

@@ -75,7 +75,7 @@ def main(argv=None) -> int:
     n_rays = cam.width * cam.height * 4
     rows.append(
         (
-            "terrain build (full bin, model %d)" % a.model,
+            f"terrain build (full bin, model {a.model})",
             f"{t_build:.1f} s",
             f"{terrain.height.size / 1e6:.1f} M samples",
         )

@@ -4,10 +4,11 @@
 tcp://127.0.0.1, lossless policy. Over ipc, arrays of 64 KiB and more go through shared
 memory (``nodes/runtime/shm.py``: one copy into a reused segment); the ``ipc-loan`` rows send
 frames written straight into a segment (``Publisher.loan``, no copy at all); the ``ipc-zmq``
-rows are the ZeroMQ-only path (``REGOLAB_SHM=0``) in the same run. Measured: one-way latency p50/p99 (one message in flight, the
-receiver acknowledges each; CLOCK_MONOTONIC is one clock for both processes), sustained
-throughput (back-to-back sends), and numpy memcpy bandwidth of the same sizes in this run
-as the reference. Targets (issue #2): 6 MiB over ipc p50 <= 3 ms, throughput >= 0.5x memcpy.
+rows are the ZeroMQ-only path (``REGOLAB_SHM=0``) in the same run. Measured: one-way latency
+p50/p99 (one message in flight, the receiver acknowledges each; CLOCK_MONOTONIC is one clock
+for both processes), sustained throughput (back-to-back sends), and numpy memcpy bandwidth of
+the same sizes in this run as the reference. Targets (issue #2): 6 MiB over ipc p50 <= 3 ms,
+throughput >= 0.5x memcpy.
 
     .venv/bin/python tests/bench/bench_transport.py [--quick]
 """
@@ -178,15 +179,18 @@ def main():
             flush=True,
         )
     for label in ("1.4 MB", "6 MiB"):
+        zmq_only = results[("ipc-zmq", label)][1]
         print(
-            f"shared memory vs ZeroMQ only, {label}: throughput x{results[('ipc', label)][1] / results[('ipc-zmq', label)][1]:.2f}"
-            f" (copy), x{results[('ipc-loan', label)][1] / results[('ipc-zmq', label)][1]:.2f} (loan)"
+            f"shared memory vs ZeroMQ only, {label}: "
+            f"throughput x{results[('ipc', label)][1] / zmq_only:.2f} (copy), "
+            f"x{results[('ipc-loan', label)][1] / zmq_only:.2f} (loan)"
         )
     for row in ("ipc", "ipc-loan"):
         p50, ratio, ratio_dram = results[(row, "6 MiB")]
         print(
             f"target 6 MiB {row}: p50 {p50:.2f} ms (<= 3 ms: {'met' if p50 <= 3 else 'NOT met'}), "
-            f"throughput {ratio:.2f} x memcpy of 6 MiB (>= 0.5: {'met' if ratio >= 0.5 else 'NOT met'}), "
+            f"throughput {ratio:.2f} x memcpy of 6 MiB "
+            f"(>= 0.5: {'met' if ratio >= 0.5 else 'NOT met'}), "
             f"{ratio_dram:.2f} x DRAM memcpy"
         )
     return 0

@@ -53,12 +53,13 @@ def client(run_dir: Path, stop: threading.Event, counts: dict) -> None:
         cli.close()
 
 
-def one(scale: str, viewer: bool, tmp: Path, i: int) -> tuple[float, int]:
+def one(scale: str, viewer: bool, tmp: Path, i: int) -> tuple[float, int, str]:
     out = tmp / f"{'v' if viewer else 'n'}{i}"
     args = [f"out={out}", f"scale={scale}", f"can_port={free_port()}"]
     if viewer:
         args += ["viewer=true", f"viewer_port={free_port()}"]
-    stop, counts = threading.Event(), {}
+    stop = threading.Event()
+    counts: dict[str, int] = {}
     t0 = time.monotonic()
     run = Run("launch/acquire.toml", out / ".run", *args)
     th = threading.Thread(target=client, args=(out / ".run", stop, counts), daemon=True)
@@ -81,7 +82,7 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=2)
     ap.add_argument("--scale", default="small")
     a = ap.parse_args()
-    rows = {False: [], True: []}
+    rows: dict[bool, list[float]] = {False: [], True: []}
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(a.runs):
             for viewer in (False, True):

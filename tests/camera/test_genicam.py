@@ -2,6 +2,7 @@
 processes on loopback addresses): opening by serial, triggered capture, pixel formats,
 lost packets, and a camera unplugged mid-scan with the motion node and simulated drives."""
 
+import itertools
 import logging
 import os
 import subprocess
@@ -114,7 +115,7 @@ def test_each_frame_is_the_one_of_its_trigger_with_settings_read_back(fakes):
                 s["bayer"], fg.ramp_mono8(640, 480, s["device_frame_id"], 20000.0, 1.0)
             )
             ids.append(s["device_frame_id"])
-        assert all(frame_id_newer(b2, a) for a, b2 in zip(ids, ids[1:]))
+        assert all(frame_id_newer(b2, a) for a, b2 in itertools.pairwise(ids))
         # a frame triggered behind the node's back waits in the stream: it must not be taken
         cam = b.cams["cam0"]
         cam.cam.software_trigger()
@@ -391,7 +392,7 @@ def test_camera_unplugged_mid_scan_holds_the_beam_then_the_scan_resumes(fakes, t
         time.sleep(2.0)
         p1 = call(procs.run_dir, "motion/status", {}, 10)
         assert p1["fault"] and p1["station"] == held
-        assert max(abs(a - b) for a, b in zip(p0["positions"], p1["positions"])) < 1e-4
+        assert max(abs(a - b) for a, b in zip(p0["positions"], p1["positions"], strict=True)) < 1e-4
         assert abs(p1["positions"][0] - stations[held]) < 1e-3
         fakes.start(f"{RL}M1", addr=fakes.addr[f"{RL}M1"])  # plugged in again
         assert wait_for(lambda: col.get("motion/events", "scan_event", event="done"), 90, 0.2), (

@@ -46,6 +46,7 @@ class Run:
         threading.Thread(target=self._track, daemon=True).start()
 
     def _read(self) -> None:
+        assert self.proc.stdout is not None  # started with stdout=PIPE
         for line in self.proc.stdout:
             self.lines.append(line.rstrip("\n"))
 
@@ -104,7 +105,7 @@ class Run:
             self.kill()
             raise AssertionError(
                 f"the run did not end within {timeout} s; last lines:\n" + self.tail()
-            )
+            ) from None
 
     def signal(self, sig: int) -> None:
         self.proc.send_signal(sig)

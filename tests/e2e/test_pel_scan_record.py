@@ -57,7 +57,7 @@ def test_every_view_channel_of_a_pel_scan_record_decodes(record):
             proto
         )
         decoded: dict[str, list] = {}
-        for schema, ch, msg, m in reader.iter_decoded_messages(topics=proto):
+        for _schema, ch, _msg, m in reader.iter_decoded_messages(topics=proto):
             decoded.setdefault(ch.topic, []).append(m)
         counts = summary.statistics.channel_message_counts
         for c in summary.channels.values():
@@ -185,8 +185,9 @@ def test_chromium_shows_every_picture_of_the_report(record, tmp_path):
     n = len(json.loads((out / "report.json").read_text())["pictures"])
     probe = (
         "<script>window.addEventListener('load', () => { const i = [...document.images]; "
-        "document.body.insertAdjacentHTML('beforeend', `<p id=probe>loaded ${i.filter(x => x.complete "
-        "&& x.naturalWidth > 0).length} of ${i.length}</p>`); });</script>"
+        "document.body.insertAdjacentHTML('beforeend', "
+        "`<p id=probe>loaded ${i.filter(x => x.complete && x.naturalWidth > 0).length} "
+        "of ${i.length}</p>`); });</script>"
     )
     page = tmp_path / "mailed" / "report.html"
     page.parent.mkdir()

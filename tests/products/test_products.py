@@ -48,7 +48,15 @@ def test_a_depth_map_becomes_points_on_the_surface_it_saw(tmp_path):
     # the principal point looks at the point below the camera
     assert np.allclose(P[:, :2].mean(0), C[:2] + [0, -10 * 1.2 / 300 / 2], atol=1e-6)
     r = subprocess.run(
-        [sys.executable, "-m", "nodes.report.products", "points", str(f), "--out", str(tmp_path / "pc")],
+        [
+            sys.executable,
+            "-m",
+            "nodes.report.products",
+            "points",
+            str(f),
+            "--out",
+            str(tmp_path / "pc"),
+        ],
         capture_output=True,
         text=True,
         timeout=120,

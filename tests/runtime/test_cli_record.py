@@ -62,11 +62,11 @@ def test_introspection_of_a_running_system(tmp_path):
         assert out.count("ready") == 3
         time.sleep(1.5)  # a heartbeat with rates
         rc, out = regolab("--run-dir", rd, "topics")
-        line = next(l for l in out.splitlines() if l.startswith("chat "))
+        line = next(row for row in out.splitlines() if row.startswith("chat "))
         assert "lossless" in line and "pass_complete" in line and "talker -> listener" in line, out
         rate = float(line.split()[3])
         assert 5 < rate < 25, line  # ~20 Hz
-        assert "latest" in next(l for l in out.splitlines() if l.startswith("live "))
+        assert "latest" in next(row for row in out.splitlines() if row.startswith("live "))
         rc, out = regolab("--run-dir", rd, "echo", "live", "-n", "2", "--timeout", "20")
         assert (
             rc == 0 and out.count('"type": "camera_frame"') == 2 and "gray: uint8[32, 32]" in out

@@ -1,5 +1,6 @@
 """The scan plan: overlaps of the full testbed, file round trip, clear errors."""
 
+import itertools
 import json
 
 import numpy as np
@@ -24,9 +25,7 @@ def full():
 
 def _interval(cam, x, axis):
     R, C = cam.nominal_pose(x)
-    return inner_interval(
-        camera_footprint(cam.K, cam.dist, R, C, cam.width, cam.height, 0.0), axis
-    )
+    return inner_interval(camera_footprint(cam.K, cam.dist, R, C, cam.width, cam.height, 0.0), axis)
 
 
 def test_full_plan_has_the_papers_overlaps_and_gsd(full):
@@ -34,10 +33,10 @@ def test_full_plan_has_the_papers_overlaps_and_gsd(full):
     assert len(rig.cameras) == 5 and 18 <= plan.n_stations <= 22
     for cam in rig.cameras:
         a = [_interval(cam, x, 0) for x in plan.stations]
-        for (lo0, hi0), (lo1, hi1) in zip(a, a[1:]):
+        for (lo0, hi0), (lo1, _) in itertools.pairwise(a):
             assert (hi0 - lo1) / (hi0 - lo0) == pytest.approx(0.8, abs=0.005)
     across = sorted(_interval(c, 0.0, 1) for c in rig.cameras)
-    for (lo0, hi0), (lo1, hi1) in zip(across, across[1:]):
+    for (lo0, hi0), (lo1, _) in itertools.pairwise(across):
         assert 0.45 < (hi0 - lo1) / (hi0 - lo0) < 0.55
     # 3 mm at half resolution: a half-res pixel covers 3 mm of sand in the image centre
     cam = rig.cameras[2]

@@ -55,12 +55,19 @@ def soak(name: str, runs: int, tmp: Path, log) -> dict:
             out = run_scenario(rig, name)
             outcomes.append(out)
             mark = "ok" if not out.error else "FAIL " + out.error.splitlines()[0][:150]
-            log(
-                f"  {name} #{i + 1}: {mark} "
-                f"{'' if out.detection_s is None else f'{out.detection_s * 1000:.0f} ms'} {' '.join(out.notes)}"
-                f"{f' [simulator late x{out.sim_late}, max {out.sim_max_late_ms:.0f} ms]' if out.sim_late else ''}"
-                f"{f' [master late x{out.master_late}, heartbeat max {out.master_max_late_ms:.0f} ms]' if out.master_late else ''}"
+            detection = "" if out.detection_s is None else f"{out.detection_s * 1000:.0f} ms"
+            sim_late = (
+                f" [simulator late x{out.sim_late}, max {out.sim_max_late_ms:.0f} ms]"
+                if out.sim_late
+                else ""
             )
+            master_late = (
+                f" [master late x{out.master_late}, heartbeat max {out.master_max_late_ms:.0f} ms]"
+                if out.master_late
+                else ""
+            )
+            notes = " ".join(out.notes)
+            log(f"  {name} #{i + 1}: {mark} {detection} {notes}{sim_late}{master_late}")
             if out.error:
                 # a failed run leaves the rig in an unknown state: start a fresh one
                 rig.close()
@@ -140,7 +147,8 @@ def main(argv=None) -> int:
             b.terminate()
     print()
     print(
-        f"motion soak {time.strftime('%Y-%m-%d', time.gmtime(t_start))}, {args.burners} CPU burners, "
+        f"motion soak {time.strftime('%Y-%m-%d', time.gmtime(t_start))}, "
+        f"{args.burners} CPU burners, "
         f"heartbeat_timeout {HEARTBEAT_TIMEOUT} s, {time.time() - t_start:.0f} s"
     )
     print(
@@ -158,7 +166,8 @@ def main(argv=None) -> int:
     fails = sum(r["failures"] for r in rows)
     print(
         f"\nfailures {fails} (target 0); worst detection p99 {worst * 1000:.0f} ms "
-        f"(target <= {TARGET_S * 1000:.0f} ms): {'reached' if fails == 0 and worst <= TARGET_S else 'NOT reached'}"
+        f"(target <= {TARGET_S * 1000:.0f} ms): "
+        f"{'reached' if fails == 0 and worst <= TARGET_S else 'NOT reached'}"
     )
     print(
         "runs in which the simulated drives sent a heartbeat late / the master lost a SYNC slot or "

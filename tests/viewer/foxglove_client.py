@@ -10,14 +10,18 @@ import struct
 import time
 
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from google.protobuf.message import Message
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
+from websockets.typing import Subprotocol
 
-SUBPROTOCOL = "foxglove.sdk.v1"  # foxglove-sdk 0.30 refuses the older foxglove.websocket.v1
+SUBPROTOCOL = Subprotocol(
+    "foxglove.sdk.v1"
+)  # foxglove-sdk 0.30 refuses the older foxglove.websocket.v1
 MESSAGE_DATA = 0x01
 
 
-def protobuf_class(schema_name: str, schema_b64: str):
+def protobuf_class(schema_name: str, schema_b64: str) -> type[Message]:
     """The message class of ``schema_name`` built from a base64 FileDescriptorSet."""
     fds = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(schema_b64))
     pool = descriptor_pool.DescriptorPool()
@@ -39,7 +43,7 @@ class FoxgloveClient:
         self.server_info: dict | None = None
 
     def collect(self, topics: list[str], until, timeout: float) -> dict[str, list]:
-        subs: dict[int, tuple[str, object]] = {}
+        subs: dict[int, tuple[str, type[Message] | None]] = {}
         got: dict[str, list] = {t: [] for t in topics}
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline and not until(got):

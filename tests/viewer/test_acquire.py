@@ -142,7 +142,7 @@ def test_every_view_channel_of_the_record_decodes(acquired):
                 assert len(decoded.get(c.topic, [])) == counts[c.id] > 0, c.topic
         # the JSON channels: every message has its schema's required fields
         schemas = summary.schemas
-        for schema, ch, m in reader.iter_messages(topics=[c.topic for c in js]):
+        for _schema, ch, m in reader.iter_messages(topics=[c.topic for c in js]):
             body = json.loads(m.data)
             assert set(json.loads(schemas[ch.schema_id].data)["required"]) <= set(body), ch.topic
     assert decoded["/camera/cam0/bayer"][0].encoding == "bayer_rggb8"
