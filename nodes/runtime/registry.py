@@ -24,6 +24,7 @@ replaces every run registered there.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import os
 import pwd
@@ -34,6 +35,7 @@ import time
 from pathlib import Path
 
 POLICIES = ("lossless", "latest", "work")
+_entries = itertools.count()
 MIRRORED_ALIVE_S = 5.0  # a node of another host beats every 1 s; its entry is mirrored in 0.2 s
 
 
@@ -214,15 +216,21 @@ def subscribers(run_dir: Path, topic: str) -> list[dict]:
     return _live_entries(Path(run_dir) / "subs" / escape(topic))
 
 
-def topics(run_dir: Path) -> list[str]:
-    d = Path(run_dir) / "topics"
+def _live_names(run_dir: Path, kind: str) -> list[str]:
+    """The names in ``<run_dir>/<kind>/`` (topics, services) that have a live entry."""
+    d = Path(run_dir) / kind
     if not d.is_dir():
         return []
-    return sorted(
-        unescape(p.name)
-        for p in d.iterdir()
-        if p.is_dir() and publishers(run_dir, unescape(p.name))
-    )
+    return sorted(unescape(p.name) for p in d.iterdir() if p.is_dir() and _live_entries(p))
+
+
+def entry_file(run_dir: Path, kind: str, name: str) -> Path:
+    """A new entry of this process for ``name`` (a topic) in ``<run_dir>/<kind>/``."""
+    return Path(run_dir) / kind / escape(name) / f"{os.getpid()}-{next(_entries)}.json"
+
+
+def topics(run_dir: Path) -> list[str]:
+    return _live_names(run_dir, "topics")
 
 
 def nodes(run_dir: Path) -> list[dict]:
@@ -246,14 +254,7 @@ def service_servers(run_dir: Path, name: str) -> list[dict]:
 
 
 def services(run_dir: Path) -> list[str]:
-    d = Path(run_dir) / "services"
-    if not d.is_dir():
-        return []
-    return sorted(
-        unescape(p.name)
-        for p in d.iterdir()
-        if p.is_dir() and service_servers(run_dir, unescape(p.name))
-    )
+    return _live_names(run_dir, "services")
 
 
 def launch_info(run_dir: Path) -> dict:

@@ -255,12 +255,7 @@ class Publisher:
             raise TransportError(f"topic {topic!r}: cannot bind {bind}: {e}") from None
         self.endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT).replace("0.0.0.0", "127.0.0.1")
         self.socket = sock
-        self._reg = (
-            Path(self.run_dir)
-            / "topics"
-            / registry.escape(topic)
-            / f"{os.getpid()}-{next(_counter)}.json"
-        )
+        self._reg = registry.entry_file(self.run_dir, "topics", topic)
         self._server_key = server_key
         self.pool: shm.SegmentPool | None = None
         shm_dir = shm.shm_dir()
@@ -856,12 +851,7 @@ class Subscriber:
         if endpoint:
             self._connect(endpoint, self.policy, server_key)
         if register:
-            self._reg = (
-                Path(self.run_dir)
-                / "subs"
-                / registry.escape(topic)
-                / f"{os.getpid()}-{next(_counter)}.json"
-            )
+            self._reg = registry.entry_file(self.run_dir, "subs", topic)
             registry.write_json(
                 self._reg,
                 {"topic": topic, "node": self.node, "pid": os.getpid(), "policy": self.policy},
