@@ -1,7 +1,8 @@
 """The orientation node: preview poses at once, refined poses when the scan is done.
 
 Inputs: ``frames`` (camera_frame), ``events`` (scan_event; ``done`` starts the final
-adjustment once all ``n_stations`` x cameras frames are in, ``started`` begins a new scan). Output: ``poses`` (camera_pose, poses_complete).
+adjustment once all ``n_stations`` x cameras frames are in, ``started`` begins a new scan).
+Output: ``poses`` (camera_pose, poses_complete).
 Writes ``${out}/poses/preview.json`` (after every frame) and ``${out}/poses/refined.json``.
 A frame it drops (a bad message) or cannot orient in the final adjustment (it keeps its
 nominal pose) is recorded in ``${out}/failures/orientation.json``; when more than
@@ -188,7 +189,7 @@ def _finish(node, poses, frames, preview, cams, op, out: RunFolder, failures, pr
             )
         except (OSError, RuntimeError, ValueError) as e:
             node.log.error("cannot write the COLMAP model of the refined block: %s", e)
-    for i in np.flatnonzero(~np.asarray(res.oriented, bool)):
+    for i in np.flatnonzero(~np.asarray(res.oriented, bool)).tolist():
         failures.add(
             "refined",
             fl[i].key,

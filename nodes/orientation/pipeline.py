@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -26,6 +27,9 @@ from nodes.orientation.foerstner import foerstner_points
 from nodes.orientation.matching import lsm_refine, ncc_match
 from nodes.orientation.relative import relative_orientation
 from nodes.runtime.params import param
+
+if TYPE_CHECKING:
+    from nodes.orientation.colmap_model import TieBlock
 
 log = logging.getLogger("orientation")
 
@@ -106,13 +110,19 @@ def preview_covariance(
 def prepare_frame(frame: Frame, params: OrientParams | None = None) -> Frame:
     """The per-frame part of the work (Förstner points, spline coefficients), done in place
     so that the node can do it as each frame arrives, during the scan."""
-    p = params or OrientParams()
-    xy, _ = foerstner_points(
-        frame.gray, sigma=p.sigma, max_points=p.max_points, grid=p.grid, border=p.half + 3
-    )
-    frame.points = np.rint(xy)  # templates are centred on pixels: no resampling of image 1
-    frame.coef = ndimage.spline_filter(frame.gray.astype(np.float64), order=3)
+    _prepared(frame, params or OrientParams(), again=True)
     return frame
+
+
+def _prepared(frame: Frame, p: OrientParams, again: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """The frame's points and spline coefficients, computed into it if not yet (or ``again``)."""
+    if again or frame.points is None or frame.coef is None:
+        xy, _ = foerstner_points(
+            frame.gray, sigma=p.sigma, max_points=p.max_points, grid=p.grid, border=p.half + 3
+        )
+        frame.points = np.rint(xy)  # templates are centred on pixels: no resampling of image 1
+        frame.coef = ndimage.spline_filter(frame.gray.astype(np.float64), order=3)
+    return frame.points, frame.coef
 
 
 def _rays_to_plane(cam: CameraModel, R, C, xy, z):
@@ -176,11 +186,7 @@ def orient_frames(
     Rn = np.array([np.asarray(f.R, np.float64) for f in frames])
     Cn = np.array([np.asarray(f.C, np.float64) for f in frames])
 
-    for f in frames:
-        if f.points is None or f.coef is None:
-            prepare_frame(f, p)
-    pts = [f.points for f in frames]
-    coef = [f.coef for f in frames]
+    pts, coef = zip(*(_prepared(f, p) for f in frames), strict=True)
     t_pts = time.perf_counter()
 
     obs_point, obs_frame, obs_xy = [], [], []
@@ -258,13 +264,13 @@ def orient_frames(
             obs_xy.append(xy2)
             has[idx] = True
         # the anchor observation: the template centre itself
-        k = np.flatnonzero(has)
-        obs_point.append(track_of[k])
-        obs_frame.append(np.full(len(k), i))
-        obs_xy.append(xy1[k])
+        anchored = np.flatnonzero(has)
+        obs_point.append(track_of[anchored])
+        obs_frame.append(np.full(len(anchored), i))
+        obs_xy.append(xy1[anchored])
         n_track += len(xy1)
     t_match = time.perf_counter()
-    stats = {
+    stats: dict[str, Any] = {
         "n_frames": F,
         "points_s": t_pts - t0,
         "matching_s": t_match - t_pts,
@@ -340,14 +346,14 @@ def orient_frames(
     # the covariance of a refined pose: its own measurement (tie points held) plus the datum
     # left by the axes, which the images cannot improve
     n_st = max(len(np.unique(fs[use_f])), 1)
-    for k, i in enumerate(ui):
+    for k, i in enumerate(ui.tolist()):
         m = ba.inlier & (of2 == k)
         meas = pose_covariance(cam_list[fc[i]], R[i], C[i], ba.X[op2[m]], max(ba.rms_px, 0.01))
         dat = preview_covariance(
             R[i], C[i], None, p.sigma_t / np.sqrt(n_st), p.sigma_r_deg / np.sqrt(n_st)
         )
         cov[i] = dat + (meas if np.all(np.isfinite(meas)) else cov_prev[i])
-    for i in np.flatnonzero(~oriented):
+    for i in np.flatnonzero(~oriented).tolist():
         R[i], C[i], cov[i] = Rn[i], Cn[i], cov_prev[i]
         log.warning(
             "frame %s cannot be oriented (%d tie points, rms %.3f px): nominal pose kept",

@@ -42,9 +42,16 @@ class Event:
 
     port: str
     kind: str
-    msg: Message | None = None
+    _msg: Message | None = None
     topic: str = ""
     _reply: Callable | None = None
+
+    @property
+    def msg(self) -> Message:
+        """The message of an input event, or the request of a service event."""
+        if self._msg is None:
+            raise RuntimeError(f"a {self.kind} event carries no message")
+        return self._msg
 
     def reply(self, body: dict | None = None, error: str | None = None) -> None:
         if self._reply is None:
@@ -63,6 +70,7 @@ def _pairs(items: list[str] | None, what: str) -> list[tuple[str, str]]:
     return out
 
 
+_prctl: Callable[..., int] | None
 try:
     # bound once at import: the launcher calls it between fork and exec, where loading a
     # library could deadlock on a lock another thread held at the fork
@@ -75,6 +83,31 @@ def set_parent_death_signal(sig: int = signal.SIGTERM) -> None:
     """Ask Linux to send ``sig`` to this process when its parent dies (no-op elsewhere)."""
     if _prctl is not None:
         _prctl(_PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
+
+
+START_FD_ENV = "REGOLAB_START_FD"
+
+
+def wait_for_turn() -> None:
+    """Block until the launcher says it is this node's turn to start.
+
+    The launcher starts every local process at once, so that their imports overlap, and lets
+    them go on one after another in the launch file's order (a node's subscribers are up
+    before it publishes): one byte on the pipe named by ``$REGOLAB_START_FD``. End of file
+    there is a launcher gone before this node's turn: the node exits without starting. A node
+    started by hand has no such pipe and goes on at once.
+    """
+    fd = os.environ.pop(START_FD_ENV, None)
+    if fd is None:
+        return
+    try:
+        go = os.read(int(fd), 1)
+    except KeyboardInterrupt:
+        raise SystemExit(130) from None
+    finally:
+        os.close(int(fd))
+    if not go:
+        raise SystemExit("the launcher went away before this node's turn to start")
 
 
 def parse_argv(name: str, spec: Mapping, argv: list[str] | None) -> argparse.Namespace:
@@ -175,6 +208,7 @@ class Node:
             # started as a program: a clear message, no traceback
             print(e, file=sys.stderr)  # it names the node
             raise SystemExit(2) from None
+        wait_for_turn()
         self.run_dir = registry.resolve_run_dir(args.run_dir)
         self._inputs: dict[str, list[str]] = {}
         self._endpoints: dict[str, str] = {}  # topic -> endpoint given on the command line
@@ -183,7 +217,8 @@ class Node:
             if at:
                 if not endpoint.startswith(("tcp://", "ipc://")):
                     raise ParamError(
-                        f"--input {port}={topic}@{endpoint}: the endpoint must be tcp://HOST:PORT or ipc://PATH"
+                        f"--input {port}={topic}@{endpoint}: "
+                        "the endpoint must be tcp://HOST:PORT or ipc://PATH"
                     )
                 self._endpoints[topic] = endpoint
             self._inputs.setdefault(port, []).append(topic)
@@ -218,7 +253,8 @@ class Node:
             and other.get("state") not in ("stopped",)
         ):
             raise TransportError(
-                f"a node named {self.name!r} is already running (pid {other['pid']}) in {self.run_dir}"
+                f"a node named {self.name!r} is already running (pid {other['pid']}) "
+                f"in {self.run_dir}"
             )
         self._watch_parent()
         self._install_signals()
