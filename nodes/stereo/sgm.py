@@ -32,7 +32,7 @@ import numpy as np
 from nodes.stereo._simd import add_, min_, or_, shl_, sub_
 from nodes.stereo.census import census_transform, hamming_cost
 from nodes.stereo.settings import MatchParams
-from nodes.stereo.subpixel import refine_subpixel
+from nodes.stereo.subpixel import refine_continuous, refine_subpixel
 
 _BIG = 16383  # sentinel of the padded disparity ends: BIG + P1 must still fit int16
 
@@ -395,7 +395,7 @@ def match(
     # the parallel kernels (Census, cost, WTA) follow ``threads`` too: on a loaded machine a
     # parallel region waits for its slowest thread, and replicas are the way to use cores
     before = nb.get_num_threads()
-    nb.set_num_threads(max(1, min(int(params.threads), nb.config.NUMBA_NUM_THREADS)))
+    nb.set_num_threads(max(1, min(int(params.threads), nb.config.NUMBA_NUM_THREADS)))  # type: ignore[attr-defined]
     try:
         return _match(left, right, int(n_disparities), int(min_disparity), params, workspace)
     finally:
@@ -441,6 +441,8 @@ def _match(left, right, n_disparities, min_disparity, params, workspace):
     if p.subpixel_radius > 0:
         refine_subpixel(disp, cost, min_disparity, p.subpixel_radius)
     del cost
+    if p.refine_radius > 0:
+        refine_continuous(disp, left, right, p.refine_radius)
     if p.speckle_size > 0:
         remove_speckles(disp, p.speckle_size, p.speckle_range)
     return disp

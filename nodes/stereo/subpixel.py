@@ -102,3 +102,114 @@ def refine_subpixel(
         )
     _box_refine(np.ascontiguousarray(cost), int(radius), disp, int(min_disparity))
     return disp
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _cubic(row, xs):
+    """Keys' cubic convolution (a = -1/2) of ``row`` at ``xs`` and its derivative; (nan, 0)
+    within two samples of the ends."""
+    x0 = int(np.floor(xs))
+    if x0 < 1 or x0 + 2 >= row.size:
+        return np.nan, 0.0
+    f = xs - x0
+    pm, p0, p1, p2 = row[x0 - 1], row[x0], row[x0 + 1], row[x0 + 2]
+    c1 = 0.5 * (p1 - pm)
+    c2 = pm - 2.5 * p0 + 2.0 * p1 - 0.5 * p2
+    c3 = 1.5 * (p0 - p1) + 0.5 * (p2 - pm)
+    return p0 + f * (c1 + f * (c2 + f * c3)), c1 + f * (2.0 * c2 + 3.0 * f * c3)
+
+
+@nb.njit(cache=True, nogil=True)
+def _lk_refine(disp, L, R, r, iterations, max_shift, min_texture, out):
+    """Gauss-Newton on (d, b) per pixel: L(y, x + j) ~ R(y, x + j - d) + b over the
+    (2r+1)^2 window; results into ``out`` (a copy of disp: every window reads the start)."""
+    h, w = disp.shape
+    n = (2 * r + 1) * (2 * r + 1)
+    for y in range(r, h - r):
+        for x in range(r, w - r):
+            d_init = disp[y, x]
+            if np.isnan(d_init):
+                continue
+            s = 0.0
+            ss = 0.0
+            for i in range(-r, r + 1):
+                for j in range(-r, r + 1):
+                    v = L[y + i, x + j]
+                    s += v
+                    ss += v * v
+            if ss / n - (s / n) ** 2 < min_texture:
+                continue  # too little texture: keep the cost-window estimate
+            d = np.float64(d_init)
+            b = 0.0
+            ok = True
+            for _ in range(iterations):
+                # residual e = L - R(x - d) - b; d e / d d = g (R's slope), d e / d b = -1
+                hgg = hg = 0.0
+                eg = es = 0.0
+                for i in range(-r, r + 1):
+                    row = R[y + i]
+                    for j in range(-r, r + 1):
+                        rv, g = _cubic(row, x + j - d)
+                        if np.isnan(rv):
+                            ok = False
+                            break
+                        e = L[y + i, x + j] - rv - b
+                        hgg += g * g
+                        hg += g
+                        eg += e * g
+                        es += e
+                    if not ok:
+                        break
+                det = hgg * n - hg * hg
+                if not ok or not det > 1e-9:
+                    ok = False
+                    break
+                # normal equations of min sum (e + g dd - db)^2
+                step = min(max(-(eg * n - hg * es) / det, -0.5), 0.5)
+                d += step
+                b += (hgg * es - hg * eg) / det
+                if abs(d - d_init) > max_shift:
+                    ok = False
+                    break
+                if abs(step) < 1e-3:
+                    break
+            if ok:
+                out[y, x] = d
+
+
+def refine_continuous(
+    disp: np.ndarray,
+    left: np.ndarray,
+    right: np.ndarray,
+    radius: int = 1,
+    iterations: int = 6,
+    max_shift: float = 1.0,
+    min_texture: float = 1.0,
+) -> np.ndarray:
+    """Sub-pixel disparity by least squares on the images themselves, in place.
+
+    disp: (H, W) float32 left disparity in pixels (NaN invalid, left unchanged), the start
+    (e.g. ``refine_subpixel``'s); left, right: (H, W) rectified grey images (grey levels).
+    Per pixel, Gauss-Newton on the disparity d and an offset b of the right image: minimise
+    the sum over the (2r + 1)^2 window of (L(y, x') - R(y, x' - d) - b)^2, R interpolated
+    along its row by Keys' cubic convolution (the linear interpolant pulls the fit towards
+    whole pixels). The window, not the Census cost's, is what the DEM's sharpness is then
+    made of. A pixel whose window has a grey-level variance below ``min_texture`` (grey
+    levels^2), whose fit moves more than ``max_shift`` px from the start, reaches the image
+    ends or degenerates keeps the start.
+    """
+    if disp.dtype != np.float32 or disp.ndim != 2:
+        raise ValueError(f"refine_continuous: need disp (H, W) float32, got {disp.dtype}")
+    if left.shape != disp.shape or right.shape != disp.shape:
+        raise ValueError(
+            f"refine_continuous: images {left.shape} / {right.shape} do not match the "
+            f"disparity {disp.shape}"
+        )
+    if not 1 <= radius <= 7:
+        raise ValueError(f"refine_continuous: radius must be 1..7 pixels, got {radius}")
+    L = np.ascontiguousarray(left, np.float64)
+    R = np.ascontiguousarray(right, np.float64)
+    out = disp.copy()
+    _lk_refine(disp, L, R, int(radius), int(iterations), float(max_shift), float(min_texture), out)
+    disp[:] = out
+    return disp

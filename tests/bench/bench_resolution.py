@@ -26,6 +26,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -37,7 +38,7 @@ from nodes.fusion.metrics import KEEPS_AT_MM, dem_metrics, resolution_figures  #
 from nodes.lib.debayer import bayer_to_gray_half  # noqa: E402
 from nodes.lib.geotiff import Raster  # noqa: E402
 from nodes.stereo.__main__ import PARAMS as STEREO_PARAMS  # noqa: E402
-from nodes.stereo.__main__ import match_params
+from nodes.stereo.__main__ import match_params  # noqa: E402
 from nodes.stereo.matcher import match_pair  # noqa: E402
 from nodes.stereo.pairs import along_track_pairs  # noqa: E402
 from nodes.stereo.rectify import rectify_pair  # noqa: E402
@@ -49,13 +50,14 @@ def frames(sc: Scenario, cache: Path) -> dict:
     f = cache / f"frames_m{sc.model}_s{sc.seed}_{sc.scale}.npz"
     if f.is_file():
         z = np.load(f)
-        out = {}
+        out: dict = {}
         for k in z.files:
             if k.endswith("|g"):
                 st, cam = k[:-2].split("/")
                 out[(int(st), cam)] = (z[k], z[k[:-2] + "|R"], z[k[:-2] + "|C"])
         return out
-    out, arrays = {}, {}
+    out = {}
+    arrays: dict[str, Any] = {}
     for k, x in enumerate(sc.plan.stations):
         for cam in sc.rig.cameras:
             g = bayer_to_gray_half(sc.render(cam.name, k)["bayer"])
@@ -82,12 +84,14 @@ def pairs(sc: Scenario, gaps=(1, 2)) -> list[tuple[str, int, int]]:
     ]
 
 
-def fuse(grid: DemGrid, maps) -> np.ndarray:
-    """The fusion node's reprojection, exact median and hole fill of (depth, K, R, C, valid)."""
+def fuse(grid: DemGrid, maps, clips=(0.0,), min_cos: float = 0.0) -> list[np.ndarray]:
+    """The fusion node's reprojection, per-cell reduction and hole fill of (depth, K, R, C,
+    valid): one DEM per ``clips`` value (0: the exact median; else the mean of the heights
+    within clip MADs of it)."""
     acc = MedianAccumulator(grid)
     for depth, K, R, C, valid in maps:
-        acc.add_window(*ortho_heights(depth, K, R, C, grid, valid))
-    return acc.fused().height
+        acc.add_window(*ortho_heights(depth, K, R, C, grid, valid, min_cos=min_cos))
+    return [acc.fused(c).height for c in clips]
 
 
 def score(
@@ -111,6 +115,10 @@ def score(
     }
 
 
+def fusion_label(clip: float, min_cos: float) -> str:
+    return (f", clip {clip:g}" if clip else "") + (f", min_cos {min_cos:g}" if min_cos else "")
+
+
 def parse_variant(text: str) -> dict:
     """``name=value,...`` of stereo node parameters; ``gaps=2+3``: only the pairs of those
     station gaps (the scheduler's are 1+2)."""
@@ -122,7 +130,7 @@ def parse_variant(text: str) -> dict:
             continue
         if k not in STEREO_PARAMS:
             raise SystemExit(f"--variants: {k!r} is not a stereo node parameter")
-        out[k] = STEREO_PARAMS[k][0](v)
+        out[k] = STEREO_PARAMS[k].kind(v)
     return out
 
 
@@ -135,6 +143,10 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", nargs="*", default=[])
     ap.add_argument("--skip-true", action="store_true", help="leave out the true-depth rows")
     ap.add_argument("--json", type=Path)
+    ap.add_argument(
+        "--clips", type=float, nargs="*", default=[0.0], help="fusion: 0 median, k clipped mean"
+    )
+    ap.add_argument("--min-cos", type=float, default=0.0, help="fusion: grazing triangles")
     a = ap.parse_args(argv)
     sc = Scenario(model=a.model, seed=a.seed, scale=a.scale)
     grid = DemGrid.from_dict(sc.plan.dem_grid)
@@ -150,7 +162,7 @@ def main(argv=None) -> int:
     )
     zr = (sc.plan.nominal_height - sc.plan.relief, sc.plan.nominal_height + sc.plan.relief)
     rows = [score("truth", truth.data, truth, feats)]
-    defaults = {k: v[1] for k, v in STEREO_PARAMS.items()}
+    defaults = {k: v.default for k, v in STEREO_PARAMS.items()}
     cam_of = {c.name: c for c in sc.rig.cameras}
     if not a.skip_true:
         maps = []
@@ -160,37 +172,30 @@ def main(argv=None) -> int:
             rect = rectify_pair(h.K, h.dist, Rl, Cl, Rr, Cr, (h.width, h.height))
             d = sc.true_depth(rect.K, np.zeros(5), rect.R, rect.C_left, h.width, h.height)
             maps.append((d, rect.K, rect.R, rect.C_left, np.isfinite(d)))
-        rows.append(score("true depth", fuse(grid, [m[:5] for m in maps]), truth, feats))
+        for c, hgt in zip(a.clips, fuse(grid, maps, a.clips, a.min_cos), strict=True):
+            rows.append(score(f"true depth{fusion_label(c, a.min_cos)}", hgt, truth, feats))
     print_rows(rows, header=True)
     for label, over in [("sgm (stereo node defaults)", {})] + [
         (v, parse_variant(v)) for v in a.variants
     ]:
         gaps = over.pop("gaps", (1, 2))
         mp = match_params({**defaults, **over})
-        maps, ws, t1 = [], {}, time.perf_counter()
-        for cam, sa, sb in pairs(sc, gaps):
+        maps, secs = [], 0.0
+        ws: dict = {}
+        for i, (cam, sa, sb) in enumerate(pairs(sc, gaps)):
             h = cam_of[cam].half()
             (gl, Rl, Cl), (gr, Rr, Cr) = fr[(sa, cam)], fr[(sb, cam)]
-            res = match_pair(
-                gl,
-                gr,
-                h.K,
-                h.dist,
-                Rl,
-                Cl,
-                Rr,
-                Cr,
-                zr,
-                mp,
-                defaults["margin_px"],
-                defaults["max_disparities"],
-                ws,
-            )
-            ar = res.arrays
+            margin, most = defaults["margin_px"], defaults["max_disparities"]
+            args = (gl, gr, h.K, h.dist, Rl, Cl, Rr, Cr, zr, mp, margin, most, ws)
+            if i == 0:
+                match_pair(*args)  # compiles the kernels: not part of the time
+            t1 = time.process_time()
+            ar = match_pair(*args).arrays
+            secs += time.process_time() - t1
             maps.append((ar["depth"], ar["K"], ar["R"], ar["C"], ar["valid"]))
-        secs = time.perf_counter() - t1
-        rows.append(score(label, fuse(grid, maps), truth, feats, secs))
-        print_rows(rows[-1:])
+        for c, hgt in zip(a.clips, fuse(grid, maps, a.clips, a.min_cos), strict=True):
+            rows.append(score(label + fusion_label(c, a.min_cos), hgt, truth, feats, secs))
+            print_rows(rows[-1:])
     print("\nall rows:")
     print_rows(rows, header=True)
     ref = next(r for r in rows if r["stage"].startswith("sgm"))
@@ -210,7 +215,8 @@ def print_rows(rows, header=False):
         print(
             f"{'stage':44s} {'half mm':>7s} "
             + " ".join(f"{k + 'mm':>7s}" for k in keys)
-            + f" {'stone':>6s} {'recall':>6s} {'crater':>6s} {'rmse':>6s} {'med':>6s} {'match s':>7s}"
+            + f" {'stone':>6s} {'recall':>6s} {'crater':>6s} {'rmse':>6s} {'med':>6s}"
+            + f" {'match s':>7s}"
         )
     for r in rows:
         print(
