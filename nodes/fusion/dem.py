@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -55,7 +56,7 @@ class DemGrid:
         return self.rows * self.cols
 
     @classmethod
-    def from_dict(cls, d: dict) -> DemGrid:
+    def from_dict(cls, d: Any) -> DemGrid:
         """From a ``plan.json`` ``dem_grid`` entry.
 
         Accepts ``{x0, y_top, res, rows, cols}``, or bounds ``{xmin, ymin, xmax, ymax, res}``
@@ -65,6 +66,7 @@ class DemGrid:
             d = d._asdict()
         if not isinstance(d, dict):
             raise FusionError(f"dem_grid must be a mapping, got {type(d).__name__}")
+        d = dict[str, Any](d)
         res = d.get("res", d.get("resolution"))
         if res is None:
             raise FusionError(f"dem_grid has no 'res' (or 'resolution'): keys {sorted(d)}")
@@ -113,11 +115,14 @@ def backproject(depth: np.ndarray, K: np.ndarray, R: np.ndarray, C: np.ndarray) 
 
 
 @njit(cache=True)
-def _rasterize(P, x0, y_top, res, r0, c0, out, max_edge):
+def _rasterize(P, x0, y_top, res, r0, c0, out, max_edge, C, min_cos):
     """Linear interpolation of the triangulated point grid P (h, w, 3) at cell centres.
 
     ``out`` (wr, wc) is the window of the grid starting at (r0, c0), NaN-initialised; where
     two triangles of the same depth map land on one cell the higher one (seen from above) wins.
+    A triangle seen at a grazing angle from the camera centre C (|cos| of its normal to the
+    ray below ``min_cos``) is skipped: it spans an occlusion or a surface the view cannot
+    resolve.
     """
     h, w = P.shape[0], P.shape[1]
     wr, wc = out.shape
@@ -146,6 +151,20 @@ def _rasterize(P, x0, y_top, res, r0, c0, out, max_edge):
                     or (ca - cc) ** 2 + (ra - rc) ** 2 + dzc * dzc > me2
                 ):
                     continue
+                if min_cos > 0.0:
+                    ux = P[ib, jb, 0] - P[ia, ja, 0]
+                    uy = P[ib, jb, 1] - P[ia, ja, 1]
+                    uz = zb - za
+                    vx = P[ic, jc, 0] - P[ia, ja, 0]
+                    vy = P[ic, jc, 1] - P[ia, ja, 1]
+                    vz = zc - za
+                    nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+                    rx = (P[ia, ja, 0] + P[ib, jb, 0] + P[ic, jc, 0]) / 3.0 - C[0]
+                    ry = (P[ia, ja, 1] + P[ib, jb, 1] + P[ic, jc, 1]) / 3.0 - C[1]
+                    rz = (za + zb + zc) / 3.0 - C[2]
+                    nn = math.sqrt((nx * nx + ny * ny + nz * nz) * (rx * rx + ry * ry + rz * rz))
+                    if nn == 0.0 or abs(nx * rx + ny * ry + nz * rz) < min_cos * nn:
+                        continue
                 det = (cb - ca) * (rc - ra) - (cc - ca) * (rb - ra)
                 if det == 0.0:
                     continue
@@ -176,12 +195,14 @@ def ortho_heights(
     grid: DemGrid,
     valid: np.ndarray | None = None,
     max_edge_cells: float = 5.0,
+    min_cos: float = 0.0,
 ) -> tuple[int, int, np.ndarray]:
     """One depth map reprojected into the ortho grid.
 
     depth (h, w) z-depth metres (NaN or ``valid == False`` = invalid); ``K`` 3x3 (dist zero),
     ``R`` 3x3 bin -> camera, ``C`` (3,) m. Triangles with a 3-D edge longer than
-    ``max_edge_cells`` cells (or 4 pixel spacings, if longer) are skipped as discontinuities.
+    ``max_edge_cells`` cells (or 4 pixel spacings, if longer) are skipped as discontinuities,
+    and so are triangles whose normal makes |cos| < ``min_cos`` with the ray from ``C``.
     Returns ``(r0, c0, window)``: the float32 heights
     (metres, NaN where not covered) of the grid window starting at row ``r0``, col ``c0``.
     """
@@ -224,6 +245,8 @@ def ortho_heights(
         c0,
         out,
         max(float(max_edge_cells), 4.0 * spacing),
+        C,
+        float(min_cos),
     )
     return r0, c0, out.astype(np.float32)
 
@@ -254,12 +277,15 @@ def _insertion_sort(buf, n):
 
 
 @njit(cache=True)
-def _segment_median_mad(sorted_h, offsets, med, mad):
+def _segment_median_mad(sorted_h, offsets, med, mad, clip, est):
+    """Per cell (segment of sorted_h): exact median and MAD; with clip > 0, est = the mean of
+    the heights within clip x 1.4826 MAD of the median (est is unused with clip 0)."""
     n_cells = offsets.size - 1
     nmax = 1
     for k in range(n_cells):
         nmax = max(nmax, offsets[k + 1] - offsets[k])
     buf = np.empty(nmax, np.float32)
+    vals = np.empty(nmax, np.float32)
     for k in range(n_cells):
         a, b = offsets[k], offsets[k + 1]
         n = b - a
@@ -276,12 +302,22 @@ def _segment_median_mad(sorted_h, offsets, med, mad):
         m = buf[h] if n % 2 == 1 else np.float32(0.5) * (buf[h - 1] + buf[h])
         med[k] = m
         for i in range(n):
+            vals[i] = buf[i]
             buf[i] = abs(buf[i] - m)
         if n <= 64:
             _insertion_sort(buf, n)
         else:
             buf[:n] = np.sort(buf[:n])
         mad[k] = buf[h] if n % 2 == 1 else np.float32(0.5) * (buf[h - 1] + buf[h])
+        if clip > 0.0:
+            thr = max(clip * 1.4826 * mad[k], 1e-6)
+            s = 0.0
+            c = 0
+            for i in range(n):
+                if abs(vals[i] - m) <= thr:
+                    s += vals[i]
+                    c += 1
+            est[k] = s / c
 
 
 @dataclass
@@ -344,23 +380,29 @@ class MedianAccumulator:
         sub += border.astype(np.int16)
         return int(cells.size)
 
-    def reduce(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(median, mad, count), each (rows, cols); median and mad NaN where count == 0."""
+    def reduce(self, clip: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(height, mad, count), each (rows, cols); height and mad NaN where count == 0.
+
+        height: the exact median of each cell's heights, or with ``clip`` > 0 the mean of
+        those within ``clip`` x 1.4826 MAD of it (consistent views; a mean is less noisy).
+        """
         offsets = np.zeros(self.grid.size + 1, np.int64)
         np.cumsum(self.counts, out=offsets[1:])
         sorted_h = np.empty(int(offsets[-1]), np.float32)
         cursor = offsets[:-1].copy()
-        for cells, heights in zip(self._cells, self._heights):
+        for cells, heights in zip(self._cells, self._heights, strict=True):
             _scatter(cells, heights, cursor, sorted_h)
         del cursor
         med = np.full(self.grid.size, np.nan, np.float32)
         mad = np.full(self.grid.size, np.nan, np.float32)
-        _segment_median_mad(sorted_h, offsets, med, mad)
+        est = np.full(self.grid.size, np.nan, np.float32) if clip > 0 else med
+        _segment_median_mad(sorted_h, offsets, med, mad, float(clip), est)
         shp = self.grid.shape
-        return med.reshape(shp), mad.reshape(shp), self.counts.reshape(shp).copy()
+        return est.reshape(shp), mad.reshape(shp), self.counts.reshape(shp).copy()
 
-    def fused(self) -> FusedDem:
-        med, mad, count = self.reduce()
+    def fused(self, clip: float = 0.0) -> FusedDem:
+        """The fused DEM: ``reduce(clip)``, its holes filled."""
+        med, mad, count = self.reduce(clip)
         filled = ~np.isfinite(med)
         height = fill_holes(med) if filled.any() and (~filled).any() else med
         return FusedDem(height, count, mad, filled, self.edges.copy(), self.n_fused)
@@ -403,11 +445,11 @@ def fill_holes(height: np.ndarray) -> np.ndarray:
         jj.append(q[unk])
         kn = p[~unk]
         np.add.at(rhs, kn, h[nr[kn], nc[kn]])
-    ii, jj = np.concatenate(ii), np.concatenate(jj)
+    i_all, j_all = np.concatenate(ii), np.concatenate(jj)
     A = sparse.csr_matrix(
         (
-            np.concatenate([diag, -np.ones(ii.size)]),
-            (np.concatenate([np.arange(n), ii]), np.concatenate([np.arange(n), jj])),
+            np.concatenate([diag, -np.ones(i_all.size)]),
+            (np.concatenate([np.arange(n), i_all]), np.concatenate([np.arange(n), j_all])),
         ),
         shape=(n, n),
     )
