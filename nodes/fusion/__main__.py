@@ -27,40 +27,44 @@ import sys
 import time
 from pathlib import Path
 
+from nodes.fusion.blend_params import BLEND_PARAMS
 from nodes.lib.run_folder import RunFolder
+from nodes.runtime.params import Param
 
 PARAMS = {
-    "plan": (str, ""),  # setup/plan.json: dem_grid and usable_area
-    "grid": (dict, {}),  # or the DEM grid itself {x0, y_top, res, rows, cols}
-    "out": (str, None),  # the run's folder: dem/ and tiles/ go there
-    "preview_pass": (str, "preview"),
-    "final_pass": (str, "refined"),
-    "preview_period_s": (float, 5.0),  # throttle of the preview rewrite
-    "preview_decimate": (int, 4),  # dem_update carries every n-th cell
-    # finish an announced pass short of maps after this, the missing ones failed (below the
-    # launch file's stall_timeout, 600 s in pel_scan.toml, which would end the run first)
-    "complete_timeout_s": (float, 300.0),
-    "max_edge_cells": (float, 5.0),  # longer triangle edges are depth discontinuities
-    "base": (str, ""),  # base DEM GeoTIFF; empty: base_kind decides
-    "base_kind": (str, "site"),  # file | site (the run's site/, sim.site) | synthetic
-    "base_scale": (float, 1.0),  # raw value -> metres (0.5 for kepler_lola.tif)
-    "global_dem": (str, ""),  # optional coarse layer under everything (priority 0)
-    "site_lat": (float, -89.4427),  # the paper's model 5 site
-    "site_lon": (float, -137.3979),
-    "site_heading_deg": (float, 0.0),
-    "base_crs": (str, "IAU_2015:30135"),  # for sim/synthetic bases
-    "scale": (float, 100.0),
-    "k": (float, 2.0),
-    "n": (int, 200),
-    "tau": (float, 0.2),
-    "blend_res": (float, 10.0),
-    "blend_size_m": (float, 2000.0),
-    "a_margin_m": (float, 100.0),
-    "a_taper_m": (float, 400.0),
-    "taper_m": (float, 30.0),
-    "tiles_radius_m": (float, 8000.0),
-    "keep_plane": (bool, True),  # keep the base's plane over the site (blend.py)
-    "max_failed_fraction": (float, 0.25),  # of a pass's depth maps; more failed ends the run
+    "plan": Param(str, "", "setup/plan.json: dem_grid and usable_area"),
+    "grid": Param(dict, {}, "or the DEM grid itself {x0, y_top, res, rows, cols}"),
+    "out": Param(str, None, "the run's folder: dem/ and tiles/ go there"),
+    "preview_pass": Param(str, "preview", "pass_id of the preview pass"),
+    "final_pass": Param(str, "refined", "pass_id of the final pass (its DEM is included)"),
+    "preview_period_s": Param(float, 5.0, "throttle of the preview rewrite", unit="s"),
+    "preview_decimate": Param(int, 4, "dem_update carries every n-th cell"),
+    # below the launch file's stall_timeout, which would end the run first
+    "complete_timeout_s": Param(
+        float,
+        300.0,
+        "finish an announced pass short of maps after this, the missing ones failed",
+        unit="s",
+    ),
+    "max_edge_cells": Param(float, 5.0, "longer triangle edges are depth discontinuities"),
+    "base": Param(str, "", "base DEM GeoTIFF; empty: base_kind decides"),
+    "base_kind": Param(
+        str,
+        "site",
+        "file (`base`) | site: the run's site/ (written by sim.site) | synthetic",
+        choices=("file", "site", "synthetic"),
+    ),
+    "base_scale": Param(float, 1.0, "raw value -> metres (0.5 for kepler_lola.tif)"),
+    "global_dem": Param(str, "", "optional coarse layer under everything (priority 0)"),
+    "site_lat": Param(float, -89.4427, "landing site (the paper's model 5 site)", unit="deg"),
+    "site_lon": Param(float, -137.3979, "landing site", unit="deg"),
+    "site_heading_deg": Param(
+        float, 0.0, "azimuth of the bin's +y, clockwise from grid north", unit="deg"
+    ),
+    "base_crs": Param(str, "IAU_2015:30135", "CRS of site/synthetic bases"),
+    **{k: p for k, p in BLEND_PARAMS.items() if k != "tile_m"},
+    "tiles_radius_m": Param(float, 8000.0, "tiles written within this of the site", unit="m"),
+    "max_failed_fraction": Param(float, 0.25, "of a pass's depth maps; more failed ends the run"),
 }
 
 

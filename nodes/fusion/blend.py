@@ -46,21 +46,11 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
+from nodes.fusion.blend_params import BLEND_PARAMS
 from nodes.lib.geotiff import Raster, write_raster
+from nodes.runtime.params import defaults
 
-DEFAULTS = {
-    "scale": 100.0,  # bin metres -> lunar metres (3 mm -> 0.3 m)
-    "k": 2.0,  # annealing exponent of eq. 3
-    "n": 200,  # iterations of eq. 4: diffusion length sqrt(2 n tau) ~ 9 cells
-    "tau": 0.2,  # time step, cell units; stable for 5-point stencil at a <= 1
-    "blend_size_m": 2000.0,  # side of the square blend tile centred on the site
-    "blend_res": 10.0,  # coarsest blend cell (m); finer when the base is finer
-    "a_margin_m": 100.0,  # conductivity 1 up to this distance outside the site
-    "a_taper_m": 400.0,  # then a cosine taper to 0 over this distance
-    "taper_m": 30.0,  # v_mask: cosine taper inside the site's edge (lunar metres)
-    "tile_m": 2000.0,  # global tiles: 2 km x 2 km
-    "keep_plane": True,  # restore the base's plane over the site after eq. 4 (see below)
-}
+DEFAULTS = defaults(BLEND_PARAMS)  # name -> value; help and units in blend_params.py
 
 
 class BlendError(ValueError):

@@ -22,48 +22,67 @@ from pathlib import Path
 
 import numpy as np
 
+from nodes.lander_camera.frames import FRAMES
 from nodes.lander_camera.scene import SceneError
+from nodes.lander_camera.truth import LAYERS
 from nodes.lib.geotiff import RasterError
-from nodes.runtime import Node
+from nodes.runtime import Node, Param
 
 TILES_WAIT_S = 60.0  # how long a tiles_ready's tile set may take to appear here
 
 PARAMS = {
-    "index": (str, ""),  # tiles/index.json; "" = wait for tiles_ready
-    "mode": (str, "descent"),  # descent | hil
-    "out_dir": (str, ""),  # descent frames, poses.json, poses.csv
-    "n_frames": (int, 60),
-    "width": (int, 1024),
-    "height": (int, 1024),
-    "fov_deg": (float, 50.0),
-    "dist": (list, [0.0, 0.0, 0.0, 0.0, 0.0]),  # k1 k2 p1 p2 k3
-    "sun_az_deg": (float, 135.0),
-    "sun_el_deg": (float, 1.5),
-    "sun_facing_site": (bool, False),  # true: sun_az_deg from the site's slope (it faces the sun)
-    "curvature": (bool, True),
-    "albedo": (float, 0.12),
-    "ambient": (float, 1e-3),  # diffuse light in the shadows / sunlight (photometry.py)
-    "exposure": (str, "auto"),  # auto | I/F at full scale, e.g. "0.05"
-    "noise": (bool, True),
-    "seed": (int, 0),
-    "lod_bias": (float, 1.0),
-    "dequantise": (bool, True),  # heights in whole steps (LOLA): smoothed below the step
-    "detail_m": (float, 0.0),  # procedural detail over this square at touchdown; 0 = off
-    "detail_factor": (int, 4),  # its cells: the finest tile's / this
-    "detail_seed": (int, 0),
-    "landing_sites": (str, ""),  # landing_sites.json (bin frame): touch down on the first
-    "h0": (float, 20000.0),
-    "offset_m": (float, 8000.0),
-    "approach_az_deg": (float, 200.0),
-    "duration_s": (float, 600.0),
-    "write_range": (bool, True),
-    "truth_layers": (list, []),  # descent: per frame truth/NNNNN.npz of these (truth.py)
-    "features": (str, ""),  # truth/features.json (bin frame): stones in the hazard layer
-    "service": (str, "lander_camera/render"),
-    "hil_endpoint": (str, ""),  # mode hil: the open protocol (PROTOCOL.md) bound here
-    "frame": (str, "site_enu"),  # poses of HIL requests (default) and poses.json/csv:
-    # site_enu | moon_body_fixed (frames.py)
-    "exit_when_done": (bool, True),
+    "index": Param(str, "", 'tiles/index.json; "" = wait for tiles_ready'),
+    "mode": Param(
+        str,
+        "descent",
+        "descent: render a descent; hil: answer pose requests",
+        choices=("descent", "hil"),
+    ),
+    "out_dir": Param(str, "", "descent frames, poses.json, poses.csv (mode descent)"),
+    "n_frames": Param(int, 60, "frames of the descent"),
+    "width": Param(int, 1024, "image width", unit="px"),
+    "height": Param(int, 1024, "image height", unit="px"),
+    "fov_deg": Param(float, 50.0, "horizontal field of view", unit="deg"),
+    "dist": Param(list, [0.0, 0.0, 0.0, 0.0, 0.0], "lens distortion k1 k2 p1 p2 k3"),
+    "sun_az_deg": Param(float, 135.0, "sun azimuth", unit="deg"),
+    "sun_el_deg": Param(float, 1.5, "sun elevation", unit="deg"),
+    "sun_facing_site": Param(
+        bool, False, "true: sun_az_deg from the site's slope (it faces the sun)"
+    ),
+    "curvature": Param(bool, True, "the Moon's curvature in the scene"),
+    "albedo": Param(float, 0.12, "surface albedo"),
+    "ambient": Param(float, 1e-3, "diffuse light in the shadows / sunlight (photometry.py)"),
+    "exposure": Param(str, "auto", 'auto | I/F at full scale, e.g. "0.05"'),
+    "noise": Param(bool, True, "sensor noise"),
+    "seed": Param(int, 0, "seed of the sensor noise"),
+    "lod_bias": Param(float, 1.0, "multiplies the pixel footprint that picks the level of detail"),
+    "dequantise": Param(bool, True, "heights in whole steps (LOLA): smoothed below the step"),
+    "detail_m": Param(
+        float, 0.0, "procedural detail over this square at touchdown; 0 = off", unit="m"
+    ),
+    "detail_factor": Param(int, 4, "its cells: the finest tile's / this"),
+    "detail_seed": Param(int, 0, "seed of the procedural detail"),
+    "landing_sites": Param(str, "", "landing_sites.json (bin frame): touch down on the first"),
+    "h0": Param(float, 20000.0, "height above the site at the start", unit="m"),
+    "offset_m": Param(float, 8000.0, "horizontal distance from the site at the start", unit="m"),
+    "approach_az_deg": Param(
+        float, 200.0, "azimuth of the start point seen from the site", unit="deg"
+    ),
+    "duration_s": Param(float, 600.0, "time of the descent", unit="s"),
+    "write_range": Param(bool, True, "descent: a range image per frame too"),
+    "truth_layers": Param(
+        list, [], "descent: per frame truth/NNNNN.npz of these (truth.py)", choices=LAYERS
+    ),
+    "features": Param(str, "", "truth/features.json (bin frame): stones in the hazard layer"),
+    "service": Param(str, "lander_camera/render", "name of the render service (mode hil)"),
+    "hil_endpoint": Param(str, "", "mode hil: the open protocol (PROTOCOL.md) bound here"),
+    "frame": Param(
+        str,
+        "site_enu",
+        "poses of HIL requests (default) and poses.json/csv (frames.py)",
+        choices=FRAMES,
+    ),
+    "exit_when_done": Param(bool, True, "the node exits when the descent is rendered"),
 }
 
 
@@ -325,24 +344,8 @@ def record_failure(index: str, e: Exception) -> None:
 def main(argv=None) -> int:
     node = Node("lander_camera", PARAMS, argv)
     p = node.params
-    if p["mode"] not in ("descent", "hil"):
-        node.log.error("param mode=%r: must be descent or hil", p["mode"])
-        return 2
     if p["mode"] == "descent" and not p["out_dir"]:
         node.log.error("param out_dir is required in mode descent")
-        return 2
-    from nodes.lander_camera.frames import FrameError, check_frame
-
-    try:
-        check_frame(p["frame"])
-    except FrameError as e:
-        node.log.error("param frame: %s", e)
-        return 2
-    from nodes.lander_camera.truth import LAYERS
-
-    bad = [x for x in p["truth_layers"] if x not in LAYERS]
-    if bad:
-        node.log.error("param truth_layers: unknown %s (known: %s)", bad, ", ".join(LAYERS))
         return 2
     images = node.output("images")
     events = node.output("events")

@@ -18,7 +18,7 @@ import time
 from typing import TYPE_CHECKING
 
 from nodes.lib.datasets import DRIVE_EDS
-from nodes.runtime import Node
+from nodes.runtime import Node, Param
 
 if TYPE_CHECKING:
     from nodes.motion.scan import ScanSequencer
@@ -26,36 +26,48 @@ if TYPE_CHECKING:
 EDS_DEFAULT = str(DRIVE_EDS)
 
 PARAMS = {
-    "interface": (str, "remote"),
-    "channel": (str, None),
-    "axes": (list, ["a", "b"]),
-    "node_ids": (list, [1, 2]),
-    "eds": (str, EDS_DEFAULT),
-    "counts_per_metre": (float, 100000.0),
-    "velocity": (float, 0.25),  # m/s
-    "acceleration": (float, 0.5),  # m/s^2
-    "homing_velocity": (float, 0.6),  # m/s, search for the switch
-    "homing_method": (int, 17),
-    "max_skew": (float, 0.002),  # m
-    "following_error_window": (float, 0.02),  # m
-    "heartbeat_ms": (int, 100),
-    "heartbeat_timeout": (float, 0.35),  # s
-    # s without the master's heartbeat after which each drive faults itself (0x1016): the
-    # drives stop if this process dies or hangs
-    "master_heartbeat_timeout": (float, 0.5),
-    "sync_ms": (int, 20),
-    "tick": (float, 0.02),  # s
-    "plan": (str, ""),
-    "autostart": (bool, False),
-    "exit_when_done": (bool, False),
-    "capture_timeout": (float, 60.0),  # s
-    # m, [min, max] the beam may be commanded to; [] = [0, the plan's bin_length]
-    "travel": (list, []),
-    # s a fault may wait for an operator's fault_reset before the node gives up (exit 1, so an
-    # unattended run ends naming the fault instead of holding the beam forever); 0: wait
-    "fault_timeout": (float, 600.0),
-    "pass_id": (str, "scan"),
-    "boot_timeout": (float, 10.0),  # s, waiting for the drives
+    "interface": Param(str, "remote", "python-can interface of the bus (remote: a can_remote hub)"),
+    "channel": Param(str, None, "the bus's channel (remote: ws://HOST:PORT/)"),
+    "axes": Param(list, ["a", "b"], "the beam's axis names"),
+    "node_ids": Param(list, [1, 2], "CANopen node id of each axis's drive"),
+    "eds": Param(str, EDS_DEFAULT, "the drives' EDS file"),
+    "counts_per_metre": Param(float, 100000.0, "drive position counts per metre of travel"),
+    "velocity": Param(float, 0.25, "profile velocity", unit="m/s"),
+    "acceleration": Param(float, 0.5, "profile acceleration and deceleration", unit="m/s^2"),
+    "homing_velocity": Param(float, 0.6, "search for the switch", unit="m/s"),
+    "homing_method": Param(int, 17, "CiA 402 homing method"),
+    "max_skew": Param(float, 0.002, "largest difference of the two axes' positions", unit="m"),
+    "following_error_window": Param(float, 0.02, "the drives' following error window", unit="m"),
+    "heartbeat_ms": Param(int, 100, "the drives' heartbeat period", unit="ms"),
+    "heartbeat_timeout": Param(float, 0.35, "a drive silent this long is lost", unit="s"),
+    # the drives stop if this process dies or hangs
+    "master_heartbeat_timeout": Param(
+        float,
+        0.5,
+        "without the master's heartbeat this long each drive faults itself (0x1016)",
+        unit="s",
+    ),
+    "sync_ms": Param(int, 20, "SYNC period (the drives' TPDOs follow it)", unit="ms"),
+    "tick": Param(float, 0.02, "period of the node's control loop", unit="s"),
+    "plan": Param(str, "", "plan.json: the stations of a scan"),
+    "autostart": Param(bool, False, "scan the plan as soon as the node is ready"),
+    "exit_when_done": Param(bool, False, "exit when the scan is done"),
+    "capture_timeout": Param(
+        float, 60.0, "a halted station not captured by then stops the beam", unit="s"
+    ),
+    "travel": Param(
+        list, [], "[min, max] the beam may be commanded to; [] = [0, the plan's bin_length]"
+    ),
+    # exit 1, so an unattended run ends naming the fault instead of holding the beam forever
+    "fault_timeout": Param(
+        float,
+        600.0,
+        "a fault may wait this long for an operator's fault_reset before the node gives up; "
+        "0: wait",
+        unit="s",
+    ),
+    "pass_id": Param(str, "scan", "pass_id of the scan's events"),
+    "boot_timeout": Param(float, 10.0, "waiting for the drives", unit="s"),
 }
 
 

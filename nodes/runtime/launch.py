@@ -50,7 +50,11 @@ A topic wired between nodes of different hosts is bound on tcp at each publisher
 CURVE with ``keys`` or, without, keys the launcher makes for the run.
 
 ``${arg}`` alone in a string is replaced by the typed value, inside a longer string by its
-text. Everything is checked before any process starts (``LaunchError`` names file and key).
+text. Everything is checked before any process starts (``LaunchError`` names file, node and
+key): ``load`` parses the file (``parse``: includes expanded), validates it (``validate``: every
+key, and each node's ``params`` against its module's ``PARAMS``: types, choices, required ones)
+and builds the processes (``build``: each node's command line from ``node_argv``).
+``regolab launch FILE --check`` does just that and starts nothing.
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import typing
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -41,7 +41,7 @@ class Param:
     default: Any = None
     help: str = ""
     unit: str = ""
-    choices: tuple = ()
+    choices: Sequence[Any] = ()  # kept as a tuple
 
     def __post_init__(self) -> None:
         if self.kind not in SUPPORTED:
@@ -71,7 +71,7 @@ def _listing(values) -> str:
     return ", ".join(repr(v) if isinstance(v, str) else str(v) for v in values)
 
 
-def param(default: Any, help: str = "", *, unit: str = "", choices: tuple = ()) -> Any:
+def param(default: Any, help: str = "", *, unit: str = "", choices: Sequence[Any] = ()) -> Any:
     """A field of a settings dataclass with what its node parameter needs (see
     ``dataclass_params``): ``x: float = param(0.6, "blur before Census", unit="px")``."""
     meta = {"help": help, "unit": unit, "choices": tuple(choices)}

@@ -28,13 +28,15 @@ import time
 
 import numpy as np
 
+from nodes.runtime.params import Param
+
 PARAMS = {
-    "calibration": (str, None),  # setup/calibration.json: each camera's K and dist
-    "timeout_s": (float, 60.0),  # a job not answered by then is sent again
-    "max_attempts": (int, 3),  # sends of one job, at most (timeouts, retryable failures)
-    "max_failed_fraction": (float, 0.25),  # of a pass's pairs; more failed ends the run
-    "reach": (int, 2),  # pairs (i, i+1) .. (i, i+reach) per camera
-    "out": (str, ""),  # the run's folder: pass_complete.json under <out>/depth
+    "calibration": Param(str, None, "setup/calibration.json: each camera's K and dist"),
+    "timeout_s": Param(float, 60.0, "a job not answered by then is sent again", unit="s"),
+    "max_attempts": Param(int, 3, "sends of one job, at most (timeouts, retryable failures)"),
+    "max_failed_fraction": Param(float, 0.25, "of a pass's pairs; more failed ends the run"),
+    "reach": Param(int, 2, "pairs (i, i+1) .. (i, i+reach) per camera"),
+    "out": Param(str, "", "the run's folder: pass_complete.json under <out>/depth"),
 }
 
 

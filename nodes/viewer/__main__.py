@@ -18,16 +18,19 @@ import sys
 import time
 from pathlib import Path
 
+from nodes.runtime.params import Param
+
 PARAMS = {
-    "host": (str, "127.0.0.1"),  # 0.0.0.0 (or the lab network's address) opens it to the lab
-    "port": (int, 8765),  # 0: any free port (written to ${run_dir}/viewer/<name>.json)
-    "max_px": (int, 512),  # images shrunk to this longer side (0: full size)
-    "period_s": (float, 0.1),  # latest-only slots sent this often
-    "calibration": (
-        str,
-        "",
-    ),  # the rig's calibration.json: camera calibrations for the image panels
-    "backlog": (int, 64),  # messages buffered per WebSocket client before the oldest is dropped
+    "host": Param(str, "127.0.0.1", "0.0.0.0 (or the lab network's address) opens it to the lab"),
+    "port": Param(int, 8765, "0: any free port (written to ${run_dir}/viewer/<name>.json)"),
+    "max_px": Param(int, 512, "images shrunk to this longer side (0: full size)", unit="px"),
+    "period_s": Param(float, 0.1, "latest-only slots sent this often", unit="s"),
+    "calibration": Param(
+        str, "", "the rig's calibration.json: camera calibrations for the image panels"
+    ),
+    "backlog": Param(
+        int, 64, "messages buffered per WebSocket client before the oldest is dropped"
+    ),
 }
 
 

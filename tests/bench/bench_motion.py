@@ -112,8 +112,9 @@ def main() -> int:
             "remote", procs.channel, [("a", 1, OUR_EDS), ("b", 2, OUR_EDS)], counts_per_metre=100000
         )
         from nodes.motion.__main__ import PARAMS, _settings
+        from nodes.runtime.params import defaults
 
-        p = {k: d for k, (_, d) in PARAMS.items()}
+        p = defaults(PARAMS)
         for ax in beam.axes:
             ax.settings = _settings(p)
         beam.boot()
