@@ -110,18 +110,24 @@ def preview_covariance(
 def prepare_frame(frame: Frame, params: OrientParams | None = None) -> Frame:
     """The per-frame part of the work (Förstner points, spline coefficients), done in place
     so that the node can do it as each frame arrives, during the scan."""
-    _prepared(frame, params or OrientParams(), again=True)
+    frame.points, frame.coef = frame_features(frame.gray, params or OrientParams())
     return frame
 
 
-def _prepared(frame: Frame, p: OrientParams, again: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """The frame's points and spline coefficients, computed into it if not yet (or ``again``)."""
-    if again or frame.points is None or frame.coef is None:
-        xy, _ = foerstner_points(
-            frame.gray, sigma=p.sigma, max_points=p.max_points, grid=p.grid, border=p.half + 3
-        )
-        frame.points = np.rint(xy)  # templates are centred on pixels: no resampling of image 1
-        frame.coef = ndimage.spline_filter(frame.gray.astype(np.float64), order=3)
+def frame_features(gray: np.ndarray, p: OrientParams) -> tuple[np.ndarray, np.ndarray]:
+    """Förstner points of the (H, W) image, (N, 2) x, y in pixels, and its cubic B-spline
+    coefficients, (H, W) float64."""
+    xy, _ = foerstner_points(
+        gray, sigma=p.sigma, max_points=p.max_points, grid=p.grid, border=p.half + 3
+    )
+    # templates are centred on pixels: no resampling of image 1
+    return np.rint(xy), ndimage.spline_filter(gray.astype(np.float64), order=3)
+
+
+def _prepared(frame: Frame, p: OrientParams) -> tuple[np.ndarray, np.ndarray]:
+    """The frame's points and spline coefficients, computed into it if not yet."""
+    if frame.points is None or frame.coef is None:
+        frame.points, frame.coef = frame_features(frame.gray, p)
     return frame.points, frame.coef
 
 
@@ -186,7 +192,9 @@ def orient_frames(
     Rn = np.array([np.asarray(f.R, np.float64) for f in frames])
     Cn = np.array([np.asarray(f.C, np.float64) for f in frames])
 
-    pts, coef = zip(*(_prepared(f, p) for f in frames), strict=True)
+    prepared = [_prepared(f, p) for f in frames]
+    pts = [xy for xy, _ in prepared]
+    coef = [c for _, c in prepared]
     t_pts = time.perf_counter()
 
     obs_point, obs_frame, obs_xy = [], [], []
