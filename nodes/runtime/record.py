@@ -45,28 +45,39 @@ from mcap.writer import CompressionType, Writer
 from messages import pack_frames, unpack_frames
 
 from . import registry
+from .params import Param
 
 ENCODING = "regolab-frames"
+MODES = ("record", "play")
 PARAMS = {
-    "mode": (str, "record"),  # record | play
-    # record: the .mcap file to write; play: the one to read (a bare file name: in copy_from)
-    "path": (str, ""),
-    "topics": (
-        list,
-        [],
-    ),  # record: topics to record; empty: every topic, also those that appear later
-    "chunk_s": (float, 1.0),  # record: close a chunk at least this often (what a SIGKILL can lose)
-    "rate": (float, 1.0),  # play: x the recorded timing; 0 = as fast as the subscribers take it
-    "copy_from": (str, ""),  # play: an acquisition's out dir, whose folders `copy` go into out
-    "copy": (list, []),  # play: the folders of copy_from to copy (those it has; one at least)
-    "out": (str, ""),  # play: the run's out dir (with copy_from)
-    "flush_s": (
-        float,
-        600.0,
-    ),  # play: how long to wait for subscribers to take a message (order, end)
-    "exit_when_done": (bool, True),  # play: exit 0 once all is taken; false: stay up until stopped
-    "views": (str, ""),  # record: the module of the view channels' RecordViews; "": none
-    "view_options": (dict, {}),  # record: RecordViews' options (nodes.viewer.views: calibration)
+    "mode": Param(str, "record", "record topics to an MCAP file, or play one", choices=MODES),
+    "path": Param(
+        str,
+        "",
+        "record: the .mcap file to write; play: the one to read (a bare name: in copy_from)",
+    ),
+    "topics": Param(
+        list, [], "record: topics to record; empty: every topic, also those that appear later"
+    ),
+    "chunk_s": Param(
+        float, 1.0, "record: close a chunk at least this often (what a SIGKILL can lose)", unit="s"
+    ),
+    "rate": Param(
+        float, 1.0, "play: x the recorded timing; 0 = as fast as the subscribers take it"
+    ),
+    "copy_from": Param(str, "", "play: an acquisition's out dir, whose folders `copy` go into out"),
+    "copy": Param(list, [], "play: the folders of copy_from to copy (those it has; one at least)"),
+    "out": Param(str, "", "play: the run's out dir (with copy_from)"),
+    "flush_s": Param(
+        float, 600.0, "play: how long to wait for subscribers to take a message", unit="s"
+    ),
+    "exit_when_done": Param(
+        bool, True, "play: exit 0 once all is taken; false: stay up until stopped"
+    ),
+    "views": Param(str, "", 'record: the module of the view channels\' RecordViews; "": none'),
+    "view_options": Param(
+        dict, {}, "record: RecordViews' options (nodes.viewer.views: calibration)"
+    ),
 }
 
 
