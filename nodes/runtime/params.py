@@ -25,7 +25,8 @@ from typing import Any
 SUPPORTED = (str, int, float, bool, list, dict)
 _TRUE = {"true", "yes", "on", "1"}
 _FALSE = {"false", "no", "off", "0"}
-_ANNOTATION_KINDS = {"tuple": list}  # a dataclass's tuple field is a list on the command line
+_ANNOTATION_KINDS: dict[Any, type] = {tuple: list}  # a tuple field is a list parameter
+T = typing.TypeVar("T")
 
 
 class ParamError(ValueError):
@@ -81,48 +82,49 @@ def param(default: Any, help: str = "", *, unit: str = "", choices: Sequence[Any
 
 
 def dataclass_params(
-    cls: type, only: tuple[str, ...] | None = None, **defaults: Any
+    cls: type, only: tuple[str, ...] | None = None, **node_defaults: Any
 ) -> dict[str, Param]:
     """The node parameters of a settings dataclass's fields (those in ``only``, else all init
-    fields), typed by their annotations; ``defaults`` replace the dataclass's own for this
-    node (a node tuned apart from the library's defaults)."""
+    fields), typed by their annotations; ``node_defaults`` replace the dataclass's own for
+    this node (a node tuned apart from the library's defaults)."""
     hints = typing.get_type_hints(cls)
     out: dict[str, Param] = {}
     fields = [f for f in dataclasses.fields(cls) if f.init]
     names = [f.name for f in fields]
-    for name in list(only or ()) + list(defaults):
+    for name in list(only or ()) + list(node_defaults):
         if name not in names:
             raise ParamError(f"{cls.__name__} has no field {name!r}")
     for f in fields:
         if only is not None and f.name not in only:
             continue
-        hint = hints[f.name]
-        kind = typing.get_origin(hint) or hint
-        kind = _ANNOTATION_KINDS.get(getattr(kind, "__name__", ""), kind)
-        if f.name in defaults:
-            default = defaults[f.name]
+        kind = typing.get_origin(hints[f.name]) or hints[f.name]
+        if f.name in node_defaults:
+            default = node_defaults[f.name]
         elif f.default is not dataclasses.MISSING:
             default = f.default
         elif f.default_factory is not dataclasses.MISSING:
             default = f.default_factory()
         else:
             default = None
-        out[f.name] = Param(
-            kind,
-            list(default) if isinstance(default, tuple) else default,
-            help=f.metadata.get("help", ""),
-            unit=f.metadata.get("unit", ""),
-            choices=f.metadata.get("choices", ()),
-        )
+        try:
+            out[f.name] = Param(
+                _ANNOTATION_KINDS.get(kind, kind),
+                list(default) if isinstance(default, tuple) else default,
+                help=f.metadata.get("help", ""),
+                unit=f.metadata.get("unit", ""),
+                choices=f.metadata.get("choices", ()),
+            )
+        except ParamError as e:
+            raise ParamError(f"{cls.__name__}.{f.name}: {e}") from None
     return out
 
 
-def make_settings(cls: type, values: Mapping[str, Any]) -> Any:
+def make_settings(cls: type[T], values: Mapping[str, Any]) -> T:
     """The settings dataclass ``cls`` from a node's resolved parameters (its fields that are
     among them; the others keep their defaults)."""
     hints = typing.get_type_hints(cls)
     kw = {}
-    for f in dataclasses.fields(cls):
+    for f in dataclasses.fields(typing.cast(Any, cls)):  # a dataclass, as documented
         if f.init and f.name in values:
             v = values[f.name]
             origin = typing.get_origin(hints[f.name]) or hints[f.name]
