@@ -20,8 +20,10 @@ import time
 
 import numpy as np
 
+from nodes.camera.aravis import GigeSettings
 from nodes.runtime import Node, Param
 
+GIGE_DEFAULTS = GigeSettings()
 PARAMS = {
     "backend": Param(str, "genicam", "folder | genicam | MODULE:CLASS (sim.camera:SimCamera)"),
     "model": Param(int, 3, "sim.camera: the terrain model"),
@@ -36,19 +38,28 @@ PARAMS = {
     "retries": Param(int, 2, "captures of a station tried again before its fault"),
     "inject_timeouts": Param(int, 0, "sim.camera only: the first n captures time out (tests)"),
     "send_bayer": Param(bool, True, "frames carry the raw Bayer image too"),
-    # genicam (Aravis; harvesters when `producer`, a GenTL .cti file, is given)
+    # genicam (Aravis; harvesters when `producer`, a GenTL .cti file, is given); the defaults
+    # are GigeSettings' (nodes/camera/aravis.py)
     "producer": Param(str, "", "genicam: a GenTL producer (.cti) for harvesters; empty: Aravis"),
     "serials": Param(dict, {}, "camera name -> serial, over the calibration's `serial`"),
-    "trigger": Param(str, "software", "software | line0 | line1 ... (hardware trigger)"),
-    "pixel_format": Param(str, "", 'e.g. BayerRG8, Mono16; "" keeps the camera\'s'),
-    "exposure_us": Param(float, 0.0, "0 keeps the camera's", unit="us"),
-    "gain": Param(float, -1.0, "< 0 keeps the camera's"),
+    "trigger": Param(str, GIGE_DEFAULTS.trigger, "software | line0 | line1 ... (hardware trigger)"),
+    "pixel_format": Param(
+        str, GIGE_DEFAULTS.pixel_format, 'e.g. BayerRG8, Mono16; "" keeps the camera\'s'
+    ),
+    "exposure_us": Param(float, GIGE_DEFAULTS.exposure_us, "0 keeps the camera's", unit="us"),
+    "gain": Param(float, GIGE_DEFAULTS.gain, "< 0 keeps the camera's"),
     "features": Param(dict, {}, "further GenICam features, set as given"),
-    "packet_size": Param(int, 0, "GigE packet size; 0 negotiates", unit="bytes"),
-    "packet_resend": Param(bool, True, "GigE: ask for lost packets again"),
-    "stream_buffers": Param(int, 4, "frame buffers per camera stream"),
-    "frame_timeout": Param(float, 2.0, "from trigger to complete frame", unit="s"),
-    "start_timeout": Param(float, 10.0, "wait at start for cameras still booting", unit="s"),
+    "packet_size": Param(
+        int, GIGE_DEFAULTS.packet_size, "GigE packet size; 0 negotiates", unit="bytes"
+    ),
+    "packet_resend": Param(bool, GIGE_DEFAULTS.packet_resend, "GigE: ask for lost packets again"),
+    "stream_buffers": Param(int, GIGE_DEFAULTS.stream_buffers, "frame buffers per camera stream"),
+    "frame_timeout": Param(
+        float, GIGE_DEFAULTS.frame_timeout_s, "from trigger to complete frame", unit="s"
+    ),
+    "start_timeout": Param(
+        float, GIGE_DEFAULTS.start_timeout_s, "wait at start for cameras still booting", unit="s"
+    ),
     "reconnect_period": Param(float, 1.0, "between attempts to reopen a lost camera", unit="s"),
     "camera_timeout": Param(
         float, 600.0, "a lost camera may stay away this long; 0 waits forever", unit="s"
