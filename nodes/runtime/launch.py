@@ -918,7 +918,7 @@ def load(
 
 # --- running ----------------------------------------------------------------------------------
 
-from .node import set_parent_death_signal  # noqa: E402  (imported before any fork)
+from .node import START_FD_ENV, set_parent_death_signal  # noqa: E402  (imported before any fork)
 
 
 def _child_setup(sig: int, nice: int = 0) -> None:
@@ -943,6 +943,7 @@ class _Proc:
         self.rc: int | None = None
         self.reader: threading.Thread | None = None
         self.last_line = ""  # its last output line: the reason of a failed start
+        self.gate: int | None = None  # write end of its start pipe, until its turn
 
     @property
     def started_popen(self) -> subprocess.Popen | hosts.RemotePopen:
@@ -1061,19 +1062,27 @@ class Launcher:
         proc.reader = threading.Thread(target=self._reader, args=(proc, popen.stdout), daemon=True)
         proc.reader.start()
 
-    def _start(self, proc: _Proc) -> None:
+    def _start(self, proc: _Proc, gated: bool = False) -> None:
+        """Start ``proc``; ``gated``: a node that waits for ``_let_go`` before it starts
+        (``node.wait_for_turn``)."""
         spec = proc.spec
         if spec.host is not None:
             self._start_remote(proc)
             return
         argv = [a.replace(hosts.ADDRESS_MARK, self.address) for a in spec.argv]
         sig = signal.SIGTERM if spec.kind == "node" else signal.SIGKILL
+        env = self._env(spec)
+        gate_r = None
+        if gated:
+            gate_r, proc.gate = os.pipe()
+            env[START_FD_ENV] = str(gate_r)
         kw: dict[str, Any] = dict(
             stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
-            env=self._env(spec),
+            env=env,
             cwd=spec.cwd,
+            pass_fds=() if gate_r is None else (gate_r,),
             preexec_fn=lambda: _child_setup(sig, spec.nice),
         )
         try:
@@ -1089,6 +1098,9 @@ class Launcher:
             raise LaunchError(
                 f"{self.spec.path}: {spec.name}: cannot start {spec.argv[0]!r}: {e.strerror}"
             ) from None
+        finally:
+            if gate_r is not None:
+                os.close(gate_r)
         if self._pgid is None:
             self._pgid = pgid
         self._pgids.add(pgid)
@@ -1111,6 +1123,25 @@ class Launcher:
                     "topics": [],
                 },
             )
+
+    def _let_go(self, proc: _Proc) -> None:
+        """It is ``proc``'s turn: a gated node goes on from ``wait_for_turn``."""
+        if proc.gate is None:
+            return
+        try:
+            os.write(proc.gate, b"1")
+        except OSError:
+            pass  # it has exited already: _wait_ready reports how
+        os.close(proc.gate)
+        proc.gate = None
+        proc.started = time.monotonic()
+
+    def _close_gates(self) -> None:
+        """Nodes still waiting for their turn see the end of their pipe and exit."""
+        for proc in self.procs:
+            if proc.gate is not None:
+                os.close(proc.gate)
+                proc.gate = None
 
     def _is_ready(self, proc: _Proc) -> bool:
         spec = proc.spec
@@ -1201,10 +1232,16 @@ class Launcher:
         self.say("launch", f"{self.spec.path} run dir {self.run_dir}")
         try:
             self._connect_hosts()
+            # every local node at once, each waiting for its turn: their imports overlap
+            for proc in self.procs:
+                if proc.spec.kind == "node" and proc.spec.host is None:
+                    self._start(proc, gated=True)
             for proc in self.procs:
                 if self._stopping:
                     break
-                self._start(proc)
+                if proc.popen is None:
+                    self._start(proc)
+                self._let_go(proc)
                 self._wait_ready(proc)
             if not self._stopping:
                 self.say("launch", f"all {len(self.procs)} process(es) up")
@@ -1335,6 +1372,7 @@ class Launcher:
 
     def _stop_all(self) -> None:
         self._stopping = True
+        self._close_gates()
         if self._stop_reason:
             self.say("launch", f"stopping: {self._stop_reason}")
             try:  # the report node says in report.json why the run ended

@@ -94,8 +94,9 @@ def wait_for_turn() -> None:
     The launcher starts every local process at once, so that their imports overlap, and lets
     them go on one after another in the launch file's order (a node's subscribers are up
     before it publishes): one byte on the pipe named by ``$REGOLAB_START_FD``. End of file
-    there is a launcher gone before this node's turn: the node exits without starting. A node
-    started by hand has no such pipe and goes on at once.
+    there is a launch stopped (or a launcher gone) before this node's turn: the node exits
+    with status 0 without starting, nothing of it to lose. A node started by hand has no such
+    pipe and goes on at once.
     """
     fd = os.environ.pop(START_FD_ENV, None)
     if fd is None:
@@ -107,7 +108,8 @@ def wait_for_turn() -> None:
     finally:
         os.close(int(fd))
     if not go:
-        raise SystemExit("the launcher went away before this node's turn to start")
+        print("not started: the launch stopped before this node's turn", file=sys.stderr)
+        raise SystemExit(0)
 
 
 def parse_argv(name: str, spec: Mapping, argv: list[str] | None) -> argparse.Namespace:
