@@ -121,9 +121,8 @@ class MotionNode:
         self.ticks = 0
         self.done_sent = False
         self.move_pending = False
-        self.fault_since: tuple[float, str] | None = (
-            None  # (monotonic s, text) of the first fault since the last reset
-        )
+        # (monotonic s, text) of the first fault since the last reset
+        self.fault_since: tuple[float, str] | None = None
         self.failed = False
 
     @staticmethod

@@ -4,18 +4,21 @@ protobuf (``foxglove_schemas_protobuf``) and, for the rest, JSON with a JSON sch
 One function, ``views(msg, stamp_ns, rig, max_px)``, turns a regolab ``Message`` into a list
 of ``View`` (viewer topic, schema, bytes). The records (``nodes.runtime.record``) write them
 as MCAP channels beside the raw ones; the live viewer (``nodes.viewer``) serves them over
-Foxglove's WebSocket protocol. Viewer topics:
+Foxglove's WebSocket protocol. Viewer topics, by regolab message:
 
-| regolab message | viewer topic | schema |
-| --- | --- | --- |
-| camera_frame | ``/camera/<cam>/gray``, ``/camera/<cam>/bayer`` | foxglove.RawImage (mono8/16; the mosaic ``bayer_<bayer_pattern>8``, RGGB by default; 16-bit as mono16) |
-| camera_frame (with a rig) | ``/camera/<cam>/gray/calibration``, ``.../bayer/calibration`` | foxglove.CameraCalibration |
-| camera_frame | ``/tf`` | foxglove.FrameTransforms: ``bin`` -> ``beam`` (axis position), ``beam`` -> ``<cam>`` |
-| axis_state | ``/tf`` (and JSON) | foxglove.FrameTransforms: ``bin`` -> ``beam`` (the beam moving) |
-| camera_pose | ``/tf`` | foxglove.FrameTransforms: ``bin`` -> ``<quality>/<station>_<cam>`` |
-| dem_update | ``/fusion/dem/<pass_id>`` | foxglove.Grid (float32 ``height``, m, in ``bin``) |
-| lander_image | ``/lander/image``, ``/tf`` | foxglove.RawImage mono16; ``<pose frame>`` -> ``lander_camera`` |
-| every other type | ``/<topic>/<type>`` | JSON of its fields (arrays left out), JSON schema ``regolab.<type>`` from ``messages.types`` |
+- camera_frame: ``/camera/<cam>/gray``, ``/camera/<cam>/bayer``: foxglove.RawImage (mono8/16;
+  the mosaic ``bayer_<bayer_pattern>8``, RGGB by default; 16-bit as mono16); ``/tf``:
+  foxglove.FrameTransforms ``bin`` -> ``beam`` (axis position), ``beam`` -> ``<cam>``; with a
+  rig, ``/camera/<cam>/gray/calibration``, ``.../bayer/calibration``:
+  foxglove.CameraCalibration.
+- axis_state: ``/tf`` (and JSON): foxglove.FrameTransforms ``bin`` -> ``beam`` (the beam
+  moving).
+- camera_pose: ``/tf``: foxglove.FrameTransforms ``bin`` -> ``<quality>/<station>_<cam>``.
+- dem_update: ``/fusion/dem/<pass_id>``: foxglove.Grid (float32 ``height``, m, in ``bin``).
+- lander_image: ``/lander/image``: foxglove.RawImage mono16; ``/tf``: ``<pose frame>`` ->
+  ``lander_camera``.
+- every other type: ``/<topic>/<type>``: JSON of its fields (arrays left out), JSON schema
+  ``regolab.<type>`` from ``messages.types``.
 
 Frames follow Foxglove's conventions: a ``FrameTransform`` gives the child's pose in the
 parent (translation = the child's origin in parent coordinates, rotation = its axes), and
@@ -31,6 +34,7 @@ from functools import cache
 from typing import TYPE_CHECKING
 
 import numpy as np
+import numpy.typing as npt
 
 from messages.types import SCHEMAS
 
@@ -134,7 +138,8 @@ def quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
     """(x, y, z, w) of the rotation matrix ``R`` (3x3, proper)."""
     from scipy.spatial.transform import Rotation
 
-    return tuple(float(v) for v in Rotation.from_matrix(np.asarray(R, np.float64)).as_quat())
+    x, y, z, w = (float(v) for v in Rotation.from_matrix(np.asarray(R, np.float64)).as_quat())
+    return x, y, z, w
 
 
 def downscale(img: np.ndarray, max_px: int) -> tuple[np.ndarray, float]:
@@ -207,7 +212,7 @@ def camera_calibration(
     return _stamp(m, stamp_ns)
 
 
-def transforms(items: list[tuple[str, str, np.ndarray, np.ndarray]], stamp_ns: int):
+def transforms(items: list[tuple[str, str, npt.ArrayLike, npt.ArrayLike]], stamp_ns: int):
     """``foxglove.FrameTransforms`` of (parent, child, R parent->child, C child origin in the
     parent, m): regolab's poses (R rotates parent vectors into the child, C its centre)."""
     ft = _pb()["foxglove.FrameTransforms"]()
@@ -348,7 +353,8 @@ def mosaic_encoding(pattern: str | None, dtype) -> str:
 def _frame_views(f: dict, a: dict, stamp_ns: int, rig, max_px: int, bayer: bool) -> list[View]:
     cam = f["camera"]
     x = float(f["x_axis"])
-    # the beam frame is the bin frame shifted along x by the axis position (nodes/lib/calibration.py)
+    # the beam frame is the bin frame shifted along x by the axis position
+    # (nodes/lib/calibration.py)
     R, C = np.asarray(a["R"]), np.asarray(a["C"], np.float64) - (x, 0.0, 0.0)
     out = [
         _at(
