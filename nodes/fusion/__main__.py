@@ -180,13 +180,15 @@ def main(argv=None) -> int:
 
     def report_progress() -> None:
         todo = [
-            (k, st) for k, st in session.passes.items() if not st.done and st.expected is not None
+            (k, st, st.expected)
+            for k, st in session.passes.items()
+            if not st.done and st.expected is not None
         ]
         progress.update(
             ", ".join(
-                f"{st.expected - len(st.seen) - st.n_failed()} depth map(s) of "
-                f"pass {k} ({len(st.seen)} of {st.expected} fused)"
-                for k, st in todo
+                f"{n - len(st.seen) - st.n_failed()} depth map(s) of "
+                f"pass {k} ({len(st.seen)} of {n} fused)"
+                for k, st, n in todo
             )
         )
 

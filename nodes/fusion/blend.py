@@ -319,7 +319,8 @@ def include_site(
 
     ``usable`` (xmin, ymin, xmax, ymax) bin metres limits the site to part of the bin DEM.
     Parameters (``DEFAULTS``): scale, k, n, tau, blend_size_m, blend_res, a_margin_m,
-    a_taper_m, taper_m, keep_plane. Raises ``BlendError`` when the site or blend tile leaves the base.
+    a_taper_m, taper_m, keep_plane. Raises ``BlendError`` when the site or blend tile leaves the
+    base.
     """
     from scipy import ndimage
 
@@ -441,7 +442,10 @@ def include_site(
             for k in ("k", "n", "tau", "a_margin_m", "a_taper_m", "taper_m", "keep_plane")
         },
     }
-    R = lambda d, x0, y1, r: Raster(np.asarray(d, np.float32), x0, y1, r, crs, dict(tags))
+
+    def R(d, x0, y1, r):
+        return Raster(np.asarray(d, np.float32), x0, y1, r, crs, dict(tags))
+
     return Inclusion(
         R(w_fine, sx0, sy1, sres),
         R(v, sx0, sy1, sres),

@@ -216,7 +216,8 @@ def run_descent(node: Node, renderer, images) -> int:
 
 def load_stones(p: dict, site: dict, log):
     """The stones of param ``features`` placed on the tiles (``truth.stones_in_crs``); None
-    without the param or when the file or placement is missing (logged: hazards from slopes only)."""
+    without the param or when the file or placement is missing (logged: hazards from slopes
+    only)."""
     if not p["features"]:
         return None
     import json
@@ -358,7 +359,7 @@ def main(argv=None) -> int:
         try:
             renderer = make_renderer(p, p["index"], node.log)
             if p["frame"] != "site_enu":
-                renderer.scene.site_frame  # fails here, not at the first pose
+                _ = renderer.scene.site_frame  # fails here, not at the first pose
         except (SceneError, RasterError, ValueError) as e:
             node.log.error("param index %s: %s", p["index"], e)
             record_failure(p["index"], e)
@@ -396,7 +397,7 @@ def main(argv=None) -> int:
             try:
                 renderer = make_renderer(p, ev.msg.fields["index_path"], node.log)
                 if p["frame"] != "site_enu":
-                    renderer.scene.site_frame
+                    _ = renderer.scene.site_frame
             except (SceneError, RasterError, ValueError) as e:
                 # no descent without its tiles: this required node's exit ends the run
                 node.log.error("tiles_ready %s: %s", ev.msg.fields["index_path"], e)

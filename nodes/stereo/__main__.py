@@ -2,7 +2,8 @@
 
 Input ``pairs`` (``stereo/pairs``, a work topic: each job goes to one idle replica); output
 ``depth`` (``stereo/depth``: depth_map, or work_failed for a job it cannot do, with its reason
-and ``retry`` False when the input itself is bad). The algorithm is ``nodes.stereo.matcher.match_pair``.
+and ``retry`` False when the input itself is bad). The algorithm is
+``nodes.stereo.matcher.match_pair``.
 With ``out`` set, each depth map is first written to ``<out>/depth/<pass_id>/<pair_id>.npz``
 (``nodes.stereo.depth_files``), so that a fusion node down at the time finds it after respawn.
 """
@@ -21,9 +22,10 @@ PARAMS = {
     "margin_px": Param(float, 4.0, "disparity search margin for pose errors", unit="px"),
     "max_disparities": Param(int, 256, "widest disparity search"),
     # the matcher's settings; on the testbed the LR check's edge rule is on (the Census
-    # window's half width), and the sub-pixel window's size sets the DEM's sharpness (a stone
-    # is a fraction of a pixel of disparity) against its noise: README "What the DEM resolves"
-    **dataclass_params(MatchParams, lr_edge_radius=4, subpixel_radius=2),
+    # window's half width), and the sub-pixel fit ends on the images' own 3 x 3 window
+    # (refine_radius): its size sets the DEM's sharpness (a stone is a fraction of a pixel
+    # of disparity) against its noise: README "What the DEM resolves"
+    **dataclass_params(MatchParams, lr_edge_radius=4, subpixel_radius=2, refine_radius=1),
     "out": Param(str, "", 'the run\'s folder: depth files go to <out>/depth; "" none'),
 }
 
