@@ -18,7 +18,7 @@ or failed: a depth map refused or a depth file unreadable is recorded in
 announced (``pass_complete.json``), counts as done, so the pass completes without it.
 
 Catching up after a respawn: ``ingest_files`` reads the depth files the matchers write before
-publishing and the scheduler's pass announcements (``<out>/depth``, ``nodes.stereo.depth_files``),
+publishing and the scheduler's pass announcements (``<out>/depth``, ``nodes.lib.depth_files``),
 so that nothing sent while this node was down is lost (files older than ``since``, the run's
 start, are an earlier run's into the same folder and ignored); ``record_inputs`` writes
 ``dem/pel_dem_inputs.json`` (per finished pass: the pair ids fused, in order, and how many came
@@ -187,7 +187,7 @@ class FusionSession:
         st.expected = int(fields["n_items"])
         st.last_add = time.monotonic()
         if st.ids is None:
-            from nodes.stereo import depth_files as df
+            from nodes.lib import depth_files as df
 
             ann = self.run.depth / st.pass_id / df.PASS_FILE
             try:
@@ -323,7 +323,7 @@ class FusionSession:
         fused (with ``everything`` False only those of announced passes still short of maps,
         the cheap periodic sweep; at start, all of them). Returns the passes now complete.
         An unreadable file is logged and recorded as failed (``fail``), not read again."""
-        from nodes.stereo import depth_files as df
+        from nodes.lib import depth_files as df
 
         done = []
         for pdir in df.pass_dirs(self.out):

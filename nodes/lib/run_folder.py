@@ -6,7 +6,7 @@ report and the simulation ask ``RunFolder(out)`` for the path of what they write
           features.json                       what the simulation knows (sim.scenario)
     site/base.tif, site/global.tif            the lunar site's base and coarse DEMs (sim.site)
     poses/<quality>.json, poses/colmap/       orientation (preview, refined; the block)
-    depth/<pass_id>/...                       stereo's depth files (nodes.stereo.depth_files)
+    depth/<pass_id>/...                       stereo's depth files (nodes.lib.depth_files)
     dem/<stem>.tif ...                        fusion's DEMs and their layers, figures, inputs
     tiles/index.json, tiles/blend_metrics.json  fusion's landing-site tiles
     descent/                                  the lander camera's frames (poses.json, images)

@@ -59,9 +59,9 @@ def raster_mesh(path: str | os.PathLike, step: int = 1) -> tuple[np.ndarray, np.
 
 def depth_points(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
     """(points (N, 3) m in the bin frame, gray (N,) uint8 or None) of a depth file
-    (``nodes/stereo/depth_files.py``: depth, valid, K, R, C)."""
+    (``nodes/lib/depth_files.py``: depth, valid, K, R, C)."""
     from nodes.fusion.dem import backproject
-    from nodes.stereo.depth_files import read_depth_file
+    from nodes.lib.depth_files import read_depth_file
 
     fields, arrays = read_depth_file(path)
     missing = [k for k in ("depth", "K", "R", "C") if k not in arrays]

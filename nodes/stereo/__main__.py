@@ -5,7 +5,7 @@ Input ``pairs`` (``stereo/pairs``, a work topic: each job goes to one idle repli
 and ``retry`` False when the input itself is bad). The algorithm is
 ``nodes.stereo.matcher.match_pair``.
 With ``out`` set, each depth map is first written to ``<out>/depth/<pass_id>/<pair_id>.npz``
-(``nodes.stereo.depth_files``), so that a fusion node down at the time finds it after respawn.
+(``nodes.lib.depth_files``), so that a fusion node down at the time finds it after respawn.
 """
 
 from __future__ import annotations
@@ -46,8 +46,8 @@ def z_range(p: dict) -> tuple[float, float]:
 
 
 def main(argv=None) -> int:
+    from nodes.lib.depth_files import write_depth_file
     from nodes.runtime import Node
-    from nodes.stereo.depth_files import write_depth_file
     from nodes.stereo.matcher import match_pair
 
     node = Node("stereo", PARAMS, argv)

@@ -7,7 +7,7 @@ to ``stereo/depth``: pass_complete {pass_id, n_items, what="depth_map"}, and wor
 ``final`` True for each pair given up). The bookkeeping is
 ``nodes.stereo.schedule.PairScheduler``. With ``out`` set, a pass is also announced on disk,
 before the message, as ``<out>/depth/<pass_id>/pass_complete.json`` with its pair ids
-(``nodes.stereo.depth_files``): a fusion node down at the time reads it after respawn.
+(``nodes.lib.depth_files``): a fusion node down at the time reads it after respawn.
 
 Failed pairs: a replica's failure with ``retry`` False (bad input) is not sent again; one
 with ``retry`` True and a job not answered within ``timeout_s`` are sent again until the
@@ -43,10 +43,10 @@ PARAMS = {
 def main(argv=None) -> int:
     from messages import Message
     from nodes.lib.calibration import load_calibration
+    from nodes.lib.depth_files import write_pass_complete
     from nodes.lib.failures import FailureLog, summary, too_many
     from nodes.runtime import Node
     from nodes.runtime.watchdog import Progress, end_run
-    from nodes.stereo.depth_files import write_pass_complete
     from nodes.stereo.schedule import Job, PairScheduler
 
     node = Node("stereo_scheduler", PARAMS, argv)

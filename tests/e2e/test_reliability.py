@@ -15,8 +15,8 @@ import pytest
 
 from messages import encode
 from nodes.fusion.metrics import dem_metrics
+from nodes.lib import depth_files as df
 from nodes.lib.geotiff import read_raster
-from nodes.stereo import depth_files as df
 
 from .runs import Run, free_port
 

@@ -1,4 +1,4 @@
-"""Fusion catching up from the depth files after a respawn (nodes.stereo.depth_files)."""
+"""Fusion catching up from the depth files after a respawn (nodes.lib.depth_files)."""
 
 import json
 import logging
@@ -9,8 +9,8 @@ import pytest
 from nodes.fusion.dem import DemGrid
 from nodes.fusion.metrics import dem_metrics
 from nodes.fusion.session import FusionSession
+from nodes.lib import depth_files as df
 from nodes.lib.geotiff import read_raster
-from nodes.stereo import depth_files as df
 
 from .test_node import GRID, depth_messages
 

@@ -6,9 +6,9 @@ import sys
 import numpy as np
 import open3d as o3d
 
+from nodes.lib.depth_files import write_depth_file
 from nodes.lib.geotiff import Raster, write_raster
 from nodes.report.products import depth_points, height_mesh, raster_mesh, write_mesh, write_points
-from nodes.stereo.depth_files import write_depth_file
 
 
 def test_a_raster_becomes_a_mesh_with_its_heights_and_normals_up(tmp_path):
