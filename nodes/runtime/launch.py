@@ -178,6 +178,7 @@ def node_argv(
     expect: Mapping[str, int] | None = None,
     bind: Mapping[str, str] | None = None,
     hwm: Mapping[str, int] | None = None,
+    server_keys: Mapping[str, str] | None = None,
     keys: str | os.PathLike | None = None,
     insecure: bool = False,
     run_dir: str | os.PathLike | None = None,
@@ -187,11 +188,13 @@ def node_argv(
     """The command line of a regolab node process (``Node``'s options, nodes/runtime/node.py).
 
     module: the node's module (``python -m``); name: its node name (replicas: NAME.i);
-    params: typed parameter values (``--params-json``); inputs: port -> topic or topics;
-    outputs: port -> topic; policies: topic -> delivery policy; expect: topic -> subscribers
-    to wait for before the first message (of an output); bind / hwm: topic -> endpoint /
-    high-water mark; keys: CURVE key folder; run_dir: the run directory (else the node's
-    ``$REGOLAB_RUN_DIR``); extra: further options as given (``-p K=V``, ``--log-level``).
+    params: typed parameter values (``--params-json``); inputs: port -> topic or topics
+    (``TOPIC@ENDPOINT``: the publisher at that endpoint, e.g. on another host); outputs: port
+    -> topic; policies: topic -> delivery policy; expect: topic -> subscribers to wait for
+    before the first message (of an output); bind / hwm: topic -> endpoint / high-water mark;
+    server_keys: topic -> CURVE public key of its publisher at an endpoint; keys: CURVE key
+    folder; run_dir: the run directory (else the node's ``$REGOLAB_RUN_DIR``); extra: further
+    options as given (``-p K=V``, ``--log-level``).
     """
     argv = [python, "-m", module]
     if name is not None:
@@ -213,7 +216,12 @@ def node_argv(
             argv += ["--bind", f"{t}={bind.pop(t)}"]
         if t in hwm:
             argv += ["--hwm", f"{t}={hwm.pop(t)}"]
-    for flag, rest in (("--expect", expect), ("--bind", bind), ("--hwm", hwm)):
+    for flag, rest in (
+        ("--expect", expect),
+        ("--bind", bind),
+        ("--hwm", hwm),
+        ("--server-key", server_keys or {}),
+    ):
         for t, v in rest.items():
             argv += [flag, f"{t}={v}"]
     if keys:

@@ -1,5 +1,7 @@
 """The launcher with real processes: order, ready, required, respawn, validation, no orphans."""
 
+import json
+import os
 import signal
 import subprocess
 import time
@@ -8,7 +10,16 @@ from pathlib import Path
 import pytest
 from rt_helpers import PY, alive, env, launch, node_pids, read_log, wait_for
 
-from nodes.runtime.launch import LaunchError, load, main
+from nodes.runtime.launch import (
+    LAUNCHER_VARS,
+    PROJECT_ROOT,
+    LaunchError,
+    load,
+    main,
+    node_argv,
+    node_env,
+)
+from nodes.runtime.node import parse_argv
 
 LAUNCH_DIR = Path(__file__).resolve().parents[2] / "launch"
 
@@ -533,3 +544,40 @@ def test_check_refuses_a_parameter_its_node_does_not_allow(overrides, message, c
     assert main([str(LAUNCH_DIR / "pel_scan.toml"), *overrides, "--check"]) == 2
     err = capsys.readouterr().err
     assert str(LAUNCH_DIR / "pel_scan.toml") in err and message in err, err
+
+
+def test_node_argv_is_read_back_by_the_node_as_given(tmp_path):
+    argv = node_argv(
+        "nodes.stereo",
+        "stereo.1",
+        {"relief": 0.2, "threads": 2},
+        inputs={"pairs": "stereo/pairs", "more": ["a", "b@tcp://10.0.0.2:5555"]},
+        outputs={"depth": "stereo/depth"},
+        policies={"stereo/pairs": "work", "stereo/depth": "lossless"},
+        expect={"stereo/depth": 3},
+        bind={"stereo/depth": "tcp://0.0.0.0:*"},
+        hwm={"stereo/pairs": 4},
+        server_keys={"b": "KEY"},
+        keys=tmp_path,
+        insecure=True,
+        run_dir=tmp_path / "run",
+        extra=["--log-level", "DEBUG"],
+        python="py",
+    )
+    assert argv[:3] == ["py", "-m", "nodes.stereo"]
+    a = parse_argv("stereo", {}, argv[3:])  # the node's own parser
+    assert a.name == "stereo.1" and json.loads(a.params_json) == {"relief": 0.2, "threads": 2}
+    assert a.input == ["pairs=stereo/pairs", "more=a", "more=b@tcp://10.0.0.2:5555"]
+    assert a.output == ["depth=stereo/depth"] and a.expect == ["stereo/depth=3"]
+    assert a.policy == ["stereo/pairs=work", "stereo/depth=lossless"]
+    assert a.bind == ["stereo/depth=tcp://0.0.0.0:*"] and a.hwm == ["stereo/pairs=4"]
+    assert a.server_key == ["b=KEY"] and a.keys == str(tmp_path) and a.insecure
+    assert a.run_dir == str(tmp_path / "run") and a.log_level == "DEBUG"
+
+
+def test_node_env_leaves_out_an_outer_launchers_variables():
+    outer = {"PATH": "/bin", "PYTHONPATH": "/x", "REGOLAB_RUN_DIR": "/old", "REGOLAB_OUT": "/o"}
+    e = node_env({"A": "1"}, pythonpath=["/f"], base={**outer, "REGOLAB_LAUNCHED": "1"})
+    assert e["PYTHONPATH"].split(os.pathsep) == [str(PROJECT_ROOT), "/f", "/x"]
+    assert not set(LAUNCHER_VARS) & set(e)
+    assert e["A"] == "1" and e["PATH"] == "/bin" and e["PYTHONUNBUFFERED"] == "1"
