@@ -2,18 +2,19 @@
 
 Along a ray, the layers' sample rectangles cut the ray parameter into segments, each seen
 through the highest-priority layer covering it; the layer is traversed with the max
-pyramid of the ray's level of detail (quadtree empty-space skipping, one level up after each step) down to the
-level of detail of the pixel footprint, where the ray meets the bilinear patch exactly
-(a quadratic in t). A cell whose maximum the ray dips below is not simply entered at a
-finer level: the ray first advances to where it comes down to that maximum (nothing in
-the cell can be hit before), which halves the steps of the descent. A ray that starts a segment or a patch below the surface hits there:
-that closes the seams between layers and between levels of detail (a vertical wall
-instead of a crack).
+pyramid of the ray's level of detail (quadtree empty-space skipping, one level up after
+each step) down to the level of detail of the pixel footprint, where the ray meets the
+bilinear patch exactly (a quadratic in t). A cell whose maximum the ray dips below is not
+simply entered at a finer level: the ray first advances to where it comes down to that
+maximum (nothing in the cell can be hit before), which halves the steps of the descent. A
+ray that starts a segment or a patch below the surface hits there: that closes the seams
+between layers and between levels of detail (a vertical wall instead of a crack).
 
 The image is traced in square tiles of pixels that the threads take from an atomic
 counter (a dynamic schedule: on a shared machine a thread that loses its core for a while
 does not hold up the frame, and the neighbouring rays of a tile read the same cells, which
-keeps them in the cache); each 8 x 8 block of a tile first gets a common free distance.
+keeps them in the cache); each block of pixels of a tile (``Renderer.block``) first gets a
+common free distance.
 """
 
 from __future__ import annotations
@@ -61,24 +62,24 @@ def bilinear_level(flat, off, nr, nc, u, v):
 
 
 @njit(cache=True, fastmath=True, inline="always")
-def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy, dz, t0, t1, pix):
-    """First hit of the ray with layer ``l`` in [t0, t1].
+def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, li, ox, oy, oz, dx, dy, dz, t0, t1, pix):
+    """First hit of the ray with layer ``li`` in [t0, t1].
 
     Returns (t, level, u, v, steps): t < 0 = none; u, v the hit in level-0 sample units.
     """
-    res = lp[l, 2]
+    res = lp[li, 2]
     inv = 1.0 / res
-    u0 = (ox - lp[l, 0]) * inv
-    v0 = (lp[l, 1] - oy) * inv
+    u0 = (ox - lp[li, 0]) * inv
+    v0 = (lp[li, 1] - oy) * inv
     du = dx * inv
     dv = -dy * inv
     idu = 1.0 / du if du != 0.0 else INF
     idv = 1.0 / dv if dv != 0.0 else INF
-    K = nlev[l] - 1
+    K = nlev[li] - 1
     level = K
     t = t0
     # start where the ray comes down to the layer's highest point
-    zmax = lp[l, 8]
+    zmax = lp[li, 8]
     if oz + t * dz > zmax:
         if dz >= 0.0:
             return -1.0, 0, 0.0, 0.0, 0
@@ -112,8 +113,8 @@ def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy,
             level = lod
         s = _POW2[level]
         i_s = _IPOW2[level]
-        mr = hshape[l, level, 0] - 1
-        mc = hshape[l, level, 1] - 1
+        mr = hshape[li, level, 0] - 1
+        mc = hshape[li, level, 1] - 1
         u = u0 + t * du
         v = v0 + t * dv
         ci = int(v * i_s) if v > 0.0 else 0
@@ -144,7 +145,7 @@ def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy,
             te = t
         za = oz + t * dz
         zb = oz + te * dz
-        M = mflat[moff[l, lod, level] + ci * mc + cj]
+        M = mflat[moff[li, lod, level] + ci * mc + cj]
         if min(za, zb) > M:
             t = te + eps
             if level < K:
@@ -159,7 +160,7 @@ def _traverse(hflat, mflat, hoff, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy,
             continue
         # exact bilinear patch of this level between t and te
         nc = mc + 1
-        off = hoff[l, level] + ci * nc + cj
+        off = hoff[li, level] + ci * nc + cj
         h00 = hflat[off]
         h01 = hflat[off + 1]
         h10 = hflat[off + nc]
@@ -234,32 +235,32 @@ def cast_ray(
     n = lp.shape[0]
     idx = 1.0 / dx if dx != 0.0 else 0.0
     idy = 1.0 / dy if dy != 0.0 else 0.0
-    for l in range(n):
-        ax, bx = _slab_inv(ox, dx, idx, lp[l, 3], lp[l, 4])
-        ay, by = _slab_inv(oy, dy, idy, lp[l, 5], lp[l, 6])
-        a[l] = max(ax, ay, 0.0)
-        b[l] = min(bx, by)
+    for li in range(n):
+        ax, bx = _slab_inv(ox, dx, idx, lp[li, 3], lp[li, 4])
+        ay, by = _slab_inv(oy, dy, idy, lp[li, 5], lp[li, 6])
+        a[li] = max(ax, ay, 0.0)
+        b[li] = min(bx, by)
     t = t_start
     steps = 0
     while True:
         act = -1
-        for l in range(n):  # index 0 is the highest priority
-            if a[l] <= t < b[l]:
-                act = l
+        for li in range(n):  # index 0 is the highest priority
+            if a[li] <= t < b[li]:
+                act = li
                 break
         if act < 0:
             nxt = INF
-            for l in range(n):
-                if a[l] > t and a[l] < b[l] and a[l] < nxt:
-                    nxt = a[l]
+            for li in range(n):
+                if a[li] > t and a[li] < b[li] and a[li] < nxt:
+                    nxt = a[li]
             if nxt >= INF:
                 return -1.0, -1, 0, 0.0, 0.0, steps
             t = nxt
             continue
         end = b[act]
-        for l in range(act):
-            if a[l] > t and a[l] < b[l] and a[l] < end:
-                end = a[l]
+        for li in range(act):
+            if a[li] > t and a[li] < b[li] and a[li] < end:
+                end = a[li]
         th, lev, u, v, it = _traverse(
             hflat, mflat, hoff, hshape, moff, nlev, lp, act, ox, oy, oz, dx, dy, dz, t, end, pix
         )
@@ -270,22 +271,22 @@ def cast_ray(
 
 
 @njit(cache=True, fastmath=True, inline="always")
-def _block_bound(mflat, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy, dz, theta):
-    """A distance before which no ray within angle ``theta`` of (dx, dy, dz) meets layer l.
+def _block_bound(mflat, hshape, moff, nlev, lp, li, ox, oy, oz, dx, dy, dz, theta):
+    """A distance before which no ray within angle ``theta`` of (dx, dy, dz) meets layer li.
 
     A ray at angle <= theta from the centre ray is, at distance t, within t theta of it;
     so no such ray meets the surface in a cell step [t, te] if the centre ray stays
     te theta above the max of the 3x3 cells around it, at a level whose cells are at least
     te theta wide (level-0 max pyramid). INF: none of the rays meets the layer.
     """
-    res = lp[l, 2]
+    res = lp[li, 2]
     inv = 1.0 / res
-    u0 = (ox - lp[l, 0]) * inv
-    v0 = (lp[l, 1] - oy) * inv
+    u0 = (ox - lp[li, 0]) * inv
+    v0 = (lp[li, 1] - oy) * inv
     du = dx * inv
     dv = -dy * inv
-    K = nlev[l] - 1
-    zmax = lp[l, 8]
+    K = nlev[li] - 1
+    zmax = lp[li, 8]
     t = 0.0
     if oz > zmax:
         descent = theta - dz  # how fast the lowest ray of the block comes down
@@ -293,8 +294,8 @@ def _block_bound(mflat, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy, dz, theta
             return INF
         t = (oz - zmax) / descent
     top = float(1 << K)
-    ta_u, tb_u = slab(u0, du, -top, hshape[l, 0, 1] - 1.0 + top)
-    ta_v, tb_v = slab(v0, dv, -top, hshape[l, 0, 0] - 1.0 + top)
+    ta_u, tb_u = slab(u0, du, -top, hshape[li, 0, 1] - 1.0 + top)
+    ta_v, tb_v = slab(v0, dv, -top, hshape[li, 0, 0] - 1.0 + top)
     t_end = min(tb_u, tb_v)
     t = max(t, ta_u, ta_v)
     if t >= t_end:
@@ -305,8 +306,8 @@ def _block_bound(mflat, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy, dz, theta
     while t < t_end and it < 10000:
         it += 1
         s = float(1 << level)
-        mr = max(hshape[l, level, 0] - 1, 1)
-        mc = max(hshape[l, level, 1] - 1, 1)
+        mr = max(hshape[li, level, 0] - 1, 1)
+        mc = max(hshape[li, level, 1] - 1, 1)
         u = u0 + t * du
         v = v0 + t * dv
         ci = int(math.floor(v / s))
@@ -336,7 +337,7 @@ def _block_bound(mflat, hshape, moff, nlev, lp, l, ox, oy, oz, dx, dy, dz, theta
             M = -INF  # the 3x3 cells are all outside the layer
         else:
             M = -INF
-            off = moff[l, 0, level]
+            off = moff[li, 0, level]
             for ii in range(max(ci - 1, 0), min(ci + 1, mr - 1) + 1):
                 for jj in range(max(cj - 1, 0), min(cj + 1, mc - 1) + 1):
                     M = max(M, mflat[off + ii * mc + jj])
@@ -419,57 +420,48 @@ def _block_free(dirs, Rt, ox, oy, oz, pix, mflat, hshape, moff, nlev, lp, y0, y1
     cdy = Rt[1, 0] * sx + Rt[1, 1] * sy + Rt[1, 2] * sz
     cdz = Rt[2, 0] * sx + Rt[2, 1] * sy + Rt[2, 2] * sz
     tf = INF
-    for l in range(lp.shape[0]):
+    for li in range(lp.shape[0]):
         tf = min(
-            tf, _block_bound(mflat, hshape, moff, nlev, lp, l, ox, oy, oz, cdx, cdy, cdz, theta)
+            tf, _block_bound(mflat, hshape, moff, nlev, lp, li, ox, oy, oz, cdx, cdy, cdz, theta)
         )
     return tf
 
 
 @njit(cache=True, fastmath=True, inline="always")
-def _shade(hflat, lflat, hshape, hoff, lp, l, lev, u, v, dx, dy, dz, sun, albedo, phase, ambient):
+def _shade(gflat, lflat, hshape, hoff, lp, li, lev, u, v, dx, dy, dz, sun, albedo, phase, ambient):
     """I/F of a hit at the level of detail of the hit (band-limited normal and shadow):
-    the normal from central differences at the patch corners, interpolated bilinearly
-    (continuous across patches), the lit fraction bilinearly. ``ambient``: diffuse
-    irradiance (fraction of the solar one) from the upper hemisphere, reflected as Lambert
-    (I/F = A ambient (1 + n_z) / 2; see ``photometry``)."""
+    the height gradient of the patch corners (central differences, ``scene.gflat``)
+    interpolated bilinearly (a normal continuous across patches), the lit fraction
+    bilinearly. ``ambient``: diffuse irradiance (fraction of the solar one) from the upper
+    hemisphere, reflected as Lambert (I/F = A ambient (1 + n_z) / 2; see ``photometry``)."""
     s = float(1 << lev)
-    nr = hshape[l, lev, 0]
-    nc = hshape[l, lev, 1]
-    off = hoff[l, lev]
+    nr = hshape[li, lev, 0]
+    nc = hshape[li, lev, 1]
+    off = hoff[li, lev]
     uL = min(max(u / s, 0.0), nc - 1.0)
     vL = min(max(v / s, 0.0), nr - 1.0)
-    j = min(int(uL), nc - 2)
-    i = min(int(vL), nr - 2)
+    j = max(min(int(uL), nc - 2), 0)
+    i = max(min(int(vL), nr - 2), 0)
+    j1 = min(j + 1, nc - 1)
+    i1 = min(i + 1, nr - 1)
     fa = uL - j
     fb = vL - i
-    jm = max(j - 1, 0)
-    jp = min(j + 2, nc - 1)
-    im = max(i - 1, 0)
-    ip = min(i + 2, nr - 1)
-    r0 = off + i * nc
-    r1 = r0 + nc
-    rm = off + im * nc
-    rp = off + ip * nc
-    dxl = 1.0 / (j + 1 - jm)
-    dxr = 1.0 / (jp - j)
-    dyt = 1.0 / (i + 1 - im)
-    dyb = 1.0 / (ip - i)
-    gx = (
-        (hflat[r0 + j + 1] - hflat[r0 + jm]) * dxl * (1 - fa)
-        + (hflat[r0 + jp] - hflat[r0 + j]) * dxr * fa
-    ) * (1 - fb) + (
-        (hflat[r1 + j + 1] - hflat[r1 + jm]) * dxl * (1 - fa)
-        + (hflat[r1 + jp] - hflat[r1 + j]) * dxr * fa
-    ) * fb
+    w00 = (1 - fa) * (1 - fb)
+    w01 = fa * (1 - fb)
+    w10 = (1 - fa) * fb
+    w11 = fa * fb
+    k00 = off + i * nc + j
+    k01 = off + i * nc + j1
+    k10 = off + i1 * nc + j
+    k11 = off + i1 * nc + j1
+    gx = gflat[2 * k00] * w00 + gflat[2 * k01] * w01 + gflat[2 * k10] * w10 + gflat[2 * k11] * w11
     gy = (
-        (hflat[r1 + j] - hflat[rm + j]) * dyt * (1 - fa)
-        + (hflat[r1 + j + 1] - hflat[rm + j + 1]) * dyt * fa
-    ) * (1 - fb) + (
-        (hflat[rp + j] - hflat[r0 + j]) * dyb * (1 - fa)
-        + (hflat[rp + j + 1] - hflat[r0 + j + 1]) * dyb * fa
-    ) * fb
-    step = s * lp[l, 2]
+        gflat[2 * k00 + 1] * w00
+        + gflat[2 * k01 + 1] * w01
+        + gflat[2 * k10 + 1] * w10
+        + gflat[2 * k11 + 1] * w11
+    )
+    step = s * lp[li, 2]
     hx = gx / step
     hy = -gy / step
     inv_n = 1.0 / math.sqrt(hx * hx + hy * hy + 1.0)
@@ -477,9 +469,7 @@ def _shade(hflat, lflat, hshape, hoff, lp, l, lev, u, v, dx, dy, dz, sun, albedo
     cos_i = nx * sun[0] + ny * sun[1] + nz * sun[2]
     cos_e = -(nx * dx + ny * dy + nz * dz)
     cos_g = -(sun[0] * dx + sun[1] * dy + sun[2] * dz)
-    lit = (lflat[r0 + j] * (1 - fa) + lflat[r0 + j + 1] * fa) * (1 - fb) + (
-        lflat[r1 + j] * (1 - fa) + lflat[r1 + j + 1] * fa
-    ) * fb
+    lit = lflat[k00] * w00 + lflat[k01] * w01 + lflat[k10] * w10 + lflat[k11] * w11
     return albedo * (lit * _lunar_lambert(cos_i, cos_e, cos_g, phase) + ambient * 0.5 * (1.0 + nz))
 
 
@@ -492,6 +482,7 @@ def render_kernel(
     hflat,
     lflat,
     mflat,
+    gflat,
     hoff,
     hshape,
     moff,
@@ -511,18 +502,19 @@ def render_kernel(
 ):
     """Ray cast every pixel.
 
-    dirs: (H, W, 3) float32 unit rays in the camera frame; Rt: camera -> scene rotation;
-    C: (3,) camera centre; pix: footprint per metre of range (rad per pixel, 0 = always the
-    finest level); sun: unit vector toward the sun; phase: ``phase_table()``; ambient:
-    the diffuse irradiance of earthshine and light scattered by the terrain, a fraction of
-    the solar irradiance (``_shade``). The image is cut into ``tile`` x ``tile`` pixel tiles (neighbouring rays share the
-    cells they read: cache locality); ``queue`` is an int64 array of (at least) 2 zeros
-    whose length - 1 is the number of workers: each worker takes the next tile from an
-    atomic counter (a dynamic schedule: a thread delayed by another process does not
-    hold the frame up). In each tile, the rays of every ``block`` x ``block`` pixel block
-    first get a common free distance (``_block_bound``; 0 = none). Writes I/F (out_rad),
-    range in metres along the ray (out_range, NaN = sky), the layer index hit
-    (out_layer, -1 = sky) and the traversal steps of the ray (out_steps, the cost).
+    dirs: (H, W, 3) float32 unit rays in the camera frame; Rt: camera -> scene rotation; C: (3,)
+    camera centre; pix: footprint per metre of range (rad per pixel, 0 = always the finest
+    level); hflat, lflat, mflat, gflat, hoff, hshape, moff, nlev, lp: the scene's pyramids
+    (``scene.Scene``); sun: unit vector toward the sun; phase: ``phase_table()``; ambient: the
+    diffuse irradiance of earthshine and light scattered by the terrain, a fraction of the solar
+    irradiance (``_shade``). The image is cut into ``tile`` x ``tile`` pixel tiles (neighbouring
+    rays share the cells they read: cache locality); ``queue`` is an int64 array of (at least) 2
+    zeros whose length - 1 is the number of workers: each worker takes the next tile from an
+    atomic counter (a dynamic schedule: a thread delayed by another process does not hold the
+    frame up). In each tile, the rays of every ``block`` x ``block`` pixel block first get a
+    common free distance (``_block_bound``; 0 = none). Writes I/F (out_rad), range in metres
+    along the ray (out_range, NaN = sky), the layer index hit (out_layer, -1 = sky) and the
+    traversal steps of the ray (out_steps, the cost).
     """
     H, W = out_rad.shape
     ox, oy, oz = C[0], C[1], C[2]
@@ -532,7 +524,7 @@ def render_kernel(
     ntw = (W + T - 1) // T
     n_tiles = ((H + T - 1) // T) * ntw
     n_workers = queue.shape[0] - 1
-    for w in prange(n_workers):
+    for _w in prange(n_workers):
         a = np.empty(n)
         b = np.empty(n)
         while True:
@@ -565,7 +557,7 @@ def render_kernel(
                             dx /= nrm
                             dy /= nrm
                             dz /= nrm
-                            t, l, lev, u, v, st = cast_ray(
+                            t, li, lev, u, v, st = cast_ray(
                                 hflat,
                                 mflat,
                                 hoff,
@@ -591,14 +583,14 @@ def render_kernel(
                                 out_layer[y, x] = -1
                                 continue
                             out_range[y, x] = t
-                            out_layer[y, x] = l
+                            out_layer[y, x] = li
                             out_rad[y, x] = _shade(
-                                hflat,
+                                gflat,
                                 lflat,
                                 hshape,
                                 hoff,
                                 lp,
-                                l,
+                                li,
                                 lev,
                                 u,
                                 v,

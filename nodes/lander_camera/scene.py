@@ -185,7 +185,7 @@ def load_layers(index: dict) -> list[Layer]:
         r = read_raster(p, scale=float(t.get("scale", 1.0)))
         groups.setdefault(int(t["priority"]), []).append(r)
         names.setdefault(int(t["priority"]), []).append(t.get("name", p.stem))
-    layers = []
+    layers: list[Layer] = []
     for prio in sorted(groups):
         layer = _mosaic("+".join(names[prio]), prio, groups.pop(prio))
         bad = ~np.isfinite(layer.height)
@@ -259,6 +259,22 @@ def _max_down(src, dst):
             )
 
 
+@njit(cache=True, parallel=True)
+def _vertex_gradients(h, out):
+    """Central differences of the heights h (rows, cols) at every sample, one-sided at the
+    border, in metres per sample spacing: out[i, j] = (dh/dcol, dh/drow), shape (rows, cols, 2)
+    (what the shading interpolates between a patch's corners; 0 along an axis of one sample)."""
+    n_r, n_c = h.shape
+    for i in prange(n_r):
+        im = max(i - 1, 0)
+        ip = min(i + 1, n_r - 1)
+        for j in range(n_c):
+            jm = max(j - 1, 0)
+            jp = min(j + 1, n_c - 1)
+            out[i, j, 0] = (h[i, jp] - h[i, jm]) / (jp - jm) if jp > jm else 0.0
+            out[i, j, 1] = (h[ip, j] - h[im, j]) / (ip - im) if ip > im else 0.0
+
+
 def _level_shapes(rows: int, cols: int) -> list[tuple[int, int]]:
     """Sample shapes of the height levels; the patch (cell) shape of level L is shape - 1."""
     shapes = [(rows, cols)]
@@ -281,6 +297,7 @@ class Scene:
     hflat: np.ndarray = field(repr=False)  # height pyramids, float32
     lflat: np.ndarray = field(repr=False)  # lit-fraction pyramids, float32
     mflat: np.ndarray = field(repr=False)  # max pyramids per level of detail, float32
+    gflat: np.ndarray = field(repr=False)  # (dh/dcol, dh/drow) per sample of hflat, float32
     hoff: np.ndarray = field(repr=False)  # (n_layers, n_levels) int64 offsets into hflat/lflat
     hshape: np.ndarray = field(repr=False)  # (n_layers, n_levels, 2) rows, cols of samples
     moff: np.ndarray = field(repr=False)  # (n_layers, lod, level) offsets into mflat
@@ -321,7 +338,7 @@ class Scene:
 
     @property
     def nbytes(self) -> int:
-        return self.hflat.nbytes + self.lflat.nbytes + self.mflat.nbytes
+        return self.hflat.nbytes + self.lflat.nbytes + self.mflat.nbytes + self.gflat.nbytes
 
 
 def build_scene(
@@ -365,6 +382,7 @@ def build_scene(
     hflat = np.empty(hs, np.float32)
     lflat = np.empty(hs, np.float32)
     mflat = np.empty(ms, np.float32)
+    gflat = np.empty(2 * hs, np.float32)
 
     def view(flat, off, i, k, shape):
         r, c = shape
@@ -378,6 +396,11 @@ def build_scene(
         for k in range(1, len(shapes[i])):
             _down_vertex(
                 view(hflat, hoff, i, k - 1, shapes[i][k - 1]), view(hflat, hoff, i, k, shapes[i][k])
+            )
+        for k, (r, c) in enumerate(shapes[i]):
+            _vertex_gradients(
+                view(hflat, hoff, i, k, (r, c)),
+                gflat[2 * hoff[i, k] : 2 * (hoff[i, k] + r * c)].reshape(r, c, 2),
             )
         # per level of detail L, the max pyramid of its bilinear patches (levels L..K)
         for lod, (r, c) in enumerate(shapes[i]):
@@ -407,6 +430,7 @@ def build_scene(
         hflat,
         lflat,
         mflat,
+        gflat,
         hoff[order].copy(),
         hshape[order].copy(),
         moff[order].copy(),
@@ -428,7 +452,7 @@ def _light(scene: Scene) -> None:
         lower = layers[i + 1 :]
         h0 = L.height
         far_step = lower[0].res if lower else None
-        zmax_all = max(float(l.height.max()) for l in layers[i:])
+        zmax_all = max(float(M.height.max()) for M in layers[i:])
         el_lo = max(math.radians(el) - math.radians(0.267), math.radians(0.05))
         far_max = (zmax_all - float(h0.min())) / math.tan(el_lo) if lower else 0.0
         detail = L.name.endswith("+detail") and lower
