@@ -261,10 +261,11 @@ class Scenario:
         save_calibration(self.rig, run.calibration)
         save_plan(self.plan, run.plan)
 
-    def truth_dem(self) -> np.ndarray:
+    def truth_dem(self, grid=None) -> np.ndarray:
         """(rows, cols) float32 true heights at the DEM grid's cell centres, NaN outside the
-        usable area (row 0 at the grid's y_top)."""
-        g = self.plan.dem_grid
+        usable area (row 0 at the grid's y_top); ``grid``: another one (``DemGrid`` of
+        ``nodes.lib.scan_plan``, e.g. of a finer cell) instead of the plan's."""
+        g = self.plan.dem_grid if grid is None else grid
         xc, yc = g.cell_centres()
         X, Y = np.meshgrid(xc, yc)
         h = self.terrain.height_at(X, Y).astype(np.float32)

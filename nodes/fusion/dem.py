@@ -115,14 +115,11 @@ def backproject(depth: np.ndarray, K: np.ndarray, R: np.ndarray, C: np.ndarray) 
 
 
 @njit(cache=True)
-def _rasterize(P, x0, y_top, res, r0, c0, out, max_edge, C, min_cos):
+def _rasterize(P, x0, y_top, res, r0, c0, out, max_edge):
     """Linear interpolation of the triangulated point grid P (h, w, 3) at cell centres.
 
     ``out`` (wr, wc) is the window of the grid starting at (r0, c0), NaN-initialised; where
     two triangles of the same depth map land on one cell the higher one (seen from above) wins.
-    A triangle seen at a grazing angle from the camera centre C (|cos| of its normal to the
-    ray below ``min_cos``) is skipped: it spans an occlusion or a surface the view cannot
-    resolve.
     """
     h, w = P.shape[0], P.shape[1]
     wr, wc = out.shape
@@ -151,20 +148,6 @@ def _rasterize(P, x0, y_top, res, r0, c0, out, max_edge, C, min_cos):
                     or (ca - cc) ** 2 + (ra - rc) ** 2 + dzc * dzc > me2
                 ):
                     continue
-                if min_cos > 0.0:
-                    ux = P[ib, jb, 0] - P[ia, ja, 0]
-                    uy = P[ib, jb, 1] - P[ia, ja, 1]
-                    uz = zb - za
-                    vx = P[ic, jc, 0] - P[ia, ja, 0]
-                    vy = P[ic, jc, 1] - P[ia, ja, 1]
-                    vz = zc - za
-                    nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
-                    rx = (P[ia, ja, 0] + P[ib, jb, 0] + P[ic, jc, 0]) / 3.0 - C[0]
-                    ry = (P[ia, ja, 1] + P[ib, jb, 1] + P[ic, jc, 1]) / 3.0 - C[1]
-                    rz = (za + zb + zc) / 3.0 - C[2]
-                    nn = math.sqrt((nx * nx + ny * ny + nz * nz) * (rx * rx + ry * ry + rz * rz))
-                    if nn == 0.0 or abs(nx * rx + ny * ry + nz * rz) < min_cos * nn:
-                        continue
                 det = (cb - ca) * (rc - ra) - (cc - ca) * (rb - ra)
                 if det == 0.0:
                     continue
@@ -195,14 +178,12 @@ def ortho_heights(
     grid: DemGrid,
     valid: np.ndarray | None = None,
     max_edge_cells: float = 5.0,
-    min_cos: float = 0.0,
 ) -> tuple[int, int, np.ndarray]:
     """One depth map reprojected into the ortho grid.
 
     depth (h, w) z-depth metres (NaN or ``valid == False`` = invalid); ``K`` 3x3 (dist zero),
     ``R`` 3x3 bin -> camera, ``C`` (3,) m. Triangles with a 3-D edge longer than
-    ``max_edge_cells`` cells (or 4 pixel spacings, if longer) are skipped as discontinuities,
-    and so are triangles whose normal makes |cos| < ``min_cos`` with the ray from ``C``.
+    ``max_edge_cells`` cells (or 4 pixel spacings, if longer) are skipped as discontinuities.
     Returns ``(r0, c0, window)``: the float32 heights
     (metres, NaN where not covered) of the grid window starting at row ``r0``, col ``c0``.
     """
@@ -245,8 +226,6 @@ def ortho_heights(
         c0,
         out,
         max(float(max_edge_cells), 4.0 * spacing),
-        C,
-        float(min_cos),
     )
     return r0, c0, out.astype(np.float32)
 

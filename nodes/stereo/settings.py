@@ -43,6 +43,9 @@ class MatchParams:
     refine_radius: int = param(
         0, "> 0: then least squares on the images (refine_continuous)", unit="px"
     )
+    refine_min_texture: float = param(
+        1.0, "a window with less grey-level variance keeps the window-cost fit (grey levels^2)"
+    )
 
     @property
     def census_window(self) -> tuple[int, int]:

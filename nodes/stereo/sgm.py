@@ -442,7 +442,7 @@ def _match(left, right, n_disparities, min_disparity, params, workspace):
         refine_subpixel(disp, cost, min_disparity, p.subpixel_radius)
     del cost
     if p.refine_radius > 0:
-        refine_continuous(disp, left, right, p.refine_radius)
+        refine_continuous(disp, left, right, p.refine_radius, min_texture=p.refine_min_texture)
     if p.speckle_size > 0:
         remove_speckles(disp, p.speckle_size, p.speckle_range)
     return disp

@@ -120,7 +120,7 @@ def _cubic(row, xs):
 
 
 @nb.njit(cache=True, nogil=True)
-def _lk_refine(disp, L, R, r, iterations, max_shift, min_texture, out):
+def _lk_refine(disp, L, R, r, iterations, max_shift, min_texture, max_spread, out):
     """Gauss-Newton on (d, b) per pixel: L(y, x + j) ~ R(y, x + j - d) + b over the
     (2r+1)^2 window; results into ``out`` (a copy of disp: every window reads the start)."""
     h, w = disp.shape
@@ -132,13 +132,19 @@ def _lk_refine(disp, L, R, r, iterations, max_shift, min_texture, out):
                 continue
             s = 0.0
             ss = 0.0
+            lo = hi = d_init
             for i in range(-r, r + 1):
                 for j in range(-r, r + 1):
                     v = L[y + i, x + j]
                     s += v
                     ss += v * v
-            if ss / n - (s / n) ** 2 < min_texture:
-                continue  # too little texture: keep the cost-window estimate
+                    dn = disp[y + i, x + j]
+                    if not dn >= lo:  # NaN too: a hole or an edge in the window
+                        lo = -np.inf if np.isnan(dn) else dn
+                    if dn > hi:
+                        hi = dn
+            if ss / n - (s / n) ** 2 < min_texture or hi - lo > max_spread:
+                continue  # too little texture, or a disparity step: keep the start
             d = np.float64(d_init)
             b = 0.0
             ok = True
@@ -183,8 +189,9 @@ def refine_continuous(
     right: np.ndarray,
     radius: int = 1,
     iterations: int = 6,
-    max_shift: float = 1.0,
+    max_shift: float = 0.5,
     min_texture: float = 1.0,
+    max_spread: float = 1.0,
 ) -> np.ndarray:
     """Sub-pixel disparity by least squares on the images themselves, in place.
 
@@ -195,8 +202,9 @@ def refine_continuous(
     along its row by Keys' cubic convolution (the linear interpolant pulls the fit towards
     whole pixels). The window, not the Census cost's, is what the DEM's sharpness is then
     made of. A pixel whose window has a grey-level variance below ``min_texture`` (grey
-    levels^2), whose fit moves more than ``max_shift`` px from the start, reaches the image
-    ends or degenerates keeps the start.
+    levels^2) or whose start disparity spans more than ``max_spread`` px over the window (a
+    step: the window would mix two surfaces), whose fit moves more than ``max_shift`` px from
+    the start, reaches the image ends or degenerates keeps the start.
     """
     if disp.dtype != np.float32 or disp.ndim != 2:
         raise ValueError(f"refine_continuous: need disp (H, W) float32, got {disp.dtype}")
@@ -210,6 +218,16 @@ def refine_continuous(
     L = np.ascontiguousarray(left, np.float64)
     R = np.ascontiguousarray(right, np.float64)
     out = disp.copy()
-    _lk_refine(disp, L, R, int(radius), int(iterations), float(max_shift), float(min_texture), out)
+    _lk_refine(
+        disp,
+        L,
+        R,
+        int(radius),
+        int(iterations),
+        float(max_shift),
+        float(min_texture),
+        float(max_spread),
+        out,
+    )
     disp[:] = out
     return disp

@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -45,9 +46,17 @@ from nodes.stereo.rectify import rectify_pair  # noqa: E402
 from sim.scenario import Scenario  # noqa: E402
 
 
-def frames(sc: Scenario, cache: Path) -> dict:
-    """{(station, camera): (gray (h, w) uint8, R, C)} of every frame at its true pose."""
-    f = cache / f"frames_m{sc.model}_s{sc.seed}_{sc.scale}.npz"
+def gray_full(bayer: np.ndarray) -> np.ndarray:
+    """Full-resolution gray (H, W) uint8 of an RGGB mosaic: OpenCV's edge-aware demosaic
+    (its Bayer names follow the second row: RGGB is "BG")."""
+    return cv2.cvtColor(cv2.demosaicing(bayer, cv2.COLOR_BayerBG2BGR_EA), cv2.COLOR_BGR2GRAY)
+
+
+def frames(sc: Scenario, cache: Path, full: bool = False) -> dict:
+    """{(station, camera): (gray (h, w) uint8, R, C)} of every frame at its true pose: the
+    camera node's half-resolution gray, or with ``full`` ``gray_full``."""
+    tail = "_full" if full else ""
+    f = cache / f"frames_m{sc.model}_s{sc.seed}_{sc.scale}{tail}.npz"
     if f.is_file():
         z = np.load(f)
         out: dict = {}
@@ -60,7 +69,8 @@ def frames(sc: Scenario, cache: Path) -> dict:
     arrays: dict[str, Any] = {}
     for k, x in enumerate(sc.plan.stations):
         for cam in sc.rig.cameras:
-            g = bayer_to_gray_half(sc.render(cam.name, k)["bayer"])
+            bayer = sc.render(cam.name, k)["bayer"]
+            g = gray_full(bayer) if full else bayer_to_gray_half(bayer)
             R, C = sc.true_pose(k, cam.name, x)
             out[(k, cam.name)] = (g, R, C)
             key = f"{k}/{cam.name}"
@@ -84,13 +94,13 @@ def pairs(sc: Scenario, gaps=(1, 2)) -> list[tuple[str, int, int]]:
     ]
 
 
-def fuse(grid: DemGrid, maps, clips=(0.0,), min_cos: float = 0.0) -> list[np.ndarray]:
+def fuse(grid: DemGrid, maps, clips=(0.0,)) -> list[np.ndarray]:
     """The fusion node's reprojection, per-cell reduction and hole fill of (depth, K, R, C,
     valid): one DEM per ``clips`` value (0: the exact median; else the mean of the heights
     within clip MADs of it)."""
     acc = MedianAccumulator(grid)
     for depth, K, R, C, valid in maps:
-        acc.add_window(*ortho_heights(depth, K, R, C, grid, valid, min_cos=min_cos))
+        acc.add_window(*ortho_heights(depth, K, R, C, grid, valid))
     return [acc.fused(c).height for c in clips]
 
 
@@ -115,8 +125,8 @@ def score(
     }
 
 
-def fusion_label(clip: float, min_cos: float) -> str:
-    return (f", clip {clip:g}" if clip else "") + (f", min_cos {min_cos:g}" if min_cos else "")
+def fusion_label(clip: float) -> str:
+    return f", clip {clip:g}" if clip else ""
 
 
 def parse_variant(text: str) -> dict:
@@ -146,15 +156,21 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--clips", type=float, nargs="*", default=[0.0], help="fusion: 0 median, k clipped mean"
     )
-    ap.add_argument("--min-cos", type=float, default=0.0, help="fusion: grazing triangles")
+    ap.add_argument(
+        "--full",
+        action="store_true",
+        help="match full-resolution gray (edge-aware demosaic) into a DEM of half the cell",
+    )
     a = ap.parse_args(argv)
     sc = Scenario(model=a.model, seed=a.seed, scale=a.scale)
-    grid = DemGrid.from_dict(sc.plan.dem_grid)
     g = sc.plan.dem_grid
-    truth = Raster(sc.truth_dem(), g.x0, g.y_top, g.res, "bin")
+    if a.full:
+        g = g._replace(res=g.res / 2, rows=2 * g.rows, cols=2 * g.cols)
+    grid = DemGrid.from_dict(g)
+    truth = Raster(sc.truth_dem(g), g.x0, g.y_top, g.res, "bin")
     feats = sc.terrain.features
     t0 = time.perf_counter()
-    fr = frames(sc, a.cache)
+    fr = frames(sc, a.cache, a.full)
     print(
         f"model {a.model} seed {a.seed} {a.scale}: {len(fr)} frames "
         f"({time.perf_counter() - t0:.0f} s), {len(pairs(sc))} pairs",
@@ -163,17 +179,20 @@ def main(argv=None) -> int:
     zr = (sc.plan.nominal_height - sc.plan.relief, sc.plan.nominal_height + sc.plan.relief)
     rows = [score("truth", truth.data, truth, feats)]
     defaults = {k: v.default for k, v in STEREO_PARAMS.items()}
-    cam_of = {c.name: c for c in sc.rig.cameras}
+    if a.full:  # the same search in twice the pixels
+        defaults["margin_px"] *= 2
+        defaults["max_disparities"] *= 2
+    cam_of = {c.name: c if a.full else c.half() for c in sc.rig.cameras}
     if not a.skip_true:
         maps = []
         for cam, sa, sb in pairs(sc):
-            h = cam_of[cam].half()
+            h = cam_of[cam]
             (_, Rl, Cl), (_, Rr, Cr) = fr[(sa, cam)], fr[(sb, cam)]
             rect = rectify_pair(h.K, h.dist, Rl, Cl, Rr, Cr, (h.width, h.height))
             d = sc.true_depth(rect.K, np.zeros(5), rect.R, rect.C_left, h.width, h.height)
             maps.append((d, rect.K, rect.R, rect.C_left, np.isfinite(d)))
-        for c, hgt in zip(a.clips, fuse(grid, maps, a.clips, a.min_cos), strict=True):
-            rows.append(score(f"true depth{fusion_label(c, a.min_cos)}", hgt, truth, feats))
+        for c, hgt in zip(a.clips, fuse(grid, maps, a.clips), strict=True):
+            rows.append(score(f"true depth{fusion_label(c)}", hgt, truth, feats))
     print_rows(rows, header=True)
     for label, over in [("sgm (stereo node defaults)", {})] + [
         (v, parse_variant(v)) for v in a.variants
@@ -183,7 +202,7 @@ def main(argv=None) -> int:
         maps, secs = [], 0.0
         ws: dict = {}
         for i, (cam, sa, sb) in enumerate(pairs(sc, gaps)):
-            h = cam_of[cam].half()
+            h = cam_of[cam]
             (gl, Rl, Cl), (gr, Rr, Cr) = fr[(sa, cam)], fr[(sb, cam)]
             margin, most = defaults["margin_px"], defaults["max_disparities"]
             args = (gl, gr, h.K, h.dist, Rl, Cl, Rr, Cr, zr, mp, margin, most, ws)
@@ -193,8 +212,8 @@ def main(argv=None) -> int:
             ar = match_pair(*args).arrays
             secs += time.process_time() - t1
             maps.append((ar["depth"], ar["K"], ar["R"], ar["C"], ar["valid"]))
-        for c, hgt in zip(a.clips, fuse(grid, maps, a.clips, a.min_cos), strict=True):
-            rows.append(score(label + fusion_label(c, a.min_cos), hgt, truth, feats, secs))
+        for c, hgt in zip(a.clips, fuse(grid, maps, a.clips), strict=True):
+            rows.append(score(label + fusion_label(c), hgt, truth, feats, secs))
             print_rows(rows[-1:])
     print("\nall rows:")
     print_rows(rows, header=True)

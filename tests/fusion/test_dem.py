@@ -136,3 +136,18 @@ def test_occlusion_edges_are_not_bridged():
     coarse = S.beam_views(BX, BY, 40, 30, 250.0, 1.5)[0]
     r0, c0, win = ortho_heights(S.true_depth(terrain, coarse), coarse.K, coarse.R, coarse.C, grid)
     assert np.isfinite(win[5:-5, 5:-5]).all()
+
+
+def test_clipped_mean_leaves_out_the_inconsistent_views():
+    grid = DemGrid(0, 1, 1.0, 1, 2)
+    acc = MedianAccumulator(grid)
+    good = np.repeat(np.linspace(-1e-3, 1e-3, 9, dtype=np.float32)[:, None], 2, axis=1)
+    for k in range(9):
+        acc.add_window(0, 0, good[k : k + 1])
+    for _ in range(3):  # three views of a hidden surface, 2 cm above
+        acc.add_window(0, 0, np.array([[0.02, np.nan]], np.float32))
+    med, _, _ = acc.reduce()
+    est, _, count = acc.reduce(clip=3.0)
+    assert count.tolist() == [[12, 9]]
+    np.testing.assert_allclose(est[0], good.mean(axis=0), atol=1e-6)  # the outliers left out
+    assert abs(med[0, 0] - est[0, 0]) > 1e-5  # the median moved by them, the mean not
