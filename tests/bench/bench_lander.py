@@ -7,7 +7,8 @@
 Tile set: the LOLA Kepler DEM (48 m) + a 4 km 10 m base + a ``--site-m`` site at 0.3 m
 (2000 m: 6667 x 6667 samples, the 2 km tile of the issue), built once into
 out/bench/lander_tiles_<site>. Prints tables; writes out/bench/lander_strip.png (frames from
-20 km to touchdown with and without the site, like the paper's fig. 6).
+20 km to touchdown with and without the site, like the paper's fig. 6; ``--only-strip``:
+only that).
 
 Reference: open3d's RaycastingScene (Embree BVH) on a triangle mesh of the site tile,
 primary rays only and primary + shadow rays, for the same camera; the ratio is printed.
@@ -26,6 +27,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import IO
 
 ROOT = Path(__file__).resolve().parents[2]
 # a worker of --baseline imports the renderer of another checkout
@@ -78,17 +80,17 @@ def memory_child(idx: str, size: int) -> None:
 
 
 def percentile_table(rows: list[tuple], head: tuple) -> None:
-    w = [max(len(str(x)) for x in col) for col in zip(head, *rows)]
-    print("  ".join(str(h).ljust(n) for h, n in zip(head, w)))
+    w = [max(len(str(x)) for x in col) for col in zip(head, *rows, strict=True)]
+    print("  ".join(str(h).ljust(n) for h, n in zip(head, w, strict=True)))
     for r in rows:
-        print("  ".join(str(x).ljust(n) for x, n in zip(r, w)))
+        print("  ".join(str(x).ljust(n) for x, n in zip(r, w, strict=True)))
 
 
 def site_mesh(s, max_side: int):
     """open3d triangle mesh of the site layer (level 0), decimated to <= max_side samples."""
     import open3d as o3d
 
-    i = [k for k, L in enumerate(s.layers) if L.priority == max(l.priority for l in s.layers)][0]
+    i = [k for k, L in enumerate(s.layers) if L.priority == max(M.priority for M in s.layers)][0]
     L = s.layers[i]
     h = s.level_view(s.hflat, i, 0)
     step = max(1, int(np.ceil(max(h.shape) / max_side)))
@@ -135,10 +137,11 @@ def bench_open3d(s, cam, pose, ours_s: float) -> None:
     t = time.perf_counter()
     scene.test_occlusions(srays)
     shadow = time.perf_counter() - t
+    full_tri = 2 * (s.layers[0].height.shape[0] - 1) * (s.layers[0].height.shape[1] - 1)
     print(
         f"\nreference: open3d RaycastingScene, site tile meshed every {step} samples "
         f"({n_tri / 1e6:.1f} M triangles, BVH build {build_s:.1f} s; the full 0.3 m tile "
-        f"would be {2 * (s.layers[0].height.shape[0] - 1) * (s.layers[0].height.shape[1] - 1) / 1e6:.0f} M)"
+        f"would be {full_tri / 1e6:.0f} M)"
     )
     percentile_table(
         [
@@ -191,9 +194,15 @@ def render_worker(idx: str, size: int, n: int) -> None:
         )
 
 
+def _pipes(p: subprocess.Popen[str]) -> tuple[IO[str], IO[str]]:
+    """(stdin, stdout) of a worker started with both piped."""
+    assert p.stdin is not None and p.stdout is not None
+    return p.stdin, p.stdout
+
+
 def bench_baseline(idx: Path, base: Path, n: int, size: int, rounds: int = 2) -> None:
     """Interleaved timing of the renderer of checkout ``base`` (before) and this one (after)."""
-    workers = {}
+    workers: dict[str, subprocess.Popen[str]] = {}
     for name, root in (("before", base), ("after", ROOT)):
         env = dict(
             os.environ,
@@ -210,19 +219,19 @@ def bench_baseline(idx: Path, base: Path, n: int, size: int, rounds: int = 2) ->
         )
     try:
         for w in workers.values():
-            assert json.loads(w.stdout.readline()).get("ready")
-        res = {k: [[] for _ in range(n)] for k in workers}
+            assert json.loads(_pipes(w)[1].readline()).get("ready")
+        res: dict[str, list[list[dict]]] = {k: [[] for _ in range(n)] for k in workers}
         for rnd in range(rounds):
             for k in range(n):
                 order = ("before", "after") if (k + rnd) % 2 == 0 else ("after", "before")
                 for name in order:
-                    w = workers[name]
-                    w.stdin.write(f"{k}\n")
-                    w.stdin.flush()
-                    res[name][k].append(json.loads(w.stdout.readline()))
+                    inp, out = _pipes(workers[name])
+                    inp.write(f"{k}\n")
+                    inp.flush()
+                    res[name][k].append(json.loads(out.readline()))
     finally:
         for w in workers.values():
-            w.stdin.close()
+            _pipes(w)[0].close()
             w.wait(60)
     rev = subprocess.run(
         ["git", "-C", str(base), "log", "-1", "--format=%h %s"], capture_output=True, text=True
@@ -263,20 +272,20 @@ def bench_baseline(idx: Path, base: Path, n: int, size: int, rounds: int = 2) ->
             "after steps/ray",
         ),
     )
-    rows = []
-    for k in ("before", "after"):
-        w = wall[k].ravel()
-        rows.append(
+    totals = []
+    for name in ("before", "after"):
+        wv = wall[name].ravel()
+        totals.append(
             (
-                k,
-                f"{np.percentile(w, 50):.0f}",
-                f"{np.percentile(w, 99):.0f}",
-                f"{w.max():.0f}",
-                f"{1e3 / w.mean():.2f}",
-                f"{cpu[k].mean():.0f}",
+                name,
+                f"{np.percentile(wv, 50):.0f}",
+                f"{np.percentile(wv, 99):.0f}",
+                f"{wv.max():.0f}",
+                f"{1e3 / wv.mean():.2f}",
+                f"{cpu[name].mean():.0f}",
             )
         )
-    percentile_table(rows, ("all renders", "p50 ms", "p99 ms", "max ms", "fps", "mean cpu ms"))
+    percentile_table(totals, ("all renders", "p50 ms", "p99 ms", "max ms", "fps", "mean cpu ms"))
     print(
         f"after / before: mean wall {wall['after'].mean() / wall['before'].mean():.2f}, "
         f"mean cpu {cpu['after'].mean() / cpu['before'].mean():.2f}, "
@@ -349,8 +358,11 @@ def bench_hil(idx: Path, n: int, size: int, nice: int = 0) -> None:
         site = np.array([s_site["x"], s_site["y"], s_site["z"]])
         poses = descent(site, n)
         client.request(poses[0].t, poses[0].R, poses[0].C, timeout=600)  # loading, compiling
-        lat, render, alt = [], [], []
-        lat_o, render_o = [], []
+        lat: list[float] = []
+        render: list[float] = []
+        alt: list[float] = []
+        lat_o: list[float] = []
+        render_o: list[float] = []
         for rnd in range(2):  # the descent twice: 2 n requests
             for q in poses:
                 for c, lt, rd in ((client, lat, render), (opn, lat_o, render_o))[
@@ -366,10 +378,10 @@ def bench_hil(idx: Path, n: int, size: int, nice: int = 0) -> None:
     finally:
         p.terminate()
         p.wait(30)
-    lat, render = np.array(lat) * 1e3, np.array(render) * 1e3
-    over = lat - render
-    lat_o, render_o = np.array(lat_o) * 1e3, np.array(render_o) * 1e3
-    over_o = lat_o - render_o
+    lat_ms, render_ms = np.array(lat) * 1e3, np.array(render) * 1e3
+    over = lat_ms - render_ms
+    lat_o_ms, render_o_ms = np.array(lat_o) * 1e3, np.array(render_o) * 1e3
+    over_o = lat_o_ms - render_o_ms
     print(
         f"\nHIL over the service API ({2 * n} requests: the descent's {n} poses twice, "
         f"{size}x{size}, image + range in the reply; node at nice {nice}; load average "
@@ -379,16 +391,16 @@ def bench_hil(idx: Path, n: int, size: int, nice: int = 0) -> None:
         [
             (
                 "request -> image",
-                f"{np.percentile(lat, 50):.0f}",
-                f"{np.percentile(lat, 99):.0f}",
-                f"{lat.max():.0f}",
-                f"{1e3 / lat.mean():.2f}",
+                f"{np.percentile(lat_ms, 50):.0f}",
+                f"{np.percentile(lat_ms, 99):.0f}",
+                f"{lat_ms.max():.0f}",
+                f"{1e3 / lat_ms.mean():.2f}",
             ),
             (
                 "  of which rendering",
-                f"{np.percentile(render, 50):.0f}",
-                f"{np.percentile(render, 99):.0f}",
-                f"{render.max():.0f}",
+                f"{np.percentile(render_ms, 50):.0f}",
+                f"{np.percentile(render_ms, 99):.0f}",
+                f"{render_ms.max():.0f}",
                 "",
             ),
             (
@@ -400,10 +412,10 @@ def bench_hil(idx: Path, n: int, size: int, nice: int = 0) -> None:
             ),
             (
                 "open protocol (tcp, msgpack): request -> image",
-                f"{np.percentile(lat_o, 50):.0f}",
-                f"{np.percentile(lat_o, 99):.0f}",
-                f"{lat_o.max():.0f}",
-                f"{1e3 / lat_o.mean():.2f}",
+                f"{np.percentile(lat_o_ms, 50):.0f}",
+                f"{np.percentile(lat_o_ms, 99):.0f}",
+                f"{lat_o_ms.max():.0f}",
+                f"{1e3 / lat_o_ms.mean():.2f}",
             ),
             (
                 "  the rest (parse, pack, tcp, unpack)",
@@ -416,21 +428,55 @@ def bench_hil(idx: Path, n: int, size: int, nice: int = 0) -> None:
         ("", "p50 ms", "p99 ms", "max ms", "requests/s"),
     )
     print(
-        f"open protocol / service, the same poses in turn: p50 x{np.percentile(lat_o, 50) / np.percentile(lat, 50):.2f}, "
-        f"p99 x{np.percentile(lat_o, 99) / np.percentile(lat, 99):.2f}; the rest beside rendering "
+        "open protocol / service, the same poses in turn: "
+        f"p50 x{np.percentile(lat_o_ms, 50) / np.percentile(lat_ms, 50):.2f}, "
+        f"p99 x{np.percentile(lat_o_ms, 99) / np.percentile(lat_ms, 99):.2f}; "
+        "the rest beside rendering "
         f"{np.median(over_o):.1f} vs {np.median(over):.1f} ms"
     )
-    slow = np.argsort(lat)[::-1][:4]
+    slow = np.argsort(lat_ms)[::-1][:4]
     print(
         "slowest requests: "
         + "; ".join(
-            f"{alt[i]:.0f} m: {lat[i]:.0f} ms (render {render[i]:.0f}, rest {over[i]:.1f})"
+            f"{alt[i]:.0f} m: {lat_ms[i]:.0f} ms (render {render_ms[i]:.0f}, rest {over[i]:.1f})"
             for i in slow
         )
     )
-    med = {a: np.median(render[np.array(alt) == a]) for a in sorted(set(alt))}
-    a_max = max(med, key=med.get)
+    med = {a: np.median(render_ms[np.array(alt) == a]) for a in sorted(set(alt))}
+    a_max = max(med, key=lambda k: med[k])
     print(f"slowest pose by its median render: {a_max:.0f} m altitude, {med[a_max]:.0f} ms")
+
+
+DETAIL = {"size_m": 120.0, "factor": 4, "seed": 0}  # the README's detail_m=120
+
+
+def fig6_strip(idx: Path, site: np.ndarray) -> Path:
+    """The fig. 6 strip, 20 km to touchdown, with the site (and procedural detail at
+    touchdown) and without it, heights smoothed below their quantisation step as the node
+    renders them (``dequantise``): out/bench/lander_strip.png."""
+    s1 = load_scene(idx, *SUN, dequantise=True, detail=DETAIL)
+    s0 = load_scene(idx, *SUN, max_priority=1, dequantise=True)
+    r1 = Renderer(s1, PinholeCamera.from_fov(512, 512, 50.0), exposure="auto")
+    r0 = Renderer(s0, PinholeCamera.from_fov(512, 512, 50.0), exposure="auto")
+    pick = descent(site, 9)[0::2]
+    labs = [f"{q.altitude_m:.0f} m" for q in pick]
+    strip_img = strip(
+        [
+            [r1.render(q.R, q.C, q.t).image for q in pick],
+            [r0.render(q.R, q.C, q.t).image for q in pick],
+        ],
+        [
+            [lab + " site + detail" for lab in labs],
+            [lab + " base only" for lab in labs],
+        ],
+    )
+    path = OUT / "lander_strip.png"
+    cv2.imwrite(str(path), strip_img)
+    print(
+        f"\nstrip: {path} (top: with the 0.3 m site and {DETAIL['size_m']:g} m of detail at "
+        "touchdown, bottom: without the site; heights dequantised)"
+    )
+    return path
 
 
 def main() -> int:
@@ -446,6 +492,7 @@ def main() -> int:
         help="checkout of an earlier revision to compare with, pose by pose",
     )
     ap.add_argument("--only-hil", action="store_true", help="only the HIL latency tables")
+    ap.add_argument("--only-strip", action="store_true", help="only the fig. 6 strip")
     a = ap.parse_args()
     if os.environ.get("_BENCH_LANDER_CHILD"):
         memory_child(os.environ["_BENCH_LANDER_CHILD"], a.size)
@@ -459,6 +506,10 @@ def main() -> int:
         "(the machine is shared: wall-clock figures include the other users)"
     )
     idx = tileset(a.site_m)
+    if a.only_strip:
+        doc = json.loads(idx.read_text())["site"]
+        fig6_strip(idx, np.array([doc["x"], doc["y"], doc["z"]]))
+        return 0
     if a.only_hil:
         bench_hil(idx, a.hil, a.size)
         if hil_nice() and os.geteuid() == 0:
@@ -474,9 +525,8 @@ def main() -> int:
         check=True,
     )
     mem = json.loads(out.stdout.strip().splitlines()[-1])
-    print(
-        f"\nmemory, full tile set ({', '.join(f'{n} {r:g} m {s[0]}x{s[1]}' for n, r, s in mem['layers'])}):"
-    )
+    layers = ", ".join(f"{n} {r:g} m {sh[0]}x{sh[1]}" for n, r, sh in mem["layers"])
+    print(f"\nmemory, full tile set ({layers}):")
     percentile_table(
         [
             (
@@ -522,29 +572,15 @@ def main() -> int:
         )
     print(f"\nframes {a.size}x{a.size}, 50 deg, with shadows (horizon maps), lunar-Lambert, noise:")
     percentile_table(rows, ("altitude m", "wall ms", "cpu ms", "steps/ray", "seen"))
-    wall = np.array(times)
+    walls = np.array(times)
     print(
-        f"mean {1 / wall.mean():.2f} fps wall-clock; cpu-bound estimate on 2 idle cores "
+        f"mean {1 / walls.mean():.2f} fps wall-clock; cpu-bound estimate on 2 idle cores "
         f"{2 / (np.mean([float(x[2]) for x in rows]) / 1e3):.2f} fps"
     )
     mid = poses[len(poses) // 2]
-    bench_open3d(s, cam, mid, float(np.median(wall)))
+    bench_open3d(s, cam, mid, float(np.median(walls)))
 
-    # the fig. 6 strip: with and without the site
-    s0 = load_scene(idx, *SUN, max_priority=1)
-    r0 = Renderer(s0, PinholeCamera.from_fov(512, 512, 50.0), exposure="auto")
-    r1 = Renderer(s, PinholeCamera.from_fov(512, 512, 50.0), exposure="auto")
-    pick = descent(site, 9)[0::2]
-    labs = [f"{q.altitude_m:.0f} m" for q in pick]
-    strip_img = strip(
-        [
-            [r1.render(q.R, q.C, q.t).image for q in pick],
-            [r0.render(q.R, q.C, q.t).image for q in pick],
-        ],
-        [[lab + " with site" for lab in labs], [lab + " base only" for lab in labs]],
-    )
-    cv2.imwrite(str(OUT / "lander_strip.png"), strip_img)
-    print(f"\nstrip: {OUT / 'lander_strip.png'} (top: with the 0.3 m site, bottom: without)")
+    fig6_strip(idx, site)
 
     bench_hil(idx, a.hil, a.size)
     nice = hil_nice()
