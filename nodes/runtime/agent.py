@@ -169,7 +169,8 @@ class Agent:
             self.chan.send({"op": "out", "name": name, "line": raw.decode(errors="replace")})
         p.stdout.close()
         rc = p.wait()
-        self.chan.send({"op": "exit", "name": name, "rc": rc})
+        # stopped because the launcher went silent: not the node's own end (it runs again)
+        self.chan.send({"op": "exit", "name": name, "rc": rc, "lost": self.done.is_set()})
 
     def _mirror_loop(self) -> None:
         next_ping = 0.0

@@ -52,7 +52,8 @@ from typing import IO, Any
 from . import registry, watchdog
 
 PING_S = 1.0  # each side says it is there this often
-LOST_AFTER_S = 6.0  # silence after which the other side is taken as gone
+LOST_AFTER_S = 15.0  # silence after which the other side is taken as gone (a loaded host's
+# threads can wait seconds for the CPU: shorter, and a busy run is taken for a lost one)
 HOST_KEYS = {"address", "user", "checkout", "python", "identity", "ssh", "sync"}
 ADDRESS_MARK = "@HOST_ADDRESS@"  # in a node's --bind: the address of the host it runs on
 PYTHON_MARK = "@PYTHON@"  # a command's python: the host's (its checkout's .venv)
@@ -473,7 +474,7 @@ class RemoteHost:
             if op == "out" and msg.get("name") in self.procs:
                 self.procs[msg["name"]]._line(str(msg.get("line", "")))
             elif op == "exit" and msg.get("name") in self.procs:
-                self.procs[msg["name"]]._ended(int(msg.get("rc", 1)))
+                self.procs[msg["name"]]._ended(int(msg.get("rc", 1)), bool(msg.get("lost")))
             elif op in ("reg", "unreg"):
                 self.mirror.apply(msg, self.spec.name)
             elif op in ("ready", "started", "failed", "error"):

@@ -11,7 +11,6 @@ import json
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -19,8 +18,8 @@ import psutil
 import pytest
 
 from . import rig as rigmod
+from .launching import LaunchOnA, hosts_table
 
-REGOLAB = str(Path(sys.executable).with_name("regolab"))
 STOP_TIMEOUT = (3.0, 2.0)
 N = 20
 
@@ -28,14 +27,9 @@ pytestmark = pytest.mark.timeout(180)
 
 
 def launch_file(two_hosts, folder: Path) -> Path:
-    b = two_hosts.host_table()
     text = f"""
 stop_timeout = {list(STOP_TIMEOUT)}
-[hosts.b]
-address = "{b["address"]}"
-user = "{b["user"]}"
-checkout = "{b["checkout"]}"
-ssh = {json.dumps(b["ssh"])}
+{hosts_table(two_hosts)}
 
 [[node]]
 name = "listener_b"
@@ -68,61 +62,15 @@ outputs = {{out = "talk/a"}}
     return path
 
 
-class Launch:
-    def __init__(self, two_hosts, folder: Path):
-        self.rig = two_hosts.rig
-        self.run_dir = folder / "run"
-        self.proc = subprocess.Popen(
-            self.rig.in_a(
-                [
-                    REGOLAB,
-                    "launch",
-                    str(launch_file(two_hosts, folder)),
-                    "--run-dir",
-                    str(self.run_dir),
-                ]
-            ),
-            cwd=folder,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        self.lines: list[str] = []
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.lines.append(line.rstrip())
-
-    def wait_for(self, text: str, timeout: float) -> str:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            for line in list(self.lines):
-                if text in line:
-                    return line
-            if self.proc.poll() is not None:
-                break
-            time.sleep(0.1)
-        raise AssertionError(f"no {text!r} in {timeout} s:\n" + "\n".join(self.lines[-30:]))
-
-    def regolab(self, *args: str, timeout: float = 30) -> subprocess.CompletedProcess:
-        """``regolab --run-dir RUN ARGS`` on host A."""
-        argv = [REGOLAB, "--run-dir", str(self.run_dir), *args]
-        return subprocess.run(self.rig.in_a(argv), capture_output=True, text=True, timeout=timeout)
-
-
 @pytest.fixture(scope="module")
 def running(two_hosts, tmp_path_factory):
     folder = tmp_path_factory.mktemp("launch_hosts")
-    run = Launch(two_hosts, folder)
+    run = LaunchOnA(two_hosts, launch_file(two_hosts, folder), folder)
     try:
         run.wait_for("all 4 process(es) up", 90)
         yield run, folder
     finally:
-        if run.proc.poll() is None:
-            run.proc.kill()
-        run.proc.wait(30)
+        run.close()
 
 
 def received(path: Path) -> list[dict]:
