@@ -74,6 +74,9 @@ PARAMS = {
         list, [], "descent: per frame truth/NNNNN.npz of these (truth.py)", choices=LAYERS
     ),
     "features": Param(str, "", "truth/features.json (bin frame): stones in the hazard layer"),
+    "navigation_frames": Param(
+        int, 0, "descent: then the navigation check over this many frames (0 = off)"
+    ),
     "service": Param(str, "lander_camera/render", "name of the render service (mode hil)"),
     "hil_endpoint": Param(str, "", "mode hil: the open protocol (PROTOCOL.md) bound here"),
     "frame": Param(
@@ -329,6 +332,39 @@ def serve_open(sock, hil, images, log) -> None:
         publish(images, hil, f, frame)
 
 
+def navigation_check(p: dict, renderer, index_path: str, log) -> None:
+    """After a descent of a run's tiles: the same descent on the fused and on the true site
+    (``navigation.evaluate_run``) into the run's navigation.json, for its report; skipped,
+    with a warning, when the run has no truth or DEM (tiles of another origin)."""
+    from nodes.lander_camera.navigation import evaluate_run
+    from nodes.lib.run_folder import RunFolder
+
+    run = RunFolder(Path(index_path).parent.parent)  # <run>/tiles/index.json
+    missing = [
+        str(f) for f in (run.dem_raster("pel_dem"), run.truth_height) if not Path(f).is_file()
+    ]
+    if missing:
+        log.warning("navigation check skipped: %s not found", ", ".join(missing))
+        return
+    t0 = time.monotonic()
+    size = min(512, p["width"], p["height"])
+    try:
+        res = evaluate_run(
+            run.root, frames=p["navigation_frames"], size=size, fused_scene=renderer.scene
+        )
+    except (ValueError, OSError, RasterError, SceneError) as e:
+        log.error("navigation check: %s", e)
+        return
+    log.info(
+        "navigation check (%d frames, %d px, %.0f s): fused / truth %s; worst %.1f %%",
+        p["navigation_frames"],
+        size,
+        time.monotonic() - t0,
+        ", ".join(f"{k} {v:.2f}" for k, v in res["ratio"].items() if v is not None),
+        res["worst_deviation_pct"] if res["worst_deviation_pct"] is not None else float("nan"),
+    )
+
+
 def record_failure(index: str, e: Exception) -> None:
     """A tile set that cannot be loaded, in ``$REGOLAB_OUT/failures/`` for the report."""
     import os
@@ -351,6 +387,7 @@ def main(argv=None) -> int:
     images = node.output("images")
     events = node.output("events")
     renderer = None
+    index_path = p["index"]
     started = False
     if p["index"]:
         if not Path(p["index"]).is_file():
@@ -395,7 +432,8 @@ def main(argv=None) -> int:
                     break
                 time.sleep(0.2)
             try:
-                renderer = make_renderer(p, ev.msg.fields["index_path"], node.log)
+                index_path = ev.msg.fields["index_path"]
+                renderer = make_renderer(p, index_path, node.log)
                 if p["frame"] != "site_enu":
                     _ = renderer.scene.site_frame
             except (SceneError, RasterError, ValueError) as e:
@@ -433,6 +471,8 @@ def main(argv=None) -> int:
         if go:
             started = True
             n = run_descent(node, renderer, images)
+            if p["navigation_frames"] > 0:
+                navigation_check(p, renderer, index_path, node.log)
             events.send("pass_complete", {"pass_id": "descent", "n_items": n, "what": "descent"})
             node.log.info("descent written: %d frames in %s", n, p["out_dir"])
             if p["exit_when_done"]:

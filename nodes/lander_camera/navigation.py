@@ -3,14 +3,17 @@ poses and sun, rendered (a) from a run's tiles (the fused site) and (b) from the
 with the simulation's true terrain in the site; feature tracking and a simple visual
 odometry on both, and their figures side by side.
 
-    python -m nodes.lander_camera.navigation RUN_DIR [--out DIR] [--frames 30] [--size 512] [--h0 400]
+    python -m nodes.lander_camera.navigation RUN_DIR [--out DIR] [--frames 30] [--size 512]
+        [--h0 400]
 
-writes navigation.json (in --out, default RUN_DIR): per tile set (``fused``, ``truth``) the KLT track count
-(features alive after every frame, summed), mean track length (frames), ORB matches per
-frame pair (ratio test and RANSAC inliers), and the odometry (essential matrix between
-consecutive frames, scale from the true step): rotation error per step (deg), translation
-direction error per step (deg), and the drift: the end position's error over the path
-length (%); and ``ratio`` = fused / truth of each figure (the target: within 10 %).
+writes navigation.json (in --out, default RUN_DIR): per tile set (``fused``, ``truth``)
+the KLT track count (features alive after every frame, summed), mean track length
+(frames), ORB matches per frame pair (ratio test and RANSAC inliers), and the odometry
+(essential matrix between consecutive frames, scale from the true step): rotation error
+per step (deg), translation direction error per step (deg), and the drift: the end
+position's error over the path length (%); and ``ratio`` = fused / truth of each figure,
+``worst_deviation_pct`` the largest |ratio - 1| (the target: within 10 %). The run's
+report (``nodes.report.build``) shows it.
 
 The true site: inside the fused DEM's footprint the site tile's heights get scale x
 (truth - fused) of the run's ``truth/height.tif`` and ``dem/pel_dem.tif`` (the same bin grid),
@@ -91,20 +94,22 @@ def klt_tracks(frames: list[np.ndarray], max_corners: int = 400) -> dict:
     """KLT (pyramidal Lucas-Kanade, forward-backward checked to 1 px) through the frames,
     new corners added where tracks were lost: (``matches`` per pair: (pts_a, pts_b)),
     ``alive`` per step, ``mean_length`` of the finished tracks (frames)."""
-    lk = dict(
-        winSize=(21, 21),
-        maxLevel=4,
-        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01),
-    )
+    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+
+    def lk(a, b, p):
+        return cv2.calcOpticalFlowPyrLK(
+            a, b, p, None, winSize=(21, 21), maxLevel=4, criteria=criteria
+        )
+
     g = [cv2.normalize(f, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8) for f in frames]
     pts = cv2.goodFeaturesToTrack(g[0], max_corners, 0.01, 7)
     pts = np.zeros((0, 1, 2), np.float32) if pts is None else pts
     age = np.ones(len(pts))
     lengths, alive, matches = [], [], []
-    for a, b in zip(g, g[1:]):
+    for a, b in zip(g[:-1], g[1:], strict=True):
         if len(pts):
-            nxt, st, _ = cv2.calcOpticalFlowPyrLK(a, b, pts, None, **lk)
-            back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, nxt, None, **lk)
+            nxt, st, _ = lk(a, b, pts)
+            back, st2, _ = lk(b, a, nxt)
             good = (
                 (st.ravel() == 1)
                 & (st2.ravel() == 1)
@@ -134,12 +139,12 @@ def klt_tracks(frames: list[np.ndarray], max_corners: int = 400) -> dict:
 
 def orb_matches(frames: list[np.ndarray], K: np.ndarray) -> list[int]:
     """ORB matches per consecutive pair: Lowe's ratio 0.8, then the essential-matrix inliers."""
-    orb = cv2.ORB_create(1000)
+    orb = cv2.ORB.create(1000)
     bf = cv2.BFMatcher(cv2.NORM_HAMMING)
     g = [cv2.normalize(f, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8) for f in frames]
     feats = [orb.detectAndCompute(x, None) for x in g]
     out = []
-    for (ka, da), (kb, db) in zip(feats, feats[1:]):
+    for (ka, da), (kb, db) in zip(feats[:-1], feats[1:], strict=True):
         if da is None or db is None or len(ka) < 8 or len(kb) < 8:
             out.append(0)
             continue
@@ -151,8 +156,8 @@ def orb_matches(frames: list[np.ndarray], K: np.ndarray) -> list[int]:
         if len(good) < 8:
             out.append(len(good))
             continue
-        pa = np.float32([ka[m.queryIdx].pt for m in good])
-        pb = np.float32([kb[m.trainIdx].pt for m in good])
+        pa = np.array([ka[m.queryIdx].pt for m in good], np.float32)
+        pb = np.array([kb[m.trainIdx].pt for m in good], np.float32)
         try:
             _, inl = cv2.findEssentialMat(pa, pb, K, cv2.RANSAC, 0.999, 1.0)
         except cv2.error:  # degenerate points (a flat, featureless frame)
@@ -168,7 +173,7 @@ def odometry(matches, K: np.ndarray, poses) -> dict:
     C_est = np.asarray(poses[0].C, float).copy()
     R_est = np.asarray(poses[0].R, float).copy()
     path = 0.0
-    for (pa, pb), qa, qb in zip(matches, poses, poses[1:]):
+    for (pa, pb), qa, qb in zip(matches, poses[:-1], poses[1:], strict=True):
         R_rel_true = qb.R @ qa.R.T
         step = np.asarray(qb.C, float) - np.asarray(qa.C, float)
         path += float(np.linalg.norm(step))
@@ -208,6 +213,8 @@ def odometry(matches, K: np.ndarray, poses) -> dict:
 
 
 def evaluate(frames: list[np.ndarray], K: np.ndarray, poses) -> dict:
+    """The figures of one rendering of a descent (``FIGURES``) and ``klt_alive``, the KLT
+    tracks alive after each frame pair."""
     tr = klt_tracks(frames)
     orb = orb_matches(frames, K)
     vo = odometry(tr["matches"], K, poses)
@@ -216,15 +223,141 @@ def evaluate(frames: list[np.ndarray], K: np.ndarray, poses) -> dict:
         "klt_mean_length": tr["mean_length"],
         "orb_matches_mean": float(np.mean(orb)),
         **vo,
+        "klt_alive": [int(x) for x in tr["alive"]],
     }
 
 
-def main(argv=None) -> int:
+NAVIGATION_JSON = "navigation.json"  # in the run folder, beside report.json
+# the figures compared between the fused site and the truth (the target: within 10 %)
+FIGURES = (
+    "klt_tracks",
+    "klt_mean_length",
+    "orb_matches_mean",
+    "rotation_err_deg_median",
+    "direction_err_deg_median",
+    "end_position_drift_pct",
+)
+TARGET_PCT = 10.0
+
+
+def compare(fused: dict, truth: dict) -> dict:
+    """``ratio`` fused / truth of each of ``FIGURES`` (1 where both are 0, None where only
+    the truth's is) and ``worst_deviation_pct``, the largest |ratio - 1| in per cent (None
+    if no ratio)."""
+    ratio = {
+        k: (fused[k] / truth[k] if truth[k] else (1.0 if fused[k] == 0 else None)) for k in FIGURES
+    }
+    dev = [abs(r - 1.0) * 100.0 for r in ratio.values() if r is not None]
+    return {
+        "ratio": ratio,
+        "worst_deviation_pct": max(dev) if dev else None,
+        "target_pct": TARGET_PCT,
+    }
+
+
+def evaluate_run(
+    run: Path,
+    dest: Path | None = None,
+    frames: int = 30,
+    size: int = 512,
+    h0: float = 400.0,
+    sun_el: float = 10.0,
+    fused_scene=None,
+) -> dict:
+    """The navigation evaluation of a run folder (``tiles/``, ``dem/pel_dem.tif``,
+    ``truth/height.tif``): the same descent (``frames`` frames from ``h0`` m, ``size`` px
+    square, 50 deg) under the same sun (facing the site's slope, ``sun_el`` deg high)
+    rendered from the fused site and from the true one; writes ``navigation.json`` into
+    ``dest`` (default ``run``) and returns it. ``fused_scene``: the run's tiles already
+    loaded (relit, not reloaded)."""
     from .camera import PinholeCamera
     from .render import Renderer
-    from .scene import load_scene, site_facing_azimuth
+    from .scene import load_scene, relight, site_facing_azimuth
     from .trajectory import descent
 
+    run = Path(run)
+    dest = Path(dest) if dest is not None else run
+    idx_f = RunFolder(run).tile_index
+    idx_t = truth_tiles(run, dest / "navigation" / "truth_tiles")
+    az = site_facing_azimuth(idx_f)
+    cam = PinholeCamera.from_fov(size, size, 50.0)
+    res: dict = {
+        "frames": frames,
+        "size": size,
+        "h0_m": h0,
+        "sun": {"az_deg": az, "el_deg": sun_el},
+    }
+    poses = None
+    for name, idx in (("fused", idx_f), ("truth", idx_t)):
+        if name == "fused" and fused_scene is not None:
+            s = relight(fused_scene, az, sun_el)
+        else:
+            s = load_scene(idx, az, sun_el)
+        if poses is None:
+            site = np.array([s.site["x"], s.site["y"], 0.0])
+            site[2] = float(s.height(site[0], site[1]))
+            poses = descent(site, frames, h0, offset_m=0.3 * h0)
+        r = Renderer(s, cam)
+        images = [r.render(q.R, q.C, q.t).image for q in poses]
+        del r, s
+        res[name] = evaluate(images, cam.K, poses)
+        res["altitudes_m"] = [float(q.altitude_m) for q in poses]
+    res.update(compare(res["fused"], res["truth"]))
+    dest.mkdir(parents=True, exist_ok=True)
+    out = dest / NAVIGATION_JSON
+    tmp = out.with_name("." + NAVIGATION_JSON + ".part")
+    tmp.write_text(json.dumps(res, indent=1))
+    os.replace(tmp, out)
+    return res
+
+
+def navigation_figure(doc: dict, path: Path) -> Path:
+    """The report's picture of a ``navigation.json``: each figure fused / truth against the
+    target band, and the KLT tracks alive frame by frame for both renderings."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    names = list(doc["ratio"])
+    vals = [doc["ratio"][k] if doc["ratio"][k] is not None else np.nan for k in names]
+    t = doc.get("target_pct", TARGET_PCT) / 100.0
+    a.axhspan(1.0 - t, 1.0 + t, color="tab:green", alpha=0.2, label=f"target +-{t * 100:g} %")
+    a.axhline(1.0, color="k", lw=0.8)
+    ok = [abs(v - 1.0) <= t if np.isfinite(v) else False for v in vals]
+    a.bar(range(len(names)), vals, color=["tab:green" if o else "tab:red" for o in ok])
+    a.set_xticks(range(len(names)), [k.replace("_", " ") for k in names], rotation=30, ha="right")
+    a.set_ylabel("fused / truth")
+    a.set_title("navigation figures, fused site against the true one")
+    a.legend(loc="best", fontsize=8)
+    alt = doc.get("altitudes_m", [])[1:]
+    for name, style in (("fused", "-"), ("truth", "--")):
+        alive = doc[name].get("klt_alive", [])
+        x = alt[: len(alive)] if len(alt) >= len(alive) else range(1, len(alive) + 1)
+        b.plot(list(x), alive, style, label=name)
+    if len(alt) >= len(doc["fused"].get("klt_alive", [])):
+        b.set_xscale("log")
+        b.invert_xaxis()
+        b.set_xlabel("altitude (m)")
+    else:
+        b.set_xlabel("frame")
+    b.set_ylabel("KLT tracks alive")
+    b.set_title(f"{doc['frames']} frames from {doc['h0_m']:g} m, sun {doc['sun']['el_deg']:g} deg")
+    b.legend()
+    fig.tight_layout()
+    path = Path(path)
+    tmp = path.with_name("." + path.stem + ".part" + path.suffix)
+    try:
+        fig.savefig(tmp, dpi=90)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", type=Path)
     ap.add_argument("--frames", type=int, default=30)
@@ -233,38 +366,11 @@ def main(argv=None) -> int:
     ap.add_argument("--sun-el", type=float, default=10.0)
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args(argv)
-    dest = a.out or a.run
-    idx_f = RunFolder(a.run).tile_index
-    idx_t = truth_tiles(a.run, dest / "navigation" / "truth_tiles")
-    az = site_facing_azimuth(idx_f)
-    cam = PinholeCamera.from_fov(a.size, a.size, 50.0)
-    res = {
-        "frames": a.frames,
-        "size": a.size,
-        "h0_m": a.h0,
-        "sun": {"az_deg": az, "el_deg": a.sun_el},
-    }
-    poses = None
-    for name, idx in (("fused", idx_f), ("truth", idx_t)):
-        s = load_scene(idx, az, a.sun_el)
-        if poses is None:
-            site = np.array([s.site["x"], s.site["y"], 0.0])
-            site[2] = float(s.height(site[0], site[1]))
-            poses = descent(site, a.frames, a.h0, offset_m=0.3 * a.h0)
-        r = Renderer(s, cam)
-        frames = [r.render(q.R, q.C, q.t).image for q in poses]
-        res[name] = evaluate(frames, cam.K, poses)
-        print(name, json.dumps(res[name]))
-    res["ratio"] = {
-        k: (res["fused"][k] / res["truth"][k] if res["truth"][k] else None)
-        for k in res["fused"]
-        if k != "path_m"
-    }
-    out = dest / "navigation.json"
-    tmp = out.with_name(".navigation.json.part")
-    tmp.write_text(json.dumps(res, indent=1))
-    os.replace(tmp, out)
+    res = evaluate_run(a.run, a.out, a.frames, a.size, a.h0, a.sun_el)
+    for name in ("fused", "truth"):
+        print(name, json.dumps({k: res[name][k] for k in FIGURES}))
     print("ratio fused/truth", json.dumps(res["ratio"]))
+    print(f"worst deviation {res['worst_deviation_pct']:.1f} % (target {TARGET_PCT:g} %)")
     return 0
 
 

@@ -232,6 +232,14 @@ TARGETS = [
         0.3,
         "<=",
     ),
+    (
+        "navigation: worst |fused / true site - 1| (KLT, ORB, odometry)",
+        ("navigation", "worst_deviation_pct"),
+        1.0,
+        "%",
+        10.0,
+        "<=",
+    ),
 ]
 
 
@@ -308,6 +316,11 @@ def build_report(
     sheet = contact_sheet(frames, run.descent_sheet)
     if sheet:
         pictures["descent"] = sheet
+    rep_nav, pic = navigation_section(run.root)
+    if rep_nav is not None:
+        rep["navigation"] = rep_nav
+    if pic is not None:
+        pictures["navigation: the fused site against the true one"] = pic
     from nodes.fusion.figures import timeline
 
     tl = timeline(run.timeline, rep["timings_s"])
@@ -322,6 +335,21 @@ def build_report(
     _write_text(run.report, json.dumps(rep, indent=1))
     _write_text(run.report_html, render_html(rep))
     return rep
+
+
+def navigation_section(root: Path) -> tuple[dict | None, Path | None]:
+    """(the lander camera's ``navigation.json`` of the run, its picture), (None, None)
+    without one; an unreadable one is reported as such."""
+    from nodes.lander_camera.navigation import NAVIGATION_JSON, navigation_figure
+
+    path = root / NAVIGATION_JSON
+    if not path.is_file():
+        return None, None
+    try:
+        doc = json.loads(path.read_text())
+        return doc, navigation_figure(doc, root / "navigation.png")
+    except (ValueError, KeyError, TypeError, OSError) as e:
+        return {"error": f"{path.name}: {type(e).__name__}: {e}"}, None
 
 
 def headline(rep: dict) -> list[str]:
@@ -353,6 +381,13 @@ def headline(rep: dict) -> list[str]:
             )
     if rep.get("descent", {}).get("n_frames"):
         lines.append(f"descent: {rep['descent']['n_frames']} frames")
+    nav = rep.get("navigation", {})
+    if isinstance(nav.get("worst_deviation_pct"), (int, float)):
+        lines.append(
+            f"navigation ({nav['frames']} frames from {nav['h0_m']:g} m): the fused site within "
+            f"{nav['worst_deviation_pct']:.0f} % of the true one on every figure (target "
+            f"{nav.get('target_pct', 10):g} %)"
+        )
     fails = rep.get("failures") or []
     if fails:
         by_stage: dict[str, int] = {}
@@ -400,6 +435,17 @@ def render_html(rep: dict) -> str:
         )
     for q, o in rep.get("orientation", {}).items():
         parts.append(f"<h2>Poses {html.escape(q)} against the truth</h2>" + table(o))
+    nav = rep.get("navigation")
+    if nav and "fused" in nav:
+        rows = {
+            k: f"{_fmt(nav['fused'].get(k))} / {_fmt(nav['truth'].get(k))} = {_fmt(r)}"
+            for k, r in nav.get("ratio", {}).items()
+        }
+        parts.append(
+            "<h2>Navigation on the fused site / on the true one (lander camera)</h2>" + table(rows)
+        )
+    elif nav:
+        parts.append("<h2>Navigation</h2>" + table(nav))
     fails = rep.get("failures") or []
     if fails:
         cols = ("stage", "pass_id", "item", "reason", "attempts")

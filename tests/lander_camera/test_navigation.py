@@ -8,18 +8,26 @@ import json
 import numpy as np
 
 from nodes.lander_camera.camera import PinholeCamera
-from nodes.lander_camera.navigation import bin_coords, evaluate, truth_tiles
+from nodes.lander_camera.navigation import (
+    FIGURES,
+    NAVIGATION_JSON,
+    bin_coords,
+    evaluate,
+    evaluate_run,
+    truth_tiles,
+)
 from nodes.lander_camera.render import Renderer
 from nodes.lander_camera.scene import load_scene
 from nodes.lander_camera.testset import make_tileset
 from nodes.lander_camera.trajectory import descent
 from nodes.lib.geotiff import Raster, read_raster, write_raster
+from nodes.report.build import build_report
 
 
-def test_truth_tiles_put_the_true_terrain_in_the_site(tmp_path):
-    """A run whose fused DEM is the truth plus 2 mm on its east half: the true site tile
-    is the fused one minus 0.2 m (x100) there, unchanged elsewhere, the other tiles the run's."""
-    run = tmp_path / "run"
+def make_run(run, east_error_m: float):
+    """A run folder: a synthetic tile set with its site placed on a bin (x100), the true
+    DEM, and the fused one = the truth + ``east_error_m`` on its east half. Returns (index
+    document, DEM sample count per side)."""
     make_tileset(
         run / "tiles",
         base="synthetic",
@@ -35,10 +43,18 @@ def test_truth_tiles_put_the_true_terrain_in_the_site(tmp_path):
     n = 67
     yy, xx = np.mgrid[0:n, 0:n]
     truth = (0.001 * np.sin(xx / 5.0) * np.cos(yy / 7.0)).astype(np.float32)
-    fused = truth + np.where(xx > n // 2, 0.002, 0.0).astype(np.float32)
+    fused = truth + np.where(xx > n // 2, east_error_m, 0.0).astype(np.float32)
     for name, a in (("truth/height.tif", truth), ("dem/pel_dem.tif", fused)):
         (run / name).parent.mkdir(parents=True, exist_ok=True)
         write_raster(run / name, Raster(a, 0.9, 0.9, 0.003, "bin"))
+    return doc, n
+
+
+def test_truth_tiles_put_the_true_terrain_in_the_site(tmp_path):
+    """A run whose fused DEM is the truth plus 2 mm on its east half: the true site tile
+    is the fused one minus 0.2 m (x100) there, unchanged elsewhere, the other tiles the run's."""
+    run = tmp_path / "run"
+    doc, n = make_run(run, 0.002)
     idx = truth_tiles(run, tmp_path / "truth_tiles")
     new = json.loads(idx.read_text())
     site_t = next(t for t in new["tiles"] if t["priority"] == 2)
@@ -83,3 +99,28 @@ def test_tracking_and_odometry_follow_a_descent(tmp_path):
     assert got["rotation_err_deg_median"] < 2.0 and got["end_position_drift_pct"] < 15.0, got
     wrong = evaluate(frames[::-1], cam.K, poses)
     assert wrong["end_position_drift_pct"] > 3 * got["end_position_drift_pct"], wrong
+
+
+def test_a_runs_navigation_check_is_in_its_report(tmp_path):
+    """A run whose fused DEM is the truth: both renderings are the same frames, so every
+    figure of the fused site is the truth's (ratio 1, target met); its report carries the
+    figures, the target row and the picture. A navigation.json that cannot be read is
+    reported as such, the rest of the report still written."""
+    run = tmp_path / "run"
+    make_run(run, 0.0)
+    res = evaluate_run(run, frames=6, size=192, h0=40.0)
+    doc = json.loads((run / NAVIGATION_JSON).read_text())
+    assert doc["fused"]["klt_tracks"] > 0 and doc["fused"]["orb_matches_mean"] > 0
+    assert doc["ratio"] == {k: 1.0 for k in FIGURES} and doc["worst_deviation_pct"] == 0.0
+    assert len(doc["fused"]["klt_alive"]) == 5 and res["altitudes_m"][0] > res["altitudes_m"][-1]
+    rep = build_report(run)
+    assert rep["navigation"]["worst_deviation_pct"] == 0.0
+    row = next(r for r in rep["targets"] if r["what"].startswith("navigation"))
+    assert row["pass"] and row["value"] == 0.0
+    pic = run / rep["pictures"]["navigation: the fused site against the true one"]
+    assert pic.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "Navigation on the fused site" in (run / "report.html").read_text()
+    (run / NAVIGATION_JSON).write_text('{"ratio": ')
+    rep = build_report(run)
+    assert "navigation.json" in rep["navigation"]["error"]
+    assert not any(r["what"].startswith("navigation") for r in rep["targets"])
