@@ -13,6 +13,7 @@ import pytest
 from nodes.camera.__main__ import capture_station
 from nodes.camera.backends import CameraError, FolderBackend, make_backend
 from nodes.lib.debayer import bayer_to_gray_half
+from nodes.runtime.launch import node_argv
 
 ROOT = Path(__file__).resolve().parents[2]
 log = logging.getLogger("test")
@@ -43,15 +44,7 @@ def test_folder_backend_names_a_missing_folder(tmp_path):
 
 
 def test_genicam_without_calibration_or_producer_file_fails_at_start_with_a_clear_message(tmp_path):
-    base = [
-        sys.executable,
-        "-m",
-        "nodes.camera",
-        "--run-dir",
-        str(tmp_path),
-        "-p",
-        "backend=genicam",
-    ]
+    base = node_argv("nodes.camera", params={"backend": "genicam"}, run_dir=tmp_path)
     p = subprocess.run(base, cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "param 'calibration' is required" in p.stderr, p.stderr[-2000:]
     from sim.scenario import Scenario

@@ -1,17 +1,33 @@
 """The orientation node as a process: preview poses per frame, refined poses on scan done."""
 
 import json
-import os
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 
 from nodes.orientation.evaluate import pose_errors
 from nodes.runtime import Publisher, Subscriber
+from nodes.runtime.launch import node_argv, node_env
 
 ROOT = Path(__file__).resolve().parents[2]
+
+
+def orientation_argv(out, run, **params):
+    """The orientation node on the files of a scan written to ``out``."""
+    setup = out / "setup"
+    return node_argv(
+        "nodes.orientation",
+        params={
+            "calibration": str(setup / "calibration.json"),
+            "out": str(out),
+            "plan": str(setup / "plan.json"),
+            **params,
+        },
+        inputs={"frames": "camera/frames", "events": "motion/events"},
+        outputs={"poses": "orientation/poses"},
+        run_dir=run,
+    )
 
 
 def test_node_publishes_preview_then_refined_poses_and_writes_files(small_scan, tmp_path):
@@ -20,29 +36,9 @@ def test_node_publishes_preview_then_refined_poses_and_writes_files(small_scan, 
     sc.write_setup(out)
     run = tmp_path / "run"
     run.mkdir()
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    env.pop("REGOLAB_RUN_DIR", None)
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "nodes.orientation",
-            "--run-dir",
-            str(run),
-            "-p",
-            f"calibration={out}/setup/calibration.json",
-            "-p",
-            f"out={out}",
-            "-p",
-            f"plan={out}/setup/plan.json",
-            "-i",
-            "frames=camera/frames",
-            "-i",
-            "events=motion/events",
-            "-o",
-            "poses=orientation/poses",
-        ],
-        env=env,
+        orientation_argv(out, run),
+        env=node_env(),
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -140,31 +136,9 @@ def test_frames_it_cannot_orient_are_listed_and_too_many_end_the_run(small_scan,
     sc.write_setup(out)
     run = tmp_path / "run"
     run.mkdir()
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    env.pop("REGOLAB_RUN_DIR", None)
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "nodes.orientation",
-            "--run-dir",
-            str(run),
-            "-p",
-            f"calibration={out}/setup/calibration.json",
-            "-p",
-            f"out={out}",
-            "-p",
-            f"plan={out}/setup/plan.json",
-            "-p",
-            "max_failed_fraction=0.05",
-            "-i",
-            "frames=camera/frames",
-            "-i",
-            "events=motion/events",
-            "-o",
-            "poses=orientation/poses",
-        ],
-        env=env,
+        orientation_argv(out, run, max_failed_fraction=0.05),
+        env=node_env(),
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
