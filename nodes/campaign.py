@@ -234,6 +234,7 @@ def main(argv: list[str]) -> int:
     )
     ap.add_argument("file", nargs="?", default="launch/campaign.toml")
     ap.add_argument("overrides", nargs="*", metavar="name=value")
+    ap.add_argument("--check", action="store_true", help="only check each model's launch")
     a = ap.parse_intermixed_args(argv)
     if "=" in a.file:  # only overrides given: the default campaign file
         a.overrides.insert(0, a.file)
@@ -243,4 +244,26 @@ def main(argv: list[str]) -> int:
     except CampaignError as e:
         print(f"regolab campaign: {e}", file=sys.stderr)
         return 2
+    if a.check:
+        return check(c)
     return run(c)
+
+
+def check(c: Campaign) -> int:
+    """Each model's launch checked as ``regolab launch --check`` would (0: all good)."""
+    from nodes.runtime.launch import LaunchError
+    from nodes.runtime.launch import load as load_launch
+
+    for model in c.models:
+        args = [
+            f"model={model}",
+            f"out={c.out / f'model{model}'}",
+            f"can_port={c.can_port + model}",
+        ]
+        try:
+            load_launch(c.launch, args + [f"{k}={_text(v)}" for k, v in c.args.items()])
+        except LaunchError as e:
+            print(f"regolab campaign: model {model}: {e}", file=sys.stderr)
+            return 2
+        print(f"model {model}: {c.launch} checked")
+    return 0

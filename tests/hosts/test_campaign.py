@@ -83,3 +83,22 @@ def test_a_failed_model_fails_the_campaign_and_the_others_still_run(tmp_path):
     rows = json.loads((tmp_path / "out" / "campaign.json").read_text())["models"]
     assert [r["status"] for r in rows] == [0, 3, 0]
     assert res.returncode == 3, res.stdout[-2000:]
+
+
+def test_the_shipped_campaign_checks_and_a_bad_one_is_named(tmp_path):
+    root = Path(__file__).resolve().parents[2]
+    res = subprocess.run(
+        [REGOLAB, "campaign", str(root / "launch" / "campaign.toml"), "--check"],
+        capture_output=True,
+        text=True,
+        timeout=100,
+    )
+    assert res.returncode == 0, res.stderr
+    assert [line.split()[1] for line in res.stdout.splitlines()] == ["1:", "2:", "3:", "4:", "5:"]
+    bad = subprocess.run(
+        [REGOLAB, "campaign", str(root / "launch" / "campaign.toml"), "models=[9]", "--check"],
+        capture_output=True,
+        text=True,
+        timeout=100,
+    )
+    assert bad.returncode == 2 and "model 9:" in bad.stderr and "'model' = 9" in bad.stderr

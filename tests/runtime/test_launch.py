@@ -511,7 +511,11 @@ def test_enabled_false_leaves_a_block_out(tmp_path):
         load(f)
 
 
-@pytest.mark.parametrize("name", sorted(p.name for p in LAUNCH_DIR.glob("*.toml")))
+@pytest.mark.parametrize(
+    # campaign.toml is regolab campaign's (nodes/campaign.py; tests/hosts/test_campaign.py)
+    "name",
+    sorted(p.name for p in LAUNCH_DIR.glob("*.toml") if p.name != "campaign.toml"),
+)
 def test_every_shipped_launch_file_passes_check(name, capsys):
     assert main([str(LAUNCH_DIR / name), "--check"]) == 0
     out = capsys.readouterr()
