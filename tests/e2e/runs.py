@@ -90,13 +90,18 @@ class Run:
                 )
             time.sleep(0.05)
 
-    def node_pid(self, name: str) -> int:
+    def node_pid(self, name: str, timeout: float = 30.0) -> int:
+        """The pid of node ``name`` while it lives; a respawned node's entry is the killed
+        process's until the new one registers, so a dead entry is waited out."""
         from nodes.runtime import registry
 
-        for n in registry.nodes(self.run_dir):
-            if n.get("node") == name:
-                return int(n["pid"])
-        raise AssertionError(f"node {name!r} not in the run's registry")
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            for n in registry.nodes(self.run_dir):
+                if n.get("node") == name and n.get("alive"):
+                    return int(n["pid"])
+            time.sleep(0.05)
+        raise AssertionError(f"node {name!r} not alive in the run's registry within {timeout} s")
 
     def wait(self, timeout: float) -> int:
         try:
