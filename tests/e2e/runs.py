@@ -90,15 +90,16 @@ class Run:
                 )
             time.sleep(0.05)
 
-    def node_pid(self, name: str, timeout: float = 30.0) -> int:
+    def node_pid(self, name: str, timeout: float = 30.0, other_than: int | None = None) -> int:
         """The pid of node ``name`` while it lives; a respawned node's entry is the killed
-        process's until the new one registers, so a dead entry is waited out."""
+        process's until the new one registers, so a dead entry, or ``other_than`` (the pid
+        it had), is waited out."""
         from nodes.runtime import registry
 
         t0 = time.monotonic()
         while time.monotonic() - t0 < timeout:
             for n in registry.nodes(self.run_dir):
-                if n.get("node") == name and n.get("alive"):
+                if n.get("node") == name and n.get("alive") and n["pid"] != other_than:
                     return int(n["pid"])
             time.sleep(0.05)
         raise AssertionError(f"node {name!r} not alive in the run's registry within {timeout} s")

@@ -91,7 +91,7 @@ def disturbed(tmp_path_factory):
         run.wait_for("re-sending 1 unanswered job", 120)
         # and again once the final pass is announced: while it fuses or blends the final DEM
         run.wait_for("stereo_scheduler | INFO pass refined complete", 300)
-        fusion2 = run.node_pid("fusion")
+        fusion2 = run.node_pid("fusion", other_than=fusion)
         os.kill(fusion2, signal.SIGKILL)
         rc = run.wait(400)
     finally:
