@@ -175,7 +175,8 @@ class Node:
     ``--params-json`` carries typed values, ``--param`` text values (parsed by type) and
     overrides. An input port may be given several times (several topics). An output port not
     wired on the command line publishes on ``<name>/<port>``. Without ``--run-dir`` the run
-    directory is ``$REGOLAB_RUN_DIR`` or ``/tmp/regolab-<uid>/default``.
+    directory is ``$REGOLAB_RUN_DIR`` or ``default`` under the run folders' root
+    (``registry.root_dir()``).
 
     Attributes and methods: ``params``, ``log``, ``run_dir``, ``name``; ``output(port)`` ->
     ``Publisher`` (``.send(type, fields=, arrays=, sim_time=, frame_id=)``); ``ready()``;
