@@ -389,6 +389,7 @@ class NodePlan:
     cwd: str | None = None
     nice: int = 0
     host: str | None = None  # a name of [hosts]; None: the launcher's host
+    from_args: dict[str, str] = field(default_factory=dict)  # param -> the ${arg} it is
 
     def subscribed(self) -> list[str]:
         """The topics it subscribes to, in the order they are wired (a recorder: the ones
@@ -670,11 +671,17 @@ def _validate_node(
     params = node.get("params", {})
     if not isinstance(params, dict):
         raise LaunchError(f"{at}.params must be a table")
+    raw_params = raw.get("params", {})
     plan = NodePlan(
         key=key,
         name=name,
         names=[name] if replicas == 1 else [f"{name}.{r}" for r in range(replicas)],
         params=dict(params),
+        from_args={
+            k: m.group(1)
+            for k, v in raw_params.items()
+            if isinstance(v, str) and (m := _VAR.fullmatch(v))
+        },
         inputs={
             p: [t] if isinstance(t, str) else list(t) for p, t in node.get("inputs", {}).items()
         },
@@ -828,7 +835,9 @@ def validate(lf: LaunchFile, overrides: Sequence[str] = (), sets: Sequence[str] 
             try:
                 n.params = resolve(n.param_spec, n.params)
             except ParamError as e:
-                raise LaunchError(f"{f}: {n.key}.params: {e}") from None
+                arg = n.from_args.get(e.param or "")
+                given = f" (the value of args.{arg})" if arg else ""
+                raise LaunchError(f"{f}: {n.key}.params: {e}{given}") from None
     plan.nodes = _order(plan.nodes, f)
     # topics the launch file wires but does not declare default to lossless
     for n in plan.nodes:

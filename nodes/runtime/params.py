@@ -30,7 +30,12 @@ T = typing.TypeVar("T")
 
 
 class ParamError(ValueError):
-    """A parameter is unknown, missing or of the wrong type; the text names it."""
+    """A parameter is unknown, missing or of the wrong type; the text names it (and ``param``
+    is its name, when one parameter is at fault)."""
+
+    def __init__(self, text: str, param: str | None = None):
+        super().__init__(text)
+        self.param = param
 
 
 @dataclass(frozen=True)
@@ -239,7 +244,7 @@ def resolve(
                 out[name] = conv(name, full[name].kind, value)
                 check_choice(name, full[name], out[name])
             except ParamError as e:
-                raise ParamError(f"{pre}{e}") from None
+                raise ParamError(f"{pre}{e}", name) from None
     missing = [n for n, v in out.items() if v is None]
     if missing:
         raise ParamError(f"{pre}required parameter(s) not set: {', '.join(missing)}")

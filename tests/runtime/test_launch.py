@@ -526,10 +526,15 @@ def test_every_shipped_launch_file_passes_check(name, capsys):
 @pytest.mark.parametrize(
     "overrides, message",
     [
-        (["model=9"], "(testbed).params: parameter 'model' = 9 is not one of 1, 2, 3, 4, 5"),
+        (
+            ["model=9"],
+            "(testbed).params: parameter 'model' = 9 is not one of 1, 2, 3, 4, 5 "
+            "(the value of args.model)",
+        ),
         (
             ["scale=huge"],
-            "(testbed).params: parameter 'scale' = 'huge' is not one of 'small', 'medium', 'full'",
+            "(testbed).params: parameter 'scale' = 'huge' is not one of 'small', 'medium', 'full' "
+            "(the value of args.scale)",
         ),
         (
             ["--set", "stereo.census_variant=median"],
