@@ -468,8 +468,8 @@ class RemoteHost:
         assert chan is not None
         while True:
             msg = chan.recv()
-            if msg is None:
-                break
+            if msg is None or chan is not self.chan:
+                break  # the end, or an old connection's last words
             op = msg["op"]
             if op == "out" and msg.get("name") in self.procs:
                 self.procs[msg["name"]]._line(str(msg.get("line", "")))
@@ -482,7 +482,7 @@ class RemoteHost:
                 with self._answered:
                     self._answers[key] = msg
                     self._answered.notify_all()
-        self._drop()
+        self._drop(chan)
 
     def _pump(self) -> None:
         chan = self.chan
@@ -504,13 +504,14 @@ class RemoteHost:
                 next_ping = now + PING_S
             if now - chan.last_heard > LOST_AFTER_S:
                 self.say(self.spec.name, f"no word from the agent for {LOST_AFTER_S:g} s")
-                self._drop()
+                self._drop(chan)
                 return
             time.sleep(0.2)
 
-    def _drop(self) -> None:
-        """The connection is gone (or given up): every process there reads as ended."""
-        if self.lost:
+    def _drop(self, chan: Channel | None = None) -> None:
+        """The connection is gone (or given up): every process there reads as ended.
+        ``chan``: only if that is still the connection (an old one's reader ends late)."""
+        if self.lost or (chan is not None and chan is not self.chan):
             return
         self.lost = True
         if not self._closing:
