@@ -6,7 +6,7 @@ It makes this host's run directory (under this host's ``/tmp/regolab-<uid>``), w
 run's CURVE keys there, starts the processes the launcher asks for (each in a process group
 of its own, with ``PR_SET_PDEATHSIG``, and ``REGOLAB_PARENT_PID`` its own pid), relays their
 output and exit status, and mirrors the run directory both ways. When the channel ends or is
-silent for ``hosts.LOST_AFTER_S`` (the launcher gone, the connection cut), it stops every
+silent for the run's ``host_timeout`` (the launcher gone, the connection cut), it stops every
 process within the run's ``stop_timeout`` (SIGINT, SIGTERM, SIGKILL) and removes its run
 directory: nothing of the run is left on this host.
 """
@@ -45,6 +45,7 @@ class Agent:
         self.mirror: hosts.RegistryMirror | None = None
         self.peer = "launcher"
         self.stop_timeout = (5.0, 3.0)
+        self.lost_after = hosts.LOST_AFTER_S
         self.env: dict[str, str] = {}
         self.done = threading.Event()
 
@@ -52,6 +53,7 @@ class Agent:
 
     def hello(self, msg: dict) -> None:
         self.peer = str(msg.get("host") or "launcher")
+        self.lost_after = float(msg.get("lost_after", hosts.LOST_AFTER_S))
         self.stop_timeout = tuple(float(x) for x in msg.get("stop_timeout", (5, 3)))[:2]  # type: ignore[assignment]
         run_dir = registry.root_dir() / f"remote-{registry.escape(str(msg['run']))}"
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -182,9 +184,9 @@ class Agent:
             if now >= next_ping:
                 self.chan.send({"op": "ping"})
                 next_ping = now + hosts.PING_S
-            if now - self.chan.last_heard > hosts.LOST_AFTER_S:
+            if now - self.chan.last_heard > self.lost_after:
                 print(
-                    f"agent: nothing from the launcher for {hosts.LOST_AFTER_S:g} s: stopping",
+                    f"agent: nothing from the launcher for {self.lost_after:g} s: stopping",
                     file=sys.stderr,
                 )
                 self.done.set()

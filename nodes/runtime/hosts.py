@@ -18,7 +18,8 @@ A launch file names its other hosts, and a node block says where it runs::
 
 The launcher keeps one ``ssh HOST 'cd CHECKOUT && exec PYTHON -m nodes.runtime.agent'`` per
 host: the agent starts, watches and signals that host's processes, and it stops them all when
-its standard input (the ssh channel) ends or is silent for ``LOST_AFTER_S``: a launcher
+its standard input (the ssh channel) ends or is silent for the launch file's
+``host_timeout`` (default ``LOST_AFTER_S``): a launcher
 killed, even by SIGKILL, or a cut connection stops every node on every host.
 
 Discovery across hosts: each side mirrors its run directory's entries (publishers,
@@ -52,7 +53,7 @@ from typing import IO, Any
 from . import registry, watchdog
 
 PING_S = 1.0  # each side says it is there this often
-LOST_AFTER_S = 15.0  # silence after which the other side is taken as gone (a loaded host's
+LOST_AFTER_S = 15.0  # default silence after which the other side is gone (a loaded host's
 # threads can wait seconds for the CPU: shorter, and a busy run is taken for a lost one)
 HOST_KEYS = {"address", "user", "checkout", "python", "identity", "ssh", "sync"}
 ADDRESS_MARK = "@HOST_ADDRESS@"  # in a node's --bind: the address of the host it runs on
@@ -80,13 +81,13 @@ class HostSpec:
     # completed, at the same path (a relative one: under that host's checkout)
     sync: list[str] = field(default_factory=list)
 
-    def ssh_argv(self) -> list[str]:
+    def ssh_argv(self, lost_after: float = LOST_AFTER_S) -> list[str]:
         """The ssh command that runs this host's agent (no terminal, no password prompt;
-        ssh's own keep-alive ends it when the other side stops answering)."""
+        ssh's own keep-alive ends it when the other side is silent ``lost_after`` s)."""
         argv = ["ssh", "-T", "-o", "BatchMode=yes", "-o", f"ServerAliveInterval={PING_S:g}"]
         argv += [
             "-o",
-            f"ServerAliveCountMax={int(LOST_AFTER_S / PING_S)}",
+            f"ServerAliveCountMax={max(1, int(lost_after / PING_S))}",
             "-o",
             "ConnectTimeout=10",
         ]
@@ -378,8 +379,10 @@ class RemoteHost:
         keys_dir: Path | None,
         stop_timeout: tuple[float, float],
         say,
+        lost_after: float = LOST_AFTER_S,
     ):
         self.spec = spec
+        self.lost_after = lost_after
         self.run_dir = Path(run_dir)
         self.run_name = run_name
         self.keys_dir = keys_dir
@@ -402,7 +405,7 @@ class RemoteHost:
     def connect(self, timeout: float = 60.0) -> None:
         from .node import set_parent_death_signal
 
-        argv = self.spec.ssh_argv()
+        argv = self.spec.ssh_argv(self.lost_after)
         self.ssh = ssh = subprocess.Popen(
             argv,
             stdin=subprocess.PIPE,
@@ -433,6 +436,7 @@ class RemoteHost:
                 "keys": keys,
                 "launch": registry.launch_info(self.run_dir),
                 "stop_timeout": list(self.stop_timeout),
+                "lost_after": self.lost_after,
             }
         )
         ready = self._answer("ready", timeout)
@@ -502,8 +506,8 @@ class RemoteHost:
             if now >= next_ping:
                 chan.send({"op": "ping"})
                 next_ping = now + PING_S
-            if now - chan.last_heard > LOST_AFTER_S:
-                self.say(self.spec.name, f"no word from the agent for {LOST_AFTER_S:g} s")
+            if now - chan.last_heard > self.lost_after:
+                self.say(self.spec.name, f"no word from the agent for {self.lost_after:g} s")
                 self._drop(chan)
                 return
             time.sleep(0.2)

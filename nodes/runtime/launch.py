@@ -39,6 +39,7 @@ Launch file (TOML)::
     file = "pel_scan.toml"      # relative to this file
     nodes = ["fusion", "stereo"]
 
+    host_timeout = 15           # s of silence after which another host is taken as gone
     [hosts.lab2]                # another host, reached over OpenSSH (nodes/runtime/hosts.py)
     address = "192.0.2.7"
     checkout = "/home/op/regolab"
@@ -96,6 +97,7 @@ _TOP_KEYS = {
     "stop_timeout",
     "run_dir",
     "stall_timeout",
+    "host_timeout",
 }
 _NODE_KEYS = {
     "name",
@@ -119,6 +121,7 @@ _NODE_KEYS = {
     "enabled",
 }
 RECORDER = "nodes.runtime.record"
+HOST_TIMEOUT_S = hosts.LOST_AFTER_S  # default host_timeout
 # what a launcher sets in its children's environment: not inherited from an outer run
 LAUNCHER_VARS = (
     "REGOLAB_RUN_DIR",
@@ -162,6 +165,7 @@ class LaunchSpec:
     run_dir: str | None
     stall_timeout: float = 0.0  # s without progress of a node with work; 0 = no watchdog
     hosts: dict[str, hosts.HostSpec] = field(default_factory=dict)  # those its nodes run on
+    host_timeout: float = HOST_TIMEOUT_S  # s of silence after which a host is lost
 
 
 # --- a node's command line ----------------------------------------------------------------------
@@ -420,6 +424,7 @@ class LaunchPlan:
     stall_timeout: float = 0.0
     run_dir: str | None = None
     hosts: dict[str, hosts.HostSpec] = field(default_factory=dict)
+    host_timeout: float = HOST_TIMEOUT_S
 
 
 def _substitute(value: Any, args: dict, where: str) -> Any:
@@ -537,6 +542,13 @@ def _validate_settings(lf: LaunchFile, args: dict, plan: LaunchPlan) -> None:
         plan.hosts = hosts.parse_hosts(s.get("hosts"), f)
     except ValueError as e:
         raise LaunchError(str(e)) from None
+    host_timeout = s.get("host_timeout", hosts.LOST_AFTER_S)
+    if not _is_number(host_timeout) or host_timeout < 2 * hosts.PING_S:
+        raise LaunchError(
+            f"{f}: host_timeout must be a number of seconds >= {2 * hosts.PING_S:g} (the "
+            f"silence after which another host is taken as gone), got {host_timeout!r}"
+        )
+    plan.host_timeout = float(host_timeout)
     plan.keys, plan.insecure, plan.ready_timeout = keys, insecure, float(ready)
     plan.stop_timeout = (float(stop[0]), float(stop[1]))
     plan.stall_timeout, plan.run_dir = float(stall), run_dir
@@ -922,6 +934,7 @@ def build(plan: LaunchPlan) -> LaunchSpec:
         run_dir=plan.run_dir,
         stall_timeout=plan.stall_timeout,
         hosts={h: plan.hosts[h] for h in sorted({n.host for n in plan.nodes if n.host})},
+        host_timeout=plan.host_timeout,
     )
 
 
@@ -1034,7 +1047,13 @@ class Launcher:
         run_name = f"{socket.gethostname()}-{os.getpid()}"
         for name, hs in self.spec.hosts.items():
             h = hosts.RemoteHost(
-                hs, self.run_dir, run_name, self.keys_dir, self.spec.stop_timeout, self.say
+                hs,
+                self.run_dir,
+                run_name,
+                self.keys_dir,
+                self.spec.stop_timeout,
+                self.say,
+                self.spec.host_timeout,
             )
             self.hosts[name] = h
             try:

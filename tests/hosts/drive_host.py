@@ -2,8 +2,8 @@
 start the processes given, print what happens as lines, and stay until killed.
 
 ``python drive_host.py SPEC.json``; SPEC: ``{"host": {HostSpec fields}, "run_dir": DIR,
-"stop_timeout": [s, s], "procs": {name: argv}}``. Lines: ``started NAME PID``, ``out NAME
-LINE``, ``ended NAME STATUS lost|exited``.
+"stop_timeout": [s, s], "lost_after": s, "procs": {name: argv}}``. Lines: ``started NAME
+PID``, ``out NAME LINE``, ``ended NAME STATUS lost|exited``.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ def main() -> None:
         None,
         tuple(spec["stop_timeout"]),
         lambda name, line: print(f"say {name} {line.rstrip()}", flush=True),
+        spec.get("lost_after", hosts.LOST_AFTER_S),
     )
     host.connect()
     procs = {}

@@ -13,9 +13,8 @@ import time
 import psutil
 import pytest
 
-from nodes.runtime import hosts
-
 STOP_TIMEOUT = (1.0, 1.0)
+LOST_AFTER = 4.0  # s: a launch file's host_timeout
 # a process that needs SIGTERM: the agent's SIGINT alone does not end it
 STUBBORN = [
     "@PYTHON@",
@@ -33,6 +32,7 @@ class Driver:
             "host": {"name": "b", **two_hosts.host_table()},
             "run_dir": str(tmp_path / "run"),
             "stop_timeout": list(STOP_TIMEOUT),
+            "lost_after": LOST_AFTER,
             "procs": procs,
         }
         (tmp_path / "spec.json").write_text(json.dumps(spec))
@@ -106,9 +106,9 @@ def test_a_cut_connection_stops_b_and_the_launcher_side_knows(two_hosts, tmp_pat
         on_b = two_hosts.b_processes()
         assert pid in on_b
         subprocess.run(["ip", "-n", r.ns_b, "link", "set", dev, "down"], check=True)
-        took = gone_within(on_b, hosts.LOST_AFTER_S + sum(STOP_TIMEOUT) + 5.0)
+        took = gone_within(on_b, LOST_AFTER + sum(STOP_TIMEOUT) + 5.0)
         assert took > 1.0  # nothing said it: only the silence ended it
-        line = d.wait_for("ended stubborn", hosts.LOST_AFTER_S + 5.0)
+        line = d.wait_for("ended stubborn", LOST_AFTER + 5.0)
         assert line.endswith("lost"), line
     finally:
         subprocess.run(["ip", "-n", r.ns_b, "link", "set", dev, "up"], check=True)

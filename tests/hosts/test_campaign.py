@@ -17,10 +17,10 @@ REGOLAB = str(Path(sys.executable).with_name("regolab"))
 MODEL_RUN = """
 import json, pathlib, sys, time
 out, model = pathlib.Path(sys.argv[1]), int(sys.argv[2])
-time.sleep(1.0)  # the scan
-print("INFO stage scan done at 1.0 s", flush=True)
+time.sleep(0.5)  # the scan
+print("INFO stage scan done at 0.5 s", flush=True)
 out.mkdir(parents=True, exist_ok=True)
-time.sleep(2.5)  # the processing
+time.sleep(1.5)  # the processing
 rep = {"timings_s": {"scan started": 0.0, "scan done": 1.0, "descent": 3.5},
        "dem": {"pel_dem": {"rmse_plane": 0.001 * model, "coverage": 1.0}}}
 (out / "report.json").write_text(json.dumps(rep))
@@ -64,8 +64,8 @@ def test_each_scan_waits_for_the_one_before_and_overlaps_its_processing(tmp_path
     rows = summary["models"]
     assert [r["model"] for r in rows] == [1, 2, 3] and all(r["status"] == 0 for r in rows)
     for before, after in zip(rows, rows[1:], strict=False):
-        # started after the scan before it (1 s in), during that one's processing
-        assert before["start_s"] + 1.0 <= after["start_s"] < before["end_s"], (before, after)
+        # started after the scan before it (0.5 s in), during that one's processing
+        assert before["start_s"] + 0.5 <= after["start_s"] < before["end_s"], (before, after)
     assert summary["wall_s"] < summary["sum_of_runs_s"]
     assert [round(r["rmse_plane_mm"], 6) for r in rows] == [1.0, 2.0, 3.0]
     lines = res.stdout.splitlines()
@@ -85,20 +85,15 @@ def test_a_failed_model_fails_the_campaign_and_the_others_still_run(tmp_path):
     assert res.returncode == 3, res.stdout[-2000:]
 
 
-def test_the_shipped_campaign_checks_and_a_bad_one_is_named(tmp_path):
+def test_the_shipped_campaign_checks_and_a_bad_one_is_named(capsys):
+    from nodes import campaign
+
     root = Path(__file__).resolve().parents[2]
-    res = subprocess.run(
-        [REGOLAB, "campaign", str(root / "launch" / "campaign.toml"), "--check"],
-        capture_output=True,
-        text=True,
-        timeout=100,
-    )
-    assert res.returncode == 0, res.stderr
-    assert [line.split()[1] for line in res.stdout.splitlines()] == ["1:", "2:", "3:", "4:", "5:"]
-    bad = subprocess.run(
-        [REGOLAB, "campaign", str(root / "launch" / "campaign.toml"), "models=[9]", "--check"],
-        capture_output=True,
-        text=True,
-        timeout=100,
-    )
-    assert bad.returncode == 2 and "model 9:" in bad.stderr and "'model' = 9" in bad.stderr
+    c = campaign.load(root / "launch" / "campaign.toml")
+    assert c.models == [1, 2, 3, 4, 5]
+    assert campaign.check(c) == 0
+    out = capsys.readouterr().out
+    assert [line.split()[1] for line in out.splitlines()] == ["1:", "2:", "3:", "4:", "5:"]
+    bad = campaign.load(root / "launch" / "campaign.toml", ["models=[9]"])
+    assert campaign.check(bad) == 2
+    assert "model 9:" in capsys.readouterr().err

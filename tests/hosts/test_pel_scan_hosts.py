@@ -16,8 +16,6 @@ from pathlib import Path
 
 import pytest
 
-from nodes.runtime import hosts
-
 from .launching import LaunchOnA, hosts_table
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -39,10 +37,14 @@ ARGS = (
 pytestmark = pytest.mark.timeout(600)
 
 
+HOST_TIMEOUT = 8.0  # s: the cut test's silence before each side gives the other up
+
+
 def lab_file(two_hosts, folder: Path) -> Path:
     path = folder / "lab.toml"
     path.write_text(
-        hosts_table(two_hosts, sync=["${out}/tiles"])
+        f"host_timeout = {HOST_TIMEOUT}\n"
+        + hosts_table(two_hosts, sync=["${out}/tiles"])
         + f'[[include]]\nfile = "{ROOT / "launch" / "pel_scan.toml"}"\n'
     )
     return path
@@ -127,7 +129,7 @@ def test_b_cut_off_mid_run_the_run_completes_every_depth_map_fused_once(two_host
         on_b = two_hosts.b_processes()
         subprocess.run(["ip", "-n", r.ns_b, "link", "set", dev, "down"], check=True)
         try:
-            run.wait_for("stereo_remote lost with host b", hosts.LOST_AFTER_S + 10)
+            run.wait_for("stereo_remote lost with host b", HOST_TIMEOUT + 10)
             deadline = time.monotonic() + 30
             while time.monotonic() < deadline and set(on_b) & set(two_hosts.b_processes()):
                 time.sleep(0.2)
