@@ -384,9 +384,9 @@ def headline(rep: dict) -> list[str]:
     nav = rep.get("navigation", {})
     if isinstance(nav.get("worst_deviation_pct"), (int, float)):
         lines.append(
-            f"navigation ({nav['frames']} frames from {nav['h0_m']:g} m): the fused site within "
-            f"{nav['worst_deviation_pct']:.0f} % of the true one on every figure (target "
-            f"{nav.get('target_pct', 10):g} %)"
+            f"navigation ({nav['frames']} frames from {nav['h0_m']:g} m): fused / true site "
+            f"worst deviation {nav['worst_deviation_pct']:.0f} % over KLT, ORB and odometry "
+            f"(target <= {nav.get('target_pct', 10):g} %)"
         )
     fails = rep.get("failures") or []
     if fails:

@@ -15,7 +15,7 @@ from nodes.lib.geotiff import read_raster
 from .runs import Run, free_port
 
 N_FRAMES = 4
-SMALL = ("scale=small", f"n_frames={N_FRAMES}", "frame_size=256")
+SMALL = ("scale=small", f"n_frames={N_FRAMES}", "frame_size=256", "nav_frames=10")
 
 
 @pytest.fixture(scope="module")

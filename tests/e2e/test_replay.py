@@ -24,7 +24,8 @@ from nodes.runtime.record import McapRecorder, read_messages
 from .runs import ROOT, Run, free_port
 
 N_FRAMES = 4
-SMALL = (f"n_frames={N_FRAMES}", "frame_size=256")  # as test_pel_scan.py's live run
+# as test_pel_scan.py's live run; the navigation check (test_pel_scan_lander.py) left out
+SMALL = (f"n_frames={N_FRAMES}", "frame_size=256", "nav_frames=0")
 
 
 @pytest.fixture(scope="module")

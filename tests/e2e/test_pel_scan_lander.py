@@ -1,7 +1,7 @@
-"""The README's HIL example, as written, against the tiles the chain makes (issue #17): the
-tiles of the live small run of test_pel_scan.py when this session ran it, else its own run of
-launch/pel_scan.toml; the server is launch/hil.toml with its defaults (only the port is the
-test's)."""
+"""The lander camera on what the chain makes (issue #17), from the live small run of
+test_pel_scan.py when this session ran it, else its own run of launch/pel_scan.toml: the
+README's HIL example, as written, against its tiles (launch/hil.toml with its defaults, only
+the port is the test's), and the navigation check in its report."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ pytestmark = pytest.mark.timeout(900)  # without the live run of test_pel_scan.p
 
 
 @pytest.fixture(scope="module")
-def pipeline_tiles(request, tmp_path_factory):
+def pipeline_run(request, tmp_path_factory):
     out = getattr(request.config, "_regolab_live_small", None)
     if out is None:
         out = tmp_path_factory.mktemp("pel_hil")
@@ -30,10 +30,11 @@ def pipeline_tiles(request, tmp_path_factory):
             assert run.wait(600) == 0, run.tail()
         finally:
             run.kill()
-    return out / "tiles" / "index.json"
+    return out
 
 
-def test_the_readme_hil_example_works_on_the_tiles_of_the_chain(pipeline_tiles, tmp_path):
+def test_the_readme_hil_example_works_on_the_tiles_of_the_chain(pipeline_run, tmp_path):
+    pipeline_tiles = pipeline_run / "tiles" / "index.json"
     endpoint = f"tcp://127.0.0.1:{free_port()}"
     run = Run(
         "launch/hil.toml", tmp_path / "run", f"index={pipeline_tiles}", f"hil_endpoint={endpoint}"
@@ -67,3 +68,22 @@ def test_the_readme_hil_example_works_on_the_tiles_of_the_chain(pipeline_tiles, 
     assert rep_c["sun"]["el_deg"] == pytest.approx(5.0) and rep_c["exposure_s"] == pytest.approx(
         0.004
     )
+
+
+def test_the_report_has_the_navigation_check_of_the_descent(pipeline_run):
+    """The fused and the true site rendered along the same descent, both tracked: the
+    figures of both, their ratios, and the target row in report.json."""
+    rep = json.loads((pipeline_run / "report.json").read_text())
+    nav = rep["navigation"]
+    assert nav["frames"] >= 10 and nav["size"] == 256, nav  # pel_scan.toml's nav_frames
+    for name in ("fused", "truth"):
+        f = nav[name]
+        assert f["klt_tracks"] > 100 and f["orb_matches_mean"] > 10, (name, f)
+        assert 0.0 <= f["end_position_drift_pct"] < 100.0, (name, f)
+    for k, r in nav["ratio"].items():
+        assert r == pytest.approx(nav["fused"][k] / nav["truth"][k]), k
+    row = next(r for r in rep["targets"] if r["what"].startswith("navigation"))
+    assert row["value"] == pytest.approx(nav["worst_deviation_pct"])
+    assert (
+        pipeline_run / rep["pictures"]["navigation: the fused site against the true one"]
+    ).is_file()
