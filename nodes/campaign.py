@@ -211,15 +211,16 @@ def run(c: Campaign, out=sys.stdout) -> int:
                 **figures(r.folder),
             }
         )
-    serial = sum(r["wall_s"] for r in rows)
-    summary = {"models": rows, "wall_s": wall, "sum_of_runs_s": serial}
+    # each model's own wall time added up: what the runs took, slowed by sharing the cores
+    added = sum(r["wall_s"] for r in rows)
+    summary = {"models": rows, "wall_s": wall, "sum_of_runs_s": added}
     tmp = c.out / ".campaign.json.part"
     tmp.write_text(json.dumps(summary, indent=1))
     tmp.replace(c.out / "campaign.json")
     print(table(rows), file=out)
     print(
         f"campaign: {len(rows)} model(s) in {wall:.0f} s "
-        f"(the runs one after another: {serial:.0f} s)",
+        f"(each model's own wall time, added up: {added:.0f} s)",
         file=out,
     )
     return next((rc for rc in statuses if rc != 0), 0)

@@ -5,8 +5,9 @@ tests/hosts: network namespaces, a veth pair, an sshd in B; needs root).
     .venv/bin/python tests/bench/bench_campaign.py [--models 1,2,3,4,5] [--scale small]
 
 Both campaigns have the same number of replicas (two here; one here and one on B) and the
-lander camera here. Prints each campaign's table, its wall time against the runs one after
-another, and the ratio of the two campaigns' wall times, with the load average. On this one
+lander camera here. Prints each campaign's table, its wall time against its models' own wall
+times added up (overlapping runs share the cores, so that sum is no serial run), and the
+ratio of the two campaigns' wall times, with the load average. On this one
 machine the second "host" shares its cores: the figure shows what the hosts' machinery
 costs, not what a second machine would add.
 """
@@ -92,7 +93,7 @@ def main() -> int:
     for name, s in (("this host alone, 2 replicas", alone), ("1 replica here, 1 on B", spread)):
         print(f"\n== {name}: status {s['rc']}")
         print(s["table"])
-    print(f"\n{'campaign':<30} {'wall s':>7} {'runs in a row s':>16} {'overlap gain':>12}")
+    print(f"\n{'campaign':<30} {'wall s':>7} {'models added s':>16} {'ratio':>12}")
     for name, s in (("this host alone", alone), ("one replica on B", spread)):
         print(
             f"{name:<30} {s['wall_s']:>7.0f} {s['sum_of_runs_s']:>16.0f} "
