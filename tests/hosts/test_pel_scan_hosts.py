@@ -40,10 +40,11 @@ pytestmark = pytest.mark.timeout(600)
 HOST_TIMEOUT = 8.0  # s: the cut test's silence before each side gives the other up
 
 
-def lab_file(two_hosts, folder: Path) -> Path:
+def lab_file(two_hosts, folder: Path, host_timeout: float | None = None) -> Path:
+    """pel_scan.toml with host B (its tiles synced there); ``host_timeout`` if given."""
     path = folder / "lab.toml"
     path.write_text(
-        f"host_timeout = {HOST_TIMEOUT}\n"
+        (f"host_timeout = {host_timeout}\n" if host_timeout else "")
         + hosts_table(two_hosts, sync=["${out}/tiles"])
         + f'[[include]]\nfile = "{ROOT / "launch" / "pel_scan.toml"}"\n'
     )
@@ -97,11 +98,12 @@ def lab(two_hosts, tmp_path):
     import shutil
 
     shutil.rmtree(two_hosts.checkout_b / "pel", ignore_errors=True)  # an earlier test's
-    return lab_file(two_hosts, tmp_path), tmp_path
+    return tmp_path
 
 
 def test_b_killed_mid_run_the_run_completes_every_depth_map_fused_once(two_hosts, lab):
-    path, folder = lab
+    folder = lab
+    path = lab_file(two_hosts, folder)
     run = LaunchOnA(two_hosts, path, folder, *ARGS)
     try:
         run.wait_for("stereo_remote | INFO preview", 300)  # B has matched its first pair
@@ -120,7 +122,8 @@ def test_b_killed_mid_run_the_run_completes_every_depth_map_fused_once(two_hosts
 
 @pytest.mark.slow
 def test_b_cut_off_mid_run_the_run_completes_every_depth_map_fused_once(two_hosts, lab):
-    path, folder = lab
+    folder = lab
+    path = lab_file(two_hosts, folder, HOST_TIMEOUT)
     r = two_hosts.rig
     dev = f"rglb{r.ns_b.rsplit('-', 1)[1]}"
     run = LaunchOnA(two_hosts, path, folder, *ARGS)
