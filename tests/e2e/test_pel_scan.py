@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import signal
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,6 +17,22 @@ from .runs import Run, free_port
 
 N_FRAMES = 4
 SMALL = ("scale=small", f"n_frames={N_FRAMES}", "frame_size=256", "nav_frames=10")
+
+
+def live_small_run(request, tmp_path_factory, name: str) -> Path:
+    """The out folder of this session's live small run (the ``finished`` fixture) when it
+    ran, else of a new run of the same arguments in a temporary folder named ``name``."""
+    out = getattr(request.config, "_regolab_live_small", None)
+    if out is None:
+        out = tmp_path_factory.mktemp(name)
+        run = Run(
+            "launch/pel_scan.toml", out / ".run", f"out={out}", f"can_port={free_port()}", *SMALL
+        )
+        try:
+            assert run.wait(600) == 0, run.tail()
+        finally:
+            run.kill()
+    return out
 
 
 @pytest.fixture(scope="module")

@@ -13,24 +13,14 @@ import pytest
 
 from ..lander_camera.readme_example import run_hil_example
 from .runs import Run, free_port
-from .test_pel_scan import SMALL
+from .test_pel_scan import live_small_run
 
 pytestmark = pytest.mark.timeout(900)  # without the live run of test_pel_scan.py, its own
 
 
 @pytest.fixture(scope="module")
 def pipeline_run(request, tmp_path_factory):
-    out = getattr(request.config, "_regolab_live_small", None)
-    if out is None:
-        out = tmp_path_factory.mktemp("pel_hil")
-        run = Run(
-            "launch/pel_scan.toml", out / ".run", f"out={out}", f"can_port={free_port()}", *SMALL
-        )
-        try:
-            assert run.wait(600) == 0, run.tail()
-        finally:
-            run.kill()
-    return out
+    return live_small_run(request, tmp_path_factory, "pel_lander")
 
 
 def test_the_readme_hil_example_works_on_the_tiles_of_the_chain(pipeline_run, tmp_path):

@@ -15,24 +15,14 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from nodes.lib.geotiff import read_raster
 
-from .runs import Run, free_port
-from .test_pel_scan import SMALL
+from .test_pel_scan import live_small_run
 
 pytestmark = pytest.mark.timeout(700)  # without the live run of test_pel_scan.py, its own
 
 
 @pytest.fixture(scope="module")
 def record(request, tmp_path_factory):
-    out = getattr(request.config, "_regolab_live_small", None)
-    if out is None:
-        out = tmp_path_factory.mktemp("pel_rec")
-        run = Run(
-            "launch/pel_scan.toml", out / ".run", f"out={out}", f"can_port={free_port()}", *SMALL
-        )
-        try:
-            assert run.wait(600) == 0, run.tail()
-        finally:
-            run.kill()
+    out = live_small_run(request, tmp_path_factory, "pel_rec")
     return out, out / "pel_scan.mcap"
 
 
