@@ -20,13 +20,13 @@ import numpy as np
 
 from .frames import MOON_BODY_FIXED, SITE_ENU, FrameError, SiteFrame, check_frame
 from .render import Frame, Renderer
+from .trajectory import Pose
 
 FRAME_TEXT = {
     SITE_ENU: "site_enu: x east, y north of the tile CRS, z up above the site's tangent plane (m)",
     MOON_BODY_FIXED: "moon_body_fixed: IAU_2015 Moon body-fixed Cartesian (m from the centre, "
     "X to lat 0 lon 0, Z to the north pole)",
 }
-from .trajectory import Pose
 
 
 def _atomic_imwrite(path: Path, img: np.ndarray) -> None:
@@ -54,7 +54,13 @@ def write_frame(
     layers: dict | None = None,
 ) -> dict:
     _atomic_imwrite(out / f"{k:05d}.png", f.image)
-    R, C = (f.R, f.C) if frame == SITE_ENU else site_frame.pose_to(frame, f.R, f.C)
+    if frame != SITE_ENU and site_frame is None:
+        raise ValueError(f"poses in {frame} need the site's frame")
+    R, C = (
+        (f.R, f.C)
+        if site_frame is None or frame == SITE_ENU
+        else site_frame.pose_to(frame, f.R, f.C)
+    )
     rec = {
         "frame": k,
         "t": f.t,
@@ -213,9 +219,9 @@ def to_8bit(img: np.ndarray) -> np.ndarray:
 def strip(rows: list[list[np.ndarray]], labels: list[list[str]], tile: int = 256) -> np.ndarray:
     """Rows of frames side by side (uint8 gray, each resized to ``tile``), labelled."""
     out_rows = []
-    for imgs, labs in zip(rows, labels):
+    for imgs, labs in zip(rows, labels, strict=True):
         cells = []
-        for img, lab in zip(imgs, labs):
+        for img, lab in zip(imgs, labs, strict=True):
             c = cv2.resize(to_8bit(img), (tile, tile), interpolation=cv2.INTER_AREA)
             c = cv2.cvtColor(c, cv2.COLOR_GRAY2BGR)
             cv2.putText(

@@ -150,7 +150,10 @@ def detail_layer(
     half = 0.5 * size_m
     # on the source's grid lines: the fine bilinear cells then lie inside coarse ones, and
     # the border band reproduces the coarse bilinear surface exactly
-    snap = lambda v, o: o + math.ceil((v - o) / src.res) * src.res
+
+    def snap(v, o):
+        return o + math.ceil((v - o) / src.res) * src.res
+
     x0 = snap(max(xmin + 2 * src.res, centre_xy[0] - half), src.x0)
     x1 = min(xmax - 2 * src.res, centre_xy[0] + half)
     y0 = max(ymin + 2 * src.res, centre_xy[1] - half)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from collections import OrderedDict
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -120,7 +121,8 @@ def rotation_from_quaternion(q) -> np.ndarray:
 
 
 def quaternion_from_rotation(R: np.ndarray) -> list[float]:
-    """(w, x, y, z), w >= 0, of the rotation matrix R (the inverse of ``rotation_from_quaternion``)."""
+    """(w, x, y, z), w >= 0, of the rotation matrix R (the inverse of
+    ``rotation_from_quaternion``)."""
     from scipy.spatial.transform import Rotation
 
     x, y, z, w = Rotation.from_matrix(R).as_quat()
@@ -214,7 +216,7 @@ def pack_array(a: np.ndarray) -> dict:
     a = np.ascontiguousarray(a)
     if a.dtype.byteorder == ">":
         a = a.astype(a.dtype.newbyteorder("<"))
-    return {"dtype": a.dtype.name, "shape": list(a.shape), "data": memoryview(a).cast("B")}
+    return {"dtype": a.dtype.name, "shape": list(a.shape), "data": a.data.cast("B")}
 
 
 def unpack_array(d: dict) -> np.ndarray:
@@ -556,7 +558,7 @@ class HilServer:
 
 def serve(
     renderer: Renderer, body: dict, default_frame: str = SITE_ENU
-) -> tuple[dict, Frame, int, str]:
+) -> tuple[dict, Frame | None, int, str]:
     """Render the pose of a request: (reply body, frame, request_id, pose frame name)."""
     rep, f, frame = HilServer(renderer, default_frame).handle(body)
     return rep, f, rep.get("request_id", 0), frame
@@ -596,7 +598,9 @@ class HilClient:
             self.socket = context().socket(zmq.REQ)
             self.socket.linger = 0
             if server_key is not None or keys is not None:
-                _client_curve(self.socket, keys, server_key)
+                if keys is None:
+                    raise ValueError("CURVE needs keys, the folder of the client's key pair")
+                _client_curve(self.socket, Path(keys), server_key)
             self.socket.connect(where)
             self.endpoint = where
         else:
@@ -616,6 +620,7 @@ class HilClient:
             return self.client.call(body, timeout)
         import msgpack
 
+        assert self.socket is not None  # either the service client or the socket
         self.socket.send(msgpack.packb(body, use_bin_type=True))
         if not self.socket.poll(int(timeout * 1000)):
             self.socket.close(0)

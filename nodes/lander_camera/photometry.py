@@ -171,7 +171,10 @@ def expose(
     if sensor.psf_sigma_px > 0:
         import cv2
 
-        rad = cv2.GaussianBlur(rad, (0, 0), sensor.psf_sigma_px, borderType=cv2.BORDER_REFLECT)
+        rad = np.asarray(
+            cv2.GaussianBlur(rad, (0, 0), sensor.psf_sigma_px, borderType=cv2.BORDER_REFLECT),
+            np.float32,
+        )
     key = (int(seed) * 0x9E3779B97F4A7C15 + int(round(t * 1e6))) & 0xFFFFFFFFFFFFFFFF
     out = np.empty(rad.shape, np.uint16)
     _expose(

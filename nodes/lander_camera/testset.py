@@ -36,7 +36,8 @@ def add_craters(
     """Add ``n`` bowl craters with raised rims (diameters in metres, power law D^-2) in place.
 
     Profile for radius R = D/2, depth 0.2 D, rim 0.04 D: rim - depth (1 - (r/R)^2) inside,
-    rim (R/r)^3 outside (shifted to reach 0 at 3 R); ``weight`` (same shape, 0..1) scales them (tapering).
+    rim (R/r)^3 outside (shifted to reach 0 at 3 R); ``weight`` (same shape, 0..1) scales
+    them (tapering).
     """
     rows, cols = h.shape
     u = rng.random(n)
@@ -45,7 +46,7 @@ def add_craters(
     D = (a - u * (a - b)) ** -0.5
     cr = rng.random(n) * rows
     cc = rng.random(n) * cols
-    for d, r0, c0 in zip(D, cr, cc):
+    for d, r0, c0 in zip(D, cr, cc, strict=True):
         R = d / 2 / res
         w = int(math.ceil(3 * R)) + 1
         i0, i1 = max(0, int(r0) - w), min(rows, int(r0) + w + 1)
@@ -147,11 +148,12 @@ def make_tileset(
         coarse = read_raster(KEPLER, scale=0.5)
         # whole half metres: smoothed below the step before anything is resampled from it,
         # or the 10 m base and the site inherit its terraces
-        from .detail import dequantise, quantisation_step
+        from . import detail as dt
 
-        q = quantisation_step(coarse.data) if dequantise else 0.0
+        # (the parameter dequantise, not the function: false keeps the steps)
+        q = dt.quantisation_step(coarse.data) if dequantise else 0.0
         if q > 0:
-            coarse.data = dequantise(coarse.data, q)
+            coarse.data = dt.dequantise(coarse.data, q)
         sx, sy = site_xy or KEPLER_SITE
     elif base == "synthetic":
         n = int(synthetic_size_m / 100.0)

@@ -152,7 +152,10 @@ def surface_normals(scene, X: np.ndarray, layer: np.ndarray) -> np.ndarray:
         xmin, xmax, ymin, ymax = L.box
         x, y = np.clip(X[m, 0], xmin, xmax), np.clip(X[m, 1], ymin, ymax)
         e = 0.25 * L.res
-        h = lambda xx, yy: sample_bilinear(L.height, L.x0, L.y0, L.res, xx, yy).astype(np.float64)
+
+        def h(xx, yy, L=L):
+            return sample_bilinear(L.height, L.x0, L.y0, L.res, xx, yy).astype(np.float64)
+
         # one-sided at the layer's border (the samples end there)
         xa, xb = np.minimum(x + e, xmax), np.maximum(x - e, xmin)
         ya, yb = np.minimum(y + e, ymax), np.maximum(y - e, ymin)

@@ -41,7 +41,7 @@ def test_subsolar_point_follows_the_phases(when, lon):
 def test_subsolar_point_moves_one_synodic_turn_a_month():
     t = utc_to_tdb_s(2024, 3, 10)
     steps = [subsolar(t + k * 86400.0)[1] for k in range(3)]
-    rate = [((b - a + 180.0) % 360.0) - 180.0 for a, b in zip(steps, steps[1:])]
+    rate = [((b - a + 180.0) % 360.0) - 180.0 for a, b in zip(steps[:-1], steps[1:], strict=True)]
     assert all(abs(r + 360.0 / 29.53) < 0.6 for r in rate), rate
 
 

@@ -173,10 +173,10 @@ def test_a_pose_in_either_frame_renders_the_same_image(tmp_path):
     doc = json.loads((out / "poses.json").read_text())
     assert doc["pose_frame"] == "moon_body_fixed"
     sf = doc["site_frame"]
-    A, O = np.array(sf["axes"]), np.array(sf["origin_m"])
+    A, origin = np.array(sf["axes"]), np.array(sf["origin_m"])
     s0 = np.array([*sf["site_xy"], 0.0])
-    for rec, p in zip(doc["frames"], poses):
-        assert np.allclose(s0 + (np.array(rec["C"]) - O) @ A, p.C, atol=1e-6)
+    for rec, p in zip(doc["frames"], poses, strict=True):
+        assert np.allclose(s0 + (np.array(rec["C"]) - origin) @ A, p.C, atol=1e-6)
         assert np.allclose(np.array(rec["R"]) @ A, p.R, atol=1e-12)
         assert abs(np.linalg.norm(rec["C"]) - MOON_RADIUS_M - p.C[2]) < 5.0  # ~ z above the sphere
     rows = (out / "poses.csv").read_text().splitlines()

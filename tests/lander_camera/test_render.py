@@ -237,7 +237,7 @@ def test_tiles_and_threads_change_nothing(scene):
         for tile, threads in [(1, n0), (7, n0), (16, 1), (100, n0), (13, 1)]:
             numba.set_num_threads(threads)
             got = Renderer(scene, cam, noise=False, tile=tile).trace(R, C)
-            for a, b in zip(ref, got):
+            for a, b in zip(ref, got, strict=True):
                 assert np.array_equal(a, b, equal_nan=True), (tile, threads)
     finally:
         numba.set_num_threads(n0)
