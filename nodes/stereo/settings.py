@@ -44,7 +44,7 @@ class MatchParams:
         0, "> 0: then least squares on the images (refine_continuous)", unit="px"
     )
     refine_min_texture: float = param(
-        1.0, "a window with less grey-level variance keeps the window-cost fit (grey levels^2)"
+        25.0, "a window with less grey-level variance keeps the window-cost fit (grey levels^2)"
     )
 
     @property

@@ -190,7 +190,7 @@ def refine_continuous(
     radius: int = 1,
     iterations: int = 6,
     max_shift: float = 0.5,
-    min_texture: float = 1.0,
+    min_texture: float = 25.0,
     max_spread: float = 1.0,
 ) -> np.ndarray:
     """Sub-pixel disparity by least squares on the images themselves, in place.
