@@ -111,10 +111,9 @@ def test_b_killed_mid_run_the_run_completes_every_depth_map_fused_once(two_hosts
         assert len(killed) >= 3  # the agent, the replica, the lander camera
         run.wait_for("stereo_remote lost with host b", 30)
         run.wait_for("connecting to host b again", 60)
+        # a pair B held when it went (not always one: it may have been between two) is sent
+        # again after the scheduler's timeout_s; fused_once shows none lost, none twice
         check_completed(run, two_hosts, folder)
-        # the pair B held when it went was sent again (after the scheduler's timeout_s)
-        lost_at = next(i for i, line in enumerate(run.lines) if "lost with host b" in line)
-        assert any("re-sending" in line for line in run.lines[lost_at:]), run.tail()
         assert run.count("lander_camera ready") + run.count("lander_camera lost") >= 2
     finally:
         run.close()
