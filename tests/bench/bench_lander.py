@@ -1,8 +1,11 @@
 """Benchmark of the lander camera (issue #8): speed, memory, HIL latency, the fig. 6 strip.
 
     .venv/bin/python tests/bench/bench_lander.py [--site-m 2000] [--frames 12] [--hil 40]
-        [--baseline DIR] [--only-hil]     # DIR: a checkout of an earlier revision, e.g.
-                             # git worktree add /tmp/lander_base <rev>
+        [--baseline DIR] [--only-hil] [--only-strip] [--busy 1]
+
+DIR: a checkout of an earlier revision (``git worktree add /tmp/lander_base <rev>``, or
+``git archive <rev>`` unpacked with a REVISION file); ``--busy``: other busy processes
+while the HIL tables are measured (the target's "one other busy process").
 
 Tile set: the LOLA Kepler DEM (48 m) + a 4 km 10 m base + a ``--site-m`` site at 0.3 m
 (2000 m: 6667 x 6667 samples, the 2 km tile of the issue), built once into
@@ -308,9 +311,10 @@ def _set_nice(nice: int) -> None:
         pass
 
 
-def bench_hil(idx: Path, n: int, size: int, nice: int = 0) -> None:
+def bench_hil(idx: Path, n: int, size: int, nice: int = 0, busy: int = 0) -> None:
     """Request -> image over the regolab service and over the open protocol (PROTOCOL.md,
-    ZeroMQ REQ + msgpack on hil_endpoint), taking turns request by request (the same load)."""
+    ZeroMQ REQ + msgpack on hil_endpoint), taking turns request by request (the same load);
+    ``busy``: that many other busy processes (a spinning loop each, nice 0) meanwhile."""
     import socket
 
     from nodes.lander_camera.hil import HilClient
@@ -349,8 +353,15 @@ def bench_hil(idx: Path, n: int, size: int, nice: int = 0) -> None:
         env=env,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
-        preexec_fn=(lambda: _set_nice(nice)) if nice else None,
+        # the stated nice even when this bench runs niced (root may lower it back to 0)
+        preexec_fn=lambda: _set_nice(nice),
     )
+    spinners = [
+        subprocess.Popen(
+            [sys.executable, "-c", "while True: pass"], preexec_fn=lambda: _set_nice(0)
+        )
+        for _ in range(busy)
+    ]
     try:
         client = HilClient(run)
         opn = HilClient(endpoint)
@@ -378,14 +389,17 @@ def bench_hil(idx: Path, n: int, size: int, nice: int = 0) -> None:
     finally:
         p.terminate()
         p.wait(30)
+        for sp in spinners:
+            sp.kill()
+            sp.wait(10)
     lat_ms, render_ms = np.array(lat) * 1e3, np.array(render) * 1e3
     over = lat_ms - render_ms
     lat_o_ms, render_o_ms = np.array(lat_o) * 1e3, np.array(render_o) * 1e3
     over_o = lat_o_ms - render_o_ms
     print(
         f"\nHIL over the service API ({2 * n} requests: the descent's {n} poses twice, "
-        f"{size}x{size}, image + range in the reply; node at nice {nice}; load average "
-        f"{os.getloadavg()[0]:.1f})"
+        f"{size}x{size}, image + range in the reply; node at nice {nice}; {busy} other busy "
+        f"process(es) of this bench; load average {os.getloadavg()[0]:.1f})"
     )
     percentile_table(
         [
@@ -493,6 +507,9 @@ def main() -> int:
     )
     ap.add_argument("--only-hil", action="store_true", help="only the HIL latency tables")
     ap.add_argument("--only-strip", action="store_true", help="only the fig. 6 strip")
+    ap.add_argument(
+        "--busy", type=int, default=1, help="other busy processes during the HIL tables"
+    )
     a = ap.parse_args()
     if os.environ.get("_BENCH_LANDER_CHILD"):
         memory_child(os.environ["_BENCH_LANDER_CHILD"], a.size)
@@ -511,9 +528,9 @@ def main() -> int:
         fig6_strip(idx, np.array([doc["x"], doc["y"], doc["z"]]))
         return 0
     if a.only_hil:
-        bench_hil(idx, a.hil, a.size)
+        bench_hil(idx, a.hil, a.size, busy=a.busy)
         if hil_nice() and os.geteuid() == 0:
-            bench_hil(idx, a.hil, a.size, hil_nice())
+            bench_hil(idx, a.hil, a.size, hil_nice(), busy=a.busy)
         return 0
     # memory: a fresh process with the full tile set
     env = dict(os.environ, _BENCH_LANDER_CHILD=str(idx))
@@ -582,10 +599,10 @@ def main() -> int:
 
     fig6_strip(idx, site)
 
-    bench_hil(idx, a.hil, a.size)
+    bench_hil(idx, a.hil, a.size, busy=a.busy)
     nice = hil_nice()
     if nice and (nice >= 0 or os.geteuid() == 0):
-        bench_hil(idx, a.hil, a.size, nice)  # as launch/hil.toml runs it
+        bench_hil(idx, a.hil, a.size, nice, busy=a.busy)  # as launch/hil.toml runs it
     if a.baseline is not None:
         bench_baseline(idx, a.baseline.resolve(), a.hil, a.size)
     return 0
