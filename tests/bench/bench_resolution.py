@@ -1,6 +1,6 @@
 """Where the DEM's blur comes from (issue #14): the resolution after each stage of the chain.
 
-    python tests/bench/bench_resolution.py --model 3 --seed 2 --scale medium [--variants ...]
+    python tests/bench/bench_resolution.py --model 3 --seed 11 --scale medium [--variants ...]
 
 One simulated scan (``sim.scenario``) is rendered once (true poses, the camera node's
 half-resolution gray; cached in ``--cache``), then DEMs are made in this process with the
@@ -14,9 +14,14 @@ truth raster:
 - one row per ``--variants`` entry: the matcher with ``name=value,...`` changed (stereo
   node parameter names, e.g. ``census_width=7,census_height=5``).
 
+``--clips 0 2.5``: each DEM also with the per-cell mean of the heights within 2.5 MAD of the
+median instead of the median (0). ``--full``: the frames' full-resolution gray (OpenCV's
+edge-aware demosaic), the full camera models and a DEM of half the plan's cell.
+
 Prints a table (half-transfer wavelength, transfer at the issue's wavelengths, feature
-ratios, RMSE after the plane, median |e|, matching time) with the default matcher as the
-reference measured in the same run, and writes it as JSON with ``--json``.
+ratios, RMSE after the plane, median |e|, matching CPU time without the JIT compile) with
+the default matcher as the reference measured in the same run, and writes it as JSON with
+``--json``.
 """
 
 from __future__ import annotations
