@@ -83,6 +83,18 @@ def check_completed(run: LaunchOnA, two_hosts, folder: Path) -> None:
     assert "descent" in rep["timings_s"]
 
 
+def holding_a_pair(run: LaunchOnA, node: str) -> bool:
+    """Whether ``node`` (its heartbeat, mirrored from B) has taken more pairs than it has
+    answered: it is matching one."""
+    from nodes.runtime import registry
+
+    hb = registry.read_json(run.run_dir / "nodes" / f"{node}.json") or {}
+    stats = {(t["topic"], t["direction"]): t for t in hb.get("topics", [])}
+    taken = stats.get(("stereo/pairs", "in"), {}).get("received", 0)
+    answered = stats.get(("stereo/depth", "out"), {}).get("sent", 0)
+    return taken > answered
+
+
 def kill_b(two_hosts) -> list[int]:
     pids = two_hosts.b_processes()
     for p in pids:
@@ -107,13 +119,17 @@ def test_b_killed_mid_run_the_run_completes_every_depth_map_fused_once(two_hosts
     run = LaunchOnA(two_hosts, path, folder, *ARGS)
     try:
         run.wait_for("stereo_remote | INFO preview", 300)  # B has matched its first pair
+        # then, as far as its heartbeat (1 s old at most) tells, while it matches another: the
+        # scheduler sends that one again after timeout_s (not asserted: the heartbeat can
+        # be late, the pair answered already)
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and not holding_a_pair(run, "stereo_remote"):
+            time.sleep(0.05)
         killed = kill_b(two_hosts)
         assert len(killed) >= 3  # the agent, the replica, the lander camera
         run.wait_for("stereo_remote lost with host b", 30)
         run.wait_for("connecting to host b again", 60)
-        # a pair B held when it went (not always one: it may have been between two) is sent
-        # again after the scheduler's timeout_s; fused_once shows none lost, none twice
-        check_completed(run, two_hosts, folder)
+        check_completed(run, two_hosts, folder)  # none lost, none fused twice
         assert run.count("lander_camera ready") + run.count("lander_camera lost") >= 2
     finally:
         run.close()
