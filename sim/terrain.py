@@ -539,7 +539,7 @@ def make_terrain(
         n_big = 4 if area_scale >= 1 else max(2, int(round(4 * area_scale)))
         d_max = min(1.5, (0.45 if small_patch else 0.6) * size)
         d_min = min(0.5, (0.3 if small_patch else 0.4) * size)
-        big = []
+        big: list[tuple[float, float, float]] = []
         for d in np.sort(power_law_diameters(rng, n_big * 3, d_min, d_max))[::-1]:
             for _ in range(200):
                 x = rng.uniform(box[0] + 0.5 * d, box[2] - 0.5 * d)
@@ -578,7 +578,6 @@ def make_terrain(
         side = _smoothstep(np.minimum(ys - box[1], box[3] - ys) / ramp)[:, None]
         t.height += (plateau_h * _smoothstep(s) * far * side).astype(np.float32)
         up_box = (xr0 + 0.1, box[1], box[2], box[3])
-        low_box = (box[0], box[1], xr0 - 0.1, box[3])
         s1 = _random_site(rng, up_box, min(1.5, 0.35 * size), sites, prefer=site_box)
         if s1 is not None:
             sites.append(s1)
@@ -662,8 +661,8 @@ def make_terrain(
             sites.append(best)
         _scatter_craters(t, rng, box, 15.0, 0.02, min(0.4, 0.25 * size), sites)
         _scatter_stones(t, rng, box, 4.0, sites)
-    for s in sites:
-        flatten_site(t, s)
+    for placed in sites:
+        flatten_site(t, placed)
     # sand grains: a fraction of a millimetre of roughness everywhere
     t.height += (0.0002 * _noise(rng, shape, 0.8)).astype(np.float32)
     t.landing_sites = sites

@@ -49,7 +49,9 @@ def diffusion_figure(inc, path: str | Path) -> Path:
     ]
     from nodes.fusion.metrics import highpass
 
-    hp = lambda z: highpass(np.asarray(z, np.float64), 2.0)
+    def hp(z):
+        return highpass(np.asarray(z, np.float64), 2.0)
+
     panels.append(("high-pass of u(0)", hp(inc.u0.data), "hp"))
     for i, s in sorted(inc.snapshots.items()):
         panels.append((f"high-pass of u({i})", hp(s.data), "hp"))
@@ -64,7 +66,7 @@ def diffusion_figure(inc, path: str | Path) -> Path:
     fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3.8 * rows), dpi=90)
     axes = np.atleast_1d(axes).ravel()
     lo, hi = np.nanpercentile(inc.u0.data, [1, 99])
-    for ax, (title, data, cmap) in zip(axes, panels):
+    for ax, (title, data, cmap) in zip(axes, panels, strict=False):
         kw = {"vmin": lo, "vmax": hi} if cmap == "terrain" else {}
         if cmap == "hp":
             lim = float(np.percentile(np.abs(hp(inc.u0.data)), 99))
@@ -89,7 +91,7 @@ def error_maps(path: str | Path, errors: dict, limit: float = 2e-3) -> Path:
     """Side-by-side DEM - truth maps (metres, shown in mm), e.g. {"preview": e1, "final": e2}."""
     plt = _plt()
     fig, axes = plt.subplots(1, len(errors), figsize=(6 * len(errors), 5), dpi=100)
-    for ax, (name, e) in zip(np.atleast_1d(axes), errors.items()):
+    for ax, (name, e) in zip(np.atleast_1d(axes), errors.items(), strict=False):
         rms = float(np.sqrt(np.nanmean(e * e))) * 1e3
         im = ax.imshow(e * 1e3, cmap="RdBu_r", vmin=-limit * 1e3, vmax=limit * 1e3)
         ax.set_title(f"{name}: DEM - truth, RMSE {rms:.2f} mm", fontsize=10)

@@ -136,7 +136,8 @@ def inclusion_metrics(inc, hp_sigma_cells: float = 2.0) -> dict:
     ``slope_smoothed_deg`` (of u(n)), ``slope_error_deg`` (angle between their normals),
     ``slope_blend_deg``/``slope_blend_error_deg`` (plane of w - (v - mean v) v_mask against
     the base's). On the blend grid: ``noise_reduction`` (1 - RMS high-pass of u(n) / of u(0)
-    over the site's footprint). On the site tile: ``detail_error`` (max |(w - u_n) - (v - mean v)| where v_mask == 1, metres),
+    over the site's footprint). On the site tile: ``detail_error`` (max |(w - u_n) -
+    (v - mean v)| where v_mask == 1, metres),
     ``border_step`` (max |w - blend tile| on the site's outer ring: the step the renderer sees
     where the site tile ends) and ``base_relief`` (99th percentile of the base's neighbour
     differences on the blend grid). Targets: slope errors <= 0.1 deg, noise_reduction >= 0.9,
@@ -173,7 +174,10 @@ def inclusion_metrics(inc, hp_sigma_cells: float = 2.0) -> dict:
     relief = np.concatenate(
         [np.abs(np.diff(u0, axis=1)).ravel(), np.abs(np.diff(u0, axis=0)).ravel()]
     )
-    deg = lambda g: math.degrees(math.atan(float(np.hypot(*g))))
+
+    def deg(g):
+        return math.degrees(math.atan(float(np.hypot(*g))))
+
     return {
         "slope_base_deg": deg(g0f),
         "slope_smoothed_deg": deg(gn),
@@ -298,8 +302,8 @@ def transfer_at(curve: dict, wavelengths_mm) -> list[float]:
 
 def _feature_cells(f: dict, xc: np.ndarray, yc: np.ndarray, res: float):
     """Index window and normalised radius (1 = footprint edge) of a feature on a grid with
-    cell centres ``xc`` (cols) and ``yc`` (rows, both increasing), or None when its surroundings (2.5x the
-    footprint) leave the grid."""
+    cell centres ``xc`` (cols) and ``yc`` (rows, both increasing), or None when its
+    surroundings (2.5x the footprint) leave the grid."""
     cx, cy = f["centre"]
     if f["kind"] == "crater":
         a = b = f["diameter"] / 2.0
@@ -438,7 +442,9 @@ def resolution_figures(dem, truth, features: list[dict] | None = None) -> dict:
     curve = transfer_curve(dem.data, truth.data, dem.res)
     out = {
         "half_transfer_mm": half_transfer_mm(curve),
-        "keeps": dict(zip((f"{w:g}" for w in KEEPS_AT_MM), transfer_at(curve, KEEPS_AT_MM))),
+        "keeps": dict(
+            zip((f"{w:g}" for w in KEEPS_AT_MM), transfer_at(curve, KEEPS_AT_MM), strict=True)
+        ),
         "band_20_40mm": band_rms(curve, 20.0, 40.0),
         "curve": curve,
     }

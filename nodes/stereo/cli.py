@@ -53,8 +53,8 @@ def main(argv=None) -> int:
         return 2
     write_pfm(a.output, disp)
     print(
-        f"{a.output}: {disp.shape[1]}x{disp.shape[0]}, {100 * np.isfinite(disp).mean():.1f} % valid, "
-        f"{time.perf_counter() - t:.2f} s"
+        f"{a.output}: {disp.shape[1]}x{disp.shape[0]}, "
+        f"{100 * np.isfinite(disp).mean():.1f} % valid, {time.perf_counter() - t:.2f} s"
     )
     return 0
 

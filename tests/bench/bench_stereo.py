@@ -172,7 +172,7 @@ def main() -> int:
         ),
     ]
     ws: dict = {}
-    print("\n== speed (best of %d; ms; ratio = OpenCV time / regolab time)" % REPEATS)
+    print(f"\n== speed (best of {REPEATS}; ms; ratio = OpenCV time / regolab time)")
     print(
         "   reg 1t: one thread; reg 2t: the two sweeps side by side; reg SGM-sub: one thread,\n"
         "   sub-pixel from SGM's costs only (as OpenCV does; no window-cost refinement);\n"
@@ -180,34 +180,37 @@ def main() -> int:
     )
     print(
         f"{'pair':<19}{'disp':>5}{'reg 1t':>8}{'reg 2t':>8}{'SGM-sub':>8}{'HH 1t':>8}{'3WAY':>7}"
-        f"{'HH/1t':>7}{'HH/2t':>7}{'HH/SGMsub':>10}{'3WAY/2t':>8}{'cpu HH/1t':>10}{'cpu HH/SGMsub':>14}"
+        f"{'HH/1t':>7}{'HH/2t':>7}{'HH/SGMsub':>10}{'3WAY/2t':>8}{'cpu HH/1t':>10}"
+        f"{'cpu HH/SGMsub':>14}"
     )
     for name, a, b, d0, nd in cases:
         for p in (p1, p2, p0):
             match(a, b, nd, d0, p, ws)  # compiles (or loads the cache) and pages in
         hh = opencv_sgbm(cv2.STEREO_SGBM_MODE_HH, d0, nd, 1)
         w3 = opencv_sgbm(cv2.STEREO_SGBM_MODE_SGBM_3WAY, d0, nd, os.cpu_count() or 2)
+        # each timed call is made within this iteration: the loop variables are its own
         t1, t2, t0, th, t3 = best_times(
             [
-                lambda: match(a, b, nd, d0, p1, ws),
-                lambda: match(a, b, nd, d0, p2, ws),
-                lambda: match(a, b, nd, d0, p0, ws),
-                lambda: hh(a, b),
-                lambda: w3(a, b),
+                lambda: match(a, b, nd, d0, p1, ws),  # noqa: B023
+                lambda: match(a, b, nd, d0, p2, ws),  # noqa: B023
+                lambda: match(a, b, nd, d0, p0, ws),  # noqa: B023
+                lambda: hh(a, b),  # noqa: B023
+                lambda: w3(a, b),  # noqa: B023
             ]
         )
         c1, c0, ch = best_times(
             [
-                lambda: match(a, b, nd, d0, p1, ws),
-                lambda: match(a, b, nd, d0, p0, ws),
-                lambda: hh(a, b),
+                lambda: match(a, b, nd, d0, p1, ws),  # noqa: B023
+                lambda: match(a, b, nd, d0, p0, ws),  # noqa: B023
+                lambda: hh(a, b),  # noqa: B023
             ],
             clock=time.thread_time,
         )
         ms = [1e3 * t for t in (t1, t2, t0, th, t3)]
         print(
             f"{name:<19}{nd:>5}" + "".join(f"{m:>8.1f}" for m in ms[:4]) + f"{ms[4]:>7.1f}"
-            f"{th / t1:>7.2f}{th / t2:>7.2f}{th / t0:>10.2f}{t3 / t2:>8.2f}{ch / c1:>10.2f}{ch / c0:>14.2f}"
+            f"{th / t1:>7.2f}{th / t2:>7.2f}{th / t0:>10.2f}{t3 / t2:>8.2f}{ch / c1:>10.2f}"
+            f"{ch / c0:>14.2f}"
         )
     cv2.setNumThreads(os.cpu_count() or 2)
 
@@ -272,10 +275,12 @@ def main() -> int:
     h, w = big["L"].shape
     print(
         f"imports + tiny match: {base:.0f}; + match 1 thread: {one:.0f} (volumes 3 H W D = "
-        f"{3 * h * w * 128 / 2**20:.0f}); 2 threads: {two:.0f} (5 H W D = {5 * h * w * 128 / 2**20:.0f})"
+        f"{3 * h * w * 128 / 2**20:.0f}); 2 threads: {two:.0f} "
+        f"(5 H W D = {5 * h * w * 128 / 2**20:.0f})"
     )
     print(
-        f"\nfigures: {OUT}/teddy.png, testbed_*.png (left image | disparity | error: green 0, red >= 2 px / 10 mm)"
+        f"\nfigures: {OUT}/teddy.png, testbed_*.png "
+        "(left image | disparity | error: green 0, red >= 2 px / 10 mm)"
     )
     return 0
 

@@ -27,9 +27,8 @@ def down_camera(x: float, along_image_y: bool = False, tilt=(0.0, 0.0, 0.0)):
 
 def texture(seed: int = 0, n: int = 800) -> np.ndarray:
     rng = np.random.default_rng(seed)
-    t = rng.normal(0, 1, (n, n)).astype(np.float32)
-    t = cv2.GaussianBlur(t, (0, 0), 1.2)
-    t = (t - t.mean()) / t.std()
+    noise = cv2.GaussianBlur(rng.normal(0, 1, (n, n)).astype(np.float32), (0, 0), 1.2)
+    t = (noise - noise.mean()) / noise.std()
     return np.clip(128 + 45 * t, 0, 255).astype(np.uint8)
 
 

@@ -54,4 +54,8 @@ def test_depth_error_per_pair(scenario):
         assert np.median(np.abs(e)) < 0.08 * px and abs(np.median(e)) < 0.05 * px, rows[-1]
         assert np.percentile(np.abs(e), 90) < 0.3 * px, rows[-1]
     for r in rows:
-        print("%s valid %.2f, |e| median %.1f mm, bias %.1f mm, p90 %.1f mm (1 px = %.0f mm)" % r)
+        name, valid, med, bias, p90, px_mm = r
+        print(
+            f"{name} valid {valid:.2f}, |e| median {med:.1f} mm, bias {bias:.1f} mm, "
+            f"p90 {p90:.1f} mm (1 px = {px_mm:.0f} mm)"
+        )
