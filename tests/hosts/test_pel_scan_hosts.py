@@ -118,7 +118,10 @@ def test_b_killed_mid_run_the_run_completes_every_depth_map_fused_once(two_hosts
     path = lab_file(two_hosts, folder)
     run = LaunchOnA(two_hosts, path, folder, *ARGS)
     try:
-        run.wait_for("stereo_remote | INFO preview", 300)  # B has matched its first pair
+        # B has matched a pair of the refined pass: the scan is over, so B's nodes starting
+        # again do not take the CPU the simulated drives' heartbeats need (on 2 loaded cores
+        # a drive late by 0.7 s faults the beam)
+        run.wait_for("stereo_remote | INFO refined", 300)
         # then, as far as its heartbeat (1 s old at most) tells, while it matches another: the
         # scheduler sends that one again after timeout_s (not asserted: the heartbeat can
         # be late, the pair answered already)
@@ -143,7 +146,7 @@ def test_b_cut_off_mid_run_the_run_completes_every_depth_map_fused_once(two_host
     dev = f"rglb{r.ns_b.rsplit('-', 1)[1]}"
     run = LaunchOnA(two_hosts, path, folder, *ARGS)
     try:
-        run.wait_for("stereo_remote | INFO preview", 300)
+        run.wait_for("stereo_remote | INFO refined", 300)  # after the scan, as above
         on_b = two_hosts.b_processes()
         subprocess.run(["ip", "-n", r.ns_b, "link", "set", dev, "down"], check=True)
         try:
