@@ -56,7 +56,10 @@ PARAMS = {
         float, 60.0, "a halted station not captured by then stops the beam", unit="s"
     ),
     "travel": Param(
-        list, [], "[min, max] the beam may be commanded to; [] = [0, the plan's bin_length]"
+        list,
+        [],
+        "[min, max] the beam may be commanded to; [] = [0, the plan's bin_length], widened to "
+        "the plan's stations",
     ),
     # exit 1, so an unattended run ends naming the fault instead of holding the beam forever
     "fault_timeout": Param(
@@ -134,9 +137,13 @@ class MotionNode:
         if p["plan"]:
             from nodes.lib.scan_plan import load_plan
 
-            length = getattr(load_plan(p["plan"]), "bin_length", None)
+            plan = load_plan(p["plan"])
+            length = getattr(plan, "bin_length", None)
             if length:
-                return 0.0, float(length)
+                # the plan's end stations may lie past the section (extra stations give its
+                # ends as many views as its middle): the beam goes there by design
+                stations = [float(x) for x in plan.stations] or [0.0]
+                return min(0.0, min(stations)), max(float(length), max(stations))
         log.warning("no software limits: give travel = [min, max] or a plan with bin_length")
         return None
 
