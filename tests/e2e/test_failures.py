@@ -18,7 +18,7 @@ from nodes.lib.geotiff import read_raster
 from .runs import Run, free_port
 
 # a stage that stops making progress ends the run after this (the runs here take 1-3 min)
-SMALL = ("scale=small", "n_frames=4", "frame_size=256", "stall_timeout=120")
+SMALL = ("scale=small", "n_frames=4", "frame_size=256", "stall_timeout=120", "nav_frames=0")
 N_PAIRS = 14  # a pass at the small scale: 2 cameras x 7 along-track pairs
 pytestmark = pytest.mark.timeout(600)  # a loaded machine: each run is bounded below this
 

@@ -16,7 +16,7 @@ from nodes.lib.geotiff import read_raster
 from .runs import Run, free_port
 
 N_FRAMES = 4
-SMALL = ("scale=small", f"n_frames={N_FRAMES}", "frame_size=256", "nav_frames=10")
+SMALL = ("scale=small", f"n_frames={N_FRAMES}", "frame_size=256", "nav_frames=30")
 
 
 def live_small_run(request, tmp_path_factory, name: str) -> Path:

@@ -20,7 +20,7 @@ from nodes.lib.geotiff import read_raster
 
 from .runs import Run, free_port
 
-SMALL = ("scale=small", "n_frames=4", "frame_size=256")
+SMALL = ("scale=small", "n_frames=4", "frame_size=256", "nav_frames=0")
 INJECTED = "injected/0-1"
 
 

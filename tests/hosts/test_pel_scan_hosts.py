@@ -30,6 +30,7 @@ ARGS = (
     "remote_host=b",
     "lander_host=b",
     "record=false",
+    "nav_frames=0",  # the navigation check is test_pel_scan_lander.py's
     "--set",
     "stereo_scheduler.timeout_s=15",  # a pair held by a lost replica is sent again after this
 )
