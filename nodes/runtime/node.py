@@ -212,7 +212,13 @@ class Node:
             print(e, file=sys.stderr)  # it names the node
             raise SystemExit(2) from None
         wait_for_turn()
-        self.run_dir = registry.resolve_run_dir(args.run_dir)
+        try:
+            self.run_dir = registry.resolve_run_dir(args.run_dir)
+        except registry.RunRootError as e:
+            if argv is not None:
+                raise
+            print(f"{self.name}: {e}", file=sys.stderr)  # started as a program: no traceback
+            raise SystemExit(2) from None
         self._inputs: dict[str, list[str]] = {}
         self._endpoints: dict[str, str] = {}  # topic -> endpoint given on the command line
         for port, topic in _pairs(args.input, "--input"):

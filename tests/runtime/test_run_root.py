@@ -58,6 +58,13 @@ def test_xdg_runtime_dir_root_is_private_and_a_foreign_one_is_refused(
     assert p.stderr.startswith(f"regolab: refusing the run folder {root} (owner uid {NOBODY}")
     assert sorted(x.name for x in root.iterdir()) == ["default"]
 
+    # and so does a node started by hand, without a launcher's run directory
+    e2.pop("REGOLAB_RUN_DIR", None)
+    p = subprocess.run([PY, "-m", "rl_listener"], env=e2, capture_output=True, text=True)
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.startswith(f"listener: refusing the run folder {root}"), p.stderr
+    assert "Traceback" not in p.stderr, p.stderr
+
 
 @as_root
 def test_tmp_root_made_0700_and_one_made_by_another_user_is_refused(
