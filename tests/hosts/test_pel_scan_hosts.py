@@ -125,12 +125,14 @@ def test_b_killed_mid_run_the_run_completes_every_depth_map_fused_once(two_hosts
         run.wait_for("stereo_remote | INFO refined", 300)
         # then, as far as its heartbeat (1 s old at most) tells, while it matches another: the
         # scheduler sends that one again after timeout_s (not asserted: the heartbeat can
-        # be late, the pair answered already)
-        deadline = time.monotonic() + 20
+        # be late, the pair answered already). Not longer than 2 s: on an idle machine the
+        # rest of the run (refined pass, fusion, tiles, descent) takes about 15 s, and a B
+        # killed after the run ended holds nothing to kill
+        deadline = time.monotonic() + 2
         while time.monotonic() < deadline and not holding_a_pair(run, "stereo_remote"):
             time.sleep(0.05)
         killed = kill_b(two_hosts)
-        assert len(killed) >= 3  # the agent, the replica, the lander camera
+        assert len(killed) >= 3, run.tail()  # the agent, the replica, the lander camera
         run.wait_for("stereo_remote lost with host b", 30)
         run.wait_for("connecting to host b again", 60)
         check_completed(run, two_hosts, folder)  # none lost, none fused twice
