@@ -29,6 +29,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from nodes.runtime.launch import read_toml
+
 SCAN_DONE = "stage scan done"  # the report node's line when the beam is free again
 KEYS = {"launch", "models", "out", "can_port", "args"}
 
@@ -58,12 +60,7 @@ def load(path: str | Path, overrides: list[str] | None = None) -> Campaign:
     """Read and check a campaign file with ``name=value`` overrides."""
     path = Path(path)
     f = str(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as e:
-        raise CampaignError(f"{f}: cannot read: {e.strerror}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise CampaignError(f"{f}: TOML syntax: {e}") from None
+    data = read_toml(path, CampaignError)
     bad = set(data) - KEYS
     if bad:
         raise CampaignError(f"{f}: unknown key(s) {sorted(bad)} (known: {sorted(KEYS)})")

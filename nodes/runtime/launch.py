@@ -279,6 +279,16 @@ class LaunchFile:
     nodes: list[NodeBlock] = field(default_factory=list)
 
 
+def read_toml(path: Path, error: type[Exception]) -> dict:
+    """The TOML file at ``path``; ``error`` naming the file when it cannot be read or parsed."""
+    try:
+        return tomllib.loads(path.read_text())
+    except OSError as e:
+        raise error(f"{path}: cannot read: {e.strerror}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise error(f"{path}: TOML syntax: {e}") from None
+
+
 def parse(path: str | os.PathLike, stack: tuple = ()) -> LaunchFile:
     """The TOML of a launch file with its ``[[include]]`` entries expanded (recursively):
     each one adds the included file's ``[args]`` defaults and ``[topics]`` that this file
@@ -288,12 +298,7 @@ def parse(path: str | os.PathLike, stack: tuple = ()) -> LaunchFile:
     happens in ``validate``, with the arguments of the file given to ``load``."""
     path = Path(path)
     f = str(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as e:
-        raise LaunchError(f"{f}: cannot read: {e.strerror}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise LaunchError(f"{f}: TOML syntax: {e}") from None
+    data = read_toml(path, LaunchError)
     unknown = set(data) - _TOP_KEYS
     if unknown:
         raise LaunchError(
