@@ -1,7 +1,9 @@
 """The lander camera node: renders a descent to files, or serves poses (hardware in the loop).
 
 Inputs: ``tiles`` (``fusion/tiles``: tiles_ready; its ``index_path`` is the tile set, unless
-the ``index`` parameter names one, which is loaded at start). Outputs: ``images``
+the ``index`` parameter names one, which is loaded at start). A node respawned after its
+tiles_ready was sent catches up from ``catch_up_index`` (checked at start and every
+``CATCH_UP_S``): the run's tile index, when it is newer than the launch. Outputs: ``images``
 (``lander/images``, latest: every rendered frame as ``lander_image``), ``events``
 (``pass_complete`` with what = "descent" when the descent is written).
 Mode ``descent``: render ``n_frames`` from ``h0`` to touchdown into ``out_dir`` and, with
@@ -26,12 +28,19 @@ from nodes.lander_camera.frames import FRAMES
 from nodes.lander_camera.scene import SceneError
 from nodes.lander_camera.truth import LAYERS
 from nodes.lib.geotiff import RasterError
-from nodes.runtime import Node, Param
+from nodes.runtime import Node, Param, registry
 
 TILES_WAIT_S = 60.0  # how long a tiles_ready's tile set may take to appear here
+CATCH_UP_S = 2.0  # how often a node without tiles looks for catch_up_index
 
 PARAMS = {
     "index": Param(str, "", 'tiles/index.json; "" = wait for tiles_ready'),
+    "catch_up_index": Param(
+        str,
+        "",
+        "the run's tiles/index.json: found there, newer than the launch, it stands for a "
+        "tiles_ready sent while this node was down (a respawn)",
+    ),
     "mode": Param(
         str,
         "descent",
@@ -365,6 +374,15 @@ def navigation_check(p: dict, renderer, index_path: str, log) -> None:
     )
 
 
+def made_since(path: str, t: float) -> bool:
+    """Whether ``path`` is a file last written at or after ``t`` (epoch s): this run's, not
+    one an earlier run left in the same folder."""
+    try:
+        return Path(path).stat().st_mtime >= t
+    except OSError:
+        return False
+
+
 def record_failure(index: str, e: Exception) -> None:
     """A tile set that cannot be loaded, in ``$REGOLAB_OUT/failures/`` for the report."""
     import os
@@ -403,6 +421,9 @@ def main(argv=None) -> int:
             return 2
         if p["mode"] == "descent":
             node.timer("start", 0.01)
+    elif p["catch_up_index"]:
+        node.timer("catch_up", CATCH_UP_S)
+    launched = float(registry.launch_info(node.run_dir).get("time", time.time()))
     hil = None
     open_sock = None
     if p["mode"] == "hil":
@@ -423,23 +444,30 @@ def main(argv=None) -> int:
     node.ready()
     for ev in node.events():
         go = False
+        found = None  # a tile set to load: from tiles_ready, or caught up from the run folder
         if ev.kind == "input" and ev.msg.type == "tiles_ready" and renderer is None:
+            found = ev.msg.fields["index_path"]
             # on another host than fusion's the tile set arrives after its message (the
             # launcher copies it there: [hosts] sync, nodes/runtime/hosts.py)
             deadline = time.monotonic() + TILES_WAIT_S
-            while not Path(ev.msg.fields["index_path"]).is_file() and not node.stopping:
+            while not Path(found).is_file() and not node.stopping:
                 if time.monotonic() > deadline:
                     break
                 time.sleep(0.2)
+        elif ev.kind == "timer" and ev.port == "catch_up" and renderer is None:
+            if made_since(p["catch_up_index"], launched):
+                found = p["catch_up_index"]
+                node.log.info("tiles caught up from %s (their tiles_ready came before)", found)
+        if found is not None:
             try:
-                index_path = ev.msg.fields["index_path"]
+                index_path = found
                 renderer = make_renderer(p, index_path, node.log)
                 if p["frame"] != "site_enu":
                     _ = renderer.scene.site_frame
             except (SceneError, RasterError, ValueError) as e:
                 # no descent without its tiles: this required node's exit ends the run
-                node.log.error("tiles_ready %s: %s", ev.msg.fields["index_path"], e)
-                record_failure(ev.msg.fields["index_path"], e)
+                node.log.error("tiles %s: %s", found, e)
+                record_failure(found, e)
                 return 1
             go = p["mode"] == "descent"
         elif ev.kind == "timer" and ev.port == "start" and not started:

@@ -136,7 +136,9 @@ class Agent:
 
     def receive_file(self, msg: dict) -> None:
         """A file of a folder the launcher syncs to this host: at the same path (a relative
-        one under this checkout), written under a temporary name, then renamed."""
+        one under this checkout), written under a temporary name, then renamed, with the
+        launcher's modification time (whether it is of this run is told by the launcher's
+        clock, as on its host)."""
         path = Path(str(msg["path"]))
         if ".." in path.parts:
             self.chan.send({"op": "error", "request": "file", "error": f"{path}: has '..'"})
@@ -145,6 +147,8 @@ class Agent:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(f".{path.name}.part")
             tmp.write_bytes(hosts.decode_file(str(msg["data"])))
+            if "mtime" in msg:
+                os.utime(tmp, (float(msg["mtime"]), float(msg["mtime"])))
             os.replace(tmp, path)
         except OSError as e:
             self.chan.send({"op": "error", "request": "file", "error": f"{path}: {e}"})

@@ -175,12 +175,16 @@ class Channel:
                 return msg
 
 
-def ship_files(argv: list[str], cwd: str | None = None) -> tuple[list[str], dict[str, str]]:
+def ship_files(
+    argv: list[str], cwd: str | None = None, synced: list[str] = ()
+) -> tuple[list[str], dict[str, str]]:
     """The files a node's parameters name, to send with it to another host: each string
     parameter (``--params-json``) that is an existing file here becomes
     ``FILES_MARK/<its absolute path>`` (the agent writes it there); returns the new command
     line and {relative name: contents, base64}. Folders and paths that do not exist yet name
-    that host's own (a node's outputs stay on its host)."""
+    that host's own (a node's outputs stay on its host), and so do files under the ``synced``
+    folders (the host's ``sync``: they reach it at the same path, with what is written later)."""
+    under = [Path(d).expanduser().absolute() for d in synced]
     out, files = list(argv), {}
     for i, a in enumerate(out[:-1]):
         if a != "--params-json":
@@ -190,6 +194,8 @@ def ship_files(argv: list[str], cwd: str | None = None) -> tuple[list[str], dict
             if not isinstance(v, str) or not v:
                 continue
             path = Path(cwd or ".", v).expanduser().absolute()
+            if any(path.is_relative_to(d) for d in under):
+                continue
             if path.is_file():
                 rel = str(path).lstrip("/")
                 files[rel] = encode_file(path)
@@ -499,9 +505,10 @@ class RemoteHost:
             for path in sync.changes():
                 try:
                     data = encode_file(Path(path))
+                    mtime = Path(path).stat().st_mtime
                 except OSError:
                     continue  # gone meanwhile
-                chan.send({"op": "file", "path": path, "data": data})
+                chan.send({"op": "file", "path": path, "data": data, "mtime": mtime})
             now = time.monotonic()
             if now >= next_ping:
                 chan.send({"op": "ping"})

@@ -1088,7 +1088,7 @@ class Launcher:
             if host.lost:
                 self.say("launch", f"connecting to host {spec.host} again")
                 host.connect(timeout=20.0)
-            argv, files = hosts.ship_files(argv, spec.cwd)
+            argv, files = hosts.ship_files(argv, spec.cwd, host.spec.sync)
             popen = host.start(spec.name, argv, env, spec.cwd, spec.nice, files)
         except hosts.HostError as e:
             if first:

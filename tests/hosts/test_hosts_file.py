@@ -89,3 +89,19 @@ def test_files_named_by_a_remote_nodes_parameters_travel_with_it(tmp_path):
     rel = str(plan).lstrip("/")
     assert params == {"plan": f"{hosts.FILES_MARK}/{rel}", "out": str(tmp_path)}
     assert hosts.decode_file(files[rel]) == b'{"z": 1}' and len(files) == 1
+
+
+def test_a_file_under_a_synced_folder_stays_a_path_of_that_host(tmp_path):
+    """The host's ``sync`` brings it there at the same path, and later versions too: shipped
+    once with the node, a tile index would stand there without its tiles."""
+    tiles = tmp_path / "tiles"
+    tiles.mkdir()
+    (tiles / "index.json").write_text("{}")
+    plan = tmp_path / "plan.json"
+    plan.write_text("{}")
+    params = {"index": str(tiles / "index.json"), "plan": str(plan)}
+    argv = ["py", "-m", "m", "--params-json", json.dumps(params)]
+    out, files = hosts.ship_files(argv, synced=[str(tiles)])
+    shipped = json.loads(out[4])
+    assert shipped["index"] == params["index"]
+    assert shipped["plan"].startswith(hosts.FILES_MARK) and list(files) == [str(plan).lstrip("/")]

@@ -77,6 +77,13 @@ def check_completed(run: LaunchOnA, two_hosts, folder: Path) -> None:
     )
     # B's replica did share the work, and B rendered the descent into its own folder
     assert run.count("stereo_remote | INFO") >= 1, run.tail()
+    # B's copy of the tiles, with A's time: whether a tile set is of this run is told on B
+    # (a respawned lander camera catching up) by the launcher's clock
+    index = Path("pel", "tiles", "index.json")
+    assert (
+        abs((two_hosts.checkout_b / index).stat().st_mtime - (folder / index).stat().st_mtime)
+        < 1e-3
+    )
     frames = sorted((two_hosts.checkout_b / "pel" / "descent").glob("0*.png"))
     assert len(frames) == N_FRAMES
     assert not (folder / "pel" / "descent").exists()

@@ -203,3 +203,52 @@ def test_descent_launch_writes_frames_and_poses(tiles, tmp_path):
     lines = (out / "descent" / "poses.csv").read_text().splitlines()
     assert len(lines) == 5 and lines[0].startswith("frame,t,x,y,z,qw")
     assert lines[1].endswith(",moon_body_fixed")
+
+
+def test_a_respawned_descent_catches_up_from_the_run_folders_tiles(tiles, tmp_path):
+    """A lander camera (re)started after fusion's tiles_ready went out, with no publisher
+    left to hear from: it renders the descent from ``catch_up_index``, but only from a tile
+    index written during this run (one older than the launch is an earlier run's)."""
+    import os
+
+    from nodes.runtime import registry
+
+    run = tmp_path / "run"
+    launched = time.time()
+    registry.write_json(run / "launch.json", {"time": launched})
+    os.utime(tiles, (launched - 600, launched - 600))  # an earlier run's
+    p = subprocess.Popen(
+        node_argv(
+            "nodes.lander_camera",
+            params={
+                "mode": "descent",
+                "catch_up_index": str(tiles),
+                "out_dir": str(tmp_path / "descent"),
+                "n_frames": 3,
+                "width": 64,
+                "height": 64,
+                "exit_when_done": True,
+            },
+            inputs={"tiles": "fusion/tiles"},
+            run_dir=run,
+        ),
+        env=node_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while not (run / "nodes" / "lander_camera.json").is_file():  # up
+            assert p.poll() is None and time.monotonic() < deadline
+            time.sleep(0.1)
+        time.sleep(3 * 2.0)  # three looks at the stale index
+        assert p.poll() is None and not (tmp_path / "descent").exists()
+        os.utime(tiles)  # now this run's
+        out, _ = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, out
+    assert "caught up" in out
+    assert len(list((tmp_path / "descent").glob("0*.png"))) == 3, out
