@@ -66,6 +66,7 @@ class Scenario:
         sigma_r_deg: float = 0.02,
         supersample: int = 2,
         cache_dir: str | os.PathLike | None = None,
+        dem_res: float = 0.003,
     ):
         if model not in RELIEF:
             raise ValueError(f"model must be one of {sorted(RELIEF)}, got {model!r}")
@@ -81,6 +82,7 @@ class Scenario:
             0.8,
             nominal_height=0.0,
             relief=RELIEF[model],
+            dem_res=dem_res,
             extra_stations=sp["extra"],
         )
         self.perturbations = make_perturbations(

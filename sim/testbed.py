@@ -11,6 +11,9 @@ from nodes.runtime import Node, Param
 from sim.rig import SCALES
 from sim.scenario import RELIEF
 
+# the DEM cell for the gray the camera node makes (its ``gray``): about one ground pixel
+DEM_RES = {"half": 0.003, "full": 0.0015}
+
 PARAMS = {
     "model": Param(
         int, 3, "terrain model of the soil bin (sim/terrain.py)", choices=sorted(RELIEF)
@@ -20,6 +23,12 @@ PARAMS = {
     "out": Param(str, None, "the run's folder: setup/ and truth/ go there"),
     "truth": Param(bool, True, "also write the truth files (truth/: heights, poses)"),
     "cache_dir": Param(str, "", "terrain cache folder; empty: $REGOLAB_SIM_CACHE or none"),
+    "resolution": Param(
+        str,
+        "half",
+        "the plan's DEM cell: half (3 mm, for half-resolution gray) | full (1.5 mm)",
+        choices=tuple(DEM_RES),
+    ),
 }
 
 
@@ -29,7 +38,11 @@ def main(argv=None) -> int:
     from sim.scenario import Scenario
 
     sc = Scenario(
-        model=p["model"], seed=p["seed"], scale=p["scale"], cache_dir=p["cache_dir"] or None
+        model=p["model"],
+        seed=p["seed"],
+        scale=p["scale"],
+        cache_dir=p["cache_dir"] or None,
+        dem_res=DEM_RES[p["resolution"]],
     )
     out = Path(p["out"])
     sc.write_setup(out)

@@ -21,6 +21,7 @@ import time
 import numpy as np
 
 from nodes.camera.aravis import GigeSettings
+from nodes.lib.debayer import RESOLUTIONS
 from nodes.runtime import Node, Param
 
 GIGE_DEFAULTS = GigeSettings()
@@ -38,6 +39,12 @@ PARAMS = {
     "retries": Param(int, 2, "captures of a station tried again before its fault"),
     "inject_timeouts": Param(int, 0, "sim.camera only: the first n captures time out (tests)"),
     "send_bayer": Param(bool, True, "frames carry the raw Bayer image too"),
+    "gray": Param(
+        str,
+        "half",
+        "the frames' gray: half (2x2 mean, half the pixels) | full (edge-aware demosaic)",
+        choices=RESOLUTIONS,
+    ),
     # genicam (Aravis; harvesters when `producer`, a GenTL .cti file, is given); the defaults
     # are GigeSettings' (nodes/camera/aravis.py)
     "producer": Param(str, "", "genicam: a GenTL producer (.cti) for harvesters; empty: Aravis"),
@@ -187,7 +194,7 @@ class Recovery:
 def main(argv=None) -> int:
     from nodes.camera.backends import CameraError, make_backend
     from nodes.lib.calibration import CalibrationError, load_calibration
-    from nodes.lib.debayer import half_gray8
+    from nodes.lib.debayer import gray8
 
     node = Node("camera", PARAMS, argv)
     p = node.params
@@ -261,9 +268,13 @@ def main(argv=None) -> int:
                 R, C = cams[cam].nominal_pose(x_axis)
                 raw = shot["bayer"]
                 # written straight into shared memory when the topic has it: sent without a copy
-                gray = frames_out.loan((raw.shape[0] // 2, raw.shape[1] // 2), np.uint8)
+                d = 2 if p["gray"] == "half" else 1
+                gray = frames_out.loan((raw.shape[0] // d, raw.shape[1] // d), np.uint8)
+                bits = shot.get("bits", 8 * raw.itemsize)
+                # a backend that names no pattern delivers RGGB (the simulation, files)
+                pattern = shot.get("bayer_pattern", "RGGB")
                 arrays = {
-                    "gray": half_gray8(raw, shot.get("bits", 8 * raw.itemsize), out=gray),
+                    "gray": gray8(raw, p["gray"], bits, pattern, gray),
                     "R": R,
                     "C": C,
                 }

@@ -66,6 +66,19 @@ class CameraModel:
             self.serial,
         )
 
+    def for_image(self, shape: tuple[int, ...]) -> CameraModel:
+        """The model of this camera's images of ``shape`` (rows, cols): full resolution
+        (``nodes.lib.debayer.full_gray8``) or half (``half_gray8``); ``ValueError`` for any
+        other size."""
+        if tuple(shape[:2]) == (self.height, self.width):
+            return self
+        if tuple(shape[:2]) == (self.height // 2, self.width // 2):
+            return self.half()
+        raise ValueError(
+            f"camera {self.name}: an image of {tuple(shape[:2])} is neither full resolution "
+            f"{(self.height, self.width)} nor half {(self.height // 2, self.width // 2)}"
+        )
+
     def nominal_pose(self, x_axis: float) -> tuple[np.ndarray, np.ndarray]:
         """Pose (R bin->camera, C in bin frame) at beam axis position ``x_axis`` metres."""
         return self.R_beam.copy(), self.C_beam + np.array([x_axis, 0.0, 0.0])

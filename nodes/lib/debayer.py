@@ -1,8 +1,18 @@
-"""Bayer mosaics to the gray half-resolution images the processing matches on."""
+"""Bayer mosaics to the gray images the processing matches on: half resolution (the mean of
+each 2x2 cell) or full (OpenCV's edge-aware demosaic)."""
 
 from __future__ import annotations
 
 import numpy as np
+
+# OpenCV names a Bayer pattern by its second row's first two pixels: RGGB is its "BG"
+_EA_CODES = {
+    "RGGB": "COLOR_BayerBG2BGR_EA",
+    "GRBG": "COLOR_BayerGB2BGR_EA",
+    "GBRG": "COLOR_BayerGR2BGR_EA",
+    "BGGR": "COLOR_BayerRG2BGR_EA",
+}
+RESOLUTIONS = ("half", "full")
 
 
 def bayer_to_gray_half(bayer: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
@@ -46,3 +56,54 @@ def half_gray8(raw: np.ndarray, bits: int = 8, out: np.ndarray | None = None) ->
     elif out.shape != g.shape or out.dtype != np.uint8:
         raise ValueError(f"out must be uint8{g.shape}, got {out.dtype}{out.shape}")
     return np.minimum(g, 255, out=out, casting="unsafe")
+
+
+def full_gray8(raw: np.ndarray, bits: int = 8, pattern: str = "RGGB") -> np.ndarray:
+    """The 8-bit gray full-resolution image of a raw frame: a Bayer mosaic demosaiced
+    edge-aware (OpenCV's ``_EA``), its gray the mean of R, G, G, B as in ``half_gray8``;
+    a gray camera's (``pattern`` "") as it is.
+
+    raw: (H, W) uint8, or uint16 holding ``bits`` significant bits; pattern: the Bayer cell
+    (RGGB, GRBG, GBRG, BGGR) or "". Returns (H, W) uint8, the top 8 of the ``bits`` bits.
+    """
+    b = np.asarray(raw)
+    if b.ndim != 2 or b.shape[0] % 2 or b.shape[1] % 2:
+        raise ValueError(f"a raw frame must be 2-D with even sides, got shape {b.shape}")
+    if b.dtype != np.uint8 and (b.dtype != np.uint16 or not 8 < bits <= 16):
+        raise ValueError(
+            f"raw frames are uint8, or uint16 with 9..16 bits; got {b.dtype} with {bits} bits"
+        )
+    if pattern and pattern not in _EA_CODES:
+        raise ValueError(f"Bayer pattern {pattern!r}: one of {sorted(_EA_CODES)} or ''")
+    if pattern:
+        import cv2  # here: the nodes that import this module for half_gray8 start faster
+
+        bgr = cv2.demosaicing(b, getattr(cv2, _EA_CODES[pattern])).astype(np.uint32)
+        g = (bgr[..., 0] + 2 * bgr[..., 1] + bgr[..., 2] + 2) // 4
+    else:
+        g = b.astype(np.uint32)
+    if b.dtype == np.uint16:
+        g >>= bits - 8
+    return np.minimum(g, 255).astype(np.uint8)
+
+
+def gray8(
+    raw: np.ndarray,
+    resolution: str,
+    bits: int = 8,
+    pattern: str = "RGGB",
+    out: np.ndarray | None = None,
+) -> np.ndarray:
+    """``half_gray8`` or ``full_gray8`` of ``raw`` by ``resolution`` ("half" | "full");
+    ``out`` (the right shape, uint8) receives it."""
+    if resolution == "half":
+        return half_gray8(raw, bits, out=out)
+    if resolution != "full":
+        raise ValueError(f"resolution {resolution!r}: one of {RESOLUTIONS}")
+    g = full_gray8(raw, bits, pattern)
+    if out is None:
+        return g
+    if out.shape != g.shape or out.dtype != np.uint8:
+        raise ValueError(f"out must be uint8{g.shape}, got {out.dtype}{out.shape}")
+    out[...] = g
+    return out

@@ -19,6 +19,7 @@ import time
 import numpy as np
 
 from nodes.lib.calibration import load_calibration
+from nodes.lib.debayer import bayer_to_gray_half
 from nodes.lib.run_folder import RunFolder
 from nodes.orientation.pipeline import (
     Frame,
@@ -216,8 +217,12 @@ def _frame(m, cams) -> Frame:
         raise ValueError(f"camera {cam!r} is not in the calibration ({sorted(cams)})")
     g = np.asarray(m.gray)
     c = cams[cam]
+    if g.shape == (2 * c.height, 2 * c.width):  # full resolution: oriented at half, as ever
+        g = bayer_to_gray_half(g)
     if g.shape != (c.height, c.width):
-        raise ValueError(f"gray image {g.shape}, expected half resolution {(c.height, c.width)}")
+        raise ValueError(
+            f"gray image {g.shape}: neither half resolution {(c.height, c.width)} nor full"
+        )
     R = np.asarray(m.R, np.float64)
     C = np.asarray(m.C, np.float64)
     if R.shape != (3, 3) or C.shape != (3,):

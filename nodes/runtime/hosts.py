@@ -46,6 +46,7 @@ import signal
 import subprocess
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -176,7 +177,7 @@ class Channel:
 
 
 def ship_files(
-    argv: list[str], cwd: str | None = None, synced: list[str] = ()
+    argv: list[str], cwd: str | None = None, synced: Sequence[str] = ()
 ) -> tuple[list[str], dict[str, str]]:
     """The files a node's parameters name, to send with it to another host: each string
     parameter (``--params-json``) that is an existing file here becomes

@@ -56,7 +56,7 @@ def main(argv=None) -> int:
             "param max_failed_fraction=%g: must be from 0 to 1", p["max_failed_fraction"]
         )
         return 2
-    cams = {c.name: c.half() for c in load_calibration(p["calibration"]).cameras}
+    cams = {c.name: c for c in load_calibration(p["calibration"]).cameras}
     try:
         sched = PairScheduler(p["reach"], p["max_attempts"])
     except ValueError as e:
@@ -123,12 +123,16 @@ def main(argv=None) -> int:
             if sched.is_answered(job):  # answered while it waited for a re-send
                 continue
             cam = cams.get(job.camera)
-            if cam is None:
+            arrays = sched.pair_arrays(job)
+            try:
+                if cam is None:
+                    raise ValueError(
+                        f"camera {job.camera!r} is not in the calibration {p['calibration']}"
+                    )
+                cam = cam.for_image(arrays["left"].shape)  # the frames' resolution
+            except ValueError as e:
                 st = sched.passes[job.pass_id]
-                rec = st.failed[job.pair_id] = {
-                    "reason": f"camera {job.camera!r} is not in the calibration {p['calibration']}",
-                    "attempts": job.attempt,
-                }
+                rec = st.failed[job.pair_id] = {"reason": str(e), "attempts": job.attempt}
                 give_up(job, rec)
                 continue
             pairs.send(
@@ -141,7 +145,7 @@ def main(argv=None) -> int:
                     "camera": job.camera,
                     "attempt": job.attempt,
                 },
-                arrays={**sched.pair_arrays(job), "K": cam.K, "dist": cam.dist},
+                arrays={**arrays, "K": cam.K, "dist": cam.dist},
             )
             job.sent_at = time.monotonic()
             break

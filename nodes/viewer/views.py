@@ -371,14 +371,17 @@ def _frame_views(f: dict, a: dict, stamp_ns: int, rig, max_px: int, bayer: bool)
             model = rig.camera(cam)
         except ValueError:
             model = None
-    if model is not None:
-        half = model.half()
+    try:
+        gm = model.for_image(a["gray"].shape) if model is not None else None  # half or full
+    except ValueError:  # not this camera's image size: shown without its calibration
+        gm = None
+    if gm is not None:
         out.append(
             _at(
                 f"/camera/{cam}/gray/calibration",
                 "foxglove.CameraCalibration",
                 camera_calibration(
-                    scaled_K(half.K, s), half.dist, gray.shape[1], gray.shape[0], cam, stamp_ns
+                    scaled_K(gm.K, s), gm.dist, gray.shape[1], gray.shape[0], cam, stamp_ns
                 ),
             )
         )
