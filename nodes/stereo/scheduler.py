@@ -16,6 +16,11 @@ job has had ``max_attempts`` attempts. A pair given up is recorded in
 a pass completes with more than ``max_failed_fraction`` of its pairs failed, the node ends
 the run (exit 1, ``nodes.runtime.watchdog.end_run``) naming the stage and the failures.
 
+Each pair goes with the camera model of its frames' size (full or half resolution,
+``CameraModel.for_image``); with ``preview_half`` the preview pass, there to watch the scan,
+matches full-resolution frames binned to half (a quarter of the pixels, half the disparities:
+it keeps up with the beam), the refined pass the frames as they came.
+
 Wired in launch/pel_scan.toml: the ``stereo_scheduler`` block, and ``stereo`` for the matcher
 replicas (``nodes.stereo``) that take its pairs.
 """
@@ -37,7 +42,22 @@ PARAMS = {
     "max_failed_fraction": Param(float, 0.25, "of a pass's pairs; more failed ends the run"),
     "reach": Param(int, 2, "pairs (i, i+1) .. (i, i+reach) per camera"),
     "out": Param(str, "", "the run's folder: pass_complete.json under <out>/depth"),
+    "preview_half": Param(bool, True, "the preview pass matches full-resolution frames at half"),
 }
+
+
+def binned_to_half(arrays: dict, cam) -> dict:
+    """A pair's arrays with full-resolution frames of ``cam`` binned 2 x 2 (other sizes as
+    they are)."""
+    from nodes.lib.debayer import bayer_to_gray_half
+
+    if arrays["left"].shape != (cam.height, cam.width):
+        return arrays
+    return {
+        **arrays,
+        "left": bayer_to_gray_half(arrays["left"]),
+        "right": bayer_to_gray_half(arrays["right"]),
+    }
 
 
 def main(argv=None) -> int:
@@ -47,7 +67,7 @@ def main(argv=None) -> int:
     from nodes.lib.failures import FailureLog, summary, too_many
     from nodes.runtime import Node
     from nodes.runtime.watchdog import Progress, end_run
-    from nodes.stereo.schedule import Job, PairScheduler
+    from nodes.stereo.schedule import REFINED, Job, PairScheduler
 
     node = Node("stereo_scheduler", PARAMS, argv)
     p = node.params
@@ -124,6 +144,8 @@ def main(argv=None) -> int:
                 continue
             cam = cams.get(job.camera)
             arrays = sched.pair_arrays(job)
+            if p["preview_half"] and job.pass_id != REFINED and cam is not None:
+                arrays = binned_to_half(arrays, cam)
             try:
                 if cam is None:
                     raise ValueError(

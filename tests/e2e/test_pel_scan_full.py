@@ -47,13 +47,17 @@ def test_the_full_resolution_run_matches_full_frames_into_a_dem_of_half_the_cell
     assert plan_h["res"] == pytest.approx(0.003) and plan_f["res"] == pytest.approx(0.0015)
     dem = read_raster(full.dem_raster("pel_dem"))
     assert dem.res == pytest.approx(0.0015) and dem.data.shape == (plan_f["rows"], plan_f["cols"])
-    # the depth maps are of the full frames: twice the focal length of the half run's
+    # the refined depth maps are of the full frames (the camera's focal length), the
+    # preview's of the frames binned to half (half of it: it keeps up with the scan)
     cal = json.loads(full.calibration.read_text())
     fx_full = {c["name"]: np.asarray(c["K"])[0][0] for c in cal["cameras"]}
-    files = pair_files(full.depth / "refined")
-    assert files
-    fields, arrays = read_depth_file(next(iter(files.values())))
-    assert np.asarray(arrays["K"])[0, 0] == pytest.approx(fx_full[fields["camera"]], rel=0.05)
+    for pass_id, share in (("refined", 1.0), ("preview", 0.5)):
+        files = pair_files(full.depth / pass_id)
+        assert files, pass_id
+        for path in files.values():
+            fields, arrays = read_depth_file(path)
+            fx = np.asarray(arrays["K"])[0, 0]
+            assert fx == pytest.approx(share * fx_full[fields["camera"]], rel=0.05), pass_id
 
 
 def test_the_full_resolution_dem_keeps_finer_relief_than_the_half(runs):
