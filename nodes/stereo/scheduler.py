@@ -46,13 +46,28 @@ PARAMS = {
 }
 
 
-def binned_to_half(arrays: dict, cam) -> dict:
-    """A pair's arrays with full-resolution frames of ``cam`` binned 2 x 2 (other sizes as
-    they are)."""
+def pair_camera(cams: dict, job, arrays: dict, calibration: str):
+    """The camera model of a pair's frames (full or half resolution, by their size);
+    ``ValueError`` naming the frame for a camera not calibrated, a frame of neither size, or
+    two frames of different sizes."""
+    cam = cams.get(job.camera)
+    if cam is None:
+        raise ValueError(f"camera {job.camera!r} is not in the calibration {calibration}")
+    left, right = arrays["left"].shape, arrays["right"].shape
+    for fid, shape in ((job.left_id, left), (job.right_id, right)):
+        try:
+            model = cam.for_image(shape)
+        except ValueError as e:
+            raise ValueError(f"frame {fid}: {e}") from None
+    if left != right:
+        raise ValueError(f"frames {job.left_id} {left} and {job.right_id} {right}: not one size")
+    return model
+
+
+def binned_to_half(arrays: dict) -> dict:
+    """A pair's arrays with its frames binned 2 x 2."""
     from nodes.lib.debayer import bayer_to_gray_half
 
-    if arrays["left"].shape != (cam.height, cam.width):
-        return arrays
     return {
         **arrays,
         "left": bayer_to_gray_half(arrays["left"]),
@@ -98,10 +113,10 @@ def main(argv=None) -> int:
         except OSError as e:
             node.log.error("%s", e)
         node.log.error(
-            "pair %s (%s) given up after %d attempt(s): %s",
+            "pair %s (%s) %s: %s",
             job.pair_id,
             job.pass_id,
-            rec["attempts"],
+            f"given up after {rec['attempts']} attempt(s)" if rec["attempts"] else "refused",
             rec["reason"],
         )
         passes.send(
@@ -142,21 +157,17 @@ def main(argv=None) -> int:
             job = pending.popleft()
             if sched.is_answered(job):  # answered while it waited for a re-send
                 continue
-            cam = cams.get(job.camera)
             arrays = sched.pair_arrays(job)
-            if p["preview_half"] and job.pass_id != REFINED and cam is not None:
-                arrays = binned_to_half(arrays, cam)
             try:
-                if cam is None:
-                    raise ValueError(
-                        f"camera {job.camera!r} is not in the calibration {p['calibration']}"
-                    )
-                cam = cam.for_image(arrays["left"].shape)  # the frames' resolution
-            except ValueError as e:
+                cam = pair_camera(cams, job, arrays, p["calibration"])
+            except ValueError as e:  # bad input: refused here, never sent
                 st = sched.passes[job.pass_id]
                 rec = st.failed[job.pair_id] = {"reason": str(e), "attempts": job.attempt}
                 give_up(job, rec)
                 continue
+            if p["preview_half"] and job.pass_id != REFINED and cam is cams[job.camera]:
+                arrays = binned_to_half(arrays)
+                cam = cam.half()
             pairs.send(
                 "stereo_pair",
                 fields={

@@ -184,9 +184,10 @@ def test_two_replicas_share_pairs_and_survive_a_kill(tmp_path):
 
 
 def test_a_corrupted_frame_fails_its_pairs_once_and_the_pass_completes_without_them(tmp_path):
-    """Station 2's image comes cut short: its 4 pairs of 7 cannot be matched. Each is answered
-    with its reason, not sent again, and the pass is announced with the 3 others (its
-    max_failed_fraction 0.6 allows 4 of 7); the failures are in failures/stereo.json."""
+    """Station 2's image comes cut short: its 4 pairs of 7 cannot be matched. The scheduler
+    refuses each once, naming the frame and its size, sends none to a replica, and announces
+    the pass with the 3 others (its max_failed_fraction 0.6 allows 4 of 7); the failures are
+    in failures/stereo.json."""
     from nodes.runtime import Publisher, Subscriber
 
     run = tmp_path / "run"
@@ -281,8 +282,12 @@ def test_a_corrupted_frame_fails_its_pairs_once_and_the_pass_completes_without_t
                 given_up[m.fields["item"]] = m.fields
         assert complete == {"pass_id": "preview", "n_items": 3, "what": "depth_map"}
         assert maps == {"cam0/0-1", "cam0/3-4", "cam0/1-3"}
-        assert sorted(answered) == sorted(bad)  # each tried once, not again
-        assert set(given_up) == bad and all(f["attempts"] == 1 for f in given_up.values())
+        assert answered == []  # no replica was given one
+        assert set(given_up) == bad and all(f["attempts"] == 0 for f in given_up.values())
+        assert all(
+            "frame 2/cam0" in f["reason"] and "(120, 320)" in f["reason"]
+            for f in given_up.values()
+        ), given_up
         rec = json.loads((tmp_path / "out" / "failures" / "stereo.json").read_text())["failures"]
         assert {r["item"] for r in rec} == bad
         ann = json.loads(
