@@ -285,8 +285,7 @@ def test_a_corrupted_frame_fails_its_pairs_once_and_the_pass_completes_without_t
         assert answered == []  # no replica was given one
         assert set(given_up) == bad and all(f["attempts"] == 0 for f in given_up.values())
         assert all(
-            "frame 2/cam0" in f["reason"] and "(120, 320)" in f["reason"]
-            for f in given_up.values()
+            "frame 2/cam0" in f["reason"] and "(120, 320)" in f["reason"] for f in given_up.values()
         ), given_up
         rec = json.loads((tmp_path / "out" / "failures" / "stereo.json").read_text())["failures"]
         assert {r["item"] for r in rec} == bad
