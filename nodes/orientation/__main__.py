@@ -15,22 +15,20 @@ from __future__ import annotations
 
 import sys
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from nodes.lib.calibration import load_calibration
 from nodes.lib.debayer import bayer_to_gray_half
 from nodes.lib.run_folder import RunFolder
-from nodes.orientation.pipeline import (
-    Frame,
-    OrientParams,
-    orient_frames,
-    prepare_frame,
-    preview_covariance,
-)
 from nodes.orientation.poses_file import write_poses
+from nodes.orientation.settings import OrientParams
 from nodes.runtime import Node, Param
 from nodes.runtime.params import dataclass_params, make_settings
+
+if TYPE_CHECKING:
+    from nodes.orientation.pipeline import Frame
 
 PARAMS = {
     "calibration": Param(str, None, "the rig's calibration.json"),
@@ -48,6 +46,7 @@ PARAMS = {
 
 def main(argv=None) -> int:
     from nodes.lib.failures import FailureLog
+    from nodes.orientation.pipeline import prepare_frame, preview_covariance
     from nodes.runtime.watchdog import Progress
 
     node = Node("orientation", PARAMS, argv)
@@ -138,6 +137,7 @@ def main(argv=None) -> int:
 def _finish(node, poses, frames, preview, cams, op, out: RunFolder, failures, progress) -> bool:
     """The final adjustment; False when too many frames failed (the run is ended)."""
     from nodes.lib.failures import summary, too_many
+    from nodes.orientation.pipeline import orient_frames
     from nodes.runtime.watchdog import end_run
 
     progress.update(f"the final adjustment of {len(frames)} frames")
@@ -212,6 +212,8 @@ def _finish(node, poses, frames, preview, cams, op, out: RunFolder, failures, pr
 
 
 def _frame(m, cams) -> Frame:
+    from nodes.orientation.pipeline import Frame
+
     cam = m.camera
     if cam not in cams:
         raise ValueError(f"camera {cam!r} is not in the calibration ({sorted(cams)})")
