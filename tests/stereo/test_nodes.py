@@ -42,18 +42,16 @@ def start(module, name, run, params, inputs, outputs):
     return subprocess.Popen(argv, cwd=ROOT, env=node_env())
 
 
-def test_two_replicas_share_pairs_and_survive_a_kill(tmp_path):
-    from nodes.runtime import Publisher, Subscriber
-
-    run = tmp_path / "run"
-    run.mkdir()
+def start_rig(tmp_path, run, scheduler_params: dict) -> list[subprocess.Popen]:
+    """The scheduler (its calibration written to ``tmp_path``, ``scheduler_params`` over it)
+    and two matcher replicas, wired as in pel_scan.toml."""
     calibration(tmp_path / "calibration.json")
     procs = [
         start(
             "nodes.stereo.scheduler",
             "stereo_scheduler",
             run,
-            {"calibration": str(tmp_path / "calibration.json"), "timeout_s": 4.0},
+            {"calibration": str(tmp_path / "calibration.json"), **scheduler_params},
             [
                 ("frames", "camera/frames"),
                 ("poses", "orientation/poses"),
@@ -62,7 +60,7 @@ def test_two_replicas_share_pairs_and_survive_a_kill(tmp_path):
             [("pairs", "stereo/pairs"), ("passes", "stereo/depth")],
         )
     ]
-    procs += [
+    return procs + [
         start(
             "nodes.stereo",
             f"stereo_{i}",
@@ -73,6 +71,14 @@ def test_two_replicas_share_pairs_and_survive_a_kill(tmp_path):
         )
         for i in range(2)
     ]
+
+
+def test_two_replicas_share_pairs_and_survive_a_kill(tmp_path):
+    from nodes.runtime import Publisher, Subscriber
+
+    run = tmp_path / "run"
+    run.mkdir()
+    procs = start_rig(tmp_path, run, {"timeout_s": 4.0})
     try:
         depth = Subscriber(run, "stereo/depth", node="test-depth")
         frames = Publisher(run, "camera/frames", node="test-camera")
@@ -192,37 +198,11 @@ def test_a_corrupted_frame_fails_its_pairs_once_and_the_pass_completes_without_t
 
     run = tmp_path / "run"
     run.mkdir()
-    calibration(tmp_path / "calibration.json")
-    procs = [
-        start(
-            "nodes.stereo.scheduler",
-            "stereo_scheduler",
-            run,
-            {
-                "calibration": str(tmp_path / "calibration.json"),
-                "timeout_s": 60.0,
-                "max_failed_fraction": 0.6,
-                "out": str(tmp_path / "out"),
-            },
-            [
-                ("frames", "camera/frames"),
-                ("poses", "orientation/poses"),
-                ("depth", "stereo/depth"),
-            ],
-            [("pairs", "stereo/pairs"), ("passes", "stereo/depth")],
-        )
-    ]
-    procs += [
-        start(
-            "nodes.stereo",
-            f"stereo_{i}",
-            run,
-            {"nominal_height": 0.0, "relief": 0.1},
-            [("pairs", "stereo/pairs")],
-            [("depth", "stereo/depth")],
-        )
-        for i in range(2)
-    ]
+    procs = start_rig(
+        tmp_path,
+        run,
+        {"timeout_s": 60.0, "max_failed_fraction": 0.6, "out": str(tmp_path / "out")},
+    )
     try:
         depth = Subscriber(run, "stereo/depth", node="test-depth")
         frames = Publisher(run, "camera/frames", node="test-camera")
