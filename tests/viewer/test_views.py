@@ -160,3 +160,16 @@ def test_the_mosaic_encoding_follows_the_cameras_bayer_cell():
     msg.fields["bayer_pattern"] = "GRBG"
     got = {v.topic: decode(v) for v in views(msg, "camera/frames", 0, rig)}
     assert got["/camera/cam2/bayer"].encoding == "bayer_grbg8"
+
+
+def test_a_full_resolution_frame_gets_the_full_cameras_calibration_and_an_odd_size_none():
+    msg, rig = frame_message(np.random.default_rng(3))
+    cam = rig.camera("cam2")
+    msg.arrays["gray"] = np.zeros((480, 640), np.uint8)  # resolution = "full"
+    got = {v.topic: decode(v) for v in views(msg, "camera/frames", 0, rig, max_px=640)}
+    cal = got["/camera/cam2/gray/calibration"]
+    assert (cal.width, cal.height) == (640, 480)
+    assert np.allclose(np.reshape(cal.K, (3, 3)), cam.K)
+    msg.arrays["gray"] = np.zeros((100, 640), np.uint8)  # neither full nor half: no calibration
+    got = {v.topic for v in views(msg, "camera/frames", 0, rig, max_px=640)}
+    assert "/camera/cam2/gray" in got and "/camera/cam2/gray/calibration" not in got
