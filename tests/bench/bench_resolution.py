@@ -33,7 +33,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -41,7 +40,7 @@ sys.path.insert(0, str(ROOT))
 
 from nodes.fusion.dem import DemGrid, MedianAccumulator, ortho_heights  # noqa: E402
 from nodes.fusion.metrics import KEEPS_AT_MM, dem_metrics, resolution_figures  # noqa: E402
-from nodes.lib.debayer import bayer_to_gray_half  # noqa: E402
+from nodes.lib.debayer import bayer_to_gray_half, full_gray8  # noqa: E402
 from nodes.lib.geotiff import Raster  # noqa: E402
 from nodes.stereo.__main__ import PARAMS as STEREO_PARAMS  # noqa: E402
 from nodes.stereo.__main__ import match_params  # noqa: E402
@@ -51,16 +50,10 @@ from nodes.stereo.rectify import rectify_pair  # noqa: E402
 from sim.scenario import Scenario  # noqa: E402
 
 
-def gray_full(bayer: np.ndarray) -> np.ndarray:
-    """Full-resolution gray (H, W) uint8 of an RGGB mosaic: OpenCV's edge-aware demosaic
-    (its Bayer names follow the second row: RGGB is "BG")."""
-    return cv2.cvtColor(cv2.demosaicing(bayer, cv2.COLOR_BayerBG2BGR_EA), cv2.COLOR_BGR2GRAY)
-
-
 def frames(sc: Scenario, cache: Path, full: bool = False) -> dict:
     """{(station, camera): (gray (h, w) uint8, R, C)} of every frame at its true pose: the
-    camera node's half-resolution gray, or with ``full`` ``gray_full``."""
-    tail = "_full" if full else ""
+    camera node's half-resolution gray, or with ``full`` its full (``full_gray8``)."""
+    tail = "_full_rggb" if full else ""  # the gray of full_gray8 (R + 2G + B) / 4
     f = cache / f"frames_m{sc.model}_s{sc.seed}_{sc.scale}{tail}.npz"
     if f.is_file():
         z = np.load(f)
@@ -75,7 +68,7 @@ def frames(sc: Scenario, cache: Path, full: bool = False) -> dict:
     for k, x in enumerate(sc.plan.stations):
         for cam in sc.rig.cameras:
             bayer = sc.render(cam.name, k)["bayer"]
-            g = gray_full(bayer) if full else bayer_to_gray_half(bayer)
+            g = full_gray8(bayer) if full else bayer_to_gray_half(bayer)
             R, C = sc.true_pose(k, cam.name, x)
             out[(k, cam.name)] = (g, R, C)
             key = f"{k}/{cam.name}"
