@@ -25,7 +25,6 @@ from pathlib import Path
 import numpy as np
 
 from nodes.lander_camera.frames import FRAMES
-from nodes.lander_camera.scene import SceneError
 from nodes.lander_camera.truth import LAYERS
 from nodes.lib.geotiff import RasterError
 from nodes.runtime import Node, Param, registry
@@ -361,7 +360,7 @@ def navigation_check(p: dict, renderer, index_path: str, log) -> None:
         res = evaluate_run(
             run.root, frames=p["navigation_frames"], size=size, fused_scene=renderer.scene
         )
-    except (ValueError, OSError, RasterError, SceneError) as e:
+    except (ValueError, OSError, RasterError) as e:
         log.error("navigation check: %s", e)
         return
     log.info(
@@ -415,7 +414,7 @@ def main(argv=None) -> int:
             renderer = make_renderer(p, p["index"], node.log)
             if p["frame"] != "site_enu":
                 _ = renderer.scene.site_frame  # fails here, not at the first pose
-        except (SceneError, RasterError, ValueError) as e:
+        except (RasterError, ValueError) as e:
             node.log.error("param index %s: %s", p["index"], e)
             record_failure(p["index"], e)
             return 2
@@ -464,7 +463,7 @@ def main(argv=None) -> int:
                 renderer = make_renderer(p, index_path, node.log)
                 if p["frame"] != "site_enu":
                     _ = renderer.scene.site_frame
-            except (SceneError, RasterError, ValueError) as e:
+            except (RasterError, ValueError) as e:
                 # no descent without its tiles: this required node's exit ends the run
                 node.log.error("tiles %s: %s", found, e)
                 record_failure(found, e)

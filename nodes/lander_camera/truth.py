@@ -26,11 +26,13 @@ NaN (float layers) or the sky value (integer layers) where the ray meets no terr
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from .frames import SiteFrame
-from .render import Frame, Renderer
-from .scene import sample_bilinear
+if TYPE_CHECKING:  # the renderer's modules compile with numba: imported where they run
+    from .frames import SiteFrame
+    from .render import Frame, Renderer
 
 LAYERS = (
     "range",
@@ -144,6 +146,8 @@ def hit_points(renderer: Renderer, f: Frame) -> np.ndarray:
 def surface_normals(scene, X: np.ndarray, layer: np.ndarray) -> np.ndarray:
     """(..., 3) unit normals (site_enu) of the bilinear finest level of the layer hit at the
     points X (..., 3); NaN where layer < 0. Central differences a quarter cell wide."""
+    from .scene import sample_bilinear
+
     n = np.full(X.shape, np.nan)
     for i, L in enumerate(scene.layers):
         m = layer == i
@@ -180,6 +184,8 @@ def truth_layers(
     in the body-fixed frame when ``site_frame`` is given, else site_enu; ``stones``: rows of
     ``stones_in_crs`` for the hazard layer (None: slopes only); ``landing_sites``: outlines
     of ``landing_sites_in_crs`` for the landing_site layer (None: all 0)."""
+    from .scene import sample_bilinear
+
     s = renderer.scene
     sky = f.layer < 0
     X = hit_points(renderer, f)
