@@ -36,14 +36,17 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from nodes.lib.calibration import CameraModel, save_calibration
 from nodes.lib.run_folder import RunFolder
 from nodes.lib.scan_plan import camera_footprint, make_plan, save_plan
-from sim.render import HeightfieldCaster, sensor_image
 from sim.rig import SCALES, make_perturbations, make_rig
+
+if TYPE_CHECKING:  # compiled with numba: imported where it renders
+    from sim.render import HeightfieldCaster
 
 #: expected height range of each model (what the operator enters into the plan), metres
 RELIEF = {1: 0.02, 2: 0.12, 3: 0.35, 4: 0.4, 5: 0.4}
@@ -183,6 +186,8 @@ class Scenario:
     def caster(self) -> HeightfieldCaster:
         if self._caster is None:
             t = self.terrain
+            from sim.render import HeightfieldCaster
+
             self._caster = HeightfieldCaster(t.height, t.x0, t.y0, t.res, t.radiance)
         return self._caster
 
@@ -249,6 +254,8 @@ class Scenario:
         s = self.sensors[i]
         exp = s.exposure_us if exposure_us is None else float(exposure_us)
         g = s.gain if gain is None else float(gain)
+        from sim.render import sensor_image
+
         return {"bayer": sensor_image(rad, cam.K, s, rng, exp, g), "exposure_us": exp, "gain": g}
 
     def true_depth(self, K, dist, R, C, width: int, height: int) -> np.ndarray:
