@@ -194,7 +194,7 @@ class Recovery:
 def main(argv=None) -> int:
     from nodes.camera.backends import CameraError, make_backend
     from nodes.lib.calibration import CalibrationError, load_calibration
-    from nodes.lib.debayer import gray8
+    from nodes.lib.debayer import gray8, gray_shape
 
     node = Node("camera", PARAMS, argv)
     p = node.params
@@ -268,8 +268,7 @@ def main(argv=None) -> int:
                 R, C = cams[cam].nominal_pose(x_axis)
                 raw = shot["bayer"]
                 # written straight into shared memory when the topic has it: sent without a copy
-                d = 2 if p["gray"] == "half" else 1
-                gray = frames_out.loan((raw.shape[0] // d, raw.shape[1] // d), np.uint8)
+                gray = frames_out.loan(gray_shape(raw.shape, p["gray"]), np.uint8)
                 bits = shot.get("bits", 8 * raw.itemsize)
                 # a backend that names no pattern delivers RGGB (the simulation, files)
                 pattern = shot.get("bayer_pattern", "RGGB")

@@ -43,14 +43,24 @@ def half_gray8(raw: np.ndarray, bits: int = 8, out: np.ndarray | None = None) ->
     raw: (H, W) uint8, or uint16 holding ``bits`` significant bits (Mono12, BayerRG16, ...).
     Returns (H/2, W/2) uint8, the top 8 of the ``bits`` bits, written into ``out`` if given.
     """
-    b = np.asarray(raw)
+    b = _checked_raw(raw, bits)
     if b.dtype == np.uint8:
         return bayer_to_gray_half(b, out=out)
-    if b.dtype != np.uint16 or not 8 < bits <= 16:
+    return _to_uint8(bayer_to_gray_half(b) >> np.uint16(bits - 8), out)
+
+
+def _checked_raw(raw: np.ndarray, bits: int) -> np.ndarray:
+    """``raw`` as an array, or ``ValueError`` when it is not uint8 or uint16 of 9..16 bits."""
+    b = np.asarray(raw)
+    if b.dtype != np.uint8 and (b.dtype != np.uint16 or not 8 < bits <= 16):
         raise ValueError(
             f"raw frames are uint8, or uint16 with 9..16 bits; got {b.dtype} with {bits} bits"
         )
-    g = bayer_to_gray_half(b) >> np.uint16(bits - 8)
+    return b
+
+
+def _to_uint8(g: np.ndarray, out: np.ndarray | None) -> np.ndarray:
+    """``g`` clipped to 255 as uint8, into ``out`` (checked) if given."""
     if out is None:
         out = np.empty(g.shape, np.uint8)
     elif out.shape != g.shape or out.dtype != np.uint8:
@@ -58,21 +68,26 @@ def half_gray8(raw: np.ndarray, bits: int = 8, out: np.ndarray | None = None) ->
     return np.minimum(g, 255, out=out, casting="unsafe")
 
 
-def full_gray8(raw: np.ndarray, bits: int = 8, pattern: str = "RGGB") -> np.ndarray:
+def gray_shape(raw_shape: tuple[int, ...], resolution: str) -> tuple[int, int]:
+    """The (rows, cols) of the gray image ``gray8`` makes of a raw frame of ``raw_shape``."""
+    d = 2 if resolution == "half" else 1
+    return raw_shape[0] // d, raw_shape[1] // d
+
+
+def full_gray8(
+    raw: np.ndarray, bits: int = 8, pattern: str = "RGGB", out: np.ndarray | None = None
+) -> np.ndarray:
     """The 8-bit gray full-resolution image of a raw frame: a Bayer mosaic demosaiced
     edge-aware (OpenCV's ``_EA``), its gray the mean of R, G, G, B as in ``half_gray8``;
     a gray camera's (``pattern`` "") as it is.
 
     raw: (H, W) uint8, or uint16 holding ``bits`` significant bits; pattern: the Bayer cell
-    (RGGB, GRBG, GBRG, BGGR) or "". Returns (H, W) uint8, the top 8 of the ``bits`` bits.
+    (RGGB, GRBG, GBRG, BGGR) or "". Returns (H, W) uint8, the top 8 of the ``bits`` bits,
+    written into ``out`` if given.
     """
-    b = np.asarray(raw)
+    b = _checked_raw(raw, bits)
     if b.ndim != 2 or b.shape[0] % 2 or b.shape[1] % 2:
         raise ValueError(f"a raw frame must be 2-D with even sides, got shape {b.shape}")
-    if b.dtype != np.uint8 and (b.dtype != np.uint16 or not 8 < bits <= 16):
-        raise ValueError(
-            f"raw frames are uint8, or uint16 with 9..16 bits; got {b.dtype} with {bits} bits"
-        )
     if pattern and pattern not in _EA_CODES:
         raise ValueError(f"Bayer pattern {pattern!r}: one of {sorted(_EA_CODES)} or ''")
     if pattern:
@@ -84,7 +99,7 @@ def full_gray8(raw: np.ndarray, bits: int = 8, pattern: str = "RGGB") -> np.ndar
         g = b.astype(np.uint32)
     if b.dtype == np.uint16:
         g >>= bits - 8
-    return np.minimum(g, 255).astype(np.uint8)
+    return _to_uint8(g, out)
 
 
 def gray8(
@@ -100,10 +115,4 @@ def gray8(
         return half_gray8(raw, bits, out=out)
     if resolution != "full":
         raise ValueError(f"resolution {resolution!r}: one of {RESOLUTIONS}")
-    g = full_gray8(raw, bits, pattern)
-    if out is None:
-        return g
-    if out.shape != g.shape or out.dtype != np.uint8:
-        raise ValueError(f"out must be uint8{g.shape}, got {out.dtype}{out.shape}")
-    out[...] = g
-    return out
+    return full_gray8(raw, bits, pattern, out)
