@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import json
 import sys
-import time
 from pathlib import Path
 
 from nodes.fusion.blend_params import BLEND_PARAMS
@@ -154,8 +153,7 @@ def main(argv=None) -> int:
     out = Path(p["out"])
     grid, usable = load_grid(p)
     # the launcher's start: depth files before it are an earlier run's in the same folder
-    launch = registry.read_json(Path(node.run_dir) / "launch.json") or {}
-    since = float(launch.get("time", time.time()))
+    since = registry.launch_time(node.run_dir)
     session = FusionSession(
         grid,
         out,

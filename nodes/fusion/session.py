@@ -47,7 +47,7 @@ from nodes.fusion.dem import (
 )
 from nodes.lib.failures import FailureLog
 from nodes.lib.geotiff import write_raster
-from nodes.lib.run_folder import RunFolder
+from nodes.lib.run_folder import RunFolder, written_since
 
 INPUTS_FILE = "pel_dem_inputs.json"
 
@@ -313,10 +313,7 @@ class FusionSession:
         return path, fused
 
     def _current(self, path: Path) -> bool:
-        try:
-            return self.since is None or path.stat().st_mtime >= self.since
-        except OSError:
-            return False
+        return self.since is None or written_since(path, self.since)
 
     def ingest_files(self, everything: bool = True) -> list[str]:
         """Catch up from ``<out>/depth``: the pass announcements, and the depth files not yet

@@ -27,6 +27,7 @@ import numpy as np
 from nodes.lander_camera.frames import FRAMES
 from nodes.lander_camera.truth import LAYERS
 from nodes.lib.geotiff import RasterError
+from nodes.lib.run_folder import written_since
 from nodes.runtime import Node, Param, registry
 
 TILES_WAIT_S = 60.0  # how long a tiles_ready's tile set may take to appear here
@@ -373,15 +374,6 @@ def navigation_check(p: dict, renderer, index_path: str, log) -> None:
     )
 
 
-def made_since(path: str, t: float) -> bool:
-    """Whether ``path`` is a file last written at or after ``t`` (epoch s): this run's, not
-    one an earlier run left in the same folder."""
-    try:
-        return Path(path).stat().st_mtime >= t
-    except OSError:
-        return False
-
-
 def record_failure(index: str, e: Exception) -> None:
     """A tile set that cannot be loaded, in ``$REGOLAB_OUT/failures/`` for the report."""
     import os
@@ -422,7 +414,7 @@ def main(argv=None) -> int:
             node.timer("start", 0.01)
     elif p["catch_up_index"]:
         node.timer("catch_up", CATCH_UP_S)
-    launched = float(registry.launch_info(node.run_dir).get("time", time.time()))
+    launched = registry.launch_time(node.run_dir)
     hil = None
     open_sock = None
     if p["mode"] == "hil":
@@ -454,7 +446,7 @@ def main(argv=None) -> int:
                     break
                 time.sleep(0.2)
         elif ev.kind == "timer" and ev.port == "catch_up" and renderer is None:
-            if made_since(p["catch_up_index"], launched):
+            if written_since(p["catch_up_index"], launched):
                 found = p["catch_up_index"]
                 node.log.info("tiles caught up from %s (their tiles_ready came before)", found)
         if found is not None:

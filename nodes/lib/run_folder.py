@@ -148,3 +148,13 @@ class RunFolder:
     def descent_sheet(self) -> Path:
         """The report's contact sheet of the descent frames."""
         return self.root / "descent_contact_sheet.png"
+
+
+def written_since(path: str | os.PathLike, t: float) -> bool:
+    """Whether ``path`` is a file last written at or after ``t`` (epoch s, the launch): this
+    run's, not one an earlier run left in the same folder (what a respawned node catches up
+    from)."""
+    try:
+        return Path(path).stat().st_mtime >= t
+    except OSError:
+        return False

@@ -261,6 +261,12 @@ def launch_info(run_dir: Path) -> dict:
     return read_json(Path(run_dir) / "launch.json") or {}
 
 
+def launch_time(run_dir: Path) -> float:
+    """When the launcher started the run (epoch s, its ``launch.json``); now for a node
+    started by hand."""
+    return float(launch_info(run_dir).get("time", time.time()))
+
+
 def topic_policy(run_dir: Path, topic: str) -> str | None:
     """The policy of a topic as its publishers or the launch file declare it, None if unknown."""
     for p in publishers(run_dir, topic):
