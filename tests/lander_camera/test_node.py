@@ -38,6 +38,24 @@ def tiles(tmp_path_factory):
     )
 
 
+def start_lander_camera(run, params: dict, **wiring) -> subprocess.Popen:
+    """The node as a process of run dir ``run``, its tiles input on fusion/tiles (``wiring``:
+    more of ``node_argv``'s outputs, policies), its output a text pipe."""
+    return subprocess.Popen(
+        node_argv(
+            "nodes.lander_camera",
+            params=params,
+            inputs={"tiles": "fusion/tiles"},
+            run_dir=run,
+            **wiring,
+        ),
+        env=node_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
 def test_bad_requests_are_refused():
     R = np.eye(3)
     with pytest.raises(RequestError, match="t"):
@@ -63,19 +81,8 @@ def test_hil_serves_the_image_of_exactly_that_pose(tiles, tmp_path):
     }
     run = tmp_path / "run"
     pub = Publisher(run, "fusion/tiles", "lossless", node="fusion")
-    p = subprocess.Popen(
-        node_argv(
-            "nodes.lander_camera",
-            params=params,
-            inputs={"tiles": "fusion/tiles"},
-            outputs={"images": "lander/images"},
-            policies={"lander/images": "latest"},
-            run_dir=run,
-        ),
-        env=node_env(),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
+    p = start_lander_camera(
+        run, params, outputs={"images": "lander/images"}, policies={"lander/images": "latest"}
     )
     try:
         sub = Subscriber(run, "lander/images", "latest")
@@ -217,25 +224,17 @@ def test_a_respawned_descent_catches_up_from_the_run_folders_tiles(tiles, tmp_pa
     launched = time.time()
     registry.write_json(run / "launch.json", {"time": launched})
     os.utime(tiles, (launched - 600, launched - 600))  # an earlier run's
-    p = subprocess.Popen(
-        node_argv(
-            "nodes.lander_camera",
-            params={
-                "mode": "descent",
-                "catch_up_index": str(tiles),
-                "out_dir": str(tmp_path / "descent"),
-                "n_frames": 3,
-                "width": 64,
-                "height": 64,
-                "exit_when_done": True,
-            },
-            inputs={"tiles": "fusion/tiles"},
-            run_dir=run,
-        ),
-        env=node_env(),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
+    p = start_lander_camera(
+        run,
+        {
+            "mode": "descent",
+            "catch_up_index": str(tiles),
+            "out_dir": str(tmp_path / "descent"),
+            "n_frames": 3,
+            "width": 64,
+            "height": 64,
+            "exit_when_done": True,
+        },
     )
     try:
         deadline = time.monotonic() + 60
