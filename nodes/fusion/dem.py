@@ -379,20 +379,36 @@ class MedianAccumulator:
         shp = self.grid.shape
         return est.reshape(shp), mad.reshape(shp), self.counts.reshape(shp).copy()
 
-    def fused(self, clip: float = 0.0) -> FusedDem:
-        """The fused DEM: ``reduce(clip)``, its holes filled."""
+    def fused(self, clip: float = 0.0, enclosed_only: bool = False) -> FusedDem:
+        """The fused DEM: ``reduce(clip)``, its holes filled. With ``enclosed_only`` (a pass
+        still growing) only the holes that fused cells surround are filled: the terrain not
+        yet seen stays NaN, and a membrane over it would cost far more than the rest (its
+        solve grows faster than its cells) for heights nobody measured."""
         med, mad, count = self.reduce(clip)
-        filled = ~np.isfinite(med)
-        height = fill_holes(med) if filled.any() and (~filled).any() else med
+        unknown = ~np.isfinite(med)
+        filled = enclosed_holes(unknown) if enclosed_only else unknown
+        height = fill_holes(med, filled) if filled.any() and (~unknown).any() else med
         return FusedDem(height, count, mad, filled, self.edges.copy(), self.n_fused)
 
 
-def fill_holes(height: np.ndarray) -> np.ndarray:
-    """Membrane (Laplace) fill of the NaN cells of ``height`` (rows, cols), metres.
+def enclosed_holes(unknown: np.ndarray) -> np.ndarray:
+    """The cells of ``unknown`` (rows, cols) bool in holes that known cells surround: not
+    connected (4-neighbours) to the grid's edge through unknown cells."""
+    from scipy.ndimage import binary_fill_holes
+
+    unknown = np.asarray(unknown, bool)
+    return binary_fill_holes(~unknown) & unknown
+
+
+def fill_holes(height: np.ndarray, where: np.ndarray | None = None) -> np.ndarray:
+    """Membrane (Laplace) fill of the NaN cells of ``height`` (rows, cols), metres; with
+    ``where`` (rows, cols) bool only of the NaN cells in it (the others stay NaN; each hole
+    of ``where`` must touch a known cell, as ``enclosed_holes``' do).
 
     Each unknown cell is the mean of its 4-neighbours (discrete Laplace equation); known cells
-    are Dirichlet values and the grid edge is insulating (Neumann), so large gaps at the border
-    are filled smoothly too. Solved exactly with a sparse LU. Returns a float32 copy.
+    are Dirichlet values and the grid edge (and a NaN cell left unfilled) is insulating
+    (Neumann), so large gaps at the border are filled smoothly too. Solved exactly with a
+    sparse LU. Returns a float32 copy.
     """
     from scipy import sparse
     from scipy.sparse.linalg import spsolve
@@ -400,11 +416,14 @@ def fill_holes(height: np.ndarray) -> np.ndarray:
     h = np.asarray(height, dtype=np.float64)
     if h.ndim != 2:
         raise FusionError(f"height must be 2-D, got shape {h.shape}")
-    unknown = ~np.isfinite(h)
+    if where is not None and np.shape(where) != h.shape:
+        raise FusionError(f"where has shape {np.shape(where)}, height {h.shape}")
+    nan = ~np.isfinite(h)
+    unknown = nan if where is None else nan & np.asarray(where, bool)
     n = int(unknown.sum())
     if n == 0:
         return h.astype(np.float32)
-    if n == h.size:
+    if nan.all():
         raise FusionError("cannot fill holes: the DEM has no valid cell at all")
     rows, cols = h.shape
     idx = np.full(h.shape, -1, np.int64)
@@ -416,6 +435,8 @@ def fill_holes(height: np.ndarray) -> np.ndarray:
     for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1)):
         nr, nc = ur + dr, uc + dc
         inside = (nr >= 0) & (nr < rows) & (nc >= 0) & (nc < cols)
+        p = np.nonzero(inside)[0]
+        inside[p] = ~nan[nr[p], nc[p]] | unknown[nr[p], nc[p]]  # an unfilled NaN: no edge
         diag += inside
         p = np.nonzero(inside)[0]
         q = idx[nr[p], nc[p]]

@@ -261,7 +261,7 @@ class FusionSession:
         """Fuse what the preview pass has so far and write ``dem/pel_dem_preview``."""
         st = self._pass(self.preview_pass)
         t0 = time.monotonic()
-        fused = st.acc.fused()
+        fused = st.acc.fused(enclosed_only=not st.done)
         path = write_dem(
             self.run.dem,
             "pel_dem_preview",

@@ -4,7 +4,14 @@ import numpy as np
 import pytest
 
 from nodes.fusion import synthetic as S
-from nodes.fusion.dem import DemGrid, FusionError, MedianAccumulator, fill_holes, ortho_heights
+from nodes.fusion.dem import (
+    DemGrid,
+    FusionError,
+    MedianAccumulator,
+    enclosed_holes,
+    fill_holes,
+    ortho_heights,
+)
 from nodes.fusion.metrics import dem_metrics
 
 BX, BY = 0.45, 0.36
@@ -98,6 +105,45 @@ def test_membrane_fill_is_harmonic():
     f = fill_holes(b)[20:40, 30:50]
     edge = np.concatenate([bowl[19, 30:50], bowl[40, 30:50], bowl[20:40, 29], bowl[20:40, 50]])
     assert f.min() >= edge.min() - 1e-3 and f.max() <= edge.max() + 1e-3
+
+
+def test_a_growing_pass_fills_only_the_holes_data_surrounds(scene):
+    """A scan part done: the terrain not yet seen (connected to the grid's edge) stays NaN,
+    a hole inside the part seen is filled as the whole fill fills it."""
+    _, _, truth = scene
+    seen = np.array(truth, np.float32)
+    seen[:, 90:] = np.nan  # not scanned yet
+    seen[40:60, 30:50] = np.nan  # a hole in what was seen
+    acc = MedianAccumulator(GRID)
+    acc.add_window(0, 0, seen)
+    whole, growing = acc.fused(), acc.fused(enclosed_only=True)
+    unknown = ~np.isfinite(seen)
+    inner = np.zeros_like(unknown)
+    inner[40:60, 30:50] = True
+    assert (enclosed_holes(unknown) == inner).all()
+    assert np.isnan(growing.height[:, 90:]).all() and np.isfinite(growing.height[:, :90]).all()
+    assert (growing.filled == inner).all() and (whole.filled == unknown).all()
+    assert np.isfinite(whole.height).all()
+    np.testing.assert_array_equal(growing.height[~unknown], whole.height[~unknown])
+    # a hole's membrane has only known cells around it: the same as in the whole fill
+    np.testing.assert_allclose(growing.height[inner], whole.height[inner], atol=1e-6)
+
+
+def test_fill_where_leaves_the_other_nan_cells_insulating():
+    r, c = np.mgrid[0:30, 0:40].astype(float)
+    plane = 0.01 * r - 0.02 * c
+    h = plane.copy()
+    h[10:15, 10:15] = np.nan  # a hole to fill
+    h[:, 30:] = np.nan  # a gap left open, touching the hole's column band nowhere
+    h[12, 15:30] = np.nan  # a channel from the hole to the gap: filled only where asked
+    where = np.zeros(h.shape, bool)
+    where[10:15, 10:16] = True
+    f = fill_holes(h, where)
+    assert np.isfinite(f[10:15, 10:16]).all() and np.isnan(f[12, 16:30]).all()
+    assert np.isnan(f[:, 30:]).all()
+    np.testing.assert_allclose(f[10:15, 10:15], plane[10:15, 10:15], atol=0.02)
+    with pytest.raises(FusionError, match="shape"):
+        fill_holes(h, where[:5])
 
 
 def test_bad_inputs_are_named():
