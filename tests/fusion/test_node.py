@@ -89,9 +89,14 @@ def test_session_passes_dedupe_and_files(tmp_path):
     path, fused = s.write_preview()
     assert fused.n_fused == 3 and path.name == "pel_dem_preview.tif"
     assert (tmp_path / "dem" / "pel_dem_preview.png").is_file()
+    # growing: what no map has seen yet is left NaN, not a membrane
+    growing = read_raster(path).data
+    assert 0.05 < np.isnan(growing).mean() < 0.95
+    assert not fused.filled[np.isnan(fused.height)].any()
     done = [s.add_depth(f, a) for f, a in prev[3:]]
     assert done[-1] == "preview" and not any(done[:-1])
     s.finish("preview")
+    assert np.isfinite(read_raster(path).data).all()  # complete: every hole filled
     ref, _ = depth_messages("refined")
     for f, a in ref:  # the refined pass's size comes last here
         assert s.add_depth(f, a) is None
