@@ -245,7 +245,9 @@ def bundle_adjust(
         opts.ceres.loss_function_scale = loss_scale
 
         opts.ceres.solver_options.max_num_iterations = max_iterations
-        opts.ceres.solver_options.function_tolerance = 1e-8  # 1e-10 only crawls (same cost)
+        # each round starts where the last ended, and below a relative cost change of 1e-6
+        # Ceres only crawls: the poses no longer move (tests/bench/bench_orientation.py)
+        opts.ceres.solver_options.function_tolerance = 1e-6
         opts.ceres.solver_options.parameter_tolerance = 1e-10
         opts.ceres.solver_options.num_threads = 1
         for k, v in (solver_options or {}).items():
