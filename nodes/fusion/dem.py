@@ -408,10 +408,10 @@ def fill_holes(height: np.ndarray, where: np.ndarray | None = None) -> np.ndarra
     Each unknown cell is the mean of its 4-neighbours (discrete Laplace equation); known cells
     are Dirichlet values and the grid edge (and a NaN cell left unfilled) is insulating
     (Neumann), so large gaps at the border are filled smoothly too. Solved exactly with a
-    sparse LU. Returns a float32 copy.
+    sparse LU, or beyond ``LU_MAX_CELLS`` unknowns by multigrid (``solve_membrane``).
+    Returns a float32 copy.
     """
     from scipy import sparse
-    from scipy.sparse.linalg import spsolve
 
     h = np.asarray(height, dtype=np.float64)
     if h.ndim != 2:
@@ -454,8 +454,34 @@ def fill_holes(height: np.ndarray, where: np.ndarray | None = None) -> np.ndarra
         shape=(n, n),
     )
     out = h.copy()
-    out[unknown] = spsolve(A.tocsc(), rhs)
+    out[unknown] = solve_membrane(A, rhs)
     return out.astype(np.float32)
+
+
+LU_MAX_CELLS = 250_000  # unknown cells up to which the membrane is solved by a sparse LU
+
+
+def solve_membrane(A, rhs: np.ndarray) -> np.ndarray:
+    """x of A x = rhs for the membrane's symmetric positive definite 5-point system (n, n):
+    an exact sparse LU up to ``LU_MAX_CELLS`` unknowns; beyond, algebraic multigrid (pyamg's
+    smoothed aggregation, accelerated by conjugate gradients to a relative residual of
+    1e-10), because the LU's fill-in makes its time and memory grow faster than the cells (a
+    camera lost for a whole scan leaves a strip of millions at 1.5 mm)."""
+    from scipy.sparse.linalg import spsolve
+
+    if A.shape[0] <= LU_MAX_CELLS:
+        return spsolve(A.tocsc(), rhs)
+    import pyamg
+
+    ml = pyamg.smoothed_aggregation_solver(A.tocsr(), symmetry="symmetric")
+    residuals: list[float] = []
+    x = ml.solve(rhs, tol=1e-10, accel="cg", maxiter=500, residuals=residuals)
+    if not residuals or residuals[-1] > 1e-6 * max(residuals[0], 1e-300):
+        raise FusionError(
+            f"hole fill of {A.shape[0]} cells did not converge "
+            f"(residual {residuals[-1] if residuals else float('nan'):.3g})"
+        )
+    return x
 
 
 def hillshade(

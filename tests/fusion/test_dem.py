@@ -129,6 +129,21 @@ def test_a_growing_pass_fills_only_the_holes_data_surrounds(scene):
     np.testing.assert_allclose(growing.height[inner], whole.height[inner], atol=1e-6)
 
 
+def test_a_hole_beyond_the_lu_is_filled_by_multigrid_to_the_same_membrane(monkeypatch):
+    """Holes of more unknowns than the LU takes are solved by pyamg: the same membrane."""
+    import nodes.fusion.dem as D
+
+    rng = np.random.default_rng(4)
+    h = np.cumsum(rng.normal(size=(200, 240)), axis=0) * 1e-3
+    h[:, 120:] = np.nan  # a strip never seen, at the grid's edge
+    h[rng.random(h.shape) < 0.02] = np.nan
+    exact = fill_holes(h)
+    monkeypatch.setattr(D, "LU_MAX_CELLS", 1000)
+    amg = fill_holes(h)
+    assert np.isfinite(amg).all()
+    np.testing.assert_allclose(amg, exact, atol=1e-6)
+
+
 def test_fill_where_leaves_the_other_nan_cells_insulating():
     r, c = np.mgrid[0:30, 0:40].astype(float)
     plane = 0.01 * r - 0.02 * c
