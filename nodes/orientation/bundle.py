@@ -246,7 +246,7 @@ def bundle_adjust(
 
         opts.ceres.solver_options.max_num_iterations = max_iterations
         # each round starts where the last ended, and below a relative cost change of 1e-6
-        # Ceres only crawls: the poses no longer move (tests/bench/bench_orientation.py)
+        # Ceres only crawls: the poses no longer move (README "A 1.5 mm DEM")
         opts.ceres.solver_options.function_tolerance = 1e-6
         opts.ceres.solver_options.parameter_tolerance = 1e-10
         opts.ceres.solver_options.num_threads = 1
