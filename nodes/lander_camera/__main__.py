@@ -86,6 +86,12 @@ PARAMS = {
     "navigation_frames": Param(
         int, 0, "descent: then the navigation check over this many frames (0 = off)"
     ),
+    "navigation_descents": Param(
+        int, 4, "the navigation check's descents, approaches spread around the site"
+    ),
+    "navigation_size": Param(
+        int, 256, "the navigation check's square frames (at most the descent's)", unit="px"
+    ),
     "service": Param(str, "lander_camera/render", "name of the render service (mode hil)"),
     "hil_endpoint": Param(str, "", "mode hil: the open protocol (PROTOCOL.md) bound here"),
     "frame": Param(
@@ -356,16 +362,22 @@ def navigation_check(p: dict, renderer, index_path: str, log) -> None:
         log.warning("navigation check skipped: %s not found", ", ".join(missing))
         return
     t0 = time.monotonic()
-    size = min(512, p["width"], p["height"])
+    size = min(p["navigation_size"], p["width"], p["height"])
     try:
         res = evaluate_run(
-            run.root, frames=p["navigation_frames"], size=size, fused_scene=renderer.scene
+            run.root,
+            frames=p["navigation_frames"],
+            size=size,
+            fused_scene=renderer.scene,
+            descents=p["navigation_descents"],
         )
     except (ValueError, OSError, RasterError) as e:
         log.error("navigation check: %s", e)
         return
     log.info(
-        "navigation check (%d frames, %d px, %.0f s): fused / truth %s; worst %.1f %%",
+        "navigation check (%d descents of %d frames, %d px, %.0f s): fused / truth %s; "
+        "worst %.1f %%",
+        p["navigation_descents"],
         p["navigation_frames"],
         size,
         time.monotonic() - t0,

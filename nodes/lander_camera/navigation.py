@@ -3,17 +3,24 @@ poses and sun, rendered (a) from a run's tiles (the fused site) and (b) from the
 with the simulation's true terrain in the site; feature tracking and a simple visual
 odometry on both, and their figures side by side.
 
-    python -m nodes.lander_camera.navigation RUN_DIR [--out DIR] [--frames 30] [--size 512]
-        [--h0 400]
+    python -m nodes.lander_camera.navigation RUN_DIR [--out DIR] [--frames 200] [--size 256]
+        [--h0 400] [--descents 4]
 
 writes navigation.json (in --out, default RUN_DIR): per tile set (``fused``, ``truth``)
 the KLT track count (features alive after every frame, summed), mean track length
 (frames), ORB matches per frame pair (ratio test and RANSAC inliers), and the odometry
 (essential matrix between consecutive frames, scale from the true step): rotation error
-per step (deg), translation direction error per step (deg), and the drift: the end
-position's error over the path length (%); and ``ratio`` = fused / truth of each figure,
+per step (deg), translation direction error per step (deg), the drift over stretches of a
+tenth of the descent (KITTI's relative translation error, %: ``relative_drift_pct``) and
+the end position's error over the path length (%, reported, not compared: one draw of a
+random walk); and ``ratio`` = fused / truth of each compared figure,
 ``worst_deviation_pct`` the largest |ratio - 1| (the target: within 10 %). The run's
 report (``nodes.report.build``) shows it.
+
+The frames should come as a navigation camera takes them, close enough for tracks to last
+(the default 200 from 400 m to 2 m zoom 2.7 % a frame); with a few dozen, the zoom between
+frames outruns the KLT window, tracks die within a frame or two, and every figure measures
+the tracker's losses instead of the site (README, "Measured by its use").
 
 The true site: inside the fused DEM's footprint the site tile's heights get scale x
 (truth - fused) of the run's ``truth/height.tif`` and ``dem/pel_dem.tif`` (the same bin grid),
@@ -173,6 +180,7 @@ def odometry(matches, K: np.ndarray, poses) -> dict:
     C_est = np.asarray(poses[0].C, float).copy()
     R_est = np.asarray(poses[0].R, float).copy()
     path = 0.0
+    track = [(R_est.copy(), C_est.copy())]
     for (pa, pb), qa, qb in zip(matches, poses[:-1], poses[1:], strict=True):
         R_rel_true = qb.R @ qa.R.T
         step = np.asarray(qb.C, float) - np.asarray(qa.C, float)
@@ -203,18 +211,50 @@ def odometry(matches, K: np.ndarray, poses) -> dict:
         R_b = R_rel @ R_est
         C_est = C_est + (R_est.T @ (d_est / n2 * n1) if n2 > 0 else 0.0)
         R_est = R_b
+        track.append((R_est.copy(), C_est.copy()))
     drift = float(np.linalg.norm(C_est - poses[-1].C)) / max(path, 1e-9)
     return {
         "rotation_err_deg_median": float(np.median(rot_err)),
         "direction_err_deg_median": float(np.median(dir_err)),
+        "relative_drift_pct": relative_drift_pct(track, poses),
         "end_position_drift_pct": 100.0 * drift,
         "path_m": path,
     }
 
 
+def relative_drift_pct(track, poses, window: int | None = None) -> float:
+    """The odometry's drift as KITTI's benchmark measures it: over every stretch of
+    ``window`` steps (default a tenth of the descent, at least 2), the error of the
+    estimated displacement in the stretch's first camera frame over the stretch's true path,
+    averaged over all stretches (per cent). One end position is a single draw of a random
+    walk; the mean over the stretches is a figure two descents agree on.
+
+    track: per frame the estimated (R, C), bin -> camera rotation and centre; poses: the
+    true ones (``.R``, ``.C``)."""
+    n = len(poses)
+    w = max(2, (n - 1) // 10) if window is None else int(window)
+    if n <= w:
+        return float("nan")
+    C_true = np.array([np.asarray(q.C, float) for q in poses])
+    step = np.linalg.norm(np.diff(C_true, axis=0), axis=1)
+    errs = []
+    for i in range(n - w):
+        j = i + w
+        length = float(step[i:j].sum())
+        if length <= 0:
+            continue
+        d_true = np.asarray(poses[i].R, float) @ (C_true[j] - C_true[i])
+        R_i, C_i = track[i]
+        d_est = R_i @ (track[j][1] - C_i)
+        errs.append(float(np.linalg.norm(d_est - d_true)) / length)
+    return 100.0 * float(np.mean(errs)) if errs else float("nan")
+
+
 def evaluate(frames: list[np.ndarray], K: np.ndarray, poses) -> dict:
     """The figures of one rendering of a descent (``FIGURES``) and ``klt_alive``, the KLT
-    tracks alive after each frame pair."""
+    tracks alive after each frame pair. Deterministic: OpenCV's RANSAC draws from its own
+    generator, seeded here, so that the figures do not depend on what ran before."""
+    cv2.setRNGSeed(0)
     tr = klt_tracks(frames)
     orb = orb_matches(frames, K)
     vo = odometry(tr["matches"], K, poses)
@@ -235,7 +275,7 @@ FIGURES = (
     "orb_matches_mean",
     "rotation_err_deg_median",
     "direction_err_deg_median",
-    "end_position_drift_pct",
+    "relative_drift_pct",
 )
 TARGET_PCT = 10.0
 
@@ -255,21 +295,43 @@ def compare(fused: dict, truth: dict) -> dict:
     }
 
 
+def mean_figures(runs: list[dict]) -> dict:
+    """The figures of several descents of one site: each the mean over them (the end drift,
+    path and every ``FIGURES`` entry), ``klt_alive`` the mean frame by frame, and
+    ``per_descent`` the figures of each."""
+    keys = [k for k in runs[0] if k != "klt_alive"]
+    out: dict = {k: float(np.mean([r[k] for r in runs])) for k in keys}
+    out["klt_tracks"] = int(round(out["klt_tracks"]))
+    out["klt_alive"] = np.mean([r["klt_alive"] for r in runs], axis=0).round(1).tolist()
+    out["per_descent"] = [{k: r[k] for k in FIGURES} for r in runs]
+    return out
+
+
+def approach_azimuths(n: int, first: float = 200.0) -> list[float]:
+    """``n`` approach azimuths (deg) spread evenly around the site, the first ``first``."""
+    if n < 1:
+        raise ValueError(f"the navigation check needs at least one descent, got {n}")
+    return [float((first + k * 360.0 / n) % 360.0) for k in range(n)]
+
+
 def evaluate_run(
     run: Path,
     dest: Path | None = None,
-    frames: int = 30,
-    size: int = 512,
+    frames: int = 200,
+    size: int = 256,
     h0: float = 400.0,
     sun_el: float = 10.0,
     fused_scene=None,
+    descents: int = 4,
 ) -> dict:
     """The navigation evaluation of a run folder (``tiles/``, ``dem/pel_dem.tif``,
-    ``truth/height.tif``): the same descent (``frames`` frames from ``h0`` m, ``size`` px
-    square, 50 deg) under the same sun (facing the site's slope, ``sun_el`` deg high)
-    rendered from the fused site and from the true one; writes ``navigation.json`` into
-    ``dest`` (default ``run``) and returns it. ``fused_scene``: the run's tiles already
-    loaded (relit, not reloaded)."""
+    ``truth/height.tif``): the same descents (``descents`` of them, from approach azimuths
+    spread around the site, each ``frames`` frames from ``h0`` m, ``size`` px square, 50
+    deg) under the same sun (facing the site's slope, ``sun_el`` deg high) rendered from
+    the fused site and from the true one; per site the mean of each figure over the descents
+    (one descent's figures move by tens of per cent with its approach; README). Writes
+    ``navigation.json`` into ``dest`` (default ``run``) and returns it. ``fused_scene``: the
+    run's tiles already loaded (relit, not reloaded)."""
     from .camera import PinholeCamera
     from .render import Renderer
     from .scene import load_scene, relight, site_facing_azimuth
@@ -277,6 +339,7 @@ def evaluate_run(
 
     run = Path(run)
     dest = Path(dest) if dest is not None else run
+    azimuths = approach_azimuths(descents)
     idx_f = RunFolder(run).tile_index
     idx_t = truth_tiles(run, dest / "navigation" / "truth_tiles")
     az = site_facing_azimuth(idx_f)
@@ -285,23 +348,29 @@ def evaluate_run(
         "frames": frames,
         "size": size,
         "h0_m": h0,
+        "approach_az_deg": azimuths,
         "sun": {"az_deg": az, "el_deg": sun_el},
     }
-    poses = None
+    paths = None
     for name, idx in (("fused", idx_f), ("truth", idx_t)):
         if name == "fused" and fused_scene is not None:
             s = relight(fused_scene, az, sun_el)
         else:
             s = load_scene(idx, az, sun_el)
-        if poses is None:
+        if paths is None:  # the fused site's ground, so that both sites fly the same poses
             site = np.array([s.site["x"], s.site["y"], 0.0])
             site[2] = float(s.height(site[0], site[1]))
-            poses = descent(site, frames, h0, offset_m=0.3 * h0)
+            paths = [
+                descent(site, frames, h0, offset_m=0.3 * h0, approach_az_deg=a) for a in azimuths
+            ]
         r = Renderer(s, cam)
-        images = [r.render(q.R, q.C, q.t).image for q in poses]
+        runs = [
+            evaluate([r.render(q.R, q.C, q.t).image for q in poses], cam.K, poses)
+            for poses in paths
+        ]
         del r, s
-        res[name] = evaluate(images, cam.K, poses)
-        res["altitudes_m"] = [float(q.altitude_m) for q in poses]
+        res[name] = mean_figures(runs)
+        res["altitudes_m"] = [float(q.altitude_m) for q in paths[0]]
     res.update(compare(res["fused"], res["truth"]))
     dest.mkdir(parents=True, exist_ok=True)
     out = dest / NAVIGATION_JSON
@@ -342,8 +411,12 @@ def navigation_figure(doc: dict, path: Path) -> Path:
         b.set_xlabel("altitude (m)")
     else:
         b.set_xlabel("frame")
-    b.set_ylabel("KLT tracks alive")
-    b.set_title(f"{doc['frames']} frames from {doc['h0_m']:g} m, sun {doc['sun']['el_deg']:g} deg")
+    b.set_ylabel("KLT tracks alive (mean over the descents)")
+    n = len(doc.get("approach_az_deg", [0]))
+    b.set_title(
+        f"{n} descent{'s' if n > 1 else ''} of {doc['frames']} frames from {doc['h0_m']:g} m, "
+        f"sun {doc['sun']['el_deg']:g} deg"
+    )
     b.legend()
     fig.tight_layout()
     path = Path(path)
@@ -360,13 +433,14 @@ def navigation_figure(doc: dict, path: Path) -> Path:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", type=Path)
-    ap.add_argument("--frames", type=int, default=30)
-    ap.add_argument("--size", type=int, default=512)
+    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--h0", type=float, default=400.0)
     ap.add_argument("--sun-el", type=float, default=10.0)
+    ap.add_argument("--descents", type=int, default=4)
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args(argv)
-    res = evaluate_run(a.run, a.out, a.frames, a.size, a.h0, a.sun_el)
+    res = evaluate_run(a.run, a.out, a.frames, a.size, a.h0, a.sun_el, descents=a.descents)
     for name in ("fused", "truth"):
         print(name, json.dumps({k: res[name][k] for k in FIGURES}))
     print("ratio fused/truth", json.dumps(res["ratio"]))

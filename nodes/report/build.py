@@ -384,7 +384,8 @@ def headline(rep: dict) -> list[str]:
     nav = rep.get("navigation", {})
     if isinstance(nav.get("worst_deviation_pct"), (int, float)):
         lines.append(
-            f"navigation ({nav['frames']} frames from {nav['h0_m']:g} m): fused / true site "
+            f"navigation ({len(nav.get('approach_az_deg', [0]))} x {nav['frames']} frames from "
+            f"{nav['h0_m']:g} m): fused / true site "
             f"worst deviation {nav['worst_deviation_pct']:.0f} % over KLT, ORB and odometry "
             f"(target <= {nav.get('target_pct', 10):g} %)"
         )

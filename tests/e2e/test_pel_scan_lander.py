@@ -69,7 +69,7 @@ def test_the_report_has_the_navigation_check_of_the_descent(pipeline_run):
     for name in ("fused", "truth"):
         f = nav[name]
         assert f["klt_tracks"] > 100 and f["orb_matches_mean"] > 10, (name, f)
-        assert 0.0 <= f["end_position_drift_pct"] < 100.0, (name, f)
+        assert 0.0 <= f["relative_drift_pct"] < 100.0, (name, f)
     for k, r in nav["ratio"].items():
         assert r == pytest.approx(nav["fused"][k] / nav["truth"][k]), k
     row = next(r for r in rep["targets"] if r["what"].startswith("navigation"))

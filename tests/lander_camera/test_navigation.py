@@ -97,8 +97,40 @@ def test_tracking_and_odometry_follow_a_descent(tmp_path):
         got["klt_tracks"] > 1000 and got["klt_mean_length"] > 3.0 and got["orb_matches_mean"] > 50
     )
     assert got["rotation_err_deg_median"] < 2.0 and got["end_position_drift_pct"] < 15.0, got
+    assert got["relative_drift_pct"] < 15.0, got
     wrong = evaluate(frames[::-1], cam.K, poses)
     assert wrong["end_position_drift_pct"] > 3 * got["end_position_drift_pct"], wrong
+    assert wrong["relative_drift_pct"] > 3 * got["relative_drift_pct"], wrong
+
+
+def test_relative_drift_is_the_stretches_error_over_their_path():
+    """KITTI's relative translation error: a track that is the truth gives 0; on a straight
+    path, one whose every step is 10 % too long gives 10 % on every stretch (a winding one
+    less: the stretch's displacement is shorter than its path); one that is the truth rotated
+    as a whole about the start (a heading error made once) gives 0 too, for the stretches
+    are measured each in its own first camera's frame."""
+    from types import SimpleNamespace
+
+    from nodes.lander_camera.navigation import relative_drift_pct
+
+    rng = np.random.default_rng(3)
+    C = np.cumsum(rng.normal(0.0, 1.0, (41, 3)), axis=0)
+    R = [np.eye(3)] * 41
+    poses = [SimpleNamespace(R=r, C=c) for r, c in zip(R, C, strict=True)]
+    assert relative_drift_pct([(r, c) for r, c in zip(R, C, strict=True)], poses) == 0.0
+    line = np.outer(np.cumsum(rng.uniform(0.1, 2.0, 41)), [0.6, 0.0, -0.8])
+    straight = [SimpleNamespace(R=r, C=c) for r, c in zip(R, line, strict=True)]
+    longer = line[0] + 1.1 * (line - line[0])
+    got = relative_drift_pct([(r, c) for r, c in zip(R, longer, strict=True)], straight)
+    assert abs(got - 10.0) < 1e-9
+    winding = relative_drift_pct(
+        [(r, C[0] + 1.1 * (c - C[0])) for r, c in zip(R, C, strict=True)], poses
+    )
+    assert 0.0 < winding < 10.0
+    a = np.radians(30.0)
+    Q = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    turned = [(r @ Q.T, C[0] + Q @ (c - C[0])) for r, c in zip(R, C, strict=True)]
+    assert relative_drift_pct(turned, poses) < 1e-9
 
 
 def test_a_runs_navigation_check_is_in_its_report(tmp_path):
