@@ -24,6 +24,7 @@ Launch file (TOML)::
     respawn = true              # restart after a non-zero exit, backoff 0.5 s .. 30 s
     required = false            # its exit ends the run (with its status)
     nice = 5                    # scheduling priority (-20 first .. 19 last; below 0 needs root)
+    stop_last = false           # true: stopped after the other nodes, with the commands
     enabled = "${viewer}"       # false: the block is left out (default true)
     provides = ["match"]        # services it serves; `requires` = services it calls
     params = {calibration = "${out}/setup/calibration.json"}
@@ -118,6 +119,7 @@ _NODE_KEYS = {
     "cwd",
     "host",
     "nice",
+    "stop_last",
     "enabled",
 }
 RECORDER = "nodes.runtime.record"
@@ -151,6 +153,8 @@ class ProcSpec:
     cwd: str | None = None
     nice: int = 0  # scheduling priority, -20 (first) .. 19 (last)
     host: str | None = None  # a name of [hosts]; None: the launcher's host
+    # stopped after the other nodes (a simulated drive: its master's last words reach it)
+    stop_last: bool = False
 
 
 @dataclass
@@ -398,6 +402,7 @@ class NodePlan:
     cwd: str | None = None
     nice: int = 0
     host: str | None = None  # a name of [hosts]; None: the launcher's host
+    stop_last: bool = False
     from_args: dict[str, str] = field(default_factory=dict)  # param -> the ${arg} it is
 
     def subscribed(self) -> list[str]:
@@ -643,7 +648,7 @@ def _validate_node(
     replicas = node.get("replicas", 1)
     if not _is_int(replicas) or replicas < 1:
         raise LaunchError(f"{at}.replicas must be an integer >= 1")
-    for k in ("required", "respawn"):
+    for k in ("required", "respawn", "stop_last"):
         if not isinstance(node.get(k, False), bool):
             raise LaunchError(f"{at}.{k} must be true or false")
     respawn_max = node.get("respawn_max", 10)
@@ -714,6 +719,7 @@ def _validate_node(
         cwd=cwd,
         nice=nice,
         host=on_host,
+        stop_last=node.get("stop_last", False),
     )
     if "module" in node:
         plan.module = node["module"]
@@ -926,6 +932,7 @@ def build(plan: LaunchPlan) -> LaunchSpec:
                     cwd=n.cwd,
                     nice=n.nice,
                     host=n.host,
+                    stop_last=n.stop_last,
                 )
             )
     return LaunchSpec(
@@ -1420,19 +1427,25 @@ class Launcher:
                 watchdog.write_stop(self.run_dir, self._stop_reason, self._status)
             except OSError:
                 pass
-        # nodes first, external commands (a CAN hub, say) after them: the nodes' last words
-        # (a drive's quick stop, a lossless flush) still have their bus while they stop
-        nodes = [p for p in self._alive() if p.spec.kind == "node"]
-        if nodes and any(p.spec.kind == "command" for p in self._alive()):
-            for p in nodes:
+        # in waves: nodes first, then `stop_last` nodes (a simulated drive), then external
+        # commands (a CAN hub, say): each wave's last words (a master's quick stop, a lossless
+        # flush) still have their drives and their bus while they stop
+        waves = [
+            lambda p: p.spec.kind == "node" and not p.spec.stop_last,
+            lambda p: p.spec.kind == "node" and p.spec.stop_last,
+        ]
+        for k, in_wave in enumerate(waves):
+            wave = [p for p in self._alive() if in_wave(p)]
+            later = [p for p in self._alive() if not any(w(p) for w in waves[: k + 1])]
+            if not wave or not later:
+                continue
+            for p in wave:
                 try:
                     p.started_popen.send_signal(signal.SIGINT)  # on its host
                 except ProcessLookupError:
                     pass
             deadline = time.monotonic() + self.spec.stop_timeout[0]
-            while (
-                any(p.started_popen.poll() is None for p in nodes) and time.monotonic() < deadline
-            ):
+            while any(p.started_popen.poll() is None for p in wave) and time.monotonic() < deadline:
                 time.sleep(0.05)
         for sig, wait in (
             (signal.SIGINT, self.spec.stop_timeout[0]),

@@ -206,6 +206,37 @@ command = ["python", "-c",
     assert "can ready" in out and "probe exited with status 0" in out
 
 
+@pytest.mark.parametrize("stop_last", [True, False])
+def test_a_stop_last_node_outlives_the_others_stop(tmp_path, stop_last):
+    """A master whose shutdown takes a second (its last words to the drives) and a drive:
+    with ``stop_last`` the drive is stopped only after the master has exited; without, both
+    are stopped at once and the drive is gone while the master still talks to it."""
+    master, drive = tmp_path / "master.exit", tmp_path / "drive.exit"
+    toml = f"""
+stop_timeout = [10, 3]
+[[node]]
+name = "master"
+module = "rl_listener"
+params = {{linger_s = 1.0, exit_log = "{master}"}}
+[[node]]
+name = "drive"
+module = "rl_listener"
+stop_last = {str(stop_last).lower()}
+params = {{exit_log = "{drive}"}}
+[[node]]
+name = "run"
+required = true
+command = ["python", "-c", "import time; time.sleep(1.0)"]
+"""
+    rc, out = launch(toml, tmp_path)
+    assert rc == 0, out
+    t_master, t_drive = float(master.read_text()), float(drive.read_text())
+    if stop_last:
+        assert t_drive > t_master, out
+    else:
+        assert t_drive < t_master - 0.5, out
+
+
 def test_ready_timeout_names_the_node(tmp_path):
     toml = """
 [[node]]
@@ -221,6 +252,10 @@ ready_timeout = 1
 
 BROKEN = [
     ("[[node]\nname = 'x'", "TOML syntax"),
+    (
+        "[[node]]\nname = 'x'\nmodule = 'rl_talker'\nstop_last = 'yes'",
+        "node[0] (x).stop_last must be true or false",
+    ),
     (
         "[[node]]\nname = 'x'\nmodule = 'no_such_module_zz'",
         "node[0] (x).module: no module 'no_such_module_zz'",
