@@ -71,7 +71,9 @@ def truth_tiles(run: Path, out: Path) -> Path:
     tiles = []
     for t in index["tiles"]:
         p = Path(t["path"])
-        p = p if p.is_absolute() else Path(index["_dir"]) / p
+        # absolute: the new index lies elsewhere, and a relative run folder (out=out/pel)
+        # would otherwise be read against it
+        p = (p if p.is_absolute() else Path(index["_dir"]) / p).resolve()
         t = dict(t)
         if int(t["priority"]) == top:
             r = read_raster(p, scale=float(t.get("scale", 1.0)))

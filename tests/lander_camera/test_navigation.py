@@ -4,6 +4,7 @@ tracking and odometry that measure what they claim."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 
@@ -72,6 +73,17 @@ def test_truth_tiles_put_the_true_terrain_in_the_site(tmp_path):
     outside = (bx < 0.89) | (bx > 1.11) | (by > 0.91) | (by < 0.69)
     assert np.abs(d[outside]).max() == 0.0
     assert all(t["path"].startswith(str(run)) for t in new["tiles"] if t["priority"] != 2)
+
+
+def test_truth_tiles_of_a_run_folder_given_relative_to_the_working_folder(tmp_path, monkeypatch):
+    """``make demo`` names its run folder ``out/pel``: the true site's index, written
+    elsewhere, still finds the run's other tiles (it read them against its own folder)."""
+    make_run(tmp_path / "out" / "pel", 0.001)
+    monkeypatch.chdir(tmp_path)
+    idx = truth_tiles(Path("out/pel"), Path("out/pel/navigation/truth_tiles"))
+    for t in json.loads(idx.read_text())["tiles"]:
+        assert (idx.parent / t["path"]).is_file(), t["path"]
+    assert load_scene(idx, 135.0, 15.0).site["scale"] == 100.0
 
 
 def test_tracking_and_odometry_follow_a_descent(tmp_path):
