@@ -618,12 +618,15 @@ class Node:
         if self._closed:
             return
         self.state = "stopped"
+        # the inputs first: a node that reads no more says so, so that its publishers' flushes
+        # do not wait for its acknowledgement while it waits in its own for theirs (nodes
+        # stopped together, each the other's subscriber, both timed out)
+        for _, sub in self._subs:
+            sub.close()
         # after a stop request: a short flush, the launcher escalates to SIGKILL anyway
         linger = 1000 if self._signalled else FLUSH_S * 1000
         for pub in self._outputs.values():
             pub.close(linger if pub.policy != "latest" else 0)
-        for _, sub in self._subs:
-            sub.close()
         for srv in self._servers.values():
             srv.close()
         for raw in self._raw.values():

@@ -237,6 +237,37 @@ command = ["python", "-c", "import time; time.sleep(1.0)"]
         assert t_drive < t_master - 0.5, out
 
 
+def test_nodes_that_read_each_other_stop_together_without_waiting_on_each_other(tmp_path):
+    """Two nodes, each the other's lossless subscriber (as the motion node and the camera
+    are), stopped at the same moment: each closes its inputs before it flushes its outputs,
+    so neither flush waits for an acknowledgement the other, flushing too, never sends."""
+    toml = """
+stop_timeout = [10, 3]
+[topics]
+"a" = "lossless"
+"b" = "lossless"
+[[node]]
+name = "ping"
+module = "rl_talker"
+params = {count = 3, linger = true}
+inputs = {in = "b"}
+outputs = {out = "a"}
+[[node]]
+name = "pong"
+module = "rl_talker"
+params = {count = 3, linger = true}
+inputs = {in = "a"}
+outputs = {out = "b"}
+[[node]]
+name = "run"
+required = true
+command = ["python", "-c", "import time; time.sleep(1.5)"]
+"""
+    rc, out = launch(toml, tmp_path)
+    assert rc == 0, out
+    assert "did not take the last messages" not in out, out
+
+
 def test_ready_timeout_names_the_node(tmp_path):
     toml = """
 [[node]]
