@@ -414,6 +414,11 @@ def main(argv=None) -> int:
             ax.quick_stop() if m.beam.phase in ("homing", "ack", "moving") else None
         try:
             m.beam.watch.close()
+            for ax in m.beam.axes:
+                try:
+                    ax.release()
+                except Exception as e:  # a drive gone already: nothing to release
+                    node.log.warning("axis %s not released: %s", ax.name, e)
             m.beam.sync.stop()
             if m.beam.heartbeat is not None:
                 m.beam.heartbeat.close()

@@ -520,6 +520,17 @@ class Axis(BaseNode402):
             except Exception as e:  # a bus error must not hide the fault being handled
                 log.error("axis %s: quick stop not sent: %s", self.name, e)
 
+    def release(self) -> None:
+        """The master leaves: the drive switched off (controlword shutdown: READY TO SWITCH
+        ON, no torque held for nobody) and told to stop watching the master's heartbeat
+        (0x1016:1 = 0), so that the master's silence after a clean stop is not taken for its
+        death. A master killed never gets here: its drives fault, as they must."""
+        with self._tx:
+            if 0x6040 not in self.rpdo_pointers:
+                return  # never configured: nothing enabled, nothing watched
+            self.send_controlword(c.CW_SHUTDOWN, stopping=True)
+        self._write(0x1016, 1, 0)
+
     def clear_trip(self) -> None:
         with self._tx:
             self.tripped = False

@@ -143,3 +143,25 @@ def test_a_master_that_gets_the_cpu_late_does_not_call_a_drive_lost(rig):
     k = len(rig.halted())
     assert rig.wait_halted(k + 1, 60), log_of(rig)
     rig.check_halts()
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGKILL"])
+def test_a_master_stopped_cleanly_releases_its_drives_a_killed_one_does_not(rig, sig):
+    """The motion node stopped (SIGINT) switches its drives off and tells them to stop
+    watching its heartbeat before it falls silent: no drive faults afterwards. Killed
+    (SIGKILL), it cannot: each drive faults itself once the master's heartbeat is gone."""
+    import signal
+
+    rig.begin()
+    assert wait_for(lambda: rig.halted(), 30), log_of(rig)
+    motion = rig.procs.procs["motion"]
+    motion.send_signal(getattr(signal, sig))
+    motion.wait(10)
+    time.sleep(0.5 + 1.0)  # past the drives' master_heartbeat_timeout (the node's default)
+    faulted = [
+        d for d in ("drive_a", "drive_b") if "no heartbeat from the master" in rig.procs.log(d)
+    ]
+    if sig == "SIGINT":
+        assert faulted == [] and "not released" not in log_of(rig), log_of(rig)
+    else:
+        assert faulted == ["drive_a", "drive_b"], [rig.procs.log(d)[-2000:] for d in faulted]
