@@ -35,6 +35,7 @@ import json
 import math
 import os
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -99,6 +100,12 @@ def truth_tiles(run: Path, out: Path) -> Path:
     return path
 
 
+def gray8(frame: np.ndarray) -> np.ndarray:
+    """A frame stretched to 8 bits between its own minimum and maximum, as the trackers
+    take it (idempotent: a frame already stretched comes back the same)."""
+    return cv2.normalize(frame, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+
+
 def klt_tracks(frames: list[np.ndarray], max_corners: int = 400) -> dict:
     """KLT (pyramidal Lucas-Kanade, forward-backward checked to 1 px) through the frames,
     new corners added where tracks were lost: (``matches`` per pair: (pts_a, pts_b)),
@@ -110,7 +117,7 @@ def klt_tracks(frames: list[np.ndarray], max_corners: int = 400) -> dict:
             a, b, p, None, winSize=(21, 21), maxLevel=4, criteria=criteria
         )
 
-    g = [cv2.normalize(f, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8) for f in frames]
+    g = [gray8(f) for f in frames]
     pts = cv2.goodFeaturesToTrack(g[0], max_corners, 0.01, 7)
     pts = np.zeros((0, 1, 2), np.float32) if pts is None else pts
     age = np.ones(len(pts))
@@ -150,7 +157,7 @@ def orb_matches(frames: list[np.ndarray], K: np.ndarray) -> list[int]:
     """ORB matches per consecutive pair: Lowe's ratio 0.8, then the essential-matrix inliers."""
     orb = cv2.ORB.create(1000)
     bf = cv2.BFMatcher(cv2.NORM_HAMMING)
-    g = [cv2.normalize(f, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8) for f in frames]
+    g = [gray8(f) for f in frames]
     feats = [orb.detectAndCompute(x, None) for x in g]
     out = []
     for (ka, da), (kb, db) in zip(feats[:-1], feats[1:], strict=True):
@@ -354,25 +361,33 @@ def evaluate_run(
         "sun": {"az_deg": az, "el_deg": sun_el},
     }
     paths = None
-    for name, idx in (("fused", idx_f), ("truth", idx_t)):
-        if name == "fused" and fused_scene is not None:
-            s = relight(fused_scene, az, sun_el)
-        else:
-            s = load_scene(idx, az, sun_el)
-        if paths is None:  # the fused site's ground, so that both sites fly the same poses
-            site = np.array([s.site["x"], s.site["y"], 0.0])
-            site[2] = float(s.height(site[0], site[1]))
-            paths = [
-                descent(site, frames, h0, offset_m=0.3 * h0, approach_az_deg=a) for a in azimuths
+    runs: dict = {}
+    # OpenCV's tracking and matching let go of the GIL: one descent is tracked while the
+    # next one renders
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        for name, idx in (("fused", idx_f), ("truth", idx_t)):
+            if name == "fused" and fused_scene is not None:
+                s = relight(fused_scene, az, sun_el)
+            else:
+                s = load_scene(idx, az, sun_el)
+            if paths is None:  # the fused site's ground, so that both sites fly the same poses
+                site = np.array([s.site["x"], s.site["y"], 0.0])
+                site[2] = float(s.height(site[0], site[1]))
+                paths = [
+                    descent(site, frames, h0, offset_m=0.3 * h0, approach_az_deg=a)
+                    for a in azimuths
+                ]
+            r = Renderer(s, cam)
+            runs[name] = [
+                pool.submit(
+                    evaluate, [gray8(r.render(q.R, q.C, q.t).image) for q in poses], cam.K, poses
+                )
+                for poses in paths
             ]
-        r = Renderer(s, cam)
-        runs = [
-            evaluate([r.render(q.R, q.C, q.t).image for q in poses], cam.K, poses)
-            for poses in paths
-        ]
-        del r, s
-        res[name] = mean_figures(runs)
-        res["altitudes_m"] = [float(q.altitude_m) for q in paths[0]]
+            del r, s
+        for name in runs:
+            res[name] = mean_figures([f.result() for f in runs[name]])
+    res["altitudes_m"] = [float(q.altitude_m) for q in paths[0]]
     res.update(compare(res["fused"], res["truth"]))
     dest.mkdir(parents=True, exist_ok=True)
     out = dest / NAVIGATION_JSON
