@@ -35,6 +35,7 @@ import json
 import math
 import os
 import sys
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -399,7 +400,8 @@ def evaluate_run(
 
 def navigation_figure(doc: dict, path: Path) -> Path:
     """The report's picture of a ``navigation.json``: each figure fused / truth against the
-    target band, and the KLT tracks alive frame by frame for both renderings."""
+    target band (with the spread of the single descents' ratios), and the KLT tracks alive
+    frame by frame for both renderings."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -413,6 +415,26 @@ def navigation_figure(doc: dict, path: Path) -> Path:
     a.axhline(1.0, color="k", lw=0.8)
     ok = [abs(v - 1.0) <= t if np.isfinite(v) else False for v in vals]
     a.bar(range(len(names)), vals, color=["tab:green" if o else "tab:red" for o in ok])
+    per_f, per_t = doc["fused"].get("per_descent"), doc["truth"].get("per_descent")
+    if per_f and per_t and len(per_f) == len(per_t) > 1:  # the spread of single descents
+        r = np.array(
+            [
+                [f[k] / t_[k] if t_.get(k) else np.nan for k in names]
+                for f, t_ in zip(per_f, per_t, strict=True)
+            ]
+        )
+        with warnings.catch_warnings():  # a figure no descent has: no bar, no warning
+            warnings.simplefilter("ignore", RuntimeWarning)
+            lo, hi = np.nanmin(r, axis=0), np.nanmax(r, axis=0)
+        a.errorbar(
+            range(len(names)),
+            vals,
+            yerr=[np.clip(np.array(vals) - lo, 0, None), np.clip(hi - np.array(vals), 0, None)],
+            fmt="none",
+            ecolor="k",
+            capsize=4,
+            label=f"single descents (min .. max of {len(per_f)})",
+        )
     a.set_xticks(range(len(names)), [k.replace("_", " ") for k in names], rotation=30, ha="right")
     a.set_ylabel("fused / truth")
     a.set_title("navigation figures, fused site against the true one")
