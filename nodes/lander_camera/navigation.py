@@ -388,6 +388,7 @@ def evaluate_run(
             del r, s
         for name in runs:
             res[name] = mean_figures([f.result() for f in runs[name]])
+    assert paths is not None  # set by the first site
     res["altitudes_m"] = [float(q.altitude_m) for q in paths[0]]
     res.update(compare(res["fused"], res["truth"]))
     dest.mkdir(parents=True, exist_ok=True)
