@@ -101,16 +101,17 @@ def truth_tiles(run: Path, out: Path) -> Path:
     return path
 
 
-def gray8(frame: np.ndarray) -> np.ndarray:
+def stretch8(frame: np.ndarray) -> np.ndarray:
     """A frame stretched to 8 bits between its own minimum and maximum, as the trackers
     take it (idempotent: a frame already stretched comes back the same)."""
     return cv2.normalize(frame, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
 
 
-def klt_tracks(frames: list[np.ndarray], max_corners: int = 400) -> dict:
-    """KLT (pyramidal Lucas-Kanade, forward-backward checked to 1 px) through the frames,
-    new corners added where tracks were lost: (``matches`` per pair: (pts_a, pts_b)),
-    ``alive`` per step, ``mean_length`` of the finished tracks (frames)."""
+def klt_tracks(g: list[np.ndarray], max_corners: int = 400) -> dict:
+    """KLT (pyramidal Lucas-Kanade, forward-backward checked to 1 px) through the 8-bit
+    frames ``g`` (``stretch8``), new corners added where tracks were lost: (``matches`` per
+    pair: (pts_a, pts_b)), ``alive`` per step, ``mean_length`` of the finished tracks
+    (frames)."""
     criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
 
     def lk(a, b, p):
@@ -118,7 +119,6 @@ def klt_tracks(frames: list[np.ndarray], max_corners: int = 400) -> dict:
             a, b, p, None, winSize=(21, 21), maxLevel=4, criteria=criteria
         )
 
-    g = [gray8(f) for f in frames]
     pts = cv2.goodFeaturesToTrack(g[0], max_corners, 0.01, 7)
     pts = np.zeros((0, 1, 2), np.float32) if pts is None else pts
     age = np.ones(len(pts))
@@ -154,11 +154,11 @@ def klt_tracks(frames: list[np.ndarray], max_corners: int = 400) -> dict:
     }
 
 
-def orb_matches(frames: list[np.ndarray], K: np.ndarray) -> list[int]:
-    """ORB matches per consecutive pair: Lowe's ratio 0.8, then the essential-matrix inliers."""
+def orb_matches(g: list[np.ndarray], K: np.ndarray) -> list[int]:
+    """ORB matches per consecutive pair of the 8-bit frames ``g`` (``stretch8``): Lowe's
+    ratio 0.8, then the essential-matrix inliers."""
     orb = cv2.ORB.create(1000)
     bf = cv2.BFMatcher(cv2.NORM_HAMMING)
-    g = [gray8(f) for f in frames]
     feats = [orb.detectAndCompute(x, None) for x in g]
     out = []
     for (ka, da), (kb, db) in zip(feats[:-1], feats[1:], strict=True):
@@ -265,8 +265,9 @@ def evaluate(frames: list[np.ndarray], K: np.ndarray, poses) -> dict:
     tracks alive after each frame pair. Deterministic: OpenCV's RANSAC draws from its own
     generator, seeded here, so that the figures do not depend on what ran before."""
     cv2.setRNGSeed(0)
-    tr = klt_tracks(frames)
-    orb = orb_matches(frames, K)
+    g = [stretch8(f) for f in frames]
+    tr = klt_tracks(g)
+    orb = orb_matches(g, K)
     vo = odometry(tr["matches"], K, poses)
     return {
         "klt_tracks": int(np.sum(tr["alive"])),
@@ -381,7 +382,7 @@ def evaluate_run(
             r = Renderer(s, cam)
             runs[name] = [
                 pool.submit(
-                    evaluate, [gray8(r.render(q.R, q.C, q.t).image) for q in poses], cam.K, poses
+                    evaluate, [stretch8(r.render(q.R, q.C, q.t).image) for q in poses], cam.K, poses
                 )
                 for poses in paths
             ]
