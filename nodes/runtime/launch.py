@@ -1427,17 +1427,16 @@ class Launcher:
                 watchdog.write_stop(self.run_dir, self._stop_reason, self._status)
             except OSError:
                 pass
+
         # in waves: nodes first, then `stop_last` nodes (a simulated drive), then external
         # commands (a CAN hub, say): each wave's last words (a master's quick stop, a lossless
         # flush) still have their drives and their bus while they stop
-        waves = [
-            lambda p: p.spec.kind == "node" and not p.spec.stop_last,
-            lambda p: p.spec.kind == "node" and p.spec.stop_last,
-        ]
-        for k, in_wave in enumerate(waves):
-            wave = [p for p in self._alive() if in_wave(p)]
-            later = [p for p in self._alive() if not any(w(p) for w in waves[: k + 1])]
-            if not wave or not later:
+        def wave_of(p: _Proc) -> int:
+            return 2 if p.spec.kind == "command" else int(p.spec.stop_last)
+
+        for k in (0, 1):  # the commands' wave is the signalling below
+            wave = [p for p in self._alive() if wave_of(p) == k]
+            if not wave or not any(wave_of(p) > k for p in self._alive()):
                 continue
             for p in wave:
                 try:
