@@ -411,8 +411,8 @@ def _unlink(segments: dict) -> None:
 
 
 class _Lease:
-    """The memory of one received array frame in a segment; numpy arrays made from it keep it
-    alive, and when the last is gone it queues the release."""
+    """The memory of one received message's segment; numpy arrays made from it (its array
+    frames) keep it alive, and when the last is gone it queues the release."""
 
     __slots__ = ("__array_interface__", "keep", "queue", "entry")
     __array_interface__: dict
@@ -494,18 +494,20 @@ class SegmentReader:
         for i, off, n in entries:
             if not (1 <= i < len(out) and HEADER_BYTES <= off and off + n <= data.nbytes):
                 raise DecodeError(f"shared-memory descriptor entry {[i, off, n]} is out of range")
-            if listed:
-                lease = _Lease()
-                lease.keep, lease.queue, lease.entry = data, self.queue, (pool, index, seq)
-                lease.__array_interface__ = {
-                    "shape": (n,),
-                    "typestr": "|u1",
-                    "version": 3,
-                    "data": (data.ctypes.data + off, True),
-                }
-                out[i] = np.asarray(lease)
-            else:
-                out[i] = data[off : off + n].copy()
+        if listed:
+            # one lease for the message's segment, every array frame a view on it: the segment
+            # goes back when the last of them is gone, not the first
+            lease = _Lease()
+            lease.keep, lease.queue, lease.entry = data, self.queue, (pool, index, seq)
+            lease.__array_interface__ = {
+                "shape": (data.nbytes,),
+                "typestr": "|u1",
+                "version": 3,
+                "data": (data.ctypes.data, True),
+            }
+            whole = np.asarray(lease)
+        for i, off, n in entries:
+            out[i] = whole[off : off + n] if listed else data[off : off + n].copy()
         if not listed and int(head[1]) != seq:
             raise DecodeError(f"shared-memory segment {path} was reused while it was read")
         return out

@@ -101,6 +101,37 @@ def test_segments_are_reused_when_readers_release_them(run_dir):
     pub.close()
 
 
+def test_an_array_kept_from_a_message_outlives_the_arrays_dropped_with_it(run_dir):
+    # the two frames of a message share one segment: dropping one must not release it while
+    # the other is still read (the fusion node keeps a depth map's frames, not its depth)
+    pub = Publisher(run_dir, "pairs", "lossless", node="sched")
+    sub = Subscriber(run_dir, "pairs", "lossless")
+    assert pub.wait_for_subscribers(1, timeout=10)
+    eye, zero = np.eye(3), np.zeros(3)
+    kept, via = [], []
+    for i in range(3 * shm.POOL_SEGMENTS):
+        fields = {"pair_id": f"{i}", "pass_id": "p", "left_id": "a", "right_id": "b"}
+        arrays = {
+            "left": np.full((600, 600), i % 256, np.uint8),
+            "right": np.full((600, 600), 255 - i % 256, np.uint8),
+            **{"R_left": eye, "C_left": zero, "R_right": eye, "C_right": zero},
+            **{"K": eye, "dist": np.zeros(5)},
+        }
+        pub.send("stereo_pair", {**fields, "camera": "cam0", "attempt": 0}, arrays)
+        msg = sub.recv(timeout=10)
+        assert msg is not None
+        kept.append(msg.left)
+        via.append(in_shm(msg.left))
+        del msg  # the right frame and the message go
+        sub.send_releases()
+    for i, left in enumerate(kept):
+        assert left.min() == left.max() == i % 256, f"pair {i}: its left frame was overwritten"
+    # the kept frames hold their segments; once the pool is taken the rest came inline
+    assert all(via[:4]) and not all(via), via
+    sub.close()
+    pub.close()
+
+
 def test_loaned_array_is_sent_without_a_copy(run_dir):
     pub = Publisher(run_dir, "cam", "lossless", node="cam")
     sub = Subscriber(run_dir, "cam", "lossless")
