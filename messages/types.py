@@ -169,14 +169,29 @@ SCHEMAS: dict[str, Schema] = {
             "n_disparities": int,
             "valid_fraction": NUM,
             "compute_s": NUM,
+            "right_id": str,
         },
         {
             "depth": ("float32", 2),
             "valid": ("bool", 2),
             **POSE_ARRAYS,
-            "K": ("float64", 2),
+            "K": ("float64", 2),  # of the rectified left image, like R and C
             "dist": ("float64", 1),
+            # the pair's frames as matched, with their camera model and poses (the
+            # stereo_pair arrays): the fusion node refines its final DEM on them
+            "left": ("uint8", 2),
+            "right": ("uint8", 2),
+            "frame_K": ("float64", 2),
+            "frame_dist": ("float64", 1),
+            "R_left": ("float64", 2),
+            "C_left": ("float64", 1),
+            "R_right": ("float64", 2),
+            "C_right": ("float64", 1),
         },
+        optional=frozenset(
+            {"right_id", "left", "right", "frame_K", "frame_dist"}
+            | {"R_left", "C_left", "R_right", "C_right"}
+        ),
     ),
     "pass_complete": Schema(1, {"pass_id": str, "n_items": int, "what": str}),
     # an item a stage could not do: ``retry`` False when another attempt would fail the same

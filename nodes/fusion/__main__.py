@@ -46,6 +46,11 @@ PARAMS = {
         unit="s",
     ),
     "max_edge_cells": Param(float, 5.0, "longer triangle edges are depth discontinuities"),
+    # the final DEM refined on every frame that sees a cell: README "What the DEM resolves"
+    "refine": Param(bool, True, "refine the final DEM on the frames (multi-image matching)"),
+    "refine_radius": Param(int, 2, "the refinement's patch half width", unit="cells"),
+    "refine_search_mm": Param(float, 3.0, "heights tried: the median's -+ this", unit="mm"),
+    "refine_min_views": Param(int, 3, "frames that must see a patch to refine it"),
     "base": Param(str, "", "base DEM GeoTIFF; empty: base_kind decides"),
     "base_kind": Param(
         str,
@@ -142,6 +147,17 @@ def make_include(params: dict, out: Path, usable, log):
     return include
 
 
+def refine_settings(params: dict) -> dict | None:
+    """``refine_heights``' keyword arguments from the node's parameters; None: off."""
+    if not params["refine"]:
+        return None
+    return {
+        "radius": params["refine_radius"],
+        "search_m": params["refine_search_mm"] * 1e-3,
+        "min_views": params["refine_min_views"],
+    }
+
+
 def main(argv=None) -> int:
     from nodes.fusion.session import FusionSession
     from nodes.lib.failures import summary, too_many
@@ -164,6 +180,7 @@ def main(argv=None) -> int:
         node.log,
         p["max_edge_cells"],
         since,
+        refine_settings(p),
     )
     dem_out, tiles_out = node.output("dem"), node.output("tiles")
     progress = Progress(node.run_dir, node.name)

@@ -8,7 +8,8 @@ arrays) and writes the files of a run (``nodes/README.md``):
 - ``dem/pel_dem.tif`` with quality layers ``pel_dem_count.tif`` (heights per cell),
   ``pel_dem_mad.tif`` (median absolute deviation, m), ``pel_dem_filled.tif`` (1 = filled),
   ``pel_dem_edges.tif`` (footprint borders through the cell) and ``pel_dem.png`` when the
-  final pass is complete;
+  final pass is complete: the median of its depth maps, refined on the frames they came
+  from (``refine``: ``nodes.fusion.refine``; the quality layers are the median's);
 - then the inclusion: ``tiles/*.tif`` and ``tiles/index.json``.
 
 Each depth map is fused once per pass (deduplicated by ``pair_id``); a pass is complete when
@@ -31,7 +32,7 @@ import json
 import logging
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +46,7 @@ from nodes.fusion.dem import (
     ortho_heights,
     write_png,
 )
+from nodes.fusion.refine import View, median_sigma, precision_weighted, refine_heights
 from nodes.lib.failures import FailureLog
 from nodes.lib.geotiff import write_raster
 from nodes.lib.run_folder import RunFolder, written_since
@@ -68,6 +70,7 @@ class PassState:
     path: str = ""  # the pass's DEM once finished
     failed: dict = field(default_factory=dict)  # pair id -> reason: refused or unreadable
     ids: set | None = None  # the pair ids announced (pass_complete.json), if known
+    views: dict = field(default_factory=dict)  # frame id -> refine.View (the final pass's)
 
     def n_failed(self) -> int:
         """Failed pairs that count towards completion: those the pass announced."""
@@ -117,6 +120,7 @@ class FusionSession:
         log: logging.Logger | None = None,
         max_edge_cells: float = 5.0,
         since: float | None = None,
+        refine: dict | None = None,
     ):
         self.grid = grid
         self.out = Path(out)
@@ -133,6 +137,8 @@ class FusionSession:
         self.failures = FailureLog(self.out, "fusion")
         # files of an earlier run into the same folder are older than this (epoch s): ignored
         self.since = since
+        # refine_heights' settings for the final DEM, None: the median as it is
+        self.refine = refine
         self._resume()
 
     def _pass(self, pass_id: str) -> PassState:
@@ -172,12 +178,59 @@ class FusionSession:
             del st.failed[pair_id]
             self.failures.remove(pass_id, pair_id)
         st.acc.add_window(r0, c0, win)
+        if pass_id == self.final_pass and self.refine is not None:
+            self._keep_views(st, fields, arrays)
         st.seen.add(pair_id)
         st.fused.append(pair_id)
         st.from_files += bool(from_file)
         st.dirty = True
         st.last_add = time.monotonic()
         return self._maybe_complete(st)
+
+    def _keep_views(self, st: PassState, fields: dict, arrays: dict) -> None:
+        """The depth map's two frames, for the refinement (maps of before they came: none)."""
+        if "left" not in arrays:
+            return
+        for side, frame_id in (("left", fields.get("frame_id")), ("right", fields.get("right_id"))):
+            if frame_id and frame_id not in st.views:
+                # copies: a received array may hold its sender's shared-memory segment
+                st.views[frame_id] = View(
+                    np.array(arrays[side]),
+                    np.array(arrays["frame_K"]),
+                    np.array(arrays["frame_dist"]),
+                    np.array(arrays[f"R_{side}"]),
+                    np.array(arrays[f"C_{side}"]),
+                )
+
+    def _refined(self, st: PassState, fused: FusedDem) -> FusedDem:
+        """``fused`` with its heights refined on the pass's frames (``nodes.fusion.refine``):
+        the precision-weighted mean of the median and the refined height."""
+        if self.refine is None:
+            return fused
+        if len(st.views) < 2:
+            self.log.warning(
+                "final DEM not refined: %d frame(s) came with its depth maps", len(st.views)
+            )
+            return fused
+        t0 = time.monotonic()
+        try:
+            ref = refine_heights(fused.height, self.grid, list(st.views.values()), **self.refine)
+        except ValueError as e:
+            self.log.error("final DEM not refined: %s", e)
+            return fused
+        sigma = median_sigma(fused.mad, fused.count)
+        sigma[fused.filled] = np.inf
+        height = precision_weighted(fused.height, sigma, ref)
+        moved = np.isfinite(ref.sigma)
+        change = np.abs(height - fused.height)[moved]
+        self.log.info(
+            "refined on %d frames in %.1f s: %.1f %% of the cells, median change %.2f mm",
+            len(st.views),
+            time.monotonic() - t0,
+            100 * moved.mean(),
+            1e3 * float(np.median(change)) if change.size else 0.0,
+        )
+        return replace(fused, height=height)
 
     def pass_complete(self, fields: dict) -> str | None:
         """Record the announced size of a pass; returns its id when it is now complete."""
@@ -282,6 +335,9 @@ class FusionSession:
             path, fused = self.write_preview()
         else:
             fused = st.acc.fused()
+            if pass_id == self.final_pass:
+                fused = self._refined(st, fused)
+                st.views = {}
             stem = "pel_dem" if pass_id == self.final_pass else f"pel_dem_{pass_id}"
             # a product (not rewritten while it grows, as the preview is): a COG for GIS tools
             path = write_dem(

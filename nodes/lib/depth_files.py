@@ -22,6 +22,8 @@ from nodes.lib.run_folder import RunFolder
 
 PASS_FILE = "pass_complete.json"
 ARRAYS = ("depth", "valid", "K", "dist", "R", "C")
+# the pair's frames, when the depth map carries them (the fusion node's final refinement)
+FRAME_ARRAYS = ("left", "right", "frame_K", "frame_dist", "R_left", "C_left", "R_right", "C_right")
 
 
 class DepthFileError(ValueError):
@@ -61,13 +63,14 @@ def _atomic(path: Path, write) -> Path:
 
 def write_depth_file(out: str | os.PathLike, fields: dict, arrays: dict) -> Path:
     """Write one depth map (``depth_map`` fields incl. ``pass_id``, ``pair_id``; arrays
-    ``depth`` (h, w) float32 m, ``valid`` (h, w) bool, ``K``, ``R`` 3x3, ``C`` (3,), ``dist``)
-    to its file; returns the path. Raises ``OSError`` (naming the file) when it cannot."""
+    ``depth`` (h, w) float32 m, ``valid`` (h, w) bool, ``K``, ``R`` 3x3, ``C`` (3,), ``dist``,
+    and the pair's frames ``FRAME_ARRAYS`` when given) to its file; returns the path. Raises
+    ``OSError`` (naming the file) when it cannot."""
     missing = [k for k in ARRAYS if k not in arrays]
     if missing:
         raise DepthFileError(f"depth map {fields.get('pair_id')!r} lacks array(s) {missing}")
     path = depth_path(out, str(fields["pass_id"]), str(fields["pair_id"]))
-    data = {k: np.asarray(arrays[k]) for k in ARRAYS}
+    data = {k: np.asarray(arrays[k]) for k in ARRAYS + FRAME_ARRAYS if k in arrays}
     data["fields"] = np.array(json.dumps(dict(fields), default=float))
 
     def write(f):
@@ -91,7 +94,7 @@ def read_depth_file(path: str | os.PathLike) -> tuple[dict, dict]:
     try:
         with np.load(path, allow_pickle=False) as z:
             fields = json.loads(str(z["fields"]))
-            arrays = {k: z[k] for k in ARRAYS}
+            arrays = {k: z[k] for k in ARRAYS + FRAME_ARRAYS if k in ARRAYS or k in z.files}
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
         # BadZipFile (a file cut short) is none of the others: it would end the fusion node
         raise DepthFileError(f"depth file {path} is unreadable: {type(e).__name__}: {e}") from e

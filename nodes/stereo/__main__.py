@@ -6,6 +6,8 @@ and ``retry`` False when the input itself is bad). The algorithm is
 ``nodes.stereo.matcher.match_pair``.
 With ``out`` set, each depth map is first written to ``<out>/depth/<pass_id>/<pair_id>.npz``
 (``nodes.lib.depth_files``), so that a fusion node down at the time finds it after respawn.
+A depth map carries the pair's two frames, their camera model and poses: the fusion node
+refines its final DEM on all the frames (``nodes.fusion.refine``).
 """
 
 from __future__ import annotations
@@ -106,15 +108,23 @@ def main(argv=None) -> int:
             "frame_id": f["left_id"],
             "camera": f["camera"],
             "compute_s": res.timings["total_s"],
+            "right_id": f["right_id"],
             **res.fields,
+        }
+        # the frames go on with their depth: fusion's final DEM is refined on every frame
+        arrays = {
+            **res.arrays,
+            **{k: a[k] for k in ("left", "right", "R_left", "C_left", "R_right", "C_right")},
+            "frame_K": a["K"],
+            "frame_dist": a["dist"],
         }
         if node.params["out"]:
             try:
-                write_depth_file(node.params["out"], fields, res.arrays)
+                write_depth_file(node.params["out"], fields, arrays)
             except (OSError, ValueError) as e:
                 # the live message still goes out; only a fusion restart could miss it now
                 node.log.error("%s", e)
-        depth.send("depth_map", fields=fields, arrays=res.arrays, frame_id=f["left_id"])
+        depth.send("depth_map", fields=fields, arrays=arrays, frame_id=f["left_id"])
         node.log.info(
             "%s %s: %d disparities from %d, %.0f %% valid, %.2f s",
             f["pass_id"],
