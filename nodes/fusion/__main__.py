@@ -50,6 +50,9 @@ PARAMS = {
     "refine": Param(bool, True, "refine the final DEM on the frames (multi-image matching)"),
     "refine_radius": Param(int, 2, "the refinement's patch half width", unit="cells"),
     "refine_search_mm": Param(float, 3.0, "heights tried: the median's -+ this", unit="mm"),
+    "refine_max_search_mm": Param(
+        float, 6.0, "and on outward up to this while the best is at an end", unit="mm"
+    ),
     "refine_min_views": Param(int, 3, "frames that must see a patch to refine it"),
     "base": Param(str, "", "base DEM GeoTIFF; empty: base_kind decides"),
     "base_kind": Param(
@@ -154,6 +157,7 @@ def refine_settings(params: dict) -> dict | None:
     return {
         "radius": params["refine_radius"],
         "search_m": params["refine_search_mm"] * 1e-3,
+        "max_search_m": params["refine_max_search_mm"] * 1e-3,
         "min_views": params["refine_min_views"],
     }
 

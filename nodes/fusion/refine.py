@@ -13,7 +13,7 @@ height (a parabola through the best three offsets). Perspective, the frames' dis
 long baselines are exact in this geometry, where a matching window in the image would warp.
 
 Frames that do not see the whole patch, cells that fewer than ``min_views`` frames see and
-cells whose best offset is at the end of the search keep the fused height. The refined
+cells whose best offset is at the end of the longest search keep the fused height. The refined
 height comes with its standard error (least squares on the correlation), and the fusion node
 takes the precision-weighted mean of it and the median (``precision_weighted``). Occlusion
 is not modelled: a frame that sees a patch hidden behind a stone lowers that offset's
@@ -23,12 +23,12 @@ correlation for every candidate alike.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numba import njit, prange
 
-from nodes.fusion.dem import DemGrid
+from nodes.fusion.dem import DemGrid, FusedDem
 
 
 @dataclass(frozen=True)
@@ -87,9 +87,37 @@ def _bilinear(img, u, v):
     return top * (1.0 - fb) + bottom * fb
 
 
+@njit(cache=True, fastmath=True)
+def _ncc(images, seen, nv, U, V, dU, dV, d, weights, sw, sample, total):
+    """Mean pairwise NCC of the ``nv`` frames' patch samples at height offset ``d``."""
+    P = weights.shape[0]
+    for p in range(P):
+        total[p] = 0.0
+    for m in range(nv):
+        img = images[seen[m]]
+        mean = 0.0
+        for p in range(P):
+            g = _bilinear(img, U[m, p] + dU[m, p] * d, V[m, p] + dV[m, p] * d)
+            sample[p] = g
+            mean += g * weights[p]
+        ss = 0.0
+        for p in range(P):
+            sample[p] = (sample[p] - mean) * sw[p]
+            ss += sample[p] * sample[p]
+        inv = 1.0 / math.sqrt(ss + 1e-3)  # a flat patch adds nothing, not NaN
+        for p in range(P):
+            total[p] += sample[p] * inv
+    s2 = 0.0
+    for p in range(P):
+        s2 += total[p] * total[p]
+    # |sum of unit vectors|^2 = n + 2 sum_{i<j} ncc_ij
+    return (s2 - nv) / (nv * (nv - 1.0))
+
+
 @njit(cache=True, parallel=True, fastmath=True)
 def _refine_kernel(
-    height, shape, weights, x0, y_top, res, images, Ks, dists, Rs, Cs, radius, deltas, min_views,
+    height, shape, weights, x0, y_top, res, images, Ks, dists, Rs, Cs, radius, deltas, n_first,
+    min_views,
     out, n_views, score, sigma,
 ):  # fmt: skip
     rows, cols = height.shape
@@ -97,6 +125,7 @@ def _refine_kernel(
     side = 2 * radius + 1
     P = side * side
     nd = deltas.shape[0]
+    mid = nd // 2  # deltas[mid] = 0
     reach = deltas[nd - 1] + 1e-3  # a patch seen at the highest offset is seen at every one
     sw = np.sqrt(weights)
     p_eff = 1.0 / np.sum(weights * weights)  # samples a weighted patch is worth
@@ -154,36 +183,36 @@ def _refine_kernel(
             n_views[r, c] = nv
             if nv < min_views:
                 continue
-            best = -2.0
-            bi = -1
+            # every other offset of the first range, then on outward while the correlation
+            # grows at its end, then the two beside the best: the peak is several steps wide
+            # (a pixel of parallax over the widest baseline)
             for q in range(nd):
-                d = deltas[q]
-                for p in range(P):
-                    total[p] = 0.0
-                for m in range(nv):
-                    img = images[seen[m]]
-                    mean = 0.0
-                    for p in range(P):
-                        g = _bilinear(img, U[m, p] + dU[m, p] * d, V[m, p] + dV[m, p] * d)
-                        sample[p] = g
-                        mean += g * weights[p]
-                    ss = 0.0
-                    for p in range(P):
-                        sample[p] = (sample[p] - mean) * sw[p]
-                        ss += sample[p] * sample[p]
-                    inv = 1.0 / math.sqrt(ss + 1e-3)  # a flat patch adds nothing, not NaN
-                    for p in range(P):
-                        total[p] += sample[p] * inv
-                s2 = 0.0
-                for p in range(P):
-                    s2 += total[p] * total[p]
-                # |sum of unit vectors|^2 = n + 2 sum_{i<j} ncc_ij: the mean pairwise NCC
-                ncc[q] = (s2 - nv) / (nv * (nv - 1.0))
-                if ncc[q] > best:
-                    best = ncc[q]
+                ncc[q] = np.nan
+            bi = mid - n_first
+            for q in range(mid - n_first, mid + n_first + 1, 2):
+                ncc[q] = _ncc(images, seen, nv, U, V, dU, dV, deltas[q], weights, sw, sample, total)
+                if ncc[q] > ncc[bi]:
                     bi = q
-            if bi == 0 or bi == nd - 1:
-                continue  # the best offset at the end of the search: not found, kept
+            lo, hi = mid - n_first, mid + n_first
+            way = -1 if bi == lo else (1 if bi == hi else 0)
+            q = bi + 2 * way
+            while way != 0 and 0 <= q < nd:
+                ncc[q] = _ncc(images, seen, nv, U, V, dU, dV, deltas[q], weights, sw, sample, total)
+                if ncc[q] <= ncc[bi]:
+                    break
+                bi = q
+                q += 2 * way
+            for q in (bi - 1, bi + 1):
+                if 0 <= q < nd:
+                    ncc[q] = _ncc(
+                        images, seen, nv, U, V, dU, dV, deltas[q], weights, sw, sample, total
+                    )
+            for q in (bi - 1, bi + 1):
+                if 0 <= q < nd and ncc[q] > ncc[bi]:
+                    bi = q
+            best = ncc[bi]
+            if bi <= 0 or bi >= nd - 1 or math.isnan(ncc[bi - 1]) or math.isnan(ncc[bi + 1]):
+                continue  # the best offset at the end of the longest search: not found, kept
             step = deltas[bi + 1] - deltas[bi]
             a, b, e = ncc[bi - 1], ncc[bi], ncc[bi + 1]
             curv = (a - 2.0 * b + e) / (step * step)  # d2 ncc / dz2, per m2
@@ -210,19 +239,26 @@ def median_sigma(mad: np.ndarray, count: np.ndarray) -> np.ndarray:
     return np.where((n >= 2) & np.isfinite(s), s, np.inf)
 
 
-def precision_weighted(height: np.ndarray, sigma: np.ndarray, ref: Refinement) -> np.ndarray:
-    """The inverse-variance mean of ``height`` (standard error ``sigma``, inf: unknown, the
-    refined height alone) and ``ref``'s height (``ref.sigma``; NaN: kept, ``height`` alone);
-    (rows, cols) float32 m. Where the frames' baselines are short (few frames, or close
-    stations) the refined height is the noisier one and the median counts the more."""
+def precision_weighted(
+    height: np.ndarray, sigma: np.ndarray, ref: Refinement, gate: float = 3.0
+) -> np.ndarray:
+    """The inverse-variance mean of ``height`` (standard error ``sigma``, inf: unknown) and
+    ``ref``'s height (``ref.sigma``; NaN: not refined, ``height`` alone); (rows, cols)
+    float32 m. Where the frames' baselines are short (few frames, or close stations) the
+    refined height is the noisier one and the median counts the more. Where the two differ
+    by more than ``gate`` times their joint standard error, ``height`` is biased, not noisy
+    (a median's MAD sees its maps' spread, not the stone they all flattened): the refined
+    height alone."""
     h = np.asarray(height, np.float64)
     var = np.asarray(sigma, np.float64) ** 2
     var_r = ref.sigma.astype(np.float64) ** 2
     ok = np.isfinite(var_r) & np.isfinite(h)
     with np.errstate(invalid="ignore"):
-        w = np.where(np.isinf(var), 1.0, var / (var + var_r))
+        diff = ref.height - h
+        biased = diff * diff > gate * gate * (var + var_r)
+        w = np.where(np.isinf(var) | biased, 1.0, var / (var + var_r))
     out = h.copy()
-    out[ok] += w[ok] * (ref.height[ok] - h[ok])
+    out[ok] += w[ok] * diff[ok]
     return out.astype(np.float32)
 
 
@@ -248,14 +284,16 @@ def refine_heights(
     shape_sigma_cells: float = 1.0,
     search_m: float = 3e-3,
     step_m: float = 0.25e-3,
+    max_search_m: float = 6e-3,
     min_views: int = 3,
 ) -> Refinement:
     """The DEM ``height`` (grid.shape, metres, NaN = none) refined on the ``views``.
 
     radius: the patch's half width in cells; sigma_cells: its Gaussian weights; shape: the
     DEM smoothed by a Gaussian of ``shape_sigma_cells``, the patch's shape around its centre;
-    search_m, step_m: the offsets tried, -search .. +search in steps (metres); min_views:
-    fewer frames seeing a patch keep its height. All frames of one size.
+    search_m, step_m: the offsets tried first, -search .. +search in steps (metres), and on
+    outward up to ``max_search_m`` while the best is at an end (a stone the median flattened
+    by more); min_views: fewer frames seeing a patch keep its height. All frames of one size.
     """
     import cv2
 
@@ -280,7 +318,8 @@ def refine_heights(
         shape[~finite] = np.nan
     else:
         shape = z.copy()
-    n = int(round(search_m / step_m))
+    n_first = int(round(search_m / step_m))
+    n = max(int(round(max_search_m / step_m)), n_first)
     deltas = np.arange(-n, n + 1, dtype=np.float64) * step_m
     images = np.stack([np.asarray(v.image, np.float32) for v in views])
     out = np.empty_like(z)
@@ -301,6 +340,7 @@ def refine_heights(
         np.stack([np.asarray(v.C, np.float64).ravel() for v in views]),
         int(radius),
         deltas,
+        n_first,
         int(min_views),
         out,
         n_views,
@@ -310,3 +350,14 @@ def refine_heights(
     return Refinement(
         out.astype(np.float32), n_views, score.astype(np.float32), sigma.astype(np.float32)
     )
+
+
+def refine_fused(fused: FusedDem, grid: DemGrid, views: list[View], **settings) -> Refinement:
+    """The fusion node's final step: ``fused``'s median refined on ``views``
+    (``refine_heights`` with ``settings``), then the precision-weighted mean of the two
+    (``precision_weighted``; the filled cells' median has no standard error). Returns the
+    refinement with that mean as its ``height``."""
+    ref = refine_heights(fused.height, grid, views, **settings)
+    sigma = median_sigma(fused.mad, fused.count)
+    sigma[fused.filled] = np.inf
+    return replace(ref, height=precision_weighted(fused.height, sigma, ref))

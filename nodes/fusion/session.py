@@ -46,7 +46,7 @@ from nodes.fusion.dem import (
     ortho_heights,
     write_png,
 )
-from nodes.fusion.refine import View, median_sigma, precision_weighted, refine_heights
+from nodes.fusion.refine import View, refine_fused
 from nodes.lib.failures import FailureLog
 from nodes.lib.geotiff import write_raster
 from nodes.lib.run_folder import RunFolder, written_since
@@ -214,15 +214,12 @@ class FusionSession:
             return fused
         t0 = time.monotonic()
         try:
-            ref = refine_heights(fused.height, self.grid, list(st.views.values()), **self.refine)
+            ref = refine_fused(fused, self.grid, list(st.views.values()), **self.refine)
         except ValueError as e:
             self.log.error("final DEM not refined: %s", e)
             return fused
-        sigma = median_sigma(fused.mad, fused.count)
-        sigma[fused.filled] = np.inf
-        height = precision_weighted(fused.height, sigma, ref)
         moved = np.isfinite(ref.sigma)
-        change = np.abs(height - fused.height)[moved]
+        change = np.abs(ref.height - fused.height)[moved]
         self.log.info(
             "refined on %d frames in %.1f s: %.1f %% of the cells, median change %.2f mm",
             len(st.views),
@@ -230,7 +227,7 @@ class FusionSession:
             100 * moved.mean(),
             1e3 * float(np.median(change)) if change.size else 0.0,
         )
-        return replace(fused, height=height)
+        return replace(fused, height=ref.height)
 
     def pass_complete(self, fields: dict) -> str | None:
         """Record the announced size of a pass; returns its id when it is now complete."""

@@ -11,6 +11,9 @@ truth raster:
 - ``true depth``: every pair's true depth on its rectified reference grid (what a perfect
   matcher would give) through the same reprojection, median and hole fill as the fusion node;
 - ``sgm``: the matcher with the stereo node's defaults on the true poses;
+- after each matcher row, the same maps ``refined on the frames``: the fusion node's final
+  step (``nodes.fusion.refine.refine_fused``) on every frame of the scan (``--no-refine``:
+  not);
 - one row per ``--variants`` entry: the matcher with ``name=value,...`` changed (stereo
   node parameter names, e.g. ``census_width=7,census_height=5``).
 
@@ -40,6 +43,7 @@ sys.path.insert(0, str(ROOT))
 
 from nodes.fusion.dem import DemGrid, MedianAccumulator, ortho_heights  # noqa: E402
 from nodes.fusion.metrics import KEEPS_AT_MM, dem_metrics, resolution_figures  # noqa: E402
+from nodes.fusion.refine import View, refine_fused  # noqa: E402
 from nodes.lib.debayer import bayer_to_gray_half, full_gray8  # noqa: E402
 from nodes.lib.geotiff import Raster  # noqa: E402
 from nodes.stereo.__main__ import PARAMS as STEREO_PARAMS  # noqa: E402
@@ -92,13 +96,19 @@ def pairs(sc: Scenario, gaps=(1, 2)) -> list[tuple[str, int, int]]:
     ]
 
 
+def accumulate(grid: DemGrid, maps) -> MedianAccumulator:
+    """The fusion node's reprojection of (depth, K, R, C, valid) maps into the grid."""
+    acc = MedianAccumulator(grid)
+    for depth, K, R, C, valid in maps:
+        acc.add_window(*ortho_heights(depth, K, R, C, grid, valid))
+    return acc
+
+
 def fuse(grid: DemGrid, maps, clips=(0.0,)) -> list[np.ndarray]:
     """The fusion node's reprojection, per-cell reduction and hole fill of (depth, K, R, C,
     valid): one DEM per ``clips`` value (0: the exact median; else the mean of the heights
     within clip MADs of it)."""
-    acc = MedianAccumulator(grid)
-    for depth, K, R, C, valid in maps:
-        acc.add_window(*ortho_heights(depth, K, R, C, grid, valid))
+    acc = accumulate(grid, maps)
     return [acc.fused(c).height for c in clips]
 
 
@@ -150,6 +160,9 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", type=Path, default=Path("/tmp/regolab-bench-resolution"))
     ap.add_argument("--variants", nargs="*", default=[])
     ap.add_argument("--skip-true", action="store_true", help="leave out the true-depth rows")
+    ap.add_argument(
+        "--no-refine", action="store_true", help="leave out the rows refined on the frames"
+    )
     ap.add_argument("--json", type=Path)
     ap.add_argument(
         "--clips", type=float, nargs="*", default=[0.0], help="fusion: 0 median, k clipped mean"
@@ -213,6 +226,18 @@ def main(argv=None) -> int:
         for c, hgt in zip(a.clips, fuse(grid, maps, a.clips), strict=True):
             rows.append(score(label + fusion_label(c), hgt, truth, feats, secs))
             print_rows(rows[-1:])
+        if not a.no_refine:  # the fusion node's final step, on every frame of the scan
+            views = [View(g, cam_of[c].K, cam_of[c].dist, R, C) for (_, c), (g, R, C) in fr.items()]
+            fused = accumulate(grid, maps).fused()
+            t1 = time.perf_counter()
+            refined = refine_fused(fused, grid, views)
+            secs_r = time.perf_counter() - t1
+            rows.append(
+                score(label + ", refined on the frames", refined.height, truth, feats, secs)
+            )
+            rows[-1]["refine_s"] = secs_r
+            print_rows(rows[-1:])
+            print(f"  (the refinement: {secs_r:.1f} s wall, {len(views)} frames)")
     print("\nall rows:")
     print_rows(rows, header=True)
     ref = next(r for r in rows if r["stage"].startswith("sgm"))

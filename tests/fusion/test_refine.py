@@ -101,14 +101,15 @@ def test_a_noisy_dem_is_brought_to_the_terrain_the_frames_see(scene):
     assert np.isnan(ref.sigma[~inner]).all()
 
 
-def test_an_offset_beyond_the_search_is_kept_not_clipped(scene):
+def test_an_offset_beyond_the_longest_search_is_kept_not_clipped(scene):
     truth, _, vs = scene
     off = (truth + 0.006).astype(np.float32)  # 6 mm: twice the search
-    ref = refine_heights(off, GRID, vs, search_m=3e-3)
+    ref = refine_heights(off, GRID, vs, search_m=3e-3, max_search_m=3e-3)
     moved = np.isfinite(ref.sigma)
     assert moved.mean() < 0.2
     assert np.array_equal(ref.height[~moved], off[~moved])
-    ok = refine_heights(off, GRID, vs, search_m=9e-3)
+    # searched on outward from the first range's end, it is found
+    ok = refine_heights(off, GRID, vs, search_m=3e-3, max_search_m=9e-3)
     inner = ok.n_views >= 3
     assert np.median(np.abs(ok.height - truth)[inner]) < 0.5e-3
 
