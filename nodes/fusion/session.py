@@ -332,19 +332,15 @@ class FusionSession:
             path, fused = self.write_preview()
         else:
             fused = st.acc.fused()
+            tags = {"pass_id": pass_id, "n_expected": st.expected or -1}
             if pass_id == self.final_pass:
-                fused = self._refined(st, fused)
-                st.views = {}
+                refined = self._refined(st, fused)
+                # the frames it was refined on (0: the median as it is)
+                tags["refined_on_frames"] = len(st.views) if refined is not fused else 0
+                fused, st.views = refined, {}
             stem = "pel_dem" if pass_id == self.final_pass else f"pel_dem_{pass_id}"
             # a product (not rewritten while it grows, as the preview is): a COG for GIS tools
-            path = write_dem(
-                self.run.dem,
-                stem,
-                self.grid,
-                fused,
-                {"pass_id": pass_id, "n_expected": st.expected or -1},
-                cog=True,
-            )
+            path = write_dem(self.run.dem, stem, self.grid, fused, tags, cog=True)
             if pass_id == self.final_pass and self.include is not None:
                 try:
                     self.index_path = Path(self.include(self.grid.raster(fused.height)))

@@ -66,6 +66,14 @@ def test_final_dem_matches_the_truth_and_beats_the_preview(finished):
     assert final["rmse_plane"] < 0.7 * preview["rmse_plane"], (final, preview)
 
 
+def test_the_final_dem_is_refined_on_every_frame_of_the_scan(finished):
+    out, _, _ = finished
+    tags = read_raster(out / "dem" / "pel_dem.tif").tags
+    frames = json.loads((out / "truth" / "poses.json").read_text())
+    # the frames came with the depth maps, through the messages or the depth files
+    assert int(tags["refined_on_frames"]) == len(frames), tags
+
+
 def test_refined_poses_are_closer_to_the_truth_than_the_nominal_ones(finished):
     out, _, _ = finished
     rep = json.loads((out / "report.json").read_text())
