@@ -87,6 +87,50 @@ def _bilinear(img, u, v):
     return top * (1.0 - fb) + bottom * fb
 
 
+BLOCK = 32  # cells: the frames that may see a cell are listed per block of the grid
+
+
+@njit(cache=True, parallel=True)
+def _block_candidates(height, x0, y_top, res, margin, Ks, dists, Rs, Cs, W, H, reach):
+    """(blocks down, blocks across, frames) bool: the frame may see some cell of the block
+    (not all eight corners of the block's box of heights project beyond one image edge)."""
+    rows, cols = height.shape
+    nbr = (rows + BLOCK - 1) // BLOCK
+    nbc = (cols + BLOCK - 1) // BLOCK
+    n_img = Ks.shape[0]
+    cand = np.zeros((nbr, nbc, n_img), np.bool_)
+    for br in prange(nbr):
+        for bc in range(nbc):
+            r0, c0 = br * BLOCK, bc * BLOCK
+            r1, c1 = min(r0 + BLOCK, rows), min(c0 + BLOCK, cols)
+            lo, hi = np.inf, -np.inf
+            for r in range(r0, r1):
+                for c in range(c0, c1):
+                    z = height[r, c]
+                    if math.isfinite(z):
+                        lo = min(lo, z)
+                        hi = max(hi, z)
+            if lo > hi:
+                continue
+            xs = (x0 + c0 * res - margin, x0 + c1 * res + margin)
+            ys = (y_top - r0 * res + margin, y_top - r1 * res - margin)
+            zs = (lo - reach, hi + reach)
+            for k in range(n_img):
+                left = right = above = below = 0
+                for X in xs:
+                    for Y in ys:
+                        for Z in zs:
+                            u, v, zc = _project(Ks[k], dists[k], Rs[k], Cs[k], X, Y, Z)
+                            if zc <= 0.0:
+                                continue
+                            left += u < 0.0
+                            right += u > W - 1.0
+                            above += v < 0.0
+                            below += v > H - 1.0
+                cand[br, bc, k] = max(left, right, above, below) < 8
+    return cand
+
+
 @njit(cache=True, fastmath=True)
 def _ncc(images, seen, nv, U, V, dU, dV, d, weights, sw, sample, total):
     """Mean pairwise NCC of the ``nv`` frames' patch samples at height offset ``d``."""
@@ -116,7 +160,8 @@ def _ncc(images, seen, nv, U, V, dU, dV, d, weights, sw, sample, total):
 
 @njit(cache=True, parallel=True, fastmath=True)
 def _refine_kernel(
-    height, shape, weights, x0, y_top, res, images, Ks, dists, Rs, Cs, radius, deltas, n_first,
+    height, shape, weights, x0, y_top, res, images, Ks, dists, Rs, Cs, cand, radius, deltas,
+    n_first,
     min_views,
     out, n_views, score, sigma,
 ):  # fmt: skip
@@ -152,7 +197,10 @@ def _refine_kernel(
             xc = x0 + (c + 0.5) * res
             s0 = shape[r, c]
             nv = 0
+            blocks = cand[r // BLOCK, c // BLOCK]
             for k in range(n_img):
+                if not blocks[k]:
+                    continue
                 u, v, zc = _project(Ks[k], dists[k], Rs[k], Cs[k], xc, yc, z0)
                 if zc <= 0.0 or u < 0.0 or v < 0.0 or u > W - 1.0 or v > H - 1.0:
                     continue  # the cheap test first: most frames do not see the cell
@@ -326,18 +374,27 @@ def refine_heights(
     n_views = np.empty(z.shape, np.int16)
     score = np.empty(z.shape, np.float64)
     sigma = np.empty(z.shape, np.float64)
+    Ks = np.stack([np.asarray(v.K, np.float64) for v in views])
+    dists = np.stack([_five(v.dist) for v in views])
+    Rs = np.stack([np.asarray(v.R, np.float64) for v in views])
+    Cs = np.stack([np.asarray(v.C, np.float64).ravel() for v in views])
+    h, w = images.shape[1:]
+    x0, y_top, res = float(grid.x0), float(grid.y_top), float(grid.res)
+    margin = (radius + 1) * res  # a border cell's patch
+    cand = _block_candidates(z, x0, y_top, res, margin, Ks, dists, Rs, Cs, w, h, deltas[-1])
     _refine_kernel(
         z,
         shape,
         gaussian_weights(radius, sigma_cells),
-        float(grid.x0),
-        float(grid.y_top),
-        float(grid.res),
+        x0,
+        y_top,
+        res,
         images,
-        np.stack([np.asarray(v.K, np.float64) for v in views]),
-        np.stack([_five(v.dist) for v in views]),
-        np.stack([np.asarray(v.R, np.float64) for v in views]),
-        np.stack([np.asarray(v.C, np.float64).ravel() for v in views]),
+        Ks,
+        dists,
+        Rs,
+        Cs,
+        cand,
         int(radius),
         deltas,
         n_first,
