@@ -6,8 +6,9 @@ and ``retry`` False when the input itself is bad). The algorithm is
 ``nodes.stereo.matcher.match_pair``.
 With ``out`` set, each depth map is first written to ``<out>/depth/<pass_id>/<pair_id>.npz``
 (``nodes.lib.depth_files``), so that a fusion node down at the time finds it after respawn.
-A depth map carries the pair's two frames, their camera model and poses: the fusion node
-refines its final DEM on all the frames (``nodes.fusion.refine``).
+A depth map of a pass in ``frames_for`` (the final one) carries the pair's two frames, their
+camera model and poses: the fusion node refines its final DEM on all the frames
+(``nodes.fusion.refine``).
 """
 
 from __future__ import annotations
@@ -29,6 +30,9 @@ PARAMS = {
     # of disparity) against its noise: README "What the DEM resolves"
     **dataclass_params(MatchParams, lr_edge_radius=4, subpixel_radius=2, refine_radius=1),
     "out": Param(str, "", 'the run\'s folder: depth files go to <out>/depth; "" none'),
+    "frames_for": Param(
+        list, ["refined"], "passes whose depth maps carry their frames (fusion refines on them)"
+    ),
 }
 
 
@@ -111,13 +115,11 @@ def main(argv=None) -> int:
             "right_id": f["right_id"],
             **res.fields,
         }
-        # the frames go on with their depth: fusion's final DEM is refined on every frame
-        arrays = {
-            **res.arrays,
-            **{k: a[k] for k in ("left", "right", "R_left", "C_left", "R_right", "C_right")},
-            "frame_K": a["K"],
-            "frame_dist": a["dist"],
-        }
+        arrays = dict(res.arrays)
+        if f["pass_id"] in node.params["frames_for"]:
+            # the frames go on with their depth: fusion's final DEM is refined on every frame
+            arrays.update({k: a[k] for k in ("left", "right", "R_left", "C_left", "R_right")})
+            arrays.update(C_right=a["C_right"], frame_K=a["K"], frame_dist=a["dist"])
         if node.params["out"]:
             try:
                 write_depth_file(node.params["out"], fields, arrays)

@@ -90,6 +90,8 @@ def test_two_replicas_share_pairs_and_survive_a_kill(tmp_path):
         for st in range(N_STATIONS):
             R, C = S.down_camera(STEP * st, tilt=(0.002 * st, -0.001, 0.003))
             fid = f"{st}/cam0"
+            gray = S.render(tex, R, C)
+            frames_shape = gray.shape
             frames.send(
                 "camera_frame",
                 {
@@ -101,7 +103,7 @@ def test_two_replicas_share_pairs_and_survive_a_kill(tmp_path):
                     "x_axis": STEP * st,
                     "stamp_ns": st,
                 },
-                {"gray": S.render(tex, R, C), "R": R, "C": C},
+                {"gray": gray, "R": R, "C": C},
             )
             poses.send(
                 "camera_pose",
@@ -133,6 +135,7 @@ def test_two_replicas_share_pairs_and_survive_a_kill(tmp_path):
                 continue
             got.append(m.fields["pair_id"])
             sources.add(m.header.source)
+            assert "left" not in m.arrays  # a preview map goes without its frames
             err = np.abs(
                 m.arrays["depth"]
                 - S.plane_depth(
@@ -175,6 +178,12 @@ def test_two_replicas_share_pairs_and_survive_a_kill(tmp_path):
                 complete = m.fields
             elif m is not None and m.type == "depth_map" and m.fields["pass_id"] == "refined":
                 refined.add(m.fields["pair_id"])
+                # the final pass's maps carry the pair's frames as matched, for fusion
+                a, b = m.fields["pair_id"].split("/")[1].split("-")
+                assert m.fields["right_id"] == f"{b}/cam0"
+                assert m.arrays["left"].shape == m.arrays["right"].shape == frames_shape
+                Cb = S.down_camera(STEP * int(b), tilt=(0.002 * int(b), -0.001, 0.003))[1]
+                assert np.allclose(m.arrays["C_right"], Cb)
         assert complete is not None and complete["n_items"] == len(expected) and refined == expected
     finally:
         for p in procs:
