@@ -156,6 +156,11 @@ def test_killed_fusion_catches_up_from_the_depth_files(disturbed):
     truth = read_raster(out / "truth" / "height.tif")
     preview = dem_metrics(read_raster(out / "dem" / "pel_dem_preview.tif"), truth)
     assert preview["coverage"] > 0.99, preview
+    # killed again at the final pass: the frames of its maps fused before came back from
+    # the files too, and the final DEM is refined on every frame of the scan
+    frames = json.loads((out / "truth" / "poses.json").read_text())
+    final = read_raster(out / "dem" / "pel_dem.tif")
+    assert int(final.tags["refined_on_frames"]) == len(frames), final.tags
 
 
 def test_malformed_messages_are_logged_and_survived(disturbed):
