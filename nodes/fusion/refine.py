@@ -355,6 +355,8 @@ def refine_heights(
         )
     if not views:
         raise ValueError("refine: no views")
+    if any(np.asarray(v.image).dtype != np.uint8 for v in views):
+        raise ValueError("refine: views of 8-bit gray images needed")
     sizes = {v.image.shape for v in views}
     if len(sizes) != 1 or len(next(iter(sizes))) != 2:
         raise ValueError(f"refine: views of one 2-D size needed, got {sorted(sizes)}")
@@ -369,7 +371,7 @@ def refine_heights(
     n_first = int(round(search_m / step_m))
     n = max(int(round(max_search_m / step_m)), n_first)
     deltas = np.arange(-n, n + 1, dtype=np.float64) * step_m
-    images = np.stack([np.asarray(v.image, np.float32) for v in views])
+    images = np.stack([np.asarray(v.image) for v in views])  # uint8: a quarter of float32
     out = np.empty_like(z)
     n_views = np.empty(z.shape, np.int16)
     score = np.empty(z.shape, np.float64)

@@ -131,6 +131,10 @@ def test_bad_input_is_named():
         refine_heights(
             good, GRID, [vs[0], View(vs[1].image[:10], vs[1].K, vs[1].dist, vs[1].R, vs[1].C)]
         )
+    with pytest.raises(ValueError, match="8-bit"):
+        refine_heights(
+            good, GRID, [vs[0], View(vs[1].image * 1.0, vs[1].K, vs[1].dist, vs[1].R, vs[1].C)]
+        )
     with pytest.raises(ValueError, match="radius"):
         refine_heights(good, GRID, vs, radius=0)
 
