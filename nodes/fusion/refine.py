@@ -236,12 +236,12 @@ def _refine_kernel(
             # (a pixel of parallax over the widest baseline)
             for q in range(nd):
                 ncc[q] = np.nan
-            bi = mid - n_first
-            for q in range(mid - n_first, mid + n_first + 1, 2):
+            lo, hi = mid - n_first, mid + n_first
+            bi = lo
+            for q in range(lo, hi + 1, 2):
                 ncc[q] = _ncc(images, seen, nv, U, V, dU, dV, deltas[q], weights, sw, sample, total)
                 if ncc[q] > ncc[bi]:
                     bi = q
-            lo, hi = mid - n_first, mid + n_first
             way = -1 if bi == lo else (1 if bi == hi else 0)
             q = bi + 2 * way
             while way != 0 and 0 <= q < nd:

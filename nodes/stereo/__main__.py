@@ -118,8 +118,8 @@ def main(argv=None) -> int:
         arrays = dict(res.arrays)
         if f["pass_id"] in node.params["frames_for"]:
             # the frames go on with their depth: fusion's final DEM is refined on every frame
-            arrays.update({k: a[k] for k in ("left", "right", "R_left", "C_left", "R_right")})
-            arrays.update(C_right=a["C_right"], frame_K=a["K"], frame_dist=a["dist"])
+            frames = ("left", "right", "R_left", "C_left", "R_right", "C_right")
+            arrays.update({k: a[k] for k in frames}, frame_K=a["K"], frame_dist=a["dist"])
         if node.params["out"]:
             try:
                 write_depth_file(node.params["out"], fields, arrays)
