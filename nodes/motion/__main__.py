@@ -37,6 +37,12 @@ PARAMS = {
     "homing_velocity": Param(float, 0.6, "search for the switch", unit="m/s"),
     "homing_method": Param(int, 17, "CiA 402 homing method"),
     "max_skew": Param(float, 0.002, "largest difference of the two axes' positions", unit="m"),
+    "resume_skew_share": Param(
+        float,
+        0.5,
+        "after a fault reset the scan moves on from a standing skew up to this share of "
+        "max_skew, else it homes first (the rest is left to the move's own skew)",
+    ),
     "following_error_window": Param(float, 0.02, "the drives' following error window", unit="m"),
     "heartbeat_ms": Param(int, 100, "the drives' heartbeat period", unit="ms"),
     "heartbeat_timeout": Param(float, 0.35, "a drive silent this long is lost", unit="s"),
@@ -111,6 +117,7 @@ class MotionNode:
             counts_per_metre=p["counts_per_metre"],
             settings=_settings(p),
             max_skew_m=p["max_skew"],
+            resume_skew_share=p["resume_skew_share"],
             heartbeat_timeout_s=p["heartbeat_timeout"],
             limits_m=self._travel(p, node.log),
             on_fault=lambda: node.post("fault"),

@@ -52,6 +52,7 @@ class BeamController:
         counts_per_metre: float,
         *,
         max_skew_m: float = 0.002,
+        resume_skew_share: float = 0.5,
         heartbeat_timeout_s: float = 0.35,
         move_timeout_s: float = 120.0,
         arrive_window_m: float = 0.0002,
@@ -65,6 +66,8 @@ class BeamController:
             raise ValueError("a beam needs at least one axis")
         if not counts_per_metre > 0:
             raise ValueError(f"counts_per_metre must be > 0, got {counts_per_metre}")
+        if not 0 <= resume_skew_share <= 1:
+            raise ValueError(f"resume_skew_share must be within [0, 1], got {resume_skew_share}")
         if limits_m is not None and not limits_m[0] < limits_m[1]:
             raise ValueError(f"software limits must be (min, max) with min < max, got {limits_m}")
         self.axes = axes
@@ -72,6 +75,7 @@ class BeamController:
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
         self.move_timeout_s = float(move_timeout_s)
         self.arrive_window_m = float(arrive_window_m)
+        self.resume_max_skew_m = float(resume_skew_share) * float(max_skew_m)
         self.limits_m = tuple(limits_m) if limits_m is not None else None
         self.sync = sync
         self.heartbeat = heartbeat
@@ -219,11 +223,20 @@ class BeamController:
             raise
         finally:
             w.resetting = False
-        if self.homed and len(self.axes) > 1 and self.skew_m() > self.max_skew_m:
-            # the axes stopped apart (one tripped, the other was quick-stopped after it):
-            # square the beam again by homing both before moving on
-            log.warning("beam stopped with %.2f mm skew: homing needed", self.skew_m() * 1000)
-            self.homed = False
+        if self.homed and len(self.axes) > 1:
+            # the axes stopped apart (one tripped, the other was quick-stopped after it). A
+            # move carries that skew and adds its own, which the watchdog bounds by
+            # max_skew: past resume_skew_share of it the beam is squared again by homing both
+            skew = self.skew_m()
+            if skew > self.resume_max_skew_m:
+                log.warning(
+                    "beam stopped with %.3f mm skew (more than %.3f mm): homing needed",
+                    skew * 1000,
+                    self.resume_max_skew_m * 1000,
+                )
+                self.homed = False
+            else:
+                log.info("beam stopped with %.3f mm skew: moving on without homing", skew * 1000)
         late = w.clear(since)
         if late is not None:
             self._interrupted(since)
