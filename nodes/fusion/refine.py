@@ -139,29 +139,6 @@ def _block_candidates(height, x0, y_top, res, margin, Ks, dists, Rs, Cs, W, H, r
     return cand
 
 
-@njit(cache=True, inline="always")
-def _add_unit(sample, mean, sw, total):
-    """One frame's patch samples, centred on ``mean`` and weighted by ``sw`` (the weights'
-    square roots), added to ``total`` as a unit vector."""
-    ss = 0.0
-    for p in range(sample.shape[0]):
-        sample[p] = (sample[p] - mean) * sw[p]
-        ss += sample[p] * sample[p]
-    inv = 1.0 / math.sqrt(ss + 1e-3)  # a flat patch adds nothing, not NaN
-    for p in range(sample.shape[0]):
-        total[p] += sample[p] * inv
-
-
-@njit(cache=True, inline="always")
-def _mean_pairwise(total, nv):
-    """The mean pairwise NCC of ``nv`` unit vectors from their sum ``total``:
-    |sum|^2 = n + 2 sum_{i<j} ncc_ij."""
-    s2 = 0.0
-    for p in range(total.shape[0]):
-        s2 += total[p] * total[p]
-    return (s2 - nv) / (nv * (nv - 1.0))
-
-
 @njit(cache=True, fastmath=True)
 def _ncc(images, seen, nv, U, V, dU, dV, d, weights, sw, sample, total):
     """Mean pairwise NCC of the ``nv`` frames' patch samples at height offset ``d``."""
@@ -175,8 +152,18 @@ def _ncc(images, seen, nv, U, V, dU, dV, d, weights, sw, sample, total):
             g = _bilinear(img, U[m, p] + dU[m, p] * d, V[m, p] + dV[m, p] * d)
             sample[p] = g
             mean += g * weights[p]
-        _add_unit(sample, mean, sw, total)
-    return _mean_pairwise(total, nv)
+        ss = 0.0
+        for p in range(P):
+            sample[p] = (sample[p] - mean) * sw[p]
+            ss += sample[p] * sample[p]
+        inv = 1.0 / math.sqrt(ss + 1e-3)  # a flat patch adds nothing, not NaN
+        for p in range(P):
+            total[p] += sample[p] * inv
+    s2 = 0.0
+    for p in range(P):
+        s2 += total[p] * total[p]
+    # |sum of unit vectors|^2 = n + 2 sum_{i<j} ncc_ij
+    return (s2 - nv) / (nv * (nv - 1.0))
 
 
 @njit(cache=True, parallel=True, fastmath=True)
@@ -372,8 +359,18 @@ def _surface_ncc(
                 sample[p] = _bilinear(images[k], u, v)
                 mean += sample[p] * wts[p]
                 p += 1
-        _add_unit(sample, mean / n_on, wts, total)  # weights 0 or 1: their own roots
-    return _mean_pairwise(total, nv)
+        mean /= n_on
+        ss = 0.0
+        for p in range(P):
+            sample[p] = (sample[p] - mean) * wts[p]
+            ss += sample[p] * sample[p]
+        inv = 1.0 / math.sqrt(ss + 1e-3)
+        for p in range(P):
+            total[p] += sample[p] * inv
+    s2 = 0.0
+    for p in range(P):
+        s2 += total[p] * total[p]
+    return (s2 - nv) / (nv * (nv - 1.0))
 
 
 @njit(cache=True, parallel=True, fastmath=True)
