@@ -54,13 +54,6 @@ PARAMS = {
         float, 6.0, "and on outward up to this while the best is at an end", unit="mm"
     ),
     "refine_min_views": Param(int, 3, "frames that must see a patch to refine it"),
-    "refine_steps_mm": Param(
-        float,
-        15.0,
-        "first, where a 7 x 7-cell neighbourhood spans more than this (a stone's wall), a cell "
-        "may take a neighbour's height the frames agree on better; 0: not",
-        unit="mm",
-    ),
     "base": Param(str, "", "base DEM GeoTIFF; empty: base_kind decides"),
     "base_kind": Param(
         str,
@@ -158,7 +151,7 @@ def make_include(params: dict, out: Path, usable, log):
 
 
 def refine_settings(params: dict) -> dict | None:
-    """``refine_fused``' keyword arguments from the node's parameters; None: off."""
+    """``refine_heights``' keyword arguments from the node's parameters; None: off."""
     if not params["refine"]:
         return None
     return {
@@ -166,7 +159,6 @@ def refine_settings(params: dict) -> dict | None:
         "search_m": params["refine_search_mm"] * 1e-3,
         "max_search_m": params["refine_max_search_mm"] * 1e-3,
         "min_views": params["refine_min_views"],
-        "steps_m": params["refine_steps_mm"] * 1e-3,
     }
 
 

@@ -16,14 +16,8 @@ Frames that do not see the whole patch, cells that fewer than ``min_views`` fram
 cells whose best offset is at the end of the longest search keep the fused height. The refined
 height comes with its standard error (least squares on the correlation), and the fusion node
 takes the precision-weighted mean of it and the median (``precision_weighted``). Occlusion
-is not modelled there: a frame that sees a patch hidden behind a stone lowers that offset's
+is not modelled: a frame that sees a patch hidden behind a stone lowers that offset's
 correlation for every candidate alike.
-
-Before that, at height steps (a stone's or a plateau's wall), the matcher's windows spread
-the top over the foot beside it (foreground fattening), by centimetres of height, far beyond
-any offset search. There ``reassign_at_steps`` lets each cell take the height of a
-neighbouring cell instead, where the frames that see the cell at that height (a ray to each
-camera that clears the DEM) agree on it better than on the cell's own height.
 """
 
 from __future__ import annotations
@@ -54,14 +48,12 @@ class Refinement:
     """``height`` (rows, cols) float32 m; ``n_views`` (rows, cols) int16, the frames that saw
     the cell's patch (0: kept, e.g. at the grid's border); ``score`` (rows, cols) float32,
     the best mean pairwise correlation, and ``sigma`` (rows, cols) float32 m, the height's
-    standard error from the correlation's curvature and residual (NaN where kept);
-    ``reassigned``: the cells ``reassign_at_steps`` moved (None: not run)."""
+    standard error from the correlation's curvature and residual (NaN where kept)."""
 
     height: np.ndarray
     n_views: np.ndarray
     score: np.ndarray
     sigma: np.ndarray
-    reassigned: np.ndarray | None = None  # (rows, cols) bool: took a neighbour's height
 
 
 @njit(cache=True, inline="always")
@@ -285,232 +277,6 @@ def _refine_kernel(
             )
 
 
-@njit(cache=True, inline="always")
-def _clears(height, x0, y_top, res, X, Y, Z, C, top, tol, start):
-    """The ray from the bin-frame point (X, Y, Z) to the camera centre ``C`` passes above
-    ``height`` (nearest cell, ``tol`` m of slack) from ``start`` cells out, or up to ``top``
-    (the DEM's highest height): the camera sees the point. The cells next to a step are the
-    ones in doubt, so the march starts beyond them."""
-    dx, dy, dz = C[0] - X, C[1] - Y, C[2] - Z
-    run = math.sqrt(dx * dx + dy * dy)
-    if run < 1e-9:
-        return True
-    rows, cols = height.shape
-    for s in range(start, int(run / res) + 2):
-        t = s * res / run
-        if t > 1.0:
-            return True
-        z = Z + dz * t
-        if z > top:
-            return True
-        c = int((X + dx * t - x0) / res)
-        r = int((y_top - (Y + dy * t)) / res)
-        if r < 0 or c < 0 or r >= rows or c >= cols:
-            return True
-        h = height[r, c]
-        if math.isfinite(h) and h > z + tol:
-            return False
-    return True
-
-
-@njit(cache=True, fastmath=True)
-def _surface_ncc(
-    height, r, c, z, xc, yc, res, radius, tol, slope, min_on, images, Ks, dists, Rs, Cs, seen,
-    nv, zs, wts, sample, total,
-):  # fmt: skip
-    """Mean pairwise NCC of the frames ``seen[:nv]`` on the patch of the surface through
-    height ``z`` at cell (r, c): the patch's cells within ``tol`` + ``slope`` x distance of
-    ``z`` at their own heights, the others left out; -2 when they are fewer than ``min_on`` or
-    a sample falls outside a frame."""
-    P = zs.shape[0]
-    p = 0
-    n_on = 0
-    for di in range(-radius, radius + 1):
-        for dj in range(-radius, radius + 1):
-            hz = height[r + di, c + dj]
-            if di == 0 and dj == 0:
-                zs[p] = z
-                wts[p] = 1.0
-                n_on += 1
-            elif math.isfinite(hz) and abs(hz - z) < tol + slope * res * max(abs(di), abs(dj)):
-                zs[p] = hz
-                wts[p] = 1.0
-                n_on += 1
-            else:
-                zs[p] = z
-                wts[p] = 0.0
-            p += 1
-    if n_on < min_on:
-        return -2.0
-    H, W = images.shape[1], images.shape[2]
-    for p in range(P):
-        total[p] = 0.0
-    for m in range(nv):
-        k = seen[m]
-        mean = 0.0
-        p = 0
-        for di in range(-radius, radius + 1):
-            for dj in range(-radius, radius + 1):
-                u, v, _ = _project(
-                    Ks[k], dists[k], Rs[k], Cs[k], xc + dj * res, yc - di * res, zs[p]
-                )
-                if u < 0.0 or v < 0.0 or u >= W - 1.0 or v >= H - 1.0:
-                    return -2.0
-                sample[p] = _bilinear(images[k], u, v)
-                mean += sample[p] * wts[p]
-                p += 1
-        mean /= n_on
-        ss = 0.0
-        for p in range(P):
-            sample[p] = (sample[p] - mean) * wts[p]
-            ss += sample[p] * sample[p]
-        inv = 1.0 / math.sqrt(ss + 1e-3)
-        for p in range(P):
-            total[p] += sample[p] * inv
-    s2 = 0.0
-    for p in range(P):
-        s2 += total[p] * total[p]
-    return (s2 - nv) / (nv * (nv - 1.0))
-
-
-@njit(cache=True, parallel=True, fastmath=True)
-def _steps_kernel(
-    height, step, x0, y_top, res, images, Ks, dists, Rs, Cs, reach, radius, tol, slope,
-    vis_tol, vis_start, min_views, min_score, margin, min_on,
-    out, moved,
-):  # fmt: skip
-    rows, cols = height.shape
-    n_img, H, W = images.shape
-    P = (2 * radius + 1) ** 2
-    top = -np.inf
-    for r in range(rows):
-        for c in range(cols):
-            if height[r, c] > top:
-                top = height[r, c]
-    border = max(reach, radius)
-    for r in prange(rows):
-        cands = np.empty(8 * reach + 9)
-        zs = np.empty(P)
-        wts = np.empty(P)
-        sample = np.empty(P)
-        total = np.empty(P)
-        seen = np.empty(n_img, np.int64)
-        for c in range(cols):
-            z0 = height[r, c]
-            out[r, c] = z0
-            moved[r, c] = False
-            if not step[r, c] or not math.isfinite(z0):
-                continue
-            if r < border or c < border or r >= rows - border or c >= cols - border:
-                continue
-            # the heights of the ring next to the cell and of the ring ``reach`` out: both
-            # sides of a step a few cells wide
-            nc = 0
-            for di in range(-reach, reach + 1):
-                for dj in range(-reach, reach + 1):
-                    ring = max(abs(di), abs(dj))
-                    h = height[r + di, c + dj]
-                    if (ring != 1 and ring != reach) or not math.isfinite(h) or abs(h - z0) < tol:
-                        continue
-                    new = True
-                    for q in range(nc):
-                        if abs(cands[q] - h) < tol:
-                            new = False
-                            break
-                    if new and nc < cands.size:
-                        cands[nc] = h
-                        nc += 1
-            yc = y_top - (r + 0.5) * res
-            xc = x0 + (c + 0.5) * res
-            best_gain = margin
-            for q in range(nc):
-                z = cands[q]
-                nv = 0
-                for k in range(n_img):
-                    u, v, zc = _project(Ks[k], dists[k], Rs[k], Cs[k], xc, yc, z)
-                    if zc <= 0.0 or u < 2.0 or v < 2.0 or u > W - 3.0 or v > H - 3.0:
-                        continue
-                    if _clears(height, x0, y_top, res, xc, yc, z, Cs[k], top, vis_tol, vis_start):
-                        seen[nv] = k
-                        nv += 1
-                if nv < min_views:
-                    continue
-                args = (res, radius, tol, slope, min_on, images, Ks, dists, Rs, Cs, seen, nv)
-                score = _surface_ncc(height, r, c, z, xc, yc, *args, zs, wts, sample, total)
-                if score < min_score:
-                    continue
-                # the cell's own height judged by the same frames: a height in the air beside
-                # a stone is seen by more frames than the foot under it, and matches none
-                own = _surface_ncc(height, r, c, z0, xc, yc, *args, zs, wts, sample, total)
-                if score - own > best_gain:
-                    best_gain = score - own
-                    out[r, c] = z
-                    moved[r, c] = True
-
-
-def reassign_at_steps(
-    height: np.ndarray,
-    grid: DemGrid,
-    views: list[View],
-    step_m: float = 0.015,
-    reach: int = 3,
-    radius: int = 2,
-    tol_m: float = 0.004,
-    slope: float = 2.0,
-    visibility_tol_m: float = 0.005,
-    visibility_start: int = 2,
-    min_views: int = 3,
-    min_score: float = 0.3,
-    margin: float = 0.05,
-    support: float = 0.5,
-    passes: int = 1,
-) -> tuple[np.ndarray, np.ndarray]:
-    """At height steps of the DEM ``height`` (grid.shape, metres), each cell given the height
-    of a neighbouring cell where the frames agree on that better; returns (height float32,
-    moved bool), both grid.shape.
-
-    A cell is at a step where its (2 reach + 1)^2 neighbourhood spans more than ``step_m``.
-    Its candidates: the heights of the ring of cells next to it and of the ring ``reach``
-    out, more than ``tol_m`` from its own and from each other. A candidate is judged by the
-    frames that see the cell at that height (a ray clearing the DEM by ``visibility_tol_m``
-    from ``visibility_start`` cells out) and need at least ``min_views`` of them: the mean
-    pairwise NCC on a (2 radius + 1)^2 patch of the surface through it (the cells within
-    ``tol_m`` + ``slope`` x their distance, at their own heights). The cell takes the
-    candidate whose NCC, at least ``min_score``, beats that of its own height on the same
-    frames by the most, and by more than ``margin``.
-    """
-    import cv2
-
-    height = np.asarray(height)
-    if height.shape != grid.shape:
-        raise ValueError(f"steps: height {height.shape} is not the grid's {grid.shape}")
-    if step_m <= 0 or reach < 1 or radius < 1 or min_views < 2 or tol_m <= 0:
-        raise ValueError(
-            f"steps: step {step_m} > 0, reach {reach} >= 1, radius {radius} >= 1, "
-            f"tol {tol_m} > 0, min_views {min_views} >= 2 needed"
-        )
-    images, Ks, dists, Rs, Cs = _stacked(views)
-    z = height.astype(np.float64)
-    kernel = np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)
-    # NaN spreads through dilate and erode: the comparison then says no step
-    with np.errstate(invalid="ignore"):
-        step = cv2.dilate(z, kernel) - cv2.erode(z, kernel) > step_m
-    min_on = max(2, int(math.ceil(support * (2 * radius + 1) ** 2)))
-    moved = np.zeros(z.shape, np.bool_)
-    for _ in range(passes):
-        out = np.empty_like(z)
-        now = np.empty(z.shape, np.bool_)
-        _steps_kernel(
-            z, step, float(grid.x0), float(grid.y_top), float(grid.res), images, Ks, dists, Rs,
-            Cs, int(reach), int(radius), float(tol_m), float(slope), float(visibility_tol_m),
-            int(visibility_start), int(min_views), float(min_score), float(margin), min_on,
-            out, now,
-        )  # fmt: skip
-        z = out
-        moved |= now
-    return z.astype(np.float32), moved
-
-
 def median_sigma(mad: np.ndarray, count: np.ndarray) -> np.ndarray:
     """The standard error (m) of a per-cell median of ``count`` heights of median absolute
     deviation ``mad`` (m), as for normal errors (1.4826 MAD, sqrt(pi / 2n)); inf where fewer
@@ -557,25 +323,6 @@ def _five(dist) -> np.ndarray:
     return np.concatenate([d, np.zeros(5 - d.size)])
 
 
-def _stacked(views: list[View]) -> tuple[np.ndarray, ...]:
-    """(images (n, h, w) uint8, Ks (n, 3, 3), dists (n, 5), Rs (n, 3, 3), Cs (n, 3)) of
-    ``views``, checked: at least one, 8-bit gray of one size."""
-    if not views:
-        raise ValueError("refine: no views")
-    if any(np.asarray(v.image).dtype != np.uint8 for v in views):
-        raise ValueError("refine: views of 8-bit gray images needed")
-    sizes = {v.image.shape for v in views}
-    if len(sizes) != 1 or len(next(iter(sizes))) != 2:
-        raise ValueError(f"refine: views of one 2-D size needed, got {sorted(sizes)}")
-    return (
-        np.stack([np.asarray(v.image) for v in views]),  # uint8: a quarter of float32
-        np.stack([np.asarray(v.K, np.float64) for v in views]),
-        np.stack([_five(v.dist) for v in views]),
-        np.stack([np.asarray(v.R, np.float64) for v in views]),
-        np.stack([np.asarray(v.C, np.float64).ravel() for v in views]),
-    )
-
-
 def refine_heights(
     height: np.ndarray,
     grid: DemGrid,
@@ -606,7 +353,13 @@ def refine_heights(
             f"refine: radius {radius} >= 1, sigma {sigma_cells} > 0, 0 < step {step_m} <= "
             f"search {search_m}, min_views {min_views} >= 2 needed"
         )
-    images, Ks, dists, Rs, Cs = _stacked(views)
+    if not views:
+        raise ValueError("refine: no views")
+    if any(np.asarray(v.image).dtype != np.uint8 for v in views):
+        raise ValueError("refine: views of 8-bit gray images needed")
+    sizes = {v.image.shape for v in views}
+    if len(sizes) != 1 or len(next(iter(sizes))) != 2:
+        raise ValueError(f"refine: views of one 2-D size needed, got {sorted(sizes)}")
     z = height.astype(np.float64)
     finite = np.isfinite(z)
     if shape_sigma_cells > 0 and finite.any():
@@ -618,10 +371,15 @@ def refine_heights(
     n_first = int(round(search_m / step_m))
     n = max(int(round(max_search_m / step_m)), n_first)
     deltas = np.arange(-n, n + 1, dtype=np.float64) * step_m
+    images = np.stack([np.asarray(v.image) for v in views])  # uint8: a quarter of float32
     out = np.empty_like(z)
     n_views = np.empty(z.shape, np.int16)
     score = np.empty(z.shape, np.float64)
     sigma = np.empty(z.shape, np.float64)
+    Ks = np.stack([np.asarray(v.K, np.float64) for v in views])
+    dists = np.stack([_five(v.dist) for v in views])
+    Rs = np.stack([np.asarray(v.R, np.float64) for v in views])
+    Cs = np.stack([np.asarray(v.C, np.float64).ravel() for v in views])
     h, w = images.shape[1:]
     x0, y_top, res = float(grid.x0), float(grid.y_top), float(grid.res)
     margin = (radius + 1) * res  # a border cell's patch
@@ -653,19 +411,12 @@ def refine_heights(
     )
 
 
-def refine_fused(
-    fused: FusedDem, grid: DemGrid, views: list[View], steps_m: float = 0.015, **settings
-) -> Refinement:
-    """The fusion node's final step: at height steps of more than ``steps_m`` (0: not)
-    ``fused``'s median takes its neighbours' heights where the frames agree on them better
-    (``reassign_at_steps``), is refined on ``views`` (``refine_heights`` with ``settings``),
-    then the precision-weighted mean of the two (``precision_weighted``; the median of a filled
-    or reassigned cell has no standard error). Returns the refinement with that mean as its
-    ``height``."""
-    height, moved = fused.height, np.zeros(fused.height.shape, bool)
-    if steps_m > 0:
-        height, moved = reassign_at_steps(height, grid, views, step_m=steps_m)
-    ref = refine_heights(height, grid, views, **settings)
+def refine_fused(fused: FusedDem, grid: DemGrid, views: list[View], **settings) -> Refinement:
+    """The fusion node's final step: ``fused``'s median refined on ``views``
+    (``refine_heights`` with ``settings``), then the precision-weighted mean of the two
+    (``precision_weighted``; the filled cells' median has no standard error). Returns the
+    refinement with that mean as its ``height``."""
+    ref = refine_heights(fused.height, grid, views, **settings)
     sigma = median_sigma(fused.mad, fused.count)
-    sigma[fused.filled | moved] = np.inf
-    return replace(ref, height=precision_weighted(height, sigma, ref), reassigned=moved)
+    sigma[fused.filled] = np.inf
+    return replace(ref, height=precision_weighted(fused.height, sigma, ref))

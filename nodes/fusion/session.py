@@ -202,38 +202,32 @@ class FusionSession:
                     np.array(arrays[f"C_{side}"]),
                 )
 
-    def _refined(self, st: PassState, fused: FusedDem) -> tuple[FusedDem, dict]:
+    def _refined(self, st: PassState, fused: FusedDem) -> FusedDem:
         """``fused`` with its heights refined on the pass's frames (``nodes.fusion.refine``):
-        the precision-weighted mean of the median and the refined height; and the DEM's tags
-        of it (``refined_on_frames``: 0, the median as it is; ``reassigned_at_steps``)."""
-        none = {"refined_on_frames": 0, "reassigned_at_steps": 0}
+        the precision-weighted mean of the median and the refined height."""
         if self.refine is None:
-            return fused, none
+            return fused
         if len(st.views) < 2:
             self.log.warning(
                 "final DEM not refined: %d frame(s) came with its depth maps", len(st.views)
             )
-            return fused, none
+            return fused
         t0 = time.monotonic()
         try:
             ref = refine_fused(fused, self.grid, list(st.views.values()), **self.refine)
         except ValueError as e:
             self.log.error("final DEM not refined: %s", e)
-            return fused, none
+            return fused
         moved = np.isfinite(ref.sigma)
         change = np.abs(ref.height - fused.height)[moved]
-        stepped = int(ref.reassigned.sum()) if ref.reassigned is not None else 0
         self.log.info(
-            "refined on %d frames in %.1f s: %.1f %% of the cells, median change %.2f mm; "
-            "%d cell(s) at height steps took a neighbour's height",
+            "refined on %d frames in %.1f s: %.1f %% of the cells, median change %.2f mm",
             len(st.views),
             time.monotonic() - t0,
             100 * moved.mean(),
             1e3 * float(np.median(change)) if change.size else 0.0,
-            stepped,
         )
-        tags = {"refined_on_frames": len(st.views), "reassigned_at_steps": stepped}
-        return replace(fused, height=ref.height), tags
+        return replace(fused, height=ref.height)
 
     def pass_complete(self, fields: dict) -> str | None:
         """Record the announced size of a pass; returns its id when it is now complete."""
@@ -340,9 +334,10 @@ class FusionSession:
             fused = st.acc.fused()
             tags = {"pass_id": pass_id, "n_expected": st.expected or -1}
             if pass_id == self.final_pass:
-                fused, refine_tags = self._refined(st, fused)
-                tags.update(refine_tags)
-                st.views = {}
+                refined = self._refined(st, fused)
+                # the frames it was refined on (0: the median as it is)
+                tags["refined_on_frames"] = len(st.views) if refined is not fused else 0
+                fused, st.views = refined, {}
             stem = "pel_dem" if pass_id == self.final_pass else f"pel_dem_{pass_id}"
             # a product (not rewritten while it grows, as the preview is): a COG for GIS tools
             path = write_dem(self.run.dem, stem, self.grid, fused, tags, cog=True)

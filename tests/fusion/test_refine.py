@@ -1,18 +1,12 @@
 """The multi-image refinement of a DEM (nodes/fusion/refine.py) on frames of a known terrain:
 a textured heightfield seen by five pinhole cameras, each pixel the albedo where its ray meets
-the terrain (a smooth one, and a stone with vertical walls that hides the ground behind it)."""
+the terrain."""
 
 import numpy as np
 import pytest
 
 from nodes.fusion.dem import DemGrid
-from nodes.fusion.refine import (
-    View,
-    median_sigma,
-    precision_weighted,
-    reassign_at_steps,
-    refine_heights,
-)
+from nodes.fusion.refine import View, median_sigma, precision_weighted, refine_heights
 
 RES = 0.003  # m, the DEM cell
 GRID = DemGrid(x0=-0.3, y_top=0.3, res=RES, rows=200, cols=200)
@@ -44,40 +38,8 @@ def albedo_sampler(seed=0, cell=0.0015, half=0.5):
     return sample
 
 
-def smooth_hit(C, d):
-    """Where the rays C + t d meet ``terrain`` (fixed-point iteration: no occlusion)."""
-    t = (0.0 - C[2]) / d[..., 2]
-    for _ in range(30):
-        X, Y = C[0] + t * d[..., 0], C[1] + t * d[..., 1]
-        t = (terrain(X, Y) - C[2]) / d[..., 2]
-    return C[0] + t * d[..., 0], C[1] + t * d[..., 1]
-
-
-STONE_R, STONE_H = 0.03, 0.025  # m: a stone with vertical walls, 25 mm tall
-
-
-def stone(x, y):
-    """Heights (m): a flat-topped stone with vertical walls on flat ground."""
-    return np.where(np.hypot(x - 0.02, y + 0.01) < STONE_R, STONE_H, 0.0)
-
-
-def stone_hit(C, d):
-    """Where the rays C + t d first meet ``stone``, marched down in 0.25 mm of height."""
-    X, Y = C[0] + 0 * d[..., 0], C[1] + 0 * d[..., 1]
-    hit = np.zeros(d.shape[:-1], bool)
-    for z in np.arange(STONE_H + 1e-3, -1e-3, -0.25e-3):
-        t = (z - C[2]) / d[..., 2]
-        x, y = C[0] + t * d[..., 0], C[1] + t * d[..., 1]
-        new = ~hit & (stone(x, y) >= z)
-        X, Y = np.where(new, x, X), np.where(new, y, Y)
-        hit |= new
-    t = (0.0 - C[2]) / d[..., 2]
-    return np.where(hit, X, C[0] + t * d[..., 0]), np.where(hit, Y, C[1] + t * d[..., 1])
-
-
-def views(n=5, baseline=1.2, size=240, f=800.0, seed=0, hit=smooth_hit, supersample=3):
-    """Frames from 2.5 m above, along x over ``baseline`` metres, looking down; ``hit``: where
-    a ray meets the terrain."""
+def views(n=5, baseline=1.2, size=240, f=800.0, seed=0):
+    """Frames from 2.5 m above, along x over ``baseline`` metres, looking down."""
     albedo = albedo_sampler(seed)
     K = np.array([[f, 0, size / 2 - 0.5], [0, f, size / 2 - 0.5], [0, 0, 1.0]])
     dist = np.array([-0.05, 0.02, 0.0, 0.0, 0.0])
@@ -89,9 +51,8 @@ def views(n=5, baseline=1.2, size=240, f=800.0, seed=0, hit=smooth_hit, supersam
         a = np.arctan2(cx, 2.5)
         Ry = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
         R = Ry @ R
-        # each pixel the mean of k x k rays over its area, as a sensor integrates
-        k = supersample
-        v, u = (np.mgrid[0 : k * size, 0 : k * size].astype(np.float64) - (k - 1) / 2) / k
+        # each pixel the mean of 3 x 3 rays over its area, as a sensor integrates
+        v, u = (np.mgrid[0 : 3 * size, 0 : 3 * size].astype(np.float64) - 1.0) / 3.0
         # undistort by fixed-point iteration, then the ray in the bin frame
         xd, yd = (u - K[0, 2]) / f, (v - K[1, 2]) / f
         xn, yn = xd.copy(), yd.copy()
@@ -100,8 +61,12 @@ def views(n=5, baseline=1.2, size=240, f=800.0, seed=0, hit=smooth_hit, supersam
             rad = 1 + dist[0] * r2 + dist[1] * r2**2
             xn, yn = xd / rad, yd / rad
         d = np.stack([xn, yn, np.ones_like(xn)], -1) @ R  # R^T d
-        X, Y = hit(C, d)
-        img = albedo(X, Y).reshape(size, k, size, k).mean(axis=(1, 3))
+        t = (0.0 - C[2]) / d[..., 2]
+        for _ in range(30):  # the ray's meeting with the heightfield
+            X, Y = C[0] + t * d[..., 0], C[1] + t * d[..., 1]
+            t = (terrain(X, Y) - C[2]) / d[..., 2]
+        X, Y = C[0] + t * d[..., 0], C[1] + t * d[..., 1]
+        img = albedo(X, Y).reshape(size, 3, size, 3).mean(axis=(1, 3))
         img = np.clip(np.round(img), 0, 255).astype(np.uint8)
         out.append(View(img, K, dist, R, C))
     return out
@@ -191,33 +156,3 @@ def test_precision_weighted_mean():
     assert np.isnan(out[0, 3])  # no height: none made up
     s = median_sigma(np.array([0.001, 0.001, np.nan]), np.array([4, 1, 4]))
     assert s[0] == pytest.approx(1.4826e-3 * np.sqrt(np.pi / 8)) and np.isinf(s[1:]).all()
-
-
-def test_at_a_stone_s_wall_the_ground_spread_over_by_its_top_gets_its_height_back():
-    """A matcher's window spreads a stone's top over the ground beside it: a ring of one cell
-    all round the stone at the top's height. The frames that see that ground put part of it
-    back (where the wall is straight, a ring cell's patch is mostly the top and the ring
-    itself, too little ground to judge: it stays); the cells that were right stay."""
-    import cv2
-
-    xs, ys = GRID.cell_centres()
-    truth = stone(xs[None, :], ys[:, None]).astype(np.float32)
-    spread = cv2.dilate(truth, np.ones((3, 3), np.uint8))
-    vs = views(hit=stone_hit, supersample=2)
-    out, moved = reassign_at_steps(spread, GRID, vs)
-    wrong = spread - truth > 0.01  # the ring of ground at the top's height
-    assert wrong.sum() > 50
-    fixed = np.abs(out - truth) < 2e-3
-    assert fixed[wrong].mean() > 0.15, fixed[wrong].mean()
-    assert (moved[~wrong] & ~fixed[~wrong]).sum() <= 0.05 * wrong.sum()
-    # away from the step nothing is touched
-    far = (
-        cv2.dilate(
-            np.abs(np.gradient(spread)[0]) + np.abs(np.gradient(spread)[1]),
-            np.ones((9, 9), np.uint8),
-        )
-        == 0
-    )
-    assert not moved[far].any() and np.array_equal(out[far], spread[far])
-    with pytest.raises(ValueError, match="step"):
-        reassign_at_steps(spread, GRID, vs, step_m=0)
