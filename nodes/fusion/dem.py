@@ -28,6 +28,9 @@ from numba import njit
 
 from nodes.lib.geotiff import Raster
 
+# a normal distribution's standard deviation per unit of its median absolute deviation
+MAD_TO_SIGMA = 1.4826
+
 
 class FusionError(ValueError):
     """Bad input to the DEM fusion; the message names what is wrong."""
@@ -258,7 +261,7 @@ def _insertion_sort(buf, n):
 @njit(cache=True)
 def _segment_median_mad(sorted_h, offsets, med, mad, clip, est):
     """Per cell (segment of sorted_h): exact median and MAD; with clip > 0, est = the mean of
-    the heights within clip x 1.4826 MAD of the median (est is unused with clip 0)."""
+    the heights within clip x MAD_TO_SIGMA x MAD of the median (est is unused with clip 0)."""
     n_cells = offsets.size - 1
     nmax = 1
     for k in range(n_cells):
@@ -289,7 +292,7 @@ def _segment_median_mad(sorted_h, offsets, med, mad, clip, est):
             buf[:n] = np.sort(buf[:n])
         mad[k] = buf[h] if n % 2 == 1 else np.float32(0.5) * (buf[h - 1] + buf[h])
         if clip > 0.0:
-            thr = max(clip * 1.4826 * mad[k], 1e-6)
+            thr = max(clip * MAD_TO_SIGMA * mad[k], 1e-6)
             s = 0.0
             c = 0
             for i in range(n):
@@ -363,7 +366,8 @@ class MedianAccumulator:
         """(height, mad, count), each (rows, cols); height and mad NaN where count == 0.
 
         height: the exact median of each cell's heights, or with ``clip`` > 0 the mean of
-        those within ``clip`` x 1.4826 MAD of it (consistent views; a mean is less noisy).
+        those within ``clip`` x ``MAD_TO_SIGMA`` x MAD of it (consistent views; a mean is
+        less noisy).
         """
         offsets = np.zeros(self.grid.size + 1, np.int64)
         np.cumsum(self.counts, out=offsets[1:])

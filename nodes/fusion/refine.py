@@ -28,7 +28,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numba import njit, prange
 
-from nodes.fusion.dem import DemGrid, FusedDem
+from nodes.fusion.dem import MAD_TO_SIGMA, DemGrid, FusedDem
 
 
 @dataclass(frozen=True)
@@ -279,11 +279,11 @@ def _refine_kernel(
 
 def median_sigma(mad: np.ndarray, count: np.ndarray) -> np.ndarray:
     """The standard error (m) of a per-cell median of ``count`` heights of median absolute
-    deviation ``mad`` (m), as for normal errors (1.4826 MAD, sqrt(pi / 2n)); inf where fewer
-    than 2 heights or no MAD."""
+    deviation ``mad`` (m), as for normal errors (``MAD_TO_SIGMA`` x MAD, sqrt(pi / 2n)); inf
+    where fewer than 2 heights or no MAD."""
     n = np.asarray(count, np.float64)
     with np.errstate(invalid="ignore", divide="ignore"):
-        s = 1.4826 * np.asarray(mad, np.float64) * np.sqrt(np.pi / (2.0 * n))
+        s = MAD_TO_SIGMA * np.asarray(mad, np.float64) * np.sqrt(np.pi / (2.0 * n))
     return np.where((n >= 2) & np.isfinite(s), s, np.inf)
 
 
