@@ -290,9 +290,7 @@ def bundle_adjust(
         in_track = np.isin(op, list(pid_of.keys()))
         r = np.linalg.norm(res, axis=1)
         sig = (
-            1.4826 * np.median(r[used & in_track]) / np.sqrt(np.log(4.0))
-            if (used & in_track).any()
-            else 1.0
+            np.median(r[used & in_track]) / np.sqrt(np.log(4.0)) if (used & in_track).any() else 1.0
         )
         # Rayleigh median -> sigma per coordinate; keep at least 1 px so good points survive
         # matches hurt by occlusion or non-affine relief sit at 0.1-1 px, far above the
