@@ -146,6 +146,16 @@ class DriveModel:
         self.moving = False
         self.homing_phase = 0 if self.homing_phase != 3 else 3
 
+    def bump(self, counts: float) -> None:
+        """The axis pushed by ``counts`` where it stands, its encoder following, and held
+        there by the drive (a carriage knocked, a belt that jumped a tooth): no fault, a new
+        position."""
+        self.actual_phys += counts
+        if self.state in ("OPERATION ENABLED", "QUICK STOP ACTIVE", "FAULT REACTION ACTIVE"):
+            self._hold()
+        else:
+            self.demand = self.actual_phys - self.zero
+
     def controlword(self, cw: int, target: float, p: Params) -> None:
         """Apply a controlword written by the master (edges detected against the last one)."""
         rising = cw & ~self.last_cw

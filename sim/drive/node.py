@@ -16,7 +16,8 @@ heartbeat): a loaded machine then shows the simulator's lateness instead of hidi
 Fault injection, over SDO so that any CAN client (a test, a service) can use it: write the
 UNSIGNED8 object 0x2F00 (added to whatever EDS is loaded) with 1 over-current (EMCY
 0x2310), 2 following error (the motor stalls until the drive faults), 3 stop answering
-(no heartbeat, PDO or SDO any more), 4 answer again.
+(no heartbeat, PDO or SDO any more), 4 answer again, 5 the axis pushed by ``BUMP_COUNTS``
+where it stands (no fault: the drive holds the new position).
 """
 
 from __future__ import annotations
@@ -41,7 +42,8 @@ from sim.drive.model import DriveModel, Params
 log = logging.getLogger("sim.drive")
 
 INJECT_INDEX = 0x2F00
-INJECT = {1: "over_current", 2: "following_error", 3: "silent", 4: "answer"}
+INJECT = {1: "over_current", 2: "following_error", 3: "silent", 4: "answer", 5: "bump"}
+BUMP_COUNTS = 150  # the axis pushed by a "bump": 1.5 mm at the motion node's 100000 counts/m
 _LIVE = (0x6041, 0x6064, 0x606C, 0x6061, 0x6062, 0x60F4, 0x603F, 0x1001)
 _PARAMS = {  # Params field: (index, subindex)
     "profile_velocity": (0x6081, 0),
@@ -282,7 +284,7 @@ class SimDrive:
 
     def inject(self, kind: str) -> dict:
         """Fault injection by name (the node's ``<name>/inject`` service): over_current,
-        following_error, silent, answer."""
+        following_error, silent, answer, bump."""
         codes = {v: k for k, v in INJECT.items()}
         if kind not in codes:
             raise ValueError(f"unknown fault {kind!r}; one of {sorted(codes)}")
@@ -298,6 +300,8 @@ class SimDrive:
             self.clock.apply(now, lambda m: m.fault(0x2310))
         elif kind == "following_error":
             self.clock.apply(now, lambda m: setattr(m, "stalled", True))
+        elif kind == "bump":
+            self.clock.apply(now, lambda m: m.bump(BUMP_COUNTS))
         elif kind == "silent":
             self._silent = True
             self.heartbeat.stop()

@@ -463,6 +463,29 @@ def while_halted(rig: Rig, out: Outcome) -> None:
     _resume(rig, out, k + 1)
 
 
+def bumped_then_fault(rig: Rig, out: Outcome) -> None:
+    """An axis pushed 1.5 mm while the beam stands at a station (under max_skew: no fault),
+    then a fault: the reset finds the axes 1.5 mm apart, more than ``resume_skew_share`` of
+    max_skew leaves to a move, and homes the beam before the scan goes on."""
+    rig.cam.hold.set()
+    try:
+        held = wait_for(lambda: [s for s in rig.halted() if s not in rig.cam.answered], 60, 0.01)
+        if not held:
+            raise ScenarioFailed("no halt at the next station")
+        k = held[0]
+        rig.inject("drive_b", "bump")
+        if not wait_for(lambda: rig.call("status")["max_skew"] > 0.001, 5):
+            raise ScenarioFailed(f"the bump did not show as skew: {rig.call('status')}")
+        t0 = rig.inject("drive_b", "over_current")
+        _detect(rig, out, t0, "b", 0x2310)
+        rig.reset()
+        if "homing needed" not in rig.procs.log("motion"):
+            raise ScenarioFailed("the reset moved on from a 1.5 mm skew without homing")
+    finally:
+        rig.cam.hold.clear()
+    _resume(rig, out, k + 1)
+
+
 def during_reset(rig: Rig, out: Outcome) -> None:
     """A second fault arrives while the first one is being reset: it is reported, the beam
     stays stopped, and a second reset resumes the scan."""
@@ -515,6 +538,7 @@ SCENARIOS = {
     "fault during homing": during_homing,
     "fault while halted": while_halted,
     "fault during a reset": during_reset,
+    "bumped, then a fault": bumped_then_fault,
 }
 
 
