@@ -446,15 +446,20 @@ def during_homing(rig: Rig, out: Outcome) -> None:
     out.resumed = True
 
 
+def _held_station(rig: Rig) -> int:
+    """With the camera holding its answers, the station the beam now stands at."""
+    held = wait_for(lambda: [s for s in rig.halted() if s not in rig.cam.answered], 60, 0.01)
+    if not held:
+        raise ScenarioFailed("no halt at the next station")
+    return held[0]
+
+
 def while_halted(rig: Rig, out: Outcome) -> None:
     """A fault while the beam stands at a station and the cameras capture: after the reset
     the station is not halted at twice and the scan goes on once it is captured."""
     rig.cam.hold.set()
     try:
-        held = wait_for(lambda: [s for s in rig.halted() if s not in rig.cam.answered], 60, 0.01)
-        if not held:
-            raise ScenarioFailed("no halt at the next station")
-        k = held[0]
+        k = _held_station(rig)
         t0 = rig.inject("drive_b", "over_current")
         _detect(rig, out, t0, "b", 0x2310)
         rig.reset()
@@ -469,10 +474,7 @@ def bumped_then_fault(rig: Rig, out: Outcome) -> None:
     max_skew leaves to a move, and homes the beam before the scan goes on."""
     rig.cam.hold.set()
     try:
-        held = wait_for(lambda: [s for s in rig.halted() if s not in rig.cam.answered], 60, 0.01)
-        if not held:
-            raise ScenarioFailed("no halt at the next station")
-        k = held[0]
+        k = _held_station(rig)
         rig.inject("drive_b", "bump")
         if not wait_for(lambda: rig.call("status")["max_skew"] > 0.001, 5):
             raise ScenarioFailed(f"the bump did not show as skew: {rig.call('status')}")
