@@ -292,9 +292,10 @@ def bundle_adjust(
         sig = (
             np.median(r[used & in_track]) / np.sqrt(np.log(4.0)) if (used & in_track).any() else 1.0
         )
-        # Rayleigh median -> sigma per coordinate; keep at least 1 px so good points survive
-        # matches hurt by occlusion or non-affine relief sit at 0.1-1 px, far above the
-        # 0.01-0.03 px of good ones: a floor of 1 px would keep them at full weight
+        # Rayleigh median -> sigma per coordinate; the threshold at least min_reject_px, so
+        # that good points survive, and no more: matches hurt by occlusion or non-affine
+        # relief sit at 0.1-1 px, far above the 0.01-0.03 px of good ones: a floor of 1 px
+        # would keep them at full weight
         inlier = (
             used
             & in_track
