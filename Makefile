@@ -8,6 +8,8 @@ ARGS    ?=
 
 setup: $(STAMP)
 
+# set-up leaves no package caches behind (apt's archives, pip's wheels: as much again as the
+# 2.4 GB venv), so that it fits on a nearly full disk
 $(STAMP): pyproject.toml
 	@dpkg -s libusb-1.0-0 >/dev/null 2>&1 || { \
 	  echo "installing Debian's libusb-1.0-0 (open3d needs it at import)"; \
@@ -28,9 +30,10 @@ $(STAMP): pyproject.toml
 	  echo "installing Debian's chromium (the report's test opens report.html headless)"; \
 	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium || { \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; }; }
+	@apt-get clean 2>/dev/null || true
 	@test -x $(PY) || python3 -m venv .venv
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q --no-cache-dir --upgrade pip
+	$(PY) -m pip install -q --no-cache-dir -e '.[test]'
 	@touch $(STAMP)
 
 demo: $(STAMP)

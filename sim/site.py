@@ -2,11 +2,17 @@
 an operator would give: ``site/base.tif`` (``sim.lunar.make_base_dem``, 10 m, Kaguya-like)
 over ``site/global.tif`` (``make_global_dem``, the coarse layer) in the run folder ``out``;
 then it reports ready and stays up until the run ends (the fusion node, started after it,
-reads them: ``base_kind = "site"``, launch/pel_scan.toml)."""
+reads them: ``base_kind = "site"``, launch/pel_scan.toml). With ``cache_dir`` (or
+``$REGOLAB_SIM_CACHE``, as the testbed's terrain) a site made once is copied, not made again:
+the same files, the same bytes."""
 
 from __future__ import annotations
 
+import hashlib
+import os
+import shutil
 import sys
+from pathlib import Path
 
 from nodes.lib.run_folder import RunFolder
 from nodes.runtime import Node, Param
@@ -16,7 +22,9 @@ PARAMS = {
     "site_lat": Param(float, -89.4427, "the site's latitude (the paper's model 5 site)", "deg"),
     "site_lon": Param(float, -137.3979, "the site's longitude", "deg"),
     "base_crs": Param(str, "IAU_2015:30135", "the projected CRS of both rasters"),
+    "cache_dir": Param(str, "", "site cache folder; empty: $REGOLAB_SIM_CACHE or none"),
 }
+SITE_VERSION = 1  # bump when sim.lunar's site generators change (invalidates caches)
 
 
 def write_site(run: RunFolder, lat: float, lon: float, crs: str) -> None:
@@ -29,12 +37,41 @@ def write_site(run: RunFolder, lat: float, lon: float, crs: str) -> None:
     write_raster(run.site_base, make_base_dem(lat, lon, crs=crs, coarse=coarse))
 
 
+def cached_site(run: RunFolder, lat: float, lon: float, crs: str, cache: Path) -> None:
+    """``write_site`` through ``cache``: the site of these arguments made there once (by
+    whichever process comes first; the folder renamed when complete), then copied into the
+    run folder, each file under a temporary name first."""
+    key = hashlib.sha1(repr((SITE_VERSION, lat, lon, crs)).encode()).hexdigest()[:12]
+    d = cache / f"site_{key}"
+    if not (d / "site_done").is_file():
+        tmp = cache / f"site_{key}.part{os.getpid()}"
+        write_site(RunFolder(tmp), lat, lon, crs)
+        (tmp / "site" / "site_done").touch()
+        try:
+            os.replace(tmp / "site", d)
+        except OSError:  # another process's is there already: the same bytes
+            pass
+        shutil.rmtree(tmp, ignore_errors=True)
+    run.site.mkdir(parents=True, exist_ok=True)
+    for src, dst in (
+        (d / run.site_global.name, run.site_global),
+        (d / run.site_base.name, run.site_base),
+    ):
+        part = dst.with_name("." + dst.name + ".part")
+        shutil.copyfile(src, part)
+        os.replace(part, dst)
+
+
 def main(argv=None) -> int:
     node = Node("site", PARAMS, argv)
     p = node.params
     run = RunFolder(p["out"])
     run.site.mkdir(parents=True, exist_ok=True)
-    write_site(run, p["site_lat"], p["site_lon"], p["base_crs"])
+    cache = p["cache_dir"] or os.environ.get("REGOLAB_SIM_CACHE")
+    if cache:
+        cached_site(run, p["site_lat"], p["site_lon"], p["base_crs"], Path(cache))
+    else:
+        write_site(run, p["site_lat"], p["site_lon"], p["base_crs"])
     node.log.info("lunar site at %.4f, %.4f written to %s", p["site_lat"], p["site_lon"], run.site)
     node.ready()
     for _ in node.events():

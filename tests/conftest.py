@@ -1,6 +1,10 @@
 """Project-wide pytest set-up: ``@pytest.mark.slow`` tests run only with ``--runslow``; the
-whole-chain tests (``tests/e2e``, ``tests/hosts``) run after the others."""
+whole-chain tests (``tests/e2e``, ``tests/hosts``) run after the others; the simulation's
+cache (``$REGOLAB_SIM_CACHE``: terrains, lunar sites) is one folder for the session."""
 
+import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -24,6 +28,18 @@ def pytest_addoption(parser):
 
 def pytest_configure(config):
     config.addinivalue_line("markers", "slow: slow test, skipped unless --runslow is given")
+    # a dozen chain runs of the same small scene: each would make the same terrain and the
+    # same lunar site again (seconds each, before the scan can start)
+    if "REGOLAB_SIM_CACHE" not in os.environ:
+        config._regolab_sim_cache = tempfile.mkdtemp(prefix="regolab-sim-cache-")
+        os.environ["REGOLAB_SIM_CACHE"] = config._regolab_sim_cache
+
+
+def pytest_unconfigure(config):
+    cache = getattr(config, "_regolab_sim_cache", None)
+    if cache:
+        shutil.rmtree(cache, ignore_errors=True)
+        del os.environ["REGOLAB_SIM_CACHE"]
 
 
 def _runs_the_chain(item) -> bool:

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from nodes.lib.geotiff import read_raster
+from nodes.lib.geotiff import Raster, read_raster, write_raster
 from sim import lunar
 
 
@@ -65,3 +65,30 @@ def test_kepler_file_as_a_base():
     # Kepler is about 2.6 km deep below its rim (heights in half metres in the file)
     assert 2000 < np.nanmax(k.data) - np.nanmin(k.data) < 4000
     assert "Orthographic" in k.crs or "ortho" in k.crs.lower()
+
+
+def test_a_cached_site_is_made_once_and_copied_byte_for_byte(tmp_path, monkeypatch):
+    from nodes.lib.run_folder import RunFolder
+    from sim import site
+
+    made = []
+
+    def small_site(run, lat, lon, crs):  # the real one takes seconds: the cache's logic here
+        made.append(run.root)
+        z = np.full((8, 8), lat + lon, np.float32)
+        write_raster(run.site_global, Raster(z, 0.0, 80.0, 10.0, crs))
+        write_raster(run.site_base, Raster(z + 1, 0.0, 80.0, 10.0, crs))
+
+    monkeypatch.setattr(site, "write_site", small_site)
+    cache = tmp_path / "cache"
+    (cache / "site_unfinished.part1").mkdir(parents=True)  # a process killed while making one
+    a, b, c = (RunFolder(tmp_path / n) for n in "abc")
+    site.cached_site(a, -89.4, -137.4, "IAU_2015:30135", cache)
+    site.cached_site(b, -89.4, -137.4, "IAU_2015:30135", cache)
+    assert len(made) == 1
+    for f in ("site_global", "site_base"):
+        assert getattr(a, f).read_bytes() == getattr(b, f).read_bytes()
+    site.cached_site(c, -80.0, -137.4, "IAU_2015:30135", cache)  # another site, another entry
+    assert len(made) == 2
+    assert read_raster(c.site_base).data[0, 0] == np.float32(-80.0 - 137.4 + 1)
+    assert not list(tmp_path.rglob("*.part"))
