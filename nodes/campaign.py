@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from nodes.runtime.atomic import write_text
 from nodes.runtime.launch import read_toml
 
 SCAN_DONE = "stage scan done"  # the report node's line when the beam is free again
@@ -211,9 +212,7 @@ def run(c: Campaign, out=sys.stdout) -> int:
     # each model's own wall time added up: what the runs took, slowed by sharing the cores
     added = sum(r["wall_s"] for r in rows)
     summary = {"models": rows, "wall_s": wall, "sum_of_runs_s": added}
-    tmp = c.out / ".campaign.json.part"
-    tmp.write_text(json.dumps(summary, indent=1))
-    tmp.replace(c.out / "campaign.json")
+    write_text(c.out / "campaign.json", json.dumps(summary, indent=1))
     print(table(rows), file=out)
     print(
         f"campaign: {len(rows)} model(s) in {wall:.0f} s "

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from nodes.lib.run_folder import RunFolder
 from nodes.runtime import Node, Param
+from nodes.runtime.atomic import replaced_when_complete
 
 PARAMS = {
     "out": Param(str, None, "the run's folder: site/ goes there"),
@@ -45,21 +46,22 @@ def cached_site(run: RunFolder, lat: float, lon: float, crs: str, cache: Path) -
     d = cache / f"site_{key}"
     if not (d / "site_done").is_file():
         tmp = cache / f"site_{key}.part{os.getpid()}"
-        write_site(RunFolder(tmp), lat, lon, crs)
-        (tmp / "site" / "site_done").touch()
         try:
-            os.replace(tmp / "site", d)
-        except OSError:  # another process's is there already: the same bytes
-            pass
-        shutil.rmtree(tmp, ignore_errors=True)
+            write_site(RunFolder(tmp), lat, lon, crs)
+            (tmp / "site" / "site_done").touch()
+            try:
+                os.replace(tmp / "site", d)
+            except OSError:  # another process's is there already: the same bytes
+                pass
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
     run.site.mkdir(parents=True, exist_ok=True)
     for src, dst in (
         (d / run.site_global.name, run.site_global),
         (d / run.site_base.name, run.site_base),
     ):
-        part = dst.with_name("." + dst.name + ".part")
-        shutil.copyfile(src, part)
-        os.replace(part, dst)
+        with replaced_when_complete(dst) as part:
+            shutil.copyfile(src, part)
 
 
 def main(argv=None) -> int:

@@ -48,6 +48,7 @@ from numba import njit
 
 from nodes.fusion.blend_params import BLEND_PARAMS
 from nodes.lib.geotiff import Raster, write_raster
+from nodes.runtime.atomic import write_text
 from nodes.runtime.params import defaults
 
 DEFAULTS = defaults(BLEND_PARAMS)  # name -> value; help and units in blend_params.py
@@ -555,11 +556,7 @@ def write_tiles(
         },
         "tiles": entries,
     }
-    path = out / "index.json"
-    tmp = out / ".index.json.part"
-    tmp.write_text(json.dumps(index, indent=1))
-    os.replace(tmp, path)
-    return path
+    return write_text(out / "index.json", json.dumps(index, indent=1))
 
 
 def _entry(name: str, r: Raster, priority: int) -> dict:

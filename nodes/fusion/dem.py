@@ -27,6 +27,7 @@ import numpy as np
 from numba import njit
 
 from nodes.lib.geotiff import Raster
+from nodes.runtime.atomic import replaced_when_complete
 
 # a normal distribution's standard deviation per unit of its median absolute deviation
 MAD_TO_SIGMA = 1.4826
@@ -512,14 +513,8 @@ def hillshade(
 
 def write_png(path, image: np.ndarray) -> None:
     """Write a uint8 image as PNG atomically (temporary name, then rename)."""
-    import os
-    from pathlib import Path
-
     import cv2
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name("." + path.stem + ".part.png")
-    if not cv2.imwrite(str(tmp), image):
-        raise OSError(f"could not write PNG {path}")
-    os.replace(tmp, path)
+    with replaced_when_complete(path, keep_suffix=True) as tmp:
+        if not cv2.imwrite(str(tmp), image):
+            raise OSError(f"could not write PNG {path}")

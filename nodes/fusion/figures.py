@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from nodes.runtime.atomic import replaced_when_complete
+
 
 def _plt():
     import matplotlib
@@ -19,16 +21,9 @@ def _plt():
 
 def _save(fig, path) -> Path:
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name("." + path.stem + ".part.png")
-    import os
-
     try:
-        fig.savefig(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)  # a full disk leaves no half picture
-        raise
+        with replaced_when_complete(path, keep_suffix=True) as tmp:
+            fig.savefig(tmp)
     finally:
         fig.clf()
     return path

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -50,6 +49,7 @@ from nodes.fusion.refine import View, refine_fused
 from nodes.lib.failures import FailureLog
 from nodes.lib.geotiff import write_raster
 from nodes.lib.run_folder import RunFolder, written_since
+from nodes.runtime.atomic import write_text
 
 INPUTS_FILE = "pel_dem_inputs.json"
 
@@ -423,13 +423,9 @@ class FusionSession:
             "from_files": st.from_files,
             "dem": st.path,
         }
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name("." + path.name + ".part")
         try:
-            tmp.write_text(json.dumps({"passes": rec}, indent=1))
-            os.replace(tmp, path)
+            write_text(path, json.dumps({"passes": rec}, indent=1))
         except OSError as e:
-            tmp.unlink(missing_ok=True)
             raise OSError(e.errno, f"could not write {path}: {e.strerror or e}") from e
         return path
 

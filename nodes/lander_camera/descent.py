@@ -18,6 +18,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from nodes.runtime.atomic import replaced_when_complete, write_text
+
 from .frames import MOON_BODY_FIXED, SITE_ENU, FrameError, SiteFrame, check_frame
 from .render import Frame, Renderer
 from .trajectory import Pose
@@ -30,10 +32,9 @@ FRAME_TEXT = {
 
 
 def _atomic_imwrite(path: Path, img: np.ndarray) -> None:
-    tmp = path.with_name("." + path.stem + ".part" + path.suffix)
-    if not cv2.imwrite(str(tmp), img):
-        raise OSError(f"could not write {path}")
-    os.replace(tmp, path)
+    with replaced_when_complete(path, keep_suffix=True) as tmp:
+        if not cv2.imwrite(str(tmp), img):
+            raise OSError(f"could not write {path}")
 
 
 def quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
@@ -75,19 +76,15 @@ def write_frame(
         _atomic_imwrite(out / "range" / f"{k:05d}.tiff", f.range)
         rec["range"] = f"range/{k:05d}.tiff"
     if layers:
-        tmp = out / "truth" / f".{k:05d}.part.npz"
-        np.savez_compressed(tmp, **layers)
-        os.replace(tmp, out / "truth" / f"{k:05d}.npz")
+        with replaced_when_complete(out / "truth" / f"{k:05d}.npz", keep_suffix=True) as tmp:
+            np.savez_compressed(tmp, **layers)
         rec["truth"] = f"truth/{k:05d}.npz"
     return rec
 
 
 def write_poses(out: Path, records: list[dict], meta: dict) -> None:
-    tmp = out / ".poses.json.part"
-    tmp.write_text(json.dumps({**meta, "frames": records}, indent=1))
-    os.replace(tmp, out / "poses.json")
-    tmp = out / ".poses.csv.part"
-    with open(tmp, "w", newline="") as fh:
+    write_text(out / "poses.json", json.dumps({**meta, "frames": records}, indent=1))
+    with replaced_when_complete(out / "poses.csv") as tmp, open(tmp, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(
             [
@@ -117,7 +114,6 @@ def write_poses(out: Path, records: list[dict], meta: dict) -> None:
                     meta.get("pose_frame", SITE_ENU),
                 ]
             )
-    os.replace(tmp, out / "poses.csv")
 
 
 def render_descent(

@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import warnings
 from concurrent.futures import ThreadPoolExecutor
@@ -44,6 +43,7 @@ import numpy as np
 
 from nodes.lib.geotiff import read_raster, write_raster
 from nodes.lib.run_folder import RunFolder
+from nodes.runtime.atomic import replaced_when_complete, write_text
 
 
 def bin_coords(site: dict, X: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -94,11 +94,7 @@ def truth_tiles(run: Path, out: Path) -> Path:
         tiles.append(t)
     doc = {k: v for k, v in index.items() if not k.startswith("_")}
     doc["tiles"] = tiles
-    path = out / "index.json"
-    tmp = out / ".index.json.part"
-    tmp.write_text(json.dumps(doc, indent=1))
-    os.replace(tmp, path)
-    return path
+    return write_text(out / "index.json", json.dumps(doc, indent=1))
 
 
 def stretch8(frame: np.ndarray) -> np.ndarray:
@@ -393,10 +389,7 @@ def evaluate_run(
     res["altitudes_m"] = [float(q.altitude_m) for q in paths[0]]
     res.update(compare(res["fused"], res["truth"]))
     dest.mkdir(parents=True, exist_ok=True)
-    out = dest / NAVIGATION_JSON
-    tmp = out.with_name("." + NAVIGATION_JSON + ".part")
-    tmp.write_text(json.dumps(res, indent=1))
-    os.replace(tmp, out)
+    write_text(dest / NAVIGATION_JSON, json.dumps(res, indent=1))
     return res
 
 
@@ -460,14 +453,11 @@ def navigation_figure(doc: dict, path: Path) -> Path:
     )
     b.legend()
     fig.tight_layout()
-    path = Path(path)
-    tmp = path.with_name("." + path.stem + ".part" + path.suffix)
     try:
-        fig.savefig(tmp, dpi=90)
-        os.replace(tmp, path)
+        with replaced_when_complete(path, keep_suffix=True) as tmp:
+            fig.savefig(tmp, dpi=90)
     finally:
         plt.close(fig)
-        tmp.unlink(missing_ok=True)
     return path
 
 

@@ -20,6 +20,7 @@ import numpy as np
 
 from nodes.lib.datasets import KEPLER  # noqa: E402
 from nodes.lib.geotiff import Raster, read_raster, write_raster
+from nodes.runtime.atomic import write_text
 
 KEPLER_SITE = (2000.0, -2000.0)  # on Kepler's floor, metres in the file's CRS
 
@@ -222,11 +223,7 @@ def make_tileset(
         "site": {"lat": 8.12, "lon": -38.01, "heading_deg": 0.0, "x": sx, "y": sy, "z": z},
         "tiles": tiles,
     }
-    path = out / "index.json"
-    tmp = path.with_name(".index.json.part")
-    tmp.write_text(json.dumps(index, indent=1))
-    os.replace(tmp, path)
-    return path
+    return write_text(out / "index.json", json.dumps(index, indent=1))
 
 
 def main(argv=None) -> int:

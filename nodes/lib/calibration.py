@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from nodes.lib.jsondoc import read_document
+from nodes.runtime.atomic import write_text
 
 
 class CalibrationError(ValueError):
@@ -183,6 +184,4 @@ def save_calibration(rig: Rig, path: str | os.PathLike) -> None:
             for c in rig.cameras
         ],
     }
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1))
-    os.replace(tmp, path)
+    write_text(path, json.dumps(doc, indent=1))

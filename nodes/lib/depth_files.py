@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from nodes.lib.run_folder import RunFolder
+from nodes.runtime.atomic import replaced_when_complete
 
 PASS_FILE = "pass_complete.json"
 ARRAYS = ("depth", "valid", "K", "dist", "R", "C")
@@ -47,17 +48,10 @@ def depth_path(out: str | os.PathLike, pass_id: str, pair_id: str) -> Path:
 
 
 def _atomic(path: Path, write) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name("." + path.name + ".part")
-    try:
-        with open(tmp, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with replaced_when_complete(path) as tmp, open(tmp, "wb") as f:
+        write(f)
+        f.flush()
+        os.fsync(f.fileno())
     return path
 
 

@@ -18,6 +18,7 @@ import json
 import os
 
 from nodes.lib.run_folder import RunFolder
+from nodes.runtime.atomic import write_text
 
 
 def too_many(n_failed: int, n_items: int, max_failed_fraction: float) -> bool:
@@ -79,14 +80,10 @@ class FailureLog:
     def _write(self) -> None:
         if self.path is None:
             return
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_name("." + self.path.name + ".part")
         body = json.dumps({"stage": self.stage, "failures": list(self.items.values())}, indent=1)
         try:
-            tmp.write_text(body)
-            os.replace(tmp, self.path)
+            write_text(self.path, body)
         except OSError as e:
-            tmp.unlink(missing_ok=True)
             raise OSError(e.errno, f"could not write {self.path}: {e.strerror or e}") from e
 
 

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from nodes.runtime.atomic import replaced_when_complete
+
 NODATA = -32768.0
 BIN_FRAME_WKT = (
     'LOCAL_CS["regolab bin frame (x along track, y across, z up)",'
@@ -84,38 +86,36 @@ def write_raster(
     if data.ndim != 2:
         raise RasterError(f"{path}: a raster must be 2-D, got shape {data.shape}")
     out = np.where(np.isfinite(data), data, np.float32(nodata)).astype(np.float32)
-    tmp = path.with_name("." + path.name + ".part")
     tags = {str(k): str(v) for k, v in raster.tags.items()}
     tags["REGOLAB_CRS"] = raster.crs
     if raster.crs == "bin":
         tags["REGOLAB_FRAME"] = "bin"
-    try:
-        layout = (
-            dict(driver="COG", blocksize=512, overview_resampling="average")
-            if cog
-            else dict(driver="GTiff", tiled=out.shape[0] >= 256 and out.shape[1] >= 256)
-        )
-        with rasterio.open(
-            tmp,
-            "w",
-            height=out.shape[0],
-            width=out.shape[1],
-            count=1,
-            dtype="float32",
-            nodata=nodata,
-            crs=_crs_object(raster.crs),
-            transform=from_origin(raster.x0, raster.y_top, raster.res, raster.res),
-            compress="deflate",
-            predictor=3,
-            **layout,
-        ) as dst:
-            dst.write(out, 1)
-            dst.update_tags(**tags)
-        os.replace(tmp, path)
-    except Exception as e:
-        why = _write_failure(e, path, out.nbytes)  # before the unlink frees the space
-        tmp.unlink(missing_ok=True)
-        raise RasterError(f"{path}: could not write GeoTIFF ({why})") from e
+    layout = (
+        dict(driver="COG", blocksize=512, overview_resampling="average")
+        if cog
+        else dict(driver="GTiff", tiled=out.shape[0] >= 256 and out.shape[1] >= 256)
+    )
+    with replaced_when_complete(path) as tmp:
+        try:
+            with rasterio.open(
+                tmp,
+                "w",
+                height=out.shape[0],
+                width=out.shape[1],
+                count=1,
+                dtype="float32",
+                nodata=nodata,
+                crs=_crs_object(raster.crs),
+                transform=from_origin(raster.x0, raster.y_top, raster.res, raster.res),
+                compress="deflate",
+                predictor=3,
+                **layout,
+            ) as dst:
+                dst.write(out, 1)
+                dst.update_tags(**tags)
+        except Exception as e:
+            why = _write_failure(e, path, out.nbytes)  # before the unlink frees the space
+            raise RasterError(f"{path}: could not write GeoTIFF ({why})") from e
     return path
 
 

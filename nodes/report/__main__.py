@@ -105,16 +105,16 @@ def write_early(out: str, stamps: dict, extra: dict) -> None:
     """``report.json`` with the timings, the reason the run ended and its failures, before
     the figures (``build_report`` replaces it)."""
     import json
-    import os
     from pathlib import Path
 
     from nodes.lib.failures import read_failures
     from nodes.lib.run_folder import RunFolder
+    from nodes.runtime.atomic import write_text
 
     path = RunFolder(out).report
-    tmp = path.with_name("." + path.name + ".part")
     try:
-        tmp.write_text(
+        write_text(
+            path,
             json.dumps(
                 {
                     "out": str(Path(out).resolve()),
@@ -124,11 +124,10 @@ def write_early(out: str, stamps: dict, extra: dict) -> None:
                     "partial": True,
                 },
                 indent=1,
-            )
+            ),
         )
-        os.replace(tmp, path)
-    except OSError:
-        tmp.unlink(missing_ok=True)
+    except OSError:  # best effort on the way out (a full disk): build_report names the error
+        pass
 
 
 if __name__ == "__main__":

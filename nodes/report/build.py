@@ -23,12 +23,7 @@ import numpy as np
 
 from nodes.lib.geotiff import RasterError, read_raster
 from nodes.lib.run_folder import RunFolder
-
-
-def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name("." + path.name + ".part")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+from nodes.runtime.atomic import replaced_when_complete, write_text
 
 
 def _jsonable(x):
@@ -130,7 +125,7 @@ def resolution_section(out: Path) -> tuple[dict, Path | None]:
     scored = res.pop("features", None)
     if scored is not None:
         features_file = run.dem / "pel_dem_features.json"
-        _write_text(
+        write_text(
             features_file,
             json.dumps(_jsonable({"features": scored}), indent=0),
         )
@@ -171,9 +166,9 @@ def contact_sheet(frames: list[Path], path: Path, cols: int = 4, width: int = 25
         np.hstack([np.pad(t, ((0, h - t.shape[0]), (0, 0))) for t in tiles[i : i + cols]])
         for i in range(0, len(tiles), cols)
     ]
-    tmp = path.with_name("." + path.stem + ".part.png")
-    cv2.imwrite(str(tmp), np.vstack(rows))
-    os.replace(tmp, path)
+    with replaced_when_complete(path, keep_suffix=True) as tmp:
+        if not cv2.imwrite(str(tmp), np.vstack(rows)):
+            raise OSError(f"could not write {path}")
     return path
 
 
@@ -332,8 +327,8 @@ def build_report(
     rep["targets"] = target_rows(rep)
     rep["pictures"] = {k: str(v.relative_to(out)) for k, v in pictures.items()}
     rep = _jsonable(rep)
-    _write_text(run.report, json.dumps(rep, indent=1))
-    _write_text(run.report_html, render_html(rep))
+    write_text(run.report, json.dumps(rep, indent=1))
+    write_text(run.report_html, render_html(rep))
     return rep
 
 

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from nodes.runtime.atomic import replaced_when_complete
+
 
 class ProductError(ValueError):
     """A product cannot be made from its input: the text names the file and what is wrong."""
@@ -75,14 +77,9 @@ def depth_points(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None
 
 
 def _write(path: Path, geometry, write) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(
-        "." + path.stem + ".part" + path.suffix
-    )  # open3d picks the format by suffix
-    if not write(str(tmp), geometry):
-        tmp.unlink(missing_ok=True)
-        raise ProductError(f"{path}: open3d could not write it")
-    os.replace(tmp, path)
+    with replaced_when_complete(path, keep_suffix=True) as tmp:
+        if not write(str(tmp), geometry):
+            raise ProductError(f"{path}: open3d could not write it")
     return path
 
 

@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 from . import hosts, registry, shm
+from .atomic import replaced_when_complete, write_bytes
 from .node import set_parent_death_signal
 
 
@@ -101,10 +102,7 @@ class Agent:
             path = files / rel
             if ".." in Path(rel).parts:
                 raise ValueError(f"{name}: file {rel!r} is outside the run's folder")
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.name}.part")
-            tmp.write_bytes(hosts.decode_file(text))
-            os.replace(tmp, path)
+            write_bytes(path, hosts.decode_file(text))
         argv = [
             str(a).replace(hosts.ADDRESS_MARK, self.address).replace(hosts.FILES_MARK, str(files))
             for a in msg["argv"]
@@ -144,12 +142,10 @@ class Agent:
             self.chan.send({"op": "error", "request": "file", "error": f"{path}: has '..'"})
             return
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.name}.part")
-            tmp.write_bytes(hosts.decode_file(str(msg["data"])))
-            if "mtime" in msg:
-                os.utime(tmp, (float(msg["mtime"]), float(msg["mtime"])))
-            os.replace(tmp, path)
+            with replaced_when_complete(path) as tmp:
+                tmp.write_bytes(hosts.decode_file(str(msg["data"])))
+                if "mtime" in msg:
+                    os.utime(tmp, (float(msg["mtime"]), float(msg["mtime"])))
         except OSError as e:
             self.chan.send({"op": "error", "request": "file", "error": f"{path}: {e}"})
 

@@ -30,9 +30,10 @@ import os
 import pwd
 import stat
 import tempfile
-import threading
 import time
 from pathlib import Path
+
+from .atomic import write_text
 
 POLICIES = ("lossless", "latest", "work")
 _entries = itertools.count()
@@ -168,12 +169,7 @@ def ipc_endpoint(run_dir: Path, stem: str) -> str:
 
 def write_json(path: Path, data: dict) -> None:
     """Atomic: readers see the old or the new file, never half of one."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(data, f)
-    os.replace(tmp, path)
+    write_text(path, json.dumps(data))
 
 
 def read_json(path: Path) -> dict | None:

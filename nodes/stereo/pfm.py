@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from nodes.runtime.atomic import write_bytes
+
 
 def write_pfm(path: str | os.PathLike, image: np.ndarray) -> Path:
     """Write a (H, W) float image (NaN written as +inf) atomically."""
@@ -18,13 +20,8 @@ def write_pfm(path: str | os.PathLike, image: np.ndarray) -> Path:
     if a.ndim != 2:
         raise ValueError(f"write_pfm: a grey PFM needs a 2-D image, got shape {a.shape}")
     a = np.where(np.isnan(a), np.float32(np.inf), a)
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(f"Pf\n{a.shape[1]} {a.shape[0]}\n-1.0\n".encode("ascii"))
-        f.write(np.ascontiguousarray(a[::-1]).astype("<f4").tobytes())
-    os.replace(tmp, path)
-    return path
+    header = f"Pf\n{a.shape[1]} {a.shape[0]}\n-1.0\n".encode("ascii")
+    return write_bytes(path, header + np.ascontiguousarray(a[::-1]).astype("<f4").tobytes())
 
 
 def read_pfm(path: str | os.PathLike) -> np.ndarray:

@@ -25,7 +25,7 @@ def test_depth_file_round_trip_and_bad_names(tmp_path):
     f2, a2 = df.read_depth_file(path)
     assert f2 == f and np.array_equal(a2["depth"], a["depth"], equal_nan=True)
     assert list(df.pair_files(path.parents[1])) == ["cam0/3-4"]
-    assert not list(tmp_path.rglob("*.part"))
+    assert not list(tmp_path.rglob("*.part*"))
     with pytest.raises(df.DepthFileError, match="pair_id"):
         df.write_depth_file(tmp_path, {**f, "pair_id": "../x"}, a)
     path.write_bytes(b"garbage")

@@ -91,4 +91,6 @@ def test_a_cached_site_is_made_once_and_copied_byte_for_byte(tmp_path, monkeypat
     site.cached_site(c, -80.0, -137.4, "IAU_2015:30135", cache)  # another site, another entry
     assert len(made) == 2
     assert read_raster(c.site_base).data[0, 0] == np.float32(-80.0 - 137.4 + 1)
-    assert not list(tmp_path.rglob("*.part"))
+    for run in (a, b, c):  # only whole files in the run folders, no temporary of its own
+        assert not list(run.root.rglob("*.part*"))
+    assert [p.name for p in cache.glob("*.part*")] == ["site_unfinished.part1"]
