@@ -363,9 +363,9 @@ def headline(rep: dict) -> list[str]:
     if "half_transfer_mm" in r:
         lines.append(
             f"resolution: half the relief kept down to {r['half_transfer_mm']:.1f} mm; "
-            f"stones {_fmt(r.get('stone_height_ratio_median'))} of their height "
-            f"(recall {_fmt(r.get('stone_recall'))}), craters "
-            f"{_fmt(r.get('crater_depth_ratio_median'))} of their depth (medians)"
+            f"stones {_pct(r.get('stone_height_ratio_median'))} of their height "
+            f"(recall {_pct(r.get('stone_recall'))}), craters "
+            f"{_pct(r.get('crater_depth_ratio_median'))} of their depth (medians)"
         )
     for q, o in rep.get("orientation", {}).items():
         if "rot_rms_deg" in o:
@@ -499,6 +499,11 @@ def _embedded(path: Path) -> str:
     except OSError:
         return html.escape(path.name)  # gone since the report was scored: a broken picture, named
     return f"data:{kind};base64,{base64.b64encode(data).decode()}"
+
+
+def _pct(v) -> str:
+    """A share (0..1) as a whole percentage, for a line a person reads."""
+    return f"{100 * v:.0f} %" if isinstance(v, (int, float)) else "n/a"
 
 
 def _fmt(v) -> str:
