@@ -8,8 +8,8 @@ ARGS    ?=
 
 setup: $(STAMP)
 
-# set-up leaves no package caches behind (apt's archives, pip's wheels: as much again as the
-# 2.4 GB venv), so that it fits on a nearly full disk
+# set-up leaves no package caches behind (apt's archives, pip's wheels: about as much again as
+# the venv), so that it fits on a nearly full disk
 $(STAMP): pyproject.toml
 	@dpkg -s libusb-1.0-0 >/dev/null 2>&1 || { \
 	  echo "installing Debian's libusb-1.0-0 (open3d needs it at import)"; \
