@@ -33,6 +33,9 @@ $(STAMP): pyproject.toml
 	@apt-get clean 2>/dev/null || true
 	@test -x $(PY) || python3 -m venv .venv
 	$(PY) -m pip install -q --no-cache-dir --upgrade pip
+	@# a venv made before open3d-cpu: the CUDA build's files out first (both install open3d/)
+	@if [ "$$(uname -sm)" = "Linux x86_64" ] && $(PY) -m pip show open3d >/dev/null 2>&1; then \
+	  $(PY) -m pip uninstall -y -q open3d; fi
 	$(PY) -m pip install -q --no-cache-dir -e '.[test]'
 	@touch $(STAMP)
 
