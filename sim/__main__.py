@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -23,6 +22,7 @@ def main(argv=None) -> int:
     ap.add_argument("--scale", default="small", choices=["small", "medium", "full"])
     ap.add_argument("--frames", action="store_true", help="also render every frame")
     a = ap.parse_args(argv)
+    from nodes.runtime.atomic import replaced_when_complete, write_text
     from sim.scenario import Scenario
 
     sc = Scenario(model=a.model, seed=a.seed, scale=a.scale)
@@ -44,9 +44,9 @@ def main(argv=None) -> int:
             for cam in sc.rig.cameras:
                 f = sc.render(cam.name, k, x)
                 name = f"{k}_{cam.name}.png"
-                tmp = d / f".{name}.part.png"
-                cv2.imwrite(str(tmp), f["bayer"])
-                os.replace(tmp, d / name)
+                with replaced_when_complete(d / name, keep_suffix=True) as tmp:
+                    if not cv2.imwrite(str(tmp), f["bayer"]):
+                        raise OSError(f"could not write {d / name}")
                 index.append(
                     {
                         "frame_id": f"{k}/{cam.name}",
@@ -58,9 +58,7 @@ def main(argv=None) -> int:
                         "x_axis": x,
                     }
                 )
-        tmp = d / "index.json.tmp"
-        tmp.write_text(json.dumps({"pattern": "RGGB", "frames": index}, indent=1))
-        os.replace(tmp, d / "index.json")
+        write_text(d / "index.json", json.dumps({"pattern": "RGGB", "frames": index}, indent=1))
         print(f"{d}: {len(index)} frames", flush=True)
     return 0
 

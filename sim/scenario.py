@@ -43,6 +43,7 @@ import numpy as np
 from nodes.lib.calibration import CameraModel, save_calibration
 from nodes.lib.run_folder import RunFolder
 from nodes.lib.scan_plan import camera_footprint, make_plan, save_plan
+from nodes.runtime.atomic import folder_made_once, write_text
 from sim.rig import SCALES, make_perturbations, make_rig
 
 if TYPE_CHECKING:  # compiled with numba: imported where it renders
@@ -165,21 +166,17 @@ class Scenario:
                 setattr(t, k, np.load(d / f"{k}.npy", mmap_mode="r"))
             return t
         t = self._make_terrain()
-        tmp = d.with_name(d.name + f".part{os.getpid()}")
-        tmp.mkdir(parents=True, exist_ok=True)
-        for k in ("height", "albedo", "radiance"):
-            np.save(tmp / f"{k}.npy", getattr(t, k))
-        from copy import copy
 
-        meta = copy(t)
-        meta.height = meta.albedo = meta.radiance = None
-        (tmp / "meta.pkl").write_bytes(pickle.dumps({"terrain": meta}))
-        try:
-            os.replace(tmp, d)
-        except OSError:  # another process finished first: use theirs
-            import shutil
+        def save(tmp: Path) -> None:
+            for k in ("height", "albedo", "radiance"):
+                np.save(tmp / f"{k}.npy", getattr(t, k))
+            from copy import copy
 
-            shutil.rmtree(tmp, ignore_errors=True)
+            meta = copy(t)
+            meta.height = meta.albedo = meta.radiance = None
+            (tmp / "meta.pkl").write_bytes(pickle.dumps({"terrain": meta}))
+
+        folder_made_once(d, save)
         return t
 
     @property
@@ -327,6 +324,4 @@ class Scenario:
 
 
 def _write_json(path: Path, doc) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1))
-    os.replace(tmp, path)
+    write_text(path, json.dumps(doc, indent=1))

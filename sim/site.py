@@ -16,7 +16,7 @@ from pathlib import Path
 
 from nodes.lib.run_folder import RunFolder
 from nodes.runtime import Node, Param
-from nodes.runtime.atomic import replaced_when_complete
+from nodes.runtime.atomic import folder_made_once, replaced_when_complete
 
 PARAMS = {
     "out": Param(str, None, "the run's folder: site/ goes there"),
@@ -25,7 +25,7 @@ PARAMS = {
     "base_crs": Param(str, "IAU_2015:30135", "the projected CRS of both rasters"),
     "cache_dir": Param(str, "", "site cache folder; empty: $REGOLAB_SIM_CACHE or none"),
 }
-SITE_VERSION = 1  # bump when sim.lunar's site generators change (invalidates caches)
+SITE_VERSION = 2  # bump when sim.lunar's site generators change (invalidates caches)
 
 
 def write_site(run: RunFolder, lat: float, lon: float, crs: str) -> None:
@@ -39,27 +39,14 @@ def write_site(run: RunFolder, lat: float, lon: float, crs: str) -> None:
 
 
 def cached_site(run: RunFolder, lat: float, lon: float, crs: str, cache: Path) -> None:
-    """``write_site`` through ``cache``: the site of these arguments made there once (by
-    whichever process comes first; the folder renamed when complete), then copied into the
-    run folder, each file under a temporary name first."""
+    """``write_site`` through ``cache``: the site of these arguments made there once
+    (``folder_made_once``), then copied into the run folder, each file under a temporary
+    name first."""
     key = hashlib.sha1(repr((SITE_VERSION, lat, lon, crs)).encode()).hexdigest()[:12]
-    d = cache / f"site_{key}"
-    if not (d / "site_done").is_file():
-        tmp = cache / f"site_{key}.part{os.getpid()}"
-        try:
-            write_site(RunFolder(tmp), lat, lon, crs)
-            (tmp / "site" / "site_done").touch()
-            try:
-                os.replace(tmp / "site", d)
-            except OSError:  # another process's is there already: the same bytes
-                pass
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
-    run.site.mkdir(parents=True, exist_ok=True)
-    for src, dst in (
-        (d / run.site_global.name, run.site_global),
-        (d / run.site_base.name, run.site_base),
-    ):
+    made = RunFolder(
+        folder_made_once(cache / f"site_{key}", lambda d: write_site(RunFolder(d), lat, lon, crs))
+    )
+    for src, dst in ((made.site_global, run.site_global), (made.site_base, run.site_base)):
         with replaced_when_complete(dst) as part:
             shutil.copyfile(src, part)
 

@@ -388,7 +388,6 @@ def evaluate_run(
     assert paths is not None  # set by the first site
     res["altitudes_m"] = [float(q.altitude_m) for q in paths[0]]
     res.update(compare(res["fused"], res["truth"]))
-    dest.mkdir(parents=True, exist_ok=True)
     write_text(dest / NAVIGATION_JSON, json.dumps(res, indent=1))
     return res
 

@@ -81,7 +81,6 @@ def write_raster(
     from rasterio.transform import from_origin
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     data = np.asarray(raster.data, dtype=np.float32)
     if data.ndim != 2:
         raise RasterError(f"{path}: a raster must be 2-D, got shape {data.shape}")

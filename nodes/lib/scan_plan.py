@@ -35,6 +35,7 @@ import numpy as np
 
 from nodes.lib.calibration import Rig
 from nodes.lib.jsondoc import read_document
+from nodes.runtime.atomic import write_text
 
 
 class PlanError(ValueError):
@@ -224,15 +225,10 @@ def _across_overlap(fps: list[np.ndarray]) -> float:
 
 def save_plan(plan: ScanPlan, path: str | os.PathLike) -> Path:
     """Write ``plan`` as JSON to ``path`` atomically (temporary name, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     doc = {"format": "regolab-plan", "version": 1, **asdict(plan)}
     doc["dem_grid"] = plan.dem_grid._asdict()
     doc["usable_area"] = list(plan.usable_area)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1))
-    os.replace(tmp, path)
-    return path
+    return write_text(path, json.dumps(doc, indent=1))
 
 
 def load_plan(path: str | os.PathLike) -> ScanPlan:

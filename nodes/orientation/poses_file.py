@@ -13,11 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
+from nodes.runtime.atomic import write_text
+
 
 def write_poses(path: str | os.PathLike, poses: dict) -> Path:
     """Write ``{key: {"R", "C", ...}}`` atomically (temporary name, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     doc = {}
     for key, p in poses.items():
         e = {"R": np.asarray(p["R"], float).tolist(), "C": np.asarray(p["C"], float).tolist()}
@@ -28,10 +28,7 @@ def write_poses(path: str | os.PathLike, poses: dict) -> Path:
                 v = None  # JSON has no inf/nan
             e[k] = v
         doc[key] = e
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1))
-    os.replace(tmp, path)
-    return path
+    return write_text(path, json.dumps(doc, indent=1))
 
 
 def read_poses(path: str | os.PathLike) -> dict:

@@ -1,15 +1,18 @@
 """Files written under a temporary name and renamed when complete.
 
-A reader sees the old file or the whole new one, never half of one; a write that fails (a
-full disk, a killed writer's exception) leaves nothing behind. Every file regolab writes for
-another process or for the user goes through ``replaced_when_complete``."""
+A reader sees the old file or the whole new one, never half of one; a write that raises (a
+full disk, a writer stopped by a signal) leaves nothing behind. The files regolab writes for
+another process or for the user go through ``replaced_when_complete``; the folders of a
+cache that several processes may fill at once through ``folder_made_once``. (The MCAP
+recorder's ``.part``, streamed and cut at its last whole chunk, is its own.)"""
 
 from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 
@@ -54,3 +57,24 @@ def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     with replaced_when_complete(path) as tmp:
         tmp.write_bytes(data)
     return Path(path)
+
+
+def folder_made_once(path: str | os.PathLike, make: Callable[[Path], object]) -> Path:
+    """The folder ``path``, made by ``make(tmp)`` in a temporary folder beside it
+    (``part_path``) and renamed when complete, unless it is there already. Processes that
+    race each make their own; the first rename wins and the others' are removed, so ``make``
+    must give the same content every time. A ``make`` that raises leaves nothing."""
+    path = Path(path)
+    if path.is_dir():
+        return path
+    tmp = part_path(path)
+    try:
+        tmp.mkdir(parents=True)
+        make(tmp)
+        try:
+            os.replace(tmp, path)
+        except OSError:  # another process's is there already (a folder not empty)
+            pass
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return path

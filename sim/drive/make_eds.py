@@ -6,9 +6,8 @@ Data types (CiA 301): 2 INT8, 3 INT16, 4 INT32, 5 UNSIGNED8, 6 UNSIGNED16, 7 UNS
 
 from __future__ import annotations
 
-import os
-
 from nodes.lib.datasets import DRIVE_EDS
+from nodes.runtime.atomic import write_text
 
 # index: (name, [(subindex, name, type, access, default, pdo_mappable)]) -- a single
 # entry with subindex None is a VAR
@@ -197,10 +196,7 @@ def render() -> str:
 
 
 def main() -> int:
-    path = DRIVE_EDS
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(render())
-    os.replace(tmp, path)
+    path = write_text(DRIVE_EDS, render())
     print(path)
     return 0
 

@@ -36,6 +36,7 @@ from canopen import objectdictionary as odm
 
 from nodes.lib.canbus import stamped
 from nodes.lib.heartbeat import HeartbeatProducer
+from nodes.runtime.atomic import write_text
 from sim.drive.clock import Timeline
 from sim.drive.model import DriveModel, Params
 
@@ -460,9 +461,7 @@ class SimDrive:
             self._tpdos_due(time.monotonic())
         mono = time.monotonic()
         if self.state_file and mono - self._last_state_write > 0.2:
-            tmp = self.state_file.with_name(self.state_file.name + ".tmp")
-            tmp.write_text(json.dumps({"phys_counts": self.model.actual_phys}))
-            os.replace(tmp, self.state_file)
+            write_text(self.state_file, json.dumps({"phys_counts": self.model.actual_phys}))
             self._last_state_write = mono
 
     def run(self) -> None:

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from nodes.runtime.atomic import replaced_when_complete, write_text
+from nodes.runtime.atomic import folder_made_once, replaced_when_complete, write_text
 
 
 def test_while_written_a_reader_sees_the_old_file_and_no_part_of_its_kind(tmp_path):
@@ -55,3 +55,23 @@ def test_on_a_full_disk_the_error_is_no_space_and_the_old_file_stays(tmp_path):
         assert path.read_text() == "small" and os.listdir(disk) == ["index.json"]
     finally:
         subprocess.run(["umount", "-l", str(disk)], check=False)
+
+
+def test_a_cache_folder_is_made_once_and_a_failed_make_leaves_nothing(tmp_path):
+    made = []
+
+    def make(d):
+        made.append(d)
+        (d / "height.npy").write_bytes(b"h")
+
+    entry = tmp_path / "cache" / "terrain_m3"
+    assert folder_made_once(entry, make) == entry and folder_made_once(entry, make) == entry
+    assert len(made) == 1 and made[0] != entry and os.listdir(entry) == ["height.npy"]
+
+    def killed(d):
+        (d / "half.npy").write_bytes(b"h")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        folder_made_once(tmp_path / "cache" / "site_1", killed)
+    assert sorted(os.listdir(tmp_path / "cache")) == ["terrain_m3"]
