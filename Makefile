@@ -57,9 +57,11 @@ test-all: $(STAMP)
 bench: $(STAMP)
 	@for b in tests/bench/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
 
-# every motion fault scenario 50 times under a CPU burner (tens of minutes; not in `make test`)
+# every motion fault scenario 50 times under a CPU burner (tens of minutes; not in `make test`),
+# then bursts on a latest topic (does the last message always arrive?)
 soak: $(STAMP)
 	$(PY) tests/soak/soak_motion.py $(ARGS)
+	$(PY) tests/soak/soak_latest.py
 
 clean:
 	rm -rf out .pytest_cache

@@ -9,6 +9,7 @@ from .codec import (
     decode,
     encode,
     pack_frames,
+    peek_header,
     peek_type,
     unpack_frames,
 )
@@ -17,6 +18,7 @@ from .types import SCHEMAS, Schema, register
 __all__ = [
     "encode",
     "decode",
+    "peek_header",
     "peek_type",
     "pack_frames",
     "unpack_frames",

@@ -383,12 +383,17 @@ def decode(frames: Iterable, *, keep_frames: bool = False) -> Message:
     return Message(header, dict(fields), arrays, frames if keep_frames else None)
 
 
+def peek_header(frame: Any) -> dict:
+    """The header frame's keys, unchecked (``{}`` if it cannot be read; never raises)."""
+    try:
+        return _unpack_header(frame)
+    except DecodeError:
+        return {}
+
+
 def peek_type(frame: Any) -> str | None:
     """The type named in a header frame, or None if it cannot be read (never raises)."""
-    try:
-        t = _unpack_header(frame).get("type")
-    except DecodeError:
-        return None
+    t = peek_header(frame).get("type")
     return t if isinstance(t, str) else None
 
 

@@ -282,6 +282,16 @@ def _remote_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", default=None, help="the topic's policy when it cannot be looked up")
 
 
+def _glued(argv: list[str], option: str) -> list[str]:
+    """``argv`` with ``OPTION KEY`` written ``OPTION=KEY`` where KEY has a Z85 key's 40
+    characters: such a key can begin with '-', which argparse takes for another option."""
+    out = list(argv)
+    for i in range(len(out) - 2, -1, -1):
+        if out[i] == option and len(out[i + 1]) == 40:
+            out[i : i + 2] = [f"{option}={out[i + 1]}"]
+    return out
+
+
 Command = tuple[str, Callable[[list[str]], int]]  # (help, main(argv) -> exit status)
 
 
@@ -364,7 +374,7 @@ def _main(argv: list[str] | None, commands: Mapping[str, Command] | None, views:
     p = sp.add_parser("keys", help="make CURVE keys")
     p.add_argument("dir")
     p.add_argument("--force", action="store_true")
-    a = ap.parse_args(argv)
+    a = ap.parse_args(_glued(argv, "--server-key"))
     return {
         "nodes": cmd_nodes,
         "topics": cmd_topics,

@@ -29,13 +29,22 @@ import logging
 import os
 import threading
 import time
+import weakref
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import zmq
 
-from messages import DecodeError, Message, decode, encode, pack_frames, unpack_frames
+from messages import (
+    DecodeError,
+    Message,
+    decode,
+    encode,
+    pack_frames,
+    peek_header,
+    unpack_frames,
+)
 
 from . import registry, shm
 
@@ -53,6 +62,7 @@ BYE = b"\x00B"  # work: a replica leaves
 RELEASE_BATCH = 4  # shared-memory releases sent together while busy (a send has a fixed cost)
 SHM_WAIT_S = 0.05  # how long a send waits for a shared-memory segment before it goes inline
 JOIN_WAIT_S = 10.0  # how long a lossless send waits for a registered subscriber to connect
+REPEAT_AFTER_S = (0.1, 1.0)  # latest: the last message sent again after each idle time (s)
 _counter = itertools.count()
 _auth_lock = threading.Lock()
 _flush_registered = False
@@ -77,6 +87,9 @@ def _flush_at_exit() -> None:
     ZeroMQ I/O thread dies with the interpreter and the last messages of a run are lost.
     Each socket keeps its own linger (60 s lossless and work, 0 latest), so this is bounded."""
     ctx: zmq.Context = zmq.Context.instance()
+    repeater = _repeaters.get(os.getpid())
+    if repeater is not None:
+        repeater.stop()
     for auth in list(_authenticators.values()):
         try:
             auth.stop()
@@ -335,8 +348,12 @@ class Publisher:
                     self._n_subs,
                 )
                 last_note = now
-            self.socket.poll(50, zmq.POLLIN)
+            self._idle(50)
         return False
+
+    def _idle(self, ms: int) -> None:
+        """Wait up to ``ms`` ms while ZeroMQ takes in subscribers."""
+        self.socket.poll(ms, zmq.POLLIN)
 
     @property
     def n_subscribers(self) -> int:
@@ -596,12 +613,14 @@ class LatestPublisher(Publisher):
 
     Delivered: the newest message at the time a subscriber takes one (PUB with
     ``ZMQ_CONFLATE``: the queue to each subscriber holds one whole message), and the last
-    one sent to each subscriber connected when it was sent.
+    one sent to each subscriber connected when it was sent: it is sent again once the topic has
+    been idle ``REPEAT_AFTER_S`` (``LatestSubscriber`` hands a message over once).
     Dropped: every older message a subscriber has not taken yet (the policy, not a fault), and
     what is queued when the publisher closes (linger 0).
     Blocks: never; ``wait_for_subscribers`` only when asked. CONFLATE holds single-frame
     messages, so a message travels packed in one frame (``messages.pack_frames``, one copy at
-    the sender), never in shared memory.
+    the sender), never in shared memory. The socket is used under ``_lock``: the repeats are
+    sent from ``_Repeater``'s thread.
     """
 
     policy = "latest"
@@ -610,11 +629,15 @@ class LatestPublisher(Publisher):
 
     def _make_socket(self, ctx: zmq.Context, hwm: int | None) -> zmq.Socket:
         # CONFLATE (PUB, not XPUB, supports it): the queue to each subscriber holds the newest
-        # message only, so the last one sent is never the one dropped
+        # message only, so an older one is what is dropped
         sock = ctx.socket(zmq.PUB)
         sock.conflate = 1
         sock.sndhwm = 1
         self._monitor = sock.get_monitor_socket(zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED)
+        self._lock = threading.Lock()
+        self._last: list | None = None  # the last message sent, packed, until it is repeated
+        self._repeats = 0  # how many of REPEAT_AFTER_S are done for it
+        self.repeat_at: float | None = None  # monotonic time of its next repeat
         return sock
 
     def _close_socket(self, sock: zmq.Socket) -> None:
@@ -631,20 +654,108 @@ class LatestPublisher(Publisher):
                 1 if ev == zmq.EVENT_ACCEPTED else -1 if ev == zmq.EVENT_DISCONNECTED else 0
             )
 
+    def _idle(self, ms: int) -> None:
+        self._monitor.poll(ms)  # not the socket: the repeater's thread may be sending on it
+
     def _deliver(self, frames: list) -> None:
         self._drain_subscriptions()
         packed = [pack_frames(frames)]
-        self.socket.send_multipart(packed, copy=False)  # a PUB socket never blocks
+        with self._lock:
+            self.socket.send_multipart(packed, copy=False)  # a PUB socket never blocks
+            self._last, self._repeats = packed, 0
+            self._schedule()
         self._sent(packed)
+        _repeater().due(self)
+
+    def repeat(self, now: float) -> None:
+        """Send the last message again if it is due (the repeater's thread calls this).
+
+        Why: a CONFLATE queue is a double buffer (libzmq's ``dbuffer_t``); a message written
+        while the reading thread holds its lock stays in the back buffer until the next write,
+        so without a later message the last one of a burst can wait there for ever."""
+        with self._lock:
+            last, at = self._last, self.repeat_at
+            if last is None or at is None or now < at or self.socket.closed:
+                return
+            self.socket.send_multipart(last, copy=False)
+            self._repeats += 1
+            self._schedule()
+
+    def _schedule(self) -> None:
+        if self._repeats < len(REPEAT_AFTER_S):
+            self.repeat_at = time.monotonic() + REPEAT_AFTER_S[self._repeats]
+        else:
+            self._last, self.repeat_at = None, None
 
     def flush(self, timeout: float = 10.0) -> bool:
         return True  # nothing to wait for: what is not taken is dropped by policy
 
     def close(self, linger: int | None = None) -> None:
-        if not self.socket.closed:
-            self.socket.disable_monitor()
-            self._monitor.close(0)
-        super().close(linger)
+        with self._lock:
+            self._last, self.repeat_at = None, None
+            if not self.socket.closed:
+                self.socket.disable_monitor()
+                self._monitor.close(0)
+            super().close(linger)
+
+
+class _Repeater:
+    """The thread (one per process) that calls ``LatestPublisher.repeat`` when one is due.
+
+    Holds its publishers weakly: a publisher dropped without ``close`` is not kept alive."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._pubs: weakref.WeakSet[LatestPublisher] = weakref.WeakSet()
+        self._wake_at: float | None = None  # when the thread wakes by itself (None: never)
+        self._stopped = False
+        self._thread = threading.Thread(target=self._run, name="regolab-latest-repeat", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """No more repeats (at exit, before the context closes the sockets under it)."""
+        with self._cond:
+            self._stopped = True
+            self._cond.notify()
+        self._thread.join(1.0)
+
+    def due(self, pub: LatestPublisher) -> None:
+        """``pub`` has a repeat due (``pub.repeat_at``): the thread is awake by then."""
+        at = pub.repeat_at
+        with self._cond:
+            self._pubs.add(pub)
+            if at is not None and (self._wake_at is None or at < self._wake_at):
+                self._cond.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                due = [p.repeat_at for p in self._pubs if p.repeat_at is not None]
+                self._wake_at = min(due) if due else None
+                wait = None if self._wake_at is None else max(0.0, self._wake_at - time.monotonic())
+                if not self._stopped:
+                    self._cond.wait(wait)
+                if self._stopped:
+                    return
+                self._wake_at = None
+                pubs = list(self._pubs)
+            now = time.monotonic()
+            for p in pubs:
+                try:
+                    p.repeat(now)
+                except zmq.ZMQError as e:  # its context is being torn down at exit
+                    log.debug("repeat on %s: %s", p.topic, e)
+
+
+_repeaters: dict[int, _Repeater] = {}
+
+
+def _repeater() -> _Repeater:
+    """This process's repeater (a forked child makes its own: threads do not survive a fork)."""
+    r = _repeaters.get(os.getpid())
+    if r is None:
+        r = _repeaters[os.getpid()] = _Repeater()
+    return r
 
 
 class WorkPublisher(Publisher):
@@ -1096,7 +1207,9 @@ class LatestSubscriber(Subscriber):
     """``latest``: the newest message of each publisher.
 
     Delivered: the newest message when it is taken (SUB with ``ZMQ_CONFLATE``: its queue
-    holds one whole message), unpacked from the one frame it travels in.
+    holds one whole message), unpacked from the one frame it travels in, once: the
+    publisher's repeat of a message already taken (the same source, seq and send time) is
+    dropped here.
     Dropped: every older message not taken yet (by policy: not counted as gaps).
     Blocks: nothing; its publishers never wait for it.
     """
@@ -1104,6 +1217,7 @@ class LatestSubscriber(Subscriber):
     policy = "latest"
 
     def _make_socket(self, ctx: zmq.Context) -> zmq.Socket:
+        self._taken: dict[Any, tuple] = {}  # source -> (seq, mono_ns) of its last message taken
         sock = ctx.socket(zmq.SUB)
         sock.conflate = 1
         sock.setsockopt(zmq.SUBSCRIBE, b"")
@@ -1113,11 +1227,18 @@ class LatestSubscriber(Subscriber):
         frames = self._recv()
         if frames is None:
             return None
-        self.received += 1
         try:
-            return unpack_frames(frames[0])
+            inner = unpack_frames(frames[0])
         except DecodeError as e:
+            self.received += 1
             return [b"", memoryview(str(e).encode())]  # decode() will report it as bad
+        h = peek_header(inner[0]) if inner else {}
+        key = (h.get("seq"), h.get("mono_ns"))
+        if isinstance(key[0], int) and self._taken.get(h.get("source")) == key:
+            return None  # LatestPublisher's repeat of the message taken last
+        self._taken[h.get("source")] = key
+        self.received += 1
+        return inner
 
 
 class WorkSubscriber(Subscriber):

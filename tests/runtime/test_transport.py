@@ -57,13 +57,66 @@ def test_latest_keeps_only_the_newest(run_dir):
     sub = Subscriber(run_dir, "live")  # policy found in the registry
     assert sub.policy == "latest"
     assert wait_for(lambda: pub.n_subscribers == 1, 5)
-    for i in range(50):
-        pub.send("pass_complete", {"pass_id": "x", "n_items": i, "what": "live"})
-    time.sleep(0.3)
-    msg = sub.recv(timeout=5)
-    assert msg.n_items == 49  # older ones were dropped by policy
+    taken = burst_then_take(pub, sub, 50)
+    assert taken[-1] == 49 and len(taken) < 50  # the last one came; older ones were dropped
     assert sub.recv(timeout=0.3) is None
     assert sub.gaps == 0  # drops on a latest topic are not gaps
+    sub.close()
+    pub.close()
+
+
+def burst_then_take(pub, sub, n: int) -> list[int]:
+    """Send ``n`` messages at once on a latest topic, let them go through, then take until the
+    last one comes (or 5 s pass): the ``n_items`` taken, in order."""
+    for i in range(n):
+        pub.send("pass_complete", {"pass_id": "x", "n_items": i, "what": "live"})
+    time.sleep(0.2)  # the burst reaches the subscriber's one-message queue meanwhile
+    taken: list[int] = []
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and (not taken or taken[-1] != n - 1):
+        msg = sub.recv(timeout=0.5)
+        if msg is not None:
+            taken.append(msg.n_items)
+    assert taken == sorted(set(taken)), f"taken out of order or twice: {taken}"
+    return taken
+
+
+def test_latest_sends_its_last_message_again_and_it_is_taken_once(run_dir):
+    """ZeroMQ's CONFLATE queue can hold a message written while its reader looks at it until
+    the next write (libzmq's dbuffer_t), so the publisher sends its last message again when
+    the topic is idle; a raw SUB socket sees every copy, the subscriber hands it over once."""
+    from nodes.runtime.transport import REPEAT_AFTER_S
+
+    pub = Publisher(run_dir, "again", "latest", node="cam")
+    sub = Subscriber(run_dir, "again")
+    raw = zmq.Context.instance().socket(zmq.SUB)
+    raw.setsockopt(zmq.SUBSCRIBE, b"")
+    raw.connect(pub.endpoint)
+    assert wait_for(lambda: pub.n_subscribers == 2, 5)
+    probe = 0
+    while not (raw.poll(20) and sub.recv(timeout=0.02) is not None):  # both subscribed
+        probe += 1
+        assert probe < 500, "the subscriptions never reached the publisher"
+        pub.send("pass_complete", {"pass_id": "probe", "n_items": probe, "what": ""})
+    time.sleep(sum(REPEAT_AFTER_S) + 0.3)  # the probes' repeats are over
+    while raw.poll(0):
+        raw.recv()
+    t0 = time.monotonic()
+    pub.send("pass_complete", {"pass_id": "x", "n_items": 7, "what": "last"})
+    copies, times = [], []
+    deadline = t0 + sum(REPEAT_AFTER_S) + 5
+    while len(copies) <= len(REPEAT_AFTER_S) and raw.poll(
+        max(1, int((deadline - time.monotonic()) * 1000))
+    ):
+        copies.append(raw.recv())
+        times.append(time.monotonic() - t0)
+    assert not raw.poll(500), "more copies than REPEAT_AFTER_S says"
+    assert len(copies) == 1 + len(REPEAT_AFTER_S) and len(set(copies)) == 1, times
+    assert times[1] >= REPEAT_AFTER_S[0] and times[2] >= sum(REPEAT_AFTER_S), times
+    msg = sub.recv(timeout=1)
+    assert msg.n_items == 7 and msg.what == "last"
+    assert sub.recv(timeout=0.5) is None  # its copies were already in; none is handed over
+    raw.close(0)
     sub.close()
     pub.close()
 
@@ -88,17 +141,8 @@ def test_work_is_load_balanced_and_lossless(run_dir, tmp_path):
         for i in range(2)
     ]
     pub = Publisher(run_dir, "jobs", "work", node="sched")
-    wait_for(
-        lambda: all(
-            read_log(run_dir / "nodes" / f"w.{i}.json") is not None or True for i in range(2)
-        ),
-        1,
-    )
-    # both replicas connected before the jobs go out
-    from nodes.runtime import registry
-
-    assert wait_for(lambda: len(registry.subscribers(run_dir, "jobs")) == 2, 30)
-    time.sleep(0.5)
+    # both replicas have asked for work before the jobs go out
+    assert wait_for(lambda: pub.free_replicas() == 2, 30)
     for i in range(40):
         pub.send("pass_complete", {"pass_id": "p", "n_items": i, "what": "job"})
     got = wait_for(
@@ -246,12 +290,15 @@ def test_node_on_another_host_subscribes_by_endpoint_with_curve(run_dir, tmp_pat
     """A node started by hand elsewhere: its own run dir (it cannot see this one's registry),
     ``--input PORT=TOPIC@ENDPOINT`` and ``--server-key``; ``regolab echo --endpoint`` alike."""
     keys = tmp_path / "keys"
-    make_keys(keys)
+    while True:  # a key that begins with '-' (one in 85), which argparse took for an option
+        make_keys(keys, force=True)
+        server_key = zmq.auth.load_certificate(str(keys / "server.key"))[0].decode()
+        if server_key.startswith("-"):
+            break
     pub = Publisher(run_dir, "sec", "lossless", node="p", bind="tcp://0.0.0.0:*", keys=keys)
     port = pub.endpoint.rsplit(":", 1)[1]
     remote_dir = tmp_path / "remote"
     log = tmp_path / "remote.log"
-    server_key = zmq.auth.load_certificate(str(keys / "server.key"))[0].decode()
     lst = node(
         "rl_listener",
         "--name",
@@ -299,7 +346,7 @@ def test_node_on_another_host_subscribes_by_endpoint_with_curve(run_dir, tmp_pat
         stderr=subprocess.PIPE,
         text=True,
     )
-    assert pub.wait_for_subscribers(1, timeout=30)
+    assert pub.wait_for_subscribers(1, timeout=30), echo.communicate(timeout=30)
     pub.send("pass_complete", {"pass_id": "s", "n_items": 7, "what": "far"})
     out, err = echo.communicate(timeout=30)
     assert echo.returncode == 0 and '"n_items": 7' in out, err
@@ -342,10 +389,8 @@ def test_subscriber_learns_the_policy_from_a_later_publisher(run_dir):
     sub.refresh()
     assert sub.policy == "latest" and sub.replaced
     assert wait_for(lambda: pub.n_subscribers == 1, 5)
-    for i in range(5):
-        pub.send("pass_complete", {"pass_id": "x", "n_items": i, "what": "live"})
-    time.sleep(0.2)
-    assert sub.recv(timeout=5).n_items == 4
+    taken = burst_then_take(pub, sub, 5)
+    assert taken[-1] == 4 and len(taken) < 5  # conflated: a latest socket now
     sub.close()
     pub.close()
 
