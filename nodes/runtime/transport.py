@@ -638,6 +638,7 @@ class LatestPublisher(Publisher):
         self._last: list | None = None  # the last message sent, packed, until it is repeated
         self._repeats = 0  # how many of REPEAT_AFTER_S are done for it
         self.repeat_at: float | None = None  # monotonic time of its next repeat
+        _repeater().add(self)
         return sock
 
     def _close_socket(self, sock: zmq.Socket) -> None:
@@ -664,8 +665,10 @@ class LatestPublisher(Publisher):
             self.socket.send_multipart(packed, copy=False)  # a PUB socket never blocks
             self._last, self._repeats = packed, 0
             self._schedule()
+            at = self.repeat_at
         self._sent(packed)
-        _repeater().due(self)
+        if at is not None:
+            _repeater().due(at)
 
     def repeat(self, now: float) -> None:
         """Send the last message again if it is due (the repeater's thread calls this).
@@ -719,12 +722,14 @@ class _Repeater:
             self._cond.notify()
         self._thread.join(1.0)
 
-    def due(self, pub: LatestPublisher) -> None:
-        """``pub`` has a repeat due (``pub.repeat_at``): the thread is awake by then."""
-        at = pub.repeat_at
+    def add(self, pub: LatestPublisher) -> None:
         with self._cond:
             self._pubs.add(pub)
-            if at is not None and (self._wake_at is None or at < self._wake_at):
+
+    def due(self, at: float) -> None:
+        """A publisher has a repeat due at ``at`` (monotonic): the thread is awake by then."""
+        with self._cond:
+            if self._wake_at is None or at < self._wake_at:
                 self._cond.notify()
 
     def _run(self) -> None:
