@@ -42,8 +42,13 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	.venv/bin/regolab launch launch/pel_scan.toml $(ARGS)
 
+# two workers (tests/conftest.py: the chain's runs one after another on one of them, the
+# rest on both); TEST_WORKERS=0 runs it in this process alone
+TEST_WORKERS ?= 2
+XDIST   = $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder)
+
 test: $(STAMP)
-	$(PY) -m pytest -q $(ARGS)
+	$(PY) -m pytest -q $(XDIST) $(ARGS)
 
 # ruff (lint and format) and mypy over the whole tree; config in pyproject.toml
 lint: $(STAMP)
@@ -52,7 +57,7 @@ lint: $(STAMP)
 	.venv/bin/mypy
 
 test-all: $(STAMP)
-	$(PY) -m pytest -q --runslow $(ARGS)
+	$(PY) -m pytest -q $(XDIST) --runslow $(ARGS)
 
 bench: $(STAMP)
 	@for b in tests/bench/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done

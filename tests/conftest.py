@@ -1,6 +1,14 @@
 """Project-wide pytest set-up: ``@pytest.mark.slow`` tests run only with ``--runslow``; the
-whole-chain tests (``tests/e2e``, ``tests/hosts``) run after the others; the simulation's
-cache (``$REGOLAB_SIM_CACHE``: terrains, lunar sites) is one folder for the session."""
+whole-chain tests (``tests/e2e``, ``tests/hosts``) run after the tests that compile their
+kernels; the simulation's cache (``$REGOLAB_SIM_CACHE``: terrains, lunar sites) is one folder
+for the session.
+
+``make test`` runs two pytest-xdist workers (``-n 2 --dist loadgroup
+--no-loadscope-reorder``): the whole-chain tests are one group, run in this order by one
+worker while the other takes the rest one test at a time; tests that share something of the
+machine are a group of their own (``xdist_group``, in their module); each worker has its own
+folder of run directories (``$XDG_RUNTIME_DIR``), so a command that finds "the newest live
+run" finds its own worker's."""
 
 import os
 import shutil
@@ -14,6 +22,8 @@ import pytest
 # the run's timeouts count; the unit tests before them compile each kernel once, into the
 # cache (cache=True) the chain's processes then load.
 CHAIN_TESTS = ("e2e", "hosts")
+# the unit tests of the packages whose numba kernels the chain's processes load
+COMPILE_FIRST = ("sim", "stereo", "fusion", "lander_camera", "orientation")
 TESTS = Path(__file__).resolve().parent
 
 
@@ -33,6 +43,10 @@ def pytest_configure(config):
     if "REGOLAB_SIM_CACHE" not in os.environ:
         config._regolab_sim_cache = tempfile.mkdtemp(prefix="regolab-sim-cache-")
         os.environ["REGOLAB_SIM_CACHE"] = config._regolab_sim_cache
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if worker:
+        config._regolab_runtime_dir = tempfile.mkdtemp(prefix=f"regolab-{worker}-")
+        os.environ["XDG_RUNTIME_DIR"] = config._regolab_runtime_dir
 
 
 def pytest_unconfigure(config):
@@ -40,18 +54,30 @@ def pytest_unconfigure(config):
     if cache:
         shutil.rmtree(cache, ignore_errors=True)
         del os.environ["REGOLAB_SIM_CACHE"]
+    runtime = getattr(config, "_regolab_runtime_dir", None)
+    if runtime:
+        shutil.rmtree(runtime, ignore_errors=True)
 
 
-def _runs_the_chain(item) -> bool:
+def _folder(item) -> str:
     try:
-        rel = Path(str(item.path)).resolve().relative_to(TESTS)
+        return Path(str(item.path)).resolve().relative_to(TESTS).parts[0]
     except ValueError:
-        return False
-    return rel.parts[0] in CHAIN_TESTS
+        return ""
+
+
+def _turn(item) -> int:
+    """0: compiles the chain's kernels, 1: the chain, 2: the rest."""
+    folder = _folder(item)
+    return 0 if folder in COMPILE_FIRST else 1 if folder in CHAIN_TESTS else 2
 
 
 def pytest_collection_modifyitems(config, items):
-    items.sort(key=_runs_the_chain)  # stable: each group keeps its own order
+    items.sort(key=_turn)  # stable: each folder keeps its own order
+    for item in items:
+        if _folder(item) in CHAIN_TESTS:
+            # a dozen processes each, and runs that share one out folder between modules
+            item.add_marker(pytest.mark.xdist_group("chain"))
     if config.getoption("--runslow"):
         return
     skip = pytest.mark.skip(reason="slow: run with --runslow")

@@ -23,6 +23,9 @@ _REASON = fg.unavailable_reason()
 needs_fakes = pytest.mark.skipif(
     bool(_REASON), reason=f"no fake GigE Vision cameras here: {_REASON}"
 )
+# one pytest worker at a time: a free camera address is the first one nobody binds yet, so
+# two workers looking at once would both take it
+pytestmark = pytest.mark.xdist_group("fake_gige")
 
 
 class Fakes:
