@@ -42,9 +42,9 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	.venv/bin/regolab launch launch/pel_scan.toml $(ARGS)
 
-# two workers (tests/conftest.py: the chain's runs one after another on one of them, the
-# rest on both); TEST_WORKERS=0 runs it in this process alone
-TEST_WORKERS ?= 2
+# two workers where there are two cores (tests/conftest.py: the chain's runs one after
+# another on one of them, the rest on both); TEST_WORKERS=0 runs it in this process alone
+TEST_WORKERS ?= $(shell [ "$$(nproc 2>/dev/null || echo 1)" -ge 2 ] && echo 2 || echo 0)
 XDIST   = $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder)
 
 test: $(STAMP)
