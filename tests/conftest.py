@@ -5,7 +5,8 @@ for the session.
 
 ``make test`` runs two pytest-xdist workers (``-n 2 --dist loadgroup
 --no-loadscope-reorder``): the whole-chain tests are one group, run in this order by one
-worker while the other takes the rest one test at a time; tests that share something of the
+worker, and so is each folder of the tests that compile their kernels (``COMPILE_FIRST``);
+every other test goes to whichever worker is free, but tests that share something of the
 machine are a group of their own (``xdist_group``, in their module); each worker has its own
 folder of run directories (``$XDG_RUNTIME_DIR``), so a command that finds "the newest live
 run" finds its own worker's."""
@@ -22,8 +23,10 @@ import pytest
 # the run's timeouts count; the unit tests before them compile each kernel once, into the
 # cache (cache=True) the chain's processes then load.
 CHAIN_TESTS = ("e2e", "hosts")
-# the unit tests of the packages whose numba kernels the chain's processes load
-COMPILE_FIRST = ("sim", "stereo", "fusion", "lander_camera", "orientation")
+# the unit tests of the packages whose numba kernels the chain's processes load, the longest
+# to compile first; each folder is one worker's (two workers running one folder's tests
+# would each compile the same kernels, both before the cache has them)
+COMPILE_FIRST = ("lander_camera", "stereo", "fusion", "orientation", "sim")
 TESTS = Path(__file__).resolve().parent
 
 
@@ -66,18 +69,23 @@ def _folder(item) -> str:
         return ""
 
 
-def _turn(item) -> int:
-    """0: compiles the chain's kernels, 1: the chain, 2: the rest."""
+def _turn(item) -> tuple[int, int]:
+    """(0, k): compiles the chain's kernels, (1, 0): the chain, (2, 0): the rest."""
     folder = _folder(item)
-    return 0 if folder in COMPILE_FIRST else 1 if folder in CHAIN_TESTS else 2
+    if folder in COMPILE_FIRST:
+        return 0, COMPILE_FIRST.index(folder)
+    return (1, 0) if folder in CHAIN_TESTS else (2, 0)
 
 
 def pytest_collection_modifyitems(config, items):
     items.sort(key=_turn)  # stable: each folder keeps its own order
     for item in items:
-        if _folder(item) in CHAIN_TESTS:
+        folder = _folder(item)
+        if folder in CHAIN_TESTS:
             # a dozen processes each, and runs that share one out folder between modules
             item.add_marker(pytest.mark.xdist_group("chain"))
+        elif folder in COMPILE_FIRST:
+            item.add_marker(pytest.mark.xdist_group(f"compile-{folder}"))
     if config.getoption("--runslow"):
         return
     skip = pytest.mark.skip(reason="slow: run with --runslow")

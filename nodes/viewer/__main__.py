@@ -8,15 +8,21 @@ and shrunk at once (its shared memory goes back to the sender); images, grids an
 wait in a latest-only slot per viewer channel (per child frame on ``/tf``) and the slots go
 out every ``period_s``, so a burst costs one image per channel; the JSON of events goes out
 as it comes. A slow WebSocket client loses its oldest messages in the server's backlog
-(``backlog``), never the chain's. ``${run_dir}/viewer/<name>.json`` gives the address
-(``{"host", "port", "url"}``), with ``port = 0`` the one the system chose.
+(``backlog``), never the chain's. A client that subscribes to a channel of images, grids or
+transforms gets its last message at the next tick (``Latched``): what came before it
+connected (the DEM of a pass, the last station's images, the frame tree), and the first
+message of a new channel, which goes out before anyone can have subscribed to it.
+``${run_dir}/viewer/<name>.json`` gives the address (``{"host", "port", "url"}``), with
+``port = 0`` the one the system chose.
 """
 
 from __future__ import annotations
 
 import sys
+import threading
 import time
 from pathlib import Path
+from typing import Any
 
 from nodes.runtime.params import Param
 
@@ -52,20 +58,66 @@ class LatestSlots:
         return out
 
 
+class Latched:
+    """The last view sent on each latest-only viewer channel (per key: on ``/tf`` the child
+    frames), sent again when a client subscribes to the channel. ``on_subscribe`` runs on the
+    server's thread and only marks the channel; ``due`` (the node's loop) gives, per marked
+    channel, what to send again. The clients subscribed before get that message twice: a
+    viewer shows the newest of a channel, and the copy has the same log time. The transforms
+    of ``/tf`` go out as one message (protobuf appends a repeated field's elements when
+    messages are concatenated), so a frame tree of hundreds of poses costs one backlog slot."""
+
+    def __init__(self):
+        self._last: dict[int, tuple[Any, dict]] = {}  # channel id -> (channel, key -> (view, ns))
+        self._due: set[int] = set()
+        self._lock = threading.Lock()
+
+    def sent(self, channel, v, ns: int) -> None:
+        with self._lock:
+            self._last.setdefault(channel.id(), (channel, {}))[1][v.key] = (v, ns)
+
+    def on_subscribe(self, client, channel) -> None:
+        with self._lock:
+            self._due.add(channel.id)
+
+    def due(self) -> list[tuple[Any, bytes, int]]:
+        """(channel, data, log time ns) to send again, for the channels subscribed to since."""
+        with self._lock:
+            if not self._due:
+                return []
+            due, self._due = self._due, set()
+            last = [(ch, list(vs.values())) for i, (ch, vs) in self._last.items() if i in due]
+        out = []
+        for ch, vs in last:
+            if len(vs) > 1 and vs[0][0].schema == "foxglove.FrameTransforms":
+                out.append((ch, b"".join(v.data for v, _ in vs), max(ns for _, ns in vs)))
+            else:
+                out.extend((ch, v.data, ns) for v, ns in vs)
+        return out
+
+
 def main(argv=None) -> int:
     import foxglove
+    from foxglove.websocket import ServerListener
 
     from nodes.runtime import Node, registry
     from nodes.viewer.views import JSON, schema_data, views
 
     node = Node("viewer", PARAMS, argv)
     p = node.params
+    latched = Latched()
+
+    class Listener(ServerListener):
+        def on_subscribe(self, client, channel) -> None:
+            latched.on_subscribe(client, channel)
+
     try:
         server = foxglove.start_server(
             name=f"regolab {node.name}",
             host=p["host"],
             port=p["port"],
             message_backlog_size=max(1, p["backlog"]),
+            server_listener=Listener(),
         )
     except Exception as e:  # the port is taken, the address is not this host's
         node.log.error("cannot serve the viewer on %s:%s: %s", p["host"], p["port"], e)
@@ -77,7 +129,7 @@ def main(argv=None) -> int:
     rig, slots = None, LatestSlots()
     sent = 0
 
-    def send(v, ns):
+    def send(v, ns, latch=False):
         nonlocal sent
         ch = channels.get((v.topic, v.schema))
         if ch is None:
@@ -89,14 +141,18 @@ def main(argv=None) -> int:
             )
         ch.log(v.data, log_time=ns)
         sent += 1
+        if latch:
+            latched.sent(ch, v, ns)
 
     node.timer("publish", p["period_s"])
     node.ready()
     try:
         for ev in node.events():
             if ev.kind == "timer":
+                for ch, data, ns in latched.due():
+                    ch.log(data, log_time=ns)
                 for v, ns in slots.take():
-                    send(v, ns)
+                    send(v, ns, latch=True)
                 continue
             if ev.kind != "input":
                 continue

@@ -7,6 +7,7 @@ from __future__ import annotations
 import base64
 import json
 import struct
+import threading
 import time
 
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
@@ -41,6 +42,8 @@ class FoxgloveClient:
         ).__enter__()
         self.channels: dict[int, dict] = {}
         self.server_info: dict | None = None
+        self.closed: str | None = None  # why the connection ended, when it did
+        self.log_times: dict[str, list[int]] = {}  # per topic, the messages' log times (ns)
 
     def collect(self, topics: list[str], until, timeout: float) -> dict[str, list]:
         subs: dict[int, tuple[str, type[Message] | None]] = {}
@@ -51,7 +54,8 @@ class FoxgloveClient:
                 raw = self.ws.recv(timeout=min(1.0, max(0.01, deadline - time.monotonic())))
             except TimeoutError:
                 continue
-            except ConnectionClosed:  # the run ended: what came is what there is
+            except ConnectionClosed as e:  # the run ended: what came is what there is
+                self.closed = repr(e)
                 break
             if isinstance(raw, str):
                 d = json.loads(raw)
@@ -75,17 +79,19 @@ class FoxgloveClient:
                 continue
             if raw[0] != MESSAGE_DATA:
                 continue
-            sid, _ = struct.unpack_from("<IQ", raw, 1)
+            sid, log_ns = struct.unpack_from("<IQ", raw, 1)
             topic, dec = subs[sid]
+            self.log_times.setdefault(topic, []).append(log_ns)
             payload = raw[13:]
             got[topic].append(json.loads(payload) if dec is None else dec.FromString(payload))
         return got
 
-    def subscribe_all(self, timeout: float = 10.0) -> int:
-        """Subscribe to every channel advertised within ``timeout`` s and read no further (a
-        client that stalls); returns how many."""
+    def subscribe_all(self, stop: threading.Event, timeout: float = 300.0) -> int:
+        """Subscribe to every channel advertised until ``stop`` is set (or ``timeout`` s),
+        reading and dropping what comes meanwhile, then read no further: a client that stalls
+        from then on. Returns how many channels."""
         deadline, n = time.monotonic() + timeout, 0
-        while time.monotonic() < deadline:
+        while not stop.is_set() and time.monotonic() < deadline:
             try:
                 raw = self.ws.recv(timeout=0.2)
             except TimeoutError:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import threading
 import time
 
 import numpy as np
@@ -23,10 +24,8 @@ from ..e2e.runs import REGOLAB, ROOT, Run, free_port
 from .foxglove_client import FoxgloveClient
 
 MAX_PX = 200
-# the module's acquisition runs in the first test's set-up. Slow (make test-all): the live
-# clients' timing against the scan's end is not yet robust (a clean-clone CI rehearsal saw the
-# server cut the stalled client off, and a rerun a connection refused)
-pytestmark = [pytest.mark.timeout(600), pytest.mark.slow]
+# the module's acquisition runs in the first test's set-up
+pytestmark = pytest.mark.timeout(600)
 
 
 @pytest.fixture(scope="module")
@@ -49,8 +48,15 @@ def acquired(tmp_path_factory):
             time.sleep(0.1)
         info = registry.read_json(where)
         assert info, "the viewer wrote no address; last lines:\n" + run.tail()
-        cli = FoxgloveClient(info["url"])
-        stalled = None
+        # two clients from the start: one reads everything until it has what it checks, the
+        # other subscribes to every channel as it is advertised and, once the first is done,
+        # reads nothing more while the run goes on (the viewer drops for it, the chain goes on)
+        cli, stalled = FoxgloveClient(info["url"]), FoxgloveClient(info["url"])
+        done, n_stalled = threading.Event(), []
+        th = threading.Thread(
+            target=lambda: n_stalled.append(stalled.subscribe_all(done)), daemon=True
+        )
+        th.start()
         try:
             live = cli.collect(
                 [
@@ -67,16 +73,26 @@ def acquired(tmp_path_factory):
                 ),
                 timeout=120,
             )
-            # connected and subscribed to everything mid-scan, then never read again: the viewer
-            # drops for it, the chain goes on (connected earlier, unread, the server may cut it
-            # off before it subscribes)
-            stalled = FoxgloveClient(info["url"])
-            live["stalled channels"] = stalled.subscribe_all(timeout=5)
         finally:
+            done.set()
+            th.join(10)
             cli.close()
+        live["stalled channels"] = n_stalled[0] if n_stalled else 0
+        live["closed"] = cli.closed
+        # a client that connects mid-scan gets the last image and the frame tree at once
+        late_ns = time.time_ns()
+        late = FoxgloveClient(info["url"])
+        try:
+            got = late.collect(
+                ["/camera/cam0/gray", "/tf"],
+                until=lambda g: g["/camera/cam0/gray"] and g["/tf"],
+                timeout=30,
+            )
+            live["late"] = {"connected_ns": late_ns, "got": got, "log_ns": late.log_times}
+        finally:
+            late.close()
         rc = run.wait(300)
-        if stalled is not None:
-            stalled.close()
+        stalled.close()
     finally:
         run.kill()
     return out, run, rc, live, info
@@ -88,7 +104,13 @@ def test_a_websocket_client_decodes_frames_and_the_beam_while_the_scan_runs(acqu
     assert info["host"] == "127.0.0.1"
     assert live["stalled channels"] >= 4  # a stalled client on every channel: the run still ended 0
     imgs = live["/camera/cam0/gray"]
-    assert len(imgs) >= 2, {k: len(v) for k, v in live.items()}
+    assert len(imgs) >= 2, {k: len(v) if isinstance(v, list) else v for k, v in live.items()}
+    late = live["late"]
+    # the late client's first image was sent before it connected: the viewer's last one again
+    assert late["got"]["/camera/cam0/gray"], late
+    assert late["log_ns"]["/camera/cam0/gray"][0] < late["connected_ns"], late["log_ns"]
+    late_tf = {t.child_frame_id for ft in late["got"]["/tf"] for t in ft.transforms}
+    assert {"beam", "cam0", "cam1"} <= late_tf, late_tf
     rig = load_calibration(out / "setup" / "calibration.json")
     half = rig.camera("cam0").half()
     for img in imgs:
