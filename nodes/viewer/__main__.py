@@ -60,16 +60,21 @@ class LatestSlots:
 
 class Latched:
     """The last view sent on each latest-only viewer channel (per key: on ``/tf`` the child
-    frames), sent again when a client subscribes to the channel. ``on_subscribe`` runs on the
-    server's thread and only marks the channel; ``due`` (the node's loop) gives, per marked
-    channel, what to send again. The clients subscribed before get that message twice: a
-    viewer shows the newest of a channel, and the copy has the same log time. The transforms
+    frames), sent again ``AGAIN_AFTER_S`` after a client subscribes to the channel.
+    ``on_subscribe`` runs on the server's thread and only marks the channel; ``due`` (the
+    node's loop) gives what to send again. Not at once, and twice: foxglove-sdk has called
+    ``on_subscribe`` before joining the client to the channel (its PR #533 says so), so a
+    message logged from the callback, or too soon after it, could miss that client. The
+    clients subscribed before get the message again: a viewer shows the newest of a channel,
+    and the copy has the same log time. The transforms
     of ``/tf`` go out as one message (protobuf appends a repeated field's elements when
     messages are concatenated), so a frame tree of hundreds of poses costs one backlog slot."""
 
+    AGAIN_AFTER_S = (0.2, 1.0)
+
     def __init__(self):
         self._last: dict[int, tuple[Any, dict]] = {}  # channel id -> (channel, key -> (view, ns))
-        self._due: set[int] = set()
+        self._due: list[tuple[float, int]] = []  # (monotonic s, channel id)
         self._lock = threading.Lock()
 
     def sent(self, channel, v, ns: int) -> None:
@@ -77,15 +82,17 @@ class Latched:
             self._last.setdefault(channel.id(), (channel, {}))[1][v.key] = (v, ns)
 
     def on_subscribe(self, client, channel) -> None:
+        now = time.monotonic()
         with self._lock:
-            self._due.add(channel.id)
+            self._due.extend((now + s, channel.id) for s in self.AGAIN_AFTER_S)
 
-    def due(self) -> list[tuple[Any, bytes, int]]:
-        """(channel, data, log time ns) to send again, for the channels subscribed to since."""
+    def due(self, now: float) -> list[tuple[Any, bytes, int]]:
+        """(channel, data, log time ns) to send again at monotonic time ``now``."""
         with self._lock:
-            if not self._due:
+            if not any(at <= now for at, _ in self._due):
                 return []
-            due, self._due = self._due, set()
+            due = {i for at, i in self._due if at <= now}
+            self._due = [(at, i) for at, i in self._due if at > now]
             last = [(ch, list(vs.values())) for i, (ch, vs) in self._last.items() if i in due]
         out = []
         for ch, vs in last:
@@ -149,7 +156,7 @@ def main(argv=None) -> int:
     try:
         for ev in node.events():
             if ev.kind == "timer":
-                for ch, data, ns in latched.due():
+                for ch, data, ns in latched.due(time.monotonic()):
                     ch.log(data, log_time=ns)
                 for v, ns in slots.take():
                     send(v, ns, latch=True)
