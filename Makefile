@@ -42,9 +42,10 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	.venv/bin/regolab launch launch/pel_scan.toml $(ARGS)
 
-# two workers where there are two cores (tests/conftest.py: the chain's runs one after
-# another on one of them, the rest on both); TEST_WORKERS=0 runs it in this process alone
-TEST_WORKERS ?= $(shell [ "$$(nproc 2>/dev/null || echo 1)" -ge 2 ] && echo 2 || echo 0)
+# TEST_WORKERS=2: two pytest-xdist workers (tests/conftest.py: the chain's runs one after
+# another on one of them, the rest on both), 0.54-0.67x the time; not the default, since a
+# machine loaded by others as well made two real-time tests miss their timing (README, Tests)
+TEST_WORKERS ?= 0
 XDIST   = $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder)
 
 test: $(STAMP)

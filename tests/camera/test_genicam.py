@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from nodes.camera.aravis import CameraError, CameraLost, GigeSettings, frame_id_newer, pixel_layout
+from nodes.lib.cameras import CameraTimeout
 from nodes.lib.debayer import half_gray8
 from sim import fake_gige as fg
 
@@ -26,6 +27,17 @@ needs_fakes = pytest.mark.skipif(
 # one pytest worker at a time: a free camera address is the first one nobody binds yet, so
 # two workers looking at once would both take it
 pytestmark = pytest.mark.xdist_group("fake_gige")
+
+
+def capture_whole(b, names, station, tries=3):
+    """``b.capture_all`` again while it fails only with timeouts, as the camera node does: on
+    a loaded machine the fake camera's UDP packets can be lost, and an incomplete frame is a
+    timeout (the stream cannot resend)."""
+    for _ in range(tries):
+        shots, errors = b.capture_all(names, station)
+        if not errors or not all(isinstance(e, CameraTimeout) for e in errors.values()):
+            break
+    return shots, errors
 
 
 class Fakes:
@@ -89,7 +101,7 @@ def test_cameras_are_opened_by_serial_and_missing_or_extra_ones_named(fakes, cap
     caplog.set_level(logging.WARNING, logger="test")
     b = backend({"cam0": f"{RL}B", "cam1": f"{RL}A"})
     try:
-        shots, errors = b.capture_all(["cam0", "cam1"], 0)
+        shots, errors = capture_whole(b, ["cam0", "cam1"], 0)
         assert not errors
         assert shots["cam0"]["serial"] == f"{RL}B" and shots["cam1"]["serial"] == f"{RL}A"
         assert f"{RL}C" in caplog.text and "not in the calibration" in caplog.text
@@ -108,7 +120,7 @@ def test_each_frame_is_the_one_of_its_trigger_with_settings_read_back(fakes):
     try:
         ids = []
         for st in range(3):
-            shots, errors = b.capture_all(["cam0"], st)
+            shots, errors = capture_whole(b, ["cam0"], st)
             s = shots["cam0"]
             assert not errors and s["exposure_us"] == 20000.0 and s["gain"] == 1.0
             assert s["pixel_format"] == "Mono8" and s["bayer_pattern"] == ""
@@ -138,7 +150,7 @@ def test_bayer_pattern_from_pixel_format_and_mono16(fakes):
     for pf, pattern, dtype in (("BayerGB8", "GBRG", np.uint8), ("Mono16", "", np.uint16)):
         b = backend({"cam0": f"{RL}P"}, pixel_format=pf)
         try:
-            shots, errors = b.capture_all(["cam0"], 0)
+            shots, errors = capture_whole(b, ["cam0"], 0)
             s = shots["cam0"]
             assert not errors and s["pixel_format"] == pf and s["bayer_pattern"] == pattern
             assert s["bayer"].dtype == dtype and s["bayer"].shape == (480, 640)
@@ -162,7 +174,7 @@ def test_frames_across_the_16_bit_frame_id_wrap_and_trigger_sources(fakes):
     try:
         ids = []
         for st in range(150):
-            shots, errors = b.capture_all(["cam0"], st)
+            shots, errors = capture_whole(b, ["cam0"], st)
             assert not errors, errors
             ids.append(shots["cam0"]["device_frame_id"])
             np.testing.assert_array_equal(shots["cam0"]["bayer"], fg.ramp_mono8(64, 48, ids[-1]))
