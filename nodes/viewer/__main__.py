@@ -9,7 +9,7 @@ wait in a latest-only slot per viewer channel (per child frame on ``/tf``) and t
 out every ``period_s``, so a burst costs one image per channel; the JSON of events goes out
 as it comes. A slow WebSocket client loses its oldest messages in the server's backlog
 (``backlog``), never the chain's. A client that subscribes to a channel of images, grids or
-transforms gets its last message at the next tick (``Latched``): what came before it
+transforms gets its last message 0.2 s and 1 s later (``Latched``): what came before it
 connected (the DEM of a pass, the last station's images, the frame tree), and the first
 message of a new channel, which goes out before anyone can have subscribed to it.
 ``${run_dir}/viewer/<name>.json`` gives the address (``{"host", "port", "url"}``), with
