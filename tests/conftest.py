@@ -7,9 +7,9 @@ for the session.
 --no-loadscope-reorder``; one process is the default): the whole-chain tests are one group,
 run in this order by one worker, and so is each folder of the tests that compile their
 kernels (``COMPILE_FIRST``); every other test goes to whichever worker is free, but tests
-that share something of the machine are a group of their own (``xdist_group``, in their module); each worker has its own
-folder of run directories (``$XDG_RUNTIME_DIR``), so a command that finds "the newest live
-run" finds its own worker's."""
+that share something of the machine are a group of their own (``xdist_group``, in their
+module); each worker has its own folder of run directories (``$XDG_RUNTIME_DIR``), so a
+command that finds "the newest live run" finds its own worker's."""
 
 import os
 import shutil
