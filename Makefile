@@ -42,10 +42,9 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	.venv/bin/regolab launch launch/pel_scan.toml $(ARGS)
 
-# TEST_WORKERS=2: two pytest-xdist workers (tests/conftest.py: the chain's runs one after
-# another on one of them, the rest on both), 0.54-0.67x the time; not the default, since a
-# machine loaded by others as well made two real-time tests miss their timing (README, Tests)
-TEST_WORKERS ?= 0
+# two pytest-xdist workers (tests/conftest.py: the chain's runs and the motion tests one
+# after another on one of them, the rest on both); TEST_WORKERS=0: one process (README, Tests)
+TEST_WORKERS ?= $(if $(filter 1,$(shell nproc)),0,2)
 XDIST   = $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder)
 
 test: $(STAMP)

@@ -3,13 +3,15 @@ whole-chain tests (``tests/e2e``, ``tests/hosts``) run after the tests that comp
 kernels; the simulation's cache (``$REGOLAB_SIM_CACHE``: terrains, lunar sites) is one folder
 for the session.
 
-``make test TEST_WORKERS=2`` runs two pytest-xdist workers (``-n 2 --dist loadgroup
---no-loadscope-reorder``; one process is the default): the whole-chain tests are one group,
-run in this order by one worker, and so is each folder of the tests that compile their
-kernels (``COMPILE_FIRST``); every other test goes to whichever worker is free, but tests
-that share something of the machine are a group of their own (``xdist_group``, in their
-module); each worker has its own folder of run directories (``$XDG_RUNTIME_DIR``), so a
-command that finds "the newest live run" finds its own worker's."""
+``make test`` runs two pytest-xdist workers (``-n 2 --dist loadgroup
+--no-loadscope-reorder``; ``TEST_WORKERS=0``: one process): the whole-chain tests and the
+motion tests are one group, run in this order by one worker, so that a master under test
+never shares the cores with a chain's dozen processes; each folder of the tests that compile
+the chain's kernels is a group too (``COMPILE_FIRST``); every other test goes to whichever
+worker is free, but tests that share something of the machine are a group of their own
+(``xdist_group``, in their module); each worker has its own folder of run directories
+(``$XDG_RUNTIME_DIR``), so a command that finds "the newest live run" finds its own
+worker's."""
 
 import os
 import shutil
@@ -23,6 +25,11 @@ import pytest
 # the run's timeouts count; the unit tests before them compile each kernel once, into the
 # cache (cache=True) the chain's processes then load.
 CHAIN_TESTS = ("e2e", "hosts")
+# A motion test's master runs at the default priority against drives at nice -10
+# (tests/motion/mo_helpers.py), and so do a chain run's drives and master: beside a chain
+# run the master under test was late and a scan test failed, so these run on the chain's
+# worker, before the chain.
+BESIDE_CHAIN = ("motion",)
 # the unit tests of the packages whose numba kernels the chain's processes load, the longest
 # to compile first; each folder is one worker's (two workers running one folder's tests
 # would each compile the same kernels, both before the cache has them)
@@ -70,18 +77,21 @@ def _folder(item) -> str:
 
 
 def _turn(item) -> tuple[int, int]:
-    """(0, k): compiles the chain's kernels, (1, 0): the chain, (2, 0): the rest."""
+    """(0, k): compiles the chain's kernels, (1, 0): the motion tests, (1, 1): the chain,
+    (2, 0): the rest."""
     folder = _folder(item)
     if folder in COMPILE_FIRST:
         return 0, COMPILE_FIRST.index(folder)
-    return (1, 0) if folder in CHAIN_TESTS else (2, 0)
+    if folder in BESIDE_CHAIN:
+        return 1, 0
+    return (1, 1) if folder in CHAIN_TESTS else (2, 0)
 
 
 def pytest_collection_modifyitems(config, items):
     items.sort(key=_turn)  # stable: each folder keeps its own order
     for item in items:
         folder = _folder(item)
-        if folder in CHAIN_TESTS:
+        if folder in CHAIN_TESTS or folder in BESIDE_CHAIN:
             # a dozen processes each, and runs that share one out folder between modules
             item.add_marker(pytest.mark.xdist_group("chain"))
         elif folder in COMPILE_FIRST:
