@@ -1,6 +1,6 @@
 """Project-wide pytest set-up: ``@pytest.mark.slow`` tests run only with ``--runslow``; the
 whole-chain tests (``tests/e2e``, ``tests/hosts``) run after the tests that compile their
-kernels; the simulation's cache (``$REGOLAB_SIM_CACHE``: terrains, lunar sites) is one folder
+kernels, or on two workers beside them (``_turn``); the simulation's cache (``$REGOLAB_SIM_CACHE``: terrains, lunar sites) is one folder
 for the session.
 
 ``make test`` runs two pytest-xdist workers (``-n 2 --dist loadgroup
@@ -30,10 +30,11 @@ CHAIN_TESTS = ("e2e", "hosts")
 # run the master under test was late and a scan test failed, so these run on the chain's
 # worker, before the chain.
 BESIDE_CHAIN = ("motion",)
-# the unit tests of the packages whose numba kernels the chain's processes load, the longest
-# to compile first; each folder is one worker's (two workers running one folder's tests
-# would each compile the same kernels, both before the cache has them)
-COMPILE_FIRST = ("lander_camera", "stereo", "fusion", "orientation", "sim")
+# the unit tests of the packages whose numba kernels the chain's processes load, in the order
+# a run first calls them (the testbed's cameras, the matcher, fusion, the bundle, the lander
+# camera); each folder is one worker's (two workers running one folder's tests would each
+# compile the same kernels, both before the cache has them)
+COMPILE_FIRST = ("sim", "stereo", "fusion", "orientation", "lander_camera")
 TESTS = Path(__file__).resolve().parent
 
 
@@ -77,14 +78,17 @@ def _folder(item) -> str:
 
 
 def _turn(item) -> tuple[int, int]:
-    """(0, k): compiles the chain's kernels, (1, 0): the motion tests, (1, 1): the chain,
-    (2, 0): the rest."""
+    """In one process: (0, k) compiles the chain's kernels, (1, 0) the motion tests, (1, 1)
+    the chain, (2, 0) the rest. On workers the chain's group comes first: the first worker
+    takes it (its motion tests need no kernel), the other one compiles the kernels meanwhile
+    and then runs the rest, so neither waits long for the other at the end."""
     folder = _folder(item)
+    first = -1 if os.environ.get("PYTEST_XDIST_WORKER") else 1
     if folder in COMPILE_FIRST:
         return 0, COMPILE_FIRST.index(folder)
     if folder in BESIDE_CHAIN:
-        return 1, 0
-    return (1, 1) if folder in CHAIN_TESTS else (2, 0)
+        return first, 0
+    return (first, 1) if folder in CHAIN_TESTS else (2, 0)
 
 
 def pytest_collection_modifyitems(config, items):
