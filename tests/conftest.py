@@ -1,7 +1,7 @@
 """Project-wide pytest set-up: ``@pytest.mark.slow`` tests run only with ``--runslow``; the
 whole-chain tests (``tests/e2e``, ``tests/hosts``) run after the tests that compile their
-kernels, or on two workers beside them (``_turn``); the simulation's cache (``$REGOLAB_SIM_CACHE``: terrains, lunar sites) is one folder
-for the session.
+kernels, or on two workers beside them (``_turn``); the simulation's cache
+(``$REGOLAB_SIM_CACHE``: terrains, lunar sites) is one folder for the session.
 
 ``make test`` runs two pytest-xdist workers (``-n 2 --dist loadgroup
 --no-loadscope-reorder``; ``TEST_WORKERS=0``: one process): the whole-chain tests and the
