@@ -26,9 +26,9 @@ import pytest
 # cache (cache=True) the chain's processes then load.
 CHAIN_TESTS = ("e2e", "hosts")
 # A motion test's master runs at the default priority against drives at nice -10
-# (tests/motion/mo_helpers.py), and so do a chain run's drives and master: beside a chain
-# run the master under test was late and a scan test failed, so these run on the chain's
-# worker, before the chain.
+# (tests/motion/mo_helpers.py), while a chain run's drives and master run at nice -10 too:
+# beside a chain run the master under test was late and a scan test failed, so these run
+# on the chain's worker, before the chain.
 BESIDE_CHAIN = ("motion",)
 # the unit tests of the packages whose numba kernels the chain's processes load, in the order
 # a run first calls them (the testbed's cameras, the matcher, fusion, the bundle, the lander

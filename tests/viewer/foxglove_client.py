@@ -44,6 +44,7 @@ class FoxgloveClient:
         self.server_info: dict | None = None
         self.closed: str | None = None  # why the connection ended, when it did
         self.log_times: dict[str, list[int]] = {}  # per topic, the messages' log times (ns)
+        self.status: list[dict] = []  # the server's status messages (a refused subscribe, ...)
 
     def collect(self, topics: list[str], until, timeout: float) -> dict[str, list]:
         subs: dict[int, tuple[str, type[Message] | None]] = {}
@@ -61,6 +62,8 @@ class FoxgloveClient:
                 d = json.loads(raw)
                 if d.get("op") == "serverInfo":
                     self.server_info = d
+                elif d.get("op") == "status":
+                    self.status.append(d)
                 elif d.get("op") == "advertise":
                     new = []
                     for ch in d["channels"]:

@@ -82,6 +82,7 @@ def acquired(tmp_path_factory):
             cli.close()
         live["stalled channels"] = n_stalled[0] if n_stalled else 0
         live["closed"] = cli.closed
+        live["status"] = cli.status
         # a client that connects mid-scan gets the last image and the frame tree at once
         late_ns = time.time_ns()
         late = FoxgloveClient(info["url"])
@@ -110,7 +111,9 @@ def test_a_websocket_client_decodes_frames_and_the_beam_while_the_scan_runs(acqu
     assert info["host"] == "127.0.0.1"
     assert live["stalled channels"] >= 4  # a stalled client on every channel: the run still ended 0
     imgs = live["/camera/cam0/gray"]
-    assert len(imgs) >= 2, {k: len(v) if isinstance(v, list) else v for k, v in live.items()}
+    assert len(imgs) >= 2, {
+        k: len(v) if isinstance(v, list) and k != "status" else v for k, v in live.items()
+    }
     late = live["late"]
     # the late client gets an image sent before it connected: the viewer's last one again
     assert any(t < late["connected_ns"] for t in late["log_ns"].get("/camera/cam0/gray", [])), (
