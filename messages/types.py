@@ -32,20 +32,16 @@ POSE_ARRAYS = {"R": ("float64", 2), "C": ("float64", 1)}
 
 SCHEMAS: dict[str, Schema] = {
     # motion
+    # every axis in one message: on a latest topic a message per axis would leave a slow
+    # subscriber mostly the last axis's. Each of ``axes``: {"axis": str, "position": m,
+    # "velocity": m/s, "statusword": int, "state": str (CiA 402), "target_reached": bool,
+    # "fault": bool, "error_code": int (CiA 301 EMCY), "error_text": str}
     "axis_state": Schema(
-        1,
+        2,
         {
-            "axis": str,
-            "position": NUM,
-            "velocity": NUM,
-            "target": NUM,
-            "statusword": int,
-            "state": str,
-            "target_reached": bool,
-            "fault": bool,
-            "error_code": int,
-            "error_text": str,
-            "skew": NUM,
+            "axes": list,
+            "target": NUM,  # m, the beam's set-point (0 without one)
+            "skew": NUM,  # m, the largest axis position less the smallest (0 before homing)
         },
     ),
     "station_halted": Schema(

@@ -1,7 +1,7 @@
 """``python -m nodes.motion``: the beam's two CiA 402 axes over CANopen (see nodes/README.md).
 
-Outputs: ``axis_state`` (latest, every other tick), ``station_halted`` (lossless),
-``events`` (scan_event, motion_fault). Inputs: ``camera_events`` (scan_event
+Outputs: ``axis_state`` (latest, every other tick, both axes in one), ``station_halted``
+(lossless), ``events`` (scan_event, motion_fault). Inputs: ``camera_events`` (scan_event
 station_captured), ``estop`` (any message quick-stops both axes). Services ``<name>/home``,
 ``<name>/scan`` ({"stations": [...]} or {"plan": path}), ``<name>/stop``, ``<name>/estop``,
 ``<name>/fault_reset``, ``<name>/move_to`` ({"x": m}), ``<name>/status``.
@@ -276,8 +276,7 @@ class MotionNode:
             self.node.stop()
         self.ticks += 1
         if self.ticks % 2 == 0:
-            for fields in self.beam.axis_states():
-                self.state_out.send("axis_state", fields)
+            self.state_out.send("axis_state", self.beam.axis_state())
 
     def on_camera_event(self, msg) -> None:
         if msg.type != "scan_event" or not self.seq:

@@ -311,8 +311,8 @@ class BeamController:
                     out.append(Arrived(target, pos))
         return out + self.watch.take()
 
-    def axis_states(self) -> list[dict]:
-        """Fields of one ``axis_state`` message per axis."""
+    def axis_state(self) -> dict:
+        """Fields of the ``axis_state`` message: every axis in one (``messages.types``)."""
         skew = self.skew_m() if self.homed and len(self.axes) > 1 else 0.0
         out = []
         for ax in self.axes:
@@ -335,17 +335,16 @@ class BeamController:
                     "axis": ax.name,
                     "position": ax.position / self.cpm,
                     "velocity": ax.velocity / self.cpm,
-                    "target": self.target_m if self.target_m is not None else 0.0,
                     "statusword": sw,
                     "state": st,
                     "target_reached": bool(sw & c.SW_TARGET_REACHED),
                     "fault": bool(faulted),
                     "error_code": int(code),
                     "error_text": c.error_text(code) if code else "",
-                    "skew": skew,
                 }
             )
-        return out
+        target = self.target_m if self.target_m is not None else 0.0
+        return {"axes": out, "target": target, "skew": skew}
 
 
 def open_beam(

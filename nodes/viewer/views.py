@@ -12,7 +12,7 @@ Foxglove's WebSocket protocol. Viewer topics, by regolab message:
   rig, ``/camera/<cam>/gray/calibration``, ``.../bayer/calibration``:
   foxglove.CameraCalibration.
 - axis_state: ``/tf`` (and JSON): foxglove.FrameTransforms ``bin`` -> ``beam`` (the beam
-  moving).
+  moving: the mean of its axes' positions).
 - camera_pose: ``/tf``: foxglove.FrameTransforms ``bin`` -> ``<quality>/<station>_<cam>``.
 - dem_update: ``/fusion/dem/<pass_id>``: foxglove.Grid (float32 ``height``, m, in ``bin``).
 - lander_image: ``/lander/image``: foxglove.RawImage mono16; ``/tf``: ``<pose frame>`` ->
@@ -289,11 +289,12 @@ def views(
     if t == "camera_frame":
         return _frame_views(f, a, stamp_ns, rig, max_px, bayer)
     if t == "axis_state":
+        x = float(np.mean([a["position"] for a in f["axes"]])) if f["axes"] else 0.0
         return [
             _at(
                 TF_TOPIC,
                 "foxglove.FrameTransforms",
-                transforms([(BIN, BEAM, np.eye(3), (float(f["position"]), 0.0, 0.0))], stamp_ns),
+                transforms([(BIN, BEAM, np.eye(3), (x, 0.0, 0.0))], stamp_ns),
             ),
             json_view(topic, t, f),
         ]

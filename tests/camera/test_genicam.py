@@ -515,7 +515,9 @@ def test_acquire_genicam_launch_triggers_every_camera_inside_each_halted_window(
             s.header.mono_ns
             for s in states
             if s.header.mono_ns > t0
-            and (abs(s.fields["position"] - x) > 5e-4 or not s.fields["target_reached"])
+            and any(
+                abs(a["position"] - x) > 5e-4 or not a["target_reached"] for a in s.fields["axes"]
+            )
         ]
         t1 = moved[0] if moved else float("inf")  # after the last station it stays
         for t in (f["trigger_ns"], f["device_stamp_ns"]):

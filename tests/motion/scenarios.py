@@ -223,12 +223,11 @@ class Rig:
 
     def moving(self) -> bool:
         """An axis moved between its last two states (not every drive maps its velocity)."""
-        states = self.col.get("motion/axis_state")[-8:]
-        for axis in ("a", "b"):
-            pos = [m.fields["position"] for m in states if m.fields["axis"] == axis][-2:]
-            if len(pos) == 2 and abs(pos[1] - pos[0]) > 0.002:
-                return True
-        return False
+        states = self.col.get("motion/axis_state")[-2:]
+        if len(states) < 2:
+            return False
+        before, now = ({a["axis"]: a["position"] for a in m.fields["axes"]} for m in states)
+        return any(abs(now[k] - before[k]) > 0.002 for k in now.keys() & before.keys())
 
     def wait_moving(self, timeout: float = 30) -> bool:
         return bool(wait_for(self.moving, timeout, 0.005))

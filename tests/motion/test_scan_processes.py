@@ -43,7 +43,9 @@ def test_full_scan_halts_at_every_station_once(rig):
     assert rig.halted() == list(range(len(STATIONS)))
     st = rig.call("status")
     assert st["max_skew"] < 0.0005 and not st["fault"]  # set-points applied at one SYNC
-    assert {m.fields["axis"] for m in rig.col.get("motion/axis_state")} == {"a", "b"}
+    # both axes in every state message: a latest topic's subscriber sees the whole beam
+    states = rig.col.get("motion/axis_state")
+    assert states and all([a["axis"] for a in m.fields["axes"]] == ["a", "b"] for m in states)
 
 
 @pytest.mark.parametrize("name", [n for n in sc.SCENARIOS if n != "fault during homing"])
