@@ -109,10 +109,39 @@ def main(argv=None) -> int:
 
     from nodes.runtime import Node, registry
     from nodes.viewer.views import JSON, schema_data, views
+    from nodes.viewer.views import live_channels as views_live_channels
 
     node = Node("viewer", PARAMS, argv)
     p = node.params
     latched = Latched()
+    channels: dict[tuple[str, str], foxglove.Channel] = {}
+
+    def channel(topic: str, schema: str, encoding: str) -> foxglove.Channel:
+        enc, data = schema_data(schema, encoding)
+        ch = channels[(topic, schema)] = foxglove.Channel(
+            topic,
+            schema=foxglove.Schema(name=schema, encoding=enc, data=data),
+            message_encoding=encoding,
+        )
+        return ch
+
+    rig = None
+    if p["calibration"] and Path(p["calibration"]).is_file():
+        from nodes.lib.calibration import CalibrationError, load_calibration
+
+        try:
+            rig = load_calibration(p["calibration"])
+        except CalibrationError as e:
+            node.log.warning("no camera calibrations: %s", e)
+            p["calibration"] = ""
+    # The rig's channels are made before the server starts, so that every client gets them
+    # when it connects. A channel made while a client is connected can be refused to it:
+    # foxglove-sdk 0.30 advertises a channel to a client before adding it to that client's
+    # map (``ConnectedClient::advertise_channels``, since its PR #523), and a subscribe
+    # handled in between gets "Unknown channel ID" (a status message); a client that
+    # subscribes once to each advertised channel never gets that one.
+    for key in views_live_channels(rig.names if rig is not None else []):
+        channel(*key)
 
     class Listener(ServerListener):
         def on_subscribe(self, client, channel) -> None:
@@ -132,20 +161,12 @@ def main(argv=None) -> int:
     where = {"host": p["host"], "port": server.port, "url": f"ws://{p['host']}:{server.port}"}
     registry.write_json(Path(node.run_dir) / "viewer" / f"{registry.escape(node.name)}.json", where)
     node.log.info("Foxglove WebSocket on %s (open it in Foxglove or Lichtblick)", where["url"])
-    channels: dict[tuple[str, str], foxglove.Channel] = {}
-    rig, slots = None, LatestSlots()
+    slots = LatestSlots()
     sent = 0
 
     def send(v, ns, latch=False):
         nonlocal sent
-        ch = channels.get((v.topic, v.schema))
-        if ch is None:
-            enc, data = schema_data(v.schema, v.encoding)
-            ch = channels[(v.topic, v.schema)] = foxglove.Channel(
-                v.topic,
-                schema=foxglove.Schema(name=v.schema, encoding=enc, data=data),
-                message_encoding=v.encoding,
-            )
+        ch = channels.get((v.topic, v.schema)) or channel(v.topic, v.schema, v.encoding)
         ch.log(v.data, log_time=ns)
         sent += 1
         if latch:

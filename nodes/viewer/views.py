@@ -351,6 +351,17 @@ def mosaic_encoding(pattern: str | None, dtype) -> str:
     return f"bayer_{cell.lower()}8"
 
 
+def live_channels(cameras: list[str]) -> list[tuple[str, str, str]]:
+    """(topic, schema, encoding) of the frame tree and of the live views of ``cameras``' frames
+    (``views`` with ``bayer`` false and a rig): the channels a viewer can make before a client
+    connects."""
+    out = [(TF_TOPIC, "foxglove.FrameTransforms", PROTOBUF)]
+    for cam in cameras:
+        out.append((f"/camera/{cam}/gray", "foxglove.RawImage", PROTOBUF))
+        out.append((f"/camera/{cam}/gray/calibration", "foxglove.CameraCalibration", PROTOBUF))
+    return out
+
+
 def _frame_views(f: dict, a: dict, stamp_ns: int, rig, max_px: int, bayer: bool) -> list[View]:
     cam = f["camera"]
     x = float(f["x_axis"])

@@ -45,6 +45,7 @@ class FoxgloveClient:
         self.closed: str | None = None  # why the connection ended, when it did
         self.log_times: dict[str, list[int]] = {}  # per topic, the messages' log times (ns)
         self.status: list[dict] = []  # the server's status messages (a refused subscribe, ...)
+        self.advertised: list[list[tuple[int, str]]] = []  # (id, topic) of each advertise
 
     def collect(self, topics: list[str], until, timeout: float) -> dict[str, list]:
         subs: dict[int, tuple[str, type[Message] | None]] = {}
@@ -66,6 +67,7 @@ class FoxgloveClient:
                     self.status.append(d)
                 elif d.get("op") == "advertise":
                     new = []
+                    self.advertised.append([(c["id"], c["topic"]) for c in d["channels"]])
                     for ch in d["channels"]:
                         self.channels[ch["id"]] = ch
                         if ch["topic"] in topics:

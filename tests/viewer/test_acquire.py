@@ -31,6 +31,26 @@ MAX_PX = 200
 pytestmark = [pytest.mark.timeout(600), pytest.mark.slow]
 
 
+def late_client(url: str) -> dict:
+    """What a client that connects now gets: the last image (one logged before it
+    connected) and the frame tree."""
+    late_ns = time.time_ns()
+    late = FoxgloveClient(url)
+    try:
+        got = late.collect(
+            ["/camera/cam0/gray", "/tf"],
+            until=lambda g: (
+                {"beam", "cam0", "cam1"}
+                <= {t.child_frame_id for ft in g["/tf"] for t in ft.transforms}
+                and any(t < late_ns for t in late.log_times.get("/camera/cam0/gray", []))
+            ),
+            timeout=30,
+        )
+        return {"connected_ns": late_ns, "got": got, "log_ns": late.log_times}
+    finally:
+        late.close()
+
+
 @pytest.fixture(scope="module")
 def acquired(tmp_path_factory):
     out = tmp_path_factory.mktemp("acq")
@@ -69,7 +89,8 @@ def acquired(tmp_path_factory):
                     "/motion/axis_state/axis_state",
                 ],
                 until=lambda g: (
-                    len(g["/camera/cam0/gray"]) >= 2
+                    # two images of the scan, not one and its latched copy (the same log time)
+                    len(set(cli.log_times.get("/camera/cam0/gray", []))) >= 2
                     and g["/tf"]
                     and g["/camera/cam0/gray/calibration"]
                     and any(t.child_frame_id == "cam0" for ft in g["/tf"] for t in ft.transforms)
@@ -83,21 +104,10 @@ def acquired(tmp_path_factory):
         live["stalled channels"] = n_stalled[0] if n_stalled else 0
         live["closed"] = cli.closed
         live["status"] = cli.status
+        live["log_ns"] = cli.log_times
+        live["advertised"] = cli.advertised
         # a client that connects mid-scan gets the last image and the frame tree at once
-        late_ns = time.time_ns()
-        late = FoxgloveClient(info["url"])
-        try:
-            got = late.collect(
-                ["/camera/cam0/gray", "/tf"],
-                until=lambda g: (
-                    g["/tf"]
-                    and any(t < late_ns for t in late.log_times.get("/camera/cam0/gray", []))
-                ),
-                timeout=30,
-            )
-            live["late"] = {"connected_ns": late_ns, "got": got, "log_ns": late.log_times}
-        finally:
-            late.close()
+        live["late"] = None if cli.closed else late_client(info["url"])
         rc = run.wait(300)
         stalled.close()
     finally:
@@ -111,9 +121,14 @@ def test_a_websocket_client_decodes_frames_and_the_beam_while_the_scan_runs(acqu
     assert info["host"] == "127.0.0.1"
     assert live["stalled channels"] >= 4  # a stalled client on every channel: the run still ended 0
     imgs = live["/camera/cam0/gray"]
-    assert len(imgs) >= 2, {
-        k: len(v) if isinstance(v, list) and k != "status" else v for k, v in live.items()
+    # two images of the scan, not one and its latched copy; else what each channel brought,
+    # and the server's status messages (a subscribe it refused: README, "the live view")
+    shown = {
+        k: len(v) if isinstance(v, list) and k not in ("status", "advertised") else v
+        for k, v in live.items()
+        if k != "log_ns"
     }
+    assert len(set(live["log_ns"].get("/camera/cam0/gray", []))) >= 2, repr(shown)
     late = live["late"]
     # the late client gets an image sent before it connected: the viewer's last one again
     assert any(t < late["connected_ns"] for t in late["log_ns"].get("/camera/cam0/gray", [])), (
