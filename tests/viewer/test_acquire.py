@@ -24,11 +24,8 @@ from ..e2e.runs import REGOLAB, ROOT, Run, free_port
 from .foxglove_client import FoxgloveClient
 
 MAX_PX = 200
-# the module's acquisition runs in the first test's set-up. Slow (make test-all): a clean-clone
-# rehearsal (2026-12-25) found the scan over before the first client had its two images, so
-# the third one's connection was refused; before the viewer's latch, 6 of 15 runs saw one
-# channel deliver nothing to the first client for the whole scan (not explained, README)
-pytestmark = [pytest.mark.timeout(600), pytest.mark.slow]
+# the module's acquisition runs in the first test's set-up
+pytestmark = pytest.mark.timeout(600)
 
 
 def late_client(url: str) -> dict:
