@@ -125,15 +125,19 @@ def main(argv=None) -> int:
         )
         return ch
 
-    rig = None
-    if p["calibration"] and Path(p["calibration"]).is_file():
+    def load_rig():
+        """The rig of ``calibration``, or None (and no further try) when it cannot be read."""
         from nodes.lib.calibration import CalibrationError, load_calibration
 
         try:
-            rig = load_calibration(p["calibration"])
+            return load_calibration(p["calibration"])
         except CalibrationError as e:
             node.log.warning("no camera calibrations: %s", e)
             p["calibration"] = ""
+            return None
+
+    # else at the first camera frame: the calibration may be written after the viewer starts
+    rig = load_rig() if p["calibration"] and Path(p["calibration"]).is_file() else None
     # The rig's channels are made before the server starts, so that every client gets them
     # when it connects. A channel made while a client is connected can be refused to it:
     # foxglove-sdk 0.30 advertises a channel to a client before adding it to that client's
@@ -185,13 +189,7 @@ def main(argv=None) -> int:
             if ev.kind != "input":
                 continue
             if ev.msg.type == "camera_frame" and rig is None and p["calibration"]:
-                from nodes.lib.calibration import CalibrationError, load_calibration
-
-                try:
-                    rig = load_calibration(p["calibration"])
-                except CalibrationError as e:
-                    node.log.warning("no camera calibrations: %s", e)
-                    p["calibration"] = ""
+                rig = load_rig()
             now = time.time_ns()
             try:
                 vs = views(ev.msg, ev.topic, now, rig, max_px=p["max_px"], bayer=False)

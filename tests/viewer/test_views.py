@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from messages.codec import Header, Message
 from nodes.lib.calibration import CameraModel, Rig, project
-from nodes.viewer.views import downscale, scaled_K, schema_data, views
+from nodes.viewer.views import downscale, live_channels, scaled_K, schema_data, views
 
 from .foxglove_client import protobuf_class
 
@@ -84,6 +84,15 @@ def test_frame_views_give_the_frame_tree_images_and_calibrations():
     assert np.allclose(
         np.reshape(got["/camera/cam2/bayer/calibration"].K, (3, 3)), rig.camera("cam2").K
     )
+
+
+def test_the_channels_made_before_any_client_are_those_of_the_live_views_of_a_frame():
+    # the viewer makes these before its server starts (a channel made later can be refused
+    # to a connected client); a live view of a frame on another channel would be made late
+    msg, rig = frame_message(np.random.default_rng(2))
+    live = views(msg, "camera/frames", 1, rig, max_px=200, bayer=False)
+    assert {(v.topic, v.schema, v.encoding) for v in live} == set(live_channels(rig.names))
+    assert live_channels([]) == [("/tf", "foxglove.FrameTransforms", "protobuf")]
 
 
 def test_a_shrunk_image_keeps_its_calibration_true():
