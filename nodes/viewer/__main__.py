@@ -11,7 +11,10 @@ as it comes. A slow WebSocket client loses its oldest messages in the server's b
 (``backlog``), never the chain's. A client that subscribes to a channel of images, grids or
 transforms gets its last message 0.2 s and 1 s later (``Latched``): what came before it
 connected (the DEM of a pass, the last station's images, the frame tree), and the first
-message of a new channel, which goes out before anyone can have subscribed to it.
+message of a new channel, which goes out before anyone can have subscribed to it. The frame
+tree's channel and each camera's image and calibration channels (from the rig, when its
+calibration is there at the start) are made before the server starts: a channel made while
+a client is connected can be refused to it (``main``).
 ``${run_dir}/viewer/<name>.json`` gives the address (``{"host", "port", "url"}``), with
 ``port = 0`` the one the system chose.
 """
