@@ -42,10 +42,9 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	.venv/bin/regolab launch launch/pel_scan.toml $(ARGS)
 
-# TEST_WORKERS=2: two pytest-xdist workers (tests/conftest.py: the chain's runs and the
-# motion tests one after another on one of them, the rest on both), 0.63x the time; not the
-# default: a motion scenario failed in one of four clean-clone runs on two workers (README, Tests)
-TEST_WORKERS ?= 0
+# two pytest-xdist workers (tests/conftest.py: the chain's runs and the motion tests one
+# after another on one of them, the rest on both); TEST_WORKERS=0 runs in one process
+TEST_WORKERS ?= 2
 XDIST   = $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder)
 
 test: $(STAMP)

@@ -3,8 +3,8 @@ whole-chain tests (``tests/e2e``, ``tests/hosts``) run after the tests that comp
 kernels, or on two workers beside them (``_turn``); the simulation's cache
 (``$REGOLAB_SIM_CACHE``: terrains, lunar sites) is one folder for the session.
 
-``make test TEST_WORKERS=2`` runs two pytest-xdist workers (``-n 2 --dist loadgroup
---no-loadscope-reorder``; one process is the default): the whole-chain tests and the
+``make test`` runs two pytest-xdist workers (``-n 2 --dist loadgroup
+--no-loadscope-reorder``; ``TEST_WORKERS=0`` one process): the whole-chain tests and the
 motion tests are one group, run in this order by one worker, so that a master under test
 never shares the cores with a chain's dozen processes; each folder of the tests that compile
 the chain's kernels is a group too (``COMPILE_FIRST``); every other test goes to whichever

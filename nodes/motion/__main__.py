@@ -324,9 +324,12 @@ class MotionNode:
         self.beam.stop(str(msg.fields.get("reason", "") or f"emergency stop ({msg.type})"), "estop")
 
     def srv_fault_reset(self, body):
-        for f in self.beam.watch.take():  # published before they are reset
+        # published before they are reset; one latched after this take interrupts the reset
+        # (between the take and a later count it would be neither published nor interrupting)
+        pending, since = self.beam.watch.take_counted()
+        for f in pending:
             self.on_fault(f)
-        self.beam.fault_reset()
+        self.beam.fault_reset(since)
         self.fault_since = None
         self.event("reset", "", self.seq.next_index if self.seq else -1)
         if self.job == "scan" and self.seq and not self.seq.done:

@@ -175,8 +175,12 @@ class BeamController:
         self.watch.trip(f)
         return f
 
-    def fault_reset(self) -> None:
+    def fault_reset(self, since: int | None = None) -> None:
         """Reset faults on every axis and re-enable; reconfigures a drive that restarted.
+
+        ``since``: the watch's fault count when the caller took the faults it reports before
+        the reset (``FaultWatch.take_counted``); any fault latched after it interrupts the
+        reset. Without it the count is read here.
 
         Raises ``MotionError`` naming the cause when an axis is not answering or a new fault
         comes during the reset (the beam then stays faulted)."""
@@ -187,7 +191,8 @@ class BeamController:
                     f"(no heartbeat for {ax.heartbeat_age():.1f} s)"
                 )
         w = self.watch
-        since = w.count  # a fault latched after this interrupts the reset
+        if since is None:
+            since = w.count
         w.resetting = True
         try:
             end = time.monotonic() + 2.0

@@ -128,6 +128,12 @@ class FaultWatch:
             new, self._new = self._new, []
         return new
 
+    def take_counted(self) -> tuple[list[Fault], int]:
+        """``take()`` and ``count`` read at one moment: a reset that begins from that count
+        is interrupted by exactly the faults not handed out here."""
+        with self._lock:
+            return self.take(), self.count
+
     def latest(self) -> Fault | None:
         """The fault latched last and not yet taken, else the first since the last clear."""
         with self._lock:

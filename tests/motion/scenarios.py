@@ -519,12 +519,22 @@ def during_reset(rig: Rig, out: Outcome) -> None:
     else:
         # it came before the reset began: reported first, then reset with the other
         out.notes.append("reset with the first")
-        if "reset" not in [
-            m.fields["event"]
-            for t, m in rig.col.stamped("motion/events")
-            if t >= ts and m.type == "scan_event"
-        ]:
-            raise ScenarioFailed("a reset succeeded but no reset event followed the second fault")
+
+        def reset_event():
+            return "reset" in [
+                m.fields["event"]
+                for t, m in rig.col.stamped("motion/events")
+                if t >= ts and m.type == "scan_event"
+            ]
+
+        # the reply comes on its own socket and can overtake the event published before it
+        replied = time.monotonic()
+        if not reset_event():
+            if not wait_for(reset_event, 5.0, 0.002):
+                raise ScenarioFailed(
+                    "a reset succeeded but no reset event followed the second fault"
+                )
+            out.notes.append(f"reset event {1000 * (time.monotonic() - replied):.0f} ms after")
     _resume(rig, out, station)
 
 
