@@ -89,6 +89,9 @@ class BeamController:
         )
         self.target_m: float | None = None
         self._t0 = 0.0  # bus time a command was sent
+        # axes seen homing (statusword not "homing completed") since the homing command: in
+        # homing mode a drive shows the last homing's "attained" until the new one begins
+        self._homing_seen: set[str] = set()
 
     # the watchdog owns the phase and the homed flag: it reads them from its own thread
     phase = property(lambda self: self.watch.phase, lambda self, v: setattr(self.watch, "phase", v))
@@ -144,6 +147,7 @@ class BeamController:
         for ax in self.axes:
             ax.set_mode("homing")
         self._t0 = time.time()
+        self._homing_seen = set()
         if not self.watch.advance("idle", "homing", homed=False):
             raise MotionError("cannot home: a fault came while homing was being set up")
         for ax in self.axes:
@@ -277,15 +281,24 @@ class BeamController:
         sws = [ax.sw for ax in self.axes]
         fresh = min(ax.sample_t for ax in self.axes) > self._t0
         if self.phase in ("homing", "ack") and not fresh:
-            # statuswords sampled before the command was applied still show the last
-            # homing's "attained" bits: wait for a SYNC sample taken after it
+            # a statusword sampled before the command was sent answers the one before it
             return out
         if self.phase == "homing":
             if any(sw & c.SW_HOMING_ERROR for sw in sws):
                 self.stop("homing error reported", "homing")
                 return self.watch.take()
             done = c.SW_HOMING_ATTAINED | c.SW_TARGET_REACHED
-            if all(sw & done == done for sw in sws):
+            self._homing_seen.update(
+                ax.name for ax, sw in zip(self.axes, sws, strict=True) if sw & done != done
+            )
+            # a sample after the command can still answer a SYNC the drive handled before it
+            # (or, with synchronous RPDOs, before it applied it): "completed" counts from an
+            # axis seen homing, or standing at home already (a homing done within a cycle)
+            begun = all(
+                ax.name in self._homing_seen or abs(p) <= self.arrive_window_m
+                for ax, p in zip(self.axes, self.positions_m(), strict=True)
+            )
+            if begun and all(sw & done == done for sw in sws):
                 try:
                     for ax in self.axes:
                         ax.send_controlword(c.CW_ENABLE_OPERATION)  # bit 4 down: the pitfall
