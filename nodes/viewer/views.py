@@ -351,14 +351,24 @@ def mosaic_encoding(pattern: str | None, dtype) -> str:
     return f"bayer_{cell.lower()}8"
 
 
+def camera_topic(cam: str, kind: str) -> str:
+    """The viewer topic of camera ``cam``'s ``kind`` image (``gray``, ``bayer``)."""
+    return f"/camera/{cam}/{kind}"
+
+
+def calibration_topic(cam: str, kind: str) -> str:
+    """The viewer topic of the calibration that goes with ``camera_topic(cam, kind)``."""
+    return f"{camera_topic(cam, kind)}/calibration"
+
+
 def live_channels(cameras: list[str]) -> list[tuple[str, str, str]]:
     """(topic, schema, encoding) of the frame tree and of the live views of ``cameras``' frames
     (``views`` with ``bayer`` false and a rig): the channels a viewer can make before a client
     connects."""
     out = [(TF_TOPIC, "foxglove.FrameTransforms", PROTOBUF)]
     for cam in cameras:
-        out.append((f"/camera/{cam}/gray", "foxglove.RawImage", PROTOBUF))
-        out.append((f"/camera/{cam}/gray/calibration", "foxglove.CameraCalibration", PROTOBUF))
+        out.append((camera_topic(cam, "gray"), "foxglove.RawImage", PROTOBUF))
+        out.append((calibration_topic(cam, "gray"), "foxglove.CameraCalibration", PROTOBUF))
     return out
 
 
@@ -376,7 +386,7 @@ def _frame_views(f: dict, a: dict, stamp_ns: int, rig, max_px: int, bayer: bool)
         )
     ]
     gray, s = downscale(a["gray"], max_px)
-    out.append(_at(f"/camera/{cam}/gray", "foxglove.RawImage", raw_image(gray, cam, stamp_ns)))
+    out.append(_at(camera_topic(cam, "gray"), "foxglove.RawImage", raw_image(gray, cam, stamp_ns)))
     model = None
     if rig is not None:
         try:
@@ -390,7 +400,7 @@ def _frame_views(f: dict, a: dict, stamp_ns: int, rig, max_px: int, bayer: bool)
     if gm is not None:
         out.append(
             _at(
-                f"/camera/{cam}/gray/calibration",
+                calibration_topic(cam, "gray"),
                 "foxglove.CameraCalibration",
                 camera_calibration(
                     scaled_K(gm.K, s), gm.dist, gray.shape[1], gray.shape[0], cam, stamp_ns
@@ -401,12 +411,16 @@ def _frame_views(f: dict, a: dict, stamp_ns: int, rig, max_px: int, bayer: bool)
     if bayer and mosaic is not None:
         enc = mosaic_encoding(f.get("bayer_pattern"), mosaic.dtype)
         out.append(
-            _at(f"/camera/{cam}/bayer", "foxglove.RawImage", raw_image(mosaic, cam, stamp_ns, enc))
+            _at(
+                camera_topic(cam, "bayer"),
+                "foxglove.RawImage",
+                raw_image(mosaic, cam, stamp_ns, enc),
+            )
         )
         if model is not None:
             out.append(
                 _at(
-                    f"/camera/{cam}/bayer/calibration",
+                    calibration_topic(cam, "bayer"),
                     "foxglove.CameraCalibration",
                     camera_calibration(
                         model.K, model.dist, mosaic.shape[1], mosaic.shape[0], cam, stamp_ns

@@ -60,9 +60,15 @@ def test_introspection_of_a_running_system(tmp_path):
         rc, out = regolab("--run-dir", rd, "nodes")
         assert rc == 0 and all(n in out for n in ("listener", "talker", "viewer_feed")), out
         assert out.count("ready") == 3
-        time.sleep(1.5)  # a heartbeat with rates
-        rc, out = regolab("--run-dir", rd, "topics")
-        line = next(row for row in out.splitlines() if row.startswith("chat "))
+
+        def chat_row():  # once a heartbeat has brought the rates
+            out = regolab("--run-dir", rd, "topics")[1]
+            row = next((r for r in out.splitlines() if r.startswith("chat ")), "")
+            return (row, out) if len(row.split()) > 3 and float(row.split()[3]) > 0 else None
+
+        got = wait_for(chat_row, 20, 0.5)
+        assert got, regolab("--run-dir", rd, "topics")[1]
+        line, out = got
         assert "lossless" in line and "pass_complete" in line and "talker -> listener" in line, out
         rate = float(line.split()[3])
         assert 5 < rate < 25, line  # ~20 Hz
