@@ -14,8 +14,9 @@ per step (deg), translation direction error per step (deg), the drift over stret
 tenth of the descent (KITTI's relative translation error, %: ``relative_drift_pct``) and
 the end position's error over the path length (%, reported, not compared: one draw of a
 random walk); and ``ratio`` = fused / truth of each compared figure,
-``worst_deviation_pct`` the largest |ratio - 1| (the target: within 10 %). The run's
-report (``nodes.report.build``) shows it.
+``worst_deviation_pct`` the largest |ratio - 1| (the target: within 10 %); and
+navigation_frames.png, the first descent's frames at four altitudes on both sites side by
+side. The run's report (``nodes.report.build``) shows both.
 
 The frames should come as a navigation camera takes them, close enough for tracks to last
 (the default 200 from 400 m to 2 m zoom 2.7 % a frame); with a few dozen, the zoom between
@@ -275,6 +276,9 @@ def evaluate(frames: list[np.ndarray], K: np.ndarray, poses) -> dict:
 
 
 NAVIGATION_JSON = "navigation.json"  # in the run folder, beside report.json
+NAVIGATION_FRAMES = "navigation_frames.png"  # beside it: the first descent, both sites
+# where in the first descent its frames are shown (shares of the frames: high to low)
+FRAME_SHARES = (0.15, 0.35, 0.6, 0.85)
 # the figures compared between the fused site and the truth (the target: within 10 %)
 FIGURES = (
     "klt_tracks",
@@ -360,6 +364,8 @@ def evaluate_run(
     }
     paths = None
     runs: dict = {}
+    picks = sorted({min(frames - 1, int(f * frames)) for f in FRAME_SHARES})
+    shown: dict = {}  # per site the first descent's frames at ``picks``
     # OpenCV's tracking and matching let go of the GIL: one descent is tracked while the
     # next one renders
     with ThreadPoolExecutor(max_workers=2) as pool:
@@ -376,20 +382,50 @@ def evaluate_run(
                     for a in azimuths
                 ]
             r = Renderer(s, cam)
-            runs[name] = [
-                pool.submit(
-                    evaluate, [stretch8(r.render(q.R, q.C, q.t).image) for q in poses], cam.K, poses
-                )
-                for poses in paths
-            ]
+            runs[name] = []
+            for k, poses in enumerate(paths):
+                g = [stretch8(r.render(q.R, q.C, q.t).image) for q in poses]
+                if k == 0:
+                    shown[name] = [g[i] for i in picks]
+                runs[name].append(pool.submit(evaluate, g, cam.K, poses))
             del r, s
         for name in runs:
             res[name] = mean_figures([f.result() for f in runs[name]])
     assert paths is not None  # set by the first site
     res["altitudes_m"] = [float(q.altitude_m) for q in paths[0]]
     res.update(compare(res["fused"], res["truth"]))
+    frames_picture(
+        shown["fused"],
+        shown["truth"],
+        [res["altitudes_m"][i] for i in picks],
+        dest / NAVIGATION_FRAMES,
+    )
     write_text(dest / NAVIGATION_JSON, json.dumps(res, indent=1))
     return res
+
+
+def frames_picture(fused: list, truth: list, altitudes_m: list, path: Path) -> Path:
+    """The same frames of a descent side by side, the fused site (left) and the true one
+    (right), a row per altitude (labelled): what the trackers see on each. fused, truth:
+    8-bit frames (h, w), equal in number to ``altitudes_m``."""
+    if not (len(fused) == len(truth) == len(altitudes_m) > 0):
+        raise ValueError(
+            f"{len(fused)} fused, {len(truth)} true frames and {len(altitudes_m)} altitudes"
+        )
+    h, w = fused[0].shape
+    gap = max(2, w // 64)
+    rows = []
+    for a, b, alt in zip(fused, truth, altitudes_m, strict=True):
+        row = np.hstack([a, np.full((h, gap), 255, np.uint8), b])
+        for x, text in ((4, f"fused {alt:.0f} m"), (w + gap + 4, f"truth {alt:.0f} m")):
+            for colour, thick in ((0, 3), (255, 1)):  # outlined: legible on any ground
+                cv2.putText(row, text, (x, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, thick)
+        rows.append(row)
+        rows.append(np.full((gap, row.shape[1]), 255, np.uint8))
+    with replaced_when_complete(path, keep_suffix=True) as tmp:
+        if not cv2.imwrite(str(tmp), np.vstack(rows[:-1])):
+            raise OSError(f"cannot write {tmp}")
+    return path
 
 
 def navigation_figure(doc: dict, path: Path) -> Path:

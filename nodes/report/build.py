@@ -316,6 +316,12 @@ def build_report(
         rep["navigation"] = rep_nav
     if pic is not None:
         pictures["navigation: the fused site against the true one"] = pic
+        from nodes.lander_camera.navigation import NAVIGATION_FRAMES
+
+        if (run.root / NAVIGATION_FRAMES).is_file():
+            pictures["navigation: the same frames on the fused site and on the true one"] = (
+                run.root / NAVIGATION_FRAMES
+            )
     from nodes.fusion.figures import timeline
 
     tl = timeline(run.timeline, rep["timings_s"])

@@ -77,3 +77,8 @@ def test_the_report_has_the_navigation_check_of_the_descent(pipeline_run):
     assert (
         pipeline_run / rep["pictures"]["navigation: the fused site against the true one"]
     ).is_file()
+    sheet = (
+        pipeline_run
+        / rep["pictures"]["navigation: the same frames on the fused site and on the true one"]
+    )
+    assert sheet.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from nodes.lander_camera.camera import PinholeCamera
@@ -163,6 +164,19 @@ def test_a_runs_navigation_check_is_in_its_report(tmp_path):
     assert row["pass"] and row["value"] == 0.0
     pic = run / rep["pictures"]["navigation: the fused site against the true one"]
     assert pic.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the same frames side by side: a row per altitude, fused and true halves alike (the
+    # fused DEM is the truth here), and not blank
+    sheet = cv2.imread(
+        str(
+            run
+            / rep["pictures"]["navigation: the same frames on the fused site and on the true one"]
+        ),
+        cv2.IMREAD_GRAYSCALE,
+    )
+    gap = 192 // 64
+    assert sheet.shape == (4 * 192 + 3 * gap, 2 * 192 + gap)
+    left, right = sheet[30:192, :192].astype(float), sheet[30:192, 192 + gap :].astype(float)
+    assert left.std() > 5 and np.abs(left - right).mean() < 1.0
     assert "Navigation on the fused site" in (run / "report.html").read_text()
     (run / NAVIGATION_JSON).write_text('{"ratio": ')
     rep = build_report(run)
