@@ -197,7 +197,11 @@ class BeamController:
         w = self.watch
         if since is None:
             since = w.count
-        w.resetting = True
+        # the axes this reset walks out of FAULT: those faulted now, or with a fault latched.
+        # A FAULT on any other axis, or on one enabled again, is a new fault: it trips
+        w.resetting = w.faulted_axes() | {
+            ax.name for ax in self.axes if c.state_of(ax.sw) in ("FAULT", "FAULT REACTION ACTIVE")
+        }
         try:
             end = time.monotonic() + 2.0
             # let braking finish first: a drive still reacting may trip again after the reset
@@ -217,11 +221,12 @@ class BeamController:
                     self.homed = False
                     self._interrupted(since)
             w.arm()
+            # (the EMCYs are the watch's: one taken here unread would be a new fault lost)
             for ax in self.axes:
-                ax.take_emcy()
                 ax.clear_trip()
             for ax in self.axes:
                 ax.enable()
+                w.resetting = w.resetting - {ax.name}
                 self._interrupted(since)
                 ax.set_mode("profile_position")
                 self._interrupted(since)
@@ -231,7 +236,7 @@ class BeamController:
             self._interrupted(since)  # a new fault is the cause: name it
             raise
         finally:
-            w.resetting = False
+            w.resetting = frozenset()
         if self.homed and len(self.axes) > 1:
             # the axes stopped apart (one tripped, the other was quick-stopped after it). A
             # move carries that skew and adds its own, which the watchdog bounds by

@@ -63,7 +63,8 @@ class FaultWatch:
         self.on_fault = on_fault
         self.phase = "idle"  # idle | homing | ack | moving | fault (the beam's)
         self.homed = False
-        self.resetting = False  # statusword FAULT is expected while a reset walks it
+        # axes whose statusword FAULT is expected: a reset walks them out of it
+        self.resetting: frozenset[str] = frozenset()
         self.armed = False  # from the end of the boot: before, the drives start up
         self.max_skew_seen_m = 0.0
         self.first: Fault | None = None
@@ -133,6 +134,12 @@ class FaultWatch:
         is interrupted by exactly the faults not handed out here."""
         with self._lock:
             return self.take(), self.count
+
+    def faulted_axes(self) -> frozenset[str]:
+        """The axes with a fault latched since the last ``clear`` (``beam`` for the beam's
+        own: skew, timeouts, stops)."""
+        with self._lock:
+            return frozenset(axis for axis, _ in self._seen)
 
     def latest(self) -> Fault | None:
         """The fault latched last and not yet taken, else the first since the last clear."""
@@ -207,7 +214,7 @@ class FaultWatch:
     def _check_state(self, ax) -> None:
         sw = ax.sw
         st = c.state_of(sw)
-        if st in ("FAULT", "FAULT REACTION ACTIVE") and not self.resetting:
+        if st in ("FAULT", "FAULT REACTION ACTIVE") and ax.name not in self.resetting:
             code = ax.error_code or 0x1000
             self.trip(Fault(ax.name, code, c.error_text(code), "drive_fault"))
         phase = self.phase
