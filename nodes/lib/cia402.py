@@ -22,6 +22,8 @@ STATE_MASKS: dict[str, tuple[int, int]] = {
     "FAULT REACTION ACTIVE": (0x4F, 0x0F),
     "FAULT": (0x4F, 0x08),
 }
+# the states of a drive that has faulted (reacting, then stopped in FAULT)
+FAULT_STATES = ("FAULT REACTION ACTIVE", "FAULT")
 # statusword bits 0-6 a drive reports in each state (bit 4 voltage enabled where powered)
 STATE_BITS: dict[str, int] = {
     "NOT READY TO SWITCH ON": 0x00,

@@ -179,12 +179,12 @@ class BeamController:
         self.watch.trip(f)
         return f
 
-    def fault_reset(self, since: int | None = None) -> None:
+    def fault_reset(self, since: int) -> None:
         """Reset faults on every axis and re-enable; reconfigures a drive that restarted.
 
         ``since``: the watch's fault count when the caller took the faults it reports before
         the reset (``FaultWatch.take_counted``); any fault latched after it interrupts the
-        reset. Without it the count is read here.
+        reset.
 
         Raises ``MotionError`` naming the cause when an axis is not answering or a new fault
         comes during the reset (the beam then stays faulted)."""
@@ -195,12 +195,10 @@ class BeamController:
                     f"(no heartbeat for {ax.heartbeat_age():.1f} s)"
                 )
         w = self.watch
-        if since is None:
-            since = w.count
         # the axes this reset walks out of FAULT: those faulted now, or with a fault latched.
         # A FAULT on any other axis, or on one enabled again, is a new fault: it trips
         w.resetting = w.faulted_axes() | {
-            ax.name for ax in self.axes if c.state_of(ax.sw) in ("FAULT", "FAULT REACTION ACTIVE")
+            ax.name for ax in self.axes if c.state_of(ax.sw) in c.FAULT_STATES
         }
         try:
             end = time.monotonic() + 2.0
@@ -341,7 +339,7 @@ class BeamController:
         for ax in self.axes:
             sw = ax.sw
             st = c.state_of(sw)
-            faulted = st in ("FAULT", "FAULT REACTION ACTIVE") or (
+            faulted = st in c.FAULT_STATES or (
                 self.fault is not None and self.fault.axis in (ax.name, "beam")
             )
             code = (

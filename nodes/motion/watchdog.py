@@ -214,7 +214,7 @@ class FaultWatch:
     def _check_state(self, ax) -> None:
         sw = ax.sw
         st = c.state_of(sw)
-        if st in ("FAULT", "FAULT REACTION ACTIVE") and ax.name not in self.resetting:
+        if st in c.FAULT_STATES and ax.name not in self.resetting:
             code = ax.error_code or 0x1000
             self.trip(Fault(ax.name, code, c.error_text(code), "drive_fault"))
         phase = self.phase
