@@ -13,8 +13,10 @@ transforms gets its last message 0.2 s and 1 s later (``Latched``): what came be
 connected (the DEM of a pass, the last station's images, the frame tree), and the first
 message of a new channel, which goes out before anyone can have subscribed to it. The frame
 tree's channel and each camera's image and calibration channels (from the rig, when its
-calibration is there at the start) are made before the server starts: a channel made while
-a client is connected can be refused to it (``main``).
+calibration is there at the start) are made before the server starts; a channel made later
+(the events' JSON, the DEM grids, the lander's image) is advertised twice more in its first
+seconds (``Channels``), because a channel made while a client is connected can be refused
+to it.
 ``${run_dir}/viewer/<name>.json`` gives the address (``{"host", "port", "url"}``), with
 ``port = 0`` the one the system chose.
 """
@@ -84,6 +86,14 @@ class Latched:
         with self._lock:
             self._last.setdefault(channel.id(), (channel, {}))[1][v.key] = (v, ns)
 
+    def moved(self, old, new) -> None:
+        """``old`` was closed and ``new`` made for its topic: the last views go with it."""
+        with self._lock:
+            last = self._last.pop(old.id(), None)
+            if last is not None:
+                self._last[new.id()] = (new, last[1])
+            self._due = [(at, i) for at, i in self._due if i != old.id()]
+
     def on_subscribe(self, client, channel) -> None:
         now = time.monotonic()
         with self._lock:
@@ -106,27 +116,83 @@ class Latched:
         return out
 
 
+class Channels:
+    """The viewer's channels by (topic, schema). Guarantee: a channel made after ``serving()``
+    is closed and made anew ``READVERTISE_S`` after it was first made (each time a new
+    advertisement, a new channel id), so that a client whose subscribe was refused gets
+    another advertisement to subscribe to. foxglove-sdk 0.30 advertises a channel to a
+    connected client before adding it to that client's map (``ConnectedClient::
+    advertise_channels``), and a subscribe handled in between gets "Unknown channel ID" (a
+    status message); a client that subscribes once per advertisement, as Foxglove and
+    Lichtblick do, never gets that channel. Each advertisement is refused to a client or
+    not independently (a few % of them on a loaded machine), so two more make a lost channel
+    rare, not impossible. Channels made before the server starts are advertised to each
+    client before its messages are read: never refused. ``renew`` (the node's loop) does
+    the closing and making; what ``Latched`` holds for a channel moves to the new one."""
+
+    READVERTISE_S = (1.0, 3.0)
+
+    def __init__(self, make, latched: Latched):
+        self._make = make  # (topic, schema, encoding) -> foxglove.Channel
+        self._latched = latched
+        self._by_key: dict[tuple[str, str], Any] = {}
+        self._due: list[tuple[float, tuple[str, str, str]]] = []  # (monotonic s, key)
+        self._serving = False
+        self.renewed = 0
+
+    def serving(self) -> None:
+        """The server runs: channels made from now on are advertised again."""
+        self._serving = True
+
+    def get(self, topic: str, schema: str, encoding: str):
+        ch = self._by_key.get((topic, schema))
+        if ch is None:
+            ch = self._by_key[(topic, schema)] = self._make(topic, schema, encoding)
+            if self._serving:
+                now = time.monotonic()
+                self._due.extend((now + s, (topic, schema, encoding)) for s in self.READVERTISE_S)
+        return ch
+
+    def renew(self, now: float) -> None:
+        """Close and make anew the channels due at monotonic time ``now``."""
+        due = [k for at, k in self._due if at <= now]
+        if not due:
+            return
+        self._due = [(at, k) for at, k in self._due if at > now]
+        for topic, schema, encoding in due:
+            old = self._by_key[(topic, schema)]
+            old.close()
+            new = self._by_key[(topic, schema)] = self._make(topic, schema, encoding)
+            self._latched.moved(old, new)
+            self.renewed += 1
+
+
+def make_channel(topic: str, schema: str, encoding: str):
+    """A foxglove.Channel of a viewer topic with its schema (``views.schema_data``)."""
+    import foxglove
+
+    from nodes.viewer.views import schema_data
+
+    enc, data = schema_data(schema, encoding)
+    return foxglove.Channel(
+        topic,
+        schema=foxglove.Schema(name=schema, encoding=enc, data=data),
+        message_encoding=encoding,
+    )
+
+
 def main(argv=None) -> int:
     import foxglove
     from foxglove.websocket import ServerListener
 
     from nodes.runtime import Node, registry
-    from nodes.viewer.views import JSON, schema_data, views
+    from nodes.viewer.views import JSON, views
     from nodes.viewer.views import live_channels as views_live_channels
 
     node = Node("viewer", PARAMS, argv)
     p = node.params
     latched = Latched()
-    channels: dict[tuple[str, str], foxglove.Channel] = {}
-
-    def channel(topic: str, schema: str, encoding: str) -> foxglove.Channel:
-        enc, data = schema_data(schema, encoding)
-        ch = channels[(topic, schema)] = foxglove.Channel(
-            topic,
-            schema=foxglove.Schema(name=schema, encoding=enc, data=data),
-            message_encoding=encoding,
-        )
-        return ch
+    channels = Channels(make_channel, latched)
 
     def load_rig():
         """The rig of ``calibration``, or None (and no further try) when it cannot be read."""
@@ -141,14 +207,9 @@ def main(argv=None) -> int:
 
     # else at the first camera frame: the calibration may be written after the viewer starts
     rig = load_rig() if p["calibration"] and Path(p["calibration"]).is_file() else None
-    # The rig's channels are made before the server starts, so that every client gets them
-    # when it connects. A channel made while a client is connected can be refused to it:
-    # foxglove-sdk 0.30 advertises a channel to a client before adding it to that client's
-    # map (``ConnectedClient::advertise_channels``, since its PR #523), and a subscribe
-    # handled in between gets "Unknown channel ID" (a status message); a client that
-    # subscribes once to each advertised channel never gets that one.
+    # made before the server starts: every client gets these when it connects (``Channels``)
     for key in views_live_channels(rig.names if rig is not None else []):
-        channel(*key)
+        channels.get(*key)
 
     class Listener(ServerListener):
         def on_subscribe(self, client, channel) -> None:
@@ -165,6 +226,7 @@ def main(argv=None) -> int:
     except Exception as e:  # the port is taken, the address is not this host's
         node.log.error("cannot serve the viewer on %s:%s: %s", p["host"], p["port"], e)
         return 2
+    channels.serving()
     where = {"host": p["host"], "port": server.port, "url": f"ws://{p['host']}:{server.port}"}
     registry.write_json(Path(node.run_dir) / "viewer" / f"{registry.escape(node.name)}.json", where)
     node.log.info("Foxglove WebSocket on %s (open it in Foxglove or Lichtblick)", where["url"])
@@ -173,7 +235,7 @@ def main(argv=None) -> int:
 
     def send(v, ns, latch=False):
         nonlocal sent
-        ch = channels.get((v.topic, v.schema)) or channel(v.topic, v.schema, v.encoding)
+        ch = channels.get(v.topic, v.schema, v.encoding)
         ch.log(v.data, log_time=ns)
         sent += 1
         if latch:
@@ -184,6 +246,7 @@ def main(argv=None) -> int:
     try:
         for ev in node.events():
             if ev.kind == "timer":
+                channels.renew(time.monotonic())
                 for ch, data, ns in latched.due(time.monotonic()):
                     ch.log(data, log_time=ns)
                 for v, ns in slots.take():
@@ -208,9 +271,11 @@ def main(argv=None) -> int:
                     slots.put((v.topic, v.key), (v, now))  # cam0's transforms do not replace cam1's
     finally:
         node.log.info(
-            "sent %d viewer message(s); %d replaced by newer ones before they went out; %.1f s CPU",
+            "sent %d viewer message(s); %d replaced by newer ones before they went out; "
+            "%d channel advertisement(s) renewed; %.1f s CPU",
             sent,
             slots.replaced,
+            channels.renewed,
             time.process_time(),
         )
         server.stop()

@@ -47,8 +47,13 @@ class FoxgloveClient:
         self.status: list[dict] = []  # the server's status messages (a refused subscribe, ...)
         self.advertised: list[list[tuple[int, str]]] = []  # (id, topic) of each advertise
 
-    def collect(self, topics: list[str], until, timeout: float) -> dict[str, list]:
+    def collect(
+        self, topics: list[str], until, timeout: float, refused: int = 0
+    ) -> dict[str, list]:
+        """``refused``: this many first advertisements of each topic are not subscribed to, as
+        if the server had refused the subscribe (foxglove-sdk's race, ``nodes.viewer``)."""
         subs: dict[int, tuple[str, type[Message] | None]] = {}
+        passed: dict[str, int] = {}
         got: dict[str, list] = {t: [] for t in topics}
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline and not until(got):
@@ -70,7 +75,9 @@ class FoxgloveClient:
                     self.advertised.append([(c["id"], c["topic"]) for c in d["channels"]])
                     for ch in d["channels"]:
                         self.channels[ch["id"]] = ch
-                        if ch["topic"] in topics:
+                        if ch["topic"] in topics and passed.get(ch["topic"], 0) < refused:
+                            passed[ch["topic"]] = passed.get(ch["topic"], 0) + 1
+                        elif ch["topic"] in topics:
                             sid = len(subs) + 1
                             dec = (
                                 protobuf_class(ch["schemaName"], ch["schema"])
