@@ -61,7 +61,7 @@ def test_final_dem_matches_the_truth_and_beats_the_preview(finished):
     final = dem_metrics(read_raster(out / "dem" / "pel_dem.tif"), truth)
     preview = dem_metrics(read_raster(out / "dem" / "pel_dem_preview.tif"), truth)
     assert final["coverage"] > 0.99
-    # measured at this scale: 1.4 mm after the plane (GSD 3 mm); the preview 3-12 mm
+    # this scale's figures on other seeds: README, "Reprocessing a record"
     assert final["rmse_plane"] < 2.5e-3, final
     assert final["rmse_plane"] < 0.7 * preview["rmse_plane"], (final, preview)
 
