@@ -125,8 +125,8 @@ class Channels:
     advertise_channels``), and a subscribe handled in between gets "Unknown channel ID" (a
     status message); a client that subscribes once per advertisement, as Foxglove and
     Lichtblick do, never gets that channel. Each advertisement is refused to a client or
-    not independently (a few % of them on a loaded machine), so two more make a lost channel
-    rare, not impossible. Channels made before the server starts are advertised to each
+    not on its own (how often: README, the live view), so two more make a lost channel rare,
+    not impossible. Channels made before the server starts are advertised to each
     client before its messages are read: never refused. ``renew`` (the node's loop) does
     the closing and making; what ``Latched`` holds for a channel moves to the new one."""
 
@@ -145,6 +145,7 @@ class Channels:
         self._serving = True
 
     def get(self, topic: str, schema: str, encoding: str):
+        """The channel of (topic, schema), made at the first call."""
         ch = self._by_key.get((topic, schema))
         if ch is None:
             ch = self._by_key[(topic, schema)] = self._make(topic, schema, encoding)
