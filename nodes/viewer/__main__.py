@@ -45,6 +45,12 @@ PARAMS = {
 }
 
 
+def _split_due(entries: list, now: float) -> tuple[list, list]:
+    """(what is due, the entries still pending) of ``entries`` (monotonic s, item) at
+    ``now``: the items in their order, and the (s, item) pairs not yet due."""
+    return [x for at, x in entries if at <= now], [(at, x) for at, x in entries if at > now]
+
+
 class LatestSlots:
     """Latest-only views per (viewer topic, key): ``put`` replaces what a slot held, ``take``
     empties them all, in the order the slots were first filled."""
@@ -102,10 +108,10 @@ class Latched:
     def due(self, now: float) -> list[tuple[Any, bytes, int]]:
         """(channel, data, log time ns) to send again at monotonic time ``now``."""
         with self._lock:
-            if not any(at <= now for at, _ in self._due):
+            due_ids, self._due = _split_due(self._due, now)
+            if not due_ids:
                 return []
-            due = {i for at, i in self._due if at <= now}
-            self._due = [(at, i) for at, i in self._due if at > now]
+            due = set(due_ids)
             last = [(ch, list(vs.values())) for i, (ch, vs) in self._last.items() if i in due]
         out = []
         for ch, vs in last:
@@ -156,16 +162,21 @@ class Channels:
 
     def renew(self, now: float) -> None:
         """Close and make anew the channels due at monotonic time ``now``."""
-        due = [k for at, k in self._due if at <= now]
-        if not due:
-            return
-        self._due = [(at, k) for at, k in self._due if at > now]
+        due, self._due = _split_due(self._due, now)
         for topic, schema, encoding in due:
             old = self._by_key[(topic, schema)]
             old.close()
             new = self._by_key[(topic, schema)] = self._make(topic, schema, encoding)
             self._latched.moved(old, new)
             self.renewed += 1
+
+
+def refresh(channels: Channels, latched: Latched, now: float) -> None:
+    """The timer's channel work at monotonic time ``now``: the channels due made anew, then
+    what ``latched`` has due sent again (on the new channels)."""
+    channels.renew(now)
+    for ch, data, ns in latched.due(now):
+        ch.log(data, log_time=ns)
 
 
 def make_channel(topic: str, schema: str, encoding: str):
@@ -247,9 +258,7 @@ def main(argv=None) -> int:
     try:
         for ev in node.events():
             if ev.kind == "timer":
-                channels.renew(time.monotonic())
-                for ch, data, ns in latched.due(time.monotonic()):
-                    ch.log(data, log_time=ns)
+                refresh(channels, latched, time.monotonic())
                 for v, ns in slots.take():
                     send(v, ns, latch=True)
                 continue

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from foxglove.websocket import ServerListener
 
-from nodes.viewer.__main__ import Channels, Latched, make_channel
+from nodes.viewer.__main__ import Channels, Latched, make_channel, refresh
 from nodes.viewer.views import View, height_grid
 from tests.viewer.foxglove_client import FoxgloveClient
 
@@ -20,8 +20,8 @@ TOPIC = "/fusion/dem/refined"
 
 @pytest.fixture
 def served():
-    """(server url, Channels, Latched, stop event): a node loop in a thread renews the channels
-    and sends what ``Latched`` says is due, every 20 ms, as the viewer's timer does."""
+    """(server url, Channels, Latched, stop event): a thread runs the viewer's timer work
+    (``refresh``) every 20 ms."""
     latched = Latched()
     channels = Channels(make_channel, latched)
     channels.READVERTISE_S = (0.5, 1.0)  # the guarantee, in less of the test's time
@@ -38,9 +38,7 @@ def served():
 
     def loop():
         while not stop.wait(0.02):
-            channels.renew(time.monotonic())
-            for ch, data, ns in latched.due(time.monotonic()):
-                ch.log(data, log_time=ns)
+            refresh(channels, latched, time.monotonic())
 
     t = threading.Thread(target=loop, daemon=True)
     t.start()
