@@ -54,6 +54,10 @@ PARAMS = {
         float, 6.0, "and on outward up to this while the best is at an end", unit="mm"
     ),
     "refine_min_views": Param(int, 3, "frames that must see a patch to refine it"),
+    # a fifth pass moved the DEM by less than the fourth (README "What the DEM resolves")
+    "refine_passes": Param(
+        int, 1, "refinements in a row, each of the last one's DEM", choices=(1, 2, 3, 4)
+    ),
     "base": Param(str, "", "base DEM GeoTIFF; empty: base_kind decides"),
     "base_kind": Param(
         str,
@@ -159,6 +163,7 @@ def refine_settings(params: dict) -> dict | None:
         "search_m": params["refine_search_mm"] * 1e-3,
         "max_search_m": params["refine_max_search_mm"] * 1e-3,
         "min_views": params["refine_min_views"],
+        "passes": params["refine_passes"],
     }
 
 

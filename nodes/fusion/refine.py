@@ -411,12 +411,24 @@ def refine_heights(
     )
 
 
-def refine_fused(fused: FusedDem, grid: DemGrid, views: list[View], **settings) -> Refinement:
+def refine_fused(
+    fused: FusedDem, grid: DemGrid, views: list[View], passes: int = 1, **settings
+) -> Refinement:
     """The fusion node's final step: ``fused``'s median refined on ``views``
     (``refine_heights`` with ``settings``), then the precision-weighted mean of the two
     (``precision_weighted``; the filled cells' median has no standard error). Returns the
-    refinement with that mean as its ``height``."""
-    ref = refine_heights(fused.height, grid, views, **settings)
+    refinement with that mean as its ``height``.
+
+    passes: refinements in a row; each after the first starts from the last one's DEM (its
+    patches take that sharper DEM's shape, where the median's blurs the small stones a patch
+    spans, and search around its heights) and is weighted with the median like the first (the
+    last pass's weighted again would add up each pass's matching noise)."""
+    if isinstance(passes, bool) or not isinstance(passes, int) or passes < 1:
+        raise ValueError(f"refine: passes must be an integer >= 1, got {passes!r}")
     sigma = median_sigma(fused.mad, fused.count)
     sigma[fused.filled] = np.inf
-    return replace(ref, height=precision_weighted(fused.height, sigma, ref))
+    height = fused.height
+    for _ in range(passes):
+        ref = refine_heights(height, grid, views, **settings)
+        height = precision_weighted(fused.height, sigma, ref)
+    return replace(ref, height=height)

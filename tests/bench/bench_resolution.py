@@ -12,8 +12,8 @@ truth raster:
   matcher would give) through the same reprojection, median and hole fill as the fusion node;
 - ``sgm``: the matcher with the stereo node's defaults on the true poses;
 - after each matcher row, the same maps ``refined on the frames``: the fusion node's final
-  step (``nodes.fusion.refine.refine_fused``) on every frame of the scan (``--no-refine``:
-  not);
+  step (``nodes.fusion.refine.refine_fused`` with the node's defaults) on every frame of the
+  scan (``--no-refine``: not), and with ``--refine-passes 2 3``, with so many passes each;
 - one row per ``--variants`` entry: the matcher with ``name=value,...`` changed (stereo
   node parameter names, e.g. ``census_width=7,census_height=5``).
 
@@ -41,6 +41,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
+from nodes.fusion.__main__ import PARAMS as FUSION_PARAMS  # noqa: E402
+from nodes.fusion.__main__ import refine_settings  # noqa: E402
 from nodes.fusion.dem import DemGrid, MedianAccumulator, ortho_heights  # noqa: E402
 from nodes.fusion.metrics import KEEPS_AT_MM, dem_metrics, resolution_figures  # noqa: E402
 from nodes.fusion.refine import View, refine_fused  # noqa: E402
@@ -163,6 +165,13 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--no-refine", action="store_true", help="leave out the rows refined on the frames"
     )
+    ap.add_argument(
+        "--refine-passes",
+        type=int,
+        nargs="*",
+        default=[],
+        help="also the refinement with these numbers of passes (fusion.refine_passes)",
+    )
     ap.add_argument("--json", type=Path)
     ap.add_argument(
         "--clips", type=float, nargs="*", default=[0.0], help="fusion: 0 median, k clipped mean"
@@ -229,15 +238,20 @@ def main(argv=None) -> int:
         if not a.no_refine:  # the fusion node's final step, on every frame of the scan
             views = [View(g, cam_of[c].K, cam_of[c].dist, R, C) for (_, c), (g, R, C) in fr.items()]
             fused = accumulate(grid, maps).fused()
-            t1 = time.perf_counter()
-            refined = refine_fused(fused, grid, views)
-            secs_r = time.perf_counter() - t1
-            rows.append(
-                score(label + ", refined on the frames", refined.height, truth, feats, secs)
-            )
-            rows[-1]["refine_s"] = secs_r
-            print_rows(rows[-1:])
-            print(f"  (the refinement: {secs_r:.1f} s wall, {len(views)} frames)")
+            node = refine_settings({k: v.default for k, v in FUSION_PARAMS.items()}) or {}
+            for passes in dict.fromkeys([node.get("passes", 1), *a.refine_passes]):
+                t1 = time.perf_counter()
+                refined = refine_fused(fused, grid, views, **{**node, "passes": passes})
+                secs_r = time.perf_counter() - t1
+                tail = "" if passes == 1 else f" ({passes} passes)"
+                rows.append(
+                    score(
+                        label + ", refined on the frames" + tail, refined.height, truth, feats, secs
+                    )
+                )
+                rows[-1]["refine_s"] = secs_r
+                print_rows(rows[-1:])
+                print(f"  (the refinement: {secs_r:.1f} s wall, {len(views)} frames)")
     print("\nall rows:")
     print_rows(rows, header=True)
     ref = next(r for r in rows if r["stage"].startswith("sgm"))

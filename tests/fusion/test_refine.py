@@ -5,8 +5,14 @@ the terrain."""
 import numpy as np
 import pytest
 
-from nodes.fusion.dem import DemGrid
-from nodes.fusion.refine import View, median_sigma, precision_weighted, refine_heights
+from nodes.fusion.dem import DemGrid, FusedDem
+from nodes.fusion.refine import (
+    View,
+    median_sigma,
+    precision_weighted,
+    refine_fused,
+    refine_heights,
+)
 
 RES = 0.003  # m, the DEM cell
 GRID = DemGrid(x0=-0.3, y_top=0.3, res=RES, rows=200, cols=200)
@@ -118,6 +124,31 @@ def test_fewer_frames_than_min_views_keep_the_dem(scene):
     _, noisy, vs = scene
     ref = refine_heights(noisy, GRID, vs[:2], min_views=3)
     assert np.array_equal(ref.height, noisy) and (ref.n_views <= 2).all()
+
+
+def test_a_second_pass_raises_a_stone_the_median_flattened(scene):
+    truth, _, vs = scene
+    import cv2
+
+    # a median of maps whose windows spanned the stone: the truth blurred by 3.5 cells
+    flat = cv2.GaussianBlur(truth, (0, 0), 3.5).astype(np.float32)
+    shape = flat.shape
+    fused = FusedDem(
+        flat,
+        np.full(shape, 6, np.int32),
+        np.full(shape, 0.5e-3, np.float32),
+        np.zeros(shape, bool),
+        np.zeros(shape, np.int16),
+        6,
+    )
+    one, two = (refine_fused(fused, GRID, vs, passes=p) for p in (1, 2))
+    inner = one.n_views >= 3
+    top = truth[inner].max()  # the stone's peak
+    # the first pass's patches have the flattened shape, the second's the first's sharper one
+    assert two.height[inner].max() / top > one.height[inner].max() / top + 0.05
+    assert abs(two.height[inner].max() / top - 1.0) < 0.1
+    with pytest.raises(ValueError, match="passes"):
+        refine_fused(fused, GRID, vs, passes=0)
 
 
 def test_bad_input_is_named():
