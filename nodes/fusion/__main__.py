@@ -54,9 +54,9 @@ PARAMS = {
         float, 6.0, "and on outward up to this while the best is at an end", unit="mm"
     ),
     "refine_min_views": Param(int, 3, "frames that must see a patch to refine it"),
-    # a fifth pass moved the DEM by less than the fourth (README "What the DEM resolves")
+    # past the second pass the DEM hardly changes (README "The final DEM refined on every frame")
     "refine_passes": Param(
-        int, 1, "refinements in a row, each of the last one's DEM", choices=(1, 2, 3, 4)
+        int, 2, "refinements in a row, each of the last one's DEM", choices=(1, 2, 3, 4)
     ),
     "base": Param(str, "", "base DEM GeoTIFF; empty: base_kind decides"),
     "base_kind": Param(

@@ -221,8 +221,10 @@ class FusionSession:
         moved = np.isfinite(ref.sigma)
         change = np.abs(ref.height - fused.height)[moved]
         self.log.info(
-            "refined on %d frames in %.1f s: %.1f %% of the cells, median change %.2f mm",
+            "refined on %d frames (%d pass(es)) in %.1f s: %.1f %% of the cells, median change "
+            "%.2f mm",
             len(st.views),
+            self.refine.get("passes", 1),
             time.monotonic() - t0,
             100 * moved.mean(),
             1e3 * float(np.median(change)) if change.size else 0.0,
