@@ -339,6 +339,8 @@ class FusionSession:
                 refined = self._refined(st, fused)
                 # the frames it was refined on (0: the median as it is)
                 tags["refined_on_frames"] = len(st.views) if refined is not fused else 0
+                if refined is not fused and self.refine is not None:
+                    tags["refine_passes"] = self.refine.get("passes", 1)
                 fused, st.views = refined, {}
             stem = "pel_dem" if pass_id == self.final_pass else f"pel_dem_{pass_id}"
             # a product (not rewritten while it grows, as the preview is): a COG for GIS tools

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from nodes.fusion.__main__ import PARAMS as FUSION_PARAMS
 from nodes.fusion.metrics import dem_metrics
 from nodes.lib.geotiff import read_raster
 
@@ -72,6 +73,7 @@ def test_the_final_dem_is_refined_on_every_frame_of_the_scan(finished):
     frames = json.loads((out / "truth" / "poses.json").read_text())
     # the frames came with the depth maps, through the messages or the depth files
     assert int(tags["refined_on_frames"]) == len(frames), tags
+    assert int(tags["refine_passes"]) == FUSION_PARAMS["refine_passes"].default, tags
 
 
 def test_refined_poses_are_closer_to_the_truth_than_the_nominal_ones(finished):
