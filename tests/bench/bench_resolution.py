@@ -269,14 +269,14 @@ def print_rows(rows, header=False):
     keys = [f"{w:g}" for w in KEEPS_AT_MM]
     if header:
         print(
-            f"{'stage':44s} {'half mm':>7s} "
+            f"{'stage':62s} {'half mm':>7s} "
             + " ".join(f"{k + 'mm':>7s}" for k in keys)
             + f" {'stone':>6s} {'recall':>6s} {'crater':>6s} {'rmse':>6s} {'med':>6s}"
             + f" {'match s':>7s}"
         )
     for r in rows:
         print(
-            f"{r['stage'][:44]:44s} {r['half_transfer_mm']:7.1f} "
+            f"{r['stage'][:62]:62s} {r['half_transfer_mm']:7.1f} "
             + " ".join(f"{r['keeps'][k]:7.2f}" for k in keys)
             + f" {r['stone_height_ratio_median']:6.2f} {r['stone_recall']:6.2f}"
             f" {r['crater_depth_ratio_median']:6.2f} {r['rmse_plane_mm']:6.2f}"
