@@ -413,11 +413,16 @@ def test_camera_unplugged_mid_scan_holds_the_beam_then_the_scan_resumes(fakes, t
         assert wait_for(lambda: col.get("motion/events", "scan_event", event="done"), 90, 0.2), (
             procs.log("camera")[-3000:] + procs.log("motion")[-2000:]
         )
-        ids = [m.fields["frame_id"] for m in col.get("camera/frames")]
-        assert sorted(ids) == sorted(f"{s}/{c}" for s in range(len(stations)) for c in serials), ids
+        # "done" and the last station's frames and halt travel on other topics, each with its
+        # own socket and the collector's own thread: "done" may come first (the orientation
+        # node waits for frames after it too)
+        want = sorted(f"{s}/{c}" for s in range(len(stations)) for c in serials)
+        ids = lambda: sorted(m.fields["frame_id"] for m in col.get("camera/frames"))  # noqa: E731
+        halts = lambda: [m.fields["station"] for m in col.get("motion/station_halted")]  # noqa: E731
+        wait_for(lambda: ids() == want and len(halts()) == len(stations) + 1, 10, 0.1)
+        assert ids() == want, ids()
         assert col.get("motion/events", "scan_event", event="resumed")[0].fields["station"] == held
-        halts = [m.fields["station"] for m in col.get("motion/station_halted")]
-        assert halts.count(held) == 2 and len(halts) == len(stations) + 1
+        assert halts().count(held) == 2 and len(halts()) == len(stations) + 1, halts()
     finally:
         col.close()
         procs.close()
