@@ -58,6 +58,9 @@ PARAMS = {
     "refine_passes": Param(
         int, 2, "refinements in a row, each of the last one's DEM", choices=(1, 2, 3, 4)
     ),
+    "refine_later_search_mm": Param(
+        float, 1.0, "the later passes' heights tried first: the last one's -+ this", unit="mm"
+    ),
     "base": Param(str, "", "base DEM GeoTIFF; empty: base_kind decides"),
     "base_kind": Param(
         str,
@@ -164,6 +167,7 @@ def refine_settings(params: dict) -> dict | None:
         "max_search_m": params["refine_max_search_mm"] * 1e-3,
         "min_views": params["refine_min_views"],
         "passes": params["refine_passes"],
+        "later_search_m": params["refine_later_search_mm"] * 1e-3,
     }
 
 

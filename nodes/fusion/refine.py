@@ -30,6 +30,8 @@ from numba import njit, prange
 
 from nodes.fusion.dem import MAD_TO_SIGMA, DemGrid, FusedDem
 
+STEP_M = 0.25e-3  # refine_heights' default step of the offsets tried (m)
+
 
 @dataclass(frozen=True)
 class View:
@@ -331,7 +333,7 @@ def refine_heights(
     sigma_cells: float = 1.0,
     shape_sigma_cells: float = 1.0,
     search_m: float = 3e-3,
-    step_m: float = 0.25e-3,
+    step_m: float = STEP_M,
     max_search_m: float = 6e-3,
     min_views: int = 3,
 ) -> Refinement:
@@ -412,7 +414,12 @@ def refine_heights(
 
 
 def refine_fused(
-    fused: FusedDem, grid: DemGrid, views: list[View], passes: int = 1, **settings
+    fused: FusedDem,
+    grid: DemGrid,
+    views: list[View],
+    passes: int = 1,
+    later_search_m: float | None = None,
+    **settings,
 ) -> Refinement:
     """The fusion node's final step: ``fused``'s median refined on ``views``
     (``refine_heights`` with ``settings``), then the precision-weighted mean of the two
@@ -422,13 +429,20 @@ def refine_fused(
     passes: refinements in a row; each after the first starts from the last one's DEM (its
     patches take that sharper DEM's shape, where the median's blurs the small stones a patch
     spans, and search around its heights) and is weighted with the median like the first (the
-    last pass's weighted again would add up each pass's matching noise)."""
+    last pass's weighted again would add up each pass's matching noise). later_search_m: the
+    later passes' first range of offsets (``refine_heights``' search_m), narrower than the
+    first's as they start near the peak (None: the first's); they search on outward as it does."""
     if isinstance(passes, bool) or not isinstance(passes, int) or passes < 1:
         raise ValueError(f"refine: passes must be an integer >= 1, got {passes!r}")
+    step = settings.get("step_m", STEP_M)
+    if later_search_m is not None and not later_search_m >= step:
+        # checked before the first pass, not after it
+        raise ValueError(f"refine: later_search_m {later_search_m} must be >= step {step}")
     sigma = median_sigma(fused.mad, fused.count)
     sigma[fused.filled] = np.inf
     height = fused.height
-    for _ in range(passes):
-        ref = refine_heights(height, grid, views, **settings)
+    for k in range(passes):
+        later = {} if k == 0 or later_search_m is None else {"search_m": later_search_m}
+        ref = refine_heights(height, grid, views, **{**settings, **later})
         height = precision_weighted(fused.height, sigma, ref)
     return replace(ref, height=height)

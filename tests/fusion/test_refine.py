@@ -147,8 +147,15 @@ def test_a_second_pass_raises_a_stone_the_median_flattened(scene):
     # the first pass's patches have the flattened shape, the second's the first's sharper one
     assert two.height[inner].max() / top > one.height[inner].max() / top + 0.05
     assert abs(two.height[inner].max() / top - 1.0) < 0.1
+    # the second pass's narrower first range: as near the truth, the stone as high
+    narrow = refine_fused(fused, GRID, vs, passes=2, later_search_m=1e-3)
+    rmse = lambda r: np.sqrt(np.mean((r.height - truth)[inner] ** 2))  # noqa: E731
+    assert rmse(narrow) < 1.02 * rmse(two), (rmse(narrow), rmse(two))
+    assert abs(narrow.height[inner].max() - two.height[inner].max()) < 0.25e-3
     with pytest.raises(ValueError, match="passes"):
         refine_fused(fused, GRID, vs, passes=0)
+    with pytest.raises(ValueError, match="later_search_m"):
+        refine_fused(fused, GRID, vs, passes=2, later_search_m=1e-4)
 
 
 def test_bad_input_is_named():
