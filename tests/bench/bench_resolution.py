@@ -48,6 +48,7 @@ from nodes.fusion.metrics import KEEPS_AT_MM, dem_metrics, resolution_figures  #
 from nodes.fusion.refine import View, refine_fused  # noqa: E402
 from nodes.lib.debayer import bayer_to_gray_half, full_gray8  # noqa: E402
 from nodes.lib.geotiff import Raster  # noqa: E402
+from nodes.runtime.params import defaults  # noqa: E402
 from nodes.stereo.__main__ import PARAMS as STEREO_PARAMS  # noqa: E402
 from nodes.stereo.__main__ import match_params  # noqa: E402
 from nodes.stereo.matcher import match_pair  # noqa: E402
@@ -198,10 +199,10 @@ def main(argv=None) -> int:
     )
     zr = (sc.plan.nominal_height - sc.plan.relief, sc.plan.nominal_height + sc.plan.relief)
     rows = [score("truth", truth.data, truth, feats)]
-    defaults = {k: v.default for k, v in STEREO_PARAMS.items()}
+    stereo = defaults(STEREO_PARAMS)
     if a.full:  # the same search in twice the pixels
-        defaults["margin_px"] *= 2
-        defaults["max_disparities"] *= 2
+        stereo["margin_px"] *= 2
+        stereo["max_disparities"] *= 2
     cam_of = {c.name: c if a.full else c.half() for c in sc.rig.cameras}
     if not a.skip_true:
         maps = []
@@ -218,13 +219,13 @@ def main(argv=None) -> int:
         (v, parse_variant(v)) for v in a.variants
     ]:
         gaps = over.pop("gaps", (1, 2))
-        mp = match_params({**defaults, **over})
+        mp = match_params({**stereo, **over})
         maps, secs = [], 0.0
         ws: dict = {}
         for i, (cam, sa, sb) in enumerate(pairs(sc, gaps)):
             h = cam_of[cam]
             (gl, Rl, Cl), (gr, Rr, Cr) = fr[(sa, cam)], fr[(sb, cam)]
-            margin, most = defaults["margin_px"], defaults["max_disparities"]
+            margin, most = stereo["margin_px"], stereo["max_disparities"]
             args = (gl, gr, h.K, h.dist, Rl, Cl, Rr, Cr, zr, mp, margin, most, ws)
             if i == 0:
                 match_pair(*args)  # compiles the kernels: not part of the time
@@ -238,7 +239,7 @@ def main(argv=None) -> int:
         if not a.no_refine:  # the fusion node's final step, on every frame of the scan
             views = [View(g, cam_of[c].K, cam_of[c].dist, R, C) for (_, c), (g, R, C) in fr.items()]
             fused = accumulate(grid, maps).fused()
-            node = refine_settings({k: v.default for k, v in FUSION_PARAMS.items()}) or {}
+            node = refine_settings(defaults(FUSION_PARAMS)) or {}
             for passes in dict.fromkeys([node.get("passes", 1), *a.refine_passes]):
                 t1 = time.perf_counter()
                 refined = refine_fused(fused, grid, views, **{**node, "passes": passes})
