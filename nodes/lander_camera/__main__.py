@@ -18,6 +18,7 @@ of HIL requests that name none: ``site_enu`` (the tiles' CRS x, y, z up at the s
 from __future__ import annotations
 
 import gc
+import os
 import sys
 import time
 from pathlib import Path
@@ -29,6 +30,7 @@ from nodes.lander_camera.truth import LAYERS
 from nodes.lib.geotiff import RasterError
 from nodes.lib.run_folder import written_since
 from nodes.runtime import Node, Param, registry
+from nodes.runtime.sched import MAX_PRIORITY
 
 TILES_WAIT_S = 60.0  # how long a tiles_ready's tile set may take to appear here
 CATCH_UP_S = 2.0  # how often a node without tiles looks for catch_up_index
@@ -94,6 +96,13 @@ PARAMS = {
     ),
     "service": Param(str, "lander_camera/render", "name of the render service (mode hil)"),
     "hil_endpoint": Param(str, "", "mode hil: the open protocol (PROTOCOL.md) bound here"),
+    "realtime_priority": Param(
+        int,
+        0,
+        "mode hil: the node's threads on SCHED_FIFO at this priority (1-99) from its first "
+        "frame on (0 = the normal scheduler at the launch file's nice; needs root or "
+        "CAP_SYS_NICE)",
+    ),
     "frame": Param(
         str,
         "site_enu",
@@ -305,6 +314,24 @@ def publish(images, hil, f, frame: str) -> None:
     )
 
 
+def take_realtime(priority: int, log) -> None:
+    """The node's threads on the real-time scheduler (``nodes.runtime.sched``), or a warning
+    naming why not: it then answers at its nice."""
+    from nodes.runtime.sched import realtime
+
+    try:
+        realtime(priority)
+    except PermissionError:
+        log.warning(
+            "param realtime_priority: SCHED_FIFO %d not permitted (needs root or "
+            "CAP_SYS_NICE); answering at nice %d",
+            priority,
+            os.getpriority(os.PRIO_PROCESS, 0),
+        )
+    else:
+        log.info("answering on SCHED_FIFO at priority %d", priority)
+
+
 def serve_open(sock, hil, images, log) -> None:
     """Answer every queued request of the open protocol's ROUTER (PROTOCOL.md): the last
     frame is the msgpack request, the frames before it the envelope the reply goes back with."""
@@ -405,6 +432,17 @@ def main(argv=None) -> int:
     if p["mode"] == "descent" and not p["out_dir"]:
         node.log.error("param out_dir is required in mode descent")
         return 2
+    if not 0 <= p["realtime_priority"] <= MAX_PRIORITY or (
+        p["realtime_priority"] and p["mode"] != "hil"
+    ):
+        # a descent renders without pause: at that class it would starve the whole run
+        node.log.error(
+            "param realtime_priority: %d; 1-%d in mode hil only, 0 = off",
+            p["realtime_priority"],
+            MAX_PRIORITY,
+        )
+        return 2
+    realtime_pending = p["realtime_priority"] > 0
     images = node.output("images")
     events = node.output("events")
     renderer = None
@@ -499,6 +537,11 @@ def main(argv=None) -> int:
                     landing_sites=load_landing_sites(p, renderer.scene.site, node.log),
                 )
             serve_open(open_sock, hil, images, node.log)
+        if realtime_pending and hil is not None and hil.frames:
+            # after the first frame: its kernels are loaded (a first-run compile at this
+            # class would hold a core for as long)
+            take_realtime(p["realtime_priority"], node.log)
+            realtime_pending = False
         if go:
             started = True
             n = run_descent(node, renderer, images)

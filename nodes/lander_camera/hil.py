@@ -296,6 +296,7 @@ class HilServer:
         )
         self._renderers: OrderedDict = OrderedDict()
         self.last_request_id = 0
+        self.frames = 0  # rendered so far
 
     @property
     def scene(self):
@@ -510,6 +511,7 @@ class HilServer:
             f = r.render(R, C, req.t, exposure_s=req.exposure_s)
         except ValueError as e:
             raise RequestError(str(e)) from None
+        self.frames += 1
         fields, arrays = image_fields(f, req.request_id, req.frame, sf)
         sun_dir = scene.sun_vector if sf is None else sf.axes @ scene.sun_vector
         reply = {

@@ -296,12 +296,31 @@ def bench_baseline(idx: Path, base: Path, n: int, size: int, rounds: int = 2) ->
     )
 
 
-def hil_nice() -> int:
-    """The scheduling priority launch/hil.toml gives the lander camera node."""
+def hil_scheduling() -> tuple[int, int]:
+    """(nice, SCHED_FIFO priority) launch/hil.toml gives the lander camera node."""
     import tomllib
 
     doc = tomllib.loads((ROOT / "launch" / "hil.toml").read_text())
-    return int(next(n for n in doc["node"] if n["name"] == "lander_camera").get("nice", 0))
+    nice = int(next(n for n in doc["node"] if n["name"] == "lander_camera").get("nice", 0))
+    return nice, int(doc["args"].get("realtime", 0))
+
+
+def bench_hil_scheduling(idx: Path, n: int, size: int, busy: int) -> None:
+    """The HIL tables at the default scheduling, at hil.toml's nice alone, and as hil.toml
+    runs the node (its nice, then SCHED_FIFO from the first frame), taking turns in one run."""
+    nice, rt = hil_scheduling()
+    p99 = {"nice 0": bench_hil(idx, n, size, busy=busy)}
+    if os.geteuid() != 0:
+        print("(not root: the raised priorities of hil.toml are not measured)")
+        return
+    if nice:
+        p99[f"nice {nice}"] = bench_hil(idx, n, size, nice, busy=busy)
+    if rt:
+        p99[f"nice {nice} + SCHED_FIFO {rt}"] = bench_hil(idx, n, size, nice, rt, busy=busy)
+    print("\nrequest -> image p99 over the service / over the open protocol, each / nice 0's:")
+    base = p99["nice 0"]
+    for k, (a, b) in p99.items():
+        print(f"  {k:32s} {a:5.0f} / {b:5.0f} ms   x{a / base[0]:.2f} / x{b / base[1]:.2f}")
 
 
 def _set_nice(nice: int) -> None:
@@ -311,10 +330,13 @@ def _set_nice(nice: int) -> None:
         pass
 
 
-def bench_hil(idx: Path, n: int, size: int, nice: int = 0, busy: int = 0) -> None:
+def bench_hil(
+    idx: Path, n: int, size: int, nice: int = 0, realtime: int = 0, busy: int = 0
+) -> tuple[float, float]:
     """Request -> image over the regolab service and over the open protocol (PROTOCOL.md,
     ZeroMQ REQ + msgpack on hil_endpoint), taking turns request by request (the same load);
-    ``busy``: that many other busy processes (a spinning loop each, nice 0) meanwhile."""
+    ``realtime``: the node's ``realtime_priority``; ``busy``: that many other busy processes
+    (a spinning loop each, nice 0) meanwhile. Returns the two p99s (ms)."""
     import socket
 
     from nodes.lander_camera.hil import HilClient
@@ -335,6 +357,7 @@ def bench_hil(idx: Path, n: int, size: int, nice: int = 0, busy: int = 0) -> Non
         "sun_el_deg": SUN[1],
         "exit_when_done": False,
         "hil_endpoint": endpoint,
+        "realtime_priority": realtime,
     }
     p = subprocess.Popen(
         [
@@ -398,7 +421,8 @@ def bench_hil(idx: Path, n: int, size: int, nice: int = 0, busy: int = 0) -> Non
     over_o = lat_o_ms - render_o_ms
     print(
         f"\nHIL over the service API ({2 * n} requests: the descent's {n} poses twice, "
-        f"{size}x{size}, image + range in the reply; node at nice {nice}; {busy} other busy "
+        f"{size}x{size}, image + range in the reply; node at nice {nice}"
+        f"{f', SCHED_FIFO {realtime} from the first frame' if realtime else ''}; {busy} other busy "
         f"process(es) of this bench; load average {os.getloadavg()[0]:.1f})"
     )
     percentile_table(
@@ -459,6 +483,7 @@ def bench_hil(idx: Path, n: int, size: int, nice: int = 0, busy: int = 0) -> Non
     med = {a: np.median(render_ms[np.array(alt) == a]) for a in sorted(set(alt))}
     a_max = max(med, key=lambda k: med[k])
     print(f"slowest pose by its median render: {a_max:.0f} m altitude, {med[a_max]:.0f} ms")
+    return float(np.percentile(lat_ms, 99)), float(np.percentile(lat_o_ms, 99))
 
 
 DETAIL = {"size_m": 120.0, "factor": 4, "seed": 0}  # the README's detail_m=120
@@ -528,9 +553,7 @@ def main() -> int:
         fig6_strip(idx, np.array([doc["x"], doc["y"], doc["z"]]))
         return 0
     if a.only_hil:
-        bench_hil(idx, a.hil, a.size, busy=a.busy)
-        if hil_nice() and os.geteuid() == 0:
-            bench_hil(idx, a.hil, a.size, hil_nice(), busy=a.busy)
+        bench_hil_scheduling(idx, a.hil, a.size, a.busy)
         return 0
     # memory: a fresh process with the full tile set
     env = dict(os.environ, _BENCH_LANDER_CHILD=str(idx))
@@ -599,10 +622,7 @@ def main() -> int:
 
     fig6_strip(idx, site)
 
-    bench_hil(idx, a.hil, a.size, busy=a.busy)
-    nice = hil_nice()
-    if nice and (nice >= 0 or os.geteuid() == 0):
-        bench_hil(idx, a.hil, a.size, nice, busy=a.busy)  # as launch/hil.toml runs it
+    bench_hil_scheduling(idx, a.hil, a.size, a.busy)
     if a.baseline is not None:
         bench_baseline(idx, a.baseline.resolve(), a.hil, a.size)
     return 0

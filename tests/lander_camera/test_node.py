@@ -66,6 +66,21 @@ def test_bad_requests_are_refused():
         parse_request({"t": 0.0, "R": [[1, 0], [0, 1]], "C": [0, 0, 1]})
 
 
+@pytest.mark.parametrize(
+    "params",
+    [{"mode": "descent", "out_dir": "frames", "realtime_priority": 10}, {"realtime_priority": 100}],
+    ids=["in a descent", "out of range"],
+)
+def test_a_realtime_priority_it_cannot_take_stops_the_node_naming_it(tiles, tmp_path, params):
+    """A descent renders without pause (at SCHED_FIFO it would starve the run), and SCHED_FIFO
+    has priorities 1-99: either stops the node at its start with the parameter's name."""
+    params = {"mode": "hil", "index": str(tiles), "exit_when_done": False, **params}
+    p = start_lander_camera(tmp_path / "run", params)
+    out, _ = p.communicate(timeout=120)
+    assert p.returncode == 2, out
+    assert "param realtime_priority" in out and "mode hil only" in out, out
+
+
 def test_hil_serves_the_image_of_exactly_that_pose(tiles, tmp_path):
     """The node waits for fusion's tiles_ready (as in the whole system), then answers each
     pose request with the frame of exactly that pose and time, and publishes it."""

@@ -25,6 +25,7 @@ from ..e2e.runs import Run, free_port
 from .readme_example import run_hil_example
 
 HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
 NADIR = [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]]
 SUN_EL = 12.0
 
@@ -294,6 +295,30 @@ def test_info_places_a_camera_and_the_service_speaks_the_same(server, client, sc
             svc.request(12.5, np.array(NADIR), C - [0, 0, 1000.0])
     finally:
         svc.close()
+
+
+def test_the_render_service_answers_on_the_real_time_scheduler_after_a_frame(server, client):
+    """hil.toml's ``realtime``: once a frame is rendered, every thread of the node is on
+    SCHED_FIFO at that priority (as root; without the right, the log says it answers at its
+    nice and the threads stay on the normal scheduler)."""
+    import os
+    import tomllib
+
+    endpoint, run = server
+    priority = tomllib.loads((ROOT / "launch" / "hil.toml").read_text())["args"]["realtime"]
+    info = client.info()
+    C = np.asarray(info["site"]["site_enu"]) + [0, 0, 200.0]
+    client.request(1.0, look_at(C, info["site"]["site_enu"]), C)
+    pid = run.node_pid("lander_camera")
+    tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    if os.geteuid() == 0:
+        run.wait_for(f"answering on SCHED_FIFO at priority {priority}", 30)
+        assert len(tids) > 2  # the render's worker threads among them
+        assert {os.sched_getscheduler(t) for t in tids} == {os.SCHED_FIFO}
+        assert {os.sched_getparam(t).sched_priority for t in tids} == {priority}
+    else:
+        run.wait_for("param realtime_priority: SCHED_FIFO", 30)
+        assert os.SCHED_FIFO not in {os.sched_getscheduler(t) for t in tids}
 
 
 def test_off_loopback_the_protocol_is_curve_only(tiles, tmp_path):
