@@ -26,15 +26,13 @@ from pathlib import Path
 from . import hosts, registry, shm
 from .atomic import replaced_when_complete, write_bytes
 from .node import set_parent_death_signal
+from .sched import set_nice
 
 
 def _child_setup(nice: int) -> None:
     set_parent_death_signal(signal.SIGTERM)
     if nice:
-        try:
-            os.setpriority(os.PRIO_PROCESS, 0, nice)
-        except OSError:
-            pass  # a raised priority needs root here too: the default then
+        set_nice(nice)  # a raised priority needs root here too: the default then
 
 
 class Agent:

@@ -961,17 +961,16 @@ def load(
 # --- running ----------------------------------------------------------------------------------
 
 from .node import START_FD_ENV, set_parent_death_signal  # noqa: E402  (imported before any fork)
+from .sched import set_nice  # noqa: E402
 
 
 def _child_setup(sig: int, nice: int = 0) -> None:
     # runs in the child between fork and exec: die with the launcher, even by SIGKILL
     set_parent_death_signal(sig)
     if nice:
-        try:
-            # simulated hardware (drives, the CAN hub) keeps its timing on a loaded machine
-            os.setpriority(os.PRIO_PROCESS, 0, nice)
-        except OSError:
-            pass  # raising priority needs root (CAP_SYS_NICE); run at the default then
+        # simulated hardware (drives, the CAN hub) keeps its timing on a loaded machine; a
+        # priority it may not raise (not root): the default then
+        set_nice(nice)
 
 
 class _Proc:

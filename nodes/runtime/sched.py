@@ -13,6 +13,16 @@ import os
 MAX_PRIORITY = 99  # SCHED_FIFO's range is 1..99 on Linux
 
 
+def set_nice(nice: int) -> bool:
+    """This process's nice (-20 first .. 19 last); False where it may not be raised (below
+    the current one needs root or CAP_SYS_NICE): the process keeps the one it has."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, int(nice))
+    except OSError:
+        return False
+    return True
+
+
 def realtime(priority: int) -> None:
     """Put every thread of this process on SCHED_FIFO at ``priority`` (1-99); threads it
     starts later inherit the class.

@@ -45,6 +45,7 @@ from nodes.lander_camera.render import Renderer  # noqa: E402
 from nodes.lander_camera.scene import load_scene  # noqa: E402
 from nodes.lander_camera.testset import make_tileset  # noqa: E402
 from nodes.lander_camera.trajectory import descent  # noqa: E402
+from nodes.runtime.sched import set_nice  # noqa: E402
 
 OUT = ROOT / "out" / "bench"
 SUN = (120.0, 20.0)  # azimuth, elevation (deg): Kepler is at 8 N, not at the pole
@@ -323,13 +324,6 @@ def bench_hil_scheduling(idx: Path, n: int, size: int, busy: int) -> None:
         print(f"  {k:32s} {a:5.0f} / {b:5.0f} ms   x{a / base[0]:.2f} / x{b / base[1]:.2f}")
 
 
-def _set_nice(nice: int) -> None:
-    try:  # as the launcher does (raising priority needs root)
-        os.setpriority(os.PRIO_PROCESS, 0, nice)
-    except OSError:
-        pass
-
-
 def bench_hil(
     idx: Path, n: int, size: int, nice: int = 0, realtime: int = 0, busy: int = 0
 ) -> tuple[float, float]:
@@ -377,12 +371,10 @@ def bench_hil(
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         # the stated nice even when this bench runs niced (root may lower it back to 0)
-        preexec_fn=lambda: _set_nice(nice),
+        preexec_fn=lambda: set_nice(nice),
     )
     spinners = [
-        subprocess.Popen(
-            [sys.executable, "-c", "while True: pass"], preexec_fn=lambda: _set_nice(0)
-        )
+        subprocess.Popen([sys.executable, "-c", "while True: pass"], preexec_fn=lambda: set_nice(0))
         for _ in range(busy)
     ]
     try:

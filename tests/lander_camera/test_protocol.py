@@ -310,15 +310,25 @@ def test_the_render_service_answers_on_the_real_time_scheduler_after_a_frame(ser
     C = np.asarray(info["site"]["site_enu"]) + [0, 0, 200.0]
     client.request(1.0, look_at(C, info["site"]["site_enu"]), C)
     pid = run.node_pid("lander_camera")
-    tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+
+    def each_thread(get) -> list:
+        seen = []
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            try:
+                seen.append(get(int(tid)))
+            except ProcessLookupError:
+                pass  # a thread that ended meanwhile
+        return seen
+
     if os.geteuid() == 0:
         run.wait_for(f"answering on SCHED_FIFO at priority {priority}", 30)
-        assert len(tids) > 2  # the render's worker threads among them
-        assert {os.sched_getscheduler(t) for t in tids} == {os.SCHED_FIFO}
-        assert {os.sched_getparam(t).sched_priority for t in tids} == {priority}
+        classes = each_thread(os.sched_getscheduler)
+        assert len(classes) > 2  # the render's worker threads among them
+        assert set(classes) == {os.SCHED_FIFO}
+        assert set(each_thread(lambda t: os.sched_getparam(t).sched_priority)) == {priority}
     else:
         run.wait_for("param realtime_priority: SCHED_FIFO", 30)
-        assert os.SCHED_FIFO not in {os.sched_getscheduler(t) for t in tids}
+        assert os.SCHED_FIFO not in each_thread(os.sched_getscheduler)
 
 
 def test_off_loopback_the_protocol_is_curve_only(tiles, tmp_path):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import socket
 import subprocess
 import sys
@@ -12,6 +11,7 @@ from pathlib import Path
 
 from nodes.lib import datasets
 from nodes.runtime.launch import node_argv, node_env
+from nodes.runtime.sched import set_nice
 from tests.runtime.rt_helpers import wait_for  # noqa: F401  (the tests import it from here)
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -25,13 +25,6 @@ FAST = ["-p", "velocity=1.0", "-p", "acceleration=4.0", "-p", "homing_velocity=1
 # the simulated hardware (hub, drives) runs first, as the launch files run it: hardware keeps
 # its own timing. The motion node under test runs at the default priority.
 SIM_NICE = -10
-
-
-def _renice(nice: int) -> None:
-    try:
-        os.setpriority(os.PRIO_PROCESS, 0, nice)
-    except OSError:
-        pass  # raising priority needs root; the simulator then says when it is late
 
 
 def env() -> dict[str, str]:
@@ -66,7 +59,7 @@ class Procs:
             stdout=log,
             stderr=subprocess.STDOUT,
             cwd=ROOT,
-            preexec_fn=(lambda: _renice(nice)) if nice else None,
+            preexec_fn=(lambda: set_nice(nice)) if nice else None,
         )
         self.procs[name] = p
         return p
