@@ -297,19 +297,19 @@ def bench_baseline(idx: Path, base: Path, n: int, size: int, rounds: int = 2) ->
     )
 
 
-def hil_scheduling() -> tuple[int, int]:
-    """(nice, SCHED_FIFO priority) launch/hil.toml gives the lander camera node."""
+def hil_scheduling() -> tuple[int, int, dict]:
+    """(nice, SCHED_FIFO priority, environment) launch/hil.toml gives the lander camera node."""
     import tomllib
 
     doc = tomllib.loads((ROOT / "launch" / "hil.toml").read_text())
-    nice = int(next(n for n in doc["node"] if n["name"] == "lander_camera").get("nice", 0))
-    return nice, int(doc["args"].get("realtime", 0))
+    node = next(n for n in doc["node"] if n["name"] == "lander_camera")
+    return int(node.get("nice", 0)), int(doc["args"].get("realtime", 0)), node.get("env", {})
 
 
 def bench_hil_scheduling(idx: Path, n: int, size: int, busy: int) -> None:
     """The HIL tables at the default scheduling, at hil.toml's nice alone, and as hil.toml
-    runs the node (its nice, then SCHED_FIFO from the first frame), taking turns in one run."""
-    nice, rt = hil_scheduling()
+    runs the node (its nice, SCHED_FIFO from the first frame, its environment), in one run."""
+    nice, rt, env = hil_scheduling()
     p99 = {"nice 0": bench_hil(idx, n, size, busy=busy)}
     if os.geteuid() != 0:
         print("(not root: the raised priorities of hil.toml are not measured)")
@@ -317,7 +317,7 @@ def bench_hil_scheduling(idx: Path, n: int, size: int, busy: int) -> None:
     if nice:
         p99[f"nice {nice}"] = bench_hil(idx, n, size, nice, busy=busy)
     if rt:
-        p99[f"nice {nice} + SCHED_FIFO {rt}"] = bench_hil(idx, n, size, nice, rt, busy=busy)
+        p99["as hil.toml"] = bench_hil(idx, n, size, nice, rt, busy, env)
     print("\nrequest -> image p99 over the service / over the open protocol, each / nice 0's:")
     base = p99["nice 0"]
     for k, (a, b) in p99.items():
@@ -325,18 +325,25 @@ def bench_hil_scheduling(idx: Path, n: int, size: int, busy: int) -> None:
 
 
 def bench_hil(
-    idx: Path, n: int, size: int, nice: int = 0, realtime: int = 0, busy: int = 0
+    idx: Path,
+    n: int,
+    size: int,
+    nice: int = 0,
+    realtime: int = 0,
+    busy: int = 0,
+    node_env: dict | None = None,
 ) -> tuple[float, float]:
     """Request -> image over the regolab service and over the open protocol (PROTOCOL.md,
     ZeroMQ REQ + msgpack on hil_endpoint), taking turns request by request (the same load);
     ``realtime``: the node's ``realtime_priority``; ``busy``: that many other busy processes
-    (a spinning loop each, nice 0) meanwhile. Returns the two p99s (ms)."""
+    (a spinning loop each, nice 0) meanwhile; ``node_env``: the node's environment on top of
+    this one's. Returns the two p99s (ms)."""
     import socket
 
     from nodes.lander_camera.hil import HilClient
 
     run = OUT / "lander_hil_run"
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env = dict(os.environ, PYTHONPATH=str(ROOT), **(node_env or {}))
     for k in ("REGOLAB_RUN_DIR", "REGOLAB_PARENT_PID", "REGOLAB_LAUNCHED"):
         env.pop(k, None)
     with socket.socket() as so:
@@ -414,7 +421,8 @@ def bench_hil(
     print(
         f"\nHIL over the service API ({2 * n} requests: the descent's {n} poses twice, "
         f"{size}x{size}, image + range in the reply; node at nice {nice}"
-        f"{f', SCHED_FIFO {realtime} from the first frame' if realtime else ''}; {busy} other busy "
+        f"{f', SCHED_FIFO {realtime} from the first frame' if realtime else ''}"
+        f"{''.join(f', {k}={v}' for k, v in (node_env or {}).items())}; {busy} other busy "
         f"process(es) of this bench; load average {os.getloadavg()[0]:.1f})"
     )
     percentile_table(
