@@ -18,7 +18,6 @@ of HIL requests that name none: ``site_enu`` (the tiles' CRS x, y, z up at the s
 from __future__ import annotations
 
 import gc
-import os
 import sys
 import time
 from pathlib import Path
@@ -99,8 +98,8 @@ PARAMS = {
     "realtime_priority": Param(
         int,
         0,
-        "mode hil: the node's threads on SCHED_FIFO at this priority (1-99) from its first "
-        "frame on (0 = the normal scheduler at the launch file's nice; needs root or "
+        "mode hil: each render after the first with the node's threads on SCHED_FIFO at this "
+        "priority (1-99; 0 = the normal scheduler at the launch file's nice; needs root or "
         "CAP_SYS_NICE)",
     ),
     "frame": Param(
@@ -314,24 +313,6 @@ def publish(images, hil, f, frame: str) -> None:
     )
 
 
-def take_realtime(priority: int, log) -> None:
-    """The node's threads on the real-time scheduler (``nodes.runtime.sched``), or a warning
-    naming why not: it then answers at its nice."""
-    from nodes.runtime.sched import realtime
-
-    try:
-        realtime(priority)
-    except PermissionError:
-        log.warning(
-            "param realtime_priority: SCHED_FIFO %d not permitted (needs root or "
-            "CAP_SYS_NICE); answering at nice %d",
-            priority,
-            os.getpriority(os.PRIO_PROCESS, 0),
-        )
-    else:
-        log.info("answering on SCHED_FIFO at priority %d", priority)
-
-
 def serve_open(sock, hil, images, log) -> None:
     """Answer every queued request of the open protocol's ROUTER (PROTOCOL.md): the last
     frame is the msgpack request, the frames before it the envelope the reply goes back with."""
@@ -442,7 +423,6 @@ def main(argv=None) -> int:
             MAX_PRIORITY,
         )
         return 2
-    realtime_pending = p["realtime_priority"] > 0
     images = node.output("images")
     events = node.output("events")
     renderer = None
@@ -520,6 +500,7 @@ def main(argv=None) -> int:
                     p["frame"],
                     stones=load_stones(p, renderer.scene.site, node.log),
                     landing_sites=load_landing_sites(p, renderer.scene.site, node.log),
+                    realtime_priority=p["realtime_priority"],
                 )
             body, f, frame = answer(hil, ev.msg.fields["body"])
             if f is None and not body.get("ok", True):
@@ -535,13 +516,9 @@ def main(argv=None) -> int:
                     p["frame"],
                     stones=load_stones(p, renderer.scene.site, node.log),
                     landing_sites=load_landing_sites(p, renderer.scene.site, node.log),
+                    realtime_priority=p["realtime_priority"],
                 )
             serve_open(open_sock, hil, images, node.log)
-        if realtime_pending and hil is not None and hil.frames:
-            # after the first frame: its kernels are loaded (a first-run compile at this
-            # class would hold a core for as long)
-            take_realtime(p["realtime_priority"], node.log)
-            realtime_pending = False
         if go:
             started = True
             n = run_descent(node, renderer, images)

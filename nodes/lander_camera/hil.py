@@ -10,18 +10,25 @@ directory); both go through ``HilServer.handle``. Every reply frame is also publ
 
 from __future__ import annotations
 
+import logging
 import math
+import os
 from collections import OrderedDict
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
+
+from nodes.runtime.sched import normal, realtime
 
 from .camera import PinholeCamera
 from .frames import FRAMES, SITE_ENU, FrameError, SiteFrame, check_frame
 from .photometry import Sensor
 from .render import Frame, Renderer
 from .scene import SceneError, relight
+
+log = logging.getLogger("regolab.lander_camera")
 
 PROTOCOL_VERSION = 1
 REQUEST_FIELDS = (
@@ -284,8 +291,12 @@ class HilServer:
         keep: int = 3,
         stones: np.ndarray | None = None,
         landing_sites: list | None = None,
+        realtime_priority: int = 0,
     ):
         self.base = renderer
+        # each render after the first at SCHED_FIFO (0 = never): the first loads the kernels,
+        # and what lies between renders (a relight, packing a reply) stays at the nice
+        self.realtime_priority = int(realtime_priority)
         self.stones = stones
         self.landing_sites = landing_sites
         self.default_frame = check_frame(default_frame)
@@ -297,6 +308,35 @@ class HilServer:
         self._renderers: OrderedDict = OrderedDict()
         self.last_request_id = 0
         self.frames = 0  # rendered so far
+        self._realtime_said = False
+
+    @contextmanager
+    def _render_section(self):
+        """A render on the real-time scheduler (``nodes.runtime.sched``) and back, or at the
+        nice: before the first frame, with ``realtime_priority`` 0, or where the class is not
+        permitted (a warning, once)."""
+        if self.realtime_priority <= 0 or self.frames == 0:
+            yield
+            return
+        try:
+            realtime(self.realtime_priority)
+        except PermissionError:
+            log.warning(
+                "param realtime_priority: SCHED_FIFO %d not permitted (needs root or "
+                "CAP_SYS_NICE); rendering at nice %d",
+                self.realtime_priority,
+                os.getpriority(os.PRIO_PROCESS, 0),
+            )
+            self.realtime_priority = 0
+            yield
+            return
+        if not self._realtime_said:
+            log.info("rendering on SCHED_FIFO at priority %d", self.realtime_priority)
+            self._realtime_said = True
+        try:
+            yield
+        finally:
+            normal()
 
     @property
     def scene(self):
@@ -508,7 +548,8 @@ class HilServer:
         scene = self._scene_for(az, el) if req.sun is not None else self.scene
         r = self._renderer_for(scene, req.camera)
         try:
-            f = r.render(R, C, req.t, exposure_s=req.exposure_s)
+            with self._render_section():
+                f = r.render(R, C, req.t, exposure_s=req.exposure_s)
         except ValueError as e:
             raise RequestError(str(e)) from None
         self.frames += 1

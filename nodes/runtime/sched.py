@@ -35,10 +35,20 @@ def realtime(priority: int) -> None:
     """
     if not 1 <= int(priority) <= MAX_PRIORITY:
         raise ValueError(f"a real-time priority is 1-{MAX_PRIORITY}, got {priority}")
-    param = os.sched_param(int(priority))
+    _every_thread(os.SCHED_FIFO, int(priority))
+
+
+def normal() -> None:
+    """Every thread of this process back on the normal scheduler (SCHED_OTHER), each at the
+    nice it had."""
+    _every_thread(os.SCHED_OTHER, 0)
+
+
+def _every_thread(policy: int, priority: int) -> None:
+    param = os.sched_param(priority)
     for tid in os.listdir("/proc/self/task"):
         try:
             # Linux keeps the class per thread: the pid of sched_setscheduler is a thread id
-            os.sched_setscheduler(int(tid), os.SCHED_FIFO, param)
+            os.sched_setscheduler(int(tid), policy, param)
         except ProcessLookupError:
             pass  # a thread that ended meanwhile

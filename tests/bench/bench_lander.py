@@ -308,7 +308,8 @@ def hil_scheduling() -> tuple[int, int, dict]:
 
 def bench_hil_scheduling(idx: Path, n: int, size: int, busy: int) -> None:
     """The HIL tables at the default scheduling, at hil.toml's nice alone, and as hil.toml
-    runs the node (its nice, SCHED_FIFO from the first frame, its environment), in one run."""
+    runs the node (its nice, each render after the first at SCHED_FIFO, its environment),
+    in one run."""
     nice, rt, env = hil_scheduling()
     p99 = {"nice 0": bench_hil(idx, n, size, busy=busy)}
     if os.geteuid() != 0:
@@ -421,7 +422,7 @@ def bench_hil(
     print(
         f"\nHIL over the service API ({2 * n} requests: the descent's {n} poses twice, "
         f"{size}x{size}, image + range in the reply; node at nice {nice}"
-        f"{f', SCHED_FIFO {realtime} from the first frame' if realtime else ''}"
+        f"{f', each render after the first at SCHED_FIFO {realtime}' if realtime else ''}"
         f"{''.join(f', {k}={v}' for k, v in (node_env or {}).items())}; {busy} other busy "
         f"process(es) of this bench; load average {os.getloadavg()[0]:.1f})"
     )

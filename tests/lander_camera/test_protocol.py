@@ -6,6 +6,7 @@ from __future__ import annotations
 import shutil
 import signal
 import subprocess
+import time
 from pathlib import Path
 
 import msgpack
@@ -297,38 +298,62 @@ def test_info_places_a_camera_and_the_service_speaks_the_same(server, client, sc
         svc.close()
 
 
-def test_the_render_service_answers_on_the_real_time_scheduler_after_a_frame(server, client):
-    """hil.toml's ``realtime``: once a frame is rendered, every thread of the node is on
-    SCHED_FIFO at that priority (as root; without the right, the log says it answers at its
-    nice and the threads stay on the normal scheduler)."""
+def test_each_render_runs_on_the_real_time_scheduler_and_the_rest_at_the_nice(server, client):
+    """hil.toml's ``realtime``: while a frame renders (after the first), every thread of the
+    node is on SCHED_FIFO at that priority, and back on the normal scheduler when the reply
+    comes (as root; without the right, the log says it renders at its nice and no thread
+    is ever SCHED_FIFO). Watched by a thread of this test at a higher real-time priority,
+    which the render cannot keep from its core."""
     import os
+    import threading
     import tomllib
 
     endpoint, run = server
     priority = tomllib.loads((ROOT / "launch" / "hil.toml").read_text())["args"]["realtime"]
     info = client.info()
-    C = np.asarray(info["site"]["site_enu"]) + [0, 0, 200.0]
-    client.request(1.0, look_at(C, info["site"]["site_enu"]), C)
+    ground_enu = info["site"]["site_enu"]
+    C = np.asarray(ground_enu) + [0, 0, 200.0]
+    client.request(1.0, look_at(C, ground_enu), C)  # the first frame: at the nice
     pid = run.node_pid("lander_camera")
 
-    def each_thread(get) -> list:
+    def classes() -> list[tuple[int, int]]:
         seen = []
         for tid in os.listdir(f"/proc/{pid}/task"):
             try:
-                seen.append(get(int(tid)))
+                seen.append(
+                    (os.sched_getscheduler(int(tid)), os.sched_getparam(int(tid)).sched_priority)
+                )
             except ProcessLookupError:
                 pass  # a thread that ended meanwhile
         return seen
 
+    samples: list[list[tuple[int, int]]] = []
+    stop = threading.Event()
+
+    def watch() -> None:
+        if os.geteuid() == 0:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(priority + 10, 99)))
+        while not stop.is_set():
+            samples.append(classes())
+            time.sleep(0.0005)
+
+    w = threading.Thread(target=watch)
+    w.start()
+    try:
+        # a large frame: some 100 ms of rendering to watch
+        client.request(2.0, look_at(C, ground_enu), C, camera={"width": 1024, "height": 1024})
+    finally:
+        stop.set()
+        w.join()
+    after = classes()
+    fifo = (os.SCHED_FIFO, priority)
     if os.geteuid() == 0:
-        run.wait_for(f"answering on SCHED_FIFO at priority {priority}", 30)
-        classes = each_thread(os.sched_getscheduler)
-        assert len(classes) > 2  # the render's worker threads among them
-        assert set(classes) == {os.SCHED_FIFO}
-        assert set(each_thread(lambda t: os.sched_getparam(t).sched_priority)) == {priority}
+        run.wait_for(f"rendering on SCHED_FIFO at priority {priority}", 30)
+        assert any(len(s) > 2 and set(s) == {fifo} for s in samples), samples[::50]
+        assert {c for c, _ in after} == {os.SCHED_OTHER}, after
     else:
         run.wait_for("param realtime_priority: SCHED_FIFO", 30)
-        assert os.SCHED_FIFO not in each_thread(os.sched_getscheduler)
+        assert all(c != os.SCHED_FIFO for s in samples + [after] for c, _ in s)
 
 
 def test_off_loopback_the_protocol_is_curve_only(tiles, tmp_path):

@@ -14,7 +14,7 @@ from nodes.runtime.sched import realtime
 
 CHILD = """
 import json, os, threading
-from nodes.runtime.sched import realtime, set_nice
+from nodes.runtime.sched import normal, realtime, set_nice
 
 
 def each_thread(get):
@@ -41,12 +41,15 @@ late.start()
 late.join()
 out["classes"] = each_thread(os.sched_getscheduler)
 out["priorities"] = each_thread(lambda tid: os.sched_getparam(tid).sched_priority)
+normal()
+out["after"] = each_thread(os.sched_getscheduler)
+out["nice_after"] = os.getpriority(os.PRIO_PROCESS, 0)
 stop.set()
 print(json.dumps(out))
 """
 
 
-def test_nice_and_realtime_reach_every_thread_of_the_process():
+def test_nice_realtime_and_back_reach_every_thread_of_the_process():
     p = subprocess.run(
         [sys.executable, "-c", CHILD], env=node_env(), capture_output=True, text=True, timeout=60
     )
@@ -57,6 +60,7 @@ def test_nice_and_realtime_reach_every_thread_of_the_process():
         assert out["realtime"] == "ok"
         assert out["classes"] == [os.SCHED_FIFO] and out["priorities"] == [7]
         assert out["late"] == os.SCHED_FIFO  # a thread started after inherits the class
+        assert out["after"] == [os.SCHED_OTHER] and out["nice_after"] == 5  # back, nice kept
     else:
         assert out["realtime"] == "refused" and os.SCHED_FIFO not in out["classes"]
 
