@@ -23,6 +23,7 @@ from nodes.lander_camera.testset import make_tileset
 from nodes.runtime import ServiceError
 
 from ..e2e.runs import Run, free_port
+from ..runtime.rt_helpers import may_realtime
 from .readme_example import run_hil_example
 
 HERE = Path(__file__).resolve().parent
@@ -301,9 +302,9 @@ def test_info_places_a_camera_and_the_service_speaks_the_same(server, client, sc
 def test_each_render_runs_on_the_real_time_scheduler_and_the_rest_at_the_nice(server, client):
     """hil.toml's ``realtime``: while a frame renders (after the first), every thread of the
     node is on SCHED_FIFO at that priority, and back on the normal scheduler when the reply
-    comes (as root; without the right, the log says it renders at its nice and no thread
-    is ever SCHED_FIFO). Watched by a thread of this test at a higher real-time priority,
-    which the render cannot keep from its core."""
+    comes (where a process may take that class; without the right, the log says it renders
+    at its nice and no thread is ever SCHED_FIFO). Watched by a thread of this test at a
+    higher real-time priority, which the render cannot keep from its core."""
     import os
     import threading
     import tomllib
@@ -329,9 +330,10 @@ def test_each_render_runs_on_the_real_time_scheduler_and_the_rest_at_the_nice(se
 
     samples: list[list[tuple[int, int]]] = []
     stop = threading.Event()
+    permitted = may_realtime()
 
     def watch() -> None:
-        if os.geteuid() == 0:
+        if permitted:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(priority + 10, 99)))
         while not stop.is_set():
             samples.append(classes())
@@ -347,7 +349,7 @@ def test_each_render_runs_on_the_real_time_scheduler_and_the_rest_at_the_nice(se
         w.join()
     after = classes()
     fifo = (os.SCHED_FIFO, priority)
-    if os.geteuid() == 0:
+    if permitted:
         run.wait_for(f"rendering on SCHED_FIFO at priority {priority}", 30)
         assert any(len(s) > 2 and set(s) == {fifo} for s in samples), samples[::50]
         assert {c for c, _ in after} == {os.SCHED_OTHER}, after

@@ -99,3 +99,10 @@ def node_pids(run_dir):
     from nodes.runtime import registry
 
     return {n["node"]: n["pid"] for n in registry.nodes(Path(run_dir))}
+
+
+def may_realtime() -> bool:
+    """Whether a process started here may put itself on SCHED_FIFO (root with CAP_SYS_NICE,
+    or an RLIMIT_RTPRIO that allows it; a container's root may lack the capability)."""
+    probe = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"
+    return subprocess.run([PY, "-c", probe], capture_output=True).returncode == 0

@@ -12,6 +12,8 @@ import pytest
 from nodes.runtime.launch import node_env
 from nodes.runtime.sched import realtime
 
+from .rt_helpers import may_realtime
+
 CHILD = """
 import json, os, threading
 from nodes.runtime.sched import normal, realtime, set_nice
@@ -56,7 +58,7 @@ def test_nice_realtime_and_back_reach_every_thread_of_the_process():
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
     assert out["nice_5"] and out["nice"] == 5  # lowering one's priority needs no right
-    if os.geteuid() == 0:
+    if may_realtime():
         assert out["realtime"] == "ok"
         assert out["classes"] == [os.SCHED_FIFO] and out["priorities"] == [7]
         assert out["late"] == os.SCHED_FIFO  # a thread started after inherits the class
