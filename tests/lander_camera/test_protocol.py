@@ -6,7 +6,6 @@ from __future__ import annotations
 import shutil
 import signal
 import subprocess
-import time
 from pathlib import Path
 
 import msgpack
@@ -299,14 +298,41 @@ def test_info_places_a_camera_and_the_service_speaks_the_same(server, client, sc
         svc.close()
 
 
+# Samples the scheduling class of every thread of process argv[1] until a line comes on
+# its standard input, from SCHED_FIFO argv[2] where permitted: a process of its own, so that
+# no thread holding this test's GIL (and kept off the cores by the render) can stall it.
+WATCH = """
+import json, os, select, sys
+
+pid, priority = int(sys.argv[1]), int(sys.argv[2])
+try:
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+except PermissionError:
+    pass
+samples = []
+print("watching", flush=True)
+while not select.select([sys.stdin], [], [], 0.0005)[0]:
+    seen = []
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            t = int(tid)
+            seen.append((os.sched_getscheduler(t), os.sched_getparam(t).sched_priority))
+        except ProcessLookupError:
+            pass  # a thread that ended meanwhile
+    samples.append(seen)
+print(json.dumps(samples))
+"""
+
+
 def test_each_render_runs_on_the_real_time_scheduler_and_the_rest_at_the_nice(server, client):
     """hil.toml's ``realtime``: while a frame renders (after the first), every thread of the
     node is on SCHED_FIFO at that priority, and back on the normal scheduler when the reply
     comes (where a process may take that class; without the right, the log says it renders
-    at its nice and no thread is ever SCHED_FIFO). Watched by a thread of this test at a
-    higher real-time priority, which the render cannot keep from its core."""
+    at its nice and no thread is ever SCHED_FIFO). Watched by a process at a higher
+    real-time priority, which the render cannot keep from its core."""
+    import json
     import os
-    import threading
+    import sys
     import tomllib
 
     endpoint, run = server
@@ -316,46 +342,28 @@ def test_each_render_runs_on_the_real_time_scheduler_and_the_rest_at_the_nice(se
     C = np.asarray(ground_enu) + [0, 0, 200.0]
     client.request(1.0, look_at(C, ground_enu), C)  # the first frame: at the nice
     pid = run.node_pid("lander_camera")
-
-    def classes() -> list[tuple[int, int]]:
-        seen = []
-        for tid in os.listdir(f"/proc/{pid}/task"):
-            try:
-                seen.append(
-                    (os.sched_getscheduler(int(tid)), os.sched_getparam(int(tid)).sched_priority)
-                )
-            except ProcessLookupError:
-                pass  # a thread that ended meanwhile
-        return seen
-
-    samples: list[list[tuple[int, int]]] = []
-    stop = threading.Event()
-    permitted = may_realtime()
-
-    def watch() -> None:
-        if permitted:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(priority + 10, 99)))
-        while not stop.is_set():
-            samples.append(classes())
-            time.sleep(0.0005)
-
-    w = threading.Thread(target=watch)
-    w.start()
+    watch = subprocess.Popen(
+        [sys.executable, "-c", WATCH, str(pid), str(min(priority + 10, 99))],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
-        # a large frame: some 100 ms of rendering to watch
+        assert watch.stdout.readline().strip() == "watching"
+        # a large frame: tens of ms of rendering to watch
         client.request(2.0, look_at(C, ground_enu), C, camera={"width": 1024, "height": 1024})
     finally:
-        stop.set()
-        w.join()
-    after = classes()
+        out, _ = watch.communicate("stop\n", timeout=60)
+    samples = [[tuple(c) for c in s] for s in json.loads(out)]
+    after = samples[-1]
     fifo = (os.SCHED_FIFO, priority)
-    if permitted:
+    if may_realtime():
         run.wait_for(f"rendering on SCHED_FIFO at priority {priority}", 30)
         assert any(len(s) > 2 and set(s) == {fifo} for s in samples), samples[::50]
         assert {c for c, _ in after} == {os.SCHED_OTHER}, after
     else:
         run.wait_for("param realtime_priority: SCHED_FIFO", 30)
-        assert all(c != os.SCHED_FIFO for s in samples + [after] for c, _ in s)
+        assert all(c != os.SCHED_FIFO for s in samples for c, _ in s)
 
 
 def test_off_loopback_the_protocol_is_curve_only(tiles, tmp_path):
