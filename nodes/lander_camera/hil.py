@@ -321,6 +321,7 @@ class HilServer:
         try:
             realtime(self.realtime_priority)
         except PermissionError:
+            normal()  # any thread it did move
             log.warning(
                 "param realtime_priority: SCHED_FIFO %d not permitted (needs root or "
                 "CAP_SYS_NICE); rendering at nice %d",
